@@ -1,0 +1,21 @@
+# The two commands of the README: `make demo` (live node graph over the bundled bag) and `make test`.
+SHELL := /bin/bash
+ENV := . .venv/lapnav-env.sh
+OUT ?= out/demo
+BAG ?= bags/sample_sim
+
+.PHONY: setup demo test bench clean
+setup:
+	@bash scripts/setup.sh
+
+demo: setup
+	@$(ENV) && lapnav run-bag $(BAG) -o $(OUT) --live
+
+test: setup
+	@$(ENV) && python -m pytest -q
+
+bench: setup
+	@$(ENV) && python bench/run_all.py
+
+clean:
+	rm -rf build out .ros

@@ -1,0 +1,178 @@
+"""The map directory: what fusion writes and localization reads (written atomically, versioned).
+
+Layout::
+
+    MAP/manifest.json          {"format": "lapnav-map", "version": 1, "camera": StereoCamera dict,
+                                "T_world_map": 4x4 | null, "keyframes": N, "surfels": M, ...}
+    MAP/surfels.ply            binary PLY: x y z nx ny nz red green blue radius confidence timestamp
+    MAP/keyframes/poses.txt    TUM lines: stamp tx ty tz qx qy qz qw (T_map_cam, left optical)
+    MAP/keyframes/NNNNNN.png   rectified left images of the keyframes (same order as poses.txt)
+    MAP/<extra>/...            optional sub-directories other stages add (e.g. localization/)
+
+``write_map`` builds the directory beside the target and renames it into place, so a reader (or a crash)
+never sees a half-written map: the previous map stays whole until the new one is complete.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from plyfile import PlyData, PlyElement
+
+from .camera import StereoCamera
+from .errors import MapFormatError
+from .geometry import T_to_pose, pose_to_T
+
+MAP_FORMAT = "lapnav-map"
+MAP_VERSION = 1
+
+SURFEL_FIELDS = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4"), ("nz", "f4"),
+                 ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("radius", "f4"), ("confidence", "f4"),
+                 ("timestamp", "f4")]
+
+
+@dataclass
+class Keyframe:
+    stamp: float
+    T_map_cam: np.ndarray           # 4x4
+    image: np.ndarray               # rectified left image, HxW or HxWx3 uint8 (RGB)
+
+
+@dataclass
+class MapData:
+    camera: StereoCamera
+    positions: np.ndarray           # (M,3) float32, map frame, metres
+    normals: np.ndarray             # (M,3) float32
+    colors: np.ndarray              # (M,3) uint8 RGB
+    radius: np.ndarray              # (M,) float32
+    confidence: np.ndarray          # (M,) float32
+    timestamp: np.ndarray           # (M,) float32 (frame index or seconds of last update)
+    keyframes: list[Keyframe] = field(default_factory=list)
+    T_world_map: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def num_surfels(self) -> int:
+        return int(len(self.positions))
+
+
+def _surfels_to_ply(m: MapData, path: Path) -> None:
+    n = m.num_surfels
+    arr = np.empty(n, dtype=SURFEL_FIELDS)
+    for i, k in enumerate("xyz"):
+        arr[k] = m.positions[:, i]
+        arr["n" + k] = m.normals[:, i]
+    for i, k in enumerate(("red", "green", "blue")):
+        arr[k] = m.colors[:, i]
+    arr["radius"], arr["confidence"], arr["timestamp"] = m.radius, m.confidence, m.timestamp
+    PlyData([PlyElement.describe(arr, "vertex")], text=False).write(str(path))
+
+
+def write_map(path: str | os.PathLike, m: MapData, extra_dirs: dict[str, Path] | None = None,
+              keep_subdirs: tuple[str, ...] = ()) -> Path:
+    """Write ``m`` to directory ``path`` atomically. ``extra_dirs`` {name: src_dir} are copied in;
+    ``keep_subdirs`` are carried over from an existing map at ``path`` (e.g. a localization database)."""
+    path = Path(path).resolve()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        _surfels_to_ply(m, tmp / "surfels.ply")
+        kf = tmp / "keyframes"
+        kf.mkdir()
+        lines = []
+        for i, k in enumerate(m.keyframes):
+            img = k.image
+            if img.ndim == 3:
+                img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+            if not cv2.imwrite(str(kf / f"{i:06d}.png"), img):
+                raise OSError(f"could not write keyframe image {i}")
+            p, q = T_to_pose(k.T_map_cam)
+            lines.append(f"{k.stamp:.9f} " + " ".join(f"{v:.9f}" for v in (*p, *q)))
+        (kf / "poses.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
+        for name, src in (extra_dirs or {}).items():
+            shutil.copytree(src, tmp / name)
+        for name in keep_subdirs:
+            if (path / name).is_dir() and not (tmp / name).exists():
+                shutil.copytree(path / name, tmp / name)
+        manifest = {"format": MAP_FORMAT, "version": MAP_VERSION, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                    "camera": m.camera.to_dict(), "surfels": m.num_surfels, "keyframes": len(m.keyframes),
+                    "T_world_map": None if m.T_world_map is None else np.asarray(m.T_world_map).tolist(),
+                    **{k: v for k, v in m.meta.items() if k not in ("format", "version")}}
+        with open(tmp / "manifest.json", "w") as f:
+            json.dump(manifest, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        old = None
+        if path.exists():
+            old = path.parent / f".{path.name}.old-{os.getpid()}-{time.time_ns()}"
+            os.rename(path, old)
+        os.rename(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def read_manifest(path: str | os.PathLike) -> dict:
+    path = Path(path)
+    mf = path / "manifest.json"
+    if not mf.is_file():
+        raise MapFormatError(f"{path}: not a lapnav map (no manifest.json)")
+    try:
+        manifest = json.loads(mf.read_text())
+    except (OSError, ValueError) as e:
+        raise MapFormatError(f"{mf}: unreadable manifest ({e})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != MAP_FORMAT:
+        raise MapFormatError(f"{mf}: foreign map format {manifest.get('format') if isinstance(manifest, dict) else '?'!r}")
+    if manifest.get("version") != MAP_VERSION:
+        raise MapFormatError(f"{mf}: map version {manifest.get('version')} unsupported (expected {MAP_VERSION})")
+    return manifest
+
+
+def read_map(path: str | os.PathLike, load_images: bool = True) -> MapData:
+    """Load and validate a map directory; raises MapFormatError on anything corrupt."""
+    path = Path(path)
+    manifest = read_manifest(path)
+    try:
+        camera = StereoCamera.from_dict(manifest["camera"])
+        ply = PlyData.read(str(path / "surfels.ply"))
+        v = ply["vertex"].data
+        positions = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float32)
+        normals = np.stack([v["nx"], v["ny"], v["nz"]], 1).astype(np.float32)
+        colors = np.stack([v["red"], v["green"], v["blue"]], 1).astype(np.uint8)
+        radius, conf, ts = (np.asarray(v[k], np.float32) for k in ("radius", "confidence", "timestamp"))
+        if len(positions) != manifest.get("surfels", len(positions)):
+            raise MapFormatError(f"{path}: surfels.ply holds {len(positions)} surfels, manifest says {manifest['surfels']}")
+        keyframes = []
+        poses_txt = (path / "keyframes" / "poses.txt").read_text().split("\n")
+        rows = [r.split() for r in poses_txt if r.strip() and not r.startswith("#")]
+        if len(rows) != manifest.get("keyframes", len(rows)):
+            raise MapFormatError(f"{path}: {len(rows)} keyframe poses, manifest says {manifest['keyframes']}")
+        for i, r in enumerate(rows):
+            vals = [float(x) for x in r]
+            if len(vals) != 8:
+                raise MapFormatError(f"{path}/keyframes/poses.txt line {i + 1}: expected 8 numbers")
+            img = None
+            if load_images:
+                img = cv2.imread(str(path / "keyframes" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+                if img is None:
+                    raise MapFormatError(f"{path}/keyframes/{i:06d}.png missing or unreadable")
+                if img.ndim == 3:
+                    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            keyframes.append(Keyframe(vals[0], pose_to_T(vals[1:4], vals[4:8]), img))
+    except MapFormatError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise MapFormatError(f"{path}: corrupt map ({type(e).__name__}: {e})") from None
+    T = manifest.get("T_world_map")
+    return MapData(camera, positions, normals, colors, radius, conf, ts, keyframes,
+                   None if T is None else np.asarray(T, float), manifest)

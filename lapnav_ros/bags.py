@@ -1,0 +1,127 @@
+"""Contract bags (rosbag2 MCAP) read and written with rosbags; message bodies are rclpy messages
+(serialised with rclpy, which is byte-compatible with rosbags' CDR)."""
+from __future__ import annotations
+
+import importlib
+import os
+import shutil
+from pathlib import Path
+from typing import Iterable, Iterator
+
+from rclpy.serialization import deserialize_message, serialize_message
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from lapnav.errors import InputError
+
+LEFT_IMAGE = "/stereo/left/image_raw"
+RIGHT_IMAGE = "/stereo/right/image_raw"
+LEFT_INFO = "/stereo/left/camera_info"
+RIGHT_INFO = "/stereo/right/camera_info"
+GT_POSE = "/ground_truth/pose"
+GT_DEPTH = "/ground_truth/depth"
+GT_POINTS = "/ground_truth/points"
+
+_TYPESTORE = None
+
+
+def typestore():
+    global _TYPESTORE
+    if _TYPESTORE is None:
+        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+    return _TYPESTORE
+
+
+def msgtype_name(msg) -> str:
+    """'sensor_msgs/msg/Image' for an rclpy message object or class."""
+    cls = msg if isinstance(msg, type) else type(msg)
+    pkg = cls.__module__.split(".")[0]
+    return f"{pkg}/msg/{cls.__name__}"
+
+
+def rclpy_class(msgtype: str):
+    pkg, kind, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+class BagWriter:
+    """Write rclpy messages into a rosbag2 MCAP directory (``ros2 bag play``-compatible)."""
+
+    def __init__(self, path: str | os.PathLike, overwrite: bool = True):
+        self.path = Path(path)
+        if self.path.exists():
+            if not overwrite:
+                raise InputError(f"{self.path}: exists")
+            shutil.rmtree(self.path) if self.path.is_dir() else self.path.unlink()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        self._conns: dict[str, object] = {}
+
+    def __enter__(self):
+        self._writer.open()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def write(self, topic: str, msg, t_sec: float) -> None:
+        conn = self._conns.get(topic)
+        if conn is None:
+            conn = self._writer.add_connection(topic, msgtype_name(msg), typestore=typestore())
+            self._conns[topic] = conn
+        self._writer.write(conn, int(round(t_sec * 1e9)), serialize_message(msg))
+
+    def write_raw(self, topic: str, msgtype: str, data: bytes, t_ns: int) -> None:
+        conn = self._conns.get(topic)
+        if conn is None:
+            conn = self._writer.add_connection(topic, msgtype, typestore=typestore())
+            self._conns[topic] = conn
+        self._writer.write(conn, int(t_ns), data)
+
+
+def open_reader(path: str | os.PathLike) -> Reader:
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: no such bag")
+    try:
+        r = Reader(p)
+        r.open()
+    except Exception as e:  # rosbags raises several types for foreign files
+        raise InputError(f"{p}: not a readable rosbag2 bag ({type(e).__name__}: {e})") from None
+    return r
+
+
+def bag_topics(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
+    """{topic: (msgtype, message count)}."""
+    r = open_reader(path)
+    try:
+        return {c.topic: (c.msgtype, c.msgcount) for c in r.connections}
+    finally:
+        r.close()
+
+
+def read_messages(path: str | os.PathLike, topics: Iterable[str] | None = None,
+                  raw: bool = False) -> Iterator[tuple[str, int, object]]:
+    """(topic, log time ns, rclpy message) in log-time order; ``raw`` yields (topic, t_ns, (msgtype, bytes))."""
+    r = open_reader(path)
+    try:
+        conns = [c for c in r.connections if topics is None or c.topic in set(topics)]
+        classes = {}
+        for c in conns:
+            if not raw:
+                try:
+                    classes[c.id] = rclpy_class(c.msgtype)
+                except (ImportError, AttributeError):
+                    classes[c.id] = None  # a type this machine has no Python class for: skipped
+        for conn, t, data in r.messages(connections=conns):
+            if raw:
+                yield conn.topic, t, (conn.msgtype, bytes(data))
+            elif classes.get(conn.id) is not None:
+                yield conn.topic, t, deserialize_message(bytes(data), classes[conn.id])
+    finally:
+        r.close()

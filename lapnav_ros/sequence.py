@@ -1,0 +1,157 @@
+"""A stereo sequence as arrays: what the in-process pipeline consumes and the tools produce.
+
+``write_sequence_bag`` is the one writer of contract input bags (used by ``lapnav sim``, ``import-scared`` and
+``import-folder``); ``read_sequence`` pairs left/right images by equal stamps and attaches ground truth.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Iterable, Iterator
+
+import numpy as np
+
+import msg_adapters as ma
+from lapnav.camera import StereoCamera
+from lapnav.errors import InputError
+
+from . import bags
+
+LEFT_FRAME = "left_camera_optical_frame"
+RIGHT_FRAME = "right_camera_optical_frame"
+
+
+@dataclass
+class StereoFrame:
+    stamp: float                      # seconds
+    left: np.ndarray                  # HxWx3 uint8 RGB (or HxW mono8)
+    right: np.ndarray | None
+    gt_pose: np.ndarray | None = None  # T_world_cam (left optical), 4x4
+    gt_depth: np.ndarray | None = None  # HxW float32 metres, NaN unknown (rectified left)
+    index: int = 0
+
+
+@dataclass
+class SequenceInfo:
+    camera: StereoCamera | None
+    num_frames: int
+    topics: dict
+    gt_points: np.ndarray | None = None   # (N,3) in world
+    has_gt_pose: bool = False
+    has_gt_depth: bool = False
+    missing: list[str] = field(default_factory=list)
+
+
+def write_sequence_bag(path: str | os.PathLike, camera: StereoCamera, frames: Iterable[StereoFrame],
+                       gt_points: np.ndarray | None = None, encoding: str = "rgb8", progress=None) -> int:
+    """Write a contract input bag; returns the number of frames written."""
+    n = 0
+    with bags.BagWriter(path) as w:
+        for fr in frames:
+            t = fr.stamp
+            enc = encoding if fr.left.ndim == 3 else "mono8"
+            w.write(bags.LEFT_INFO, ma.model_to_camera_info(camera.left, t, LEFT_FRAME), t)
+            w.write(bags.LEFT_IMAGE, ma.array_to_image(_to_enc(fr.left, enc), enc, t, LEFT_FRAME), t)
+            if fr.right is not None and camera.right is not None:
+                w.write(bags.RIGHT_INFO, ma.model_to_camera_info(camera.right, t, RIGHT_FRAME), t)
+                w.write(bags.RIGHT_IMAGE, ma.array_to_image(_to_enc(fr.right, enc), enc, t, RIGHT_FRAME), t)
+            if fr.gt_pose is not None:
+                w.write(bags.GT_POSE, ma.matrix_to_pose_stamped(fr.gt_pose, t, "world"), t)
+            if fr.gt_depth is not None:
+                w.write(bags.GT_DEPTH, ma.array_to_image(np.asarray(fr.gt_depth, np.float32), "32FC1", t, LEFT_FRAME), t)
+            if n == 0 and gt_points is not None:
+                w.write(bags.GT_POINTS, ma.xyz_to_pointcloud(np.asarray(gt_points, np.float32), stamp=t,
+                                                              frame_id="world"), t)
+            n += 1
+            if progress:
+                progress(n)
+    return n
+
+
+def _to_enc(img: np.ndarray, enc: str) -> np.ndarray:
+    return img[..., ::-1] if enc == "bgr8" and img.ndim == 3 else img
+
+
+def sequence_info(path: str | os.PathLike) -> SequenceInfo:
+    """Camera, frame count, which ground truth exists, and the GT cloud (one pass over small topics)."""
+    topics = bags.bag_topics(path)
+    missing = [t for t in (bags.LEFT_IMAGE, bags.RIGHT_IMAGE, bags.LEFT_INFO, bags.RIGHT_INFO, bags.GT_POSE,
+                           bags.GT_DEPTH, bags.GT_POINTS) if t not in topics]
+    if bags.LEFT_IMAGE not in topics:
+        raise InputError(f"{path}: no {bags.LEFT_IMAGE} topic (topics: {', '.join(sorted(topics)) or 'none'})")
+    left_info = right_info = None
+    gt_points = None
+    want = [t for t in (bags.LEFT_INFO, bags.RIGHT_INFO, bags.GT_POINTS) if t in topics]
+    for topic, _t, msg in bags.read_messages(path, want):
+        if topic == bags.LEFT_INFO and left_info is None:
+            left_info = msg
+        elif topic == bags.RIGHT_INFO and right_info is None:
+            right_info = msg
+        elif topic == bags.GT_POINTS:
+            pts = ma.pointcloud_to_xyz(msg)
+            gt_points = pts if gt_points is None else np.vstack([gt_points, pts])
+        if left_info is not None and (right_info is not None or bags.RIGHT_INFO not in topics) \
+                and bags.GT_POINTS not in topics:
+            break
+    camera = None
+    if left_info is not None:
+        try:
+            camera = ma.stereo_from_infos(left_info, right_info)
+        except ma.AdapterError as e:
+            raise InputError(f"{path}: {e}") from None
+    return SequenceInfo(camera, topics[bags.LEFT_IMAGE][1], topics, gt_points,
+                        bags.GT_POSE in topics, bags.GT_DEPTH in topics, missing)
+
+
+def read_sequence(path: str | os.PathLike, with_gt: bool = True) -> Iterator[StereoFrame]:
+    """Stereo frames in stamp order; a left image without a right one of the same stamp gets right=None.
+    Ground truth pose/depth are attached when they carry the same stamp."""
+    present = bags.bag_topics(path)
+    topics = [t for t in [bags.LEFT_IMAGE, bags.RIGHT_IMAGE] + ([bags.GT_POSE, bags.GT_DEPTH] if with_gt else [])
+              if t in present]
+    pending: dict[int, dict] = {}
+    order: list[int] = []
+    idx = 0
+
+    def stamp_ns(msg):
+        h = msg.header.stamp
+        return int(h.sec) * 1_000_000_000 + int(h.nanosec)
+
+    def emit(key):
+        nonlocal idx
+        d = pending.pop(key)
+        fr = StereoFrame(key * 1e-9, d["left"], d.get("right"), d.get("pose"), d.get("depth"), idx)
+        idx += 1
+        return fr
+
+    for topic, _t, msg in bags.read_messages(path, topics):
+        key = stamp_ns(msg)
+        if key not in pending:
+            pending[key] = {}
+            order.append(key)
+        slot = pending[key]
+        if topic == bags.LEFT_IMAGE:
+            slot["left"] = ma.image_to_rgb(msg) if msg.encoding != "mono8" else ma.image_to_mono(msg)
+        elif topic == bags.RIGHT_IMAGE:
+            slot["right"] = ma.image_to_rgb(msg) if msg.encoding != "mono8" else ma.image_to_mono(msg)
+        elif topic == bags.GT_POSE:
+            slot["pose"] = ma.pose_stamped_to_matrix(msg)
+        elif topic == bags.GT_DEPTH:
+            slot["depth"] = ma.image_to_array(msg).astype(np.float32)
+        # emit frames that are complete, or that are left far behind (bags are written stamp-ordered)
+        while order and (("left" in pending.get(order[0], {}) and len(pending) > 8) or
+                         _complete(pending.get(order[0], {}), topics)):
+            k = order.pop(0)
+            if "left" in pending[k]:
+                yield emit(k)
+            else:
+                pending.pop(k)
+    for k in order:
+        if k in pending and "left" in pending[k]:
+            yield emit(k)
+
+
+def _complete(slot: dict, topics: list[str]) -> bool:
+    need = {"left", "right"} if bags.RIGHT_IMAGE in topics else {"left"}
+    return need <= slot.keys() and (bags.GT_POSE not in topics or "pose" in slot) and \
+        (bags.GT_DEPTH not in topics or "depth" in slot)

@@ -1,0 +1,72 @@
+#!/usr/bin/env bash
+# Idempotent set-up from nothing: .venv with pinned dependencies, lapnav_interfaces (Localize.srv) built with
+# cmake into the venv, lapnav_ros installed (editable), and .venv/lapnav-env.sh written.
+# Usage: scripts/setup.sh        (re-running it only redoes what is missing or out of date)
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="$ROOT/.venv"
+PY="${PYTHON:-python3}"
+cd "$ROOT"
+
+stamp_of() { cat "$@" 2>/dev/null | sha256sum | cut -c1-16; }
+
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "[setup] creating $VENV"
+  "$PY" -m venv "$VENV"
+fi
+# shellcheck disable=SC1091
+. "$VENV/bin/activate"
+
+REQ_STAMP="$(stamp_of requirements.txt constraints.txt)"
+if [ "$(cat "$VENV/.lapnav-req" 2>/dev/null)" != "$REQ_STAMP" ]; then
+  echo "[setup] installing pinned dependencies (requirements.txt, constraints.txt)"
+  python -m pip install -q --disable-pip-version-check --upgrade "pip==25.3"
+  python -m pip install -q --disable-pip-version-check -r requirements.txt -c constraints.txt
+  echo "$REQ_STAMP" > "$VENV/.lapnav-req"
+fi
+
+# Workaround 1 (ROS2_ON_PIP.md): the wheels' CMake configs carry their build machine's paths.
+PYINC="$(python -c 'import sysconfig; print(sysconfig.get_paths()["include"])')"
+NPINC="$(python -c 'import numpy; print(numpy.get_include())')"
+{ grep -rl --include='*.cmake' -e '/opt/python/cp311-cp311' "$VENV/share" 2>/dev/null || true; } | while read -r f; do
+  sed -i -e "s#/opt/python/cp311-cp311/include/python3.11#$PYINC#g" \
+         -e "s#/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include#$NPINC#g" "$f"
+done
+
+# Build lapnav_interfaces with plain cmake into the venv (Workaround 2: AMENT/CMAKE prefix = venv).
+IF_STAMP="$(stamp_of lapnav_interfaces/CMakeLists.txt lapnav_interfaces/package.xml lapnav_interfaces/srv/*.srv)"
+if [ "$(cat "$VENV/.lapnav-if" 2>/dev/null)" != "$IF_STAMP" ] || \
+   ! AMENT_PREFIX_PATH="$VENV" python -c 'import lapnav_interfaces.srv' 2>/dev/null; then
+  echo "[setup] building lapnav_interfaces (cmake)"
+  BUILD="$ROOT/build/lapnav_interfaces"
+  rm -rf "$BUILD"; mkdir -p "$BUILD"
+  ( cd "$BUILD" && \
+    AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV" \
+    cmake "$ROOT/lapnav_interfaces" -DCMAKE_INSTALL_PREFIX="$VENV" -DPython3_EXECUTABLE="$VENV/bin/python" \
+          -DBUILD_TESTING=OFF > cmake.log 2>&1 && \
+    AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV" make -j2 > make.log 2>&1 && make install > install.log 2>&1 ) \
+    || { echo "[setup] lapnav_interfaces build failed, see $BUILD/*.log" >&2; tail -20 "$BUILD"/*.log >&2; exit 1; }
+  echo "$IF_STAMP" > "$VENV/.lapnav-if"
+fi
+
+PKG_STAMP="$(stamp_of setup.py setup.cfg package.xml)"
+if [ "$(cat "$VENV/.lapnav-pkg" 2>/dev/null)" != "$PKG_STAMP" ] || ! (cd / && python -c "import lapnav, lapnav_ros, msg_adapters" 2>/dev/null); then
+  echo "[setup] installing lapnav_ros (editable)"
+  python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
+  echo "$PKG_STAMP" > "$VENV/.lapnav-pkg"
+fi
+
+cat > "$VENV/lapnav-env.sh" <<ENV
+# Written by scripts/setup.sh: source it before running lapnav's nodes or tools.
+. "$VENV/bin/activate"
+export AMENT_PREFIX_PATH="$VENV\${AMENT_PREFIX_PATH:+:\$AMENT_PREFIX_PATH}"
+export LD_LIBRARY_PATH="$VENV/lib\${LD_LIBRARY_PATH:+:\$LD_LIBRARY_PATH}"
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+export ROS_DOMAIN_ID="\${ROS_DOMAIN_ID:-42}"
+export ROS_LOG_DIR="\${ROS_LOG_DIR:-$ROOT/.ros/log}"
+export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
+export FASTRTPS_DEFAULT_PROFILES_FILE="$ROOT/lapnav_ros/fastdds_profile.xml"
+export FASTDDS_DEFAULT_PROFILES_FILE="$ROOT/lapnav_ros/fastdds_profile.xml"
+export RERUN_STRICT=0
+ENV
+echo "[setup] ok: . $VENV/lapnav-env.sh"
