@@ -14,21 +14,12 @@ import numpy as np
 import msg_adapters as ma
 from lapnav.camera import StereoCamera
 from lapnav.errors import InputError
+from lapnav.frames import StereoFrame  # noqa: F401  (re-exported)
 
 from . import bags
 
 LEFT_FRAME = "left_camera_optical_frame"
 RIGHT_FRAME = "right_camera_optical_frame"
-
-
-@dataclass
-class StereoFrame:
-    stamp: float                      # seconds
-    left: np.ndarray                  # HxWx3 uint8 RGB (or HxW mono8)
-    right: np.ndarray | None
-    gt_pose: np.ndarray | None = None  # T_world_cam (left optical), 4x4
-    gt_depth: np.ndarray | None = None  # HxW float32 metres, NaN unknown (rectified left)
-    index: int = 0
 
 
 @dataclass

@@ -1,0 +1,1 @@
+"""Stereo stage: rectification, disparity backends (SGBM, HSM) and disparity -> metric depth."""
