@@ -160,7 +160,7 @@ class StereoCamera:
         D1, D2 = np.asarray(D1, float).reshape(-1), np.asarray(D2, float).reshape(-1)
         R, T = np.asarray(R, float).reshape(3, 3), np.asarray(T, float).reshape(3)
         w, h = int(size[0]), int(size[1])
-        R1, R2, P1, P2, _Q, _r1, _r2 = cv2.stereoRectify(M1, D1, M2, D2, (w, h), R, T,
+        R1, R2, P1, P2, _Q, _r1, _r2 = cv2.stereoRectify(M1, D1, M2, D2, (w, h), R, T.reshape(3, 1),
                                                          flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha)
         left = CameraModel(w, h, M1, D1, R1, P1, frame_id="left_camera_optical_frame")
         right = CameraModel(w, h, M2, D2, R2, P2, frame_id="right_camera_optical_frame")
