@@ -1,0 +1,60 @@
+"""Localization accuracy of query poses: errors in ``world`` after mapping the estimates with T_world_map.
+
+Translation error = distance between the estimated and true camera centres (mm); rotation error = angle of
+R_est⁻¹ R_gt (degrees). ``success_rate`` = share of queries that returned a pose; the mean/median errors are
+over those; ``recall_2mm_1.5deg`` (the paper's recall@(2.0 mm, 1.5°), ablation table) is the share of ALL
+queries with a pose within both thresholds, a failure counting as a miss.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import rotation_angle
+
+
+def pose_errors(T_est_world, T_gt) -> tuple[float, float]:
+    """(translation error m, rotation error rad) between two T_world_cam."""
+    A = np.asarray(T_est_world, dtype=np.float64)
+    B = np.asarray(T_gt, dtype=np.float64)
+    return float(np.linalg.norm(A[:3, 3] - B[:3, 3])), rotation_angle(A[:3, :3].T @ B[:3, :3])
+
+
+def localization_errors(est, gt, T_world_map=None, trans_mm: float = 2.0, rot_deg: float = 1.5,
+                        retrieved_n: int | None = None) -> dict:
+    """Errors of query estimates ``est`` (list of T_map_cam 4x4, None = failed) against ``gt`` ((N,4,4)
+    T_world_cam), ``T_world_map`` the map's alignment to ``world`` (identity when None).
+
+    Returns {queries, success_rate, trans_err_mm_mean, rot_err_deg_mean, trans_err_mm_median,
+    rot_err_deg_median, recall_2mm_1.5deg, retrieved_n, trans_err_mm (per query, None where failed),
+    rot_err_deg (idem)}. Errors are NaN when no query succeeded. ``recall_2mm_1.5deg`` keeps its name for the
+    report even when other thresholds are passed (they are echoed as recall_trans_mm / recall_rot_deg)."""
+    gt = np.asarray(gt, dtype=np.float64).reshape(-1, 4, 4)
+    est = list(est)
+    if len(est) != len(gt):
+        raise ValueError(f"localization_errors: {len(est)} estimates but {len(gt)} ground-truth poses")
+    if len(gt) == 0:
+        raise ValueError("localization_errors: no queries")
+    T_wm = np.eye(4) if T_world_map is None else np.asarray(T_world_map, dtype=np.float64).reshape(4, 4)
+    te, re = [], []
+    for T, G in zip(est, gt):
+        T = None if T is None else np.asarray(T, dtype=np.float64).reshape(4, 4)
+        if T is None or not np.all(np.isfinite(T)):
+            te.append(None)
+            re.append(None)
+            continue
+        t, r = pose_errors(T_wm @ T, G)
+        te.append(t * 1e3)
+        re.append(float(np.degrees(r)))
+    ok_t = np.array([t for t in te if t is not None])
+    ok_r = np.array([r for r in re if r is not None])
+    n = len(gt)
+    hits = int(np.sum((ok_t < trans_mm) & (ok_r < rot_deg))) if len(ok_t) else 0
+    nan = float("nan")
+    return {"queries": n, "success_rate": len(ok_t) / n,
+            "trans_err_mm_mean": float(ok_t.mean()) if len(ok_t) else nan,
+            "rot_err_deg_mean": float(ok_r.mean()) if len(ok_r) else nan,
+            "trans_err_mm_median": float(np.median(ok_t)) if len(ok_t) else nan,
+            "rot_err_deg_median": float(np.median(ok_r)) if len(ok_r) else nan,
+            "recall_2mm_1.5deg": hits / n, "retrieved_n": retrieved_n,
+            "recall_trans_mm": float(trans_mm), "recall_rot_deg": float(rot_deg),
+            "trans_err_mm": te, "rot_err_deg": re}
