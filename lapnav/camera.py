@@ -139,6 +139,15 @@ class StereoCamera:
         d[~np.isfinite(d) | ~(z > 0)] = 0.0
         return d
 
+    def rectified_view(self) -> "StereoCamera":
+        """The camera of the rectified images: D=0, R=I, K=P[:3,:3], same P (what depth/fusion use)."""
+        def rect(c: CameraModel | None):
+            if c is None:
+                return None
+            return CameraModel(c.width, c.height, c.P[:3, :3], np.zeros(5), np.eye(3), c.P.copy(),
+                               frame_id=c.frame_id)
+        return StereoCamera(rect(self.left), rect(self.right))
+
     def scaled(self, sx: float, sy: float | None = None) -> "StereoCamera":
         return StereoCamera(self.left.scaled(sx, sy), None if self.right is None else self.right.scaled(sx, sy))
 

@@ -56,8 +56,14 @@ def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def config_from_dict(cls: type[C], values: dict[str, Any], source: str = "params") -> C:
+def config_from_dict(cls: type[C], values: dict[str, Any], source: str = "params", ignore=()) -> C:
+    """``ignore``: dataclasses (or names) whose fields may also appear in the section (node-level parameters
+    sharing the file) and are skipped here."""
     names = {f.name: f for f in dataclasses.fields(cls)}
+    skip = set()
+    for other in (ignore if isinstance(ignore, (tuple, list, set)) else (ignore,)):
+        skip |= {f.name for f in dataclasses.fields(other)} if dataclasses.is_dataclass(other) else {other}
+    values = {k: v for k, v in values.items() if k not in skip or k in names}
     unknown = sorted(set(values) - set(names))
     if unknown:
         raise InputError(f"{source}: unknown parameter(s) {', '.join(unknown)} for {cls.__name__}")
@@ -75,12 +81,13 @@ def config_from_dict(cls: type[C], values: dict[str, Any], source: str = "params
         raise InputError(f"{source}: {e}") from None
 
 
-def load_config(cls: type[C], filename: str, node_name: str, params_dir: str | os.PathLike | None = None) -> C:
+def load_config(cls: type[C], filename: str, node_name: str, params_dir: str | os.PathLike | None = None,
+                ignore=()) -> C:
     """``cls`` filled from ``params_dir/filename`` section ``node_name`` (defaults where the file is silent)."""
     path = Path(params_dir or default_params_dir()) / filename
     if not path.is_file():
         return cls()
-    return config_from_dict(cls, read_params_file(path, node_name), str(path))
+    return config_from_dict(cls, read_params_file(path, node_name), str(path), ignore)
 
 
 def config_to_dict(cfg) -> dict[str, Any]:

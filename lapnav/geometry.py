@@ -102,3 +102,13 @@ def is_rigid(T, tol: float = 1e-6) -> bool:
     R = T[:3, :3]
     return bool(np.allclose(R @ R.T, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1) < tol
                 and np.allclose(T[3], [0, 0, 0, 1], atol=tol))
+
+
+def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H,W) depth (m, NaN invalid) -> (H,W,3) points in the camera frame: v = D(p) K^-1 (p, 1)."""
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    z = depth.astype(np.float32)
+    x = (u - np.float32(K[0, 2])) / np.float32(K[0, 0]) * z
+    y = (v - np.float32(K[1, 2])) / np.float32(K[1, 1]) * z
+    return np.stack([x, y, z], axis=-1)

@@ -176,3 +176,17 @@ def read_map(path: str | os.PathLike, load_images: bool = True) -> MapData:
     T = manifest.get("T_world_map")
     return MapData(camera, positions, normals, colors, radius, conf, ts, keyframes,
                    None if T is None else np.asarray(T, float), manifest)
+
+
+def set_world_alignment(path: str | os.PathLike, T_world_map: np.ndarray | None, **extra) -> None:
+    """Record the map->world alignment (and other manifest keys) in an existing map, atomically."""
+    path = Path(path)
+    manifest = read_manifest(path)
+    manifest["T_world_map"] = None if T_world_map is None else np.asarray(T_world_map, float).tolist()
+    manifest.update(extra)
+    tmp = path / f".manifest.json.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(manifest, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path / "manifest.json")

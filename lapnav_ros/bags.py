@@ -125,3 +125,56 @@ def read_messages(path: str | os.PathLike, topics: Iterable[str] | None = None,
                 yield conn.topic, t, deserialize_message(bytes(data), classes[conn.id])
     finally:
         r.close()
+
+
+class McapFileWriter:
+    """Write rclpy messages into ONE .mcap file (ros2msg schemas, CDR), readable by rosbags, mcap-ros2 and
+    ``ros2 bag play``. Same interface as BagWriter; used for outputs.mcap and ``lapnav record -o X.mcap``."""
+
+    def __init__(self, path: str | os.PathLike):
+        from mcap.writer import Writer as _McapWriter
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.path.with_name(f".{self.path.name}.part")
+        self._f = open(self._tmp, "wb")
+        self._w = _McapWriter(self._f)
+        self._w.start(profile="ros2", library="lapnav")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _channel(self, topic: str, msgtype: str) -> int:
+        ch = self._channels.get(topic)
+        if ch is None:
+            sid = self._schemas.get(msgtype)
+            if sid is None:
+                text, _ = typestore().generate_msgdef(msgtype, ros_version=2)
+                sid = self._w.register_schema(name=msgtype, encoding="ros2msg", data=text.encode())
+                self._schemas[msgtype] = sid
+            ch = self._w.register_channel(topic=topic, message_encoding="cdr", schema_id=sid)
+            self._channels[topic] = ch
+        return ch
+
+    def write(self, topic: str, msg, t_sec: float) -> None:
+        self.write_raw(topic, msgtype_name(msg), serialize_message(msg), int(round(t_sec * 1e9)))
+
+    def write_raw(self, topic: str, msgtype: str, data: bytes, t_ns: int) -> None:
+        self._w.add_message(self._channel(topic, msgtype), log_time=int(t_ns), data=data, publish_time=int(t_ns))
+
+    def close(self) -> None:
+        """Finish the file and move it into place (a crash leaves no truncated OUT.mcap)."""
+        if self._w is not None:
+            self._w.finish()
+            self._f.close()
+            os.replace(self._tmp, self.path)
+            self._w = None
+
+
+def open_writer(path: str | os.PathLike):
+    """A .mcap path -> single-file writer; anything else -> rosbag2 directory (metadata.yaml + MCAP)."""
+    return McapFileWriter(path) if str(path).endswith(".mcap") else BagWriter(path)

@@ -122,9 +122,9 @@ def read_sequence(path: str | os.PathLike, with_gt: bool = True) -> Iterator[Ste
             order.append(key)
         slot = pending[key]
         if topic == bags.LEFT_IMAGE:
-            slot["left"] = ma.image_to_rgb(msg) if msg.encoding != "mono8" else ma.image_to_mono(msg)
+            slot["left"] = ma.image_to_pixels(msg)
         elif topic == bags.RIGHT_IMAGE:
-            slot["right"] = ma.image_to_rgb(msg) if msg.encoding != "mono8" else ma.image_to_mono(msg)
+            slot["right"] = ma.image_to_pixels(msg)
         elif topic == bags.GT_POSE:
             slot["pose"] = ma.pose_stamped_to_matrix(msg)
         elif topic == bags.GT_DEPTH:

@@ -94,3 +94,8 @@ def array_to_image(arr: np.ndarray, encoding: str | None = None, stamp=None, fra
                 is_bigendian=int(bigendian and np.dtype(dtype).itemsize > 1), step=step)
     msg.data = packed.tobytes()
     return msg
+
+
+def image_to_pixels(msg: Image) -> np.ndarray:
+    """What the pipeline consumes: (H, W) uint8 for mono8, (H, W, 3) uint8 RGB for colour encodings."""
+    return image_to_mono(msg) if msg.encoding in ("mono8", "8UC1") else image_to_rgb(msg)

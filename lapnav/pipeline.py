@@ -1,0 +1,91 @@
+"""The in-process pipeline: the same core objects the nodes wrap (Rectifier -> DepthEstimator -> Fusion, then
+Localizer on held-back frames), run frame by frame on arrays.
+
+``lapnav run-bag`` feeds it from a bag; the live graph runs the same objects inside rectify_node, depth_node,
+fusion_node and localization_node, so a number measured here is the number the graph produces.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .camera import StereoCamera
+from .errors import InputError
+from .frames import StereoFrame
+from .stereo.config import DepthConfig
+
+
+@dataclass
+class PipelineConfig:
+    """params/pipeline.yaml, section ``lapnav_pipeline`` (used by ``lapnav run-bag``)."""
+    map_fraction: float = 0.7        # fraction of frames that build the map; the rest are localization queries
+    depth_source: str = "stereo"     # "stereo" (the depth stage) | "ground_truth" (/ground_truth/depth)
+    max_frames: int = 0              # 0 = all frames of the bag
+    rerun: bool = True               # write run.rrd
+    live_frame_timeout: float = 20.0  # s a live run waits for one frame's pose before moving on
+
+    def __post_init__(self):
+        if not 0.0 < self.map_fraction <= 1.0:
+            raise InputError(f"map_fraction must be in (0, 1], got {self.map_fraction}")
+        if self.depth_source not in ("stereo", "ground_truth"):
+            raise InputError(f"depth_source must be 'stereo' or 'ground_truth', got {self.depth_source!r}")
+
+
+def query_mask(n: int, map_fraction: float) -> np.ndarray:
+    """Boolean (n,): True for held-back query frames, spread evenly through the sequence (the paper samples 70%
+    of the images for the map and localizes the rest). The first frame always builds the map."""
+    q = 1.0 - map_fraction
+    i = np.arange(n)
+    mask = np.floor((i + 1) * q + 1e-9) > np.floor(i * q + 1e-9)
+    mask[0] = False
+    return mask
+
+
+@dataclass
+class FrameOutput:
+    index: int
+    stamp: float
+    left_rect: np.ndarray
+    depth: np.ndarray | None            # metres, NaN invalid
+    track: object | None                # lapnav.fusion.TrackResult
+    ms: dict = field(default_factory=dict)   # rectify, depth, fusion
+
+
+class MappingPipeline:
+    """Rectify -> depth -> fusion for one camera."""
+
+    def __init__(self, camera: StereoCamera, depth_cfg: DepthConfig, fusion_cfg, depth_source: str = "stereo"):
+        from .fusion import Fusion
+        from .stereo.depth import DepthEstimator
+        from .stereo.rectify import Rectifier
+        self.camera = camera
+        self.rect_camera = camera.rectified_view()
+        self.rectifier = Rectifier()
+        self.depth_source = depth_source
+        self.estimator = DepthEstimator(depth_cfg) if depth_source == "stereo" else None
+        self.fusion = Fusion(fusion_cfg, self.rect_camera)
+
+    def process(self, frame: StereoFrame) -> FrameOutput:
+        ms = {}
+        t0 = time.perf_counter()
+        if frame.right is None and self.depth_source == "stereo":
+            raise InputError(f"frame {frame.index}: no right image for stereo depth")
+        right = frame.right if frame.right is not None else frame.left
+        left_r, right_r, _ = self.rectifier.rectify(frame.left, right, self.camera)
+        t1 = time.perf_counter()
+        ms["rectify"] = (t1 - t0) * 1e3
+        if self.depth_source == "stereo":
+            depth = self.estimator.compute(left_r, right_r, self.rect_camera).depth
+        else:
+            if frame.gt_depth is None:
+                raise InputError(f"frame {frame.index}: depth_source=ground_truth but the frame has no GT depth")
+            depth = frame.gt_depth.astype(np.float32)
+        t2 = time.perf_counter()
+        ms["depth"] = (t2 - t1) * 1e3
+        rgb = left_r if left_r.ndim == 3 else np.repeat(left_r[..., None], 3, 2)
+        track = self.fusion.process(depth, rgb, frame.stamp)
+        ms["fusion"] = (time.perf_counter() - t2) * 1e3
+        ms["frame_total"] = (time.perf_counter() - t0) * 1e3
+        return FrameOutput(frame.index, frame.stamp, left_r, depth, track, ms)

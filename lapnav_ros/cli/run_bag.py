@@ -1,0 +1,61 @@
+"""Run the whole pipeline over a bag and evaluate it against the bag's ground truth.
+
+Default: in-process (the core objects the nodes wrap). --live: the real node graph (rectify_node, depth_node,
+fusion_node, localization_node in their own processes, over DDS on this machine only): this process replays the
+map frames frame by frame, records the outputs, asks fusion_node to save the map and calls /localize for the
+held-back frames. Writes OUT_DIR/report.json, report.md, outputs.mcap, map/, trajectory_tum.txt, trajectory.png,
+run.rrd.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from lapnav.config import config_from_dict
+from lapnav.errors import InputError
+from lapnav.pipeline import PipelineConfig
+
+COMMAND = "run-bag"
+HELP = "run the pipeline over a bag (in-process or --live node graph) and write a report"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("bag", type=Path, help="input bag (rosbag2 MCAP directory or .mcap file, CONTRACT §1)")
+    p.add_argument("-o", "--out", type=Path, required=True, help="output directory")
+    p.add_argument("--live", action="store_true", help="run the real node graph over DDS")
+    p.add_argument("--map-fraction", type=float, default=None, help="fraction of frames building the map "
+                   "(default from params/pipeline.yaml: 0.7); the others are localization queries")
+    p.add_argument("--params", type=Path, default=None, help="params directory (default: the package's params/)")
+    p.add_argument("--depth-source", choices=("stereo", "ground_truth"), default=None,
+                   help="depth from the depth stage (default) or the bag's /ground_truth/depth")
+    p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
+    p.add_argument("--no-rerun", action="store_true", help="do not write run.rrd")
+
+
+def run(args) -> int:
+    from lapnav_ros.harness.configs import load_run_configs
+    if not args.bag.exists():
+        raise InputError(f"{args.bag}: no such bag")
+    if args.params is not None and not args.params.is_dir():
+        raise InputError(f"{args.params}: params directory not found")
+    cfg = load_run_configs(args.params)
+    over = {k: v for k, v in (("map_fraction", args.map_fraction), ("depth_source", args.depth_source),
+                              ("max_frames", args.max_frames)) if v is not None}
+    if args.no_rerun:
+        over["rerun"] = False
+    if over:
+        merged = {**{k: getattr(cfg.pipeline, k) for k in PipelineConfig.__dataclass_fields__}, **over}
+        cfg.pipeline = config_from_dict(PipelineConfig, merged, "command line")
+    t0 = time.perf_counter()
+    print(f"run-bag: {args.bag} -> {args.out} ({'live node graph' if args.live else 'in-process'})", flush=True)
+    if args.live:
+        from lapnav_ros.harness.live import run_live
+        report = run_live(args.bag, args.out, cfg, log=lambda s: print(s, flush=True))
+    else:
+        from lapnav_ros.harness.offline import run_offline
+        report = run_offline(args.bag, args.out, cfg, log=lambda s: print(s, flush=True))
+    print(json.dumps({k: report.get(k) for k in ("depth", "trajectory", "reconstruction", "localization")},
+                     indent=None, default=str)[:2000])
+    print(f"run-bag: done in {time.perf_counter() - t0:.1f} s -> {args.out}/report.md", flush=True)
+    return 0

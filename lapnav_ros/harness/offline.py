@@ -1,0 +1,103 @@
+"""The in-process run: bag -> MappingPipeline (rectify, depth, fusion) on the map frames -> map/ ->
+Localizer on the held-back frames -> report. The same core objects as the nodes."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lapnav.errors import InputError
+from lapnav.evaluation import QueryRecord, RunRecord
+from lapnav.mapdir import write_map
+from lapnav.pipeline import MappingPipeline, query_mask
+
+from ..sequence import read_sequence, sequence_info
+from .configs import RunConfigs
+from .outputs import OutputBag, finish_run
+
+
+def open_recorder(out: Path, enabled: bool, camera):
+    if not enabled:
+        return None
+    from lapnav.viz import RerunRecorder
+    r = RerunRecorder(out / "run.rrd", app_id="lapnav_run_bag")
+    r.log_camera(camera)
+    return r
+
+
+def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print) -> dict:
+    info = sequence_info(bag)
+    if info.camera is None:
+        raise InputError(f"{bag}: no /stereo/left/camera_info: the camera is unknown")
+    if info.missing:
+        log(f"note: bag has no {', '.join(info.missing)} (sections needing them are null)")
+    n = info.num_frames if not cfg.pipeline.max_frames else min(info.num_frames, cfg.pipeline.max_frames)
+    is_query = query_mask(n, cfg.pipeline.map_fraction)
+    out.mkdir(parents=True, exist_ok=True)
+    pipe = MappingPipeline(info.camera, cfg.depth, cfg.fusion, cfg.pipeline.depth_source)
+    rec = RunRecord()
+    recorder = open_recorder(out, cfg.pipeline.rerun, info.camera.rectified_view())
+    outputs = OutputBag(out / "outputs.mcap")
+    queries = []
+    t_start = time.perf_counter()
+    try:
+        for frame in read_sequence(bag):
+            i = frame.index
+            if i >= n:
+                break
+            if frame.gt_pose is not None:
+                rec.gt[frame.stamp] = frame.gt_pose
+            if is_query[i]:
+                queries.append(frame)
+                continue
+            rec.map_stamps.append(frame.stamp)
+            res = pipe.process(frame)
+            for k, v in res.ms.items():
+                rec.add_ms(k, v)
+            rec.add_depth(res.depth, frame.gt_depth)
+            tr = res.track
+            rec.statuses[frame.stamp] = tr.status
+            rec.surfel_counts.append(int(tr.num_surfels))
+            if tr.tracked:
+                rec.est[frame.stamp] = tr.T_map_cam
+                outputs.pose(frame.stamp, tr.T_map_cam)
+            outputs.depth(i, frame.stamp, res.depth)
+            if recorder is not None:
+                recorder.log_frame(i, frame.stamp, res.left_rect, res.depth, tr.T_map_cam if tr.tracked else None)
+            if len(rec.map_stamps) % 10 == 0:
+                log(f"  frame {i + 1}/{n}: {tr.status}, {tr.num_surfels} surfels, "
+                    f"{res.ms['frame_total']:.0f} ms")
+        map_dir = out / "map"
+        if not rec.est:
+            raise InputError(f"{bag}: no frame could be tracked, no map to write")
+        write_map(map_dir, pipe.fusion.to_map_data())
+        log(f"map: {pipe.fusion.num_surfels} surfels -> {map_dir}")
+        localize_queries(map_dir, queries, info.camera, cfg, rec, outputs, recorder, log)
+    finally:
+        outputs.close()
+    rec.add_ms("wall_s_total", (time.perf_counter() - t_start))
+    return finish_run(out, rec, map_dir, info.gt_points, cfg.as_dict() | {"mode": "in-process", "bag": str(bag)},
+                      recorder, log)
+
+
+def localize_queries(map_dir, queries, camera, cfg, rec, outputs, recorder, log) -> None:
+    if not queries:
+        return
+    from lapnav.localization import Localizer
+    loc = Localizer.load(map_dir, cfg.localization)
+    query_cam = None if camera.is_rectified else camera
+    ok = 0
+    for fr in queries:
+        r = loc.localize(fr.left, query_cam)
+        rec.add_ms("localize_coarse", r.coarse_ms)
+        rec.add_ms("localize_fine", r.fine_ms)
+        rec.add_ms("localize", r.elapsed_ms)
+        T = r.T_map_cam if r.success else None
+        ok += T is not None
+        rec.queries.append(QueryRecord(fr.stamp, T, fr.gt_pose, r.coarse_ms, r.fine_ms, r.elapsed_ms, r.message,
+                                       len(r.retrieved)))
+        outputs.query(fr.stamp, T)
+        if recorder is not None:
+            recorder.log_query(fr.index, T, None, T is not None)
+    log(f"localized {ok}/{len(queries)} held-back frames")

@@ -1,0 +1,110 @@
+"""What every lapnav node shares: typed config from ROS parameters, drop-with-a-reason logging, a guarded
+callback wrapper (bad input never kills a node) and a main() that creates and releases resources explicitly."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import time
+import traceback
+from typing import Callable, TypeVar
+
+import rclpy
+from rclpy.node import Node
+from rcl_interfaces.msg import ParameterDescriptor
+
+from lapnav.errors import LapnavError
+
+C = TypeVar("C")
+
+
+def ensure_local_ros_env() -> None:
+    """No ROS traffic may leave this machine: force LOCALHOST discovery unless the user chose otherwise."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+class LapnavNode(Node):
+    """rclpy Node with ``declare_config`` and ``drop``."""
+
+    def __init__(self, name: str):
+        super().__init__(name)
+        self._drop_counts: dict[str, int] = {}
+        self.dropped = 0
+
+    def declare_config(self, cls: type[C], prefix: str = "") -> C:
+        """Declare one ROS parameter per dataclass field (the field default is the parameter default) and
+        return the dataclass filled with the values (params file overrides applied by rclpy)."""
+        values = {}
+        for f in dataclasses.fields(cls):
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore
+            if isinstance(default, tuple):
+                default = list(default)
+            p = self.declare_parameter(prefix + f.name, default, ParameterDescriptor(description=f.name))
+            v = p.value
+            if isinstance(f.default, tuple) and isinstance(v, (list, tuple)):
+                v = tuple(v)
+            values[f.name] = v
+        return cls(**values)
+
+    def drop(self, what: str, reason: str) -> None:
+        """Log (throttled per reason) that a message was dropped and why."""
+        self.dropped += 1
+        key = f"{what}: {reason}"
+        n = self._drop_counts.get(key, 0) + 1
+        self._drop_counts[key] = n
+        if n <= 3 or n % 50 == 0:
+            self.get_logger().warning(f"dropped {what}: {reason}" + (f" ({n} times)" if n > 1 else ""))
+
+    def guarded(self, what: str, fn: Callable) -> Callable:
+        """Wrap a callback: a LapnavError/ValueError is a bad message (dropped with its reason); any other
+        exception is logged with its traceback and the node keeps running."""
+        def wrapper(*args, **kwargs):
+            try:
+                return fn(*args, **kwargs)
+            except (LapnavError, ValueError) as e:
+                self.drop(what, str(e))
+            except Exception as e:  # noqa: BLE001 - a node must survive its inputs
+                self.get_logger().error(f"{what}: {type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}")
+                self.dropped += 1
+        return wrapper
+
+
+def run_node(factory: Callable[[], Node], args=None) -> int:
+    """Init rclpy, spin the node until SIGINT/SIGTERM, then destroy it and shut down (clean exit 0)."""
+    ensure_local_ros_env()
+    rclpy.init(args=args)
+    node = None
+    stop = {"flag": False}
+
+    def on_term(signum, frame):
+        stop["flag"] = True
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        node = factory()
+        from rclpy.executors import SingleThreadedExecutor
+        ex = SingleThreadedExecutor()
+        ex.add_node(node)
+        while rclpy.ok() and not stop["flag"]:
+            ex.spin_once(timeout_sec=0.1)
+    except KeyboardInterrupt:
+        pass
+    except LapnavError as e:
+        print(f"{getattr(node, 'get_name', lambda: 'lapnav')()}: error: {e}", flush=True)
+        return 2
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if close:
+                try:
+                    close()
+                except Exception as e:  # noqa: BLE001
+                    print(f"error while closing node: {e}", flush=True)
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
+
+
+def now_ms() -> float:
+    return time.perf_counter() * 1e3

@@ -1,0 +1,68 @@
+"""depth_node: rectified stereo pair + camera_info -> /stereo/disparity (DisparityImage), /stereo/depth
+(32FC1 metres, NaN invalid, REP 118) and /stereo/points2 (only while someone subscribes).
+
+Backend and depth range come from params/depth.yaml (lapnav.stereo.config.DepthConfig).
+"""
+from __future__ import annotations
+
+import numpy as np
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from stereo_msgs.msg import DisparityImage
+
+import msg_adapters as ma
+from lapnav.geometry import backproject
+from lapnav.stereo.config import DepthConfig
+from lapnav.stereo.depth import DepthEstimator
+from lapnav_ros.node_base import LapnavNode, run_node
+from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+from lapnav_ros.sync import StampSynchronizer
+
+from .camera_cache import CameraInfoCache
+
+
+class DepthNode(LapnavNode):
+    def __init__(self):
+        super().__init__("depth_node")
+        self.cfg = self.declare_config(DepthConfig)
+        self.sync_slop = self.declare_parameter("sync_slop", 0.0).value
+        self.estimator = DepthEstimator(self.cfg)
+        self.cams = CameraInfoCache(need_right=True)
+        self.pub_disp = self.create_publisher(DisparityImage, "/stereo/disparity", RELIABLE_QOS)
+        self.pub_depth = self.create_publisher(Image, "/stereo/depth", SENSOR_QOS)
+        self.pub_points = self.create_publisher(PointCloud2, "/stereo/points2", SENSOR_QOS)
+        self.sync = StampSynchronizer(2, slop=self.sync_slop, queue=3, callback=self.guarded("stereo pair", self.on_pair))
+        self.create_subscription(Image, "/stereo/left/image_rect", lambda m: self.sync.add(0, m), SENSOR_QOS)
+        self.create_subscription(Image, "/stereo/right/image_rect", lambda m: self.sync.add(1, m), SENSOR_QOS)
+        self.create_subscription(CameraInfo, "/stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
+        self.create_subscription(CameraInfo, "/stereo/right/camera_info", self.cams.set_right, SENSOR_QOS)
+        self.get_logger().info(f"depth_node ready (backend={self.cfg.backend}, device={self.cfg.device})")
+
+    def on_pair(self, left_msg: Image, right_msg: Image) -> None:
+        cam = self.cams.camera()
+        if cam is None:
+            self.drop("stereo pair", self.cams.missing())
+            return
+        cam = cam.rectified_view()
+        if (left_msg.width, left_msg.height) != (cam.width, cam.height):
+            self.drop("stereo pair", f"image {left_msg.width}x{left_msg.height} does not match camera_info "
+                      f"{cam.width}x{cam.height}")
+            return
+        left, right = ma.image_to_pixels(left_msg), ma.image_to_pixels(right_msg)
+        res = self.estimator.compute(left, right, cam)
+        stamp, frame = left_msg.header.stamp, left_msg.header.frame_id or "left_camera_optical_frame"
+        self.pub_depth.publish(ma.array_to_image(res.depth.astype(np.float32), "32FC1", stamp, frame))
+        self.pub_disp.publish(ma.array_to_disparity(res.disparity, cam.fx, cam.baseline, res.d_min, res.d_max,
+                                                    stamp, frame))
+        if self.pub_points.get_subscription_count() > 0:
+            pts = backproject(res.depth, cam.K)
+            ok = np.isfinite(pts[..., 2])
+            rgb = left[ok] if left.ndim == 3 else np.repeat(left[ok][:, None], 3, 1)
+            self.pub_points.publish(ma.xyz_to_pointcloud(pts[ok], rgb, stamp, frame))
+
+
+def main(args=None):
+    return run_node(DepthNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,87 @@
+"""localization_node: serves /localize (lapnav_interfaces/srv/Localize) against a map directory;
+/lapnav/reload_map (std_srvs/Trigger) reloads it. A bad request gets success=false and a message; the node
+keeps serving."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from lapnav_interfaces.srv import Localize
+from std_srvs.srv import Trigger
+
+import msg_adapters as ma
+from lapnav.errors import LapnavError
+from lapnav.localization import LocalizationConfig, Localizer
+from lapnav_ros.node_base import LapnavNode, run_node
+
+from .node_configs import LocalizationNodeConfig
+
+
+class LocalizationNode(LapnavNode):
+    def __init__(self):
+        super().__init__("localization_node")
+        self.cfg = self.declare_config(LocalizationConfig)
+        self.node_cfg = self.declare_config(LocalizationNodeConfig)
+        self.localizer: Localizer | None = None
+        self.load_error = "no map loaded yet"
+        self.load()
+        self.create_service(Localize, "/localize", self.on_localize)
+        self.create_service(Trigger, "/lapnav/reload_map", self.on_reload)
+        self.get_logger().info("localization_node ready")
+
+    def load(self) -> bool:
+        try:
+            self.localizer = Localizer.load(self.node_cfg.map_dir, self.cfg)
+            self.load_error = ""
+            self.get_logger().info(f"map loaded from {self.node_cfg.map_dir}")
+            return True
+        except (LapnavError, OSError) as e:
+            self.localizer = None
+            self.load_error = f"no map loaded: {e}"
+            self.get_logger().warning(self.load_error)
+            return False
+
+    def on_reload(self, req, resp):
+        resp.success = self.load()
+        resp.message = "map reloaded" if resp.success else self.load_error
+        return resp
+
+    def on_localize(self, req, resp):
+        t0 = time.perf_counter()
+        resp.pose.header.frame_id = "map"
+        resp.pose.header.stamp = req.image.header.stamp
+        try:
+            if self.localizer is None:
+                raise LapnavError(self.load_error)
+            if req.image.width == 0 or req.image.height == 0 or len(req.image.data) == 0:
+                raise LapnavError("empty query image")
+            image = ma.image_to_pixels(req.image)
+            camera = None
+            if np.any(np.asarray(req.camera_info.k)):
+                camera = ma.stereo_from_infos(req.camera_info, None)
+            res = self.localizer.localize(image, camera)
+            resp.success = bool(res.success)
+            resp.num_inliers = int(res.num_inliers)
+            resp.inlier_ratio = float(res.inlier_ratio)
+            resp.message = res.message
+            resp.coarse_ms = float(res.coarse_ms)
+            resp.fine_ms = float(res.fine_ms)
+            if res.success and res.T_map_cam is not None:
+                resp.pose = ma.matrix_to_pose_stamped(res.T_map_cam, req.image.header.stamp, "map")
+        except (LapnavError, ValueError) as e:
+            resp.success, resp.message = False, str(e)
+        except Exception as e:  # noqa: BLE001 - the service must keep serving
+            resp.success, resp.message = False, f"internal error: {type(e).__name__}: {e}"
+            self.get_logger().error(resp.message)
+        resp.elapsed_ms = float((time.perf_counter() - t0) * 1e3)
+        if not resp.success:
+            self.get_logger().info(f"/localize failed: {resp.message}")
+        return resp
+
+
+def main(args=None):
+    return run_node(LocalizationNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

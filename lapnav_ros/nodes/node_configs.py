@@ -1,0 +1,18 @@
+"""Node-level parameters (beside the stage configs of the core) — ROS-free so the offline tools can read them."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class FusionNodeConfig:
+    map_dir: str = "map"                  # where /lapnav/save_map and autosave write the map directory
+    autosave_period: float = 30.0         # s; 0 disables autosave
+    surfels_period: float = 2.0           # s between /lapnav/surfels clouds; 0 disables
+    surfels_min_confidence: float = 0.0   # publish only surfels at least this confident (0 = all)
+    sync_slop: float = 0.0                # s: max stamp difference between depth and image
+
+
+@dataclass
+class LocalizationNodeConfig:
+    map_dir: str = "map"                  # map directory written by fusion_node / lapnav run-bag

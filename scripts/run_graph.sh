@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Start lapnav's four nodes with params/*.yaml; stop them all cleanly on SIGINT/SIGTERM (or when one dies).
+# Uses `ros2 run lapnav_ros <node>` where ros2 exists, the console scripts otherwise.
+#   scripts/run_graph.sh [--params DIR] [--map-dir DIR] [--log-dir DIR] [--nodes "rectify_node depth_node ..."]
+set -uo pipefail
+HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+ROOT="$(cd "$HERE/.." && pwd)"
+PARAMS="$ROOT/params"; MAP_DIR="map"; LOG_DIR=""; NODES="rectify_node depth_node fusion_node localization_node"
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --params) PARAMS="$2"; shift 2 ;;
+    --map-dir) MAP_DIR="$2"; shift 2 ;;
+    --log-dir) LOG_DIR="$2"; shift 2 ;;
+    --nodes) NODES="$2"; shift 2 ;;
+    -h|--help) sed -n 2,4p "$0"; exit 0 ;;
+    *) echo "run_graph.sh: unknown argument $1" >&2; exit 2 ;;
+  esac
+done
+if [ -z "${VIRTUAL_ENV:-}" ] && [ -f "$ROOT/.venv/lapnav-env.sh" ]; then . "$ROOT/.venv/lapnav-env.sh"; fi
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+[ -d "$PARAMS" ] || { echo "run_graph.sh: params directory $PARAMS not found" >&2; exit 2; }
+[ -n "$LOG_DIR" ] && mkdir -p "$LOG_DIR"
+
+declare -A PFILE=([rectify_node]=rectify.yaml [depth_node]=depth.yaml [fusion_node]=fusion.yaml [localization_node]=localization.yaml)
+PIDS=()
+stop() {
+  trap - INT TERM
+  for p in "${PIDS[@]}"; do kill -INT "$p" 2>/dev/null; done
+  for _ in $(seq 50); do
+    alive=0; for p in "${PIDS[@]}"; do kill -0 "$p" 2>/dev/null && alive=1; done
+    [ $alive = 0 ] && break; sleep 0.2
+  done
+  for p in "${PIDS[@]}"; do kill -KILL "$p" 2>/dev/null; done
+  wait 2>/dev/null
+  echo "run_graph.sh: stopped"
+}
+trap 'stop; exit 0' INT TERM
+
+use_ros2=0
+if command -v ros2 >/dev/null 2>&1 && ros2 pkg prefix lapnav_ros >/dev/null 2>&1; then use_ros2=1; fi
+for node in $NODES; do
+  args=(--ros-args)
+  f="$PARAMS/${PFILE[$node]:-$node.yaml}"
+  [ -f "$f" ] && args+=(--params-file "$f")
+  case "$node" in fusion_node|localization_node) args+=(-p "map_dir:=$MAP_DIR") ;; esac
+  if [ $use_ros2 = 1 ]; then cmd=(ros2 run lapnav_ros "$node" "${args[@]}"); else cmd=("$node" "${args[@]}"); fi
+  if [ -n "$LOG_DIR" ]; then "${cmd[@]}" > "$LOG_DIR/$node.log" 2>&1 & else "${cmd[@]}" & fi
+  PIDS+=($!)
+  echo "run_graph.sh: started $node (pid $!)"
+done
+# stay up until signalled or until a node exits
+while :; do
+  for p in "${PIDS[@]}"; do
+    if ! kill -0 "$p" 2>/dev/null; then echo "run_graph.sh: a node (pid $p) exited" >&2; stop; exit 1; fi
+  done
+  sleep 0.5 & wait $!
+done
