@@ -19,8 +19,31 @@ class DepthConfig:
     sgbm_speckle_range: int = 2
     sgbm_lr_max_diff: int = 1        # left-right consistency check, px (-1 disables)
     sgbm_fill_holes: bool = True     # edge-aware hole filling after the checks
+    sgbm_mode: str = "3way"          # OpenCV SGBM mode: "sgbm" (5 paths), "3way" (fast 8-direction), "hh" (8 paths, slow)
+    sgbm_color: bool = True          # match on the three colour channels (False: on grey)
+    sgbm_pad_left: bool = True       # pad the images on the left by the largest disparity so the left band of
+                                     # width d_max (which OpenCV leaves empty) is matched too
+    sgbm_max_width: int = 0          # px: wider images are matched at this width and the disparity upsampled (0 = never)
+    fill_max_jump: float = 1.0       # px: a hole between two sides that differ by more than this is a depth edge
+                                     # and takes the farther (smaller-disparity) side; otherwise it is interpolated
+    fill_max_hole: int = 0           # px: holes whose nearest answer is farther than this stay NaN (0 = fill all)
+    fill_confidence: float = 0.5     # confidence of a filled pixel next to an answered one (decays with distance)
+    fill_confidence_scale: float = 8.0   # px: distance over which a filled pixel's confidence falls by 1/e
     # --- hsm ---
     hsm_weights: str = ""            # checkpoint path; "" = the model shipped in lapnav/weights/
     hsm_width: float = 0.5           # channel width multiplier (1.0 = full HSM, GPU)
     hsm_max_disparity: int = 0       # 0 = derived from the camera and min_depth
     hsm_input_scale: float = 1.0     # images resized by this before the network (disparity rescaled back)
+
+    def __post_init__(self):
+        if not 0 < self.min_depth < self.max_depth:
+            raise ValueError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
+        if self.sgbm_mode not in SGBM_MODES:
+            raise ValueError(f"sgbm_mode must be one of {', '.join(SGBM_MODES)}, got {self.sgbm_mode!r}")
+        if self.sgbm_block_size < 1 or self.sgbm_block_size % 2 == 0:
+            raise ValueError(f"sgbm_block_size must be odd and >= 1, got {self.sgbm_block_size}")
+        if not 0 <= self.sgbm_p1 < self.sgbm_p2:
+            raise ValueError(f"need 0 <= sgbm_p1 < sgbm_p2, got {self.sgbm_p1}, {self.sgbm_p2}")
+
+
+SGBM_MODES = ("sgbm", "3way", "hh", "hh4")

@@ -1,0 +1,94 @@
+"""Rectified stereo pair -> disparity, confidence and metric depth (what depth_node, fusion and run-bag call).
+
+The disparity search range comes from the camera: d = f·B / Z + (cx_left - cx_right) for depths Z in
+[cfg.min_depth, cfg.max_depth] (the cx term is 0 for the usual CALIB_ZERO_DISPARITY rectification; it is
+Middlebury's ``doffs`` with the sign flipped).  Depth is metres, float32, NaN where there is no disparity.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..camera import StereoCamera
+from ..errors import InputError
+from .backends import DisparityBackend, get_backend
+from .config import DepthConfig
+
+
+@dataclass
+class DepthResult:
+    disparity: np.ndarray    # (H, W) float32 px, NaN invalid
+    confidence: np.ndarray   # (H, W) float32 in [0, 1]
+    depth: np.ndarray        # (H, W) float32 metres, NaN invalid
+    d_min: float             # px: disparity range searched
+    d_max: float
+    ms: float                # wall time of compute(), milliseconds
+
+
+def principal_offset(camera: StereoCamera) -> float:
+    """cx_left - cx_right of the rectified projections (px; 0 for zero-disparity rectification)."""
+    return float(camera.left.P[0, 2] - camera.right.P[0, 2]) if camera.right is not None else 0.0
+
+
+def disparity_limits(camera: StereoCamera, min_depth: float, max_depth: float) -> tuple[float, float]:
+    """Disparity interval (px) of depths [min_depth, max_depth] m seen by ``camera``."""
+    lo, hi = camera.disparity_range(min_depth, max_depth)
+    off = principal_offset(camera)
+    return max(0.0, lo + off), hi + off
+
+
+def disparity_to_depth(camera: StereoCamera, disparity: np.ndarray) -> np.ndarray:
+    """Metres (float32, NaN invalid) of a disparity map, with the principal-point offset accounted for."""
+    off = principal_offset(camera)
+    d = np.asarray(disparity, np.float32)
+    return camera.disparity_to_depth(d - np.float32(off) if off else d)
+
+
+def check_pair(left: np.ndarray, right: np.ndarray, camera: StereoCamera | None = None) -> None:
+    """InputError unless ``left``/``right`` are equal-size uint8 RGB (HxWx3) or mono (HxW) images (of the
+    camera's size when one is given)."""
+    for name, im in (("left", left), ("right", right)):
+        if not isinstance(im, np.ndarray):
+            raise InputError(f"{name} image is not an array ({type(im).__name__})")
+        if not (im.ndim == 2 or (im.ndim == 3 and im.shape[2] == 3)):
+            raise InputError(f"{name} image has shape {im.shape}: expected HxW (mono8) or HxWx3 (rgb8)")
+        if im.dtype != np.uint8:
+            if np.issubdtype(im.dtype, np.floating) and not np.all(np.isfinite(im)):
+                raise InputError(f"{name} image has non-finite pixels")
+            raise InputError(f"{name} image has dtype {im.dtype}: expected uint8 (rgb8 or mono8)")
+        if min(im.shape[:2]) < 8:
+            raise InputError(f"{name} image is too small ({im.shape[1]}x{im.shape[0]})")
+    if left.shape != right.shape:
+        raise InputError(f"left image {left.shape} and right image {right.shape} differ in size or channels")
+    if camera is not None and (left.shape[1], left.shape[0]) != (camera.width, camera.height):
+        raise InputError(f"images are {left.shape[1]}x{left.shape[0]} but the camera_info says "
+                         f"{camera.width}x{camera.height}")
+
+
+class DepthEstimator:
+    """Depth of rectified pairs with the backend ``cfg.backend`` (created once, reused across frames)."""
+
+    def __init__(self, cfg: DepthConfig | None = None, backend: DisparityBackend | None = None):
+        self.cfg = cfg or DepthConfig()
+        self.backend = backend if backend is not None else get_backend(self.cfg)
+
+    def disparity_range(self, camera: StereoCamera) -> tuple[float, float]:
+        if not (np.all(np.isfinite(camera.left.P)) and (camera.right is None or np.all(np.isfinite(camera.right.P)))):
+            raise InputError("camera_info has non-finite projection values")
+        d_min, d_max = disparity_limits(camera, self.cfg.min_depth, self.cfg.max_depth)   # needs the baseline
+        if not (np.isfinite(d_min) and np.isfinite(d_max)) or d_max <= max(d_min, 0.0):
+            raise InputError(f"camera and depth range [{self.cfg.min_depth}, {self.cfg.max_depth}] m give no "
+                             f"positive disparity range ({d_min:.2f}..{d_max:.2f} px)")
+        return d_min, d_max
+
+    def compute(self, left_rect: np.ndarray, right_rect: np.ndarray, camera: StereoCamera) -> DepthResult:
+        t0 = time.perf_counter()
+        check_pair(left_rect, right_rect, camera)
+        d_min, d_max = self.disparity_range(camera)
+        disp, conf = self.backend.disparity(left_rect, right_rect, d_min, d_max)
+        disp = np.asarray(disp, np.float32)
+        depth = disparity_to_depth(camera, disp)
+        return DepthResult(disp, np.asarray(conf, np.float32), depth, d_min, d_max,
+                           (time.perf_counter() - t0) * 1e3)

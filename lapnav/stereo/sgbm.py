@@ -1,0 +1,124 @@
+"""The ``sgbm`` disparity backend: OpenCV semi-global block matching, tuned for surgical stereo.
+
+Steps (each measured in bench/README-style EPE tables of the report; see ``lapnav eval-depth``):
+
+1. the search range comes from the caller (the camera's f·B and the configured depth range), rounded out to
+   OpenCV's multiple of 16 disparities;
+2. the images are padded on the left by the largest disparity searched, so the left band of that width,
+   which OpenCV never matches, gets answers too; answers whose match would fall outside the right image
+   (x - d < 0: the padding) are rejected afterwards;
+3. SGBM (3-way by default) on the colour images with OpenCV's left-right check, uniqueness test, sub-pixel
+   (1/16 px) parabola fit and speckle filter;
+4. optional downscale for wide images (``sgbm_max_width``): matched small, disparity scaled back;
+5. holes filled edge-aware (lapnav.stereo.filling: interpolation along rows inside smooth surfaces,
+   background side at depth edges).
+
+Confidence per pixel in [0, 1]: answered pixels 1/(1 + local disparity spread in px, 3x3), filled pixels
+``fill_confidence · exp(-distance to an answer / fill_confidence_scale)``, unfilled holes 0.
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from .config import DepthConfig
+from .filling import fill_holes
+
+_MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+          "hh": cv2.STEREO_SGBM_MODE_HH, "hh4": cv2.STEREO_SGBM_MODE_HH4}
+
+
+def search_range(d_min: float, d_max: float, width: int) -> tuple[int, int]:
+    """OpenCV (minDisparity, numDisparities) covering [d_min, d_max] px: numDisparities a multiple of 16,
+    the range clipped to what an image ``width`` px wide can hold."""
+    if not (math.isfinite(d_min) and math.isfinite(d_max)) or d_max <= d_min or d_max <= 0:
+        raise InputError(f"empty or invalid disparity search range [{d_min}, {d_max}] px")
+    lo = max(0, int(math.floor(d_min)))
+    hi = min(int(math.ceil(d_max)) + 1, width)
+    if hi <= lo:
+        raise InputError(f"disparity range [{d_min:.1f}, {d_max:.1f}] px does not fit an image {width} px wide")
+    return lo, 16 * int(math.ceil((hi - lo) / 16))
+
+
+def local_spread(d: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Standard deviation (px) of the answered disparities in each 3x3 neighbourhood."""
+    m = valid.astype(np.float32)
+    v = np.where(valid, d, 0).astype(np.float32)
+    n = cv2.boxFilter(m, -1, (3, 3), normalize=False)
+    s1 = cv2.boxFilter(v, -1, (3, 3), normalize=False)
+    s2 = cv2.boxFilter(v * v, -1, (3, 3), normalize=False)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = s1 / n
+        var = s2 / n - mean * mean
+    return np.sqrt(np.clip(np.nan_to_num(var), 0, None))
+
+
+class SgbmBackend:
+    """DisparityBackend of OpenCV SGBM (see module doc).  Reuses one matcher per search range."""
+
+    name = "sgbm"
+
+    def __init__(self, cfg: DepthConfig):
+        self.cfg = cfg
+        self._matchers: dict[tuple, cv2.StereoSGBM] = {}
+
+    def matcher(self, min_disp: int, num_disp: int) -> cv2.StereoSGBM:
+        key = (min_disp, num_disp)
+        m = self._matchers.get(key)
+        if m is None:
+            c = self.cfg
+            m = cv2.StereoSGBM_create(minDisparity=min_disp, numDisparities=num_disp, blockSize=c.sgbm_block_size,
+                                      P1=c.sgbm_p1, P2=c.sgbm_p2, disp12MaxDiff=c.sgbm_lr_max_diff,
+                                      uniquenessRatio=c.sgbm_uniqueness, speckleWindowSize=c.sgbm_speckle_window,
+                                      speckleRange=c.sgbm_speckle_range, mode=_MODES[c.sgbm_mode])
+            if len(self._matchers) > 8:
+                self._matchers.clear()
+            self._matchers[key] = m
+        return m
+
+    def raw_disparity(self, left: np.ndarray, right: np.ndarray, d_min: float, d_max: float) -> np.ndarray:
+        """Checked SGBM disparity (H, W) float32 px, NaN where the matcher gives no answer (steps 1-3)."""
+        h, w = left.shape[:2]
+        lo, num = search_range(d_min, d_max, w)
+        if self.cfg.sgbm_color and left.ndim == 3:
+            a, b = left, right
+        else:
+            a, b = _grey(left), _grey(right)
+        pad = lo + num if self.cfg.sgbm_pad_left else 0
+        if pad:
+            a = cv2.copyMakeBorder(a, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+            b = cv2.copyMakeBorder(b, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+        raw = self.matcher(lo, num).compute(a, b)[:, pad:]
+        d = raw.astype(np.float32) * np.float32(1.0 / 16)
+        bad = raw < lo * 16                                  # OpenCV marks "no answer" as (minDisparity-1)*16
+        if pad:
+            bad |= np.arange(w, dtype=np.float32)[None, :] - d < 0   # the match lies in the padding
+        d[bad] = np.nan
+        return d
+
+    def disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float):
+        c = self.cfg
+        h, w = left_rect.shape[:2]
+        if c.sgbm_max_width and w > c.sgbm_max_width:
+            s = c.sgbm_max_width / w
+            size = (c.sgbm_max_width, max(1, int(round(h * s))))
+            small = [cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in (left_rect, right_rect)]
+            ds = self.raw_disparity(small[0], small[1], d_min * s, d_max * s)
+            d = cv2.resize(ds, (w, h), interpolation=cv2.INTER_NEAREST) * np.float32(1.0 / s)
+        else:
+            d = self.raw_disparity(left_rect, right_rect, d_min, d_max)
+        answered = np.isfinite(d)
+        conf = np.zeros((h, w), np.float32)
+        conf[answered] = 1.0 / (1.0 + local_spread(d, answered)[answered])
+        if c.sgbm_fill_holes:
+            f = fill_holes(d, c.fill_max_jump, c.fill_max_hole)
+            d = f.disparity
+            conf[f.filled] = c.fill_confidence * np.exp(-f.distance[f.filled] / c.fill_confidence_scale)
+        return d, conf
+
+
+def _grey(im: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im
