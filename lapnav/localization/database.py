@@ -1,0 +1,243 @@
+"""The localization database of a map directory (MAP/localization/): per map frame its pose, local keypoints
+with descriptors and 3D map points, a global descriptor, and the frame-to-frame co-visibility.
+
+Built from the map (paper Section II-D, "Map building"): the reconstructed surfels are projected into every
+keyframe with a z-buffer visibility test; an image keypoint takes the depth of the visible map points that
+project next to it, so every stored keypoint has a 3D point in ``map``. Stored as one npz + meta.json, written
+atomically, versioned, and tied to the map it was built from and to the build parameters (a changed map or
+changed parameters make it outdated, and ``Localizer.load`` rebuilds it).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..camera import StereoCamera
+from ..errors import MapFormatError
+from ..geometry import inv_T
+from ..mapdir import read_manifest, read_map
+from .config import LocalizationConfig
+from .covisibility import covisibility_matrix, voxel_ids
+from .descriptor import StudentDescriptor
+from .local_features import extractor_from_config
+
+DB_DIR = "localization"
+DB_FORMAT = "lapnav-localization-db"
+DB_VERSION = 1
+BUILD_KEYS = ("features", "num_features", "orb_scale_factor", "orb_levels", "zbuffer_cell_px", "depth_tolerance",
+              "keypoint_search_px", "covis_voxel")
+ARRAYS = ("poses", "kp_offsets", "kp_xy", "kp_xyz", "kp_desc", "covis", "global_desc")
+
+
+@dataclass
+class LocalizationDatabase:
+    camera: StereoCamera
+    poses: np.ndarray          # (F,4,4) T_map_cam of the map frames
+    kp_offsets: np.ndarray     # (F+1,) keypoints of frame i are [kp_offsets[i], kp_offsets[i+1])
+    kp_xy: np.ndarray          # (K,2) float32 pixel coordinates
+    kp_xyz: np.ndarray         # (K,3) float32 map points (map frame, metres)
+    kp_desc: np.ndarray        # (K,D) local descriptors
+    covis: np.ndarray          # (F,F) int32 co-observed voxels
+    global_desc: np.ndarray    # (F,G) float32 global descriptors
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.poses)
+
+    def frame(self, i: int) -> slice:
+        return slice(int(self.kp_offsets[i]), int(self.kp_offsets[i + 1]))
+
+
+# ---------------------------------------------------------------- map -> observations
+def visible_points(positions: np.ndarray, T_map_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                   cell_px: int = 4, depth_tolerance: float = 0.05):
+    """Indices of the map points visible in a camera (z-buffer on cells of ``cell_px``: a point is visible
+    when its depth is within ``depth_tolerance`` (relative) of the nearest point of its cell), and their
+    pixel coordinates (n,2) and depths (n,)."""
+    T = inv_T(T_map_cam)
+    pc = positions @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * pc[:, 0] / z + K[0, 2]
+        v = K[1, 1] * pc[:, 1] / z + K[1, 2]
+    idx = np.flatnonzero((z > 1e-6) & (u >= 0) & (u < width) & (v >= 0) & (v < height))
+    u, v, z = u[idx], v[idx], z[idx]
+    ncw = (width + cell_px - 1) // cell_px
+    cid = (v // cell_px).astype(np.int64) * ncw + (u // cell_px).astype(np.int64)
+    zmin = np.full(ncw * ((height + cell_px - 1) // cell_px), np.inf, np.float32)
+    np.minimum.at(zmin, cid, z)
+    vis = z <= zmin[cid] * (1 + depth_tolerance)
+    return idx[vis], np.stack([u[vis], v[vis]], 1), z[vis]
+
+
+def keypoint_points(kp_xy: np.ndarray, uv: np.ndarray, z: np.ndarray, K: np.ndarray, search_px: float,
+                    depth_tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame 3D points of keypoints from the visible map points projected within ``search_px``
+    (inverse-distance weighted depth; keypoints on a depth discontinuity are dropped). Returns (ok mask, (n,3))."""
+    if len(uv) < 1 or len(kp_xy) == 0:
+        return np.zeros(len(kp_xy), bool), np.zeros((len(kp_xy), 3), np.float32)
+    k = min(4, len(uv))
+    dist, nn = cKDTree(uv).query(kp_xy, k=k, distance_upper_bound=search_px)
+    dist, nn = dist.reshape(len(kp_xy), k), nn.reshape(len(kp_xy), k)
+    found = np.isfinite(dist)
+    zz = np.where(found, z[np.minimum(nn, len(z) - 1)], np.nan)
+    w = np.where(found, 1.0 / (dist + 0.25), 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth = np.nansum(zz * w, 1) / w.sum(1)
+        spread = np.where(found, zz, -np.inf).max(1) - np.where(found, zz, np.inf).min(1)
+    ok = (found.sum(1) >= min(2, k)) & np.isfinite(depth) & (spread <= depth_tolerance * depth)
+    x = (kp_xy[:, 0] - K[0, 2]) / K[0, 0] * depth
+    y = (kp_xy[:, 1] - K[1, 2]) / K[1, 1] * depth
+    return ok, np.stack([x, y, depth], 1).astype(np.float32)
+
+
+# ---------------------------------------------------------------- fingerprints
+def map_fingerprint(map_dir: str | os.PathLike) -> str:
+    """Hash of what the database depends on: manifest, keyframe poses and the surfel file."""
+    p = Path(map_dir)
+    h = hashlib.sha1()
+    for name in ("manifest.json", "keyframes/poses.txt"):
+        try:
+            h.update((p / name).read_bytes())
+        except OSError:
+            h.update(b"missing")
+    s = p / "surfels.ply"
+    h.update(str(s.stat().st_size if s.exists() else -1).encode())
+    with open(s, "rb") if s.exists() else open(os.devnull, "rb") as f:   # head + tail of the surfels
+        h.update(f.read(1 << 16))
+        if s.exists() and s.stat().st_size > (1 << 17):
+            f.seek(-(1 << 16), os.SEEK_END)
+            h.update(f.read())
+    return h.hexdigest()[:20]
+
+
+def build_signature(cfg: LocalizationConfig, descriptor_checksum: str) -> dict:
+    return {**{k: getattr(cfg, k) for k in BUILD_KEYS}, "descriptor": descriptor_checksum}
+
+
+# ---------------------------------------------------------------- build / load
+def build_database(map_dir: str | os.PathLike, cfg: LocalizationConfig | None = None,
+                   descriptor: StudentDescriptor | None = None, progress=None, force: bool = False) -> Path:
+    """Write ``map_dir/localization/`` (idempotent: an up-to-date database is kept unless ``force``)."""
+    cfg = cfg or LocalizationConfig()
+    map_dir = Path(map_dir)
+    descriptor = descriptor or StudentDescriptor.load(cfg.descriptor_weights, cfg.device)
+    out = map_dir / DB_DIR
+    if not force and database_status(map_dir, cfg, descriptor.checksum) == "ok":
+        return out
+    fingerprint = map_fingerprint(map_dir)
+    m = read_map(map_dir)
+    cam = m.camera
+    if not m.keyframes:
+        raise MapFormatError(f"{map_dir}: the map has no keyframes to localize against")
+    K = cam.K
+    pos = np.ascontiguousarray(m.positions, np.float32)
+    vox = voxel_ids(pos, cfg.covis_voxel)
+    extractor = extractor_from_config(cfg)
+    offsets, xy_all, xyz_all, desc_all, visible = [0], [], [], [], []
+    for i, kf in enumerate(m.keyframes):
+        if kf.image.shape[:2] != (cam.height, cam.width):
+            raise MapFormatError(f"{map_dir}: keyframe {i} is {kf.image.shape[1]}x{kf.image.shape[0]}, "
+                                 f"camera {cam.width}x{cam.height}")
+        idx, uv, z = visible_points(pos, kf.T_map_cam, K, cam.width, cam.height, cfg.zbuffer_cell_px,
+                                    cfg.depth_tolerance)
+        visible.append(np.unique(vox[idx]))
+        feats = extractor.extract(kf.image)
+        ok, pc = keypoint_points(feats.keypoints, uv, z, K, cfg.keypoint_search_px, cfg.depth_tolerance)
+        T = kf.T_map_cam
+        xy_all.append(feats.keypoints[ok])
+        xyz_all.append((pc[ok] @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
+        desc_all.append(feats.descriptors[ok])
+        offsets.append(offsets[-1] + int(ok.sum()))
+        if progress:
+            progress(i + 1, len(m.keyframes))
+    gdesc = descriptor.describe([kf.image for kf in m.keyframes])
+    arrays = {"poses": np.stack([kf.T_map_cam for kf in m.keyframes]).astype(np.float64),
+              "kp_offsets": np.asarray(offsets, np.int64), "kp_xy": np.concatenate(xy_all).astype(np.float32),
+              "kp_xyz": np.concatenate(xyz_all).astype(np.float32), "kp_desc": np.concatenate(desc_all),
+              "covis": covisibility_matrix(visible, int(vox.max()) + 1 if len(vox) else 0),
+              "global_desc": gdesc.astype(np.float32)}
+    meta = {"format": DB_FORMAT, "version": DB_VERSION, "map_fingerprint": fingerprint,
+            "build": build_signature(cfg, descriptor.checksum), "frames": len(m.keyframes),
+            "keypoints": int(offsets[-1]), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "camera": cam.to_dict()}
+    tmp = Path(tempfile.mkdtemp(prefix=f".{DB_DIR}.tmp-", dir=map_dir))
+    try:
+        np.savez(tmp / "database.npz", **arrays)
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
+        old = None
+        if out.exists():
+            old = map_dir / f".{DB_DIR}.old-{os.getpid()}-{time.time_ns()}"
+            os.rename(out, old)
+        os.rename(tmp, out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _read_meta(map_dir: Path) -> dict:
+    mf = map_dir / DB_DIR / "meta.json"
+    if not mf.is_file():
+        raise FileNotFoundError(mf)
+    try:
+        meta = json.loads(mf.read_text())
+    except (OSError, ValueError) as e:
+        raise MapFormatError(f"{mf}: unreadable ({e})") from None
+    if not isinstance(meta, dict) or meta.get("format") != DB_FORMAT:
+        raise MapFormatError(f"{mf}: not a lapnav localization database")
+    return meta
+
+
+def database_status(map_dir: str | os.PathLike, cfg: LocalizationConfig, descriptor_checksum: str) -> str:
+    """'ok', 'missing', 'outdated' (other version, other map, other parameters) or 'corrupt'."""
+    map_dir = Path(map_dir)
+    read_manifest(map_dir)     # the map itself must be valid (MapFormatError otherwise)
+    try:
+        meta = _read_meta(map_dir)
+    except FileNotFoundError:
+        return "missing"
+    except MapFormatError:
+        return "corrupt"
+    if meta.get("version") != DB_VERSION or meta.get("map_fingerprint") != map_fingerprint(map_dir) \
+            or meta.get("build") != build_signature(cfg, descriptor_checksum):
+        return "outdated"
+    return "ok" if (map_dir / DB_DIR / "database.npz").is_file() else "corrupt"
+
+
+def load_database(map_dir: str | os.PathLike) -> LocalizationDatabase:
+    """Read and validate ``map_dir/localization/``; MapFormatError when absent, foreign, of another version
+    or inconsistent."""
+    map_dir = Path(map_dir)
+    try:
+        meta = _read_meta(map_dir)
+    except FileNotFoundError:
+        raise MapFormatError(f"{map_dir}: no localization database (build it with build_database)") from None
+    if meta.get("version") != DB_VERSION:
+        raise MapFormatError(f"{map_dir / DB_DIR}: database version {meta.get('version')} unsupported "
+                             f"(expected {DB_VERSION})")
+    try:
+        with np.load(map_dir / DB_DIR / "database.npz", allow_pickle=False) as z:
+            arrays = {k: z[k] for k in ARRAYS}
+        camera = StereoCamera.from_dict(meta["camera"])
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise MapFormatError(f"{map_dir / DB_DIR}: corrupt database ({type(e).__name__}: {e})") from None
+    db = LocalizationDatabase(camera, **arrays, meta=meta)
+    F, K = db.num_frames, len(db.kp_xy)
+    if not (db.poses.shape == (F, 4, 4) and db.kp_offsets.shape == (F + 1,) and db.kp_offsets[-1] == K
+            and db.kp_xyz.shape == (K, 3) and len(db.kp_desc) == K and db.covis.shape == (F, F)
+            and len(db.global_desc) == F and F == meta.get("frames")):
+        raise MapFormatError(f"{map_dir / DB_DIR}: inconsistent database arrays")
+    return db

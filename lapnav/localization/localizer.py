@@ -1,0 +1,169 @@
+"""Coarse-to-fine localization of one left image against a map (paper Section II-D):
+global descriptor -> top-N map frames -> co-visibility clusters (largest first) -> local feature matches to
+the cluster's 3D keypoints -> PnP RANSAC + LM refinement -> verification; the next cluster when one fails.
+
+``Localizer.localize`` never raises on a bad request: it answers success=False with the reason.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..camera import StereoCamera
+from ..errors import LapnavError, MapFormatError
+from .config import LocalizationConfig
+from .covisibility import cluster_frames
+from .database import LocalizationDatabase, build_database, database_status, load_database
+from .descriptor import StudentDescriptor
+from .local_features import extractor_from_config
+from .pnp import solve_pnp, verify_pose
+from .retrieval import Retriever
+
+
+@dataclass
+class LocalizeResult:
+    success: bool
+    T_map_cam: np.ndarray | None          # 4x4, left optical frame in map (None on failure)
+    num_inliers: int = 0
+    inlier_ratio: float = 0.0
+    coarse_ms: float = 0.0                # global descriptor + retrieval + clustering
+    fine_ms: float = 0.0                  # local features + matching + PnP + verification
+    elapsed_ms: float = 0.0               # whole request
+    message: str = ""                     # why it failed, or a summary of the success
+    retrieved: list[int] = field(default_factory=list)   # map frame indices, nearest first
+    cluster: list[int] = field(default_factory=list)     # the cluster that gave the pose (or the last tried)
+
+
+class Localizer:
+    def __init__(self, db: LocalizationDatabase, cfg: LocalizationConfig, descriptor: StudentDescriptor,
+                 map_dir: Path | None = None):
+        self.db, self.cfg, self.descriptor, self.map_dir = db, cfg, descriptor, map_dir
+        if descriptor.dim != db.global_desc.shape[1]:
+            raise MapFormatError(f"{map_dir}: database descriptors have {db.global_desc.shape[1]} dims, the "
+                                 f"descriptor network {descriptor.dim}")
+        self.retriever = Retriever(db.global_desc)
+        self.extractor = extractor_from_config(cfg)
+        self._rectify_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+    @classmethod
+    def load(cls, map_dir, cfg: LocalizationConfig | None = None,
+             descriptor: StudentDescriptor | None = None) -> "Localizer":
+        """Load the map's database, (re)building it when missing, outdated or corrupt; MapFormatError when the
+        map itself is corrupt or foreign."""
+        cfg = cfg or LocalizationConfig()
+        map_dir = Path(map_dir)
+        descriptor = descriptor or StudentDescriptor.load(cfg.descriptor_weights, cfg.device)
+        if database_status(map_dir, cfg, descriptor.checksum) != "ok":
+            build_database(map_dir, cfg, descriptor, force=True)
+        return cls(load_database(map_dir), cfg, descriptor, map_dir)
+
+    @property
+    def camera(self) -> StereoCamera:
+        return self.db.camera
+
+    # ------------------------------------------------------------ request checks
+    def _prepare(self, image, camera) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+        """(rectified image, rectified K, '') or (None, None, why)."""
+        if not isinstance(image, np.ndarray):
+            return None, None, f"unsupported image type {type(image).__name__} (need a numpy array)"
+        if image.size == 0:
+            return None, None, "empty image"
+        if image.dtype != np.uint8:
+            return None, None, f"unsupported image dtype {image.dtype} (need uint8 RGB or mono)"
+        if image.ndim == 3 and image.shape[2] == 1:
+            image = image[..., 0]
+        if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (3, 4))):
+            return None, None, f"unsupported image shape {image.shape} (need HxW or HxWx3)"
+        if image.ndim == 3:
+            image = image[..., :3]
+        h, w = image.shape[:2]
+        if camera is None:
+            cam = self.db.camera
+            if (w, h) != (cam.width, cam.height):
+                return None, None, f"image is {w}x{h}, the map's camera {cam.width}x{cam.height}"
+            return image, cam.K, ""
+        if not isinstance(camera, StereoCamera):
+            return None, None, f"unsupported camera type {type(camera).__name__}"
+        left = camera.left
+        if (w, h) != (left.width, left.height):
+            return None, None, f"image is {w}x{h}, its camera_info {left.width}x{left.height}"
+        if not left.is_rectified:
+            key = b"".join(np.ascontiguousarray(a, np.float64).tobytes() for a in (left.K, left.D, left.R, left.P))
+            if key not in self._rectify_cache:
+                self._rectify_cache[key] = cv2.initUndistortRectifyMap(left.K, left.D, left.R, left.P, (w, h),
+                                                                       cv2.CV_32FC1)
+            mx, my = self._rectify_cache[key]
+            image = cv2.remap(np.ascontiguousarray(image), mx, my, cv2.INTER_LINEAR)
+        return image, camera.K, ""
+
+    # ------------------------------------------------------------ the request
+    def localize(self, image, camera: StereoCamera | None = None, retrieval_n: int | None = None) -> LocalizeResult:
+        t0 = time.perf_counter()
+        try:
+            return self._localize(image, camera, retrieval_n, t0)
+        except (LapnavError, ValueError, cv2.error, MemoryError) as e:   # never raise on a request
+            ms = (time.perf_counter() - t0) * 1000
+            return LocalizeResult(False, None, elapsed_ms=ms, message=f"localization error: {e}")
+
+    def _localize(self, image, camera, retrieval_n, t0) -> LocalizeResult:
+        cfg, db = self.cfg, self.db
+        img, K, why = self._prepare(image, camera)
+        if img is None:
+            return LocalizeResult(False, None, elapsed_ms=(time.perf_counter() - t0) * 1000, message=why)
+        if db.num_frames == 0:
+            return LocalizeResult(False, None, elapsed_ms=(time.perf_counter() - t0) * 1000,
+                                  message="the map has no frames")
+        # coarse
+        n = int(retrieval_n or cfg.retrieval_n)
+        retrieved, _ = self.retriever.query(self.descriptor.describe_one(img), n)
+        clusters = cluster_frames(retrieved, db.covis, cfg.covis_min_shared)
+        t1 = time.perf_counter()
+        # fine
+        q = self.extractor.extract(img)
+        reasons, best = [], None
+        if len(q) < cfg.min_inliers:
+            reasons.append(f"only {len(q)} keypoints in the query image")
+            clusters = []
+        for ci, cluster in enumerate(clusters[: cfg.max_clusters]):
+            qi, xyz = self._correspondences(q.descriptors, cluster)
+            res = solve_pnp(xyz, q.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations, cfg.pnp_confidence)
+            why = verify_pose(res, db.poses[cluster], cfg.min_inliers, cfg.min_inlier_ratio, cfg.max_reprojection_px,
+                              cfg.max_pose_distance, cfg.max_pose_angle_deg)
+            if best is None or res.num_inliers > best[0].num_inliers:
+                best = (res, cluster)
+            if not why:
+                t2 = time.perf_counter()
+                return LocalizeResult(True, res.T_map_cam, res.num_inliers, res.inlier_ratio, (t1 - t0) * 1000,
+                                      (t2 - t1) * 1000, (t2 - t0) * 1000,
+                                      f"localized with {res.num_inliers}/{res.num_correspondences} inliers, "
+                                      f"RMS {res.rms_px:.2f} px, cluster {ci} of {len(clusters)}",
+                                      [int(i) for i in retrieved], [int(i) for i in cluster])
+            reasons.append(f"cluster {ci} ({len(cluster)} frames): {why}")
+        t2 = time.perf_counter()
+        res, cluster = best if best else (None, [])
+        return LocalizeResult(False, None, res.num_inliers if res else 0, res.inlier_ratio if res else 0.0,
+                              (t1 - t0) * 1000, (t2 - t1) * 1000, (t2 - t0) * 1000,
+                              "not localized: " + "; ".join(reasons), [int(i) for i in retrieved],
+                              [int(i) for i in cluster])
+
+    def _correspondences(self, qdesc: np.ndarray, cluster: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Query keypoint indices and their map points, matched frame by frame (ratio test per frame), keeping
+        the closest descriptor match per query keypoint."""
+        db = self.db
+        qs, ds, ps = [], [], []
+        for f in cluster:
+            s = db.frame(f)
+            qi, ti, dist = self.extractor.match(qdesc, db.kp_desc[s])
+            qs.append(qi)
+            ds.append(dist)
+            ps.append(db.kp_xyz[s][ti])
+        qi, dist, xyz = np.concatenate(qs), np.concatenate(ds), np.concatenate(ps) if ps else np.zeros((0, 3))
+        if len(qi) == 0:
+            return qi, np.zeros((0, 3), np.float32)
+        order = np.lexsort((dist, qi))
+        keep = order[np.r_[True, np.diff(qi[order]) != 0]]
+        return qi[keep], xyz[keep]

@@ -1,0 +1,98 @@
+"""Absolute pose from 2D-3D correspondences: PnP in RANSAC, Levenberg-Marquardt refinement, verification."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..geometry import inv_T, make_T, rotation_angle
+
+
+@dataclass
+class PnPResult:
+    ok: bool                          # a pose was found (not yet verified)
+    T_map_cam: np.ndarray | None      # 4x4 left optical frame in map
+    inliers: np.ndarray               # indices of the inlier correspondences
+    num_correspondences: int
+    rms_px: float                     # RMS reprojection error of the inliers (px)
+    message: str = ""
+
+    @property
+    def num_inliers(self) -> int:
+        return int(len(self.inliers))
+
+    @property
+    def inlier_ratio(self) -> float:
+        return self.num_inliers / self.num_correspondences if self.num_correspondences else 0.0
+
+
+def reprojection_errors(T_cam_map: np.ndarray, pts3d: np.ndarray, pts2d: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixel distance of each projected map point to its keypoint (inf behind the camera)."""
+    pc = pts3d @ T_cam_map[:3, :3].T + T_cam_map[:3, 3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (pc[:, :2] / z[:, None]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    e = np.linalg.norm(uv - pts2d, axis=1)
+    e[~(z > 1e-9)] = np.inf
+    return e
+
+
+def solve_pnp(pts3d: np.ndarray, pts2d: np.ndarray, K: np.ndarray, reprojection_px: float = 3.0,
+              iterations: int = 500, confidence: float = 0.999) -> PnPResult:
+    """RANSAC PnP (AP3P minimal solver) + LM refinement on the inliers, re-scored once after refinement."""
+    n = len(pts3d)
+    none = PnPResult(False, None, np.zeros(0, int), n, float("inf"))
+    if n < 6:
+        none.message = f"only {n} 2D-3D correspondences (need >= 6)"
+        return none
+    obj = np.ascontiguousarray(pts3d, np.float64).reshape(-1, 1, 3)
+    img = np.ascontiguousarray(pts2d, np.float64).reshape(-1, 1, 2)
+    K = np.asarray(K, np.float64)
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=int(iterations),
+                                                 reprojectionError=float(reprojection_px),
+                                                 confidence=float(confidence), flags=cv2.SOLVEPNP_AP3P)
+    except cv2.error as e:
+        none.message = f"PnP failed ({str(e).strip().splitlines()[-1]})"
+        return none
+    if not ok or inl is None or len(inl) < 4:
+        none.message = "RANSAC PnP found no consistent pose"
+        return none
+    inl = inl.reshape(-1)
+    for _ in range(2):
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+        T_cam_map = make_T(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+        err = reprojection_errors(T_cam_map, obj.reshape(-1, 3), img.reshape(-1, 2), K)
+        new = np.flatnonzero(err < reprojection_px)
+        if len(new) < 4:
+            none.message = "pose refinement lost the inliers"
+            return none
+        inl = new
+    rms = float(np.sqrt(np.mean(err[inl] ** 2)))
+    return PnPResult(True, inv_T(T_cam_map), inl, n, rms)
+
+
+def verify_pose(res: PnPResult, cluster_poses: np.ndarray, min_inliers: int, min_inlier_ratio: float,
+                max_reprojection_px: float, max_distance: float, max_angle_deg: float) -> str:
+    """'' when the pose passes every check, otherwise why it failed (in words)."""
+    if not res.ok:
+        return res.message or "no pose"
+    if res.num_inliers < min_inliers:
+        return f"{res.num_inliers} PnP inliers < {min_inliers}"
+    if res.inlier_ratio < min_inlier_ratio:
+        return f"inlier ratio {res.inlier_ratio:.2f} < {min_inlier_ratio:.2f}"
+    if not res.rms_px <= max_reprojection_px:
+        return f"reprojection RMS {res.rms_px:.2f} px > {max_reprojection_px:.2f} px"
+    T = res.T_map_cam
+    if not np.all(np.isfinite(T)):
+        return "non-finite pose"
+    poses = np.asarray(cluster_poses).reshape(-1, 4, 4)
+    dist = np.linalg.norm(poses[:, :3, 3] - T[:3, 3], axis=1)
+    ang = np.degrees([rotation_angle(P[:3, :3].T @ T[:3, :3]) for P in poses])
+    ok = (dist <= max_distance) & (ang <= max_angle_deg)
+    if not np.any(ok):
+        j = int(np.argmin(dist))
+        return (f"pose inconsistent with the retrieved frames (nearest {dist[j] * 1000:.1f} mm / {ang[j]:.1f} deg "
+                f"away; limits {max_distance * 1000:.0f} mm / {max_angle_deg:.0f} deg)")
+    return ""
