@@ -1,0 +1,75 @@
+"""Helpers for tests that cross process boundaries over DDS (this machine only, private domain)."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def ros_env(tmp: Path) -> dict:
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_LOG_DIR"] = str(tmp / "ros-log")
+    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(ROOT / "lapnav_ros" / "fastdds_profile.xml")
+    return env
+
+
+@contextmanager
+def node_process(cmd: list[str], tmp: Path, name: str):
+    """Start a node process (own process group), yield it, stop it (SIGINT, then SIGKILL)."""
+    log = open(tmp / f"{name}.log", "w")
+    p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=ros_env(tmp), start_new_session=True)
+    try:
+        yield p
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGINT)
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(5)
+        log.close()
+
+
+def log_text(tmp: Path, name: str) -> str:
+    return (tmp / f"{name}.log").read_text(errors="replace")
+
+
+class RosTestNode:
+    """An rclpy node in its own context for the test process; spin_until(pred, timeout)."""
+
+    def __init__(self, name: str = "lapnav_test"):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        self.rclpy = rclpy
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node(name, context=self.ctx)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+
+    def spin_until(self, pred, timeout: float, proc=None) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if pred():
+                return True
+            if proc is not None and proc.poll() is not None:
+                return pred()
+            self.ex.spin_once(timeout_sec=0.02)
+        return pred()
+
+    def call(self, client, req, timeout: float = 20.0):
+        fut = client.call_async(req)
+        assert self.spin_until(fut.done, timeout), f"no answer from {client.srv_name} in {timeout} s"
+        return fut.result()
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        self.ex.shutdown()
+        self.rclpy.shutdown(context=self.ctx)

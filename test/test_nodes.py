@@ -1,0 +1,100 @@
+"""The nodes across processes: bad input is logged and dropped, the node keeps running and still answers good
+input (CONTRACT §2). Each test starts a node as its own process on a private ROS domain."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rosutil import RosTestNode, log_text, node_process
+
+pytestmark = pytest.mark.timeout(180)
+
+
+@pytest.fixture
+def ros(tmp_path):
+    n = RosTestNode()
+    yield n
+    n.close()
+
+
+def _camera(w=160, h=128):
+    from lapnav.camera import StereoCamera
+    return StereoCamera.rectified(w, h, 140.0, 140.0, w / 2, h / 2, 0.0043)
+
+
+def _textured_pair(w=160, h=128, disp=12):
+    rng = np.random.default_rng(0)
+    base = (rng.random((h, w + disp)) * 255).astype(np.uint8)
+    import cv2
+    base = cv2.GaussianBlur(base, (3, 3), 0)
+    left = np.repeat(base[:, disp:disp + w, None], 3, 2)
+    right = np.repeat(base[:, :w, None], 3, 2)
+    return np.ascontiguousarray(left), np.ascontiguousarray(right)
+
+
+def test_depth_node_drops_bad_input_and_keeps_serving(tmp_path, ros):
+    import msg_adapters as ma
+    from sensor_msgs.msg import CameraInfo, Image
+    from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+
+    got = []
+    ros.node.create_subscription(Image, "/stereo/depth", got.append, SENSOR_QOS)
+    pl = ros.node.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
+    pr = ros.node.create_publisher(Image, "/stereo/right/image_rect", SENSOR_QOS)
+    il = ros.node.create_publisher(CameraInfo, "/stereo/left/camera_info", RELIABLE_QOS)
+    ir = ros.node.create_publisher(CameraInfo, "/stereo/right/camera_info", RELIABLE_QOS)
+    cam = _camera()
+    left, right = _textured_pair()
+    with node_process(["depth_node"], tmp_path, "depth") as proc:
+        assert ros.spin_until(lambda: pl.get_subscription_count() > 0 and pr.get_subscription_count() > 0, 60, proc)
+        ros.spin_until(lambda: False, 0.5)
+        # 1) a pair before any camera_info -> dropped ("camera_info not received")
+        pl.publish(ma.array_to_image(left, "rgb8", 1.0, "l"))
+        pr.publish(ma.array_to_image(right, "rgb8", 1.0, "r"))
+        ros.spin_until(lambda: False, 1.0)
+        for _ in range(3):
+            il.publish(ma.model_to_camera_info(cam.left, 2.0))
+            ir.publish(ma.model_to_camera_info(cam.right, 2.0))
+            ros.spin_until(lambda: False, 0.2)
+        # 2) left/right size mismatch, 3) unknown encoding
+        pl.publish(ma.array_to_image(left, "rgb8", 3.0, "l"))
+        pr.publish(ma.array_to_image(right[:, :100].copy(), "rgb8", 3.0, "r"))
+        bad = ma.array_to_image(left, "rgb8", 4.0, "l")
+        bad.encoding = "yuv422_weird"
+        pl.publish(bad)
+        pr.publish(ma.array_to_image(right, "rgb8", 4.0, "r"))
+        ros.spin_until(lambda: False, 1.5)
+        assert proc.poll() is None, "depth_node died on bad input"
+        assert not got, "bad input produced a depth image"
+        # 4) a good pair -> depth (metres, 32FC1)
+        for attempt in range(5):
+            pl.publish(ma.array_to_image(left, "rgb8", 5.0 + attempt, "l"))
+            pr.publish(ma.array_to_image(right, "rgb8", 5.0 + attempt, "r"))
+            if ros.spin_until(lambda: bool(got), 10, proc):
+                break
+        assert got, "no depth for a good pair after bad input\n" + log_text(tmp_path, "depth")
+        d = ma.image_to_array(got[0])
+        assert got[0].encoding == "32FC1"
+        z_true = cam.fx * cam.baseline / 12
+        assert np.nanmedian(d[:, 30:-10]) == pytest.approx(z_true, rel=0.05)
+    text = log_text(tmp_path, "depth")
+    assert "camera_info not received" in text
+    assert "yuv422_weird" in text
+
+
+def test_localization_node_bad_requests(tmp_path, ros):
+    from lapnav_interfaces.srv import Localize
+    import msg_adapters as ma
+
+    cli = ros.node.create_client(Localize, "/localize")
+    with node_process(["localization_node", "--ros-args", "-p", f"map_dir:={tmp_path / 'nomap'}"], tmp_path,
+                      "loc") as proc:
+        assert ros.spin_until(cli.service_is_ready, 60, proc)
+        r = ros.call(cli, Localize.Request())
+        assert not r.success and "map" in r.message
+        req = Localize.Request()
+        req.image = ma.array_to_image(np.zeros((8, 8, 3), np.uint8), "rgb8")
+        req.image.encoding = "bayer_weird"
+        r = ros.call(cli, req)
+        assert not r.success and r.message
+        assert proc.poll() is None
