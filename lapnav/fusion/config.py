@@ -1,0 +1,57 @@
+"""Fusion stage configuration (params/fusion.yaml, node ``fusion_node``).
+
+Units: metres, radians, seconds; "frames" are counts of processed frames. The association thresholds of the
+paper (gamma_depth = 0.05, gamma_theta = 0.5) are given explicit units here: ``gamma_depth`` is a RELATIVE depth
+difference |z_model - z_new| / z_new along the pixel's ray, ``gamma_theta`` is the angle between normals in radians.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class FusionConfig:
+    device: str = "cpu"                  # torch device of all per-pixel work ("cpu", "cuda", "cuda:0")
+    min_depth: float = 0.01              # m: depths below are treated as invalid
+    max_depth: float = 0.30              # m: depths above are treated as invalid
+    # --- new surfels (paper Eqs. 10-12) ---
+    confidence_sigma: float = 0.6        # sigma of the Gaussian of the normalised distance from the image centre
+    max_depth_jump: float = 0.05         # relative depth step |dz|/z between neighbours above which no normal
+    min_normal_z: float = 0.2            # |n_z| floor in r = D*sqrt(2)/(f*|n_z|) (grazing surfels get bounded radius)
+    # --- odometry (paper Eqs. 12-14): frame-to-model ICP + photometric Gauss-Newton, coarse to fine ---
+    w_photo: float = 1.0                 # weight of E_photo against E_geo (both whitened by robust scale), 0..10
+    pyramid_levels: int = 3              # number of pyramid levels (level 0 = full resolution)
+    iterations: tuple = (3, 5, 8)        # Gauss-Newton iterations per level, finest first
+    finest_stride: int = 2               # pixel stride used at level 0 (1 = every pixel; 2 = every 4th)
+    icp_max_distance: float = 0.005      # m: projective correspondence rejected beyond this point distance
+    icp_max_angle: float = 0.6           # rad: correspondence rejected beyond this normal angle
+    huber_k: float = 1.345               # Huber threshold on whitened residuals
+    constant_velocity: bool = True       # start Gauss-Newton from the last relative motion (else identity)
+    # --- tracking failure detection ---
+    min_valid_fraction: float = 0.05     # fraction of pixels with valid depth needed to process a frame
+    min_inlier_fraction: float = 0.25    # lost if fewer of the valid pixels have geometric correspondences
+    max_residual: float = 0.002          # m: lost if the RMS point-to-plane residual of inliers exceeds this
+    max_translation: float = 0.02        # m: lost if one frame moves further than this (pose jump)
+    max_rotation: float = 0.35           # rad: lost if one frame rotates more than this (pose jump)
+    # --- association and fusion (paper Algorithm 1, Eqs. 15-19) ---
+    gamma_depth: float = 0.05            # relative depth difference |dz|/z below which a model surfel may match
+    gamma_theta: float = 0.5             # rad: normal angle below which a model surfel may match
+    confidence_stable: float = 2.0       # surfels with confidence >= this are "stable" (exported, kept)
+    unstable_window: int = 20            # frames: unstable surfels older than this (since creation) are removed
+    # --- keyframes for localization ---
+    keyframe_translation: float = 0.001  # m: a tracked frame that moved this far from the last keyframe is kept
+    keyframe_rotation: float = 0.0175    # rad (1 deg): ... or rotated this much
+    max_keyframes: int = 0               # keep at most this many keyframes (0 = unlimited; the oldest go first)
+
+    def __post_init__(self):
+        self.iterations = tuple(int(i) for i in self.iterations)
+        if self.pyramid_levels < 1 or len(self.iterations) < self.pyramid_levels:
+            raise ValueError("iterations needs one count per pyramid level (finest first)")
+        if not 0.0 <= self.w_photo <= 10.0:
+            raise ValueError(f"w_photo must lie in [0, 10], got {self.w_photo}")
+        if not 0 < self.min_depth < self.max_depth:
+            raise ValueError("need 0 < min_depth < max_depth")
+        if self.gamma_depth <= 0 or self.gamma_theta <= 0:
+            raise ValueError("gamma_depth and gamma_theta must be positive")
+        if self.finest_stride < 1:
+            raise ValueError("finest_stride must be >= 1")

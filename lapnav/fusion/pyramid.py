@@ -1,0 +1,63 @@
+"""Image/depth pyramids of one frame for coarse-to-fine odometry (level 0 = full resolution).
+
+Depth is subsampled (every 2nd row/column: no mixing across depth edges), intensity is Gaussian-reduced with
+cv2.pyrDown (whose output pixel i is centred on input pixel 2i, matching the subsampling), so every level has
+intrinsics K_l = diag(2^-l, 2^-l, 1) K.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from .odometry import Level
+from .surfel_init import normal_map, pixel_rays, vertex_map
+
+
+def intensity(image: np.ndarray) -> np.ndarray:
+    """Float32 0..1 grey image of an RGB (or mono) uint8 image."""
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    return image.astype(np.float32) * np.float32(1.0 / 255.0)
+
+
+def level_K(K: np.ndarray, level: int) -> np.ndarray:
+    s = 0.5 ** level
+    return np.diag([s, s, 1.0]) @ np.asarray(K, float)
+
+
+class PyramidBuilder:
+    """Builds frame pyramids for one camera; rays per level are cached."""
+
+    def __init__(self, K: np.ndarray, width: int, height: int, levels: int, max_depth_jump: float,
+                 device: torch.device):
+        self.levels = levels
+        self.device = device
+        self.max_depth_jump = max_depth_jump
+        self.K = [torch.as_tensor(level_K(K, l), dtype=torch.float32, device=device) for l in range(levels)]
+        self.rays = []
+        h, w = height, width
+        for l in range(levels):
+            self.rays.append(pixel_rays(self.K[l], h, w))
+            h, w = (h + 1) // 2, (w + 1) // 2
+
+    def build(self, depth: torch.Tensor, gray: np.ndarray, level0_vertex=None, level0_normal=None,
+              level0_valid=None) -> list[Level]:
+        out = []
+        d = depth
+        g = gray
+        for l in range(self.levels):
+            if l == 0 and level0_vertex is not None:
+                vert, nrm, ok = level0_vertex, level0_normal, level0_valid
+            else:
+                vert = vertex_map(d, self.rays[l])
+                nrm, ok = normal_map(vert, self.max_depth_jump)
+                ok = ok & torch.isfinite(d)
+            gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+            gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+            gt = torch.as_tensor(np.stack([g, gx, gy]), device=self.device)
+            out.append(Level(self.K[l], vert, nrm, ok, gt[0], gt))
+            if l + 1 < self.levels:
+                d = d[::2, ::2].contiguous()
+                g = cv2.pyrDown(g)
+        return out
