@@ -7,8 +7,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(100, 200)))
-os.environ.setdefault("ROS_LOG_DIR", str(ROOT / ".ros" / "test-log"))
+# a test-local domain (not the user's, not another test run's) and test-local logs
+os.environ["ROS_DOMAIN_ID"] = os.environ.get("LAPNAV_TEST_DOMAIN_ID", str(random.Random(os.getpid()).randint(100, 200)))
+os.environ["ROS_LOG_DIR"] = str(ROOT / ".ros" / "test-log")
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(ROOT / "lapnav_ros" / "fastdds_profile.xml"))
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 
