@@ -8,6 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from lapnav.geometry import exp_se3, inv_T, make_T, transform_points
 from lapnav.metrics import align_trajectory, trajectory_errors, umeyama
+from lapnav.metrics.alignment import rotation_angle
 
 
 def random_T(rng, t_scale=0.2):
@@ -167,3 +168,9 @@ def test_against_evo():
     assert r["rte_mm"] == pytest.approx(rpe_t.get_statistic(evo_metrics.StatisticsType.rmse) * 1e3, rel=1e-6)
     assert r["rre_deg"] == pytest.approx(rpe_r.get_statistic(evo_metrics.StatisticsType.mean), rel=1e-6)
     assert r["ate_mm"] > 0.1
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-5, 0.3, 3.0, np.pi])
+def test_rotation_angle_precise(angle):
+    R = Rotation.from_rotvec(angle * np.array([0.48, -0.6, 0.64])).as_matrix()
+    assert rotation_angle(R) == pytest.approx(angle, rel=1e-7, abs=1e-15)

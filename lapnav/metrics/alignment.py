@@ -36,3 +36,12 @@ def umeyama(src, dst, with_scale: bool = False, weights=None) -> np.ndarray:
     T[:3, :3] = s * R
     T[:3, 3] = mu_d - s * R @ mu_s
     return T
+
+
+def rotation_angle(R) -> float:
+    """Angle (radians) of a rotation matrix, accurate for small angles too (atan2 of the skew and symmetric
+    parts; arccos of the trace loses ~1e-8 rad near 0)."""
+    R = np.asarray(R, dtype=np.float64)[:3, :3]
+    s = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    c = 0.5 * (np.trace(R) - 1.0)
+    return float(np.arctan2(s, c))

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import rotation_angle
+from .alignment import rotation_angle
 
 
 def pose_errors(T_est_world, T_gt) -> tuple[float, float]:

@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import inv_T, rotation_angle
-from .alignment import umeyama
+from ..geometry import inv_T
+from .alignment import rotation_angle, umeyama
 
 
 def _stack(poses) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,96 @@
+"""Reconstruction RMSE after ICP and localization errors/recall on cases with exact answers."""
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lapnav.geometry import exp_se3, inv_T, make_T, transform_points
+from lapnav.metrics import localization_errors, reconstruction_errors
+
+
+def bumpy_surface(n=160, half=0.02, z0=0.06):
+    """Tissue-like surface patch (40 x 40 mm, a few mm of relief) sampled on a grid, metres."""
+    x, y = np.meshgrid(np.linspace(-half, half, n), np.linspace(-half, half, n))
+    x, y = x.ravel(), y.ravel()
+    z = z0 + 0.003 * np.sin(x * 250) * np.cos(y * 180) + 0.001 * np.cos(x * 90 + y * 60)
+    return np.c_[x, y, z]
+
+
+def test_surface_vs_itself_small_misalignment():
+    gt = bumpy_surface()
+    D = make_T(Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix(), [0.01, 0.02, -0.03])   # T_world_map
+    pts = transform_points(inv_T(D), gt)                          # the reconstruction in its own frame
+    T_init = exp_se3([0.001, -0.0008, 0.0005, 0.012, -0.01, 0.015]) @ D    # ~1.4 mm, ~1.2 deg off
+    r = reconstruction_errors(pts, gt, T_init)
+    assert r["rmse_init_mm"] > 0.5
+    assert r["rmse_mm"] < 1e-6
+    assert np.allclose(np.array(r["T_world_map_refined"]), D, atol=1e-9)
+    assert r["points"] == r["gt_points"] == len(gt) and r["inlier_ratio"] == 1.0
+
+
+def test_parallel_shifted_plane():
+    """Without refinement the RMSE is the shift; with ICP the shift (a rigid motion) is removed."""
+    x, y = np.meshgrid(np.linspace(-0.02, 0.02, 81), np.linspace(-0.02, 0.02, 81))
+    gt = np.c_[x.ravel(), y.ravel(), np.full(x.size, 0.05)]
+    shifted = gt + [0, 0, 0.0012]
+    r = reconstruction_errors(shifted, gt, np.eye(4), refine=False)
+    assert r["rmse_mm"] == pytest.approx(1.2, rel=1e-9) and r["icp_iterations"] == 0
+    r = reconstruction_errors(shifted, gt, np.eye(4))
+    assert r["rmse_init_mm"] == pytest.approx(1.2, rel=1e-9)
+    assert r["rmse_mm"] < 1e-6
+
+
+def test_non_rigid_error_survives_icp():
+    """A reconstruction whose points lie alternately d above and d below a dense plane (checkerboard, so no
+    rigid motion helps): RMSE = d after ICP."""
+    n, d = 80, 0.0001                                  # 0.1 mm off a plane sampled every 0.5 mm
+    i, j = np.meshgrid(np.arange(n), np.arange(n))
+    xy = (np.c_[i.ravel(), j.ravel()] - (n - 1) / 2) * 0.0005
+    gt = np.c_[xy, np.full(len(xy), 0.05)]
+    sign = np.where((i + j).ravel() % 2 == 0, 1.0, -1.0)
+    pts = gt + np.c_[np.zeros((len(xy), 2)), d * sign]
+    r = reconstruction_errors(pts, gt, np.eye(4))
+    assert r["rmse_mm"] == pytest.approx(0.1, rel=1e-6)
+    assert np.allclose(np.array(r["T_world_map_refined"]), np.eye(4), atol=1e-9)
+
+
+def test_subsampling_and_outliers():
+    gt = bumpy_surface(200)
+    rng = np.random.default_rng(1)
+    pts = gt + rng.normal(size=gt.shape) * 0.0003        # 0.3 mm isotropic noise
+    r = reconstruction_errors(pts, gt, np.eye(4), max_points=5000)
+    # nearest-point distance to a dense surface ~ the normal component of the noise: 0.3 mm
+    assert 0.2 < r["rmse_mm"] < 0.35
+    assert r["points"] == len(gt)
+    pts2 = np.vstack([gt, [[0.0, 0.0, 0.2]], [[np.nan, 0, 0]]])       # a far outlier is counted, NaN dropped
+    r2 = reconstruction_errors(pts2, gt, np.eye(4), refine=False)
+    assert r2["rmse_mm"] == pytest.approx(math.sqrt(0.1395 ** 2 / (len(gt) + 1)) * 1e3, rel=0.05)
+    with pytest.raises(ValueError):
+        reconstruction_errors(np.zeros((0, 3)), gt)
+
+
+def test_localization_hand_made():
+    D = make_T(Rotation.from_rotvec([0.1, 0.2, -0.3]).as_matrix(), [0.05, -0.02, 0.1])     # T_world_map
+    gt = np.array([make_T(Rotation.from_rotvec([0.0, 0.1 * k, 0]).as_matrix(), [0.01 * k, 0, 0.05])
+                   for k in range(5)])
+    off = [make_T(),                                                          # exact
+           make_T(Rotation.from_rotvec([0, 0, math.radians(1.0)]).as_matrix(), [0.001, 0, 0]),  # 1 mm, 1 deg
+           make_T(t=[0, 0.003, 0]),                                           # 3 mm: a miss
+           None,                                                              # failure
+           make_T(Rotation.from_rotvec([math.radians(2.0), 0, 0]).as_matrix())]  # 2 deg: a miss
+    est = [None if o is None else inv_T(D) @ g @ o for g, o in zip(gt, off)]
+    r = localization_errors(est, gt, D, retrieved_n=5)
+    assert r["queries"] == 5 and r["success_rate"] == pytest.approx(0.8)
+    assert r["recall_2mm_1.5deg"] == pytest.approx(0.4)
+    # the translation error is measured between camera centres: an offset in the camera frame keeps its length
+    assert r["trans_err_mm_mean"] == pytest.approx((0 + 1 + 3 + 0) / 4)
+    assert r["rot_err_deg_mean"] == pytest.approx((0 + 1 + 0 + 2) / 4)
+    assert r["trans_err_mm_median"] == pytest.approx(0.5) and r["rot_err_deg_median"] == pytest.approx(0.5)
+    assert r["retrieved_n"] == 5 and r["trans_err_mm"][3] is None
+    # without the alignment the same estimates are far off
+    assert localization_errors(est, gt)["recall_2mm_1.5deg"] == 0
+    none = localization_errors([None, None], gt[:2], D)
+    assert none["success_rate"] == 0 and none["recall_2mm_1.5deg"] == 0 and math.isnan(none["trans_err_mm_mean"])
+    with pytest.raises(ValueError):
+        localization_errors(est[:2], gt)
