@@ -110,6 +110,10 @@ def write_scared_calibration(path: str | os.PathLike, calib: StereoCalibration) 
             fs.write("image_height", int(calib.image_size[1]))
     finally:
         fs.release()
+    # OpenCV 5 writes "%YAML 1.2"; the classic "%YAML:1.0" header (SCARED's) is read by OpenCV 3, 4 and 5
+    text = tmp.read_text()
+    if text.startswith("%YAML 1.2"):
+        tmp.write_text("%YAML:1.0" + text[len("%YAML 1.2"):])
     os.replace(tmp, path)
     return path
 
