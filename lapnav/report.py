@@ -1,0 +1,231 @@
+"""The run report: report.json (keys fixed by CONTRACT.md §4), report.md (tables laid out like the paper's) and
+trajectory plots.
+
+``report`` is a dict with every top-level key of ``REPORT_KEYS``; each of the sections depth, trajectory,
+reconstruction, localization is either None (its ground truth is absent) or a dict holding at least that
+section's keys; runtime_ms is a dict (a stage that did not run is None); config is a dict. Extra keys are kept.
+NumPy scalars/arrays become plain JSON; NaN and infinities become null (strict JSON).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+REPORT_KEYS: dict[str, tuple[str, ...] | None] = {
+    "depth": ("abs_rel", "sq_rel", "rmse_mm", "rmse_log", "delta1", "delta2", "delta3", "density", "frames"),
+    "trajectory": ("ate_mm", "rte_mm", "rre_deg", "frames", "tracked_frames", "length_mm"),
+    "reconstruction": ("rmse_mm", "points", "gt_points"),
+    "localization": ("queries", "success_rate", "trans_err_mm_mean", "rot_err_deg_mean", "recall_2mm_1.5deg",
+                     "retrieved_n"),
+    "runtime_ms": ("rectify", "depth", "fusion", "localize_coarse", "localize_fine", "localize", "frame_total"),
+    "config": None,                   # free-form: the parameters used
+}
+GT_SECTIONS = ("depth", "trajectory", "reconstruction", "localization")
+NA = "n/a (no ground truth)"
+
+
+class ReportError(ValueError):
+    """A report dict does not follow CONTRACT.md §4."""
+
+
+def validate_report(report: dict) -> None:
+    """Raises ReportError naming the first missing key or malformed section."""
+    if not isinstance(report, dict):
+        raise ReportError(f"report must be a dict, got {type(report).__name__}")
+    for sec, keys in REPORT_KEYS.items():
+        if sec not in report:
+            raise ReportError(f"report is missing section {sec!r}")
+        val = report[sec]
+        if val is None and sec in GT_SECTIONS:
+            continue
+        if not isinstance(val, dict):
+            raise ReportError(f"report section {sec!r} must be a dict" + (" or null" if sec in GT_SECTIONS else ""))
+        missing = [k for k in (keys or ()) if k not in val]
+        if missing:
+            raise ReportError(f"report section {sec!r} is missing key(s) {', '.join(map(repr, missing))}")
+
+
+def to_jsonable(x):
+    """Plain-JSON copy of ``x``: numpy -> Python, tuples -> lists, NaN/inf -> None, Paths -> str."""
+    if isinstance(x, dict):
+        return {str(k): to_jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return to_jsonable(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, os.PathLike):
+        return os.fspath(x)
+    return x
+
+
+def runtime_summary(samples: dict[str, list[float]]) -> dict:
+    """runtime_ms section from per-stage samples in milliseconds: the mean of each stage (None when a stage
+    has no sample), plus ``<stage>_p95`` and ``<stage>_n`` for the stages that ran."""
+    out: dict = {}
+    for stage in REPORT_KEYS["runtime_ms"]:
+        v = np.asarray(samples.get(stage, ()), dtype=np.float64)
+        out[stage] = float(v.mean()) if v.size else None
+    for stage, vals in samples.items():
+        v = np.asarray(vals, dtype=np.float64)
+        if v.size:
+            if stage not in out:
+                out[stage] = float(v.mean())
+            out[f"{stage}_p95"] = float(np.percentile(v, 95))
+            out[f"{stage}_n"] = int(v.size)
+    return out
+
+
+def make_report(depth=None, trajectory=None, reconstruction=None, localization=None, runtime_ms=None,
+                config=None, **extra) -> dict:
+    """A report dict with every contract section: missing ground-truth sections are None, runtime_ms gets
+    None for each stage not given, config defaults to {}. Extra top-level keys are kept."""
+    rt = {k: None for k in REPORT_KEYS["runtime_ms"]}
+    rt.update(runtime_ms or {})
+    return {"depth": depth, "trajectory": trajectory, "reconstruction": reconstruction,
+            "localization": localization, "runtime_ms": rt, "config": dict(config or {}), **extra}
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def read_report(out_dir) -> dict:
+    """report.json of ``out_dir`` (validated)."""
+    with open(Path(out_dir) / "report.json", encoding="utf-8") as f:
+        rep = json.load(f)
+    validate_report(rep)
+    return rep
+
+
+# ---------------------------------------------------------------- markdown
+def _fmt(v, digits: int = 3, scale: float = 1.0) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    if isinstance(v, bool):
+        return str(v)
+    if isinstance(v, int) and scale == 1.0:
+        return str(v)
+    if isinstance(v, (int, float)):
+        return f"{v * scale:.{digits}f}"
+    return str(v)
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] * len(header)) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return lines
+
+
+def _section(title: str, sec: dict | None, header: list[str], cells) -> list[str]:
+    out = [f"## {title}", ""]
+    out += [NA] if sec is None else _table(header, [cells(sec)])
+    return out + [""]
+
+
+def render_markdown(report: dict, title: str = "lapnav report", images: list[str] | None = None) -> str:
+    """report.md text: one paper-style table per section."""
+    r = to_jsonable(report)
+    md = [f"# {title}", ""]
+    md += _section("Depth (Table III metrics)", r["depth"],
+                   ["Abs Rel", "Sq Rel", "RMSE (mm)", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³", "Density", "Frames"],
+                   lambda s: [_fmt(s["abs_rel"]), _fmt(s["sq_rel"]), _fmt(s["rmse_mm"]), _fmt(s["rmse_log"]),
+                              _fmt(s["delta1"]), _fmt(s["delta2"]), _fmt(s["delta3"]), _fmt(s["density"]),
+                              _fmt(s["frames"])])
+    md += _section("Trajectory (pose in reconstruction)", r["trajectory"],
+                   ["Number of Frames", "Tracked", "Trajectory Length (mm)", "ATE (mm)", "RTE (mm)", "RRE (deg)"],
+                   lambda s: [_fmt(s["frames"]), _fmt(s["tracked_frames"]), _fmt(s["length_mm"]),
+                              _fmt(s["ate_mm"]), _fmt(s["rte_mm"]), _fmt(s["rre_deg"])])
+    md += _section("Reconstruction (3D structure)", r["reconstruction"],
+                   ["SL-Points (10⁶)", "SR-Points (10⁶)", "RMSE (mm)"],
+                   lambda s: [_fmt(s["gt_points"], 2, 1e-6), _fmt(s["points"], 2, 1e-6), _fmt(s["rmse_mm"])])
+    md += _section("Localization", r["localization"],
+                   ["Queries", "Success", "Trans err (mm)", "Rot err (°)", "Recall@(2.0 mm, 1.5°)", "Retrieved N"],
+                   lambda s: [_fmt(s["queries"]), _fmt(s["success_rate"]), _fmt(s["trans_err_mm_mean"]),
+                              _fmt(s["rot_err_deg_mean"]), _fmt(s["recall_2mm_1.5deg"]), _fmt(s["retrieved_n"])])
+    rt = r["runtime_ms"]
+    md += ["## Runtime (ms per call, mean)", ""]
+    md += _table(["Stage", "ms"], [[k, _fmt(rt.get(k), 2)] for k in REPORT_KEYS["runtime_ms"]]) + [""]
+    if images:
+        md += ["## Plots", ""] + [f"![{Path(p).stem}]({p})" for p in images] + [""]
+    md += ["## Configuration", "", "```json", json.dumps(r["config"], indent=2, sort_keys=True), "```", ""]
+    return "\n".join(md)
+
+
+def write_report(out_dir, report: dict, title: str = "lapnav report", images: list[str] | None = None) -> None:
+    """Validates ``report`` and writes OUT_DIR/report.json and OUT_DIR/report.md atomically. ``images``:
+    paths (relative to OUT_DIR) of plots to show in report.md."""
+    validate_report(report)
+    out = Path(out_dir)
+    clean = to_jsonable(report)
+    _atomic_write(out / "report.json", (json.dumps(clean, indent=2, allow_nan=False) + "\n").encode("utf-8"))
+    _atomic_write(out / "report.md", render_markdown(clean, title, images).encode("utf-8"))
+
+
+# ---------------------------------------------------------------- plots
+def plot_trajectory(path_png, est_positions, gt_positions, title: str = "trajectory",
+                    query_est=None, query_gt=None, query_ok=None) -> None:
+    """Top view (x-y) and side view (x-z) of the estimated (already aligned into ``world``) and true camera
+    positions ((N,3), metres; NaN rows = lost), drawn in mm. Optional query positions: estimates (M,3) with
+    NaN for failures, truths (M,3), and success flags (M,) (default: finite estimate)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    est = np.asarray(est_positions, dtype=np.float64).reshape(-1, 3) * 1e3
+    gt = np.asarray(gt_positions, dtype=np.float64).reshape(-1, 3) * 1e3
+    qe = None if query_est is None else np.asarray(query_est, dtype=np.float64).reshape(-1, 3) * 1e3
+    qg = None if query_gt is None else np.asarray(query_gt, dtype=np.float64).reshape(-1, 3) * 1e3
+    fig = Figure(figsize=(11, 5), dpi=100)
+    FigureCanvasAgg(fig)
+    for ax, (a, b), name in zip(fig.subplots(1, 2), ((0, 1), (0, 2)), ("top view (x-y)", "side view (x-z)")):
+        ax.plot(gt[:, a], gt[:, b], "-", color="tab:red", lw=1.5, label="ground truth")
+        ax.plot(est[:, a], est[:, b], "-", color="tab:blue", lw=1.2, label="estimate")
+        if len(gt):
+            ax.plot(gt[:1, a], gt[:1, b], "ko", ms=5, label="start")
+        if qg is not None:
+            ax.plot(qg[:, a], qg[:, b], "x", color="tab:red", ms=6, label="query truth")
+        if qe is not None:
+            ok = np.all(np.isfinite(qe), axis=1) if query_ok is None else np.asarray(query_ok, dtype=bool)
+            ax.plot(qe[ok, a], qe[ok, b], "+", color="tab:green", ms=7, label="query localized")
+            if qg is not None and (~ok).any():
+                ax.plot(qg[~ok, a], qg[~ok, b], "s", mfc="none", color="tab:orange", ms=7, label="query failed")
+        ax.set_xlabel(f"{'xyz'[a]} (mm)")
+        ax.set_ylabel(f"{'xyz'[b]} (mm)")
+        ax.set_title(name)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+    fig.axes[0].legend(loc="best", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path_png)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
