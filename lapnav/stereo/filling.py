@@ -29,33 +29,28 @@ class FillResult:
     distance: np.ndarray     # (H, W) float32 px: distance of a filled pixel to its nearest answer (0 = answered)
 
 
-def _borders(d: np.ndarray):
-    """For every pixel: value and distance of the nearest answered pixel to its left and to its right in the
-    same row (NaN / inf where there is none)."""
-    h, w = d.shape
-    ok = np.isfinite(d)
-    x = np.broadcast_to(np.arange(w), (h, w))
-    il = np.maximum.accumulate(np.where(ok, x, -1), axis=1)
-    ir = np.minimum.accumulate(np.where(ok, x, w)[:, ::-1], axis=1)[:, ::-1]
-    rows = np.arange(h)[:, None]
-    vl = np.where(il >= 0, d[rows, np.clip(il, 0, w - 1)], np.nan)
-    vr = np.where(ir < w, d[rows, np.clip(ir, 0, w - 1)], np.nan)
-    nl = np.where(il >= 0, x - il, np.inf).astype(np.float32)
-    nr = np.where(ir < w, ir - x, np.inf).astype(np.float32)
-    return vl, vr, nl, nr
-
-
 def scanline_fill(d: np.ndarray, max_jump: float) -> np.ndarray:
     """Row-wise fill of the NaNs of ``d`` (see module doc); pixels of rows without an answer stay NaN."""
-    vl, vr, nl, nr = _borders(d)
-    both = np.isfinite(vl) & np.isfinite(vr)
+    h, w = d.shape
+    ok = np.isfinite(d)
+    out = d.copy()
+    ys, xs = np.nonzero(~ok)
+    if not len(ys):
+        return out
+    x = np.arange(w, dtype=np.int32)
+    # index of the nearest answer at or left of / at or right of each pixel (-1 / w: none)
+    il = np.maximum.accumulate(np.where(ok, x, np.int32(-1)), axis=1)[ys, xs]
+    ir = np.minimum.accumulate(np.where(ok, x, np.int32(w))[:, ::-1], axis=1)[:, ::-1][ys, xs]
+    has_l, has_r = il >= 0, ir < w
+    flat = d.reshape(-1)
+    vl = np.where(has_l, flat[ys * w + np.maximum(il, 0)], np.nan)
+    vr = np.where(has_r, flat[ys * w + np.minimum(ir, w - 1)], np.nan)
+    nl = (xs - il).astype(np.float32)
+    nr = (ir - xs).astype(np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
         lin = (vl * nr + vr * nl) / (nl + nr)
-    smooth = both & (np.abs(vl - vr) <= max_jump)
-    value = np.where(smooth, lin, np.fmin(vl, vr))      # fmin: the one side there is, or the background side
-    out = d.copy()
-    holes = ~np.isfinite(d)
-    out[holes] = value[holes]
+    smooth = has_l & has_r & (np.abs(vl - vr) <= max_jump)
+    out[ys, xs] = np.where(smooth, lin, np.fmin(vl, vr))   # fmin: the one side there is, or the background
     return out
 
 

@@ -32,28 +32,28 @@ _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3
 
 
 def search_range(d_min: float, d_max: float, width: int) -> tuple[int, int]:
-    """OpenCV (minDisparity, numDisparities) covering [d_min, d_max] px: numDisparities a multiple of 16,
-    the range clipped to what an image ``width`` px wide can hold."""
+    """OpenCV (minDisparity, numDisparities) for a search over [d_min, d_max) px: numDisparities a multiple
+    of 16 (the range is rounded outwards to it), clipped to what an image ``width`` px wide can hold."""
     if not (math.isfinite(d_min) and math.isfinite(d_max)) or d_max <= d_min or d_max <= 0:
         raise InputError(f"empty or invalid disparity search range [{d_min}, {d_max}] px")
     lo = max(0, int(math.floor(d_min)))
-    hi = min(int(math.ceil(d_max)) + 1, width)
+    hi = min(int(math.ceil(d_max)), width)
     if hi <= lo:
         raise InputError(f"disparity range [{d_min:.1f}, {d_max:.1f}] px does not fit an image {width} px wide")
     return lo, 16 * int(math.ceil((hi - lo) / 16))
 
 
 def local_spread(d: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Standard deviation (px) of the answered disparities in each 3x3 neighbourhood."""
+    """Standard deviation (px) of the answered disparities in each 3x3 neighbourhood (0 where none)."""
     m = valid.astype(np.float32)
-    v = np.where(valid, d, 0).astype(np.float32)
+    v = np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32, copy=False)
     n = cv2.boxFilter(m, -1, (3, 3), normalize=False)
     s1 = cv2.boxFilter(v, -1, (3, 3), normalize=False)
-    s2 = cv2.boxFilter(v * v, -1, (3, 3), normalize=False)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = s1 / n
-        var = s2 / n - mean * mean
-    return np.sqrt(np.clip(np.nan_to_num(var), 0, None))
+    s2 = cv2.boxFilter(cv2.multiply(v, v), -1, (3, 3), normalize=False)
+    n = cv2.max(n, 1.0)
+    mean = cv2.divide(s1, n)
+    var = cv2.subtract(cv2.divide(s2, n), cv2.multiply(mean, mean))
+    return cv2.sqrt(cv2.max(var, 0.0))
 
 
 class SgbmBackend:
@@ -111,8 +111,8 @@ class SgbmBackend:
         else:
             d = self.raw_disparity(left_rect, right_rect, d_min, d_max)
         answered = np.isfinite(d)
-        conf = np.zeros((h, w), np.float32)
-        conf[answered] = 1.0 / (1.0 + local_spread(d, answered)[answered])
+        conf = cv2.divide(1.0, cv2.add(local_spread(d, answered), 1.0))
+        conf[~answered] = 0.0
         if c.sgbm_fill_holes:
             f = fill_holes(d, c.fill_max_jump, c.fill_max_hole)
             d = f.disparity
