@@ -44,7 +44,8 @@ def validate_report(report: dict) -> None:
         if val is None and sec in GT_SECTIONS:
             continue
         if not isinstance(val, dict):
-            raise ReportError(f"report section {sec!r} must be a dict" + (" or null" if sec in GT_SECTIONS else ""))
+            kind = "a dict or null" if sec in GT_SECTIONS else "a dict"
+            raise ReportError(f"report section {sec!r} must be {kind}, got {type(val).__name__}")
         missing = [k for k in (keys or ()) if k not in val]
         if missing:
             raise ReportError(f"report section {sec!r} is missing key(s) {', '.join(map(repr, missing))}")

@@ -70,7 +70,8 @@ def reconstruction_errors(points, gt_points, T_world_map_init=None, max_corr_dis
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     gt = gt[np.all(np.isfinite(gt), axis=1)]
     if len(pts) == 0 or len(gt) == 0:
-        raise ValueError(f"reconstruction_errors: empty cloud ({len(pts)} reconstructed, {len(gt)} ground-truth points)")
+        raise ValueError(f"reconstruction_errors: empty cloud ({len(pts)} reconstructed, "
+                         f"{len(gt)} ground-truth points)")
     T0 = np.eye(4) if T_world_map_init is None else np.asarray(T_world_map_init, dtype=np.float64).reshape(4, 4)
     rng = np.random.default_rng(seed)
     full_tree = cKDTree(gt)
