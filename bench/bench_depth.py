@@ -1,0 +1,122 @@
+#!/usr/bin/env python3
+"""Depth-stage timing: ms per frame per backend at 640x512 and 1280x1024, against plain OpenCV SGBM.
+
+The baseline is the data README's reference SGBM (3-way, block 5, P1 600, P2 2400, uniqueness 5, speckle
+100/2, LR check 1 px, 128 disparities from 0, no padding, no filling) measured in the same run, interleaved
+round-robin with the other methods so that load changes on a shared machine hit all of them alike.  The
+tuned path is timed through ``DepthEstimator.compute`` (range from the camera, matching, checks, filling,
+disparity -> depth).  The rig is laparoscope-like: fx = 0.81·width px, baseline 4.3 mm, depth 20-200 mm.
+
+Images: the SCARED pair of shared/data resized to each size when it is there, else a synthetic textured
+slanted plane.  Usage: ``python bench/bench_depth.py [--repeats N] [--json OUT] [--backends sgbm,hsm]``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from lapnav.camera import StereoCamera  # noqa: E402
+from lapnav.errors import LapnavError  # noqa: E402
+from lapnav.stereo.config import DepthConfig  # noqa: E402
+from lapnav.stereo.depth import DepthEstimator  # noqa: E402
+from lapnav.stereo.evaluation import load_pair, plain_sgbm_config  # noqa: E402
+from lapnav.stereo.sgbm import SgbmBackend  # noqa: E402
+
+SIZES = ((640, 512), (1280, 1024))
+BASELINE_M = 0.0043
+
+
+def rig(width: int, height: int) -> StereoCamera:
+    f = 0.81 * width
+    return StereoCamera.rectified(width, height, f, f, width / 2, height / 2, BASELINE_M)
+
+
+def images(width: int, height: int):
+    try:
+        p = load_pair("scared")
+        return (cv2.resize(p.left, (width, height), interpolation=cv2.INTER_AREA),
+                cv2.resize(p.right, (width, height), interpolation=cv2.INTER_AREA), "scared_d1k2 resized")
+    except LapnavError:
+        rng = np.random.default_rng(0)
+        tex = cv2.GaussianBlur(rng.integers(0, 255, (height, width * 2, 3), dtype=np.uint8), (3, 3), 0)
+        cam = rig(width, height)
+        d = cam.fx * cam.baseline / np.linspace(0.06, 0.09, width, dtype=np.float32)[None].repeat(height, 0)
+        xs = np.arange(width, dtype=np.float32)[None] + 40
+        left = tex[:, 40:40 + width]
+        right = cv2.remap(tex, (xs + d).astype(np.float32)[:, :], np.broadcast_to(
+            np.arange(height, dtype=np.float32)[:, None], (height, width)).copy(), cv2.INTER_LINEAR)
+        return left, right, "synthetic slanted plane"
+
+
+def make_methods(width: int, height: int, backends: list[str]):
+    """[(label, fn() -> None)] for one image size; the first is the baseline."""
+    left, right, _src = images(width, height)
+    cam = rig(width, height)
+    plain = SgbmBackend(plain_sgbm_config())
+    methods = [("plain SGBM, 128 disp (baseline)", lambda: plain.disparity(left, right, 0.0, 128.0))]
+    for name in backends:
+        cfg = dataclasses.replace(DepthConfig(), backend=name)
+        try:
+            est = DepthEstimator(cfg)
+        except LapnavError as e:
+            print(f"  {name}: unavailable ({e})", file=sys.stderr)
+            continue
+        methods.append((f"{name} (DepthEstimator)", lambda est=est: est.compute(left, right, cam)))
+        if name == "sgbm" and width > 640:
+            small = DepthEstimator(dataclasses.replace(cfg, sgbm_max_width=640))
+            methods.append(("sgbm, matched at 640 wide", lambda est=small: est.compute(left, right, cam)))
+    return methods
+
+
+def bench(repeats: int, backends: list[str]) -> list[dict]:
+    rows = []
+    for w, h in SIZES:
+        methods = make_methods(w, h, backends)
+        times = {label: [] for label, _ in methods}
+        for _label, fn in methods:          # warm-up (matcher creation, lazy imports, torch init)
+            fn()
+        for _ in range(repeats):
+            for label, fn in methods:
+                t0 = time.perf_counter()
+                fn()
+                times[label].append((time.perf_counter() - t0) * 1e3)
+        base = statistics.median(times[methods[0][0]])
+        for label, _ in methods:
+            ts = times[label]
+            med = statistics.median(ts)
+            rows.append({"size": f"{w}x{h}", "method": label, "ms_median": med, "ms_min": min(ts),
+                         "ratio_to_baseline": med / base, "repeats": len(ts)})
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--backends", default="sgbm,hsm", help="comma-separated backends to time (default sgbm,hsm)")
+    ap.add_argument("--json", default=None, metavar="OUT")
+    args = ap.parse_args(argv)
+    cv2.setNumThreads(cv2.getNumThreads())
+    rows = bench(args.repeats, [b for b in args.backends.split(",") if b])
+    print(f"{'size':10s} {'method':34s} {'ms median':>10s} {'ms min':>8s} {'x baseline':>10s}")
+    for r in rows:
+        print(f"{r['size']:10s} {r['method']:34s} {r['ms_median']:10.1f} {r['ms_min']:8.1f} "
+              f"{r['ratio_to_baseline']:10.3f}")
+    out = {"rows": rows, "cpu_threads": cv2.getNumThreads(), "images": images(64, 64)[2]}
+    print(json.dumps(out))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
