@@ -51,7 +51,22 @@ def run(args) -> int:
         if not args.quiet and (n % 50 == 0 or n == total):
             print(f"import-scared: {n}/{total or '?'} frames ({time.monotonic() - t0:.1f} s)", file=sys.stderr)
 
-    n = write_sequence_bag(args.output, cam, kf.frames(args.max_frames, args.stride), kf.gt_points_world(),
-                           progress=progress)
+    gt_points = kf.gt_points_world()
+    try:
+        n = write_sequence_bag(args.output, cam, kf.frames(args.max_frames, args.stride), gt_points,
+                               progress=progress)
+    except BaseException:
+        _remove(args.output)                    # no half-written bag left behind
+        raise
     print(f"import-scared: wrote {n} frame(s) to {args.output}")
     return 0
+
+
+def _remove(path) -> None:
+    import shutil
+    from pathlib import Path
+    p = Path(path)
+    if p.is_dir():
+        shutil.rmtree(p, ignore_errors=True)
+    elif p.exists():
+        p.unlink()
