@@ -94,3 +94,9 @@ def test_localization_hand_made():
     assert none["success_rate"] == 0 and none["recall_2mm_1.5deg"] == 0 and math.isnan(none["trans_err_mm_mean"])
     with pytest.raises(ValueError):
         localization_errors(est[:2], gt)
+
+
+def test_localization_needs_ground_truth_for_every_query():
+    gt = np.array([make_T(), np.full((4, 4), np.nan)])
+    with pytest.raises(ValueError, match="ground-truth"):
+        localization_errors([make_T(), make_T()], gt)

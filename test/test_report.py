@@ -116,3 +116,18 @@ def test_plot_trajectory(tmp_path):
     img = mpimg.imread(out)
     assert img.shape[0] == 500 and img.shape[1] == 1100
     assert math.isclose(float(img[..., :3].std()), 0.0) is False
+
+
+def test_keys_match_contract_document():
+    """REPORT_KEYS equal the key lists of CONTRACT.md §4 (when the shared contract is on this machine)."""
+    import re
+    from pathlib import Path
+    doc = Path(__file__).resolve().parents[2] / "shared" / "CONTRACT.md"
+    if not doc.is_file():
+        pytest.skip(f"{doc} not found")
+    text = doc.read_text(encoding="utf-8").split("## 4.", 1)[1]
+    found = {m.group(1): set(re.findall(r'"([^"]+)"', m.group(2)))
+             for m in re.finditer(r'"(\w+)":\s*\{([^}]*)\}', text)}
+    for sec, keys in CONTRACT.items():
+        assert found[sec] == keys, sec
+    assert "config" in found

@@ -34,6 +34,8 @@ def localization_errors(est, gt, T_world_map=None, trans_mm: float = 2.0, rot_de
         raise ValueError(f"localization_errors: {len(est)} estimates but {len(gt)} ground-truth poses")
     if len(gt) == 0:
         raise ValueError("localization_errors: no queries")
+    if not np.all(np.isfinite(gt)):
+        raise ValueError("localization_errors: every query needs a finite ground-truth pose (leave the others out)")
     T_wm = np.eye(4) if T_world_map is None else np.asarray(T_world_map, dtype=np.float64).reshape(4, 4)
     te, re = [], []
     for T, G in zip(est, gt):

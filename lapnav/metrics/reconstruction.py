@@ -4,7 +4,7 @@ The paper registers the reconstruction to the structured-light cloud (manual lan
 then reports the RMSE of the remaining distances (Table "Quantitative evaluation of the 3D structure"). Here the
 initial registration is the trajectory alignment T_world_map (reconstruction frame ``map`` -> ``world``), the
 refinement is point-to-plane ICP (normals of the ground truth from its k nearest neighbours, correspondences
-closer than ``max_corr_dist``), and the RMSE is over the nearest-neighbour distances of the reconstructed points
+closer than a gate that shrinks to ``max_corr_dist``), and the RMSE is over the nearest-neighbour distances of the reconstructed points
 to the ground-truth cloud (all of them, not only ICP inliers; a random subset of ``max_points`` when larger).
 """
 from __future__ import annotations
@@ -57,13 +57,19 @@ def icp_point_to_plane(src: np.ndarray, tree: cKDTree, normals: np.ndarray, T_in
 
 def reconstruction_errors(points, gt_points, T_world_map_init=None, max_corr_dist: float = 0.005,
                           max_points: int = 200000, refine: bool = True, max_iterations: int = 50,
-                          seed: int = 0) -> dict:
+                          coarse_to_fine: tuple[float, ...] = (4.0, 2.0, 1.0), seed: int = 0,
+                          workers: int = -1) -> dict:
     """RMSE (mm) of reconstructed ``points`` ((N,3), map frame, metres) against ``gt_points`` ((M,3), world),
-    starting from ``T_world_map_init`` (4x4; identity when None) and, when ``refine``, refined by ICP.
+    starting from ``T_world_map_init`` (4x4; identity when None) and, when ``refine``, refined by ICP run with
+    correspondence gates ``coarse_to_fine`` × ``max_corr_dist`` in turn (up to ``max_iterations`` each).
 
     Returns {rmse_mm, points (N), gt_points (M), T_world_map_refined (4x4 nested lists), rmse_init_mm (before
     ICP), median_mm, inlier_ratio (share of points within ``max_corr_dist`` after refinement), icp_iterations}.
-    Non-finite points are dropped. Raises ValueError when either cloud is empty."""
+    ``workers``: threads for the nearest-neighbour queries (-1 = all cores). Cost grows with the GT density
+    times the squared error (a kd-tree must rule out every GT point nearer than the found one): ~1M GT points
+    at 0.04 mm spacing vs 200k points 0.5 mm off took ~8 s on a loaded 2-core machine; lower ``max_points``
+    to go faster (the RMSE of a 50k random subset is within ~1 % of the full one). Non-finite points are
+    dropped. Raises ValueError when either cloud is empty."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     gt = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
     n_pts, n_gt = len(pts), len(gt)
@@ -74,17 +80,19 @@ def reconstruction_errors(points, gt_points, T_world_map_init=None, max_corr_dis
                          f"{len(gt)} ground-truth points)")
     T0 = np.eye(4) if T_world_map_init is None else np.asarray(T_world_map_init, dtype=np.float64).reshape(4, 4)
     rng = np.random.default_rng(seed)
-    full_tree = cKDTree(gt)
+    full_tree = cKDTree(gt, balanced_tree=False)
     eval_pts = _subsample(pts, max_points, rng)
-    d0, _ = full_tree.query(transform_points(T0, eval_pts))
+    d0, _ = full_tree.query(transform_points(T0, eval_pts), workers=workers)
     T, iters = T0, 0
     if refine:
         gt_s = _subsample(gt, max_points, rng)
-        tree = full_tree if len(gt_s) == len(gt) else cKDTree(gt_s)
+        tree = full_tree if len(gt_s) == len(gt) else cKDTree(gt_s, balanced_tree=False)
         normals = estimate_normals(gt_s, tree)
-        T, iters, _ = icp_point_to_plane(_subsample(eval_pts, max_points // 2, rng), tree, normals, T0,
-                                          max_corr_dist, max_iterations=max_iterations)
-    d, _ = full_tree.query(transform_points(T, eval_pts))
+        src = _subsample(eval_pts, max_points // 2, rng)
+        for f in coarse_to_fine:                        # wide gates first: tolerates a few mm of start error
+            T, it, _ = icp_point_to_plane(src, tree, normals, T, f * max_corr_dist, max_iterations=max_iterations)
+            iters += it
+    d, _ = full_tree.query(transform_points(T, eval_pts), workers=workers)
     return {"rmse_mm": float(np.sqrt(np.mean(d ** 2)) * 1e3), "points": int(n_pts), "gt_points": int(n_gt),
             "T_world_map_refined": T.tolist(), "rmse_init_mm": float(np.sqrt(np.mean(d0 ** 2)) * 1e3),
             "median_mm": float(np.median(d) * 1e3), "inlier_ratio": float(np.mean(d <= max_corr_dist)),
