@@ -174,36 +174,41 @@ def render_markdown(report: dict, title: str = "lapnav report", images: list[str
     return "\n".join(md)
 
 
-def write_report(out_dir, report: dict, title: str = "lapnav report", images: list[str] | None = None) -> None:
-    """Validates ``report`` and writes OUT_DIR/report.json and OUT_DIR/report.md atomically. ``images``:
-    paths (relative to OUT_DIR) of plots to show in report.md."""
+def write_report(out_dir, report: dict, title: str = "lapnav report", images: list[str] | None = None) -> Path:
+    """Validates ``report`` and writes OUT_DIR/report.json and OUT_DIR/report.md atomically; returns the path
+    of report.json. ``images``: paths (relative to OUT_DIR) of plots to show in report.md."""
     validate_report(report)
     out = Path(out_dir)
     clean = to_jsonable(report)
     _atomic_write(out / "report.json", (json.dumps(clean, indent=2, allow_nan=False) + "\n").encode("utf-8"))
     _atomic_write(out / "report.md", render_markdown(clean, title, images).encode("utf-8"))
+    return out / "report.json"
 
 
 # ---------------------------------------------------------------- plots
 def plot_trajectory(path_png, est_positions, gt_positions, title: str = "trajectory",
                     query_est=None, query_gt=None, query_ok=None) -> None:
     """Top view (x-y) and side view (x-z) of the estimated (already aligned into ``world``) and true camera
-    positions ((N,3), metres; NaN rows = lost), drawn in mm. Optional query positions: estimates (M,3) with
-    NaN for failures, truths (M,3), and success flags (M,) (default: finite estimate)."""
+    positions ((N,3), metres; NaN rows = lost; ``gt_positions`` None = no ground truth), drawn in mm.
+    Optional query positions: estimates (M,3) with NaN for failures, truths (M,3), and success flags (M,)
+    (default: finite estimate). Written atomically."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     est = np.asarray(est_positions, dtype=np.float64).reshape(-1, 3) * 1e3
-    gt = np.asarray(gt_positions, dtype=np.float64).reshape(-1, 3) * 1e3
+    gt = (np.zeros((0, 3)) if gt_positions is None
+          else np.asarray(gt_positions, dtype=np.float64).reshape(-1, 3) * 1e3)
     qe = None if query_est is None else np.asarray(query_est, dtype=np.float64).reshape(-1, 3) * 1e3
     qg = None if query_gt is None else np.asarray(query_gt, dtype=np.float64).reshape(-1, 3) * 1e3
     fig = Figure(figsize=(11, 5), dpi=100)
     FigureCanvasAgg(fig)
     for ax, (a, b), name in zip(fig.subplots(1, 2), ((0, 1), (0, 2)), ("top view (x-y)", "side view (x-z)")):
-        ax.plot(gt[:, a], gt[:, b], "-", color="tab:red", lw=1.5, label="ground truth")
-        ax.plot(est[:, a], est[:, b], "-", color="tab:blue", lw=1.2, label="estimate")
         if len(gt):
-            ax.plot(gt[:1, a], gt[:1, b], "ko", ms=5, label="start")
+            ax.plot(gt[:, a], gt[:, b], "-", color="tab:red", lw=1.5, label="ground truth")
+        ax.plot(est[:, a], est[:, b], "-", color="tab:blue", lw=1.2, label="estimate")
+        start = gt if len(gt) else est
+        if len(start):
+            ax.plot(start[:1, a], start[:1, b], "ko", ms=5, label="start")
         if qg is not None:
             ax.plot(qg[:, a], qg[:, b], "x", color="tab:red", ms=6, label="query truth")
         if qe is not None:

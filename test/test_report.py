@@ -38,7 +38,7 @@ def test_report_keys_are_the_contract():
 
 def test_round_trip_and_strict_json(tmp_path):
     rep = full_report()
-    write_report(tmp_path, rep, images=["trajectory.png"])
+    assert write_report(tmp_path, rep, images=["trajectory.png"]) == tmp_path / "report.json"
     text = (tmp_path / "report.json").read_text()
     json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
     back = read_report(tmp_path)
@@ -116,6 +116,8 @@ def test_plot_trajectory(tmp_path):
     img = mpimg.imread(out)
     assert img.shape[0] == 500 and img.shape[1] == 1100
     assert math.isclose(float(img[..., :3].std()), 0.0) is False
+    plot_trajectory(tmp_path / "nogt.png", est, None, "no ground truth")       # map-frame path only
+    assert (tmp_path / "nogt.png").stat().st_size > 5000
 
 
 def test_keys_match_contract_document():
