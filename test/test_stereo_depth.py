@@ -1,0 +1,212 @@
+"""DepthEstimator / sgbm backend on synthetic scenes of exactly known depth, the backend registry, hole
+filling, bad input, and params/depth.yaml against DepthConfig."""
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from lapnav.camera import StereoCamera
+from lapnav.config import PARAMS_DIR, load_config
+from lapnav.errors import InputError
+from lapnav.stereo.backends import available_backends, get_backend, register_backend
+from lapnav.stereo.config import DepthConfig
+from lapnav.stereo.depth import DepthEstimator, disparity_limits
+from lapnav.stereo.filling import fill_holes
+from lapnav.stereo.sgbm import search_range
+
+W, H = 480, 384
+B = 0.0043
+F = 0.81 * W
+
+
+def _texture(seed=0, n=1024):
+    """Tissue-like (reddish, low-contrast) multi-scale texture, n x n."""
+    rng = np.random.default_rng(seed)
+    acc = np.zeros((n, n), np.float32)
+    for cells, amp in ((8, 1.0), (32, 0.6), (128, 0.4), (512, 0.25)):
+        acc += amp * cv2.resize(rng.standard_normal((cells, cells)).astype(np.float32), (n, n),
+                                interpolation=cv2.INTER_CUBIC)
+    acc = (acc - acc.mean()) / acc.std()
+    rgb = np.stack([150 + 40 * acc, 60 + 25 * acc, 70 + 20 * acc], -1)
+    return np.clip(rgb, 0, 255).astype(np.uint8)
+
+
+def render_plane(cam: StereoCamera, normal, dist, tex, extent=0.12):
+    """Left/right images and the left depth of the plane n·X = dist (camera frame, metres), textured with
+    ``tex`` laid over X, Y in [-extent/2, extent/2]."""
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(xs - cam.cx) / cam.fx, (ys - cam.cy) / cam.fy, np.ones_like(xs)], -1)
+    out = []
+    for centre in (np.zeros(3), np.array([cam.baseline, 0.0, 0.0])):
+        t = (dist - n @ centre) / (rays @ n)
+        pts = centre + t[..., None] * rays
+        u = ((pts[..., 0] / extent + 0.5) * tex.shape[1]).astype(np.float32)
+        v = ((pts[..., 1] / extent + 0.5) * tex.shape[0]).astype(np.float32)
+        out.append((cv2.remap(tex, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT), pts[..., 2]))
+    (left, depth), (right, _) = out
+    return left, right, depth.astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def cam():
+    return StereoCamera.rectified(W, H, F, F, W / 2 - 3.5, H / 2 + 2.0, B)
+
+
+@pytest.fixture(scope="module")
+def estimator():
+    return DepthEstimator(DepthConfig())
+
+
+@pytest.mark.parametrize("normal,dist", [((0, 0, 1), 0.07), ((0.35, -0.2, 1), 0.06), ((-0.5, 0.1, 1), 0.09)])
+def test_depth_of_slanted_planes(cam, estimator, normal, dist):
+    left, right, gt = render_plane(cam, normal, dist, _texture(1))
+    res = estimator.compute(left, right, cam)
+    assert res.depth.shape == (H, W) and res.depth.dtype == np.float32
+    assert res.disparity.dtype == np.float32 and res.confidence.dtype == np.float32
+    assert np.all((res.confidence >= 0) & (res.confidence <= 1))
+    ok = np.isfinite(res.depth)
+    assert ok.mean() > 0.98                                          # filled, dense
+    err_mm = (res.depth[ok] - gt[ok]) * 1e3
+    rmse = float(np.sqrt(np.mean(err_mm ** 2)))
+    # SGBM's sub-pixel fit locks towards integers by up to ~0.3 px; 0.5 px at depth Z is Z^2/(f B) / 2
+    px_mm = 1e3 * float(np.median(gt)) ** 2 / (cam.fx * cam.baseline)
+    assert rmse < 0.5 * px_mm, (rmse, px_mm)
+    assert np.median(np.abs(err_mm)) < 0.3 * px_mm
+    gt_disp = cam.fx * cam.baseline / gt
+    assert np.mean(np.abs(res.disparity - gt_disp)) < 0.35
+    assert np.mean(np.abs(res.disparity - gt_disp) > 1) < 0.01
+    assert res.d_min == pytest.approx(cam.fx * B / 0.20) and res.d_max == pytest.approx(cam.fx * B / 0.02)
+    assert res.ms > 0
+
+
+def test_depth_edge_fill_takes_background(cam):
+    """A box in front of a plane: holes at the occlusion take the background side, not the foreground."""
+    tex = _texture(2)
+    bl, br, bgt = render_plane(cam, (0, 0, 1), 0.10, tex)
+    fl, fr, fgt = render_plane(cam, (0, 0, 1), 0.05, _texture(3))
+    box = np.zeros((H, W), bool)
+    box[120:260, 200:330] = True
+    d_fg = cam.fx * B / 0.05
+    box_r = np.roll(box, -int(round(d_fg)), axis=1)                 # where the box is seen in the right view
+    left = np.where(box[..., None], fl, bl)
+    right = np.where(box_r[..., None], fr, br)
+    gt = np.where(box, fgt, bgt)
+    res = DepthEstimator(DepthConfig()).compute(left, right, cam)
+    occluded = np.zeros((H, W), bool)                               # background hidden from the right camera
+    occluded[130:250, 200 - int(round(d_fg - cam.fx * B / 0.10)) + 3:197] = True
+    z = res.depth[occluded]
+    assert np.isfinite(z).mean() > 0.99
+    assert np.median(np.abs(z - 0.10)) < 0.004                      # background depth, not 50 mm
+    vis = ~occluded & np.isfinite(res.depth)
+    vis[:, :int(cam.fx * B / 0.05) + 8] = False
+    gt_disp = cam.fx * B / gt
+    assert np.median(np.abs(res.disparity[vis] - gt_disp[vis])) < 0.35
+
+
+def test_estimator_reuses_matcher(cam, estimator):
+    left, right, _ = render_plane(cam, (0, 0, 1), 0.07, _texture(4))
+    estimator.compute(left, right, cam)
+    n = len(estimator.backend._matchers)
+    estimator.compute(left, right, cam)
+    assert len(estimator.backend._matchers) == n == 1
+
+
+def test_grey_input_and_rgb_agree(cam):
+    left, right, gt = render_plane(cam, (0.2, 0, 1), 0.08, _texture(5))
+    g = [cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (left, right)]
+    res = DepthEstimator(DepthConfig(sgbm_p1=200, sgbm_p2=800)).compute(g[0], g[1], cam)
+    ok = np.isfinite(res.depth)
+    assert np.median(np.abs(res.depth[ok] - gt[ok])) < 0.001
+
+
+def test_bad_input(cam, estimator):
+    img = np.zeros((H, W, 3), np.uint8)
+    with pytest.raises(InputError, match="differ"):
+        estimator.compute(img, img[:, :-1], cam)
+    with pytest.raises(InputError, match="camera_info says"):
+        estimator.compute(img[:-1], img[:-1], cam)
+    with pytest.raises(InputError, match="baseline"):
+        estimator.compute(img, img, StereoCamera(cam.left, None))
+    with pytest.raises(InputError, match="non-finite"):
+        estimator.compute(np.full((H, W), np.nan, np.float32), np.zeros((H, W), np.float32), cam)
+    with pytest.raises(InputError, match="dtype"):
+        estimator.compute(img.astype(np.uint16), img.astype(np.uint16), cam)
+    with pytest.raises(InputError, match="shape"):
+        estimator.compute(np.zeros((H, W, 4), np.uint8), np.zeros((H, W, 4), np.uint8), cam)
+    with pytest.raises(InputError, match="disparity range"):
+        DepthEstimator(DepthConfig(min_depth=0.0001, max_depth=0.0002)).compute(img, img, cam)
+
+
+def test_backend_registry():
+    assert {"sgbm", "hsm"} <= set(available_backends())
+    with pytest.raises(InputError, match="unknown depth backend"):
+        get_backend(DepthConfig(backend="nope"))
+
+    class Flat:
+        def __init__(self, cfg):
+            self.cfg = cfg
+
+        def disparity(self, left, right, d_min, d_max):
+            h, w = left.shape[:2]
+            return np.full((h, w), d_min + 1, np.float32), np.ones((h, w), np.float32)
+
+    register_backend("flat-test", Flat)
+    cam = StereoCamera.rectified(64, 48, 50, 50, 32, 24, 0.004)
+    res = DepthEstimator(DepthConfig(backend="flat-test")).compute(np.zeros((48, 64), np.uint8),
+                                                                  np.zeros((48, 64), np.uint8), cam)
+    assert np.allclose(res.depth, 50 * 0.004 / (50 * 0.004 / 0.2 + 1))
+
+
+def test_principal_offset_range_and_depth():
+    """Right principal point shifted (Middlebury doffs): d = fB/Z + cx_l - cx_r and back."""
+    from lapnav.camera import CameraModel
+    from lapnav.stereo.depth import disparity_to_depth
+    K = np.array([[500.0, 0, 300], [0, 500, 200], [0, 0, 1]])
+    Kr = K.copy()
+    Kr[0, 2] = 320
+    cam = StereoCamera(CameraModel(640, 400, K), CameraModel(640, 400, Kr, P=np.hstack([Kr, [[-500 * 0.1], [0], [0]]])))
+    lo, hi = disparity_limits(cam, 1.0, 5.0)
+    assert (lo, hi) == pytest.approx((500 * 0.1 / 5 - 20, 500 * 0.1 / 1 - 20)) or lo == 0.0
+    assert hi == pytest.approx(30.0)
+    assert disparity_to_depth(cam, np.array([30.0, 5.0]))[0] == pytest.approx(1.0)
+    assert disparity_to_depth(cam, np.array([5.0]))[0] == pytest.approx(50.0 / 25.0)
+
+
+def test_search_range_rounding():
+    assert search_range(11.2, 111.8, 640) == (11, 112)
+    assert search_range(0, 128, 640) == (0, 128)
+    assert search_range(0, 70, 741) == (0, 80)
+    with pytest.raises(InputError):
+        search_range(10, 5, 640)
+
+
+def test_fill_holes_rules():
+    d = np.full((3, 12), np.nan, np.float32)
+    d[0, :3], d[0, 7:] = 10.0, 10.5              # smooth surface: interpolated
+    d[1, :3], d[1, 7:] = 10.0, 30.0              # depth edge: background (smaller disparity) side
+    d[2, 5:] = 20.0                              # image border: the one side there is
+    f = fill_holes(d, max_jump=1.0)
+    assert np.allclose(f.disparity[0, 3:7], 10.0 + 0.5 * np.arange(1, 5) / 5)
+    assert np.allclose(f.disparity[1, 3:7], 10.0)
+    assert np.allclose(f.disparity[2, :5], 20.0)
+    assert f.filled.sum() == np.isnan(d).sum() and not f.filled[~np.isnan(d)].any()
+    assert f.distance[0, 3] == pytest.approx(1.0, abs=0.05) and f.distance[0, 0] == 0
+    g = fill_holes(d, max_hole=1)
+    assert np.isnan(g.disparity[1, 4]) and np.isfinite(g.disparity[1, 3])
+
+
+def test_params_yaml_matches_config():
+    doc = yaml.safe_load((PARAMS_DIR / "depth.yaml").read_text())
+    keys = set(doc["depth_node"]["ros__parameters"])
+    assert keys == {f.name for f in dataclasses.fields(DepthConfig)}
+    assert load_config(DepthConfig, "depth.yaml", "depth_node") == DepthConfig()
+    text = (PARAMS_DIR / "depth.yaml").read_text().splitlines()
+    assert all("#" in line for line in text if ":" in line and "ros__parameters" not in line
+               and not line.startswith("depth_node"))
+    from lapnav.stereo.rectify import RectifyConfig
+    doc = yaml.safe_load((PARAMS_DIR / "rectify.yaml").read_text())
+    assert set(doc["rectify_node"]["ros__parameters"]) == {f.name for f in dataclasses.fields(RectifyConfig)}
+    assert load_config(RectifyConfig, "rectify.yaml", "rectify_node") == RectifyConfig()
