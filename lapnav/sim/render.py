@@ -1,0 +1,295 @@
+"""Exact rendering of the tissue height field: ray casting, shading, camera effects.
+
+Every pixel ray is intersected with the (bilinear) height field by safeguarded Newton iterations (fast
+interpolated samples first, then exact ones with the exact patch derivative), so the depth is exact to float32
+rounding (~1e-8 m). A ray whose angle allows a second intersection (tan(angle) * max_slope >= 1) is solved by
+marching to its FIRST sign change; a ray that leaves the surface or does not converge gets NaN depth (and black
+colour). Left and right images are shaded from the same textured surface and the same light (at the rig centre,
+as the endoscope's light guide), so a left pixel of depth Z and the right pixel x - f*B/Z see the same point with
+the same albedo and diffuse shading; only the specular term (view dependent) and vignetting differ.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..camera import StereoCamera
+from .config import MOTIONS, SimConfig
+from .rig import pixel_grid, ray_directions, right_pose
+from .scene import TissueScene
+
+APPROX_ITERS = 4          # Newton steps on interpolated (cv2.remap) samples
+EXACT_ITERS = 2           # Newton steps on exact samples
+TOL_M = 5e-8              # |ray z - h| accepted as converged (float32 rounding of ~0.1 m is ~7e-9)
+AMBIENT = 0.12            # fraction of light that is not direction dependent
+SHININESS = 250.0          # Blinn-Phong exponent of the wet tissue
+SPECULAR_K = 1.5          # peak specular reflectance (times the wetness map and cfg.specular)
+DISPLAY_GAMMA = 1 / 2.2   # linear radiance -> image value
+GRAIN_GAIN = 0.06         # relative amplitude of the fine grain (only where the footprint resolves it)
+
+
+def _as2d(a: np.ndarray, cols: int = 1024) -> tuple[np.ndarray, int]:
+    """Flat float32 array -> (rows, cols) for cv2.remap (which wants 2-D maps with sides < 32767)."""
+    n = a.size
+    rows = max(1, -(-n // cols))
+    out = np.zeros(rows * cols, np.float32)
+    out[:n] = a.reshape(-1)
+    return out.reshape(rows, cols), n
+
+
+def _remap(img: np.ndarray, u: np.ndarray, v: np.ndarray, border=cv2.BORDER_REPLICATE) -> np.ndarray:
+    """Bilinear samples of img at float pixel coordinates (u, v) (flat arrays) -> (N, channels)."""
+    U, n = _as2d(u)
+    V, _ = _as2d(v)
+    out = cv2.remap(img, U, V, cv2.INTER_LINEAR, borderMode=border)
+    return out.reshape(-1, 1 if out.ndim == 2 else out.shape[-1])[:n]
+
+
+def cast_rays(scene: TissueScene, T_world_cam: np.ndarray, dirs_cam: np.ndarray,
+              t_init: np.ndarray | None = None, approx_iters: int = APPROX_ITERS) -> tuple[np.ndarray, np.ndarray]:
+    """First intersection of rays (camera-frame directions with z = 1, (N, 3)) with the surface.
+
+    ``t_init`` (optional, (N,), NaN = none): starting depths, e.g. from a coarser cast. Returns
+    (depth (N,) float32, world points (N, 3) float32); NaN where there is no (solved) intersection."""
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    R = T[:3, :3].astype(np.float32)
+    c = T[:3, 3].astype(np.float32)
+    d = np.asarray(dirs_cam, np.float32).reshape(-1, 3) @ R.T
+    dx, dy, dz = d[:, 0].copy(), d[:, 1].copy(), d[:, 2].copy()
+    cx, cy, cz = (float(v) for v in c)
+    inv = np.float32(1.0 / scene.texel)
+    ok = dz > 1e-4
+    dz[~ok] = 1.0
+    lo = (np.float32(scene.h_min) - np.float32(cz)) / dz          # the ray's z spans [h_min, h_max] in [lo, hi]
+    hi = (np.float32(scene.h_max) - np.float32(cz)) / dz
+    ok &= lo > 0
+    # grid coordinates along the ray: U = u0 + t du, V = v0 + t dv
+    u0 = np.float32((cx - scene.origin) / scene.texel)
+    v0 = np.float32((cy - scene.origin) / scene.texel)
+    du, dv = dx * inv, dy * inv
+    t = np.float32(-cz) / dz                                         # the mean surface plane z = 0
+    if t_init is not None:
+        ti = np.asarray(t_init, np.float32).reshape(-1)
+        t = np.where(np.isfinite(ti), ti, t)
+    np.clip(t, lo, hi, out=t)
+    for _ in range(approx_iters):                                    # Newton on interpolated h (fast)
+        s = _remap(scene.hgrad, u0 + t * du, v0 + t * dv)
+        f = np.float32(cz) + t * dz - s[:, 0]
+        fp = dz - s[:, 1] * dx - s[:, 2] * dy
+        t = np.clip(t - f / fp, lo, hi)
+    for _ in range(EXACT_ITERS):                                     # Newton on the exact surface
+        h, hx, hy = _exact(scene, u0 + t * du, v0 + t * dv)
+        f = np.float32(cz) + t * dz - h
+        fp = dz - hx * dx - hy * dy
+        t = np.clip(t - f / fp, lo, hi)
+    U, V = u0 + t * du, v0 + t * dv
+    h, _, _ = _exact(scene, U, V)
+    f = np.float32(cz) + t * dz - h
+    n = scene.n
+    inside = (U >= 0) & (U <= n - 1) & (V >= 0) & (V <= n - 1)
+    # a second intersection is possible where tan(angle) * max slope >= 1: march to the first one; Newton
+    # failures are re-solved the same way (bisection inside the bracket)
+    tan_angle = np.sqrt(dx * dx + dy * dy) / dz
+    redo = ok & ((tan_angle * np.float32(scene.max_slope) >= 0.98) | ~(np.abs(f) < TOL_M) | ~inside)
+    if np.any(redo):
+        idx = np.nonzero(redo)[0]
+        t[idx], f[idx] = _march(scene, c, dx[idx], dy[idx], dz[idx], lo[idx], hi[idx])
+    good = ok & (np.abs(f) < TOL_M)
+    t = np.where(good, t, np.float32(np.nan)).astype(np.float32)
+    pts = np.stack([np.float32(cx) + t * dx, np.float32(cy) + t * dy, np.float32(cz) + t * dz], -1)
+    return t, pts
+
+
+def _exact(scene: TissueScene, U: np.ndarray, V: np.ndarray):
+    """Exact bilinear height and patch derivatives at grid coordinates (float32, clamped to the grid)."""
+    n = scene.n
+    i = np.clip(U, 0, n - 1.001).astype(np.intp)
+    j = np.clip(V, 0, n - 1.001).astype(np.intp)
+    fx = U - i
+    fy = V - j
+    k = j * n + i
+    flat = scene.height.reshape(-1)
+    h00, h10, h01, h11 = flat[k], flat[k + 1], flat[k + n], flat[k + n + 1]
+    e0 = h10 - h00
+    e1 = h11 - h01
+    a = h00 + fx * e0
+    b = h01 + fx * e1
+    inv = np.float32(1.0 / scene.texel)
+    return a + fy * (b - a), (e0 + fy * (e1 - e0)) * inv, (b - a) * inv
+
+
+def _march(scene: TissueScene, c, dx, dy, dz, lo_start, hi_end, step: float = 2e-4, iters: int = 40):
+    """First root of z(t) - h(t) on [lo_start, hi_end] by marching (step m along z) and bisection."""
+    cx, cy, cz = (np.float64(v) for v in c)
+    dx, dy, dz = dx.astype(np.float64), dy.astype(np.float64), dz.astype(np.float64)
+    a = lo_start.astype(np.float64)
+    b_end = hi_end.astype(np.float64)
+    n = len(a)
+    found = np.zeros(n, bool)
+    lo, hi = a.copy(), a.copy()
+    tprev = a.copy()
+    steps = int(np.ceil(np.max((b_end - a)) / step)) + 1 if n else 0
+    for k in range(1, steps + 1):
+        tk = np.minimum(a + k * step, b_end)
+        h, _, _ = scene.sample_height(cx + tk * dx, cy + tk * dy)
+        fk = cz + tk * dz - h
+        hit = ~found & (fk >= 0)
+        lo[hit], hi[hit] = tprev[hit], tk[hit]
+        found |= hit
+        tprev = tk
+        if found.all():
+            break
+    for _ in range(iters):
+        m = 0.5 * (lo + hi)
+        h, _, _ = scene.sample_height(cx + m * dx, cy + m * dy)
+        fm = cz + m * dz - h
+        neg = fm < 0
+        lo = np.where(neg, m, lo)
+        hi = np.where(neg, hi, m)
+    t = 0.5 * (lo + hi)
+    h, _, _ = scene.sample_height(cx + t * dx, cy + t * dy)
+    f = cz + t * dz - h
+    f[~found] = np.nan
+    return t.astype(np.float32), f.astype(np.float32)
+
+
+def shade(scene: TissueScene, points: np.ndarray, depth: np.ndarray, focal: float, eye: np.ndarray,
+          light: np.ndarray, light_ref: float | None, specular: float = 1.0) -> np.ndarray:
+    """Linear RGB radiance (N, 3) float32 of surface points seen from ``eye`` and lit from ``light``.
+
+    albedo (pyramid level chosen by the pixel footprint depth / focal, identical for both views of a point)
+    x (ambient + Lambert) + Blinn-Phong specular x wetness; times (light_ref / distance)^2 when light_ref."""
+    p = np.asarray(points, np.float32).reshape(-1, 3)
+    valid = np.isfinite(depth)
+    pz = np.where(valid[:, None], p, 0).astype(np.float32)
+    inv_texel = np.float32(1.0 / scene.texel)
+    org = np.float32(scene.origin)
+    u0 = (pz[:, 0] - org) * inv_texel
+    v0 = (pz[:, 1] - org) * inv_texel
+    g = _remap(scene.hgrad, u0, v0)
+    gx, gy = g[:, 1], g[:, 2]
+    if scene.bump is not None:
+        sb = np.float32(scene.texel / scene.bump_texel)
+        b = _remap(scene.bump, u0 * sb, v0 * sb)
+        gx, gy = gx + b[:, 0], gy + b[:, 1]
+    nrm = np.stack([gx, gy, -np.ones_like(gx)], -1)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    # filtered albedo: blend of the two pyramid levels around log2(footprint / texel)
+    foot = np.where(valid, depth, 0).astype(np.float32) / np.float32(focal)
+    with np.errstate(divide="ignore"):
+        level = np.clip(np.log2(np.maximum(foot, 1e-9) * inv_texel), 0, len(scene.albedo_levels) - 1)
+    alb = np.zeros((len(p), 4), np.float32)
+    for k in range(int(np.floor(level[valid].min())) if valid.any() else 0,
+                   (int(np.ceil(level[valid].max())) if valid.any() else 0) + 1):
+        w = np.clip(1 - np.abs(level - k), 0, 1)
+        if not np.any(w > 0):
+            continue
+        s = np.float32(1.0 / 2 ** k)
+        alb += _remap(scene.albedo_levels[k], u0 * s, v0 * s).astype(np.float32) * w[:, None]
+    alb *= np.float32(1 / 255)
+    if scene.grain is not None:
+        gl = np.log2(np.maximum(foot, 1e-9) / np.float32(scene.grain_texel))
+        gw = np.clip(1.5 - gl, 0, 1) * np.float32(GRAIN_GAIN)
+        if np.any(gw > 0):
+            gs = np.float32(scene.texel / scene.grain_texel)
+            grain = _remap(scene.grain, u0 * gs, v0 * gs, cv2.BORDER_WRAP)[:, 0]
+            alb[:, :3] *= (1 + gw * grain)[:, None]
+    L = np.asarray(light, np.float32) - pz
+    dist = np.linalg.norm(L, axis=1)
+    L /= dist[:, None]
+    V = np.asarray(eye, np.float32) - pz
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    ndl = np.maximum(np.einsum("ij,ij->i", nrm, L), 0)
+    Hv = L + V
+    Hv /= np.linalg.norm(Hv, axis=1, keepdims=True)
+    ndh = np.maximum(np.einsum("ij,ij->i", nrm, Hv), 0)
+    spec = np.float32(SPECULAR_K * specular) * alb[:, 3] * ndh ** np.float32(SHININESS) * (ndl > 0)
+    rgb = alb[:, :3] * (np.float32(AMBIENT) + np.float32(1 - AMBIENT) * ndl)[:, None] + spec[:, None]
+    if light_ref is not None:
+        rgb *= ((np.float32(light_ref) / np.maximum(dist, 1e-6)) ** 2)[:, None]
+    rgb[~valid] = 0
+    return rgb.astype(np.float32)
+
+
+def vignette(width: int, height: int, strength: float) -> np.ndarray:
+    """(H, W) float32 brightness factor: 1 at the centre, 1 - strength at the corners (radial, quadratic)."""
+    u, v = pixel_grid(width, height)
+    r2 = ((u - (width - 1) / 2) ** 2 + (v - (height - 1) / 2) ** 2) / (((width - 1) / 2) ** 2 + ((height - 1) / 2) ** 2)
+    return (1 - np.float32(strength) * r2).astype(np.float32)
+
+
+def photometric_params(cfg: SimConfig, index: int) -> tuple[float, float, float]:
+    """(gain, gamma, blur sigma) of frame ``index``: drawn per frame, or once per sequence (``fixed``)."""
+    key = 0 if cfg.photometric == "fixed" else int(index) + 1
+    rng = np.random.default_rng([int(cfg.seed), MOTIONS.index(cfg.motion), key, 0xF0])
+    gain = rng.uniform(*cfg.gain_range)
+    gamma = rng.uniform(*cfg.gamma_range)
+    blur = rng.uniform(0, cfg.blur_sigma_max) if cfg.blur_sigma_max > 0 else 0.0
+    return float(gain), float(gamma), float(blur)
+
+
+def render_view(scene: TissueScene, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int,
+                light: np.ndarray, light_ref: float | None, specular: float = 1.0):
+    """Linear radiance image (H, W, 3) float32 and depth (H, W) float32 (z, metres, NaN none) of one camera."""
+    depth, pts = cast_image(scene, K, T_world_cam, width, height)
+    eye = np.asarray(T_world_cam, float)[:3, 3]
+    rgb = shade(scene, pts, depth, float(K[0, 0]), eye, light, light_ref, specular)
+    return rgb.reshape(height, width, 3), depth.reshape(height, width)
+
+
+def cast_image(scene: TissueScene, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int,
+               coarse: int = 4):
+    """Depth (H*W,) and world points (H*W, 3) of every pixel centre (coarse-to-fine: a cast on every
+    ``coarse``-th pixel starts the full-resolution Newton iterations)."""
+    u, v = pixel_grid(width, height)
+    t_init = None
+    if coarse > 1 and min(width, height) >= 8 * coarse:
+        uc, vc = pixel_grid(-(-width // coarse), -(-height // coarse))
+        tc, _ = cast_rays(scene, T_world_cam, ray_directions(K, uc * coarse, vc * coarse).reshape(-1, 3))
+        tc = tc.reshape(uc.shape)
+        t_init = cv2.remap(np.where(np.isfinite(tc), tc, 0).astype(np.float32), u / coarse, v / coarse,
+                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        t_init[t_init <= 0] = np.nan
+        return cast_rays(scene, T_world_cam, ray_directions(K, u, v).reshape(-1, 3), t_init, approx_iters=1)
+    return cast_rays(scene, T_world_cam, ray_directions(K, u, v).reshape(-1, 3))
+
+
+def to_image(rgb_linear: np.ndarray, vig: np.ndarray | None, gain: float, gamma: float, blur: float,
+             noise_sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """Camera response: vignetting, display gamma, photometric variation, blur, sensor noise -> uint8 RGB."""
+    img = rgb_linear if vig is None else rgb_linear * vig[..., None]
+    img = np.clip(img, 0, 1) ** np.float32(DISPLAY_GAMMA)
+    if gain != 1.0 or gamma != 1.0:
+        img = np.clip(img * np.float32(gain), 0, 1) ** np.float32(gamma)
+    if blur > 0.05:
+        img = cv2.GaussianBlur(img, (0, 0), blur)
+    img = img * np.float32(255)
+    if noise_sigma > 0:
+        img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(noise_sigma)
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+
+def render_frame(scene: TissueScene, camera: StereoCamera, T_world_cam: np.ndarray, cfg: SimConfig,
+                 index: int = 0):
+    """(left RGB uint8, right RGB uint8, left depth float32 m NaN none) at pose T_world_cam (left optical).
+
+    Photometric variation and noise follow ``cfg`` and are reproducible from (seed, motion, index)."""
+    K = camera.K
+    W, H = camera.width, camera.height
+    B = camera.baseline
+    T = np.asarray(T_world_cam, float)
+    light = T[:3, 3] + T[:3, 0] * (0.5 * B)             # the light guide, at the rig centre
+    depth, pts = cast_image(scene, K, T, W, H)
+    light_ref = None
+    if cfg.light_falloff:                                 # auto-exposure: median light distance -> unit irradiance
+        ok = np.isfinite(depth)
+        light_ref = float(np.median(np.linalg.norm(pts[ok] - light.astype(np.float32), axis=1))) if ok.any() else 1.0
+    lin_l = shade(scene, pts, depth, float(K[0, 0]), T[:3, 3], light, light_ref, cfg.specular).reshape(H, W, 3)
+    depth = depth.reshape(H, W)
+    lin_r, _ = render_view(scene, K, right_pose(T, B), W, H, light, light_ref, cfg.specular)
+    vig = vignette(W, H, cfg.vignetting) if cfg.vignetting > 0 else None
+    gain, gamma, blur = photometric_params(cfg, index)
+    rng = np.random.default_rng([int(cfg.seed), MOTIONS.index(cfg.motion), int(index) + 1, 0x0153])
+    left = to_image(lin_l, vig, gain, gamma, blur, cfg.noise_sigma, rng)
+    right = to_image(lin_r, vig, gain, gamma, blur, cfg.noise_sigma, rng)
+    return left, right, depth

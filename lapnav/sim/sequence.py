@@ -1,0 +1,84 @@
+"""A simulated stereo sequence with full ground truth (poses, depth, surface cloud)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+import cv2
+import numpy as np
+
+from ..camera import StereoCamera
+from ..frames import StereoFrame
+from .config import SimConfig
+from .motion import trajectory
+from .render import cast_rays, render_frame
+from .rig import border_pixels, make_camera, ray_directions
+from .scene import TissueScene, make_scene
+
+
+@dataclass
+class SimSequence:
+    camera: StereoCamera            # rectified (D=0, R=I), right P[0,3] = -fx*B
+    frames: list                    # [StereoFrame] with gt_pose (T_world_cam, left optical) and gt_depth (m, NaN none)
+    gt_points: np.ndarray           # (N,3) float32 world points of the tissue seen by the flight (cfg.gt_spacing apart)
+    config: SimConfig
+    scene: TissueScene | None = None   # the surface itself (render_frame(scene, camera, T, config) renders any pose)
+    poses: np.ndarray | None = None    # (frames, 4, 4) T_world_cam, the same as the frames' gt_pose
+
+
+def seen_mask_points(scene: TissueScene, camera: StereoCamera, poses: np.ndarray, spacing: float) -> np.ndarray:
+    """Grid points of the surface (exactly on it, ``spacing`` apart) inside the union of the left views.
+
+    The surface is a height field seen without occlusion, so a view's footprint on the (x, y) plane is the
+    region enclosed by the hits of its image-border rays; the footprints are filled on a cell grid."""
+    step = max(1, int(round(spacing / scene.texel)))
+    m = (scene.n - 1) // step + 1
+    cell = scene.texel * step
+    mask = np.zeros((m, m), np.uint8)
+    u, v = border_pixels(camera.width, camera.height, step=max(2, camera.width // 64))
+    dirs = ray_directions(camera.K, u, v)
+    for T in poses:
+        t, pts = cast_rays(scene, T, dirs)
+        pts = pts[np.isfinite(t)]
+        if len(pts) < 3:
+            continue
+        poly = np.round((pts[:, :2] - scene.origin) / cell * 16).astype(np.int32)   # 4 fractional bits
+        cv2.fillPoly(mask, [poly.reshape(-1, 1, 2)], 1, cv2.LINE_8, 4)
+    idx = np.arange(0, scene.n, step)
+    jj, ii = np.nonzero(mask)
+    X = scene.origin + idx[ii] * scene.texel
+    Y = scene.origin + idx[jj] * scene.texel
+    Z = scene.height[idx[jj], idx[ii]]
+    return np.stack([X, Y, Z], -1).astype(np.float32)
+
+
+def iter_frames(cfg: SimConfig, scene: TissueScene | None = None, camera: StereoCamera | None = None,
+                poses: np.ndarray | None = None) -> Iterator[StereoFrame]:
+    """Render the sequence frame by frame (memory stays one frame; ``simulate`` keeps them all)."""
+    scene = make_scene(cfg.seed) if scene is None else scene
+    camera = make_camera(cfg) if camera is None else camera
+    poses = trajectory(cfg) if poses is None else poses
+    for i, T in enumerate(poses):
+        left, right, depth = render_frame(scene, camera, T, cfg, i)
+        yield StereoFrame(stamp=cfg.start_time + i / cfg.fps, left=left, right=right, gt_pose=T.copy(),
+                          gt_depth=depth, index=i)
+
+
+def prepare(cfg: SimConfig) -> tuple[TissueScene, StereoCamera, np.ndarray, np.ndarray]:
+    """(scene, camera, poses, gt_points) of a configuration, before any frame is rendered."""
+    scene = make_scene(cfg.seed)
+    camera = make_camera(cfg)
+    poses = trajectory(cfg)
+    gt = seen_mask_points(scene, camera, poses, cfg.gt_spacing)
+    return scene, camera, poses, gt
+
+
+def simulate(cfg: SimConfig, progress: Callable[[int], None] | None = None) -> SimSequence:
+    """Render the whole sequence (about 3.3 MB of arrays per frame at 640x512)."""
+    scene, camera, poses, gt = prepare(cfg)
+    frames = []
+    for fr in iter_frames(cfg, scene, camera, poses):
+        frames.append(fr)
+        if progress:
+            progress(len(frames))
+    return SimSequence(camera=camera, frames=frames, gt_points=gt, config=cfg, scene=scene, poses=poses)
