@@ -219,6 +219,11 @@ def test_bad_folders_exit_2(chessboard, tmp_path, capsys):
         assert len(lines) == 1 and word in lines[0] and "Traceback" not in err, err
 
     fails(tmp_path / "missing", "missing")
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("keep me")
+    rc, _o, err = run_cli(["import-folder", str(root), "-o", str(precious), "--quiet"], capsys)
+    assert rc == 2 and "not a bag" in err and (precious / "notes.txt").read_text() == "keep me"
     d = tmp_path / "seq"
     shutil.copytree(root / "left", d / "left")
     fails(d, "right")                                                        # no right/

@@ -33,12 +33,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from lapnav.datasets.folder import FolderConfig, open_folder
+    from lapnav_ros.cli.import_scared import check_output, remove_output
     from lapnav_ros.sequence import write_sequence_bag
 
     if not args.fps > 0:
         raise ValueError(f"--fps must be positive, got {args.fps}")
     cfg = FolderConfig(pose_units=args.pose_units, cloud_units=args.cloud_units, fps=args.fps,
                        max_dt=args.max_dt, alpha=args.alpha)
+    check_output(args.output)
     sf = open_folder(args.folder, cfg, args.calibration)
     cam = sf.camera
     n_pose = sum(p is not None for p in sf.poses)
@@ -56,17 +58,7 @@ def run(args) -> int:
     try:
         n = write_sequence_bag(args.output, cam, sf.frames(), sf.cloud, progress=progress)
     except BaseException:
-        _remove(args.output)                    # no half-written bag left behind
+        remove_output(args.output)                    # no half-written bag left behind
         raise
     print(f"import-folder: wrote {n} frame(s) to {args.output}")
     return 0
-
-
-def _remove(path) -> None:
-    import shutil
-    from pathlib import Path
-    p = Path(path)
-    if p.is_dir():
-        shutil.rmtree(p, ignore_errors=True)
-    elif p.exists():
-        p.unlink()

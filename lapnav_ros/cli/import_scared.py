@@ -38,6 +38,7 @@ def run(args) -> int:
         raise ValueError(f"--stride must be >= 1, got {args.stride}")
     if args.max_frames is not None and args.max_frames < 1:
         raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
+    check_output(args.output)
     kf = open_keyframe(args.keyframe_dir, alpha=args.alpha, fps=args.fps)
     total = kf.num_frames if args.max_frames is None else min(args.max_frames, -(-kf.num_frames // args.stride))
     cam = kf.camera
@@ -56,13 +57,25 @@ def run(args) -> int:
         n = write_sequence_bag(args.output, cam, kf.frames(args.max_frames, args.stride), gt_points,
                                progress=progress)
     except BaseException:
-        _remove(args.output)                    # no half-written bag left behind
+        remove_output(args.output)                    # no half-written bag left behind
         raise
     print(f"import-scared: wrote {n} frame(s) to {args.output}")
     return 0
 
 
-def _remove(path) -> None:
+def check_output(path) -> None:
+    """Refuse to replace anything but a bag: the bag writer deletes an existing output path."""
+    from pathlib import Path
+
+    from lapnav.errors import InputError
+    p = Path(path)
+    if p.is_file() or p.is_symlink():
+        raise InputError(f"{p}: exists and is not a bag directory; refusing to replace it")
+    if p.is_dir() and any(p.iterdir()) and not (p / "metadata.yaml").is_file():
+        raise InputError(f"{p}: exists, is not empty and is not a bag (no metadata.yaml); refusing to replace it")
+
+
+def remove_output(path) -> None:
     import shutil
     from pathlib import Path
     p = Path(path)
