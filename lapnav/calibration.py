@@ -101,7 +101,8 @@ def row_errors(camera: StereoCamera, corners_left: np.ndarray, corners_right: np
 
 
 def find_pairs(folder: str | os.PathLike) -> list[tuple[str, Path, Path]]:
-    """(name, left, right) of left*/right* images in a folder, paired by the rest of the file name."""
+    """(name, left, right) of left*/right* images in a folder, paired by the rest of the file name; or, when
+    there are none, of the images in its left/ and right/ sub-folders, paired in sorted-name order."""
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: folder not found")
@@ -114,9 +115,15 @@ def find_pairs(folder: str | os.PathLike) -> list[tuple[str, Path, Path]]:
             if low.startswith(side):
                 sides[side][low[len(side):]] = p
     keys = sorted(set(sides["left"]) & set(sides["right"]))
-    if not keys:
-        raise InputError(f"{folder}: no left*/right* image pairs (e.g. left01.jpg + right01.jpg)")
-    return [(Path(k).stem.strip("_-") or k, sides["left"][k], sides["right"][k]) for k in keys]
+    if keys:
+        return [(Path(k).stem.strip("_-") or k, sides["left"][k], sides["right"][k]) for k in keys]
+    if (folder / "left").is_dir() and (folder / "right").is_dir():     # the import-folder layout
+        lists = [sorted(p for p in (folder / s).iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
+                 for s in ("left", "right")]
+        if lists[0] and len(lists[0]) == len(lists[1]):
+            return [(lp.stem, lp, rp) for lp, rp in zip(*lists)]
+        raise InputError(f"{folder}: left/ has {len(lists[0])} images and right/ {len(lists[1])}: they must pair up")
+    raise InputError(f"{folder}: no left*/right* image pairs (e.g. left01.jpg + right01.jpg) and no left/ + right/")
 
 
 def calibrate_folder(folder: str | os.PathLike, board: tuple[int, int], square: float, progress=None):

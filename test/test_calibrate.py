@@ -118,3 +118,17 @@ def test_bad_input(tmp_path, capsys):
     assert main(["calibrate", str(tmp_path), "-o", str(tmp_path / "o"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "found in both views of only 0" in err[0]
+
+
+def test_left_right_subfolders(shared_data, tmp_path):
+    from lapnav.calibration import calibrate_folder, find_pairs
+    src = shared_data / "chessboard_stereo"
+    for side in ("left", "right"):
+        (tmp_path / side).mkdir()
+        for p in sorted(src.glob(f"{side}0*.jpg")):
+            (tmp_path / side / f"img{p.stem[-2:]}.jpg").write_bytes(p.read_bytes())
+    pairs = find_pairs(tmp_path)
+    assert [n for n, _l, _r in pairs] == ["img01", "img02", "img03", "img04", "img05", "img06", "img07", "img08",
+                                          "img09"]
+    res, _cl, _cr = calibrate_folder(tmp_path, (9, 6), 0.025)
+    assert res.rms_stereo_px < 1.0 and len(res.pairs_used) == 9

@@ -239,3 +239,14 @@ def test_distorted_rotated_rig_plane(tmp_path, capsys):
     footprint = np.isfinite(points_to_depth(rays_p @ R1.T, P1[:3, :3], (w, h))).astype(np.uint8)
     inner = cv2.erode(footprint, np.ones((5, 5), np.uint8)).astype(bool)
     assert np.isnan(got[inner]).all()
+
+
+def test_points_to_depth_zbuffer_keeps_nearest():
+    K = np.array([[100.0, 0, 10], [0, 100.0, 8], [0, 0, 1]])
+    pts = np.array([[0, 0, 2.0], [0, 0, 1.0], [0, 0, 3.0],          # three on pixel (10, 8): nearest wins
+                    [0.01, 0.0, 1.0],                                   # pixel (11, 8)
+                    [0.5, 0.0, 1.0],                                    # outside the image
+                    [0, 0, -1.0], [np.nan, 0, 1.0]])                    # behind / invalid
+    d = points_to_depth(pts, K, (20, 16))
+    assert d.shape == (16, 20) and d[8, 10] == 1.0 and d[8, 11] == 1.0
+    assert np.isfinite(d).sum() == 2
