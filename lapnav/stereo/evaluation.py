@@ -174,7 +174,7 @@ def plain_sgbm_config(cfg: DepthConfig | None = None) -> DepthConfig:
     return dataclasses.replace(base, backend="sgbm", sgbm_mode="3way", sgbm_block_size=5, sgbm_p1=600,
                                sgbm_p2=2400, sgbm_uniqueness=5, sgbm_speckle_window=100, sgbm_speckle_range=2,
                                sgbm_lr_max_diff=1, sgbm_color=True, sgbm_pad_left=False, sgbm_fill_holes=False,
-                               sgbm_max_width=0)
+                               sgbm_max_width=0, sgbm_smooth_range=0.0)
 
 
 def ablation_configs(cfg: DepthConfig) -> list[tuple[str, DepthConfig]]:
@@ -184,5 +184,7 @@ def ablation_configs(cfg: DepthConfig) -> list[tuple[str, DepthConfig]]:
              ("+ left padding, out-of-view rejection", dataclasses.replace(plain, sgbm_pad_left=True)),
              ("+ edge-aware scanline hole filling", dataclasses.replace(plain, sgbm_pad_left=True,
                                                                          sgbm_fill_holes=True)),
+             ("+ bilateral disparity smoothing", dataclasses.replace(plain, sgbm_pad_left=True, sgbm_fill_holes=True,
+                                                                      sgbm_smooth_range=2.0)),
              ("configured sgbm", dataclasses.replace(cfg, backend="sgbm"))]
     return steps

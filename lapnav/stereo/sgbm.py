@@ -4,14 +4,15 @@ Steps (each measured in bench/README-style EPE tables of the report; see ``lapna
 
 1. the search range comes from the caller (the camera's f·B and the configured depth range), rounded out to
    OpenCV's multiple of 16 disparities;
-2. the images are padded on the left by the largest disparity searched, so the left band of that width,
-   which OpenCV never matches, gets answers too; answers whose match would fall outside the right image
+2. the images are padded on the left by the number of disparities searched, so the left band of width
+   d_max, which OpenCV never matches, gets answers too (x < d_min is out of view at every disparity); answers whose match would fall outside the right image
    (x - d < 0: the padding) are rejected afterwards;
 3. SGBM (3-way by default) on the colour images with OpenCV's left-right check, uniqueness test, sub-pixel
    (1/16 px) parabola fit and speckle filter;
 4. optional downscale for wide images (``sgbm_max_width``): matched small, disparity scaled back;
 5. holes filled edge-aware (lapnav.stereo.filling: interpolation along rows inside smooth surfaces,
-   background side at depth edges).
+   background side at depth edges);
+6. an edge-preserving bilateral smoothing (range sigma ``sgbm_smooth_range`` px) of the disparity.
 
 Confidence per pixel in [0, 1]: answered pixels 1/(1 + local disparity spread in px, 3x3), filled pixels
 ``fill_confidence · exp(-distance to an answer / fill_confidence_scale)``, unfilled holes 0.
@@ -87,7 +88,8 @@ class SgbmBackend:
             a, b = left, right
         else:
             a, b = _grey(left), _grey(right)
-        pad = lo + num if self.cfg.sgbm_pad_left else 0
+        # OpenCV leaves x < lo + num empty; x < lo is out of view at every searched disparity anyway
+        pad = num if self.cfg.sgbm_pad_left else 0
         if pad:
             a = cv2.copyMakeBorder(a, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
             b = cv2.copyMakeBorder(b, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
@@ -117,7 +119,27 @@ class SgbmBackend:
             f = fill_holes(d, c.fill_max_jump, c.fill_max_hole)
             d = f.disparity
             conf[f.filled] = c.fill_confidence * np.exp(-f.distance[f.filled] / c.fill_confidence_scale)
+        if c.sgbm_smooth_range > 0:
+            d = smooth_disparity(d, c.sgbm_smooth_range)
         return d, conf
+
+
+def smooth_disparity(d: np.ndarray, range_px: float) -> np.ndarray:
+    """Bilateral 5x5 smoothing of a disparity map (px range sigma ``range_px``, spatial sigma 3 px): averages
+    the sub-pixel staircase on smooth surfaces, leaves depth edges larger than a few ``range_px`` alone.
+    NaNs stay NaN and do not spread."""
+    holes = ~np.isfinite(d)
+    if holes.all():
+        return d
+    if holes.any():
+        from .filling import fill_holes as _fill
+        src = _fill(d).disparity                      # a finite stand-in so the filter never reads a NaN
+        src[holes] = src[holes] + np.float32(1e4)      # far outside the range kernel: no weight
+    else:
+        src = d
+    out = cv2.bilateralFilter(src.astype(np.float32, copy=False), 5, float(range_px), 3.0)
+    out[holes] = np.nan
+    return out
 
 
 def _grey(im: np.ndarray) -> np.ndarray:
