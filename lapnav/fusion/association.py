@@ -1,112 +1,148 @@
 """Surfel association and fusion (paper Algorithm 1, Eqs. 15-19).
 
-For every pixel p of the new depth map, the model rendered at the current pose is searched in the 3x3
-neighbourhood of p. A candidate model surfel v' (camera frame) qualifies when
+For every valid pixel p of the new depth map, the model rendered at the current pose (``Prediction``) is
+searched in the 3x3 neighbourhood of p. A candidate model surfel v' (camera frame) qualifies when
 
-* d_p / (z ||a||) = |z - z'| / z < gamma_depth   (Eq. 15, RELATIVE depth difference along the ray, unit-free)
-* theta = arccos(n . n') < gamma_theta           (Eq. 17 with the dot product, radians)
+* d_p / (z ||a||) = |z - z'| / z < gamma_depth   (Eq. 15 made RELATIVE: unit-free fraction of the depth)
+* theta = arccos(n . n') < gamma_theta           (Eq. 17 with the dot product; radians)
 
-and of the qualifying candidates the one with the smallest d_a = ||v' x a|| / ||a|| (Eq. 18: distance of the
-model point from the viewing ray a = (x/z, y/z, 1) of p, metres) is the match. Matched surfels are updated by
-the confidence-weighted averages (16)-(19) (all measurements that picked a surfel in this frame are averaged in
-together); unmatched valid pixels become new surfels.
+and of the qualifying candidates the one with the smallest d_a = ||v' x a|| / ||a|| (Eq. 18 with the model
+point: its distance from the viewing ray a = (x/z, y/z, 1) of p, metres) is the match.
+
+Evaluation order (vectorised): the centre candidate is tested first for all pixels at once. It is the z-buffer
+winner of pixel p, so its projection lies inside p (d_a <= 0.71 px * z/f) while a neighbour's lies inside
+another pixel (d_a >= 0.5 px * z/f): where the centre qualifies it is taken. Only pixels whose centre does not
+qualify (splat holes, rejected candidates) search the 8 neighbours for the smallest qualifying d_a.
+
+Fusion: a matched surfel takes the confidence-weighted averages (16)-(19) of position, normal (re-normalised),
+radius and colour, and c_ref <- c_ref + c_t. A surfel renders to one pixel, so centre matches are one-to-one and
+are applied pixel-aligned; surfels matched only through neighbours average all such measurements of the frame.
+Unmatched valid pixels become new surfels.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
-from .prediction import Prediction, transform
+from .prediction import Prediction
 from .surfel_init import SurfelMaps
-from .surfel_map import SurfelMap
+from .surfel_map import CONF, NRM, POS, SurfelMap
 
-OFFSETS = [(dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1)]
+NEIGHBOURS = [(dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1) if (dv, du) != (0, 0)]
 
 
-def associate(new: SurfelMaps, pred: Prediction, gamma_depth: float, gamma_theta: float):
-    """Returns (vv, uu, match): pixel rows/cols of the valid new surfels and the matched model index (-1 none)."""
-    h, w = new.valid.shape
-    vv, uu = torch.nonzero(new.valid, as_tuple=True)
-    vt = new.vertex[vv, uu]
-    nt = new.normal[vv, uu]
-    z = vt[:, 2]
-    a = vt / z[:, None]
-    a_norm = torch.linalg.norm(a, dim=1)
-    best = torch.full_like(z, float("inf"))
-    match = torch.full(z.shape, -1, dtype=torch.int64, device=z.device)
+@dataclass
+class Association:
+    centre: torch.Tensor       # (H,W) bool: pixel matched the surfel rendered at it
+    nb_pixels: torch.Tensor    # (K,) flat ids of pixels matched to a neighbour's surfel
+    nb_index: torch.Tensor     # (K,) the surfel they matched
+    unmatched: torch.Tensor    # (H,W) bool: valid pixel without a match (becomes a new surfel)
+
+
+def associate(new: SurfelMaps, pred: Prediction, gamma_depth: float, gamma_theta: float) -> Association:
+    _, h, w = new.vertex.shape
     cos_max = math.cos(gamma_theta)
-    index = pred.index.reshape(-1)
-    pv = pred.vertex.reshape(-1, 3)
-    pn = pred.normal.reshape(-1, 3)
-    for dv, du in OFFSETS:
-        r, c = vv + dv, uu + du
+    z = new.vertex[2]
+    qv, qn, idx = pred.vertex, pred.normal, pred.index
+    centre = new.valid & (idx >= 0) & ((z - qv[2]).abs() < gamma_depth * z) & ((new.normal * qn).sum(0) > cos_max)
+    rest = torch.nonzero((new.valid & ~centre).view(-1)).squeeze(1)
+    unmatched = new.valid & ~centre
+    empty = torch.zeros(0, dtype=torch.int64, device=z.device)
+    if rest.numel() == 0:
+        return Association(centre, empty, empty, unmatched)
+    rr, cc = rest // w, rest % w
+    vt = new.vertex.reshape(3, -1).index_select(1, rest)
+    nt = new.normal.reshape(3, -1).index_select(1, rest)
+    zt = vt[2]
+    ax, ay = vt[0] / zt, vt[1] / zt
+    flat_idx = idx.reshape(-1)
+    table = torch.cat([qv.reshape(3, -1), qn.reshape(3, -1)])      # (6, HW)
+    best = torch.full_like(zt, float("inf"))
+    bm = torch.full(zt.shape, -1, dtype=torch.int64, device=zt.device)
+    for dv, du in NEIGHBOURS:
+        r, c = rr + dv, cc + du
         inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-        flat = r.clamp(0, h - 1) * w + c.clamp(0, w - 1)
-        cand = torch.where(inside, index[flat], torch.full_like(flat, -1))
-        q = pv[flat]
-        ok = (cand >= 0) & ((z - q[:, 2]).abs() < gamma_depth * z) & ((nt * pn[flat]).sum(1) > cos_max)
-        da = torch.linalg.norm(torch.linalg.cross(q, a, dim=1), dim=1) / a_norm
-        better = ok & (da < best)
-        best = torch.where(better, da, best)
-        match = torch.where(better, cand, match)
-    return vv, uu, match
+        f = torch.where(inside, r * w + c, 0)
+        cand = torch.where(inside, flat_idx[f], -1)
+        g = table.index_select(1, f)
+        q, n = g[:3], g[3:]
+        good = (cand >= 0) & ((zt - q[2]).abs() < gamma_depth * zt) & ((nt * n).sum(0) > cos_max)
+        ex, ey, ez = q[1] - q[2] * ay, q[2] * ax - q[0], q[0] * ay - q[1] * ax     # q x a
+        da2 = ex * ex + ey * ey + ez * ez        # ||q x a||^2; the common 1/||a|| keeps the argmin
+        better = good & (da2 < best)
+        best = torch.where(better, da2, best)
+        bm = torch.where(better, cand, bm)
+    hit = bm >= 0
+    nb = torch.nonzero(hit).squeeze(1)
+    unmatched.view(-1)[rest[nb]] = False
+    return Association(centre, rest[nb], bm[nb], unmatched)
 
 
-def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, vv: torch.Tensor, uu: torch.Tensor,
-         match: torch.Tensor, T_map_cam: torch.Tensor, frame: int) -> torch.Tensor:
-    """Update matched surfels (Eqs. 16-19), append the unmatched pixels as new surfels.
-    Returns, per valid pixel, the surfel index it now belongs to (matched or new)."""
-    R = T_map_cam[:3, :3]
-    pos = transform(T_map_cam, new.vertex[vv, uu])
-    nrm = new.normal[vv, uu] @ R.T
-    rad = new.radius[vv, uu]
-    conf = new.confidence[vv, uu]
-    col = colors[vv, uu]
-    m = match >= 0
-    mi = torch.nonzero(m).squeeze(1)
-    if mi.numel():
-        j = match[mi]
-        ct = conf[mi]
-        n = len(surfels)
-        dev = surfels.device
-        acc_c = torch.zeros(n, device=dev).index_add_(0, j, ct)
-        hit = acc_c > 0
-        cref = surfels.confidence
-        tot = cref + acc_c
-
-        def avg(field: torch.Tensor, meas: torch.Tensor) -> None:
-            s = torch.zeros_like(field).index_add_(0, j, meas * (ct[:, None] if meas.ndim == 2 else ct))
-            cr = cref[:, None] if field.ndim == 2 else cref
-            tt = tot[:, None] if field.ndim == 2 else tot
-            field.copy_(torch.where(hit[:, None] if field.ndim == 2 else hit, (cr * field + s) / tt, field))
-
-        avg(surfels.positions, pos[mi])
-        avg(surfels.normals, nrm[mi])
-        avg(surfels.radius, rad[mi])
-        avg(surfels.colors, col[mi])
-        nn = surfels.normals
-        nn.copy_(nn / torch.linalg.norm(nn, dim=1, keepdim=True).clamp_min(1e-12))
-        cref.copy_(tot)
-        ts = surfels.timestamp
-        ts.copy_(torch.where(hit, torch.full_like(ts, frame), ts))
-    owner = match.clone()
-    ui = torch.nonzero(~m).squeeze(1)
-    if ui.numel():
-        k = ui.numel()
-        owner[ui] = surfels.append(positions=pos[ui], normals=nrm[ui], colors=col[ui], radius=rad[ui],
-                                   confidence=conf[ui],
-                                   timestamp=torch.full((k,), frame, dtype=torch.int64, device=pos.device),
-                                   created=torch.full((k,), frame, dtype=torch.int64, device=pos.device))
-    return owner
+def _average(old: torch.Tensor, c_old: torch.Tensor, meas: torch.Tensor, c_new: torch.Tensor) -> torch.Tensor:
+    """Eqs. 16-19 on (11, K) columns: x <- (c_old x_old + c_new x_new) / (c_old + c_new), c <- c_old + c_new,
+    written as one lerp; the normal is re-normalised."""
+    tot = c_old + c_new
+    out = torch.lerp(old, meas, c_new / tot)
+    out[CONF] = tot[0]
+    n = out[NRM]
+    n *= torch.rsqrt((n * n).sum(0, keepdim=True).clamp_min(1e-24))
+    return out
 
 
-def remove_unstable(surfels: SurfelMap, frame: int, confidence_stable: float, window: int) -> torch.Tensor | None:
-    """Drop surfels still below ``confidence_stable`` more than ``window`` frames after their creation.
-    Returns the old->new index map, or None when nothing was removed."""
+def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, assoc: Association, pred: Prediction,
+         T_map_cam: torch.Tensor, frame: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Apply Eqs. 16-19, append unmatched pixels as new surfels. ``colors`` (3,H,W) float 0..255.
+    Returns the model's vertex/normal maps (camera frame) after fusion, the prediction for the next frame."""
+    _, h, w = new.vertex.shape
+    R, t = T_map_cam[:3, :3], T_map_cam[:3, 3:4]
+    conf = new.confidence.reshape(1, -1)
+    meas = torch.cat([R @ new.vertex.reshape(3, -1) + t, R @ new.normal.reshape(3, -1), colors.reshape(3, -1),
+                      new.radius.reshape(1, -1), conf])                                # (11, HW) map frame
+    # --- centre matches: one-to-one, pixel-aligned ---
+    c_old = pred.attrs[CONF:CONF + 1]
+    upd = _average(pred.attrs, c_old, meas, conf)
+    cpix = torch.nonzero(assoc.centre.view(-1)).squeeze(1)
+    if cpix.numel():
+        surfels.scatter(pred.index.view(-1).index_select(0, cpix), upd.index_select(1, cpix), frame)
+    # --- neighbour matches of surfels that got no centre match this frame: averaged together ---
+    if assoc.nb_pixels.numel():
+        free = surfels.timestamp.index_select(0, assoc.nb_index) != frame
+        pix, j = assoc.nb_pixels[free], assoc.nb_index[free]
+        if pix.numel():
+            wm = meas.index_select(1, pix)
+            wm[:CONF] *= wm[CONF:CONF + 1]
+            acc = surfels.scratch()
+            acc.index_add_(1, j, wm)
+            sums = acc.index_select(1, j)                      # rows 0..9: sum c_t x_t, row 10: sum c_t
+            acc.index_fill_(1, j, 0.0)
+            old = surfels.gather(j)
+            c_sum = sums[CONF:CONF + 1]
+            surfels.scatter(j, _average(old, old[CONF:CONF + 1], sums / c_sum, c_sum), frame)
+    # --- new surfels ---
+    upix = torch.nonzero(assoc.unmatched.view(-1)).squeeze(1)
+    if upix.numel():
+        surfels.append(meas.index_select(1, upix),
+                       torch.full((2, int(upix.numel())), frame, dtype=torch.int64, device=meas.device))
+    # --- the model seen from this pose after fusion ---
+    Rt = R.T
+    vc = (Rt @ (upd[POS] - t)).view(3, h, w)
+    nc = (Rt @ upd[NRM]).view(3, h, w)
+    c = assoc.centre[None]
+    use_meas = (assoc.unmatched | (new.valid & ~assoc.centre & ~pred.valid))[None]
+    vert = torch.where(c, vc, torch.where(use_meas, new.vertex, pred.vertex))
+    nrm = torch.where(c, nc, torch.where(use_meas, new.normal, pred.normal))
+    return vert, nrm
+
+
+def remove_unstable(surfels: SurfelMap, frame: int, confidence_stable: float, window: int) -> bool:
+    """Drop surfels still below ``confidence_stable`` more than ``window`` frames after their creation."""
     if len(surfels) == 0:
-        return None
+        return False
     drop = (surfels.confidence < confidence_stable) & (frame - surfels.created > window)
     if not bool(drop.any()):
-        return None
-    return surfels.keep(~drop)
+        return False
+    surfels.keep(~drop)
+    return True
+

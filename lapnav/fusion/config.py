@@ -12,6 +12,8 @@ from dataclasses import dataclass
 @dataclass
 class FusionConfig:
     device: str = "cpu"                  # torch device of all per-pixel work ("cpu", "cuda", "cuda:0")
+    cpu_threads: int = 1                 # torch intra-op threads while fusing on CPU (0 = leave torch's setting;
+                                         # 1 is fastest on a shared/busy CPU, restored after each frame)
     min_depth: float = 0.01              # m: depths below are treated as invalid
     max_depth: float = 0.30              # m: depths above are treated as invalid
     # --- new surfels (paper Eqs. 10-12) ---
@@ -21,7 +23,9 @@ class FusionConfig:
     # --- odometry (paper Eqs. 12-14): frame-to-model ICP + photometric Gauss-Newton, coarse to fine ---
     w_photo: float = 1.0                 # weight of E_photo against E_geo (both whitened by robust scale), 0..10
     pyramid_levels: int = 3              # number of pyramid levels (level 0 = full resolution)
-    iterations: tuple = (3, 5, 8)        # Gauss-Newton iterations per level, finest first
+    iterations: tuple = (3, 4, 6)        # Gauss-Newton iterations per level (at most), finest first
+    stop_translation: float = 1e-6       # m: a level stops when an update moves less than this ...
+    stop_rotation: float = 1e-5          # rad: ... and rotates less than this
     finest_stride: int = 2               # pixel stride used at level 0 (1 = every pixel; 2 = every 4th)
     icp_max_distance: float = 0.005      # m: projective correspondence rejected beyond this point distance
     icp_max_angle: float = 0.6           # rad: correspondence rejected beyond this normal angle
@@ -38,6 +42,7 @@ class FusionConfig:
     gamma_theta: float = 0.5             # rad: normal angle below which a model surfel may match
     confidence_stable: float = 2.0       # surfels with confidence >= this are "stable" (exported, kept)
     unstable_window: int = 20            # frames: unstable surfels older than this (since creation) are removed
+    prune_period: int = 5                # frames between removals of unstable surfels (compaction costs O(N))
     # --- keyframes for localization ---
     keyframe_translation: float = 0.001  # m: a tracked frame that moved this far from the last keyframe is kept
     keyframe_rotation: float = 0.0175    # rad (1 deg): ... or rotated this much

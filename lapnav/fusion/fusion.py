@@ -27,7 +27,7 @@ from .association import associate, fuse, remove_unstable
 from .config import FusionConfig
 from .keyframes import KeyframeSelector
 from .odometry import motion_size, track
-from .prediction import downsample, prediction_from_index, render_index
+from .prediction import downsample, render
 from .pyramid import PyramidBuilder, intensity
 from .surfel_init import confidence_map, surfels_from_depth
 from .surfel_map import SurfelMap
@@ -97,7 +97,19 @@ class Fusion:
                            (time.perf_counter() - t0) * 1e3)
 
     def process(self, depth: np.ndarray, image: np.ndarray, stamp: float) -> TrackResult:
+        """Track and fuse one frame: depth (H,W) float32 metres (NaN = invalid), image (H,W,3) uint8 RGB (or
+        (H,W) mono) rectified left, stamp seconds (strictly increasing)."""
         t0 = time.perf_counter()
+        threads = torch.get_num_threads()
+        if self.device.type == "cpu" and self.cfg.cpu_threads > 0:
+            torch.set_num_threads(self.cfg.cpu_threads)
+        try:
+            with torch.inference_mode():
+                return self._process(depth, image, stamp, t0)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _process(self, depth: np.ndarray, image: np.ndarray, stamp: float, t0: float) -> TrackResult:
         cfg = self.cfg
         depth = np.asarray(depth)
         image = np.asarray(image)
@@ -124,7 +136,7 @@ class Fusion:
         new = surfels_from_depth(d, self.pyr.K[0], self.pyr.rays[0], self._conf0, cfg.max_depth_jump,
                                  cfg.min_normal_z)
         levels = self.pyr.build(d, intensity(rgb), new.vertex, new.normal, new.valid)
-        colors = torch.as_tensor(rgb, device=self.device).float()
+        colors = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1).float()
 
         if not self.initialised:
             self._T_map_prev = np.eye(4)
@@ -153,21 +165,17 @@ class Fusion:
         return self._result(stamp, t0, True, True, "ok", odo.inlier_fraction, odo.residual)
 
     def _integrate(self, new, levels, colors, T_map_cam: np.ndarray, stamp: float, rgb: np.ndarray) -> None:
-        """Associate + fuse the frame at pose T_map_cam, prune, and prepare the prediction for the next frame."""
+        """Associate + fuse the frame at pose T_map_cam, prune, and keep the model's view for the next frame."""
         cfg = self.cfg
         self._frame += 1
         T_mc = torch.as_tensor(T_map_cam, dtype=torch.float32, device=self.device)
         T_cm = torch.as_tensor(inv_T(T_map_cam), dtype=torch.float32, device=self.device)
-        index = render_index(self.surfels, T_cm, self.pyr.K[0], self.height, self.width, cfg.min_depth)
-        pred = prediction_from_index(self.surfels, index, T_cm)
-        vv, uu, match = associate(new, pred, cfg.gamma_depth, cfg.gamma_theta)
-        owner = fuse(self.surfels, new, colors, vv, uu, match, T_mc, self._frame)
-        index[vv, uu] = owner
-        remap = remove_unstable(self.surfels, self._frame, cfg.confidence_stable, cfg.unstable_window)
-        if remap is not None:
-            index = torch.where(index >= 0, remap[index.clamp_min(0)], index)
-        pred0 = prediction_from_index(self.surfels, index, T_cm)
-        preds = [(pred0.vertex, pred0.normal)]
+        pred = render(self.surfels, T_cm, self.pyr.K[0], self.height, self.width, cfg.min_depth)
+        assoc = associate(new, pred, cfg.gamma_depth, cfg.gamma_theta)
+        vert, nrm = fuse(self.surfels, new, colors, assoc, pred, T_mc, self._frame)
+        if self._frame % cfg.prune_period == 0:
+            remove_unstable(self.surfels, self._frame, cfg.confidence_stable, cfg.unstable_window)
+        preds = [(vert, nrm)]
         for _ in range(1, cfg.pyramid_levels):
             preds.append(downsample(*preds[-1]))
         self._prev_pred = preds
@@ -186,9 +194,13 @@ class Fusion:
         def np_(t, dt):
             return t[keep].cpu().numpy().astype(dt)
 
-        return {"positions": np_(s.positions, np.float32), "normals": np_(s.normals, np.float32),
-                "colors": np_(s.colors.round().clamp(0, 255), np.uint8), "radius": np_(s.radius, np.float32),
-                "confidence": np_(s.confidence, np.float32), "timestamp": np_(s.timestamp, np.float32)}
+        def rows(t):
+            return t[:, keep].T.cpu().numpy()
+
+        return {"positions": rows(s.positions).astype(np.float32), "normals": rows(s.normals).astype(np.float32),
+                "colors": rows(s.colors.round().clamp(0, 255)).astype(np.uint8),
+                "radius": np_(s.radius, np.float32), "confidence": np_(s.confidence, np.float32),
+                "timestamp": np_(s.timestamp, np.float32)}
 
     def to_map_data(self) -> MapData:
         """Stable surfels (confidence >= confidence_stable) + keyframes, ready for lapnav.mapdir.write_map."""

@@ -1,16 +1,18 @@
 """Frame-to-model odometry: point-to-plane ICP + photometric error, Gauss-Newton on SE(3), coarse to fine.
 
-Minimises over the pose ``T_prev_cur`` (current camera in the previous camera frame)
+Minimises over the pose ``T_prev_cur`` (current camera in the previous camera frame; the paper's Delta_T^-1)
 
     E = sum_geo rho((T v_t - v')·n' / s_geo) + w_photo * sum_photo rho((L_{t-1}(pi(T v_t)) - L_t(p)) / s_photo)
 
 * geometric term (paper Eq. 12): v_t the current vertex map, (v', n') the model rendered at the previous pose,
-  looked up by projective association; correspondences farther than ``icp_max_distance`` or with normals more
-  than ``icp_max_angle`` apart are rejected;
+  found by projective association; pairs farther apart than ``icp_max_distance`` or with normals more than
+  ``icp_max_angle`` apart are rejected;
 * photometric term (paper Eq. 13): intensity of the previous left image, bilinear, at the reprojection of v_t;
-* rho = Huber; each term is whitened by a robust (MAD) estimate of its residual scale at every iteration, so the
-  two terms are unit-free and ``w_photo`` (paper: 1, range 0-10) is their relative weight;
-* updates are left-multiplicative, T <- exp(xi) T, with xi = (v, w) solved from the 6x6 normal equations.
+* rho = Huber; each term is whitened by a robust (MAD) estimate of its residual scale (at the first iteration of
+  each level), so both are unit-free and ``w_photo`` (paper: 1, range 0-10) is their relative weight;
+* updates are left-multiplicative, T <- exp(xi) T, xi = (v, w) from the 6x6 normal equations (in float64).
+
+All per-point work is on (3,M)/(6,M) tensors with validity as zero weights (no compaction inside the loop).
 """
 from __future__ import annotations
 
@@ -26,13 +28,12 @@ from .config import FusionConfig
 
 @dataclass
 class Level:
-    """One pyramid level of a frame."""
+    """One pyramid level of a frame (channel-first maps)."""
     K: torch.Tensor            # (3,3) float32
-    vertex: torch.Tensor       # (H,W,3) camera frame, NaN invalid
-    normal: torch.Tensor       # (H,W,3)
+    vertex: torch.Tensor       # (3,H,W) camera frame
+    normal: torch.Tensor       # (3,H,W)
     valid: torch.Tensor        # (H,W) bool
-    intensity: torch.Tensor    # (H,W) float32 0..1
-    grad: torch.Tensor         # (3,H,W): intensity, d/du, d/dv (for bilinear sampling as the previous frame)
+    grad: torch.Tensor         # (3,H,W): intensity 0..1, d/du, d/dv (sampled when this frame is the previous one)
 
 
 @dataclass
@@ -44,8 +45,9 @@ class OdometryResult:
     iterations: int
 
 
-def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return torch.linalg.cross(a, b, dim=-1)
+def cross_rows(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Row-wise cross product of (3,M) tensors."""
+    return torch.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _huber(r_white: torch.Tensor, k: float) -> torch.Tensor:
@@ -53,20 +55,19 @@ def _huber(r_white: torch.Tensor, k: float) -> torch.Tensor:
     return torch.where(a <= k, torch.ones_like(a), k / a.clamp_min(1e-12))
 
 
-def _mad_scale(r: torch.Tensor, floor: float) -> float:
-    if r.numel() == 0:
-        return floor
-    return max(float(1.4826 * r.abs().median()), floor)
+def _mad_scale(r: torch.Tensor, ok: torch.Tensor, floor: float, step: int = 4) -> float:
+    """1.4826 * median |r| over ``ok`` (from every ``step``-th sample: the scale needs no more)."""
+    med = torch.nanmedian(torch.where(ok[::step], r[::step].abs(), float("nan")))
+    s = float(1.4826 * med)
+    return s if s > floor else floor
 
 
-def _sample_points(level: Level, stride: int):
-    valid = level.valid
+def _sample_index(valid: torch.Tensor, stride: int) -> torch.Tensor:
     if stride > 1:
         sub = torch.zeros_like(valid)
         sub[::stride, ::stride] = True
         valid = valid & sub
-    vv, uu = torch.nonzero(valid, as_tuple=True)
-    return level.vertex[vv, uu], level.normal[vv, uu], level.intensity[vv, uu]
+    return torch.nonzero(valid.view(-1)).squeeze(1)
 
 
 def track(cur: list[Level], prev_pred: list[tuple[torch.Tensor, torch.Tensor]], prev: list[Level],
@@ -75,65 +76,68 @@ def track(cur: list[Level], prev_pred: list[tuple[torch.Tensor, torch.Tensor]], 
     (vertex, normal) at the previous pose per level."""
     T = np.asarray(T_init, dtype=np.float64).copy()
     cos_max = float(np.cos(cfg.icp_max_angle))
+    dmax2 = cfg.icp_max_distance ** 2
     dev = cur[0].vertex.device
-    stats = (0.0, float("inf"), float("inf"))
+    stats = (0.0, float("inf"), float("nan"))
     total_iters = 0
     for lvl in reversed(range(cfg.pyramid_levels)):
-        c, pv, pl = cur[lvl], prev_pred[lvl], prev[lvl]
-        pts, nrm, inten = _sample_points(c, cfg.finest_stride if lvl == 0 else 1)
-        m = int(pts.shape[0])
+        c, (pv, pn), pl = cur[lvl], prev_pred[lvl], prev[lvl]
+        sel = _sample_index(c.valid, cfg.finest_stride if lvl == 0 else 1)
+        m = int(sel.numel())
         if m < 6:
             continue
-        h, w = pv[0].shape[:2]
-        fx, fy, cx, cy = (float(c.K[0, 0]), float(c.K[1, 1]), float(c.K[0, 2]), float(c.K[1, 2]))
-        ref_v = pv[0].reshape(-1, 3)
-        ref_n = pv[1].reshape(-1, 3)
-        grad = pl.grad[None]
+        pts = c.vertex.reshape(3, -1).index_select(1, sel)
+        nrm = c.normal.reshape(3, -1).index_select(1, sel)
+        inten = c.grad[0].reshape(-1).index_select(0, sel)
+        h, w = pv.shape[1:]
         gh, gw = pl.grad.shape[1:]
-        for it in range(cfg.iterations[lvl]):
+        fx, fy, cx, cy = (float(c.K[0, 0]), float(c.K[1, 1]), float(c.K[0, 2]), float(c.K[1, 2]))
+        ref = torch.cat([pv.reshape(3, -1), pn.reshape(3, -1)])                      # (6, h*w)
+        grad = pl.grad[None]
+        sg = sp = None                  # robust scales, estimated at the first iteration of each level
+        for _ in range(cfg.iterations[lvl]):
             Tt = torch.as_tensor(T, dtype=torch.float32, device=dev)
-            R, t = Tt[:3, :3], Tt[:3, 3]
-            p = pts @ R.T + t
-            z = p[:, 2].clamp_min(1e-6)
-            uf = p[:, 0] / z * fx + cx
-            vf = p[:, 1] / z * fy + cy
+            R, t = Tt[:3, :3], Tt[:3, 3:4]
+            p = R @ pts + t
+            iz = 1.0 / p[2].clamp_min(1e-6)
+            uf = p[0] * iz * fx + cx
+            vf = p[1] * iz * fy + cy
+            front = p[2] > 1e-6
             # --- geometric: projective association with the model prediction ---
-            ui, vi = torch.round(uf).long(), torch.round(vf).long()
-            inb = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h) & (p[:, 2] > 1e-6)
-            flat = (vi.clamp(0, h - 1) * w + ui.clamp(0, w - 1))
-            q = ref_v[flat]
-            qn = ref_n[flat]
+            ui, vi = torch.round(uf), torch.round(vf)
+            inb = front & (ui >= 0) & (ui <= w - 1) & (vi >= 0) & (vi <= h - 1)
+            flat = torch.where(inb, vi * w + ui, torch.zeros_like(ui)).long()
+            g = ref.index_select(1, flat)
+            q, qn = g[:3], g[3:]
             d = p - q
-            ok = inb & torch.isfinite(q[:, 0]) & ((d * d).sum(1) < cfg.icp_max_distance ** 2) \
-                & ((qn * (nrm @ R.T)).sum(1) > cos_max)
-            gi = torch.nonzero(ok).squeeze(1)
-            rg = (d[gi] * qn[gi]).sum(1)
-            Jg = torch.cat([qn[gi], _cross(p[gi], qn[gi])], 1)
-            sg = _mad_scale(rg, 1e-5)
-            wg = _huber(rg / sg, cfg.huber_k) / (sg * sg)
-            Hm = (Jg * wg[:, None]).T @ Jg
-            bv = (Jg * (wg * rg)[:, None]).sum(0)
+            ok = inb & (q[2] > 0) & ((d * d).sum(0) < dmax2) & ((qn * (R @ nrm)).sum(0) > cos_max)
+            rg = torch.where(ok, (d * qn).sum(0), 0.0)
+            Jg = torch.cat([qn, cross_rows(p, qn)])
+            sg = _mad_scale(rg, ok, 1e-5) if sg is None else sg
+            wg = torch.where(ok, _huber(rg / sg, cfg.huber_k), 0.0) / (sg * sg)
+            Hm = (Jg * wg) @ Jg.T
+            bv = Jg @ (wg * rg)
+            n_ok = int(ok.sum())
             # --- photometric: previous image at the reprojection ---
-            rp = torch.zeros(0, device=dev)
+            rp_rms = float("nan")
             if cfg.w_photo > 0:
-                inp = (uf >= 0) & (uf <= gw - 1) & (vf >= 0) & (vf <= gh - 1) & (p[:, 2] > 1e-6)
-                pi_ = torch.nonzero(inp).squeeze(1)
-                if pi_.numel() >= 6:
-                    grid = torch.stack([uf[pi_] * (2.0 / (gw - 1)) - 1.0, vf[pi_] * (2.0 / (gh - 1)) - 1.0], -1)
-                    s = F.grid_sample(grad, grid[None, None], mode="bilinear", align_corners=True)[0, :, 0]
-                    rp = s[0] - inten[pi_]
-                    pp, zz = p[pi_], z[pi_]
-                    gx, gy = s[1] * fx / zz, s[2] * fy / zz
-                    a = torch.stack([gx, gy, -(gx * pp[:, 0] + gy * pp[:, 1]) / zz], 1)
-                    Jp = torch.cat([a, _cross(pp, a)], 1)
-                    sp = _mad_scale(rp, 1e-3)
-                    wp = cfg.w_photo * _huber(rp / sp, cfg.huber_k) / (sp * sp)
-                    Hm = Hm + (Jp * wp[:, None]).T @ Jp
-                    bv = bv + (Jp * (wp * rp)[:, None]).sum(0)
+                inp = front & (uf >= 0) & (uf <= gw - 1) & (vf >= 0) & (vf <= gh - 1)
+                grid = torch.stack([uf * (2.0 / (gw - 1)) - 1.0, vf * (2.0 / (gh - 1)) - 1.0], -1)
+                s = F.grid_sample(grad, grid[None, None], mode="bilinear", padding_mode="border",
+                                  align_corners=True)[0, :, 0]
+                rp = torch.where(inp, s[0] - inten, 0.0)
+                gx, gy = s[1] * (fx * iz), s[2] * (fy * iz)
+                a = torch.stack([gx, gy, -(gx * p[0] + gy * p[1]) * iz])
+                Jp = torch.cat([a, cross_rows(p, a)])
+                sp = _mad_scale(rp, inp, 1e-3) if sp is None else sp
+                wp = torch.where(inp, _huber(rp / sp, cfg.huber_k), 0.0) * (cfg.w_photo / (sp * sp))
+                Hm = Hm + (Jp * wp) @ Jp.T
+                bv = bv + Jp @ (wp * rp)
+                n_p = int(inp.sum())
+                rp_rms = float(torch.sqrt((rp * rp).sum() / max(n_p, 1)))
             total_iters += 1
-            stats = (gi.numel() / m, float(torch.sqrt((rg * rg).mean())) if rg.numel() else float("inf"),
-                     float(torch.sqrt((rp * rp).mean())) if rp.numel() else float("nan"))
-            if gi.numel() < 6:
+            stats = (n_ok / m, float(torch.sqrt((rg * rg).sum() / n_ok)) if n_ok else float("inf"), rp_rms)
+            if n_ok < 6:
                 break
             H64 = Hm.double().cpu().numpy()
             b64 = bv.double().cpu().numpy()
@@ -145,7 +149,7 @@ def track(cur: list[Level], prev_pred: list[tuple[torch.Tensor, torch.Tensor]], 
             if not np.all(np.isfinite(xi)):
                 break
             T = exp_se3(xi) @ T
-            if np.linalg.norm(xi[:3]) < 1e-7 and np.linalg.norm(xi[3:]) < 1e-6:
+            if np.linalg.norm(xi[:3]) < cfg.stop_translation and np.linalg.norm(xi[3:]) < cfg.stop_rotation:
                 break
     return OdometryResult(T, stats[0], stats[1], stats[2], total_iters)
 

@@ -56,7 +56,7 @@ class PyramidBuilder:
             gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
             gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
             gt = torch.as_tensor(np.stack([g, gx, gy]), device=self.device)
-            out.append(Level(self.K[l], vert, nrm, ok, gt[0], gt))
+            out.append(Level(self.K[l], vert, nrm, ok, gt))
             if l + 1 < self.levels:
                 d = d[::2, ::2].contiguous()
                 g = cv2.pyrDown(g)

@@ -1,82 +1,121 @@
 """The surfel map: an unordered structure-of-arrays store with growing capacity (paper Sec. II-C).
 
 Every surfel has a position v and normal n (map frame), colour, radius r, confidence c, the frame index of its
-last update (``timestamp``) and of its creation (``created``). Arrays live on one torch device; capacity doubles
-when full so appending is amortised O(1) and no per-frame reallocation happens.
+last update (``timestamp``) and of its creation (``created``). Storage is literally structure-of-arrays: the float
+attributes are the 11 rows of one (11, capacity) tensor (x y z nx ny nz r g b radius confidence) and the frame
+indices the 2 rows of one (2, capacity) int64 tensor; the named fields are row views ((3,N) or (N,)). One column
+gather moves all attributes of a surfel, and capacity doubles when full, so appending is amortised O(1).
 """
 from __future__ import annotations
 
 import torch
 
-FIELDS = {  # name: (trailing shape, dtype)
-    "positions": ((3,), torch.float32),
-    "normals": ((3,), torch.float32),
-    "colors": ((3,), torch.float32),      # RGB 0..255 (kept as float so averages are exact)
-    "radius": ((), torch.float32),
-    "confidence": ((), torch.float32),
-    "timestamp": ((), torch.int64),       # frame index of the last update
-    "created": ((), torch.int64),         # frame index of creation
-}
+NUM_FLOAT = 11
+POS, NRM, COL, RAD, CONF = slice(0, 3), slice(3, 6), slice(6, 9), 9, 10
 
 
 class SurfelMap:
     def __init__(self, device: str | torch.device = "cpu", capacity: int = 65536):
         self.device = torch.device(device)
+        cap = max(int(capacity), 1)
         self._n = 0
-        self._cap = 0
-        self._data: dict[str, torch.Tensor] = {}
-        self._grow(max(int(capacity), 1))
+        self._f = torch.zeros((NUM_FLOAT, cap), dtype=torch.float32, device=self.device)
+        self._i = torch.zeros((2, cap), dtype=torch.int64, device=self.device)
+        self._acc: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self._n
 
     @property
     def capacity(self) -> int:
-        return self._cap
+        return int(self._f.shape[1])
+
+    # --- views of the live surfels (in-place changes update the map) ---
+    @property
+    def attrs(self) -> torch.Tensor:
+        """(11, N) float32 rows: x y z nx ny nz r g b (0..255) radius confidence."""
+        return self._f[:, :self._n]
+
+    @property
+    def frames(self) -> torch.Tensor:
+        """(2, N) int64 rows: timestamp (frame of the last update), created (frame of creation)."""
+        return self._i[:, :self._n]
+
+    @property
+    def positions(self) -> torch.Tensor:
+        return self._f[POS, :self._n]
+
+    @property
+    def normals(self) -> torch.Tensor:
+        return self._f[NRM, :self._n]
+
+    @property
+    def colors(self) -> torch.Tensor:
+        return self._f[COL, :self._n]
+
+    @property
+    def radius(self) -> torch.Tensor:
+        return self._f[RAD, :self._n]
+
+    @property
+    def confidence(self) -> torch.Tensor:
+        return self._f[CONF, :self._n]
+
+    @property
+    def timestamp(self) -> torch.Tensor:
+        return self._i[0, :self._n]
+
+    @property
+    def created(self) -> torch.Tensor:
+        return self._i[1, :self._n]
 
     def _grow(self, needed: int) -> None:
-        cap = max(self._cap, 1)
+        cap = self.capacity
+        if needed <= cap:
+            return
         while cap < needed:
             cap *= 2
-        if cap == self._cap:
-            return
-        for name, (shape, dtype) in FIELDS.items():
-            new = torch.zeros((cap, *shape), dtype=dtype, device=self.device)
-            if self._n:
-                new[:self._n] = self._data[name][:self._n]
-            self._data[name] = new
-        self._cap = cap
+        f = torch.zeros((NUM_FLOAT, cap), dtype=torch.float32, device=self.device)
+        i = torch.zeros((2, cap), dtype=torch.int64, device=self.device)
+        f[:, :self._n] = self._f[:, :self._n]
+        i[:, :self._n] = self._i[:, :self._n]
+        self._f, self._i = f, i
 
-    def __getattr__(self, name: str) -> torch.Tensor:
-        if name in FIELDS:
-            return self.__dict__["_data"][name][:self.__dict__["_n"]]
-        raise AttributeError(name)
-
-    def append(self, **values: torch.Tensor) -> torch.Tensor:
-        """Append surfels (every field given, first dims equal); returns the indices of the new surfels."""
-        missing = set(FIELDS) - set(values)
-        if missing:
-            raise ValueError(f"append needs every field, missing {sorted(missing)}")
-        m = int(values["positions"].shape[0])
+    def append(self, attrs: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        """Append surfels given as (11, M) attributes and (2, M) frame indices; returns their indices."""
+        m = int(attrs.shape[1])
+        if attrs.shape != (NUM_FLOAT, m) or frames.shape != (2, m):
+            raise ValueError(f"append needs ({NUM_FLOAT},M) attrs and (2,M) frames")
         start = self._n
         self._grow(start + m)
-        for name, (shape, dtype) in FIELDS.items():
-            self._data[name][start:start + m] = values[name].to(self.device, dtype)
+        self._f[:, start:start + m] = attrs
+        self._i[:, start:start + m] = frames
         self._n = start + m
         return torch.arange(start, start + m, device=self.device)
 
-    def keep(self, mask: torch.Tensor) -> torch.Tensor:
-        """Keep only surfels where ``mask`` (bool, len N); returns old->new index map (-1 = removed)."""
-        mask = mask.to(self.device)
-        remap = torch.full((self._n,), -1, dtype=torch.int64, device=self.device)
-        idx = torch.nonzero(mask).squeeze(1)
+    def keep(self, mask: torch.Tensor) -> None:
+        """Keep only the surfels where ``mask`` (bool, len N), in their order."""
+        idx = torch.nonzero(mask.to(self.device)).squeeze(1)
         m = int(idx.numel())
-        remap[idx] = torch.arange(m, device=self.device)
         if m != self._n:
-            for name in FIELDS:
-                self._data[name][:m] = self._data[name][idx]
+            self._f[:, :m] = self._f[:, :self._n].index_select(1, idx)
+            self._i[:, :m] = self._i[:, :self._n].index_select(1, idx)
             self._n = m
-        return remap
+
+    def gather(self, index: torch.Tensor) -> torch.Tensor:
+        """(11, K) attributes of surfels ``index`` (K,) int64, all >= 0."""
+        return self._f.index_select(1, index)
+
+    def scatter(self, index: torch.Tensor, attrs: torch.Tensor, frame: int) -> None:
+        """Overwrite the attributes of surfels ``index`` (unique) and stamp them with ``frame``."""
+        self._f.index_copy_(1, index, attrs)
+        self._i[0].index_fill_(0, index, frame)
+
+    def scratch(self) -> torch.Tensor:
+        """A zeroed (11, capacity) accumulator; callers must re-zero the columns they touch."""
+        if self._acc is None or self._acc.shape[1] < self.capacity:
+            self._acc = torch.zeros((NUM_FLOAT, self.capacity), dtype=torch.float32, device=self.device)
+        return self._acc
 
     def clear(self) -> None:
         self._n = 0
