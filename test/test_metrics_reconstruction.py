@@ -100,3 +100,31 @@ def test_localization_needs_ground_truth_for_every_query():
     gt = np.array([make_T(), np.full((4, 4), np.nan)])
     with pytest.raises(ValueError, match="ground-truth"):
         localization_errors([make_T(), make_T()], gt)
+
+
+def test_icp_from_a_poor_start():
+    """~9 mm / 9 deg off: converges with the default gate on this surface, and with a coarse-to-fine schedule."""
+    gt = bumpy_surface(120)
+    T0 = exp_se3(np.r_[np.array([6.0, -5.0, 4.0]) * 1e-3, np.radians([5.0, -4.0, 6.0])])
+    for schedule in ((1.0,), (4.0, 2.0, 1.0)):
+        r = reconstruction_errors(gt, gt, T0, coarse_to_fine=schedule)
+        assert r["rmse_init_mm"] > 3 and r["rmse_mm"] < 1e-6, schedule
+
+
+def test_partial_ground_truth_coverage():
+    """The reconstruction covers the whole patch, the ground truth only x < 0 minus a round hole: after ICP the
+    covered part scores ~0, the rest is left out (coverage ~ the covered share), rmse_all_mm sees it all.
+    (A few points one grid step inside the hole's stair-cased rim stay in: hence ~0, not 0.)"""
+    full = bumpy_surface(120)
+    x, y = full[:, 0], full[:, 1]
+    hole = (x + 0.01) ** 2 + (y - 0.005) ** 2 < 0.004 ** 2
+    keep = (x < 0) & ~hole
+    gt = full[keep]
+    T0 = exp_se3([0.0008, -0.0005, 0.0006, 0.01, -0.008, 0.012])
+    r = reconstruction_errors(full, gt, T0)
+    assert r["rmse_mm"] < 0.05 * r["gt_spacing_mm"] and r["median_mm"] < 1e-3 and r["rmse_all_mm"] > 3
+    assert r["coverage"] == pytest.approx(keep.mean(), abs=0.005)
+    assert r["gt_spacing_mm"] == pytest.approx(40 / 119, rel=0.01)
+    assert np.allclose(np.array(r["T_world_map_refined"]), np.eye(4), atol=1e-6)
+    r_all = reconstruction_errors(full, gt, np.eye(4), crop_to_gt=False, refine=False)
+    assert r_all["coverage"] == 1 and r_all["rmse_mm"] == pytest.approx(r["rmse_all_mm"], rel=1e-6)

@@ -5,7 +5,13 @@ then reports the RMSE of the remaining distances (Table "Quantitative evaluation
 initial registration is the trajectory alignment T_world_map (reconstruction frame ``map`` -> ``world``), the
 refinement is point-to-plane ICP (normals of the ground truth from its k nearest neighbours, correspondences
 closer than a gate that shrinks to ``max_corr_dist``), and the RMSE is over the nearest-neighbour distances of the reconstructed points
-to the ground-truth cloud (all of them, not only ICP inliers; a random subset of ``max_points`` when larger).
+to the ground-truth cloud (a random subset of ``max_points`` when larger), not only of the ICP inliers.
+
+A reconstruction usually covers more than its ground truth (a keyframe's depth map covers one view, with holes).
+With ``crop_to_gt`` the points outside the ground-truth coverage are left out of the RMSE (and of ICP): a point
+is outside when its nearest ground-truth point lies on the cloud's boundary (its up to 24 neighbours within 3
+sample spacings are lopsided) and the point sits beyond that boundary by more than half a spacing. ``coverage`` says
+which share of the points was scored; ``rmse_all_mm`` is the RMSE over every point.
 """
 from __future__ import annotations
 
@@ -28,6 +34,39 @@ def estimate_normals(pts: np.ndarray, tree: cKDTree, k: int = 10) -> np.ndarray:
     cov = np.einsum("nki,nkj->nij", nb, nb)
     _, vec = np.linalg.eigh(cov)
     return vec[:, :, 0]
+
+
+def sample_spacing(tree: cKDTree, rng: np.random.Generator, n: int = 5000) -> float:
+    """Median nearest-neighbour distance of the points in ``tree`` (from a random subset)."""
+    data = tree.data
+    sel = data if len(data) <= n else data[rng.choice(len(data), n, replace=False)]
+    d, _ = tree.query(sel, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def outside_coverage(p: np.ndarray, tree: cKDTree, nearest: np.ndarray, spacing: float,
+                     lopsided: float = 0.25) -> np.ndarray:
+    """(N,) bool: points ``p`` whose nearest cloud point (index ``nearest``) is on the cloud's boundary and
+    which lie beyond it (see the module doc)."""
+    out = np.zeros(len(p), dtype=bool)
+    uniq, inv = np.unique(nearest, return_inverse=True)
+    q = tree.data[uniq]
+    k = min(24, len(tree.data))
+    dist, idx = tree.query(q, k=k, distance_upper_bound=3.0 * spacing, workers=-1)
+    dist, idx = dist.reshape(len(q), k), idx.reshape(len(q), k)
+    ok = np.isfinite(dist)
+    nb = tree.data[np.where(ok, idx, 0)]
+    cnt = ok.sum(axis=1, keepdims=True)
+    offset = (nb * ok[..., None]).sum(axis=1) / cnt - q     # neighbourhood centroid minus the point
+    reach = np.where(ok, dist, 0).max(axis=1)               # radius of the neighbourhood actually used
+    boundary = (np.linalg.norm(offset, axis=1) > lopsided * np.maximum(reach, 1e-12)) & (cnt[:, 0] >= 4)
+    cand = boundary[inv]
+    if cand.any():
+        inward = offset[inv[cand]]
+        inward /= np.linalg.norm(inward, axis=1, keepdims=True)
+        beyond = -np.einsum("ij,ij->i", p[cand] - tree.data[nearest[cand]], inward)
+        out[cand] = beyond > 0.5 * spacing
+    return out
 
 
 def icp_point_to_plane(src: np.ndarray, tree: cKDTree, normals: np.ndarray, T_init: np.ndarray,
@@ -57,14 +96,17 @@ def icp_point_to_plane(src: np.ndarray, tree: cKDTree, normals: np.ndarray, T_in
 
 def reconstruction_errors(points, gt_points, T_world_map_init=None, max_corr_dist: float = 0.005,
                           max_points: int = 200000, refine: bool = True, max_iterations: int = 50,
-                          coarse_to_fine: tuple[float, ...] = (4.0, 2.0, 1.0), seed: int = 0,
-                          workers: int = -1) -> dict:
+                          coarse_to_fine: tuple[float, ...] = (1.0,), crop_to_gt: bool = True,
+                          seed: int = 0, workers: int = -1) -> dict:
     """RMSE (mm) of reconstructed ``points`` ((N,3), map frame, metres) against ``gt_points`` ((M,3), world),
     starting from ``T_world_map_init`` (4x4; identity when None) and, when ``refine``, refined by ICP run with
-    correspondence gates ``coarse_to_fine`` × ``max_corr_dist`` in turn (up to ``max_iterations`` each).
+    correspondence gates ``coarse_to_fine`` × ``max_corr_dist`` in turn (up to ``max_iterations`` each; e.g.
+    (4, 2, 1) for a poor start, at the risk of pulling reconstruction parts outside the GT coverage in).
 
     Returns {rmse_mm, points (N), gt_points (M), T_world_map_refined (4x4 nested lists), rmse_init_mm (before
-    ICP), median_mm, inlier_ratio (share of points within ``max_corr_dist`` after refinement), icp_iterations}.
+    ICP), rmse_all_mm (no cropping), median_mm, coverage, points_scored, inlier_ratio (share of the scored points
+    within ``max_corr_dist``), gt_spacing_mm, icp_iterations}; rmse_mm, median_mm and inlier_ratio are over the
+    scored points (all when not ``crop_to_gt``).
     ``workers``: threads for the nearest-neighbour queries (-1 = all cores). Cost grows with the GT density
     times the squared error (a kd-tree must rule out every GT point nearer than the found one): ~1M GT points
     at 0.04 mm spacing vs 200k points 0.5 mm off took ~8 s on a loaded 2-core machine; lower ``max_points``
@@ -81,19 +123,39 @@ def reconstruction_errors(points, gt_points, T_world_map_init=None, max_corr_dis
     T0 = np.eye(4) if T_world_map_init is None else np.asarray(T_world_map_init, dtype=np.float64).reshape(4, 4)
     rng = np.random.default_rng(seed)
     full_tree = cKDTree(gt, balanced_tree=False)
+    spacing = sample_spacing(full_tree, rng)
     eval_pts = _subsample(pts, max_points, rng)
-    d0, _ = full_tree.query(transform_points(T0, eval_pts), workers=workers)
+
+    def score(T):
+        p = transform_points(T, eval_pts)
+        d, j = full_tree.query(p, workers=workers)
+        inside = ~outside_coverage(p, full_tree, j, spacing) if crop_to_gt else np.ones(len(p), dtype=bool)
+        return d, inside
+
+    d0, in0 = score(T0)
     T, iters = T0, 0
     if refine:
         gt_s = _subsample(gt, max_points, rng)
         tree = full_tree if len(gt_s) == len(gt) else cKDTree(gt_s, balanced_tree=False)
         normals = estimate_normals(gt_s, tree)
-        src = _subsample(eval_pts, max_points // 2, rng)
-        for f in coarse_to_fine:                        # wide gates first: tolerates a few mm of start error
-            T, it, _ = icp_point_to_plane(src, tree, normals, T, f * max_corr_dist, max_iterations=max_iterations)
-            iters += it
-    d, _ = full_tree.query(transform_points(T, eval_pts), workers=workers)
-    return {"rmse_mm": float(np.sqrt(np.mean(d ** 2)) * 1e3), "points": int(n_pts), "gt_points": int(n_gt),
-            "T_world_map_refined": T.tolist(), "rmse_init_mm": float(np.sqrt(np.mean(d0 ** 2)) * 1e3),
-            "median_mm": float(np.median(d) * 1e3), "inlier_ratio": float(np.mean(d <= max_corr_dist)),
+        inside = in0
+        for _round in range(2 if crop_to_gt else 1):      # crop at the start pose, refine, crop again, refine
+            src = _subsample(eval_pts[inside] if inside.sum() >= 10 else eval_pts, max_points // 2, rng)
+            for f in coarse_to_fine:
+                T, it, _ = icp_point_to_plane(src, tree, normals, T, f * max_corr_dist,
+                                              max_iterations=max_iterations)
+                iters += it
+            if crop_to_gt and _round == 0:
+                inside = score(T)[1]
+    d, inside = score(T)
+    if not inside.any():
+        raise ValueError("reconstruction_errors: no reconstructed point lies over the ground-truth surface "
+                         "(bad alignment?)")
+    rmse = lambda x: float(np.sqrt(np.mean(x ** 2)) * 1e3)  # noqa: E731
+    di = d[inside]
+    return {"rmse_mm": rmse(di), "points": int(n_pts), "gt_points": int(n_gt),
+            "T_world_map_refined": T.tolist(), "rmse_init_mm": rmse(d0[in0]) if in0.any() else float("nan"),
+            "rmse_all_mm": rmse(d), "median_mm": float(np.median(di) * 1e3),
+            "coverage": float(inside.mean()), "points_scored": int(inside.sum()),
+            "inlier_ratio": float(np.mean(di <= max_corr_dist)), "gt_spacing_mm": spacing * 1e3,
             "icp_iterations": int(iters)}
