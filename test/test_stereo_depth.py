@@ -210,3 +210,24 @@ def test_params_yaml_matches_config():
     doc = yaml.safe_load((PARAMS_DIR / "rectify.yaml").read_text())
     assert set(doc["rectify_node"]["ros__parameters"]) == {f.name for f in dataclasses.fields(RectifyConfig)}
     assert load_config(RectifyConfig, "rectify.yaml", "rectify_node") == RectifyConfig()
+
+
+def test_depth_on_simulated_laparoscope_frame():
+    """lapnav.sim's rendered tissue (exact GT depth): small disparity error, depth RMSE of the confident
+    pixels small, and confidence tells the bad pixels (left border band) apart."""
+    sim = pytest.importorskip("lapnav.sim")
+    seq = sim.simulate(sim.SimConfig(width=480, height=384, frames=1, motion="follow", seed=3))
+    cam, fr = seq.camera, seq.frames[0]
+    res = DepthEstimator(DepthConfig()).compute(fr.left, fr.right, cam)
+    has_gt = np.isfinite(fr.gt_depth)
+    gt_disp = cam.fx * cam.baseline / fr.gt_depth
+    err = np.abs(res.disparity - gt_disp)[has_gt]
+    assert np.isfinite(res.depth)[has_gt].mean() > 0.98
+    assert err.mean() < 0.35 and np.mean(err > 1) < 0.02
+    conf = res.confidence[has_gt]
+    sure = conf > 0.5
+    assert sure.mean() > 0.85
+    assert np.mean(err[sure] > 1) < 0.5 * np.mean(err > 1) + 1e-4
+    e_mm = (res.depth - fr.gt_depth)[has_gt][sure] * 1e3
+    px_mm = 1e3 * float(np.nanmedian(fr.gt_depth)) ** 2 / (cam.fx * cam.baseline)
+    assert np.sqrt(np.mean(e_mm ** 2)) < 0.5 * px_mm

@@ -15,7 +15,12 @@ Steps (each measured in bench/README-style EPE tables of the report; see ``lapna
 6. an edge-preserving bilateral smoothing (range sigma ``sgbm_smooth_range`` px) of the disparity.
 
 Confidence per pixel in [0, 1]: answered pixels 1/(1 + local disparity spread in px, 3x3), filled pixels
-``fill_confidence · exp(-distance to an answer / fill_confidence_scale)``, unfilled holes 0.
+``fill_confidence · exp(-distance to an answer / fill_confidence_scale)``, unfilled holes 0; in the left
+border band x < median disparity (likely out of the right view) it is scaled down linearly to 0 at x = 0.
+
+Known limit: in that band the matcher sometimes answers a wrong, smaller disparity for pixels that are out
+of the right view (their match falls just inside the right image); the scanline fill can then spread that
+value over the band.  It shows in the band only and carries a low confidence there.
 """
 from __future__ import annotations
 
@@ -119,6 +124,15 @@ class SgbmBackend:
             f = fill_holes(d, c.fill_max_jump, c.fill_max_hole)
             d = f.disparity
             conf[f.filled] = c.fill_confidence * np.exp(-f.distance[f.filled] / c.fill_confidence_scale)
+        sub = d[::4, ::4]
+        sub = sub[np.isfinite(sub)]
+        if sub.size:
+            # left border band: a pixel at x < the scene's disparity is likely out of the right view, and
+            # what the matcher answers there is often a wrong, smaller disparity: confidence falls to 0 at x = 0
+            d_typ = float(np.median(sub))
+            band = int(min(w, math.ceil(d_typ)))
+            if band > 0:
+                conf[:, :band] *= (np.arange(band, dtype=np.float32) / np.float32(d_typ))[None, :]
         if c.sgbm_smooth_range > 0:
             d = smooth_disparity(d, c.sgbm_smooth_range)
         return d, conf
@@ -132,8 +146,7 @@ def smooth_disparity(d: np.ndarray, range_px: float) -> np.ndarray:
     if holes.all():
         return d
     if holes.any():
-        from .filling import fill_holes as _fill
-        src = _fill(d).disparity                      # a finite stand-in so the filter never reads a NaN
+        src = fill_holes(d).disparity                      # a finite stand-in so the filter never reads a NaN
         src[holes] = src[holes] + np.float32(1e4)      # far outside the range kernel: no weight
     else:
         src = d
