@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..camera import CameraModel, StereoCamera
+from ..camera import StereoCamera
 from ..errors import InputError
 
 
@@ -35,12 +35,9 @@ class RectifyConfig:
 
 def rectified_camera(camera: StereoCamera) -> StereoCamera:
     """The camera of the rectified images: per side D = 0, R = I, K = P[:3, :3], same P."""
-    def one(c: CameraModel) -> CameraModel:
-        return CameraModel(c.width, c.height, c.P[:3, :3].copy(), np.zeros(5), np.eye(3), c.P.copy(),
-                           frame_id=c.frame_id)
     if camera.right is None:
         raise InputError("rectification needs both camera_infos (no right camera_info)")
-    return StereoCamera(one(camera.left), one(camera.right))
+    return camera.rectified_view()
 
 
 def calibration_key(camera: StereoCamera) -> str:
