@@ -54,8 +54,9 @@ def cast_rays(scene: TissueScene, T_world_cam: np.ndarray, dirs_cam: np.ndarray,
     T = np.asarray(T_world_cam, dtype=np.float64)
     R = T[:3, :3].astype(np.float32)
     c = T[:3, 3].astype(np.float32)
-    d = np.asarray(dirs_cam, np.float32).reshape(-1, 3) @ R.T
-    dx, dy, dz = d[:, 0].copy(), d[:, 1].copy(), d[:, 2].copy()
+    d = np.asarray(dirs_cam, np.float32).reshape(-1, 3)
+    a, b, w = d[:, 0], d[:, 1], d[:, 2]
+    dx, dy, dz = (R[k, 0] * a + R[k, 1] * b + R[k, 2] * w for k in range(3))   # R @ d (no BLAS threads)
     cx, cy, cz = (float(v) for v in c)
     inv = np.float32(1.0 / scene.texel)
     ok = dz > 1e-4
@@ -172,8 +173,8 @@ def shade(scene: TissueScene, points: np.ndarray, depth: np.ndarray, focal: floa
         sb = np.float32(scene.texel / scene.bump_texel)
         b = _remap(scene.bump, u0 * sb, v0 * sb)
         gx, gy = gx + b[:, 0], gy + b[:, 1]
-    nrm = np.stack([gx, gy, -np.ones_like(gx)], -1)
-    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    inv_n = 1 / np.sqrt(gx * gx + gy * gy + 1)
+    nx, ny, nz = gx * inv_n, gy * inv_n, -inv_n
     # filtered albedo: blend of the two pyramid levels around log2(footprint / texel)
     foot = np.where(valid, depth, 0).astype(np.float32) / np.float32(focal)
     with np.errstate(divide="ignore"):
@@ -194,19 +195,22 @@ def shade(scene: TissueScene, points: np.ndarray, depth: np.ndarray, focal: floa
             gs = np.float32(scene.texel / scene.grain_texel)
             grain = _remap(scene.grain, u0 * gs, v0 * gs, cv2.BORDER_WRAP)[:, 0]
             alb[:, :3] *= (1 + gw * grain)[:, None]
-    L = np.asarray(light, np.float32) - pz
-    dist = np.linalg.norm(L, axis=1)
-    L /= dist[:, None]
-    V = np.asarray(eye, np.float32) - pz
-    V /= np.linalg.norm(V, axis=1, keepdims=True)
-    ndl = np.maximum(np.einsum("ij,ij->i", nrm, L), 0)
-    Hv = L + V
-    Hv /= np.linalg.norm(Hv, axis=1, keepdims=True)
-    ndh = np.maximum(np.einsum("ij,ij->i", nrm, Hv), 0)
+    lx, ly, lz = (np.float32(a) - pz[:, i] for i, a in enumerate(np.asarray(light, float)))
+    d2 = lx * lx + ly * ly + lz * lz
+    inv_l = 1 / np.sqrt(d2)
+    lx, ly, lz = lx * inv_l, ly * inv_l, lz * inv_l
+    ex, ey, ez = (np.float32(a) - pz[:, i] for i, a in enumerate(np.asarray(eye, float)))
+    inv_e = 1 / np.sqrt(ex * ex + ey * ey + ez * ez)
+    hx, hy, hz = lx + ex * inv_e, ly + ey * inv_e, lz + ez * inv_e
+    ndl = np.maximum(nx * lx + ny * ly + nz * lz, 0)
+    ndh = np.maximum(nx * hx + ny * hy + nz * hz, 0) / np.sqrt(hx * hx + hy * hy + hz * hz)
     spec = np.float32(SPECULAR_K * specular) * alb[:, 3] * ndh ** np.float32(SHININESS) * (ndl > 0)
-    rgb = alb[:, :3] * (np.float32(AMBIENT) + np.float32(1 - AMBIENT) * ndl)[:, None] + spec[:, None]
+    shading = np.float32(AMBIENT) + np.float32(1 - AMBIENT) * ndl
     if light_ref is not None:
-        rgb *= ((np.float32(light_ref) / np.maximum(dist, 1e-6)) ** 2)[:, None]
+        fall = np.float32(light_ref) ** 2 / np.maximum(d2, np.float32(1e-12))
+        shading *= fall
+        spec *= fall
+    rgb = alb[:, :3] * shading[:, None] + spec[:, None]
     rgb[~valid] = 0
     return rgb.astype(np.float32)
 
@@ -250,7 +254,7 @@ def cast_image(scene: TissueScene, K: np.ndarray, T_world_cam: np.ndarray, width
         t_init = cv2.remap(np.where(np.isfinite(tc), tc, 0).astype(np.float32), u / coarse, v / coarse,
                            cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         t_init[t_init <= 0] = np.nan
-        return cast_rays(scene, T_world_cam, ray_directions(K, u, v).reshape(-1, 3), t_init, approx_iters=1)
+        return cast_rays(scene, T_world_cam, ray_directions(K, u, v).reshape(-1, 3), t_init, approx_iters=0)
     return cast_rays(scene, T_world_cam, ray_directions(K, u, v).reshape(-1, 3))
 
 

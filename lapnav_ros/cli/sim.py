@@ -1,0 +1,115 @@
+"""Render a synthetic stereo laparoscope sequence (textured tissue height field, SCARED-like rectified rig, the
+paper's motions) with exact ground truth (poses, depth, surface cloud) into a contract input bag (CONTRACT §1).
+
+The scene depends only on --seed; sequences of one seed with different --motion share the world frame, so a
+map of one can be queried with another. Photometric options (--gain-range, --gamma-range, --blur-max) make
+localization queries under changed illumination."""
+from __future__ import annotations
+
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from lapnav.errors import InputError
+from lapnav.sim import MOTIONS, SimConfig
+from lapnav.sim.sequence import iter_frames, prepare
+
+COMMAND = "sim"
+HELP = "synthetic stereo laparoscope sequence with full ground truth -> input bag"
+
+
+def add_arguments(p) -> None:
+    d = SimConfig()
+    p.add_argument("-o", "--output", required=True, metavar="OUT_BAG", help="bag directory to write")
+    p.add_argument("--motion", default=d.motion, choices=MOTIONS, help=f"camera motion (default {d.motion})")
+    p.add_argument("--frames", type=int, default=d.frames, help=f"number of frames (default {d.frames})")
+    p.add_argument("--seed", type=int, default=d.seed, help="scene seed (default 0)")
+    p.add_argument("--width", type=int, default=d.width, help=f"image width px (default {d.width})")
+    p.add_argument("--height", type=int, default=d.height, help=f"image height px (default {d.height})")
+    p.add_argument("--fps", type=float, default=d.fps, help=f"frame rate Hz (default {d.fps})")
+    p.add_argument("--baseline", type=float, default=d.baseline, help=f"stereo baseline m (default {d.baseline})")
+    p.add_argument("--gain-range", type=float, nargs=2, default=d.gain_range, metavar=("A", "B"),
+                   help="image gain drawn in [A, B] (default 1 1; queries: 0.7 1.3)")
+    p.add_argument("--gamma-range", type=float, nargs=2, default=d.gamma_range, metavar=("A", "B"),
+                   help="gamma drawn in [A, B] (default 1 1; queries: 0.8 1.2)")
+    p.add_argument("--blur-max", type=float, default=d.blur_sigma_max, metavar="SIGMA",
+                   help="Gaussian blur sigma px drawn in [0, SIGMA] (default 0)")
+    p.add_argument("--photometric", default=d.photometric, choices=("per_frame", "fixed"),
+                   help="draw gain/gamma/blur per frame or once for the sequence (default per_frame)")
+    p.add_argument("--noise", type=float, default=d.noise_sigma, metavar="SIGMA",
+                   help=f"sensor noise std in grey levels (default {d.noise_sigma})")
+    p.add_argument("--specular", type=float, default=d.specular, help="specular strength (0 = matte, default 1)")
+    p.add_argument("--compress", action="store_true",
+                   help="zstd-compress the MCAP chunks (smaller bag, still ros2 bag / rosbags readable)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT_BAG if it is an existing bag")
+
+
+def config_from_args(args) -> SimConfig:
+    return SimConfig(width=args.width, height=args.height, frames=args.frames, motion=args.motion, seed=args.seed,
+                     fps=args.fps, baseline=args.baseline, noise_sigma=args.noise,
+                     gain_range=tuple(args.gain_range), gamma_range=tuple(args.gamma_range),
+                     blur_sigma_max=args.blur_max, photometric=args.photometric, specular=args.specular)
+
+
+def _check_output(path: Path, overwrite: bool) -> None:
+    if not path.exists():
+        return
+    is_bag = path.is_dir() and (path / "metadata.yaml").is_file() and \
+        all(p.name == "metadata.yaml" or p.suffix in (".mcap", ".db3", ".zstd") for p in path.iterdir())
+    if not is_bag:
+        raise InputError(f"{path}: exists and is not a bag directory (refusing to replace it)")
+    if not overwrite:
+        raise InputError(f"{path}: bag exists (use --overwrite to replace it)")
+
+
+def run(args) -> int:
+    out = Path(args.output)
+    cfg = config_from_args(args)
+    _check_output(out, args.overwrite)
+    if out.exists():
+        shutil.rmtree(out)
+    from lapnav_ros.sequence import write_sequence_bag
+    t0 = time.monotonic()
+    scene, camera, poses, gt = prepare(cfg)
+    tty = sys.stderr.isatty()
+
+    def progress(i: int) -> None:
+        if tty or i == cfg.frames or i % 10 == 0:
+            line = f"lapnav sim: frame {i}/{cfg.frames} ({time.monotonic() - t0:.1f} s)"
+            print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+
+    target = out.with_name(out.name + ".tmp-uncompressed") if args.compress else out
+    if target.exists():
+        shutil.rmtree(target)
+    n = write_sequence_bag(target, camera, iter_frames(cfg, scene, camera, poses), gt, progress=progress)
+    if tty:
+        print(file=sys.stderr)
+    if args.compress:
+        try:
+            recompress(target, out)
+        finally:
+            shutil.rmtree(target, ignore_errors=True)
+    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    print(f"lapnav sim: wrote {out} ({n} frames {cfg.width}x{cfg.height}, motion {cfg.motion}, seed {cfg.seed}, "
+          f"{len(gt)} ground-truth points, {size / 1e6:.1f} MB)")
+    return 0
+
+
+def recompress(src: Path, dst: Path) -> None:
+    """Copy a bag message by message (bytes unchanged) into a bag with zstd-compressed MCAP chunks."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+
+    from lapnav_ros import bags
+    w = Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP)
+    w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    w.open()
+    try:
+        conns = {}
+        for topic, t_ns, (msgtype, data) in bags.read_messages(src, raw=True):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=bags.typestore())
+            w.write(conns[topic], t_ns, data)
+    finally:
+        w.close()
