@@ -92,3 +92,47 @@ def test_bad_input():
         r.rectify(img, img[..., 0], cam)
     with pytest.raises(ValueError):                             # load_config turns it into InputError
         RectifyConfig(interpolation="bicubic-ish")
+
+
+def test_rectify_real_chessboard_pairs(shared_data):
+    """Calibrate the 13 real chessboard pairs of shared/data (cv2.stereoCalibrate), rectify them with the
+    Rectifier: corresponding corners then lie on the same row (epipolar lines horizontal)."""
+    folder = shared_data / "chessboard_stereo"
+    pattern = (9, 6)
+    obj = np.zeros((54, 3), np.float32)
+    obj[:, :2] = np.mgrid[0:9, 0:6].T.reshape(-1, 2) * 0.025
+    pairs, pts_l, pts_r = [], [], []
+    for lp in sorted(folder.glob("left*.jpg")):
+        rp = folder / lp.name.replace("left", "right")
+        gl, gr = cv2.imread(str(lp), cv2.IMREAD_GRAYSCALE), cv2.imread(str(rp), cv2.IMREAD_GRAYSCALE)
+        ok_l, cl = cv2.findChessboardCorners(gl, pattern)
+        ok_r, cr = cv2.findChessboardCorners(gr, pattern)
+        if not (ok_l and ok_r):
+            continue
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
+        pts_l.append(cv2.cornerSubPix(gl, cl, (11, 11), (-1, -1), crit))
+        pts_r.append(cv2.cornerSubPix(gr, cr, (11, 11), (-1, -1), crit))
+        pairs.append((gl, gr))
+    assert len(pairs) >= 10
+    h, w = pairs[0][0].shape
+    objs = [obj] * len(pairs)
+    _, M1, D1, _, _ = cv2.calibrateCamera(objs, pts_l, (w, h), None, None)
+    _, M2, D2, _, _ = cv2.calibrateCamera(objs, pts_r, (w, h), None, None)
+    rms, M1, D1, M2, D2, R, T, _, _ = cv2.stereoCalibrate(objs, pts_l, pts_r, M1, D1, M2, D2, (w, h),
+                                                         flags=cv2.CALIB_FIX_INTRINSIC)
+    assert rms < 1.0
+    cam = StereoCamera.from_calibration(M1, D1, M2, D2, R, T, (w, h))
+    rect = Rectifier()
+    dy_raw, dy_rect = [], []
+    for (gl, gr), cl, cr in zip(pairs[:4], pts_l, pts_r):
+        rl, rr, rcam = rect.rectify(gl, gr, cam)
+        ok_l, ql = cv2.findChessboardCorners(rl, pattern)
+        ok_r, qr = cv2.findChessboardCorners(rr, pattern)
+        if ok_l and ok_r:
+            dy_rect.append(np.abs(ql.reshape(-1, 2)[:, 1] - qr.reshape(-1, 2)[:, 1]))
+            dy_raw.append(np.abs(cl.reshape(-1, 2)[:, 1] - cr.reshape(-1, 2)[:, 1]))
+    assert len(dy_rect) >= 3 and rect.misses == 1 and rect.hits == 3
+    print("median |dy| raw", np.median(np.concatenate(dy_raw)), "rectified", np.median(np.concatenate(dy_rect)))
+    assert np.median(np.concatenate(dy_rect)) < 0.5                 # rows agree to sub-pixel
+    assert np.median(np.concatenate(dy_rect)) < 0.3 * np.median(np.concatenate(dy_raw))
+    assert rcam.baseline == pytest.approx(float(np.linalg.norm(T)), rel=1e-6)
