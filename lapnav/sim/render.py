@@ -22,8 +22,8 @@ APPROX_ITERS = 4          # Newton steps on interpolated (cv2.remap) samples
 EXACT_ITERS = 2           # Newton steps on exact samples
 TOL_M = 5e-8              # |ray z - h| accepted as converged (float32 rounding of ~0.1 m is ~7e-9)
 AMBIENT = 0.12            # fraction of light that is not direction dependent
-SHININESS = 250.0          # Blinn-Phong exponent of the wet tissue
-SPECULAR_K = 1.5          # peak specular reflectance (times the wetness map and cfg.specular)
+SHININESS = 350.0          # Blinn-Phong exponent of the wet tissue
+SPECULAR_K = 1.2          # peak specular reflectance (times the wetness map and cfg.specular)
 DISPLAY_GAMMA = 1 / 2.2   # linear radiance -> image value
 GRAIN_GAIN = 0.06         # relative amplitude of the fine grain (only where the footprint resolves it)
 

@@ -184,7 +184,7 @@ def _albedo(rng: np.random.Generator, n: int, texel: float) -> np.ndarray:
     pale = np.clip(_smooth_noise(rng, lo, 22 * mm_lo) - 1.0, 0, 1)          # whitish (fat / fascia) patches
     purple = np.clip(_smooth_noise(rng, lo, 18 * mm_lo) - 0.9, 0, 1)
     contrast = 0.2 + 0.8 / (1 + np.exp(-2.5 * _smooth_noise(rng, lo, 25 * mm_lo)))  # low-contrast areas
-    wet = 0.5 + 0.5 * np.tanh(1.2 * _smooth_noise(rng, lo, 12 * mm_lo) + 0.4)
+    wet = 0.5 + 0.5 * np.tanh(1.5 * _smooth_noise(rng, lo, 10 * mm_lo) - 0.2)
     base = np.array([0.60, 0.20, 0.22], np.float32)
     rgb = base * (1 - dark[..., None]) + np.array([0.36, 0.05, 0.075], np.float32) * dark[..., None]
     rgb = rgb * (1 - 0.7 * pale[..., None]) + np.array([0.80, 0.52, 0.50], np.float32) * (0.7 * pale[..., None])
@@ -198,13 +198,12 @@ def _albedo(rng: np.random.Generator, n: int, texel: float) -> np.ndarray:
     contrast = low[..., 3]
     mottle *= contrast
     mottle *= np.float32(0.25)
-    mottle += np.float32(1.0)
     v = _vessels(rng, n, texel)
     v *= np.float32(0.35) + np.float32(0.65) * contrast
     out = np.empty((n, n, 4), np.uint8)
     vessel_col = (0.20, 0.012, 0.035)
-    for c in range(3):
-        ch = low[..., c] * mottle
+    for c, tint in enumerate((0.45, 1.0, 0.9)):      # mottling is mostly haemoglobin: red changes least
+        ch = low[..., c] * (np.float32(1.0) + np.float32(tint) * mottle)
         ch += (np.float32(vessel_col[c]) - ch) * v
         ch *= np.float32(255)
         out[..., c] = np.clip(ch, 0, 255).astype(np.uint8)
