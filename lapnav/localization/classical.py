@@ -39,20 +39,21 @@ class DenseSiftVLAD:
         d /= np.abs(d).sum(1, keepdims=True) + 1e-7
         return np.sqrt(d)
 
-    def fit(self, images, max_local: int = 200_000, seed: int = 0, progress=None) -> "DenseSiftVLAD":
+    def fit(self, images, codebook_images: int = 200, max_local: int = 200_000, seed: int = 0) -> np.ndarray:
+        """Codebook (k-means on dense RootSIFT of up to ``codebook_images`` images) and PCA-whitening (on the
+        VLADs of all ``images``); returns the teacher descriptors of ``images`` (N, dim)."""
         rng = np.random.default_rng(seed)
         images = list(images)
-        per = max(1, max_local // max(len(images), 1))
+        pick = rng.choice(len(images), min(codebook_images, len(images)), replace=False)
+        per = max(1, max_local // len(pick))
         sample = []
-        for i, im in enumerate(images):
-            d = self.local(im)
+        for i in pick:
+            d = self.local(images[i])
             sample.append(d[rng.choice(len(d), min(per, len(d)), replace=False)])
-            if progress:
-                progress("codebook", i + 1, len(images))
         sample = np.concatenate(sample).astype(np.float32)
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-4)
         cv2.setRNGSeed(seed)
-        _, _, centers = cv2.kmeans(sample, self.num_clusters, None, crit, 2, cv2.KMEANS_PP_CENTERS)
+        _, _, centers = cv2.kmeans(sample, self.num_clusters, None, crit, 1, cv2.KMEANS_PP_CENTERS)
         self.centroids = centers.astype(np.float32)
         raw = np.stack([self.vlad(im) for im in images])
         self.pca_mean = raw.mean(0)
@@ -61,14 +62,16 @@ class DenseSiftVLAD:
         self.pca_proj = (vt[:k].T / (s[:k] / np.sqrt(max(len(raw) - 1, 1)) + 1e-2)).astype(np.float32)
         if k < self.dim:   # fewer training images than dims: pad with zeros
             self.pca_proj = np.hstack([self.pca_proj, np.zeros((raw.shape[1], self.dim - k), np.float32)])
-        return self
+        y = (raw - self.pca_mean) @ self.pca_proj
+        return (y / (np.linalg.norm(y, axis=1, keepdims=True) + 1e-7)).astype(np.float32)
 
     def vlad(self, image: np.ndarray) -> np.ndarray:
         d = self.local(image)
         c = self.centroids
         assign = np.argmin((d ** 2).sum(1)[:, None] - 2 * d @ c.T + (c ** 2).sum(1)[None], axis=1)
-        v = np.zeros_like(c)
-        np.add.at(v, assign, d - c[assign])
+        onehot = np.zeros((len(d), len(c)), np.float32)
+        onehot[np.arange(len(d)), assign] = 1.0
+        v = onehot.T @ d - onehot.sum(0)[:, None] * c
         v /= np.linalg.norm(v, axis=1, keepdims=True) + 1e-7
         v = np.sign(v) * np.sqrt(np.abs(v))
         v = v.reshape(-1)

@@ -91,8 +91,17 @@ class StudentDescriptor:
     @torch.inference_mode()
     def describe(self, images, batch_size: int = 32) -> np.ndarray:
         images = list(images)
-        out = [self.net(self.batch(images[i:i + batch_size])).float().cpu().numpy()
-               for i in range(0, len(images), batch_size)]
+        # one image on a CPU: intra-op threads only add hand-off latency (and contend on a shared machine)
+        threads = torch.get_num_threads()
+        single = self.device.type == "cpu" and len(images) <= 2
+        if single:
+            torch.set_num_threads(1)
+        try:
+            out = [self.net(self.batch(images[i:i + batch_size])).float().cpu().numpy()
+                   for i in range(0, len(images), batch_size)]
+        finally:
+            if single:
+                torch.set_num_threads(threads)
         return np.concatenate(out) if out else np.zeros((0, self.dim), np.float32)
 
     def describe_one(self, image: np.ndarray) -> np.ndarray:

@@ -1,0 +1,156 @@
+"""Localization benchmark: a 500-frame 640x512 map, queries from the other motions with photometric changes.
+
+Measures (one run, same machine, so ratios are meaningful on a shared CPU):
+  * median localize time per query vs the baseline "brute-force ORB matching against every map frame + PnP";
+  * recall@(2 mm, 1.5 deg), success rate, false successes (wrong pose reported as success);
+  * retrieval alone (top-5 holds a map frame within 5 mm / 10 deg) for the distilled student, its VLAD teacher
+    and a tiny-image baseline, with the time per descriptor;
+  * the N = 3/5/10 ablation.
+Usage: python bench/bench_localize.py [--frames 500] [--queries 10] [-o out/bench_localize]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from lapnav.geometry import inv_T, rotation_angle  # noqa: E402
+from lapnav.localization import LocalizationConfig, Localizer, build_database  # noqa: E402
+from lapnav.localization.classical import DenseSiftVLAD, TinyImage  # noqa: E402
+from lapnav.localization.descriptor import DEFAULT_WEIGHTS  # noqa: E402
+from lapnav.localization.pnp import solve_pnp, verify_pose  # noqa: E402
+from lapnav.localization.reference_map import map_from_ground_truth  # noqa: E402
+from lapnav.localization.retrieval import Retriever  # noqa: E402
+from lapnav.mapdir import write_map  # noqa: E402
+from lapnav.metrics.localization import localization_errors  # noqa: E402
+
+
+def sequences(seed, frames, queries, width, height):
+    """(camera, map frames, query frames) from lapnav.sim when present, else the tests' scene generator."""
+    try:
+        from lapnav.sim import SimConfig, simulate
+        mk = lambda motion, n, photo: simulate(SimConfig(  # noqa: E731
+            width=width, height=height, frames=n, motion=motion, seed=seed,
+            **({"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2} if photo else {})))
+        m = mk("loop", frames, False)
+        q = [f for mo in ("zoom_in", "zoom_out", "follow") for f in mk(mo, queries, True).frames]
+        return "lapnav.sim", m.camera, m.frames, q
+    except ImportError:
+        sys.path.insert(0, str(ROOT / "test"))
+        import test_localization_scene as S
+        scene = S.Scene(seed)
+        cam, mf = S.sequence("loop", frames, seed, width, height, scene=scene)
+        rng = np.random.default_rng(seed + 1000)
+        q = [f for mo in ("zoom_in", "zoom_out", "follow")
+             for f in S.sequence(mo, queries, seed, width, height, photometric_rng=rng, scene=scene)[1]]
+        return "test scene generator", cam, mf, q
+
+
+def brute_force(loc: Localizer, image):
+    """Baseline: ORB matches against EVERY map frame, merged, one PnP RANSAC (no retrieval)."""
+    t0 = time.perf_counter()
+    q = loc.extractor.extract(image)
+    qi, xyz = loc._correspondences(q.descriptors, list(range(loc.db.num_frames)))
+    res = solve_pnp(xyz, q.keypoints[qi], loc.camera.K, loc.cfg.pnp_reprojection_px, loc.cfg.pnp_iterations)
+    ok = res.ok and verify_pose(res, loc.db.poses, loc.cfg.min_inliers, loc.cfg.min_inlier_ratio,
+                                loc.cfg.max_reprojection_px, loc.cfg.max_pose_distance, 180) == ""
+    return (res.T_map_cam if ok else None), (time.perf_counter() - t0) * 1000
+
+
+def near(T_query_map, poses, idx, dist=0.005, ang=10.0):
+    P = poses[idx]
+    d = np.linalg.norm(P[:, :3, 3] - T_query_map[:3, 3], axis=1)
+    a = np.degrees([rotation_angle(p[:3, :3].T @ T_query_map[:3, :3]) for p in P])
+    return bool(np.any((d < dist) & (a < ang)))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--frames", type=int, default=500)
+    ap.add_argument("--queries", type=int, default=10, help="per motion (3 motions)")
+    ap.add_argument("--baseline-queries", type=int, default=6)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=512)
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench_localize"))
+    a = ap.parse_args()
+    out = Path(a.output)
+    out.mkdir(parents=True, exist_ok=True)
+    t = time.time()
+    source, cam, mframes, qframes = sequences(a.seed, a.frames, a.queries, a.width, a.height)
+    print(f"rendered {len(mframes)} map + {len(qframes)} query frames from {source} ({time.time() - t:.0f} s)",
+          flush=True)
+    m = map_from_ground_truth(cam, mframes, stride=4, voxel=0.0005)
+    path = write_map(out / "map", m)
+    cfg = LocalizationConfig()
+    t = time.time()
+    build_database(path, cfg, force=True)
+    build_s = time.time() - t
+    loc = Localizer.load(path, cfg)
+    print(f"map: {m.num_surfels} surfels, {loc.db.num_frames} frames, {len(loc.db.kp_xy)} keypoints; "
+          f"database built in {build_s:.1f} s", flush=True)
+    T_map_world = inv_T(m.T_world_map)
+    gt = np.stack([f.gt_pose for f in qframes])
+    for f in qframes[:2]:
+        loc.localize(f.left)                       # warm-up
+    res = [loc.localize(f.left) for f in qframes]
+    times = np.array([r.elapsed_ms for r in res])
+    e = localization_errors([r.T_map_cam if r.success else None for r in res], gt, m.T_world_map)
+    wrong = sum(1 for r, te, re in zip(res, e["trans_err_mm"], e["rot_err_deg"])
+                if r.success and not (te < 2.0 and re < 1.5))
+    base = [brute_force(loc, f.left) for f in qframes[: a.baseline_queries]]
+    base_ms = np.array([b[1] for b in base])
+    ours_same = times[: a.baseline_queries]
+    # retrieval table
+    teacher_path = DEFAULT_WEIGHTS.with_name("descriptor_teacher.pt")
+    methods = {"student (distilled NetVLAD)": loc.descriptor}
+    if teacher_path.is_file():
+        methods["teacher (dense RootSIFT VLAD)"] = DenseSiftVLAD.load(teacher_path)
+    methods["tiny image 20x16"] = TinyImage()
+    table = []
+    for name, d in methods.items():
+        t = time.perf_counter()
+        dbd = d.describe([k.image for k in m.keyframes])
+        per_map = (time.perf_counter() - t) * 1000 / len(m.keyframes)
+        r = Retriever(dbd)
+        hits, qms = 0, []
+        for f in qframes:
+            t = time.perf_counter()
+            idx, _ = r.query(d.describe_one(f.left), 5)
+            qms.append((time.perf_counter() - t) * 1000)
+            hits += near(T_map_world @ f.gt_pose, loc.db.poses, idx)
+        table.append({"method": name, "top5_recall_5mm_10deg": hits / len(qframes),
+                      "query_ms_median": float(np.median(qms)), "map_ms_per_frame": per_map})
+    ablation = []
+    for n in (3, 5, 10):
+        rr = [loc.localize(f.left, retrieval_n=n) for f in qframes]
+        en = localization_errors([r.T_map_cam if r.success else None for r in rr], gt, m.T_world_map)
+        ablation.append({"N": n, "recall_2mm_1.5deg": en["recall_2mm_1.5deg"], "trans_err_mm_mean": en["trans_err_mm_mean"],
+                         "rot_err_deg_mean": en["rot_err_deg_mean"],
+                         "runtime_ms_median": float(np.median([r.elapsed_ms for r in rr]))})
+    result = {"source": source, "image": f"{a.width}x{a.height}", "map_frames": loc.db.num_frames,
+              "queries": len(qframes), "database_build_s": build_s,
+              "localize_ms_median": float(np.median(times)), "localize_ms_p90": float(np.percentile(times, 90)),
+              "coarse_ms_median": float(np.median([r.coarse_ms for r in res])),
+              "fine_ms_median": float(np.median([r.fine_ms for r in res])),
+              "baseline_bruteforce_ms_median": float(np.median(base_ms)),
+              "ours_ms_median_same_queries": float(np.median(ours_same)),
+              "speedup_vs_bruteforce": float(np.median(base_ms) / np.median(ours_same)),
+              "baseline_success": sum(b[0] is not None for b in base) / len(base),
+              "recall_2mm_1.5deg": e["recall_2mm_1.5deg"], "success_rate": e["success_rate"],
+              "trans_err_mm_mean": e["trans_err_mm_mean"], "rot_err_deg_mean": e["rot_err_deg_mean"],
+              "wrong_successes": wrong, "retrieval": table, "ablation": ablation}
+    (out / "bench_localize.json").write_text(json.dumps(result, indent=1))
+    print(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,31 @@
+# Localization (paper Section II-D): map database, learned global retrieval, co-visibility clusters, ORB + PnP.
+# Read by localization_node, `lapnav localize-bag` and `lapnav run-bag` (lapnav.localization.LocalizationConfig).
+localization_node:
+  ros__parameters:
+    device: "cpu"                 # torch device of the global descriptor network ("cpu", "cuda", "cuda:0"); default "cpu"
+    # --- coarse: global retrieval ---
+    descriptor_weights: ""        # student checkpoint path; "" = shipped lapnav/weights/descriptor_student.pt; default ""
+    retrieval_n: 5                # N: map frames retrieved by global descriptor distance (paper: 5); default 5
+    # --- co-visibility clusters ---
+    covis_voxel: 0.002            # m: voxel size of map points for counting co-observation; default 0.002
+    covis_min_shared: 20          # voxels two retrieved frames must both see to share a cluster; default 20
+    max_clusters: 3               # clusters tried, largest first, before reporting failure; default 3
+    # --- map database (changing these rebuilds MAP/localization/) ---
+    zbuffer_cell_px: 4            # px: z-buffer cell of the visibility test when projecting the map; default 4
+    depth_tolerance: 0.05         # fraction of depth: visibility margin and depth-discontinuity limit; default 0.05
+    keypoint_search_px: 2.0       # px: a keypoint takes its 3D point from map points projected this close; default 2.0
+    # --- fine: local features + PnP ---
+    features: "orb"               # local features: "orb" | "akaze" | "sift"; default "orb"
+    num_features: 1000            # keypoints per image (ORB/SIFT); default 1000
+    orb_scale_factor: 1.2         # ORB pyramid scale step; default 1.2
+    orb_levels: 8                 # ORB pyramid levels; default 8
+    ratio_test: 0.8               # Lowe ratio (best / second-best descriptor distance), per map frame; default 0.8
+    pnp_reprojection_px: 3.0      # px: RANSAC inlier threshold of solvePnPRansac; default 3.0
+    pnp_iterations: 500           # RANSAC iterations; default 500
+    pnp_confidence: 0.999         # RANSAC confidence; default 0.999
+    # --- verification: no wrong pose is reported as success ---
+    min_inliers: 30               # PnP inliers needed; default 30
+    min_inlier_ratio: 0.25        # inliers / 2D-3D correspondences needed; default 0.25
+    max_reprojection_px: 1.5      # px: RMS reprojection error of the inliers after LM refinement; default 1.5
+    max_pose_distance: 0.03       # m: the pose must lie this close to a frame of its cluster ...; default 0.03
+    max_pose_angle_deg: 60.0      # deg: ... with at most this rotation from that frame; default 60.0

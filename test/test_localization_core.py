@@ -1,0 +1,180 @@
+"""Localization building blocks: params file, co-visibility clusters, retrieval, PnP, database round trip and
+version checks, corrupt maps, bad requests (never an exception)."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+
+from lapnav.config import PARAMS_DIR, load_config
+from lapnav.errors import MapFormatError
+from lapnav.geometry import exp_se3, inv_T, make_T
+from lapnav.localization import LocalizationConfig, Localizer, build_database, load_database
+from lapnav.localization.covisibility import cluster_frames, covisibility_matrix, voxel_ids
+from lapnav.localization.database import DB_DIR, database_status, visible_points
+from lapnav.localization.descriptor import StudentDescriptor
+from lapnav.localization.pnp import solve_pnp, verify_pose
+from lapnav.localization.reference_map import map_from_ground_truth
+from lapnav.localization.retrieval import Retriever
+from lapnav.mapdir import write_map
+
+import test_localization_scene as S
+
+
+def test_params_file_matches_config():
+    doc = yaml.safe_load((PARAMS_DIR / "localization.yaml").read_text())
+    keys = set(doc["localization_node"]["ros__parameters"])
+    fields = {f.name for f in dataclasses.fields(LocalizationConfig)}
+    assert keys == fields
+    cfg = load_config(LocalizationConfig, "localization.yaml", "localization_node")
+    assert cfg == LocalizationConfig()          # the file documents the defaults
+    text = (PARAMS_DIR / "localization.yaml").read_text().splitlines()
+    for k in keys:
+        line = next(t for t in text if t.strip().startswith(k + ":"))
+        assert "#" in line and "default" in line, f"{k} lacks a comment with its default"
+
+
+def test_clusters_by_covisibility():
+    # frames 0,1,2 see voxels 0..9; 3,4 see 100..109; 5 sees one voxel of both groups
+    vis = [np.arange(10), np.arange(2, 12), np.arange(5, 15), np.arange(100, 110), np.arange(102, 112),
+           np.array([0, 100])]
+    C = covisibility_matrix(vis, 120)
+    assert C[0, 1] == 8 and C[0, 3] == 0 and C[3, 4] == 8 and C[5, 5] == 2
+    cl = cluster_frames([3, 0, 5, 1, 4, 2], C, min_shared=3)
+    assert cl == [[0, 1, 2], [3, 4], [5]]
+    cl = cluster_frames([3, 4, 0], C, min_shared=3)     # equal-size groups keep retrieval order
+    assert cl == [[3, 4], [0]]
+    ids = voxel_ids(np.array([[0.0001, 0, 0], [0.0009, 0, 0], [0.0031, 0, 0]]), 0.002)
+    assert ids[0] == ids[1] != ids[2]
+
+
+def test_retrieval_exact_knn():
+    rng = np.random.default_rng(0)
+    db = rng.standard_normal((50, 16)).astype(np.float32)
+    q = db[17] + 0.01 * rng.standard_normal(16)
+    idx, d = Retriever(db).query(q, 5)
+    assert idx[0] == 17 and len(idx) == 5 and np.all(np.diff(d) >= 0)
+    brute = np.argsort(np.linalg.norm(db - q, axis=1))[:5]
+    assert list(idx) == list(brute)
+    assert len(Retriever(db).query(q, 500)[0]) == 50
+
+
+def test_pnp_recovers_pose_with_outliers():
+    rng = np.random.default_rng(1)
+    K = np.array([[300.0, 0, 160], [0, 300, 128], [0, 0, 1]])
+    T_map_cam = make_T(exp_se3([0.01, -0.005, 0.002, 0.1, -0.05, 0.2])[:3, :3], [0.01, -0.005, 0.002])
+    pc = np.stack([rng.uniform(-0.02, 0.02, 300), rng.uniform(-0.015, 0.015, 300), rng.uniform(0.04, 0.07, 300)], 1)
+    uv = pc[:, :2] / pc[:, 2:] * 300 + [160, 128] + rng.normal(0, 0.3, (300, 2))
+    uv[:90] = rng.uniform(0, 320, (90, 2))                          # 30% outliers
+    pts = pc @ T_map_cam[:3, :3].T + T_map_cam[:3, 3]
+    res = solve_pnp(pts, uv, K)
+    assert res.ok and res.num_inliers >= 200
+    err = inv_T(res.T_map_cam) @ T_map_cam
+    assert np.linalg.norm(err[:3, 3]) < 2e-4
+    assert verify_pose(res, T_map_cam[None], 30, 0.25, 1.5, 0.03, 60) == ""
+    far = T_map_cam.copy()
+    far[:3, 3] += [0.1, 0, 0]
+    assert "inconsistent" in verify_pose(res, far[None], 30, 0.25, 1.5, 0.03, 60)
+    assert "inliers" in verify_pose(res, T_map_cam[None], 1000, 0.25, 1.5, 0.03, 60)
+
+
+def test_zbuffer_hides_occluded_points():
+    K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
+    front = np.array([[0.0, 0, 0.05], [0.01, 0, 0.05]], np.float32)
+    back = np.array([[0.0, 0, 0.08], [-0.02, 0, 0.08]], np.float32)     # first is behind front[0]
+    idx, uv, z = visible_points(np.vstack([front, back]), np.eye(4), K, 100, 100, cell_px=4)
+    assert sorted(idx.tolist()) == [0, 1, 3]
+
+
+@pytest.fixture(scope="module")
+def small_map(tmp_path_factory):
+    scene = S.Scene(3)
+    cam, frames = S.sequence("loop", 16, 3, scene=scene)
+    m = map_from_ground_truth(cam, frames)
+    path = write_map(tmp_path_factory.mktemp("loc") / "map", m)
+    return path, scene, cam, frames
+
+
+def test_database_round_trip_and_versioning(small_map, tmp_path):
+    src, _scene, cam, frames = small_map
+    path = tmp_path / "map"
+    shutil.copytree(src, path)
+    cfg = LocalizationConfig()
+    desc = StudentDescriptor.load()
+    assert database_status(path, cfg, desc.checksum) == "missing"
+    out = build_database(path, cfg, desc)
+    assert database_status(path, cfg, desc.checksum) == "ok"
+    mtime = (out / "database.npz").stat().st_mtime_ns
+    build_database(path, cfg, desc)                      # idempotent: kept
+    assert (out / "database.npz").stat().st_mtime_ns == mtime
+    db = load_database(path)
+    assert db.num_frames == len(frames) and db.global_desc.shape == (len(frames), desc.dim)
+    assert np.all(np.diff(db.kp_offsets) > 100)
+    # stored 3D points reproject onto their keypoints in their frame (map-from-GT: exact up to voxel size)
+    for i in (0, len(frames) - 1):
+        s = db.frame(i)
+        T = inv_T(db.poses[i])
+        pc = db.kp_xyz[s] @ T[:3, :3].T + T[:3, 3]
+        uv = pc[:, :2] / pc[:, 2:] * [cam.fx, cam.fy] + [cam.cx, cam.cy]
+        assert np.median(np.linalg.norm(uv - db.kp_xy[s], axis=1)) < 0.3
+    # other parameters or another database version -> outdated, and Localizer.load rebuilds
+    assert database_status(path, dataclasses.replace(cfg, num_features=500), desc.checksum) == "outdated"
+    meta = json.loads((out / "meta.json").read_text())
+    meta["version"] = 999
+    (out / "meta.json").write_text(json.dumps(meta))
+    assert database_status(path, cfg, desc.checksum) == "outdated"
+    with pytest.raises(MapFormatError, match="version"):
+        load_database(path)
+    loc = Localizer.load(path, cfg, desc)
+    assert loc.db.meta["version"] != 999
+    # a changed map makes the database outdated
+    (path / "keyframes" / "poses.txt").write_text((path / "keyframes" / "poses.txt").read_text() + "\n")
+    assert database_status(path, cfg, desc.checksum) == "outdated"
+    # a truncated npz is corrupt for load_database
+    (out / "database.npz").write_bytes(b"garbage")
+    with pytest.raises(MapFormatError):
+        load_database(path)
+
+
+def test_corrupt_or_foreign_map_raises(small_map, tmp_path):
+    src = small_map[0]
+    with pytest.raises(MapFormatError):
+        Localizer.load(tmp_path)                           # no manifest
+    bad = tmp_path / "bad"
+    shutil.copytree(src, bad)
+    mf = json.loads((bad / "manifest.json").read_text())
+    mf["format"] = "other-slam"
+    (bad / "manifest.json").write_text(json.dumps(mf))
+    with pytest.raises(MapFormatError, match="foreign"):
+        Localizer.load(bad)
+    trunc = tmp_path / "trunc"
+    shutil.copytree(src, trunc)
+    shutil.rmtree(trunc / DB_DIR, ignore_errors=True)
+    (trunc / "surfels.ply").write_bytes((trunc / "surfels.ply").read_bytes()[:500])
+    with pytest.raises(MapFormatError):
+        Localizer.load(trunc)
+
+
+def test_bad_requests_answer_without_exception(small_map):
+    path, scene, cam, frames = small_map
+    loc = Localizer.load(path)
+    good = frames[5].left
+    for bad, what in ((np.zeros((0, 0, 3), np.uint8), "empty"), (good[:100], "100"),
+                      (good.astype(np.float32), "dtype"), (np.zeros((256, 320, 5), np.uint8), "shape"),
+                      ("not an image", "type"), (None, "type")):
+        r = loc.localize(bad)
+        assert not r.success and r.T_map_cam is None and what in r.message, (what, r.message)
+    r = loc.localize(good, camera="cam")
+    assert not r.success and "camera" in r.message
+    r = loc.localize(np.full_like(good, 128))            # featureless
+    assert not r.success and r.message
+    r = loc.localize(good[..., 0])                       # mono works
+    assert r.success, r.message
+    r = loc.localize(good, camera=cam)                   # explicit rectified camera works
+    assert r.success, r.message
+    err = inv_T(r.T_map_cam) @ (inv_T(frames[0].gt_pose) @ frames[5].gt_pose)
+    assert np.linalg.norm(err[:3, 3]) < 1e-3
