@@ -128,3 +128,33 @@ def test_partial_ground_truth_coverage():
     assert np.allclose(np.array(r["T_world_map_refined"]), np.eye(4), atol=1e-6)
     r_all = reconstruction_errors(full, gt, np.eye(4), crop_to_gt=False, refine=False)
     assert r_all["coverage"] == 1 and r_all["rmse_mm"] == pytest.approx(r["rmse_all_mm"], rel=1e-6)
+
+
+def test_real_stereo_cloud_bounded_by_per_pixel_error(shared_data):
+    """SCARED d1k2: the SGBM cloud against the ground-truth-disparity cloud (a SCARED-like rig, fx 1035 px,
+    B 4.2 mm; the pair has no calibration here). Without ICP, each reconstructed point's nearest ground-truth
+    distance is at most the distance to the ground-truth point of its own pixel, so the cloud RMSE is bounded
+    by the per-pixel 3D RMSE; ICP can only lower it further here."""
+    import cv2
+    import tifffile
+    from lapnav.camera import StereoCamera
+    d = shared_data / "scared_d1k2"
+    left, right = cv2.imread(str(d / "left.png")), cv2.imread(str(d / "right.png"))
+    gt_disp = np.squeeze(tifffile.imread(str(d / "disparity.tiff"))).astype(np.float32)
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=128, blockSize=5, P1=600, P2=2400,
+                                 disp12MaxDiff=1, uniquenessRatio=5, speckleWindowSize=100, speckleRange=2,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    disp = sgbm.compute(left, right).astype(np.float32) / 16.0
+    h, w = gt_disp.shape
+    cam = StereoCamera.rectified(w, h, 1035.0, 1035.0, w / 2, h / 2, 0.0042)
+    zg, zp = cam.disparity_to_depth(gt_disp), cam.disparity_to_depth(disp)
+    v, u = np.nonzero(np.isfinite(zg) & np.isfinite(zp))
+    rays = np.c_[(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(len(u))]
+    P, G_same = rays * zp[v, u, None], rays * zg[v, u, None]
+    vg, ug = np.nonzero(np.isfinite(zg))
+    G = np.c_[(ug - cam.cx) / cam.fx, (vg - cam.cy) / cam.fy, np.ones(len(ug))] * zg[vg, ug, None]
+    per_pixel = np.sqrt(np.mean(np.sum((P - G_same) ** 2, axis=1))) * 1e3
+    r = reconstruction_errors(P, G, np.eye(4), refine=False, crop_to_gt=False, max_points=len(P) + 1)
+    assert 0.1 < r["rmse_mm"] <= per_pixel
+    r_icp = reconstruction_errors(P, G, np.eye(4), max_points=40000)
+    assert r_icp["rmse_mm"] < r["rmse_mm"] and 0.5 < r_icp["coverage"] <= 1.0

@@ -70,7 +70,7 @@ def outside_coverage(p: np.ndarray, tree: cKDTree, nearest: np.ndarray, spacing:
 
 
 def icp_point_to_plane(src: np.ndarray, tree: cKDTree, normals: np.ndarray, T_init: np.ndarray,
-                       max_corr_dist: float, max_iterations: int = 50, tol: float = 1e-7,
+                       max_corr_dist: float, max_iterations: int = 30, tol: float = 1e-7,
                        min_correspondences: int = 10) -> tuple[np.ndarray, int, float]:
     """Refines T (src -> tree's frame) by Gauss-Newton point-to-plane ICP; returns (T, iterations,
     inlier ratio of the last iteration). Stops early when the update is below ``tol`` (metres / radians) or
@@ -95,12 +95,14 @@ def icp_point_to_plane(src: np.ndarray, tree: cKDTree, normals: np.ndarray, T_in
 
 
 def reconstruction_errors(points, gt_points, T_world_map_init=None, max_corr_dist: float = 0.005,
-                          max_points: int = 200000, refine: bool = True, max_iterations: int = 50,
+                          max_points: int = 200000, refine: bool = True, max_iterations: int = 30,
+                          icp_points: int = 20000,
                           coarse_to_fine: tuple[float, ...] = (1.0,), crop_to_gt: bool = True,
                           seed: int = 0, workers: int = -1) -> dict:
     """RMSE (mm) of reconstructed ``points`` ((N,3), map frame, metres) against ``gt_points`` ((M,3), world),
     starting from ``T_world_map_init`` (4x4; identity when None) and, when ``refine``, refined by ICP run with
-    correspondence gates ``coarse_to_fine`` × ``max_corr_dist`` in turn (up to ``max_iterations`` each; e.g.
+    correspondence gates ``coarse_to_fine`` × ``max_corr_dist`` in turn on a random ``icp_points`` of the
+    points (up to ``max_iterations`` each; e.g.
     (4, 2, 1) for a poor start, at the risk of pulling reconstruction parts outside the GT coverage in).
 
     Returns {rmse_mm, points (N), gt_points (M), T_world_map_refined (4x4 nested lists), rmse_init_mm (before
@@ -140,7 +142,7 @@ def reconstruction_errors(points, gt_points, T_world_map_init=None, max_corr_dis
         normals = estimate_normals(gt_s, tree)
         inside = in0
         for _round in range(2 if crop_to_gt else 1):      # crop at the start pose, refine, crop again, refine
-            src = _subsample(eval_pts[inside] if inside.sum() >= 10 else eval_pts, max_points // 2, rng)
+            src = _subsample(eval_pts[inside] if inside.sum() >= 10 else eval_pts, icp_points, rng)
             for f in coarse_to_fine:
                 T, it, _ = icp_point_to_plane(src, tree, normals, T, f * max_corr_dist,
                                               max_iterations=max_iterations)
