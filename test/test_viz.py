@@ -1,6 +1,5 @@
 """The rerun recording: written without a viewer, non-empty, and its entities readable back."""
 import numpy as np
-import pytest
 
 from lapnav.camera import StereoCamera
 from lapnav.geometry import make_T
