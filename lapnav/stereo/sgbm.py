@@ -14,6 +14,22 @@ Steps (each measured in bench/README-style EPE tables of the report; see ``lapna
    background side at depth edges);
 6. an edge-preserving bilateral smoothing (range sigma ``sgbm_smooth_range`` px) of the disparity.
 
+What each step buys (``lapnav eval-depth --pair P --ablation``; EPE px over all non-occluded ground-truth
+pixels after nearest fill / density before that fill; search 0-128 px on SCARED, 0-70 (ndisp) on Middlebury):
+
+| step                                   | SCARED d1k2     | Middlebury Motorcycle-Q |
+|----------------------------------------|-----------------|-------------------------|
+| plain SGBM (data README settings)      | 0.458 / 0.823   | 0.988 / 0.910           |
+| + left padding, out-of-view rejection  | 0.378 / 0.967   | 0.766 / 0.982           |
+| + edge-aware scanline hole filling     | 0.372 / 1.000   | 0.762 / 0.999           |
+| + bilateral smoothing (the default)    | 0.365 / 1.000   | 0.745 / 0.999           |
+
+Tried and left out (worse on at least one pair): Lucas-Kanade sub-pixel refinement of the SGBM disparity
+(better on synthetic planes, worse on both real pairs), a colour-weighted median over hole pixels (-0.002 px
+for 5x the time), the ordering constraint over the whole image (breaks thin structures, Middlebury 0.90),
+rejecting small-disparity answers in the left band (Middlebury 0.80), block 3/7, 5-path or full 8-path
+SGBM, grey matching (no setting better on both pairs).
+
 Confidence per pixel in [0, 1]: answered pixels 1/(1 + local disparity spread in px, 3x3), filled pixels
 ``fill_confidence · exp(-distance to an answer / fill_confidence_scale)``, unfilled holes 0; in the left
 border band x < median disparity (likely out of the right view) it is scaled down linearly to 0 at x = 0.
