@@ -293,3 +293,23 @@ def test_cli_writes_bag_and_rejects_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["sim", "-o", str(tmp_path / "x"), "--motion", "spin"])
     assert e.value.code == 2
+
+
+def test_shipped_sample_bag_is_what_its_command_makes():
+    """bags/sample_sim holds the documented command's output (checked on its first and last frames)."""
+    from pathlib import Path
+
+    from lapnav_ros.sequence import read_sequence, sequence_info
+    bag = Path(__file__).resolve().parent.parent / "bags" / "sample_sim"
+    info = sequence_info(bag)
+    assert info.num_frames == 20 and not info.missing and info.camera.width == 320
+    cfg = SimConfig(width=320, height=256, frames=20, motion="follow", seed=0)
+    poses = trajectory(cfg)
+    cam = make_camera(cfg)
+    frames = list(read_sequence(bag))
+    for i in (0, 19):
+        left, right, depth = render_frame(make_scene(0), cam, poses[i], cfg, i)
+        assert np.array_equal(frames[i].left, left) and np.array_equal(frames[i].right, right)
+        assert np.array_equal(frames[i].gt_depth, depth, equal_nan=True)
+        assert np.allclose(frames[i].gt_pose, poses[i], atol=1e-12)
+    assert np.array_equal(info.gt_points, seen_mask_points(make_scene(0), cam, poses, cfg.gt_spacing))

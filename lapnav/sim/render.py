@@ -278,14 +278,17 @@ def cast_image(scene: TissueScene, K: np.ndarray, T_world_cam: np.ndarray, width
 
 
 def _image_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    key = (width, height, tuple(np.round(np.asarray(K, float).ravel(), 9)))
-    if _RAYS.get("key") != key:
-        u, v = pixel_grid(width, height)
-        _RAYS.update(key=key, dirs=ray_directions(K, u, v).reshape(-1, 3))
-    return _RAYS["dirs"]
+    K = np.asarray(K, float)
+    return _image_rays_cached(int(width), int(height), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
 
 
-_RAYS: dict = {}
+@functools.lru_cache(maxsize=8)
+def _image_rays_cached(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    u, v = pixel_grid(width, height)
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    d = ray_directions(K, u, v).reshape(-1, 3)
+    d.setflags(write=False)
+    return d
 
 
 def shade_chunked(scene: TissueScene, points: np.ndarray, depth: np.ndarray, focal: float, eye, light,
