@@ -1,0 +1,150 @@
+"""Train the HSM depth network (paper Section II-B): supervised multi-scale smooth-L1 on labelled pairs, or
+unsupervised fine-tuning (photometric + distillation to the frozen --init model + gradient matching).
+
+Data (--data, repeatable):
+  procedural:N[:SEED]    N procedural tissue-like scenes with exact disparity (no files needed)
+  sim:SEEDS[:FRAMES]     lapnav.sim sequences, e.g. sim:0-11:8 (seeds 0..11, 8 frames each)
+  DIR                    SCARED keyframes / Middlebury / KITTI / left.png+right.png folders (searched recursively)
+  BAG                    a contract input bag (its gt_depth, if any, gives disparity)
+Unsupervised mode ignores labels. Writes OUT/checkpoint.pt (resume with --resume OUT/checkpoint.pt) and
+OUT/log.jsonl (one JSON line of losses per --log-every steps).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+COMMAND = "train-depth"
+HELP = "train / fine-tune the HSM stereo network (supervised or unsupervised)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from lapnav.stereo.training.train import TrainConfig
+    d = TrainConfig()
+    p.add_argument("--data", action="append", required=True, help="data source (repeatable), see above")
+    p.add_argument("--out", required=True, help="output folder (checkpoint.pt, log.jsonl)")
+    p.add_argument("--mode", choices=["supervised", "unsupervised"], default=d.mode)
+    p.add_argument("--init", default="", help="start from this checkpoint's weights (unsupervised: also the "
+                   "frozen supervised model); 'shipped' = lapnav/weights model")
+    p.add_argument("--resume", default="", help="continue a run from its checkpoint.pt (step, epoch, optimiser)")
+    p.add_argument("--epochs", type=int, default=d.epochs)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--lr-milestones", type=int, nargs="*", default=list(d.lr_milestones))
+    p.add_argument("--lr-gamma", type=float, default=d.lr_gamma)
+    p.add_argument("--beta1", type=float, default=d.betas[0])
+    p.add_argument("--beta2", type=float, default=d.betas[1])
+    p.add_argument("--scale-weights", type=float, nargs="+", default=list(d.scale_weights))
+    p.add_argument("--alpha1", type=float, default=d.alpha1)
+    p.add_argument("--alpha2", type=float, default=d.alpha2)
+    p.add_argument("--alpha3", type=float, default=d.alpha3)
+    p.add_argument("--crop", type=int, nargs=2, default=list(d.crop), metavar=("W", "H"))
+    p.add_argument("--max-disp", type=int, default=d.max_disp)
+    p.add_argument("--width", type=float, default=d.width, help="channel multiplier of a new network")
+    p.add_argument("--finest-stride", type=int, default=d.finest_stride)
+    p.add_argument("--no-refine", action="store_true", help="new network without the full-res refinement")
+    p.add_argument("--device", default=d.device)
+    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    p.add_argument("--log-every", type=int, default=d.log_every)
+    p.add_argument("--max-steps", type=int, default=d.max_steps)
+    p.add_argument("--time-limit", type=float, default=d.time_limit_s, help="seconds (0 = none)")
+
+
+def _seeds(spec: str) -> list[int]:
+    out = []
+    for part in spec.split(","):
+        if "-" in part:
+            a, b = part.split("-")
+            out += list(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    return out
+
+
+def load_sources(specs: list[str], labels: bool):
+    """--data specs -> list of pair sequences."""
+    from lapnav.errors import InputError
+    from lapnav.stereo.training import datasets as ds
+    sources = []
+    for spec in specs:
+        if spec.startswith("procedural:"):
+            parts = spec.split(":")
+            n = int(parts[1])
+            seed = int(parts[2]) if len(parts) > 2 else 0
+            src = ds.ProceduralStereo(n, seed)
+            if not labels:
+                src = _Unlabeled(src)
+            sources.append(src)
+        elif spec.startswith("sim:"):
+            parts = spec.split(":")
+            frames = int(parts[2]) if len(parts) > 2 else 8
+            sources.append(ds.SimStereo(_seeds(parts[1]), frames=frames, labels=labels))
+        else:
+            path = Path(spec)
+            if not path.exists():
+                raise InputError(f"{spec}: no such data folder or bag")
+            if _is_bag(path):
+                from lapnav_ros.sequence import read_sequence, sequence_info
+                info = sequence_info(path)
+                if info.camera is None or info.camera.right is None:
+                    raise InputError(f"{spec}: bag has no stereo camera_info")
+                sources.append(ds.pairs_from_frames(read_sequence(path, with_gt=labels), info.camera, labels))
+            else:
+                sources.append(ds.FolderStereo(path, labels=labels))
+    return sources
+
+
+def _is_bag(path: Path) -> bool:
+    return path.suffix == ".mcap" or (path.is_dir() and (path / "metadata.yaml").is_file())
+
+
+class _Unlabeled:
+    def __init__(self, src):
+        self.src = src
+
+    def __len__(self):
+        return len(self.src)
+
+    def __getitem__(self, i):
+        from lapnav.stereo.training.datasets import StereoPair
+        p = self.src[i]
+        return StereoPair(p.left, p.right, None, p.name)
+
+
+def run(args) -> int:
+    from lapnav.errors import InputError
+    from lapnav.stereo.training.datasets import ConcatPairs
+    from lapnav.stereo.training.train import TrainConfig, Trainer, load_checkpoint, model_from_checkpoint
+    cfg = TrainConfig(mode=args.mode, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                      lr_milestones=tuple(args.lr_milestones), lr_gamma=args.lr_gamma,
+                      betas=(args.beta1, args.beta2), scale_weights=tuple(args.scale_weights),
+                      alpha1=args.alpha1, alpha2=args.alpha2, alpha3=args.alpha3, crop=tuple(args.crop),
+                      max_disp=args.max_disp, width=args.width, finest_stride=args.finest_stride,
+                      refine=not args.no_refine, device=args.device, threads=args.threads, seed=args.seed,
+                      checkpoint_every=args.checkpoint_every, log_every=args.log_every,
+                      max_steps=args.max_steps, time_limit_s=args.time_limit)
+    if args.mode == "unsupervised" and not (args.init or args.resume):
+        raise InputError("unsupervised fine-tuning needs --init (the supervised model to distil from)")
+    model = teacher = None
+    if args.init:
+        init = args.init
+        if init == "shipped":
+            from lapnav.stereo.hsm.backend import shipped_weights
+            init = str(shipped_weights())
+        state = load_checkpoint(init, args.device)
+        model = model_from_checkpoint(state, args.device)
+        teacher = model_from_checkpoint(state, args.device) if args.mode == "unsupervised" else None
+    if args.resume and args.mode == "unsupervised" and teacher is None:
+        raise InputError("resuming an unsupervised run needs --init too (the frozen supervised model)")
+    pairs = ConcatPairs(load_sources(args.data, labels=args.mode == "supervised"))
+    print(f"train-depth: {len(pairs)} pairs, mode {args.mode}, out {args.out}", file=sys.stderr)
+    trainer = Trainer(cfg, pairs, args.out, model=model, teacher=teacher, resume=args.resume or None,
+                      progress=lambda s: print(s, file=sys.stderr, flush=True))
+    path = trainer.run()
+    print(f"train-depth: wrote {path} (step {trainer.step}, epoch {trainer.epoch})", file=sys.stderr)
+    return 0
+
+
