@@ -24,7 +24,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from plyfile import PlyData, PlyElement
+from plyfile import PlyData, PlyElement, PlyParseError
 
 from .camera import StereoCamera
 from .errors import MapFormatError
@@ -171,7 +171,7 @@ def read_map(path: str | os.PathLike, load_images: bool = True) -> MapData:
             keyframes.append(Keyframe(vals[0], pose_to_T(vals[1:4], vals[4:8]), img))
     except MapFormatError:
         raise
-    except (OSError, KeyError, ValueError, TypeError) as e:
+    except (OSError, KeyError, ValueError, TypeError, PlyParseError) as e:
         raise MapFormatError(f"{path}: corrupt map ({type(e).__name__}: {e})") from None
     T = manifest.get("T_world_map")
     return MapData(camera, positions, normals, colors, radius, conf, ts, keyframes,
