@@ -5,7 +5,7 @@ axis within ~12 deg of the surface normal direction (+z); per-frame steps are bo
 cfg.max_step_deg (frame-to-frame tracking at the frame rate). Poses are T_world_cam of the left optical frame.
 
 * zoom_in / zoom_out: along a (slightly oblique) view axis towards / away from a point of the tissue,
-  110 <-> 45 mm;
+  110 <-> 45 mm (a short sequence covers the part of that range around 77 mm that its steps allow);
 * follow: lateral translation along a gently curving path across the tissue (as following an instrument), with
   slow small changes of height and attitude;
 * random: smooth random 6-DoF motion (sums of random low-frequency sinusoids), rotations of a few degrees;
@@ -74,7 +74,8 @@ def _zoom(cfg: SimConfig, rng, inward: bool) -> np.ndarray:
     span = min(Z_FAR - Z_NEAR, cfg.max_step_m * 0.9 * max(n - 1, 1))
     tau = np.linspace(0, 1, n)
     ease = tau - 0.08 * np.sin(2 * np.pi * tau) / np.pi            # gentle start and stop (speed 0.84-1.16)
-    dist = (Z_FAR - span * ease) if inward else (Z_FAR - span + span * ease)
+    mid = 0.5 * (Z_FAR + Z_NEAR)                                     # short zooms stay around 77 mm
+    dist = (mid + span * (0.5 - ease)) if inward else (mid + span * (ease - 0.5))
     dist = dist / axis[2]                                             # along the axis, z-distance as stated
     pos = target[None] - dist[:, None] * axis[None]
     wob = np.stack([_smooth_signal(rng, tau, np.deg2rad(0.5)) for _ in range(3)], -1)
@@ -137,7 +138,7 @@ def trajectory(cfg: SimConfig) -> np.ndarray:
            "follow": _follow, "random": _random, "loop": _loop}[cfg.motion]
     poses = gen(cfg, _rng(cfg))
     dt, ang = steps(poses)
-    worst = max(dt.max() / cfg.max_step_m if len(dt) else 0, np.rad2deg(ang.max()) / cfg.max_step_deg if len(ang) else 0)
+    worst = max(dt.max(initial=0) / cfg.max_step_m, np.rad2deg(ang.max(initial=0)) / cfg.max_step_deg)
     if worst > 1.0:           # too fast for this frame count: the same path around its middle, slowed down
         poses = _slow_down(poses, worst)
     return poses

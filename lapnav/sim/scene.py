@@ -247,9 +247,9 @@ def make_scene(seed: int = 0) -> TissueScene:
     by, bx = np.gradient(b, 2 * TEXEL)
     k = BUMP_SLOPE / float(np.sqrt(np.mean(bx * bx + by * by)))
     bump = np.ascontiguousarray(np.stack([bx * k, by * k], -1).astype(np.float32))
-    # exact slope of the bilinear surface (cell edges) for the uniqueness bound
     for a in [h, hgrad, grain, bump, *levels]:
         a.setflags(write=False)                              # shared by every user of the cache
     return TissueScene(seed=int(seed), texel=TEXEL, origin=-HALF_SIZE, height=h, hgrad=hgrad,
-                       albedo_levels=levels, grain=grain, bump=bump, bump_texel=2 * TEXEL, max_slope=_bilinear_max_slope(h, TEXEL),
+                       albedo_levels=levels, grain=grain, bump=bump, bump_texel=2 * TEXEL,
+                       max_slope=_bilinear_max_slope(h, TEXEL),
                        h_min=float(h.min()), h_max=float(h.max()))
