@@ -231,3 +231,18 @@ def test_depth_on_simulated_laparoscope_frame():
     e_mm = (res.depth - fr.gt_depth)[has_gt][sure] * 1e3
     px_mm = 1e3 * float(np.nanmedian(fr.gt_depth)) ** 2 / (cam.fx * cam.baseline)
     assert np.sqrt(np.mean(e_mm ** 2)) < 0.5 * px_mm
+
+
+def test_smooth_disparity_keeps_edges_and_holes():
+    from lapnav.stereo.sgbm import smooth_disparity
+    rng = np.random.default_rng(0)
+    d = np.tile(np.linspace(10, 20, 200, dtype=np.float32), (60, 1))
+    d[:, 100:] += 10.0                                               # a 10 px depth edge
+    noisy = d + rng.uniform(-0.25, 0.25, d.shape).astype(np.float32)
+    noisy[20:30, 50:60] = np.nan
+    out = smooth_disparity(noisy, 2.0)
+    assert np.isnan(out[20:30, 50:60]).all() and np.isfinite(out).sum() == np.isfinite(noisy).sum()
+    inner = np.isfinite(out)
+    inner[:, :3] = inner[:, -3:] = False
+    assert np.nanmean(np.abs(out - d)[inner]) < 0.6 * np.nanmean(np.abs(noisy - d)[inner])   # noise averaged
+    assert np.abs(out[:, 99] - d[:, 99]).max() < 0.3 and np.abs(out[:, 100] - d[:, 100]).max() < 0.3  # edge kept

@@ -162,8 +162,10 @@ def smooth_disparity(d: np.ndarray, range_px: float) -> np.ndarray:
     if holes.all():
         return d
     if holes.any():
-        src = fill_holes(d).disparity                      # a finite stand-in so the filter never reads a NaN
-        src[holes] = src[holes] + np.float32(1e4)      # far outside the range kernel: no weight
+        # a finite stand-in so the filter never reads a NaN, 50 range sigmas off so it gets no weight (not
+        # farther: OpenCV's float bilateral tabulates its range kernel over the image's value span)
+        src = fill_holes(d).disparity
+        src[holes] += np.float32(50.0 * range_px)
     else:
         src = d
     out = cv2.bilateralFilter(src.astype(np.float32, copy=False), 5, float(range_px), 3.0)
