@@ -19,7 +19,7 @@ from .scene import TissueScene, make_scene
 @dataclass
 class SimSequence:
     camera: StereoCamera            # rectified (D=0, R=I), right P[0,3] = -fx*B
-    frames: list                    # [StereoFrame] with gt_pose (T_world_cam, left optical) and gt_depth (m, NaN none)
+    frames: list[StereoFrame]       # with gt_pose (T_world_cam, left optical) and gt_depth (m, NaN none)
     gt_points: np.ndarray           # (N,3) float32 world points of the tissue seen by the flight (cfg.gt_spacing apart)
     config: SimConfig
     scene: TissueScene | None = None   # the surface itself (render_frame(scene, camera, T, config) renders any pose)
