@@ -56,13 +56,14 @@ class FrameOutput:
 class MappingPipeline:
     """Rectify -> depth -> fusion for one camera."""
 
-    def __init__(self, camera: StereoCamera, depth_cfg: DepthConfig, fusion_cfg, depth_source: str = "stereo"):
+    def __init__(self, camera: StereoCamera, depth_cfg: DepthConfig, fusion_cfg, depth_source: str = "stereo",
+                 rectify_cfg=None):
         from .fusion import Fusion
         from .stereo.depth import DepthEstimator
         from .stereo.rectify import Rectifier
         self.camera = camera
         self.rect_camera = camera.rectified_view()
-        self.rectifier = Rectifier()
+        self.rectifier = Rectifier(rectify_cfg)
         self.depth_source = depth_source
         self.estimator = DepthEstimator(depth_cfg) if depth_source == "stereo" else None
         self.fusion = Fusion(fusion_cfg, self.rect_camera)

@@ -7,19 +7,21 @@ from pathlib import Path
 from lapnav.config import config_to_dict, default_params_dir, load_config
 from lapnav.pipeline import PipelineConfig
 from lapnav.stereo.config import DepthConfig
+from lapnav.stereo.rectify import RectifyConfig
 
 
 @dataclass
 class RunConfigs:
     params_dir: Path
     pipeline: PipelineConfig
+    rectify: object
     depth: DepthConfig
     fusion: object
     localization: object
 
     def as_dict(self) -> dict:
         return {"params_dir": str(self.params_dir), "pipeline": config_to_dict(self.pipeline),
-                "depth": config_to_dict(self.depth), "fusion": config_to_dict(self.fusion),
+                "rectify": config_to_dict(self.rectify), "depth": config_to_dict(self.depth), "fusion": config_to_dict(self.fusion),
                 "localization": config_to_dict(self.localization)}
 
 
@@ -31,6 +33,7 @@ def load_run_configs(params_dir=None) -> RunConfigs:
     return RunConfigs(
         d,
         load_config(PipelineConfig, "pipeline.yaml", "lapnav_pipeline", d),
+        load_config(RectifyConfig, "rectify.yaml", "rectify_node", d, ignore=("sync_slop",)),
         load_config(DepthConfig, "depth.yaml", "depth_node", d, ignore=("sync_slop",)),
         load_config(FusionConfig, "fusion.yaml", "fusion_node", d, ignore=FusionNodeConfig),
         load_config(LocalizationConfig, "localization.yaml", "localization_node", d, ignore=LocalizationNodeConfig),

@@ -35,7 +35,7 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print) -> dict:
     n = info.num_frames if not cfg.pipeline.max_frames else min(info.num_frames, cfg.pipeline.max_frames)
     is_query = query_mask(n, cfg.pipeline.map_fraction)
     out.mkdir(parents=True, exist_ok=True)
-    pipe = MappingPipeline(info.camera, cfg.depth, cfg.fusion, cfg.pipeline.depth_source)
+    pipe = MappingPipeline(info.camera, cfg.depth, cfg.fusion, cfg.pipeline.depth_source, cfg.rectify)
     rec = RunRecord()
     recorder = open_recorder(out, cfg.pipeline.rerun, info.camera.rectified_view())
     outputs = OutputBag(out / "outputs.mcap")

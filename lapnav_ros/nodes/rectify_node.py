@@ -8,7 +8,7 @@ from __future__ import annotations
 from sensor_msgs.msg import CameraInfo, Image
 
 import msg_adapters as ma
-from lapnav.stereo.rectify import Rectifier
+from lapnav.stereo.rectify import Rectifier, RectifyConfig
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.qos import SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
@@ -20,7 +20,7 @@ class RectifyNode(LapnavNode):
     def __init__(self):
         super().__init__("rectify_node")
         self.sync_slop = self.declare_parameter("sync_slop", 0.0).value          # s: max stamp difference of a pair
-        self.rectifier = Rectifier()
+        self.rectifier = Rectifier(self.declare_config(RectifyConfig))
         self.cams = CameraInfoCache(need_right=True)
         self.pub_l = self.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
         self.pub_r = self.create_publisher(Image, "/stereo/right/image_rect", SENSOR_QOS)
