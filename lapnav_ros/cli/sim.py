@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -69,6 +70,7 @@ def run(args) -> int:
     _check_output(out, args.overwrite)
     if out.exists():
         shutil.rmtree(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     from lapnav_ros.sequence import write_sequence_bag
     t0 = time.monotonic()
     scene, camera, poses, gt = prepare(cfg)
@@ -79,17 +81,17 @@ def run(args) -> int:
             line = f"lapnav sim: frame {i}/{cfg.frames} ({time.monotonic() - t0:.1f} s)"
             print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
 
-    target = out.with_name(out.name + ".tmp-uncompressed") if args.compress else out
-    if target.exists():
-        shutil.rmtree(target)
-    n = write_sequence_bag(target, camera, iter_frames(cfg, scene, camera, poses), gt, progress=progress)
-    if tty:
-        print(file=sys.stderr)
-    if args.compress:
-        try:
+    tmpdir = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent)) if args.compress else None
+    target = tmpdir / "bag" if tmpdir else out
+    try:
+        n = write_sequence_bag(target, camera, iter_frames(cfg, scene, camera, poses), gt, progress=progress)
+        if tty:
+            print(file=sys.stderr)
+        if tmpdir:
             recompress(target, out)
-        finally:
-            shutil.rmtree(target, ignore_errors=True)
+    finally:
+        if tmpdir:
+            shutil.rmtree(tmpdir, ignore_errors=True)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     print(f"lapnav sim: wrote {out} ({n} frames {cfg.width}x{cfg.height}, motion {cfg.motion}, seed {cfg.seed}, "
           f"{len(gt)} ground-truth points, {size / 1e6:.1f} MB)")
