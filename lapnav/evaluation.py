@@ -65,7 +65,10 @@ def build_report(rec: RunRecord, surfel_points: np.ndarray | None, gt_points: np
     if len(both) >= 3 and rec.gt:
         est = np.array([rec.est[s] for s in both])
         gt = np.array([rec.gt[s] for s in both])
-        traj = trajectory_errors(est, gt)
+        # the SE(3) alignment uses positions and orientations (camera axes at 1 cm): a short or nearly straight
+        # flight leaves the rotation about its axis ill-determined by positions alone, and this alignment
+        # also maps the reconstruction and the localization queries into world
+        traj = trajectory_errors(est, gt, degenerate_ratio=1.01)
         T_world_map = np.asarray(traj.pop("T_world_map"), float)
         traj["frames"] = len(rec.map_stamps)
         traj["tracked_frames"] = len([s for s in rec.map_stamps if s in rec.est])
