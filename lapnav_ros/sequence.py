@@ -111,7 +111,8 @@ def read_sequence(path: str | os.PathLike, with_gt: bool = True) -> Iterator[Ste
     def emit(key):
         nonlocal idx
         d = pending.pop(key)
-        fr = StereoFrame(key * 1e-9, d["left"], d.get("right"), d.get("pose"), d.get("depth"), idx)
+        # the same float as msg_adapters.stamp_to_sec of the message stamp (what the nodes see)
+        fr = StereoFrame(float(key // 1_000_000_000) + float(key % 1_000_000_000) * 1e-9, d["left"], d.get("right"), d.get("pose"), d.get("depth"), idx)
         idx += 1
         return fr
 
