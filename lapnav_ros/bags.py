@@ -47,14 +47,22 @@ def rclpy_class(msgtype: str):
 class BagWriter:
     """Write rclpy messages into a rosbag2 MCAP directory (``ros2 bag play``-compatible)."""
 
-    def __init__(self, path: str | os.PathLike, overwrite: bool = True):
+    def __init__(self, path: str | os.PathLike, overwrite: bool = True, compress: bool = False):
+        """``overwrite`` replaces an existing BAG at ``path`` (never anything else: a path that exists and is not a
+        bag is an InputError). ``compress``: zstd-compressed MCAP chunks (rosbag2 "storage" compression, which
+        ``ros2 bag play``, rosbags and the mcap library read transparently)."""
         self.path = Path(path)
-        if self.path.exists():
+        if self.path.exists() or self.path.is_symlink():
             if not overwrite:
                 raise InputError(f"{self.path}: exists")
+            if not is_bag(self.path):
+                raise InputError(f"{self.path}: exists and is not a bag; refusing to replace it")
             shutil.rmtree(self.path) if self.path.is_dir() else self.path.unlink()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        if compress:
+            from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._conns: dict[str, object] = {}
 
     def __enter__(self):
@@ -82,6 +90,12 @@ class BagWriter:
             conn = self._writer.add_connection(topic, msgtype, typestore=typestore())
             self._conns[topic] = conn
         self._writer.write(conn, int(t_ns), data)
+
+
+def is_bag(path: str | os.PathLike) -> bool:
+    """A rosbag2 directory (metadata.yaml inside) or a single .mcap file."""
+    p = Path(path)
+    return (p.is_dir() and (p / "metadata.yaml").is_file()) or (p.is_file() and p.suffix == ".mcap")
 
 
 def open_reader(path: str | os.PathLike) -> Reader:

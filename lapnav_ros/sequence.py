@@ -34,10 +34,11 @@ class SequenceInfo:
 
 
 def write_sequence_bag(path: str | os.PathLike, camera: StereoCamera, frames: Iterable[StereoFrame],
-                       gt_points: np.ndarray | None = None, encoding: str = "rgb8", progress=None) -> int:
-    """Write a contract input bag; returns the number of frames written."""
+                       gt_points: np.ndarray | None = None, encoding: str = "rgb8", progress=None,
+                       compress: bool = False) -> int:
+    """Write a contract input bag; returns the number of frames written (``compress``: zstd MCAP chunks)."""
     n = 0
-    with bags.BagWriter(path) as w:
+    with bags.BagWriter(path, compress=compress) as w:
         for fr in frames:
             t = fr.stamp
             enc = encoding if fr.left.ndim == 3 else "mono8"
