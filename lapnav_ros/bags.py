@@ -106,7 +106,8 @@ def open_reader(path: str | os.PathLike) -> Reader:
         r = Reader(p)
         r.open()
     except Exception as e:  # rosbags raises several types for foreign files
-        raise InputError(f"{p}: not a readable rosbag2 bag ({type(e).__name__}: {e})") from None
+        detail = " ".join(str(e).split())   # one line: yaml/mcap errors span several
+        raise InputError(f"{p}: not a readable rosbag2 bag ({type(e).__name__}: {detail})") from None
     return r
 
 
