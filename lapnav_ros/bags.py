@@ -133,11 +133,19 @@ def read_messages(path: str | os.PathLike, topics: Iterable[str] | None = None,
                     classes[c.id] = rclpy_class(c.msgtype)
                 except (ImportError, AttributeError):
                     classes[c.id] = None  # a type this machine has no Python class for: skipped
-        for conn, t, data in r.messages(connections=conns):
-            if raw:
-                yield conn.topic, t, (conn.msgtype, bytes(data))
-            elif classes.get(conn.id) is not None:
-                yield conn.topic, t, deserialize_message(bytes(data), classes[conn.id])
+        msgs = r.messages(connections=conns)
+        while True:
+            try:   # a damaged chunk or message body surfaces here, as many exception types
+                conn, t, data = next(msgs)
+                item = (conn.topic, t, (conn.msgtype, bytes(data)) if raw else
+                        deserialize_message(bytes(data), classes[conn.id]) if classes.get(conn.id) else None)
+            except StopIteration:
+                break
+            except Exception as e:
+                detail = " ".join(str(e).split())
+                raise InputError(f"{path}: corrupt bag ({type(e).__name__}: {detail})") from None
+            if item[2] is not None:
+                yield item
     finally:
         r.close()
 

@@ -231,3 +231,26 @@ def test_readable_by_mcap_and_mcap_ros2(full_bag):
     for got, fr in zip(lefts, frames):
         np.testing.assert_array_equal(got, fr.left)
     np.testing.assert_allclose(poses, [fr.gt_pose[:3, 3] for fr in frames], atol=1e-12)
+
+
+def test_damaged_mcap_raises_input_error_only(tmp_path, full_bag):
+    """Random damage inside a bag either still reads or raises InputError - never another exception type
+    (which the CLI would print as a traceback)."""
+    path, _frames, _pts = full_bag
+    data = next(path.glob("*.mcap")).read_bytes()
+    rng = np.random.default_rng(11)
+    outcomes = set()
+    for k in range(30):
+        b = bytearray(data)
+        off = int(rng.integers(0, len(b) - 256))
+        b[off:off + 256] = rng.integers(0, 256, 256, dtype=np.uint8).tobytes()
+        p = tmp_path / f"d{k}.mcap"
+        p.write_bytes(bytes(b))
+        try:
+            list(read_sequence(p))
+            sequence_info(p)
+            outcomes.add("read")
+        except InputError as e:
+            assert str(p) in str(e) and "\n" not in str(e)
+            outcomes.add("InputError")
+    assert "InputError" in outcomes
