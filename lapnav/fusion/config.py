@@ -19,6 +19,8 @@ class FusionConfig:
     # --- new surfels (paper Eqs. 10-12) ---
     confidence_sigma: float = 0.6        # sigma of the Gaussian of the normalised distance from the image centre
     max_depth_jump: float = 0.05         # relative depth step |dz|/z between neighbours above which no normal
+    normal_radius: int = 2               # px: normals from central differences over +-this at full resolution
+    normal_smoothing: int = 5            # px: ... of the depth box-smoothed over +-this (0 = raw depth)
     min_normal_z: float = 0.2            # |n_z| floor in r = D*sqrt(2)/(f*|n_z|) (grazing surfels get bounded radius)
     # --- odometry (paper Eqs. 12-14): frame-to-model ICP + photometric Gauss-Newton, coarse to fine ---
     w_photo: float = 1.0                 # weight of E_photo against E_geo (both whitened by robust scale), 0..10
@@ -34,14 +36,15 @@ class FusionConfig:
     # --- tracking failure detection ---
     min_valid_fraction: float = 0.05     # fraction of pixels with valid depth needed to process a frame
     min_inlier_fraction: float = 0.25    # lost if fewer of the valid pixels have geometric correspondences
-    max_residual: float = 0.002          # m: lost if the RMS point-to-plane residual of inliers exceeds this
+    max_residual: float = 0.003          # m: lost if the robust std (1.4826 MAD) of the inliers' point-to-plane
+                                         # residuals exceeds this
     max_translation: float = 0.02        # m: lost if one frame moves further than this (pose jump)
     max_rotation: float = 0.35           # rad: lost if one frame rotates more than this (pose jump)
     # --- association and fusion (paper Algorithm 1, Eqs. 15-19) ---
     gamma_depth: float = 0.05            # relative depth difference |dz|/z below which a model surfel may match
     gamma_theta: float = 0.5             # rad: normal angle below which a model surfel may match
     confidence_stable: float = 2.0       # surfels with confidence >= this are "stable" (exported, kept)
-    unstable_window: int = 20            # frames: unstable surfels older than this (since creation) are removed
+    unstable_window: int = 10            # frames: unstable surfels older than this (since creation) are removed
     prune_period: int = 5                # frames between removals of unstable surfels (compaction costs O(N))
     # --- keyframes for localization ---
     keyframe_translation: float = 0.001  # m: a tracked frame that moved this far from the last keyframe is kept

@@ -42,7 +42,7 @@ class TrackResult:
     status: str                  # "ok" | "initialised" | "lost: <why>" | "skipped: <why>"
     num_surfels: int
     inlier_fraction: float       # geometric correspondences / valid pixels (1.0 on initialisation)
-    residual: float              # m: RMS point-to-plane residual of the inliers (0 on initialisation)
+    residual: float              # m: robust std of the inliers' point-to-plane residuals (0 on initialisation)
     ms: float                    # wall time of process()
 
 
@@ -61,7 +61,7 @@ class Fusion:
         self.width, self.height = int(camera.width), int(camera.height)
         self.K = np.asarray(camera.K, dtype=float)
         self.pyr = PyramidBuilder(self.K, self.width, self.height, self.cfg.pyramid_levels,
-                                  self.cfg.max_depth_jump, self.device)
+                                  self.cfg.max_depth_jump, self.device, self.cfg.normal_smoothing)
         self._conf0 = confidence_map(self.pyr.K[0], self.height, self.width, self.cfg.confidence_sigma)
         self.reset()
 
@@ -134,7 +134,7 @@ class Fusion:
             return self._result(stamp, t0, False, False, f"skipped: {'no' if frac == 0 else 'too little'} valid "
                                 f"depth ({100 * frac:.1f}% of pixels)")
         new = surfels_from_depth(d, self.pyr.K[0], self.pyr.rays[0], self._conf0, cfg.max_depth_jump,
-                                 cfg.min_normal_z)
+                                 cfg.min_normal_z, cfg.normal_radius, cfg.normal_smoothing)
         levels = self.pyr.build(d, intensity(rgb), new.vertex, new.normal, new.valid)
         colors = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1).float()
 
@@ -170,7 +170,8 @@ class Fusion:
         self._frame += 1
         T_mc = torch.as_tensor(T_map_cam, dtype=torch.float32, device=self.device)
         T_cm = torch.as_tensor(inv_T(T_map_cam), dtype=torch.float32, device=self.device)
-        pred = render(self.surfels, T_cm, self.pyr.K[0], self.height, self.width, cfg.min_depth)
+        pred = render(self.surfels, T_cm, self.pyr.K[0], self.height, self.width, cfg.min_depth,
+                      cfg.confidence_stable)
         assoc = associate(new, pred, cfg.gamma_depth, cfg.gamma_theta)
         vert, nrm = fuse(self.surfels, new, colors, assoc, pred, T_mc, self._frame)
         if self._frame % cfg.prune_period == 0:

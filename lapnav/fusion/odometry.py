@@ -40,7 +40,7 @@ class Level:
 class OdometryResult:
     T_prev_cur: np.ndarray     # 4x4 float64
     inlier_fraction: float     # geometric correspondences / valid current pixels (finest level used)
-    residual: float            # m: RMS point-to-plane residual of the geometric inliers
+    residual: float            # m: robust std (1.4826 MAD) of the point-to-plane residuals of the inliers
     photo_residual: float      # RMS intensity residual (0..1) of the photometric samples
     iterations: int
 
@@ -136,7 +136,7 @@ def track(cur: list[Level], prev_pred: list[tuple[torch.Tensor, torch.Tensor]], 
                 n_p = int(inp.sum())
                 rp_rms = float(torch.sqrt((rp * rp).sum() / max(n_p, 1)))
             total_iters += 1
-            stats = (n_ok / m, float(torch.sqrt((rg * rg).sum() / n_ok)) if n_ok else float("inf"), rp_rms)
+            stats = (n_ok / m, _mad_scale(rg, ok, 0.0) if n_ok else float("inf"), rp_rms)
             if n_ok < 6:
                 break
             H64 = Hm.double().cpu().numpy()

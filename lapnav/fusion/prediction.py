@@ -1,10 +1,13 @@
 """Render the surfel model at a camera pose: index map, the surfels' attributes per pixel, and vertex/normal
 maps in the camera frame (channel-first).
 
-Each surfel is splatted to the pixel its centre projects to; a z-buffer keeps the nearest. The z-buffer is a
-single ``scatter_reduce(amin)`` over 64-bit keys (depth in micrometres << 32 | surfel index), so depth order and
-the winning index come out of one vectorised pass (no sort, no Python loop; the same code runs on a GPU). A pixel
-holds at most one surfel and a surfel at most one pixel.
+Each surfel is splatted to the pixel its centre projects to; a z-buffer keeps, per pixel, the nearest STABLE
+surfel (confidence >= confidence_stable) and only where no stable surfel projects the nearest unstable one: with
+noisy (stereo) depth, fresh unstable surfels in front of the surface would otherwise hide the well-averaged
+stable ones (ElasticFusion likewise predicts from stable surfels). The z-buffer is a single
+``scatter_reduce(amin)`` over 64-bit keys (unstable << 61 | depth in micrometres << 32 | surfel index), so the
+order and the winning index come out of one vectorised pass (no sort, no Python loop; the same code runs on a
+GPU). A pixel holds at most one surfel and a surfel at most one pixel.
 """
 from __future__ import annotations
 
@@ -30,7 +33,7 @@ class Prediction:
 
 
 def render_index(surfels: SurfelMap, T_cam_map: torch.Tensor, K: torch.Tensor, h: int, w: int,
-                 min_depth: float) -> torch.Tensor:
+                 min_depth: float, confidence_stable: float = 0.0) -> torch.Tensor:
     """(H,W) int64 index of the nearest surfel projecting into each pixel (-1 = none)."""
     dev = surfels.device
     if len(surfels) == 0:
@@ -40,9 +43,10 @@ def render_index(surfels: SurfelMap, T_cam_map: torch.Tensor, K: torch.Tensor, h
     zs = z.clamp_min(1e-9)
     u = torch.round(p[0] / zs * K[0, 0] + K[0, 2])
     v = torch.round(p[1] / zs * K[1, 1] + K[1, 2])
-    inside = (z > min_depth) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    inside = (z > min_depth) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (z < 500.0)
     pix = torch.where(inside, v * w + u, 0.0).long()
-    key = (z * 1e6).long() * (1 << 32) + torch.arange(len(surfels), device=dev)
+    unstable = (surfels.confidence < confidence_stable).long()
+    key = ((unstable << 29) + (z * 1e6).long()) * (1 << 32) + torch.arange(len(surfels), device=dev)
     key = torch.where(inside, key, _EMPTY)
     buf = torch.full((h * w,), _EMPTY, dtype=torch.int64, device=dev)
     buf.scatter_reduce_(0, pix, key, reduce="amin")
@@ -50,8 +54,8 @@ def render_index(surfels: SurfelMap, T_cam_map: torch.Tensor, K: torch.Tensor, h
 
 
 def render(surfels: SurfelMap, T_cam_map: torch.Tensor, K: torch.Tensor, h: int, w: int,
-           min_depth: float) -> Prediction:
-    index = render_index(surfels, T_cam_map, K, h, w, min_depth)
+           min_depth: float, confidence_stable: float = 0.0) -> Prediction:
+    index = render_index(surfels, T_cam_map, K, h, w, min_depth, confidence_stable)
     ok = (index >= 0).view(1, -1)
     if len(surfels) == 0:
         z = torch.zeros((3, h, w), device=index.device)

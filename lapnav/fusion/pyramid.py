@@ -2,7 +2,8 @@
 
 Depth is subsampled (every 2nd row/column: no mixing across depth edges), intensity is Gaussian-reduced with
 cv2.pyrDown (whose output pixel i is centred on input pixel 2i, matching the subsampling), so every level has
-intrinsics K_l = diag(2^-l, 2^-l, 1) K.
+intrinsics K_l = diag(2^-l, 2^-l, 1) K. Level l >= 1 normals come from the depth smoothed over
+max(1, normal_smoothing / 2^l) px (level 0 reuses the new-surfel maps).
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import numpy as np
 import torch
 
 from .odometry import Level
-from .surfel_init import normal_map, pixel_rays, vertex_map
+from .surfel_init import normal_map, pixel_rays, smooth_depth, vertex_map
 
 
 def intensity(image: np.ndarray) -> np.ndarray:
@@ -30,8 +31,9 @@ class PyramidBuilder:
     """Builds frame pyramids for one camera; rays per level are cached."""
 
     def __init__(self, K: np.ndarray, width: int, height: int, levels: int, max_depth_jump: float,
-                 device: torch.device):
+                 device: torch.device, normal_smoothing: int = 0):
         self.levels = levels
+        self.normal_smoothing = int(normal_smoothing)
         self.device = device
         self.max_depth_jump = max_depth_jump
         self.K = [torch.as_tensor(level_K(K, l), dtype=torch.float32, device=device) for l in range(levels)]
@@ -51,7 +53,9 @@ class PyramidBuilder:
                 vert, nrm, ok = level0_vertex, level0_normal, level0_valid
             else:
                 vert = vertex_map(d, self.rays[l])
-                nrm, ok = normal_map(vert, self.max_depth_jump)
+                k = max(1, self.normal_smoothing >> l) if self.normal_smoothing > 0 else 0
+                nsrc = vert if k == 0 else vertex_map(smooth_depth(d, k), self.rays[l])
+                nrm, ok = normal_map(nsrc, self.max_depth_jump)
                 ok = ok & torch.isfinite(d)
             gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
             gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)

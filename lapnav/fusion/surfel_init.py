@@ -4,9 +4,12 @@ Maps are channel-first: (3,H,W) for vectors, (H,W) for scalars.
 
 * vertex  v = D(p) K^-1 (p, 1)
 * normal  n = cross product of neighbour differences, normalised, oriented towards the camera. Central
-  differences (p+1 - p-1 along rows and columns) are used: the paper's construction centred on the pixel, so
-  the normal belongs to the point rather than to a half-pixel offset. Pixels whose neighbours are missing or lie
-  across a depth step (|dz|/z > max_depth_jump) get no normal and are not used.
+  differences (p+r - p-r along rows and columns, r = ``normal_radius`` px) are used: the paper's construction
+  centred on the pixel, so the normal belongs to the point rather than to a half-pixel offset, and with r = 2 at
+  full resolution less sensitive to the sub-pixel noise of stereo depth. Pixels whose neighbours are missing or
+  lie across a depth step (|dz|/z > max_depth_jump) get no normal and are not used. As in ElasticFusion (which
+  takes normals from a bilateral-filtered depth map) the differences are taken on a smoothed depth map
+  (NaN-aware box mean over +-``normal_smoothing`` px); positions keep the raw depth.
 * radius  r = D(p) sqrt(2) / (f |n_z|), |n_z| floored at ``min_normal_z`` (f = mean of fx, fy)
 * confidence c = exp(-gamma^2 / (2 sigma^2)), gamma = |p - c| / |c|: the distance of the pixel from the principal
   point normalised by the principal point's distance from the image corner (ElasticFusion's definition; the
@@ -18,6 +21,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 
 @dataclass
@@ -46,32 +50,33 @@ def vertex_map(depth: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
     return depth[None] * rays
 
 
-def normal_map(vertex: torch.Tensor, max_depth_jump: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Normals (3,H,W) from central differences, and the mask of pixels where they are defined."""
+def normal_map(vertex: torch.Tensor, max_depth_jump: float, radius: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normals (3,H,W) from central differences over +-``radius`` pixels, and the mask where they are defined."""
     _, h, w = vertex.shape
+    r = int(radius)
     n = torch.zeros_like(vertex)
     ok = torch.zeros((h, w), dtype=torch.bool, device=vertex.device)
-    if h < 3 or w < 3:
+    if h < 2 * r + 1 or w < 2 * r + 1:
         return n, ok
-    dx = vertex[:, 1:-1, 2:] - vertex[:, 1:-1, :-2]     # along columns (u)
-    dy = vertex[:, 2:, 1:-1] - vertex[:, :-2, 1:-1]     # along rows (v)
+    dx = vertex[:, r:-r, 2 * r:] - vertex[:, r:-r, :-2 * r]     # along columns (u)
+    dy = vertex[:, 2 * r:, r:-r] - vertex[:, :-2 * r, r:-r]     # along rows (v)
     # dy x dx points towards the camera for a fronto-parallel surface
     cx = dy[1] * dx[2] - dy[2] * dx[1]
     cy = dy[2] * dx[0] - dy[0] * dx[2]
     cz = dy[0] * dx[1] - dy[1] * dx[0]
     norm = torch.sqrt(cx * cx + cy * cy + cz * cz)
-    z = vertex[2, 1:-1, 1:-1]
-    jump = torch.maximum(torch.maximum((vertex[2, 1:-1, 2:] - z).abs(), (vertex[2, 1:-1, :-2] - z).abs()),
-                         torch.maximum((vertex[2, 2:, 1:-1] - z).abs(), (vertex[2, :-2, 1:-1] - z).abs()))
+    z = vertex[2, r:-r, r:-r]
+    jump = torch.maximum(torch.maximum((vertex[2, r:-r, 2 * r:] - z).abs(), (vertex[2, r:-r, :-2 * r] - z).abs()),
+                         torch.maximum((vertex[2, 2 * r:, r:-r] - z).abs(), (vertex[2, :-2 * r, r:-r] - z).abs()))
     good = (norm > 0) & (jump < max_depth_jump * z)      # False where anything is NaN
     inv = torch.where(good, 1.0 / norm, torch.zeros_like(norm))
     # orient towards the camera (n . v < 0)
-    c = vertex[:, 1:-1, 1:-1]
+    c = vertex[:, r:-r, r:-r]
     s = torch.where(cx * c[0] + cy * c[1] + cz * c[2] > 0, -inv, inv)
-    n[0, 1:-1, 1:-1] = cx * s
-    n[1, 1:-1, 1:-1] = cy * s
-    n[2, 1:-1, 1:-1] = cz * s
-    ok[1:-1, 1:-1] = good
+    n[0, r:-r, r:-r] = cx * s
+    n[1, r:-r, r:-r] = cy * s
+    n[2, r:-r, r:-r] = cz * s
+    ok[r:-r, r:-r] = good
     return n, ok
 
 
@@ -82,11 +87,31 @@ def confidence_map(K: torch.Tensor, h: int, w: int, sigma: float) -> torch.Tenso
     return torch.exp(-gamma2 / (2.0 * sigma * sigma))
 
 
+def smooth_depth(depth: torch.Tensor, k: int) -> torch.Tensor:
+    """NaN-aware (2k+1)^2 box mean of a depth map (NaN stays NaN)."""
+    if k <= 0:
+        return depth
+    ok = torch.isfinite(depth)
+    d = torch.where(ok, depth, 0.0)[None, None]
+    m = ok.float()[None, None]
+    n = 2 * k + 1
+
+    def box(x):      # separable: (1 x n) then (n x 1)
+        x = F.avg_pool2d(x, (1, n), 1, (0, k), count_include_pad=False)
+        return F.avg_pool2d(x, (n, 1), 1, (k, 0), count_include_pad=False)
+
+    num, den = box(d), box(m)
+    return torch.where(ok, num[0, 0] / den[0, 0].clamp_min(1e-6), float("nan"))
+
+
 def surfels_from_depth(depth: torch.Tensor, K: torch.Tensor, rays: torch.Tensor, conf0: torch.Tensor,
-                       max_depth_jump: float = 0.05, min_normal_z: float = 0.2) -> SurfelMaps:
-    """Per-pixel new surfels of a depth map (H,W float32 metres, NaN invalid) with intrinsics K at that size."""
+                       max_depth_jump: float = 0.05, min_normal_z: float = 0.2, normal_radius: int = 1,
+                       normal_smoothing: int = 0) -> SurfelMaps:
+    """Per-pixel new surfels of a depth map (H,W float32 metres, NaN invalid) with intrinsics K at that size.
+    Normals come from the depth box-smoothed over +-``normal_smoothing`` px (positions from the raw depth)."""
     vert = vertex_map(depth, rays)
-    normal, valid = normal_map(vert, max_depth_jump)
+    nsrc = vert if normal_smoothing <= 0 else vertex_map(smooth_depth(depth, normal_smoothing), rays)
+    normal, valid = normal_map(nsrc, max_depth_jump, normal_radius)
     f = float(0.5 * (K[0, 0] + K[1, 1]))
     radius = depth * (math.sqrt(2.0) / f) / normal[2].abs().clamp_min(min_normal_z)
     return SurfelMaps(vert, normal, torch.where(valid, radius, torch.zeros_like(radius)), conf0, valid)
