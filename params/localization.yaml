@@ -6,6 +6,7 @@ localization_node:
     # --- coarse: global retrieval ---
     descriptor_weights: ""        # student checkpoint path; "" = shipped lapnav/weights/descriptor_student.pt; default ""
     retrieval_n: 5                # N: map frames retrieved by global descriptor distance (paper: 5); default 5
+    retrieval_rotations: 12       # map frames described at this many in-plane rotations (roll-invariant retrieval; 1 = off); default 12
     # --- co-visibility clusters ---
     covis_voxel: 0.002            # m: voxel size of map points for counting co-observation; default 0.002
     covis_min_shared: 20          # voxels two retrieved frames must both see to share a cluster; default 20
@@ -20,6 +21,7 @@ localization_node:
     orb_scale_factor: 1.2         # ORB pyramid scale step; default 1.2
     orb_levels: 8                 # ORB pyramid levels; default 8
     ratio_test: 0.8               # Lowe ratio (best / second-best descriptor distance), per map frame; default 0.8
+    match_frames_first: 2         # cluster frames matched before the first PnP try (then all of the cluster); default 2
     pnp_reprojection_px: 3.0      # px: RANSAC inlier threshold of solvePnPRansac; default 3.0
     pnp_iterations: 500           # RANSAC iterations; default 500
     pnp_confidence: 0.999         # RANSAC confidence; default 0.999
@@ -27,5 +29,7 @@ localization_node:
     min_inliers: 30               # PnP inliers needed; default 30
     min_inlier_ratio: 0.25        # inliers / 2D-3D correspondences needed; default 0.25
     max_reprojection_px: 1.5      # px: RMS reprojection error of the inliers after LM refinement; default 1.5
-    max_pose_distance: 0.03       # m: the pose must lie this close to a frame of its cluster ...; default 0.03
-    max_pose_angle_deg: 60.0      # deg: ... with at most this rotation from that frame; default 60.0
+    max_position_std: 0.001       # m: largest 1-sigma camera-centre uncertainty of the PnP pose; default 0.001
+    max_rotation_std_deg: 0.75    # deg: largest 1-sigma rotation uncertainty of the PnP pose; default 0.75
+    max_pose_distance: 1.0        # scene depths (median keypoint depth of the frame): the pose must lie this close to a frame of its cluster ...; default 1.0
+    max_pose_angle_deg: 45.0      # deg: ... with optical axes at most this far apart; default 45.0

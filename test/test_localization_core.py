@@ -112,7 +112,7 @@ def test_database_round_trip_and_versioning(small_map, tmp_path):
     build_database(path, cfg, desc)                      # idempotent: kept
     assert (out / "database.npz").stat().st_mtime_ns == mtime
     db = load_database(path)
-    assert db.num_frames == len(frames) and db.global_desc.shape == (len(frames), desc.dim)
+    assert db.num_frames == len(frames) and db.global_desc.shape == (len(frames), cfg.retrieval_rotations, desc.dim)
     assert np.all(np.diff(db.kp_offsets) > 100)
     # stored 3D points reproject onto their keypoints in their frame (map-from-GT: exact up to voxel size)
     for i in (0, len(frames) - 1):

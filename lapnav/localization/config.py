@@ -10,6 +10,7 @@ class LocalizationConfig:
     # --- coarse: global retrieval ---
     descriptor_weights: str = ""         # student checkpoint; "" = lapnav/weights/descriptor_student.pt
     retrieval_n: int = 5                 # N: nearest map frames retrieved by global descriptor distance
+    retrieval_rotations: int = 12        # map frames are described at this many in-plane rotations (roll)
     # --- co-visibility clusters ---
     covis_voxel: float = 0.002           # m: voxel size of the map points used to count co-observation
     covis_min_shared: int = 20           # voxels two frames must both see to be in one cluster
@@ -24,6 +25,7 @@ class LocalizationConfig:
     orb_scale_factor: float = 1.2        # ORB pyramid scale step
     orb_levels: int = 8                  # ORB pyramid levels
     ratio_test: float = 0.8              # Lowe ratio of best/second-best descriptor distance
+    match_frames_first: int = 2          # cluster frames matched before the first PnP try (all of them next)
     pnp_reprojection_px: float = 3.0     # px: RANSAC inlier threshold of solvePnPRansac
     pnp_iterations: int = 500            # RANSAC iterations
     pnp_confidence: float = 0.999        # RANSAC confidence
@@ -31,8 +33,10 @@ class LocalizationConfig:
     min_inliers: int = 30                # PnP inliers needed for success
     min_inlier_ratio: float = 0.25       # inliers / 2D-3D correspondences needed for success
     max_reprojection_px: float = 1.5     # px: RMS reprojection error of the inliers after refinement
-    max_pose_distance: float = 0.03      # m: the pose must lie this close to a frame of the cluster ...
-    max_pose_angle_deg: float = 60.0     # deg: ... and within this viewing-direction angle of it
+    max_position_std: float = 0.001      # m: 1-sigma camera-centre uncertainty of the PnP solution
+    max_rotation_std_deg: float = 0.75   # deg: 1-sigma rotation uncertainty of the PnP solution
+    max_pose_distance: float = 1.0       # the pose must lie within this many scene depths of a cluster frame ...
+    max_pose_angle_deg: float = 45.0     # deg: ... with optical axes at most this far apart
 
     def __post_init__(self):
         if self.retrieval_n < 1:
@@ -43,5 +47,7 @@ class LocalizationConfig:
             raise ValueError(f"ratio_test must be in (0, 1], got {self.ratio_test}")
         if self.min_inliers < 4:
             raise ValueError(f"min_inliers must be >= 4 (PnP), got {self.min_inliers}")
+        if self.retrieval_rotations < 1:
+            raise ValueError(f"retrieval_rotations must be >= 1, got {self.retrieval_rotations}")
         if self.max_clusters < 1:
             raise ValueError(f"max_clusters must be >= 1, got {self.max_clusters}")

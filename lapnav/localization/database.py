@@ -29,13 +29,14 @@ from .config import LocalizationConfig
 from .covisibility import covisibility_matrix, voxel_ids
 from .descriptor import StudentDescriptor
 from .local_features import extractor_from_config
+from .retrieval import rotated_views
 
 DB_DIR = "localization"
 DB_FORMAT = "lapnav-localization-db"
-DB_VERSION = 1
-BUILD_KEYS = ("features", "num_features", "orb_scale_factor", "orb_levels", "zbuffer_cell_px", "depth_tolerance",
+DB_VERSION = 2
+BUILD_KEYS = ("retrieval_rotations", "features", "num_features", "orb_scale_factor", "orb_levels", "zbuffer_cell_px", "depth_tolerance",
               "keypoint_search_px", "covis_voxel")
-ARRAYS = ("poses", "kp_offsets", "kp_xy", "kp_xyz", "kp_desc", "covis", "global_desc")
+ARRAYS = ("poses", "kp_offsets", "kp_xy", "kp_xyz", "kp_desc", "covis", "global_desc", "frame_depth")
 
 
 @dataclass
@@ -47,7 +48,8 @@ class LocalizationDatabase:
     kp_xyz: np.ndarray         # (K,3) float32 map points (map frame, metres)
     kp_desc: np.ndarray        # (K,D) local descriptors
     covis: np.ndarray          # (F,F) int32 co-observed voxels
-    global_desc: np.ndarray    # (F,G) float32 global descriptors
+    global_desc: np.ndarray    # (F,R,G) float32 global descriptors of each frame at R in-plane rotations
+    frame_depth: np.ndarray    # (F,) float32 median depth (m) of the map points each frame sees
     meta: dict = field(default_factory=dict)
 
     @property
@@ -144,7 +146,7 @@ def build_database(map_dir: str | os.PathLike, cfg: LocalizationConfig | None = 
     pos = np.ascontiguousarray(m.positions, np.float32)
     vox = voxel_ids(pos, cfg.covis_voxel)
     extractor = extractor_from_config(cfg)
-    offsets, xy_all, xyz_all, desc_all, visible = [0], [], [], [], []
+    offsets, xy_all, xyz_all, desc_all, visible, depth = [0], [], [], [], [], []
     for i, kf in enumerate(m.keyframes):
         if kf.image.shape[:2] != (cam.height, cam.width):
             raise MapFormatError(f"{map_dir}: keyframe {i} is {kf.image.shape[1]}x{kf.image.shape[0]}, "
@@ -152,6 +154,7 @@ def build_database(map_dir: str | os.PathLike, cfg: LocalizationConfig | None = 
         idx, uv, z = visible_points(pos, kf.T_map_cam, K, cam.width, cam.height, cfg.zbuffer_cell_px,
                                     cfg.depth_tolerance)
         visible.append(np.unique(vox[idx]))
+        depth.append(float(np.median(z)) if len(z) else np.nan)
         feats = extractor.extract(kf.image)
         ok, pc = keypoint_points(feats.keypoints, uv, z, K, cfg.keypoint_search_px, cfg.depth_tolerance)
         T = kf.T_map_cam
@@ -161,12 +164,16 @@ def build_database(map_dir: str | os.PathLike, cfg: LocalizationConfig | None = 
         offsets.append(offsets[-1] + int(ok.sum()))
         if progress:
             progress(i + 1, len(m.keyframes))
-    gdesc = descriptor.describe([kf.image for kf in m.keyframes])
+    R = cfg.retrieval_rotations
+    gdesc = np.concatenate([descriptor.describe(rotated_views(kf.image, R)) for kf in m.keyframes])
+    gdesc = gdesc.reshape(len(m.keyframes), R, -1)
+    depth = np.asarray(depth, np.float32)
+    depth[~np.isfinite(depth)] = np.nanmedian(depth) if np.isfinite(depth).any() else 0.05
     arrays = {"poses": np.stack([kf.T_map_cam for kf in m.keyframes]).astype(np.float64),
               "kp_offsets": np.asarray(offsets, np.int64), "kp_xy": np.concatenate(xy_all).astype(np.float32),
               "kp_xyz": np.concatenate(xyz_all).astype(np.float32), "kp_desc": np.concatenate(desc_all),
               "covis": covisibility_matrix(visible, int(vox.max()) + 1 if len(vox) else 0),
-              "global_desc": gdesc.astype(np.float32)}
+              "global_desc": gdesc.astype(np.float32), "frame_depth": depth}
     meta = {"format": DB_FORMAT, "version": DB_VERSION, "map_fingerprint": fingerprint,
             "build": build_signature(cfg, descriptor.checksum), "frames": len(m.keyframes),
             "keypoints": int(offsets[-1]), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -238,6 +245,7 @@ def load_database(map_dir: str | os.PathLike) -> LocalizationDatabase:
     F, K = db.num_frames, len(db.kp_xy)
     if not (db.poses.shape == (F, 4, 4) and db.kp_offsets.shape == (F + 1,) and db.kp_offsets[-1] == K
             and db.kp_xyz.shape == (K, 3) and len(db.kp_desc) == K and db.covis.shape == (F, F)
-            and len(db.global_desc) == F and F == meta.get("frames")):
+            and db.global_desc.ndim == 3 and len(db.global_desc) == F and db.frame_depth.shape == (F,)
+            and F == meta.get("frames")):
         raise MapFormatError(f"{map_dir / DB_DIR}: inconsistent database arrays")
     return db

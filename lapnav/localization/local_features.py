@@ -24,16 +24,33 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img, dtype=np.uint8)
 
 
+def specular_mask(image: np.ndarray, contrast: int = 25, max_saturation: int = 120, grow_px: int = 2) -> np.ndarray:
+    """Bool mask of specular highlights: small bright spots (white top-hat > ``contrast`` grey levels) that are
+    unsaturated in colour (for RGB), grown by ``grow_px``."""
+    gray = to_gray(image)
+    top = cv2.morphologyEx(gray, cv2.MORPH_TOPHAT, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
+    spec = top > contrast
+    if image.ndim == 3:
+        spec &= cv2.cvtColor(np.ascontiguousarray(image[..., :3]), cv2.COLOR_RGB2HSV)[..., 1] < max_saturation
+    spec |= gray >= 250
+    if grow_px > 0:
+        spec = cv2.dilate(spec.astype(np.uint8), np.ones((2 * grow_px + 1,) * 2, np.uint8)) > 0
+    return spec
+
+
 class FeatureExtractor:
     """``extract(image) -> Features``; ``match(query, train) -> (qi, ti)`` with Lowe's ratio test."""
 
     def __init__(self, kind: str = "orb", num_features: int = 1000, scale_factor: float = 1.2, levels: int = 8,
-                 ratio: float = 0.8):
+                 ratio: float = 0.8, grid: tuple[int, int] = (8, 6), mask_specular: bool = True):
         self.kind = kind
+        self.mask_specular = mask_specular
+        self._clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
         self.ratio = ratio
+        self.grid = grid
         if kind == "orb":
-            self._det = cv2.ORB_create(nfeatures=num_features, scaleFactor=scale_factor, nlevels=levels,
-                                       fastThreshold=10)
+            self._det = cv2.ORB_create(nfeatures=6 * num_features, scaleFactor=scale_factor, nlevels=levels,
+                                       fastThreshold=5)
         elif kind == "akaze":
             self._det = cv2.AKAZE_create(threshold=5e-4)
         elif kind == "sift":
@@ -49,8 +66,18 @@ class FeatureExtractor:
         return np.uint8 if self.binary else np.float32
 
     def extract(self, image: np.ndarray, mask: np.ndarray | None = None) -> Features:
+        """Keypoints on the contrast-equalised (CLAHE) grey image, away from specular highlights (they move
+        with the viewpoint, so they are no tissue points), spread over the image."""
         gray = to_gray(image)
-        kps, desc = self._det.detectAndCompute(gray, mask)
+        if self.mask_specular:
+            spec = specular_mask(image)
+            mask = np.where(spec, 0, 255).astype(np.uint8) if mask is None else np.where(spec, 0, mask).astype(np.uint8)
+        gray = self._clahe.apply(gray)
+        if self.kind == "akaze":
+            kps, desc = self._det.detectAndCompute(gray, mask)
+        else:   # detect many, keep the strongest per grid cell (keypoints spread over the image), describe those
+            kps = self._spread(self._det.detect(gray, mask), gray.shape)
+            kps, desc = self._det.compute(gray, kps)
         if desc is None or not kps:
             width = 32 if self.binary else 128
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, width), self.descriptor_dtype))
@@ -59,6 +86,26 @@ class FeatureExtractor:
             kps, desc = [kps[i] for i in order], desc[order]
         pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
         return Features(pts, np.ascontiguousarray(desc))
+
+    def _spread(self, kps, shape) -> list:
+        """Up to num_features keypoints: the strongest of each of the grid cells first (a fair share each),
+        then the strongest of the rest (good PnP geometry needs keypoints all over the image)."""
+        if len(kps) <= self.num_features:
+            return list(kps)
+        h, w = shape[:2]
+        gx, gy = self.grid
+        pts = np.array([k.pt for k in kps])
+        resp = np.array([k.response for k in kps])
+        cell = np.minimum((pts[:, 1] * gy / h).astype(int), gy - 1) * gx + np.minimum((pts[:, 0] * gx / w).astype(int), gx - 1)
+        order = np.lexsort((-resp, cell))
+        first = np.r_[0, np.flatnonzero(np.diff(cell[order])) + 1]
+        rank = np.arange(len(order)) - np.repeat(first, np.diff(np.r_[first, len(order)]))
+        cap = max(1, self.num_features // (gx * gy))
+        chosen = order[rank < cap]
+        if len(chosen) < self.num_features:
+            rest = np.setdiff1d(np.arange(len(kps)), chosen)
+            chosen = np.r_[chosen, rest[np.argsort(-resp[rest])][: self.num_features - len(chosen)]]
+        return [kps[i] for i in chosen[: self.num_features]]
 
     def match(self, query_desc: np.ndarray, train_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Indices (qi, ti) and distances of the query descriptors whose best train match passes the ratio test."""

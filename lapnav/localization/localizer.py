@@ -42,8 +42,8 @@ class Localizer:
     def __init__(self, db: LocalizationDatabase, cfg: LocalizationConfig, descriptor: StudentDescriptor,
                  map_dir: Path | None = None):
         self.db, self.cfg, self.descriptor, self.map_dir = db, cfg, descriptor, map_dir
-        if descriptor.dim != db.global_desc.shape[1]:
-            raise MapFormatError(f"{map_dir}: database descriptors have {db.global_desc.shape[1]} dims, the "
+        if descriptor.dim != db.global_desc.shape[-1]:
+            raise MapFormatError(f"{map_dir}: database descriptors have {db.global_desc.shape[-1]} dims, the "
                                  f"descriptor network {descriptor.dim}")
         self.retriever = Retriever(db.global_desc)
         self.extractor = extractor_from_config(cfg)
@@ -129,19 +129,27 @@ class Localizer:
             reasons.append(f"only {len(q)} keypoints in the query image")
             clusters = []
         for ci, cluster in enumerate(clusters[: cfg.max_clusters]):
-            qi, xyz = self._correspondences(q.descriptors, cluster)
-            res = solve_pnp(xyz, q.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations, cfg.pnp_confidence)
-            why = verify_pose(res, db.poses[cluster], cfg.min_inliers, cfg.min_inlier_ratio, cfg.max_reprojection_px,
-                              cfg.max_pose_distance, cfg.max_pose_angle_deg)
-            if best is None or res.num_inliers > best[0].num_inliers:
-                best = (res, cluster)
-            if not why:
-                t2 = time.perf_counter()
-                return LocalizeResult(True, res.T_map_cam, res.num_inliers, res.inlier_ratio, (t1 - t0) * 1000,
-                                      (t2 - t1) * 1000, (t2 - t0) * 1000,
-                                      f"localized with {res.num_inliers}/{res.num_correspondences} inliers, "
-                                      f"RMS {res.rms_px:.2f} px, cluster {ci} of {len(clusters)}",
-                                      [int(i) for i in retrieved], [int(i) for i in cluster])
+            # progressive: the best-ranked frames of the cluster first, the whole cluster if that fails
+            tries = [cluster[: cfg.match_frames_first]]
+            if len(cluster) > cfg.match_frames_first:
+                tries.append(cluster)
+            for frames in tries:
+                qi, xyz = self._correspondences(q.descriptors, frames)
+                res = solve_pnp(xyz, q.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations,
+                                cfg.pnp_confidence)
+                why = verify_pose(res, db.poses[cluster], cfg.min_inliers, cfg.min_inlier_ratio,
+                                  cfg.max_reprojection_px, cfg.max_pose_distance * db.frame_depth[cluster],
+                                  cfg.max_pose_angle_deg, cfg.max_position_std, cfg.max_rotation_std_deg)
+                if best is None or res.num_inliers > best[0].num_inliers:
+                    best = (res, cluster)
+                if not why:
+                    t2 = time.perf_counter()
+                    return LocalizeResult(True, res.T_map_cam, res.num_inliers, res.inlier_ratio, (t1 - t0) * 1000,
+                                          (t2 - t1) * 1000, (t2 - t0) * 1000,
+                                          f"localized with {res.num_inliers}/{res.num_correspondences} inliers, "
+                                          f"RMS {res.rms_px:.2f} px, std {res.position_std * 1000:.2f} mm / "
+                                          f"{res.rotation_std_deg:.2f} deg, cluster {ci} of {len(clusters)}",
+                                          [int(i) for i in retrieved], [int(i) for i in cluster])
             reasons.append(f"cluster {ci} ({len(cluster)} frames): {why}")
         t2 = time.perf_counter()
         res, cluster = best if best else (None, [])

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..geometry import inv_T, make_T, rotation_angle
+from ..geometry import inv_T, make_T
 
 
 @dataclass
@@ -17,6 +17,8 @@ class PnPResult:
     num_correspondences: int
     rms_px: float                     # RMS reprojection error of the inliers (px)
     message: str = ""
+    position_std: float = float("inf")   # m: 1-sigma uncertainty of the camera centre (largest axis)
+    rotation_std_deg: float = float("inf")   # deg: 1-sigma rotation uncertainty (largest axis)
 
     @property
     def num_inliers(self) -> int:
@@ -70,12 +72,40 @@ def solve_pnp(pts3d: np.ndarray, pts2d: np.ndarray, K: np.ndarray, reprojection_
             return none
         inl = new
     rms = float(np.sqrt(np.mean(err[inl] ** 2)))
-    return PnPResult(True, inv_T(T_cam_map), inl, n, rms)
+    pos_std, rot_std = pose_uncertainty(obj[inl], rvec, tvec, K, max(rms, 0.3))
+    return PnPResult(True, inv_T(T_cam_map), inl, n, rms, "", pos_std, rot_std)
+
+
+def pose_uncertainty(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K: np.ndarray, sigma_px: float):
+    """(camera-centre std m, rotation std deg), largest axes, of the least-squares pose: covariance
+    sigma^2 (J^T J)^-1 of (rvec, tvec) from the projection Jacobian, propagated to C = -R^T t."""
+    _, J = cv2.projectPoints(obj, rvec, tvec, K, None)
+    J = J[:, :6]
+    try:
+        cov = sigma_px ** 2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return float("inf"), float("inf")
+    R = cv2.Rodrigues(rvec)[0]
+    t = tvec.reshape(3)
+    G = np.zeros((3, 6))          # dC / d(r, t), numerically for r
+    for k in range(3):
+        dr = np.zeros(3)
+        dr[k] = 1e-6
+        Rk = cv2.Rodrigues(rvec.reshape(3) + dr)[0]
+        G[:, k] = (-Rk.T @ t + R.T @ t) / 1e-6
+    G[:, 3:] = -R.T
+    cC = G @ cov @ G.T
+    pos = float(np.sqrt(max(np.linalg.eigvalsh(cC).max(), 0.0)))
+    rot = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3]).max(), 0.0))))
+    return pos, rot
 
 
 def verify_pose(res: PnPResult, cluster_poses: np.ndarray, min_inliers: int, min_inlier_ratio: float,
-                max_reprojection_px: float, max_distance: float, max_angle_deg: float) -> str:
-    """'' when the pose passes every check, otherwise why it failed (in words)."""
+                max_reprojection_px: float, max_distance, max_angle_deg: float,
+                max_position_std: float = float("inf"), max_rotation_std_deg: float = float("inf")) -> str:
+    """'' when the pose passes every check, otherwise why it failed (in words). ``max_distance`` (m, scalar or
+    one per cluster frame): the camera centre must be this close to a cluster frame whose optical axis is
+    within ``max_angle_deg`` of the pose's (the axis angle ignores roll)."""
     if not res.ok:
         return res.message or "no pose"
     if res.num_inliers < min_inliers:
@@ -87,12 +117,16 @@ def verify_pose(res: PnPResult, cluster_poses: np.ndarray, min_inliers: int, min
     T = res.T_map_cam
     if not np.all(np.isfinite(T)):
         return "non-finite pose"
+    if not (res.position_std <= max_position_std and res.rotation_std_deg <= max_rotation_std_deg):
+        return (f"pose poorly constrained (std {res.position_std * 1000:.2f} mm / {res.rotation_std_deg:.2f} deg; "
+                f"limits {max_position_std * 1000:.2f} mm / {max_rotation_std_deg:.2f} deg)")
     poses = np.asarray(cluster_poses).reshape(-1, 4, 4)
     dist = np.linalg.norm(poses[:, :3, 3] - T[:3, 3], axis=1)
-    ang = np.degrees([rotation_angle(P[:3, :3].T @ T[:3, :3]) for P in poses])
-    ok = (dist <= max_distance) & (ang <= max_angle_deg)
+    ang = np.degrees(np.arccos(np.clip(poses[:, :3, 2] @ T[:3, 2], -1.0, 1.0)))
+    lim = np.broadcast_to(np.asarray(max_distance, float), dist.shape)
+    ok = (dist <= lim) & (ang <= max_angle_deg)
     if not np.any(ok):
-        j = int(np.argmin(dist))
-        return (f"pose inconsistent with the retrieved frames (nearest {dist[j] * 1000:.1f} mm / {ang[j]:.1f} deg "
-                f"away; limits {max_distance * 1000:.0f} mm / {max_angle_deg:.0f} deg)")
+        j = int(np.argmin(dist / lim))
+        return (f"pose inconsistent with the retrieved frames (nearest {dist[j] * 1000:.1f} mm / axis {ang[j]:.1f} deg "
+                f"away; limits {lim[j] * 1000:.0f} mm / {max_angle_deg:.0f} deg)")
     return ""
