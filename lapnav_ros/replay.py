@@ -176,9 +176,11 @@ class BagPlayer:
 
     def wait_for_subscribers(self, n: int, timeout: float | None = None,
                              should_stop: Callable[[], bool] = lambda: False,
-                             topics: Iterable[str] | None = None) -> bool:
+                             topics: Iterable[str] | None = None, settle: float = 0.3) -> bool:
         """Wait until each of ``topics`` (default ``wait_topics``) has at least ``n`` matched subscriptions
-        (counted by the DDS writer, so a message published next reaches them); False on timeout or stop."""
+        (counted by the DDS writer), then ``settle`` seconds more so that the readers have matched the
+        writers too (a best-effort reader drops data of a writer it has not matched yet); False on timeout
+        or stop."""
         topics = list(topics) if topics is not None else self.wait_topics
         unknown = [t for t in topics if t not in self.publishers]
         if unknown:
@@ -186,6 +188,7 @@ class BagPlayer:
         t_end = None if not timeout else time.monotonic() + timeout
         while True:
             if all(self.publishers[t].get_subscription_count() >= n for t in topics):
+                time.sleep(settle)
                 return True
             if should_stop() or (t_end is not None and time.monotonic() > t_end):
                 return False
