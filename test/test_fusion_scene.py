@@ -79,6 +79,15 @@ def surface_points(spacing: float = 0.0005, extent: float = 0.05) -> np.ndarray:
     return np.concatenate(pts)
 
 
+def surface_distance(p: np.ndarray) -> np.ndarray:
+    """Distance (m) of points (N,3) from the scene surface: |SDF| of the union of the half-space z >= PLANE_Z
+    and the spheres (exact outside the solid, a lower bound inside)."""
+    d = PLANE_Z - p[:, 2]
+    for c, r in SPHERES:
+        d = np.minimum(d, np.linalg.norm(p - np.asarray(c), axis=1) - r)
+    return np.abs(d)
+
+
 def trajectory(n: int, kind: str = "follow", seed: int = 0) -> list[np.ndarray]:
     """T_world_cam poses: camera ~5.5 cm above the plane, moving smoothly (~0.4 mm, ~0.3 deg per frame)."""
     rng = np.random.default_rng(seed)
@@ -95,7 +104,7 @@ def trajectory(n: int, kind: str = "follow", seed: int = 0) -> list[np.ndarray]:
             a = 2 * np.pi * s
             xi = [0.006 * np.sin(a), 0.006 * (1 - np.cos(a)), 0.0, -0.04 * (1 - np.cos(a)), 0.04 * np.sin(a), 0.0]
         elif kind == "random":
-            xi = list(rng.normal(scale=[0.0003, 0.0003, 0.0003, 0.003, 0.003, 0.003]) + (poses and 0 or 0))
+            xi = [0.0] * 6                            # replaced by the random walk below
         else:
             raise ValueError(kind)
         poses.append(T0 @ exp_se3(xi))
@@ -112,6 +121,16 @@ def test_raycast_depth_matches_plane():
     depth, img = raycast(cam, make_T(t=[0.03, 0.03, 0.0]))   # over the plane, away from the spheres
     assert img.dtype == np.uint8 and img.shape == (48, 64, 3)
     np.testing.assert_allclose(depth[20:28, 28:36], PLANE_Z, rtol=1e-6)
+
+
+def test_surface_distance_zero_on_hits():
+    cam = camera(64, 48)
+    T = trajectory(1)[0]
+    depth, _ = raycast(cam, T)
+    v, u = np.mgrid[0:48, 0:64]
+    p = np.stack([(u - cam.cx) / cam.fx * depth, (v - cam.cy) / cam.fy * depth, depth], -1).reshape(-1, 3)
+    p = p[np.isfinite(p[:, 2])] @ T[:3, :3].T + T[:3, 3]
+    assert surface_distance(p).max() < 1e-6
 
 
 def test_surface_points_on_surface():

@@ -1,0 +1,195 @@
+"""Unit tests of the fusion building blocks against exact values: new surfels (Eqs. 9-12), the surfel store,
+the z-buffer prediction, Algorithm 1 association and the fusion update (Eqs. 16-19), the config/params file."""
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from lapnav.config import load_config
+from lapnav.errors import InputError
+from lapnav.fusion import FusionConfig
+from lapnav.fusion.association import associate, fuse
+from lapnav.fusion.prediction import render
+from lapnav.fusion.surfel_init import confidence_map, pixel_rays, surfels_from_depth
+from lapnav.fusion.surfel_map import NUM_FLOAT, SurfelMap
+
+ROOT = Path(__file__).resolve().parent.parent
+K = torch.tensor([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
+H, W = 48, 64
+
+
+def plane_depth(z0=0.05, slope=0.0):
+    """Depth of the plane z = z0 + slope * x seen by K (exact)."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    x = (u - 31.5) / 100.0
+    return torch.tensor(z0 / (1 - slope * x), dtype=torch.float32)
+
+
+def new_surfels(depth, **kw):
+    return surfels_from_depth(depth, K, pixel_rays(K, H, W), confidence_map(K, H, W, 0.6), **kw)
+
+
+def test_params_yaml_matches_config():
+    doc = yaml.safe_load((ROOT / "params" / "fusion.yaml").read_text())
+    keys = set(doc["fusion_node"]["ros__parameters"])
+    assert keys == {f.name for f in dataclasses.fields(FusionConfig)}
+    cfg = load_config(FusionConfig, "fusion.yaml", "fusion_node", ROOT / "params")
+    assert cfg == FusionConfig()
+
+
+def test_config_rejects_bad_values(tmp_path):
+    with pytest.raises(ValueError):
+        FusionConfig(w_photo=11)
+    with pytest.raises(ValueError):
+        FusionConfig(iterations=(3, 4))
+    (tmp_path / "fusion.yaml").write_text("fusion_node:\n  ros__parameters:\n    gamma_dpeth: 0.1\n")
+    with pytest.raises(InputError, match="gamma_dpeth"):
+        load_config(FusionConfig, "fusion.yaml", "fusion_node", tmp_path)
+
+
+@pytest.mark.parametrize("smoothing", [0, 3])
+def test_new_surfels_on_tilted_plane(smoothing):
+    slope = 0.5                                  # plane z = 0.05 + 0.5 x: normal ~ (0.5, 0, -1)/|.|
+    d = plane_depth(0.05, slope)
+    s = new_surfels(d, normal_radius=1, normal_smoothing=smoothing)
+    v, u = np.mgrid[0:H, 0:W]
+    # vertices v = D K^-1 (u, v, 1)
+    np.testing.assert_allclose(s.vertex[0].numpy(), d.numpy() * (u - 31.5) / 100, atol=1e-7)
+    np.testing.assert_allclose(s.vertex[2].numpy(), d.numpy(), atol=1e-7)
+    # normals: exact on a plane (smoothing a plane's depth in 1/z is only approximately planar -> tolerance)
+    n_true = np.array([slope, 0.0, -1.0]) / math.hypot(slope, 1.0)
+    inner = s.valid.numpy()
+    inner[:, :8] = inner[:, -8:] = False
+    inner[:8] = inner[-8:] = False
+    n = s.normal.numpy()[:, inner].T
+    assert np.abs(n - n_true).max() < (1e-4 if smoothing == 0 else 2e-3)
+    # radius r = D sqrt(2) / (f |n_z|)
+    r_true = d.numpy()[inner] * math.sqrt(2) / (100 * abs(n_true[2]))
+    np.testing.assert_allclose(s.radius.numpy()[inner], r_true, rtol=3e-3)
+    # confidence: Gaussian of the normalised distance from the principal point, sigma 0.6
+    g2 = ((u - 31.5) ** 2 + (v - 23.5) ** 2) / (31.5 ** 2 + 23.5 ** 2)
+    np.testing.assert_allclose(s.confidence.numpy(), np.exp(-g2 / (2 * 0.36)), rtol=1e-5)
+    # border pixels have no complete neighbourhood -> no normal
+    assert not s.valid[0].any() and not s.valid[:, -1].any()
+
+
+def test_new_surfels_holes_and_depth_steps():
+    d = plane_depth(0.05)
+    d[10:20, 10:20] = float("nan")
+    d[:, 40:] = 0.08                              # a step of 60% at column 40
+    s = new_surfels(d, normal_radius=1)
+    assert not s.valid[10:20, 10:20].any()
+    assert not s.valid[15, 9] and not s.valid[15, 20]      # neighbours of the hole
+    assert not s.valid[30, 39] and not s.valid[30, 40]     # both sides of the step
+    assert s.valid[30, 30] and s.valid[30, 50]
+
+
+def test_surfel_map_grows_and_compacts():
+    m = SurfelMap(capacity=4)
+    a = torch.arange(NUM_FLOAT * 10, dtype=torch.float32).reshape(NUM_FLOAT, 10)
+    ids = m.append(a, torch.zeros((2, 10), dtype=torch.int64))
+    assert len(m) == 10 and m.capacity >= 10 and ids.tolist() == list(range(10))
+    np.testing.assert_array_equal(m.positions.numpy(), a[:3].numpy())
+    m.keep(torch.arange(10) % 2 == 0)
+    assert len(m) == 5
+    np.testing.assert_array_equal(m.attrs.numpy(), a[:, ::2].numpy())
+    m.clear()
+    assert len(m) == 0
+
+
+def _map_with(points, normals, conf):
+    m = SurfelMap()
+    n = len(points)
+    a = torch.zeros((NUM_FLOAT, n))
+    a[0:3] = torch.tensor(np.asarray(points), dtype=torch.float32).T
+    a[3:6] = torch.tensor(np.asarray(normals), dtype=torch.float32).T
+    a[9] = 0.001
+    a[10] = torch.tensor(conf, dtype=torch.float32)
+    m.append(a, torch.zeros((2, n), dtype=torch.int64))
+    return m
+
+
+def test_render_zbuffer_prefers_near_then_stable():
+    # three surfels on the ray of pixel (31.5 -> col 31/32?) use pixel (u=40, v=20) exactly
+    x, y = (40 - 31.5) / 100, (20 - 23.5) / 100
+    pts = [[x * z, y * z, z] for z in (0.05, 0.04, 0.06)]
+    nrm = [[0, 0, -1]] * 3
+    m = _map_with(pts, nrm, [3.0, 3.0, 3.0])
+    p = render(m, torch.eye(4), K, H, W, 0.01, 2.0)
+    assert int(p.index[20, 40]) == 1 and (p.index >= 0).sum() == 1
+    assert abs(float(p.vertex[2, 20, 40]) - 0.04) < 1e-7
+    m = _map_with(pts, nrm, [3.0, 0.5, 3.0])           # the nearest is unstable: the nearest stable wins
+    p = render(m, torch.eye(4), K, H, W, 0.01, 2.0)
+    assert int(p.index[20, 40]) == 0
+
+
+def test_association_gates_and_fusion_update():
+    d = plane_depth(0.05)
+    new = new_surfels(d, normal_radius=1)
+    v, u = 20, 30
+    vt = new.vertex[:, v, u].numpy().astype(float)
+    cases = {  # name: (model point, model normal, expected match)
+        "same": (vt, [0, 0, -1], True),
+        "depth 4% off": (vt * 1.04, [0, 0, -1], True),
+        "depth 6% off": (vt * 1.06, [0, 0, -1], False),                   # gamma_depth = 0.05 relative
+        "normal 0.45 rad": (vt, [math.sin(0.45), 0, -math.cos(0.45)], True),
+        "normal 0.55 rad": (vt, [math.sin(0.55), 0, -math.cos(0.55)], False),   # gamma_theta = 0.5 rad
+    }
+    for name, (q, n, expect) in cases.items():
+        m = _map_with([q], [n], [1.0])
+        pred = render(m, torch.eye(4), K, H, W, 0.01)
+        a = associate(new, pred, 0.05, 0.5)
+        matched = bool(a.centre[v, u]) or bool((a.nb_index == 0).any())
+        assert matched == expect, name
+
+
+def test_association_neighbour_search_smallest_ray_distance():
+    d = plane_depth(0.05)
+    new = new_surfels(d, normal_radius=1)
+    v, u = 20, 30
+    ray = new.vertex[:, v, u].numpy().astype(float)
+    # no surfel renders at (v,u); two qualify in its 3x3 neighbourhood: one 0.6 px and one 0.9 px off its ray
+    q1 = ray + np.array([0.6 * 0.05 / 100, 0.0, 0.0])       # renders at u+1
+    q2 = ray + np.array([0.0, -0.9 * 0.05 / 100, 0.0])      # renders at v-1
+    m = _map_with([q2, q1], [[0, 0, -1]] * 2, [1.0, 1.0])
+    pred = render(m, torch.eye(4), K, H, W, 0.01)
+    assert int(pred.index[v, u]) == -1 and int(pred.index[v, u + 1]) == 1 and int(pred.index[v - 1, u]) == 0
+    a = associate(new, pred, 0.05, 0.5)
+    k = (a.nb_pixels == v * W + u).nonzero()
+    assert len(k) == 1 and int(a.nb_index[k[0, 0]]) == 1
+    assert not a.unmatched[v, u]
+
+
+def test_fusion_update_is_confidence_weighted_average():
+    d = plane_depth(0.05)
+    new = new_surfels(d, normal_radius=1)
+    v, u = 20, 30
+    vt = new.vertex[:, v, u].numpy().astype(float)
+    c_ref = 2.0
+    q = vt * 1.02
+    n_ref = np.array([0.1, 0.0, -1.0]) / np.linalg.norm([0.1, 0.0, -1.0])
+    m = _map_with([q], [n_ref], [c_ref])
+    pred = render(m, torch.eye(4), K, H, W, 0.01)
+    a = associate(new, pred, 0.05, 0.5)
+    assert bool(a.centre[v, u])
+    colors = torch.full((3, H, W), 90.0)
+    n_before = len(m)
+    fuse(m, new, colors, a, pred, torch.eye(4), frame=7)
+    c_t = float(new.confidence[v, u])
+    got = m.attrs[:, 0].numpy().astype(float)
+    np.testing.assert_allclose(got[0:3], (c_ref * q + c_t * vt) / (c_ref + c_t), rtol=1e-5)       # Eq. 16
+    n = (c_ref * n_ref + c_t * new.normal[:, v, u].numpy()) / (c_ref + c_t)                       # Eq. 17
+    np.testing.assert_allclose(got[3:6], n / np.linalg.norm(n), atol=1e-6)
+    np.testing.assert_allclose(got[9], (c_ref * 0.001 + c_t * float(new.radius[v, u])) / (c_ref + c_t), rtol=1e-5)
+    np.testing.assert_allclose(got[10], c_ref + c_t, rtol=1e-6)                                    # Eq. 19
+    assert int(m.timestamp[0]) == 7
+    # the 8 neighbours of (v, u) associate with the same surfel (3x3 search) and, the surfel being updated by
+    # its own pixel already, neither fuse nor add surfels; every other valid pixel adds one new surfel
+    assert sorted(a.nb_pixels.tolist()) == sorted((v + dv) * W + u + du for dv in (-1, 0, 1) for du in (-1, 0, 1)
+                                                  if (dv, du) != (0, 0))
+    assert len(m) == n_before + int(new.valid.sum()) - 9
+    np.testing.assert_allclose(got[10], c_ref + c_t, rtol=1e-6)        # the neighbours did not add confidence
