@@ -222,6 +222,13 @@ def test_sync_threads():
 
 
 # --------------------------------------------------------------------------------------- rclpy, in-process
+def same_payload(sent: bytes, received: bytes) -> bool:
+    """Equal bytes, except that a DDS transport may zero-pad a payload to a multiple of 4 bytes (between
+    processes it does; within one participant it does not)."""
+    extra = received[len(sent):]
+    return received[:len(sent)] == sent and len(extra) in (0, -len(sent) % 4) and not any(extra)
+
+
 def test_player_and_recorder_in_process(tiny_bag, tmp_path):
     """BagPlayer publishes the bag's bytes with the contract QoS; Recorder (same process, another node)
     records them back into a bag with identical message bodies."""
@@ -276,7 +283,11 @@ def test_player_and_recorder_in_process(tiny_bag, tmp_path):
         got = {}
         for topic, _t, (msgtype, data) in bags.read_messages(out, raw=True):
             got.setdefault(topic, []).append((msgtype, data))
-        assert got == {t: want[t] for t in rec.topics}           # the same bytes, in order
+        assert set(got) == set(rec.topics)
+        for t in rec.topics:      # the same bytes, in order
+            assert len(got[t]) == len(want[t])
+            for (mt_g, recv), (mt_w, sent) in zip(got[t], want[t]):
+                assert mt_g == mt_w and same_payload(sent, recv), t
         ex.shutdown()
     finally:
         ctx.try_shutdown()
