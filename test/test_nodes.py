@@ -27,8 +27,8 @@ def _textured_pair(w=160, h=128, disp=12):
     base = (rng.random((h, w + disp)) * 255).astype(np.uint8)
     import cv2
     base = cv2.GaussianBlur(base, (3, 3), 0)
-    left = np.repeat(base[:, disp:disp + w, None], 3, 2)
-    right = np.repeat(base[:, :w, None], 3, 2)
+    left = np.repeat(base[:, :w, None], 3, 2)               # left(x) = B(x)
+    right = np.repeat(base[:, disp:disp + w, None], 3, 2)   # right(x) = B(x + d): left x matches right x - d
     return np.ascontiguousarray(left), np.ascontiguousarray(right)
 
 
