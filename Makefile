@@ -15,7 +15,7 @@ test: setup
 	@$(ENV) && python -m pytest -q
 
 bench: setup
-	@$(ENV) && python bench/run_all.py
+	@$(ENV) && python -m pip install -q -r requirements-bench.txt -c constraints.txt && python bench/run_all.py
 
 clean:
 	rm -rf build out .ros
