@@ -361,3 +361,37 @@ def test_cli_errors(tmp_path, tiny_bag, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and text in err[0] and err[0].startswith(f"lapnav {argv[0]}: error:"), (argv, err)
     assert not (tmp_path / "o").exists()
+
+
+def test_looped_player_and_signal_stop(tiny_bag, tmp_path):
+    """--loop keeps publishing pass after pass at the bag's rate; SIGTERM / SIGINT inside a RosSession only
+    request a stop (the recorder closes its bag, which stays readable) and the old handlers come back."""
+    import os
+    import signal
+
+    from lapnav_ros.record import RosSession, record
+    from lapnav_ros.replay import BagPlayer
+
+    old_term = signal.getsignal(signal.SIGTERM)
+    with RosSession("test_loop") as ros:
+        player = BagPlayer(ros.node, BagSource(tiny_bag, [bags.LEFT_IMAGE, bags.GT_POSE]),
+                           ReplayOptions(loop=True, rate=10.0, linger=0.0))
+        t0 = time.monotonic()
+        n = player.run(should_stop=lambda: player.published >= 40)
+        dt = time.monotonic() - t0
+        assert n == 40 and player._pass == 3                   # 12 messages per pass
+        # 40 messages = 3 passes of 0.6 s + 3 frames of 0.1 s, at rate 10: about 0.19 s of bag timing
+        assert 0.15 < dt < 5.0
+        assert not ros.stop_requested
+        writer = bags.BagWriter(tmp_path / "sig").__enter__()
+        timer = threading.Timer(0.5, lambda: os.kill(os.getpid(), signal.SIGTERM))
+        timer.start()
+        rec = record(ros, writer, ["/lapnav_test/never_published"], duration=20)
+        timer.join()
+        assert ros.stop_requested and ros.signum == signal.SIGTERM and rec.total == 0
+    assert signal.getsignal(signal.SIGTERM) is old_term
+    assert bags.bag_topics(tmp_path / "sig") == {}              # closed: a valid, empty bag
+    with RosSession("test_sigint") as ros:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        assert ros.stop_requested and ros.signum == signal.SIGINT
