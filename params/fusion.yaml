@@ -15,10 +15,10 @@ fusion_node:
     # --- odometry (paper Eqs. 12-14) ---
     w_photo: 1.0                 # weight of the photometric term against the geometric one, both whitened; range 0..10 (default 1.0)
     pyramid_levels: 3            # coarse-to-fine levels, level 0 = full resolution (default 3)
-    iterations: [3, 4, 6]        # Gauss-Newton iterations (at most) per level, finest first (default [3, 4, 6])
+    iterations: [2, 3, 5]        # Gauss-Newton iterations (at most) per level, finest first (default [2, 3, 5])
     stop_translation: 1.0e-6     # m: a level stops when an update moves less than this ... (default 1e-6)
     stop_rotation: 1.0e-5        # rad: ... and rotates less than this (default 1e-5)
-    finest_stride: 2             # px: pixel stride at level 0; 1 = every pixel (default 2)
+    strides: [2, 2, 1]           # px: pixel stride of the points used per level, finest first; 1 = all (default [2, 2, 1])
     icp_max_distance: 0.005      # m: projective ICP pairs farther apart are rejected (default 0.005)
     icp_max_angle: 0.6           # rad: ICP pairs whose normals differ more are rejected (default 0.6)
     huber_k: 1.345               # Huber threshold on whitened residuals (default 1.345)

@@ -25,10 +25,10 @@ class FusionConfig:
     # --- odometry (paper Eqs. 12-14): frame-to-model ICP + photometric Gauss-Newton, coarse to fine ---
     w_photo: float = 1.0                 # weight of E_photo against E_geo (both whitened by robust scale), 0..10
     pyramid_levels: int = 3              # number of pyramid levels (level 0 = full resolution)
-    iterations: tuple = (3, 4, 6)        # Gauss-Newton iterations per level (at most), finest first
+    iterations: tuple = (2, 3, 5)        # Gauss-Newton iterations per level (at most), finest first
     stop_translation: float = 1e-6       # m: a level stops when an update moves less than this ...
     stop_rotation: float = 1e-5          # rad: ... and rotates less than this
-    finest_stride: int = 2               # pixel stride used at level 0 (1 = every pixel; 2 = every 4th)
+    strides: tuple = (2, 2, 1)           # px: pixel stride of the points used per level, finest first (1 = all)
     icp_max_distance: float = 0.005      # m: projective correspondence rejected beyond this point distance
     icp_max_angle: float = 0.6           # rad: correspondence rejected beyond this normal angle
     huber_k: float = 1.345               # Huber threshold on whitened residuals
@@ -61,5 +61,6 @@ class FusionConfig:
             raise ValueError("need 0 < min_depth < max_depth")
         if self.gamma_depth <= 0 or self.gamma_theta <= 0:
             raise ValueError("gamma_depth and gamma_theta must be positive")
-        if self.finest_stride < 1:
-            raise ValueError("finest_stride must be >= 1")
+        self.strides = tuple(int(i) for i in self.strides)
+        if len(self.strides) < self.pyramid_levels or min(self.strides) < 1:
+            raise ValueError("strides needs one stride >= 1 per pyramid level (finest first)")

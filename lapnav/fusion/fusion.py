@@ -104,7 +104,7 @@ class Fusion:
         if self.device.type == "cpu" and self.cfg.cpu_threads > 0:
             torch.set_num_threads(self.cfg.cpu_threads)
         try:
-            with torch.inference_mode():
+            with torch.no_grad():
                 return self._process(depth, image, stamp, t0)
         finally:
             torch.set_num_threads(threads)

@@ -82,7 +82,7 @@ def track(cur: list[Level], prev_pred: list[tuple[torch.Tensor, torch.Tensor]], 
     total_iters = 0
     for lvl in reversed(range(cfg.pyramid_levels)):
         c, (pv, pn), pl = cur[lvl], prev_pred[lvl], prev[lvl]
-        sel = _sample_index(c.valid, cfg.finest_stride if lvl == 0 else 1)
+        sel = _sample_index(c.valid, cfg.strides[lvl])
         m = int(sel.numel())
         if m < 6:
             continue

@@ -54,8 +54,7 @@ class PyramidBuilder:
             else:
                 vert = vertex_map(d, self.rays[l])
                 k = max(1, self.normal_smoothing >> l) if self.normal_smoothing > 0 else 0
-                nsrc = vert if k == 0 else vertex_map(smooth_depth(d, k), self.rays[l])
-                nrm, ok = normal_map(nsrc, self.max_depth_jump)
+                nrm, ok = normal_map(vert, self.max_depth_jump, 1, self.K[l], smooth_depth(d, k))
                 ok = ok & torch.isfinite(d)
             gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
             gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)

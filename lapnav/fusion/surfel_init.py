@@ -20,6 +20,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -50,28 +52,46 @@ def vertex_map(depth: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
     return depth[None] * rays
 
 
-def normal_map(vertex: torch.Tensor, max_depth_jump: float, radius: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
-    """Normals (3,H,W) from central differences over +-``radius`` pixels, and the mask where they are defined."""
+def normal_map(vertex: torch.Tensor, max_depth_jump: float, radius: int = 1,
+               K: torch.Tensor | None = None, depth: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normals (3,H,W) from central differences over +-``radius`` pixels, and the mask where they are defined.
+
+    With V(u,v) = z(u,v) (x_n, y_n, 1), x_n = (u-cx)/fx, the cross product dV/dv x dV/du of the central
+    differences reduces to n ~ (fx z_u, fy z_v, -(z + x_n fx z_u + y_n fy z_v)) with z_u, z_v the depth
+    differences per pixel, which needs only the depth map (K and ``depth`` given; ``vertex`` then only supplies
+    x_n, y_n via the rays). Without K the 3-D differences of ``vertex`` are crossed directly."""
     _, h, w = vertex.shape
     r = int(radius)
     n = torch.zeros_like(vertex)
     ok = torch.zeros((h, w), dtype=torch.bool, device=vertex.device)
     if h < 2 * r + 1 or w < 2 * r + 1:
         return n, ok
-    dx = vertex[:, r:-r, 2 * r:] - vertex[:, r:-r, :-2 * r]     # along columns (u)
-    dy = vertex[:, 2 * r:, r:-r] - vertex[:, :-2 * r, r:-r]     # along rows (v)
-    # dy x dx points towards the camera for a fronto-parallel surface
-    cx = dy[1] * dx[2] - dy[2] * dx[1]
-    cy = dy[2] * dx[0] - dy[0] * dx[2]
-    cz = dy[0] * dx[1] - dy[1] * dx[0]
+    z = vertex[2, r:-r, r:-r] if depth is None else depth[r:-r, r:-r]
+    zz = vertex[2] if depth is None else depth
+    zl, zr = zz[r:-r, :-2 * r], zz[r:-r, 2 * r:]
+    zt, zb = zz[:-2 * r, r:-r], zz[2 * r:, r:-r]
+    if K is not None and depth is not None:
+        fx, fy = float(K[0, 0]), float(K[1, 1])
+        gu = (zr - zl) * (fx / (2 * r))
+        gv = (zb - zt) * (fy / (2 * r))
+        c = vertex[:, r:-r, r:-r]
+        iz = 1.0 / z
+        cx, cy = gu, gv
+        cz = -(z + (c[0] * gu + c[1] * gv) * iz)
+    else:
+        dx = vertex[:, r:-r, 2 * r:] - vertex[:, r:-r, :-2 * r]     # along columns (u)
+        dy = vertex[:, 2 * r:, r:-r] - vertex[:, :-2 * r, r:-r]     # along rows (v)
+        # dy x dx points towards the camera for a fronto-parallel surface
+        cx = dy[1] * dx[2] - dy[2] * dx[1]
+        cy = dy[2] * dx[0] - dy[0] * dx[2]
+        cz = dy[0] * dx[1] - dy[1] * dx[0]
+        c = vertex[:, r:-r, r:-r]
     norm = torch.sqrt(cx * cx + cy * cy + cz * cz)
-    z = vertex[2, r:-r, r:-r]
-    jump = torch.maximum(torch.maximum((vertex[2, r:-r, 2 * r:] - z).abs(), (vertex[2, r:-r, :-2 * r] - z).abs()),
-                         torch.maximum((vertex[2, 2 * r:, r:-r] - z).abs(), (vertex[2, :-2 * r, r:-r] - z).abs()))
+    jump = torch.maximum(torch.maximum((zr - z).abs(), (zl - z).abs()),
+                         torch.maximum((zb - z).abs(), (zt - z).abs()))
     good = (norm > 0) & (jump < max_depth_jump * z)      # False where anything is NaN
-    inv = torch.where(good, 1.0 / norm, torch.zeros_like(norm))
+    inv = torch.where(good, 1.0 / norm, 0.0)
     # orient towards the camera (n . v < 0)
-    c = vertex[:, r:-r, r:-r]
     s = torch.where(cx * c[0] + cy * c[1] + cz * c[2] > 0, -inv, inv)
     n[0, r:-r, r:-r] = cx * s
     n[1, r:-r, r:-r] = cy * s
@@ -88,13 +108,20 @@ def confidence_map(K: torch.Tensor, h: int, w: int, sigma: float) -> torch.Tenso
 
 
 def smooth_depth(depth: torch.Tensor, k: int) -> torch.Tensor:
-    """NaN-aware (2k+1)^2 box mean of a depth map (NaN stays NaN)."""
+    """NaN-aware (2k+1)^2 box mean of a depth map (NaN stays NaN); OpenCV's O(1) box filter on CPU."""
     if k <= 0:
         return depth
     ok = torch.isfinite(depth)
+    n = 2 * k + 1
+    if depth.device.type == "cpu":
+        d = torch.where(ok, depth, 0.0).numpy()
+        m = ok.numpy().astype(np.float32)
+        num = cv2.boxFilter(d, -1, (n, n), normalize=True, borderType=cv2.BORDER_REPLICATE)
+        den = cv2.boxFilter(m, -1, (n, n), normalize=True, borderType=cv2.BORDER_REPLICATE)
+        sm = torch.from_numpy(num / np.maximum(den, np.float32(1e-6)))
+        return torch.where(ok, sm, float("nan"))
     d = torch.where(ok, depth, 0.0)[None, None]
     m = ok.float()[None, None]
-    n = 2 * k + 1
 
     def box(x):      # separable: (1 x n) then (n x 1)
         x = F.avg_pool2d(x, (1, n), 1, (0, k), count_include_pad=False)
@@ -110,8 +137,8 @@ def surfels_from_depth(depth: torch.Tensor, K: torch.Tensor, rays: torch.Tensor,
     """Per-pixel new surfels of a depth map (H,W float32 metres, NaN invalid) with intrinsics K at that size.
     Normals come from the depth box-smoothed over +-``normal_smoothing`` px (positions from the raw depth)."""
     vert = vertex_map(depth, rays)
-    nsrc = vert if normal_smoothing <= 0 else vertex_map(smooth_depth(depth, normal_smoothing), rays)
-    normal, valid = normal_map(nsrc, max_depth_jump, normal_radius)
+    zs = smooth_depth(depth, normal_smoothing)
+    normal, valid = normal_map(vert, max_depth_jump, normal_radius, K, zs)
     f = float(0.5 * (K[0, 0] + K[1, 1]))
     radius = depth * (math.sqrt(2.0) / f) / normal[2].abs().clamp_min(min_normal_z)
     return SurfelMaps(vert, normal, torch.where(valid, radius, torch.zeros_like(radius)), conf0, valid)
