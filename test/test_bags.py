@@ -127,7 +127,8 @@ def test_pairing_by_equal_stamps(tmp_path):
                 w.write(bags.RIGHT_IMAGE, ma.array_to_image(right[t], "rgb8", t, "right_camera_optical_frame"), t)
             w.write(bags.LEFT_IMAGE, ma.array_to_image(left[t], "rgb8", t, "left_camera_optical_frame"), t + 0.001)
             if i > 0 and stamps[i - 1] in poses:
-                w.write(bags.GT_POSE, ma.matrix_to_pose_stamped(poses[stamps[i - 1]], stamps[i - 1], "world"), t + 0.002)
+                prev = stamps[i - 1]
+                w.write(bags.GT_POSE, ma.matrix_to_pose_stamped(poses[prev], prev, "world"), t + 0.002)
         w.write(bags.GT_POSE, ma.matrix_to_pose_stamped(poses[stamps[-2]], stamps[-2], "world"), stamps[-1] + 0.01)
     frames = list(read_sequence(path))
     assert [f.stamp for f in frames] == pytest.approx(stamps, abs=1e-9)

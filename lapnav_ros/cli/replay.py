@@ -60,9 +60,11 @@ def run(args) -> int:
                 print(f"lapnav replay: error: no {args.wait_subscribers} subscriber(s) after {args.wait_timeout:g} s "
                       f"(matched: {player.matched()})", file=sys.stderr)
                 return 1
+        def progress(k, t, p):
+            say(f"{k} messages, bag t={t:.2f}/{dur:.2f} s" + (f", pass {p + 1}" if opts.loop else ""))
+
         t0 = time.monotonic()
-        n = player.run(lambda: ros.stop_requested,
-                       lambda k, t, p: say(f"{k} messages, bag t={t:.2f}/{dur:.2f} s" + (f", pass {p + 1}" if opts.loop else "")))
+        n = player.run(lambda: ros.stop_requested, progress)
         how = "stopped by signal" if ros.stop_requested else "done"
         say(f"{how}: published {n} messages in {time.monotonic() - t0:.2f} s")
     return 0
