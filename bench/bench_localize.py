@@ -21,36 +21,38 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from lapnav.geometry import inv_T, rotation_angle  # noqa: E402
+from lapnav.geometry import inv_T  # noqa: E402
 from lapnav.localization import LocalizationConfig, Localizer, build_database  # noqa: E402
 from lapnav.localization.classical import DenseSiftVLAD, TinyImage  # noqa: E402
 from lapnav.localization.descriptor import DEFAULT_WEIGHTS  # noqa: E402
 from lapnav.localization.pnp import solve_pnp, verify_pose  # noqa: E402
 from lapnav.localization.reference_map import map_from_ground_truth  # noqa: E402
-from lapnav.localization.retrieval import Retriever  # noqa: E402
+from lapnav.localization.retrieval import Retriever, rotated_views  # noqa: E402
 from lapnav.mapdir import write_map  # noqa: E402
 from lapnav.metrics.localization import localization_errors  # noqa: E402
 
 
 def sequences(seed, frames, queries, width, height):
-    """(camera, map frames, query frames) from lapnav.sim when present, else the tests' scene generator."""
-    try:
-        from lapnav.sim import SimConfig, simulate
-        mk = lambda motion, n, photo: simulate(SimConfig(  # noqa: E731
-            width=width, height=height, frames=n, motion=motion, seed=seed,
-            **({"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2} if photo else {})))
-        m = mk("loop", frames, False)
-        q = [f for mo in ("zoom_in", "zoom_out", "follow") for f in mk(mo, queries, True).frames]
-        return "lapnav.sim", m.camera, m.frames, q
-    except ImportError:
-        sys.path.insert(0, str(ROOT / "test"))
-        import test_localization_scene as S
-        scene = S.Scene(seed)
-        cam, mf = S.sequence("loop", frames, seed, width, height, scene=scene)
-        rng = np.random.default_rng(seed + 1000)
-        q = [f for mo in ("zoom_in", "zoom_out", "follow")
-             for f in S.sequence(mo, queries, seed, width, height, photometric_rng=rng, scene=scene)[1]]
-        return "test scene generator", cam, mf, q
+    """(source, camera, map frames (generator), query frames) from lapnav.sim: the map along a ``frames``-long
+    loop, queries spread along 150-frame zoom_in / zoom_out / follow / random flights with photometric changes."""
+    from lapnav.frames import StereoFrame
+    from lapnav.sim import SimConfig, make_camera, make_scene, render_frame, trajectory
+    scene = make_scene(seed)
+
+    def render(motion, n, pick, photo):
+        cfg = SimConfig(width=width, height=height, frames=n, motion=motion, seed=seed,
+                        **({"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2} if photo else {}))
+        cam, poses = make_camera(cfg), trajectory(cfg)
+        for k, i in enumerate(pick):
+            left, right, depth = render_frame(scene, cam, poses[i], cfg, int(i))
+            if not photo and k % 50 == 0:
+                print(f"  map frame {k}/{len(pick)}", flush=True)
+            yield StereoFrame(i / cfg.fps, left, None, poses[i], depth, int(i))
+
+    cam = make_camera(SimConfig(width=width, height=height, frames=2, seed=seed))
+    q = [f for mo in ("zoom_in", "zoom_out", "follow", "random")
+         for f in render(mo, 150, np.linspace(0, 149, queries).round().astype(int), True)]
+    return "lapnav.sim", cam, render("loop", frames, range(frames), False), q
 
 
 def brute_force(loc: Localizer, image):
@@ -64,18 +66,19 @@ def brute_force(loc: Localizer, image):
     return (res.T_map_cam if ok else None), (time.perf_counter() - t0) * 1000
 
 
-def near(T_query_map, poses, idx, dist=0.005, ang=10.0):
-    P = poses[idx]
-    d = np.linalg.norm(P[:, :3, 3] - T_query_map[:3, 3], axis=1)
-    a = np.degrees([rotation_angle(p[:3, :3].T @ T_query_map[:3, :3]) for p in P])
-    return bool(np.any((d < dist) & (a < ang)))
+def near(T_query_map, poses, dist=0.005, ang=10.0):
+    """Mask of the map frames within ``dist`` (m) of the query with optical axes within ``ang`` deg (roll free)."""
+    d = np.linalg.norm(poses[:, :3, 3] - T_query_map[:3, 3], axis=1)
+    a = np.degrees(np.arccos(np.clip(poses[:, :3, 2] @ T_query_map[:3, 2], -1, 1)))
+    return (d < dist) & (a < ang)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--frames", type=int, default=500)
-    ap.add_argument("--queries", type=int, default=10, help="per motion (3 motions)")
-    ap.add_argument("--baseline-queries", type=int, default=6)
+    ap.add_argument("--queries", type=int, default=8, help="per motion (4 motions)")
+    ap.add_argument("--baseline-queries", type=int, default=4)
+    ap.add_argument("--features", default=None, help="override the local feature type (orb / sift)")
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=512)
     ap.add_argument("--seed", type=int, default=7)
@@ -85,11 +88,11 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     t = time.time()
     source, cam, mframes, qframes = sequences(a.seed, a.frames, a.queries, a.width, a.height)
-    print(f"rendered {len(mframes)} map + {len(qframes)} query frames from {source} ({time.time() - t:.0f} s)",
-          flush=True)
     m = map_from_ground_truth(cam, mframes, stride=4, voxel=0.0005)
+    print(f"rendered {len(m.keyframes)} map + {len(qframes)} query frames from {source} ({time.time() - t:.0f} s)",
+          flush=True)
     path = write_map(out / "map", m)
-    cfg = LocalizationConfig()
+    cfg = LocalizationConfig() if a.features is None else LocalizationConfig(features=a.features)
     t = time.time()
     build_database(path, cfg, force=True)
     build_s = time.time() - t
@@ -117,16 +120,19 @@ def main() -> int:
     table = []
     for name, d in methods.items():
         t = time.perf_counter()
-        dbd = d.describe([k.image for k in m.keyframes])
+        dbd = np.stack([d.describe(rotated_views(k.image, cfg.retrieval_rotations)) for k in m.keyframes])
         per_map = (time.perf_counter() - t) * 1000 / len(m.keyframes)
         r = Retriever(dbd)
-        hits, qms = 0, []
+        hits, eligible, qms = 0, 0, []
         for f in qframes:
             t = time.perf_counter()
             idx, _ = r.query(d.describe_one(f.left), 5)
             qms.append((time.perf_counter() - t) * 1000)
-            hits += near(T_map_world @ f.gt_pose, loc.db.poses, idx)
-        table.append({"method": name, "top5_recall_5mm_10deg": hits / len(qframes),
+            ok = near(T_map_world @ f.gt_pose, loc.db.poses)
+            eligible += bool(ok.any())
+            hits += bool(ok[idx].any())
+        table.append({"method": name, "top5_recall_5mm_10deg": hits / max(eligible, 1),
+                      "eligible_queries": eligible,
                       "query_ms_median": float(np.median(qms)), "map_ms_per_frame": per_map})
     ablation = []
     for n in (3, 5, 10):

@@ -16,8 +16,10 @@ localization_node:
     depth_tolerance: 0.05         # fraction of depth: visibility margin and depth-discontinuity limit; default 0.05
     keypoint_search_px: 2.0       # px: a keypoint takes its 3D point from map points projected this close; default 2.0
     # --- fine: local features + PnP ---
-    features: "orb"               # local features: "orb" | "akaze" | "sift"; default "orb"
+    features: "sift"              # local features: "sift" (accurate) | "orb" (fast; the paper's) | "akaze"; default "sift"
     num_features: 1000            # keypoints per image (ORB/SIFT); default 1000
+    feature_max_width: 320        # px: wider images are shrunk to this width for feature extraction (0 = full size); default 320
+    mask_specular: true           # no keypoints on specular highlights (they move with the viewpoint); default true
     orb_scale_factor: 1.2         # ORB pyramid scale step; default 1.2
     orb_levels: 8                 # ORB pyramid levels; default 8
     ratio_test: 0.8               # Lowe ratio (best / second-best descriptor distance), per map frame; default 0.8
@@ -29,7 +31,7 @@ localization_node:
     min_inliers: 30               # PnP inliers needed; default 30
     min_inlier_ratio: 0.25        # inliers / 2D-3D correspondences needed; default 0.25
     max_reprojection_px: 1.5      # px: RMS reprojection error of the inliers after LM refinement; default 1.5
-    max_position_std: 0.001       # m: largest 1-sigma camera-centre uncertainty of the PnP pose; default 0.001
-    max_rotation_std_deg: 0.75    # deg: largest 1-sigma rotation uncertainty of the PnP pose; default 0.75
+    max_position_std: 0.0015      # m: largest 1-sigma camera-centre uncertainty of the PnP pose; default 0.0015
+    max_rotation_std_deg: 1.0     # deg: largest 1-sigma rotation uncertainty of the PnP pose; default 1.0
     max_pose_distance: 1.0        # scene depths (median keypoint depth of the frame): the pose must lie this close to a frame of its cluster ...; default 1.0
     max_pose_angle_deg: 45.0      # deg: ... with optical axes at most this far apart; default 45.0

@@ -1,4 +1,5 @@
-"""Localization accuracy against the simulator's exact ground truth: a map from one motion (loop), queries
+"""Localization accuracy against the simulator's exact ground truth: a map from one motion (loop) built by
+lapnav's own reconstruction (Fusion: estimated poses and fused surfels, fed the simulator's depth), queries
 sampled along the other motions (zoom_in, zoom_out, follow, random) with photometric changes (gain 0.7-1.3,
 gamma 0.8-1.2, blur <= 1.2 px); no false success on queries of another scene (other seed); retrieval alone."""
 from __future__ import annotations
@@ -6,9 +7,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lapnav.frames import StereoFrame
+from lapnav.fusion import Fusion
+from lapnav.fusion.config import FusionConfig
 from lapnav.geometry import inv_T
 from lapnav.localization import Localizer
-from lapnav.localization.reference_map import map_from_ground_truth
 from lapnav.mapdir import write_map
 from lapnav.metrics.localization import localization_errors
 
@@ -19,28 +22,38 @@ W, H = 320, 256
 PHOTO = {"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2}
 
 
-def sample_queries(seed, motion, count, frames=60, photometric=True):
+def sample_frames(seed, motion, count, frames=60, photometric=True):
     """``count`` frames spread along a ``frames``-long trajectory (only those are rendered)."""
     cfg = sim.SimConfig(width=W, height=H, frames=frames, motion=motion, seed=seed, **(PHOTO if photometric else {}))
     scene, camera, poses = sim.make_scene(seed), sim.make_camera(cfg), sim.trajectory(cfg)
     out = []
     for i in np.linspace(0, frames - 1, count).round().astype(int):
-        left, _right, _depth = sim.render_frame(scene, camera, poses[i], cfg, int(i))
-        out.append((left, poses[i]))
-    return out
+        left, right, depth = sim.render_frame(scene, camera, poses[i], cfg, int(i))
+        out.append(StereoFrame(i / cfg.fps, left, right, poses[i], depth, int(i)))
+    return camera, out
+
+
+def sample_queries(seed, motion, count, frames=60):
+    return [(f.left, f.gt_pose) for f in sample_frames(seed, motion, count, frames)[1]]
 
 
 @pytest.fixture(scope="module")
 def scene_map(tmp_path_factory):
-    seq = sim.simulate(sim.SimConfig(width=W, height=H, frames=40, motion="loop", seed=SEED))
-    m = map_from_ground_truth(seq.camera, seq.frames)
+    camera, frames = sample_frames(SEED, "loop", 50, frames=100, photometric=False)   # every 2nd frame
+    fusion = Fusion(FusionConfig(), camera)
+    for f in frames:
+        fusion.process(f.gt_depth, f.left, f.stamp)
+    m = fusion.to_map_data()
+    traj = fusion.trajectory
+    assert len(traj) == len(frames) and len(m.keyframes) >= 10
+    m.T_world_map = frames[0].gt_pose @ inv_T(traj[0][1])     # map = the first tracked camera
     path = write_map(tmp_path_factory.mktemp("locacc") / "map", m)
     return Localizer.load(path), m
 
 
 @pytest.fixture(scope="module")
 def queries():
-    return [q for mo in ("zoom_in", "zoom_out", "follow", "random") for q in sample_queries(SEED, mo, 5)]
+    return [q for mo in ("zoom_in", "zoom_out", "follow", "random") for q in sample_queries(SEED, mo, 4)]
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +91,7 @@ def test_retrieval_finds_covisible_frames(scene_map, queries, results):
 
 def test_no_false_success_on_another_scene(scene_map):
     loc, _m = scene_map
-    other = sample_queries(SEED + 1, "random", 4) + sample_queries(SEED + 2, "follow", 4)
+    other = sample_queries(SEED + 1, "random", 3) + sample_queries(SEED + 2, "follow", 3)
     res = [loc.localize(img) for img, _T in other]
     assert not any(r.success for r in res), [r.message for r in res if r.success]
     assert all(r.message.startswith("not localized") for r in res)

@@ -96,6 +96,7 @@ def small_map(tmp_path_factory):
     cam, frames = S.sequence("loop", 16, 3, scene=scene)
     m = map_from_ground_truth(cam, frames)
     path = write_map(tmp_path_factory.mktemp("loc") / "map", m)
+    Localizer.load(path)                 # builds the database with the default configuration
     return path, scene, cam, frames
 
 
@@ -103,7 +104,8 @@ def test_database_round_trip_and_versioning(small_map, tmp_path):
     src, _scene, cam, frames = small_map
     path = tmp_path / "map"
     shutil.copytree(src, path)
-    cfg = LocalizationConfig()
+    shutil.rmtree(path / DB_DIR)
+    cfg = LocalizationConfig(retrieval_rotations=2, features="orb")     # cheap to build
     desc = StudentDescriptor.load()
     assert database_status(path, cfg, desc.checksum) == "missing"
     out = build_database(path, cfg, desc)

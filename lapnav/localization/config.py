@@ -20,8 +20,10 @@ class LocalizationConfig:
     depth_tolerance: float = 0.05        # relative depth margin of the visibility test (fraction of depth)
     keypoint_search_px: float = 2.0      # px: a keypoint gets a 3D point from map points projected this close
     # --- fine: local features + PnP ---
-    features: str = "orb"                # local features: "orb" | "akaze" | "sift"
-    num_features: int = 1000             # keypoints per image (ORB/SIFT) at the map camera's size
+    features: str = "sift"               # local features: "sift" (accurate) | "orb" (fast, the paper's) | "akaze"
+    num_features: int = 1000             # keypoints per image (ORB/SIFT)
+    feature_max_width: int = 320         # px: wider images are shrunk to this width for feature extraction (0 = off)
+    mask_specular: bool = True           # no keypoints on specular highlights (they move with the viewpoint)
     orb_scale_factor: float = 1.2        # ORB pyramid scale step
     orb_levels: int = 8                  # ORB pyramid levels
     ratio_test: float = 0.8              # Lowe ratio of best/second-best descriptor distance
@@ -33,8 +35,8 @@ class LocalizationConfig:
     min_inliers: int = 30                # PnP inliers needed for success
     min_inlier_ratio: float = 0.25       # inliers / 2D-3D correspondences needed for success
     max_reprojection_px: float = 1.5     # px: RMS reprojection error of the inliers after refinement
-    max_position_std: float = 0.001      # m: 1-sigma camera-centre uncertainty of the PnP solution
-    max_rotation_std_deg: float = 0.75   # deg: 1-sigma rotation uncertainty of the PnP solution
+    max_position_std: float = 0.0015     # m: 1-sigma camera-centre uncertainty of the PnP solution
+    max_rotation_std_deg: float = 1.0    # deg: 1-sigma rotation uncertainty of the PnP solution
     max_pose_distance: float = 1.0       # the pose must lie within this many scene depths of a cluster frame ...
     max_pose_angle_deg: float = 45.0     # deg: ... with optical axes at most this far apart
 

@@ -10,7 +10,7 @@ import numpy as np
 @dataclass
 class Features:
     keypoints: np.ndarray       # (K,2) float32 pixel coordinates (x, y)
-    descriptors: np.ndarray     # (K,D) uint8 (binary: ORB/AKAZE) or float32 (SIFT)
+    descriptors: np.ndarray     # (K,D) uint8 (binary ORB/AKAZE bytes, or SIFT values 0..255)
 
     def __len__(self) -> int:
         return len(self.keypoints)
@@ -42,8 +42,10 @@ class FeatureExtractor:
     """``extract(image) -> Features``; ``match(query, train) -> (qi, ti)`` with Lowe's ratio test."""
 
     def __init__(self, kind: str = "orb", num_features: int = 1000, scale_factor: float = 1.2, levels: int = 8,
-                 ratio: float = 0.8, grid: tuple[int, int] = (8, 6), mask_specular: bool = True):
+                 ratio: float = 0.8, grid: tuple[int, int] = (8, 6), mask_specular: bool = True,
+                 max_width: int = 0):
         self.kind = kind
+        self.max_width = int(max_width)
         self.mask_specular = mask_specular
         self._clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
         self.ratio = ratio
@@ -68,6 +70,13 @@ class FeatureExtractor:
     def extract(self, image: np.ndarray, mask: np.ndarray | None = None) -> Features:
         """Keypoints on the contrast-equalised (CLAHE) grey image, away from specular highlights (they move
         with the viewpoint, so they are no tissue points), spread over the image."""
+        scale = 1.0
+        if self.max_width and image.shape[1] > self.max_width:
+            scale = self.max_width / image.shape[1]
+            size = (self.max_width, max(1, int(round(image.shape[0] * scale))))
+            image = cv2.resize(np.ascontiguousarray(image), size, interpolation=cv2.INTER_AREA)
+            if mask is not None:
+                mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)
         gray = to_gray(image)
         if self.mask_specular:
             spec = specular_mask(image)
@@ -80,12 +89,16 @@ class FeatureExtractor:
             kps, desc = self._det.compute(gray, kps)
         if desc is None or not kps:
             width = 32 if self.binary else 128
-            return Features(np.zeros((0, 2), np.float32), np.zeros((0, width), self.descriptor_dtype))
+            return Features(np.zeros((0, 2), np.float32), np.zeros((0, width), np.uint8))
         if self.kind == "akaze" and len(kps) > self.num_features:
             order = np.argsort([-k.response for k in kps])[: self.num_features]
             kps, desc = [kps[i] for i in order], desc[order]
         pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
-        return Features(pts, np.ascontiguousarray(desc))
+        if scale != 1.0:       # back to full-resolution pixel coordinates (pixel centres at integers)
+            pts = (pts + 0.5) / scale - 0.5
+        if not self.binary:    # SIFT values are small integers: stored as uint8, matched as float
+            desc = np.clip(np.rint(desc), 0, 255)
+        return Features(pts, np.ascontiguousarray(desc, dtype=np.uint8))
 
     def _spread(self, kps, shape) -> list:
         """Up to num_features keypoints: the strongest of each of the grid cells first (a fair share each),
@@ -112,6 +125,8 @@ class FeatureExtractor:
         empty = (np.zeros(0, int), np.zeros(0, int), np.zeros(0, np.float32))
         if len(query_desc) == 0 or len(train_desc) < 2:
             return empty
+        if not self.binary:
+            query_desc, train_desc = np.float32(query_desc), np.float32(train_desc)
         knn = self._matcher.knnMatch(query_desc, train_desc, k=2)
         qi, ti, dist = [], [], []
         for m in knn:
@@ -125,4 +140,5 @@ class FeatureExtractor:
 
 
 def extractor_from_config(cfg) -> FeatureExtractor:
-    return FeatureExtractor(cfg.features, cfg.num_features, cfg.orb_scale_factor, cfg.orb_levels, cfg.ratio_test)
+    return FeatureExtractor(cfg.features, cfg.num_features, cfg.orb_scale_factor, cfg.orb_levels, cfg.ratio_test,
+                            mask_specular=cfg.mask_specular, max_width=cfg.feature_max_width)

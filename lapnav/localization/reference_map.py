@@ -4,6 +4,8 @@ which localization can be evaluated on its own, and a stand-in where no reconstr
 Frame ``map`` = the first frame's camera (as fusion defines it); ``T_world_map`` is recorded."""
 from __future__ import annotations
 
+from typing import Iterable
+
 import numpy as np
 
 from ..camera import StereoCamera
@@ -12,31 +14,36 @@ from ..geometry import inv_T
 from ..mapdir import Keyframe, MapData
 
 
-def map_from_ground_truth(camera: StereoCamera, frames: list[StereoFrame], stride: int = 2,
+def map_from_ground_truth(camera: StereoCamera, frames: Iterable[StereoFrame], stride: int = 2,
                           voxel: float = 0.0005) -> MapData:
     """Surfels back-projected from every frame's gt_depth (every ``stride``-th pixel), merged per ``voxel``
-    (m, mean position and colour); keyframes = all frames with their GT poses expressed in ``map``."""
-    if not frames or any(f.gt_pose is None or f.gt_depth is None for f in frames):
-        raise ValueError("map_from_ground_truth needs frames with gt_pose and gt_depth")
-    T_world_map = np.asarray(frames[0].gt_pose, float)
-    T_map_world = inv_T(T_world_map)
+    (m, mean position and colour); keyframes = all frames with their GT poses expressed in ``map``.
+    ``frames`` may be a generator (only the left images are kept)."""
     K = camera.K
     h, w = camera.height, camera.width
     vv, uu = np.mgrid[0:h:stride, 0:w:stride]
     pts, cols = [], []
     keyframes = []
+    T_world_map = None
     for f in frames:
+        if f.gt_pose is None or f.gt_depth is None:
+            raise ValueError("map_from_ground_truth needs frames with gt_pose and gt_depth")
+        if T_world_map is None:
+            T_world_map = np.asarray(f.gt_pose, float)
+            T_map_world = inv_T(T_world_map)
         T = T_map_world @ f.gt_pose
         z = f.gt_depth[::stride, ::stride]
         ok = np.isfinite(z) & (z > 0)
         x = (uu[ok] - K[0, 2]) / K[0, 0] * z[ok]
         y = (vv[ok] - K[1, 2]) / K[1, 1] * z[ok]
         pc = np.stack([x, y, z[ok]], 1)
-        pts.append(pc @ T[:3, :3].T + T[:3, 3])
+        pts.append((pc @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
         img = f.left if f.left.ndim == 3 else np.repeat(f.left[..., None], 3, 2)
-        cols.append(img[::stride, ::stride][ok].astype(np.float64))
+        cols.append(img[::stride, ::stride][ok])
         keyframes.append(Keyframe(f.stamp, T, f.left))
-    P, C = np.concatenate(pts), np.concatenate(cols)
+    if T_world_map is None:
+        raise ValueError("map_from_ground_truth: no frames")
+    P, C = np.concatenate(pts).astype(np.float64), np.concatenate(cols).astype(np.float64)
     keys = np.floor(P / voxel).astype(np.int64)
     _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
