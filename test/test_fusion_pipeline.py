@@ -98,7 +98,9 @@ def test_bad_input_statuses(follow):
     r = f.process(frames[1][0], frames[1][1], 1.5)
     assert r.status.startswith("skipped: stamp") and "out of order" in r.status
     r = f.process(frames[1][0][:64], frames[1][1], 3.0)
-    assert r.status.startswith("skipped: depth is")
+    assert r.status == "skipped: depth is 160x64, camera is 160x128"
+    r = f.process(frames[1][0], np.zeros((128, 160, 4), np.uint8), 3.5)
+    assert r.status.startswith("skipped: image is not")
     n = f.num_surfels
     assert f.process(*frames[1], 4.0).status == "ok" and f.num_surfels >= n
     # a frame from an unrelated place: the camera turned 90 deg away -> lost, map untouched

@@ -115,11 +115,12 @@ class Fusion:
         image = np.asarray(image)
         size = (self.height, self.width)
         if depth.shape != size:
-            return self._result(stamp, t0, False, False, f"skipped: depth is {depth.shape[1::-1]}, camera is "
+            got = f"{depth.shape[1]}x{depth.shape[0]}" if depth.ndim == 2 else f"of shape {depth.shape}"
+            return self._result(stamp, t0, False, False, f"skipped: depth is {got}, camera is "
                                 f"{self.width}x{self.height}")
-        if image.shape[:2] != size or image.dtype != np.uint8 or image.ndim not in (2, 3):
+        if image.shape[:2] != size or image.dtype != np.uint8 or not (image.ndim == 2 or image.shape[2:] == (3,)):
             return self._result(stamp, t0, False, False, "skipped: image is not a uint8 RGB/mono image of the "
-                                "camera's size")
+                                f"camera's size ({self.width}x{self.height})")
         if not np.isfinite(stamp):
             return self._result(stamp, t0, False, False, "skipped: stamp is not finite")
         if self._last_stamp is not None and stamp <= self._last_stamp:
