@@ -17,18 +17,18 @@ localization_node:
     keypoint_search_px: 2.0       # px: a keypoint takes its 3D point from map points projected this close; default 2.0
     # --- fine: local features + PnP ---
     features: "sift"              # local features: "sift" (accurate) | "orb" (fast; the paper's) | "akaze"; default "sift"
-    num_features: 1000            # keypoints per image (ORB/SIFT); default 1000
+    num_features: 1500            # keypoints per image (ORB/SIFT); default 1500
     feature_max_width: 320        # px: wider images are shrunk to this width for feature extraction (0 = full size); default 320
     mask_specular: true           # no keypoints on specular highlights (they move with the viewpoint); default true
     orb_scale_factor: 1.2         # ORB pyramid scale step; default 1.2
     orb_levels: 8                 # ORB pyramid levels; default 8
-    ratio_test: 0.8               # Lowe ratio (best / second-best descriptor distance), per map frame; default 0.8
+    ratio_test: 0.85              # Lowe ratio (best / second-best descriptor distance), per map frame; default 0.85
     match_frames_first: 2         # cluster frames matched before the first PnP try (then all of the cluster); default 2
     pnp_reprojection_px: 3.0      # px: RANSAC inlier threshold of solvePnPRansac; default 3.0
     pnp_iterations: 500           # RANSAC iterations; default 500
     pnp_confidence: 0.999         # RANSAC confidence; default 0.999
     # --- verification: no wrong pose is reported as success ---
-    min_inliers: 30               # PnP inliers needed; default 30
+    min_inliers: 15               # PnP inliers needed (queries of other scenes get <= 7); default 15
     min_inlier_ratio: 0.25        # inliers / 2D-3D correspondences needed; default 0.25
     max_reprojection_px: 1.5      # px: RMS reprojection error of the inliers after LM refinement; default 1.5
     max_position_std: 0.0015      # m: largest 1-sigma camera-centre uncertainty of the PnP pose; default 0.0015

@@ -21,18 +21,18 @@ class LocalizationConfig:
     keypoint_search_px: float = 2.0      # px: a keypoint gets a 3D point from map points projected this close
     # --- fine: local features + PnP ---
     features: str = "sift"               # local features: "sift" (accurate) | "orb" (fast, the paper's) | "akaze"
-    num_features: int = 1000             # keypoints per image (ORB/SIFT)
+    num_features: int = 1500             # keypoints per image (ORB/SIFT)
     feature_max_width: int = 320         # px: wider images are shrunk to this width for feature extraction (0 = off)
     mask_specular: bool = True           # no keypoints on specular highlights (they move with the viewpoint)
     orb_scale_factor: float = 1.2        # ORB pyramid scale step
     orb_levels: int = 8                  # ORB pyramid levels
-    ratio_test: float = 0.8              # Lowe ratio of best/second-best descriptor distance
+    ratio_test: float = 0.85             # Lowe ratio of best/second-best descriptor distance
     match_frames_first: int = 2          # cluster frames matched before the first PnP try (all of them next)
     pnp_reprojection_px: float = 3.0     # px: RANSAC inlier threshold of solvePnPRansac
     pnp_iterations: int = 500            # RANSAC iterations
     pnp_confidence: float = 0.999        # RANSAC confidence
     # --- verification (no wrong pose reported as success) ---
-    min_inliers: int = 30                # PnP inliers needed for success
+    min_inliers: int = 15                # PnP inliers needed for success
     min_inlier_ratio: float = 0.25       # inliers / 2D-3D correspondences needed for success
     max_reprojection_px: float = 1.5     # px: RMS reprojection error of the inliers after refinement
     max_position_std: float = 0.0015     # m: 1-sigma camera-centre uncertainty of the PnP solution
