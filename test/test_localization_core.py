@@ -180,3 +180,28 @@ def test_bad_requests_answer_without_exception(small_map):
     assert r.success, r.message
     err = inv_T(r.T_map_cam) @ (inv_T(frames[0].gt_pose) @ frames[5].gt_pose)
     assert np.linalg.norm(err[:3, 3]) < 1e-3
+
+
+def test_raw_distorted_query_is_rectified_first(small_map):
+    """A query from a camera with lens distortion (D != 0, R != I) is undistorted/rectified with its
+    camera_info before localization."""
+    import cv2
+    from lapnav.camera import CameraModel, StereoCamera
+    path, _scene, cam, frames = small_map
+    loc = Localizer.load(path)
+    K = cam.K
+    a = np.radians(1.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    D = np.array([-0.12, 0.03, 0.0, 0.0, 0.0])
+    raw_cam = StereoCamera(CameraModel(cam.width, cam.height, K, D, R, np.hstack([K, np.zeros((3, 1))])))
+    # synthesize the raw image: raw pixel -> rectified pixel (undistort + rectify), sample the rectified image
+    v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float32)
+    rect = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), K, D, R=R, P=K).reshape(cam.height, cam.width, 2)
+    rect_img = frames[7].left
+    raw = cv2.remap(rect_img, rect[..., 0], rect[..., 1], cv2.INTER_LINEAR)
+    r = loc.localize(raw, camera=raw_cam)
+    assert r.success, r.message
+    T_gt = inv_T(frames[0].gt_pose) @ frames[7].gt_pose
+    assert np.linalg.norm(r.T_map_cam[:3, 3] - T_gt[:3, 3]) < 1e-3
+    r_wrong = loc.localize(raw)            # the same raw image taken as rectified: worse or failing
+    assert (not r_wrong.success) or r_wrong.num_inliers < r.num_inliers
