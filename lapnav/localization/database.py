@@ -186,7 +186,12 @@ def build_database(map_dir: str | os.PathLike, cfg: LocalizationConfig | None = 
         if out.exists():
             old = map_dir / f".{DB_DIR}.old-{os.getpid()}-{time.time_ns()}"
             os.rename(out, old)
-        os.rename(tmp, out)
+        try:
+            os.rename(tmp, out)
+        except OSError:
+            if not (out / "meta.json").is_file():   # not a concurrent builder that got there first
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
     except BaseException:
