@@ -84,7 +84,9 @@ class DenseSiftVLAD:
         return (y / (np.linalg.norm(y) + 1e-7)).astype(np.float32)
 
     def describe(self, images) -> np.ndarray:
-        return np.stack([self.describe_one(im) for im in images]) if len(images) else np.zeros((0, self.dim), np.float32)
+        if not len(images):
+            return np.zeros((0, self.dim), np.float32)
+        return np.stack([self.describe_one(im) for im in images])
 
     def save(self, path: str | Path) -> Path:
         torch.save({"format": "lapnav-vlad-teacher", "image_size": list(self.image_size), "step": self.step,
@@ -114,4 +116,6 @@ class TinyImage:
         return g / (np.linalg.norm(g) + 1e-7)
 
     def describe(self, images) -> np.ndarray:
-        return np.stack([self.describe_one(im) for im in images]) if len(images) else np.zeros((0, self.dim), np.float32)
+        if not len(images):
+            return np.zeros((0, self.dim), np.float32)
+        return np.stack([self.describe_one(im) for im in images])

@@ -34,7 +34,8 @@ from .retrieval import rotated_views
 DB_DIR = "localization"
 DB_FORMAT = "lapnav-localization-db"
 DB_VERSION = 2
-BUILD_KEYS = ("retrieval_rotations", "features", "num_features", "feature_max_width", "mask_specular", "orb_scale_factor", "orb_levels", "zbuffer_cell_px", "depth_tolerance",
+BUILD_KEYS = ("retrieval_rotations", "features", "num_features", "feature_max_width", "mask_specular",
+              "orb_scale_factor", "orb_levels", "zbuffer_cell_px", "depth_tolerance",
               "keypoint_search_px", "covis_voxel")
 ARRAYS = ("poses", "kp_offsets", "kp_xy", "kp_xyz", "kp_desc", "covis", "global_desc", "frame_depth")
 

@@ -109,7 +109,8 @@ class FeatureExtractor:
         gx, gy = self.grid
         pts = np.array([k.pt for k in kps])
         resp = np.array([k.response for k in kps])
-        cell = np.minimum((pts[:, 1] * gy / h).astype(int), gy - 1) * gx + np.minimum((pts[:, 0] * gx / w).astype(int), gx - 1)
+        cy = np.minimum((pts[:, 1] * gy / h).astype(int), gy - 1)
+        cell = cy * gx + np.minimum((pts[:, 0] * gx / w).astype(int), gx - 1)
         order = np.lexsort((-resp, cell))
         first = np.r_[0, np.flatnonzero(np.diff(cell[order])) + 1]
         rank = np.arange(len(order)) - np.repeat(first, np.diff(np.r_[first, len(order)]))
