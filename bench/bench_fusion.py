@@ -178,7 +178,9 @@ def main(argv=None) -> int:
         seq = simulate(SimConfig(width=w, height=h, frames=args.frames, motion=motion, seed=args.seed))
         print(f"[{motion}] simulated {len(seq.frames)} frames {w}x{h} in {time.perf_counter() - t:.0f} s", flush=True)
         for source in args.depth.split(","):
+            t = time.perf_counter()
             depths, _ = depth_maps(seq, source)
+            print(f"[{motion}/{source}] depth maps in {time.perf_counter() - t:.0f} s", flush=True)
             row = {"motion": motion, "depth": source, "lapnav": run_lapnav(seq, depths, cfg)}
             if not args.no_open3d:
                 row["open3d"] = run_open3d(seq, depths)
