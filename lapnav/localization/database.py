@@ -33,7 +33,7 @@ from .retrieval import rotated_views
 
 DB_DIR = "localization"
 DB_FORMAT = "lapnav-localization-db"
-DB_VERSION = 2
+DB_VERSION = 3
 BUILD_KEYS = ("retrieval_rotations", "features", "num_features", "feature_max_width", "mask_specular",
               "orb_scale_factor", "orb_levels", "zbuffer_cell_px", "depth_tolerance",
               "keypoint_search_px", "covis_voxel")
@@ -85,12 +85,18 @@ def visible_points(positions: np.ndarray, T_map_cam: np.ndarray, K: np.ndarray, 
 
 def keypoint_points(kp_xy: np.ndarray, uv: np.ndarray, z: np.ndarray, K: np.ndarray, search_px: float,
                     depth_tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame 3D points of keypoints from the visible map points projected within ``search_px``
-    (inverse-distance weighted depth; keypoints on a depth discontinuity are dropped). Returns (ok mask, (n,3))."""
+    """Camera-frame 3D points of keypoints from the visible map points projected within ``search_px`` (at
+    least 1.5x their typical spacing) by inverse-distance weighted depth; keypoints on a depth discontinuity
+    are dropped. Returns (ok mask, (n,3))."""
     if len(uv) < 1 or len(kp_xy) == 0:
         return np.zeros(len(kp_xy), bool), np.zeros((len(kp_xy), 3), np.float32)
     k = min(4, len(uv))
-    dist, nn = cKDTree(uv).query(kp_xy, k=k, distance_upper_bound=search_px)
+    tree = cKDTree(uv)
+    if len(uv) > 8:   # sparse maps: search at least 1.5x the typical spacing of the projected points
+        sample = uv[:: max(1, len(uv) // 500)]
+        spacing = float(np.median(tree.query(sample, k=2)[0][:, 1]))
+        search_px = max(search_px, 1.5 * spacing)
+    dist, nn = tree.query(kp_xy, k=k, distance_upper_bound=search_px)
     dist, nn = dist.reshape(len(kp_xy), k), nn.reshape(len(kp_xy), k)
     found = np.isfinite(dist)
     zz = np.where(found, z[np.minimum(nn, len(z) - 1)], np.nan)
