@@ -9,18 +9,11 @@ import sys
 import numpy as np
 import pytest
 
+from lapnav.report import REPORT_KEYS
 from rosutil import ros_env
 
 pytestmark = pytest.mark.timeout(600)
 
-SECTIONS = {
-    "depth": {"abs_rel", "sq_rel", "rmse_mm", "rmse_log", "delta1", "delta2", "delta3", "density", "frames"},
-    "trajectory": {"ate_mm", "rte_mm", "rre_deg", "frames", "tracked_frames", "length_mm"},
-    "reconstruction": {"rmse_mm", "points", "gt_points"},
-    "localization": {"queries", "success_rate", "trans_err_mm_mean", "rot_err_deg_mean", "recall_2mm_1.5deg",
-                     "retrieved_n"},
-    "runtime_ms": {"rectify", "depth", "fusion", "localize_coarse", "localize_fine", "localize", "frame_total"},
-}
 
 
 def lapnav(args, tmp_path, timeout=500):
@@ -30,9 +23,11 @@ def lapnav(args, tmp_path, timeout=500):
 
 def check_report(out):
     rep = json.loads((out / "report.json").read_text())
-    for sec, keys in SECTIONS.items():
+    for sec, keys in REPORT_KEYS.items():
+        if keys is None:
+            continue
         assert rep[sec] is not None, sec
-        assert keys <= set(rep[sec]), (sec, keys - set(rep[sec]))
+        assert set(keys) <= set(rep[sec]), (sec, set(keys) - set(rep[sec]))
     assert "config" in rep
     for f in ("report.md", "trajectory_tum.txt", "trajectory.png", "run.rrd", "outputs.mcap", "map/manifest.json",
               "map/surfels.ply"):

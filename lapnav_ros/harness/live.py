@@ -15,17 +15,16 @@ import subprocess
 import time
 from pathlib import Path
 
-import numpy as np
 
 import msg_adapters as ma
 from lapnav.errors import InputError, LapnavError
 from lapnav.evaluation import QueryRecord, RunRecord
 from lapnav.pipeline import query_mask
 
-from ..sequence import LEFT_FRAME, RIGHT_FRAME, read_sequence, sequence_info
+from ..sequence import LEFT_FRAME, RIGHT_FRAME, sequence_info
 from .configs import RunConfigs
 from .offline import open_recorder
-from .outputs import OutputBag, finish_run
+from .outputs import OutputBag, finish_run, map_frames
 
 
 def graph_script() -> Path:
@@ -141,16 +140,8 @@ def _drive(bag, out, cfg, info, map_dir, graph, log) -> dict:
         queries = []
         timeout = cfg.pipeline.live_frame_timeout
         try:
-            for frame in read_sequence(bag):
+            for frame in map_frames(bag, n, is_query, rec, queries):
                 i = frame.index
-                if i >= n:
-                    break
-                if frame.gt_pose is not None:
-                    rec.gt[frame.stamp] = frame.gt_pose
-                if is_query[i]:
-                    queries.append(frame)
-                    continue
-                rec.map_stamps.append(frame.stamp)
                 stamp = ma.sec_to_stamp(frame.stamp)
                 k = key(stamp)
                 msgs = [(pub_info["/stereo/left/camera_info"], ma.model_to_camera_info(cam.left, stamp, LEFT_FRAME)),

@@ -5,16 +5,15 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import numpy as np
 
 from lapnav.errors import InputError
 from lapnav.evaluation import QueryRecord, RunRecord
 from lapnav.mapdir import write_map
 from lapnav.pipeline import MappingPipeline, query_mask
 
-from ..sequence import read_sequence, sequence_info
+from ..sequence import sequence_info
 from .configs import RunConfigs
-from .outputs import OutputBag, finish_run
+from .outputs import OutputBag, finish_run, map_frames
 
 
 def open_recorder(out: Path, enabled: bool, camera):
@@ -42,16 +41,8 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print) -> dict:
     queries = []
     t_start = time.perf_counter()
     try:
-        for frame in read_sequence(bag):
+        for frame in map_frames(bag, n, is_query, rec, queries):
             i = frame.index
-            if i >= n:
-                break
-            if frame.gt_pose is not None:
-                rec.gt[frame.stamp] = frame.gt_pose
-            if is_query[i]:
-                queries.append(frame)
-                continue
-            rec.map_stamps.append(frame.stamp)
             res = pipe.process(frame)
             for k, v in res.ms.items():
                 rec.add_ms(k, v)

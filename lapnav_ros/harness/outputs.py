@@ -56,6 +56,22 @@ def finish_run(out: Path, rec: RunRecord, map_dir: Path | None, gt_points, confi
     return report
 
 
+def map_frames(bag: Path, n: int, is_query, rec: RunRecord, queries: list):
+    """The first ``n`` frames of ``bag``: records their ground-truth poses in ``rec``, sets the held-back
+    (``is_query``) frames aside in ``queries`` and yields the map frames (their stamps added to rec.map_stamps)."""
+    from ..sequence import read_sequence
+    for frame in read_sequence(bag):
+        if frame.index >= n:
+            break
+        if frame.gt_pose is not None:
+            rec.gt[frame.stamp] = frame.gt_pose
+        if is_query[frame.index]:
+            queries.append(frame)
+            continue
+        rec.map_stamps.append(frame.stamp)
+        yield frame
+
+
 class OutputBag:
     """outputs.mcap: /lapnav/pose, /lapnav/path, /stereo/depth (every k-th frame), /lapnav/localize_results."""
 
