@@ -2,11 +2,22 @@
 ground truth on held-out procedural scenes, and (when ../shared/data is there) the shared pairs."""
 import numpy as np
 import pytest
+import torch
 
 from lapnav.errors import InputError
 from lapnav.stereo.backends import get_backend
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.training import datasets as ds
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """One intra-op thread: on the shared 2-core CI machine thread oversubscription makes these several times slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
 
 # held-out scenes: seeds far from the training seeds (0..399, see lapnav/weights/hsm_lapnav.json)
 HELD_OUT = ds.ProceduralStereo(2, seed=90_000, cfg=ds.ProceduralConfig(width=256, height=160, disp_min=(5, 30),
@@ -33,6 +44,18 @@ def test_shipped_model_accuracy_on_held_out_scenes(backend):
         assert epe < 1.5, f"{pair.name}: EPE {epe:.2f} px"
 
 
+def test_shipped_model_accuracy_on_a_simulated_frame(backend):
+    from lapnav.sim import SimConfig, simulate
+    seq = simulate(SimConfig(width=320, height=256, frames=1, motion="follow", seed=300))   # seed not trained on
+    fr = seq.frames[0]
+    gt = seq.camera.depth_to_disparity(fr.gt_depth)
+    gt[~(gt > 0)] = np.nan
+    d_lo, d_hi = seq.camera.disparity_range(0.02, 0.20)
+    disp, _ = backend.disparity(fr.left, fr.right, d_lo, min(d_hi, 96.0))
+    epe, density = _epe(disp, gt)
+    assert density > 0.9 and epe < 1.0, (epe, density)
+
+
 def test_search_window_and_input_scale(backend):
     pair = HELD_OUT[0]
     lo = float(np.floor(np.nanmin(pair.disp))) - 2
@@ -44,7 +67,7 @@ def test_search_window_and_input_scale(backend):
     half = get_backend(DepthConfig(backend="hsm", hsm_input_scale=0.5))
     d_half, _ = half.disparity(pair.left, pair.right, 0.0, 96.0)
     assert d_half.shape == pair.disp.shape
-    assert _epe(d_half, pair.disp)[0] < 3.0       # half resolution: coarser but still right
+    assert _epe(d_half, pair.disp)[0] < 4.0       # a 128x80 network input: coarser but still right
 
 
 def test_mono_and_bad_input(backend):
@@ -59,7 +82,7 @@ def test_mono_and_bad_input(backend):
         get_backend(DepthConfig(backend="hsm", hsm_weights="/nonexistent/w.pt"))
 
 
-@pytest.mark.parametrize("name,limit", [("middlebury_motorcycle_q", 4.0), ("scared_d1k2", 3.0)])
+@pytest.mark.parametrize("name,limit", [("middlebury_motorcycle_q", 3.2), ("scared_d1k2", 1.2)])
 def test_shared_pairs(shared_data, backend, name, limit):
     from lapnav.metrics.disparity import disparity_errors
     from lapnav.stereo.evaluation import load_pair

@@ -8,6 +8,15 @@ from lapnav.stereo.hsm.model import HSMArch, HSMNet, difference_volume, entropy_
 from lapnav.stereo.training.datasets import shift_right
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """One intra-op thread: on the shared 2-core CI machine thread oversubscription makes these several times slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.mark.parametrize("finest,refine", [(4, True), (8, False)])
 @pytest.mark.parametrize("hw", [(37, 53), (64, 96), (33, 70)])
 def test_outputs_every_scale_any_size(finest, refine, hw):

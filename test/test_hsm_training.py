@@ -16,6 +16,15 @@ from lapnav.stereo.training.train import TrainConfig, Trainer, lr_at_epoch, lr_s
 TINY = HSMArch(width=0.125, num_scales=4, finest_stride=4, refine=True)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """One intra-op thread: on the shared 2-core CI machine thread oversubscription makes these several times slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _texture(h, w, seed=0):
     rng = np.random.default_rng(seed)
     t = cv2.GaussianBlur(rng.random((h, w, 3)).astype(np.float32), (0, 0), 1.5)
@@ -141,6 +150,8 @@ def test_an_unsupervised_step_runs_with_a_frozen_teacher(tmp_path):
     before = {k: v.clone() for k, v in tr.teacher.state_dict().items()}
     info = tr.train_step(ds.collate([tr.data[0], tr.data[1]]))
     assert np.isfinite(info["loss"]) and {"photo", "dis", "smooth"} <= set(info)
+    bns = [m for m in tr.model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert bns and not any(m.training for m in bns)      # fine-tuning keeps the batch-norm statistics
     assert all(torch.equal(v, tr.teacher.state_dict()[k]) for k, v in before.items())
 
 

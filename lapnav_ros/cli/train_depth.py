@@ -4,6 +4,7 @@ unsupervised fine-tuning (photometric + distillation to the frozen --init model 
 Data (--data, repeatable):
   procedural:N[:SEED]    N procedural tissue-like scenes with exact disparity (no files needed)
   sim:SEEDS[:FRAMES]     lapnav.sim sequences, e.g. sim:0-11:8 (seeds 0..11, 8 frames each)
+  calib:DIR[:9x6]        raw left*/right* chessboard pairs: calibrated from the board, rectified, unlabeled
   DIR                    SCARED keyframes / Middlebury / KITTI / left.png+right.png folders (searched recursively)
   BAG                    a contract input bag (its gt_depth, if any, gives disparity)
 Unsupervised mode ignores labels. Writes OUT/checkpoint.pt (resume with --resume OUT/checkpoint.pt) and
@@ -82,6 +83,10 @@ def load_sources(specs: list[str], labels: bool):
             parts = spec.split(":")
             frames = int(parts[2]) if len(parts) > 2 else 8
             sources.append(ds.SimStereo(_seeds(parts[1]), frames=frames, labels=labels))
+        elif spec.startswith("calib:"):
+            parts = spec.split(":")
+            board = tuple(int(v) for v in parts[2].lower().split("x")) if len(parts) > 2 else (9, 6)
+            sources.append(ds.calibrated_pairs(parts[1], board))
         else:
             path = Path(spec)
             if not path.exists():

@@ -52,6 +52,7 @@ class TrainConfig:
     max_steps: int = 0                    # stop after this many steps in total (0 = run all epochs)
     time_limit_s: float = 0.0             # stop (with a checkpoint) after this many seconds (0 = no limit)
     grad_clip: float = 10.0               # gradient-norm clip (0 = off)
+    freeze_bn: bool | None = None         # batch-norm statistics frozen (None: frozen when fine-tuning unsupervised)
 
     def __post_init__(self):
         if self.mode not in ("supervised", "unsupervised"):
@@ -173,9 +174,20 @@ class Trainer:
         for g in self.optimizer.param_groups:
             g["lr"] = lr_at_epoch(self.cfg, self.epoch)
 
+    @property
+    def bn_frozen(self) -> bool:
+        return self.cfg.mode == "unsupervised" if self.cfg.freeze_bn is None else bool(self.cfg.freeze_bn)
+
+    def _train_mode(self):
+        self.model.train()
+        if self.bn_frozen:        # batch 4 of small crops: keep the running statistics of the model fine-tuned
+            for m in self.model.modules():
+                if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                    m.eval()
+
     def train_step(self, batch: dict) -> dict:
         cfg = self.cfg
-        self.model.train()
+        self._train_mode()
         left = batch["left"].to(self.device)
         right = batch["right"].to(self.device)
         nd = int(batch["ndisp"])
