@@ -82,6 +82,7 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=512)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--table-stride", type=int, default=10, help="map frames used in the retrieval table")
     ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench_localize"))
     a = ap.parse_args()
     out = Path(a.output)
@@ -111,36 +112,6 @@ def main() -> int:
     base = [brute_force(loc, f.left) for f in qframes[: a.baseline_queries]]
     base_ms = np.array([b[1] for b in base])
     ours_same = times[: a.baseline_queries]
-    # retrieval table
-    teacher_path = DEFAULT_WEIGHTS.with_name("descriptor_teacher.pt")
-    methods = {"student (distilled NetVLAD)": loc.descriptor}
-    if teacher_path.is_file():
-        methods["teacher (dense RootSIFT VLAD)"] = DenseSiftVLAD.load(teacher_path)
-    methods["tiny image 20x16"] = TinyImage()
-    table = []
-    for name, d in methods.items():
-        t = time.perf_counter()
-        dbd = np.stack([d.describe(rotated_views(k.image, cfg.retrieval_rotations)) for k in m.keyframes])
-        per_map = (time.perf_counter() - t) * 1000 / len(m.keyframes)
-        r = Retriever(dbd)
-        hits, eligible, qms = 0, 0, []
-        for f in qframes:
-            t = time.perf_counter()
-            idx, _ = r.query(d.describe_one(f.left), 5)
-            qms.append((time.perf_counter() - t) * 1000)
-            ok = near(T_map_world @ f.gt_pose, loc.db.poses)
-            eligible += bool(ok.any())
-            hits += bool(ok[idx].any())
-        table.append({"method": name, "top5_recall_5mm_10deg": hits / max(eligible, 1),
-                      "eligible_queries": eligible,
-                      "query_ms_median": float(np.median(qms)), "map_ms_per_frame": per_map})
-    ablation = []
-    for n in (3, 5, 10):
-        rr = [loc.localize(f.left, retrieval_n=n) for f in qframes]
-        en = localization_errors([r.T_map_cam if r.success else None for r in rr], gt, m.T_world_map)
-        ablation.append({"N": n, "recall_2mm_1.5deg": en["recall_2mm_1.5deg"], "trans_err_mm_mean": en["trans_err_mm_mean"],
-                         "rot_err_deg_mean": en["rot_err_deg_mean"],
-                         "runtime_ms_median": float(np.median([r.elapsed_ms for r in rr]))})
     result = {"source": source, "image": f"{a.width}x{a.height}", "map_frames": loc.db.num_frames,
               "queries": len(qframes), "database_build_s": build_s,
               "localize_ms_median": float(np.median(times)), "localize_ms_p90": float(np.percentile(times, 90)),
@@ -152,9 +123,48 @@ def main() -> int:
               "baseline_success": sum(b[0] is not None for b in base) / len(base),
               "recall_2mm_1.5deg": e["recall_2mm_1.5deg"], "success_rate": e["success_rate"],
               "trans_err_mm_mean": e["trans_err_mm_mean"], "rot_err_deg_mean": e["rot_err_deg_mean"],
-              "wrong_successes": wrong, "retrieval": table, "ablation": ablation}
+              "trans_err_mm_median": e["trans_err_mm_median"], "rot_err_deg_median": e["rot_err_deg_median"],
+              "wrong_successes": wrong, "per_query": [r.message for r in res]}
     (out / "bench_localize.json").write_text(json.dumps(result, indent=1))
-    print(json.dumps(result, indent=1))
+    print(json.dumps({k: v for k, v in result.items() if k != "per_query"}, indent=1), flush=True)
+    # retrieval table: every a.table_stride-th map frame (the dense-SIFT teacher is slow), all queries
+    sub = np.arange(0, len(m.keyframes), a.table_stride)
+    teacher_path = DEFAULT_WEIGHTS.with_name("descriptor_teacher.pt")
+    methods = {"student (distilled NetVLAD)": loc.descriptor}
+    if teacher_path.is_file():
+        methods["teacher (dense RootSIFT VLAD)"] = DenseSiftVLAD.load(teacher_path)
+    methods["tiny image 20x16"] = TinyImage()
+    table = []
+    for name, d in methods.items():
+        t = time.perf_counter()
+        dbd = np.stack([d.describe(rotated_views(m.keyframes[i].image, cfg.retrieval_rotations)) for i in sub])
+        per_map = (time.perf_counter() - t) * 1000 / len(sub)
+        r = Retriever(dbd)
+        hits, eligible, qms = 0, 0, []
+        for f in qframes:
+            t = time.perf_counter()
+            idx, _ = r.query(d.describe_one(f.left), 5)
+            qms.append((time.perf_counter() - t) * 1000)
+            ok = near(T_map_world @ f.gt_pose, loc.db.poses[sub])
+            eligible += bool(ok.any())
+            hits += bool(ok[idx].any())
+        table.append({"method": name, "top5_recall_5mm_10deg": hits / max(eligible, 1),
+                      "eligible_queries": eligible, "map_frames": len(sub),
+                      "query_ms_median": float(np.median(qms)), "map_ms_per_frame": per_map})
+        print(table[-1], flush=True)
+    result["retrieval"] = table
+    (out / "bench_localize.json").write_text(json.dumps(result, indent=1))
+    ablation = []
+    for n in (3, 5, 10):
+        rr = [loc.localize(f.left, retrieval_n=n) for f in qframes]
+        en = localization_errors([r.T_map_cam if r.success else None for r in rr], gt, m.T_world_map)
+        ablation.append({"N": n, "recall_2mm_1.5deg": en["recall_2mm_1.5deg"],
+                         "trans_err_mm_mean": en["trans_err_mm_mean"],
+                         "rot_err_deg_mean": en["rot_err_deg_mean"],
+                         "runtime_ms_median": float(np.median([r.elapsed_ms for r in rr]))})
+    result["ablation"] = ablation
+    (out / "bench_localize.json").write_text(json.dumps(result, indent=1))
+    print(json.dumps(ablation, indent=1))
     return 0
 
 
