@@ -200,3 +200,12 @@ def test_train_depth_command(tmp_path, capsys):
     assert rc == 0 and (out / "checkpoint.pt").is_file()
     assert main(["train-depth", "--data", str(tmp_path / "nope"), "--out", str(out)]) == 2
     assert "nope" in capsys.readouterr().err
+
+
+def test_train_depth_reads_a_contract_bag(sim_bag, tmp_path):
+    from lapnav_ros.cli.train_depth import load_sources
+    (src,) = load_sources([str(sim_bag)], labels=True)
+    assert len(src) == 24 and src[0].disp is not None
+    assert np.isfinite(src[0].disp).mean() > 0.9 and 1 < np.nanmedian(src[0].disp) < 200
+    (unl,) = load_sources([str(sim_bag)], labels=False)
+    assert unl[0].disp is None and unl[0].left.shape == src[0].left.shape
