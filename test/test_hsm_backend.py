@@ -80,6 +80,11 @@ def test_mono_and_bad_input(backend):
         backend.disparity(pair.left, pair.right[:, :-1], 0.0, 96.0)
     with pytest.raises(InputError):
         get_backend(DepthConfig(backend="hsm", hsm_weights="/nonexistent/w.pt"))
+    if not torch.cuda.is_available():
+        with pytest.raises(InputError):
+            get_backend(DepthConfig(backend="hsm", device="cuda"))
+    with pytest.raises(InputError):
+        get_backend(DepthConfig(backend="hsm", device="no-such-device"))
 
 
 @pytest.mark.parametrize("name,limit", [("middlebury_motorcycle_q", 3.2), ("scared_d1k2", 1.2)])

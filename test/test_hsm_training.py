@@ -190,6 +190,17 @@ def test_folder_layouts(tmp_path):
     assert np.isnan(got["mb"][0, 0]) and np.nanmax(got["mb"]) == 7.5
     assert np.all(got["kitti"] == 3.0) and np.all(got["scared"] == 4.0)
     assert ds.FolderStereo(tmp_path / "scared", labels=False)[0].disp is None
+    # a rectified XYZ depth map (SCARED style, Z in channel 2) with fx*B -> disparity
+    s2 = tmp_path / "scared_xyz" / "keyframe_1"
+    s2.mkdir(parents=True)
+    cv2.imwrite(str(s2 / "Left_Image.png"), img)
+    cv2.imwrite(str(s2 / "Right_Image.png"), img)
+    xyz = np.zeros((20, 30, 3), np.float32)
+    xyz[..., 2] = 0.05
+    xyz[0, 0, 2] = 0.0
+    cv2.imwrite(str(s2 / "left_depth_map.tiff"), xyz)
+    d = ds.FolderStereo(tmp_path / "scared_xyz", fb=2.0)[0].disp
+    assert np.isnan(d[0, 0]) and np.nanmax(np.abs(d - 40.0)) < 1e-4
 
 
 def test_train_depth_command(tmp_path, capsys):

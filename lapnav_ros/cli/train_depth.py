@@ -52,6 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-every", type=int, default=d.log_every)
     p.add_argument("--max-steps", type=int, default=d.max_steps)
     p.add_argument("--time-limit", type=float, default=d.time_limit_s, help="seconds (0 = none)")
+    p.add_argument("--fb", type=float, default=0.0, help="fx*baseline (px*m) of DIR sources labelled by "
+                   "rectified depth maps (left_depth_map.tiff) instead of disparity")
 
 
 def _seeds(spec: str) -> list[int]:
@@ -65,7 +67,7 @@ def _seeds(spec: str) -> list[int]:
     return out
 
 
-def load_sources(specs: list[str], labels: bool):
+def load_sources(specs: list[str], labels: bool, fb: float | None = None):
     """--data specs -> list of pair sequences."""
     from lapnav.errors import InputError
     from lapnav.stereo.training import datasets as ds
@@ -98,7 +100,7 @@ def load_sources(specs: list[str], labels: bool):
                     raise InputError(f"{spec}: bag has no stereo camera_info")
                 sources.append(ds.pairs_from_frames(read_sequence(path, with_gt=labels), info.camera, labels))
             else:
-                sources.append(ds.FolderStereo(path, labels=labels))
+                sources.append(ds.FolderStereo(path, labels=labels, fb=fb or None))
     return sources
 
 
@@ -144,7 +146,7 @@ def run(args) -> int:
         teacher = model_from_checkpoint(state, args.device) if args.mode == "unsupervised" else None
     if args.resume and args.mode == "unsupervised" and teacher is None:
         raise InputError("resuming an unsupervised run needs --init too (the frozen supervised model)")
-    pairs = ConcatPairs(load_sources(args.data, labels=args.mode == "supervised"))
+    pairs = ConcatPairs(load_sources(args.data, labels=args.mode == "supervised", fb=args.fb))
     print(f"train-depth: {len(pairs)} pairs, mode {args.mode}, out {args.out}", file=sys.stderr)
     trainer = Trainer(cfg, pairs, args.out, model=model, teacher=teacher, resume=args.resume or None,
                       progress=lambda s: print(s, file=sys.stderr, flush=True))

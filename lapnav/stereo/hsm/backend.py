@@ -67,8 +67,8 @@ class HSMBackend:
 
     def __init__(self, cfg: DepthConfig):
         self.cfg = cfg
-        self.device = torch.device(cfg.device)
         self.model = load_model(cfg.hsm_weights, cfg.device)
+        self.device = next(self.model.parameters()).device
         w = self.model.arch.width
         if not math.isclose(w, cfg.hsm_width):
             log.info("hsm: checkpoint width %.3g used (hsm_width %.3g applies to new networks only)", w,

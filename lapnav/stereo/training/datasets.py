@@ -290,6 +290,18 @@ def read_disparity(path: str | os.PathLike) -> np.ndarray:
     return d
 
 
+def read_depth(path: str | os.PathLike) -> np.ndarray:
+    """Depth map -> float32, NaN unknown; a 3-channel map is read as SCARED's XYZ point map (Z = channel 2).
+    It must be aligned with the rectified left image (raw SCARED keyframes are not: convert them with
+    ``lapnav import-scared`` and train on the bag)."""
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise InputError(f"{path}: cannot read depth map")
+    z = (raw[..., 2] if raw.ndim == 3 else raw).astype(np.float32)
+    z[~(z > 0) | ~np.isfinite(z)] = np.nan
+    return z
+
+
 def _first(folder: Path, names: Sequence[str]) -> Path | None:
     for n in names:
         p = folder / n
@@ -302,7 +314,8 @@ class FolderStereo(Sequence):
     """Pairs found under ``root`` in any of the known layouts (searched recursively):
 
     * SCARED keyframe: ``Left_Image.png``, ``Right_Image.png`` + ``disparity.tiff`` / ``left_disparity.tiff``
-      (px) or ``left_depth_map.tiff`` with the rectified ``fx*B`` given as ``fb`` (depth -> disparity);
+      (px) or a rectified ``left_depth_map.tiff`` (depth, or XYZ with Z in channel 2) with ``fb`` = fx*B
+      (depth -> disparity; raw SCARED keyframes are unrectified: use ``lapnav import-scared`` and the bag);
     * Middlebury: ``im0.png``, ``im1.png``, ``disp0GT.pfm`` (or ``disp0.pfm``);
     * KITTI: ``image_2/NNNNNN_10.png``, ``image_3/...``, ``disp_occ_0/...`` (16-bit px*256);
     * plain: ``left.png``, ``right.png`` [+ ``disparity.tiff``].
@@ -342,11 +355,12 @@ class FolderStereo(Sequence):
         lp, rp, dp, kind = self.items[i]
         disp = None
         if self.labels and dp is not None:
-            disp = read_disparity(dp)
             if kind == "depth":
                 if not self.fb:
                     raise InputError(f"{dp}: a depth map needs fb (fx*baseline, px*m) to become disparity")
-                disp = (self.fb / disp).astype(np.float32)
+                disp = (self.fb / read_depth(dp)).astype(np.float32)
+            else:
+                disp = read_disparity(dp)
         return StereoPair(read_rgb(lp), read_rgb(rp), disp, str(lp.parent))
 
 
