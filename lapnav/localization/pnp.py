@@ -51,6 +51,7 @@ def solve_pnp(pts3d: np.ndarray, pts2d: np.ndarray, K: np.ndarray, reprojection_
     obj = np.ascontiguousarray(pts3d, np.float64).reshape(-1, 1, 3)
     img = np.ascontiguousarray(pts2d, np.float64).reshape(-1, 1, 2)
     K = np.asarray(K, np.float64)
+    cv2.setRNGSeed(0x1A9)        # reproducible: the same query gives the same answer
     try:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=int(iterations),
                                                  reprojectionError=float(reprojection_px),
