@@ -1,5 +1,4 @@
 """HSM network: output shapes for odd sizes at every scale, soft-argmin, confidence, and the disparity window."""
-import math
 
 import pytest
 import torch

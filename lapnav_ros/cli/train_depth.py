@@ -21,7 +21,7 @@ HELP = "train / fine-tune the HSM stereo network (supervised or unsupervised)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from lapnav.stereo.training.train import TrainConfig
+    from lapnav.stereo.training.config import TrainConfig
     d = TrainConfig()
     p.add_argument("--data", action="append", required=True, help="data source (repeatable), see above")
     p.add_argument("--out", required=True, help="output folder (checkpoint.pt, log.jsonl)")
@@ -124,7 +124,8 @@ class _Unlabeled:
 def run(args) -> int:
     from lapnav.errors import InputError
     from lapnav.stereo.training.datasets import ConcatPairs
-    from lapnav.stereo.training.train import TrainConfig, Trainer, load_checkpoint, model_from_checkpoint
+    from lapnav.stereo.training.config import TrainConfig
+    from lapnav.stereo.training.train import Trainer, load_checkpoint, model_from_checkpoint
     cfg = TrainConfig(mode=args.mode, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                       lr_milestones=tuple(args.lr_milestones), lr_gamma=args.lr_gamma,
                       betas=(args.beta1, args.beta2), scale_weights=tuple(args.scale_weights),

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 
 from lapnav.stereo.hsm.model import warp_right_to_left
 
-SCALE_WEIGHTS = (0.75, 0.19, 0.05, 0.01)
+from lapnav.stereo.training.config import SCALE_WEIGHTS
 
 
 def valid_disparity(gt: torch.Tensor, max_disp: float | None = None) -> torch.Tensor:

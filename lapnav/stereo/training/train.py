@@ -12,7 +12,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -20,45 +20,9 @@ import torch
 
 from lapnav.errors import InputError
 from lapnav.stereo.hsm.model import HSMArch, HSMNet
+from lapnav.stereo.training.config import TrainConfig
 from lapnav.stereo.training.datasets import StereoCrops, StereoPair, collate
-from lapnav.stereo.training.losses import SCALE_WEIGHTS, multiscale_smooth_l1, occlusion_mask, unsupervised_loss
-
-
-@dataclass
-class TrainConfig:
-    mode: str = "supervised"              # "supervised" (needs disparity) | "unsupervised" (photometric + distillation)
-    epochs: int = 20                      # passes over the training pairs
-    batch_size: int = 4
-    lr: float = 2e-5                      # initial learning rate
-    lr_milestones: tuple = (5, 10, 15)    # epochs at which the lr is multiplied by lr_gamma
-    lr_gamma: float = 0.5
-    betas: tuple = (0.9, 0.99)            # Adam betas
-    weight_decay: float = 0.0
-    scale_weights: tuple = SCALE_WEIGHTS  # supervised loss weight per output scale, finest first
-    alpha1: float = 0.025                 # distillation weight (unsupervised)
-    alpha2: float = 0.05                  # gradient-matching smoothness weight (unsupervised)
-    alpha3: float = 0.1                   # distillation floor inside visible regions (unsupervised)
-    occlusion_tol: float = 0.5            # px, tolerance of the occlusion test on the frozen model's disparity
-    crop: tuple = (256, 192)              # training crop (width, height), px
-    max_disp: int = 160                   # px, largest disparity span searched per crop
-    width: float = 0.5                    # network width multiplier (new models only; a checkpoint keeps its own)
-    finest_stride: int = 4                # stride of the finest cost volume (new models only)
-    refine: bool = True                   # full-resolution refinement (new models only)
-    device: str = "cpu"
-    threads: int = 0                      # torch CPU threads (0 = torch default)
-    seed: int = 0
-    checkpoint_every: int = 100           # steps between checkpoints (and one at the end of each epoch)
-    log_every: int = 10                   # steps between log lines
-    max_steps: int = 0                    # stop after this many steps in total (0 = run all epochs)
-    time_limit_s: float = 0.0             # stop (with a checkpoint) after this many seconds (0 = no limit)
-    grad_clip: float = 10.0               # gradient-norm clip (0 = off)
-    freeze_bn: bool | None = None         # batch-norm statistics frozen (None: frozen when fine-tuning unsupervised)
-
-    def __post_init__(self):
-        if self.mode not in ("supervised", "unsupervised"):
-            raise InputError(f"train mode must be 'supervised' or 'unsupervised', not {self.mode!r}")
-        self.crop, self.lr_milestones = tuple(self.crop), tuple(self.lr_milestones)
-        self.betas, self.scale_weights = tuple(self.betas), tuple(self.scale_weights)
+from lapnav.stereo.training.losses import multiscale_smooth_l1, occlusion_mask, unsupervised_loss
 
 
 def lr_at_epoch(cfg: TrainConfig, epoch: int) -> float:
@@ -113,7 +77,8 @@ def export_weights(checkpoint: str | os.PathLike, out: str | os.PathLike, half: 
     if half:
         sd = {k: (v.half() if v.is_floating_point() else v) for k, v in sd.items()}
     slim = {"format": "lapnav-hsm", "version": 1, "arch": state["arch"], "model": sd, "step": state["step"],
-            "epoch": state["epoch"], "config": state.get("config"), "extra": {**state.get("extra", {}), **(extra or {})}}
+            "epoch": state["epoch"], "config": state.get("config"),
+            "extra": {**state.get("extra", {}), **(extra or {})}}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
