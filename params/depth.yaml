@@ -25,6 +25,6 @@ depth_node:
     fill_confidence_scale: 8.0 # px: distance over which a filled pixel's confidence falls by 1/e (default 8.0)
     # --- hsm backend ---
     hsm_weights: ""            # checkpoint path; "" = the model shipped in lapnav/weights/ (default "")
-    hsm_width: 0.5             # channel width multiplier, 1.0 = full HSM for GPUs (default 0.5)
+    hsm_width: 0.5             # width multiplier of a network built without weights; a loaded checkpoint keeps its own (shipped model: 0.5; full HSM = 1.0, GPU) (default 0.5)
     hsm_max_disparity: 0       # px: largest disparity of the cost volume, 0 = from camera and min_depth (default 0)
     hsm_input_scale: 1.0       # images resized by this before the network, disparity rescaled back (default 1.0)

@@ -33,7 +33,8 @@ class DepthConfig:
     fill_confidence_scale: float = 8.0   # px: distance over which a filled pixel's confidence falls by 1/e
     # --- hsm ---
     hsm_weights: str = ""            # checkpoint path; "" = the model shipped in lapnav/weights/
-    hsm_width: float = 0.5           # channel width multiplier (1.0 = full HSM, GPU)
+    hsm_width: float = 0.5           # width of a network built without weights; a checkpoint carries its own
+                                     # architecture (shipped: 0.5; train --width 1.0 for the full HSM on a GPU)
     hsm_max_disparity: int = 0       # 0 = derived from the camera and min_depth
     hsm_input_scale: float = 1.0     # images resized by this before the network (disparity rescaled back)
 
