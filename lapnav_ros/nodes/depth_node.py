@@ -18,13 +18,14 @@ from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
 
 from .camera_cache import CameraInfoCache
+from .node_configs import StereoNodeConfig
 
 
 class DepthNode(LapnavNode):
     def __init__(self):
         super().__init__("depth_node")
         self.cfg = self.declare_config(DepthConfig)
-        self.sync_slop = self.declare_parameter("sync_slop", 0.0).value
+        self.sync_slop = self.declare_config(StereoNodeConfig).sync_slop
         self.estimator = DepthEstimator(self.cfg)
         self.cams = CameraInfoCache(need_right=True)
         self.pub_disp = self.create_publisher(DisparityImage, "/stereo/disparity", RELIABLE_QOS)

@@ -16,3 +16,9 @@ class FusionNodeConfig:
 @dataclass
 class LocalizationNodeConfig:
     map_dir: str = "map"                  # map directory written by fusion_node / lapnav run-bag
+
+
+@dataclass
+class StereoNodeConfig:
+    """rectify_node and depth_node: pairing of the left and right messages."""
+    sync_slop: float = 0.0                # s: max stamp difference of a left/right pair (0 = equal stamps)

@@ -14,12 +14,13 @@ from lapnav_ros.qos import SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
 
 from .camera_cache import CameraInfoCache
+from .node_configs import StereoNodeConfig
 
 
 class RectifyNode(LapnavNode):
     def __init__(self):
         super().__init__("rectify_node")
-        self.sync_slop = self.declare_parameter("sync_slop", 0.0).value          # s: max stamp difference of a pair
+        self.sync_slop = self.declare_config(StereoNodeConfig).sync_slop
         self.rectifier = Rectifier(self.declare_config(RectifyConfig))
         self.cams = CameraInfoCache(need_right=True)
         self.pub_l = self.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
