@@ -14,7 +14,9 @@ demo: setup
 test: setup
 	@$(ENV) && python -m pytest -q
 
+# Open3D (the fusion baseline) needs libusb at import time
 bench: setup
+	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq libusb-1.0-0; }
 	@$(ENV) && python -m pip install -q -r requirements-bench.txt -c constraints.txt && python bench/run_all.py
 
 clean:
