@@ -1,42 +1,59 @@
-"""``lapnav`` command line. Sub-commands are discovered from the modules of this package.
+"""``lapnav`` command line. Sub-commands are the modules of this package that define COMMAND, HELP,
+add_arguments(parser) and run(args); only the module of the command being run is imported (its COMMAND and
+HELP are read from the source for the listing), so `lapnav sim` does not pay for torch.
 
 Exit codes: 0 success, 2 bad input (one line on stderr naming the file and the problem, no traceback).
 """
 from __future__ import annotations
 
 import argparse
+import ast
 import importlib
-import pkgutil
 import sys
+from pathlib import Path
 
 from lapnav.errors import LapnavError
 
+HERE = Path(__file__).resolve().parent
 
-def _commands():
-    import lapnav_ros.cli as pkg
-    mods = []
-    for info in pkgutil.iter_modules(pkg.__path__):
-        if info.name.startswith("_") or info.name == "main":
+
+def command_table() -> dict[str, tuple[str, str]]:
+    """{command: (module name, help)} from the sources of this package."""
+    table = {}
+    for src in sorted(HERE.glob("*.py")):
+        if src.stem.startswith("_") or src.stem == "main":
             continue
-        mod = importlib.import_module(f"lapnav_ros.cli.{info.name}")
-        if hasattr(mod, "COMMAND") and hasattr(mod, "run"):
-            mods.append(mod)
-    return sorted(mods, key=lambda m: m.COMMAND)
+        consts = {}
+        for node in ast.parse(src.read_text()).body:
+            if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name) \
+                    and node.targets[0].id in ("COMMAND", "HELP") and isinstance(node.value, ast.Constant):
+                consts[node.targets[0].id] = node.value.value
+        if "COMMAND" in consts:
+            table[consts["COMMAND"]] = (src.stem, consts.get("HELP", ""))
+    return table
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The top-level parser; the sub-command ``command`` (if given and known) gets its full arguments."""
     parser = argparse.ArgumentParser(prog="lapnav", description="lapnav: stereo laparoscope reconstruction and "
                                      "localization tools (see ../shared/CONTRACT.md §3)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for mod in _commands():
-        p = sub.add_parser(mod.COMMAND, help=mod.HELP, description=(mod.__doc__ or mod.HELP).strip())
-        mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+    for name, (module, help_) in sorted(command_table().items()):
+        if name == command:
+            mod = importlib.import_module(f"lapnav_ros.cli.{module}")
+            p = sub.add_parser(name, help=help_, description=(mod.__doc__ or help_).strip(),
+                               formatter_class=argparse.RawDescriptionHelpFormatter)
+            mod.add_arguments(p)
+            p.set_defaults(_run=mod.run)
+        else:
+            sub.add_parser(name, help=help_)
     return parser
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command)
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()
@@ -44,7 +61,7 @@ def main(argv=None) -> int:
     try:
         rc = args._run(args)
     except KeyboardInterrupt:
-        print("lapnav: interrupted", file=sys.stderr)
+        print(f"lapnav {args.command}: interrupted", file=sys.stderr)
         return 130
     except (LapnavError, ValueError, OSError) as e:
         # ValueError covers msg_adapters.AdapterError; OSError covers missing/unreadable files
