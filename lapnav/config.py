@@ -14,6 +14,7 @@ from typing import Any, TypeVar
 import yaml
 
 from .errors import InputError
+from .node_params import NODE_PARAMS   # a node's own parameters share its params file
 
 C = TypeVar("C")
 
@@ -81,12 +82,12 @@ def config_from_dict(cls: type[C], values: dict[str, Any], source: str = "params
         raise InputError(f"{source}: {e}") from None
 
 
-def load_config(cls: type[C], filename: str, node_name: str, params_dir: str | os.PathLike | None = None,
-                ignore=()) -> C:
+def load_config(cls: type[C], filename: str, node_name: str, params_dir: str | os.PathLike | None = None) -> C:
     """``cls`` filled from ``params_dir/filename`` section ``node_name`` (defaults where the file is silent)."""
     path = Path(params_dir or default_params_dir()) / filename
     if not path.is_file():
         return cls()
+    ignore = (NODE_PARAMS[node_name],) if node_name in NODE_PARAMS else ()
     return config_from_dict(cls, read_params_file(path, node_name), str(path), ignore)
 
 

@@ -28,5 +28,5 @@ depth_node:
     hsm_width: 0.5             # width multiplier of a network built without weights; a loaded checkpoint keeps its own (shipped model: 0.5; full HSM = 1.0, GPU) (default 0.5)
     hsm_max_disparity: 0       # px: largest disparity of the cost volume, 0 = from camera and min_depth (default 0)
     hsm_input_scale: 1.0       # images resized by this before the network, disparity rescaled back (default 1.0)
-    # --- node (lapnav_ros.nodes.node_configs.StereoNodeConfig) ---
+    # --- node (lapnav.node_params.StereoNodeConfig) ---
     sync_slop: 0.0             # s: max stamp difference of a left/right pair, 0 = equal stamps (default 0.0)

@@ -39,7 +39,7 @@ fusion_node:
     keyframe_translation: 0.001  # m: a tracked frame this far from the last keyframe becomes a keyframe (default 0.001)
     keyframe_rotation: 0.0175    # rad: ... or rotated this much (1 deg) (default 0.0175)
     max_keyframes: 0             # keep at most this many keyframes, oldest dropped first; 0 = unlimited (default 0)
-    # --- node (lapnav_ros.nodes.node_configs.FusionNodeConfig) ---
+    # --- node (lapnav.node_params.FusionNodeConfig) ---
     map_dir: "map"                 # directory /lapnav/save_map and autosave write (atomically) (default "map")
     autosave_period: 30.0          # s between autosaves of a changed map, 0 = off (default 30.0)
     surfels_period: 2.0            # s between /lapnav/surfels clouds (only while subscribed), 0 = off (default 2.0)

@@ -35,5 +35,5 @@ localization_node:
     max_rotation_std_deg: 1.0     # deg: largest 1-sigma rotation uncertainty of the PnP pose; default 1.0
     max_pose_distance: 1.0        # scene depths (median keypoint depth of the frame): the pose must lie this close to a frame of its cluster ...; default 1.0
     max_pose_angle_deg: 45.0      # deg: ... with optical axes at most this far apart; default 45.0
-    # --- node (lapnav_ros.nodes.node_configs.LocalizationNodeConfig) ---
+    # --- node (lapnav.node_params.LocalizationNodeConfig) ---
     map_dir: "map"             # map directory to serve (fusion_node / lapnav run-bag output) (default "map")

@@ -3,5 +3,5 @@ rectify_node:
   ros__parameters:
     interpolation: linear   # remap interpolation: nearest | linear | cubic (default linear)
     cache_size: 4           # number of calibrations whose remap tables are kept in memory (default 4)
-    # --- node (lapnav_ros.nodes.node_configs.StereoNodeConfig) ---
+    # --- node (lapnav.node_params.StereoNodeConfig) ---
     sync_slop: 0.0          # s: max stamp difference of a left/right pair, 0 = equal stamps (default 0.0)

@@ -28,10 +28,10 @@ import test_localization_scene as S
 def test_params_file_matches_config():
     doc = yaml.safe_load((PARAMS_DIR / "localization.yaml").read_text())
     keys = set(doc["localization_node"]["ros__parameters"])
-    from lapnav_ros.nodes.node_configs import LocalizationNodeConfig   # the node's own parameters share the file
+    from lapnav.node_params import LocalizationNodeConfig   # the node's own parameters share the file
     fields = {f.name for f in dataclasses.fields(LocalizationConfig)} | {f.name for f in dataclasses.fields(LocalizationNodeConfig)}
     assert keys == fields
-    cfg = load_config(LocalizationConfig, "localization.yaml", "localization_node", ignore=LocalizationNodeConfig)
+    cfg = load_config(LocalizationConfig, "localization.yaml", "localization_node")
     assert cfg == LocalizationConfig()          # the file documents the defaults
     text = (PARAMS_DIR / "localization.yaml").read_text().splitlines()
     for k in keys:

@@ -28,13 +28,12 @@ class RunConfigs:
 def load_run_configs(params_dir=None) -> RunConfigs:
     from lapnav.fusion import FusionConfig
     from lapnav.localization import LocalizationConfig
-    from lapnav_ros.nodes.node_configs import FusionNodeConfig, LocalizationNodeConfig, StereoNodeConfig
     d = Path(params_dir) if params_dir else default_params_dir()
     return RunConfigs(
         d,
         load_config(PipelineConfig, "pipeline.yaml", "lapnav_pipeline", d),
-        load_config(RectifyConfig, "rectify.yaml", "rectify_node", d, ignore=StereoNodeConfig),
-        load_config(DepthConfig, "depth.yaml", "depth_node", d, ignore=StereoNodeConfig),
-        load_config(FusionConfig, "fusion.yaml", "fusion_node", d, ignore=FusionNodeConfig),
-        load_config(LocalizationConfig, "localization.yaml", "localization_node", d, ignore=LocalizationNodeConfig),
+        load_config(RectifyConfig, "rectify.yaml", "rectify_node", d),
+        load_config(DepthConfig, "depth.yaml", "depth_node", d),
+        load_config(FusionConfig, "fusion.yaml", "fusion_node", d),
+        load_config(LocalizationConfig, "localization.yaml", "localization_node", d),
     )

@@ -21,7 +21,7 @@ from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
 
 from .camera_cache import CameraInfoCache
-from .node_configs import FusionNodeConfig
+from lapnav.node_params import FusionNodeConfig
 
 
 class FusionNode(LapnavNode):

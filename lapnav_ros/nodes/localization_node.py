@@ -14,7 +14,7 @@ from lapnav.errors import LapnavError
 from lapnav.localization import LocalizationConfig, Localizer
 from lapnav_ros.node_base import LapnavNode, run_node
 
-from .node_configs import LocalizationNodeConfig
+from lapnav.node_params import LocalizationNodeConfig
 
 
 class LocalizationNode(LapnavNode):

@@ -14,7 +14,7 @@ from lapnav_ros.qos import SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
 
 from .camera_cache import CameraInfoCache
-from .node_configs import StereoNodeConfig
+from lapnav.node_params import StereoNodeConfig
 
 
 class RectifyNode(LapnavNode):

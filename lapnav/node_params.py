@@ -1,4 +1,6 @@
-"""Node-level parameters (beside the stage configs of the core) — ROS-free so the offline tools can read them."""
+"""Node-level parameters: what a node reads from its params file beside its stage config (topic pairing, map
+directory, autosave...). ROS-free, so the offline tools can skip them when they load the stage configs from the
+same files (lapnav.config.load_config does, by node name)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -22,3 +24,7 @@ class LocalizationNodeConfig:
 class StereoNodeConfig:
     """rectify_node and depth_node: pairing of the left and right messages."""
     sync_slop: float = 0.0                # s: max stamp difference of a left/right pair (0 = equal stamps)
+
+
+NODE_PARAMS = {"rectify_node": StereoNodeConfig, "depth_node": StereoNodeConfig, "fusion_node": FusionNodeConfig,
+               "localization_node": LocalizationNodeConfig}
