@@ -25,6 +25,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 from .prediction import Prediction
 from .surfel_init import SurfelMaps
@@ -52,28 +53,30 @@ def associate(new: SurfelMaps, pred: Prediction, gamma_depth: float, gamma_theta
     empty = torch.zeros(0, dtype=torch.int64, device=z.device)
     if rest.numel() == 0:
         return Association(centre, empty, empty, unmatched)
-    rr, cc = rest // w, rest % w
+    # the prediction padded by one empty pixel (z = 0: never qualifies) on every side, so the
+    # 8 neighbours of any pixel are plain offsets; the winning surfel index is looked up once, after the search
+    wp = w + 2
+    table = F.pad(torch.cat([qv, qn]), (1, 1, 1, 1)).reshape(6, -1)                   # (6, (h+2)(w+2))
+    base = (rest // w + 1) * wp + (rest % w + 1)
     vt = new.vertex.reshape(3, -1).index_select(1, rest)
     nt = new.normal.reshape(3, -1).index_select(1, rest)
     zt = vt[2]
     ax, ay = vt[0] / zt, vt[1] / zt
-    flat_idx = idx.reshape(-1)
-    table = torch.cat([qv.reshape(3, -1), qn.reshape(3, -1)])      # (6, HW)
+    zlim = gamma_depth * zt
     best = torch.full_like(zt, float("inf"))
-    bm = torch.full(zt.shape, -1, dtype=torch.int64, device=zt.device)
+    boff = torch.zeros(zt.shape, dtype=torch.int64, device=zt.device)      # offset of the best, 0 = none
     for dv, du in NEIGHBOURS:
-        r, c = rr + dv, cc + du
-        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-        f = torch.where(inside, r * w + c, 0)
-        cand = torch.where(inside, flat_idx[f], -1)
-        g = table.index_select(1, f)
+        off = dv * wp + du
+        g = table.index_select(1, base + off)
         q, n = g[:3], g[3:]
-        good = (cand >= 0) & ((zt - q[2]).abs() < gamma_depth * zt) & ((nt * n).sum(0) > cos_max)
+        good = (q[2] > 0) & ((zt - q[2]).abs() < zlim) & ((nt * n).sum(0) > cos_max)
         ex, ey, ez = q[1] - q[2] * ay, q[2] * ax - q[0], q[0] * ay - q[1] * ax     # q x a
         da2 = ex * ex + ey * ey + ez * ez        # ||q x a||^2; the common 1/||a|| keeps the argmin
         better = good & (da2 < best)
         best = torch.where(better, da2, best)
-        bm = torch.where(better, cand, bm)
+        boff.masked_fill_(better, off)
+    idx_pad = F.pad(idx, (1, 1, 1, 1), value=-1).reshape(-1)
+    bm = torch.where(boff != 0, idx_pad.index_select(0, base + boff), -1)
     hit = bm >= 0
     nb = torch.nonzero(hit).squeeze(1)
     unmatched.view(-1)[rest[nb]] = False
@@ -105,7 +108,8 @@ def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, assoc: Assoc
     upd = _average(pred.attrs, c_old, meas, conf)
     cpix = torch.nonzero(assoc.centre.view(-1)).squeeze(1)
     if cpix.numel():
-        surfels.scatter(pred.index.view(-1).index_select(0, cpix), upd.index_select(1, cpix), frame)
+        upd = upd.index_select(1, cpix)
+        surfels.scatter(pred.index.view(-1).index_select(0, cpix), upd, frame)
     # --- neighbour matches of surfels that got no centre match this frame: averaged together ---
     if assoc.nb_pixels.numel():
         free = surfels.timestamp.index_select(0, assoc.nb_index) != frame
@@ -125,14 +129,17 @@ def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, assoc: Assoc
     if upix.numel():
         surfels.append(meas.index_select(1, upix),
                        torch.full((2, int(upix.numel())), frame, dtype=torch.int64, device=meas.device))
-    # --- the model seen from this pose after fusion ---
-    Rt = R.T
-    vc = (Rt @ (upd[POS] - t)).view(3, h, w)
-    nc = (Rt @ upd[NRM]).view(3, h, w)
-    c = assoc.centre[None]
-    use_meas = (assoc.unmatched | (new.valid & ~assoc.centre & ~pred.valid))[None]
-    vert = torch.where(c, vc, torch.where(use_meas, new.vertex, pred.vertex))
-    nrm = torch.where(c, nc, torch.where(use_meas, new.normal, pred.normal))
+    # --- the model seen from this pose after fusion: updated surfels, else measurements where nothing matched ---
+    vert, nrm = pred.vertex.clone(), pred.normal.clone()
+    vf, nf = vert.view(3, -1), nrm.view(3, -1)
+    if cpix.numel():
+        Rt = R.T
+        vf.index_copy_(1, cpix, Rt @ (upd[POS] - t))
+        nf.index_copy_(1, cpix, Rt @ upd[NRM])
+    mpix = torch.nonzero((assoc.unmatched | (new.valid & ~assoc.centre & ~pred.valid)).view(-1)).squeeze(1)
+    if mpix.numel():
+        vf.index_copy_(1, mpix, new.vertex.reshape(3, -1).index_select(1, mpix))
+        nf.index_copy_(1, mpix, new.normal.reshape(3, -1).index_select(1, mpix))
     return vert, nrm
 
 

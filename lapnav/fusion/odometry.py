@@ -136,7 +136,7 @@ def track(cur: list[Level], prev_pred: list[tuple[torch.Tensor, torch.Tensor]], 
                 n_p = int(inp.sum())
                 rp_rms = float(torch.sqrt((rp * rp).sum() / max(n_p, 1)))
             total_iters += 1
-            stats = (n_ok / m, _mad_scale(rg, ok, 0.0) if n_ok else float("inf"), rp_rms)
+            stats = (n_ok / m, (rg, ok) if n_ok else float("inf"), rp_rms)    # residual scale: after the loop
             if n_ok < 6:
                 break
             H64 = Hm.double().cpu().numpy()
@@ -151,7 +151,8 @@ def track(cur: list[Level], prev_pred: list[tuple[torch.Tensor, torch.Tensor]], 
             T = exp_se3(xi) @ T
             if np.linalg.norm(xi[:3]) < cfg.stop_translation and np.linalg.norm(xi[3:]) < cfg.stop_rotation:
                 break
-    return OdometryResult(T, stats[0], stats[1], stats[2], total_iters)
+    res = stats[1] if isinstance(stats[1], float) else _mad_scale(*stats[1], 0.0)
+    return OdometryResult(T, stats[0], res, stats[2], total_iters)
 
 
 def motion_size(T: np.ndarray) -> tuple[float, float]:

@@ -23,7 +23,7 @@ _EMPTY = torch.iinfo(torch.int64).max
 @dataclass
 class Prediction:
     index: torch.Tensor    # (H,W) int64 surfel index, -1 = no surfel
-    attrs: torch.Tensor    # (11, H*W) the rendered surfels' attributes (map frame), 0 where empty
+    attrs: torch.Tensor    # (11, H*W) the rendered surfels' attributes (map frame), undefined where empty
     vertex: torch.Tensor   # (3,H,W) camera frame, 0 where empty
     normal: torch.Tensor   # (3,H,W) camera frame, 0 where empty
 
@@ -60,10 +60,10 @@ def render(surfels: SurfelMap, T_cam_map: torch.Tensor, K: torch.Tensor, h: int,
     if len(surfels) == 0:
         z = torch.zeros((3, h, w), device=index.device)
         return Prediction(index, torch.zeros((NUM_FLOAT, h * w), device=index.device), z, z.clone())
-    a = torch.where(ok, surfels.gather(index.view(-1).clamp_min(0)), 0.0)
+    a = surfels.gather(index.view(-1).clamp_min(0))        # columns of empty pixels: surfel 0 (ignored)
     R, t = T_cam_map[:3, :3], T_cam_map[:3, 3:4]
-    vert = torch.where(ok, R @ a[POS] + t, 0.0).view(3, h, w)
-    nrm = (R @ a[NRM]).view(3, h, w)
+    vert = torch.where(ok, torch.addmm(t, R, a[POS]), 0.0).view(3, h, w)
+    nrm = torch.where(ok, R @ a[NRM], 0.0).view(3, h, w)
     return Prediction(index, a, vert, nrm)
 
 
