@@ -18,7 +18,7 @@ fusion_node:
     iterations: [2, 3, 5]        # Gauss-Newton iterations (at most) per level, finest first (default [2, 3, 5])
     stop_translation: 1.0e-6     # m: a level stops when an update moves less than this ... (default 1e-6)
     stop_rotation: 1.0e-5        # rad: ... and rotates less than this (default 1e-5)
-    strides: [4, 2, 1]           # px: pixel stride of the points used per level, finest first; 1 = all (default [4, 2, 1]; was [2, 2, 1], same accuracy, slower)
+    strides: [4, 2, 1]           # px: pixel stride of the points used per level, finest first; 1 = all (default [4, 2, 1]; [2, 2, 1]: ~14% slower, same ATE)
     icp_max_distance: 0.005      # m: projective ICP pairs farther apart are rejected (default 0.005)
     icp_max_angle: 0.6           # rad: ICP pairs whose normals differ more are rejected (default 0.6)
     huber_k: 1.345               # Huber threshold on whitened residuals (default 1.345)

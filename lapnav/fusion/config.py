@@ -29,7 +29,8 @@ class FusionConfig:
     stop_translation: float = 1e-6       # m: a level stops when an update moves less than this ...
     stop_rotation: float = 1e-5          # rad: ... and rotates less than this
     strides: tuple = (4, 2, 1)           # px: pixel stride of the points used per level, finest first (1 = all);
-    #                                      full resolution every 4th row/column: same accuracy as 2, ~15% less time
+    #   full resolution: every 4th row/column (was 2: ~14% more time per frame; same ATE on the 150-frame sims,
+    #   recon RMSE equal on 4 motions, 0.34 vs 0.29 mm on zoom_in with stereo depth)
     icp_max_distance: float = 0.005      # m: projective correspondence rejected beyond this point distance
     icp_max_angle: float = 0.6           # rad: correspondence rejected beyond this normal angle
     huber_k: float = 1.345               # Huber threshold on whitened residuals
