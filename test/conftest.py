@@ -33,3 +33,14 @@ def sim_bag(tmp_path_factory) -> Path:
     seq = simulate(SimConfig(width=320, height=256, frames=24, motion="follow", seed=3))
     write_sequence_bag(out, seq.camera, seq.frames, seq.gt_points)
     return out
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch intra-op thread for a module (restored after): on the 2-core CI machine thread
+    oversubscription makes the network tests several times slower."""
+    import torch
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

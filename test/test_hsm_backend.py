@@ -10,13 +10,7 @@ from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.training import datasets as ds
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One intra-op thread: on the shared 2-core CI machine thread oversubscription makes these several times slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")   # fixture in conftest.py
 
 
 # held-out scenes: seeds far from the training seeds (0..399, see lapnav/weights/hsm_lapnav.json)

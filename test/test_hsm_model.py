@@ -7,13 +7,7 @@ from lapnav.stereo.hsm.model import HSMArch, HSMNet, difference_volume, entropy_
 from lapnav.stereo.training.datasets import shift_right
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One intra-op thread: on the shared 2-core CI machine thread oversubscription makes these several times slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")   # fixture in conftest.py
 
 
 @pytest.mark.parametrize("finest,refine", [(4, True), (8, False)])

@@ -16,13 +16,7 @@ from lapnav.stereo.training.train import TrainConfig, Trainer, lr_at_epoch, lr_s
 TINY = HSMArch(width=0.125, num_scales=4, finest_stride=4, refine=True)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """One intra-op thread: on the shared 2-core CI machine thread oversubscription makes these several times slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")   # fixture in conftest.py
 
 
 def _texture(h, w, seed=0):
