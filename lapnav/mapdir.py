@@ -19,8 +19,10 @@ import os
 import shutil
 import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -36,6 +38,36 @@ MAP_VERSION = 1
 SURFEL_FIELDS = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4"), ("nz", "f4"),
                  ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("radius", "f4"), ("confidence", "f4"),
                  ("timestamp", "f4")]
+
+
+@contextmanager
+def building_directory(path: str | os.PathLike, done: Callable[[Path], bool] | None = None) -> Iterator[Path]:
+    """Yield a new temporary directory beside ``path``. When the block ends without error it replaces ``path`` in
+    one rename (the previous directory is removed only afterwards); on error it is deleted and ``path`` is left
+    as it was. ``done(path)``: when the final rename fails and this says ``path`` is already complete (a
+    concurrent builder got there first), the temporary copy is dropped instead of raising."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        yield tmp
+        old = None
+        if path.exists():
+            old = path.parent / f".{path.name}.old-{os.getpid()}-{time.time_ns()}"
+            os.rename(path, old)
+        try:
+            os.rename(tmp, path)
+        except OSError:
+            if done is None or not done(path):
+                if old is not None and not path.exists():
+                    os.rename(old, path)          # put the previous directory back
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 @dataclass
@@ -80,9 +112,7 @@ def write_map(path: str | os.PathLike, m: MapData, extra_dirs: dict[str, Path] |
     """Write ``m`` to directory ``path`` atomically. ``extra_dirs`` {name: src_dir} are copied in;
     ``keep_subdirs`` are carried over from an existing map at ``path`` (e.g. a localization database)."""
     path = Path(path).resolve()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    try:
+    with building_directory(path) as tmp:
         _surfels_to_ply(m, tmp / "surfels.ply")
         kf = tmp / "keyframes"
         kf.mkdir()
@@ -109,16 +139,6 @@ def write_map(path: str | os.PathLike, m: MapData, extra_dirs: dict[str, Path] |
             json.dump(manifest, f, indent=1)
             f.flush()
             os.fsync(f.fileno())
-        old = None
-        if path.exists():
-            old = path.parent / f".{path.name}.old-{os.getpid()}-{time.time_ns()}"
-            os.rename(path, old)
-        os.rename(tmp, path)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return path
 
 

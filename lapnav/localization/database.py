@@ -12,8 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +22,7 @@ from scipy.spatial import cKDTree
 from ..camera import StereoCamera
 from ..errors import MapFormatError
 from ..geometry import inv_T
-from ..mapdir import read_manifest, read_map
+from ..mapdir import building_directory, read_manifest, read_map
 from .config import LocalizationConfig
 from .covisibility import covisibility_matrix, voxel_ids
 from .descriptor import StudentDescriptor
@@ -185,25 +183,10 @@ def build_database(map_dir: str | os.PathLike, cfg: LocalizationConfig | None = 
             "build": build_signature(cfg, descriptor.checksum), "frames": len(m.keyframes),
             "keypoints": int(offsets[-1]), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "camera": cam.to_dict()}
-    tmp = Path(tempfile.mkdtemp(prefix=f".{DB_DIR}.tmp-", dir=map_dir))
-    try:
+    # a concurrent builder that got there first leaves a complete database: keep it
+    with building_directory(out, done=lambda p: (p / "meta.json").is_file()) as tmp:
         np.savez(tmp / "database.npz", **arrays)
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
-        old = None
-        if out.exists():
-            old = map_dir / f".{DB_DIR}.old-{os.getpid()}-{time.time_ns()}"
-            os.rename(out, old)
-        try:
-            os.rename(tmp, out)
-        except OSError:
-            if not (out / "meta.json").is_file():   # not a concurrent builder that got there first
-                raise
-            shutil.rmtree(tmp, ignore_errors=True)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 
