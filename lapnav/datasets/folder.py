@@ -41,6 +41,7 @@ from ..frames import StereoFrame
 from ..geometry import make_T, pose_to_T
 from .calibration_io import find_calibration, load_stereo_camera
 from .gt_depth import raw_depth_to_points, xyz_map_to_rectified_depth
+from .images import read_rgb
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DEPTH_EXTS = (".tif", ".tiff", ".png")
@@ -75,7 +76,7 @@ class StereoFolder:
         """StereoFrames (raw RGB images, GT attached) read one at a time."""
         size = (self.camera.width, self.camera.height)
         for i in range(self.num_frames):
-            left, right = _read_image(self.left[i], size), _read_image(self.right[i], size)
+            left, right = (read_rgb(p, size, "the calibration") for p in (self.left[i], self.right[i]))
             depth = None
             if self.depth[i] is not None:
                 z = read_depth_image(self.depth[i], size)
@@ -254,12 +255,3 @@ def read_cloud(path: Path) -> np.ndarray:
         raise InputError(f"{path}: no finite points")
     return pts
 
-
-def _read_image(path: Path, size: tuple[int, int]) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(f"{path}: not a readable image")
-    if (img.shape[1], img.shape[0]) != tuple(size):
-        raise InputError(f"{path}: size {img.shape[1]}x{img.shape[0]} differs from the calibration "
-                         f"({size[0]}x{size[1]})")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

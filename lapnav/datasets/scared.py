@@ -52,6 +52,7 @@ from ..frames import StereoFrame
 from ..geometry import inv_T, make_T
 from .calibration_io import SCARED_YAML, StereoCalibration, read_scared_calibration
 from .gt_depth import xyz_map_to_rectified_depth
+from .images import read_rgb
 
 MM = 1e-3
 DEPTH_TIFF = "left_depth_map.tiff"
@@ -117,7 +118,8 @@ class ScaredKeyframe:
         if max_frames is not None and max_frames < 1:
             raise InputError(f"max-frames must be >= 1, got {max_frames}")
         if self.video is None:
-            left, right = (_read_png(self.root / n, self.image_size) for n in ("Left_Image.png", "Right_Image.png"))
+            left, right = (read_rgb(self.root / n, self.image_size, "the left image")
+                           for n in ("Left_Image.png", "Right_Image.png"))
             yield StereoFrame(0.0, left, right, self.gt_pose(0), self.gt_depth0(), 0)
             return
         cap = cv2.VideoCapture(str(self.video))
@@ -244,15 +246,6 @@ def split_stacked(bgr: np.ndarray, where: Path | str = "video") -> tuple[np.ndar
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if bgr.ndim == 3 else cv2.cvtColor(bgr, cv2.COLOR_GRAY2RGB)
     return np.ascontiguousarray(rgb[: h // 2]), np.ascontiguousarray(rgb[h // 2:])
 
-
-def _read_png(path: Path, size: tuple[int, int]) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(f"{path}: not a readable image")
-    if (img.shape[1], img.shape[0]) != tuple(size):
-        raise InputError(f"{path}: size {img.shape[1]}x{img.shape[0]} differs from the left image "
-                         f"({size[0]}x{size[1]})")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def _pose_m(C_mm: np.ndarray) -> np.ndarray:

@@ -198,7 +198,7 @@ def _drive(bag, out, cfg, info, map_dir, graph, log) -> dict:
                     rec.add_ms("localize_coarse", res.coarse_ms)
                     rec.add_ms("localize_fine", res.fine_ms)
                     rec.queries.append(QueryRecord(fr.stamp, T, fr.gt_pose, res.coarse_ms, res.fine_ms,
-                                                   res.elapsed_ms, res.message, cfg_retrieved(cfg)))
+                                                   res.elapsed_ms, res.message, cfg.localization.retrieval_n))
                     outputs.query(fr.stamp, T)
                     if recorder is not None:
                         recorder.log_query(fr.index, T, None, T is not None)
@@ -212,6 +212,3 @@ def _drive(bag, out, cfg, info, map_dir, graph, log) -> dict:
         ex.shutdown()
         rclpy.shutdown(context=ctx)
 
-
-def cfg_retrieved(cfg) -> int:
-    return int(getattr(cfg.localization, "top_n", getattr(cfg.localization, "num_retrieved", 0)) or 0)
