@@ -4,6 +4,7 @@ fusion_node:
   ros__parameters:
     device: "cpu"                # torch device of the per-pixel work: "cpu", "cuda", "cuda:0" (default "cpu")
     cpu_threads: 1               # torch intra-op threads while fusing on CPU, restored after each frame; 0 = leave torch's setting (default 1)
+    compiled: true               # CPU only: rendering, association/fusion and odometry sums as compiled numba loops; false = torch ops as on a GPU (default true)
     min_depth: 0.01              # m: depths below are invalid (default 0.01)
     max_depth: 0.30              # m: depths above are invalid (default 0.30)
     # --- new surfels (paper Eqs. 10-12) ---

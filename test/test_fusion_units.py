@@ -194,3 +194,84 @@ def test_fusion_update_is_confidence_weighted_average():
                                                   if (dv, du) != (0, 0))
     assert len(m) == n_before + int(new.valid.sum()) - 9
     np.testing.assert_allclose(got[10], c_ref + c_t, rtol=1e-6)        # the neighbours did not add confidence
+
+
+# ---------------------------------------------------------------- compiled (numba) CPU path == torch path
+def _noisy_plane_frames():
+    rng = np.random.default_rng(3)
+    d1 = plane_depth(0.05, 0.3).numpy() * (1 + 0.002 * rng.standard_normal((H, W))).astype(np.float32)
+    d2 = plane_depth(0.0505, 0.3).numpy() * (1 + 0.002 * rng.standard_normal((H, W))).astype(np.float32)
+    d1[10:14, 20:30] = np.nan                                        # holes: unmatched/new pixels next frame
+    img = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    return d1, d2, img
+
+
+def test_compiled_integration_matches_torch():
+    from lapnav.camera import StereoCamera
+    from lapnav.fusion import Fusion
+    cam = StereoCamera.rectified(W, H, 100.0, 100.0, 31.5, 23.5, 0.004)
+    d1, d2, img = _noisy_plane_frames()
+    out = {}
+    for compiled in (False, True):
+        f = Fusion(FusionConfig(compiled=compiled), cam)
+        assert f.compiled == compiled
+        f.process(d1, img, 0.0)
+        n1 = f.num_surfels
+        # the second frame: fused at a known small offset (exercises centre, neighbour and new-surfel paths)
+        T = np.eye(4)
+        T[:3, 3] = [0.0002, -0.0001, 0.0]
+        f._T_map_prev = T
+        f._integrate(*_frame_inputs(f, d2, img), T, 1.0, img)
+        out[compiled] = (f.surfel_arrays(), f._prev_pred[0])
+    (a_t, (v_t, n_t)), (a_c, (v_c, n_c)) = out[False], out[True]
+    assert len(a_t["positions"]) == len(a_c["positions"]) > H * W // 2
+    for k in ("positions", "normals", "radius", "confidence", "timestamp"):
+        np.testing.assert_allclose(a_c[k], a_t[k], atol=2e-6, err_msg=k)
+    np.testing.assert_allclose(v_c.numpy(), v_t.numpy(), atol=2e-6)
+    np.testing.assert_allclose(n_c.numpy(), n_t.numpy(), atol=2e-6)
+    assert (a_c["timestamp"][:n1] == 2).mean() > 0.8                  # most surfels fused with the second frame
+    assert len(a_c["positions"]) > n1                                  # the hole's pixels became new surfels
+
+
+def _frame_inputs(f, depth, img):
+    from lapnav.fusion.pyramid import intensity
+    d = torch.as_tensor(depth)
+    new = surfels_from_depth(d, f.pyr.K[0], f.pyr.rays[0], f._conf0, f.cfg.max_depth_jump, f.cfg.min_normal_z,
+                             f.cfg.normal_radius, f.cfg.normal_smoothing)
+    levels = f.pyr.build(d, intensity(img), new.vertex, new.normal, new.valid)
+    return new, levels, torch.as_tensor(img).permute(2, 0, 1).float().contiguous()
+
+
+def test_compiled_odometry_matches_torch():
+    from lapnav.camera import StereoCamera
+    from lapnav.fusion import Fusion
+    from lapnav.fusion.odometry import track
+    from lapnav.geometry import exp_se3
+    cam = StereoCamera.rectified(W, H, 100.0, 100.0, 31.5, 23.5, 0.004)
+    d1, _, img = _noisy_plane_frames()
+    f = Fusion(FusionConfig(), cam)
+    f.process(d1, img, 0.0)
+    T_true = exp_se3(np.array([0.0003, -0.0002, 0.0001, 0.004, -0.003, 0.002]))
+    # the current frame sees the same plane from T_true: render its depth exactly
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - 31.5) / 100, (v - 23.5) / 100, np.ones_like(u)])
+    R, t = T_true[:3, :3], T_true[:3, 3]
+    # the plane z - 0.3 x = 0.05 of the previous frame (plane_depth(0.05, 0.3)) seen along the current rays r:
+    # n . (R s r + t) = 0.05 gives the depth s of each pixel
+    n_w = np.array([-0.3, 0.0, 1.0])
+    rw = np.einsum("ij,jhw->ihw", R, rays)
+    depth = ((0.05 - n_w @ t) / np.einsum("i,ihw->hw", n_w, rw)).astype(np.float32)
+    new, levels, _ = _frame_inputs(f, depth.astype(np.float32), img)
+    res = {}
+    for compiled in (False, True):
+        cfg = FusionConfig(compiled=compiled, w_photo=0.0)
+        res[compiled] = track(levels, f._prev_pred, f._prev_levels, np.eye(4), cfg)
+    np.testing.assert_allclose(res[True].T_prev_cur, res[False].T_prev_cur, atol=2e-6)
+    assert abs(res[True].inlier_fraction - res[False].inlier_fraction) < 1e-3
+    # and both recover the motion (plane: the in-plane translation is unobservable without photometry)
+    assert np.linalg.norm(res[True].T_prev_cur[:3, 3] - T_true[:3, 3]) < 5e-4
+    # with the photometric term (the image is not consistent with the motion here: only agreement is tested;
+    # float32 sums in torch vs float64 in the compiled loop)
+    res2 = {c: track(levels, f._prev_pred, f._prev_levels, np.eye(4), FusionConfig(compiled=c)) for c in (0, 1)}
+    np.testing.assert_allclose(res2[1].T_prev_cur, res2[0].T_prev_cur, atol=1e-5)
+    assert abs(res2[1].photo_residual - res2[0].photo_residual) < 1e-4

@@ -143,11 +143,18 @@ def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, assoc: Assoc
     return vert, nrm
 
 
-def remove_unstable(surfels: SurfelMap, frame: int, confidence_stable: float, window: int) -> bool:
-    """Drop surfels still below ``confidence_stable`` more than ``window`` frames after their creation."""
+def remove_unstable(surfels: SurfelMap, frame: int, confidence_stable: float, window: int,
+                    compiled: bool = False) -> bool:
+    """Drop surfels still below ``confidence_stable`` more than ``window`` frames after their creation
+    (``compiled``: the test as a numba loop, CPU only)."""
     if len(surfels) == 0:
         return False
-    drop = (surfels.confidence < confidence_stable) & (frame - surfels.created > window)
+    if compiled:
+        from .integrate_numba import unstable_mask
+        f, fi = (x.numpy() for x in surfels.storage())
+        drop = torch.from_numpy(unstable_mask(f, fi, len(surfels), frame, confidence_stable, window))
+    else:
+        drop = (surfels.confidence < confidence_stable) & (frame - surfels.created > window)
     if not bool(drop.any()):
         return False
     surfels.keep(~drop)

@@ -23,6 +23,7 @@ from ..camera import StereoCamera
 from ..config import config_to_dict
 from ..geometry import inv_T
 from ..mapdir import MapData
+from . import integrate_numba
 from .association import associate, fuse, remove_unstable
 from .config import FusionConfig
 from .keyframes import KeyframeSelector
@@ -50,6 +51,7 @@ class Fusion:
     def __init__(self, cfg: FusionConfig, camera: StereoCamera):
         self.cfg = cfg
         self.device = torch.device(cfg.device)
+        self.compiled = bool(cfg.compiled) and self.device.type == "cpu"
         self.surfels = SurfelMap(self.device)
         self.keyframes = KeyframeSelector(cfg.keyframe_translation, cfg.keyframe_rotation, cfg.max_keyframes)
         self.set_camera(camera)
@@ -137,7 +139,7 @@ class Fusion:
         new = surfels_from_depth(d, self.pyr.K[0], self.pyr.rays[0], self._conf0, cfg.max_depth_jump,
                                  cfg.min_normal_z, cfg.normal_radius, cfg.normal_smoothing)
         levels = self.pyr.build(d, intensity(rgb), new.vertex, new.normal, new.valid)
-        colors = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1).float()
+        colors = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1).float().contiguous()
 
         if not self.initialised:
             self._T_map_prev = np.eye(4)
@@ -169,14 +171,18 @@ class Fusion:
         """Associate + fuse the frame at pose T_map_cam, prune, and keep the model's view for the next frame."""
         cfg = self.cfg
         self._frame += 1
-        T_mc = torch.as_tensor(T_map_cam, dtype=torch.float32, device=self.device)
-        T_cm = torch.as_tensor(inv_T(T_map_cam), dtype=torch.float32, device=self.device)
-        pred = render(self.surfels, T_cm, self.pyr.K[0], self.height, self.width, cfg.min_depth,
-                      cfg.confidence_stable)
-        assoc = associate(new, pred, cfg.gamma_depth, cfg.gamma_theta)
-        vert, nrm = fuse(self.surfels, new, colors, assoc, pred, T_mc, self._frame)
+        if self.compiled:
+            vert, nrm = self._integrate_compiled(new, colors, T_map_cam)
+        else:
+            T_mc = torch.as_tensor(T_map_cam, dtype=torch.float32, device=self.device)
+            T_cm = torch.as_tensor(inv_T(T_map_cam), dtype=torch.float32, device=self.device)
+            pred = render(self.surfels, T_cm, self.pyr.K[0], self.height, self.width, cfg.min_depth,
+                          cfg.confidence_stable)
+            assoc = associate(new, pred, cfg.gamma_depth, cfg.gamma_theta)
+            vert, nrm = fuse(self.surfels, new, colors, assoc, pred, T_mc, self._frame)
         if self._frame % cfg.prune_period == 0:
-            remove_unstable(self.surfels, self._frame, cfg.confidence_stable, cfg.unstable_window)
+            remove_unstable(self.surfels, self._frame, cfg.confidence_stable, cfg.unstable_window,
+                            compiled=self.compiled)
         preds = [(vert, nrm)]
         for _ in range(1, cfg.pyramid_levels):
             preds.append(downsample(*preds[-1]))
@@ -184,6 +190,27 @@ class Fusion:
         self._prev_levels = levels
         self._trajectory.append((float(stamp), T_map_cam.copy()))
         self.keyframes.offer(stamp, T_map_cam, rgb)
+
+    def _integrate_compiled(self, new, colors, T_map_cam: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """The numba twin of render -> associate -> fuse (lapnav.fusion.integrate_numba), in place on the store."""
+        cfg = self.cfg
+        h, w = self.height, self.width
+        s = self.surfels
+        s.reserve(h * w)
+        f, fi = (x.numpy() for x in s.storage())
+        T_cm = inv_T(T_map_cam)
+        K = self.K
+        index = integrate_numba.render_index(f, len(s), T_cm[:3, :3].copy(), T_cm[:3, 3].copy(), K[0, 0], K[1, 1],
+                                             K[0, 2], K[1, 2], h, w, cfg.min_depth, cfg.confidence_stable)
+        vert = np.empty((3, h, w), np.float32)
+        nrm = np.empty((3, h, w), np.float32)
+        n = integrate_numba.integrate(
+            f, fi, len(s), index, new.vertex.numpy(), new.normal.numpy(), new.valid.numpy(), new.radius.numpy(),
+            new.confidence.numpy(), colors.numpy(), np.ascontiguousarray(T_map_cam[:3, :3]),
+            np.ascontiguousarray(T_map_cam[:3, 3]), cfg.gamma_depth, float(np.cos(cfg.gamma_theta)),
+            self._frame, vert, nrm)
+        s.set_length(n)
+        return torch.from_numpy(vert), torch.from_numpy(nrm)
 
     # ------------------------------------------------------------------ export
     def surfel_arrays(self, min_confidence: float | None = None) -> dict[str, np.ndarray]:

@@ -12,7 +12,8 @@ Minimises over the pose ``T_prev_cur`` (current camera in the previous camera fr
   each level), so both are unit-free and ``w_photo`` (paper: 1, range 0-10) is their relative weight;
 * updates are left-multiplicative, T <- exp(xi) T, xi = (v, w) from the 6x6 normal equations (in float64).
 
-All per-point work is on (3,M)/(6,M) tensors with validity as zero weights (no compaction inside the loop).
+All per-point work is on (3,M)/(6,M) tensors with validity as zero weights (no compaction inside the loop); on
+CPU the same per-point work runs as one compiled loop per iteration (lapnav.fusion.odometry_numba).
 """
 from __future__ import annotations
 
@@ -70,10 +71,87 @@ def _sample_index(valid: torch.Tensor, stride: int) -> torch.Tensor:
     return torch.nonzero(valid.view(-1)).squeeze(1)
 
 
+def _mad_scale_np(r: np.ndarray, ok: np.ndarray, floor: float, step: int = 4) -> float:
+    """``_mad_scale`` on NumPy arrays (the lower median, as torch.nanmedian)."""
+    a = np.abs(r[::step][ok[::step]])
+    if a.size == 0:
+        return floor
+    k = (a.size - 1) // 2
+    s = float(1.4826 * np.partition(a, k)[k])
+    return s if s > floor else floor
+
+
+def _solve(Hm: np.ndarray, bv: np.ndarray) -> np.ndarray | None:
+    """xi from the 6x6 normal equations (float64, lightly damped); None when singular or not finite."""
+    H64 = np.array(Hm, dtype=np.float64)
+    H64 += np.eye(6) * (1e-9 * np.trace(H64) / 6 + 1e-12)
+    try:
+        xi = -np.linalg.solve(H64, np.asarray(bv, dtype=np.float64))
+    except np.linalg.LinAlgError:
+        return None
+    return xi if np.all(np.isfinite(xi)) else None
+
+
 def track(cur: list[Level], prev_pred: list[tuple[torch.Tensor, torch.Tensor]], prev: list[Level],
           T_init: np.ndarray, cfg: FusionConfig) -> OdometryResult:
     """Estimate T_prev_cur. ``cur``/``prev`` are frame pyramids (finest first); ``prev_pred`` the model prediction
-    (vertex, normal) at the previous pose per level."""
+    (vertex, normal) at the previous pose per level. On CPU with ``cfg.compiled`` the per-point work runs as one
+    compiled loop (lapnav.fusion.odometry_numba), else as torch ops."""
+    if cfg.compiled and cur[0].vertex.device.type == "cpu":
+        return _track_compiled(cur, prev_pred, prev, T_init, cfg)
+    return _track_torch(cur, prev_pred, prev, T_init, cfg)
+
+
+def _track_compiled(cur, prev_pred, prev, T_init, cfg: FusionConfig) -> OdometryResult:
+    from .odometry_numba import linearise
+    T = np.asarray(T_init, dtype=np.float64).copy()
+    cos_max = float(np.cos(cfg.icp_max_angle))
+    dmax2 = cfg.icp_max_distance ** 2
+    stats = (0.0, float("inf"), float("nan"))
+    total_iters = 0
+    for lvl in reversed(range(cfg.pyramid_levels)):
+        c, (pv, pn), pl = cur[lvl], prev_pred[lvl], prev[lvl]
+        st = cfg.strides[lvl]
+        valid = c.valid.numpy()
+        if st > 1:
+            sub = np.zeros_like(valid)
+            sub[::st, ::st] = True
+            valid = valid & sub
+        sel = np.flatnonzero(valid)
+        m = int(sel.size)
+        if m < 6:
+            continue
+        pts = c.vertex.numpy().reshape(3, -1)[:, sel]
+        nrm = c.normal.numpy().reshape(3, -1)[:, sel]
+        inten = c.grad.numpy()[0].reshape(-1)[sel]
+        ref_v, ref_n, grad = pv.numpy(), pn.numpy(), pl.grad.numpy()
+        fx, fy, cx, cy = (float(c.K[0, 0]), float(c.K[1, 1]), float(c.K[0, 2]), float(c.K[1, 2]))
+        rg, rp = np.empty(m, np.float64), np.empty(m, np.float64)
+        ok, inp = np.empty(m, np.bool_), np.empty(m, np.bool_)
+        sg = sp = -1.0                  # robust scales, estimated at the first iteration of each level
+        args = (ref_v, ref_n, grad, fx, fy, cx, cy, dmax2, cos_max, float(cfg.w_photo), float(cfg.huber_k))
+        for _ in range(cfg.iterations[lvl]):
+            if sg < 0:
+                linearise(pts, nrm, inten, T, *args, -1.0, -1.0, rg, ok, rp, inp)
+                sg = _mad_scale_np(rg, ok, 1e-5)
+                sp = _mad_scale_np(rp, inp, 1e-3) if cfg.w_photo > 0 else 1.0
+            Hm, bv, n_ok, n_p, sum_rp2 = linearise(pts, nrm, inten, T, *args, sg, sp, rg, ok, rp, inp)
+            rp_rms = float(np.sqrt(sum_rp2 / max(n_p, 1))) if cfg.w_photo > 0 else float("nan")
+            total_iters += 1
+            stats = (n_ok / m, (rg.copy(), ok.copy()) if n_ok else float("inf"), rp_rms)
+            if n_ok < 6:
+                break
+            xi = _solve(Hm, bv)
+            if xi is None:
+                break
+            T = exp_se3(xi) @ T
+            if np.linalg.norm(xi[:3]) < cfg.stop_translation and np.linalg.norm(xi[3:]) < cfg.stop_rotation:
+                break
+    res = stats[1] if isinstance(stats[1], float) else _mad_scale_np(*stats[1], 0.0)
+    return OdometryResult(T, stats[0], res, stats[2], total_iters)
+
+
+def _track_torch(cur, prev_pred, prev, T_init, cfg: FusionConfig) -> OdometryResult:
     T = np.asarray(T_init, dtype=np.float64).copy()
     cos_max = float(np.cos(cfg.icp_max_angle))
     dmax2 = cfg.icp_max_distance ** 2
@@ -139,14 +217,8 @@ def track(cur: list[Level], prev_pred: list[tuple[torch.Tensor, torch.Tensor]], 
             stats = (n_ok / m, (rg, ok) if n_ok else float("inf"), rp_rms)    # residual scale: after the loop
             if n_ok < 6:
                 break
-            H64 = Hm.double().cpu().numpy()
-            b64 = bv.double().cpu().numpy()
-            H64 += np.eye(6) * (1e-9 * np.trace(H64) / 6 + 1e-12)
-            try:
-                xi = -np.linalg.solve(H64, b64)
-            except np.linalg.LinAlgError:
-                break
-            if not np.all(np.isfinite(xi)):
+            xi = _solve(Hm.double().cpu().numpy(), bv.double().cpu().numpy())
+            if xi is None:
                 break
             T = exp_se3(xi) @ T
             if np.linalg.norm(xi[:3]) < cfg.stop_translation and np.linalg.norm(xi[3:]) < cfg.stop_rotation:

@@ -1,0 +1,230 @@
+"""Render -> associate -> fuse of one frame as compiled loops (numba) for the CPU.
+
+This is the same computation as ``prediction.render`` + ``association.associate`` + ``association.fuse`` (the
+paper's Algorithm 1, Eqs. 15-19; read those modules for the definitions and units), written as three passes
+over pixels/surfels instead of ~40 whole-image tensor operations, which on a CPU spend most of their time
+moving memory. The torch path stays the reference and the path for other devices; test_fusion_units checks
+that both agree on the same inputs.
+
+Passes (the surfel store is the (11, capacity) float32 / (2, capacity) int64 arrays of ``SurfelMap``, shared
+with its tensors, updated in place):
+
+1. z-buffer: every surfel splats to the pixel its centre projects to; per pixel the nearest STABLE surfel wins,
+   an unstable one only where no stable one projects (key order: unstable flag, depth in micrometres, index);
+2. association: centre candidate first, else the 8 neighbours' rendered surfels, with the relative depth and
+   normal-angle gates, smallest ray distance d_a;
+3. fusion: centre matches update their surfel by the confidence-weighted average; surfels reached only through
+   neighbours average all such measurements of the frame; unmatched pixels are appended as new surfels; the
+   model's vertex/normal maps at this pose (the next frame's prediction) are written on the way.
+"""
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_INT64_MAX = np.iinfo(np.int64).max
+
+
+@numba.njit(cache=True, nogil=True)
+def render_index(f, n, R, t, fx, fy, cx, cy, h, w, min_depth, confidence_stable):
+    """(h*w,) int64 surfel index per pixel (-1 = none) of the first ``n`` surfels in ``f`` (cap, 11)."""
+    key = np.full(h * w, _INT64_MAX, dtype=np.int64)
+    for j in range(n):
+        x, y, z0 = f[j, 0], f[j, 1], f[j, 2]
+        z = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z0 + t[2]
+        if not (z > min_depth and z < 500.0):
+            continue
+        px = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z0 + t[0]
+        py = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z0 + t[1]
+        u = np.rint(px / z * fx + cx)
+        v = np.rint(py / z * fy + cy)
+        if u < 0 or u > w - 1 or v < 0 or v > h - 1:
+            continue
+        unstable = 1 if f[j, 10] < confidence_stable else 0
+        k = ((unstable << 29) + int(z * 1e6)) * (1 << 32) + j
+        p = int(v) * w + int(u)
+        if k < key[p]:
+            key[p] = k
+    out = np.empty(h * w, dtype=np.int64)
+    for p in range(h * w):
+        out[p] = -1 if key[p] == _INT64_MAX else key[p] & 0xFFFFFFFF
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _lerp_update(f, j, m, c_new):
+    """Surfel j <- confidence-weighted average with measurement m (11,) of confidence c_new; normal re-normalised."""
+    c_old = f[j, 10]
+    tot = c_old + c_new
+    a = c_new / tot
+    for r in range(10):
+        f[j, r] = f[j, r] + a * (m[r] - f[j, r])
+    f[j, 10] = tot
+    nn = f[j, 3] * f[j, 3] + f[j, 4] * f[j, 4] + f[j, 5] * f[j, 5]
+    s = 1.0 / math.sqrt(max(nn, 1e-24))
+    f[j, 3] *= s
+    f[j, 4] *= s
+    f[j, 5] *= s
+
+
+@numba.njit(cache=True, nogil=True)
+def integrate(f, fi, n, index, vertex, normal, valid, radius, conf, colors, R_mc, t_mc,
+              gamma_depth, cos_max, frame, out_vertex, out_normal):
+    """Associate the frame's per-pixel surfels with the rendered model ``index`` (h*w,), fuse, append.
+
+    f (cap, 11) float32 / fi (cap, 2) int64: the surfel store with ``n`` live surfels and room for h*w more;
+    vertex, normal (3,h,w) camera frame; valid (h,w) bool; radius, conf (h,w); colors (3,h,w) 0..255;
+    R_mc, t_mc: camera -> map. Writes the model's camera-frame vertex/normal maps after fusion into
+    out_vertex/out_normal (3,h,w). Returns the new number of surfels."""
+    h, w = valid.shape
+    R = R_mc
+    t = t_mc
+    # camera-frame vertex/normal of the rendered surfels (map -> camera: R^T (x - t))
+    qv = np.zeros((3, h, w), dtype=np.float32)
+    qn = np.zeros((3, h, w), dtype=np.float32)
+    for v in range(h):
+        for u in range(w):
+            j = index[v * w + u]
+            if j < 0:
+                continue
+            dx, dy, dz = f[j, 0] - t[0], f[j, 1] - t[1], f[j, 2] - t[2]
+            for r in range(3):
+                qv[r, v, u] = R[0, r] * dx + R[1, r] * dy + R[2, r] * dz
+                qn[r, v, u] = R[0, r] * f[j, 3] + R[1, r] * f[j, 4] + R[2, r] * f[j, 5]
+    out_vertex[:] = qv
+    out_normal[:] = qn
+    m = np.empty(11, dtype=np.float32)
+    # --- pass 1: centre matches (one-to-one: a surfel renders to one pixel) ---
+    centre = np.zeros((h, w), dtype=np.bool_)
+    for v in range(h):
+        for u in range(w):
+            if not valid[v, u]:
+                continue
+            j = index[v * w + u]
+            if j < 0:
+                continue
+            z = vertex[2, v, u]
+            if not abs(z - qv[2, v, u]) < gamma_depth * z:
+                continue
+            if not (normal[0, v, u] * qn[0, v, u] + normal[1, v, u] * qn[1, v, u]
+                    + normal[2, v, u] * qn[2, v, u]) > cos_max:
+                continue
+            centre[v, u] = True
+            _measurement(m, vertex, normal, radius, conf, colors, R, t, v, u)
+            _lerp_update(f, j, m, conf[v, u])
+            fi[j, 0] = frame
+            dx, dy, dz = f[j, 0] - t[0], f[j, 1] - t[1], f[j, 2] - t[2]
+            for r in range(3):
+                out_vertex[r, v, u] = R[0, r] * dx + R[1, r] * dy + R[2, r] * dz
+                out_normal[r, v, u] = R[0, r] * f[j, 3] + R[1, r] * f[j, 4] + R[2, r] * f[j, 5]
+    # --- pass 2: the 8 neighbours of pixels whose centre did not match ---
+    match = np.full(h * w, -1, dtype=np.int64)
+    for v in range(h):
+        for u in range(w):
+            if not valid[v, u] or centre[v, u]:
+                continue
+            x, y, z = vertex[0, v, u], vertex[1, v, u], vertex[2, v, u]
+            ax, ay = x / z, y / z
+            zlim = gamma_depth * z
+            best = np.inf
+            bj = -1
+            for dv in range(-1, 2):
+                vv = v + dv
+                if vv < 0 or vv >= h:
+                    continue
+                for du in range(-1, 2):
+                    uu = u + du
+                    if (dv == 0 and du == 0) or uu < 0 or uu >= w:
+                        continue
+                    qz = qv[2, vv, uu]
+                    if not (qz > 0 and abs(z - qz) < zlim):
+                        continue
+                    if not (normal[0, v, u] * qn[0, vv, uu] + normal[1, v, u] * qn[1, vv, uu]
+                            + normal[2, v, u] * qn[2, vv, uu]) > cos_max:
+                        continue
+                    qx, qy = qv[0, vv, uu], qv[1, vv, uu]
+                    ex, ey, ez = qy - qz * ay, qz * ax - qx, qx * ay - qy * ax
+                    da2 = ex * ex + ey * ey + ez * ez
+                    if da2 < best:
+                        best = da2
+                        bj = index[vv * w + uu]
+            match[v * w + u] = bj
+    # neighbour matches of surfels without a centre match this frame: one average of all their measurements
+    # (pixels grouped by surfel with a stable sort, so sums run in pixel order)
+    cnt = 0
+    for p in range(h * w):
+        j = match[p]
+        if j >= 0 and fi[j, 0] != frame:
+            cnt += 1
+    pix = np.empty(cnt, dtype=np.int64)
+    sj = np.empty(cnt, dtype=np.int64)
+    cnt = 0
+    for p in range(h * w):
+        j = match[p]
+        if j >= 0 and fi[j, 0] != frame:
+            pix[cnt] = p
+            sj[cnt] = j
+            cnt += 1
+    order = np.argsort(sj, kind="mergesort")
+    a = np.zeros(11, dtype=np.float64)
+    i = 0
+    while i < cnt:
+        j = sj[order[i]]
+        a[:] = 0.0
+        while i < cnt and sj[order[i]] == j:
+            p = pix[order[i]]
+            _measurement(m, vertex, normal, radius, conf, colors, R, t, p // w, p % w)
+            c = m[10]
+            for r in range(10):
+                a[r] += c * m[r]
+            a[10] += c
+            i += 1
+        for r in range(10):
+            m[r] = a[r] / a[10]
+        _lerp_update(f, j, m, a[10])
+        fi[j, 0] = frame
+    # --- pass 3: unmatched valid pixels become new surfels; the prediction keeps the measurement wherever the
+    # frame saw something the model did not (unmatched, or a neighbour match on a pixel with no rendered surfel)
+    k = n
+    for v in range(h):
+        for u in range(w):
+            if not valid[v, u] or centre[v, u]:
+                continue
+            p = v * w + u
+            unmatched = match[p] < 0
+            if unmatched:
+                _measurement(m, vertex, normal, radius, conf, colors, R, t, v, u)
+                for r in range(11):
+                    f[k, r] = m[r]
+                fi[k, 0] = frame
+                fi[k, 1] = frame
+                k += 1
+            if unmatched or index[p] < 0:
+                for r in range(3):
+                    out_vertex[r, v, u] = vertex[r, v, u]
+                    out_normal[r, v, u] = normal[r, v, u]
+    return k
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _measurement(m, vertex, normal, radius, conf, colors, R, t, v, u):
+    """The pixel's new surfel in the map frame: position, normal, colour, radius, confidence."""
+    x, y, z = vertex[0, v, u], vertex[1, v, u], vertex[2, v, u]
+    a, b, c = normal[0, v, u], normal[1, v, u], normal[2, v, u]
+    for r in range(3):
+        m[r] = R[r, 0] * x + R[r, 1] * y + R[r, 2] * z + t[r]
+        m[3 + r] = R[r, 0] * a + R[r, 1] * b + R[r, 2] * c
+        m[6 + r] = colors[r, v, u]
+    m[9] = radius[v, u]
+    m[10] = conf[v, u]
+
+
+@numba.njit(cache=True, nogil=True)
+def unstable_mask(f, fi, n, frame, confidence_stable, window):
+    """(n,) bool: surfels still below ``confidence_stable`` more than ``window`` frames after creation."""
+    out = np.zeros(n, dtype=np.bool_)
+    for j in range(n):
+        out[j] = f[j, 10] < confidence_stable and frame - fi[j, 1] > window
+    return out
