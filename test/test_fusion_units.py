@@ -243,35 +243,24 @@ def _frame_inputs(f, depth, img):
 
 
 def test_compiled_odometry_matches_torch():
-    from lapnav.camera import StereoCamera
+    """Both paths on the same simulated frame pair (exact depth, consistent images) agree with each other and
+    recover the true relative motion."""
     from lapnav.fusion import Fusion
     from lapnav.fusion.odometry import track
-    from lapnav.geometry import exp_se3
-    cam = StereoCamera.rectified(W, H, 100.0, 100.0, 31.5, 23.5, 0.004)
-    d1, _, img = _noisy_plane_frames()
-    f = Fusion(FusionConfig(), cam)
-    f.process(d1, img, 0.0)
-    T_true = exp_se3(np.array([0.0003, -0.0002, 0.0001, 0.004, -0.003, 0.002]))
-    # the current frame sees the same plane from T_true: render its depth exactly
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays = np.stack([(u - 31.5) / 100, (v - 23.5) / 100, np.ones_like(u)])
-    R, t = T_true[:3, :3], T_true[:3, 3]
-    # the plane z - 0.3 x = 0.05 of the previous frame (plane_depth(0.05, 0.3)) seen along the current rays r:
-    # n . (R s r + t) = 0.05 gives the depth s of each pixel
-    n_w = np.array([-0.3, 0.0, 1.0])
-    rw = np.einsum("ij,jhw->ihw", R, rays)
-    depth = ((0.05 - n_w @ t) / np.einsum("i,ihw->hw", n_w, rw)).astype(np.float32)
-    new, levels, _ = _frame_inputs(f, depth.astype(np.float32), img)
-    res = {}
-    for compiled in (False, True):
-        cfg = FusionConfig(compiled=compiled, w_photo=0.0)
-        res[compiled] = track(levels, f._prev_pred, f._prev_levels, np.eye(4), cfg)
-    np.testing.assert_allclose(res[True].T_prev_cur, res[False].T_prev_cur, atol=2e-6)
-    assert abs(res[True].inlier_fraction - res[False].inlier_fraction) < 1e-3
-    # and both recover the motion (plane: the in-plane translation is unobservable without photometry)
-    assert np.linalg.norm(res[True].T_prev_cur[:3, 3] - T_true[:3, 3]) < 5e-4
-    # with the photometric term (the image is not consistent with the motion here: only agreement is tested;
-    # float32 sums in torch vs float64 in the compiled loop)
-    res2 = {c: track(levels, f._prev_pred, f._prev_levels, np.eye(4), FusionConfig(compiled=c)) for c in (0, 1)}
-    np.testing.assert_allclose(res2[1].T_prev_cur, res2[0].T_prev_cur, atol=1e-5)
-    assert abs(res2[1].photo_residual - res2[0].photo_residual) < 1e-4
+    from lapnav.geometry import inv_T
+    from lapnav.sim import SimConfig, simulate
+    seq = simulate(SimConfig(width=128, height=96, frames=6, motion="random", seed=4))
+    f0, f1 = seq.frames[0], seq.frames[5]
+    T_true = inv_T(f0.gt_pose) @ f1.gt_pose
+    assert np.linalg.norm(T_true[:3, 3]) > 3e-4                      # 0.39 mm: 4x the tolerance below
+    f = Fusion(FusionConfig(), seq.camera)
+    f.process(f0.gt_depth.astype(np.float32), f0.left, f0.stamp)
+    _, levels, _ = _frame_inputs(f, f1.gt_depth.astype(np.float32), f1.left)
+    for w_photo in (0.0, 1.0):
+        res = {c: track(levels, f._prev_pred, f._prev_levels, np.eye(4), FusionConfig(compiled=c, w_photo=w_photo))
+               for c in (False, True)}
+        # float32 sums in torch vs float64 in the compiled loop
+        np.testing.assert_allclose(res[True].T_prev_cur, res[False].T_prev_cur, atol=1e-5)
+        assert abs(res[True].inlier_fraction - res[False].inlier_fraction) < 1e-3
+        err = inv_T(T_true) @ res[True].T_prev_cur
+        assert np.linalg.norm(err[:3, 3]) < 1e-4, (w_photo, np.linalg.norm(T_true[:3, 3]), err[:3, 3])
