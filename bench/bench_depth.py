@@ -2,13 +2,18 @@
 """Depth-stage timing: ms per frame per backend at 640x512 and 1280x1024, against plain OpenCV SGBM.
 
 The baseline is the data README's reference SGBM (3-way, block 5, P1 600, P2 2400, uniqueness 5, speckle
-100/2, LR check 1 px, 128 disparities from 0, no padding, no filling) measured in the same run, interleaved
-round-robin with the other methods so that load changes on a shared machine hit all of them alike.  The
-tuned path is timed through ``DepthEstimator.compute`` (range from the camera, matching, checks, filling,
-disparity -> depth).  The rig is laparoscope-like: fx = 0.81·width px, baseline 4.3 mm, depth 20-200 mm.
+100/2, LR check 1 px, 128 disparities from 0, no padding, no filling) as the bare OpenCV call
+(``StereoSGBM.compute``, int16 out), measured in the same run, interleaved round-robin with the other methods
+so that load changes on a shared machine hit all of them alike.  Also timed: the same settings through the
+``sgbm`` backend (+ conversion to px, checks, confidence; the baseline of earlier reports), the tuned path
+through ``DepthEstimator.compute`` (range from the camera, padding, matching, checks, confidence, filling,
+smoothing, disparity -> depth), its post-processing alone (``SgbmBackend.refine`` on a fixed matched map) and
+the same with the NumPy reference post-processing (``sgbm_compiled: false``).  The rig is laparoscope-like:
+fx = 0.81·width px, baseline 4.3 mm, depth 20-200 mm.
 
 Images: the SCARED pair of shared/data resized to each size when it is there, else a synthetic textured
-slanted plane.  Usage: ``python bench/bench_depth.py [--repeats N] [--json OUT] [--backends sgbm,hsm]``.
+slanted plane.  Usage: ``python bench/bench_depth.py [--repeats N] [--json OUT] [--backends sgbm,hsm]
+[--sizes 640x512,1280x1024]``.
 """
 from __future__ import annotations
 
@@ -63,7 +68,9 @@ def make_methods(width: int, height: int, backends: list[str]):
     left, right, _src = images(width, height)
     cam = rig(width, height)
     plain = SgbmBackend(plain_sgbm_config())
-    methods = [("plain SGBM, 128 disp (baseline)", lambda: plain.disparity(left, right, 0.0, 128.0))]
+    bare = plain.matcher(0, 128)
+    methods = [("plain OpenCV SGBM, 128 disp (baseline)", lambda: bare.compute(left, right)),
+               ("plain SGBM via sgbm backend", lambda: plain.disparity(left, right, 0.0, 128.0))]
     for name in backends:
         cfg = dataclasses.replace(DepthConfig(), backend=name)
         try:
@@ -72,15 +79,20 @@ def make_methods(width: int, height: int, backends: list[str]):
             print(f"  {name}: unavailable ({e})", file=sys.stderr)
             continue
         methods.append((f"{name} (DepthEstimator)", lambda est=est: est.compute(left, right, cam)))
-        if name == "sgbm" and width > 640:
-            small = DepthEstimator(dataclasses.replace(cfg, sgbm_max_width=640))
-            methods.append(("sgbm, matched at 640 wide", lambda est=small: est.compute(left, right, cam)))
+        if name == "sgbm":
+            matched = est.backend.matched_disparity(left, right, *est.disparity_range(cam))
+            methods.append(("  its post-processing (refine)", lambda be=est.backend: be.refine(matched)))
+            ref = DepthEstimator(dataclasses.replace(cfg, sgbm_compiled=False))
+            methods.append(("sgbm, NumPy post-processing", lambda est=ref: est.compute(left, right, cam)))
+            if width > 640:
+                small = DepthEstimator(dataclasses.replace(cfg, sgbm_max_width=640))
+                methods.append(("sgbm, matched at 640 wide", lambda est=small: est.compute(left, right, cam)))
     return methods
 
 
-def bench(repeats: int, backends: list[str]) -> list[dict]:
+def bench(repeats: int, backends: list[str], sizes=SIZES) -> list[dict]:
     rows = []
-    for w, h in SIZES:
+    for w, h in sizes:
         methods = make_methods(w, h, backends)
         times = {label: [] for label, _ in methods}
         for _label, fn in methods:          # warm-up (matcher creation, lazy imports, torch init)
@@ -103,13 +115,19 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--backends", default="sgbm,hsm", help="comma-separated backends to time (default sgbm,hsm)")
+    ap.add_argument("--sizes", default=",".join(f"{w}x{h}" for w, h in SIZES),
+                    help="comma-separated WxH image sizes (default 640x512,1280x1024)")
     ap.add_argument("--json", default=None, metavar="OUT")
     args = ap.parse_args(argv)
+    try:
+        sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",") if s]
+    except ValueError:
+        ap.error(f"--sizes: expected WxH[,WxH...], got {args.sizes!r}")
     cv2.setNumThreads(cv2.getNumThreads())
-    rows = bench(args.repeats, [b for b in args.backends.split(",") if b])
-    print(f"{'size':10s} {'method':34s} {'ms median':>10s} {'ms min':>8s} {'x baseline':>10s}")
+    rows = bench(args.repeats, [b for b in args.backends.split(",") if b], sizes)
+    print(f"{'size':10s} {'method':40s} {'ms median':>10s} {'ms min':>8s} {'x baseline':>10s}")
     for r in rows:
-        print(f"{r['size']:10s} {r['method']:34s} {r['ms_median']:10.1f} {r['ms_min']:8.1f} "
+        print(f"{r['size']:10s} {r['method']:40s} {r['ms_median']:10.1f} {r['ms_min']:8.1f} "
               f"{r['ratio_to_baseline']:10.3f}")
     out = {"rows": rows, "cpu_threads": cv2.getNumThreads(), "images": images(64, 64)[2]}
     print(json.dumps(out))

@@ -19,6 +19,7 @@ depth_node:
     sgbm_pad_left: true        # pad left by the largest disparity so the left band gets matched (default true)
     sgbm_max_width: 0          # px: wider images are matched downscaled to this width (0 = never) (default 0)
     sgbm_smooth_range: 2.0     # px: range sigma of the bilateral (5x5) smoothing of the final disparity, 0 = off (default 2.0)
+    sgbm_compiled: true        # checks, confidence and row fill as compiled (numba) loops; false = NumPy reference, same results to rounding (default true)
     fill_max_jump: 1.0         # px: border difference above which a hole is a depth edge and takes the far side (default 1.0)
     fill_max_hole: 0           # px: pixels farther than this from an answer stay NaN, 0 = fill all (default 0)
     fill_confidence: 0.5       # confidence of a filled pixel next to an answered one, in [0, 1] (default 0.5)

@@ -248,3 +248,72 @@ def test_smooth_disparity_keeps_edges_and_holes():
     inner[:, :3] = inner[:, -3:] = False
     assert np.nanmean(np.abs(out - d)[inner]) < 0.6 * np.nanmean(np.abs(noisy - d)[inner])   # noise averaged
     assert np.abs(out[:, 99] - d[:, 99]).max() < 0.3 and np.abs(out[:, 100] - d[:, 100]).max() < 0.3  # edge kept
+
+
+def _holey(rng, shape, p_hole=0.2):
+    """A disparity map with holes of all kinds: random pixels, runs touching both borders, an empty row and
+    column, an inf and depth edges (values jump by 0-40 px)."""
+    d = (rng.uniform(5, 100, shape[1])[None, :] + rng.uniform(-0.6, 0.6, shape)).astype(np.float32)
+    d[:, shape[1] // 2:] += np.float32(rng.uniform(0, 40))
+    d[rng.random(shape) < p_hole] = np.nan
+    d[1, :3] = d[2, -4:] = np.nan
+    d[3] = np.nan
+    d[:, 4] = np.nan
+    d[5, 7] = np.inf
+    return d
+
+
+def test_compiled_fill_matches_reference():
+    from lapnav.stereo.filling import scanline_fill, scanline_fill_reference
+    rng = np.random.default_rng(11)
+    for shape in ((9, 12), (40, 57), (64, 200)):
+        for max_jump in (0.25, 1.0, 5.0):
+            d = _holey(rng, shape)
+            a, b = scanline_fill(d, max_jump), scanline_fill_reference(d, max_jump)
+            assert np.array_equal(np.isfinite(a), np.isfinite(b))
+            assert np.allclose(a, b, rtol=1e-6, atol=0, equal_nan=True)
+            for max_hole in (0, 2):
+                fa, fb = fill_holes(d, max_jump, max_hole), fill_holes(d, max_jump, max_hole, compiled=False)
+                assert np.allclose(fa.disparity, fb.disparity, rtol=1e-6, atol=0, equal_nan=True)
+                assert np.array_equal(fa.filled, fb.filled) and np.array_equal(fa.distance, fb.distance)
+    d = np.full((4, 5), np.nan, np.float32)
+    d[2, 2] = 7.0
+    assert np.all(fill_holes(d).disparity == 7.0)                  # rows, then columns, then nearest
+
+
+def test_compiled_confidence_matches_reference():
+    from lapnav.stereo.sgbm import answer_confidence
+    rng = np.random.default_rng(12)
+    for shape in ((1, 1), (1, 6), (6, 1), (2, 3), (9, 12), (64, 200)):
+        d = _holey(rng, shape, 0.3) if min(shape) > 7 else rng.uniform(5, 100, shape).astype(np.float32)
+        a, b = answer_confidence(d), answer_confidence(d, compiled=False)
+        assert a.dtype == b.dtype == np.float32
+        assert np.abs(a - b).max() < 1e-5, shape
+        assert np.all(a[~np.isfinite(d)] == 0) and np.all(a[np.isfinite(d)] > 0)
+    # sub-pixel steps near 95 px: the spread against np.std of each window (float32 sums were off by ~0.007 px)
+    d = (rng.integers(1500, 1520, (12, 12)) / 16).astype(np.float32)
+    exact = np.array([[1 / (1 + np.std(d[y - 1:y + 2, x - 1:x + 2].astype(np.float64))) for x in range(1, 11)]
+                      for y in range(1, 11)])
+    for compiled in (True, False):
+        assert np.abs(answer_confidence(d, compiled)[1:11, 1:11] - exact).max() < 1e-5
+    d = np.zeros((3, 3), np.float32)
+    d[1, 1] = 3.0                                       # std of {0 x8, 3} = 3*sqrt(8)/9
+    assert answer_confidence(d)[1, 1] == pytest.approx(1 / (1 + 3 * np.sqrt(8) / 9), rel=1e-6)
+
+
+@pytest.mark.parametrize("extra", [{}, {"fill_max_hole": 2}, {"sgbm_fill_holes": False}])
+def test_compiled_depth_matches_reference(cam, extra):
+    """The whole sgbm path with and without the compiled post-processing, on a box in front of a plane
+    (occlusion holes, a depth edge, the left band): same disparity, same confidence to float rounding."""
+    bl, br, _ = render_plane(cam, (0.2, 0, 1), 0.09, _texture(8))
+    fl, fr, _ = render_plane(cam, (0, 0, 1), 0.05, _texture(9))
+    box = np.zeros((H, W), bool)
+    box[100:250, 220:330] = True
+    box_r = np.roll(box, -int(round(cam.fx * B / 0.05)), axis=1)
+    left, right = np.where(box[..., None], fl, bl), np.where(box_r[..., None], fr, br)
+    a = DepthEstimator(DepthConfig(**extra)).compute(left, right, cam)
+    b = DepthEstimator(DepthConfig(sgbm_compiled=False, **extra)).compute(left, right, cam)
+    assert np.array_equal(np.isfinite(a.disparity), np.isfinite(b.disparity))
+    assert np.allclose(a.disparity, b.disparity, rtol=1e-6, atol=1e-6, equal_nan=True)
+    assert np.abs(a.confidence - b.confidence).max() < 1e-5
+    assert np.isnan(a.disparity).any() == (extra != {})

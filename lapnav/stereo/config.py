@@ -26,6 +26,8 @@ class DepthConfig:
     sgbm_max_width: int = 0          # px: wider images are matched at this width and the disparity upsampled (0 = never)
     sgbm_smooth_range: float = 2.0   # px: range sigma of an edge-preserving (bilateral, 5x5) smoothing of the final
                                      # disparity, which evens out SGBM's sub-pixel staircase (0 = off)
+    sgbm_compiled: bool = True       # post-processing (answer checks, confidence, row fill) as compiled (numba)
+                                     # loops; False = the NumPy/OpenCV reference, same results to float rounding
     fill_max_jump: float = 1.0       # px: a hole between two sides that differ by more than this is a depth edge
                                      # and takes the farther (smaller-disparity) side; otherwise it is interpolated
     fill_max_hole: int = 0           # px: holes whose nearest answer is farther than this stay NaN (0 = fill all)

@@ -10,14 +10,19 @@ surface.  Along each image row a hole therefore takes
 * the smaller disparity of the two borders (the background side) when they do not (a depth edge).
 
 A hole touching the image border has one side only and takes it.  Rows without any answer are then filled
-the same way along columns, and whatever is still empty takes the nearest answer.  Everything is a few
-vectorised passes (no per-pixel Python), a few ms at 640x512.
+the same way along columns, and whatever is still empty takes the nearest answer.
+
+The row pass is a compiled loop (numba, one pass over each row, ~0.3 ms at 640x512); ``scanline_fill_reference``
+is the same rule as whole-array NumPy operations (the reference the tests compare it with, ~4 ms).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import cv2
+import numba
 import numpy as np
 from scipy import ndimage
 
@@ -27,10 +32,64 @@ class FillResult:
     disparity: np.ndarray    # (H, W) float32, holes filled (NaN only where fill_max_hole leaves them)
     filled: np.ndarray       # (H, W) bool: pixel was a hole and got a value
     distance: np.ndarray     # (H, W) float32 px: distance of a filled pixel to its nearest answer (0 = answered)
+    complete: np.ndarray | None = None   # (H, W) float32: the fill before ``max_hole`` cut it back (None: same
+                                         # as ``disparity``); what smoothing uses as a finite stand-in
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_rows(d, max_jump, out):
+    """``out`` <- ``d`` with the NaN runs of each row filled (module rule); rows without an answer stay NaN."""
+    h, w = d.shape
+    for y in range(h):
+        x = 0
+        last = -1                              # column of the last answer seen on this row (-1: none yet)
+        while x < w:
+            v = d[y, x]
+            if math.isfinite(v):               # answered
+                out[y, x] = v
+                last = x
+                x += 1
+                continue
+            x1 = x                             # the NaN run is [x1, x2)
+            while x < w and not math.isfinite(d[y, x]):
+                x += 1
+            x2 = x
+            if last < 0 and x2 == w:           # no answer on the row
+                for i in range(x1, x2):
+                    out[y, i] = d[y, i]
+                continue
+            if last < 0:
+                vr = d[y, x2]
+                for i in range(x1, x2):
+                    out[y, i] = vr
+            elif x2 == w:
+                vl = d[y, last]
+                for i in range(x1, x2):
+                    out[y, i] = vl
+            else:
+                vl = d[y, last]
+                vr = d[y, x2]
+                if abs(vl - vr) <= max_jump:
+                    for i in range(x1, x2):
+                        nl = np.float32(i - last)
+                        nr = np.float32(x2 - i)
+                        out[y, i] = (vl * nr + vr * nl) / (nl + nr)
+                else:
+                    m = min(vl, vr)
+                    for i in range(x1, x2):
+                        out[y, i] = m
 
 
 def scanline_fill(d: np.ndarray, max_jump: float) -> np.ndarray:
-    """Row-wise fill of the NaNs of ``d`` (see module doc); pixels of rows without an answer stay NaN."""
+    """Row-wise fill of the NaNs of ``d`` (H, W) float32 (see module doc); rows without an answer stay NaN."""
+    d = np.ascontiguousarray(d, dtype=np.float32)
+    out = np.empty_like(d)
+    _fill_rows(d, np.float32(max_jump), out)
+    return out
+
+
+def scanline_fill_reference(d: np.ndarray, max_jump: float) -> np.ndarray:
+    """``scanline_fill`` as whole-array NumPy operations (the reference the compiled loop is tested against)."""
     h, w = d.shape
     ok = np.isfinite(d)
     out = d.copy()
@@ -54,23 +113,29 @@ def scanline_fill(d: np.ndarray, max_jump: float) -> np.ndarray:
     return out
 
 
-def fill_holes(disparity: np.ndarray, max_jump: float = 1.0, max_hole: int = 0) -> FillResult:
+def fill_holes(disparity: np.ndarray, max_jump: float = 1.0, max_hole: int = 0,
+               compiled: bool = True) -> FillResult:
     """Fill the NaN holes of ``disparity`` (H, W, px).  ``max_jump``: px, border difference above which a
     hole is treated as a depth edge (background side wins).  ``max_hole``: px, pixels farther than this from
-    any answer stay NaN (0 = fill everything)."""
+    any answer stay NaN (0 = fill everything).  ``compiled``: the numba row pass (False: the NumPy reference)."""
     d = np.asarray(disparity, dtype=np.float32)
     answered = np.isfinite(d)
     if answered.all() or not answered.any():
         return FillResult(d.copy(), np.zeros(d.shape, bool), np.zeros(d.shape, np.float32))
-    out = scanline_fill(d, max_jump)
+    fill = scanline_fill if compiled else scanline_fill_reference
+    out = fill(d, max_jump)
     if not np.isfinite(out).all():                       # whole rows without an answer: along columns
-        out = scanline_fill(out.T, max_jump).T.copy()
+        out = np.ascontiguousarray(fill(np.ascontiguousarray(out.T), max_jump).T)
     if not np.isfinite(out).all():
         ok = np.isfinite(out)
         idx = ndimage.distance_transform_edt(~ok, return_distances=False, return_indices=True)
         out = out[tuple(idx)]
-    dist = cv2.distanceTransform((~answered).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5)
+    dist = cv2.distanceTransform((~answered).view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5)
+    complete = None
     if max_hole > 0:
-        out[dist > max_hole] = np.nan
+        far = dist > max_hole
+        if far.any():
+            complete = out.copy()
+            out[far] = np.nan
     filled = ~answered & np.isfinite(out)
-    return FillResult(out.astype(np.float32, copy=False), filled, dist)
+    return FillResult(out.astype(np.float32, copy=False), filled, dist, complete)

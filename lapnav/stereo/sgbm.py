@@ -5,8 +5,8 @@ Steps (each measured in bench/README-style EPE tables of the report; see ``lapna
 1. the search range comes from the caller (the camera's f·B and the configured depth range), rounded out to
    OpenCV's multiple of 16 disparities;
 2. the images are padded on the left by the number of disparities searched, so the left band of width
-   d_max, which OpenCV never matches, gets answers too (x < d_min is out of view at every disparity); answers whose match would fall outside the right image
-   (x - d < 0: the padding) are rejected afterwards;
+   d_max, which OpenCV never matches, gets answers too (x < d_min is out of view at every disparity);
+   answers whose match would fall outside the right image (x - d < 0: the padding) are rejected afterwards;
 3. SGBM (3-way by default) on the colour images with OpenCV's left-right check, uniqueness test, sub-pixel
    (1/16 px) parabola fit and speckle filter;
 4. optional downscale for wide images (``sgbm_max_width``): matched small, disparity scaled back;
@@ -34,6 +34,12 @@ Confidence per pixel in [0, 1]: answered pixels 1/(1 + local disparity spread in
 ``fill_confidence · exp(-distance to an answer / fill_confidence_scale)``, unfilled holes 0; in the left
 border band x < median disparity (likely out of the right view) it is scaled down linearly to 0 at x = 0.
 
+Time (``bench/bench_depth.py``, 640x512, 2 cores): the matching is ~90% of it.  OpenCV's work grows with
+(output columns) x (disparities): padded, (W - d_min) x 112 for the default rig against (W - 128) x 128 for
+plain SGBM, ~8% more.  The post-processing (the answer checks, the confidence, the row pass of the fill) runs
+as compiled loops (numba, ``sgbm_compiled``), ~4 ms in all against ~15 ms for the NumPy/OpenCV reference
+path, which stays selectable and gives the same disparities (tests compare the two).
+
 Known limit: in that band the matcher sometimes answers a wrong, smaller disparity for pixels that are out
 of the right view (their match falls just inside the right image); the scanline fill can then spread that
 value over the band.  It shows in the band only and carries a low confidence there.
@@ -43,6 +49,7 @@ from __future__ import annotations
 import math
 
 import cv2
+import numba
 import numpy as np
 
 from ..errors import InputError
@@ -66,16 +73,85 @@ def search_range(d_min: float, d_max: float, width: int) -> tuple[int, int]:
 
 
 def local_spread(d: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Standard deviation (px) of the answered disparities in each 3x3 neighbourhood (0 where none)."""
-    m = valid.astype(np.float32)
-    v = np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32, copy=False)
+    """Standard deviation (px) of the answered disparities in each 3x3 neighbourhood (0 where none; image
+    borders reflected as OpenCV's default border, ``gfedcb|abcdefgh|gfedcba``).  Sums in float64: in float32
+    the variance of nine disparities near 100 px cancels to ~1e-4 px^2, a spread of ~0.01 px where there is none."""
+    m = valid.astype(np.float64)
+    v = np.where(valid, d, 0.0).astype(np.float64)
     n = cv2.boxFilter(m, -1, (3, 3), normalize=False)
     s1 = cv2.boxFilter(v, -1, (3, 3), normalize=False)
-    s2 = cv2.boxFilter(cv2.multiply(v, v), -1, (3, 3), normalize=False)
-    n = cv2.max(n, 1.0)
-    mean = cv2.divide(s1, n)
-    var = cv2.subtract(cv2.divide(s2, n), cv2.multiply(mean, mean))
-    return cv2.sqrt(cv2.max(var, 0.0))
+    s2 = cv2.boxFilter(v * v, -1, (3, 3), normalize=False)
+    n = np.maximum(n, 1.0)
+    mean = s1 / n
+    return np.sqrt(np.maximum(s2 / n - mean * mean, 0.0)).astype(np.float32)
+
+
+def answer_confidence(d: np.ndarray, compiled: bool = True) -> np.ndarray:
+    """Confidence of the matcher's answers: 1/(1 + ``local_spread``) where ``d`` is finite, 0 elsewhere.
+    ``compiled``: one numba pass (False: the box-filter reference, same values to float rounding)."""
+    if compiled:
+        out = np.empty(d.shape, np.float32)
+        _answer_confidence(np.ascontiguousarray(d, dtype=np.float32), out)
+        return out
+    answered = np.isfinite(d)
+    conf = 1.0 / (1.0 + local_spread(d, answered))
+    conf[~answered] = 0.0
+    return conf
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _answer_confidence(d, out):
+    """Per row: column sums over three rows (count, sum, sum of squares of the finite values, float64) into
+    buffers with one reflected column at each end, then sums over three columns: the 3x3 box sums of
+    ``local_spread`` with the same borders.  1/(1 + std) is written n / (n + sqrt(n·S2 - S1²)).
+    (``v - v == 0`` is the finiteness test: false for NaN and inf.)"""
+    h, w = d.shape
+    cn = np.empty(w + 2, np.float64)
+    c1 = np.empty(w + 2, np.float64)
+    c2 = np.empty(w + 2, np.float64)
+    xl = 2 if w > 1 else 1                   # buffer index of the column reflected to the left / right end
+    xr = w - 1 if w > 1 else 1
+    for y in range(h):
+        ra = d[abs(y - 1) if h > 1 else 0]
+        rb = d[y]
+        rc = d[y + 1 if y + 1 < h else max(h - 2, 0)]
+        for x in range(w):
+            a = np.float64(ra[x])
+            b = np.float64(rb[x])
+            c = np.float64(rc[x])
+            fa = a - a == 0.0
+            fb = b - b == 0.0
+            fc = c - c == 0.0
+            a = a if fa else 0.0
+            b = b if fb else 0.0
+            c = c if fc else 0.0
+            cn[x + 1] = np.float64(fa) + np.float64(fb) + np.float64(fc)
+            c1[x + 1] = a + b + c
+            c2[x + 1] = a * a + b * b + c * c
+        cn[0], c1[0], c2[0] = cn[xl], c1[xl], c2[xl]
+        cn[w + 1], c1[w + 1], c2[w + 1] = cn[xr], c1[xr], c2[xr]
+        for x in range(w):
+            n = cn[x] + cn[x + 1] + cn[x + 2]
+            s1 = c1[x] + c1[x + 1] + c1[x + 2]
+            q = max(n * (c2[x] + c2[x + 1] + c2[x + 2]) - s1 * s1, 0.0)
+            nf = np.float32(n)
+            conf = nf / (nf + math.sqrt(np.float32(q)))
+            out[y, x] = conf if rb[x] - rb[x] == 0.0 else np.float32(0.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _checked_disparity(raw, pad, lo16, out):
+    """``out`` (H, W) <- ``raw[:, pad:]`` / 16 px; NaN where OpenCV gave no answer (< lo16) or, with a left
+    padding, where the match x - d lies in it."""
+    h, w = out.shape
+    for y in range(h):
+        for x in range(w):
+            r = raw[y, x + pad]
+            v = np.float32(r) * np.float32(0.0625)
+            if r < lo16 or (pad > 0 and np.float32(x) - v < 0):
+                out[y, x] = np.nan
+            else:
+                out[y, x] = v
 
 
 class SgbmBackend:
@@ -114,7 +190,12 @@ class SgbmBackend:
         if pad:
             a = cv2.copyMakeBorder(a, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
             b = cv2.copyMakeBorder(b, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
-        raw = self.matcher(lo, num).compute(a, b)[:, pad:]
+        raw = self.matcher(lo, num).compute(a, b)
+        if self.cfg.sgbm_compiled:
+            d = np.empty((h, w), np.float32)
+            _checked_disparity(raw, pad, lo * 16, d)
+            return d
+        raw = raw[:, pad:]
         d = raw.astype(np.float32) * np.float32(1.0 / 16)
         bad = raw < lo * 16                                  # OpenCV marks "no answer" as (minDisparity-1)*16
         if pad:
@@ -122,7 +203,9 @@ class SgbmBackend:
         d[bad] = np.nan
         return d
 
-    def disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float):
+    def matched_disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float,
+                          d_max: float) -> np.ndarray:
+        """Checked SGBM disparity at the input's size (steps 1-4), NaN where there is no answer."""
         c = self.cfg
         h, w = left_rect.shape[:2]
         if c.sgbm_max_width and w > c.sgbm_max_width:
@@ -130,15 +213,19 @@ class SgbmBackend:
             size = (c.sgbm_max_width, max(1, int(round(h * s))))
             small = [cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in (left_rect, right_rect)]
             ds = self.raw_disparity(small[0], small[1], d_min * s, d_max * s)
-            d = cv2.resize(ds, (w, h), interpolation=cv2.INTER_NEAREST) * np.float32(1.0 / s)
-        else:
-            d = self.raw_disparity(left_rect, right_rect, d_min, d_max)
-        answered = np.isfinite(d)
-        conf = cv2.divide(1.0, cv2.add(local_spread(d, answered), 1.0))
-        conf[~answered] = 0.0
+            return cv2.resize(ds, (w, h), interpolation=cv2.INTER_NEAREST) * np.float32(1.0 / s)
+        return self.raw_disparity(left_rect, right_rect, d_min, d_max)
+
+    def refine(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(disparity, confidence) of a checked disparity map ``d`` (steps 5-6 and the confidence)."""
+        c = self.cfg
+        w = d.shape[1]
+        conf = answer_confidence(d, c.sgbm_compiled)
+        stand_in = None
         if c.sgbm_fill_holes:
-            f = fill_holes(d, c.fill_max_jump, c.fill_max_hole)
+            f = fill_holes(d, c.fill_max_jump, c.fill_max_hole, compiled=c.sgbm_compiled)
             d = f.disparity
+            stand_in = f.complete
             conf[f.filled] = c.fill_confidence * np.exp(-f.distance[f.filled] / c.fill_confidence_scale)
         sub = d[::4, ::4]
         sub = sub[np.isfinite(sub)]
@@ -150,25 +237,28 @@ class SgbmBackend:
             if band > 0:
                 conf[:, :band] *= (np.arange(band, dtype=np.float32) / np.float32(d_typ))[None, :]
         if c.sgbm_smooth_range > 0:
-            d = smooth_disparity(d, c.sgbm_smooth_range)
+            d = smooth_disparity(d, c.sgbm_smooth_range, stand_in)
         return d, conf
 
+    def disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float):
+        return self.refine(self.matched_disparity(left_rect, right_rect, d_min, d_max))
 
-def smooth_disparity(d: np.ndarray, range_px: float) -> np.ndarray:
+
+def smooth_disparity(d: np.ndarray, range_px: float, stand_in: np.ndarray | None = None) -> np.ndarray:
     """Bilateral 5x5 smoothing of a disparity map (px range sigma ``range_px``, spatial sigma 3 px): averages
     the sub-pixel staircase on smooth surfaces, leaves depth edges larger than a few ``range_px`` alone.
-    NaNs stay NaN and do not spread."""
+    NaNs stay NaN and do not spread.  ``stand_in``: finite values for the NaN pixels when the caller has them
+    (a hole fill it already made); otherwise the holes are filled here."""
     holes = ~np.isfinite(d)
+    if not holes.any():
+        return cv2.bilateralFilter(d.astype(np.float32, copy=False), 5, float(range_px), 3.0)
     if holes.all():
         return d
-    if holes.any():
-        # a finite stand-in so the filter never reads a NaN, 50 range sigmas off so it gets no weight (not
-        # farther: OpenCV's float bilateral tabulates its range kernel over the image's value span)
-        src = fill_holes(d).disparity
-        src[holes] += np.float32(50.0 * range_px)
-    else:
-        src = d
-    out = cv2.bilateralFilter(src.astype(np.float32, copy=False), 5, float(range_px), 3.0)
+    # a finite stand-in so the filter never reads a NaN, 50 range sigmas off so it gets no weight (not
+    # farther: OpenCV's float bilateral tabulates its range kernel over the image's value span)
+    src = fill_holes(d).disparity if stand_in is None else stand_in.astype(np.float32, copy=True)
+    src[holes] += np.float32(50.0 * range_px)
+    out = cv2.bilateralFilter(src, 5, float(range_px), 3.0)
     out[holes] = np.nan
     return out
 
