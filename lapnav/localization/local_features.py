@@ -1,10 +1,12 @@
-"""Local image features for the fine stage: ORB (default), AKAZE or SIFT from OpenCV, and ratio-test matching."""
+"""Local image features for the fine stage: SIFT (default), ORB or AKAZE from OpenCV (matching: matching.py)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from .matching import match_frames
 
 
 @dataclass
@@ -61,7 +63,6 @@ class FeatureExtractor:
             raise ValueError(f"unknown local feature type {kind!r}")
         self.binary = kind in ("orb", "akaze")
         self.num_features = num_features
-        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING if self.binary else cv2.NORM_L2)
 
     @property
     def descriptor_dtype(self):
@@ -82,7 +83,7 @@ class FeatureExtractor:
             spec = specular_mask(image)
             mask = np.where(spec, 0, 255).astype(np.uint8) if mask is None else np.where(spec, 0, mask).astype(np.uint8)
         gray = self._clahe.apply(gray)
-        if self.kind == "akaze":
+        if self.kind in ("akaze", "sift"):   # SIFT keeps its num_features strongest itself; one scale space
             kps, desc = self._det.detectAndCompute(gray, mask)
         else:   # detect many, keep the strongest per grid cell (keypoints spread over the image), describe those
             kps = self._spread(self._det.detect(gray, mask), gray.shape)
@@ -123,21 +124,7 @@ class FeatureExtractor:
 
     def match(self, query_desc: np.ndarray, train_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Indices (qi, ti) and distances of the query descriptors whose best train match passes the ratio test."""
-        empty = (np.zeros(0, int), np.zeros(0, int), np.zeros(0, np.float32))
-        if len(query_desc) == 0 or len(train_desc) < 2:
-            return empty
-        if not self.binary:
-            query_desc, train_desc = np.float32(query_desc), np.float32(train_desc)
-        knn = self._matcher.knnMatch(query_desc, train_desc, k=2)
-        qi, ti, dist = [], [], []
-        for m in knn:
-            if len(m) == 2 and m[0].distance < self.ratio * m[1].distance:
-                qi.append(m[0].queryIdx)
-                ti.append(m[0].trainIdx)
-                dist.append(m[0].distance)
-        if not qi:
-            return empty
-        return np.array(qi), np.array(ti), np.array(dist, np.float32)
+        return match_frames(query_desc, train_desc, [0, len(train_desc)], self.ratio, self.binary)
 
 
 def extractor_from_config(cfg) -> FeatureExtractor:

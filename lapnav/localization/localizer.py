@@ -20,6 +20,7 @@ from .covisibility import cluster_frames
 from .database import LocalizationDatabase, build_database, database_status, load_database
 from .descriptor import StudentDescriptor
 from .local_features import extractor_from_config
+from .matching import match_frames, squared_norms
 from .pnp import solve_pnp, verify_pose
 from .retrieval import Retriever
 
@@ -47,6 +48,7 @@ class Localizer:
                                  f"descriptor network {descriptor.dim}")
         self.retriever = Retriever(db.global_desc)
         self.extractor = extractor_from_config(cfg)
+        self._kp_sqnorm = None if self.extractor.binary else squared_norms(db.kp_desc)
         self._rectify_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
     @classmethod
@@ -124,7 +126,7 @@ class Localizer:
         t1 = time.perf_counter()
         # fine
         q = self.extractor.extract(img)
-        reasons, best = [], None
+        reasons, best, matched = [], None, {}
         if len(q) < cfg.min_inliers:
             reasons.append(f"only {len(q)} keypoints in the query image")
             clusters = []
@@ -134,7 +136,7 @@ class Localizer:
             if len(cluster) > cfg.match_frames_first:
                 tries.append(cluster)
             for frames in tries:
-                qi, xyz = self._correspondences(q.descriptors, frames)
+                qi, xyz = self._correspondences(q.descriptors, frames, matched)
                 res = solve_pnp(xyz, q.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations,
                                 cfg.pnp_confidence)
                 why = verify_pose(res, db.poses[cluster], cfg.min_inliers, cfg.min_inlier_ratio,
@@ -158,20 +160,31 @@ class Localizer:
                               "not localized: " + "; ".join(reasons), [int(i) for i in retrieved],
                               [int(i) for i in cluster])
 
-    def _correspondences(self, qdesc: np.ndarray, cluster: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    def _correspondences(self, qdesc: np.ndarray, frames: list[int], cache: dict | None = None,
+                         chunk_keypoints: int = 20000) -> tuple[np.ndarray, np.ndarray]:
         """Query keypoint indices and their map points, matched frame by frame (ratio test per frame), keeping
-        the closest descriptor match per query keypoint."""
-        db = self.db
-        qs, ds, ps = [], [], []
-        for f in cluster:
-            s = db.frame(f)
-            qi, ti, dist = self.extractor.match(qdesc, db.kp_desc[s])
-            qs.append(qi)
-            ds.append(dist)
-            ps.append(db.kp_xyz[s][ti])
-        qi, dist, xyz = np.concatenate(qs), np.concatenate(ds), np.concatenate(ps) if ps else np.zeros((0, 3))
+        the closest descriptor match per query keypoint. ``cache`` (frame -> matches) spares frames already
+        matched for this query; frames are matched together in chunks of about ``chunk_keypoints``."""
+        db, cache = self.db, {} if cache is None else cache
+        todo = [int(f) for f in frames if int(f) not in cache]
+        while todo:
+            sizes = np.array([db.kp_offsets[f + 1] - db.kp_offsets[f] for f in todo])
+            n = max(1, int(np.searchsorted(np.cumsum(sizes), chunk_keypoints, side="right")))
+            group, todo = todo[:n], todo[n:]
+            rows = np.concatenate([np.arange(db.kp_offsets[f], db.kp_offsets[f + 1]) for f in group])
+            offs = np.r_[0, np.cumsum(sizes[:n])]
+            qi, ti, dist = match_frames(qdesc, db.kp_desc[rows], offs, self.extractor.ratio, self.extractor.binary,
+                                        None if self._kp_sqnorm is None else self._kp_sqnorm[rows])
+            seg = np.searchsorted(offs, ti, side="right") - 1
+            for k, f in enumerate(group):
+                sel = seg == k
+                cache[f] = (qi[sel], rows[ti[sel]], dist[sel])
+        parts = [cache[int(f)] for f in frames]
+        qi = np.concatenate([p[0] for p in parts] + [np.zeros(0, np.int64)])
         if len(qi) == 0:
             return qi, np.zeros((0, 3), np.float32)
+        rows = np.concatenate([p[1] for p in parts])
+        dist = np.concatenate([p[2] for p in parts])
         order = np.lexsort((dist, qi))
         keep = order[np.r_[True, np.diff(qi[order]) != 0]]
-        return qi[keep], xyz[keep]
+        return qi[keep], db.kp_xyz[rows[keep]]
