@@ -264,3 +264,17 @@ def test_compiled_odometry_matches_torch():
         assert abs(res[True].inlier_fraction - res[False].inlier_fraction) < 1e-3
         err = inv_T(T_true) @ res[True].T_prev_cur
         assert np.linalg.norm(err[:3, 3]) < 1e-4, (w_photo, np.linalg.norm(T_true[:3, 3]), err[:3, 3])
+
+
+@pytest.mark.parametrize("radius", [1, 2])
+def test_compiled_normals_match_torch(radius):
+    from lapnav.fusion.surfel_init import normal_map, smooth_depth, vertex_map
+    d1, _, _ = _noisy_plane_frames()
+    d1[30, 5:60] = 0.08                                               # a depth step: no normals across it
+    d = torch.as_tensor(d1)
+    vert = vertex_map(d, pixel_rays(K, H, W))
+    zs = smooth_depth(d, 2)
+    n_t, ok_t = normal_map(vert, 0.05, radius, K, zs)
+    n_c, ok_c = normal_map(vert, 0.05, radius, K, zs, compiled=True)
+    assert torch.equal(ok_t, ok_c) and 0.5 < float(ok_c.float().mean()) < 0.95
+    np.testing.assert_allclose(n_c.numpy(), n_t.numpy(), atol=1e-6)

@@ -63,7 +63,7 @@ class Fusion:
         self.width, self.height = int(camera.width), int(camera.height)
         self.K = np.asarray(camera.K, dtype=float)
         self.pyr = PyramidBuilder(self.K, self.width, self.height, self.cfg.pyramid_levels,
-                                  self.cfg.max_depth_jump, self.device, self.cfg.normal_smoothing)
+                                  self.cfg.max_depth_jump, self.device, self.cfg.normal_smoothing, self.compiled)
         self._conf0 = confidence_map(self.pyr.K[0], self.height, self.width, self.cfg.confidence_sigma)
         self.reset()
 
@@ -137,7 +137,7 @@ class Fusion:
             return self._result(stamp, t0, False, False, f"skipped: {'no' if frac == 0 else 'too little'} valid "
                                 f"depth ({100 * frac:.1f}% of pixels)")
         new = surfels_from_depth(d, self.pyr.K[0], self.pyr.rays[0], self._conf0, cfg.max_depth_jump,
-                                 cfg.min_normal_z, cfg.normal_radius, cfg.normal_smoothing)
+                                 cfg.min_normal_z, cfg.normal_radius, cfg.normal_smoothing, self.compiled)
         levels = self.pyr.build(d, intensity(rgb), new.vertex, new.normal, new.valid)
         colors = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1).float().contiguous()
 

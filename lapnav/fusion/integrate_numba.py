@@ -38,13 +38,14 @@ def render_index(f, n, R, t, fx, fy, cx, cy, h, w, min_depth, confidence_stable)
             continue
         px = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z0 + t[0]
         py = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z0 + t[1]
-        u = np.rint(px / z * fx + cx)
-        v = np.rint(py / z * fy + cy)
-        if u < 0 or u > w - 1 or v < 0 or v > h - 1:
+        iz = 1.0 / z
+        uf = px * iz * fx + cx + 0.5           # nearest pixel = floor(x + 0.5), inside iff 0 <= x + 0.5 < w
+        vf = py * iz * fy + cy + 0.5
+        if not (uf >= 0 and uf < w and vf >= 0 and vf < h):
             continue
         unstable = 1 if f[j, 10] < confidence_stable else 0
         k = ((unstable << 29) + int(z * 1e6)) * (1 << 32) + j
-        p = int(v) * w + int(u)
+        p = int(vf) * w + int(uf)
         if k < key[p]:
             key[p] = k
     out = np.empty(h * w, dtype=np.int64)
@@ -81,53 +82,39 @@ def integrate(f, fi, n, index, vertex, normal, valid, radius, conf, colors, R_mc
     h, w = valid.shape
     R = R_mc
     t = t_mc
-    # camera-frame vertex/normal of the rendered surfels (map -> camera: R^T (x - t))
-    qv = np.zeros((3, h, w), dtype=np.float32)
-    qn = np.zeros((3, h, w), dtype=np.float32)
+    # the model's camera-frame vertex/normal maps (map -> camera: R^T (x - t)), 0 where nothing renders; they
+    # are read unchanged by the association below and overwritten where fusion changes the model
     for v in range(h):
         for u in range(w):
             j = index[v * w + u]
             if j < 0:
+                for r in range(3):
+                    out_vertex[r, v, u] = 0.0
+                    out_normal[r, v, u] = 0.0
                 continue
-            dx, dy, dz = f[j, 0] - t[0], f[j, 1] - t[1], f[j, 2] - t[2]
-            for r in range(3):
-                qv[r, v, u] = R[0, r] * dx + R[1, r] * dy + R[2, r] * dz
-                qn[r, v, u] = R[0, r] * f[j, 3] + R[1, r] * f[j, 4] + R[2, r] * f[j, 5]
-    out_vertex[:] = qv
-    out_normal[:] = qn
-    m = np.empty(11, dtype=np.float32)
-    # --- pass 1: centre matches (one-to-one: a surfel renders to one pixel) ---
-    centre = np.zeros((h, w), dtype=np.bool_)
-    for v in range(h):
-        for u in range(w):
-            if not valid[v, u]:
-                continue
-            j = index[v * w + u]
-            if j < 0:
-                continue
-            z = vertex[2, v, u]
-            if not abs(z - qv[2, v, u]) < gamma_depth * z:
-                continue
-            if not (normal[0, v, u] * qn[0, v, u] + normal[1, v, u] * qn[1, v, u]
-                    + normal[2, v, u] * qn[2, v, u]) > cos_max:
-                continue
-            centre[v, u] = True
-            _measurement(m, vertex, normal, radius, conf, colors, R, t, v, u)
-            _lerp_update(f, j, m, conf[v, u])
-            fi[j, 0] = frame
             dx, dy, dz = f[j, 0] - t[0], f[j, 1] - t[1], f[j, 2] - t[2]
             for r in range(3):
                 out_vertex[r, v, u] = R[0, r] * dx + R[1, r] * dy + R[2, r] * dz
                 out_normal[r, v, u] = R[0, r] * f[j, 3] + R[1, r] * f[j, 4] + R[2, r] * f[j, 5]
-    # --- pass 2: the 8 neighbours of pixels whose centre did not match ---
+    qv, qn = out_vertex, out_normal
+    # --- association: the centre candidate, else the smallest-d_a qualifying neighbour (match = surfel) ---
+    centre = np.zeros(h * w, dtype=np.bool_)
     match = np.full(h * w, -1, dtype=np.int64)
     for v in range(h):
         for u in range(w):
-            if not valid[v, u] or centre[v, u]:
+            if not valid[v, u]:
                 continue
             x, y, z = vertex[0, v, u], vertex[1, v, u], vertex[2, v, u]
-            ax, ay = x / z, y / z
+            a0, a1, a2 = normal[0, v, u], normal[1, v, u], normal[2, v, u]
             zlim = gamma_depth * z
+            p = v * w + u
+            j = index[p]
+            if j >= 0 and abs(z - qv[2, v, u]) < zlim and \
+                    a0 * qn[0, v, u] + a1 * qn[1, v, u] + a2 * qn[2, v, u] > cos_max:
+                centre[p] = True
+                match[p] = j
+                continue
+            ax, ay = x / z, y / z
             best = np.inf
             bj = -1
             for dv in range(-1, 2):
@@ -141,8 +128,7 @@ def integrate(f, fi, n, index, vertex, normal, valid, radius, conf, colors, R_mc
                     qz = qv[2, vv, uu]
                     if not (qz > 0 and abs(z - qz) < zlim):
                         continue
-                    if not (normal[0, v, u] * qn[0, vv, uu] + normal[1, v, u] * qn[1, vv, uu]
-                            + normal[2, v, u] * qn[2, vv, uu]) > cos_max:
+                    if not a0 * qn[0, vv, uu] + a1 * qn[1, vv, uu] + a2 * qn[2, vv, uu] > cos_max:
                         continue
                     qx, qy = qv[0, vv, uu], qv[1, vv, uu]
                     ex, ey, ez = qy - qz * ay, qz * ax - qx, qx * ay - qy * ax
@@ -150,20 +136,65 @@ def integrate(f, fi, n, index, vertex, normal, valid, radius, conf, colors, R_mc
                     if da2 < best:
                         best = da2
                         bj = index[vv * w + uu]
-            match[v * w + u] = bj
+            match[p] = bj
+    # --- centre matches (one-to-one: a surfel renders to one pixel): Eqs. 16-19 written out in float32 scalars
+    # (the measurement is transformed to the map frame on the fly), stamp, re-render the pixel ---
+    R00, R01, R02 = np.float32(R[0, 0]), np.float32(R[0, 1]), np.float32(R[0, 2])
+    R10, R11, R12 = np.float32(R[1, 0]), np.float32(R[1, 1]), np.float32(R[1, 2])
+    R20, R21, R22 = np.float32(R[2, 0]), np.float32(R[2, 1]), np.float32(R[2, 2])
+    t0, t1, t2 = np.float32(t[0]), np.float32(t[1]), np.float32(t[2])
+    one = np.float32(1.0)
+    for v in range(h):
+        for u in range(w):
+            p = v * w + u
+            if not centre[p]:
+                continue
+            j = match[p]
+            x, y, z = vertex[0, v, u], vertex[1, v, u], vertex[2, v, u]
+            nx, ny, nz = normal[0, v, u], normal[1, v, u], normal[2, v, u]
+            c_new = conf[v, u]
+            tot = f[j, 10] + c_new
+            al = c_new / tot
+            be = one - al
+            X = be * f[j, 0] + al * (R00 * x + R01 * y + R02 * z + t0)
+            Y = be * f[j, 1] + al * (R10 * x + R11 * y + R12 * z + t1)
+            Z = be * f[j, 2] + al * (R20 * x + R21 * y + R22 * z + t2)
+            NX = be * f[j, 3] + al * (R00 * nx + R01 * ny + R02 * nz)
+            NY = be * f[j, 4] + al * (R10 * nx + R11 * ny + R12 * nz)
+            NZ = be * f[j, 5] + al * (R20 * nx + R21 * ny + R22 * nz)
+            s_ = one / np.sqrt(max(NX * NX + NY * NY + NZ * NZ, np.float32(1e-24)))
+            NX *= s_
+            NY *= s_
+            NZ *= s_
+            f[j, 0], f[j, 1], f[j, 2] = X, Y, Z
+            f[j, 3], f[j, 4], f[j, 5] = NX, NY, NZ
+            f[j, 6] = be * f[j, 6] + al * colors[0, v, u]
+            f[j, 7] = be * f[j, 7] + al * colors[1, v, u]
+            f[j, 8] = be * f[j, 8] + al * colors[2, v, u]
+            f[j, 9] = be * f[j, 9] + al * radius[v, u]
+            f[j, 10] = tot
+            fi[j, 0] = frame
+            dx, dy, dz = X - t0, Y - t1, Z - t2
+            out_vertex[0, v, u] = R00 * dx + R10 * dy + R20 * dz
+            out_vertex[1, v, u] = R01 * dx + R11 * dy + R21 * dz
+            out_vertex[2, v, u] = R02 * dx + R12 * dy + R22 * dz
+            out_normal[0, v, u] = R00 * NX + R10 * NY + R20 * NZ
+            out_normal[1, v, u] = R01 * NX + R11 * NY + R21 * NZ
+            out_normal[2, v, u] = R02 * NX + R12 * NY + R22 * NZ
+    m = np.empty(11, dtype=np.float32)
     # neighbour matches of surfels without a centre match this frame: one average of all their measurements
     # (pixels grouped by surfel with a stable sort, so sums run in pixel order)
     cnt = 0
     for p in range(h * w):
         j = match[p]
-        if j >= 0 and fi[j, 0] != frame:
+        if j >= 0 and not centre[p] and fi[j, 0] != frame:
             cnt += 1
     pix = np.empty(cnt, dtype=np.int64)
     sj = np.empty(cnt, dtype=np.int64)
     cnt = 0
     for p in range(h * w):
         j = match[p]
-        if j >= 0 and fi[j, 0] != frame:
+        if j >= 0 and not centre[p] and fi[j, 0] != frame:
             pix[cnt] = p
             sj[cnt] = j
             cnt += 1
@@ -190,9 +221,9 @@ def integrate(f, fi, n, index, vertex, normal, valid, radius, conf, colors, R_mc
     k = n
     for v in range(h):
         for u in range(w):
-            if not valid[v, u] or centre[v, u]:
-                continue
             p = v * w + u
+            if not valid[v, u] or centre[p]:
+                continue
             unmatched = match[p] < 0
             if unmatched:
                 _measurement(m, vertex, normal, radius, conf, colors, R, t, v, u)

@@ -62,8 +62,8 @@ def linearise(pts, nrm, inten, T, ref_v, ref_n, grad, fx, fy, cx, cy, dmax2, cos
         uf = px * iz * fx + cx
         vf = py * iz * fy + cy
         # --- geometric: projective association with the model prediction ---
-        ui, vi = np.rint(uf), np.rint(vf)
-        if ui >= 0 and ui <= w - 1 and vi >= 0 and vi <= h - 1:
+        ui, vi = uf + 0.5, vf + 0.5            # nearest pixel = floor(x + 0.5), inside iff 0 <= x + 0.5 < w
+        if ui >= 0 and ui < w and vi >= 0 and vi < h:
             iu, iv = int(ui), int(vi)
             qx, qy, qz = ref_v[0, iv, iu], ref_v[1, iv, iu], ref_v[2, iv, iu]
             nx, ny, nz = ref_n[0, iv, iu], ref_n[1, iv, iu], ref_n[2, iv, iu]

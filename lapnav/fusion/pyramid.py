@@ -31,8 +31,9 @@ class PyramidBuilder:
     """Builds frame pyramids for one camera; rays per level are cached."""
 
     def __init__(self, K: np.ndarray, width: int, height: int, levels: int, max_depth_jump: float,
-                 device: torch.device, normal_smoothing: int = 0):
+                 device: torch.device, normal_smoothing: int = 0, compiled: bool = False):
         self.levels = levels
+        self.compiled = compiled
         self.normal_smoothing = int(normal_smoothing)
         self.device = device
         self.max_depth_jump = max_depth_jump
@@ -54,7 +55,7 @@ class PyramidBuilder:
             else:
                 vert = vertex_map(d, self.rays[l])
                 k = max(1, self.normal_smoothing >> l) if self.normal_smoothing > 0 else 0
-                nrm, ok = normal_map(vert, self.max_depth_jump, 1, self.K[l], smooth_depth(d, k))
+                nrm, ok = normal_map(vert, self.max_depth_jump, 1, self.K[l], smooth_depth(d, k), self.compiled)
                 ok = ok & torch.isfinite(d)
             gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
             gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)

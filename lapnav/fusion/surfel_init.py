@@ -53,18 +53,25 @@ def vertex_map(depth: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
 
 
 def normal_map(vertex: torch.Tensor, max_depth_jump: float, radius: int = 1,
-               K: torch.Tensor | None = None, depth: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+               K: torch.Tensor | None = None, depth: torch.Tensor | None = None,
+               compiled: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Normals (3,H,W) from central differences over +-``radius`` pixels, and the mask where they are defined.
 
     With V(u,v) = z(u,v) (x_n, y_n, 1), x_n = (u-cx)/fx, the cross product dV/dv x dV/du of the central
     differences reduces to n ~ (fx z_u, fy z_v, -(z + x_n fx z_u + y_n fy z_v)) with z_u, z_v the depth
     differences per pixel, which needs only the depth map (K and ``depth`` given; ``vertex`` then only supplies
-    x_n, y_n via the rays). Without K the 3-D differences of ``vertex`` are crossed directly."""
+    x_n, y_n via the rays). Without K the 3-D differences of ``vertex`` are crossed directly. ``compiled`` (CPU,
+    K and depth given): the same as one numba loop (lapnav.fusion.normals_numba)."""
     _, h, w = vertex.shape
     r = int(radius)
     n = torch.zeros_like(vertex)
     ok = torch.zeros((h, w), dtype=torch.bool, device=vertex.device)
     if h < 2 * r + 1 or w < 2 * r + 1:
+        return n, ok
+    if compiled and K is not None and depth is not None and vertex.device.type == "cpu":
+        from .normals_numba import normals_from_depth
+        normals_from_depth(vertex.numpy(), depth.contiguous().numpy(), float(K[0, 0]), float(K[1, 1]), r,
+                           float(max_depth_jump), n.numpy(), ok.numpy())
         return n, ok
     z = vertex[2, r:-r, r:-r] if depth is None else depth[r:-r, r:-r]
     zz = vertex[2] if depth is None else depth
@@ -93,9 +100,9 @@ def normal_map(vertex: torch.Tensor, max_depth_jump: float, radius: int = 1,
     inv = torch.where(good, 1.0 / norm, 0.0)
     # orient towards the camera (n . v < 0)
     s = torch.where(cx * c[0] + cy * c[1] + cz * c[2] > 0, -inv, inv)
-    n[0, r:-r, r:-r] = cx * s
-    n[1, r:-r, r:-r] = cy * s
-    n[2, r:-r, r:-r] = cz * s
+    n[0, r:-r, r:-r] = torch.where(good, cx * s, 0.0)       # 0 (not NaN) where undefined
+    n[1, r:-r, r:-r] = torch.where(good, cy * s, 0.0)
+    n[2, r:-r, r:-r] = torch.where(good, cz * s, 0.0)
     ok[r:-r, r:-r] = good
     return n, ok
 
@@ -133,12 +140,12 @@ def smooth_depth(depth: torch.Tensor, k: int) -> torch.Tensor:
 
 def surfels_from_depth(depth: torch.Tensor, K: torch.Tensor, rays: torch.Tensor, conf0: torch.Tensor,
                        max_depth_jump: float = 0.05, min_normal_z: float = 0.2, normal_radius: int = 1,
-                       normal_smoothing: int = 0) -> SurfelMaps:
+                       normal_smoothing: int = 0, compiled: bool = False) -> SurfelMaps:
     """Per-pixel new surfels of a depth map (H,W float32 metres, NaN invalid) with intrinsics K at that size.
     Normals come from the depth box-smoothed over +-``normal_smoothing`` px (positions from the raw depth)."""
     vert = vertex_map(depth, rays)
     zs = smooth_depth(depth, normal_smoothing)
-    normal, valid = normal_map(vert, max_depth_jump, normal_radius, K, zs)
+    normal, valid = normal_map(vert, max_depth_jump, normal_radius, K, zs, compiled)
     f = float(0.5 * (K[0, 0] + K[1, 1]))
     radius = depth * (math.sqrt(2.0) / f) / normal[2].abs().clamp_min(min_normal_z)
     return SurfelMaps(vert, normal, torch.where(valid, radius, torch.zeros_like(radius)), conf0, valid)
