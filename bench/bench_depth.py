@@ -7,9 +7,10 @@ The baseline is the data README's reference SGBM (3-way, block 5, P1 600, P2 240
 so that load changes on a shared machine hit all of them alike.  Also timed: the same settings through the
 ``sgbm`` backend (+ conversion to px, checks, confidence; the baseline of earlier reports), the tuned path
 through ``DepthEstimator.compute`` (range from the camera, padding, matching, checks, confidence, filling,
-smoothing, disparity -> depth), its post-processing alone (``SgbmBackend.refine`` on a fixed matched map) and
-the same with the NumPy reference post-processing (``sgbm_compiled: false``).  The rig is laparoscope-like:
-fx = 0.81·width px, baseline 4.3 mm, depth 20-200 mm.
+smoothing, disparity -> depth), its matching alone (``SgbmBackend.matched_disparity``), its post-processing
+alone (``SgbmBackend.refine`` on a fixed matched map), and the tuned path with the NumPy reference
+post-processing (``sgbm_compiled: false``).  The rig is laparoscope-like: fx = 0.81·width px, baseline 4.3 mm,
+depth 20-200 mm.
 
 Images: the SCARED pair of shared/data resized to each size when it is there, else a synthetic textured
 slanted plane.  Usage: ``python bench/bench_depth.py [--repeats N] [--json OUT] [--backends sgbm,hsm]
@@ -80,7 +81,10 @@ def make_methods(width: int, height: int, backends: list[str]):
             continue
         methods.append((f"{name} (DepthEstimator)", lambda est=est: est.compute(left, right, cam)))
         if name == "sgbm":
-            matched = est.backend.matched_disparity(left, right, *est.disparity_range(cam))
+            rng = est.disparity_range(cam)
+            matched = est.backend.matched_disparity(left, right, *rng)
+            methods.append(("  its matching (pad, SGBM, checks)",
+                            lambda be=est.backend: be.matched_disparity(left, right, *rng)))
             methods.append(("  its post-processing (refine)", lambda be=est.backend: be.refine(matched)))
             ref = DepthEstimator(dataclasses.replace(cfg, sgbm_compiled=False))
             methods.append(("sgbm, NumPy post-processing", lambda est=ref: est.compute(left, right, cam)))

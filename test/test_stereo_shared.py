@@ -20,6 +20,8 @@ def test_tuned_sgbm_on_shared_pairs(shared_data, folder, max_epe, plain_epe):
     assert tuned["all"]["epe"] <= max_epe, tuned
     assert tuned["density"] >= 0.98
     assert tuned["all"]["bad3"] <= plain["all"]["bad3"]
+    ref = evaluate_pair(pair, DepthConfig(sgbm_compiled=False))                # NumPy post-processing
+    assert ref["all"]["epe"] == pytest.approx(tuned["all"]["epe"], abs=1e-6) and ref["density"] == tuned["density"]
     if pair.camera is not None:                                          # Middlebury: metric depth too
         assert tuned["depth"]["delta1"] > 0.97 and tuned["depth"]["abs_rel"] < 0.03
 
