@@ -278,3 +278,14 @@ def test_compiled_normals_match_torch(radius):
     n_c, ok_c = normal_map(vert, 0.05, radius, K, zs, compiled=True)
     assert torch.equal(ok_t, ok_c) and 0.5 < float(ok_c.float().mean()) < 0.95
     np.testing.assert_allclose(n_c.numpy(), n_t.numpy(), atol=1e-6)
+
+
+def test_compiled_downsample_matches_torch():
+    from lapnav.fusion.prediction import downsample
+    rng = np.random.default_rng(5)
+    v = torch.as_tensor(rng.uniform(0.04, 0.06, (3, H + 1, W)).astype(np.float32))   # odd height: last row dropped
+    v[2][torch.as_tensor(rng.random((H + 1, W)) < 0.5)] = 0.0                       # splat holes
+    n = torch.as_tensor(rng.standard_normal((3, H + 1, W)).astype(np.float32))
+    (vt, nt), (vc, nc) = downsample(v, n), downsample(v, n, compiled=True)
+    assert vc.shape == (3, H // 2, W // 2)
+    assert torch.equal(vt, vc) and torch.equal(nt, nc)

@@ -185,7 +185,7 @@ class Fusion:
                             compiled=self.compiled)
         preds = [(vert, nrm)]
         for _ in range(1, cfg.pyramid_levels):
-            preds.append(downsample(*preds[-1]))
+            preds.append(downsample(*preds[-1], compiled=self.compiled))
         self._prev_pred = preds
         self._prev_levels = levels
         self._trajectory.append((float(stamp), T_map_cam.copy()))

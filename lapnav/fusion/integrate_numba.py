@@ -259,3 +259,21 @@ def unstable_mask(f, fi, n, frame, confidence_stable, window):
     for j in range(n):
         out[j] = f[j, 10] < confidence_stable and frame - fi[j, 1] > window
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def downsample(vertex, normal, out_vertex, out_normal):
+    """prediction.downsample: per 2x2 block the first valid (z > 0) sample in the order (0,0) (0,1) (1,0) (1,1)."""
+    h2, w2 = out_vertex.shape[1], out_vertex.shape[2]
+    for v in range(h2):
+        for u in range(w2):
+            sv, su = 2 * v, 2 * u
+            for dv, du in ((0, 0), (0, 1), (1, 0), (1, 1)):
+                if vertex[2, 2 * v + dv, 2 * u + du] > 0:
+                    sv, su = 2 * v + dv, 2 * u + du
+                    break
+            else:
+                sv, su = 2 * v + 1, 2 * u + 1
+            for r in range(3):
+                out_vertex[r, v, u] = vertex[r, sv, su]
+                out_normal[r, v, u] = normal[r, sv, su]
