@@ -56,6 +56,12 @@ if [ "$(cat "$VENV/.lapnav-pkg" 2>/dev/null)" != "$PKG_STAMP" ] || ! (cd / && py
   echo "$PKG_STAMP" > "$VENV/.lapnav-pkg"
 fi
 
+# numba kernels: compile once into numba's on-disk cache (otherwise the first frame of a node pays it)
+JIT_STAMP="$(stamp_of $(grep -rl --include='*.py' 'numba' "$ROOT/lapnav" | sort) "$ROOT/requirements.txt")"
+if [ "$(cat "$VENV/.lapnav-jit" 2>/dev/null)" != "$JIT_STAMP" ]; then
+  (cd "$ROOT" && python -m lapnav.warmup) && echo "$JIT_STAMP" > "$VENV/.lapnav-jit"
+fi
+
 cat > "$VENV/lapnav-env.sh" <<ENV
 # Written by scripts/setup.sh: source it before running lapnav's nodes or tools.
 . "$VENV/bin/activate"

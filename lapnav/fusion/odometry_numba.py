@@ -29,7 +29,11 @@ def _add_outer(H, b, J, wgt, r):
             H[i, j] += wi * J[j]
 
 
-@numba.njit(cache=True, nogil=True)
+# fast-math without the no-NaN/no-Inf assumptions (inputs are finite here, but the gates must stay exact)
+_FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def linearise(pts, nrm, inten, T, ref_v, ref_n, grad, fx, fy, cx, cy, dmax2, cos_max, w_photo, huber_k,
               sg, sp, rg, ok, rp, inp):
     """Residuals of M points pts/nrm (3,M) float32 (current camera), inten (M,) at pose T (4,4) float64, against
