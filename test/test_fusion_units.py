@@ -289,3 +289,21 @@ def test_compiled_downsample_matches_torch():
     (vt, nt), (vc, nc) = downsample(v, n), downsample(v, n, compiled=True)
     assert vc.shape == (3, H // 2, W // 2)
     assert torch.equal(vt, vc) and torch.equal(nt, nc)
+
+
+def test_compiled_remove_unstable_matches_torch():
+    from lapnav.fusion.association import remove_unstable
+    rng = np.random.default_rng(6)
+    a = torch.as_tensor(rng.random((NUM_FLOAT, 50), dtype=np.float32))
+    a[10] = torch.linspace(0.0, 4.0, 50)                                   # confidence: ~half unstable (< 2)
+    fr = torch.stack([torch.full((50,), 3), torch.arange(50) % 20])        # created at frames 0..19
+    maps = []
+    for compiled in (False, True):
+        m = SurfelMap(capacity=8)
+        m.append(a, fr)
+        assert remove_unstable(m, 20, 2.0, 10, compiled=compiled)
+        maps.append(m)
+    assert len(maps[0]) == len(maps[1]) < 50
+    assert torch.equal(maps[0].attrs, maps[1].attrs) and torch.equal(maps[0].frames, maps[1].frames)
+    kept_unstable = maps[1].confidence < 2.0
+    assert kept_unstable.any() and bool((20 - maps[1].created[kept_unstable] <= 10).all())   # only young ones

@@ -146,15 +146,17 @@ def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, assoc: Assoc
 def remove_unstable(surfels: SurfelMap, frame: int, confidence_stable: float, window: int,
                     compiled: bool = False) -> bool:
     """Drop surfels still below ``confidence_stable`` more than ``window`` frames after their creation
-    (``compiled``: the test as a numba loop, CPU only)."""
+    (``compiled``: test and in-place compaction as one numba loop, CPU only)."""
     if len(surfels) == 0:
         return False
     if compiled:
-        from .integrate_numba import unstable_mask
+        from . import integrate_numba
         f, fi = (x.numpy() for x in surfels.storage())
-        drop = torch.from_numpy(unstable_mask(f, fi, len(surfels), frame, confidence_stable, window))
-    else:
-        drop = (surfels.confidence < confidence_stable) & (frame - surfels.created > window)
+        n = integrate_numba.remove_unstable(f, fi, len(surfels), frame, confidence_stable, window)
+        removed = n != len(surfels)
+        surfels.set_length(n)
+        return removed
+    drop = (surfels.confidence < confidence_stable) & (frame - surfels.created > window)
     if not bool(drop.any()):
         return False
     surfels.keep(~drop)

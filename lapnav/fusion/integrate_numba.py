@@ -253,15 +253,6 @@ def _measurement(m, vertex, normal, radius, conf, colors, R, t, v, u):
 
 
 @numba.njit(cache=True, nogil=True)
-def unstable_mask(f, fi, n, frame, confidence_stable, window):
-    """(n,) bool: surfels still below ``confidence_stable`` more than ``window`` frames after creation."""
-    out = np.zeros(n, dtype=np.bool_)
-    for j in range(n):
-        out[j] = f[j, 10] < confidence_stable and frame - fi[j, 1] > window
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
 def downsample(vertex, normal, out_vertex, out_normal):
     """prediction.downsample: per 2x2 block the first valid (z > 0) sample in the order (0,0) (0,1) (1,0) (1,1)."""
     h2, w2 = out_vertex.shape[1], out_vertex.shape[2]
@@ -277,3 +268,18 @@ def downsample(vertex, normal, out_vertex, out_normal):
             for r in range(3):
                 out_vertex[r, v, u] = vertex[r, sv, su]
                 out_normal[r, v, u] = normal[r, sv, su]
+
+
+@numba.njit(cache=True, nogil=True)
+def remove_unstable(f, fi, n, frame, confidence_stable, window):
+    """Drop (in place, keeping the order) the surfels still below ``confidence_stable`` more than ``window``
+    frames after creation; returns the new number of surfels."""
+    k = 0
+    for j in range(n):
+        if f[j, 10] < confidence_stable and frame - fi[j, 1] > window:
+            continue
+        if k != j:
+            f[k, :] = f[j, :]
+            fi[k, :] = fi[j, :]
+        k += 1
+    return k
