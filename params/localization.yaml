@@ -24,6 +24,8 @@ localization_node:
     orb_levels: 8                 # ORB pyramid levels; default 8
     ratio_test: 0.85              # Lowe ratio (best / second-best descriptor distance), per map frame; default 0.85
     match_frames_first: 2         # cluster frames matched before the first PnP try (then all of the cluster); default 2
+    guided_radius_px: 6.0         # px: when a cluster fails, match again only among map keypoints projected this close with its best pose (>= min_inliers inliers); 0 = off; default 6.0
+    guided_ratio: 0.9             # Lowe ratio among the candidates of one query keypoint in guided matching; default 0.9
     pnp_reprojection_px: 3.0      # px: RANSAC inlier threshold of solvePnPRansac; default 3.0
     pnp_iterations: 500           # RANSAC iterations; default 500
     pnp_confidence: 0.999         # RANSAC confidence; default 0.999

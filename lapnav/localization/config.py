@@ -28,6 +28,9 @@ class LocalizationConfig:
     orb_levels: int = 8                  # ORB pyramid levels
     ratio_test: float = 0.85             # Lowe ratio of best/second-best descriptor distance
     match_frames_first: int = 2          # cluster frames matched before the first PnP try (all of them next)
+    guided_radius_px: float = 6.0        # px: guided matching around the projections of a cluster's map keypoints
+                                         # with the best unverified pose (0 = off); only after the cluster fails
+    guided_ratio: float = 0.9            # Lowe ratio among the candidates of one query keypoint in guided matching
     pnp_reprojection_px: float = 3.0     # px: RANSAC inlier threshold of solvePnPRansac
     pnp_iterations: int = 500            # RANSAC iterations
     pnp_confidence: float = 0.999        # RANSAC confidence

@@ -31,7 +31,7 @@ from .retrieval import rotated_views
 
 DB_DIR = "localization"
 DB_FORMAT = "lapnav-localization-db"
-DB_VERSION = 3
+DB_VERSION = 4
 BUILD_KEYS = ("retrieval_rotations", "features", "num_features", "feature_max_width", "mask_specular",
               "orb_scale_factor", "orb_levels", "zbuffer_cell_px", "depth_tolerance",
               "keypoint_search_px", "covis_voxel")

@@ -58,7 +58,9 @@ class FeatureExtractor:
         elif kind == "akaze":
             self._det = cv2.AKAZE_create(threshold=5e-4)
         elif kind == "sift":
-            self._det = cv2.SIFT_create(nfeatures=num_features)
+            # all keypoints (OpenCV keeps its nfeatures strongest BEFORE applying the mask, and the strongest
+            # blobs are often the masked highlights); the strongest unmasked ones are chosen in _spread
+            self._det = cv2.SIFT_create(nfeatures=0)
         else:
             raise ValueError(f"unknown local feature type {kind!r}")
         self.binary = kind in ("orb", "akaze")
@@ -83,8 +85,13 @@ class FeatureExtractor:
             spec = specular_mask(image)
             mask = np.where(spec, 0, 255).astype(np.uint8) if mask is None else np.where(spec, 0, mask).astype(np.uint8)
         gray = self._clahe.apply(gray)
-        if self.kind in ("akaze", "sift"):   # SIFT keeps its num_features strongest itself; one scale space
+        if self.kind == "akaze":
             kps, desc = self._det.detectAndCompute(gray, mask)
+        elif self.kind == "sift":    # one scale space for detection and description, then the spread choice
+            kps, desc = self._det.detectAndCompute(gray, mask)
+            if desc is not None and len(kps) > self.num_features:
+                keep = self._spread_indices(kps, gray.shape)
+                kps, desc = [kps[i] for i in keep], desc[keep]
         else:   # detect many, keep the strongest per grid cell (keypoints spread over the image), describe those
             kps = self._spread(self._det.detect(gray, mask), gray.shape)
             kps, desc = self._det.compute(gray, kps)
@@ -102,10 +109,13 @@ class FeatureExtractor:
         return Features(pts, np.ascontiguousarray(desc, dtype=np.uint8))
 
     def _spread(self, kps, shape) -> list:
-        """Up to num_features keypoints: the strongest of each of the grid cells first (a fair share each),
-        then the strongest of the rest (good PnP geometry needs keypoints all over the image)."""
+        return [kps[i] for i in self._spread_indices(kps, shape)]
+
+    def _spread_indices(self, kps, shape) -> np.ndarray:
+        """Indices of up to num_features keypoints: the strongest of each of the grid cells first (a fair share
+        each), then the strongest of the rest (good PnP geometry needs keypoints all over the image)."""
         if len(kps) <= self.num_features:
-            return list(kps)
+            return np.arange(len(kps))
         h, w = shape[:2]
         gx, gy = self.grid
         pts = np.array([k.pt for k in kps])
@@ -120,7 +130,7 @@ class FeatureExtractor:
         if len(chosen) < self.num_features:
             rest = np.setdiff1d(np.arange(len(kps)), chosen)
             chosen = np.r_[chosen, rest[np.argsort(-resp[rest])][: self.num_features - len(chosen)]]
-        return [kps[i] for i in chosen[: self.num_features]]
+        return chosen[: self.num_features]
 
     def match(self, query_desc: np.ndarray, train_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Indices (qi, ti) and distances of the query descriptors whose best train match passes the ratio test."""

@@ -17,6 +17,7 @@ from ..camera import StereoCamera
 from ..errors import LapnavError, MapFormatError
 from .config import LocalizationConfig
 from .covisibility import cluster_frames
+from .guided import guided_matches
 from .database import LocalizationDatabase, build_database, database_status, load_database
 from .descriptor import StudentDescriptor
 from .local_features import extractor_from_config
@@ -131,12 +132,19 @@ class Localizer:
             reasons.append(f"only {len(q)} keypoints in the query image")
             clusters = []
         for ci, cluster in enumerate(clusters[: cfg.max_clusters]):
-            # progressive: the best-ranked frames of the cluster first, the whole cluster if that fails
+            # progressive: the best-ranked frames of the cluster first, the whole cluster if that fails, then
+            # guided by the best of those poses (when it had min_inliers)
             tries = [cluster[: cfg.match_frames_first]]
             if len(cluster) > cfg.match_frames_first:
                 tries.append(cluster)
-            for frames in tries:
-                qi, xyz = self._correspondences(q.descriptors, frames, matched)
+            candidate = None
+            for frames in tries + ["guided"]:
+                if frames == "guided":
+                    if candidate is None or cfg.guided_radius_px <= 0:
+                        break
+                    qi, xyz = self._guided_correspondences(q, cluster, candidate.T_map_cam, K, img.shape)
+                else:
+                    qi, xyz = self._correspondences(q.descriptors, frames, matched)
                 res = solve_pnp(xyz, q.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations,
                                 cfg.pnp_confidence)
                 why = verify_pose(res, db.poses[cluster], cfg.min_inliers, cfg.min_inlier_ratio,
@@ -144,11 +152,15 @@ class Localizer:
                                   cfg.max_pose_angle_deg, cfg.max_position_std, cfg.max_rotation_std_deg)
                 if best is None or res.num_inliers > best[0].num_inliers:
                     best = (res, cluster)
+                if res.ok and res.num_inliers >= cfg.min_inliers and \
+                        (candidate is None or res.num_inliers > candidate.num_inliers):
+                    candidate = res
                 if not why:
                     t2 = time.perf_counter()
                     return LocalizeResult(True, res.T_map_cam, res.num_inliers, res.inlier_ratio, (t1 - t0) * 1000,
                                           (t2 - t1) * 1000, (t2 - t0) * 1000,
-                                          f"localized with {res.num_inliers}/{res.num_correspondences} inliers, "
+                                          f"localized with {res.num_inliers}/{res.num_correspondences} inliers"
+                                          f"{' (guided)' if frames == 'guided' else ''}, "
                                           f"RMS {res.rms_px:.2f} px, std {res.position_std * 1000:.2f} mm / "
                                           f"{res.rotation_std_deg:.2f} deg, cluster {ci} of {len(clusters)}",
                                           [int(i) for i in retrieved], [int(i) for i in cluster])
@@ -159,6 +171,26 @@ class Localizer:
                               (t1 - t0) * 1000, (t2 - t1) * 1000, (t2 - t0) * 1000,
                               "not localized: " + "; ".join(reasons), [int(i) for i in retrieved],
                               [int(i) for i in cluster])
+
+    def _guided_correspondences(self, q, cluster: list[int], T_map_cam: np.ndarray, K: np.ndarray,
+                                shape) -> tuple[np.ndarray, np.ndarray]:
+        """Query keypoint indices and map points from guided matching (guided.py) against each frame of the
+        cluster (around the projections of its keypoints with the candidate pose; frames see the same points,
+        so the ratio test is per frame), keeping the closest descriptor match per query keypoint."""
+        db = self.db
+        qs, rs, ds = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.float32)]
+        for f in cluster:
+            s = db.frame(f)
+            qi, mj, dist = guided_matches(q.keypoints, q.descriptors, db.kp_xyz[s], db.kp_desc[s], T_map_cam, K,
+                                          shape[1], shape[0], self.cfg.guided_radius_px, self.cfg.guided_ratio,
+                                          self.extractor.binary)
+            qs.append(qi)
+            rs.append(s.start + mj)
+            ds.append(dist)
+        qi, rows, dist = np.concatenate(qs), np.concatenate(rs), np.concatenate(ds)
+        order = np.lexsort((dist, qi))
+        keep = order[np.r_[True, np.diff(qi[order]) != 0]] if len(qi) else order
+        return qi[keep], db.kp_xyz[rows[keep]]
 
     def _correspondences(self, qdesc: np.ndarray, frames: list[int], cache: dict | None = None,
                          chunk_keypoints: int = 20000) -> tuple[np.ndarray, np.ndarray]:

@@ -28,7 +28,8 @@ class Retriever:
         if db.ndim != 3:
             raise ValueError(f"descriptor database must be (F,D) or (F,R,D), got shape {db.shape}")
         self.rotations = db.shape[1]
-        self.database = db.reshape(-1, db.shape[2])
+        self.database = np.ascontiguousarray(db.reshape(-1, db.shape[2]))
+        self._sqnorm = np.einsum("ij,ij->i", self.database, self.database)
 
     def __len__(self) -> int:
         return len(self.database) // self.rotations
@@ -38,7 +39,7 @@ class Retriever:
         q = np.asarray(descriptor, np.float32).reshape(-1)
         if q.shape[0] != self.database.shape[1]:
             raise ValueError(f"descriptor has {q.shape[0]} dims, database {self.database.shape[1]}")
-        d2 = np.maximum(np.sum(self.database ** 2, 1) - 2 * self.database @ q + q @ q, 0.0)
+        d2 = np.maximum(self._sqnorm - 2 * (self.database @ q) + q @ q, 0.0)
         d2 = d2.reshape(-1, self.rotations).min(1)
         n = min(int(n), len(d2))
         if n <= 0:
