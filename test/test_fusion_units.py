@@ -307,3 +307,15 @@ def test_compiled_remove_unstable_matches_torch():
     assert torch.equal(maps[0].attrs, maps[1].attrs) and torch.equal(maps[0].frames, maps[1].frames)
     kept_unstable = maps[1].confidence < 2.0
     assert kept_unstable.any() and bool((20 - maps[1].created[kept_unstable] <= 10).all())   # only young ones
+
+
+def test_compiled_new_surfels_match_torch():
+    d1, _, _ = _noisy_plane_frames()
+    d = torch.as_tensor(d1)
+    kw = dict(max_depth_jump=0.05, min_normal_z=0.2, normal_radius=2, normal_smoothing=3)
+    a, b = new_surfels(d, **kw), new_surfels(d, compiled=True, **kw)
+    assert torch.equal(a.valid, b.valid) and 0.5 < float(b.valid.float().mean()) < 0.95
+    ok = a.valid
+    for name in ("vertex", "normal"):
+        np.testing.assert_allclose(getattr(b, name)[:, ok].numpy(), getattr(a, name)[:, ok].numpy(), atol=1e-6)
+    np.testing.assert_allclose(b.radius.numpy(), a.radius.numpy(), rtol=1e-5, atol=1e-9)

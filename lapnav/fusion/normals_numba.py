@@ -41,3 +41,22 @@ def normals_from_depth(vertex, zs, fx, fy, r, max_depth_jump, out, ok):
             out[1, v, u] = gv * s
             out[2, v, u] = cz * s
             ok[v, u] = True
+
+
+@numba.njit(cache=True, nogil=True)
+def surfel_maps(depth, zs, fx, fy, cx, cy, r, max_depth_jump, min_normal_z, vertex, normal, radius, valid):
+    """surfel_init.surfels_from_depth in one pass: vertex = depth K^-1 (u, v, 1), normals as above from ``zs``,
+    radius = depth sqrt(2) / (f |n_z|) with |n_z| floored at min_normal_z (0 where invalid)."""
+    h, w = depth.shape
+    for v in range(h):
+        yn = (v - cy) / fy
+        for u in range(w):
+            d = depth[v, u]
+            vertex[0, v, u] = d * ((u - cx) / fx)
+            vertex[1, v, u] = d * yn
+            vertex[2, v, u] = d
+    normals_from_depth(vertex, zs, fx, fy, r, max_depth_jump, normal, valid)
+    k = math.sqrt(2.0) / (0.5 * (fx + fy))
+    for v in range(h):
+        for u in range(w):
+            radius[v, u] = depth[v, u] * k / max(abs(normal[2, v, u]), min_normal_z) if valid[v, u] else 0.0

@@ -142,7 +142,19 @@ def surfels_from_depth(depth: torch.Tensor, K: torch.Tensor, rays: torch.Tensor,
                        max_depth_jump: float = 0.05, min_normal_z: float = 0.2, normal_radius: int = 1,
                        normal_smoothing: int = 0, compiled: bool = False) -> SurfelMaps:
     """Per-pixel new surfels of a depth map (H,W float32 metres, NaN invalid) with intrinsics K at that size.
-    Normals come from the depth box-smoothed over +-``normal_smoothing`` px (positions from the raw depth)."""
+    Normals come from the depth box-smoothed over +-``normal_smoothing`` px (positions from the raw depth).
+    ``compiled`` (CPU): the same maps from one numba pass (lapnav.fusion.normals_numba.surfel_maps)."""
+    if compiled and depth.device.type == "cpu" and depth.shape[0] > 2 * normal_radius and \
+            depth.shape[1] > 2 * normal_radius:
+        from .normals_numba import surfel_maps
+        h, w = depth.shape
+        zs = smooth_depth(depth, normal_smoothing)
+        vert, normal = torch.empty((3, h, w)), torch.empty((3, h, w))
+        radius, valid = torch.empty((h, w)), torch.empty((h, w), dtype=torch.bool)
+        surfel_maps(depth.contiguous().numpy(), zs.contiguous().numpy(), float(K[0, 0]), float(K[1, 1]),
+                    float(K[0, 2]), float(K[1, 2]), int(normal_radius), float(max_depth_jump), float(min_normal_z),
+                    vert.numpy(), normal.numpy(), radius.numpy(), valid.numpy())
+        return SurfelMaps(vert, normal, radius, conf0, valid)
     vert = vertex_map(depth, rays)
     zs = smooth_depth(depth, normal_smoothing)
     normal, valid = normal_map(vert, max_depth_jump, normal_radius, K, zs, compiled)
