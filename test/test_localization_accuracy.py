@@ -1,7 +1,10 @@
 """Localization accuracy against the simulator's exact ground truth: a map from one motion (loop) built by
 lapnav's own reconstruction (Fusion: estimated poses and fused surfels, fed the simulator's depth), queries
 sampled along the other motions (zoom_in, zoom_out, follow, random) with photometric changes (gain 0.7-1.3,
-gamma 0.8-1.2, blur <= 1.2 px); no false success on queries of another scene (other seed); retrieval alone."""
+gamma 0.8-1.2, blur <= 1.2 px); no false success on queries of another scene (other seed); retrieval alone.
+
+The loop flies at 67-72 mm; the zooms span 45-110 mm, so their ends see the tissue at up to 1.55x the map's
+distance (measured: 19/20 localized, the miss is the farthest zoom_in frame, 108 mm, depth ratio 1.54)."""
 from __future__ import annotations
 
 import numpy as np
@@ -66,7 +69,7 @@ def test_recall_on_other_motions_with_photometric_changes(scene_map, queries, re
     loc, m = scene_map
     e = localization_errors([r.T_map_cam if r.success else None for r in results],
                             np.stack([T for _img, T in queries]), m.T_world_map)
-    assert e["recall_2mm_1.5deg"] >= 0.85, (e["recall_2mm_1.5deg"], [r.message for r in results if not r.success])
+    assert e["recall_2mm_1.5deg"] >= 0.95, (e["recall_2mm_1.5deg"], [r.message for r in results if not r.success])
     for r, t, q in zip(results, e["trans_err_mm"], e["rot_err_deg"]):
         if r.success:                           # a reported success is never a wrong pose
             assert t < 2.0 and q < 1.5, (t, q, r.message)
