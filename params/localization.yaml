@@ -19,13 +19,12 @@ localization_node:
     features: "sift"              # local features: "sift" (accurate) | "orb" (fast; the paper's) | "akaze"; default "sift"
     num_features: 1500            # keypoints per image (ORB/SIFT); default 1500
     feature_max_width: 320        # px: wider images are shrunk to this width for feature extraction (0 = full size); default 320
+    fast_width: 256               # px: first try with the query described at this width (~0.6x the time at 320), at feature_max_width only when it fails (0 = off; the map database is unchanged); default 256
     mask_specular: true           # no keypoints on specular highlights (they move with the viewpoint); default true
     orb_scale_factor: 1.2         # ORB pyramid scale step; default 1.2
     orb_levels: 8                 # ORB pyramid levels; default 8
     ratio_test: 0.85              # Lowe ratio (best / second-best descriptor distance), per map frame; default 0.85
     match_frames_first: 2         # cluster frames matched before the first PnP try (then all of the cluster); default 2
-    guided_radius_px: 6.0         # px: when a cluster fails, match again only among map keypoints projected this close with its best pose (>= min_inliers inliers); 0 = off; default 6.0
-    guided_ratio: 0.9             # Lowe ratio among the candidates of one query keypoint in guided matching; default 0.9
     pnp_reprojection_px: 3.0      # px: RANSAC inlier threshold of solvePnPRansac; default 3.0
     pnp_iterations: 500           # RANSAC iterations; default 500
     pnp_confidence: 0.999         # RANSAC confidence; default 0.999

@@ -63,25 +63,3 @@ def test_top2_per_segment():
     assert b.tolist() == [[1.0, np.inf, 2.0], [0.5, np.inf, 1.0]]
     assert s.tolist() == [[3.0, np.inf, 7.0], [8.0, np.inf, 1.5]]
 
-
-def test_guided_matches_near_projections_only():
-    from lapnav.geometry import exp_se3
-    from lapnav.localization.guided import guided_matches
-    rng = np.random.default_rng(5)
-    K = np.array([[300.0, 0, 160], [0, 300, 128], [0, 0, 1]])
-    T_map_cam = exp_se3([0.004, -0.002, 0.001, 0.05, -0.03, 0.4])
-    pc = np.stack([rng.uniform(-0.03, 0.03, 600), rng.uniform(-0.025, 0.025, 600), rng.uniform(0.05, 0.08, 600)], 1)
-    xyz = pc @ T_map_cam[:3, :3].T + T_map_cam[:3, 3]
-    desc = rng.integers(0, 120, (600, 128)).astype(np.uint8)
-    uv = pc[:, :2] / pc[:, 2:] * 300 + [160, 128]
-    seen = np.flatnonzero((uv[:, 0] > 0) & (uv[:, 0] < 320) & (uv[:, 1] > 0) & (uv[:, 1] < 256))[:300]
-    q_xy = (uv[seen] + rng.normal(0, 0.7, (len(seen), 2))).astype(np.float32)
-    q_desc = np.clip(desc[seen].astype(int) + rng.integers(-6, 7, (len(seen), 128)), 0, 255).astype(np.uint8)
-    # a pose 1 mm / 0.3 deg off still finds the true neighbours; a far-off pose finds (almost) nothing
-    near = T_map_cam @ exp_se3([0.001, 0.0, 0.0, 0.0, 0.005, 0.0])
-    qi, mj, dist = guided_matches(q_xy, q_desc, xyz, desc, near, K, 320, 256, 8.0, 0.9, False)
-    assert len(qi) >= 0.9 * len(seen) and np.mean(mj == seen[qi]) > 0.98
-    assert len(np.unique(mj)) == len(mj) and np.all(dist >= 0)
-    far = T_map_cam @ exp_se3([0.01, 0.008, 0.0, 0.0, 0.0, 0.3])
-    qi, mj, _ = guided_matches(q_xy, q_desc, xyz, desc, far, K, 320, 256, 8.0, 0.9, False)
-    assert np.sum(mj == seen[qi]) <= 3

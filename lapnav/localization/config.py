@@ -23,14 +23,13 @@ class LocalizationConfig:
     features: str = "sift"               # local features: "sift" (accurate) | "orb" (fast, the paper's) | "akaze"
     num_features: int = 1500             # keypoints per image (ORB/SIFT)
     feature_max_width: int = 320         # px: wider images are shrunk to this width for feature extraction (0 = off)
+    fast_width: int = 256                # px: queries are first described at this width (faster), at
+                                         # feature_max_width only when that fails (0 = off; map unchanged)
     mask_specular: bool = True           # no keypoints on specular highlights (they move with the viewpoint)
     orb_scale_factor: float = 1.2        # ORB pyramid scale step
     orb_levels: int = 8                  # ORB pyramid levels
     ratio_test: float = 0.85             # Lowe ratio of best/second-best descriptor distance
     match_frames_first: int = 2          # cluster frames matched before the first PnP try (all of them next)
-    guided_radius_px: float = 6.0        # px: guided matching around the projections of a cluster's map keypoints
-                                         # with the best unverified pose (0 = off); only after the cluster fails
-    guided_ratio: float = 0.9            # Lowe ratio among the candidates of one query keypoint in guided matching
     pnp_reprojection_px: float = 3.0     # px: RANSAC inlier threshold of solvePnPRansac
     pnp_iterations: int = 500            # RANSAC iterations
     pnp_confidence: float = 0.999        # RANSAC confidence

@@ -7,7 +7,7 @@ the cluster's 3D keypoints -> PnP RANSAC + LM refinement -> verification; the ne
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -17,7 +17,6 @@ from ..camera import StereoCamera
 from ..errors import LapnavError, MapFormatError
 from .config import LocalizationConfig
 from .covisibility import cluster_frames
-from .guided import guided_matches
 from .database import LocalizationDatabase, build_database, database_status, load_database
 from .descriptor import StudentDescriptor
 from .local_features import extractor_from_config
@@ -49,6 +48,11 @@ class Localizer:
                                  f"descriptor network {descriptor.dim}")
         self.retriever = Retriever(db.global_desc)
         self.extractor = extractor_from_config(cfg)
+        # query passes: fast_width first when it is smaller than the database's feature width
+        self.pass_extractors = [self.extractor]
+        full = cfg.feature_max_width or db.camera.width
+        if 0 < cfg.fast_width < min(full, db.camera.width):
+            self.pass_extractors.insert(0, extractor_from_config(replace(cfg, feature_max_width=cfg.fast_width)))
         self._kp_sqnorm = None if self.extractor.binary else squared_norms(db.kp_desc)
         self._rectify_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -125,72 +129,45 @@ class Localizer:
         retrieved, _ = self.retriever.query(self.descriptor.describe_one(img), n)
         clusters = cluster_frames(retrieved, db.covis, cfg.covis_min_shared)
         t1 = time.perf_counter()
-        # fine
-        q = self.extractor.extract(img)
-        reasons, best, matched = [], None, {}
-        if len(q) < cfg.min_inliers:
-            reasons.append(f"only {len(q)} keypoints in the query image")
-            clusters = []
-        for ci, cluster in enumerate(clusters[: cfg.max_clusters]):
-            # progressive: the best-ranked frames of the cluster first, the whole cluster if that fails, then
-            # guided by the best of those poses (when it had min_inliers)
-            tries = [cluster[: cfg.match_frames_first]]
-            if len(cluster) > cfg.match_frames_first:
-                tries.append(cluster)
-            candidate = None
-            for frames in tries + ["guided"]:
-                if frames == "guided":
-                    if candidate is None or cfg.guided_radius_px <= 0:
-                        break
-                    qi, xyz = self._guided_correspondences(q, cluster, candidate.T_map_cam, K, img.shape)
-                else:
+        # fine: a first pass with the query described at fast_width (cheaper), at feature_max_width if it fails
+        reasons, best = [], None
+        for extractor in self.pass_extractors:
+            q = extractor.extract(img)
+            tag = f"{extractor.max_width or img.shape[1]} px " if len(self.pass_extractors) > 1 else ""
+            matched = {}
+            if len(q) < cfg.min_inliers:
+                reasons.append(f"{tag}only {len(q)} keypoints in the query image")
+                continue
+            for ci, cluster in enumerate(clusters[: cfg.max_clusters]):
+                # progressive: the best-ranked frames of the cluster first, the whole cluster if that fails
+                tries = [cluster[: cfg.match_frames_first]]
+                if len(cluster) > cfg.match_frames_first:
+                    tries.append(cluster)
+                for frames in tries:
                     qi, xyz = self._correspondences(q.descriptors, frames, matched)
-                res = solve_pnp(xyz, q.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations,
-                                cfg.pnp_confidence)
-                why = verify_pose(res, db.poses[cluster], cfg.min_inliers, cfg.min_inlier_ratio,
-                                  cfg.max_reprojection_px, cfg.max_pose_distance * db.frame_depth[cluster],
-                                  cfg.max_pose_angle_deg, cfg.max_position_std, cfg.max_rotation_std_deg)
-                if best is None or res.num_inliers > best[0].num_inliers:
-                    best = (res, cluster)
-                if res.ok and res.num_inliers >= cfg.min_inliers and \
-                        (candidate is None or res.num_inliers > candidate.num_inliers):
-                    candidate = res
-                if not why:
-                    t2 = time.perf_counter()
-                    return LocalizeResult(True, res.T_map_cam, res.num_inliers, res.inlier_ratio, (t1 - t0) * 1000,
-                                          (t2 - t1) * 1000, (t2 - t0) * 1000,
-                                          f"localized with {res.num_inliers}/{res.num_correspondences} inliers"
-                                          f"{' (guided)' if frames == 'guided' else ''}, "
-                                          f"RMS {res.rms_px:.2f} px, std {res.position_std * 1000:.2f} mm / "
-                                          f"{res.rotation_std_deg:.2f} deg, cluster {ci} of {len(clusters)}",
-                                          [int(i) for i in retrieved], [int(i) for i in cluster])
-            reasons.append(f"cluster {ci} ({len(cluster)} frames): {why}")
+                    res = solve_pnp(xyz, q.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations,
+                                    cfg.pnp_confidence)
+                    why = verify_pose(res, db.poses[cluster], cfg.min_inliers, cfg.min_inlier_ratio,
+                                      cfg.max_reprojection_px, cfg.max_pose_distance * db.frame_depth[cluster],
+                                      cfg.max_pose_angle_deg, cfg.max_position_std, cfg.max_rotation_std_deg)
+                    if best is None or res.num_inliers > best[0].num_inliers:
+                        best = (res, cluster)
+                    if not why:
+                        t2 = time.perf_counter()
+                        return LocalizeResult(True, res.T_map_cam, res.num_inliers, res.inlier_ratio,
+                                              (t1 - t0) * 1000, (t2 - t1) * 1000, (t2 - t0) * 1000,
+                                              f"localized with {res.num_inliers}/{res.num_correspondences} inliers"
+                                              f"{' at ' + tag.strip() if tag else ''}, "
+                                              f"RMS {res.rms_px:.2f} px, std {res.position_std * 1000:.2f} mm / "
+                                              f"{res.rotation_std_deg:.2f} deg, cluster {ci} of {len(clusters)}",
+                                              [int(i) for i in retrieved], [int(i) for i in cluster])
+                reasons.append(f"{tag}cluster {ci} ({len(cluster)} frames): {why}")
         t2 = time.perf_counter()
         res, cluster = best if best else (None, [])
         return LocalizeResult(False, None, res.num_inliers if res else 0, res.inlier_ratio if res else 0.0,
                               (t1 - t0) * 1000, (t2 - t1) * 1000, (t2 - t0) * 1000,
                               "not localized: " + "; ".join(reasons), [int(i) for i in retrieved],
                               [int(i) for i in cluster])
-
-    def _guided_correspondences(self, q, cluster: list[int], T_map_cam: np.ndarray, K: np.ndarray,
-                                shape) -> tuple[np.ndarray, np.ndarray]:
-        """Query keypoint indices and map points from guided matching (guided.py) against each frame of the
-        cluster (around the projections of its keypoints with the candidate pose; frames see the same points,
-        so the ratio test is per frame), keeping the closest descriptor match per query keypoint."""
-        db = self.db
-        qs, rs, ds = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.float32)]
-        for f in cluster:
-            s = db.frame(f)
-            qi, mj, dist = guided_matches(q.keypoints, q.descriptors, db.kp_xyz[s], db.kp_desc[s], T_map_cam, K,
-                                          shape[1], shape[0], self.cfg.guided_radius_px, self.cfg.guided_ratio,
-                                          self.extractor.binary)
-            qs.append(qi)
-            rs.append(s.start + mj)
-            ds.append(dist)
-        qi, rows, dist = np.concatenate(qs), np.concatenate(rs), np.concatenate(ds)
-        order = np.lexsort((dist, qi))
-        keep = order[np.r_[True, np.diff(qi[order]) != 0]] if len(qi) else order
-        return qi[keep], db.kp_xyz[rows[keep]]
 
     def _correspondences(self, qdesc: np.ndarray, frames: list[int], cache: dict | None = None,
                          chunk_keypoints: int = 20000) -> tuple[np.ndarray, np.ndarray]:

@@ -75,11 +75,12 @@ _HAMMING = cv2.BFMatcher(cv2.NORM_HAMMING)
 
 def _match_binary(query, train, offsets, ratio):
     qs, ts, ds = [], [], []
+    query = np.ascontiguousarray(query, np.uint8)
     for k in range(len(offsets) - 1):
         a, b = int(offsets[k]), int(offsets[k + 1])
         if b - a < 2:
             continue
-        for m in _HAMMING.knnMatch(np.ascontiguousarray(query, np.uint8), np.ascontiguousarray(train[a:b], np.uint8), k=2):
+        for m in _HAMMING.knnMatch(query, np.ascontiguousarray(train[a:b], np.uint8), k=2):
             if len(m) == 2 and m[0].distance < ratio * m[1].distance:
                 qs.append(m[0].queryIdx)
                 ts.append(a + m[0].trainIdx)
