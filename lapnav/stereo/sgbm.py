@@ -34,11 +34,13 @@ Confidence per pixel in [0, 1]: answered pixels 1/(1 + local disparity spread in
 ``fill_confidence · exp(-distance to an answer / fill_confidence_scale)``, unfilled holes 0; in the left
 border band x < median disparity (likely out of the right view) it is scaled down linearly to 0 at x = 0.
 
-Time (``bench/bench_depth.py``, 640x512, 2 cores): the matching is ~90% of it.  OpenCV's work grows with
-(output columns) x (disparities): padded, (W - d_min) x 112 for the default rig against (W - 128) x 128 for
-plain SGBM, ~8% more.  The post-processing (the answer checks, the confidence, the row pass of the fill) runs
-as compiled loops (numba, ``sgbm_compiled``), ~4 ms in all against ~15 ms for the NumPy/OpenCV reference
-path, which stays selectable and gives the same disparities (tests compare the two).
+Time (``bench/bench_depth.py``, 640x512, two shared cores, against the bare OpenCV call of plain SGBM in the
+same run): the matching (padding, SGBM, checks) takes 1.08-1.16x it: OpenCV's work grows with (output
+columns) x (disparities), padded (W - d_min) x 112 for the default rig against (W - 128) x 128 plain (+7.5%),
+plus per-column work over the padding.  The post-processing (confidence, fill, smoothing) takes ~5 ms
+(0.07x): the answer checks, the confidence and the row pass of the fill are compiled loops (numba,
+``sgbm_compiled``); the NumPy/OpenCV reference path (~15 ms) stays selectable and gives the same
+disparities (the tests compare the two).  In all, 1.13-1.26x plain SGBM (1.23-1.58x with the NumPy path).
 
 Known limit: in that band the matcher sometimes answers a wrong, smaller disparity for pixels that are out
 of the right view (their match falls just inside the right image); the scanline fill can then spread that
