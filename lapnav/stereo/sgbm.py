@@ -40,7 +40,7 @@ columns) x (disparities), padded (W - d_min) x 112 for the default rig against (
 plus per-column work over the padding.  The post-processing (confidence, fill, smoothing) takes ~5 ms
 (0.07x): the answer checks, the confidence and the row pass of the fill are compiled loops (numba,
 ``sgbm_compiled``); the NumPy/OpenCV reference path (~15 ms) stays selectable and gives the same
-disparities (the tests compare the two).  In all, 1.13-1.26x plain SGBM (1.23-1.58x with the NumPy path).
+disparities (the tests compare the two).  In all, 1.13-1.30x plain SGBM (1.23-1.74x with the NumPy path).
 
 Known limit: in that band the matcher sometimes answers a wrong, smaller disparity for pixels that are out
 of the right view (their match falls just inside the right image); the scanline fill can then spread that
