@@ -1,10 +1,12 @@
 """Localization benchmark: a 500-frame 640x512 map, queries from the other motions with photometric changes.
 
 Measures (one run, same machine, so ratios are meaningful on a shared CPU):
-  * median localize time per query vs the baseline "brute-force ORB matching against every map frame + PnP";
+  * median localize time per query vs two baselines: "brute-force matching against every map frame + PnP"
+    (no retrieval) and the single-pass fine stage (query described at feature_max_width only, fast_width 0);
   * recall@(2 mm, 1.5 deg), success rate, false successes (wrong pose reported as success);
   * retrieval alone (top-5 holds a map frame within 5 mm / 10 deg) for the distilled student, its VLAD teacher
-    and a tiny-image baseline, with the time per descriptor;
+    and a tiny-image baseline, with the time per descriptor, over the queries that HAVE such a map frame (their
+    share is reported: the other motions often fly > 5 mm from every frame of the loop);
   * the N = 3/5/10 ablation.
 Usage: python bench/bench_localize.py [--frames 500] [--queries 10] [-o out/bench_localize]
 """
@@ -14,6 +16,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +59,7 @@ def sequences(seed, frames, queries, width, height):
 
 
 def brute_force(loc: Localizer, image):
-    """Baseline: ORB matches against EVERY map frame, merged, one PnP RANSAC (no retrieval)."""
+    """Baseline: local feature matches against EVERY map frame, merged, one PnP RANSAC (no retrieval)."""
     t0 = time.perf_counter()
     q = loc.extractor.extract(image)
     qi, xyz = loc._correspondences(q.descriptors, list(range(loc.db.num_frames)))
@@ -82,7 +85,8 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=512)
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--table-stride", type=int, default=10, help="map frames used in the retrieval table")
+    ap.add_argument("--table-queries", type=int, default=25, help="queries per motion for the retrieval table")
+    ap.add_argument("--table-stride", type=int, default=2, help="every n-th map frame is used in the retrieval table")
     ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench_localize"))
     a = ap.parse_args()
     out = Path(a.output)
@@ -104,8 +108,14 @@ def main() -> int:
     gt = np.stack([f.gt_pose for f in qframes])
     for f in qframes[:2]:
         loc.localize(f.left)                       # warm-up
-    res = [loc.localize(f.left) for f in qframes]
+    single = Localizer(loc.db, replace(cfg, fast_width=0), loc.descriptor, path)   # baseline: one pass
+    res, res1 = [], []
+    for f in qframes:                          # interleaved: both see the same machine load
+        res.append(loc.localize(f.left))
+        res1.append(single.localize(f.left))
     times = np.array([r.elapsed_ms for r in res])
+    times1 = np.array([r.elapsed_ms for r in res1])
+    e1 = localization_errors([r.T_map_cam if r.success else None for r in res1], gt, m.T_world_map)
     e = localization_errors([r.T_map_cam if r.success else None for r in res], gt, m.T_world_map)
     wrong = sum(1 for r, te, re in zip(res, e["trans_err_mm"], e["rot_err_deg"])
                 if r.success and not (te < 2.0 and re < 1.5))
@@ -120,6 +130,9 @@ def main() -> int:
               "baseline_bruteforce_ms_median": float(np.median(base_ms)),
               "ours_ms_median_same_queries": float(np.median(ours_same)),
               "speedup_vs_bruteforce": float(np.median(base_ms) / np.median(ours_same)),
+              "single_pass_ms_median": float(np.median(times1)),
+              "ratio_to_single_pass": float(np.median(times) / np.median(times1)),
+              "single_pass_recall": e1["recall_2mm_1.5deg"],
               "baseline_success": sum(b[0] is not None for b in base) / len(base),
               "recall_2mm_1.5deg": e["recall_2mm_1.5deg"], "success_rate": e["success_rate"],
               "trans_err_mm_mean": e["trans_err_mm_mean"], "rot_err_deg_mean": e["rot_err_deg_mean"],
@@ -127,7 +140,8 @@ def main() -> int:
               "wrong_successes": wrong, "per_query": [r.message for r in res]}
     (out / "bench_localize.json").write_text(json.dumps(result, indent=1))
     print(json.dumps({k: v for k, v in result.items() if k != "per_query"}, indent=1), flush=True)
-    # retrieval table: every a.table_stride-th map frame (the dense-SIFT teacher is slow), all queries
+    # retrieval table: every a.table_stride-th map frame (the dense-SIFT teacher is slow), its own queries
+    tqueries = sequences(a.seed, a.frames, a.table_queries, a.width, a.height)[3] if a.table_queries else qframes
     sub = np.arange(0, len(m.keyframes), a.table_stride)
     teacher_path = DEFAULT_WEIGHTS.with_name("descriptor_teacher.pt")
     methods = {"student (distilled NetVLAD)": loc.descriptor}
@@ -140,19 +154,26 @@ def main() -> int:
         dbd = np.stack([d.describe(rotated_views(m.keyframes[i].image, cfg.retrieval_rotations)) for i in sub])
         per_map = (time.perf_counter() - t) * 1000 / len(sub)
         r = Retriever(dbd)
-        hits, eligible, qms = 0, 0, []
-        for f in qframes:
+        hits, eligible, qms, near_any = 0, 0, [], 0
+        for f in tqueries:
             t = time.perf_counter()
             idx, _ = r.query(d.describe_one(f.left), 5)
             qms.append((time.perf_counter() - t) * 1000)
             ok = near(T_map_world @ f.gt_pose, loc.db.poses[sub])
             eligible += bool(ok.any())
             hits += bool(ok[idx].any())
+            near_any += bool(near(T_map_world @ f.gt_pose, loc.db.poses).any())
         table.append({"method": name, "top5_recall_5mm_10deg": hits / max(eligible, 1),
-                      "eligible_queries": eligible, "map_frames": len(sub),
+                      "eligible_queries": eligible, "queries": len(tqueries),
+                      "eligible_share": eligible / len(tqueries), "eligible_share_full_map": near_any / len(tqueries),
+                      "map_frames": len(sub),
                       "query_ms_median": float(np.median(qms)), "map_ms_per_frame": per_map})
         print(table[-1], flush=True)
     result["retrieval"] = table
+    print(f"\n| method | top-5 within 5 mm / 10 deg | eligible queries | query ms | map ms/frame |\n|---|---|---|---|---|")
+    for row in table:
+        print(f"| {row['method']} | {row['top5_recall_5mm_10deg']:.2f} | {row['eligible_queries']}/{row['queries']} | "
+              f"{row['query_ms_median']:.1f} | {row['map_ms_per_frame']:.1f} |", flush=True)
     (out / "bench_localize.json").write_text(json.dumps(result, indent=1))
     ablation = []
     for n in (3, 5, 10):

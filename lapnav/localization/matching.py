@@ -3,7 +3,8 @@ per map frame (the second-best match is looked for in the same frame, so the sam
 does not cancel itself).
 
 Float descriptors (SIFT): one BLAS product of the query against all the frames' descriptors gives the squared
-L2 distances ``|q|^2 + |t|^2 - 2 q.t`` (about 2x faster than OpenCV's brute-force L2 matcher here); the best
+L2 distances ``|q|^2 + |t|^2 - 2 q.t`` (about 2x faster than OpenCV's brute-force L2 matcher here), on ONE
+thread: a multi-threaded BLAS on a busy 2-core machine made this product ~10x slower (22 ms vs 2.3 ms). The best
 two per frame come from vectorised passes over each frame's columns (a one-pass numba loop measured no
 faster). Binary descriptors (ORB, AKAZE): OpenCV's
 brute-force Hamming matcher per frame.
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import torch
 
 
 def top2_per_segment(d2: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -38,6 +40,18 @@ def top2_per_segment(d2: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, n
     return best_i, best, second
 
 
+def single_thread_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b.T (float32) on one thread (torch's BLAS; its thread count is restored)."""
+    threads = torch.get_num_threads()
+    if threads != 1:
+        torch.set_num_threads(1)
+    try:
+        return (torch.from_numpy(np.ascontiguousarray(a)) @ torch.from_numpy(np.ascontiguousarray(b)).T).numpy()
+    finally:
+        if threads != 1:
+            torch.set_num_threads(threads)
+
+
 def squared_norms(desc: np.ndarray) -> np.ndarray:
     """(K,) float32 squared L2 norms of descriptors (K,D)."""
     d = np.asarray(desc, np.float32)
@@ -60,7 +74,7 @@ def match_frames(query: np.ndarray, train: np.ndarray, offsets: np.ndarray, rati
     qf = np.asarray(query, np.float32)
     tf = np.asarray(train, np.float32)
     tn = squared_norms(tf) if train_sqnorm is None else np.asarray(train_sqnorm, np.float32)
-    d2 = tn[None, :] - 2.0 * (qf @ tf.T)          # + |q|^2 per row, added after the minimum
+    d2 = tn[None, :] - 2.0 * single_thread_product(qf, tf)   # + |q|^2 per row, added after the minimum
     best_i, best, second = top2_per_segment(d2, offsets)
     qn = squared_norms(qf)[:, None]
     best = np.sqrt(np.maximum(best + qn, 0.0))

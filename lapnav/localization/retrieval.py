@@ -39,7 +39,8 @@ class Retriever:
         q = np.asarray(descriptor, np.float32).reshape(-1)
         if q.shape[0] != self.database.shape[1]:
             raise ValueError(f"descriptor has {q.shape[0]} dims, database {self.database.shape[1]}")
-        d2 = np.maximum(self._sqnorm - 2 * (self.database @ q) + q @ q, 0.0)
+        # einsum, not BLAS: a threaded BLAS gemv took 12 ms instead of 0.4 ms on a busy 2-core machine
+        d2 = np.maximum(self._sqnorm - 2 * np.einsum("ij,j->i", self.database, q) + q @ q, 0.0)
         d2 = d2.reshape(-1, self.rotations).min(1)
         n = min(int(n), len(d2))
         if n <= 0:
