@@ -108,3 +108,18 @@ def test_no_false_success_on_another_scene(scene_map):
     res = [loc.localize(img) for img, _T in other]
     assert not any(r.success for r in res), [r.message for r in res if r.success]
     assert all(r.message.startswith("not localized") for r in res)
+
+
+def test_fast_first_pass_then_full_width(scene_map, queries, results):
+    """The fine stage describes the query at fast_width first and at feature_max_width only when that fails:
+    a single full-width pass (fast_width 0) localizes no query that the two passes miss."""
+    from dataclasses import replace
+    loc, _m = scene_map
+    assert [e.max_width for e in loc.pass_extractors] == [loc.cfg.fast_width, loc.cfg.feature_max_width]
+    single = Localizer(loc.db, replace(loc.cfg, fast_width=0), loc.descriptor)
+    assert len(single.pass_extractors) == 1
+    fast = [r.success and f"at {loc.cfg.fast_width} px" in r.message for r in results]
+    assert sum(fast) >= 0.7 * len(results)            # most queries are done by the cheap pass
+    for (img, _T), r in zip(queries[::4], results[::4]):
+        r1 = single.localize(img)
+        assert r.success or not r1.success, r1.message
