@@ -1,6 +1,8 @@
 """Coarse-to-fine localization of one left image against a map (paper Section II-D):
 global descriptor -> top-N map frames -> co-visibility clusters (largest first) -> local feature matches to
 the cluster's 3D keypoints -> PnP RANSAC + LM refinement -> verification; the next cluster when one fails.
+The fine stage runs first with the query described at ``fast_width`` (SIFT's cost grows with the image area),
+then, only if no cluster verifies, at the database's ``feature_max_width``.
 
 ``Localizer.localize`` never raises on a bad request: it answers success=False with the reason.
 """
