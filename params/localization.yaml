@@ -19,7 +19,7 @@ localization_node:
     features: "sift"              # local features: "sift" (accurate) | "orb" (fast; the paper's) | "akaze"; default "sift"
     num_features: 1500            # keypoints per image (ORB/SIFT); default 1500
     feature_max_width: 320        # px: wider images are shrunk to this width for feature extraction (0 = full size); default 320
-    fast_width: 256               # px: first try with the query described at this width (~0.6x the time at 320), at feature_max_width only when it fails (0 = off; the map database is unchanged); default 256
+    fast_width: 224               # px: first try with the query described at this width (~0.5x the time of 320 px), at feature_max_width only when it fails (0 = off; the map database is unchanged); default 224
     mask_specular: true           # no keypoints on specular highlights (they move with the viewpoint); default true
     orb_scale_factor: 1.2         # ORB pyramid scale step; default 1.2
     orb_levels: 8                 # ORB pyramid levels; default 8
@@ -32,8 +32,8 @@ localization_node:
     min_inliers: 15               # PnP inliers needed (queries of other scenes get <= 7); default 15
     min_inlier_ratio: 0.25        # inliers / 2D-3D correspondences needed; default 0.25
     max_reprojection_px: 1.5      # px: RMS reprojection error of the inliers after LM refinement; default 1.5
-    max_position_std: 0.0015      # m: largest 1-sigma camera-centre uncertainty of the PnP pose; default 0.0015
-    max_rotation_std_deg: 1.0     # deg: largest 1-sigma rotation uncertainty of the PnP pose; default 1.0
+    max_position_std: 0.001       # m: largest 1-sigma camera-centre uncertainty of the PnP pose (2 sigma = the 2 mm recall tolerance; 1.5 mm let a 2.9 mm error pass); default 0.001
+    max_rotation_std_deg: 0.75    # deg: largest 1-sigma rotation uncertainty of the PnP pose (2 sigma = 1.5 deg); default 0.75
     max_pose_distance: 1.0        # scene depths (median keypoint depth of the frame): the pose must lie this close to a frame of its cluster ...; default 1.0
     max_pose_angle_deg: 45.0      # deg: ... with optical axes at most this far apart; default 45.0
     # --- node (lapnav.node_params.LocalizationNodeConfig) ---

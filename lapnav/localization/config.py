@@ -23,7 +23,7 @@ class LocalizationConfig:
     features: str = "sift"               # local features: "sift" (accurate) | "orb" (fast, the paper's) | "akaze"
     num_features: int = 1500             # keypoints per image (ORB/SIFT)
     feature_max_width: int = 320         # px: wider images are shrunk to this width for feature extraction (0 = off)
-    fast_width: int = 256                # px: queries are first described at this width (faster), at
+    fast_width: int = 224                # px: queries are first described at this width (faster), at
                                          # feature_max_width only when that fails (0 = off; map unchanged)
     mask_specular: bool = True           # no keypoints on specular highlights (they move with the viewpoint)
     orb_scale_factor: float = 1.2        # ORB pyramid scale step
@@ -37,8 +37,9 @@ class LocalizationConfig:
     min_inliers: int = 15                # PnP inliers needed for success
     min_inlier_ratio: float = 0.25       # inliers / 2D-3D correspondences needed for success
     max_reprojection_px: float = 1.5     # px: RMS reprojection error of the inliers after refinement
-    max_position_std: float = 0.0015     # m: 1-sigma camera-centre uncertainty of the PnP solution
-    max_rotation_std_deg: float = 1.0    # deg: 1-sigma rotation uncertainty of the PnP solution
+    max_position_std: float = 0.001      # m: 1-sigma camera-centre uncertainty of the PnP solution (2 sigma =
+                                         # the 2 mm recall tolerance; 1.5 mm let a 2.9 mm error through)
+    max_rotation_std_deg: float = 0.75   # deg: 1-sigma rotation uncertainty (2 sigma = the 1.5 deg tolerance)
     max_pose_distance: float = 1.0       # the pose must lie within this many scene depths of a cluster frame ...
     max_pose_angle_deg: float = 45.0     # deg: ... with optical axes at most this far apart
 
