@@ -85,7 +85,7 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=512)
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--table-queries", type=int, default=25, help="queries per motion for the retrieval table")
+    ap.add_argument("--table-queries", type=int, default=25, help="queries per motion for the retrieval table (0 = no table)")
     ap.add_argument("--table-stride", type=int, default=2, help="every n-th map frame is used in the retrieval table")
     ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench_localize"))
     a = ap.parse_args()
@@ -141,13 +141,14 @@ def main() -> int:
     (out / "bench_localize.json").write_text(json.dumps(result, indent=1))
     print(json.dumps({k: v for k, v in result.items() if k != "per_query"}, indent=1), flush=True)
     # retrieval table: every a.table_stride-th map frame (the dense-SIFT teacher is slow), its own queries
-    tqueries = sequences(a.seed, a.frames, a.table_queries, a.width, a.height)[3] if a.table_queries else qframes
+    tqueries = sequences(a.seed, a.frames, a.table_queries, a.width, a.height)[3] if a.table_queries else []
     sub = np.arange(0, len(m.keyframes), a.table_stride)
     teacher_path = DEFAULT_WEIGHTS.with_name("descriptor_teacher.pt")
-    methods = {"student (distilled NetVLAD)": loc.descriptor}
-    if teacher_path.is_file():
+    methods = {"student (distilled NetVLAD)": loc.descriptor} if tqueries else {}
+    if teacher_path.is_file() and tqueries:
         methods["teacher (dense RootSIFT VLAD)"] = DenseSiftVLAD.load(teacher_path)
-    methods["tiny image 20x16"] = TinyImage()
+    if tqueries:
+        methods["tiny image 20x16"] = TinyImage()
     table = []
     for name, d in methods.items():
         t = time.perf_counter()
