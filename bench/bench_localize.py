@@ -76,6 +76,49 @@ def near(T_query_map, poses, dist=0.005, ang=10.0):
     return (d < dist) & (a < ang)
 
 
+def retrieval_table(map_images, map_poses, T_map_world, queries, student, rotations: int, stride: int) -> list:
+    """Retrieval alone for the student, its teacher and a tiny-image baseline: share of the queries whose top-5
+    (over every ``stride``-th map frame) holds a frame within 5 mm / 10 deg, over the queries that have such
+    a frame ("eligible"); and, measurable for every query, the share whose top-5 holds a frame at most 5 mm
+    farther than the nearest map frame (of the subset) with its axis within 10 deg of the query's."""
+    sub = np.arange(0, len(map_images), stride)
+    methods = {"student (distilled NetVLAD)": student}
+    teacher_path = DEFAULT_WEIGHTS.with_name("descriptor_teacher.pt")
+    if teacher_path.is_file():
+        methods["teacher (dense RootSIFT VLAD)"] = DenseSiftVLAD.load(teacher_path)
+    methods["tiny image 20x16"] = TinyImage()
+    poses = map_poses[sub]
+    table = []
+    for name, d in methods.items():
+        t = time.perf_counter()
+        r = Retriever(np.stack([d.describe(rotated_views(map_images[i], rotations)) for i in sub]))
+        per_map = (time.perf_counter() - t) * 1000 / len(sub)
+        hits, eligible, rel_hits, qms = 0, 0, 0, []
+        for f in queries:
+            t = time.perf_counter()
+            idx, _ = r.query(d.describe_one(f.left), 5)
+            qms.append((time.perf_counter() - t) * 1000)
+            Tq = T_map_world @ f.gt_pose
+            ok = near(Tq, poses)
+            eligible += bool(ok.any())
+            hits += bool(ok[idx].any())
+            dist = np.linalg.norm(poses[:, :3, 3] - Tq[:3, 3], axis=1)
+            ang = np.degrees(np.arccos(np.clip(poses[:, :3, 2] @ Tq[:3, 2], -1, 1)))
+            rel_hits += bool(((dist[idx] <= dist.min() + 0.005) & (ang[idx] < 10.0)).any())
+        table.append({"method": name, "top5_recall_5mm_10deg": hits / max(eligible, 1),
+                      "eligible_queries": eligible, "queries": len(queries), "eligible_share": eligible / len(queries),
+                      "top5_within_5mm_of_nearest": rel_hits / len(queries), "map_frames": len(sub),
+                      "query_ms_median": float(np.median(qms)), "map_ms_per_frame": per_map})
+        print(table[-1], flush=True)
+    print("\n| method | top-5 within 5 mm / 10 deg (eligible queries) | top-5 within nearest + 5 mm, 10 deg (all) "
+          "| query ms | map ms/frame |\n|---|---|---|---|---|")
+    for row in table:
+        print(f"| {row['method']} | {row['top5_recall_5mm_10deg']:.2f} ({row['eligible_queries']}/{row['queries']}) | "
+              f"{row['top5_within_5mm_of_nearest']:.2f} | {row['query_ms_median']:.1f} | "
+              f"{row['map_ms_per_frame']:.1f} |", flush=True)
+    return table
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--frames", type=int, default=500)
@@ -85,7 +128,8 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=512)
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--table-queries", type=int, default=25, help="queries per motion for the retrieval table (0 = no table)")
+    ap.add_argument("--table-queries", type=int, default=25,
+                    help="queries per motion for the retrieval table (0 = no table)")
     ap.add_argument("--table-stride", type=int, default=2, help="every n-th map frame is used in the retrieval table")
     ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench_localize"))
     a = ap.parse_args()
@@ -142,39 +186,9 @@ def main() -> int:
     print(json.dumps({k: v for k, v in result.items() if k != "per_query"}, indent=1), flush=True)
     # retrieval table: every a.table_stride-th map frame (the dense-SIFT teacher is slow), its own queries
     tqueries = sequences(a.seed, a.frames, a.table_queries, a.width, a.height)[3] if a.table_queries else []
-    sub = np.arange(0, len(m.keyframes), a.table_stride)
-    teacher_path = DEFAULT_WEIGHTS.with_name("descriptor_teacher.pt")
-    methods = {"student (distilled NetVLAD)": loc.descriptor} if tqueries else {}
-    if teacher_path.is_file() and tqueries:
-        methods["teacher (dense RootSIFT VLAD)"] = DenseSiftVLAD.load(teacher_path)
     if tqueries:
-        methods["tiny image 20x16"] = TinyImage()
-    table = []
-    for name, d in methods.items():
-        t = time.perf_counter()
-        dbd = np.stack([d.describe(rotated_views(m.keyframes[i].image, cfg.retrieval_rotations)) for i in sub])
-        per_map = (time.perf_counter() - t) * 1000 / len(sub)
-        r = Retriever(dbd)
-        hits, eligible, qms, near_any = 0, 0, [], 0
-        for f in tqueries:
-            t = time.perf_counter()
-            idx, _ = r.query(d.describe_one(f.left), 5)
-            qms.append((time.perf_counter() - t) * 1000)
-            ok = near(T_map_world @ f.gt_pose, loc.db.poses[sub])
-            eligible += bool(ok.any())
-            hits += bool(ok[idx].any())
-            near_any += bool(near(T_map_world @ f.gt_pose, loc.db.poses).any())
-        table.append({"method": name, "top5_recall_5mm_10deg": hits / max(eligible, 1),
-                      "eligible_queries": eligible, "queries": len(tqueries),
-                      "eligible_share": eligible / len(tqueries), "eligible_share_full_map": near_any / len(tqueries),
-                      "map_frames": len(sub),
-                      "query_ms_median": float(np.median(qms)), "map_ms_per_frame": per_map})
-        print(table[-1], flush=True)
-    result["retrieval"] = table
-    print(f"\n| method | top-5 within 5 mm / 10 deg | eligible queries | query ms | map ms/frame |\n|---|---|---|---|---|")
-    for row in table:
-        print(f"| {row['method']} | {row['top5_recall_5mm_10deg']:.2f} | {row['eligible_queries']}/{row['queries']} | "
-              f"{row['query_ms_median']:.1f} | {row['map_ms_per_frame']:.1f} |", flush=True)
+        result["retrieval"] = retrieval_table([k.image for k in m.keyframes], loc.db.poses, T_map_world, tqueries,
+                                              loc.descriptor, cfg.retrieval_rotations, a.table_stride)
     (out / "bench_localize.json").write_text(json.dumps(result, indent=1))
     ablation = []
     for n in (3, 5, 10):
