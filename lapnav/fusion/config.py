@@ -16,7 +16,7 @@ class FusionConfig:
                                          # 1 is fastest on a shared/busy CPU, restored after each frame)
     compiled: bool = True                # on CPU: model rendering, association/fusion and the odometry's normal
                                          # equations as compiled (numba) loops; false = the torch ops (the path
-                                         # other devices use), ~2x slower on CPU, same results to float rounding
+                                         # other devices use), ~2.5x slower on CPU, same results to float rounding
     min_depth: float = 0.01              # m: depths below are treated as invalid
     max_depth: float = 0.30              # m: depths above are treated as invalid
     # --- new surfels (paper Eqs. 10-12) ---
