@@ -58,6 +58,20 @@ def sequences(seed, frames, queries, width, height):
     return "lapnav.sim", cam, render("loop", frames, range(frames), False), q
 
 
+def fusion_map(cam, frames):
+    """The map as lapnav builds it: Fusion over the frames (GT depth in, poses estimated), aligned to world at
+    the first tracked frame (T_world_map recorded for scoring)."""
+    from lapnav.fusion import Fusion
+    from lapnav.fusion.config import FusionConfig
+    fusion, first = Fusion(FusionConfig(), cam), None
+    for f in frames:
+        fusion.process(f.gt_depth, f.left, f.stamp)
+        first = first if first is not None else f.gt_pose
+    m = fusion.to_map_data()
+    m.T_world_map = first @ inv_T(fusion.trajectory[0][1])
+    return m
+
+
 def brute_force(loc: Localizer, image):
     """Baseline: local feature matches against EVERY map frame, merged, one PnP RANSAC (no retrieval)."""
     t0 = time.perf_counter()
@@ -125,6 +139,9 @@ def main() -> int:
     ap.add_argument("--queries", type=int, default=8, help="per motion (4 motions)")
     ap.add_argument("--baseline-queries", type=int, default=4)
     ap.add_argument("--features", default=None, help="override the local feature type (orb / sift)")
+    ap.add_argument("--map", choices=("gt", "fusion"), default="gt",
+                    help="map from ground-truth poses + depth (every frame a keyframe), or lapnav's Fusion "
+                         "(estimated poses, fed the simulator's depth; its own keyframe selection)")
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=512)
     ap.add_argument("--seed", type=int, default=7)
@@ -137,7 +154,7 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     t = time.time()
     source, cam, mframes, qframes = sequences(a.seed, a.frames, a.queries, a.width, a.height)
-    m = map_from_ground_truth(cam, mframes, stride=4, voxel=0.0005)
+    m = map_from_ground_truth(cam, mframes, stride=4, voxel=0.0005) if a.map == "gt" else fusion_map(cam, mframes)
     print(f"rendered {len(m.keyframes)} map + {len(qframes)} query frames from {source} ({time.time() - t:.0f} s)",
           flush=True)
     path = write_map(out / "map", m)
