@@ -4,18 +4,22 @@ This is the same computation as ``prediction.render`` + ``association.associate`
 paper's Algorithm 1, Eqs. 15-19; read those modules for the definitions and units), written as three passes
 over pixels/surfels instead of ~40 whole-image tensor operations, which on a CPU spend most of their time
 moving memory. The torch path stays the reference and the path for other devices; test_fusion_units checks
-that both agree on the same inputs.
+that both agree on the same inputs (up to float rounding: a gate evaluated in float64 here and in float32 by
+torch can flip for a handful of pixels per frame).
 
-Passes (the surfel store is the (11, capacity) float32 / (2, capacity) int64 arrays of ``SurfelMap``, shared
-with its tensors, updated in place):
+Passes (the surfel store is the (capacity, 11) float32 / (capacity, 2) int64 arrays of ``SurfelMap``, one
+surfel per row, shared with its tensors and updated in place):
 
-1. z-buffer: every surfel splats to the pixel its centre projects to; per pixel the nearest STABLE surfel wins,
-   an unstable one only where no stable one projects (key order: unstable flag, depth in micrometres, index);
-2. association: centre candidate first, else the 8 neighbours' rendered surfels, with the relative depth and
-   normal-angle gates, smallest ray distance d_a;
-3. fusion: centre matches update their surfel by the confidence-weighted average; surfels reached only through
-   neighbours average all such measurements of the frame; unmatched pixels are appended as new surfels; the
-   model's vertex/normal maps at this pose (the next frame's prediction) are written on the way.
+1. ``render_index`` (z-buffer): every surfel splats to the pixel its centre projects to; per pixel the nearest
+   STABLE surfel wins, an unstable one only where no stable one projects (key order: unstable flag, depth in
+   micrometres, index);
+2. ``integrate``: the rendered surfels' camera-frame vertex/normal maps; association of every valid pixel
+   (centre candidate first, else the 8 neighbours' rendered surfels, with the relative depth and normal-angle
+   gates, smallest ray distance d_a); centre matches update their surfel by the confidence-weighted average;
+   surfels reached only through neighbours average all such measurements of the frame; unmatched pixels are
+   appended as new surfels; the model's vertex/normal maps at this pose (the next frame's prediction) are
+   written on the way;
+3. ``downsample`` (prediction pyramid) and ``remove_unstable`` (in-place compaction).
 """
 from __future__ import annotations
 
