@@ -35,27 +35,38 @@ from lapnav.mapdir import write_map  # noqa: E402
 from lapnav.metrics.localization import localization_errors  # noqa: E402
 
 
-def sequences(seed, frames, queries, width, height):
-    """(source, camera, map frames (generator), query frames) from lapnav.sim: the map along a ``frames``-long
-    loop, queries spread along 150-frame zoom_in / zoom_out / follow / random flights with photometric changes."""
+PHOTO = {"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2}
+
+
+def render(seed, motion, n, pick, photo, width, height):
+    """StereoFrames (left only) of frames ``pick`` of an ``n``-frame ``motion`` flight of scene ``seed``."""
     from lapnav.frames import StereoFrame
     from lapnav.sim import SimConfig, make_camera, make_scene, render_frame, trajectory
     scene = make_scene(seed)
+    cfg = SimConfig(width=width, height=height, frames=n, motion=motion, seed=seed, **(PHOTO if photo else {}))
+    cam, poses = make_camera(cfg), trajectory(cfg)
+    for k, i in enumerate(pick):
+        left, right, depth = render_frame(scene, cam, poses[i], cfg, int(i))
+        if not photo and k % 50 == 0:
+            print(f"  map frame {k}/{len(pick)}", flush=True)
+        yield StereoFrame(i / cfg.fps, left, None, poses[i], depth, int(i))
 
-    def render(motion, n, pick, photo):
-        cfg = SimConfig(width=width, height=height, frames=n, motion=motion, seed=seed,
-                        **({"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2} if photo else {}))
-        cam, poses = make_camera(cfg), trajectory(cfg)
-        for k, i in enumerate(pick):
-            left, right, depth = render_frame(scene, cam, poses[i], cfg, int(i))
-            if not photo and k % 50 == 0:
-                print(f"  map frame {k}/{len(pick)}", flush=True)
-            yield StereoFrame(i / cfg.fps, left, None, poses[i], depth, int(i))
 
+def sequences(seed, frames, queries, width, height):
+    """(source, camera, map frames (generator), query frames) from lapnav.sim: the map along a ``frames``-long
+    loop, queries spread along 150-frame zoom_in / zoom_out / follow / random flights with photometric changes."""
+    from lapnav.sim import SimConfig, make_camera
     cam = make_camera(SimConfig(width=width, height=height, frames=2, seed=seed))
     q = [f for mo in ("zoom_in", "zoom_out", "follow", "random")
-         for f in render(mo, 150, np.linspace(0, 149, queries).round().astype(int), True)]
-    return "lapnav.sim", cam, render("loop", frames, range(frames), False), q
+         for f in render(seed, mo, 150, np.linspace(0, 149, queries).round().astype(int), True, width, height)]
+    return "lapnav.sim", cam, render(seed, "loop", frames, range(frames), False, width, height), q
+
+
+def held_back(seed, frames, count, stride, width, height):
+    """``count`` frames of the map's own loop flight that are NOT among its every-``stride``-th frames (the paper's
+    protocol: held-back frames of the mapped sequence), with photometric changes."""
+    pick = [i for i in np.linspace(0, frames - 1, count * 2).round().astype(int) if i % stride][:count]
+    return list(render(seed, "loop", frames, pick, True, width, height))
 
 
 def fusion_map(cam, frames):
@@ -90,11 +101,12 @@ def near(T_query_map, poses, dist=0.005, ang=10.0):
     return (d < dist) & (a < ang)
 
 
-def retrieval_table(map_images, map_poses, T_map_world, queries, student, rotations: int, stride: int) -> list:
-    """Retrieval alone for the student, its teacher and a tiny-image baseline: share of the queries whose top-5
-    (over every ``stride``-th map frame) holds a frame within 5 mm / 10 deg, over the queries that have such
-    a frame ("eligible"); and, measurable for every query, the share whose top-5 holds a frame at most 5 mm
-    farther than the nearest map frame (of the subset) with its axis within 10 deg of the query's."""
+def retrieval_table(map_images, map_poses, T_map_world, query_sets: dict, student, rotations: int,
+                    stride: int) -> list:
+    """Retrieval alone for the student, its teacher and a tiny-image baseline, per named query set: share of the
+    queries whose top-5 (over every ``stride``-th map frame) holds a frame within 5 mm / 10 deg, over the queries
+    that have such a frame ("eligible"); and, measurable for every query, the share whose top-5 holds a frame at
+    most 5 mm farther than the nearest map frame (of the subset) with its axis within 10 deg of the query's."""
     sub = np.arange(0, len(map_images), stride)
     methods = {"student (distilled NetVLAD)": student}
     teacher_path = DEFAULT_WEIGHTS.with_name("descriptor_teacher.pt")
@@ -107,29 +119,31 @@ def retrieval_table(map_images, map_poses, T_map_world, queries, student, rotati
         t = time.perf_counter()
         r = Retriever(np.stack([d.describe(rotated_views(map_images[i], rotations)) for i in sub]))
         per_map = (time.perf_counter() - t) * 1000 / len(sub)
-        hits, eligible, rel_hits, qms = 0, 0, 0, []
-        for f in queries:
-            t = time.perf_counter()
-            idx, _ = r.query(d.describe_one(f.left), 5)
-            qms.append((time.perf_counter() - t) * 1000)
-            Tq = T_map_world @ f.gt_pose
-            ok = near(Tq, poses)
-            eligible += bool(ok.any())
-            hits += bool(ok[idx].any())
-            dist = np.linalg.norm(poses[:, :3, 3] - Tq[:3, 3], axis=1)
-            ang = np.degrees(np.arccos(np.clip(poses[:, :3, 2] @ Tq[:3, 2], -1, 1)))
-            rel_hits += bool(((dist[idx] <= dist.min() + 0.005) & (ang[idx] < 10.0)).any())
-        table.append({"method": name, "top5_recall_5mm_10deg": hits / max(eligible, 1),
-                      "eligible_queries": eligible, "queries": len(queries), "eligible_share": eligible / len(queries),
-                      "top5_within_5mm_of_nearest": rel_hits / len(queries), "map_frames": len(sub),
-                      "query_ms_median": float(np.median(qms)), "map_ms_per_frame": per_map})
-        print(table[-1], flush=True)
-    print("\n| method | top-5 within 5 mm / 10 deg (eligible queries) | top-5 within nearest + 5 mm, 10 deg (all) "
-          "| query ms | map ms/frame |\n|---|---|---|---|---|")
+        for qname, queries in query_sets.items():
+            hits, eligible, rel_hits, qms = 0, 0, 0, []
+            for f in queries:
+                t = time.perf_counter()
+                idx, _ = r.query(d.describe_one(f.left), 5)
+                qms.append((time.perf_counter() - t) * 1000)
+                Tq = T_map_world @ f.gt_pose
+                ok = near(Tq, poses)
+                eligible += bool(ok.any())
+                hits += bool(ok[idx].any())
+                dist = np.linalg.norm(poses[:, :3, 3] - Tq[:3, 3], axis=1)
+                ang = np.degrees(np.arccos(np.clip(poses[:, :3, 2] @ Tq[:3, 2], -1, 1)))
+                rel_hits += bool(((dist[idx] <= dist.min() + 0.005) & (ang[idx] < 10.0)).any())
+            table.append({"method": name, "queries_from": qname, "top5_recall_5mm_10deg": hits / max(eligible, 1),
+                          "eligible_queries": eligible, "queries": len(queries),
+                          "eligible_share": eligible / max(len(queries), 1),
+                          "top5_within_5mm_of_nearest": rel_hits / max(len(queries), 1), "map_frames": len(sub),
+                          "query_ms_median": float(np.median(qms)), "map_ms_per_frame": per_map})
+            print(table[-1], flush=True)
+    print("\n| method | queries | top-5 within 5 mm / 10 deg (eligible queries) | top-5 within nearest + 5 mm, "
+          "10 deg (all) | query ms | map ms/frame |\n|---|---|---|---|---|---|")
     for row in table:
-        print(f"| {row['method']} | {row['top5_recall_5mm_10deg']:.2f} ({row['eligible_queries']}/{row['queries']}) | "
-              f"{row['top5_within_5mm_of_nearest']:.2f} | {row['query_ms_median']:.1f} | "
-              f"{row['map_ms_per_frame']:.1f} |", flush=True)
+        print(f"| {row['method']} | {row['queries_from']} | {row['top5_recall_5mm_10deg']:.2f} "
+              f"({row['eligible_queries']}/{row['queries']}) | {row['top5_within_5mm_of_nearest']:.2f} | "
+              f"{row['query_ms_median']:.1f} | {row['map_ms_per_frame']:.1f} |", flush=True)
     return table
 
 
@@ -148,6 +162,9 @@ def main() -> int:
     ap.add_argument("--table-queries", type=int, default=25,
                     help="queries per motion for the retrieval table (0 = no table)")
     ap.add_argument("--table-stride", type=int, default=2, help="every n-th map frame is used in the retrieval table")
+    ap.add_argument("--table-held-back", type=int, default=0,
+                    help="also: this many held-back frames of the map's own flight (not among the table's map "
+                         "frames, photometric changes) as retrieval queries (the paper's protocol)")
     ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench_localize"))
     a = ap.parse_args()
     out = Path(a.output)
@@ -202,9 +219,14 @@ def main() -> int:
     (out / "bench_localize.json").write_text(json.dumps(result, indent=1))
     print(json.dumps({k: v for k, v in result.items() if k != "per_query"}, indent=1), flush=True)
     # retrieval table: every a.table_stride-th map frame (the dense-SIFT teacher is slow), its own queries
-    tqueries = sequences(a.seed, a.frames, a.table_queries, a.width, a.height)[3] if a.table_queries else []
-    if tqueries:
-        result["retrieval"] = retrieval_table([k.image for k in m.keyframes], loc.db.poses, T_map_world, tqueries,
+    sets = {}
+    if a.table_queries:
+        sets["other flights"] = sequences(a.seed, a.frames, a.table_queries, a.width, a.height)[3]
+    if a.table_held_back:
+        sets["held-back frames of the map flight"] = held_back(a.seed, a.frames, a.table_held_back,
+                                                               a.table_stride, a.width, a.height)
+    if sets:
+        result["retrieval"] = retrieval_table([k.image for k in m.keyframes], loc.db.poses, T_map_world, sets,
                                               loc.descriptor, cfg.retrieval_rotations, a.table_stride)
     (out / "bench_localize.json").write_text(json.dumps(result, indent=1))
     ablation = []
