@@ -92,139 +92,153 @@ def _solve(Hm: np.ndarray, bv: np.ndarray) -> np.ndarray | None:
     return xi if np.all(np.isfinite(xi)) else None
 
 
+@dataclass
+class LinearSystem:
+    """One Gauss-Newton linearisation of a level at a pose."""
+    H: np.ndarray              # (6,6) normal equations
+    b: np.ndarray              # (6,)
+    n_ok: int                  # geometric correspondences (inliers)
+    m: int                     # sampled points of the level
+    photo_rms: float           # RMS photometric residual (nan without the photometric term)
+    residual: object           # () -> float: robust std of the inliers' point-to-plane residuals
+
+
 def track(cur: list[Level], prev_pred: list[tuple[torch.Tensor, torch.Tensor]], prev: list[Level],
           T_init: np.ndarray, cfg: FusionConfig) -> OdometryResult:
     """Estimate T_prev_cur. ``cur``/``prev`` are frame pyramids (finest first); ``prev_pred`` the model prediction
     (vertex, normal) at the previous pose per level. On CPU with ``cfg.compiled`` the per-point work runs as one
-    compiled loop (lapnav.fusion.odometry_numba), else as torch ops."""
-    if cfg.compiled and cur[0].vertex.device.type == "cpu":
-        return _track_compiled(cur, prev_pred, prev, T_init, cfg)
-    return _track_torch(cur, prev_pred, prev, T_init, cfg)
+    compiled loop (lapnav.fusion.odometry_numba), else as torch ops; the Gauss-Newton loop is the same."""
+    compiled = cfg.compiled and cur[0].vertex.device.type == "cpu"
+    linearisation = _compiled_level if compiled else _torch_level
+    T = np.asarray(T_init, dtype=np.float64).copy()
+    last = None
+    total_iters = 0
+    for lvl in reversed(range(cfg.pyramid_levels)):
+        linearise = linearisation(cur[lvl], prev_pred[lvl], prev[lvl], cfg.strides[lvl], cfg)
+        if linearise is None:
+            continue
+        for _ in range(cfg.iterations[lvl]):
+            last = linearise(T)
+            total_iters += 1
+            if last.n_ok < 6:
+                break
+            xi = _solve(last.H, last.b)
+            if xi is None:
+                break
+            T = exp_se3(xi) @ T
+            if np.linalg.norm(xi[:3]) < cfg.stop_translation and np.linalg.norm(xi[3:]) < cfg.stop_rotation:
+                break
+    if last is None:
+        return OdometryResult(T, 0.0, float("inf"), float("nan"), total_iters)
+    res = last.residual() if last.n_ok else float("inf")
+    return OdometryResult(T, last.n_ok / last.m, res, last.photo_rms, total_iters)
 
 
-def _track_compiled(cur, prev_pred, prev, T_init, cfg: FusionConfig) -> OdometryResult:
+def _compiled_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
+    """The level's linearisation T -> LinearSystem as a compiled loop (None with fewer than 6 points). The robust
+    scales are estimated at the first call (the level's first iteration) and kept."""
     from .odometry_numba import linearise
-    T = np.asarray(T_init, dtype=np.float64).copy()
-    cos_max = float(np.cos(cfg.icp_max_angle))
-    dmax2 = cfg.icp_max_distance ** 2
-    stats = (0.0, float("inf"), float("nan"))
-    total_iters = 0
-    for lvl in reversed(range(cfg.pyramid_levels)):
-        c, (pv, pn), pl = cur[lvl], prev_pred[lvl], prev[lvl]
-        st = cfg.strides[lvl]
-        valid = c.valid.numpy()
-        if st > 1:
-            sub = np.zeros_like(valid)
-            sub[::st, ::st] = True
-            valid = valid & sub
-        sel = np.flatnonzero(valid)
-        m = int(sel.size)
-        if m < 6:
-            continue
-        pts = c.vertex.numpy().reshape(3, -1)[:, sel]
-        nrm = c.normal.numpy().reshape(3, -1)[:, sel]
-        inten = c.grad.numpy()[0].reshape(-1)[sel]
-        ref_v, ref_n, grad = pv.numpy(), pn.numpy(), pl.grad.numpy()
-        fx, fy, cx, cy = (float(c.K[0, 0]), float(c.K[1, 1]), float(c.K[0, 2]), float(c.K[1, 2]))
-        rg, rp = np.empty(m, np.float64), np.empty(m, np.float64)
-        ok, inp = np.empty(m, np.bool_), np.empty(m, np.bool_)
-        sg = sp = -1.0                  # robust scales, estimated at the first iteration of each level
-        args = (ref_v, ref_n, grad, fx, fy, cx, cy, dmax2, cos_max, float(cfg.w_photo), float(cfg.huber_k))
-        for _ in range(cfg.iterations[lvl]):
-            if sg < 0:
-                linearise(pts, nrm, inten, T, *args, -1.0, -1.0, rg, ok, rp, inp)
-                sg = _mad_scale_np(rg, ok, 1e-5)
-                sp = _mad_scale_np(rp, inp, 1e-3) if cfg.w_photo > 0 else 1.0
-            Hm, bv, n_ok, n_p, sum_rp2 = linearise(pts, nrm, inten, T, *args, sg, sp, rg, ok, rp, inp)
-            rp_rms = float(np.sqrt(sum_rp2 / max(n_p, 1))) if cfg.w_photo > 0 else float("nan")
-            total_iters += 1
-            stats = (n_ok / m, (rg.copy(), ok.copy()) if n_ok else float("inf"), rp_rms)
-            if n_ok < 6:
-                break
-            xi = _solve(Hm, bv)
-            if xi is None:
-                break
-            T = exp_se3(xi) @ T
-            if np.linalg.norm(xi[:3]) < cfg.stop_translation and np.linalg.norm(xi[3:]) < cfg.stop_rotation:
-                break
-    res = stats[1] if isinstance(stats[1], float) else _mad_scale_np(*stats[1], 0.0)
-    return OdometryResult(T, stats[0], res, stats[2], total_iters)
+    valid = c.valid.numpy()
+    if stride > 1:
+        sub = np.zeros_like(valid)
+        sub[::stride, ::stride] = True
+        valid = valid & sub
+    sel = np.flatnonzero(valid)
+    m = int(sel.size)
+    if m < 6:
+        return None
+    pv, pn = pred
+    pts = c.vertex.numpy().reshape(3, -1)[:, sel]
+    nrm = c.normal.numpy().reshape(3, -1)[:, sel]
+    inten = c.grad.numpy()[0].reshape(-1)[sel]
+    fx, fy, cx, cy = (float(c.K[0, 0]), float(c.K[1, 1]), float(c.K[0, 2]), float(c.K[1, 2]))
+    args = (pv.numpy(), pn.numpy(), pl.grad.numpy(), fx, fy, cx, cy, cfg.icp_max_distance ** 2,
+            float(np.cos(cfg.icp_max_angle)), float(cfg.w_photo), float(cfg.huber_k))
+    rg, rp = np.empty(m, np.float64), np.empty(m, np.float64)
+    ok, inp = np.empty(m, np.bool_), np.empty(m, np.bool_)
+    scales = []
+
+    def step(T: np.ndarray) -> LinearSystem:
+        if not scales:
+            linearise(pts, nrm, inten, T, *args, -1.0, -1.0, rg, ok, rp, inp)
+            scales.extend([_mad_scale_np(rg, ok, 1e-5), _mad_scale_np(rp, inp, 1e-3) if cfg.w_photo > 0 else 1.0])
+        H, b, n_ok, n_p, sum_rp2 = linearise(pts, nrm, inten, T, *args, scales[0], scales[1], rg, ok, rp, inp)
+        rp_rms = float(np.sqrt(sum_rp2 / max(n_p, 1))) if cfg.w_photo > 0 else float("nan")
+        r, o = rg.copy(), ok.copy()
+        return LinearSystem(H, b, n_ok, m, rp_rms, lambda: _mad_scale_np(r, o, 0.0))
+
+    return step
 
 
-def _track_torch(cur, prev_pred, prev, T_init, cfg: FusionConfig) -> OdometryResult:
-    T = np.asarray(T_init, dtype=np.float64).copy()
+def _torch_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
+    """The level's linearisation T -> LinearSystem as torch ops (any device; None with fewer than 6 points). The
+    robust scales are estimated at the first call (the level's first iteration) and kept."""
+    sel = _sample_index(c.valid, stride)
+    m = int(sel.numel())
+    if m < 6:
+        return None
+    pv, pn = pred
     cos_max = float(np.cos(cfg.icp_max_angle))
     dmax2 = cfg.icp_max_distance ** 2
-    dev = cur[0].vertex.device
-    stats = (0.0, float("inf"), float("nan"))
-    total_iters = 0
-    for lvl in reversed(range(cfg.pyramid_levels)):
-        c, (pv, pn), pl = cur[lvl], prev_pred[lvl], prev[lvl]
-        sel = _sample_index(c.valid, cfg.strides[lvl])
-        m = int(sel.numel())
-        if m < 6:
-            continue
-        pts = c.vertex.reshape(3, -1).index_select(1, sel)
-        nrm = c.normal.reshape(3, -1).index_select(1, sel)
-        inten = c.grad[0].reshape(-1).index_select(0, sel)
-        h, w = pv.shape[1:]
-        gh, gw = pl.grad.shape[1:]
-        fx, fy, cx, cy = (float(c.K[0, 0]), float(c.K[1, 1]), float(c.K[0, 2]), float(c.K[1, 2]))
-        ref = torch.cat([pv.reshape(3, -1), pn.reshape(3, -1)])                      # (6, h*w)
-        grad = pl.grad[None]
-        sg = sp = None                  # robust scales, estimated at the first iteration of each level
-        for _ in range(cfg.iterations[lvl]):
-            Tt = torch.as_tensor(T, dtype=torch.float32, device=dev)
-            R, t = Tt[:3, :3], Tt[:3, 3:4]
-            p = R @ pts + t
-            iz = 1.0 / p[2].clamp_min(1e-6)
-            uf = p[0] * iz * fx + cx
-            vf = p[1] * iz * fy + cy
-            front = p[2] > 1e-6
-            # --- geometric: projective association with the model prediction ---
-            ui, vi = torch.round(uf), torch.round(vf)
-            inb = front & (ui >= 0) & (ui <= w - 1) & (vi >= 0) & (vi <= h - 1)
-            flat = torch.where(inb, vi * w + ui, torch.zeros_like(ui)).long()
-            g = ref.index_select(1, flat)
-            q, qn = g[:3], g[3:]
-            d = p - q
-            ok = inb & (q[2] > 0) & ((d * d).sum(0) < dmax2) & ((qn * (R @ nrm)).sum(0) > cos_max)
-            rg = torch.where(ok, (d * qn).sum(0), 0.0)
-            Jg = torch.cat([qn, cross_rows(p, qn)])
-            sg = _mad_scale(rg, ok, 1e-5) if sg is None else sg
-            wg = torch.where(ok, _huber(rg / sg, cfg.huber_k), 0.0) / (sg * sg)
-            Hm = (Jg * wg) @ Jg.T
-            bv = Jg @ (wg * rg)
-            n_ok = int(ok.sum())
-            # --- photometric: previous image at the reprojection ---
-            rp_rms = float("nan")
-            if cfg.w_photo > 0:
-                inp = front & (uf >= 0) & (uf <= gw - 1) & (vf >= 0) & (vf <= gh - 1)
-                grid = torch.stack([uf * (2.0 / (gw - 1)) - 1.0, vf * (2.0 / (gh - 1)) - 1.0], -1)
-                s = F.grid_sample(grad, grid[None, None], mode="bilinear", padding_mode="border",
-                                  align_corners=True)[0, :, 0]
-                rp = torch.where(inp, s[0] - inten, 0.0)
-                gx, gy = s[1] * (fx * iz), s[2] * (fy * iz)
-                a = torch.stack([gx, gy, -(gx * p[0] + gy * p[1]) * iz])
-                Jp = torch.cat([a, cross_rows(p, a)])
-                sp = _mad_scale(rp, inp, 1e-3) if sp is None else sp
-                wp = torch.where(inp, _huber(rp / sp, cfg.huber_k), 0.0) * (cfg.w_photo / (sp * sp))
-                Hm = Hm + (Jp * wp) @ Jp.T
-                bv = bv + Jp @ (wp * rp)
-                n_p = int(inp.sum())
-                rp_rms = float(torch.sqrt((rp * rp).sum() / max(n_p, 1)))
-            total_iters += 1
-            stats = (n_ok / m, (rg, ok) if n_ok else float("inf"), rp_rms)    # residual scale: after the loop
-            if n_ok < 6:
-                break
-            xi = _solve(Hm.double().cpu().numpy(), bv.double().cpu().numpy())
-            if xi is None:
-                break
-            T = exp_se3(xi) @ T
-            if np.linalg.norm(xi[:3]) < cfg.stop_translation and np.linalg.norm(xi[3:]) < cfg.stop_rotation:
-                break
-    res = stats[1] if isinstance(stats[1], float) else _mad_scale(*stats[1], 0.0)
-    return OdometryResult(T, stats[0], res, stats[2], total_iters)
+    dev = c.vertex.device
+    pts = c.vertex.reshape(3, -1).index_select(1, sel)
+    nrm = c.normal.reshape(3, -1).index_select(1, sel)
+    inten = c.grad[0].reshape(-1).index_select(0, sel)
+    h, w = pv.shape[1:]
+    gh, gw = pl.grad.shape[1:]
+    fx, fy, cx, cy = (float(c.K[0, 0]), float(c.K[1, 1]), float(c.K[0, 2]), float(c.K[1, 2]))
+    ref = torch.cat([pv.reshape(3, -1), pn.reshape(3, -1)])                      # (6, h*w)
+    grad = pl.grad[None]
+    scales = {}
+
+    def step(T: np.ndarray) -> LinearSystem:
+        Tt = torch.as_tensor(T, dtype=torch.float32, device=dev)
+        R, t = Tt[:3, :3], Tt[:3, 3:4]
+        p = R @ pts + t
+        iz = 1.0 / p[2].clamp_min(1e-6)
+        uf = p[0] * iz * fx + cx
+        vf = p[1] * iz * fy + cy
+        front = p[2] > 1e-6
+        # --- geometric: projective association with the model prediction ---
+        ui, vi = torch.round(uf), torch.round(vf)
+        inb = front & (ui >= 0) & (ui <= w - 1) & (vi >= 0) & (vi <= h - 1)
+        flat = torch.where(inb, vi * w + ui, torch.zeros_like(ui)).long()
+        g = ref.index_select(1, flat)
+        q, qn = g[:3], g[3:]
+        d = p - q
+        ok = inb & (q[2] > 0) & ((d * d).sum(0) < dmax2) & ((qn * (R @ nrm)).sum(0) > cos_max)
+        rg = torch.where(ok, (d * qn).sum(0), 0.0)
+        Jg = torch.cat([qn, cross_rows(p, qn)])
+        if "geo" not in scales:
+            scales["geo"] = _mad_scale(rg, ok, 1e-5)
+        sg = scales["geo"]
+        wg = torch.where(ok, _huber(rg / sg, cfg.huber_k), 0.0) / (sg * sg)
+        Hm = (Jg * wg) @ Jg.T
+        bv = Jg @ (wg * rg)
+        n_ok = int(ok.sum())
+        # --- photometric: previous image at the reprojection ---
+        rp_rms = float("nan")
+        if cfg.w_photo > 0:
+            inp = front & (uf >= 0) & (uf <= gw - 1) & (vf >= 0) & (vf <= gh - 1)
+            grid = torch.stack([uf * (2.0 / (gw - 1)) - 1.0, vf * (2.0 / (gh - 1)) - 1.0], -1)
+            s = F.grid_sample(grad, grid[None, None], mode="bilinear", padding_mode="border",
+                              align_corners=True)[0, :, 0]
+            rp = torch.where(inp, s[0] - inten, 0.0)
+            gx, gy = s[1] * (fx * iz), s[2] * (fy * iz)
+            a = torch.stack([gx, gy, -(gx * p[0] + gy * p[1]) * iz])
+            Jp = torch.cat([a, cross_rows(p, a)])
+            if "photo" not in scales:
+                scales["photo"] = _mad_scale(rp, inp, 1e-3)
+            sp = scales["photo"]
+            wp = torch.where(inp, _huber(rp / sp, cfg.huber_k), 0.0) * (cfg.w_photo / (sp * sp))
+            Hm = Hm + (Jp * wp) @ Jp.T
+            bv = bv + Jp @ (wp * rp)
+            n_p = int(inp.sum())
+            rp_rms = float(torch.sqrt((rp * rp).sum() / max(n_p, 1)))
+        return LinearSystem(Hm.double().cpu().numpy(), bv.double().cpu().numpy(), n_ok, m, rp_rms,
+                            lambda: _mad_scale(rg, ok, 0.0))
+
+    return step
 
 
 def motion_size(T: np.ndarray) -> tuple[float, float]:
