@@ -229,12 +229,24 @@ def same_payload(sent: bytes, received: bytes) -> bool:
     return received[:len(sent)] == sent and len(extra) in (0, -len(sent) % 4) and not any(extra)
 
 
+def spin_until_subscribed(rec, node, ctx, timeout: float = 20.0):
+    """An executor spinning ``node`` until the recorder ``rec`` has subscribed to all its topics (or the time is
+    up); returns it and the test's deadline (now + timeout)."""
+    from rclpy.executors import SingleThreadedExecutor
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    t_end = time.monotonic() + timeout
+    while rec.waiting_for and time.monotonic() < t_end:
+        rec.poll()
+        ex.spin_once(timeout_sec=0.05)
+    return ex, t_end
+
+
 def test_player_and_recorder_in_process(tiny_bag, tmp_path):
     """BagPlayer publishes the bag's bytes with the contract QoS; Recorder (same process, another node)
     records them back into a bag with identical message bodies."""
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import ReliabilityPolicy
 
     from lapnav_ros.record import Recorder
@@ -251,12 +263,7 @@ def test_player_and_recorder_in_process(tiny_bag, tmp_path):
         writer = bags.BagWriter(out).__enter__()
         topics = [bags.LEFT_IMAGE, bags.RIGHT_IMAGE, bags.LEFT_INFO, "stereo/right/camera_info", bags.GT_POSE]
         rec = Recorder(rec_node, writer, topics, {bags.GT_POSE: "geometry_msgs/msg/PoseStamped"})
-        ex = SingleThreadedExecutor(context=ctx)
-        ex.add_node(rec_node)
-        t_end = time.monotonic() + 20
-        while rec.waiting_for and time.monotonic() < t_end:
-            rec.poll()
-            ex.spin_once(timeout_sec=0.05)
+        ex, t_end = spin_until_subscribed(rec, rec_node, ctx)
         assert rec.waiting_for == []
         assert rec.topics[3] == bags.RIGHT_INFO                  # relative names resolved
         # publishers: images best effort, the rest reliable; the recorder adapted to them
@@ -296,7 +303,6 @@ def test_player_and_recorder_in_process(tiny_bag, tmp_path):
 def test_recorder_max_messages_and_bad_type(tmp_path):
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from std_msgs.msg import String
 
     from lapnav_ros.qos import RELIABLE_QOS
@@ -314,12 +320,7 @@ def test_recorder_max_messages_and_bad_type(tmp_path):
         pub = node.create_publisher(String, "/lapnav_test/chatter", RELIABLE_QOS)
         writer = bags.BagWriter(tmp_path / "m").__enter__()
         rec = Recorder(node, writer, ["/lapnav_test/chatter"], max_messages=5)
-        ex = SingleThreadedExecutor(context=ctx)
-        ex.add_node(node)
-        t_end = time.monotonic() + 20
-        while rec.waiting_for and time.monotonic() < t_end:
-            rec.poll()
-            ex.spin_once(timeout_sec=0.05)
+        ex, t_end = spin_until_subscribed(rec, node, ctx)
         while pub.get_subscription_count() < 1 and time.monotonic() < t_end:
             time.sleep(0.02)
         for k in range(9):
