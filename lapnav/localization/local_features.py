@@ -6,8 +6,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .matching import match_frames
-
 
 @dataclass
 class Features:
@@ -41,7 +39,8 @@ def specular_mask(image: np.ndarray, contrast: int = 25, max_saturation: int = 1
 
 
 class FeatureExtractor:
-    """``extract(image) -> Features``; ``match(query, train) -> (qi, ti)`` with Lowe's ratio test."""
+    """``extract(image) -> Features``; ``ratio`` and ``binary`` parametrise the matching of its descriptors
+    (lapnav.localization.matching.match_frames, Lowe's ratio test)."""
 
     def __init__(self, kind: str = "orb", num_features: int = 1000, scale_factor: float = 1.2, levels: int = 8,
                  ratio: float = 0.8, grid: tuple[int, int] = (8, 6), mask_specular: bool = True,
@@ -131,10 +130,6 @@ class FeatureExtractor:
             rest = np.setdiff1d(np.arange(len(kps)), chosen)
             chosen = np.r_[chosen, rest[np.argsort(-resp[rest])][: self.num_features - len(chosen)]]
         return chosen[: self.num_features]
-
-    def match(self, query_desc: np.ndarray, train_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Indices (qi, ti) and distances of the query descriptors whose best train match passes the ratio test."""
-        return match_frames(query_desc, train_desc, [0, len(train_desc)], self.ratio, self.binary)
 
 
 def extractor_from_config(cfg) -> FeatureExtractor:
