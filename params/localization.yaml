@@ -6,7 +6,8 @@ localization_node:
     # --- coarse: global retrieval ---
     descriptor_weights: ""        # student checkpoint path; "" = shipped lapnav/weights/descriptor_student.pt; default ""
     retrieval_n: 5                # N: map frames retrieved by global descriptor distance (paper: 5); default 5
-    retrieval_rotations: 12       # map frames described at this many in-plane rotations (roll-invariant retrieval; 1 = off); default 12
+    retrieval_rotations: 24       # map frames described at this many in-plane rotations (roll-invariant retrieval; 1 = off); default 24
+    retrieval_grid: 3             # global descriptor: whole image + grid x grid cells (spatial pyramid; 1 = whole image only); default 3
     # --- co-visibility clusters ---
     covis_voxel: 0.002            # m: voxel size of map points for counting co-observation; default 0.002
     covis_min_shared: 20          # voxels two retrieved frames must both see to share a cluster; default 20

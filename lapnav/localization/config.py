@@ -10,7 +10,8 @@ class LocalizationConfig:
     # --- coarse: global retrieval ---
     descriptor_weights: str = ""         # student checkpoint; "" = lapnav/weights/descriptor_student.pt
     retrieval_n: int = 5                 # N: nearest map frames retrieved by global descriptor distance
-    retrieval_rotations: int = 12        # map frames are described at this many in-plane rotations (roll)
+    retrieval_rotations: int = 24        # map frames are described at this many in-plane rotations (roll)
+    retrieval_grid: int = 3              # global descriptor = whole image + grid x grid cells (1 = whole only)
     # --- co-visibility clusters ---
     covis_voxel: float = 0.002           # m: voxel size of the map points used to count co-observation
     covis_min_shared: int = 20           # voxels two frames must both see to be in one cluster
@@ -54,5 +55,7 @@ class LocalizationConfig:
             raise ValueError(f"min_inliers must be >= 4 (PnP), got {self.min_inliers}")
         if self.retrieval_rotations < 1:
             raise ValueError(f"retrieval_rotations must be >= 1, got {self.retrieval_rotations}")
+        if not 1 <= self.retrieval_grid <= 8:
+            raise ValueError(f"retrieval_grid must be within 1..8, got {self.retrieval_grid}")
         if self.max_clusters < 1:
             raise ValueError(f"max_clusters must be >= 1, got {self.max_clusters}")

@@ -138,7 +138,7 @@ def build_database(map_dir: str | os.PathLike, cfg: LocalizationConfig | None = 
     """Write ``map_dir/localization/`` (idempotent: an up-to-date database is kept unless ``force``)."""
     cfg = cfg or LocalizationConfig()
     map_dir = Path(map_dir)
-    descriptor = descriptor or StudentDescriptor.load(cfg.descriptor_weights, cfg.device)
+    descriptor = descriptor or StudentDescriptor.load(cfg.descriptor_weights, cfg.device, cfg.retrieval_grid)
     out = map_dir / DB_DIR
     if not force and database_status(map_dir, cfg, descriptor.checksum) == "ok":
         return out

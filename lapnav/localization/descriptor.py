@@ -65,24 +65,42 @@ class DescriptorNet(nn.Module):
         self.project = nn.Linear(num_clusters * 2 * w, out_dim)
         self.hparams = {"width": width, "num_clusters": num_clusters, "out_dim": out_dim}
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.normalize(self.project(self.vlad(self.encoder(x))), dim=1)
+    def forward(self, x: torch.Tensor, grid: int = 1) -> torch.Tensor:
+        """(B, out_dim) for grid = 1; for grid > 1 a spatial pyramid (B, (1 + grid^2) * out_dim): the whole
+        image's descriptor followed by those of the grid x grid cells of the feature map (same NetVLAD and
+        projection, each L2-normalised), the whole L2-normalised again."""
+        fmap = self.encoder(x)
+        whole = F.normalize(self.project(self.vlad(fmap)), dim=1)
+        if grid <= 1:
+            return whole
+        h, w = fmap.shape[2:]
+        cells = [F.normalize(self.project(self.vlad(fmap[:, :, i * h // grid:(i + 1) * h // grid,
+                                                         j * w // grid:(j + 1) * w // grid])), dim=1)
+                 for i in range(grid) for j in range(grid)]
+        return F.normalize(torch.cat([whole] + cells, dim=1), dim=1)
 
 
 class StudentDescriptor:
-    """The trained student as a callable on images: ``describe(list of images) -> (B, out_dim) float32``."""
+    """The trained student as a callable on images: ``describe(list of images) -> (B, dim) float32``.
+    ``grid`` > 1 appends the descriptors of grid x grid image cells to the whole image's (a spatial pyramid
+    over the same network, no retraining): NetVLAD alone is orderless, and on self-similar tissue texture the
+    layout of the view is what tells a frame a few millimetres away from one farther along the same tissue."""
 
     def __init__(self, net: DescriptorNet, input_size: tuple[int, int], device: str = "cpu", info: dict | None = None,
-                 checksum: str = ""):
+                 checksum: str = "", grid: int = 1):
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         self.input_size = tuple(int(s) for s in input_size)
         self.info = info or {}
-        self.checksum = checksum
+        self.grid = int(grid)
+        if self.grid < 1:
+            raise InputError(f"descriptor grid must be >= 1, got {grid}")
+        # what a map database's global descriptors depend on: the weights and the pyramid
+        self.checksum = checksum + (f"-grid{self.grid}" if self.grid > 1 and checksum else "")
 
     @property
     def dim(self) -> int:
-        return self.net.hparams["out_dim"]
+        return self.net.hparams["out_dim"] * (1 + (self.grid * self.grid if self.grid > 1 else 0))
 
     def batch(self, images) -> torch.Tensor:
         arr = np.stack([preprocess(im, self.input_size) for im in images])[:, None]
@@ -97,7 +115,7 @@ class StudentDescriptor:
         if single:
             torch.set_num_threads(1)
         try:
-            out = [self.net(self.batch(images[i:i + batch_size])).float().cpu().numpy()
+            out = [self.net(self.batch(images[i:i + batch_size]), self.grid).float().cpu().numpy()
                    for i in range(0, len(images), batch_size)]
         finally:
             if single:
@@ -116,7 +134,7 @@ class StudentDescriptor:
         return path
 
     @classmethod
-    def load(cls, path: str | Path = "", device: str = "cpu") -> "StudentDescriptor":
+    def load(cls, path: str | Path = "", device: str = "cpu", grid: int = 1) -> "StudentDescriptor":
         path = Path(path) if path else DEFAULT_WEIGHTS
         if not path.is_file():
             raise InputError(f"{path}: descriptor weights not found (train them with `lapnav train-descriptor`)")
@@ -128,7 +146,7 @@ class StudentDescriptor:
             net.load_state_dict(ck["state_dict"])
         except (OSError, RuntimeError, ValueError, KeyError, TypeError) as e:
             raise InputError(f"{path}: unreadable descriptor checkpoint ({e})") from None
-        return cls(net, tuple(ck["input_size"]), device, ck.get("info", {}), file_checksum(path))
+        return cls(net, tuple(ck["input_size"]), device, ck.get("info", {}), file_checksum(path), grid)
 
 
 def file_checksum(path: str | Path) -> str:

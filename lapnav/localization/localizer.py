@@ -65,7 +65,7 @@ class Localizer:
         map itself is corrupt or foreign."""
         cfg = cfg or LocalizationConfig()
         map_dir = Path(map_dir)
-        descriptor = descriptor or StudentDescriptor.load(cfg.descriptor_weights, cfg.device)
+        descriptor = descriptor or StudentDescriptor.load(cfg.descriptor_weights, cfg.device, cfg.retrieval_grid)
         if database_status(map_dir, cfg, descriptor.checksum) != "ok":
             build_database(map_dir, cfg, descriptor, force=True)
         return cls(load_database(map_dir), cfg, descriptor, map_dir)
