@@ -62,6 +62,25 @@ def test_retrieval_exact_knn():
     brute = np.argsort(np.linalg.norm(db - q, axis=1))[:5]
     assert list(idx) == list(brute)
     assert len(Retriever(db).query(q, 500)[0]) == 50
+    # a large database (bfloat16 shortlist, exact float32 re-score): the exact k-NN for distinct frames; among
+    # frames tied within bfloat16 rounding, exact distances of frames as near as the true nearest
+    big = rng.standard_normal((300, 16, 64)).astype(np.float32)
+    big /= np.linalg.norm(big, axis=2, keepdims=True)
+    tied = big.copy()
+    tied[1:40] = tied[0] + 1e-3 * rng.standard_normal((39, 16, 64))          # 40 near-identical frames
+    tied /= np.linalg.norm(tied, axis=2, keepdims=True)
+    for data, exact in ((big, True), (tied, False)):
+        r = Retriever(data)
+        assert r._approx is not None
+        for k in range(10):
+            q = data[k * 7, k] + 0.02 * rng.standard_normal(64).astype(np.float32)
+            idx, d = r.query(q, 5)
+            full = np.sqrt(((data - q) ** 2).sum(2)).min(1)
+            assert np.allclose(d, full[idx], atol=1e-5) and np.all(np.diff(d) >= 0)
+            if exact:
+                assert list(idx) == list(np.argsort(full, kind="stable")[:5])
+            else:
+                assert np.all(d <= np.sort(full)[:5] + 0.01)
 
 
 def test_pnp_recovers_pose_with_outliers():
