@@ -165,7 +165,7 @@ def main() -> int:
     for t in table:
         print(f"| {t['method']} | {t['top5_recall_eligible']:.3f} ({t['eligible_queries']}) | "
               f"{t['top10_recall_eligible']:.3f} | {t['top30_recall_eligible']:.3f} | {t['top5_recall_all']:.3f} "
-              f"({t['queries']}) | {t['query_ms_median']:.1f} | {t['map_ms_per_frame']:.0f} |")
+              f"({t['queries']}) | {t['query_ms_median'] or 0:.1f} | {t['map_ms_per_frame'] or 0:.0f} |")
     return 0
 
 
