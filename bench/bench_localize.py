@@ -32,7 +32,7 @@ from lapnav.localization.pnp import solve_pnp, verify_pose  # noqa: E402
 from lapnav.localization.reference_map import map_from_ground_truth  # noqa: E402
 from lapnav.localization.retrieval import Retriever, rotated_views  # noqa: E402
 from lapnav.mapdir import write_map  # noqa: E402
-from lapnav.metrics.localization import localization_errors  # noqa: E402
+from lapnav.metrics.localization import frames_near, localization_errors  # noqa: E402
 
 
 PHOTO = {"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2}
@@ -94,13 +94,6 @@ def brute_force(loc: Localizer, image):
     return (res.T_map_cam if ok else None), (time.perf_counter() - t0) * 1000
 
 
-def near(T_query_map, poses, dist=0.005, ang=10.0):
-    """Mask of the map frames within ``dist`` (m) of the query with optical axes within ``ang`` deg (roll free)."""
-    d = np.linalg.norm(poses[:, :3, 3] - T_query_map[:3, 3], axis=1)
-    a = np.degrees(np.arccos(np.clip(poses[:, :3, 2] @ T_query_map[:3, 2], -1, 1)))
-    return (d < dist) & (a < ang)
-
-
 def retrieval_table(map_images, map_poses, T_map_world, query_sets: dict, student, rotations: int,
                     stride: int) -> list:
     """Retrieval alone for the student, its teacher and a tiny-image baseline, per named query set: share of the
@@ -126,7 +119,7 @@ def retrieval_table(map_images, map_poses, T_map_world, query_sets: dict, studen
                 idx, _ = r.query(d.describe_one(f.left), 5)
                 qms.append((time.perf_counter() - t) * 1000)
                 Tq = T_map_world @ f.gt_pose
-                ok = near(Tq, poses)
+                ok = frames_near(Tq, poses)
                 eligible += bool(ok.any())
                 hits += bool(ok[idx].any())
                 dist = np.linalg.norm(poses[:, :3, 3] - Tq[:3, 3], axis=1)

@@ -33,19 +33,12 @@ from lapnav.localization import LocalizationConfig  # noqa: E402
 from lapnav.localization.classical import DenseSiftVLAD, TinyImage  # noqa: E402
 from lapnav.localization.descriptor import DEFAULT_WEIGHTS, StudentDescriptor  # noqa: E402
 from lapnav.localization.retrieval import Retriever, rotated_views  # noqa: E402
+from lapnav.metrics.localization import frames_near  # noqa: E402
 from lapnav.sim import SimConfig, make_camera, make_scene, render_frame, trajectory  # noqa: E402
 from lapnav.sim.config import MOTIONS  # noqa: E402
 
 PHOTO = {"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2}
 FOUR = tuple(m for m in MOTIONS if m != "loop")      # the paper's zoom_in, zoom_out, follow, random
-DIST, ANGLE = 0.005, 10.0
-
-
-def near(T: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    """Map frames within DIST (m) of pose T with optical axes within ANGLE deg (roll free)."""
-    d = np.linalg.norm(poses[:, :3, 3] - T[:3, 3], axis=1)
-    a = np.degrees(np.arccos(np.clip(poses[:, :3, 2] @ T[:3, 2], -1, 1)))
-    return (d < DIST) & (a < ANGLE)
 
 
 def scenario(seed: int, motion: str, a, cache: Path) -> dict:
@@ -66,7 +59,7 @@ def scenario(seed: int, motion: str, a, cache: Path) -> dict:
             continue
         qc = SimConfig(width=a.width, height=a.height, frames=a.query_frames, motion=qm, seed=seed, **PHOTO)
         qp = trajectory(qc)
-        ok = [i for i in range(len(qp)) if near(qp[i], mposes).any()]
+        ok = [i for i in range(len(qp)) if frames_near(qp[i], mposes).any()]
         total[qm] = len(qp)
         for i in ok:
             qimg.append(render_frame(scene, cam, qp[i], qc, int(i))[0])
@@ -135,7 +128,7 @@ def main() -> int:
                     t = time.perf_counter()
                     idx, _ = r.query(d.describe_one(im), len(r))
                     qms.append((time.perf_counter() - t) * 1000)
-                    ranks.append(int(np.flatnonzero(near(T, sc["map_poses"])[idx])[0]))
+                    ranks.append(int(np.flatnonzero(frames_near(T, sc["map_poses"])[idx])[0]))
                 ranks = np.array(ranks, int)
                 row = rows[name]
                 row["hits"] += int((ranks < 5).sum())

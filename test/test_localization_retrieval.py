@@ -12,17 +12,12 @@ import pytest
 from lapnav.localization import LocalizationConfig
 from lapnav.localization.descriptor import StudentDescriptor
 from lapnav.localization.retrieval import Retriever, rotated_views
+from lapnav.metrics.localization import frames_near
 
 sim = pytest.importorskip("lapnav.sim")
 
 SEED, W, H = 3, 320, 256
 PHOTO = {"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2}
-
-
-def near(T, poses, dist=0.005, ang=10.0):
-    d = np.linalg.norm(poses[:, :3, 3] - T[:3, 3], axis=1)
-    a = np.degrees(np.arccos(np.clip(poses[:, :3, 2] @ T[:3, 2], -1, 1)))
-    return (d < dist) & (a < ang)
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +31,7 @@ def scenario():
     for mo in ("zoom_in", "zoom_out", "follow"):
         qc = sim.SimConfig(width=W, height=H, frames=150, motion=mo, seed=SEED, **PHOTO)
         qp = sim.trajectory(qc)
-        eligible = [i for i in range(len(qp)) if near(qp[i], mposes).any()]
+        eligible = [i for i in range(len(qp)) if frames_near(qp[i], mposes).any()]
         for i in eligible[::2]:
             queries.append((sim.render_frame(scene, cam, qp[i], qc, i)[0], qp[i]))
     return mimg, mposes, queries
@@ -44,7 +39,8 @@ def scenario():
 
 def top5(descriptor, mimg, mposes, queries, rotations):
     r = Retriever(np.stack([descriptor.describe(rotated_views(im, rotations)) for im in mimg]))
-    return np.mean([near(T, mposes)[r.query(descriptor.describe_one(im), 5)[0]].any() for im, T in queries])
+    return np.mean([frames_near(T, mposes)[r.query(descriptor.describe_one(im), 5)[0]].any()
+                    for im, T in queries])
 
 
 def test_spatial_pyramid_retrieval_on_eligible_queries(scenario):

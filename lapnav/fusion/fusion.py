@@ -23,6 +23,7 @@ from ..camera import StereoCamera
 from ..config import config_to_dict
 from ..geometry import inv_T
 from ..mapdir import MapData
+from ..torch_threads import torch_threads
 from . import integrate_numba
 from .association import associate, fuse, remove_unstable
 from .config import FusionConfig
@@ -102,14 +103,8 @@ class Fusion:
         """Track and fuse one frame: depth (H,W) float32 metres (NaN = invalid), image (H,W,3) uint8 RGB (or
         (H,W) mono) rectified left, stamp seconds (strictly increasing)."""
         t0 = time.perf_counter()
-        threads = torch.get_num_threads()
-        if self.device.type == "cpu" and self.cfg.cpu_threads > 0:
-            torch.set_num_threads(self.cfg.cpu_threads)
-        try:
-            with torch.no_grad():
-                return self._process(depth, image, stamp, t0)
-        finally:
-            torch.set_num_threads(threads)
+        with torch_threads(self.cfg.cpu_threads if self.device.type == "cpu" else 0), torch.no_grad():
+            return self._process(depth, image, stamp, t0)
 
     def _process(self, depth: np.ndarray, image: np.ndarray, stamp: float, t0: float) -> TrackResult:
         cfg = self.cfg

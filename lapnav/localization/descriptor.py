@@ -16,6 +16,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ..errors import InputError
+from ..torch_threads import torch_threads
 from .local_features import to_gray
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
@@ -110,16 +111,9 @@ class StudentDescriptor:
     def describe(self, images, batch_size: int = 32) -> np.ndarray:
         images = list(images)
         # one image on a CPU: intra-op threads only add hand-off latency (and contend on a shared machine)
-        threads = torch.get_num_threads()
-        single = self.device.type == "cpu" and len(images) <= 2
-        if single:
-            torch.set_num_threads(1)
-        try:
+        with torch_threads(1 if self.device.type == "cpu" and len(images) <= 2 else 0):
             out = [self.net(self.batch(images[i:i + batch_size]), self.grid).float().cpu().numpy()
                    for i in range(0, len(images), batch_size)]
-        finally:
-            if single:
-                torch.set_num_threads(threads)
         return np.concatenate(out) if out else np.zeros((0, self.dim), np.float32)
 
     def describe_one(self, image: np.ndarray) -> np.ndarray:

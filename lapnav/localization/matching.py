@@ -15,6 +15,8 @@ import cv2
 import numpy as np
 import torch
 
+from ..torch_threads import torch_threads
+
 
 def top2_per_segment(d2: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each row of ``d2`` (Q,M) and each column segment [offsets[s], offsets[s+1]), the column
@@ -42,14 +44,8 @@ def top2_per_segment(d2: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, n
 
 def single_thread_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a @ b.T (float32) on one thread (torch's BLAS; its thread count is restored)."""
-    threads = torch.get_num_threads()
-    if threads != 1:
-        torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         return (torch.from_numpy(np.ascontiguousarray(a)) @ torch.from_numpy(np.ascontiguousarray(b)).T).numpy()
-    finally:
-        if threads != 1:
-            torch.set_num_threads(threads)
 
 
 def squared_norms(desc: np.ndarray) -> np.ndarray:

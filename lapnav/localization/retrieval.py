@@ -5,6 +5,8 @@ import cv2
 import numpy as np
 import torch
 
+from ..torch_threads import torch_threads
+
 
 def rotated_views(image: np.ndarray, rotations: int) -> list[np.ndarray]:
     """The image turned about its centre by k * 360 / rotations degrees (k = 0..rotations-1), borders
@@ -65,12 +67,8 @@ class Retriever:
             cand = np.arange(frames)
             d2 = self._distances(q).reshape(-1, R).min(1)
         else:
-            threads = torch.get_num_threads()
-            torch.set_num_threads(1)         # one core: the scan is memory-bound, threads only contend
-            try:
+            with torch_threads(1):           # one core: the scan is memory-bound, threads only contend
                 dots = torch.mv(self._approx, torch.from_numpy(q).to(torch.bfloat16)).float().numpy()
-            finally:
-                torch.set_num_threads(threads)
             approx = (self._sqnorm - 2 * dots).reshape(-1, R).min(1)
             cand = np.argpartition(approx, m - 1)[:m]
             rows = (cand[:, None] * R + np.arange(R)[None]).reshape(-1)

@@ -3,7 +3,8 @@
 Translation error = distance between the estimated and true camera centres (mm); rotation error = angle of
 R_est⁻¹ R_gt (degrees). ``success_rate`` = share of queries that returned a pose; the mean/median errors are
 over those; ``recall_2mm_1.5deg`` (the paper's recall@(2.0 mm, 1.5°), ablation table) is the share of ALL
-queries with a pose within both thresholds, a failure counting as a miss.
+queries with a pose within both thresholds, a failure counting as a miss. ``frames_near`` is the retrieval
+criterion (a retrieved map frame "near" the query: within 5 mm, optical axes within 10 deg, roll free).
 """
 from __future__ import annotations
 
@@ -17,6 +18,16 @@ def pose_errors(T_est_world, T_gt) -> tuple[float, float]:
     A = np.asarray(T_est_world, dtype=np.float64)
     B = np.asarray(T_gt, dtype=np.float64)
     return float(np.linalg.norm(A[:3, 3] - B[:3, 3])), rotation_angle(A[:3, :3].T @ B[:3, :3])
+
+
+def frames_near(T_query, poses, max_dist: float = 0.005, max_axis_deg: float = 10.0) -> np.ndarray:
+    """(F,) mask of the frames ``poses`` (F,4,4) whose camera centre is within ``max_dist`` (m) of the query
+    pose's and whose optical axis is within ``max_axis_deg`` of its (roll about the axis not counted); all
+    poses in one frame."""
+    T_query, poses = np.asarray(T_query, np.float64), np.asarray(poses, np.float64).reshape(-1, 4, 4)
+    d = np.linalg.norm(poses[:, :3, 3] - T_query[:3, 3], axis=1)
+    a = np.degrees(np.arccos(np.clip(poses[:, :3, 2] @ T_query[:3, 2], -1, 1)))
+    return (d < max_dist) & (a < max_axis_deg)
 
 
 def localization_errors(est, gt, T_world_map=None, trans_mm: float = 2.0, rot_deg: float = 1.5,
