@@ -21,6 +21,7 @@ from lapnav.localization.pnp import solve_pnp, verify_pose
 from lapnav.localization.reference_map import map_from_ground_truth
 from lapnav.localization.retrieval import Retriever
 from lapnav.mapdir import write_map
+from lapnav.metrics.localization import view_overlap
 
 import test_localization_scene as S
 
@@ -81,6 +82,27 @@ def test_retrieval_exact_knn():
                 assert list(idx) == list(np.argsort(full, kind="stable")[:5])
             else:
                 assert np.all(d <= np.sort(full)[:5] + 0.01)
+
+
+def test_view_overlap_of_a_plane():
+    """A camera 50 mm above the plane z = 0, looking down; the overlap of other cameras with its view."""
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 255.5], [0, 0, 1]])
+    down = make_T(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 0.05]))     # optical axis -z
+    u, v = np.meshgrid(np.arange(0, 640, 8) + 0.5, np.arange(0, 512, 8) + 0.5)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
+    pts = (down[:3, :3] @ (rays * 0.05).T).T + down[:3, 3]                     # its view of the plane
+    assert np.allclose(pts[:, 2], 0.0, atol=1e-12)
+    half_width = 0.05 * 320 / 500.0                                             # metres seen right of centre
+    cams = [down,
+            make_T(down[:3, :3], down[:3, 3] + [0, 0, 0.05]),                  # twice as far: sees all of it
+            make_T(down[:3, :3], down[:3, 3] + [half_width, 0, 0]),            # half a view sideways
+            make_T(down[:3, :3], down[:3, 3] + [4 * half_width, 0, 0]),        # two views sideways
+            make_T(np.diag([1.0, 1.0, 1.0]), down[:3, 3])]                      # looking away from the plane
+    ov = view_overlap(np.vstack([pts, [[np.nan] * 3]]), np.stack(cams), K, 640, 512)
+    assert ov[0] == 1.0 and ov[1] == 1.0
+    assert abs(ov[2] - 0.5) < 0.02             # shifted by half the view: the half on its side stays in view
+    assert ov[3] == 0.0 and ov[4] == 0.0
+    assert view_overlap(np.zeros((0, 3)), np.stack(cams), K, 640, 512).tolist() == [0.0] * 5
 
 
 def test_pnp_recovers_pose_with_outliers():

@@ -4,7 +4,8 @@ Translation error = distance between the estimated and true camera centres (mm);
 R_est⁻¹ R_gt (degrees). ``success_rate`` = share of queries that returned a pose; the mean/median errors are
 over those; ``recall_2mm_1.5deg`` (the paper's recall@(2.0 mm, 1.5°), ablation table) is the share of ALL
 queries with a pose within both thresholds, a failure counting as a miss. ``frames_near`` is the retrieval
-criterion (a retrieved map frame "near" the query: within 5 mm, optical axes within 10 deg, roll free).
+criterion (a retrieved map frame "near" the query: within 5 mm, optical axes within 10 deg, roll free);
+``view_overlap`` the content criterion (the share of the surface the query sees that a map frame also has in view).
 """
 from __future__ import annotations
 
@@ -28,6 +29,26 @@ def frames_near(T_query, poses, max_dist: float = 0.005, max_axis_deg: float = 1
     d = np.linalg.norm(poses[:, :3, 3] - T_query[:3, 3], axis=1)
     a = np.degrees(np.arccos(np.clip(poses[:, :3, 2] @ T_query[:3, 2], -1, 1)))
     return (d < max_dist) & (a < max_axis_deg)
+
+
+def view_overlap(points_world, poses, K, width: int, height: int) -> np.ndarray:
+    """(F,) share of the surface points ``points_world`` (P,3) -- a sample of what the query sees, e.g. its
+    depth map back-projected -- that fall inside the image of each camera ``poses`` (F,4,4 T_world_cam, pinhole
+    ``K``, ``width`` x ``height``) in front of it. A frame farther back along the same axis contains the whole
+    view (overlap 1, at a smaller scale); occlusion by the surface itself is not modelled."""
+    X = np.asarray(points_world, np.float64).reshape(-1, 3)
+    X = X[np.all(np.isfinite(X), axis=1)]
+    poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+    if len(X) == 0:
+        return np.zeros(len(poses))
+    R, t = poses[:, :3, :3], poses[:, :3, 3]
+    Xc = np.einsum("fji,fpj->fpi", R, X[None] - t[:, None])        # R^T (X - t): points in each camera
+    z = Xc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * Xc[..., 0] / z + K[0, 2]
+        v = K[1, 1] * Xc[..., 1] / z + K[1, 2]
+    inside = (z > 0) & (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
+    return inside.mean(axis=1)
 
 
 def localization_errors(est, gt, T_world_map=None, trans_mm: float = 2.0, rot_deg: float = 1.5,
