@@ -2,7 +2,8 @@
 
 Protocol (as bench/bench_retrieval.py, smaller): a map from one motion (random), queries from the other three
 motions with photometric changes, scored over the queries whose map HAS a frame within 5 mm with its optical axis
-within 10 deg ("eligible"; the flights cross the same tissue along different paths, so most queries have none).
+within 10 deg ("eligible"; the flights cross the same tissue along different paths, so most queries have none),
+and over every 10th query by what the retrieved frames see (half of the query's view or more, ``view_overlap``).
 """
 from __future__ import annotations
 
@@ -12,9 +13,11 @@ import pytest
 from lapnav.localization import LocalizationConfig
 from lapnav.localization.descriptor import StudentDescriptor
 from lapnav.localization.retrieval import Retriever, rotated_views
-from lapnav.metrics.localization import frames_near
+from lapnav.localization.classical import TinyImage
+from lapnav.metrics.localization import frames_near, view_overlap
 
 sim = pytest.importorskip("lapnav.sim")
+from lapnav.sim.render import cast_image  # noqa: E402
 
 SEED, W, H = 3, 320, 256
 PHOTO = {"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2}
@@ -27,14 +30,19 @@ def scenario():
     cam, poses = sim.make_camera(cfg), sim.trajectory(cfg)
     mposes = poses[::2]
     mimg = [sim.render_frame(scene, cam, p, cfg, 2 * i)[0] for i, p in enumerate(mposes)]
-    queries = []
+    queries, spread = [], []
+    Ks = cam.K.copy()
+    Ks[:2] *= 40 / W                                 # the query's view sampled at 40 x 32 points on the surface
     for mo in ("zoom_in", "zoom_out", "follow"):
         qc = sim.SimConfig(width=W, height=H, frames=150, motion=mo, seed=SEED, **PHOTO)
         qp = sim.trajectory(qc)
         eligible = [i for i in range(len(qp)) if frames_near(qp[i], mposes).any()]
         for i in eligible[::2]:
             queries.append((sim.render_frame(scene, cam, qp[i], qc, i)[0], qp[i]))
-    return mimg, mposes, queries
+        for i in range(0, len(qp), 10):
+            spread.append((sim.render_frame(scene, cam, qp[i], qc, i)[0],
+                           view_overlap(cast_image(scene, Ks, qp[i], 40, 32)[1], mposes, cam.K, W, H)))
+    return mimg, mposes, queries, spread
 
 
 def top5(descriptor, mimg, mposes, queries, rotations):
@@ -44,13 +52,29 @@ def top5(descriptor, mimg, mposes, queries, rotations):
 
 
 def test_spatial_pyramid_retrieval_on_eligible_queries(scenario):
-    mimg, mposes, queries = scenario
+    mimg, mposes, queries, _ = scenario
     cfg = LocalizationConfig()
     assert len(queries) >= 20
     grid = top5(StudentDescriptor.load(grid=cfg.retrieval_grid), mimg, mposes, queries, cfg.retrieval_rotations)
     whole = top5(StudentDescriptor.load(), mimg, mposes, queries, cfg.retrieval_rotations)
     print(f"eligible queries {len(queries)}: top-5 grid {grid:.3f}, whole image {whole:.3f}")
     assert grid >= 0.8 and grid > whole, (grid, whole)    # measured 0.886 vs 0.682
+
+
+def test_retrieved_frames_share_the_query_view(scenario):
+    """Every 10th query of the other flights (most have no map frame within 5 mm) whose view the map covers (a
+    map frame sees at least half of it): the top-5 holds such a frame."""
+    mimg, _, _, spread = scenario
+    cfg = LocalizationConfig()
+    covered = [(im, ov) for im, ov in spread if ov.max() >= 0.5]
+    assert len(covered) >= 30, (len(covered), len(spread))
+    spread = covered
+    out = {}
+    for name, d in (("grid", StudentDescriptor.load(grid=cfg.retrieval_grid)), ("tiny", TinyImage())):
+        r = Retriever(np.stack([d.describe(rotated_views(im, cfg.retrieval_rotations)) for im in mimg]))
+        out[name] = np.mean([ov[r.query(d.describe_one(im), 5)[0]].max() >= 0.5 for im, ov in spread])
+    print(f"{len(spread)} queries: top-5 sees >= 50 % of the view: {out}")
+    assert out["grid"] >= 0.8 and out["grid"] > out["tiny"], out    # measured 0.864 vs 0.773 (44 queries)
 
 
 def test_pyramid_descriptor_shape_norm_and_layout():
