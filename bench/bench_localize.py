@@ -52,21 +52,22 @@ def render(seed, motion, n, pick, photo, width, height):
         yield StereoFrame(i / cfg.fps, left, None, poses[i], depth, int(i))
 
 
-def sequences(seed, frames, queries, width, height):
+def sequences(seed, frames, queries, width, height, map_motion="loop"):
     """(source, camera, map frames (generator), query frames) from lapnav.sim: the map along a ``frames``-long
-    loop, queries spread along 150-frame zoom_in / zoom_out / follow / random flights with photometric changes."""
+    ``map_motion`` flight, queries spread along 150-frame flights of the other motions among zoom_in / zoom_out /
+    follow / random, with photometric changes."""
     from lapnav.sim import SimConfig, make_camera
     cam = make_camera(SimConfig(width=width, height=height, frames=2, seed=seed))
-    q = [f for mo in ("zoom_in", "zoom_out", "follow", "random")
+    q = [f for mo in ("zoom_in", "zoom_out", "follow", "random") if mo != map_motion
          for f in render(seed, mo, 150, np.linspace(0, 149, queries).round().astype(int), True, width, height)]
-    return "lapnav.sim", cam, render(seed, "loop", frames, range(frames), False, width, height), q
+    return "lapnav.sim", cam, render(seed, map_motion, frames, range(frames), False, width, height), q
 
 
-def held_back(seed, frames, count, stride, width, height):
-    """``count`` frames of the map's own loop flight that are NOT among its every-``stride``-th frames (the paper's
+def held_back(seed, frames, count, stride, width, height, map_motion="loop"):
+    """``count`` frames of the map's own flight that are NOT among its every-``stride``-th frames (the paper's
     protocol: held-back frames of the mapped sequence), with photometric changes."""
     pick = [i for i in np.linspace(0, frames - 1, count * 2).round().astype(int) if i % stride][:count]
-    return list(render(seed, "loop", frames, pick, True, width, height))
+    return list(render(seed, map_motion, frames, pick, True, width, height))
 
 
 def fusion_map(cam, frames):
@@ -149,6 +150,9 @@ def main() -> int:
     ap.add_argument("--map", choices=("gt", "fusion"), default="gt",
                     help="map from ground-truth poses + depth (every frame a keyframe), or lapnav's Fusion "
                          "(estimated poses, fed the simulator's depth; its own keyframe selection)")
+    ap.add_argument("--map-motion", default="loop", choices=("loop", "zoom_in", "zoom_out", "follow", "random"),
+                    help="motion type of the map's flight; queries come from the other ones of zoom_in / zoom_out "
+                         "/ follow / random")
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=512)
     ap.add_argument("--seed", type=int, default=7)
@@ -163,7 +167,7 @@ def main() -> int:
     out = Path(a.output)
     out.mkdir(parents=True, exist_ok=True)
     t = time.time()
-    source, cam, mframes, qframes = sequences(a.seed, a.frames, a.queries, a.width, a.height)
+    source, cam, mframes, qframes = sequences(a.seed, a.frames, a.queries, a.width, a.height, a.map_motion)
     m = map_from_ground_truth(cam, mframes, stride=4, voxel=0.0005) if a.map == "gt" else fusion_map(cam, mframes)
     print(f"rendered {len(m.keyframes)} map + {len(qframes)} query frames from {source} ({time.time() - t:.0f} s)",
           flush=True)
@@ -214,10 +218,11 @@ def main() -> int:
     # retrieval table: every a.table_stride-th map frame (the dense-SIFT teacher is slow), its own queries
     sets = {}
     if a.table_queries:
-        sets["other flights"] = sequences(a.seed, a.frames, a.table_queries, a.width, a.height)[3]
+        sets["other flights"] = sequences(a.seed, a.frames, a.table_queries, a.width, a.height, a.map_motion)[3]
     if a.table_held_back:
         sets["held-back frames of the map flight"] = held_back(a.seed, a.frames, a.table_held_back,
-                                                               a.table_stride, a.width, a.height)
+                                                               a.table_stride, a.width, a.height,
+                                                               a.map_motion)
     if sets:
         result["retrieval"] = retrieval_table([k.image for k in m.keyframes], loc.db.poses, T_map_world, sets,
                                               loc.descriptor, cfg.retrieval_rotations, a.table_stride)
