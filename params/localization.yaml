@@ -35,7 +35,7 @@ localization_node:
     max_reprojection_px: 1.5      # px: RMS reprojection error of the inliers after LM refinement; default 1.5
     max_position_std: 0.001       # m: largest 1-sigma camera-centre uncertainty of the PnP pose (2 sigma = the 2 mm recall tolerance; 1.5 mm let a 2.9 mm error pass); default 0.001
     max_rotation_std_deg: 0.75    # deg: largest 1-sigma rotation uncertainty of the PnP pose (2 sigma = 1.5 deg); default 0.75
-    max_pose_distance: 1.0        # scene depths (median keypoint depth of the frame): the pose must lie this close to a frame of its cluster ...; default 1.0
+    max_pose_distance: 1.5        # scene depths (median keypoint depth of the frame): the pose must lie this close to a frame of its cluster (1.0 rejected a right pose 1.05 depths in front of a zoomed-out map frame) ...; default 1.5
     max_pose_angle_deg: 45.0      # deg: ... with optical axes at most this far apart; default 45.0
     # --- node (lapnav.node_params.LocalizationNodeConfig) ---
     map_dir: "map"             # map directory to serve (fusion_node / lapnav run-bag output) (default "map")

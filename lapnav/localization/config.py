@@ -41,7 +41,7 @@ class LocalizationConfig:
     max_position_std: float = 0.001      # m: 1-sigma camera-centre uncertainty of the PnP solution (2 sigma =
                                          # the 2 mm recall tolerance; 1.5 mm let a 2.9 mm error through)
     max_rotation_std_deg: float = 0.75   # deg: 1-sigma rotation uncertainty (2 sigma = the 1.5 deg tolerance)
-    max_pose_distance: float = 1.0       # the pose must lie within this many scene depths of a cluster frame ...
+    max_pose_distance: float = 1.5       # the pose must lie within this many scene depths of a cluster frame ...
     max_pose_angle_deg: float = 45.0     # deg: ... with optical axes at most this far apart
 
     def __post_init__(self):
