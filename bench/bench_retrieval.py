@@ -44,28 +44,22 @@ from lapnav.localization.classical import DenseSiftVLAD, TinyImage  # noqa: E402
 from lapnav.localization.descriptor import DEFAULT_WEIGHTS, StudentDescriptor  # noqa: E402
 from lapnav.localization.retrieval import Retriever, rotated_views  # noqa: E402
 from lapnav.metrics.localization import frames_near, view_overlap  # noqa: E402
-from lapnav.sim import SimConfig, make_camera, make_scene, render_frame, trajectory  # noqa: E402
+from lapnav.sim import SimConfig, make_camera, make_scene, render_frame, trajectory, view_samples  # noqa: E402
 from lapnav.sim.config import MOTIONS  # noqa: E402
-from lapnav.sim.render import cast_image  # noqa: E402
 
-SURFACE_SAMPLE = (40, 32)                            # query view sampled for view_overlap
 PHOTO = {"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2}
-FOUR = tuple(m for m in MOTIONS if m != "loop")
-ORACLE = "oracle: ranked by the true symmetric view overlap (no descriptor; best a 'same view' ranking does)"      # the paper's zoom_in, zoom_out, follow, random
+FOUR = tuple(m for m in MOTIONS if m != "loop")      # the paper's zoom_in, zoom_out, follow, random
+ORACLE = "oracle: ranked by the true symmetric view overlap (no descriptor; best a 'same view' ranking does)"
 
 
 def flight(seed: int, motion: str, a, cache: Path) -> dict:
     """One motion type of scene ``seed`` (cached npz): its map frames (every ``map_stride``-th of a ``frames``-long
     flight, clean) and its query flight (``query_frames`` long, photometric changes), with a 40 x 32 sample of
-    the surface each query sees (world points, for the view-overlap criterion)."""
+    the surface each map frame and query sees (world points, for the view-overlap criterion and the oracle)."""
     path = cache / f"s{seed}_{motion}_{a.frames}_{a.map_stride}_{a.query_frames}_{a.width}x{a.height}_v2.npz"
     if path.is_file():
         z = np.load(path)
-        out = {k: z[k] for k in z.files}
-        if "map_points" not in out:          # caches written before the oracle row
-            out["map_points"] = surface_samples(make_scene(seed), out["K"], out["map_poses"], a.width)
-            save(path, out)
-        return out
+        return {k: z[k] for k in z.files}
     scene = make_scene(seed)
     cfg = SimConfig(width=a.width, height=a.height, frames=a.frames, motion=motion, seed=seed)
     cam, poses = make_camera(cfg), trajectory(cfg)
@@ -76,24 +70,13 @@ def flight(seed: int, motion: str, a, cache: Path) -> dict:
            "map_poses": poses[pick], "K": cam.K,
            "q_images": np.stack([render_frame(scene, cam, qp[i], qc, int(i))[0] for i in range(len(qp))]),
            "q_poses": qp,
-           "q_points": surface_samples(scene, cam.K, qp, a.width)}
-    out["map_points"] = surface_samples(scene, cam.K, out["map_poses"], a.width)
-    save(path, out)
-    return out
-
-
-def surface_samples(scene, K, poses, width: int) -> np.ndarray:
-    """(N, 40*32, 3) world points of the surface each camera sees, on a 40 x 32 grid of its image."""
-    Ks = np.array(K, float)
-    Ks[:2] *= SURFACE_SAMPLE[0] / width
-    return np.stack([cast_image(scene, Ks, T, *SURFACE_SAMPLE)[1] for T in poses])
-
-
-def save(path: Path, arrays: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
+           "q_points": view_samples(scene, cam.K, qp, a.width),
+           "map_points": view_samples(scene, cam.K, poses[pick], a.width)}
+    cache.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
+    np.savez_compressed(tmp, **out)
     tmp.replace(path)
+    return out
 
 
 def methods(names: list[str], grid: int) -> dict:
@@ -154,11 +137,10 @@ def main() -> int:
             print(f"seed {seed} map {motion}: {len(mp['map_poses'])} map frames, {len(q_poses)} queries, "
                   f"{int(eligible.sum())} with a frame within 5 mm / 10 deg, {int(coverable.sum())} with a frame "
                   f"seeing >= {a.overlap:.0%} of their view", flush=True)
-            # oracle: map frames ranked by the TRUE symmetric view overlap (what both frames see of each other)
-            back = np.stack([view_overlap(P, q_poses, mp["K"], a.width, a.height) for P in mp["map_points"]])
-            oracle = np.minimum(overlap, back.T)
-            rankers = {name: d for name, d in meth.items()}
-            if a.oracle:
+            rankers = dict(meth)
+            if a.oracle:   # map frames ranked by the TRUE symmetric view overlap (what both see of each other)
+                back = np.stack([view_overlap(P, q_poses, mp["K"], a.width, a.height) for P in mp["map_points"]])
+                oracle = np.minimum(overlap, back.T)
                 rankers[ORACLE] = None
             for name, d in rankers.items():
                 t = time.perf_counter()

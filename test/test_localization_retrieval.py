@@ -17,7 +17,6 @@ from lapnav.localization.classical import TinyImage
 from lapnav.metrics.localization import frames_near, view_overlap
 
 sim = pytest.importorskip("lapnav.sim")
-from lapnav.sim.render import cast_image  # noqa: E402
 
 SEED, W, H = 3, 320, 256
 PHOTO = {"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2}
@@ -31,8 +30,6 @@ def scenario():
     mposes = poses[::2]
     mimg = [sim.render_frame(scene, cam, p, cfg, 2 * i)[0] for i, p in enumerate(mposes)]
     queries, spread = [], []
-    Ks = cam.K.copy()
-    Ks[:2] *= 40 / W                                 # the query's view sampled at 40 x 32 points on the surface
     for mo in ("zoom_in", "zoom_out", "follow"):
         qc = sim.SimConfig(width=W, height=H, frames=150, motion=mo, seed=SEED, **PHOTO)
         qp = sim.trajectory(qc)
@@ -41,7 +38,7 @@ def scenario():
             queries.append((sim.render_frame(scene, cam, qp[i], qc, i)[0], qp[i]))
         for i in range(0, len(qp), 10):
             spread.append((sim.render_frame(scene, cam, qp[i], qc, i)[0],
-                           view_overlap(cast_image(scene, Ks, qp[i], 40, 32)[1], mposes, cam.K, W, H)))
+                           view_overlap(sim.view_samples(scene, cam.K, qp[i], W)[0], mposes, cam.K, W, H)))
     return mimg, mposes, queries, spread
 
 

@@ -278,6 +278,15 @@ def cast_image(scene: TissueScene, K: np.ndarray, T_world_cam: np.ndarray, width
     return depth, pts
 
 
+def view_samples(scene: TissueScene, K: np.ndarray, poses, width: int, grid=(40, 32)) -> np.ndarray:
+    """(N, gw*gh, 3) world points of the surface each camera ``poses`` (N,4,4) sees, cast on a ``grid`` = (gw, gh)
+    of its ``width``-px-wide image (NaN where a ray misses): what a view shows, for
+    ``lapnav.metrics.localization.view_overlap``."""
+    Ks = np.array(K, float)
+    Ks[:2] *= grid[0] / width
+    return np.stack([cast_image(scene, Ks, T, *grid)[1] for T in np.asarray(poses).reshape(-1, 4, 4)])
+
+
 def _image_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
     K = np.asarray(K, float)
     return _image_rays_cached(int(width), int(height), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
