@@ -12,18 +12,24 @@ class FusionNodeConfig:
     autosave_period: float = 30.0         # s; 0 disables autosave
     surfels_period: float = 2.0           # s between /lapnav/surfels clouds; 0 disables
     surfels_min_confidence: float = 0.0   # publish only surfels at least this confident (0 = all)
+    path_period: float = 0.5              # s: /lapnav/path (the whole trajectory) is published at most this often
     sync_slop: float = 0.0                # s: max stamp difference between depth and image
+    sync_window: float = 2.0              # s: an image waits this long (stamp time) for its depth, however late
+    diagnostics_period: float = 1.0       # s between /diagnostics messages; 0 disables
 
 
 @dataclass
 class LocalizationNodeConfig:
     map_dir: str = "map"                  # map directory written by fusion_node / lapnav run-bag
+    diagnostics_period: float = 1.0       # s between /diagnostics messages; 0 disables
 
 
 @dataclass
 class StereoNodeConfig:
     """rectify_node and depth_node: pairing of the left and right messages."""
     sync_slop: float = 0.0                # s: max stamp difference of a left/right pair (0 = equal stamps)
+    sync_window: float = 1.0              # s: a left (right) image waits this long (stamp time) for its partner
+    diagnostics_period: float = 1.0       # s between /diagnostics messages; 0 disables
 
 
 NODE_PARAMS = {"rectify_node": StereoNodeConfig, "depth_node": StereoNodeConfig, "fusion_node": FusionNodeConfig,

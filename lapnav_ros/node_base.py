@@ -1,5 +1,6 @@
 """What every lapnav node shares: typed config from ROS parameters, drop-with-a-reason logging, a guarded
-callback wrapper (bad input never kills a node) and a main() that creates and releases resources explicitly."""
+callback wrapper (bad input never kills a node), newest-input workers with counted drops, /diagnostics, and a
+main() that creates and releases resources explicitly."""
 from __future__ import annotations
 
 import dataclasses
@@ -14,6 +15,9 @@ from rclpy.node import Node
 from rcl_interfaces.msg import ParameterDescriptor
 
 from lapnav.errors import LapnavError
+
+from .diagnostics import NodeStats, status_values
+from .newest import NewestWorker
 
 C = TypeVar("C")
 
@@ -30,6 +34,72 @@ class LapnavNode(Node):
         super().__init__(name)
         self._drop_counts: dict[str, int] = {}
         self.dropped = 0
+        self.stats = NodeStats()
+        self._workers: list[NewestWorker] = []
+        self._stale_logged = (time.monotonic(), 0)
+        self._pub_diag = None
+
+    # ------------------------------------------------------------------ newest-input work and diagnostics
+    def newest_worker(self, what: str, fn: Callable) -> NewestWorker:
+        """A worker thread running ``fn`` (guarded) on the newest submitted input; replaced inputs are counted
+        as stale drops and logged at a throttled rate."""
+        w = NewestWorker(self.guarded(what, fn), name=f"{self.get_name()}-{what}",
+                         on_stale=lambda: self._stale(what), on_done=self.stats.processed)
+        self._workers.append(w)
+        return w
+
+    def _stale(self, what: str) -> None:
+        self.stats.dropped("stale")
+        t0, n0 = self._stale_logged
+        now = time.monotonic()
+        if now - t0 >= 10.0:
+            n = self.stats.drops["stale"]
+            self.get_logger().info(f"dropped {n - n0} stale {what}s in the last {now - t0:.0f} s (the stage works "
+                                   f"on the newest input; {n} in all)")
+            self._stale_logged = (now, n)
+
+    def count_input(self, topic: str, fn: Callable) -> Callable:
+        """A subscription callback that counts the message on ``topic`` before handing it to ``fn``."""
+        def cb(msg):
+            self.stats.received(topic)
+            fn(msg)
+        return cb
+
+    def synced_input(self, sync, i: int, topic: str) -> Callable:
+        """Subscription callback feeding input ``i`` of a StampSynchronizer: counts the message, and counts
+        (and logs, throttled) the messages the synchroniser discarded without a partner."""
+        def cb(msg):
+            self.stats.received(topic)
+            before = sync.dropped
+            sync.add(i, msg)
+            n = sync.dropped - before
+            if n > 0:
+                self.stats.dropped("unmatched", n)
+                total = self.stats.drops["unmatched"]
+                if total <= n or total // 100 != (total - n) // 100:
+                    self.get_logger().info(f"{total} message(s) dropped without a partner of the same stamp "
+                                           f"so far (latest on {topic})")
+        return cb
+
+    def start_diagnostics(self, period: float) -> None:
+        """Publish /diagnostics (DiagnosticArray) every ``period`` s (0 = never)."""
+        if period <= 0:
+            return
+        from diagnostic_msgs.msg import DiagnosticArray
+        from lapnav_ros.qos import RELIABLE_QOS
+        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", RELIABLE_QOS)
+        self.create_timer(period, self.guarded("diagnostics", self.publish_diagnostics))
+
+    def publish_diagnostics(self) -> None:
+        from msg_adapters.diagnostics import make_diagnostics
+        snap = self.stats.snapshot()
+        msg = make_diagnostics(self.get_clock().now().to_msg(), f"lapnav/{self.get_name()}", self.get_name(),
+                               snap["level"], snap["state"], status_values(snap))
+        self._pub_diag.publish(msg)
+
+    def stop_workers(self) -> None:
+        for w in self._workers:
+            w.stop()
 
     def declare_config(self, cls: type[C], prefix: str = "") -> C:
         """Declare one ROS parameter per dataclass field (the field default is the parameter default) and
@@ -49,6 +119,7 @@ class LapnavNode(Node):
     def drop(self, what: str, reason: str) -> None:
         """Log (throttled per reason) that a message was dropped and why."""
         self.dropped += 1
+        self.stats.dropped("invalid")
         key = f"{what}: {reason}"
         n = self._drop_counts.get(key, 0) + 1
         self._drop_counts[key] = n
@@ -94,6 +165,9 @@ def run_node(factory: Callable[[], Node], args=None) -> int:
         return 2
     finally:
         if node is not None:
+            stop_workers = getattr(node, "stop_workers", None)
+            if stop_workers:
+                stop_workers()
             close = getattr(node, "close", None)
             if close:
                 try:

@@ -21,14 +21,18 @@ def header_stamp_ns(msg) -> int:
 
 class StampSynchronizer:
     def __init__(self, n_inputs: int, slop: float = 0.0, queue: int = 5, callback: Callable | None = None,
-                 stamp_ns: Callable[[object], int] = header_stamp_ns):
+                 stamp_ns: Callable[[object], int] = header_stamp_ns, window: float | None = None):
         if n_inputs < 1:
             raise ValueError(f"StampSynchronizer needs at least one input, got {n_inputs}")
         if queue < 1:
             raise ValueError(f"StampSynchronizer queue must be >= 1, got {queue}")
         if not slop >= 0:
             raise ValueError(f"StampSynchronizer slop must be >= 0 s, got {slop}")
+        if window is not None and not window > 0:
+            raise ValueError(f"StampSynchronizer window must be > 0 s, got {window}")
         self.n = int(n_inputs)
+        self.window_ns = None if window is None else int(round(float(window) * 1e9))
+        self._newest_ns: int | None = None
         self.slop_ns = int(round(float(slop) * 1e9))
         self.queue = int(queue)
         self.callback = callback
@@ -49,12 +53,34 @@ class StampSynchronizer:
                 q.popleft()
                 self.dropped += 1
             q.append((t, msg))
+            self._queue_of_last, self._last = i, (t, msg)
+            self._expire(t)
             match = self._match(i, t)
             if match is not None:
                 self._consume(match)
                 self.delivered += 1
         if match is not None and self.callback is not None:
             self.callback(*[m for _t, m in match])
+
+    def _expire(self, t: int) -> None:
+        """Drop messages more than the window older than the newest stamp seen."""
+        if self.window_ns is None:
+            return
+        if self._newest_ns is not None and t < self._newest_ns - self.window_ns:
+            # the stamps jumped back by more than the window (a new recording, a restarted clock): start afresh
+            for q in self._queues:
+                self.dropped += len(q)
+                q.clear()
+            self._queues[self._queue_of_last].append(self._last)
+            self.dropped -= 1
+            self._newest_ns = t
+        if self._newest_ns is None or t > self._newest_ns:
+            self._newest_ns = t
+        limit = self._newest_ns - self.window_ns
+        for q in self._queues:
+            while q and q[0][0] < limit:
+                q.popleft()
+                self.dropped += 1
 
     def _match(self, i: int, t: int):
         """The set around the new message's stamp ``t``: in each other input the message closest to ``t``;

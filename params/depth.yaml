@@ -31,3 +31,5 @@ depth_node:
     hsm_input_scale: 1.0       # images resized by this before the network, disparity rescaled back (default 1.0)
     # --- node (lapnav.node_params.StereoNodeConfig) ---
     sync_slop: 0.0             # s: max stamp difference of a left/right pair, 0 = equal stamps (default 0.0)
+    sync_window: 1.0           # s (stamp time): a left (right) image waits this long for its partner (default 1.0)
+    diagnostics_period: 1.0    # s between /diagnostics messages, 0 = off (default 1.0)

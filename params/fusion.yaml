@@ -46,3 +46,6 @@ fusion_node:
     surfels_period: 2.0            # s between /lapnav/surfels clouds (only while subscribed), 0 = off (default 2.0)
     surfels_min_confidence: 0.0    # publish only surfels at least this confident, 0 = all (default 0.0)
     sync_slop: 0.0                 # s: max stamp difference between depth and image, 0 = equal (default 0.0)
+    sync_window: 2.0               # s (stamp time): an image waits this long for its depth, however late (default 2.0)
+    path_period: 0.5               # s: /lapnav/path (the whole trajectory) is published at most this often (default 0.5)
+    diagnostics_period: 1.0        # s between /diagnostics messages, 0 = off (default 1.0)

@@ -39,3 +39,4 @@ localization_node:
     max_pose_angle_deg: 45.0      # deg: ... with optical axes at most this far apart; default 45.0
     # --- node (lapnav.node_params.LocalizationNodeConfig) ---
     map_dir: "map"             # map directory to serve (fusion_node / lapnav run-bag output) (default "map")
+    diagnostics_period: 1.0    # s between /diagnostics messages, 0 = off (default 1.0)

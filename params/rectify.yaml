@@ -5,3 +5,5 @@ rectify_node:
     cache_size: 4           # number of calibrations whose remap tables are kept in memory (default 4)
     # --- node (lapnav.node_params.StereoNodeConfig) ---
     sync_slop: 0.0          # s: max stamp difference of a left/right pair, 0 = equal stamps (default 0.0)
+    sync_window: 1.0        # s (stamp time): a left (right) image waits this long for its partner (default 1.0)
+    diagnostics_period: 1.0 # s between /diagnostics messages, 0 = off (default 1.0)

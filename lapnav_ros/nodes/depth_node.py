@@ -1,7 +1,9 @@
 """depth_node: rectified stereo pair + camera_info -> /stereo/disparity (DisparityImage), /stereo/depth
 (32FC1 metres, NaN invalid, REP 118) and /stereo/points2 (only while someone subscribes).
 
-Backend and depth range come from params/depth.yaml (lapnav.stereo.config.DepthConfig).
+Backend and depth range come from params/depth.yaml (lapnav.stereo.config.DepthConfig). The subscription
+callbacks only pair left and right by stamp; a worker thread computes depth for the newest complete pair, and a
+pair that a newer one overtook while the stage was busy is dropped (counted on /diagnostics).
 """
 from __future__ import annotations
 
@@ -11,31 +13,36 @@ from stereo_msgs.msg import DisparityImage
 
 import msg_adapters as ma
 from lapnav.geometry import backproject
+from lapnav.node_params import StereoNodeConfig
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
+from lapnav_ros.diagnostics import OK
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
 
 from .camera_cache import CameraInfoCache
-from lapnav.node_params import StereoNodeConfig
 
 
 class DepthNode(LapnavNode):
     def __init__(self):
         super().__init__("depth_node")
         self.cfg = self.declare_config(DepthConfig)
-        self.sync_slop = self.declare_config(StereoNodeConfig).sync_slop
+        self.node_cfg = self.declare_config(StereoNodeConfig)
         self.estimator = DepthEstimator(self.cfg)
         self.cams = CameraInfoCache(need_right=True)
         self.pub_disp = self.create_publisher(DisparityImage, "/stereo/disparity", RELIABLE_QOS)
         self.pub_depth = self.create_publisher(Image, "/stereo/depth", SENSOR_QOS)
         self.pub_points = self.create_publisher(PointCloud2, "/stereo/points2", SENSOR_QOS)
-        self.sync = StampSynchronizer(2, slop=self.sync_slop, queue=3, callback=self.guarded("stereo pair", self.on_pair))
-        self.create_subscription(Image, "/stereo/left/image_rect", lambda m: self.sync.add(0, m), SENSOR_QOS)
-        self.create_subscription(Image, "/stereo/right/image_rect", lambda m: self.sync.add(1, m), SENSOR_QOS)
+        self.worker = self.newest_worker("stereo pair", self.on_pair)
+        self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=8, window=self.node_cfg.sync_window,
+                                      callback=self.worker.submit)
+        for i, side in enumerate(("left", "right")):
+            topic = f"/stereo/{side}/image_rect"
+            self.create_subscription(Image, topic, self.synced_input(self.sync, i, topic), SENSOR_QOS)
         self.create_subscription(CameraInfo, "/stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
         self.create_subscription(CameraInfo, "/stereo/right/camera_info", self.cams.set_right, SENSOR_QOS)
+        self.start_diagnostics(self.node_cfg.diagnostics_period)
         self.get_logger().info(f"depth_node ready (backend={self.cfg.backend}, device={self.cfg.device})")
 
     def on_pair(self, left_msg: Image, right_msg: Image) -> None:
@@ -51,9 +58,10 @@ class DepthNode(LapnavNode):
         left, right = ma.image_to_pixels(left_msg), ma.image_to_pixels(right_msg)
         res = self.estimator.compute(left, right, cam)
         stamp, frame = left_msg.header.stamp, left_msg.header.frame_id or "left_camera_optical_frame"
-        self.pub_depth.publish(ma.array_to_image(res.depth.astype(np.float32), "32FC1", stamp, frame))
+        self.pub_depth.publish(ma.array_to_image(res.depth.astype(np.float32, copy=False), "32FC1", stamp, frame))
         self.pub_disp.publish(ma.array_to_disparity(res.disparity, cam.fx, cam.baseline, res.d_min, res.d_max,
                                                     stamp, frame))
+        self.stats.set_state(OK, f"depth {self.cfg.backend}")
         if self.pub_points.get_subscription_count() > 0:
             pts = backproject(res.depth, cam.K)
             ok = np.isfinite(pts[..., 2])

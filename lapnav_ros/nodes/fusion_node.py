@@ -3,9 +3,16 @@
 Publishes /lapnav/pose (PoseStamped, left optical in `map`), /lapnav/path, /lapnav/surfels (throttled);
 serves /lapnav/save_map and /lapnav/reset (std_srvs/Trigger); autosaves the map directory periodically
 (written atomically: a killed node leaves the last saved map readable).
+
+Live operation: a depth map is matched to its rectified image by stamp within ``sync_window`` seconds, however
+late the depth comes; a worker thread fuses the newest matched frame and a frame overtaken while fusion was busy
+is dropped (counted on /diagnostics, where the tracking state is reported too). While tracking is lost no pose
+is published.
 """
 from __future__ import annotations
 
+import threading
+import time
 from pathlib import Path
 
 from nav_msgs.msg import Path as PathMsg
@@ -16,12 +23,13 @@ from std_srvs.srv import Trigger
 import msg_adapters as ma
 from lapnav.fusion import Fusion, FusionConfig
 from lapnav.mapdir import write_map
+from lapnav.node_params import FusionNodeConfig
+from lapnav_ros.diagnostics import OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
 
 from .camera_cache import CameraInfoCache
-from lapnav.node_params import FusionNodeConfig
 
 
 class FusionNode(LapnavNode):
@@ -31,16 +39,20 @@ class FusionNode(LapnavNode):
         self.node_cfg = self.declare_config(FusionNodeConfig)
         self.cams = CameraInfoCache(need_right=False)
         self.fusion: Fusion | None = None
+        self._lock = threading.Lock()      # the worker fuses while services/timers read or reset the map
         self._cam_version = -1
+        self._last_stamp = None
+        self._t_path = 0.0
         self.path = PathMsg()
         self.path.header.frame_id = "map"
         self.pub_pose = self.create_publisher(PoseStamped, "/lapnav/pose", RELIABLE_QOS)
         self.pub_path = self.create_publisher(PathMsg, "/lapnav/path", RELIABLE_QOS)
         self.pub_surfels = self.create_publisher(PointCloud2, "/lapnav/surfels", RELIABLE_QOS)
-        self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=3,
-                                      callback=self.guarded("depth frame", self.on_frame))
-        self.create_subscription(Image, "/stereo/depth", lambda m: self.sync.add(0, m), SENSOR_QOS)
-        self.create_subscription(Image, "/stereo/left/image_rect", lambda m: self.sync.add(1, m), SENSOR_QOS)
+        self.worker = self.newest_worker("depth frame", self.on_frame)
+        self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=64, window=self.node_cfg.sync_window,
+                                      callback=self.worker.submit)
+        for i, topic in enumerate(("/stereo/depth", "/stereo/left/image_rect")):
+            self.create_subscription(Image, topic, self.synced_input(self.sync, i, topic), SENSOR_QOS)
         self.create_subscription(CameraInfo, "/stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
         self.create_service(Trigger, "/lapnav/save_map", self.on_save)
         self.create_service(Trigger, "/lapnav/reset", self.on_reset)
@@ -48,6 +60,7 @@ class FusionNode(LapnavNode):
             self.create_timer(self.node_cfg.autosave_period, self.guarded("autosave", self.autosave))
         if self.node_cfg.surfels_period > 0:
             self.create_timer(self.node_cfg.surfels_period, self.guarded("surfels", self.publish_surfels))
+        self.start_diagnostics(self.node_cfg.diagnostics_period)
         self._dirty = False
         self.get_logger().info(f"fusion_node ready (map_dir={self.node_cfg.map_dir})")
 
@@ -56,12 +69,6 @@ class FusionNode(LapnavNode):
         if cam is None:
             self.drop("depth frame", self.cams.missing())
             return
-        if self.fusion is None or self.cams.version != self._cam_version:
-            if self.fusion is not None:
-                self.get_logger().warning("camera_info changed: the map is re-initialised")
-            self.fusion = Fusion(self.cfg, cam.rectified_view())
-            self._cam_version = self.cams.version
-            self.path.poses = []
         if depth_msg.encoding != "32FC1":
             self.drop("depth frame", f"depth encoding {depth_msg.encoding!r}, expected 32FC1 (metres)")
             return
@@ -72,49 +79,68 @@ class FusionNode(LapnavNode):
                       f"{(cam.height, cam.width)} sizes differ")
             return
         stamp = ma.stamp_to_sec(depth_msg.header.stamp)
-        res = self.fusion.process(depth, image, stamp)
+        with self._lock:
+            if self.fusion is None or self.cams.version != self._cam_version:
+                if self.fusion is not None:
+                    self.get_logger().warning("camera_info changed: the map is re-initialised")
+                self.fusion = Fusion(self.cfg, cam.rectified_view())
+                self._cam_version = self.cams.version
+                self.path.poses = []
+            res = self.fusion.process(depth, image, stamp)
+            self._last_stamp = depth_msg.header.stamp
         if not res.tracked:
+            self.stats.set_state(WARN, res.status)
             self.drop("depth frame", f"not fused ({res.status})")
             return
+        self.stats.set_state(OK, f"tracking ({res.num_surfels} surfels)")
         self._dirty = self._dirty or res.fused
         pose = ma.matrix_to_pose_stamped(res.T_map_cam, depth_msg.header.stamp, "map")
         self.pub_pose.publish(pose)
         self.path.header.stamp = depth_msg.header.stamp
         self.path.poses.append(pose)
-        self.pub_path.publish(self.path)
+        now = time.monotonic()
+        if now - self._t_path >= self.node_cfg.path_period:   # the path grows: publish it throttled
+            self._t_path = now
+            self.pub_path.publish(self.path)
 
     def publish_surfels(self) -> None:
         if self.fusion is None or self.pub_surfels.get_subscription_count() == 0:
             return
-        s = self.fusion.surfel_arrays(min_confidence=self.node_cfg.surfels_min_confidence or None)
+        with self._lock:
+            s = self.fusion.surfel_arrays(min_confidence=self.node_cfg.surfels_min_confidence or None)
+            stamp = self._last_stamp
         self.pub_surfels.publish(ma.xyz_to_pointcloud(
-            s["positions"], s["colors"], self.get_clock().now().to_msg(), "map",
+            s["positions"], s["colors"], stamp if stamp is not None else self.get_clock().now().to_msg(), "map",
             normal=s["normals"], radius=s["radius"], confidence=s["confidence"]))
 
     def save(self) -> Path:
-        if self.fusion is None:
-            raise RuntimeError("nothing to save: no frame fused yet")
-        return write_map(self.node_cfg.map_dir, self.fusion.to_map_data())
+        with self._lock:
+            if self.fusion is None:
+                raise RuntimeError("nothing to save: no frame fused yet")
+            data = self.fusion.to_map_data()     # a copy: the map is written while fusion goes on
+            n = self.fusion.num_surfels
+        return write_map(self.node_cfg.map_dir, data), n
 
     def autosave(self) -> None:
         if self._dirty and self.fusion is not None:
-            self.save()
             self._dirty = False
+            self.save()
 
     def on_save(self, req, resp):
         try:
-            path = self.save()
+            path, n = self.save()
             self._dirty = False
-            resp.success, resp.message = True, f"map saved to {path} ({self.fusion.num_surfels} surfels)"
+            resp.success, resp.message = True, f"map saved to {path} ({n} surfels)"
         except Exception as e:  # noqa: BLE001 - the service reports, the node keeps running
             resp.success, resp.message = False, f"save failed: {e}"
         self.get_logger().info(resp.message)
         return resp
 
     def on_reset(self, req, resp):
-        if self.fusion is not None:
-            self.fusion.reset()
-        self.path.poses = []
+        with self._lock:
+            if self.fusion is not None:
+                self.fusion.reset()
+            self.path.poses = []
         resp.success, resp.message = True, "map and trajectory reset"
         self.get_logger().info(resp.message)
         return resp

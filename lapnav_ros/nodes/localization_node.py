@@ -12,6 +12,7 @@ from std_srvs.srv import Trigger
 import msg_adapters as ma
 from lapnav.errors import LapnavError
 from lapnav.localization import LocalizationConfig, Localizer
+from lapnav_ros.diagnostics import OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
 
 from lapnav.node_params import LocalizationNodeConfig
@@ -27,6 +28,7 @@ class LocalizationNode(LapnavNode):
         self.load()
         self.create_service(Localize, "/localize", self.on_localize)
         self.create_service(Trigger, "/lapnav/reload_map", self.on_reload)
+        self.start_diagnostics(self.node_cfg.diagnostics_period)
         self.get_logger().info("localization_node ready")
 
     def load(self) -> bool:
@@ -74,6 +76,10 @@ class LocalizationNode(LapnavNode):
             resp.success, resp.message = False, f"internal error: {type(e).__name__}: {e}"
             self.get_logger().error(resp.message)
         resp.elapsed_ms = float((time.perf_counter() - t0) * 1e3)
+        self.stats.received("/localize")
+        self.stats.processed(0.0, resp.elapsed_ms)
+        self.stats.set_state(OK if self.localizer is not None else WARN,
+                             "serving" if self.localizer is not None else self.load_error)
         if not resp.success:
             self.get_logger().info(f"/localize failed: {resp.message}")
         return resp

@@ -1,35 +1,42 @@
 """rectify_node: /stereo/{left,right}/image_raw + camera_info -> /stereo/{left,right}/image_rect.
 
-Maps are computed once per calibration (lapnav.stereo.rectify.Rectifier caches them); an already rectified pair
-(D=0, R=I) passes through unchanged.
+Maps are computed once per calibration (lapnav.stereo.rectify.Rectifier caches them). An already rectified pair
+(D=0, R=I) passes through: the very same messages are forwarded from the subscription callback, with no copy and
+no worker. Otherwise a worker thread rectifies the newest complete pair (older pairs still waiting are dropped
+and counted on /diagnostics).
 """
 from __future__ import annotations
 
 from sensor_msgs.msg import CameraInfo, Image
 
 import msg_adapters as ma
+from lapnav.node_params import StereoNodeConfig
 from lapnav.stereo.rectify import Rectifier, RectifyConfig
+from lapnav_ros.diagnostics import OK
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.qos import SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
 
 from .camera_cache import CameraInfoCache
-from lapnav.node_params import StereoNodeConfig
 
 
 class RectifyNode(LapnavNode):
     def __init__(self):
         super().__init__("rectify_node")
-        self.sync_slop = self.declare_config(StereoNodeConfig).sync_slop
+        self.node_cfg = self.declare_config(StereoNodeConfig)
         self.rectifier = Rectifier(self.declare_config(RectifyConfig))
         self.cams = CameraInfoCache(need_right=True)
         self.pub_l = self.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
         self.pub_r = self.create_publisher(Image, "/stereo/right/image_rect", SENSOR_QOS)
-        self.sync = StampSynchronizer(2, slop=self.sync_slop, queue=5, callback=self.guarded("stereo pair", self.on_pair))
-        self.create_subscription(Image, "/stereo/left/image_raw", lambda m: self.sync.add(0, m), SENSOR_QOS)
-        self.create_subscription(Image, "/stereo/right/image_raw", lambda m: self.sync.add(1, m), SENSOR_QOS)
+        self.worker = self.newest_worker("stereo pair", self.rectify_pair)
+        self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=8, window=self.node_cfg.sync_window,
+                                      callback=self.guarded("stereo pair", self.on_pair))
+        for i, side in enumerate(("left", "right")):
+            topic = f"/stereo/{side}/image_raw"
+            self.create_subscription(Image, topic, self.synced_input(self.sync, i, topic), SENSOR_QOS)
         self.create_subscription(CameraInfo, "/stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
         self.create_subscription(CameraInfo, "/stereo/right/camera_info", self.cams.set_right, SENSOR_QOS)
+        self.start_diagnostics(self.node_cfg.diagnostics_period)
         self.get_logger().info("rectify_node ready")
 
     def on_pair(self, left_msg: Image, right_msg: Image) -> None:
@@ -37,14 +44,20 @@ class RectifyNode(LapnavNode):
         if cam is None:
             self.drop("stereo pair", self.cams.missing())
             return
-        if cam.is_rectified:  # pass-through: forward the very same messages
+        if cam.is_rectified:  # pass-through: forward the very same messages, here in the callback
             self.pub_l.publish(left_msg)
             self.pub_r.publish(right_msg)
+            self.stats.processed(0.0, 0.0)
+            self.stats.set_state(OK, "pass-through (camera already rectified)")
             return
+        self.worker.submit(left_msg, right_msg, cam)
+
+    def rectify_pair(self, left_msg: Image, right_msg: Image, cam) -> None:
         left, right = ma.image_to_array(left_msg), ma.image_to_array(right_msg)
         lr, rr, _ = self.rectifier.rectify(left, right, cam)
         self.pub_l.publish(ma.array_to_image(lr, left_msg.encoding, left_msg.header.stamp, left_msg.header.frame_id))
         self.pub_r.publish(ma.array_to_image(rr, right_msg.encoding, right_msg.header.stamp, right_msg.header.frame_id))
+        self.stats.set_state(OK, "rectifying")
 
 
 def main(args=None):
