@@ -165,6 +165,21 @@ def render_markdown(report: dict, title: str = "lapnav report", images: list[str
                    ["Queries", "Success", "Trans err (mm)", "Rot err (°)", "Recall@(2.0 mm, 1.5°)", "Retrieved N"],
                    lambda s: [_fmt(s["queries"]), _fmt(s["success_rate"]), _fmt(s["trans_err_mm_mean"]),
                               _fmt(s["rot_err_deg_mean"]), _fmt(s["recall_2mm_1.5deg"]), _fmt(s["retrieved_n"])])
+    lv = r.get("live")
+    if isinstance(lv, dict):
+        md += ["## Live (real-time feed at the camera's rate; wall-clock latencies from a probe subscriber)", ""]
+        md += _table(["Frames in", "Depth out", "Poses out", "Poses/s", "Image→pose p50 / p90 / max (ms)",
+                      "Image→depth p50 (ms)", "ATE live (mm)"],
+                     [[_fmt(lv.get("frames_in")), _fmt(lv.get("depth_out")), _fmt(lv.get("poses_out")),
+                       _fmt(lv.get("pose_fps"), 1),
+                       " / ".join(_fmt(lv.get(k), 0) for k in ("latency_pose_p50_ms", "latency_pose_p90_ms",
+                                                                "latency_pose_max_ms")),
+                       _fmt(lv.get("latency_depth_p50_ms"), 0), _fmt(lv.get("ate_mm"))]]) + [""]
+        drops = lv.get("drops") or {}
+        if drops:
+            md += _table(["Node", "Stale (newer input came first)", "Unmatched", "Invalid"],
+                         [[n, _fmt(d.get("stale")), _fmt(d.get("unmatched")), _fmt(d.get("invalid"))]
+                          for n, d in drops.items()]) + [""]
     rt = r["runtime_ms"]
     md += ["## Runtime (ms per call, mean)", ""]
     md += _table(["Stage", "ms"], [[k, _fmt(rt.get(k), 2)] for k in REPORT_KEYS["runtime_ms"]]) + [""]

@@ -3,22 +3,54 @@ or a test processes does not pay the compilation (~10-30 s on a small CPU).
 
     python -m lapnav.warmup
 
-Runs the default depth and fusion paths once on a tiny simulated sequence; scripts/setup.sh calls it.
+Runs the default depth and fusion paths once on a tiny simulated sequence; scripts/setup.sh calls it. The nodes
+call ``warm_depth`` / ``warm_fusion`` with their own configs before they subscribe, so that loading the cached
+kernels, torch and OpenCV (seconds) happens before the first camera frame, not on it.
 """
 from __future__ import annotations
 
+import functools
 import sys
 import time
+
+
+@functools.lru_cache(maxsize=1)
+def _tiny_sequence():
+    from .sim import SimConfig, simulate
+    return simulate(SimConfig(width=96, height=80, frames=3, motion="follow", seed=0))
+
+
+def warm_depth(cfg=None) -> float:
+    """Run the depth stage of ``cfg`` (default DepthConfig()) once on a tiny pair; returns seconds."""
+    t0 = time.perf_counter()
+    from .stereo.config import DepthConfig
+    from .stereo.depth import DepthEstimator
+    seq = _tiny_sequence()
+    f = seq.frames[0]
+    DepthEstimator(cfg or DepthConfig()).compute(f.left, f.right, seq.camera)
+    return time.perf_counter() - t0
+
+
+def warm_fusion(cfg=None) -> float:
+    """Run fusion of ``cfg`` (default FusionConfig()) over three tiny frames (ground-truth depth); returns s."""
+    t0 = time.perf_counter()
+    import dataclasses
+    from .fusion import Fusion, FusionConfig
+    seq = _tiny_sequence()
+    cfg = dataclasses.replace(cfg or FusionConfig(), prune_period=1)
+    fusion = Fusion(cfg, seq.camera)
+    for f in seq.frames:
+        fusion.process(f.gt_depth, f.left, f.stamp)
+    return time.perf_counter() - t0
 
 
 def warm_up() -> float:
     """Run the compiled code paths once; returns the seconds it took."""
     t0 = time.perf_counter()
     from .fusion import Fusion, FusionConfig
-    from .sim import SimConfig, simulate
     from .stereo.config import DepthConfig
     from .stereo.depth import DepthEstimator
-    seq = simulate(SimConfig(width=96, height=80, frames=3, motion="follow", seed=0))
+    seq = _tiny_sequence()
     est = DepthEstimator(DepthConfig())
     fusion = Fusion(FusionConfig(prune_period=1), seq.camera)
     for f in seq.frames:

@@ -1,7 +1,8 @@
 """What a node reports on /diagnostics (~1 Hz): input and processed rates, drops by cause, latency, state.
 
 ``NodeStats`` is fed by the node (``received``, ``processed``, ``dropped``, ``set_state``) from any thread;
-``snapshot()`` returns the figures since the previous snapshot (rates, latency p50/max) plus running totals.
+``snapshot()`` returns the rates since the previous snapshot, latency and service time (p50/max) over the last
+``RECENT`` processed inputs, and running totals.
 Drop causes: ``stale`` (a newer input replaced it before the stage was free), ``unmatched`` (no partner message
 within the stamp window), ``invalid`` (a bad message, logged with its reason).
 """
@@ -9,11 +10,13 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
 OK, WARN, ERROR = 0, 1, 2
 DROP_KINDS = ("stale", "unmatched", "invalid")
+RECENT = 100        # latency figures are over this many most recent processed inputs
 
 
 class NodeStats:
@@ -25,8 +28,8 @@ class NodeStats:
         self.drops = {k: 0 for k in DROP_KINDS}
         self._in_window: dict[str, int] = {}
         self._proc_window = 0
-        self._lat: list[float] = []
-        self._run: list[float] = []
+        self._lat: deque = deque(maxlen=RECENT)    # ms from the complete input to the end of its processing
+        self._run: deque = deque(maxlen=RECENT)    # ms of processing
         self.level, self.state = OK, "waiting for input"
 
     def received(self, topic: str) -> None:
@@ -58,6 +61,7 @@ class NodeStats:
             dt = max(now - self._t_last, 1e-6)
             lat = np.asarray(self._lat) if self._lat else None
             run = np.asarray(self._run) if self._run else None
+            run_max = float(run.max()) if run is not None else float("nan")
             out = {
                 "interval_s": dt,
                 "input_hz": {t: n / dt for t, n in self._in_window.items()},
@@ -68,13 +72,13 @@ class NodeStats:
                 "latency_p50_ms": float(np.median(lat)) if lat is not None else float("nan"),
                 "latency_max_ms": float(lat.max()) if lat is not None else float("nan"),
                 "service_p50_ms": float(np.median(run)) if run is not None else float("nan"),
+                "service_max_ms": run_max,
                 "level": self.level,
                 "state": self.state,
             }
             self._t_last = now
             self._in_window = {t: 0 for t in self._in_window}
             self._proc_window = 0
-            self._lat, self._run = [], []
             return out
 
 
@@ -83,7 +87,8 @@ def status_values(snap: dict) -> dict[str, str]:
     v = {f"input_hz {t}": f"{hz:.2f}" for t, hz in sorted(snap["input_hz"].items())}
     v.update({"processed_hz": f"{snap['processed_hz']:.2f}", "processed": str(snap["processed"]),
               "latency_p50_ms": f"{snap['latency_p50_ms']:.1f}", "latency_max_ms": f"{snap['latency_max_ms']:.1f}",
-              "service_p50_ms": f"{snap['service_p50_ms']:.1f}", "state": snap["state"]})
+              "service_p50_ms": f"{snap['service_p50_ms']:.1f}", "service_max_ms": f"{snap['service_max_ms']:.1f}",
+              "state": snap["state"]})
     v.update({f"received {t}": str(n) for t, n in sorted(snap["received"].items())})
     v.update({f"drops_{k}": str(n) for k, n in sorted(snap["drops"].items())})
     return v

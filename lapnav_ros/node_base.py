@@ -65,6 +65,14 @@ class LapnavNode(Node):
             fn(msg)
         return cb
 
+    def warm_up(self, what: str, fn: Callable, *args) -> None:
+        """Run a stage once on a tiny synthetic input before subscribing (loads cached kernels, torch, OpenCV),
+        so that the first camera frame is not seconds late. A failure is logged, not fatal."""
+        try:
+            self.get_logger().info(f"{what} warmed up in {fn(*args):.1f} s")
+        except Exception as e:  # noqa: BLE001 - the real input may still work
+            self.get_logger().warning(f"{what} warm-up failed ({type(e).__name__}: {e}); the first frame pays it")
+
     def synced_input(self, sync, i: int, topic: str) -> Callable:
         """Subscription callback feeding input ``i`` of a StampSynchronizer: counts the message, and counts
         (and logs, throttled) the messages the synchroniser discarded without a partner."""

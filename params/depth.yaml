@@ -5,6 +5,7 @@ depth_node:
     device: cpu                # torch device of learned backends: cpu, cuda, cuda:0 (default cpu)
     min_depth: 0.02            # m: nearest depth searched, sets the largest disparity f*B/min_depth (default 0.02)
     max_depth: 0.20            # m: farthest depth searched, sets the smallest disparity f*B/max_depth (default 0.20)
+    working_width: 640         # px: pairs >= 2x this wide are matched decimated by k = width // this (1280 -> 640), the result upsampled back (nearest), 0 = never (default 640)
     # --- sgbm backend ---
     sgbm_block_size: 5         # px: odd matching block size (default 5)
     sgbm_p1: 600               # OpenCV P1, penalty of a 1 px disparity step; 8*channels*block^2 (default 600)

@@ -40,6 +40,8 @@ fusion_node:
     keyframe_translation: 0.001  # m: a tracked frame this far from the last keyframe becomes a keyframe (default 0.001)
     keyframe_rotation: 0.0175    # rad: ... or rotated this much (1 deg) (default 0.0175)
     max_keyframes: 0             # keep at most this many keyframes, oldest dropped first; 0 = unlimited (default 0)
+    # --- working resolution (lapnav.working_resolution) ---
+    working_width: 640           # px: frames >= 2x this wide are fused decimated by k = width // this (1280 -> 640), 0 = never; poses and map stay metric in the input camera's frame (default 640)
     # --- node (lapnav.node_params.FusionNodeConfig) ---
     map_dir: "map"                 # directory /lapnav/save_map and autosave write (atomically) (default "map")
     autosave_period: 30.0          # s between autosaves of a changed map, 0 = off (default 30.0)

@@ -55,8 +55,13 @@ class FusionConfig:
     keyframe_translation: float = 0.001  # m: a tracked frame that moved this far from the last keyframe is kept
     keyframe_rotation: float = 0.0175    # rad (1 deg): ... or rotated this much
     max_keyframes: int = 0               # keep at most this many keyframes (0 = unlimited; the oldest go first)
+    # --- working resolution (lapnav.working_resolution) ---
+    working_width: int = 640             # px: frames >= 2x this wide are fused decimated by k = width // this
+                                         # (1280 -> 640; 0 = never); poses and map stay metric, same frame
 
     def __post_init__(self):
+        if self.working_width < 0:
+            raise ValueError(f"working_width must be >= 0 px (0 = never decimate), got {self.working_width}")
         self.iterations = tuple(int(i) for i in self.iterations)
         if self.pyramid_levels < 1 or len(self.iterations) < self.pyramid_levels:
             raise ValueError("iterations needs one count per pyramid level (finest first)")

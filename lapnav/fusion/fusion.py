@@ -24,6 +24,7 @@ from ..config import config_to_dict
 from ..geometry import inv_T
 from ..mapdir import MapData
 from ..torch_threads import torch_threads
+from ..working_resolution import resize_frame, working_camera
 from . import integrate_numba
 from .association import associate, fuse, remove_unstable
 from .config import FusionConfig
@@ -59,7 +60,11 @@ class Fusion:
 
     # ------------------------------------------------------------------ state
     def set_camera(self, camera: StereoCamera) -> None:
-        """Use a new (rectified) camera; the map is re-initialised (the next usable frame starts a new map)."""
+        """Use a new (rectified) camera; the map is re-initialised (the next usable frame starts a new map).
+        Frames of a camera at least twice ``working_width`` wide are fused decimated (``self.camera`` is the working camera;
+        ``process`` accepts frames of either size)."""
+        self.input_size = (int(camera.height), int(camera.width))
+        camera = working_camera(camera, self.cfg.working_width)
         self.camera = camera
         self.width, self.height = int(camera.width), int(camera.height)
         self.K = np.asarray(camera.K, dtype=float)
@@ -103,6 +108,8 @@ class Fusion:
         """Track and fuse one frame: depth (H,W) float32 metres (NaN = invalid), image (H,W,3) uint8 RGB (or
         (H,W) mono) rectified left, stamp seconds (strictly increasing)."""
         t0 = time.perf_counter()
+        if np.shape(depth)[:2] == self.input_size != (self.height, self.width):
+            depth, image = resize_frame(depth, image, (self.width, self.height))
         with torch_threads(self.cfg.cpu_threads if self.device.type == "cpu" else 0), torch.no_grad():
             return self._process(depth, image, stamp, t0)
 

@@ -10,6 +10,8 @@ class DepthConfig:
     device: str = "cpu"              # torch device for learned backends ("cpu", "cuda", "cuda:0")
     min_depth: float = 0.02          # m: nearest depth searched (sets the largest disparity, f*B/min_depth)
     max_depth: float = 0.20          # m: farthest depth searched (sets the smallest disparity)
+    working_width: int = 640         # px: pairs >= 2x this wide are matched decimated by k = width // this
+                                     # (1280 -> 640), the result upsampled back (nearest); 0 = never
     # --- sgbm ---
     sgbm_block_size: int = 5
     sgbm_p1: int = 600               # per-channel-independent smoothness penalties (OpenCV P1, P2)
@@ -43,6 +45,8 @@ class DepthConfig:
     def __post_init__(self):
         if not 0 < self.min_depth < self.max_depth:
             raise ValueError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
+        if self.working_width < 0:
+            raise ValueError(f"working_width must be >= 0 px (0 = never decimate), got {self.working_width}")
         if self.sgbm_mode not in SGBM_MODES:
             raise ValueError(f"sgbm_mode must be one of {', '.join(SGBM_MODES)}, got {self.sgbm_mode!r}")
         if self.sgbm_block_size < 1 or self.sgbm_block_size % 2 == 0:

@@ -9,9 +9,11 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from ..camera import StereoCamera
+from ..working_resolution import decimation, resized_camera
 from ..errors import InputError
 from .backends import DisparityBackend, get_backend
 from .config import DepthConfig
@@ -86,9 +88,27 @@ class DepthEstimator:
     def compute(self, left_rect: np.ndarray, right_rect: np.ndarray, camera: StereoCamera) -> DepthResult:
         t0 = time.perf_counter()
         check_pair(left_rect, right_rect, camera)
+        k = decimation(camera.width, self.cfg.working_width)
+        if k > 1:
+            return self._compute_decimated(left_rect, right_rect, camera, k, t0)
         d_min, d_max = self.disparity_range(camera)
         disp, conf = self.backend.disparity(left_rect, right_rect, d_min, d_max)
         disp = np.asarray(disp, np.float32)
         depth = disparity_to_depth(camera, disp)
         return DepthResult(disp, np.asarray(conf, np.float32), depth, d_min, d_max,
+                           (time.perf_counter() - t0) * 1e3)
+
+    def _compute_decimated(self, left, right, camera: StereoCamera, k: int, t0: float) -> DepthResult:
+        """Depth of a pair decimated by ``k`` (lapnav.working_resolution), returned at the input's size: each
+        k x k block carries its decimated pixel's depth (nearest), disparity in the input's pixels."""
+        h, w = left.shape[:2]
+        ws, hs = w // k, h // k
+        small_cam = resized_camera(camera, ws, hs)
+        small_l = cv2.resize(left, (ws, hs), interpolation=cv2.INTER_AREA)
+        small_r = cv2.resize(right, (ws, hs), interpolation=cv2.INTER_AREA)
+        small = self.compute(small_l, small_r, small_cam)      # k == 1 at the working size
+        up = [cv2.resize(a, (w, h), interpolation=cv2.INTER_NEAREST)
+              for a in (small.disparity, small.confidence, small.depth)]
+        sx = ws / w
+        return DepthResult(up[0] * np.float32(1.0 / sx), up[1], up[2], small.d_min / sx, small.d_max / sx,
                            (time.perf_counter() - t0) * 1e3)

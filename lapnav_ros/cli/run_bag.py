@@ -24,6 +24,9 @@ def add_arguments(p) -> None:
     p.add_argument("bag", type=Path, help="input bag (rosbag2 MCAP directory or .mcap file, CONTRACT §1)")
     p.add_argument("-o", "--out", type=Path, required=True, help="output directory")
     p.add_argument("--live", action="store_true", help="run the real node graph over DDS")
+    p.add_argument("--realtime", action="store_true", help="with --live: play the frames at the bag's own rate "
+                   "(the camera does not wait) and report live rates and latencies (report.json 'live')")
+    p.add_argument("--rate", type=float, default=1.0, help="with --realtime: playback speed factor (default 1.0)")
     p.add_argument("--map-fraction", type=float, default=None, help="fraction of frames building the map "
                    "(default from params/pipeline.yaml: 0.7); the others are localization queries")
     p.add_argument("--params", type=Path, default=None, help="params directory (default: the package's params/)")
@@ -39,6 +42,10 @@ def run(args) -> int:
         raise InputError(f"{args.bag}: no such bag")
     if args.params is not None and not args.params.is_dir():
         raise InputError(f"{args.params}: params directory not found")
+    if args.realtime and not args.live:
+        raise InputError("--realtime needs --live (it feeds the node graph)")
+    if not (args.rate > 0 and args.rate < float("inf")):
+        raise InputError(f"--rate must be a positive number, got {args.rate}")
     cfg = load_run_configs(args.params)
     over = {k: v for k, v in (("map_fraction", args.map_fraction), ("depth_source", args.depth_source),
                               ("max_frames", args.max_frames)) if v is not None}
@@ -48,14 +55,17 @@ def run(args) -> int:
         merged = {**{k: getattr(cfg.pipeline, k) for k in PipelineConfig.__dataclass_fields__}, **over}
         cfg.pipeline = config_from_dict(PipelineConfig, merged, "command line")
     t0 = time.perf_counter()
-    print(f"run-bag: {args.bag} -> {args.out} ({'live node graph' if args.live else 'in-process'})", flush=True)
+    mode = "in-process" if not args.live else ("live node graph, real time" if args.realtime else "live node graph")
+    print(f"run-bag: {args.bag} -> {args.out} ({mode})", flush=True)
     if args.live:
         from lapnav_ros.harness.live import run_live
-        report = run_live(args.bag, args.out, cfg, log=lambda s: print(s, flush=True))
+        report = run_live(args.bag, args.out, cfg, log=lambda s: print(s, flush=True), realtime=args.realtime,
+                          rate=args.rate)
     else:
         from lapnav_ros.harness.offline import run_offline
         report = run_offline(args.bag, args.out, cfg, log=lambda s: print(s, flush=True))
-    print(json.dumps({k: report.get(k) for k in ("depth", "trajectory", "reconstruction", "localization")},
+    print(json.dumps({k: report.get(k) for k in ("depth", "trajectory", "reconstruction", "localization", "live")
+                      if k in report},
                      indent=None, default=str)[:2000])
     print(f"run-bag: done in {time.perf_counter() - t0:.1f} s -> {args.out}/report.md", flush=True)
     return 0

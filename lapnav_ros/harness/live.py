@@ -1,10 +1,17 @@
 """The live run: the real node graph (scripts/run_graph.sh) over DDS, fed and recorded by this process.
 
-This process plays the map frames lock-step (a frame is published when the previous one has come out of
-fusion_node, or timed out), so the graph sees every frame as the in-process pipeline does; it records
-/stereo/depth and /lapnav/pose, calls /lapnav/save_map, then /lapnav/reload_map and /localize for the held-back
-frames, and evaluates with the same code as the in-process run. Stage times are the graph's latencies
-(image out -> depth in, depth in -> pose in), which include DDS transport.
+Two ways to feed it:
+
+* lock-step (default): a frame is published when the previous one has come out of fusion_node (or timed out),
+  so the graph sees every frame as the in-process pipeline does. Stage times are the graph's latencies (image
+  out -> depth in, depth in -> pose in), which include DDS transport.
+* real time (``realtime=True``): the map frames are published at the bag's own rate (times ``rate``), whatever
+  the graph does — the camera does not wait. Probe subscribers note the wall-clock arrival of every depth map and
+  pose; the report gains a ``live`` section (frames in, depth and poses out, pose rate, image->depth and
+  image->pose latency, drops per node from /diagnostics, ATE of the live poses).
+
+Either way the run then calls /lapnav/save_map, /lapnav/reload_map and /localize for the held-back frames and
+evaluates with the same code as the in-process run.
 """
 from __future__ import annotations
 
@@ -15,16 +22,21 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 
 import msg_adapters as ma
 from lapnav.errors import InputError, LapnavError
 from lapnav.evaluation import QueryRecord, RunRecord
 from lapnav.pipeline import query_mask
 
-from ..sequence import LEFT_FRAME, RIGHT_FRAME, sequence_info
+from ..sequence import LEFT_FRAME, sequence_info
 from .configs import RunConfigs
+from .graph_client import GraphClient
 from .offline import open_recorder
 from .outputs import OutputBag, finish_run, map_frames
+
+NS = 1_000_000_000
+DRAIN_S = 2.5       # after the last real-time frame: time for the graph to finish and /diagnostics to report
 
 
 def graph_script() -> Path:
@@ -59,7 +71,9 @@ class Graph:
         self.log.close()
 
 
-def run_live(bag: Path, out: Path, cfg: RunConfigs, log=print) -> dict:
+def run_live(bag: Path, out: Path, cfg: RunConfigs, log=print, realtime: bool = False, rate: float = 1.0) -> dict:
+    if not (rate > 0 and np.isfinite(rate)):
+        raise InputError(f"--rate must be a positive number, got {rate}")
     info = sequence_info(bag)
     if info.camera is None or info.camera.right is None:
         raise InputError(f"{bag}: a live run needs both camera_infos")
@@ -72,143 +86,197 @@ def run_live(bag: Path, out: Path, cfg: RunConfigs, log=print) -> dict:
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "ROS_LOG_DIR")})
     graph = Graph(cfg.params_dir, map_dir, out / "logs", env)
     log(f"live: node graph started (ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {out / 'logs'})")
+    client = None
     try:
-        return _drive(bag, out, cfg, info, map_dir, graph, log)
+        client = GraphClient(graph, out / "logs")
+        client.wait_ready()
+        log("live: graph ready")
+        drive = _drive_realtime if realtime else _drive_lockstep
+        return drive(client, bag, out, cfg, info, map_dir, log, rate)
     finally:
+        if client is not None:
+            client.close()
         graph.stop()
         log("live: node graph stopped")
 
 
-def _drive(bag, out, cfg, info, map_dir, graph, log) -> dict:
-    import rclpy
-    from lapnav_interfaces.srv import Localize
-    from sensor_msgs.msg import CameraInfo, Image
-    from geometry_msgs.msg import PoseStamped
-    from std_srvs.srv import Trigger
-    from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+def _frames(bag, cfg, info, rec, queries):
+    n = info.num_frames if not cfg.pipeline.max_frames else min(info.num_frames, cfg.pipeline.max_frames)
+    return map_frames(bag, n, query_mask(n, cfg.pipeline.map_fraction), rec, queries)
 
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node("lapnav_run_bag", context=ctx)
-    from rclpy.executors import SingleThreadedExecutor
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    got_depth: dict[int, tuple[float, Image]] = {}
-    got_pose: dict[int, tuple[float, PoseStamped]] = {}
 
-    def key(stamp) -> int:
-        return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-    node.create_subscription(Image, "/stereo/depth", lambda m: got_depth.__setitem__(key(m.header.stamp), (time.perf_counter(), m)), SENSOR_QOS)
-    node.create_subscription(PoseStamped, "/lapnav/pose", lambda m: got_pose.__setitem__(key(m.header.stamp), (time.perf_counter(), m)), RELIABLE_QOS)
-    pub = {t: node.create_publisher(Image, t, SENSOR_QOS) for t in ("/stereo/left/image_raw", "/stereo/right/image_raw")}
-    pub_info = {t: node.create_publisher(CameraInfo, t, RELIABLE_QOS) for t in ("/stereo/left/camera_info", "/stereo/right/camera_info")}
-    save = node.create_client(Trigger, "/lapnav/save_map")
-    reload_ = node.create_client(Trigger, "/lapnav/reload_map")
-    localize = node.create_client(Localize, "/localize")
-
-    def spin_until(pred, timeout: float) -> bool:
-        end = time.perf_counter() + timeout
-        while time.perf_counter() < end:
-            if pred():
-                return True
-            if not graph.alive():
-                raise LapnavError(f"the node graph exited early (see {out / 'logs'})")
-            ex.spin_once(timeout_sec=0.02)
-        return pred()
-
-    def call(client, req, timeout: float):
-        fut = client.call_async(req)
-        if not spin_until(fut.done, timeout):
-            raise LapnavError(f"service {client.srv_name} did not answer in {timeout:.0f} s")
-        return fut.result()
-
+def _drive_lockstep(client: GraphClient, bag, out, cfg, info, map_dir, log, rate) -> dict:
+    cam = info.camera
+    rec, queries = RunRecord(), []
+    recorder = open_recorder(out, cfg.pipeline.rerun, cam.rectified_view())
+    outputs = OutputBag(out / "outputs.mcap")
+    timeout = cfg.pipeline.live_frame_timeout
     try:
-        ready = lambda: (pub["/stereo/left/image_raw"].get_subscription_count() > 0 and  # noqa: E731
-                         node.count_publishers("/lapnav/pose") > 0 and node.count_publishers("/stereo/depth") > 0
-                         and save.service_is_ready() and localize.service_is_ready())
-        if not spin_until(ready, 90.0):
-            raise LapnavError(f"the node graph did not come up in 90 s (see {out / 'logs'})")
-        spin_until(lambda: False, 1.0)  # let discovery settle
-        log("live: graph ready")
-        cam = info.camera
-        n = info.num_frames if not cfg.pipeline.max_frames else min(info.num_frames, cfg.pipeline.max_frames)
-        is_query = query_mask(n, cfg.pipeline.map_fraction)
-        rec = RunRecord()
-        recorder = open_recorder(out, cfg.pipeline.rerun, cam.rectified_view())
-        outputs = OutputBag(out / "outputs.mcap")
-        queries = []
-        timeout = cfg.pipeline.live_frame_timeout
-        try:
-            for frame in map_frames(bag, n, is_query, rec, queries):
-                i = frame.index
-                stamp = ma.sec_to_stamp(frame.stamp)
-                k = key(stamp)
-                msgs = [(pub_info["/stereo/left/camera_info"], ma.model_to_camera_info(cam.left, stamp, LEFT_FRAME)),
-                        (pub_info["/stereo/right/camera_info"], ma.model_to_camera_info(cam.right, stamp, RIGHT_FRAME)),
-                        (pub["/stereo/left/image_raw"], ma.array_to_image(frame.left, None, stamp, LEFT_FRAME)),
-                        (pub["/stereo/right/image_raw"], ma.array_to_image(frame.right, None, stamp, RIGHT_FRAME))]
-                t_pub = None
-                for attempt in range(2):   # best-effort transport: one re-send if the frame got lost
-                    t_pub = time.perf_counter()
-                    for p, m in msgs:
-                        p.publish(m)
-                    if spin_until(lambda: k in got_depth, timeout):
-                        break
-                if k not in got_depth:
-                    rec.statuses[frame.stamp] = "lost: no depth from the graph"
-                    log(f"  frame {i}: no depth within {timeout:.0f} s")
-                    continue
-                spin_until(lambda: k in got_pose, min(timeout, 10.0))
-                t_depth, depth_msg = got_depth.pop(k)
-                depth = ma.image_to_array(depth_msg)
-                rec.add_ms("depth", (t_depth - t_pub) * 1e3)
-                rec.add_depth(depth, frame.gt_depth)
-                outputs.depth(i, frame.stamp, depth)
-                T = None
-                if k in got_pose:
-                    t_pose, pose_msg = got_pose.pop(k)
-                    T = ma.pose_stamped_to_matrix(pose_msg)
-                    rec.est[frame.stamp] = T
-                    rec.add_ms("fusion", (t_pose - t_depth) * 1e3)
-                    rec.add_ms("frame_total", (t_pose - t_pub) * 1e3)
-                    outputs.pose(frame.stamp, T)
-                if recorder is not None:
-                    recorder.log_frame(i, frame.stamp, frame.left, depth, T)
-                if len(rec.map_stamps) % 10 == 0:
-                    log(f"  frame {i + 1}/{n}: {'tracked' if T is not None else 'not tracked'}")
-            r = call(save, Trigger.Request(), 120.0)
-            if not r.success:
-                raise LapnavError(f"/lapnav/save_map failed: {r.message}")
-            log(f"live: {r.message}")
-            if queries:
-                r = call(reload_, Trigger.Request(), 120.0)
-                if not r.success:
-                    raise LapnavError(f"/lapnav/reload_map failed: {r.message}")
-                ok = 0
-                for fr in queries:
-                    req = Localize.Request()
-                    stamp = ma.sec_to_stamp(fr.stamp)
-                    req.image = ma.array_to_image(fr.left, None, stamp, LEFT_FRAME)
-                    req.camera_info = ma.model_to_camera_info(cam.left, stamp, LEFT_FRAME)
-                    res = call(localize, req, 30.0)
-                    T = ma.pose_stamped_to_matrix(res.pose) if res.success else None
-                    ok += T is not None
-                    rec.add_ms("localize", res.elapsed_ms)
-                    rec.add_ms("localize_coarse", res.coarse_ms)
-                    rec.add_ms("localize_fine", res.fine_ms)
-                    rec.queries.append(QueryRecord(fr.stamp, T, fr.gt_pose, res.coarse_ms, res.fine_ms,
-                                                   res.elapsed_ms, res.message, cfg.localization.retrieval_n))
-                    outputs.query(fr.stamp, T)
-                    if recorder is not None:
-                        recorder.log_query(fr.index, T, None, T is not None)
-                log(f"live: localized {ok}/{len(queries)} held-back frames over /localize")
-        finally:
-            outputs.close()
-        config = cfg.as_dict() | {"mode": "live", "bag": str(bag), "runtime_source": "graph latencies over DDS"}
-        return finish_run(out, rec, map_dir, info.gt_points, config, recorder, log)
+        for frame in _frames(bag, cfg, info, rec, queries):
+            k = int(round(frame.stamp * NS))
+            msgs = client.frame_messages(cam, frame)
+            t_pub = None
+            for _attempt in range(2):   # best-effort transport: one re-send if the frame got lost
+                t_pub = time.perf_counter()
+                client.publish(msgs)
+                if client.wait_for(lambda: k in client.depth, timeout):
+                    break
+            if k not in client.depth:
+                rec.statuses[frame.stamp] = "lost: no depth from the graph"
+                log(f"  frame {frame.index}: no depth within {timeout:.0f} s")
+                continue
+            client.wait_for(lambda: k in client.pose, min(timeout, 10.0))
+            t_depth, depth_msg = client.depth.pop(k)
+            pose = client.pose.pop(k, None)
+            rec.add_ms("depth", (t_depth - t_pub) * 1e3)
+            T = _record_frame(rec, outputs, recorder, frame, ma.image_to_array(depth_msg), pose)
+            if pose is not None:
+                rec.add_ms("fusion", (pose[0] - t_depth) * 1e3)
+                rec.add_ms("frame_total", (pose[0] - t_pub) * 1e3)
+            if len(rec.map_stamps) % 10 == 0:
+                log(f"  frame {frame.index + 1}: {'tracked' if T is not None else 'not tracked'}")
+        _save_and_localize(client, cfg, cam, rec, queries, outputs, recorder, log)
     finally:
-        node.destroy_node()
-        ex.shutdown()
-        rclpy.shutdown(context=ctx)
+        outputs.close()
+    config = cfg.as_dict() | {"mode": "live", "bag": str(bag), "runtime_source": "graph latencies over DDS"}
+    return finish_run(out, rec, map_dir, info.gt_points, config, recorder, log)
 
+
+def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate) -> dict:
+    cam = info.camera
+    rec, queries = RunRecord(), []
+    frames = list(_frames(bag, cfg, info, rec, queries))    # read before the clock starts: the bag is not the camera
+    if not frames:
+        raise InputError(f"{bag}: no map frames to play")
+    msgs = [client.frame_messages(cam, f) for f in frames]
+    keys = [int(round(f.stamp * NS)) for f in frames]
+    s0 = frames[0].stamp
+    t_pub: dict[int, float] = {}
+    log(f"live: playing {len(frames)} frames in real time at {rate:g}x the bag's rate")
+    t0 = time.perf_counter() + 0.2
+    late = []
+    for k, f, m in zip(keys, frames, msgs):
+        due = t0 + (f.stamp - s0) / rate
+        wait = due - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        late.append(max(0.0, -wait) * 1e3)
+        t_pub[k] = time.perf_counter()
+        client.publish(m)
+        if not client.graph.alive():
+            raise LapnavError(f"the node graph exited early (see {out / 'logs'})")
+    t_end = time.perf_counter()
+    # drain: until no output has come for a while (the graph works on the newest frame, so this is short)
+    def quiet() -> bool:
+        newest = max([t for t, _ in list(client.pose.values()) + list(client.depth.values())] or [t_end])
+        return time.perf_counter() - max(newest, t_end) > 1.0
+    client.wait_for(quiet, 10.0, poll=0.05)
+    client.wait_for(lambda: False, max(0.0, DRAIN_S - (time.perf_counter() - t_end)), poll=0.05)
+    diag = {name: st for name, st in client.diagnostics.items()}
+    import json
+    (out / "logs" / "diagnostics.json").write_text(json.dumps(diag, indent=1) + "\n")
+
+    recorder = open_recorder(out, cfg.pipeline.rerun, cam.rectified_view())
+    outputs = OutputBag(out / "outputs.mcap")
+    lat_depth, lat_pose = [], []
+    rows = ["# stamp_s, published_s, depth_arrived_s, pose_arrived_s (wall clock from the first frame; empty = none)"]
+    try:
+        for k, f in zip(keys, frames):
+            d = client.depth.pop(k, None)
+            p = client.pose.pop(k, None)
+            rows.append(",".join([f"{f.stamp:.6f}", f"{t_pub[k] - t_pub[keys[0]]:.4f}"] +
+                                 ["" if x is None else f"{x[0] - t_pub[keys[0]]:.4f}" for x in (d, p)]))
+            if d is not None:
+                lat_depth.append((d[0] - t_pub[k]) * 1e3)
+                rec.add_ms("depth", lat_depth[-1])
+            if p is not None:
+                lat_pose.append((p[0] - t_pub[k]) * 1e3)
+                rec.add_ms("frame_total", lat_pose[-1])
+                if d is not None:
+                    rec.add_ms("fusion", (p[0] - d[0]) * 1e3)
+            if d is None and p is None:
+                rec.statuses[f.stamp] = "dropped: no depth from the graph in time (live)"
+            elif p is None:
+                rec.statuses[f.stamp] = "not tracked (dropped or lost in the graph)"
+            _record_frame(rec, outputs, recorder, f, None if d is None else ma.image_to_array(d[1]), p)
+        _save_and_localize(client, cfg, cam, rec, queries, outputs, recorder, log)
+    finally:
+        outputs.close()
+    (out / "live_frames.csv").write_text("\n".join(rows) + "\n")
+    span = (frames[-1].stamp - s0) / rate + (frames[-1].stamp - s0) / rate / max(len(frames) - 1, 1)
+    live = live_section(len(frames), lat_depth, lat_pose, span, diag)
+    live.update({"rate": float(rate), "input_fps": len(frames) / span if span > 0 else float("nan"),
+                 "publish_late_max_ms": float(max(late))})
+    log(f"live: {live['frames_in']} frames in, {live['depth_out']} depth maps and {live['poses_out']} poses out "
+        f"({live['pose_fps']:.1f} poses/s); image->pose p50 {live['latency_pose_p50_ms']:.0f} ms, "
+        f"max {live['latency_pose_max_ms']:.0f} ms")
+    config = cfg.as_dict() | {"mode": "live-realtime", "rate": float(rate), "bag": str(bag),
+                              "runtime_source": "graph latencies over DDS, real-time feed (wall clock)"}
+    return finish_run(out, rec, map_dir, info.gt_points, config, recorder, log, live=live)
+
+
+def live_section(frames_in: int, lat_depth: list[float], lat_pose: list[float], span_s: float,
+                 diagnostics: dict) -> dict:
+    """report.json's ``live`` section (ATE filled in by finish_run from the live poses' trajectory)."""
+    def pct(x, q):
+        return float(np.percentile(x, q)) if len(x) else float("nan")
+    drops = {}
+    for name, st in sorted(diagnostics.items()):
+        v = st["values"]
+        drops[name.rsplit("/", 1)[-1]] = {k[len("drops_"):]: int(val) for k, val in v.items()
+                                          if k.startswith("drops_")}
+    return {"frames_in": int(frames_in), "depth_out": len(lat_depth), "poses_out": len(lat_pose),
+            "pose_fps": len(lat_pose) / span_s if span_s > 0 else float("nan"),
+            "depth_fps": len(lat_depth) / span_s if span_s > 0 else float("nan"),
+            "latency_pose_p50_ms": pct(lat_pose, 50), "latency_pose_p90_ms": pct(lat_pose, 90),
+            "latency_pose_max_ms": float(max(lat_pose)) if lat_pose else float("nan"),
+            "latency_depth_p50_ms": pct(lat_depth, 50), "latency_depth_p90_ms": pct(lat_depth, 90),
+            "latency_depth_max_ms": float(max(lat_depth)) if lat_depth else float("nan"),
+            "drops": drops, "ate_mm": None}
+
+
+def _record_frame(rec: RunRecord, outputs: OutputBag, recorder, frame, depth, pose):
+    """Depth metrics, outputs.mcap and rerun for one map frame; returns its pose (or None)."""
+    T = None
+    if depth is not None:
+        rec.add_depth(depth, frame.gt_depth)
+        outputs.depth(frame.index, frame.stamp, depth)
+    if pose is not None:
+        T = ma.pose_stamped_to_matrix(pose[1])
+        rec.est[frame.stamp] = T
+        outputs.pose(frame.stamp, T)
+    if recorder is not None:
+        recorder.log_frame(frame.index, frame.stamp, frame.left, depth, T)
+    return T
+
+
+def _save_and_localize(client: GraphClient, cfg, cam, rec, queries, outputs, recorder, log) -> None:
+    from lapnav_interfaces.srv import Localize
+    from std_srvs.srv import Trigger
+    r = client.call(client.save, Trigger.Request(), 120.0)
+    if not r.success:
+        raise LapnavError(f"/lapnav/save_map failed: {r.message}")
+    log(f"live: {r.message}")
+    if not queries:
+        return
+    r = client.call(client.reload, Trigger.Request(), 120.0)
+    if not r.success:
+        raise LapnavError(f"/lapnav/reload_map failed: {r.message}")
+    ok = 0
+    for fr in queries:
+        req = Localize.Request()
+        stamp = ma.sec_to_stamp(fr.stamp)
+        req.image = ma.array_to_image(fr.left, None, stamp, LEFT_FRAME)
+        req.camera_info = ma.model_to_camera_info(cam.left, stamp, LEFT_FRAME)
+        res = client.call(client.localize, req, 30.0)
+        T = ma.pose_stamped_to_matrix(res.pose) if res.success else None
+        ok += T is not None
+        rec.add_ms("localize", res.elapsed_ms)
+        rec.add_ms("localize_coarse", res.coarse_ms)
+        rec.add_ms("localize_fine", res.fine_ms)
+        rec.queries.append(QueryRecord(fr.stamp, T, fr.gt_pose, res.coarse_ms, res.fine_ms, res.elapsed_ms,
+                                       res.message, cfg.localization.retrieval_n))
+        outputs.query(fr.stamp, T)
+        if recorder is not None:
+            recorder.log_query(fr.index, T, None, T is not None)
+    log(f"live: localized {ok}/{len(queries)} held-back frames over /localize")

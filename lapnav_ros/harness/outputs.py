@@ -26,8 +26,9 @@ def write_tum(path: Path, est: dict[float, np.ndarray]) -> None:
 
 
 def finish_run(out: Path, rec: RunRecord, map_dir: Path | None, gt_points, config: dict, recorder=None,
-               log=print) -> dict:
-    """Evaluate, write the report/trajectory/plots, record T_world_map in the map. Returns the report."""
+               log=print, live: dict | None = None) -> dict:
+    """Evaluate, write the report/trajectory/plots, record T_world_map in the map. Returns the report.
+    ``live``: the real-time run's section (its ``ate_mm`` is the ATE of the poses the graph published)."""
     surfels = None
     if map_dir is not None and (map_dir / "manifest.json").is_file():
         m = read_map(map_dir, load_images=False)
@@ -35,6 +36,9 @@ def finish_run(out: Path, rec: RunRecord, map_dir: Path | None, gt_points, confi
         if recorder is not None:
             recorder.log_map(m.positions, m.colors, m.normals)
     report, T_world_map = build_report(rec, surfels, gt_points, config)
+    if live is not None:
+        live["ate_mm"] = (report.get("trajectory") or {}).get("ate_mm")
+        report["live"] = live
     if map_dir is not None and T_world_map is not None and (map_dir / "manifest.json").is_file():
         set_world_alignment(map_dir, T_world_map)
     from lapnav.report import plot_trajectory, write_report

@@ -16,6 +16,7 @@ from lapnav.geometry import backproject
 from lapnav.node_params import StereoNodeConfig
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
+from lapnav.warmup import warm_depth
 from lapnav_ros.diagnostics import OK
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
@@ -30,6 +31,7 @@ class DepthNode(LapnavNode):
         self.cfg = self.declare_config(DepthConfig)
         self.node_cfg = self.declare_config(StereoNodeConfig)
         self.estimator = DepthEstimator(self.cfg)
+        self.warm_up("depth stage", warm_depth, self.cfg)
         self.cams = CameraInfoCache(need_right=True)
         self.pub_disp = self.create_publisher(DisparityImage, "/stereo/disparity", RELIABLE_QOS)
         self.pub_depth = self.create_publisher(Image, "/stereo/depth", SENSOR_QOS)

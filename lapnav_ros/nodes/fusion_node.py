@@ -24,6 +24,7 @@ import msg_adapters as ma
 from lapnav.fusion import Fusion, FusionConfig
 from lapnav.mapdir import write_map
 from lapnav.node_params import FusionNodeConfig
+from lapnav.warmup import warm_fusion
 from lapnav_ros.diagnostics import OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
@@ -38,6 +39,7 @@ class FusionNode(LapnavNode):
         self.cfg = self.declare_config(FusionConfig)
         self.node_cfg = self.declare_config(FusionNodeConfig)
         self.cams = CameraInfoCache(need_right=False)
+        self.warm_up("fusion stage", warm_fusion, self.cfg)
         self.fusion: Fusion | None = None
         self._lock = threading.Lock()      # the worker fuses while services/timers read or reset the map
         self._cam_version = -1

@@ -1,0 +1,67 @@
+"""Working resolution: a stage given frames at least twice as wide as ``working_width`` processes them decimated
+by the integer factor k = floor(width / working_width) (1280x1024 with the default 640: k = 2, 640x512).
+
+SCARED and da Vinci streams are 1280x1024; depth and fusion at that size cost ~1 s per frame on two CPU cores.
+A decimating stage downsizes its input (image: area averaging over k x k blocks; depth: nearest, so that every
+depth it uses is a measured one and no value mixes across a depth edge) and uses the camera of the downsized
+image. Frames narrower than twice the working width are processed as they are (a 741-px Middlebury image is not
+resampled by 0.86): the factor is an integer so that the blocks are whole pixels. Poses and depths stay in the
+input camera's frame and units (metres): only the pixel grid changes.
+
+The camera of a resized image follows OpenCV's resize convention (pixel centres map as
+x' = (x + 0.5) * s - 0.5), so the principal point moves by half a pixel's scale, not only by the scale.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .camera import CameraModel, StereoCamera
+
+
+def decimation(width: int, working_width: int) -> int:
+    """The integer factor k >= 1 by which a ``width``-px frame is decimated (1 = not; working_width 0 = never)."""
+    if not working_width or working_width <= 0:
+        return 1
+    return max(1, int(width) // int(working_width))
+
+
+def working_size(width: int, height: int, working_width: int) -> tuple[int, int]:
+    """(width, height) a ``width`` x ``height`` frame is processed at."""
+    k = decimation(width, working_width)
+    return int(width) // k, int(height) // k
+
+
+def _resized_model(c: CameraModel, w: int, h: int) -> CameraModel:
+    sx, sy = w / c.width, h / c.height
+    S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+    P = c.P.copy()
+    P[:3, :3] = S @ c.P[:3, :3]
+    P[:2, 3] = P[:2, 3] * np.array([sx, sy])   # the right camera's -fx*B scales with fx
+    from dataclasses import replace
+    return replace(c, width=int(w), height=int(h), K=S @ c.K, P=P, D=c.D.copy(), R=c.R.copy())
+
+
+def working_camera(camera: StereoCamera, working_width: int) -> StereoCamera:
+    """The (rectified) camera of the frames a stage with ``working_width`` processes (itself when k = 1)."""
+    w, h = working_size(camera.width, camera.height, working_width)
+    if (w, h) == (camera.width, camera.height):
+        return camera
+    return StereoCamera(_resized_model(camera.left, w, h),
+                        None if camera.right is None else _resized_model(camera.right, w, h))
+
+
+def resized_camera(camera: StereoCamera, width: int, height: int) -> StereoCamera:
+    """The camera of its images resized to ``width`` x ``height``."""
+    return StereoCamera(_resized_model(camera.left, width, height),
+                        None if camera.right is None else _resized_model(camera.right, width, height))
+
+
+def resize_frame(depth: np.ndarray | None, image: np.ndarray | None, size: tuple[int, int]):
+    """(depth, image) resized to ``size`` = (width, height): depth nearest (NaN stays NaN), image area-averaged."""
+    w, h = size
+    d = None if depth is None or depth.shape[:2] == (h, w) else \
+        cv2.resize(np.asarray(depth, np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+    im = None if image is None or image.shape[:2] == (h, w) else \
+        cv2.resize(np.ascontiguousarray(image), (w, h), interpolation=cv2.INTER_AREA)
+    return (depth if d is None else d), (image if im is None else im)

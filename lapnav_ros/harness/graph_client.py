@@ -1,0 +1,120 @@
+"""This process's side of a live run: publishers of the camera topics, probe subscribers that note the wall-clock
+arrival of every depth map, pose and /diagnostics message, and the service clients — one rclpy context, spun by a
+background thread so that publishing never waits for the probes."""
+from __future__ import annotations
+
+import threading
+import time
+
+import msg_adapters as ma
+from lapnav.errors import LapnavError
+
+from ..sequence import LEFT_FRAME, RIGHT_FRAME
+from ..sync import header_stamp_ns
+
+
+class GraphClient:
+    def __init__(self, graph, log_dir):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseStamped
+        from lapnav_interfaces.srv import Localize
+        from rclpy.executors import SingleThreadedExecutor
+        from sensor_msgs.msg import CameraInfo, Image
+        from std_srvs.srv import Trigger
+        from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+
+        self.graph, self.log_dir = graph, log_dir
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node("lapnav_run_bag", context=self.ctx)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.depth: dict[int, tuple[float, object]] = {}      # stamp ns -> (arrival perf_counter s, Image)
+        self.pose: dict[int, tuple[float, object]] = {}       # stamp ns -> (arrival, PoseStamped)
+        self.diagnostics: dict[str, dict] = {}                # status name -> latest {"level", "message", "values"}
+        n = self.node
+        n.create_subscription(Image, "/stereo/depth", self._on("depth"), SENSOR_QOS)
+        n.create_subscription(PoseStamped, "/lapnav/pose", self._on("pose"), RELIABLE_QOS)
+        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, RELIABLE_QOS)
+        self.pub_image = {s: n.create_publisher(Image, f"/stereo/{s}/image_raw", SENSOR_QOS) for s in ("left", "right")}
+        self.pub_info = {s: n.create_publisher(CameraInfo, f"/stereo/{s}/camera_info", RELIABLE_QOS)
+                         for s in ("left", "right")}
+        self.save = n.create_client(Trigger, "/lapnav/save_map")
+        self.reload = n.create_client(Trigger, "/lapnav/reload_map")
+        self.localize = n.create_client(Localize, "/localize")
+        self._stop = False
+        self._spinner = threading.Thread(target=self._spin, name="graph-client-spin", daemon=True)
+        self._spinner.start()
+
+    # ------------------------------------------------------------------ probes
+    def _on(self, what: str):
+        store = getattr(self, what)
+
+        def cb(msg):
+            store[header_stamp_ns(msg)] = (time.perf_counter(), msg)
+        return cb
+
+    def _on_diag(self, msg) -> None:
+        from msg_adapters.diagnostics import diagnostics_to_dict
+        self.diagnostics.update(diagnostics_to_dict(msg))
+
+    def _spin(self) -> None:
+        while not self._stop:
+            try:
+                self.ex.spin_once(timeout_sec=0.05)
+            except Exception:  # noqa: BLE001 - context shut down while spinning
+                if self._stop:
+                    return
+                raise
+
+    # ------------------------------------------------------------------ waiting and services
+    def wait_for(self, pred, timeout: float, poll: float = 0.002) -> bool:
+        end = time.perf_counter() + timeout
+        while time.perf_counter() < end:
+            if pred():
+                return True
+            if not self.graph.alive():
+                raise LapnavError(f"the node graph exited early (see {self.log_dir})")
+            time.sleep(poll)
+        return pred()
+
+    def call(self, client, req, timeout: float):
+        fut = client.call_async(req)
+        if not self.wait_for(fut.done, timeout):
+            raise LapnavError(f"service {client.srv_name} did not answer in {timeout:.0f} s")
+        return fut.result()
+
+    def ready(self) -> bool:
+        n = self.node
+        return (self.pub_image["left"].get_subscription_count() > 0 and n.count_publishers("/lapnav/pose") > 0
+                and n.count_publishers("/stereo/depth") > 0 and self.save.service_is_ready()
+                and self.localize.service_is_ready())
+
+    def wait_ready(self, timeout: float = 90.0) -> None:
+        if not self.wait_for(self.ready, timeout, poll=0.05):
+            raise LapnavError(f"the node graph did not come up in {timeout:.0f} s (see {self.log_dir})")
+        time.sleep(1.0)   # let discovery settle
+
+    # ------------------------------------------------------------------ camera
+    @staticmethod
+    def frame_messages(cam, frame) -> list:
+        """(side, camera_info, image) messages of one stereo frame, stamped with the frame's stamp."""
+        stamp = ma.sec_to_stamp(frame.stamp)
+        return [(s, ma.model_to_camera_info(m, stamp, f), ma.array_to_image(im, None, stamp, f))
+                for s, m, im, f in (("left", cam.left, frame.left, LEFT_FRAME),
+                                    ("right", cam.right, frame.right, RIGHT_FRAME))]
+
+    def publish(self, msgs) -> None:
+        for side, info, _ in msgs:
+            self.pub_info[side].publish(info)
+        for side, _, image in msgs:
+            self.pub_image[side].publish(image)
+
+    def close(self) -> None:
+        import rclpy
+        self._stop = True
+        self._spinner.join(5.0)
+        self.node.destroy_node()
+        self.ex.shutdown()
+        rclpy.shutdown(context=self.ctx)
