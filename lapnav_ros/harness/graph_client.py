@@ -98,12 +98,17 @@ class GraphClient:
 
     # ------------------------------------------------------------------ camera
     @staticmethod
-    def frame_messages(cam, frame) -> list:
-        """(side, camera_info, image) messages of one stereo frame, stamped with the frame's stamp."""
+    def frame_messages(cam, frame, serialized: bool = False) -> list:
+        """(side, camera_info, image) messages of one stereo frame, stamped with the frame's stamp
+        (``serialized``: as CDR bytes, so that publishing them later costs no conversion)."""
+        from rclpy.serialization import serialize_message
         stamp = ma.sec_to_stamp(frame.stamp)
-        return [(s, ma.model_to_camera_info(m, stamp, f), ma.array_to_image(im, None, stamp, f))
+        msgs = [(s, ma.model_to_camera_info(m, stamp, f), ma.array_to_image(im, None, stamp, f))
                 for s, m, im, f in (("left", cam.left, frame.left, LEFT_FRAME),
                                     ("right", cam.right, frame.right, RIGHT_FRAME))]
+        if serialized:
+            msgs = [(s, serialize_message(i), serialize_message(m)) for s, i, m in msgs]
+        return msgs
 
     def publish(self, msgs) -> None:
         for side, info, _ in msgs:

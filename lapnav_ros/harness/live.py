@@ -60,6 +60,28 @@ class Graph:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
+    def cpu_seconds(self) -> dict[str, float]:
+        """CPU time (user + system, s) used so far by each node process (Linux /proc; {} elsewhere)."""
+        out = {}
+        tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+        try:
+            pids = [d for d in os.listdir("/proc") if d.isdigit()]
+        except OSError:
+            return out
+        for d in pids:
+            try:
+                stat = Path(f"/proc/{d}/stat").read_text()
+                cmd = Path(f"/proc/{d}/cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            fields = stat[stat.rindex(")") + 2:].split()
+            if int(fields[1]) != self.proc.pid:        # children of run_graph.sh only
+                continue
+            name = next((Path(c.decode()).name for c in cmd if c.decode().endswith("_node")), None)
+            if name:
+                out[name] = (int(fields[11]) + int(fields[12])) / tick
+        return out
+
     def stop(self, timeout: float = 15.0) -> None:
         if self.proc.poll() is None:
             os.killpg(self.proc.pid, signal.SIGTERM)
@@ -148,12 +170,15 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
     frames = list(_frames(bag, cfg, info, rec, queries))    # read before the clock starts: the bag is not the camera
     if not frames:
         raise InputError(f"{bag}: no map frames to play")
-    msgs = [client.frame_messages(cam, f) for f in frames]
+    msgs = [client.frame_messages(cam, f, serialized=True) for f in frames]
     keys = [int(round(f.stamp * NS)) for f in frames]
     s0 = frames[0].stamp
     t_pub: dict[int, float] = {}
+    cpu0, own0, wall0 = client.graph.cpu_seconds(), time.process_time(), time.perf_counter()
     log(f"live: playing {len(frames)} frames in real time at {rate:g}x the bag's rate")
-    t0 = time.perf_counter() + 0.2
+    for side, cam_info, _ in msgs[0]:        # the calibration first (a camera driver latches it)
+        client.pub_info[side].publish(cam_info)
+    t0 = time.perf_counter() + 0.3
     late = []
     for k, f, m in zip(keys, frames, msgs):
         due = t0 + (f.stamp - s0) / rate
@@ -172,6 +197,9 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
         return time.perf_counter() - max(newest, t_end) > 1.0
     client.wait_for(quiet, 10.0, poll=0.05)
     client.wait_for(lambda: False, max(0.0, DRAIN_S - (time.perf_counter() - t_end)), poll=0.05)
+    cpu1, own1, wall1 = client.graph.cpu_seconds(), time.process_time(), time.perf_counter()
+    cpu = {n: cpu1[n] - cpu0.get(n, 0.0) for n in cpu1}
+    cpu["run_bag (feed + probes)"] = own1 - own0
     diag = {name: st for name, st in client.diagnostics.items()}
     import json
     (out / "logs" / "diagnostics.json").write_text(json.dumps(diag, indent=1) + "\n")
@@ -205,8 +233,14 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
     (out / "live_frames.csv").write_text("\n".join(rows) + "\n")
     span = (frames[-1].stamp - s0) / rate + (frames[-1].stamp - s0) / rate / max(len(frames) - 1, 1)
     live = live_section(len(frames), lat_depth, lat_pose, span, diag)
+    ncpu = os.cpu_count() or 1
     live.update({"rate": float(rate), "input_fps": len(frames) / span if span > 0 else float("nan"),
-                 "publish_late_max_ms": float(max(late))})
+                 "publish_late_max_ms": float(max(late)),
+                 # where the CPU went while the frames streamed (and drained): per process, ms per input frame
+                 # and share of all cores of this machine
+                 "cpu_ms_per_frame": {n: 1e3 * s / len(frames) for n, s in sorted(cpu.items())},
+                 "cpu_share": {n: s / ((wall1 - wall0) * ncpu) for n, s in sorted(cpu.items())},
+                 "cpu_cores": ncpu})
     log(f"live: {live['frames_in']} frames in, {live['depth_out']} depth maps and {live['poses_out']} poses out "
         f"({live['pose_fps']:.1f} poses/s); image->pose p50 {live['latency_pose_p50_ms']:.0f} ms, "
         f"max {live['latency_pose_max_ms']:.0f} ms")

@@ -1,12 +1,13 @@
 """rectify_node: /stereo/{left,right}/image_raw + camera_info -> /stereo/{left,right}/image_rect.
 
 Maps are computed once per calibration (lapnav.stereo.rectify.Rectifier caches them). An already rectified pair
-(D=0, R=I) passes through: the very same messages are forwarded from the subscription callback, with no copy and
-no worker. Otherwise a worker thread rectifies the newest complete pair (older pairs still waiting are dropped
-and counted on /diagnostics).
+(D=0, R=I) passes through: each image's serialized bytes are forwarded as they came (the images are subscribed
+raw, so nothing is deserialised, converted or copied in Python). Otherwise a worker thread rectifies the newest
+complete pair (older pairs still waiting are dropped and counted on /diagnostics).
 """
 from __future__ import annotations
 
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image
 
 import msg_adapters as ma
@@ -31,24 +32,39 @@ class RectifyNode(LapnavNode):
         self.worker = self.newest_worker("stereo pair", self.rectify_pair)
         self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=8, window=self.node_cfg.sync_window,
                                       callback=self.guarded("stereo pair", self.on_pair))
+        self._pub = (self.pub_l, self.pub_r)
         for i, side in enumerate(("left", "right")):
             topic = f"/stereo/{side}/image_raw"
-            self.create_subscription(Image, topic, self.synced_input(self.sync, i, topic), SENSOR_QOS)
+            self.create_subscription(Image, topic, self._on_image(i, topic, self.synced_input(self.sync, i, topic)),
+                                     SENSOR_QOS, raw=True)
         self.create_subscription(CameraInfo, "/stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
         self.create_subscription(CameraInfo, "/stereo/right/camera_info", self.cams.set_right, SENSOR_QOS)
         self.start_diagnostics(self.node_cfg.diagnostics_period)
         self.get_logger().info("rectify_node ready")
+
+    def _on_image(self, i: int, topic: str, synced):
+        """Raw (serialized) image callback: forwarded as is when the camera is already rectified, otherwise
+        deserialised and paired with its partner for rectification."""
+        def cb(data: bytes):
+            cam = self.guarded("image", self.cams.camera)()
+            if cam is not None and cam.is_rectified:
+                self.stats.received(topic)
+                self._pub[i].publish(data)
+                if i == 0:
+                    self.stats.processed(0.0, 0.0)
+                    self.stats.set_state(OK, "pass-through (camera already rectified)")
+                return
+            synced(deserialize_message(data, Image))
+        return self.guarded("image", cb)
 
     def on_pair(self, left_msg: Image, right_msg: Image) -> None:
         cam = self.cams.camera()
         if cam is None:
             self.drop("stereo pair", self.cams.missing())
             return
-        if cam.is_rectified:  # pass-through: forward the very same messages, here in the callback
+        if cam.is_rectified:  # the calibration just arrived: forward this pair, the next ones go raw
             self.pub_l.publish(left_msg)
             self.pub_r.publish(right_msg)
-            self.stats.processed(0.0, 0.0)
-            self.stats.set_state(OK, "pass-through (camera already rectified)")
             return
         self.worker.submit(left_msg, right_msg, cam)
 

@@ -1,0 +1,123 @@
+#!/usr/bin/env python3
+"""Live-rate benchmark: the node graph fed at the camera's own rate against its lock-step run of the same bag.
+
+For each flight (640x512 20 fps simulator flight; a 640x512 real-texture flight when ``lapnav sim
+--scene-from`` and ../shared/data are there; a 1280x1024 20 fps simulator flight), in one invocation:
+
+* lock-step: ``lapnav run-bag BAG --live`` (every frame waits for its pose: the baseline ATE);
+* real time: ``lapnav run-bag BAG --live --realtime --rate R`` for R = 0.5, 1.0, 1.5 (10, 20, 30 frames/s in;
+  1280x1024 at 1.0 only), reporting poses/s, image->pose latency p50/p90/max, image->depth p50, drops per node,
+  the ATE of the poses the graph published against the lock-step ATE, and the CPU per node and frame.
+
+All frames build the map (``--map-fraction 1.0``: the feed is the camera's full rate). Bags are generated once
+into ``--cache`` (default out/bench_live). Usage: ``python bench/bench_live.py [--frames 120] [--json OUT]
+[--flights sim640,real640,sim1280] [--rates 0.5,1,1.5]``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+SHARED = Path(os.environ.get("LAPNAV_SHARED_DATA", ROOT.parent / "shared" / "data"))
+
+
+def lapnav(*args, log: Path | None = None) -> subprocess.CompletedProcess:
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID", str(random.randint(150, 200))))
+    r = subprocess.run([sys.executable, "-m", "lapnav_ros.cli.main", *map(str, args)], capture_output=True,
+                       text=True, env=env)
+    if log is not None:
+        log.write_text(r.stdout + r.stderr)
+    if r.returncode:
+        raise SystemExit(f"lapnav {' '.join(map(str, args))} failed (exit {r.returncode}):\n{r.stdout[-2000:]}"
+                         f"{r.stderr[-2000:]}")
+    return r
+
+
+def make_bags(cache: Path, frames: int, flights: list[str]) -> dict[str, Path]:
+    bags = {}
+    for name in flights:
+        bag = cache / f"{name}_{frames}"
+        if name == "real640":
+            if not (SHARED / "scared_d1k2").is_dir():
+                print(f"real640: skipped ({SHARED / 'scared_d1k2'} not found)")
+                continue
+            helptext = subprocess.run([sys.executable, "-m", "lapnav_ros.cli.main", "sim", "--help"],
+                                      capture_output=True, text=True).stdout
+            if "--scene-from" not in helptext:
+                print("real640: skipped (this lapnav has no `sim --scene-from`)")
+                continue
+        if not (bag / "metadata.yaml").is_file():
+            size = ["--width", "1280", "--height", "1024"] if name == "sim1280" else []
+            extra = ["--scene-from", SHARED / "scared_d1k2"] if name == "real640" else []
+            print(f"rendering {bag.name} ...", flush=True)
+            lapnav("sim", "-o", bag, "--motion", "follow", "--frames", frames, "--fps", 20, "--seed", 1, *size,
+                   *extra, "--overwrite")
+        bags[name] = bag
+    return bags
+
+
+def run(bag: Path, out: Path, realtime: bool, rate: float = 1.0) -> dict:
+    args = ["run-bag", bag, "-o", out, "--live", "--map-fraction", "1.0", "--no-rerun"]
+    if realtime:
+        args += ["--realtime", "--rate", rate]
+    t0 = time.perf_counter()
+    lapnav(*args, log=out.with_suffix(".log"))
+    rep = json.loads((out / "report.json").read_text())
+    rep["_wall_s"] = time.perf_counter() - t0
+    return rep
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--flights", default="sim640,real640,sim1280")
+    ap.add_argument("--rates", default="0.5,1,1.5")
+    ap.add_argument("--cache", type=Path, default=ROOT / "out" / "bench_live")
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    a.cache.mkdir(parents=True, exist_ok=True)
+    bags = make_bags(a.cache, a.frames, a.flights.split(","))
+    rates = [float(r) for r in a.rates.split(",")]
+    results = []
+    for name, bag in bags.items():
+        base = run(bag, a.cache / f"{name}_lockstep", realtime=False)
+        ate0 = base["trajectory"]["ate_mm"]
+        print(f"{name}: lock-step ATE {ate0:.3f} mm, {base['trajectory']['tracked_frames']}/"
+              f"{base['trajectory']['frames']} tracked, frame_total {base['runtime_ms']['frame_total']:.0f} ms",
+              flush=True)
+        for rate in ([1.0] if name == "sim1280" else rates):
+            rep = run(bag, a.cache / f"{name}_rt{rate:g}", realtime=True, rate=rate)
+            lv = rep["live"]
+            row = {"flight": name, "fps_in": lv["input_fps"], **{k: lv[k] for k in (
+                "frames_in", "depth_out", "poses_out", "pose_fps", "depth_fps", "latency_pose_p50_ms",
+                "latency_pose_p90_ms", "latency_pose_max_ms", "latency_depth_p50_ms", "ate_mm", "drops",
+                "cpu_ms_per_frame", "cpu_share")},
+                   "ate_lockstep_mm": ate0, "ate_ratio": (lv["ate_mm"] or float("nan")) / ate0 if ate0 else None,
+                   "tracked": rep["trajectory"]["tracked_frames"]}
+            results.append(row)
+            print(f"  {row['fps_in']:5.1f} fps in: {row['pose_fps']:5.1f} poses/s ({row['poses_out']}/"
+                  f"{row['frames_in']}), depth {row['depth_fps']:.1f}/s; image->pose p50 "
+                  f"{row['latency_pose_p50_ms']:.0f} p90 {row['latency_pose_p90_ms']:.0f} max "
+                  f"{row['latency_pose_max_ms']:.0f} ms; image->depth p50 {row['latency_depth_p50_ms']:.0f} ms; "
+                  f"ATE {row['ate_mm'] if row['ate_mm'] is not None else float('nan'):.3f} mm "
+                  f"({row['ate_ratio'] if row['ate_ratio'] is not None else float('nan'):.2f}x lock-step)",
+                  flush=True)
+            print("        cpu ms/frame: " + ", ".join(f"{n} {v:.0f}" for n, v in row["cpu_ms_per_frame"].items())
+                  + "; drops: " + ", ".join(f"{n} {d.get('stale', 0)} stale/{d.get('unmatched', 0)} unmatched"
+                                             for n, d in row["drops"].items() if n != "localization_node"),
+                  flush=True)
+    if a.json:
+        a.json.write_text(json.dumps(results, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
