@@ -10,8 +10,10 @@ For each flight (640x512 20 fps simulator flight; a 640x512 real-texture flight 
   the ATE of the poses the graph published against the lock-step ATE, and the CPU per node and frame.
 
 All frames build the map (``--map-fraction 1.0``: the feed is the camera's full rate). Bags are generated once
-into ``--cache`` (default out/bench_live). Usage: ``python bench/bench_live.py [--frames 120] [--json OUT]
-[--flights sim640,real640,sim1280] [--rates 0.5,1,1.5]``.
+into ``--cache`` (default out/bench_live). ``--profiles`` runs the 640x512 flights again with parameter
+overrides (each with its own lock-step baseline), e.g. ``ww320`` = depth and fusion at working_width 320
+(640x512 processed at 320x256). Usage: ``python bench/bench_live.py [--frames 120] [--json OUT]
+[--flights sim640,real640,sim1280] [--rates 0.5,1,1.5] [--profiles default,ww320]``.
 """
 from __future__ import annotations
 
@@ -19,6 +21,8 @@ import argparse
 import json
 import os
 import random
+import re
+import shutil
 import subprocess
 import sys
 import time
@@ -26,6 +30,26 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 SHARED = Path(os.environ.get("LAPNAV_SHARED_DATA", ROOT.parent / "shared" / "data"))
+PROFILES = {"default": {}, "ww320": {"depth.working_width": 320, "fusion.working_width": 320},
+            "ww320depth": {"depth.working_width": 320}}
+
+
+def params_dir(cache: Path, profile: str) -> Path | None:
+    """A copy of params/ with the profile's overrides (None for the defaults)."""
+    over = PROFILES[profile]
+    if not over:
+        return None
+    d = cache / f"params_{profile}"
+    shutil.rmtree(d, ignore_errors=True)
+    shutil.copytree(ROOT / "params", d)
+    for key, value in over.items():
+        node, name = key.split(".")
+        f = d / f"{node}.yaml"
+        text, n = re.subn(rf"^(    {name}:)\s*\S+", rf"\g<1> {value}", f.read_text(), count=1, flags=re.M)
+        if n != 1:
+            raise SystemExit(f"profile {profile}: no key {name} in {f.name}")
+        f.write_text(text)
+    return d
 
 
 def lapnav(*args, log: Path | None = None) -> subprocess.CompletedProcess:
@@ -64,8 +88,11 @@ def make_bags(cache: Path, frames: int, flights: list[str]) -> dict[str, Path]:
     return bags
 
 
-def run(bag: Path, out: Path, realtime: bool, rate: float = 1.0) -> dict:
+def run(bag: Path, out: Path, realtime: bool, rate: float = 1.0, params: Path | None = None) -> dict:
+    shutil.rmtree(out, ignore_errors=True)     # the bench's own scratch results
     args = ["run-bag", bag, "-o", out, "--live", "--map-fraction", "1.0", "--no-rerun"]
+    if params is not None:
+        args += ["--params", params]
     if realtime:
         args += ["--realtime", "--rate", rate]
     t0 = time.perf_counter()
@@ -82,21 +109,32 @@ def main() -> int:
     ap.add_argument("--rates", default="0.5,1,1.5")
     ap.add_argument("--cache", type=Path, default=ROOT / "out" / "bench_live")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--profiles", default="default", help=f"comma-separated, of {', '.join(PROFILES)}")
     a = ap.parse_args()
     a.cache.mkdir(parents=True, exist_ok=True)
     bags = make_bags(a.cache, a.frames, a.flights.split(","))
     rates = [float(r) for r in a.rates.split(",")]
     results = []
-    for name, bag in bags.items():
-        base = run(bag, a.cache / f"{name}_lockstep", realtime=False)
+    runs = [(name, bag, prof) for prof in a.profiles.split(",") for name, bag in bags.items()
+            if prof == "default" or name != "sim1280"]
+    ate640 = {}
+    for name, bag, prof in runs:
+        pdir = params_dir(a.cache, prof)
+        tag = f"{name}_{prof}"
+        base = run(bag, a.cache / f"{tag}_lockstep", realtime=False, params=pdir)
         ate0 = base["trajectory"]["ate_mm"]
-        print(f"{name}: lock-step ATE {ate0:.3f} mm, {base['trajectory']['tracked_frames']}/"
-              f"{base['trajectory']['frames']} tracked, frame_total {base['runtime_ms']['frame_total']:.0f} ms",
-              flush=True)
+        ate640.setdefault(prof, {})[name] = ate0
+        print(f"{tag}: lock-step ATE {ate0:.3f} mm, {base['trajectory']['tracked_frames']}/"
+              f"{base['trajectory']['frames']} tracked, frame_total {base['runtime_ms']['frame_total']:.0f} ms, "
+              f"depth RMSE {base['depth']['rmse_mm'] if base['depth'] else float('nan'):.3f} mm, recon RMSE "
+              f"{base['reconstruction']['rmse_mm'] if base['reconstruction'] else float('nan'):.3f} mm", flush=True)
+        if name == "sim1280" and "sim640" in ate640.get(prof, {}):
+            ate0 = ate640[prof]["sim640"]
+            print(f"  (1280x1024 rows: ATE against the 640x512 lock-step run, {ate0:.3f} mm)")
         for rate in ([1.0] if name == "sim1280" else rates):
-            rep = run(bag, a.cache / f"{name}_rt{rate:g}", realtime=True, rate=rate)
+            rep = run(bag, a.cache / f"{tag}_rt{rate:g}", realtime=True, rate=rate, params=pdir)
             lv = rep["live"]
-            row = {"flight": name, "fps_in": lv["input_fps"], **{k: lv[k] for k in (
+            row = {"flight": name, "profile": prof, "fps_in": lv["input_fps"], **{k: lv[k] for k in (
                 "frames_in", "depth_out", "poses_out", "pose_fps", "depth_fps", "latency_pose_p50_ms",
                 "latency_pose_p90_ms", "latency_pose_max_ms", "latency_depth_p50_ms", "ate_mm", "drops",
                 "cpu_ms_per_frame", "cpu_share")},

@@ -30,6 +30,7 @@ class StereoNodeConfig:
     sync_slop: float = 0.0                # s: max stamp difference of a left/right pair (0 = equal stamps)
     sync_window: float = 1.0              # s: a left (right) image waits this long (stamp time) for its partner
     diagnostics_period: float = 1.0       # s between /diagnostics messages; 0 disables
+    opencv_threads: int = 0               # OpenCV worker threads of the node's process (0 = OpenCV's default)
 
 
 NODE_PARAMS = {"rectify_node": StereoNodeConfig, "depth_node": StereoNodeConfig, "fusion_node": FusionNodeConfig,

@@ -191,13 +191,13 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
         if not client.graph.alive():
             raise LapnavError(f"the node graph exited early (see {out / 'logs'})")
     t_end = time.perf_counter()
+    cpu1, own1 = client.graph.cpu_seconds(), time.process_time()     # CPU while the camera streamed
     # drain: until no output has come for a while (the graph works on the newest frame, so this is short)
     def quiet() -> bool:
         newest = max([t for t, _ in list(client.pose.values()) + list(client.depth.values())] or [t_end])
         return time.perf_counter() - max(newest, t_end) > 1.0
     client.wait_for(quiet, 10.0, poll=0.05)
     client.wait_for(lambda: False, max(0.0, DRAIN_S - (time.perf_counter() - t_end)), poll=0.05)
-    cpu1, own1, wall1 = client.graph.cpu_seconds(), time.process_time(), time.perf_counter()
     cpu = {n: cpu1[n] - cpu0.get(n, 0.0) for n in cpu1}
     cpu["run_bag (feed + probes)"] = own1 - own0
     diag = {name: st for name, st in client.diagnostics.items()}
@@ -236,10 +236,10 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
     ncpu = os.cpu_count() or 1
     live.update({"rate": float(rate), "input_fps": len(frames) / span if span > 0 else float("nan"),
                  "publish_late_max_ms": float(max(late)),
-                 # where the CPU went while the frames streamed (and drained): per process, ms per input frame
-                 # and share of all cores of this machine
+                 # where the CPU went while the frames streamed: per process, ms per input frame and share of
+                 # all cores of this machine
                  "cpu_ms_per_frame": {n: 1e3 * s / len(frames) for n, s in sorted(cpu.items())},
-                 "cpu_share": {n: s / ((wall1 - wall0) * ncpu) for n, s in sorted(cpu.items())},
+                 "cpu_share": {n: s / ((t_end - wall0) * ncpu) for n, s in sorted(cpu.items())},
                  "cpu_cores": ncpu})
     log(f"live: {live['frames_in']} frames in, {live['depth_out']} depth maps and {live['poses_out']} poses out "
         f"({live['pose_fps']:.1f} poses/s); image->pose p50 {live['latency_pose_p50_ms']:.0f} ms, "

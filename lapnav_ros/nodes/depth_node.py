@@ -7,6 +7,7 @@ pair that a newer one overtook while the stage was busy is dropped (counted on /
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
@@ -30,6 +31,8 @@ class DepthNode(LapnavNode):
         super().__init__("depth_node")
         self.cfg = self.declare_config(DepthConfig)
         self.node_cfg = self.declare_config(StereoNodeConfig)
+        if self.node_cfg.opencv_threads > 0:
+            cv2.setNumThreads(int(self.node_cfg.opencv_threads))
         self.estimator = DepthEstimator(self.cfg)
         self.warm_up("depth stage", warm_depth, self.cfg)
         self.cams = CameraInfoCache(need_right=True)

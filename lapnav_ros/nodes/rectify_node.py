@@ -7,6 +7,7 @@ complete pair (older pairs still waiting are dropped and counted on /diagnostics
 """
 from __future__ import annotations
 
+import cv2
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image
 
@@ -25,6 +26,8 @@ class RectifyNode(LapnavNode):
     def __init__(self):
         super().__init__("rectify_node")
         self.node_cfg = self.declare_config(StereoNodeConfig)
+        if self.node_cfg.opencv_threads > 0:
+            cv2.setNumThreads(int(self.node_cfg.opencv_threads))
         self.rectifier = Rectifier(self.declare_config(RectifyConfig))
         self.cams = CameraInfoCache(need_right=True)
         self.pub_l = self.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
