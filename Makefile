@@ -9,7 +9,7 @@ setup:
 	@bash scripts/setup.sh
 
 demo: setup
-	@$(ENV) && lapnav run-bag $(BAG) -o $(OUT) --live
+	@$(ENV) && lapnav run-bag $(BAG) -o $(OUT) --live --realtime
 
 test: setup
 	@$(ENV) && python -m pytest -q

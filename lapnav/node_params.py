@@ -30,7 +30,9 @@ class StereoNodeConfig:
     sync_slop: float = 0.0                # s: max stamp difference of a left/right pair (0 = equal stamps)
     sync_window: float = 1.0              # s: a left (right) image waits this long (stamp time) for its partner
     diagnostics_period: float = 1.0       # s between /diagnostics messages; 0 disables
-    opencv_threads: int = 0               # OpenCV worker threads of the node's process (0 = OpenCV's default)
+    opencv_threads: int = 1               # OpenCV worker threads of the node's process (0 = OpenCV's default, one
+                                          # per core); 1 measured best on 2 cores: a second SGBM thread only takes
+                                          # the core fusion needs (more poses/s, lower latency in bench_live)
 
 
 NODE_PARAMS = {"rectify_node": StereoNodeConfig, "depth_node": StereoNodeConfig, "fusion_node": FusionNodeConfig,

@@ -194,3 +194,15 @@ def test_realtime_run_keeps_up_and_reports_live(sim_bag, tmp_path):
     fus = diag["lapnav/fusion_node"]
     assert fus["level"] == 0 and fus["message"].startswith("tracking")
     assert int(fus["values"]["processed"]) == live["poses_out"]
+
+
+def test_diagnostics_line_names_rates_drops_and_state():
+    from lapnav_ros.cli.diagnostics import format_status
+    st = {"level": 1, "message": "lost: inlier fraction 0.10 < 0.25",
+          "values": {"input_hz /stereo/depth": "9.80", "input_hz /stereo/left/image_rect": "20.00",
+                     "processed_hz": "9.70", "latency_p50_ms": "95.0", "latency_max_ms": "130.0",
+                     "drops_stale": "3", "drops_unmatched": "0", "drops_invalid": "1"}}
+    line = format_status("lapnav/fusion_node", st)
+    assert line.startswith("fusion_node") and "WARN" in line and "stereo/depth 9.80/s" in line
+    assert "left/image_rect 20.00/s" in line and "stale 3" in line and "invalid 1" in line
+    assert "unmatched" not in line and line.endswith("lost: inlier fraction 0.10 < 0.25")
