@@ -26,6 +26,11 @@ REPORT_KEYS: dict[str, tuple[str, ...] | None] = {
     "config": None,                   # free-form: the parameters used
 }
 GT_SECTIONS = ("depth", "trajectory", "reconstruction", "localization")
+# optional sections: present only for some runs, validated when present
+OPTIONAL_KEYS: dict[str, tuple[str, ...]] = {
+    "live": ("frames_in", "depth_out", "poses_out", "pose_fps", "latency_pose_p50_ms", "latency_pose_p90_ms",
+             "latency_pose_max_ms", "latency_depth_p50_ms", "drops", "ate_mm"),     # run-bag --live --realtime
+}
 NA = "n/a (no ground truth)"
 
 
@@ -49,6 +54,13 @@ def validate_report(report: dict) -> None:
         missing = [k for k in (keys or ()) if k not in val]
         if missing:
             raise ReportError(f"report section {sec!r} is missing key(s) {', '.join(map(repr, missing))}")
+    for sec, keys in OPTIONAL_KEYS.items():
+        if sec in report:
+            if not isinstance(report[sec], dict):
+                raise ReportError(f"report section {sec!r} must be a dict, got {type(report[sec]).__name__}")
+            missing = [k for k in keys if k not in report[sec]]
+            if missing:
+                raise ReportError(f"report section {sec!r} is missing key(s) {', '.join(map(repr, missing))}")
 
 
 def to_jsonable(x):

@@ -132,4 +132,6 @@ def test_keys_match_contract_document():
              for m in re.finditer(r'"(\w+)":\s*\{([^}]*)\}', text)}
     for sec, keys in CONTRACT.items():
         assert found[sec] == keys, sec
+    from lapnav.report import OPTIONAL_KEYS
+    assert found["live"] == set(OPTIONAL_KEYS["live"])
     assert "config" in found
