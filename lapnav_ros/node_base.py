@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import signal
+import sys
 import time
 import traceback
 from typing import Callable, TypeVar
@@ -149,28 +150,40 @@ class LapnavNode(Node):
 
 
 def run_node(factory: Callable[[], Node], args=None) -> int:
-    """Init rclpy, spin the node until SIGINT/SIGTERM, then destroy it and shut down (clean exit 0)."""
+    """Init rclpy, spin the node until SIGINT/SIGTERM, stop its workers, destroy it and shut down.
+
+    SIGINT and SIGTERM are handled by lapnav itself (rclpy's own handlers are not installed), whatever their
+    disposition at start-up: a node started in the background by a shell (SIGINT ignored there) still stops on
+    ``kill -INT`` and exits 0 without a traceback. A bad start-up parameter (a config that does not validate,
+    an unknown backend, a parameter of the wrong type) is a one-line error on stderr and exit code 2."""
     ensure_local_ros_env()
-    rclpy.init(args=args)
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
+    name = "lapnav"
     stop = {"flag": False}
 
-    def on_term(signum, frame):
+    def on_signal(signum, frame):
         stop["flag"] = True
 
-    signal.signal(signal.SIGTERM, on_term)
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    code = 0
     try:
-        node = factory()
-        from rclpy.executors import SingleThreadedExecutor
+        try:
+            node = factory()
+        except Exception as e:  # noqa: BLE001 - start-up: a bad parameter or resource is the user's to fix
+            if not _is_startup_error(e):
+                raise
+            print(f"{_node_name(factory)}: error: {_one_line(e)}", file=sys.stderr, flush=True)
+            return 2
+        name = node.get_name()
         ex = SingleThreadedExecutor()
         ex.add_node(node)
         while rclpy.ok() and not stop["flag"]:
             ex.spin_once(timeout_sec=0.1)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except LapnavError as e:
-        print(f"{getattr(node, 'get_name', lambda: 'lapnav')()}: error: {e}", flush=True)
-        return 2
     finally:
         if node is not None:
             stop_workers = getattr(node, "stop_workers", None)
@@ -181,11 +194,30 @@ def run_node(factory: Callable[[], Node], args=None) -> int:
                 try:
                     close()
                 except Exception as e:  # noqa: BLE001
-                    print(f"error while closing node: {e}", flush=True)
+                    print(f"{name}: error while closing: {_one_line(e)}", file=sys.stderr, flush=True)
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
-    return 0
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    return code
+
+
+def _is_startup_error(e: BaseException) -> bool:
+    """A failure of a node's constructor that is a bad parameter (or resource), not a bug."""
+    from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                                  ParameterException)
+    return isinstance(e, (LapnavError, ValueError, TypeError, OSError, ParameterException,
+                          InvalidParameterTypeException, InvalidParameterValueException))
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def _node_name(factory) -> str:
+    n = getattr(factory, "__name__", "lapnav")
+    return "".join("_" + c.lower() if c.isupper() else c for c in n).lstrip("_") if n.endswith("Node") else n
 
 
 def now_ms() -> float:
