@@ -38,7 +38,7 @@ def read_params_file(path: str | os.PathLike, node_name: str) -> dict[str, Any]:
         doc = yaml.safe_load(path.read_text()) or {}
     except (OSError, yaml.YAMLError) as e:
         raise InputError(f"{path}: cannot read params file ({e})") from None
-    for key in (node_name, f"/{node_name}", "/**"):
+    for key in (node_name, f"/{node_name}", f"/**/{node_name}", "/**"):   # plain, absolute, any namespace
         if key in doc:
             params = (doc[key] or {}).get("ros__parameters", {})
             break

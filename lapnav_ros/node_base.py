@@ -61,8 +61,9 @@ class LapnavNode(Node):
 
     def count_input(self, topic: str, fn: Callable) -> Callable:
         """A subscription callback that counts the message on ``topic`` before handing it to ``fn``."""
+        key = self.resolve_topic_name(topic)
         def cb(msg):
-            self.stats.received(topic)
+            self.stats.received(key)
             fn(msg)
         return cb
 
@@ -76,7 +77,9 @@ class LapnavNode(Node):
 
     def synced_input(self, sync, i: int, topic: str) -> Callable:
         """Subscription callback feeding input ``i`` of a StampSynchronizer: counts the message, and counts
-        (and logs, throttled) the messages the synchroniser discarded without a partner."""
+        (and logs, throttled) the messages the synchroniser discarded without a partner. ``topic`` may be
+        relative: it is counted (and logged) under its resolved name."""
+        topic = self.resolve_topic_name(topic)
         def cb(msg):
             self.stats.received(topic)
             before = sync.dropped

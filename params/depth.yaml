@@ -1,5 +1,5 @@
 # depth_node: rectified pair -> disparity, depth (32FC1 m), points (lapnav.stereo.config.DepthConfig)
-depth_node:
+/**/depth_node:
   ros__parameters:
     backend: sgbm              # disparity backend: sgbm (OpenCV, CPU) | hsm (learned network) (default sgbm)
     device: cpu                # torch device of learned backends: cpu, cuda, cuda:0 (default cpu)

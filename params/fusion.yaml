@@ -1,6 +1,6 @@
 # Fusion stage (lapnav.fusion.FusionConfig): surfel fusion with ICP + photometric odometry (paper Sec. II-C).
 # Units: metres, radians, frames (= processed frames). Defaults shown; every key is optional.
-fusion_node:
+/**/fusion_node:
   ros__parameters:
     device: "cpu"                # torch device of the per-pixel work: "cpu", "cuda", "cuda:0" (default "cpu")
     cpu_threads: 1               # torch intra-op threads while fusing on CPU, restored after each frame; 0 = leave torch's setting (default 1)

@@ -1,6 +1,6 @@
 # Localization (paper Section II-D): map database, learned global retrieval, co-visibility clusters, ORB + PnP.
 # Read by localization_node, `lapnav localize-bag` and `lapnav run-bag` (lapnav.localization.LocalizationConfig).
-localization_node:
+/**/localization_node:
   ros__parameters:
     device: "cpu"                 # torch device of the global descriptor network ("cpu", "cuda", "cuda:0"); default "cpu"
     # --- coarse: global retrieval ---

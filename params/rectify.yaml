@@ -1,5 +1,5 @@
 # rectify_node: raw stereo pair -> rectified pair (lapnav.stereo.rectify.RectifyConfig)
-rectify_node:
+/**/rectify_node:
   ros__parameters:
     interpolation: linear   # remap interpolation: nearest | linear | cubic (default linear)
     cache_size: 4           # number of calibrations whose remap tables are kept in memory (default 4)

@@ -28,7 +28,7 @@ import test_localization_scene as S
 
 def test_params_file_matches_config():
     doc = yaml.safe_load((PARAMS_DIR / "localization.yaml").read_text())
-    keys = set(doc["localization_node"]["ros__parameters"])
+    keys = set(doc["/**/localization_node"]["ros__parameters"])
     from lapnav.node_params import LocalizationNodeConfig   # the node's own parameters share the file
     fields = {f.name for f in dataclasses.fields(LocalizationConfig)} | {f.name for f in dataclasses.fields(LocalizationNodeConfig)}
     assert keys == fields

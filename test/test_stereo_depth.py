@@ -200,17 +200,17 @@ def test_fill_holes_rules():
 
 def test_params_yaml_matches_config():
     doc = yaml.safe_load((PARAMS_DIR / "depth.yaml").read_text())
-    keys = set(doc["depth_node"]["ros__parameters"])
+    keys = set(doc["/**/depth_node"]["ros__parameters"])
     from lapnav.node_params import StereoNodeConfig   # the node's own parameters share the file
     node_keys = {f.name for f in dataclasses.fields(StereoNodeConfig)}
     assert keys == {f.name for f in dataclasses.fields(DepthConfig)} | node_keys
     assert load_config(DepthConfig, "depth.yaml", "depth_node") == DepthConfig()
     text = (PARAMS_DIR / "depth.yaml").read_text().splitlines()
     assert all("#" in line for line in text if ":" in line and "ros__parameters" not in line
-               and not line.startswith("depth_node"))
+               and not line.startswith("/**/depth_node"))
     from lapnav.stereo.rectify import RectifyConfig
     doc = yaml.safe_load((PARAMS_DIR / "rectify.yaml").read_text())
-    assert set(doc["rectify_node"]["ros__parameters"]) == {f.name for f in dataclasses.fields(RectifyConfig)} | node_keys
+    assert set(doc["/**/rectify_node"]["ros__parameters"]) == {f.name for f in dataclasses.fields(RectifyConfig)} | node_keys
     assert load_config(RectifyConfig, "rectify.yaml", "rectify_node") == RectifyConfig()
 
 

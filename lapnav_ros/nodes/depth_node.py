@@ -36,17 +36,17 @@ class DepthNode(LapnavNode):
         self.estimator = DepthEstimator(self.cfg)
         self.warm_up("depth stage", warm_depth, self.cfg)
         self.cams = CameraInfoCache(need_right=True)
-        self.pub_disp = self.create_publisher(DisparityImage, "/stereo/disparity", RELIABLE_QOS)
-        self.pub_depth = self.create_publisher(Image, "/stereo/depth", SENSOR_QOS)
-        self.pub_points = self.create_publisher(PointCloud2, "/stereo/points2", SENSOR_QOS)
+        self.pub_disp = self.create_publisher(DisparityImage, "stereo/disparity", RELIABLE_QOS)
+        self.pub_depth = self.create_publisher(Image, "stereo/depth", SENSOR_QOS)
+        self.pub_points = self.create_publisher(PointCloud2, "stereo/points2", SENSOR_QOS)
         self.worker = self.newest_worker("stereo pair", self.on_pair)
         self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=8, window=self.node_cfg.sync_window,
                                       callback=self.worker.submit)
         for i, side in enumerate(("left", "right")):
-            topic = f"/stereo/{side}/image_rect"
+            topic = f"stereo/{side}/image_rect"
             self.create_subscription(Image, topic, self.synced_input(self.sync, i, topic), SENSOR_QOS)
-        self.create_subscription(CameraInfo, "/stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
-        self.create_subscription(CameraInfo, "/stereo/right/camera_info", self.cams.set_right, SENSOR_QOS)
+        self.create_subscription(CameraInfo, "stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
+        self.create_subscription(CameraInfo, "stereo/right/camera_info", self.cams.set_right, SENSOR_QOS)
         self.start_diagnostics(self.node_cfg.diagnostics_period)
         self.get_logger().info(f"depth_node ready (backend={self.cfg.backend}, device={self.cfg.device})")
 

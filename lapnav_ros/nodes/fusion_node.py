@@ -47,17 +47,17 @@ class FusionNode(LapnavNode):
         self._t_path = 0.0
         self.path = PathMsg()
         self.path.header.frame_id = "map"
-        self.pub_pose = self.create_publisher(PoseStamped, "/lapnav/pose", RELIABLE_QOS)
-        self.pub_path = self.create_publisher(PathMsg, "/lapnav/path", RELIABLE_QOS)
-        self.pub_surfels = self.create_publisher(PointCloud2, "/lapnav/surfels", RELIABLE_QOS)
+        self.pub_pose = self.create_publisher(PoseStamped, "lapnav/pose", RELIABLE_QOS)
+        self.pub_path = self.create_publisher(PathMsg, "lapnav/path", RELIABLE_QOS)
+        self.pub_surfels = self.create_publisher(PointCloud2, "lapnav/surfels", RELIABLE_QOS)
         self.worker = self.newest_worker("depth frame", self.on_frame)
         self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=64, window=self.node_cfg.sync_window,
                                       callback=self.worker.submit)
-        for i, topic in enumerate(("/stereo/depth", "/stereo/left/image_rect")):
+        for i, topic in enumerate(("stereo/depth", "stereo/left/image_rect")):
             self.create_subscription(Image, topic, self.synced_input(self.sync, i, topic), SENSOR_QOS)
-        self.create_subscription(CameraInfo, "/stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
-        self.create_service(Trigger, "/lapnav/save_map", self.on_save)
-        self.create_service(Trigger, "/lapnav/reset", self.on_reset)
+        self.create_subscription(CameraInfo, "stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
+        self.create_service(Trigger, "lapnav/save_map", self.on_save)
+        self.create_service(Trigger, "lapnav/reset", self.on_reset)
         if self.node_cfg.autosave_period > 0:
             self.create_timer(self.node_cfg.autosave_period, self.guarded("autosave", self.autosave))
         if self.node_cfg.surfels_period > 0:

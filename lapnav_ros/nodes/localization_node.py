@@ -26,8 +26,8 @@ class LocalizationNode(LapnavNode):
         self.localizer: Localizer | None = None
         self.load_error = "no map loaded yet"
         self.load()
-        self.create_service(Localize, "/localize", self.on_localize)
-        self.create_service(Trigger, "/lapnav/reload_map", self.on_reload)
+        self.create_service(Localize, "localize", self.on_localize)
+        self.create_service(Trigger, "lapnav/reload_map", self.on_reload)
         self.start_diagnostics(self.node_cfg.diagnostics_period)
         self.get_logger().info("localization_node ready")
 
@@ -76,7 +76,7 @@ class LocalizationNode(LapnavNode):
             resp.success, resp.message = False, f"internal error: {type(e).__name__}: {e}"
             self.get_logger().error(resp.message)
         resp.elapsed_ms = float((time.perf_counter() - t0) * 1e3)
-        self.stats.received("/localize")
+        self.stats.received(self.resolve_service_name("localize"))
         self.stats.processed(0.0, resp.elapsed_ms)
         self.stats.set_state(OK if self.localizer is not None else WARN,
                              "serving" if self.localizer is not None else self.load_error)

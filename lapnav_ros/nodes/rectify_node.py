@@ -30,24 +30,26 @@ class RectifyNode(LapnavNode):
             cv2.setNumThreads(int(self.node_cfg.opencv_threads))
         self.rectifier = Rectifier(self.declare_config(RectifyConfig))
         self.cams = CameraInfoCache(need_right=True)
-        self.pub_l = self.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
-        self.pub_r = self.create_publisher(Image, "/stereo/right/image_rect", SENSOR_QOS)
+        self.pub_l = self.create_publisher(Image, "stereo/left/image_rect", SENSOR_QOS)
+        self.pub_r = self.create_publisher(Image, "stereo/right/image_rect", SENSOR_QOS)
         self.worker = self.newest_worker("stereo pair", self.rectify_pair)
         self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=8, window=self.node_cfg.sync_window,
                                       callback=self.guarded("stereo pair", self.on_pair))
         self._pub = (self.pub_l, self.pub_r)
         for i, side in enumerate(("left", "right")):
-            topic = f"/stereo/{side}/image_raw"
+            topic = f"stereo/{side}/image_raw"
             self.create_subscription(Image, topic, self._on_image(i, topic, self.synced_input(self.sync, i, topic)),
                                      SENSOR_QOS, raw=True)
-        self.create_subscription(CameraInfo, "/stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
-        self.create_subscription(CameraInfo, "/stereo/right/camera_info", self.cams.set_right, SENSOR_QOS)
+        self.create_subscription(CameraInfo, "stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
+        self.create_subscription(CameraInfo, "stereo/right/camera_info", self.cams.set_right, SENSOR_QOS)
         self.start_diagnostics(self.node_cfg.diagnostics_period)
         self.get_logger().info("rectify_node ready")
 
     def _on_image(self, i: int, topic: str, synced):
         """Raw (serialized) image callback: forwarded as is when the camera is already rectified, otherwise
         deserialised and paired with its partner for rectification."""
+        topic = self.resolve_topic_name(topic)
+
         def cb(data: bytes):
             cam = self.guarded("image", self.cams.camera)()
             if cam is not None and cam.is_rectified:

@@ -1,0 +1,105 @@
+"""Namespaces: every node name is relative, so two laparoscopes share one graph (``__ns:=/cam1``,
+``__ns:=/cam2``), each fed its own frames and producing poses on its own topics; the shipped params files
+(``/**/<node>:`` keys) apply under any namespace and still load in the offline tools."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+from rosutil import ROOT, RosTestNode, log_text, node_process
+
+PARAMS = ROOT / "params"
+FILES = {"rectify_node": "rectify.yaml", "depth_node": "depth.yaml", "fusion_node": "fusion.yaml",
+         "localization_node": "localization.yaml"}
+
+
+@pytest.mark.parametrize("node", sorted(FILES))
+def test_params_files_apply_under_a_namespace(node):
+    """rcl applies the shipped file to the node in /cam1 (and the offline loader reads the same section)."""
+    import rclpy
+    from lapnav.config import read_params_file
+    path = PARAMS / FILES[node]
+    values = read_params_file(path, node)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, args=["--ros-args", "-r", "__ns:=/cam1", "--params-file", str(path)])
+    try:
+        n = rclpy.create_node(node, context=ctx)
+        assert n.get_namespace() == "/cam1"
+        for k, v in values.items():
+            # declared with a default of the wrong value: only the file can give the documented one
+            wrong = [] if isinstance(v, list) else (not v if isinstance(v, bool) else
+                                                   (type(v)(-12345) if isinstance(v, (int, float)) else "x"))
+            from rclpy.parameter import Parameter
+            if isinstance(v, list):
+                got = n.declare_parameter(k, Parameter.Type.from_parameter_value(v)).value
+                assert list(got) == v, k
+            else:
+                assert n.declare_parameter(k, wrong).value == v, k
+        n.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+    assert yaml.safe_load(path.read_text()).keys() == {f"/**/{node}"}
+
+
+@pytest.mark.timeout(300)
+def test_two_namespaced_graphs_side_by_side(tmp_path):
+    import msg_adapters as ma
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import CameraInfo, Image
+    from lapnav.sim import SimConfig, simulate
+    from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+
+    seqs = {ns: simulate(SimConfig(width=240, height=192, frames=6, motion="follow", seed=s, start_time=t0))
+            for ns, s, t0 in (("cam1", 3, 1.0), ("cam2", 5, 100.0))}
+    ros = RosTestNode()
+    got = {ns: [] for ns in (*seqs, "root")}
+    pubs = {}
+    for ns in seqs:
+        ros.node.create_subscription(PoseStamped, f"/{ns}/lapnav/pose", got[ns].append, RELIABLE_QOS)
+        pubs[ns] = {k: ros.node.create_publisher(t, f"/{ns}/stereo/{k}", q) for k, t, q in (
+            ("left/image_rect", Image, SENSOR_QOS), ("right/image_rect", Image, SENSOR_QOS),
+            ("left/camera_info", CameraInfo, RELIABLE_QOS), ("right/camera_info", CameraInfo, RELIABLE_QOS))}
+    ros.node.create_subscription(PoseStamped, "/lapnav/pose", got["root"].append, RELIABLE_QOS)
+
+    def start(node, ns, extra=()):
+        return node_process([node, "--ros-args", "-r", f"__ns:=/{ns}", "--params-file", str(PARAMS / FILES[node]),
+                             *extra], tmp_path, f"{ns}-{node}")
+
+    fusion_args = ("-p", f"map_dir:={tmp_path / 'map'}", "-p", "autosave_period:=0.0", "-p", "surfels_period:=0.0")
+    try:
+        with start("depth_node", "cam1") as d1, start("depth_node", "cam2") as d2, \
+                start("fusion_node", "cam1", fusion_args) as f1, start("fusion_node", "cam2", fusion_args) as f2:
+            procs = (d1, d2, f1, f2)
+            ready = lambda: all(p["left/image_rect"].get_subscription_count() >= 2 for p in pubs.values())  # noqa
+            assert ros.spin_until(ready, 150), "namespaced nodes not up:\n" + "\n".join(
+                log_text(tmp_path, f"{ns}-{n}")[-1500:] for ns in seqs for n in ("depth_node", "fusion_node"))
+            assert all(p.poll() is None for p in procs)
+            for i in range(6):
+                for ns, seq in seqs.items():
+                    fr, cam = seq.frames[i], seq.camera
+                    pubs[ns]["left/camera_info"].publish(ma.model_to_camera_info(cam.left, fr.stamp))
+                    pubs[ns]["right/camera_info"].publish(ma.model_to_camera_info(cam.right, fr.stamp))
+                ros.spin_until(lambda: False, 0.1)
+                for ns, seq in seqs.items():
+                    fr = seq.frames[i]
+                    pubs[ns]["left/image_rect"].publish(ma.array_to_image(fr.left, "rgb8", fr.stamp,
+                                                                          "left_camera_optical_frame"))
+                    pubs[ns]["right/image_rect"].publish(ma.array_to_image(fr.right, "rgb8", fr.stamp,
+                                                                           "right_camera_optical_frame"))
+                ros.spin_until(lambda: all(len(got[ns]) > i for ns in seqs), 20)
+            ros.spin_until(lambda: False, 1.0)
+    finally:
+        ros.close()
+    for ns, seq in seqs.items():
+        stamps = {f.stamp for f in seq.frames}
+        assert len(got[ns]) >= 4, f"{ns}: {len(got[ns])} poses\n" + log_text(tmp_path, f"{ns}-fusion_node")[-2000:]
+        assert {round(ma.stamp_to_sec(p.header.stamp), 6) for p in got[ns]} <= {round(s, 6) for s in stamps}
+        # the pose follows this camera's own motion (relative to its first pose, as the ground truth)
+        by_stamp = {round(f.stamp, 6): f.gt_pose for f in seq.frames}
+        first, last = got[ns][0], got[ns][-1]
+        T0, T1 = (ma.pose_stamped_to_matrix(p) for p in (first, last))
+        G0, G1 = (by_stamp[round(ma.stamp_to_sec(p.header.stamp), 6)] for p in (first, last))
+        est, gt = np.linalg.inv(T0) @ T1, np.linalg.inv(G0) @ G1
+        assert np.linalg.norm(est[:3, 3] - gt[:3, 3]) < 0.25 * np.linalg.norm(gt[:3, 3]) + 2e-4, (est, gt)
+    assert not got["root"], "a namespaced graph published in the root namespace"
