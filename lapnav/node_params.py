@@ -16,6 +16,12 @@ class FusionNodeConfig:
     sync_slop: float = 0.0                # s: max stamp difference between depth and image
     sync_window: float = 2.0              # s: an image waits this long (stamp time) for its depth, however late
     diagnostics_period: float = 1.0       # s between /diagnostics messages; 0 disables
+    publish_tf: bool = True               # /tf map -> camera_frame per pose, /tf_static camera -> right (and world -> map)
+    map_frame: str = "map"                # frame of the map, the poses, the path and the surfels
+    camera_frame: str = "left_camera_optical_frame"         # left (rectified) optical frame: the pose's child
+    right_camera_frame: str = "right_camera_optical_frame"  # right (rectified) optical frame, static from camera_frame
+    world_frame: str = "world"            # frame of world_to_map
+    world_to_map: str = ""                # pose of map in world_frame "x y z qx qy qz qw" (m); "" = unknown, not sent
 
 
 @dataclass

@@ -11,3 +11,4 @@ from .camera_info import camera_info_to_model, model_to_camera_info, stereo_from
 from .pointcloud import array_to_pointcloud, pointcloud_to_array, pointcloud_to_xyz, xyz_to_pointcloud  # noqa: F401
 from .pose import matrices_to_path, matrix_to_pose_stamped, path_to_matrices, pose_stamped_to_matrix  # noqa: F401
 from .disparity import array_to_disparity, disparity_to_array  # noqa: F401
+from .tf import make_tf_message, matrix_to_transform_stamped, transform_stamped_to_matrix  # noqa: F401

@@ -51,3 +51,10 @@
     sync_window: 2.0               # s (stamp time): an image waits this long for its depth, however late (default 2.0)
     path_period: 0.5               # s: /lapnav/path (the whole trajectory) is published at most this often (default 0.5)
     diagnostics_period: 1.0        # s between /diagnostics messages, 0 = off (default 1.0)
+    # --- TF (REP 105; frames of the rectified pair) ---
+    publish_tf: true               # /tf map_frame -> camera_frame per pose (its stamp); /tf_static camera_frame -> right_camera_frame and world_frame -> map_frame (default true)
+    map_frame: "map"               # frame of the map, poses, path and surfels (default "map")
+    camera_frame: "left_camera_optical_frame"         # left rectified optical frame, child of map_frame (default "left_camera_optical_frame")
+    right_camera_frame: "right_camera_optical_frame"  # right rectified optical frame: camera_frame + baseline along x (default "right_camera_optical_frame")
+    world_frame: "world"           # parent frame of world_to_map (default "world")
+    world_to_map: ""               # pose of map_frame in world_frame, "x y z qx qy qz qw" (m); "" = unknown: not sent (default "")

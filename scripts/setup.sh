@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Idempotent set-up from nothing: .venv with pinned dependencies, lapnav_interfaces (Localize.srv) built with
-# cmake into the venv, lapnav_ros installed (editable), and .venv/lapnav-env.sh written.
+# Idempotent set-up from nothing: .venv with pinned dependencies, lapnav_interfaces (Localize.srv) and, where
+# missing, tf2_msgs (third_party/tf2_msgs) built with cmake into the venv, lapnav_ros installed (editable), and .venv/lapnav-env.sh written.
 # Usage: scripts/setup.sh        (re-running it only redoes what is missing or out of date)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -47,6 +47,23 @@ if [ "$(cat "$VENV/.lapnav-if" 2>/dev/null)" != "$IF_STAMP" ] || \
     AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV" make -j2 > make.log 2>&1 && make install > install.log 2>&1 ) \
     || { echo "[setup] lapnav_interfaces build failed, see $BUILD/*.log" >&2; tail -20 "$BUILD"/*.log >&2; exit 1; }
   echo "$IF_STAMP" > "$VENV/.lapnav-if"
+fi
+
+# tf2_msgs (TFMessage for /tf, /tf_static): not among the wheels. Built the same way from third_party/tf2_msgs
+# (identical definition, so the identical type) unless an importable tf2_msgs comes from elsewhere.
+TF_STAMP="$(stamp_of third_party/tf2_msgs/CMakeLists.txt third_party/tf2_msgs/package.xml third_party/tf2_msgs/msg/*.msg)"
+if ! AMENT_PREFIX_PATH="$VENV" python -c 'import tf2_msgs.msg' 2>/dev/null || \
+   { [ -f "$VENV/.lapnav-tf2" ] && [ "$(cat "$VENV/.lapnav-tf2")" != "$TF_STAMP" ]; }; then
+  echo "[setup] building tf2_msgs (cmake, third_party/tf2_msgs)"
+  BUILD="$ROOT/build/tf2_msgs"
+  rm -rf "$BUILD"; mkdir -p "$BUILD"
+  ( cd "$BUILD" && \
+    AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV" \
+    cmake "$ROOT/third_party/tf2_msgs" -DCMAKE_INSTALL_PREFIX="$VENV" -DPython3_EXECUTABLE="$VENV/bin/python" \
+          -DBUILD_TESTING=OFF > cmake.log 2>&1 && \
+    AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV" make -j2 > make.log 2>&1 && make install > install.log 2>&1 ) \
+    || { echo "[setup] tf2_msgs build failed, see $BUILD/*.log" >&2; tail -20 "$BUILD"/*.log >&2; exit 1; }
+  echo "$TF_STAMP" > "$VENV/.lapnav-tf2"
 fi
 
 PKG_STAMP="$(stamp_of setup.py setup.cfg package.xml)"

@@ -1,6 +1,8 @@
 """fusion_node: /stereo/depth + /stereo/left/image_rect + left camera_info -> surfel map and camera pose.
 
-Publishes /lapnav/pose (PoseStamped, left optical in `map`), /lapnav/path, /lapnav/surfels (throttled);
+Publishes /lapnav/pose (PoseStamped, left optical in `map`), /lapnav/path, /lapnav/surfels (throttled), /tf
+(map -> left_camera_optical_frame per pose, same stamp) and /tf_static (left -> right optical from the
+calibration; world -> map when the world_to_map parameter gives it); all names relative but /tf, /tf_static;
 serves /lapnav/save_map and /lapnav/reset (std_srvs/Trigger); autosaves the map directory periodically
 (written atomically: a killed node leaves the last saved map readable).
 
@@ -21,6 +23,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 
 import msg_adapters as ma
+from lapnav.errors import LapnavError
 from lapnav.fusion import Fusion, FusionConfig
 from lapnav.mapdir import write_map
 from lapnav.node_params import FusionNodeConfig
@@ -29,6 +32,8 @@ from lapnav_ros.diagnostics import OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
+from lapnav_ros.tf import TfBroadcaster, tf_available
+from lapnav.tf_frames import T_left_right, parse_transform
 
 from .camera_cache import CameraInfoCache
 
@@ -46,7 +51,8 @@ class FusionNode(LapnavNode):
         self._last_stamp = None
         self._t_path = 0.0
         self.path = PathMsg()
-        self.path.header.frame_id = "map"
+        self.path.header.frame_id = self.node_cfg.map_frame
+        self.tf = self._tf_setup()
         self.pub_pose = self.create_publisher(PoseStamped, "lapnav/pose", RELIABLE_QOS)
         self.pub_path = self.create_publisher(PathMsg, "lapnav/path", RELIABLE_QOS)
         self.pub_surfels = self.create_publisher(PointCloud2, "lapnav/surfels", RELIABLE_QOS)
@@ -96,8 +102,9 @@ class FusionNode(LapnavNode):
             return
         self.stats.set_state(OK, f"tracking ({res.num_surfels} surfels)")
         self._dirty = self._dirty or res.fused
-        pose = ma.matrix_to_pose_stamped(res.T_map_cam, depth_msg.header.stamp, "map")
+        pose = ma.matrix_to_pose_stamped(res.T_map_cam, depth_msg.header.stamp, self.node_cfg.map_frame)
         self.pub_pose.publish(pose)
+        self._tf_pose(res.T_map_cam, depth_msg.header.stamp)
         self.path.header.stamp = depth_msg.header.stamp
         self.path.poses.append(pose)
         now = time.monotonic()
@@ -112,7 +119,7 @@ class FusionNode(LapnavNode):
             s = self.fusion.surfel_arrays(min_confidence=self.node_cfg.surfels_min_confidence or None)
             stamp = self._last_stamp
         self.pub_surfels.publish(ma.xyz_to_pointcloud(
-            s["positions"], s["colors"], stamp if stamp is not None else self.get_clock().now().to_msg(), "map",
+            s["positions"], s["colors"], stamp if stamp is not None else self.get_clock().now().to_msg(), self.node_cfg.map_frame,
             normal=s["normals"], radius=s["radius"], confidence=s["confidence"]))
 
     def save(self) -> Path:
@@ -146,6 +153,40 @@ class FusionNode(LapnavNode):
         resp.success, resp.message = True, "map and trajectory reset"
         self.get_logger().info(resp.message)
         return resp
+
+    # ------------------------------------------------------------------ TF
+    def _tf_setup(self):
+        """The TF broadcaster (None when publish_tf is off or tf2_msgs is missing); world -> map when given."""
+        if not self.node_cfg.publish_tf:
+            return None
+        why = tf_available()
+        if why:
+            self.get_logger().warning(f"no TF published: {why}")
+            return None
+        tf = TfBroadcaster(self)
+        T_wm = parse_transform(self.node_cfg.world_to_map.split(), "world_to_map")
+        if T_wm is not None:
+            tf.send_static(T_wm, self.get_clock().now().to_msg(), self.node_cfg.world_frame, self.node_cfg.map_frame)
+        # the stereo calibration of /tf_static: a cache of its own (the fusion camera is the left one only)
+        self._tf_cams, self._tf_cam_version = CameraInfoCache(need_right=True), -1
+        self.create_subscription(CameraInfo, "stereo/left/camera_info", self._tf_cams.set_left, SENSOR_QOS)
+        self.create_subscription(CameraInfo, "stereo/right/camera_info", self._tf_cams.set_right, SENSOR_QOS)
+        return tf
+
+    def _tf_pose(self, T_map_cam, stamp) -> None:
+        """/tf map -> left optical with the pose's stamp; /tf_static left -> right once per calibration."""
+        if self.tf is None:
+            return
+        c = self.node_cfg
+        try:
+            stereo = self._tf_cams.camera()
+        except (ValueError, LapnavError) as e:   # a malformed right camera_info: no static transform, the pose still goes
+            self.drop("camera_info (TF)", str(e))
+            stereo = None
+        if stereo is not None and self._tf_cams.version != self._tf_cam_version:
+            self._tf_cam_version = self._tf_cams.version
+            self.tf.send_static(T_left_right(stereo), stamp, c.camera_frame, c.right_camera_frame)
+        self.tf.send(T_map_cam, stamp, c.map_frame, c.camera_frame)
 
     def close(self) -> None:
         self.autosave() if self.node_cfg.autosave_period > 0 else None
