@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -45,6 +46,26 @@ def read_params_file(path: str | os.PathLike, node_name: str) -> dict[str, Any]:
     else:
         raise InputError(f"{path}: no section {node_name!r} with ros__parameters")
     return flatten(params)
+
+
+def params_docs(path: str | os.PathLike, node_name: str) -> dict[str, str]:
+    """The documentation of each key of ``node_name``'s section: the comment on the key's line of the params
+    file (the one documented source of the parameters); {} when the file is missing or unreadable."""
+    try:
+        lines = Path(path).read_text().splitlines()
+    except OSError:
+        return {}
+    keys = {node_name, f"/{node_name}", f"/**/{node_name}", "/**"}
+    docs, inside = {}, False
+    for line in lines:
+        m = re.match(r"^(\S[^:#]*):", line)
+        if m:                                  # a top-level (node) key
+            inside = m.group(1).strip().strip("'\"") in keys
+            continue
+        m = re.match(r"^\s+([A-Za-z_][\w.]*):\s*([^#]*?)\s*#\s?(.*)$", line)
+        if inside and m and m.group(1) != "ros__parameters":
+            docs[m.group(1)] = m.group(3).strip()
+    return docs
 
 
 def flatten(d: dict, prefix: str = "") -> dict[str, Any]:

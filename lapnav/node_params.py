@@ -43,3 +43,26 @@ class StereoNodeConfig:
 
 NODE_PARAMS = {"rectify_node": StereoNodeConfig, "depth_node": StereoNodeConfig, "fusion_node": FusionNodeConfig,
                "localization_node": LocalizationNodeConfig}
+
+
+# ---------------------------------------------------------------- what the parameter descriptors state
+# (ROS-free; lapnav_ros.node_base turns them into ParameterDescriptors and an on-set-parameters check)
+PARAMS_FILES = {"rectify_node": "rectify.yaml", "depth_node": "depth.yaml", "fusion_node": "fusion.yaml",
+                "localization_node": "localization.yaml"}   # where each node's documented parameters live
+
+# Parameters a running node applies to its next input (read from the config at each use); every other
+# parameter is read-only once the node runs (set it in the params file or with -p at start-up).
+LIVE_PARAMS = {
+    "DepthConfig": {"min_depth", "max_depth"},
+    "FusionConfig": {"min_depth", "max_depth", "min_valid_fraction", "min_inlier_fraction", "max_residual",
+                     "max_translation", "max_rotation"},
+    "FusionNodeConfig": {"surfels_min_confidence", "path_period"},
+    "LocalizationConfig": {"min_inliers", "min_inlier_ratio", "max_reprojection_px", "max_position_std",
+                           "max_rotation_std_deg", "max_pose_distance", "max_pose_angle_deg"},
+}
+
+# Closed ranges that the configs validate (their __post_init__), stated in the descriptors too.
+PARAM_RANGES = {
+    "FusionConfig": {"w_photo": (0.0, 10.0)},
+    "LocalizationConfig": {"ratio_test": (0.0, 1.0), "retrieval_grid": (1, 8)},
+}

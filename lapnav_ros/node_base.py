@@ -13,7 +13,7 @@ from typing import Callable, TypeVar
 
 import rclpy
 from rclpy.node import Node
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
 from lapnav.errors import LapnavError
 
@@ -39,6 +39,10 @@ class LapnavNode(Node):
         self._workers: list[NewestWorker] = []
         self._stale_logged = (time.monotonic(), 0)
         self._pub_diag = None
+        self._base_name = name
+        self._configs: list = []
+        self._docs: dict | None = None
+        self._on_set_registered = False
 
     # ------------------------------------------------------------------ newest-input work and diagnostics
     def newest_worker(self, what: str, fn: Callable) -> NewestWorker:
@@ -115,18 +119,85 @@ class LapnavNode(Node):
 
     def declare_config(self, cls: type[C], prefix: str = "") -> C:
         """Declare one ROS parameter per dataclass field (the field default is the parameter default) and
-        return the dataclass filled with the values (params file overrides applied by rclpy)."""
+        return the dataclass filled with the values (params file overrides applied by rclpy).
+
+        Each descriptor carries the field's documentation (its line in the node's params file), the range the
+        config validates (lapnav.node_params.PARAM_RANGES) and read_only unless the node applies the parameter
+        live (LIVE_PARAMS). set_parameters on a live parameter is validated by the config itself (a value it
+        rejects is refused with its reason) and then applied to the running node."""
+        from lapnav.node_params import LIVE_PARAMS, PARAM_RANGES
+        live = LIVE_PARAMS.get(cls.__name__, set())
+        ranges = PARAM_RANGES.get(cls.__name__, {})
+        docs = self._param_docs()
         values = {}
         for f in dataclasses.fields(cls):
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore
             if isinstance(default, tuple):
                 default = list(default)
-            p = self.declare_parameter(prefix + f.name, default, ParameterDescriptor(description=f.name))
+            d = ParameterDescriptor(description=docs.get(prefix + f.name, f.name), read_only=f.name not in live,
+                                    additional_constraints="applied live to the next input" if f.name in live
+                                    else "read-only while the node runs: set it in the params file or with -p")
+            if f.name in ranges:
+                lo, hi = ranges[f.name]
+                if isinstance(default, float):
+                    d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+                elif isinstance(default, int) and not isinstance(default, bool):
+                    d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+            p = self.declare_parameter(prefix + f.name, default, d)
             v = p.value
             if isinstance(f.default, tuple) and isinstance(v, (list, tuple)):
                 v = tuple(v)
             values[f.name] = v
-        return cls(**values)
+        cfg = cls(**values)
+        self._configs.append((cfg, prefix, live))
+        if not self._on_set_registered:
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+            self._on_set_registered = True
+        return cfg
+
+    def _param_docs(self) -> dict[str, str]:
+        if self._docs is None:
+            from lapnav.config import default_params_dir, params_docs
+            from lapnav.node_params import PARAMS_FILES
+            f = PARAMS_FILES.get(self._base_name)
+            self._docs = params_docs(default_params_dir() / f, self._base_name) if f else {}
+        return self._docs
+
+    def _on_set_parameters(self, params):
+        """Validate a set_parameters request against the configs and apply it live (or refuse it whole)."""
+        from rcl_interfaces.msg import SetParametersResult
+        changes: dict[int, dict] = {}
+        for prm in params:
+            for i, (cfg, prefix, live) in enumerate(self._configs):
+                name = prm.name[len(prefix):] if prm.name.startswith(prefix) else None
+                if name is not None and name in {f.name for f in dataclasses.fields(cfg)}:
+                    v = prm.value
+                    if isinstance(getattr(cfg, name), tuple) and isinstance(v, (list, tuple)):
+                        v = tuple(v)
+                    if name not in live:   # read_only already refuses these; kept for undeclared overrides
+                        return SetParametersResult(successful=False, reason=f"{prm.name} cannot change while the "
+                                                   f"node runs (set it at start-up)")
+                    changes.setdefault(i, {})[name] = v
+        candidates = {}
+        for i, ch in changes.items():
+            cfg = self._configs[i][0]
+            try:
+                candidates[i] = dataclasses.replace(cfg, **ch)        # the config's own validation
+                self.validate_live(candidates[i])
+            except (LapnavError, ValueError, TypeError) as e:
+                return SetParametersResult(successful=False, reason=f"rejected: {_one_line(e)}")
+        lock = getattr(self, "_lock", None)
+        with (lock if lock is not None else _NoLock()):
+            for i, ch in changes.items():
+                cfg = self._configs[i][0]
+                for k, v in ch.items():
+                    setattr(cfg, k, v)                                # the running stage reads it at next use
+        for i, ch in changes.items():
+            self.get_logger().info("parameters applied live: " + ", ".join(f"{k}={v!r}" for k, v in ch.items()))
+        return SetParametersResult(successful=True)
+
+    def validate_live(self, cfg) -> None:
+        """Node-specific check of a changed config before it is applied (raise ValueError); none by default."""
 
     def drop(self, what: str, reason: str) -> None:
         """Log (throttled per reason) that a message was dropped and why."""
@@ -204,6 +275,14 @@ def run_node(factory: Callable[[], Node], args=None) -> int:
         for sig, h in old.items():
             signal.signal(sig, h)
     return code
+
+
+class _NoLock:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
 
 
 def _is_startup_error(e: BaseException) -> bool:
