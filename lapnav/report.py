@@ -158,6 +158,7 @@ def render_markdown(report: dict, title: str = "lapnav report", images: list[str
                    ["Number of Frames", "Tracked", "Trajectory Length (mm)", "ATE (mm)", "RTE (mm)", "RRE (deg)"],
                    lambda s: [_fmt(s["frames"]), _fmt(s["tracked_frames"]), _fmt(s["length_mm"]),
                               _fmt(s["ate_mm"]), _fmt(s["rte_mm"]), _fmt(s["rre_deg"])])
+    md += _alignment_note(r["trajectory"])
     md += _section("Reconstruction (3D structure)", r["reconstruction"],
                    ["SL-Points (10⁶)", "SR-Points (10⁶)", "RMSE (mm)"],
                    lambda s: [_fmt(s["gt_points"], 2, 1e-6), _fmt(s["points"], 2, 1e-6), _fmt(s["rmse_mm"])])
@@ -187,6 +188,17 @@ def render_markdown(report: dict, title: str = "lapnav report", images: list[str
         md += ["## Plots", ""] + [f"![{Path(p).stem}]({p})" for p in images] + [""]
     md += ["## Configuration", "", "```json", json.dumps(r["config"], indent=2, sort_keys=True), "```", ""]
     return "\n".join(md)
+
+
+def _alignment_note(tr) -> list[str]:
+    """How the ATE was aligned (evo_ape reproduces it from the two TUM files without --align)."""
+    if not isinstance(tr, dict) or tr.get("alignment") is None:
+        return []
+    how = {"positions": "the estimated camera positions", "poses": "the estimated camera positions and "
+           "orientations (points 1 cm along each camera axis take part in the fit)"}
+    return [f"ATE after a rigid SE(3) alignment (Umeyama least squares, no scale) of {how.get(tr['alignment'], tr['alignment'])} "
+            "to the ground truth; `trajectory_gt_tum.txt` is the ground truth mapped into `map` with that alignment, "
+            "so `evo_ape tum trajectory_gt_tum.txt trajectory_tum.txt` (without --align) gives the same ATE.", ""]
 
 
 def write_report(out_dir, report: dict, title: str = "lapnav report", images: list[str] | None = None) -> Path:

@@ -54,6 +54,7 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print) -> dict:
                 rec.est[frame.stamp] = tr.T_map_cam
                 outputs.pose(frame.stamp, tr.T_map_cam)
             outputs.depth(i, frame.stamp, res.depth)
+            outputs.image(i, frame.stamp, res.left_rect)
             if recorder is not None:
                 recorder.log_frame(i, frame.stamp, res.left_rect, res.depth, tr.T_map_cam if tr.tracked else None)
             if len(rec.map_stamps) % 10 == 0:
