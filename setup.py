@@ -1,9 +1,14 @@
 """lapnav_ros: ament_python package (colcon) that pip can install as well."""
+import sys
 from glob import glob
 
 from setuptools import find_packages, setup
 
 PACKAGE = "lapnav_ros"
+# pip builds a wheel (its console script `lapnav` lands in <venv>/bin); colcon runs setup.py develop/install,
+# where console scripts go to lib/lapnav_ros (setup.cfg, for `ros2 run`), so `lapnav` is also installed to bin/,
+# which colcon's setup files put on PATH.
+BUILT_BY_PIP = any(a in ("bdist_wheel", "editable_wheel", "dist_info", "sdist") for a in sys.argv)
 
 setup(
     name=PACKAGE,
@@ -16,7 +21,8 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/params", glob("params/*.yaml")),
         (f"share/{PACKAGE}/scripts", glob("scripts/run_graph.sh")),
-    ],
+        (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
+    ] + ([] if BUILT_BY_PIP else [("bin", ["scripts/lapnav"])]),
     install_requires=["setuptools"],
     zip_safe=False,
     maintainer="lapnav developers",
