@@ -30,6 +30,7 @@ from plyfile import PlyData, PlyElement, PlyParseError
 
 from .camera import StereoCamera
 from .errors import MapFormatError
+from .fileperm import as_created
 from .geometry import T_to_pose, pose_to_T
 
 MAP_FORMAT = "lapnav-map"
@@ -49,6 +50,7 @@ def building_directory(path: str | os.PathLike, done: Callable[[Path], bool] | N
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    as_created(tmp, directory=True)
     try:
         yield tmp
         old = None

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .fileperm import as_created
+
 REPORT_KEYS: dict[str, tuple[str, ...] | None] = {
     "depth": ("abs_rel", "sq_rel", "rmse_mm", "rmse_log", "delta1", "delta2", "delta3", "density", "frames"),
     "trajectory": ("ate_mm", "rte_mm", "rre_deg", "frames", "tracked_frames", "length_mm"),
@@ -101,6 +103,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        as_created(tmp)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -257,6 +260,7 @@ def plot_trajectory(path_png, est_positions, gt_positions, title: str = "traject
     os.close(fd)
     try:
         fig.savefig(tmp, format="png")
+        as_created(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -69,3 +69,11 @@ def test_outputs_mcap_is_a_scene(sim_bag, tmp_path):
     assert ate == pytest.approx(rep["trajectory"]["ate_mm"], rel=1e-4, abs=1e-4)
     md = (out / "report.md").read_text()
     assert "Umeyama" in md and "trajectory_gt_tum.txt" in md
+    # what run-bag delivers has the modes open()/mkdir() give (not mkstemp's 0600 / mkdtemp's 0700)
+    import os
+    um = os.umask(0o022)
+    os.umask(um)
+    for f in ("report.json", "report.md", "trajectory.png", "trajectory_tum.txt", "trajectory_gt_tum.txt",
+              "outputs.mcap", "map/manifest.json"):
+        assert (out / f).stat().st_mode & 0o777 == 0o666 & ~um, (f, oct((out / f).stat().st_mode))
+    assert (out / "map").stat().st_mode & 0o777 == 0o777 & ~um

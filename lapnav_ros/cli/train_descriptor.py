@@ -1,8 +1,9 @@
 """Train the global descriptor student by distillation from a VLAD teacher (paper Section II-D / Implementation).
 
 Training images come from input bags (left images), image files/folders (real images) and, with --sim-seeds,
-the simulator (seeds other than the tests'). Writes the student checkpoint (default: the shipped
-lapnav/weights/descriptor_student.pt) and the teacher beside it (descriptor_teacher.pt).
+the simulator (seeds other than the tests'). Writes the student checkpoint (default: ./descriptor_student.pt;
+the shipped lapnav/weights/descriptor_student.pt only with --replace-shipped) and the teacher beside it
+(descriptor_teacher.pt). Use a trained checkpoint with the localization parameter descriptor_weights.
 """
 from __future__ import annotations
 
@@ -35,7 +36,11 @@ def add_arguments(p):
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="torch device")
-    p.add_argument("-o", "--output", default=str(DEFAULT_WEIGHTS), help="student checkpoint to write")
+    p.add_argument("-o", "--output", default="descriptor_student.pt",
+                   help="student checkpoint to write (default ./descriptor_student.pt; use it with the localization "
+                   "parameter descriptor_weights)")
+    p.add_argument("--replace-shipped", action="store_true",
+                   help=f"allow writing over the shipped weights ({DEFAULT_WEIGHTS}); refused without it")
 
 
 def _shrink(img: np.ndarray, max_side: int) -> np.ndarray:
@@ -105,7 +110,12 @@ def collect_images(args) -> list[np.ndarray]:
 
 
 def run(args) -> int:
+    from lapnav.localization.descriptor import DEFAULT_WEIGHTS
     from lapnav.localization.training import TrainConfig, distill
+    shipped = Path(DEFAULT_WEIGHTS).resolve()
+    if not args.replace_shipped and {Path(args.output).resolve(), Path(args.output).resolve().with_name(
+            "descriptor_teacher.pt")} & {shipped, shipped.with_name("descriptor_teacher.pt")}:
+        raise InputError(f"{args.output} is the shipped weights: choose another -o or pass --replace-shipped")
     images = collect_images(args)
     if len(images) < 32:
         raise InputError(f"only {len(images)} training images (need >= 32; give --bags, --images or --sim-seeds)")
