@@ -36,7 +36,7 @@ def command_table() -> dict[str, tuple[str, str]]:
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The top-level parser; the sub-command ``command`` (if given and known) gets its full arguments."""
     parser = argparse.ArgumentParser(prog="lapnav", description="lapnav: stereo laparoscope reconstruction and "
-                                     "localization tools (see ../shared/CONTRACT.md §3)")
+                                     "localization tools (interfaces: docs/interfaces.md in the lapnav repository)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_) in sorted(command_table().items()):
         if name == command:
