@@ -199,7 +199,8 @@ def _alignment_note(tr) -> list[str]:
         return []
     how = {"positions": "the estimated camera positions", "poses": "the estimated camera positions and "
            "orientations (points 1 cm along each camera axis take part in the fit)"}
-    return [f"ATE after a rigid SE(3) alignment (Umeyama least squares, no scale) of {how.get(tr['alignment'], tr['alignment'])} "
+    what = how.get(tr["alignment"], tr["alignment"])
+    return [f"ATE after a rigid SE(3) alignment (Umeyama least squares, no scale) of {what} "
             "to the ground truth; `trajectory_gt_tum.txt` is the ground truth mapped into `map` with that alignment, "
             "so `evo_ape tum trajectory_gt_tum.txt trajectory_tum.txt` (without --align) gives the same ATE.", ""]
 

@@ -86,7 +86,8 @@ def test_fusion_node_broadcasts_tf(tmp_path):
                 pub["right/camera_info"].publish(ma.model_to_camera_info(cam.right, fr.stamp))
                 ros.spin_until(lambda: False, 0.1)
                 n = len(poses)
-                pub["left/image_rect"].publish(ma.array_to_image(fr.left, "rgb8", fr.stamp, "left_camera_optical_frame"))
+                pub["left/image_rect"].publish(ma.array_to_image(fr.left, "rgb8", fr.stamp,
+                                                                 "left_camera_optical_frame"))
                 pub["depth"].publish(ma.array_to_image(fr.gt_depth.astype(np.float32), "32FC1", fr.stamp,
                                                        "left_camera_optical_frame"))
                 ros.spin_until(lambda: len(poses) > n, 20, proc)

@@ -119,7 +119,8 @@ class FusionNode(LapnavNode):
             s = self.fusion.surfel_arrays(min_confidence=self.node_cfg.surfels_min_confidence or None)
             stamp = self._last_stamp
         self.pub_surfels.publish(ma.xyz_to_pointcloud(
-            s["positions"], s["colors"], stamp if stamp is not None else self.get_clock().now().to_msg(), self.node_cfg.map_frame,
+            s["positions"], s["colors"], stamp if stamp is not None else self.get_clock().now().to_msg(),
+            self.node_cfg.map_frame,
             normal=s["normals"], radius=s["radius"], confidence=s["confidence"]))
 
     def save(self) -> Path:
@@ -180,7 +181,7 @@ class FusionNode(LapnavNode):
         c = self.node_cfg
         try:
             stereo = self._tf_cams.camera()
-        except (ValueError, LapnavError) as e:   # a malformed right camera_info: no static transform, the pose still goes
+        except (ValueError, LapnavError) as e:   # malformed right camera_info: no static transform, poses go on
             self.drop("camera_info (TF)", str(e))
             stereo = None
         if stereo is not None and self._tf_cams.version != self._tf_cam_version:
