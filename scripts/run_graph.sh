@@ -2,17 +2,19 @@
 # Start lapnav's four nodes with params/*.yaml; stop them all cleanly on SIGINT/SIGTERM (or when one dies).
 # Uses `ros2 run lapnav_ros <node>` where ros2 exists, the console scripts otherwise.
 #   scripts/run_graph.sh [--params DIR] [--map-dir DIR] [--log-dir DIR] [--nodes "rectify_node depth_node ..."]
+#                        [--namespace NS]   (the graph under /NS: /NS/stereo/..., /NS/lapnav/..., /NS/localize)
 set -uo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 ROOT="$(cd "$HERE/.." && pwd)"
-PARAMS="$ROOT/params"; MAP_DIR="map"; LOG_DIR=""; NODES="rectify_node depth_node fusion_node localization_node"
+PARAMS="$ROOT/params"; MAP_DIR="map"; LOG_DIR=""; NS=""; NODES="rectify_node depth_node fusion_node localization_node"
 while [ $# -gt 0 ]; do
   case "$1" in
     --params) PARAMS="$2"; shift 2 ;;
     --map-dir) MAP_DIR="$2"; shift 2 ;;
     --log-dir) LOG_DIR="$2"; shift 2 ;;
     --nodes) NODES="$2"; shift 2 ;;
-    -h|--help) sed -n 2,4p "$0"; exit 0 ;;
+    --namespace) NS="${2#/}"; shift 2 ;;
+    -h|--help) sed -n 2,5p "$0"; exit 0 ;;
     *) echo "run_graph.sh: unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -40,6 +42,7 @@ use_ros2=0
 if command -v ros2 >/dev/null 2>&1 && ros2 pkg prefix lapnav_ros >/dev/null 2>&1; then use_ros2=1; fi
 for node in $NODES; do
   args=(--ros-args)
+  [ -n "$NS" ] && args+=(-r "__ns:=/$NS")
   f="$PARAMS/${PFILE[$node]:-$node.yaml}"
   [ -f "$f" ] && args+=(--params-file "$f")
   case "$node" in fusion_node|localization_node) args+=(-p "map_dir:=$MAP_DIR") ;; esac

@@ -103,3 +103,33 @@ def test_two_namespaced_graphs_side_by_side(tmp_path):
         est, gt = np.linalg.inv(T0) @ T1, np.linalg.inv(G0) @ G1
         assert np.linalg.norm(est[:3, 3] - gt[:3, 3]) < 0.25 * np.linalg.norm(gt[:3, 3]) + 2e-4, (est, gt)
     assert not got["root"], "a namespaced graph published in the root namespace"
+
+
+@pytest.mark.timeout(150)
+def test_run_graph_namespace_option(tmp_path):
+    """scripts/run_graph.sh --namespace cam3 starts the nodes under /cam3 and stops them cleanly (exit 0)."""
+    import os
+    import signal
+    import subprocess
+    import time
+    from lapnav_interfaces.srv import Localize
+    from rosutil import ros_env
+    p = subprocess.Popen([str(ROOT / "scripts" / "run_graph.sh"), "--namespace", "cam3", "--nodes",
+                          "localization_node", "--map-dir", str(tmp_path / "nomap"), "--log-dir", str(tmp_path)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ros_env(tmp_path),
+                         start_new_session=True)
+    ros = RosTestNode()
+    try:
+        ns_cli = ros.node.create_client(Localize, "/cam3/localize")
+        root_cli = ros.node.create_client(Localize, "/localize")
+        assert ros.spin_until(ns_cli.service_is_ready, 100), (tmp_path / "localization_node.log").read_text()
+        assert not root_cli.service_is_ready()
+        r = ros.call(ns_cli, Localize.Request())
+        assert not r.success and "map" in r.message          # served (no map there), from /cam3
+    finally:
+        ros.close()
+        time.sleep(0.5)
+        os.killpg(p.pid, signal.SIGINT)
+        out, _ = p.communicate(timeout=30)
+    assert p.returncode == 0, out
+    assert "Traceback" not in (tmp_path / "localization_node.log").read_text()
