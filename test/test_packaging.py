@@ -67,3 +67,12 @@ def test_launch_file_matches_the_installed_nodes():
         assert (ROOT / "params" / f).is_file()
     assert "launch/*.launch.py" in setup and '("bin", ["scripts/lapnav"])' in setup
     assert (ROOT / "scripts" / "lapnav").stat().st_mode & 0o111
+
+
+def test_rviz_config_shows_the_graph_topics():
+    import yaml
+    cfg = yaml.safe_load((ROOT / "rviz" / "lapnav.rviz").read_text())["Visualization Manager"]
+    topics = {d["Topic"]["Value"] for d in cfg["Displays"] if "Topic" in d}
+    assert topics == {"/lapnav/surfels", "/lapnav/path", "/lapnav/pose", "/stereo/left/image_rect", "/stereo/depth"}
+    assert cfg["Global Options"]["Fixed Frame"] == "map"
+    assert 'glob("rviz/*.rviz")' in (ROOT / "setup.py").read_text()
