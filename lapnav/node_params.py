@@ -16,6 +16,12 @@ class FusionNodeConfig:
     sync_slop: float = 0.0                # s: max stamp difference between depth and image
     sync_window: float = 2.0              # s: an image waits this long (stamp time) for its depth, however late
     diagnostics_period: float = 1.0       # s between /diagnostics messages; 0 disables
+    publish_tf: bool = True               # /tf map -> camera_frame per pose, /tf_static camera -> right (and world -> map)
+    map_frame: str = "map"                # frame of the map, the poses, the path and the surfels
+    camera_frame: str = "left_camera_optical_frame"         # left (rectified) optical frame: the pose's child
+    right_camera_frame: str = "right_camera_optical_frame"  # right (rectified) optical frame, static from camera_frame
+    world_frame: str = "world"            # frame of world_to_map
+    world_to_map: str = ""                # pose of map in world_frame "x y z qx qy qz qw" (m); "" = unknown, not sent
 
 
 @dataclass
@@ -37,3 +43,26 @@ class StereoNodeConfig:
 
 NODE_PARAMS = {"rectify_node": StereoNodeConfig, "depth_node": StereoNodeConfig, "fusion_node": FusionNodeConfig,
                "localization_node": LocalizationNodeConfig}
+
+
+# ---------------------------------------------------------------- what the parameter descriptors state
+# (ROS-free; lapnav_ros.node_base turns them into ParameterDescriptors and an on-set-parameters check)
+PARAMS_FILES = {"rectify_node": "rectify.yaml", "depth_node": "depth.yaml", "fusion_node": "fusion.yaml",
+                "localization_node": "localization.yaml"}   # where each node's documented parameters live
+
+# Parameters a running node applies to its next input (read from the config at each use); every other
+# parameter is read-only once the node runs (set it in the params file or with -p at start-up).
+LIVE_PARAMS = {
+    "DepthConfig": {"min_depth", "max_depth"},
+    "FusionConfig": {"min_depth", "max_depth", "min_valid_fraction", "min_inlier_fraction", "max_residual",
+                     "max_translation", "max_rotation"},
+    "FusionNodeConfig": {"surfels_min_confidence", "path_period"},
+    "LocalizationConfig": {"min_inliers", "min_inlier_ratio", "max_reprojection_px", "max_position_std",
+                           "max_rotation_std_deg", "max_pose_distance", "max_pose_angle_deg"},
+}
+
+# Closed ranges that the configs validate (their __post_init__), stated in the descriptors too.
+PARAM_RANGES = {
+    "FusionConfig": {"w_photo": (0.0, 10.0)},
+    "LocalizationConfig": {"ratio_test": (0.0, 1.0), "retrieval_grid": (1, 8)},
+}

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .fileperm import as_created
+
 REPORT_KEYS: dict[str, tuple[str, ...] | None] = {
     "depth": ("abs_rel", "sq_rel", "rmse_mm", "rmse_log", "delta1", "delta2", "delta3", "density", "frames"),
     "trajectory": ("ate_mm", "rte_mm", "rre_deg", "frames", "tracked_frames", "length_mm"),
@@ -113,6 +115,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        as_created(tmp)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -170,6 +173,7 @@ def render_markdown(report: dict, title: str = "lapnav report", images: list[str
                    ["Number of Frames", "Tracked", "Trajectory Length (mm)", "ATE (mm)", "RTE (mm)", "RRE (deg)"],
                    lambda s: [_fmt(s["frames"]), _fmt(s["tracked_frames"]), _fmt(s["length_mm"]),
                               _fmt(s["ate_mm"]), _fmt(s["rte_mm"]), _fmt(s["rre_deg"])])
+    md += _alignment_note(r["trajectory"])
     md += _section("Reconstruction (3D structure)", r["reconstruction"],
                    ["SL-Points (10⁶)", "SR-Points (10⁶)", "RMSE (mm)"],
                    lambda s: [_fmt(s["gt_points"], 2, 1e-6), _fmt(s["points"], 2, 1e-6), _fmt(s["rmse_mm"])])
@@ -199,6 +203,18 @@ def render_markdown(report: dict, title: str = "lapnav report", images: list[str
         md += ["## Plots", ""] + [f"![{Path(p).stem}]({p})" for p in images] + [""]
     md += ["## Configuration", "", "```json", json.dumps(r["config"], indent=2, sort_keys=True), "```", ""]
     return "\n".join(md)
+
+
+def _alignment_note(tr) -> list[str]:
+    """How the ATE was aligned (evo_ape reproduces it from the two TUM files without --align)."""
+    if not isinstance(tr, dict) or tr.get("alignment") is None:
+        return []
+    how = {"positions": "the estimated camera positions", "poses": "the estimated camera positions and "
+           "orientations (points 1 cm along each camera axis take part in the fit)"}
+    what = how.get(tr["alignment"], tr["alignment"])
+    return [f"ATE after a rigid SE(3) alignment (Umeyama least squares, no scale) of {what} "
+            "to the ground truth; `trajectory_gt_tum.txt` is the ground truth mapped into `map` with that alignment, "
+            "so `evo_ape tum trajectory_gt_tum.txt trajectory_tum.txt` (without --align) gives the same ATE.", ""]
 
 
 def write_report(out_dir, report: dict, title: str = "lapnav report", images: list[str] | None = None) -> Path:
@@ -257,6 +273,7 @@ def plot_trajectory(path_png, est_positions, gt_positions, title: str = "traject
     os.close(fd)
     try:
         fig.savefig(tmp, format="png")
+        as_created(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

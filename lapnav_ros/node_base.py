@@ -6,13 +6,14 @@ from __future__ import annotations
 import dataclasses
 import os
 import signal
+import sys
 import time
 import traceback
 from typing import Callable, TypeVar
 
 import rclpy
 from rclpy.node import Node
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
 from lapnav.errors import LapnavError
 
@@ -38,6 +39,10 @@ class LapnavNode(Node):
         self._workers: list[NewestWorker] = []
         self._stale_logged = (time.monotonic(), 0)
         self._pub_diag = None
+        self._base_name = name
+        self._configs: list = []
+        self._docs: dict | None = None
+        self._on_set_registered = False
 
     # ------------------------------------------------------------------ newest-input work and diagnostics
     def newest_worker(self, what: str, fn: Callable) -> NewestWorker:
@@ -60,8 +65,9 @@ class LapnavNode(Node):
 
     def count_input(self, topic: str, fn: Callable) -> Callable:
         """A subscription callback that counts the message on ``topic`` before handing it to ``fn``."""
+        key = self.resolve_topic_name(topic)
         def cb(msg):
-            self.stats.received(topic)
+            self.stats.received(key)
             fn(msg)
         return cb
 
@@ -75,7 +81,9 @@ class LapnavNode(Node):
 
     def synced_input(self, sync, i: int, topic: str) -> Callable:
         """Subscription callback feeding input ``i`` of a StampSynchronizer: counts the message, and counts
-        (and logs, throttled) the messages the synchroniser discarded without a partner."""
+        (and logs, throttled) the messages the synchroniser discarded without a partner. ``topic`` may be
+        relative: it is counted (and logged) under its resolved name."""
+        topic = self.resolve_topic_name(topic)
         def cb(msg):
             self.stats.received(topic)
             before = sync.dropped
@@ -111,18 +119,85 @@ class LapnavNode(Node):
 
     def declare_config(self, cls: type[C], prefix: str = "") -> C:
         """Declare one ROS parameter per dataclass field (the field default is the parameter default) and
-        return the dataclass filled with the values (params file overrides applied by rclpy)."""
+        return the dataclass filled with the values (params file overrides applied by rclpy).
+
+        Each descriptor carries the field's documentation (its line in the node's params file), the range the
+        config validates (lapnav.node_params.PARAM_RANGES) and read_only unless the node applies the parameter
+        live (LIVE_PARAMS). set_parameters on a live parameter is validated by the config itself (a value it
+        rejects is refused with its reason) and then applied to the running node."""
+        from lapnav.node_params import LIVE_PARAMS, PARAM_RANGES
+        live = LIVE_PARAMS.get(cls.__name__, set())
+        ranges = PARAM_RANGES.get(cls.__name__, {})
+        docs = self._param_docs()
         values = {}
         for f in dataclasses.fields(cls):
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore
             if isinstance(default, tuple):
                 default = list(default)
-            p = self.declare_parameter(prefix + f.name, default, ParameterDescriptor(description=f.name))
+            d = ParameterDescriptor(description=docs.get(prefix + f.name, f.name), read_only=f.name not in live,
+                                    additional_constraints="applied live to the next input" if f.name in live
+                                    else "read-only while the node runs: set it in the params file or with -p")
+            if f.name in ranges:
+                lo, hi = ranges[f.name]
+                if isinstance(default, float):
+                    d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+                elif isinstance(default, int) and not isinstance(default, bool):
+                    d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+            p = self.declare_parameter(prefix + f.name, default, d)
             v = p.value
             if isinstance(f.default, tuple) and isinstance(v, (list, tuple)):
                 v = tuple(v)
             values[f.name] = v
-        return cls(**values)
+        cfg = cls(**values)
+        self._configs.append((cfg, prefix, live))
+        if not self._on_set_registered:
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+            self._on_set_registered = True
+        return cfg
+
+    def _param_docs(self) -> dict[str, str]:
+        if self._docs is None:
+            from lapnav.config import default_params_dir, params_docs
+            from lapnav.node_params import PARAMS_FILES
+            f = PARAMS_FILES.get(self._base_name)
+            self._docs = params_docs(default_params_dir() / f, self._base_name) if f else {}
+        return self._docs
+
+    def _on_set_parameters(self, params):
+        """Validate a set_parameters request against the configs and apply it live (or refuse it whole)."""
+        from rcl_interfaces.msg import SetParametersResult
+        changes: dict[int, dict] = {}
+        for prm in params:
+            for i, (cfg, prefix, live) in enumerate(self._configs):
+                name = prm.name[len(prefix):] if prm.name.startswith(prefix) else None
+                if name is not None and name in {f.name for f in dataclasses.fields(cfg)}:
+                    v = prm.value
+                    if isinstance(getattr(cfg, name), tuple) and isinstance(v, (list, tuple)):
+                        v = tuple(v)
+                    if name not in live:   # read_only already refuses these; kept for undeclared overrides
+                        return SetParametersResult(successful=False, reason=f"{prm.name} cannot change while the "
+                                                   f"node runs (set it at start-up)")
+                    changes.setdefault(i, {})[name] = v
+        candidates = {}
+        for i, ch in changes.items():
+            cfg = self._configs[i][0]
+            try:
+                candidates[i] = dataclasses.replace(cfg, **ch)        # the config's own validation
+                self.validate_live(candidates[i])
+            except (LapnavError, ValueError, TypeError) as e:
+                return SetParametersResult(successful=False, reason=f"rejected: {_one_line(e)}")
+        lock = getattr(self, "_lock", None)
+        with (lock if lock is not None else _NoLock()):
+            for i, ch in changes.items():
+                cfg = self._configs[i][0]
+                for k, v in ch.items():
+                    setattr(cfg, k, v)                                # the running stage reads it at next use
+        for i, ch in changes.items():
+            self.get_logger().info("parameters applied live: " + ", ".join(f"{k}={v!r}" for k, v in ch.items()))
+        return SetParametersResult(successful=True)
+
+    def validate_live(self, cfg) -> None:
+        """Node-specific check of a changed config before it is applied (raise ValueError); none by default."""
 
     def drop(self, what: str, reason: str) -> None:
         """Log (throttled per reason) that a message was dropped and why."""
@@ -149,28 +224,40 @@ class LapnavNode(Node):
 
 
 def run_node(factory: Callable[[], Node], args=None) -> int:
-    """Init rclpy, spin the node until SIGINT/SIGTERM, then destroy it and shut down (clean exit 0)."""
+    """Init rclpy, spin the node until SIGINT/SIGTERM, stop its workers, destroy it and shut down.
+
+    SIGINT and SIGTERM are handled by lapnav itself (rclpy's own handlers are not installed), whatever their
+    disposition at start-up: a node started in the background by a shell (SIGINT ignored there) still stops on
+    ``kill -INT`` and exits 0 without a traceback. A bad start-up parameter (a config that does not validate,
+    an unknown backend, a parameter of the wrong type) is a one-line error on stderr and exit code 2."""
     ensure_local_ros_env()
-    rclpy.init(args=args)
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
+    name = "lapnav"
     stop = {"flag": False}
 
-    def on_term(signum, frame):
+    def on_signal(signum, frame):
         stop["flag"] = True
 
-    signal.signal(signal.SIGTERM, on_term)
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    code = 0
     try:
-        node = factory()
-        from rclpy.executors import SingleThreadedExecutor
+        try:
+            node = factory()
+        except Exception as e:  # noqa: BLE001 - start-up: a bad parameter or resource is the user's to fix
+            if not _is_startup_error(e):
+                raise
+            print(f"{_node_name(factory)}: error: {_one_line(e)}", file=sys.stderr, flush=True)
+            return 2
+        name = node.get_name()
         ex = SingleThreadedExecutor()
         ex.add_node(node)
         while rclpy.ok() and not stop["flag"]:
             ex.spin_once(timeout_sec=0.1)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except LapnavError as e:
-        print(f"{getattr(node, 'get_name', lambda: 'lapnav')()}: error: {e}", flush=True)
-        return 2
     finally:
         if node is not None:
             stop_workers = getattr(node, "stop_workers", None)
@@ -181,11 +268,38 @@ def run_node(factory: Callable[[], Node], args=None) -> int:
                 try:
                     close()
                 except Exception as e:  # noqa: BLE001
-                    print(f"error while closing node: {e}", flush=True)
+                    print(f"{name}: error while closing: {_one_line(e)}", file=sys.stderr, flush=True)
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
-    return 0
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    return code
+
+
+class _NoLock:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _is_startup_error(e: BaseException) -> bool:
+    """A failure of a node's constructor that is a bad parameter (or resource), not a bug."""
+    from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                                  ParameterException)
+    return isinstance(e, (LapnavError, ValueError, TypeError, OSError, ParameterException,
+                          InvalidParameterTypeException, InvalidParameterValueException))
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def _node_name(factory) -> str:
+    n = getattr(factory, "__name__", "lapnav")
+    return "".join("_" + c.lower() if c.isupper() else c for c in n).lstrip("_") if n.endswith("Node") else n
 
 
 def now_ms() -> float:
