@@ -151,7 +151,7 @@ def _drive_lockstep(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
             t_depth, depth_msg = client.depth.pop(k)
             pose = client.pose.pop(k, None)
             rec.add_ms("depth", (t_depth - t_pub) * 1e3)
-            T = _record_frame(rec, outputs, recorder, frame, ma.image_to_array(depth_msg), pose)
+            T = _record_frame(rec, outputs, recorder, frame, ma.image_to_array(depth_msg), pose, cam.is_rectified)
             if pose is not None:
                 rec.add_ms("fusion", (pose[0] - t_depth) * 1e3)
                 rec.add_ms("frame_total", (pose[0] - t_pub) * 1e3)
@@ -226,7 +226,8 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
                 rec.statuses[f.stamp] = "dropped: no depth from the graph in time (live)"
             elif p is None:
                 rec.statuses[f.stamp] = "not tracked (dropped or lost in the graph)"
-            _record_frame(rec, outputs, recorder, f, None if d is None else ma.image_to_array(d[1]), p)
+            _record_frame(rec, outputs, recorder, f, None if d is None else ma.image_to_array(d[1]), p,
+                          cam.is_rectified)
         _save_and_localize(client, cfg, cam, rec, queries, outputs, recorder, log)
     finally:
         outputs.close()
@@ -269,12 +270,15 @@ def live_section(frames_in: int, lat_depth: list[float], lat_pose: list[float], 
             "drops": drops, "ate_mm": None}
 
 
-def _record_frame(rec: RunRecord, outputs: OutputBag, recorder, frame, depth, pose):
-    """Depth metrics, outputs.mcap and rerun for one map frame; returns its pose (or None)."""
+def _record_frame(rec: RunRecord, outputs: OutputBag, recorder, frame, depth, pose, rectified: bool = False):
+    """Depth metrics, outputs.mcap and rerun for one map frame; returns its pose (or None). ``rectified``: the
+    bag's images are already rectified, so the left image is what the graph fused (written to outputs.mcap)."""
     T = None
     if depth is not None:
         rec.add_depth(depth, frame.gt_depth)
         outputs.depth(frame.index, frame.stamp, depth)
+        if rectified:
+            outputs.image(frame.index, frame.stamp, frame.left)
     if pose is not None:
         T = ma.pose_stamped_to_matrix(pose[1])
         rec.est[frame.stamp] = T
