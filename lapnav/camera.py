@@ -13,6 +13,17 @@ import numpy as np
 from .errors import InputError
 
 
+def _check_intrinsics(name: str, M: np.ndarray) -> None:
+    """Name what is wrong with a K (3x3) or P (3x4): focal length, principal point or another entry."""
+    fx, fy, cx, cy = M[0, 0], M[1, 1], M[0, 2], M[1, 2]
+    if not (np.isfinite(fx) and np.isfinite(fy)) or fx <= 0 or fy <= 0:
+        raise InputError(f"camera {name} has a zero or invalid focal length (fx {fx}, fy {fy})")
+    if not (np.isfinite(cx) and np.isfinite(cy)):
+        raise InputError(f"camera {name} has an invalid principal point (cx {cx}, cy {cy})")
+    if not np.all(np.isfinite(M)):
+        raise InputError(f"camera {name} has a non-finite entry")
+
+
 @dataclass
 class CameraModel:
     width: int
@@ -36,10 +47,8 @@ class CameraModel:
     def validate(self) -> None:
         if self.width <= 0 or self.height <= 0:
             raise InputError(f"camera size must be positive, got {self.width}x{self.height}")
-        if not np.all(np.isfinite(self.K)) or self.K[0, 0] <= 0 or self.K[1, 1] <= 0:
-            raise InputError("camera K has a zero or invalid focal length")
-        if not np.all(np.isfinite(self.P)) or self.P[0, 0] <= 0 or self.P[1, 1] <= 0:
-            raise InputError("camera P has a zero or invalid focal length")
+        for name, M in (("K", self.K), ("P", self.P)):
+            _check_intrinsics(name, M)
 
     @property
     def is_rectified(self) -> bool:

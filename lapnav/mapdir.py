@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -28,6 +27,7 @@ import cv2
 import numpy as np
 from plyfile import PlyData, PlyElement, PlyParseError
 
+from . import durable
 from .camera import StereoCamera
 from .errors import MapFormatError
 from .geometry import T_to_pose, pose_to_T
@@ -42,32 +42,12 @@ SURFEL_FIELDS = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4
 
 @contextmanager
 def building_directory(path: str | os.PathLike, done: Callable[[Path], bool] | None = None) -> Iterator[Path]:
-    """Yield a new temporary directory beside ``path``. When the block ends without error it replaces ``path`` in
-    one rename (the previous directory is removed only afterwards); on error it is deleted and ``path`` is left
-    as it was. ``done(path)``: when the final rename fails and this says ``path`` is already complete (a
-    concurrent builder got there first), the temporary copy is dropped instead of raising."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    try:
+    """Yield a new staging directory beside ``path``; when the block ends without error it replaces ``path``
+    (lapnav.durable.replacing_dir: fsync, atomic swap, the previous version kept until the new one is in place,
+    recovery after a crash at any step). On error ``path`` is left as it was. ``done(path)``: an existing
+    ``path`` that is already complete (a concurrent builder got there first) is kept."""
+    with durable.replacing_dir(path, done=done) as tmp:
         yield tmp
-        old = None
-        if path.exists():
-            old = path.parent / f".{path.name}.old-{os.getpid()}-{time.time_ns()}"
-            os.rename(path, old)
-        try:
-            os.rename(tmp, path)
-        except OSError:
-            if done is None or not done(path):
-                if old is not None and not path.exists():
-                    os.rename(old, path)          # put the previous directory back
-                raise
-            shutil.rmtree(tmp, ignore_errors=True)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 @dataclass
@@ -108,9 +88,11 @@ def _surfels_to_ply(m: MapData, path: Path) -> None:
 
 
 def write_map(path: str | os.PathLike, m: MapData, extra_dirs: dict[str, Path] | None = None,
-              keep_subdirs: tuple[str, ...] = ()) -> Path:
+              keep_subdirs: tuple[str, ...] = (), finalize: Callable[[Path], None] | None = None) -> Path:
     """Write ``m`` to directory ``path`` atomically. ``extra_dirs`` {name: src_dir} are copied in;
-    ``keep_subdirs`` are carried over from an existing map at ``path`` (e.g. a localization database)."""
+    ``keep_subdirs`` are carried over from an existing map at ``path``; ``finalize(staging_dir)`` runs on the
+    complete staging copy before it is swapped in (lapnav.localization.map_finalizer builds the localization
+    database there, so a published map is never written again: loading it never writes)."""
     path = Path(path).resolve()
     with building_directory(path) as tmp:
         _surfels_to_ply(m, tmp / "surfels.ply")
@@ -137,8 +119,8 @@ def write_map(path: str | os.PathLike, m: MapData, extra_dirs: dict[str, Path] |
                     **{k: v for k, v in m.meta.items() if k not in ("format", "version")}}
         with open(tmp / "manifest.json", "w") as f:
             json.dump(manifest, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
+        if finalize is not None:
+            finalize(tmp)
     return path
 
 
@@ -159,8 +141,13 @@ def read_manifest(path: str | os.PathLike) -> dict:
 
 
 def read_map(path: str | os.PathLike, load_images: bool = True) -> MapData:
-    """Load and validate a map directory; raises MapFormatError on anything corrupt."""
-    path = Path(path)
+    """Load and validate a map directory; raises MapFormatError on anything corrupt. Never writes; consistent
+    under a concurrent ``write_map`` (lapnav.durable.reading)."""
+    with durable.reading(path) as p:
+        return _read_map(p, load_images)
+
+
+def _read_map(path: Path, load_images: bool) -> MapData:
     manifest = read_manifest(path)
     try:
         camera = StereoCamera.from_dict(manifest["camera"])
@@ -204,9 +191,16 @@ def set_world_alignment(path: str | os.PathLike, T_world_map: np.ndarray | None,
     manifest = read_manifest(path)
     manifest["T_world_map"] = None if T_world_map is None else np.asarray(T_world_map, float).tolist()
     manifest.update(extra)
-    tmp = path / f".manifest.json.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(manifest, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path / "manifest.json")
+    durable.write_text(path / "manifest.json", json.dumps(manifest, indent=1))
+
+
+def archive_path(path: str | os.PathLike, label: str) -> Path:
+    """A new sibling name for keeping a map that must not be overwritten: ``NAME-<label>-<YYYYmmddTHHMMSS>``
+    (``-2``, ``-3``... when taken)."""
+    path = Path(path)
+    base = path.with_name(f"{path.name}-{label}-{time.strftime('%Y%m%dT%H%M%S')}")
+    cand, i = base, 1
+    while cand.exists():
+        i += 1
+        cand = base.with_name(f"{base.name}-{i}")
+    return cand

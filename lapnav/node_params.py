@@ -13,6 +13,8 @@ class FusionNodeConfig:
     surfels_period: float = 2.0           # s between /lapnav/surfels clouds; 0 disables
     surfels_min_confidence: float = 0.0   # publish only surfels at least this confident (0 = all)
     sync_slop: float = 0.0                # s: max stamp difference between depth and image
+    camera_change_messages: int = 5       # consecutive identical changed camera_info messages before a new map
+    save_database: bool = True            # build the localization database into every saved map
 
 
 @dataclass

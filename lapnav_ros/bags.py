@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib
 import os
-import shutil
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -45,21 +44,29 @@ def rclpy_class(msgtype: str):
 
 
 class BagWriter:
-    """Write rclpy messages into a rosbag2 MCAP directory (``ros2 bag play``-compatible)."""
+    """Write rclpy messages into a rosbag2 MCAP directory (``ros2 bag play``-compatible).
 
-    def __init__(self, path: str | os.PathLike, overwrite: bool = True, compress: bool = False):
-        """``overwrite`` replaces an existing BAG at ``path`` (never anything else: a path that exists and is not a
-        bag is an InputError). ``compress``: zstd-compressed MCAP chunks (rosbag2 "storage" compression, which
-        ``ros2 bag play``, rosbags and the mcap library read transparently)."""
+    Durable (lapnav.durable): the bag is written beside ``path`` and swapped in only when it is closed whole,
+    so a failed or killed write leaves an existing bag at ``path`` exactly as it was. MCAP chunks carry CRCs."""
+
+    def __init__(self, path: str | os.PathLike, overwrite: bool = True, compress: bool = False,
+                 keep_partial: bool = False):
+        """``overwrite`` replaces an existing BAG at ``path`` once the new one is complete (never anything else:
+        a path that exists and is not a bag is an InputError). ``compress``: zstd-compressed MCAP chunks
+        (rosbag2 "storage" compression, which ``ros2 bag play``, rosbags and the mcap library read
+        transparently). ``keep_partial``: a write ended by an exception still publishes what was written (a
+        recording); otherwise it is discarded."""
+        from lapnav import durable
         self.path = Path(path)
         if self.path.exists() or self.path.is_symlink():
             if not overwrite:
                 raise InputError(f"{self.path}: exists")
             if not is_bag(self.path):
                 raise InputError(f"{self.path}: exists and is not a bag; refusing to replace it")
-            shutil.rmtree(self.path) if self.path.is_dir() else self.path.unlink()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        self.keep_partial = keep_partial
+        self._swap = durable.replacing_dir(self.path, create=False)
+        self._stage = self._swap.__enter__()
+        self._writer = Writer(self._stage, version=9, storage_plugin=StoragePlugin.MCAP)
         if compress:
             from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
@@ -69,13 +76,45 @@ class BagWriter:
         self._writer.open()
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, typ, exc, tb):
+        if typ is None or self.keep_partial:
+            self.close()
+        else:
+            self.abort(typ, exc, tb)
 
     def close(self):
+        """Finish the bag and swap it into place."""
         if self._writer is not None:
-            self._writer.close()
+            try:
+                self._writer.close()
+            except BaseException as e:
+                self._writer = None
+                self.abort(type(e), e, e.__traceback__)
+                raise
             self._writer = None
+            swap, self._swap = self._swap, None
+            try:
+                for f in sorted(self._stage.glob("*.mcap")):
+                    add_chunk_crcs(f)
+            except BaseException as e:
+                swap.__exit__(type(e), e, e.__traceback__)
+                raise
+            swap.__exit__(None, None, None)
+
+    def abort(self, typ=RuntimeError, exc=None, tb=None):
+        """Discard what was written; ``path`` is left as it was."""
+        if self._writer is not None:
+            try:
+                self._writer.close()
+            except Exception:  # noqa: BLE001 - discarded anyway
+                pass
+            self._writer = None
+        if self._swap is not None:
+            try:
+                self._swap.__exit__(typ, exc or typ(), tb)
+            except BaseException:  # noqa: BLE001 - the generator re-raises the exception given to it
+                pass
+            self._swap = None
 
     def write(self, topic: str, msg, t_sec: float) -> None:
         conn = self._conns.get(topic)
@@ -90,6 +129,51 @@ class BagWriter:
             conn = self._writer.add_connection(topic, msgtype, typestore=typestore())
             self._conns[topic] = conn
         self._writer.write(conn, int(t_ns), data)
+
+
+def add_chunk_crcs(path: str | os.PathLike) -> int:
+    """Fill in the CRC of every MCAP chunk of ``path`` that has none (rosbags' writer leaves them 0; readers,
+    rosbags' included, check a non-zero one). In place, before the file is published. Returns chunks updated."""
+    import struct
+    import zlib
+    n = 0
+    with open(path, "r+b") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise InputError(f"{path}: not an MCAP file")
+        while True:
+            head = f.read(9)
+            if len(head) < 9:
+                break
+            op, length = head[0], struct.unpack("<Q", head[1:])[0]
+            start = f.tell()
+            if op == 0x02:                      # footer
+                break
+            if op == 0x06:                      # chunk: start end usize crc compression(str) csize records
+                body = f.read(length)
+                usize, crc = struct.unpack_from("<QI", body, 16)
+                clen = struct.unpack_from("<I", body, 28)[0]
+                comp = body[32:32 + clen].decode()
+                csize = struct.unpack_from("<Q", body, 32 + clen)[0]
+                data = body[40 + clen:40 + clen + csize]
+                if crc == 0:
+                    if comp == "zstd":
+                        import zstandard
+                        data = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+                    elif comp == "lz4":
+                        import lz4.frame
+                        data = lz4.frame.decompress(data)
+                    elif comp:
+                        raise InputError(f"{path}: unknown chunk compression {comp!r}")
+                    f.seek(start + 24)
+                    f.write(struct.pack("<I", zlib.crc32(data)))
+                    n += 1
+            f.seek(start + length)
+    return n
+
+
+def _mcap_files(path: Path) -> str:
+    files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
+    return ", ".join(str(f) for f in files) or str(path)
 
 
 def is_bag(path: str | os.PathLike) -> bool:
@@ -143,7 +227,8 @@ def read_messages(path: str | os.PathLike, topics: Iterable[str] | None = None,
                 break
             except Exception as e:
                 detail = " ".join(str(e).split())
-                raise InputError(f"{path}: corrupt bag ({type(e).__name__}: {detail})") from None
+                where = _mcap_files(Path(path)) if "checksum" in detail.lower() else path
+                raise InputError(f"{where}: corrupt bag ({type(e).__name__}: {detail})") from None
             if item[2] is not None:
                 yield item
     finally:
@@ -156,9 +241,10 @@ class McapFileWriter:
 
     def __init__(self, path: str | os.PathLike):
         from mcap.writer import Writer as _McapWriter
+        from lapnav import durable
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(f".{self.path.name}.part")
+        self._swap = durable.replacing_file(self.path)
+        self._tmp = self._swap.__enter__()
         self._f = open(self._tmp, "wb")
         self._w = _McapWriter(self._f)
         self._w.start(profile="ros2", library="lapnav")
@@ -190,12 +276,18 @@ class McapFileWriter:
         self._w.add_message(self._channel(topic, msgtype), log_time=int(t_ns), data=data, publish_time=int(t_ns))
 
     def close(self) -> None:
-        """Finish the file and move it into place (a crash leaves no truncated OUT.mcap)."""
+        """Finish the file (chunk CRCs: the mcap library writes them) and move it into place atomically (a crash
+        leaves no truncated OUT.mcap and an existing one whole)."""
         if self._w is not None:
-            self._w.finish()
-            self._f.close()
-            os.replace(self._tmp, self.path)
-            self._w = None
+            w, self._w = self._w, None
+            try:
+                w.finish()
+                self._f.close()
+            except BaseException as e:
+                self._f.close()
+                self._swap.__exit__(type(e), e, e.__traceback__)
+                raise
+            self._swap.__exit__(None, None, None)
 
 
 def open_writer(path: str | os.PathLike):

@@ -46,3 +46,5 @@ fusion_node:
     surfels_period: 2.0            # s between /lapnav/surfels clouds (only while subscribed), 0 = off (default 2.0)
     surfels_min_confidence: 0.0    # publish only surfels at least this confident, 0 = all (default 0.0)
     sync_slop: 0.0                 # s: max stamp difference between depth and image, 0 = equal (default 0.0)
+    camera_change_messages: 5      # a changed left camera_info is used (and a new map started, the previous one saved under its own name) only after this many consecutive identical messages; malformed ones are dropped (default 5)
+    save_database: true            # build the localization database (params/localization.yaml) into every saved map, so loading never writes (default true)

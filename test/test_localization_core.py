@@ -13,7 +13,7 @@ import yaml
 from lapnav.config import PARAMS_DIR, load_config
 from lapnav.errors import MapFormatError
 from lapnav.geometry import exp_se3, inv_T, make_T
-from lapnav.localization import LocalizationConfig, Localizer, build_database, load_database
+from lapnav.localization import LocalizationConfig, Localizer, build_database, load_database, map_finalizer
 from lapnav.localization.covisibility import cluster_frames, covisibility_matrix, voxel_ids
 from lapnav.localization.database import DB_DIR, database_status, visible_points
 from lapnav.localization.descriptor import StudentDescriptor
@@ -137,8 +137,8 @@ def small_map(tmp_path_factory):
     scene = S.Scene(3)
     cam, frames = S.sequence("loop", 16, 3, scene=scene)
     m = map_from_ground_truth(cam, frames)
-    path = write_map(tmp_path_factory.mktemp("loc") / "map", m)
-    Localizer.load(path)                 # builds the database with the default configuration
+    # published with its database (default configuration), as fusion_node and run-bag do
+    path = write_map(tmp_path_factory.mktemp("loc") / "map", m, finalize=map_finalizer())
     return path, scene, cam, frames
 
 

@@ -113,11 +113,16 @@ def map_fingerprint(map_dir: str | os.PathLike) -> str:
     """Hash of what the database depends on: manifest, keyframe poses and the surfel file."""
     p = Path(map_dir)
     h = hashlib.sha1()
-    for name in ("manifest.json", "keyframes/poses.txt"):
-        try:
-            h.update((p / name).read_bytes())
-        except OSError:
-            h.update(b"missing")
+    try:   # what the database is built from: not annotations added later (T_world_map, run metadata)
+        mf = json.loads((p / "manifest.json").read_text())
+        h.update(json.dumps({k: mf.get(k) for k in ("format", "version", "camera", "surfels", "keyframes")},
+                            sort_keys=True).encode())
+    except (OSError, ValueError, AttributeError):
+        h.update(b"missing")
+    try:
+        h.update((p / "keyframes/poses.txt").read_bytes())
+    except OSError:
+        h.update(b"missing")
     s = p / "surfels.ply"
     h.update(str(s.stat().st_size if s.exists() else -1).encode())
     with open(s, "rb") if s.exists() else open(os.devnull, "rb") as f:   # head + tail of the surfels
@@ -135,13 +140,52 @@ def build_signature(cfg: LocalizationConfig, descriptor_checksum: str) -> dict:
 # ---------------------------------------------------------------- build / load
 def build_database(map_dir: str | os.PathLike, cfg: LocalizationConfig | None = None,
                    descriptor: StudentDescriptor | None = None, progress=None, force: bool = False) -> Path:
-    """Write ``map_dir/localization/`` (idempotent: an up-to-date database is kept unless ``force``)."""
+    """Write ``map_dir/localization/`` (idempotent: an up-to-date database is kept unless ``force``). Maps are
+    published with their database (``map_finalizer``); this is for a map directory one owns."""
     cfg = cfg or LocalizationConfig()
     map_dir = Path(map_dir)
     descriptor = descriptor or StudentDescriptor.load(cfg.descriptor_weights, cfg.device, cfg.retrieval_grid)
     out = map_dir / DB_DIR
     if not force and database_status(map_dir, cfg, descriptor.checksum) == "ok":
         return out
+    arrays, meta = compute_database(map_dir, cfg, descriptor, progress)
+    # a concurrent builder that got there first leaves a complete database: keep it
+    with building_directory(out, done=lambda p: (p / "meta.json").is_file()) as tmp:
+        _write_files(tmp, arrays, meta)
+    return out
+
+
+def map_finalizer(cfg: LocalizationConfig | None = None, descriptor: StudentDescriptor | None = None):
+    """``write_map(..., finalize=map_finalizer(cfg))``: builds the database inside the map's staging copy, so the
+    map is published whole with an up-to-date database and is never written again."""
+    cfg = cfg or LocalizationConfig()
+    descriptor = descriptor or StudentDescriptor.load(cfg.descriptor_weights, cfg.device, cfg.retrieval_grid)
+
+    def finalize(stage: Path) -> None:
+        arrays, meta = compute_database(stage, cfg, descriptor)
+        (stage / DB_DIR).mkdir()
+        _write_files(stage / DB_DIR, arrays, meta)
+    return finalize
+
+
+def _write_files(d: Path, arrays: dict, meta: dict) -> None:
+    np.savez(d / "database.npz", **arrays)
+    meta = {**meta, "npz_sha256": _sha256(d / "database.npz")}
+    (d / "meta.json").write_text(json.dumps(meta, indent=1))
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def compute_database(map_dir: str | os.PathLike, cfg: LocalizationConfig, descriptor: StudentDescriptor,
+                     progress=None) -> tuple[dict, dict]:
+    """(arrays, meta) of the database of ``map_dir`` (reads the map, writes nothing)."""
+    map_dir = Path(map_dir)
     fingerprint = map_fingerprint(map_dir)
     m = read_map(map_dir)
     cam = m.camera
@@ -183,11 +227,13 @@ def build_database(map_dir: str | os.PathLike, cfg: LocalizationConfig | None = 
             "build": build_signature(cfg, descriptor.checksum), "frames": len(m.keyframes),
             "keypoints": int(offsets[-1]), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "camera": cam.to_dict()}
-    # a concurrent builder that got there first leaves a complete database: keep it
-    with building_directory(out, done=lambda p: (p / "meta.json").is_file()) as tmp:
-        np.savez(tmp / "database.npz", **arrays)
-        (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
-    return out
+    return arrays, meta
+
+
+def database_from_arrays(arrays: dict, meta: dict) -> LocalizationDatabase:
+    """An in-memory database (``compute_database``'s output), validated like a loaded one."""
+    return _validated(LocalizationDatabase(StereoCamera.from_dict(meta["camera"]), **arrays, meta=meta),
+                      meta, "(in memory)")
 
 
 def _read_meta(map_dir: Path) -> dict:
@@ -230,17 +276,33 @@ def load_database(map_dir: str | os.PathLike) -> LocalizationDatabase:
     if meta.get("version") != DB_VERSION:
         raise MapFormatError(f"{map_dir / DB_DIR}: database version {meta.get('version')} unsupported "
                              f"(expected {DB_VERSION})")
+    npz = map_dir / DB_DIR / "database.npz"
+    if not npz.is_file():
+        raise MapFormatError(f"{npz}: missing (corrupt localization database)")
+    if meta.get("npz_sha256") is not None and _sha256(npz) != meta["npz_sha256"]:
+        raise MapFormatError(f"{npz}: checksum mismatch (corrupt localization database)")
     try:
-        with np.load(map_dir / DB_DIR / "database.npz", allow_pickle=False) as z:
+        with np.load(npz, allow_pickle=False) as z:
+            if not hasattr(z, "files"):
+                raise ValueError("not an npz archive")
             arrays = {k: z[k] for k in ARRAYS}
+    except (OSError, KeyError, ValueError, TypeError, EOFError) as e:
+        why = "a required array is missing" if isinstance(e, KeyError) else "not a readable npz archive"
+        raise MapFormatError(f"{npz}: corrupt localization database ({why})") from None
+    except Exception as e:  # noqa: BLE001 - zipfile/zlib raise their own types on damaged members
+        raise MapFormatError(f"{npz}: corrupt localization database ({type(e).__name__})") from None
+    try:
         camera = StereoCamera.from_dict(meta["camera"])
-    except (OSError, KeyError, ValueError, TypeError) as e:
-        raise MapFormatError(f"{map_dir / DB_DIR}: corrupt database ({type(e).__name__}: {e})") from None
-    db = LocalizationDatabase(camera, **arrays, meta=meta)
+    except (KeyError, ValueError, TypeError) as e:
+        raise MapFormatError(f"{map_dir / DB_DIR}/meta.json: bad camera ({type(e).__name__}: {e})") from None
+    return _validated(LocalizationDatabase(camera, **arrays, meta=meta), meta, map_dir / DB_DIR)
+
+
+def _validated(db: LocalizationDatabase, meta: dict, where) -> LocalizationDatabase:
     F, K = db.num_frames, len(db.kp_xy)
     if not (db.poses.shape == (F, 4, 4) and db.kp_offsets.shape == (F + 1,) and db.kp_offsets[-1] == K
             and db.kp_xyz.shape == (K, 3) and len(db.kp_desc) == K and db.covis.shape == (F, F)
             and db.global_desc.ndim == 3 and len(db.global_desc) == F and db.frame_depth.shape == (F,)
             and F == meta.get("frames")):
-        raise MapFormatError(f"{map_dir / DB_DIR}: inconsistent database arrays")
+        raise MapFormatError(f"{where}: inconsistent database arrays")
     return db

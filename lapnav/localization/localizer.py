@@ -15,11 +15,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .. import durable
 from ..camera import StereoCamera
 from ..errors import LapnavError, MapFormatError
 from .config import LocalizationConfig
 from .covisibility import cluster_frames
-from .database import LocalizationDatabase, build_database, database_status, load_database
+from .database import (LocalizationDatabase, build_database, compute_database, database_from_arrays,  # noqa: F401
+                       database_status, load_database)
 from .descriptor import StudentDescriptor
 from .local_features import extractor_from_config
 from .matching import match_frames, squared_norms
@@ -60,15 +62,26 @@ class Localizer:
 
     @classmethod
     def load(cls, map_dir, cfg: LocalizationConfig | None = None,
-             descriptor: StudentDescriptor | None = None) -> "Localizer":
-        """Load the map's database, (re)building it when missing, outdated or corrupt; MapFormatError when the
-        map itself is corrupt or foreign."""
+             descriptor: StudentDescriptor | None = None, log=None) -> "Localizer":
+        """Load the map's database. Never writes: a database that is missing, outdated or corrupt is rebuilt in
+        memory from the map (``log`` says why), so a map on a read-only location works. MapFormatError when the
+        map itself is corrupt or foreign. Consistent under a concurrent ``write_map`` of the same directory."""
         cfg = cfg or LocalizationConfig()
-        map_dir = Path(map_dir)
         descriptor = descriptor or StudentDescriptor.load(cfg.descriptor_weights, cfg.device, cfg.retrieval_grid)
-        if database_status(map_dir, cfg, descriptor.checksum) != "ok":
-            build_database(map_dir, cfg, descriptor, force=True)
-        return cls(load_database(map_dir), cfg, descriptor, map_dir)
+        with durable.reading(map_dir) as path:
+            status = database_status(path, cfg, descriptor.checksum)
+            db = None
+            if status == "ok":
+                try:
+                    db = load_database(path)
+                except MapFormatError as e:
+                    status = f"corrupt ({e})"
+            if db is None:
+                if log is not None:
+                    log(f"{map_dir}: localization database {status}: rebuilding it in memory (the map directory "
+                        f"is not written)")
+                db = database_from_arrays(*compute_database(path, cfg, descriptor))
+        return cls(db, cfg, descriptor, Path(map_dir))
 
     @property
     def camera(self) -> StereoCamera:

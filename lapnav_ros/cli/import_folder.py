@@ -19,7 +19,7 @@ HELP = "left/ right/ image folders + calibration (+ poses, depth, cloud) -> inpu
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.add_argument("folder", metavar="DIR", help="folder with left/, right/ and a calibration (see above)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT_BAG", help="output bag directory (MCAP; replaced)")
+    p.add_argument("-o", "--output", required=True, metavar="OUT_BAG", help="output bag directory (MCAP; an existing bag is replaced once the new one is complete)")
     p.add_argument("--calibration", nargs="+", metavar="FILE", default=None,
                    help="calibration file(s): one SCARED-style YAML, or left.yaml right.yaml (default: found in DIR)")
     p.add_argument("--pose-units", choices=("m", "mm"), default="m", help="unit of poses.txt translations (default m)")
@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from lapnav.datasets.folder import FolderConfig, open_folder
-    from lapnav_ros.cli.import_scared import check_output, remove_output
+    from lapnav_ros.cli.import_scared import check_output
     from lapnav_ros.sequence import write_sequence_bag
 
     if not args.fps > 0:
@@ -55,10 +55,7 @@ def run(args) -> int:
         if not args.quiet and (n % 50 == 0 or n == sf.num_frames):
             print(f"import-folder: {n}/{sf.num_frames} frames ({time.monotonic() - t0:.1f} s)", file=sys.stderr)
 
-    try:
-        n = write_sequence_bag(args.output, cam, sf.frames(), sf.cloud, progress=progress)
-    except BaseException:
-        remove_output(args.output)                    # no half-written bag left behind
-        raise
+    # written beside OUT_BAG and swapped in whole: a failure leaves an existing bag as it was
+    n = write_sequence_bag(args.output, cam, sf.frames(), sf.cloud, progress=progress)
     print(f"import-folder: wrote {n} frame(s) to {args.output}")
     return 0

@@ -21,7 +21,7 @@ HELP = "SCARED keyframe folder -> input bag (raw images, camera_info, GT pose/de
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.add_argument("keyframe_dir", metavar="KEYFRAME_DIR", help="SCARED keyframe folder (dataset_X/keyframe_Y)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT_BAG", help="output bag directory (MCAP; replaced)")
+    p.add_argument("-o", "--output", required=True, metavar="OUT_BAG", help="output bag directory (MCAP; an existing bag is replaced once the new one is complete)")
     p.add_argument("--max-frames", type=int, default=None, metavar="N", help="write at most N frames")
     p.add_argument("--stride", type=int, default=1, metavar="K", help="keep every K-th video frame (default 1)")
     p.add_argument("--alpha", type=float, default=0.0,
@@ -53,12 +53,9 @@ def run(args) -> int:
             print(f"import-scared: {n}/{total or '?'} frames ({time.monotonic() - t0:.1f} s)", file=sys.stderr)
 
     gt_points = kf.gt_points_world()
-    try:
-        n = write_sequence_bag(args.output, cam, kf.frames(args.max_frames, args.stride), gt_points,
+    # written beside OUT_BAG and swapped in whole: a failure leaves an existing bag as it was
+    n = write_sequence_bag(args.output, cam, kf.frames(args.max_frames, args.stride), gt_points,
                                progress=progress)
-    except BaseException:
-        remove_output(args.output)                    # no half-written bag left behind
-        raise
     print(f"import-scared: wrote {n} frame(s) to {args.output}")
     return 0
 
@@ -73,13 +70,3 @@ def check_output(path) -> None:
         raise InputError(f"{p}: exists and is not a bag directory; refusing to replace it")
     if p.is_dir() and any(p.iterdir()) and not (p / "metadata.yaml").is_file():
         raise InputError(f"{p}: exists, is not empty and is not a bag (no metadata.yaml); refusing to replace it")
-
-
-def remove_output(path) -> None:
-    import shutil
-    from pathlib import Path
-    p = Path(path)
-    if p.is_dir():
-        shutil.rmtree(p, ignore_errors=True)
-    elif p.exists():
-        p.unlink()

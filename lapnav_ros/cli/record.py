@@ -47,7 +47,7 @@ def run(args) -> int:
         say(f"{rec.total} messages" + (f"; waiting for publishers on {', '.join(waiting)}" if waiting else ""))
 
     with RosSession("lapnav_record") as ros:
-        with BagWriter(out, overwrite=True) as writer:
+        with BagWriter(out, overwrite=True, keep_partial=True) as writer:
             say(f"recording {', '.join(args.topics)} into {out}")
             rec = record(ros, writer, args.topics, types, args.duration, args.max_messages, progress)
         why = ("signal" if ros.stop_requested else "max messages" if rec.done else "duration")

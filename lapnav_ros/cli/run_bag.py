@@ -5,6 +5,11 @@ fusion_node, localization_node in their own processes, over DDS on this machine 
 map frames frame by frame, records the outputs, asks fusion_node to save the map and calls /localize for the
 held-back frames. Writes OUT_DIR/report.json, report.md, outputs.mcap, map/, trajectory_tum.txt, trajectory.png,
 run.rrd.
+
+The run is written into a staging directory beside OUT_DIR and swapped in whole only when it succeeds
+(lapnav.durable): a failed or killed run leaves an existing OUT_DIR exactly as it was, and a successful re-run
+replaces all of it (no stale file of an earlier run is left). An existing OUT_DIR that is not a run-bag result
+is refused unless --overwrite.
 """
 from __future__ import annotations
 
@@ -31,12 +36,27 @@ def add_arguments(p) -> None:
                    help="depth from the depth stage (default) or the bag's /ground_truth/depth")
     p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
     p.add_argument("--no-rerun", action="store_true", help="do not write run.rrd")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT_DIR even when it is not a run-bag result "
+                   "(an earlier run-bag result is replaced by a successful run without it)")
+
+
+def check_out_dir(out: Path, overwrite: bool) -> None:
+    """OUT_DIR may be missing, empty or an earlier run-bag result; anything else needs --overwrite."""
+    if not (out.exists() or out.is_symlink()) or overwrite:
+        return
+    if not out.is_dir():
+        raise InputError(f"{out}: exists and is not a directory (use --overwrite to replace it)")
+    if any(out.iterdir()) and not (out / "report.json").is_file():
+        raise InputError(f"{out}: exists and is not a run-bag result directory (use --overwrite to replace it)")
 
 
 def run(args) -> int:
+    from lapnav import durable
+    from lapnav.errors import LapnavError
     from lapnav_ros.harness.configs import load_run_configs
     if not args.bag.exists():
         raise InputError(f"{args.bag}: no such bag")
+    check_out_dir(args.out, args.overwrite)
     if args.params is not None and not args.params.is_dir():
         raise InputError(f"{args.params}: params directory not found")
     cfg = load_run_configs(args.params)
@@ -49,12 +69,19 @@ def run(args) -> int:
         cfg.pipeline = config_from_dict(PipelineConfig, merged, "command line")
     t0 = time.perf_counter()
     print(f"run-bag: {args.bag} -> {args.out} ({'live node graph' if args.live else 'in-process'})", flush=True)
-    if args.live:
-        from lapnav_ros.harness.live import run_live
-        report = run_live(args.bag, args.out, cfg, log=lambda s: print(s, flush=True))
-    else:
-        from lapnav_ros.harness.offline import run_offline
-        report = run_offline(args.bag, args.out, cfg, log=lambda s: print(s, flush=True))
+    try:
+        with durable.replacing_dir(args.out) as stage:
+            if args.live:
+                from lapnav_ros.harness.live import run_live
+                report = run_live(args.bag, stage, cfg, log=lambda s: print(s, flush=True))
+            else:
+                from lapnav_ros.harness.offline import run_offline
+                report = run_offline(args.bag, stage, cfg, log=lambda s: print(s, flush=True))
+    except (LapnavError, ValueError, OSError) as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if str(args.bag) not in msg:          # every error names the bag it came from
+            raise InputError(f"{args.bag}: {msg}") from None
+        raise
     print(json.dumps({k: report.get(k) for k in ("depth", "trajectory", "reconstruction", "localization")},
                      indent=None, default=str)[:2000])
     print(f"run-bag: done in {time.perf_counter() - t0:.1f} s -> {args.out}/report.md", flush=True)

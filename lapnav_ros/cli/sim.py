@@ -6,6 +6,7 @@ map of one can be queried with another. Photometric options (--gain-range, --gam
 localization queries under changed illumination."""
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 import tempfile
@@ -67,9 +68,7 @@ def _check_output(path: Path, overwrite: bool) -> None:
 def run(args) -> int:
     out = Path(args.output)
     cfg = config_from_args(args)
-    _check_output(out, args.overwrite)
-    if out.exists():
-        shutil.rmtree(out)
+    _check_output(out, args.overwrite)      # an existing bag is replaced only once the new one is whole
     out.parent.mkdir(parents=True, exist_ok=True)
     from lapnav_ros.sequence import write_sequence_bag
     t0 = time.monotonic()
@@ -81,7 +80,7 @@ def run(args) -> int:
             line = f"lapnav sim: frame {i}/{cfg.frames} ({time.monotonic() - t0:.1f} s)"
             print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
 
-    tmpdir = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent)) if args.compress else None
+    tmpdir = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-{time.time_ns()}-", dir=out.parent)) if args.compress else None
     target = tmpdir / "bag" if tmpdir else out
     try:
         n = write_sequence_bag(target, camera, iter_frames(cfg, scene, camera, poses), gt, progress=progress)
@@ -103,15 +102,19 @@ def recompress(src: Path, dst: Path) -> None:
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 
+    from lapnav import durable
     from lapnav_ros import bags
-    w = Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP)
-    w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-    w.open()
-    try:
-        conns = {}
-        for topic, t_ns, (msgtype, data) in bags.read_messages(src, raw=True):
-            if topic not in conns:
-                conns[topic] = w.add_connection(topic, msgtype, typestore=bags.typestore())
-            w.write(conns[topic], t_ns, data)
-    finally:
-        w.close()
+    with durable.replacing_dir(dst, create=False) as stage:
+        w = Writer(stage, version=9, storage_plugin=StoragePlugin.MCAP)
+        w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        w.open()
+        try:
+            conns = {}
+            for topic, t_ns, (msgtype, data) in bags.read_messages(src, raw=True):
+                if topic not in conns:
+                    conns[topic] = w.add_connection(topic, msgtype, typestore=bags.typestore())
+                w.write(conns[topic], t_ns, data)
+        finally:
+            w.close()
+        for f in stage.glob("*.mcap"):
+            bags.add_chunk_crcs(f)

@@ -62,7 +62,9 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print) -> dict:
         map_dir = out / "map"
         if not rec.est:
             raise InputError(f"{bag}: no frame could be tracked, no map to write")
-        write_map(map_dir, pipe.fusion.to_map_data())
+        # published with its localization database: the map is never written again (loading never writes)
+        from lapnav.localization import map_finalizer
+        write_map(map_dir, pipe.fusion.to_map_data(), finalize=map_finalizer(cfg.localization))
         log(f"map: {pipe.fusion.num_surfels} surfels -> {map_dir}")
         localize_queries(map_dir, queries, info.camera, cfg, rec, outputs, recorder, log)
     finally:

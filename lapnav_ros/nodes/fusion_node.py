@@ -29,7 +29,8 @@ class FusionNode(LapnavNode):
         super().__init__("fusion_node")
         self.cfg = self.declare_config(FusionConfig)
         self.node_cfg = self.declare_config(FusionNodeConfig)
-        self.cams = CameraInfoCache(need_right=False)
+        self.cams = CameraInfoCache(need_right=False, confirm=self.node_cfg.camera_change_messages,
+                                    on_drop=self.drop, log=self.get_logger().info)
         self.fusion: Fusion | None = None
         self._cam_version = -1
         self.path = PathMsg()
@@ -58,7 +59,7 @@ class FusionNode(LapnavNode):
             return
         if self.fusion is None or self.cams.version != self._cam_version:
             if self.fusion is not None:
-                self.get_logger().warning("camera_info changed: the map is re-initialised")
+                self.keep_previous_map()
             self.fusion = Fusion(self.cfg, cam.rectified_view())
             self._cam_version = self.cams.version
             self.path.poses = []
@@ -91,10 +92,20 @@ class FusionNode(LapnavNode):
             s["positions"], s["colors"], self.get_clock().now().to_msg(), "map",
             normal=s["normals"], radius=s["radius"], confidence=s["confidence"]))
 
-    def save(self) -> Path:
+    def save(self, path=None) -> Path:
+        """Write the map (with its localization database, see save_database) atomically to ``path`` (map_dir)."""
         if self.fusion is None:
             raise RuntimeError("nothing to save: no frame fused yet")
-        return write_map(self.node_cfg.map_dir, self.fusion.to_map_data())
+        return save_map_dir(path or self.node_cfg.map_dir, self.fusion.to_map_data(), self.node_cfg.save_database)
+
+    def keep_previous_map(self) -> None:
+        """A confirmed camera change: the map so far is saved under its own name before a new one starts."""
+        from lapnav.mapdir import archive_path
+        msg = f"{self.cams.last_change}: a new map starts (saved to {self.node_cfg.map_dir})"
+        if self.fusion.num_surfels > 0:
+            dest = self.save(archive_path(self.node_cfg.map_dir, f"camera{self._cam_version}"))
+            msg += f"; the previous map ({self.fusion.num_surfels} surfels) is kept in {dest}"
+        self.get_logger().warning(msg)
 
     def autosave(self) -> None:
         if self._dirty and self.fusion is not None:
@@ -121,6 +132,23 @@ class FusionNode(LapnavNode):
 
     def close(self) -> None:
         self.autosave() if self.node_cfg.autosave_period > 0 else None
+
+
+_FINALIZER = None
+
+
+def save_map_dir(path, map_data, with_database: bool = True) -> Path:
+    """write_map with the localization database built into the staging copy (params/localization.yaml's
+    build parameters), so the published map is complete and loading it never writes."""
+    global _FINALIZER
+    finalize = None
+    if with_database:
+        if _FINALIZER is None:
+            from lapnav.config import load_config
+            from lapnav.localization import LocalizationConfig, map_finalizer
+            _FINALIZER = map_finalizer(load_config(LocalizationConfig, "localization.yaml", "localization_node"))
+        finalize = _FINALIZER
+    return write_map(path, map_data, finalize=finalize if map_data.keyframes else None)
 
 
 def main(args=None):

@@ -1,6 +1,10 @@
 """localization_node: serves /localize (lapnav_interfaces/srv/Localize) against a map directory;
 /lapnav/reload_map (std_srvs/Trigger) reloads it. A bad request gets success=false and a message; the node
-keeps serving."""
+keeps serving.
+
+A reload swaps maps only after the new one loaded and validated: a failed reload (missing or corrupt map) keeps
+serving the previous map and says why. Loading is consistent under a concurrent save of the same directory
+(lapnav.durable: the writer's swap and this reader's load exclude each other) and never writes the map."""
 from __future__ import annotations
 
 import time
@@ -31,15 +35,18 @@ class LocalizationNode(LapnavNode):
 
     def load(self) -> bool:
         try:
-            self.localizer = Localizer.load(self.node_cfg.map_dir, self.cfg)
-            self.load_error = ""
-            self.get_logger().info(f"map loaded from {self.node_cfg.map_dir}")
-            return True
+            loc = Localizer.load(self.node_cfg.map_dir, self.cfg, log=self.get_logger().warning)
         except (LapnavError, OSError) as e:
-            self.localizer = None
-            self.load_error = f"no map loaded: {e}"
+            if self.localizer is None:
+                self.load_error = f"no map loaded: {e}"
+            else:
+                self.load_error = f"reload failed, still serving the previous map: {e}"
             self.get_logger().warning(self.load_error)
             return False
+        self.localizer = loc                     # one assignment: /localize sees the old map or the new one
+        self.load_error = ""
+        self.get_logger().info(f"map loaded from {self.node_cfg.map_dir} ({loc.db.num_frames} frames)")
+        return True
 
     def on_reload(self, req, resp):
         resp.success = self.load()
