@@ -32,6 +32,9 @@ from typing import Callable, Iterator
 from .errors import InputError
 
 _LEFTOVER = re.compile(r"^\.(?P<name>.+)\.(?P<kind>tmp|new|old)-(?P<pid>\d+)-(?P<ns>\d+)[^/]*$")
+# staging directories of lapnav before this module (``.NAME.tmp-<8 random chars>``, no pid): removed once stale
+_LEGACY_TMP = re.compile(r"^\.(?P<name>.+)\.tmp-[a-z0-9_]{8}$")
+LEGACY_STALE_S = 3600.0
 
 # test hook: called with a step name at each step of a directory swap (fault-injection tests crash here)
 fault_hook: Callable[[str], None] | None = None
@@ -112,7 +115,7 @@ def leftovers(path: str | os.PathLike) -> list[Path]:
         return []
     out = []
     for e in entries:
-        m = _LEFTOVER.match(e.name)
+        m = _LEFTOVER.match(e.name) or _LEGACY_TMP.match(e.name)
         if m and m["name"] == path.name:
             out.append(e)
     return sorted(out)
@@ -120,6 +123,12 @@ def leftovers(path: str | os.PathLike) -> list[Path]:
 
 def _parse(e: Path):
     m = _LEFTOVER.match(e.name)
+    if m is None:              # legacy staging directory: "dead" once older than LEGACY_STALE_S
+        try:
+            stale = time.time() - e.stat().st_mtime > LEGACY_STALE_S
+        except OSError:
+            stale = True
+        return "tmp", (2 ** 31 - 1) if stale else os.getpid(), 0
     return m["kind"], int(m["pid"]), int(m["ns"])
 
 

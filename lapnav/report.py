@@ -98,18 +98,8 @@ def make_report(depth=None, trajectory=None, reconstruction=None, localization=N
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from .durable import write_bytes          # the project's one durable-write discipline
+    write_bytes(path, data)
 
 
 def read_report(out_dir) -> dict:

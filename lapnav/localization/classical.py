@@ -89,11 +89,16 @@ class DenseSiftVLAD:
         return np.stack([self.describe_one(im) for im in images])
 
     def save(self, path: str | Path) -> Path:
+        from ..durable import replacing_file    # written beside, fsynced, swapped in
+        with replacing_file(path) as tmp:
+            self._save(tmp)
+        return Path(path)
+
+    def _save(self, path) -> None:
         torch.save({"format": "lapnav-vlad-teacher", "image_size": list(self.image_size), "step": self.step,
                     "size": self.size, "num_clusters": self.num_clusters, "dim": self.dim,
                     "centroids": torch.from_numpy(self.centroids), "pca_mean": torch.from_numpy(self.pca_mean),
                     "pca_proj": torch.from_numpy(self.pca_proj)}, path)
-        return Path(path)
 
     @classmethod
     def load(cls, path: str | Path) -> "DenseSiftVLAD":

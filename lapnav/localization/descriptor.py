@@ -123,8 +123,10 @@ class StudentDescriptor:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().cpu() for k, v in self.net.state_dict().items()}
-        torch.save({"format": "lapnav-descriptor", "version": 1, "hparams": self.net.hparams,
-                    "input_size": list(self.input_size), "state_dict": state, "info": info or self.info}, path)
+        from ..durable import replacing_file    # written beside, fsynced, swapped in: old weights kept until then
+        with replacing_file(path) as tmp:
+            torch.save({"format": "lapnav-descriptor", "version": 1, "hparams": self.net.hparams,
+                        "input_size": list(self.input_size), "state_dict": state, "info": info or self.info}, tmp)
         return path
 
     @classmethod

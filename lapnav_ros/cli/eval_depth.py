@@ -22,7 +22,9 @@ def add_arguments(p) -> None:
     p.add_argument("--pair", metavar="NAME|DIR", help="scared, middlebury (shared/data) or a pair folder")
     p.add_argument("--backend", default=None, help="disparity backend: sgbm or hsm (default: params/depth.yaml)")
     p.add_argument("--params", metavar="DIR", default=None, help="params directory (default: the package's)")
-    p.add_argument("--json", metavar="OUT", default=None, help="also write the results as JSON to OUT")
+    p.add_argument("--json", metavar="OUT", default=None, help="also write the results as JSON to OUT "
+                   "(an existing OUT is refused unless --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json OUT")
     p.add_argument("--disp-range", nargs=2, type=float, metavar=("LO", "HI"), default=None,
                    help="pair mode: disparity search range in px (default: the pair's ndisp, else 0 128)")
     p.add_argument("--ablation", action="store_true",
@@ -116,12 +118,14 @@ def run_bag(args, cfg) -> dict:
 def run(args) -> int:
     from lapnav.config import config_to_dict
     from lapnav.errors import InputError
+    from lapnav.durable import refuse_existing, write_text
     if bool(args.bag) == bool(args.pair):
         raise InputError("give either a BAG or --pair NAME|DIR")
+    if args.json:
+        refuse_existing(args.json, args.overwrite)        # before any work
     cfg = _config(args)
     out = run_pair(args, cfg) if args.pair else run_bag(args, cfg)
     out["config"] = config_to_dict(cfg)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2, default=float)
+        write_text(args.json, json.dumps(out, indent=2, default=float))
     return 0

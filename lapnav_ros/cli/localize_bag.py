@@ -23,6 +23,7 @@ def add_arguments(p):
     p.add_argument("--params", default=None, help="params directory (default: the package's params/)")
     p.add_argument("--retrieval-n", type=int, default=None, help="override retrieval_n (N)")
     p.add_argument("--every", type=int, default=1, help="localize every k-th frame only")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier OUT_DIR/report.json, queries.json")
 
 
 def load_localizer(map_dir, params_dir=None):
@@ -31,8 +32,8 @@ def load_localizer(map_dir, params_dir=None):
     if not Path(map_dir).is_dir():
         raise InputError(f"{map_dir}: no such map directory")
     cfg = load_config(LocalizationConfig, "localization.yaml", "localization_node", params_dir)
-    print(f"loading map {map_dir} (building its localization database if needed)", file=sys.stderr, flush=True)
-    return Localizer.load(map_dir, cfg), cfg
+    print(f"loading map {map_dir}", file=sys.stderr, flush=True)
+    return Localizer.load(map_dir, cfg, log=lambda s: print(s, file=sys.stderr, flush=True)), cfg
 
 
 def localize_queries(loc, bag, every: int = 1, retrieval_n: int | None = None, label: str = ""):
@@ -92,12 +93,16 @@ def write_report_json(out_dir: Path, report: dict) -> Path:
         return write_report(out_dir, report)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "report.json"
-    path.write_text(json.dumps(report, indent=1, allow_nan=True))
+    from lapnav.durable import write_text
+    write_text(path, json.dumps(report, indent=1, allow_nan=True))
     return path
 
 
 def run(args) -> int:
     from lapnav.config import config_to_dict
+    from lapnav.durable import refuse_existing, write_text
+    for name in ("report.json", "queries.json"):          # before any work: never overwrite silently
+        refuse_existing(Path(args.output) / name, args.overwrite)
     loc, cfg = load_localizer(args.map_dir, args.params)
     n = args.retrieval_n or cfg.retrieval_n
     results, gt = localize_queries(loc, args.query_bag, args.every, n)
@@ -110,7 +115,7 @@ def run(args) -> int:
               "config": {"localization": config_to_dict(cfg), "retrieval_n": n, "map_dir": str(args.map_dir),
                          "query_bag": str(args.query_bag)}}
     write_report_json(out, report)
-    (out / "queries.json").write_text(json.dumps(per, indent=1))
+    write_text(out / "queries.json", json.dumps(per, indent=1))
     ok = sum(r.success for r in results)
     msg = f"localized {ok}/{len(results)} queries"
     if section:
