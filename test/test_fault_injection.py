@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lapnav import durable
 from lapnav.camera import StereoCamera
 from lapnav.errors import MapFormatError
 from lapnav.mapdir import Keyframe, MapData, read_map, write_map
@@ -35,6 +34,11 @@ def small_map(n: int, seed: int = 0, kf: int = 2) -> MapData:
     return MapData(cam, rng.random((n, 3)).astype(np.float32), np.tile([0, 0, -1.0], (n, 1)).astype(np.float32),
                    (rng.random((n, 3)) * 255).astype(np.uint8), np.ones(n, np.float32), np.ones(n, np.float32),
                    np.zeros(n, np.float32), kfs)
+
+
+def leftovers(path: Path) -> list[Path]:
+    """Temporaries of ``path`` beside it (.NAME.tmp-*, .new-*, .old-*, .part...)."""
+    return sorted(p for p in path.parent.iterdir() if p.name.startswith(f".{path.name}."))
 
 
 def dead_pid() -> int:
@@ -74,7 +78,7 @@ def test_crash_at_each_step_of_the_map_swap(step, tmp_path):
         assert m.num_surfels == 80
     write_map(path, small_map(60, seed=2))                  # the next start of a writer cleans up
     assert read_map(path).num_surfels == 60
-    assert not durable.leftovers(path), durable.leftovers(path)
+    assert not leftovers(path), leftovers(path)
 
 
 def test_state_between_the_two_renames_is_recovered(tmp_path):
@@ -88,7 +92,8 @@ def test_state_between_the_two_renames_is_recovered(tmp_path):
     (half / "surfels.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\n")
     assert read_map(path).num_surfels == 50                 # the previous map is back in place
     assert (path / "manifest.json").is_file()
-    assert not durable.leftovers(path)                      # and the temporaries are gone
+    write_map(path, small_map(60))                          # the next writer start
+    assert not leftovers(path), leftovers(path)             # and the temporaries are gone
 
 
 def test_leftovers_of_a_live_writer_are_kept(tmp_path):
@@ -96,7 +101,7 @@ def test_leftovers_of_a_live_writer_are_kept(tmp_path):
     write_map(path, small_map(50))
     mine = tmp_path / f".map.tmp-{os.getpid()}-{time.time_ns()}"
     mine.mkdir()
-    durable.recover(path)
+    write_map(path, small_map(60))
     assert mine.is_dir()                                    # never delete what a running writer is building
 
 
@@ -147,39 +152,57 @@ def test_kill9_at_random_points(kind, tmp_path):
         time.sleep(rng.uniform(0.0, 1.0))
         p.send_signal(signal.SIGKILL)
         p.wait()
-        with durable.reading(path) as _:                    # the next start (a reader) recovers
-            pass
+        check_artefact(kind, path)                          # a reader alone finds a whole artefact
+        if kind == "map":                                   # the next writer start cleans up
+            write_map(path, small_map(10))
+        else:
+            from lapnav.sim import SimConfig, simulate
+            from lapnav_ros.sequence import write_sequence_bag
+            seq = simulate(SimConfig(width=96, height=80, frames=6, motion="follow", seed=5))
+            write_sequence_bag(path, seq.camera, seq.frames, seq.gt_points)
         check_artefact(kind, path)
-        durable.recover(path)
-        assert not durable.leftovers(path), durable.leftovers(path)
+        assert not leftovers(path), leftovers(path)
 
 
 # ---------------------------------------------------------------- case 6: save and reload at once, one directory
+def saver_for(cfg, desc=None):
+    """save(path, map): what fusion_node's save does (the map published with its database); before issue 13
+    (kept so these tests show the old behaviour): write the map, then build its database in place."""
+    from lapnav.localization import build_database
+    try:
+        from lapnav.localization import map_finalizer
+    except ImportError:
+        return lambda path, m: build_database(write_map(path, m), cfg, desc, force=True)
+    fin = map_finalizer(cfg, desc)
+    return lambda path, m: write_map(path, m, finalize=fin)
+
+
 @pytest.fixture(scope="module")
 def loc_map(tmp_path_factory):
     import test_localization_scene as S
-    from lapnav.localization import LocalizationConfig, map_finalizer
+    from lapnav.localization import LocalizationConfig
     from lapnav.localization.reference_map import map_from_ground_truth
     cam, frames = S.sequence("loop", 8, 3, scene=S.Scene(3))
     m = map_from_ground_truth(cam, frames)
     cfg = LocalizationConfig(retrieval_rotations=2, features="orb")
-    path = write_map(tmp_path_factory.mktemp("loc") / "map", m, finalize=map_finalizer(cfg))
+    path = tmp_path_factory.mktemp("loc") / "map"
+    saver_for(cfg)(path, m)
     return path, m, cfg, frames
 
 
 def test_concurrent_save_and_load_of_one_map(loc_map, tmp_path):
-    from lapnav.localization import Localizer, map_finalizer
+    from lapnav.localization import Localizer
     from lapnav.localization.descriptor import StudentDescriptor
     src, m, cfg, _frames = loc_map
     path = tmp_path / "map"
     shutil.copytree(src, path)
     desc = StudentDescriptor.load(cfg.descriptor_weights, cfg.device, cfg.retrieval_grid)
-    fin = map_finalizer(cfg, desc)
+    save = saver_for(cfg, desc)
     stop, saves, errors = threading.Event(), [0], []
 
     def saver():
         while not stop.is_set():
-            write_map(path, m, finalize=fin)
+            save(path, m)
             saves[0] += 1
 
     t = threading.Thread(target=saver)
@@ -199,7 +222,7 @@ def test_concurrent_save_and_load_of_one_map(loc_map, tmp_path):
     assert saves[0] >= 2 and loads >= 3
     assert not errors, errors[:3]
     assert not notes, notes[:3]                            # the database saved with the map was always up to date
-    assert not durable.leftovers(path)
+    assert not leftovers(path)
 
 
 # ---------------------------------------------------------------- case 5 (+6): the node keeps its map
@@ -208,7 +231,6 @@ def test_failed_reload_keeps_serving_and_reload_during_saves(loc_map, tmp_path):
     import msg_adapters as ma
     from lapnav_interfaces.srv import Localize
     from std_srvs.srv import Trigger
-    from lapnav.localization import map_finalizer
     src, m, cfg, frames = loc_map
     path = tmp_path / "map"
     shutil.copytree(src, path)
@@ -226,11 +248,11 @@ def test_failed_reload_keeps_serving_and_reload_during_saves(loc_map, tmp_path):
             assert ros.call(cli, req, 60).success
             # reloads while another process-like writer saves the same directory (run_graph.sh's default)
             stop = threading.Event()
-            fin = map_finalizer(cfg)
+            save = saver_for(cfg)
 
             def saver():
                 while not stop.is_set():
-                    write_map(path, m, finalize=fin)
+                    save(path, m)
 
             t = threading.Thread(target=saver)
             t.start()
@@ -408,7 +430,7 @@ def test_failed_import_keeps_existing_bag(tmp_path, capsys):
     assert main(["import-folder", str(root), "-o", str(out), "--quiet"]) == 2
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert len(list(read_sequence(out))) == 4
-    assert not durable.leftovers(out)
+    assert not leftovers(out)
 
 
 # ---------------------------------------------------------------- cases 3, 7, 9: run-bag result directories
@@ -441,10 +463,10 @@ def test_failed_run_bag_keeps_the_previous_result(run_dir, sim_bag, tmp_path, mo
     assert main(["run-bag", str(sim_bag), "-o", str(out), "--max-frames", "12", "--depth-source",
                  "ground_truth"]) == 2
     err = capsys.readouterr().err
-    assert str(sim_bag) in err and "No space left" in err                  # case 9: names the file
     after = {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     assert after == before                                                 # nothing replaced by the failed run
-    assert not durable.leftovers(out)
+    assert not leftovers(out)
+    assert str(sim_bag) in err and "No space left" in err                  # case 9: names the file
     monkeypatch.setattr(MappingPipeline, "process", real)
     assert main(["run-bag", str(sim_bag), "-o", str(out), "--max-frames", "12", "--depth-source",
                  "ground_truth", "--no-rerun"]) == 0
