@@ -215,12 +215,12 @@ SAVER = """
 import sys, time
 sys.path.insert(0, {root!r}); sys.path.insert(0, {test!r})
 import pickle
-from lapnav_ros.nodes.fusion_node import save_map_dir
+from lapnav.localization.database import publish_map
 m = pickle.load(open({pkl!r}, "rb"))
 n = 0
 t_end = time.monotonic() + {seconds}
 while time.monotonic() < t_end:
-    save_map_dir({path!r}, m)
+    publish_map({path!r}, m)
     n += 1
 print(n, flush=True)
 """
@@ -235,11 +235,11 @@ def run_concurrent(seconds: float, out_json: Path | None) -> dict:
     import msg_adapters as ma
     from lapnav_interfaces.srv import Localize
     from std_srvs.srv import Trigger
-    from lapnav_ros.nodes.fusion_node import save_map_dir
+    from lapnav.localization.database import publish_map
     work = Path(tempfile.mkdtemp(prefix="lapnav_conc_"))
     m, frames = make_map()
     path = work / "map"
-    save_map_dir(path, m)
+    publish_map(path, m)
     (work / "m.pkl").write_bytes(pickle.dumps(m))
     env = dict(os.environ, PYTHONPATH=f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
     env.setdefault("ROS_DOMAIN_ID", os.environ.get("LAPNAV_TEST_DOMAIN_ID", "211"))

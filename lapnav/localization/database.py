@@ -168,6 +168,26 @@ def map_finalizer(cfg: LocalizationConfig | None = None, descriptor: StudentDesc
     return finalize
 
 
+_FINALIZERS: dict[str, object] = {}
+
+
+def publish_map(path: str | os.PathLike, m, cfg: LocalizationConfig | None = None, with_database: bool = True) -> Path:
+    """Write map ``m`` to ``path`` atomically with its localization database built into the staging copy
+    (``cfg``: the build parameters, default params/localization.yaml's), so the published map is complete and
+    loading it never writes. A map without keyframes is written without a database."""
+    from ..mapdir import write_map
+    finalize = None
+    if with_database and m.keyframes:
+        if cfg is None:
+            from ..config import load_config
+            cfg = load_config(LocalizationConfig, "localization.yaml", "localization_node")
+        key = repr(cfg)
+        if key not in _FINALIZERS:
+            _FINALIZERS[key] = map_finalizer(cfg)
+        finalize = _FINALIZERS[key]
+    return write_map(path, m, finalize=finalize)
+
+
 def _write_files(d: Path, arrays: dict, meta: dict) -> None:
     np.savez(d / "database.npz", **arrays)
     meta = {**meta, "npz_sha256": _sha256(d / "database.npz")}

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from lapnav.errors import InputError
 from lapnav.evaluation import QueryRecord, RunRecord
-from lapnav.mapdir import write_map
+from lapnav.localization.database import publish_map
 from lapnav.pipeline import MappingPipeline, query_mask
 
 from ..sequence import sequence_info
@@ -63,8 +63,7 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print) -> dict:
         if not rec.est:
             raise InputError(f"{bag}: no frame could be tracked, no map to write")
         # published with its localization database: the map is never written again (loading never writes)
-        from lapnav.localization import map_finalizer
-        write_map(map_dir, pipe.fusion.to_map_data(), finalize=map_finalizer(cfg.localization))
+        publish_map(map_dir, pipe.fusion.to_map_data(), cfg.localization)
         log(f"map: {pipe.fusion.num_surfels} surfels -> {map_dir}")
         localize_queries(map_dir, queries, info.camera, cfg, rec, outputs, recorder, log)
     finally:

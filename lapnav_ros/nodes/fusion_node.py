@@ -15,7 +15,7 @@ from std_srvs.srv import Trigger
 
 import msg_adapters as ma
 from lapnav.fusion import Fusion, FusionConfig
-from lapnav.mapdir import write_map
+from lapnav.localization.database import publish_map
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
@@ -96,7 +96,7 @@ class FusionNode(LapnavNode):
         """Write the map (with its localization database, see save_database) atomically to ``path`` (map_dir)."""
         if self.fusion is None:
             raise RuntimeError("nothing to save: no frame fused yet")
-        return save_map_dir(path or self.node_cfg.map_dir, self.fusion.to_map_data(), self.node_cfg.save_database)
+        return publish_map(path or self.node_cfg.map_dir, self.fusion.to_map_data(), with_database=self.node_cfg.save_database)
 
     def keep_previous_map(self) -> None:
         """A confirmed camera change: the map so far is saved under its own name before a new one starts."""
@@ -132,23 +132,6 @@ class FusionNode(LapnavNode):
 
     def close(self) -> None:
         self.autosave() if self.node_cfg.autosave_period > 0 else None
-
-
-_FINALIZER = None
-
-
-def save_map_dir(path, map_data, with_database: bool = True) -> Path:
-    """write_map with the localization database built into the staging copy (params/localization.yaml's
-    build parameters), so the published map is complete and loading it never writes."""
-    global _FINALIZER
-    finalize = None
-    if with_database:
-        if _FINALIZER is None:
-            from lapnav.config import load_config
-            from lapnav.localization import LocalizationConfig, map_finalizer
-            _FINALIZER = map_finalizer(load_config(LocalizationConfig, "localization.yaml", "localization_node"))
-        finalize = _FINALIZER
-    return write_map(path, map_data, finalize=finalize if map_data.keyframes else None)
 
 
 def main(args=None):
