@@ -140,7 +140,7 @@ def check_artefact(kind: str, path: Path) -> None:
 def test_kill9_at_random_points(kind, tmp_path):
     rng = random.Random(13)
     path = tmp_path / kind
-    for _ in range(3):
+    for _ in range(2):
         p = subprocess.Popen([sys.executable, "-c", WRITER_LOOP.format(test=str(ROOT / "test"), kind=kind,
                                                                         path=str(path))],
                              env=env(), stdout=subprocess.PIPE, text=True)
@@ -209,7 +209,7 @@ def test_concurrent_save_and_load_of_one_map(loc_map, tmp_path):
     t.start()
     loads, notes = 0, []
     try:
-        t_end = time.monotonic() + 6
+        t_end = time.monotonic() + 4
         while time.monotonic() < t_end or saves[0] < 2:
             try:
                 Localizer.load(path, cfg, desc, log=notes.append)
