@@ -11,7 +11,8 @@ temporary behind. Reported: kills that landed mid-write, cases where neither ver
 
 ``concurrent``: a localization_node on one map directory while another process saves that directory in a loop
 (fusion_node's save code), one client calls /lapnav/reload_map in a loop and 4 clients call /localize; counts
-failed reloads and "no map loaded" answers. Baseline of the same run: the same load under a no-save phase.
+failed reloads and "no map loaded" answers. Baseline of the same run: the same load under a no-save phase; a
+third phase saves the same map with its database copied in (many more swaps per second).
 
     python bench/bench_faults.py faults --n 200
     python bench/bench_faults.py concurrent --seconds 60
@@ -215,12 +216,20 @@ SAVER = """
 import sys, time
 sys.path.insert(0, {root!r}); sys.path.insert(0, {test!r})
 import pickle
+from pathlib import Path
 from lapnav.localization.database import publish_map
+from lapnav.mapdir import write_map
 m = pickle.load(open({pkl!r}, "rb"))
 n = 0
+if {fast!r}:   # the same map and its (valid) database copied in: many more swaps per second
+    scratch = Path({path!r}).with_name("scratch")
+    publish_map(scratch, m)
 t_end = time.monotonic() + {seconds}
 while time.monotonic() < t_end:
-    publish_map({path!r}, m)
+    if {fast!r}:
+        write_map({path!r}, m, extra_dirs={{"localization": scratch / "localization"}})
+    else:
+        publish_map({path!r}, m)
     n += 1
 print(n, flush=True)
 """
@@ -267,7 +276,7 @@ def run_concurrent(seconds: float, out_json: Path | None) -> dict:
             r.image = ma.array_to_image(fr.left, "rgb8")
             reqs.append(r)
 
-        def phase(name: str, secs: float, with_saver: bool) -> dict:
+        def phase(name: str, secs: float, with_saver: bool, fast: bool = False) -> dict:
             c = {"reload_ok": 0, "reload_failed": 0, "reload_messages": [], "localize": 0, "localize_ok": 0,
                  "no_map_loaded": 0, "saves": 0}
             stop = threading.Event()
@@ -298,7 +307,7 @@ def run_concurrent(seconds: float, out_json: Path | None) -> dict:
             if with_saver:
                 saver = subprocess.Popen([sys.executable, "-c", SAVER.format(
                     root=str(ROOT), test=str(ROOT / "test"), pkl=str(work / "m.pkl"), path=str(path),
-                    seconds=secs)], env=env, stdout=subprocess.PIPE, text=True)
+                    seconds=secs, fast=fast)], env=env, stdout=subprocess.PIPE, text=True)
             threads = [threading.Thread(target=localize_loop, args=(cli, k)) for k, cli in enumerate(loc_clients)]
             threads.append(threading.Thread(target=reload_loop))
             t0 = time.monotonic()
@@ -317,6 +326,8 @@ def run_concurrent(seconds: float, out_json: Path | None) -> dict:
 
         res["baseline_no_saves"] = phase("baseline (no saves)", min(20.0, seconds / 3), False)
         res["concurrent"] = phase("save_map + reload_map + 4 /localize", seconds, True)
+        res["concurrent_fast_saves"] = phase("fast saves (database copied) + reload_map + 4 /localize",
+                                             seconds / 2, True, fast=True)
         res["leftovers"] = [str(p) for p in __import__("lapnav.durable", fromlist=["x"]).leftovers(path)]
         res["node_alive"] = node_p.poll() is None
     finally:
