@@ -22,6 +22,8 @@ class FusionNodeConfig:
     right_camera_frame: str = "right_camera_optical_frame"  # right (rectified) optical frame, static from camera_frame
     world_frame: str = "world"            # frame of world_to_map
     world_to_map: str = ""                # pose of map in world_frame "x y z qx qy qz qw" (m); "" = unknown, not sent
+    camera_change_messages: int = 5       # consecutive identical changed camera_info messages before a new map
+    save_database: bool = True            # build the localization database into every saved map
 
 
 @dataclass

@@ -58,3 +58,5 @@
     right_camera_frame: "right_camera_optical_frame"  # right rectified optical frame: camera_frame + baseline along x (default "right_camera_optical_frame")
     world_frame: "world"           # parent frame of world_to_map (default "world")
     world_to_map: ""               # pose of map_frame in world_frame, "x y z qx qy qz qw" (m); "" = unknown: not sent (default "")
+    camera_change_messages: 5      # a changed left camera_info is used (and a new map started, the previous one saved under its own name) only after this many consecutive identical messages; malformed ones are dropped (default 5)
+    save_database: true            # build the localization database (params/localization.yaml) into every saved map, so loading never writes (default true)

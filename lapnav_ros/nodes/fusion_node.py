@@ -25,7 +25,7 @@ from std_srvs.srv import Trigger
 import msg_adapters as ma
 from lapnav.errors import LapnavError
 from lapnav.fusion import Fusion, FusionConfig
-from lapnav.mapdir import write_map
+from lapnav.localization.database import publish_map
 from lapnav.node_params import FusionNodeConfig
 from lapnav.warmup import warm_fusion
 from lapnav_ros.diagnostics import OK, WARN
@@ -43,10 +43,11 @@ class FusionNode(LapnavNode):
         super().__init__("fusion_node")
         self.cfg = self.declare_config(FusionConfig)
         self.node_cfg = self.declare_config(FusionNodeConfig)
-        self.cams = CameraInfoCache(need_right=False)
+        self.cams = CameraInfoCache(need_right=False, confirm=self.node_cfg.camera_change_messages,
+                                    on_drop=self.drop, log=self.get_logger().info)
         self.warm_up("fusion stage", warm_fusion, self.cfg)
         self.fusion: Fusion | None = None
-        self._lock = threading.Lock()      # the worker fuses while services/timers read or reset the map
+        self._lock = threading.RLock()      # the worker fuses while services/timers read or reset the map
         self._cam_version = -1
         self._last_stamp = None
         self._t_path = 0.0
@@ -90,7 +91,7 @@ class FusionNode(LapnavNode):
         with self._lock:
             if self.fusion is None or self.cams.version != self._cam_version:
                 if self.fusion is not None:
-                    self.get_logger().warning("camera_info changed: the map is re-initialised")
+                    self.keep_previous_map()
                 self.fusion = Fusion(self.cfg, cam.rectified_view())
                 self._cam_version = self.cams.version
                 self.path.poses = []
@@ -123,13 +124,25 @@ class FusionNode(LapnavNode):
             self.node_cfg.map_frame,
             normal=s["normals"], radius=s["radius"], confidence=s["confidence"]))
 
-    def save(self) -> Path:
+    def save(self, path=None) -> tuple[Path, int]:
+        """Write the map (with its localization database, see save_database) atomically to ``path`` (map_dir);
+        returns (path, surfels). The map is copied under the lock, then written while fusion goes on."""
         with self._lock:
             if self.fusion is None:
                 raise RuntimeError("nothing to save: no frame fused yet")
-            data = self.fusion.to_map_data()     # a copy: the map is written while fusion goes on
+            data = self.fusion.to_map_data()
             n = self.fusion.num_surfels
-        return write_map(self.node_cfg.map_dir, data), n
+        dest = publish_map(path or self.node_cfg.map_dir, data, with_database=self.node_cfg.save_database)
+        return dest, n
+
+    def keep_previous_map(self) -> None:
+        """A confirmed camera change: the map so far is saved under its own name before a new one starts."""
+        from lapnav.mapdir import archive_path
+        msg = f"{self.cams.last_change}: a new map starts (saved to {self.node_cfg.map_dir})"
+        if self.fusion.num_surfels > 0:
+            dest, n = self.save(archive_path(self.node_cfg.map_dir, f"camera{self._cam_version}"))
+            msg += f"; the previous map ({n} surfels) is kept in {dest}"
+        self.get_logger().warning(msg)
 
     def autosave(self) -> None:
         if self._dirty and self.fusion is not None:
