@@ -40,9 +40,12 @@ def test_background_nodes_stop_cleanly_on_sigint_and_sigterm(tmp_path):
         cmd = [n, "--ros-args", "-p", f"map_dir:={tmp_path / 'map'}"] if n in ("fusion_node", "localization_node") \
             else [n]
         procs[n] = (*_background(cmd, tmp_path / f"{n}.log", tmp_path), tmp_path / f"{n}.log")
-    # the shell really started them with SIGINT ignored (the case that used to end in a traceback)
-    time.sleep(1.0)
-    assert all(_ignored_sigint(pid) for _, pid, _ in procs.values() if os.path.exists(f"/proc/{pid}"))
+    # the shell really starts background jobs with SIGINT ignored (the case that used to end in a traceback);
+    # checked on a process that keeps its start-up disposition (a node replaces it with its own handler)
+    probe, probe_pid = _background(["sleep", "30"], tmp_path / "probe.log", tmp_path)
+    time.sleep(0.2)
+    assert _ignored_sigint(probe_pid)
+    os.killpg(probe.pid, signal.SIGKILL)
     end = time.monotonic() + 180
     while time.monotonic() < end:
         if all("ready" in log.read_text(errors="replace") for _, _, log in procs.values()):
