@@ -75,7 +75,7 @@ def score(seq, poses, points, T_world_map=None) -> dict:
 def run_lapnav(seq, depths, cfg: FusionConfig) -> dict:
     ref0 = reference_ms()
     fusion = Fusion(cfg, seq.camera)
-    poses, ms, statuses, counts = [], [], [], []
+    poses, ms, statuses, counts, ncc = [], [], [], [], []
     stable_half = 0
     for f, d in zip(seq.frames, depths):
         r = fusion.process(d, f.left, f.stamp)
@@ -84,6 +84,7 @@ def run_lapnav(seq, depths, cfg: FusionConfig) -> dict:
         poses.append(r.T_map_cam if r.tracked else None)
         ms.append(r.ms)
         counts.append(r.num_surfels)
+        ncc.append(getattr(r, "photo_ncc", float("nan")))
         if r.status not in ("ok", "initialised"):
             statuses.append(f"{f.index}: {r.status}")
     ref1 = reference_ms()
@@ -94,6 +95,8 @@ def run_lapnav(seq, depths, cfg: FusionConfig) -> dict:
                 "ref_ms": 0.5 * (ref0 + ref1), "surfels": int(fusion.num_surfels), "stable_surfels": int(len(pts)),
                 "surfels_half": int(counts[n // 2]), "stable_half": stable_half,
                 "keyframes": len(fusion.keyframes.keyframes),
+                "photo_ncc_min": float(np.nanmin(ncc)) if np.isfinite(ncc).any() else None,
+                "photo_ncc_median": float(np.nanmedian(ncc)) if np.isfinite(ncc).any() else None,
                 "problems": statuses[:10]})
     out["ms_per_ref"] = out["ms_mean"] / out["ref_ms"]
     return out
@@ -195,6 +198,8 @@ def main(argv=None) -> int:
                 msg += (f" | open3d ATE {O['ate_mm']:.3f} mm RMSE {O['recon_rmse_mm']:.3f} mm tracked "
                         f"{O['tracked']}/{O['frames']} {O['ms_mean']:.0f} ms/frame (x{O['ms_per_ref']:.2f})")
             print(msg, flush=True)
+            if L.get("photo_ncc_min") is not None:
+                print(f"   model texture NCC min {L['photo_ncc_min']:.3f} median {L['photo_ncc_median']:.3f}", flush=True)
             if L["problems"]:
                 print("   lapnav problems:", "; ".join(L["problems"]), flush=True)
     print("\n| motion | depth | lapnav ATE mm | lapnav RMSE mm | tracked | ms/frame (x ref) | open3d ATE mm | "

@@ -43,8 +43,39 @@ class FusionConfig:
     min_inlier_fraction: float = 0.25    # lost if fewer of the valid pixels have geometric correspondences
     max_residual: float = 0.003          # m: lost if the robust std (1.4826 MAD) of the inliers' point-to-plane
                                          # residuals exceeds this
-    max_translation: float = 0.02        # m: lost if one frame moves further than this (pose jump)
-    max_rotation: float = 0.35           # rad: lost if one frame rotates more than this (pose jump)
+    max_translation: float = 0.02        # m: lost if one frame moves further than this (pose jump), whatever the
+                                         # stamp gap ...
+    max_rotation: float = 0.35           # rad: ... or rotates more than this
+    max_speed: float = 0.3               # m/s: ... and, per stamp gap dt since the last tracked frame, lost beyond
+                                         # max_speed * dt (0.3 m/s x 1/15 s = max_translation at 15 fps)
+    max_angular_speed: float = 5.25      # rad/s: ... or beyond max_angular_speed * dt
+    max_gap: float = 0.5                 # s: a stamp gap longer than this since the last tracked frame (or any lost /
+                                         # depth-less frame in between) is a "gap": the motion prior is not
+                                         # extrapolated beyond it and the pose after it is checked by relocalization
+    # --- consistency with the model (wrong convergence, not only divergence): the model rendered at the estimate ---
+    check_stride: int = 4                # px: every this-th row/column of the frame is compared with the model
+    min_model_overlap: float = 0.3       # lost if fewer of the frame's valid pixels see a model surfel
+    check_depth_tolerance: float = 0.03  # relative depth difference |z_model - z|/z of a pixel that agrees with the model
+    min_model_agreement: float = 0.5     # lost if fewer of the overlapping pixels agree in depth
+    min_photo_ncc: float = 0.5           # lost if the normalised cross-correlation of the frame's high-passed
+                                         # intensity with the model's (colour) over the agreeing pixels is lower (a
+                                         # wrong alignment or a foreign scene decorrelates the texture; gain-invariant)
+    check_highpass: float = 0.008        # sigma of the Gaussian local mean removed before that correlation, as a
+                                         # fraction of the image width (2.6 px at 320, 5.1 px at 640)
+    min_condition: float = 1e-6          # lost if the odometry's 6x6 system (rotations scaled by the median depth)
+                                         # has a smallest/largest eigenvalue ratio below this (a degenerate fit)
+    # --- relocalization (lapnav.fusion.relocalization) against the keyframes of the map built so far ---
+    relocalize: bool = True              # relocalize while lost and check the first pose after a gap; false = a
+                                         # lost tracker only resumes by odometry against the last good frame
+    gap_requires_relocalization: bool = True  # after a gap, odometry is accepted only when relocalization confirms
+                                         # it (false: accepted when it passes the checks above)
+    reloc_keyframe_translation: float = 0.003  # m: a fused frame this far from the last relocalization keyframe ...
+    reloc_keyframe_rotation: float = 0.09      # rad: ... or turned this much (~5 deg) joins the database
+    reloc_max_keyframes: int = 0         # keep at most this many relocalization keyframes (0 = unlimited)
+    reloc_period: int = 1                # while lost, relocalize every this-many frames
+    reloc_agree_translation: float = 0.002  # m: after a gap, odometry and relocalization agree within this ...
+    reloc_agree_rotation: float = 0.035  # rad: ... and this (2 deg); otherwise the relocalized pose is verified
+    reloc_max_correction: float = 0.003  # m: the ICP refinement of a relocalized pose may move it at most this far
     # --- association and fusion (paper Algorithm 1, Eqs. 15-19) ---
     gamma_depth: float = 0.05            # relative depth difference |dz|/z below which a model surfel may match
     gamma_theta: float = 0.5             # rad: normal angle below which a model surfel may match
@@ -67,5 +98,9 @@ class FusionConfig:
         if self.gamma_depth <= 0 or self.gamma_theta <= 0:
             raise ValueError("gamma_depth and gamma_theta must be positive")
         self.strides = tuple(int(i) for i in self.strides)
+        if self.max_speed <= 0 or self.max_angular_speed <= 0 or self.max_gap <= 0:
+            raise ValueError("max_speed, max_angular_speed and max_gap must be positive")
+        if self.check_stride < 1 or self.reloc_period < 1:
+            raise ValueError("check_stride and reloc_period must be >= 1")
         if len(self.strides) < self.pyramid_levels or min(self.strides) < 1:
             raise ValueError("strides needs one stride >= 1 per pyramid level (finest first)")

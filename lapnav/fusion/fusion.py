@@ -7,21 +7,34 @@ pose (T_map_cam of the first frame = I). A frame is
                            nothing changes;
 * ``initialised``        : first usable frame (after construction, reset() or set_camera()): all valid pixels
                            become surfels;
-* ``lost: <why>``        : odometry failed its checks (inlier fraction, residual, pose jump); the map is not
-                           touched and the next frame is tracked against the last good frame's prediction;
+* ``lost: <why>``        : odometry failed its checks; the map is not touched, no pose is reported as tracked;
+* ``relocalized: <how>`` : the pose comes from relocalization against the keyframes of the map built so far,
+                           verified by odometry against the model from that pose; reported as tracked, not fused
+                           (the next frames are tracked from it and fused);
 * ``ok``                 : tracked and fused.
+
+``TrackResult.state`` is the tracker's state after the frame: ``initialising`` (no map yet), ``tracking``,
+``relocalized`` (this frame), ``lost`` (with ``reason``). A frame is ``lost`` when the odometry diverged, has too
+few correspondences or too large a residual, jumped further than the speed limits allow for the stamp gap, or is
+inconsistent with the model rendered at the estimate (the share of the frame that sees the model, the share of it
+that agrees in depth, the normalised cross-correlation of the frame's intensity with the model's colour) or
+ill-conditioned. After a gap (a stamp gap > ``max_gap`` or any lost / depth-less frame since the last tracked
+one) the odometry's pose is only accepted when relocalization confirms it; while lost, relocalization runs every
+``reloc_period`` frames and tracking resumes from its (verified) pose. The constant-velocity motion prior is the
+last relative motion scaled to the stamp gap on SE(3) (``exp(dt / dt_last * log(T_last))``).
 """
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 import torch
 
 from ..camera import StereoCamera
 from ..config import config_to_dict
-from ..geometry import inv_T
+from ..geometry import exp_se3, inv_T, log_se3
 from ..mapdir import MapData
 from ..torch_threads import torch_threads
 from . import integrate_numba
@@ -29,8 +42,9 @@ from .association import associate, fuse, remove_unstable
 from .config import FusionConfig
 from .keyframes import KeyframeSelector
 from .odometry import motion_size, track
-from .prediction import downsample, render
+from .prediction import downsample, render, render_index
 from .pyramid import PyramidBuilder, intensity
+from .relocalization import KeyframeDatabase
 from .surfel_init import confidence_map, surfels_from_depth
 from .surfel_map import SurfelMap
 
@@ -46,6 +60,23 @@ class TrackResult:
     inlier_fraction: float       # geometric correspondences / valid pixels (1.0 on initialisation)
     residual: float              # m: robust std of the inliers' point-to-plane residuals (0 on initialisation)
     ms: float                    # wall time of process()
+    state: str = ""              # tracker state after the frame: "initialising" | "tracking" | "relocalized" | "lost"
+    reason: str = ""             # why lost (or skipped), "" otherwise
+    gap: float = 0.0             # s: stamp gap since the last tracked frame (0 on initialisation)
+    model_overlap: float = float("nan")    # share of the frame's valid pixels that see a model surfel at the estimate
+    model_agreement: float = float("nan")  # share of those whose depth agrees with the model
+    photo_ncc: float = float("nan")        # normalised cross-correlation of intensity with the model's colour there
+    condition: float = float("nan")        # smallest / largest eigenvalue of the odometry's (depth-scaled) system
+    relocalization: str = ""     # what relocalization said on this frame ("" when it did not run)
+    reloc_ms: float = 0.0        # ms of relocalization (query) on this frame
+    keyframe_ms: float = 0.0     # ms of adding a relocalization keyframe on this frame (0 when none was added)
+
+
+@dataclass
+class ModelCheck:
+    overlap: float
+    agreement: float
+    ncc: float
 
 
 class Fusion:
@@ -55,6 +86,7 @@ class Fusion:
         self.compiled = bool(cfg.compiled) and self.device.type == "cpu"
         self.surfels = SurfelMap(self.device)
         self.keyframes = KeyframeSelector(cfg.keyframe_translation, cfg.keyframe_rotation, cfg.max_keyframes)
+        self.reloc_db: KeyframeDatabase | None = None
         self.set_camera(camera)
 
     # ------------------------------------------------------------------ state
@@ -66,6 +98,10 @@ class Fusion:
         self.pyr = PyramidBuilder(self.K, self.width, self.height, self.cfg.pyramid_levels,
                                   self.cfg.max_depth_jump, self.device, self.cfg.normal_smoothing, self.compiled)
         self._conf0 = confidence_map(self.pyr.K[0], self.height, self.width, self.cfg.confidence_sigma)
+        descriptor = self.reloc_db._descriptor if self.reloc_db is not None else None    # keep a loaded network
+        self.reloc_db = KeyframeDatabase(self.K, self.width, self.height, self.cfg.reloc_keyframe_translation,
+                                         self.cfg.reloc_keyframe_rotation, self.cfg.reloc_max_keyframes,
+                                         descriptor=descriptor) if self.cfg.relocalize else None
         self.reset()
 
     def reset(self) -> None:
@@ -76,9 +112,16 @@ class Fusion:
         self._last_stamp: float | None = None
         self._frame = 0
         self._T_map_prev: np.ndarray | None = None
-        self._velocity = np.eye(4)
+        self._velocity: tuple[np.ndarray, float] | None = None   # (last relative motion, its stamp gap)
         self._prev_levels = None
         self._prev_pred = None
+        self._last_tracked_stamp: float | None = None
+        self._gap_frames = 0             # lost or depth-less frames since the last tracked one
+        self._lost_frames = 0
+        self._state, self._reason = "initialising", ""
+        self._render_cache = None        # (pose bytes, index) of the last model render at an estimate
+        if self.reloc_db is not None:
+            self.reloc_db.reset()
 
     @property
     def initialised(self) -> bool:
@@ -94,10 +137,23 @@ class Fusion:
         return len(self.surfels)
 
     # ------------------------------------------------------------------ per frame
-    def _result(self, stamp, t0, tracked, fused, status, inl=0.0, res=float("nan")) -> TrackResult:
+    @property
+    def state(self) -> str:
+        """The tracker's state: "initialising" | "tracking" | "relocalized" | "lost"."""
+        return self._state
+
+    def _result(self, stamp, t0, tracked, fused, status, inl=0.0, res=float("nan"), **extra) -> TrackResult:
         T = np.eye(4) if self._T_map_prev is None else self._T_map_prev.copy()
+        if status.startswith("skipped:"):
+            extra.setdefault("reason", status[len("skipped: "):])
         return TrackResult(float(stamp), T, tracked, fused, status, len(self.surfels), float(inl), float(res),
-                           (time.perf_counter() - t0) * 1e3)
+                           (time.perf_counter() - t0) * 1e3, state=self._state, **extra)
+
+    def _lose(self, why: str) -> None:
+        self._state, self._reason = "lost", why
+        self._velocity = None
+        self._gap_frames += 1
+        self._lost_frames += 1
 
     def process(self, depth: np.ndarray, image: np.ndarray, stamp: float) -> TrackResult:
         """Track and fuse one frame: depth (H,W) float32 metres (NaN = invalid), image (H,W,3) uint8 RGB (or
@@ -129,8 +185,10 @@ class Fusion:
         d = torch.where((d >= cfg.min_depth) & (d <= cfg.max_depth), d, torch.full_like(d, float("nan")))
         frac = float(torch.isfinite(d).float().mean())
         if frac < cfg.min_valid_fraction:
-            return self._result(stamp, t0, False, False, f"skipped: {'no' if frac == 0 else 'too little'} valid "
-                                f"depth ({100 * frac:.1f}% of pixels)")
+            why = f"{'no' if frac == 0 else 'too little'} valid depth ({100 * frac:.1f}% of pixels)"
+            if self.initialised:          # the view is blocked: a gap, no pose is known until it is found again
+                self._lose(why)
+            return self._result(stamp, t0, False, False, f"skipped: {why}")
         new = surfels_from_depth(d, self.pyr.K[0], self.pyr.rays[0], self._conf0, cfg.max_depth_jump,
                                  cfg.min_normal_z, cfg.normal_radius, cfg.normal_smoothing, self.compiled)
         levels = self.pyr.build(d, intensity(rgb), new.vertex, new.normal, new.valid)
@@ -138,32 +196,222 @@ class Fusion:
 
         if not self.initialised:
             self._T_map_prev = np.eye(4)
-            self._integrate(new, levels, colors, np.eye(4), stamp, rgb)
-            return self._result(stamp, t0, True, True, "initialised", 1.0, 0.0)
+            self._state, self._reason = "tracking", ""
+            self._last_tracked_stamp = float(stamp)
+            kf_ms = self._integrate(new, levels, colors, np.eye(4), stamp, rgb)
+            return self._result(stamp, t0, True, True, "initialised", 1.0, 0.0, keyframe_ms=kf_ms)
 
-        T_init = self._velocity if cfg.constant_velocity else np.eye(4)
-        odo = track(levels, self._prev_pred, self._prev_levels, T_init, cfg)
-        trans, rot = motion_size(odo.T_prev_cur)
-        why = None
-        if not np.all(np.isfinite(odo.T_prev_cur)):
-            why = "odometry diverged"
-        elif odo.inlier_fraction < cfg.min_inlier_fraction:
-            why = f"inlier fraction {odo.inlier_fraction:.2f} < {cfg.min_inlier_fraction:.2f}"
-        elif odo.residual > cfg.max_residual:
-            why = f"residual {odo.residual * 1e3:.2f} mm > {cfg.max_residual * 1e3:.2f} mm"
-        elif trans > cfg.max_translation or rot > cfg.max_rotation:
-            why = f"pose jump {trans * 1e3:.1f} mm / {np.degrees(rot):.1f} deg"
+        dt = float(stamp) - self._last_tracked_stamp
+        gap = self._gap_frames > 0 or dt > cfg.max_gap
+        info = {"gap": dt}
+        odo, T_map_cur, why = self._track_from(levels, self._T_map_prev, self._motion_prior(dt), dt, info)
+        # after a gap: relocalize to confirm an odometry that passed (always) or to find the way back (throttled)
+        reloc_due = self.reloc_db is not None and (why is None or self._lost_frames % cfg.reloc_period == 0)
+        if gap and reloc_due:
+            reloc = self.reloc_db.localize(rgb)
+            info["relocalization"], info["reloc_ms"] = reloc.message, reloc.ms
+            if why is None:
+                if reloc.success:
+                    d = inv_T(reloc.T_map_cam) @ T_map_cur
+                    dtr, drot = motion_size(d)
+                    if dtr > cfg.reloc_agree_translation or drot > cfg.reloc_agree_rotation:
+                        why = (f"odometry after a {dt:.2f} s gap disagrees with relocalization by {dtr * 1e3:.1f} mm "
+                               f"/ {np.degrees(drot):.1f} deg")
+                elif cfg.gap_requires_relocalization:
+                    why = f"odometry after a {dt:.2f} s gap not confirmed ({reloc.message})"
+            if why is not None and reloc.success:     # resume from the relocalized pose once it is verified
+                T_v, why_v, info_v = self._verify_relocalized(levels, reloc.T_map_cam)
+                if why_v is None:
+                    self._resume(levels, T_v, stamp)
+                    inl = info_v.pop("inlier_fraction", 0.0)
+                    info.update(info_v)
+                    return self._result(stamp, t0, True, False, f"relocalized: {reloc.message}", inl, **info)
+                why = f"{why}; relocalized pose failed verification: {why_v}"
         if why is not None:
-            self._velocity = np.eye(4)
-            return self._result(stamp, t0, False, False, f"lost: {why}", odo.inlier_fraction, odo.residual)
-        T_map_cur = self._T_map_prev @ odo.T_prev_cur
-        self._velocity = odo.T_prev_cur
+            self._lose(why)
+            return self._result(stamp, t0, False, False, f"lost: {why}", odo.inlier_fraction, odo.residual,
+                                reason=why, **info)
+        self._velocity = (odo.T_prev_cur, dt) if dt <= cfg.max_gap else None
         self._T_map_prev = T_map_cur
-        self._integrate(new, levels, colors, T_map_cur, stamp, rgb)
-        return self._result(stamp, t0, True, True, "ok", odo.inlier_fraction, odo.residual)
+        self._last_tracked_stamp = float(stamp)
+        self._gap_frames = self._lost_frames = 0
+        self._state, self._reason = "tracking", ""
+        info["keyframe_ms"] = self._integrate(new, levels, colors, T_map_cur, stamp, rgb)
+        return self._result(stamp, t0, True, True, "ok", odo.inlier_fraction, odo.residual, **info)
 
-    def _integrate(self, new, levels, colors, T_map_cam: np.ndarray, stamp: float, rgb: np.ndarray) -> None:
-        """Associate + fuse the frame at pose T_map_cam, prune, and keep the model's view for the next frame."""
+    # ------------------------------------------------------------------ tracking
+    def _motion_prior(self, dt: float) -> np.ndarray:
+        """The constant-velocity start of the odometry: the last relative motion scaled to the stamp gap ``dt``
+        on SE(3) (capped at ``max_gap``); identity without a (recent) velocity."""
+        if not self.cfg.constant_velocity or self._velocity is None:
+            return np.eye(4)
+        T, dt_last = self._velocity
+        s = min(dt, self.cfg.max_gap) / dt_last
+        if abs(s - 1.0) < 1e-6:
+            return T.copy()
+        return exp_se3(s * log_se3(T))
+
+    def _track_from(self, levels, T_map_ref: np.ndarray, T_init: np.ndarray, dt: float, info: dict):
+        """Odometry against the last good frame's prediction (at ``T_map_ref``) from ``T_init`` and every check;
+        (odometry, T_map_cur, why-lost or None); the check figures go into ``info``."""
+        cfg = self.cfg
+        odo = track(levels, self._prev_pred, self._prev_levels, T_init, cfg)
+        info["condition"] = cond = _condition(odo.information, levels)
+        if not np.all(np.isfinite(odo.T_prev_cur)):
+            return odo, None, "odometry diverged"
+        trans, rot = motion_size(odo.T_prev_cur)
+        lim_t = min(cfg.max_translation, cfg.max_speed * dt)
+        lim_r = min(cfg.max_rotation, cfg.max_angular_speed * dt)
+        if odo.inlier_fraction < cfg.min_inlier_fraction:
+            return odo, None, f"inlier fraction {odo.inlier_fraction:.2f} < {cfg.min_inlier_fraction:.2f}"
+        if odo.residual > cfg.max_residual:
+            return odo, None, f"residual {odo.residual * 1e3:.2f} mm > {cfg.max_residual * 1e3:.2f} mm"
+        if trans > lim_t or rot > lim_r:
+            return odo, None, (f"pose jump {trans * 1e3:.1f} mm / {np.degrees(rot):.1f} deg in {dt:.3f} s (limits "
+                               f"{lim_t * 1e3:.1f} mm / {np.degrees(lim_r):.1f} deg)")
+        if not cond >= cfg.min_condition:
+            return odo, None, f"ill-conditioned odometry (eigenvalue ratio {cond:.1e} < {cfg.min_condition:.0e})"
+        T_map_cur = T_map_ref @ odo.T_prev_cur
+        why = self._check_model(levels, T_map_cur, info)
+        return odo, (T_map_cur if why is None else None), why
+
+    def _check_model(self, levels, T_map_cam: np.ndarray, info: dict) -> str | None:
+        """Compare the frame with the model rendered at ``T_map_cam``; why it is inconsistent, or None."""
+        cfg = self.cfg
+        mc = self._model_check(levels, T_map_cam)
+        info.update(model_overlap=mc.overlap, model_agreement=mc.agreement, photo_ncc=mc.ncc)
+        if not mc.overlap >= cfg.min_model_overlap:
+            return f"the frame sees too little of the model ({100 * mc.overlap:.0f}% of its pixels)"
+        if not mc.agreement >= cfg.min_model_agreement:
+            return f"depth disagrees with the model ({100 * mc.agreement:.0f}% of the overlap agrees)"
+        if not mc.ncc >= cfg.min_photo_ncc:
+            return f"texture inconsistent with the model (NCC {mc.ncc:.2f} < {cfg.min_photo_ncc:.2f})"
+        return None
+
+    def _render_model_index(self, T_map_cam: np.ndarray) -> np.ndarray:
+        """(H,W) int64 index of the model surfel seen by each pixel at a pose (-1 none); the last render is kept
+        so that fusing at the same pose does not render again."""
+        key = np.asarray(T_map_cam, np.float64).tobytes()
+        if self._render_cache is not None and self._render_cache[0] == key and \
+                self._render_cache[2] == len(self.surfels):
+            return self._render_cache[1]
+        cfg, h, w = self.cfg, self.height, self.width
+        T_cm = inv_T(T_map_cam)
+        if self.compiled:
+            f = self.surfels.storage()[0].numpy()
+            K = self.K
+            index = integrate_numba.render_index(f, len(self.surfels), T_cm[:3, :3].copy(), T_cm[:3, 3].copy(),
+                                                 K[0, 0], K[1, 1], K[0, 2], K[1, 2], h, w, cfg.min_depth,
+                                                 cfg.confidence_stable)
+            index = np.asarray(index).reshape(h, w)
+        else:
+            T = torch.as_tensor(T_cm, dtype=torch.float32, device=self.device)
+            index = render_index(self.surfels, T, self.pyr.K[0], h, w, cfg.min_depth,
+                                 cfg.confidence_stable).cpu().numpy()
+        self._render_cache = (key, index, len(self.surfels))
+        return index
+
+    def _model_check(self, levels, T_map_cam: np.ndarray) -> ModelCheck:
+        """Overlap, depth agreement and texture correlation of the frame with the model rendered at a pose. The
+        texture is compared high-passed (minus its Gaussian local mean, ``check_highpass`` x image width; the
+        model's through normalised convolution over its holes): shading and vignetting vary slowly and correlate
+        at any pose, the tissue's texture only where the alignment is right."""
+        cfg = self.cfg
+        s = cfg.check_stride
+        h, w = self.height, self.width
+        index = self._render_model_index(T_map_cam)
+        lv = levels[0]
+        valid = lv.valid.cpu().numpy()
+        sub = np.zeros((h, w), bool)
+        sub[::s, ::s] = True
+        vs = valid & sub
+        n_valid = int(vs.sum())
+        has = vs & (index >= 0)
+        n_has = int(has.sum())
+        if n_valid == 0 or n_has == 0:
+            return ModelCheck(0.0, 0.0, float("nan"))
+        store = self.surfels.storage()[0]
+        a = store.index_select(0, torch.as_tensor(index[has], device=store.device)).cpu().numpy()
+        T_cm = inv_T(T_map_cam)
+        zm = a[:, :3].astype(np.float64) @ T_cm[2, :3] + T_cm[2, 3]
+        zf = lv.vertex[2].cpu().numpy()[has]
+        agree = np.abs(zm - zf) <= cfg.check_depth_tolerance * zf
+        n_ag = int(agree.sum())
+        ncc = float("nan")
+        if n_ag >= 16:
+            seen = index >= 0
+            col = store.index_select(0, torch.as_tensor(index[seen], device=store.device))[:, 6:9].cpu().numpy()
+            gm = np.zeros((h, w), np.float32)
+            gm[seen] = col @ np.array([0.299, 0.587, 0.114], np.float32) / np.float32(255.0)
+            sigma = max(1.0, cfg.check_highpass * w)
+            wm = cv2.GaussianBlur(seen.astype(np.float32), (0, 0), sigma)
+            hm = gm - cv2.GaussianBlur(gm, (0, 0), sigma) / np.maximum(wm, 1e-3)
+            gf = lv.grad[0].cpu().numpy()
+            hf = gf - cv2.GaussianBlur(gf, (0, 0), sigma)
+            sel = np.zeros((h, w), bool)
+            sel[has] = agree
+            x, y = hm[sel].astype(np.float64), hf[sel].astype(np.float64)
+            x -= x.mean()
+            y -= y.mean()
+            den = np.sqrt((x @ x) * (y @ y))
+            ncc = float(x @ y / den) if den > 0 else 0.0
+        return ModelCheck(n_has / n_valid, n_ag / n_has, ncc)
+
+    def _model_prediction(self, T_map_cam: np.ndarray) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The model's vertex/normal pyramid (camera frame, channel-first) rendered at a pose, without fusing."""
+        h, w = self.height, self.width
+        index = self._render_model_index(T_map_cam).reshape(-1)
+        ok = index >= 0
+        a = self.surfels.storage()[0]
+        a = a.index_select(0, torch.as_tensor(np.where(ok, index, 0), device=a.device)).cpu().numpy()
+        T_cm = inv_T(T_map_cam)
+        R, t = T_cm[:3, :3], T_cm[:3, 3]
+        vert = np.where(ok[:, None], a[:, :3].astype(np.float64) @ R.T + t, 0.0).astype(np.float32)
+        nrm = np.where(ok[:, None], a[:, 3:6].astype(np.float64) @ R.T, 0.0).astype(np.float32)
+        preds = [(torch.from_numpy(np.ascontiguousarray(vert.T.reshape(3, h, w))).to(self.device),
+                  torch.from_numpy(np.ascontiguousarray(nrm.T.reshape(3, h, w))).to(self.device))]
+        for _ in range(1, self.cfg.pyramid_levels):
+            preds.append(downsample(*preds[-1], compiled=self.compiled))
+        return preds
+
+    def _verify_relocalized(self, levels, T_reloc: np.ndarray):
+        """Odometry (geometric) against the model rendered at the relocalized pose, then the model checks at the
+        refined pose. (T_map_cur, None, info) when it passes, (None, why, info) otherwise."""
+        cfg = self.cfg
+        info: dict = {}
+        pred = self._model_prediction(T_reloc)
+        odo = track(levels, pred, levels, np.eye(4), replace(cfg, w_photo=0.0))
+        info["condition"] = cond = _condition(odo.information, levels)
+        if not np.all(np.isfinite(odo.T_prev_cur)):
+            return None, "odometry diverged", info
+        trans, _ = motion_size(odo.T_prev_cur)
+        if odo.inlier_fraction < cfg.min_inlier_fraction:
+            return None, f"inlier fraction {odo.inlier_fraction:.2f} < {cfg.min_inlier_fraction:.2f}", info
+        if odo.residual > cfg.max_residual:
+            return None, f"residual {odo.residual * 1e3:.2f} mm > {cfg.max_residual * 1e3:.2f} mm", info
+        if trans > cfg.reloc_max_correction:
+            return None, f"ICP moved the relocalized pose by {trans * 1e3:.1f} mm", info
+        if not cond >= cfg.min_condition:
+            return None, f"ill-conditioned odometry (eigenvalue ratio {cond:.1e})", info
+        T = T_reloc @ odo.T_prev_cur
+        why = self._check_model(levels, T, info)
+        info["inlier_fraction"] = odo.inlier_fraction
+        return (T if why is None else None), why, info
+
+    def _resume(self, levels, T_map_cam: np.ndarray, stamp: float) -> None:
+        """Continue tracking from a verified relocalized pose: the model's view there becomes the reference."""
+        self._T_map_prev = np.array(T_map_cam, dtype=float)
+        self._prev_pred = self._model_prediction(T_map_cam)
+        self._prev_levels = levels
+        self._velocity = None
+        self._last_tracked_stamp = float(stamp)
+        self._gap_frames = self._lost_frames = 0
+        self._state, self._reason = "relocalized", ""
+        self._trajectory.append((float(stamp), self._T_map_prev.copy()))
+
+    def _integrate(self, new, levels, colors, T_map_cam: np.ndarray, stamp: float, rgb: np.ndarray) -> float:
+        """Associate + fuse the frame at pose T_map_cam, prune, and keep the model's view for the next frame;
+        offers the frame to the relocalization database (returns the ms that took, 0 when not added)."""
         cfg = self.cfg
         self._frame += 1
         if self.compiled:
@@ -183,8 +431,14 @@ class Fusion:
             preds.append(downsample(*preds[-1], compiled=self.compiled))
         self._prev_pred = preds
         self._prev_levels = levels
+        self._render_cache = None
         self._trajectory.append((float(stamp), T_map_cam.copy()))
         self.keyframes.offer(stamp, T_map_cam, rgb)
+        if self.reloc_db is not None and self.reloc_db.wants(T_map_cam):
+            t = time.perf_counter()
+            self.reloc_db.offer(T_map_cam, rgb, vert.cpu().numpy())
+            return (time.perf_counter() - t) * 1e3
+        return 0.0
 
     def _integrate_compiled(self, new, colors, T_map_cam: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """The numba twin of render -> associate -> fuse (lapnav.fusion.integrate_numba), in place on the store."""
@@ -193,10 +447,7 @@ class Fusion:
         s = self.surfels
         s.reserve(h * w)
         f, fi = (x.numpy() for x in s.storage())
-        T_cm = inv_T(T_map_cam)
-        K = self.K
-        index = integrate_numba.render_index(f, len(s), T_cm[:3, :3].copy(), T_cm[:3, 3].copy(), K[0, 0], K[1, 1],
-                                             K[0, 2], K[1, 2], h, w, cfg.min_depth, cfg.confidence_stable)
+        index = self._render_model_index(T_map_cam).reshape(-1)      # the check's render when at this pose
         vert = np.empty((3, h, w), np.float32)
         nrm = np.empty((3, h, w), np.float32)
         n = integrate_numba.integrate(
@@ -234,3 +485,15 @@ class Fusion:
                        keyframes=list(self.keyframes.keyframes), T_world_map=None,
                        meta={"fusion": {"frames": self._frame, "tracked_frames": len(self._trajectory),
                                         "config": config_to_dict(self.cfg)}})
+
+
+def _condition(H: np.ndarray | None, levels) -> float:
+    """Smallest / largest eigenvalue of the 6x6 odometry system with the rotation block scaled by the frame's
+    median depth (so both blocks are in metres); nan without a system."""
+    if H is None or not np.all(np.isfinite(H)):
+        return float("nan")
+    z = levels[-1].vertex[2][levels[-1].valid]
+    zm = float(z.median()) if z.numel() else 0.05
+    S = np.diag([1.0, 1.0, 1.0, 1.0 / zm, 1.0 / zm, 1.0 / zm])
+    ev = np.linalg.eigvalsh(S @ H @ S)
+    return float(ev[0] / ev[-1]) if ev[-1] > 0 else 0.0

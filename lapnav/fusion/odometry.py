@@ -44,6 +44,7 @@ class OdometryResult:
     residual: float            # m: robust std (1.4826 MAD) of the point-to-plane residuals of the inliers
     photo_residual: float      # RMS intensity residual (0..1) of the photometric samples
     iterations: int
+    information: np.ndarray | None = None   # (6,6) the normal equations of the last linearisation (conditioning)
 
 
 def cross_rows(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -131,7 +132,7 @@ def track(cur: list[Level], prev_pred: list[tuple[torch.Tensor, torch.Tensor]], 
     if last is None:
         return OdometryResult(T, 0.0, float("inf"), float("nan"), total_iters)
     res = last.residual() if last.n_ok else float("inf")
-    return OdometryResult(T, last.n_ok / last.m, res, last.photo_rms, total_iters)
+    return OdometryResult(T, last.n_ok / last.m, res, last.photo_rms, total_iters, np.asarray(last.H, np.float64))
 
 
 def _compiled_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):

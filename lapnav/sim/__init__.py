@@ -8,12 +8,13 @@ One seed = one scene in one world frame: sequences of the same seed with differe
 against each other's maps.
 """
 from .config import MOTIONS, SimConfig
+from .glitch import Glitch, glitch_at, parse_glitch
 from .motion import steps, trajectory
 from .render import cast_rays, render_frame, view_samples
 from .rig import make_camera, right_pose
 from .scene import TissueScene, make_scene
 from .sequence import SimSequence, iter_frames, prepare, seen_mask_points, simulate
 
-__all__ = ["MOTIONS", "SimConfig", "SimSequence", "TissueScene", "cast_rays", "iter_frames", "make_camera",
+__all__ = ["Glitch", "MOTIONS", "SimConfig", "glitch_at", "parse_glitch", "SimSequence", "TissueScene", "cast_rays", "iter_frames", "make_camera",
            "make_scene", "prepare", "render_frame", "right_pose", "seen_mask_points", "simulate", "steps",
            "trajectory", "view_samples"]

@@ -33,10 +33,14 @@ class SimConfig:
     max_step_m: float = 0.0012       # m: largest camera translation between two frames (tracking at fps)
     max_step_deg: float = 1.2        # deg: largest camera rotation between two frames
     gt_spacing: float = 0.0005       # m: spacing of the ground-truth cloud samples on the surface
+    glitches: tuple = ()             # perturbations "KIND:START:LENGTH[:VALUE]" (lapnav.sim.glitch): blackout,
+                                     # blur, reinsert, foreign
 
     def __post_init__(self):
         self.gain_range = tuple(float(x) for x in self.gain_range)
         self.gamma_range = tuple(float(x) for x in self.gamma_range)
+        from .glitch import parse_glitches
+        self.glitches = parse_glitches(self.glitches)
         self.validate()
 
     def validate(self) -> None:
@@ -62,6 +66,9 @@ class SimConfig:
             raise InputError("sim: vignetting must be in [0, 1) and specular >= 0")
         if not (self.max_step_m > 0 and self.max_step_deg > 0 and self.gt_spacing > 0):
             raise InputError("sim: max_step_m, max_step_deg and gt_spacing must be positive")
+        for g in self.glitches:
+            if g.start >= int(self.frames):
+                raise InputError(f"sim: glitch {g} starts after the last frame ({int(self.frames) - 1})")
 
     @property
     def focal(self) -> float:

@@ -10,8 +10,9 @@ import numpy as np
 from ..camera import StereoCamera
 from ..frames import StereoFrame
 from .config import SimConfig
+from .glitch import FOREIGN_SEED_OFFSET, apply_to_trajectory, glitch_at
 from .motion import trajectory
-from .render import cast_rays, render_frame
+from .render import cast_rays, render_frame, to_image
 from .rig import border_pixels, make_camera, ray_directions
 from .scene import TissueScene, make_scene
 
@@ -53,13 +54,29 @@ def seen_mask_points(scene: TissueScene, camera: StereoCamera, poses: np.ndarray
 
 
 def iter_frames(cfg: SimConfig, scene: TissueScene | None = None, camera: StereoCamera | None = None,
-                poses: np.ndarray | None = None) -> Iterator[StereoFrame]:
-    """Render the sequence frame by frame (memory stays one frame; ``simulate`` keeps them all)."""
+                poses: np.ndarray | None = None, indices=None) -> Iterator[StereoFrame]:
+    """Render the sequence frame by frame (memory stays one frame; ``simulate`` keeps them all); ``indices``
+    (optional): only those frames, in that order."""
     scene = make_scene(cfg.seed) if scene is None else scene
     camera = make_camera(cfg) if camera is None else camera
-    poses = trajectory(cfg) if poses is None else poses
-    for i, T in enumerate(poses):
-        left, right, depth = render_frame(scene, camera, T, cfg, i)
+    poses = apply_to_trajectory(trajectory(cfg), cfg.glitches) if poses is None else poses
+    foreign = None
+    for i in (range(len(poses)) if indices is None else indices):
+        T = poses[i]
+        g = glitch_at(cfg.glitches, i)
+        if g is not None and g.kind in ("blackout", "reinsert"):      # view blocked: dark noise, no depth
+            rng = np.random.default_rng([int(cfg.seed), i, 0xB1AC])
+            zero = np.zeros((camera.height, camera.width, 3), np.float32)
+            left = to_image(zero, None, 1.0, 1.0, 0.0, cfg.noise_sigma, rng)
+            right = to_image(zero, None, 1.0, 1.0, 0.0, cfg.noise_sigma, rng)
+            depth = np.full((camera.height, camera.width), np.nan, np.float32)
+        elif g is not None and g.kind == "foreign":
+            foreign = make_scene(cfg.seed + FOREIGN_SEED_OFFSET) if foreign is None else foreign
+            left, right, depth = render_frame(foreign, camera, T, cfg, i)
+        else:
+            left, right, depth = render_frame(scene, camera, T, cfg, i)
+            if g is not None and g.kind == "blur":
+                left, right = (cv2.GaussianBlur(im, (0, 0), g.value) for im in (left, right))
         yield StereoFrame(stamp=cfg.start_time + i / cfg.fps, left=left, right=right, gt_pose=T.copy(),
                           gt_depth=depth, index=i)
 
@@ -68,8 +85,10 @@ def prepare(cfg: SimConfig) -> tuple[TissueScene, StereoCamera, np.ndarray, np.n
     """(scene, camera, poses, gt_points) of a configuration, before any frame is rendered."""
     scene = make_scene(cfg.seed)
     camera = make_camera(cfg)
-    poses = trajectory(cfg)
-    gt = seen_mask_points(scene, camera, poses, cfg.gt_spacing)
+    poses = apply_to_trajectory(trajectory(cfg), cfg.glitches)
+    seen = [T for i, T in enumerate(poses) if glitch_at(cfg.glitches, i) is None
+            or glitch_at(cfg.glitches, i).kind == "blur"]      # the flight's own tissue: not blocked or foreign views
+    gt = seen_mask_points(scene, camera, np.asarray(seen).reshape(-1, 4, 4), cfg.gt_spacing)
     return scene, camera, poses, gt
 
 

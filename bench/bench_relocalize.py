@@ -1,0 +1,179 @@
+#!/usr/bin/env python3
+"""Benchmark of tracking-failure detection and relocalization (lapnav.fusion) on simulator flights with glitches,
+and of tracking with skipped frames, each against the same flight without the perturbation IN THE SAME RUN.
+
+For each motion: the clean flight is fused (baseline), then each glitch case (``lapnav.sim.glitch``: blackout,
+blur burst, reinsert = pulled out and put back elsewhere, foreign = frames of another scene) on the same flight,
+then every 2nd / 3rd / 4th frame of the clean flight (stamps kept: 2-4x the per-frame motion). Per case:
+
+* ATE over the TRACKED frames (mm) and its ratio to the clean flight's (issue 14: <= 1.5);
+* wrong: tracked frames more than 2 mm / 2 deg off the truth after the alignment (must be 0);
+* recover: frames from the view's return (first frame after the glitch) to the first tracked one, counted from 1
+  (issue 14: <= 3);
+* off2mm: share of the map's stable surfels more than 2 mm from the true surface (issue 14: <= 1 %), clean beside;
+* foreign_fused: foreign frames fused (must be 0);
+* relocalization query ms and relocalization-keyframe insertion ms (median / max).
+
+    python bench/bench_relocalize.py --size 320x256 --frames 100             # reduced
+    python bench/bench_relocalize.py                                          # 640x512, 120 frames, follow+random
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from lapnav.fusion import Fusion, FusionConfig  # noqa: E402
+from lapnav.geometry import rotation_angle  # noqa: E402
+from lapnav.metrics import trajectory_errors  # noqa: E402
+from lapnav.sim import SimConfig, parse_glitch, simulate  # noqa: E402
+from lapnav.sim.glitch import apply_to_trajectory  # noqa: E402
+from lapnav.sim.motion import trajectory  # noqa: E402
+from lapnav.sim.sequence import iter_frames  # noqa: E402
+
+DEFAULT_CASES = "blackout:{s}:8,blur:{s}:6:4,reinsert:{s}:8:9,foreign:{s}:2"
+
+
+def depth_of(frame, source: str, estimator, camera):
+    if source == "gt":
+        return frame.gt_depth.astype(np.float32)
+    return estimator.compute(frame.left, frame.right, camera).depth.astype(np.float32)
+
+
+def run_fusion(frames, depths, camera, cfg: FusionConfig) -> dict:
+    f = Fusion(cfg, camera)
+    results = []
+    for fr, d in zip(frames, depths):
+        results.append(f.process(d, fr.left, fr.stamp))
+    return {"fusion": f, "results": results}
+
+
+def score(frames, run, gt_points, tree=None) -> dict:
+    res = run["results"]
+    est = [r.T_map_cam if r.tracked else None for r in res]
+    gt = np.stack([fr.gt_pose for fr in frames])
+    tr = trajectory_errors(est, gt)
+    T_wm = np.asarray(tr["T_world_map"])
+    wrong = 0
+    for e, g in zip(est, gt):
+        if e is None:
+            continue
+        A = T_wm @ e
+        if np.linalg.norm(A[:3, 3] - g[:3, 3]) > 0.002 or rotation_angle(A[:3, :3].T @ g[:3, :3]) > np.radians(2):
+            wrong += 1
+    pts = run["fusion"].surfel_arrays(run["fusion"].cfg.confidence_stable)["positions"].astype(np.float64)
+    tree = tree or cKDTree(gt_points)
+    d, _ = tree.query(pts @ T_wm[:3, :3].T + T_wm[:3, 3])
+    reloc = [r.reloc_ms for r in res if r.reloc_ms > 0]
+    kf = run["fusion"].reloc_db.add_ms if run["fusion"].reloc_db is not None else []
+    return {"ate_mm": tr["ate_mm"], "ate_max_mm": tr["ate_max_mm"], "tracked": tr["tracked_frames"],
+            "frames": tr["frames"], "wrong": wrong, "off2mm": float(np.mean(d > 0.002)) if len(d) else 0.0,
+            "points": int(len(pts)), "ms_mean": float(np.mean([r.ms for r in res[1:]])),
+            "reloc_ms_median": float(np.median(reloc)) if reloc else None, "reloc_runs": len(reloc),
+            "keyframe_ms_median": float(np.median(kf)) if kf else None,
+            "keyframe_ms_max": float(np.max(kf)) if kf else None, "reloc_keyframes": len(kf)}
+
+
+def glitched_frames(cfg: SimConfig, clean, seq_clean):
+    """The clean flight's frames with the glitch's frames rendered anew (a reinsert re-renders from its start)."""
+    g = cfg.glitches[0]
+    poses = apply_to_trajectory(trajectory(cfg), cfg.glitches)
+    first = g.start
+    last = len(clean) if g.kind == "reinsert" else min(g.end, len(clean))
+    new = list(iter_frames(cfg, seq_clean.scene, seq_clean.camera, poses, indices=range(first, last)))
+    return clean[:first] + new + clean[last:]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--size", default="640x512", help="WIDTHxHEIGHT")
+    ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--motions", default="follow,random")
+    ap.add_argument("--depth", default="gt", choices=("gt", "stereo"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cases", default="", help=f"comma list of glitches (default {DEFAULT_CASES}, s = frames/2)")
+    ap.add_argument("--skips", default="2,3,4", help="feed every k-th frame of the clean flight (comma list)")
+    ap.add_argument("--json", default="", help="write all figures to this file")
+    args = ap.parse_args(argv)
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    cases = [c for c in (args.cases or DEFAULT_CASES.format(s=args.frames // 2)).split(",") if c]
+    est = None
+    if args.depth == "stereo":
+        from lapnav.stereo.config import DepthConfig
+        from lapnav.stereo.depth import DepthEstimator
+        est = DepthEstimator(DepthConfig())
+    cfg = FusionConfig()
+    rows = []
+    for motion in args.motions.split(","):
+        t = time.perf_counter()
+        base = SimConfig(width=w, height=h, frames=args.frames, motion=motion, seed=args.seed)
+        seq = simulate(base)
+        print(f"[{motion}] simulated {len(seq.frames)} frames {w}x{h} in {time.perf_counter() - t:.0f} s", flush=True)
+        depths = [depth_of(fr, args.depth, est, seq.camera) for fr in seq.frames]
+        tree = cKDTree(seq.gt_points)
+        clean = score(seq.frames, run_fusion(seq.frames, depths, seq.camera, cfg), seq.gt_points, tree)
+        rows.append({"motion": motion, "case": "clean", **clean})
+        print(f"[{motion}] clean: ATE {clean['ate_mm']:.3f} mm tracked {clean['tracked']}/{clean['frames']} "
+              f"off2mm {100 * clean['off2mm']:.2f}% {clean['ms_mean']:.0f} ms/frame, keyframe add "
+              f"{clean['keyframe_ms_median']:.0f} ms median ({clean['reloc_keyframes']} keyframes)", flush=True)
+        for k in (int(x) for x in args.skips.split(",") if x):
+            frames = seq.frames[::k]
+            r = score(frames, run_fusion(frames, depths[::k], seq.camera, cfg), seq.gt_points, tree)
+            r.update(case=f"every {k}th frame", ate_ratio=r["ate_mm"] / clean["ate_mm"])
+            rows.append({"motion": motion, **r})
+            print(f"[{motion}] every {k}th: ATE {r['ate_mm']:.3f} mm (x{r['ate_ratio']:.2f}) tracked "
+                  f"{r['tracked']}/{r['frames']} wrong {r['wrong']}", flush=True)
+        for spec in cases:
+            g = parse_glitch(spec)
+            gcfg = SimConfig(width=w, height=h, frames=args.frames, motion=motion, seed=args.seed, glitches=(g,))
+            frames = glitched_frames(gcfg, seq.frames, seq)
+            gd = [depth_of(fr, args.depth, est, seq.camera) if g.start <= fr.index else depths[fr.index]
+                  for fr in frames]
+            run = run_fusion(frames, gd, seq.camera, cfg)
+            r = score(frames, run, seq.gt_points if g.kind != "reinsert" else simulate_gt(gcfg), None
+                      if g.kind == "reinsert" else tree)
+            res = run["results"]
+            after = [i for i in range(g.end, len(res)) if res[i].tracked]
+            r.update(case=str(g), ate_ratio=r["ate_mm"] / clean["ate_mm"],
+                     recover=(after[0] - g.end + 1) if after else None,
+                     foreign_fused=sum(res[i].fused for i in range(g.start, min(g.end, len(res))))
+                     if g.kind == "foreign" else None,
+                     statuses=[f"{i}: {res[i].state} {res[i].status[:110]}"
+                               for i in range(max(0, g.start - 1), min(len(res), g.end + 4))])
+            rows.append({"motion": motion, **r})
+            print(f"[{motion}] {g}: ATE {r['ate_mm']:.3f} mm (x{r['ate_ratio']:.2f}) tracked {r['tracked']}/"
+                  f"{r['frames']} wrong {r['wrong']} recover {r['recover']} off2mm {100 * r['off2mm']:.2f}% "
+                  f"(clean {100 * clean['off2mm']:.2f}%) foreign fused {r['foreign_fused']} reloc "
+                  f"{r['reloc_ms_median']} ms x{r['reloc_runs']}", flush=True)
+            for line in r["statuses"]:
+                print("     ", line, flush=True)
+    print("\n| motion | case | tracked | ATE mm (x clean) | wrong poses | recover (frames) | map > 2 mm | "
+          "foreign fused | reloc ms | keyframe add ms (median/max) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        rat = f" (x{r['ate_ratio']:.2f})" if "ate_ratio" in r else ""
+        kf = (f"{r['keyframe_ms_median']:.0f}/{r['keyframe_ms_max']:.0f}" if r.get("keyframe_ms_median") else "-")
+        rl = f"{r['reloc_ms_median']:.0f}" if r.get("reloc_ms_median") else "-"
+        print(f"| {r['motion']} | {r['case']} | {r['tracked']}/{r['frames']} | {r['ate_mm']:.3f}{rat} | "
+              f"{r['wrong']} | {r.get('recover', '-')} | {100 * r['off2mm']:.2f}% | "
+              f"{r.get('foreign_fused') if r.get('foreign_fused') is not None else '-'} | {rl} | {kf} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1, default=str))
+    return 0
+
+
+def simulate_gt(cfg: SimConfig) -> np.ndarray:
+    """Ground-truth surface points of a glitched flight (a reinsert sees other tissue after its end)."""
+    from lapnav.sim.sequence import prepare
+    return prepare(cfg)[3]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,236 @@
+"""Relocalization against the map being built: a keyframe database that grows while mapping, queried only while
+tracking is lost (or once after a gap) with the localization core of ``lapnav.localization``
+(global descriptor -> top-N keyframes -> co-visibility clusters -> local features -> PnP RANSAC -> verification).
+
+Unlike the map directory's database (``lapnav.localization.database``, built once from the saved surfels), this
+one is filled incrementally and cheaply, one keyframe at a time:
+
+* a keyframe is offered after every fused frame and kept when it moved ``translation`` / ``rotation`` from the
+  last kept one (sparser than the map's keyframes: insertion costs one local-feature extraction and one global
+  descriptor, ~35 ms at 640x512 on one core);
+* its keypoints take their 3D points from the model's own prediction at that pose (the fused surfels' vertex
+  map, camera frame -> map frame), not from a re-projection of the whole map;
+* its global descriptor is computed at ONE roll; the query is described at ``retrieval_rotations`` rolls
+  instead (the same minimum over relative rolls, paid only while lost);
+* co-visibility counts shared ``covis_voxel`` voxels of the keyframes' vertex maps, updated incrementally
+  through a voxel -> keyframes index (no rebuild).
+"""
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..geometry import inv_T, rotation_angle
+from ..localization.config import LocalizationConfig
+from ..localization.covisibility import cluster_frames
+from ..localization.matching import match_frames, squared_norms
+from ..localization.pnp import solve_pnp, verify_pose
+from ..localization.retrieval import rotated_views
+
+
+@dataclass
+class RelocResult:
+    success: bool
+    T_map_cam: np.ndarray | None
+    message: str
+    ms: float
+    num_inliers: int = 0
+    cluster: list = field(default_factory=list)
+
+
+class KeyframeDatabase:
+    """Keyframes (pose, local features with 3D map points, global descriptor, co-visibility) of the live map."""
+
+    def __init__(self, K: np.ndarray, width: int, height: int, translation: float = 0.003,
+                 rotation: float = 0.09, max_keyframes: int = 0, loc_cfg: LocalizationConfig | None = None,
+                 descriptor=None):
+        self.K = np.asarray(K, float)
+        self.width, self.height = int(width), int(height)
+        self.translation, self.rotation = float(translation), float(rotation)
+        self.max_keyframes = int(max_keyframes)
+        self.cfg = loc_cfg or LocalizationConfig()
+        self._descriptor = descriptor
+        self._extractor = None
+        self.reset()
+        self.add_ms: list[float] = []          # wall time of every insertion (ms)
+
+    # ------------------------------------------------------------ lazily loaded models
+    @property
+    def descriptor(self):
+        if self._descriptor is None:
+            from ..localization.descriptor import StudentDescriptor
+            self._descriptor = StudentDescriptor.load(self.cfg.descriptor_weights, self.cfg.device,
+                                                      self.cfg.retrieval_grid)
+        return self._descriptor
+
+    @property
+    def extractor(self):
+        if self._extractor is None:
+            from ..localization.local_features import extractor_from_config
+            self._extractor = extractor_from_config(self.cfg)
+        return self._extractor
+
+    def reset(self) -> None:
+        self.poses: list[np.ndarray] = []
+        self.kp_xy: list[np.ndarray] = []
+        self.kp_xyz: list[np.ndarray] = []
+        self.kp_desc: list[np.ndarray] = []
+        self.kp_sqnorm: list[np.ndarray] = []
+        self.depth: list[float] = []
+        self.ids: list[int] = []                 # a stable id per keyframe (insertion count)
+        self._gdesc = np.zeros((0, 0), np.float32)
+        self._covis = np.zeros((0, 0), np.int32)
+        self._voxels: dict[int, list[int]] = {}  # voxel key -> ids of the keyframes seeing it
+        self._next_id = 0
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    # ------------------------------------------------------------ insertion
+    def wants(self, T_map_cam: np.ndarray) -> bool:
+        if not self.poses:
+            return True
+        d = inv_T(self.poses[-1]) @ T_map_cam
+        return bool(np.linalg.norm(d[:3, 3]) > self.translation or rotation_angle(d[:3, :3]) > self.rotation)
+
+    def offer(self, T_map_cam: np.ndarray, image: np.ndarray, vertex_cam: np.ndarray) -> bool:
+        """Add the frame when it moved enough since the last keyframe. ``vertex_cam`` (3,H,W) float32: the model's
+        vertex map at this pose (camera frame, z = 0 where empty). Returns whether it was added."""
+        if not self.wants(T_map_cam):
+            return False
+        t0 = time.perf_counter()
+        T = np.asarray(T_map_cam, float)
+        feats = self.extractor.extract(image)
+        xy = feats.keypoints
+        u = np.clip(np.rint(xy[:, 0]).astype(int), 0, self.width - 1)
+        v = np.clip(np.rint(xy[:, 1]).astype(int), 0, self.height - 1)
+        pc = vertex_cam[:, v, u].T.astype(np.float64)                   # (K,3) camera frame
+        ok = pc[:, 2] > 0
+        xyz = (pc[ok] @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        desc = feats.descriptors[ok]
+        g = self.descriptor.describe_one(image).astype(np.float32)
+        z = vertex_cam[2, ::8, ::8]
+        sel = z > 0
+        depth = float(np.median(z[sel])) if sel.any() else np.nan
+        pts = vertex_cam[:, ::8, ::8][:, sel].T.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        keys = np.unique(self._voxel_keys(pts))
+        self._append(T, xy[ok].astype(np.float32), xyz, desc, g, depth, keys)
+        self.add_ms.append((time.perf_counter() - t0) * 1e3)
+        return True
+
+    def _voxel_keys(self, pts: np.ndarray) -> np.ndarray:
+        q = np.floor(pts / self.cfg.covis_voxel).astype(np.int64) + (1 << 20)
+        return (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
+
+    def _append(self, T, xy, xyz, desc, g, depth, keys) -> None:
+        F = len(self.poses)
+        if self._gdesc.shape[0] <= F:                                     # grow (capacity doubles)
+            cap = max(16, 2 * self._gdesc.shape[0])
+            gd = np.zeros((cap, g.shape[0]), np.float32)
+            cv = np.zeros((cap, cap), np.int32)
+            if F:
+                gd[:F] = self._gdesc[:F]
+                cv[:F, :F] = self._covis[:F, :F]
+            self._gdesc, self._covis = gd, cv
+        kid = self._next_id
+        self._next_id += 1
+        counts: Counter = Counter()
+        for k in keys.tolist():
+            lst = self._voxels.get(k)
+            if lst is None:
+                self._voxels[k] = [kid]
+            else:
+                counts.update(lst)
+                lst.append(kid)
+        pos = {i: j for j, i in enumerate(self.ids)}
+        for other, c in counts.items():
+            j = pos.get(other)
+            if j is not None:
+                self._covis[F, j] = self._covis[j, F] = c
+        self._covis[F, F] = len(keys)
+        self._gdesc[F] = g
+        self.poses.append(T)
+        self.kp_xy.append(xy)
+        self.kp_xyz.append(xyz)
+        self.kp_desc.append(desc)
+        self.kp_sqnorm.append(squared_norms(desc) if len(desc) else np.zeros(0, np.float32))
+        self.depth.append(depth)
+        self.ids.append(kid)
+        if self.max_keyframes > 0 and len(self.poses) > self.max_keyframes:
+            self._drop_oldest()
+
+    def _drop_oldest(self) -> None:
+        for name in ("poses", "kp_xy", "kp_xyz", "kp_desc", "kp_sqnorm", "depth", "ids"):
+            del getattr(self, name)[0]
+        F = len(self.poses)
+        self._gdesc[:F] = self._gdesc[1:F + 1]
+        self._covis[:F, :F] = self._covis[1:F + 1, 1:F + 1]
+        self._covis[F, :] = 0
+        self._covis[:, F] = 0
+        # the dropped id stays in the voxel index: unknown ids are ignored when counting
+
+    # ------------------------------------------------------------ query
+    def localize(self, image: np.ndarray, K: np.ndarray | None = None) -> RelocResult:
+        """Pose of ``image`` (rectified left, the map camera) in the map, verified as ``Localizer`` verifies it
+        (inliers, inlier ratio, reprojection RMS, pose uncertainty, consistency with the cluster's keyframes)."""
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        F = len(self.poses)
+        K = self.K if K is None else np.asarray(K, float)
+
+        def fail(msg, n=0, cluster=()):
+            return RelocResult(False, None, msg, (time.perf_counter() - t0) * 1e3, n, list(cluster))
+
+        if F == 0:
+            return fail("no keyframes yet")
+        q = self.descriptor.describe(rotated_views(image, cfg.retrieval_rotations)).astype(np.float32)   # (R,D)
+        db = self._gdesc[:F]
+        d2 = (np.einsum("ij,ij->i", db, db)[:, None] - 2 * db @ q.T + np.einsum("ij,ij->i", q, q)[None]).min(1)
+        n = min(cfg.retrieval_n, F)
+        retrieved = np.argsort(d2, kind="stable")[:n]
+        clusters = cluster_frames(retrieved, self._covis[:F, :F], cfg.covis_min_shared)
+        feats = self.extractor.extract(image)
+        if len(feats) < cfg.min_inliers:
+            return fail(f"only {len(feats)} keypoints in the image")
+        depth = np.asarray(self.depth, np.float32)
+        depth = np.where(np.isfinite(depth), depth, np.nanmedian(depth) if np.isfinite(depth).any() else 0.05)
+        reasons, best_n, best_c = [], 0, []
+        for ci, cluster in enumerate(clusters[: cfg.max_clusters]):
+            qi, xyz = self._correspondences(feats.descriptors, cluster)
+            res = solve_pnp(xyz, feats.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations,
+                            cfg.pnp_confidence)
+            why = verify_pose(res, np.stack([self.poses[i] for i in cluster]), cfg.min_inliers,
+                              cfg.min_inlier_ratio, cfg.max_reprojection_px,
+                              cfg.max_pose_distance * depth[cluster], cfg.max_pose_angle_deg,
+                              cfg.max_position_std, cfg.max_rotation_std_deg)
+            if res.num_inliers > best_n:
+                best_n, best_c = res.num_inliers, cluster
+            if not why:
+                return RelocResult(True, res.T_map_cam, f"relocalized with {res.num_inliers}/"
+                                   f"{res.num_correspondences} inliers, RMS {res.rms_px:.2f} px, cluster {ci} of "
+                                   f"{len(clusters)} ({len(cluster)} keyframes of {F})",
+                                   (time.perf_counter() - t0) * 1e3, res.num_inliers, [int(i) for i in cluster])
+            reasons.append(f"cluster {ci} ({len(cluster)} keyframes): {why}")
+        return fail("not relocalized: " + "; ".join(reasons), best_n, best_c)
+
+    def _correspondences(self, qdesc: np.ndarray, frames) -> tuple[np.ndarray, np.ndarray]:
+        """Query keypoints and map points matched against the frames (ratio test per frame), the closest
+        descriptor match per query keypoint kept."""
+        frames = [int(f) for f in frames]
+        sizes = np.array([len(self.kp_desc[f]) for f in frames])
+        if sizes.sum() == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 3), np.float32)
+        train = np.concatenate([self.kp_desc[f] for f in frames])
+        sq = np.concatenate([self.kp_sqnorm[f] for f in frames])
+        xyz = np.concatenate([self.kp_xyz[f] for f in frames])
+        offs = np.r_[0, np.cumsum(sizes)]
+        qi, ti, dist = match_frames(qdesc, train, offs, self.extractor.ratio, self.extractor.binary,
+                                    None if self.extractor.binary else sq)
+        if len(qi) == 0:
+            return qi, np.zeros((0, 3), np.float32)
+        order = np.lexsort((dist, qi))
+        keep = order[np.r_[True, np.diff(qi[order]) != 0]]
+        return qi[keep], xyz[ti[keep]]
