@@ -49,17 +49,22 @@ class FusionConfig:
     max_speed: float = 0.3               # m/s: ... and, per stamp gap dt since the last tracked frame, lost beyond
                                          # max_speed * dt (0.3 m/s x 1/15 s = max_translation at 15 fps)
     max_angular_speed: float = 5.25      # rad/s: ... or beyond max_angular_speed * dt
-    max_gap: float = 0.5                 # s: a stamp gap longer than this since the last tracked frame (or any lost /
+    max_gap: float = 0.5                 # s: a stamp gap since the last tracked frame longer than this and than
+                                         # gap_factor x the median gap of the last 10 tracked frames (or any lost /
                                          # depth-less frame in between) is a "gap": the motion prior is not
                                          # extrapolated beyond it and the pose after it is checked by relocalization
+    gap_factor: float = 4.0              # ... (a slow stream, e.g. 1 frame/s, is not one gap after another)
     # --- consistency with the model (wrong convergence, not only divergence): the model rendered at the estimate ---
     check_stride: int = 4                # px: every this-th row/column of the frame is compared with the model
     min_model_overlap: float = 0.3       # lost if fewer of the frame's valid pixels see a model surfel
     check_depth_tolerance: float = 0.03  # relative depth difference |z_model - z|/z of a pixel that agrees with the model
     min_model_agreement: float = 0.5     # lost if fewer of the overlapping pixels agree in depth
-    min_photo_ncc: float = 0.5           # lost if the normalised cross-correlation of the frame's high-passed
+    min_photo_ncc: float = 0.2           # lost if the normalised cross-correlation of the frame's high-passed
                                          # intensity with the model's (colour) over the agreeing pixels is lower (a
-                                         # wrong alignment or a foreign scene decorrelates the texture; gain-invariant)
+                                         # wrong alignment or a foreign scene decorrelates the texture; gain-invariant;
+                                         # sim 320x256: 0.87 at the true pose, 0.25 at 0.5 mm or 1 deg off, ~0 foreign)
+    photo_ncc_ratio: float = 0.5         # ... or lower than this times the median of the last 10 tracked frames' (the
+                                         # level at the true pose depends on texture, resolution and noise)
     check_highpass: float = 0.008        # sigma of the Gaussian local mean removed before that correlation, as a
                                          # fraction of the image width (2.6 px at 320, 5.1 px at 640)
     min_condition: float = 1e-6          # lost if the odometry's 6x6 system (rotations scaled by the median depth)

@@ -116,6 +116,8 @@ class Fusion:
         self._prev_levels = None
         self._prev_pred = None
         self._last_tracked_stamp: float | None = None
+        self._dts: list[float] = []      # stamp gaps of the last tracked frames (s)
+        self._nccs: list[float] = []     # model texture correlation of the last tracked frames
         self._gap_frames = 0             # lost or depth-less frames since the last tracked one
         self._lost_frames = 0
         self._state, self._reason = "initialising", ""
@@ -202,9 +204,10 @@ class Fusion:
             return self._result(stamp, t0, True, True, "initialised", 1.0, 0.0, keyframe_ms=kf_ms)
 
         dt = float(stamp) - self._last_tracked_stamp
-        gap = self._gap_frames > 0 or dt > cfg.max_gap
+        max_gap = self._max_gap()
+        gap = self._gap_frames > 0 or (bool(self._dts) and dt > max_gap)   # no stamp gap before a rate is known
         info = {"gap": dt}
-        odo, T_map_cur, why = self._track_from(levels, self._T_map_prev, self._motion_prior(dt), dt, info)
+        odo, T_map_cur, why = self._track_from(levels, self._T_map_prev, self._motion_prior(dt, max_gap), dt, info)
         # after a gap: relocalize to confirm an odometry that passed (always) or to find the way back (throttled)
         reloc_due = self.reloc_db is not None and (why is None or self._lost_frames % cfg.reloc_period == 0)
         if gap and reloc_due:
@@ -231,7 +234,13 @@ class Fusion:
             self._lose(why)
             return self._result(stamp, t0, False, False, f"lost: {why}", odo.inlier_fraction, odo.residual,
                                 reason=why, **info)
-        self._velocity = (odo.T_prev_cur, dt) if dt <= cfg.max_gap else None
+        self._velocity = (odo.T_prev_cur, dt) if not gap else None
+        if not gap:
+            self._dts.append(dt)
+            del self._dts[:-10]
+        if np.isfinite(info.get("photo_ncc", float("nan"))):
+            self._nccs.append(info["photo_ncc"])
+            del self._nccs[:-10]
         self._T_map_prev = T_map_cur
         self._last_tracked_stamp = float(stamp)
         self._gap_frames = self._lost_frames = 0
@@ -240,13 +249,19 @@ class Fusion:
         return self._result(stamp, t0, True, True, "ok", odo.inlier_fraction, odo.residual, **info)
 
     # ------------------------------------------------------------------ tracking
-    def _motion_prior(self, dt: float) -> np.ndarray:
+    def _max_gap(self) -> float:
+        """s: the stamp gap beyond which a frame comes after a "gap": max(max_gap, gap_factor x the median stamp
+        gap of the last 10 tracked frames), so that a slow stream (e.g. 1 frame/s) is not one gap after another."""
+        med = float(np.median(self._dts)) if self._dts else 0.0
+        return max(self.cfg.max_gap, self.cfg.gap_factor * med)
+
+    def _motion_prior(self, dt: float, max_gap: float) -> np.ndarray:
         """The constant-velocity start of the odometry: the last relative motion scaled to the stamp gap ``dt``
         on SE(3) (capped at ``max_gap``); identity without a (recent) velocity."""
         if not self.cfg.constant_velocity or self._velocity is None:
             return np.eye(4)
         T, dt_last = self._velocity
-        s = min(dt, self.cfg.max_gap) / dt_last
+        s = min(dt, max_gap) / dt_last
         if abs(s - 1.0) < 1e-6:
             return T.copy()
         return exp_se3(s * log_se3(T))
@@ -284,8 +299,11 @@ class Fusion:
             return f"the frame sees too little of the model ({100 * mc.overlap:.0f}% of its pixels)"
         if not mc.agreement >= cfg.min_model_agreement:
             return f"depth disagrees with the model ({100 * mc.agreement:.0f}% of the overlap agrees)"
-        if not mc.ncc >= cfg.min_photo_ncc:
-            return f"texture inconsistent with the model (NCC {mc.ncc:.2f} < {cfg.min_photo_ncc:.2f})"
+        lim = cfg.min_photo_ncc
+        if self._nccs:
+            lim = max(lim, cfg.photo_ncc_ratio * float(np.median(self._nccs)))
+        if not mc.ncc >= lim:
+            return f"texture inconsistent with the model (NCC {mc.ncc:.2f} < {lim:.2f})"
         return None
 
     def _render_model_index(self, T_map_cam: np.ndarray) -> np.ndarray:

@@ -41,6 +41,10 @@ def add_arguments(p) -> None:
     p.add_argument("--noise", type=float, default=d.noise_sigma, metavar="SIGMA",
                    help=f"sensor noise std in grey levels (default {d.noise_sigma})")
     p.add_argument("--specular", type=float, default=d.specular, help="specular strength (0 = matte, default 1)")
+    p.add_argument("--glitch", action="append", default=[], metavar="KIND:START:LENGTH[:VALUE]",
+                   help="perturb frames START..START+LENGTH-1 (repeatable): blackout (black, no depth), "
+                        "blur[:SIGMA px, default 4], reinsert[:MM, default 9] (blackout, then the path shifted "
+                        "sideways), foreign (another scene); e.g. --glitch blackout:60:8")
     p.add_argument("--compress", action="store_true",
                    help="zstd-compress the MCAP chunks (smaller bag, still ros2 bag / rosbags readable)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT_BAG if it is an existing bag")
@@ -50,7 +54,8 @@ def config_from_args(args) -> SimConfig:
     return SimConfig(width=args.width, height=args.height, frames=args.frames, motion=args.motion, seed=args.seed,
                      fps=args.fps, baseline=args.baseline, noise_sigma=args.noise,
                      gain_range=tuple(args.gain_range), gamma_range=tuple(args.gamma_range),
-                     blur_sigma_max=args.blur_max, photometric=args.photometric, specular=args.specular)
+                     blur_sigma_max=args.blur_max, photometric=args.photometric, specular=args.specular,
+                     glitches=tuple(args.glitch))
 
 
 def _check_output(path: Path, overwrite: bool) -> None:
@@ -94,7 +99,8 @@ def run(args) -> int:
             shutil.rmtree(tmpdir, ignore_errors=True)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     print(f"lapnav sim: wrote {out} ({n} frames {cfg.width}x{cfg.height}, motion {cfg.motion}, seed {cfg.seed}, "
-          f"{len(gt)} ground-truth points, {size / 1e6:.1f} MB)")
+          f"{len(gt)} ground-truth points, {size / 1e6:.1f} MB"
+          f"{', glitches ' + ' '.join(map(str, cfg.glitches)) if cfg.glitches else ''})")
     return 0
 
 
