@@ -344,10 +344,20 @@ class Fusion:
         sub[::s, ::s] = True
         vs = valid & sub
         n_valid = int(vs.sum())
-        has = vs & (index >= 0)
+        # overlap: the model is splatted one surfel per pixel, so a close-up of surfels made from farther away
+        # leaves holes between them; a pixel sees the model when its block of ~width/80 px holds a surfel
+        b = max(2, int(round(w / 80)))
+        seen = index >= 0
+        hb, wb = -(-h // b), -(-w // b)
+        pad = np.zeros((hb * b, wb * b), bool)
+        pad[:h, :w] = seen
+        block = pad.reshape(hb, b, wb, b).any(axis=(1, 3))
+        covered = np.repeat(np.repeat(block, b, 0), b, 1)[:h, :w]
+        n_cov = int((vs & covered).sum())
+        has = vs & seen
         n_has = int(has.sum())
         if n_valid == 0 or n_has == 0:
-            return ModelCheck(0.0, 0.0, float("nan"))
+            return ModelCheck(n_cov / max(n_valid, 1), 0.0, float("nan"))
         store = self.surfels.storage()[0]
         a = store.index_select(0, torch.as_tensor(index[has], device=store.device)).cpu().numpy()
         T_cm = inv_T(T_map_cam)
@@ -357,7 +367,6 @@ class Fusion:
         n_ag = int(agree.sum())
         ncc = float("nan")
         if n_ag >= 16:
-            seen = index >= 0
             col = store.index_select(0, torch.as_tensor(index[seen], device=store.device))[:, 6:9].cpu().numpy()
             gm = np.zeros((h, w), np.float32)
             gm[seen] = col @ np.array([0.299, 0.587, 0.114], np.float32) / np.float32(255.0)
@@ -373,7 +382,7 @@ class Fusion:
             y -= y.mean()
             den = np.sqrt((x @ x) * (y @ y))
             ncc = float(x @ y / den) if den > 0 else 0.0
-        return ModelCheck(n_has / n_valid, n_ag / n_has, ncc)
+        return ModelCheck(n_cov / n_valid, n_ag / n_has, ncc)
 
     def _model_prediction(self, T_map_cam: np.ndarray) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """The model's vertex/normal pyramid (camera frame, channel-first) rendered at a pose, without fusing."""
@@ -386,8 +395,8 @@ class Fusion:
         R, t = T_cm[:3, :3], T_cm[:3, 3]
         vert = np.where(ok[:, None], a[:, :3].astype(np.float64) @ R.T + t, 0.0).astype(np.float32)
         nrm = np.where(ok[:, None], a[:, 3:6].astype(np.float64) @ R.T, 0.0).astype(np.float32)
-        preds = [(torch.from_numpy(np.ascontiguousarray(vert.T.reshape(3, h, w))).to(self.device),
-                  torch.from_numpy(np.ascontiguousarray(nrm.T.reshape(3, h, w))).to(self.device))]
+        vert, nrm = _fill_splat_holes(vert.T.reshape(3, h, w), nrm.T.reshape(3, h, w), passes=2)
+        preds = [(torch.from_numpy(vert).to(self.device), torch.from_numpy(nrm).to(self.device))]
         for _ in range(1, self.cfg.pyramid_levels):
             preds.append(downsample(*preds[-1], compiled=self.compiled))
         return preds
@@ -515,3 +524,27 @@ def _condition(H: np.ndarray | None, levels) -> float:
     S = np.diag([1.0, 1.0, 1.0, 1.0 / zm, 1.0 / zm, 1.0 / zm])
     ev = np.linalg.eigvalsh(S @ H @ S)
     return float(ev[0] / ev[-1]) if ev[-1] > 0 else 0.0
+
+
+def _fill_splat_holes(vert: np.ndarray, nrm: np.ndarray, passes: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex/normal maps (3,H,W) of a point-splatted model render with each empty pixel (z = 0) given a
+    neighbour's surfel (8-neighbourhood, ``passes`` times): the gaps between surfels seen closer than they were
+    made. A stand-in for the fused prediction (dense where the frame was fused) when the model is rendered at a
+    relocalized pose without fusing."""
+    v, n = np.ascontiguousarray(vert), np.ascontiguousarray(nrm)
+    for _ in range(passes):
+        empty = v[2] <= 0
+        if not empty.any():
+            break
+        v2, n2 = v.copy(), n.copy()
+        h, w = v.shape[1:]
+        vp = np.pad(v, ((0, 0), (1, 1), (1, 1)))
+        npd = np.pad(n, ((0, 0), (1, 1), (1, 1)))
+        for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1)):
+            sv = vp[:, 1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+            sn = npd[:, 1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+            take = empty & (sv[2] > 0) & (v2[2] <= 0)
+            v2[:, take] = sv[:, take]
+            n2[:, take] = sn[:, take]
+        v, n = v2, n2
+    return np.ascontiguousarray(v), np.ascontiguousarray(n)
