@@ -12,7 +12,8 @@ then every 2nd / 3rd / 4th frame of the clean flight (stamps kept: 2-4x the per-
   (issue 14: <= 3);
 * off2mm: share of the map's stable surfels more than 2 mm from the true surface (issue 14: <= 1 %), clean beside;
 * foreign_fused: foreign frames fused (must be 0);
-* relocalization query ms and relocalization-keyframe insertion ms (median / max).
+* relocalization query ms and relocalization-keyframe insertion ms (median / max), beside bench_fusion's
+  reference workload timed at the start and the end of the run (the CPU is shared).
 
     python bench/bench_relocalize.py --size 320x256 --frames 100             # reduced
     python bench/bench_relocalize.py                                          # 640x512, 120 frames, follow+random
@@ -37,6 +38,7 @@ from lapnav.sim import SimConfig, parse_glitch, simulate  # noqa: E402
 from lapnav.sim.glitch import apply_to_trajectory  # noqa: E402
 from lapnav.sim.motion import trajectory  # noqa: E402
 from lapnav.sim.sequence import iter_frames  # noqa: E402
+from bench_fusion import reference_ms  # noqa: E402  (the same reference workload, for timings on a shared CPU)
 
 DEFAULT_CASES = "blackout:{s}:8,blur:{s}:6:4,reinsert:{s}:8:9,foreign:{s}:2"
 
@@ -76,6 +78,8 @@ def score(frames, run, gt_points, tree=None) -> dict:
     return {"ate_mm": tr["ate_mm"], "ate_max_mm": tr["ate_max_mm"], "tracked": tr["tracked_frames"],
             "frames": tr["frames"], "wrong": wrong, "off2mm": float(np.mean(d > 0.002)) if len(d) else 0.0,
             "points": int(len(pts)), "ms_mean": float(np.mean([r.ms for r in res[1:]])),
+            "check_ms_mean": float(np.mean([r.check_ms for r in res[1:]])),
+            "keyframe_ms_per_frame": float(np.sum([r.keyframe_ms for r in res[1:]]) / max(1, len(res) - 1)),
             "reloc_ms_median": float(np.median(reloc)) if reloc else None, "reloc_runs": len(reloc),
             "keyframe_ms_median": float(np.median(kf)) if kf else None,
             "keyframe_ms_max": float(np.max(kf)) if kf else None, "reloc_keyframes": len(kf)}
@@ -111,6 +115,7 @@ def main(argv=None) -> int:
         est = DepthEstimator(DepthConfig())
     cfg = FusionConfig()
     rows = []
+    ref = [reference_ms()]
     for motion in args.motions.split(","):
         t = time.perf_counter()
         base = SimConfig(width=w, height=h, frames=args.frames, motion=motion, seed=args.seed)
@@ -121,7 +126,8 @@ def main(argv=None) -> int:
         clean = score(seq.frames, run_fusion(seq.frames, depths, seq.camera, cfg), seq.gt_points, tree)
         rows.append({"motion": motion, "case": "clean", **clean})
         print(f"[{motion}] clean: ATE {clean['ate_mm']:.3f} mm tracked {clean['tracked']}/{clean['frames']} "
-              f"off2mm {100 * clean['off2mm']:.2f}% {clean['ms_mean']:.0f} ms/frame, keyframe add "
+              f"off2mm {100 * clean['off2mm']:.2f}% {clean['ms_mean']:.0f} ms/frame (of which model check "
+              f"{clean['check_ms_mean']:.1f} ms, keyframe adds {clean['keyframe_ms_per_frame']:.1f} ms), keyframe add "
               f"{clean['keyframe_ms_median']:.0f} ms median ({clean['reloc_keyframes']} keyframes)", flush=True)
         for k in (int(x) for x in args.skips.split(",") if x):
             frames = seq.frames[::k]
@@ -154,6 +160,9 @@ def main(argv=None) -> int:
                   f"{r['reloc_ms_median']} ms x{r['reloc_runs']}", flush=True)
             for line in r["statuses"]:
                 print("     ", line, flush=True)
+    ref.append(reference_ms())
+    print(f"\nreference NumPy workload (bench_fusion.reference_ms) {ref[0]:.1f} ms at the start, {ref[1]:.1f} ms at "
+          "the end of the run (a quiet machine: ~12 ms)")
     print("\n| motion | case | tracked | ATE mm (x clean) | wrong poses | recover (frames) | map > 2 mm | "
           "foreign fused | reloc ms | keyframe add ms (median/max) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -165,7 +174,7 @@ def main(argv=None) -> int:
               f"{r['wrong']} | {r.get('recover', '-')} | {100 * r['off2mm']:.2f}% | "
               f"{r.get('foreign_fused') if r.get('foreign_fused') is not None else '-'} | {rl} | {kf} |")
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1, default=str))
+        Path(args.json).write_text(json.dumps({"ref_ms": ref, "rows": rows}, indent=1, default=str))
     return 0
 
 

@@ -57,7 +57,7 @@ class FusionConfig:
     # --- consistency with the model (wrong convergence, not only divergence): the model rendered at the estimate ---
     check_stride: int = 4                # px: every this-th row/column of the frame is compared with the model
     min_model_overlap: float = 0.3       # lost if fewer of the frame's valid pixels see a model surfel
-    check_depth_tolerance: float = 0.03  # relative depth difference |z_model - z|/z of a pixel that agrees with the model
+    check_depth_tolerance: float = 0.03  # relative depth difference |z_model - z|/z of a pixel agreeing with the model
     min_model_agreement: float = 0.5     # lost if fewer of the overlapping pixels agree in depth
     min_photo_ncc: float = 0.2           # lost if the normalised cross-correlation of the frame's high-passed
                                          # intensity with the model's (colour) over the agreeing pixels is lower (a

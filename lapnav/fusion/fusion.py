@@ -70,6 +70,7 @@ class TrackResult:
     relocalization: str = ""     # what relocalization said on this frame ("" when it did not run)
     reloc_ms: float = 0.0        # ms of relocalization (query) on this frame
     keyframe_ms: float = 0.0     # ms of adding a relocalization keyframe on this frame (0 when none was added)
+    check_ms: float = 0.0        # ms of the model-consistency check(s) on this frame (its render is reused to fuse)
 
 
 @dataclass
@@ -215,8 +216,7 @@ class Fusion:
             info["relocalization"], info["reloc_ms"] = reloc.message, reloc.ms
             if why is None:
                 if reloc.success:
-                    d = inv_T(reloc.T_map_cam) @ T_map_cur
-                    dtr, drot = motion_size(d)
+                    dtr, drot = motion_size(inv_T(reloc.T_map_cam) @ T_map_cur)
                     if dtr > cfg.reloc_agree_translation or drot > cfg.reloc_agree_rotation:
                         why = (f"odometry after a {dt:.2f} s gap disagrees with relocalization by {dtr * 1e3:.1f} mm "
                                f"/ {np.degrees(drot):.1f} deg")
@@ -293,8 +293,10 @@ class Fusion:
     def _check_model(self, levels, T_map_cam: np.ndarray, info: dict) -> str | None:
         """Compare the frame with the model rendered at ``T_map_cam``; why it is inconsistent, or None."""
         cfg = self.cfg
+        t = time.perf_counter()
         mc = self._model_check(levels, T_map_cam)
-        info.update(model_overlap=mc.overlap, model_agreement=mc.agreement, photo_ncc=mc.ncc)
+        info.update(model_overlap=mc.overlap, model_agreement=mc.agreement, photo_ncc=mc.ncc,
+                    check_ms=info.get("check_ms", 0.0) + (time.perf_counter() - t) * 1e3)
         if not mc.overlap >= cfg.min_model_overlap:
             return f"the frame sees too little of the model ({100 * mc.overlap:.0f}% of its pixels)"
         if not mc.agreement >= cfg.min_model_agreement:

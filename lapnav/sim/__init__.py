@@ -15,6 +15,7 @@ from .rig import make_camera, right_pose
 from .scene import TissueScene, make_scene
 from .sequence import SimSequence, iter_frames, prepare, seen_mask_points, simulate
 
-__all__ = ["Glitch", "MOTIONS", "SimConfig", "glitch_at", "parse_glitch", "SimSequence", "TissueScene", "cast_rays", "iter_frames", "make_camera",
+__all__ = ["Glitch", "MOTIONS", "SimConfig", "SimSequence", "TissueScene", "cast_rays", "glitch_at", "iter_frames",
+           "make_camera", "parse_glitch",
            "make_scene", "prepare", "render_frame", "right_pose", "seen_mask_points", "simulate", "steps",
            "trajectory", "view_samples"]
