@@ -6,7 +6,9 @@ For each motion: the clean flight is fused (baseline), then each glitch case (``
 blur burst, reinsert = pulled out and put back elsewhere, foreign = frames of another scene) on the same flight,
 then every 2nd / 3rd / 4th frame of the clean flight (stamps kept: 2-4x the per-frame motion). Per case:
 
-* ATE over the TRACKED frames (mm) and its ratio to the clean flight's (issue 14: <= 1.5);
+* ATE over the TRACKED frames (mm), the map placed in the world by the poses BEFORE the glitch (so a pose after
+  it is judged against the map built so far), and its ratio to the clean flight's scored the same way (issue 14:
+  <= 1.5);
 * wrong: tracked frames more than 2 mm / 2 deg off the truth after the alignment (must be 0);
 * recover: frames from the view's return (first frame after the glitch) to the first tracked one, counted from 1
   (issue 14: <= 3);
@@ -57,19 +59,27 @@ def run_fusion(frames, depths, camera, cfg: FusionConfig) -> dict:
     return {"fusion": f, "results": results}
 
 
-def score(frames, run, gt_points, tree=None) -> dict:
+def score(frames, run, gt_points, tree=None, align_frames: int | None = None) -> dict:
+    """Figures of one run. The map is placed in the world by aligning the first ``align_frames`` tracked poses
+    (those before the glitch; all when None) to the truth: every later pose and map point is judged in the frame
+    of the map built before the gap, which is what a wrong relocalization or a corrupted map would violate."""
     res = run["results"]
     est = [r.T_map_cam if r.tracked else None for r in res]
     gt = np.stack([fr.gt_pose for fr in frames])
-    tr = trajectory_errors(est, gt)
+    n = len(est) if align_frames is None else int(align_frames)
+    tr = trajectory_errors(est[:n], gt[:n])
     T_wm = np.asarray(tr["T_world_map"])
+    err = []
     wrong = 0
     for e, g in zip(est, gt):
         if e is None:
             continue
         A = T_wm @ e
-        if np.linalg.norm(A[:3, 3] - g[:3, 3]) > 0.002 or rotation_angle(A[:3, :3].T @ g[:3, :3]) > np.radians(2):
+        err.append(np.linalg.norm(A[:3, 3] - g[:3, 3]))
+        if err[-1] > 0.002 or rotation_angle(A[:3, :3].T @ g[:3, :3]) > np.radians(2):
             wrong += 1
+    tr = {"ate_mm": float(np.sqrt(np.mean(np.square(err))) * 1e3), "ate_max_mm": float(np.max(err) * 1e3),
+          "tracked_frames": len(err), "frames": len(est)}
     pts = run["fusion"].surfel_arrays(run["fusion"].cfg.confidence_stable)["positions"].astype(np.float64)
     tree = tree or cKDTree(gt_points)
     d, _ = tree.query(pts @ T_wm[:3, :3].T + T_wm[:3, 3])
@@ -123,7 +133,8 @@ def main(argv=None) -> int:
         print(f"[{motion}] simulated {len(seq.frames)} frames {w}x{h} in {time.perf_counter() - t:.0f} s", flush=True)
         depths = [depth_of(fr, args.depth, est, seq.camera) for fr in seq.frames]
         tree = cKDTree(seq.gt_points)
-        clean = score(seq.frames, run_fusion(seq.frames, depths, seq.camera, cfg), seq.gt_points, tree)
+        clean_run = run_fusion(seq.frames, depths, seq.camera, cfg)
+        clean = score(seq.frames, clean_run, seq.gt_points, tree)
         rows.append({"motion": motion, "case": "clean", **clean})
         print(f"[{motion}] clean: ATE {clean['ate_mm']:.3f} mm tracked {clean['tracked']}/{clean['frames']} "
               f"off2mm {100 * clean['off2mm']:.2f}% {clean['ms_mean']:.0f} ms/frame (of which model check "
@@ -144,10 +155,12 @@ def main(argv=None) -> int:
                   for fr in frames]
             run = run_fusion(frames, gd, seq.camera, cfg)
             r = score(frames, run, seq.gt_points if g.kind != "reinsert" else simulate_gt(gcfg), None
-                      if g.kind == "reinsert" else tree)
+                      if g.kind == "reinsert" else tree, align_frames=g.start)
+            base_g = score(seq.frames, clean_run, seq.gt_points, tree, align_frames=g.start)
+            r["clean_ate_mm"], r["clean_off2mm"] = base_g["ate_mm"], base_g["off2mm"]
             res = run["results"]
             after = [i for i in range(g.end, len(res)) if res[i].tracked]
-            r.update(case=str(g), ate_ratio=r["ate_mm"] / clean["ate_mm"],
+            r.update(case=str(g), ate_ratio=r["ate_mm"] / base_g["ate_mm"],
                      recover=(after[0] - g.end + 1) if after else None,
                      foreign_fused=sum(res[i].fused for i in range(g.start, min(g.end, len(res))))
                      if g.kind == "foreign" else None,
@@ -156,7 +169,7 @@ def main(argv=None) -> int:
             rows.append({"motion": motion, **r})
             print(f"[{motion}] {g}: ATE {r['ate_mm']:.3f} mm (x{r['ate_ratio']:.2f}) tracked {r['tracked']}/"
                   f"{r['frames']} wrong {r['wrong']} recover {r['recover']} off2mm {100 * r['off2mm']:.2f}% "
-                  f"(clean {100 * clean['off2mm']:.2f}%) foreign fused {r['foreign_fused']} reloc "
+                  f"(clean {100 * base_g['off2mm']:.2f}%) foreign fused {r['foreign_fused']} reloc "
                   f"{r['reloc_ms_median']} ms x{r['reloc_runs']}", flush=True)
             for line in r["statuses"]:
                 print("     ", line, flush=True)

@@ -223,7 +223,7 @@ class Fusion:
                 elif cfg.gap_requires_relocalization:
                     why = f"odometry after a {dt:.2f} s gap not confirmed ({reloc.message})"
             if why is not None and reloc.success:     # resume from the relocalized pose once it is verified
-                T_v, why_v, info_v = self._verify_relocalized(levels, reloc.T_map_cam)
+                T_v, why_v, info_v = self._verify_relocalized(levels, reloc.T_map_cam, reloc.cluster)
                 if why_v is None:
                     self._resume(levels, T_v, stamp)
                     inl = info_v.pop("inlier_fraction", 0.0)
@@ -332,54 +332,54 @@ class Fusion:
         return index
 
     def _model_check(self, levels, T_map_cam: np.ndarray) -> ModelCheck:
-        """Overlap, depth agreement and texture correlation of the frame with the model rendered at a pose. The
-        texture is compared high-passed (minus its Gaussian local mean, ``check_highpass`` x image width; the
-        model's through normalised convolution over its holes): shading and vignetting vary slowly and correlate
-        at any pose, the tissue's texture only where the alignment is right."""
+        """Overlap, depth agreement and texture correlation of the frame with the model rendered at a pose, on the
+        pixels of every ``check_stride``-th row/column. The texture is compared high-passed (minus its local box
+        mean over ~2.5 ``check_highpass`` x image width), at half resolution (the frame's pyramid level 1, the
+        model's colours at every 2nd pixel, its local mean by normalised convolution over the splat's holes):
+        shading and vignetting vary slowly and correlate at any pose, the tissue's texture only where the
+        alignment is right."""
         cfg = self.cfg
         s = cfg.check_stride
         h, w = self.height, self.width
         index = self._render_model_index(T_map_cam)
         lv = levels[0]
-        valid = lv.valid.cpu().numpy()
-        sub = np.zeros((h, w), bool)
-        sub[::s, ::s] = True
-        vs = valid & sub
-        n_valid = int(vs.sum())
+        rows, cols = np.arange(0, h, s), np.arange(0, w, s)
+        idx = index[::s, ::s]
+        valid = lv.valid.cpu().numpy()[::s, ::s]
+        n_valid = int(valid.sum())
         # overlap: the model is splatted one surfel per pixel, so a close-up of surfels made from farther away
         # leaves holes between them; a pixel sees the model when its block of ~width/80 px holds a surfel
         b = max(2, int(round(w / 80)))
-        seen = index >= 0
         hb, wb = -(-h // b), -(-w // b)
         pad = np.zeros((hb * b, wb * b), bool)
-        pad[:h, :w] = seen
+        pad[:h, :w] = index >= 0
         block = pad.reshape(hb, b, wb, b).any(axis=(1, 3))
-        covered = np.repeat(np.repeat(block, b, 0), b, 1)[:h, :w]
-        n_cov = int((vs & covered).sum())
-        has = vs & seen
+        covered = block[(rows // b)[:, None], (cols // b)[None, :]]
+        n_cov = int((valid & covered).sum())
+        has = valid & (idx >= 0)
         n_has = int(has.sum())
         if n_valid == 0 or n_has == 0:
             return ModelCheck(n_cov / max(n_valid, 1), 0.0, float("nan"))
-        store = self.surfels.storage()[0]
-        a = store.index_select(0, torch.as_tensor(index[has], device=store.device)).cpu().numpy()
+        f = self.surfels.storage()[0].cpu().numpy()
         T_cm = inv_T(T_map_cam)
-        zm = a[:, :3].astype(np.float64) @ T_cm[2, :3] + T_cm[2, 3]
-        zf = lv.vertex[2].cpu().numpy()[has]
+        zm = f[idx[has], :3].astype(np.float64) @ T_cm[2, :3] + T_cm[2, 3]
+        zf = lv.vertex[2].cpu().numpy()[::s, ::s][has]
         agree = np.abs(zm - zf) <= cfg.check_depth_tolerance * zf
         n_ag = int(agree.sum())
         ncc = float("nan")
         if n_ag >= 16:
-            col = store.index_select(0, torch.as_tensor(index[seen], device=store.device))[:, 6:9].cpu().numpy()
-            gm = np.zeros((h, w), np.float32)
-            gm[seen] = col @ np.array([0.299, 0.587, 0.114], np.float32) / np.float32(255.0)
-            sigma = max(1.0, cfg.check_highpass * w)
-            wm = cv2.GaussianBlur(seen.astype(np.float32), (0, 0), sigma)
-            hm = gm - cv2.GaussianBlur(gm, (0, 0), sigma) / np.maximum(wm, 1e-3)
-            gf = lv.grad[0].cpu().numpy()
-            hf = gf - cv2.GaussianBlur(gf, (0, 0), sigma)
-            sel = np.zeros((h, w), bool)
-            sel[has] = agree
-            x, y = hm[sel].astype(np.float64), hf[sel].astype(np.float64)
+            idx2 = index[::2, ::2]
+            seen2 = idx2 >= 0
+            gm = np.zeros(idx2.shape, np.float32)
+            gm[seen2] = f[idx2[seen2], 6:9] @ np.array([0.299, 0.587, 0.114], np.float32) / np.float32(255.0)
+            k = 2 * max(1, int(round(1.25 * cfg.check_highpass * w))) + 1       # box ~ Gaussian sigma at half res
+            wm = cv2.blur(seen2.astype(np.float32), (k, k))
+            hm = gm - cv2.blur(gm, (k, k)) / np.maximum(wm, 1e-3)
+            gf = levels[1].grad[0].cpu().numpy() if len(levels) > 1 else lv.grad[0].cpu().numpy()[::2, ::2]
+            hf = gf - cv2.blur(gf, (k, k))
+            rr, cc = np.nonzero(has)
+            rr, cc = rr[agree] * s // 2, cc[agree] * s // 2
+            x, y = hm[rr, cc].astype(np.float64), hf[rr, cc].astype(np.float64)
             x -= x.mean()
             y -= y.mean()
             den = np.sqrt((x @ x) * (y @ y))
@@ -403,28 +403,49 @@ class Fusion:
             preds.append(downsample(*preds[-1], compiled=self.compiled))
         return preds
 
-    def _verify_relocalized(self, levels, T_reloc: np.ndarray):
-        """Odometry (geometric) against the model rendered at the relocalized pose, then the model checks at the
-        refined pose. (T_map_cur, None, info) when it passes, (None, why, info) otherwise."""
+    def _verify_relocalized(self, levels, T_reloc: np.ndarray, cluster=()):
+        """Refine and verify a relocalized pose: odometry (geometric) against the model rendered there, then the
+        full odometry (geometric + photometric) against the cluster's keyframe nearest to it, as if that keyframe
+        were the previous frame (its image, the model rendered at its pose), then the model checks at the refined
+        pose. (T_map_cur, None, info) when it passes, (None, why, info) otherwise."""
         cfg = self.cfg
         info: dict = {}
-        pred = self._model_prediction(T_reloc)
-        odo = track(levels, pred, levels, np.eye(4), replace(cfg, w_photo=0.0))
-        info["condition"] = cond = _condition(odo.information, levels)
-        if not np.all(np.isfinite(odo.T_prev_cur)):
-            return None, "odometry diverged", info
-        trans, _ = motion_size(odo.T_prev_cur)
-        if odo.inlier_fraction < cfg.min_inlier_fraction:
-            return None, f"inlier fraction {odo.inlier_fraction:.2f} < {cfg.min_inlier_fraction:.2f}", info
-        if odo.residual > cfg.max_residual:
-            return None, f"residual {odo.residual * 1e3:.2f} mm > {cfg.max_residual * 1e3:.2f} mm", info
-        if trans > cfg.reloc_max_correction:
-            return None, f"ICP moved the relocalized pose by {trans * 1e3:.1f} mm", info
-        if not cond >= cfg.min_condition:
-            return None, f"ill-conditioned odometry (eigenvalue ratio {cond:.1e})", info
+
+        def checked(odo, what):
+            if not np.all(np.isfinite(odo.T_prev_cur)):
+                return f"{what} diverged"
+            if odo.inlier_fraction < cfg.min_inlier_fraction:
+                return f"{what}: inlier fraction {odo.inlier_fraction:.2f} < {cfg.min_inlier_fraction:.2f}"
+            if odo.residual > cfg.max_residual:
+                return f"{what}: residual {odo.residual * 1e3:.2f} mm > {cfg.max_residual * 1e3:.2f} mm"
+            info["condition"] = cond = _condition(odo.information, levels)
+            if not cond >= cfg.min_condition:
+                return f"{what}: ill-conditioned (eigenvalue ratio {cond:.1e})"
+            info["inlier_fraction"] = odo.inlier_fraction
+            return None
+
+        odo = track(levels, self._model_prediction(T_reloc), levels, np.eye(4), replace(cfg, w_photo=0.0))
+        why = checked(odo, "ICP from the relocalized pose")
+        if why is not None:
+            return None, why, info
         T = T_reloc @ odo.T_prev_cur
+        db = self.reloc_db
+        if cluster and db is not None and len(db.gray) == len(db):
+            j = min((int(i) for i in cluster), key=lambda i: np.linalg.norm(db.poses[i][:3, 3] - T[:3, 3]))
+            T_kf = db.poses[j]
+            pred = self._model_prediction(T_kf)
+            z = pred[0][0][2]
+            d_kf = torch.where(z > 0, z, torch.full_like(z, float("nan")))
+            kf_levels = self.pyr.build(d_kf, intensity(db.gray[j]))
+            odo = track(levels, pred, kf_levels, inv_T(T_kf) @ T, cfg)
+            why = checked(odo, f"odometry against keyframe {j}")
+            if why is not None:
+                return None, why, info
+            T = T_kf @ odo.T_prev_cur
+        trans, _ = motion_size(inv_T(T_reloc) @ T)
+        if trans > cfg.reloc_max_correction:
+            return None, f"odometry moved the relocalized pose by {trans * 1e3:.1f} mm", info
         why = self._check_model(levels, T, info)
-        info["inlier_fraction"] = odo.inlier_fraction
         return (T if why is None else None), why, info
 
     def _resume(self, levels, T_map_cam: np.ndarray, stamp: float) -> None:

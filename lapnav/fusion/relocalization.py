@@ -26,6 +26,7 @@ import numpy as np
 from ..geometry import inv_T, rotation_angle
 from ..localization.config import LocalizationConfig
 from ..localization.covisibility import cluster_frames
+from ..localization.local_features import to_gray
 from ..localization.matching import match_frames, squared_norms
 from ..localization.pnp import solve_pnp, verify_pose
 from ..localization.retrieval import rotated_views
@@ -80,6 +81,7 @@ class KeyframeDatabase:
         self.kp_desc: list[np.ndarray] = []
         self.kp_sqnorm: list[np.ndarray] = []
         self.depth: list[float] = []
+        self.gray: list[np.ndarray] = []         # uint8 grey image (the photometric reference of a verification)
         self.ids: list[int] = []                 # a stable id per keyframe (insertion count)
         self._gdesc = np.zeros((0, 0), np.float32)
         self._covis = np.zeros((0, 0), np.int32)
@@ -117,7 +119,7 @@ class KeyframeDatabase:
         depth = float(np.median(z[sel])) if sel.any() else np.nan
         pts = vertex_cam[:, ::8, ::8][:, sel].T.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
         keys = np.unique(self._voxel_keys(pts))
-        self._append(T, xy[ok].astype(np.float32), xyz, desc, g, depth, keys)
+        self._append(T, xy[ok].astype(np.float32), xyz, desc, g, depth, keys, to_gray(image))
         self.add_ms.append((time.perf_counter() - t0) * 1e3)
         return True
 
@@ -125,7 +127,7 @@ class KeyframeDatabase:
         q = np.floor(pts / self.cfg.covis_voxel).astype(np.int64) + (1 << 20)
         return (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
 
-    def _append(self, T, xy, xyz, desc, g, depth, keys) -> None:
+    def _append(self, T, xy, xyz, desc, g, depth, keys, gray) -> None:
         F = len(self.poses)
         if self._gdesc.shape[0] <= F:                                     # grow (capacity doubles)
             cap = max(16, 2 * self._gdesc.shape[0])
@@ -158,12 +160,13 @@ class KeyframeDatabase:
         self.kp_desc.append(desc)
         self.kp_sqnorm.append(squared_norms(desc) if len(desc) else np.zeros(0, np.float32))
         self.depth.append(depth)
+        self.gray.append(gray)
         self.ids.append(kid)
         if self.max_keyframes > 0 and len(self.poses) > self.max_keyframes:
             self._drop_oldest()
 
     def _drop_oldest(self) -> None:
-        for name in ("poses", "kp_xy", "kp_xyz", "kp_desc", "kp_sqnorm", "depth", "ids"):
+        for name in ("poses", "kp_xy", "kp_xyz", "kp_desc", "kp_sqnorm", "depth", "gray", "ids"):
             del getattr(self, name)[0]
         F = len(self.poses)
         self._gdesc[:F] = self._gdesc[1:F + 1]
