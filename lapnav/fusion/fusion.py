@@ -362,7 +362,9 @@ class Fusion:
             return ModelCheck(n_cov / max(n_valid, 1), 0.0, float("nan"))
         f = self.surfels.storage()[0].cpu().numpy()
         T_cm = inv_T(T_map_cam)
-        zm = f[idx[has], :3].astype(np.float64) @ T_cm[2, :3] + T_cm[2, 3]
+        # (no BLAS in this function: a threaded BLAS on a busy 2-core machine turns a 20k dot into ~100 ms)
+        p = f[idx[has], :3].astype(np.float64)
+        zm = p[:, 0] * T_cm[2, 0] + p[:, 1] * T_cm[2, 1] + p[:, 2] * T_cm[2, 2] + T_cm[2, 3]
         zf = lv.vertex[2].cpu().numpy()[::s, ::s][has]
         agree = np.abs(zm - zf) <= cfg.check_depth_tolerance * zf
         n_ag = int(agree.sum())
@@ -371,7 +373,9 @@ class Fusion:
             idx2 = index[::2, ::2]
             seen2 = idx2 >= 0
             gm = np.zeros(idx2.shape, np.float32)
-            gm[seen2] = f[idx2[seen2], 6:9] @ np.array([0.299, 0.587, 0.114], np.float32) / np.float32(255.0)
+            c = f[idx2[seen2], 6:9]
+            gm[seen2] = (c[:, 0] * np.float32(0.299 / 255) + c[:, 1] * np.float32(0.587 / 255)
+                         + c[:, 2] * np.float32(0.114 / 255))
             k = 2 * max(1, int(round(1.25 * cfg.check_highpass * w))) + 1       # box ~ Gaussian sigma at half res
             wm = cv2.blur(seen2.astype(np.float32), (k, k))
             hm = gm - cv2.blur(gm, (k, k)) / np.maximum(wm, 1e-3)
@@ -382,8 +386,8 @@ class Fusion:
             x, y = hm[rr, cc].astype(np.float64), hf[rr, cc].astype(np.float64)
             x -= x.mean()
             y -= y.mean()
-            den = np.sqrt((x @ x) * (y @ y))
-            ncc = float(x @ y / den) if den > 0 else 0.0
+            den = np.sqrt(np.einsum("i,i->", x, x) * np.einsum("i,i->", y, y))
+            ncc = float(np.einsum("i,i->", x, y) / den) if den > 0 else 0.0
         return ModelCheck(n_cov / n_valid, n_ag / n_has, ncc)
 
     def _model_prediction(self, T_map_cam: np.ndarray) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -395,8 +399,9 @@ class Fusion:
         a = a.index_select(0, torch.as_tensor(np.where(ok, index, 0), device=a.device)).cpu().numpy()
         T_cm = inv_T(T_map_cam)
         R, t = T_cm[:3, :3], T_cm[:3, 3]
-        vert = np.where(ok[:, None], a[:, :3].astype(np.float64) @ R.T + t, 0.0).astype(np.float32)
-        nrm = np.where(ok[:, None], a[:, 3:6].astype(np.float64) @ R.T, 0.0).astype(np.float32)
+        vert = np.where(ok[:, None], np.einsum("ij,kj->ik", a[:, :3].astype(np.float64), R) + t, 0.0)
+        nrm = np.where(ok[:, None], np.einsum("ij,kj->ik", a[:, 3:6].astype(np.float64), R), 0.0)
+        vert, nrm = vert.astype(np.float32), nrm.astype(np.float32)
         vert, nrm = _fill_splat_holes(vert.T.reshape(3, h, w), nrm.T.reshape(3, h, w), passes=2)
         preds = [(torch.from_numpy(vert).to(self.device), torch.from_numpy(nrm).to(self.device))]
         for _ in range(1, self.cfg.pyramid_levels):

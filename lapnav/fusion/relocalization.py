@@ -27,7 +27,7 @@ from ..geometry import inv_T, rotation_angle
 from ..localization.config import LocalizationConfig
 from ..localization.covisibility import cluster_frames
 from ..localization.local_features import to_gray
-from ..localization.matching import match_frames, squared_norms
+from ..localization.matching import match_frames, single_thread_product, squared_norms
 from ..localization.pnp import solve_pnp, verify_pose
 from ..localization.retrieval import rotated_views
 
@@ -111,13 +111,13 @@ class KeyframeDatabase:
         v = np.clip(np.rint(xy[:, 1]).astype(int), 0, self.height - 1)
         pc = vertex_cam[:, v, u].T.astype(np.float64)                   # (K,3) camera frame
         ok = pc[:, 2] > 0
-        xyz = (pc[ok] @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        xyz = (np.einsum("ij,kj->ik", pc[ok], T[:3, :3]) + T[:3, 3]).astype(np.float32)     # (no threaded BLAS)
         desc = feats.descriptors[ok]
         g = self.descriptor.describe_one(image).astype(np.float32)
         z = vertex_cam[2, ::8, ::8]
         sel = z > 0
         depth = float(np.median(z[sel])) if sel.any() else np.nan
-        pts = vertex_cam[:, ::8, ::8][:, sel].T.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        pts = np.einsum("ij,kj->ik", vertex_cam[:, ::8, ::8][:, sel].T.astype(np.float64), T[:3, :3]) + T[:3, 3]
         keys = np.unique(self._voxel_keys(pts))
         self._append(T, xy[ok].astype(np.float32), xyz, desc, g, depth, keys, to_gray(image))
         self.add_ms.append((time.perf_counter() - t0) * 1e3)
@@ -191,7 +191,8 @@ class KeyframeDatabase:
             return fail("no keyframes yet")
         q = self.descriptor.describe(rotated_views(image, cfg.retrieval_rotations)).astype(np.float32)   # (R,D)
         db = self._gdesc[:F]
-        d2 = (np.einsum("ij,ij->i", db, db)[:, None] - 2 * db @ q.T + np.einsum("ij,ij->i", q, q)[None]).min(1)
+        d2 = (np.einsum("ij,ij->i", db, db)[:, None] - 2 * single_thread_product(db, q)
+              + np.einsum("ij,ij->i", q, q)[None]).min(1)
         n = min(cfg.retrieval_n, F)
         retrieved = np.argsort(d2, kind="stable")[:n]
         clusters = cluster_frames(retrieved, self._covis[:F, :F], cfg.covis_min_shared)
