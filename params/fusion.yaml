@@ -41,6 +41,7 @@ fusion_node:
     min_model_agreement: 0.5     # "lost" when fewer of the overlapping pixels agree in depth (default 0.5)
     min_photo_ncc: 0.2           # "lost" when the correlation of the frame's high-passed intensity with the model's is lower (default 0.2) ...
     photo_ncc_ratio: 0.5         # ... or lower than this x its median over the last 10 tracked frames (default 0.5)
+    min_sharpness_ratio: 0.5     # "lost" (image blurred) when the frame's high-passed contrast relative to the model's is below this x its median over the last 10 tracked frames (default 0.5)
     check_highpass: 0.008        # sigma of the local mean removed before that correlation, fraction of the image width (default 0.008)
     min_condition: 1.0e-6        # "lost" when the odometry system's smallest/largest eigenvalue ratio (rotations scaled by depth) is lower (default 1e-6)
     # --- relocalization against the keyframes of the map built so far ---

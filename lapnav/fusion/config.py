@@ -65,6 +65,10 @@ class FusionConfig:
                                          # sim 320x256: 0.87 at the true pose, 0.25 at 0.5 mm or 1 deg off, ~0 foreign)
     photo_ncc_ratio: float = 0.5         # ... or lower than this times the median of the last 10 tracked frames' (the
                                          # level at the true pose depends on texture, resolution and noise)
+    min_sharpness_ratio: float = 0.5     # lost ("image blurred") if the frame's high-passed contrast relative to the
+                                         # model's (same pixels) is below this times its median over the last 10
+                                         # tracked frames (sim: 0.64-0.70 sharp, 0.17 under a sigma-4 px blur): a blur
+                                         # burst's depth and texture are not fused
     check_highpass: float = 0.008        # sigma of the Gaussian local mean removed before that correlation, as a
                                          # fraction of the image width (2.6 px at 320, 5.1 px at 640)
     min_condition: float = 1e-6          # lost if the odometry's 6x6 system (rotations scaled by the median depth)

@@ -67,6 +67,7 @@ class TrackResult:
     model_agreement: float = float("nan")  # share of those whose depth agrees with the model
     photo_ncc: float = float("nan")        # normalised cross-correlation of intensity with the model's colour there
     condition: float = float("nan")        # smallest / largest eigenvalue of the odometry's (depth-scaled) system
+    sharpness: float = float("nan")        # high-passed contrast of the frame / of the model there (blur: << 1)
     relocalization: str = ""     # what relocalization said on this frame ("" when it did not run)
     reloc_ms: float = 0.0        # ms of relocalization (query) on this frame
     keyframe_ms: float = 0.0     # ms of adding a relocalization keyframe on this frame (0 when none was added)
@@ -78,6 +79,7 @@ class ModelCheck:
     overlap: float
     agreement: float
     ncc: float
+    sharpness: float = float("nan")    # std of the frame's high-passed intensity / the model's, over the same pixels
 
 
 class Fusion:
@@ -119,6 +121,7 @@ class Fusion:
         self._last_tracked_stamp: float | None = None
         self._dts: list[float] = []      # stamp gaps of the last tracked frames (s)
         self._nccs: list[float] = []     # model texture correlation of the last tracked frames
+        self._sharps: list[float] = []   # ... and their texture contrast relative to the model's
         self._gap_frames = 0             # lost or depth-less frames since the last tracked one
         self._lost_frames = 0
         self._state, self._reason = "initialising", ""
@@ -241,6 +244,9 @@ class Fusion:
         if np.isfinite(info.get("photo_ncc", float("nan"))):
             self._nccs.append(info["photo_ncc"])
             del self._nccs[:-10]
+        if np.isfinite(info.get("sharpness", float("nan"))):
+            self._sharps.append(info["sharpness"])
+            del self._sharps[:-10]
         self._T_map_prev = T_map_cur
         self._last_tracked_stamp = float(stamp)
         self._gap_frames = self._lost_frames = 0
@@ -295,12 +301,15 @@ class Fusion:
         cfg = self.cfg
         t = time.perf_counter()
         mc = self._model_check(levels, T_map_cam)
-        info.update(model_overlap=mc.overlap, model_agreement=mc.agreement, photo_ncc=mc.ncc,
+        info.update(model_overlap=mc.overlap, model_agreement=mc.agreement, photo_ncc=mc.ncc, sharpness=mc.sharpness,
                     check_ms=info.get("check_ms", 0.0) + (time.perf_counter() - t) * 1e3)
         if not mc.overlap >= cfg.min_model_overlap:
             return f"the frame sees too little of the model ({100 * mc.overlap:.0f}% of its pixels)"
         if not mc.agreement >= cfg.min_model_agreement:
             return f"depth disagrees with the model ({100 * mc.agreement:.0f}% of the overlap agrees)"
+        if self._sharps and mc.sharpness < cfg.min_sharpness_ratio * float(np.median(self._sharps)):
+            lim = cfg.min_sharpness_ratio * float(np.median(self._sharps))       # (nan: judged by the NCC below)
+            return f"image blurred (texture contrast {mc.sharpness:.2f} of the model's < {lim:.2f})"
         lim = cfg.min_photo_ncc
         if self._nccs:
             lim = max(lim, cfg.photo_ncc_ratio * float(np.median(self._nccs)))
@@ -386,8 +395,11 @@ class Fusion:
             x, y = hm[rr, cc].astype(np.float64), hf[rr, cc].astype(np.float64)
             x -= x.mean()
             y -= y.mean()
-            den = np.sqrt(np.einsum("i,i->", x, x) * np.einsum("i,i->", y, y))
+            xx, yy = np.einsum("i,i->", x, x), np.einsum("i,i->", y, y)
+            den = np.sqrt(xx * yy)
             ncc = float(np.einsum("i,i->", x, y) / den) if den > 0 else 0.0
+            sharp = float(np.sqrt(yy / xx)) if xx > 0 else float("nan")
+            return ModelCheck(n_cov / n_valid, n_ag / n_has, ncc, sharp)
         return ModelCheck(n_cov / n_valid, n_ag / n_has, ncc)
 
     def _model_prediction(self, T_map_cam: np.ndarray) -> list[tuple[torch.Tensor, torch.Tensor]]:
