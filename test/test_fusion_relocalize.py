@@ -117,6 +117,21 @@ def test_foreign_frame_is_never_fused(seq):
     assert err[:, 0].max() < 5e-4
 
 
+def test_blur_burst_is_lost_not_fused(seq):
+    g, frames = glitched(seq, "blur:18:3:4")
+    f = Fusion(FusionConfig(), seq.camera)
+    res, counts = [], []
+    for fr in frames:
+        res.append(f.process(fr.gt_depth.astype(np.float32), fr.left, fr.stamp))
+        counts.append(f.num_surfels)
+    for i in range(g.start, g.end):
+        assert res[i].state == "lost" and not res[i].fused and "blurred" in res[i].reason, res[i].status
+        assert counts[i] == counts[i - 1] and res[i].sharpness < 0.5 * res[g.start - 1].sharpness
+    assert all(r.tracked for r in res[g.end:]), [r.status for r in res[g.end:]]
+    err = pose_errors(frames, res)
+    assert err[:, 0].max() < 5e-4
+
+
 def test_lost_without_relocalization_resumes_against_the_last_good_frame(seq):
     g, frames = glitched(seq, "foreign:18:1")
     f, res = fuse(frames, seq.camera, FusionConfig(relocalize=False))
