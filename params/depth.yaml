@@ -5,6 +5,9 @@ depth_node:
     device: cpu                # torch device of learned backends: cpu, cuda, cuda:0 (default cpu)
     min_depth: 0.02            # m: nearest depth searched, sets the largest disparity f*B/min_depth (default 0.02)
     max_depth: 0.20            # m: farthest depth searched, sets the smallest disparity f*B/max_depth (default 0.20)
+    min_confidence: 0.5        # depth and disparity are NaN where the published confidence is below this; 0 = keep every answer; 0.5 drops every filled pixel and the inner depth-edge band (measured: README "Figures", bench_depth --flights) (default 0.5)
+    edge_jump: 2.0             # px: neighbouring disparities differing by more than this mark a depth edge (default 2.0)
+    edge_band: 8.0             # px: confidence scaled by min(1, distance to a depth edge / this), 0 = off (default 8.0)
     # --- sgbm backend ---
     sgbm_block_size: 5         # px: odd matching block size (default 5)
     sgbm_p1: 600               # OpenCV P1, penalty of a 1 px disparity step; 8*channels*block^2 (default 600)

@@ -67,8 +67,11 @@ def test_depth_of_slanted_planes(cam, estimator, normal, dist):
     assert res.depth.shape == (H, W) and res.depth.dtype == np.float32
     assert res.disparity.dtype == np.float32 and res.confidence.dtype == np.float32
     assert np.all((res.confidence >= 0) & (res.confidence <= 1))
+    assert np.isfinite(res.answered).mean() > 0.98                   # the backend's answer: filled, dense
     ok = np.isfinite(res.depth)
-    assert ok.mean() > 0.98                                          # filled, dense
+    assert ok.mean() > 0.93                     # published: the left band (out of the right view) left out
+    assert np.all(res.confidence[ok] >= DepthConfig().min_confidence)
+    assert np.all(res.confidence[~ok] < DepthConfig().min_confidence)
     err_mm = (res.depth[ok] - gt[ok]) * 1e3
     rmse = float(np.sqrt(np.mean(err_mm ** 2)))
     # SGBM's sub-pixel fit locks towards integers by up to ~0.3 px; 0.5 px at depth Z is Z^2/(f B) / 2
@@ -76,8 +79,8 @@ def test_depth_of_slanted_planes(cam, estimator, normal, dist):
     assert rmse < 0.5 * px_mm, (rmse, px_mm)
     assert np.median(np.abs(err_mm)) < 0.3 * px_mm
     gt_disp = cam.fx * cam.baseline / gt
-    assert np.mean(np.abs(res.disparity - gt_disp)) < 0.35
-    assert np.mean(np.abs(res.disparity - gt_disp) > 1) < 0.01
+    assert np.mean(np.abs(res.disparity - gt_disp)[ok]) < 0.35
+    assert np.mean(np.abs(res.disparity - gt_disp)[ok] > 1) < 0.01
     assert res.d_min == pytest.approx(cam.fx * B / 0.20) and res.d_max == pytest.approx(cam.fx * B / 0.02)
     assert res.ms > 0
 
@@ -97,9 +100,10 @@ def test_depth_edge_fill_takes_background(cam):
     res = DepthEstimator(DepthConfig()).compute(left, right, cam)
     occluded = np.zeros((H, W), bool)                               # background hidden from the right camera
     occluded[130:250, 200 - int(round(d_fg - cam.fx * B / 0.10)) + 3:197] = True
-    z = res.depth[occluded]
+    z = cam.fx * B / res.answered[occluded]
     assert np.isfinite(z).mean() > 0.99
     assert np.median(np.abs(z - 0.10)) < 0.004                      # background depth, not 50 mm
+    assert np.isnan(res.depth[occluded]).mean() > 0.95              # but filled: not published
     vis = ~occluded & np.isfinite(res.depth)
     vis[:, :int(cam.fx * B / 0.05) + 8] = False
     gt_disp = cam.fx * B / gt
@@ -223,8 +227,9 @@ def test_depth_on_simulated_laparoscope_frame():
     res = DepthEstimator(DepthConfig()).compute(fr.left, fr.right, cam)
     has_gt = np.isfinite(fr.gt_depth)
     gt_disp = cam.fx * cam.baseline / fr.gt_depth
-    err = np.abs(res.disparity - gt_disp)[has_gt]
-    assert np.isfinite(res.depth)[has_gt].mean() > 0.98
+    err = np.abs(res.answered - gt_disp)[has_gt]
+    assert np.isfinite(res.answered)[has_gt].mean() > 0.98
+    assert np.isfinite(res.depth)[has_gt].mean() > 0.92             # published (left band out)
     assert err.mean() < 0.35 and np.mean(err > 1) < 0.02
     conf = res.confidence[has_gt]
     sure = conf > 0.5
@@ -316,4 +321,5 @@ def test_compiled_depth_matches_reference(cam, extra):
     assert np.array_equal(np.isfinite(a.disparity), np.isfinite(b.disparity))
     assert np.allclose(a.disparity, b.disparity, rtol=1e-6, atol=1e-6, equal_nan=True)
     assert np.abs(a.confidence - b.confidence).max() < 1e-5
-    assert np.isnan(a.disparity).any() == (extra != {})
+    assert np.array_equal(np.isfinite(a.answered), np.isfinite(b.answered))
+    assert np.isnan(a.answered).any() == (extra != {})

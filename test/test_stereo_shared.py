@@ -55,8 +55,8 @@ def test_eval_depth_bag_cli(tmp_path, capsys):
     out = tmp_path / "d.json"
     assert main(["eval-depth", str(bag), "--json", str(out), "--quiet"]) == 0
     d = json.loads(out.read_text())["depth"]
-    assert d["frames"] == 2 and d["density"] > 0.98
-    assert d["abs_rel"] < 0.02 and d["rmse_mm"] < 4.0 and d["delta1"] > 0.99   # RMSE: a few gross left-border px
+    assert d["frames"] == 2 and d["density"] > 0.94               # the left band (out of the right view) left out
+    assert d["abs_rel"] < 0.02 and d["rmse_mm"] < 1.0 and d["delta1"] > 0.99   # its gross errors gone with it
 
 
 def test_eval_depth_bad_input(tmp_path, capsys):

@@ -33,6 +33,9 @@ class SimConfig:
     max_step_m: float = 0.0012       # m: largest camera translation between two frames (tracking at fps)
     max_step_deg: float = 1.2        # deg: largest camera rotation between two frames
     gt_spacing: float = 0.0005       # m: spacing of the ground-truth cloud samples on the surface
+    scene_from: str = ""             # keyframe folder (stereo pair + GT disparity): fly over its real texture and
+                                     # surface instead of the procedural tissue (lapnav.sim.keyframe); "" = procedural
+    scene_scale: float = 1.2         # keyframe scenes: the keyframe's disparity is read with baseline * this
 
     def __post_init__(self):
         self.gain_range = tuple(float(x) for x in self.gain_range)
@@ -60,6 +63,8 @@ class SimConfig:
             raise InputError(f"sim: noise_sigma must be within [0, 50] grey levels, got {self.noise_sigma}")
         if not 0 <= self.vignetting < 1 or self.specular < 0:
             raise InputError("sim: vignetting must be in [0, 1) and specular >= 0")
+        if not 0.1 <= self.scene_scale <= 10:
+            raise InputError(f"sim: scene_scale must be within [0.1, 10], got {self.scene_scale}")
         if not (self.max_step_m > 0 and self.max_step_deg > 0 and self.gt_spacing > 0):
             raise InputError("sim: max_step_m, max_step_deg and gt_spacing must be positive")
 

@@ -22,7 +22,8 @@ class SimSequence:
     frames: list[StereoFrame]       # with gt_pose (T_world_cam, left optical) and gt_depth (m, NaN none)
     gt_points: np.ndarray           # (N,3) float32 world points of the tissue seen by the flight (cfg.gt_spacing apart)
     config: SimConfig
-    scene: TissueScene | None = None   # the surface itself (render_frame(scene, camera, T, config) renders any pose)
+    scene: TissueScene | None = None   # the surface itself (render_frame(scene, camera, T, config) renders any pose;
+                                       # a lapnav.sim.keyframe.KeyframeScene with config.scene_from)
     poses: np.ndarray | None = None    # (frames, 4, 4) T_world_cam, the same as the frames' gt_pose
 
 
@@ -54,18 +55,33 @@ def seen_mask_points(scene: TissueScene, camera: StereoCamera, poses: np.ndarray
 
 def iter_frames(cfg: SimConfig, scene: TissueScene | None = None, camera: StereoCamera | None = None,
                 poses: np.ndarray | None = None) -> Iterator[StereoFrame]:
-    """Render the sequence frame by frame (memory stays one frame; ``simulate`` keeps them all)."""
-    scene = make_scene(cfg.seed) if scene is None else scene
+    """Render the sequence frame by frame (memory stays one frame; ``simulate`` keeps them all). With
+    ``cfg.scene_from`` the scene is that keyframe's (lapnav.sim.keyframe)."""
+    if cfg.scene_from:
+        from . import keyframe as kf
+        scene = kf.make_keyframe_scene(cfg) if scene is None else scene
+        poses = kf.trajectory(scene, cfg) if poses is None else poses
+        draw = kf.render_frame
+    else:
+        scene = make_scene(cfg.seed) if scene is None else scene
+        poses = trajectory(cfg) if poses is None else poses
+        draw = render_frame
     camera = make_camera(cfg) if camera is None else camera
-    poses = trajectory(cfg) if poses is None else poses
     for i, T in enumerate(poses):
-        left, right, depth = render_frame(scene, camera, T, cfg, i)
+        left, right, depth = draw(scene, camera, T, cfg, i)
         yield StereoFrame(stamp=cfg.start_time + i / cfg.fps, left=left, right=right, gt_pose=T.copy(),
                           gt_depth=depth, index=i)
 
 
 def prepare(cfg: SimConfig) -> tuple[TissueScene, StereoCamera, np.ndarray, np.ndarray]:
-    """(scene, camera, poses, gt_points) of a configuration, before any frame is rendered."""
+    """(scene, camera, poses, gt_points) of a configuration, before any frame is rendered (``cfg.scene_from``:
+    a ``KeyframeScene`` and the mesh vertices the flight sees)."""
+    if cfg.scene_from:
+        from . import keyframe as kf
+        scene = kf.make_keyframe_scene(cfg)
+        camera = make_camera(cfg)
+        poses = kf.trajectory(scene, cfg)
+        return scene, camera, poses, kf.seen_points(scene, camera, poses)
     scene = make_scene(cfg.seed)
     camera = make_camera(cfg)
     poses = trajectory(cfg)

@@ -10,6 +10,12 @@ class DepthConfig:
     device: str = "cpu"              # torch device for learned backends ("cpu", "cuda", "cuda:0")
     min_depth: float = 0.02          # m: nearest depth searched (sets the largest disparity, f*B/min_depth)
     max_depth: float = 0.20          # m: farthest depth searched (sets the smallest disparity)
+    # --- published confidence and depth (lapnav.stereo.confidence) ---
+    min_confidence: float = 0.5      # depth (and disparity) is left out (NaN) where the confidence is below this
+                                     # (0 = publish every answer); 0.5 leaves out every filled pixel and the inner
+                                     # depth-edge band (measured: bench/bench_depth.py --flights, README)
+    edge_jump: float = 2.0           # px: neighbouring disparities differing by more than this mark a depth edge
+    edge_band: float = 8.0           # px: confidence scaled by min(1, distance to a depth edge / this) (0 = off)
     # --- sgbm ---
     sgbm_block_size: int = 5
     sgbm_p1: int = 600               # per-channel-independent smoothness penalties (OpenCV P1, P2)
@@ -41,6 +47,10 @@ class DepthConfig:
     hsm_input_scale: float = 1.0     # images resized by this before the network (disparity rescaled back)
 
     def __post_init__(self):
+        if not 0 <= self.min_confidence <= 1:
+            raise ValueError(f"min_confidence must lie in [0, 1], got {self.min_confidence}")
+        if self.edge_jump <= 0 or self.edge_band < 0:
+            raise ValueError(f"need edge_jump > 0 and edge_band >= 0, got {self.edge_jump}, {self.edge_band}")
         if not 0 < self.min_depth < self.max_depth:
             raise ValueError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
         if self.sgbm_mode not in SGBM_MODES:

@@ -3,6 +3,11 @@
 The disparity search range comes from the camera: d = f·B / Z + (cx_left - cx_right) for depths Z in
 [cfg.min_depth, cfg.max_depth] (the cx term is 0 for the usual CALIB_ZERO_DISPARITY rectification; it is
 Middlebury's ``doffs`` with the sign flipped).  Depth is metres, float32, NaN where there is no disparity.
+
+``DepthEstimator.compute`` publishes the backend's confidence with the depth-edge band of
+lapnav.stereo.confidence (``DepthResult.confidence``, float32 in [0, 1]) and leaves out (NaN in both disparity
+and depth) every pixel whose confidence is below ``DepthConfig.min_confidence``; ``DepthResult.answered`` keeps
+the backend's full answer (before that cut) for evaluation.
 """
 from __future__ import annotations
 
@@ -14,17 +19,19 @@ import numpy as np
 from ..camera import StereoCamera
 from ..errors import InputError
 from .backends import DisparityBackend, get_backend
+from .confidence import published_confidence
 from .config import DepthConfig
 
 
 @dataclass
 class DepthResult:
-    disparity: np.ndarray    # (H, W) float32 px, NaN invalid
-    confidence: np.ndarray   # (H, W) float32 in [0, 1]
-    depth: np.ndarray        # (H, W) float32 metres, NaN invalid
+    disparity: np.ndarray    # (H, W) float32 px, NaN invalid or below cfg.min_confidence
+    confidence: np.ndarray   # (H, W) float32 in [0, 1] (backend confidence x depth-edge band; 0 = no answer)
+    depth: np.ndarray        # (H, W) float32 metres, NaN where disparity is NaN
     d_min: float             # px: disparity range searched
     d_max: float
     ms: float                # wall time of compute(), milliseconds
+    answered: np.ndarray | None = None   # (H, W) float32 px: the backend's disparity before the confidence cut
 
 
 def principal_offset(camera: StereoCamera) -> float:
@@ -88,7 +95,11 @@ class DepthEstimator:
         check_pair(left_rect, right_rect, camera)
         d_min, d_max = self.disparity_range(camera)
         disp, conf = self.backend.disparity(left_rect, right_rect, d_min, d_max)
-        disp = np.asarray(disp, np.float32)
+        answered = np.asarray(disp, np.float32)
+        c = self.cfg
+        conf = published_confidence(answered, conf, c.edge_jump, c.edge_band)
+        disp = answered
+        if c.min_confidence > 0:
+            disp = np.where(conf >= np.float32(c.min_confidence), answered, np.float32(np.nan))
         depth = disparity_to_depth(camera, disp)
-        return DepthResult(disp, np.asarray(conf, np.float32), depth, d_min, d_max,
-                           (time.perf_counter() - t0) * 1e3)
+        return DepthResult(disp, conf, depth, d_min, d_max, (time.perf_counter() - t0) * 1e3, answered)
