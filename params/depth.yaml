@@ -5,7 +5,7 @@ depth_node:
     device: cpu                # torch device of learned backends: cpu, cuda, cuda:0 (default cpu)
     min_depth: 0.02            # m: nearest depth searched, sets the largest disparity f*B/min_depth (default 0.02)
     max_depth: 0.20            # m: farthest depth searched, sets the smallest disparity f*B/max_depth (default 0.20)
-    min_confidence: 0.5        # depth and disparity are NaN where the published confidence is below this; 0 = keep every answer; 0.5 drops every filled pixel and the inner depth-edge band (measured: README "Figures", bench_depth --flights) (default 0.5)
+    min_confidence: 0.6        # depth and disparity are NaN where the published confidence is below this; 0 = keep every answer; 0.6 drops every filled pixel, the inner depth-edge band and most of the left band (measured: README "Figures", bench_depth --flights) (default 0.6)
     edge_jump: 2.0             # px: neighbouring disparities differing by more than this mark a depth edge (default 2.0)
     edge_band: 8.0             # px: confidence scaled by min(1, distance to a depth edge / this), 0 = off (default 8.0)
     # --- sgbm backend ---
@@ -23,6 +23,9 @@ depth_node:
     sgbm_max_width: 0          # px: wider images are matched downscaled to this width (0 = never) (default 0)
     sgbm_smooth_range: 2.0     # px: range sigma of the bilateral (5x5) smoothing of the final disparity, 0 = off (default 2.0)
     sgbm_compiled: true        # checks, confidence and row fill as compiled (numba) loops; false = NumPy reference, same results to rounding (default true)
+    sgbm_debias: true          # remove SGBM's sub-pixel "pixel locking" bias, calibrated per frame by a sampled Lucas-Kanade pass (lapnav.stereo.subpixel) (default true)
+    debias_step: 5             # px: Lucas-Kanade samples on every this-th row and column (default 5)
+    debias_window: 7           # px: odd side of their matching window (default 7)
     fill_max_jump: 1.0         # px: border difference above which a hole is a depth edge and takes the far side (default 1.0)
     fill_max_hole: 0           # px: pixels farther than this from an answer stay NaN, 0 = fill all (default 0)
     fill_confidence: 0.5       # confidence of a filled pixel next to an answered one, in [0, 1] (default 0.5)

@@ -232,7 +232,8 @@ def test_depth_on_simulated_laparoscope_frame():
     assert np.isfinite(res.depth)[has_gt].mean() > 0.92             # published (left band out)
     assert err.mean() < 0.35 and np.mean(err > 1) < 0.02
     conf = res.confidence[has_gt]
-    sure = conf > 0.5
+    sure = conf >= DepthConfig().min_confidence
+    assert np.array_equal(sure, np.isfinite(res.depth[has_gt]))      # published = confident
     assert sure.mean() > 0.85
     assert np.mean(err[sure] > 1) < 0.5 * np.mean(err > 1) + 1e-4
     e_mm = (res.depth - fr.gt_depth)[has_gt][sure] * 1e3

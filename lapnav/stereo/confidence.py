@@ -9,10 +9,12 @@ uniqueness / left-right checks nor the local disparity spread flags them all. A 
 neighbouring disparities differ by more than ``edge_jump`` px; the confidence is scaled by
 min(1, distance to the nearest edge pixel / ``edge_band`` px).
 
-Threshold (``DepthConfig.min_confidence``), measured with ``bench/bench_depth.py --flights`` on the four
-real-texture flights and the procedural simulator (see README "Figures"): at 0.5 every filled pixel is left
-out (a filled pixel's confidence is at most ``fill_confidence`` = 0.5 · exp(-1 / 8)), and so is the inner
-edge band.
+Threshold (``DepthConfig.min_confidence``, 0.6), measured with ``bench/bench_depth.py --flights`` on the four
+real-texture flights and four procedural ones (README "Figures"): the published depth's RMSE over the ground
+truth falls from 0.5 to 0.6 and is flat above, at a density of 0.95-0.99 of the ground-truth pixels. At 0.6
+every filled pixel is left out (a filled pixel's confidence is at most ``fill_confidence`` = 0.5), so are
+the inner 5 px of the depth-edge band and the left part of the left border band (x < 0.6 x the typical
+disparity: mostly out of the right view).
 """
 from __future__ import annotations
 

@@ -11,9 +11,9 @@ class DepthConfig:
     min_depth: float = 0.02          # m: nearest depth searched (sets the largest disparity, f*B/min_depth)
     max_depth: float = 0.20          # m: farthest depth searched (sets the smallest disparity)
     # --- published confidence and depth (lapnav.stereo.confidence) ---
-    min_confidence: float = 0.5      # depth (and disparity) is left out (NaN) where the confidence is below this
-                                     # (0 = publish every answer); 0.5 leaves out every filled pixel and the inner
-                                     # depth-edge band (measured: bench/bench_depth.py --flights, README)
+    min_confidence: float = 0.6      # depth (and disparity) is left out (NaN) where the confidence is below this
+                                     # (0 = publish every answer); 0.6 leaves out every filled pixel, the inner
+                                     # depth-edge band and most of the left band (measured: bench_depth --flights, README)
     edge_jump: float = 2.0           # px: neighbouring disparities differing by more than this mark a depth edge
     edge_band: float = 8.0           # px: confidence scaled by min(1, distance to a depth edge / this) (0 = off)
     # --- sgbm ---
@@ -34,6 +34,10 @@ class DepthConfig:
                                      # disparity, which evens out SGBM's sub-pixel staircase (0 = off)
     sgbm_compiled: bool = True       # post-processing (answer checks, confidence, row fill) as compiled (numba)
                                      # loops; False = the NumPy/OpenCV reference, same results to float rounding
+    sgbm_debias: bool = True         # remove SGBM's sub-pixel "pixel locking" bias, calibrated on each frame by a
+                                     # sampled Lucas-Kanade pass (lapnav.stereo.subpixel)
+    debias_step: int = 5             # px: the Lucas-Kanade samples lie on every this-th row and column
+    debias_window: int = 7           # px: odd side of their matching window
     fill_max_jump: float = 1.0       # px: a hole between two sides that differ by more than this is a depth edge
                                      # and takes the farther (smaller-disparity) side; otherwise it is interpolated
     fill_max_hole: int = 0           # px: holes whose nearest answer is farther than this stay NaN (0 = fill all)
@@ -47,6 +51,8 @@ class DepthConfig:
     hsm_input_scale: float = 1.0     # images resized by this before the network (disparity rescaled back)
 
     def __post_init__(self):
+        if self.debias_step < 1 or self.debias_window < 3 or self.debias_window % 2 == 0:
+            raise ValueError("need debias_step >= 1 and an odd debias_window >= 3")
         if not 0 <= self.min_confidence <= 1:
             raise ValueError(f"min_confidence must lie in [0, 1], got {self.min_confidence}")
         if self.edge_jump <= 0 or self.edge_band < 0:

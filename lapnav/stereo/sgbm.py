@@ -10,6 +10,8 @@ Steps (each measured in bench/README-style EPE tables of the report; see ``lapna
 3. SGBM (3-way by default) on the colour images with OpenCV's left-right check, uniqueness test, sub-pixel
    (1/16 px) parabola fit and speckle filter;
 4. optional downscale for wide images (``sgbm_max_width``): matched small, disparity scaled back;
+4b. the sub-pixel "pixel locking" bias of the parabola fit removed with a bias curve calibrated on the frame
+   itself by a sampled Lucas-Kanade pass (lapnav.stereo.subpixel, ``sgbm_debias``);
 5. holes filled edge-aware (lapnav.stereo.filling: interpolation along rows inside smooth surfaces,
    background side at depth edges);
 6. an edge-preserving bilateral smoothing (range sigma ``sgbm_smooth_range`` px) of the disparity.
@@ -57,6 +59,7 @@ import numpy as np
 from ..errors import InputError
 from .config import DepthConfig
 from .filling import fill_holes
+from .subpixel import debias
 
 _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
           "hh": cv2.STEREO_SGBM_MODE_HH, "hh4": cv2.STEREO_SGBM_MODE_HH4}
@@ -243,7 +246,11 @@ class SgbmBackend:
         return d, conf
 
     def disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float):
-        return self.refine(self.matched_disparity(left_rect, right_rect, d_min, d_max))
+        d = self.matched_disparity(left_rect, right_rect, d_min, d_max)
+        c = self.cfg
+        if c.sgbm_debias:
+            d, _ = debias(left_rect, right_rect, d, c.debias_step, c.debias_window, compiled=c.sgbm_compiled)
+        return self.refine(d)
 
 
 def smooth_disparity(d: np.ndarray, range_px: float, stand_in: np.ndarray | None = None) -> np.ndarray:

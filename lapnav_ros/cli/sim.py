@@ -2,7 +2,9 @@
 paper's motions) with exact ground truth (poses, depth, surface cloud) into a contract input bag (CONTRACT §1).
 
 The scene depends only on --seed; sequences of one seed with different --motion share the world frame, so a
-map of one can be queried with another. Photometric options (--gain-range, --gamma-range, --blur-max) make
+map of one can be queried with another. ``--scene-from KEYFRAME_DIR`` flies the same motions over the real
+texture and ground-truth surface of a stereo keyframe (lapnav.sim.keyframe); views beyond what the keyframe
+saw are black and carry no ground-truth depth. Photometric options (--gain-range, --gamma-range, --blur-max) make
 localization queries under changed illumination."""
 from __future__ import annotations
 
@@ -41,6 +43,13 @@ def add_arguments(p) -> None:
     p.add_argument("--noise", type=float, default=d.noise_sigma, metavar="SIGMA",
                    help=f"sensor noise std in grey levels (default {d.noise_sigma})")
     p.add_argument("--specular", type=float, default=d.specular, help="specular strength (0 = matte, default 1)")
+    p.add_argument("--scene-from", default="", metavar="KEYFRAME_DIR",
+                   help="fly over the real texture and surface of a rectified stereo keyframe with ground-truth "
+                        "disparity (a pair folder: left.png, right.png, disparity.tiff, or Middlebury im0/im1/"
+                        "disp0GT.pfm) instead of the procedural tissue; views beyond its coverage are black and "
+                        "have no ground truth")
+    p.add_argument("--scene-scale", type=float, default=d.scene_scale,
+                   help=f"keyframe scenes: the keyframe's disparity is read with baseline x this (default {d.scene_scale})")
     p.add_argument("--compress", action="store_true",
                    help="zstd-compress the MCAP chunks (smaller bag, still ros2 bag / rosbags readable)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT_BAG if it is an existing bag")
@@ -50,7 +59,8 @@ def config_from_args(args) -> SimConfig:
     return SimConfig(width=args.width, height=args.height, frames=args.frames, motion=args.motion, seed=args.seed,
                      fps=args.fps, baseline=args.baseline, noise_sigma=args.noise,
                      gain_range=tuple(args.gain_range), gamma_range=tuple(args.gamma_range),
-                     blur_sigma_max=args.blur_max, photometric=args.photometric, specular=args.specular)
+                     blur_sigma_max=args.blur_max, photometric=args.photometric, specular=args.specular,
+                     scene_from=args.scene_from, scene_scale=args.scene_scale)
 
 
 def _check_output(path: Path, overwrite: bool) -> None:
@@ -68,12 +78,12 @@ def run(args) -> int:
     out = Path(args.output)
     cfg = config_from_args(args)
     _check_output(out, args.overwrite)
+    t0 = time.monotonic()
+    scene, camera, poses, gt = prepare(cfg)          # a bad --scene-from fails here, before OUT_BAG is touched
     if out.exists():
         shutil.rmtree(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     from lapnav_ros.sequence import write_sequence_bag
-    t0 = time.monotonic()
-    scene, camera, poses, gt = prepare(cfg)
     tty = sys.stderr.isatty()
 
     def progress(i: int) -> None:
@@ -93,7 +103,8 @@ def run(args) -> int:
         if tmpdir:
             shutil.rmtree(tmpdir, ignore_errors=True)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
-    print(f"lapnav sim: wrote {out} ({n} frames {cfg.width}x{cfg.height}, motion {cfg.motion}, seed {cfg.seed}, "
+    what = f"scene from {cfg.scene_from}" if cfg.scene_from else f"seed {cfg.seed}"
+    print(f"lapnav sim: wrote {out} ({n} frames {cfg.width}x{cfg.height}, motion {cfg.motion}, {what}, "
           f"{len(gt)} ground-truth points, {size / 1e6:.1f} MB)")
     return 0
 

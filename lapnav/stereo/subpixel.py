@@ -1,0 +1,215 @@
+"""Sub-pixel de-biasing of a semi-global matcher's disparity ("pixel locking"), calibrated on each frame itself.
+
+OpenCV's SGBM fits a parabola to the aggregated cost around the best integer disparity. Aggregation adds the
+penalty P1 to both neighbours of a disparity, so the cost curve is V-shaped and the parabola pulls the answer
+towards the integer: the error is a function of the answer's fractional part (on the procedural simulator
+-0.09 px for fractions 0.06-0.3, +0.2 px for 0.7-0.95; most answers land within 1/16 px of an integer), i.e. a
+systematic error that no spatial smoothing removes, ~0.1 px of SGBM's ~0.18 px RMS there.
+
+A gradient-based (Lucas-Kanade) estimate has no such lock: it moves the disparity continuously until the
+zero-mean grey windows (``window`` x ``window``) of the two views agree (Catmull-Rom interpolation of the right
+row, ``iterations`` Gauss-Newton steps from the matcher's answer). It is noisy per pixel, so it is not used per
+pixel: on a sample of the answered pixels (every ``step``-th row and column, textured enough, converged within
+1 px) the median of (SGBM - LK) per bin of the SGBM fraction (``bins`` bins over [0, 1)) is the frame's bias
+curve, and every answer is corrected by the curve at its fraction (periodic linear interpolation between bin
+centres; a bin with fewer than ``MIN_PER_BIN`` samples has no correction). Nothing is taken from ground truth.
+
+``compiled``: the sampled Lucas-Kanade pass as one numba loop; False: the NumPy reference (same values to
+float rounding).
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numba
+import numpy as np
+
+MIN_PER_BIN = 30          # samples a bin needs for its bias to be used
+MIN_TEXTURE = 4.0         # grey levels^2 per pixel: mean squared zero-mean gradient a window needs
+MAX_STEP = 0.5            # px: a Gauss-Newton step is clipped to this
+
+
+def grey(im: np.ndarray) -> np.ndarray:
+    return (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im).astype(np.float32)
+
+
+@numba.njit(cache=True, nogil=True)
+def _lk_samples(L, R, d, step, r, iterations, min_texture, max_step, out_d, out_lk):
+    """Lucas-Kanade disparities at every ``step``-th pixel (rows and columns from ``r``); writes the matcher's
+    answer and the LK estimate of each usable sample, returns their number. One window row of the right image
+    is interpolated at 2r+3 points sharing one fraction (Catmull-Rom weights computed once per step); the
+    gradient at a window pixel is the central difference of its interpolated neighbours."""
+    h, w = d.shape
+    n = (2 * r + 1) * (2 * r + 1)
+    m = 2 * r + 3
+    rw = np.empty((2 * r + 1, m), np.float64)
+    k = 0
+    for y in range(r, h - r, step):
+        for x in range(r, w - r, step):
+            d0 = d[y, x]
+            if not (d0 - d0 == 0.0):
+                continue
+            dd = np.float64(d0)
+            ok = True
+            for _ in range(iterations):
+                xf = x - r - 1 - dd                 # the first interpolated point of each window row
+                x0 = math.floor(xf)
+                if x0 < 1 or x0 + m + 1 > w - 1:
+                    ok = False
+                    break
+                t = xf - x0
+                c0 = 0.5 * t * (-1.0 + t * (2.0 - t))
+                c1 = 1.0 + 0.5 * t * t * (-5.0 + 3.0 * t)
+                c2 = 0.5 * t * (1.0 + t * (4.0 - 3.0 * t))
+                c3 = 0.5 * t * t * (t - 1.0)
+                m_l = 0.0
+                m_r = 0.0
+                m_g = 0.0
+                for j in range(2 * r + 1):
+                    row = R[y - r + j]
+                    for i in range(m):
+                        b = x0 + i
+                        rw[j, i] = c0 * row[b - 1] + c1 * row[b] + c2 * row[b + 1] + c3 * row[b + 2]
+                    for i in range(1, m - 1):
+                        m_l += L[y - r + j, x - r - 1 + i]
+                        m_r += rw[j, i]
+                        m_g += 0.5 * (rw[j, i + 1] - rw[j, i - 1])
+                m_l /= n
+                m_r /= n
+                m_g /= n
+                sge = 0.0
+                sgg = 0.0
+                for j in range(2 * r + 1):
+                    for i in range(1, m - 1):
+                        g = 0.5 * (rw[j, i + 1] - rw[j, i - 1]) - m_g
+                        e = (L[y - r + j, x - r - 1 + i] - m_l) - (rw[j, i] - m_r)
+                        sge += g * e
+                        sgg += g * g
+                if sgg < min_texture * n:
+                    ok = False
+                    break
+                # I_L(x) = I_R(x - d): e(d + s) ~ e(d) + g s  ->  s = -sum(g e) / sum(g g)
+                s = -sge / sgg
+                s = min(max(s, -max_step), max_step)
+                dd += s
+            if ok and abs(dd - d0) < 1.0:
+                out_d[k] = d0
+                out_lk[k] = dd
+                k += 1
+    return k
+
+
+def _cubic_np(rows: np.ndarray, xf: np.ndarray) -> np.ndarray:
+    """NumPy twin of ``_cubic``: rows (n, W) gathered per sample, xf (n, m)."""
+    x0 = np.floor(xf)
+    bad = (x0 < 1) | (x0 > rows.shape[1] - 3)
+    xi = np.clip(x0, 1, rows.shape[1] - 3).astype(np.int64)
+    t = xf - x0
+    take = lambda o: np.take_along_axis(rows, xi + o, axis=1)  # noqa: E731
+    p0, p1, p2, p3 = take(-1), take(0), take(1), take(2)
+    v = p1 + 0.5 * t * (p2 - p0 + t * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + t * (3.0 * (p1 - p2) + p3 - p0)))
+    return np.where(bad, np.nan, v)
+
+
+def lk_samples_reference(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP):
+    """NumPy reference of the sampled Lucas-Kanade pass: (matcher answers, LK estimates) of the usable samples."""
+    h, w = d.shape
+    ys, xs = np.meshgrid(np.arange(r, h - r, step), np.arange(r, w - r, step), indexing="ij")
+    ys, xs = ys.ravel(), xs.ravel()
+    d0 = d[ys, xs].astype(np.float64)
+    keep = np.isfinite(d0)
+    ys, xs, d0 = ys[keep], xs[keep], d0[keep]
+    off = np.arange(-r, r + 1)
+    jj, uu = np.meshgrid(off, off, indexing="ij")
+    jj, uu = jj.ravel(), uu.ravel()
+    n = len(jj)
+    Lw = L[ys[:, None] + jj[None], xs[:, None] + uu[None]].astype(np.float64)
+    m_l = Lw.mean(axis=1, keepdims=True)
+    dd = d0.copy()
+    ok = np.ones(len(d0), bool)
+    Rf = R.astype(np.float64)
+    for _ in range(iterations):
+        xf = xs[:, None] + uu[None] - dd[:, None]
+        out = np.empty_like(xf)
+        gout = np.empty_like(xf)
+        for jrow in range(-r, r + 1):             # rows of the window: one gather of right rows each
+            sel = jj == jrow
+            rows = Rf[ys + jrow]
+            a = _cubic_np(rows, xf[:, sel])
+            b = _cubic_np(rows, xf[:, sel] + 1.0)
+            c = _cubic_np(rows, xf[:, sel] - 1.0)
+            out[:, sel] = a
+            gout[:, sel] = 0.5 * (b - c)
+        ok &= np.all(np.isfinite(out) & np.isfinite(gout), axis=1)
+        g = gout - gout.mean(axis=1, keepdims=True)
+        e = (Lw - m_l) - (out - out.mean(axis=1, keepdims=True))
+        sgg = (g * g).sum(axis=1)
+        sge = (g * e).sum(axis=1)
+        ok &= sgg >= min_texture * n
+        s = np.clip(-sge / np.where(ok, sgg, 1.0), -max_step, max_step)
+        dd = np.where(ok, dd + s, dd)
+    ok &= np.abs(dd - d0) < 1.0
+    return d0[ok].astype(np.float32), dd[ok]
+
+
+def bias_curve(answers: np.ndarray, lk: np.ndarray, bins: int) -> np.ndarray:
+    """(bins,) median of (answer - LK) per bin of the answer's fractional part (0 where a bin is thin)."""
+    frac = np.mod(answers.astype(np.float64), 1.0)
+    idx = np.minimum((frac * bins).astype(np.int64), bins - 1)
+    diff = answers.astype(np.float64) - lk
+    out = np.zeros(bins)
+    for k in range(bins):
+        v = diff[idx == k]
+        if len(v) >= MIN_PER_BIN:
+            out[k] = float(np.median(v))
+    return out
+
+
+def correct(d: np.ndarray, curve: np.ndarray, compiled: bool = True) -> np.ndarray:
+    """d - curve(frac(d)), the curve interpolated linearly between bin centres, periodically (``compiled``:
+    one numba pass; False: NumPy)."""
+    bins = len(curve)
+    ext = np.r_[curve[-1], curve, curve[0]].astype(np.float64)      # values at bin centres -0.5 .. bins + 0.5
+    if compiled:
+        out = np.empty(d.shape, np.float32)
+        _correct(np.ascontiguousarray(d, dtype=np.float32).reshape(-1), ext, out.reshape(-1))
+        return out
+    c = (np.arange(bins) + 0.5) / bins
+    xp = np.r_[c[-1] - 1.0, c, c[0] + 1.0]
+    ok = np.isfinite(d)
+    frac = np.mod(np.where(ok, d, 0.0), 1.0)
+    return np.where(ok, d - np.interp(frac, xp, ext).astype(np.float32), np.float32(np.nan)).astype(np.float32)
+
+
+@numba.njit(cache=True, nogil=True)
+def _correct(d, ext, out):
+    bins = ext.shape[0] - 2
+    for i in range(d.shape[0]):
+        v = d[i]
+        if not (v - v == 0.0):
+            out[i] = np.nan
+            continue
+        f = np.float64(v) - math.floor(np.float64(v))
+        q = f * bins + 0.5                   # position among ext's points (ext[k] sits at q = k)
+        k = min(int(math.floor(q)), bins)
+        a = q - k
+        out[i] = np.float32(v - ((1.0 - a) * ext[k] + a * ext[k + 1]))
+
+
+def debias(left: np.ndarray, right: np.ndarray, d: np.ndarray, step: int = 5, window: int = 7,
+           iterations: int = 2, bins: int = 16, compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(corrected disparity, bias curve) of a disparity map ``d`` (px, NaN none) of the rectified pair."""
+    L, R = grey(left), grey(right)
+    r = window // 2
+    d = np.ascontiguousarray(d, dtype=np.float32)
+    if compiled:
+        cap = ((d.shape[0] // step) + 1) * ((d.shape[1] // step) + 1)
+        a = np.empty(cap, np.float32)
+        b = np.empty(cap, np.float64)
+        k = _lk_samples(L, R, d, step, r, iterations, MIN_TEXTURE, MAX_STEP, a, b)
+        a, b = a[:k], b[:k]
+    else:
+        a, b = lk_samples_reference(L, R, d, step, r, iterations)
+    curve = bias_curve(a, b, bins)
+    return correct(d, curve, compiled), curve
