@@ -1,0 +1,88 @@
+"""Published confidence (depth-edge band, threshold), and the sub-pixel de-biasing of SGBM, on synthetic pairs
+of exactly known disparity."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lapnav.camera import StereoCamera
+from lapnav.stereo.confidence import edge_factor, published_confidence
+from lapnav.stereo.config import DepthConfig
+from lapnav.stereo.depth import DepthEstimator
+from lapnav.stereo.evaluation import plain_sgbm_config
+from lapnav.stereo.subpixel import bias_curve, correct, debias, grey, lk_samples_reference, _lk_samples
+from test_stereo_depth import B, F, H, W, _texture, render_plane
+
+
+@pytest.fixture(scope="module")
+def cam():
+    return StereoCamera.rectified(W, H, F, F, W / 2, H / 2, B)
+
+
+def test_edge_factor_is_the_distance_to_a_depth_edge():
+    d = np.full((20, 60), 10.0, np.float32)
+    d[:, 30:] = 20.0                                    # an edge between columns 29 and 30
+    d[:, 45:] += np.linspace(0, 1, 15, dtype=np.float32)[None]    # a smooth ramp is no edge
+    f = edge_factor(d, jump=2.0, band=8.0)
+    assert np.all(f[:, 29] == 0) and np.all(f[:, 30] == 0)
+    assert f[5, 25] == pytest.approx(4 / 8, abs=0.05) and f[5, 34] == pytest.approx(4 / 8, abs=0.05)
+    assert np.all(f[:, :21] == 1) and np.all(f[:, 39:] == 1)
+    d[3, 10] = np.nan                                   # a hole is no edge
+    assert edge_factor(d, 2.0, 8.0)[3, 5] == 1
+    assert np.all(edge_factor(d, 2.0, 0.0) == 1)
+    c = published_confidence(d, np.full(d.shape, 0.9, np.float32), 2.0, 8.0)
+    assert c[3, 10] == 0 and c[5, 5] == pytest.approx(0.9) and c[5, 29] == 0 and c.dtype == np.float32
+
+
+def test_published_depth_is_the_confident_part(cam):
+    left, right, gt = render_plane(cam, (0.3, 0.1, 1), 0.07, _texture(21))
+    res = DepthEstimator(DepthConfig()).compute(left, right, cam)
+    ok = np.isfinite(res.depth)
+    assert np.array_equal(ok, np.isfinite(res.disparity))
+    assert np.array_equal(ok, res.confidence >= DepthConfig().min_confidence)
+    assert np.all((res.confidence >= 0) & (res.confidence <= 1))
+    assert np.isfinite(res.answered).mean() > 0.98 and 0.9 < ok.mean() < np.isfinite(res.answered).mean()
+    off = DepthEstimator(DepthConfig(min_confidence=0.0)).compute(left, right, cam)
+    assert np.isfinite(off.depth).mean() == pytest.approx(np.isfinite(res.answered).mean())
+    gd = cam.fx * B / gt
+    err_pub = np.abs(res.disparity - gd)[ok]
+    err_out = np.abs(res.answered - gd)[~ok & np.isfinite(res.answered)]
+    assert err_out.mean() > 2 * err_pub.mean()          # what is left out is the bad part
+
+
+def test_debias_compiled_matches_reference(cam):
+    left, right, _ = render_plane(cam, (0.2, -0.1, 1), 0.08, _texture(22))
+    d = DepthEstimator(plain_sgbm_config()).compute(left, right, cam).disparity
+    L, R = grey(left), grey(right)
+    cap = (H // 3 + 1) * (W // 3 + 1)
+    a, b = np.empty(cap, np.float32), np.empty(cap)
+    k = _lk_samples(L, R, d, 3, 3, 2, 4.0, 0.5, a, b)
+    ar, br = lk_samples_reference(L, R, d, 3, 3, 2, 4.0, 0.5)
+    assert k == len(ar) > 1000
+    assert np.array_equal(a[:k], ar) and np.allclose(b[:k], br, atol=1e-9)
+    c = bias_curve(ar, br, 16)
+    assert np.allclose(correct(d, c), correct(d, c, compiled=False), atol=1e-5, equal_nan=True)
+    d1, c1 = debias(left, right, d)
+    d2, c2 = debias(left, right, d, compiled=False)
+    assert np.allclose(c1, c2, atol=1e-9) and np.allclose(d1, d2, atol=1e-5, equal_nan=True)
+
+
+@pytest.mark.parametrize("normal,dist", [((0.35, -0.2, 1), 0.06), ((-0.5, 0.1, 1), 0.09), ((0.1, 0.6, 1), 0.07)])
+def test_debias_removes_pixel_locking(cam, normal, dist):
+    """Slanted planes sweep every sub-pixel fraction: plain SGBM locks to integers; the de-biased answer has
+    a clearly smaller disparity error, with no ground truth used."""
+    left, right, gt = render_plane(cam, normal, dist, _texture(23))
+    d = DepthEstimator(plain_sgbm_config()).compute(left, right, cam).disparity
+    gd = cam.fx * B / gt
+    fixed, curve = debias(left, right, d)
+    ok = np.isfinite(d)
+    rms = lambda x: float(np.sqrt(np.mean(x[ok] ** 2)))  # noqa: E731
+    assert rms(fixed - gd) < 0.85 * rms(d - gd), (rms(fixed - gd), rms(d - gd))
+    assert np.abs(curve).max() > 0.03                   # there was a lock to remove
+    assert np.array_equal(np.isfinite(fixed), ok)
+
+
+def test_plain_sgbm_config_is_plain():
+    c = plain_sgbm_config()
+    assert c.min_confidence == 0 and c.edge_band == 0 and not c.sgbm_debias and not c.sgbm_fill_holes
+    assert dataclasses.replace(DepthConfig(), backend="sgbm").sgbm_debias
