@@ -77,8 +77,10 @@ class MappingPipeline:
         left_r, right_r, _ = self.rectifier.rectify(frame.left, right, self.camera)
         t1 = time.perf_counter()
         ms["rectify"] = (t1 - t0) * 1e3
+        confidence = None
         if self.depth_source == "stereo":
-            depth = self.estimator.compute(left_r, right_r, self.rect_camera).depth
+            res = self.estimator.compute(left_r, right_r, self.rect_camera)
+            depth, confidence = res.depth, res.confidence
         else:
             if frame.gt_depth is None:
                 raise InputError(f"frame {frame.index}: depth_source=ground_truth but the frame has no GT depth")
@@ -86,7 +88,7 @@ class MappingPipeline:
         t2 = time.perf_counter()
         ms["depth"] = (t2 - t1) * 1e3
         rgb = left_r if left_r.ndim == 3 else np.repeat(left_r[..., None], 3, 2)
-        track = self.fusion.process(depth, rgb, frame.stamp)
+        track = self.fusion.process(depth, rgb, frame.stamp, confidence=confidence)
         ms["fusion"] = (time.perf_counter() - t2) * 1e3
         ms["frame_total"] = (time.perf_counter() - t0) * 1e3
         return FrameOutput(frame.index, frame.stamp, left_r, depth, track, ms)

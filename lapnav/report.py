@@ -19,7 +19,7 @@ import numpy as np
 REPORT_KEYS: dict[str, tuple[str, ...] | None] = {
     "depth": ("abs_rel", "sq_rel", "rmse_mm", "rmse_log", "delta1", "delta2", "delta3", "density", "frames"),
     "trajectory": ("ate_mm", "rte_mm", "rre_deg", "frames", "tracked_frames", "length_mm"),
-    "reconstruction": ("rmse_mm", "points", "gt_points"),
+    "reconstruction": ("rmse_mm", "points", "gt_points", "median_mm", "outlier_ratio_2mm"),
     "localization": ("queries", "success_rate", "trans_err_mm_mean", "rot_err_deg_mean", "recall_2mm_1.5deg",
                      "retrieved_n"),
     "runtime_ms": ("rectify", "depth", "fusion", "localize_coarse", "localize_fine", "localize", "frame_total"),
@@ -159,8 +159,9 @@ def render_markdown(report: dict, title: str = "lapnav report", images: list[str
                    lambda s: [_fmt(s["frames"]), _fmt(s["tracked_frames"]), _fmt(s["length_mm"]),
                               _fmt(s["ate_mm"]), _fmt(s["rte_mm"]), _fmt(s["rre_deg"])])
     md += _section("Reconstruction (3D structure)", r["reconstruction"],
-                   ["SL-Points (10⁶)", "SR-Points (10⁶)", "RMSE (mm)"],
-                   lambda s: [_fmt(s["gt_points"], 2, 1e-6), _fmt(s["points"], 2, 1e-6), _fmt(s["rmse_mm"])])
+                   ["SL-Points (10⁶)", "SR-Points (10⁶)", "RMSE (mm)", "Median (mm)", "Points > 2 mm off"],
+                   lambda s: [_fmt(s["gt_points"], 2, 1e-6), _fmt(s["points"], 2, 1e-6), _fmt(s["rmse_mm"]),
+                              _fmt(s.get("median_mm")), _fmt(s.get("outlier_ratio_2mm"))])
     md += _section("Localization", r["localization"],
                    ["Queries", "Success", "Trans err (mm)", "Rot err (°)", "Recall@(2.0 mm, 1.5°)", "Retrieved N"],
                    lambda s: [_fmt(s["queries"]), _fmt(s["success_rate"]), _fmt(s["trans_err_mm_mean"]),

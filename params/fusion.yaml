@@ -35,6 +35,7 @@ fusion_node:
     gamma_theta: 0.5             # rad: normal angle below which a model surfel may match (paper 0.5)
     confidence_stable: 2.0       # confidence from which a surfel is stable: exported, preferred in rendering (default 2.0)
     unstable_window: 10          # frames: surfels still unstable this long after creation are removed (default 10)
+    free_space: true             # a surfel seen in front of the measured surface (beyond the depth gate) loses the measurement's confidence; with none left, or unstable and old, it is removed (default true)
     prune_period: 5              # frames between removals of unstable surfels (default 5)
     # --- keyframes kept for localization ---
     keyframe_translation: 0.001  # m: a tracked frame this far from the last keyframe becomes a keyframe (default 0.001)

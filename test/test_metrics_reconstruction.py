@@ -158,3 +158,21 @@ def test_real_stereo_cloud_bounded_by_per_pixel_error(shared_data):
     assert 0.1 < r["rmse_mm"] <= per_pixel
     r_icp = reconstruction_errors(P, G, np.eye(4), max_points=40000)
     assert r_icp["rmse_mm"] < r["rmse_mm"] and 0.5 < r_icp["coverage"] <= 1.0
+
+
+def test_outlier_ratio_and_median_count_floating_points():
+    """A plane reconstructed exactly except a share lifted off it (floating surface): the outlier ratios
+    count exactly that share, the median stays that of the good points."""
+    from lapnav.metrics.reconstruction import reconstruction_errors
+    rng = np.random.default_rng(4)
+    g = np.stack(np.meshgrid(np.arange(0, 0.04, 0.0002), np.arange(0, 0.04, 0.0002)), -1).reshape(-1, 2)
+    gt = np.c_[g, np.zeros(len(g))]
+    pts = gt[rng.choice(len(gt), 20000, replace=False)] + [0.0001, 0.0001, 0.0]
+    pts[:, 2] += rng.normal(0, 0.0001, len(pts))
+    lift = np.zeros(len(pts), bool)
+    lift[rng.choice(len(pts), 600, replace=False)] = True          # 3 %
+    pts[lift, 2] -= np.where(np.arange(lift.sum()) % 2, 0.003, 0.006)   # half 3 mm, half 6 mm off
+    r = reconstruction_errors(pts, gt, refine=False, crop_to_gt=False)
+    assert r["outlier_ratio_2mm"] == pytest.approx(0.03, abs=1e-3)
+    assert r["outlier_ratio_5mm"] == pytest.approx(0.015, abs=1e-3)
+    assert r["median_mm"] < 0.2

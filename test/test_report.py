@@ -11,7 +11,7 @@ from lapnav.report import (NA, REPORT_KEYS, ReportError, make_report, plot_traje
 CONTRACT = {
     "depth": {"abs_rel", "sq_rel", "rmse_mm", "rmse_log", "delta1", "delta2", "delta3", "density", "frames"},
     "trajectory": {"ate_mm", "rte_mm", "rre_deg", "frames", "tracked_frames", "length_mm"},
-    "reconstruction": {"rmse_mm", "points", "gt_points"},
+    "reconstruction": {"rmse_mm", "points", "gt_points", "median_mm", "outlier_ratio_2mm"},
     "localization": {"queries", "success_rate", "trans_err_mm_mean", "rot_err_deg_mean", "recall_2mm_1.5deg",
                      "retrieved_n"},
     "runtime_ms": {"rectify", "depth", "fusion", "localize_coarse", "localize_fine", "localize", "frame_total"},
@@ -26,7 +26,8 @@ def full_report():
     loc = localization_errors([gt[0], None], gt[:2], np.eye(4), retrieved_n=np.int64(5))
     depth = {"abs_rel": np.float32(0.029), "sq_rel": 0.124, "rmse_mm": 2.959, "rmse_log": 0.042, "delta1": 1.0,
              "delta2": 1.0, "delta3": 1.0, "density": 0.91, "frames": np.int64(280)}
-    rec = {"rmse_mm": 1.027, "points": 760000, "gt_points": 1080000, "extra_key": [1, 2]}
+    rec = {"rmse_mm": 1.027, "points": 760000, "gt_points": 1080000, "median_mm": 0.2, "outlier_ratio_2mm": 0.004,
+           "extra_key": [1, 2]}
     return make_report(depth=depth, trajectory=traj, reconstruction=rec, localization=loc,
                        runtime_ms={"depth": 50.19, "fusion": float("nan")}, config={"depth": {"model": "hsm"}})
 

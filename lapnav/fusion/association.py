@@ -95,8 +95,11 @@ def _average(old: torch.Tensor, c_old: torch.Tensor, meas: torch.Tensor, c_new: 
 
 
 def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, assoc: Association, pred: Prediction,
-         T_map_cam: torch.Tensor, frame: int) -> tuple[torch.Tensor, torch.Tensor]:
+         T_map_cam: torch.Tensor, frame: int, free_space_gate: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Apply Eqs. 16-19, append unmatched pixels as new surfels. ``colors`` (3,H,W) float 0..255.
+    ``free_space_gate`` (the relative depth gate, or None = off): a rendered surfel in front of a valid pixel's
+    measurement by more than it (z_model < (1 - gate) z, no centre match) loses the measurement's confidence
+    (clamped at 0), after the fusion updates (``free_space_violations``).
     Returns the model's vertex/normal maps (camera frame) after fusion, the prediction for the next frame."""
     _, h, w = new.vertex.shape
     R, t = T_map_cam[:3, :3], T_map_cam[:3, 3:4]
@@ -124,6 +127,9 @@ def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, assoc: Assoc
             old = surfels.gather(j)
             c_sum = sums[CONF:CONF + 1]
             surfels.scatter(j, _average(old, old[CONF:CONF + 1], sums / c_sum, c_sum), frame)
+    # --- free-space violations ---
+    if free_space_gate is not None:
+        free_space_violations(surfels, new, assoc, pred, free_space_gate)
     # --- new surfels ---
     upix = torch.nonzero(assoc.unmatched.view(-1)).squeeze(1)
     if upix.numel():
@@ -143,10 +149,29 @@ def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, assoc: Assoc
     return vert, nrm
 
 
+def free_space_violations(surfels: SurfelMap, new: SurfelMaps, assoc: Association, pred: Prediction,
+                          gate: float) -> int:
+    """ElasticFusion's free-space check: where the model surfel rendered at a valid pixel lies in front of the
+    pixel's measurement by more than ``gate`` x z (the ray saw through it) and did not match, the surfel loses
+    that measurement's confidence (clamped at 0; ``remove_unstable`` drops it once it is unstable and old, or
+    has none left). Returns the number of violations."""
+    z = new.vertex[2]
+    qz = pred.vertex[2]
+    viol = new.valid & ~assoc.centre & (pred.index >= 0) & (qz > 0) & (qz < z - gate * z)
+    pix = torch.nonzero(viol.view(-1)).squeeze(1)
+    if pix.numel() == 0:
+        return 0
+    ids = pred.index.view(-1).index_select(0, pix)          # unique: a surfel renders to one pixel
+    c = surfels.confidence.index_select(0, ids) - new.confidence.reshape(-1).index_select(0, pix)
+    surfels.confidence.index_copy_(0, ids, c.clamp_min(0.0))
+    return int(pix.numel())
+
+
 def remove_unstable(surfels: SurfelMap, frame: int, confidence_stable: float, window: int,
                     compiled: bool = False) -> bool:
-    """Drop surfels still below ``confidence_stable`` more than ``window`` frames after their creation
-    (``compiled``: test and in-place compaction as one numba loop, CPU only)."""
+    """Drop surfels still below ``confidence_stable`` more than ``window`` frames after their creation, and
+    those without confidence left (free-space violations) (``compiled``: test and in-place compaction as one
+    numba loop, CPU only)."""
     if len(surfels) == 0:
         return False
     if compiled:
@@ -156,7 +181,8 @@ def remove_unstable(surfels: SurfelMap, frame: int, confidence_stable: float, wi
         removed = n != len(surfels)
         surfels.set_length(n)
         return removed
-    drop = (surfels.confidence < confidence_stable) & (frame - surfels.created > window)
+    drop = ((surfels.confidence < confidence_stable) & (frame - surfels.created > window)) | \
+        ~(surfels.confidence > 0)
     if not bool(drop.any()):
         return False
     surfels.keep(~drop)

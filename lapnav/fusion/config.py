@@ -50,6 +50,9 @@ class FusionConfig:
     gamma_theta: float = 0.5             # rad: normal angle below which a model surfel may match
     confidence_stable: float = 2.0       # surfels with confidence >= this are "stable" (exported, kept)
     unstable_window: int = 10            # frames: unstable surfels older than this (since creation) are removed
+    free_space: bool = True              # a model surfel seen in front of the measured surface (farther than the
+                                         # depth gate, the ray passed through it) loses the measurement's confidence;
+                                         # with none left, or unstable and older than unstable_window, it is removed
     prune_period: int = 5                # frames between removals of unstable surfels (compaction costs O(N))
     # --- keyframes for localization ---
     keyframe_translation: float = 0.001  # m: a tracked frame that moved this far from the last keyframe is kept

@@ -99,14 +99,31 @@ class Fusion:
         return TrackResult(float(stamp), T, tracked, fused, status, len(self.surfels), float(inl), float(res),
                            (time.perf_counter() - t0) * 1e3)
 
-    def process(self, depth: np.ndarray, image: np.ndarray, stamp: float) -> TrackResult:
+    def process(self, depth: np.ndarray, image: np.ndarray, stamp: float,
+                confidence: np.ndarray | None = None) -> TrackResult:
         """Track and fuse one frame: depth (H,W) float32 metres (NaN = invalid), image (H,W,3) uint8 RGB (or
-        (H,W) mono) rectified left, stamp seconds (strictly increasing)."""
+        (H,W) mono) rectified left, stamp seconds (strictly increasing). ``confidence`` (optional, (H,W) float
+        in [0, 1], e.g. ``DepthResult.confidence`` / /stereo/confidence): a new surfel's confidence is the radial
+        weight times it (paper Eq. 11 x the depth stage's confidence), and every measurement is weighted by it
+        when fused, so a surfel from a low-confidence pixel needs more (or more confident) later observations
+        to become stable (exported, preferred by the model prediction)."""
         t0 = time.perf_counter()
+        conf = None
+        if confidence is not None:
+            c = np.asarray(confidence)
+            if c.shape != (self.height, self.width) or not np.issubdtype(c.dtype, np.number):
+                return self._result(stamp, t0, False, False, f"skipped: confidence of shape {c.shape} does not "
+                                    f"match the camera's {self.width}x{self.height}")
+            c = np.clip(np.nan_to_num(c.astype(np.float32), nan=0.0), 0.0, 1.0)
+            if not np.all(c > 0):                            # a pixel of zero confidence is no measurement
+                depth = np.where(c > 0, np.asarray(depth, np.float32), np.float32(np.nan)) \
+                    if np.shape(depth) == c.shape else depth
+            conf = torch.as_tensor(c, device=self.device)
         with torch_threads(self.cfg.cpu_threads if self.device.type == "cpu" else 0), torch.no_grad():
-            return self._process(depth, image, stamp, t0)
+            return self._process(depth, image, stamp, t0, confidence=conf)
 
-    def _process(self, depth: np.ndarray, image: np.ndarray, stamp: float, t0: float) -> TrackResult:
+    def _process(self, depth: np.ndarray, image: np.ndarray, stamp: float, t0: float,
+                 confidence: torch.Tensor | None = None) -> TrackResult:
         cfg = self.cfg
         depth = np.asarray(depth)
         image = np.asarray(image)
@@ -133,6 +150,8 @@ class Fusion:
                                 f"depth ({100 * frac:.1f}% of pixels)")
         new = surfels_from_depth(d, self.pyr.K[0], self.pyr.rays[0], self._conf0, cfg.max_depth_jump,
                                  cfg.min_normal_z, cfg.normal_radius, cfg.normal_smoothing, self.compiled)
+        if confidence is not None:
+            new.confidence = new.confidence * confidence        # radial weight x depth confidence
         levels = self.pyr.build(d, intensity(rgb), new.vertex, new.normal, new.valid)
         colors = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1).float().contiguous()
 
@@ -174,7 +193,8 @@ class Fusion:
             pred = render(self.surfels, T_cm, self.pyr.K[0], self.height, self.width, cfg.min_depth,
                           cfg.confidence_stable)
             assoc = associate(new, pred, cfg.gamma_depth, cfg.gamma_theta)
-            vert, nrm = fuse(self.surfels, new, colors, assoc, pred, T_mc, self._frame)
+            vert, nrm = fuse(self.surfels, new, colors, assoc, pred, T_mc, self._frame,
+                             cfg.gamma_depth if cfg.free_space else None)
         if self._frame % cfg.prune_period == 0:
             remove_unstable(self.surfels, self._frame, cfg.confidence_stable, cfg.unstable_window,
                             compiled=self.compiled)
@@ -203,7 +223,7 @@ class Fusion:
             f, fi, len(s), index, new.vertex.numpy(), new.normal.numpy(), new.valid.numpy(), new.radius.numpy(),
             new.confidence.numpy(), colors.numpy(), np.ascontiguousarray(T_map_cam[:3, :3]),
             np.ascontiguousarray(T_map_cam[:3, 3]), cfg.gamma_depth, float(np.cos(cfg.gamma_theta)),
-            self._frame, vert, nrm)
+            self._frame, vert, nrm, bool(cfg.free_space))
         s.set_length(n)
         return torch.from_numpy(vert), torch.from_numpy(nrm)
 

@@ -17,8 +17,9 @@ surfel per row, shared with its tensors and updated in place):
    (centre candidate first, else the 8 neighbours' rendered surfels, with the relative depth and normal-angle
    gates, smallest ray distance d_a); centre matches update their surfel by the confidence-weighted average;
    surfels reached only through neighbours average all such measurements of the frame; unmatched pixels are
-   appended as new surfels; the model's vertex/normal maps at this pose (the next frame's prediction) are
-   written on the way;
+   appended as new surfels; a rendered surfel in front of a pixel's measurement by more than the depth gate
+   (free space seen through it) loses that measurement's confidence; the model's vertex/normal maps at this
+   pose (the next frame's prediction) are written on the way;
 3. ``downsample`` (prediction pyramid) and ``remove_unstable`` (in-place compaction).
 """
 from __future__ import annotations
@@ -76,13 +77,15 @@ def _lerp_update(f, j, m, c_new):
 
 @numba.njit(cache=True, nogil=True)
 def integrate(f, fi, n, index, vertex, normal, valid, radius, conf, colors, R_mc, t_mc,
-              gamma_depth, cos_max, frame, out_vertex, out_normal):
+              gamma_depth, cos_max, frame, out_vertex, out_normal, free_space):
     """Associate the frame's per-pixel surfels with the rendered model ``index`` (h*w,), fuse, append.
 
     f (cap, 11) float32 / fi (cap, 2) int64: the surfel store with ``n`` live surfels and room for h*w more;
     vertex, normal (3,h,w) camera frame; valid (h,w) bool; radius, conf (h,w); colors (3,h,w) 0..255;
     R_mc, t_mc: camera -> map. Writes the model's camera-frame vertex/normal maps after fusion into
-    out_vertex/out_normal (3,h,w). Returns the new number of surfels."""
+    out_vertex/out_normal (3,h,w). ``free_space``: a rendered surfel in front of a valid pixel's measurement by
+    more than the depth gate (z_model < (1 - gamma_depth) z) loses the measurement's confidence (clamped at 0),
+    after the fusion updates. Returns the new number of surfels."""
     h, w = valid.shape
     R = R_mc
     t = t_mc
@@ -104,6 +107,7 @@ def integrate(f, fi, n, index, vertex, normal, valid, radius, conf, colors, R_mc
     # --- association: the centre candidate, else the smallest-d_a qualifying neighbour (match = surfel) ---
     centre = np.zeros(h * w, dtype=np.bool_)
     match = np.full(h * w, -1, dtype=np.int64)
+    violated = np.zeros(h * w, dtype=np.bool_)
     for v in range(h):
         for u in range(w):
             if not valid[v, u]:
@@ -118,6 +122,8 @@ def integrate(f, fi, n, index, vertex, normal, valid, radius, conf, colors, R_mc
                 centre[p] = True
                 match[p] = j
                 continue
+            if free_space and j >= 0 and qv[2, v, u] > 0 and qv[2, v, u] < z - zlim:
+                violated[p] = True
             ax, ay = x / z, y / z
             best = np.inf
             bj = -1
@@ -220,6 +226,13 @@ def integrate(f, fi, n, index, vertex, normal, valid, radius, conf, colors, R_mc
             m[r] = a[r] / a[10]
         _lerp_update(f, j, m, a[10])
         fi[j, 0] = frame
+    # free-space violations (surfels seen in front of the measured surface): after all updates of the frame
+    if free_space:
+        for p in range(h * w):
+            if violated[p]:
+                j = index[p]
+                c = f[j, 10] - conf[p // w, p % w]
+                f[j, 10] = c if c > 0 else np.float32(0.0)
     # --- pass 3: unmatched valid pixels become new surfels; the prediction keeps the measurement wherever the
     # frame saw something the model did not (unmatched, or a neighbour match on a pixel with no rendered surfel)
     k = n
@@ -277,10 +290,11 @@ def downsample(vertex, normal, out_vertex, out_normal):
 @numba.njit(cache=True, nogil=True)
 def remove_unstable(f, fi, n, frame, confidence_stable, window):
     """Drop (in place, keeping the order) the surfels still below ``confidence_stable`` more than ``window``
-    frames after creation; returns the new number of surfels."""
+    frames after creation, and those without confidence left (free-space violations); returns the new number
+    of surfels."""
     k = 0
     for j in range(n):
-        if f[j, 10] < confidence_stable and frame - fi[j, 1] > window:
+        if (f[j, 10] < confidence_stable and frame - fi[j, 1] > window) or not f[j, 10] > 0:
             continue
         if k != j:
             f[k, :] = f[j, :]

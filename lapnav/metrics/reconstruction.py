@@ -106,9 +106,10 @@ def reconstruction_errors(points, gt_points, T_world_map_init=None, max_corr_dis
     (4, 2, 1) for a poor start, at the risk of pulling reconstruction parts outside the GT coverage in).
 
     Returns {rmse_mm, points (N), gt_points (M), T_world_map_refined (4x4 nested lists), rmse_init_mm (before
-    ICP), rmse_all_mm (no cropping), median_mm, coverage, points_scored, inlier_ratio (share of the scored points
-    within ``max_corr_dist``), gt_spacing_mm, icp_iterations}; rmse_mm, median_mm and inlier_ratio are over the
-    scored points (all when not ``crop_to_gt``).
+    ICP), rmse_all_mm (no cropping), median_mm, outlier_ratio_2mm (share of the scored points farther than 2 mm
+    from the ground-truth cloud: floating surface), outlier_ratio_5mm, coverage, points_scored, inlier_ratio
+    (share of the scored points within ``max_corr_dist``), gt_spacing_mm, icp_iterations}; rmse_mm, median_mm,
+    the outlier ratios and inlier_ratio are over the scored points (all when not ``crop_to_gt``).
     ``workers``: threads for the nearest-neighbour queries (-1 = all cores). Cost grows with the GT density
     times the squared error (a kd-tree must rule out every GT point nearer than the found one): ~1M GT points
     at 0.04 mm spacing vs 200k points 0.5 mm off took ~8 s on a loaded 2-core machine; lower ``max_points``
@@ -158,6 +159,7 @@ def reconstruction_errors(points, gt_points, T_world_map_init=None, max_corr_dis
     return {"rmse_mm": rmse(di), "points": int(n_pts), "gt_points": int(n_gt),
             "T_world_map_refined": T.tolist(), "rmse_init_mm": rmse(d0[in0]) if in0.any() else float("nan"),
             "rmse_all_mm": rmse(d), "median_mm": float(np.median(di) * 1e3),
+            "outlier_ratio_2mm": float(np.mean(di > 0.002)), "outlier_ratio_5mm": float(np.mean(di > 0.005)),
             "coverage": float(inside.mean()), "points_scored": int(inside.sum()),
             "inlier_ratio": float(np.mean(di <= max_corr_dist)), "gt_spacing_mm": spacing * 1e3,
             "icp_iterations": int(iters)}
