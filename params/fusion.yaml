@@ -33,8 +33,8 @@ fusion_node:
     # --- association and fusion (paper Algorithm 1, Eqs. 15-19) ---
     gamma_depth: 0.05            # RELATIVE depth difference |z_model - z|/z below which a model surfel may match (paper 0.05)
     gamma_theta: 0.5             # rad: normal angle below which a model surfel may match (paper 0.5)
-    confidence_stable: 2.0       # confidence from which a surfel is stable: exported, preferred in rendering (default 2.0)
-    unstable_window: 10          # frames: surfels still unstable this long after creation are removed (default 10)
+    confidence_stable: 5.0       # confidence from which a surfel is stable: exported, preferred in rendering; a new surfel starts at radial weight x depth confidence (<= 1) (default 5.0)
+    unstable_window: 20          # frames: surfels still unstable this long after creation are removed (default 20)
     free_space: true             # a surfel seen in front of the measured surface (beyond the depth gate) loses the measurement's confidence; with none left, or unstable and old, it is removed (default true)
     prune_period: 5              # frames between removals of unstable surfels (default 5)
     # --- keyframes kept for localization ---

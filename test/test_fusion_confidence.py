@@ -54,7 +54,7 @@ def test_free_space_violation_removes_floating_surface():
     base = plane_depth(0.06, 0.1).numpy()
     bad = base.copy()
     bad[15:30, 20:40] = 0.05
-    f = Fusion(FusionConfig(unstable_window=4, prune_period=1), CAM)
+    f = Fusion(FusionConfig(unstable_window=4, prune_period=1, confidence_stable=2.0), CAM)
     f.process(bad, _img(), 0.0)
     patch = lambda: int((f.surfel_arrays()["positions"][:, 2] < 0.055).sum())   # noqa: E731
     assert patch() > 200

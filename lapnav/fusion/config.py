@@ -48,8 +48,10 @@ class FusionConfig:
     # --- association and fusion (paper Algorithm 1, Eqs. 15-19) ---
     gamma_depth: float = 0.05            # relative depth difference |dz|/z below which a model surfel may match
     gamma_theta: float = 0.5             # rad: normal angle below which a model surfel may match
-    confidence_stable: float = 2.0       # surfels with confidence >= this are "stable" (exported, kept)
-    unstable_window: int = 10            # frames: unstable surfels older than this (since creation) are removed
+    confidence_stable: float = 5.0       # surfels with confidence >= this are "stable" (exported, kept); was 2.0:
+                                         # real-texture follow flight, map points > 2 mm off 1.04 % -> 0.38 %,
+                                         # RMSE 0.54 -> 0.33 mm, ATE equal (README "Figures")
+    unstable_window: int = 20            # frames: unstable surfels older than this (since creation) are removed
     free_space: bool = True              # a model surfel seen in front of the measured surface (farther than the
                                          # depth gate, the ray passed through it) loses the measurement's confidence;
                                          # with none left, or unstable and older than unstable_window, it is removed
