@@ -12,6 +12,11 @@ alone (``SgbmBackend.refine`` on a fixed matched map), and the tuned path with t
 post-processing (``sgbm_compiled: false``).  The rig is laparoscope-like: fx = 0.81·width px, baseline 4.3 mm,
 depth 20-200 mm.
 
+``--flights``: accuracy instead of timing, on simulated 640x512 flights (the four motions over the real texture
+of shared/data/scared_d1k2 via ``SimConfig(scene_from=...)`` when it is there, and over the procedural
+tissue): plain SGBM's depth RMSE over its own answered pixels against that of the published depth (what
+/stereo/depth carries), with both densities over the ground-truth pixels.
+
 Images: the SCARED pair of shared/data resized to each size when it is there, else a synthetic textured
 slanted plane.  Usage: ``python bench/bench_depth.py [--repeats N] [--json OUT] [--backends sgbm,hsm]
 [--sizes 640x512,1280x1024]``.
@@ -115,9 +120,59 @@ def bench(repeats: int, backends: list[str], sizes=SIZES) -> list[dict]:
     return rows
 
 
+def flight_accuracy(scene_from: str, motion: str, frames: int = 150, every: int = 15) -> dict:
+    """Depth accuracy on one simulated flight (every ``every``-th of ``frames`` frames, 640x512): plain SGBM's
+    RMSE (mm) over its own answered pixels against the RMSE of what /stereo/depth carries (DepthEstimator's
+    published depth, NaN below min_confidence), both over the ground-truth pixels, with their densities."""
+    from lapnav.sim import SimConfig
+    from lapnav.sim.sequence import iter_frames, prepare
+    cfg = SimConfig(frames=frames, motion=motion, scene_from=scene_from)
+    scene, cam, poses, _ = prepare(cfg)
+    est, plain = DepthEstimator(DepthConfig()), DepthEstimator(plain_sgbm_config())
+    g, p, t = [], [], []
+    for fr in iter_frames(cfg, scene, cam, poses[::every]):
+        ok = np.isfinite(fr.gt_depth)
+        g.append(fr.gt_depth[ok])
+        p.append(plain.compute(fr.left, fr.right, cam).depth[ok])
+        t.append(est.compute(fr.left, fr.right, cam).depth[ok])
+    g, p, t = (np.concatenate(x).astype(np.float64) for x in (g, p, t))
+    pv, tv = np.isfinite(p), np.isfinite(t)
+    rmse = lambda a, b: float(np.sqrt(np.mean((a - b) ** 2)) * 1e3)  # noqa: E731
+    out = {"scene": Path(scene_from).name if scene_from else "procedural", "motion": motion,
+           "frames": len(poses[::every]), "plain_density": float(pv.mean()), "plain_rmse_mm": rmse(p[pv], g[pv]),
+           "density": float(tv.mean()), "rmse_mm": rmse(t[tv], g[tv])}
+    out["ratio"] = out["rmse_mm"] / out["plain_rmse_mm"]
+    return out
+
+
+def flights(motions: list[str], frames: int, every: int) -> list[dict]:
+    from lapnav.stereo.evaluation import shared_data_dir
+    scenes = [""]
+    kf = shared_data_dir() / "scared_d1k2"
+    if kf.is_dir():
+        scenes.insert(0, str(kf))
+    else:
+        print(f"  real-texture flights skipped: {kf} not found", file=sys.stderr)
+    rows = []
+    for sc in scenes:
+        for m in motions:
+            r = flight_accuracy(sc, m, frames, every)
+            rows.append(r)
+            print(f"{r['scene']:12s} {m:9s} plain SGBM {r['plain_rmse_mm']:.3f} mm (density {r['plain_density']:.3f}) "
+                  f"| /stereo/depth {r['rmse_mm']:.3f} mm (density {r['density']:.3f}) ratio {r['ratio']:.2f}",
+                  flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--flights", action="store_true",
+                    help="accuracy instead of timing: plain SGBM vs the published depth on simulated flights "
+                         "(real texture from shared/data/scared_d1k2 when present, and procedural)")
+    ap.add_argument("--motions", default="zoom_in,zoom_out,follow,random")
+    ap.add_argument("--flight-frames", type=int, default=150)
+    ap.add_argument("--every", type=int, default=15, help="--flights: score every N-th frame (default 15)")
     ap.add_argument("--backends", default="sgbm,hsm", help="comma-separated backends to time (default sgbm,hsm)")
     ap.add_argument("--sizes", default=",".join(f"{w}x{h}" for w, h in SIZES),
                     help="comma-separated WxH image sizes (default 640x512,1280x1024)")
@@ -127,6 +182,11 @@ def main(argv=None) -> int:
         sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",") if s]
     except ValueError:
         ap.error(f"--sizes: expected WxH[,WxH...], got {args.sizes!r}")
+    if args.flights:
+        rows = flights(args.motions.split(","), args.flight_frames, args.every)
+        if args.json:
+            Path(args.json).write_text(json.dumps({"flights": rows}, indent=2))
+        return 0
     cv2.setNumThreads(cv2.getNumThreads())
     rows = bench(args.repeats, [b for b in args.backends.split(",") if b], sizes)
     print(f"{'size':10s} {'method':40s} {'ms median':>10s} {'ms min':>8s} {'x baseline':>10s}")

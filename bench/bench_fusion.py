@@ -49,17 +49,21 @@ def reference_ms() -> float:
 
 
 def depth_maps(seq, source: str):
+    """(depth maps, their confidences (None for ground truth), ms per frame). ``stereo``: what /stereo/depth
+    carries (the published depth, NaN below min_confidence) and /stereo/confidence; ``stereo_all``: every
+    answer of the backend (min_confidence 0), as before the confidence was published."""
     if source == "gt":
-        return [f.gt_depth.astype(np.float32) for f in seq.frames], []
+        return [f.gt_depth.astype(np.float32) for f in seq.frames], None, []
     from lapnav.stereo.config import DepthConfig
     from lapnav.stereo.depth import DepthEstimator
-    est = DepthEstimator(DepthConfig())
-    out, ms = [], []
+    est = DepthEstimator(DepthConfig(min_confidence=0.0) if source == "stereo_all" else DepthConfig())
+    out, conf, ms = [], [], []
     for f in seq.frames:
         r = est.compute(f.left, f.right, seq.camera)
         out.append(r.depth.astype(np.float32))
-        ms.append(r.ms if hasattr(r, "ms") else float("nan"))
-    return out, ms
+        conf.append(r.confidence)
+        ms.append(r.ms)
+    return out, (conf if source == "stereo" else None), ms
 
 
 def score(seq, poses, points, T_world_map=None) -> dict:
@@ -69,16 +73,18 @@ def score(seq, poses, points, T_world_map=None) -> dict:
     rec = reconstruction_errors(points, seq.gt_points, T, max_points=100000)
     return {"ate_mm": tr["ate_mm"], "rte_mm": tr["rte_mm"], "rre_deg": tr["rre_deg"],
             "tracked": tr["tracked_frames"], "frames": tr["frames"], "recon_rmse_mm": rec["rmse_mm"],
+            "median_mm": rec["median_mm"], "outlier_ratio_2mm": rec["outlier_ratio_2mm"],
             "points": rec["points"], "coverage": rec.get("coverage")}
 
 
-def run_lapnav(seq, depths, cfg: FusionConfig) -> dict:
+def run_lapnav(seq, depths, cfg: FusionConfig, confidences=None) -> dict:
     ref0 = reference_ms()
     fusion = Fusion(cfg, seq.camera)
     poses, ms, statuses, counts = [], [], [], []
     stable_half = 0
-    for f, d in zip(seq.frames, depths):
-        r = fusion.process(d, f.left, f.stamp)
+    confidences = confidences if confidences is not None else [None] * len(depths)
+    for f, d, c in zip(seq.frames, depths, confidences):
+        r = fusion.process(d, f.left, f.stamp, confidence=c)
         if len(counts) == len(seq.frames) // 2:
             stable_half = int((fusion.surfels.confidence >= cfg.confidence_stable).sum())
         poses.append(r.T_map_cam if r.tracked else None)
@@ -164,7 +170,11 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--size", default="640x512", help="WIDTHxHEIGHT")
     ap.add_argument("--motions", default="zoom_in,zoom_out,follow,random,loop")
-    ap.add_argument("--depth", default="stereo,gt", help="comma list of stereo, gt")
+    ap.add_argument("--depth", default="stereo,gt", help="comma list of stereo (published depth + confidence), "
+                    "stereo_all (every backend answer, no confidence), gt")
+    ap.add_argument("--scene-from", default="", metavar="KEYFRAME_DIR",
+                    help="fly over this stereo keyframe's real texture (lapnav.sim.keyframe), e.g. "
+                         "../shared/data/scared_d1k2, instead of the procedural tissue")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-open3d", action="store_true")
     ap.add_argument("--json", default="", help="write all figures to this file")
@@ -175,37 +185,42 @@ def main(argv=None) -> int:
     results = []
     for motion in args.motions.split(","):
         t = time.perf_counter()
-        seq = simulate(SimConfig(width=w, height=h, frames=args.frames, motion=motion, seed=args.seed))
+        seq = simulate(SimConfig(width=w, height=h, frames=args.frames, motion=motion, seed=args.seed,
+                                 scene_from=args.scene_from))
         print(f"[{motion}] simulated {len(seq.frames)} frames {w}x{h} in {time.perf_counter() - t:.0f} s", flush=True)
         for source in args.depth.split(","):
             t = time.perf_counter()
-            depths, _ = depth_maps(seq, source)
+            depths, confs, _ = depth_maps(seq, source)
             print(f"[{motion}/{source}] depth maps in {time.perf_counter() - t:.0f} s", flush=True)
-            row = {"motion": motion, "depth": source, "lapnav": run_lapnav(seq, depths, cfg)}
+            row = {"motion": motion, "depth": source, "scene": args.scene_from or "procedural",
+                   "lapnav": run_lapnav(seq, depths, cfg, confs)}
             if not args.no_open3d:
                 row["open3d"] = run_open3d(seq, depths)
             results.append(row)
             L = row["lapnav"]
             msg = (f"[{motion}/{source}] lapnav ATE {L['ate_mm']:.3f} mm RMSE {L['recon_rmse_mm']:.3f} mm "
+                   f"median {L['median_mm']:.3f} mm >2mm {100 * L['outlier_ratio_2mm']:.2f} % "
                    f"tracked {L['tracked']}/{L['frames']} {L['ms_mean']:.0f} ms/frame (ref {L['ref_ms']:.1f} ms, "
                    f"x{L['ms_per_ref']:.2f}) surfels {L['surfels_half']}->{L['surfels']} stable {L['stable_half']}->"
                    f"{L['stable_surfels']}")
             if "open3d" in row:
                 O = row["open3d"]
-                msg += (f" | open3d ATE {O['ate_mm']:.3f} mm RMSE {O['recon_rmse_mm']:.3f} mm tracked "
+                msg += (f" | open3d ATE {O['ate_mm']:.3f} mm RMSE {O['recon_rmse_mm']:.3f} mm "
+                        f">2mm {100 * O['outlier_ratio_2mm']:.2f} % tracked "
                         f"{O['tracked']}/{O['frames']} {O['ms_mean']:.0f} ms/frame (x{O['ms_per_ref']:.2f})")
             print(msg, flush=True)
             if L["problems"]:
                 print("   lapnav problems:", "; ".join(L["problems"]), flush=True)
-    print("\n| motion | depth | lapnav ATE mm | lapnav RMSE mm | tracked | ms/frame (x ref) | open3d ATE mm | "
-          "open3d RMSE mm | open3d ms/frame (x ref) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("\n| motion | depth | lapnav ATE mm | lapnav RMSE mm | > 2 mm | tracked | ms/frame (x ref) | open3d ATE mm | "
+          "open3d RMSE mm | open3d > 2 mm | open3d ms/frame (x ref) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         L, O = r["lapnav"], r.get("open3d")
-        o = (f"{O['ate_mm']:.3f} | {O['recon_rmse_mm']:.3f} | {O['ms_mean']:.0f} (x{O['ms_per_ref']:.2f})"
-             if O else "- | - | -")
+        o = (f"{O['ate_mm']:.3f} | {O['recon_rmse_mm']:.3f} | {100 * O['outlier_ratio_2mm']:.2f} % | "
+             f"{O['ms_mean']:.0f} (x{O['ms_per_ref']:.2f})" if O else "- | - | - | -")
         print(f"| {r['motion']} | {r['depth']} | {L['ate_mm']:.3f} | {L['recon_rmse_mm']:.3f} | "
-              f"{L['tracked']}/{L['frames']} | {L['ms_mean']:.0f} (x{L['ms_per_ref']:.2f}) | {o} |")
+              f"{100 * L['outlier_ratio_2mm']:.2f} % | {L['tracked']}/{L['frames']} | {L['ms_mean']:.0f} "
+              f"(x{L['ms_per_ref']:.2f}) | {o} |")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     return 0
