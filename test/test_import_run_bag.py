@@ -27,7 +27,8 @@ def test_imported_scared_bag_runs_through_run_bag(keyframe_dir, tmp_path, capsys
     err = capsys.readouterr().err
     assert rc == 0, err
     rep = json.loads((out / "report.json").read_text())
-    # the keyframe's GT depth is scored (SGBM on the real SCARED pair: a few % relative error at most)
+    # the keyframe's GT depth is scored (SGBM on the real SCARED pair: a few % relative error at most); the
+    # published depth leaves out filled, edge-band and left-band pixels (min_confidence): density 0.92 here
     assert rep["depth"] is not None and rep["depth"]["frames"] == 1
-    assert rep["depth"]["abs_rel"] < 0.05 and rep["depth"]["density"] > 0.95
+    assert rep["depth"]["abs_rel"] < 0.05 and rep["depth"]["density"] > 0.88
     assert (out / "map" / "manifest.json").is_file()
