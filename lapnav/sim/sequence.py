@@ -23,7 +23,8 @@ class SimSequence:
     frames: list[StereoFrame]       # with gt_pose (T_world_cam, left optical) and gt_depth (m, NaN none)
     gt_points: np.ndarray           # (N,3) float32 world points of the tissue seen by the flight (cfg.gt_spacing apart)
     config: SimConfig
-    scene: TissueScene | None = None   # the surface itself (render_frame(scene, camera, T, config) renders any pose)
+    scene: TissueScene | None = None   # the surface itself (render_frame(scene, camera, T, config) renders any pose;
+                                       # a lapnav.sim.keyframe.KeyframeScene with config.scene_from)
     poses: np.ndarray | None = None    # (frames, 4, 4) T_world_cam, the same as the frames' gt_pose
 
 
@@ -56,10 +57,18 @@ def seen_mask_points(scene: TissueScene, camera: StereoCamera, poses: np.ndarray
 def iter_frames(cfg: SimConfig, scene: TissueScene | None = None, camera: StereoCamera | None = None,
                 poses: np.ndarray | None = None, indices=None) -> Iterator[StereoFrame]:
     """Render the sequence frame by frame (memory stays one frame; ``simulate`` keeps them all); ``indices``
-    (optional): only those frames, in that order."""
-    scene = make_scene(cfg.seed) if scene is None else scene
+    (optional): only those frames, in that order. With ``cfg.scene_from`` the scene is that keyframe's
+    (lapnav.sim.keyframe); glitches apply to either scene."""
+    if cfg.scene_from:
+        from . import keyframe as kf
+        scene = kf.make_keyframe_scene(cfg) if scene is None else scene
+        poses = apply_to_trajectory(kf.trajectory(scene, cfg), cfg.glitches) if poses is None else poses
+        draw = kf.render_frame
+    else:
+        scene = make_scene(cfg.seed) if scene is None else scene
+        poses = apply_to_trajectory(trajectory(cfg), cfg.glitches) if poses is None else poses
+        draw = render_frame
     camera = make_camera(cfg) if camera is None else camera
-    poses = apply_to_trajectory(trajectory(cfg), cfg.glitches) if poses is None else poses
     foreign = None
     for i in (range(len(poses)) if indices is None else indices):
         T = poses[i]
@@ -70,11 +79,11 @@ def iter_frames(cfg: SimConfig, scene: TissueScene | None = None, camera: Stereo
             left = to_image(zero, None, 1.0, 1.0, 0.0, cfg.noise_sigma, rng)
             right = to_image(zero, None, 1.0, 1.0, 0.0, cfg.noise_sigma, rng)
             depth = np.full((camera.height, camera.width), np.nan, np.float32)
-        elif g is not None and g.kind == "foreign":
+        elif g is not None and g.kind == "foreign":                    # another (procedural) scene
             foreign = make_scene(cfg.seed + FOREIGN_SEED_OFFSET) if foreign is None else foreign
             left, right, depth = render_frame(foreign, camera, T, cfg, i)
         else:
-            left, right, depth = render_frame(scene, camera, T, cfg, i)
+            left, right, depth = draw(scene, camera, T, cfg, i)
             if g is not None and g.kind == "blur":
                 left, right = (cv2.GaussianBlur(im, (0, 0), g.value) for im in (left, right))
         yield StereoFrame(stamp=cfg.start_time + i / cfg.fps, left=left, right=right, gt_pose=T.copy(),
@@ -82,7 +91,16 @@ def iter_frames(cfg: SimConfig, scene: TissueScene | None = None, camera: Stereo
 
 
 def prepare(cfg: SimConfig) -> tuple[TissueScene, StereoCamera, np.ndarray, np.ndarray]:
-    """(scene, camera, poses, gt_points) of a configuration, before any frame is rendered."""
+    """(scene, camera, poses, gt_points) of a configuration, before any frame is rendered (``cfg.scene_from``:
+    a ``KeyframeScene`` and the mesh vertices the flight sees)."""
+    if cfg.scene_from:
+        from . import keyframe as kf
+        scene = kf.make_keyframe_scene(cfg)
+        camera = make_camera(cfg)
+        poses = apply_to_trajectory(kf.trajectory(scene, cfg), cfg.glitches)
+        seen = [T for i, T in enumerate(poses) if glitch_at(cfg.glitches, i) is None
+                or glitch_at(cfg.glitches, i).kind == "blur"]
+        return scene, camera, poses, kf.seen_points(scene, camera, np.asarray(seen).reshape(-1, 4, 4))
     scene = make_scene(cfg.seed)
     camera = make_camera(cfg)
     poses = apply_to_trajectory(trajectory(cfg), cfg.glitches)

@@ -3,6 +3,11 @@
 The disparity search range comes from the camera: d = f·B / Z + (cx_left - cx_right) for depths Z in
 [cfg.min_depth, cfg.max_depth] (the cx term is 0 for the usual CALIB_ZERO_DISPARITY rectification; it is
 Middlebury's ``doffs`` with the sign flipped).  Depth is metres, float32, NaN where there is no disparity.
+
+``DepthEstimator.compute`` publishes the backend's confidence with the depth-edge band of
+lapnav.stereo.confidence (``DepthResult.confidence``, float32 in [0, 1]) and leaves out (NaN in both disparity
+and depth) every pixel whose confidence is below ``DepthConfig.min_confidence``; ``DepthResult.answered`` keeps
+the backend's full answer (before that cut) for evaluation.
 """
 from __future__ import annotations
 
@@ -16,17 +21,19 @@ from ..camera import StereoCamera
 from ..working_resolution import decimation, resized_camera
 from ..errors import InputError
 from .backends import DisparityBackend, get_backend
+from .confidence import published_confidence
 from .config import DepthConfig
 
 
 @dataclass
 class DepthResult:
-    disparity: np.ndarray    # (H, W) float32 px, NaN invalid
-    confidence: np.ndarray   # (H, W) float32 in [0, 1]
-    depth: np.ndarray        # (H, W) float32 metres, NaN invalid
+    disparity: np.ndarray    # (H, W) float32 px, NaN invalid or below cfg.min_confidence
+    confidence: np.ndarray   # (H, W) float32 in [0, 1] (backend confidence x depth-edge band; 0 = no answer)
+    depth: np.ndarray        # (H, W) float32 metres, NaN where disparity is NaN
     d_min: float             # px: disparity range searched
     d_max: float
     ms: float                # wall time of compute(), milliseconds
+    answered: np.ndarray | None = None   # (H, W) float32 px: the backend's disparity before the confidence cut
 
 
 def principal_offset(camera: StereoCamera) -> float:
@@ -93,22 +100,29 @@ class DepthEstimator:
             return self._compute_decimated(left_rect, right_rect, camera, k, t0)
         d_min, d_max = self.disparity_range(camera)
         disp, conf = self.backend.disparity(left_rect, right_rect, d_min, d_max)
-        disp = np.asarray(disp, np.float32)
+        answered = np.asarray(disp, np.float32)
+        c = self.cfg
+        conf = published_confidence(answered, conf, c.edge_jump, c.edge_band)
+        disp = answered
+        if c.min_confidence > 0:
+            disp = np.where(conf >= np.float32(c.min_confidence), answered, np.float32(np.nan))
         depth = disparity_to_depth(camera, disp)
-        return DepthResult(disp, np.asarray(conf, np.float32), depth, d_min, d_max,
-                           (time.perf_counter() - t0) * 1e3)
+        return DepthResult(disp, conf, depth, d_min, d_max, (time.perf_counter() - t0) * 1e3, answered)
 
     def _compute_decimated(self, left, right, camera: StereoCamera, k: int, t0: float) -> DepthResult:
         """Depth of a pair decimated by ``k`` (lapnav.working_resolution), returned at the input's size: each
-        k x k block carries its decimated pixel's depth (nearest), disparity in the input's pixels."""
+        k x k block carries its decimated pixel's depth and confidence (nearest), disparity in the input's
+        pixels."""
         h, w = left.shape[:2]
         ws, hs = w // k, h // k
         small_cam = resized_camera(camera, ws, hs)
         small_l = cv2.resize(left, (ws, hs), interpolation=cv2.INTER_AREA)
         small_r = cv2.resize(right, (ws, hs), interpolation=cv2.INTER_AREA)
         small = self.compute(small_l, small_r, small_cam)      # k == 1 at the working size
-        up = [cv2.resize(a, (w, h), interpolation=cv2.INTER_NEAREST)
-              for a in (small.disparity, small.confidence, small.depth)]
-        sx = ws / w
-        return DepthResult(up[0] * np.float32(1.0 / sx), up[1], up[2], small.d_min / sx, small.d_max / sx,
-                           (time.perf_counter() - t0) * 1e3)
+
+        def up(a):
+            return None if a is None else cv2.resize(a, (w, h), interpolation=cv2.INTER_NEAREST)
+        sx = np.float32(ws / w)
+        ans = up(small.answered)
+        return DepthResult(up(small.disparity) / sx, up(small.confidence), up(small.depth), small.d_min / sx,
+                           small.d_max / sx, (time.perf_counter() - t0) * 1e3, None if ans is None else ans / sx)
