@@ -31,6 +31,7 @@ class NodeStats:
         self._lat: deque = deque(maxlen=RECENT)    # ms from the complete input to the end of its processing
         self._run: deque = deque(maxlen=RECENT)    # ms of processing
         self.level, self.state = OK, "waiting for input"
+        self.extra: dict[str, str] = {}
 
     def received(self, topic: str) -> None:
         with self._lock:
@@ -50,9 +51,12 @@ class NodeStats:
         with self._lock:
             self.drops[kind] = self.drops.get(kind, 0) + int(n)
 
-    def set_state(self, level: int, state: str) -> None:
+    def set_state(self, level: int, state: str, values: dict[str, str] | None = None) -> None:
+        """The node's state (level OK/WARN/ERROR, message) and optional extra key/values for /diagnostics."""
         with self._lock:
             self.level, self.state = int(level), str(state)
+            if values is not None:
+                self.extra = dict(values)
 
     def snapshot(self) -> dict:
         """Figures of the interval since the previous snapshot and totals; resets the interval."""
@@ -75,6 +79,7 @@ class NodeStats:
                 "service_max_ms": run_max,
                 "level": self.level,
                 "state": self.state,
+                "extra": dict(self.extra),
             }
             self._t_last = now
             self._in_window = {t: 0 for t in self._in_window}
@@ -91,4 +96,5 @@ def status_values(snap: dict) -> dict[str, str]:
               "state": snap["state"]})
     v.update({f"received {t}": str(n) for t, n in sorted(snap["received"].items())})
     v.update({f"drops_{k}": str(n) for k, n in sorted(snap["drops"].items())})
+    v.update(snap.get("extra", {}))
     return v

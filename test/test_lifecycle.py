@@ -36,6 +36,16 @@ def _ignored_sigint(pid: int) -> bool:
 @pytest.mark.timeout(240)
 def test_background_nodes_stop_cleanly_on_sigint_and_sigterm(tmp_path):
     procs = {}
+    try:
+        _start_and_stop(procs, tmp_path)
+    finally:                      # a failed assertion must not leave node processes behind
+        for p, _pid, _log in procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(5)
+
+
+def _start_and_stop(procs: dict, tmp_path) -> None:
     for n in NODES:
         cmd = [n, "--ros-args", "-p", f"map_dir:={tmp_path / 'map'}"] if n in ("fusion_node", "localization_node") \
             else [n]

@@ -1,5 +1,6 @@
 """depth_node: rectified stereo pair + camera_info -> /stereo/disparity (DisparityImage), /stereo/depth
-(32FC1 metres, NaN invalid, REP 118) and /stereo/points2 (only while someone subscribes).
+(32FC1 metres, NaN invalid or below min_confidence, REP 118), /stereo/confidence (32FC1 in [0, 1], same header)
+and /stereo/points2 (only while someone subscribes).
 
 Backend and depth range come from params/depth.yaml (lapnav.stereo.config.DepthConfig). The subscription
 callbacks only pair left and right by stamp; a worker thread computes depth for the newest complete pair, and a
@@ -38,6 +39,7 @@ class DepthNode(LapnavNode):
         self.cams = CameraInfoCache(need_right=True)
         self.pub_disp = self.create_publisher(DisparityImage, "stereo/disparity", RELIABLE_QOS)
         self.pub_depth = self.create_publisher(Image, "stereo/depth", SENSOR_QOS)
+        self.pub_conf = self.create_publisher(Image, "stereo/confidence", SENSOR_QOS)
         self.pub_points = self.create_publisher(PointCloud2, "stereo/points2", SENSOR_QOS)
         self.worker = self.newest_worker("stereo pair", self.on_pair)
         self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=8, window=self.node_cfg.sync_window,
@@ -63,6 +65,7 @@ class DepthNode(LapnavNode):
         left, right = ma.image_to_pixels(left_msg), ma.image_to_pixels(right_msg)
         res = self.estimator.compute(left, right, cam)
         stamp, frame = left_msg.header.stamp, left_msg.header.frame_id or "left_camera_optical_frame"
+        self.pub_conf.publish(ma.array_to_image(np.asarray(res.confidence, np.float32), "32FC1", stamp, frame))
         self.pub_depth.publish(ma.array_to_image(res.depth.astype(np.float32, copy=False), "32FC1", stamp, frame))
         self.pub_disp.publish(ma.array_to_disparity(res.disparity, cam.fx, cam.baseline, res.d_min, res.d_max,
                                                     stamp, frame))

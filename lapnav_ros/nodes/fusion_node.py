@@ -28,7 +28,7 @@ from lapnav.fusion import Fusion, FusionConfig
 from lapnav.localization.database import publish_map
 from lapnav.node_params import FusionNodeConfig
 from lapnav.warmup import warm_fusion
-from lapnav_ros.diagnostics import OK, WARN
+from lapnav_ros.diagnostics import ERROR, OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
@@ -58,10 +58,13 @@ class FusionNode(LapnavNode):
         self.pub_path = self.create_publisher(PathMsg, "lapnav/path", RELIABLE_QOS)
         self.pub_surfels = self.create_publisher(PointCloud2, "lapnav/surfels", RELIABLE_QOS)
         self.worker = self.newest_worker("depth frame", self.on_frame)
-        self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=64, window=self.node_cfg.sync_window,
-                                      callback=self.worker.submit)
-        for i, topic in enumerate(("stereo/depth", "stereo/left/image_rect")):
+        inputs = ["stereo/depth", "stereo/left/image_rect"] + (["stereo/confidence"] if self.node_cfg.use_confidence
+                                                               else [])
+        self.sync = StampSynchronizer(len(inputs), slop=self.node_cfg.sync_slop, queue=64,
+                                      window=self.node_cfg.sync_window, callback=self.worker.submit)
+        for i, topic in enumerate(inputs):
             self.create_subscription(Image, topic, self.synced_input(self.sync, i, topic), SENSOR_QOS)
+        self._state = None
         self.create_subscription(CameraInfo, "stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
         self.create_service(Trigger, "lapnav/save_map", self.on_save)
         self.create_service(Trigger, "lapnav/reset", self.on_reset)
@@ -73,7 +76,7 @@ class FusionNode(LapnavNode):
         self._dirty = False
         self.get_logger().info(f"fusion_node ready (map_dir={self.node_cfg.map_dir})")
 
-    def on_frame(self, depth_msg: Image, image_msg: Image) -> None:
+    def on_frame(self, depth_msg: Image, image_msg: Image, conf_msg: Image | None = None) -> None:
         cam = self.cams.camera()
         if cam is None:
             self.drop("depth frame", self.cams.missing())
@@ -87,6 +90,12 @@ class FusionNode(LapnavNode):
             self.drop("depth frame", f"depth {depth.shape}, image {image.shape[:2]} and camera "
                       f"{(cam.height, cam.width)} sizes differ")
             return
+        conf = None
+        if conf_msg is not None:
+            if conf_msg.encoding != "32FC1":
+                self.drop("depth frame", f"confidence encoding {conf_msg.encoding!r}, expected 32FC1 in [0, 1]")
+                return
+            conf = ma.image_to_array(conf_msg)
         stamp = ma.stamp_to_sec(depth_msg.header.stamp)
         with self._lock:
             if self.fusion is None or self.cams.version != self._cam_version:
@@ -95,13 +104,12 @@ class FusionNode(LapnavNode):
                 self.fusion = Fusion(self.cfg, cam.rectified_view())
                 self._cam_version = self.cams.version
                 self.path.poses = []
-            res = self.fusion.process(depth, image, stamp)
+            res = self.fusion.process(depth, image, stamp, confidence=conf)
             self._last_stamp = depth_msg.header.stamp
+        self.report_state(res)
         if not res.tracked:
-            self.stats.set_state(WARN, res.status)
             self.drop("depth frame", f"not fused ({res.status})")
             return
-        self.stats.set_state(OK, f"tracking ({res.num_surfels} surfels)")
         self._dirty = self._dirty or res.fused
         pose = ma.matrix_to_pose_stamped(res.T_map_cam, depth_msg.header.stamp, self.node_cfg.map_frame)
         self.pub_pose.publish(pose)
@@ -112,6 +120,30 @@ class FusionNode(LapnavNode):
         if now - self._t_path >= self.node_cfg.path_period:   # the path grows: publish it throttled
             self._t_path = now
             self.pub_path.publish(self.path)
+
+    def report_state(self, res) -> None:
+        """Tracking state on /diagnostics (level, message, the checks' figures) and a log line when it changes."""
+        state = getattr(res, "state", "tracking" if res.tracked else "lost")
+        reason = getattr(res, "reason", "") or res.status
+        level = {"tracking": OK, "initialising": WARN, "relocalized": WARN}.get(state, ERROR)
+        if state == "tracking" and res.tracked:
+            msg = f"tracking ({res.num_surfels} surfels)"
+        elif res.status.startswith("skipped"):
+            level, msg = WARN, res.status
+        else:
+            msg = f"{state}: {reason}" if state != "tracking" else reason
+        extra = {k: getattr(res, k) for k in ("gap", "model_overlap", "model_agreement", "photo_ncc", "sharpness",
+                                              "condition", "reloc_ms", "keyframe_ms", "check_ms") if hasattr(res, k)}
+        self.stats.set_state(level, msg, {"tracking_state": state, **{k: f"{v:.3g}" for k, v in extra.items()
+                                                                      if isinstance(v, (int, float))}})
+        if state != self._state:
+            if state == "lost":
+                self.get_logger().warning(f"tracking lost: {reason}")
+            elif state == "relocalized":
+                self.get_logger().info(f"relocalized: {getattr(res, 'relocalization', '') or reason}")
+            elif self._state is not None:
+                self.get_logger().info(f"tracking state: {state}")
+            self._state = state
 
     def publish_surfels(self) -> None:
         if self.fusion is None or self.pub_surfels.get_subscription_count() == 0:
