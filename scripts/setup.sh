@@ -33,20 +33,25 @@ NPINC="$(python -c 'import numpy; print(numpy.get_include())')"
          -e "s#/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include#$NPINC#g" "$f"
 done
 
-# Build lapnav_interfaces with plain cmake into the venv (Workaround 2: AMENT/CMAKE prefix = venv).
+# Interface packages built with plain cmake into the venv (Workaround 2: AMENT/CMAKE prefix = venv).
+build_interfaces() {   # NAME SOURCE_DIR STAMP_FILE STAMP
+  echo "[setup] building $1 (cmake, $2)"
+  local build="$ROOT/build/$1"
+  rm -rf "$build"; mkdir -p "$build"
+  ( cd "$build" && \
+    AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV" \
+    cmake "$ROOT/$2" -DCMAKE_INSTALL_PREFIX="$VENV" -DPython3_EXECUTABLE="$VENV/bin/python" \
+          -DBUILD_TESTING=OFF > cmake.log 2>&1 && \
+    AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV" make -j2 > make.log 2>&1 && make install > install.log 2>&1 ) \
+    || { echo "[setup] $1 build failed, see $build/*.log" >&2; tail -20 "$build"/*.log >&2; exit 1; }
+  echo "$4" > "$VENV/$3"
+}
+
+# lapnav_interfaces (Localize.srv)
 IF_STAMP="$(stamp_of lapnav_interfaces/CMakeLists.txt lapnav_interfaces/package.xml lapnav_interfaces/srv/*.srv)"
 if [ "$(cat "$VENV/.lapnav-if" 2>/dev/null)" != "$IF_STAMP" ] || \
    ! AMENT_PREFIX_PATH="$VENV" python -c 'import lapnav_interfaces.srv' 2>/dev/null; then
-  echo "[setup] building lapnav_interfaces (cmake)"
-  BUILD="$ROOT/build/lapnav_interfaces"
-  rm -rf "$BUILD"; mkdir -p "$BUILD"
-  ( cd "$BUILD" && \
-    AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV" \
-    cmake "$ROOT/lapnav_interfaces" -DCMAKE_INSTALL_PREFIX="$VENV" -DPython3_EXECUTABLE="$VENV/bin/python" \
-          -DBUILD_TESTING=OFF > cmake.log 2>&1 && \
-    AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV" make -j2 > make.log 2>&1 && make install > install.log 2>&1 ) \
-    || { echo "[setup] lapnav_interfaces build failed, see $BUILD/*.log" >&2; tail -20 "$BUILD"/*.log >&2; exit 1; }
-  echo "$IF_STAMP" > "$VENV/.lapnav-if"
+  build_interfaces lapnav_interfaces lapnav_interfaces .lapnav-if "$IF_STAMP"
 fi
 
 # tf2_msgs (TFMessage for /tf, /tf_static): not among the wheels. Built the same way from third_party/tf2_msgs
@@ -54,16 +59,7 @@ fi
 TF_STAMP="$(stamp_of third_party/tf2_msgs/CMakeLists.txt third_party/tf2_msgs/package.xml third_party/tf2_msgs/msg/*.msg)"
 if ! AMENT_PREFIX_PATH="$VENV" python -c 'import tf2_msgs.msg' 2>/dev/null || \
    { [ -f "$VENV/.lapnav-tf2" ] && [ "$(cat "$VENV/.lapnav-tf2")" != "$TF_STAMP" ]; }; then
-  echo "[setup] building tf2_msgs (cmake, third_party/tf2_msgs)"
-  BUILD="$ROOT/build/tf2_msgs"
-  rm -rf "$BUILD"; mkdir -p "$BUILD"
-  ( cd "$BUILD" && \
-    AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV" \
-    cmake "$ROOT/third_party/tf2_msgs" -DCMAKE_INSTALL_PREFIX="$VENV" -DPython3_EXECUTABLE="$VENV/bin/python" \
-          -DBUILD_TESTING=OFF > cmake.log 2>&1 && \
-    AMENT_PREFIX_PATH="$VENV" CMAKE_PREFIX_PATH="$VENV" make -j2 > make.log 2>&1 && make install > install.log 2>&1 ) \
-    || { echo "[setup] tf2_msgs build failed, see $BUILD/*.log" >&2; tail -20 "$BUILD"/*.log >&2; exit 1; }
-  echo "$TF_STAMP" > "$VENV/.lapnav-tf2"
+  build_interfaces tf2_msgs third_party/tf2_msgs .lapnav-tf2 "$TF_STAMP"
 fi
 
 PKG_STAMP="$(stamp_of setup.py setup.cfg package.xml)"
@@ -84,7 +80,7 @@ cat > "$VENV/lapnav-env.sh" <<ENV
 . "$VENV/bin/activate"
 export AMENT_PREFIX_PATH="$VENV\${AMENT_PREFIX_PATH:+:\$AMENT_PREFIX_PATH}"
 export LD_LIBRARY_PATH="$VENV/lib\${LD_LIBRARY_PATH:+:\$LD_LIBRARY_PATH}"
-export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+export ROS_AUTOMATIC_DISCOVERY_RANGE="\${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export ROS_DOMAIN_ID="\${ROS_DOMAIN_ID:-42}"
 export ROS_LOG_DIR="\${ROS_LOG_DIR:-$ROOT/.ros/log}"
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp

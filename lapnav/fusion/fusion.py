@@ -160,9 +160,13 @@ class Fusion:
         return TrackResult(float(stamp), T, tracked, fused, status, len(self.surfels), float(inl), float(res),
                            (time.perf_counter() - t0) * 1e3, state=self._state, **extra)
 
-    def _lose(self, why: str) -> None:
+    def _lose(self, why: str, dt: float | None = None) -> None:
+        """Lost: nothing fused. The velocity is kept while the last tracked frame is at most a gap away (``dt``:
+        its stamp gap), so that the next frame's prior still extrapolates the camera's motion over the whole gap —
+        in a live graph that drops frames a lost frame means a larger step next time, not a stopped camera."""
         self._state, self._reason = "lost", why
-        self._velocity = None
+        if dt is None or dt > self._max_gap():
+            self._velocity = None
         self._gap_frames += 1
         self._lost_frames += 1
 
@@ -262,7 +266,7 @@ class Fusion:
                     return self._result(stamp, t0, True, False, f"relocalized: {reloc.message}", inl, **info)
                 why = f"{why}; relocalized pose failed verification: {why_v}"
         if why is not None:
-            self._lose(why)
+            self._lose(why, dt)
             return self._result(stamp, t0, False, False, f"lost: {why}", odo.inlier_fraction, odo.residual,
                                 reason=why, **info)
         self._velocity = (odo.T_prev_cur, dt) if not gap else None
@@ -494,11 +498,16 @@ class Fusion:
         return (T if why is None else None), why, info
 
     def _resume(self, levels, T_map_cam: np.ndarray, stamp: float) -> None:
-        """Continue tracking from a verified relocalized pose: the model's view there becomes the reference."""
+        """Continue tracking from a verified relocalized pose: the model's view there becomes the reference. After
+        a short loss (the last tracked frame at most a gap away) the motion from that frame to this pose is the new
+        velocity, so that tracking with large steps (a live graph dropping frames) does not restart from rest."""
+        dt = float(stamp) - self._last_tracked_stamp
+        T_prev = self._T_map_prev
+        self._velocity = (inv_T(T_prev) @ np.asarray(T_map_cam, dtype=float), dt) \
+            if T_prev is not None and 0.0 < dt <= self._max_gap() else None
         self._T_map_prev = np.array(T_map_cam, dtype=float)
         self._prev_pred = self._model_prediction(T_map_cam)
         self._prev_levels = levels
-        self._velocity = None
         self._last_tracked_stamp = float(stamp)
         self._gap_frames = self._lost_frames = 0
         self._state, self._reason = "relocalized", ""
