@@ -15,8 +15,8 @@ class FusionNodeConfig:
     path_period: float = 0.5              # s: /lapnav/path (the whole trajectory) is published at most this often
     sync_slop: float = 0.0                # s: max stamp difference between depth and image
     sync_window: float = 2.0              # s: an image waits this long (stamp time) for its depth, however late
-    use_confidence: bool = True           # pair each depth with its stereo/confidence (depth_node publishes it);
-                                          # false for a depth source without confidence
+    use_confidence: bool = True           # fuse each depth with its stereo/confidence of the same stamp when a
+                                          # confidence publisher exists (depth_node); without one, depth alone
     diagnostics_period: float = 1.0       # s between /diagnostics messages; 0 disables
     publish_tf: bool = True               # /tf map -> camera_frame per pose, /tf_static camera -> right (and world -> map)
     map_frame: str = "map"                # frame of the map, the poses, the path and the surfels

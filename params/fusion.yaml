@@ -74,7 +74,7 @@
     surfels_min_confidence: 0.0    # publish only surfels at least this confident, 0 = all (default 0.0)
     sync_slop: 0.0                 # s: max stamp difference between depth and image, 0 = equal (default 0.0)
     sync_window: 2.0               # s (stamp time): an image waits this long for its depth, however late (default 2.0)
-    use_confidence: true           # pair each depth with its stereo/confidence (32FC1 [0, 1], same stamp) and fuse with it; false for a depth source that publishes none (default true)
+    use_confidence: true           # fuse each depth with its stereo/confidence (32FC1 [0, 1], same stamp) when a confidence publisher exists (depth_node); a depth source without one is fused on its own (default true)
     path_period: 0.5               # s: /lapnav/path (the whole trajectory) is published at most this often (default 0.5)
     diagnostics_period: 1.0        # s between /diagnostics messages, 0 = off (default 1.0)
     # --- TF (REP 105; frames of the rectified pair) ---

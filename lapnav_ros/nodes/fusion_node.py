@@ -31,7 +31,7 @@ from lapnav.warmup import warm_fusion
 from lapnav_ros.diagnostics import ERROR, OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
-from lapnav_ros.sync import StampSynchronizer
+from lapnav_ros.sync import StampSynchronizer, header_stamp_ns
 from lapnav_ros.tf import TfBroadcaster, tf_available
 from lapnav.tf_frames import T_left_right, parse_transform
 
@@ -58,12 +58,16 @@ class FusionNode(LapnavNode):
         self.pub_path = self.create_publisher(PathMsg, "lapnav/path", RELIABLE_QOS)
         self.pub_surfels = self.create_publisher(PointCloud2, "lapnav/surfels", RELIABLE_QOS)
         self.worker = self.newest_worker("depth frame", self.on_frame)
-        inputs = ["stereo/depth", "stereo/left/image_rect"] + (["stereo/confidence"] if self.node_cfg.use_confidence
-                                                               else [])
-        self.sync = StampSynchronizer(len(inputs), slop=self.node_cfg.sync_slop, queue=64,
-                                      window=self.node_cfg.sync_window, callback=self.worker.submit)
-        for i, topic in enumerate(inputs):
+        self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=64, window=self.node_cfg.sync_window,
+                                      callback=self.worker.submit)
+        for i, topic in enumerate(("stereo/depth", "stereo/left/image_rect")):
             self.create_subscription(Image, topic, self.synced_input(self.sync, i, topic), SENSOR_QOS)
+        # confidence: by stamp, when a publisher exists (depth_node publishes it just before the depth)
+        self._conf: dict[int, Image] = {}
+        self._conf_cv = threading.Condition()
+        if self.node_cfg.use_confidence:
+            self.create_subscription(Image, "stereo/confidence", self.count_input("stereo/confidence",
+                                                                                  self._on_confidence), SENSOR_QOS)
         self._state = None
         self.create_subscription(CameraInfo, "stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
         self.create_service(Trigger, "lapnav/save_map", self.on_save)
@@ -76,7 +80,29 @@ class FusionNode(LapnavNode):
         self._dirty = False
         self.get_logger().info(f"fusion_node ready (map_dir={self.node_cfg.map_dir})")
 
-    def on_frame(self, depth_msg: Image, image_msg: Image, conf_msg: Image | None = None) -> None:
+    def _on_confidence(self, msg: Image) -> None:
+        with self._conf_cv:
+            self._conf[header_stamp_ns(msg)] = msg
+            while len(self._conf) > 32:                 # bounded: the oldest go first
+                self._conf.pop(next(iter(self._conf)))
+            self._conf_cv.notify_all()
+
+    def _confidence_for(self, depth_msg: Image) -> Image | None:
+        """The confidence of this depth's stamp; waits briefly when a confidence publisher exists (None when none
+        does, or it did not come: the frame is then fused without it)."""
+        if not self.node_cfg.use_confidence:
+            return None
+        k = header_stamp_ns(depth_msg)
+        with self._conf_cv:
+            if k not in self._conf and self.count_publishers("stereo/confidence") > 0:
+                self._conf_cv.wait_for(lambda: k in self._conf, timeout=0.1)
+            msg = self._conf.pop(k, None)
+            for old in [s for s in self._conf if s < k]:
+                del self._conf[old]
+        return msg
+
+    def on_frame(self, depth_msg: Image, image_msg: Image) -> None:
+        conf_msg = self._confidence_for(depth_msg)
         cam = self.cams.camera()
         if cam is None:
             self.drop("depth frame", self.cams.missing())
