@@ -16,7 +16,9 @@ ROSDEP_KEYS = {"python3-numpy": {"numpy"}, "python3-scipy": {"scipy"}, "python3-
                "python3-matplotlib": {"matplotlib"}, "python3-plyfile-pip": {"plyfile"},
                "python3-rosbags-pip": {"rosbags"}, "mcap-ros2-support": {"mcap", "mcap_ros2"},
                "python3-pytest": {"pytest"}, "python3-hypothesis": {"hypothesis"}}
-NOT_IN_ROSDEP = {"tifffile": "tifffile", "rerun": "rerun-sdk"}     # module -> pip distribution
+# module -> pip distribution: installed by the documented pip step (requirements.txt), not declared via rosdep
+# (lz4 / zstandard: the MCAP chunk codecs lapnav_ros.bags checks CRCs with; their rosdep keys not verified here)
+NOT_IN_ROSDEP = {"tifffile": "tifffile", "rerun": "rerun-sdk", "lz4": "lz4", "zstandard": "zstandard"}
 ROS_PACKAGES = {"rclpy", "ament_index_python", "rcl_interfaces", "std_msgs", "std_srvs", "sensor_msgs",
                 "geometry_msgs", "nav_msgs", "stereo_msgs", "diagnostic_msgs", "tf2_msgs", "builtin_interfaces",
                 "lapnav_interfaces"}
