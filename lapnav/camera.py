@@ -67,6 +67,18 @@ class CameraModel:
         return replace(self, width=int(round(self.width * sx)), height=int(round(self.height * sy)),
                        K=S @ self.K, P=S @ self.P, D=self.D.copy(), R=self.R.copy())
 
+    def resized(self, width: int, height: int) -> "CameraModel":
+        """The camera of its images resized to ``width`` x ``height`` with OpenCV's convention (pixel centres map
+        as x' = (x + 0.5) * s - 0.5, so the principal point moves by half a pixel's scale too; ``scaled``
+        scales it only). The right camera's P[0, 3] = -fx*B scales with fx."""
+        sx, sy = width / self.width, height / self.height
+        S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+        P = self.P.copy()
+        P[:3, :3] = S @ self.P[:3, :3]
+        P[:2, 3] = P[:2, 3] * np.array([sx, sy])
+        return replace(self, width=int(width), height=int(height), K=S @ self.K, P=P, D=self.D.copy(),
+                       R=self.R.copy())
+
     def to_dict(self) -> dict:
         return {"width": self.width, "height": self.height, "K": self.K.tolist(), "D": self.D.tolist(),
                 "R": self.R.tolist(), "P": self.P.tolist(), "distortion_model": self.distortion_model,
@@ -159,6 +171,11 @@ class StereoCamera:
 
     def scaled(self, sx: float, sy: float | None = None) -> "StereoCamera":
         return StereoCamera(self.left.scaled(sx, sy), None if self.right is None else self.right.scaled(sx, sy))
+
+    def resized(self, width: int, height: int) -> "StereoCamera":
+        """The rig of its images resized to ``width`` x ``height`` (CameraModel.resized)."""
+        return StereoCamera(self.left.resized(width, height),
+                            None if self.right is None else self.right.resized(width, height))
 
     def rectify_maps(self):
         """cv2.remap tables ((map1x, map1y), (map2x, map2y)) from raw to rectified images."""

@@ -16,7 +16,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .camera import CameraModel, StereoCamera
+from .camera import StereoCamera
 
 
 def decimation(width: int, working_width: int) -> int:
@@ -32,29 +32,10 @@ def working_size(width: int, height: int, working_width: int) -> tuple[int, int]
     return int(width) // k, int(height) // k
 
 
-def _resized_model(c: CameraModel, w: int, h: int) -> CameraModel:
-    sx, sy = w / c.width, h / c.height
-    S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
-    P = c.P.copy()
-    P[:3, :3] = S @ c.P[:3, :3]
-    P[:2, 3] = P[:2, 3] * np.array([sx, sy])   # the right camera's -fx*B scales with fx
-    from dataclasses import replace
-    return replace(c, width=int(w), height=int(h), K=S @ c.K, P=P, D=c.D.copy(), R=c.R.copy())
-
-
 def working_camera(camera: StereoCamera, working_width: int) -> StereoCamera:
     """The (rectified) camera of the frames a stage with ``working_width`` processes (itself when k = 1)."""
     w, h = working_size(camera.width, camera.height, working_width)
-    if (w, h) == (camera.width, camera.height):
-        return camera
-    return StereoCamera(_resized_model(camera.left, w, h),
-                        None if camera.right is None else _resized_model(camera.right, w, h))
-
-
-def resized_camera(camera: StereoCamera, width: int, height: int) -> StereoCamera:
-    """The camera of its images resized to ``width`` x ``height``."""
-    return StereoCamera(_resized_model(camera.left, width, height),
-                        None if camera.right is None else _resized_model(camera.right, width, height))
+    return camera if (w, h) == (camera.width, camera.height) else camera.resized(w, h)
 
 
 def resize_frame(depth: np.ndarray | None, image: np.ndarray | None, size: tuple[int, int]):

@@ -84,8 +84,8 @@ class LapnavNode(Node):
         (and logs, throttled) the messages the synchroniser discarded without a partner. ``topic`` may be
         relative: it is counted (and logged) under its resolved name."""
         topic = self.resolve_topic_name(topic)
-        def cb(msg):
-            self.stats.received(topic)
+
+        def add(msg):
             before = sync.dropped
             sync.add(i, msg)
             n = sync.dropped - before
@@ -95,7 +95,7 @@ class LapnavNode(Node):
                 if total <= n or total // 100 != (total - n) // 100:
                     self.get_logger().info(f"{total} message(s) dropped without a partner of the same stamp "
                                            f"so far (latest on {topic})")
-        return cb
+        return self.count_input(topic, add)
 
     def start_diagnostics(self, period: float) -> None:
         """Publish /diagnostics (DiagnosticArray) every ``period`` s (0 = never)."""
@@ -242,7 +242,6 @@ def run_node(factory: Callable[[], Node], args=None) -> int:
         stop["flag"] = True
 
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    code = 0
     try:
         try:
             node = factory()
@@ -274,7 +273,7 @@ def run_node(factory: Callable[[], Node], args=None) -> int:
             rclpy.shutdown()
         for sig, h in old.items():
             signal.signal(sig, h)
-    return code
+    return 0
 
 
 class _NoLock:

@@ -48,13 +48,12 @@ class StampSynchronizer:
             raise IndexError(f"input {i} out of range 0..{self.n - 1}")
         t = self.stamp_ns(msg)
         with self._lock:
+            self._expire(t)
             q = self._queues[i]
             if len(q) >= self.queue:
                 q.popleft()
                 self.dropped += 1
             q.append((t, msg))
-            self._queue_of_last, self._last = i, (t, msg)
-            self._expire(t)
             match = self._match(i, t)
             if match is not None:
                 self._consume(match)
@@ -63,7 +62,8 @@ class StampSynchronizer:
             self.callback(*[m for _t, m in match])
 
     def _expire(self, t: int) -> None:
-        """Drop messages more than the window older than the newest stamp seen."""
+        """Before a message of stamp ``t`` is queued: drop messages more than the window older than the newest
+        stamp seen (``t`` included)."""
         if self.window_ns is None:
             return
         if self._newest_ns is not None and t < self._newest_ns - self.window_ns:
@@ -71,8 +71,6 @@ class StampSynchronizer:
             for q in self._queues:
                 self.dropped += len(q)
                 q.clear()
-            self._queues[self._queue_of_last].append(self._last)
-            self.dropped -= 1
             self._newest_ns = t
         if self._newest_ns is None or t > self._newest_ns:
             self._newest_ns = t

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from ..camera import StereoCamera
-from ..working_resolution import decimation, resized_camera
+from ..working_resolution import decimation
 from ..errors import InputError
 from .backends import DisparityBackend, get_backend
 from .confidence import published_confidence
@@ -115,7 +115,7 @@ class DepthEstimator:
         pixels."""
         h, w = left.shape[:2]
         ws, hs = w // k, h // k
-        small_cam = resized_camera(camera, ws, hs)
+        small_cam = camera.resized(ws, hs)
         small_l = cv2.resize(left, (ws, hs), interpolation=cv2.INTER_AREA)
         small_r = cv2.resize(right, (ws, hs), interpolation=cv2.INTER_AREA)
         small = self.compute(small_l, small_r, small_cam)      # k == 1 at the working size

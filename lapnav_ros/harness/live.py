@@ -15,6 +15,7 @@ evaluates with the same code as the in-process run.
 """
 from __future__ import annotations
 
+import json
 import os
 import random
 import signal
@@ -200,8 +201,7 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
     client.wait_for(lambda: False, max(0.0, DRAIN_S - (time.perf_counter() - t_end)), poll=0.05)
     cpu = {n: cpu1[n] - cpu0.get(n, 0.0) for n in cpu1}
     cpu["run_bag (feed + probes)"] = own1 - own0
-    diag = {name: st for name, st in client.diagnostics.items()}
-    import json
+    diag = dict(client.diagnostics)
     (out / "logs" / "diagnostics.json").write_text(json.dumps(diag, indent=1) + "\n")
 
     recorder = open_recorder(out, cfg.pipeline.rerun, cam.rectified_view())
@@ -232,7 +232,7 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
     finally:
         outputs.close()
     (out / "live_frames.csv").write_text("\n".join(rows) + "\n")
-    span = (frames[-1].stamp - s0) / rate + (frames[-1].stamp - s0) / rate / max(len(frames) - 1, 1)
+    span = (frames[-1].stamp - s0) / rate * len(frames) / max(len(frames) - 1, 1)   # n frames of the mean period
     live = live_section(len(frames), lat_depth, lat_pose, span, diag)
     ncpu = os.cpu_count() or 1
     live.update({"rate": float(rate), "input_fps": len(frames) / span if span > 0 else float("nan"),
