@@ -129,18 +129,28 @@ def flight_accuracy(scene_from: str, motion: str, frames: int = 150, every: int 
     cfg = SimConfig(frames=frames, motion=motion, scene_from=scene_from)
     scene, cam, poses, _ = prepare(cfg)
     est, plain = DepthEstimator(DepthConfig()), DepthEstimator(plain_sgbm_config())
-    g, p, t = [], [], []
+    whole = DepthEstimator(DepthConfig(search_track=False))
+    g, p, t, u, ms, ms_whole = [], [], [], [], [], []
     for fr in iter_frames(cfg, scene, cam, poses[::every]):
         ok = np.isfinite(fr.gt_depth)
         g.append(fr.gt_depth[ok])
         p.append(plain.compute(fr.left, fr.right, cam).depth[ok])
-        t.append(est.compute(fr.left, fr.right, cam).depth[ok])
-    g, p, t = (np.concatenate(x).astype(np.float64) for x in (g, p, t))
-    pv, tv = np.isfinite(p), np.isfinite(t)
+        r = est.compute(fr.left, fr.right, cam)
+        t.append(r.depth[ok])
+        ms.append(r.ms)
+        r = whole.compute(fr.left, fr.right, cam)
+        u.append(r.depth[ok])
+        ms_whole.append(r.ms)
+    g, p, t, u = (np.concatenate(x).astype(np.float64) for x in (g, p, t, u))
+    pv, tv, uv = np.isfinite(p), np.isfinite(t), np.isfinite(u)
     rmse = lambda a, b: float(np.sqrt(np.mean((a - b) ** 2)) * 1e3)  # noqa: E731
     out = {"scene": Path(scene_from).name if scene_from else "procedural", "motion": motion,
            "frames": len(poses[::every]), "plain_density": float(pv.mean()), "plain_rmse_mm": rmse(p[pv], g[pv]),
-           "density": float(tv.mean()), "rmse_mm": rmse(t[tv], g[tv])}
+           "density": float(tv.mean()), "rmse_mm": rmse(t[tv], g[tv]),
+           "whole_range_density": float(uv.mean()), "whole_range_rmse_mm": rmse(u[uv], g[uv]),
+           "ms_median": float(np.median(ms)), "whole_range_ms_median": float(np.median(ms_whole)),
+           "full_range_frames": est.window.full_frames if est.window else 0,
+           "window_resets": est.window.resets if est.window else 0}
     out["ratio"] = out["rmse_mm"] / out["plain_rmse_mm"]
     return out
 
@@ -159,8 +169,10 @@ def flights(motions: list[str], frames: int, every: int) -> list[dict]:
             r = flight_accuracy(sc, m, frames, every)
             rows.append(r)
             print(f"{r['scene']:12s} {m:9s} plain SGBM {r['plain_rmse_mm']:.3f} mm (density {r['plain_density']:.3f}) "
-                  f"| /stereo/depth {r['rmse_mm']:.3f} mm (density {r['density']:.3f}) ratio {r['ratio']:.2f}",
-                  flush=True)
+                  f"| /stereo/depth {r['rmse_mm']:.3f} mm (density {r['density']:.3f}) ratio {r['ratio']:.2f}, "
+                  f"{r['ms_median']:.0f} ms | whole range every frame {r['whole_range_rmse_mm']:.3f} mm (density "
+                  f"{r['whole_range_density']:.3f}) {r['whole_range_ms_median']:.0f} ms | window: "
+                  f"{r['full_range_frames']}/{r['frames']} full, {r['window_resets']} resets", flush=True)
     return rows
 
 

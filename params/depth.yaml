@@ -9,6 +9,13 @@
     min_confidence: 0.6        # depth and disparity are NaN where the published confidence is below this; 0 = keep every answer; 0.6 drops every filled pixel, the inner depth-edge band and most of the left band (measured: README "Figures", bench_depth --flights) (default 0.6)
     edge_jump: 2.0             # px: neighbouring disparities differing by more than this mark a depth edge (default 2.0)
     edge_band: 8.0             # px: confidence scaled by min(1, distance to a depth edge / this), 0 = off (default 8.0)
+    dark_level: 8.0            # grey levels: confidence 0 where the 7x7 mean grey is below this (unlit, black: the matcher answers there confidently and wrongly) (default 8.0)
+    bright_level: 250.0        # grey levels: confidence 0 where the 7x7 mean grey is above this (saturated, specular); dark_level 0 and bright_level 255 turn the check off (default 250.0)
+    min_zncc: 0.3              # answers whose 5x5 ZNCC at half resolution (left window against the right window at the answered disparity) is below this get confidence 0; -1 = off (default 0.3)
+    search_track: true         # search each frame over the disparities the last frames saw (+ search_margin) instead of the whole [min_depth, max_depth] range; answers at a narrowed bound are left out; lapnav/stereo/search_window.py (default true)
+    search_margin: 8.0         # px: the window extends this far beyond the last frame's confident answers (default 8.0)
+    search_refresh: 30         # frames: every this-th frame searches the whole range; 0 = only when needed (default 30)
+    search_edge_share: 0.005   # share of the answers left out at a narrowed bound or by the photo-consistency check above which the frame is matched again over the whole range (default 0.005)
     # --- sgbm backend ---
     sgbm_block_size: 5         # px: odd matching block size (default 5)
     sgbm_p1: 600               # OpenCV P1, penalty of a 1 px disparity step; 8*channels*block^2 (default 600)

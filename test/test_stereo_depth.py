@@ -81,7 +81,12 @@ def test_depth_of_slanted_planes(cam, estimator, normal, dist):
     gt_disp = cam.fx * cam.baseline / gt
     assert np.mean(np.abs(res.disparity - gt_disp)[ok]) < 0.35
     assert np.mean(np.abs(res.disparity - gt_disp)[ok] > 1) < 0.01
-    assert res.d_min == pytest.approx(cam.fx * B / 0.20) and res.d_max == pytest.approx(cam.fx * B / 0.02)
+    # the searched range: the camera's (first pair) or the window the pairs before left (the planes are different
+    # scenes: a window that does not hold this one leaves its pixels out, which the checks above bound)
+    lo, hi = cam.fx * B / 0.20, cam.fx * B / 0.02
+    assert lo - 1e-6 <= res.d_min < res.d_max <= hi + 1e-6
+    if estimator.window.last.full:
+        assert res.d_min == pytest.approx(lo) and res.d_max == pytest.approx(hi)
     assert res.ms > 0
 
 
@@ -113,9 +118,11 @@ def test_depth_edge_fill_takes_background(cam):
 def test_estimator_reuses_matcher(cam, estimator):
     left, right, _ = render_plane(cam, (0, 0, 1), 0.07, _texture(4))
     estimator.compute(left, right, cam)
+    estimator.compute(left, right, cam)            # the window settles on the scene
     n = len(estimator.backend._matchers)
     estimator.compute(left, right, cam)
-    assert len(estimator.backend._matchers) == n == 1
+    assert len(estimator.backend._matchers) == n
+    assert not estimator.window.last.full
 
 
 def test_grey_input_and_rgb_agree(cam):
@@ -159,8 +166,8 @@ def test_backend_registry():
 
     register_backend("flat-test", Flat)
     cam = StereoCamera.rectified(64, 48, 50, 50, 32, 24, 0.004)
-    res = DepthEstimator(DepthConfig(backend="flat-test")).compute(np.zeros((48, 64), np.uint8),
-                                                                  np.zeros((48, 64), np.uint8), cam)
+    grey = np.full((48, 64), 128, np.uint8)       # lit (a black image is left out by the exposure check); no
+    res = DepthEstimator(DepthConfig(backend="flat-test", min_zncc=-1)).compute(grey, grey, cam)   # texture either
     assert np.allclose(res.depth, 50 * 0.004 / (50 * 0.004 / 0.2 + 1))
 
 

@@ -9,6 +9,22 @@ uniqueness / left-right checks nor the local disparity spread flags them all. A 
 neighbouring disparities differ by more than ``edge_jump`` px; the confidence is scaled by
 min(1, distance to the nearest edge pixel / ``edge_band`` px).
 
+Why the exposure check: a matcher answers on black pixels (outside the illuminated cone, out of a
+textured surface's view) and on saturated ones (specular highlights, which move with the viewpoint) as
+confidently as on tissue, with depths that belong to no surface: on the real-texture flights 1-5 % of the
+matcher's answers, all on black pixels, at ~120 px where the tissue is at 16-50 px (depth 1.8 cm against
+4-13 cm), with a local-spread confidence near 1. Pixels whose 7x7 mean grey level lies below ``dark_level``
+or above ``bright_level`` carry no usable texture and get confidence 0.
+
+Why the photo-consistency check: a semi-global matcher can answer a whole region consistently and wrongly when
+its true disparity lies outside the searched range (lapnav.stereo.search_window narrows the range): its
+smoothness term carries the surrounding surface's disparity over the region, and the left-right and
+uniqueness checks pass. The answer is then visibly wrong in the images: the left patch and the right patch at
+the answered disparity do not correlate. The zero-mean normalised cross-correlation (ZNCC) of 5x5 windows,
+computed at half resolution (x2 area-downsampled views, so ~10x10 px of the input and ~1/4 of the cost), is
+0.67 / 0.50 at the 0.1st percentile of correct answers on the real-texture / procedural flights and near 0
+for such a region; answers below ``min_zncc`` (0.3; 0.01-0.03 % of the correct answers) get confidence 0.
+
 Threshold (``DepthConfig.min_confidence``, 0.6), measured with ``bench/bench_depth.py --flights`` on the four
 real-texture flights and four procedural ones (README "Figures"): the published depth's RMSE over the ground
 truth falls from 0.5 to 0.6 and is flat above, at a density of 0.95-0.99 of the ground-truth pixels. At 0.6
@@ -43,9 +59,59 @@ def edge_factor(disparity: np.ndarray, jump: float, band: float) -> np.ndarray:
     return np.minimum(dist * np.float32(1.0 / band), np.float32(1.0)).astype(np.float32)
 
 
-def published_confidence(disparity: np.ndarray, confidence: np.ndarray, jump: float, band: float) -> np.ndarray:
-    """The backend's confidence times ``edge_factor``, clipped to [0, 1], 0 where there is no disparity."""
+EXPOSURE_WINDOW = 7      # px: side of the window whose mean grey level the exposure check reads
+
+
+def exposure_ok(image: np.ndarray, dark: float, bright: float) -> np.ndarray:
+    """(H, W) bool: the mean grey level of the ``EXPOSURE_WINDOW``-square around the pixel of ``image`` (RGB
+    or mono uint8) lies in [dark, bright] (``dark`` <= 0 and ``bright`` >= 255: all True)."""
+    g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    if dark <= 0 and bright >= 255:
+        return np.ones(g.shape, bool)
+    m = cv2.blur(g, (EXPOSURE_WINDOW, EXPOSURE_WINDOW))
+    return (m >= dark) & (m <= bright)
+
+
+ZNCC_WINDOW = 5          # px (at half resolution): side of the windows the photo-consistency check correlates
+
+
+def photo_consistency(left: np.ndarray, right: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+    """(H, W) float32: ZNCC of the ``ZNCC_WINDOW``-square grey windows of the left view and of the right view
+    shifted by ``disparity`` (px; NaN reads as 0), computed on x2 area-downsampled views (full resolution for
+    images under 64 px) and returned at the input's size (nearest). Windows without contrast read as 0."""
+    h, w = disparity.shape
+    gl = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY) if left.ndim == 3 else left
+    gr = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY) if right.ndim == 3 else right
+    k = 2 if min(h, w) >= 64 else 1
+    hs, ws = h // k, w // k
+    d = np.nan_to_num(np.asarray(disparity, np.float32), nan=0.0)
+    if k > 1:
+        gl = cv2.resize(gl, (ws, hs), interpolation=cv2.INTER_AREA)
+        gr = cv2.resize(gr, (ws, hs), interpolation=cv2.INTER_AREA)
+        d = cv2.resize(d, (ws, hs), interpolation=cv2.INTER_NEAREST) * np.float32(1.0 / k)
+    gl = gl.astype(np.float32)
+    xs = np.arange(ws, dtype=np.float32)[None, :] - d
+    ys = np.broadcast_to(np.arange(hs, dtype=np.float32)[:, None], (hs, ws))
+    gr = cv2.remap(gr.astype(np.float32), xs, np.ascontiguousarray(ys), cv2.INTER_LINEAR,
+                   borderMode=cv2.BORDER_REPLICATE)
+    box = (ZNCC_WINDOW, ZNCC_WINDOW)
+    ml, mr = cv2.blur(gl, box), cv2.blur(gr, box)
+    var_l = cv2.blur(gl * gl, box) - ml * ml
+    var_r = cv2.blur(gr * gr, box) - mr * mr
+    cov = cv2.blur(gl * gr, box) - ml * mr
+    z = cov / np.sqrt(np.maximum(var_l * var_r, np.float32(1e-4)))
+    if k > 1:
+        z = cv2.resize(z, (w, h), interpolation=cv2.INTER_NEAREST)
+    return z.astype(np.float32, copy=False)
+
+
+def published_confidence(disparity: np.ndarray, confidence: np.ndarray, jump: float, band: float,
+                         exposed: np.ndarray | None = None) -> np.ndarray:
+    """The backend's confidence times ``edge_factor``, clipped to [0, 1], 0 where there is no disparity and
+    where ``exposed`` (``exposure_ok`` of the left image) is False."""
     c = np.clip(np.nan_to_num(np.asarray(confidence, np.float32), nan=0.0), 0.0, 1.0)
     c = c * edge_factor(disparity, jump, band)
+    if exposed is not None:
+        c[~exposed] = 0.0
     c[~np.isfinite(disparity)] = 0.0
     return c.astype(np.float32)

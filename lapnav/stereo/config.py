@@ -18,6 +18,19 @@ class DepthConfig:
                                      # depth-edge band and most of the left band (measured: bench_depth --flights, README)
     edge_jump: float = 2.0           # px: neighbouring disparities differing by more than this mark a depth edge
     edge_band: float = 8.0           # px: confidence scaled by min(1, distance to a depth edge / this) (0 = off)
+    dark_level: float = 8.0          # grey levels: pixels whose 7x7 mean is below this (unlit, black) get confidence 0
+    bright_level: float = 250.0      # grey levels: pixels whose 7x7 mean is above this (saturated, specular) get
+                                     # confidence 0 (dark_level 0 and bright_level 255 turn the check off)
+    min_zncc: float = 0.3            # answers whose 5x5 ZNCC (at half resolution) between the left window and the right
+                                     # window at the answered disparity is below this get confidence 0 (-1 = off)
+    # --- tracked disparity search window (lapnav.stereo.search_window) ---
+    search_track: bool = True        # search each frame over the disparities the last frames saw (+ margin) instead
+                                     # of the whole range of [min_depth, max_depth]; answers at a narrowed bound are
+                                     # left out, and too many of them make the next frame search the whole range
+    search_margin: float = 8.0       # px: the window extends this far beyond the last frame's confident answers
+    search_refresh: int = 30         # frames: every this-th frame searches the whole range (0 = only when needed)
+    search_edge_share: float = 0.005  # share of the answers at a narrowed bound or below min_zncc above which the
+                                      # next frame searches the whole range
     # --- sgbm ---
     sgbm_block_size: int = 5
     sgbm_p1: int = 600               # per-channel-independent smoothness penalties (OpenCV P1, P2)
@@ -59,6 +72,12 @@ class DepthConfig:
             raise ValueError(f"min_confidence must lie in [0, 1], got {self.min_confidence}")
         if self.edge_jump <= 0 or self.edge_band < 0:
             raise ValueError(f"need edge_jump > 0 and edge_band >= 0, got {self.edge_jump}, {self.edge_band}")
+        if not 0 <= self.dark_level <= self.bright_level <= 255:
+            raise ValueError(f"need 0 <= dark_level <= bright_level <= 255, got {self.dark_level}, {self.bright_level}")
+        if not -1 <= self.min_zncc <= 1:
+            raise ValueError(f"min_zncc must lie in [-1, 1], got {self.min_zncc}")
+        if self.search_margin < 0 or self.search_refresh < 0 or not 0 <= self.search_edge_share <= 1:
+            raise ValueError("need search_margin >= 0, search_refresh >= 0 and search_edge_share in [0, 1]")
         if not 0 < self.min_depth < self.max_depth:
             raise ValueError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
         if self.working_width < 0:

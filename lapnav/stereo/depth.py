@@ -3,9 +3,11 @@
 The disparity search range comes from the camera: d = f·B / Z + (cx_left - cx_right) for depths Z in
 [cfg.min_depth, cfg.max_depth] (the cx term is 0 for the usual CALIB_ZERO_DISPARITY rectification; it is
 Middlebury's ``doffs`` with the sign flipped).  Depth is metres, float32, NaN where there is no disparity.
+With ``cfg.search_track`` an estimator fed a stream narrows that range to the window the last frames saw
+(lapnav.stereo.search_window); the first frame of a camera searches the whole range.
 
 ``DepthEstimator.compute`` publishes the backend's confidence with the depth-edge band of
-lapnav.stereo.confidence (``DepthResult.confidence``, float32 in [0, 1]) and leaves out (NaN in both disparity
+lapnav.stereo.confidence and its exposure check (``DepthResult.confidence``, float32 in [0, 1]) and leaves out (NaN in both disparity
 and depth) every pixel whose confidence is below ``DepthConfig.min_confidence``; ``DepthResult.answered`` keeps
 the backend's full answer (before that cut) for evaluation.
 """
@@ -21,8 +23,9 @@ from ..camera import StereoCamera
 from ..working_resolution import decimation
 from ..errors import InputError
 from .backends import DisparityBackend, get_backend
-from .confidence import published_confidence
+from .confidence import exposure_ok, photo_consistency, published_confidence
 from .config import DepthConfig
+from .search_window import SearchWindow
 
 
 @dataclass
@@ -30,7 +33,7 @@ class DepthResult:
     disparity: np.ndarray    # (H, W) float32 px, NaN invalid or below cfg.min_confidence
     confidence: np.ndarray   # (H, W) float32 in [0, 1] (backend confidence x depth-edge band; 0 = no answer)
     depth: np.ndarray        # (H, W) float32 metres, NaN where disparity is NaN
-    d_min: float             # px: disparity range searched
+    d_min: float             # px: disparity range searched (the tracked window when ``search_track``)
     d_max: float
     ms: float                # wall time of compute(), milliseconds
     answered: np.ndarray | None = None   # (H, W) float32 px: the backend's disparity before the confidence cut
@@ -82,6 +85,8 @@ class DepthEstimator:
     def __init__(self, cfg: DepthConfig | None = None, backend: DisparityBackend | None = None):
         self.cfg = cfg or DepthConfig()
         self.backend = backend if backend is not None else get_backend(self.cfg)
+        c = self.cfg
+        self.window = SearchWindow(c.search_margin, c.search_refresh, c.search_edge_share) if c.search_track else None
 
     def disparity_range(self, camera: StereoCamera) -> tuple[float, float]:
         if not (np.all(np.isfinite(camera.left.P)) and (camera.right is None or np.all(np.isfinite(camera.right.P)))):
@@ -98,16 +103,46 @@ class DepthEstimator:
         k = decimation(camera.width, self.cfg.working_width)
         if k > 1:
             return self._compute_decimated(left_rect, right_rect, camera, k, t0)
-        d_min, d_max = self.disparity_range(camera)
-        disp, conf = self.backend.disparity(left_rect, right_rect, d_min, d_max)
-        answered = np.asarray(disp, np.float32)
         c = self.cfg
-        conf = published_confidence(answered, conf, c.edge_jump, c.edge_band)
+        d_min, d_max = self.disparity_range(camera)
+        win = self.window.window(d_min, d_max, (camera.width, camera.height, d_min, d_max)) if self.window else None
+        lo, hi = (win.lo, win.hi) if win is not None else (d_min, d_max)
+        answered, conf, doubtful = self._match(left_rect, right_rect, camera, lo, hi, win)
+        if win is not None and not win.full and self.window.too_doubtful(answered, doubtful):
+            win = self.window.retry(d_min, d_max)        # a surface beyond the window: this frame again, whole range
+            lo, hi = d_min, d_max
+            answered, conf, doubtful = self._match(left_rect, right_rect, camera, lo, hi, win)
         disp = answered
         if c.min_confidence > 0:
             disp = np.where(conf >= np.float32(c.min_confidence), answered, np.float32(np.nan))
+        if win is not None:
+            self.window.update(answered, conf >= np.float32(max(c.min_confidence, 0.5)), doubtful)
         depth = disparity_to_depth(camera, disp)
-        return DepthResult(disp, conf, depth, d_min, d_max, (time.perf_counter() - t0) * 1e3, answered)
+        return DepthResult(disp, conf, depth, lo, hi, (time.perf_counter() - t0) * 1e3, answered)
+
+    def _match(self, left, right, camera: StereoCamera, lo: float, hi: float, win):
+        """(answered disparity, published confidence, number of doubtful answers) of a search over [lo, hi] px:
+        the backend's answer and confidence with the depth-edge band, the exposure and photo-consistency checks
+        and, for a narrowed window, the answers at its open bounds; a doubtful answer (one that would have been
+        published but is not photo-consistent or lies at an open bound) gets confidence 0."""
+        c = self.cfg
+        disp, conf = self.backend.disparity(left, right, lo, hi)
+        answered = np.asarray(disp, np.float32)
+        exposed = exposure_ok(left, c.dark_level, c.bright_level)
+        conf = published_confidence(answered, conf, c.edge_jump, c.edge_band, exposed)
+        eligible = np.float32(max(c.min_confidence, 1e-6))
+        doubtful = 0
+        if c.min_zncc > -1:
+            misfit = (photo_consistency(left, right, answered) < np.float32(c.min_zncc)) & (conf >= eligible)
+            doubtful += int(np.count_nonzero(misfit))
+            conf[misfit] = 0.0
+        if win is not None and not win.full:
+            searched = getattr(self.backend, "searched_interval", None)
+            edge = self.window.edge_pixels(answered, searched(lo, hi, camera.width) if searched else (lo, hi))
+            edge &= conf >= eligible
+            doubtful += int(np.count_nonzero(edge))
+            conf[edge] = 0.0
+        return answered, conf, doubtful
 
     def _compute_decimated(self, left, right, camera: StereoCamera, k: int, t0: float) -> DepthResult:
         """Depth of a pair decimated by ``k`` (lapnav.working_resolution), returned at the input's size: each

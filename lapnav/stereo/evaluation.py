@@ -169,14 +169,14 @@ def evaluate_pair(pair: GtPair, cfg: DepthConfig, repeats: int = 1) -> dict:
 
 def plain_sgbm_config(cfg: DepthConfig | None = None) -> DepthConfig:
     """The data README's reference: OpenCV SGBM 3-way, block 5, P1 600, P2 2400, uniqueness 5, speckle 100/2,
-    LR check 1 px, colour, no left padding, no hole filling, no sub-pixel de-biasing; every answer published
-    (no confidence cut, no depth-edge band)."""
+    LR check 1 px, colour, no left padding, no hole filling, no sub-pixel de-biasing, the camera's whole
+    disparity range every frame; every answer published (no confidence cut, depth-edge band or exposure check)."""
     base = DepthConfig() if cfg is None else cfg
     return dataclasses.replace(base, backend="sgbm", sgbm_mode="3way", sgbm_block_size=5, sgbm_p1=600,
                                sgbm_p2=2400, sgbm_uniqueness=5, sgbm_speckle_window=100, sgbm_speckle_range=2,
                                sgbm_lr_max_diff=1, sgbm_color=True, sgbm_pad_left=False, sgbm_fill_holes=False,
                                sgbm_max_width=0, sgbm_smooth_range=0.0, min_confidence=0.0, edge_band=0.0,
-                               sgbm_debias=False)
+                               sgbm_debias=False, search_track=False, dark_level=0.0, bright_level=255.0)
 
 
 def ablation_configs(cfg: DepthConfig) -> list[tuple[str, DepthConfig]]:

@@ -182,6 +182,13 @@ class SgbmBackend:
             self._matchers[key] = m
         return m
 
+    def searched_interval(self, d_min: float, d_max: float, width: int) -> tuple[float, float]:
+        """The disparities (px, of the input image) that a search over [d_min, d_max] really covers: OpenCV's
+        range rounded out to 16 disparities (at the matching width when ``sgbm_max_width`` downscales)."""
+        s = self.cfg.sgbm_max_width / width if self.cfg.sgbm_max_width and width > self.cfg.sgbm_max_width else 1.0
+        lo, num = search_range(d_min * s, d_max * s, int(round(width * s)))
+        return lo / s, (lo + num - 1) / s
+
     def raw_disparity(self, left: np.ndarray, right: np.ndarray, d_min: float, d_max: float) -> np.ndarray:
         """Checked SGBM disparity (H, W) float32 px, NaN where the matcher gives no answer (steps 1-3)."""
         h, w = left.shape[:2]

@@ -69,7 +69,11 @@ class DepthNode(LapnavNode):
         self.pub_depth.publish(ma.array_to_image(res.depth.astype(np.float32, copy=False), "32FC1", stamp, frame))
         self.pub_disp.publish(ma.array_to_disparity(res.disparity, cam.fx, cam.baseline, res.d_min, res.d_max,
                                                     stamp, frame))
-        self.stats.set_state(OK, f"depth {self.cfg.backend}")
+        win = self.estimator.window
+        values = None if win is None else {
+            "search_px": f"{res.d_min:.1f}-{res.d_max:.1f}", "search_full_frames": str(win.full_frames),
+            "search_frames": str(win.frames), "search_resets": str(win.resets)}
+        self.stats.set_state(OK, f"depth {self.cfg.backend}", values)
         if self.pub_points.get_subscription_count() > 0:
             pts = backproject(res.depth, cam.K)
             ok = np.isfinite(pts[..., 2])
