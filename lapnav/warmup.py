@@ -44,6 +44,30 @@ def warm_fusion(cfg=None) -> float:
     return time.perf_counter() - t0
 
 
+def warm_fusion_at(cfg, camera) -> float:
+    """Run a throwaway fusion of ``cfg`` over three synthetic frames of ``camera``'s size (a textured plane ~6 cm
+    away, the camera moving 0.5 mm per frame): the first-time costs at that size (buffers, the relocalization
+    keyframe's features and descriptor, ~150-200 ms at 640x512) are paid here, not on the first camera frame.
+    Returns seconds."""
+    t0 = time.perf_counter()
+    import dataclasses
+
+    import numpy as np
+
+    from .fusion import Fusion
+    w, h = camera.width, camera.height
+    rng = np.random.default_rng(0)
+    tex = rng.integers(40, 200, (h // 4 + 1, w // 4 + 1, 3)).astype(np.uint8)
+    fusion = Fusion(dataclasses.replace(cfg, prune_period=1), camera)
+    for i in range(3):
+        shift = 2 * i                              # px: the texture moves with the camera
+        img = np.repeat(np.repeat(tex, 4, 0), 4, 1)[:h, shift:shift + w]
+        img = np.ascontiguousarray(np.pad(img, ((0, 0), (0, w - img.shape[1]), (0, 0)), mode="edge"))
+        depth = np.full((h, w), 0.06, np.float32)
+        fusion.process(depth, img, 1.0 + 0.05 * i)
+    return time.perf_counter() - t0
+
+
 def warm_up() -> float:
     """Run the compiled code paths once; returns the seconds it took."""
     t0 = time.perf_counter()

@@ -43,6 +43,11 @@ class NewestWorker:
             self.on_stale()
         return replaced
 
+    def pending(self) -> bool:
+        """A newer input is waiting (the running one has been overtaken)."""
+        with self._cv:
+            return self._item is not None
+
     def idle(self) -> bool:
         """Nothing waiting and nothing running."""
         with self._cv:

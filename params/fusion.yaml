@@ -44,6 +44,7 @@
     min_sharpness_ratio: 0.5     # "lost" (image blurred) when the frame's high-passed contrast relative to the model's is below this x its median over the last 10 tracked frames (default 0.5)
     check_highpass: 0.008        # sigma of the local mean removed before that correlation, fraction of the image width (default 0.008)
     min_condition: 1.0e-6        # "lost" when the odometry system's smallest/largest eigenvalue ratio (rotations scaled by depth) is lower (default 1e-6)
+    restart_within: 5            # frames: while the map holds at most this many tracked frames, a frame that cannot be tracked restarts the map on itself ("initialised: map restarted") instead of relocalizing; 0 = never (default 5)
     # --- relocalization against the keyframes of the map built so far ---
     relocalize: true             # relocalize while lost and confirm the first pose after a gap; false = resume only by odometry against the last good frame (default true)
     gap_requires_relocalization: true  # after a gap accept odometry only when relocalization confirms it; false = when it passes the checks (default true)

@@ -193,7 +193,12 @@ def test_realtime_run_keeps_up_and_reports_live(sim_bag, tmp_path):
     diag = json.loads((out / "logs" / "diagnostics.json").read_text())
     fus = diag["lapnav/fusion_node"]
     assert fus["level"] == 0 and fus["message"].startswith("tracking")
-    assert int(fus["values"]["processed"]) == live["poses_out"]
+    # every processed frame gave a pose, but the first when a newer one came in while fusion warmed up at the
+    # camera's size (it is then dropped as stale)
+    assert int(fus["values"]["processed"]) - live["poses_out"] in (0, 1)
+    # a young map that restarted (restart_within) leaves its poses out of the ATE, at most restart_within + 1 each
+    assert live["map_restarts"] == int(float(fus["values"]["map_restarts"]))
+    assert 0 <= live["poses_discarded"] <= live["map_restarts"] * 6
 
 
 def test_diagnostics_line_names_rates_drops_and_state():

@@ -73,6 +73,10 @@ class FusionConfig:
                                          # fraction of the image width (2.6 px at 320, 5.1 px at 640)
     min_condition: float = 1e-6          # lost if the odometry's 6x6 system (rotations scaled by the median depth)
                                          # has a smallest/largest eigenvalue ratio below this (a degenerate fit)
+    restart_within: int = 5              # frames: while the map holds at most this many tracked frames, a frame that
+                                         # cannot be tracked restarts the map on itself (reported "initialised: map
+                                         # restarted") instead of relocalizing: so young a map has little to relocalize
+                                         # against, and a live stream's first frames follow its longest pauses (0 = never)
     # --- relocalization (lapnav.fusion.relocalization) against the keyframes of the map built so far ---
     relocalize: bool = True              # relocalize while lost and check the first pose after a gap; false = a
                                          # lost tracker only resumes by odometry against the last good frame
@@ -119,6 +123,8 @@ class FusionConfig:
         self.strides = tuple(int(i) for i in self.strides)
         if self.max_speed <= 0 or self.max_angular_speed <= 0 or self.max_gap <= 0:
             raise ValueError("max_speed, max_angular_speed and max_gap must be positive")
+        if self.restart_within < 0:
+            raise ValueError(f"restart_within must be >= 0 frames, got {self.restart_within}")
         if self.check_stride < 1 or self.reloc_period < 1:
             raise ValueError("check_stride and reloc_period must be >= 1")
         if len(self.strides) < self.pyramid_levels or min(self.strides) < 1:

@@ -91,6 +91,7 @@ class Fusion:
         self.surfels = SurfelMap(self.device)
         self.keyframes = KeyframeSelector(cfg.keyframe_translation, cfg.keyframe_rotation, cfg.max_keyframes)
         self.reloc_db: KeyframeDatabase | None = None
+        self.restarts = 0        # young maps restarted (cfg.restart_within)
         self.set_camera(camera)
 
     # ------------------------------------------------------------------ state
@@ -244,6 +245,8 @@ class Fusion:
         gap = self._gap_frames > 0 or (bool(self._dts) and dt > max_gap)   # no stamp gap before a rate is known
         info = {"gap": dt}
         odo, T_map_cur, why = self._track_from(levels, self._T_map_prev, self._motion_prior(dt, max_gap), dt, info)
+        if why is not None and len(self._trajectory) <= cfg.restart_within:
+            return self._restart(why, new, levels, colors, stamp, rgb, t0)
         # after a gap: relocalize to confirm an odometry that passed (always) or to find the way back (throttled)
         reloc_due = self.reloc_db is not None and (why is None or self._lost_frames % cfg.reloc_period == 0)
         if gap and reloc_due:
@@ -285,6 +288,19 @@ class Fusion:
         self._state, self._reason = "tracking", ""
         info["keyframe_ms"] = self._integrate(new, levels, colors, T_map_cur, stamp, rgb)
         return self._result(stamp, t0, True, True, "ok", odo.inlier_fraction, odo.residual, **info)
+
+    def _restart(self, why: str, new, levels, colors, stamp: float, rgb: np.ndarray, t0: float) -> TrackResult:
+        """A young map (``cfg.restart_within``) that lost the camera starts again on this frame: the map so far,
+        its trajectory and keyframes are forgotten, this frame is the new map's origin."""
+        self.reset()
+        self.restarts += 1
+        self._last_stamp = float(stamp)
+        self._T_map_prev = np.eye(4)
+        self._state, self._reason = "tracking", ""
+        self._last_tracked_stamp = float(stamp)
+        kf_ms = self._integrate(new, levels, colors, np.eye(4), stamp, rgb)
+        return self._result(stamp, t0, True, True, f"initialised: map restarted ({why})", 1.0, 0.0,
+                            keyframe_ms=kf_ms)
 
     # ------------------------------------------------------------------ tracking
     def _max_gap(self) -> float:

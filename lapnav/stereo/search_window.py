@@ -34,7 +34,7 @@ import numpy as np
 
 EDGE_TOLERANCE = 1.5     # px: an answer this close to a narrowed bound may lie beyond it
 MIN_ANSWERED = 0.01      # share of the image that must be answered with confidence to narrow the next search
-QUANTUM = 8              # px: window bounds rounded outwards to multiples of this (fewer matcher set-ups)
+QUANTUM = 4              # px: window bounds rounded outwards to multiples of this (fewer matcher set-ups)
 TAIL = 0.1               # percent: the window spans the [TAIL, 100 - TAIL] percentiles of the answers
 
 

@@ -37,6 +37,9 @@ class GraphClient:
         n.create_subscription(Image, "/stereo/depth", self._on("depth"), SENSOR_QOS)
         n.create_subscription(PoseStamped, "/lapnav/pose", self._on("pose"), RELIABLE_QOS)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, RELIABLE_QOS)
+        from nav_msgs.msg import Path as PathMsg
+        self.map_start_ns: int | None = None                  # first stamp of the latest /lapnav/path (the map's start)
+        n.create_subscription(PathMsg, "/lapnav/path", self._on_path, RELIABLE_QOS)
         self.pub_image = {s: n.create_publisher(Image, f"/stereo/{s}/image_raw", SENSOR_QOS) for s in ("left", "right")}
         self.pub_info = {s: n.create_publisher(CameraInfo, f"/stereo/{s}/camera_info", RELIABLE_QOS)
                          for s in ("left", "right")}
@@ -54,6 +57,10 @@ class GraphClient:
         def cb(msg):
             store[header_stamp_ns(msg)] = (time.perf_counter(), msg)
         return cb
+
+    def _on_path(self, msg) -> None:
+        if msg.poses:
+            self.map_start_ns = header_stamp_ns(msg.poses[0])
 
     def _on_diag(self, msg) -> None:
         from msg_adapters.diagnostics import diagnostics_to_dict

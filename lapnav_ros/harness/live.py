@@ -204,6 +204,10 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
     diag = dict(client.diagnostics)
     (out / "logs" / "diagnostics.json").write_text(json.dumps(diag, indent=1) + "\n")
 
+    # poses published in a young map that restarted later (fusion's restart_within) belong to no map that exists:
+    # they count as published, not in the ATE (the final map starts at the first pose of its /lapnav/path)
+    start = client.map_start_ns
+    discarded = {k for k in client.pose if start is not None and k < start}
     recorder = open_recorder(out, cfg.pipeline.rerun, cam.rectified_view())
     outputs = OutputBag(out / "outputs.mcap")
     lat_depth, lat_pose = [], []
@@ -222,7 +226,10 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
                 rec.add_ms("frame_total", lat_pose[-1])
                 if d is not None:
                     rec.add_ms("fusion", (p[0] - d[0]) * 1e3)
-            if d is None and p is None:
+            if p is not None and k in discarded:
+                p = None
+                rec.statuses[f.stamp] = "pose of a map that restarted later (live; not in the ATE)"
+            elif d is None and p is None:
                 rec.statuses[f.stamp] = "dropped: no depth from the graph in time (live)"
             elif p is None:
                 rec.statuses[f.stamp] = "not tracked (dropped or lost in the graph)"
@@ -237,6 +244,9 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
     ncpu = os.cpu_count() or 1
     live.update({"rate": float(rate), "input_fps": len(frames) / span if span > 0 else float("nan"),
                  "publish_late_max_ms": float(max(late)),
+                 "poses_discarded": len(discarded & set(keys)),
+                 "map_restarts": int(next((float(st["values"].get("map_restarts", 0)) for n, st in diag.items()
+                                           if n.endswith("fusion_node")), 0)),
                  # where the CPU went while the frames streamed: per process, ms per input frame and share of
                  # all cores of this machine
                  "cpu_ms_per_frame": {n: 1e3 * s / len(frames) for n, s in sorted(cpu.items())},

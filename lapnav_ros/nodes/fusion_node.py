@@ -27,7 +27,7 @@ from lapnav.errors import LapnavError
 from lapnav.fusion import Fusion, FusionConfig
 from lapnav.localization.database import publish_map
 from lapnav.node_params import FusionNodeConfig
-from lapnav.warmup import warm_fusion
+from lapnav.warmup import warm_fusion, warm_fusion_at
 from lapnav_ros.diagnostics import ERROR, OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
@@ -130,8 +130,18 @@ class FusionNode(LapnavNode):
                 self.fusion = Fusion(self.cfg, cam.rectified_view())
                 self._cam_version = self.cams.version
                 self.path.poses = []
+                # the first-time costs at the camera's size, before the map starts; when a newer frame came in
+                # meanwhile this one is stale and the map starts on the newest (the first tracked frame then
+                # follows the first one closely instead of ~0.3 s later)
+                self.warm_up("fusion at the camera's size", warm_fusion_at, self.cfg, cam.rectified_view())
+                if self.worker.pending():
+                    self._stale("depth frame")
+                    return
             res = self.fusion.process(depth, image, stamp, confidence=conf)
             self._last_stamp = depth_msg.header.stamp
+            if res.status.startswith("initialised: map restarted"):     # a young map lost the camera: a new map,
+                self.path.poses = []                                      # a new path (its first pose: the origin)
+                self.get_logger().warning(res.status)
         self.report_state(res)
         if not res.tracked:
             self.drop("depth frame", f"not fused ({res.status})")
@@ -160,6 +170,8 @@ class FusionNode(LapnavNode):
             msg = f"{state}: {reason}" if state != "tracking" else reason
         extra = {k: getattr(res, k) for k in ("gap", "model_overlap", "model_agreement", "photo_ncc", "sharpness",
                                               "condition", "reloc_ms", "keyframe_ms", "check_ms") if hasattr(res, k)}
+        if self.fusion is not None:
+            extra["map_restarts"] = self.fusion.restarts
         self.stats.set_state(level, msg, {"tracking_state": state, **{k: f"{v:.3g}" for k, v in extra.items()
                                                                       if isinstance(v, (int, float))}})
         if state != self._state:

@@ -1,0 +1,56 @@
+"""A young map that loses the camera restarts on the frame (FusionConfig.restart_within) instead of relocalizing
+forever against one frame (the live graph's start: the first frames follow its longest pauses); the new map
+tracks the frames after it, with poses right relative to its origin; an older map is not restarted."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lapnav.fusion import Fusion, FusionConfig
+from lapnav.geometry import inv_T
+from lapnav.sim import SimConfig
+from lapnav.sim.sequence import iter_frames, prepare
+
+SIM = SimConfig(width=320, height=256, frames=40, motion="follow", seed=5)
+
+
+@pytest.fixture(scope="module")
+def flight():
+    scene, cam, poses, _ = prepare(SIM)
+    return cam, list(iter_frames(SIM, scene, cam, poses))
+
+
+def _run(cam, frames, order, **cfg):
+    fusion = Fusion(dataclasses.replace(FusionConfig(), **cfg), cam)
+    return fusion, [fusion.process(frames[i].gt_depth, frames[i].left, frames[i].stamp) for i in order]
+
+
+def test_young_map_restarts_on_the_frame_it_lost(flight):
+    cam, frames = flight
+    order = [0, 25, 26, 27, 28, 29]
+    fusion, res = _run(cam, frames, order)
+    assert res[0].status == "initialised"
+    assert res[1].status.startswith("initialised: map restarted (") and res[1].tracked and res[1].fused
+    assert fusion.restarts == 1
+    assert np.allclose(res[1].T_map_cam, np.eye(4))                  # the new map's origin
+    assert all(r.status == "ok" for r in res[2:]), [r.status for r in res]
+    # the poses are right relative to the new origin (frame 25)
+    T0 = frames[25].gt_pose
+    for i, r in zip(order[2:], res[2:]):
+        gt = inv_T(T0) @ frames[i].gt_pose
+        assert np.linalg.norm(r.T_map_cam[:3, 3] - gt[:3, 3]) < 5e-4
+    assert [s for s, _ in fusion.trajectory] == [frames[i].stamp for i in order[1:]]
+
+
+def test_without_restart_the_same_jump_is_lost(flight):
+    cam, frames = flight
+    fusion, res = _run(cam, frames, [0, 25], restart_within=0)
+    assert not res[1].tracked and res[1].state == "lost" and fusion.restarts == 0
+
+
+def test_an_established_map_is_not_restarted(flight):
+    cam, frames = flight
+    order = list(range(8)) + [30]
+    fusion, res = _run(cam, frames, order, restart_within=5)
+    assert all(r.tracked for r in res[:-1])
+    assert not res[-1].status.startswith("initialised") and fusion.restarts == 0
