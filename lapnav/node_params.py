@@ -41,11 +41,16 @@ class StereoNodeConfig:
     sync_window: float = 1.0              # s: a left (right) image waits this long (stamp time) for its partner
     diagnostics_period: float = 1.0       # s between /diagnostics messages; 0 disables
     opencv_threads: int = 1               # OpenCV worker threads of the node's process (0 = OpenCV's default, one
-                                          # per core); 1 measured best on 2 cores: a second SGBM thread only takes
-                                          # the core fusion needs (more poses/s, lower latency in bench_live)
+                                          # per core)
 
 
-NODE_PARAMS = {"rectify_node": StereoNodeConfig, "depth_node": StereoNodeConfig, "fusion_node": FusionNodeConfig,
+@dataclass
+class DepthNodeConfig(StereoNodeConfig):
+    opencv_threads: int = 2               # 2 measured best on 2 cores once fusion works at 320 px: depth is then the
+                                          # slowest stage and the second core has room (bench_live, README "Live")
+
+
+NODE_PARAMS = {"rectify_node": StereoNodeConfig, "depth_node": DepthNodeConfig, "fusion_node": FusionNodeConfig,
                "localization_node": LocalizationNodeConfig}
 
 

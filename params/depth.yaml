@@ -47,4 +47,4 @@
     sync_slop: 0.0             # s: max stamp difference of a left/right pair, 0 = equal stamps (default 0.0)
     sync_window: 1.0           # s (stamp time): a left (right) image waits this long for its partner (default 1.0)
     diagnostics_period: 1.0    # s between /diagnostics messages, 0 = off (default 1.0)
-    opencv_threads: 1          # OpenCV worker threads of this process, 0 = OpenCV's default (one per core); 1 measured best when depth and fusion share two cores (default 1)
+    opencv_threads: 2          # OpenCV worker threads of this process, 0 = OpenCV's default (one per core); 2 measured best on 2 cores once fusion works at 320 px (depth is then the slowest stage and the second core has room; README "Live") (default 2)

@@ -67,7 +67,7 @@
     keyframe_rotation: 0.0175    # rad: ... or rotated this much (1 deg) (default 0.0175)
     max_keyframes: 0             # keep at most this many keyframes, oldest dropped first; 0 = unlimited (default 0)
     # --- working resolution (lapnav.working_resolution) ---
-    working_width: 640           # px: frames >= 2x this wide are fused decimated by k = width // this (1280 -> 640), 0 = never; poses and map stay metric in the input camera's frame (default 640)
+    working_width: 320           # px: frames >= 2x this wide are fused decimated by k = width // this (640 -> 320, 1280 -> 320), 0 = never; poses and map stay metric in the input camera's frame; 320 keeps the live graph at the camera's rate on 2 cores, lock-step ATE 1.2-1.35x of 640, reconstruction RMSE the same (README "Live", bench_live) (default 320)
     # --- node (lapnav.node_params.FusionNodeConfig) ---
     map_dir: "map"                 # directory /lapnav/save_map and autosave write (atomically) (default "map")
     autosave_period: 30.0          # s between autosaves of a changed map, 0 = off (default 30.0)

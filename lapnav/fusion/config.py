@@ -105,8 +105,11 @@ class FusionConfig:
     keyframe_rotation: float = 0.0175    # rad (1 deg): ... or rotated this much
     max_keyframes: int = 0               # keep at most this many keyframes (0 = unlimited; the oldest go first)
     # --- working resolution (lapnav.working_resolution) ---
-    working_width: int = 640             # px: frames >= 2x this wide are fused decimated by k = width // this
-                                         # (1280 -> 640; 0 = never); poses and map stay metric, same frame
+    working_width: int = 320             # px: frames >= 2x this wide are fused decimated by k = width // this
+                                         # (640 -> 320, 1280 -> 320; 0 = never); poses and map stay metric, same frame.
+                                         # 320 measured (bench_live, README): fusion ~4x cheaper, so the live graph
+                                         # keeps the camera's rate on 2 cores; lock-step ATE 1.2-1.35x of fusing at
+                                         # 640 (0.12-0.14 against 0.10 mm), reconstruction RMSE the same
 
     def __post_init__(self):
         if self.working_width < 0:

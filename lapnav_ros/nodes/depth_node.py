@@ -15,7 +15,7 @@ from stereo_msgs.msg import DisparityImage
 
 import msg_adapters as ma
 from lapnav.geometry import backproject
-from lapnav.node_params import StereoNodeConfig
+from lapnav.node_params import DepthNodeConfig
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
 from lapnav.warmup import warm_depth
@@ -31,7 +31,7 @@ class DepthNode(LapnavNode):
     def __init__(self):
         super().__init__("depth_node")
         self.cfg = self.declare_config(DepthConfig)
-        self.node_cfg = self.declare_config(StereoNodeConfig)
+        self.node_cfg = self.declare_config(DepthNodeConfig)
         if self.node_cfg.opencv_threads > 0:
             cv2.setNumThreads(int(self.node_cfg.opencv_threads))
         self.estimator = DepthEstimator(self.cfg)
