@@ -12,7 +12,7 @@ For each flight (640x512 20 fps simulator flight; a 640x512 real-texture flight 
 All frames build the map (``--map-fraction 1.0``: the feed is the camera's full rate). Bags are generated once
 into ``--cache`` (default out/bench_live). ``--profiles`` runs the 640x512 flights again with parameter
 overrides (each with its own lock-step baseline): ``fusion640`` = fusion at 640 (working_width 640, the default
-before it became 320) with one OpenCV thread in depth_node, ``ww320`` = depth at working_width 320 too
+before it became 320) with one OpenCV thread in depth_node (``workers2``: two depth workers of one thread), ``ww320`` = depth at working_width 320 too
 (640x512 processed at 320x256). Usage: ``python bench/bench_live.py [--frames 120] [--json OUT]
 [--flights sim640,real640,sim1280] [--rates 0.5,1,1.5] [--profiles default,fusion640,ww320]``.
 """
@@ -34,6 +34,7 @@ SHARED = Path(os.environ.get("LAPNAV_SHARED_DATA", ROOT.parent / "shared" / "dat
 PROFILES = {"default": {},
             # the defaults before fusion's working width became 320 (and depth's OpenCV threads 2)
             "fusion640": {"fusion.working_width": 640, "depth.opencv_threads": 1},
+            "workers2": {"depth.workers": 2, "depth.opencv_threads": 1},   # two depth workers, one OpenCV thread
             "ww320": {"depth.working_width": 320}}
 
 

@@ -48,6 +48,13 @@ class StereoNodeConfig:
 class DepthNodeConfig(StereoNodeConfig):
     opencv_threads: int = 2               # 2 measured best on 2 cores once fusion works at 320 px: depth is then the
                                           # slowest stage and the second core has room (bench_live, README "Live")
+    workers: int = 1                      # pairs matched at once, each worker on the newest pair when it is free
+                                          # (for more cores or a GPU backend; on 2 cores 2 workers gave more depth
+                                          # maps but fewer poses/s and more latency than 2 OpenCV threads)
+
+    def __post_init__(self):
+        if not 1 <= self.workers <= 16:
+            raise ValueError(f"workers must lie in [1, 16], got {self.workers}")
 
 
 NODE_PARAMS = {"rectify_node": StereoNodeConfig, "depth_node": DepthNodeConfig, "fusion_node": FusionNodeConfig,
@@ -73,5 +80,6 @@ LIVE_PARAMS = {
 # Closed ranges that the configs validate (their __post_init__), stated in the descriptors too.
 PARAM_RANGES = {
     "FusionConfig": {"w_photo": (0.0, 10.0)},
+    "DepthNodeConfig": {"workers": (1, 16)},
     "LocalizationConfig": {"ratio_test": (0.0, 1.0), "retrieval_grid": (1, 8)},
 }

@@ -15,21 +15,27 @@ from typing import Callable
 
 class NewestWorker:
     def __init__(self, fn: Callable, name: str = "worker", on_stale: Callable[[], None] | None = None,
-                 on_done: Callable[[float, float], None] | None = None):
-        """``fn(*item)`` is called on the worker thread; ``on_stale()`` when a pending item is replaced;
-        ``on_done(wait_ms, run_ms)`` after each call (time waited in the slot, time of fn)."""
+                 on_done: Callable[[float, float], None] | None = None, workers: int = 1):
+        """``fn(*item)`` is called on a worker thread; ``on_stale()`` when a pending item is replaced;
+        ``on_done(wait_ms, run_ms)`` after each call (time waited in the slot, time of fn). ``workers`` > 1:
+        that many threads, each taking the newest item when it is free (a stage whose one call cannot use the
+        cores on its own: consecutive items overlap; ``fn`` must then be safe to run concurrently)."""
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
         self.fn = fn
         self.on_stale = on_stale
         self.on_done = on_done
-        self.stale = 0          # items replaced by a newer one before the worker took them
+        self.stale = 0          # items replaced by a newer one before a worker took them
         self.done = 0           # items processed
         self._cv = threading.Condition()
         self._item: tuple | None = None
         self._t_item = 0.0
-        self._busy = False
+        self._busy = 0          # workers running an item
         self._stop = False
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
+        self._threads = [threading.Thread(target=self._run, name=name if workers == 1 else f"{name}-{i}",
+                                          daemon=True) for i in range(workers)]
+        for t in self._threads:
+            t.start()
 
     def submit(self, *item) -> bool:
         """Hand over the newest input; returns True when it replaced an older one that was still waiting."""
@@ -67,8 +73,10 @@ class NewestWorker:
             self._stop = True
             self._item = None
             self._cv.notify()
-        if self._thread is not threading.current_thread():
-            self._thread.join(timeout)
+        end = time.monotonic() + timeout
+        for t in self._threads:
+            if t is not threading.current_thread():
+                t.join(max(0.0, end - time.monotonic()))
 
     def _run(self) -> None:
         while True:
@@ -79,14 +87,14 @@ class NewestWorker:
                     return
                 item, t_item = self._item, self._t_item
                 self._item = None
-                self._busy = True
+                self._busy += 1
             t0 = time.perf_counter()
             try:
                 self.fn(*item)      # fn is expected to catch its own errors (LapnavNode.guarded)
             finally:
                 t1 = time.perf_counter()
                 with self._cv:
-                    self._busy = False
+                    self._busy -= 1
                     self.done += 1
                 if self.on_done is not None:
                     self.on_done((t0 - t_item) * 1e3, (t1 - t0) * 1e3)

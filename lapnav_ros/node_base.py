@@ -45,11 +45,11 @@ class LapnavNode(Node):
         self._on_set_registered = False
 
     # ------------------------------------------------------------------ newest-input work and diagnostics
-    def newest_worker(self, what: str, fn: Callable) -> NewestWorker:
-        """A worker thread running ``fn`` (guarded) on the newest submitted input; replaced inputs are counted
-        as stale drops and logged at a throttled rate."""
+    def newest_worker(self, what: str, fn: Callable, workers: int = 1) -> NewestWorker:
+        """``workers`` threads running ``fn`` (guarded) on the newest submitted input; replaced inputs are
+        counted as stale drops and logged at a throttled rate."""
         w = NewestWorker(self.guarded(what, fn), name=f"{self.get_name()}-{what}",
-                         on_stale=lambda: self._stale(what), on_done=self.stats.processed)
+                         on_stale=lambda: self._stale(what), on_done=self.stats.processed, workers=workers)
         self._workers.append(w)
         return w
 

@@ -48,3 +48,4 @@
     sync_window: 1.0           # s (stamp time): a left (right) image waits this long for its partner (default 1.0)
     diagnostics_period: 1.0    # s between /diagnostics messages, 0 = off (default 1.0)
     opencv_threads: 2          # OpenCV worker threads of this process, 0 = OpenCV's default (one per core); 2 measured best on 2 cores once fusion works at 320 px (depth is then the slowest stage and the second core has room; README "Live") (default 2)
+    workers: 1                 # pairs matched at once, each worker on the newest pair when it is free (more cores, a GPU backend); on 2 cores 2 workers gave more depth maps but fewer poses/s and more latency than 2 OpenCV threads (README "Live") (default 1)

@@ -44,6 +44,34 @@ def test_newest_worker_processes_the_newest_and_counts_the_rest():
     w.stop()
 
 
+def test_two_workers_overlap_and_take_the_newest():
+    """With two workers, a second item runs while the first is still busy; items arriving while both are busy
+    are overtaken by the newest, which the first free worker takes."""
+    import threading
+    gate, started, done = threading.Event(), [], []
+
+    def work(x):
+        started.append(x)
+        if x in (0, 1):
+            gate.wait(5)        # both workers busy with 0 and 1 while 2..9 arrive
+        done.append(x)
+
+    w = NewestWorker(work, workers=2)
+    w.submit(0)
+    time.sleep(0.05)
+    w.submit(1)
+    time.sleep(0.05)
+    assert sorted(started) == [0, 1]            # running at once
+    for x in range(2, 10):
+        w.submit(x)
+    gate.set()
+    assert w.wait_idle(5)
+    assert sorted(done) == [0, 1, 9] and w.stale == 7 and w.done == 3
+    w.stop()
+    with pytest.raises(ValueError):
+        NewestWorker(work, workers=0)
+
+
 def test_newest_worker_survives_errors_and_reports_timing():
     times = []
     w = NewestWorker(lambda x: 1 / x, on_done=lambda wait, run: times.append((wait, run)))

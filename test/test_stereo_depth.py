@@ -212,9 +212,9 @@ def test_fill_holes_rules():
 def test_params_yaml_matches_config():
     doc = yaml.safe_load((PARAMS_DIR / "depth.yaml").read_text())
     keys = set(doc["/**/depth_node"]["ros__parameters"])
-    from lapnav.node_params import StereoNodeConfig   # the node's own parameters share the file
+    from lapnav.node_params import DepthNodeConfig, StereoNodeConfig   # the node's own parameters share the file
     node_keys = {f.name for f in dataclasses.fields(StereoNodeConfig)}
-    assert keys == {f.name for f in dataclasses.fields(DepthConfig)} | node_keys
+    assert keys == {f.name for f in dataclasses.fields(DepthConfig)} | {f.name for f in dataclasses.fields(DepthNodeConfig)}
     assert load_config(DepthConfig, "depth.yaml", "depth_node") == DepthConfig()
     text = (PARAMS_DIR / "depth.yaml").read_text().splitlines()
     assert all("#" in line for line in text if ":" in line and "ros__parameters" not in line

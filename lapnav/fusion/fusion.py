@@ -136,6 +136,11 @@ class Fusion:
             self.reloc_db.reset()
 
     @property
+    def last_stamp(self) -> float | None:
+        """Stamp (s) of the last frame processed since the map started (None before the first)."""
+        return self._last_stamp
+
+    @property
     def initialised(self) -> bool:
         return self._T_map_prev is not None
 

@@ -82,11 +82,16 @@ def check_pair(left: np.ndarray, right: np.ndarray, camera: StereoCamera | None 
 class DepthEstimator:
     """Depth of rectified pairs with the backend ``cfg.backend`` (created once, reused across frames)."""
 
-    def __init__(self, cfg: DepthConfig | None = None, backend: DisparityBackend | None = None):
+    def __init__(self, cfg: DepthConfig | None = None, backend: DisparityBackend | None = None,
+                 window: SearchWindow | None = None):
+        """``window``: a search window shared with other estimators of the same stream (several workers);
+        by default the estimator has its own when ``cfg.search_track``."""
         self.cfg = cfg or DepthConfig()
         self.backend = backend if backend is not None else get_backend(self.cfg)
         c = self.cfg
-        self.window = SearchWindow(c.search_margin, c.search_refresh, c.search_edge_share) if c.search_track else None
+        if window is None and c.search_track:
+            window = SearchWindow(c.search_margin, c.search_refresh, c.search_edge_share)
+        self.window = window if c.search_track else None
 
     def disparity_range(self, camera: StereoCamera) -> tuple[float, float]:
         if not (np.all(np.isfinite(camera.left.P)) and (camera.right is None or np.all(np.isfinite(camera.right.P)))):
@@ -138,7 +143,7 @@ class DepthEstimator:
             conf[misfit] = 0.0
         if win is not None and not win.full:
             searched = getattr(self.backend, "searched_interval", None)
-            edge = self.window.edge_pixels(answered, searched(lo, hi, camera.width) if searched else (lo, hi))
+            edge = SearchWindow.edge_pixels(win, answered, searched(lo, hi, camera.width) if searched else (lo, hi))
             edge &= conf >= eligible
             doubtful += int(np.count_nonzero(edge))
             conf[edge] = 0.0

@@ -28,6 +28,7 @@ otherwise stretch it to the whole range.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,7 +49,9 @@ class Window:
 
 
 class SearchWindow:
-    """Which disparities to search next, from the confident answers of the frames before."""
+    """Which disparities to search next, from the confident answers of the frames before. Thread-safe: the
+    estimators of several depth workers may share one (each frame takes the window the frames finished before
+    it left)."""
 
     def __init__(self, margin: float, refresh: int, edge_share: float):
         if margin < 0 or refresh < 0 or not 0 <= edge_share <= 1:
@@ -63,10 +66,15 @@ class SearchWindow:
         self.full_frames = 0
         self.resets = 0          # full-range frames forced by answers at a narrowed bound
         self.last: Window | None = None
+        self._lock = threading.Lock()
 
     def window(self, d_min: float, d_max: float, key=None) -> Window:
         """The interval to search for the next frame of a camera whose whole range is [d_min, d_max] px
         (``key`` identifies the camera: a change starts over with the whole range)."""
+        with self._lock:
+            return self._window(d_min, d_max, key)
+
+    def _window(self, d_min: float, d_max: float, key) -> Window:
         if key != self._key:
             self._key, self._next = key, None
         self.frames += 1
@@ -88,10 +96,10 @@ class SearchWindow:
         self.last = w
         return w
 
-    def edge_pixels(self, disparity: np.ndarray, searched: tuple[float, float]) -> np.ndarray:
-        """(H, W) bool: answers within EDGE_TOLERANCE px of an open bound of the last window (``searched``:
-        the interval the matcher really searched, which may be wider than the window)."""
-        w = self.last
+    @staticmethod
+    def edge_pixels(w: Window | None, disparity: np.ndarray, searched: tuple[float, float]) -> np.ndarray:
+        """(H, W) bool: answers within EDGE_TOLERANCE px of an open bound of the window ``w`` (``searched``: the
+        interval the matcher really searched, which may be wider than the window)."""
         out = np.zeros(disparity.shape, bool)
         if w is None or w.full:
             return out
@@ -109,24 +117,24 @@ class SearchWindow:
 
     def retry(self, d_min: float, d_max: float) -> Window:
         """The whole range, for the frame whose narrowed search was too doubtful (counted in ``resets``)."""
-        self.resets += 1
-        self.full_frames += 1
-        self._since_full = 0
-        self.last = Window(d_min, d_max, False, False, True)
-        return self.last
+        with self._lock:
+            self.resets += 1
+            self.full_frames += 1
+            self._since_full = 0
+            self.last = Window(d_min, d_max, False, False, True)
+            return self.last
 
     def update(self, disparity: np.ndarray, confident: np.ndarray, doubtful: int) -> None:
         """Learn the next window from this frame: ``disparity`` (px) where ``confident`` (bool) holds, and the
         number of answers left out as doubtful (at an open bound, or not photo-consistent)."""
-        if self.too_doubtful(disparity, doubtful):
-            self._next = None
-            return
-        v = disparity[::2, ::2][confident[::2, ::2]]
-        v = v[np.isfinite(v)]
-        if v.size < MIN_ANSWERED * disparity[::2, ::2].size:
-            self._next = None
-            return
-        lo, hi = np.percentile(v, [TAIL, 100.0 - TAIL])
-        lo = QUANTUM * math.floor((lo - self.margin) / QUANTUM)
-        hi = QUANTUM * math.ceil((hi + self.margin) / QUANTUM)
-        self._next = (max(0.0, float(lo)), float(hi))
+        nxt = None
+        if not self.too_doubtful(disparity, doubtful):
+            v = disparity[::2, ::2][confident[::2, ::2]]
+            v = v[np.isfinite(v)]
+            if v.size >= MIN_ANSWERED * disparity[::2, ::2].size:
+                lo, hi = np.percentile(v, [TAIL, 100.0 - TAIL])
+                lo = QUANTUM * math.floor((lo - self.margin) / QUANTUM)
+                hi = QUANTUM * math.ceil((hi + self.margin) / QUANTUM)
+                nxt = (max(0.0, float(lo)), float(hi))
+        with self._lock:
+            self._next = nxt

@@ -8,6 +8,8 @@ pair that a newer one overtook while the stage was busy is dropped (counted on /
 """
 from __future__ import annotations
 
+import queue
+
 import cv2
 import numpy as np
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -18,6 +20,7 @@ from lapnav.geometry import backproject
 from lapnav.node_params import DepthNodeConfig
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
+from lapnav.stereo.search_window import SearchWindow
 from lapnav.warmup import warm_depth
 from lapnav_ros.diagnostics import OK
 from lapnav_ros.node_base import LapnavNode, run_node
@@ -34,14 +37,20 @@ class DepthNode(LapnavNode):
         self.node_cfg = self.declare_config(DepthNodeConfig)
         if self.node_cfg.opencv_threads > 0:
             cv2.setNumThreads(int(self.node_cfg.opencv_threads))
-        self.estimator = DepthEstimator(self.cfg)
+        c = self.cfg
+        # one estimator (and matcher: an OpenCV matcher is not safe to share between threads) per worker, one
+        # search window for the stream; made here, so that a bad backend is a start-up error
+        self.window = SearchWindow(c.search_margin, c.search_refresh, c.search_edge_share) if c.search_track else None
+        self._estimators: queue.SimpleQueue = queue.SimpleQueue()
+        for _ in range(self.node_cfg.workers):
+            self._estimators.put(DepthEstimator(self.cfg, window=self.window))
         self.warm_up("depth stage", warm_depth, self.cfg)
         self.cams = CameraInfoCache(need_right=True)
         self.pub_disp = self.create_publisher(DisparityImage, "stereo/disparity", RELIABLE_QOS)
         self.pub_depth = self.create_publisher(Image, "stereo/depth", SENSOR_QOS)
         self.pub_conf = self.create_publisher(Image, "stereo/confidence", SENSOR_QOS)
         self.pub_points = self.create_publisher(PointCloud2, "stereo/points2", SENSOR_QOS)
-        self.worker = self.newest_worker("stereo pair", self.on_pair)
+        self.worker = self.newest_worker("stereo pair", self.on_pair, workers=self.node_cfg.workers)
         self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=8, window=self.node_cfg.sync_window,
                                       callback=self.worker.submit)
         for i, side in enumerate(("left", "right")):
@@ -63,13 +72,17 @@ class DepthNode(LapnavNode):
                       f"{cam.width}x{cam.height}")
             return
         left, right = ma.image_to_pixels(left_msg), ma.image_to_pixels(right_msg)
-        res = self.estimator.compute(left, right, cam)
+        est = self._estimators.get()
+        try:
+            res = est.compute(left, right, cam)
+        finally:
+            self._estimators.put(est)
         stamp, frame = left_msg.header.stamp, left_msg.header.frame_id or "left_camera_optical_frame"
         self.pub_conf.publish(ma.array_to_image(np.asarray(res.confidence, np.float32), "32FC1", stamp, frame))
         self.pub_depth.publish(ma.array_to_image(res.depth.astype(np.float32, copy=False), "32FC1", stamp, frame))
         self.pub_disp.publish(ma.array_to_disparity(res.disparity, cam.fx, cam.baseline, res.d_min, res.d_max,
                                                     stamp, frame))
-        win = self.estimator.window
+        win = self.window
         values = None if win is None else {
             "search_px": f"{res.d_min:.1f}-{res.d_max:.1f}", "search_full_frames": str(win.full_frames),
             "search_frames": str(win.frames), "search_resets": str(win.resets)}

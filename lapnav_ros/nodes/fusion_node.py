@@ -102,6 +102,10 @@ class FusionNode(LapnavNode):
         return msg
 
     def on_frame(self, depth_msg: Image, image_msg: Image) -> None:
+        last = self.fusion.last_stamp if self.fusion is not None else None
+        if last is not None and ma.stamp_to_sec(depth_msg.header.stamp) <= last:
+            self._stale("depth frame")       # overtaken (depth workers may finish out of order): not an error
+            return
         conf_msg = self._confidence_for(depth_msg)
         cam = self.cams.camera()
         if cam is None:
