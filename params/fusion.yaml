@@ -47,7 +47,7 @@
     # --- relocalization against the keyframes of the map built so far ---
     relocalize: true             # relocalize while lost and confirm the first pose after a gap; false = resume only by odometry against the last good frame (default true)
     gap_requires_relocalization: true  # after a gap accept odometry only when relocalization confirms it; false = when it passes the checks (default true)
-    reloc_keyframe_translation: 0.003  # m: a fused frame this far from the last relocalization keyframe joins the database (default 0.003)
+    reloc_keyframe_translation: 0.003  # m: a fused frame this far from every relocalization keyframe joins the database (default 0.003)
     reloc_keyframe_rotation: 0.09      # rad: ... or turned this much (default 0.09, ~5 deg)
     reloc_max_keyframes: 0       # at most this many relocalization keyframes, oldest dropped first; 0 = unlimited (default 0)
     reloc_period: 1              # while lost, relocalize every this-many frames (default 1)
@@ -60,9 +60,12 @@
     confidence_stable: 5.0       # confidence from which a surfel is stable: exported, preferred in rendering; a new surfel starts at radial weight x depth confidence (<= 1) (default 5.0)
     unstable_window: 20          # frames: surfels still unstable this long after creation are removed (default 20)
     free_space: true             # a surfel seen in front of the measured surface (beyond the depth gate) loses the measurement's confidence; with none left, or unstable and old, it is removed (default true)
-    prune_period: 5              # frames between removals of unstable surfels (default 5)
+    prune_period: 5              # frames between removals of unstable surfels (and moves of surfels out of the active window) (default 5)
+    # --- active / inactive surfel window (ElasticFusion): per-frame cost bounded over a whole procedure ---
+    active_window: 200           # frames: only surfels updated within the last this-many fused frames are rendered, tracked against and fused into; older ones stay in the map (exported, relocalization) and are re-activated on a revisit; 0 = all active, cost grows with the map (default 200)
+    reactivate_agreement: 0.5    # revisit check: inactive surfels seen where the active model shows nothing are re-activated when at least this share agrees with the frame (depth within gamma_depth, normal within gamma_theta) (default 0.5)
     # --- keyframes kept for localization ---
-    keyframe_translation: 0.001  # m: a tracked frame this far from the last keyframe becomes a keyframe (default 0.001)
+    keyframe_translation: 0.001  # m: a tracked frame this far from every keyframe (no revisit duplicates) becomes a keyframe (default 0.001)
     keyframe_rotation: 0.0175    # rad: ... or rotated this much (1 deg) (default 0.0175)
     max_keyframes: 0             # keep at most this many keyframes, oldest dropped first; 0 = unlimited (default 0)
     # --- working resolution (lapnav.working_resolution) ---

@@ -78,7 +78,7 @@ class FusionConfig:
                                          # lost tracker only resumes by odometry against the last good frame
     gap_requires_relocalization: bool = True  # after a gap, odometry is accepted only when relocalization confirms
                                          # it (false: accepted when it passes the checks above)
-    reloc_keyframe_translation: float = 0.003  # m: a fused frame this far from the last relocalization keyframe ...
+    reloc_keyframe_translation: float = 0.003  # m: a fused frame this far from every relocalization keyframe ...
     reloc_keyframe_rotation: float = 0.09      # rad: ... or turned this much (~5 deg) joins the database
     reloc_max_keyframes: int = 0         # keep at most this many relocalization keyframes (0 = unlimited)
     reloc_period: int = 1                # while lost, relocalize every this-many frames
@@ -95,9 +95,22 @@ class FusionConfig:
     free_space: bool = True              # a model surfel seen in front of the measured surface (farther than the
                                          # depth gate, the ray passed through it) loses the measurement's confidence;
                                          # with none left, or unstable and older than unstable_window, it is removed
-    prune_period: int = 5                # frames between removals of unstable surfels (compaction costs O(N))
+    prune_period: int = 5                # frames between removals of unstable surfels (compaction costs O(N) of
+                                         # the working set below)
+    # --- active / inactive window (ElasticFusion): bounded per-frame cost over a whole procedure ---
+    active_window: int = 200             # frames: only surfels updated within the last this-many fused frames are
+                                         # ACTIVE (rendered for the prediction and the model checks, tracked against,
+                                         # fused into, pruned); older ones are INACTIVE (kept: exported, in the saved
+                                         # map, relocalization keyframes) and re-activated when the camera comes back
+                                         # (loop-closure check below, or a relocalized pose); 0 = every surfel active
+                                         # (the whole map rendered every frame: cost grows with the map)
+    reactivate_agreement: float = 0.5    # a revisit: the inactive surfels rendered at the tracked pose where the
+                                         # active model shows nothing are re-activated (the frame fuses into them,
+                                         # no duplicate surface) when at least this share of them agree with the
+                                         # frame (depth within gamma_depth, normal within gamma_theta); only the
+                                         # agreeing ones are (a misaligned old surface stays inactive)
     # --- keyframes for localization ---
-    keyframe_translation: float = 0.001  # m: a tracked frame that moved this far from the last keyframe is kept
+    keyframe_translation: float = 0.001  # m: a tracked frame this far from every keyframe is kept (a revisit adds none)
     keyframe_rotation: float = 0.0175    # rad (1 deg): ... or rotated this much
     max_keyframes: int = 0               # keep at most this many keyframes (0 = unlimited; the oldest go first)
     # --- working resolution (lapnav.working_resolution) ---
@@ -119,6 +132,8 @@ class FusionConfig:
         self.strides = tuple(int(i) for i in self.strides)
         if self.max_speed <= 0 or self.max_angular_speed <= 0 or self.max_gap <= 0:
             raise ValueError("max_speed, max_angular_speed and max_gap must be positive")
+        if self.active_window < 0 or not 0.0 <= self.reactivate_agreement <= 1.0:
+            raise ValueError("active_window must be >= 0 frames and reactivate_agreement within [0, 1]")
         if self.check_stride < 1 or self.reloc_period < 1:
             raise ValueError("check_stride and reloc_period must be >= 1")
         if len(self.strides) < self.pyramid_levels or min(self.strides) < 1:

@@ -73,6 +73,8 @@ class TrackResult:
     reloc_ms: float = 0.0        # ms of relocalization (query) on this frame
     keyframe_ms: float = 0.0     # ms of adding a relocalization keyframe on this frame (0 when none was added)
     check_ms: float = 0.0        # ms of the model-consistency check(s) on this frame (its render is reused to fuse)
+    active_surfels: int = 0      # surfels in the active window (rendered / fused into); num_surfels counts all
+    reactivated: int = 0         # inactive surfels re-activated on this frame (a revisit; fused into, not duplicated)
 
 
 @dataclass
@@ -131,6 +133,7 @@ class Fusion:
         self._lost_frames = 0
         self._state, self._reason = "initialising", ""
         self._render_cache = None        # (pose bytes, index) of the last model render at an estimate
+        self._reactivated = 0            # inactive surfels re-activated on the current frame
         if self.reloc_db is not None:
             self.reloc_db.reset()
 
@@ -145,7 +148,8 @@ class Fusion:
 
     @property
     def num_surfels(self) -> int:
-        return len(self.surfels)
+        """Live surfels, active and inactive."""
+        return self.surfels.num_surfels
 
     # ------------------------------------------------------------------ per frame
     @property
@@ -157,8 +161,10 @@ class Fusion:
         T = np.eye(4) if self._T_map_prev is None else self._T_map_prev.copy()
         if status.startswith("skipped:"):
             extra.setdefault("reason", status[len("skipped: "):])
-        return TrackResult(float(stamp), T, tracked, fused, status, len(self.surfels), float(inl), float(res),
-                           (time.perf_counter() - t0) * 1e3, state=self._state, **extra)
+        extra.setdefault("reactivated", self._reactivated)
+        return TrackResult(float(stamp), T, tracked, fused, status, self.surfels.num_surfels, float(inl), float(res),
+                           (time.perf_counter() - t0) * 1e3, state=self._state,
+                           active_surfels=self.surfels.num_active, **extra)
 
     def _lose(self, why: str, dt: float | None = None) -> None:
         """Lost: nothing fused. The velocity is kept while the last tracked frame is at most a gap away (``dt``:
@@ -179,6 +185,7 @@ class Fusion:
         when fused, so a surfel from a low-confidence pixel needs more (or more confident) later observations
         to become stable (exported, preferred by the model prediction)."""
         t0 = time.perf_counter()
+        self._reactivated = 0
         if np.shape(depth)[:2] == self.input_size != (self.height, self.width):
             depth, image = resize_frame(depth, image, (self.width, self.height))
             if confidence is not None and np.shape(confidence)[:2] == self.input_size:
@@ -363,7 +370,7 @@ class Fusion:
             K = self.K
             index = integrate_numba.render_index(f, len(self.surfels), T_cm[:3, :3].copy(), T_cm[:3, 3].copy(),
                                                  K[0, 0], K[1, 1], K[0, 2], K[1, 2], h, w, cfg.min_depth,
-                                                 cfg.confidence_stable)
+                                                 cfg.confidence_stable, self.surfels.active_start)
             index = np.asarray(index).reshape(h, w)
         else:
             T = torch.as_tensor(T_cm, dtype=torch.float32, device=self.device)
@@ -473,6 +480,7 @@ class Fusion:
             info["inlier_fraction"] = odo.inlier_fraction
             return None
 
+        self._reactivate(levels, T_reloc, require_alignment=False)     # the region may have left the window
         odo = track(levels, self._model_prediction(T_reloc), levels, np.eye(4), replace(cfg, w_photo=0.0))
         why = checked(odo, "ICP from the relocalized pose")
         if why is not None:
@@ -518,6 +526,7 @@ class Fusion:
         offers the frame to the relocalization database (returns the ms that took, 0 when not added)."""
         cfg = self.cfg
         self._frame += 1
+        self._reactivate(levels, T_map_cam)
         if self.compiled:
             vert, nrm = self._integrate_compiled(new, colors, T_map_cam)
         else:
@@ -529,8 +538,11 @@ class Fusion:
             vert, nrm = fuse(self.surfels, new, colors, assoc, pred, T_mc, self._frame,
                              cfg.gamma_depth if cfg.free_space else None)
         if self._frame % cfg.prune_period == 0:
-            remove_unstable(self.surfels, self._frame, cfg.confidence_stable, cfg.unstable_window,
-                            compiled=self.compiled)
+            if cfg.active_window > 0:       # prune and move the surfels out of the window: O(working set)
+                self.surfels.window_pass(self._frame, cfg.confidence_stable, cfg.unstable_window, cfg.active_window)
+            else:
+                remove_unstable(self.surfels, self._frame, cfg.confidence_stable, cfg.unstable_window,
+                                compiled=self.compiled)
         preds = [(vert, nrm)]
         for _ in range(1, cfg.pyramid_levels):
             preds.append(downsample(*preds[-1], compiled=self.compiled))
@@ -544,6 +556,61 @@ class Fusion:
             self.reloc_db.offer(T_map_cam, rgb, vert.cpu().numpy())
             return (time.perf_counter() - t) * 1e3
         return 0.0
+
+    def _reactivate(self, levels, T_map_cam: np.ndarray, require_alignment: bool = True) -> int:
+        """The revisit (loop-closure) check of the active window: render the INACTIVE surfels near the frame's
+        view (the archive batches whose box meets the frame's points in the map frame) at ``T_map_cam``; on the
+        pixels where the active model shows nothing but an inactive surfel is seen, compare it with the frame
+        (depth within gamma_depth, normal within gamma_theta). When at least ``reactivate_agreement`` of them
+        agree (``require_alignment``; a relocalized pose is verified otherwise), the agreeing ones are moved back
+        to the working set, so that the frame fuses into them instead of duplicating the surface, and the cached
+        render at this pose is patched with them (no re-render). Cost: the archived surfels near the view, not
+        the map. Returns how many were re-activated."""
+        cfg, s = self.cfg, self.surfels
+        if cfg.active_window <= 0 or s.active_start == 0:
+            return 0
+        lv = levels[0]
+        valid = lv.valid.cpu().numpy()
+        vtx = lv.vertex.cpu().numpy()
+        sub = valid[::4, ::4]
+        if not sub.any():
+            return 0
+        T = np.asarray(T_map_cam, np.float64)
+        pts = vtx[:, ::4, ::4][:, sub].astype(np.float64)
+        pts = T[:3, :3] @ pts + T[:3, 3:4]
+        margin = 0.002
+        rows = s.archive_rows(pts.min(1) - margin, pts.max(1) + margin)
+        if not len(rows):
+            return 0
+        h, w = self.height, self.width
+        T_cm = inv_T(T)
+        f, fi = (x.cpu().numpy() for x in s.storage())
+        K = self.K
+        arch = np.asarray(integrate_numba.render_rows(f, fi, rows, T_cm[:3, :3].copy(), T_cm[:3, 3].copy(), K[0, 0],
+                                                      K[1, 1], K[0, 2], K[1, 2], h, w, cfg.min_depth,
+                                                      cfg.max_depth)).reshape(h, w)
+        active = self._render_model_index(T)
+        cand = (arch >= 0) & (active < 0) & valid
+        n_cand = int(cand.sum())
+        if n_cand == 0:
+            return 0
+        j = arch[cand]
+        a = f[j].astype(np.float64)
+        zc = a[:, :3] @ T_cm[2, :3] + T_cm[2, 3]
+        nc = a[:, 3:6] @ T_cm[:3, :3].T
+        zf = vtx[2][cand]
+        nf = lv.normal.cpu().numpy()[:, cand].T
+        agree = (np.abs(zc - zf) < cfg.gamma_depth * zf) & (np.einsum("ij,ij->i", nc, nf) > np.cos(cfg.gamma_theta))
+        n_ag = int(agree.sum())
+        if n_ag == 0 or (require_alignment and (n_cand < 16 or n_ag < cfg.reactivate_agreement * n_cand)):
+            return 0
+        new_idx = s.reactivate(j[agree], self._frame).cpu().numpy()
+        index = active.copy()
+        pv, pu = np.nonzero(cand)
+        index[pv[agree], pu[agree]] = new_idx
+        self._render_cache = (T.tobytes(), index, len(s))
+        self._reactivated += n_ag
+        return n_ag
 
     def _integrate_compiled(self, new, colors, T_map_cam: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """The numba twin of render -> associate -> fuse (lapnav.fusion.integrate_numba), in place on the store."""
@@ -568,8 +635,8 @@ class Fusion:
         """Surfels as NumPy arrays (map frame): positions, normals (float32), colors (uint8 RGB), radius,
         confidence, timestamp (float32: index of the frame of the last update, counted from initialisation)."""
         s = self.surfels
-        keep = torch.ones(len(s), dtype=torch.bool, device=self.device) if min_confidence is None \
-            else s.confidence >= float(min_confidence)
+        keep = s.live_mask() if min_confidence is None \
+            else s.live_mask() & (s.confidence >= float(min_confidence))
 
         def np_(t, dt):
             return t[keep].cpu().numpy().astype(dt)

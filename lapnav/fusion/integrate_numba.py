@@ -33,10 +33,11 @@ _INT64_MAX = np.iinfo(np.int64).max
 
 
 @numba.njit(cache=True, nogil=True)
-def render_index(f, n, R, t, fx, fy, cx, cy, h, w, min_depth, confidence_stable):
-    """(h*w,) int64 surfel index per pixel (-1 = none) of the first ``n`` surfels in ``f`` (cap, 11)."""
+def render_index(f, n, R, t, fx, fy, cx, cy, h, w, min_depth, confidence_stable, start=0):
+    """(h*w,) int64 surfel index per pixel (-1 = none) of the surfels ``start..n-1`` in ``f`` (cap, 11) (the
+    working set of the active window: ``start`` = ``SurfelMap.active_start``)."""
     key = np.full(h * w, _INT64_MAX, dtype=np.int64)
-    for j in range(n):
+    for j in range(start, n):
         x, y, z0 = f[j, 0], f[j, 1], f[j, 2]
         z = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z0 + t[2]
         if not (z > min_depth and z < 500.0):
@@ -50,6 +51,37 @@ def render_index(f, n, R, t, fx, fy, cx, cy, h, w, min_depth, confidence_stable)
             continue
         unstable = 1 if f[j, 10] < confidence_stable else 0
         k = ((unstable << 29) + int(z * 1e6)) * (1 << 32) + j
+        p = int(vf) * w + int(uf)
+        if k < key[p]:
+            key[p] = k
+    out = np.empty(h * w, dtype=np.int64)
+    for p in range(h * w):
+        out[p] = -1 if key[p] == _INT64_MAX else key[p] & 0xFFFFFFFF
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def render_rows(f, fi, rows, R, t, fx, fy, cx, cy, h, w, min_depth, max_depth):
+    """(h*w,) int64: per pixel the nearest of the surfels ``rows`` (live ones: ``fi[j, 1] >= 0``) projecting
+    there within [min_depth, max_depth] (-1 = none); the z-buffer of ``render_index`` without the stable-first
+    order (the archive holds stable surfels only)."""
+    key = np.full(h * w, _INT64_MAX, dtype=np.int64)
+    for i in range(rows.shape[0]):
+        j = rows[i]
+        if fi[j, 1] < 0:
+            continue
+        x, y, z0 = f[j, 0], f[j, 1], f[j, 2]
+        z = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z0 + t[2]
+        if not (z > min_depth and z < max_depth):
+            continue
+        px = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z0 + t[0]
+        py = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z0 + t[1]
+        iz = 1.0 / z
+        uf = px * iz * fx + cx + 0.5
+        vf = py * iz * fy + cy + 0.5
+        if not (uf >= 0 and uf < w and vf >= 0 and vf < h):
+            continue
+        k = int(z * 1e6) * (1 << 32) + j
         p = int(vf) * w + int(uf)
         if k < key[p]:
             key[p] = k

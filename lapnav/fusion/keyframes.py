@@ -1,14 +1,27 @@
 """Keyframe selection for localization: the images + poses of mapping frames that moved enough.
 
-A tracked frame becomes a keyframe when it is the first one or when its pose differs from the last keyframe's by
-more than ``min_translation`` (m) or ``min_rotation`` (rad). ``max_keyframes`` > 0 bounds memory (oldest first out).
+A tracked frame becomes a keyframe when it is the first one or when its pose differs from EVERY keyframe's by
+more than ``min_translation`` (m) or ``min_rotation`` (rad): a camera that comes back over tissue it has seen (a
+loop, an hour-long procedure) adds no keyframes there, so their number (and memory: one image each) grows with
+the area covered, not with time. ``max_keyframes`` > 0 bounds memory (oldest first out).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import inv_T, rotation_angle
 from ..mapdir import Keyframe
+
+
+def near_any(poses: np.ndarray, T: np.ndarray, max_translation: float, max_rotation: float) -> bool:
+    """Whether some pose of ``poses`` (K,4,4) lies within ``max_translation`` (m) AND ``max_rotation`` (rad) of
+    ``T`` (vectorised: one pass over the K poses)."""
+    if not len(poses):
+        return False
+    T = np.asarray(T, float)
+    d = np.linalg.norm(poses[:, :3, 3] - T[:3, 3], axis=1)
+    tr = np.einsum("kij,ij->k", poses[:, :3, :3], T[:3, :3])        # trace(R_k^T R)
+    ang = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
+    return bool(np.any((d <= max_translation) & (ang <= max_rotation)))
 
 
 class KeyframeSelector:
@@ -17,17 +30,20 @@ class KeyframeSelector:
         self.min_rotation = float(min_rotation)
         self.max_keyframes = int(max_keyframes)
         self.keyframes: list[Keyframe] = []
+        self._poses = np.zeros((0, 4, 4))
 
     def reset(self) -> None:
         self.keyframes = []
+        self._poses = np.zeros((0, 4, 4))
 
     def offer(self, stamp: float, T_map_cam: np.ndarray, image: np.ndarray) -> bool:
-        """Keep the frame if it moved enough since the last keyframe; returns whether it was kept."""
-        if self.keyframes:
-            d = inv_T(self.keyframes[-1].T_map_cam) @ T_map_cam
-            if np.linalg.norm(d[:3, 3]) <= self.min_translation and rotation_angle(d[:3, :3]) <= self.min_rotation:
-                return False
-        self.keyframes.append(Keyframe(float(stamp), np.array(T_map_cam, dtype=float), np.array(image, copy=True)))
+        """Keep the frame if it is far enough from every keyframe; returns whether it was kept."""
+        if near_any(self._poses, T_map_cam, self.min_translation, self.min_rotation):
+            return False
+        T = np.array(T_map_cam, dtype=float)
+        self.keyframes.append(Keyframe(float(stamp), T, np.array(image, copy=True)))
+        self._poses = np.concatenate([self._poses, T[None]])
         if self.max_keyframes > 0 and len(self.keyframes) > self.max_keyframes:
             del self.keyframes[0]
+            self._poses = self._poses[1:]
         return True

@@ -34,19 +34,21 @@ class Prediction:
 
 def render_index(surfels: SurfelMap, T_cam_map: torch.Tensor, K: torch.Tensor, h: int, w: int,
                  min_depth: float, confidence_stable: float = 0.0) -> torch.Tensor:
-    """(H,W) int64 index of the nearest surfel projecting into each pixel (-1 = none)."""
+    """(H,W) int64 index of the nearest surfel projecting into each pixel (-1 = none), over the map's working
+    set (``surfels.active_start`` on: the archive of inactive surfels is not rendered)."""
     dev = surfels.device
-    if len(surfels) == 0:
+    a = surfels.active_start
+    if len(surfels) <= a:
         return torch.full((h, w), -1, dtype=torch.int64, device=dev)
-    p = T_cam_map[:3, :3] @ surfels.positions + T_cam_map[:3, 3:4]          # (3,N)
+    p = T_cam_map[:3, :3] @ surfels.positions[:, a:] + T_cam_map[:3, 3:4]          # (3,N)
     z = p[2]
     zs = z.clamp_min(1e-9)
     u = torch.round(p[0] / zs * K[0, 0] + K[0, 2])
     v = torch.round(p[1] / zs * K[1, 1] + K[1, 2])
     inside = (z > min_depth) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (z < 500.0)
     pix = torch.where(inside, v * w + u, 0.0).long()
-    unstable = (surfels.confidence < confidence_stable).long()
-    key = ((unstable << 29) + (z * 1e6).long()) * (1 << 32) + torch.arange(len(surfels), device=dev)
+    unstable = (surfels.confidence[a:] < confidence_stable).long()
+    key = ((unstable << 29) + (z * 1e6).long()) * (1 << 32) + torch.arange(a, len(surfels), device=dev)
     key = torch.where(inside, key, _EMPTY)
     buf = torch.full((h * w,), _EMPTY, dtype=torch.int64, device=dev)
     buf.scatter_reduce_(0, pix, key, reduce="amin")

@@ -5,8 +5,8 @@ tracking is lost (or once after a gap) with the localization core of ``lapnav.lo
 Unlike the map directory's database (``lapnav.localization.database``, built once from the saved surfels), this
 one is filled incrementally and cheaply, one keyframe at a time:
 
-* a keyframe is offered after every fused frame and kept when it moved ``translation`` / ``rotation`` from the
-  last kept one (sparser than the map's keyframes: insertion costs one local-feature extraction and one global
+* a keyframe is offered after every fused frame and kept when it is ``translation`` / ``rotation`` away from
+  every kept one (sparser than the map's keyframes: insertion costs one local-feature extraction and one global
   descriptor, ~35 ms at 640x512 on one core);
 * its keypoints take their 3D points from the model's own prediction at that pose (the fused surfels' vertex
   map, camera frame -> map frame), not from a re-projection of the whole map;
@@ -23,13 +23,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geometry import inv_T, rotation_angle
 from ..localization.config import LocalizationConfig
 from ..localization.covisibility import cluster_frames
 from ..localization.local_features import to_gray
 from ..localization.matching import match_frames, single_thread_product, squared_norms
 from ..localization.pnp import solve_pnp, verify_pose
 from ..localization.retrieval import rotated_views
+from .keyframes import near_any
 
 
 @dataclass
@@ -93,10 +93,9 @@ class KeyframeDatabase:
 
     # ------------------------------------------------------------ insertion
     def wants(self, T_map_cam: np.ndarray) -> bool:
-        if not self.poses:
-            return True
-        d = inv_T(self.poses[-1]) @ T_map_cam
-        return bool(np.linalg.norm(d[:3, 3]) > self.translation or rotation_angle(d[:3, :3]) > self.rotation)
+        """Whether a fused frame at this pose would join: no keyframe within ``translation`` and ``rotation`` of it
+        (any keyframe, not only the last: a revisit adds none, the database grows with the area, not with time)."""
+        return not near_any(np.asarray(self.poses).reshape(-1, 4, 4), T_map_cam, self.translation, self.rotation)
 
     def offer(self, T_map_cam: np.ndarray, image: np.ndarray, vertex_cam: np.ndarray) -> bool:
         """Add the frame when it moved enough since the last keyframe. ``vertex_cam`` (3,H,W) float32: the model's

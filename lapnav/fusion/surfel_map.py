@@ -6,9 +6,22 @@ row of a (capacity, 11) tensor (x y z nx ny nz r g b radius confidence) and the 
 int64 tensor, so one surfel's attributes are contiguous (random access by surfel index touches one cache line, not
 eleven). The API is structure-of-arrays: ``attrs`` is the (11, N) transposed view, the named fields are its row
 views ((3,N) or (N,)), gather/scatter move (11, K) columns. Capacity doubles when full: appending is amortised O(1).
+
+Active / inactive window (ElasticFusion): the rows are split at ``active_start``. Rows ``[0, active_start)`` are
+the ARCHIVE (inactive surfels: not seen for longer than the fusion's ``active_window``; kept, exported, not
+rendered for the prediction nor fused into); rows ``[active_start, len)`` are the working set (rendered, fused,
+pruned), new surfels are appended after it. ``window_pass`` moves the surfels not updated within the window from
+the working set to the end of the archive (one stable partition of the working set: O(working set), not O(map)).
+The archive is tiled by BATCHES (contiguous row ranges with the bounding box of their positions, one per
+window pass, consecutive small ones merged), so ``archive_rows(lo, hi)`` finds the archived surfels near a region
+without touching the rest. ``reactivate`` copies archived surfels back to the end of the working set (a revisit:
+the frame fuses into them instead of creating new ones) and marks their archive rows DEAD (``created`` = -1);
+dead rows are skipped everywhere and compacted away once they are a quarter of the archive (amortised O(1) per
+re-activated surfel). ``num_surfels`` counts the live surfels (``len`` counts rows, dead ones included).
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 NUM_FLOAT = 11
@@ -23,9 +36,37 @@ class SurfelMap:
         self._f = torch.zeros((cap, NUM_FLOAT), dtype=torch.float32, device=self.device)
         self._i = torch.zeros((cap, 2), dtype=torch.int64, device=self.device)
         self._acc: torch.Tensor | None = None
+        self._split = 0                  # rows [0, split): the archive (inactive surfels)
+        self._dead = 0                   # dead rows in the archive (re-activated copies live in the working set)
+        self._b_start = np.zeros(0, np.int64)      # archive batches: row ranges [start, end) ...
+        self._b_end = np.zeros(0, np.int64)
+        self._b_lo = np.zeros((0, 3), np.float32)  # ... and the bounding boxes of their positions (map frame)
+        self._b_hi = np.zeros((0, 3), np.float32)
 
     def __len__(self) -> int:
         return self._n
+
+    @property
+    def num_surfels(self) -> int:
+        """Live surfels (archive + working set, without the dead archive rows)."""
+        return self._n - self._dead
+
+    @property
+    def active_start(self) -> int:
+        """First row of the working set (rows before it are the archive)."""
+        return self._split
+
+    @property
+    def num_active(self) -> int:
+        return self._n - self._split
+
+    @property
+    def num_batches(self) -> int:
+        return int(len(self._b_start))
+
+    def live_mask(self) -> torch.Tensor:
+        """(N,) bool: rows that are not dead."""
+        return self._i[:self._n, 1] >= 0
 
     @property
     def capacity(self) -> int:
@@ -134,3 +175,108 @@ class SurfelMap:
 
     def clear(self) -> None:
         self._n = 0
+        self._split = self._dead = 0
+        self._b_start, self._b_end = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        self._b_lo, self._b_hi = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
+
+    # --- active / inactive window ---
+    def window_pass(self, frame: int, confidence_stable: float, unstable_window: int, active_window: int,
+                    max_batch: int = 4096) -> tuple[int, int]:
+        """One pass over the working set: drop the unstable surfels older than ``unstable_window`` frames (since
+        creation) and those without confidence left (as ``association.remove_unstable``), and move those not
+        updated for more than ``active_window`` frames to the archive (order kept within both parts).
+        Returns (removed, archived)."""
+        a, n = self._split, self._n
+        if n == a:
+            return 0, 0
+        f, fi = self._f[a:n], self._i[a:n]
+        conf, ts, cr = f[:, 10], fi[:, 0], fi[:, 1]
+        drop = ((conf < confidence_stable) & (frame - cr > unstable_window)) | ~(conf > 0)
+        old = ~drop & (frame - ts > active_window)
+        n_old = int(old.sum())
+        n_drop = int(drop.sum())
+        if n_old == 0 and n_drop == 0:
+            return 0, 0
+        order = torch.cat([torch.nonzero(old).squeeze(1), torch.nonzero(~drop & ~old).squeeze(1)])
+        m = int(order.numel())
+        self._f[a:a + m] = f.index_select(0, order)
+        self._i[a:a + m] = fi.index_select(0, order)
+        self._n = a + m
+        if n_old:
+            p = self._f[a:a + n_old, :3]
+            lo = p.min(0).values.cpu().numpy().astype(np.float32)
+            hi = p.max(0).values.cpu().numpy().astype(np.float32)
+            self._split = a + n_old
+            k = len(self._b_start)
+            if k and self._b_end[-1] == a and self._b_end[-1] - self._b_start[-1] + n_old <= max_batch:
+                self._b_end[-1] = self._split                        # extend the last (small) batch
+                self._b_lo[-1] = np.minimum(self._b_lo[-1], lo)
+                self._b_hi[-1] = np.maximum(self._b_hi[-1], hi)
+            else:
+                self._b_start = np.append(self._b_start, a)
+                self._b_end = np.append(self._b_end, self._split)
+                self._b_lo = np.vstack([self._b_lo, lo[None]])
+                self._b_hi = np.vstack([self._b_hi, hi[None]])
+        if self._dead > max(self._split // 4, 4096):
+            self.compact_archive(max_batch)
+        return n_drop, n_old
+
+    def archive_rows(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """(K,) int64 archive rows (dead ones included) of the batches whose box meets [lo, hi] (map frame)."""
+        if not len(self._b_start):
+            return np.zeros(0, np.int64)
+        hit = np.all((self._b_lo <= np.asarray(hi)[None]) & (self._b_hi >= np.asarray(lo)[None]), axis=1)
+        if not hit.any():
+            return np.zeros(0, np.int64)
+        return np.concatenate([np.arange(s, e) for s, e in zip(self._b_start[hit], self._b_end[hit])])
+
+    def reactivate(self, rows: np.ndarray, frame: int) -> torch.Tensor:
+        """Move archived surfels ``rows`` (unique, live, < active_start) to the working set: appended as copies
+        stamped with ``frame`` (created kept), their archive rows marked dead. Returns their new indices."""
+        idx = torch.as_tensor(np.asarray(rows, np.int64), device=self.device)
+        m = int(idx.numel())
+        if m == 0:
+            return idx
+        start = self._n
+        self._grow(start + m)
+        self._f[start:start + m] = self._f.index_select(0, idx)
+        fr = self._i.index_select(0, idx)
+        fr[:, 0] = int(frame)
+        self._i[start:start + m] = fr
+        self._i[idx, 1] = -1
+        self._n = start + m
+        self._dead += m
+        return torch.arange(start, start + m, device=self.device)
+
+    def compact_archive(self, max_batch: int = 4096) -> None:
+        """Remove the dead archive rows (the working set moves down with them) and merge consecutive small
+        batches; O(map), run when the dead rows are a quarter of the archive."""
+        a = self._split
+        alive = (self._i[:a, 1] >= 0).cpu().numpy()
+        keep = torch.as_tensor(np.nonzero(alive)[0], device=self.device)
+        m = int(keep.numel())
+        n_work = self._n - a
+        self._f[:m] = self._f[:a].index_select(0, keep)
+        self._i[:m] = self._i[:a].index_select(0, keep)
+        if n_work:
+            self._f[m:m + n_work] = self._f[a:self._n].clone()
+            self._i[m:m + n_work] = self._i[a:self._n].clone()
+        cum = np.concatenate([[0], np.cumsum(alive)])
+        starts, ends = cum[self._b_start], cum[self._b_end]
+        bs, be, bl, bh = [], [], [], []
+        for s, e, lo, hi in zip(starts, ends, self._b_lo, self._b_hi):
+            if e <= s:
+                continue
+            if be and be[-1] == s and e - bs[-1] <= max_batch:
+                be[-1] = e
+                bl[-1] = np.minimum(bl[-1], lo)
+                bh[-1] = np.maximum(bh[-1], hi)
+            else:
+                bs.append(s)
+                be.append(e)
+                bl.append(lo.copy())
+                bh.append(hi.copy())
+        self._b_start, self._b_end = np.asarray(bs, np.int64), np.asarray(be, np.int64)
+        self._b_lo = np.asarray(bl, np.float32).reshape(-1, 3)
+        self._b_hi = np.asarray(bh, np.float32).reshape(-1, 3)
+        self._split, self._n, self._dead = m, m + n_work, 0
