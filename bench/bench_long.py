@@ -2,11 +2,14 @@
 """Whole-procedure benchmark of lapnav fusion: a long flight that loops over the same tissue again and again.
 
 The simulator's ``loop`` motion (out along a curving path and back, ending where it started) of ``--pass-frames``
-frames is flown ``passes`` times in a row (``--frames`` in all; every frame rendered afresh: its own noise and
-photometry), with ground-truth depth (the fusion stage alone: no stereo cost). Per configuration it reports
+frames is flown again and again (``--frames`` in all), with ground-truth depth (the fusion stage alone: no stereo
+cost). One pass is rendered once and replayed (rendering costs ~140 ms a frame at 320x256); every replayed image
+gets fresh sensor noise (the simulator's sigma, 1 grey level), so no two passes are the same input. Per
+configuration it reports
 
-* per-frame fusion time (``Fusion.process`` wall time) as the median over frames 150-249 ("at 200") and over the
-  last 100 frames ("end"), and their ratio (target <= 1.2): with the active window (``active_window``) only the
+* per-frame fusion time (CPU time of ``Fusion.process``, which runs on one thread: less sensitive than wall time
+  to the other loads of a shared machine; wall time is in the JSON too) as the median over frames 150-249 ("at
+  200") and over the last 100 frames ("end"), and their ratio (target <= 1.2): with the active window (``active_window``) only the
   surfels seen recently are rendered / fused into, so the cost follows the view, not the map;
 * surfels (live, active + inactive) after the first pass and at the end, and their ratio (target <= 1.3: a
   revisit re-activates the inactive surface and fuses into it instead of duplicating it); the active ones;
@@ -51,13 +54,15 @@ def rss_mb() -> float:
         return float("nan")
 
 
-def loop_flight(width: int, height: int, pass_frames: int, frames: int, seed: int):
-    """(SimConfig, scene, camera, tiled poses (frames,4,4), gt points of one pass)."""
-    cfg = SimConfig(width=width, height=height, frames=pass_frames + 1, motion="loop", seed=seed)
+def loop_flight(width: int, height: int, pass_frames: int, frames: int, seed: int, focal_1280: float = 1070.0):
+    """(camera, one pass of (left image, gt depth), tiled poses (frames,4,4), gt points of one pass, sim config)."""
+    cfg = SimConfig(width=width, height=height, frames=pass_frames + 1, motion="loop", seed=seed,
+                    focal_1280=focal_1280)
     scene, camera, poses, gt = prepare(cfg)
     one = poses[:pass_frames]                       # the last pose of the loop is its first: drop it
-    reps = -(-frames // pass_frames)
-    return cfg, scene, camera, np.concatenate([one] * reps)[:frames], gt
+    rendered = [(fr.left, fr.gt_depth.astype(np.float32)) for fr in iter_frames(cfg, scene, camera, one)]
+    tiled = np.concatenate([one] * -(-frames // pass_frames))[:frames]
+    return camera, rendered, tiled, gt, cfg
 
 
 def recon(fusion: Fusion, est, gt_poses, gt_points) -> dict:
@@ -69,31 +74,40 @@ def recon(fusion: Fusion, est, gt_poses, gt_points) -> dict:
 
 
 def run(flight, cfg: FusionConfig, pass_frames: int, log=print) -> dict:
-    sim_cfg, scene, camera, poses, gt_points = flight
+    camera, rendered, poses, gt_points, sim_cfg = flight
     fusion = Fusion(cfg, camera)
-    ms, est, rss, problems = [], [], [], []
+    ms, cpu, est, rss, problems = [], [], [], [], []
     reactivated, first_pass = 0, {}
+    rng = np.random.default_rng(1)
     t_all = time.perf_counter()
-    for fr in iter_frames(sim_cfg, scene, camera, poses):
-        r = fusion.process(fr.gt_depth, fr.left, fr.stamp)
+    for k in range(len(poses)):
+        left, depth = rendered[k % pass_frames]
+        if k >= pass_frames:                        # a replayed pass: fresh sensor noise
+            noise = rng.normal(0.0, sim_cfg.noise_sigma, left.shape)
+            left = np.clip(np.rint(left + noise), 0, 255).astype(np.uint8)
+        stamp = sim_cfg.start_time + k / sim_cfg.fps
+        c0 = time.process_time()
+        r = fusion.process(depth, left, stamp)
+        cpu.append((time.process_time() - c0) * 1e3)
         ms.append(r.ms)
         est.append(r.T_map_cam if r.tracked else None)
         reactivated += r.reactivated
         if r.status not in ("ok", "initialised") and len(problems) < 10:
-            problems.append(f"{fr.index}: {r.status}")
-        i = fr.index + 1
+            problems.append(f"{k}: {r.status}")
+        i = k + 1
         if i == pass_frames:
             first_pass = {"surfels": fusion.num_surfels, "active": fusion.surfels.num_active,
                           **recon(fusion, est, poses[:i], gt_points)}
         if i % 500 == 0 or i == len(poses):
             rss.append((i, round(rss_mb(), 1)))
-            log(f"  frame {i}: {r.num_surfels} surfels ({r.active_surfels} active), {np.median(ms[-100:]):.1f} ms"
-                f" (median of the last 100), RSS {rss[-1][1]:.0f} MB")
+            log(f"  frame {i}: {r.num_surfels} surfels ({r.active_surfels} active), {np.median(cpu[-100:]):.1f} ms"
+                f" CPU (median of the last 100), RSS {rss[-1][1]:.0f} MB")
     end = recon(fusion, est, poses, gt_points)
-    ms_200 = float(np.median(ms[150:250]))
-    ms_end = float(np.median(ms[-100:]))
+    ms_200 = float(np.median(cpu[150:250]))
+    ms_end = float(np.median(cpu[-100:]))
     return {"active_window": cfg.active_window, "frames": len(poses), "wall_s": time.perf_counter() - t_all,
             "ms_at_200": ms_200, "ms_end": ms_end, "ms_ratio_end_200": ms_end / ms_200,
+            "wall_ms_at_200": float(np.median(ms[150:250])), "wall_ms_end": float(np.median(ms[-100:])),
             "ms_mean": float(np.mean(ms[1:])), "ms_max": float(np.max(ms[1:])),
             "surfels_one_pass": first_pass.get("surfels"), "surfels_end": fusion.num_surfels,
             "surfels_ratio": fusion.num_surfels / max(first_pass.get("surfels") or 1, 1),
@@ -111,6 +125,7 @@ def main(argv=None) -> int:
     ap.add_argument("--pass-frames", type=int, default=500, help="frames of one loop (out and back)")
     ap.add_argument("--size", default="320x256")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--focal-1280", type=float, default=1070.0, help="px at 1280 wide (larger: narrower view)")
     ap.add_argument("--active-window", type=int, default=FusionConfig().active_window)
     ap.add_argument("--baseline", action="store_true", help="also run active_window 0 (unbounded) on the flight")
     ap.add_argument("--json", type=Path, help="write the results here")
@@ -119,8 +134,9 @@ def main(argv=None) -> int:
     if a.frames < 300 or a.pass_frames < 50:
         print("bench_long: need --frames >= 300 and --pass-frames >= 50", file=sys.stderr)
         return 2
-    flight = loop_flight(w, h, a.pass_frames, a.frames, a.seed)
-    out = {"size": a.size, "frames": a.frames, "pass_frames": a.pass_frames, "runs": []}
+    flight = loop_flight(w, h, a.pass_frames, a.frames, a.seed, a.focal_1280)
+    print(f"rendered one pass ({a.pass_frames} frames, {a.size})")
+    out = {"size": a.size, "frames": a.frames, "pass_frames": a.pass_frames, "focal_1280": a.focal_1280, "runs": []}
     windows = [a.active_window] + ([0] if a.baseline and a.active_window != 0 else [])
     for win in windows:
         print(f"active_window {win}:")

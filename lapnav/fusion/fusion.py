@@ -586,28 +586,19 @@ class Fusion:
         T_cm = inv_T(T)
         f, fi = (x.cpu().numpy() for x in s.storage())
         K = self.K
-        arch = np.asarray(integrate_numba.render_rows(f, fi, rows, T_cm[:3, :3].copy(), T_cm[:3, 3].copy(), K[0, 0],
-                                                      K[1, 1], K[0, 2], K[1, 2], h, w, cfg.min_depth,
-                                                      cfg.max_depth)).reshape(h, w)
+        arch = integrate_numba.render_rows(f, fi, rows, T_cm[:3, :3].copy(), T_cm[:3, 3].copy(), K[0, 0], K[1, 1],
+                                           K[0, 2], K[1, 2], h, w, cfg.min_depth, cfg.max_depth)
         active = self._render_model_index(T)
-        cand = (arch >= 0) & (active < 0) & valid
-        n_cand = int(cand.sum())
-        if n_cand == 0:
-            return 0
-        j = arch[cand]
-        a = f[j].astype(np.float64)
-        zc = a[:, :3] @ T_cm[2, :3] + T_cm[2, 3]
-        nc = a[:, 3:6] @ T_cm[:3, :3].T
-        zf = vtx[2][cand]
-        nf = lv.normal.cpu().numpy()[:, cand].T
-        agree = (np.abs(zc - zf) < cfg.gamma_depth * zf) & (np.einsum("ij,ij->i", nc, nf) > np.cos(cfg.gamma_theta))
-        n_ag = int(agree.sum())
+        pix, agree = integrate_numba.revisit_candidates(
+            f, arch.reshape(-1), active.reshape(-1), valid, vtx, lv.normal.cpu().numpy(), T_cm[:3, :3].copy(),
+            T_cm[:3, 3].copy(), cfg.gamma_depth, float(np.cos(cfg.gamma_theta)))
+        n_cand, n_ag = len(pix), int(agree.sum())
         if n_ag == 0 or (require_alignment and (n_cand < 16 or n_ag < cfg.reactivate_agreement * n_cand)):
             return 0
-        new_idx = s.reactivate(j[agree], self._frame).cpu().numpy()
+        pix = pix[agree]
+        new_idx = s.reactivate(arch.reshape(-1)[pix], self._frame).cpu().numpy()
         index = active.copy()
-        pv, pu = np.nonzero(cand)
-        index[pv[agree], pu[agree]] = new_idx
+        index.reshape(-1)[pix] = new_idx
         self._render_cache = (T.tobytes(), index, len(s))
         self._reactivated += n_ag
         return n_ag

@@ -92,6 +92,41 @@ def render_rows(f, fi, rows, R, t, fx, fy, cx, cy, h, w, min_depth, max_depth):
 
 
 @numba.njit(cache=True, nogil=True)
+def revisit_candidates(f, arch, active, valid, vertex, normal, R, t, gamma_depth, cos_max):
+    """The revisit check of the active window, per pixel: where the inactive render ``arch`` (h*w,) shows a
+    surfel, the active render ``active`` (h*w,) none and the frame a valid measurement (``valid`` (h,w), camera-
+    frame ``vertex``/``normal`` (3,h,w)), does that surfel agree with it (camera-frame depth within
+    ``gamma_depth`` x z, normal angle cosine above ``cos_max``; ``R``, ``t``: map -> camera)? Returns (pixels
+    (K,) int64 of the candidates, agree (K,) bool)."""
+    h, w = valid.shape
+    n = 0
+    for p in range(h * w):
+        if arch[p] >= 0 and active[p] < 0 and valid[p // w, p % w]:
+            n += 1
+    pix = np.empty(n, dtype=np.int64)
+    agree = np.zeros(n, dtype=np.bool_)
+    k = 0
+    for p in range(h * w):
+        j = arch[p]
+        if j < 0 or active[p] >= 0:
+            continue
+        v, u = p // w, p % w
+        if not valid[v, u]:
+            continue
+        pix[k] = p
+        x, y, z0 = f[j, 0], f[j, 1], f[j, 2]
+        zc = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z0 + t[2]
+        z = vertex[2, v, u]
+        if abs(zc - z) < gamma_depth * z:
+            d = 0.0
+            for r in range(3):
+                d += (R[r, 0] * f[j, 3] + R[r, 1] * f[j, 4] + R[r, 2] * f[j, 5]) * normal[r, v, u]
+            agree[k] = d > cos_max
+        k += 1
+    return pix, agree
+
+
+@numba.njit(cache=True, nogil=True)
 def _lerp_update(f, j, m, c_new):
     """Surfel j <- confidence-weighted average with measurement m (11,) of confidence c_new; normal re-normalised."""
     c_old = f[j, 10]
