@@ -115,3 +115,18 @@ def test_keyframes_not_added_on_a_revisit():
         T[0, 3] = x
         sel.offer(1 + x, T.copy(), img)
     assert n_out >= 5 and len(sel.keyframes) == n_out
+
+
+def test_torch_path_keeps_the_window_as_the_compiled_one(flight):
+    """compiled: false (the path of other devices) renders the working set too and re-activates the same way."""
+    camera, frames, poses, gt = flight
+    out = {}
+    for compiled in (True, False):
+        fusion = Fusion(FusionConfig(active_window=10, compiled=compiled), camera)
+        res = [fusion.process(fr.gt_depth, fr.left, fr.stamp) for fr in frames[:90]]
+        assert all(r.tracked for r in res)
+        out[compiled] = (fusion.num_surfels, sum(r.reactivated for r in res), fusion.surfels.active_start,
+                         trajectory_errors([r.T_map_cam for r in res], poses[:90])["ate_mm"])
+    (n1, re1, a1, ate1), (n0, re0, a0, ate0) = out[True], out[False]
+    assert a1 > 0 and a0 > 0 and re1 > 0 and re0 > 0
+    assert abs(n1 - n0) <= 0.03 * n1 and abs(re1 - re0) <= 0.2 * re1 and ate0 < 0.3, out
