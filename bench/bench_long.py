@@ -13,7 +13,8 @@ configuration it reports
   surfels seen recently are rendered / fused into, so the cost follows the view, not the map;
 * surfels (live, active + inactive) after the first pass and at the end, and their ratio (target <= 1.3: a
   revisit re-activates the inactive surface and fuses into it instead of duplicating it); the active ones;
-* process memory (RSS, MB) every 500 frames: flat once the tissue has been seen;
+* process memory (RSS, MB) every 500 frames, with the surfel store's capacity and the keyframe counts: flat once
+  the tissue has been seen (the trajectory itself, a pose per frame, is the only per-frame growth of fusion);
 * ATE over all frames, reconstruction RMSE / outlier ratio (> 2 mm) of the stable surfels against the
   simulator's surface, after the first pass and at the end (a revisit must not corrupt the map);
 * re-activated surfels in all, keyframes (localization and relocalization: none added on a revisit).
@@ -97,11 +98,15 @@ def run(flight, cfg: FusionConfig, pass_frames: int, log=print) -> dict:
         i = k + 1
         if i == pass_frames:
             first_pass = {"surfels": fusion.num_surfels, "active": fusion.surfels.num_active,
+                          "keyframes": len(fusion.keyframes.keyframes),
+                          "reloc_keyframes": len(fusion.reloc_db) if fusion.reloc_db is not None else 0,
                           **recon(fusion, est, poses[:i], gt_points)}
         if i % 500 == 0 or i == len(poses):
-            rss.append((i, round(rss_mb(), 1)))
+            rss.append((i, round(rss_mb(), 1), fusion.surfels.capacity, len(fusion.keyframes.keyframes),
+                        len(fusion.reloc_db) if fusion.reloc_db is not None else 0))
             log(f"  frame {i}: {r.num_surfels} surfels ({r.active_surfels} active), {np.median(cpu[-100:]):.1f} ms"
-                f" CPU (median of the last 100), RSS {rss[-1][1]:.0f} MB")
+                f" CPU (median of the last 100), RSS {rss[-1][1]:.0f} MB, store capacity {rss[-1][2]}, keyframes"
+                f" {rss[-1][3]} / {rss[-1][4]}")
     end = recon(fusion, est, poses, gt_points)
     ms_200 = float(np.median(cpu[150:250]))
     ms_end = float(np.median(cpu[-100:]))
@@ -114,8 +119,8 @@ def run(flight, cfg: FusionConfig, pass_frames: int, log=print) -> dict:
             "active_end": fusion.surfels.num_active, "reactivated": reactivated,
             "keyframes": len(fusion.keyframes.keyframes),
             "reloc_keyframes": len(fusion.reloc_db) if fusion.reloc_db is not None else 0,
-            "rss_mb": rss, "rss_growth_mb_after_pass_1": (rss[-1][1] - next((m for i, m in rss if i >= pass_frames),
-                                                                              rss[-1][1])),
+            "rss_mb (frame, MB, surfel capacity, keyframes, reloc keyframes)": rss,
+            "rss_growth_mb_after_pass_1": rss[-1][1] - next((r[1] for r in rss if r[0] >= pass_frames), rss[-1][1]),
             "one_pass": first_pass, "end": end, "problems": problems}
 
 
@@ -142,7 +147,7 @@ def main(argv=None) -> int:
         print(f"active_window {win}:")
         res = run(flight, FusionConfig(active_window=win), a.pass_frames)
         out["runs"].append(res)
-        print(json.dumps({k: v for k, v in res.items() if k != "rss_mb"}, indent=1, default=float))
+        print(json.dumps(res, default=float))
     print(f"{'window':>7} {'ms@200':>7} {'ms end':>7} {'ratio':>6} {'surf 1 pass':>11} {'surf end':>9} {'ratio':>6} "
           f"{'active':>7} {'RSS+ MB':>8} {'ATE mm':>7} {'RMSE 1/end':>11} {'outl% 1/end':>12}")
     for r in out["runs"]:

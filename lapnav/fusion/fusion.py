@@ -584,9 +584,15 @@ class Fusion:
             return 0
         h, w = self.height, self.width
         T_cm = inv_T(T)
-        f, fi = (x.cpu().numpy() for x in s.storage())
+        if s.device.type == "cpu":                 # the store itself (no copy)
+            f, fi = (x.numpy() for x in s.storage())
+            local = rows
+        else:                                       # another device: a host copy of the candidates only
+            sel = torch.as_tensor(rows, device=s.device)
+            f, fi = (x.index_select(0, sel).cpu().numpy() for x in s.storage())
+            local = np.arange(len(rows), dtype=np.int64)
         K = self.K
-        arch = integrate_numba.render_rows(f, fi, rows, T_cm[:3, :3].copy(), T_cm[:3, 3].copy(), K[0, 0], K[1, 1],
+        arch = integrate_numba.render_rows(f, fi, local, T_cm[:3, :3].copy(), T_cm[:3, 3].copy(), K[0, 0], K[1, 1],
                                            K[0, 2], K[1, 2], h, w, cfg.min_depth, cfg.max_depth)
         active = self._render_model_index(T)
         pix, agree = integrate_numba.revisit_candidates(
@@ -596,7 +602,8 @@ class Fusion:
         if n_ag == 0 or (require_alignment and (n_cand < 16 or n_ag < cfg.reactivate_agreement * n_cand)):
             return 0
         pix = pix[agree]
-        new_idx = s.reactivate(arch.reshape(-1)[pix], self._frame).cpu().numpy()
+        j = arch.reshape(-1)[pix]
+        new_idx = s.reactivate(j if local is rows else rows[j], self._frame).cpu().numpy()
         index = active.copy()
         index.reshape(-1)[pix] = new_idx
         self._render_cache = (T.tobytes(), index, len(s))
