@@ -13,7 +13,8 @@ configuration it reports
   surfels seen recently are rendered / fused into, so the cost follows the view, not the map;
 * surfels (live, active + inactive) after the first pass and at the end, and their ratio (target <= 1.3: a
   revisit re-activates the inactive surface and fuses into it instead of duplicating it); the active ones;
-* process memory (RSS, MB) every 500 frames, with the surfel store's capacity and the keyframe counts: flat once
+* process memory (RSS, MB, after glibc's malloc_trim: live memory, not the allocator's retained free blocks; the
+  raw figure is in the JSON too) every 500 frames, with the surfel store's capacity and the keyframe counts: flat once
   the tissue has been seen (the trajectory itself, a pose per frame, is the only per-frame growth of fusion);
 * ATE over all frames, reconstruction RMSE / outlier ratio (> 2 mm) of the stable surfels against the
   simulator's surface, after the first pass and at the end (a revisit must not corrupt the map);
@@ -53,6 +54,16 @@ def rss_mb() -> float:
         return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
     except (OSError, ValueError, IndexError):
         return float("nan")
+
+
+def malloc_trim() -> None:
+    """Return the C heap's free pages to the system (glibc), so that RSS counts live memory, not the allocator's
+    retained free blocks (a no-op where there is no glibc)."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def loop_flight(width: int, height: int, pass_frames: int, frames: int, seed: int, focal_1280: float = 1070.0):
@@ -102,8 +113,10 @@ def run(flight, cfg: FusionConfig, pass_frames: int, log=print) -> dict:
                           "reloc_keyframes": len(fusion.reloc_db) if fusion.reloc_db is not None else 0,
                           **recon(fusion, est, poses[:i], gt_points)}
         if i % 500 == 0 or i == len(poses):
+            raw = rss_mb()
+            malloc_trim()
             rss.append((i, round(rss_mb(), 1), fusion.surfels.capacity, len(fusion.keyframes.keyframes),
-                        len(fusion.reloc_db) if fusion.reloc_db is not None else 0))
+                        len(fusion.reloc_db) if fusion.reloc_db is not None else 0, round(raw, 1)))
             log(f"  frame {i}: {r.num_surfels} surfels ({r.active_surfels} active), {np.median(cpu[-100:]):.1f} ms"
                 f" CPU (median of the last 100), RSS {rss[-1][1]:.0f} MB, store capacity {rss[-1][2]}, keyframes"
                 f" {rss[-1][3]} / {rss[-1][4]}")
@@ -119,7 +132,7 @@ def run(flight, cfg: FusionConfig, pass_frames: int, log=print) -> dict:
             "active_end": fusion.surfels.num_active, "reactivated": reactivated,
             "keyframes": len(fusion.keyframes.keyframes),
             "reloc_keyframes": len(fusion.reloc_db) if fusion.reloc_db is not None else 0,
-            "rss_mb (frame, MB, surfel capacity, keyframes, reloc keyframes)": rss,
+            "rss_mb (frame, MB after malloc_trim, surfel capacity, keyframes, reloc keyframes, MB before)": rss,
             "rss_growth_mb_after_pass_1": rss[-1][1] - next((r[1] for r in rss if r[0] >= pass_frames), rss[-1][1]),
             "one_pass": first_pass, "end": end, "problems": problems}
 

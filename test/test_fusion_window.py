@@ -103,6 +103,30 @@ def test_surfel_map_archive_bookkeeping():
     assert len(m) == m.num_surfels == m.active_start == m.num_batches == 0
 
 
+def test_compiled_window_pass_matches_torch():
+    maps = []
+    for compiled in (True, False):
+        m = SurfelMap(capacity=8)
+        r = np.random.default_rng(1)
+        for frame in range(30):
+            a, fr = _surfels(50, frame, r)
+            a[10] = torch.as_tensor(r.choice([0.0, 1.0, 10.0], 50), dtype=torch.float32)   # removed / unstable
+            fr[0] = torch.as_tensor(r.integers(max(0, frame - 20), frame + 1, 50))        # last update
+            m.append(a, fr)
+            if frame % 5 == 4:
+                m.window_pass(frame, 5.0, 8, 6, max_batch=64, compiled=compiled)
+                if frame == 19:
+                    m.reactivate(np.nonzero(m.live_mask().numpy()[:m.active_start])[0][::3], frame)
+        maps.append(m)
+    c, t = maps
+    assert c.active_start > 0 and c.num_batches > 1 and c.num_surfels < 1500
+    assert (len(c), c.active_start, c.num_surfels) == (len(t), t.active_start, t.num_surfels)
+    assert torch.equal(c.attrs, t.attrs) and torch.equal(c.frames, t.frames)
+    np.testing.assert_array_equal(c._b_start, t._b_start)
+    np.testing.assert_allclose(c._b_lo, t._b_lo)
+    np.testing.assert_allclose(c._b_hi, t._b_hi)
+
+
 def test_keyframes_not_added_on_a_revisit():
     sel = KeyframeSelector(0.001, 0.0175)
     img = np.zeros((4, 4, 3), np.uint8)

@@ -539,7 +539,8 @@ class Fusion:
                              cfg.gamma_depth if cfg.free_space else None)
         if self._frame % cfg.prune_period == 0:
             if cfg.active_window > 0:       # prune and move the surfels out of the window: O(working set)
-                self.surfels.window_pass(self._frame, cfg.confidence_stable, cfg.unstable_window, cfg.active_window)
+                self.surfels.window_pass(self._frame, cfg.confidence_stable, cfg.unstable_window, cfg.active_window,
+                                         compiled=self.compiled)
             else:
                 remove_unstable(self.surfels, self._frame, cfg.confidence_stable, cfg.unstable_window,
                                 compiled=self.compiled)

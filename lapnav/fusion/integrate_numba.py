@@ -368,3 +368,37 @@ def remove_unstable(f, fi, n, frame, confidence_stable, window):
             fi[k, :] = fi[j, :]
         k += 1
     return k
+
+
+@numba.njit(cache=True, nogil=True)
+def window_pass(f, fi, start, n, frame, confidence_stable, unstable_window, active_window, lo, hi):
+    """``SurfelMap.window_pass`` on the rows ``start..n-1``: drop (as ``remove_unstable``) and stably partition
+    into the surfels not updated for more than ``active_window`` frames (first: the new end of the archive) and
+    the others; ``lo``/``hi`` (3,) get the bounding box of the first part. Returns (archived, kept in all)."""
+    buf_f = np.empty((n - start, f.shape[1]), dtype=f.dtype)
+    buf_i = np.empty((n - start, fi.shape[1]), dtype=fi.dtype)
+    k_old = start
+    k_act = 0
+    for r in range(3):
+        lo[r] = np.inf
+        hi[r] = -np.inf
+    for j in range(start, n):
+        c = f[j, 10]
+        if (c < confidence_stable and frame - fi[j, 1] > unstable_window) or not c > 0:
+            continue
+        if frame - fi[j, 0] > active_window:
+            if k_old != j:                          # rows before j are all placed: overwriting k_old <= j is safe
+                f[k_old, :] = f[j, :]
+                fi[k_old, :] = fi[j, :]
+            for r in range(3):
+                lo[r] = min(lo[r], f[k_old, r])
+                hi[r] = max(hi[r], f[k_old, r])
+            k_old += 1
+        else:
+            buf_f[k_act, :] = f[j, :]
+            buf_i[k_act, :] = fi[j, :]
+            k_act += 1
+    for q in range(k_act):
+        f[k_old + q, :] = buf_f[q, :]
+        fi[k_old + q, :] = buf_i[q, :]
+    return k_old - start, k_old - start + k_act

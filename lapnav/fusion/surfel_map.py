@@ -181,14 +181,23 @@ class SurfelMap:
 
     # --- active / inactive window ---
     def window_pass(self, frame: int, confidence_stable: float, unstable_window: int, active_window: int,
-                    max_batch: int = 4096) -> tuple[int, int]:
+                    max_batch: int = 4096, compiled: bool = True) -> tuple[int, int]:
         """One pass over the working set: drop the unstable surfels older than ``unstable_window`` frames (since
         creation) and those without confidence left (as ``association.remove_unstable``), and move those not
         updated for more than ``active_window`` frames to the archive (order kept within both parts).
+        ``compiled`` (CPU): as one numba loop in place (``integrate_numba.window_pass``), else torch ops.
         Returns (removed, archived)."""
         a, n = self._split, self._n
         if n == a:
             return 0, 0
+        if compiled and self.device.type == "cpu":    # one compiled pass, in place
+            from .integrate_numba import window_pass
+            lo, hi = np.empty(3, np.float32), np.empty(3, np.float32)
+            n_old, m = window_pass(self._f.numpy(), self._i.numpy(), a, n, int(frame), float(confidence_stable),
+                                   int(unstable_window), int(active_window), lo, hi)
+            self._n = a + m
+            self._add_batch(a, n_old, lo, hi, max_batch)
+            return n - a - m, n_old
         f, fi = self._f[a:n], self._i[a:n]
         conf, ts, cr = f[:, 10], fi[:, 0], fi[:, 1]
         drop = ((conf < confidence_stable) & (frame - cr > unstable_window)) | ~(conf > 0)
@@ -206,6 +215,15 @@ class SurfelMap:
             p = self._f[a:a + n_old, :3]
             lo = p.min(0).values.cpu().numpy().astype(np.float32)
             hi = p.max(0).values.cpu().numpy().astype(np.float32)
+        else:
+            lo = hi = None
+        self._add_batch(a, n_old, lo, hi, max_batch)
+        return n_drop, n_old
+
+    def _add_batch(self, a: int, n_old: int, lo, hi, max_batch: int) -> None:
+        """Rows [a, a + n_old) (box lo..hi) join the archive: the last batch grows while it stays small, else a
+        new batch; the archive is compacted once a quarter of it is dead."""
+        if n_old:
             self._split = a + n_old
             k = len(self._b_start)
             if k and self._b_end[-1] == a and self._b_end[-1] - self._b_start[-1] + n_old <= max_batch:
@@ -215,11 +233,10 @@ class SurfelMap:
             else:
                 self._b_start = np.append(self._b_start, a)
                 self._b_end = np.append(self._b_end, self._split)
-                self._b_lo = np.vstack([self._b_lo, lo[None]])
-                self._b_hi = np.vstack([self._b_hi, hi[None]])
+                self._b_lo = np.vstack([self._b_lo, np.asarray(lo, np.float32)[None]])
+                self._b_hi = np.vstack([self._b_hi, np.asarray(hi, np.float32)[None]])
         if self._dead > max(self._split // 4, 4096):
             self.compact_archive(max_batch)
-        return n_drop, n_old
 
     def archive_rows(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """(K,) int64 archive rows (dead ones included) of the batches whose box meets [lo, hi] (map frame)."""
