@@ -153,4 +153,4 @@ def test_torch_path_keeps_the_window_as_the_compiled_one(flight):
                          trajectory_errors([r.T_map_cam for r in res], poses[:90])["ate_mm"])
     (n1, re1, a1, ate1), (n0, re0, a0, ate0) = out[True], out[False]
     assert a1 > 0 and a0 > 0 and re1 > 0 and re0 > 0
-    assert abs(n1 - n0) <= 0.03 * n1 and abs(re1 - re0) <= 0.2 * re1 and ate0 < 0.3, out
+    assert abs(n1 - n0) <= 0.03 * n1 and abs(re1 - re0) <= 0.2 * re1 and max(ate0, ate1) < 0.3, out
