@@ -33,10 +33,11 @@ _INT64_MAX = np.iinfo(np.int64).max
 
 
 @numba.njit(cache=True, nogil=True)
-def render_index(f, n, R, t, fx, fy, cx, cy, h, w, min_depth, confidence_stable):
-    """(h*w,) int64 surfel index per pixel (-1 = none) of the first ``n`` surfels in ``f`` (cap, 11)."""
+def render_index(f, n, R, t, fx, fy, cx, cy, h, w, min_depth, confidence_stable, start=0):
+    """(h*w,) int64 surfel index per pixel (-1 = none) of the surfels ``start..n-1`` in ``f`` (cap, 11) (the
+    working set of the active window: ``start`` = ``SurfelMap.active_start``)."""
     key = np.full(h * w, _INT64_MAX, dtype=np.int64)
-    for j in range(n):
+    for j in range(start, n):
         x, y, z0 = f[j, 0], f[j, 1], f[j, 2]
         z = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z0 + t[2]
         if not (z > min_depth and z < 500.0):
@@ -57,6 +58,72 @@ def render_index(f, n, R, t, fx, fy, cx, cy, h, w, min_depth, confidence_stable)
     for p in range(h * w):
         out[p] = -1 if key[p] == _INT64_MAX else key[p] & 0xFFFFFFFF
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def render_rows(f, fi, rows, R, t, fx, fy, cx, cy, h, w, min_depth, max_depth):
+    """(h*w,) int64: per pixel the nearest of the surfels ``rows`` (live ones: ``fi[j, 1] >= 0``) projecting
+    there within [min_depth, max_depth] (-1 = none); the z-buffer of ``render_index`` without the stable-first
+    order (the archive holds stable surfels only)."""
+    key = np.full(h * w, _INT64_MAX, dtype=np.int64)
+    for i in range(rows.shape[0]):
+        j = rows[i]
+        if fi[j, 1] < 0:
+            continue
+        x, y, z0 = f[j, 0], f[j, 1], f[j, 2]
+        z = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z0 + t[2]
+        if not (z > min_depth and z < max_depth):
+            continue
+        px = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z0 + t[0]
+        py = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z0 + t[1]
+        iz = 1.0 / z
+        uf = px * iz * fx + cx + 0.5
+        vf = py * iz * fy + cy + 0.5
+        if not (uf >= 0 and uf < w and vf >= 0 and vf < h):
+            continue
+        k = int(z * 1e6) * (1 << 32) + j
+        p = int(vf) * w + int(uf)
+        if k < key[p]:
+            key[p] = k
+    out = np.empty(h * w, dtype=np.int64)
+    for p in range(h * w):
+        out[p] = -1 if key[p] == _INT64_MAX else key[p] & 0xFFFFFFFF
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def revisit_candidates(f, arch, active, valid, vertex, normal, R, t, gamma_depth, cos_max):
+    """The revisit check of the active window, per pixel: where the inactive render ``arch`` (h*w,) shows a
+    surfel, the active render ``active`` (h*w,) none and the frame a valid measurement (``valid`` (h,w), camera-
+    frame ``vertex``/``normal`` (3,h,w)), does that surfel agree with it (camera-frame depth within
+    ``gamma_depth`` x z, normal angle cosine above ``cos_max``; ``R``, ``t``: map -> camera)? Returns (pixels
+    (K,) int64 of the candidates, agree (K,) bool)."""
+    h, w = valid.shape
+    n = 0
+    for p in range(h * w):
+        if arch[p] >= 0 and active[p] < 0 and valid[p // w, p % w]:
+            n += 1
+    pix = np.empty(n, dtype=np.int64)
+    agree = np.zeros(n, dtype=np.bool_)
+    k = 0
+    for p in range(h * w):
+        j = arch[p]
+        if j < 0 or active[p] >= 0:
+            continue
+        v, u = p // w, p % w
+        if not valid[v, u]:
+            continue
+        pix[k] = p
+        x, y, z0 = f[j, 0], f[j, 1], f[j, 2]
+        zc = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z0 + t[2]
+        z = vertex[2, v, u]
+        if abs(zc - z) < gamma_depth * z:
+            d = 0.0
+            for r in range(3):
+                d += (R[r, 0] * f[j, 3] + R[r, 1] * f[j, 4] + R[r, 2] * f[j, 5]) * normal[r, v, u]
+            agree[k] = d > cos_max
+        k += 1
+    return pix, agree
 
 
 @numba.njit(cache=True, nogil=True)
@@ -301,3 +368,37 @@ def remove_unstable(f, fi, n, frame, confidence_stable, window):
             fi[k, :] = fi[j, :]
         k += 1
     return k
+
+
+@numba.njit(cache=True, nogil=True)
+def window_pass(f, fi, start, n, frame, confidence_stable, unstable_window, active_window, lo, hi):
+    """``SurfelMap.window_pass`` on the rows ``start..n-1``: drop (as ``remove_unstable``) and stably partition
+    into the surfels not updated for more than ``active_window`` frames (first: the new end of the archive) and
+    the others; ``lo``/``hi`` (3,) get the bounding box of the first part. Returns (archived, kept in all)."""
+    buf_f = np.empty((n - start, f.shape[1]), dtype=f.dtype)
+    buf_i = np.empty((n - start, fi.shape[1]), dtype=fi.dtype)
+    k_old = start
+    k_act = 0
+    for r in range(3):
+        lo[r] = np.inf
+        hi[r] = -np.inf
+    for j in range(start, n):
+        c = f[j, 10]
+        if (c < confidence_stable and frame - fi[j, 1] > unstable_window) or not c > 0:
+            continue
+        if frame - fi[j, 0] > active_window:
+            if k_old != j:                          # rows before j are all placed: overwriting k_old <= j is safe
+                f[k_old, :] = f[j, :]
+                fi[k_old, :] = fi[j, :]
+            for r in range(3):
+                lo[r] = min(lo[r], f[k_old, r])
+                hi[r] = max(hi[r], f[k_old, r])
+            k_old += 1
+        else:
+            buf_f[k_act, :] = f[j, :]
+            buf_i[k_act, :] = fi[j, :]
+            k_act += 1
+    for q in range(k_act):
+        f[k_old + q, :] = buf_f[q, :]
+        fi[k_old + q, :] = buf_i[q, :]
+    return k_old - start, k_old - start + k_act
