@@ -15,7 +15,7 @@ setup(
     version="0.1.0",
     packages=find_packages(include=["lapnav", "lapnav.*", "lapnav_ros", "lapnav_ros.*",
                                     "msg_adapters", "msg_adapters.*"]),
-    package_data={"lapnav": ["weights/*.pt", "weights/*.json"], "lapnav_ros": ["fastdds_profile.xml"]},
+    package_data={"lapnav": ["weights/*.pt", "weights/*.json"], "lapnav_ros": ["fastdds_profile*.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

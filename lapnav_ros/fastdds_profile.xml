@@ -1,6 +1,7 @@
 <?xml version="1.0" encoding="UTF-8"?>
-<!-- Fast DDS profile for lapnav: large images/clouds over shared memory, UDP only on loopback.
-     Selected with FASTRTPS_DEFAULT_PROFILES_FILE (set by the env script). -->
+<!-- Fast DDS profile for lapnav: large images/clouds over shared memory, UDP only on loopback (nothing leaves
+     this machine). Selected with FASTDDS_DEFAULT_PROFILES_FILE / FASTRTPS_DEFAULT_PROFILES_FILE for LOCALHOST
+     discovery (the default); fastdds_profile_net.xml for SUBNET or static peers (lapnav_ros/discovery.py). -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>

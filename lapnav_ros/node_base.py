@@ -24,8 +24,10 @@ C = TypeVar("C")
 
 
 def ensure_local_ros_env() -> None:
-    """No ROS traffic may leave this machine: force LOCALHOST discovery unless the user chose otherwise."""
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    """LOCALHOST discovery unless the user chose another range (or static peers), with the Fast DDS profile
+    that fits it (lapnav_ros/discovery.py): nothing leaves this machine unless asked to."""
+    from .discovery import apply
+    apply(os.environ)
 
 
 class LapnavNode(Node):

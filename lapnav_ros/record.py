@@ -41,6 +41,8 @@ class RosSession:
             for s in self.signals:
                 self._old[s] = signal.signal(s, self._on_signal)
         self.context = Context()
+        from .discovery import apply
+        apply()                   # LOCALHOST unless the user chose a range, with the profile that fits it
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(self.node_name, context=self.context)
         from rclpy.executors import SingleThreadedExecutor

@@ -20,6 +20,16 @@ while [ $# -gt 0 ]; do
 done
 if [ -z "${VIRTUAL_ENV:-}" ] && [ -f "$ROOT/.venv/lapnav-env.sh" ]; then . "$ROOT/.venv/lapnav-env.sh"; fi
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+# the Fast DDS profile that fits the discovery range (lapnav_ros/discovery.py): UDP on loopback only for
+# LOCALHOST, on every interface for SUBNET / static peers; a profile of the user's own is left alone
+for v in FASTDDS_DEFAULT_PROFILES_FILE FASTRTPS_DEFAULT_PROFILES_FILE; do
+  case "${!v:-}" in ""|*/lapnav_ros/fastdds_profile.xml|*/lapnav_ros/fastdds_profile_net.xml)
+    case "${ROS_AUTOMATIC_DISCOVERY_RANGE}:${ROS_STATIC_PEERS:-}" in
+      LOCALHOST:|OFF:) export "$v=$ROOT/lapnav_ros/fastdds_profile.xml" ;;
+      *) export "$v=$ROOT/lapnav_ros/fastdds_profile_net.xml" ;;
+    esac ;;
+  esac
+done
 [ -d "$PARAMS" ] || { echo "run_graph.sh: params directory $PARAMS not found" >&2; exit 2; }
 [ -n "$LOG_DIR" ] && mkdir -p "$LOG_DIR"
 

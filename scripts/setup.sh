@@ -84,8 +84,14 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE="\${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOS
 export ROS_DOMAIN_ID="\${ROS_DOMAIN_ID:-42}"
 export ROS_LOG_DIR="\${ROS_LOG_DIR:-$ROOT/.ros/log}"
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
-export FASTRTPS_DEFAULT_PROFILES_FILE="$ROOT/lapnav_ros/fastdds_profile.xml"
-export FASTDDS_DEFAULT_PROFILES_FILE="$ROOT/lapnav_ros/fastdds_profile.xml"
+# UDP on loopback only for LOCALHOST discovery; on every interface for SUBNET or static peers (two hosts)
+case "\${ROS_AUTOMATIC_DISCOVERY_RANGE}:\${ROS_STATIC_PEERS:-}" in
+  LOCALHOST:|OFF:) _lapnav_profile="$ROOT/lapnav_ros/fastdds_profile.xml" ;;
+  *) _lapnav_profile="$ROOT/lapnav_ros/fastdds_profile_net.xml" ;;
+esac
+export FASTRTPS_DEFAULT_PROFILES_FILE="\$_lapnav_profile"
+export FASTDDS_DEFAULT_PROFILES_FILE="\$_lapnav_profile"
+unset _lapnav_profile
 export RERUN_STRICT=0
 ENV
 echo "[setup] ok: . $VENV/lapnav-env.sh"

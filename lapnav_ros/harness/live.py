@@ -30,6 +30,8 @@ from lapnav.errors import InputError, LapnavError
 from lapnav.evaluation import QueryRecord, RunRecord
 from lapnav.pipeline import query_mask
 
+from ..discovery import PROFILE_VARS
+from ..discovery import apply as apply_discovery
 from ..sequence import LEFT_FRAME, sequence_info
 from .configs import RunConfigs
 from .graph_client import GraphClient
@@ -103,10 +105,14 @@ def run_live(bag: Path, out: Path, cfg: RunConfigs, log=print, realtime: bool = 
     out.mkdir(parents=True, exist_ok=True)
     map_dir = (out / "map").resolve()
     env = dict(os.environ)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"     # a private graph on this machine, whatever the shell's
+    env.pop("ROS_STATIC_PEERS", None)
+    apply_discovery(env)
     env.setdefault("ROS_DOMAIN_ID", str(random.randint(100, 200)))
     env["ROS_LOG_DIR"] = str((out / "logs" / "ros").resolve())
-    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "ROS_LOG_DIR")})
+    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "ROS_LOG_DIR",
+                                           *PROFILE_VARS)})
+    os.environ.pop("ROS_STATIC_PEERS", None)
     graph = Graph(cfg.params_dir, map_dir, out / "logs", env)
     log(f"live: node graph started (ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {out / 'logs'})")
     client = None
