@@ -18,7 +18,6 @@ import subprocess
 import sys
 
 import pytest
-
 from rosutil import ROOT
 
 pytestmark = pytest.mark.timeout(120)
@@ -74,8 +73,8 @@ def _in_ns(ns: str, cmd: list[str]) -> list[str]:
 
 
 def _peer(ns, tmp, seconds, want, **env):
-    r = subprocess.run(_in_ns(ns, [sys.executable, str(PEER), str(seconds), str(want)]), capture_output=True,
-                       text=True, timeout=seconds + 40, env=_env(tmp, "b", **env))
+    r = subprocess.run(_in_ns(ns, [sys.executable, str(PEER), str(seconds), str(want)]), check=False,
+                       capture_output=True, text=True, timeout=seconds + 40, env=_env(tmp, "b", **env))
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
     assert lines, f"peer printed no result (exit {r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
     return json.loads(lines[-1])

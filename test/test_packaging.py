@@ -15,6 +15,7 @@ ROSDEP_KEYS = {"python3-numpy": {"numpy"}, "python3-scipy": {"scipy"}, "python3-
                "python3-yaml": {"yaml"}, "python3-torch": {"torch"}, "python3-numba": {"numba"},
                "python3-matplotlib": {"matplotlib"}, "python3-plyfile-pip": {"plyfile"},
                "python3-rosbags-pip": {"rosbags"}, "mcap-ros2-support": {"mcap", "mcap_ros2"},
+               "python3-tqdm": {"tqdm"},
                "python3-pytest": {"pytest"}, "python3-hypothesis": {"hypothesis"}}
 # module -> pip distribution: installed by the documented pip step (requirements.txt), not declared via rosdep
 # (lz4 / zstandard: the MCAP chunk codecs lapnav_ros.bags checks CRCs with; their rosdep keys not verified here)

@@ -11,7 +11,6 @@ nearest fill and over the answered ones, density, Table III metrics when the pai
 from __future__ import annotations
 
 import json
-import sys
 
 COMMAND = "eval-depth"
 HELP = "depth / disparity metrics of a backend on a bag with ground truth or on a stereo pair"
@@ -31,7 +30,7 @@ def add_arguments(p) -> None:
                    help="pair mode: also plain SGBM and each step of the tuned sgbm path")
     p.add_argument("--max-frames", type=int, default=0, metavar="N", help="bag mode: at most N frames (0 = all)")
     p.add_argument("--every", type=int, default=1, metavar="K", help="bag mode: every K-th frame")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (tqdm, on stderr)")
 
 
 def _config(args):
@@ -81,6 +80,7 @@ def run_bag(args, cfg) -> dict:
     from lapnav.metrics.depth import DepthAccumulator
     from lapnav.stereo.depth import DepthEstimator
     from lapnav.stereo.rectify import Rectifier
+    from lapnav_ros.progress import bar
     from lapnav_ros.sequence import read_sequence, sequence_info
 
     info = sequence_info(args.bag)
@@ -93,6 +93,10 @@ def run_bag(args, cfg) -> dict:
     acc = DepthAccumulator()
     ms = []
     every = max(1, args.every)
+    total = -(-info.num_frames // every)
+    if args.max_frames:
+        total = min(total, args.max_frames)
+    progress = bar(total, "eval-depth", quiet=args.quiet)
     for fr in read_sequence(args.bag):
         if fr.index % every:
             continue
@@ -102,10 +106,11 @@ def run_bag(args, cfg) -> dict:
         res = est.compute(left, right, cam)
         acc.add(res.depth, fr.gt_depth)
         ms.append(res.ms)
-        if not args.quiet:
-            print(f"eval-depth: frame {fr.index}: {res.ms:.0f} ms", file=sys.stderr, flush=True)
+        progress.set_postfix_str(f"{res.ms:.0f} ms", refresh=False)
+        progress.update()
         if args.max_frames and len(ms) >= args.max_frames:
             break
+    progress.close()
     out = acc.result()
     if out is None:
         raise InputError(f"{args.bag}: no frame had both images and ground-truth depth")

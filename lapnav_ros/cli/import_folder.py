@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 from lapnav.datasets import folder as _folder
 
@@ -28,7 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-dt", type=float, default=None,
                    help="s; largest frame-to-pose stamp gap (default half the frame interval)")
     p.add_argument("--alpha", type=float, default=0.0, help="cv2.stereoRectify alpha for a SCARED-style YAML (0)")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary lines (stderr)")
 
 
 def run(args) -> int:
@@ -49,13 +48,10 @@ def run(args) -> int:
         print(f"import-folder: {sf.root}: {sf.num_frames} frame(s) {cam.width}x{cam.height}, fx {cam.fx:.1f} px, "
               f"baseline {cam.baseline * 1e3:.3f} mm, {n_pose} GT pose(s), {n_depth} GT depth image(s), "
               f"GT cloud {'%d points' % len(sf.cloud) if sf.cloud is not None else 'no'}", file=sys.stderr)
-    t0 = time.monotonic()
-
-    def progress(n):
-        if not args.quiet and (n % 50 == 0 or n == sf.num_frames):
-            print(f"import-folder: {n}/{sf.num_frames} frames ({time.monotonic() - t0:.1f} s)", file=sys.stderr)
-
+    from lapnav_ros.progress import bar
     # written beside OUT_BAG and swapped in whole: a failure leaves an existing bag as it was
-    n = write_sequence_bag(args.output, cam, sf.frames(), sf.cloud, progress=progress)
+    with bar(sf.num_frames, "import-folder", quiet=args.quiet) as progress:
+        n = write_sequence_bag(args.output, cam, sf.frames(), sf.cloud,
+                               progress=lambda i: progress.update(i - progress.n))
     print(f"import-folder: wrote {n} frame(s) to {args.output}")
     return 0

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 COMMAND = "import-scared"
 HELP = "SCARED keyframe folder -> input bag (raw images, camera_info, GT pose/depth/points)"
@@ -27,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--alpha", type=float, default=0.0,
                    help="cv2.stereoRectify alpha: 0 = only valid pixels (default), 1 = keep all source pixels")
     p.add_argument("--fps", type=float, default=None, help="frame rate for stamps (default: the video's)")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary lines (stderr)")
 
 
 def run(args) -> int:
@@ -46,16 +45,12 @@ def run(args) -> int:
         print(f"import-scared: {kf.root}: {kf.image_size[0]}x{kf.image_size[1]}, fx {cam.fx:.1f} px, baseline "
               f"{cam.baseline * 1e3:.3f} mm, {kf.num_frames} frame(s), {len(kf.poses_mm)} pose(s), GT depth "
               f"{'yes' if kf.xyz_m is not None else 'no'}", file=sys.stderr)
-    t0 = time.monotonic()
-
-    def progress(n):
-        if not args.quiet and (n % 50 == 0 or n == total):
-            print(f"import-scared: {n}/{total or '?'} frames ({time.monotonic() - t0:.1f} s)", file=sys.stderr)
-
+    from lapnav_ros.progress import bar
     gt_points = kf.gt_points_world()
     # written beside OUT_BAG and swapped in whole: a failure leaves an existing bag as it was
-    n = write_sequence_bag(args.output, cam, kf.frames(args.max_frames, args.stride), gt_points,
-                               progress=progress)
+    with bar(total or None, "import-scared", quiet=args.quiet) as progress:
+        n = write_sequence_bag(args.output, cam, kf.frames(args.max_frames, args.stride), gt_points,
+                               progress=lambda i: progress.update(i - progress.n))
     print(f"import-scared: wrote {n} frame(s) to {args.output}")
     return 0
 

@@ -24,6 +24,7 @@ def add_arguments(p):
     p.add_argument("--retrieval-n", type=int, default=None, help="override retrieval_n (N)")
     p.add_argument("--every", type=int, default=1, help="localize every k-th frame only")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier OUT_DIR/report.json, queries.json")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (tqdm, on stderr)")
 
 
 def load_localizer(map_dir, params_dir=None):
@@ -36,8 +37,9 @@ def load_localizer(map_dir, params_dir=None):
     return Localizer.load(map_dir, cfg, log=lambda s: print(s, file=sys.stderr, flush=True)), cfg
 
 
-def localize_queries(loc, bag, every: int = 1, retrieval_n: int | None = None, label: str = ""):
-    """(results, gt poses or None) for the left images of ``bag``."""
+def localize_queries(loc, bag, every: int = 1, retrieval_n: int | None = None, label: str = "",
+                     quiet: bool = False):
+    """(results, gt poses or None) for the left images of ``bag``; a progress bar on stderr unless ``quiet``."""
     from lapnav_ros.sequence import read_sequence, sequence_info
     if not Path(bag).exists():
         raise InputError(f"{bag}: no such bag")
@@ -46,15 +48,19 @@ def localize_queries(loc, bag, every: int = 1, retrieval_n: int | None = None, l
     if camera is not None and camera.is_rectified and camera.width == loc.camera.width \
             and camera.height == loc.camera.height and np.allclose(camera.K, loc.camera.K):
         camera = None                       # the map's camera
+    from lapnav_ros.progress import bar
     results, gts = [], []
+    ok = 0
+    progress = bar(-(-info.num_frames // max(every, 1)), label.rstrip(": ") or "localize-bag", unit="query", quiet=quiet)
     for i, fr in enumerate(read_sequence(bag, with_gt=True)):
         if i % max(every, 1):
             continue
         results.append(loc.localize(fr.left, camera, retrieval_n=retrieval_n))
         gts.append(fr.gt_pose)
-        if len(results) % 10 == 0:
-            ok = sum(r.success for r in results)
-            print(f"{label}localized {ok}/{len(results)} queries", file=sys.stderr, flush=True)
+        ok += bool(results[-1].success)
+        progress.set_postfix_str(f"{ok} localized", refresh=False)
+        progress.update()
+    progress.close()
     if not results:
         raise InputError(f"{bag}: no left images")
     gt = np.stack(gts) if all(g is not None for g in gts) else None
@@ -105,7 +111,7 @@ def run(args) -> int:
         refuse_existing(Path(args.output) / name, args.overwrite)
     loc, cfg = load_localizer(args.map_dir, args.params)
     n = args.retrieval_n or cfg.retrieval_n
-    results, gt = localize_queries(loc, args.query_bag, args.every, n)
+    results, gt = localize_queries(loc, args.query_bag, args.every, n, quiet=args.quiet)
     T_wm = loc_T_world_map(args.map_dir)
     section, runtime, per = summarize(results, gt, T_wm, n)
     out = Path(args.output)

@@ -39,6 +39,7 @@ def add_arguments(p) -> None:
                    help="depth from the depth stage (default) or the bag's /ground_truth/depth")
     p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
     p.add_argument("--no-rerun", action="store_true", help="do not write run.rrd")
+    p.add_argument("--quiet", action="store_true", help="no progress bars (tqdm, on stderr)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT_DIR even when it is not a run-bag result "
                    "(an earlier run-bag result is replaced by a successful run without it)")
 
@@ -57,6 +58,7 @@ def run(args) -> int:
     from lapnav import durable
     from lapnav.errors import LapnavError
     from lapnav_ros.harness.configs import load_run_configs
+    from lapnav_ros.progress import echo
     if not args.bag.exists():
         raise InputError(f"{args.bag}: no such bag")
     check_out_dir(args.out, args.overwrite)
@@ -81,11 +83,11 @@ def run(args) -> int:
         with durable.replacing_dir(args.out) as stage:
             if args.live:
                 from lapnav_ros.harness.live import run_live
-                report = run_live(args.bag, stage, cfg, log=lambda s: print(s, flush=True), realtime=args.realtime,
-                                  rate=args.rate)
+                report = run_live(args.bag, stage, cfg, log=echo, realtime=args.realtime, rate=args.rate,
+                                  quiet=args.quiet)
             else:
                 from lapnav_ros.harness.offline import run_offline
-                report = run_offline(args.bag, stage, cfg, log=lambda s: print(s, flush=True))
+                report = run_offline(args.bag, stage, cfg, log=echo, quiet=args.quiet)
     except (LapnavError, ValueError, OSError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         if str(args.bag) not in msg:          # every error names the bag it came from

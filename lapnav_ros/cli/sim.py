@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -58,6 +57,7 @@ def add_arguments(p) -> None:
     p.add_argument("--compress", action="store_true",
                    help="zstd-compress the MCAP chunks (smaller bag, still ros2 bag / rosbags readable)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT_BAG if it is an existing bag")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (tqdm, on stderr)")
 
 
 def config_from_args(args) -> SimConfig:
@@ -84,26 +84,22 @@ def run(args) -> int:
     out = Path(args.output)
     cfg = config_from_args(args)
     _check_output(out, args.overwrite)      # an existing bag is replaced only once the new one is whole
-    t0 = time.monotonic()
     scene, camera, poses, gt = prepare(cfg)          # a bad --scene-from fails here, before OUT_BAG is touched
     out.parent.mkdir(parents=True, exist_ok=True)
+    from lapnav_ros.progress import bar
     from lapnav_ros.sequence import write_sequence_bag
-    tty = sys.stderr.isatty()
-
-    def progress(i: int) -> None:
-        if tty or i == cfg.frames or i % 10 == 0:
-            line = f"lapnav sim: frame {i}/{cfg.frames} ({time.monotonic() - t0:.1f} s)"
-            print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+    progress = bar(cfg.frames, "lapnav sim", quiet=getattr(args, "quiet", False))
 
     tmpdir = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-{time.time_ns()}-", dir=out.parent)) if args.compress else None
     target = tmpdir / "bag" if tmpdir else out
     try:
-        n = write_sequence_bag(target, camera, iter_frames(cfg, scene, camera, poses), gt, progress=progress)
-        if tty:
-            print(file=sys.stderr)
+        n = write_sequence_bag(target, camera, iter_frames(cfg, scene, camera, poses), gt,
+                               progress=lambda i: progress.update(i - progress.n))
+        progress.close()
         if tmpdir:
             recompress(target, out)
     finally:
+        progress.close()
         if tmpdir:
             shutil.rmtree(tmpdir, ignore_errors=True)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())

@@ -149,9 +149,29 @@ def run(args) -> int:
         raise InputError("resuming an unsupervised run needs --init too (the frozen supervised model)")
     pairs = ConcatPairs(load_sources(args.data, labels=args.mode == "supervised", fb=args.fb))
     print(f"train-depth: {len(pairs)} pairs, mode {args.mode}, out {args.out}", file=sys.stderr)
+    from lapnav.stereo.training.train import steps_per_epoch
+    from lapnav_ros.progress import bar, echo
+    total = cfg.epochs * steps_per_epoch(len(pairs), cfg.batch_size)
+    if cfg.max_steps:
+        total = min(total, cfg.max_steps)
+    progress = bar(total, "train-depth", unit="step")
+
+    def on_log(line: str) -> None:
+        """The trainer's log record ("step=N epoch=E lr=... loss=..."; also in OUT/log.jsonl): the bar
+        moves to step N and the line is printed above it."""
+        fields = dict(f.split("=", 1) for f in line.split() if "=" in f)
+        if fields.get("step", "").isdigit():
+            progress.update(int(fields["step"]) - progress.n)
+            progress.set_postfix_str(f"loss={fields.get('loss', '?')}", refresh=False)
+        echo(line, sys.stderr)
+
     trainer = Trainer(cfg, pairs, args.out, model=model, teacher=teacher, resume=args.resume or None,
-                      progress=lambda s: print(s, file=sys.stderr, flush=True))
-    path = trainer.run()
+                      progress=on_log)
+    progress.update(trainer.step - progress.n)          # resumed: from the checkpoint's step
+    try:
+        path = trainer.run()
+    finally:
+        progress.close()
     print(f"train-depth: wrote {path} (step {trainer.step}, epoch {trainer.epoch})", file=sys.stderr)
     return 0
 

@@ -7,6 +7,7 @@ the shipped lapnav/weights/descriptor_student.pt only with --replace-shipped) an
 """
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
@@ -121,7 +122,20 @@ def run(args) -> int:
         raise InputError(f"only {len(images)} training images (need >= 32; give --bags, --images or --sim-seeds)")
     cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device)
     print(f"train-descriptor: {len(images)} images", file=sys.stderr, flush=True)
-    student, teacher, info = distill(images, cfg, log=lambda s: print(s, file=sys.stderr, flush=True))
+    from lapnav_ros.progress import bar, echo
+    progress = bar(cfg.epochs, "train-descriptor", unit="epoch")
+
+    def on_log(line: str) -> None:
+        """distill's lines: "epoch E/N: ..." moves the bar to E; every line is printed above it."""
+        m = re.match(r"epoch (\d+)/\d+", line)
+        if m:
+            progress.update(int(m.group(1)) - progress.n)
+        echo(line, sys.stderr)
+
+    try:
+        student, teacher, info = distill(images, cfg, log=on_log)
+    finally:
+        progress.close()
     out = Path(args.output)
     info["sources"] = {"bags": [Path(b).name for b in args.bags], "images": [Path(i).name for i in args.images],
                        "sim_seeds": args.sim_seeds}

@@ -32,6 +32,7 @@ from lapnav.pipeline import query_mask
 
 from ..discovery import PROFILE_VARS
 from ..discovery import apply as apply_discovery
+from ..progress import bar
 from ..sequence import LEFT_FRAME, sequence_info
 from .configs import RunConfigs
 from .graph_client import GraphClient
@@ -96,7 +97,9 @@ class Graph:
         self.log.close()
 
 
-def run_live(bag: Path, out: Path, cfg: RunConfigs, log=print, realtime: bool = False, rate: float = 1.0) -> dict:
+def run_live(bag: Path, out: Path, cfg: RunConfigs, log=print, realtime: bool = False, rate: float = 1.0,
+             quiet: bool = False) -> dict:
+    """``quiet``: no progress bars (lapnav_ros.progress, on stderr)."""
     if not (rate > 0 and np.isfinite(rate)):
         raise InputError(f"--rate must be a positive number, got {rate}")
     info = sequence_info(bag)
@@ -121,7 +124,7 @@ def run_live(bag: Path, out: Path, cfg: RunConfigs, log=print, realtime: bool = 
         client.wait_ready()
         log("live: graph ready")
         drive = _drive_realtime if realtime else _drive_lockstep
-        return drive(client, bag, out, cfg, info, map_dir, log, rate)
+        return drive(client, bag, out, cfg, info, map_dir, log, rate, quiet)
     finally:
         if client is not None:
             client.close()
@@ -134,14 +137,21 @@ def _frames(bag, cfg, info, rec, queries):
     return map_frames(bag, n, query_mask(n, cfg.pipeline.map_fraction), rec, queries)
 
 
-def _drive_lockstep(client: GraphClient, bag, out, cfg, info, map_dir, log, rate) -> dict:
+def _num_map_frames(cfg, info) -> int:
+    n = info.num_frames if not cfg.pipeline.max_frames else min(info.num_frames, cfg.pipeline.max_frames)
+    return int(n - query_mask(n, cfg.pipeline.map_fraction).sum())
+
+
+def _drive_lockstep(client: GraphClient, bag, out, cfg, info, map_dir, log, rate, quiet=False) -> dict:
     cam = info.camera
     rec, queries = RunRecord(), []
     recorder = open_recorder(out, cfg.pipeline.rerun, cam.rectified_view())
     outputs = OutputBag(out / "outputs.mcap")
     timeout = cfg.pipeline.live_frame_timeout
+    progress = bar(_num_map_frames(cfg, info), "run-bag --live: mapping", quiet=quiet)
     try:
         for frame in _frames(bag, cfg, info, rec, queries):
+            progress.update()
             k = int(round(frame.stamp * NS))
             msgs = client.frame_messages(cam, frame)
             t_pub = None
@@ -162,16 +172,17 @@ def _drive_lockstep(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
             if pose is not None:
                 rec.add_ms("fusion", (pose[0] - t_depth) * 1e3)
                 rec.add_ms("frame_total", (pose[0] - t_pub) * 1e3)
-            if len(rec.map_stamps) % 10 == 0:
-                log(f"  frame {frame.index + 1}: {'tracked' if T is not None else 'not tracked'}")
-        _save_and_localize(client, cfg, cam, rec, queries, outputs, recorder, log)
+            progress.set_postfix_str("tracked" if T is not None else "not tracked", refresh=False)
+        progress.close()
+        _save_and_localize(client, cfg, cam, rec, queries, outputs, recorder, log, quiet)
     finally:
+        progress.close()
         outputs.close()
     config = cfg.as_dict() | {"mode": "live", "bag": str(bag), "runtime_source": "graph latencies over DDS"}
     return finish_run(out, rec, map_dir, info.gt_points, config, recorder, log)
 
 
-def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate) -> dict:
+def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate, quiet=False) -> dict:
     cam = info.camera
     rec, queries = RunRecord(), []
     frames = list(_frames(bag, cfg, info, rec, queries))    # read before the clock starts: the bag is not the camera
@@ -187,6 +198,7 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
         client.pub_info[side].publish(cam_info)
     t0 = time.perf_counter() + 0.3
     late = []
+    progress = bar(len(frames), "run-bag --live: playing", quiet=quiet)
     for k, f, m in zip(keys, frames, msgs):
         due = t0 + (f.stamp - s0) / rate
         wait = due - time.perf_counter()
@@ -195,9 +207,12 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
         late.append(max(0.0, -wait) * 1e3)
         t_pub[k] = time.perf_counter()
         client.publish(m)
+        progress.update()
         if not client.graph.alive():
+            progress.close()
             raise LapnavError(f"the node graph exited early (see {out / 'logs'})")
     t_end = time.perf_counter()
+    progress.close()
     cpu1, own1 = client.graph.cpu_seconds(), time.process_time()     # CPU while the camera streamed
     # drain: until no output has come for a while (the graph works on the newest frame, so this is short)
     def quiet() -> bool:
@@ -234,7 +249,7 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
                 rec.statuses[f.stamp] = "not tracked (dropped or lost in the graph)"
             _record_frame(rec, outputs, recorder, f, None if d is None else ma.image_to_array(d[1]), p,
                           cam.is_rectified)
-        _save_and_localize(client, cfg, cam, rec, queries, outputs, recorder, log)
+        _save_and_localize(client, cfg, cam, rec, queries, outputs, recorder, log, quiet)
     finally:
         outputs.close()
     (out / "live_frames.csv").write_text("\n".join(rows) + "\n")
@@ -294,7 +309,7 @@ def _record_frame(rec: RunRecord, outputs: OutputBag, recorder, frame, depth, po
     return T
 
 
-def _save_and_localize(client: GraphClient, cfg, cam, rec, queries, outputs, recorder, log) -> None:
+def _save_and_localize(client: GraphClient, cfg, cam, rec, queries, outputs, recorder, log, quiet=True) -> None:
     from lapnav_interfaces.srv import Localize
     from std_srvs.srv import Trigger
     r = client.call(client.save, Trigger.Request(), 120.0)
@@ -307,7 +322,7 @@ def _save_and_localize(client: GraphClient, cfg, cam, rec, queries, outputs, rec
     if not r.success:
         raise LapnavError(f"/lapnav/reload_map failed: {r.message}")
     ok = 0
-    for fr in queries:
+    for fr in bar(len(queries), "run-bag --live: localizing", unit="query", quiet=quiet, iterable=queries):
         req = Localize.Request()
         stamp = ma.sec_to_stamp(fr.stamp)
         req.image = ma.array_to_image(fr.left, None, stamp, LEFT_FRAME)

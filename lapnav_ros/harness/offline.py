@@ -11,6 +11,7 @@ from lapnav.evaluation import QueryRecord, RunRecord
 from lapnav.localization.database import publish_map
 from lapnav.pipeline import MappingPipeline, query_mask
 
+from ..progress import bar
 from ..sequence import sequence_info
 from .configs import RunConfigs
 from .outputs import OutputBag, finish_run, map_frames
@@ -25,7 +26,8 @@ def open_recorder(out: Path, enabled: bool, camera):
     return r
 
 
-def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print) -> dict:
+def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print, quiet: bool = False) -> dict:
+    """``quiet``: no progress bar (lapnav_ros.progress, on stderr) over the map frames and the queries."""
     info = sequence_info(bag)
     if info.camera is None:
         raise InputError(f"{bag}: no /stereo/left/camera_info: the camera is unknown")
@@ -40,6 +42,7 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print) -> dict:
     outputs = OutputBag(out / "outputs.mcap")
     queries = []
     t_start = time.perf_counter()
+    progress = bar(int(n - is_query.sum()), "run-bag: mapping", quiet=quiet)
     try:
         for frame in map_frames(bag, n, is_query, rec, queries):
             i = frame.index
@@ -57,31 +60,33 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print) -> dict:
             outputs.image(i, frame.stamp, res.left_rect)
             if recorder is not None:
                 recorder.log_frame(i, frame.stamp, res.left_rect, res.depth, tr.T_map_cam if tr.tracked else None)
-            if len(rec.map_stamps) % 10 == 0:
-                log(f"  frame {i + 1}/{n}: {tr.status}, {tr.num_surfels} surfels, "
-                    f"{res.ms['frame_total']:.0f} ms")
+            progress.set_postfix_str(f"{tr.status}, {tr.num_surfels} surfels, {res.ms['frame_total']:.0f} ms",
+                                     refresh=False)
+            progress.update()
+        progress.close()
         map_dir = out / "map"
         if not rec.est:
             raise InputError(f"{bag}: no frame could be tracked, no map to write")
         # published with its localization database: the map is never written again (loading never writes)
         publish_map(map_dir, pipe.fusion.to_map_data(), cfg.localization)
         log(f"map: {pipe.fusion.num_surfels} surfels -> {map_dir}")
-        localize_queries(map_dir, queries, info.camera, cfg, rec, outputs, recorder, log)
+        localize_queries(map_dir, queries, info.camera, cfg, rec, outputs, recorder, log, quiet)
     finally:
+        progress.close()
         outputs.close()
     rec.add_ms("wall_s_total", (time.perf_counter() - t_start))
     return finish_run(out, rec, map_dir, info.gt_points, cfg.as_dict() | {"mode": "in-process", "bag": str(bag)},
                       recorder, log)
 
 
-def localize_queries(map_dir, queries, camera, cfg, rec, outputs, recorder, log) -> None:
+def localize_queries(map_dir, queries, camera, cfg, rec, outputs, recorder, log, quiet: bool = True) -> None:
     if not queries:
         return
     from lapnav.localization import Localizer
     loc = Localizer.load(map_dir, cfg.localization)
     query_cam = None if camera.is_rectified else camera
     ok = 0
-    for fr in queries:
+    for fr in bar(len(queries), "run-bag: localizing", unit="query", quiet=quiet, iterable=queries):
         r = loc.localize(fr.left, query_cam)
         rec.add_ms("localize_coarse", r.coarse_ms)
         rec.add_ms("localize_fine", r.fine_ms)
