@@ -23,6 +23,7 @@ setup(
         (f"share/{PACKAGE}/scripts", glob("scripts/run_graph.sh")),
         (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
         (f"share/{PACKAGE}/rviz", glob("rviz/*.rviz")),
+        (f"share/{PACKAGE}/foxglove", glob("foxglove/*.json")),
     ] + ([] if BUILT_BY_PIP else [("bin", ["scripts/lapnav"])]),
     install_requires=["setuptools"],
     zip_safe=False,

@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from rosutil import ROOT
 from test_run_bag import lapnav
 
 pytestmark = pytest.mark.timeout(600)
@@ -21,16 +22,33 @@ def read_tum(path):
     return {round(r[0], 6): r[1:4] for r in rows}
 
 
-def test_outputs_mcap_is_a_scene(sim_bag, tmp_path):
+@pytest.fixture(scope="module")
+def scene_run(sim_bag, tmp_path_factory):
+    """One in-process run-bag over the session's simulated bag: (OUT_DIR, the finished process)."""
     pytest.importorskip("tf2_msgs.msg", reason="tf2_msgs missing: scripts/setup.sh builds third_party/tf2_msgs")
+    tmp = tmp_path_factory.mktemp("scene")
+    out = tmp / "run"
+    r = lapnav(["run-bag", str(sim_bag), "-o", str(out)], tmp)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return out, r
+
+
+def mcap_topics(path) -> dict[str, int]:
+    from mcap.reader import make_reader
+    with open(path, "rb") as f:
+        stats = make_reader(f).get_summary().statistics
+        f.seek(0)
+        channels = make_reader(f).get_summary().channels
+    return {channels[cid].topic: n for cid, n in stats.channel_message_counts.items()}
+
+
+def test_outputs_mcap_is_a_scene(scene_run):
     import msg_adapters as ma
     from mcap.reader import make_reader
     from rclpy.serialization import deserialize_message
     from rosbags.highlevel import AnyReader
     from lapnav_ros.bags import rclpy_class
-    out = tmp_path / "run"
-    r = lapnav(["run-bag", str(sim_bag), "-o", str(out)], tmp_path)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    out, _ = scene_run
     rep = json.loads((out / "report.json").read_text())
     msgs: dict[str, list] = {}
     with open(out / "outputs.mcap", "rb") as f:
@@ -77,3 +95,78 @@ def test_outputs_mcap_is_a_scene(sim_bag, tmp_path):
               "outputs.mcap", "map/manifest.json"):
         assert (out / f).stat().st_mode & 0o777 == 0o666 & ~um, (f, oct((out / f).stat().st_mode))
     assert (out / "map").stat().st_mode & 0o777 == 0o777 & ~um
+
+
+def layout_topics(cfg) -> set[str]:
+    """Every topic a Foxglove layout's panels read: 3D/Image panel ``topics`` keys, ``imageTopic`` /
+    ``calibrationTopic``, Plot ``paths[].value`` and RawMessages ``topicPath`` (message paths cut at the first
+    ``.`` / ``{`` / ``[``)."""
+    import re
+    found = set()
+
+    def walk(x, key=""):
+        if isinstance(x, dict):
+            for k, v in x.items():
+                if k == "topics" and isinstance(v, dict):
+                    found.update(v)
+                walk(v, k)
+        elif isinstance(x, list):
+            for v in x:
+                walk(v, key)
+        elif isinstance(x, str) and key in ("imageTopic", "calibrationTopic", "topicPath", "value") \
+                and x.startswith("/"):
+            found.add(re.split(r"[.{\[]", x, maxsplit=1)[0])
+    for panel in cfg["configById"].values():
+        walk(panel)
+    return found
+
+
+LIVE_ONLY = {"/diagnostics"}     # what the nodes publish but a bag of run-bag's outputs does not hold
+
+
+def test_foxglove_layout_reads_the_outputs(scene_run):
+    """foxglove/lapnav_layout.json: a 3D scene over map (TF, surfels, path, poses), the left image with its
+    camera_info and the surfels projected, depth, a plot of the pose, /diagnostics of a live graph; every topic
+    it names is in outputs.mcap (with messages), except /diagnostics (live only: the nodes publish it)."""
+    out, _ = scene_run
+    cfg = json.loads((ROOT / "foxglove" / "lapnav_layout.json").read_text())
+    panels = set(cfg["configById"])
+
+    def leaves(node):
+        return {node} if isinstance(node, str) else leaves(node["first"]) | leaves(node["second"])
+    assert leaves(cfg["layout"]) == panels                 # every configured panel is placed, nothing else
+    kinds = {p.split("!")[0] for p in panels}
+    assert {"3D", "Image", "Plot", "RawMessages"} <= kinds
+    scene = next(v for k, v in cfg["configById"].items() if k.startswith("3D!"))
+    assert scene["followTf"] == "map" and {"/tf", "/lapnav/surfels", "/lapnav/path", "/lapnav/pose"} <= set(
+        scene["topics"])
+    image = cfg["configById"]["Image!lapnav_left"]["imageMode"]
+    assert (image["imageTopic"], image["calibrationTopic"]) == ("/stereo/left/image_rect", "/stereo/left/camera_info")
+    topics = layout_topics(cfg)
+    held = {t for t, n in mcap_topics(out / "outputs.mcap").items() if n > 0}
+    rep = json.loads((out / "report.json").read_text())
+    # written per localized query only
+    optional = set() if rep["localization"]["success_rate"] else {"/lapnav/localized_pose"}
+    missing = topics - LIVE_ONLY - optional - held
+    assert not missing, f"layout topics not in outputs.mcap: {missing} (it holds {sorted(held)})"
+    assert LIVE_ONLY <= topics
+    assert '"/diagnostics"' in (ROOT / "lapnav_ros" / "node_base.py").read_text()
+    setup = (ROOT / "setup.py").read_text()
+    assert "foxglove/*.json" in setup
+
+
+def test_progress_is_tqdm_on_stderr(scene_run):
+    """run-bag's progress: tqdm bars (count, rate, ETA) on stderr, as whole lines when stderr is not a terminal
+    (no carriage returns in a log), and no hand-written frame i/N lines on stdout."""
+    import re
+    out, r = scene_run
+    assert "\r" not in r.stderr
+    done = [ln for ln in r.stderr.splitlines() if ln.startswith("run-bag: mapping: 100%")]
+    assert len(done) == 1, r.stderr[-2000:]
+    # count/total [elapsed<remaining, rate] (tqdm writes s/frame below 1 frame/s)
+    m = re.search(r"\| (\d+)/(\d+) \[(\d\d:\d\d)<(\d\d:\d\d), +[\d.]+(frame/s|s/frame)", done[0])
+    assert m and m.group(1) == m.group(2), done[0]
+    rep = json.loads((out / "report.json").read_text())
+    assert int(m.group(1)) == rep["trajectory"]["frames"]           # every map frame
+    assert any(ln.startswith("run-bag: localizing: 100%") for ln in r.stderr.splitlines()), r.stderr[-2000:]
+    assert not re.search(r"^\s*frame \d+", r.stdout, re.M), r.stdout[-2000:]
