@@ -109,3 +109,29 @@ def test_graph_split_over_two_hosts(hosts, tmp_path):
     assert graph.returncode == 0, out
     log = (logs / "rectify_node.log").read_text()
     assert "Traceback" not in log, log[-2000:]
+
+
+@pytest.mark.parametrize("env, want", [
+    ({}, ("LOCALHOST", "fastdds_profile.xml")),
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}, ("LOCALHOST", "fastdds_profile.xml")),
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "OFF"}, ("OFF", "fastdds_profile.xml")),
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}, ("SUBNET", "fastdds_profile_net.xml")),
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT"}, ("SYSTEM_DEFAULT", "fastdds_profile_net.xml")),
+    ({"ROS_STATIC_PEERS": "10.213.0.1"}, ("LOCALHOST", "fastdds_profile_net.xml")),
+    # the user's own profile is kept, whatever the range
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "FASTDDS_DEFAULT_PROFILES_FILE": "/etc/my_dds.xml"},
+     ("SUBNET", "my_dds.xml")),
+    # the env script's profile of LOCALHOST, then SUBNET exported: switched to the net profile
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET",
+      "FASTDDS_DEFAULT_PROFILES_FILE": str(ROOT / "lapnav_ros" / "fastdds_profile.xml")},
+     ("SUBNET", "fastdds_profile_net.xml")),
+])
+def test_discovery_picks_the_profile(env, want):
+    from lapnav_ros.discovery import PROFILE_VARS, apply
+    out = apply(dict(env))
+    assert out["ROS_AUTOMATIC_DISCOVERY_RANGE"] == want[0]
+    assert os.path.basename(out["FASTDDS_DEFAULT_PROFILES_FILE"]) == want[1]
+    if want[1] != "my_dds.xml":
+        assert all(os.path.isfile(out[v]) for v in PROFILE_VARS)
+    assert "127.0.0.1" in (ROOT / "lapnav_ros" / "fastdds_profile.xml").read_text()
+    assert "127.0.0.1" not in (ROOT / "lapnav_ros" / "fastdds_profile_net.xml").read_text()
