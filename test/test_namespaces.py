@@ -61,15 +61,27 @@ def test_two_namespaced_graphs_side_by_side(tmp_path):
             ("left/image_rect", Image, SENSOR_QOS), ("right/image_rect", Image, SENSOR_QOS),
             ("left/camera_info", CameraInfo, RELIABLE_QOS), ("right/camera_info", CameraInfo, RELIABLE_QOS))}
     ros.node.create_subscription(PoseStamped, "/lapnav/pose", got["root"].append, RELIABLE_QOS)
+    tf = []                                           # /tf is global: each camera's tree has its own frame names
+    try:
+        from tf2_msgs.msg import TFMessage
+        from lapnav_ros.tf import TF_QOS
+        ros.node.create_subscription(TFMessage, "/tf", lambda m: tf.extend(m.transforms), TF_QOS)
+    except ImportError:
+        TFMessage = None
 
     def start(node, ns, extra=()):
         return node_process([node, "--ros-args", "-r", f"__ns:=/{ns}", "--params-file", str(PARAMS / FILES[node]),
                              *extra], tmp_path, f"{ns}-{node}")
 
     fusion_args = ("-p", f"map_dir:={tmp_path / 'map'}", "-p", "autosave_period:=0.0", "-p", "surfels_period:=0.0")
+
+    def frames(ns):
+        return ("-p", f"map_frame:={ns}_map", "-p", f"camera_frame:={ns}_left_optical_frame",
+                "-p", f"right_camera_frame:={ns}_right_optical_frame")
     try:
         with start("depth_node", "cam1") as d1, start("depth_node", "cam2") as d2, \
-                start("fusion_node", "cam1", fusion_args) as f1, start("fusion_node", "cam2", fusion_args) as f2:
+                start("fusion_node", "cam1", fusion_args + frames("cam1")) as f1, \
+                start("fusion_node", "cam2", fusion_args + frames("cam2")) as f2:
             procs = (d1, d2, f1, f2)
             ready = lambda: all(p["left/image_rect"].get_subscription_count() >= 2 for p in pubs.values())  # noqa
             assert ros.spin_until(ready, 150), "namespaced nodes not up:\n" + "\n".join(
@@ -102,7 +114,15 @@ def test_two_namespaced_graphs_side_by_side(tmp_path):
         G0, G1 = (by_stamp[round(ma.stamp_to_sec(p.header.stamp), 6)] for p in (first, last))
         est, gt = np.linalg.inv(T0) @ T1, np.linalg.inv(G0) @ G1
         assert np.linalg.norm(est[:3, 3] - gt[:3, 3]) < 0.25 * np.linalg.norm(gt[:3, 3]) + 2e-4, (est, gt)
+        assert {p.header.frame_id for p in got[ns]} == {f"{ns}_map"}       # the frame-name parameters
+        if TFMessage is not None:
+            mine = [t for t in tf if t.header.frame_id == f"{ns}_map"]
+            assert {t.child_frame_id for t in mine} == {f"{ns}_left_optical_frame"}
+            assert {round(ma.stamp_to_sec(t.header.stamp), 6) for t in mine} == \
+                {round(ma.stamp_to_sec(p.header.stamp), 6) for p in got[ns]}
     assert not got["root"], "a namespaced graph published in the root namespace"
+    if TFMessage is not None:
+        assert {t.header.frame_id for t in tf} == {"cam1_map", "cam2_map"}, {t.header.frame_id for t in tf}
 
 
 @pytest.mark.timeout(150)

@@ -80,6 +80,9 @@ def test_outputs_mcap_is_a_scene(scene_run):
     (cloud,) = msgs["/lapnav/surfels"]
     assert cloud.header.frame_id == "map" and cloud.width * cloud.height == manifest["surfels"]
     assert cloud.width * cloud.height > 1000
+    # stamped with the sensor time of the end of the run (the last map frame), like everything else in the bag
+    assert ma.stamp_to_sec(cloud.header.stamp) == pytest.approx(max(ma.stamp_to_sec(p.header.stamp) for p in poses),
+                                                                abs=1.0)
     # the ATE from the two TUM files, with no further alignment, is the report's
     est, gt = read_tum(out / "trajectory_tum.txt"), read_tum(out / "trajectory_gt_tum.txt")
     assert set(gt) == set(est)

@@ -59,7 +59,7 @@ def test_world_to_map_parameter():
 def test_fusion_node_broadcasts_tf(tmp_path):
     import msg_adapters as ma
     from geometry_msgs.msg import PoseStamped
-    from sensor_msgs.msg import CameraInfo, Image
+    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
     from tf2_msgs.msg import TFMessage
     from lapnav.sim import SimConfig, simulate
     from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
@@ -71,12 +71,15 @@ def test_fusion_node_broadcasts_tf(tmp_path):
     poses, tf, tf_static = [], [], []
     ros.node.create_subscription(PoseStamped, "/lapnav/pose", poses.append, RELIABLE_QOS)
     ros.node.create_subscription(TFMessage, "/tf", lambda m: tf.extend(m.transforms), TF_QOS)
+    clouds = []
+    ros.node.create_subscription(PointCloud2, "/lapnav/surfels", clouds.append, RELIABLE_QOS)
     pub = {k: ros.node.create_publisher(t, f"/stereo/{k}", q) for k, t, q in (
         ("depth", Image, SENSOR_QOS), ("left/image_rect", Image, SENSOR_QOS),
         ("left/camera_info", CameraInfo, RELIABLE_QOS), ("right/camera_info", CameraInfo, RELIABLE_QOS))}
     world_to_map = "0.01 -0.02 0.05 0 0 0.3826834 0.9238795"    # 45 deg about z
     cmd = ["fusion_node", "--ros-args", "--params-file", str(ROOT / "params" / "fusion.yaml"),
-           "-p", f"map_dir:={tmp_path / 'map'}", "-p", "autosave_period:=0.0", "-p", f"world_to_map:={world_to_map}"]
+           "-p", f"map_dir:={tmp_path / 'map'}", "-p", "autosave_period:=0.0", "-p", f"world_to_map:={world_to_map}",
+           "-p", "surfels_period:=0.5"]
     try:
         with node_process(cmd, tmp_path, "fusion") as proc:
             assert ros.spin_until(lambda: pub["depth"].get_subscription_count() > 0, 150, proc), \
@@ -92,12 +95,19 @@ def test_fusion_node_broadcasts_tf(tmp_path):
                                                        "left_camera_optical_frame"))
                 ros.spin_until(lambda: len(poses) > n, 20, proc)
             ros.spin_until(lambda: len(tf) >= len(poses), 3)
+            ros.spin_until(lambda: bool(clouds), 5, proc)
             # /tf_static is latched: a subscriber that comes late still gets left -> right and world -> map
             ros.node.create_subscription(TFMessage, "/tf_static", lambda m: tf_static.append(m), TF_STATIC_QOS)
             assert ros.spin_until(lambda: bool(tf_static), 10), "no latched /tf_static"
     finally:
         ros.close()
     assert len(poses) >= 4, log_text(tmp_path, "fusion")[-2000:]
+    # the surfel cloud carries the sensor time of the newest fused frame (not the wall clock) in the map frame
+    assert clouds, "no /lapnav/surfels while subscribed"
+    frame_stamps = {round(f.stamp, 6) for f in seq.frames}
+    assert all(round(ma.stamp_to_sec(c.header.stamp), 6) in frame_stamps for c in clouds), \
+        [ma.stamp_to_sec(c.header.stamp) for c in clouds]
+    assert all(c.header.frame_id == "map" and c.width * c.height > 100 for c in clouds)
     static = tf_static[-1].transforms
     assert {(t.header.frame_id, t.child_frame_id) for t in static} == {
         ("left_camera_optical_frame", "right_camera_optical_frame"), ("world", "map")}

@@ -1,6 +1,6 @@
 """Evaluate the depth stage against ground truth.
 
-``lapnav eval-depth BAG``: every frame of a contract bag that has /ground_truth/depth (the paper's Table III
+``lapnav eval-depth BAG``: every frame of an input bag that has /ground_truth/depth (the paper's Table III
 metrics, pooled over all pixels of all frames: Abs Rel, Sq Rel, RMSE (mm), RMSE log, δ<1.25^k, density).
 
 ``lapnav eval-depth --pair scared|middlebury|DIR``: a stereo pair with ground-truth disparity (the folders of

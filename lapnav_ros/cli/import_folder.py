@@ -1,4 +1,4 @@
-"""lapnav import-folder DIR -o OUT_BAG: an ex-vivo style stereo folder -> contract input bag (CONTRACT §1).
+"""lapnav import-folder DIR -o OUT_BAG: an ex-vivo style stereo folder -> input bag (docs/interfaces.md, Input bags).
 
 The folder layout and conventions (shown by --help) are lapnav/datasets/folder.py's docstring.
 """

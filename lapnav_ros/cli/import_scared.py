@@ -1,4 +1,4 @@
-"""lapnav import-scared KEYFRAME_DIR -o OUT_BAG: a SCARED keyframe folder -> contract input bag (CONTRACT §1).
+"""lapnav import-scared KEYFRAME_DIR -o OUT_BAG: a SCARED keyframe folder -> input bag (docs/interfaces.md, Input bags).
 
 Reads endoscope_calibration.yaml (M1 D1 M2 D2 R T, T in mm), data/rgb.mp4 (left stacked over right),
 data/frame_data.tar.gz ("camera-pose" per frame, mm) and left_depth_map.tiff (XYZ mm, raw left camera).

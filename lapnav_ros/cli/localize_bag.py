@@ -1,5 +1,5 @@
 """Localize every left image of QUERY_BAG against the map MAP_DIR; scores them where the bag has ground-truth
-poses and the map records T_world_map (CONTRACT §4, localization part + runtime_ms.localize*).
+poses and the map records T_world_map (report.json's localization section + runtime_ms.localize*: docs/interfaces.md).
 
 Writes OUT_DIR/report.json and OUT_DIR/queries.json (one entry per query: success, pose, errors, message)."""
 from __future__ import annotations
@@ -51,7 +51,8 @@ def localize_queries(loc, bag, every: int = 1, retrieval_n: int | None = None, l
     from lapnav_ros.progress import bar
     results, gts = [], []
     ok = 0
-    progress = bar(-(-info.num_frames // max(every, 1)), label.rstrip(": ") or "localize-bag", unit="query", quiet=quiet)
+    progress = bar(-(-info.num_frames // max(every, 1)), label.rstrip(": ") or "localize-bag", unit="query",
+                   quiet=quiet)
     for i, fr in enumerate(read_sequence(bag, with_gt=True)):
         if i % max(every, 1):
             continue

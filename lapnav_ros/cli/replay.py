@@ -1,4 +1,4 @@
-"""Publish every topic of a bag on live topics with its timing (CONTRACT.md §1 bags onto the §2 graph).
+"""Publish every topic of a bag on live topics with its timing (docs/interfaces.md: input bags).
 
 Images go out with sensor-data QoS (best effort, keep-last), everything else reliable; the bag's serialized
 bytes are published as they are. Ends (exit 0) after the last message, or on Ctrl-C / SIGTERM.

@@ -26,7 +26,7 @@ HELP = "run the pipeline over a bag (in-process or --live node graph) and write 
 
 
 def add_arguments(p) -> None:
-    p.add_argument("bag", type=Path, help="input bag (rosbag2 MCAP directory or .mcap file, CONTRACT §1)")
+    p.add_argument("bag", type=Path, help="input bag (rosbag2 MCAP directory or .mcap file; docs/interfaces.md)")
     p.add_argument("-o", "--out", type=Path, required=True, help="output directory")
     p.add_argument("--live", action="store_true", help="run the real node graph over DDS")
     p.add_argument("--realtime", action="store_true", help="with --live: play the frames at the bag's own rate "

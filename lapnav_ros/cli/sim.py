@@ -1,5 +1,5 @@
 """Render a synthetic stereo laparoscope sequence (textured tissue height field, SCARED-like rectified rig, the
-paper's motions) with exact ground truth (poses, depth, surface cloud) into a contract input bag (CONTRACT §1).
+paper's motions) with exact ground truth (poses, depth, surface cloud) into an input bag (docs/interfaces.md).
 
 The scene depends only on --seed; sequences of one seed with different --motion share the world frame, so a
 map of one can be queried with another. ``--scene-from KEYFRAME_DIR`` flies the same motions over the real

@@ -6,7 +6,7 @@ Data (--data, repeatable):
   sim:SEEDS[:FRAMES]     lapnav.sim sequences, e.g. sim:0-11:8 (seeds 0..11, 8 frames each)
   calib:DIR[:9x6]        raw left*/right* chessboard pairs: calibrated from the board, rectified, unlabeled
   DIR                    SCARED keyframes / Middlebury / KITTI / left.png+right.png folders (searched recursively)
-  BAG                    a contract input bag (its gt_depth, if any, gives disparity)
+  BAG                    an input bag (its gt_depth, if any, gives disparity)
 Unsupervised mode ignores labels. Writes OUT/checkpoint.pt (resume with --resume OUT/checkpoint.pt) and
 OUT/log.jsonl (one JSON line of losses per --log-every steps).
 """
