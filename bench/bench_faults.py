@@ -73,11 +73,11 @@ def make_sim_bag(path: Path) -> Path:
 # ---------------------------------------------------------------- the write paths and their checks
 class Paths:
     def __init__(self, work: Path):
-        from lapnav.config import load_config
-        from lapnav.localization import LocalizationConfig, map_finalizer
+        from lapnav.localization import map_finalizer
         from lapnav.localization.descriptor import StudentDescriptor
         self.work = work
-        self.cfg = load_config(LocalizationConfig, "localization.yaml", "localization_node")
+        from lapnav_ros.node_params import load_stage_config
+        self.cfg = load_stage_config("localization_node")
         self.desc = StudentDescriptor.load(self.cfg.descriptor_weights, self.cfg.device, self.cfg.retrieval_grid)
         self.fin = map_finalizer(self.cfg, self.desc)
         self.map_data, _ = make_map()

@@ -1,21 +1,19 @@
 """Typed stage configs read from ROS 2 params files (params/*.yaml), shared by nodes and the offline pipeline.
 
-A params file is ``{node_name: {ros__parameters: {...}}}``; each stage has a dataclass whose field defaults are
-the documented defaults, and ``load_config`` fills it from the file (unknown keys are an error, so a typo in a
+A params file is ``{node_name: {ros__parameters: {...}}}``; each stage has a dataclass whose fields (declared with
+lapnav.params.param) are the documented defaults, and ``load_config`` fills it from the file (unknown keys are an error, so a typo in a
 params file is reported instead of silently ignored).
 """
 from __future__ import annotations
 
 import dataclasses
 import os
-import re
 from pathlib import Path
 from typing import Any, TypeVar
 
 import yaml
 
 from .errors import InputError
-from .node_params import NODE_PARAMS   # a node's own parameters share its params file
 
 C = TypeVar("C")
 
@@ -46,26 +44,6 @@ def read_params_file(path: str | os.PathLike, node_name: str) -> dict[str, Any]:
     else:
         raise InputError(f"{path}: no section {node_name!r} with ros__parameters")
     return flatten(params)
-
-
-def params_docs(path: str | os.PathLike, node_name: str) -> dict[str, str]:
-    """The documentation of each key of ``node_name``'s section: the comment on the key's line of the params
-    file (the one documented source of the parameters); {} when the file is missing or unreadable."""
-    try:
-        lines = Path(path).read_text().splitlines()
-    except OSError:
-        return {}
-    keys = {node_name, f"/{node_name}", f"/**/{node_name}", "/**"}
-    docs, inside = {}, False
-    for line in lines:
-        m = re.match(r"^(\S[^:#]*):", line)
-        if m:                                  # a top-level (node) key
-            inside = m.group(1).strip().strip("'\"") in keys
-            continue
-        m = re.match(r"^\s+([A-Za-z_][\w.]*):\s*([^#]*?)\s*#\s?(.*)$", line)
-        if inside and m and m.group(1) != "ros__parameters":
-            docs[m.group(1)] = m.group(3).strip()
-    return docs
 
 
 def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
@@ -103,13 +81,15 @@ def config_from_dict(cls: type[C], values: dict[str, Any], source: str = "params
         raise InputError(f"{source}: {e}") from None
 
 
-def load_config(cls: type[C], filename: str, node_name: str, params_dir: str | os.PathLike | None = None) -> C:
-    """``cls`` filled from ``params_dir/filename`` section ``node_name`` (defaults where the file is silent)."""
+def load_config(cls: type[C], filename: str, node_name: str, params_dir: str | os.PathLike | None = None,
+                shared=()) -> C:
+    """``cls`` filled from ``params_dir/filename`` section ``node_name`` (defaults where the file is silent).
+    ``shared``: the other dataclasses of that section (a node's own parameters, lapnav_ros.node_params), whose
+    keys are skipped; any other unknown key is an error."""
     path = Path(params_dir or default_params_dir()) / filename
     if not path.is_file():
         return cls()
-    ignore = (NODE_PARAMS[node_name],) if node_name in NODE_PARAMS else ()
-    return config_from_dict(cls, read_params_file(path, node_name), str(path), ignore)
+    return config_from_dict(cls, read_params_file(path, node_name), str(path), shared)
 
 
 def config_to_dict(cfg) -> dict[str, Any]:

@@ -14,17 +14,21 @@ import numpy as np
 from .camera import StereoCamera
 from .errors import InputError
 from .frames import StereoFrame
+from .params import param
 from .stereo.config import DepthConfig
 
 
 @dataclass
 class PipelineConfig:
     """params/pipeline.yaml, section ``lapnav_pipeline`` (used by ``lapnav run-bag``)."""
-    map_fraction: float = 0.7        # fraction of frames that build the map; the rest are localization queries
-    depth_source: str = "stereo"     # "stereo" (the depth stage) | "ground_truth" (/ground_truth/depth)
-    max_frames: int = 0              # 0 = all frames of the bag
-    rerun: bool = True               # write run.rrd
-    live_frame_timeout: float = 20.0  # s a live run waits for one frame's pose before moving on
+    map_fraction: float = param(0.7, "fraction of frames that build the map; the rest (spread evenly) are "
+                                "localization queries")
+    depth_source: str = param("stereo", '"stereo" = the depth stage; "ground_truth" = the bag\'s '
+                              "/ground_truth/depth")
+    max_frames: int = param(0, "use only the first N frames (0 = all)")
+    rerun: bool = param(True, "write run.rrd (rerun recording of images, depth, camera path, map)")
+    live_frame_timeout: float = param(20.0, "--live waits this long for a frame's depth (pose) before re-sending / "
+                                      "moving on", unit="s")
 
     def __post_init__(self):
         if not 0.0 < self.map_fraction <= 1.0:

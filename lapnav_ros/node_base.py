@@ -39,9 +39,7 @@ class LapnavNode(Node):
         self._workers: list[NewestWorker] = []
         self._stale_logged = (time.monotonic(), 0)
         self._pub_diag = None
-        self._base_name = name
         self._configs: list = []
-        self._docs: dict | None = None
         self._on_set_registered = False
 
     # ------------------------------------------------------------------ newest-input work and diagnostics
@@ -121,47 +119,27 @@ class LapnavNode(Node):
         """Declare one ROS parameter per dataclass field (the field default is the parameter default) and
         return the dataclass filled with the values (params file overrides applied by rclpy).
 
-        Each descriptor carries the field's documentation (its line in the node's params file), the range the
-        config validates (lapnav.node_params.PARAM_RANGES) and read_only unless the node applies the parameter
-        live (LIVE_PARAMS). set_parameters on a live parameter is validated by the config itself (a value it
-        rejects is refused with its reason) and then applied to the running node."""
-        from lapnav.node_params import LIVE_PARAMS, PARAM_RANGES
-        live = LIVE_PARAMS.get(cls.__name__, set())
-        ranges = PARAM_RANGES.get(cls.__name__, {})
-        docs = self._param_docs()
-        values = {}
-        for f in dataclasses.fields(cls):
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore
-            if isinstance(default, tuple):
-                default = list(default)
-            d = ParameterDescriptor(description=docs.get(prefix + f.name, f.name), read_only=f.name not in live,
-                                    additional_constraints="applied live to the next input" if f.name in live
-                                    else "read-only while the node runs: set it in the params file or with -p")
-            if f.name in ranges:
-                lo, hi = ranges[f.name]
-                if isinstance(default, float):
-                    d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
-                elif isinstance(default, int) and not isinstance(default, bool):
-                    d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
-            p = self.declare_parameter(prefix + f.name, default, d)
+        Each descriptor is built from the field's declaration (lapnav.params.param): its documentation, the
+        range the config validates and read_only unless the node applies the parameter live. set_parameters on
+        a live parameter is validated by the config itself (a value it rejects is refused with its reason) and
+        then applied to the running node."""
+        from lapnav.params import specs
+        values, live = {}, set()
+        for spec in specs(cls):
+            default = list(spec.default) if isinstance(spec.default, tuple) else spec.default
+            if spec.live:
+                live.add(spec.name)
+            p = self.declare_parameter(prefix + spec.name, default, descriptor(spec))
             v = p.value
-            if isinstance(f.default, tuple) and isinstance(v, (list, tuple)):
+            if isinstance(spec.default, tuple) and isinstance(v, (list, tuple)):
                 v = tuple(v)
-            values[f.name] = v
+            values[spec.name] = v
         cfg = cls(**values)
         self._configs.append((cfg, prefix, live))
         if not self._on_set_registered:
             self.add_on_set_parameters_callback(self._on_set_parameters)
             self._on_set_registered = True
         return cfg
-
-    def _param_docs(self) -> dict[str, str]:
-        if self._docs is None:
-            from lapnav.config import default_params_dir, params_docs
-            from lapnav.node_params import PARAMS_FILES
-            f = PARAMS_FILES.get(self._base_name)
-            self._docs = params_docs(default_params_dir() / f, self._base_name) if f else {}
-        return self._docs
 
     def _on_set_parameters(self, params):
         """Validate a set_parameters request against the configs and apply it live (or refuse it whole)."""
@@ -221,6 +199,20 @@ class LapnavNode(Node):
                 self.get_logger().error(f"{what}: {type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}")
                 self.dropped += 1
         return wrapper
+
+
+def descriptor(spec) -> ParameterDescriptor:
+    """The ROS descriptor of a lapnav.params.ParamSpec: its description, range and read-only flag."""
+    d = ParameterDescriptor(description=spec.description, read_only=not spec.live,
+                            additional_constraints="applied live to the next input" if spec.live
+                            else "read-only while the node runs: set it in the params file or with -p")
+    if spec.range is not None:
+        lo, hi = spec.range
+        if isinstance(spec.default, float):
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+        elif isinstance(spec.default, int) and not isinstance(spec.default, bool):
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+    return d
 
 
 def run_node(factory: Callable[[], Node], args=None) -> int:
@@ -300,6 +292,3 @@ def _node_name(factory) -> str:
     n = getattr(factory, "__name__", "lapnav")
     return "".join("_" + c.lower() if c.isupper() else c for c in n).lstrip("_") if n.endswith("Node") else n
 
-
-def now_ms() -> float:
-    return time.perf_counter() * 1e3

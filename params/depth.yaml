@@ -1,43 +1,46 @@
-# depth_node: rectified pair -> disparity, depth (32FC1 m), points (lapnav.stereo.config.DepthConfig)
+# depth_node: rectified pair -> disparity, depth (32FC1 m), confidence, points
+# Generated from lapnav.stereo.config.DepthConfig and lapnav_ros.node_params.StereoNodeConfig
+# by `python -m lapnav_ros.params_doc`: edit the fields there, not this file. The values are the defaults;
+# a params file of your own (--params-file, run-bag --params DIR) may list only the keys it changes.
 /**/depth_node:
   ros__parameters:
-    backend: sgbm              # disparity backend: sgbm (OpenCV, CPU) | hsm (learned network) (default sgbm)
-    device: cpu                # torch device of learned backends: cpu, cuda, cuda:0 (default cpu)
-    min_depth: 0.02            # m: nearest depth searched, sets the largest disparity f*B/min_depth (default 0.02)
-    max_depth: 0.20            # m: farthest depth searched, sets the smallest disparity f*B/max_depth (default 0.20)
-    working_width: 640         # px: pairs >= 2x this wide are matched decimated by k = width // this (1280 -> 640), the result upsampled back (nearest), 0 = never (default 640)
-    min_confidence: 0.6        # depth and disparity are NaN where the published confidence is below this; 0 = keep every answer; 0.6 drops every filled pixel, the inner depth-edge band and most of the left band (measured: README "Figures", bench_depth --flights) (default 0.6)
-    edge_jump: 2.0             # px: neighbouring disparities differing by more than this mark a depth edge (default 2.0)
-    edge_band: 8.0             # px: confidence scaled by min(1, distance to a depth edge / this), 0 = off (default 8.0)
+    backend: "sgbm"             # disparity backend: sgbm (OpenCV, CPU) | hsm (learned network)
+    device: "cpu"               # torch device of learned backends: cpu, cuda, cuda:0
+    min_depth: 0.02             # m: nearest depth searched, sets the largest disparity f*B/min_depth
+    max_depth: 0.2              # m: farthest depth searched, sets the smallest disparity f*B/max_depth
+    working_width: 640          # px: pairs >= 2x this wide are matched decimated by k = width // this (1280 -> 640), the result upsampled back (nearest), 0 = never
+    min_confidence: 0.6         # depth and disparity are NaN where the published confidence (lapnav.stereo.confidence) is below this; 0 = keep every answer; 0.6 drops every filled pixel, the inner depth-edge band and most of the left band (measured: README "Figures", bench_depth --flights)
+    edge_jump: 2.0              # px: neighbouring disparities differing by more than this mark a depth edge
+    edge_band: 8.0              # px: confidence scaled by min(1, distance to a depth edge / this), 0 = off
     # --- sgbm backend ---
-    sgbm_block_size: 5         # px: odd matching block size (default 5)
-    sgbm_p1: 600               # OpenCV P1, penalty of a 1 px disparity step; 8*channels*block^2 (default 600)
-    sgbm_p2: 2400              # OpenCV P2, penalty of larger steps; 32*channels*block^2 (default 2400)
-    sgbm_uniqueness: 5         # %: margin by which the best cost must beat the second best (default 5)
-    sgbm_speckle_window: 100   # px: connected blobs smaller than this are removed as speckles (default 100)
-    sgbm_speckle_range: 2      # px: disparity variation allowed inside one blob (default 2)
-    sgbm_lr_max_diff: 1        # px: left-right consistency tolerance, -1 disables the check (default 1)
-    sgbm_fill_holes: true      # fill holes edge-aware after the checks (default true)
-    sgbm_mode: 3way            # OpenCV SGBM mode: sgbm (5 paths) | 3way (fast, 8 directions) | hh | hh4 (default 3way)
-    sgbm_color: true           # match on the three colour channels; false = on grey (default true)
-    sgbm_pad_left: true        # pad left by the largest disparity so the left band gets matched (default true)
-    sgbm_max_width: 0          # px: wider images are matched downscaled to this width (0 = never) (default 0)
-    sgbm_smooth_range: 2.0     # px: range sigma of the bilateral (5x5) smoothing of the final disparity, 0 = off (default 2.0)
-    sgbm_compiled: true        # checks, confidence and row fill as compiled (numba) loops; false = NumPy reference, same results to rounding (default true)
-    sgbm_debias: true          # remove SGBM's sub-pixel "pixel locking" bias, calibrated per frame by a sampled Lucas-Kanade pass (lapnav.stereo.subpixel) (default true)
-    debias_step: 5             # px: Lucas-Kanade samples on every this-th row and column (default 5)
-    debias_window: 7           # px: odd side of their matching window (default 7)
-    fill_max_jump: 1.0         # px: border difference above which a hole is a depth edge and takes the far side (default 1.0)
-    fill_max_hole: 0           # px: pixels farther than this from an answer stay NaN, 0 = fill all (default 0)
-    fill_confidence: 0.5       # confidence of a filled pixel next to an answered one, in [0, 1] (default 0.5)
-    fill_confidence_scale: 8.0 # px: distance over which a filled pixel's confidence falls by 1/e (default 8.0)
+    sgbm_block_size: 5          # px: odd matching block size
+    sgbm_p1: 600                # OpenCV P1, penalty of a 1 px disparity step; 8*channels*block^2
+    sgbm_p2: 2400               # OpenCV P2, penalty of larger steps; 32*channels*block^2
+    sgbm_uniqueness: 5          # %: margin by which the best cost must beat the second best
+    sgbm_speckle_window: 100    # px: connected blobs smaller than this are removed as speckles
+    sgbm_speckle_range: 2       # px: disparity variation allowed inside one blob
+    sgbm_lr_max_diff: 1         # px: left-right consistency tolerance, -1 disables the check
+    sgbm_fill_holes: true       # fill holes edge-aware after the checks
+    sgbm_mode: "3way"           # OpenCV SGBM mode: sgbm (5 paths, one pass) | 3way (fast, 8 directions) | hh (full two-pass, 8 paths, slow) | hh4 (full two-pass, 4 paths)
+    sgbm_color: true            # match on the three colour channels; false = on grey
+    sgbm_pad_left: true         # pad left by the largest disparity so the left band of width d_max (which OpenCV leaves empty) gets matched
+    sgbm_max_width: 0           # px: wider images are matched downscaled to this width and the disparity upsampled (0 = never)
+    sgbm_smooth_range: 2.0      # px: range sigma of the edge-preserving (bilateral, 5x5) smoothing of the final disparity, which evens out SGBM's sub-pixel staircase, 0 = off
+    sgbm_compiled: true         # answer checks, confidence and row fill as compiled (numba) loops; false = the NumPy/OpenCV reference, same results to float rounding
+    sgbm_debias: true           # remove SGBM's sub-pixel "pixel locking" bias, calibrated per frame by a sampled Lucas-Kanade pass (lapnav.stereo.subpixel)
+    debias_step: 5              # px: Lucas-Kanade samples on every this-th row and column
+    debias_window: 7            # px: odd side of their matching window
+    fill_max_jump: 1.0          # px: a hole between two sides that differ by more than this is a depth edge and takes the farther (smaller-disparity) side; otherwise it is interpolated
+    fill_max_hole: 0            # px: pixels farther than this from an answer stay NaN, 0 = fill all
+    fill_confidence: 0.5        # confidence of a filled pixel next to an answered one, in [0, 1] (decays with distance)
+    fill_confidence_scale: 8.0  # px: distance over which a filled pixel's confidence falls by 1/e
     # --- hsm backend ---
-    hsm_weights: ""            # checkpoint path; "" = the model shipped in lapnav/weights/ (default "")
-    hsm_width: 0.5             # width multiplier of a network built without weights; a loaded checkpoint keeps its own (shipped model: 0.5; full HSM = 1.0, GPU) (default 0.5)
-    hsm_max_disparity: 0       # px: largest disparity of the cost volume, 0 = from camera and min_depth (default 0)
-    hsm_input_scale: 1.0       # images resized by this before the network, disparity rescaled back (default 1.0)
-    # --- node (lapnav.node_params.StereoNodeConfig) ---
-    sync_slop: 0.0             # s: max stamp difference of a left/right pair, 0 = equal stamps (default 0.0)
-    sync_window: 1.0           # s (stamp time): a left (right) image waits this long for its partner (default 1.0)
-    diagnostics_period: 1.0    # s between /diagnostics messages, 0 = off (default 1.0)
-    opencv_threads: 1          # OpenCV worker threads of this process, 0 = OpenCV's default (one per core); 1 measured best when depth and fusion share two cores (default 1)
+    hsm_weights: ""             # checkpoint path; "" = the model shipped in lapnav/weights/
+    hsm_width: 0.5              # width multiplier of a network built without weights; a loaded checkpoint keeps its own architecture (shipped model: 0.5; full HSM = 1.0, GPU)
+    hsm_max_disparity: 0        # px: largest disparity of the cost volume, 0 = from camera and min_depth
+    hsm_input_scale: 1.0        # images resized by this before the network, disparity rescaled back
+    # --- node (lapnav_ros.node_params.StereoNodeConfig) ---
+    sync_slop: 0.0              # s: max stamp difference of a left/right pair, 0 = equal stamps
+    sync_window: 1.0            # s: a left (right) image waits this long (stamp time) for its partner
+    diagnostics_period: 1.0     # s: between /diagnostics messages, 0 = off
+    opencv_threads: 1           # OpenCV worker threads of this process, 0 = OpenCV's default (one per core)

@@ -1,88 +1,91 @@
-# Fusion stage (lapnav.fusion.FusionConfig): surfel fusion with ICP + photometric odometry (paper Sec. II-C).
-# Units: metres, radians, frames (= processed frames). Defaults shown; every key is optional.
+# fusion_node: surfel fusion with ICP + photometric odometry (paper Sec. II-C).
+# Units: metres, radians, frames (= processed frames).
+# Generated from lapnav.fusion.config.FusionConfig and lapnav_ros.node_params.FusionNodeConfig
+# by `python -m lapnav_ros.params_doc`: edit the fields there, not this file. The values are the defaults;
+# a params file of your own (--params-file, run-bag --params DIR) may list only the keys it changes.
 /**/fusion_node:
   ros__parameters:
-    device: "cpu"                # torch device of the per-pixel work: "cpu", "cuda", "cuda:0" (default "cpu")
-    cpu_threads: 1               # torch intra-op threads while fusing on CPU, restored after each frame; 0 = leave torch's setting (default 1)
-    compiled: true               # CPU only: rendering, association/fusion and odometry sums as compiled numba loops; false = torch ops as on a GPU (default true)
-    min_depth: 0.01              # m: depths below are invalid (default 0.01)
-    max_depth: 0.30              # m: depths above are invalid (default 0.30)
+    device: "cpu"                        # torch device of the per-pixel work: cpu, cuda, cuda:0
+    cpu_threads: 1                       # torch intra-op threads while fusing on CPU, restored after each frame; 0 = leave torch's setting (1 is fastest on a shared/busy CPU)
+    compiled: true                       # CPU only: rendering, association/fusion and odometry sums as compiled numba loops; false = torch ops as on a GPU (~2.5x slower on CPU, same results to float rounding)
+    min_depth: 0.01                      # m: depths below are invalid
+    max_depth: 0.3                       # m: depths above are invalid
     # --- new surfels (paper Eqs. 10-12) ---
-    confidence_sigma: 0.6        # sigma of the Gaussian of the pixel's normalised distance from the principal point (default 0.6)
-    max_depth_jump: 0.05         # relative depth step |dz|/z between neighbours above which a pixel gets no normal (default 0.05)
-    normal_radius: 2             # px: normals from central differences over +-this (default 2)
-    normal_smoothing: 5          # px: normals from the depth box-smoothed over +-this; 0 = raw depth (default 5)
-    min_normal_z: 0.2            # floor of |n_z| in the radius r = D*sqrt(2)/(f*|n_z|) (default 0.2)
+    confidence_sigma: 0.6                # sigma of the Gaussian of the pixel's normalised distance from the principal point
+    max_depth_jump: 0.05                 # relative depth step |dz|/z between neighbours above which a pixel gets no normal
+    normal_radius: 2                     # px: normals from central differences over +-this
+    normal_smoothing: 5                  # px: normals from the depth box-smoothed over +-this; 0 = raw depth
+    min_normal_z: 0.2                    # floor of |n_z| in the radius r = D*sqrt(2)/(f*|n_z|)
     # --- odometry (paper Eqs. 12-14) ---
-    w_photo: 1.0                 # weight of the photometric term against the geometric one, both whitened; range 0..10 (default 1.0)
-    pyramid_levels: 3            # coarse-to-fine levels, level 0 = full resolution (default 3)
-    iterations: [2, 3, 5]        # Gauss-Newton iterations (at most) per level, finest first (default [2, 3, 5])
-    stop_translation: 1.0e-6     # m: a level stops when an update moves less than this ... (default 1e-6)
-    stop_rotation: 1.0e-5        # rad: ... and rotates less than this (default 1e-5)
-    strides: [4, 2, 1]           # px: pixel stride of the points used per level, finest first; 1 = all (default [4, 2, 1]; [2, 2, 1]: ~14% slower, same ATE)
-    icp_max_distance: 0.005      # m: projective ICP pairs farther apart are rejected (default 0.005)
-    icp_max_angle: 0.6           # rad: ICP pairs whose normals differ more are rejected (default 0.6)
-    huber_k: 1.345               # Huber threshold on whitened residuals (default 1.345)
-    constant_velocity: true      # start Gauss-Newton from the last relative motion, else identity (default true)
+    w_photo: 1.0                         # weight of the photometric term against the geometric one, both whitened by their robust scale (range 0.0..10.0)
+    pyramid_levels: 3                    # coarse-to-fine levels, level 0 = full resolution
+    iterations: [2, 3, 5]                # Gauss-Newton iterations (at most) per level, finest first
+    stop_translation: 1.0e-6             # m: a level stops when an update moves less than this ...
+    stop_rotation: 1.0e-5                # rad: ... and rotates less than this
+    strides: [4, 2, 1]                   # px: pixel stride of the points used per level, finest first; 1 = all
+    icp_max_distance: 0.005              # m: projective ICP pairs farther apart are rejected
+    icp_max_angle: 0.6                   # rad: ICP pairs whose normals differ more are rejected
+    huber_k: 1.345                       # Huber threshold on whitened residuals
+    constant_velocity: true              # start Gauss-Newton from the last relative motion, else identity
     # --- tracking failure detection ---
-    min_valid_fraction: 0.05     # fraction of pixels with valid depth needed to process a frame, else "skipped" (default 0.05)
-    min_inlier_fraction: 0.25    # "lost" when fewer valid pixels than this fraction have ICP correspondences (default 0.25)
-    max_residual: 0.003          # m: "lost" when the robust std of the point-to-plane residuals exceeds this (default 0.003)
-    max_translation: 0.02        # m: "lost" when one frame moves further (pose jump), whatever the stamp gap (default 0.02)
-    max_rotation: 0.35           # rad: "lost" when one frame rotates more (pose jump) (default 0.35)
-    max_speed: 0.3               # m/s: ... and "lost" beyond max_speed x the stamp gap since the last tracked frame (default 0.3 = 0.02 m at 15 fps)
-    max_angular_speed: 5.25      # rad/s: ... or beyond max_angular_speed x the stamp gap (default 5.25)
-    max_gap: 0.5                 # s: a stamp gap longer than this and than gap_factor x the recent median gap, or any lost/depth-less frame, is a "gap": the motion prior is not extrapolated further and the pose after it must be confirmed by relocalization (default 0.5)
-    gap_factor: 4.0              # ... times the median stamp gap of the last 10 tracked frames (default 4.0)
+    min_valid_fraction: 0.05             # fraction of pixels with valid depth needed to process a frame, else "skipped"
+    min_inlier_fraction: 0.25            # "lost" when fewer valid pixels than this fraction have ICP correspondences
+    max_residual: 0.003                  # m: "lost" when the robust std (1.4826 MAD) of the inliers' point-to-plane residuals exceeds this
+    max_translation: 0.02                # m: "lost" when one frame moves further (pose jump), whatever the stamp gap
+    max_rotation: 0.35                   # rad: "lost" when one frame rotates more (pose jump)
+    max_speed: 0.3                       # m/s: ... and "lost" beyond max_speed x the stamp gap since the last tracked frame (0.3 m/s x 1/15 s = max_translation at 15 fps)
+    max_angular_speed: 5.25              # rad/s: ... or beyond max_angular_speed x the stamp gap
+    max_gap: 0.5                         # s: a stamp gap longer than this and than gap_factor x the recent median gap, or any lost/depth-less frame, is a "gap": the motion prior is not extrapolated further and the pose after it must be confirmed by relocalization
+    gap_factor: 4.0                      # ... times the median stamp gap of the last 10 tracked frames (a slow stream, e.g. 1 frame/s, is not one gap after another)
     # --- consistency with the model rendered at the estimate (wrong convergence, not only divergence) ---
-    check_stride: 4              # px: every this-th row/column is compared with the model (default 4)
-    min_model_overlap: 0.3       # "lost" when fewer of the frame's valid pixels see a model surfel (default 0.3)
-    check_depth_tolerance: 0.03  # relative depth difference |z_model - z|/z of a pixel that agrees with the model (default 0.03)
-    min_model_agreement: 0.5     # "lost" when fewer of the overlapping pixels agree in depth (default 0.5)
-    min_photo_ncc: 0.2           # "lost" when the correlation of the frame's high-passed intensity with the model's is lower (default 0.2) ...
-    photo_ncc_ratio: 0.5         # ... or lower than this x its median over the last 10 tracked frames (default 0.5)
-    min_sharpness_ratio: 0.5     # "lost" (image blurred) when the frame's high-passed contrast relative to the model's is below this x its median over the last 10 tracked frames (default 0.5)
-    check_highpass: 0.008        # sigma of the local mean removed before that correlation, fraction of the image width (default 0.008)
-    min_condition: 1.0e-6        # "lost" when the odometry system's smallest/largest eigenvalue ratio (rotations scaled by depth) is lower (default 1e-6)
+    check_stride: 4                      # px: every this-th row/column is compared with the model
+    min_model_overlap: 0.3               # "lost" when fewer of the frame's valid pixels see a model surfel
+    check_depth_tolerance: 0.03          # relative depth difference |z_model - z|/z of a pixel that agrees with the model
+    min_model_agreement: 0.5             # "lost" when fewer of the overlapping pixels agree in depth
+    min_photo_ncc: 0.2                   # "lost" when the normalised cross-correlation of the frame's high-passed intensity with the model's (colour) over the agreeing pixels is lower (a wrong alignment or a foreign scene decorrelates the texture; gain-invariant) ...
+    photo_ncc_ratio: 0.5                 # ... or lower than this x its median over the last 10 tracked frames (the level at the true pose depends on texture, resolution and noise)
+    min_sharpness_ratio: 0.5             # "lost" (image blurred) when the frame's high-passed contrast relative to the model's (same pixels) is below this x its median over the last 10 tracked frames: a blur burst's depth and texture are not fused
+    check_highpass: 0.008                # sigma of the Gaussian local mean removed before that correlation, fraction of the image width (2.6 px at 320, 5.1 px at 640)
+    min_condition: 1.0e-6                # "lost" when the odometry system's smallest/largest eigenvalue ratio (rotations scaled by the median depth) is lower (a degenerate fit)
     # --- relocalization against the keyframes of the map built so far ---
-    relocalize: true             # relocalize while lost and confirm the first pose after a gap; false = resume only by odometry against the last good frame (default true)
-    gap_requires_relocalization: true  # after a gap accept odometry only when relocalization confirms it; false = when it passes the checks (default true)
-    reloc_keyframe_translation: 0.003  # m: a fused frame this far from the last relocalization keyframe joins the database (default 0.003)
-    reloc_keyframe_rotation: 0.09      # rad: ... or turned this much (default 0.09, ~5 deg)
-    reloc_max_keyframes: 0       # at most this many relocalization keyframes, oldest dropped first; 0 = unlimited (default 0)
-    reloc_period: 1              # while lost, relocalize every this-many frames (default 1)
-    reloc_agree_translation: 0.002  # m: after a gap odometry must agree with relocalization within this ... (default 0.002)
-    reloc_agree_rotation: 0.035  # rad: ... and this (default 0.035, 2 deg)
-    reloc_max_correction: 0.003  # m: ICP may move a relocalized pose at most this far while verifying it (default 0.003)
+    relocalize: true                     # relocalize while lost and confirm the first pose after a gap; false = resume only by odometry against the last good frame
+    gap_requires_relocalization: true    # after a gap accept odometry only when relocalization confirms it; false = when it passes the checks
+    reloc_keyframe_translation: 0.003    # m: a fused frame this far from the last relocalization keyframe joins the database
+    reloc_keyframe_rotation: 0.09        # rad: ... or turned this much (~5 deg)
+    reloc_max_keyframes: 0               # at most this many relocalization keyframes, oldest dropped first; 0 = unlimited
+    reloc_period: 1                      # while lost, relocalize every this-many frames
+    reloc_agree_translation: 0.002       # m: after a gap odometry must agree with relocalization within this ...
+    reloc_agree_rotation: 0.035          # rad: ... and this (2 deg); otherwise the relocalized pose is verified
+    reloc_max_correction: 0.003          # m: ICP may move a relocalized pose at most this far while verifying it
     # --- association and fusion (paper Algorithm 1, Eqs. 15-19) ---
-    gamma_depth: 0.05            # RELATIVE depth difference |z_model - z|/z below which a model surfel may match (paper 0.05)
-    gamma_theta: 0.5             # rad: normal angle below which a model surfel may match (paper 0.5)
-    confidence_stable: 5.0       # confidence from which a surfel is stable: exported, preferred in rendering; a new surfel starts at radial weight x depth confidence (<= 1) (default 5.0)
-    unstable_window: 20          # frames: surfels still unstable this long after creation are removed (default 20)
-    free_space: true             # a surfel seen in front of the measured surface (beyond the depth gate) loses the measurement's confidence; with none left, or unstable and old, it is removed (default true)
-    prune_period: 5              # frames between removals of unstable surfels (default 5)
+    gamma_depth: 0.05                    # RELATIVE depth difference |z_model - z|/z below which a model surfel may match (paper 0.05)
+    gamma_theta: 0.5                     # rad: normal angle below which a model surfel may match (paper 0.5)
+    confidence_stable: 5.0               # confidence from which a surfel is stable: exported, preferred in rendering; a new surfel starts at radial weight x depth confidence (<= 1)
+    unstable_window: 20                  # frames: surfels still unstable this long after creation are removed
+    free_space: true                     # a surfel seen in front of the measured surface (beyond the depth gate, the ray passed through it) loses the measurement's confidence; with none left, or unstable and older than unstable_window, it is removed
+    prune_period: 5                      # frames between removals of unstable surfels (compaction costs O(N))
     # --- keyframes kept for localization ---
-    keyframe_translation: 0.001  # m: a tracked frame this far from the last keyframe becomes a keyframe (default 0.001)
-    keyframe_rotation: 0.0175    # rad: ... or rotated this much (1 deg) (default 0.0175)
-    max_keyframes: 0             # keep at most this many keyframes, oldest dropped first; 0 = unlimited (default 0)
+    keyframe_translation: 0.001          # m: a tracked frame this far from the last keyframe becomes a keyframe
+    keyframe_rotation: 0.0175            # rad: ... or rotated this much (1 deg)
+    max_keyframes: 0                     # keep at most this many keyframes, oldest dropped first; 0 = unlimited
     # --- working resolution (lapnav.working_resolution) ---
-    working_width: 640           # px: frames >= 2x this wide are fused decimated by k = width // this (1280 -> 640), 0 = never; poses and map stay metric in the input camera's frame (default 640)
-    # --- node (lapnav.node_params.FusionNodeConfig) ---
-    map_dir: "map"                 # directory /lapnav/save_map and autosave write (atomically) (default "map")
-    autosave_period: 30.0          # s between autosaves of a changed map, 0 = off (default 30.0)
-    surfels_period: 2.0            # s between /lapnav/surfels clouds (only while subscribed), 0 = off (default 2.0)
-    surfels_min_confidence: 0.0    # publish only surfels at least this confident, 0 = all (default 0.0)
-    sync_slop: 0.0                 # s: max stamp difference between depth and image, 0 = equal (default 0.0)
-    sync_window: 2.0               # s (stamp time): an image waits this long for its depth, however late (default 2.0)
-    use_confidence: true           # fuse each depth with its stereo/confidence (32FC1 [0, 1], same stamp) when a confidence publisher exists (depth_node); a depth source without one is fused on its own (default true)
-    path_period: 0.5               # s: /lapnav/path (the whole trajectory) is published at most this often (default 0.5)
-    diagnostics_period: 1.0        # s between /diagnostics messages, 0 = off (default 1.0)
+    working_width: 640                   # px: frames >= 2x this wide are fused decimated by k = width // this (1280 -> 640), 0 = never; poses and map stay metric in the input camera's frame
+    # --- node (lapnav_ros.node_params.FusionNodeConfig) ---
+    map_dir: "map"                       # directory /lapnav/save_map and autosave write (atomically)
+    autosave_period: 30.0                # s: between autosaves of a changed map, 0 = off
+    surfels_period: 2.0                  # s: between /lapnav/surfels clouds (only while subscribed), 0 = off
+    surfels_min_confidence: 0.0          # publish only surfels at least this confident, 0 = all
+    sync_slop: 0.0                       # s: max stamp difference between depth and image, 0 = equal
+    sync_window: 2.0                     # s: an image waits this long (stamp time) for its depth, however late
+    use_confidence: true                 # fuse each depth with its stereo/confidence (32FC1 [0, 1], same stamp) when a confidence publisher exists (depth_node); a depth source without one is fused on its own
+    path_period: 0.5                     # s: /lapnav/path (the whole trajectory) is published at most this often
+    diagnostics_period: 1.0              # s: between /diagnostics messages, 0 = off
     # --- TF (REP 105; frames of the rectified pair) ---
-    publish_tf: true               # /tf map_frame -> camera_frame per pose (its stamp); /tf_static camera_frame -> right_camera_frame and world_frame -> map_frame (default true)
-    map_frame: "map"               # frame of the map, poses, path and surfels (default "map")
-    camera_frame: "left_camera_optical_frame"         # left rectified optical frame, child of map_frame (default "left_camera_optical_frame")
-    right_camera_frame: "right_camera_optical_frame"  # right rectified optical frame: camera_frame + baseline along x (default "right_camera_optical_frame")
-    world_frame: "world"           # parent frame of world_to_map (default "world")
-    world_to_map: ""               # pose of map_frame in world_frame, "x y z qx qy qz qw" (m); "" = unknown: not sent (default "")
-    camera_change_messages: 5      # a changed left camera_info is used (and a new map started, the previous one saved under its own name) only after this many consecutive identical messages; malformed ones are dropped (default 5)
-    save_database: true            # build the localization database (params/localization.yaml) into every saved map, so loading never writes (default true)
+    publish_tf: true                     # /tf map_frame -> camera_frame per pose (its stamp); /tf_static camera_frame -> right_camera_frame and world_frame -> map_frame
+    map_frame: "map"                     # frame of the map, poses, path and surfels
+    camera_frame: "left_camera_optical_frame" # left rectified optical frame, child of map_frame
+    right_camera_frame: "right_camera_optical_frame" # right rectified optical frame: camera_frame + baseline along x
+    world_frame: "world"                 # parent frame of world_to_map
+    world_to_map: ""                     # pose of map_frame in world_frame, "x y z qx qy qz qw" (m); "" = unknown: not sent
+    camera_change_messages: 5            # a changed left camera_info is used (and a new map started, the previous one saved under its own name) only after this many consecutive identical messages; malformed ones are dropped
+    save_database: true                  # build the localization database (params/localization.yaml) into every saved map, so loading never writes

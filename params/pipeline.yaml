@@ -1,9 +1,12 @@
-# lapnav run-bag: how a bag is split and fed (lapnav.pipeline.PipelineConfig). Stage parameters are in
-# rectify.yaml, depth.yaml, fusion.yaml and localization.yaml, the same files the nodes read.
+# lapnav run-bag: how a bag is split and fed. Stage parameters are in rectify.yaml, depth.yaml,
+# fusion.yaml and localization.yaml, the same files the nodes read.
+# Generated from lapnav.pipeline.PipelineConfig
+# by `python -m lapnav_ros.params_doc`: edit the fields there, not this file. The values are the defaults;
+# a params file of your own (--params-file, run-bag --params DIR) may list only the keys it changes.
 lapnav_pipeline:
   ros__parameters:
-    map_fraction: 0.7          # fraction of frames that build the map; the rest (spread evenly) are localization queries
-    depth_source: "stereo"     # "stereo" = the depth stage; "ground_truth" = the bag's /ground_truth/depth
-    max_frames: 0              # use only the first N frames (0 = all)
-    rerun: true                # write run.rrd (rerun recording of images, depth, camera path, map)
-    live_frame_timeout: 20.0   # s: --live waits this long for a frame's depth before re-sending / moving on
+    map_fraction: 0.7         # fraction of frames that build the map; the rest (spread evenly) are localization queries
+    depth_source: "stereo"    # "stereo" = the depth stage; "ground_truth" = the bag's /ground_truth/depth
+    max_frames: 0             # use only the first N frames (0 = all)
+    rerun: true               # write run.rrd (rerun recording of images, depth, camera path, map)
+    live_frame_timeout: 20.0  # s: --live waits this long for a frame's depth (pose) before re-sending / moving on

@@ -1,10 +1,13 @@
-# rectify_node: raw stereo pair -> rectified pair (lapnav.stereo.rectify.RectifyConfig)
+# rectify_node: raw stereo pair -> rectified pair
+# Generated from lapnav.stereo.rectify.RectifyConfig and lapnav_ros.node_params.StereoNodeConfig
+# by `python -m lapnav_ros.params_doc`: edit the fields there, not this file. The values are the defaults;
+# a params file of your own (--params-file, run-bag --params DIR) may list only the keys it changes.
 /**/rectify_node:
   ros__parameters:
-    interpolation: linear   # remap interpolation: nearest | linear | cubic (default linear)
-    cache_size: 4           # number of calibrations whose remap tables are kept in memory (default 4)
-    # --- node (lapnav.node_params.StereoNodeConfig) ---
-    sync_slop: 0.0          # s: max stamp difference of a left/right pair, 0 = equal stamps (default 0.0)
-    sync_window: 1.0        # s (stamp time): a left (right) image waits this long for its partner (default 1.0)
-    diagnostics_period: 1.0 # s between /diagnostics messages, 0 = off (default 1.0)
-    opencv_threads: 1       # OpenCV worker threads of this process, 0 = OpenCV's default (one per core) (default 1)
+    interpolation: "linear"  # remap interpolation: nearest | linear | cubic
+    cache_size: 4            # number of calibrations whose remap tables are kept in memory
+    # --- node (lapnav_ros.node_params.StereoNodeConfig) ---
+    sync_slop: 0.0           # s: max stamp difference of a left/right pair, 0 = equal stamps
+    sync_window: 1.0         # s: a left (right) image waits this long (stamp time) for its partner
+    diagnostics_period: 1.0  # s: between /diagnostics messages, 0 = off
+    opencv_threads: 1        # OpenCV worker threads of this process, 0 = OpenCV's default (one per core)

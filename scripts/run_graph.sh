@@ -23,7 +23,6 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST
 [ -d "$PARAMS" ] || { echo "run_graph.sh: params directory $PARAMS not found" >&2; exit 2; }
 [ -n "$LOG_DIR" ] && mkdir -p "$LOG_DIR"
 
-declare -A PFILE=([rectify_node]=rectify.yaml [depth_node]=depth.yaml [fusion_node]=fusion.yaml [localization_node]=localization.yaml)
 PIDS=()
 stop() {
   trap - INT TERM
@@ -43,7 +42,7 @@ if command -v ros2 >/dev/null 2>&1 && ros2 pkg prefix lapnav_ros >/dev/null 2>&1
 for node in $NODES; do
   args=(--ros-args)
   [ -n "$NS" ] && args+=(-r "__ns:=/$NS")
-  f="$PARAMS/${PFILE[$node]:-$node.yaml}"
+  f="$PARAMS/${node%_node}.yaml"   # the node table: lapnav_ros/node_params.py (params_files)
   [ -f "$f" ] && args+=(--params-file "$f")
   case "$node" in fusion_node|localization_node) args+=(-p "map_dir:=$MAP_DIR") ;; esac
   if [ $use_ros2 = 1 ]; then cmd=(ros2 run lapnav_ros "$node" "${args[@]}"); else cmd=("$node" "${args[@]}"); fi

@@ -494,9 +494,8 @@ def _snapshot(d: Path) -> dict:
 
 
 def test_run_bag_map_loads_read_only_without_writing(run_dir, tmp_path):
-    from lapnav.config import load_config
-    from lapnav.localization import LocalizationConfig
-    cfg = load_config(LocalizationConfig, "localization.yaml", "localization_node")
+    from lapnav_ros.node_params import load_stage_config
+    cfg = load_stage_config("localization_node")
     ro = tmp_path / "ro"
     shutil.copytree(run_dir / "map", ro / "map")
     before = _snapshot(ro)

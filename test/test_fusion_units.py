@@ -36,9 +36,9 @@ def new_surfels(depth, **kw):
 def test_params_yaml_matches_config():
     doc = yaml.safe_load((ROOT / "params" / "fusion.yaml").read_text())
     keys = set(doc["/**/fusion_node"]["ros__parameters"])
-    from lapnav.node_params import FusionNodeConfig   # fusion_node's own parameters share the file
+    from lapnav_ros.node_params import FusionNodeConfig, load_stage_config   # fusion_node's own share the file
     assert keys == {f.name for f in dataclasses.fields(FusionConfig)} | {f.name for f in dataclasses.fields(FusionNodeConfig)}
-    cfg = load_config(FusionConfig, "fusion.yaml", "fusion_node", ROOT / "params")
+    cfg = load_stage_config("fusion_node", ROOT / "params")
     assert cfg == FusionConfig()
 
 

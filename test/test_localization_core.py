@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from lapnav.config import PARAMS_DIR, load_config
-from lapnav.errors import MapFormatError
+from lapnav.errors import InputError, MapFormatError
 from lapnav.geometry import exp_se3, inv_T, make_T
 from lapnav.localization import LocalizationConfig, Localizer, build_database, load_database, map_finalizer
 from lapnav.localization.covisibility import cluster_frames, covisibility_matrix, voxel_ids
@@ -29,15 +29,17 @@ import test_localization_scene as S
 def test_params_file_matches_config():
     doc = yaml.safe_load((PARAMS_DIR / "localization.yaml").read_text())
     keys = set(doc["/**/localization_node"]["ros__parameters"])
-    from lapnav.node_params import LocalizationNodeConfig   # the node's own parameters share the file
+    from lapnav_ros.node_params import LocalizationNodeConfig, load_stage_config   # the node's own share the file
     fields = {f.name for f in dataclasses.fields(LocalizationConfig)} | {f.name for f in dataclasses.fields(LocalizationNodeConfig)}
     assert keys == fields
-    cfg = load_config(LocalizationConfig, "localization.yaml", "localization_node")
+    cfg = load_stage_config("localization_node")
     assert cfg == LocalizationConfig()          # the file documents the defaults
     text = (PARAMS_DIR / "localization.yaml").read_text().splitlines()
     for k in keys:
         line = next(t for t in text if t.strip().startswith(k + ":"))
-        assert "#" in line and "default" in line, f"{k} lacks a comment with its default"
+        assert "#" in line, f"{k} lacks a comment"
+    with pytest.raises(InputError, match="map_dir"):      # without the node's keys, a node key is unknown
+        load_config(LocalizationConfig, "localization.yaml", "localization_node")
 
 
 def test_clusters_by_covisibility():

@@ -13,21 +13,66 @@ pytestmark = pytest.mark.timeout(200)
 
 
 def test_descriptors_document_every_parameter():
-    """Every declared parameter of every node has its params-file text (not just its name)."""
+    """Every declared parameter of every node has a description of its own (not just its name), the same text
+    as its line in the params file."""
+    import yaml
+
+    from lapnav.config import PARAMS_DIR, read_params_file
+    from lapnav.params import specs
+    from lapnav_ros.node_base import descriptor
+    from lapnav_ros.node_params import NODE_PARAMS, params_files
+    assert set(NODE_PARAMS) == {s for s, pf in params_files().items() if pf.node is not None}
+    for section, pf in params_files().items():
+        text = (PARAMS_DIR / pf.file).read_text()
+        values = read_params_file(PARAMS_DIR / pf.file, section)
+        assert pf.key in yaml.safe_load(text)
+        for cls in (pf.stage, pf.node) if pf.node else (pf.stage,):
+            for s in specs(cls):
+                d = descriptor(s)
+                assert len(d.description) >= 8 and d.description != s.name, f"{section}: {s.name} undocumented"
+                assert f"# {d.description}\n" in text, f"{pf.file}: {s.name} lacks its documentation"
+                assert values[s.name] == (list(s.default) if isinstance(s.default, tuple) else s.default)
+                assert d.read_only == (not s.live)
+
+
+def test_params_files_are_generated_from_the_configs(tmp_path):
+    """params/*.yaml are what ``python -m lapnav_ros.params_doc`` writes (run it after changing a field); the
+    check fails on a file that is out of date; the node table is the one run_graph.sh and the launch file use."""
+    import ast
+    import shutil
+
+    from lapnav.config import PARAMS_DIR
+    from lapnav_ros import params_doc
+    from lapnav_ros.node_params import params_files
+    assert params_doc.stale_files() == [], "params/*.yaml out of date: run python -m lapnav_ros.params_doc"
+    assert params_doc.main(["--check"]) == 0
+    shutil.copytree(PARAMS_DIR, tmp_path / "p")
+    f = tmp_path / "p" / "depth.yaml"
+    f.write_text(f.read_text().replace("min_depth: 0.02", "min_depth: 0.03"))
+    assert params_doc.stale_files(tmp_path / "p") == [str(f)]
+    assert params_doc.main(["--check", "--dir", str(tmp_path / "p")]) == 1
+    assert params_doc.main(["--dir", str(tmp_path / "p")]) == 0 and params_doc.stale_files(tmp_path / "p") == []
+    nodes = {s: pf.file for s, pf in params_files().items() if pf.node is not None}
+    assert all(f == s.removesuffix("_node") + ".yaml" for s, f in nodes.items())    # run_graph.sh's rule
+    root = PARAMS_DIR.parent
+    assert '"$PARAMS/${node%_node}.yaml"' in (root / "scripts" / "run_graph.sh").read_text()
+    tree = ast.parse((root / "launch" / "lapnav.launch.py").read_text())
+    launch = next(ast.literal_eval(n.value) for n in ast.walk(tree)
+                  if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "PARAMS")
+    assert launch == nodes
+
+
+def test_config_field_without_documentation_is_refused():
     import dataclasses
-    from lapnav.config import default_params_dir, params_docs
-    from lapnav.fusion import FusionConfig
-    from lapnav.localization import LocalizationConfig
-    from lapnav.node_params import NODE_PARAMS, PARAMS_FILES
-    from lapnav.stereo.config import DepthConfig
-    from lapnav.stereo.rectify import RectifyConfig
-    stage = {"rectify_node": RectifyConfig, "depth_node": DepthConfig, "fusion_node": FusionConfig,
-             "localization_node": LocalizationConfig}
-    for node, f in PARAMS_FILES.items():
-        docs = params_docs(default_params_dir() / f, node)
-        names = {x.name for c in (stage[node], NODE_PARAMS[node]) for x in dataclasses.fields(c)}
-        missing = {n for n in names if len(docs.get(n, "")) < 8}
-        assert not missing, f"{node}: undocumented in {f}: {sorted(missing)}"
+
+    from lapnav.params import param, specs
+
+    @dataclasses.dataclass
+    class C:
+        a: float = param(1.0, "documented", unit="m", range=(0.0, 2.0), live=True)
+        b: int = 3
+    with pytest.raises(TypeError, match="C.b"):
+        specs(C)
 
 
 def test_set_parameters_over_ros(tmp_path):

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from lapnav.camera import StereoCamera
-from lapnav.config import PARAMS_DIR, load_config
+from lapnav.config import PARAMS_DIR
 from lapnav.errors import InputError
 from lapnav.stereo.backends import available_backends, get_backend, register_backend
 from lapnav.stereo.config import DepthConfig
@@ -205,17 +205,17 @@ def test_fill_holes_rules():
 def test_params_yaml_matches_config():
     doc = yaml.safe_load((PARAMS_DIR / "depth.yaml").read_text())
     keys = set(doc["/**/depth_node"]["ros__parameters"])
-    from lapnav.node_params import StereoNodeConfig   # the node's own parameters share the file
+    from lapnav_ros.node_params import StereoNodeConfig, load_stage_config   # the node's own share the file
     node_keys = {f.name for f in dataclasses.fields(StereoNodeConfig)}
     assert keys == {f.name for f in dataclasses.fields(DepthConfig)} | node_keys
-    assert load_config(DepthConfig, "depth.yaml", "depth_node") == DepthConfig()
+    assert load_stage_config("depth_node") == DepthConfig()
     text = (PARAMS_DIR / "depth.yaml").read_text().splitlines()
     assert all("#" in line for line in text if ":" in line and "ros__parameters" not in line
                and not line.startswith("/**/depth_node"))
     from lapnav.stereo.rectify import RectifyConfig
     doc = yaml.safe_load((PARAMS_DIR / "rectify.yaml").read_text())
     assert set(doc["/**/rectify_node"]["ros__parameters"]) == {f.name for f in dataclasses.fields(RectifyConfig)} | node_keys
-    assert load_config(RectifyConfig, "rectify.yaml", "rectify_node") == RectifyConfig()
+    assert load_stage_config("rectify_node") == RectifyConfig()
 
 
 def test_depth_on_simulated_laparoscope_frame():

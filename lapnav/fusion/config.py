@@ -3,106 +3,114 @@
 Units: metres, radians, seconds; "frames" are counts of processed frames. The association thresholds of the
 paper (gamma_depth = 0.05, gamma_theta = 0.5) are given explicit units here: ``gamma_depth`` is a RELATIVE depth
 difference |z_model - z_new| / z_new along the pixel's ray, ``gamma_theta`` is the angle between normals in radians.
+Each field is declared once with its default, unit and documentation (lapnav.params.param); params/fusion.yaml is
+generated from it (``python -m lapnav_ros.params_doc``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..params import param
+
 
 @dataclass
 class FusionConfig:
-    device: str = "cpu"                  # torch device of all per-pixel work ("cpu", "cuda", "cuda:0")
-    cpu_threads: int = 1                 # torch intra-op threads while fusing on CPU (0 = leave torch's setting;
-                                         # 1 is fastest on a shared/busy CPU, restored after each frame)
-    compiled: bool = True                # on CPU: model rendering, association/fusion and the odometry's normal
-                                         # equations as compiled (numba) loops; false = the torch ops (the path
-                                         # other devices use), ~2.5x slower on CPU, same results to float rounding
-    min_depth: float = 0.01              # m: depths below are treated as invalid
-    max_depth: float = 0.30              # m: depths above are treated as invalid
-    # --- new surfels (paper Eqs. 10-12) ---
-    confidence_sigma: float = 0.6        # sigma of the Gaussian of the normalised distance from the image centre
-    max_depth_jump: float = 0.05         # relative depth step |dz|/z between neighbours above which no normal
-    normal_radius: int = 2               # px: normals from central differences over +-this at full resolution
-    normal_smoothing: int = 5            # px: ... of the depth box-smoothed over +-this (0 = raw depth)
-    min_normal_z: float = 0.2            # |n_z| floor in r = D*sqrt(2)/(f*|n_z|) (grazing surfels get bounded radius)
-    # --- odometry (paper Eqs. 12-14): frame-to-model ICP + photometric Gauss-Newton, coarse to fine ---
-    w_photo: float = 1.0                 # weight of E_photo against E_geo (both whitened by robust scale), 0..10
-    pyramid_levels: int = 3              # number of pyramid levels (level 0 = full resolution)
-    iterations: tuple = (2, 3, 5)        # Gauss-Newton iterations per level (at most), finest first
-    stop_translation: float = 1e-6       # m: a level stops when an update moves less than this ...
-    stop_rotation: float = 1e-5          # rad: ... and rotates less than this
-    strides: tuple = (4, 2, 1)           # px: pixel stride of the points used per level, finest first (1 = all);
-    #   full resolution: every 4th row/column (was 2: ~14% more time per frame; same ATE on the 150-frame sims,
-    #   recon RMSE equal on 4 motions, 0.34 vs 0.29 mm on zoom_in with stereo depth)
-    icp_max_distance: float = 0.005      # m: projective correspondence rejected beyond this point distance
-    icp_max_angle: float = 0.6           # rad: correspondence rejected beyond this normal angle
-    huber_k: float = 1.345               # Huber threshold on whitened residuals
-    constant_velocity: bool = True       # start Gauss-Newton from the last relative motion (else identity)
-    # --- tracking failure detection ---
-    min_valid_fraction: float = 0.05     # fraction of pixels with valid depth needed to process a frame
-    min_inlier_fraction: float = 0.25    # lost if fewer of the valid pixels have geometric correspondences
-    max_residual: float = 0.003          # m: lost if the robust std (1.4826 MAD) of the inliers' point-to-plane
-                                         # residuals exceeds this
-    max_translation: float = 0.02        # m: lost if one frame moves further than this (pose jump), whatever the
-                                         # stamp gap ...
-    max_rotation: float = 0.35           # rad: ... or rotates more than this
-    max_speed: float = 0.3               # m/s: ... and, per stamp gap dt since the last tracked frame, lost beyond
-                                         # max_speed * dt (0.3 m/s x 1/15 s = max_translation at 15 fps)
-    max_angular_speed: float = 5.25      # rad/s: ... or beyond max_angular_speed * dt
-    max_gap: float = 0.5                 # s: a stamp gap since the last tracked frame longer than this and than
-                                         # gap_factor x the median gap of the last 10 tracked frames (or any lost /
-                                         # depth-less frame in between) is a "gap": the motion prior is not
-                                         # extrapolated beyond it and the pose after it is checked by relocalization
-    gap_factor: float = 4.0              # ... (a slow stream, e.g. 1 frame/s, is not one gap after another)
-    # --- consistency with the model (wrong convergence, not only divergence): the model rendered at the estimate ---
-    check_stride: int = 4                # px: every this-th row/column of the frame is compared with the model
-    min_model_overlap: float = 0.3       # lost if fewer of the frame's valid pixels see a model surfel
-    check_depth_tolerance: float = 0.03  # relative depth difference |z_model - z|/z of a pixel agreeing with the model
-    min_model_agreement: float = 0.5     # lost if fewer of the overlapping pixels agree in depth
-    min_photo_ncc: float = 0.2           # lost if the normalised cross-correlation of the frame's high-passed
-                                         # intensity with the model's (colour) over the agreeing pixels is lower (a
-                                         # wrong alignment or a foreign scene decorrelates the texture; gain-invariant;
-                                         # sim 320x256: 0.87 at the true pose, 0.25 at 0.5 mm or 1 deg off, ~0 foreign)
-    photo_ncc_ratio: float = 0.5         # ... or lower than this times the median of the last 10 tracked frames' (the
-                                         # level at the true pose depends on texture, resolution and noise)
-    min_sharpness_ratio: float = 0.5     # lost ("image blurred") if the frame's high-passed contrast relative to the
-                                         # model's (same pixels) is below this times its median over the last 10
-                                         # tracked frames (sim: 0.64-0.70 sharp, 0.17 under a sigma-4 px blur): a blur
-                                         # burst's depth and texture are not fused
-    check_highpass: float = 0.008        # sigma of the Gaussian local mean removed before that correlation, as a
-                                         # fraction of the image width (2.6 px at 320, 5.1 px at 640)
-    min_condition: float = 1e-6          # lost if the odometry's 6x6 system (rotations scaled by the median depth)
-                                         # has a smallest/largest eigenvalue ratio below this (a degenerate fit)
-    # --- relocalization (lapnav.fusion.relocalization) against the keyframes of the map built so far ---
-    relocalize: bool = True              # relocalize while lost and check the first pose after a gap; false = a
-                                         # lost tracker only resumes by odometry against the last good frame
-    gap_requires_relocalization: bool = True  # after a gap, odometry is accepted only when relocalization confirms
-                                         # it (false: accepted when it passes the checks above)
-    reloc_keyframe_translation: float = 0.003  # m: a fused frame this far from the last relocalization keyframe ...
-    reloc_keyframe_rotation: float = 0.09      # rad: ... or turned this much (~5 deg) joins the database
-    reloc_max_keyframes: int = 0         # keep at most this many relocalization keyframes (0 = unlimited)
-    reloc_period: int = 1                # while lost, relocalize every this-many frames
-    reloc_agree_translation: float = 0.002  # m: after a gap, odometry and relocalization agree within this ...
-    reloc_agree_rotation: float = 0.035  # rad: ... and this (2 deg); otherwise the relocalized pose is verified
-    reloc_max_correction: float = 0.003  # m: the ICP refinement of a relocalized pose may move it at most this far
-    # --- association and fusion (paper Algorithm 1, Eqs. 15-19) ---
-    gamma_depth: float = 0.05            # relative depth difference |dz|/z below which a model surfel may match
-    gamma_theta: float = 0.5             # rad: normal angle below which a model surfel may match
-    confidence_stable: float = 5.0       # surfels with confidence >= this are "stable" (exported, kept); was 2.0:
-                                         # real-texture follow flight, map points > 2 mm off 1.04 % -> 0.38 %,
-                                         # RMSE 0.54 -> 0.33 mm, ATE equal (README "Figures")
-    unstable_window: int = 20            # frames: unstable surfels older than this (since creation) are removed
-    free_space: bool = True              # a model surfel seen in front of the measured surface (farther than the
-                                         # depth gate, the ray passed through it) loses the measurement's confidence;
-                                         # with none left, or unstable and older than unstable_window, it is removed
-    prune_period: int = 5                # frames between removals of unstable surfels (compaction costs O(N))
-    # --- keyframes for localization ---
-    keyframe_translation: float = 0.001  # m: a tracked frame that moved this far from the last keyframe is kept
-    keyframe_rotation: float = 0.0175    # rad (1 deg): ... or rotated this much
-    max_keyframes: int = 0               # keep at most this many keyframes (0 = unlimited; the oldest go first)
-    # --- working resolution (lapnav.working_resolution) ---
-    working_width: int = 640             # px: frames >= 2x this wide are fused decimated by k = width // this
-                                         # (1280 -> 640; 0 = never); poses and map stay metric, same frame
+    device: str = param("cpu", "torch device of the per-pixel work: cpu, cuda, cuda:0")
+    cpu_threads: int = param(1, "torch intra-op threads while fusing on CPU, restored after each frame; 0 = leave "
+                             "torch's setting (1 is fastest on a shared/busy CPU)")
+    compiled: bool = param(True, "CPU only: rendering, association/fusion and odometry sums as compiled numba "
+                           "loops; false = torch ops as on a GPU (~2.5x slower on CPU, same results to float rounding)")
+    min_depth: float = param(0.01, "depths below are invalid", unit="m", live=True)
+    max_depth: float = param(0.30, "depths above are invalid", unit="m", live=True)
+    confidence_sigma: float = param(0.6, "sigma of the Gaussian of the pixel's normalised distance from the "
+                                    "principal point", section="new surfels (paper Eqs. 10-12)")
+    max_depth_jump: float = param(0.05, "relative depth step |dz|/z between neighbours above which a pixel gets no "
+                                  "normal")
+    normal_radius: int = param(2, "normals from central differences over +-this", unit="px")
+    normal_smoothing: int = param(5, "normals from the depth box-smoothed over +-this; 0 = raw depth", unit="px")
+    min_normal_z: float = param(0.2, "floor of |n_z| in the radius r = D*sqrt(2)/(f*|n_z|)")
+    w_photo: float = param(1.0, "weight of the photometric term against the geometric one, both whitened by their "
+                           "robust scale", range=(0.0, 10.0), section="odometry (paper Eqs. 12-14)")
+    pyramid_levels: int = param(3, "coarse-to-fine levels, level 0 = full resolution")
+    iterations: tuple = param((2, 3, 5), "Gauss-Newton iterations (at most) per level, finest first")
+    stop_translation: float = param(1e-6, "a level stops when an update moves less than this ...", unit="m")
+    stop_rotation: float = param(1e-5, "... and rotates less than this", unit="rad")
+    strides: tuple = param((4, 2, 1), "pixel stride of the points used per level, finest first; 1 = all", unit="px")
+    icp_max_distance: float = param(0.005, "projective ICP pairs farther apart are rejected", unit="m")
+    icp_max_angle: float = param(0.6, "ICP pairs whose normals differ more are rejected", unit="rad")
+    huber_k: float = param(1.345, "Huber threshold on whitened residuals")
+    constant_velocity: bool = param(True, "start Gauss-Newton from the last relative motion, else identity")
+    min_valid_fraction: float = param(0.05, "fraction of pixels with valid depth needed to process a frame, else "
+                                      '"skipped"', live=True, section="tracking failure detection")
+    min_inlier_fraction: float = param(0.25, '"lost" when fewer valid pixels than this fraction have ICP '
+                                       "correspondences", live=True)
+    max_residual: float = param(0.003, '"lost" when the robust std (1.4826 MAD) of the inliers\' point-to-plane '
+                                "residuals exceeds this", unit="m", live=True)
+    max_translation: float = param(0.02, '"lost" when one frame moves further (pose jump), whatever the stamp gap',
+                                   unit="m", live=True)
+    max_rotation: float = param(0.35, '"lost" when one frame rotates more (pose jump)', unit="rad", live=True)
+    max_speed: float = param(0.3, '... and "lost" beyond max_speed x the stamp gap since the last tracked frame '
+                             "(0.3 m/s x 1/15 s = max_translation at 15 fps)", unit="m/s")
+    max_angular_speed: float = param(5.25, "... or beyond max_angular_speed x the stamp gap", unit="rad/s")
+    max_gap: float = param(0.5, "a stamp gap longer than this and than gap_factor x the recent median gap, or any "
+                           'lost/depth-less frame, is a "gap": the motion prior is not extrapolated further and the '
+                           "pose after it must be confirmed by relocalization", unit="s")
+    gap_factor: float = param(4.0, "... times the median stamp gap of the last 10 tracked frames (a slow stream, "
+                              "e.g. 1 frame/s, is not one gap after another)")
+    check_stride: int = param(4, "every this-th row/column is compared with the model", unit="px",
+                              section="consistency with the model rendered at the estimate (wrong convergence, "
+                              "not only divergence)")
+    min_model_overlap: float = param(0.3, '"lost" when fewer of the frame\'s valid pixels see a model surfel')
+    check_depth_tolerance: float = param(0.03, "relative depth difference |z_model - z|/z of a pixel that agrees "
+                                         "with the model")
+    min_model_agreement: float = param(0.5, '"lost" when fewer of the overlapping pixels agree in depth')
+    min_photo_ncc: float = param(0.2, '"lost" when the normalised cross-correlation of the frame\'s high-passed '
+                                 "intensity with the model's (colour) over the agreeing pixels is lower (a wrong "
+                                 "alignment or a foreign scene decorrelates the texture; gain-invariant) ...")
+    photo_ncc_ratio: float = param(0.5, "... or lower than this x its median over the last 10 tracked frames (the "
+                                   "level at the true pose depends on texture, resolution and noise)")
+    min_sharpness_ratio: float = param(0.5, '"lost" (image blurred) when the frame\'s high-passed contrast '
+                                       "relative to the model's (same pixels) is below this x its median over the "
+                                       "last 10 tracked frames: a blur burst's depth and texture are not fused")
+    check_highpass: float = param(0.008, "sigma of the Gaussian local mean removed before that correlation, "
+                                  "fraction of the image width (2.6 px at 320, 5.1 px at 640)")
+    min_condition: float = param(1e-6, '"lost" when the odometry system\'s smallest/largest eigenvalue ratio '
+                                 "(rotations scaled by the median depth) is lower (a degenerate fit)")
+    relocalize: bool = param(True, "relocalize while lost and confirm the first pose after a gap; false = resume "
+                             "only by odometry against the last good frame",
+                             section="relocalization against the keyframes of the map built so far")
+    gap_requires_relocalization: bool = param(True, "after a gap accept odometry only when relocalization "
+                                              "confirms it; false = when it passes the checks")
+    reloc_keyframe_translation: float = param(0.003, "a fused frame this far from the last relocalization "
+                                              "keyframe joins the database", unit="m")
+    reloc_keyframe_rotation: float = param(0.09, "... or turned this much (~5 deg)", unit="rad")
+    reloc_max_keyframes: int = param(0, "at most this many relocalization keyframes, oldest dropped first; "
+                                     "0 = unlimited")
+    reloc_period: int = param(1, "while lost, relocalize every this-many frames")
+    reloc_agree_translation: float = param(0.002, "after a gap odometry must agree with relocalization within "
+                                           "this ...", unit="m")
+    reloc_agree_rotation: float = param(0.035, "... and this (2 deg); otherwise the relocalized pose is verified",
+                                        unit="rad")
+    reloc_max_correction: float = param(0.003, "ICP may move a relocalized pose at most this far while verifying "
+                                        "it", unit="m")
+    gamma_depth: float = param(0.05, "RELATIVE depth difference |z_model - z|/z below which a model surfel may "
+                               "match (paper 0.05)", section="association and fusion (paper Algorithm 1, Eqs. 15-19)")
+    gamma_theta: float = param(0.5, "normal angle below which a model surfel may match (paper 0.5)", unit="rad")
+    confidence_stable: float = param(5.0, "confidence from which a surfel is stable: exported, preferred in "
+                                     "rendering; a new surfel starts at radial weight x depth confidence (<= 1)")
+    unstable_window: int = param(20, "surfels still unstable this long after creation are removed", unit="frames")
+    free_space: bool = param(True, "a surfel seen in front of the measured surface (beyond the depth gate, the ray "
+                             "passed through it) loses the measurement's confidence; with none left, or unstable "
+                             "and older than unstable_window, it is removed")
+    prune_period: int = param(5, "frames between removals of unstable surfels (compaction costs O(N))")
+    keyframe_translation: float = param(0.001, "a tracked frame this far from the last keyframe becomes a keyframe",
+                                        unit="m", section="keyframes kept for localization")
+    keyframe_rotation: float = param(0.0175, "... or rotated this much (1 deg)", unit="rad")
+    max_keyframes: int = param(0, "keep at most this many keyframes, oldest dropped first; 0 = unlimited")
+    working_width: int = param(640, "frames >= 2x this wide are fused decimated by k = width // this (1280 -> "
+                               "640), 0 = never; poses and map stay metric in the input camera's frame", unit="px",
+                               section="working resolution (lapnav.working_resolution)")
 
     def __post_init__(self):
         if self.working_width < 0:

@@ -1,56 +1,75 @@
-"""Depth stage configuration (params/depth.yaml, node ``depth_node``)."""
+"""Depth stage configuration (params/depth.yaml, node ``depth_node``).
+
+Each field is declared once with its default, unit and documentation (lapnav.params.param); params/depth.yaml
+is generated from it (``python -m lapnav_ros.params_doc``).
+"""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..params import param
+
+# OpenCV StereoSGBM modes accepted by sgbm_mode (lapnav.stereo.sgbm maps them to cv2.STEREO_SGBM_MODE_*)
+SGBM_MODES = {
+    "sgbm": "5 paths, one pass",
+    "3way": "fast, 8 directions",
+    "hh": "full two-pass, 8 paths, slow",
+    "hh4": "full two-pass, 4 paths",
+}
+
 
 @dataclass
 class DepthConfig:
-    backend: str = "sgbm"            # "sgbm" | "hsm"
-    device: str = "cpu"              # torch device for learned backends ("cpu", "cuda", "cuda:0")
-    min_depth: float = 0.02          # m: nearest depth searched (sets the largest disparity, f*B/min_depth)
-    max_depth: float = 0.20          # m: farthest depth searched (sets the smallest disparity)
-    working_width: int = 640         # px: pairs >= 2x this wide are matched decimated by k = width // this
-                                     # (1280 -> 640), the result upsampled back (nearest); 0 = never
-    # --- published confidence and depth (lapnav.stereo.confidence) ---
-    min_confidence: float = 0.6      # depth (and disparity) is left out (NaN) where the confidence is below this
-                                     # (0 = publish every answer); 0.6 leaves out every filled pixel, the inner
-                                     # depth-edge band and most of the left band (measured: bench_depth --flights, README)
-    edge_jump: float = 2.0           # px: neighbouring disparities differing by more than this mark a depth edge
-    edge_band: float = 8.0           # px: confidence scaled by min(1, distance to a depth edge / this) (0 = off)
-    # --- sgbm ---
-    sgbm_block_size: int = 5
-    sgbm_p1: int = 600               # per-channel-independent smoothness penalties (OpenCV P1, P2)
-    sgbm_p2: int = 2400
-    sgbm_uniqueness: int = 5
-    sgbm_speckle_window: int = 100
-    sgbm_speckle_range: int = 2
-    sgbm_lr_max_diff: int = 1        # left-right consistency check, px (-1 disables)
-    sgbm_fill_holes: bool = True     # edge-aware hole filling after the checks
-    sgbm_mode: str = "3way"          # OpenCV SGBM mode: "sgbm" (5 paths), "3way" (fast 8-direction), "hh" (8 paths, slow)
-    sgbm_color: bool = True          # match on the three colour channels (False: on grey)
-    sgbm_pad_left: bool = True       # pad the images on the left by the largest disparity so the left band of
-                                     # width d_max (which OpenCV leaves empty) is matched too
-    sgbm_max_width: int = 0          # px: wider images are matched at this width and the disparity upsampled (0 = never)
-    sgbm_smooth_range: float = 2.0   # px: range sigma of an edge-preserving (bilateral, 5x5) smoothing of the final
-                                     # disparity, which evens out SGBM's sub-pixel staircase (0 = off)
-    sgbm_compiled: bool = True       # post-processing (answer checks, confidence, row fill) as compiled (numba)
-                                     # loops; False = the NumPy/OpenCV reference, same results to float rounding
-    sgbm_debias: bool = True         # remove SGBM's sub-pixel "pixel locking" bias, calibrated on each frame by a
-                                     # sampled Lucas-Kanade pass (lapnav.stereo.subpixel)
-    debias_step: int = 5             # px: the Lucas-Kanade samples lie on every this-th row and column
-    debias_window: int = 7           # px: odd side of their matching window
-    fill_max_jump: float = 1.0       # px: a hole between two sides that differ by more than this is a depth edge
-                                     # and takes the farther (smaller-disparity) side; otherwise it is interpolated
-    fill_max_hole: int = 0           # px: holes whose nearest answer is farther than this stay NaN (0 = fill all)
-    fill_confidence: float = 0.5     # confidence of a filled pixel next to an answered one (decays with distance)
-    fill_confidence_scale: float = 8.0   # px: distance over which a filled pixel's confidence falls by 1/e
-    # --- hsm ---
-    hsm_weights: str = ""            # checkpoint path; "" = the model shipped in lapnav/weights/
-    hsm_width: float = 0.5           # width of a network built without weights; a checkpoint carries its own
-                                     # architecture (shipped: 0.5; train --width 1.0 for the full HSM on a GPU)
-    hsm_max_disparity: int = 0       # 0 = derived from the camera and min_depth
-    hsm_input_scale: float = 1.0     # images resized by this before the network (disparity rescaled back)
+    backend: str = param("sgbm", "disparity backend: sgbm (OpenCV, CPU) | hsm (learned network)")
+    device: str = param("cpu", "torch device of learned backends: cpu, cuda, cuda:0")
+    min_depth: float = param(0.02, "nearest depth searched, sets the largest disparity f*B/min_depth", unit="m",
+                             live=True)
+    max_depth: float = param(0.20, "farthest depth searched, sets the smallest disparity f*B/max_depth", unit="m",
+                             live=True)
+    working_width: int = param(640, "pairs >= 2x this wide are matched decimated by k = width // this (1280 -> "
+                               "640), the result upsampled back (nearest), 0 = never", unit="px")
+    min_confidence: float = param(0.6, "depth and disparity are NaN where the published confidence "
+                                  "(lapnav.stereo.confidence) is below this; 0 = keep every answer; 0.6 drops every "
+                                  "filled pixel, the inner depth-edge band and most of the left band (measured: "
+                                  'README "Figures", bench_depth --flights)')
+    edge_jump: float = param(2.0, "neighbouring disparities differing by more than this mark a depth edge", unit="px")
+    edge_band: float = param(8.0, "confidence scaled by min(1, distance to a depth edge / this), 0 = off", unit="px")
+    sgbm_block_size: int = param(5, "odd matching block size", unit="px", section="sgbm backend")
+    sgbm_p1: int = param(600, "OpenCV P1, penalty of a 1 px disparity step; 8*channels*block^2")
+    sgbm_p2: int = param(2400, "OpenCV P2, penalty of larger steps; 32*channels*block^2")
+    sgbm_uniqueness: int = param(5, "margin by which the best cost must beat the second best", unit="%")
+    sgbm_speckle_window: int = param(100, "connected blobs smaller than this are removed as speckles", unit="px")
+    sgbm_speckle_range: int = param(2, "disparity variation allowed inside one blob", unit="px")
+    sgbm_lr_max_diff: int = param(1, "left-right consistency tolerance, -1 disables the check", unit="px")
+    sgbm_fill_holes: bool = param(True, "fill holes edge-aware after the checks")
+    sgbm_mode: str = param("3way", "OpenCV SGBM mode: " + " | ".join(f"{k} ({v})" for k, v in SGBM_MODES.items()))
+    sgbm_color: bool = param(True, "match on the three colour channels; false = on grey")
+    sgbm_pad_left: bool = param(True, "pad left by the largest disparity so the left band of width d_max (which "
+                                "OpenCV leaves empty) gets matched")
+    sgbm_max_width: int = param(0, "wider images are matched downscaled to this width and the disparity upsampled "
+                                "(0 = never)", unit="px")
+    sgbm_smooth_range: float = param(2.0, "range sigma of the edge-preserving (bilateral, 5x5) smoothing of the "
+                                     "final disparity, which evens out SGBM's sub-pixel staircase, 0 = off", unit="px")
+    sgbm_compiled: bool = param(True, "answer checks, confidence and row fill as compiled (numba) loops; false = "
+                                "the NumPy/OpenCV reference, same results to float rounding")
+    sgbm_debias: bool = param(True, "remove SGBM's sub-pixel \"pixel locking\" bias, calibrated per frame by a "
+                              "sampled Lucas-Kanade pass (lapnav.stereo.subpixel)")
+    debias_step: int = param(5, "Lucas-Kanade samples on every this-th row and column", unit="px")
+    debias_window: int = param(7, "odd side of their matching window", unit="px")
+    fill_max_jump: float = param(1.0, "a hole between two sides that differ by more than this is a depth edge and "
+                                 "takes the farther (smaller-disparity) side; otherwise it is interpolated", unit="px")
+    fill_max_hole: int = param(0, "pixels farther than this from an answer stay NaN, 0 = fill all", unit="px")
+    fill_confidence: float = param(0.5, "confidence of a filled pixel next to an answered one, in [0, 1] (decays "
+                                   "with distance)")
+    fill_confidence_scale: float = param(8.0, "distance over which a filled pixel's confidence falls by 1/e",
+                                         unit="px")
+    hsm_weights: str = param("", 'checkpoint path; "" = the model shipped in lapnav/weights/', section="hsm backend")
+    hsm_width: float = param(0.5, "width multiplier of a network built without weights; a loaded checkpoint keeps "
+                             "its own architecture (shipped model: 0.5; full HSM = 1.0, GPU)")
+    hsm_max_disparity: int = param(0, "largest disparity of the cost volume, 0 = from camera and min_depth",
+                                   unit="px")
+    hsm_input_scale: float = param(1.0, "images resized by this before the network, disparity rescaled back")
 
     def __post_init__(self):
         if self.debias_step < 1 or self.debias_window < 3 or self.debias_window % 2 == 0:
@@ -69,6 +88,3 @@ class DepthConfig:
             raise ValueError(f"sgbm_block_size must be odd and >= 1, got {self.sgbm_block_size}")
         if not 0 <= self.sgbm_p1 < self.sgbm_p2:
             raise ValueError(f"need 0 <= sgbm_p1 < sgbm_p2, got {self.sgbm_p1}, {self.sgbm_p2}")
-
-
-SGBM_MODES = ("sgbm", "3way", "hh", "hh4")

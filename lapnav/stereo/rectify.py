@@ -15,6 +15,7 @@ import numpy as np
 
 from ..camera import StereoCamera
 from ..errors import InputError
+from ..params import param
 
 
 INTERPOLATIONS = {"nearest": cv2.INTER_NEAREST, "linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}
@@ -23,8 +24,8 @@ INTERPOLATIONS = {"nearest": cv2.INTER_NEAREST, "linear": cv2.INTER_LINEAR, "cub
 @dataclass
 class RectifyConfig:
     """params/rectify.yaml, node ``rectify_node``."""
-    interpolation: str = "linear"   # remap interpolation: "nearest" | "linear" | "cubic"
-    cache_size: int = 4             # calibrations whose remap tables are kept
+    interpolation: str = param("linear", "remap interpolation: " + " | ".join(INTERPOLATIONS))
+    cache_size: int = param(4, "number of calibrations whose remap tables are kept in memory")
 
     def __post_init__(self):
         if self.interpolation not in INTERPOLATIONS:

@@ -37,9 +37,8 @@ def add_arguments(p) -> None:
 def _config(args):
     import dataclasses
 
-    from lapnav.config import load_config
-    from lapnav.stereo.config import DepthConfig
-    cfg = load_config(DepthConfig, "depth.yaml", "depth_node", args.params)
+    from lapnav_ros.node_params import load_stage_config
+    cfg = load_stage_config("depth_node", args.params)
     if args.backend:
         cfg = dataclasses.replace(cfg, backend=args.backend)
     return cfg

@@ -27,11 +27,11 @@ def add_arguments(p):
 
 
 def load_localizer(map_dir, params_dir=None):
-    from lapnav.config import load_config
-    from lapnav.localization import LocalizationConfig, Localizer
+    from lapnav_ros.node_params import load_stage_config
+    from lapnav.localization import Localizer
     if not Path(map_dir).is_dir():
         raise InputError(f"{map_dir}: no such map directory")
-    cfg = load_config(LocalizationConfig, "localization.yaml", "localization_node", params_dir)
+    cfg = load_stage_config("localization_node", params_dir)
     print(f"loading map {map_dir}", file=sys.stderr, flush=True)
     return Localizer.load(map_dir, cfg, log=lambda s: print(s, file=sys.stderr, flush=True)), cfg
 

@@ -15,7 +15,7 @@ from stereo_msgs.msg import DisparityImage
 
 import msg_adapters as ma
 from lapnav.geometry import backproject
-from lapnav.node_params import StereoNodeConfig
+from lapnav_ros.node_params import StereoNodeConfig
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
 from lapnav.warmup import warm_depth

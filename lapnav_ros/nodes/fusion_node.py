@@ -26,7 +26,7 @@ import msg_adapters as ma
 from lapnav.errors import LapnavError
 from lapnav.fusion import Fusion, FusionConfig
 from lapnav.localization.database import publish_map
-from lapnav.node_params import FusionNodeConfig
+from lapnav_ros.node_params import FusionNodeConfig, load_stage_config
 from lapnav.warmup import warm_fusion
 from lapnav_ros.diagnostics import ERROR, OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
@@ -190,7 +190,8 @@ class FusionNode(LapnavNode):
                 raise RuntimeError("nothing to save: no frame fused yet")
             data = self.fusion.to_map_data()
             n = self.fusion.num_surfels
-        dest = publish_map(path or self.node_cfg.map_dir, data, with_database=self.node_cfg.save_database)
+        loc_cfg = load_stage_config("localization_node") if self.node_cfg.save_database else None
+        dest = publish_map(path or self.node_cfg.map_dir, data, loc_cfg, with_database=self.node_cfg.save_database)
         return dest, n
 
     def keep_previous_map(self) -> None:

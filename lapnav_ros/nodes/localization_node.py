@@ -19,7 +19,7 @@ from lapnav.localization import LocalizationConfig, Localizer
 from lapnav_ros.diagnostics import OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
 
-from lapnav.node_params import LocalizationNodeConfig
+from lapnav_ros.node_params import LocalizationNodeConfig
 
 
 class LocalizationNode(LapnavNode):

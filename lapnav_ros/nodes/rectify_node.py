@@ -12,7 +12,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image
 
 import msg_adapters as ma
-from lapnav.node_params import StereoNodeConfig
+from lapnav_ros.node_params import StereoNodeConfig
 from lapnav.stereo.rectify import Rectifier, RectifyConfig
 from lapnav_ros.diagnostics import OK
 from lapnav_ros.node_base import LapnavNode, run_node

@@ -1,0 +1,127 @@
+"""The ROS-facing parameters: each node's own parameters (beside its stage config) and the one table of which
+node reads which params file.
+
+A node's params file ``params/<node without _node>.yaml`` holds its stage config (lapnav.*Config) and its node
+config (below) in one ``ros__parameters`` section; both are generated from the dataclass fields
+(``python -m lapnav_ros.params_doc``). The offline tools load the stage config from the same file with
+:func:`load_stage_config`, which knows the node's own keys and skips them.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+from lapnav.config import load_config
+from lapnav.params import param
+from lapnav.pipeline import PipelineConfig
+from lapnav.stereo.config import DepthConfig
+from lapnav.stereo.rectify import RectifyConfig
+
+_DIAG = "between /diagnostics messages, 0 = off"
+
+
+@dataclass
+class StereoNodeConfig:
+    """rectify_node and depth_node: pairing of the left and right messages."""
+
+    sync_slop: float = param(0.0, "max stamp difference of a left/right pair, 0 = equal stamps", unit="s")
+    sync_window: float = param(1.0, "a left (right) image waits this long (stamp time) for its partner", unit="s")
+    diagnostics_period: float = param(1.0, _DIAG, unit="s")
+    opencv_threads: int = param(1, "OpenCV worker threads of this process, 0 = OpenCV's default (one per core)")
+
+
+@dataclass
+class FusionNodeConfig:
+    map_dir: str = param("map", "directory /lapnav/save_map and autosave write (atomically)")
+    autosave_period: float = param(30.0, "between autosaves of a changed map, 0 = off", unit="s")
+    surfels_period: float = param(2.0, "between /lapnav/surfels clouds (only while subscribed), 0 = off", unit="s")
+    surfels_min_confidence: float = param(0.0, "publish only surfels at least this confident, 0 = all", live=True)
+    sync_slop: float = param(0.0, "max stamp difference between depth and image, 0 = equal", unit="s")
+    sync_window: float = param(2.0, "an image waits this long (stamp time) for its depth, however late", unit="s")
+    use_confidence: bool = param(True, "fuse each depth with its stereo/confidence (32FC1 [0, 1], same stamp) when a "
+                                 "confidence publisher exists (depth_node); a depth source without one is fused on "
+                                 "its own")
+    path_period: float = param(0.5, "/lapnav/path (the whole trajectory) is published at most this often", unit="s",
+                               live=True)
+    diagnostics_period: float = param(1.0, _DIAG, unit="s")
+    publish_tf: bool = param(True, "/tf map_frame -> camera_frame per pose (its stamp); /tf_static camera_frame -> "
+                             "right_camera_frame and world_frame -> map_frame",
+                             section="TF (REP 105; frames of the rectified pair)")
+    map_frame: str = param("map", "frame of the map, poses, path and surfels")
+    camera_frame: str = param("left_camera_optical_frame", "left rectified optical frame, child of map_frame")
+    right_camera_frame: str = param("right_camera_optical_frame", "right rectified optical frame: camera_frame + "
+                                    "baseline along x")
+    world_frame: str = param("world", "parent frame of world_to_map")
+    world_to_map: str = param("", 'pose of map_frame in world_frame, "x y z qx qy qz qw" (m); "" = unknown: not sent')
+    camera_change_messages: int = param(5, "a changed left camera_info is used (and a new map started, the previous "
+                                        "one saved under its own name) only after this many consecutive identical "
+                                        "messages; malformed ones are dropped")
+    save_database: bool = param(True, "build the localization database (params/localization.yaml) into every saved "
+                                "map, so loading never writes")
+
+
+@dataclass
+class LocalizationNodeConfig:
+    map_dir: str = param("map", "map directory to serve (fusion_node / lapnav run-bag output)")
+    diagnostics_period: float = param(1.0, _DIAG, unit="s")
+
+
+@dataclass(frozen=True)
+class ParamsFile:
+    """One params file: the section it holds and the configs of that section (stage, then node)."""
+
+    file: str
+    section: str  # the node name (the file's key is /**/<node>), or lapnav_pipeline
+    stage: type
+    node: type | None
+    title: str  # the comment at the top of the file
+
+    @property
+    def key(self) -> str:
+        return f"/**/{self.section}" if self.node is not None else self.section
+
+
+def _fusion_config():
+    from lapnav.fusion.config import FusionConfig
+
+    return FusionConfig
+
+
+def _localization_config():
+    from lapnav.localization.config import LocalizationConfig
+
+    return LocalizationConfig
+
+
+def params_files() -> dict[str, ParamsFile]:
+    """Section name -> ParamsFile, for every file in params/ (the nodes, then lapnav run-bag's own)."""
+    return {
+        "rectify_node": ParamsFile("rectify.yaml", "rectify_node", RectifyConfig, StereoNodeConfig,
+                                   "rectify_node: raw stereo pair -> rectified pair"),
+        "depth_node": ParamsFile("depth.yaml", "depth_node", DepthConfig, StereoNodeConfig,
+                                 "depth_node: rectified pair -> disparity, depth (32FC1 m), confidence, points"),
+        "fusion_node": ParamsFile("fusion.yaml", "fusion_node", _fusion_config(), FusionNodeConfig,
+                                  "fusion_node: surfel fusion with ICP + photometric odometry (paper Sec. II-C).\n"
+                                  "Units: metres, radians, frames (= processed frames)."),
+        "localization_node": ParamsFile("localization.yaml", "localization_node", _localization_config(),
+                                        LocalizationNodeConfig,
+                                        "localization_node (paper Section II-D): map database, learned global "
+                                        "retrieval, co-visibility clusters,\nlocal features + PnP. Read by "
+                                        "localization_node, `lapnav localize-bag` and `lapnav run-bag`."),
+        "lapnav_pipeline": ParamsFile("pipeline.yaml", "lapnav_pipeline", PipelineConfig, None,
+                                      "lapnav run-bag: how a bag is split and fed. Stage parameters are in "
+                                      "rectify.yaml, depth.yaml,\nfusion.yaml and localization.yaml, the same files "
+                                      "the nodes read."),
+    }
+
+
+NODE_PARAMS = {"rectify_node": StereoNodeConfig, "depth_node": StereoNodeConfig, "fusion_node": FusionNodeConfig,
+               "localization_node": LocalizationNodeConfig}
+
+
+def load_stage_config(section: str, params_dir: str | os.PathLike | None = None):
+    """The stage config of ``section`` (a node name or lapnav_pipeline) from its file in ``params_dir`` (default
+    params/), the node's own keys skipped; defaults where the file is silent or absent."""
+    pf = params_files()[section]
+    return load_config(pf.stage, pf.file, pf.section, params_dir, shared=(pf.node,) if pf.node else ())
