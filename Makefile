@@ -4,7 +4,7 @@ ENV := . .venv/lapnav-env.sh
 OUT ?= out/demo
 BAG ?= bags/sample_sim
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test lint bench clean
 setup:
 	@bash scripts/setup.sh
 
@@ -13,6 +13,10 @@ demo: setup
 
 test: setup
 	@$(ENV) && python -m pytest -q
+
+# ruff (config: ruff.toml): lint and formatting check of the whole repository
+lint: setup
+	@$(ENV) && ruff check . && ruff format --check .
 
 # Open3D (the fusion baseline) needs libusb at import time
 bench: setup

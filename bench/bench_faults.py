@@ -41,7 +41,7 @@ sys.path.insert(0, str(ROOT / "test"))
 
 # ---------------------------------------------------------------- inputs
 def make_map(n_kf: int = 8, seed: int = 3):
-    import test_localization_scene as S
+    from helpers import tissue as S
     from lapnav.localization.reference_map import map_from_ground_truth
     cam, frames = S.sequence("loop", n_kf, seed, scene=S.Scene(seed))
     return map_from_ground_truth(cam, frames), frames

@@ -1,8 +1,8 @@
 """Typed stage configs read from ROS 2 params files (params/*.yaml), shared by nodes and the offline pipeline.
 
 A params file is ``{node_name: {ros__parameters: {...}}}``; each stage has a dataclass whose fields (declared with
-lapnav.params.param) are the documented defaults, and ``load_config`` fills it from the file (unknown keys are an error, so a typo in a
-params file is reported instead of silently ignored).
+lapnav.params.param) are the documented defaults, and ``load_config`` fills it from the file (unknown keys are an
+error, so a typo in a params file is reported instead of silently ignored).
 """
 from __future__ import annotations
 

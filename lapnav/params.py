@@ -15,8 +15,15 @@ import json
 from typing import Any
 
 
-def param(default, doc: str, *, unit: str = "", range: tuple | None = None, live: bool = False,  # noqa: A002
-          section: str = ""):
+def param(
+    default,
+    doc: str,
+    *,
+    unit: str = "",
+    range: tuple | None = None,
+    live: bool = False,
+    section: str = "",
+):
     """A dataclass field with its documentation.
 
     ``unit``: printed before the doc ("m: nearest depth ..."); ``range``: closed (lo, hi) the config validates,
@@ -70,7 +77,7 @@ def yaml_value(v) -> str:
         if "e" in r:
             m, e = r.split("e")
             m = m if "." in m else m + ".0"
-            return f"{m}e{int(e):+d}"   # PyYAML (YAML 1.1) needs the dot and the sign
+            return f"{m}e{int(e):+d}"  # PyYAML (YAML 1.1) needs the dot and the sign
         return r
     if isinstance(v, str):
         return json.dumps(v)

@@ -170,7 +170,7 @@ class LapnavNode(Node):
                 cfg = self._configs[i][0]
                 for k, v in ch.items():
                     setattr(cfg, k, v)                                # the running stage reads it at next use
-        for i, ch in changes.items():
+        for ch in changes.values():
             self.get_logger().info("parameters applied live: " + ", ".join(f"{k}={v!r}" for k, v in ch.items()))
         return SetParametersResult(successful=True)
 

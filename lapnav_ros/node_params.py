@@ -39,26 +39,38 @@ class FusionNodeConfig:
     surfels_min_confidence: float = param(0.0, "publish only surfels at least this confident, 0 = all", live=True)
     sync_slop: float = param(0.0, "max stamp difference between depth and image, 0 = equal", unit="s")
     sync_window: float = param(2.0, "an image waits this long (stamp time) for its depth, however late", unit="s")
-    use_confidence: bool = param(True, "fuse each depth with its stereo/confidence (32FC1 [0, 1], same stamp) when a "
-                                 "confidence publisher exists (depth_node); a depth source without one is fused on "
-                                 "its own")
-    path_period: float = param(0.5, "/lapnav/path (the whole trajectory) is published at most this often", unit="s",
-                               live=True)
+    use_confidence: bool = param(
+        True,
+        "fuse each depth with its stereo/confidence (32FC1 [0, 1], same stamp) when a "
+        "confidence publisher exists (depth_node); a depth source without one is fused on "
+        "its own",
+    )
+    path_period: float = param(
+        0.5, "/lapnav/path (the whole trajectory) is published at most this often", unit="s", live=True
+    )
     diagnostics_period: float = param(1.0, _DIAG, unit="s")
-    publish_tf: bool = param(True, "/tf map_frame -> camera_frame per pose (its stamp); /tf_static camera_frame -> "
-                             "right_camera_frame and world_frame -> map_frame",
-                             section="TF (REP 105; frames of the rectified pair)")
+    publish_tf: bool = param(
+        True,
+        "/tf map_frame -> camera_frame per pose (its stamp); /tf_static camera_frame -> "
+        "right_camera_frame and world_frame -> map_frame",
+        section="TF (REP 105; frames of the rectified pair)",
+    )
     map_frame: str = param("map", "frame of the map, poses, path and surfels")
     camera_frame: str = param("left_camera_optical_frame", "left rectified optical frame, child of map_frame")
-    right_camera_frame: str = param("right_camera_optical_frame", "right rectified optical frame: camera_frame + "
-                                    "baseline along x")
+    right_camera_frame: str = param(
+        "right_camera_optical_frame", "right rectified optical frame: camera_frame + baseline along x"
+    )
     world_frame: str = param("world", "parent frame of world_to_map")
     world_to_map: str = param("", 'pose of map_frame in world_frame, "x y z qx qy qz qw" (m); "" = unknown: not sent')
-    camera_change_messages: int = param(5, "a changed left camera_info is used (and a new map started, the previous "
-                                        "one saved under its own name) only after this many consecutive identical "
-                                        "messages; malformed ones are dropped")
-    save_database: bool = param(True, "build the localization database (params/localization.yaml) into every saved "
-                                "map, so loading never writes")
+    camera_change_messages: int = param(
+        5,
+        "a changed left camera_info is used (and a new map started, the previous "
+        "one saved under its own name) only after this many consecutive identical "
+        "messages; malformed ones are dropped",
+    )
+    save_database: bool = param(
+        True, "build the localization database (params/localization.yaml) into every saved map, so loading never writes"
+    )
 
 
 @dataclass
@@ -97,27 +109,55 @@ def _localization_config():
 def params_files() -> dict[str, ParamsFile]:
     """Section name -> ParamsFile, for every file in params/ (the nodes, then lapnav run-bag's own)."""
     return {
-        "rectify_node": ParamsFile("rectify.yaml", "rectify_node", RectifyConfig, StereoNodeConfig,
-                                   "rectify_node: raw stereo pair -> rectified pair"),
-        "depth_node": ParamsFile("depth.yaml", "depth_node", DepthConfig, StereoNodeConfig,
-                                 "depth_node: rectified pair -> disparity, depth (32FC1 m), confidence, points"),
-        "fusion_node": ParamsFile("fusion.yaml", "fusion_node", _fusion_config(), FusionNodeConfig,
-                                  "fusion_node: surfel fusion with ICP + photometric odometry (paper Sec. II-C).\n"
-                                  "Units: metres, radians, frames (= processed frames)."),
-        "localization_node": ParamsFile("localization.yaml", "localization_node", _localization_config(),
-                                        LocalizationNodeConfig,
-                                        "localization_node (paper Section II-D): map database, learned global "
-                                        "retrieval, co-visibility clusters,\nlocal features + PnP. Read by "
-                                        "localization_node, `lapnav localize-bag` and `lapnav run-bag`."),
-        "lapnav_pipeline": ParamsFile("pipeline.yaml", "lapnav_pipeline", PipelineConfig, None,
-                                      "lapnav run-bag: how a bag is split and fed. Stage parameters are in "
-                                      "rectify.yaml, depth.yaml,\nfusion.yaml and localization.yaml, the same files "
-                                      "the nodes read."),
+        "rectify_node": ParamsFile(
+            "rectify.yaml",
+            "rectify_node",
+            RectifyConfig,
+            StereoNodeConfig,
+            "rectify_node: raw stereo pair -> rectified pair",
+        ),
+        "depth_node": ParamsFile(
+            "depth.yaml",
+            "depth_node",
+            DepthConfig,
+            StereoNodeConfig,
+            "depth_node: rectified pair -> disparity, depth (32FC1 m), confidence, points",
+        ),
+        "fusion_node": ParamsFile(
+            "fusion.yaml",
+            "fusion_node",
+            _fusion_config(),
+            FusionNodeConfig,
+            "fusion_node: surfel fusion with ICP + photometric odometry (paper Sec. II-C).\n"
+            "Units: metres, radians, frames (= processed frames).",
+        ),
+        "localization_node": ParamsFile(
+            "localization.yaml",
+            "localization_node",
+            _localization_config(),
+            LocalizationNodeConfig,
+            "localization_node (paper Section II-D): map database, learned global "
+            "retrieval, co-visibility clusters,\nlocal features + PnP. Read by "
+            "localization_node, `lapnav localize-bag` and `lapnav run-bag`.",
+        ),
+        "lapnav_pipeline": ParamsFile(
+            "pipeline.yaml",
+            "lapnav_pipeline",
+            PipelineConfig,
+            None,
+            "lapnav run-bag: how a bag is split and fed. Stage parameters are in "
+            "rectify.yaml, depth.yaml,\nfusion.yaml and localization.yaml, the same files "
+            "the nodes read.",
+        ),
     }
 
 
-NODE_PARAMS = {"rectify_node": StereoNodeConfig, "depth_node": StereoNodeConfig, "fusion_node": FusionNodeConfig,
-               "localization_node": LocalizationNodeConfig}
+NODE_PARAMS = {
+    "rectify_node": StereoNodeConfig,
+    "depth_node": StereoNodeConfig,
+    "fusion_node": FusionNodeConfig,
+    "localization_node": LocalizationNodeConfig,
+}
 
 
 def load_stage_config(section: str, params_dir: str | os.PathLike | None = None):

@@ -99,7 +99,7 @@ class StampSynchronizer:
 
     def _consume(self, match) -> None:
         """Remove the delivered messages and everything older from each queue."""
-        for q, (t_sel, m_sel) in zip(self._queues, match):
+        for q, (t_sel, _) in zip(self._queues, match):
             keep = [e for e in q if e[0] > t_sel]
             self.dropped += len(q) - len(keep) - 1   # the selected message is delivered, not dropped
             q.clear()

@@ -41,7 +41,7 @@ def stereo_from_infos(left: CameraInfo, right: CameraInfo | None) -> StereoCamer
             raise CameraInfoError(f"left/right camera_info sizes differ: {cam.left.width}x{cam.left.height} vs "
                                   f"{cam.right.width}x{cam.right.height}")
         try:
-            cam.baseline
+            _ = cam.baseline
         except InputError as e:
             raise CameraInfoError(str(e)) from None
     return cam

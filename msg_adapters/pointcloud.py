@@ -75,7 +75,7 @@ def array_to_pointcloud(arr: np.ndarray, stamp=None, frame_id: str = "map") -> P
     if arr.dtype.names is None:
         raise AdapterError("array_to_pointcloud needs a structured array")
     packed = np.ascontiguousarray(arr.astype(np.dtype([(n, arr.dtype[n].newbyteorder("<")) for n in arr.dtype.names])))
-    fields, off = [], 0
+    fields = []
     for name in packed.dtype.names:
         dt = packed.dtype[name]
         key = dt.str[1:]

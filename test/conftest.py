@@ -13,6 +13,8 @@ os.environ["ROS_LOG_DIR"] = str(ROOT / ".ros" / "test-log")
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(ROOT / "lapnav_ros" / "fastdds_profile.xml"))
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 
+from helpers.scared import keyframe_dir, scared_pair  # noqa: E402,F401  (fixtures of the import tests)
+
 SHARED_DATA = Path(os.environ.get("LAPNAV_SHARED_DATA", ROOT.parent / "shared" / "data"))
 
 

@@ -107,7 +107,7 @@ def test_left_only_bag(tmp_path):
     assert info.camera.right is None and info.num_frames == 4
     assert info.missing == [bags.RIGHT_IMAGE, bags.RIGHT_INFO, bags.GT_POSE, bags.GT_DEPTH, bags.GT_POINTS]
     with pytest.raises(InputError, match="baseline"):
-        info.camera.baseline
+        _ = info.camera.baseline
     assert_frames_equal(list(read_sequence(tmp_path / "left")), frames, gt=False)
 
 

@@ -11,7 +11,8 @@ from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
 from lapnav.stereo.evaluation import plain_sgbm_config
 from lapnav.stereo.subpixel import bias_curve, correct, debias, grey, lk_samples_reference, _lk_samples
-from test_stereo_depth import B, F, H, W, _texture, render_plane
+from helpers.stereo import B, F, H, W, render_plane
+from helpers.stereo import plane_texture as _texture
 
 
 @pytest.fixture(scope="module")

@@ -21,19 +21,12 @@ import pytest
 
 from lapnav.camera import StereoCamera
 from lapnav.errors import MapFormatError
-from lapnav.mapdir import Keyframe, MapData, read_map, write_map
+from lapnav.mapdir import read_map, write_map
+
+from helpers.maps import small_map
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.timeout(300)
-
-
-def small_map(n: int, seed: int = 0, kf: int = 2) -> MapData:
-    rng = np.random.default_rng(seed)
-    cam = StereoCamera.rectified(32, 24, 30.0, 30.0, 16, 12, 0.0043)
-    kfs = [Keyframe(1.0 + i, np.eye(4), (rng.random((24, 32, 3)) * 255).astype(np.uint8)) for i in range(kf)]
-    return MapData(cam, rng.random((n, 3)).astype(np.float32), np.tile([0, 0, -1.0], (n, 1)).astype(np.float32),
-                   (rng.random((n, 3)) * 255).astype(np.uint8), np.ones(n, np.float32), np.ones(n, np.float32),
-                   np.zeros(n, np.float32), kfs)
 
 
 def leftovers(path: Path) -> list[Path]:
@@ -68,7 +61,7 @@ import os, sys
 sys.path.insert(0, {test!r})
 from lapnav import durable
 from lapnav.mapdir import write_map
-from test_fault_injection import small_map
+from helpers.maps import small_map
 durable.fault_hook = lambda s: os._exit(9) if s == {step!r} else None
 write_map({path!r}, small_map(80, seed=1))
 """
@@ -121,7 +114,7 @@ import sys
 sys.path.insert(0, {test!r})
 from pathlib import Path
 from lapnav.mapdir import write_map
-from test_fault_injection import small_map
+from helpers.maps import small_map
 from lapnav_ros.sequence import write_sequence_bag
 from lapnav.sim import SimConfig, simulate
 kind, path = {kind!r}, Path({path!r})
@@ -189,7 +182,7 @@ def saver_for(cfg, desc=None):
 
 @pytest.fixture(scope="module")
 def loc_map(tmp_path_factory):
-    import test_localization_scene as S
+    from helpers import tissue as S
     from lapnav.localization import LocalizationConfig
     from lapnav.localization.reference_map import map_from_ground_truth
     cam, frames = S.sequence("loop", 8, 3, scene=S.Scene(3))
@@ -236,7 +229,7 @@ def test_concurrent_save_and_load_of_one_map(loc_map, tmp_path):
 
 # ---------------------------------------------------------------- case 5 (+6): the node keeps its map
 def test_failed_reload_keeps_serving_and_reload_during_saves(loc_map, tmp_path):
-    from rosutil import RosTestNode, log_text, node_process
+    from helpers.ros import RosTestNode, log_text, node_process
     import msg_adapters as ma
     from lapnav_interfaces.srv import Localize
     from std_srvs.srv import Trigger
@@ -336,7 +329,7 @@ def test_cache_default_drops_malformed_camera_info():
 def test_fusion_node_glitch_keeps_map_and_camera_change_keeps_previous(sim_bag, tmp_path):
     """Case 1 end to end: fusion_node gets frames, one NaN-cx camera_info, the good one again, more frames: the
     saved map still holds the first frames. A genuine change (N messages) saves the old map under its own name."""
-    from rosutil import RosTestNode, log_text, node_process
+    from helpers.ros import RosTestNode, log_text, node_process
     import msg_adapters as ma
     from sensor_msgs.msg import CameraInfo, Image
     from std_srvs.srv import Trigger

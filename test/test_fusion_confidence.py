@@ -7,7 +7,8 @@ import torch
 
 from lapnav.camera import StereoCamera
 from lapnav.fusion import Fusion, FusionConfig
-from test_fusion_units import H, W, _frame_inputs, plane_depth
+from helpers.fusion_units import H, W, plane_depth
+from helpers.fusion_units import frame_inputs as _frame_inputs
 
 CAM = StereoCamera.rectified(W, H, 100.0, 100.0, 31.5, 23.5, 0.004)
 

@@ -1,4 +1,4 @@
-"""Fusion pipeline against exact ground truth: the analytic scene of test_fusion_scene (exact and noisy depth),
+"""Fusion pipeline against exact ground truth: the analytic scene of helpers/fusion_scene.py (exact and noisy depth),
 a short simulator sequence with stereo depth, robustness (holes, empty depth, stamps, camera change, tracking
 loss), bounded growth on a revisit, and the map export round trip."""
 import numpy as np
@@ -8,7 +8,7 @@ from lapnav.camera import StereoCamera
 from lapnav.fusion import Fusion, FusionConfig
 from lapnav.geometry import exp_se3, inv_T, rotation_angle
 from lapnav.mapdir import read_map, write_map
-from test_fusion_scene import camera, raycast, surface_distance, trajectory
+from helpers.fusion_scene import camera, raycast, surface_distance, trajectory
 
 
 def run(frames, cam, cfg=None):

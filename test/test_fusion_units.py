@@ -14,25 +14,13 @@ from lapnav.errors import InputError
 from lapnav.fusion import FusionConfig
 from lapnav.fusion.association import associate, fuse
 from lapnav.fusion.prediction import render
-from lapnav.fusion.surfel_init import confidence_map, pixel_rays, surfels_from_depth
+from lapnav.fusion.surfel_init import pixel_rays
 from lapnav.fusion.surfel_map import NUM_FLOAT, SurfelMap
 
+from helpers.fusion_units import H, K, W, new_surfels, plane_depth
+from helpers.fusion_units import frame_inputs as _frame_inputs
+
 ROOT = Path(__file__).resolve().parent.parent
-K = torch.tensor([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
-H, W = 48, 64
-
-
-def plane_depth(z0=0.05, slope=0.0):
-    """Depth of the plane z = z0 + slope * x seen by K (exact)."""
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    x = (u - 31.5) / 100.0
-    return torch.tensor(z0 / (1 - slope * x), dtype=torch.float32)
-
-
-def new_surfels(depth, **kw):
-    return surfels_from_depth(depth, K, pixel_rays(K, H, W), confidence_map(K, H, W, 0.6), **kw)
-
-
 def test_params_yaml_matches_config():
     doc = yaml.safe_load((ROOT / "params" / "fusion.yaml").read_text())
     keys = set(doc["/**/fusion_node"]["ros__parameters"])
@@ -231,15 +219,6 @@ def test_compiled_integration_matches_torch():
     np.testing.assert_allclose(n_c.numpy(), n_t.numpy(), atol=2e-6)
     assert (a_c["timestamp"][:n1] == 2).mean() > 0.8                  # most surfels fused with the second frame
     assert len(a_c["positions"]) > n1                                  # the hole's pixels became new surfels
-
-
-def _frame_inputs(f, depth, img):
-    from lapnav.fusion.pyramid import intensity
-    d = torch.as_tensor(depth)
-    new = surfels_from_depth(d, f.pyr.K[0], f.pyr.rays[0], f._conf0, f.cfg.max_depth_jump, f.cfg.min_normal_z,
-                             f.cfg.normal_radius, f.cfg.normal_smoothing)
-    levels = f.pyr.build(d, intensity(img), new.vertex, new.normal, new.valid)
-    return new, levels, torch.as_tensor(img).permute(2, 0, 1).float().contiguous()
 
 
 def test_compiled_odometry_matches_torch():

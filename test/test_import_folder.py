@@ -13,6 +13,7 @@ from lapnav.calibration import calibrate_folder
 from lapnav.camera import CameraModel
 from lapnav.datasets.calibration_io import write_camera_info_yaml, write_scared_calibration
 from lapnav.datasets.folder import associate, read_tum
+from lapnav.datasets.images import read_pfm
 from lapnav.geometry import R_to_quat_xyzw, exp_se3, make_T
 from lapnav_ros import bags
 from lapnav_ros.cli.main import main
@@ -32,16 +33,6 @@ def write_tum(path: Path, stamps, Ts, scale=1.0):
             q = R_to_quat_xyzw(T[:3, :3])
             f.write(f"{t:.6f} " + " ".join(f"{x:.9f}" for x in T[:3, 3] * scale) + " "
                     + " ".join(f"{x:.12f}" for x in q) + "\n")
-
-
-def read_pfm(path: Path) -> np.ndarray:
-    with open(path, "rb") as f:
-        kind = f.readline().strip()
-        w, h = map(int, f.readline().split())
-        scale = float(f.readline())
-        a = np.frombuffer(f.read(), "<f4" if scale < 0 else ">f4")
-    assert kind == b"Pf"
-    return np.flipud(a.reshape(h, w)).astype(np.float64)
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +110,7 @@ def test_middlebury_folder_doffs_png_depth_cloud(shared_data, tmp_path, capsys):
     P2 = np.hstack([K0, [[-f * B], [0], [0]]])
     write_camera_info_yaml(root / "left.yaml", CameraModel(w, h, K0), "left")
     write_camera_info_yaml(root / "right.yaml", CameraModel(w, h, K1, P=P2), "right")
-    disp = read_pfm(src / "disp0GT.pfm")
+    disp = read_pfm(src / "disp0GT.pfm").astype(np.float64)
     known = np.isfinite(disp)
     z = np.where(known, f * B / (disp + doffs), 0.0)
     (root / "depth").mkdir()

@@ -7,7 +7,6 @@ import json
 import pytest
 
 from lapnav_ros.cli.main import main
-from test_import_scared import keyframe_dir, scared_pair  # noqa: F401  (fixtures)
 
 pytestmark = pytest.mark.timeout(400)
 

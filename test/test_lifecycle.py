@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from rosutil import ros_env
+from helpers.ros import ros_env
 
 NODES = ["rectify_node", "depth_node", "fusion_node", "localization_node"]
 
@@ -65,9 +65,9 @@ def _start_and_stop(procs: dict, tmp_path) -> None:
         time.sleep(0.5)
     else:
         pytest.fail("nodes not ready in time")
-    for i, (n, (p, pid, _)) in enumerate(procs.items()):
+    for i, (_, pid, _) in enumerate(procs.values()):
         os.kill(pid, signal.SIGTERM if i == len(NODES) - 1 else signal.SIGINT)   # localization_node: SIGTERM
-    for n, (p, pid, log) in procs.items():
+    for n, (p, _, log) in procs.items():
         try:
             rc = p.wait(30)
         except subprocess.TimeoutExpired:

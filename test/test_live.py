@@ -16,7 +16,7 @@ import msg_adapters as ma
 from lapnav_ros.diagnostics import NodeStats
 from lapnav_ros.newest import NewestWorker
 from lapnav_ros.sync import StampSynchronizer
-from rosutil import ros_env
+from helpers.ros import ros_env
 
 
 def stamped(t, tag=None):
@@ -141,7 +141,7 @@ def test_decimated_depth_is_accurate_and_full_size(sim640):
     def rmse(d):
         m = ok & np.isfinite(d)
         return float(np.sqrt(np.mean((d[m] - f.gt_depth[m]) ** 2))), m.sum() / ok.sum()
-    (e_full, n_full), (e_dec, n_dec) = rmse(full.depth), rmse(dec.depth)
+    (e_full, _), (e_dec, n_dec) = rmse(full.depth), rmse(dec.depth)
     assert n_dec > 0.9 and e_dec < 2.0 * e_full + 2e-4, (e_full, e_dec)
     assert dec.d_max == pytest.approx(full.d_max, rel=0.02)
     assert np.nanmedian(dec.disparity / full.disparity) == pytest.approx(1.0, abs=0.02)

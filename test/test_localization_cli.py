@@ -11,7 +11,7 @@ from lapnav.mapdir import write_map
 from lapnav_ros.cli.main import main
 from lapnav_ros.sequence import write_sequence_bag
 
-import test_localization_scene as S
+from helpers import tissue as S
 
 
 @pytest.fixture(scope="module")

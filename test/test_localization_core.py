@@ -23,7 +23,7 @@ from lapnav.localization.retrieval import Retriever
 from lapnav.mapdir import write_map
 from lapnav.metrics.localization import view_overlap
 
-import test_localization_scene as S
+from helpers import tissue as S
 
 
 def test_params_file_matches_config():

@@ -6,6 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
+from lapnav.datasets.images import read_pfm
+from lapnav.errors import InputError
 from lapnav.metrics import DepthAccumulator, depth_errors, disparity_errors
 from lapnav.metrics.disparity import nearest_fill
 
@@ -95,13 +97,20 @@ def _sgbm(left, right, num_disp):
     return d
 
 
-def _read_pfm(path):
-    with open(path, "rb") as f:
-        assert f.readline().strip() == b"Pf"
-        w, h = map(int, f.readline().split())
-        scale = float(f.readline())
-        a = np.fromfile(f, dtype="<f4" if scale < 0 else ">f4").reshape(h, w)
-    return np.flipud(a).astype(np.float32)                    # PFM rows run bottom to top
+def test_read_pfm_middlebury_against_opencv(shared_data, tmp_path):
+    """lapnav's PFM reader: same orientation and inf (unknown) pixels as OpenCV's, values as stored in pixels;
+    OpenCV 5.1 divides them by the file's |scale| (1/255 here), which is why lapnav does not use it."""
+    p = shared_data / "middlebury_motorcycle_q" / "disp0GT.pfm"
+    ours, cv = read_pfm(p), cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    scale = abs(float(p.read_bytes().split(b"\n")[2]))
+    assert ours.shape == cv.shape == (497, 741) and ours.dtype == np.float32
+    assert np.array_equal(np.isinf(ours), np.isinf(cv)) and np.isinf(ours).sum() > 1000
+    f = np.isfinite(ours)
+    np.testing.assert_allclose(cv[f] * scale, ours[f], rtol=1e-5)
+    assert 0 < np.nanmin(ours[f]) and np.max(ours[f]) < 80     # px: the quarter-size pair's search range
+    (tmp_path / "x.pfm").write_bytes(b"P6\n1 1\n255\n\0\0\0")
+    with pytest.raises(InputError, match="not a PFM"):
+        read_pfm(tmp_path / "x.pfm")
 
 
 @pytest.mark.parametrize("pair,num_disp,ref", [
@@ -117,7 +126,7 @@ def test_disparity_reproduces_reference_figures(shared_data, pair, num_disp, ref
         valid = cv2.imread(str(d / "occlusion.png"), cv2.IMREAD_GRAYSCALE) != 128
     else:
         left, right = cv2.imread(str(d / "im0.png")), cv2.imread(str(d / "im1.png"))
-        gt = _read_pfm(d / "disp0GT.pfm")
+        gt = read_pfm(d / "disp0GT.pfm")
         valid = cv2.imread(str(d / "mask0nocc.png"), cv2.IMREAD_GRAYSCALE) == 255
     pred = _sgbm(left, right, num_disp)
     answered = disparity_errors(pred, gt, valid, fill=None)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
-from rosutil import ROOT, RosTestNode, log_text, node_process
+from helpers.ros import ROOT, RosTestNode, log_text, node_process
 
 PARAMS = ROOT / "params"
 FILES = {"rectify_node": "rectify.yaml", "depth_node": "depth.yaml", "fusion_node": "fusion.yaml",
@@ -113,7 +113,7 @@ def test_run_graph_namespace_option(tmp_path):
     import subprocess
     import time
     from lapnav_interfaces.srv import Localize
-    from rosutil import ros_env
+    from helpers.ros import ros_env
     p = subprocess.Popen([str(ROOT / "scripts" / "run_graph.sh"), "--namespace", "cam3", "--nodes",
                           "localization_node", "--map-dir", str(tmp_path / "nomap"), "--log-dir", str(tmp_path)],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ros_env(tmp_path),

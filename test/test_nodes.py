@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rosutil import RosTestNode, log_text, node_process
+from helpers.ros import RosTestNode, log_text, node_process
+from helpers.stereo import node_camera as _camera
+from helpers.stereo import textured_pair as _textured_pair
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -15,21 +17,6 @@ def ros(tmp_path):
     n = RosTestNode()
     yield n
     n.close()
-
-
-def _camera(w=160, h=128):
-    from lapnav.camera import StereoCamera
-    return StereoCamera.rectified(w, h, 140.0, 140.0, w / 2, h / 2, 0.0043)
-
-
-def _textured_pair(w=160, h=128, disp=12):
-    rng = np.random.default_rng(0)
-    base = (rng.random((h, w + disp)) * 255).astype(np.uint8)
-    import cv2
-    base = cv2.GaussianBlur(base, (3, 3), 0)
-    left = np.repeat(base[:, :w, None], 3, 2)               # left(x) = B(x)
-    right = np.repeat(base[:, disp:disp + w, None], 3, 2)   # right(x) = B(x + d): left x matches right x - d
-    return np.ascontiguousarray(left), np.ascontiguousarray(right)
 
 
 def test_depth_node_drops_bad_input_and_keeps_serving(tmp_path, ros):

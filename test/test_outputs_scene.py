@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from test_run_bag import lapnav
+from helpers.ros import lapnav
 
 pytestmark = pytest.mark.timeout(600)
 

@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rosutil import RosTestNode, log_text, node_process
-from test_nodes import _camera, _textured_pair
+from helpers.ros import RosTestNode, log_text, node_process
+from helpers.stereo import node_camera as _camera
+from helpers.stereo import textured_pair as _textured_pair
 
 pytestmark = pytest.mark.timeout(200)
 

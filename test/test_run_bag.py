@@ -3,22 +3,15 @@ report has the contract's keys, and bad input exits 2 with one line."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from lapnav.report import REPORT_KEYS
-from rosutil import ros_env
+from helpers.ros import lapnav
 
 pytestmark = pytest.mark.timeout(600)
 
-
-
-def lapnav(args, tmp_path, timeout=500):
-    return subprocess.run([sys.executable, "-m", "lapnav_ros.cli.main", *args], capture_output=True, text=True,
-                          timeout=timeout, env=ros_env(tmp_path))
 
 
 def check_report(out):

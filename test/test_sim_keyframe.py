@@ -119,7 +119,7 @@ def test_flights_stay_over_the_keyframe(plane_keyframe):
         if motion == "zoom_out":
             assert z[-1] > z[0]
         # gt_points lie on the plane of the keyframe
-        scene = seq.scene
+        _ = seq.scene
         assert np.all(np.isfinite(seq.gt_points))
 
 

@@ -16,39 +16,8 @@ from lapnav.stereo.depth import DepthEstimator, disparity_limits
 from lapnav.stereo.filling import fill_holes
 from lapnav.stereo.sgbm import search_range
 
-W, H = 480, 384
-B = 0.0043
-F = 0.81 * W
-
-
-def _texture(seed=0, n=1024):
-    """Tissue-like (reddish, low-contrast) multi-scale texture, n x n."""
-    rng = np.random.default_rng(seed)
-    acc = np.zeros((n, n), np.float32)
-    for cells, amp in ((8, 1.0), (32, 0.6), (128, 0.4), (512, 0.25)):
-        acc += amp * cv2.resize(rng.standard_normal((cells, cells)).astype(np.float32), (n, n),
-                                interpolation=cv2.INTER_CUBIC)
-    acc = (acc - acc.mean()) / acc.std()
-    rgb = np.stack([150 + 40 * acc, 60 + 25 * acc, 70 + 20 * acc], -1)
-    return np.clip(rgb, 0, 255).astype(np.uint8)
-
-
-def render_plane(cam: StereoCamera, normal, dist, tex, extent=0.12):
-    """Left/right images and the left depth of the plane n·X = dist (camera frame, metres), textured with
-    ``tex`` laid over X, Y in [-extent/2, extent/2]."""
-    n = np.asarray(normal, float) / np.linalg.norm(normal)
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays = np.stack([(xs - cam.cx) / cam.fx, (ys - cam.cy) / cam.fy, np.ones_like(xs)], -1)
-    out = []
-    for centre in (np.zeros(3), np.array([cam.baseline, 0.0, 0.0])):
-        t = (dist - n @ centre) / (rays @ n)
-        pts = centre + t[..., None] * rays
-        u = ((pts[..., 0] / extent + 0.5) * tex.shape[1]).astype(np.float32)
-        v = ((pts[..., 1] / extent + 0.5) * tex.shape[0]).astype(np.float32)
-        out.append((cv2.remap(tex, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT), pts[..., 2]))
-    (left, depth), (right, _) = out
-    return left, right, depth.astype(np.float32)
-
+from helpers.stereo import B, F, H, W, render_plane
+from helpers.stereo import plane_texture as _texture
 
 @pytest.fixture(scope="module")
 def cam():

@@ -39,7 +39,8 @@ def test_eval_depth_pair_cli(shared_data, tmp_path, capsys):
 
 def test_eval_depth_bag_cli(tmp_path, capsys):
     """A two-frame bag of a synthetic slanted plane with GT depth: Table III metrics come out right."""
-    from test_stereo_depth import H, W, F, B, _texture, render_plane
+    from helpers.stereo import B, F, H, W, render_plane
+    from helpers.stereo import plane_texture as _texture
 
     from lapnav.camera import StereoCamera
     from lapnav.frames import StereoFrame

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rosutil import ROOT, RosTestNode, log_text, node_process
+from helpers.ros import ROOT, RosTestNode, log_text, node_process
 
 tf2_msgs = pytest.importorskip("tf2_msgs.msg", reason="tf2_msgs missing: scripts/setup.sh builds third_party/tf2_msgs")
 

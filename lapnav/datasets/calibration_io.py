@@ -189,7 +189,7 @@ def read_camera_info_pair(left: str | os.PathLike, right: str | os.PathLike) -> 
         raise InputError(f"{right}: size {cam.right.width}x{cam.right.height} differs from {left} "
                          f"({cam.left.width}x{cam.left.height})")
     try:
-        cam.baseline
+        _ = cam.baseline
     except InputError as e:
         raise InputError(f"{right}: {e}") from None
     return cam

@@ -17,21 +17,35 @@ from ..params import param
 @dataclass
 class FusionConfig:
     device: str = param("cpu", "torch device of the per-pixel work: cpu, cuda, cuda:0")
-    cpu_threads: int = param(1, "torch intra-op threads while fusing on CPU, restored after each frame; 0 = leave "
-                             "torch's setting (1 is fastest on a shared/busy CPU)")
-    compiled: bool = param(True, "CPU only: rendering, association/fusion and odometry sums as compiled numba "
-                           "loops; false = torch ops as on a GPU (~2.5x slower on CPU, same results to float rounding)")
+    cpu_threads: int = param(
+        1,
+        "torch intra-op threads while fusing on CPU, restored after each frame; 0 = leave "
+        "torch's setting (1 is fastest on a shared/busy CPU)",
+    )
+    compiled: bool = param(
+        True,
+        "CPU only: rendering, association/fusion and odometry sums as compiled numba "
+        "loops; false = torch ops as on a GPU (~2.5x slower on CPU, same results to float rounding)",
+    )
     min_depth: float = param(0.01, "depths below are invalid", unit="m", live=True)
     max_depth: float = param(0.30, "depths above are invalid", unit="m", live=True)
-    confidence_sigma: float = param(0.6, "sigma of the Gaussian of the pixel's normalised distance from the "
-                                    "principal point", section="new surfels (paper Eqs. 10-12)")
-    max_depth_jump: float = param(0.05, "relative depth step |dz|/z between neighbours above which a pixel gets no "
-                                  "normal")
+    confidence_sigma: float = param(
+        0.6,
+        "sigma of the Gaussian of the pixel's normalised distance from the principal point",
+        section="new surfels (paper Eqs. 10-12)",
+    )
+    max_depth_jump: float = param(
+        0.05, "relative depth step |dz|/z between neighbours above which a pixel gets no normal"
+    )
     normal_radius: int = param(2, "normals from central differences over +-this", unit="px")
     normal_smoothing: int = param(5, "normals from the depth box-smoothed over +-this; 0 = raw depth", unit="px")
     min_normal_z: float = param(0.2, "floor of |n_z| in the radius r = D*sqrt(2)/(f*|n_z|)")
-    w_photo: float = param(1.0, "weight of the photometric term against the geometric one, both whitened by their "
-                           "robust scale", range=(0.0, 10.0), section="odometry (paper Eqs. 12-14)")
+    w_photo: float = param(
+        1.0,
+        "weight of the photometric term against the geometric one, both whitened by their robust scale",
+        range=(0.0, 10.0),
+        section="odometry (paper Eqs. 12-14)",
+    )
     pyramid_levels: int = param(3, "coarse-to-fine levels, level 0 = full resolution")
     iterations: tuple = param((2, 3, 5), "Gauss-Newton iterations (at most) per level, finest first")
     stop_translation: float = param(1e-6, "a level stops when an update moves less than this ...", unit="m")
@@ -41,76 +55,142 @@ class FusionConfig:
     icp_max_angle: float = param(0.6, "ICP pairs whose normals differ more are rejected", unit="rad")
     huber_k: float = param(1.345, "Huber threshold on whitened residuals")
     constant_velocity: bool = param(True, "start Gauss-Newton from the last relative motion, else identity")
-    min_valid_fraction: float = param(0.05, "fraction of pixels with valid depth needed to process a frame, else "
-                                      '"skipped"', live=True, section="tracking failure detection")
-    min_inlier_fraction: float = param(0.25, '"lost" when fewer valid pixels than this fraction have ICP '
-                                       "correspondences", live=True)
-    max_residual: float = param(0.003, '"lost" when the robust std (1.4826 MAD) of the inliers\' point-to-plane '
-                                "residuals exceeds this", unit="m", live=True)
-    max_translation: float = param(0.02, '"lost" when one frame moves further (pose jump), whatever the stamp gap',
-                                   unit="m", live=True)
+    min_valid_fraction: float = param(
+        0.05,
+        'fraction of pixels with valid depth needed to process a frame, else "skipped"',
+        live=True,
+        section="tracking failure detection",
+    )
+    min_inlier_fraction: float = param(
+        0.25, '"lost" when fewer valid pixels than this fraction have ICP correspondences', live=True
+    )
+    max_residual: float = param(
+        0.003,
+        '"lost" when the robust std (1.4826 MAD) of the inliers\' point-to-plane residuals exceeds this',
+        unit="m",
+        live=True,
+    )
+    max_translation: float = param(
+        0.02, '"lost" when one frame moves further (pose jump), whatever the stamp gap', unit="m", live=True
+    )
     max_rotation: float = param(0.35, '"lost" when one frame rotates more (pose jump)', unit="rad", live=True)
-    max_speed: float = param(0.3, '... and "lost" beyond max_speed x the stamp gap since the last tracked frame '
-                             "(0.3 m/s x 1/15 s = max_translation at 15 fps)", unit="m/s")
+    max_speed: float = param(
+        0.3,
+        '... and "lost" beyond max_speed x the stamp gap since the last tracked frame '
+        "(0.3 m/s x 1/15 s = max_translation at 15 fps)",
+        unit="m/s",
+    )
     max_angular_speed: float = param(5.25, "... or beyond max_angular_speed x the stamp gap", unit="rad/s")
-    max_gap: float = param(0.5, "a stamp gap longer than this and than gap_factor x the recent median gap, or any "
-                           'lost/depth-less frame, is a "gap": the motion prior is not extrapolated further and the '
-                           "pose after it must be confirmed by relocalization", unit="s")
-    gap_factor: float = param(4.0, "... times the median stamp gap of the last 10 tracked frames (a slow stream, "
-                              "e.g. 1 frame/s, is not one gap after another)")
-    check_stride: int = param(4, "every this-th row/column is compared with the model", unit="px",
-                              section="consistency with the model rendered at the estimate (wrong convergence, "
-                              "not only divergence)")
+    max_gap: float = param(
+        0.5,
+        "a stamp gap longer than this and than gap_factor x the recent median gap, or any "
+        'lost/depth-less frame, is a "gap": the motion prior is not extrapolated further and the '
+        "pose after it must be confirmed by relocalization",
+        unit="s",
+    )
+    gap_factor: float = param(
+        4.0,
+        "... times the median stamp gap of the last 10 tracked frames (a slow stream, "
+        "e.g. 1 frame/s, is not one gap after another)",
+    )
+    check_stride: int = param(
+        4,
+        "every this-th row/column is compared with the model",
+        unit="px",
+        section="consistency with the model rendered at the estimate (wrong convergence, not only divergence)",
+    )
     min_model_overlap: float = param(0.3, '"lost" when fewer of the frame\'s valid pixels see a model surfel')
-    check_depth_tolerance: float = param(0.03, "relative depth difference |z_model - z|/z of a pixel that agrees "
-                                         "with the model")
+    check_depth_tolerance: float = param(
+        0.03, "relative depth difference |z_model - z|/z of a pixel that agrees with the model"
+    )
     min_model_agreement: float = param(0.5, '"lost" when fewer of the overlapping pixels agree in depth')
-    min_photo_ncc: float = param(0.2, '"lost" when the normalised cross-correlation of the frame\'s high-passed '
-                                 "intensity with the model's (colour) over the agreeing pixels is lower (a wrong "
-                                 "alignment or a foreign scene decorrelates the texture; gain-invariant) ...")
-    photo_ncc_ratio: float = param(0.5, "... or lower than this x its median over the last 10 tracked frames (the "
-                                   "level at the true pose depends on texture, resolution and noise)")
-    min_sharpness_ratio: float = param(0.5, '"lost" (image blurred) when the frame\'s high-passed contrast '
-                                       "relative to the model's (same pixels) is below this x its median over the "
-                                       "last 10 tracked frames: a blur burst's depth and texture are not fused")
-    check_highpass: float = param(0.008, "sigma of the Gaussian local mean removed before that correlation, "
-                                  "fraction of the image width (2.6 px at 320, 5.1 px at 640)")
-    min_condition: float = param(1e-6, '"lost" when the odometry system\'s smallest/largest eigenvalue ratio '
-                                 "(rotations scaled by the median depth) is lower (a degenerate fit)")
-    relocalize: bool = param(True, "relocalize while lost and confirm the first pose after a gap; false = resume "
-                             "only by odometry against the last good frame",
-                             section="relocalization against the keyframes of the map built so far")
-    gap_requires_relocalization: bool = param(True, "after a gap accept odometry only when relocalization "
-                                              "confirms it; false = when it passes the checks")
-    reloc_keyframe_translation: float = param(0.003, "a fused frame this far from the last relocalization "
-                                              "keyframe joins the database", unit="m")
+    min_photo_ncc: float = param(
+        0.2,
+        '"lost" when the normalised cross-correlation of the frame\'s high-passed '
+        "intensity with the model's (colour) over the agreeing pixels is lower (a wrong "
+        "alignment or a foreign scene decorrelates the texture; gain-invariant) ...",
+    )
+    photo_ncc_ratio: float = param(
+        0.5,
+        "... or lower than this x its median over the last 10 tracked frames (the "
+        "level at the true pose depends on texture, resolution and noise)",
+    )
+    min_sharpness_ratio: float = param(
+        0.5,
+        '"lost" (image blurred) when the frame\'s high-passed contrast '
+        "relative to the model's (same pixels) is below this x its median over the "
+        "last 10 tracked frames: a blur burst's depth and texture are not fused",
+    )
+    check_highpass: float = param(
+        0.008,
+        "sigma of the Gaussian local mean removed before that correlation, "
+        "fraction of the image width (2.6 px at 320, 5.1 px at 640)",
+    )
+    min_condition: float = param(
+        1e-6,
+        '"lost" when the odometry system\'s smallest/largest eigenvalue ratio '
+        "(rotations scaled by the median depth) is lower (a degenerate fit)",
+    )
+    relocalize: bool = param(
+        True,
+        "relocalize while lost and confirm the first pose after a gap; false = resume "
+        "only by odometry against the last good frame",
+        section="relocalization against the keyframes of the map built so far",
+    )
+    gap_requires_relocalization: bool = param(
+        True, "after a gap accept odometry only when relocalization confirms it; false = when it passes the checks"
+    )
+    reloc_keyframe_translation: float = param(
+        0.003, "a fused frame this far from the last relocalization keyframe joins the database", unit="m"
+    )
     reloc_keyframe_rotation: float = param(0.09, "... or turned this much (~5 deg)", unit="rad")
-    reloc_max_keyframes: int = param(0, "at most this many relocalization keyframes, oldest dropped first; "
-                                     "0 = unlimited")
+    reloc_max_keyframes: int = param(
+        0, "at most this many relocalization keyframes, oldest dropped first; 0 = unlimited"
+    )
     reloc_period: int = param(1, "while lost, relocalize every this-many frames")
-    reloc_agree_translation: float = param(0.002, "after a gap odometry must agree with relocalization within "
-                                           "this ...", unit="m")
-    reloc_agree_rotation: float = param(0.035, "... and this (2 deg); otherwise the relocalized pose is verified",
-                                        unit="rad")
-    reloc_max_correction: float = param(0.003, "ICP may move a relocalized pose at most this far while verifying "
-                                        "it", unit="m")
-    gamma_depth: float = param(0.05, "RELATIVE depth difference |z_model - z|/z below which a model surfel may "
-                               "match (paper 0.05)", section="association and fusion (paper Algorithm 1, Eqs. 15-19)")
+    reloc_agree_translation: float = param(
+        0.002, "after a gap odometry must agree with relocalization within this ...", unit="m"
+    )
+    reloc_agree_rotation: float = param(
+        0.035, "... and this (2 deg); otherwise the relocalized pose is verified", unit="rad"
+    )
+    reloc_max_correction: float = param(
+        0.003, "ICP may move a relocalized pose at most this far while verifying it", unit="m"
+    )
+    gamma_depth: float = param(
+        0.05,
+        "RELATIVE depth difference |z_model - z|/z below which a model surfel may match (paper 0.05)",
+        section="association and fusion (paper Algorithm 1, Eqs. 15-19)",
+    )
     gamma_theta: float = param(0.5, "normal angle below which a model surfel may match (paper 0.5)", unit="rad")
-    confidence_stable: float = param(5.0, "confidence from which a surfel is stable: exported, preferred in "
-                                     "rendering; a new surfel starts at radial weight x depth confidence (<= 1)")
+    confidence_stable: float = param(
+        5.0,
+        "confidence from which a surfel is stable: exported, preferred in "
+        "rendering; a new surfel starts at radial weight x depth confidence (<= 1)",
+    )
     unstable_window: int = param(20, "surfels still unstable this long after creation are removed", unit="frames")
-    free_space: bool = param(True, "a surfel seen in front of the measured surface (beyond the depth gate, the ray "
-                             "passed through it) loses the measurement's confidence; with none left, or unstable "
-                             "and older than unstable_window, it is removed")
+    free_space: bool = param(
+        True,
+        "a surfel seen in front of the measured surface (beyond the depth gate, the ray "
+        "passed through it) loses the measurement's confidence; with none left, or unstable "
+        "and older than unstable_window, it is removed",
+    )
     prune_period: int = param(5, "frames between removals of unstable surfels (compaction costs O(N))")
-    keyframe_translation: float = param(0.001, "a tracked frame this far from the last keyframe becomes a keyframe",
-                                        unit="m", section="keyframes kept for localization")
+    keyframe_translation: float = param(
+        0.001,
+        "a tracked frame this far from the last keyframe becomes a keyframe",
+        unit="m",
+        section="keyframes kept for localization",
+    )
     keyframe_rotation: float = param(0.0175, "... or rotated this much (1 deg)", unit="rad")
     max_keyframes: int = param(0, "keep at most this many keyframes, oldest dropped first; 0 = unlimited")
-    working_width: int = param(640, "frames >= 2x this wide are fused decimated by k = width // this (1280 -> "
-                               "640), 0 = never; poses and map stay metric in the input camera's frame", unit="px",
-                               section="working resolution (lapnav.working_resolution)")
+    working_width: int = param(
+        640,
+        "frames >= 2x this wide are fused decimated by k = width // this (1280 -> "
+        "640), 0 = never; poses and map stay metric in the input camera's frame",
+        unit="px",
+        section="working resolution (lapnav.working_resolution)",
+    )
 
     def __post_init__(self):
         if self.working_width < 0:

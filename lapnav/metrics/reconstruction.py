@@ -4,8 +4,8 @@ The paper registers the reconstruction to the structured-light cloud (manual lan
 then reports the RMSE of the remaining distances (Table "Quantitative evaluation of the 3D structure"). Here the
 initial registration is the trajectory alignment T_world_map (reconstruction frame ``map`` -> ``world``), the
 refinement is point-to-plane ICP (normals of the ground truth from its k nearest neighbours, correspondences
-closer than a gate that shrinks to ``max_corr_dist``), and the RMSE is over the nearest-neighbour distances of the reconstructed points
-to the ground-truth cloud (a random subset of ``max_points`` when larger), not only of the ICP inliers.
+closer than a gate that shrinks to ``max_corr_dist``), and the RMSE is over the nearest-neighbour distances of the
+reconstructed points to the ground-truth cloud (a random subset of ``max_points`` when larger), not only of the ICP inliers.
 
 A reconstruction usually covers more than its ground truth (a keyframe's depth map covers one view, with holes).
 With ``crop_to_gt`` the points outside the ground-truth coverage are left out of the RMSE (and of ICP): a point
@@ -77,7 +77,7 @@ def icp_point_to_plane(src: np.ndarray, tree: cKDTree, normals: np.ndarray, T_in
     fewer than ``min_correspondences`` pairs remain (T is then the last good estimate)."""
     T = np.asarray(T_init, dtype=np.float64).copy()
     ratio, it = 0.0, 0
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007 - the count is returned
         p = transform_points(T, src)
         d, j = tree.query(p, distance_upper_bound=max_corr_dist)
         inl = np.isfinite(d)

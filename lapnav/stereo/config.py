@@ -23,16 +23,25 @@ SGBM_MODES = {
 class DepthConfig:
     backend: str = param("sgbm", "disparity backend: sgbm (OpenCV, CPU) | hsm (learned network)")
     device: str = param("cpu", "torch device of learned backends: cpu, cuda, cuda:0")
-    min_depth: float = param(0.02, "nearest depth searched, sets the largest disparity f*B/min_depth", unit="m",
-                             live=True)
-    max_depth: float = param(0.20, "farthest depth searched, sets the smallest disparity f*B/max_depth", unit="m",
-                             live=True)
-    working_width: int = param(640, "pairs >= 2x this wide are matched decimated by k = width // this (1280 -> "
-                               "640), the result upsampled back (nearest), 0 = never", unit="px")
-    min_confidence: float = param(0.6, "depth and disparity are NaN where the published confidence "
-                                  "(lapnav.stereo.confidence) is below this; 0 = keep every answer; 0.6 drops every "
-                                  "filled pixel, the inner depth-edge band and most of the left band (measured: "
-                                  'README "Figures", bench_depth --flights)')
+    min_depth: float = param(
+        0.02, "nearest depth searched, sets the largest disparity f*B/min_depth", unit="m", live=True
+    )
+    max_depth: float = param(
+        0.20, "farthest depth searched, sets the smallest disparity f*B/max_depth", unit="m", live=True
+    )
+    working_width: int = param(
+        640,
+        "pairs >= 2x this wide are matched decimated by k = width // this (1280 -> "
+        "640), the result upsampled back (nearest), 0 = never",
+        unit="px",
+    )
+    min_confidence: float = param(
+        0.6,
+        "depth and disparity are NaN where the published confidence "
+        "(lapnav.stereo.confidence) is below this; 0 = keep every answer; 0.6 drops every "
+        "filled pixel, the inner depth-edge band and most of the left band (measured: "
+        'README "Figures", bench_depth --flights)',
+    )
     edge_jump: float = param(2.0, "neighbouring disparities differing by more than this mark a depth edge", unit="px")
     edge_band: float = param(8.0, "confidence scaled by min(1, distance to a depth edge / this), 0 = off", unit="px")
     sgbm_block_size: int = param(5, "odd matching block size", unit="px", section="sgbm backend")
@@ -45,30 +54,49 @@ class DepthConfig:
     sgbm_fill_holes: bool = param(True, "fill holes edge-aware after the checks")
     sgbm_mode: str = param("3way", "OpenCV SGBM mode: " + " | ".join(f"{k} ({v})" for k, v in SGBM_MODES.items()))
     sgbm_color: bool = param(True, "match on the three colour channels; false = on grey")
-    sgbm_pad_left: bool = param(True, "pad left by the largest disparity so the left band of width d_max (which "
-                                "OpenCV leaves empty) gets matched")
-    sgbm_max_width: int = param(0, "wider images are matched downscaled to this width and the disparity upsampled "
-                                "(0 = never)", unit="px")
-    sgbm_smooth_range: float = param(2.0, "range sigma of the edge-preserving (bilateral, 5x5) smoothing of the "
-                                     "final disparity, which evens out SGBM's sub-pixel staircase, 0 = off", unit="px")
-    sgbm_compiled: bool = param(True, "answer checks, confidence and row fill as compiled (numba) loops; false = "
-                                "the NumPy/OpenCV reference, same results to float rounding")
-    sgbm_debias: bool = param(True, "remove SGBM's sub-pixel \"pixel locking\" bias, calibrated per frame by a "
-                              "sampled Lucas-Kanade pass (lapnav.stereo.subpixel)")
+    sgbm_pad_left: bool = param(
+        True,
+        "pad left by the largest disparity so the left band of width d_max (which OpenCV leaves empty) gets matched",
+    )
+    sgbm_max_width: int = param(
+        0, "wider images are matched downscaled to this width and the disparity upsampled (0 = never)", unit="px"
+    )
+    sgbm_smooth_range: float = param(
+        2.0,
+        "range sigma of the edge-preserving (bilateral, 5x5) smoothing of the "
+        "final disparity, which evens out SGBM's sub-pixel staircase, 0 = off",
+        unit="px",
+    )
+    sgbm_compiled: bool = param(
+        True,
+        "answer checks, confidence and row fill as compiled (numba) loops; false = "
+        "the NumPy/OpenCV reference, same results to float rounding",
+    )
+    sgbm_debias: bool = param(
+        True,
+        'remove SGBM\'s sub-pixel "pixel locking" bias, calibrated per frame by a '
+        "sampled Lucas-Kanade pass (lapnav.stereo.subpixel)",
+    )
     debias_step: int = param(5, "Lucas-Kanade samples on every this-th row and column", unit="px")
     debias_window: int = param(7, "odd side of their matching window", unit="px")
-    fill_max_jump: float = param(1.0, "a hole between two sides that differ by more than this is a depth edge and "
-                                 "takes the farther (smaller-disparity) side; otherwise it is interpolated", unit="px")
+    fill_max_jump: float = param(
+        1.0,
+        "a hole between two sides that differ by more than this is a depth edge and "
+        "takes the farther (smaller-disparity) side; otherwise it is interpolated",
+        unit="px",
+    )
     fill_max_hole: int = param(0, "pixels farther than this from an answer stay NaN, 0 = fill all", unit="px")
-    fill_confidence: float = param(0.5, "confidence of a filled pixel next to an answered one, in [0, 1] (decays "
-                                   "with distance)")
-    fill_confidence_scale: float = param(8.0, "distance over which a filled pixel's confidence falls by 1/e",
-                                         unit="px")
+    fill_confidence: float = param(
+        0.5, "confidence of a filled pixel next to an answered one, in [0, 1] (decays with distance)"
+    )
+    fill_confidence_scale: float = param(8.0, "distance over which a filled pixel's confidence falls by 1/e", unit="px")
     hsm_weights: str = param("", 'checkpoint path; "" = the model shipped in lapnav/weights/', section="hsm backend")
-    hsm_width: float = param(0.5, "width multiplier of a network built without weights; a loaded checkpoint keeps "
-                             "its own architecture (shipped model: 0.5; full HSM = 1.0, GPU)")
-    hsm_max_disparity: int = param(0, "largest disparity of the cost volume, 0 = from camera and min_depth",
-                                   unit="px")
+    hsm_width: float = param(
+        0.5,
+        "width multiplier of a network built without weights; a loaded checkpoint keeps "
+        "its own architecture (shipped model: 0.5; full HSM = 1.0, GPU)",
+    )
+    hsm_max_disparity: int = param(0, "largest disparity of the cost volume, 0 = from camera and min_depth", unit="px")
     hsm_input_scale: float = param(1.0, "images resized by this before the network, disparity rescaled back")
 
     def __post_init__(self):

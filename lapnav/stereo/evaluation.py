@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from ..camera import CameraModel, StereoCamera
+from ..datasets.images import read_pfm, read_rgb
 from ..errors import InputError
 from .backends import get_backend
 from .config import DepthConfig
@@ -45,31 +46,6 @@ class GtPair:
 def shared_data_dir() -> Path:
     env = os.environ.get("LAPNAV_SHARED_DATA")
     return Path(env) if env else Path(__file__).resolve().parents[3] / "shared" / "data"
-
-
-def read_pfm(path: str | os.PathLike) -> np.ndarray:
-    """A single-channel PFM image (float32, top row first)."""
-    path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            kind = f.readline().strip()
-            if kind != b"Pf":
-                raise InputError(f"{path}: not a single-channel PFM file (header {kind[:8]!r})")
-            w, h = (int(v) for v in f.readline().split())
-            scale = float(f.readline())
-            data = np.frombuffer(f.read(w * h * 4), dtype="<f4" if scale < 0 else ">f4")
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path}: cannot read PFM ({e})") from None
-    if data.size != w * h:
-        raise InputError(f"{path}: truncated PFM ({data.size} of {w * h} values)")
-    return np.flipud(data.reshape(h, w)).astype(np.float32)
-
-
-def _read_rgb(path: Path) -> np.ndarray:
-    im = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if im is None:
-        raise InputError(f"{path}: cannot read image")
-    return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
 
 
 def _read_mask(path: Path) -> np.ndarray:
@@ -108,7 +84,7 @@ def load_pair(spec: str, search: tuple[float, float] | None = None) -> GtPair:
     if not folder.is_dir():
         raise InputError(f"{folder}: no such pair folder")
     if (folder / "im0.png").is_file() and (folder / "disp0GT.pfm").is_file():
-        left, right = _read_rgb(folder / "im0.png"), _read_rgb(folder / "im1.png")
+        left, right = read_rgb(folder / "im0.png"), read_rgb(folder / "im1.png")
         gt = read_pfm(folder / "disp0GT.pfm")
         gt[~np.isfinite(gt) | (gt <= 0)] = np.nan
         valid = np.isfinite(gt)
@@ -122,7 +98,7 @@ def load_pair(spec: str, search: tuple[float, float] | None = None) -> GtPair:
                 rng = (0.0, float(calib["ndisp"]))
     elif (folder / "left.png").is_file() and (folder / "disparity.tiff").is_file():
         import tifffile
-        left, right = _read_rgb(folder / "left.png"), _read_rgb(folder / "right.png")
+        left, right = read_rgb(folder / "left.png"), read_rgb(folder / "right.png")
         gt = np.squeeze(tifffile.imread(folder / "disparity.tiff")).astype(np.float32)
         gt[~np.isfinite(gt) | (gt <= 0)] = np.nan
         valid = np.isfinite(gt)

@@ -1,8 +1,8 @@
 """lapnav calibrate DIR -o OUT_DIR [--board 9x6] [--square 0.025]: stereo calibration from chessboard pairs.
 
 DIR holds left*.jpg/png and right*.jpg/png images of a chessboard, paired by the rest of the name
-(left01.jpg + right01.jpg), or left/ and right/ sub-folders paired in sorted order.  --board is the number of INNER corners per row x per column, --square the square
-size in metres.  Writes to OUT_DIR:
+(left01.jpg + right01.jpg), or left/ and right/ sub-folders paired in sorted order.  --board is the number of
+INNER corners per row x per column, --square the square size in metres.  Writes to OUT_DIR:
   left.yaml, right.yaml         ROS camera_info YAML (K, D, rectified R and P; right P[0,3] = -fx*B, metres)
   endoscope_calibration.yaml    SCARED-style OpenCV YAML (M1 D1 M2 D2 R T, T in mm), read by import-scared /
                                 import-folder

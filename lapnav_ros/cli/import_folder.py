@@ -48,7 +48,7 @@ def run(args) -> int:
     if not args.quiet:
         print(f"import-folder: {sf.root}: {sf.num_frames} frame(s) {cam.width}x{cam.height}, fx {cam.fx:.1f} px, "
               f"baseline {cam.baseline * 1e3:.3f} mm, {n_pose} GT pose(s), {n_depth} GT depth image(s), "
-              f"GT cloud {'%d points' % len(sf.cloud) if sf.cloud is not None else 'no'}", file=sys.stderr)
+              f"GT cloud {f'{len(sf.cloud)} points' if sf.cloud is not None else 'no'}", file=sys.stderr)
     t0 = time.monotonic()
 
     def progress(n):

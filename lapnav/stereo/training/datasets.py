@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 import torch
 
+from lapnav.datasets.images import read_pfm, read_rgb
 from lapnav.errors import InputError
 
 
@@ -246,29 +247,6 @@ def _rgb(img: np.ndarray) -> np.ndarray:
     if img.dtype != np.uint8:
         img = np.clip(img, 0, 255).astype(np.uint8)
     return img
-
-
-def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(f"{path}: cannot read image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def read_pfm(path: str | os.PathLike) -> np.ndarray:
-    """A PFM image (Middlebury disparity: inf = unknown) as float32, top row first."""
-    with open(path, "rb") as f:
-        kind = f.readline().strip()
-        if kind not in (b"Pf", b"PF"):
-            raise InputError(f"{path}: not a PFM file")
-        w, h = map(int, f.readline().split())
-        scale = float(f.readline())
-        data = np.fromfile(f, "<f4" if scale < 0 else ">f4")
-    ch = 3 if kind == b"PF" else 1
-    if data.size != w * h * ch:
-        raise InputError(f"{path}: truncated PFM")
-    img = data.reshape(h, w, ch)[::-1].astype(np.float32)
-    return img[..., 0] if ch == 1 else img
 
 
 def read_disparity(path: str | os.PathLike) -> np.ndarray:

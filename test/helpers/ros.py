@@ -4,11 +4,12 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def ros_env(tmp: Path) -> dict:
@@ -73,3 +74,9 @@ class RosTestNode:
         self.node.destroy_node()
         self.ex.shutdown()
         self.rclpy.shutdown(context=self.ctx)
+
+
+def lapnav(args, tmp_path, timeout=500):
+    """``lapnav ARGS`` in a subprocess on the test's ROS domain (CompletedProcess with text output)."""
+    return subprocess.run([sys.executable, "-m", "lapnav_ros.cli.main", *args], capture_output=True, text=True,
+                          timeout=timeout, env=ros_env(tmp_path))

@@ -1,5 +1,5 @@
 """Small synthetic laparoscopic scenes for the localization tests (used until/beside lapnav.sim): a textured,
-gently curved tissue height field seen by a downward-looking camera; exact GT pose and depth. No tests here."""
+gently curved tissue height field seen by a downward-looking camera; exact GT pose and depth."""
 from __future__ import annotations
 
 import cv2

@@ -1,0 +1,32 @@
+"""The small exact fusion inputs of the fusion unit tests: a pinhole K, planes seen by it, a frame's inputs."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from lapnav.fusion.surfel_init import confidence_map, pixel_rays, surfels_from_depth
+
+K = torch.tensor([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
+H, W = 48, 64
+
+
+def plane_depth(z0=0.05, slope=0.0):
+    """Depth of the plane z = z0 + slope * x seen by K (exact)."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    x = (u - 31.5) / 100.0
+    return torch.tensor(z0 / (1 - slope * x), dtype=torch.float32)
+
+
+def new_surfels(depth, **kw):
+    return surfels_from_depth(depth, K, pixel_rays(K, H, W), confidence_map(K, H, W, 0.6), **kw)
+
+
+def frame_inputs(f, depth, img):
+    """(new surfels, pyramid levels, colour CHW) of one frame, as Fusion computes them."""
+    from lapnav.fusion.pyramid import intensity
+
+    d = torch.as_tensor(depth)
+    new = surfels_from_depth(d, f.pyr.K[0], f.pyr.rays[0], f._conf0, f.cfg.max_depth_jump, f.cfg.min_normal_z,
+                             f.cfg.normal_radius, f.cfg.normal_smoothing)
+    levels = f.pyr.build(d, intensity(img), new.vertex, new.normal, new.valid)
+    return new, levels, torch.as_tensor(img).permute(2, 0, 1).float().contiguous()
