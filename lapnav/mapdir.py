@@ -30,7 +30,6 @@ from plyfile import PlyData, PlyElement, PlyParseError
 from . import durable
 from .camera import StereoCamera
 from .errors import MapFormatError
-from .fileperm import as_created
 from .geometry import T_to_pose, pose_to_T
 
 MAP_FORMAT = "lapnav-map"

@@ -289,7 +289,3 @@ class McapFileWriter:
                 raise
             self._swap.__exit__(None, None, None)
 
-
-def open_writer(path: str | os.PathLike):
-    """A .mcap path -> single-file writer; anything else -> rosbag2 directory (metadata.yaml + MCAP)."""
-    return McapFileWriter(path) if str(path).endswith(".mcap") else BagWriter(path)

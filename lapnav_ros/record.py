@@ -52,9 +52,6 @@ class RosSession:
         self.signum = signum
         self._stop.set()
 
-    def request_stop(self) -> None:
-        self._stop.set()
-
     @property
     def stop_requested(self) -> bool:
         return self._stop.is_set()

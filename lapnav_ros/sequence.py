@@ -12,11 +12,13 @@ from typing import Iterable, Iterator
 import numpy as np
 
 import msg_adapters as ma
+from msg_adapters.stamps import ns_to_sec
 from lapnav.camera import StereoCamera
 from lapnav.errors import InputError
 from lapnav.frames import StereoFrame  # noqa: F401  (re-exported)
 
 from . import bags
+from .sync import header_stamp_ns
 
 LEFT_FRAME = "left_camera_optical_frame"
 RIGHT_FRAME = "right_camera_optical_frame"
@@ -105,20 +107,16 @@ def read_sequence(path: str | os.PathLike, with_gt: bool = True) -> Iterator[Ste
     order: list[int] = []
     idx = 0
 
-    def stamp_ns(msg):
-        h = msg.header.stamp
-        return int(h.sec) * 1_000_000_000 + int(h.nanosec)
-
     def emit(key):
         nonlocal idx
         d = pending.pop(key)
         # the same float as msg_adapters.stamp_to_sec of the message stamp (what the nodes see)
-        fr = StereoFrame(float(key // 1_000_000_000) + float(key % 1_000_000_000) * 1e-9, d["left"], d.get("right"), d.get("pose"), d.get("depth"), idx)
+        fr = StereoFrame(ns_to_sec(key), d["left"], d.get("right"), d.get("pose"), d.get("depth"), idx)
         idx += 1
         return fr
 
     for topic, _t, msg in bags.read_messages(path, topics):
-        key = stamp_ns(msg)
+        key = header_stamp_ns(msg)
         if key not in pending:
             pending[key] = {}
             order.append(key)

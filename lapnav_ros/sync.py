@@ -15,8 +15,8 @@ from typing import Callable
 
 def header_stamp_ns(msg) -> int:
     """``msg.header.stamp`` in integer nanoseconds."""
-    s = msg.header.stamp
-    return int(s.sec) * 1_000_000_000 + int(s.nanosec)
+    from msg_adapters.stamps import stamp_to_ns
+    return stamp_to_ns(msg.header.stamp)
 
 
 class StampSynchronizer:

@@ -11,7 +11,7 @@ from lapnav.stereo.hsm.model import HSMArch, HSMNet
 from lapnav.stereo.training import datasets as ds
 from lapnav.stereo.training.losses import (distillation_loss, gradient_matching_loss, multiscale_smooth_l1,
                                            occlusion_mask, photometric_loss, unsupervised_loss)
-from lapnav.stereo.training.train import TrainConfig, Trainer, lr_at_epoch, lr_schedule_epochs
+from lapnav.stereo.training.train import StereoTrainConfig, Trainer, lr_at_epoch, lr_schedule_epochs
 
 TINY = HSMArch(width=0.125, num_scales=4, finest_stride=4, refine=True)
 
@@ -83,7 +83,7 @@ def test_multiscale_loss_weights_and_mask():
 
 
 def test_lr_schedule_halves_at_5_10_15():
-    cfg = TrainConfig()
+    cfg = StereoTrainConfig()
     assert (cfg.lr, cfg.betas, cfg.batch_size, cfg.lr_milestones) == (2e-5, (0.9, 0.99), 4, (5, 10, 15))
     assert (cfg.alpha1, cfg.alpha2, cfg.alpha3, cfg.scale_weights) == (0.025, 0.05, 0.1, (0.75, 0.19, 0.05, 0.01))
     lrs = lr_schedule_epochs(cfg)
@@ -99,7 +99,7 @@ def _pairs(n=4, seed=0):
 
 def test_a_gradient_step_reduces_the_supervised_loss():
     torch.manual_seed(0)
-    cfg = TrainConfig(lr=2e-3, crop=(64, 32), max_disp=24, batch_size=2)
+    cfg = StereoTrainConfig(lr=2e-3, crop=(64, 32), max_disp=24, batch_size=2)
     tr = Trainer(cfg, _pairs(2), "/tmp/unused-hsm-test", model=HSMNet(TINY))
     batch = ds.collate([tr.data[0], tr.data[1]])
 
@@ -116,7 +116,7 @@ def test_a_gradient_step_reduces_the_supervised_loss():
 
 def test_checkpoint_resume_restores_step_epoch_and_optimiser(tmp_path):
     torch.manual_seed(0)
-    cfg = TrainConfig(lr=1e-3, crop=(64, 32), max_disp=24, batch_size=2, max_steps=3, epochs=5,
+    cfg = StereoTrainConfig(lr=1e-3, crop=(64, 32), max_disp=24, batch_size=2, max_steps=3, epochs=5,
                       checkpoint_every=1, log_every=1)
     pairs = _pairs(4)
     tr = Trainer(cfg, pairs, tmp_path, model=HSMNet(TINY))
@@ -124,7 +124,7 @@ def test_checkpoint_resume_restores_step_epoch_and_optimiser(tmp_path):
     assert tr.step == 3 and tr.epoch == 1            # 2 steps per epoch: the 3rd is in epoch 1
     log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3] and all(np.isfinite(r["loss"]) for r in log)
-    cfg2 = TrainConfig(**{**cfg.__dict__, "max_steps": 4})
+    cfg2 = StereoTrainConfig(**{**cfg.__dict__, "max_steps": 4})
     tr2 = Trainer(cfg2, pairs, tmp_path, resume=str(ck))
     assert (tr2.step, tr2.epoch) == (3, 1)
     assert tr2.model.arch == TINY
@@ -137,7 +137,7 @@ def test_checkpoint_resume_restores_step_epoch_and_optimiser(tmp_path):
 
 def test_an_unsupervised_step_runs_with_a_frozen_teacher(tmp_path):
     torch.manual_seed(0)
-    cfg = TrainConfig(mode="unsupervised", crop=(64, 32), max_disp=16, batch_size=2, max_steps=1)
+    cfg = StereoTrainConfig(mode="unsupervised", crop=(64, 32), max_disp=16, batch_size=2, max_steps=1)
     model = HSMNet(TINY)
     unl = [ds.StereoPair(p.left, p.right, None) for p in _pairs(2)]
     tr = Trainer(cfg, unl, tmp_path, model=model)

@@ -65,10 +65,6 @@ class FeatureExtractor:
         self.binary = kind in ("orb", "akaze")
         self.num_features = num_features
 
-    @property
-    def descriptor_dtype(self):
-        return np.uint8 if self.binary else np.float32
-
     def extract(self, image: np.ndarray, mask: np.ndarray | None = None) -> Features:
         """Keypoints on the contrast-equalised (CLAHE) grey image, away from specular highlights (they move
         with the viewpoint, so they are no tissue points), spread over the image."""

@@ -21,7 +21,7 @@ from .local_features import to_gray
 
 
 @dataclass
-class TrainConfig:
+class DescriptorTrainConfig:
     input_size: tuple = (160, 128)   # student input (w, h)
     width: int = 32                  # encoder channel width
     num_clusters: int = 16           # NetVLAD clusters of the student
@@ -38,7 +38,7 @@ class TrainConfig:
     device: str = "cpu"
 
 
-def _augment(x: torch.Tensor, cfg: TrainConfig, blur_scale: float, gen: torch.Generator) -> torch.Tensor:
+def _augment(x: torch.Tensor, cfg: DescriptorTrainConfig, blur_scale: float, gen: torch.Generator) -> torch.Tensor:
     """x: (B,1,h,w) in [0,1] -> perturbed and standardised like descriptor.preprocess."""
     b = x.shape[0]
     u = lambda lo, hi: lo + (hi - lo) * torch.rand(b, 1, 1, 1, generator=gen)  # noqa: E731
@@ -56,7 +56,7 @@ def _augment(x: torch.Tensor, cfg: TrainConfig, blur_scale: float, gen: torch.Ge
     return (x - m) / (s + 1.0)
 
 
-def distill(images: list[np.ndarray], cfg: TrainConfig, log=print,
+def distill(images: list[np.ndarray], cfg: DescriptorTrainConfig, log=print,
             teacher: DenseSiftVLAD | None = None) -> tuple[StudentDescriptor, DenseSiftVLAD, dict]:
     """Fit the teacher (unless given), compute its targets on the clean images, train the student."""
     torch.manual_seed(cfg.seed)

@@ -72,18 +72,6 @@ class TissueScene:
         nan = dt.type(np.nan)
         return np.where(inside, h, nan), np.where(inside, hx, nan), np.where(inside, hy, nan)
 
-    def grid_points(self, spacing: float, mask_fn=None) -> np.ndarray:
-        """World points (N,3) float32 of grid nodes every ``spacing`` metres (exactly on the surface)."""
-        step = max(1, int(round(spacing / self.texel)))
-        idx = np.arange(0, self.n, step)
-        xs = self.origin + idx * self.texel
-        X, Y = np.meshgrid(xs, xs)
-        Z = self.height[np.ix_(idx, idx)]
-        pts = np.stack([X, Y, Z], -1).reshape(-1, 3)
-        if mask_fn is not None:
-            pts = pts[mask_fn(pts)]
-        return pts.astype(np.float32)
-
 
 # --------------------------------------------------------------------------------------------------- build
 HALF_SIZE = 0.115       # m: the surface spans [-HALF_SIZE, HALF_SIZE]^2

@@ -21,8 +21,8 @@ HELP = "train / fine-tune the HSM stereo network (supervised or unsupervised)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from lapnav.stereo.training.config import TrainConfig
-    d = TrainConfig()
+    from lapnav.stereo.training.config import StereoTrainConfig
+    d = StereoTrainConfig()
     p.add_argument("--data", action="append", required=True, help="data source (repeatable), see above")
     p.add_argument("--out", required=True, help="output folder (checkpoint.pt, log.jsonl)")
     p.add_argument("--mode", choices=["supervised", "unsupervised"], default=d.mode)
@@ -124,9 +124,9 @@ class _Unlabeled:
 def run(args) -> int:
     from lapnav.errors import InputError
     from lapnav.stereo.training.datasets import ConcatPairs
-    from lapnav.stereo.training.config import TrainConfig
+    from lapnav.stereo.training.config import StereoTrainConfig
     from lapnav.stereo.training.train import Trainer, load_checkpoint, model_from_checkpoint
-    cfg = TrainConfig(mode=args.mode, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+    cfg = StereoTrainConfig(mode=args.mode, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                       lr_milestones=tuple(args.lr_milestones), lr_gamma=args.lr_gamma,
                       betas=(args.beta1, args.beta2), scale_weights=tuple(args.scale_weights),
                       alpha1=args.alpha1, alpha2=args.alpha2, alpha3=args.alpha3, crop=tuple(args.crop),

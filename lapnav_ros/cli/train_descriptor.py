@@ -111,7 +111,7 @@ def collect_images(args) -> list[np.ndarray]:
 
 def run(args) -> int:
     from lapnav.localization.descriptor import DEFAULT_WEIGHTS
-    from lapnav.localization.training import TrainConfig, distill
+    from lapnav.localization.training import DescriptorTrainConfig, distill
     shipped = Path(DEFAULT_WEIGHTS).resolve()
     if not args.replace_shipped and {Path(args.output).resolve(), Path(args.output).resolve().with_name(
             "descriptor_teacher.pt")} & {shipped, shipped.with_name("descriptor_teacher.pt")}:
@@ -119,7 +119,7 @@ def run(args) -> int:
     images = collect_images(args)
     if len(images) < 32:
         raise InputError(f"only {len(images)} training images (need >= 32; give --bags, --images or --sim-seeds)")
-    cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device)
+    cfg = DescriptorTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device)
     print(f"train-descriptor: {len(images)} images", file=sys.stderr, flush=True)
     student, teacher, info = distill(images, cfg, log=lambda s: print(s, file=sys.stderr, flush=True))
     out = Path(args.output)

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 import msg_adapters as ma
+from msg_adapters.stamps import sec_to_ns
 from lapnav.errors import InputError, LapnavError
 from lapnav.evaluation import QueryRecord, RunRecord
 from lapnav.pipeline import query_mask
@@ -36,7 +37,6 @@ from .graph_client import GraphClient
 from .offline import open_recorder
 from .outputs import OutputBag, finish_run, map_frames
 
-NS = 1_000_000_000
 DRAIN_S = 2.5       # after the last real-time frame: time for the graph to finish and /diagnostics to report
 
 
@@ -136,7 +136,7 @@ def _drive_lockstep(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
     timeout = cfg.pipeline.live_frame_timeout
     try:
         for frame in _frames(bag, cfg, info, rec, queries):
-            k = int(round(frame.stamp * NS))
+            k = sec_to_ns(frame.stamp)
             msgs = client.frame_messages(cam, frame)
             t_pub = None
             for _attempt in range(2):   # best-effort transport: one re-send if the frame got lost
@@ -172,7 +172,7 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
     if not frames:
         raise InputError(f"{bag}: no map frames to play")
     msgs = [client.frame_messages(cam, f, serialized=True) for f in frames]
-    keys = [int(round(f.stamp * NS)) for f in frames]
+    keys = [sec_to_ns(f.stamp) for f in frames]
     s0 = frames[0].stamp
     t_pub: dict[int, float] = {}
     cpu0, own0, wall0 = client.graph.cpu_seconds(), time.process_time(), time.perf_counter()

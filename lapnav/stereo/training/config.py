@@ -9,7 +9,7 @@ SCALE_WEIGHTS = (0.75, 0.19, 0.05, 0.01)   # supervised loss weight per output s
 
 
 @dataclass
-class TrainConfig:
+class StereoTrainConfig:
     mode: str = "supervised"              # "supervised" (needs disparity) | "unsupervised" (photometric + distillation)
     epochs: int = 20                      # passes over the training pairs
     batch_size: int = 4

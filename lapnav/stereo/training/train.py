@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import os
 import time
 from dataclasses import asdict, fields
@@ -20,12 +19,12 @@ import torch
 
 from lapnav.errors import InputError
 from lapnav.stereo.hsm.model import HSMArch, HSMNet
-from lapnav.stereo.training.config import TrainConfig
+from lapnav.stereo.training.config import StereoTrainConfig
 from lapnav.stereo.training.datasets import StereoCrops, StereoPair, collate
 from lapnav.stereo.training.losses import multiscale_smooth_l1, occlusion_mask, unsupervised_loss
 
 
-def lr_at_epoch(cfg: TrainConfig, epoch: int) -> float:
+def lr_at_epoch(cfg: StereoTrainConfig, epoch: int) -> float:
     """The step schedule: lr * gamma^(number of milestones <= epoch) (epochs counted from 0)."""
     return cfg.lr * cfg.lr_gamma ** sum(1 for m in cfg.lr_milestones if epoch >= m)
 
@@ -34,7 +33,7 @@ def lr_at_epoch(cfg: TrainConfig, epoch: int) -> float:
 # checkpoints
 # ----------------------------------------------------------------------------------------------------------------
 def save_checkpoint(path: str | os.PathLike, model: HSMNet, optimizer=None, step: int = 0, epoch: int = 0,
-                    cfg: TrainConfig | None = None, extra: dict | None = None) -> Path:
+                    cfg: StereoTrainConfig | None = None, extra: dict | None = None) -> Path:
     """Atomic write (temp file + rename) of model weights, architecture and training state."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -97,7 +96,7 @@ class Trainer:
     occlusion mask O. ``resume`` continues from a checkpoint of this trainer (step, epoch, optimiser).
     """
 
-    def __init__(self, cfg: TrainConfig, pairs: Sequence[StereoPair], out_dir: str | os.PathLike,
+    def __init__(self, cfg: StereoTrainConfig, pairs: Sequence[StereoPair], out_dir: str | os.PathLike,
                  model: HSMNet | None = None, teacher: HSMNet | None = None, resume: str | None = None,
                  progress: Callable[[str], None] | None = None):
         if not len(pairs):
@@ -223,11 +222,7 @@ def steps_per_epoch(n_pairs: int, batch_size: int) -> int:
     return max(1, n_pairs // batch_size)
 
 
-def lr_schedule_epochs(cfg: TrainConfig) -> list[float]:
+def lr_schedule_epochs(cfg: StereoTrainConfig) -> list[float]:
     """lr of every epoch (for logs and tests)."""
     return [lr_at_epoch(cfg, e) for e in range(cfg.epochs)]
 
-
-def finite_mean(x: torch.Tensor) -> float:
-    v = x[torch.isfinite(x)]
-    return float(v.mean()) if v.numel() else math.nan
