@@ -10,13 +10,13 @@
     compiled: true                       # CPU only: rendering, association/fusion and odometry sums as compiled numba loops; false = torch ops as on a GPU (~2.5x slower on CPU, same results to float rounding)
     min_depth: 0.01                      # m: depths below are invalid
     max_depth: 0.3                       # m: depths above are invalid
-    # --- new surfels (paper Eqs. 10-12) ---
+    # --- new surfels (paper Eqs. 6-8) ---
     confidence_sigma: 0.6                # sigma of the Gaussian of the pixel's normalised distance from the principal point
     max_depth_jump: 0.05                 # relative depth step |dz|/z between neighbours above which a pixel gets no normal
     normal_radius: 2                     # px: normals from central differences over +-this
     normal_smoothing: 5                  # px: normals from the depth box-smoothed over +-this; 0 = raw depth
     min_normal_z: 0.2                    # floor of |n_z| in the radius r = D*sqrt(2)/(f*|n_z|)
-    # --- odometry (paper Eqs. 12-14) ---
+    # --- odometry (paper Eqs. 9-11) ---
     w_photo: 1.0                         # weight of the photometric term against the geometric one, both whitened by their robust scale (range 0.0..10.0)
     pyramid_levels: 3                    # coarse-to-fine levels, level 0 = full resolution
     iterations: [2, 3, 5]                # Gauss-Newton iterations (at most) per level, finest first
@@ -57,7 +57,7 @@
     reloc_agree_translation: 0.002       # m: after a gap odometry must agree with relocalization within this ...
     reloc_agree_rotation: 0.035          # rad: ... and this (2 deg); otherwise the relocalized pose is verified
     reloc_max_correction: 0.003          # m: ICP may move a relocalized pose at most this far while verifying it
-    # --- association and fusion (paper Algorithm 1, Eqs. 15-19) ---
+    # --- association and fusion (paper Algorithm 1, Eqs. 12-19) ---
     gamma_depth: 0.05                    # RELATIVE depth difference |z_model - z|/z below which a model surfel may match (paper 0.05)
     gamma_theta: 0.5                     # rad: normal angle below which a model surfel may match (paper 0.5)
     confidence_stable: 5.0               # confidence from which a surfel is stable: exported, preferred in rendering; a new surfel starts at radial weight x depth confidence (<= 1)

@@ -1,4 +1,4 @@
-"""Unit tests of the fusion building blocks against exact values: new surfels (Eqs. 9-12), the surfel store,
+"""Unit tests of the fusion building blocks against exact values: new surfels (Eqs. 6-8), the surfel store,
 the z-buffer prediction, Algorithm 1 association and the fusion update (Eqs. 16-19), the config/params file."""
 import dataclasses
 import math

@@ -1,12 +1,12 @@
-"""Surfel association and fusion (paper Algorithm 1, Eqs. 15-19).
+"""Surfel association and fusion (paper Algorithm 1: association Eqs. 12-15, fusion Eqs. 16-19).
 
 For every valid pixel p of the new depth map, the model rendered at the current pose (``Prediction``) is
 searched in the 3x3 neighbourhood of p. A candidate model surfel v' (camera frame) qualifies when
 
-* d_p / (z ||a||) = |z - z'| / z < gamma_depth   (Eq. 15 made RELATIVE: unit-free fraction of the depth)
-* theta = arccos(n . n') < gamma_theta           (Eq. 17 with the dot product; radians)
+* d_p / (z ||a||) = |z - z'| / z < gamma_depth   (Eqs. 12-13 made RELATIVE: unit-free fraction of the depth)
+* theta = arccos(n . n') < gamma_theta           (Eq. 14 with the dot product; radians)
 
-and of the qualifying candidates the one with the smallest d_a = ||v' x a|| / ||a|| (Eq. 18 with the model
+and of the qualifying candidates the one with the smallest d_a = ||v' x a|| / ||a|| (Eq. 15 with the model
 point: its distance from the viewing ray a = (x/z, y/z, 1) of p, metres) is the match.
 
 Evaluation order (vectorised): the centre candidate is tested first for all pixels at once. It is the z-buffer

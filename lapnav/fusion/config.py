@@ -32,7 +32,7 @@ class FusionConfig:
     confidence_sigma: float = param(
         0.6,
         "sigma of the Gaussian of the pixel's normalised distance from the principal point",
-        section="new surfels (paper Eqs. 10-12)",
+        section="new surfels (paper Eqs. 6-8)",
     )
     max_depth_jump: float = param(
         0.05, "relative depth step |dz|/z between neighbours above which a pixel gets no normal"
@@ -44,7 +44,7 @@ class FusionConfig:
         1.0,
         "weight of the photometric term against the geometric one, both whitened by their robust scale",
         range=(0.0, 10.0),
-        section="odometry (paper Eqs. 12-14)",
+        section="odometry (paper Eqs. 9-11)",
     )
     pyramid_levels: int = param(3, "coarse-to-fine levels, level 0 = full resolution")
     iterations: tuple = param((2, 3, 5), "Gauss-Newton iterations (at most) per level, finest first")
@@ -160,7 +160,7 @@ class FusionConfig:
     gamma_depth: float = param(
         0.05,
         "RELATIVE depth difference |z_model - z|/z below which a model surfel may match (paper 0.05)",
-        section="association and fusion (paper Algorithm 1, Eqs. 15-19)",
+        section="association and fusion (paper Algorithm 1, Eqs. 12-19)",
     )
     gamma_theta: float = param(0.5, "normal angle below which a model surfel may match (paper 0.5)", unit="rad")
     confidence_stable: float = param(

@@ -1,4 +1,4 @@
-"""New surfels from one depth map (paper Eqs. 9-12), as per-pixel maps in the camera frame.
+"""New surfels from one depth map (paper Eqs. 6-8), as per-pixel maps in the camera frame.
 
 Maps are channel-first: (3,H,W) for vectors, (H,W) for scalars.
 
