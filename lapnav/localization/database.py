@@ -174,7 +174,8 @@ _FINALIZERS: dict[str, object] = {}
 def publish_map(path: str | os.PathLike, m, cfg: LocalizationConfig | None = None, with_database: bool = True) -> Path:
     """Write map ``m`` to ``path`` atomically with its localization database built into the staging copy
     (``cfg``: the build parameters, default LocalizationConfig(); fusion_node passes params/localization.yaml's),
-    so the published map is complete and loading it never writes. A map without keyframes is written without a database."""
+    so the published map is complete and loading it never writes. A map without keyframes is written without a
+    database."""
     from ..mapdir import write_map
     finalize = None
     if with_database and m.keyframes:

@@ -5,7 +5,8 @@ then reports the RMSE of the remaining distances (Table "Quantitative evaluation
 initial registration is the trajectory alignment T_world_map (reconstruction frame ``map`` -> ``world``), the
 refinement is point-to-plane ICP (normals of the ground truth from its k nearest neighbours, correspondences
 closer than a gate that shrinks to ``max_corr_dist``), and the RMSE is over the nearest-neighbour distances of the
-reconstructed points to the ground-truth cloud (a random subset of ``max_points`` when larger), not only of the ICP inliers.
+reconstructed points to the ground-truth cloud (a random subset of ``max_points`` when larger), not only of the
+ICP inliers.
 
 A reconstruction usually covers more than its ground truth (a keyframe's depth map covers one view, with holes).
 With ``crop_to_gt`` the points outside the ground-truth coverage are left out of the RMSE (and of ICP): a point

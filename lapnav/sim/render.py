@@ -4,8 +4,8 @@ Every pixel ray is intersected with the (bilinear) height field by Newton iterat
 height bracket: a cast on every 4th pixel (interpolated samples, then exact ones) starts the full-resolution
 iterations on the exact surface with the exact patch derivative, and every result is verified (|ray z - h| <
 5e-8 m), so the depth is exact to float32 rounding (the tests check 1e-6 m against a float64 first-root search).
-A ray whose angle allows a second intersection (tan(angle) * max_slope >= 1) is solved by marching to its FIRST sign change; a ray that leaves the surface or does not converge gets NaN depth (and black
-colour). Left and right images are shaded from the same textured surface and the same light (at the rig centre,
+A ray whose angle allows a second intersection (tan(angle) * max_slope >= 1) is solved by marching to its FIRST
+sign change; a ray that leaves the surface or does not converge gets NaN depth (and black colour). Left and right images are shaded from the same textured surface and the same light (at the rig centre,
 as the endoscope's light guide), so a left pixel of depth Z and the right pixel x - f*B/Z see the same point with
 the same albedo and diffuse shading; only the specular term (view dependent) and vignetting differ.
 """
