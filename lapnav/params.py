@@ -47,22 +47,30 @@ class ParamSpec:
     @property
     def description(self) -> str:
         """The one-line text of the params file comment and the ROS descriptor."""
-        text = f"{self.unit}: {self.doc}" if self.unit else self.doc
+        doc = self.doc or self.name
+        text = f"{self.unit}: {doc}" if self.unit else doc
         if self.range is not None:
             text += f" (range {self.range[0]}..{self.range[1]})"
         return text
 
 
 def specs(cls) -> list[ParamSpec]:
-    """The documented parameters of config dataclass ``cls``, in field order. A field declared without
-    :func:`param` is an error (every parameter is documented)."""
+    """The parameters of config dataclass ``cls``, in field order. A field declared without :func:`param` has
+    no doc (its description is its name; :func:`undocumented` lists it, and the params files are not generated
+    while there is one)."""
     out = []
     for f in dataclasses.fields(cls):
-        if "doc" not in f.metadata:
-            raise TypeError(f"{cls.__name__}.{f.name} is not declared with lapnav.params.param (no doc)")
-        m = f.metadata
-        out.append(ParamSpec(f.name, f.default, m["doc"], m["unit"], m["range"], m["live"], m["section"]))
+        if "doc" in f.metadata:
+            m = f.metadata
+            out.append(ParamSpec(f.name, f.default, m["doc"], m["unit"], m["range"], m["live"], m["section"]))
+        else:
+            out.append(ParamSpec(f.name, f.default, ""))
     return out
+
+
+def undocumented(cls) -> list[str]:
+    """``Class.field`` of every field of ``cls`` not declared with :func:`param`."""
+    return [f"{cls.__name__}.{s.name}" for s in specs(cls) if not s.doc]
 
 
 def yaml_value(v) -> str:

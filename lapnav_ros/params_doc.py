@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from lapnav.config import PARAMS_DIR
-from lapnav.params import key_width, section_lines
+from lapnav.params import key_width, section_lines, undocumented
 
 from .node_params import ParamsFile, params_files
 
@@ -57,6 +57,10 @@ def main(argv=None) -> int:
     ap.add_argument("--check", action="store_true", help="only check; exit 1 when a file is out of date")
     ap.add_argument("--dir", type=Path, default=PARAMS_DIR, help="params directory (default: the repository's)")
     args = ap.parse_args(argv)
+    missing = [n for pf in params_files().values() for c in (pf.stage, pf.node) if c for n in undocumented(c)]
+    if missing:
+        print(f"not declared with lapnav.params.param (no doc): {', '.join(sorted(set(missing)))}", file=sys.stderr)
+        return 2
     if args.check:
         stale = stale_files(args.dir)
         for f in stale:

@@ -63,17 +63,26 @@ def test_params_files_are_generated_from_the_configs(tmp_path):
     assert launch == nodes
 
 
-def test_config_field_without_documentation_is_refused():
+def test_config_field_without_documentation_is_found(monkeypatch, capsys):
+    """A field declared without param() is listed (and the params files are not generated while there is one);
+    every shipped config field is documented."""
     import dataclasses
 
-    from lapnav.params import param, specs
+    from lapnav.params import param, specs, undocumented
+    from lapnav_ros import params_doc
+    from lapnav_ros.node_params import ParamsFile, params_files
 
     @dataclasses.dataclass
     class C:
         a: float = param(1.0, "documented", unit="m", range=(0.0, 2.0), live=True)
         b: int = 3
-    with pytest.raises(TypeError, match="C.b"):
-        specs(C)
+    assert undocumented(C) == ["C.b"]
+    a, b = specs(C)
+    assert a.description == "m: documented (range 0.0..2.0)" and a.live and not b.live and b.description == "b"
+    assert [n for pf in params_files().values() for c in (pf.stage, pf.node) if c for n in undocumented(c)] == []
+    assert params_doc.main(["--check"]) == 0
+    monkeypatch.setattr(params_doc, "params_files", lambda: {"x_node": ParamsFile("x.yaml", "x_node", C, None, "")})
+    assert params_doc.main(["--check"]) == 2 and "C.b" in capsys.readouterr().err
 
 
 def test_set_parameters_over_ros(tmp_path):
