@@ -15,8 +15,8 @@ from typing import Callable
 
 def header_stamp_ns(msg) -> int:
     """``msg.header.stamp`` in integer nanoseconds."""
-    s = msg.header.stamp
-    return int(s.sec) * 1_000_000_000 + int(s.nanosec)
+    from msg_adapters.stamps import stamp_to_ns
+    return stamp_to_ns(msg.header.stamp)
 
 
 class StampSynchronizer:
@@ -99,7 +99,7 @@ class StampSynchronizer:
 
     def _consume(self, match) -> None:
         """Remove the delivered messages and everything older from each queue."""
-        for q, (t_sel, m_sel) in zip(self._queues, match):
+        for q, (t_sel, _) in zip(self._queues, match):
             keep = [e for e in q if e[0] > t_sel]
             self.dropped += len(q) - len(keep) - 1   # the selected message is delivered, not dropped
             q.clear()

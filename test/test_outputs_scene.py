@@ -8,8 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from rosutil import ROOT
-from test_run_bag import lapnav
+from helpers.ros import ROOT, lapnav
 
 pytestmark = pytest.mark.timeout(600)
 

@@ -112,7 +112,7 @@ def collect_images(args) -> list[np.ndarray]:
 
 def run(args) -> int:
     from lapnav.localization.descriptor import DEFAULT_WEIGHTS
-    from lapnav.localization.training import TrainConfig, distill
+    from lapnav.localization.training import DescriptorTrainConfig, distill
     shipped = Path(DEFAULT_WEIGHTS).resolve()
     if not args.replace_shipped and {Path(args.output).resolve(), Path(args.output).resolve().with_name(
             "descriptor_teacher.pt")} & {shipped, shipped.with_name("descriptor_teacher.pt")}:
@@ -120,7 +120,7 @@ def run(args) -> int:
     images = collect_images(args)
     if len(images) < 32:
         raise InputError(f"only {len(images)} training images (need >= 32; give --bags, --images or --sim-seeds)")
-    cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device)
+    cfg = DescriptorTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device)
     print(f"train-descriptor: {len(images)} images", file=sys.stderr, flush=True)
     from lapnav_ros.progress import bar, echo
     progress = bar(cfg.epochs, "train-descriptor", unit="epoch")

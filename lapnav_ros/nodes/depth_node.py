@@ -17,7 +17,7 @@ from stereo_msgs.msg import DisparityImage
 
 import msg_adapters as ma
 from lapnav.geometry import backproject
-from lapnav.node_params import DepthNodeConfig
+from lapnav_ros.node_params import DepthNodeConfig
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
 from lapnav.stereo.search_window import SearchWindow
