@@ -1,4 +1,5 @@
 """lapnav_ros: ament_python package (colcon) that pip can install as well."""
+
 import sys
 from glob import glob
 
@@ -13,8 +14,9 @@ BUILT_BY_PIP = any(a in ("bdist_wheel", "editable_wheel", "dist_info", "sdist") 
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=["lapnav", "lapnav.*", "lapnav_ros", "lapnav_ros.*",
-                                    "msg_adapters", "msg_adapters.*"]),
+    packages=find_packages(
+        include=["lapnav", "lapnav.*", "lapnav_ros", "lapnav_ros.*", "msg_adapters", "msg_adapters.*"]
+    ),
     package_data={"lapnav": ["weights/*.pt", "weights/*.json"], "lapnav_ros": ["fastdds_profile*.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
@@ -24,7 +26,8 @@ setup(
         (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
         (f"share/{PACKAGE}/rviz", glob("rviz/*.rviz")),
         (f"share/{PACKAGE}/foxglove", glob("foxglove/*.json")),
-    ] + ([] if BUILT_BY_PIP else [("bin", ["scripts/lapnav"])]),
+    ]
+    + ([] if BUILT_BY_PIP else [("bin", ["scripts/lapnav"])]),
     install_requires=["setuptools"],
     zip_safe=False,
     maintainer="lapnav developers",

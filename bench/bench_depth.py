@@ -21,6 +21,7 @@ Images: the SCARED pair of shared/data resized to each size when it is there, el
 slanted plane.  Usage: ``python bench/bench_depth.py [--repeats N] [--json OUT] [--backends sgbm,hsm]
 [--sizes 640x512,1280x1024]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -55,17 +56,24 @@ def rig(width: int, height: int) -> StereoCamera:
 def images(width: int, height: int):
     try:
         p = load_pair("scared")
-        return (cv2.resize(p.left, (width, height), interpolation=cv2.INTER_AREA),
-                cv2.resize(p.right, (width, height), interpolation=cv2.INTER_AREA), "scared_d1k2 resized")
+        return (
+            cv2.resize(p.left, (width, height), interpolation=cv2.INTER_AREA),
+            cv2.resize(p.right, (width, height), interpolation=cv2.INTER_AREA),
+            "scared_d1k2 resized",
+        )
     except LapnavError:
         rng = np.random.default_rng(0)
         tex = cv2.GaussianBlur(rng.integers(0, 255, (height, width * 2, 3), dtype=np.uint8), (3, 3), 0)
         cam = rig(width, height)
         d = cam.fx * cam.baseline / np.linspace(0.06, 0.09, width, dtype=np.float32)[None].repeat(height, 0)
         xs = np.arange(width, dtype=np.float32)[None] + 40
-        left = tex[:, 40:40 + width]
-        right = cv2.remap(tex, (xs + d).astype(np.float32)[:, :], np.broadcast_to(
-            np.arange(height, dtype=np.float32)[:, None], (height, width)).copy(), cv2.INTER_LINEAR)
+        left = tex[:, 40 : 40 + width]
+        right = cv2.remap(
+            tex,
+            (xs + d).astype(np.float32)[:, :],
+            np.broadcast_to(np.arange(height, dtype=np.float32)[:, None], (height, width)).copy(),
+            cv2.INTER_LINEAR,
+        )
         return left, right, "synthetic slanted plane"
 
 
@@ -75,8 +83,10 @@ def make_methods(width: int, height: int, backends: list[str]):
     cam = rig(width, height)
     plain = SgbmBackend(plain_sgbm_config())
     bare = plain.matcher(0, 128)
-    methods = [("plain OpenCV SGBM, 128 disp (baseline)", lambda: bare.compute(left, right)),
-               ("plain SGBM via sgbm backend", lambda: plain.disparity(left, right, 0.0, 128.0))]
+    methods = [
+        ("plain OpenCV SGBM, 128 disp (baseline)", lambda: bare.compute(left, right)),
+        ("plain SGBM via sgbm backend", lambda: plain.disparity(left, right, 0.0, 128.0)),
+    ]
     for name in backends:
         cfg = dataclasses.replace(DepthConfig(), backend=name)
         try:
@@ -88,8 +98,9 @@ def make_methods(width: int, height: int, backends: list[str]):
         if name == "sgbm":
             rng = est.disparity_range(cam)
             matched = est.backend.matched_disparity(left, right, *rng)
-            methods.append(("  its matching (pad, SGBM, checks)",
-                            lambda be=est.backend: be.matched_disparity(left, right, *rng)))
+            methods.append(
+                ("  its matching (pad, SGBM, checks)", lambda be=est.backend: be.matched_disparity(left, right, *rng))
+            )
             methods.append(("  its post-processing (refine)", lambda be=est.backend: be.refine(matched)))
             ref = DepthEstimator(dataclasses.replace(cfg, sgbm_compiled=False))
             methods.append(("sgbm, NumPy post-processing", lambda est=ref: est.compute(left, right, cam)))
@@ -104,7 +115,7 @@ def bench(repeats: int, backends: list[str], sizes=SIZES) -> list[dict]:
     for w, h in sizes:
         methods = make_methods(w, h, backends)
         times = {label: [] for label, _ in methods}
-        for _label, fn in methods:          # warm-up (matcher creation, lazy imports, torch init)
+        for _label, fn in methods:  # warm-up (matcher creation, lazy imports, torch init)
             fn()
         for _ in range(repeats):
             for label, fn in methods:
@@ -115,8 +126,16 @@ def bench(repeats: int, backends: list[str], sizes=SIZES) -> list[dict]:
         for label, _ in methods:
             ts = times[label]
             med = statistics.median(ts)
-            rows.append({"size": f"{w}x{h}", "method": label, "ms_median": med, "ms_min": min(ts),
-                         "ratio_to_baseline": med / base, "repeats": len(ts)})
+            rows.append(
+                {
+                    "size": f"{w}x{h}",
+                    "method": label,
+                    "ms_median": med,
+                    "ms_min": min(ts),
+                    "ratio_to_baseline": med / base,
+                    "repeats": len(ts),
+                }
+            )
     return rows
 
 
@@ -126,6 +145,7 @@ def flight_accuracy(scene_from: str, motion: str, frames: int = 150, every: int 
     published depth, NaN below min_confidence), both over the ground-truth pixels, with their densities."""
     from lapnav.sim import SimConfig
     from lapnav.sim.sequence import iter_frames, prepare
+
     cfg = SimConfig(frames=frames, motion=motion, scene_from=scene_from)
     scene, cam, poses, _ = prepare(cfg)
     est, plain = DepthEstimator(DepthConfig()), DepthEstimator(plain_sgbm_config())
@@ -144,19 +164,28 @@ def flight_accuracy(scene_from: str, motion: str, frames: int = 150, every: int 
     g, p, t, u = (np.concatenate(x).astype(np.float64) for x in (g, p, t, u))
     pv, tv, uv = np.isfinite(p), np.isfinite(t), np.isfinite(u)
     rmse = lambda a, b: float(np.sqrt(np.mean((a - b) ** 2)) * 1e3)  # noqa: E731
-    out = {"scene": Path(scene_from).name if scene_from else "procedural", "motion": motion,
-           "frames": len(poses[::every]), "plain_density": float(pv.mean()), "plain_rmse_mm": rmse(p[pv], g[pv]),
-           "density": float(tv.mean()), "rmse_mm": rmse(t[tv], g[tv]),
-           "whole_range_density": float(uv.mean()), "whole_range_rmse_mm": rmse(u[uv], g[uv]),
-           "ms_median": float(np.median(ms)), "whole_range_ms_median": float(np.median(ms_whole)),
-           "full_range_frames": est.window.full_frames if est.window else 0,
-           "window_resets": est.window.resets if est.window else 0}
+    out = {
+        "scene": Path(scene_from).name if scene_from else "procedural",
+        "motion": motion,
+        "frames": len(poses[::every]),
+        "plain_density": float(pv.mean()),
+        "plain_rmse_mm": rmse(p[pv], g[pv]),
+        "density": float(tv.mean()),
+        "rmse_mm": rmse(t[tv], g[tv]),
+        "whole_range_density": float(uv.mean()),
+        "whole_range_rmse_mm": rmse(u[uv], g[uv]),
+        "ms_median": float(np.median(ms)),
+        "whole_range_ms_median": float(np.median(ms_whole)),
+        "full_range_frames": est.window.full_frames if est.window else 0,
+        "window_resets": est.window.resets if est.window else 0,
+    }
     out["ratio"] = out["rmse_mm"] / out["plain_rmse_mm"]
     return out
 
 
 def flights(motions: list[str], frames: int, every: int) -> list[dict]:
     from lapnav.stereo.evaluation import shared_data_dir
+
     scenes = [""]
     kf = shared_data_dir() / "scared_d1k2"
     if kf.is_dir():
@@ -168,26 +197,35 @@ def flights(motions: list[str], frames: int, every: int) -> list[dict]:
         for m in motions:
             r = flight_accuracy(sc, m, frames, every)
             rows.append(r)
-            print(f"{r['scene']:12s} {m:9s} plain SGBM {r['plain_rmse_mm']:.3f} mm (density {r['plain_density']:.3f}) "
-                  f"| /stereo/depth {r['rmse_mm']:.3f} mm (density {r['density']:.3f}) ratio {r['ratio']:.2f}, "
-                  f"{r['ms_median']:.0f} ms | whole range every frame {r['whole_range_rmse_mm']:.3f} mm (density "
-                  f"{r['whole_range_density']:.3f}) {r['whole_range_ms_median']:.0f} ms | window: "
-                  f"{r['full_range_frames']}/{r['frames']} full, {r['window_resets']} resets", flush=True)
+            print(
+                f"{r['scene']:12s} {m:9s} plain SGBM {r['plain_rmse_mm']:.3f} mm (density {r['plain_density']:.3f}) "
+                f"| /stereo/depth {r['rmse_mm']:.3f} mm (density {r['density']:.3f}) ratio {r['ratio']:.2f}, "
+                f"{r['ms_median']:.0f} ms | whole range every frame {r['whole_range_rmse_mm']:.3f} mm (density "
+                f"{r['whole_range_density']:.3f}) {r['whole_range_ms_median']:.0f} ms | window: "
+                f"{r['full_range_frames']}/{r['frames']} full, {r['window_resets']} resets",
+                flush=True,
+            )
     return rows
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--flights", action="store_true",
-                    help="accuracy instead of timing: plain SGBM vs the published depth on simulated flights "
-                         "(real texture from shared/data/scared_d1k2 when present, and procedural)")
+    ap.add_argument(
+        "--flights",
+        action="store_true",
+        help="accuracy instead of timing: plain SGBM vs the published depth on simulated flights "
+        "(real texture from shared/data/scared_d1k2 when present, and procedural)",
+    )
     ap.add_argument("--motions", default="zoom_in,zoom_out,follow,random")
     ap.add_argument("--flight-frames", type=int, default=150)
     ap.add_argument("--every", type=int, default=15, help="--flights: score every N-th frame (default 15)")
     ap.add_argument("--backends", default="sgbm,hsm", help="comma-separated backends to time (default sgbm,hsm)")
-    ap.add_argument("--sizes", default=",".join(f"{w}x{h}" for w, h in SIZES),
-                    help="comma-separated WxH image sizes (default 640x512,1280x1024)")
+    ap.add_argument(
+        "--sizes",
+        default=",".join(f"{w}x{h}" for w, h in SIZES),
+        help="comma-separated WxH image sizes (default 640x512,1280x1024)",
+    )
     ap.add_argument("--json", default=None, metavar="OUT")
     args = ap.parse_args(argv)
     try:
@@ -203,8 +241,10 @@ def main(argv=None) -> int:
     rows = bench(args.repeats, [b for b in args.backends.split(",") if b], sizes)
     print(f"{'size':10s} {'method':40s} {'ms median':>10s} {'ms min':>8s} {'x baseline':>10s}")
     for r in rows:
-        print(f"{r['size']:10s} {r['method']:40s} {r['ms_median']:10.1f} {r['ms_min']:8.1f} "
-              f"{r['ratio_to_baseline']:10.3f}")
+        print(
+            f"{r['size']:10s} {r['method']:40s} {r['ms_median']:10.1f} {r['ms_min']:8.1f} "
+            f"{r['ratio_to_baseline']:10.3f}"
+        )
     out = {"rows": rows, "cpu_threads": cv2.getNumThreads(), "images": images(64, 64)[2]}
     print(json.dumps(out))
     if args.json:

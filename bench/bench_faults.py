@@ -17,6 +17,7 @@ third phase saves the same map with its database copied in (many more swaps per 
     python bench/bench_faults.py faults --n 200
     python bench/bench_faults.py concurrent --seconds 60
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,18 +44,23 @@ sys.path.insert(0, str(ROOT / "test"))
 def make_map(n_kf: int = 8, seed: int = 3):
     from helpers import tissue as S
     from lapnav.localization.reference_map import map_from_ground_truth
+
     cam, frames = S.sequence("loop", n_kf, seed, scene=S.Scene(seed))
     return map_from_ground_truth(cam, frames), frames
 
 
 def make_folder(root: Path, n: int = 12, w: int = 160, h: int = 128) -> Path:
     import cv2
+
     from lapnav.datasets.calibration_io import StereoCalibration, write_scared_calibration
+
     M = np.array([[150.0, 0, w / 2], [0, 150.0, h / 2], [0, 0, 1]])
     (root / "left").mkdir(parents=True)
     (root / "right").mkdir()
-    write_scared_calibration(root / "endoscope_calibration.yaml",
-                             StereoCalibration(M, np.zeros(5), M, np.zeros(5), np.eye(3), np.array([-0.004, 0, 0])))
+    write_scared_calibration(
+        root / "endoscope_calibration.yaml",
+        StereoCalibration(M, np.zeros(5), M, np.zeros(5), np.eye(3), np.array([-0.004, 0, 0])),
+    )
     rng = np.random.default_rng(0)
     for i in range(n):
         for side in ("left", "right"):
@@ -65,6 +71,7 @@ def make_folder(root: Path, n: int = 12, w: int = 160, h: int = 128) -> Path:
 def make_sim_bag(path: Path) -> Path:
     from lapnav.sim import SimConfig, simulate
     from lapnav_ros.sequence import write_sequence_bag
+
     seq = simulate(SimConfig(width=160, height=128, frames=12, motion="follow", seed=3))
     write_sequence_bag(path, seq.camera, seq.frames, seq.gt_points)
     return path
@@ -75,42 +82,68 @@ class Paths:
     def __init__(self, work: Path):
         from lapnav.localization import map_finalizer
         from lapnav.localization.descriptor import StudentDescriptor
+
         self.work = work
         from lapnav_ros.node_params import load_stage_config
+
         self.cfg = load_stage_config("localization_node")
         self.desc = StudentDescriptor.load(self.cfg.descriptor_weights, self.cfg.device, self.cfg.retrieval_grid)
         self.fin = map_finalizer(self.cfg, self.desc)
         self.map_data, _ = make_map()
         self.folder = make_folder(work / "folder")
         self.sim = make_sim_bag(work / "sim")
-        self.targets = {"save_map": work / "map", "database": work / "dbmap", "import": work / "bag",
-                        "run_bag": work / "run"}
+        self.targets = {
+            "save_map": work / "map",
+            "database": work / "dbmap",
+            "import": work / "bag",
+            "run_bag": work / "run",
+        }
         from lapnav.mapdir import write_map
-        write_map(self.targets["database"], self.map_data)          # a map whose database gets (re)built
+
+        write_map(self.targets["database"], self.map_data)  # a map whose database gets (re)built
 
     def write(self, kind: str) -> None:
         """One complete write of ``kind`` (run in the forked child)."""
         from lapnav.mapdir import write_map
+
         t = self.targets[kind]
         if kind == "save_map":
             write_map(t, self.map_data, finalize=self.fin)
         elif kind == "database":
             from lapnav.localization import build_database
+
             build_database(t, self.cfg, self.desc, force=True)
         elif kind == "import":
             from lapnav_ros.cli.main import main
+
             assert main(["import-folder", str(self.folder), "-o", str(t), "--quiet"]) == 0
         else:
             from lapnav_ros.cli.main import main
+
             with open(os.devnull, "w") as null:
                 sys.stdout = null
-                assert main(["run-bag", str(self.sim), "-o", str(t), "--max-frames", "8", "--depth-source",
-                             "ground_truth", "--no-rerun"]) == 0
+                assert (
+                    main(
+                        [
+                            "run-bag",
+                            str(self.sim),
+                            "-o",
+                            str(t),
+                            "--max-frames",
+                            "8",
+                            "--depth-source",
+                            "ground_truth",
+                            "--no-rerun",
+                        ]
+                    )
+                    == 0
+                )
 
     def loads(self, kind: str) -> bool:
         """The artefact at the target loads whole (either version)."""
         from lapnav.localization.database import load_database
         from lapnav.mapdir import read_map
+
         t = self.targets[kind]
         try:
             if kind in ("save_map", "database"):
@@ -118,9 +151,11 @@ class Paths:
                 load_database(t)
             elif kind == "import":
                 from lapnav_ros.sequence import read_sequence
+
                 assert len(list(read_sequence(t))) == 12
             else:
                 from lapnav_ros.bags import read_messages
+
                 json.loads((t / "report.json").read_text())
                 assert sum(1 for _ in read_messages(t / "outputs.mcap")) > 0
                 read_map(t / "map")
@@ -132,6 +167,7 @@ class Paths:
 
     def leftovers(self, kind: str) -> list[Path]:
         from lapnav import durable
+
         t = self.targets[kind]
         found = list(durable.leftovers(t))
         if kind == "database":
@@ -150,6 +186,7 @@ def fork_write(paths: Paths, kind: str) -> int:
             paths.write(kind)
         except BaseException:  # noqa: BLE001
             import traceback
+
             traceback.print_exc()
             code = 1
         os._exit(code)
@@ -158,14 +195,16 @@ def fork_write(paths: Paths, kind: str) -> int:
 
 def run_faults(n: int, seed: int, out_json: Path | None) -> dict:
     import torch
+
     from lapnav import durable
+
     torch.set_num_threads(1)
     rng = random.Random(seed)
     work = Path(tempfile.mkdtemp(prefix="lapnav_faults_"))
     paths = Paths(work)
     kinds = list(paths.targets)
     dur = {}
-    for k in kinds:                                  # a first whole version of each, timed
+    for k in kinds:  # a first whole version of each, timed
         t0 = time.perf_counter()
         pid = fork_write(paths, k)
         _, st = os.waitpid(pid, 0)
@@ -173,8 +212,16 @@ def run_faults(n: int, seed: int, out_json: Path | None) -> dict:
         dur[k] = time.perf_counter() - t0
         assert paths.loads(k), k
     print("one write: " + ", ".join(f"{k} {v:.2f} s" for k, v in dur.items()), flush=True)
-    stats = {k: {"injections": 0, "mid_write": 0, "neither_loads": 0, "leftovers_after_next_start": 0,
-                 "leftovers_before_next_start": 0} for k in kinds}
+    stats = {
+        k: {
+            "injections": 0,
+            "mid_write": 0,
+            "neither_loads": 0,
+            "leftovers_after_next_start": 0,
+            "leftovers_before_next_start": 0,
+        }
+        for k in kinds
+    }
     t_start = time.perf_counter()
     for i in range(n):
         k = kinds[i % len(kinds)]
@@ -188,7 +235,7 @@ def run_faults(n: int, seed: int, out_json: Path | None) -> dict:
         s["injections"] += 1
         s["mid_write"] += not done_before
         s["leftovers_before_next_start"] += bool(paths.leftovers(k))
-        durable.recover(paths.targets[k])           # the next start of any writer or reader
+        durable.recover(paths.targets[k])  # the next start of any writer or reader
         if k == "database":
             durable.recover(paths.targets[k] / "localization")
         if k == "run_bag" and paths.targets[k].is_dir():
@@ -240,11 +287,12 @@ def run_concurrent(seconds: float, out_json: Path | None) -> dict:
 
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
+    from std_srvs.srv import Trigger
 
     import msg_adapters as ma
-    from lapnav_interfaces.srv import Localize
-    from std_srvs.srv import Trigger
     from lapnav.localization.database import publish_map
+    from lapnav_interfaces.srv import Localize
+
     work = Path(tempfile.mkdtemp(prefix="lapnav_conc_"))
     m, frames = make_map()
     path = work / "map"
@@ -254,8 +302,13 @@ def run_concurrent(seconds: float, out_json: Path | None) -> dict:
     env.setdefault("ROS_DOMAIN_ID", os.environ.get("LAPNAV_TEST_DOMAIN_ID", "211"))
     os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
     log = open(work / "loc.log", "w")
-    node_p = subprocess.Popen(["localization_node", "--ros-args", "-p", f"map_dir:={path}"], stdout=log,
-                              stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    node_p = subprocess.Popen(
+        ["localization_node", "--ros-args", "-p", f"map_dir:={path}"],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=env,
+        start_new_session=True,
+    )
     rclpy.init()
     node = rclpy.create_node("bench_faults")
     ex = MultiThreadedExecutor(num_threads=6)
@@ -277,8 +330,15 @@ def run_concurrent(seconds: float, out_json: Path | None) -> dict:
             reqs.append(r)
 
         def phase(name: str, secs: float, with_saver: bool, fast: bool = False) -> dict:
-            c = {"reload_ok": 0, "reload_failed": 0, "reload_messages": [], "localize": 0, "localize_ok": 0,
-                 "no_map_loaded": 0, "saves": 0}
+            c = {
+                "reload_ok": 0,
+                "reload_failed": 0,
+                "reload_messages": [],
+                "localize": 0,
+                "localize_ok": 0,
+                "no_map_loaded": 0,
+                "saves": 0,
+            }
             stop = threading.Event()
             lock = threading.Lock()
 
@@ -305,9 +365,23 @@ def run_concurrent(seconds: float, out_json: Path | None) -> dict:
 
             saver = None
             if with_saver:
-                saver = subprocess.Popen([sys.executable, "-c", SAVER.format(
-                    root=str(ROOT), test=str(ROOT / "test"), pkl=str(work / "m.pkl"), path=str(path),
-                    seconds=secs, fast=fast)], env=env, stdout=subprocess.PIPE, text=True)
+                saver = subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-c",
+                        SAVER.format(
+                            root=str(ROOT),
+                            test=str(ROOT / "test"),
+                            pkl=str(work / "m.pkl"),
+                            path=str(path),
+                            seconds=secs,
+                            fast=fast,
+                        ),
+                    ],
+                    env=env,
+                    stdout=subprocess.PIPE,
+                    text=True,
+                )
             threads = [threading.Thread(target=localize_loop, args=(cli, k)) for k, cli in enumerate(loc_clients)]
             threads.append(threading.Thread(target=reload_loop))
             t0 = time.monotonic()
@@ -326,8 +400,9 @@ def run_concurrent(seconds: float, out_json: Path | None) -> dict:
 
         res["baseline_no_saves"] = phase("baseline (no saves)", min(20.0, seconds / 3), False)
         res["concurrent"] = phase("save_map + reload_map + 4 /localize", seconds, True)
-        res["concurrent_fast_saves"] = phase("fast saves (database copied) + reload_map + 4 /localize",
-                                             seconds / 2, True, fast=True)
+        res["concurrent_fast_saves"] = phase(
+            "fast saves (database copied) + reload_map + 4 /localize", seconds / 2, True, fast=True
+        )
         res["leftovers"] = [str(p) for p in __import__("lapnav.durable", fromlist=["x"]).leftovers(path)]
         res["node_alive"] = node_p.poll() is None
     finally:

@@ -6,6 +6,7 @@
 
     python bench/bench_hsm.py [--weights PATH] [--repeats 3] [--threads 2] [--json out.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,6 +42,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.threads:
         import torch
+
         torch.set_num_threads(args.threads)
         cv2.setNumThreads(args.threads)
     hsm = get_backend(DepthConfig(backend="hsm", hsm_weights=args.weights, device=args.device))
@@ -58,16 +60,22 @@ def main(argv=None) -> int:
             d = d[0]
             err = disparity_errors(d, pair.gt_disparity, pair.valid, fill="nearest")
             answered = disparity_errors(d, pair.gt_disparity, pair.valid, fill=None)
-            rec[label] = {"epe_all": err["epe"], "bad3_all": err["bad3"], "density": err["density"],
-                          "epe_answered": answered["epe"]}
+            rec[label] = {
+                "epe_all": err["epe"],
+                "bad3_all": err["bad3"],
+                "density": err["density"],
+                "epe_answered": answered["epe"],
+            }
         out["pairs"][name] = rec
-        print(f"{name}: hsm EPE {rec['hsm']['epe_all']:.3f} px bad3 {rec['hsm']['bad3_all']:.2%} density "
-              f"{rec['hsm']['density']:.3f} | plain SGBM EPE {rec['sgbm_plain']['epe_all']:.3f} px bad3 "
-              f"{rec['sgbm_plain']['bad3_all']:.2%} density {rec['sgbm_plain']['density']:.3f}")
+        print(
+            f"{name}: hsm EPE {rec['hsm']['epe_all']:.3f} px bad3 {rec['hsm']['bad3_all']:.2%} density "
+            f"{rec['hsm']['density']:.3f} | plain SGBM EPE {rec['sgbm_plain']['epe_all']:.3f} px bad3 "
+            f"{rec['sgbm_plain']['bad3_all']:.2%} density {rec['sgbm_plain']['density']:.3f}"
+        )
     # timing at 640x512 on a procedural pair (no data needed)
     pair = ProceduralStereo(1, seed=123_456, cfg=ProceduralConfig(width=640, height=512))[0]
     times = {"hsm": [], "sgbm_plain": []}
-    hsm.disparity(pair.left, pair.right, 0.0, 128.0)            # warm-up
+    hsm.disparity(pair.left, pair.right, 0.0, 128.0)  # warm-up
     for _ in range(max(1, args.repeats)):
         t = time.perf_counter()
         hsm.disparity(pair.left, pair.right, 0.0, 128.0)
@@ -76,11 +84,18 @@ def main(argv=None) -> int:
         sgbm.disparity(pair.left, pair.right, 0.0, 128.0)
         times["sgbm_plain"].append(time.perf_counter() - t)
     best = {k: 1000 * min(v) for k, v in times.items()}
-    out["timing"] = {"size": [640, 512], "disparities": 128, "ms_hsm": best["hsm"], "ms_sgbm_plain":
-                     best["sgbm_plain"], "ratio_hsm_over_sgbm": best["hsm"] / best["sgbm_plain"],
-                     "device": args.device}
-    print(f"640x512, 128 disparities: hsm {best['hsm']:.0f} ms/frame, plain SGBM {best['sgbm_plain']:.0f} "
-          f"ms/frame (ratio {best['hsm'] / best['sgbm_plain']:.1f}x), device {args.device}")
+    out["timing"] = {
+        "size": [640, 512],
+        "disparities": 128,
+        "ms_hsm": best["hsm"],
+        "ms_sgbm_plain": best["sgbm_plain"],
+        "ratio_hsm_over_sgbm": best["hsm"] / best["sgbm_plain"],
+        "device": args.device,
+    }
+    print(
+        f"640x512, 128 disparities: hsm {best['hsm']:.0f} ms/frame, plain SGBM {best['sgbm_plain']:.0f} "
+        f"ms/frame (ratio {best['hsm'] / best['sgbm_plain']:.1f}x), device {args.device}"
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
     return 0

@@ -12,10 +12,12 @@ For each flight (640x512 20 fps simulator flight; a 640x512 real-texture flight 
 All frames build the map (``--map-fraction 1.0``: the feed is the camera's full rate). Bags are generated once
 into ``--cache`` (default out/bench_live). ``--profiles`` runs the 640x512 flights again with parameter
 overrides (each with its own lock-step baseline): ``fusion640`` = fusion at 640 (working_width 640, the default
-before it became 320) with one OpenCV thread in depth_node (``workers2``: two depth workers of one thread), ``ww320`` = depth at working_width 320 too
+before it became 320) with one OpenCV thread in depth_node; ``workers2``: two depth workers of one thread;
+``ww320`` = depth at working_width 320 too
 (640x512 processed at 320x256). Usage: ``python bench/bench_live.py [--frames 120] [--json OUT]
 [--flights sim640,real640,sim1280] [--rates 0.5,1,1.5] [--profiles default,fusion640,ww320]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,11 +33,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 SHARED = Path(os.environ.get("LAPNAV_SHARED_DATA", ROOT.parent / "shared" / "data"))
-PROFILES = {"default": {},
-            # the defaults before fusion's working width became 320 (and depth's OpenCV threads 2)
-            "fusion640": {"fusion.working_width": 640, "depth.opencv_threads": 1},
-            "workers2": {"depth.workers": 2, "depth.opencv_threads": 1},   # two depth workers, one OpenCV thread
-            "ww320": {"depth.working_width": 320}}
+PROFILES = {
+    "default": {},
+    # the defaults before fusion's working width became 320 (and depth's OpenCV threads 2)
+    "fusion640": {"fusion.working_width": 640, "depth.opencv_threads": 1},
+    "workers2": {"depth.workers": 2, "depth.opencv_threads": 1},  # two depth workers, one OpenCV thread
+    "ww320": {"depth.working_width": 320},
+}
 
 
 def params_dir(cache: Path, profile: str) -> Path | None:
@@ -57,15 +61,20 @@ def params_dir(cache: Path, profile: str) -> Path | None:
 
 
 def lapnav(*args, log: Path | None = None) -> subprocess.CompletedProcess:
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID", str(random.randint(150, 200))))
-    r = subprocess.run([sys.executable, "-m", "lapnav_ros.cli.main", *map(str, args)], capture_output=True,
-                       text=True, env=env)
+    env = dict(
+        os.environ,
+        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+        ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID", str(random.randint(150, 200))),
+    )
+    r = subprocess.run(
+        [sys.executable, "-m", "lapnav_ros.cli.main", *map(str, args)], capture_output=True, text=True, env=env
+    )
     if log is not None:
         log.write_text(r.stdout + r.stderr)
     if r.returncode:
-        raise SystemExit(f"lapnav {' '.join(map(str, args))} failed (exit {r.returncode}):\n{r.stdout[-2000:]}"
-                         f"{r.stderr[-2000:]}")
+        raise SystemExit(
+            f"lapnav {' '.join(map(str, args))} failed (exit {r.returncode}):\n{r.stdout[-2000:]}{r.stderr[-2000:]}"
+        )
     return r
 
 
@@ -77,8 +86,9 @@ def make_bags(cache: Path, frames: int, flights: list[str]) -> dict[str, Path]:
             if not (SHARED / "scared_d1k2").is_dir():
                 print(f"real640: skipped ({SHARED / 'scared_d1k2'} not found)")
                 continue
-            helptext = subprocess.run([sys.executable, "-m", "lapnav_ros.cli.main", "sim", "--help"],
-                                      capture_output=True, text=True).stdout
+            helptext = subprocess.run(
+                [sys.executable, "-m", "lapnav_ros.cli.main", "sim", "--help"], capture_output=True, text=True
+            ).stdout
             if "--scene-from" not in helptext:
                 print("real640: skipped (this lapnav has no `sim --scene-from`)")
                 continue
@@ -86,14 +96,28 @@ def make_bags(cache: Path, frames: int, flights: list[str]) -> dict[str, Path]:
             size = ["--width", "1280", "--height", "1024"] if name == "sim1280" else []
             extra = ["--scene-from", SHARED / "scared_d1k2"] if name == "real640" else []
             print(f"rendering {bag.name} ...", flush=True)
-            lapnav("sim", "-o", bag, "--motion", "follow", "--frames", frames, "--fps", 20, "--seed", 1, *size,
-                   *extra, "--overwrite")
+            lapnav(
+                "sim",
+                "-o",
+                bag,
+                "--motion",
+                "follow",
+                "--frames",
+                frames,
+                "--fps",
+                20,
+                "--seed",
+                1,
+                *size,
+                *extra,
+                "--overwrite",
+            )
         bags[name] = bag
     return bags
 
 
 def run(bag: Path, out: Path, realtime: bool, rate: float = 1.0, params: Path | None = None) -> dict:
-    shutil.rmtree(out, ignore_errors=True)     # the bench's own scratch results
+    shutil.rmtree(out, ignore_errors=True)  # the bench's own scratch results
     args = ["run-bag", bag, "-o", out, "--live", "--map-fraction", "1.0", "--no-rerun"]
     if params is not None:
         args += ["--params", params]
@@ -119,8 +143,12 @@ def main() -> int:
     bags = make_bags(a.cache, a.frames, a.flights.split(","))
     rates = [float(r) for r in a.rates.split(",")]
     results = []
-    runs = [(name, bag, prof) for prof in a.profiles.split(",") for name, bag in bags.items()
-            if prof == "default" or name != "sim1280"]
+    runs = [
+        (name, bag, prof)
+        for prof in a.profiles.split(",")
+        for name, bag in bags.items()
+        if prof == "default" or name != "sim1280"
+    ]
     ate640 = {}
     for name, bag, prof in runs:
         pdir = params_dir(a.cache, prof)
@@ -128,34 +156,66 @@ def main() -> int:
         base = run(bag, a.cache / f"{tag}_lockstep", realtime=False, params=pdir)
         ate0 = base["trajectory"]["ate_mm"]
         ate640.setdefault(prof, {})[name] = ate0
-        print(f"{tag}: lock-step ATE {ate0:.3f} mm, {base['trajectory']['tracked_frames']}/"
-              f"{base['trajectory']['frames']} tracked, frame_total {base['runtime_ms']['frame_total']:.0f} ms, "
-              f"depth RMSE {base['depth']['rmse_mm'] if base['depth'] else float('nan'):.3f} mm, recon RMSE "
-              f"{base['reconstruction']['rmse_mm'] if base['reconstruction'] else float('nan'):.3f} mm", flush=True)
+        print(
+            f"{tag}: lock-step ATE {ate0:.3f} mm, {base['trajectory']['tracked_frames']}/"
+            f"{base['trajectory']['frames']} tracked, frame_total {base['runtime_ms']['frame_total']:.0f} ms, "
+            f"depth RMSE {base['depth']['rmse_mm'] if base['depth'] else float('nan'):.3f} mm, recon RMSE "
+            f"{base['reconstruction']['rmse_mm'] if base['reconstruction'] else float('nan'):.3f} mm",
+            flush=True,
+        )
         if name == "sim1280" and "sim640" in ate640.get(prof, {}):
             ate0 = ate640[prof]["sim640"]
             print(f"  (1280x1024 rows: ATE against the 640x512 lock-step run, {ate0:.3f} mm)")
-        for rate in ([1.0] if name == "sim1280" else rates):
+        for rate in [1.0] if name == "sim1280" else rates:
             rep = run(bag, a.cache / f"{tag}_rt{rate:g}", realtime=True, rate=rate, params=pdir)
             lv = rep["live"]
-            row = {"flight": name, "profile": prof, "fps_in": lv["input_fps"], **{k: lv[k] for k in (
-                "frames_in", "depth_out", "poses_out", "pose_fps", "depth_fps", "latency_pose_p50_ms",
-                "latency_pose_p90_ms", "latency_pose_max_ms", "latency_depth_p50_ms", "ate_mm", "drops",
-                "cpu_ms_per_frame", "cpu_share")},
-                   "ate_lockstep_mm": ate0, "ate_ratio": (lv["ate_mm"] or float("nan")) / ate0 if ate0 else None,
-                   "tracked": rep["trajectory"]["tracked_frames"]}
+            row = {
+                "flight": name,
+                "profile": prof,
+                "fps_in": lv["input_fps"],
+                **{
+                    k: lv[k]
+                    for k in (
+                        "frames_in",
+                        "depth_out",
+                        "poses_out",
+                        "pose_fps",
+                        "depth_fps",
+                        "latency_pose_p50_ms",
+                        "latency_pose_p90_ms",
+                        "latency_pose_max_ms",
+                        "latency_depth_p50_ms",
+                        "ate_mm",
+                        "drops",
+                        "cpu_ms_per_frame",
+                        "cpu_share",
+                    )
+                },
+                "ate_lockstep_mm": ate0,
+                "ate_ratio": (lv["ate_mm"] or float("nan")) / ate0 if ate0 else None,
+                "tracked": rep["trajectory"]["tracked_frames"],
+            }
             results.append(row)
-            print(f"  {row['fps_in']:5.1f} fps in: {row['pose_fps']:5.1f} poses/s ({row['poses_out']}/"
-                  f"{row['frames_in']}), depth {row['depth_fps']:.1f}/s; image->pose p50 "
-                  f"{row['latency_pose_p50_ms']:.0f} p90 {row['latency_pose_p90_ms']:.0f} max "
-                  f"{row['latency_pose_max_ms']:.0f} ms; image->depth p50 {row['latency_depth_p50_ms']:.0f} ms; "
-                  f"ATE {row['ate_mm'] if row['ate_mm'] is not None else float('nan'):.3f} mm "
-                  f"({row['ate_ratio'] if row['ate_ratio'] is not None else float('nan'):.2f}x lock-step)",
-                  flush=True)
-            print("        cpu ms/frame: " + ", ".join(f"{n} {v:.0f}" for n, v in row["cpu_ms_per_frame"].items())
-                  + "; drops: " + ", ".join(f"{n} {d.get('stale', 0)} stale/{d.get('unmatched', 0)} unmatched"
-                                             for n, d in row["drops"].items() if n != "localization_node"),
-                  flush=True)
+            print(
+                f"  {row['fps_in']:5.1f} fps in: {row['pose_fps']:5.1f} poses/s ({row['poses_out']}/"
+                f"{row['frames_in']}), depth {row['depth_fps']:.1f}/s; image->pose p50 "
+                f"{row['latency_pose_p50_ms']:.0f} p90 {row['latency_pose_p90_ms']:.0f} max "
+                f"{row['latency_pose_max_ms']:.0f} ms; image->depth p50 {row['latency_depth_p50_ms']:.0f} ms; "
+                f"ATE {row['ate_mm'] if row['ate_mm'] is not None else float('nan'):.3f} mm "
+                f"({row['ate_ratio'] if row['ate_ratio'] is not None else float('nan'):.2f}x lock-step)",
+                flush=True,
+            )
+            print(
+                "        cpu ms/frame: "
+                + ", ".join(f"{n} {v:.0f}" for n, v in row["cpu_ms_per_frame"].items())
+                + "; drops: "
+                + ", ".join(
+                    f"{n} {d.get('stale', 0)} stale/{d.get('unmatched', 0)} unmatched"
+                    for n, d in row["drops"].items()
+                    if n != "localization_node"
+                ),
+                flush=True,
+            )
     if a.json:
         a.json.write_text(json.dumps(results, indent=1) + "\n")
     return 0

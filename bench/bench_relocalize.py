@@ -20,6 +20,7 @@ then every 2nd / 3rd / 4th frame of the clean flight (stamps kept: 2-4x the per-
     python bench/bench_relocalize.py --size 320x256 --frames 100             # reduced
     python bench/bench_relocalize.py                                          # 640x512, 120 frames, follow+random
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,6 +34,8 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench_fusion import reference_ms  # noqa: E402  (the same reference workload, for timings on a shared CPU)
+
 from lapnav.fusion import Fusion, FusionConfig  # noqa: E402
 from lapnav.geometry import rotation_angle  # noqa: E402
 from lapnav.metrics import trajectory_errors  # noqa: E402
@@ -40,7 +43,6 @@ from lapnav.sim import SimConfig, parse_glitch, simulate  # noqa: E402
 from lapnav.sim.glitch import apply_to_trajectory  # noqa: E402
 from lapnav.sim.motion import trajectory  # noqa: E402
 from lapnav.sim.sequence import iter_frames  # noqa: E402
-from bench_fusion import reference_ms  # noqa: E402  (the same reference workload, for timings on a shared CPU)
 
 DEFAULT_CASES = "blackout:{s}:8,blur:{s}:6:4,reinsert:{s}:8:9,foreign:{s}:2"
 
@@ -78,21 +80,34 @@ def score(frames, run, gt_points, tree=None, align_frames: int | None = None) ->
         err.append(np.linalg.norm(A[:3, 3] - g[:3, 3]))
         if err[-1] > 0.002 or rotation_angle(A[:3, :3].T @ g[:3, :3]) > np.radians(2):
             wrong += 1
-    tr = {"ate_mm": float(np.sqrt(np.mean(np.square(err))) * 1e3), "ate_max_mm": float(np.max(err) * 1e3),
-          "tracked_frames": len(err), "frames": len(est)}
+    tr = {
+        "ate_mm": float(np.sqrt(np.mean(np.square(err))) * 1e3),
+        "ate_max_mm": float(np.max(err) * 1e3),
+        "tracked_frames": len(err),
+        "frames": len(est),
+    }
     pts = run["fusion"].surfel_arrays(run["fusion"].cfg.confidence_stable)["positions"].astype(np.float64)
     tree = tree or cKDTree(gt_points)
     d, _ = tree.query(pts @ T_wm[:3, :3].T + T_wm[:3, 3])
     reloc = [r.reloc_ms for r in res if r.reloc_ms > 0]
     kf = run["fusion"].reloc_db.add_ms if run["fusion"].reloc_db is not None else []
-    return {"ate_mm": tr["ate_mm"], "ate_max_mm": tr["ate_max_mm"], "tracked": tr["tracked_frames"],
-            "frames": tr["frames"], "wrong": wrong, "off2mm": float(np.mean(d > 0.002)) if len(d) else 0.0,
-            "points": int(len(pts)), "ms_mean": float(np.mean([r.ms for r in res[1:]])),
-            "check_ms_mean": float(np.mean([r.check_ms for r in res[1:]])),
-            "keyframe_ms_per_frame": float(np.sum([r.keyframe_ms for r in res[1:]]) / max(1, len(res) - 1)),
-            "reloc_ms_median": float(np.median(reloc)) if reloc else None, "reloc_runs": len(reloc),
-            "keyframe_ms_median": float(np.median(kf)) if kf else None,
-            "keyframe_ms_max": float(np.max(kf)) if kf else None, "reloc_keyframes": len(kf)}
+    return {
+        "ate_mm": tr["ate_mm"],
+        "ate_max_mm": tr["ate_max_mm"],
+        "tracked": tr["tracked_frames"],
+        "frames": tr["frames"],
+        "wrong": wrong,
+        "off2mm": float(np.mean(d > 0.002)) if len(d) else 0.0,
+        "points": int(len(pts)),
+        "ms_mean": float(np.mean([r.ms for r in res[1:]])),
+        "check_ms_mean": float(np.mean([r.check_ms for r in res[1:]])),
+        "keyframe_ms_per_frame": float(np.sum([r.keyframe_ms for r in res[1:]]) / max(1, len(res) - 1)),
+        "reloc_ms_median": float(np.median(reloc)) if reloc else None,
+        "reloc_runs": len(reloc),
+        "keyframe_ms_median": float(np.median(kf)) if kf else None,
+        "keyframe_ms_max": float(np.max(kf)) if kf else None,
+        "reloc_keyframes": len(kf),
+    }
 
 
 def glitched_frames(cfg: SimConfig, clean, seq_clean):
@@ -122,6 +137,7 @@ def main(argv=None) -> int:
     if args.depth == "stereo":
         from lapnav.stereo.config import DepthConfig
         from lapnav.stereo.depth import DepthEstimator
+
         est = DepthEstimator(DepthConfig())
     cfg = FusionConfig()
     rows = []
@@ -136,56 +152,83 @@ def main(argv=None) -> int:
         clean_run = run_fusion(seq.frames, depths, seq.camera, cfg)
         clean = score(seq.frames, clean_run, seq.gt_points, tree)
         rows.append({"motion": motion, "case": "clean", **clean})
-        print(f"[{motion}] clean: ATE {clean['ate_mm']:.3f} mm tracked {clean['tracked']}/{clean['frames']} "
-              f"off2mm {100 * clean['off2mm']:.2f}% {clean['ms_mean']:.0f} ms/frame (of which model check "
-              f"{clean['check_ms_mean']:.1f} ms, keyframe adds {clean['keyframe_ms_per_frame']:.1f} ms), keyframe add "
-              f"{clean['keyframe_ms_median']:.0f} ms median ({clean['reloc_keyframes']} keyframes)", flush=True)
+        print(
+            f"[{motion}] clean: ATE {clean['ate_mm']:.3f} mm tracked {clean['tracked']}/{clean['frames']} "
+            f"off2mm {100 * clean['off2mm']:.2f}% {clean['ms_mean']:.0f} ms/frame (of which model check "
+            f"{clean['check_ms_mean']:.1f} ms, keyframe adds {clean['keyframe_ms_per_frame']:.1f} ms), keyframe add "
+            f"{clean['keyframe_ms_median']:.0f} ms median ({clean['reloc_keyframes']} keyframes)",
+            flush=True,
+        )
         for k in (int(x) for x in args.skips.split(",") if x):
             frames = seq.frames[::k]
             r = score(frames, run_fusion(frames, depths[::k], seq.camera, cfg), seq.gt_points, tree)
             r.update(case=f"every {k}th frame", ate_ratio=r["ate_mm"] / clean["ate_mm"])
             rows.append({"motion": motion, **r})
-            print(f"[{motion}] every {k}th: ATE {r['ate_mm']:.3f} mm (x{r['ate_ratio']:.2f}) tracked "
-                  f"{r['tracked']}/{r['frames']} wrong {r['wrong']}", flush=True)
+            print(
+                f"[{motion}] every {k}th: ATE {r['ate_mm']:.3f} mm (x{r['ate_ratio']:.2f}) tracked "
+                f"{r['tracked']}/{r['frames']} wrong {r['wrong']}",
+                flush=True,
+            )
         for spec in cases:
             g = parse_glitch(spec)
             gcfg = SimConfig(width=w, height=h, frames=args.frames, motion=motion, seed=args.seed, glitches=(g,))
             frames = glitched_frames(gcfg, seq.frames, seq)
-            gd = [depth_of(fr, args.depth, est, seq.camera) if g.start <= fr.index else depths[fr.index]
-                  for fr in frames]
+            gd = [
+                depth_of(fr, args.depth, est, seq.camera) if g.start <= fr.index else depths[fr.index] for fr in frames
+            ]
             run = run_fusion(frames, gd, seq.camera, cfg)
-            r = score(frames, run, seq.gt_points if g.kind != "reinsert" else simulate_gt(gcfg), None
-                      if g.kind == "reinsert" else tree, align_frames=g.start)
+            r = score(
+                frames,
+                run,
+                seq.gt_points if g.kind != "reinsert" else simulate_gt(gcfg),
+                None if g.kind == "reinsert" else tree,
+                align_frames=g.start,
+            )
             base_g = score(seq.frames, clean_run, seq.gt_points, tree, align_frames=g.start)
             r["clean_ate_mm"], r["clean_off2mm"] = base_g["ate_mm"], base_g["off2mm"]
             res = run["results"]
             after = [i for i in range(g.end, len(res)) if res[i].tracked]
-            r.update(case=str(g), ate_ratio=r["ate_mm"] / base_g["ate_mm"],
-                     recover=(after[0] - g.end + 1) if after else None,
-                     foreign_fused=sum(res[i].fused for i in range(g.start, min(g.end, len(res))))
-                     if g.kind == "foreign" else None,
-                     statuses=[f"{i}: {res[i].state} {res[i].status[:110]}"
-                               for i in range(max(0, g.start - 1), min(len(res), g.end + 4))])
+            r.update(
+                case=str(g),
+                ate_ratio=r["ate_mm"] / base_g["ate_mm"],
+                recover=(after[0] - g.end + 1) if after else None,
+                foreign_fused=sum(res[i].fused for i in range(g.start, min(g.end, len(res))))
+                if g.kind == "foreign"
+                else None,
+                statuses=[
+                    f"{i}: {res[i].state} {res[i].status[:110]}"
+                    for i in range(max(0, g.start - 1), min(len(res), g.end + 4))
+                ],
+            )
             rows.append({"motion": motion, **r})
-            print(f"[{motion}] {g}: ATE {r['ate_mm']:.3f} mm (x{r['ate_ratio']:.2f}) tracked {r['tracked']}/"
-                  f"{r['frames']} wrong {r['wrong']} recover {r['recover']} off2mm {100 * r['off2mm']:.2f}% "
-                  f"(clean {100 * base_g['off2mm']:.2f}%) foreign fused {r['foreign_fused']} reloc "
-                  f"{r['reloc_ms_median']} ms x{r['reloc_runs']}", flush=True)
+            print(
+                f"[{motion}] {g}: ATE {r['ate_mm']:.3f} mm (x{r['ate_ratio']:.2f}) tracked {r['tracked']}/"
+                f"{r['frames']} wrong {r['wrong']} recover {r['recover']} off2mm {100 * r['off2mm']:.2f}% "
+                f"(clean {100 * base_g['off2mm']:.2f}%) foreign fused {r['foreign_fused']} reloc "
+                f"{r['reloc_ms_median']} ms x{r['reloc_runs']}",
+                flush=True,
+            )
             for line in r["statuses"]:
                 print("     ", line, flush=True)
     ref.append(reference_ms())
-    print(f"\nreference NumPy workload (bench_fusion.reference_ms) {ref[0]:.1f} ms at the start, {ref[1]:.1f} ms at "
-          "the end of the run (a quiet machine: ~12 ms)")
-    print("\n| motion | case | tracked | ATE mm (x clean) | wrong poses | recover (frames) | map > 2 mm | "
-          "foreign fused | reloc ms | keyframe add ms (median/max) |")
+    print(
+        f"\nreference NumPy workload (bench_fusion.reference_ms) {ref[0]:.1f} ms at the start, {ref[1]:.1f} ms at "
+        "the end of the run (a quiet machine: ~12 ms)"
+    )
+    print(
+        "\n| motion | case | tracked | ATE mm (x clean) | wrong poses | recover (frames) | map > 2 mm | "
+        "foreign fused | reloc ms | keyframe add ms (median/max) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         rat = f" (x{r['ate_ratio']:.2f})" if "ate_ratio" in r else ""
-        kf = (f"{r['keyframe_ms_median']:.0f}/{r['keyframe_ms_max']:.0f}" if r.get("keyframe_ms_median") else "-")
+        kf = f"{r['keyframe_ms_median']:.0f}/{r['keyframe_ms_max']:.0f}" if r.get("keyframe_ms_median") else "-"
         rl = f"{r['reloc_ms_median']:.0f}" if r.get("reloc_ms_median") else "-"
-        print(f"| {r['motion']} | {r['case']} | {r['tracked']}/{r['frames']} | {r['ate_mm']:.3f}{rat} | "
-              f"{r['wrong']} | {r.get('recover', '-')} | {100 * r['off2mm']:.2f}% | "
-              f"{r.get('foreign_fused') if r.get('foreign_fused') is not None else '-'} | {rl} | {kf} |")
+        print(
+            f"| {r['motion']} | {r['case']} | {r['tracked']}/{r['frames']} | {r['ate_mm']:.3f}{rat} | "
+            f"{r['wrong']} | {r.get('recover', '-')} | {100 * r['off2mm']:.2f}% | "
+            f"{r.get('foreign_fused') if r.get('foreign_fused') is not None else '-'} | {rl} | {kf} |"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps({"ref_ms": ref, "rows": rows}, indent=1, default=str))
     return 0
@@ -194,6 +237,7 @@ def main(argv=None) -> int:
 def simulate_gt(cfg: SimConfig) -> np.ndarray:
     """Ground-truth surface points of a glitched flight (a reinsert sees other tissue after its end)."""
     from lapnav.sim.sequence import prepare
+
     return prepare(cfg)[3]
 
 

@@ -1,5 +1,6 @@
 """Run every benchmark in bench/ (bench_*.py) one after the other; each prints its own table and figures
 (ratios against the baseline it measures in the same run). Extra arguments are passed to every script."""
+
 from __future__ import annotations
 
 import subprocess

@@ -2,4 +2,5 @@
 
 Nothing in this package imports ROS; the nodes in ``lapnav_ros`` are thin shells around it.
 """
+
 __version__ = "0.1.0"

@@ -6,6 +6,7 @@ with the intrinsics fixed (R, T: ``x_right = R x_left + T``, T in the unit of ``
 The rectified model is ``StereoCamera.from_calibration`` (cv2.stereoRectify).  ``row_errors`` measures the
 result: after rectification corresponding corners must lie on the same image row.
 """
+
 from __future__ import annotations
 
 import os
@@ -25,12 +26,12 @@ IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 
 @dataclass
 class CalibrationResult:
-    calibration: StereoCalibration          # M1 D1 M2 D2 R T (metres), image_size
-    rms_stereo_px: float                    # stereoCalibrate RMS reprojection error over both views
-    rms_left_px: float                      # calibrateCamera RMS of each camera alone
+    calibration: StereoCalibration  # M1 D1 M2 D2 R T (metres), image_size
+    rms_stereo_px: float  # stereoCalibrate RMS reprojection error over both views
+    rms_left_px: float  # calibrateCamera RMS of each camera alone
     rms_right_px: float
     pairs_used: list[str] = field(default_factory=list)
-    pairs_rejected: list[str] = field(default_factory=list)   # board not found in one of the views
+    pairs_rejected: list[str] = field(default_factory=list)  # board not found in one of the views
 
     def camera(self, alpha: float = 0.0) -> StereoCamera:
         return self.calibration.camera(None, alpha)
@@ -54,22 +55,27 @@ def board_points(board: tuple[int, int], square: float) -> np.ndarray:
 def find_corners(image: np.ndarray, board: tuple[int, int]) -> np.ndarray | None:
     """Sub-pixel chessboard corners (N, 2) float32 of an image (gray or RGB/BGR), or None when not found."""
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    ok, corners = cv2.findChessboardCorners(gray, board, cv2.CALIB_CB_ADAPTIVE_THRESH |
-                                            cv2.CALIB_CB_NORMALIZE_IMAGE)
+    ok, corners = cv2.findChessboardCorners(gray, board, cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
     if not ok:
         return None
     # the sub-pixel window must stay within one square: a third of the smallest corner spacing
     c = corners.reshape(board[1], board[0], 2)
     spacing = min(np.linalg.norm(np.diff(c, axis=0), axis=2).min(), np.linalg.norm(np.diff(c, axis=1), axis=2).min())
     win = int(np.clip(spacing / 3, 2, 11))
-    cv2.cornerSubPix(gray, corners, (win, win), (-1, -1),
-                     (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3))
+    cv2.cornerSubPix(
+        gray, corners, (win, win), (-1, -1), (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+    )
     return corners.reshape(-1, 2).astype(np.float32)
 
 
-def calibrate_stereo(corners_left: list[np.ndarray], corners_right: list[np.ndarray],
-                     image_size: tuple[int, int], board: tuple[int, int], square: float,
-                     names: list[str] | None = None) -> CalibrationResult:
+def calibrate_stereo(
+    corners_left: list[np.ndarray],
+    corners_right: list[np.ndarray],
+    image_size: tuple[int, int],
+    board: tuple[int, int],
+    square: float,
+    names: list[str] | None = None,
+) -> CalibrationResult:
     """Stereo calibration from matched corner sets (one (N,2) array per view per pair); size = (width, height)."""
     if len(corners_left) != len(corners_right):
         raise InputError("left and right corner lists differ in length")
@@ -86,17 +92,21 @@ def calibrate_stereo(corners_left: list[np.ndarray], corners_right: list[np.ndar
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-9)
     rms_l, M1, D1, _r, _t = cv2.calibrateCamera(objs, il, size, None, None, criteria=crit)
     rms_r, M2, D2, _r, _t = cv2.calibrateCamera(objs, ir, size, None, None, criteria=crit)
-    rms, M1, D1, M2, D2, R, T, _E, _F = cv2.stereoCalibrate(objs, il, ir, M1, D1, M2, D2, size,
-                                                            flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit)
+    rms, M1, D1, M2, D2, R, T, _E, _F = cv2.stereoCalibrate(
+        objs, il, ir, M1, D1, M2, D2, size, flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit
+    )
     calib = StereoCalibration(M1, D1.reshape(-1), M2, D2.reshape(-1), R, T.reshape(3), size)
     return CalibrationResult(calib, float(rms), float(rms_l), float(rms_r), list(names or []))
 
 
 def row_errors(camera: StereoCamera, corners_left: np.ndarray, corners_right: np.ndarray) -> np.ndarray:
     """Vertical offset (px) between corresponding raw corners after rectification (right minus left row)."""
+
     def rect(c, cam):
-        return cv2.undistortPoints(np.asarray(c, np.float64).reshape(-1, 1, 2), cam.K, cam.D, R=cam.R,
-                                   P=cam.P).reshape(-1, 2)
+        return cv2.undistortPoints(np.asarray(c, np.float64).reshape(-1, 1, 2), cam.K, cam.D, R=cam.R, P=cam.P).reshape(
+            -1, 2
+        )
+
     return rect(corners_right, camera.right)[:, 1] - rect(corners_left, camera.left)[:, 1]
 
 
@@ -113,13 +123,15 @@ def find_pairs(folder: str | os.PathLike) -> list[tuple[str, Path, Path]]:
         low = p.name.lower()
         for side in ("left", "right"):
             if low.startswith(side):
-                sides[side][low[len(side):]] = p
+                sides[side][low[len(side) :]] = p
     keys = sorted(set(sides["left"]) & set(sides["right"]))
     if keys:
         return [(Path(k).stem.strip("_-") or k, sides["left"][k], sides["right"][k]) for k in keys]
-    if (folder / "left").is_dir() and (folder / "right").is_dir():     # the import-folder layout
-        lists = [sorted(p for p in (folder / s).iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
-                 for s in ("left", "right")]
+    if (folder / "left").is_dir() and (folder / "right").is_dir():  # the import-folder layout
+        lists = [
+            sorted(p for p in (folder / s).iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
+            for s in ("left", "right")
+        ]
         if lists[0] and len(lists[0]) == len(lists[1]):
             return [(lp.stem, lp, rp) for lp, rp in zip(*lists)]
         raise InputError(f"{folder}: left/ has {len(lists[0])} images and right/ {len(lists[1])}: they must pair up")
@@ -141,8 +153,9 @@ def calibrate_folder(folder: str | os.PathLike, board: tuple[int, int], square: 
             if size is None:
                 size = (img.shape[1], img.shape[0])
             elif (img.shape[1], img.shape[0]) != size:
-                raise InputError(f"{p}: size {img.shape[1]}x{img.shape[0]} differs from the first image "
-                                 f"({size[0]}x{size[1]})")
+                raise InputError(
+                    f"{p}: size {img.shape[1]}x{img.shape[0]} differs from the first image ({size[0]}x{size[1]})"
+                )
             imgs.append(img)
         a, b = find_corners(imgs[0], board), find_corners(imgs[1], board)
         if a is None or b is None:
@@ -154,8 +167,10 @@ def calibrate_folder(folder: str | os.PathLike, board: tuple[int, int], square: 
         if progress:
             progress(name, a is not None and b is not None)
     if len(used) < 3:
-        raise InputError(f"{folder}: the {board[0]}x{board[1]} board was found in both views of only {len(used)} "
-                         f"pair(s); at least 3 are needed")
+        raise InputError(
+            f"{folder}: the {board[0]}x{board[1]} board was found in both views of only {len(used)} "
+            f"pair(s); at least 3 are needed"
+        )
     res = calibrate_stereo(cl, cr, size, board, square, used)
     res.pairs_rejected = rejected
     return res, cl, cr

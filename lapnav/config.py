@@ -4,6 +4,7 @@ A params file is ``{node_name: {ros__parameters: {...}}}``; each stage has a dat
 lapnav.params.param) are the documented defaults, and ``load_config`` fills it from the file (unknown keys are an
 error, so a typo in a params file is reported instead of silently ignored).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -26,6 +27,7 @@ def default_params_dir() -> Path:
         return PARAMS_DIR
     try:
         from ament_index_python.packages import get_package_share_directory
+
         return Path(get_package_share_directory("lapnav_ros")) / "params"
     except Exception:  # noqa: BLE001 - not installed through ament
         return PARAMS_DIR
@@ -37,7 +39,7 @@ def read_params_file(path: str | os.PathLike, node_name: str) -> dict[str, Any]:
         doc = yaml.safe_load(path.read_text()) or {}
     except (OSError, yaml.YAMLError) as e:
         raise InputError(f"{path}: cannot read params file ({e})") from None
-    for key in (node_name, f"/{node_name}", f"/**/{node_name}", "/**"):   # plain, absolute, any namespace
+    for key in (node_name, f"/{node_name}", f"/**/{node_name}", "/**"):  # plain, absolute, any namespace
         if key in doc:
             params = (doc[key] or {}).get("ros__parameters", {})
             break
@@ -61,7 +63,7 @@ def config_from_dict(cls: type[C], values: dict[str, Any], source: str = "params
     sharing the file) and are skipped here."""
     names = {f.name: f for f in dataclasses.fields(cls)}
     skip = set()
-    for other in (ignore if isinstance(ignore, (tuple, list, set)) else (ignore,)):
+    for other in ignore if isinstance(ignore, (tuple, list, set)) else (ignore,):
         skip |= {f.name for f in dataclasses.fields(other)} if dataclasses.is_dataclass(other) else {other}
     values = {k: v for k, v in values.items() if k not in skip or k in names}
     unknown = sorted(set(values) - set(names))
@@ -81,8 +83,9 @@ def config_from_dict(cls: type[C], values: dict[str, Any], source: str = "params
         raise InputError(f"{source}: {e}") from None
 
 
-def load_config(cls: type[C], filename: str, node_name: str, params_dir: str | os.PathLike | None = None,
-                shared=()) -> C:
+def load_config(
+    cls: type[C], filename: str, node_name: str, params_dir: str | os.PathLike | None = None, shared=()
+) -> C:
     """``cls`` filled from ``params_dir/filename`` section ``node_name`` (defaults where the file is silent).
     ``shared``: the other dataclasses of that section (a node's own parameters, lapnav_ros.node_params), whose
     keys are skipped; any other unknown key is an error."""

@@ -17,6 +17,7 @@ reports, weights).
 ``refuse_existing`` is the command-line side: an existing output is refused (exit 2, one line) unless
 ``--overwrite``.
 """
+
 from __future__ import annotations
 
 import errno
@@ -25,9 +26,9 @@ import os
 import re
 import shutil
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator
 
 from .errors import InputError
 
@@ -123,12 +124,12 @@ def leftovers(path: str | os.PathLike) -> list[Path]:
 
 def _parse(e: Path):
     m = _LEFTOVER.match(e.name)
-    if m is None:              # legacy staging directory: "dead" once older than LEGACY_STALE_S
+    if m is None:  # legacy staging directory: "dead" once older than LEGACY_STALE_S
         try:
             stale = time.time() - e.stat().st_mtime > LEGACY_STALE_S
         except OSError:
             stale = True
-        return "tmp", (2 ** 31 - 1) if stale else os.getpid(), 0
+        return "tmp", (2**31 - 1) if stale else os.getpid(), 0
     return m["kind"], int(m["pid"]), int(m["ns"])
 
 
@@ -160,8 +161,11 @@ def _recover_locked(path: Path) -> Path | None:
     fallback = None
     if not path.exists():
         # a crash between the two renames: the newest complete new version, else the newest previous one
-        news = sorted((e for e in dead if _parse(e)[0] == "new" and (e / path.name).exists()),
-                      key=lambda e: _parse(e)[2], reverse=True)
+        news = sorted(
+            (e for e in dead if _parse(e)[0] == "new" and (e / path.name).exists()),
+            key=lambda e: _parse(e)[2],
+            reverse=True,
+        )
         olds = sorted((e for e in dead if _parse(e)[0] == "old"), key=lambda e: _parse(e)[2], reverse=True)
         src = (news[0] / path.name) if news else (olds[0] if olds else None)
         if src is not None:
@@ -169,7 +173,7 @@ def _recover_locked(path: Path) -> Path | None:
                 os.rename(src, path)
                 fsync_dir(path.parent)
             except OSError:
-                fallback = src            # read-only: read it where it is
+                fallback = src  # read-only: read it where it is
     if path.exists():
         for e in dead:
             if e.exists():
@@ -206,8 +210,9 @@ def reading(path: str | os.PathLike) -> Iterator[Path]:
 
 
 @contextmanager
-def replacing_dir(path: str | os.PathLike, create: bool = True,
-                  done: Callable[[Path], bool] | None = None) -> Iterator[Path]:
+def replacing_dir(
+    path: str | os.PathLike, create: bool = True, done: Callable[[Path], bool] | None = None
+) -> Iterator[Path]:
     """Yield a staging path ``.NAME.tmp-<pid>-<ns>/NAME`` beside ``path`` (an empty directory, or a path that does
     not exist yet when ``create`` is False, for writers that create it themselves). When the block ends without
     error the staging copy is fsynced and swapped in (see the module doc); on error it is deleted and ``path`` is
@@ -228,7 +233,7 @@ def replacing_dir(path: str | os.PathLike, create: bool = True,
             raise OSError(errno.ENOENT, f"{stage}: the writer produced nothing")
         fsync_tree(stage)
         ready = path.parent / f".{path.name}.new-{_stamp()}"
-        os.rename(container, ready)                    # marks it complete
+        os.rename(container, ready)  # marks it complete
         container = ready
         fsync_dir(path.parent)
         _step("ready")
@@ -244,7 +249,7 @@ def replacing_dir(path: str | os.PathLike, create: bool = True,
                 os.rename(ready / path.name, path)
             except OSError:
                 if old is not None and not path.exists():
-                    os.rename(old, path)               # put the previous version back
+                    os.rename(old, path)  # put the previous version back
                 raise
             fsync_dir(path.parent)
             _step("swapped")

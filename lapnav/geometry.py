@@ -1,4 +1,5 @@
 """SE(3) helpers on 4x4 homogeneous matrices (float64). Conventions: T_a_b maps points in b to a."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -100,8 +101,11 @@ def is_rigid(T, tol: float = 1e-6) -> bool:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         return False
     R = T[:3, :3]
-    return bool(np.allclose(R @ R.T, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1) < tol
-                and np.allclose(T[3], [0, 0, 0, 1], atol=tol))
+    return bool(
+        np.allclose(R @ R.T, np.eye(3), atol=tol)
+        and abs(np.linalg.det(R) - 1) < tol
+        and np.allclose(T[3], [0, 0, 0, 1], atol=tol)
+    )
 
 
 def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -12,16 +12,17 @@ Layout::
 ``write_map`` builds the directory beside the target and renames it into place, so a reader (or a crash)
 never sees a half-written map: the previous map stays whole until the new one is complete.
 """
+
 from __future__ import annotations
 
 import json
 import os
 import shutil
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -35,9 +36,20 @@ from .geometry import T_to_pose, pose_to_T
 MAP_FORMAT = "lapnav-map"
 MAP_VERSION = 1
 
-SURFEL_FIELDS = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4"), ("nz", "f4"),
-                 ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("radius", "f4"), ("confidence", "f4"),
-                 ("timestamp", "f4")]
+SURFEL_FIELDS = [
+    ("x", "f4"),
+    ("y", "f4"),
+    ("z", "f4"),
+    ("nx", "f4"),
+    ("ny", "f4"),
+    ("nz", "f4"),
+    ("red", "u1"),
+    ("green", "u1"),
+    ("blue", "u1"),
+    ("radius", "f4"),
+    ("confidence", "f4"),
+    ("timestamp", "f4"),
+]
 
 
 @contextmanager
@@ -53,19 +65,19 @@ def building_directory(path: str | os.PathLike, done: Callable[[Path], bool] | N
 @dataclass
 class Keyframe:
     stamp: float
-    T_map_cam: np.ndarray           # 4x4
-    image: np.ndarray               # rectified left image, HxW or HxWx3 uint8 (RGB)
+    T_map_cam: np.ndarray  # 4x4
+    image: np.ndarray  # rectified left image, HxW or HxWx3 uint8 (RGB)
 
 
 @dataclass
 class MapData:
     camera: StereoCamera
-    positions: np.ndarray           # (M,3) float32, map frame, metres
-    normals: np.ndarray             # (M,3) float32
-    colors: np.ndarray              # (M,3) uint8 RGB
-    radius: np.ndarray              # (M,) float32
-    confidence: np.ndarray          # (M,) float32
-    timestamp: np.ndarray           # (M,) float32 (frame index or seconds of last update)
+    positions: np.ndarray  # (M,3) float32, map frame, metres
+    normals: np.ndarray  # (M,3) float32
+    colors: np.ndarray  # (M,3) uint8 RGB
+    radius: np.ndarray  # (M,) float32
+    confidence: np.ndarray  # (M,) float32
+    timestamp: np.ndarray  # (M,) float32 (frame index or seconds of last update)
     keyframes: list[Keyframe] = field(default_factory=list)
     T_world_map: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
@@ -87,8 +99,13 @@ def _surfels_to_ply(m: MapData, path: Path) -> None:
     PlyData([PlyElement.describe(arr, "vertex")], text=False).write(str(path))
 
 
-def write_map(path: str | os.PathLike, m: MapData, extra_dirs: dict[str, Path] | None = None,
-              keep_subdirs: tuple[str, ...] = (), finalize: Callable[[Path], None] | None = None) -> Path:
+def write_map(
+    path: str | os.PathLike,
+    m: MapData,
+    extra_dirs: dict[str, Path] | None = None,
+    keep_subdirs: tuple[str, ...] = (),
+    finalize: Callable[[Path], None] | None = None,
+) -> Path:
     """Write ``m`` to directory ``path`` atomically. ``extra_dirs`` {name: src_dir} are copied in;
     ``keep_subdirs`` are carried over from an existing map at ``path``; ``finalize(staging_dir)`` runs on the
     complete staging copy before it is swapped in (lapnav.localization.map_finalizer builds the localization
@@ -113,10 +130,16 @@ def write_map(path: str | os.PathLike, m: MapData, extra_dirs: dict[str, Path] |
         for name in keep_subdirs:
             if (path / name).is_dir() and not (tmp / name).exists():
                 shutil.copytree(path / name, tmp / name)
-        manifest = {"format": MAP_FORMAT, "version": MAP_VERSION, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                    "camera": m.camera.to_dict(), "surfels": m.num_surfels, "keyframes": len(m.keyframes),
-                    "T_world_map": None if m.T_world_map is None else np.asarray(m.T_world_map).tolist(),
-                    **{k: v for k, v in m.meta.items() if k not in ("format", "version")}}
+        manifest = {
+            "format": MAP_FORMAT,
+            "version": MAP_VERSION,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "camera": m.camera.to_dict(),
+            "surfels": m.num_surfels,
+            "keyframes": len(m.keyframes),
+            "T_world_map": None if m.T_world_map is None else np.asarray(m.T_world_map).tolist(),
+            **{k: v for k, v in m.meta.items() if k not in ("format", "version")},
+        }
         with open(tmp / "manifest.json", "w") as f:
             json.dump(manifest, f, indent=1)
         if finalize is not None:
@@ -134,7 +157,9 @@ def read_manifest(path: str | os.PathLike) -> dict:
     except (OSError, ValueError) as e:
         raise MapFormatError(f"{mf}: unreadable manifest ({e})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != MAP_FORMAT:
-        raise MapFormatError(f"{mf}: foreign map format {manifest.get('format') if isinstance(manifest, dict) else '?'!r}")
+        raise MapFormatError(
+            f"{mf}: foreign map format {manifest.get('format') if isinstance(manifest, dict) else '?'!r}"
+        )
     if manifest.get("version") != MAP_VERSION:
         raise MapFormatError(f"{mf}: map version {manifest.get('version')} unsupported (expected {MAP_VERSION})")
     return manifest
@@ -158,7 +183,9 @@ def _read_map(path: Path, load_images: bool) -> MapData:
         colors = np.stack([v["red"], v["green"], v["blue"]], 1).astype(np.uint8)
         radius, conf, ts = (np.asarray(v[k], np.float32) for k in ("radius", "confidence", "timestamp"))
         if len(positions) != manifest.get("surfels", len(positions)):
-            raise MapFormatError(f"{path}: surfels.ply holds {len(positions)} surfels, manifest says {manifest['surfels']}")
+            raise MapFormatError(
+                f"{path}: surfels.ply holds {len(positions)} surfels, manifest says {manifest['surfels']}"
+            )
         keyframes = []
         poses_txt = (path / "keyframes" / "poses.txt").read_text().split("\n")
         rows = [r.split() for r in poses_txt if r.strip() and not r.startswith("#")]
@@ -181,8 +208,18 @@ def _read_map(path: Path, load_images: bool) -> MapData:
     except (OSError, KeyError, ValueError, TypeError, PlyParseError) as e:
         raise MapFormatError(f"{path}: corrupt map ({type(e).__name__}: {e})") from None
     T = manifest.get("T_world_map")
-    return MapData(camera, positions, normals, colors, radius, conf, ts, keyframes,
-                   None if T is None else np.asarray(T, float), manifest)
+    return MapData(
+        camera,
+        positions,
+        normals,
+        colors,
+        radius,
+        conf,
+        ts,
+        keyframes,
+        None if T is None else np.asarray(T, float),
+        manifest,
+    )
 
 
 def set_world_alignment(path: str | os.PathLike, T_world_map: np.ndarray | None, **extra) -> None:

@@ -4,6 +4,7 @@ Localizer on held-back frames), run frame by frame on arrays.
 ``lapnav run-bag`` feeds it from a bag; the live graph runs the same objects inside rectify_node, depth_node,
 fusion_node and localization_node, so a number measured here is the number the graph produces.
 """
+
 from __future__ import annotations
 
 import time
@@ -21,14 +22,16 @@ from .stereo.config import DepthConfig
 @dataclass
 class PipelineConfig:
     """params/pipeline.yaml, section ``lapnav_pipeline`` (used by ``lapnav run-bag``)."""
-    map_fraction: float = param(0.7, "fraction of frames that build the map; the rest (spread evenly) are "
-                                "localization queries")
-    depth_source: str = param("stereo", '"stereo" = the depth stage; "ground_truth" = the bag\'s '
-                              "/ground_truth/depth")
+
+    map_fraction: float = param(
+        0.7, "fraction of frames that build the map; the rest (spread evenly) are localization queries"
+    )
+    depth_source: str = param("stereo", '"stereo" = the depth stage; "ground_truth" = the bag\'s /ground_truth/depth')
     max_frames: int = param(0, "use only the first N frames (0 = all)")
     rerun: bool = param(True, "write run.rrd (rerun recording of images, depth, camera path, map)")
-    live_frame_timeout: float = param(20.0, "--live waits this long for a frame's depth (pose) before re-sending / "
-                                      "moving on", unit="s")
+    live_frame_timeout: float = param(
+        20.0, "--live waits this long for a frame's depth (pose) before re-sending / moving on", unit="s"
+    )
 
     def __post_init__(self):
         if not 0.0 < self.map_fraction <= 1.0:
@@ -52,19 +55,21 @@ class FrameOutput:
     index: int
     stamp: float
     left_rect: np.ndarray
-    depth: np.ndarray | None            # metres, NaN invalid
-    track: object | None                # lapnav.fusion.TrackResult
-    ms: dict = field(default_factory=dict)   # rectify, depth, fusion
+    depth: np.ndarray | None  # metres, NaN invalid
+    track: object | None  # lapnav.fusion.TrackResult
+    ms: dict = field(default_factory=dict)  # rectify, depth, fusion
 
 
 class MappingPipeline:
     """Rectify -> depth -> fusion for one camera."""
 
-    def __init__(self, camera: StereoCamera, depth_cfg: DepthConfig, fusion_cfg, depth_source: str = "stereo",
-                 rectify_cfg=None):
+    def __init__(
+        self, camera: StereoCamera, depth_cfg: DepthConfig, fusion_cfg, depth_source: str = "stereo", rectify_cfg=None
+    ):
         from .fusion import Fusion
         from .stereo.depth import DepthEstimator
         from .stereo.rectify import Rectifier
+
         self.camera = camera
         self.rect_camera = camera.rectified_view()
         self.rectifier = Rectifier(rectify_cfg)

@@ -6,6 +6,7 @@ reconstruction, localization is either None (its ground truth is absent) or a di
 section's keys; runtime_ms is a dict (a stage that did not run is None); config is a dict. Extra keys are kept.
 NumPy scalars/arrays become plain JSON; NaN and infinities become null (strict JSON).
 """
+
 from __future__ import annotations
 
 import json
@@ -22,16 +23,32 @@ REPORT_KEYS: dict[str, tuple[str, ...] | None] = {
     "depth": ("abs_rel", "sq_rel", "rmse_mm", "rmse_log", "delta1", "delta2", "delta3", "density", "frames"),
     "trajectory": ("ate_mm", "rte_mm", "rre_deg", "frames", "tracked_frames", "length_mm"),
     "reconstruction": ("rmse_mm", "points", "gt_points", "median_mm", "outlier_ratio_2mm"),
-    "localization": ("queries", "success_rate", "trans_err_mm_mean", "rot_err_deg_mean", "recall_2mm_1.5deg",
-                     "retrieved_n"),
+    "localization": (
+        "queries",
+        "success_rate",
+        "trans_err_mm_mean",
+        "rot_err_deg_mean",
+        "recall_2mm_1.5deg",
+        "retrieved_n",
+    ),
     "runtime_ms": ("rectify", "depth", "fusion", "localize_coarse", "localize_fine", "localize", "frame_total"),
-    "config": None,                   # free-form: the parameters used
+    "config": None,  # free-form: the parameters used
 }
 GT_SECTIONS = ("depth", "trajectory", "reconstruction", "localization")
 # optional sections: present only for some runs, validated when present
 OPTIONAL_KEYS: dict[str, tuple[str, ...]] = {
-    "live": ("frames_in", "depth_out", "poses_out", "pose_fps", "latency_pose_p50_ms", "latency_pose_p90_ms",
-             "latency_pose_max_ms", "latency_depth_p50_ms", "drops", "ate_mm"),     # run-bag --live --realtime
+    "live": (
+        "frames_in",
+        "depth_out",
+        "poses_out",
+        "pose_fps",
+        "latency_pose_p50_ms",
+        "latency_pose_p90_ms",
+        "latency_pose_max_ms",
+        "latency_depth_p50_ms",
+        "drops",
+        "ate_mm",
+    ),  # run-bag --live --realtime
 }
 NA = "n/a (no ground truth)"
 
@@ -101,18 +118,27 @@ def runtime_summary(samples: dict[str, list[float]]) -> dict:
     return out
 
 
-def make_report(depth=None, trajectory=None, reconstruction=None, localization=None, runtime_ms=None,
-                config=None, **extra) -> dict:
+def make_report(
+    depth=None, trajectory=None, reconstruction=None, localization=None, runtime_ms=None, config=None, **extra
+) -> dict:
     """A report dict with every contract section: missing ground-truth sections are None, runtime_ms gets
     None for each stage not given, config defaults to {}. Extra top-level keys are kept."""
     rt = {k: None for k in REPORT_KEYS["runtime_ms"]}
     rt.update(runtime_ms or {})
-    return {"depth": depth, "trajectory": trajectory, "reconstruction": reconstruction,
-            "localization": localization, "runtime_ms": rt, "config": dict(config or {}), **extra}
+    return {
+        "depth": depth,
+        "trajectory": trajectory,
+        "reconstruction": reconstruction,
+        "localization": localization,
+        "runtime_ms": rt,
+        "config": dict(config or {}),
+        **extra,
+    }
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    from .durable import write_bytes          # the project's one durable-write discipline
+    from .durable import write_bytes  # the project's one durable-write discipline
+
     write_bytes(path, data)
 
 
@@ -153,39 +179,95 @@ def render_markdown(report: dict, title: str = "lapnav report", images: list[str
     """report.md text: one paper-style table per section."""
     r = to_jsonable(report)
     md = [f"# {title}", ""]
-    md += _section("Depth (Table III metrics)", r["depth"],
-                   ["Abs Rel", "Sq Rel", "RMSE (mm)", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³", "Density", "Frames"],
-                   lambda s: [_fmt(s["abs_rel"]), _fmt(s["sq_rel"]), _fmt(s["rmse_mm"]), _fmt(s["rmse_log"]),
-                              _fmt(s["delta1"]), _fmt(s["delta2"]), _fmt(s["delta3"]), _fmt(s["density"]),
-                              _fmt(s["frames"])])
-    md += _section("Trajectory (pose in reconstruction)", r["trajectory"],
-                   ["Number of Frames", "Tracked", "Trajectory Length (mm)", "ATE (mm)", "RTE (mm)", "RRE (deg)"],
-                   lambda s: [_fmt(s["frames"]), _fmt(s["tracked_frames"]), _fmt(s["length_mm"]),
-                              _fmt(s["ate_mm"]), _fmt(s["rte_mm"]), _fmt(s["rre_deg"])])
+    md += _section(
+        "Depth (Table III metrics)",
+        r["depth"],
+        ["Abs Rel", "Sq Rel", "RMSE (mm)", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³", "Density", "Frames"],
+        lambda s: [
+            _fmt(s["abs_rel"]),
+            _fmt(s["sq_rel"]),
+            _fmt(s["rmse_mm"]),
+            _fmt(s["rmse_log"]),
+            _fmt(s["delta1"]),
+            _fmt(s["delta2"]),
+            _fmt(s["delta3"]),
+            _fmt(s["density"]),
+            _fmt(s["frames"]),
+        ],
+    )
+    md += _section(
+        "Trajectory (pose in reconstruction)",
+        r["trajectory"],
+        ["Number of Frames", "Tracked", "Trajectory Length (mm)", "ATE (mm)", "RTE (mm)", "RRE (deg)"],
+        lambda s: [
+            _fmt(s["frames"]),
+            _fmt(s["tracked_frames"]),
+            _fmt(s["length_mm"]),
+            _fmt(s["ate_mm"]),
+            _fmt(s["rte_mm"]),
+            _fmt(s["rre_deg"]),
+        ],
+    )
     md += _alignment_note(r["trajectory"])
-    md += _section("Reconstruction (3D structure)", r["reconstruction"],
-                   ["SL-Points (10⁶)", "SR-Points (10⁶)", "RMSE (mm)", "Median (mm)", "Points > 2 mm off"],
-                   lambda s: [_fmt(s["gt_points"], 2, 1e-6), _fmt(s["points"], 2, 1e-6), _fmt(s["rmse_mm"]),
-                              _fmt(s.get("median_mm")), _fmt(s.get("outlier_ratio_2mm"))])
-    md += _section("Localization", r["localization"],
-                   ["Queries", "Success", "Trans err (mm)", "Rot err (°)", "Recall@(2.0 mm, 1.5°)", "Retrieved N"],
-                   lambda s: [_fmt(s["queries"]), _fmt(s["success_rate"]), _fmt(s["trans_err_mm_mean"]),
-                              _fmt(s["rot_err_deg_mean"]), _fmt(s["recall_2mm_1.5deg"]), _fmt(s["retrieved_n"])])
+    md += _section(
+        "Reconstruction (3D structure)",
+        r["reconstruction"],
+        ["SL-Points (10⁶)", "SR-Points (10⁶)", "RMSE (mm)", "Median (mm)", "Points > 2 mm off"],
+        lambda s: [
+            _fmt(s["gt_points"], 2, 1e-6),
+            _fmt(s["points"], 2, 1e-6),
+            _fmt(s["rmse_mm"]),
+            _fmt(s.get("median_mm")),
+            _fmt(s.get("outlier_ratio_2mm")),
+        ],
+    )
+    md += _section(
+        "Localization",
+        r["localization"],
+        ["Queries", "Success", "Trans err (mm)", "Rot err (°)", "Recall@(2.0 mm, 1.5°)", "Retrieved N"],
+        lambda s: [
+            _fmt(s["queries"]),
+            _fmt(s["success_rate"]),
+            _fmt(s["trans_err_mm_mean"]),
+            _fmt(s["rot_err_deg_mean"]),
+            _fmt(s["recall_2mm_1.5deg"]),
+            _fmt(s["retrieved_n"]),
+        ],
+    )
     lv = r.get("live")
     if isinstance(lv, dict):
         md += ["## Live (real-time feed at the camera's rate; wall-clock latencies from a probe subscriber)", ""]
-        md += _table(["Frames in", "Depth out", "Poses out", "Poses/s", "Image→pose p50 / p90 / max (ms)",
-                      "Image→depth p50 (ms)", "ATE live (mm)"],
-                     [[_fmt(lv.get("frames_in")), _fmt(lv.get("depth_out")), _fmt(lv.get("poses_out")),
-                       _fmt(lv.get("pose_fps"), 1),
-                       " / ".join(_fmt(lv.get(k), 0) for k in ("latency_pose_p50_ms", "latency_pose_p90_ms",
-                                                                "latency_pose_max_ms")),
-                       _fmt(lv.get("latency_depth_p50_ms"), 0), _fmt(lv.get("ate_mm"))]]) + [""]
+        md += _table(
+            [
+                "Frames in",
+                "Depth out",
+                "Poses out",
+                "Poses/s",
+                "Image→pose p50 / p90 / max (ms)",
+                "Image→depth p50 (ms)",
+                "ATE live (mm)",
+            ],
+            [
+                [
+                    _fmt(lv.get("frames_in")),
+                    _fmt(lv.get("depth_out")),
+                    _fmt(lv.get("poses_out")),
+                    _fmt(lv.get("pose_fps"), 1),
+                    " / ".join(
+                        _fmt(lv.get(k), 0)
+                        for k in ("latency_pose_p50_ms", "latency_pose_p90_ms", "latency_pose_max_ms")
+                    ),
+                    _fmt(lv.get("latency_depth_p50_ms"), 0),
+                    _fmt(lv.get("ate_mm")),
+                ]
+            ],
+        ) + [""]
         drops = lv.get("drops") or {}
         if drops:
-            md += _table(["Node", "Stale (newer input came first)", "Unmatched", "Invalid"],
-                         [[n, _fmt(d.get("stale")), _fmt(d.get("unmatched")), _fmt(d.get("invalid"))]
-                          for n, d in drops.items()]) + [""]
+            md += _table(
+                ["Node", "Stale (newer input came first)", "Unmatched", "Invalid"],
+                [[n, _fmt(d.get("stale")), _fmt(d.get("unmatched")), _fmt(d.get("invalid"))] for n, d in drops.items()],
+            ) + [""]
     rt = r["runtime_ms"]
     md += ["## Runtime (ms per call, mean)", ""]
     md += _table(["Stage", "ms"], [[k, _fmt(rt.get(k), 2)] for k in REPORT_KEYS["runtime_ms"]]) + [""]
@@ -199,12 +281,18 @@ def _alignment_note(tr) -> list[str]:
     """How the ATE was aligned (evo_ape reproduces it from the two TUM files without --align)."""
     if not isinstance(tr, dict) or tr.get("alignment") is None:
         return []
-    how = {"positions": "the estimated camera positions", "poses": "the estimated camera positions and "
-           "orientations (points 1 cm along each camera axis take part in the fit)"}
+    how = {
+        "positions": "the estimated camera positions",
+        "poses": "the estimated camera positions and "
+        "orientations (points 1 cm along each camera axis take part in the fit)",
+    }
     what = how.get(tr["alignment"], tr["alignment"])
-    return [f"ATE after a rigid SE(3) alignment (Umeyama least squares, no scale) of {what} "
-            "to the ground truth; `trajectory_gt_tum.txt` is the ground truth mapped into `map` with that alignment, "
-            "so `evo_ape tum trajectory_gt_tum.txt trajectory_tum.txt` (without --align) gives the same ATE.", ""]
+    return [
+        f"ATE after a rigid SE(3) alignment (Umeyama least squares, no scale) of {what} "
+        "to the ground truth; `trajectory_gt_tum.txt` is the ground truth mapped into `map` with that alignment, "
+        "so `evo_ape tum trajectory_gt_tum.txt trajectory_tum.txt` (without --align) gives the same ATE.",
+        "",
+    ]
 
 
 def write_report(out_dir, report: dict, title: str = "lapnav report", images: list[str] | None = None) -> Path:
@@ -219,8 +307,9 @@ def write_report(out_dir, report: dict, title: str = "lapnav report", images: li
 
 
 # ---------------------------------------------------------------- plots
-def plot_trajectory(path_png, est_positions, gt_positions, title: str = "trajectory",
-                    query_est=None, query_gt=None, query_ok=None) -> None:
+def plot_trajectory(
+    path_png, est_positions, gt_positions, title: str = "trajectory", query_est=None, query_gt=None, query_ok=None
+) -> None:
     """Top view (x-y) and side view (x-z) of the estimated (already aligned into ``world``) and true camera
     positions ((N,3), metres; NaN rows = lost; ``gt_positions`` None = no ground truth), drawn in mm.
     Optional query positions: estimates (M,3) with NaN for failures, truths (M,3), and success flags (M,)
@@ -229,8 +318,7 @@ def plot_trajectory(path_png, est_positions, gt_positions, title: str = "traject
     from matplotlib.figure import Figure
 
     est = np.asarray(est_positions, dtype=np.float64).reshape(-1, 3) * 1e3
-    gt = (np.zeros((0, 3)) if gt_positions is None
-          else np.asarray(gt_positions, dtype=np.float64).reshape(-1, 3) * 1e3)
+    gt = np.zeros((0, 3)) if gt_positions is None else np.asarray(gt_positions, dtype=np.float64).reshape(-1, 3) * 1e3
     qe = None if query_est is None else np.asarray(query_est, dtype=np.float64).reshape(-1, 3) * 1e3
     qg = None if query_gt is None else np.asarray(query_gt, dtype=np.float64).reshape(-1, 3) * 1e3
     fig = Figure(figsize=(11, 5), dpi=100)

@@ -3,6 +3,7 @@
 Frames: ``map`` (the reconstruction's frame, the first camera pose of a run), the left and right optical frames
 of the RECTIFIED pair (the frames the images on stereo/*/image_rect, the depth and the poses refer to; rectified
 images keep the camera's frame_id, as in stereo_image_proc), and ``world`` (ground truth, when known)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,14 +23,16 @@ def T_left_right(camera: StereoCamera) -> np.ndarray:
 def parse_transform(values, what: str) -> np.ndarray | None:
     """A transform parameter: [] = unknown (None); 16 numbers = a row-major 4x4; 7 = x y z qx qy qz qw."""
     from lapnav.geometry import pose_to_T
+
     v = np.asarray(list(values), float)
     if v.size == 0:
         return None
     if v.size == 16:
         T = v.reshape(4, 4)
         R = T[:3, :3]
-        if not (np.allclose(T[3], [0, 0, 0, 1]) and np.allclose(R @ R.T, np.eye(3), atol=1e-6)
-                and np.linalg.det(R) > 0):
+        if not (
+            np.allclose(T[3], [0, 0, 0, 1]) and np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0
+        ):
             raise InputError(f"{what}: 16 values but not a rigid 4x4 transform (row-major)")
         return T
     if v.size == 7:

@@ -2,6 +2,7 @@
 
 On a shared 2-core CPU, small products and per-frame tensor work run faster on one thread than on a pool that
 contends with the other processes of the graph; callers set it around their hot step only."""
+
 from __future__ import annotations
 
 from contextlib import contextmanager

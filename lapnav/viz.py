@@ -13,6 +13,7 @@ Entity tree (``map`` = the reconstruction frame, camera axes right-down-forward)
 
 Each recorder owns its RecordingStream (never the global one), so several can write different files at once.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -42,8 +43,15 @@ class RerunRecorder:
     """Writes ``path_rrd``. ``jpeg_quality`` (1-100, None = raw RGB) keeps images small; ``max_map_points`` and
     ``max_normals`` cap what ``log_map`` writes (random subsets); ``normal_length`` in metres."""
 
-    def __init__(self, path_rrd, app_id: str = "lapnav", jpeg_quality: int | None = 85,
-                 max_map_points: int = 1_000_000, max_normals: int = 3000, normal_length: float = 0.002):
+    def __init__(
+        self,
+        path_rrd,
+        app_id: str = "lapnav",
+        jpeg_quality: int | None = 85,
+        max_map_points: int = 1_000_000,
+        max_normals: int = 3000,
+        normal_length: float = 0.002,
+    ):
         self.path = Path(path_rrd)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.jpeg_quality = jpeg_quality
@@ -63,8 +71,12 @@ class RerunRecorder:
     # --- set-up
     def log_camera(self, camera: StereoCamera) -> None:
         """Pinhole of the rectified left camera (static)."""
-        pinhole = rr.Pinhole(image_from_camera=camera.K, resolution=[camera.width, camera.height],
-                             camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.01)
+        pinhole = rr.Pinhole(
+            image_from_camera=camera.K,
+            resolution=[camera.width, camera.height],
+            camera_xyz=rr.ViewCoordinates.RDF,
+            image_plane_distance=0.01,
+        )
         self._rec.log("map/camera/left", pinhole, static=True)
 
     def set_alignment(self, T_world_map) -> None:
@@ -76,7 +88,7 @@ class RerunRecorder:
         self._rec.set_time("frame", sequence=int(index))
         if stamp is not None:
             if self._stamp_kind is None:
-                self._stamp_kind = "timestamp" if stamp > 1e8 else "duration"   # ROS epoch time vs. relative
+                self._stamp_kind = "timestamp" if stamp > 1e8 else "duration"  # ROS epoch time vs. relative
             self._rec.set_time("stamp", **{self._stamp_kind: float(stamp)})
 
     def log_frame(self, index: int, stamp: float | None, left_rgb, depth=None, T_map_cam=None, gt_T=None) -> None:
@@ -115,8 +127,10 @@ class RerunRecorder:
         if normals is not None and len(pts):
             nrm = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
             s = self._subset(len(pts), self.max_normals)
-            self._rec.log("map/surfels/normals", rr.Arrows3D(origins=pts[s], vectors=nrm[s] * self.normal_length,
-                                                              colors=[(200, 200, 60)]))
+            self._rec.log(
+                "map/surfels/normals",
+                rr.Arrows3D(origins=pts[s], vectors=nrm[s] * self.normal_length, colors=[(200, 200, 60)]),
+            )
 
     def log_gt_points(self, points) -> None:
         """The ground-truth cloud (world frame, metres), static."""
@@ -127,15 +141,17 @@ class RerunRecorder:
     # --- localization
     def log_query(self, index: int, T_est=None, T_gt=None, ok: bool | None = None) -> None:
         """One localization query: estimate T_map_cam (None = failed), truth T_world_cam, success flag."""
-        self._rec.reset_time()                          # queries live on their own timeline only
+        self._rec.reset_time()  # queries live on their own timeline only
         self._rec.set_time("query", sequence=int(index))
         p = _pos(T_est)
         ok = bool(p is not None) if ok is None else bool(ok)
         if p is not None:
             self._q_est.append(p)
             self._q_ok.append(ok)
-            self._rec.log("map/queries", rr.Points3D(np.array(self._q_est), radii=[0.0008],
-                                                     colors=[_OK if k else _FAIL for k in self._q_ok]))
+            self._rec.log(
+                "map/queries",
+                rr.Points3D(np.array(self._q_est), radii=[0.0008], colors=[_OK if k else _FAIL for k in self._q_ok]),
+            )
             self._rec.log("map/queries/current", _transform(T_est))
         g = _pos(T_gt)
         if g is not None:
@@ -152,7 +168,7 @@ class RerunRecorder:
             self._rec.flush()
             self._rec.disconnect()
 
-    def __enter__(self) -> "RerunRecorder":
+    def __enter__(self) -> RerunRecorder:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -7,6 +7,7 @@ Runs the default depth and fusion paths once on a tiny simulated sequence; scrip
 call ``warm_depth`` / ``warm_fusion`` with their own configs before they subscribe, so that loading the cached
 kernels, torch and OpenCV (seconds) happens before the first camera frame, not on it.
 """
+
 from __future__ import annotations
 
 import functools
@@ -17,6 +18,7 @@ import time
 @functools.lru_cache(maxsize=1)
 def _tiny_sequence():
     from .sim import SimConfig, simulate
+
     return simulate(SimConfig(width=96, height=80, frames=3, motion="follow", seed=0))
 
 
@@ -25,6 +27,7 @@ def warm_depth(cfg=None) -> float:
     t0 = time.perf_counter()
     from .stereo.config import DepthConfig
     from .stereo.depth import DepthEstimator
+
     seq = _tiny_sequence()
     f = seq.frames[0]
     DepthEstimator(cfg or DepthConfig()).compute(f.left, f.right, seq.camera)
@@ -35,7 +38,9 @@ def warm_fusion(cfg=None) -> float:
     """Run fusion of ``cfg`` (default FusionConfig()) over three tiny frames (ground-truth depth); returns s."""
     t0 = time.perf_counter()
     import dataclasses
+
     from .fusion import Fusion, FusionConfig
+
     seq = _tiny_sequence()
     cfg = dataclasses.replace(cfg or FusionConfig(), prune_period=1)
     fusion = Fusion(cfg, seq.camera)
@@ -55,13 +60,14 @@ def warm_fusion_at(cfg, camera) -> float:
     import numpy as np
 
     from .fusion import Fusion
+
     w, h = camera.width, camera.height
     rng = np.random.default_rng(0)
     tex = rng.integers(40, 200, (h // 4 + 1, w // 4 + 1, 3)).astype(np.uint8)
     fusion = Fusion(dataclasses.replace(cfg, prune_period=1), camera)
     for i in range(3):
-        shift = 2 * i                              # px: the texture moves with the camera
-        img = np.repeat(np.repeat(tex, 4, 0), 4, 1)[:h, shift:shift + w]
+        shift = 2 * i  # px: the texture moves with the camera
+        img = np.repeat(np.repeat(tex, 4, 0), 4, 1)[:h, shift : shift + w]
         img = np.ascontiguousarray(np.pad(img, ((0, 0), (0, w - img.shape[1]), (0, 0)), mode="edge"))
         depth = np.full((h, w), 0.06, np.float32)
         fusion.process(depth, img, 1.0 + 0.05 * i)
@@ -74,6 +80,7 @@ def warm_up() -> float:
     from .fusion import Fusion, FusionConfig
     from .stereo.config import DepthConfig
     from .stereo.depth import DepthEstimator
+
     seq = _tiny_sequence()
     est = DepthEstimator(DepthConfig())
     fusion = Fusion(FusionConfig(prune_period=1), seq.camera)

@@ -11,6 +11,7 @@ input camera's frame and units (metres): only the pixel grid changes.
 The camera of a resized image follows OpenCV's resize convention (pixel centres map as
 x' = (x + 0.5) * s - 0.5), so the principal point moves by half a pixel's scale, not only by the scale.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -41,8 +42,14 @@ def working_camera(camera: StereoCamera, working_width: int) -> StereoCamera:
 def resize_frame(depth: np.ndarray | None, image: np.ndarray | None, size: tuple[int, int]):
     """(depth, image) resized to ``size`` = (width, height): depth nearest (NaN stays NaN), image area-averaged."""
     w, h = size
-    d = None if depth is None or depth.shape[:2] == (h, w) else \
-        cv2.resize(np.asarray(depth, np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
-    im = None if image is None or image.shape[:2] == (h, w) else \
-        cv2.resize(np.ascontiguousarray(image), (w, h), interpolation=cv2.INTER_AREA)
+    d = (
+        None
+        if depth is None or depth.shape[:2] == (h, w)
+        else cv2.resize(np.asarray(depth, np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+    )
+    im = (
+        None
+        if image is None or image.shape[:2] == (h, w)
+        else cv2.resize(np.ascontiguousarray(image), (w, h), interpolation=cv2.INTER_AREA)
+    )
     return (depth if d is None else d), (image if im is None else im)

@@ -1,11 +1,12 @@
 """Contract bags (rosbag2 MCAP) read and written with rosbags; message bodies are rclpy messages
 (serialised with rclpy, which is byte-compatible with rosbags' CDR)."""
+
 from __future__ import annotations
 
 import importlib
 import os
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Iterable, Iterator
 
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
@@ -49,14 +50,16 @@ class BagWriter:
     Durable (lapnav.durable): the bag is written beside ``path`` and swapped in only when it is closed whole,
     so a failed or killed write leaves an existing bag at ``path`` exactly as it was. MCAP chunks carry CRCs."""
 
-    def __init__(self, path: str | os.PathLike, overwrite: bool = True, compress: bool = False,
-                 keep_partial: bool = False):
+    def __init__(
+        self, path: str | os.PathLike, overwrite: bool = True, compress: bool = False, keep_partial: bool = False
+    ):
         """``overwrite`` replaces an existing BAG at ``path`` once the new one is complete (never anything else:
         a path that exists and is not a bag is an InputError). ``compress``: zstd-compressed MCAP chunks
         (rosbag2 "storage" compression, which ``ros2 bag play``, rosbags and the mcap library read
         transparently). ``keep_partial``: a write ended by an exception still publishes what was written (a
         recording); otherwise it is discarded."""
         from lapnav import durable
+
         self.path = Path(path)
         if self.path.exists() or self.path.is_symlink():
             if not overwrite:
@@ -69,6 +72,7 @@ class BagWriter:
         self._writer = Writer(self._stage, version=9, storage_plugin=StoragePlugin.MCAP)
         if compress:
             from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._conns: dict[str, object] = {}
 
@@ -136,6 +140,7 @@ def add_chunk_crcs(path: str | os.PathLike) -> int:
     rosbags' included, check a non-zero one). In place, before the file is published. Returns chunks updated."""
     import struct
     import zlib
+
     n = 0
     with open(path, "r+b") as f:
         if f.read(8) != b"\x89MCAP0\r\n":
@@ -146,21 +151,23 @@ def add_chunk_crcs(path: str | os.PathLike) -> int:
                 break
             op, length = head[0], struct.unpack("<Q", head[1:])[0]
             start = f.tell()
-            if op == 0x02:                      # footer
+            if op == 0x02:  # footer
                 break
-            if op == 0x06:                      # chunk: start end usize crc compression(str) csize records
+            if op == 0x06:  # chunk: start end usize crc compression(str) csize records
                 body = f.read(length)
                 usize, crc = struct.unpack_from("<QI", body, 16)
                 clen = struct.unpack_from("<I", body, 28)[0]
-                comp = body[32:32 + clen].decode()
+                comp = body[32 : 32 + clen].decode()
                 csize = struct.unpack_from("<Q", body, 32 + clen)[0]
-                data = body[40 + clen:40 + clen + csize]
+                data = body[40 + clen : 40 + clen + csize]
                 if crc == 0:
                     if comp == "zstd":
                         import zstandard
+
                         data = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
                     elif comp == "lz4":
                         import lz4.frame
+
                         data = lz4.frame.decompress(data)
                     elif comp:
                         raise InputError(f"{path}: unknown chunk compression {comp!r}")
@@ -190,7 +197,7 @@ def open_reader(path: str | os.PathLike) -> Reader:
         r = Reader(p)
         r.open()
     except Exception as e:  # rosbags raises several types for foreign files
-        detail = " ".join(str(e).split())   # one line: yaml/mcap errors span several
+        detail = " ".join(str(e).split())  # one line: yaml/mcap errors span several
         raise InputError(f"{p}: not a readable rosbag2 bag ({type(e).__name__}: {detail})") from None
     return r
 
@@ -204,8 +211,9 @@ def bag_topics(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
         r.close()
 
 
-def read_messages(path: str | os.PathLike, topics: Iterable[str] | None = None,
-                  raw: bool = False) -> Iterator[tuple[str, int, object]]:
+def read_messages(
+    path: str | os.PathLike, topics: Iterable[str] | None = None, raw: bool = False
+) -> Iterator[tuple[str, int, object]]:
     """(topic, log time ns, rclpy message) in log-time order; ``raw`` yields (topic, t_ns, (msgtype, bytes))."""
     r = open_reader(path)
     try:
@@ -219,10 +227,17 @@ def read_messages(path: str | os.PathLike, topics: Iterable[str] | None = None,
                     classes[c.id] = None  # a type this machine has no Python class for: skipped
         msgs = r.messages(connections=conns)
         while True:
-            try:   # a damaged chunk or message body surfaces here, as many exception types
+            try:  # a damaged chunk or message body surfaces here, as many exception types
                 conn, t, data = next(msgs)
-                item = (conn.topic, t, (conn.msgtype, bytes(data)) if raw else
-                        deserialize_message(bytes(data), classes[conn.id]) if classes.get(conn.id) else None)
+                item = (
+                    conn.topic,
+                    t,
+                    (conn.msgtype, bytes(data))
+                    if raw
+                    else deserialize_message(bytes(data), classes[conn.id])
+                    if classes.get(conn.id)
+                    else None,
+                )
             except StopIteration:
                 break
             except Exception as e:
@@ -241,7 +256,9 @@ class McapFileWriter:
 
     def __init__(self, path: str | os.PathLike):
         from mcap.writer import Writer as _McapWriter
+
         from lapnav import durable
+
         self.path = Path(path)
         self._swap = durable.replacing_file(self.path)
         self._tmp = self._swap.__enter__()
@@ -288,4 +305,3 @@ class McapFileWriter:
                 self._swap.__exit__(type(e), e, e.__traceback__)
                 raise
             self._swap.__exit__(None, None, None)
-

@@ -6,6 +6,7 @@
 Drop causes: ``stale`` (a newer input replaced it before the stage was free), ``unmatched`` (no partner message
 within the stamp window), ``invalid`` (a bad message, logged with its reason).
 """
+
 from __future__ import annotations
 
 import threading
@@ -16,7 +17,7 @@ import numpy as np
 
 OK, WARN, ERROR = 0, 1, 2
 DROP_KINDS = ("stale", "unmatched", "invalid")
-RECENT = 100        # latency figures are over this many most recent processed inputs
+RECENT = 100  # latency figures are over this many most recent processed inputs
 
 
 class NodeStats:
@@ -28,8 +29,8 @@ class NodeStats:
         self.drops = {k: 0 for k in DROP_KINDS}
         self._in_window: dict[str, int] = {}
         self._proc_window = 0
-        self._lat: deque = deque(maxlen=RECENT)    # ms from the complete input to the end of its processing
-        self._run: deque = deque(maxlen=RECENT)    # ms of processing
+        self._lat: deque = deque(maxlen=RECENT)  # ms from the complete input to the end of its processing
+        self._run: deque = deque(maxlen=RECENT)  # ms of processing
         self.level, self.state = OK, "waiting for input"
         self.extra: dict[str, str] = {}
 
@@ -90,10 +91,17 @@ class NodeStats:
 def status_values(snap: dict) -> dict[str, str]:
     """The snapshot as the flat key/value strings of a DiagnosticStatus."""
     v = {f"input_hz {t}": f"{hz:.2f}" for t, hz in sorted(snap["input_hz"].items())}
-    v.update({"processed_hz": f"{snap['processed_hz']:.2f}", "processed": str(snap["processed"]),
-              "latency_p50_ms": f"{snap['latency_p50_ms']:.1f}", "latency_max_ms": f"{snap['latency_max_ms']:.1f}",
-              "service_p50_ms": f"{snap['service_p50_ms']:.1f}", "service_max_ms": f"{snap['service_max_ms']:.1f}",
-              "state": snap["state"]})
+    v.update(
+        {
+            "processed_hz": f"{snap['processed_hz']:.2f}",
+            "processed": str(snap["processed"]),
+            "latency_p50_ms": f"{snap['latency_p50_ms']:.1f}",
+            "latency_max_ms": f"{snap['latency_max_ms']:.1f}",
+            "service_p50_ms": f"{snap['service_p50_ms']:.1f}",
+            "service_max_ms": f"{snap['service_max_ms']:.1f}",
+            "state": snap["state"],
+        }
+    )
     v.update({f"received {t}": str(n) for t, n in sorted(snap["received"].items())})
     v.update({f"drops_{k}": str(n) for k, n in sorted(snap["drops"].items())})
     v.update(snap.get("extra", {}))

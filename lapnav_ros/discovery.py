@@ -11,6 +11,7 @@ A profile the user chose (``FASTDDS_DEFAULT_PROFILES_FILE`` pointing at any othe
 rule is applied by ``.venv/lapnav-env.sh`` and ``scripts/run_graph.sh`` (shell) and by every node and ROS command
 before ``rclpy.init`` (``apply``), so exporting the range after sourcing the env script still takes effect.
 """
+
 from __future__ import annotations
 
 import os
@@ -45,10 +46,10 @@ def apply(env=None) -> dict:
     if not (env.get("ROS_AUTOMATIC_DISCOVERY_RANGE") or "").strip():
         env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     current = [env.get(v) for v in PROFILE_VARS if env.get(v)]
-    if all(_is_lapnav_profile(c) for c in current):      # unset or ours: the one that fits the range
+    if all(_is_lapnav_profile(c) for c in current):  # unset or ours: the one that fits the range
         profile = profile_for(env)
         sibling = Path(current[0]).parent / profile.name if current else profile
-        if sibling.is_file():                          # keep the checkout the env script chose
+        if sibling.is_file():  # keep the checkout the env script chose
             profile = sibling
         for v in PROFILE_VARS:
             env[v] = str(profile)

@@ -6,16 +6,23 @@ is dropped (``stale`` counts them): nothing queues stale work, so the latency of
 service time of waiting plus its own service time, whatever the input rate. OpenCV, numba (``nogil``) and torch
 release the GIL, so the executor thread keeps receiving while the worker computes.
 """
+
 from __future__ import annotations
 
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 
 class NewestWorker:
-    def __init__(self, fn: Callable, name: str = "worker", on_stale: Callable[[], None] | None = None,
-                 on_done: Callable[[float, float], None] | None = None, workers: int = 1):
+    def __init__(
+        self,
+        fn: Callable,
+        name: str = "worker",
+        on_stale: Callable[[], None] | None = None,
+        on_done: Callable[[float, float], None] | None = None,
+        workers: int = 1,
+    ):
         """``fn(*item)`` is called on a worker thread; ``on_stale()`` when a pending item is replaced;
         ``on_done(wait_ms, run_ms)`` after each call (time waited in the slot, time of fn). ``workers`` > 1:
         that many threads, each taking the newest item when it is free (a stage whose one call cannot use the
@@ -25,15 +32,17 @@ class NewestWorker:
         self.fn = fn
         self.on_stale = on_stale
         self.on_done = on_done
-        self.stale = 0          # items replaced by a newer one before a worker took them
-        self.done = 0           # items processed
+        self.stale = 0  # items replaced by a newer one before a worker took them
+        self.done = 0  # items processed
         self._cv = threading.Condition()
         self._item: tuple | None = None
         self._t_item = 0.0
-        self._busy = 0          # workers running an item
+        self._busy = 0  # workers running an item
         self._stop = False
-        self._threads = [threading.Thread(target=self._run, name=name if workers == 1 else f"{name}-{i}",
-                                          daemon=True) for i in range(workers)]
+        self._threads = [
+            threading.Thread(target=self._run, name=name if workers == 1 else f"{name}-{i}", daemon=True)
+            for i in range(workers)
+        ]
         for t in self._threads:
             t.start()
 
@@ -90,7 +99,7 @@ class NewestWorker:
                 self._busy += 1
             t0 = time.perf_counter()
             try:
-                self.fn(*item)      # fn is expected to catch its own errors (LapnavNode.guarded)
+                self.fn(*item)  # fn is expected to catch its own errors (LapnavNode.guarded)
             finally:
                 t1 = time.perf_counter()
                 with self._cv:

@@ -1,6 +1,7 @@
 """What every lapnav node shares: typed config from ROS parameters, drop-with-a-reason logging, a guarded
 callback wrapper (bad input never kills a node), newest-input workers with counted drops, /diagnostics, and a
 main() that creates and releases resources explicitly."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -9,11 +10,12 @@ import signal
 import sys
 import time
 import traceback
-from typing import Callable, TypeVar
+from collections.abc import Callable
+from typing import TypeVar
 
 import rclpy
-from rclpy.node import Node
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.node import Node
 
 from lapnav.errors import LapnavError
 
@@ -27,6 +29,7 @@ def ensure_local_ros_env() -> None:
     """LOCALHOST discovery unless the user chose another range (or static peers), with the Fast DDS profile
     that fits it (lapnav_ros/discovery.py): nothing leaves this machine unless asked to."""
     from .discovery import apply
+
     apply(os.environ)
 
 
@@ -48,8 +51,13 @@ class LapnavNode(Node):
     def newest_worker(self, what: str, fn: Callable, workers: int = 1) -> NewestWorker:
         """``workers`` threads running ``fn`` (guarded) on the newest submitted input; replaced inputs are
         counted as stale drops and logged at a throttled rate."""
-        w = NewestWorker(self.guarded(what, fn), name=f"{self.get_name()}-{what}",
-                         on_stale=lambda: self._stale(what), on_done=self.stats.processed, workers=workers)
+        w = NewestWorker(
+            self.guarded(what, fn),
+            name=f"{self.get_name()}-{what}",
+            on_stale=lambda: self._stale(what),
+            on_done=self.stats.processed,
+            workers=workers,
+        )
         self._workers.append(w)
         return w
 
@@ -59,16 +67,20 @@ class LapnavNode(Node):
         now = time.monotonic()
         if now - t0 >= 10.0:
             n = self.stats.drops["stale"]
-            self.get_logger().info(f"dropped {n - n0} stale {what}s in the last {now - t0:.0f} s (the stage works "
-                                   f"on the newest input; {n} in all)")
+            self.get_logger().info(
+                f"dropped {n - n0} stale {what}s in the last {now - t0:.0f} s (the stage works "
+                f"on the newest input; {n} in all)"
+            )
             self._stale_logged = (now, n)
 
     def count_input(self, topic: str, fn: Callable) -> Callable:
         """A subscription callback that counts the message on ``topic`` before handing it to ``fn``."""
         key = self.resolve_topic_name(topic)
+
         def cb(msg):
             self.stats.received(key)
             fn(msg)
+
         return cb
 
     def warm_up(self, what: str, fn: Callable, *args) -> None:
@@ -93,8 +105,10 @@ class LapnavNode(Node):
                 self.stats.dropped("unmatched", n)
                 total = self.stats.drops["unmatched"]
                 if total <= n or total // 100 != (total - n) // 100:
-                    self.get_logger().info(f"{total} message(s) dropped without a partner of the same stamp "
-                                           f"so far (latest on {topic})")
+                    self.get_logger().info(
+                        f"{total} message(s) dropped without a partner of the same stamp so far (latest on {topic})"
+                    )
+
         return self.count_input(topic, add)
 
     def start_diagnostics(self, period: float) -> None:
@@ -102,15 +116,24 @@ class LapnavNode(Node):
         if period <= 0:
             return
         from diagnostic_msgs.msg import DiagnosticArray
+
         from lapnav_ros.qos import RELIABLE_QOS
+
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", RELIABLE_QOS)
         self.create_timer(period, self.guarded("diagnostics", self.publish_diagnostics))
 
     def publish_diagnostics(self) -> None:
         from msg_adapters.diagnostics import make_diagnostics
+
         snap = self.stats.snapshot()
-        msg = make_diagnostics(self.get_clock().now().to_msg(), f"lapnav/{self.get_name()}", self.get_name(),
-                               snap["level"], snap["state"], status_values(snap))
+        msg = make_diagnostics(
+            self.get_clock().now().to_msg(),
+            f"lapnav/{self.get_name()}",
+            self.get_name(),
+            snap["level"],
+            snap["state"],
+            status_values(snap),
+        )
         self._pub_diag.publish(msg)
 
     def stop_workers(self) -> None:
@@ -126,6 +149,7 @@ class LapnavNode(Node):
         a live parameter is validated by the config itself (a value it rejects is refused with its reason) and
         then applied to the running node."""
         from lapnav.params import specs
+
         values, live = {}, set()
         for spec in specs(cls):
             default = list(spec.default) if isinstance(spec.default, tuple) else spec.default
@@ -146,32 +170,35 @@ class LapnavNode(Node):
     def _on_set_parameters(self, params):
         """Validate a set_parameters request against the configs and apply it live (or refuse it whole)."""
         from rcl_interfaces.msg import SetParametersResult
+
         changes: dict[int, dict] = {}
         for prm in params:
             for i, (cfg, prefix, live) in enumerate(self._configs):
-                name = prm.name[len(prefix):] if prm.name.startswith(prefix) else None
+                name = prm.name[len(prefix) :] if prm.name.startswith(prefix) else None
                 if name is not None and name in {f.name for f in dataclasses.fields(cfg)}:
                     v = prm.value
                     if isinstance(getattr(cfg, name), tuple) and isinstance(v, (list, tuple)):
                         v = tuple(v)
-                    if name not in live:   # read_only already refuses these; kept for undeclared overrides
-                        return SetParametersResult(successful=False, reason=f"{prm.name} cannot change while the "
-                                                   f"node runs (set it at start-up)")
+                    if name not in live:  # read_only already refuses these; kept for undeclared overrides
+                        return SetParametersResult(
+                            successful=False,
+                            reason=f"{prm.name} cannot change while the node runs (set it at start-up)",
+                        )
                     changes.setdefault(i, {})[name] = v
         candidates = {}
         for i, ch in changes.items():
             cfg = self._configs[i][0]
             try:
-                candidates[i] = dataclasses.replace(cfg, **ch)        # the config's own validation
+                candidates[i] = dataclasses.replace(cfg, **ch)  # the config's own validation
                 self.validate_live(candidates[i])
             except (LapnavError, ValueError, TypeError) as e:
                 return SetParametersResult(successful=False, reason=f"rejected: {_one_line(e)}")
         lock = getattr(self, "_lock", None)
-        with (lock if lock is not None else _NoLock()):
+        with lock if lock is not None else _NoLock():
             for i, ch in changes.items():
                 cfg = self._configs[i][0]
                 for k, v in ch.items():
-                    setattr(cfg, k, v)                                # the running stage reads it at next use
+                    setattr(cfg, k, v)  # the running stage reads it at next use
         for ch in changes.values():
             self.get_logger().info("parameters applied live: " + ", ".join(f"{k}={v!r}" for k, v in ch.items()))
         return SetParametersResult(successful=True)
@@ -192,6 +219,7 @@ class LapnavNode(Node):
     def guarded(self, what: str, fn: Callable) -> Callable:
         """Wrap a callback: a LapnavError/ValueError is a bad message (dropped with its reason); any other
         exception is logged with its traceback and the node keeps running."""
+
         def wrapper(*args, **kwargs):
             try:
                 return fn(*args, **kwargs)
@@ -200,14 +228,19 @@ class LapnavNode(Node):
             except Exception as e:  # noqa: BLE001 - a node must survive its inputs
                 self.get_logger().error(f"{what}: {type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}")
                 self.dropped += 1
+
         return wrapper
 
 
 def descriptor(spec) -> ParameterDescriptor:
     """The ROS descriptor of a lapnav.params.ParamSpec: its description, range and read-only flag."""
-    d = ParameterDescriptor(description=spec.description, read_only=not spec.live,
-                            additional_constraints="applied live to the next input" if spec.live
-                            else "read-only while the node runs: set it in the params file or with -p")
+    d = ParameterDescriptor(
+        description=spec.description,
+        read_only=not spec.live,
+        additional_constraints="applied live to the next input"
+        if spec.live
+        else "read-only while the node runs: set it in the params file or with -p",
+    )
     if spec.range is not None:
         lo, hi = spec.range
         if isinstance(spec.default, float):
@@ -227,6 +260,7 @@ def run_node(factory: Callable[[], Node], args=None) -> int:
     ensure_local_ros_env()
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
+
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     name = "lapnav"
@@ -280,10 +314,20 @@ class _NoLock:
 
 def _is_startup_error(e: BaseException) -> bool:
     """A failure of a node's constructor that is a bad parameter (or resource), not a bug."""
-    from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
-                                  ParameterException)
-    return isinstance(e, (LapnavError, ValueError, TypeError, OSError, ParameterException,
-                          InvalidParameterTypeException, InvalidParameterValueException))
+    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
+
+    return isinstance(
+        e,
+        (
+            LapnavError,
+            ValueError,
+            TypeError,
+            OSError,
+            ParameterException,
+            InvalidParameterTypeException,
+            InvalidParameterValueException,
+        ),
+    )
 
 
 def _one_line(e: BaseException) -> str:
@@ -293,4 +337,3 @@ def _one_line(e: BaseException) -> str:
 def _node_name(factory) -> str:
     n = getattr(factory, "__name__", "lapnav")
     return "".join("_" + c.lower() if c.isupper() else c for c in n).lstrip("_") if n.endswith("Node") else n
-

@@ -6,6 +6,7 @@ On a terminal the bar is redrawn in place (at most every 0.1 s). When stderr is 
 every ``LOG_INTERVAL_S`` seconds, and the final one — with no carriage returns, so logs stay readable.
 ``quiet=True`` (the commands' ``--quiet``) or ``TQDM_DISABLE=1`` turns it off. Messages printed while a bar is
 shown go through ``echo`` so they do not tear the bar."""
+
 from __future__ import annotations
 
 import shutil
@@ -41,17 +42,17 @@ def _isatty(stream) -> bool:
         return False
 
 
-def bar(total: int | None = None, desc: str = "", unit: str = "frame", quiet: bool = False, stream=None,
-        **kw) -> tqdm:
+def bar(total: int | None = None, desc: str = "", unit: str = "frame", quiet: bool = False, stream=None, **kw) -> tqdm:
     """A tqdm progress bar on ``stream`` (default stderr). Use as a context manager or close() it."""
     stream = sys.stderr if stream is None else stream
     opts = {"total": total, "desc": desc, "unit": unit, "leave": True, "smoothing": 0.1}
     if quiet:
         opts["disable"] = True
     if _isatty(stream):
-        size = shutil.get_terminal_size((100, 24))      # a terminal of unknown size (0 x 0) hides tqdm's bar
-        opts.update(file=stream, ncols=size.columns if size.columns > 0 else 100,
-                    nrows=size.lines if size.lines > 0 else 24)
+        size = shutil.get_terminal_size((100, 24))  # a terminal of unknown size (0 x 0) hides tqdm's bar
+        opts.update(
+            file=stream, ncols=size.columns if size.columns > 0 else 100, nrows=size.lines if size.lines > 0 else 24
+        )
     else:
         opts.update(file=_Lines(stream), mininterval=LOG_INTERVAL_S, ncols=100, ascii=True)
     opts.update(kw)

@@ -6,12 +6,13 @@ a QoS that matches every publisher present then (best effort if any is best effo
 serialized bytes (``raw=True``), which go into the bag unchanged through lapnav_ros.bags.BagWriter. The log time
 of a message is its receive time (node clock).
 """
+
 from __future__ import annotations
 
 import signal
 import threading
 import time
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 from lapnav.errors import InputError
 
@@ -33,19 +34,22 @@ class RosSession:
         self.executor = None
         self.signum = None
 
-    def __enter__(self) -> "RosSession":
+    def __enter__(self) -> RosSession:
         import rclpy
         from rclpy.context import Context
         from rclpy.signals import SignalHandlerOptions
+
         if threading.current_thread() is threading.main_thread():
             for s in self.signals:
                 self._old[s] = signal.signal(s, self._on_signal)
         self.context = Context()
         from .discovery import apply
-        apply()                   # LOCALHOST unless the user chose a range, with the profile that fits it
+
+        apply()  # LOCALHOST unless the user chose a range, with the profile that fits it
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(self.node_name, context=self.context)
         from rclpy.executors import SingleThreadedExecutor
+
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         return self
@@ -97,9 +101,16 @@ class Recorder:
     ``max_messages`` bounds the total over all topics; ``done`` is True once it is reached.
     """
 
-    def __init__(self, node, writer: bags.BagWriter, topics: Iterable[str], types: dict[str, str] | None = None,
-                 max_messages: int | None = None, depth: int = 100,
-                 clock: Callable[[], int] | None = None):
+    def __init__(
+        self,
+        node,
+        writer: bags.BagWriter,
+        topics: Iterable[str],
+        types: dict[str, str] | None = None,
+        max_messages: int | None = None,
+        depth: int = 100,
+        clock: Callable[[], int] | None = None,
+    ):
         self.node = node
         self.writer = writer
         self.topics = [node.resolve_topic_name(t) for t in dict.fromkeys(topics)]
@@ -156,7 +167,8 @@ class Recorder:
             qos = adapted_subscription_qos(pubs, self.depth)
             self.msgtypes[topic] = msgtype
             self._subs[topic] = self.node.create_subscription(
-                cls, topic, lambda data, t=topic: self._on_message(t, data), qos, raw=True)
+                cls, topic, lambda data, t=topic: self._on_message(t, data), qos, raw=True
+            )
             new.append(topic)
         return new
 
@@ -178,9 +190,16 @@ class Recorder:
                 self.writer = None
 
 
-def record(session: RosSession, writer: bags.BagWriter, topics: Iterable[str], types: dict[str, str] | None = None,
-           duration: float | None = None, max_messages: int | None = None,
-           progress: Callable[[Recorder], None] | None = None, progress_every: float = 2.0) -> Recorder:
+def record(
+    session: RosSession,
+    writer: bags.BagWriter,
+    topics: Iterable[str],
+    types: dict[str, str] | None = None,
+    duration: float | None = None,
+    max_messages: int | None = None,
+    progress: Callable[[Recorder], None] | None = None,
+    progress_every: float = 2.0,
+) -> Recorder:
     """Record until ``duration`` seconds have passed, ``max_messages`` were written, or a stop was requested;
     the bag is closed on return (also on errors)."""
     rec = Recorder(session.node, writer, topics, types, max_messages)

@@ -8,12 +8,14 @@ so a looped sequence keeps its frame rate across the seam.
 Publishing sends the bag's serialized CDR bytes as they are (``Publisher.publish(bytes)``: no deserialise /
 serialise per message). Image topics get sensor-data QoS, all others reliable (lapnav_ros.qos).
 """
+
 from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from typing import Callable, Iterable, Iterator, TypeVar
+from typing import TypeVar
 
 from lapnav.errors import InputError
 
@@ -27,11 +29,11 @@ NS = 1_000_000_000
 
 @dataclass
 class ReplayOptions:
-    rate: float = 1.0                 # playback speed factor (2.0 = twice as fast as recorded); > 0
-    start_offset: float = 0.0         # seconds of the bag skipped at its start; >= 0
-    loop: bool = False                # play the bag again and again until stopped
-    topics: list[str] | None = None   # topics to play; None = all
-    linger: float = 0.5               # seconds to wait after the last message for delivery to finish
+    rate: float = 1.0  # playback speed factor (2.0 = twice as fast as recorded); > 0
+    start_offset: float = 0.0  # seconds of the bag skipped at its start; >= 0
+    loop: bool = False  # play the bag again and again until stopped
+    topics: list[str] | None = None  # topics to play; None = all
+    linger: float = 0.5  # seconds to wait after the last message for delivery to finish
 
     def validate(self) -> None:
         if not (self.rate > 0 and self.rate < float("inf")):
@@ -43,9 +45,15 @@ class ReplayOptions:
 
 
 # ----------------------------------------------------------------------------------------------- timing core
-def schedule(read_pass: Callable[[], Iterable[tuple[int, T]]], bag_start_ns: int, pass_period_ns: int,
-             rate: float = 1.0, start_offset: float = 0.0, loop: bool = False,
-             max_passes: int | None = None) -> Iterator[tuple[float, int, T]]:
+def schedule(
+    read_pass: Callable[[], Iterable[tuple[int, T]]],
+    bag_start_ns: int,
+    pass_period_ns: int,
+    rate: float = 1.0,
+    start_offset: float = 0.0,
+    loop: bool = False,
+    max_passes: int | None = None,
+) -> Iterator[tuple[float, int, T]]:
     """(due seconds after playback start, pass index, item) for every item of ``read_pass()`` — an iterable of
     (log time ns, item) in time order, read afresh for each pass. Items before ``bag_start + start_offset``
     are skipped. Pass k is shifted by k * ``pass_period_ns`` of bag time."""
@@ -64,9 +72,14 @@ def schedule(read_pass: Callable[[], Iterable[tuple[int, T]]], bag_start_ns: int
             return
 
 
-def play(items: Iterable[tuple[float, int, T]], publish: Callable[[T], None],
-         should_stop: Callable[[], bool] = lambda: False, clock: Callable[[], float] = time.monotonic,
-         sleep: Callable[[float], None] = time.sleep, max_sleep: float = 0.1) -> int:
+def play(
+    items: Iterable[tuple[float, int, T]],
+    publish: Callable[[T], None],
+    should_stop: Callable[[], bool] = lambda: False,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+    max_sleep: float = 0.1,
+) -> int:
     """Publish each item at its due time (seconds after the call); returns the number published. Sleeps in
     slices of at most ``max_sleep`` so that ``should_stop`` is checked while waiting. A publisher that falls
     behind does not sleep (messages go out as fast as possible until it catches up)."""
@@ -113,8 +126,10 @@ class BagSource:
             wanted = list(dict.fromkeys(topics))
             absent = [t for t in wanted if t not in present]
             if absent:
-                raise InputError(f"{path}: topic(s) not in the bag: {', '.join(absent)} "
-                                 f"(bag has: {', '.join(sorted(present)) or 'none'})")
+                raise InputError(
+                    f"{path}: topic(s) not in the bag: {', '.join(absent)} "
+                    f"(bag has: {', '.join(sorted(present)) or 'none'})"
+                )
             present = {t: present[t] for t in wanted}
         if not present:
             raise InputError(f"{path}: the bag has no topics")
@@ -174,9 +189,14 @@ class BagPlayer:
         camera = [t for t in (bags.LEFT_IMAGE, bags.RIGHT_IMAGE) if t in self.publishers]
         return camera or self.image_topics or list(self.publishers)
 
-    def wait_for_subscribers(self, n: int, timeout: float | None = None,
-                             should_stop: Callable[[], bool] = lambda: False,
-                             topics: Iterable[str] | None = None, settle: float = 0.3) -> bool:
+    def wait_for_subscribers(
+        self,
+        n: int,
+        timeout: float | None = None,
+        should_stop: Callable[[], bool] = lambda: False,
+        topics: Iterable[str] | None = None,
+        settle: float = 0.3,
+    ) -> bool:
         """Wait until each of ``topics`` (default ``wait_topics``) has at least ``n`` matched subscriptions
         (counted by the DDS writer), then ``settle`` seconds more so that the readers have matched the
         writers too (a best-effort reader drops data of a writer it has not matched yet); False on timeout
@@ -197,15 +217,20 @@ class BagPlayer:
     def matched(self) -> dict[str, int]:
         return {t: p.get_subscription_count() for t, p in self.publishers.items()}
 
-    def run(self, should_stop: Callable[[], bool] = lambda: False,
-            progress: Callable[[int, float, int], None] | None = None, progress_every: float = 1.0) -> int:
+    def run(
+        self,
+        should_stop: Callable[[], bool] = lambda: False,
+        progress: Callable[[int, float, int], None] | None = None,
+        progress_every: float = 1.0,
+    ) -> int:
         """Play; ``progress(published, bag seconds, pass)`` is called about every ``progress_every`` s.
         Returns the number of messages published."""
         o = self.options
         src = self.source
         start_ns = src.start_ns + int(round(o.start_offset * NS))
-        items = schedule(lambda: src.read_pass(start_ns), src.start_ns, src.pass_period_ns, o.rate,
-                         o.start_offset, o.loop)
+        items = schedule(
+            lambda: src.read_pass(start_ns), src.start_ns, src.pass_period_ns, o.rate, o.start_offset, o.loop
+        )
         last = [time.monotonic()]
 
         def publish(item):
@@ -233,6 +258,7 @@ class BagPlayer:
     def finish(self) -> None:
         """Let the last messages reach their readers: reliable ones until acknowledged (bounded)."""
         from rclpy.duration import Duration
+
         t_end = time.monotonic() + self.options.linger
         for pub in self.publishers.values():
             left = max(0.0, t_end - time.monotonic())

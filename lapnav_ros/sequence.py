@@ -3,19 +3,20 @@
 ``write_sequence_bag`` is the one writer of contract input bags (used by ``lapnav sim``, ``import-scared`` and
 ``import-folder``); ``read_sequence`` pairs left/right images by equal stamps and attaches ground truth.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Iterable, Iterator
 
 import numpy as np
 
 import msg_adapters as ma
-from msg_adapters.stamps import ns_to_sec
 from lapnav.camera import StereoCamera
 from lapnav.errors import InputError
 from lapnav.frames import StereoFrame  # noqa: F401  (re-exported)
+from msg_adapters.stamps import ns_to_sec
 
 from . import bags
 from .sync import header_stamp_ns
@@ -29,15 +30,21 @@ class SequenceInfo:
     camera: StereoCamera | None
     num_frames: int
     topics: dict
-    gt_points: np.ndarray | None = None   # (N,3) in world
+    gt_points: np.ndarray | None = None  # (N,3) in world
     has_gt_pose: bool = False
     has_gt_depth: bool = False
     missing: list[str] = field(default_factory=list)
 
 
-def write_sequence_bag(path: str | os.PathLike, camera: StereoCamera, frames: Iterable[StereoFrame],
-                       gt_points: np.ndarray | None = None, encoding: str = "rgb8", progress=None,
-                       compress: bool = False) -> int:
+def write_sequence_bag(
+    path: str | os.PathLike,
+    camera: StereoCamera,
+    frames: Iterable[StereoFrame],
+    gt_points: np.ndarray | None = None,
+    encoding: str = "rgb8",
+    progress=None,
+    compress: bool = False,
+) -> int:
     """Write a contract input bag; returns the number of frames written (``compress``: zstd MCAP chunks)."""
     n = 0
     with bags.BagWriter(path, compress=compress) as w:
@@ -52,10 +59,15 @@ def write_sequence_bag(path: str | os.PathLike, camera: StereoCamera, frames: It
             if fr.gt_pose is not None:
                 w.write(bags.GT_POSE, ma.matrix_to_pose_stamped(fr.gt_pose, t, "world"), t)
             if fr.gt_depth is not None:
-                w.write(bags.GT_DEPTH, ma.array_to_image(np.asarray(fr.gt_depth, np.float32), "32FC1", t, LEFT_FRAME), t)
+                w.write(
+                    bags.GT_DEPTH, ma.array_to_image(np.asarray(fr.gt_depth, np.float32), "32FC1", t, LEFT_FRAME), t
+                )
             if n == 0 and gt_points is not None:
-                w.write(bags.GT_POINTS, ma.xyz_to_pointcloud(np.asarray(gt_points, np.float32), stamp=t,
-                                                              frame_id="world"), t)
+                w.write(
+                    bags.GT_POINTS,
+                    ma.xyz_to_pointcloud(np.asarray(gt_points, np.float32), stamp=t, frame_id="world"),
+                    t,
+                )
             n += 1
             if progress:
                 progress(n)
@@ -69,8 +81,19 @@ def _to_enc(img: np.ndarray, enc: str) -> np.ndarray:
 def sequence_info(path: str | os.PathLike) -> SequenceInfo:
     """Camera, frame count, which ground truth exists, and the GT cloud (one pass over small topics)."""
     topics = bags.bag_topics(path)
-    missing = [t for t in (bags.LEFT_IMAGE, bags.RIGHT_IMAGE, bags.LEFT_INFO, bags.RIGHT_INFO, bags.GT_POSE,
-                           bags.GT_DEPTH, bags.GT_POINTS) if t not in topics]
+    missing = [
+        t
+        for t in (
+            bags.LEFT_IMAGE,
+            bags.RIGHT_IMAGE,
+            bags.LEFT_INFO,
+            bags.RIGHT_INFO,
+            bags.GT_POSE,
+            bags.GT_DEPTH,
+            bags.GT_POINTS,
+        )
+        if t not in topics
+    ]
     if bags.LEFT_IMAGE not in topics:
         raise InputError(f"{path}: no {bags.LEFT_IMAGE} topic (topics: {', '.join(sorted(topics)) or 'none'})")
     left_info = right_info = None
@@ -84,8 +107,11 @@ def sequence_info(path: str | os.PathLike) -> SequenceInfo:
         elif topic == bags.GT_POINTS:
             pts = ma.pointcloud_to_xyz(msg)
             gt_points = pts if gt_points is None else np.vstack([gt_points, pts])
-        if left_info is not None and (right_info is not None or bags.RIGHT_INFO not in topics) \
-                and bags.GT_POINTS not in topics:
+        if (
+            left_info is not None
+            and (right_info is not None or bags.RIGHT_INFO not in topics)
+            and bags.GT_POINTS not in topics
+        ):
             break
     camera = None
     if left_info is not None:
@@ -93,16 +119,20 @@ def sequence_info(path: str | os.PathLike) -> SequenceInfo:
             camera = ma.stereo_from_infos(left_info, right_info)
         except ma.AdapterError as e:
             raise InputError(f"{path}: {e}") from None
-    return SequenceInfo(camera, topics[bags.LEFT_IMAGE][1], topics, gt_points,
-                        bags.GT_POSE in topics, bags.GT_DEPTH in topics, missing)
+    return SequenceInfo(
+        camera, topics[bags.LEFT_IMAGE][1], topics, gt_points, bags.GT_POSE in topics, bags.GT_DEPTH in topics, missing
+    )
 
 
 def read_sequence(path: str | os.PathLike, with_gt: bool = True) -> Iterator[StereoFrame]:
     """Stereo frames in stamp order; a left image without a right one of the same stamp gets right=None.
     Ground truth pose/depth are attached when they carry the same stamp."""
     present = bags.bag_topics(path)
-    topics = [t for t in [bags.LEFT_IMAGE, bags.RIGHT_IMAGE] + ([bags.GT_POSE, bags.GT_DEPTH] if with_gt else [])
-              if t in present]
+    topics = [
+        t
+        for t in [bags.LEFT_IMAGE, bags.RIGHT_IMAGE] + ([bags.GT_POSE, bags.GT_DEPTH] if with_gt else [])
+        if t in present
+    ]
     pending: dict[int, dict] = {}
     order: list[int] = []
     idx = 0
@@ -130,8 +160,9 @@ def read_sequence(path: str | os.PathLike, with_gt: bool = True) -> Iterator[Ste
         elif topic == bags.GT_DEPTH:
             slot["depth"] = ma.image_to_array(msg).astype(np.float32)
         # emit frames that are complete, or that are left far behind (bags are written stamp-ordered)
-        while order and (("left" in pending.get(order[0], {}) and len(pending) > 8) or
-                         _complete(pending.get(order[0], {}), topics)):
+        while order and (
+            ("left" in pending.get(order[0], {}) and len(pending) > 8) or _complete(pending.get(order[0], {}), topics)
+        ):
             k = order.pop(0)
             if "left" in pending[k]:
                 yield emit(k)
@@ -144,5 +175,8 @@ def read_sequence(path: str | os.PathLike, with_gt: bool = True) -> Iterator[Ste
 
 def _complete(slot: dict, topics: list[str]) -> bool:
     need = {"left", "right"} if bags.RIGHT_IMAGE in topics else {"left"}
-    return need <= slot.keys() and (bags.GT_POSE not in topics or "pose" in slot) and \
-        (bags.GT_DEPTH not in topics or "depth" in slot)
+    return (
+        need <= slot.keys()
+        and (bags.GT_POSE not in topics or "pose" in slot)
+        and (bags.GT_DEPTH not in topics or "depth" in slot)
+    )

@@ -6,22 +6,31 @@ is called with one message per input, in input order. Each input keeps at most `
 the oldest is dropped), so a stalled input never makes memory grow. Messages older than a delivered set are
 discarded (``dropped`` counts every message that left a queue without being delivered).
 """
+
 from __future__ import annotations
 
 import threading
 from collections import deque
-from typing import Callable
+from collections.abc import Callable
 
 
 def header_stamp_ns(msg) -> int:
     """``msg.header.stamp`` in integer nanoseconds."""
     from msg_adapters.stamps import stamp_to_ns
+
     return stamp_to_ns(msg.header.stamp)
 
 
 class StampSynchronizer:
-    def __init__(self, n_inputs: int, slop: float = 0.0, queue: int = 5, callback: Callable | None = None,
-                 stamp_ns: Callable[[object], int] = header_stamp_ns, window: float | None = None):
+    def __init__(
+        self,
+        n_inputs: int,
+        slop: float = 0.0,
+        queue: int = 5,
+        callback: Callable | None = None,
+        stamp_ns: Callable[[object], int] = header_stamp_ns,
+        window: float | None = None,
+    ):
         if n_inputs < 1:
             raise ValueError(f"StampSynchronizer needs at least one input, got {n_inputs}")
         if queue < 1:
@@ -37,8 +46,8 @@ class StampSynchronizer:
         self.queue = int(queue)
         self.callback = callback
         self.stamp_ns = stamp_ns
-        self.dropped = 0      # messages discarded without being part of a delivered set
-        self.delivered = 0    # sets passed to the callback
+        self.dropped = 0  # messages discarded without being part of a delivered set
+        self.delivered = 0  # sets passed to the callback
         self._queues: list[deque] = [deque() for _ in range(self.n)]
         self._lock = threading.Lock()
 
@@ -101,7 +110,7 @@ class StampSynchronizer:
         """Remove the delivered messages and everything older from each queue."""
         for q, (t_sel, _) in zip(self._queues, match):
             keep = [e for e in q if e[0] > t_sel]
-            self.dropped += len(q) - len(keep) - 1   # the selected message is delivered, not dropped
+            self.dropped += len(q) - len(keep) - 1  # the selected message is delivered, not dropped
             q.clear()
             q.extend(keep)
 

@@ -8,38 +8,57 @@ Every node name is relative: with namespace:=cam1 the graph lives under /cam1 (/
 pose, /cam1/localize); /tf, /tf_static and /diagnostics stay global. The params files are keyed /**/<node>, so
 they apply in any namespace.
 """
+
 import os
 
 from ament_index_python.packages import get_package_share_directory
-from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-PARAMS = {"rectify_node": "rectify.yaml", "depth_node": "depth.yaml", "fusion_node": "fusion.yaml",
-          "localization_node": "localization.yaml"}
+from launch import LaunchDescription
+
+PARAMS = {
+    "rectify_node": "rectify.yaml",
+    "depth_node": "depth.yaml",
+    "fusion_node": "fusion.yaml",
+    "localization_node": "localization.yaml",
+}
 
 
 def _nodes(context):
     ns = LaunchConfiguration("namespace").perform(context)
     map_dir = LaunchConfiguration("map_dir").perform(context)
-    params_dir = LaunchConfiguration("params_dir").perform(context) or \
-        os.path.join(get_package_share_directory("lapnav_ros"), "params")
+    params_dir = LaunchConfiguration("params_dir").perform(context) or os.path.join(
+        get_package_share_directory("lapnav_ros"), "params"
+    )
     out = []
     for name in LaunchConfiguration("nodes").perform(context).split():
         params = [os.path.join(params_dir, PARAMS[name])]
         if name in ("fusion_node", "localization_node"):
             params.append({"map_dir": map_dir})
-        out.append(Node(package="lapnav_ros", executable=name, name=name, namespace=ns, parameters=params,
-                        output="screen", emulate_tty=True, sigterm_timeout="15"))
+        out.append(
+            Node(
+                package="lapnav_ros",
+                executable=name,
+                name=name,
+                namespace=ns,
+                parameters=params,
+                output="screen",
+                emulate_tty=True,
+                sigterm_timeout="15",
+            )
+        )
     return out
 
 
 def generate_launch_description():
-    return LaunchDescription([
-        DeclareLaunchArgument("namespace", default_value="", description="namespace of the graph (e.g. cam1)"),
-        DeclareLaunchArgument("map_dir", default_value="map", description="map directory (fusion, localization)"),
-        DeclareLaunchArgument("params_dir", default_value="", description="params/*.yaml (default: the installed)"),
-        DeclareLaunchArgument("nodes", default_value=" ".join(PARAMS), description="which nodes to start"),
-        OpaqueFunction(function=_nodes),
-    ])
+    return LaunchDescription(
+        [
+            DeclareLaunchArgument("namespace", default_value="", description="namespace of the graph (e.g. cam1)"),
+            DeclareLaunchArgument("map_dir", default_value="map", description="map directory (fusion, localization)"),
+            DeclareLaunchArgument("params_dir", default_value="", description="params/*.yaml (default: the installed)"),
+            DeclareLaunchArgument("nodes", default_value=" ".join(PARAMS), description="which nodes to start"),
+            OpaqueFunction(function=_nodes),
+        ]
+    )

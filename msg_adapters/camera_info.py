@@ -1,4 +1,5 @@
 """sensor_msgs/CameraInfo <-> lapnav.camera.CameraModel / StereoCamera."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -28,8 +29,16 @@ def camera_info_to_model(msg: CameraInfo) -> CameraModel:
     if D.size and model not in ("plumb_bob", "rational_polynomial"):
         raise CameraInfoError(f"camera_info distortion model {model!r} unsupported (plumb_bob, rational_polynomial)")
     try:
-        return CameraModel(int(msg.width), int(msg.height), K, D if D.size else np.zeros(5), R, P,
-                           distortion_model=model, frame_id=msg.header.frame_id or "left_camera_optical_frame")
+        return CameraModel(
+            int(msg.width),
+            int(msg.height),
+            K,
+            D if D.size else np.zeros(5),
+            R,
+            P,
+            distortion_model=model,
+            frame_id=msg.header.frame_id or "left_camera_optical_frame",
+        )
     except InputError as e:
         raise CameraInfoError(f"camera_info: {e}") from None
 
@@ -38,8 +47,10 @@ def stereo_from_infos(left: CameraInfo, right: CameraInfo | None) -> StereoCamer
     cam = StereoCamera(camera_info_to_model(left), None if right is None else camera_info_to_model(right))
     if cam.right is not None:
         if (cam.right.width, cam.right.height) != (cam.left.width, cam.left.height):
-            raise CameraInfoError(f"left/right camera_info sizes differ: {cam.left.width}x{cam.left.height} vs "
-                                  f"{cam.right.width}x{cam.right.height}")
+            raise CameraInfoError(
+                f"left/right camera_info sizes differ: {cam.left.width}x{cam.left.height} vs "
+                f"{cam.right.width}x{cam.right.height}"
+            )
         try:
             _ = cam.baseline
         except InputError as e:
@@ -48,8 +59,12 @@ def stereo_from_infos(left: CameraInfo, right: CameraInfo | None) -> StereoCamer
 
 
 def model_to_camera_info(cam: CameraModel, stamp=None, frame_id: str | None = None) -> CameraInfo:
-    msg = CameraInfo(header=make_header(stamp, frame_id or cam.frame_id), height=cam.height, width=cam.width,
-                     distortion_model=cam.distortion_model)
+    msg = CameraInfo(
+        header=make_header(stamp, frame_id or cam.frame_id),
+        height=cam.height,
+        width=cam.width,
+        distortion_model=cam.distortion_model,
+    )
     msg.d = [float(x) for x in cam.D]
     msg.k = cam.K.ravel().astype(float)
     msg.r = cam.R.ravel().astype(float)

@@ -1,4 +1,5 @@
 """diagnostic_msgs/DiagnosticArray from (name, level, message, values) and back (for probes and tests)."""
+
 from __future__ import annotations
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -6,10 +7,16 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from .stamps import make_header
 
 
-def make_diagnostics(stamp, name: str, hardware_id: str, level: int, message: str,
-                     values: dict[str, str]) -> DiagnosticArray:
-    st = DiagnosticStatus(level=bytes([int(level)]), name=name, message=message, hardware_id=hardware_id,
-                          values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()])
+def make_diagnostics(
+    stamp, name: str, hardware_id: str, level: int, message: str, values: dict[str, str]
+) -> DiagnosticArray:
+    st = DiagnosticStatus(
+        level=bytes([int(level)]),
+        name=name,
+        message=message,
+        hardware_id=hardware_id,
+        values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()],
+    )
     return DiagnosticArray(header=make_header(stamp, ""), status=[st])
 
 

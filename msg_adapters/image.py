@@ -1,4 +1,5 @@
 """sensor_msgs/Image <-> ndarray (rgb8, bgr8, mono8, 16UC1, 32FC1; row padding; big-endian flag)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -9,8 +10,14 @@ from .stamps import make_header
 
 # encoding -> (numpy dtype, channels)
 ENCODINGS = {
-    "rgb8": (np.uint8, 3), "bgr8": (np.uint8, 3), "mono8": (np.uint8, 1), "8UC1": (np.uint8, 1),
-    "8UC3": (np.uint8, 3), "mono16": (np.uint16, 1), "16UC1": (np.uint16, 1), "32FC1": (np.float32, 1),
+    "rgb8": (np.uint8, 3),
+    "bgr8": (np.uint8, 3),
+    "mono8": (np.uint8, 1),
+    "8UC1": (np.uint8, 1),
+    "8UC3": (np.uint8, 3),
+    "mono16": (np.uint16, 1),
+    "16UC1": (np.uint16, 1),
+    "32FC1": (np.float32, 1),
 }
 
 
@@ -68,8 +75,14 @@ def _default_encoding(arr: np.ndarray) -> str:
     raise EncodingError(f"no image encoding for dtype {arr.dtype}")
 
 
-def array_to_image(arr: np.ndarray, encoding: str | None = None, stamp=None, frame_id: str = "",
-                   step: int | None = None, bigendian: bool = False) -> Image:
+def array_to_image(
+    arr: np.ndarray,
+    encoding: str | None = None,
+    stamp=None,
+    frame_id: str = "",
+    step: int | None = None,
+    bigendian: bool = False,
+) -> Image:
     """ndarray -> Image. ``step`` larger than the packed row adds padding; ``bigendian`` stores
     multi-byte pixels big-endian (both mainly for tests of readers)."""
     arr = np.asarray(arr)
@@ -90,8 +103,14 @@ def array_to_image(arr: np.ndarray, encoding: str | None = None, stamp=None, fra
         padded = np.zeros((h, step), np.uint8)
         padded[:, :row] = packed
         packed = padded
-    msg = Image(header=make_header(stamp, frame_id), height=h, width=w, encoding=encoding,
-                is_bigendian=int(bigendian and np.dtype(dtype).itemsize > 1), step=step)
+    msg = Image(
+        header=make_header(stamp, frame_id),
+        height=h,
+        width=w,
+        encoding=encoding,
+        is_bigendian=int(bigendian and np.dtype(dtype).itemsize > 1),
+        step=step,
+    )
     msg.data = packed.tobytes()
     return msg
 

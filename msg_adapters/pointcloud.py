@@ -3,6 +3,7 @@
 Field names follow PCL/ROS: x y z, rgb (float32 holding packed 0x00RRGGBB, as PCL writes it), normal_x
 normal_y normal_z, radius, confidence, and any other scalar field. Points are dense rows of ``point_step``.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,8 +12,16 @@ from sensor_msgs.msg import PointCloud2, PointField
 from .errors import AdapterError, SizeError
 from .stamps import make_header
 
-_PF_TO_NP = {PointField.INT8: "i1", PointField.UINT8: "u1", PointField.INT16: "i2", PointField.UINT16: "u2",
-             PointField.INT32: "i4", PointField.UINT32: "u4", PointField.FLOAT32: "f4", PointField.FLOAT64: "f8"}
+_PF_TO_NP = {
+    PointField.INT8: "i1",
+    PointField.UINT8: "u1",
+    PointField.INT16: "i2",
+    PointField.UINT16: "u2",
+    PointField.INT32: "i4",
+    PointField.UINT32: "u4",
+    PointField.FLOAT32: "f4",
+    PointField.FLOAT64: "f8",
+}
 _NP_TO_PF = {np.dtype(v).str[1:]: k for k, v in _PF_TO_NP.items()}
 
 SURFEL_CLOUD_FIELDS = ("x", "y", "z", "rgb", "normal_x", "normal_y", "normal_z", "radius", "confidence")
@@ -83,14 +92,23 @@ def array_to_pointcloud(arr: np.ndarray, stamp=None, frame_id: str = "map") -> P
             raise AdapterError(f"field {name!r} of dtype {dt} has no PointField type")
         fields.append(PointField(name=name, offset=packed.dtype.fields[name][1], datatype=_NP_TO_PF[key], count=1))
     n = len(packed)
-    msg = PointCloud2(header=make_header(stamp, frame_id), height=1, width=n, fields=fields, is_bigendian=False,
-                      point_step=packed.dtype.itemsize, row_step=packed.dtype.itemsize * n, is_dense=True)
+    msg = PointCloud2(
+        header=make_header(stamp, frame_id),
+        height=1,
+        width=n,
+        fields=fields,
+        is_bigendian=False,
+        point_step=packed.dtype.itemsize,
+        row_step=packed.dtype.itemsize * n,
+        is_dense=True,
+    )
     msg.data = packed.tobytes()
     return msg
 
 
-def xyz_to_pointcloud(xyz: np.ndarray, rgb: np.ndarray | None = None, stamp=None, frame_id: str = "world",
-                      **scalars: np.ndarray) -> PointCloud2:
+def xyz_to_pointcloud(
+    xyz: np.ndarray, rgb: np.ndarray | None = None, stamp=None, frame_id: str = "world", **scalars: np.ndarray
+) -> PointCloud2:
     """(N,3) points (+ optional (N,3) uint8 colours packed into ``rgb``, + named (N,) or (N,3) extras:
     ``normal`` becomes normal_x/y/z) -> PointCloud2 with float32 fields."""
     xyz = np.asarray(xyz)

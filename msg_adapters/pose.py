@@ -1,4 +1,5 @@
 """geometry_msgs/PoseStamped and nav_msgs/Path <-> 4x4 matrices."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -24,8 +25,10 @@ def pose_to_matrix(pose: Pose) -> np.ndarray:
 
 def matrix_to_pose(T: np.ndarray) -> Pose:
     p, q = T_to_pose(T)
-    return Pose(position=Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+    return Pose(
+        position=Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+        orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
+    )
 
 
 def pose_stamped_to_matrix(msg: PoseStamped) -> np.ndarray:
@@ -49,5 +52,7 @@ def matrices_to_path(Ts, stamps, frame_id: str = "map", stamp=None) -> Path:
     if len(Ts) != len(stamps):
         raise AdapterError(f"{len(Ts)} poses but {len(stamps)} stamps")
     last = stamps[-1] if stamps else 0.0
-    return Path(header=make_header(last if stamp is None else stamp, frame_id),
-                poses=[matrix_to_pose_stamped(T, s, frame_id) for T, s in zip(Ts, stamps)])
+    return Path(
+        header=make_header(last if stamp is None else stamp, frame_id),
+        poses=[matrix_to_pose_stamped(T, s, frame_id) for T, s in zip(Ts, stamps)],
+    )

@@ -1,4 +1,5 @@
 """builtin_interfaces/Time <-> float seconds <-> integer nanoseconds (the one place these conversions live)."""
+
 from builtin_interfaces.msg import Time
 
 NS = 1_000_000_000
@@ -29,6 +30,7 @@ def sec_to_stamp(t: float) -> Time:
 
 def make_header(stamp, frame_id: str):
     from std_msgs.msg import Header
+
     if not isinstance(stamp, Time):
         stamp = sec_to_stamp(0.0 if stamp is None else stamp)
     return Header(stamp=stamp, frame_id=frame_id)

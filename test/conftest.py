@@ -1,4 +1,5 @@
 """Test-wide set-up: ROS traffic stays on this machine, on a private domain, logs inside the work tree."""
+
 import os
 import random
 from pathlib import Path
@@ -31,6 +32,7 @@ def sim_bag(tmp_path_factory) -> Path:
     """A short simulated sequence (rendered once per test session)."""
     from lapnav.sim import SimConfig, simulate
     from lapnav_ros.sequence import write_sequence_bag
+
     out = tmp_path_factory.mktemp("sim") / "seq"
     seq = simulate(SimConfig(width=320, height=256, frames=24, motion="follow", seed=3))
     write_sequence_bag(out, seq.camera, seq.frames, seq.gt_points)
@@ -42,6 +44,7 @@ def one_torch_thread():
     """One torch intra-op thread for a module (restored after): on the 2-core CI machine thread
     oversubscription makes the network tests several times slower."""
     import torch
+
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

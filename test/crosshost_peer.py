@@ -3,6 +3,7 @@ own content and stamp) and collects what rectify_node on the other "host" sends 
 
     python crosshost_peer.py SECONDS WANT   ->  prints one JSON line, exit 0 when WANT frames came back intact
 Discovery comes from the environment, as for a node (lapnav_ros.discovery.apply before rclpy.init)."""
+
 from __future__ import annotations
 
 import json
@@ -28,9 +29,15 @@ def main() -> int:
     cam = StereoCamera.rectified(96, 64, 80.0, 80.0, 47.5, 31.5, 0.004)
     rclpy.init()
     node = rclpy.create_node("crosshost_peer")
-    pubs = {k: node.create_publisher(t, f"stereo/{k}", SENSOR_QOS) for k, t in (
-        ("left/image_raw", Image), ("right/image_raw", Image), ("left/camera_info", CameraInfo),
-        ("right/camera_info", CameraInfo))}
+    pubs = {
+        k: node.create_publisher(t, f"stereo/{k}", SENSOR_QOS)
+        for k, t in (
+            ("left/image_raw", Image),
+            ("right/image_raw", Image),
+            ("left/camera_info", CameraInfo),
+            ("right/camera_info", CameraInfo),
+        )
+    }
     sent: dict[int, bytes] = {}
     back: dict[int, bool] = {}
 
@@ -60,10 +67,15 @@ def main() -> int:
             rclpy.spin_once(node, timeout_sec=0.02)
         if back and t_first is None:
             t_first = seconds - (t_end - time.monotonic())
-    out = {"sent": len(sent), "back": len(back), "intact": int(sum(back.values())),
-           "first_back_s": t_first, "profile": os.path.basename(os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE", "")),
-           "range": os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE"),
-           "peers": os.environ.get("ROS_STATIC_PEERS", "")}
+    out = {
+        "sent": len(sent),
+        "back": len(back),
+        "intact": int(sum(back.values())),
+        "first_back_s": t_first,
+        "profile": os.path.basename(os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE", "")),
+        "range": os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE"),
+        "peers": os.environ.get("ROS_STATIC_PEERS", ""),
+    }
     print(json.dumps(out), flush=True)
     node.destroy_node()
     rclpy.shutdown()

@@ -1,5 +1,6 @@
 """Contract bags: write_sequence_bag -> read_sequence / sequence_info, partial bags, stamp pairing, bare .mcap
 files, foreign or corrupt files (InputError), and readability by the independent mcap / mcap_ros2 readers."""
+
 from __future__ import annotations
 
 import shutil
@@ -17,8 +18,15 @@ from lapnav_ros.sequence import read_sequence, sequence_info, write_sequence_bag
 
 W, H = 40, 32
 CAM = StereoCamera.rectified(W, H, 45.0, 45.0, 19.5, 15.5, 0.0042)
-ALL_TOPICS = [bags.LEFT_IMAGE, bags.RIGHT_IMAGE, bags.LEFT_INFO, bags.RIGHT_INFO, bags.GT_POSE, bags.GT_DEPTH,
-              bags.GT_POINTS]
+ALL_TOPICS = [
+    bags.LEFT_IMAGE,
+    bags.RIGHT_IMAGE,
+    bags.LEFT_INFO,
+    bags.RIGHT_INFO,
+    bags.GT_POSE,
+    bags.GT_DEPTH,
+    bags.GT_POINTS,
+]
 
 
 def make_frames(n=5, seed=0, right=True, gt=True, mono=False):
@@ -28,12 +36,16 @@ def make_frames(n=5, seed=0, right=True, gt=True, mono=False):
     for i in range(n):
         depth = rng.uniform(0.03, 0.12, (H, W)).astype(np.float32)
         depth[rng.random((H, W)) < 0.2] = np.nan
-        out.append(StereoFrame(
-            stamp=1_700_000_000 + i / 25.0,
-            left=rng.integers(0, 256, shape, dtype=np.uint8),
-            right=rng.integers(0, 256, shape, dtype=np.uint8) if right else None,
-            gt_pose=exp_se3(rng.normal(0, 0.02, 6)) if gt else None,
-            gt_depth=depth if gt else None, index=i))
+        out.append(
+            StereoFrame(
+                stamp=1_700_000_000 + i / 25.0,
+                left=rng.integers(0, 256, shape, dtype=np.uint8),
+                right=rng.integers(0, 256, shape, dtype=np.uint8) if right else None,
+                gt_pose=exp_se3(rng.normal(0, 0.02, 6)) if gt else None,
+                gt_depth=depth if gt else None,
+                index=i,
+            )
+        )
     return out
 
 
@@ -48,7 +60,7 @@ def assert_frames_equal(got, want, gt=True):
             np.testing.assert_array_equal(g.right, w.right)
         if gt and w.gt_pose is not None:
             np.testing.assert_allclose(g.gt_pose, w.gt_pose, atol=1e-12)
-            np.testing.assert_array_equal(g.gt_depth, w.gt_depth)   # NaN where unknown, exactly
+            np.testing.assert_array_equal(g.gt_depth, w.gt_depth)  # NaN where unknown, exactly
         else:
             assert g.gt_pose is None and g.gt_depth is None
     assert [g.index for g in got] == list(range(len(got)))
@@ -76,8 +88,14 @@ def test_full_bag_round_trip(full_bag):
             np.testing.assert_array_equal(getattr(got, k), getattr(want, k))
     assert info.camera.baseline == pytest.approx(0.0042, rel=1e-12)
     assert {t: c for t, (_m, c) in info.topics.items()} == {
-        bags.LEFT_IMAGE: 5, bags.RIGHT_IMAGE: 5, bags.LEFT_INFO: 5, bags.RIGHT_INFO: 5, bags.GT_POSE: 5,
-        bags.GT_DEPTH: 5, bags.GT_POINTS: 1}
+        bags.LEFT_IMAGE: 5,
+        bags.RIGHT_IMAGE: 5,
+        bags.LEFT_INFO: 5,
+        bags.RIGHT_INFO: 5,
+        bags.GT_POSE: 5,
+        bags.GT_DEPTH: 5,
+        bags.GT_POINTS: 1,
+    }
     types = {t: m for t, (m, _c) in bags.bag_topics(path).items()}
     assert types[bags.LEFT_IMAGE] == "sensor_msgs/msg/Image" and types[bags.GT_POSE] == "geometry_msgs/msg/PoseStamped"
     # the stamps in the headers equal the log times (what replay schedules by)
@@ -92,7 +110,7 @@ def test_encodings(tmp_path, encoding):
     write_sequence_bag(tmp_path / "b", CAM, frames, encoding=encoding)
     encs = {msg.encoding for _t, _n, msg in bags.read_messages(tmp_path / "b", [bags.LEFT_IMAGE, bags.RIGHT_IMAGE])}
     assert encs == {encoding}
-    assert_frames_equal(list(read_sequence(tmp_path / "b")), frames, gt=False)   # read back as RGB / mono
+    assert_frames_equal(list(read_sequence(tmp_path / "b")), frames, gt=False)  # read back as RGB / mono
     info = sequence_info(tmp_path / "b")
     assert not info.has_gt_pose and not info.has_gt_depth and info.gt_points is None
     assert info.missing == [bags.GT_POSE, bags.GT_DEPTH, bags.GT_POINTS]
@@ -147,7 +165,7 @@ def test_pairing_by_equal_stamps(tmp_path):
 def test_bare_mcap_file(tmp_path, full_bag):
     path, frames, _pts = full_bag
     src = next(path.glob("*.mcap"))
-    lone = tmp_path / "copy.mcap"              # an .mcap without its metadata.yaml
+    lone = tmp_path / "copy.mcap"  # an .mcap without its metadata.yaml
     shutil.copy(src, lone)
     for p in (src, lone):
         assert_frames_equal(list(read_sequence(p)), frames)
@@ -176,7 +194,7 @@ def test_foreign_and_corrupt_files(tmp_path, full_bag):
             with pytest.raises(InputError) as ei:
                 reader()
             assert str(p) in str(ei.value), name
-            assert "\n" not in str(ei.value), name    # the CLI prints it as one line
+            assert "\n" not in str(ei.value), name  # the CLI prints it as one line
 
 
 def test_bag_without_left_images(tmp_path):
@@ -214,8 +232,11 @@ def test_readable_by_mcap_and_mcap_ros2(full_bag):
     assert summary.statistics.message_count == 31
     lefts, poses = [], []
     with open(f_mcap, "rb") as f:
-        decoded = list(make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
-            topics=[bags.LEFT_IMAGE, bags.GT_POSE, bags.GT_POINTS, bags.RIGHT_INFO]))
+        decoded = list(
+            make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                topics=[bags.LEFT_IMAGE, bags.GT_POSE, bags.GT_POINTS, bags.RIGHT_INFO]
+            )
+        )
     for _schema, channel, m, msg in decoded:
         if channel.topic == bags.LEFT_IMAGE:
             assert (msg.encoding, msg.height, msg.width, msg.step) == ("rgb8", H, W, 3 * W)
@@ -244,7 +265,7 @@ def test_damaged_mcap_raises_input_error_only(tmp_path, full_bag):
     for k in range(30):
         b = bytearray(data)
         off = int(rng.integers(0, len(b) - 256))
-        b[off:off + 256] = rng.integers(0, 256, 256, dtype=np.uint8).tobytes()
+        b[off : off + 256] = rng.integers(0, 256, 256, dtype=np.uint8).tobytes()
         p = tmp_path / f"d{k}.mcap"
         p.write_bytes(bytes(b))
         try:

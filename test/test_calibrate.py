@@ -1,4 +1,5 @@
 """lapnav calibrate: real chessboard pairs (shared/data/chessboard_stereo) and a synthetic rig of known geometry."""
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,19 @@ from lapnav_ros.cli.main import main
 @pytest.fixture(scope="module")
 def calibrated(shared_data, tmp_path_factory):
     out = tmp_path_factory.mktemp("calib")
-    rc = main(["calibrate", str(shared_data / "chessboard_stereo"), "-o", str(out), "--board", "9x6",
-               "--square", "0.025", "--quiet"])
+    rc = main(
+        [
+            "calibrate",
+            str(shared_data / "chessboard_stereo"),
+            "-o",
+            str(out),
+            "--board",
+            "9x6",
+            "--square",
+            "0.025",
+            "--quiet",
+        ]
+    )
     assert rc == 0
     return out
 
@@ -34,7 +46,7 @@ def test_real_pairs_rms_and_outputs(calibrated):
 def test_outputs_round_trip_into_stereo_camera(calibrated):
     rep = json.loads((calibrated / "calibration.json").read_text())
     pair = read_camera_info_pair(calibrated / "left.yaml", calibrated / "right.yaml")
-    scared = load_stereo_camera(calibrated / "endoscope_calibration.yaml")     # size recorded in the file
+    scared = load_stereo_camera(calibrated / "endoscope_calibration.yaml")  # size recorded in the file
     assert (pair.width, pair.height) == (640, 480) == (scared.width, scared.height)
     assert pair.baseline == pytest.approx(rep["baseline_m"], rel=1e-9)
     assert scared.baseline == pytest.approx(rep["baseline_m"], rel=1e-9)
@@ -44,7 +56,7 @@ def test_outputs_round_trip_into_stereo_camera(calibrated):
         np.testing.assert_allclose(a.R, b.R, atol=1e-9)
         np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-9)
     calib = read_scared_calibration(calibrated / "endoscope_calibration.yaml")
-    np.testing.assert_allclose(calib.T, rep["T_m"], rtol=1e-12)               # mm on disk, metres in memory
+    np.testing.assert_allclose(calib.T, rep["T_m"], rtol=1e-12)  # mm on disk, metres in memory
     assert (calibrated / "endoscope_calibration.yaml").read_text().startswith("%YAML:1.0")
     assert not pair.is_rectified
 
@@ -60,7 +72,7 @@ def test_rectified_corners_share_rows(calibrated, shared_data):
             rect.append(find_corners(cv2.remap(img, mx, my, cv2.INTER_LINEAR), (9, 6)))
         assert rect[0] is not None and rect[1] is not None
         dys.append(rect[1][:, 1] - rect[0][:, 1])
-        assert np.all(rect[0][:, 0] - rect[1][:, 0] > 0)                        # positive disparity
+        assert np.all(rect[0][:, 0] - rect[1][:, 0] > 0)  # positive disparity
     assert np.mean(np.abs(np.concatenate(dys))) < 0.5
 
 
@@ -72,7 +84,7 @@ def _synthetic_views(rng, K1, D1, K2, D2, R, T, board, square, size, n=14):
         rvec = rng.normal(0, 0.35, 3)
         Rb = cv2.Rodrigues(rvec)[0]
         t = np.array([rng.uniform(-0.015, 0.015), rng.uniform(-0.01, 0.01), rng.uniform(0.06, 0.11)])
-        X = (obj - centre) @ Rb.T + t                              # board in the left camera frame
+        X = (obj - centre) @ Rb.T + t  # board in the left camera frame
         if np.any(X[:, 2] < 0.02):
             continue
         pl = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K1, D1)[0].reshape(-1, 2)
@@ -92,7 +104,7 @@ def test_synthetic_known_rig_recovered():
     D1 = np.array([-0.25, 0.08, 0.0008, -0.0005, 0.0])
     D2 = np.array([-0.23, 0.06, -0.0006, 0.0004, 0.0])
     R = cv2.Rodrigues(np.array([0.01, -0.03, 0.005]))[0]
-    T = np.array([-0.0055, 0.0001, 0.0002])                                 # 5.5 mm laparoscope baseline
+    T = np.array([-0.0055, 0.0001, 0.0002])  # 5.5 mm laparoscope baseline
     left, right = _synthetic_views(rng, K1, D1, K2, D2, R, T, board, square, size)
     res = calibrate_stereo(left, right, size, board, square)
     cam = res.camera()
@@ -122,13 +134,23 @@ def test_bad_input(tmp_path, capsys):
 
 def test_left_right_subfolders(shared_data, tmp_path):
     from lapnav.calibration import calibrate_folder, find_pairs
+
     src = shared_data / "chessboard_stereo"
     for side in ("left", "right"):
         (tmp_path / side).mkdir()
         for p in sorted(src.glob(f"{side}0*.jpg")):
             (tmp_path / side / f"img{p.stem[-2:]}.jpg").write_bytes(p.read_bytes())
     pairs = find_pairs(tmp_path)
-    assert [n for n, _l, _r in pairs] == ["img01", "img02", "img03", "img04", "img05", "img06", "img07", "img08",
-                                          "img09"]
+    assert [n for n, _l, _r in pairs] == [
+        "img01",
+        "img02",
+        "img03",
+        "img04",
+        "img05",
+        "img06",
+        "img07",
+        "img08",
+        "img09",
+    ]
     res, _cl, _cr = calibrate_folder(tmp_path, (9, 6), 0.025)
     assert res.rms_stereo_px < 1.0 and len(res.pairs_used) == 9

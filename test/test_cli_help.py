@@ -1,6 +1,7 @@
 """Every ``lapnav COMMAND --help`` is self-contained: it points at docs/interfaces.md (in the repository), never
 at the development contract (CONTRACT.md / ../shared), which users do not have; the long commands document
 --quiet for their progress bar."""
+
 from __future__ import annotations
 
 import contextlib

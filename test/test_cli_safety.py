@@ -1,4 +1,5 @@
 """`lapnav train-descriptor` never overwrites the shipped weights unless asked (--replace-shipped)."""
+
 from __future__ import annotations
 
 import hashlib
@@ -14,8 +15,10 @@ def test_train_descriptor_refuses_the_shipped_weights(tmp_path, capsys, monkeypa
     assert "shipped" in err and "--replace-shipped" in err and len(err.strip().splitlines()) == 1
     assert hashlib.sha256(open(DEFAULT_WEIGHTS, "rb").read()).hexdigest() == before
     # the default output is in the working directory, not the package
-    from lapnav_ros.cli import train_descriptor
     import argparse
+
+    from lapnav_ros.cli import train_descriptor
+
     p = argparse.ArgumentParser()
     train_descriptor.add_arguments(p)
     assert p.parse_args([]).output == "descriptor_student.pt"

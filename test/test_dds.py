@@ -1,6 +1,7 @@
 """Across processes over DDS: ``lapnav replay`` of a small bag in one process, ``lapnav record`` in another,
 on a private domain with localhost-only discovery; the recorded bag holds the same messages (bytes) as the
 original. Both processes are bounded by timeouts and killed in ``finally``."""
+
 from __future__ import annotations
 
 import os
@@ -25,16 +26,18 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def ros_env(tmp_path: Path) -> dict:
     env = dict(os.environ)
-    env.update({
-        "ROS_DOMAIN_ID": str(random.SystemRandom().randint(100, 200)),
-        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-        "ROS_LOG_DIR": str(tmp_path / "ros-log"),
-        "FASTRTPS_DEFAULT_PROFILES_FILE": str(ROOT / "lapnav_ros" / "fastdds_profile.xml"),
-        "FASTDDS_DEFAULT_PROFILES_FILE": str(ROOT / "lapnav_ros" / "fastdds_profile.xml"),
-        "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp",
-        "AMENT_PREFIX_PATH": sys.prefix,
-        "PYTHONUNBUFFERED": "1",
-    })
+    env.update(
+        {
+            "ROS_DOMAIN_ID": str(random.SystemRandom().randint(100, 200)),
+            "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+            "ROS_LOG_DIR": str(tmp_path / "ros-log"),
+            "FASTRTPS_DEFAULT_PROFILES_FILE": str(ROOT / "lapnav_ros" / "fastdds_profile.xml"),
+            "FASTDDS_DEFAULT_PROFILES_FILE": str(ROOT / "lapnav_ros" / "fastdds_profile.xml"),
+            "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp",
+            "AMENT_PREFIX_PATH": sys.prefix,
+            "PYTHONUNBUFFERED": "1",
+        }
+    )
     return env
 
 
@@ -46,8 +49,8 @@ def lapnav_cmd() -> list[str]:
 def same_payload(sent: bytes, received: bytes) -> bool:
     """Between processes Fast DDS zero-pads a serialized payload to a multiple of 4 bytes; otherwise the
     bytes published from the bag arrive unchanged."""
-    extra = received[len(sent):]
-    return received[:len(sent)] == sent and len(extra) == -len(sent) % 4 and not any(extra)
+    extra = received[len(sent) :]
+    return received[: len(sent)] == sent and len(extra) == -len(sent) % 4 and not any(extra)
 
 
 def by_topic(path):
@@ -60,9 +63,16 @@ def by_topic(path):
 def test_replay_to_record_across_processes(tmp_path):
     rng = np.random.default_rng(21)
     cam = StereoCamera.rectified(64, 48, 60.0, 60.0, 31.5, 23.5, 0.0045)
-    frames = [StereoFrame(200.0 + k / 20, rng.integers(0, 256, (48, 64, 3), dtype=np.uint8),
-                          rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), make_T(t=[0.001 * k, 0, 0]),
-                          rng.uniform(0.03, 0.1, (48, 64)).astype(np.float32)) for k in range(8)]
+    frames = [
+        StereoFrame(
+            200.0 + k / 20,
+            rng.integers(0, 256, (48, 64, 3), dtype=np.uint8),
+            rng.integers(0, 256, (48, 64, 3), dtype=np.uint8),
+            make_T(t=[0.001 * k, 0, 0]),
+            rng.uniform(0.03, 0.1, (48, 64)).astype(np.float32),
+        )
+        for k in range(8)
+    ]
     src = tmp_path / "src"
     write_sequence_bag(src, cam, frames, rng.normal(0, 0.05, (500, 3)))
     topics = sorted(bags.bag_topics(src))
@@ -71,15 +81,34 @@ def test_replay_to_record_across_processes(tmp_path):
     rec_log, rep_log = open(tmp_path / "record.log", "w+"), open(tmp_path / "replay.log", "w+")
     rec = rep = None
     try:
-        rec = subprocess.Popen(lapnav_cmd() + ["record", "-o", str(out), *topics, "--duration", "90"],
-                               env=env, stdout=rec_log, stderr=subprocess.STDOUT)
-        rep = subprocess.Popen(lapnav_cmd() + ["replay", str(src), "--rate", "2", "--wait-subscribers", "1",
-                                               "--wait-topics", *topics, "--wait-timeout", "60"],
-                               env=env, stdout=rep_log, stderr=subprocess.STDOUT)
+        rec = subprocess.Popen(
+            lapnav_cmd() + ["record", "-o", str(out), *topics, "--duration", "90"],
+            env=env,
+            stdout=rec_log,
+            stderr=subprocess.STDOUT,
+        )
+        rep = subprocess.Popen(
+            lapnav_cmd()
+            + [
+                "replay",
+                str(src),
+                "--rate",
+                "2",
+                "--wait-subscribers",
+                "1",
+                "--wait-topics",
+                *topics,
+                "--wait-timeout",
+                "60",
+            ],
+            env=env,
+            stdout=rep_log,
+            stderr=subprocess.STDOUT,
+        )
         rc_rep = rep.wait(timeout=100)
         assert rc_rep == 0, (tmp_path / "replay.log").read_text()
         assert rec.poll() is None, "record ended before it was asked to"
-        rec.send_signal(signal.SIGINT)             # a clean stop: the bag is closed and readable
+        rec.send_signal(signal.SIGINT)  # a clean stop: the bag is closed and readable
         rc_rec = rec.wait(timeout=30)
         rec_text = (tmp_path / "record.log").read_text()
         assert rc_rec == 0, rec_text

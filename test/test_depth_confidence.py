@@ -1,18 +1,19 @@
 """Published confidence (depth-edge band, threshold), and the sub-pixel de-biasing of SGBM, on synthetic pairs
 of exactly known disparity."""
+
 import dataclasses
 
 import numpy as np
 import pytest
 
+from helpers.stereo import B, F, H, W, render_plane
+from helpers.stereo import plane_texture as _texture
 from lapnav.camera import StereoCamera
 from lapnav.stereo.confidence import edge_factor, published_confidence
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
 from lapnav.stereo.evaluation import plain_sgbm_config
-from lapnav.stereo.subpixel import bias_curve, correct, debias, grey, lk_samples_reference, _lk_samples
-from helpers.stereo import B, F, H, W, render_plane
-from helpers.stereo import plane_texture as _texture
+from lapnav.stereo.subpixel import _lk_samples, bias_curve, correct, debias, grey, lk_samples_reference
 
 
 @pytest.fixture(scope="module")
@@ -22,13 +23,13 @@ def cam():
 
 def test_edge_factor_is_the_distance_to_a_depth_edge():
     d = np.full((20, 60), 10.0, np.float32)
-    d[:, 30:] = 20.0                                    # an edge between columns 29 and 30
-    d[:, 45:] += np.linspace(0, 1, 15, dtype=np.float32)[None]    # a smooth ramp is no edge
+    d[:, 30:] = 20.0  # an edge between columns 29 and 30
+    d[:, 45:] += np.linspace(0, 1, 15, dtype=np.float32)[None]  # a smooth ramp is no edge
     f = edge_factor(d, jump=2.0, band=8.0)
     assert np.all(f[:, 29] == 0) and np.all(f[:, 30] == 0)
     assert f[5, 25] == pytest.approx(4 / 8, abs=0.05) and f[5, 34] == pytest.approx(4 / 8, abs=0.05)
     assert np.all(f[:, :21] == 1) and np.all(f[:, 39:] == 1)
-    d[3, 10] = np.nan                                   # a hole is no edge
+    d[3, 10] = np.nan  # a hole is no edge
     assert edge_factor(d, 2.0, 8.0)[3, 5] == 1
     assert np.all(edge_factor(d, 2.0, 0.0) == 1)
     c = published_confidence(d, np.full(d.shape, 0.9, np.float32), 2.0, 8.0)
@@ -48,7 +49,7 @@ def test_published_depth_is_the_confident_part(cam):
     gd = cam.fx * B / gt
     err_pub = np.abs(res.disparity - gd)[ok]
     err_out = np.abs(res.answered - gd)[~ok & np.isfinite(res.answered)]
-    assert err_out.mean() > 2 * err_pub.mean()          # what is left out is the bad part
+    assert err_out.mean() > 2 * err_pub.mean()  # what is left out is the bad part
 
 
 def test_debias_compiled_matches_reference(cam):
@@ -79,7 +80,7 @@ def test_debias_removes_pixel_locking(cam, normal, dist):
     ok = np.isfinite(d)
     rms = lambda x: float(np.sqrt(np.mean(x[ok] ** 2)))  # noqa: E731
     assert rms(fixed - gd) < 0.85 * rms(d - gd), (rms(fixed - gd), rms(d - gd))
-    assert np.abs(curve).max() > 0.03                   # there was a lock to remove
+    assert np.abs(curve).max() > 0.03  # there was a lock to remove
     assert np.array_equal(np.isfinite(fixed), ok)
 
 

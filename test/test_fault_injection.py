@@ -2,6 +2,7 @@
 of a directory swap, concurrent save + reload, camera_info glitches, corrupt files. After each fault the last good
 artefact (or the new one) loads, and the next start leaves no temporary behind. The 200-injection run is
 bench/bench_faults.py."""
+
 from __future__ import annotations
 
 import json
@@ -19,11 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers.maps import small_map
 from lapnav.camera import StereoCamera
 from lapnav.errors import MapFormatError
 from lapnav.mapdir import read_map, write_map
-
-from helpers.maps import small_map
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.timeout(300)
@@ -38,7 +38,9 @@ def load_localizer(path, cfg, desc=None, notes=None):
     """Localizer.load, collecting its notes (before issue 13 it had no ``log``: these tests then show the old
     behaviour instead of failing on the signature)."""
     import inspect
+
     from lapnav.localization import Localizer
+
     if "log" in inspect.signature(Localizer.load).parameters:
         return Localizer.load(path, cfg, desc, log=(notes if notes is not None else []).append)
     return Localizer.load(path, cfg, desc)
@@ -72,14 +74,17 @@ write_map({path!r}, small_map(80, seed=1))
 def test_crash_at_each_step_of_the_map_swap(step, tmp_path):
     path = tmp_path / "map"
     write_map(path, small_map(50))
-    r = subprocess.run([sys.executable, "-c", CRASH_AT_STEP.format(test=str(ROOT / "test"), step=step, path=str(path))],
-                       env=env(), timeout=120)
-    assert r.returncode == 9                                # it really died at that step
-    m = read_map(path)                                      # a reader alone recovers (case 4's "no such map")
+    r = subprocess.run(
+        [sys.executable, "-c", CRASH_AT_STEP.format(test=str(ROOT / "test"), step=step, path=str(path))],
+        env=env(),
+        timeout=120,
+    )
+    assert r.returncode == 9  # it really died at that step
+    m = read_map(path)  # a reader alone recovers (case 4's "no such map")
     assert m.num_surfels in (50, 80)
     if step == "swapped":
         assert m.num_surfels == 80
-    write_map(path, small_map(60, seed=2))                  # the next start of a writer cleans up
+    write_map(path, small_map(60, seed=2))  # the next start of a writer cleans up
     assert read_map(path).num_surfels == 60
     assert not leftovers(path), leftovers(path)
 
@@ -93,10 +98,10 @@ def test_state_between_the_two_renames_is_recovered(tmp_path):
     half = tmp_path / f".map.tmp-{pid}-{time.time_ns()}"
     half.mkdir()
     (half / "surfels.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\n")
-    assert read_map(path).num_surfels == 50                 # the previous map is back in place
+    assert read_map(path).num_surfels == 50  # the previous map is back in place
     assert (path / "manifest.json").is_file()
-    write_map(path, small_map(60))                          # the next writer start
-    assert not leftovers(path), leftovers(path)             # and the temporaries are gone
+    write_map(path, small_map(60))  # the next writer start
+    assert not leftovers(path), leftovers(path)  # and the temporaries are gone
 
 
 def test_leftovers_of_a_live_writer_are_kept(tmp_path):
@@ -105,7 +110,7 @@ def test_leftovers_of_a_live_writer_are_kept(tmp_path):
     mine = tmp_path / f".map.tmp-{os.getpid()}-{time.time_ns()}"
     mine.mkdir()
     write_map(path, small_map(60))
-    assert mine.is_dir()                                    # never delete what a running writer is building
+    assert mine.is_dir()  # never delete what a running writer is building
 
 
 # ---------------------------------------------------------------- kill -9 at random points (CI-size sample)
@@ -136,6 +141,7 @@ def check_artefact(kind: str, path: Path) -> None:
         assert read_map(path).num_surfels > 0
     else:
         from lapnav_ros.sequence import read_sequence
+
         assert len(list(read_sequence(path))) == 6
 
 
@@ -144,23 +150,27 @@ def test_kill9_at_random_points(kind, tmp_path):
     rng = random.Random(13)
     path = tmp_path / kind
     for _ in range(2 if kind == "map" else 1):
-        p = subprocess.Popen([sys.executable, "-c", WRITER_LOOP.format(test=str(ROOT / "test"), kind=kind,
-                                                                        path=str(path))],
-                             env=env(), stdout=subprocess.PIPE, text=True)
+        p = subprocess.Popen(
+            [sys.executable, "-c", WRITER_LOOP.format(test=str(ROOT / "test"), kind=kind, path=str(path))],
+            env=env(),
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         assert p.stdout.readline().strip() == "ready"
-        if not path.exists():                               # at least one whole version first
+        if not path.exists():  # at least one whole version first
             t_end = time.monotonic() + 60
             while not path.exists() and time.monotonic() < t_end:
                 time.sleep(0.05)
         time.sleep(rng.uniform(0.0, 1.0))
         p.send_signal(signal.SIGKILL)
         p.wait()
-        check_artefact(kind, path)                          # a reader alone finds a whole artefact
-        if kind == "map":                                   # the next writer start cleans up
+        check_artefact(kind, path)  # a reader alone finds a whole artefact
+        if kind == "map":  # the next writer start cleans up
             write_map(path, small_map(10))
         else:
             from lapnav.sim import SimConfig, simulate
             from lapnav_ros.sequence import write_sequence_bag
+
             seq = simulate(SimConfig(width=96, height=80, frames=6, motion="follow", seed=5))
             write_sequence_bag(path, seq.camera, seq.frames, seq.gt_points)
         check_artefact(kind, path)
@@ -172,6 +182,7 @@ def saver_for(cfg, desc=None):
     """save(path, map): what fusion_node's save does (the map published with its database); before issue 13
     (kept so these tests show the old behaviour): write the map, then build its database in place."""
     from lapnav.localization import build_database
+
     try:
         from lapnav.localization import map_finalizer
     except ImportError:
@@ -185,6 +196,7 @@ def loc_map(tmp_path_factory):
     from helpers import tissue as S
     from lapnav.localization import LocalizationConfig
     from lapnav.localization.reference_map import map_from_ground_truth
+
     cam, frames = S.sequence("loop", 8, 3, scene=S.Scene(3))
     m = map_from_ground_truth(cam, frames)
     cfg = LocalizationConfig(retrieval_rotations=2, features="orb")
@@ -195,6 +207,7 @@ def loc_map(tmp_path_factory):
 
 def test_concurrent_save_and_load_of_one_map(loc_map, tmp_path):
     from lapnav.localization.descriptor import StudentDescriptor
+
     src, m, cfg, _frames = loc_map
     path = tmp_path / "map"
     shutil.copytree(src, path)
@@ -223,22 +236,26 @@ def test_concurrent_save_and_load_of_one_map(loc_map, tmp_path):
         t.join()
     assert saves[0] >= 2 and loads >= 3
     assert not errors, errors[:3]
-    assert not notes, notes[:3]                            # the database saved with the map was always up to date
+    assert not notes, notes[:3]  # the database saved with the map was always up to date
     assert not leftovers(path)
 
 
 # ---------------------------------------------------------------- case 5 (+6): the node keeps its map
 def test_failed_reload_keeps_serving_and_reload_during_saves(loc_map, tmp_path):
-    from helpers.ros import RosTestNode, log_text, node_process
-    import msg_adapters as ma
-    from lapnav_interfaces.srv import Localize
     from std_srvs.srv import Trigger
+
+    import msg_adapters as ma
+    from helpers.ros import RosTestNode, log_text, node_process
+    from lapnav_interfaces.srv import Localize
+
     src, m, cfg, frames = loc_map
     path = tmp_path / "map"
     shutil.copytree(src, path)
     params = tmp_path / "loc.yaml"
-    params.write_text("localization_node:\n  ros__parameters:\n    retrieval_rotations: 2\n    features: orb\n"
-                      f"    map_dir: \"{path}\"\n")
+    params.write_text(
+        "localization_node:\n  ros__parameters:\n    retrieval_rotations: 2\n    features: orb\n"
+        f'    map_dir: "{path}"\n'
+    )
     ros = RosTestNode()
     try:
         cli = ros.node.create_client(Localize, "/localize")
@@ -279,6 +296,7 @@ def test_failed_reload_keeps_serving_and_reload_during_saves(loc_map, tmp_path):
 # ---------------------------------------------------------------- case 1: camera_info glitches
 def _info(cam, **edit):
     import msg_adapters as ma
+
     msg = ma.model_to_camera_info(cam.left, 1.0)
     k = list(msg.k)
     for name, v in edit.items():
@@ -294,30 +312,32 @@ def _info(cam, **edit):
 def test_camera_info_glitch_is_dropped_and_a_change_needs_n_messages():
     import msg_adapters as ma
     from lapnav_ros.nodes.camera_cache import CameraInfoCache
+
     cam = StereoCamera.rectified(64, 48, 60.0, 60.0, 32, 24, 0.004)
     with pytest.raises(ma.CameraInfoError, match="principal point"):
-        ma.camera_info_to_model(_info(cam, cx=float("nan")))           # case 9: named for what it is
+        ma.camera_info_to_model(_info(cam, cx=float("nan")))  # case 9: named for what it is
     dropped = []
     c = CameraInfoCache(need_right=False, confirm=3, on_drop=lambda what, why: dropped.append(why))
     c.set_left(_info(cam))
     assert c.camera() is not None and c.version == 1
-    c.set_left(_info(cam, cx=float("nan")))                             # the glitch of case 1
-    c.set_left(_info(cam))                                              # then the unchanged calibration
-    assert c.camera().fx == 60.0 and c.version == 1                     # nothing changed: the map is kept
+    c.set_left(_info(cam, cx=float("nan")))  # the glitch of case 1
+    c.set_left(_info(cam))  # then the unchanged calibration
+    assert c.camera().fx == 60.0 and c.version == 1  # nothing changed: the map is kept
     assert dropped and "principal point" in dropped[0]
     other = _info(cam, fx=70.0, fy=70.0)
     c.set_left(other)
     c.set_left(other)
-    assert c.camera().fx == 60.0 and c.version == 1                     # 2 of 3: not yet
+    assert c.camera().fx == 60.0 and c.version == 1  # 2 of 3: not yet
     c.set_left(other)
-    assert c.camera().fx == 70.0 and c.version == 2                     # a genuine change after 3
-    c.set_left(_info(cam))                                              # one odd message back is not a change
+    assert c.camera().fx == 70.0 and c.version == 2  # a genuine change after 3
+    c.set_left(_info(cam))  # one odd message back is not a change
     assert c.camera().fx == 70.0
 
 
 def test_cache_default_drops_malformed_camera_info():
     """Default construction (rectify_node, depth_node): a malformed message never replaces a good one."""
     from lapnav_ros.nodes.camera_cache import CameraInfoCache
+
     cam = StereoCamera.rectified(64, 48, 60.0, 60.0, 32, 24, 0.004)
     c = CameraInfoCache(need_right=False)
     c.set_left(_info(cam))
@@ -329,12 +349,14 @@ def test_cache_default_drops_malformed_camera_info():
 def test_fusion_node_glitch_keeps_map_and_camera_change_keeps_previous(sim_bag, tmp_path):
     """Case 1 end to end: fusion_node gets frames, one NaN-cx camera_info, the good one again, more frames: the
     saved map still holds the first frames. A genuine change (N messages) saves the old map under its own name."""
-    from helpers.ros import RosTestNode, log_text, node_process
-    import msg_adapters as ma
     from sensor_msgs.msg import CameraInfo, Image
     from std_srvs.srv import Trigger
+
+    import msg_adapters as ma
+    from helpers.ros import RosTestNode, log_text, node_process
     from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
     from lapnav_ros.sequence import read_sequence, sequence_info
+
     info = sequence_info(sim_bag)
     cam = info.camera
     frames = [f for f in read_sequence(sim_bag)][:14]
@@ -347,18 +369,32 @@ def test_fusion_node_glitch_keeps_map_and_camera_change_keeps_previous(sim_bag, 
         save = ros.node.create_client(Trigger, "/lapnav/save_map")
         poses = []
         from geometry_msgs.msg import PoseStamped
+
         ros.node.create_subscription(PoseStamped, "/lapnav/pose", poses.append, RELIABLE_QOS)
-        cmd = ["fusion_node", "--ros-args", "-p", f"map_dir:={map_dir}", "-p", "autosave_period:=0.0",
-               "-p", "camera_change_messages:=3", "-p", "save_database:=false"]
+        cmd = [
+            "fusion_node",
+            "--ros-args",
+            "-p",
+            f"map_dir:={map_dir}",
+            "-p",
+            "autosave_period:=0.0",
+            "-p",
+            "camera_change_messages:=3",
+            "-p",
+            "save_database:=false",
+        ]
         with node_process(cmd, tmp_path, "fusion") as p:
-            assert ros.spin_until(lambda: pd.get_subscription_count() > 0 and pc.get_subscription_count() > 0
-                                  and save.service_is_ready(), 90, p)
+            assert ros.spin_until(
+                lambda: pd.get_subscription_count() > 0 and pc.get_subscription_count() > 0 and save.service_is_ready(),
+                90,
+                p,
+            )
             ros.spin_until(lambda: False, 0.5)
             good = ma.model_to_camera_info(cam.left, 0.0)
 
             def feed(fr):
                 n = len(poses)
-                for _ in range(3):                                  # best effort: retry until a pose comes
+                for _ in range(3):  # best effort: retry until a pose comes
                     pd.publish(ma.array_to_image(fr.gt_depth.astype(np.float32), "32FC1", fr.stamp, "l"))
                     pi.publish(ma.array_to_image(fr.left, "rgb8", fr.stamp, "l"))
                     if ros.spin_until(lambda: len(poses) > n, 10, p):
@@ -373,9 +409,9 @@ def test_fusion_node_glitch_keeps_map_and_camera_change_keeps_previous(sim_bag, 
             k = list(bad.k)
             k[2] = float("nan")
             bad.k = k
-            pc.publish(bad)                                          # the glitch
+            pc.publish(bad)  # the glitch
             ros.spin_until(lambda: False, 0.2)
-            pc.publish(good)                                         # then the unchanged calibration
+            pc.publish(good)  # then the unchanged calibration
             ros.spin_until(lambda: False, 0.2)
             for fr in frames[7:]:
                 feed(fr)
@@ -410,16 +446,20 @@ def test_fusion_node_glitch_keeps_map_and_camera_change_keeps_previous(sim_bag, 
 # ---------------------------------------------------------------- case 2: a failed import keeps the old bag
 def test_failed_import_keeps_existing_bag(tmp_path, capsys):
     import cv2
+
     from lapnav.datasets.calibration_io import StereoCalibration, write_scared_calibration
     from lapnav_ros.cli.main import main
     from lapnav_ros.sequence import read_sequence
+
     w, h = 64, 48
     M = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
     root = tmp_path / "seq"
     (root / "left").mkdir(parents=True)
     (root / "right").mkdir()
-    write_scared_calibration(root / "endoscope_calibration.yaml",
-                             StereoCalibration(M, np.zeros(5), M, np.zeros(5), np.eye(3), np.array([-0.004, 0, 0])))
+    write_scared_calibration(
+        root / "endoscope_calibration.yaml",
+        StereoCalibration(M, np.zeros(5), M, np.zeros(5), np.eye(3), np.array([-0.004, 0, 0])),
+    )
     rng = np.random.default_rng(0)
     for i in range(4):
         for side in ("left", "right"):
@@ -427,7 +467,7 @@ def test_failed_import_keeps_existing_bag(tmp_path, capsys):
     out = tmp_path / "bag"
     assert main(["import-folder", str(root), "-o", str(out), "--quiet"]) == 0
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    (root / "right" / "0002.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")      # fails part-way
+    (root / "right" / "0002.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")  # fails part-way
     capsys.readouterr()
     assert main(["import-folder", str(root), "-o", str(out), "--quiet"]) == 2
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
@@ -439,15 +479,16 @@ def test_failed_import_keeps_existing_bag(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def run_dir(sim_bag, tmp_path_factory):
     from lapnav_ros.cli.main import main
+
     out = tmp_path_factory.mktemp("rb") / "out"
-    assert main(["run-bag", str(sim_bag), "-o", str(out), "--max-frames", "12", "--depth-source",
-                 "ground_truth"]) == 0
+    assert main(["run-bag", str(sim_bag), "-o", str(out), "--max-frames", "12", "--depth-source", "ground_truth"]) == 0
     return out
 
 
 def test_failed_run_bag_keeps_the_previous_result(run_dir, sim_bag, tmp_path, monkeypatch, capsys):
     from lapnav.pipeline import MappingPipeline
     from lapnav_ros.cli.main import main
+
     out = tmp_path / "out"
     shutil.copytree(run_dir, out)
     before = {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
@@ -462,17 +503,30 @@ def test_failed_run_bag_keeps_the_previous_result(run_dir, sim_bag, tmp_path, mo
 
     monkeypatch.setattr(MappingPipeline, "process", failing)
     capsys.readouterr()
-    assert main(["run-bag", str(sim_bag), "-o", str(out), "--max-frames", "12", "--depth-source",
-                 "ground_truth"]) == 2
+    assert main(["run-bag", str(sim_bag), "-o", str(out), "--max-frames", "12", "--depth-source", "ground_truth"]) == 2
     err = capsys.readouterr().err
     after = {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    assert after == before                                                 # nothing replaced by the failed run
+    assert after == before  # nothing replaced by the failed run
     assert not leftovers(out)
-    assert str(sim_bag) in err and "No space left" in err                  # case 9: names the file
+    assert str(sim_bag) in err and "No space left" in err  # case 9: names the file
     monkeypatch.setattr(MappingPipeline, "process", real)
-    assert main(["run-bag", str(sim_bag), "-o", str(out), "--max-frames", "12", "--depth-source",
-                 "ground_truth", "--no-rerun"]) == 0
-    assert not (out / "run.rrd").exists()                                  # no stale recording
+    assert (
+        main(
+            [
+                "run-bag",
+                str(sim_bag),
+                "-o",
+                str(out),
+                "--max-frames",
+                "12",
+                "--depth-source",
+                "ground_truth",
+                "--no-rerun",
+            ]
+        )
+        == 0
+    )
+    assert not (out / "run.rrd").exists()  # no stale recording
     assert (out / "report.json").is_file() and (out / "outputs.mcap").stat().st_size > 1000
     # a directory that is not a run-bag result is refused without --overwrite
     other = tmp_path / "notes"
@@ -488,6 +542,7 @@ def _snapshot(d: Path) -> dict:
 
 def test_run_bag_map_loads_read_only_without_writing(run_dir, tmp_path):
     from lapnav_ros.node_params import load_stage_config
+
     cfg = load_stage_config("localization_node")
     ro = tmp_path / "ro"
     shutil.copytree(run_dir / "map", ro / "map")
@@ -501,22 +556,23 @@ def test_run_bag_map_loads_read_only_without_writing(run_dir, tmp_path):
     finally:
         for p in [ro, *ro.rglob("*")]:
             p.chmod(p.stat().st_mode | stat.S_IWUSR)
-    assert not notes, notes                          # the database saved with the map is up to date (case 7)
-    assert _snapshot(ro) == before                   # loading wrote nothing (checked this way also as root)
+    assert not notes, notes  # the database saved with the map is up to date (case 7)
+    assert _snapshot(ro) == before  # loading wrote nothing (checked this way also as root)
 
 
 # ---------------------------------------------------------------- case 8: corruption is noticed
 def test_corrupt_bag_chunk_is_caught_by_crc(sim_bag, tmp_path, capsys):
     from lapnav_ros import bags
     from lapnav_ros.cli.main import main
+
     bag = tmp_path / "bag"
     shutil.copytree(sim_bag, bag)
     mcap = next(bag.glob("*.mcap"))
     if hasattr(bags, "add_chunk_crcs"):
-        assert bags.add_chunk_crcs(mcap) == 0        # every chunk already carries its CRC
+        assert bags.add_chunk_crcs(mcap) == 0  # every chunk already carries its CRC
     data = bytearray(mcap.read_bytes())
     mid = len(data) // 2
-    data[mid:mid + 4096] = np.random.default_rng(8).integers(0, 256, 4096, dtype=np.uint8).tobytes()
+    data[mid : mid + 4096] = np.random.default_rng(8).integers(0, 256, 4096, dtype=np.uint8).tobytes()
     mcap.write_bytes(bytes(data))
     capsys.readouterr()
     assert main(["eval-depth", str(bag), "--backend", "sgbm", "--quiet"]) == 2
@@ -526,6 +582,7 @@ def test_corrupt_bag_chunk_is_caught_by_crc(sim_bag, tmp_path, capsys):
 
 def test_garbage_database_is_rebuilt_with_a_clear_message(loc_map, tmp_path):
     from lapnav.localization import load_database
+
     src, _m, cfg, _f = loc_map
     path = tmp_path / "map"
     shutil.copytree(src, path)
@@ -534,23 +591,23 @@ def test_garbage_database_is_rebuilt_with_a_clear_message(loc_map, tmp_path):
         load_database(path)
     assert "corrupt" in str(e.value) and "allow_pickle" not in str(e.value)
     notes = []
-    loc = load_localizer(path, cfg, None, notes)                # rebuilt (in memory) and says so
+    loc = load_localizer(path, cfg, None, notes)  # rebuilt (in memory) and says so
     assert loc.db.num_frames > 0 and notes and "corrupt" in notes[0]
 
 
 def test_existing_outputs_are_refused_without_overwrite(loc_map, sim_bag, tmp_path, capsys):
     from lapnav_ros.cli.main import main
+
     out = tmp_path / "res.json"
-    out.write_text("{\"mine\": 1}")
+    out.write_text('{"mine": 1}')
     capsys.readouterr()
     assert main(["eval-depth", str(sim_bag), "--json", str(out), "--quiet", "--max-frames", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--overwrite" in err[0] and out.read_text() == "{\"mine\": 1}"
+    assert len(err) == 1 and "--overwrite" in err[0] and out.read_text() == '{"mine": 1}'
     lo = tmp_path / "lo"
     lo.mkdir()
     (lo / "report.json").write_text("{}")
     assert main(["localize-bag", str(loc_map[0]), str(sim_bag), "-o", str(lo)]) == 2
     assert "--overwrite" in capsys.readouterr().err and (lo / "report.json").read_text() == "{}"
-    assert main(["eval-depth", str(sim_bag), "--json", str(out), "--quiet", "--max-frames", "1",
-                 "--overwrite"]) == 0
+    assert main(["eval-depth", str(sim_bag), "--json", str(out), "--quiet", "--max-frames", "1", "--overwrite"]) == 0
     assert "depth" in json.loads(out.read_text())

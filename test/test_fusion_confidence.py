@@ -1,14 +1,15 @@
 """Fusion with the depth stage's confidence and the free-space check: low-confidence surfels need more frames
 to become stable, a surfel seen in front of the measured surface loses confidence and is removed, and the
 compiled (numba) and torch paths agree."""
+
 import numpy as np
 import pytest
 import torch
 
-from lapnav.camera import StereoCamera
-from lapnav.fusion import Fusion, FusionConfig
 from helpers.fusion_units import H, W, plane_depth
 from helpers.fusion_units import frame_inputs as _frame_inputs
+from lapnav.camera import StereoCamera
+from lapnav.fusion import Fusion, FusionConfig
 
 CAM = StereoCamera.rectified(W, H, 100.0, 100.0, 31.5, 23.5, 0.004)
 
@@ -31,7 +32,7 @@ def test_low_confidence_surfels_need_confirmation(compiled):
         stable[c] = counts
         radial = f._conf0.numpy()
         a = f.surfel_arrays()
-        assert a["confidence"].max() == pytest.approx(8 * c * radial.max(), rel=1e-4)   # weighted sums
+        assert a["confidence"].max() == pytest.approx(8 * c * radial.max(), rel=1e-4)  # weighted sums
     # with full confidence the centre is stable after a few frames; at 0.3 it takes 1/0.3 times as many
     first = {c: next((i for i, n in enumerate(v) if n > 0), None) for c, v in stable.items()}
     assert first[1.0] is not None and (first[0.3] is None or first[0.3] >= 3 * first[1.0])
@@ -46,7 +47,7 @@ def test_bad_confidence_is_skipped_and_zero_is_no_measurement():
     conf[:, : W // 2] = 0.0
     r = f.process(plane_depth().numpy(), _img(), 1.0, confidence=conf)
     assert r.status == "initialised"
-    assert f.surfel_arrays()["positions"][:, 0].min() > -0.002      # nothing from the zero-confidence half
+    assert f.surfel_arrays()["positions"][:, 0].min() > -0.002  # nothing from the zero-confidence half
 
 
 def test_free_space_violation_removes_floating_surface():
@@ -57,14 +58,14 @@ def test_free_space_violation_removes_floating_surface():
     bad[15:30, 20:40] = 0.05
     f = Fusion(FusionConfig(unstable_window=4, prune_period=1, confidence_stable=2.0), CAM)
     f.process(bad, _img(), 0.0)
-    patch = lambda: int((f.surfel_arrays()["positions"][:, 2] < 0.055).sum())   # noqa: E731
+    patch = lambda: int((f.surfel_arrays()["positions"][:, 2] < 0.055).sum())  # noqa: E731
     assert patch() > 200
     for i in range(1, 8):
-        f._T_map_prev = np.eye(4)              # static camera: the test is about the map, not tracking
+        f._T_map_prev = np.eye(4)  # static camera: the test is about the map, not tracking
         f._integrate(*_frame_inputs(f, base, _img()), np.eye(4), float(i), _img())
     assert patch() == 0
     z = f.surfel_arrays(f.cfg.confidence_stable)["positions"][:, 2]
-    assert len(z) > 0.6 * H * W and np.all(z > 0.055)            # the tissue (its periphery still unstable)
+    assert len(z) > 0.6 * H * W and np.all(z > 0.055)  # the tissue (its periphery still unstable)
     # without the check the patch is never contradicted: it stays (and, confirmed by nothing, unstable)
     g = Fusion(FusionConfig(unstable_window=50, prune_period=1, free_space=False), CAM)
     g.process(bad, _img(), 0.0)

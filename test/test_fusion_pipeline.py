@@ -1,14 +1,15 @@
 """Fusion pipeline against exact ground truth: the analytic scene of helpers/fusion_scene.py (exact and noisy depth),
 a short simulator sequence with stereo depth, robustness (holes, empty depth, stamps, camera change, tracking
 loss), bounded growth on a revisit, and the map export round trip."""
+
 import numpy as np
 import pytest
 
+from helpers.fusion_scene import camera, raycast, surface_distance, trajectory
 from lapnav.camera import StereoCamera
 from lapnav.fusion import Fusion, FusionConfig
 from lapnav.geometry import exp_se3, inv_T, rotation_angle
 from lapnav.mapdir import read_map, write_map
-from helpers.fusion_scene import camera, raycast, surface_distance, trajectory
 
 
 def run(frames, cam, cfg=None):
@@ -41,7 +42,7 @@ def test_exact_depth_tracks_and_reconstructs(follow):
     f, res = run(frames, cam)
     assert res[0].status == "initialised" and all(r.status == "ok" for r in res[1:]), [r.status for r in res]
     assert np.allclose(f.trajectory[0][1], np.eye(4))
-    assert ate(f, poses) < 2e-5                              # 0.02 mm
+    assert ate(f, poses) < 2e-5  # 0.02 mm
     rmse, n = surface_rmse(f, poses[0])
     assert rmse < 2e-5 and n > 10000
     a = f.surfel_arrays()
@@ -55,16 +56,16 @@ def test_noisy_depth_with_holes(follow):
     rng = np.random.default_rng(1)
     noisy = []
     for d, img in frames:
-        d = d * (1 + rng.normal(scale=0.004, size=d.shape)).astype(np.float32)   # ~0.25 mm at 6 cm
+        d = d * (1 + rng.normal(scale=0.004, size=d.shape)).astype(np.float32)  # ~0.25 mm at 6 cm
         holes = rng.random(d.shape) < 0.1
         holes[40:60, 50:90] = True
         d[holes] = np.nan
         noisy.append((d, img))
     f, res = run(noisy, cam)
     assert all(r.tracked for r in res)
-    assert ate(f, poses) < 1e-4                              # 0.1 mm
+    assert ate(f, poses) < 1e-4  # 0.1 mm
     rmse, _ = surface_rmse(f, poses[0])
-    assert rmse < 1.5e-4                                     # fused surface well under the 0.25 mm input noise
+    assert rmse < 1.5e-4  # fused surface well under the 0.25 mm input noise
 
 
 @pytest.mark.parametrize("w_photo", [0.0, 10.0])
@@ -123,9 +124,9 @@ def test_camera_change_and_reset(follow):
     assert f.num_surfels == 0 and f.trajectory == []
     d, img = raycast(cam2, poses[5])
     assert f.process(d, img, 10.0).status == "initialised"
-    assert f.process(*frames[6], 11.0).status.startswith("skipped: depth is")    # old-size frames refused
+    assert f.process(*frames[6], 11.0).status.startswith("skipped: depth is")  # old-size frames refused
     f.reset()
-    assert f.num_surfels == 0 and f.process(d, img, 0.5).status == "initialised"   # stamps restart after reset
+    assert f.num_surfels == 0 and f.process(d, img, 0.5).status == "initialised"  # stamps restart after reset
 
 
 def test_map_data_round_trip(follow, tmp_path):

@@ -2,6 +2,7 @@
 prior scaled by the stamp gap), failure detection (blackout, foreign scene, a jump beyond the odometry's basin),
 relocalization against the keyframes of the map built so far, and the simulator's glitches. Scored against the
 simulator's exact poses: no tracked frame may be off."""
+
 import numpy as np
 import pytest
 
@@ -45,17 +46,17 @@ def glitched(seq, spec):
     poses = apply_to_trajectory(trajectory(cfg), cfg.glitches)
     last = N if g.kind == "reinsert" else g.end
     new = list(iter_frames(cfg, seq.scene, seq.camera, poses, indices=range(g.start, last)))
-    return g, seq.frames[:g.start] + new + seq.frames[last:]
+    return g, seq.frames[: g.start] + new + seq.frames[last:]
 
 
 def test_motion_prior_scales_with_the_stamp_gap(seq):
     f = Fusion(FusionConfig(relocalize=False), seq.camera)
     T = exp_se3([0.001, -0.0005, 0.0002, 0.01, 0.0, -0.02])
     f._velocity = (T, 1 / 15)
-    np.testing.assert_allclose(f._motion_prior(1 / 15, 0.5), T, atol=1e-12)          # constant rate: exact
-    np.testing.assert_allclose(f._motion_prior(2 / 15, 0.5), T @ T, atol=1e-9)        # twice the gap: T twice
+    np.testing.assert_allclose(f._motion_prior(1 / 15, 0.5), T, atol=1e-12)  # constant rate: exact
+    np.testing.assert_allclose(f._motion_prior(2 / 15, 0.5), T @ T, atol=1e-9)  # twice the gap: T twice
     np.testing.assert_allclose(f._motion_prior(1 / 30, 0.5) @ f._motion_prior(1 / 30, 0.5), T, atol=1e-9)
-    np.testing.assert_allclose(f._motion_prior(10.0, 0.2), f._motion_prior(0.2, 0.2), atol=1e-12)   # capped
+    np.testing.assert_allclose(f._motion_prior(10.0, 0.2), f._motion_prior(0.2, 0.2), atol=1e-12)  # capped
 
 
 def test_skipped_frames_track_as_full_rate(seq):
@@ -63,7 +64,7 @@ def test_skipped_frames_track_as_full_rate(seq):
     gt = np.stack([fr.gt_pose for fr in seq.frames])
     full = trajectory_errors([r.T_map_cam for r in res], gt)["ate_mm"]
     assert all(r.tracked and r.state == "tracking" for r in res)
-    for k in (2, 3, 4):                       # 2-4x the per-frame motion (follow: ~0.6 mm and ~0.3 deg a frame)
+    for k in (2, 3, 4):  # 2-4x the per-frame motion (follow: ~0.6 mm and ~0.3 deg a frame)
         frames = seq.frames[::k]
         f, res = fuse(frames, seq.camera)
         assert all(r.tracked for r in res), (k, [r.status for r in res])
@@ -80,7 +81,7 @@ def test_jump_beyond_the_basin_is_lost_or_right(seq):
     res = [f.process(fr.gt_depth.astype(np.float32), fr.left, s) for fr, s in zip(frames, stamps)]
     err = pose_errors(frames, res)
     assert err[:, 0].max() < 5e-4 and err[:, 1].max() < np.radians(0.5), err.max(0)
-    assert any(r.tracked for r in res[10:13]), [r.status for r in res[10:]]     # back within 3 frames
+    assert any(r.tracked for r in res[10:13]), [r.status for r in res[10:]]  # back within 3 frames
     assert all(r.tracked for r in res[13:])
 
 
@@ -92,15 +93,16 @@ def test_blackout_and_reinsert_relocalize(seq):
         for fr in frames:
             res.append(f.process(fr.gt_depth.astype(np.float32), fr.left, fr.stamp))
             counts.append(f.num_surfels)
-        assert all(r.tracked for r in res[:g.start])
-        for i in range(g.start, g.end):          # blocked view: lost, nothing fused, no pose
+        assert all(r.tracked for r in res[: g.start])
+        for i in range(g.start, g.end):  # blocked view: lost, nothing fused, no pose
             assert res[i].state == "lost" and not res[i].tracked and not res[i].fused and counts[i] == counts[i - 1]
             assert "no valid depth" in res[i].reason
-        back = res[g.end]        # odometry confirmed by relocalization (fused), or resumed from it (not fused)
+        back = res[g.end]  # odometry confirmed by relocalization (fused), or resumed from it (not fused)
         assert back.tracked and back.relocalization.startswith("relocalized"), back.status
-        assert back.reloc_ms > 0 and back.fused == (back.state == "tracking") and back.state in ("tracking",
-                                                                                                 "relocalized")
-        assert all(r.tracked and r.fused and r.state == "tracking" for r in res[g.end + 1:]), spec
+        assert (
+            back.reloc_ms > 0 and back.fused == (back.state == "tracking") and back.state in ("tracking", "relocalized")
+        )
+        assert all(r.tracked and r.fused and r.state == "tracking" for r in res[g.end + 1 :]), spec
         err = pose_errors(frames, res)
         assert err[:, 0].max() < 5e-4 and err[:, 1].max() < np.radians(0.5), (spec, err.max(0))
         assert len(f.reloc_db) >= 3 and all(ms > 0 for ms in f.reloc_db.add_ms)
@@ -112,7 +114,7 @@ def test_foreign_frame_is_never_fused(seq):
     for i in range(g.start, g.end):
         assert res[i].state == "lost" and not res[i].fused and not res[i].tracked, res[i].status
         assert res[i].status.startswith("lost:")
-    assert all(r.tracked for r in res[g.end:]), [r.status for r in res[g.end:]]
+    assert all(r.tracked for r in res[g.end :]), [r.status for r in res[g.end :]]
     err = pose_errors(frames, res)
     assert err[:, 0].max() < 5e-4
 
@@ -127,7 +129,7 @@ def test_blur_burst_is_lost_not_fused(seq):
     for i in range(g.start, g.end):
         assert res[i].state == "lost" and not res[i].fused and "blurred" in res[i].reason, res[i].status
         assert counts[i] == counts[i - 1] and res[i].sharpness < 0.5 * res[g.start - 1].sharpness
-    assert all(r.tracked for r in res[g.end:]), [r.status for r in res[g.end:]]
+    assert all(r.tracked for r in res[g.end :]), [r.status for r in res[g.end :]]
     err = pose_errors(frames, res)
     assert err[:, 0].max() < 5e-4
 
@@ -147,8 +149,8 @@ def test_keyframe_database_grows_incrementally(seq):
     assert n >= 3
     cov = db._covis[:n, :n].copy()
     assert np.array_equal(cov, cov.T) and (np.diag(cov) > 0).all()
-    assert (cov[0, 1:] > 0).any()                                  # neighbours share tissue
-    r = db.localize(seq.frames[25].left)                           # a frame the database never saw
+    assert (cov[0, 1:] > 0).any()  # neighbours share tissue
+    r = db.localize(seq.frames[25].left)  # a frame the database never saw
     assert r.success, r.message
     E = inv_T(inv_T(seq.frames[0].gt_pose) @ seq.frames[25].gt_pose) @ r.T_map_cam
     assert np.linalg.norm(E[:3, 3]) < 1e-3, E
@@ -166,8 +168,14 @@ def test_glitch_specs_and_rendering(seq):
             parse_glitch(bad)
     with pytest.raises(InputError):
         SimConfig(frames=10, glitches=("blackout:12:2",))
-    cfg = SimConfig(width=64, height=48, frames=6, motion="follow", seed=4,
-                    glitches=("blackout:1:1", "reinsert:3:1:9", "blur:5:1:3"))
+    cfg = SimConfig(
+        width=64,
+        height=48,
+        frames=6,
+        motion="follow",
+        seed=4,
+        glitches=("blackout:1:1", "reinsert:3:1:9", "blur:5:1:3"),
+    )
     clean = trajectory(SimConfig(width=64, height=48, frames=6, motion="follow", seed=4))
     poses = apply_to_trajectory(clean, cfg.glitches)
     assert np.allclose(poses[:4], clean[:4])
@@ -175,15 +183,21 @@ def test_glitch_specs_and_rendering(seq):
     frames = list(iter_frames(cfg))
     assert np.isnan(frames[1].gt_depth).all() and frames[1].left.mean() < 5
     assert np.isfinite(frames[4].gt_depth).mean() > 0.9
-    sharp = list(iter_frames(SimConfig(width=64, height=48, frames=6, motion="follow", seed=4), poses=poses,
-                             indices=[5]))[0]
-    assert np.abs(np.diff(frames[5].left.astype(float), axis=1)).mean() < \
-        np.abs(np.diff(sharp.left.astype(float), axis=1)).mean()
+    sharp = list(
+        iter_frames(SimConfig(width=64, height=48, frames=6, motion="follow", seed=4), poses=poses, indices=[5])
+    )[0]
+    assert (
+        np.abs(np.diff(frames[5].left.astype(float), axis=1)).mean()
+        < np.abs(np.diff(sharp.left.astype(float), axis=1)).mean()
+    )
 
 
 def test_sim_cli_glitch_option(tmp_path):
     from lapnav_ros.cli.main import main
+
     out = tmp_path / "g"
-    assert main(["sim", "-o", str(out), "--frames", "3", "--width", "64", "--height", "48",
-                 "--glitch", "blackout:1:1"]) == 0
+    assert (
+        main(["sim", "-o", str(out), "--frames", "3", "--width", "64", "--height", "48", "--glitch", "blackout:1:1"])
+        == 0
+    )
     assert main(["sim", "-o", str(tmp_path / "h"), "--frames", "3", "--glitch", "blackout:1"]) == 2

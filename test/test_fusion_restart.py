@@ -1,6 +1,7 @@
 """A young map that loses the camera restarts on the frame (FusionConfig.restart_within) instead of relocalizing
 forever against one frame (the live graph's start: the first frames follow its longest pauses); the new map
 tracks the frames after it, with poses right relative to its origin; an older map is not restarted."""
+
 import dataclasses
 
 import numpy as np
@@ -32,7 +33,7 @@ def test_young_map_restarts_on_the_frame_it_lost(flight):
     assert res[0].status == "initialised"
     assert res[1].status.startswith("initialised: map restarted (") and res[1].tracked and res[1].fused
     assert fusion.restarts == 1
-    assert np.allclose(res[1].T_map_cam, np.eye(4))                  # the new map's origin
+    assert np.allclose(res[1].T_map_cam, np.eye(4))  # the new map's origin
     assert all(r.status == "ok" for r in res[2:]), [r.status for r in res]
     # the poses are right relative to the new origin (frame 25)
     T0 = frames[25].gt_pose

@@ -1,16 +1,16 @@
 """Tests of the analytic fusion test scene (helpers/fusion_scene.py) itself."""
+
 from __future__ import annotations
 
 import numpy as np
 
+from helpers.fusion_scene import PLANE_Z, SPHERES, camera, raycast, surface_distance, surface_points, trajectory
 from lapnav.geometry import make_T
-
-from helpers.fusion_scene import camera, raycast, surface_points, surface_distance, trajectory, PLANE_Z, SPHERES
 
 
 def test_raycast_depth_matches_plane():
     cam = camera(64, 48)
-    depth, img = raycast(cam, make_T(t=[0.03, 0.03, 0.0]))   # over the plane, away from the spheres
+    depth, img = raycast(cam, make_T(t=[0.03, 0.03, 0.0]))  # over the plane, away from the spheres
     assert img.dtype == np.uint8 and img.shape == (48, 64, 3)
     np.testing.assert_allclose(depth[20:28, 28:36], PLANE_Z, rtol=1e-6)
 

@@ -1,5 +1,6 @@
 """The ``hsm`` depth backend with the shipped model: registration, the search window, accuracy against exact
 ground truth on held-out procedural scenes, and (when ../shared/data is there) the shared pairs."""
+
 import numpy as np
 import pytest
 import torch
@@ -9,13 +10,15 @@ from lapnav.stereo.backends import get_backend
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.training import datasets as ds
 
-
-pytestmark = pytest.mark.usefixtures("one_torch_thread")   # fixture in conftest.py
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # fixture in conftest.py
 
 
 # held-out scenes: seeds far from the training seeds (0..399, see lapnav/weights/hsm_lapnav.json)
-HELD_OUT = ds.ProceduralStereo(2, seed=90_000, cfg=ds.ProceduralConfig(width=256, height=160, disp_min=(5, 30),
-                                                                       disp_depth=(5, 40), instruments=(0, 1)))
+HELD_OUT = ds.ProceduralStereo(
+    2,
+    seed=90_000,
+    cfg=ds.ProceduralConfig(width=256, height=160, disp_min=(5, 30), disp_depth=(5, 40), instruments=(0, 1)),
+)
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +43,8 @@ def test_shipped_model_accuracy_on_held_out_scenes(backend):
 
 def test_shipped_model_accuracy_on_a_simulated_frame(backend):
     from lapnav.sim import SimConfig, simulate
-    seq = simulate(SimConfig(width=320, height=256, frames=1, motion="follow", seed=300))   # seed not trained on
+
+    seq = simulate(SimConfig(width=320, height=256, frames=1, motion="follow", seed=300))  # seed not trained on
     fr = seq.frames[0]
     gt = seq.camera.depth_to_disparity(fr.gt_depth)
     gt[~(gt > 0)] = np.nan
@@ -61,7 +65,7 @@ def test_search_window_and_input_scale(backend):
     half = get_backend(DepthConfig(backend="hsm", hsm_input_scale=0.5))
     d_half, _ = half.disparity(pair.left, pair.right, 0.0, 96.0)
     assert d_half.shape == pair.disp.shape
-    assert _epe(d_half, pair.disp)[0] < 4.0       # a 128x80 network input: coarser but still right
+    assert _epe(d_half, pair.disp)[0] < 4.0  # a 128x80 network input: coarser but still right
 
 
 def test_mono_and_bad_input(backend):
@@ -85,6 +89,7 @@ def test_mono_and_bad_input(backend):
 def test_shared_pairs(shared_data, backend, name, limit):
     from lapnav.metrics.disparity import disparity_errors
     from lapnav.stereo.evaluation import load_pair
+
     pair = load_pair(str(shared_data / name))
     disp, _ = backend.disparity(pair.left, pair.right, *pair.search)
     err = disparity_errors(disp, pair.gt_disparity, pair.valid, fill="nearest")

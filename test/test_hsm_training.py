@@ -1,5 +1,6 @@
 """HSM training: losses (photometric, occlusion, distillation, smoothness), a gradient step, the lr schedule,
 checkpoint resume, data loaders and the train-depth command."""
+
 import json
 
 import cv2
@@ -9,14 +10,20 @@ import torch
 
 from lapnav.stereo.hsm.model import HSMArch, HSMNet
 from lapnav.stereo.training import datasets as ds
-from lapnav.stereo.training.losses import (distillation_loss, gradient_matching_loss, multiscale_smooth_l1,
-                                           occlusion_mask, photometric_loss, unsupervised_loss)
+from lapnav.stereo.training.losses import (
+    distillation_loss,
+    gradient_matching_loss,
+    multiscale_smooth_l1,
+    occlusion_mask,
+    photometric_loss,
+    unsupervised_loss,
+)
 from lapnav.stereo.training.train import StereoTrainConfig, Trainer, lr_at_epoch, lr_schedule_epochs
 
 TINY = HSMArch(width=0.125, num_scales=4, finest_stride=4, refine=True)
 
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")   # fixture in conftest.py
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # fixture in conftest.py
 
 
 def _texture(h, w, seed=0):
@@ -30,10 +37,10 @@ def test_photometric_loss_is_zero_for_the_true_disparity():
     tex = _texture(h, w + 8)
     full = torch.from_numpy(tex.transpose(2, 0, 1)).unsqueeze(0)
     left = full[..., :w]
-    right = full[..., 3:w + 3]                # right(u) = left(u + 3): left x matches right x - 3
+    right = full[..., 3 : w + 3]  # right(u) = left(u + 3): left x matches right x - 3
     disp_true = torch.full((1, h, w), d)
     occ = occlusion_mask(disp_true, tol=0.0)
-    assert occ[0, :, :3].sum() == 0 and occ[0, :, 3:].min() == 1      # x - d < 0 is outside the right image
+    assert occ[0, :, :3].sum() == 0 and occ[0, :, 3:].min() == 1  # x - d < 0 is outside the right image
     good = photometric_loss(left, right, disp_true, occ)
     bad = photometric_loss(left, right, torch.full((1, h, w), 5.0), occ)
     assert good < 1e-5
@@ -43,7 +50,7 @@ def test_photometric_loss_is_zero_for_the_true_disparity():
 def test_occlusion_mask_matches_the_exact_visibility():
     h, w = 6, 60
     disp = np.full((h, w), 2.0, np.float32)
-    disp[:, 30:40] = 10.0                      # a near box: background just left of it is hidden in the right view
+    disp[:, 30:40] = 10.0  # a near box: background just left of it is hidden in the right view
     occ = occlusion_mask(torch.from_numpy(disp)[None], tol=0.0)[0].numpy().astype(bool)
     assert np.array_equal(occ, ds.right_visibility(disp))
     # background x in [22, 29] lands at x - 2 in [20, 27], behind the box's left edge (30 - 10 = 20): occluded
@@ -64,7 +71,7 @@ def test_distillation_and_gradient_matching():
     occ = torch.ones(1, 8, 8)
     occ[..., :4] = 0
     assert distillation_loss(p, p, occ) == 0 and gradient_matching_loss(p, p) == 0
-    q = p + 1.0                                             # constant offset: same gradients
+    q = p + 1.0  # constant offset: same gradients
     assert gradient_matching_loss(q, p) < 1e-6
     assert distillation_loss(q, p, occ, 0.1).item() == pytest.approx((4 * 1.1 + 4 * 0.1) / 8, rel=1e-5)
     left = right = torch.rand(1, 3, 8, 8)
@@ -93,8 +100,7 @@ def test_lr_schedule_halves_at_5_10_15():
 
 
 def _pairs(n=4, seed=0):
-    return ds.ProceduralStereo(n, seed, ds.ProceduralConfig(width=96, height=48, disp_min=(1, 8),
-                                                            disp_depth=(2, 10)))
+    return ds.ProceduralStereo(n, seed, ds.ProceduralConfig(width=96, height=48, disp_min=(1, 8), disp_depth=(2, 10)))
 
 
 def test_a_gradient_step_reduces_the_supervised_loss():
@@ -104,10 +110,14 @@ def test_a_gradient_step_reduces_the_supervised_loss():
     batch = ds.collate([tr.data[0], tr.data[1]])
 
     def loss_now():
-        tr.model.train()   # batch-norm in training mode, as in the step
+        tr.model.train()  # batch-norm in training mode, as in the step
         with torch.no_grad():
-            return float(multiscale_smooth_l1(tr.model(batch["left"], batch["right"], batch["ndisp"]),
-                                              batch["disp"], max_disp=batch["ndisp"]))
+            return float(
+                multiscale_smooth_l1(
+                    tr.model(batch["left"], batch["right"], batch["ndisp"]), batch["disp"], max_disp=batch["ndisp"]
+                )
+            )
+
     before = loss_now()
     for _ in range(5):
         tr.train_step(batch)
@@ -116,12 +126,13 @@ def test_a_gradient_step_reduces_the_supervised_loss():
 
 def test_checkpoint_resume_restores_step_epoch_and_optimiser(tmp_path):
     torch.manual_seed(0)
-    cfg = StereoTrainConfig(lr=1e-3, crop=(64, 32), max_disp=24, batch_size=2, max_steps=3, epochs=5,
-                      checkpoint_every=1, log_every=1)
+    cfg = StereoTrainConfig(
+        lr=1e-3, crop=(64, 32), max_disp=24, batch_size=2, max_steps=3, epochs=5, checkpoint_every=1, log_every=1
+    )
     pairs = _pairs(4)
     tr = Trainer(cfg, pairs, tmp_path, model=HSMNet(TINY))
     ck = tr.run()
-    assert tr.step == 3 and tr.epoch == 1            # 2 steps per epoch: the 3rd is in epoch 1
+    assert tr.step == 3 and tr.epoch == 1  # 2 steps per epoch: the 3rd is in epoch 1
     log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3] and all(np.isfinite(r["loss"]) for r in log)
     cfg2 = StereoTrainConfig(**{**cfg.__dict__, "max_steps": 4})
@@ -145,7 +156,7 @@ def test_an_unsupervised_step_runs_with_a_frozen_teacher(tmp_path):
     info = tr.train_step(ds.collate([tr.data[0], tr.data[1]]))
     assert np.isfinite(info["loss"]) and {"photo", "dis", "smooth"} <= set(info)
     bns = [m for m in tr.model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
-    assert bns and not any(m.training for m in bns)      # fine-tuning keeps the batch-norm statistics
+    assert bns and not any(m.training for m in bns)  # fine-tuning keeps the batch-norm statistics
     assert all(torch.equal(v, tr.teacher.state_dict()[k]) for k, v in before.items())
 
 
@@ -199,9 +210,30 @@ def test_folder_layouts(tmp_path):
 
 def test_train_depth_command(tmp_path, capsys):
     from lapnav_ros.cli.main import main
+
     out = tmp_path / "run"
-    rc = main(["train-depth", "--data", "procedural:2:7", "--out", str(out), "--crop", "64", "32",
-               "--max-disp", "16", "--width", "0.125", "--batch-size", "2", "--max-steps", "1", "--lr", "1e-3"])
+    rc = main(
+        [
+            "train-depth",
+            "--data",
+            "procedural:2:7",
+            "--out",
+            str(out),
+            "--crop",
+            "64",
+            "32",
+            "--max-disp",
+            "16",
+            "--width",
+            "0.125",
+            "--batch-size",
+            "2",
+            "--max-steps",
+            "1",
+            "--lr",
+            "1e-3",
+        ]
+    )
     assert rc == 0 and (out / "checkpoint.pt").is_file()
     assert main(["train-depth", "--data", str(tmp_path / "nope"), "--out", str(out)]) == 2
     assert "nope" in capsys.readouterr().err
@@ -209,6 +241,7 @@ def test_train_depth_command(tmp_path, capsys):
 
 def test_train_depth_reads_a_contract_bag(sim_bag, tmp_path):
     from lapnav_ros.cli.train_depth import load_sources
+
     (src,) = load_sources([str(sim_bag)], labels=True)
     assert len(src) == 24 and src[0].disp is not None
     assert np.isfinite(src[0].disp).mean() > 0.9 and 1 < np.nanmedian(src[0].disp) < 200

@@ -1,4 +1,5 @@
 """lapnav import-folder: folders built from shared data (chessboard pairs, Middlebury) and a synthetic rig."""
+
 from __future__ import annotations
 
 import shutil
@@ -31,8 +32,13 @@ def write_tum(path: Path, stamps, Ts, scale=1.0):
         f.write("# stamp tx ty tz qx qy qz qw\n")
         for t, T in zip(stamps, Ts):
             q = R_to_quat_xyzw(T[:3, :3])
-            f.write(f"{t:.6f} " + " ".join(f"{x:.9f}" for x in T[:3, 3] * scale) + " "
-                    + " ".join(f"{x:.12f}" for x in q) + "\n")
+            f.write(
+                f"{t:.6f} "
+                + " ".join(f"{x:.9f}" for x in T[:3, 3] * scale)
+                + " "
+                + " ".join(f"{x:.12f}" for x in q)
+                + "\n"
+            )
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +49,7 @@ def chessboard(shared_data, tmp_path_factory):
     for side in ("left", "right"):
         (root / side).mkdir(parents=True)
         for p in sorted(src.glob(f"{side}*.jpg")):
-            shutil.copy(p, root / side / f"frame_{p.stem[len(side):]}.jpg")
+            shutil.copy(p, root / side / f"frame_{p.stem[len(side) :]}.jpg")
     write_scared_calibration(root / "endoscope_calibration.yaml", res.calibration)
     return root, res
 
@@ -53,10 +59,12 @@ def test_chessboard_folder_scared_yaml_poses_mm(chessboard, tmp_path, capsys):
     n = 13
     stamps = 100.0 + 0.1 * np.arange(n)
     (root / "timestamps.txt").write_text("".join(f"{t:.3f}\n" for t in stamps))
-    Ts = [exp_se3(np.array([0.002, -0.001, 0.003, 0.01, 0.02, -0.01]) * i) @ make_T(t=[0.01, 0.02, 0.05])
-          for i in range(n)]
+    Ts = [
+        exp_se3(np.array([0.002, -0.001, 0.003, 0.01, 0.02, -0.01]) * i) @ make_T(t=[0.01, 0.02, 0.05])
+        for i in range(n)
+    ]
     jitter = np.where(np.arange(n) % 2, 0.01, -0.01)
-    write_tum(root / "poses.txt", list(stamps + jitter) + [500.0], Ts + [np.eye(4)], scale=1e3)   # millimetres
+    write_tum(root / "poses.txt", list(stamps + jitter) + [500.0], Ts + [np.eye(4)], scale=1e3)  # millimetres
     out = tmp_path / "bag"
     rc, _o, err = run_cli(["import-folder", str(root), "-o", str(out), "--pose-units", "mm", "--quiet"], capsys)
     assert rc == 0, err
@@ -72,9 +80,9 @@ def test_chessboard_folder_scared_yaml_poses_mm(chessboard, tmp_path, capsys):
     np.testing.assert_allclose([f.stamp for f in frames], stamps, atol=1e-6)
     R1t = make_T(cam.left.R.T)
     for f, T in zip(frames, Ts):
-        np.testing.assert_allclose(f.gt_pose, T @ R1t, atol=2e-6)                # mm -> m, rectified frame
+        np.testing.assert_allclose(f.gt_pose, T @ R1t, atol=2e-6)  # mm -> m, rectified frame
     left0 = cv2.imread(str(root / "left" / "frame_01.jpg"))[..., ::-1]
-    assert np.array_equal(frames[0].left, left0)                               # raw image, RGB
+    assert np.array_equal(frames[0].left, left0)  # raw image, RGB
 
 
 def test_chessboard_folder_camera_info_yamls(chessboard, tmp_path, capsys):
@@ -114,7 +122,7 @@ def test_middlebury_folder_doffs_png_depth_cloud(shared_data, tmp_path, capsys):
     known = np.isfinite(disp)
     z = np.where(known, f * B / (disp + doffs), 0.0)
     (root / "depth").mkdir()
-    cv2.imwrite(str(root / "depth" / "000000.png"), np.rint(z * 1e3).astype(np.uint16))      # 16-bit mm
+    cv2.imwrite(str(root / "depth" / "000000.png"), np.rint(z * 1e3).astype(np.uint16))  # 16-bit mm
     v, u = np.nonzero(known)
     pts_mm = np.column_stack([(u - K0[0, 2]) * z[known] / f, (v - K0[1, 2]) * z[known] / f, z[known]]) * 1e3
     np.savetxt(root / "cloud.xyz", pts_mm[::7], fmt="%.3f")
@@ -127,7 +135,7 @@ def test_middlebury_folder_doffs_png_depth_cloud(shared_data, tmp_path, capsys):
     np.testing.assert_allclose(info.gt_points, pts_mm[::7] * 1e-3, atol=1e-6)
     fr = next(iter(read_sequence(out)))
     assert np.isfinite(fr.gt_depth[known]).mean() > 0.999 and np.isnan(fr.gt_depth[~known]).all()
-    np.testing.assert_allclose(fr.gt_depth[known], z[known], atol=6e-4)                   # mm quantisation
+    np.testing.assert_allclose(fr.gt_depth[known], z[known], atol=6e-4)  # mm quantisation
     # the contract's rectification makes disparity f*B/z: warp the rectified right image by it
     (m1x, m1y), (m2x, m2y) = info.camera.rectify_maps()
     lr = cv2.remap(fr.left, m1x, m1y, cv2.INTER_LINEAR).astype(float)
@@ -138,7 +146,7 @@ def test_middlebury_folder_doffs_png_depth_cloud(shared_data, tmp_path, capsys):
     ur = np.rint(u - d_rect[v, u]).astype(int)
     ok = ur >= 0
     err_gt = np.abs(lr[v[ok], u[ok]] - rr[v[ok], ur[ok]]).mean()
-    ur_naive = np.rint(u - (d_rect[v, u] - doffs)).astype(int)                 # ignoring the principal points
+    ur_naive = np.rint(u - (d_rect[v, u] - doffs)).astype(int)  # ignoring the principal points
     ok2 = ur_naive >= 0
     err_naive = np.abs(lr[v[ok2], u[ok2]] - rr[v[ok2], ur_naive[ok2]]).mean()
     assert err_gt < 10 and err_gt < 0.4 * err_naive
@@ -152,9 +160,11 @@ def test_synthetic_distorted_tiff_depth(tmp_path, capsys):
     D2 = np.array([-0.28, 0.1, -0.0009, 0.0005, -0.01])
     R = cv2.Rodrigues(np.array([-0.015, 0.03, -0.02]))[0]
     from lapnav.datasets.calibration_io import StereoCalibration
+
     root = tmp_path / "syn"
-    write_scared_calibration(root / "endoscope_calibration.yaml",
-                             StereoCalibration(M1, D1, M2, D2, R, np.array([-0.0048, 0.0002, -0.0001])))
+    write_scared_calibration(
+        root / "endoscope_calibration.yaml", StereoCalibration(M1, D1, M2, D2, R, np.array([-0.0048, 0.0002, -0.0001]))
+    )
     rng = np.random.default_rng(1)
     n = 3
     for side in ("left", "right"):
@@ -169,8 +179,8 @@ def test_synthetic_distorted_tiff_depth(tmp_path, capsys):
     rays = np.column_stack([rays, np.ones(len(rays))])
     dists = [0.05, 0.06, 0.07]
     for i, dist in enumerate(dists):
-        z = (dist / (rays @ normal)).reshape(h, w).astype(np.float32)           # raw-view z of the plane
-        if i != 1:                                                            # frame 1 has no depth file
+        z = (dist / (rays @ normal)).reshape(h, w).astype(np.float32)  # raw-view z of the plane
+        if i != 1:  # frame 1 has no depth file
             tifffile.imwrite(str(root / "depth" / f"{i:04d}.tiff"), z)
     (root / "cloud.xyz").write_text("0 0 0.05\n0.001 0 0.05\n")
     out = tmp_path / "bag"
@@ -217,17 +227,17 @@ def test_bad_folders_exit_2(chessboard, tmp_path, capsys):
     assert rc == 2 and "not a bag" in err and (precious / "notes.txt").read_text() == "keep me"
     d = tmp_path / "seq"
     shutil.copytree(root / "left", d / "left")
-    fails(d, "right")                                                        # no right/
+    fails(d, "right")  # no right/
     shutil.copytree(root / "right", d / "right")
-    fails(d, "calibration")                                                  # no calibration
+    fails(d, "calibration")  # no calibration
     shutil.copy(root / "endoscope_calibration.yaml", d)
     (d / "right" / "frame_01.jpg").unlink()
     fails(d, "pair up")
     shutil.copy(root / "right" / "frame_01.jpg", d / "right")
     (d / "poses.txt").write_text("0.0 1 2 3 0 0 0\n")
-    fails(d, "poses.txt")                                                    # 7 numbers
+    fails(d, "poses.txt")  # 7 numbers
     (d / "poses.txt").unlink()
     (d / "depth").mkdir()
     cv2.imwrite(str(d / "depth" / "frame_01.png"), np.zeros((480, 640), np.uint8))
-    fails(d, "frame_01.png")                                                 # 8-bit depth PNG
-    assert not (tmp_path / "bag").exists()                                   # no partial bag left behind
+    fails(d, "frame_01.png")  # 8-bit depth PNG
+    assert not (tmp_path / "bag").exists()  # no partial bag left behind

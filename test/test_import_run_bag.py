@@ -1,5 +1,6 @@
 """Issue 2's acceptance: `lapnav import-scared` on a keyframe folder built from ../shared/data/scared_d1k2-like
 files yields a bag that `lapnav run-bag` accepts (the video variant and the one-frame variant)."""
+
 from __future__ import annotations
 
 import json
@@ -14,8 +15,9 @@ pytestmark = pytest.mark.timeout(400)
 @pytest.mark.parametrize("one_frame", [False, True])
 def test_imported_scared_bag_runs_through_run_bag(keyframe_dir, tmp_path, capsys, one_frame):  # noqa: F811
     root, _poses = keyframe_dir
-    if one_frame:   # a keyframe folder holding only the two PNGs + yaml + tiff
+    if one_frame:  # a keyframe folder holding only the two PNGs + yaml + tiff
         import shutil
+
         src, root = root, tmp_path / "kf_one"
         root.mkdir()
         for f in ("Left_Image.png", "Right_Image.png", "endoscope_calibration.yaml", "left_depth_map.tiff"):

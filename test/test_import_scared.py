@@ -1,22 +1,28 @@
 """lapnav import-scared: keyframe folders built from shared/data/scared_d1k2 and a synthetic distorted rig."""
-from __future__ import annotations
 
+from __future__ import annotations
 
 import cv2
 import numpy as np
 import pytest
 import tifffile
 
+from helpers.scared import B_MM, F, write_calib_yaml
 from lapnav.datasets.gt_depth import points_to_depth
 from lapnav.geometry import inv_T
 from lapnav_ros import bags
 from lapnav_ros.cli.main import main
 from lapnav_ros.sequence import read_sequence, sequence_info
 
-from helpers.scared import B_MM, F, write_calib_yaml
-
-CONTRACT_TOPICS = {bags.LEFT_IMAGE, bags.RIGHT_IMAGE, bags.LEFT_INFO, bags.RIGHT_INFO, bags.GT_POSE,
-                   bags.GT_DEPTH, bags.GT_POINTS}
+CONTRACT_TOPICS = {
+    bags.LEFT_IMAGE,
+    bags.RIGHT_IMAGE,
+    bags.LEFT_INFO,
+    bags.RIGHT_INFO,
+    bags.GT_POSE,
+    bags.GT_DEPTH,
+    bags.GT_POINTS,
+}
 
 
 def run_cli(argv, capsys):
@@ -52,7 +58,7 @@ def test_video_keyframe_to_bag(keyframe_dir, scared_pair, tmp_path, capsys):
         C = poses[i].copy()
         C[:3, 3] *= 1e-3
         np.testing.assert_allclose(fr.gt_pose, inv_T(C), atol=1e-6)
-    assert np.linalg.norm(frames[3].gt_pose[:3, 3]) < 0.01           # millimetres became metres
+    assert np.linalg.norm(frames[3].gt_pose[:3, 3]) < 0.01  # millimetres became metres
     # GT cloud: all known points, metres, in world (= frame 0 raw left)
     assert len(info.gt_points) == int(known.sum())
     assert np.nanmedian(info.gt_points[:, 2]) == pytest.approx(np.median(expect), rel=1e-4)
@@ -61,8 +67,9 @@ def test_video_keyframe_to_bag(keyframe_dir, scared_pair, tmp_path, capsys):
 def test_stride_and_max_frames(keyframe_dir, tmp_path, capsys):
     root, poses = keyframe_dir
     out = tmp_path / "bag"
-    rc, _o, err = run_cli(["import-scared", str(root), "-o", str(out), "--stride", "2", "--max-frames", "5",
-                           "--quiet"], capsys)
+    rc, _o, err = run_cli(
+        ["import-scared", str(root), "-o", str(out), "--stride", "2", "--max-frames", "5", "--quiet"], capsys
+    )
     assert rc == 0, err
     frames = list(read_sequence(out))
     assert len(frames) == 2
@@ -112,16 +119,16 @@ def test_bad_inputs_exit_2(keyframe_dir, tmp_path, capsys):
     kf.mkdir()
     for name in ("Left_Image.png", "Right_Image.png"):
         (kf / name).write_bytes((root / name).read_bytes())
-    fails(kf, "endoscope_calibration.yaml")                                  # missing yaml
+    fails(kf, "endoscope_calibration.yaml")  # missing yaml
     (kf / "endoscope_calibration.yaml").write_text("%YAML:1.0\n---\nM1: !!opencv-matrix\n  rows: [3\n  ]]: {\n")
-    fails(kf, "endoscope_calibration.yaml")                                  # corrupt yaml
+    fails(kf, "endoscope_calibration.yaml")  # corrupt yaml
     (kf / "endoscope_calibration.yaml").write_text("%YAML:1.0\n---\nfoo: 1\n")
-    fails(kf, "M1")                                                         # yaml without the matrices
+    fails(kf, "M1")  # yaml without the matrices
     (kf / "endoscope_calibration.yaml").write_bytes((root / "endoscope_calibration.yaml").read_bytes())
     tifffile.imwrite(str(kf / "left_depth_map.tiff"), np.zeros((100, 80, 3), np.float32), photometric="minisblack")
-    fails(kf, "left_depth_map.tiff")                                         # tiff of the wrong shape
+    fails(kf, "left_depth_map.tiff")  # tiff of the wrong shape
     (kf / "left_depth_map.tiff").write_bytes(b"not a tiff at all")
-    fails(kf, "left_depth_map.tiff")                                         # corrupt tiff
+    fails(kf, "left_depth_map.tiff")  # corrupt tiff
 
 
 def test_distorted_rotated_rig_plane(tmp_path, capsys):
@@ -148,7 +155,7 @@ def test_distorted_rotated_rig_plane(tmp_path, capsys):
     rays = np.column_stack([rays, np.ones(len(rays))])
     xyz = rays * (d / (rays @ n))[:, None]
     xyz = xyz.reshape(h, w, 3).astype(np.float32)
-    xyz[:40, :60] = np.nan                                                   # an unknown patch
+    xyz[:40, :60] = np.nan  # an unknown patch
     tifffile.imwrite(str(root / "left_depth_map.tiff"), xyz, photometric="minisblack")
     out = tmp_path / "bag"
     rc, _o, err = run_cli(["import-scared", str(root), "-o", str(out), "--quiet"], capsys)
@@ -159,14 +166,14 @@ def test_distorted_rotated_rig_plane(tmp_path, capsys):
     assert cam.baseline == pytest.approx(np.linalg.norm(T_mm) * 1e-3, rel=1e-6)
     fr = next(iter(read_sequence(out)))
     R1, P1 = cam.left.R, cam.left.P
-    np.testing.assert_allclose(fr.gt_pose[:3, :3], R1.T, atol=1e-9)          # rectified frame in world
+    np.testing.assert_allclose(fr.gt_pose[:3, :3], R1.T, atol=1e-9)  # rectified frame in world
     # analytic depth of the plane in the rectified left view: n' = R1 n
     n_r = R1 @ n
     rr = np.linalg.solve(P1[:3, :3], np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)]))
     z_true = (d / (n_r @ rr)).reshape(h, w) * 1e-3
     got = fr.gt_depth
     valid = np.isfinite(got)
-    assert valid.mean() > 0.9                                                # alpha=0: nearly all pixels
+    assert valid.mean() > 0.9  # alpha=0: nearly all pixels
     np.testing.assert_allclose(got[valid], z_true[valid], rtol=2e-3)
     # the unknown patch stays unknown: its rectified footprint (eroded against rounding) has no depth
     rays_p = rays.reshape(h, w, 3)[:40, :60].reshape(-1, 3) * 60.0
@@ -177,10 +184,17 @@ def test_distorted_rotated_rig_plane(tmp_path, capsys):
 
 def test_points_to_depth_zbuffer_keeps_nearest():
     K = np.array([[100.0, 0, 10], [0, 100.0, 8], [0, 0, 1]])
-    pts = np.array([[0, 0, 2.0], [0, 0, 1.0], [0, 0, 3.0],          # three on pixel (10, 8): nearest wins
-                    [0.01, 0.0, 1.0],                                   # pixel (11, 8)
-                    [0.5, 0.0, 1.0],                                    # outside the image
-                    [0, 0, -1.0], [np.nan, 0, 1.0]])                    # behind / invalid
+    pts = np.array(
+        [
+            [0, 0, 2.0],
+            [0, 0, 1.0],
+            [0, 0, 3.0],  # three on pixel (10, 8): nearest wins
+            [0.01, 0.0, 1.0],  # pixel (11, 8)
+            [0.5, 0.0, 1.0],  # outside the image
+            [0, 0, -1.0],
+            [np.nan, 0, 1.0],
+        ]
+    )  # behind / invalid
     d = points_to_depth(pts, K, (20, 16))
     assert d.shape == (16, 20) and d[8, 10] == 1.0 and d[8, 11] == 1.0
     assert np.isfinite(d).sum() == 2

@@ -1,5 +1,6 @@
 """Live operation: newest-input workers, stamp matching by a time window, node statistics, the working
 resolution, and the real-time harness (`run-bag --live --realtime`) on a short bag at a rate CI can hold."""
+
 from __future__ import annotations
 
 import json
@@ -13,10 +14,10 @@ import numpy as np
 import pytest
 
 import msg_adapters as ma
+from helpers.ros import ros_env
 from lapnav_ros.diagnostics import NodeStats
 from lapnav_ros.newest import NewestWorker
 from lapnav_ros.sync import StampSynchronizer
-from helpers.ros import ros_env
 
 
 def stamped(t, tag=None):
@@ -30,7 +31,7 @@ def test_newest_worker_processes_the_newest_and_counts_the_rest():
 
     def work(x):
         if x == 0:
-            gate.wait(5)        # the stage is busy with frame 0 while 1..9 arrive
+            gate.wait(5)  # the stage is busy with frame 0 while 1..9 arrive
         done.append(x)
 
     w = NewestWorker(work)
@@ -39,7 +40,7 @@ def test_newest_worker_processes_the_newest_and_counts_the_rest():
     replaced = [w.submit(x) for x in range(1, 10)]
     gate.set()
     assert w.wait_idle(5)
-    assert done == [0, 9]                       # never stale work: 1..8 were overtaken by 9
+    assert done == [0, 9]  # never stale work: 1..8 were overtaken by 9
     assert replaced == [False] + [True] * 8 and w.stale == 8 and w.done == 2
     w.stop()
 
@@ -48,12 +49,13 @@ def test_two_workers_overlap_and_take_the_newest():
     """With two workers, a second item runs while the first is still busy; items arriving while both are busy
     are overtaken by the newest, which the first free worker takes."""
     import threading
+
     gate, started, done = threading.Event(), [], []
 
     def work(x):
         started.append(x)
         if x in (0, 1):
-            gate.wait(5)        # both workers busy with 0 and 1 while 2..9 arrive
+            gate.wait(5)  # both workers busy with 0 and 1 while 2..9 arrive
         done.append(x)
 
     w = NewestWorker(work, workers=2)
@@ -61,7 +63,7 @@ def test_two_workers_overlap_and_take_the_newest():
     time.sleep(0.05)
     w.submit(1)
     time.sleep(0.05)
-    assert sorted(started) == [0, 1]            # running at once
+    assert sorted(started) == [0, 1]  # running at once
     for x in range(2, 10):
         w.submit(x)
     gate.set()
@@ -89,9 +91,9 @@ def test_window_sync_matches_a_late_partner():
     depth expire by stamp age, so memory is bounded by the window, not by a count."""
     out = []
     sync = StampSynchronizer(2, 0.0, queue=1000, window=1.0, callback=lambda d, i: out.append((d.tag, i.tag)))
-    for k in range(40):                               # 20 fps images
+    for k in range(40):  # 20 fps images
         sync.add(1, stamped(k * 0.05, f"i{k}"))
-        if k >= 10 and k % 5 == 0:                    # the depth of frame k-10 arrives now
+        if k >= 10 and k % 5 == 0:  # the depth of frame k-10 arrives now
             sync.add(0, stamped((k - 10) * 0.05, f"d{k - 10}"))
     assert out == [(f"d{k}", f"i{k}") for k in (0, 5, 10, 15, 20, 25)]
     # images between two depths were never matched: dropped (counted) when the next depth came or by age
@@ -107,7 +109,7 @@ def test_window_sync_restarts_after_a_clock_jump_back():
     sync = StampSynchronizer(2, 0.0, queue=100, window=1.0, callback=lambda a, b: out.append(a.tag))
     for k in range(10):
         sync.add(0, stamped(100 + k * 0.1, k))
-    sync.add(0, stamped(1.0, "new"))                  # a new recording starts at t = 1 s
+    sync.add(0, stamped(1.0, "new"))  # a new recording starts at t = 1 s
     sync.add(1, stamped(1.0, "new-b"))
     assert out == ["new"]
     with pytest.raises(ValueError):
@@ -135,6 +137,7 @@ def test_node_stats_snapshot():
 def test_working_camera_projects_like_the_resized_image():
     from lapnav.camera import StereoCamera
     from lapnav.working_resolution import decimation, working_camera, working_size
+
     assert [decimation(w, 640) for w in (320, 640, 741, 1279, 1280, 1920)] == [1, 1, 1, 1, 2, 3]
     assert decimation(1280, 0) == 1 and working_size(1280, 1024, 640) == (640, 512)
     cam = StereoCamera.rectified(1280, 1024, 1040.0, 1040.0, 640.3, 511.7, 0.0043)
@@ -152,6 +155,7 @@ def test_working_camera_projects_like_the_resized_image():
 @pytest.fixture(scope="module")
 def sim640():
     from lapnav.sim import SimConfig, simulate
+
     return simulate(SimConfig(width=640, height=512, frames=12, motion="follow", seed=5))
 
 
@@ -160,6 +164,7 @@ def test_decimated_depth_is_accurate_and_full_size(sim640):
     error of full-resolution matching (half the disparity resolution) and far cheaper."""
     from lapnav.stereo.config import DepthConfig
     from lapnav.stereo.depth import DepthEstimator
+
     f = sim640.frames[0]
     full = DepthEstimator(DepthConfig(working_width=0)).compute(f.left, f.right, sim640.camera)
     dec = DepthEstimator(DepthConfig(working_width=320)).compute(f.left, f.right, sim640.camera)
@@ -169,6 +174,7 @@ def test_decimated_depth_is_accurate_and_full_size(sim640):
     def rmse(d):
         m = ok & np.isfinite(d)
         return float(np.sqrt(np.mean((d[m] - f.gt_depth[m]) ** 2))), m.sum() / ok.sum()
+
     (e_full, _), (e_dec, n_dec) = rmse(full.depth), rmse(dec.depth)
     assert n_dec > 0.9 and e_dec < 2.0 * e_full + 2e-4, (e_full, e_dec)
     assert dec.d_max == pytest.approx(full.d_max, rel=0.02)
@@ -179,6 +185,7 @@ def test_decimated_fusion_tracks_in_the_input_frame(sim640):
     """Fusion of 640x512 frames with working_width 320 (fused at 320x256): the same metric trajectory."""
     from lapnav.fusion import Fusion, FusionConfig
     from lapnav.metrics.trajectory import trajectory_errors
+
     f = Fusion(FusionConfig(working_width=320), sim640.camera)
     assert (f.width, f.height) == (320, 256)
     est, gt = [], []
@@ -198,14 +205,41 @@ def test_realtime_run_keeps_up_and_reports_live(sim_bag, tmp_path):
     (poses >= 80 % of the depth maps it produced), bounded latency (lenient bounds: figures are bench_live's),
     a `live` section with per-node drops from /diagnostics, and the live poses evaluated."""
     out = tmp_path / "rt"
-    r = subprocess.run([sys.executable, "-m", "lapnav_ros.cli.main", "run-bag", str(sim_bag), "-o", str(out),
-                        "--live", "--realtime", "--rate", "0.53", "--no-rerun"],   # the sim bag is 15 fps
-                       capture_output=True, text=True, timeout=400, env=ros_env(tmp_path))
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lapnav_ros.cli.main",
+            "run-bag",
+            str(sim_bag),
+            "-o",
+            str(out),
+            "--live",
+            "--realtime",
+            "--rate",
+            "0.53",
+            "--no-rerun",
+        ],  # the sim bag is 15 fps
+        capture_output=True,
+        text=True,
+        timeout=400,
+        env=ros_env(tmp_path),
+    )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     rep = json.loads((out / "report.json").read_text())
     live = rep["live"]
-    for k in ("frames_in", "depth_out", "poses_out", "pose_fps", "latency_pose_p50_ms", "latency_pose_p90_ms",
-              "latency_pose_max_ms", "latency_depth_p50_ms", "drops", "ate_mm"):
+    for k in (
+        "frames_in",
+        "depth_out",
+        "poses_out",
+        "pose_fps",
+        "latency_pose_p50_ms",
+        "latency_pose_p90_ms",
+        "latency_pose_max_ms",
+        "latency_depth_p50_ms",
+        "drops",
+        "ate_mm",
+    ):
         assert k in live, k
     assert live["frames_in"] == rep["trajectory"]["frames"] > 10
     assert live["depth_out"] >= 0.5 * live["frames_in"]
@@ -231,10 +265,21 @@ def test_realtime_run_keeps_up_and_reports_live(sim_bag, tmp_path):
 
 def test_diagnostics_line_names_rates_drops_and_state():
     from lapnav_ros.cli.diagnostics import format_status
-    st = {"level": 1, "message": "lost: inlier fraction 0.10 < 0.25",
-          "values": {"input_hz /stereo/depth": "9.80", "input_hz /stereo/left/image_rect": "20.00",
-                     "processed_hz": "9.70", "latency_p50_ms": "95.0", "latency_max_ms": "130.0",
-                     "drops_stale": "3", "drops_unmatched": "0", "drops_invalid": "1"}}
+
+    st = {
+        "level": 1,
+        "message": "lost: inlier fraction 0.10 < 0.25",
+        "values": {
+            "input_hz /stereo/depth": "9.80",
+            "input_hz /stereo/left/image_rect": "20.00",
+            "processed_hz": "9.70",
+            "latency_p50_ms": "95.0",
+            "latency_max_ms": "130.0",
+            "drops_stale": "3",
+            "drops_unmatched": "0",
+            "drops_invalid": "1",
+        },
+    }
     line = format_status("lapnav/fusion_node", st)
     assert line.startswith("fusion_node") and "WARN" in line and "stereo/depth 9.80/s" in line
     assert "left/image_rect 20.00/s" in line and "stale 3" in line and "invalid 1" in line

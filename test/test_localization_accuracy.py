@@ -7,6 +7,7 @@ The loop flies at 67-72 mm; the zooms span 45-110 mm, so their ends see the tiss
 distance. Recall is checked over all queries and over those within 1.35x of the map's depth (measured with
 this map: 18/20 = 0.90 overall, the misses are zoom_in frames at 108 and 94 mm, depth ratios 1.58 and 1.37;
 16/16 within range)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -45,14 +46,14 @@ def sample_queries(seed, motion, count, frames=60):
 
 @pytest.fixture(scope="module")
 def scene_map(tmp_path_factory):
-    camera, frames = sample_frames(SEED, "loop", 50, frames=100, photometric=False)   # every 2nd frame
+    camera, frames = sample_frames(SEED, "loop", 50, frames=100, photometric=False)  # every 2nd frame
     fusion = Fusion(FusionConfig(), camera)
     for f in frames:
         fusion.process(f.gt_depth, f.left, f.stamp)
     m = fusion.to_map_data()
     traj = fusion.trajectory
     assert len(traj) == len(frames) and len(m.keyframes) >= 10
-    m.T_world_map = frames[0].gt_pose @ inv_T(traj[0][1])     # map = the first tracked camera
+    m.T_world_map = frames[0].gt_pose @ inv_T(traj[0][1])  # map = the first tracked camera
     path = write_map(tmp_path_factory.mktemp("locacc") / "map", m)
     return Localizer.load(path), m
 
@@ -70,18 +71,23 @@ def results(scene_map, queries):
 
 def test_recall_on_other_motions_with_photometric_changes(scene_map, queries, results):
     loc, m = scene_map
-    e = localization_errors([r.T_map_cam if r.success else None for r in results],
-                            np.stack([T for _img, T in queries]), m.T_world_map)
+    e = localization_errors(
+        [r.T_map_cam if r.success else None for r in results], np.stack([T for _img, T in queries]), m.T_world_map
+    )
     assert e["recall_2mm_1.5deg"] >= 0.85, (e["recall_2mm_1.5deg"], [r.message for r in results if not r.success])
     # queries seeing the tissue from (about) the mapped distances
     T_map_world, cam = inv_T(m.T_world_map), m.camera
-    ratio = np.array([np.median(visible_points(m.positions, T_map_world @ T, cam.K, cam.width, cam.height)[2])
-                      for _img, T in queries]) / np.median(loc.db.frame_depth)
+    ratio = np.array(
+        [
+            np.median(visible_points(m.positions, T_map_world @ T, cam.K, cam.width, cam.height)[2])
+            for _img, T in queries
+        ]
+    ) / np.median(loc.db.frame_depth)
     fair = (ratio <= 1.35) & (ratio >= 1 / 1.35)
     hit = np.array([t is not None and t < 2.0 and q < 1.5 for t, q in zip(e["trans_err_mm"], e["rot_err_deg"])])
     assert fair.sum() >= 14 and hit[fair].mean() >= 0.95, (np.round(ratio, 2), hit)
     for r, t, q in zip(results, e["trans_err_mm"], e["rot_err_deg"]):
-        if r.success:                           # a reported success is never a wrong pose
+        if r.success:  # a reported success is never a wrong pose
             assert t < 2.0 and q < 1.5, (t, q, r.message)
             assert r.num_inliers >= loc.cfg.min_inliers and len(r.retrieved) == loc.cfg.retrieval_n
             assert set(r.cluster) <= set(r.retrieved)
@@ -114,12 +120,13 @@ def test_fast_first_pass_then_full_width(scene_map, queries, results):
     """The fine stage describes the query at fast_width first and at feature_max_width only when that fails:
     a single full-width pass (fast_width 0) localizes no query that the two passes miss."""
     from dataclasses import replace
+
     loc, _m = scene_map
     assert [e.max_width for e in loc.pass_extractors] == [loc.cfg.fast_width, loc.cfg.feature_max_width]
     single = Localizer(loc.db, replace(loc.cfg, fast_width=0), loc.descriptor)
     assert len(single.pass_extractors) == 1
     fast = [r.success and f"at {loc.cfg.fast_width} px" in r.message for r in results]
-    assert sum(fast) >= 0.7 * len(results)            # most queries are done by the cheap pass
+    assert sum(fast) >= 0.7 * len(results)  # most queries are done by the cheap pass
     for (img, _T), r in zip(queries[::4], results[::4]):
         r1 = single.localize(img)
         assert r.success or not r1.success, r1.message

@@ -1,4 +1,5 @@
 """`lapnav localize-bag`, `lapnav localize-ablation` and `lapnav train-descriptor` on small inputs."""
+
 from __future__ import annotations
 
 import json
@@ -6,12 +7,11 @@ import json
 import numpy as np
 import pytest
 
+from helpers import tissue as S
 from lapnav.localization.reference_map import map_from_ground_truth
 from lapnav.mapdir import write_map
 from lapnav_ros.cli.main import main
 from lapnav_ros.sequence import write_sequence_bag
-
-from helpers import tissue as S
 
 
 @pytest.fixture(scope="module")

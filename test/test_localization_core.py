@@ -1,5 +1,6 @@
 """Localization building blocks: params file, co-visibility clusters, retrieval, PnP, database round trip and
 version checks, corrupt maps, bad requests (never an exception)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
+from helpers import tissue as S
 from lapnav.config import PARAMS_DIR, load_config
 from lapnav.errors import InputError, MapFormatError
 from lapnav.geometry import exp_se3, inv_T, make_T
@@ -23,34 +25,41 @@ from lapnav.localization.retrieval import Retriever
 from lapnav.mapdir import write_map
 from lapnav.metrics.localization import view_overlap
 
-from helpers import tissue as S
-
 
 def test_params_file_matches_config():
     doc = yaml.safe_load((PARAMS_DIR / "localization.yaml").read_text())
     keys = set(doc["/**/localization_node"]["ros__parameters"])
-    from lapnav_ros.node_params import LocalizationNodeConfig, load_stage_config   # the node's own share the file
-    fields = {f.name for f in dataclasses.fields(LocalizationConfig)} | {f.name for f in dataclasses.fields(LocalizationNodeConfig)}
+    from lapnav_ros.node_params import LocalizationNodeConfig, load_stage_config  # the node's own share the file
+
+    fields = {f.name for f in dataclasses.fields(LocalizationConfig)} | {
+        f.name for f in dataclasses.fields(LocalizationNodeConfig)
+    }
     assert keys == fields
     cfg = load_stage_config("localization_node")
-    assert cfg == LocalizationConfig()          # the file documents the defaults
+    assert cfg == LocalizationConfig()  # the file documents the defaults
     text = (PARAMS_DIR / "localization.yaml").read_text().splitlines()
     for k in keys:
         line = next(t for t in text if t.strip().startswith(k + ":"))
         assert "#" in line, f"{k} lacks a comment"
-    with pytest.raises(InputError, match="map_dir"):      # without the node's keys, a node key is unknown
+    with pytest.raises(InputError, match="map_dir"):  # without the node's keys, a node key is unknown
         load_config(LocalizationConfig, "localization.yaml", "localization_node")
 
 
 def test_clusters_by_covisibility():
     # frames 0,1,2 see voxels 0..9; 3,4 see 100..109; 5 sees one voxel of both groups
-    vis = [np.arange(10), np.arange(2, 12), np.arange(5, 15), np.arange(100, 110), np.arange(102, 112),
-           np.array([0, 100])]
+    vis = [
+        np.arange(10),
+        np.arange(2, 12),
+        np.arange(5, 15),
+        np.arange(100, 110),
+        np.arange(102, 112),
+        np.array([0, 100]),
+    ]
     C = covisibility_matrix(vis, 120)
     assert C[0, 1] == 8 and C[0, 3] == 0 and C[3, 4] == 8 and C[5, 5] == 2
     cl = cluster_frames([3, 0, 5, 1, 4, 2], C, min_shared=3)
     assert cl == [[0, 1, 2], [3, 4], [5]]
-    cl = cluster_frames([3, 4, 0], C, min_shared=3)     # equal-size groups keep retrieval order
+    cl = cluster_frames([3, 4, 0], C, min_shared=3)  # equal-size groups keep retrieval order
     assert cl == [[3, 4], [0]]
     ids = voxel_ids(np.array([[0.0001, 0, 0], [0.0009, 0, 0], [0.0031, 0, 0]]), 0.002)
     assert ids[0] == ids[1] != ids[2]
@@ -70,7 +79,7 @@ def test_retrieval_exact_knn():
     big = rng.standard_normal((300, 16, 64)).astype(np.float32)
     big /= np.linalg.norm(big, axis=2, keepdims=True)
     tied = big.copy()
-    tied[1:40] = tied[0] + 1e-3 * rng.standard_normal((39, 16, 64))          # 40 near-identical frames
+    tied[1:40] = tied[0] + 1e-3 * rng.standard_normal((39, 16, 64))  # 40 near-identical frames
     tied /= np.linalg.norm(tied, axis=2, keepdims=True)
     for data, exact in ((big, True), (tied, False)):
         r = Retriever(data)
@@ -89,20 +98,22 @@ def test_retrieval_exact_knn():
 def test_view_overlap_of_a_plane():
     """A camera 50 mm above the plane z = 0, looking down; the overlap of other cameras with its view."""
     K = np.array([[500.0, 0, 319.5], [0, 500.0, 255.5], [0, 0, 1]])
-    down = make_T(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 0.05]))     # optical axis -z
+    down = make_T(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 0.05]))  # optical axis -z
     u, v = np.meshgrid(np.arange(0, 640, 8) + 0.5, np.arange(0, 512, 8) + 0.5)
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
-    pts = (down[:3, :3] @ (rays * 0.05).T).T + down[:3, 3]                     # its view of the plane
+    pts = (down[:3, :3] @ (rays * 0.05).T).T + down[:3, 3]  # its view of the plane
     assert np.allclose(pts[:, 2], 0.0, atol=1e-12)
-    half_width = 0.05 * 320 / 500.0                                             # metres seen right of centre
-    cams = [down,
-            make_T(down[:3, :3], down[:3, 3] + [0, 0, 0.05]),                  # twice as far: sees all of it
-            make_T(down[:3, :3], down[:3, 3] + [half_width, 0, 0]),            # half a view sideways
-            make_T(down[:3, :3], down[:3, 3] + [4 * half_width, 0, 0]),        # two views sideways
-            make_T(np.diag([1.0, 1.0, 1.0]), down[:3, 3])]                      # looking away from the plane
+    half_width = 0.05 * 320 / 500.0  # metres seen right of centre
+    cams = [
+        down,
+        make_T(down[:3, :3], down[:3, 3] + [0, 0, 0.05]),  # twice as far: sees all of it
+        make_T(down[:3, :3], down[:3, 3] + [half_width, 0, 0]),  # half a view sideways
+        make_T(down[:3, :3], down[:3, 3] + [4 * half_width, 0, 0]),  # two views sideways
+        make_T(np.diag([1.0, 1.0, 1.0]), down[:3, 3]),
+    ]  # looking away from the plane
     ov = view_overlap(np.vstack([pts, [[np.nan] * 3]]), np.stack(cams), K, 640, 512)
     assert ov[0] == 1.0 and ov[1] == 1.0
-    assert abs(ov[2] - 0.5) < 0.02             # shifted by half the view: the half on its side stays in view
+    assert abs(ov[2] - 0.5) < 0.02  # shifted by half the view: the half on its side stays in view
     assert ov[3] == 0.0 and ov[4] == 0.0
     assert view_overlap(np.zeros((0, 3)), np.stack(cams), K, 640, 512).tolist() == [0.0] * 5
 
@@ -113,7 +124,7 @@ def test_pnp_recovers_pose_with_outliers():
     T_map_cam = make_T(exp_se3([0.01, -0.005, 0.002, 0.1, -0.05, 0.2])[:3, :3], [0.01, -0.005, 0.002])
     pc = np.stack([rng.uniform(-0.02, 0.02, 300), rng.uniform(-0.015, 0.015, 300), rng.uniform(0.04, 0.07, 300)], 1)
     uv = pc[:, :2] / pc[:, 2:] * 300 + [160, 128] + rng.normal(0, 0.3, (300, 2))
-    uv[:90] = rng.uniform(0, 320, (90, 2))                          # 30% outliers
+    uv[:90] = rng.uniform(0, 320, (90, 2))  # 30% outliers
     pts = pc @ T_map_cam[:3, :3].T + T_map_cam[:3, 3]
     res = solve_pnp(pts, uv, K)
     assert res.ok and res.num_inliers >= 200
@@ -129,7 +140,7 @@ def test_pnp_recovers_pose_with_outliers():
 def test_zbuffer_hides_occluded_points():
     K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
     front = np.array([[0.0, 0, 0.05], [0.01, 0, 0.05]], np.float32)
-    back = np.array([[0.0, 0, 0.08], [-0.02, 0, 0.08]], np.float32)     # first is behind front[0]
+    back = np.array([[0.0, 0, 0.08], [-0.02, 0, 0.08]], np.float32)  # first is behind front[0]
     idx, uv, z = visible_points(np.vstack([front, back]), np.eye(4), K, 100, 100, cell_px=4)
     assert sorted(idx.tolist()) == [0, 1, 3]
 
@@ -149,13 +160,13 @@ def test_database_round_trip_and_versioning(small_map, tmp_path):
     path = tmp_path / "map"
     shutil.copytree(src, path)
     shutil.rmtree(path / DB_DIR)
-    cfg = LocalizationConfig(retrieval_rotations=2, features="orb")     # cheap to build
+    cfg = LocalizationConfig(retrieval_rotations=2, features="orb")  # cheap to build
     desc = StudentDescriptor.load()
     assert database_status(path, cfg, desc.checksum) == "missing"
     out = build_database(path, cfg, desc)
     assert database_status(path, cfg, desc.checksum) == "ok"
     mtime = (out / "database.npz").stat().st_mtime_ns
-    build_database(path, cfg, desc)                      # idempotent: kept
+    build_database(path, cfg, desc)  # idempotent: kept
     assert (out / "database.npz").stat().st_mtime_ns == mtime
     db = load_database(path)
     assert db.num_frames == len(frames) and db.global_desc.shape == (len(frames), cfg.retrieval_rotations, desc.dim)
@@ -189,7 +200,7 @@ def test_database_round_trip_and_versioning(small_map, tmp_path):
 def test_corrupt_or_foreign_map_raises(small_map, tmp_path):
     src = small_map[0]
     with pytest.raises(MapFormatError):
-        Localizer.load(tmp_path)                           # no manifest
+        Localizer.load(tmp_path)  # no manifest
     bad = tmp_path / "bad"
     shutil.copytree(src, bad)
     mf = json.loads((bad / "manifest.json").read_text())
@@ -209,18 +220,23 @@ def test_bad_requests_answer_without_exception(small_map):
     path, scene, cam, frames = small_map
     loc = Localizer.load(path)
     good = frames[5].left
-    for bad, what in ((np.zeros((0, 0, 3), np.uint8), "empty"), (good[:100], "100"),
-                      (good.astype(np.float32), "dtype"), (np.zeros((256, 320, 5), np.uint8), "shape"),
-                      ("not an image", "type"), (None, "type")):
+    for bad, what in (
+        (np.zeros((0, 0, 3), np.uint8), "empty"),
+        (good[:100], "100"),
+        (good.astype(np.float32), "dtype"),
+        (np.zeros((256, 320, 5), np.uint8), "shape"),
+        ("not an image", "type"),
+        (None, "type"),
+    ):
         r = loc.localize(bad)
         assert not r.success and r.T_map_cam is None and what in r.message, (what, r.message)
     r = loc.localize(good, camera="cam")
     assert not r.success and "camera" in r.message
-    r = loc.localize(np.full_like(good, 128))            # featureless
+    r = loc.localize(np.full_like(good, 128))  # featureless
     assert not r.success and r.message
-    r = loc.localize(good[..., 0])                       # mono works
+    r = loc.localize(good[..., 0])  # mono works
     assert r.success, r.message
-    r = loc.localize(good, camera=cam)                   # explicit rectified camera works
+    r = loc.localize(good, camera=cam)  # explicit rectified camera works
     assert r.success, r.message
     err = inv_T(r.T_map_cam) @ (inv_T(frames[0].gt_pose) @ frames[5].gt_pose)
     assert np.linalg.norm(err[:3, 3]) < 1e-3
@@ -230,7 +246,9 @@ def test_raw_distorted_query_is_rectified_first(small_map):
     """A query from a camera with lens distortion (D != 0, R != I) is undistorted/rectified with its
     camera_info before localization."""
     import cv2
+
     from lapnav.camera import CameraModel, StereoCamera
+
     path, _scene, cam, frames = small_map
     loc = Localizer.load(path)
     K = cam.K
@@ -239,7 +257,7 @@ def test_raw_distorted_query_is_rectified_first(small_map):
     D = np.array([-0.12, 0.03, 0.0, 0.0, 0.0])
     raw_cam = StereoCamera(CameraModel(cam.width, cam.height, K, D, R, np.hstack([K, np.zeros((3, 1))])))
     # synthesize the raw image: raw pixel -> rectified pixel (undistort + rectify), sample the rectified image
-    v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float32)
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float32)
     rect = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), K, D, R=R, P=K).reshape(cam.height, cam.width, 2)
     rect_img = frames[7].left
     raw = cv2.remap(rect_img, rect[..., 0], rect[..., 1], cv2.INTER_LINEAR)
@@ -247,5 +265,5 @@ def test_raw_distorted_query_is_rectified_first(small_map):
     assert r.success, r.message
     T_gt = inv_T(frames[0].gt_pose) @ frames[7].gt_pose
     assert np.linalg.norm(r.T_map_cam[:3, 3] - T_gt[:3, 3]) < 1e-3
-    r_wrong = loc.localize(raw)            # the same raw image taken as rectified: worse or failing
+    r_wrong = loc.localize(raw)  # the same raw image taken as rectified: worse or failing
     assert (not r_wrong.success) or r_wrong.num_inliers < r.num_inliers

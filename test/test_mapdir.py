@@ -1,4 +1,5 @@
 """The map directory is replaced atomically: a failed or interrupted write leaves the previous map whole."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -13,9 +14,16 @@ def small_map(n: int, seed: int = 0) -> MapData:
     rng = np.random.default_rng(seed)
     cam = StereoCamera.rectified(32, 24, 30.0, 30.0, 16, 12, 0.0043)
     kf = [Keyframe(1.0 + i, np.eye(4), (rng.random((24, 32, 3)) * 255).astype(np.uint8)) for i in range(2)]
-    return MapData(cam, rng.random((n, 3)).astype(np.float32), np.tile([0, 0, -1.0], (n, 1)).astype(np.float32),
-                   (rng.random((n, 3)) * 255).astype(np.uint8), np.ones(n, np.float32), np.ones(n, np.float32),
-                   np.zeros(n, np.float32), kf)
+    return MapData(
+        cam,
+        rng.random((n, 3)).astype(np.float32),
+        np.tile([0, 0, -1.0], (n, 1)).astype(np.float32),
+        (rng.random((n, 3)) * 255).astype(np.uint8),
+        np.ones(n, np.float32),
+        np.ones(n, np.float32),
+        np.zeros(n, np.float32),
+        kf,
+    )
 
 
 def test_round_trip_and_failed_rewrite_keeps_previous(tmp_path):
@@ -28,8 +36,8 @@ def test_round_trip_and_failed_rewrite_keeps_previous(tmp_path):
         with building_directory(path) as tmp:
             (tmp / "manifest.json").write_text("{half written")
             raise RuntimeError("killed while writing")
-    assert read_map(path).num_surfels == 50                      # the previous map is untouched
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]   # no temporary left behind
+    assert read_map(path).num_surfels == 50  # the previous map is untouched
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left behind
     write_map(path, small_map(80, seed=1))
     assert read_map(path).num_surfels == 80
 

@@ -1,5 +1,6 @@
 """Depth (Table III) and disparity metrics: hand-computed cases, pooling, and the shared data's reference
 figures (OpenCV SGBM on SCARED d1k2 and Middlebury Motorcycle, ../shared/data/README.md)."""
+
 import math
 
 import cv2
@@ -16,12 +17,12 @@ NAN = float("nan")
 
 def test_depth_errors_hand_computed():
     gt = np.array([[0.05, 0.10], [0.08, NAN]])
-    pred = np.array([[0.055, 0.075], [NAN, 0.07]])      # pixel (1,0) has no estimate, (1,1) no ground truth
+    pred = np.array([[0.055, 0.075], [NAN, 0.07]])  # pixel (1,0) has no estimate, (1,1) no ground truth
     r = depth_errors(pred, gt)
     # scored pairs (d*, d) = (50 mm, 55 mm), (100 mm, 75 mm)
     assert r["density"] == pytest.approx(2 / 3)
     assert r["abs_rel"] == pytest.approx((5 / 50 + 25 / 100) / 2)
-    assert r["sq_rel"] == pytest.approx((25 / 50 + 625 / 100) / 2)          # millimetres, as in the paper
+    assert r["sq_rel"] == pytest.approx((25 / 50 + 625 / 100) / 2)  # millimetres, as in the paper
     assert r["rmse_mm"] == pytest.approx(math.sqrt((25 + 625) / 2))
     assert r["rmse_log"] == pytest.approx(math.sqrt((math.log(1.1) ** 2 + math.log(0.75) ** 2) / 2))
     assert (r["delta1"], r["delta2"], r["delta3"]) == pytest.approx((0.5, 1.0, 1.0))
@@ -29,7 +30,7 @@ def test_depth_errors_hand_computed():
 
 def test_depth_perfect_and_invalid_values():
     gt = np.array([[0.05, 0.0, np.inf, 0.07]])
-    pred = np.array([[0.05, 0.06, 0.06, 0.0]])           # 0 estimate = none; 0/inf ground truth = none
+    pred = np.array([[0.05, 0.06, 0.06, 0.0]])  # 0 estimate = none; 0/inf ground truth = none
     r = depth_errors(pred, gt)
     assert r["density"] == pytest.approx(0.5)
     assert r["abs_rel"] == 0 and r["rmse_mm"] == 0 and r["delta1"] == 1
@@ -59,7 +60,7 @@ def test_accumulator_pools_pixels_over_frames():
         preds.append(p)
         gts.append(g)
         acc.add(p, g)
-    acc.add(np.ones((3, 3)), np.full((3, 3), NAN))           # no ground truth: not a frame
+    acc.add(np.ones((3, 3)), np.full((3, 3), NAN))  # no ground truth: not a frame
     pooled = depth_errors(np.concatenate(preds, axis=1), np.concatenate(gts, axis=1))
     res = acc.result()
     assert res["frames"] == 3
@@ -71,27 +72,37 @@ def test_accumulator_pools_pixels_over_frames():
 
 
 def test_disparity_holes_and_nearest_fill():
-    gt = np.array([[10.0, 10.0, 11.0, 12.0, 12.0, 0.0]])       # last pixel: no ground truth
+    gt = np.array([[10.0, 10.0, 11.0, 12.0, 12.0, 0.0]])  # last pixel: no ground truth
     pred = np.array([[10.0, 10.5, NAN, NAN, 13.5, 40.0]])
-    r = disparity_errors(pred, gt, fill=None)                   # errors 0, 0.5, 1.5
+    r = disparity_errors(pred, gt, fill=None)  # errors 0, 0.5, 1.5
     assert r == pytest.approx({"epe": 2 / 3, "bad1": 1 / 3, "bad2": 0, "bad3": 0, "density": 3 / 5})
-    r = disparity_errors(pred, gt, fill="nearest")              # holes <- 10.5 and 13.5: errors 0 .5 .5 1.5 1.5
+    r = disparity_errors(pred, gt, fill="nearest")  # holes <- 10.5 and 13.5: errors 0 .5 .5 1.5 1.5
     assert r == pytest.approx({"epe": 0.8, "bad1": 0.4, "bad2": 0, "bad3": 0, "density": 3 / 5})
     mask = np.array([[True, True, True, True, False, True]])
     r = disparity_errors(pred, gt, valid_mask=mask, fill="nearest")
     # the mask limits scoring, not filling: pixel 3 still takes 13.5 -> errors 0 .5 .5 1.5
     assert r == pytest.approx({"epe": 2.5 / 4, "bad1": 0.25, "bad2": 0, "bad3": 0, "density": 2 / 4})
-    assert np.array_equal(nearest_fill(np.array([[1.0, 0, 0, 0, 5]]), np.array([[1, 0, 0, 0, 1]], bool)),
-                          [[1, 1, 1, 5, 5]])
+    assert np.array_equal(
+        nearest_fill(np.array([[1.0, 0, 0, 0, 5]]), np.array([[1, 0, 0, 0, 1]], bool)), [[1, 1, 1, 5, 5]]
+    )
     assert math.isnan(disparity_errors(np.full((1, 3), NAN), np.ones((1, 3)))["epe"])
     with pytest.raises(ValueError):
         disparity_errors(pred, gt, fill="bilinear")
 
 
 def _sgbm(left, right, num_disp):
-    s = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disp, blockSize=5, P1=600, P2=2400,
-                              disp12MaxDiff=1, uniquenessRatio=5, speckleWindowSize=100, speckleRange=2,
-                              mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    s = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=num_disp,
+        blockSize=5,
+        P1=600,
+        P2=2400,
+        disp12MaxDiff=1,
+        uniquenessRatio=5,
+        speckleWindowSize=100,
+        speckleRange=2,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    )
     d = s.compute(left, right).astype(np.float32) / 16.0
     d[d <= 0] = NAN
     return d
@@ -107,20 +118,24 @@ def test_read_pfm_middlebury_against_opencv(shared_data, tmp_path):
     assert np.array_equal(np.isinf(ours), np.isinf(cv)) and np.isinf(ours).sum() > 1000
     f = np.isfinite(ours)
     np.testing.assert_allclose(cv[f] * scale, ours[f], rtol=1e-5)
-    assert 0 < np.nanmin(ours[f]) and np.max(ours[f]) < 80     # px: the quarter-size pair's search range
+    assert 0 < np.nanmin(ours[f]) and np.max(ours[f]) < 80  # px: the quarter-size pair's search range
     (tmp_path / "x.pfm").write_bytes(b"P6\n1 1\n255\n\0\0\0")
     with pytest.raises(InputError, match="not a PFM"):
         read_pfm(tmp_path / "x.pfm")
 
 
-@pytest.mark.parametrize("pair,num_disp,ref", [
-    ("scared_d1k2", 128, (0.350, 0.0029, 0.823, 0.458)),
-    ("middlebury_motorcycle_q", 80, (0.657, 0.0298, 0.910, 0.988)),
-])
+@pytest.mark.parametrize(
+    "pair,num_disp,ref",
+    [
+        ("scared_d1k2", 128, (0.350, 0.0029, 0.823, 0.458)),
+        ("middlebury_motorcycle_q", 80, (0.657, 0.0298, 0.910, 0.988)),
+    ],
+)
 def test_disparity_reproduces_reference_figures(shared_data, pair, num_disp, ref):
     d = shared_data / pair
     if pair == "scared_d1k2":
         import tifffile
+
         left, right = cv2.imread(str(d / "left.png")), cv2.imread(str(d / "right.png"))
         gt = np.squeeze(tifffile.imread(str(d / "disparity.tiff"))).astype(np.float32)
         valid = cv2.imread(str(d / "occlusion.png"), cv2.IMREAD_GRAYSCALE) != 128

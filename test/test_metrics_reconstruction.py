@@ -1,4 +1,5 @@
 """Reconstruction RMSE after ICP and localization errors/recall on cases with exact answers."""
+
 import math
 
 import numpy as np
@@ -19,9 +20,9 @@ def bumpy_surface(n=160, half=0.02, z0=0.06):
 
 def test_surface_vs_itself_small_misalignment():
     gt = bumpy_surface()
-    D = make_T(Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix(), [0.01, 0.02, -0.03])   # T_world_map
-    pts = transform_points(inv_T(D), gt)                          # the reconstruction in its own frame
-    T_init = exp_se3([0.001, -0.0008, 0.0005, 0.012, -0.01, 0.015]) @ D    # ~1.4 mm, ~1.2 deg off
+    D = make_T(Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix(), [0.01, 0.02, -0.03])  # T_world_map
+    pts = transform_points(inv_T(D), gt)  # the reconstruction in its own frame
+    T_init = exp_se3([0.001, -0.0008, 0.0005, 0.012, -0.01, 0.015]) @ D  # ~1.4 mm, ~1.2 deg off
     r = reconstruction_errors(pts, gt, T_init)
     assert r["rmse_init_mm"] > 0.5
     assert r["rmse_mm"] < 1e-6
@@ -44,7 +45,7 @@ def test_parallel_shifted_plane():
 def test_non_rigid_error_survives_icp():
     """A reconstruction whose points lie alternately d above and d below a dense plane (checkerboard, so no
     rigid motion helps): RMSE = d after ICP."""
-    n, d = 80, 0.0001                                  # 0.1 mm off a plane sampled every 0.5 mm
+    n, d = 80, 0.0001  # 0.1 mm off a plane sampled every 0.5 mm
     i, j = np.meshgrid(np.arange(n), np.arange(n))
     xy = (np.c_[i.ravel(), j.ravel()] - (n - 1) / 2) * 0.0005
     gt = np.c_[xy, np.full(len(xy), 0.05)]
@@ -58,27 +59,28 @@ def test_non_rigid_error_survives_icp():
 def test_subsampling_and_outliers():
     gt = bumpy_surface(200)
     rng = np.random.default_rng(1)
-    pts = gt + rng.normal(size=gt.shape) * 0.0003        # 0.3 mm isotropic noise
+    pts = gt + rng.normal(size=gt.shape) * 0.0003  # 0.3 mm isotropic noise
     r = reconstruction_errors(pts, gt, np.eye(4), max_points=5000)
     # nearest-point distance to a dense surface ~ the normal component of the noise: 0.3 mm
     assert 0.2 < r["rmse_mm"] < 0.35
     assert r["points"] == len(gt)
-    pts2 = np.vstack([gt, [[0.0, 0.0, 0.2]], [[np.nan, 0, 0]]])       # a far outlier is counted, NaN dropped
+    pts2 = np.vstack([gt, [[0.0, 0.0, 0.2]], [[np.nan, 0, 0]]])  # a far outlier is counted, NaN dropped
     r2 = reconstruction_errors(pts2, gt, np.eye(4), refine=False)
-    assert r2["rmse_mm"] == pytest.approx(math.sqrt(0.1395 ** 2 / (len(gt) + 1)) * 1e3, rel=0.05)
+    assert r2["rmse_mm"] == pytest.approx(math.sqrt(0.1395**2 / (len(gt) + 1)) * 1e3, rel=0.05)
     with pytest.raises(ValueError):
         reconstruction_errors(np.zeros((0, 3)), gt)
 
 
 def test_localization_hand_made():
-    D = make_T(Rotation.from_rotvec([0.1, 0.2, -0.3]).as_matrix(), [0.05, -0.02, 0.1])     # T_world_map
-    gt = np.array([make_T(Rotation.from_rotvec([0.0, 0.1 * k, 0]).as_matrix(), [0.01 * k, 0, 0.05])
-                   for k in range(5)])
-    off = [make_T(),                                                          # exact
-           make_T(Rotation.from_rotvec([0, 0, math.radians(1.0)]).as_matrix(), [0.001, 0, 0]),  # 1 mm, 1 deg
-           make_T(t=[0, 0.003, 0]),                                           # 3 mm: a miss
-           None,                                                              # failure
-           make_T(Rotation.from_rotvec([math.radians(2.0), 0, 0]).as_matrix())]  # 2 deg: a miss
+    D = make_T(Rotation.from_rotvec([0.1, 0.2, -0.3]).as_matrix(), [0.05, -0.02, 0.1])  # T_world_map
+    gt = np.array([make_T(Rotation.from_rotvec([0.0, 0.1 * k, 0]).as_matrix(), [0.01 * k, 0, 0.05]) for k in range(5)])
+    off = [
+        make_T(),  # exact
+        make_T(Rotation.from_rotvec([0, 0, math.radians(1.0)]).as_matrix(), [0.001, 0, 0]),  # 1 mm, 1 deg
+        make_T(t=[0, 0.003, 0]),  # 3 mm: a miss
+        None,  # failure
+        make_T(Rotation.from_rotvec([math.radians(2.0), 0, 0]).as_matrix()),
+    ]  # 2 deg: a miss
     est = [None if o is None else inv_T(D) @ g @ o for g, o in zip(gt, off)]
     r = localization_errors(est, gt, D, retrieved_n=5)
     assert r["queries"] == 5 and r["success_rate"] == pytest.approx(0.8)
@@ -117,7 +119,7 @@ def test_partial_ground_truth_coverage():
     (A few points one grid step inside the hole's stair-cased rim stay in: hence ~0, not 0.)"""
     full = bumpy_surface(120)
     x, y = full[:, 0], full[:, 1]
-    hole = (x + 0.01) ** 2 + (y - 0.005) ** 2 < 0.004 ** 2
+    hole = (x + 0.01) ** 2 + (y - 0.005) ** 2 < 0.004**2
     keep = (x < 0) & ~hole
     gt = full[keep]
     T0 = exp_se3([0.0008, -0.0005, 0.0006, 0.01, -0.008, 0.012])
@@ -137,13 +139,24 @@ def test_real_stereo_cloud_bounded_by_per_pixel_error(shared_data):
     by the per-pixel 3D RMSE; ICP can only lower it further here."""
     import cv2
     import tifffile
+
     from lapnav.camera import StereoCamera
+
     d = shared_data / "scared_d1k2"
     left, right = cv2.imread(str(d / "left.png")), cv2.imread(str(d / "right.png"))
     gt_disp = np.squeeze(tifffile.imread(str(d / "disparity.tiff"))).astype(np.float32)
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=128, blockSize=5, P1=600, P2=2400,
-                                 disp12MaxDiff=1, uniquenessRatio=5, speckleWindowSize=100, speckleRange=2,
-                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    sgbm = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=128,
+        blockSize=5,
+        P1=600,
+        P2=2400,
+        disp12MaxDiff=1,
+        uniquenessRatio=5,
+        speckleWindowSize=100,
+        speckleRange=2,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    )
     disp = sgbm.compute(left, right).astype(np.float32) / 16.0
     h, w = gt_disp.shape
     cam = StereoCamera.rectified(w, h, 1035.0, 1035.0, w / 2, h / 2, 0.0042)
@@ -164,14 +177,15 @@ def test_outlier_ratio_and_median_count_floating_points():
     """A plane reconstructed exactly except a share lifted off it (floating surface): the outlier ratios
     count exactly that share, the median stays that of the good points."""
     from lapnav.metrics.reconstruction import reconstruction_errors
+
     rng = np.random.default_rng(4)
     g = np.stack(np.meshgrid(np.arange(0, 0.04, 0.0002), np.arange(0, 0.04, 0.0002)), -1).reshape(-1, 2)
     gt = np.c_[g, np.zeros(len(g))]
     pts = gt[rng.choice(len(gt), 20000, replace=False)] + [0.0001, 0.0001, 0.0]
     pts[:, 2] += rng.normal(0, 0.0001, len(pts))
     lift = np.zeros(len(pts), bool)
-    lift[rng.choice(len(pts), 600, replace=False)] = True          # 3 %
-    pts[lift, 2] -= np.where(np.arange(lift.sum()) % 2, 0.003, 0.006)   # half 3 mm, half 6 mm off
+    lift[rng.choice(len(pts), 600, replace=False)] = True  # 3 %
+    pts[lift, 2] -= np.where(np.arange(lift.sum()) % 2, 0.003, 0.006)  # half 3 mm, half 6 mm off
     r = reconstruction_errors(pts, gt, refine=False, crop_to_gt=False)
     assert r["outlier_ratio_2mm"] == pytest.approx(0.03, abs=1e-3)
     assert r["outlier_ratio_5mm"] == pytest.approx(0.015, abs=1e-3)

@@ -1,9 +1,11 @@
 """Trajectory metrics (Umeyama, ATE/RTE/RRE) against exact answers and against evo's APE/RPE."""
+
 import copy
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from lapnav.geometry import exp_se3, inv_T, make_T, transform_points
@@ -67,7 +69,7 @@ def test_ate_of_rigidly_moved_copy_is_zero(seed):
     rng = np.random.default_rng(seed)
     gt = curvy_trajectory(30, seed=seed % 1000)
     D = random_T(rng, t_scale=1.0)
-    est = inv_T(D)[None] @ gt                     # T_map_cam = T_map_world T_world_cam
+    est = inv_T(D)[None] @ gt  # T_map_cam = T_map_world T_world_cam
     r = trajectory_errors(est, gt)
     assert r["ate_mm"] < 1e-6 and r["rte_mm"] < 1e-6 and r["rre_deg"] < 1e-5
     assert np.allclose(np.array(r["T_world_map"]), D, atol=1e-9)
@@ -133,9 +135,12 @@ def test_straight_zoom_uses_orientations():
 
 def _evo_trajs(est, gt):
     from evo.core.trajectory import PoseTrajectory3D
+
     stamps = np.arange(len(gt), dtype=float)
-    return (PoseTrajectory3D(poses_se3=list(gt), timestamps=stamps),
-            PoseTrajectory3D(poses_se3=list(est), timestamps=stamps))
+    return (
+        PoseTrajectory3D(poses_se3=list(gt), timestamps=stamps),
+        PoseTrajectory3D(poses_se3=list(est), timestamps=stamps),
+    )
 
 
 def test_against_evo():
@@ -145,7 +150,7 @@ def test_against_evo():
     gt = curvy_trajectory(60, seed=1)
     rng = np.random.default_rng(3)
     D = random_T(rng)
-    sigma = np.array([3e-4] * 3 + [4e-3] * 3)      # per-step noise: 0.3 mm, 0.23 deg
+    sigma = np.array([3e-4] * 3 + [4e-3] * 3)  # per-step noise: 0.3 mm, 0.23 deg
     est = [inv_T(D) @ gt[0]]
     for i in range(1, len(gt)):
         est.append(est[-1] @ (inv_T(gt[i - 1]) @ gt[i]) @ exp_se3(rng.normal(size=6) * sigma))

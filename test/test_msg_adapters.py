@@ -1,25 +1,25 @@
 """msg_adapters: array <-> message round trips, through rclpy serialisation and through rosbags' CDR (both
 directions), property tests on random shapes/encodings/padding/endianness, and typed errors on malformed input."""
+
 from __future__ import annotations
 
 import math
 
 import numpy as np
 import pytest
+from geometry_msgs.msg import PoseStamped
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from nav_msgs.msg import Path
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.typesys import Stores, get_typestore
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
+from stereo_msgs.msg import DisparityImage
 
 import msg_adapters as ma
 from lapnav.camera import CameraModel, StereoCamera
 from lapnav.geometry import exp_se3, make_T
 from msg_adapters.pointcloud import pack_rgb, unpack_rgb
-
-from geometry_msgs.msg import PoseStamped
-from nav_msgs.msg import Path
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
-from stereo_msgs.msg import DisparityImage
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 PROPS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -53,7 +53,7 @@ def random_pixels(rng, enc, h, w):
 
 def assert_pixels_equal(a, b):
     assert a.dtype == b.dtype and a.shape == b.shape
-    np.testing.assert_array_equal(a.view(np.uint8), b.view(np.uint8))   # bit-exact, NaN included
+    np.testing.assert_array_equal(a.view(np.uint8), b.view(np.uint8))  # bit-exact, NaN included
 
 
 # ----------------------------------------------------------------------------------------------------- Image
@@ -94,8 +94,15 @@ def test_image_from_rosbags_message():
     arr = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
     padded = np.zeros((4, 17), np.uint8)
     padded[:, :15] = arr.reshape(4, 15)
-    rb = Img(header=Header(stamp=Time(sec=3, nanosec=7), frame_id="x"), height=4, width=5, encoding="bgr8",
-             is_bigendian=0, step=17, data=padded.ravel())
+    rb = Img(
+        header=Header(stamp=Time(sec=3, nanosec=7), frame_id="x"),
+        height=4,
+        width=5,
+        encoding="bgr8",
+        is_bigendian=0,
+        step=17,
+        data=padded.ravel(),
+    )
     msg = deserialize_message(bytes(TS.serialize_cdr(rb, "sensor_msgs/msg/Image")), Image)
     np.testing.assert_array_equal(ma.image_to_array(msg), arr)
     np.testing.assert_array_equal(ma.image_to_rgb(msg), arr[..., ::-1])
@@ -118,9 +125,14 @@ def test_rgb_and_mono_views():
 
 
 @PROPS
-@given(enc=st.sampled_from(["rgb8", "bgr8", "mono8", "16UC1", "32FC1", "mono16", "8UC3"]),
-       h=st.integers(1, 12), w=st.integers(1, 12), pad=st.integers(0, 9), big=st.booleans(),
-       seed=st.integers(0, 2**31 - 1))
+@given(
+    enc=st.sampled_from(["rgb8", "bgr8", "mono8", "16UC1", "32FC1", "mono16", "8UC3"]),
+    h=st.integers(1, 12),
+    w=st.integers(1, 12),
+    pad=st.integers(0, 9),
+    big=st.booleans(),
+    seed=st.integers(0, 2**31 - 1),
+)
 def test_image_property(enc, h, w, pad, big, seed):
     arr = random_pixels(np.random.default_rng(seed), enc, h, w)
     msg = ma.array_to_image(arr, enc, step=arr[0].nbytes + pad, bigendian=big)
@@ -167,8 +179,11 @@ def _calibrated_rig():
 
 @pytest.mark.parametrize("rig", ["rectified", "calibrated"])
 def test_camera_info_round_trip(rig):
-    cam = StereoCamera.rectified(590, 512, 1035.3, 1035.3, 295.1, 256.4, 0.00417) if rig == "rectified" \
+    cam = (
+        StereoCamera.rectified(590, 512, 1035.3, 1035.3, 295.1, 256.4, 0.00417)
+        if rig == "rectified"
         else _calibrated_rig()
+    )
     li = ma.model_to_camera_info(cam.left, 5.0, "left_camera_optical_frame")
     ri = ma.model_to_camera_info(cam.right, 5.0, "right_camera_optical_frame")
     for conv in (rclpy_trip, lambda m: via_rosbags(m, "sensor_msgs/msg/CameraInfo")):
@@ -185,13 +200,13 @@ def test_camera_info_round_trip(rig):
     np.testing.assert_array_equal(rb.k, cam.right.K.ravel())
     np.testing.assert_array_equal(rb.d, cam.right.D)
     assert (rb.width, rb.height) == (cam.width, cam.height)
-    if rig == "calibrated":   # the baseline the rig was calibrated with, from the right P
+    if rig == "calibrated":  # the baseline the rig was calibrated with, from the right P
         assert cam.baseline == pytest.approx(np.linalg.norm([-0.0042, 0.0001, 0.00005]), rel=1e-9)
 
 
 def test_camera_info_defaults_and_errors():
     K = [400.0, 0, 160, 0, 400.0, 120, 0, 0, 1]
-    mono = CameraInfo(width=320, height=240, k=K)   # R, P left zero: REP 104 monocular, D empty
+    mono = CameraInfo(width=320, height=240, k=K)  # R, P left zero: REP 104 monocular, D empty
     m = ma.camera_info_to_model(mono)
     np.testing.assert_array_equal(m.R, np.eye(3))
     np.testing.assert_array_equal(m.P[:, :3], np.reshape(K, (3, 3)))
@@ -209,7 +224,7 @@ def test_camera_info_defaults_and_errors():
     cam = StereoCamera.rectified(320, 240, 400, 400, 160, 120, 0.005)
     li = ma.model_to_camera_info(cam.left)
     bad_right = ma.model_to_camera_info(cam.right)
-    bad_right.p[3] = +2.0     # P[0,3] must be -fx*B with B > 0
+    bad_right.p[3] = +2.0  # P[0,3] must be -fx*B with B > 0
     with pytest.raises(ma.CameraInfoError, match="baseline"):
         ma.stereo_from_infos(li, bad_right)
     other = ma.model_to_camera_info(CameraModel(640, 480, cam.right.K, P=cam.right.P))
@@ -230,7 +245,7 @@ def test_surfel_cloud_round_trip():
     rng = np.random.default_rng(4)
     xyz, rgb, nrm, radius, conf = _surfels(rng, 257)
     rgb[0] = (255, 255, 255)
-    rgb[1] = (0, 0, 1)          # a denormal float32 bit pattern: must survive bit-exactly
+    rgb[1] = (0, 0, 1)  # a denormal float32 bit pattern: must survive bit-exactly
     msg = ma.xyz_to_pointcloud(xyz, rgb, stamp=2.5, frame_id="map", normal=nrm, radius=radius, confidence=conf)
     assert tuple(f.name for f in msg.fields) == ma.pointcloud.SURFEL_CLOUD_FIELDS
     assert msg.point_step == 36 and msg.row_step == 36 * 257 and msg.height == 1
@@ -244,8 +259,9 @@ def test_surfel_cloud_round_trip():
         np.testing.assert_array_equal(arr["confidence"], conf)
         np.testing.assert_array_equal(ma.pointcloud_to_xyz(back), xyz.astype(np.float64))
     rb = rosbags_of(msg, "sensor_msgs/msg/PointCloud2")
-    assert [(f.name, f.offset, f.datatype, f.count) for f in rb.fields] == \
-        [(f.name, f.offset, f.datatype, f.count) for f in msg.fields]
+    assert [(f.name, f.offset, f.datatype, f.count) for f in rb.fields] == [
+        (f.name, f.offset, f.datatype, f.count) for f in msg.fields
+    ]
     assert (rb.point_step, rb.row_step, rb.width, rb.is_dense) == (36, 36 * 257, 257, True)
     assert bytes(rb.data) == bytes(msg.data)
     # PCL's packing: 0x00RRGGBB in the bits of a float32
@@ -253,8 +269,9 @@ def test_surfel_cloud_round_trip():
 
 
 def test_cloud_mixed_types_big_endian_and_nans():
-    arr = np.zeros(5, [("x", "f4"), ("y", "f4"), ("z", "f4"), ("label", "u1"), ("ring", "i2"), ("t", "f8"),
-                       ("id", "u4")])
+    arr = np.zeros(
+        5, [("x", "f4"), ("y", "f4"), ("z", "f4"), ("label", "u1"), ("ring", "i2"), ("t", "f8"), ("id", "u4")]
+    )
     arr["x"] = [0, 1, np.nan, 3, 4]
     arr["label"] = [0, 1, 255, 3, 9]
     arr["ring"] = [-3, 0, 7, 32767, -32768]
@@ -268,10 +285,26 @@ def test_cloud_mixed_types_big_endian_and_nans():
     # the same points written big-endian by another machine
     big = arr.astype([(n, arr.dtype[n].newbyteorder(">")) for n in arr.dtype.names])
     fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype, count=1) for f in msg.fields]
-    bmsg = PointCloud2(height=1, width=5, fields=fields, is_bigendian=True, point_step=msg.point_step,
-                       row_step=msg.row_step, is_dense=False)
-    packed = np.zeros(5, np.dtype({"names": big.dtype.names, "formats": [big.dtype[n] for n in big.dtype.names],
-                                   "offsets": [f.offset for f in fields], "itemsize": msg.point_step}))
+    bmsg = PointCloud2(
+        height=1,
+        width=5,
+        fields=fields,
+        is_bigendian=True,
+        point_step=msg.point_step,
+        row_step=msg.row_step,
+        is_dense=False,
+    )
+    packed = np.zeros(
+        5,
+        np.dtype(
+            {
+                "names": big.dtype.names,
+                "formats": [big.dtype[n] for n in big.dtype.names],
+                "offsets": [f.offset for f in fields],
+                "itemsize": msg.point_step,
+            }
+        ),
+    )
     for n in big.dtype.names:
         packed[n] = big[n]
     bmsg.data = packed.tobytes()
@@ -282,8 +315,11 @@ def test_cloud_mixed_types_big_endian_and_nans():
 
 
 @PROPS
-@given(n=st.integers(0, 40), fields=st.lists(st.sampled_from(["u1", "i1", "u2", "i2", "u4", "i4", "f4", "f8"]),
-                                            min_size=1, max_size=5), seed=st.integers(0, 2**31 - 1))
+@given(
+    n=st.integers(0, 40),
+    fields=st.lists(st.sampled_from(["u1", "i1", "u2", "i2", "u4", "i4", "f4", "f8"]), min_size=1, max_size=5),
+    seed=st.integers(0, 2**31 - 1),
+)
 def test_cloud_property(n, fields, seed):
     rng = np.random.default_rng(seed)
     dt = np.dtype([(f"f{i}", t) for i, t in enumerate(fields)])
@@ -296,8 +332,9 @@ def test_cloud_property(n, fields, seed):
         out = ma.pointcloud_to_array(back)
         assert len(out) == n
         for name in dt.names:
-            np.testing.assert_array_equal(np.ascontiguousarray(out[name]).view(np.uint8),
-                                          np.ascontiguousarray(arr[name]).view(np.uint8))
+            np.testing.assert_array_equal(
+                np.ascontiguousarray(out[name]).view(np.uint8), np.ascontiguousarray(arr[name]).view(np.uint8)
+            )
 
 
 def test_malformed_clouds():
@@ -315,7 +352,7 @@ def test_malformed_clouds():
     with pytest.raises(ma.AdapterError, match="unknown datatype 42"):
         ma.pointcloud_to_array(weird)
     over = rclpy_trip(msg)
-    over.fields[2].offset = 10       # a float32 at 10..14 does not fit a 12-byte point
+    over.fields[2].offset = 10  # a float32 at 10..14 does not fit a 12-byte point
     with pytest.raises(ma.AdapterError, match="point_step"):
         ma.pointcloud_to_array(over)
     noz = ma.array_to_pointcloud(np.zeros(3, [("x", "f4"), ("y", "f4")]))
@@ -360,7 +397,7 @@ def test_pose_and_path_round_trip():
 
 def test_pose_normalises_and_rejects():
     ps = ma.matrix_to_pose_stamped(make_T(t=[1, 2, 3]))
-    ps.pose.orientation.w = 2.0          # not unit: normalised, still the identity rotation
+    ps.pose.orientation.w = 2.0  # not unit: normalised, still the identity rotation
     np.testing.assert_allclose(ma.pose_stamped_to_matrix(ps), make_T(t=[1, 2, 3]), atol=1e-12)
     zero = PoseStamped()
     zero.pose.orientation.w = 0.0
@@ -397,8 +434,9 @@ def test_disparity_round_trip():
         invalid = ~np.isfinite(d) | (d <= 0)
         assert np.array_equal(np.isnan(out.disparity), invalid)
         np.testing.assert_array_equal(out.disparity[~invalid], d[~invalid])
-        assert (out.f, out.T, out.min_disparity, out.max_disparity, out.delta_d) == \
-            pytest.approx((1035.3, 0.00417, 16.0, 85.0, 0.25))
+        assert (out.f, out.T, out.min_disparity, out.max_disparity, out.delta_d) == pytest.approx(
+            (1035.3, 0.00417, 16.0, 85.0, 0.25)
+        )
         assert back.header.frame_id == "left_camera_optical_frame"
     rb = rosbags_of(msg, "stereo_msgs/msg/DisparityImage")
     assert rb.f == pytest.approx(1035.3) and rb.t == pytest.approx(0.00417) and rb.image.encoding == "32FC1"
@@ -431,9 +469,17 @@ def test_cloud_field_with_count(big):
     arr = np.zeros(3, [("x", o + "f4"), ("v", o + "f4", (3,))])
     arr["x"] = [1, 2, 3]
     arr["v"] = np.arange(9).reshape(3, 3)
-    msg = PointCloud2(height=1, width=3, is_bigendian=big, point_step=16, row_step=48,
-                      fields=[PointField(name="x", offset=0, datatype=PointField.FLOAT32, count=1),
-                              PointField(name="v", offset=4, datatype=PointField.FLOAT32, count=3)])
+    msg = PointCloud2(
+        height=1,
+        width=3,
+        is_bigendian=big,
+        point_step=16,
+        row_step=48,
+        fields=[
+            PointField(name="x", offset=0, datatype=PointField.FLOAT32, count=1),
+            PointField(name="v", offset=4, datatype=PointField.FLOAT32, count=3),
+        ],
+    )
     msg.data = arr.tobytes()
     out = ma.pointcloud_to_array(rclpy_trip(msg))
     np.testing.assert_array_equal(out["v"], np.arange(9).reshape(3, 3))

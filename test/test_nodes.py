@@ -1,5 +1,6 @@
 """The nodes across processes: bad input is logged and dropped, the node keeps running and still answers good
 input (CONTRACT §2). Each test starts a node as its own process on a private ROS domain."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -20,8 +21,9 @@ def ros(tmp_path):
 
 
 def test_depth_node_drops_bad_input_and_keeps_serving(tmp_path, ros):
-    import msg_adapters as ma
     from sensor_msgs.msg import CameraInfo, Image
+
+    import msg_adapters as ma
     from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 
     got = []
@@ -70,12 +72,13 @@ def test_depth_node_drops_bad_input_and_keeps_serving(tmp_path, ros):
 
 
 def test_localization_node_bad_requests(tmp_path, ros):
-    from lapnav_interfaces.srv import Localize
     import msg_adapters as ma
+    from lapnav_interfaces.srv import Localize
 
     cli = ros.node.create_client(Localize, "/localize")
-    with node_process(["localization_node", "--ros-args", "-p", f"map_dir:={tmp_path / 'nomap'}"], tmp_path,
-                      "loc") as proc:
+    with node_process(
+        ["localization_node", "--ros-args", "-p", f"map_dir:={tmp_path / 'nomap'}"], tmp_path, "loc"
+    ) as proc:
         assert ros.spin_until(cli.service_is_ready, 60, proc)
         r = ros.call(cli, Localize.Request())
         assert not r.success and "map" in r.message

@@ -1,6 +1,7 @@
 """run-bag's outputs.mcap is a scene (Foxglove/RViz): /tf, /tf_static, camera_info, the rectified left image,
 depth, poses and the surfel cloud; it opens with mcap and rosbags. trajectory_gt_tum.txt is the ground truth in
 the estimate's (aligned) frame: the ATE recomputed from the two TUM files equals report.json's."""
+
 from __future__ import annotations
 
 import json
@@ -12,8 +13,17 @@ from helpers.ros import ROOT, lapnav
 
 pytestmark = pytest.mark.timeout(600)
 
-SCENE = {"/tf", "/tf_static", "/stereo/left/camera_info", "/stereo/right/camera_info", "/stereo/left/image_rect",
-         "/stereo/depth", "/lapnav/pose", "/lapnav/path", "/lapnav/surfels"}
+SCENE = {
+    "/tf",
+    "/tf_static",
+    "/stereo/left/camera_info",
+    "/stereo/right/camera_info",
+    "/stereo/left/image_rect",
+    "/stereo/depth",
+    "/lapnav/pose",
+    "/lapnav/path",
+    "/lapnav/surfels",
+}
 
 
 def read_tum(path):
@@ -34,6 +44,7 @@ def scene_run(sim_bag, tmp_path_factory):
 
 def mcap_topics(path) -> dict[str, int]:
     from mcap.reader import make_reader
+
     with open(path, "rb") as f:
         stats = make_reader(f).get_summary().statistics
         f.seek(0)
@@ -42,11 +53,13 @@ def mcap_topics(path) -> dict[str, int]:
 
 
 def test_outputs_mcap_is_a_scene(scene_run):
-    import msg_adapters as ma
     from mcap.reader import make_reader
     from rclpy.serialization import deserialize_message
     from rosbags.highlevel import AnyReader
+
+    import msg_adapters as ma
     from lapnav_ros.bags import rclpy_class
+
     out, _ = scene_run
     rep = json.loads((out / "report.json").read_text())
     msgs: dict[str, list] = {}
@@ -54,10 +67,13 @@ def test_outputs_mcap_is_a_scene(scene_run):
         for schema, channel, m in make_reader(f).iter_messages(log_time_order=True):
             msgs.setdefault(channel.topic, []).append(deserialize_message(m.data, rclpy_class(schema.name)))
     assert SCENE <= set(msgs), SCENE - set(msgs)
-    with AnyReader([out / "outputs.mcap"]) as rd:            # rosbags reads it too (its own CDR decoder)
+    with AnyReader([out / "outputs.mcap"]) as rd:  # rosbags reads it too (its own CDR decoder)
         assert SCENE <= {c.topic for c in rd.connections}
-        n_tf = sum(1 for c, _, raw in rd.messages(connections=[c for c in rd.connections if c.topic == "/tf"])
-                   if rd.deserialize(raw, c.msgtype).transforms)
+        n_tf = sum(
+            1
+            for c, _, raw in rd.messages(connections=[c for c in rd.connections if c.topic == "/tf"])
+            if rd.deserialize(raw, c.msgtype).transforms
+        )
     poses = msgs["/lapnav/pose"]
     assert n_tf == len(msgs["/tf"]) == len(poses) == rep["trajectory"]["tracked_frames"]
     for p, t in zip(poses, msgs["/tf"]):
@@ -65,14 +81,18 @@ def test_outputs_mcap_is_a_scene(scene_run):
         assert (tr.header.frame_id, tr.child_frame_id) == ("map", "left_camera_optical_frame")
         assert tr.header.stamp == p.header.stamp
         np.testing.assert_allclose(ma.transform_stamped_to_matrix(tr), ma.pose_stamped_to_matrix(p), atol=1e-9)
-    static = {(t.header.frame_id, t.child_frame_id): ma.transform_stamped_to_matrix(t)
-              for m in msgs["/tf_static"] for t in m.transforms}
+    static = {
+        (t.header.frame_id, t.child_frame_id): ma.transform_stamped_to_matrix(t)
+        for m in msgs["/tf_static"]
+        for t in m.transforms
+    }
     manifest = json.loads((out / "map" / "manifest.json").read_text())
     np.testing.assert_allclose(static[("world", "map")], np.array(manifest["T_world_map"]), atol=1e-9)
     info = msgs["/stereo/right/camera_info"][0]
     baseline = -info.p[3] / info.p[0]
-    np.testing.assert_allclose(static[("left_camera_optical_frame", "right_camera_optical_frame")][:3, 3],
-                               [baseline, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(
+        static[("left_camera_optical_frame", "right_camera_optical_frame")][:3, 3], [baseline, 0, 0], atol=1e-12
+    )
     assert baseline == pytest.approx(0.0043)
     img = msgs["/stereo/left/image_rect"]
     assert 1 <= len(img) < len(poses) and (img[0].width, img[0].height) == (info.width, info.height)
@@ -80,8 +100,9 @@ def test_outputs_mcap_is_a_scene(scene_run):
     assert cloud.header.frame_id == "map" and cloud.width * cloud.height == manifest["surfels"]
     assert cloud.width * cloud.height > 1000
     # stamped with the sensor time of the end of the run (the last map frame), like everything else in the bag
-    assert ma.stamp_to_sec(cloud.header.stamp) == pytest.approx(max(ma.stamp_to_sec(p.header.stamp) for p in poses),
-                                                                abs=1.0)
+    assert ma.stamp_to_sec(cloud.header.stamp) == pytest.approx(
+        max(ma.stamp_to_sec(p.header.stamp) for p in poses), abs=1.0
+    )
     # the ATE from the two TUM files, with no further alignment, is the report's
     est, gt = read_tum(out / "trajectory_tum.txt"), read_tum(out / "trajectory_gt_tum.txt")
     assert set(gt) == set(est)
@@ -91,10 +112,18 @@ def test_outputs_mcap_is_a_scene(scene_run):
     assert "Umeyama" in md and "trajectory_gt_tum.txt" in md
     # what run-bag delivers has the modes open()/mkdir() give (not mkstemp's 0600 / mkdtemp's 0700)
     import os
+
     um = os.umask(0o022)
     os.umask(um)
-    for f in ("report.json", "report.md", "trajectory.png", "trajectory_tum.txt", "trajectory_gt_tum.txt",
-              "outputs.mcap", "map/manifest.json"):
+    for f in (
+        "report.json",
+        "report.md",
+        "trajectory.png",
+        "trajectory_tum.txt",
+        "trajectory_gt_tum.txt",
+        "outputs.mcap",
+        "map/manifest.json",
+    ):
         assert (out / f).stat().st_mode & 0o777 == 0o666 & ~um, (f, oct((out / f).stat().st_mode))
     assert (out / "map").stat().st_mode & 0o777 == 0o777 & ~um
 
@@ -104,6 +133,7 @@ def layout_topics(cfg) -> set[str]:
     ``calibrationTopic``, Plot ``paths[].value`` and RawMessages ``topicPath`` (message paths cut at the first
     ``.`` / ``{`` / ``[``)."""
     import re
+
     found = set()
 
     def walk(x, key=""):
@@ -115,15 +145,17 @@ def layout_topics(cfg) -> set[str]:
         elif isinstance(x, list):
             for v in x:
                 walk(v, key)
-        elif isinstance(x, str) and key in ("imageTopic", "calibrationTopic", "topicPath", "value") \
-                and x.startswith("/"):
+        elif (
+            isinstance(x, str) and key in ("imageTopic", "calibrationTopic", "topicPath", "value") and x.startswith("/")
+        ):
             found.add(re.split(r"[.{\[]", x, maxsplit=1)[0])
+
     for panel in cfg["configById"].values():
         walk(panel)
     return found
 
 
-LIVE_ONLY = {"/diagnostics"}     # what the nodes publish but a bag of run-bag's outputs does not hold
+LIVE_ONLY = {"/diagnostics"}  # what the nodes publish but a bag of run-bag's outputs does not hold
 
 
 def test_foxglove_layout_reads_the_outputs(scene_run):
@@ -136,12 +168,14 @@ def test_foxglove_layout_reads_the_outputs(scene_run):
 
     def leaves(node):
         return {node} if isinstance(node, str) else leaves(node["first"]) | leaves(node["second"])
-    assert leaves(cfg["layout"]) == panels                 # every configured panel is placed, nothing else
+
+    assert leaves(cfg["layout"]) == panels  # every configured panel is placed, nothing else
     kinds = {p.split("!")[0] for p in panels}
     assert {"3D", "Image", "Plot", "RawMessages"} <= kinds
     scene = next(v for k, v in cfg["configById"].items() if k.startswith("3D!"))
     assert scene["followTf"] == "map" and {"/tf", "/lapnav/surfels", "/lapnav/path", "/lapnav/pose"} <= set(
-        scene["topics"])
+        scene["topics"]
+    )
     image = cfg["configById"]["Image!lapnav_left"]["imageMode"]
     assert (image["imageTopic"], image["calibrationTopic"]) == ("/stereo/left/image_rect", "/stereo/left/camera_info")
     topics = layout_topics(cfg)
@@ -161,6 +195,7 @@ def test_progress_is_tqdm_on_stderr(scene_run):
     """run-bag's progress: tqdm bars (count, rate, ETA) on stderr, as whole lines when stderr is not a terminal
     (no carriage returns in a log), and no hand-written frame i/N lines on stdout."""
     import re
+
     out, r = scene_run
     assert "\r" not in r.stderr
     done = [ln for ln in r.stderr.splitlines() if ln.startswith("run-bag: mapping: 100%")]
@@ -169,6 +204,6 @@ def test_progress_is_tqdm_on_stderr(scene_run):
     m = re.search(r"\| (\d+)/(\d+) \[(\d\d:\d\d)<(\d\d:\d\d), +[\d.]+(frame/s|s/frame)", done[0])
     assert m and m.group(1) == m.group(2), done[0]
     rep = json.loads((out / "report.json").read_text())
-    assert int(m.group(1)) == rep["trajectory"]["frames"]           # every map frame
+    assert int(m.group(1)) == rep["trajectory"]["frames"]  # every map frame
     assert any(ln.startswith("run-bag: localizing: 100%") for ln in r.stderr.splitlines()), r.stderr[-2000:]
     assert not re.search(r"^\s*frame \d+", r.stdout, re.M), r.stdout[-2000:]

@@ -1,6 +1,7 @@
 """Honest parameters over ROS: descriptors carry the documented text (the params file), ranges and read-only
 flags; set_parameters is validated by the config (min_depth = -5 refused with the reason), read-only parameters
 (backend) are refused, and a live parameter changes the running node's output."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,6 +23,7 @@ def test_descriptors_document_every_parameter():
     from lapnav.params import specs
     from lapnav_ros.node_base import descriptor
     from lapnav_ros.node_params import NODE_PARAMS, params_files
+
     assert set(NODE_PARAMS) == {s for s, pf in params_files().items() if pf.node is not None}
     for section, pf in params_files().items():
         text = (PARAMS_DIR / pf.file).read_text()
@@ -45,6 +47,7 @@ def test_params_files_are_generated_from_the_configs(tmp_path):
     from lapnav.config import PARAMS_DIR
     from lapnav_ros import params_doc
     from lapnav_ros.node_params import params_files
+
     assert params_doc.stale_files() == [], "params/*.yaml out of date: run python -m lapnav_ros.params_doc"
     assert params_doc.main(["--check"]) == 0
     shutil.copytree(PARAMS_DIR, tmp_path / "p")
@@ -54,12 +57,15 @@ def test_params_files_are_generated_from_the_configs(tmp_path):
     assert params_doc.main(["--check", "--dir", str(tmp_path / "p")]) == 1
     assert params_doc.main(["--dir", str(tmp_path / "p")]) == 0 and params_doc.stale_files(tmp_path / "p") == []
     nodes = {s: pf.file for s, pf in params_files().items() if pf.node is not None}
-    assert all(f == s.removesuffix("_node") + ".yaml" for s, f in nodes.items())    # run_graph.sh's rule
+    assert all(f == s.removesuffix("_node") + ".yaml" for s, f in nodes.items())  # run_graph.sh's rule
     root = PARAMS_DIR.parent
     assert '"$PARAMS/${node%_node}.yaml"' in (root / "scripts" / "run_graph.sh").read_text()
     tree = ast.parse((root / "launch" / "lapnav.launch.py").read_text())
-    launch = next(ast.literal_eval(n.value) for n in ast.walk(tree)
-                  if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "PARAMS")
+    launch = next(
+        ast.literal_eval(n.value)
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "PARAMS"
+    )
     assert launch == nodes
 
 
@@ -76,6 +82,7 @@ def test_config_field_without_documentation_is_found(monkeypatch, capsys):
     class C:
         a: float = param(1.0, "documented", unit="m", range=(0.0, 2.0), live=True)
         b: int = 3
+
     assert undocumented(C) == ["C.b"]
     a, b = specs(C)
     assert a.description == "m: documented (range 0.0..2.0)" and a.live and not b.live and b.description == "b"
@@ -86,18 +93,25 @@ def test_config_field_without_documentation_is_found(monkeypatch, capsys):
 
 
 def test_set_parameters_over_ros(tmp_path):
-    import msg_adapters as ma
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters
     from sensor_msgs.msg import CameraInfo, Image
+
+    import msg_adapters as ma
     from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 
     ros = RosTestNode("param_client")
     got = []
     ros.node.create_subscription(Image, "/stereo/depth", got.append, SENSOR_QOS)
-    pub = {k: ros.node.create_publisher(t, f"/stereo/{k}", q) for k, t, q in (
-        ("left/image_rect", Image, SENSOR_QOS), ("right/image_rect", Image, SENSOR_QOS),
-        ("left/camera_info", CameraInfo, RELIABLE_QOS), ("right/camera_info", CameraInfo, RELIABLE_QOS))}
+    pub = {
+        k: ros.node.create_publisher(t, f"/stereo/{k}", q)
+        for k, t, q in (
+            ("left/image_rect", Image, SENSOR_QOS),
+            ("right/image_rect", Image, SENSOR_QOS),
+            ("left/camera_info", CameraInfo, RELIABLE_QOS),
+            ("right/camera_info", CameraInfo, RELIABLE_QOS),
+        )
+    }
     set_cli = ros.node.create_client(SetParameters, "/depth_node/set_parameters")
     get_cli = ros.node.create_client(GetParameters, "/depth_node/get_parameters")
     desc_cli = ros.node.create_client(DescribeParameters, "/depth_node/describe_parameters")
@@ -109,7 +123,7 @@ def test_set_parameters_over_ros(tmp_path):
         return ros.call(set_cli, SetParameters.Request(parameters=list(params))).results
 
     cam = _camera()
-    left, right = _textured_pair()          # 12 px disparity everywhere: z = fx * B / 12 = 50 mm
+    left, right = _textured_pair()  # 12 px disparity everywhere: z = fx * B / 12 = 50 mm
     z_true = cam.fx * cam.baseline / 12
 
     def depth_at(stamp):
@@ -127,8 +141,9 @@ def test_set_parameters_over_ros(tmp_path):
 
     try:
         with node_process(["depth_node"], tmp_path, "depth") as proc:
-            assert ros.spin_until(lambda: set_cli.service_is_ready() and
-                                  pub["left/image_rect"].get_subscription_count() > 0, 120, proc)
+            assert ros.spin_until(
+                lambda: set_cli.service_is_ready() and pub["left/image_rect"].get_subscription_count() > 0, 120, proc
+            )
             d = ros.call(desc_cli, DescribeParameters.Request(names=["min_depth", "backend", "sgbm_block_size"]))
             by = {x.name: x for x in d.descriptors}
             assert "nearest depth" in by["min_depth"].description and not by["min_depth"].read_only
@@ -137,8 +152,12 @@ def test_set_parameters_over_ros(tmp_path):
             # a value the config rejects: refused with its reason, nothing changes
             r = set_(dbl("min_depth", -5.0))
             assert not r[0].successful and "min_depth" in r[0].reason and "0 <" in r[0].reason
-            r = set_(Parameter(name="backend", value=ParameterValue(type=ParameterType.PARAMETER_STRING,
-                                                                    string_value="no_such_backend")))
+            r = set_(
+                Parameter(
+                    name="backend",
+                    value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="no_such_backend"),
+                )
+            )
             assert not r[0].successful and "read-only" in r[0].reason
             g = ros.call(get_cli, GetParameters.Request(names=["min_depth", "backend"])).values
             assert g[0].double_value == pytest.approx(0.02) and g[1].string_value == "sgbm"

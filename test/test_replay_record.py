@@ -1,5 +1,6 @@
 """lapnav replay / record: the timing core (fake clock), the bag source, QoS choice, the stamp synchronizer,
 in-process publish -> record over rclpy, and the command-line error paths (exit 2, one line)."""
+
 from __future__ import annotations
 
 import threading
@@ -26,9 +27,15 @@ CAM = StereoCamera.rectified(32, 24, 30.0, 30.0, 15.5, 11.5, 0.004)
 
 def tiny_frames(n=6, t0=50.0, period=0.1, seed=0):
     rng = np.random.default_rng(seed)
-    return [StereoFrame(t0 + i * period, rng.integers(0, 256, (24, 32, 3), dtype=np.uint8),
-                        rng.integers(0, 256, (24, 32, 3), dtype=np.uint8), make_T(t=[0, 0, 0.001 * i]))
-            for i in range(n)]
+    return [
+        StereoFrame(
+            t0 + i * period,
+            rng.integers(0, 256, (24, 32, 3), dtype=np.uint8),
+            rng.integers(0, 256, (24, 32, 3), dtype=np.uint8),
+            make_T(t=[0, 0, 0.001 * i]),
+        )
+        for i in range(n)
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +61,7 @@ class FakeClock:
 
 # ------------------------------------------------------------------------------------------------ timing core
 def test_schedule_rate_offset_loop():
-    items = [(10 * NS + k * NS // 4, k) for k in range(5)]     # 10.00 .. 11.00 s
+    items = [(10 * NS + k * NS // 4, k) for k in range(5)]  # 10.00 .. 11.00 s
     got = list(schedule(lambda: items, 10 * NS, 5 * NS // 4, rate=1.0))
     assert [d for d, _p, _i in got] == pytest.approx([0, 0.25, 0.5, 0.75, 1.0])
     got = list(schedule(lambda: items, 10 * NS, 5 * NS // 4, rate=2.0))
@@ -66,7 +73,7 @@ def test_schedule_rate_offset_loop():
     assert [i for _d, _p, i in got] == [0, 1, 2, 3, 4] * 3
     assert [p for _d, p, _i in got] == [0] * 5 + [1] * 5 + [2] * 5
     dues = [d for d, _p, _i in got]
-    assert dues[5] == pytest.approx(1.25) and dues[10] == pytest.approx(2.5)   # one period after each pass
+    assert dues[5] == pytest.approx(1.25) and dues[10] == pytest.approx(2.5)  # one period after each pass
     assert np.all(np.diff(dues) > 0)
     # a loop over nothing (offset past the end) terminates
     assert list(schedule(lambda: items, 10 * NS, NS, loop=True, start_offset=5.0)) == []
@@ -80,7 +87,7 @@ def test_play_follows_due_times_and_stops():
     assert n == 4
     assert [x for x, _t in sent] == ["a", "b", "c", "d"]
     assert [t for _x, t in sent] == pytest.approx([0.0, 0.25, 0.25, 1.0])
-    assert max(clock.sleeps) <= 0.1 + 1e-12                     # sliced so that stop requests are seen
+    assert max(clock.sleeps) <= 0.1 + 1e-12  # sliced so that stop requests are seen
     clock2 = FakeClock()
     got = []
     n = play(items, got.append, should_stop=lambda: clock2.t - 100.0 > 0.5, clock=clock2, sleep=clock2.sleep)
@@ -91,7 +98,7 @@ def test_play_catches_up_without_sleeping():
     clock = FakeClock()
     sent = []
 
-    def slow_publish(x):           # each publish takes 0.3 s: behind schedule, no sleeping until caught up
+    def slow_publish(x):  # each publish takes 0.3 s: behind schedule, no sleeping until caught up
         sent.append(clock.t - 100.0)
         clock.t += 0.3
 
@@ -105,7 +112,7 @@ def test_bag_source(tiny_bag):
     assert set(src.topics) == {bags.LEFT_IMAGE, bags.RIGHT_IMAGE, bags.LEFT_INFO, bags.RIGHT_INFO, bags.GT_POSE}
     assert src.message_count == 30 and src.start_ns == 50 * NS
     assert src.duration_ns == pytest.approx(0.5 * NS, abs=2)
-    assert src.pass_period_ns == pytest.approx(0.6 * NS, abs=5)     # + one frame period
+    assert src.pass_period_ns == pytest.approx(0.6 * NS, abs=5)  # + one frame period
     items = list(src.read_pass())
     assert len(items) == 30 and all(isinstance(d, bytes) for _t, (_tp, d) in items)
     assert [t for t, _ in items] == sorted(t for t, _ in items)
@@ -128,24 +135,33 @@ def test_replay_options_validate():
 # ------------------------------------------------------------------------------------------------------- QoS
 def test_qos_profiles():
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
+
     assert SENSOR_QOS.reliability == ReliabilityPolicy.BEST_EFFORT
     assert SENSOR_QOS.history == HistoryPolicy.KEEP_LAST and 1 <= SENSOR_QOS.depth <= 10
     assert RELIABLE_QOS.reliability == ReliabilityPolicy.RELIABLE and RELIABLE_QOS.history == HistoryPolicy.KEEP_LAST
     assert qos_for_type("sensor_msgs/msg/Image") is SENSOR_QOS and qos_for_type("sensor_msgs/Image") is SENSOR_QOS
-    for t in ("sensor_msgs/msg/CameraInfo", "geometry_msgs/msg/PoseStamped", "sensor_msgs/msg/PointCloud2",
-              "stereo_msgs/msg/DisparityImage", "nav_msgs/msg/Path"):
+    for t in (
+        "sensor_msgs/msg/CameraInfo",
+        "geometry_msgs/msg/PoseStamped",
+        "sensor_msgs/msg/PointCloud2",
+        "stereo_msgs/msg/DisparityImage",
+        "nav_msgs/msg/Path",
+    ):
         assert qos_for_type(t) is RELIABLE_QOS and not is_sensor_type(t)
 
     def info(rel, dur=DurabilityPolicy.VOLATILE):
         return SimpleNamespace(qos_profile=SimpleNamespace(reliability=rel, durability=dur))
+
     R, B = ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT
     assert adapted_subscription_qos([info(R), info(R)]).reliability == R
     assert adapted_subscription_qos([info(R), info(B)]).reliability == B
     assert adapted_subscription_qos([]).reliability == B
     latched = adapted_subscription_qos([info(R, DurabilityPolicy.TRANSIENT_LOCAL)], depth=7)
     assert latched.durability == DurabilityPolicy.TRANSIENT_LOCAL and latched.depth == 7
-    assert adapted_subscription_qos([info(R, DurabilityPolicy.TRANSIENT_LOCAL), info(R)]).durability == \
-        DurabilityPolicy.VOLATILE
+    assert (
+        adapted_subscription_qos([info(R, DurabilityPolicy.TRANSIENT_LOCAL), info(R)]).durability
+        == DurabilityPolicy.VOLATILE
+    )
 
 
 # ---------------------------------------------------------------------------------------------- synchronizer
@@ -159,14 +175,14 @@ def test_sync_exact():
     sync = StampSynchronizer(2, 0.0, 5, lambda a, b: out.append((a.tag, b.tag)))
     sync.add(0, stamped(1.0, "L1"))
     sync.add(0, stamped(1.1, "L2"))
-    sync.add(1, stamped(1.1, "R2"))          # completes 1.1: L1 (never matched) is dropped
-    sync.add(1, stamped(1.0, "R1"))          # older than the delivered set: no partner left, waits
+    sync.add(1, stamped(1.1, "R2"))  # completes 1.1: L1 (never matched) is dropped
+    sync.add(1, stamped(1.0, "R1"))  # older than the delivered set: no partner left, waits
     sync.add(1, stamped(1.2, "R3"))
     sync.add(0, stamped(1.2, "L3"))
     sync.add(0, stamped(1.3000001, "L4"))
-    sync.add(1, stamped(1.3, "R4"))          # 0.1 us apart: not equal, slop 0
+    sync.add(1, stamped(1.3, "R4"))  # 0.1 us apart: not equal, slop 0
     assert out == [("L2", "R2"), ("L3", "R3")]
-    assert sync.delivered == 2 and sync.dropped == 2       # L1 and R1
+    assert sync.delivered == 2 and sync.dropped == 2  # L1 and R1
     assert sync.pending() == [1, 1]
 
 
@@ -186,7 +202,7 @@ def test_sync_approximate_three_inputs():
     sync.add(0, stamped(9.000, "x"))
     sync.add(1, stamped(8.995, "far"))
     sync.add(1, stamped(9.001, "near"))
-    sync.add(2, stamped(9.0125, "late"))     # spread 9.000 .. 9.0125 > 10 ms: nothing
+    sync.add(2, stamped(9.0125, "late"))  # spread 9.000 .. 9.0125 > 10 ms: nothing
     assert out == []
     sync.add(2, stamped(9.004, "ok"))
     assert out == [("x", "near", "ok")]
@@ -195,7 +211,7 @@ def test_sync_approximate_three_inputs():
 def test_sync_bounded_queues_and_errors():
     sync = StampSynchronizer(2, 0.0, queue=3, callback=None)
     for k in range(100):
-        sync.add(0, stamped(float(k)))        # input 1 stalled: memory stays bounded
+        sync.add(0, stamped(float(k)))  # input 1 stalled: memory stays bounded
     assert sync.pending() == [3, 0] and sync.dropped == 97
     sync.add(1, stamped(98.0))
     assert sync.delivered == 1 and sync.pending() == [1, 0]
@@ -225,14 +241,15 @@ def test_sync_threads():
 def same_payload(sent: bytes, received: bytes) -> bool:
     """Equal bytes, except that a DDS transport may zero-pad a payload to a multiple of 4 bytes (between
     processes it does; within one participant it does not)."""
-    extra = received[len(sent):]
-    return received[:len(sent)] == sent and len(extra) in (0, -len(sent) % 4) and not any(extra)
+    extra = received[len(sent) :]
+    return received[: len(sent)] == sent and len(extra) in (0, -len(sent) % 4) and not any(extra)
 
 
 def spin_until_subscribed(rec, node, ctx, timeout: float = 20.0):
     """An executor spinning ``node`` until the recorder ``rec`` has subscribed to all its topics (or the time is
     up); returns it and the test's deadline (now + timeout)."""
     from rclpy.executors import SingleThreadedExecutor
+
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     t_end = time.monotonic() + timeout
@@ -265,7 +282,7 @@ def test_player_and_recorder_in_process(tiny_bag, tmp_path):
         rec = Recorder(rec_node, writer, topics, {bags.GT_POSE: "geometry_msgs/msg/PoseStamped"})
         ex, t_end = spin_until_subscribed(rec, rec_node, ctx)
         assert rec.waiting_for == []
-        assert rec.topics[3] == bags.RIGHT_INFO                  # relative names resolved
+        assert rec.topics[3] == bags.RIGHT_INFO  # relative names resolved
         # publishers: images best effort, the rest reliable; the recorder adapted to them
         for topic in topics:
             (info,) = [i for i in rec_node.get_publishers_info_by_topic(topic) if i.node_name == "test_player"]
@@ -291,7 +308,7 @@ def test_player_and_recorder_in_process(tiny_bag, tmp_path):
         for topic, _t, (msgtype, data) in bags.read_messages(out, raw=True):
             got.setdefault(topic, []).append((msgtype, data))
         assert set(got) == set(rec.topics)
-        for t in rec.topics:      # the same bytes, in order
+        for t in rec.topics:  # the same bytes, in order
             assert len(got[t]) == len(want[t])
             for (mt_g, recv), (mt_w, sent) in zip(got[t], want[t]):
                 assert mt_g == mt_w and same_payload(sent, recv), t
@@ -308,8 +325,10 @@ def test_recorder_max_messages_and_bad_type(tmp_path):
     from lapnav_ros.qos import RELIABLE_QOS
     from lapnav_ros.record import Recorder, parse_type_overrides
 
-    assert parse_type_overrides(["/a:std_msgs/msg/String", "b/c:sensor_msgs/msg/Image"]) == \
-        {"/a": "std_msgs/msg/String", "b/c": "sensor_msgs/msg/Image"}
+    assert parse_type_overrides(["/a:std_msgs/msg/String", "b/c:sensor_msgs/msg/Image"]) == {
+        "/a": "std_msgs/msg/String",
+        "b/c": "sensor_msgs/msg/Image",
+    }
     for bad in ("/a", "/a:String", "/a:nope_msgs/msg/Nope"):
         with pytest.raises(InputError, match="--type"):
             parse_type_overrides([bad])
@@ -330,7 +349,7 @@ def test_recorder_max_messages_and_bad_type(tmp_path):
         for _ in range(10):
             ex.spin_once(timeout_sec=0.02)
         rec.close()
-        rec.close()                                           # idempotent
+        rec.close()  # idempotent
         msgs = [m.data for _t, _n, m in bags.read_messages(tmp_path / "m")]
         assert msgs == [f"m{k}" for k in range(5)] and rec.total == 5
         with pytest.raises(InputError, match="no topics"):
@@ -375,12 +394,15 @@ def test_looped_player_and_signal_stop(tiny_bag, tmp_path):
 
     old_term = signal.getsignal(signal.SIGTERM)
     with RosSession("test_loop") as ros:
-        player = BagPlayer(ros.node, BagSource(tiny_bag, [bags.LEFT_IMAGE, bags.GT_POSE]),
-                           ReplayOptions(loop=True, rate=10.0, linger=0.0))
+        player = BagPlayer(
+            ros.node,
+            BagSource(tiny_bag, [bags.LEFT_IMAGE, bags.GT_POSE]),
+            ReplayOptions(loop=True, rate=10.0, linger=0.0),
+        )
         t0 = time.monotonic()
         n = player.run(should_stop=lambda: player.published >= 40)
         dt = time.monotonic() - t0
-        assert n == 40 and player._pass == 3                   # 12 messages per pass
+        assert n == 40 and player._pass == 3  # 12 messages per pass
         # 40 messages = 3 passes of 0.6 s + 3 frames of 0.1 s, at rate 10: about 0.19 s of bag timing
         assert 0.15 < dt < 5.0
         assert not ros.stop_requested
@@ -391,7 +413,7 @@ def test_looped_player_and_signal_stop(tiny_bag, tmp_path):
         timer.join()
         assert ros.stop_requested and ros.signum == signal.SIGTERM and rec.total == 0
     assert signal.getsignal(signal.SIGTERM) is old_term
-    assert bags.bag_topics(tmp_path / "sig") == {}              # closed: a valid, empty bag
+    assert bags.bag_topics(tmp_path / "sig") == {}  # closed: a valid, empty bag
     with RosSession("test_sigint") as ros:
         os.kill(os.getpid(), signal.SIGINT)
         time.sleep(0.05)

@@ -1,5 +1,6 @@
 """`lapnav run-bag`: the in-process pipeline and the live graph over the same bag give the same numbers, the
 report has the contract's keys, and bad input exits 2 with one line."""
+
 from __future__ import annotations
 
 import json
@@ -7,11 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from lapnav.report import REPORT_KEYS
 from helpers.ros import lapnav
+from lapnav.report import REPORT_KEYS
 
 pytestmark = pytest.mark.timeout(600)
-
 
 
 def check_report(out):
@@ -22,8 +22,15 @@ def check_report(out):
         assert rep[sec] is not None, sec
         assert set(keys) <= set(rep[sec]), (sec, set(keys) - set(rep[sec]))
     assert "config" in rep
-    for f in ("report.md", "trajectory_tum.txt", "trajectory.png", "run.rrd", "outputs.mcap", "map/manifest.json",
-              "map/surfels.ply"):
+    for f in (
+        "report.md",
+        "trajectory_tum.txt",
+        "trajectory.png",
+        "run.rrd",
+        "outputs.mcap",
+        "map/manifest.json",
+        "map/surfels.ply",
+    ):
         assert (out / f).exists(), f
     return rep
 
@@ -63,16 +70,21 @@ def test_live_graph_matches_in_process(offline_run, sim_bag, tmp_path):
     assert rep["localization"]["queries"] == rep_off["localization"]["queries"]
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["run-bag", "/nonexistent/bag", "-o", "OUT"], "no such bag"),
-    (["run-bag", "__FILE__", "-o", "OUT"], "not a readable rosbag2"),
-    (["run-bag", "__BAG__", "-o", "OUT", "--map-fraction", "1.5"], "map_fraction"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["run-bag", "/nonexistent/bag", "-o", "OUT"], "no such bag"),
+        (["run-bag", "__FILE__", "-o", "OUT"], "not a readable rosbag2"),
+        (["run-bag", "__BAG__", "-o", "OUT", "--map-fraction", "1.5"], "map_fraction"),
+    ],
+)
 def test_bad_input_exits_2(args, needle, tmp_path, sim_bag):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not a bag at all")
-    args = [a.replace("__FILE__", str(junk)).replace("__BAG__", str(sim_bag)).replace("OUT", str(tmp_path / "o"))
-            for a in args]
+    args = [
+        a.replace("__FILE__", str(junk)).replace("__BAG__", str(sim_bag)).replace("OUT", str(tmp_path / "o"))
+        for a in args
+    ]
     r = lapnav(args, tmp_path, timeout=120)
     assert r.returncode == 2, r.stdout + r.stderr
     lines = [ln for ln in r.stderr.strip().splitlines() if ln]

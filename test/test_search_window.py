@@ -1,6 +1,7 @@
 """The tracked disparity search window (lapnav.stereo.search_window) and the exposure check, on simulated
 flights with exact ground truth: the window follows the scene without losing accuracy, a surface that jumps
 beyond it is left out (never answered wrong) and found again on the next frame, black pixels publish nothing."""
+
 import dataclasses
 
 import numpy as np
@@ -40,7 +41,7 @@ def test_window_follows_a_flight_without_losing_accuracy(flight):
         errs.append((_rmse_mm(a.depth, fr.gt_depth), _rmse_mm(b.depth, fr.gt_depth)))
     w = tracked.window
     assert w.frames == len(frames)
-    assert w.full_frames <= 4                        # the first, the refreshes at 10 and 20, at most one reset
+    assert w.full_frames <= 4  # the first, the refreshes at 10 and 20, at most one reset
     narrowed = [r for r, f in zip(errs, range(len(frames)))]
     (ra, da), (rb, db) = np.mean([e[0] for e in narrowed], 0), np.mean([e[1] for e in narrowed], 0)
     assert ra <= 1.05 * rb + 0.01 and da >= db - 0.01, (ra, rb, da, db)
@@ -59,7 +60,7 @@ def _with_near_patch(fr, cam, depth_m, box):
     tex = np.repeat(np.repeat(tex[::2, ::2], 2, 0), 2, 1)[: y1 - y0, : x1 - x0]
     left, right, gt = fr.left.copy(), fr.right.copy(), fr.gt_depth.copy()
     left[y0:y1, x0:x1] = tex
-    right[y0:y1, x0 - d:x1 - d] = tex
+    right[y0:y1, x0 - d : x1 - d] = tex
     gt[y0:y1, x0:x1] = cam.fx * cam.baseline / d
     return dataclasses.replace(fr, left=left, right=right, gt_depth=gt), d
 
@@ -91,9 +92,9 @@ def test_surface_beyond_the_window_is_left_out_then_found(flight):
     alone = narrow.compute(near.left, near.right, cam)
     assert not narrow.window.last.full and alone.d_max < d
     wrong = np.abs(alone.answered - gt_disp) > 1.0
-    assert (wrong & patch).sum() > 0.5 * patch.sum()         # the matcher's answer there is wrong ...
+    assert (wrong & patch).sum() > 0.5 * patch.sum()  # the matcher's answer there is wrong ...
     pub = np.isfinite(alone.disparity) & patch
-    assert pub.sum() < 0.15 * patch.sum()                    # ... and mostly left out even without the retry
+    assert pub.sum() < 0.15 * patch.sum()  # ... and mostly left out even without the retry
 
 
 def test_refresh_searches_the_whole_range_every_n_frames(flight):
@@ -113,17 +114,17 @@ def test_camera_change_starts_over():
     w.update(d, np.ones(d.shape, bool), 0)
     win = w.window(10, 100, key="a")
     assert not win.full and win.lo <= 26 and win.hi >= 34 and win.low_open and win.high_open
-    assert w.window(10, 100, key="b").full            # another camera
+    assert w.window(10, 100, key="b").full  # another camera
     w.update(np.full((40, 40), np.nan, np.float32), np.zeros((40, 40), bool), 0)
-    assert w.window(10, 100, key="b").full            # nothing confident: the whole range again
+    assert w.window(10, 100, key="b").full  # nothing confident: the whole range again
 
 
 def test_black_pixels_publish_no_depth(flight):
     cam, frames = flight
     fr = frames[3]
     left, right = fr.left.copy(), fr.right.copy()
-    left[:, 200:] = 0                                # unlit: right part of both views black
-    right[:, 200 - 40:] = 0
+    left[:, 200:] = 0  # unlit: right part of both views black
+    right[:, 200 - 40 :] = 0
     res = DepthEstimator(DepthConfig()).compute(left, right, cam)
     assert not np.isfinite(res.depth[:, 205:]).any()
     assert np.all(res.confidence[:, 205:] == 0)

@@ -1,4 +1,5 @@
 """Simulator: exact depth, stereo consistency, motions, one world per seed, bag round trip, CLI."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -6,8 +7,18 @@ import pytest
 
 from lapnav.errors import InputError
 from lapnav.geometry import is_rigid, make_T
-from lapnav.sim import (MOTIONS, SimConfig, cast_rays, make_camera, make_scene, render_frame, right_pose,
-                        simulate, steps, trajectory)
+from lapnav.sim import (
+    MOTIONS,
+    SimConfig,
+    cast_rays,
+    make_camera,
+    make_scene,
+    render_frame,
+    right_pose,
+    simulate,
+    steps,
+    trajectory,
+)
 from lapnav.sim.render import cast_image
 from lapnav.sim.rig import pixel_grid, ray_directions
 from lapnav.sim.sequence import seen_mask_points
@@ -47,8 +58,16 @@ def _ref_first_root(scene, T, d_cam, step=2e-5):
 
 
 def test_config_validation():
-    for bad in (dict(motion="spin"), dict(frames=0), dict(width=4), dict(gain_range=(1.3, 0.7)),
-                dict(gamma_range=(0.8,)), dict(blur_sigma_max=-1), dict(photometric="sometimes"), dict(fps=0)):
+    for bad in (
+        dict(motion="spin"),
+        dict(frames=0),
+        dict(width=4),
+        dict(gain_range=(1.3, 0.7)),
+        dict(gamma_range=(0.8,)),
+        dict(blur_sigma_max=-1),
+        dict(photometric="sometimes"),
+        dict(fps=0),
+    ):
         with pytest.raises(InputError):
             SimConfig(**bad)
     cfg = SimConfig(width=1280, height=1024)
@@ -82,12 +101,13 @@ def test_grazing_rays_find_the_first_intersection(scene):
     """A strongly tilted view (rays up to ~75 deg from the surface normal) exercises the marching path."""
     cam = make_camera(SimConfig(width=96, height=64))
     from scipy.spatial.transform import Rotation
+
     T = make_T(Rotation.from_rotvec([np.deg2rad(42), 0, 0]).as_matrix(), [0.0, 0.03, -0.03])
     u, v = pixel_grid(96, 64)
     d = ray_directions(cam.K, u[::8, ::8].ravel(), v[::8, ::8].ravel())
     t, _ = cast_rays(scene, T, d)
     tan = np.linalg.norm((d @ T[:3, :3].T)[:, :2], axis=1) / (d @ T[:3, :3].T)[:, 2]
-    assert (tan * scene.max_slope >= 0.98).any()            # some rays need the first-root search
+    assert (tan * scene.max_slope >= 0.98).any()  # some rays need the first-root search
     ref = _ref_first_root(scene, T, d)
     both = np.isfinite(ref) & np.isfinite(t)
     assert both.mean() > 0.8
@@ -96,8 +116,9 @@ def test_grazing_rays_find_the_first_intersection(scene):
 
 
 def test_stereo_consistency_exact_and_in_images(scene):
-    cfg = SimConfig(width=192, height=160, frames=20, motion="follow", seed=SEED, noise_sigma=0.0, specular=0.0,
-                    vignetting=0.0)
+    cfg = SimConfig(
+        width=192, height=160, frames=20, motion="follow", seed=SEED, noise_sigma=0.0, specular=0.0, vignetting=0.0
+    )
     cam = make_camera(cfg)
     T = trajectory(cfg)[9]
     left, right, depth = render_frame(scene, cam, T, cfg, 9)
@@ -111,26 +132,27 @@ def test_stereo_consistency_exact_and_in_images(scene):
     ok = np.isfinite(tl) & (u - fB / tl >= 0)
     assert ok.mean() > 0.9
     assert np.abs(pl[ok] - pr[ok]).max() < 2e-6
-    assert np.abs(tl[ok] - tr[ok]).max() < 2e-6            # same depth in both rectified views
+    assert np.abs(tl[ok] - tr[ok]).max() < 2e-6  # same depth in both rectified views
     # images: left pixel colour == right image at x - f*B/Z (bilinear), away from the left border
     import cv2
+
     uu, vv = pixel_grid(cfg.width, cfg.height)
     disp = fB / depth
 
     def diff(shift):
-        warped = cv2.remap(right, uu - disp + shift, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                           borderValue=0)
+        warped = cv2.remap(
+            right, uu - disp + shift, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
         m = (uu - disp - abs(shift) > 1)[..., None].repeat(3, -1)
         return np.abs(warped.astype(float) - left.astype(float))[m]
 
     d0 = diff(0.0)
     assert np.median(d0) <= 1.0 and np.percentile(d0, 95) <= 5.0, (np.median(d0), np.percentile(d0, 95))
-    assert np.median(diff(1.5)) > 2 * max(np.median(d0), 0.5)       # a wrong disparity is visible
+    assert np.median(diff(1.5)) > 2 * max(np.median(d0), 0.5)  # a wrong disparity is visible
 
 
 def test_specular_is_view_dependent_and_diffuse_is_not(scene):
-    cfg = SimConfig(width=192, height=160, frames=20, motion="zoom_in", seed=SEED, noise_sigma=0.0,
-                    vignetting=0.0)
+    cfg = SimConfig(width=192, height=160, frames=20, motion="zoom_in", seed=SEED, noise_sigma=0.0, vignetting=0.0)
     cam = make_camera(cfg)
     T = trajectory(cfg)[15]
     left, right, depth = render_frame(scene, cam, T, cfg, 15)
@@ -138,7 +160,7 @@ def test_specular_is_view_dependent_and_diffuse_is_not(scene):
     lm, rm, _ = render_frame(scene, cam, T, matte, 15)
     hl = left.astype(int).sum(-1) - lm.astype(int).sum(-1)
     hr = right.astype(int).sum(-1) - rm.astype(int).sum(-1)
-    assert (hl > 30).mean() > 0.001 and (hr > 30).mean() > 0.001      # highlights exist in both views
+    assert (hl > 30).mean() > 0.001 and (hr > 30).mean() > 0.001  # highlights exist in both views
     # highlight pixels in the left do not map onto highlight pixels in the right at the true disparity
     vv, uu = np.nonzero(hl > 60)
     ur = np.round(uu - cam.fx * cam.baseline / depth[vv, uu]).astype(int)
@@ -155,14 +177,14 @@ def test_poses_rigid_steps_bounded_tissue_fills_view(scene):
         dt, ang = steps(P)
         assert dt.max() <= cfg.max_step_m + 1e-9, motion
         assert np.rad2deg(ang.max()) <= cfg.max_step_deg + 1e-9, motion
-        assert dt.max() > 1e-4, motion                                  # it does move
+        assert dt.max() > 1e-4, motion  # it does move
         cam = make_camera(cfg)
         for T in P[::6]:
             t, _ = cast_image(scene, cam.K, T, cfg.width, cfg.height, coarse=1)
-            assert np.isfinite(t).all(), motion                         # tissue fills the view
+            assert np.isfinite(t).all(), motion  # tissue fills the view
             centre = float(np.median(t))
             assert 0.035 < centre < 0.125, (motion, centre)
-            assert np.rad2deg(np.arccos(T[2, 2])) < 15                  # looking at the tissue
+            assert np.rad2deg(np.arccos(T[2, 2])) < 15  # looking at the tissue
     a = trajectory(SimConfig(frames=40, motion="zoom_in", seed=SEED))
     b = trajectory(SimConfig(frames=40, motion="zoom_out", seed=SEED))
     za = [np.linalg.norm(T[:3, 3]) for T in a]
@@ -179,11 +201,11 @@ def test_same_seed_same_world_different_seed_differs(scene):
     cam = make_camera(cfg_f)
     gf = seen_mask_points(scene, cam, trajectory(cfg_f), 0.001)
     gz = seen_mask_points(scene, cam, trajectory(cfg_z), 0.001)
-    key = lambda g: {tuple(np.round(p[:2] * 1e4).astype(int)): p[2] for p in g}   # noqa: E731
+    key = lambda g: {tuple(np.round(p[:2] * 1e4).astype(int)): p[2] for p in g}  # noqa: E731
     kf, kz = key(gf), key(gz)
     common = set(kf) & set(kz)
-    assert len(common) > 0.3 * min(len(kf), len(kz))                    # both look at the same tissue
-    assert all(kf[k] == kz[k] for k in common)                          # ... of the same surface
+    assert len(common) > 0.3 * min(len(kf), len(kz))  # both look at the same tissue
+    assert all(kf[k] == kz[k] for k in common)  # ... of the same surface
     # a depth rendered in the follow flight equals the cast of the zoom flight's scene at that pose
     T = trajectory(cfg_f)[5]
     _, _, d1 = render_frame(scene, cam, T, cfg_f, 5)
@@ -212,10 +234,11 @@ def test_photometric_variation_and_noise(scene):
     assert np.abs(l2.astype(float) - expect).max() <= 1.5
     blur = SimConfig(**{**base.__dict__, "blur_sigma_max": 1.2, "photometric": "fixed"})
     l3, _, _ = render_frame(scene, cam, T, blur, 2)
-    grad = lambda im: np.abs(np.diff(im.astype(float), axis=1)).mean()   # noqa: E731
+    grad = lambda im: np.abs(np.diff(im.astype(float), axis=1)).mean()  # noqa: E731
     assert grad(l3) < grad(l0)
     var = SimConfig(**{**base.__dict__, "gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2)})
     from lapnav.sim.render import photometric_params
+
     draws = {photometric_params(var, i) for i in range(5)}
     assert len(draws) == 5 and all(0.7 <= g <= 1.3 and 0.8 <= y <= 1.2 for g, y, _ in draws)
     fixed = SimConfig(**{**var.__dict__, "photometric": "fixed"})
@@ -224,7 +247,7 @@ def test_photometric_variation_and_noise(scene):
     ln, rn, _ = render_frame(scene, cam, T, noisy, 2)
     sd = (ln.astype(float) - l0)[(l0 > 10) & (l0 < 245)].std()
     assert 1.5 < sd < 2.5
-    assert not np.array_equal(ln, render_frame(scene, cam, T, noisy, 3)[0])   # noise differs per frame
+    assert not np.array_equal(ln, render_frame(scene, cam, T, noisy, 3)[0])  # noise differs per frame
 
 
 def test_simulate_sequence_and_cloud():
@@ -238,7 +261,7 @@ def test_simulate_sequence_and_cloud():
     g = seq.gt_points
     assert g.dtype == np.float32 and g.shape[1] == 3 and len(g) > 1000
     h, _, _ = seq.scene.sample_height(g[:, 0].astype(np.float64), g[:, 1].astype(np.float64))
-    assert np.abs(g[:, 2] - h).max() < 1e-7                              # exactly on the surface
+    assert np.abs(g[:, 2] - h).max() < 1e-7  # exactly on the surface
     # every pixel's surface point lies within the cloud's extent, and spacing is ~cfg.gt_spacing
     fr = seq.frames[2]
     T = fr.gt_pose
@@ -247,12 +270,14 @@ def test_simulate_sequence_and_cloud():
     pts_cam = ray_directions(K, u, v).reshape(-1, 3) * fr.gt_depth.reshape(-1, 1)
     pts = pts_cam @ T[:3, :3].T + T[:3, 3]
     from scipy.spatial import cKDTree
+
     dist, _ = cKDTree(g).query(pts)
     assert np.percentile(dist, 99) < 0.0006
 
 
 def test_bag_round_trip_is_exact(tmp_path):
     from lapnav_ros.sequence import read_sequence, sequence_info, write_sequence_bag
+
     seq = simulate(SimConfig(width=64, height=48, frames=4, motion="random", seed=SEED))
     out = tmp_path / "bag"
     write_sequence_bag(out, seq.camera, seq.frames, seq.gt_points)
@@ -272,15 +297,42 @@ def test_bag_round_trip_is_exact(tmp_path):
 def test_cli_writes_bag_and_rejects_bad_input(tmp_path, capsys):
     from lapnav_ros.cli.main import main
     from lapnav_ros.sequence import read_sequence
+
     out = tmp_path / "sim"
-    assert main(["sim", "-o", str(out), "--frames", "3", "--width", "64", "--height", "48", "--seed", str(SEED),
-                 "--motion", "zoom_out", "--gain-range", "0.8", "1.2", "--blur-max", "0.5", "--compress"]) == 0
+    assert (
+        main(
+            [
+                "sim",
+                "-o",
+                str(out),
+                "--frames",
+                "3",
+                "--width",
+                "64",
+                "--height",
+                "48",
+                "--seed",
+                str(SEED),
+                "--motion",
+                "zoom_out",
+                "--gain-range",
+                "0.8",
+                "1.2",
+                "--blur-max",
+                "0.5",
+                "--compress",
+            ]
+        )
+        == 0
+    )
     frames = list(read_sequence(out))
     assert len(frames) == 3 and frames[0].left.shape == (48, 64, 3) and frames[0].gt_depth is not None
     assert "wrote" in capsys.readouterr().out
     assert main(["sim", "-o", str(out), "--frames", "2", "--width", "64", "--height", "48", "--seed", "1"]) == 2
-    assert main(["sim", "-o", str(out), "--frames", "2", "--width", "64", "--height", "48", "--seed", "1",
-                 "--overwrite"]) == 0
+    assert (
+        main(["sim", "-o", str(out), "--frames", "2", "--width", "64", "--height", "48", "--seed", "1", "--overwrite"])
+        == 0
+    )
     a_file = tmp_path / "notabag.txt"
     a_file.write_text("keep me")
     assert main(["sim", "-o", str(a_file), "--frames", "2", "--overwrite"]) == 2
@@ -300,6 +352,7 @@ def test_shipped_sample_bag_is_what_its_command_makes():
     from pathlib import Path
 
     from lapnav_ros.sequence import read_sequence, sequence_info
+
     bag = Path(__file__).resolve().parent.parent / "bags" / "sample_sim"
     info = sequence_info(bag)
     assert info.num_frames == 20 and not info.missing and info.camera.width == 320

@@ -1,4 +1,5 @@
 """Rectifier: distortion + rotation round trip, pass-through without copy, remap-table cache, bad input."""
+
 import cv2
 import numpy as np
 import pytest
@@ -32,8 +33,13 @@ def _raw_from_rectified(rect_img, cam_model):
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
     pts = np.stack([xs.ravel(), ys.ravel()], 1)[:, None, :]
     rect = cv2.undistortPoints(pts, cam_model.K, cam_model.D, R=cam_model.R, P=cam_model.P).reshape(H, W, 2)
-    return cv2.remap(rect_img, rect[..., 0].astype(np.float32), rect[..., 1].astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return cv2.remap(
+        rect_img,
+        rect[..., 0].astype(np.float32),
+        rect[..., 1].astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+    )
 
 
 def test_round_trip_distortion_and_rotation():
@@ -41,10 +47,10 @@ def test_round_trip_distortion_and_rotation():
     assert not cam.is_rectified
     tex_l, tex_r = _texture(1), _texture(2)
     raw_l, raw_r = _raw_from_rectified(tex_l, cam.left), _raw_from_rectified(tex_r, cam.right)
-    assert np.abs(raw_l.astype(float) - tex_l).mean() > 10      # the warp is far from the identity
+    assert np.abs(raw_l.astype(float) - tex_l).mean() > 10  # the warp is far from the identity
     rl, rr, rcam = Rectifier().rectify(raw_l, raw_r, cam)
     assert rl.shape == raw_l.shape and rl.dtype == np.uint8
-    inner = (slice(40, H - 40), slice(50, W - 50))               # away from the border the warp leaves empty
+    inner = (slice(40, H - 40), slice(50, W - 50))  # away from the border the warp leaves empty
     for got, want in ((rl, tex_l), (rr, tex_r)):
         err = np.abs(got[inner].astype(float) - want[inner].astype(float))
         assert err.mean() < 2.0, err.mean()
@@ -64,20 +70,20 @@ def test_pass_through_without_copy():
     la, lb, c = r.rectify(a, b, cam)
     assert la is a and lb is b
     assert c.is_rectified and c.baseline == pytest.approx(0.004)
-    assert r.misses == 0                                          # no tables built for a rectified pair
+    assert r.misses == 0  # no tables built for a rectified pair
 
 
 def test_cache_hit_per_calibration():
     r = Rectifier(RectifyConfig(cache_size=2))
     cam, img = _rig(), _texture(5)
     first = r.rectify(img, img, cam)
-    again = r.rectify(img, img, _rig())                          # equal calibration, new objects: cache hit
+    again = r.rectify(img, img, _rig())  # equal calibration, new objects: cache hit
     assert (r.misses, r.hits) == (1, 1)
     assert np.array_equal(first[0], again[0])
-    r.rectify(img, img, _rig(k1=-0.2))                           # another calibration: new tables
+    r.rectify(img, img, _rig(k1=-0.2))  # another calibration: new tables
     assert (r.misses, r.hits) == (2, 1)
     r.rectify(img, img, _rig(yaw_deg=0.5))
-    r.rectify(img, img, cam)                                     # evicted by cache_size=2
+    r.rectify(img, img, cam)  # evicted by cache_size=2
     assert r.misses == 4
 
 
@@ -90,7 +96,7 @@ def test_bad_input():
         r.rectify(img[:-2], img[:-2], cam)
     with pytest.raises(InputError, match="differ"):
         r.rectify(img, img[..., 0], cam)
-    with pytest.raises(ValueError):                             # load_config turns it into InputError
+    with pytest.raises(ValueError):  # load_config turns it into InputError
         RectifyConfig(interpolation="bicubic-ish")
 
 
@@ -118,8 +124,9 @@ def test_rectify_real_chessboard_pairs(shared_data):
     objs = [obj] * len(pairs)
     _, M1, D1, _, _ = cv2.calibrateCamera(objs, pts_l, (w, h), None, None)
     _, M2, D2, _, _ = cv2.calibrateCamera(objs, pts_r, (w, h), None, None)
-    rms, M1, D1, M2, D2, R, T, _, _ = cv2.stereoCalibrate(objs, pts_l, pts_r, M1, D1, M2, D2, (w, h),
-                                                         flags=cv2.CALIB_FIX_INTRINSIC)
+    rms, M1, D1, M2, D2, R, T, _, _ = cv2.stereoCalibrate(
+        objs, pts_l, pts_r, M1, D1, M2, D2, (w, h), flags=cv2.CALIB_FIX_INTRINSIC
+    )
     assert rms < 1.0
     cam = StereoCamera.from_calibration(M1, D1, M2, D2, R, T, (w, h))
     rect = Rectifier()
@@ -133,6 +140,6 @@ def test_rectify_real_chessboard_pairs(shared_data):
             dy_raw.append(np.abs(cl.reshape(-1, 2)[:, 1] - cr.reshape(-1, 2)[:, 1]))
     assert len(dy_rect) >= 3 and rect.misses == 1 and rect.hits == 3
     print("median |dy| raw", np.median(np.concatenate(dy_raw)), "rectified", np.median(np.concatenate(dy_rect)))
-    assert np.median(np.concatenate(dy_rect)) < 0.5                 # rows agree to sub-pixel
+    assert np.median(np.concatenate(dy_rect)) < 0.5  # rows agree to sub-pixel
     assert np.median(np.concatenate(dy_rect)) < 0.3 * np.median(np.concatenate(dy_raw))
     assert rcam.baseline == pytest.approx(float(np.linalg.norm(T)), rel=1e-6)

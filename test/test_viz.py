@@ -1,4 +1,5 @@
 """The rerun recording: written without a viewer, non-empty, and its entities readable back."""
+
 import numpy as np
 
 from lapnav.camera import StereoCamera
@@ -7,6 +8,7 @@ from lapnav.geometry import make_T
 
 def _entities(path):
     from rerun.chunk import RrdReader
+
     store = RrdReader(str(path)).store()
     return set(store.schema().entity_paths()), store
 
@@ -31,26 +33,39 @@ def _fill(rec, n_frames=4):
 
 def test_rrd_written_and_readable(tmp_path):
     from lapnav.viz import RerunRecorder
+
     path = tmp_path / "run.rrd"
     with RerunRecorder(path) as rec:
         _fill(rec)
     assert path.stat().st_size > 10_000
     ents, store = _entities(path)
-    for e in ("/map/camera", "/map/camera/left", "/map/camera/left/image", "/map/camera/left/depth",
-              "/map/trajectory", "/map/surfels", "/map/surfels/normals", "/map/gt/points", "/map/gt/trajectory",
-              "/map/queries", "/map/gt/queries", "/map/gt"):
+    for e in (
+        "/map/camera",
+        "/map/camera/left",
+        "/map/camera/left/image",
+        "/map/camera/left/depth",
+        "/map/trajectory",
+        "/map/surfels",
+        "/map/surfels/normals",
+        "/map/gt/points",
+        "/map/gt/trajectory",
+        "/map/queries",
+        "/map/gt/queries",
+        "/map/gt",
+    ):
         assert e in ents, e
     rows = {}
     for line in str(store.summary()).splitlines():
         name, _, rest = line.partition(" rows=")
         rows[name] = rows.get(name, 0) + int(rest.split()[0])
     assert rows["/map/camera/left/image"] == 4 and rows["/map/camera/left/depth"] == 4
-    assert rows["/map/camera"] == 3                              # frame 2 had no pose
+    assert rows["/map/camera"] == 3  # frame 2 had no pose
     assert rows["/map/gt/queries"] == 2 and rows["/map/queries"] == 1
 
 
 def test_two_recorders_coexist(tmp_path):
     from lapnav.viz import RerunRecorder
+
     a, b = RerunRecorder(tmp_path / "a.rrd"), RerunRecorder(tmp_path / "b.rrd", app_id="other", jpeg_quality=None)
     a.log_frame(0, 0.0, np.zeros((8, 8, 3), np.uint8))
     b.log_map(np.zeros((3, 3)))

@@ -12,6 +12,7 @@ Two formats are read and written:
   rectification_matrix projection_matrix`` (each matrix ``{rows, cols, data}``); the right ``P[0,3] = -fx*B``
   with ``B`` in metres (REP 104).
 """
+
 from __future__ import annotations
 
 import os
@@ -32,13 +33,14 @@ MM = 1e-3
 @dataclass
 class StereoCalibration:
     """A raw (unrectified) stereo calibration, OpenCV convention ``x_right = R x_left + T``, T in metres."""
+
     M1: np.ndarray
     D1: np.ndarray
     M2: np.ndarray
     D2: np.ndarray
     R: np.ndarray
     T: np.ndarray
-    image_size: tuple[int, int] | None = None   # (width, height) when the file records it
+    image_size: tuple[int, int] | None = None  # (width, height) when the file records it
 
     def camera(self, image_size: tuple[int, int] | None = None, alpha: float = 0.0) -> StereoCamera:
         """Rectified stereo model (cv2.stereoRectify, CALIB_ZERO_DISPARITY) for images of ``image_size``."""
@@ -46,8 +48,10 @@ class StereoCalibration:
         if size is None:
             raise InputError("the calibration does not record the image size and none was given")
         if self.image_size is not None and tuple(self.image_size) != tuple(size):
-            raise InputError(f"calibration is for {self.image_size[0]}x{self.image_size[1]} images, "
-                             f"the images are {size[0]}x{size[1]}")
+            raise InputError(
+                f"calibration is for {self.image_size[0]}x{self.image_size[1]} images, "
+                f"the images are {size[0]}x{size[1]}"
+            )
         return StereoCamera.from_calibration(self.M1, self.D1, self.M2, self.D2, self.R, self.T, size, alpha)
 
 
@@ -59,7 +63,7 @@ def read_scared_calibration(path: str | os.PathLike) -> StereoCalibration:
         raise InputError(f"{path}: calibration file not found")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as e:   # a parse error surfaces as SystemError wrapping cv2.error
+    except (cv2.error, SystemError) as e:  # a parse error surfaces as SystemError wrapping cv2.error
         raise InputError(f"{path}: not a readable OpenCV FileStorage YAML ({_cv_msg(e)})") from None
     try:
         if not fs.isOpened():
@@ -113,7 +117,7 @@ def write_scared_calibration(path: str | os.PathLike, calib: StereoCalibration) 
     # OpenCV 5 writes "%YAML 1.2"; the classic "%YAML:1.0" header (SCARED's) is read by OpenCV 3, 4 and 5
     text = tmp.read_text()
     if text.startswith("%YAML 1.2"):
-        tmp.write_text("%YAML:1.0" + text[len("%YAML 1.2"):])
+        tmp.write_text("%YAML:1.0" + text[len("%YAML 1.2") :])
     os.replace(tmp, path)
     return path
 
@@ -149,8 +153,11 @@ def read_camera_info_yaml(path: str | os.PathLike, frame_id: str = "left_camera_
     except (KeyError, TypeError, ValueError):
         raise InputError(f"{path}: camera_info image_width/image_height missing or not integers") from None
     K = _yaml_matrix(doc, "camera_matrix", 3, 3, path)
-    D = _yaml_matrix(doc, "distortion_coefficients", None, None, path).reshape(-1) \
-        if "distortion_coefficients" in doc else np.zeros(5)
+    D = (
+        _yaml_matrix(doc, "distortion_coefficients", None, None, path).reshape(-1)
+        if "distortion_coefficients" in doc
+        else np.zeros(5)
+    )
     R = _yaml_matrix(doc, "rectification_matrix", 3, 3, path) if "rectification_matrix" in doc else np.eye(3)
     P = _yaml_matrix(doc, "projection_matrix", 3, 4, path) if "projection_matrix" in doc else None
     model = str(doc.get("distortion_model") or "plumb_bob")
@@ -171,10 +178,16 @@ def write_camera_info_yaml(path: str | os.PathLike, cam: CameraModel, camera_nam
         a = np.atleast_2d(np.asarray(a, float))
         return {"rows": int(a.shape[0]), "cols": int(a.shape[1]), "data": [float(x) for x in a.ravel()]}
 
-    doc = {"image_width": cam.width, "image_height": cam.height, "camera_name": camera_name,
-           "camera_matrix": mat(cam.K), "distortion_model": cam.distortion_model,
-           "distortion_coefficients": mat(cam.D.reshape(1, -1)), "rectification_matrix": mat(cam.R),
-           "projection_matrix": mat(cam.P)}
+    doc = {
+        "image_width": cam.width,
+        "image_height": cam.height,
+        "camera_name": camera_name,
+        "camera_matrix": mat(cam.K),
+        "distortion_model": cam.distortion_model,
+        "distortion_coefficients": mat(cam.D.reshape(1, -1)),
+        "rectification_matrix": mat(cam.R),
+        "projection_matrix": mat(cam.P),
+    }
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
     os.replace(tmp, path)
@@ -183,11 +196,15 @@ def write_camera_info_yaml(path: str | os.PathLike, cam: CameraModel, camera_nam
 
 def read_camera_info_pair(left: str | os.PathLike, right: str | os.PathLike) -> StereoCamera:
     """left.yaml + right.yaml -> StereoCamera (checks equal sizes and a positive baseline)."""
-    cam = StereoCamera(read_camera_info_yaml(left, "left_camera_optical_frame"),
-                       read_camera_info_yaml(right, "right_camera_optical_frame"))
+    cam = StereoCamera(
+        read_camera_info_yaml(left, "left_camera_optical_frame"),
+        read_camera_info_yaml(right, "right_camera_optical_frame"),
+    )
     if (cam.left.width, cam.left.height) != (cam.right.width, cam.right.height):
-        raise InputError(f"{right}: size {cam.right.width}x{cam.right.height} differs from {left} "
-                         f"({cam.left.width}x{cam.left.height})")
+        raise InputError(
+            f"{right}: size {cam.right.width}x{cam.right.height} differs from {left} "
+            f"({cam.left.width}x{cam.left.height})"
+        )
     try:
         _ = cam.baseline
     except InputError as e:
@@ -207,8 +224,9 @@ def find_calibration(folder: str | os.PathLike) -> list[Path]:
     return []
 
 
-def load_stereo_camera(paths: list[Path] | Path, image_size: tuple[int, int] | None = None,
-                       alpha: float = 0.0) -> StereoCamera:
+def load_stereo_camera(
+    paths: list[Path] | Path, image_size: tuple[int, int] | None = None, alpha: float = 0.0
+) -> StereoCamera:
     """A SCARED-style YAML (rectified here with stereoRectify) or a [left.yaml, right.yaml] pair -> StereoCamera.
 
     ``image_size`` (width, height) is needed for a SCARED YAML that does not record it, and checked otherwise."""
@@ -222,8 +240,10 @@ def load_stereo_camera(paths: list[Path] | Path, image_size: tuple[int, int] | N
     if len(paths) == 2:
         cam = read_camera_info_pair(*paths)
         if image_size is not None and (cam.width, cam.height) != tuple(image_size):
-            raise InputError(f"{paths[0]}: camera_info is for {cam.width}x{cam.height} images, the images are "
-                             f"{image_size[0]}x{image_size[1]}")
+            raise InputError(
+                f"{paths[0]}: camera_info is for {cam.width}x{cam.height} images, the images are "
+                f"{image_size[0]}x{image_size[1]}"
+            )
         return cam
     raise InputError("no calibration: expected endoscope_calibration.yaml or left.yaml + right.yaml")
 

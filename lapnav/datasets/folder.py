@@ -25,12 +25,13 @@ What is written (the same conventions as import-scared):
   RECTIFIED left optical frame ``T_world_rect = T_world_raw · [R1ᵀ 0; 0 1]``;
 * depth re-projected into the rectified left view (``gt_depth.xyz_map_to_rectified_depth``), metres, NaN unknown.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -50,11 +51,11 @@ UNITS = {"m": 1.0, "mm": 1e-3}
 
 @dataclass
 class FolderConfig:
-    pose_units: str = "m"           # unit of poses.txt translations: "m" or "mm"
-    cloud_units: str = "m"          # unit of cloud.ply / cloud.xyz: "m" or "mm"
-    fps: float = 30.0               # frame rate (Hz) for stamps when neither timestamps.txt nor poses give them
-    max_dt: float | None = None     # s; pose-to-frame stamp tolerance (default: half the median frame interval)
-    alpha: float = 0.0              # cv2.stereoRectify alpha for a SCARED-style YAML
+    pose_units: str = "m"  # unit of poses.txt translations: "m" or "mm"
+    cloud_units: str = "m"  # unit of cloud.ply / cloud.xyz: "m" or "mm"
+    fps: float = 30.0  # frame rate (Hz) for stamps when neither timestamps.txt nor poses give them
+    max_dt: float | None = None  # s; pose-to-frame stamp tolerance (default: half the median frame interval)
+    alpha: float = 0.0  # cv2.stereoRectify alpha for a SCARED-style YAML
 
 
 @dataclass
@@ -63,10 +64,10 @@ class StereoFolder:
     camera: StereoCamera
     left: list[Path]
     right: list[Path]
-    stamps: np.ndarray                      # (N,) seconds
-    poses: list[np.ndarray | None]          # T_world_rect per frame (4x4, metres) or None
+    stamps: np.ndarray  # (N,) seconds
+    poses: list[np.ndarray | None]  # T_world_rect per frame (4x4, metres) or None
     depth: list[Path | None]
-    cloud: np.ndarray | None                # (M,3) float32 metres, world
+    cloud: np.ndarray | None  # (M,3) float32 metres, world
 
     @property
     def num_frames(self) -> int:
@@ -84,8 +85,9 @@ class StereoFolder:
             yield StereoFrame(float(self.stamps[i]), left, right, self.poses[i], depth, i)
 
 
-def open_folder(root: str | os.PathLike, cfg: FolderConfig | None = None,
-                calibration: list[str | os.PathLike] | None = None) -> StereoFolder:
+def open_folder(
+    root: str | os.PathLike, cfg: FolderConfig | None = None, calibration: list[str | os.PathLike] | None = None
+) -> StereoFolder:
     """Check and index a stereo folder (reads calibration, stamps, poses and the cloud; not the images)."""
     cfg = cfg or FolderConfig()
     root = Path(root)
@@ -132,7 +134,7 @@ def open_folder(root: str | os.PathLike, cfg: FolderConfig | None = None,
     depth = match_depth(root / "depth", left) if (root / "depth").is_dir() else [None] * n
     first_depth = next((d for d in depth if d is not None), None)
     if first_depth is not None:
-        read_depth_image(first_depth, size)         # fail before writing anything on a wrong format
+        read_depth_image(first_depth, size)  # fail before writing anything on a wrong format
     cloud = None
     for name in ("cloud.ply", "cloud.xyz"):
         if (root / name).is_file():
@@ -215,6 +217,7 @@ def read_depth_image(path: Path, size: tuple[int, int]) -> np.ndarray:
     """Depth (H, W) float32 metres, NaN unknown: float TIFF (metres) or 16-bit PNG (millimetres)."""
     if path.suffix.lower() in (".tif", ".tiff"):
         import tifffile
+
         try:
             z = np.asarray(tifffile.imread(str(path)))
         except Exception as e:  # noqa: BLE001 - tifffile raises many types for a corrupt file
@@ -228,8 +231,9 @@ def read_depth_image(path: Path, size: tuple[int, int]) -> np.ndarray:
         if z is None:
             raise InputError(f"{path}: not a readable image")
         if z.dtype != np.uint16 or z.ndim != 2:
-            raise InputError(f"{path}: depth PNG must be 16-bit single-channel millimetres, got {z.dtype} "
-                             f"with shape {z.shape}")
+            raise InputError(
+                f"{path}: depth PNG must be 16-bit single-channel millimetres, got {z.dtype} with shape {z.shape}"
+            )
         z = z.astype(np.float32) * np.float32(1e-3)
     if z.shape != (size[1], size[0]):
         raise InputError(f"{path}: depth is {z.shape[1]}x{z.shape[0]}, the images are {size[0]}x{size[1]}")
@@ -242,16 +246,17 @@ def read_cloud(path: Path) -> np.ndarray:
     try:
         if path.suffix.lower() == ".ply":
             from plyfile import PlyData
+
             v = PlyData.read(str(path))["vertex"]
             pts = np.column_stack([np.asarray(v["x"]), np.asarray(v["y"]), np.asarray(v["z"])])
         else:
             pts = np.loadtxt(str(path), comments="#", ndmin=2, usecols=(0, 1, 2))
     except Exception as e:  # noqa: BLE001 - plyfile/numpy raise many types for a corrupt file
-        raise InputError(f"{path}: not a readable point cloud ({str(e).splitlines()[0] if str(e) else type(e).__name__})") \
-            from None
+        raise InputError(
+            f"{path}: not a readable point cloud ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+        ) from None
     pts = np.asarray(pts, np.float32).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if not len(pts):
         raise InputError(f"{path}: no finite points")
     return pts
-

@@ -10,6 +10,7 @@ map (one point per raw pixel) ``xyz_map_to_rectified_depth`` then fills the pixe
 rectification magnifies the image) by looking each one up in the raw map through the rectification table and
 keeping the looked-up point only if it reprojects within ``fill_px`` of that pixel.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -35,7 +36,7 @@ def points_to_depth(points_cam: np.ndarray, K: np.ndarray, size: tuple[int, int]
     ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     idx = (v[ok] * w + u[ok]).astype(np.int64)
     z = p[ok, 2]
-    order = np.lexsort((z, idx))              # by pixel, then by depth: the first of each pixel is the nearest
+    order = np.lexsort((z, idx))  # by pixel, then by depth: the first of each pixel is the nearest
     idx, z = idx[order], z[order]
     first = np.ones(len(idx), bool)
     first[1:] = idx[1:] != idx[:-1]
@@ -48,8 +49,9 @@ def raw_to_rect_points(points_raw: np.ndarray, cam: CameraModel) -> np.ndarray:
     return np.asarray(points_raw, dtype=np.float64).reshape(-1, 3) @ cam.R.T
 
 
-def xyz_map_to_rectified_depth(xyz: np.ndarray, cam: CameraModel, T_raw: np.ndarray | None = None,
-                               fill_px: float = 1.0) -> np.ndarray:
+def xyz_map_to_rectified_depth(
+    xyz: np.ndarray, cam: CameraModel, T_raw: np.ndarray | None = None, fill_px: float = 1.0
+) -> np.ndarray:
     """Rectified-view depth (cam.height, cam.width) of an organised point map ``xyz`` (H, W, 3) whose pixel
     (u, v) holds the point seen at raw pixel (u, v) of ``cam`` (NaN or all-zero = unknown).  ``T_raw`` (4x4)
     first moves the points into the raw camera frame of the view being rendered (identity: the map's own)."""

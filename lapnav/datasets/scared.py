@@ -32,6 +32,7 @@ Conventions (what the importer assumes and writes):
 
 Every problem with the input raises ``lapnav.errors.InputError`` with one line naming the file.
 """
+
 from __future__ import annotations
 
 import io
@@ -39,9 +40,9 @@ import json
 import os
 import re
 import tarfile
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -63,12 +64,13 @@ FRAME_DATA = Path("data") / "frame_data.tar.gz"
 @dataclass
 class ScaredKeyframe:
     """An opened SCARED keyframe folder: calibration, rectified camera, GT, and where the frames come from."""
+
     root: Path
     calibration: StereoCalibration
     camera: StereoCamera
-    image_size: tuple[int, int]                     # (width, height) of one view
-    poses_mm: dict[int, np.ndarray] = field(default_factory=dict)   # frame id -> camera-pose C_i (4x4, mm)
-    xyz_m: np.ndarray | None = None                 # keyframe point map (H, W, 3), metres, NaN unknown
+    image_size: tuple[int, int]  # (width, height) of one view
+    poses_mm: dict[int, np.ndarray] = field(default_factory=dict)  # frame id -> camera-pose C_i (4x4, mm)
+    xyz_m: np.ndarray | None = None  # keyframe point map (H, W, 3), metres, NaN unknown
     video: Path | None = None
     num_video_frames: int = 0
     fps: float = 25.0
@@ -100,7 +102,7 @@ class ScaredKeyframe:
 
     def gt_pose(self, frame_id: int) -> np.ndarray | None:
         """T_world_rect of frame ``frame_id`` (4x4, metres) or None when frame_data has no pose for it."""
-        if self.video is None:                      # single keyframe: world = its raw left camera
+        if self.video is None:  # single keyframe: world = its raw left camera
             return self.T_raw_rect
         C = self.poses_mm.get(frame_id)
         if C is None:
@@ -118,8 +120,10 @@ class ScaredKeyframe:
         if max_frames is not None and max_frames < 1:
             raise InputError(f"max-frames must be >= 1, got {max_frames}")
         if self.video is None:
-            left, right = (read_rgb(self.root / n, self.image_size, "the left image")
-                           for n in ("Left_Image.png", "Right_Image.png"))
+            left, right = (
+                read_rgb(self.root / n, self.image_size, "the left image")
+                for n in ("Left_Image.png", "Right_Image.png")
+            )
             yield StereoFrame(0.0, left, right, self.gt_pose(0), self.gt_depth0(), 0)
             return
         cap = cv2.VideoCapture(str(self.video))
@@ -134,8 +138,9 @@ class ScaredKeyframe:
                     break
                 if bgr is not None:
                     left, right = split_stacked(bgr, self.video)
-                    yield StereoFrame(i / self.fps, left, right, self.gt_pose(i),
-                                      self.gt_depth0() if i == 0 else None, n_out)
+                    yield StereoFrame(
+                        i / self.fps, left, right, self.gt_pose(i), self.gt_depth0() if i == 0 else None, n_out
+                    )
                     n_out += 1
                 i += 1
         finally:
@@ -201,7 +206,7 @@ def read_frame_data(path: str | os.PathLike) -> dict[int, np.ndarray]:
                     doc = json.load(io.TextIOWrapper(f, "utf-8"))
                     C = np.asarray(doc["camera-pose"], dtype=float)
                 except (ValueError, KeyError, TypeError) as e:
-                    raise InputError(f"{path}: {m.name}: no readable 4x4 \"camera-pose\" ({e})") from None
+                    raise InputError(f'{path}: {m.name}: no readable 4x4 "camera-pose" ({e})') from None
                 if C.shape == (3, 4):
                     C = np.vstack([C, [0, 0, 0, 1]])
                 if C.shape != (4, 4) or not np.all(np.isfinite(C)):
@@ -220,18 +225,21 @@ def read_frame_data(path: str | os.PathLike) -> dict[int, np.ndarray]:
 def read_xyz_tiff(path: str | os.PathLike, size: tuple[int, int]) -> np.ndarray:
     """left_depth_map.tiff -> (H, W, 3) float64 metres, NaN unknown (zero vectors and non-finite = unknown)."""
     import tifffile
+
     path = Path(path)
     try:
         xyz = np.asarray(tifffile.imread(str(path)), dtype=np.float64)
     except Exception as e:  # noqa: BLE001 - tifffile raises many types for a corrupt file
-        raise InputError(f"{path}: not a readable TIFF ({str(e).splitlines()[0] if str(e) else type(e).__name__})") \
-            from None
+        raise InputError(
+            f"{path}: not a readable TIFF ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+        ) from None
     w, h = size
     if xyz.ndim == 3 and xyz.shape[0] == 3 and xyz.shape[1:] == (h, w):
-        xyz = np.moveaxis(xyz, 0, -1)               # planar storage
+        xyz = np.moveaxis(xyz, 0, -1)  # planar storage
     if xyz.shape != (h, w, 3):
-        raise InputError(f"{path}: expected an {h}x{w}x3 XYZ point map matching the {w}x{h} left image, "
-                         f"got shape {xyz.shape}")
+        raise InputError(
+            f"{path}: expected an {h}x{w}x3 XYZ point map matching the {w}x{h} left image, got shape {xyz.shape}"
+        )
     bad = ~np.all(np.isfinite(xyz), axis=2) | np.all(xyz == 0, axis=2) | ~(xyz[..., 2] > 0)
     xyz = xyz * MM
     xyz[bad] = np.nan
@@ -244,8 +252,7 @@ def split_stacked(bgr: np.ndarray, where: Path | str = "video") -> tuple[np.ndar
     if h % 2:
         raise InputError(f"{where}: frame height {h} is odd: not two stacked views")
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if bgr.ndim == 3 else cv2.cvtColor(bgr, cv2.COLOR_GRAY2RGB)
-    return np.ascontiguousarray(rgb[: h // 2]), np.ascontiguousarray(rgb[h // 2:])
-
+    return np.ascontiguousarray(rgb[: h // 2]), np.ascontiguousarray(rgb[h // 2 :])
 
 
 def _pose_m(C_mm: np.ndarray) -> np.ndarray:

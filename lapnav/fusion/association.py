@@ -19,6 +19,7 @@ radius and colour, and c_ref <- c_ref + c_t. A surfel renders to one pixel, so c
 are applied pixel-aligned; surfels matched only through neighbours average all such measurements of the frame.
 Unmatched valid pixels become new surfels.
 """
+
 from __future__ import annotations
 
 import math
@@ -36,10 +37,10 @@ NEIGHBOURS = [(dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1) if (dv, du) != 
 
 @dataclass
 class Association:
-    centre: torch.Tensor       # (H,W) bool: pixel matched the surfel rendered at it
-    nb_pixels: torch.Tensor    # (K,) flat ids of pixels matched to a neighbour's surfel
-    nb_index: torch.Tensor     # (K,) the surfel they matched
-    unmatched: torch.Tensor    # (H,W) bool: valid pixel without a match (becomes a new surfel)
+    centre: torch.Tensor  # (H,W) bool: pixel matched the surfel rendered at it
+    nb_pixels: torch.Tensor  # (K,) flat ids of pixels matched to a neighbour's surfel
+    nb_index: torch.Tensor  # (K,) the surfel they matched
+    unmatched: torch.Tensor  # (H,W) bool: valid pixel without a match (becomes a new surfel)
 
 
 def associate(new: SurfelMaps, pred: Prediction, gamma_depth: float, gamma_theta: float) -> Association:
@@ -56,7 +57,7 @@ def associate(new: SurfelMaps, pred: Prediction, gamma_depth: float, gamma_theta
     # the prediction padded by one empty pixel (z = 0: never qualifies) on every side, so the
     # 8 neighbours of any pixel are plain offsets; the winning surfel index is looked up once, after the search
     wp = w + 2
-    table = F.pad(torch.cat([qv, qn]), (1, 1, 1, 1)).reshape(6, -1)                   # (6, (h+2)(w+2))
+    table = F.pad(torch.cat([qv, qn]), (1, 1, 1, 1)).reshape(6, -1)  # (6, (h+2)(w+2))
     base = (rest // w + 1) * wp + (rest % w + 1)
     vt = new.vertex.reshape(3, -1).index_select(1, rest)
     nt = new.normal.reshape(3, -1).index_select(1, rest)
@@ -64,14 +65,14 @@ def associate(new: SurfelMaps, pred: Prediction, gamma_depth: float, gamma_theta
     ax, ay = vt[0] / zt, vt[1] / zt
     zlim = gamma_depth * zt
     best = torch.full_like(zt, float("inf"))
-    boff = torch.zeros(zt.shape, dtype=torch.int64, device=zt.device)      # offset of the best, 0 = none
+    boff = torch.zeros(zt.shape, dtype=torch.int64, device=zt.device)  # offset of the best, 0 = none
     for dv, du in NEIGHBOURS:
         off = dv * wp + du
         g = table.index_select(1, base + off)
         q, n = g[:3], g[3:]
         good = (q[2] > 0) & ((zt - q[2]).abs() < zlim) & ((nt * n).sum(0) > cos_max)
-        ex, ey, ez = q[1] - q[2] * ay, q[2] * ax - q[0], q[0] * ay - q[1] * ax     # q x a
-        da2 = ex * ex + ey * ey + ez * ez        # ||q x a||^2; the common 1/||a|| keeps the argmin
+        ex, ey, ez = q[1] - q[2] * ay, q[2] * ax - q[0], q[0] * ay - q[1] * ax  # q x a
+        da2 = ex * ex + ey * ey + ez * ez  # ||q x a||^2; the common 1/||a|| keeps the argmin
         better = good & (da2 < best)
         best = torch.where(better, da2, best)
         boff.masked_fill_(better, off)
@@ -94,8 +95,16 @@ def _average(old: torch.Tensor, c_old: torch.Tensor, meas: torch.Tensor, c_new: 
     return out
 
 
-def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, assoc: Association, pred: Prediction,
-         T_map_cam: torch.Tensor, frame: int, free_space_gate: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def fuse(
+    surfels: SurfelMap,
+    new: SurfelMaps,
+    colors: torch.Tensor,
+    assoc: Association,
+    pred: Prediction,
+    T_map_cam: torch.Tensor,
+    frame: int,
+    free_space_gate: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Apply Eqs. 16-19, append unmatched pixels as new surfels. ``colors`` (3,H,W) float 0..255.
     ``free_space_gate`` (the relative depth gate, or None = off): a rendered surfel in front of a valid pixel's
     measurement by more than it (z_model < (1 - gate) z, no centre match) loses the measurement's confidence
@@ -104,10 +113,17 @@ def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, assoc: Assoc
     _, h, w = new.vertex.shape
     R, t = T_map_cam[:3, :3], T_map_cam[:3, 3:4]
     conf = new.confidence.reshape(1, -1)
-    meas = torch.cat([R @ new.vertex.reshape(3, -1) + t, R @ new.normal.reshape(3, -1), colors.reshape(3, -1),
-                      new.radius.reshape(1, -1), conf])                                # (11, HW) map frame
+    meas = torch.cat(
+        [
+            R @ new.vertex.reshape(3, -1) + t,
+            R @ new.normal.reshape(3, -1),
+            colors.reshape(3, -1),
+            new.radius.reshape(1, -1),
+            conf,
+        ]
+    )  # (11, HW) map frame
     # --- centre matches: one-to-one, pixel-aligned ---
-    c_old = pred.attrs[CONF:CONF + 1]
+    c_old = pred.attrs[CONF : CONF + 1]
     upd = _average(pred.attrs, c_old, meas, conf)
     cpix = torch.nonzero(assoc.centre.view(-1)).squeeze(1)
     if cpix.numel():
@@ -119,22 +135,23 @@ def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, assoc: Assoc
         pix, j = assoc.nb_pixels[free], assoc.nb_index[free]
         if pix.numel():
             wm = meas.index_select(1, pix)
-            wm[:CONF] *= wm[CONF:CONF + 1]
+            wm[:CONF] *= wm[CONF : CONF + 1]
             acc = surfels.scratch()
             acc.index_add_(1, j, wm)
-            sums = acc.index_select(1, j)                      # rows 0..9: sum c_t x_t, row 10: sum c_t
+            sums = acc.index_select(1, j)  # rows 0..9: sum c_t x_t, row 10: sum c_t
             acc.index_fill_(1, j, 0.0)
             old = surfels.gather(j)
-            c_sum = sums[CONF:CONF + 1]
-            surfels.scatter(j, _average(old, old[CONF:CONF + 1], sums / c_sum, c_sum), frame)
+            c_sum = sums[CONF : CONF + 1]
+            surfels.scatter(j, _average(old, old[CONF : CONF + 1], sums / c_sum, c_sum), frame)
     # --- free-space violations ---
     if free_space_gate is not None:
         free_space_violations(surfels, new, assoc, pred, free_space_gate)
     # --- new surfels ---
     upix = torch.nonzero(assoc.unmatched.view(-1)).squeeze(1)
     if upix.numel():
-        surfels.append(meas.index_select(1, upix),
-                       torch.full((2, int(upix.numel())), frame, dtype=torch.int64, device=meas.device))
+        surfels.append(
+            meas.index_select(1, upix), torch.full((2, int(upix.numel())), frame, dtype=torch.int64, device=meas.device)
+        )
     # --- the model seen from this pose after fusion: updated surfels, else measurements where nothing matched ---
     vert, nrm = pred.vertex.clone(), pred.normal.clone()
     vf, nf = vert.view(3, -1), nrm.view(3, -1)
@@ -149,8 +166,9 @@ def fuse(surfels: SurfelMap, new: SurfelMaps, colors: torch.Tensor, assoc: Assoc
     return vert, nrm
 
 
-def free_space_violations(surfels: SurfelMap, new: SurfelMaps, assoc: Association, pred: Prediction,
-                          gate: float) -> int:
+def free_space_violations(
+    surfels: SurfelMap, new: SurfelMaps, assoc: Association, pred: Prediction, gate: float
+) -> int:
     """ElasticFusion's free-space check: where the model surfel rendered at a valid pixel lies in front of the
     pixel's measurement by more than ``gate`` x z (the ray saw through it) and did not match, the surfel loses
     that measurement's confidence (clamped at 0; ``remove_unstable`` drops it once it is unstable and old, or
@@ -161,14 +179,15 @@ def free_space_violations(surfels: SurfelMap, new: SurfelMaps, assoc: Associatio
     pix = torch.nonzero(viol.view(-1)).squeeze(1)
     if pix.numel() == 0:
         return 0
-    ids = pred.index.view(-1).index_select(0, pix)          # unique: a surfel renders to one pixel
+    ids = pred.index.view(-1).index_select(0, pix)  # unique: a surfel renders to one pixel
     c = surfels.confidence.index_select(0, ids) - new.confidence.reshape(-1).index_select(0, pix)
     surfels.confidence.index_copy_(0, ids, c.clamp_min(0.0))
     return int(pix.numel())
 
 
-def remove_unstable(surfels: SurfelMap, frame: int, confidence_stable: float, window: int,
-                    compiled: bool = False) -> bool:
+def remove_unstable(
+    surfels: SurfelMap, frame: int, confidence_stable: float, window: int, compiled: bool = False
+) -> bool:
     """Drop surfels still below ``confidence_stable`` more than ``window`` frames after their creation, and
     those without confidence left (free-space violations) (``compiled``: test and in-place compaction as one
     numba loop, CPU only)."""
@@ -176,15 +195,14 @@ def remove_unstable(surfels: SurfelMap, frame: int, confidence_stable: float, wi
         return False
     if compiled:
         from . import integrate_numba
+
         f, fi = (x.numpy() for x in surfels.storage())
         n = integrate_numba.remove_unstable(f, fi, len(surfels), frame, confidence_stable, window)
         removed = n != len(surfels)
         surfels.set_length(n)
         return removed
-    drop = ((surfels.confidence < confidence_stable) & (frame - surfels.created > window)) | \
-        ~(surfels.confidence > 0)
+    drop = ((surfels.confidence < confidence_stable) & (frame - surfels.created > window)) | ~(surfels.confidence > 0)
     if not bool(drop.any()):
         return False
     surfels.keep(~drop)
     return True
-

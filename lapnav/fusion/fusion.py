@@ -23,6 +23,7 @@ one) the odometry's pose is only accepted when relocalization confirms it; while
 ``reloc_period`` frames and tracking resumes from its (verified) pose. The constant-velocity motion prior is the
 last relative motion scaled to the stamp gap on SE(3) (``exp(dt / dt_last * log(T_last))``).
 """
+
 from __future__ import annotations
 
 import time
@@ -53,28 +54,28 @@ from .surfel_map import SurfelMap
 @dataclass
 class TrackResult:
     stamp: float
-    T_map_cam: np.ndarray        # 4x4: the estimate (for a lost/skipped frame: the last tracked pose)
+    T_map_cam: np.ndarray  # 4x4: the estimate (for a lost/skipped frame: the last tracked pose)
     tracked: bool
     fused: bool
-    status: str                  # "ok" | "initialised" | "lost: <why>" | "skipped: <why>"
+    status: str  # "ok" | "initialised" | "lost: <why>" | "skipped: <why>"
     num_surfels: int
-    inlier_fraction: float       # geometric correspondences / valid pixels (1.0 on initialisation)
-    residual: float              # m: robust std of the inliers' point-to-plane residuals (0 on initialisation)
-    ms: float                    # wall time of process()
-    state: str = ""              # tracker state after the frame: "initialising" | "tracking" | "relocalized" | "lost"
-    reason: str = ""             # why lost (or skipped), "" otherwise
-    gap: float = 0.0             # s: stamp gap since the last tracked frame (0 on initialisation)
-    model_overlap: float = float("nan")    # share of the frame's valid pixels that see a model surfel at the estimate
+    inlier_fraction: float  # geometric correspondences / valid pixels (1.0 on initialisation)
+    residual: float  # m: robust std of the inliers' point-to-plane residuals (0 on initialisation)
+    ms: float  # wall time of process()
+    state: str = ""  # tracker state after the frame: "initialising" | "tracking" | "relocalized" | "lost"
+    reason: str = ""  # why lost (or skipped), "" otherwise
+    gap: float = 0.0  # s: stamp gap since the last tracked frame (0 on initialisation)
+    model_overlap: float = float("nan")  # share of the frame's valid pixels that see a model surfel at the estimate
     model_agreement: float = float("nan")  # share of those whose depth agrees with the model
-    photo_ncc: float = float("nan")        # normalised cross-correlation of intensity with the model's colour there
-    condition: float = float("nan")        # smallest / largest eigenvalue of the odometry's (depth-scaled) system
-    sharpness: float = float("nan")        # high-passed contrast of the frame / of the model there (blur: << 1)
-    relocalization: str = ""     # what relocalization said on this frame ("" when it did not run)
-    reloc_ms: float = 0.0        # ms of relocalization (query) on this frame
-    keyframe_ms: float = 0.0     # ms of adding a relocalization keyframe on this frame (0 when none was added)
-    check_ms: float = 0.0        # ms of the model-consistency check(s) on this frame (its render is reused to fuse)
-    active_surfels: int = 0      # surfels in the active window (rendered / fused into); num_surfels counts all
-    reactivated: int = 0         # inactive surfels re-activated on this frame (a revisit; fused into, not duplicated)
+    photo_ncc: float = float("nan")  # normalised cross-correlation of intensity with the model's colour there
+    condition: float = float("nan")  # smallest / largest eigenvalue of the odometry's (depth-scaled) system
+    sharpness: float = float("nan")  # high-passed contrast of the frame / of the model there (blur: << 1)
+    relocalization: str = ""  # what relocalization said on this frame ("" when it did not run)
+    reloc_ms: float = 0.0  # ms of relocalization (query) on this frame
+    keyframe_ms: float = 0.0  # ms of adding a relocalization keyframe on this frame (0 when none was added)
+    check_ms: float = 0.0  # ms of the model-consistency check(s) on this frame (its render is reused to fuse)
+    active_surfels: int = 0  # surfels in the active window (rendered / fused into); num_surfels counts all
+    reactivated: int = 0  # inactive surfels re-activated on this frame (a revisit; fused into, not duplicated)
 
 
 @dataclass
@@ -82,7 +83,7 @@ class ModelCheck:
     overlap: float
     agreement: float
     ncc: float
-    sharpness: float = float("nan")    # std of the frame's high-passed intensity / the model's, over the same pixels
+    sharpness: float = float("nan")  # std of the frame's high-passed intensity / the model's, over the same pixels
 
 
 class Fusion:
@@ -93,26 +94,44 @@ class Fusion:
         self.surfels = SurfelMap(self.device)
         self.keyframes = KeyframeSelector(cfg.keyframe_translation, cfg.keyframe_rotation, cfg.max_keyframes)
         self.reloc_db: KeyframeDatabase | None = None
-        self.restarts = 0        # young maps restarted (cfg.restart_within)
+        self.restarts = 0  # young maps restarted (cfg.restart_within)
         self.set_camera(camera)
 
     # ------------------------------------------------------------------ state
     def set_camera(self, camera: StereoCamera) -> None:
         """Use a new (rectified) camera; the map is re-initialised (the next usable frame starts a new map).
-        Frames of a camera at least twice ``working_width`` wide are fused decimated (``self.camera`` is the working camera;
-        ``process`` accepts frames of either size)."""
+        Frames of a camera at least twice ``working_width`` wide are fused decimated (``self.camera`` is the working
+        camera; ``process`` accepts frames of either size)."""
         self.input_size = (int(camera.height), int(camera.width))
         camera = working_camera(camera, self.cfg.working_width)
         self.camera = camera
         self.width, self.height = int(camera.width), int(camera.height)
         self.K = np.asarray(camera.K, dtype=float)
-        self.pyr = PyramidBuilder(self.K, self.width, self.height, self.cfg.pyramid_levels,
-                                  self.cfg.max_depth_jump, self.device, self.cfg.normal_smoothing, self.compiled)
+        self.pyr = PyramidBuilder(
+            self.K,
+            self.width,
+            self.height,
+            self.cfg.pyramid_levels,
+            self.cfg.max_depth_jump,
+            self.device,
+            self.cfg.normal_smoothing,
+            self.compiled,
+        )
         self._conf0 = confidence_map(self.pyr.K[0], self.height, self.width, self.cfg.confidence_sigma)
-        descriptor = self.reloc_db._descriptor if self.reloc_db is not None else None    # keep a loaded network
-        self.reloc_db = KeyframeDatabase(self.K, self.width, self.height, self.cfg.reloc_keyframe_translation,
-                                         self.cfg.reloc_keyframe_rotation, self.cfg.reloc_max_keyframes,
-                                         descriptor=descriptor) if self.cfg.relocalize else None
+        descriptor = self.reloc_db._descriptor if self.reloc_db is not None else None  # keep a loaded network
+        self.reloc_db = (
+            KeyframeDatabase(
+                self.K,
+                self.width,
+                self.height,
+                self.cfg.reloc_keyframe_translation,
+                self.cfg.reloc_keyframe_rotation,
+                self.cfg.reloc_max_keyframes,
+                descriptor=descriptor,
+            )
+            if self.cfg.relocalize
+            else None
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -123,18 +142,18 @@ class Fusion:
         self._last_stamp: float | None = None
         self._frame = 0
         self._T_map_prev: np.ndarray | None = None
-        self._velocity: tuple[np.ndarray, float] | None = None   # (last relative motion, its stamp gap)
+        self._velocity: tuple[np.ndarray, float] | None = None  # (last relative motion, its stamp gap)
         self._prev_levels = None
         self._prev_pred = None
         self._last_tracked_stamp: float | None = None
-        self._dts: list[float] = []      # stamp gaps of the last tracked frames (s)
-        self._nccs: list[float] = []     # model texture correlation of the last tracked frames
-        self._sharps: list[float] = []   # ... and their texture contrast relative to the model's
-        self._gap_frames = 0             # lost or depth-less frames since the last tracked one
+        self._dts: list[float] = []  # stamp gaps of the last tracked frames (s)
+        self._nccs: list[float] = []  # model texture correlation of the last tracked frames
+        self._sharps: list[float] = []  # ... and their texture contrast relative to the model's
+        self._gap_frames = 0  # lost or depth-less frames since the last tracked one
         self._lost_frames = 0
         self._state, self._reason = "initialising", ""
-        self._render_cache = None        # (pose bytes, index) of the last model render at an estimate
-        self._reactivated = 0            # inactive surfels re-activated on the current frame
+        self._render_cache = None  # (pose bytes, index) of the last model render at an estimate
+        self._reactivated = 0  # inactive surfels re-activated on the current frame
         if self.reloc_db is not None:
             self.reloc_db.reset()
 
@@ -166,11 +185,22 @@ class Fusion:
     def _result(self, stamp, t0, tracked, fused, status, inl=0.0, res=float("nan"), **extra) -> TrackResult:
         T = np.eye(4) if self._T_map_prev is None else self._T_map_prev.copy()
         if status.startswith("skipped:"):
-            extra.setdefault("reason", status[len("skipped: "):])
+            extra.setdefault("reason", status[len("skipped: ") :])
         extra.setdefault("reactivated", self._reactivated)
-        return TrackResult(float(stamp), T, tracked, fused, status, self.surfels.num_surfels, float(inl), float(res),
-                           (time.perf_counter() - t0) * 1e3, state=self._state,
-                           active_surfels=self.surfels.num_active, **extra)
+        return TrackResult(
+            float(stamp),
+            T,
+            tracked,
+            fused,
+            status,
+            self.surfels.num_surfels,
+            float(inl),
+            float(res),
+            (time.perf_counter() - t0) * 1e3,
+            state=self._state,
+            active_surfels=self.surfels.num_active,
+            **extra,
+        )
 
     def _lose(self, why: str, dt: float | None = None) -> None:
         """Lost: nothing fused. The velocity is kept while the last tracked frame is at most a gap away (``dt``:
@@ -182,8 +212,9 @@ class Fusion:
         self._gap_frames += 1
         self._lost_frames += 1
 
-    def process(self, depth: np.ndarray, image: np.ndarray, stamp: float,
-                confidence: np.ndarray | None = None) -> TrackResult:
+    def process(
+        self, depth: np.ndarray, image: np.ndarray, stamp: float, confidence: np.ndarray | None = None
+    ) -> TrackResult:
         """Track and fuse one frame: depth (H,W) float32 metres (NaN = invalid), image (H,W,3) uint8 RGB (or
         (H,W) mono) rectified left, stamp seconds (strictly increasing). ``confidence`` (optional, (H,W) float
         in [0, 1], e.g. ``DepthResult.confidence`` / /stereo/confidence): a new surfel's confidence is the radial
@@ -200,34 +231,54 @@ class Fusion:
         if confidence is not None:
             c = np.asarray(confidence)
             if c.shape != (self.height, self.width) or not np.issubdtype(c.dtype, np.number):
-                return self._result(stamp, t0, False, False, f"skipped: confidence of shape {c.shape} does not "
-                                    f"match the camera's {self.width}x{self.height}")
+                return self._result(
+                    stamp,
+                    t0,
+                    False,
+                    False,
+                    f"skipped: confidence of shape {c.shape} does not match the camera's {self.width}x{self.height}",
+                )
             c = np.clip(np.nan_to_num(c.astype(np.float32), nan=0.0), 0.0, 1.0)
-            if not np.all(c > 0):                            # a pixel of zero confidence is no measurement
-                depth = np.where(c > 0, np.asarray(depth, np.float32), np.float32(np.nan)) \
-                    if np.shape(depth) == c.shape else depth
+            if not np.all(c > 0):  # a pixel of zero confidence is no measurement
+                depth = (
+                    np.where(c > 0, np.asarray(depth, np.float32), np.float32(np.nan))
+                    if np.shape(depth) == c.shape
+                    else depth
+                )
             conf = torch.as_tensor(c, device=self.device)
         with torch_threads(self.cfg.cpu_threads if self.device.type == "cpu" else 0), torch.no_grad():
             return self._process(depth, image, stamp, t0, confidence=conf)
 
-    def _process(self, depth: np.ndarray, image: np.ndarray, stamp: float, t0: float,
-                 confidence: torch.Tensor | None = None) -> TrackResult:
+    def _process(
+        self, depth: np.ndarray, image: np.ndarray, stamp: float, t0: float, confidence: torch.Tensor | None = None
+    ) -> TrackResult:
         cfg = self.cfg
         depth = np.asarray(depth)
         image = np.asarray(image)
         size = (self.height, self.width)
         if depth.shape != size:
             got = f"{depth.shape[1]}x{depth.shape[0]}" if depth.ndim == 2 else f"of shape {depth.shape}"
-            return self._result(stamp, t0, False, False, f"skipped: depth is {got}, camera is "
-                                f"{self.width}x{self.height}")
+            return self._result(
+                stamp, t0, False, False, f"skipped: depth is {got}, camera is {self.width}x{self.height}"
+            )
         if image.shape[:2] != size or image.dtype != np.uint8 or not (image.ndim == 2 or image.shape[2:] == (3,)):
-            return self._result(stamp, t0, False, False, "skipped: image is not a uint8 RGB/mono image of the "
-                                f"camera's size ({self.width}x{self.height})")
+            return self._result(
+                stamp,
+                t0,
+                False,
+                False,
+                f"skipped: image is not a uint8 RGB/mono image of the camera's size ({self.width}x{self.height})",
+            )
         if not np.isfinite(stamp):
             return self._result(stamp, t0, False, False, "skipped: stamp is not finite")
         if self._last_stamp is not None and stamp <= self._last_stamp:
-            return self._result(stamp, t0, False, False, f"skipped: stamp {stamp:.6f} not after the previous "
-                                f"{self._last_stamp:.6f} (out of order)")
+            return self._result(
+                stamp,
+                t0,
+                False,
+                False,
+                f"skipped: stamp {stamp:.6f} not after the previous {self._last_stamp:.6f} (out of order)",
+            )
         self._last_stamp = float(stamp)
         rgb = np.repeat(image[..., None], 3, 2) if image.ndim == 2 else image
         d = torch.as_tensor(np.ascontiguousarray(depth, dtype=np.float32), device=self.device)
@@ -235,13 +286,22 @@ class Fusion:
         frac = float(torch.isfinite(d).float().mean())
         if frac < cfg.min_valid_fraction:
             why = f"{'no' if frac == 0 else 'too little'} valid depth ({100 * frac:.1f}% of pixels)"
-            if self.initialised:          # the view is blocked: a gap, no pose is known until it is found again
+            if self.initialised:  # the view is blocked: a gap, no pose is known until it is found again
                 self._lose(why)
             return self._result(stamp, t0, False, False, f"skipped: {why}")
-        new = surfels_from_depth(d, self.pyr.K[0], self.pyr.rays[0], self._conf0, cfg.max_depth_jump,
-                                 cfg.min_normal_z, cfg.normal_radius, cfg.normal_smoothing, self.compiled)
+        new = surfels_from_depth(
+            d,
+            self.pyr.K[0],
+            self.pyr.rays[0],
+            self._conf0,
+            cfg.max_depth_jump,
+            cfg.min_normal_z,
+            cfg.normal_radius,
+            cfg.normal_smoothing,
+            self.compiled,
+        )
         if confidence is not None:
-            new.confidence = new.confidence * confidence        # radial weight x depth confidence
+            new.confidence = new.confidence * confidence  # radial weight x depth confidence
         levels = self.pyr.build(d, intensity(rgb), new.vertex, new.normal, new.valid)
         colors = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1).float().contiguous()
 
@@ -254,7 +314,7 @@ class Fusion:
 
         dt = float(stamp) - self._last_tracked_stamp
         max_gap = self._max_gap()
-        gap = self._gap_frames > 0 or (bool(self._dts) and dt > max_gap)   # no stamp gap before a rate is known
+        gap = self._gap_frames > 0 or (bool(self._dts) and dt > max_gap)  # no stamp gap before a rate is known
         info = {"gap": dt}
         odo, T_map_cur, why = self._track_from(levels, self._T_map_prev, self._motion_prior(dt, max_gap), dt, info)
         if why is not None and len(self._trajectory) <= cfg.restart_within:
@@ -268,11 +328,13 @@ class Fusion:
                 if reloc.success:
                     dtr, drot = motion_size(inv_T(reloc.T_map_cam) @ T_map_cur)
                     if dtr > cfg.reloc_agree_translation or drot > cfg.reloc_agree_rotation:
-                        why = (f"odometry after a {dt:.2f} s gap disagrees with relocalization by {dtr * 1e3:.1f} mm "
-                               f"/ {np.degrees(drot):.1f} deg")
+                        why = (
+                            f"odometry after a {dt:.2f} s gap disagrees with relocalization by {dtr * 1e3:.1f} mm "
+                            f"/ {np.degrees(drot):.1f} deg"
+                        )
                 elif cfg.gap_requires_relocalization:
                     why = f"odometry after a {dt:.2f} s gap not confirmed ({reloc.message})"
-            if why is not None and reloc.success:     # resume from the relocalized pose once it is verified
+            if why is not None and reloc.success:  # resume from the relocalized pose once it is verified
                 T_v, why_v, info_v = self._verify_relocalized(levels, reloc.T_map_cam, reloc.cluster)
                 if why_v is None:
                     self._resume(levels, T_v, stamp)
@@ -282,8 +344,9 @@ class Fusion:
                 why = f"{why}; relocalized pose failed verification: {why_v}"
         if why is not None:
             self._lose(why, dt)
-            return self._result(stamp, t0, False, False, f"lost: {why}", odo.inlier_fraction, odo.residual,
-                                reason=why, **info)
+            return self._result(
+                stamp, t0, False, False, f"lost: {why}", odo.inlier_fraction, odo.residual, reason=why, **info
+            )
         self._velocity = (odo.T_prev_cur, dt) if not gap else None
         if not gap:
             self._dts.append(dt)
@@ -311,8 +374,7 @@ class Fusion:
         self._state, self._reason = "tracking", ""
         self._last_tracked_stamp = float(stamp)
         kf_ms = self._integrate(new, levels, colors, np.eye(4), stamp, rgb)
-        return self._result(stamp, t0, True, True, f"initialised: map restarted ({why})", 1.0, 0.0,
-                            keyframe_ms=kf_ms)
+        return self._result(stamp, t0, True, True, f"initialised: map restarted ({why})", 1.0, 0.0, keyframe_ms=kf_ms)
 
     # ------------------------------------------------------------------ tracking
     def _max_gap(self) -> float:
@@ -348,8 +410,14 @@ class Fusion:
         if odo.residual > cfg.max_residual:
             return odo, None, f"residual {odo.residual * 1e3:.2f} mm > {cfg.max_residual * 1e3:.2f} mm"
         if trans > lim_t or rot > lim_r:
-            return odo, None, (f"pose jump {trans * 1e3:.1f} mm / {np.degrees(rot):.1f} deg in {dt:.3f} s (limits "
-                               f"{lim_t * 1e3:.1f} mm / {np.degrees(lim_r):.1f} deg)")
+            return (
+                odo,
+                None,
+                (
+                    f"pose jump {trans * 1e3:.1f} mm / {np.degrees(rot):.1f} deg in {dt:.3f} s (limits "
+                    f"{lim_t * 1e3:.1f} mm / {np.degrees(lim_r):.1f} deg)"
+                ),
+            )
         if not cond >= cfg.min_condition:
             return odo, None, f"ill-conditioned odometry (eigenvalue ratio {cond:.1e} < {cfg.min_condition:.0e})"
         T_map_cur = T_map_ref @ odo.T_prev_cur
@@ -361,14 +429,19 @@ class Fusion:
         cfg = self.cfg
         t = time.perf_counter()
         mc = self._model_check(levels, T_map_cam)
-        info.update(model_overlap=mc.overlap, model_agreement=mc.agreement, photo_ncc=mc.ncc, sharpness=mc.sharpness,
-                    check_ms=info.get("check_ms", 0.0) + (time.perf_counter() - t) * 1e3)
+        info.update(
+            model_overlap=mc.overlap,
+            model_agreement=mc.agreement,
+            photo_ncc=mc.ncc,
+            sharpness=mc.sharpness,
+            check_ms=info.get("check_ms", 0.0) + (time.perf_counter() - t) * 1e3,
+        )
         if not mc.overlap >= cfg.min_model_overlap:
             return f"the frame sees too little of the model ({100 * mc.overlap:.0f}% of its pixels)"
         if not mc.agreement >= cfg.min_model_agreement:
             return f"depth disagrees with the model ({100 * mc.agreement:.0f}% of the overlap agrees)"
         if self._sharps and mc.sharpness < cfg.min_sharpness_ratio * float(np.median(self._sharps)):
-            lim = cfg.min_sharpness_ratio * float(np.median(self._sharps))       # (nan: judged by the NCC below)
+            lim = cfg.min_sharpness_ratio * float(np.median(self._sharps))  # (nan: judged by the NCC below)
             return f"image blurred (texture contrast {mc.sharpness:.2f} of the model's < {lim:.2f})"
         lim = cfg.min_photo_ncc
         if self._nccs:
@@ -381,22 +454,38 @@ class Fusion:
         """(H,W) int64 index of the model surfel seen by each pixel at a pose (-1 none); the last render is kept
         so that fusing at the same pose does not render again."""
         key = np.asarray(T_map_cam, np.float64).tobytes()
-        if self._render_cache is not None and self._render_cache[0] == key and \
-                self._render_cache[2] == len(self.surfels):
+        if (
+            self._render_cache is not None
+            and self._render_cache[0] == key
+            and self._render_cache[2] == len(self.surfels)
+        ):
             return self._render_cache[1]
         cfg, h, w = self.cfg, self.height, self.width
         T_cm = inv_T(T_map_cam)
         if self.compiled:
             f = self.surfels.storage()[0].numpy()
             K = self.K
-            index = integrate_numba.render_index(f, len(self.surfels), T_cm[:3, :3].copy(), T_cm[:3, 3].copy(),
-                                                 K[0, 0], K[1, 1], K[0, 2], K[1, 2], h, w, cfg.min_depth,
-                                                 cfg.confidence_stable, self.surfels.active_start)
+            index = integrate_numba.render_index(
+                f,
+                len(self.surfels),
+                T_cm[:3, :3].copy(),
+                T_cm[:3, 3].copy(),
+                K[0, 0],
+                K[1, 1],
+                K[0, 2],
+                K[1, 2],
+                h,
+                w,
+                cfg.min_depth,
+                cfg.confidence_stable,
+                self.surfels.active_start,
+            )
             index = np.asarray(index).reshape(h, w)
         else:
             T = torch.as_tensor(T_cm, dtype=torch.float32, device=self.device)
-            index = render_index(self.surfels, T, self.pyr.K[0], h, w, cfg.min_depth,
-                                 cfg.confidence_stable).cpu().numpy()
+            index = (
+                render_index(self.surfels, T, self.pyr.K[0], h, w, cfg.min_depth, cfg.confidence_stable).cpu().numpy()
+            )
         self._render_cache = (key, index, len(self.surfels))
         return index
 
@@ -443,9 +532,12 @@ class Fusion:
             seen2 = idx2 >= 0
             gm = np.zeros(idx2.shape, np.float32)
             c = f[idx2[seen2], 6:9]
-            gm[seen2] = (c[:, 0] * np.float32(0.299 / 255) + c[:, 1] * np.float32(0.587 / 255)
-                         + c[:, 2] * np.float32(0.114 / 255))
-            k = 2 * max(1, int(round(1.25 * cfg.check_highpass * w))) + 1       # box ~ Gaussian sigma at half res
+            gm[seen2] = (
+                c[:, 0] * np.float32(0.299 / 255)
+                + c[:, 1] * np.float32(0.587 / 255)
+                + c[:, 2] * np.float32(0.114 / 255)
+            )
+            k = 2 * max(1, int(round(1.25 * cfg.check_highpass * w))) + 1  # box ~ Gaussian sigma at half res
             wm = cv2.blur(seen2.astype(np.float32), (k, k))
             hm = gm - cv2.blur(gm, (k, k)) / np.maximum(wm, 1e-3)
             gf = levels[1].grad[0].cpu().numpy() if len(levels) > 1 else lv.grad[0].cpu().numpy()[::2, ::2]
@@ -501,7 +593,7 @@ class Fusion:
             info["inlier_fraction"] = odo.inlier_fraction
             return None
 
-        self._reactivate(levels, T_reloc, require_alignment=False)     # the region may have left the window
+        self._reactivate(levels, T_reloc, require_alignment=False)  # the region may have left the window
         odo = track(levels, self._model_prediction(T_reloc), levels, np.eye(4), replace(cfg, w_photo=0.0))
         why = checked(odo, "ICP from the relocalized pose")
         if why is not None:
@@ -532,8 +624,11 @@ class Fusion:
         velocity, so that tracking with large steps (a live graph dropping frames) does not restart from rest."""
         dt = float(stamp) - self._last_tracked_stamp
         T_prev = self._T_map_prev
-        self._velocity = (inv_T(T_prev) @ np.asarray(T_map_cam, dtype=float), dt) \
-            if T_prev is not None and 0.0 < dt <= self._max_gap() else None
+        self._velocity = (
+            (inv_T(T_prev) @ np.asarray(T_map_cam, dtype=float), dt)
+            if T_prev is not None and 0.0 < dt <= self._max_gap()
+            else None
+        )
         self._T_map_prev = np.array(T_map_cam, dtype=float)
         self._prev_pred = self._model_prediction(T_map_cam)
         self._prev_levels = levels
@@ -553,18 +648,22 @@ class Fusion:
         else:
             T_mc = torch.as_tensor(T_map_cam, dtype=torch.float32, device=self.device)
             T_cm = torch.as_tensor(inv_T(T_map_cam), dtype=torch.float32, device=self.device)
-            pred = render(self.surfels, T_cm, self.pyr.K[0], self.height, self.width, cfg.min_depth,
-                          cfg.confidence_stable)
+            pred = render(
+                self.surfels, T_cm, self.pyr.K[0], self.height, self.width, cfg.min_depth, cfg.confidence_stable
+            )
             assoc = associate(new, pred, cfg.gamma_depth, cfg.gamma_theta)
-            vert, nrm = fuse(self.surfels, new, colors, assoc, pred, T_mc, self._frame,
-                             cfg.gamma_depth if cfg.free_space else None)
+            vert, nrm = fuse(
+                self.surfels, new, colors, assoc, pred, T_mc, self._frame, cfg.gamma_depth if cfg.free_space else None
+            )
         if self._frame % cfg.prune_period == 0:
-            if cfg.active_window > 0:       # prune and move the surfels out of the window: O(working set)
-                self.surfels.window_pass(self._frame, cfg.confidence_stable, cfg.unstable_window, cfg.active_window,
-                                         compiled=self.compiled)
+            if cfg.active_window > 0:  # prune and move the surfels out of the window: O(working set)
+                self.surfels.window_pass(
+                    self._frame, cfg.confidence_stable, cfg.unstable_window, cfg.active_window, compiled=self.compiled
+                )
             else:
-                remove_unstable(self.surfels, self._frame, cfg.confidence_stable, cfg.unstable_window,
-                                compiled=self.compiled)
+                remove_unstable(
+                    self.surfels, self._frame, cfg.confidence_stable, cfg.unstable_window, compiled=self.compiled
+                )
         preds = [(vert, nrm)]
         for _ in range(1, cfg.pyramid_levels):
             preds.append(downsample(*preds[-1], compiled=self.compiled))
@@ -606,20 +705,42 @@ class Fusion:
             return 0
         h, w = self.height, self.width
         T_cm = inv_T(T)
-        if s.device.type == "cpu":                 # the store itself (no copy)
+        if s.device.type == "cpu":  # the store itself (no copy)
             f, fi = (x.numpy() for x in s.storage())
             local = rows
-        else:                                       # another device: a host copy of the candidates only
+        else:  # another device: a host copy of the candidates only
             sel = torch.as_tensor(rows, device=s.device)
             f, fi = (x.index_select(0, sel).cpu().numpy() for x in s.storage())
             local = np.arange(len(rows), dtype=np.int64)
         K = self.K
-        arch = integrate_numba.render_rows(f, fi, local, T_cm[:3, :3].copy(), T_cm[:3, 3].copy(), K[0, 0], K[1, 1],
-                                           K[0, 2], K[1, 2], h, w, cfg.min_depth, cfg.max_depth)
+        arch = integrate_numba.render_rows(
+            f,
+            fi,
+            local,
+            T_cm[:3, :3].copy(),
+            T_cm[:3, 3].copy(),
+            K[0, 0],
+            K[1, 1],
+            K[0, 2],
+            K[1, 2],
+            h,
+            w,
+            cfg.min_depth,
+            cfg.max_depth,
+        )
         active = self._render_model_index(T)
         pix, agree = integrate_numba.revisit_candidates(
-            f, arch.reshape(-1), active.reshape(-1), valid, vtx, lv.normal.cpu().numpy(), T_cm[:3, :3].copy(),
-            T_cm[:3, 3].copy(), cfg.gamma_depth, float(np.cos(cfg.gamma_theta)))
+            f,
+            arch.reshape(-1),
+            active.reshape(-1),
+            valid,
+            vtx,
+            lv.normal.cpu().numpy(),
+            T_cm[:3, :3].copy(),
+            T_cm[:3, 3].copy(),
+            cfg.gamma_depth,
+            float(np.cos(cfg.gamma_theta)),
+        )
         n_cand, n_ag = len(pix), int(agree.sum())
         if n_ag == 0 or (require_alignment and (n_cand < 16 or n_ag < cfg.reactivate_agreement * n_cand)):
             return 0
@@ -639,14 +760,29 @@ class Fusion:
         s = self.surfels
         s.reserve(h * w)
         f, fi = (x.numpy() for x in s.storage())
-        index = self._render_model_index(T_map_cam).reshape(-1)      # the check's render when at this pose
+        index = self._render_model_index(T_map_cam).reshape(-1)  # the check's render when at this pose
         vert = np.empty((3, h, w), np.float32)
         nrm = np.empty((3, h, w), np.float32)
         n = integrate_numba.integrate(
-            f, fi, len(s), index, new.vertex.numpy(), new.normal.numpy(), new.valid.numpy(), new.radius.numpy(),
-            new.confidence.numpy(), colors.numpy(), np.ascontiguousarray(T_map_cam[:3, :3]),
-            np.ascontiguousarray(T_map_cam[:3, 3]), cfg.gamma_depth, float(np.cos(cfg.gamma_theta)),
-            self._frame, vert, nrm, bool(cfg.free_space))
+            f,
+            fi,
+            len(s),
+            index,
+            new.vertex.numpy(),
+            new.normal.numpy(),
+            new.valid.numpy(),
+            new.radius.numpy(),
+            new.confidence.numpy(),
+            colors.numpy(),
+            np.ascontiguousarray(T_map_cam[:3, :3]),
+            np.ascontiguousarray(T_map_cam[:3, 3]),
+            cfg.gamma_depth,
+            float(np.cos(cfg.gamma_theta)),
+            self._frame,
+            vert,
+            nrm,
+            bool(cfg.free_space),
+        )
         s.set_length(n)
         return torch.from_numpy(vert), torch.from_numpy(nrm)
 
@@ -655,8 +791,7 @@ class Fusion:
         """Surfels as NumPy arrays (map frame): positions, normals (float32), colors (uint8 RGB), radius,
         confidence, timestamp (float32: index of the frame of the last update, counted from initialisation)."""
         s = self.surfels
-        keep = s.live_mask() if min_confidence is None \
-            else s.live_mask() & (s.confidence >= float(min_confidence))
+        keep = s.live_mask() if min_confidence is None else s.live_mask() & (s.confidence >= float(min_confidence))
 
         def np_(t, dt):
             return t[keep].cpu().numpy().astype(dt)
@@ -664,19 +799,36 @@ class Fusion:
         def rows(t):
             return t[:, keep].T.cpu().numpy()
 
-        return {"positions": rows(s.positions).astype(np.float32), "normals": rows(s.normals).astype(np.float32),
-                "colors": rows(s.colors.round().clamp(0, 255)).astype(np.uint8),
-                "radius": np_(s.radius, np.float32), "confidence": np_(s.confidence, np.float32),
-                "timestamp": np_(s.timestamp, np.float32)}
+        return {
+            "positions": rows(s.positions).astype(np.float32),
+            "normals": rows(s.normals).astype(np.float32),
+            "colors": rows(s.colors.round().clamp(0, 255)).astype(np.uint8),
+            "radius": np_(s.radius, np.float32),
+            "confidence": np_(s.confidence, np.float32),
+            "timestamp": np_(s.timestamp, np.float32),
+        }
 
     def to_map_data(self) -> MapData:
         """Stable surfels (confidence >= confidence_stable) + keyframes, ready for lapnav.mapdir.write_map."""
         a = self.surfel_arrays(self.cfg.confidence_stable)
-        return MapData(camera=self.camera, positions=a["positions"], normals=a["normals"], colors=a["colors"],
-                       radius=a["radius"], confidence=a["confidence"], timestamp=a["timestamp"],
-                       keyframes=list(self.keyframes.keyframes), T_world_map=None,
-                       meta={"fusion": {"frames": self._frame, "tracked_frames": len(self._trajectory),
-                                        "config": config_to_dict(self.cfg)}})
+        return MapData(
+            camera=self.camera,
+            positions=a["positions"],
+            normals=a["normals"],
+            colors=a["colors"],
+            radius=a["radius"],
+            confidence=a["confidence"],
+            timestamp=a["timestamp"],
+            keyframes=list(self.keyframes.keyframes),
+            T_world_map=None,
+            meta={
+                "fusion": {
+                    "frames": self._frame,
+                    "tracked_frames": len(self._trajectory),
+                    "config": config_to_dict(self.cfg),
+                }
+            },
+        )
 
 
 def _condition(H: np.ndarray | None, levels) -> float:
@@ -706,8 +858,8 @@ def _fill_splat_holes(vert: np.ndarray, nrm: np.ndarray, passes: int = 2) -> tup
         vp = np.pad(v, ((0, 0), (1, 1), (1, 1)))
         npd = np.pad(n, ((0, 0), (1, 1), (1, 1)))
         for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1)):
-            sv = vp[:, 1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
-            sn = npd[:, 1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+            sv = vp[:, 1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+            sn = npd[:, 1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
             take = empty & (sv[2] > 0) & (v2[2] <= 0)
             v2[:, take] = sv[:, take]
             n2[:, take] = sn[:, take]

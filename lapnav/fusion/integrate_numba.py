@@ -22,6 +22,7 @@ surfel per row, shared with its tensors and updated in place):
    pose (the next frame's prediction) are written on the way;
 3. ``downsample`` (prediction pyramid) and ``remove_unstable`` (in-place compaction).
 """
+
 from __future__ import annotations
 
 import math
@@ -45,7 +46,7 @@ def render_index(f, n, R, t, fx, fy, cx, cy, h, w, min_depth, confidence_stable,
         px = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z0 + t[0]
         py = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z0 + t[1]
         iz = 1.0 / z
-        uf = px * iz * fx + cx + 0.5           # nearest pixel = floor(x + 0.5), inside iff 0 <= x + 0.5 < w
+        uf = px * iz * fx + cx + 0.5  # nearest pixel = floor(x + 0.5), inside iff 0 <= x + 0.5 < w
         vf = py * iz * fy + cy + 0.5
         if not (uf >= 0 and uf < w and vf >= 0 and vf < h):
             continue
@@ -143,8 +144,26 @@ def _lerp_update(f, j, m, c_new):
 
 
 @numba.njit(cache=True, nogil=True)
-def integrate(f, fi, n, index, vertex, normal, valid, radius, conf, colors, R_mc, t_mc,
-              gamma_depth, cos_max, frame, out_vertex, out_normal, free_space):
+def integrate(
+    f,
+    fi,
+    n,
+    index,
+    vertex,
+    normal,
+    valid,
+    radius,
+    conf,
+    colors,
+    R_mc,
+    t_mc,
+    gamma_depth,
+    cos_max,
+    frame,
+    out_vertex,
+    out_normal,
+    free_space,
+):
     """Associate the frame's per-pixel surfels with the rendered model ``index`` (h*w,), fuse, append.
 
     f (cap, 11) float32 / fi (cap, 2) int64: the surfel store with ``n`` live surfels and room for h*w more;
@@ -184,8 +203,11 @@ def integrate(f, fi, n, index, vertex, normal, valid, radius, conf, colors, R_mc
             zlim = gamma_depth * z
             p = v * w + u
             j = index[p]
-            if j >= 0 and abs(z - qv[2, v, u]) < zlim and \
-                    a0 * qn[0, v, u] + a1 * qn[1, v, u] + a2 * qn[2, v, u] > cos_max:
+            if (
+                j >= 0
+                and abs(z - qv[2, v, u]) < zlim
+                and a0 * qn[0, v, u] + a1 * qn[1, v, u] + a2 * qn[2, v, u] > cos_max
+            ):
                 centre[p] = True
                 match[p] = j
                 continue
@@ -387,7 +409,7 @@ def window_pass(f, fi, start, n, frame, confidence_stable, unstable_window, acti
         if (c < confidence_stable and frame - fi[j, 1] > unstable_window) or not c > 0:
             continue
         if frame - fi[j, 0] > active_window:
-            if k_old != j:                          # rows before j are all placed: overwriting k_old <= j is safe
+            if k_old != j:  # rows before j are all placed: overwriting k_old <= j is safe
                 f[k_old, :] = f[j, :]
                 fi[k_old, :] = fi[j, :]
             for r in range(3):

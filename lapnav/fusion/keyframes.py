@@ -5,6 +5,7 @@ more than ``min_translation`` (m) or ``min_rotation`` (rad): a camera that comes
 loop, an hour-long procedure) adds no keyframes there, so their number (and memory: one image each) grows with
 the area covered, not with time. ``max_keyframes`` > 0 bounds memory (oldest first out).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -19,7 +20,7 @@ def near_any(poses: np.ndarray, T: np.ndarray, max_translation: float, max_rotat
         return False
     T = np.asarray(T, float)
     d = np.linalg.norm(poses[:, :3, 3] - T[:3, 3], axis=1)
-    tr = np.einsum("kij,ij->k", poses[:, :3, :3], T[:3, :3])        # trace(R_k^T R)
+    tr = np.einsum("kij,ij->k", poses[:, :3, :3], T[:3, :3])  # trace(R_k^T R)
     ang = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
     return bool(np.any((d <= max_translation) & (ang <= max_rotation)))
 

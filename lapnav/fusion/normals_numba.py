@@ -4,12 +4,12 @@ Same definition as the torch code: central differences over +-r px of the (smoot
 n ~ (fx z_u, fy z_v, -(z + (x fx z_u + y fy z_v) / z)) with (x, y) of the raw vertex, unit length, oriented
 towards the camera; no normal where a neighbour is missing or across a relative depth step > max_depth_jump.
 """
+
 from __future__ import annotations
 
 import math
 
 import numba
-import numpy as np
 
 
 @numba.njit(cache=True, nogil=True)
@@ -25,7 +25,7 @@ def normals_from_depth(vertex, zs, fx, fy, r, max_depth_jump, out, ok):
             z = zs[v, u]
             zl, zr, zt, zb = zs[v, u - r], zs[v, u + r], zs[v - r, u], zs[v + r, u]
             jump = max(max(abs(zr - z), abs(zl - z)), max(abs(zb - z), abs(zt - z)))
-            if not jump < max_depth_jump * z:          # False with any NaN
+            if not jump < max_depth_jump * z:  # False with any NaN
                 continue
             gu = (zr - zl) * sx
             gv = (zb - zt) * sy

@@ -15,6 +15,7 @@ Minimises over the pose ``T_prev_cur`` (current camera in the previous camera fr
 All per-point work is on (3,M)/(6,M) tensors with validity as zero weights (no compaction inside the loop); on
 CPU the same per-point work runs as one compiled loop per iteration (lapnav.fusion.odometry_numba).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -30,21 +31,22 @@ from .config import FusionConfig
 @dataclass
 class Level:
     """One pyramid level of a frame (channel-first maps)."""
-    K: torch.Tensor            # (3,3) float32
-    vertex: torch.Tensor       # (3,H,W) camera frame
-    normal: torch.Tensor       # (3,H,W)
-    valid: torch.Tensor        # (H,W) bool
-    grad: torch.Tensor         # (3,H,W): intensity 0..1, d/du, d/dv (sampled when this frame is the previous one)
+
+    K: torch.Tensor  # (3,3) float32
+    vertex: torch.Tensor  # (3,H,W) camera frame
+    normal: torch.Tensor  # (3,H,W)
+    valid: torch.Tensor  # (H,W) bool
+    grad: torch.Tensor  # (3,H,W): intensity 0..1, d/du, d/dv (sampled when this frame is the previous one)
 
 
 @dataclass
 class OdometryResult:
-    T_prev_cur: np.ndarray     # 4x4 float64
-    inlier_fraction: float     # geometric correspondences / valid current pixels (finest level used)
-    residual: float            # m: robust std (1.4826 MAD) of the point-to-plane residuals of the inliers
-    photo_residual: float      # RMS intensity residual (0..1) of the photometric samples
+    T_prev_cur: np.ndarray  # 4x4 float64
+    inlier_fraction: float  # geometric correspondences / valid current pixels (finest level used)
+    residual: float  # m: robust std (1.4826 MAD) of the point-to-plane residuals of the inliers
+    photo_residual: float  # RMS intensity residual (0..1) of the photometric samples
     iterations: int
-    information: np.ndarray | None = None   # (6,6) the normal equations of the last linearisation (conditioning)
+    information: np.ndarray | None = None  # (6,6) the normal equations of the last linearisation (conditioning)
 
 
 def cross_rows(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -96,16 +98,22 @@ def _solve(Hm: np.ndarray, bv: np.ndarray) -> np.ndarray | None:
 @dataclass
 class LinearSystem:
     """One Gauss-Newton linearisation of a level at a pose."""
-    H: np.ndarray              # (6,6) normal equations
-    b: np.ndarray              # (6,)
-    n_ok: int                  # geometric correspondences (inliers)
-    m: int                     # sampled points of the level
-    photo_rms: float           # RMS photometric residual (nan without the photometric term)
-    residual: object           # () -> float: robust std of the inliers' point-to-plane residuals
+
+    H: np.ndarray  # (6,6) normal equations
+    b: np.ndarray  # (6,)
+    n_ok: int  # geometric correspondences (inliers)
+    m: int  # sampled points of the level
+    photo_rms: float  # RMS photometric residual (nan without the photometric term)
+    residual: object  # () -> float: robust std of the inliers' point-to-plane residuals
 
 
-def track(cur: list[Level], prev_pred: list[tuple[torch.Tensor, torch.Tensor]], prev: list[Level],
-          T_init: np.ndarray, cfg: FusionConfig) -> OdometryResult:
+def track(
+    cur: list[Level],
+    prev_pred: list[tuple[torch.Tensor, torch.Tensor]],
+    prev: list[Level],
+    T_init: np.ndarray,
+    cfg: FusionConfig,
+) -> OdometryResult:
     """Estimate T_prev_cur. ``cur``/``prev`` are frame pyramids (finest first); ``prev_pred`` the model prediction
     (vertex, normal) at the previous pose per level. On CPU with ``cfg.compiled`` the per-point work runs as one
     compiled loop (lapnav.fusion.odometry_numba), else as torch ops; the Gauss-Newton loop is the same."""
@@ -139,6 +147,7 @@ def _compiled_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
     """The level's linearisation T -> LinearSystem as a compiled loop (None with fewer than 6 points). The robust
     scales are estimated at the first call (the level's first iteration) and kept."""
     from .odometry_numba import linearise
+
     valid = c.valid.numpy()
     if stride > 1:
         sub = np.zeros_like(valid)
@@ -153,8 +162,19 @@ def _compiled_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
     nrm = c.normal.numpy().reshape(3, -1)[:, sel]
     inten = c.grad.numpy()[0].reshape(-1)[sel]
     fx, fy, cx, cy = (float(c.K[0, 0]), float(c.K[1, 1]), float(c.K[0, 2]), float(c.K[1, 2]))
-    args = (pv.numpy(), pn.numpy(), pl.grad.numpy(), fx, fy, cx, cy, cfg.icp_max_distance ** 2,
-            float(np.cos(cfg.icp_max_angle)), float(cfg.w_photo), float(cfg.huber_k))
+    args = (
+        pv.numpy(),
+        pn.numpy(),
+        pl.grad.numpy(),
+        fx,
+        fy,
+        cx,
+        cy,
+        cfg.icp_max_distance**2,
+        float(np.cos(cfg.icp_max_angle)),
+        float(cfg.w_photo),
+        float(cfg.huber_k),
+    )
     rg, rp = np.empty(m, np.float64), np.empty(m, np.float64)
     ok, inp = np.empty(m, np.bool_), np.empty(m, np.bool_)
     scales = []
@@ -180,7 +200,7 @@ def _torch_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
         return None
     pv, pn = pred
     cos_max = float(np.cos(cfg.icp_max_angle))
-    dmax2 = cfg.icp_max_distance ** 2
+    dmax2 = cfg.icp_max_distance**2
     dev = c.vertex.device
     pts = c.vertex.reshape(3, -1).index_select(1, sel)
     nrm = c.normal.reshape(3, -1).index_select(1, sel)
@@ -188,7 +208,7 @@ def _torch_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
     h, w = pv.shape[1:]
     gh, gw = pl.grad.shape[1:]
     fx, fy, cx, cy = (float(c.K[0, 0]), float(c.K[1, 1]), float(c.K[0, 2]), float(c.K[1, 2]))
-    ref = torch.cat([pv.reshape(3, -1), pn.reshape(3, -1)])                      # (6, h*w)
+    ref = torch.cat([pv.reshape(3, -1), pn.reshape(3, -1)])  # (6, h*w)
     grad = pl.grad[None]
     scales = {}
 
@@ -222,8 +242,9 @@ def _torch_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
         if cfg.w_photo > 0:
             inp = front & (uf >= 0) & (uf <= gw - 1) & (vf >= 0) & (vf <= gh - 1)
             grid = torch.stack([uf * (2.0 / (gw - 1)) - 1.0, vf * (2.0 / (gh - 1)) - 1.0], -1)
-            s = F.grid_sample(grad, grid[None, None], mode="bilinear", padding_mode="border",
-                              align_corners=True)[0, :, 0]
+            s = F.grid_sample(grad, grid[None, None], mode="bilinear", padding_mode="border", align_corners=True)[
+                0, :, 0
+            ]
             rp = torch.where(inp, s[0] - inten, 0.0)
             gx, gy = s[1] * (fx * iz), s[2] * (fy * iz)
             a = torch.stack([gx, gy, -(gx * p[0] + gy * p[1]) * iz])
@@ -236,8 +257,9 @@ def _torch_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
             bv = bv + Jp @ (wp * rp)
             n_p = int(inp.sum())
             rp_rms = float(torch.sqrt((rp * rp).sum() / max(n_p, 1)))
-        return LinearSystem(Hm.double().cpu().numpy(), bv.double().cpu().numpy(), n_ok, m, rp_rms,
-                            lambda: _mad_scale(rg, ok, 0.0))
+        return LinearSystem(
+            Hm.double().cpu().numpy(), bv.double().cpu().numpy(), n_ok, m, rp_rms, lambda: _mad_scale(rg, ok, 0.0)
+        )
 
     return step
 

@@ -6,9 +6,8 @@ and its photometric residual against the previous image (bilinear, with the imag
 scales are known, accumulates the Huber-weighted 6x6 normal equations of both terms in float64. Definitions,
 Jacobians and weights are those of ``odometry._linearise_torch``; test_fusion_units checks both agree.
 """
-from __future__ import annotations
 
-import math
+from __future__ import annotations
 
 import numba
 import numpy as np
@@ -34,8 +33,9 @@ _FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
 
 @numba.njit(cache=True, nogil=True, fastmath=_FAST)
-def linearise(pts, nrm, inten, T, ref_v, ref_n, grad, fx, fy, cx, cy, dmax2, cos_max, w_photo, huber_k,
-              sg, sp, rg, ok, rp, inp):
+def linearise(
+    pts, nrm, inten, T, ref_v, ref_n, grad, fx, fy, cx, cy, dmax2, cos_max, w_photo, huber_k, sg, sp, rg, ok, rp, inp
+):
     """Residuals of M points pts/nrm (3,M) float32 (current camera), inten (M,) at pose T (4,4) float64, against
     ref_v/ref_n (3,h,w) (model at the previous pose) and grad (3,gh,gw) (previous intensity, d/du, d/dv).
     Writes rg, ok (geometric residual m, inlier) and rp, inp (photometric residual, in image) (M,).
@@ -66,7 +66,7 @@ def linearise(pts, nrm, inten, T, ref_v, ref_n, grad, fx, fy, cx, cy, dmax2, cos
         uf = px * iz * fx + cx
         vf = py * iz * fy + cy
         # --- geometric: projective association with the model prediction ---
-        ui, vi = uf + 0.5, vf + 0.5            # nearest pixel = floor(x + 0.5), inside iff 0 <= x + 0.5 < w
+        ui, vi = uf + 0.5, vf + 0.5  # nearest pixel = floor(x + 0.5), inside iff 0 <= x + 0.5 < w
         if ui >= 0 and ui < w and vi >= 0 and vi < h:
             iu, iv = int(ui), int(vi)
             qx, qy, qz = ref_v[0, iv, iu], ref_v[1, iv, iu], ref_v[2, iv, iu]
@@ -91,9 +91,24 @@ def linearise(pts, nrm, inten, T, ref_v, ref_n, grad, fx, fy, cx, cy, dmax2, cos
             v0 = min(int(vf), gh - 2)
             fu, fv = uf - u0, vf - v0
             w00, w01, w10, w11 = (1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv
-            s0 = w00 * grad[0, v0, u0] + w01 * grad[0, v0, u0 + 1] + w10 * grad[0, v0 + 1, u0] + w11 * grad[0, v0 + 1, u0 + 1]
-            s1 = w00 * grad[1, v0, u0] + w01 * grad[1, v0, u0 + 1] + w10 * grad[1, v0 + 1, u0] + w11 * grad[1, v0 + 1, u0 + 1]
-            s2 = w00 * grad[2, v0, u0] + w01 * grad[2, v0, u0 + 1] + w10 * grad[2, v0 + 1, u0] + w11 * grad[2, v0 + 1, u0 + 1]
+            s0 = (
+                w00 * grad[0, v0, u0]
+                + w01 * grad[0, v0, u0 + 1]
+                + w10 * grad[0, v0 + 1, u0]
+                + w11 * grad[0, v0 + 1, u0 + 1]
+            )
+            s1 = (
+                w00 * grad[1, v0, u0]
+                + w01 * grad[1, v0, u0 + 1]
+                + w10 * grad[1, v0 + 1, u0]
+                + w11 * grad[1, v0 + 1, u0 + 1]
+            )
+            s2 = (
+                w00 * grad[2, v0, u0]
+                + w01 * grad[2, v0, u0 + 1]
+                + w10 * grad[2, v0 + 1, u0]
+                + w11 * grad[2, v0 + 1, u0 + 1]
+            )
             r = s0 - inten[i]
             rp[i] = r
             inp[i] = True

@@ -9,6 +9,7 @@ stable ones (ElasticFusion likewise predicts from stable surfels). The z-buffer 
 order and the winning index come out of one vectorised pass (no sort, no Python loop; the same code runs on a
 GPU). A pixel holds at most one surfel and a surfel at most one pixel.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -22,25 +23,32 @@ _EMPTY = torch.iinfo(torch.int64).max
 
 @dataclass
 class Prediction:
-    index: torch.Tensor    # (H,W) int64 surfel index, -1 = no surfel
-    attrs: torch.Tensor    # (11, H*W) the rendered surfels' attributes (map frame), undefined where empty
-    vertex: torch.Tensor   # (3,H,W) camera frame, 0 where empty
-    normal: torch.Tensor   # (3,H,W) camera frame, 0 where empty
+    index: torch.Tensor  # (H,W) int64 surfel index, -1 = no surfel
+    attrs: torch.Tensor  # (11, H*W) the rendered surfels' attributes (map frame), undefined where empty
+    vertex: torch.Tensor  # (3,H,W) camera frame, 0 where empty
+    normal: torch.Tensor  # (3,H,W) camera frame, 0 where empty
 
     @property
     def valid(self) -> torch.Tensor:
         return self.index >= 0
 
 
-def render_index(surfels: SurfelMap, T_cam_map: torch.Tensor, K: torch.Tensor, h: int, w: int,
-                 min_depth: float, confidence_stable: float = 0.0) -> torch.Tensor:
+def render_index(
+    surfels: SurfelMap,
+    T_cam_map: torch.Tensor,
+    K: torch.Tensor,
+    h: int,
+    w: int,
+    min_depth: float,
+    confidence_stable: float = 0.0,
+) -> torch.Tensor:
     """(H,W) int64 index of the nearest surfel projecting into each pixel (-1 = none), over the map's working
     set (``surfels.active_start`` on: the archive of inactive surfels is not rendered)."""
     dev = surfels.device
     a = surfels.active_start
     if len(surfels) <= a:
         return torch.full((h, w), -1, dtype=torch.int64, device=dev)
-    p = T_cam_map[:3, :3] @ surfels.positions[:, a:] + T_cam_map[:3, 3:4]          # (3,N)
+    p = T_cam_map[:3, :3] @ surfels.positions[:, a:] + T_cam_map[:3, 3:4]  # (3,N)
     z = p[2]
     zs = z.clamp_min(1e-9)
     u = torch.round(p[0] / zs * K[0, 0] + K[0, 2])
@@ -55,14 +63,21 @@ def render_index(surfels: SurfelMap, T_cam_map: torch.Tensor, K: torch.Tensor, h
     return torch.where(buf == _EMPTY, -1, buf & 0xFFFFFFFF).view(h, w)
 
 
-def render(surfels: SurfelMap, T_cam_map: torch.Tensor, K: torch.Tensor, h: int, w: int,
-           min_depth: float, confidence_stable: float = 0.0) -> Prediction:
+def render(
+    surfels: SurfelMap,
+    T_cam_map: torch.Tensor,
+    K: torch.Tensor,
+    h: int,
+    w: int,
+    min_depth: float,
+    confidence_stable: float = 0.0,
+) -> Prediction:
     index = render_index(surfels, T_cam_map, K, h, w, min_depth, confidence_stable)
     ok = (index >= 0).view(1, -1)
     if len(surfels) == 0:
         z = torch.zeros((3, h, w), device=index.device)
         return Prediction(index, torch.zeros((NUM_FLOAT, h * w), device=index.device), z, z.clone())
-    a = surfels.gather(index.view(-1).clamp_min(0))        # columns of empty pixels: surfel 0 (ignored)
+    a = surfels.gather(index.view(-1).clamp_min(0))  # columns of empty pixels: surfel 0 (ignored)
     R, t = T_cam_map[:3, :3], T_cam_map[:3, 3:4]
     vert = torch.where(ok, torch.addmm(t, R, a[POS]), 0.0).view(3, h, w)
     nrm = torch.where(ok, R @ a[NRM], 0.0).view(3, h, w)
@@ -76,13 +91,14 @@ def downsample(vertex: torch.Tensor, normal: torch.Tensor, compiled: bool = Fals
     h2, w2 = h // 2, w // 2
     if compiled and vertex.device.type == "cpu":
         from .integrate_numba import downsample as downsample_numba
+
         out_v = torch.empty((3, h2, w2), dtype=vertex.dtype)
         out_n = torch.empty((3, h2, w2), dtype=normal.dtype)
         downsample_numba(vertex.contiguous().numpy(), normal.contiguous().numpy(), out_v.numpy(), out_n.numpy())
         return out_v, out_n
-    v, n = vertex[:, 0:2 * h2:2, 0:2 * w2:2], normal[:, 0:2 * h2:2, 0:2 * w2:2]
+    v, n = vertex[:, 0 : 2 * h2 : 2, 0 : 2 * w2 : 2], normal[:, 0 : 2 * h2 : 2, 0 : 2 * w2 : 2]
     for dv, du in ((0, 1), (1, 0), (1, 1)):
         ok = (v[2] > 0)[None]
-        v = torch.where(ok, v, vertex[:, dv:2 * h2:2, du:2 * w2:2])
-        n = torch.where(ok, n, normal[:, dv:2 * h2:2, du:2 * w2:2])
+        v = torch.where(ok, v, vertex[:, dv : 2 * h2 : 2, du : 2 * w2 : 2])
+        n = torch.where(ok, n, normal[:, dv : 2 * h2 : 2, du : 2 * w2 : 2])
     return v.contiguous(), n.contiguous()

@@ -5,6 +5,7 @@ cv2.pyrDown (whose output pixel i is centred on input pixel 2i, matching the sub
 intrinsics K_l = diag(2^-l, 2^-l, 1) K. Level l >= 1 normals come from the depth smoothed over
 max(1, normal_smoothing / 2^l) px (level 0 reuses the new-surfel maps).
 """
+
 from __future__ import annotations
 
 import cv2
@@ -23,15 +24,24 @@ def intensity(image: np.ndarray) -> np.ndarray:
 
 
 def level_K(K: np.ndarray, level: int) -> np.ndarray:
-    s = 0.5 ** level
+    s = 0.5**level
     return np.diag([s, s, 1.0]) @ np.asarray(K, float)
 
 
 class PyramidBuilder:
     """Builds frame pyramids for one camera; rays per level are cached."""
 
-    def __init__(self, K: np.ndarray, width: int, height: int, levels: int, max_depth_jump: float,
-                 device: torch.device, normal_smoothing: int = 0, compiled: bool = False):
+    def __init__(
+        self,
+        K: np.ndarray,
+        width: int,
+        height: int,
+        levels: int,
+        max_depth_jump: float,
+        device: torch.device,
+        normal_smoothing: int = 0,
+        compiled: bool = False,
+    ):
         self.levels = levels
         self.compiled = compiled
         self.normal_smoothing = int(normal_smoothing)
@@ -44,8 +54,9 @@ class PyramidBuilder:
             self.rays.append(pixel_rays(self.K[l], h, w))
             h, w = (h + 1) // 2, (w + 1) // 2
 
-    def build(self, depth: torch.Tensor, gray: np.ndarray, level0_vertex=None, level0_normal=None,
-              level0_valid=None) -> list[Level]:
+    def build(
+        self, depth: torch.Tensor, gray: np.ndarray, level0_vertex=None, level0_normal=None, level0_valid=None
+    ) -> list[Level]:
         out = []
         d = depth
         g = gray

@@ -15,6 +15,7 @@ one is filled incrementally and cheaply, one keyframe at a time:
 * co-visibility counts shared ``covis_voxel`` voxels of the keyframes' vertex maps, updated incrementally
   through a voxel -> keyframes index (no rebuild).
 """
+
 from __future__ import annotations
 
 import time
@@ -45,9 +46,17 @@ class RelocResult:
 class KeyframeDatabase:
     """Keyframes (pose, local features with 3D map points, global descriptor, co-visibility) of the live map."""
 
-    def __init__(self, K: np.ndarray, width: int, height: int, translation: float = 0.003,
-                 rotation: float = 0.09, max_keyframes: int = 0, loc_cfg: LocalizationConfig | None = None,
-                 descriptor=None):
+    def __init__(
+        self,
+        K: np.ndarray,
+        width: int,
+        height: int,
+        translation: float = 0.003,
+        rotation: float = 0.09,
+        max_keyframes: int = 0,
+        loc_cfg: LocalizationConfig | None = None,
+        descriptor=None,
+    ):
         self.K = np.asarray(K, float)
         self.width, self.height = int(width), int(height)
         self.translation, self.rotation = float(translation), float(rotation)
@@ -56,21 +65,24 @@ class KeyframeDatabase:
         self._descriptor = descriptor
         self._extractor = None
         self.reset()
-        self.add_ms: list[float] = []          # wall time of every insertion (ms)
+        self.add_ms: list[float] = []  # wall time of every insertion (ms)
 
     # ------------------------------------------------------------ lazily loaded models
     @property
     def descriptor(self):
         if self._descriptor is None:
             from ..localization.descriptor import StudentDescriptor
-            self._descriptor = StudentDescriptor.load(self.cfg.descriptor_weights, self.cfg.device,
-                                                      self.cfg.retrieval_grid)
+
+            self._descriptor = StudentDescriptor.load(
+                self.cfg.descriptor_weights, self.cfg.device, self.cfg.retrieval_grid
+            )
         return self._descriptor
 
     @property
     def extractor(self):
         if self._extractor is None:
             from ..localization.local_features import extractor_from_config
+
             self._extractor = extractor_from_config(self.cfg)
         return self._extractor
 
@@ -81,8 +93,8 @@ class KeyframeDatabase:
         self.kp_desc: list[np.ndarray] = []
         self.kp_sqnorm: list[np.ndarray] = []
         self.depth: list[float] = []
-        self.gray: list[np.ndarray] = []         # uint8 grey image (the photometric reference of a verification)
-        self.ids: list[int] = []                 # a stable id per keyframe (insertion count)
+        self.gray: list[np.ndarray] = []  # uint8 grey image (the photometric reference of a verification)
+        self.ids: list[int] = []  # a stable id per keyframe (insertion count)
         self._gdesc = np.zeros((0, 0), np.float32)
         self._covis = np.zeros((0, 0), np.int32)
         self._voxels: dict[int, list[int]] = {}  # voxel key -> ids of the keyframes seeing it
@@ -108,9 +120,9 @@ class KeyframeDatabase:
         xy = feats.keypoints
         u = np.clip(np.rint(xy[:, 0]).astype(int), 0, self.width - 1)
         v = np.clip(np.rint(xy[:, 1]).astype(int), 0, self.height - 1)
-        pc = vertex_cam[:, v, u].T.astype(np.float64)                   # (K,3) camera frame
+        pc = vertex_cam[:, v, u].T.astype(np.float64)  # (K,3) camera frame
         ok = pc[:, 2] > 0
-        xyz = (np.einsum("ij,kj->ik", pc[ok], T[:3, :3]) + T[:3, 3]).astype(np.float32)     # (no threaded BLAS)
+        xyz = (np.einsum("ij,kj->ik", pc[ok], T[:3, :3]) + T[:3, 3]).astype(np.float32)  # (no threaded BLAS)
         desc = feats.descriptors[ok]
         g = self.descriptor.describe_one(image).astype(np.float32)
         z = vertex_cam[2, ::8, ::8]
@@ -128,7 +140,7 @@ class KeyframeDatabase:
 
     def _append(self, T, xy, xyz, desc, g, depth, keys, gray) -> None:
         F = len(self.poses)
-        if self._gdesc.shape[0] <= F:                                     # grow (capacity doubles)
+        if self._gdesc.shape[0] <= F:  # grow (capacity doubles)
             cap = max(16, 2 * self._gdesc.shape[0])
             gd = np.zeros((cap, g.shape[0]), np.float32)
             cv = np.zeros((cap, cap), np.int32)
@@ -168,8 +180,8 @@ class KeyframeDatabase:
         for name in ("poses", "kp_xy", "kp_xyz", "kp_desc", "kp_sqnorm", "depth", "gray", "ids"):
             del getattr(self, name)[0]
         F = len(self.poses)
-        self._gdesc[:F] = self._gdesc[1:F + 1]
-        self._covis[:F, :F] = self._covis[1:F + 1, 1:F + 1]
+        self._gdesc[:F] = self._gdesc[1 : F + 1]
+        self._covis[:F, :F] = self._covis[1 : F + 1, 1 : F + 1]
         self._covis[F, :] = 0
         self._covis[:, F] = 0
         # the dropped id stays in the voxel index: unknown ids are ignored when counting
@@ -188,10 +200,13 @@ class KeyframeDatabase:
 
         if F == 0:
             return fail("no keyframes yet")
-        q = self.descriptor.describe(rotated_views(image, cfg.retrieval_rotations)).astype(np.float32)   # (R,D)
+        q = self.descriptor.describe(rotated_views(image, cfg.retrieval_rotations)).astype(np.float32)  # (R,D)
         db = self._gdesc[:F]
-        d2 = (np.einsum("ij,ij->i", db, db)[:, None] - 2 * single_thread_product(db, q)
-              + np.einsum("ij,ij->i", q, q)[None]).min(1)
+        d2 = (
+            np.einsum("ij,ij->i", db, db)[:, None]
+            - 2 * single_thread_product(db, q)
+            + np.einsum("ij,ij->i", q, q)[None]
+        ).min(1)
         n = min(cfg.retrieval_n, F)
         retrieved = np.argsort(d2, kind="stable")[:n]
         clusters = cluster_frames(retrieved, self._covis[:F, :F], cfg.covis_min_shared)
@@ -203,19 +218,33 @@ class KeyframeDatabase:
         reasons, best_n, best_c = [], 0, []
         for ci, cluster in enumerate(clusters[: cfg.max_clusters]):
             qi, xyz = self._correspondences(feats.descriptors, cluster)
-            res = solve_pnp(xyz, feats.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations,
-                            cfg.pnp_confidence)
-            why = verify_pose(res, np.stack([self.poses[i] for i in cluster]), cfg.min_inliers,
-                              cfg.min_inlier_ratio, cfg.max_reprojection_px,
-                              cfg.max_pose_distance * depth[cluster], cfg.max_pose_angle_deg,
-                              cfg.max_position_std, cfg.max_rotation_std_deg)
+            res = solve_pnp(
+                xyz, feats.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations, cfg.pnp_confidence
+            )
+            why = verify_pose(
+                res,
+                np.stack([self.poses[i] for i in cluster]),
+                cfg.min_inliers,
+                cfg.min_inlier_ratio,
+                cfg.max_reprojection_px,
+                cfg.max_pose_distance * depth[cluster],
+                cfg.max_pose_angle_deg,
+                cfg.max_position_std,
+                cfg.max_rotation_std_deg,
+            )
             if res.num_inliers > best_n:
                 best_n, best_c = res.num_inliers, cluster
             if not why:
-                return RelocResult(True, res.T_map_cam, f"relocalized with {res.num_inliers}/"
-                                   f"{res.num_correspondences} inliers, RMS {res.rms_px:.2f} px, cluster {ci} of "
-                                   f"{len(clusters)} ({len(cluster)} keyframes of {F})",
-                                   (time.perf_counter() - t0) * 1e3, res.num_inliers, [int(i) for i in cluster])
+                return RelocResult(
+                    True,
+                    res.T_map_cam,
+                    f"relocalized with {res.num_inliers}/"
+                    f"{res.num_correspondences} inliers, RMS {res.rms_px:.2f} px, cluster {ci} of "
+                    f"{len(clusters)} ({len(cluster)} keyframes of {F})",
+                    (time.perf_counter() - t0) * 1e3,
+                    res.num_inliers,
+                    [int(i) for i in cluster],
+                )
             reasons.append(f"cluster {ci} ({len(cluster)} keyframes): {why}")
         return fail("not relocalized: " + "; ".join(reasons), best_n, best_c)
 
@@ -230,8 +259,9 @@ class KeyframeDatabase:
         sq = np.concatenate([self.kp_sqnorm[f] for f in frames])
         xyz = np.concatenate([self.kp_xyz[f] for f in frames])
         offs = np.r_[0, np.cumsum(sizes)]
-        qi, ti, dist = match_frames(qdesc, train, offs, self.extractor.ratio, self.extractor.binary,
-                                    None if self.extractor.binary else sq)
+        qi, ti, dist = match_frames(
+            qdesc, train, offs, self.extractor.ratio, self.extractor.binary, None if self.extractor.binary else sq
+        )
         if len(qi) == 0:
             return qi, np.zeros((0, 3), np.float32)
         order = np.lexsort((dist, qi))

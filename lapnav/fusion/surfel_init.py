@@ -15,6 +15,7 @@ Maps are channel-first: (3,H,W) for vectors, (H,W) for scalars.
   point normalised by the principal point's distance from the image corner (ElasticFusion's definition; the
   paper's formula names the point's X, Y but means this), sigma = 0.6.
 """
+
 from __future__ import annotations
 
 import math
@@ -29,16 +30,20 @@ import torch.nn.functional as F
 @dataclass
 class SurfelMaps:
     """Per-pixel new surfels of one frame (camera frame). Invalid pixels: ``valid`` False."""
-    vertex: torch.Tensor       # (3,H,W) metres (NaN where depth invalid)
-    normal: torch.Tensor       # (3,H,W) unit, towards the camera; 0 where unknown
-    radius: torch.Tensor       # (H,W) metres
-    confidence: torch.Tensor   # (H,W)
-    valid: torch.Tensor        # (H,W) bool: depth valid AND normal known
+
+    vertex: torch.Tensor  # (3,H,W) metres (NaN where depth invalid)
+    normal: torch.Tensor  # (3,H,W) unit, towards the camera; 0 where unknown
+    radius: torch.Tensor  # (H,W) metres
+    confidence: torch.Tensor  # (H,W)
+    valid: torch.Tensor  # (H,W) bool: depth valid AND normal known
 
 
 def pixel_grid(h: int, w: int, device) -> tuple[torch.Tensor, torch.Tensor]:
-    v, u = torch.meshgrid(torch.arange(h, device=device, dtype=torch.float32),
-                          torch.arange(w, device=device, dtype=torch.float32), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(h, device=device, dtype=torch.float32),
+        torch.arange(w, device=device, dtype=torch.float32),
+        indexing="ij",
+    )
     return u, v
 
 
@@ -52,9 +57,14 @@ def vertex_map(depth: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
     return depth[None] * rays
 
 
-def normal_map(vertex: torch.Tensor, max_depth_jump: float, radius: int = 1,
-               K: torch.Tensor | None = None, depth: torch.Tensor | None = None,
-               compiled: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def normal_map(
+    vertex: torch.Tensor,
+    max_depth_jump: float,
+    radius: int = 1,
+    K: torch.Tensor | None = None,
+    depth: torch.Tensor | None = None,
+    compiled: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Normals (3,H,W) from central differences over +-``radius`` pixels, and the mask where they are defined.
 
     With V(u,v) = z(u,v) (x_n, y_n, 1), x_n = (u-cx)/fx, the cross product dV/dv x dV/du of the central
@@ -70,13 +80,22 @@ def normal_map(vertex: torch.Tensor, max_depth_jump: float, radius: int = 1,
         return n, ok
     if compiled and K is not None and depth is not None and vertex.device.type == "cpu":
         from .normals_numba import normals_from_depth
-        normals_from_depth(vertex.numpy(), depth.contiguous().numpy(), float(K[0, 0]), float(K[1, 1]), r,
-                           float(max_depth_jump), n.numpy(), ok.numpy())
+
+        normals_from_depth(
+            vertex.numpy(),
+            depth.contiguous().numpy(),
+            float(K[0, 0]),
+            float(K[1, 1]),
+            r,
+            float(max_depth_jump),
+            n.numpy(),
+            ok.numpy(),
+        )
         return n, ok
     z = vertex[2, r:-r, r:-r] if depth is None else depth[r:-r, r:-r]
     zz = vertex[2] if depth is None else depth
-    zl, zr = zz[r:-r, :-2 * r], zz[r:-r, 2 * r:]
-    zt, zb = zz[:-2 * r, r:-r], zz[2 * r:, r:-r]
+    zl, zr = zz[r:-r, : -2 * r], zz[r:-r, 2 * r :]
+    zt, zb = zz[: -2 * r, r:-r], zz[2 * r :, r:-r]
     if K is not None and depth is not None:
         fx, fy = float(K[0, 0]), float(K[1, 1])
         gu = (zr - zl) * (fx / (2 * r))
@@ -86,21 +105,20 @@ def normal_map(vertex: torch.Tensor, max_depth_jump: float, radius: int = 1,
         cx, cy = gu, gv
         cz = -(z + (c[0] * gu + c[1] * gv) * iz)
     else:
-        dx = vertex[:, r:-r, 2 * r:] - vertex[:, r:-r, :-2 * r]     # along columns (u)
-        dy = vertex[:, 2 * r:, r:-r] - vertex[:, :-2 * r, r:-r]     # along rows (v)
+        dx = vertex[:, r:-r, 2 * r :] - vertex[:, r:-r, : -2 * r]  # along columns (u)
+        dy = vertex[:, 2 * r :, r:-r] - vertex[:, : -2 * r, r:-r]  # along rows (v)
         # dy x dx points towards the camera for a fronto-parallel surface
         cx = dy[1] * dx[2] - dy[2] * dx[1]
         cy = dy[2] * dx[0] - dy[0] * dx[2]
         cz = dy[0] * dx[1] - dy[1] * dx[0]
         c = vertex[:, r:-r, r:-r]
     norm = torch.sqrt(cx * cx + cy * cy + cz * cz)
-    jump = torch.maximum(torch.maximum((zr - z).abs(), (zl - z).abs()),
-                         torch.maximum((zb - z).abs(), (zt - z).abs()))
-    good = (norm > 0) & (jump < max_depth_jump * z)      # False where anything is NaN
+    jump = torch.maximum(torch.maximum((zr - z).abs(), (zl - z).abs()), torch.maximum((zb - z).abs(), (zt - z).abs()))
+    good = (norm > 0) & (jump < max_depth_jump * z)  # False where anything is NaN
     inv = torch.where(good, 1.0 / norm, 0.0)
     # orient towards the camera (n . v < 0)
     s = torch.where(cx * c[0] + cy * c[1] + cz * c[2] > 0, -inv, inv)
-    n[0, r:-r, r:-r] = torch.where(good, cx * s, 0.0)       # 0 (not NaN) where undefined
+    n[0, r:-r, r:-r] = torch.where(good, cx * s, 0.0)  # 0 (not NaN) where undefined
     n[1, r:-r, r:-r] = torch.where(good, cy * s, 0.0)
     n[2, r:-r, r:-r] = torch.where(good, cz * s, 0.0)
     ok[r:-r, r:-r] = good
@@ -130,7 +148,7 @@ def smooth_depth(depth: torch.Tensor, k: int) -> torch.Tensor:
     d = torch.where(ok, depth, 0.0)[None, None]
     m = ok.float()[None, None]
 
-    def box(x):      # separable: (1 x n) then (n x 1)
+    def box(x):  # separable: (1 x n) then (n x 1)
         x = F.avg_pool2d(x, (1, n), 1, (0, k), count_include_pad=False)
         return F.avg_pool2d(x, (n, 1), 1, (k, 0), count_include_pad=False)
 
@@ -138,22 +156,47 @@ def smooth_depth(depth: torch.Tensor, k: int) -> torch.Tensor:
     return torch.where(ok, num[0, 0] / den[0, 0].clamp_min(1e-6), float("nan"))
 
 
-def surfels_from_depth(depth: torch.Tensor, K: torch.Tensor, rays: torch.Tensor, conf0: torch.Tensor,
-                       max_depth_jump: float = 0.05, min_normal_z: float = 0.2, normal_radius: int = 1,
-                       normal_smoothing: int = 0, compiled: bool = False) -> SurfelMaps:
+def surfels_from_depth(
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    rays: torch.Tensor,
+    conf0: torch.Tensor,
+    max_depth_jump: float = 0.05,
+    min_normal_z: float = 0.2,
+    normal_radius: int = 1,
+    normal_smoothing: int = 0,
+    compiled: bool = False,
+) -> SurfelMaps:
     """Per-pixel new surfels of a depth map (H,W float32 metres, NaN invalid) with intrinsics K at that size.
     Normals come from the depth box-smoothed over +-``normal_smoothing`` px (positions from the raw depth).
     ``compiled`` (CPU): the same maps from one numba pass (lapnav.fusion.normals_numba.surfel_maps)."""
-    if compiled and depth.device.type == "cpu" and depth.shape[0] > 2 * normal_radius and \
-            depth.shape[1] > 2 * normal_radius:
+    if (
+        compiled
+        and depth.device.type == "cpu"
+        and depth.shape[0] > 2 * normal_radius
+        and depth.shape[1] > 2 * normal_radius
+    ):
         from .normals_numba import surfel_maps
+
         h, w = depth.shape
         zs = smooth_depth(depth, normal_smoothing)
         vert, normal = torch.empty((3, h, w)), torch.empty((3, h, w))
         radius, valid = torch.empty((h, w)), torch.empty((h, w), dtype=torch.bool)
-        surfel_maps(depth.contiguous().numpy(), zs.contiguous().numpy(), float(K[0, 0]), float(K[1, 1]),
-                    float(K[0, 2]), float(K[1, 2]), int(normal_radius), float(max_depth_jump), float(min_normal_z),
-                    vert.numpy(), normal.numpy(), radius.numpy(), valid.numpy())
+        surfel_maps(
+            depth.contiguous().numpy(),
+            zs.contiguous().numpy(),
+            float(K[0, 0]),
+            float(K[1, 1]),
+            float(K[0, 2]),
+            float(K[1, 2]),
+            int(normal_radius),
+            float(max_depth_jump),
+            float(min_normal_z),
+            vert.numpy(),
+            normal.numpy(),
+            radius.numpy(),
+            valid.numpy(),
+        )
         return SurfelMaps(vert, normal, radius, conf0, valid)
     vert = vertex_map(depth, rays)
     zs = smooth_depth(depth, normal_smoothing)

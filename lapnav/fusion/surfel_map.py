@@ -19,6 +19,7 @@ the frame fuses into them instead of creating new ones) and marks their archive 
 dead rows are skipped everywhere and compacted away once they are a quarter of the archive (amortised O(1) per
 re-activated surfel). ``num_surfels`` counts the live surfels (``len`` counts rows, dead ones included).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -36,9 +37,9 @@ class SurfelMap:
         self._f = torch.zeros((cap, NUM_FLOAT), dtype=torch.float32, device=self.device)
         self._i = torch.zeros((cap, 2), dtype=torch.int64, device=self.device)
         self._acc: torch.Tensor | None = None
-        self._split = 0                  # rows [0, split): the archive (inactive surfels)
-        self._dead = 0                   # dead rows in the archive (re-activated copies live in the working set)
-        self._b_start = np.zeros(0, np.int64)      # archive batches: row ranges [start, end) ...
+        self._split = 0  # rows [0, split): the archive (inactive surfels)
+        self._dead = 0  # dead rows in the archive (re-activated copies live in the working set)
+        self._b_start = np.zeros(0, np.int64)  # archive batches: row ranges [start, end) ...
         self._b_end = np.zeros(0, np.int64)
         self._b_lo = np.zeros((0, 3), np.float32)  # ... and the bounding boxes of their positions (map frame)
         self._b_hi = np.zeros((0, 3), np.float32)
@@ -66,7 +67,7 @@ class SurfelMap:
 
     def live_mask(self) -> torch.Tensor:
         """(N,) bool: rows that are not dead."""
-        return self._i[:self._n, 1] >= 0
+        return self._i[: self._n, 1] >= 0
 
     @property
     def capacity(self) -> int:
@@ -76,40 +77,40 @@ class SurfelMap:
     @property
     def attrs(self) -> torch.Tensor:
         """(11, N) float32 rows: x y z nx ny nz r g b (0..255) radius confidence."""
-        return self._f[:self._n].T
+        return self._f[: self._n].T
 
     @property
     def frames(self) -> torch.Tensor:
         """(2, N) int64 rows: timestamp (frame of the last update), created (frame of creation)."""
-        return self._i[:self._n].T
+        return self._i[: self._n].T
 
     @property
     def positions(self) -> torch.Tensor:
-        return self._f[:self._n, POS].T
+        return self._f[: self._n, POS].T
 
     @property
     def normals(self) -> torch.Tensor:
-        return self._f[:self._n, NRM].T
+        return self._f[: self._n, NRM].T
 
     @property
     def colors(self) -> torch.Tensor:
-        return self._f[:self._n, COL].T
+        return self._f[: self._n, COL].T
 
     @property
     def radius(self) -> torch.Tensor:
-        return self._f[:self._n, RAD]
+        return self._f[: self._n, RAD]
 
     @property
     def confidence(self) -> torch.Tensor:
-        return self._f[:self._n, CONF]
+        return self._f[: self._n, CONF]
 
     @property
     def timestamp(self) -> torch.Tensor:
-        return self._i[:self._n, 0]
+        return self._i[: self._n, 0]
 
     @property
     def created(self) -> torch.Tensor:
-        return self._i[:self._n, 1]
+        return self._i[: self._n, 1]
 
     def _grow(self, needed: int) -> None:
         cap = self.capacity
@@ -119,8 +120,8 @@ class SurfelMap:
             cap *= 2
         f = torch.zeros((cap, NUM_FLOAT), dtype=torch.float32, device=self.device)
         i = torch.zeros((cap, 2), dtype=torch.int64, device=self.device)
-        f[:self._n] = self._f[:self._n]
-        i[:self._n] = self._i[:self._n]
+        f[: self._n] = self._f[: self._n]
+        i[: self._n] = self._i[: self._n]
         self._f, self._i = f, i
 
     def append(self, attrs: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
@@ -130,8 +131,8 @@ class SurfelMap:
             raise ValueError(f"append needs ({NUM_FLOAT},M) attrs and (2,M) frames")
         start = self._n
         self._grow(start + m)
-        self._f[start:start + m] = attrs.T
-        self._i[start:start + m] = frames.T
+        self._f[start : start + m] = attrs.T
+        self._i[start : start + m] = frames.T
         self._n = start + m
         return torch.arange(start, start + m, device=self.device)
 
@@ -154,8 +155,8 @@ class SurfelMap:
         idx = torch.nonzero(mask.to(self.device)).squeeze(1)
         m = int(idx.numel())
         if m != self._n:
-            self._f[:m] = self._f[:self._n].index_select(0, idx)
-            self._i[:m] = self._i[:self._n].index_select(0, idx)
+            self._f[:m] = self._f[: self._n].index_select(0, idx)
+            self._i[:m] = self._i[: self._n].index_select(0, idx)
             self._n = m
 
     def gather(self, index: torch.Tensor) -> torch.Tensor:
@@ -180,8 +181,15 @@ class SurfelMap:
         self._b_lo, self._b_hi = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
 
     # --- active / inactive window ---
-    def window_pass(self, frame: int, confidence_stable: float, unstable_window: int, active_window: int,
-                    max_batch: int = 4096, compiled: bool = True) -> tuple[int, int]:
+    def window_pass(
+        self,
+        frame: int,
+        confidence_stable: float,
+        unstable_window: int,
+        active_window: int,
+        max_batch: int = 4096,
+        compiled: bool = True,
+    ) -> tuple[int, int]:
         """One pass over the working set: drop the unstable surfels older than ``unstable_window`` frames (since
         creation) and those without confidence left (as ``association.remove_unstable``), and move those not
         updated for more than ``active_window`` frames to the archive (order kept within both parts).
@@ -190,11 +198,22 @@ class SurfelMap:
         a, n = self._split, self._n
         if n == a:
             return 0, 0
-        if compiled and self.device.type == "cpu":    # one compiled pass, in place
+        if compiled and self.device.type == "cpu":  # one compiled pass, in place
             from .integrate_numba import window_pass
+
             lo, hi = np.empty(3, np.float32), np.empty(3, np.float32)
-            n_old, m = window_pass(self._f.numpy(), self._i.numpy(), a, n, int(frame), float(confidence_stable),
-                                   int(unstable_window), int(active_window), lo, hi)
+            n_old, m = window_pass(
+                self._f.numpy(),
+                self._i.numpy(),
+                a,
+                n,
+                int(frame),
+                float(confidence_stable),
+                int(unstable_window),
+                int(active_window),
+                lo,
+                hi,
+            )
             self._n = a + m
             self._add_batch(a, n_old, lo, hi, max_batch)
             return n - a - m, n_old
@@ -208,11 +227,11 @@ class SurfelMap:
             return 0, 0
         order = torch.cat([torch.nonzero(old).squeeze(1), torch.nonzero(~drop & ~old).squeeze(1)])
         m = int(order.numel())
-        self._f[a:a + m] = f.index_select(0, order)
-        self._i[a:a + m] = fi.index_select(0, order)
+        self._f[a : a + m] = f.index_select(0, order)
+        self._i[a : a + m] = fi.index_select(0, order)
         self._n = a + m
         if n_old:
-            p = self._f[a:a + n_old, :3]
+            p = self._f[a : a + n_old, :3]
             lo = p.min(0).values.cpu().numpy().astype(np.float32)
             hi = p.max(0).values.cpu().numpy().astype(np.float32)
         else:
@@ -227,7 +246,7 @@ class SurfelMap:
             self._split = a + n_old
             k = len(self._b_start)
             if k and self._b_end[-1] == a and self._b_end[-1] - self._b_start[-1] + n_old <= max_batch:
-                self._b_end[-1] = self._split                        # extend the last (small) batch
+                self._b_end[-1] = self._split  # extend the last (small) batch
                 self._b_lo[-1] = np.minimum(self._b_lo[-1], lo)
                 self._b_hi[-1] = np.maximum(self._b_hi[-1], hi)
             else:
@@ -256,10 +275,10 @@ class SurfelMap:
             return idx
         start = self._n
         self._grow(start + m)
-        self._f[start:start + m] = self._f.index_select(0, idx)
+        self._f[start : start + m] = self._f.index_select(0, idx)
         fr = self._i.index_select(0, idx)
         fr[:, 0] = int(frame)
-        self._i[start:start + m] = fr
+        self._i[start : start + m] = fr
         self._i[idx, 1] = -1
         self._n = start + m
         self._dead += m
@@ -276,8 +295,8 @@ class SurfelMap:
         self._f[:m] = self._f[:a].index_select(0, keep)
         self._i[:m] = self._i[:a].index_select(0, keep)
         if n_work:
-            self._f[m:m + n_work] = self._f[a:self._n].clone()
-            self._i[m:m + n_work] = self._i[a:self._n].clone()
+            self._f[m : m + n_work] = self._f[a : self._n].clone()
+            self._i[m : m + n_work] = self._i[a : self._n].clone()
         cum = np.concatenate([[0], np.cumsum(alive)])
         starts, ends = cum[self._b_start], cum[self._b_end]
         bs, be, bl, bh = [], [], [], []

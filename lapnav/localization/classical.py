@@ -4,6 +4,7 @@ PCA-whitened) and a tiny-image baseline.
 No pretrained NetVLAD weights are available offline, so the teacher is the aggregated-descriptor method that
 NetVLAD makes differentiable (Jegou et al. VLAD, Arandjelovic & Zisserman intra-normalisation, RootSIFT).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -22,14 +23,17 @@ class DenseSiftVLAD:
     def __init__(self, image_size=(320, 256), step: int = 8, size: int = 16, num_clusters: int = 32, dim: int = 256):
         self.image_size, self.step, self.size = tuple(image_size), step, size
         self.num_clusters, self.dim = num_clusters, dim
-        self.centroids: np.ndarray | None = None   # (K,128)
-        self.pca_mean: np.ndarray | None = None    # (K*128,)
-        self.pca_proj: np.ndarray | None = None    # (K*128, dim), whitening included
+        self.centroids: np.ndarray | None = None  # (K,128)
+        self.pca_mean: np.ndarray | None = None  # (K*128,)
+        self.pca_proj: np.ndarray | None = None  # (K*128, dim), whitening included
         self._sift = cv2.SIFT_create()
         w, h = self.image_size
         m = size // 2
-        self._kps = [cv2.KeyPoint(float(x), float(y), float(size))
-                     for y in range(m, h - m + 1, step) for x in range(m, w - m + 1, step)]
+        self._kps = [
+            cv2.KeyPoint(float(x), float(y), float(size))
+            for y in range(m, h - m + 1, step)
+            for x in range(m, w - m + 1, step)
+        ]
 
     def local(self, image: np.ndarray) -> np.ndarray:
         """(N,128) dense RootSIFT descriptors."""
@@ -60,7 +64,7 @@ class DenseSiftVLAD:
         _, s, vt = np.linalg.svd(raw - self.pca_mean, full_matrices=False)
         k = min(self.dim, len(s))
         self.pca_proj = (vt[:k].T / (s[:k] / np.sqrt(max(len(raw) - 1, 1)) + 1e-2)).astype(np.float32)
-        if k < self.dim:   # fewer training images than dims: pad with zeros
+        if k < self.dim:  # fewer training images than dims: pad with zeros
             self.pca_proj = np.hstack([self.pca_proj, np.zeros((raw.shape[1], self.dim - k), np.float32)])
         y = (raw - self.pca_mean) @ self.pca_proj
         return (y / (np.linalg.norm(y, axis=1, keepdims=True) + 1e-7)).astype(np.float32)
@@ -68,7 +72,7 @@ class DenseSiftVLAD:
     def vlad(self, image: np.ndarray) -> np.ndarray:
         d = self.local(image)
         c = self.centroids
-        assign = np.argmin((d ** 2).sum(1)[:, None] - 2 * d @ c.T + (c ** 2).sum(1)[None], axis=1)
+        assign = np.argmin((d**2).sum(1)[:, None] - 2 * d @ c.T + (c**2).sum(1)[None], axis=1)
         onehot = np.zeros((len(d), len(c)), np.float32)
         onehot[np.arange(len(d)), assign] = 1.0
         v = onehot.T @ d - onehot.sum(0)[:, None] * c
@@ -89,19 +93,30 @@ class DenseSiftVLAD:
         return np.stack([self.describe_one(im) for im in images])
 
     def save(self, path: str | Path) -> Path:
-        from ..durable import replacing_file    # written beside, fsynced, swapped in
+        from ..durable import replacing_file  # written beside, fsynced, swapped in
+
         with replacing_file(path) as tmp:
             self._save(tmp)
         return Path(path)
 
     def _save(self, path) -> None:
-        torch.save({"format": "lapnav-vlad-teacher", "image_size": list(self.image_size), "step": self.step,
-                    "size": self.size, "num_clusters": self.num_clusters, "dim": self.dim,
-                    "centroids": torch.from_numpy(self.centroids), "pca_mean": torch.from_numpy(self.pca_mean),
-                    "pca_proj": torch.from_numpy(self.pca_proj)}, path)
+        torch.save(
+            {
+                "format": "lapnav-vlad-teacher",
+                "image_size": list(self.image_size),
+                "step": self.step,
+                "size": self.size,
+                "num_clusters": self.num_clusters,
+                "dim": self.dim,
+                "centroids": torch.from_numpy(self.centroids),
+                "pca_mean": torch.from_numpy(self.pca_mean),
+                "pca_proj": torch.from_numpy(self.pca_proj),
+            },
+            path,
+        )
 
     @classmethod
-    def load(cls, path: str | Path) -> "DenseSiftVLAD":
+    def load(cls, path: str | Path) -> DenseSiftVLAD:
         ck = torch.load(path, map_location="cpu", weights_only=True)
         t = cls(tuple(ck["image_size"]), ck["step"], ck["size"], ck["num_clusters"], ck["dim"])
         t.centroids, t.pca_mean, t.pca_proj = (ck[k].numpy() for k in ("centroids", "pca_mean", "pca_proj"))

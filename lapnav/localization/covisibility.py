@@ -4,6 +4,7 @@ Two map frames that observe some of the same 3D points show the same place; the 
 into connected components of the graph "shares >= min_shared voxels", and the largest group is tried first
 (paper Section II-D, after Sarlin et al. 2018).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -24,7 +25,7 @@ def covisibility_matrix(visible_voxels: list[np.ndarray], num_voxels: int) -> np
     rows = np.concatenate([np.full(len(v), i) for i, v in enumerate(visible_voxels)] + [np.zeros(0, int)])
     cols = np.concatenate(list(visible_voxels) + [np.zeros(0, int)])
     A = sp.csr_matrix((np.ones(len(rows), np.float32), (rows, cols)), shape=(len(visible_voxels), max(num_voxels, 1)))
-    A.data[:] = 1.0    # duplicates summed above: back to 0/1
+    A.data[:] = 1.0  # duplicates summed above: back to 0/1
     return np.asarray((A @ A.T).todense(), dtype=np.int32)
 
 

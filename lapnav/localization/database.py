@@ -7,6 +7,7 @@ project next to it, so every stored keypoint has a 3D point in ``map``. Stored a
 atomically, versioned, and tied to the map it was built from and to the build parameters (a changed map or
 changed parameters make it outdated, and ``Localizer.load`` rebuilds it).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -32,23 +33,33 @@ from .retrieval import rotated_views
 DB_DIR = "localization"
 DB_FORMAT = "lapnav-localization-db"
 DB_VERSION = 4
-BUILD_KEYS = ("retrieval_rotations", "features", "num_features", "feature_max_width", "mask_specular",
-              "orb_scale_factor", "orb_levels", "zbuffer_cell_px", "depth_tolerance",
-              "keypoint_search_px", "covis_voxel")
+BUILD_KEYS = (
+    "retrieval_rotations",
+    "features",
+    "num_features",
+    "feature_max_width",
+    "mask_specular",
+    "orb_scale_factor",
+    "orb_levels",
+    "zbuffer_cell_px",
+    "depth_tolerance",
+    "keypoint_search_px",
+    "covis_voxel",
+)
 ARRAYS = ("poses", "kp_offsets", "kp_xy", "kp_xyz", "kp_desc", "covis", "global_desc", "frame_depth")
 
 
 @dataclass
 class LocalizationDatabase:
     camera: StereoCamera
-    poses: np.ndarray          # (F,4,4) T_map_cam of the map frames
-    kp_offsets: np.ndarray     # (F+1,) keypoints of frame i are [kp_offsets[i], kp_offsets[i+1])
-    kp_xy: np.ndarray          # (K,2) float32 pixel coordinates
-    kp_xyz: np.ndarray         # (K,3) float32 map points (map frame, metres)
-    kp_desc: np.ndarray        # (K,D) local descriptors
-    covis: np.ndarray          # (F,F) int32 co-observed voxels
-    global_desc: np.ndarray    # (F,R,G) float32 global descriptors of each frame at R in-plane rotations
-    frame_depth: np.ndarray    # (F,) float32 median depth (m) of the map points each frame sees
+    poses: np.ndarray  # (F,4,4) T_map_cam of the map frames
+    kp_offsets: np.ndarray  # (F+1,) keypoints of frame i are [kp_offsets[i], kp_offsets[i+1])
+    kp_xy: np.ndarray  # (K,2) float32 pixel coordinates
+    kp_xyz: np.ndarray  # (K,3) float32 map points (map frame, metres)
+    kp_desc: np.ndarray  # (K,D) local descriptors
+    covis: np.ndarray  # (F,F) int32 co-observed voxels
+    global_desc: np.ndarray  # (F,R,G) float32 global descriptors of each frame at R in-plane rotations
+    frame_depth: np.ndarray  # (F,) float32 median depth (m) of the map points each frame sees
     meta: dict = field(default_factory=dict)
 
     @property
@@ -60,8 +71,15 @@ class LocalizationDatabase:
 
 
 # ---------------------------------------------------------------- map -> observations
-def visible_points(positions: np.ndarray, T_map_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-                   cell_px: int = 4, depth_tolerance: float = 0.05):
+def visible_points(
+    positions: np.ndarray,
+    T_map_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    cell_px: int = 4,
+    depth_tolerance: float = 0.05,
+):
     """Indices of the map points visible in a camera (z-buffer on cells of ``cell_px``: a point is visible
     when its depth is within ``depth_tolerance`` (relative) of the nearest point of its cell), and their
     pixel coordinates (n,2) and depths (n,)."""
@@ -81,8 +99,9 @@ def visible_points(positions: np.ndarray, T_map_cam: np.ndarray, K: np.ndarray, 
     return idx[vis], np.stack([u[vis], v[vis]], 1), z[vis]
 
 
-def keypoint_points(kp_xy: np.ndarray, uv: np.ndarray, z: np.ndarray, K: np.ndarray, search_px: float,
-                    depth_tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+def keypoint_points(
+    kp_xy: np.ndarray, uv: np.ndarray, z: np.ndarray, K: np.ndarray, search_px: float, depth_tolerance: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame 3D points of keypoints from the visible map points projected within ``search_px`` (at
     least 1.5x their typical spacing) by inverse-distance weighted depth; keypoints on a depth discontinuity
     are dropped. Returns (ok mask, (n,3))."""
@@ -90,7 +109,7 @@ def keypoint_points(kp_xy: np.ndarray, uv: np.ndarray, z: np.ndarray, K: np.ndar
         return np.zeros(len(kp_xy), bool), np.zeros((len(kp_xy), 3), np.float32)
     k = min(4, len(uv))
     tree = cKDTree(uv)
-    if len(uv) > 8:   # sparse maps: search at least 1.5x the typical spacing of the projected points
+    if len(uv) > 8:  # sparse maps: search at least 1.5x the typical spacing of the projected points
         sample = uv[:: max(1, len(uv) // 500)]
         spacing = float(np.median(tree.query(sample, k=2)[0][:, 1]))
         search_px = max(search_px, 1.5 * spacing)
@@ -113,10 +132,13 @@ def map_fingerprint(map_dir: str | os.PathLike) -> str:
     """Hash of what the database depends on: manifest, keyframe poses and the surfel file."""
     p = Path(map_dir)
     h = hashlib.sha1()
-    try:   # what the database is built from: not annotations added later (T_world_map, run metadata)
+    try:  # what the database is built from: not annotations added later (T_world_map, run metadata)
         mf = json.loads((p / "manifest.json").read_text())
-        h.update(json.dumps({k: mf.get(k) for k in ("format", "version", "camera", "surfels", "keyframes")},
-                            sort_keys=True).encode())
+        h.update(
+            json.dumps(
+                {k: mf.get(k) for k in ("format", "version", "camera", "surfels", "keyframes")}, sort_keys=True
+            ).encode()
+        )
     except (OSError, ValueError, AttributeError):
         h.update(b"missing")
     try:
@@ -125,7 +147,7 @@ def map_fingerprint(map_dir: str | os.PathLike) -> str:
         h.update(b"missing")
     s = p / "surfels.ply"
     h.update(str(s.stat().st_size if s.exists() else -1).encode())
-    with open(s, "rb") if s.exists() else open(os.devnull, "rb") as f:   # head + tail of the surfels
+    with open(s, "rb") if s.exists() else open(os.devnull, "rb") as f:  # head + tail of the surfels
         h.update(f.read(1 << 16))
         if s.exists() and s.stat().st_size > (1 << 17):
             f.seek(-(1 << 16), os.SEEK_END)
@@ -138,8 +160,13 @@ def build_signature(cfg: LocalizationConfig, descriptor_checksum: str) -> dict:
 
 
 # ---------------------------------------------------------------- build / load
-def build_database(map_dir: str | os.PathLike, cfg: LocalizationConfig | None = None,
-                   descriptor: StudentDescriptor | None = None, progress=None, force: bool = False) -> Path:
+def build_database(
+    map_dir: str | os.PathLike,
+    cfg: LocalizationConfig | None = None,
+    descriptor: StudentDescriptor | None = None,
+    progress=None,
+    force: bool = False,
+) -> Path:
     """Write ``map_dir/localization/`` (idempotent: an up-to-date database is kept unless ``force``). Maps are
     published with their database (``map_finalizer``); this is for a map directory one owns."""
     cfg = cfg or LocalizationConfig()
@@ -165,6 +192,7 @@ def map_finalizer(cfg: LocalizationConfig | None = None, descriptor: StudentDesc
         arrays, meta = compute_database(stage, cfg, descriptor)
         (stage / DB_DIR).mkdir()
         _write_files(stage / DB_DIR, arrays, meta)
+
     return finalize
 
 
@@ -177,6 +205,7 @@ def publish_map(path: str | os.PathLike, m, cfg: LocalizationConfig | None = Non
     so the published map is complete and loading it never writes. A map without keyframes is written without a
     database."""
     from ..mapdir import write_map
+
     finalize = None
     if with_database and m.keyframes:
         if cfg is None:
@@ -202,8 +231,9 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def compute_database(map_dir: str | os.PathLike, cfg: LocalizationConfig, descriptor: StudentDescriptor,
-                     progress=None) -> tuple[dict, dict]:
+def compute_database(
+    map_dir: str | os.PathLike, cfg: LocalizationConfig, descriptor: StudentDescriptor, progress=None
+) -> tuple[dict, dict]:
     """(arrays, meta) of the database of ``map_dir`` (reads the map, writes nothing)."""
     map_dir = Path(map_dir)
     fingerprint = map_fingerprint(map_dir)
@@ -218,10 +248,12 @@ def compute_database(map_dir: str | os.PathLike, cfg: LocalizationConfig, descri
     offsets, xy_all, xyz_all, desc_all, visible, depth = [0], [], [], [], [], []
     for i, kf in enumerate(m.keyframes):
         if kf.image.shape[:2] != (cam.height, cam.width):
-            raise MapFormatError(f"{map_dir}: keyframe {i} is {kf.image.shape[1]}x{kf.image.shape[0]}, "
-                                 f"camera {cam.width}x{cam.height}")
-        idx, uv, z = visible_points(pos, kf.T_map_cam, K, cam.width, cam.height, cfg.zbuffer_cell_px,
-                                    cfg.depth_tolerance)
+            raise MapFormatError(
+                f"{map_dir}: keyframe {i} is {kf.image.shape[1]}x{kf.image.shape[0]}, camera {cam.width}x{cam.height}"
+            )
+        idx, uv, z = visible_points(
+            pos, kf.T_map_cam, K, cam.width, cam.height, cfg.zbuffer_cell_px, cfg.depth_tolerance
+        )
         visible.append(np.unique(vox[idx]))
         depth.append(float(np.median(z)) if len(z) else np.nan)
         feats = extractor.extract(kf.image)
@@ -238,22 +270,34 @@ def compute_database(map_dir: str | os.PathLike, cfg: LocalizationConfig, descri
     gdesc = gdesc.reshape(len(m.keyframes), R, -1)
     depth = np.asarray(depth, np.float32)
     depth[~np.isfinite(depth)] = np.nanmedian(depth) if np.isfinite(depth).any() else 0.05
-    arrays = {"poses": np.stack([kf.T_map_cam for kf in m.keyframes]).astype(np.float64),
-              "kp_offsets": np.asarray(offsets, np.int64), "kp_xy": np.concatenate(xy_all).astype(np.float32),
-              "kp_xyz": np.concatenate(xyz_all).astype(np.float32), "kp_desc": np.concatenate(desc_all),
-              "covis": covisibility_matrix(visible, int(vox.max()) + 1 if len(vox) else 0),
-              "global_desc": gdesc.astype(np.float32), "frame_depth": depth}
-    meta = {"format": DB_FORMAT, "version": DB_VERSION, "map_fingerprint": fingerprint,
-            "build": build_signature(cfg, descriptor.checksum), "frames": len(m.keyframes),
-            "keypoints": int(offsets[-1]), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            "camera": cam.to_dict()}
+    arrays = {
+        "poses": np.stack([kf.T_map_cam for kf in m.keyframes]).astype(np.float64),
+        "kp_offsets": np.asarray(offsets, np.int64),
+        "kp_xy": np.concatenate(xy_all).astype(np.float32),
+        "kp_xyz": np.concatenate(xyz_all).astype(np.float32),
+        "kp_desc": np.concatenate(desc_all),
+        "covis": covisibility_matrix(visible, int(vox.max()) + 1 if len(vox) else 0),
+        "global_desc": gdesc.astype(np.float32),
+        "frame_depth": depth,
+    }
+    meta = {
+        "format": DB_FORMAT,
+        "version": DB_VERSION,
+        "map_fingerprint": fingerprint,
+        "build": build_signature(cfg, descriptor.checksum),
+        "frames": len(m.keyframes),
+        "keypoints": int(offsets[-1]),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "camera": cam.to_dict(),
+    }
     return arrays, meta
 
 
 def database_from_arrays(arrays: dict, meta: dict) -> LocalizationDatabase:
     """An in-memory database (``compute_database``'s output), validated like a loaded one."""
-    return _validated(LocalizationDatabase(StereoCamera.from_dict(meta["camera"]), **arrays, meta=meta),
-                      meta, "(in memory)")
+    return _validated(
+        LocalizationDatabase(StereoCamera.from_dict(meta["camera"]), **arrays, meta=meta), meta, "(in memory)"
+    )
 
 
 def _read_meta(map_dir: Path) -> dict:
@@ -272,15 +316,18 @@ def _read_meta(map_dir: Path) -> dict:
 def database_status(map_dir: str | os.PathLike, cfg: LocalizationConfig, descriptor_checksum: str) -> str:
     """'ok', 'missing', 'outdated' (other version, other map, other parameters) or 'corrupt'."""
     map_dir = Path(map_dir)
-    read_manifest(map_dir)     # the map itself must be valid (MapFormatError otherwise)
+    read_manifest(map_dir)  # the map itself must be valid (MapFormatError otherwise)
     try:
         meta = _read_meta(map_dir)
     except FileNotFoundError:
         return "missing"
     except MapFormatError:
         return "corrupt"
-    if meta.get("version") != DB_VERSION or meta.get("map_fingerprint") != map_fingerprint(map_dir) \
-            or meta.get("build") != build_signature(cfg, descriptor_checksum):
+    if (
+        meta.get("version") != DB_VERSION
+        or meta.get("map_fingerprint") != map_fingerprint(map_dir)
+        or meta.get("build") != build_signature(cfg, descriptor_checksum)
+    ):
         return "outdated"
     return "ok" if (map_dir / DB_DIR / "database.npz").is_file() else "corrupt"
 
@@ -294,8 +341,9 @@ def load_database(map_dir: str | os.PathLike) -> LocalizationDatabase:
     except FileNotFoundError:
         raise MapFormatError(f"{map_dir}: no localization database (build it with build_database)") from None
     if meta.get("version") != DB_VERSION:
-        raise MapFormatError(f"{map_dir / DB_DIR}: database version {meta.get('version')} unsupported "
-                             f"(expected {DB_VERSION})")
+        raise MapFormatError(
+            f"{map_dir / DB_DIR}: database version {meta.get('version')} unsupported (expected {DB_VERSION})"
+        )
     npz = map_dir / DB_DIR / "database.npz"
     if not npz.is_file():
         raise MapFormatError(f"{npz}: missing (corrupt localization database)")
@@ -320,9 +368,17 @@ def load_database(map_dir: str | os.PathLike) -> LocalizationDatabase:
 
 def _validated(db: LocalizationDatabase, meta: dict, where) -> LocalizationDatabase:
     F, K = db.num_frames, len(db.kp_xy)
-    if not (db.poses.shape == (F, 4, 4) and db.kp_offsets.shape == (F + 1,) and db.kp_offsets[-1] == K
-            and db.kp_xyz.shape == (K, 3) and len(db.kp_desc) == K and db.covis.shape == (F, F)
-            and db.global_desc.ndim == 3 and len(db.global_desc) == F and db.frame_depth.shape == (F,)
-            and F == meta.get("frames")):
+    if not (
+        db.poses.shape == (F, 4, 4)
+        and db.kp_offsets.shape == (F + 1,)
+        and db.kp_offsets[-1] == K
+        and db.kp_xyz.shape == (K, 3)
+        and len(db.kp_desc) == K
+        and db.covis.shape == (F, F)
+        and db.global_desc.ndim == 3
+        and len(db.global_desc) == F
+        and db.frame_depth.shape == (F,)
+        and F == meta.get("frames")
+    ):
         raise MapFormatError(f"{where}: inconsistent database arrays")
     return db

@@ -4,6 +4,7 @@ Input: the grey image resized to ``input_size`` and standardised per image (robu
 output: an L2-normalised descriptor of ``out_dim`` (the teacher's dimension, so the MSE distillation loss of
 the paper's Eq. (distance_loss) compares like with like).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -42,10 +43,10 @@ class NetVLAD(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b = x.shape[0]
         x = F.normalize(x, dim=1)
-        a = F.softmax(self.assign(x).flatten(2), dim=1)               # (B,K,HW)
-        feats = x.flatten(2)                                          # (B,D,HW)
+        a = F.softmax(self.assign(x).flatten(2), dim=1)  # (B,K,HW)
+        feats = x.flatten(2)  # (B,D,HW)
         vlad = torch.einsum("bkn,bdn->bkd", a, feats) - a.sum(2).unsqueeze(2) * self.centroids.unsqueeze(0)
-        vlad = F.normalize(vlad, dim=2)                                # intra-normalisation
+        vlad = F.normalize(vlad, dim=2)  # intra-normalisation
         return F.normalize(vlad.reshape(b, -1), dim=1)
 
 
@@ -60,8 +61,13 @@ class DescriptorNet(nn.Module):
     def __init__(self, width: int = 32, num_clusters: int = 16, out_dim: int = 256):
         super().__init__()
         w = width
-        self.encoder = nn.Sequential(*_block(1, w // 2, 5, 2), *_block(w // 2, w, 3, 2), *_block(w, w, 3, 1),
-                                     *_block(w, 2 * w, 3, 2), *_block(2 * w, 2 * w, 3, 1, relu=False))
+        self.encoder = nn.Sequential(
+            *_block(1, w // 2, 5, 2),
+            *_block(w // 2, w, 3, 2),
+            *_block(w, w, 3, 1),
+            *_block(w, 2 * w, 3, 2),
+            *_block(2 * w, 2 * w, 3, 1, relu=False),
+        )
         self.vlad = NetVLAD(num_clusters, 2 * w)
         self.project = nn.Linear(num_clusters * 2 * w, out_dim)
         self.hparams = {"width": width, "num_clusters": num_clusters, "out_dim": out_dim}
@@ -75,9 +81,16 @@ class DescriptorNet(nn.Module):
         if grid <= 1:
             return whole
         h, w = fmap.shape[2:]
-        cells = [F.normalize(self.project(self.vlad(fmap[:, :, i * h // grid:(i + 1) * h // grid,
-                                                         j * w // grid:(j + 1) * w // grid])), dim=1)
-                 for i in range(grid) for j in range(grid)]
+        cells = [
+            F.normalize(
+                self.project(
+                    self.vlad(fmap[:, :, i * h // grid : (i + 1) * h // grid, j * w // grid : (j + 1) * w // grid])
+                ),
+                dim=1,
+            )
+            for i in range(grid)
+            for j in range(grid)
+        ]
         return F.normalize(torch.cat([whole] + cells, dim=1), dim=1)
 
 
@@ -87,8 +100,15 @@ class StudentDescriptor:
     over the same network, no retraining): NetVLAD alone is orderless, and on self-similar tissue texture the
     layout of the view is what tells a frame a few millimetres away from one farther along the same tissue."""
 
-    def __init__(self, net: DescriptorNet, input_size: tuple[int, int], device: str = "cpu", info: dict | None = None,
-                 checksum: str = "", grid: int = 1):
+    def __init__(
+        self,
+        net: DescriptorNet,
+        input_size: tuple[int, int],
+        device: str = "cpu",
+        info: dict | None = None,
+        checksum: str = "",
+        grid: int = 1,
+    ):
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         self.input_size = tuple(int(s) for s in input_size)
@@ -112,8 +132,10 @@ class StudentDescriptor:
         images = list(images)
         # one image on a CPU: intra-op threads only add hand-off latency (and contend on a shared machine)
         with torch_threads(1 if self.device.type == "cpu" and len(images) <= 2 else 0):
-            out = [self.net(self.batch(images[i:i + batch_size]), self.grid).float().cpu().numpy()
-                   for i in range(0, len(images), batch_size)]
+            out = [
+                self.net(self.batch(images[i : i + batch_size]), self.grid).float().cpu().numpy()
+                for i in range(0, len(images), batch_size)
+            ]
         return np.concatenate(out) if out else np.zeros((0, self.dim), np.float32)
 
     def describe_one(self, image: np.ndarray) -> np.ndarray:
@@ -123,14 +145,24 @@ class StudentDescriptor:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().cpu() for k, v in self.net.state_dict().items()}
-        from ..durable import replacing_file    # written beside, fsynced, swapped in: old weights kept until then
+        from ..durable import replacing_file  # written beside, fsynced, swapped in: old weights kept until then
+
         with replacing_file(path) as tmp:
-            torch.save({"format": "lapnav-descriptor", "version": 1, "hparams": self.net.hparams,
-                        "input_size": list(self.input_size), "state_dict": state, "info": info or self.info}, tmp)
+            torch.save(
+                {
+                    "format": "lapnav-descriptor",
+                    "version": 1,
+                    "hparams": self.net.hparams,
+                    "input_size": list(self.input_size),
+                    "state_dict": state,
+                    "info": info or self.info,
+                },
+                tmp,
+            )
         return path
 
     @classmethod
-    def load(cls, path: str | Path = "", device: str = "cpu", grid: int = 1) -> "StudentDescriptor":
+    def load(cls, path: str | Path = "", device: str = "cpu", grid: int = 1) -> StudentDescriptor:
         path = Path(path) if path else DEFAULT_WEIGHTS
         if not path.is_file():
             raise InputError(f"{path}: descriptor weights not found (train them with `lapnav train-descriptor`)")

@@ -1,4 +1,5 @@
 """Local image features for the fine stage: SIFT (default), ORB or AKAZE from OpenCV (matching: matching.py)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -9,8 +10,8 @@ import numpy as np
 
 @dataclass
 class Features:
-    keypoints: np.ndarray       # (K,2) float32 pixel coordinates (x, y)
-    descriptors: np.ndarray     # (K,D) uint8 (binary ORB/AKAZE bytes, or SIFT values 0..255)
+    keypoints: np.ndarray  # (K,2) float32 pixel coordinates (x, y)
+    descriptors: np.ndarray  # (K,D) uint8 (binary ORB/AKAZE bytes, or SIFT values 0..255)
 
     def __len__(self) -> int:
         return len(self.keypoints)
@@ -42,9 +43,17 @@ class FeatureExtractor:
     """``extract(image) -> Features``; ``ratio`` and ``binary`` parametrise the matching of its descriptors
     (lapnav.localization.matching.match_frames, Lowe's ratio test)."""
 
-    def __init__(self, kind: str = "orb", num_features: int = 1000, scale_factor: float = 1.2, levels: int = 8,
-                 ratio: float = 0.8, grid: tuple[int, int] = (8, 6), mask_specular: bool = True,
-                 max_width: int = 0):
+    def __init__(
+        self,
+        kind: str = "orb",
+        num_features: int = 1000,
+        scale_factor: float = 1.2,
+        levels: int = 8,
+        ratio: float = 0.8,
+        grid: tuple[int, int] = (8, 6),
+        mask_specular: bool = True,
+        max_width: int = 0,
+    ):
         self.kind = kind
         self.max_width = int(max_width)
         self.mask_specular = mask_specular
@@ -52,8 +61,9 @@ class FeatureExtractor:
         self.ratio = ratio
         self.grid = grid
         if kind == "orb":
-            self._det = cv2.ORB_create(nfeatures=6 * num_features, scaleFactor=scale_factor, nlevels=levels,
-                                       fastThreshold=5)
+            self._det = cv2.ORB_create(
+                nfeatures=6 * num_features, scaleFactor=scale_factor, nlevels=levels, fastThreshold=5
+            )
         elif kind == "akaze":
             self._det = cv2.AKAZE_create(threshold=5e-4)
         elif kind == "sift":
@@ -82,12 +92,12 @@ class FeatureExtractor:
         gray = self._clahe.apply(gray)
         if self.kind == "akaze":
             kps, desc = self._det.detectAndCompute(gray, mask)
-        elif self.kind == "sift":    # one scale space for detection and description, then the spread choice
+        elif self.kind == "sift":  # one scale space for detection and description, then the spread choice
             kps, desc = self._det.detectAndCompute(gray, mask)
             if desc is not None and len(kps) > self.num_features:
                 keep = self._spread_indices(kps, gray.shape)
                 kps, desc = [kps[i] for i in keep], desc[keep]
-        else:   # detect many, keep the strongest per grid cell (keypoints spread over the image), describe those
+        else:  # detect many, keep the strongest per grid cell (keypoints spread over the image), describe those
             kps = self._spread(self._det.detect(gray, mask), gray.shape)
             kps, desc = self._det.compute(gray, kps)
         if desc is None or not kps:
@@ -97,9 +107,9 @@ class FeatureExtractor:
             order = np.argsort([-k.response for k in kps])[: self.num_features]
             kps, desc = [kps[i] for i in order], desc[order]
         pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
-        if scale != 1.0:       # back to full-resolution pixel coordinates (pixel centres at integers)
+        if scale != 1.0:  # back to full-resolution pixel coordinates (pixel centres at integers)
             pts = (pts + 0.5) / scale - 0.5
-        if not self.binary:    # SIFT values are small integers: stored as uint8, matched as float
+        if not self.binary:  # SIFT values are small integers: stored as uint8, matched as float
             desc = np.clip(np.rint(desc), 0, 255)
         return Features(pts, np.ascontiguousarray(desc, dtype=np.uint8))
 
@@ -129,5 +139,12 @@ class FeatureExtractor:
 
 
 def extractor_from_config(cfg) -> FeatureExtractor:
-    return FeatureExtractor(cfg.features, cfg.num_features, cfg.orb_scale_factor, cfg.orb_levels, cfg.ratio_test,
-                            mask_specular=cfg.mask_specular, max_width=cfg.feature_max_width)
+    return FeatureExtractor(
+        cfg.features,
+        cfg.num_features,
+        cfg.orb_scale_factor,
+        cfg.orb_levels,
+        cfg.ratio_test,
+        mask_specular=cfg.mask_specular,
+        max_width=cfg.feature_max_width,
+    )

@@ -6,6 +6,7 @@ then, only if no cluster verifies, at the database's ``feature_max_width``.
 
 ``Localizer.localize`` never raises on a bad request: it answers success=False with the reason.
 """
+
 from __future__ import annotations
 
 import time
@@ -20,8 +21,14 @@ from ..camera import StereoCamera
 from ..errors import LapnavError, MapFormatError
 from .config import LocalizationConfig
 from .covisibility import cluster_frames
-from .database import (LocalizationDatabase, build_database, compute_database, database_from_arrays,  # noqa: F401
-                       database_status, load_database)
+from .database import (  # noqa: F401
+    LocalizationDatabase,
+    build_database,
+    compute_database,
+    database_from_arrays,
+    database_status,
+    load_database,
+)
 from .descriptor import StudentDescriptor
 from .local_features import extractor_from_config
 from .matching import match_frames, squared_norms
@@ -32,24 +39,31 @@ from .retrieval import Retriever
 @dataclass
 class LocalizeResult:
     success: bool
-    T_map_cam: np.ndarray | None          # 4x4, left optical frame in map (None on failure)
+    T_map_cam: np.ndarray | None  # 4x4, left optical frame in map (None on failure)
     num_inliers: int = 0
     inlier_ratio: float = 0.0
-    coarse_ms: float = 0.0                # global descriptor + retrieval + clustering
-    fine_ms: float = 0.0                  # local features + matching + PnP + verification
-    elapsed_ms: float = 0.0               # whole request
-    message: str = ""                     # why it failed, or a summary of the success
-    retrieved: list[int] = field(default_factory=list)   # map frame indices, nearest first
-    cluster: list[int] = field(default_factory=list)     # the cluster that gave the pose (or the last tried)
+    coarse_ms: float = 0.0  # global descriptor + retrieval + clustering
+    fine_ms: float = 0.0  # local features + matching + PnP + verification
+    elapsed_ms: float = 0.0  # whole request
+    message: str = ""  # why it failed, or a summary of the success
+    retrieved: list[int] = field(default_factory=list)  # map frame indices, nearest first
+    cluster: list[int] = field(default_factory=list)  # the cluster that gave the pose (or the last tried)
 
 
 class Localizer:
-    def __init__(self, db: LocalizationDatabase, cfg: LocalizationConfig, descriptor: StudentDescriptor,
-                 map_dir: Path | None = None):
+    def __init__(
+        self,
+        db: LocalizationDatabase,
+        cfg: LocalizationConfig,
+        descriptor: StudentDescriptor,
+        map_dir: Path | None = None,
+    ):
         self.db, self.cfg, self.descriptor, self.map_dir = db, cfg, descriptor, map_dir
         if descriptor.dim != db.global_desc.shape[-1]:
-            raise MapFormatError(f"{map_dir}: database descriptors have {db.global_desc.shape[-1]} dims, the "
-                                 f"descriptor network {descriptor.dim}")
+            raise MapFormatError(
+                f"{map_dir}: database descriptors have {db.global_desc.shape[-1]} dims, the "
+                f"descriptor network {descriptor.dim}"
+            )
         self.retriever = Retriever(db.global_desc)
         self.extractor = extractor_from_config(cfg)
         # query passes: fast_width first when it is smaller than the database's feature width
@@ -61,8 +75,9 @@ class Localizer:
         self._rectify_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
     @classmethod
-    def load(cls, map_dir, cfg: LocalizationConfig | None = None,
-             descriptor: StudentDescriptor | None = None, log=None) -> "Localizer":
+    def load(
+        cls, map_dir, cfg: LocalizationConfig | None = None, descriptor: StudentDescriptor | None = None, log=None
+    ) -> Localizer:
         """Load the map's database. Never writes: a database that is missing, outdated or corrupt is rebuilt in
         memory from the map (``log`` says why), so a map on a read-only location works. MapFormatError when the
         map itself is corrupt or foreign. Consistent under a concurrent ``write_map`` of the same directory."""
@@ -78,8 +93,10 @@ class Localizer:
                     status = f"corrupt ({e})"
             if db is None:
                 if log is not None:
-                    log(f"{map_dir}: localization database {status}: rebuilding it in memory (the map directory "
-                        f"is not written)")
+                    log(
+                        f"{map_dir}: localization database {status}: rebuilding it in memory (the map directory "
+                        f"is not written)"
+                    )
                 db = database_from_arrays(*compute_database(path, cfg, descriptor))
         return cls(db, cfg, descriptor, Path(map_dir))
 
@@ -116,8 +133,9 @@ class Localizer:
         if not left.is_rectified:
             key = b"".join(np.ascontiguousarray(a, np.float64).tobytes() for a in (left.K, left.D, left.R, left.P))
             if key not in self._rectify_cache:
-                self._rectify_cache[key] = cv2.initUndistortRectifyMap(left.K, left.D, left.R, left.P, (w, h),
-                                                                       cv2.CV_32FC1)
+                self._rectify_cache[key] = cv2.initUndistortRectifyMap(
+                    left.K, left.D, left.R, left.P, (w, h), cv2.CV_32FC1
+                )
             mx, my = self._rectify_cache[key]
             image = cv2.remap(np.ascontiguousarray(image), mx, my, cv2.INTER_LINEAR)
         return image, camera.K, ""
@@ -127,7 +145,7 @@ class Localizer:
         t0 = time.perf_counter()
         try:
             return self._localize(image, camera, retrieval_n, t0)
-        except (LapnavError, ValueError, cv2.error, MemoryError) as e:   # never raise on a request
+        except (LapnavError, ValueError, cv2.error, MemoryError) as e:  # never raise on a request
             ms = (time.perf_counter() - t0) * 1000
             return LocalizeResult(False, None, elapsed_ms=ms, message=f"localization error: {e}")
 
@@ -137,8 +155,9 @@ class Localizer:
         if img is None:
             return LocalizeResult(False, None, elapsed_ms=(time.perf_counter() - t0) * 1000, message=why)
         if db.num_frames == 0:
-            return LocalizeResult(False, None, elapsed_ms=(time.perf_counter() - t0) * 1000,
-                                  message="the map has no frames")
+            return LocalizeResult(
+                False, None, elapsed_ms=(time.perf_counter() - t0) * 1000, message="the map has no frames"
+            )
         # coarse
         n = int(retrieval_n or cfg.retrieval_n)
         retrieved, _ = self.retriever.query(self.descriptor.describe_one(img), n)
@@ -160,32 +179,58 @@ class Localizer:
                     tries.append(cluster)
                 for frames in tries:
                     qi, xyz = self._correspondences(q.descriptors, frames, matched)
-                    res = solve_pnp(xyz, q.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations,
-                                    cfg.pnp_confidence)
-                    why = verify_pose(res, db.poses[cluster], cfg.min_inliers, cfg.min_inlier_ratio,
-                                      cfg.max_reprojection_px, cfg.max_pose_distance * db.frame_depth[cluster],
-                                      cfg.max_pose_angle_deg, cfg.max_position_std, cfg.max_rotation_std_deg)
+                    res = solve_pnp(
+                        xyz, q.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations, cfg.pnp_confidence
+                    )
+                    why = verify_pose(
+                        res,
+                        db.poses[cluster],
+                        cfg.min_inliers,
+                        cfg.min_inlier_ratio,
+                        cfg.max_reprojection_px,
+                        cfg.max_pose_distance * db.frame_depth[cluster],
+                        cfg.max_pose_angle_deg,
+                        cfg.max_position_std,
+                        cfg.max_rotation_std_deg,
+                    )
                     if best is None or res.num_inliers > best[0].num_inliers:
                         best = (res, cluster)
                     if not why:
                         t2 = time.perf_counter()
-                        return LocalizeResult(True, res.T_map_cam, res.num_inliers, res.inlier_ratio,
-                                              (t1 - t0) * 1000, (t2 - t1) * 1000, (t2 - t0) * 1000,
-                                              f"localized with {res.num_inliers}/{res.num_correspondences} inliers"
-                                              f"{' at ' + tag.strip() if tag else ''}, "
-                                              f"RMS {res.rms_px:.2f} px, std {res.position_std * 1000:.2f} mm / "
-                                              f"{res.rotation_std_deg:.2f} deg, cluster {ci} of {len(clusters)}",
-                                              [int(i) for i in retrieved], [int(i) for i in cluster])
+                        return LocalizeResult(
+                            True,
+                            res.T_map_cam,
+                            res.num_inliers,
+                            res.inlier_ratio,
+                            (t1 - t0) * 1000,
+                            (t2 - t1) * 1000,
+                            (t2 - t0) * 1000,
+                            f"localized with {res.num_inliers}/{res.num_correspondences} inliers"
+                            f"{' at ' + tag.strip() if tag else ''}, "
+                            f"RMS {res.rms_px:.2f} px, std {res.position_std * 1000:.2f} mm / "
+                            f"{res.rotation_std_deg:.2f} deg, cluster {ci} of {len(clusters)}",
+                            [int(i) for i in retrieved],
+                            [int(i) for i in cluster],
+                        )
                 reasons.append(f"{tag}cluster {ci} ({len(cluster)} frames): {why}")
         t2 = time.perf_counter()
         res, cluster = best if best else (None, [])
-        return LocalizeResult(False, None, res.num_inliers if res else 0, res.inlier_ratio if res else 0.0,
-                              (t1 - t0) * 1000, (t2 - t1) * 1000, (t2 - t0) * 1000,
-                              "not localized: " + "; ".join(reasons), [int(i) for i in retrieved],
-                              [int(i) for i in cluster])
+        return LocalizeResult(
+            False,
+            None,
+            res.num_inliers if res else 0,
+            res.inlier_ratio if res else 0.0,
+            (t1 - t0) * 1000,
+            (t2 - t1) * 1000,
+            (t2 - t0) * 1000,
+            "not localized: " + "; ".join(reasons),
+            [int(i) for i in retrieved],
+            [int(i) for i in cluster],
+        )
 
-    def _correspondences(self, qdesc: np.ndarray, frames: list[int], cache: dict | None = None,
-                         chunk_keypoints: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    def _correspondences(
+        self, qdesc: np.ndarray, frames: list[int], cache: dict | None = None, chunk_keypoints: int = 20000
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Query keypoint indices and their map points, matched frame by frame (ratio test per frame), keeping
         the closest descriptor match per query keypoint. ``cache`` (frame -> matches) spares frames already
         matched for this query; frames are matched together in chunks of about ``chunk_keypoints``."""
@@ -197,8 +242,14 @@ class Localizer:
             group, todo = todo[:n], todo[n:]
             rows = np.concatenate([np.arange(db.kp_offsets[f], db.kp_offsets[f + 1]) for f in group])
             offs = np.r_[0, np.cumsum(sizes[:n])]
-            qi, ti, dist = match_frames(qdesc, db.kp_desc[rows], offs, self.extractor.ratio, self.extractor.binary,
-                                        None if self._kp_sqnorm is None else self._kp_sqnorm[rows])
+            qi, ti, dist = match_frames(
+                qdesc,
+                db.kp_desc[rows],
+                offs,
+                self.extractor.ratio,
+                self.extractor.binary,
+                None if self._kp_sqnorm is None else self._kp_sqnorm[rows],
+            )
             seg = np.searchsorted(offs, ti, side="right") - 1
             for k, f in enumerate(group):
                 sel = seg == k

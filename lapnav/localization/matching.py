@@ -9,6 +9,7 @@ two per frame come from vectorised passes over each frame's columns (a one-pass 
 faster). Binary descriptors (ORB, AKAZE): OpenCV's
 brute-force Hamming matcher per frame.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -54,8 +55,14 @@ def squared_norms(desc: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", d, d)
 
 
-def match_frames(query: np.ndarray, train: np.ndarray, offsets: np.ndarray, ratio: float, binary: bool,
-                 train_sqnorm: np.ndarray | None = None):
+def match_frames(
+    query: np.ndarray,
+    train: np.ndarray,
+    offsets: np.ndarray,
+    ratio: float,
+    binary: bool,
+    train_sqnorm: np.ndarray | None = None,
+):
     """Ratio-test matches of the query descriptors (Q,D) against map frames whose descriptors are stacked in
     ``train`` (M,D), frame s owning rows [offsets[s], offsets[s+1]). Returns (qi, ti, dist): for every frame,
     the query keypoints whose best match in that frame passes ``best < ratio * second`` (distances: L2 for
@@ -70,7 +77,7 @@ def match_frames(query: np.ndarray, train: np.ndarray, offsets: np.ndarray, rati
     qf = np.asarray(query, np.float32)
     tf = np.asarray(train, np.float32)
     tn = squared_norms(tf) if train_sqnorm is None else np.asarray(train_sqnorm, np.float32)
-    d2 = tn[None, :] - 2.0 * single_thread_product(qf, tf)   # + |q|^2 per row, added after the minimum
+    d2 = tn[None, :] - 2.0 * single_thread_product(qf, tf)  # + |q|^2 per row, added after the minimum
     best_i, best, second = top2_per_segment(d2, offsets)
     qn = squared_norms(qf)[:, None]
     best = np.sqrt(np.maximum(best + qn, 0.0))

@@ -1,4 +1,5 @@
 """Absolute pose from 2D-3D correspondences: PnP in RANSAC, Levenberg-Marquardt refinement, verification."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -11,14 +12,14 @@ from ..geometry import inv_T, make_T
 
 @dataclass
 class PnPResult:
-    ok: bool                          # a pose was found (not yet verified)
-    T_map_cam: np.ndarray | None      # 4x4 left optical frame in map
-    inliers: np.ndarray               # indices of the inlier correspondences
+    ok: bool  # a pose was found (not yet verified)
+    T_map_cam: np.ndarray | None  # 4x4 left optical frame in map
+    inliers: np.ndarray  # indices of the inlier correspondences
     num_correspondences: int
-    rms_px: float                     # RMS reprojection error of the inliers (px)
+    rms_px: float  # RMS reprojection error of the inliers (px)
     message: str = ""
-    position_std: float = float("inf")   # m: 1-sigma uncertainty of the camera centre (largest axis)
-    rotation_std_deg: float = float("inf")   # deg: 1-sigma rotation uncertainty (largest axis)
+    position_std: float = float("inf")  # m: 1-sigma uncertainty of the camera centre (largest axis)
+    rotation_std_deg: float = float("inf")  # deg: 1-sigma rotation uncertainty (largest axis)
 
     @property
     def num_inliers(self) -> int:
@@ -40,8 +41,14 @@ def reprojection_errors(T_cam_map: np.ndarray, pts3d: np.ndarray, pts2d: np.ndar
     return e
 
 
-def solve_pnp(pts3d: np.ndarray, pts2d: np.ndarray, K: np.ndarray, reprojection_px: float = 3.0,
-              iterations: int = 500, confidence: float = 0.999) -> PnPResult:
+def solve_pnp(
+    pts3d: np.ndarray,
+    pts2d: np.ndarray,
+    K: np.ndarray,
+    reprojection_px: float = 3.0,
+    iterations: int = 500,
+    confidence: float = 0.999,
+) -> PnPResult:
     """RANSAC PnP (AP3P minimal solver) + LM refinement on the inliers, re-scored once after refinement."""
     n = len(pts3d)
     none = PnPResult(False, None, np.zeros(0, int), n, float("inf"))
@@ -51,11 +58,18 @@ def solve_pnp(pts3d: np.ndarray, pts2d: np.ndarray, K: np.ndarray, reprojection_
     obj = np.ascontiguousarray(pts3d, np.float64).reshape(-1, 1, 3)
     img = np.ascontiguousarray(pts2d, np.float64).reshape(-1, 1, 2)
     K = np.asarray(K, np.float64)
-    cv2.setRNGSeed(0x1A9)        # reproducible: the same query gives the same answer
+    cv2.setRNGSeed(0x1A9)  # reproducible: the same query gives the same answer
     try:
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=int(iterations),
-                                                 reprojectionError=float(reprojection_px),
-                                                 confidence=float(confidence), flags=cv2.SOLVEPNP_AP3P)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            obj,
+            img,
+            K,
+            None,
+            iterationsCount=int(iterations),
+            reprojectionError=float(reprojection_px),
+            confidence=float(confidence),
+            flags=cv2.SOLVEPNP_AP3P,
+        )
     except cv2.error as e:
         none.message = f"PnP failed ({str(e).strip().splitlines()[-1]})"
         return none
@@ -83,12 +97,12 @@ def pose_uncertainty(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K: np.
     _, J = cv2.projectPoints(obj, rvec, tvec, K, None)
     J = J[:, :6]
     try:
-        cov = sigma_px ** 2 * np.linalg.inv(J.T @ J)
+        cov = sigma_px**2 * np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
         return float("inf"), float("inf")
     R = cv2.Rodrigues(rvec)[0]
     t = tvec.reshape(3)
-    G = np.zeros((3, 6))          # dC / d(r, t), numerically for r
+    G = np.zeros((3, 6))  # dC / d(r, t), numerically for r
     for k in range(3):
         dr = np.zeros(3)
         dr[k] = 1e-6
@@ -101,9 +115,17 @@ def pose_uncertainty(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K: np.
     return pos, rot
 
 
-def verify_pose(res: PnPResult, cluster_poses: np.ndarray, min_inliers: int, min_inlier_ratio: float,
-                max_reprojection_px: float, max_distance, max_angle_deg: float,
-                max_position_std: float = float("inf"), max_rotation_std_deg: float = float("inf")) -> str:
+def verify_pose(
+    res: PnPResult,
+    cluster_poses: np.ndarray,
+    min_inliers: int,
+    min_inlier_ratio: float,
+    max_reprojection_px: float,
+    max_distance,
+    max_angle_deg: float,
+    max_position_std: float = float("inf"),
+    max_rotation_std_deg: float = float("inf"),
+) -> str:
     """'' when the pose passes every check, otherwise why it failed (in words). ``max_distance`` (m, scalar or
     one per cluster frame): the camera centre must be this close to a cluster frame whose optical axis is
     within ``max_angle_deg`` of the pose's (the axis angle ignores roll)."""
@@ -119,8 +141,10 @@ def verify_pose(res: PnPResult, cluster_poses: np.ndarray, min_inliers: int, min
     if not np.all(np.isfinite(T)):
         return "non-finite pose"
     if not (res.position_std <= max_position_std and res.rotation_std_deg <= max_rotation_std_deg):
-        return (f"pose poorly constrained (std {res.position_std * 1000:.2f} mm / {res.rotation_std_deg:.2f} deg; "
-                f"limits {max_position_std * 1000:.2f} mm / {max_rotation_std_deg:.2f} deg)")
+        return (
+            f"pose poorly constrained (std {res.position_std * 1000:.2f} mm / {res.rotation_std_deg:.2f} deg; "
+            f"limits {max_position_std * 1000:.2f} mm / {max_rotation_std_deg:.2f} deg)"
+        )
     poses = np.asarray(cluster_poses).reshape(-1, 4, 4)
     dist = np.linalg.norm(poses[:, :3, 3] - T[:3, 3], axis=1)
     ang = np.degrees(np.arccos(np.clip(poses[:, :3, 2] @ T[:3, 2], -1.0, 1.0)))
@@ -128,6 +152,8 @@ def verify_pose(res: PnPResult, cluster_poses: np.ndarray, min_inliers: int, min
     ok = (dist <= lim) & (ang <= max_angle_deg)
     if not np.any(ok):
         j = int(np.argmin(dist / lim))
-        return (f"pose inconsistent with the retrieved frames (nearest {dist[j] * 1000:.1f} mm / axis {ang[j]:.1f} deg "
-                f"away; limits {lim[j] * 1000:.0f} mm / {max_angle_deg:.0f} deg)")
+        return (
+            f"pose inconsistent with the retrieved frames (nearest {dist[j] * 1000:.1f} mm / axis {ang[j]:.1f} deg "
+            f"away; limits {lim[j] * 1000:.0f} mm / {max_angle_deg:.0f} deg)"
+        )
     return ""

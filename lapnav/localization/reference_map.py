@@ -2,9 +2,10 @@
 which localization can be evaluated on its own, and a stand-in where no reconstruction is at hand.
 
 Frame ``map`` = the first frame's camera (as fusion defines it); ``T_world_map`` is recorded."""
+
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -14,8 +15,9 @@ from ..geometry import inv_T
 from ..mapdir import Keyframe, MapData
 
 
-def map_from_ground_truth(camera: StereoCamera, frames: Iterable[StereoFrame], stride: int = 2,
-                          voxel: float = 0.0005) -> MapData:
+def map_from_ground_truth(
+    camera: StereoCamera, frames: Iterable[StereoFrame], stride: int = 2, voxel: float = 0.0005
+) -> MapData:
     """Surfels back-projected from every frame's gt_depth (every ``stride``-th pixel), merged per ``voxel``
     (m, mean position and colour); keyframes = all frames with their GT poses expressed in ``map``.
     ``frames`` may be a generator (only the left images are kept)."""
@@ -55,6 +57,15 @@ def map_from_ground_truth(camera: StereoCamera, frames: Iterable[StereoFrame], s
     col /= cnt[:, None]
     n = len(pos)
     normals = np.tile(np.array([0, 0, -1.0], np.float32), (n, 1))
-    return MapData(camera, pos.astype(np.float32), normals, np.clip(col, 0, 255).astype(np.uint8),
-                   np.full(n, voxel, np.float32), cnt.astype(np.float32), np.zeros(n, np.float32), keyframes,
-                   T_world_map, {"source": "ground truth"})
+    return MapData(
+        camera,
+        pos.astype(np.float32),
+        normals,
+        np.clip(col, 0, 255).astype(np.uint8),
+        np.full(n, voxel, np.float32),
+        cnt.astype(np.float32),
+        np.zeros(n, np.float32),
+        keyframes,
+        T_world_map,
+        {"source": "ground truth"},
+    )

@@ -1,4 +1,5 @@
 """Coarse retrieval: the N map frames nearest to a query in global-descriptor space (exact k-NN)."""
+
 from __future__ import annotations
 
 import cv2
@@ -29,7 +30,7 @@ class Retriever:
     distances are then computed exactly in float32: the answer is the exact k-NN unless a frame outside that
     shortlist is nearer than its approximate distance suggests by more than bfloat16 rounding (~0.4 %)."""
 
-    SHORTLIST_MIN_ROWS = 4096            # smaller databases are scanned exactly in float32
+    SHORTLIST_MIN_ROWS = 4096  # smaller databases are scanned exactly in float32
 
     def __init__(self, database: np.ndarray):
         db = np.asarray(database, np.float32)
@@ -40,8 +41,11 @@ class Retriever:
         self.rotations = db.shape[1]
         self.database = np.ascontiguousarray(db.reshape(-1, db.shape[2]))
         self._sqnorm = np.einsum("ij,ij->i", self.database, self.database)
-        self._approx = (torch.from_numpy(self.database).to(torch.bfloat16)
-                        if len(self.database) >= self.SHORTLIST_MIN_ROWS else None)
+        self._approx = (
+            torch.from_numpy(self.database).to(torch.bfloat16)
+            if len(self.database) >= self.SHORTLIST_MIN_ROWS
+            else None
+        )
 
     def __len__(self) -> int:
         return len(self.database) // self.rotations
@@ -67,7 +71,7 @@ class Retriever:
             cand = np.arange(frames)
             d2 = self._distances(q).reshape(-1, R).min(1)
         else:
-            with torch_threads(1):           # one core: the scan is memory-bound, threads only contend
+            with torch_threads(1):  # one core: the scan is memory-bound, threads only contend
                 dots = torch.mv(self._approx, torch.from_numpy(q).to(torch.bfloat16)).float().numpy()
             approx = (self._sqnorm - 2 * dots).reshape(-1, R).min(1)
             cand = np.argpartition(approx, m - 1)[:m]

@@ -4,6 +4,7 @@ regresses the teacher's descriptor of the clean image with an MSE loss, from pho
 
 Teacher: ``DenseSiftVLAD`` fitted on the training images (no pretrained NetVLAD exists offline).
 """
+
 from __future__ import annotations
 
 import math
@@ -22,18 +23,18 @@ from .local_features import to_gray
 
 @dataclass
 class DescriptorTrainConfig:
-    input_size: tuple = (160, 128)   # student input (w, h)
-    width: int = 32                  # encoder channel width
-    num_clusters: int = 16           # NetVLAD clusters of the student
-    teacher_clusters: int = 32       # k-means codebook of the teacher
-    dim: int = 256                   # descriptor dimension (teacher PCA = student output)
+    input_size: tuple = (160, 128)  # student input (w, h)
+    width: int = 32  # encoder channel width
+    num_clusters: int = 16  # NetVLAD clusters of the student
+    teacher_clusters: int = 32  # k-means codebook of the teacher
+    dim: int = 256  # descriptor dimension (teacher PCA = student output)
     epochs: int = 20
     batch_size: int = 32
     lr: float = 1e-3
-    gain: tuple = (0.6, 1.4)         # augmentation ranges (a bit wider than the test queries')
+    gain: tuple = (0.6, 1.4)  # augmentation ranges (a bit wider than the test queries')
     gamma: tuple = (0.75, 1.3)
-    blur_max: float = 1.5            # px at the original resolution
-    noise: float = 0.02              # additive Gaussian noise (fraction of the range)
+    blur_max: float = 1.5  # px at the original resolution
+    noise: float = 0.02  # additive Gaussian noise (fraction of the range)
     seed: int = 0
     device: str = "cpu"
 
@@ -46,7 +47,7 @@ def _augment(x: torch.Tensor, cfg: DescriptorTrainConfig, blur_scale: float, gen
     sig = float(torch.rand(1, generator=gen)) * cfg.blur_max * blur_scale
     if sig > 0.2:
         r = int(math.ceil(3 * sig))
-        k = torch.exp(-torch.arange(-r, r + 1, dtype=torch.float32) ** 2 / (2 * sig * sig))
+        k = torch.exp(-(torch.arange(-r, r + 1, dtype=torch.float32) ** 2) / (2 * sig * sig))
         k = (k / k.sum()).view(1, 1, 1, -1)
         x = F.conv2d(F.pad(x, (r, r, 0, 0), mode="reflect"), k)
         x = F.conv2d(F.pad(x, (0, 0, r, r), mode="reflect"), k.transpose(2, 3))
@@ -56,8 +57,9 @@ def _augment(x: torch.Tensor, cfg: DescriptorTrainConfig, blur_scale: float, gen
     return (x - m) / (s + 1.0)
 
 
-def distill(images: list[np.ndarray], cfg: DescriptorTrainConfig, log=print,
-            teacher: DenseSiftVLAD | None = None) -> tuple[StudentDescriptor, DenseSiftVLAD, dict]:
+def distill(
+    images: list[np.ndarray], cfg: DescriptorTrainConfig, log=print, teacher: DenseSiftVLAD | None = None
+) -> tuple[StudentDescriptor, DenseSiftVLAD, dict]:
     """Fit the teacher (unless given), compute its targets on the clean images, train the student."""
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -81,9 +83,9 @@ def distill(images: list[np.ndarray], cfg: DescriptorTrainConfig, log=print,
         perm = torch.randperm(len(images), generator=gen)
         tot = 0.0
         for i in range(0, len(perm), cfg.batch_size):
-            idx = perm[i:i + cfg.batch_size]
+            idx = perm[i : i + cfg.batch_size]
             x = _augment(x_all[idx], cfg, blur_scale, gen).to(cfg.device)
-            loss = F.mse_loss(net(x), targets[idx].to(cfg.device)) * cfg.dim   # = mean squared distance
+            loss = F.mse_loss(net(x), targets[idx].to(cfg.device)) * cfg.dim  # = mean squared distance
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -91,8 +93,12 @@ def distill(images: list[np.ndarray], cfg: DescriptorTrainConfig, log=print,
             tot += float(loss.detach()) * len(idx)
         history.append(tot / len(images))
         log(f"epoch {ep + 1}/{cfg.epochs}: distillation loss {history[-1]:.4f} ({time.time() - t0:.0f} s)")
-    info = {"teacher": "VLAD over dense RootSIFT, k-means codebook "
-                       f"K={teacher.num_clusters}, PCA-whitened to {teacher.dim}",
-            "images": len(images), "epochs": cfg.epochs, "final_loss": history[-1] if history else None,
-            "train_seconds": round(time.time() - t0, 1)}
+    info = {
+        "teacher": "VLAD over dense RootSIFT, k-means codebook "
+        f"K={teacher.num_clusters}, PCA-whitened to {teacher.dim}",
+        "images": len(images),
+        "epochs": cfg.epochs,
+        "final_loss": history[-1] if history else None,
+        "train_seconds": round(time.time() - t0, 1),
+    }
     return StudentDescriptor(net.cpu().eval(), cfg.input_size, "cpu", info), teacher, info

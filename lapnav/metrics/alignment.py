@@ -1,4 +1,5 @@
 """Least-squares rigid / similarity alignment of point sets (Umeyama, IEEE TPAMI 13(4), 1991)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,7 +23,7 @@ def umeyama(src, dst, with_scale: bool = False, weights=None) -> np.ndarray:
     w = w / w.sum()
     mu_s, mu_d = w @ src, w @ dst
     xs, xd = src - mu_s, dst - mu_d
-    cov = (xd * w[:, None]).T @ xs                      # Σ w (dst-μd)(src-μs)^T
+    cov = (xd * w[:, None]).T @ xs  # Σ w (dst-μd)(src-μs)^T
     U, S, Vt = np.linalg.svd(cov)
     D = np.eye(3)
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
@@ -30,7 +31,7 @@ def umeyama(src, dst, with_scale: bool = False, weights=None) -> np.ndarray:
     R = U @ D @ Vt
     s = 1.0
     if with_scale:
-        var_s = float(w @ np.sum(xs ** 2, axis=1))
+        var_s = float(w @ np.sum(xs**2, axis=1))
         s = float(np.trace(np.diag(S) @ D) / var_s) if var_s > 0 else 1.0
     T = np.eye(4)
     T[:3, :3] = s * R

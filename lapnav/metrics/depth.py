@@ -7,6 +7,7 @@ the paper (Sq Rel = mean(|d*-d|²/d*) is not scale-free: the paper's 0.124 with 
 same errors in metres would read 0.000124). Abs Rel, RMSE log and δ are unit-free. δ_k is the fraction (0..1) of
 pixels with max(d/d*, d*/d) < 1.25**k.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -34,9 +35,20 @@ def _sums(pred, gt, mask=None) -> np.ndarray:
     d, g = pred[both], gt[both]
     e = d - g
     ratio = np.maximum(d / g, g / d)
-    return np.array([has_gt.sum(), both.sum(), np.sum(np.abs(e) / g), np.sum((e * _MM) ** 2 / (g * _MM)),
-                     np.sum(e ** 2), np.sum((np.log(g) - np.log(d)) ** 2), np.sum(ratio < 1.25),
-                     np.sum(ratio < 1.25 ** 2), np.sum(ratio < 1.25 ** 3)], dtype=np.float64)
+    return np.array(
+        [
+            has_gt.sum(),
+            both.sum(),
+            np.sum(np.abs(e) / g),
+            np.sum((e * _MM) ** 2 / (g * _MM)),
+            np.sum(e**2),
+            np.sum((np.log(g) - np.log(d)) ** 2),
+            np.sum(ratio < 1.25),
+            np.sum(ratio < 1.25**2),
+            np.sum(ratio < 1.25**3),
+        ],
+        dtype=np.float64,
+    )
 
 
 def _from_sums(s: np.ndarray) -> dict:
@@ -45,8 +57,15 @@ def _from_sums(s: np.ndarray) -> dict:
     if n == 0:
         out = {k: nan for k in KEYS}
     else:
-        out = {"abs_rel": s[2] / n, "sq_rel": s[3] / n, "rmse_mm": np.sqrt(s[4] / n) * _MM,
-               "rmse_log": np.sqrt(s[5] / n), "delta1": s[6] / n, "delta2": s[7] / n, "delta3": s[8] / n}
+        out = {
+            "abs_rel": s[2] / n,
+            "sq_rel": s[3] / n,
+            "rmse_mm": np.sqrt(s[4] / n) * _MM,
+            "rmse_log": np.sqrt(s[5] / n),
+            "delta1": s[6] / n,
+            "delta2": s[7] / n,
+            "delta3": s[8] / n,
+        }
     out["density"] = (n / n_gt) if n_gt > 0 else nan
     return {k: float(out[k]) for k in KEYS}
 

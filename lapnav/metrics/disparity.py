@@ -8,6 +8,7 @@ ground-truth pixels ("EPE over all GT pixels after nearest fill"). ``density`` i
 ground-truth pixels with an estimate before filling. ``badN`` is the fraction (0..1) of scored pixels with
 |error| > N px.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -52,5 +53,10 @@ def disparity_errors(pred, gt, valid_mask=None, fill: str | None = "nearest") ->
         if not scored.any():
             return {"epe": nan, "bad1": nan, "bad2": nan, "bad3": nan, "density": density}
         err = np.abs(pred[scored] - gt[scored])
-    return {"epe": float(err.mean()), "bad1": float(np.mean(err > 1)), "bad2": float(np.mean(err > 2)),
-            "bad3": float(np.mean(err > 3)), "density": density}
+    return {
+        "epe": float(err.mean()),
+        "bad1": float(np.mean(err > 1)),
+        "bad2": float(np.mean(err > 2)),
+        "bad3": float(np.mean(err > 3)),
+        "density": density,
+    }

@@ -7,6 +7,7 @@ queries with a pose within both thresholds, a failure counting as a miss. ``fram
 criterion (a retrieved map frame "near" the query: within 5 mm, optical axes within 10 deg, roll free);
 ``view_overlap`` the content criterion (the share of the surface the query sees that a map frame also has in view).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -42,7 +43,7 @@ def view_overlap(points_world, poses, K, width: int, height: int) -> np.ndarray:
     if len(X) == 0:
         return np.zeros(len(poses))
     R, t = poses[:, :3, :3], poses[:, :3, 3]
-    Xc = np.einsum("fji,fpj->fpi", R, X[None] - t[:, None])        # R^T (X - t): points in each camera
+    Xc = np.einsum("fji,fpj->fpi", R, X[None] - t[:, None])  # R^T (X - t): points in each camera
     z = Xc[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = K[0, 0] * Xc[..., 0] / z + K[0, 2]
@@ -51,8 +52,9 @@ def view_overlap(points_world, poses, K, width: int, height: int) -> np.ndarray:
     return inside.mean(axis=1)
 
 
-def localization_errors(est, gt, T_world_map=None, trans_mm: float = 2.0, rot_deg: float = 1.5,
-                        retrieved_n: int | None = None) -> dict:
+def localization_errors(
+    est, gt, T_world_map=None, trans_mm: float = 2.0, rot_deg: float = 1.5, retrieved_n: int | None = None
+) -> dict:
     """Errors of query estimates ``est`` (list of T_map_cam 4x4, None = failed) against ``gt`` ((N,4,4)
     T_world_cam), ``T_world_map`` the map's alignment to ``world`` (identity when None).
 
@@ -84,11 +86,17 @@ def localization_errors(est, gt, T_world_map=None, trans_mm: float = 2.0, rot_de
     n = len(gt)
     hits = int(np.sum((ok_t < trans_mm) & (ok_r < rot_deg))) if len(ok_t) else 0
     nan = float("nan")
-    return {"queries": n, "success_rate": len(ok_t) / n,
-            "trans_err_mm_mean": float(ok_t.mean()) if len(ok_t) else nan,
-            "rot_err_deg_mean": float(ok_r.mean()) if len(ok_r) else nan,
-            "trans_err_mm_median": float(np.median(ok_t)) if len(ok_t) else nan,
-            "rot_err_deg_median": float(np.median(ok_r)) if len(ok_r) else nan,
-            "recall_2mm_1.5deg": hits / n, "retrieved_n": retrieved_n,
-            "recall_trans_mm": float(trans_mm), "recall_rot_deg": float(rot_deg),
-            "trans_err_mm": te, "rot_err_deg": re}
+    return {
+        "queries": n,
+        "success_rate": len(ok_t) / n,
+        "trans_err_mm_mean": float(ok_t.mean()) if len(ok_t) else nan,
+        "rot_err_deg_mean": float(ok_r.mean()) if len(ok_r) else nan,
+        "trans_err_mm_median": float(np.median(ok_t)) if len(ok_t) else nan,
+        "rot_err_deg_median": float(np.median(ok_r)) if len(ok_r) else nan,
+        "recall_2mm_1.5deg": hits / n,
+        "retrieved_n": retrieved_n,
+        "recall_trans_mm": float(trans_mm),
+        "recall_rot_deg": float(rot_deg),
+        "trans_err_mm": te,
+        "rot_err_deg": re,
+    }

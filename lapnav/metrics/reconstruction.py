@@ -14,6 +14,7 @@ is outside when its nearest ground-truth point lies on the cloud's boundary (its
 sample spacings are lopsided) and the point sits beyond that boundary by more than half a spacing. ``coverage`` says
 which share of the points was scored; ``rmse_all_mm`` is the RMSE over every point.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -45,8 +46,9 @@ def sample_spacing(tree: cKDTree, rng: np.random.Generator, n: int = 5000) -> fl
     return float(np.median(d[:, 1]))
 
 
-def outside_coverage(p: np.ndarray, tree: cKDTree, nearest: np.ndarray, spacing: float,
-                     lopsided: float = 0.25) -> np.ndarray:
+def outside_coverage(
+    p: np.ndarray, tree: cKDTree, nearest: np.ndarray, spacing: float, lopsided: float = 0.25
+) -> np.ndarray:
     """(N,) bool: points ``p`` whose nearest cloud point (index ``nearest``) is on the cloud's boundary and
     which lie beyond it (see the module doc)."""
     out = np.zeros(len(p), dtype=bool)
@@ -58,8 +60,8 @@ def outside_coverage(p: np.ndarray, tree: cKDTree, nearest: np.ndarray, spacing:
     ok = np.isfinite(dist)
     nb = tree.data[np.where(ok, idx, 0)]
     cnt = ok.sum(axis=1, keepdims=True)
-    offset = (nb * ok[..., None]).sum(axis=1) / cnt - q     # neighbourhood centroid minus the point
-    reach = np.where(ok, dist, 0).max(axis=1)               # radius of the neighbourhood actually used
+    offset = (nb * ok[..., None]).sum(axis=1) / cnt - q  # neighbourhood centroid minus the point
+    reach = np.where(ok, dist, 0).max(axis=1)  # radius of the neighbourhood actually used
     boundary = (np.linalg.norm(offset, axis=1) > lopsided * np.maximum(reach, 1e-12)) & (cnt[:, 0] >= 4)
     cand = boundary[inv]
     if cand.any():
@@ -70,9 +72,16 @@ def outside_coverage(p: np.ndarray, tree: cKDTree, nearest: np.ndarray, spacing:
     return out
 
 
-def icp_point_to_plane(src: np.ndarray, tree: cKDTree, normals: np.ndarray, T_init: np.ndarray,
-                       max_corr_dist: float, max_iterations: int = 30, tol: float = 1e-7,
-                       min_correspondences: int = 10) -> tuple[np.ndarray, int, float]:
+def icp_point_to_plane(
+    src: np.ndarray,
+    tree: cKDTree,
+    normals: np.ndarray,
+    T_init: np.ndarray,
+    max_corr_dist: float,
+    max_iterations: int = 30,
+    tol: float = 1e-7,
+    min_correspondences: int = 10,
+) -> tuple[np.ndarray, int, float]:
     """Refines T (src -> tree's frame) by Gauss-Newton point-to-plane ICP; returns (T, iterations,
     inlier ratio of the last iteration). Stops early when the update is below ``tol`` (metres / radians) or
     fewer than ``min_correspondences`` pairs remain (T is then the last good estimate)."""
@@ -86,7 +95,7 @@ def icp_point_to_plane(src: np.ndarray, tree: cKDTree, normals: np.ndarray, T_in
         if inl.sum() < min_correspondences:
             break
         p, q, n = p[inl], tree.data[j[inl]], normals[j[inl]]
-        A = np.hstack([n, np.cross(p, n)])              # twist (v, w): residual n·(p + w×p + v - q)
+        A = np.hstack([n, np.cross(p, n)])  # twist (v, w): residual n·(p + w×p + v - q)
         b = np.einsum("ij,ij->i", n, q - p)
         xi = np.linalg.lstsq(A, b, rcond=None)[0]
         T = exp_se3(xi) @ T
@@ -95,11 +104,20 @@ def icp_point_to_plane(src: np.ndarray, tree: cKDTree, normals: np.ndarray, T_in
     return T, it, ratio
 
 
-def reconstruction_errors(points, gt_points, T_world_map_init=None, max_corr_dist: float = 0.005,
-                          max_points: int = 200000, refine: bool = True, max_iterations: int = 30,
-                          icp_points: int = 20000,
-                          coarse_to_fine: tuple[float, ...] = (1.0,), crop_to_gt: bool = True,
-                          seed: int = 0, workers: int = -1) -> dict:
+def reconstruction_errors(
+    points,
+    gt_points,
+    T_world_map_init=None,
+    max_corr_dist: float = 0.005,
+    max_points: int = 200000,
+    refine: bool = True,
+    max_iterations: int = 30,
+    icp_points: int = 20000,
+    coarse_to_fine: tuple[float, ...] = (1.0,),
+    crop_to_gt: bool = True,
+    seed: int = 0,
+    workers: int = -1,
+) -> dict:
     """RMSE (mm) of reconstructed ``points`` ((N,3), map frame, metres) against ``gt_points`` ((M,3), world),
     starting from ``T_world_map_init`` (4x4; identity when None) and, when ``refine``, refined by ICP run with
     correspondence gates ``coarse_to_fine`` × ``max_corr_dist`` in turn on a random ``icp_points`` of the
@@ -122,8 +140,9 @@ def reconstruction_errors(points, gt_points, T_world_map_init=None, max_corr_dis
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     gt = gt[np.all(np.isfinite(gt), axis=1)]
     if len(pts) == 0 or len(gt) == 0:
-        raise ValueError(f"reconstruction_errors: empty cloud ({len(pts)} reconstructed, "
-                         f"{len(gt)} ground-truth points)")
+        raise ValueError(
+            f"reconstruction_errors: empty cloud ({len(pts)} reconstructed, {len(gt)} ground-truth points)"
+        )
     T0 = np.eye(4) if T_world_map_init is None else np.asarray(T_world_map_init, dtype=np.float64).reshape(4, 4)
     rng = np.random.default_rng(seed)
     full_tree = cKDTree(gt, balanced_tree=False)
@@ -143,24 +162,33 @@ def reconstruction_errors(points, gt_points, T_world_map_init=None, max_corr_dis
         tree = full_tree if len(gt_s) == len(gt) else cKDTree(gt_s, balanced_tree=False)
         normals = estimate_normals(gt_s, tree)
         inside = in0
-        for _round in range(2 if crop_to_gt else 1):      # crop at the start pose, refine, crop again, refine
+        for _round in range(2 if crop_to_gt else 1):  # crop at the start pose, refine, crop again, refine
             src = _subsample(eval_pts[inside] if inside.sum() >= 10 else eval_pts, icp_points, rng)
             for f in coarse_to_fine:
-                T, it, _ = icp_point_to_plane(src, tree, normals, T, f * max_corr_dist,
-                                              max_iterations=max_iterations)
+                T, it, _ = icp_point_to_plane(src, tree, normals, T, f * max_corr_dist, max_iterations=max_iterations)
                 iters += it
             if crop_to_gt and _round == 0:
                 inside = score(T)[1]
     d, inside = score(T)
     if not inside.any():
-        raise ValueError("reconstruction_errors: no reconstructed point lies over the ground-truth surface "
-                         "(bad alignment?)")
-    rmse = lambda x: float(np.sqrt(np.mean(x ** 2)) * 1e3)  # noqa: E731
+        raise ValueError(
+            "reconstruction_errors: no reconstructed point lies over the ground-truth surface (bad alignment?)"
+        )
+    rmse = lambda x: float(np.sqrt(np.mean(x**2)) * 1e3)  # noqa: E731
     di = d[inside]
-    return {"rmse_mm": rmse(di), "points": int(n_pts), "gt_points": int(n_gt),
-            "T_world_map_refined": T.tolist(), "rmse_init_mm": rmse(d0[in0]) if in0.any() else float("nan"),
-            "rmse_all_mm": rmse(d), "median_mm": float(np.median(di) * 1e3),
-            "outlier_ratio_2mm": float(np.mean(di > 0.002)), "outlier_ratio_5mm": float(np.mean(di > 0.005)),
-            "coverage": float(inside.mean()), "points_scored": int(inside.sum()),
-            "inlier_ratio": float(np.mean(di <= max_corr_dist)), "gt_spacing_mm": spacing * 1e3,
-            "icp_iterations": int(iters)}
+    return {
+        "rmse_mm": rmse(di),
+        "points": int(n_pts),
+        "gt_points": int(n_gt),
+        "T_world_map_refined": T.tolist(),
+        "rmse_init_mm": rmse(d0[in0]) if in0.any() else float("nan"),
+        "rmse_all_mm": rmse(d),
+        "median_mm": float(np.median(di) * 1e3),
+        "outlier_ratio_2mm": float(np.mean(di > 0.002)),
+        "outlier_ratio_5mm": float(np.mean(di > 0.005)),
+        "coverage": float(inside.mean()),
+        "points_scored": int(inside.sum()),
+        "inlier_ratio": float(np.mean(di <= max_corr_dist)),
+        "gt_spacing_mm": spacing * 1e3,
+        "icp_iterations": int(iters),
+    }

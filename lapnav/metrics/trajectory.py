@@ -16,6 +16,7 @@ for mapping the reconstruction and localization queries into ``world``; ``alignm
 Untracked frames (NaN or None in ``est``) are left out of ATE and out of every pair they belong to.
 Lengths are reported in millimetres, angles in degrees.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -88,8 +89,14 @@ def trajectory_errors(est, gt, degenerate_ratio: float = 0.05) -> dict:
     gp = gt_a[ok_g, :3, 3]
     length = float(np.sum(np.linalg.norm(np.diff(gp, axis=0), axis=1))) if len(gp) > 1 else 0.0
     nan = float("nan")
-    return {"ate_mm": float(np.sqrt(np.mean(d ** 2)) * 1e3),
-            "rte_mm": float(np.sqrt(np.mean(trans ** 2)) * 1e3) if len(trans) else nan,
-            "rre_deg": float(np.degrees(np.mean(rot))) if len(rot) else nan,
-            "frames": int(len(gt_a)), "tracked_frames": int(ok_e.sum()), "length_mm": length * 1e3,
-            "T_world_map": T_wm.tolist(), "alignment": how, "ate_max_mm": float(d.max() * 1e3)}
+    return {
+        "ate_mm": float(np.sqrt(np.mean(d**2)) * 1e3),
+        "rte_mm": float(np.sqrt(np.mean(trans**2)) * 1e3) if len(trans) else nan,
+        "rre_deg": float(np.degrees(np.mean(rot))) if len(rot) else nan,
+        "frames": int(len(gt_a)),
+        "tracked_frames": int(ok_e.sum()),
+        "length_mm": length * 1e3,
+        "T_world_map": T_wm.tolist(),
+        "alignment": how,
+        "ate_max_mm": float(d.max() * 1e3),
+    }

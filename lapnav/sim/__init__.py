@@ -7,6 +7,7 @@ motions, rendered exactly (gt depth = ray-surface z, true disparity = f*B/depth 
 One seed = one scene in one world frame: sequences of the same seed with different motions can be localized
 against each other's maps.
 """
+
 from .config import MOTIONS, SimConfig
 from .glitch import Glitch, glitch_at, parse_glitch
 from .motion import steps, trajectory
@@ -15,7 +16,24 @@ from .rig import make_camera, right_pose
 from .scene import TissueScene, make_scene
 from .sequence import SimSequence, iter_frames, prepare, seen_mask_points, simulate
 
-__all__ = ["Glitch", "MOTIONS", "SimConfig", "SimSequence", "TissueScene", "cast_rays", "glitch_at", "iter_frames",
-           "make_camera", "parse_glitch",
-           "make_scene", "prepare", "render_frame", "right_pose", "seen_mask_points", "simulate", "steps",
-           "trajectory", "view_samples"]
+__all__ = [
+    "Glitch",
+    "MOTIONS",
+    "SimConfig",
+    "SimSequence",
+    "TissueScene",
+    "cast_rays",
+    "glitch_at",
+    "iter_frames",
+    "make_camera",
+    "parse_glitch",
+    "make_scene",
+    "prepare",
+    "render_frame",
+    "right_pose",
+    "seen_mask_points",
+    "simulate",
+    "steps",
+    "trajectory",
+    "view_samples",
+]

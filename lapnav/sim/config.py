@@ -1,4 +1,5 @@
 """Simulator configuration (``lapnav sim`` and tests of every stage that need exact ground truth)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -13,36 +14,38 @@ PHOTOMETRIC_MODES = ("per_frame", "fixed")
 class SimConfig:
     """One simulated stereo sequence. The scene depends only on ``seed``; the trajectory on
     (``motion``, ``seed``, ``frames``); all trajectories of a seed look at the same tissue, in one world frame."""
-    width: int = 640                 # px: image width
-    height: int = 512                # px: image height
-    frames: int = 150                # number of stereo frames
-    motion: str = "follow"           # zoom_in | zoom_out | follow | random | loop
-    seed: int = 0                    # scene seed (and, with motion, the trajectory and noise seed)
-    fps: float = 15.0                # Hz: frame rate (stamps are start_time + i / fps)
-    baseline: float = 0.0043         # m: stereo baseline (SCARED-like 4.2-4.4 mm)
-    focal_1280: float = 1070.0       # px: focal length at 1280x1024, scaled by width / 1280
-    noise_sigma: float = 1.0         # grey levels: std of the Gaussian sensor noise (0 = none)
-    gain_range: tuple = (1.0, 1.0)   # image gain interval (e.g. 0.7 1.3 for localization queries)
+
+    width: int = 640  # px: image width
+    height: int = 512  # px: image height
+    frames: int = 150  # number of stereo frames
+    motion: str = "follow"  # zoom_in | zoom_out | follow | random | loop
+    seed: int = 0  # scene seed (and, with motion, the trajectory and noise seed)
+    fps: float = 15.0  # Hz: frame rate (stamps are start_time + i / fps)
+    baseline: float = 0.0043  # m: stereo baseline (SCARED-like 4.2-4.4 mm)
+    focal_1280: float = 1070.0  # px: focal length at 1280x1024, scaled by width / 1280
+    noise_sigma: float = 1.0  # grey levels: std of the Gaussian sensor noise (0 = none)
+    gain_range: tuple = (1.0, 1.0)  # image gain interval (e.g. 0.7 1.3 for localization queries)
     gamma_range: tuple = (1.0, 1.0)  # gamma interval applied to the [0,1] image (e.g. 0.8 1.2)
-    blur_sigma_max: float = 0.0      # px: Gaussian blur sigma drawn in [0, blur_sigma_max] (<= 1.2 advised)
-    photometric: str = "per_frame"   # per_frame: gain/gamma/blur drawn for every frame; fixed: once per sequence
-    specular: float = 1.0            # strength of the wet-tissue specular highlights (0 = matte)
-    vignetting: float = 0.15         # fractional brightness loss at the image corners (0 = none)
-    light_falloff: bool = True       # inverse-square light fall-off with an auto-exposure on the median depth
-    start_time: float = 1.0          # s: stamp of frame 0
-    max_step_m: float = 0.0012       # m: largest camera translation between two frames (tracking at fps)
-    max_step_deg: float = 1.2        # deg: largest camera rotation between two frames
-    gt_spacing: float = 0.0005       # m: spacing of the ground-truth cloud samples on the surface
-    glitches: tuple = ()             # perturbations "KIND:START:LENGTH[:VALUE]" (lapnav.sim.glitch): blackout,
-                                     # blur, reinsert, foreign
-    scene_from: str = ""             # keyframe folder (stereo pair + GT disparity): fly over its real texture and
-                                     # surface instead of the procedural tissue (lapnav.sim.keyframe); "" = procedural
-    scene_scale: float = 1.2         # keyframe scenes: the keyframe's disparity is read with baseline * this
+    blur_sigma_max: float = 0.0  # px: Gaussian blur sigma drawn in [0, blur_sigma_max] (<= 1.2 advised)
+    photometric: str = "per_frame"  # per_frame: gain/gamma/blur drawn for every frame; fixed: once per sequence
+    specular: float = 1.0  # strength of the wet-tissue specular highlights (0 = matte)
+    vignetting: float = 0.15  # fractional brightness loss at the image corners (0 = none)
+    light_falloff: bool = True  # inverse-square light fall-off with an auto-exposure on the median depth
+    start_time: float = 1.0  # s: stamp of frame 0
+    max_step_m: float = 0.0012  # m: largest camera translation between two frames (tracking at fps)
+    max_step_deg: float = 1.2  # deg: largest camera rotation between two frames
+    gt_spacing: float = 0.0005  # m: spacing of the ground-truth cloud samples on the surface
+    glitches: tuple = ()  # perturbations "KIND:START:LENGTH[:VALUE]" (lapnav.sim.glitch): blackout,
+    # blur, reinsert, foreign
+    scene_from: str = ""  # keyframe folder (stereo pair + GT disparity): fly over its real texture and
+    # surface instead of the procedural tissue (lapnav.sim.keyframe); "" = procedural
+    scene_scale: float = 1.2  # keyframe scenes: the keyframe's disparity is read with baseline * this
 
     def __post_init__(self):
         self.gain_range = tuple(float(x) for x in self.gain_range)
         self.gamma_range = tuple(float(x) for x in self.gamma_range)
         from .glitch import parse_glitches
+
         self.glitches = parse_glitches(self.glitches)
         self.validate()
 
@@ -57,8 +60,10 @@ class SimConfig:
             raise InputError(f"sim: photometric must be one of {', '.join(PHOTOMETRIC_MODES)}")
         if not self.fps > 0 or not self.baseline > 0 or not self.focal_1280 > 0:
             raise InputError("sim: fps, baseline and focal_1280 must be positive")
-        for name, rng, lo, hi in (("gain_range", self.gain_range, 0.05, 5.0),
-                                  ("gamma_range", self.gamma_range, 0.1, 5.0)):
+        for name, rng, lo, hi in (
+            ("gain_range", self.gain_range, 0.05, 5.0),
+            ("gamma_range", self.gamma_range, 0.1, 5.0),
+        ):
             if len(rng) != 2 or not (lo <= rng[0] <= rng[1] <= hi):
                 raise InputError(f"sim: {name} must be two values a <= b within [{lo}, {hi}], got {rng}")
         if not 0 <= self.blur_sigma_max <= 10:

@@ -12,6 +12,7 @@ A glitch is ``KIND:START:LENGTH[:VALUE]`` over the frames START .. START+LENGTH-
 ``lapnav sim --glitch blackout:60:8 --glitch foreign:100:1`` (repeatable). Ground truth stays exact: the poses are
 those of the (shifted) path, gt_depth is what the camera sees (NaN while blacked out).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -22,7 +23,7 @@ from ..errors import InputError
 
 KINDS = ("blackout", "blur", "reinsert", "foreign")
 DEFAULT_VALUE = {"blackout": 0.0, "blur": 4.0, "reinsert": 9.0, "foreign": 0.0}
-FOREIGN_SEED_OFFSET = 7919        # the other scene: seed + this
+FOREIGN_SEED_OFFSET = 7919  # the other scene: seed + this
 
 
 @dataclass(frozen=True)
@@ -52,8 +53,9 @@ def parse_glitch(spec) -> Glitch:
     else:
         parts = str(spec).strip().split(":")
         if len(parts) not in (3, 4) or parts[0] not in KINDS:
-            raise InputError(f"sim: glitch {spec!r} is not KIND:START:LENGTH[:VALUE] with KIND one of "
-                             f"{', '.join(KINDS)}")
+            raise InputError(
+                f"sim: glitch {spec!r} is not KIND:START:LENGTH[:VALUE] with KIND one of {', '.join(KINDS)}"
+            )
         try:
             start, length = int(parts[1]), int(parts[2])
             value = float(parts[3]) if len(parts) == 4 else DEFAULT_VALUE[parts[0]]
@@ -87,5 +89,5 @@ def apply_to_trajectory(poses: np.ndarray, glitches) -> np.ndarray:
     for g in glitches:
         if g.kind == "reinsert" and g.end < len(out):
             shift = out[g.end, :3, 0] * (g.value * 1e-3)
-            out[g.end:, :3, 3] += shift
+            out[g.end :, :3, 3] += shift
     return out

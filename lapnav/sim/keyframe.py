@@ -31,6 +31,7 @@ made for tissue around z = 0 seen from 45-110 mm, apply: their lateral offsets a
 and their height changes about 77.5 mm by ``AXIAL_SCALE`` around the keyframe's distance, so a flight stays
 mostly over what the keyframe saw (the near organ in d1k2 is 3x closer than the median surface).
 """
+
 from __future__ import annotations
 
 import functools
@@ -46,33 +47,35 @@ from ..camera import StereoCamera
 from ..errors import InputError
 from .config import MOTIONS, SimConfig
 
-MAX_JUMP = 0.03          # relative depth difference between triangle corners above which it spans a depth step
-FILL_RADIUS = 10         # px: holes of the ground truth at most this far from a known pixel are interpolated
-FILL_SPREAD = 0.10       # relative disparity spread of a hole's neighbourhood above which it is not filled (edge)
-SMOOTH_SIGMA = 1.5       # px: spatial sigma of the edge-aware smoothing of the ground-truth disparity
-SMOOTH_RANGE = 1.0       # px: disparity range of the neighbours it averages
-LATERAL_SCALE = 0.3      # lateral offsets of the procedural motions, scaled for one keyframe's coverage
-AXIAL_SCALE = 0.33       # height changes about MID_DISTANCE, scaled
-MID_DISTANCE = 0.0775    # m: the procedural motions' mid working distance
+MAX_JUMP = 0.03  # relative depth difference between triangle corners above which it spans a depth step
+FILL_RADIUS = 10  # px: holes of the ground truth at most this far from a known pixel are interpolated
+FILL_SPREAD = 0.10  # relative disparity spread of a hole's neighbourhood above which it is not filled (edge)
+SMOOTH_SIGMA = 1.5  # px: spatial sigma of the edge-aware smoothing of the ground-truth disparity
+SMOOTH_RANGE = 1.0  # px: disparity range of the neighbours it averages
+LATERAL_SCALE = 0.3  # lateral offsets of the procedural motions, scaled for one keyframe's coverage
+AXIAL_SCALE = 0.33  # height changes about MID_DISTANCE, scaled
+MID_DISTANCE = 0.0775  # m: the procedural motions' mid working distance
 
 
 @dataclass
 class KeyframeScene:
     """The textured mesh of one keyframe (world frame, see the module doc)."""
+
     name: str
-    vertices: np.ndarray        # (N, 3) float64 world points (NaN where the keyframe pixel has no depth)
-    uv: np.ndarray              # (N, 2) float32 keyframe pixel of each vertex (texture coordinate)
-    triangles: np.ndarray       # (M, 3) int32 vertex indices
-    texture: np.ndarray         # (H_kf, W_kf, 3) float32 linear RGB in [0, 1] (the keyframe's left image)
-    disparity: np.ndarray       # (H_kf, W_kf) float32 px: the mesh's disparity in the keyframe (NaN none)
-    T_world_kf: np.ndarray      # 4x4: the keyframe camera in world
-    median_depth: float         # m: keyframe median depth
-    coverage: float             # share of keyframe pixels with depth after the fill
+    vertices: np.ndarray  # (N, 3) float64 world points (NaN where the keyframe pixel has no depth)
+    uv: np.ndarray  # (N, 2) float32 keyframe pixel of each vertex (texture coordinate)
+    triangles: np.ndarray  # (M, 3) int32 vertex indices
+    texture: np.ndarray  # (H_kf, W_kf, 3) float32 linear RGB in [0, 1] (the keyframe's left image)
+    disparity: np.ndarray  # (H_kf, W_kf) float32 px: the mesh's disparity in the keyframe (NaN none)
+    T_world_kf: np.ndarray  # 4x4: the keyframe camera in world
+    median_depth: float  # m: keyframe median depth
+    coverage: float  # share of keyframe pixels with depth after the fill
 
 
 def _read_keyframe(folder: Path) -> tuple[str, np.ndarray, np.ndarray]:
     """(name, left RGB uint8, GT disparity float32 px with NaN unknown or occluded) of a pair folder."""
     from ..stereo.evaluation import load_pair
+
     pair = load_pair(str(folder))
     disp = np.where(pair.valid, pair.gt_disparity, np.nan).astype(np.float32)
     if not np.isfinite(disp).any():
@@ -80,8 +83,13 @@ def _read_keyframe(folder: Path) -> tuple[str, np.ndarray, np.ndarray]:
     return pair.name, pair.left, disp
 
 
-def densify(disp: np.ndarray, radius: int = FILL_RADIUS, spread: float = FILL_SPREAD,
-            sigma: float = SMOOTH_SIGMA, range_px: float = SMOOTH_RANGE) -> np.ndarray:
+def densify(
+    disp: np.ndarray,
+    radius: int = FILL_RADIUS,
+    spread: float = FILL_SPREAD,
+    sigma: float = SMOOTH_SIGMA,
+    range_px: float = SMOOTH_RANGE,
+) -> np.ndarray:
     """Fill holes <= ``radius`` px from a known pixel in smooth surface, then smooth edge-aware (module doc)."""
     d = disp.astype(np.float32).copy()
     known = np.isfinite(d)
@@ -90,7 +98,7 @@ def densify(disp: np.ndarray, radius: int = FILL_RADIUS, spread: float = FILL_SP
     dist = cv2.distanceTransform(hole.astype(np.uint8), cv2.DIST_L2, 5)
     z = np.where(known, d, 0).astype(np.float32)
     m = known.astype(np.float32)
-    for s in (1.0, 2.0, 4.0):                       # growing kernels for growing holes
+    for s in (1.0, 2.0, 4.0):  # growing kernels for growing holes
         k = int(3 * s) * 2 + 1
         num = cv2.GaussianBlur(z, (k, k), s)
         den = cv2.GaussianBlur(m, (k, k), s)
@@ -114,8 +122,8 @@ def densify(disp: np.ndarray, radius: int = FILL_RADIUS, spread: float = FILL_SP
     h, w = src.shape
     for dy in range(k):
         for dx in range(k):
-            nv = pad_v[dy:dy + h, dx:dx + w]
-            nm = pad_m[dy:dy + h, dx:dx + w]
+            nv = pad_v[dy : dy + h, dx : dx + w]
+            nm = pad_m[dy : dy + h, dx : dx + w]
             wt = np.float32(g[dy] * g[dx]) * nm * (np.abs(nv - src) <= range_px)
             acc += wt * nv
             wsum += wt
@@ -154,8 +162,17 @@ def build_scene(folder: str | os.PathLike, cfg: SimConfig) -> KeyframeScene:
         raise InputError(f"{folder}: the ground truth gives no surface")
     uv = np.stack([uu, vv], -1).reshape(-1, 2).astype(np.float32)
     tex = (left.astype(np.float32) / 255.0) ** 2.2
-    return KeyframeScene(name, verts, uv, tri, np.ascontiguousarray(tex, dtype=np.float32), disp, T_world_kf, zmed,
-                         float(np.isfinite(disp).mean()))
+    return KeyframeScene(
+        name,
+        verts,
+        uv,
+        tri,
+        np.ascontiguousarray(tex, dtype=np.float32),
+        disp,
+        T_world_kf,
+        zmed,
+        float(np.isfinite(disp).mean()),
+    )
 
 
 @functools.lru_cache(maxsize=2)
@@ -169,8 +186,9 @@ def _cached_scene(folder: str, focal_1280: float, baseline: float, scale: float)
 
 def make_keyframe_scene(cfg: SimConfig) -> KeyframeScene:
     """The scene of ``cfg.scene_from`` (cached; the arrays must not be modified)."""
-    return _cached_scene(str(Path(cfg.scene_from).resolve()), float(cfg.focal_1280), float(cfg.baseline),
-                         float(cfg.scene_scale))
+    return _cached_scene(
+        str(Path(cfg.scene_from).resolve()), float(cfg.focal_1280), float(cfg.baseline), float(cfg.scene_scale)
+    )
 
 
 # ------------------------------------------------------------------------------------------------ rendering
@@ -215,13 +233,14 @@ def _rasterize(P, uv, tris, fx, fy, cx, cy, w, h, near, depth, tex):
                     tex[py, px, 1] = (b0 * uv[i0, 1] * iz0 + b1 * uv[i1, 1] * iz1 + b2 * uv[i2, 1] * iz2) * zz
 
 
-def render_view(scene: KeyframeScene, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int,
-                near: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+def render_view(
+    scene: KeyframeScene, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int, near: float = 1e-3
+) -> tuple[np.ndarray, np.ndarray]:
     """(linear RGB (H, W, 3) float32, black where no surface; depth (H, W) float32 m, NaN where none)."""
     T = np.asarray(T_world_cam, float)
     R, t = T[:3, :3], T[:3, 3]
-    P = np.ascontiguousarray((scene.vertices - t) @ R)          # R^T (x - t), row-wise
-    P[~np.isfinite(P).all(axis=1)] = 0.0                          # unused vertices (no triangle uses them)
+    P = np.ascontiguousarray((scene.vertices - t) @ R)  # R^T (x - t), row-wise
+    P[~np.isfinite(P).all(axis=1)] = 0.0  # unused vertices (no triangle uses them)
     depth = np.full((height, width), np.inf, np.float64)
     tex = np.zeros((height, width, 2), np.float32)
     K = np.asarray(K, float)
@@ -232,12 +251,12 @@ def render_view(scene: KeyframeScene, K: np.ndarray, T_world_cam: np.ndarray, wi
     return rgb, np.where(hit, depth, np.nan).astype(np.float32)
 
 
-def render_frame(scene: KeyframeScene, camera: StereoCamera, T_world_cam: np.ndarray, cfg: SimConfig,
-                 index: int = 0):
+def render_frame(scene: KeyframeScene, camera: StereoCamera, T_world_cam: np.ndarray, cfg: SimConfig, index: int = 0):
     """(left RGB uint8, right RGB uint8, left depth float32 m NaN none), photometric variation and noise as
     the procedural simulator's (``lapnav.sim.render.to_image``; no vignetting: the keyframe image has its own)."""
     from .render import photometric_params, to_image
     from .rig import right_pose
+
     W, H = camera.width, camera.height
     lin_l, depth = render_view(scene, camera.K, T_world_cam, W, H)
     lin_r, _ = render_view(scene, camera.K, right_pose(T_world_cam, camera.baseline), W, H)
@@ -254,6 +273,7 @@ def trajectory(scene: KeyframeScene, cfg: SimConfig) -> np.ndarray:
     module doc). The rotations are the procedural ones (view axis within ~12 deg of the keyframe's), the whole
     flight turned about the world z axis so that it starts without roll against the keyframe."""
     from .motion import trajectory as procedural
+
     poses = procedural(cfg).copy()
     # the procedural attitude has a random roll about the view axis; turn the whole flight about the world z
     # axis so that frame 0's image x axis is the keyframe's (the keyframe's rectangle then stays upright)
@@ -271,8 +291,9 @@ def trajectory(scene: KeyframeScene, cfg: SimConfig) -> np.ndarray:
     return out
 
 
-def seen_points(scene: KeyframeScene, camera: StereoCamera, poses: np.ndarray, every: int = 3,
-                scale: int = 4) -> np.ndarray:
+def seen_points(
+    scene: KeyframeScene, camera: StereoCamera, poses: np.ndarray, every: int = 3, scale: int = 4
+) -> np.ndarray:
     """Mesh vertices (N, 3) float32 seen by at least one of the poses (every ``every``-th one, z-buffer at
     1/``scale`` resolution, tolerance 1 % of the depth)."""
     K = np.array(camera.K, float)

@@ -12,6 +12,7 @@ cfg.max_step_deg (frame-to-frame tracking at the frame rate). Poses are T_world_
 * loop: out along a curving path and back over the same tissue (slightly higher, slightly turned), ending
   near the start, for map-growth / revisit tests.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -19,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from .config import MOTIONS, SimConfig
 
-Z_NEAR, Z_FAR = 0.045, 0.110          # m: working distances used by the zooms
+Z_NEAR, Z_FAR = 0.045, 0.110  # m: working distances used by the zooms
 
 
 def _rng(cfg: SimConfig) -> np.random.Generator:
@@ -43,14 +44,15 @@ def steps(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return dt, ang
 
 
-def _smooth_signal(rng: np.random.Generator, tau: np.ndarray, amp: float, k: int = 3,
-                   cycles: tuple[float, float] = (0.3, 1.5)) -> np.ndarray:
+def _smooth_signal(
+    rng: np.random.Generator, tau: np.ndarray, amp: float, k: int = 3, cycles: tuple[float, float] = (0.3, 1.5)
+) -> np.ndarray:
     """Sum of k random sinusoids over tau in [0, 1], amplitude ~amp."""
     out = np.zeros_like(tau)
     for _ in range(k):
         f = rng.uniform(*cycles)
         out += rng.uniform(0.4, 1.0) * np.sin(2 * np.pi * f * tau + rng.uniform(0, 2 * np.pi))
-    return out * (amp / k ** 0.5)
+    return out * (amp / k**0.5)
 
 
 def _base_attitude(rng: np.random.Generator, tilt_max: float) -> np.ndarray:
@@ -73,10 +75,10 @@ def _zoom(cfg: SimConfig, rng, inward: bool) -> np.ndarray:
     target = np.array([*rng.uniform(-0.005, 0.005, 2), 0.0])
     span = min(Z_FAR - Z_NEAR, cfg.max_step_m * 0.9 * max(n - 1, 1))
     tau = np.linspace(0, 1, n)
-    ease = tau - 0.08 * np.sin(2 * np.pi * tau) / np.pi            # gentle start and stop (speed 0.84-1.16)
-    mid = 0.5 * (Z_FAR + Z_NEAR)                                     # short zooms stay around 77 mm
+    ease = tau - 0.08 * np.sin(2 * np.pi * tau) / np.pi  # gentle start and stop (speed 0.84-1.16)
+    mid = 0.5 * (Z_FAR + Z_NEAR)  # short zooms stay around 77 mm
     dist = (mid + span * (0.5 - ease)) if inward else (mid + span * (ease - 0.5))
-    dist = dist / axis[2]                                             # along the axis, z-distance as stated
+    dist = dist / axis[2]  # along the axis, z-distance as stated
     pos = target[None] - dist[:, None] * axis[None]
     wob = np.stack([_smooth_signal(rng, tau, np.deg2rad(0.5)) for _ in range(3)], -1)
     return _poses(pos, _compose(rv0, wob))
@@ -103,11 +105,17 @@ def _follow(cfg: SimConfig, rng) -> np.ndarray:
 def _random(cfg: SimConfig, rng) -> np.ndarray:
     n = cfg.frames
     tau = np.linspace(0, 1, n)
-    scale = min(1.0, (n - 1) / 149.0) if n > 1 else 0.0             # short sequences move less far
+    scale = min(1.0, (n - 1) / 149.0) if n > 1 else 0.0  # short sequences move less far
     cyc = (0.4, 1.6)
     z0 = rng.uniform(0.065, 0.080)
-    pos = np.stack([_smooth_signal(rng, tau, 0.012 * scale, 4, cyc), _smooth_signal(rng, tau, 0.012 * scale, 4, cyc),
-                    -z0 + _smooth_signal(rng, tau, 0.012 * scale, 4, cyc)], -1)
+    pos = np.stack(
+        [
+            _smooth_signal(rng, tau, 0.012 * scale, 4, cyc),
+            _smooth_signal(rng, tau, 0.012 * scale, 4, cyc),
+            -z0 + _smooth_signal(rng, tau, 0.012 * scale, 4, cyc),
+        ],
+        -1,
+    )
     rv0 = _base_attitude(rng, np.deg2rad(5.0))
     wob = np.stack([_smooth_signal(rng, tau, np.deg2rad(a) * scale, 4, cyc) for a in (4.0, 4.0, 8.0)], -1)
     return _poses(pos, _compose(rv0, wob))
@@ -116,9 +124,9 @@ def _random(cfg: SimConfig, rng) -> np.ndarray:
 def _loop(cfg: SimConfig, rng) -> np.ndarray:
     n = cfg.frames
     tau = np.linspace(0, 1, n)
-    s = 0.5 * (1 - np.cos(2 * np.pi * tau))                          # 0 -> 1 -> 0, smooth turn-around
+    s = 0.5 * (1 - np.cos(2 * np.pi * tau))  # 0 -> 1 -> 0, smooth turn-around
     back = (tau > 0.5).astype(float) * np.sin(np.pi * np.clip(2 * tau - 1, 0, 1)) ** 2  # 0 out, bump on return
-    length = min(0.05, 0.8e-3 * max(n - 1, 1) / np.pi)              # peak speed pi * length per sequence
+    length = min(0.05, 0.8e-3 * max(n - 1, 1) / np.pi)  # peak speed pi * length per sequence
     heading = rng.uniform(0, 2 * np.pi)
     e = np.array([np.cos(heading), np.sin(heading), 0.0])
     side = np.array([-e[1], e[0], 0.0])
@@ -134,12 +142,17 @@ def _loop(cfg: SimConfig, rng) -> np.ndarray:
 
 def trajectory(cfg: SimConfig) -> np.ndarray:
     """(frames, 4, 4) T_world_cam (left optical frame) of cfg.motion, deterministic in (motion, seed, frames)."""
-    gen = {"zoom_in": lambda c, r: _zoom(c, r, True), "zoom_out": lambda c, r: _zoom(c, r, False),
-           "follow": _follow, "random": _random, "loop": _loop}[cfg.motion]
+    gen = {
+        "zoom_in": lambda c, r: _zoom(c, r, True),
+        "zoom_out": lambda c, r: _zoom(c, r, False),
+        "follow": _follow,
+        "random": _random,
+        "loop": _loop,
+    }[cfg.motion]
     poses = gen(cfg, _rng(cfg))
     dt, ang = steps(poses)
     worst = max(dt.max(initial=0) / cfg.max_step_m, np.rad2deg(ang.max(initial=0)) / cfg.max_step_deg)
-    if worst > 1.0:           # too fast for this frame count: the same path around its middle, slowed down
+    if worst > 1.0:  # too fast for this frame count: the same path around its middle, slowed down
         poses = _slow_down(poses, worst)
     return poses
 

@@ -5,10 +5,12 @@ height bracket: a cast on every 4th pixel (interpolated samples, then exact ones
 iterations on the exact surface with the exact patch derivative, and every result is verified (|ray z - h| <
 5e-8 m), so the depth is exact to float32 rounding (the tests check 1e-6 m against a float64 first-root search).
 A ray whose angle allows a second intersection (tan(angle) * max_slope >= 1) is solved by marching to its FIRST
-sign change; a ray that leaves the surface or does not converge gets NaN depth (and black colour). Left and right images are shaded from the same textured surface and the same light (at the rig centre,
+sign change; a ray that leaves the surface or does not converge gets NaN depth (and black colour). Left and right
+images are shaded from the same textured surface and the same light (at the rig centre,
 as the endoscope's light guide), so a left pixel of depth Z and the right pixel x - f*B/Z see the same point with
 the same albedo and diffuse shading; only the specular term (view dependent) and vignetting differ.
 """
+
 from __future__ import annotations
 
 import functools
@@ -21,15 +23,15 @@ from .config import MOTIONS, SimConfig
 from .rig import pixel_grid, ray_directions, right_pose
 from .scene import TissueScene
 
-APPROX_ITERS = 4          # Newton steps on interpolated (cv2.remap) samples
-EXACT_ITERS = 2           # Newton steps on exact samples
-TOL_M = 5e-8              # |ray z - h| accepted as converged (float32 rounding of ~0.1 m is ~7e-9)
-AMBIENT = 0.12            # fraction of light that is not direction dependent
-SHININESS_LOG2 = 8        # Blinn-Phong exponent of the wet tissue = 2**8 (evaluated by squaring)
-SPECULAR_K = 1.2          # peak specular reflectance (times the wetness map and cfg.specular)
-DISPLAY_GAMMA = 1 / 2.2   # linear radiance -> image value
-CHUNK = 32768             # rays per vectorised batch (temporaries stay in cache)
-GRAIN_GAIN = 0.06         # relative amplitude of the fine grain (only where the footprint resolves it)
+APPROX_ITERS = 4  # Newton steps on interpolated (cv2.remap) samples
+EXACT_ITERS = 2  # Newton steps on exact samples
+TOL_M = 5e-8  # |ray z - h| accepted as converged (float32 rounding of ~0.1 m is ~7e-9)
+AMBIENT = 0.12  # fraction of light that is not direction dependent
+SHININESS_LOG2 = 8  # Blinn-Phong exponent of the wet tissue = 2**8 (evaluated by squaring)
+SPECULAR_K = 1.2  # peak specular reflectance (times the wetness map and cfg.specular)
+DISPLAY_GAMMA = 1 / 2.2  # linear radiance -> image value
+CHUNK = 32768  # rays per vectorised batch (temporaries stay in cache)
+GRAIN_GAIN = 0.06  # relative amplitude of the fine grain (only where the footprint resolves it)
 
 
 def _as2d(a: np.ndarray, cols: int = 1024) -> tuple[np.ndarray, int]:
@@ -49,8 +51,13 @@ def _remap(img: np.ndarray, u: np.ndarray, v: np.ndarray, border=cv2.BORDER_REPL
     return out.reshape(-1, 1 if out.ndim == 2 else out.shape[-1])[:n]
 
 
-def cast_rays(scene: TissueScene, T_world_cam: np.ndarray, dirs_cam: np.ndarray,
-              t_init: np.ndarray | None = None, approx_iters: int = APPROX_ITERS) -> tuple[np.ndarray, np.ndarray]:
+def cast_rays(
+    scene: TissueScene,
+    T_world_cam: np.ndarray,
+    dirs_cam: np.ndarray,
+    t_init: np.ndarray | None = None,
+    approx_iters: int = APPROX_ITERS,
+) -> tuple[np.ndarray, np.ndarray]:
     """First intersection of rays (camera-frame directions with z = 1, (N, 3)) with the surface.
 
     ``t_init`` (optional, (N,), NaN = none): starting depths, e.g. from a coarser cast. Returns
@@ -60,29 +67,29 @@ def cast_rays(scene: TissueScene, T_world_cam: np.ndarray, dirs_cam: np.ndarray,
     c = T[:3, 3].astype(np.float32)
     d = np.asarray(dirs_cam, np.float32).reshape(-1, 3)
     a, b, w = d[:, 0], d[:, 1], d[:, 2]
-    dx, dy, dz = (R[k, 0] * a + R[k, 1] * b + R[k, 2] * w for k in range(3))   # R @ d (no BLAS threads)
+    dx, dy, dz = (R[k, 0] * a + R[k, 1] * b + R[k, 2] * w for k in range(3))  # R @ d (no BLAS threads)
     cx, cy, cz = (float(v) for v in c)
     inv = np.float32(1.0 / scene.texel)
     ok = dz > 1e-4
     dz[~ok] = 1.0
-    lo = (np.float32(scene.h_min) - np.float32(cz)) / dz          # the ray's z spans [h_min, h_max] in [lo, hi]
+    lo = (np.float32(scene.h_min) - np.float32(cz)) / dz  # the ray's z spans [h_min, h_max] in [lo, hi]
     hi = (np.float32(scene.h_max) - np.float32(cz)) / dz
     ok &= lo > 0
     # grid coordinates along the ray: U = u0 + t du, V = v0 + t dv
     u0 = np.float32((cx - scene.origin) / scene.texel)
     v0 = np.float32((cy - scene.origin) / scene.texel)
     du, dv = dx * inv, dy * inv
-    t = np.float32(-cz) / dz                                         # the mean surface plane z = 0
+    t = np.float32(-cz) / dz  # the mean surface plane z = 0
     if t_init is not None:
         ti = np.asarray(t_init, np.float32).reshape(-1)
         t = np.where(np.isfinite(ti), ti, t)
     np.clip(t, lo, hi, out=t)
-    for _ in range(approx_iters):                                    # Newton on interpolated h (fast)
+    for _ in range(approx_iters):  # Newton on interpolated h (fast)
         s = _remap(scene.hgrad, u0 + t * du, v0 + t * dv)
         f = np.float32(cz) + t * dz - s[:, 0]
         fp = dz - s[:, 1] * dx - s[:, 2] * dy
         t = np.clip(t - f / fp, lo, hi)
-    for _ in range(EXACT_ITERS):                                     # Newton on the exact surface
+    for _ in range(EXACT_ITERS):  # Newton on the exact surface
         h, hx, hy = _exact(scene, u0 + t * du, v0 + t * dv)
         f = np.float32(cz) + t * dz - h
         fp = dz - hx * dx - hy * dy
@@ -133,7 +140,7 @@ def _march(scene: TissueScene, c, dx, dy, dz, lo_start, hi_end, step: float = 2e
     found = np.zeros(n, bool)
     lo, hi = a.copy(), a.copy()
     tprev = a.copy()
-    steps = int(np.ceil(np.max((b_end - a)) / step)) + 1 if n else 0
+    steps = int(np.ceil(np.max(b_end - a) / step)) + 1 if n else 0
     for k in range(1, steps + 1):
         tk = np.minimum(a + k * step, b_end)
         h, _, _ = scene.sample_height(cx + tk * dx, cy + tk * dy)
@@ -158,8 +165,16 @@ def _march(scene: TissueScene, c, dx, dy, dz, lo_start, hi_end, step: float = 2e
     return t.astype(np.float32), f.astype(np.float32)
 
 
-def shade(scene: TissueScene, points: np.ndarray, depth: np.ndarray, focal: float, eye: np.ndarray,
-          light: np.ndarray, light_ref: float | None, specular: float = 1.0) -> np.ndarray:
+def shade(
+    scene: TissueScene,
+    points: np.ndarray,
+    depth: np.ndarray,
+    focal: float,
+    eye: np.ndarray,
+    light: np.ndarray,
+    light_ref: float | None,
+    specular: float = 1.0,
+) -> np.ndarray:
     """Linear RGB radiance (N, 3) float32 of surface points seen from ``eye`` and lit from ``light``.
 
     albedo (pyramid level chosen by the pixel footprint depth / focal, identical for both views of a point)
@@ -184,12 +199,14 @@ def shade(scene: TissueScene, points: np.ndarray, depth: np.ndarray, focal: floa
     with np.errstate(divide="ignore"):
         level = np.clip(np.log2(np.maximum(foot, 1e-9) * inv_texel), 0, len(scene.albedo_levels) - 1)
     alb = np.zeros((len(p), 4), np.float32)
-    for k in range(int(np.floor(level[valid].min())) if valid.any() else 0,
-                   (int(np.ceil(level[valid].max())) if valid.any() else 0) + 1):
+    for k in range(
+        int(np.floor(level[valid].min())) if valid.any() else 0,
+        (int(np.ceil(level[valid].max())) if valid.any() else 0) + 1,
+    ):
         w = np.clip(1 - np.abs(level - k), 0, 1)
         if not np.any(w > 0):
             continue
-        s = np.float32(1.0 / 2 ** k)
+        s = np.float32(1.0 / 2**k)
         alb += _remap(scene.albedo_levels[k], u0 * s, v0 * s).astype(np.float32) * w[:, None]
     alb *= np.float32(1 / 255)
     if scene.grain is not None and float(foot[valid].min(initial=1.0)) < 2.8 * scene.grain_texel:
@@ -245,8 +262,16 @@ def photometric_params(cfg: SimConfig, index: int) -> tuple[float, float, float]
     return float(gain), float(gamma), float(blur)
 
 
-def render_view(scene: TissueScene, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int,
-                light: np.ndarray, light_ref: float | None, specular: float = 1.0):
+def render_view(
+    scene: TissueScene,
+    K: np.ndarray,
+    T_world_cam: np.ndarray,
+    width: int,
+    height: int,
+    light: np.ndarray,
+    light_ref: float | None,
+    specular: float = 1.0,
+):
     """Linear radiance image (H, W, 3) float32 and depth (H, W) float32 (z, metres, NaN none) of one camera."""
     depth, pts = cast_image(scene, K, T_world_cam, width, height)
     eye = np.asarray(T_world_cam, float)[:3, 3]
@@ -254,8 +279,7 @@ def render_view(scene: TissueScene, K: np.ndarray, T_world_cam: np.ndarray, widt
     return rgb.reshape(height, width, 3), depth.reshape(height, width)
 
 
-def cast_image(scene: TissueScene, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int,
-               coarse: int = 4):
+def cast_image(scene: TissueScene, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int, coarse: int = 4):
     """Depth (H*W,) and world points (H*W, 3) of every pixel centre (coarse-to-fine: a cast on every
     ``coarse``-th pixel starts the full-resolution Newton iterations)."""
     t_init = None
@@ -264,8 +288,13 @@ def cast_image(scene: TissueScene, K: np.ndarray, T_world_cam: np.ndarray, width
         tc, _ = cast_rays(scene, T_world_cam, ray_directions(K, uc * coarse, vc * coarse).reshape(-1, 3))
         tc = tc.reshape(uc.shape)
         u, v = pixel_grid(width, height)
-        t_init = cv2.remap(np.where(np.isfinite(tc), tc, 0).astype(np.float32), u / coarse, v / coarse,
-                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        t_init = cv2.remap(
+            np.where(np.isfinite(tc), tc, 0).astype(np.float32),
+            u / coarse,
+            v / coarse,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
         t_init[t_init <= 0] = np.nan
         t_init = t_init.reshape(-1)
     dirs = _image_rays(K, width, height)
@@ -273,8 +302,13 @@ def cast_image(scene: TissueScene, K: np.ndarray, T_world_cam: np.ndarray, width
     pts = np.empty((len(dirs), 3), np.float32)
     for a in range(0, len(dirs), CHUNK):
         b = a + CHUNK
-        depth[a:b], pts[a:b] = cast_rays(scene, T_world_cam, dirs[a:b], None if t_init is None else t_init[a:b],
-                                         approx_iters=APPROX_ITERS if t_init is None else 0)
+        depth[a:b], pts[a:b] = cast_rays(
+            scene,
+            T_world_cam,
+            dirs[a:b],
+            None if t_init is None else t_init[a:b],
+            approx_iters=APPROX_ITERS if t_init is None else 0,
+        )
     return depth, pts
 
 
@@ -301,12 +335,22 @@ def _image_rays_cached(width: int, height: int, fx: float, fy: float, cx: float,
     return d
 
 
-def shade_chunked(scene: TissueScene, points: np.ndarray, depth: np.ndarray, focal: float, eye, light,
-                  light_ref: float | None, specular: float = 1.0) -> np.ndarray:
+def shade_chunked(
+    scene: TissueScene,
+    points: np.ndarray,
+    depth: np.ndarray,
+    focal: float,
+    eye,
+    light,
+    light_ref: float | None,
+    specular: float = 1.0,
+) -> np.ndarray:
     """``shade`` over cache-sized chunks (same result, ~1.4x faster on large images)."""
     out = np.empty((len(depth), 3), np.float32)
     for a in range(0, len(depth), CHUNK):
-        out[a:a + CHUNK] = shade(scene, points[a:a + CHUNK], depth[a:a + CHUNK], focal, eye, light, light_ref, specular)
+        out[a : a + CHUNK] = shade(
+            scene, points[a : a + CHUNK], depth[a : a + CHUNK], focal, eye, light, light_ref, specular
+        )
     return out
 
 
@@ -317,13 +361,20 @@ LUT_SIZE = 65536
 def _tone_lut(gain: float, gamma: float) -> np.ndarray:
     """Linear radiance in [0, 1] (LUT_SIZE steps) -> 255 * clip(gain * x**DISPLAY_GAMMA, 0, 1)**gamma."""
     x = np.linspace(0, 1, LUT_SIZE)
-    lut = (255 * np.clip(gain * x ** DISPLAY_GAMMA, 0, 1) ** gamma).astype(np.float32)
+    lut = (255 * np.clip(gain * x**DISPLAY_GAMMA, 0, 1) ** gamma).astype(np.float32)
     lut.setflags(write=False)
     return lut
 
 
-def to_image(rgb_linear: np.ndarray, vig: np.ndarray | None, gain: float, gamma: float, blur: float,
-             noise_sigma: float, rng: np.random.Generator) -> np.ndarray:
+def to_image(
+    rgb_linear: np.ndarray,
+    vig: np.ndarray | None,
+    gain: float,
+    gamma: float,
+    blur: float,
+    noise_sigma: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """Camera response: vignetting, display gamma, photometric variation (gain, gamma), blur, sensor noise
     -> uint8 RGB."""
     img = rgb_linear if vig is None else rgb_linear * vig[..., None]
@@ -337,8 +388,7 @@ def to_image(rgb_linear: np.ndarray, vig: np.ndarray | None, gain: float, gamma:
     return np.clip(img, 0, 255, out=img).astype(np.uint8)
 
 
-def render_frame(scene: TissueScene, camera: StereoCamera, T_world_cam: np.ndarray, cfg: SimConfig,
-                 index: int = 0):
+def render_frame(scene: TissueScene, camera: StereoCamera, T_world_cam: np.ndarray, cfg: SimConfig, index: int = 0):
     """(left RGB uint8, right RGB uint8, left depth float32 m NaN none) at pose T_world_cam (left optical).
 
     Photometric variation and noise follow ``cfg`` and are reproducible from (seed, motion, index)."""
@@ -346,12 +396,12 @@ def render_frame(scene: TissueScene, camera: StereoCamera, T_world_cam: np.ndarr
     W, H = camera.width, camera.height
     B = camera.baseline
     T = np.asarray(T_world_cam, float)
-    light = T[:3, 3] + T[:3, 0] * (0.5 * B)             # the light guide, at the rig centre
+    light = T[:3, 3] + T[:3, 0] * (0.5 * B)  # the light guide, at the rig centre
     depth, pts = cast_image(scene, K, T, W, H)
     light_ref = None
-    if cfg.light_falloff:                                 # auto-exposure: median light distance -> unit irradiance
+    if cfg.light_falloff:  # auto-exposure: median light distance -> unit irradiance
         ok = np.isfinite(depth)
-        q = pts[ok][::7] - light.astype(np.float32)              # a subsample is enough for the median
+        q = pts[ok][::7] - light.astype(np.float32)  # a subsample is enough for the median
         light_ref = float(np.sqrt(np.median(np.einsum("ij,ij->i", q, q)))) if ok.any() else 1.0
     lin_l = shade_chunked(scene, pts, depth, float(K[0, 0]), T[:3, 3], light, light_ref, cfg.specular).reshape(H, W, 3)
     depth = depth.reshape(H, W)

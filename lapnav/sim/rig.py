@@ -1,4 +1,5 @@
 """The simulated stereo laparoscope: an ideal rectified rig with SCARED-like optics."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,8 +12,9 @@ def make_camera(cfg: SimConfig) -> StereoCamera:
     """Rectified rig (D = 0, R = I): fx = fy = focal_1280 * width / 1280, principal point at the image centre,
     right P[0, 3] = -fx * baseline. At 640x512 the field of view is ~62 x 51 deg, as the da Vinci endoscopes."""
     f = cfg.focal
-    return StereoCamera.rectified(cfg.width, cfg.height, f, f, (cfg.width - 1) / 2.0, (cfg.height - 1) / 2.0,
-                                  cfg.baseline)
+    return StereoCamera.rectified(
+        cfg.width, cfg.height, f, f, (cfg.width - 1) / 2.0, (cfg.height - 1) / 2.0, cfg.baseline
+    )
 
 
 def right_pose(T_world_left: np.ndarray, baseline: float) -> np.ndarray:

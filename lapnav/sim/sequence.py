@@ -1,8 +1,9 @@
 """A simulated stereo sequence with full ground truth (poses, depth, surface cloud)."""
+
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -19,13 +20,13 @@ from .scene import TissueScene, make_scene
 
 @dataclass
 class SimSequence:
-    camera: StereoCamera            # rectified (D=0, R=I), right P[0,3] = -fx*B
-    frames: list[StereoFrame]       # with gt_pose (T_world_cam, left optical) and gt_depth (m, NaN none)
-    gt_points: np.ndarray           # (N,3) float32 world points of the tissue seen by the flight (cfg.gt_spacing apart)
+    camera: StereoCamera  # rectified (D=0, R=I), right P[0,3] = -fx*B
+    frames: list[StereoFrame]  # with gt_pose (T_world_cam, left optical) and gt_depth (m, NaN none)
+    gt_points: np.ndarray  # (N,3) float32 world points of the tissue seen by the flight (cfg.gt_spacing apart)
     config: SimConfig
-    scene: TissueScene | None = None   # the surface itself (render_frame(scene, camera, T, config) renders any pose;
-                                       # a lapnav.sim.keyframe.KeyframeScene with config.scene_from)
-    poses: np.ndarray | None = None    # (frames, 4, 4) T_world_cam, the same as the frames' gt_pose
+    scene: TissueScene | None = None  # the surface itself (render_frame(scene, camera, T, config) renders any pose;
+    # a lapnav.sim.keyframe.KeyframeScene with config.scene_from)
+    poses: np.ndarray | None = None  # (frames, 4, 4) T_world_cam, the same as the frames' gt_pose
 
 
 def seen_mask_points(scene: TissueScene, camera: StereoCamera, poses: np.ndarray, spacing: float) -> np.ndarray:
@@ -44,7 +45,7 @@ def seen_mask_points(scene: TissueScene, camera: StereoCamera, poses: np.ndarray
         pts = pts[np.isfinite(t)]
         if len(pts) < 3:
             continue
-        poly = np.round((pts[:, :2] - scene.origin) / cell * 16).astype(np.int32)   # 4 fractional bits
+        poly = np.round((pts[:, :2] - scene.origin) / cell * 16).astype(np.int32)  # 4 fractional bits
         cv2.fillPoly(mask, [poly.reshape(-1, 1, 2)], 1, cv2.LINE_8, 4)
     idx = np.arange(0, scene.n, step)
     jj, ii = np.nonzero(mask)
@@ -54,13 +55,19 @@ def seen_mask_points(scene: TissueScene, camera: StereoCamera, poses: np.ndarray
     return np.stack([X, Y, Z], -1).astype(np.float32)
 
 
-def iter_frames(cfg: SimConfig, scene: TissueScene | None = None, camera: StereoCamera | None = None,
-                poses: np.ndarray | None = None, indices=None) -> Iterator[StereoFrame]:
+def iter_frames(
+    cfg: SimConfig,
+    scene: TissueScene | None = None,
+    camera: StereoCamera | None = None,
+    poses: np.ndarray | None = None,
+    indices=None,
+) -> Iterator[StereoFrame]:
     """Render the sequence frame by frame (memory stays one frame; ``simulate`` keeps them all); ``indices``
     (optional): only those frames, in that order. With ``cfg.scene_from`` the scene is that keyframe's
     (lapnav.sim.keyframe); glitches apply to either scene."""
     if cfg.scene_from:
         from . import keyframe as kf
+
         scene = kf.make_keyframe_scene(cfg) if scene is None else scene
         poses = apply_to_trajectory(kf.trajectory(scene, cfg), cfg.glitches) if poses is None else poses
         draw = kf.render_frame
@@ -70,24 +77,25 @@ def iter_frames(cfg: SimConfig, scene: TissueScene | None = None, camera: Stereo
         draw = render_frame
     camera = make_camera(cfg) if camera is None else camera
     foreign = None
-    for i in (range(len(poses)) if indices is None else indices):
+    for i in range(len(poses)) if indices is None else indices:
         T = poses[i]
         g = glitch_at(cfg.glitches, i)
-        if g is not None and g.kind in ("blackout", "reinsert"):      # view blocked: dark noise, no depth
+        if g is not None and g.kind in ("blackout", "reinsert"):  # view blocked: dark noise, no depth
             rng = np.random.default_rng([int(cfg.seed), i, 0xB1AC])
             zero = np.zeros((camera.height, camera.width, 3), np.float32)
             left = to_image(zero, None, 1.0, 1.0, 0.0, cfg.noise_sigma, rng)
             right = to_image(zero, None, 1.0, 1.0, 0.0, cfg.noise_sigma, rng)
             depth = np.full((camera.height, camera.width), np.nan, np.float32)
-        elif g is not None and g.kind == "foreign":                    # another (procedural) scene
+        elif g is not None and g.kind == "foreign":  # another (procedural) scene
             foreign = make_scene(cfg.seed + FOREIGN_SEED_OFFSET) if foreign is None else foreign
             left, right, depth = render_frame(foreign, camera, T, cfg, i)
         else:
             left, right, depth = draw(scene, camera, T, cfg, i)
             if g is not None and g.kind == "blur":
                 left, right = (cv2.GaussianBlur(im, (0, 0), g.value) for im in (left, right))
-        yield StereoFrame(stamp=cfg.start_time + i / cfg.fps, left=left, right=right, gt_pose=T.copy(),
-                          gt_depth=depth, index=i)
+        yield StereoFrame(
+            stamp=cfg.start_time + i / cfg.fps, left=left, right=right, gt_pose=T.copy(), gt_depth=depth, index=i
+        )
 
 
 def prepare(cfg: SimConfig) -> tuple[TissueScene, StereoCamera, np.ndarray, np.ndarray]:
@@ -95,17 +103,24 @@ def prepare(cfg: SimConfig) -> tuple[TissueScene, StereoCamera, np.ndarray, np.n
     a ``KeyframeScene`` and the mesh vertices the flight sees)."""
     if cfg.scene_from:
         from . import keyframe as kf
+
         scene = kf.make_keyframe_scene(cfg)
         camera = make_camera(cfg)
         poses = apply_to_trajectory(kf.trajectory(scene, cfg), cfg.glitches)
-        seen = [T for i, T in enumerate(poses) if glitch_at(cfg.glitches, i) is None
-                or glitch_at(cfg.glitches, i).kind == "blur"]
+        seen = [
+            T
+            for i, T in enumerate(poses)
+            if glitch_at(cfg.glitches, i) is None or glitch_at(cfg.glitches, i).kind == "blur"
+        ]
         return scene, camera, poses, kf.seen_points(scene, camera, np.asarray(seen).reshape(-1, 4, 4))
     scene = make_scene(cfg.seed)
     camera = make_camera(cfg)
     poses = apply_to_trajectory(trajectory(cfg), cfg.glitches)
-    seen = [T for i, T in enumerate(poses) if glitch_at(cfg.glitches, i) is None
-            or glitch_at(cfg.glitches, i).kind == "blur"]      # the flight's own tissue: not blocked or foreign views
+    seen = [
+        T
+        for i, T in enumerate(poses)
+        if glitch_at(cfg.glitches, i) is None or glitch_at(cfg.glitches, i).kind == "blur"
+    ]  # the flight's own tissue: not blocked or foreign views
     gt = seen_mask_points(scene, camera, np.asarray(seen).reshape(-1, 4, 4), cfg.gt_spacing)
     return scene, camera, poses, gt
 

@@ -3,10 +3,12 @@
 ``sgbm`` (lapnav.stereo.sgbm) is always there; ``hsm`` registers itself when lapnav.stereo.hsm is imported,
 which ``get_backend`` does on first use (so torch is only loaded when it is asked for).
 """
+
 from __future__ import annotations
 
 import importlib
-from typing import Callable, Protocol
+from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 
@@ -19,8 +21,9 @@ class DisparityBackend(Protocol):
 
     def __init__(self, cfg: DepthConfig): ...
 
-    def disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float,
-                  d_max: float) -> tuple[np.ndarray, np.ndarray]:
+    def disparity(
+        self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(disparity (H, W) float32 px, NaN = no answer; confidence (H, W) float32 in [0, 1]) for a search
         over [d_min, d_max] px (x_left - x_right)."""
         ...
@@ -28,7 +31,7 @@ class DisparityBackend(Protocol):
 
 Factory = Callable[[DepthConfig], DisparityBackend]
 _REGISTRY: dict[str, Factory] = {}
-_LAZY = {"hsm": "lapnav.stereo.hsm"}      # backends that register themselves when their module is imported
+_LAZY = {"hsm": "lapnav.stereo.hsm"}  # backends that register themselves when their module is imported
 
 
 def register_backend(name: str, factory: Factory) -> None:
@@ -47,8 +50,9 @@ def get_backend(cfg: DepthConfig) -> DisparityBackend:
         try:
             importlib.import_module(_LAZY[name])
         except Exception as e:  # noqa: BLE001 - any import failure (missing torch, weights, bug) is reported
-            raise InputError(f"depth backend {name!r} is not available: importing {_LAZY[name]} failed "
-                             f"({type(e).__name__}: {e})") from None
+            raise InputError(
+                f"depth backend {name!r} is not available: importing {_LAZY[name]} failed ({type(e).__name__}: {e})"
+            ) from None
         if name not in _REGISTRY:
             raise InputError(f"depth backend {name!r} is not available: {_LAZY[name]} did not register it")
     factory = _REGISTRY.get(name)
@@ -59,6 +63,7 @@ def get_backend(cfg: DepthConfig) -> DisparityBackend:
 
 def _sgbm(cfg: DepthConfig):
     from .sgbm import SgbmBackend
+
     return SgbmBackend(cfg)
 
 

@@ -32,6 +32,7 @@ every filled pixel is left out (a filled pixel's confidence is at most ``fill_co
 the inner 5 px of the depth-edge band and the left part of the left border band (x < 0.6 x the typical
 disparity: mostly out of the right view).
 """
+
 from __future__ import annotations
 
 import cv2
@@ -46,7 +47,7 @@ def edge_factor(disparity: np.ndarray, jump: float, band: float) -> np.ndarray:
     if band <= 0 or d.size == 0:
         return np.ones(d.shape, np.float32)
     with np.errstate(invalid="ignore"):
-        gx = np.abs(d[:, 1:] - d[:, :-1]) > jump         # NaN compares False
+        gx = np.abs(d[:, 1:] - d[:, :-1]) > jump  # NaN compares False
         gy = np.abs(d[1:, :] - d[:-1, :]) > jump
     edge = np.zeros(d.shape, bool)
     edge[:, 1:] |= gx
@@ -59,7 +60,7 @@ def edge_factor(disparity: np.ndarray, jump: float, band: float) -> np.ndarray:
     return np.minimum(dist * np.float32(1.0 / band), np.float32(1.0)).astype(np.float32)
 
 
-EXPOSURE_WINDOW = 7      # px: side of the window whose mean grey level the exposure check reads
+EXPOSURE_WINDOW = 7  # px: side of the window whose mean grey level the exposure check reads
 
 
 def exposure_ok(image: np.ndarray, dark: float, bright: float) -> np.ndarray:
@@ -72,7 +73,7 @@ def exposure_ok(image: np.ndarray, dark: float, bright: float) -> np.ndarray:
     return (m >= dark) & (m <= bright)
 
 
-ZNCC_WINDOW = 5          # px (at half resolution): side of the windows the photo-consistency check correlates
+ZNCC_WINDOW = 5  # px (at half resolution): side of the windows the photo-consistency check correlates
 
 
 def photo_consistency(left: np.ndarray, right: np.ndarray, disparity: np.ndarray) -> np.ndarray:
@@ -92,8 +93,9 @@ def photo_consistency(left: np.ndarray, right: np.ndarray, disparity: np.ndarray
     gl = gl.astype(np.float32)
     xs = np.arange(ws, dtype=np.float32)[None, :] - d
     ys = np.broadcast_to(np.arange(hs, dtype=np.float32)[:, None], (hs, ws))
-    gr = cv2.remap(gr.astype(np.float32), xs, np.ascontiguousarray(ys), cv2.INTER_LINEAR,
-                   borderMode=cv2.BORDER_REPLICATE)
+    gr = cv2.remap(
+        gr.astype(np.float32), xs, np.ascontiguousarray(ys), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
     box = (ZNCC_WINDOW, ZNCC_WINDOW)
     ml, mr = cv2.blur(gl, box), cv2.blur(gr, box)
     var_l = cv2.blur(gl * gl, box) - ml * ml
@@ -105,8 +107,9 @@ def photo_consistency(left: np.ndarray, right: np.ndarray, disparity: np.ndarray
     return z.astype(np.float32, copy=False)
 
 
-def published_confidence(disparity: np.ndarray, confidence: np.ndarray, jump: float, band: float,
-                         exposed: np.ndarray | None = None) -> np.ndarray:
+def published_confidence(
+    disparity: np.ndarray, confidence: np.ndarray, jump: float, band: float, exposed: np.ndarray | None = None
+) -> np.ndarray:
     """The backend's confidence times ``edge_factor``, clipped to [0, 1], 0 where there is no disparity and
     where ``exposed`` (``exposure_ok`` of the left image) is False."""
     c = np.clip(np.nan_to_num(np.asarray(confidence, np.float32), nan=0.0), 0.0, 1.0)

@@ -68,7 +68,9 @@ class DepthConfig:
         "[min_depth, max_depth] range; answers at a narrowed bound are left out (lapnav.stereo.search_window)",
         section="tracked disparity search window",
     )
-    search_margin: float = param(8.0, "the window extends this far beyond the last frame's confident answers", unit="px")
+    search_margin: float = param(
+        8.0, "the window extends this far beyond the last frame's confident answers", unit="px"
+    )
     search_refresh: int = param(30, "every this-th frame searches the whole range; 0 = only when needed", unit="frames")
     search_edge_share: float = param(
         0.005,

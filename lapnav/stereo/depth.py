@@ -6,11 +6,12 @@ Middlebury's ``doffs`` with the sign flipped).  Depth is metres, float32, NaN wh
 With ``cfg.search_track`` an estimator fed a stream narrows that range to the window the last frames saw
 (lapnav.stereo.search_window); the first frame of a camera searches the whole range.
 
-``DepthEstimator.compute`` publishes the backend's confidence with the depth-edge band of
-lapnav.stereo.confidence and its exposure check (``DepthResult.confidence``, float32 in [0, 1]) and leaves out (NaN in both disparity
-and depth) every pixel whose confidence is below ``DepthConfig.min_confidence``; ``DepthResult.answered`` keeps
-the backend's full answer (before that cut) for evaluation.
+``DepthEstimator.compute`` publishes the backend's confidence with the depth-edge band, the exposure and the
+photo-consistency checks of lapnav.stereo.confidence (``DepthResult.confidence``, float32 in [0, 1]) and leaves
+out (NaN in both disparity and depth) every pixel whose confidence is below ``DepthConfig.min_confidence``;
+``DepthResult.answered`` keeps the backend's full answer (before that cut) for evaluation.
 """
+
 from __future__ import annotations
 
 import time
@@ -20,8 +21,8 @@ import cv2
 import numpy as np
 
 from ..camera import StereoCamera
-from ..working_resolution import decimation
 from ..errors import InputError
+from ..working_resolution import decimation
 from .backends import DisparityBackend, get_backend
 from .confidence import exposure_ok, photo_consistency, published_confidence
 from .config import DepthConfig
@@ -30,13 +31,13 @@ from .search_window import SearchWindow
 
 @dataclass
 class DepthResult:
-    disparity: np.ndarray    # (H, W) float32 px, NaN invalid or below cfg.min_confidence
-    confidence: np.ndarray   # (H, W) float32 in [0, 1] (backend confidence x depth-edge band; 0 = no answer)
-    depth: np.ndarray        # (H, W) float32 metres, NaN where disparity is NaN
-    d_min: float             # px: disparity range searched (the tracked window when ``search_track``)
+    disparity: np.ndarray  # (H, W) float32 px, NaN invalid or below cfg.min_confidence
+    confidence: np.ndarray  # (H, W) float32 in [0, 1] (backend confidence x depth-edge band; 0 = no answer)
+    depth: np.ndarray  # (H, W) float32 metres, NaN where disparity is NaN
+    d_min: float  # px: disparity range searched (the tracked window when ``search_track``)
     d_max: float
-    ms: float                # wall time of compute(), milliseconds
-    answered: np.ndarray | None = None   # (H, W) float32 px: the backend's disparity before the confidence cut
+    ms: float  # wall time of compute(), milliseconds
+    answered: np.ndarray | None = None  # (H, W) float32 px: the backend's disparity before the confidence cut
 
 
 def principal_offset(camera: StereoCamera) -> float:
@@ -75,15 +76,20 @@ def check_pair(left: np.ndarray, right: np.ndarray, camera: StereoCamera | None 
     if left.shape != right.shape:
         raise InputError(f"left image {left.shape} and right image {right.shape} differ in size or channels")
     if camera is not None and (left.shape[1], left.shape[0]) != (camera.width, camera.height):
-        raise InputError(f"images are {left.shape[1]}x{left.shape[0]} but the camera_info says "
-                         f"{camera.width}x{camera.height}")
+        raise InputError(
+            f"images are {left.shape[1]}x{left.shape[0]} but the camera_info says {camera.width}x{camera.height}"
+        )
 
 
 class DepthEstimator:
     """Depth of rectified pairs with the backend ``cfg.backend`` (created once, reused across frames)."""
 
-    def __init__(self, cfg: DepthConfig | None = None, backend: DisparityBackend | None = None,
-                 window: SearchWindow | None = None):
+    def __init__(
+        self,
+        cfg: DepthConfig | None = None,
+        backend: DisparityBackend | None = None,
+        window: SearchWindow | None = None,
+    ):
         """``window``: a search window shared with other estimators of the same stream (several workers);
         by default the estimator has its own when ``cfg.search_track``."""
         self.cfg = cfg or DepthConfig()
@@ -96,10 +102,12 @@ class DepthEstimator:
     def disparity_range(self, camera: StereoCamera) -> tuple[float, float]:
         if not (np.all(np.isfinite(camera.left.P)) and (camera.right is None or np.all(np.isfinite(camera.right.P)))):
             raise InputError("camera_info has non-finite projection values")
-        d_min, d_max = disparity_limits(camera, self.cfg.min_depth, self.cfg.max_depth)   # needs the baseline
+        d_min, d_max = disparity_limits(camera, self.cfg.min_depth, self.cfg.max_depth)  # needs the baseline
         if not (np.isfinite(d_min) and np.isfinite(d_max)) or d_max <= max(d_min, 0.0):
-            raise InputError(f"camera and depth range [{self.cfg.min_depth}, {self.cfg.max_depth}] m give no "
-                             f"positive disparity range ({d_min:.2f}..{d_max:.2f} px)")
+            raise InputError(
+                f"camera and depth range [{self.cfg.min_depth}, {self.cfg.max_depth}] m give no "
+                f"positive disparity range ({d_min:.2f}..{d_max:.2f} px)"
+            )
         return d_min, d_max
 
     def compute(self, left_rect: np.ndarray, right_rect: np.ndarray, camera: StereoCamera) -> DepthResult:
@@ -114,7 +122,7 @@ class DepthEstimator:
         lo, hi = (win.lo, win.hi) if win is not None else (d_min, d_max)
         answered, conf, doubtful = self._match(left_rect, right_rect, camera, lo, hi, win)
         if win is not None and not win.full and self.window.too_doubtful(answered, doubtful):
-            win = self.window.retry(d_min, d_max)        # a surface beyond the window: this frame again, whole range
+            win = self.window.retry(d_min, d_max)  # a surface beyond the window: this frame again, whole range
             lo, hi = d_min, d_max
             answered, conf, doubtful = self._match(left_rect, right_rect, camera, lo, hi, win)
         disp = answered
@@ -158,11 +166,19 @@ class DepthEstimator:
         small_cam = camera.resized(ws, hs)
         small_l = cv2.resize(left, (ws, hs), interpolation=cv2.INTER_AREA)
         small_r = cv2.resize(right, (ws, hs), interpolation=cv2.INTER_AREA)
-        small = self.compute(small_l, small_r, small_cam)      # k == 1 at the working size
+        small = self.compute(small_l, small_r, small_cam)  # k == 1 at the working size
 
         def up(a):
             return None if a is None else cv2.resize(a, (w, h), interpolation=cv2.INTER_NEAREST)
+
         sx = np.float32(ws / w)
         ans = up(small.answered)
-        return DepthResult(up(small.disparity) / sx, up(small.confidence), up(small.depth), small.d_min / sx,
-                           small.d_max / sx, (time.perf_counter() - t0) * 1e3, None if ans is None else ans / sx)
+        return DepthResult(
+            up(small.disparity) / sx,
+            up(small.confidence),
+            up(small.depth),
+            small.d_min / sx,
+            small.d_max / sx,
+            (time.perf_counter() - t0) * 1e3,
+            None if ans is None else ans / sx,
+        )

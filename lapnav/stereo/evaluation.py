@@ -10,6 +10,7 @@ the pair has a calibration.
 The disparity search range is the pair's own bound (Middlebury ``ndisp``) or, without a calibration,
 ``DEFAULT_SEARCH`` px (override with ``search=``), never the ground truth's range.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -28,19 +29,19 @@ from .backends import get_backend
 from .config import DepthConfig
 from .depth import check_pair, disparity_to_depth
 
-DEFAULT_SEARCH = (0.0, 128.0)          # px: search range of a pair without calibration
+DEFAULT_SEARCH = (0.0, 128.0)  # px: search range of a pair without calibration
 NAMED_PAIRS = {"scared": "scared_d1k2", "middlebury": "middlebury_motorcycle_q"}
 
 
 @dataclass
 class GtPair:
     name: str
-    left: np.ndarray                  # HxWx3 uint8 RGB
+    left: np.ndarray  # HxWx3 uint8 RGB
     right: np.ndarray
-    gt_disparity: np.ndarray          # HxW float32 px, NaN unknown
-    valid: np.ndarray                 # HxW bool: ground truth known and not occluded
-    search: tuple[float, float]       # px: disparity search range
-    camera: StereoCamera | None = None   # rectified rig when the pair has a calibration (depth metrics)
+    gt_disparity: np.ndarray  # HxW float32 px, NaN unknown
+    valid: np.ndarray  # HxW bool: ground truth known and not occluded
+    search: tuple[float, float]  # px: disparity search range
+    camera: StereoCamera | None = None  # rectified rig when the pair has a calibration (depth metrics)
 
 
 def shared_data_dir() -> Path:
@@ -74,8 +75,9 @@ def middlebury_camera(calib: dict, width: int, height: int) -> StereoCamera:
     k0, k1 = _matrix(calib["cam0"]), _matrix(calib["cam1"])
     b = float(calib["baseline"]) / 1000.0
     p1 = np.hstack([k1, [[-k1[0, 0] * b], [0], [0]]])
-    return StereoCamera(CameraModel(width, height, k0),
-                        CameraModel(width, height, k1, P=p1, frame_id="right_camera_optical_frame"))
+    return StereoCamera(
+        CameraModel(width, height, k0), CameraModel(width, height, k1, P=p1, frame_id="right_camera_optical_frame")
+    )
 
 
 def load_pair(spec: str, search: tuple[float, float] | None = None) -> GtPair:
@@ -98,6 +100,7 @@ def load_pair(spec: str, search: tuple[float, float] | None = None) -> GtPair:
                 rng = (0.0, float(calib["ndisp"]))
     elif (folder / "left.png").is_file() and (folder / "disparity.tiff").is_file():
         import tifffile
+
         left, right = read_rgb(folder / "left.png"), read_rgb(folder / "right.png")
         gt = np.squeeze(tifffile.imread(folder / "disparity.tiff")).astype(np.float32)
         gt[~np.isfinite(gt) | (gt <= 0)] = np.nan
@@ -106,8 +109,9 @@ def load_pair(spec: str, search: tuple[float, float] | None = None) -> GtPair:
             valid &= _read_mask(folder / "occlusion.png") != 128
         camera, rng = None, DEFAULT_SEARCH
     else:
-        raise InputError(f"{folder}: not a pair folder (need im0.png, im1.png, disp0GT.pfm or "
-                         f"left.png, right.png, disparity.tiff)")
+        raise InputError(
+            f"{folder}: not a pair folder (need im0.png, im1.png, disp0GT.pfm or left.png, right.png, disparity.tiff)"
+        )
     check_pair(left, right)
     if gt.shape != left.shape[:2]:
         raise InputError(f"{folder}: ground truth {gt.shape} and images {left.shape[:2]} differ in size")
@@ -118,6 +122,7 @@ def score_disparity(pred: np.ndarray, pair: GtPair) -> dict:
     """{"all": EPE/bad-N over all valid GT pixels after nearest fill, "answered": over answered ones,
     "density"} (lapnav.metrics.disparity)."""
     from ..metrics.disparity import disparity_errors
+
     gt = np.nan_to_num(pair.gt_disparity, nan=0.0)
     all_ = disparity_errors(pred, gt, pair.valid, fill="nearest")
     ans = disparity_errors(pred, gt, pair.valid, fill=None)
@@ -138,8 +143,10 @@ def evaluate_pair(pair: GtPair, cfg: DepthConfig, repeats: int = 1) -> dict:
     out["depth"] = None
     if pair.camera is not None:
         from ..metrics.depth import depth_errors
-        out["depth"] = depth_errors(disparity_to_depth(pair.camera, disp),
-                                    disparity_to_depth(pair.camera, pair.gt_disparity), pair.valid)
+
+        out["depth"] = depth_errors(
+            disparity_to_depth(pair.camera, disp), disparity_to_depth(pair.camera, pair.gt_disparity), pair.valid
+        )
     return out
 
 
@@ -148,21 +155,42 @@ def plain_sgbm_config(cfg: DepthConfig | None = None) -> DepthConfig:
     LR check 1 px, colour, no left padding, no hole filling, no sub-pixel de-biasing, the camera's whole
     disparity range every frame; every answer published (no confidence cut, depth-edge band or exposure check)."""
     base = DepthConfig() if cfg is None else cfg
-    return dataclasses.replace(base, backend="sgbm", sgbm_mode="3way", sgbm_block_size=5, sgbm_p1=600,
-                               sgbm_p2=2400, sgbm_uniqueness=5, sgbm_speckle_window=100, sgbm_speckle_range=2,
-                               sgbm_lr_max_diff=1, sgbm_color=True, sgbm_pad_left=False, sgbm_fill_holes=False,
-                               sgbm_max_width=0, sgbm_smooth_range=0.0, min_confidence=0.0, edge_band=0.0,
-                               sgbm_debias=False, search_track=False, dark_level=0.0, bright_level=255.0)
+    return dataclasses.replace(
+        base,
+        backend="sgbm",
+        sgbm_mode="3way",
+        sgbm_block_size=5,
+        sgbm_p1=600,
+        sgbm_p2=2400,
+        sgbm_uniqueness=5,
+        sgbm_speckle_window=100,
+        sgbm_speckle_range=2,
+        sgbm_lr_max_diff=1,
+        sgbm_color=True,
+        sgbm_pad_left=False,
+        sgbm_fill_holes=False,
+        sgbm_max_width=0,
+        sgbm_smooth_range=0.0,
+        min_confidence=0.0,
+        edge_band=0.0,
+        sgbm_debias=False,
+        search_track=False,
+        dark_level=0.0,
+        bright_level=255.0,
+    )
 
 
 def ablation_configs(cfg: DepthConfig) -> list[tuple[str, DepthConfig]]:
     """Cumulative steps from plain SGBM to ``cfg`` (what each step buys)."""
     plain = plain_sgbm_config(cfg)
-    steps = [("plain SGBM (data README settings)", plain),
-             ("+ left padding, out-of-view rejection", dataclasses.replace(plain, sgbm_pad_left=True)),
-             ("+ edge-aware scanline hole filling", dataclasses.replace(plain, sgbm_pad_left=True,
-                                                                         sgbm_fill_holes=True)),
-             ("+ bilateral disparity smoothing", dataclasses.replace(plain, sgbm_pad_left=True, sgbm_fill_holes=True,
-                                                                      sgbm_smooth_range=2.0)),
-             ("configured sgbm", dataclasses.replace(cfg, backend="sgbm"))]
+    steps = [
+        ("plain SGBM (data README settings)", plain),
+        ("+ left padding, out-of-view rejection", dataclasses.replace(plain, sgbm_pad_left=True)),
+        ("+ edge-aware scanline hole filling", dataclasses.replace(plain, sgbm_pad_left=True, sgbm_fill_holes=True)),
+        (
+            "+ bilateral disparity smoothing",
+            dataclasses.replace(plain, sgbm_pad_left=True, sgbm_fill_holes=True, sgbm_smooth_range=2.0),
+        ),
+        ("configured sgbm", dataclasses.replace(cfg, backend="sgbm")),
+    ]
     return steps

@@ -15,11 +15,11 @@ the same way along columns, and whatever is still empty takes the nearest answer
 The row pass is a compiled loop (numba, one pass over each row, ~0.3 ms at 640x512); ``scanline_fill_reference``
 is the same rule as whole-array NumPy operations (the reference the tests compare it with, ~4 ms).
 """
+
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import cv2
 import numba
@@ -29,11 +29,11 @@ from scipy import ndimage
 
 @dataclass
 class FillResult:
-    disparity: np.ndarray    # (H, W) float32, holes filled (NaN only where fill_max_hole leaves them)
-    filled: np.ndarray       # (H, W) bool: pixel was a hole and got a value
-    distance: np.ndarray     # (H, W) float32 px: distance of a filled pixel to its nearest answer (0 = answered)
-    complete: np.ndarray | None = None   # (H, W) float32: the fill before ``max_hole`` cut it back (None: same
-                                         # as ``disparity``); what smoothing uses as a finite stand-in
+    disparity: np.ndarray  # (H, W) float32, holes filled (NaN only where fill_max_hole leaves them)
+    filled: np.ndarray  # (H, W) bool: pixel was a hole and got a value
+    distance: np.ndarray  # (H, W) float32 px: distance of a filled pixel to its nearest answer (0 = answered)
+    complete: np.ndarray | None = None  # (H, W) float32: the fill before ``max_hole`` cut it back (None: same
+    # as ``disparity``); what smoothing uses as a finite stand-in
 
 
 @numba.njit(cache=True, nogil=True)
@@ -42,19 +42,19 @@ def _fill_rows(d, max_jump, out):
     h, w = d.shape
     for y in range(h):
         x = 0
-        last = -1                              # column of the last answer seen on this row (-1: none yet)
+        last = -1  # column of the last answer seen on this row (-1: none yet)
         while x < w:
             v = d[y, x]
-            if math.isfinite(v):               # answered
+            if math.isfinite(v):  # answered
                 out[y, x] = v
                 last = x
                 x += 1
                 continue
-            x1 = x                             # the NaN run is [x1, x2)
+            x1 = x  # the NaN run is [x1, x2)
             while x < w and not math.isfinite(d[y, x]):
                 x += 1
             x2 = x
-            if last < 0 and x2 == w:           # no answer on the row
+            if last < 0 and x2 == w:  # no answer on the row
                 for i in range(x1, x2):
                     out[y, i] = d[y, i]
                 continue
@@ -109,12 +109,11 @@ def scanline_fill_reference(d: np.ndarray, max_jump: float) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         lin = (vl * nr + vr * nl) / (nl + nr)
     smooth = has_l & has_r & (np.abs(vl - vr) <= max_jump)
-    out[ys, xs] = np.where(smooth, lin, np.fmin(vl, vr))   # fmin: the one side there is, or the background
+    out[ys, xs] = np.where(smooth, lin, np.fmin(vl, vr))  # fmin: the one side there is, or the background
     return out
 
 
-def fill_holes(disparity: np.ndarray, max_jump: float = 1.0, max_hole: int = 0,
-               compiled: bool = True) -> FillResult:
+def fill_holes(disparity: np.ndarray, max_jump: float = 1.0, max_hole: int = 0, compiled: bool = True) -> FillResult:
     """Fill the NaN holes of ``disparity`` (H, W, px).  ``max_jump``: px, border difference above which a
     hole is treated as a depth edge (background side wins).  ``max_hole``: px, pixels farther than this from
     any answer stay NaN (0 = fill everything).  ``compiled``: the numba row pass (False: the NumPy reference)."""
@@ -124,7 +123,7 @@ def fill_holes(disparity: np.ndarray, max_jump: float = 1.0, max_hole: int = 0,
         return FillResult(d.copy(), np.zeros(d.shape, bool), np.zeros(d.shape, np.float32))
     fill = scanline_fill if compiled else scanline_fill_reference
     out = fill(d, max_jump)
-    if not np.isfinite(out).all():                       # whole rows without an answer: along columns
+    if not np.isfinite(out).all():  # whole rows without an answer: along columns
         out = np.ascontiguousarray(fill(np.ascontiguousarray(out.T), max_jump).T)
     if not np.isfinite(out).all():
         ok = np.isfinite(out)

@@ -4,6 +4,7 @@ The remap tables are computed once per calibration (key: both cameras' K, D, R, 
 a pair whose camera_infos already describe rectified images (D = 0, R = I, P = K) passes through untouched
 (the very same arrays come back, no copy).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -17,13 +18,13 @@ from ..camera import StereoCamera
 from ..errors import InputError
 from ..params import param
 
-
 INTERPOLATIONS = {"nearest": cv2.INTER_NEAREST, "linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}
 
 
 @dataclass
 class RectifyConfig:
     """params/rectify.yaml, node ``rectify_node``."""
+
     interpolation: str = param("linear", "remap interpolation: " + " | ".join(INTERPOLATIONS))
     cache_size: int = param(4, "number of calibrations whose remap tables are kept in memory")
 
@@ -60,7 +61,7 @@ class Rectifier:
         self.cache_size = int(cfg.cache_size)
         self.interpolation = INTERPOLATIONS[cfg.interpolation]
         self._cache: OrderedDict[str, tuple] = OrderedDict()
-        self.hits = 0          # cache statistics (tests, diagnostics)
+        self.hits = 0  # cache statistics (tests, diagnostics)
         self.misses = 0
 
     def maps(self, camera: StereoCamera):
@@ -91,8 +92,9 @@ class Rectifier:
             if not isinstance(im, np.ndarray) or im.ndim not in (2, 3) or im.size == 0:
                 raise InputError(f"{name} image is not an HxW or HxWxC array")
             if (im.shape[1], im.shape[0]) != (c.width, c.height):
-                raise InputError(f"{name} image is {im.shape[1]}x{im.shape[0]} but its camera_info says "
-                                 f"{c.width}x{c.height}")
+                raise InputError(
+                    f"{name} image is {im.shape[1]}x{im.shape[0]} but its camera_info says {c.width}x{c.height}"
+                )
         if left.shape != right.shape:
             raise InputError(f"left image {left.shape} and right image {right.shape} differ in size or channels")
         if camera.is_rectified:

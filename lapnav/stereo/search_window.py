@@ -25,6 +25,7 @@ The window is taken from the confident answers (``confidence >= min_confidence``
 answers on black, out-of-view or saturated regions (which lapnav.stereo.confidence leaves out) would
 otherwise stretch it to the whole range.
 """
+
 from __future__ import annotations
 
 import math
@@ -33,19 +34,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-EDGE_TOLERANCE = 1.5     # px: an answer this close to a narrowed bound may lie beyond it
-MIN_ANSWERED = 0.01      # share of the image that must be answered with confidence to narrow the next search
-QUANTUM = 4              # px: window bounds rounded outwards to multiples of this (fewer matcher set-ups)
-TAIL = 0.1               # percent: the window spans the [TAIL, 100 - TAIL] percentiles of the answers
+EDGE_TOLERANCE = 1.5  # px: an answer this close to a narrowed bound may lie beyond it
+MIN_ANSWERED = 0.01  # share of the image that must be answered with confidence to narrow the next search
+QUANTUM = 4  # px: window bounds rounded outwards to multiples of this (fewer matcher set-ups)
+TAIL = 0.1  # percent: the window spans the [TAIL, 100 - TAIL] percentiles of the answers
 
 
 @dataclass
 class Window:
-    lo: float                # px: disparity interval to search
+    lo: float  # px: disparity interval to search
     hi: float
-    low_open: bool           # lo lies above the camera's smallest disparity (answers near it are doubtful)
-    high_open: bool          # hi lies below the camera's largest disparity
-    full: bool               # the camera's whole range
+    low_open: bool  # lo lies above the camera's smallest disparity (answers near it are doubtful)
+    high_open: bool  # hi lies below the camera's largest disparity
+    full: bool  # the camera's whole range
 
 
 class SearchWindow:
@@ -60,11 +61,11 @@ class SearchWindow:
         self.refresh = int(refresh)
         self.edge_share = float(edge_share)
         self._key = None
-        self._next: tuple[float, float] | None = None    # None: the whole range next
+        self._next: tuple[float, float] | None = None  # None: the whole range next
         self._since_full = 0
-        self.frames = 0          # statistics (diagnostics, benches)
+        self.frames = 0  # statistics (diagnostics, benches)
         self.full_frames = 0
-        self.resets = 0          # full-range frames forced by answers at a narrowed bound
+        self.resets = 0  # full-range frames forced by answers at a narrowed bound
         self.last: Window | None = None
         self._lock = threading.Lock()
 

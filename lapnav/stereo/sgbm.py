@@ -48,6 +48,7 @@ Known limit: in that band the matcher sometimes answers a wrong, smaller dispari
 of the right view (their match falls just inside the right image); the scanline fill can then spread that
 value over the band.  It shows in the band only and carries a low confidence there.
 """
+
 from __future__ import annotations
 
 import math
@@ -61,8 +62,12 @@ from .config import DepthConfig
 from .filling import fill_holes
 from .subpixel import debias
 
-_MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
-          "hh": cv2.STEREO_SGBM_MODE_HH, "hh4": cv2.STEREO_SGBM_MODE_HH4}
+_MODES = {
+    "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
+    "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    "hh": cv2.STEREO_SGBM_MODE_HH,
+    "hh4": cv2.STEREO_SGBM_MODE_HH4,
+}
 
 
 def search_range(d_min: float, d_max: float, width: int) -> tuple[int, int]:
@@ -114,7 +119,7 @@ def _answer_confidence(d, out):
     cn = np.empty(w + 2, np.float64)
     c1 = np.empty(w + 2, np.float64)
     c2 = np.empty(w + 2, np.float64)
-    xl = 2 if w > 1 else 1                   # buffer index of the column reflected to the left / right end
+    xl = 2 if w > 1 else 1  # buffer index of the column reflected to the left / right end
     xr = w - 1 if w > 1 else 1
     for y in range(h):
         ra = d[abs(y - 1) if h > 1 else 0]
@@ -173,10 +178,18 @@ class SgbmBackend:
         m = self._matchers.get(key)
         if m is None:
             c = self.cfg
-            m = cv2.StereoSGBM_create(minDisparity=min_disp, numDisparities=num_disp, blockSize=c.sgbm_block_size,
-                                      P1=c.sgbm_p1, P2=c.sgbm_p2, disp12MaxDiff=c.sgbm_lr_max_diff,
-                                      uniquenessRatio=c.sgbm_uniqueness, speckleWindowSize=c.sgbm_speckle_window,
-                                      speckleRange=c.sgbm_speckle_range, mode=_MODES[c.sgbm_mode])
+            m = cv2.StereoSGBM_create(
+                minDisparity=min_disp,
+                numDisparities=num_disp,
+                blockSize=c.sgbm_block_size,
+                P1=c.sgbm_p1,
+                P2=c.sgbm_p2,
+                disp12MaxDiff=c.sgbm_lr_max_diff,
+                uniquenessRatio=c.sgbm_uniqueness,
+                speckleWindowSize=c.sgbm_speckle_window,
+                speckleRange=c.sgbm_speckle_range,
+                mode=_MODES[c.sgbm_mode],
+            )
             if len(self._matchers) > 8:
                 self._matchers.clear()
             self._matchers[key] = m
@@ -209,14 +222,15 @@ class SgbmBackend:
             return d
         raw = raw[:, pad:]
         d = raw.astype(np.float32) * np.float32(1.0 / 16)
-        bad = raw < lo * 16                                  # OpenCV marks "no answer" as (minDisparity-1)*16
+        bad = raw < lo * 16  # OpenCV marks "no answer" as (minDisparity-1)*16
         if pad:
-            bad |= np.arange(w, dtype=np.float32)[None, :] - d < 0   # the match lies in the padding
+            bad |= np.arange(w, dtype=np.float32)[None, :] - d < 0  # the match lies in the padding
         d[bad] = np.nan
         return d
 
-    def matched_disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float,
-                          d_max: float) -> np.ndarray:
+    def matched_disparity(
+        self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float
+    ) -> np.ndarray:
         """Checked SGBM disparity at the input's size (steps 1-4), NaN where there is no answer."""
         c = self.cfg
         h, w = left_rect.shape[:2]

@@ -17,6 +17,7 @@ centres; a bin with fewer than ``MIN_PER_BIN`` samples has no correction). Nothi
 ``compiled``: the sampled Lucas-Kanade pass as one numba loop; False: the NumPy reference (same values to
 float rounding).
 """
+
 from __future__ import annotations
 
 import math
@@ -25,9 +26,9 @@ import cv2
 import numba
 import numpy as np
 
-MIN_PER_BIN = 30          # samples a bin needs for its bias to be used
-MIN_TEXTURE = 4.0         # grey levels^2 per pixel: mean squared zero-mean gradient a window needs
-MAX_STEP = 0.5            # px: a Gauss-Newton step is clipped to this
+MIN_PER_BIN = 30  # samples a bin needs for its bias to be used
+MIN_TEXTURE = 4.0  # grey levels^2 per pixel: mean squared zero-mean gradient a window needs
+MAX_STEP = 0.5  # px: a Gauss-Newton step is clipped to this
 
 
 def grey(im: np.ndarray) -> np.ndarray:
@@ -53,7 +54,7 @@ def _lk_samples(L, R, d, step, r, iterations, min_texture, max_step, out_d, out_
             dd = np.float64(d0)
             ok = True
             for _ in range(iterations):
-                xf = x - r - 1 - dd                 # the first interpolated point of each window row
+                xf = x - r - 1 - dd  # the first interpolated point of each window row
                 x0 = math.floor(xf)
                 if x0 < 1 or x0 + m + 1 > w - 1:
                     ok = False
@@ -133,7 +134,7 @@ def lk_samples_reference(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, 
         xf = xs[:, None] + uu[None] - dd[:, None]
         out = np.empty_like(xf)
         gout = np.empty_like(xf)
-        for jrow in range(-r, r + 1):             # rows of the window: one gather of right rows each
+        for jrow in range(-r, r + 1):  # rows of the window: one gather of right rows each
             sel = jj == jrow
             rows = Rf[ys + jrow]
             a = _cubic_np(rows, xf[:, sel])
@@ -170,7 +171,7 @@ def correct(d: np.ndarray, curve: np.ndarray, compiled: bool = True) -> np.ndarr
     """d - curve(frac(d)), the curve interpolated linearly between bin centres, periodically (``compiled``:
     one numba pass; False: NumPy)."""
     bins = len(curve)
-    ext = np.r_[curve[-1], curve, curve[0]].astype(np.float64)      # values at bin centres -0.5 .. bins + 0.5
+    ext = np.r_[curve[-1], curve, curve[0]].astype(np.float64)  # values at bin centres -0.5 .. bins + 0.5
     if compiled:
         out = np.empty(d.shape, np.float32)
         _correct(np.ascontiguousarray(d, dtype=np.float32).reshape(-1), ext, out.reshape(-1))
@@ -191,14 +192,22 @@ def _correct(d, ext, out):
             out[i] = np.nan
             continue
         f = np.float64(v) - math.floor(np.float64(v))
-        q = f * bins + 0.5                   # position among ext's points (ext[k] sits at q = k)
+        q = f * bins + 0.5  # position among ext's points (ext[k] sits at q = k)
         k = min(int(math.floor(q)), bins)
         a = q - k
         out[i] = np.float32(v - ((1.0 - a) * ext[k] + a * ext[k + 1]))
 
 
-def debias(left: np.ndarray, right: np.ndarray, d: np.ndarray, step: int = 5, window: int = 7,
-           iterations: int = 2, bins: int = 16, compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def debias(
+    left: np.ndarray,
+    right: np.ndarray,
+    d: np.ndarray,
+    step: int = 5,
+    window: int = 7,
+    iterations: int = 2,
+    bins: int = 16,
+    compiled: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
     """(corrected disparity, bias curve) of a disparity map ``d`` (px, NaN none) of the rectified pair."""
     L, R = grey(left), grey(right)
     r = window // 2

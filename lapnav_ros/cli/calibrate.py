@@ -8,6 +8,7 @@ INNER corners per row x per column, --square the square size in metres.  Writes 
                                 import-folder
   calibration.json              RMS reprojection errors (px), pairs used/rejected, baseline, rectified row error
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,8 +27,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", required=True, metavar="OUT_DIR", help="output folder (created)")
     p.add_argument("--board", default="9x6", help="inner corners COLSxROWS (default 9x6)")
     p.add_argument("--square", type=float, default=0.025, help="square size in metres (default 0.025)")
-    p.add_argument("--alpha", type=float, default=0.0,
-                   help="cv2.stereoRectify alpha for the rectified R/P: 0 = only valid pixels (default)")
+    p.add_argument(
+        "--alpha",
+        type=float,
+        default=0.0,
+        help="cv2.stereoRectify alpha for the rectified R/P: 0 = only valid pixels (default)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -43,8 +48,7 @@ def run(args) -> int:
 
     def progress(name, found):
         if not args.quiet:
-            print(f"calibrate: {name}: {'board found' if found else 'board NOT found in both views'}",
-                  file=sys.stderr)
+            print(f"calibrate: {name}: {'board found' if found else 'board NOT found in both views'}", file=sys.stderr)
 
     res, cl, cr = calibrate_folder(args.folder, board, args.square, progress)
     cam = res.camera(args.alpha)
@@ -54,16 +58,30 @@ def run(args) -> int:
     write_camera_info_yaml(out / "left.yaml", cam.left, "left")
     write_camera_info_yaml(out / "right.yaml", cam.right, "right")
     write_scared_calibration(out / "endoscope_calibration.yaml", res.calibration)
-    report = {"rms_px": res.rms_stereo_px, "rms_left_px": res.rms_left_px, "rms_right_px": res.rms_right_px,
-              "pairs_used": res.pairs_used, "pairs_rejected": res.pairs_rejected, "board": list(board),
-              "square_m": args.square, "image_size": list(res.calibration.image_size),
-              "baseline_m": cam.baseline, "fx_rectified_px": cam.fx, "alpha": args.alpha,
-              "rectified_row_error_px": {"mean_abs": float(np.mean(np.abs(dy))), "max_abs": float(np.max(np.abs(dy)))},
-              "M1": res.calibration.M1.tolist(), "D1": res.calibration.D1.tolist(),
-              "M2": res.calibration.M2.tolist(), "D2": res.calibration.D2.tolist(),
-              "R": res.calibration.R.tolist(), "T_m": res.calibration.T.tolist()}
+    report = {
+        "rms_px": res.rms_stereo_px,
+        "rms_left_px": res.rms_left_px,
+        "rms_right_px": res.rms_right_px,
+        "pairs_used": res.pairs_used,
+        "pairs_rejected": res.pairs_rejected,
+        "board": list(board),
+        "square_m": args.square,
+        "image_size": list(res.calibration.image_size),
+        "baseline_m": cam.baseline,
+        "fx_rectified_px": cam.fx,
+        "alpha": args.alpha,
+        "rectified_row_error_px": {"mean_abs": float(np.mean(np.abs(dy))), "max_abs": float(np.max(np.abs(dy)))},
+        "M1": res.calibration.M1.tolist(),
+        "D1": res.calibration.D1.tolist(),
+        "M2": res.calibration.M2.tolist(),
+        "D2": res.calibration.D2.tolist(),
+        "R": res.calibration.R.tolist(),
+        "T_m": res.calibration.T.tolist(),
+    }
     (out / "calibration.json").write_text(json.dumps(report, indent=2) + "\n")
-    print(f"calibrate: {len(res.pairs_used)} pair(s) used, {len(res.pairs_rejected)} rejected; RMS reprojection "
-          f"{res.rms_stereo_px:.3f} px (left {res.rms_left_px:.3f}, right {res.rms_right_px:.3f}); baseline "
-          f"{cam.baseline * 1e3:.2f} mm; rectified row error mean {np.mean(np.abs(dy)):.3f} px -> {out}")
+    print(
+        f"calibrate: {len(res.pairs_used)} pair(s) used, {len(res.pairs_rejected)} rejected; RMS reprojection "
+        f"{res.rms_stereo_px:.3f} px (left {res.rms_left_px:.3f}, right {res.rms_right_px:.3f}); baseline "
+        f"{cam.baseline * 1e3:.2f} mm; rectified row error mean {np.mean(np.abs(dy)):.3f} px -> {out}"
+    )
     return 0

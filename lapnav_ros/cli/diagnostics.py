@@ -6,6 +6,7 @@ state (fusion: tracking / lost and why). What an operating-room integrator watch
 
 Exits 0 after ``--duration`` seconds (default: until Ctrl-C); exit 2 when no node reported within ``--wait``.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,13 +27,19 @@ def add_arguments(p) -> None:
 
 def format_status(name: str, st: dict) -> str:
     v = st["values"]
-    rates = " ".join(f"{'/'.join(k.split(' ', 1)[1].split('/')[-2:])} {val}/s" for k, val in sorted(v.items())
-                     if k.startswith("input_hz "))
+    rates = " ".join(
+        f"{'/'.join(k.split(' ', 1)[1].split('/')[-2:])} {val}/s"
+        for k, val in sorted(v.items())
+        if k.startswith("input_hz ")
+    )
     drops = " ".join(f"{k[6:]} {val}" for k, val in sorted(v.items()) if k.startswith("drops_") and val != "0")
     level = ("OK", "WARN", "ERROR", "STALE")[min(st["level"], 3)]
-    return (f"{name.rsplit('/', 1)[-1]:18s} {level:5s} in [{rates}] processed {v.get('processed_hz', '?')}/s "
-            f"latency p50 {v.get('latency_p50_ms', '?')} ms max {v.get('latency_max_ms', '?')} ms"
-            + (f" drops [{drops}]" if drops else "") + f" | {st['message']}")
+    return (
+        f"{name.rsplit('/', 1)[-1]:18s} {level:5s} in [{rates}] processed {v.get('processed_hz', '?')}/s "
+        f"latency p50 {v.get('latency_p50_ms', '?')} ms max {v.get('latency_max_ms', '?')} ms"
+        + (f" drops [{drops}]" if drops else "")
+        + f" | {st['message']}"
+    )
 
 
 def run(args) -> int:
@@ -48,8 +55,9 @@ def run(args) -> int:
     latest: dict[str, dict] = {}
     rclpy.init()
     node = rclpy.create_node("lapnav_diagnostics")
-    node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: latest.update(diagnostics_to_dict(m)),
-                             RELIABLE_QOS)
+    node.create_subscription(
+        DiagnosticArray, "/diagnostics", lambda m: latest.update(diagnostics_to_dict(m)), RELIABLE_QOS
+    )
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     t0 = time.monotonic()
@@ -58,8 +66,10 @@ def run(args) -> int:
         while not args.duration or time.monotonic() - t0 < args.duration:
             ex.spin_once(timeout_sec=0.1)
             if not latest and time.monotonic() - t0 > args.wait:
-                raise InputError(f"no node published /diagnostics within {args.wait:.0f} s (is the graph running, "
-                                 f"with the same ROS_DOMAIN_ID?)")
+                raise InputError(
+                    f"no node published /diagnostics within {args.wait:.0f} s (is the graph running, "
+                    f"with the same ROS_DOMAIN_ID?)"
+                )
             if time.monotonic() >= next_print and latest:
                 next_print += 1.0
                 print(f"--- {time.strftime('%H:%M:%S')}", flush=True)

@@ -8,6 +8,7 @@ shared/data or one of the same layout): disparity EPE / bad-N over all non-occlu
 nearest fill and over the answered ones, density, Table III metrics when the pair has a calibration.
 ``--ablation`` adds plain OpenCV SGBM (the data README's settings) and each step of the tuned sgbm path.
 """
+
 from __future__ import annotations
 
 import json
@@ -21,13 +22,24 @@ def add_arguments(p) -> None:
     p.add_argument("--pair", metavar="NAME|DIR", help="scared, middlebury (shared/data) or a pair folder")
     p.add_argument("--backend", default=None, help="disparity backend: sgbm or hsm (default: params/depth.yaml)")
     p.add_argument("--params", metavar="DIR", default=None, help="params directory (default: the package's)")
-    p.add_argument("--json", metavar="OUT", default=None, help="also write the results as JSON to OUT "
-                   "(an existing OUT is refused unless --overwrite)")
+    p.add_argument(
+        "--json",
+        metavar="OUT",
+        default=None,
+        help="also write the results as JSON to OUT (an existing OUT is refused unless --overwrite)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json OUT")
-    p.add_argument("--disp-range", nargs=2, type=float, metavar=("LO", "HI"), default=None,
-                   help="pair mode: disparity search range in px (default: the pair's ndisp, else 0 128)")
-    p.add_argument("--ablation", action="store_true",
-                   help="pair mode: also plain SGBM and each step of the tuned sgbm path")
+    p.add_argument(
+        "--disp-range",
+        nargs=2,
+        type=float,
+        metavar=("LO", "HI"),
+        default=None,
+        help="pair mode: disparity search range in px (default: the pair's ndisp, else 0 128)",
+    )
+    p.add_argument(
+        "--ablation", action="store_true", help="pair mode: also plain SGBM and each step of the tuned sgbm path"
+    )
     p.add_argument("--max-frames", type=int, default=0, metavar="N", help="bag mode: at most N frames (0 = all)")
     p.add_argument("--every", type=int, default=1, metavar="K", help="bag mode: every K-th frame")
     p.add_argument("--quiet", action="store_true", help="no progress bar (tqdm, on stderr)")
@@ -37,6 +49,7 @@ def _config(args):
     import dataclasses
 
     from lapnav_ros.node_params import load_stage_config
+
     cfg = load_stage_config("depth_node", args.params)
     if args.backend:
         cfg = dataclasses.replace(cfg, backend=args.backend)
@@ -49,6 +62,7 @@ def _fmt(v) -> str:
 
 def run_pair(args, cfg) -> dict:
     from lapnav.stereo.evaluation import ablation_configs, evaluate_pair, load_pair
+
     pair = load_pair(args.pair, tuple(args.disp_range) if args.disp_range else None)
     runs = ablation_configs(cfg) if args.ablation else [(f"{cfg.backend}", cfg)]
     results = []
@@ -57,13 +71,19 @@ def run_pair(args, cfg) -> dict:
         r["label"] = label
         results.append(r)
     base = results[0]["all"]["epe"] if args.ablation else None
-    print(f"pair {pair.name} ({pair.left.shape[1]}x{pair.left.shape[0]}, search {pair.search[0]:g}-"
-          f"{pair.search[1]:g} px, {int(pair.valid.sum())} non-occluded GT pixels)")
-    print(f"{'method':44s} {'EPE all':>8s} {'bad3 all':>8s} {'EPE ans':>8s} {'density':>8s} {'ms':>7s}"
-          + (f" {'EPE/plain':>9s}" if base else ""))
+    print(
+        f"pair {pair.name} ({pair.left.shape[1]}x{pair.left.shape[0]}, search {pair.search[0]:g}-"
+        f"{pair.search[1]:g} px, {int(pair.valid.sum())} non-occluded GT pixels)"
+    )
+    print(
+        f"{'method':44s} {'EPE all':>8s} {'bad3 all':>8s} {'EPE ans':>8s} {'density':>8s} {'ms':>7s}"
+        + (f" {'EPE/plain':>9s}" if base else "")
+    )
     for r in results:
-        line = (f"{r['label']:44s} {_fmt(r['all']['epe']):>8s} {_fmt(r['all']['bad3']):>8s} "
-                f"{_fmt(r['answered']['epe']):>8s} {_fmt(r['density']):>8s} {r['ms']:7.1f}")
+        line = (
+            f"{r['label']:44s} {_fmt(r['all']['epe']):>8s} {_fmt(r['all']['bad3']):>8s} "
+            f"{_fmt(r['answered']['epe']):>8s} {_fmt(r['density']):>8s} {r['ms']:7.1f}"
+        )
         if base:
             line += f" {r['all']['epe'] / base:9.3f}"
         print(line)
@@ -121,12 +141,13 @@ def run_bag(args, cfg) -> dict:
 
 def run(args) -> int:
     from lapnav.config import config_to_dict
-    from lapnav.errors import InputError
     from lapnav.durable import refuse_existing, write_text
+    from lapnav.errors import InputError
+
     if bool(args.bag) == bool(args.pair):
         raise InputError("give either a BAG or --pair NAME|DIR")
     if args.json:
-        refuse_existing(args.json, args.overwrite)        # before any work
+        refuse_existing(args.json, args.overwrite)  # before any work
     cfg = _config(args)
     out = run_pair(args, cfg) if args.pair else run_bag(args, cfg)
     out["config"] = config_to_dict(cfg)

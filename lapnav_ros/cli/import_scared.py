@@ -8,6 +8,7 @@ frame 0; /ground_truth/pose is the RECTIFIED left optical frame in world (metres
 only) is aligned with the rectified left image; /ground_truth/points holds the keyframe cloud in world.
 See lapnav/datasets/scared.py for the conventions.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,11 +21,21 @@ HELP = "SCARED keyframe folder -> input bag (raw images, camera_info, GT pose/de
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.add_argument("keyframe_dir", metavar="KEYFRAME_DIR", help="SCARED keyframe folder (dataset_X/keyframe_Y)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT_BAG", help="output bag directory (MCAP; an existing bag is replaced once the new one is complete)")
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        metavar="OUT_BAG",
+        help="output bag directory (MCAP; an existing bag is replaced once the new one is complete)",
+    )
     p.add_argument("--max-frames", type=int, default=None, metavar="N", help="write at most N frames")
     p.add_argument("--stride", type=int, default=1, metavar="K", help="keep every K-th video frame (default 1)")
-    p.add_argument("--alpha", type=float, default=0.0,
-                   help="cv2.stereoRectify alpha: 0 = only valid pixels (default), 1 = keep all source pixels")
+    p.add_argument(
+        "--alpha",
+        type=float,
+        default=0.0,
+        help="cv2.stereoRectify alpha: 0 = only valid pixels (default), 1 = keep all source pixels",
+    )
     p.add_argument("--fps", type=float, default=None, help="frame rate for stamps (default: the video's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary lines (stderr)")
 
@@ -42,15 +53,24 @@ def run(args) -> int:
     total = kf.num_frames if args.max_frames is None else min(args.max_frames, -(-kf.num_frames // args.stride))
     cam = kf.camera
     if not args.quiet:
-        print(f"import-scared: {kf.root}: {kf.image_size[0]}x{kf.image_size[1]}, fx {cam.fx:.1f} px, baseline "
-              f"{cam.baseline * 1e3:.3f} mm, {kf.num_frames} frame(s), {len(kf.poses_mm)} pose(s), GT depth "
-              f"{'yes' if kf.xyz_m is not None else 'no'}", file=sys.stderr)
+        print(
+            f"import-scared: {kf.root}: {kf.image_size[0]}x{kf.image_size[1]}, fx {cam.fx:.1f} px, baseline "
+            f"{cam.baseline * 1e3:.3f} mm, {kf.num_frames} frame(s), {len(kf.poses_mm)} pose(s), GT depth "
+            f"{'yes' if kf.xyz_m is not None else 'no'}",
+            file=sys.stderr,
+        )
     from lapnav_ros.progress import bar
+
     gt_points = kf.gt_points_world()
     # written beside OUT_BAG and swapped in whole: a failure leaves an existing bag as it was
     with bar(total or None, "import-scared", quiet=args.quiet) as progress:
-        n = write_sequence_bag(args.output, cam, kf.frames(args.max_frames, args.stride), gt_points,
-                               progress=lambda i: progress.update(i - progress.n))
+        n = write_sequence_bag(
+            args.output,
+            cam,
+            kf.frames(args.max_frames, args.stride),
+            gt_points,
+            progress=lambda i: progress.update(i - progress.n),
+        )
     print(f"import-scared: wrote {n} frame(s) to {args.output}")
     return 0
 
@@ -60,6 +80,7 @@ def check_output(path) -> None:
     from pathlib import Path
 
     from lapnav.errors import InputError
+
     p = Path(path)
     if p.is_file() or p.is_symlink():
         raise InputError(f"{p}: exists and is not a bag directory; refusing to replace it")

@@ -4,6 +4,7 @@ after a timeout, and treat success=false as "no pose" (never use the pose of a f
     lapnav localize-client IMAGE.png [--camera-info left.yaml] [--timeout 5]
     lapnav localize-client --bag QUERY_BAG [--every 10]
 """
+
 from __future__ import annotations
 
 import json
@@ -31,6 +32,7 @@ def add_arguments(p) -> None:
 def _queries(args):
     if args.bag is not None:
         from lapnav_ros.sequence import read_sequence, sequence_info
+
         cam = sequence_info(args.bag).camera
         for fr in read_sequence(args.bag, with_gt=False):
             if fr.index % max(1, args.every) == 0:
@@ -44,15 +46,16 @@ def _queries(args):
     cam = None
     if args.camera_info is not None:
         from lapnav.datasets.calibration_io import read_camera_info_yaml
+
         cam = read_camera_info_yaml(args.camera_info)
     yield str(args.image), cv2.cvtColor(img, cv2.COLOR_BGR2RGB), time.time(), cam
 
 
 def run(args) -> int:
     import rclpy
-    from lapnav_interfaces.srv import Localize
 
     import msg_adapters as ma
+    from lapnav_interfaces.srv import Localize
     from lapnav_ros.node_base import ensure_local_ros_env
 
     ensure_local_ros_env()
@@ -77,14 +80,26 @@ def run(args) -> int:
                 print(json.dumps({"query": name, "success": False, "message": f"no answer in {args.timeout} s"}))
                 continue
             r = fut.result()
-            out = {"query": name, "success": bool(r.success), "message": r.message, "inliers": r.num_inliers,
-                   "inlier_ratio": round(float(r.inlier_ratio), 3), "elapsed_ms": round(float(r.elapsed_ms), 1)}
+            out = {
+                "query": name,
+                "success": bool(r.success),
+                "message": r.message,
+                "inliers": r.num_inliers,
+                "inlier_ratio": round(float(r.inlier_ratio), 3),
+                "elapsed_ms": round(float(r.elapsed_ms), 1),
+            }
             if r.success:
                 T = ma.pose_stamped_to_matrix(r.pose)
                 out["position_mm"] = [round(float(v) * 1e3, 3) for v in T[:3, 3]]
-                out["quaternion_xyzw"] = [round(float(v), 6) for v in (r.pose.pose.orientation.x,
-                                          r.pose.pose.orientation.y, r.pose.pose.orientation.z,
-                                          r.pose.pose.orientation.w)]
+                out["quaternion_xyzw"] = [
+                    round(float(v), 6)
+                    for v in (
+                        r.pose.pose.orientation.x,
+                        r.pose.pose.orientation.y,
+                        r.pose.pose.orientation.z,
+                        r.pose.pose.orientation.w,
+                    )
+                ]
             else:
                 failures += 1
             print(json.dumps(out), flush=True)

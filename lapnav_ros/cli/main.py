@@ -4,6 +4,7 @@ HELP are read from the source for the listing), so `lapnav sim` does not pay for
 
 Exit codes: 0 success, 2 bad input (one line on stderr naming the file and the problem, no traceback).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,8 +26,13 @@ def command_table() -> dict[str, tuple[str, str]]:
             continue
         consts = {}
         for node in ast.parse(src.read_text()).body:
-            if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name) \
-                    and node.targets[0].id in ("COMMAND", "HELP") and isinstance(node.value, ast.Constant):
+            if (
+                isinstance(node, ast.Assign)
+                and len(node.targets) == 1
+                and isinstance(node.targets[0], ast.Name)
+                and node.targets[0].id in ("COMMAND", "HELP")
+                and isinstance(node.value, ast.Constant)
+            ):
                 consts[node.targets[0].id] = node.value.value
         if "COMMAND" in consts:
             table[consts["COMMAND"]] = (src.stem, consts.get("HELP", ""))
@@ -35,14 +41,21 @@ def command_table() -> dict[str, tuple[str, str]]:
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The top-level parser; the sub-command ``command`` (if given and known) gets its full arguments."""
-    parser = argparse.ArgumentParser(prog="lapnav", description="lapnav: stereo laparoscope reconstruction and "
-                                     "localization tools (interfaces: docs/interfaces.md in the lapnav repository)")
+    parser = argparse.ArgumentParser(
+        prog="lapnav",
+        description="lapnav: stereo laparoscope reconstruction and "
+        "localization tools (interfaces: docs/interfaces.md in the lapnav repository)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_) in sorted(command_table().items()):
         if name == command:
             mod = importlib.import_module(f"lapnav_ros.cli.{module}")
-            p = sub.add_parser(name, help=help_, description=(mod.__doc__ or help_).strip(),
-                               formatter_class=argparse.RawDescriptionHelpFormatter)
+            p = sub.add_parser(
+                name,
+                help=help_,
+                description=(mod.__doc__ or help_).strip(),
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+            )
             mod.add_arguments(p)
             p.set_defaults(_run=mod.run)
         else:

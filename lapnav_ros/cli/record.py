@@ -4,6 +4,7 @@ Types come from the ROS graph or from ``--type TOPIC:pkg/msg/Type``; each topic 
 publisher, with a QoS compatible with it. Stops after ``--duration`` seconds, after ``--max-messages``
 messages, or on Ctrl-C / SIGTERM, and always closes the bag so that it stays readable (exit 0).
 """
+
 from __future__ import annotations
 
 import sys
@@ -15,12 +16,23 @@ HELP = "record live topics into an MCAP bag"
 def add_arguments(p) -> None:
     p.add_argument("topics", nargs="+", metavar="TOPIC", help="topics to record")
     p.add_argument("-o", "--output", required=True, metavar="OUT_BAG", help="output bag directory")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="stop after S seconds (default: until Ctrl-C / SIGTERM)")
-    p.add_argument("--max-messages", type=int, default=None, metavar="N",
-                   help="stop after N messages in total over all topics")
-    p.add_argument("--type", action="append", default=[], metavar="TOPIC:pkg/msg/Type",
-                   help="message type of a topic (default: from the ROS graph); may be repeated")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds (default: until Ctrl-C / SIGTERM)",
+    )
+    p.add_argument(
+        "--max-messages", type=int, default=None, metavar="N", help="stop after N messages in total over all topics"
+    )
+    p.add_argument(
+        "--type",
+        action="append",
+        default=[],
+        metavar="TOPIC:pkg/msg/Type",
+        help="message type of a topic (default: from the ROS graph); may be repeated",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace OUT_BAG if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -50,7 +62,7 @@ def run(args) -> int:
         with BagWriter(out, overwrite=True, keep_partial=True) as writer:
             say(f"recording {', '.join(args.topics)} into {out}")
             rec = record(ros, writer, args.topics, types, args.duration, args.max_messages, progress)
-        why = ("signal" if ros.stop_requested else "max messages" if rec.done else "duration")
+        why = "signal" if ros.stop_requested else "max messages" if rec.done else "duration"
         counts = ", ".join(f"{t}: {n}" for t, n in rec.counts.items())
         say(f"stopped ({why}): wrote {rec.total} messages to {out} ({counts})")
         if rec.waiting_for:

@@ -11,6 +11,7 @@ The run is written into a staging directory beside OUT_DIR and swapped in whole 
 replaces all of it (no stale file of an earlier run is left). An existing OUT_DIR that is not a run-bag result
 is refused unless --overwrite.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,19 +30,36 @@ def add_arguments(p) -> None:
     p.add_argument("bag", type=Path, help="input bag (rosbag2 MCAP directory or .mcap file; docs/interfaces.md)")
     p.add_argument("-o", "--out", type=Path, required=True, help="output directory")
     p.add_argument("--live", action="store_true", help="run the real node graph over DDS")
-    p.add_argument("--realtime", action="store_true", help="with --live: play the frames at the bag's own rate "
-                   "(the camera does not wait) and report live rates and latencies (report.json 'live')")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="with --live: play the frames at the bag's own rate "
+        "(the camera does not wait) and report live rates and latencies (report.json 'live')",
+    )
     p.add_argument("--rate", type=float, default=1.0, help="with --realtime: playback speed factor (default 1.0)")
-    p.add_argument("--map-fraction", type=float, default=None, help="fraction of frames building the map "
-                   "(default from params/pipeline.yaml: 0.7); the others are localization queries")
+    p.add_argument(
+        "--map-fraction",
+        type=float,
+        default=None,
+        help="fraction of frames building the map "
+        "(default from params/pipeline.yaml: 0.7); the others are localization queries",
+    )
     p.add_argument("--params", type=Path, default=None, help="params directory (default: the package's params/)")
-    p.add_argument("--depth-source", choices=("stereo", "ground_truth"), default=None,
-                   help="depth from the depth stage (default) or the bag's /ground_truth/depth")
+    p.add_argument(
+        "--depth-source",
+        choices=("stereo", "ground_truth"),
+        default=None,
+        help="depth from the depth stage (default) or the bag's /ground_truth/depth",
+    )
     p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
     p.add_argument("--no-rerun", action="store_true", help="do not write run.rrd")
     p.add_argument("--quiet", action="store_true", help="no progress bars (tqdm, on stderr)")
-    p.add_argument("--overwrite", action="store_true", help="replace OUT_DIR even when it is not a run-bag result "
-                   "(an earlier run-bag result is replaced by a successful run without it)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace OUT_DIR even when it is not a run-bag result "
+        "(an earlier run-bag result is replaced by a successful run without it)",
+    )
 
 
 def check_out_dir(out: Path, overwrite: bool) -> None:
@@ -59,6 +77,7 @@ def run(args) -> int:
     from lapnav.errors import LapnavError
     from lapnav_ros.harness.configs import load_run_configs
     from lapnav_ros.progress import echo
+
     if not args.bag.exists():
         raise InputError(f"{args.bag}: no such bag")
     check_out_dir(args.out, args.overwrite)
@@ -69,8 +88,15 @@ def run(args) -> int:
     if not (args.rate > 0 and args.rate < float("inf")):
         raise InputError(f"--rate must be a positive number, got {args.rate}")
     cfg = load_run_configs(args.params)
-    over = {k: v for k, v in (("map_fraction", args.map_fraction), ("depth_source", args.depth_source),
-                              ("max_frames", args.max_frames)) if v is not None}
+    over = {
+        k: v
+        for k, v in (
+            ("map_fraction", args.map_fraction),
+            ("depth_source", args.depth_source),
+            ("max_frames", args.max_frames),
+        )
+        if v is not None
+    }
     if args.no_rerun:
         over["rerun"] = False
     if over:
@@ -83,18 +109,29 @@ def run(args) -> int:
         with durable.replacing_dir(args.out) as stage:
             if args.live:
                 from lapnav_ros.harness.live import run_live
-                report = run_live(args.bag, stage, cfg, log=echo, realtime=args.realtime, rate=args.rate,
-                                  quiet=args.quiet)
+
+                report = run_live(
+                    args.bag, stage, cfg, log=echo, realtime=args.realtime, rate=args.rate, quiet=args.quiet
+                )
             else:
                 from lapnav_ros.harness.offline import run_offline
+
                 report = run_offline(args.bag, stage, cfg, log=echo, quiet=args.quiet)
     except (LapnavError, ValueError, OSError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-        if str(args.bag) not in msg:          # every error names the bag it came from
+        if str(args.bag) not in msg:  # every error names the bag it came from
             raise InputError(f"{args.bag}: {msg}") from None
         raise
-    print(json.dumps({k: report.get(k) for k in ("depth", "trajectory", "reconstruction", "localization", "live")
-                      if k in report},
-                     indent=None, default=str)[:2000])
+    print(
+        json.dumps(
+            {
+                k: report.get(k)
+                for k in ("depth", "trajectory", "reconstruction", "localization", "live")
+                if k in report
+            },
+            indent=None,
+            default=str,
+        )[:2000]
+    )
     print(f"run-bag: done in {time.perf_counter() - t0:.1f} s -> {args.out}/report.md", flush=True)
     return 0

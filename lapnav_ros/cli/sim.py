@@ -6,6 +6,7 @@ map of one can be queried with another. ``--scene-from KEYFRAME_DIR`` flies the 
 texture and ground-truth surface of a stereo keyframe (lapnav.sim.keyframe); views beyond what the keyframe
 saw are black and carry no ground-truth depth. Photometric options (--gain-range, --gamma-range, --blur-max) make
 localization queries under changed illumination."""
+
 from __future__ import annotations
 
 import os
@@ -32,48 +33,105 @@ def add_arguments(p) -> None:
     p.add_argument("--height", type=int, default=d.height, help=f"image height px (default {d.height})")
     p.add_argument("--fps", type=float, default=d.fps, help=f"frame rate Hz (default {d.fps})")
     p.add_argument("--baseline", type=float, default=d.baseline, help=f"stereo baseline m (default {d.baseline})")
-    p.add_argument("--gain-range", type=float, nargs=2, default=d.gain_range, metavar=("A", "B"),
-                   help="image gain drawn in [A, B] (default 1 1; queries: 0.7 1.3)")
-    p.add_argument("--gamma-range", type=float, nargs=2, default=d.gamma_range, metavar=("A", "B"),
-                   help="gamma drawn in [A, B] (default 1 1; queries: 0.8 1.2)")
-    p.add_argument("--blur-max", type=float, default=d.blur_sigma_max, metavar="SIGMA",
-                   help="Gaussian blur sigma px drawn in [0, SIGMA] (default 0)")
-    p.add_argument("--photometric", default=d.photometric, choices=("per_frame", "fixed"),
-                   help="draw gain/gamma/blur per frame or once for the sequence (default per_frame)")
-    p.add_argument("--noise", type=float, default=d.noise_sigma, metavar="SIGMA",
-                   help=f"sensor noise std in grey levels (default {d.noise_sigma})")
+    p.add_argument(
+        "--gain-range",
+        type=float,
+        nargs=2,
+        default=d.gain_range,
+        metavar=("A", "B"),
+        help="image gain drawn in [A, B] (default 1 1; queries: 0.7 1.3)",
+    )
+    p.add_argument(
+        "--gamma-range",
+        type=float,
+        nargs=2,
+        default=d.gamma_range,
+        metavar=("A", "B"),
+        help="gamma drawn in [A, B] (default 1 1; queries: 0.8 1.2)",
+    )
+    p.add_argument(
+        "--blur-max",
+        type=float,
+        default=d.blur_sigma_max,
+        metavar="SIGMA",
+        help="Gaussian blur sigma px drawn in [0, SIGMA] (default 0)",
+    )
+    p.add_argument(
+        "--photometric",
+        default=d.photometric,
+        choices=("per_frame", "fixed"),
+        help="draw gain/gamma/blur per frame or once for the sequence (default per_frame)",
+    )
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=d.noise_sigma,
+        metavar="SIGMA",
+        help=f"sensor noise std in grey levels (default {d.noise_sigma})",
+    )
     p.add_argument("--specular", type=float, default=d.specular, help="specular strength (0 = matte, default 1)")
-    p.add_argument("--glitch", action="append", default=[], metavar="KIND:START:LENGTH[:VALUE]",
-                   help="perturb frames START..START+LENGTH-1 (repeatable): blackout (black, no depth), "
-                        "blur[:SIGMA px, default 4], reinsert[:MM, default 9] (blackout, then the path shifted "
-                        "sideways), foreign (another scene); e.g. --glitch blackout:60:8")
-    p.add_argument("--scene-from", default="", metavar="KEYFRAME_DIR",
-                   help="fly over the real texture and surface of a rectified stereo keyframe with ground-truth "
-                        "disparity (a pair folder: left.png, right.png, disparity.tiff, or Middlebury im0/im1/"
-                        "disp0GT.pfm) instead of the procedural tissue; views beyond its coverage are black and "
-                        "have no ground truth")
-    p.add_argument("--scene-scale", type=float, default=d.scene_scale,
-                   help=f"keyframe scenes: the keyframe's disparity is read with baseline x this (default {d.scene_scale})")
-    p.add_argument("--compress", action="store_true",
-                   help="zstd-compress the MCAP chunks (smaller bag, still ros2 bag / rosbags readable)")
+    p.add_argument(
+        "--glitch",
+        action="append",
+        default=[],
+        metavar="KIND:START:LENGTH[:VALUE]",
+        help="perturb frames START..START+LENGTH-1 (repeatable): blackout (black, no depth), "
+        "blur[:SIGMA px, default 4], reinsert[:MM, default 9] (blackout, then the path shifted "
+        "sideways), foreign (another scene); e.g. --glitch blackout:60:8",
+    )
+    p.add_argument(
+        "--scene-from",
+        default="",
+        metavar="KEYFRAME_DIR",
+        help="fly over the real texture and surface of a rectified stereo keyframe with ground-truth "
+        "disparity (a pair folder: left.png, right.png, disparity.tiff, or Middlebury im0/im1/"
+        "disp0GT.pfm) instead of the procedural tissue; views beyond its coverage are black and "
+        "have no ground truth",
+    )
+    p.add_argument(
+        "--scene-scale",
+        type=float,
+        default=d.scene_scale,
+        help=f"keyframe scenes: the keyframe's disparity is read with baseline x this (default {d.scene_scale})",
+    )
+    p.add_argument(
+        "--compress",
+        action="store_true",
+        help="zstd-compress the MCAP chunks (smaller bag, still ros2 bag / rosbags readable)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace OUT_BAG if it is an existing bag")
     p.add_argument("--quiet", action="store_true", help="no progress bar (tqdm, on stderr)")
 
 
 def config_from_args(args) -> SimConfig:
-    return SimConfig(width=args.width, height=args.height, frames=args.frames, motion=args.motion, seed=args.seed,
-                     fps=args.fps, baseline=args.baseline, noise_sigma=args.noise,
-                     gain_range=tuple(args.gain_range), gamma_range=tuple(args.gamma_range),
-                     blur_sigma_max=args.blur_max, photometric=args.photometric, specular=args.specular,
-                     glitches=tuple(args.glitch), scene_from=args.scene_from,
-                     scene_scale=args.scene_scale)
+    return SimConfig(
+        width=args.width,
+        height=args.height,
+        frames=args.frames,
+        motion=args.motion,
+        seed=args.seed,
+        fps=args.fps,
+        baseline=args.baseline,
+        noise_sigma=args.noise,
+        gain_range=tuple(args.gain_range),
+        gamma_range=tuple(args.gamma_range),
+        blur_sigma_max=args.blur_max,
+        photometric=args.photometric,
+        specular=args.specular,
+        glitches=tuple(args.glitch),
+        scene_from=args.scene_from,
+        scene_scale=args.scene_scale,
+    )
 
 
 def _check_output(path: Path, overwrite: bool) -> None:
     if not path.exists():
         return
-    is_bag = path.is_dir() and (path / "metadata.yaml").is_file() and \
-        all(p.name == "metadata.yaml" or p.suffix in (".mcap", ".db3", ".zstd") for p in path.iterdir())
+    is_bag = (
+        path.is_dir()
+        and (path / "metadata.yaml").is_file()
+        and all(p.name == "metadata.yaml" or p.suffix in (".mcap", ".db3", ".zstd") for p in path.iterdir())
+    )
     if not is_bag:
         raise InputError(f"{path}: exists and is not a bag directory (refusing to replace it)")
     if not overwrite:
@@ -83,18 +141,28 @@ def _check_output(path: Path, overwrite: bool) -> None:
 def run(args) -> int:
     out = Path(args.output)
     cfg = config_from_args(args)
-    _check_output(out, args.overwrite)      # an existing bag is replaced only once the new one is whole
-    scene, camera, poses, gt = prepare(cfg)          # a bad --scene-from fails here, before OUT_BAG is touched
+    _check_output(out, args.overwrite)  # an existing bag is replaced only once the new one is whole
+    scene, camera, poses, gt = prepare(cfg)  # a bad --scene-from fails here, before OUT_BAG is touched
     out.parent.mkdir(parents=True, exist_ok=True)
     from lapnav_ros.progress import bar
     from lapnav_ros.sequence import write_sequence_bag
+
     progress = bar(cfg.frames, "lapnav sim", quiet=getattr(args, "quiet", False))
 
-    tmpdir = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-{time.time_ns()}-", dir=out.parent)) if args.compress else None
+    tmpdir = (
+        Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-{time.time_ns()}-", dir=out.parent))
+        if args.compress
+        else None
+    )
     target = tmpdir / "bag" if tmpdir else out
     try:
-        n = write_sequence_bag(target, camera, iter_frames(cfg, scene, camera, poses), gt,
-                               progress=lambda i: progress.update(i - progress.n))
+        n = write_sequence_bag(
+            target,
+            camera,
+            iter_frames(cfg, scene, camera, poses),
+            gt,
+            progress=lambda i: progress.update(i - progress.n),
+        )
         progress.close()
         if tmpdir:
             recompress(target, out)
@@ -104,9 +172,11 @@ def run(args) -> int:
             shutil.rmtree(tmpdir, ignore_errors=True)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     what = f"scene from {cfg.scene_from}" if cfg.scene_from else f"seed {cfg.seed}"
-    print(f"lapnav sim: wrote {out} ({n} frames {cfg.width}x{cfg.height}, motion {cfg.motion}, {what}, "
-          f"{len(gt)} ground-truth points, {size / 1e6:.1f} MB"
-          f"{', glitches ' + ' '.join(map(str, cfg.glitches)) if cfg.glitches else ''})")
+    print(
+        f"lapnav sim: wrote {out} ({n} frames {cfg.width}x{cfg.height}, motion {cfg.motion}, {what}, "
+        f"{len(gt)} ground-truth points, {size / 1e6:.1f} MB"
+        f"{', glitches ' + ' '.join(map(str, cfg.glitches)) if cfg.glitches else ''})"
+    )
     return 0
 
 
@@ -117,6 +187,7 @@ def recompress(src: Path, dst: Path) -> None:
 
     from lapnav import durable
     from lapnav_ros import bags
+
     with durable.replacing_dir(dst, create=False) as stage:
         w = Writer(stage, version=9, storage_plugin=StoragePlugin.MCAP)
         w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)

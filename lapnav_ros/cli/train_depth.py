@@ -10,6 +10,7 @@ Data (--data, repeatable):
 Unsupervised mode ignores labels. Writes OUT/checkpoint.pt (resume with --resume OUT/checkpoint.pt) and
 OUT/log.jsonl (one JSON line of losses per --log-every steps).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -22,12 +23,17 @@ HELP = "train / fine-tune the HSM stereo network (supervised or unsupervised)"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from lapnav.stereo.training.config import StereoTrainConfig
+
     d = StereoTrainConfig()
     p.add_argument("--data", action="append", required=True, help="data source (repeatable), see above")
     p.add_argument("--out", required=True, help="output folder (checkpoint.pt, log.jsonl)")
     p.add_argument("--mode", choices=["supervised", "unsupervised"], default=d.mode)
-    p.add_argument("--init", default="", help="start from this checkpoint's weights (unsupervised: also the "
-                   "frozen supervised model); 'shipped' = lapnav/weights model")
+    p.add_argument(
+        "--init",
+        default="",
+        help="start from this checkpoint's weights (unsupervised: also the "
+        "frozen supervised model); 'shipped' = lapnav/weights model",
+    )
     p.add_argument("--resume", default="", help="continue a run from its checkpoint.pt (step, epoch, optimiser)")
     p.add_argument("--epochs", type=int, default=d.epochs)
     p.add_argument("--batch-size", type=int, default=d.batch_size)
@@ -52,8 +58,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-every", type=int, default=d.log_every)
     p.add_argument("--max-steps", type=int, default=d.max_steps)
     p.add_argument("--time-limit", type=float, default=d.time_limit_s, help="seconds (0 = none)")
-    p.add_argument("--fb", type=float, default=0.0, help="fx*baseline (px*m) of DIR sources labelled by "
-                   "rectified depth maps (left_depth_map.tiff) instead of disparity")
+    p.add_argument(
+        "--fb",
+        type=float,
+        default=0.0,
+        help="fx*baseline (px*m) of DIR sources labelled by "
+        "rectified depth maps (left_depth_map.tiff) instead of disparity",
+    )
 
 
 def _seeds(spec: str) -> list[int]:
@@ -71,6 +82,7 @@ def load_sources(specs: list[str], labels: bool, fb: float | None = None):
     """--data specs -> list of pair sequences."""
     from lapnav.errors import InputError
     from lapnav.stereo.training import datasets as ds
+
     sources = []
     for spec in specs:
         if spec.startswith("procedural:"):
@@ -95,6 +107,7 @@ def load_sources(specs: list[str], labels: bool, fb: float | None = None):
                 raise InputError(f"{spec}: no such data folder or bag")
             if _is_bag(path):
                 from lapnav_ros.sequence import read_sequence, sequence_info
+
                 info = sequence_info(path)
                 if info.camera is None or info.camera.right is None:
                     raise InputError(f"{spec}: bag has no stereo camera_info")
@@ -117,23 +130,42 @@ class _Unlabeled:
 
     def __getitem__(self, i):
         from lapnav.stereo.training.datasets import StereoPair
+
         p = self.src[i]
         return StereoPair(p.left, p.right, None, p.name)
 
 
 def run(args) -> int:
     from lapnav.errors import InputError
-    from lapnav.stereo.training.datasets import ConcatPairs
     from lapnav.stereo.training.config import StereoTrainConfig
+    from lapnav.stereo.training.datasets import ConcatPairs
     from lapnav.stereo.training.train import Trainer, load_checkpoint, model_from_checkpoint
-    cfg = StereoTrainConfig(mode=args.mode, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                      lr_milestones=tuple(args.lr_milestones), lr_gamma=args.lr_gamma,
-                      betas=(args.beta1, args.beta2), scale_weights=tuple(args.scale_weights),
-                      alpha1=args.alpha1, alpha2=args.alpha2, alpha3=args.alpha3, crop=tuple(args.crop),
-                      max_disp=args.max_disp, width=args.width, finest_stride=args.finest_stride,
-                      refine=not args.no_refine, device=args.device, threads=args.threads, seed=args.seed,
-                      checkpoint_every=args.checkpoint_every, log_every=args.log_every,
-                      max_steps=args.max_steps, time_limit_s=args.time_limit)
+
+    cfg = StereoTrainConfig(
+        mode=args.mode,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        lr_milestones=tuple(args.lr_milestones),
+        lr_gamma=args.lr_gamma,
+        betas=(args.beta1, args.beta2),
+        scale_weights=tuple(args.scale_weights),
+        alpha1=args.alpha1,
+        alpha2=args.alpha2,
+        alpha3=args.alpha3,
+        crop=tuple(args.crop),
+        max_disp=args.max_disp,
+        width=args.width,
+        finest_stride=args.finest_stride,
+        refine=not args.no_refine,
+        device=args.device,
+        threads=args.threads,
+        seed=args.seed,
+        checkpoint_every=args.checkpoint_every,
+        log_every=args.log_every,
+        max_steps=args.max_steps,
+        time_limit_s=args.time_limit,
+    )
     if args.mode == "unsupervised" and not (args.init or args.resume):
         raise InputError("unsupervised fine-tuning needs --init (the supervised model to distil from)")
     model = teacher = None
@@ -141,6 +173,7 @@ def run(args) -> int:
         init = args.init
         if init == "shipped":
             from lapnav.stereo.hsm.backend import shipped_weights
+
             init = str(shipped_weights())
         state = load_checkpoint(init, args.device)
         model = model_from_checkpoint(state, args.device)
@@ -151,6 +184,7 @@ def run(args) -> int:
     print(f"train-depth: {len(pairs)} pairs, mode {args.mode}, out {args.out}", file=sys.stderr)
     from lapnav.stereo.training.train import steps_per_epoch
     from lapnav_ros.progress import bar, echo
+
     total = cfg.epochs * steps_per_epoch(len(pairs), cfg.batch_size)
     if cfg.max_steps:
         total = min(total, cfg.max_steps)
@@ -165,14 +199,11 @@ def run(args) -> int:
             progress.set_postfix_str(f"loss={fields.get('loss', '?')}", refresh=False)
         echo(line, sys.stderr)
 
-    trainer = Trainer(cfg, pairs, args.out, model=model, teacher=teacher, resume=args.resume or None,
-                      progress=on_log)
-    progress.update(trainer.step - progress.n)          # resumed: from the checkpoint's step
+    trainer = Trainer(cfg, pairs, args.out, model=model, teacher=teacher, resume=args.resume or None, progress=on_log)
+    progress.update(trainer.step - progress.n)  # resumed: from the checkpoint's step
     try:
         path = trainer.run()
     finally:
         progress.close()
     print(f"train-depth: wrote {path} (step {trainer.step}, epoch {trainer.epoch})", file=sys.stderr)
     return 0
-
-

@@ -5,6 +5,7 @@ the simulator (seeds other than the tests'). Writes the student checkpoint (defa
 the shipped lapnav/weights/descriptor_student.pt only with --replace-shipped) and the teacher beside it
 (descriptor_teacher.pt). Use a trained checkpoint with the localization parameter descriptor_weights.
 """
+
 from __future__ import annotations
 
 import re
@@ -23,12 +24,17 @@ IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 
 def add_arguments(p):
     from lapnav.localization.descriptor import DEFAULT_WEIGHTS
+
     p.add_argument("--bags", nargs="*", default=[], help="input bags whose left images are used")
     p.add_argument("--images", nargs="*", default=[], help="image files or folders (searched recursively)")
     p.add_argument("--sim-seeds", default="", help="simulator seeds, e.g. 100-119 (needs lapnav.sim)")
     p.add_argument("--sim-frames", type=int, default=12, help="frames per simulated motion")
-    p.add_argument("--crop-images", nargs="*", default=[], help="image files/folders used whole and as --crops "
-                   "random crops (for the few real images)")
+    p.add_argument(
+        "--crop-images",
+        nargs="*",
+        default=[],
+        help="image files/folders used whole and as --crops random crops (for the few real images)",
+    )
     p.add_argument("--crops", type=int, default=20, help="random crops (scale 0.4-0.9) per --crop-images file")
     p.add_argument("--every", type=int, default=1, help="use every k-th frame of a bag")
     p.add_argument("--max-side", type=int, default=640, help="images are shrunk to at most this width")
@@ -37,11 +43,18 @@ def add_arguments(p):
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="torch device")
-    p.add_argument("-o", "--output", default="descriptor_student.pt",
-                   help="student checkpoint to write (default ./descriptor_student.pt; use it with the localization "
-                   "parameter descriptor_weights)")
-    p.add_argument("--replace-shipped", action="store_true",
-                   help=f"allow writing over the shipped weights ({DEFAULT_WEIGHTS}); refused without it")
+    p.add_argument(
+        "-o",
+        "--output",
+        default="descriptor_student.pt",
+        help="student checkpoint to write (default ./descriptor_student.pt; use it with the localization "
+        "parameter descriptor_weights)",
+    )
+    p.add_argument(
+        "--replace-shipped",
+        action="store_true",
+        help=f"allow writing over the shipped weights ({DEFAULT_WEIGHTS}); refused without it",
+    )
 
 
 def _shrink(img: np.ndarray, max_side: int) -> np.ndarray:
@@ -69,7 +82,7 @@ def _crops(img: np.ndarray, n: int, rng) -> list[np.ndarray]:
         s = rng.uniform(0.4, 0.9)
         cw, ch = int(w * s), int(h * s)
         x, y = rng.integers(0, w - cw + 1), rng.integers(0, h - ch + 1)
-        out.append(cv2.resize(img[y:y + ch, x:x + cw], (w, h), interpolation=cv2.INTER_AREA))
+        out.append(cv2.resize(img[y : y + ch, x : x + cw], (w, h), interpolation=cv2.INTER_AREA))
     return out
 
 
@@ -78,6 +91,7 @@ def collect_images(args) -> list[np.ndarray]:
     images = []
     for b in args.bags:
         from lapnav_ros.sequence import read_sequence
+
         if not Path(b).exists():
             raise InputError(f"{b}: no such bag")
         for i, fr in enumerate(read_sequence(b, with_gt=False)):
@@ -113,16 +127,22 @@ def collect_images(args) -> list[np.ndarray]:
 def run(args) -> int:
     from lapnav.localization.descriptor import DEFAULT_WEIGHTS
     from lapnav.localization.training import DescriptorTrainConfig, distill
+
     shipped = Path(DEFAULT_WEIGHTS).resolve()
-    if not args.replace_shipped and {Path(args.output).resolve(), Path(args.output).resolve().with_name(
-            "descriptor_teacher.pt")} & {shipped, shipped.with_name("descriptor_teacher.pt")}:
+    if not args.replace_shipped and {
+        Path(args.output).resolve(),
+        Path(args.output).resolve().with_name("descriptor_teacher.pt"),
+    } & {shipped, shipped.with_name("descriptor_teacher.pt")}:
         raise InputError(f"{args.output} is the shipped weights: choose another -o or pass --replace-shipped")
     images = collect_images(args)
     if len(images) < 32:
         raise InputError(f"only {len(images)} training images (need >= 32; give --bags, --images or --sim-seeds)")
-    cfg = DescriptorTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device)
+    cfg = DescriptorTrainConfig(
+        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device
+    )
     print(f"train-descriptor: {len(images)} images", file=sys.stderr, flush=True)
     from lapnav_ros.progress import bar, echo
+
     progress = bar(cfg.epochs, "train-descriptor", unit="epoch")
 
     def on_log(line: str) -> None:
@@ -137,8 +157,11 @@ def run(args) -> int:
     finally:
         progress.close()
     out = Path(args.output)
-    info["sources"] = {"bags": [Path(b).name for b in args.bags], "images": [Path(i).name for i in args.images],
-                       "sim_seeds": args.sim_seeds}
+    info["sources"] = {
+        "bags": [Path(b).name for b in args.bags],
+        "images": [Path(i).name for i in args.images],
+        "sim_seeds": args.sim_seeds,
+    }
     student.save(out, info)
     teacher.save(out.with_name("descriptor_teacher.pt"))
     print(f"wrote {out} and {out.with_name('descriptor_teacher.pt')}")

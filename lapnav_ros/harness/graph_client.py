@@ -1,6 +1,7 @@
 """This process's side of a live run: publishers of the camera topics, probe subscribers that note the wall-clock
 arrival of every depth map, pose and /diagnostics message, and the service clients — one rclpy context, spun by a
 background thread so that publishing never waits for the probes."""
+
 from __future__ import annotations
 
 import threading
@@ -18,10 +19,11 @@ class GraphClient:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseStamped
-        from lapnav_interfaces.srv import Localize
         from rclpy.executors import SingleThreadedExecutor
         from sensor_msgs.msg import CameraInfo, Image
         from std_srvs.srv import Trigger
+
+        from lapnav_interfaces.srv import Localize
         from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 
         self.graph, self.log_dir = graph, log_dir
@@ -30,19 +32,21 @@ class GraphClient:
         self.node = rclpy.create_node("lapnav_run_bag", context=self.ctx)
         self.ex = SingleThreadedExecutor(context=self.ctx)
         self.ex.add_node(self.node)
-        self.depth: dict[int, tuple[float, object]] = {}      # stamp ns -> (arrival perf_counter s, Image)
-        self.pose: dict[int, tuple[float, object]] = {}       # stamp ns -> (arrival, PoseStamped)
-        self.diagnostics: dict[str, dict] = {}                # status name -> latest {"level", "message", "values"}
+        self.depth: dict[int, tuple[float, object]] = {}  # stamp ns -> (arrival perf_counter s, Image)
+        self.pose: dict[int, tuple[float, object]] = {}  # stamp ns -> (arrival, PoseStamped)
+        self.diagnostics: dict[str, dict] = {}  # status name -> latest {"level", "message", "values"}
         n = self.node
         n.create_subscription(Image, "/stereo/depth", self._on("depth"), SENSOR_QOS)
         n.create_subscription(PoseStamped, "/lapnav/pose", self._on("pose"), RELIABLE_QOS)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, RELIABLE_QOS)
         from nav_msgs.msg import Path as PathMsg
-        self.map_start_ns: int | None = None                  # first stamp of the latest /lapnav/path (the map's start)
+
+        self.map_start_ns: int | None = None  # first stamp of the latest /lapnav/path (the map's start)
         n.create_subscription(PathMsg, "/lapnav/path", self._on_path, RELIABLE_QOS)
         self.pub_image = {s: n.create_publisher(Image, f"/stereo/{s}/image_raw", SENSOR_QOS) for s in ("left", "right")}
-        self.pub_info = {s: n.create_publisher(CameraInfo, f"/stereo/{s}/camera_info", RELIABLE_QOS)
-                         for s in ("left", "right")}
+        self.pub_info = {
+            s: n.create_publisher(CameraInfo, f"/stereo/{s}/camera_info", RELIABLE_QOS) for s in ("left", "right")
+        }
         self.save = n.create_client(Trigger, "/lapnav/save_map")
         self.reload = n.create_client(Trigger, "/lapnav/reload_map")
         self.localize = n.create_client(Localize, "/localize")
@@ -56,6 +60,7 @@ class GraphClient:
 
         def cb(msg):
             store[header_stamp_ns(msg)] = (time.perf_counter(), msg)
+
         return cb
 
     def _on_path(self, msg) -> None:
@@ -64,6 +69,7 @@ class GraphClient:
 
     def _on_diag(self, msg) -> None:
         from msg_adapters.diagnostics import diagnostics_to_dict
+
         self.diagnostics.update(diagnostics_to_dict(msg))
 
     def _spin(self) -> None:
@@ -94,14 +100,18 @@ class GraphClient:
 
     def ready(self) -> bool:
         n = self.node
-        return (self.pub_image["left"].get_subscription_count() > 0 and n.count_publishers("/lapnav/pose") > 0
-                and n.count_publishers("/stereo/depth") > 0 and self.save.service_is_ready()
-                and self.localize.service_is_ready())
+        return (
+            self.pub_image["left"].get_subscription_count() > 0
+            and n.count_publishers("/lapnav/pose") > 0
+            and n.count_publishers("/stereo/depth") > 0
+            and self.save.service_is_ready()
+            and self.localize.service_is_ready()
+        )
 
     def wait_ready(self, timeout: float = 90.0) -> None:
         if not self.wait_for(self.ready, timeout, poll=0.05):
             raise LapnavError(f"the node graph did not come up in {timeout:.0f} s (see {self.log_dir})")
-        time.sleep(1.0)   # let discovery settle
+        time.sleep(1.0)  # let discovery settle
 
     # ------------------------------------------------------------------ camera
     @staticmethod
@@ -109,10 +119,15 @@ class GraphClient:
         """(side, camera_info, image) messages of one stereo frame, stamped with the frame's stamp
         (``serialized``: as CDR bytes, so that publishing them later costs no conversion)."""
         from rclpy.serialization import serialize_message
+
         stamp = ma.sec_to_stamp(frame.stamp)
-        msgs = [(s, ma.model_to_camera_info(m, stamp, f), ma.array_to_image(im, None, stamp, f))
-                for s, m, im, f in (("left", cam.left, frame.left, LEFT_FRAME),
-                                    ("right", cam.right, frame.right, RIGHT_FRAME))]
+        msgs = [
+            (s, ma.model_to_camera_info(m, stamp, f), ma.array_to_image(im, None, stamp, f))
+            for s, m, im, f in (
+                ("left", cam.left, frame.left, LEFT_FRAME),
+                ("right", cam.right, frame.right, RIGHT_FRAME),
+            )
+        ]
         if serialized:
             msgs = [(s, serialize_message(i), serialize_message(m)) for s, i, m in msgs]
         return msgs
@@ -125,6 +140,7 @@ class GraphClient:
 
     def close(self) -> None:
         import rclpy
+
         self._stop = True
         self._spinner.join(5.0)
         self.node.destroy_node()

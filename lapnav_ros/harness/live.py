@@ -13,6 +13,7 @@ Two ways to feed it:
 Either way the run then calls /lapnav/save_map, /lapnav/reload_map and /localize for the held-back frames and
 evaluates with the same code as the in-process run.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,10 +27,10 @@ from pathlib import Path
 import numpy as np
 
 import msg_adapters as ma
-from msg_adapters.stamps import sec_to_ns
 from lapnav.errors import InputError, LapnavError
 from lapnav.evaluation import QueryRecord, RunRecord
 from lapnav.pipeline import query_mask
+from msg_adapters.stamps import sec_to_ns
 
 from ..discovery import PROFILE_VARS
 from ..discovery import apply as apply_discovery
@@ -40,7 +41,7 @@ from .graph_client import GraphClient
 from .offline import open_recorder
 from .outputs import OutputBag, finish_run, map_frames
 
-DRAIN_S = 2.5       # after the last real-time frame: time for the graph to finish and /diagnostics to report
+DRAIN_S = 2.5  # after the last real-time frame: time for the graph to finish and /diagnostics to report
 
 
 def graph_script() -> Path:
@@ -48,6 +49,7 @@ def graph_script() -> Path:
     if here.is_file():
         return here
     from ament_index_python.packages import get_package_share_directory
+
     return Path(get_package_share_directory("lapnav_ros")) / "scripts" / "run_graph.sh"
 
 
@@ -57,9 +59,22 @@ class Graph:
     def __init__(self, params_dir: Path, map_dir: Path, log_dir: Path, env: dict):
         log_dir.mkdir(parents=True, exist_ok=True)
         self.log = open(log_dir / "run_graph.log", "w")
-        self.proc = subprocess.Popen(["bash", str(graph_script()), "--params", str(params_dir), "--map-dir",
-                                      str(map_dir), "--log-dir", str(log_dir)], stdout=self.log,
-                                     stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        self.proc = subprocess.Popen(
+            [
+                "bash",
+                str(graph_script()),
+                "--params",
+                str(params_dir),
+                "--map-dir",
+                str(map_dir),
+                "--log-dir",
+                str(log_dir),
+            ],
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -78,8 +93,8 @@ class Graph:
                 cmd = Path(f"/proc/{d}/cmdline").read_bytes().split(b"\0")
             except OSError:
                 continue
-            fields = stat[stat.rindex(")") + 2:].split()
-            if int(fields[1]) != self.proc.pid:        # children of run_graph.sh only
+            fields = stat[stat.rindex(")") + 2 :].split()
+            if int(fields[1]) != self.proc.pid:  # children of run_graph.sh only
                 continue
             name = next((Path(c.decode()).name for c in cmd if c.decode().endswith("_node")), None)
             if name:
@@ -97,8 +112,9 @@ class Graph:
         self.log.close()
 
 
-def run_live(bag: Path, out: Path, cfg: RunConfigs, log=print, realtime: bool = False, rate: float = 1.0,
-             quiet: bool = False) -> dict:
+def run_live(
+    bag: Path, out: Path, cfg: RunConfigs, log=print, realtime: bool = False, rate: float = 1.0, quiet: bool = False
+) -> dict:
     """``quiet``: no progress bars (lapnav_ros.progress, on stderr)."""
     if not (rate > 0 and np.isfinite(rate)):
         raise InputError(f"--rate must be a positive number, got {rate}")
@@ -108,13 +124,14 @@ def run_live(bag: Path, out: Path, cfg: RunConfigs, log=print, realtime: bool = 
     out.mkdir(parents=True, exist_ok=True)
     map_dir = (out / "map").resolve()
     env = dict(os.environ)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"     # a private graph on this machine, whatever the shell's
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # a private graph on this machine, whatever the shell's
     env.pop("ROS_STATIC_PEERS", None)
     apply_discovery(env)
     env.setdefault("ROS_DOMAIN_ID", str(random.randint(100, 200)))
     env["ROS_LOG_DIR"] = str((out / "logs" / "ros").resolve())
-    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "ROS_LOG_DIR",
-                                           *PROFILE_VARS)})
+    os.environ.update(
+        {k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "ROS_LOG_DIR", *PROFILE_VARS)}
+    )
     os.environ.pop("ROS_STATIC_PEERS", None)
     graph = Graph(cfg.params_dir, map_dir, out / "logs", env)
     log(f"live: node graph started (ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {out / 'logs'})")
@@ -155,7 +172,7 @@ def _drive_lockstep(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
             k = sec_to_ns(frame.stamp)
             msgs = client.frame_messages(cam, frame)
             t_pub = None
-            for _attempt in range(2):   # best-effort transport: one re-send if the frame got lost
+            for _attempt in range(2):  # best-effort transport: one re-send if the frame got lost
                 t_pub = time.perf_counter()
                 client.publish(msgs)
                 if client.wait_for(lambda: k in client.depth, timeout):
@@ -185,7 +202,7 @@ def _drive_lockstep(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
 def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate, quiet=False) -> dict:
     cam = info.camera
     rec, queries = RunRecord(), []
-    frames = list(_frames(bag, cfg, info, rec, queries))    # read before the clock starts: the bag is not the camera
+    frames = list(_frames(bag, cfg, info, rec, queries))  # read before the clock starts: the bag is not the camera
     if not frames:
         raise InputError(f"{bag}: no map frames to play")
     msgs = [client.frame_messages(cam, f, serialized=True) for f in frames]
@@ -194,7 +211,7 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
     t_pub: dict[int, float] = {}
     cpu0, own0, wall0 = client.graph.cpu_seconds(), time.process_time(), time.perf_counter()
     log(f"live: playing {len(frames)} frames in real time at {rate:g}x the bag's rate")
-    for side, cam_info, _ in msgs[0]:        # the calibration first (a camera driver latches it)
+    for side, cam_info, _ in msgs[0]:  # the calibration first (a camera driver latches it)
         client.pub_info[side].publish(cam_info)
     t0 = time.perf_counter() + 0.3
     late = []
@@ -213,11 +230,13 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
             raise LapnavError(f"the node graph exited early (see {out / 'logs'})")
     t_end = time.perf_counter()
     progress.close()
-    cpu1, own1 = client.graph.cpu_seconds(), time.process_time()     # CPU while the camera streamed
+    cpu1, own1 = client.graph.cpu_seconds(), time.process_time()  # CPU while the camera streamed
+
     # drain: until no output has come for a while (the graph works on the newest frame, so this is short)
     def quiet() -> bool:
         newest = max([t for t, _ in list(client.pose.values()) + list(client.depth.values())] or [t_end])
         return time.perf_counter() - max(newest, t_end) > 1.0
+
     client.wait_for(quiet, 10.0, poll=0.05)
     client.wait_for(lambda: False, max(0.0, DRAIN_S - (time.perf_counter() - t_end)), poll=0.05)
     cpu = {n: cpu1[n] - cpu0.get(n, 0.0) for n in cpu1}
@@ -237,8 +256,12 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
         for k, f in zip(keys, frames):
             d = client.depth.pop(k, None)
             p = client.pose.pop(k, None)
-            rows.append(",".join([f"{f.stamp:.6f}", f"{t_pub[k] - t_pub[keys[0]]:.4f}"] +
-                                 ["" if x is None else f"{x[0] - t_pub[keys[0]]:.4f}" for x in (d, p)]))
+            rows.append(
+                ",".join(
+                    [f"{f.stamp:.6f}", f"{t_pub[k] - t_pub[keys[0]]:.4f}"]
+                    + ["" if x is None else f"{x[0] - t_pub[keys[0]]:.4f}" for x in (d, p)]
+                )
+            )
             if d is not None:
                 lat_depth.append((d[0] - t_pub[k]) * 1e3)
                 rec.add_ms("depth", lat_depth[-1])
@@ -254,51 +277,78 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
                 rec.statuses[f.stamp] = "dropped: no depth from the graph in time (live)"
             elif p is None:
                 rec.statuses[f.stamp] = "not tracked (dropped or lost in the graph)"
-            _record_frame(rec, outputs, recorder, f, None if d is None else ma.image_to_array(d[1]), p,
-                          cam.is_rectified)
+            _record_frame(
+                rec, outputs, recorder, f, None if d is None else ma.image_to_array(d[1]), p, cam.is_rectified
+            )
         _save_and_localize(client, cfg, cam, rec, queries, outputs, recorder, log, quiet)
     finally:
         outputs.close()
     (out / "live_frames.csv").write_text("\n".join(rows) + "\n")
-    span = (frames[-1].stamp - s0) / rate * len(frames) / max(len(frames) - 1, 1)   # n frames of the mean period
+    span = (frames[-1].stamp - s0) / rate * len(frames) / max(len(frames) - 1, 1)  # n frames of the mean period
     live = live_section(len(frames), lat_depth, lat_pose, span, diag)
     ncpu = os.cpu_count() or 1
-    live.update({"rate": float(rate), "input_fps": len(frames) / span if span > 0 else float("nan"),
-                 "publish_late_max_ms": float(max(late)),
-                 "poses_discarded": len(discarded & set(keys)),
-                 "map_restarts": int(next((float(st["values"].get("map_restarts", 0)) for n, st in diag.items()
-                                           if n.endswith("fusion_node")), 0)),
-                 # where the CPU went while the frames streamed: per process, ms per input frame and share of
-                 # all cores of this machine
-                 "cpu_ms_per_frame": {n: 1e3 * s / len(frames) for n, s in sorted(cpu.items())},
-                 "cpu_share": {n: s / ((t_end - wall0) * ncpu) for n, s in sorted(cpu.items())},
-                 "cpu_cores": ncpu})
-    log(f"live: {live['frames_in']} frames in, {live['depth_out']} depth maps and {live['poses_out']} poses out "
+    live.update(
+        {
+            "rate": float(rate),
+            "input_fps": len(frames) / span if span > 0 else float("nan"),
+            "publish_late_max_ms": float(max(late)),
+            "poses_discarded": len(discarded & set(keys)),
+            "map_restarts": int(
+                next(
+                    (float(st["values"].get("map_restarts", 0)) for n, st in diag.items() if n.endswith("fusion_node")),
+                    0,
+                )
+            ),
+            # where the CPU went while the frames streamed: per process, ms per input frame and share of
+            # all cores of this machine
+            "cpu_ms_per_frame": {n: 1e3 * s / len(frames) for n, s in sorted(cpu.items())},
+            "cpu_share": {n: s / ((t_end - wall0) * ncpu) for n, s in sorted(cpu.items())},
+            "cpu_cores": ncpu,
+        }
+    )
+    log(
+        f"live: {live['frames_in']} frames in, {live['depth_out']} depth maps and {live['poses_out']} poses out "
         f"({live['pose_fps']:.1f} poses/s); image->pose p50 {live['latency_pose_p50_ms']:.0f} ms, "
-        f"max {live['latency_pose_max_ms']:.0f} ms")
-    config = cfg.as_dict() | {"mode": "live-realtime", "rate": float(rate), "bag": str(bag),
-                              "runtime_source": "graph latencies over DDS, real-time feed (wall clock)"}
+        f"max {live['latency_pose_max_ms']:.0f} ms"
+    )
+    config = cfg.as_dict() | {
+        "mode": "live-realtime",
+        "rate": float(rate),
+        "bag": str(bag),
+        "runtime_source": "graph latencies over DDS, real-time feed (wall clock)",
+    }
     return finish_run(out, rec, map_dir, info.gt_points, config, recorder, log, live=live)
 
 
-def live_section(frames_in: int, lat_depth: list[float], lat_pose: list[float], span_s: float,
-                 diagnostics: dict) -> dict:
+def live_section(
+    frames_in: int, lat_depth: list[float], lat_pose: list[float], span_s: float, diagnostics: dict
+) -> dict:
     """report.json's ``live`` section (ATE filled in by finish_run from the live poses' trajectory)."""
+
     def pct(x, q):
         return float(np.percentile(x, q)) if len(x) else float("nan")
+
     drops = {}
     for name, st in sorted(diagnostics.items()):
         v = st["values"]
-        drops[name.rsplit("/", 1)[-1]] = {k[len("drops_"):]: int(val) for k, val in v.items()
-                                          if k.startswith("drops_")}
-    return {"frames_in": int(frames_in), "depth_out": len(lat_depth), "poses_out": len(lat_pose),
-            "pose_fps": len(lat_pose) / span_s if span_s > 0 else float("nan"),
-            "depth_fps": len(lat_depth) / span_s if span_s > 0 else float("nan"),
-            "latency_pose_p50_ms": pct(lat_pose, 50), "latency_pose_p90_ms": pct(lat_pose, 90),
-            "latency_pose_max_ms": float(max(lat_pose)) if lat_pose else float("nan"),
-            "latency_depth_p50_ms": pct(lat_depth, 50), "latency_depth_p90_ms": pct(lat_depth, 90),
-            "latency_depth_max_ms": float(max(lat_depth)) if lat_depth else float("nan"),
-            "drops": drops, "ate_mm": None}
+        drops[name.rsplit("/", 1)[-1]] = {
+            k[len("drops_") :]: int(val) for k, val in v.items() if k.startswith("drops_")
+        }
+    return {
+        "frames_in": int(frames_in),
+        "depth_out": len(lat_depth),
+        "poses_out": len(lat_pose),
+        "pose_fps": len(lat_pose) / span_s if span_s > 0 else float("nan"),
+        "depth_fps": len(lat_depth) / span_s if span_s > 0 else float("nan"),
+        "latency_pose_p50_ms": pct(lat_pose, 50),
+        "latency_pose_p90_ms": pct(lat_pose, 90),
+        "latency_pose_max_ms": float(max(lat_pose)) if lat_pose else float("nan"),
+        "latency_depth_p50_ms": pct(lat_depth, 50),
+        "latency_depth_p90_ms": pct(lat_depth, 90),
+        "latency_depth_max_ms": float(max(lat_depth)) if lat_depth else float("nan"),
+        "drops": drops,
+        "ate_mm": None,
+    }
 
 
 def _record_frame(rec: RunRecord, outputs: OutputBag, recorder, frame, depth, pose, rectified: bool = False):
@@ -320,8 +370,10 @@ def _record_frame(rec: RunRecord, outputs: OutputBag, recorder, frame, depth, po
 
 
 def _save_and_localize(client: GraphClient, cfg, cam, rec, queries, outputs, recorder, log, quiet=True) -> None:
-    from lapnav_interfaces.srv import Localize
     from std_srvs.srv import Trigger
+
+    from lapnav_interfaces.srv import Localize
+
     r = client.call(client.save, Trigger.Request(), 120.0)
     if not r.success:
         raise LapnavError(f"/lapnav/save_map failed: {r.message}")
@@ -343,8 +395,18 @@ def _save_and_localize(client: GraphClient, cfg, cam, rec, queries, outputs, rec
         rec.add_ms("localize", res.elapsed_ms)
         rec.add_ms("localize_coarse", res.coarse_ms)
         rec.add_ms("localize_fine", res.fine_ms)
-        rec.queries.append(QueryRecord(fr.stamp, T, fr.gt_pose, res.coarse_ms, res.fine_ms, res.elapsed_ms,
-                                       res.message, cfg.localization.retrieval_n))
+        rec.queries.append(
+            QueryRecord(
+                fr.stamp,
+                T,
+                fr.gt_pose,
+                res.coarse_ms,
+                res.fine_ms,
+                res.elapsed_ms,
+                res.message,
+                cfg.localization.retrieval_n,
+            )
+        )
         outputs.query(fr.stamp, T)
         if recorder is not None:
             recorder.log_query(fr.index, T, None, T is not None)

@@ -1,10 +1,10 @@
 """The in-process run: bag -> MappingPipeline (rectify, depth, fusion) on the map frames -> map/ ->
 Localizer on the held-back frames -> report. The same core objects as the nodes."""
+
 from __future__ import annotations
 
 import time
 from pathlib import Path
-
 
 from lapnav.errors import InputError
 from lapnav.evaluation import QueryRecord, RunRecord
@@ -21,6 +21,7 @@ def open_recorder(out: Path, enabled: bool, camera):
     if not enabled:
         return None
     from lapnav.viz import RerunRecorder
+
     r = RerunRecorder(out / "run.rrd", app_id="lapnav_run_bag")
     r.log_camera(camera)
     return r
@@ -60,8 +61,9 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print, quiet: bool = 
             outputs.image(i, frame.stamp, res.left_rect)
             if recorder is not None:
                 recorder.log_frame(i, frame.stamp, res.left_rect, res.depth, tr.T_map_cam if tr.tracked else None)
-            progress.set_postfix_str(f"{tr.status}, {tr.num_surfels} surfels, {res.ms['frame_total']:.0f} ms",
-                                     refresh=False)
+            progress.set_postfix_str(
+                f"{tr.status}, {tr.num_surfels} surfels, {res.ms['frame_total']:.0f} ms", refresh=False
+            )
             progress.update()
         progress.close()
         map_dir = out / "map"
@@ -75,14 +77,16 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print, quiet: bool = 
         progress.close()
         outputs.close()
     rec.add_ms("wall_s_total", (time.perf_counter() - t_start))
-    return finish_run(out, rec, map_dir, info.gt_points, cfg.as_dict() | {"mode": "in-process", "bag": str(bag)},
-                      recorder, log)
+    return finish_run(
+        out, rec, map_dir, info.gt_points, cfg.as_dict() | {"mode": "in-process", "bag": str(bag)}, recorder, log
+    )
 
 
 def localize_queries(map_dir, queries, camera, cfg, rec, outputs, recorder, log, quiet: bool = True) -> None:
     if not queries:
         return
     from lapnav.localization import Localizer
+
     loc = Localizer.load(map_dir, cfg.localization)
     query_cam = None if camera.is_rectified else camera
     ok = 0
@@ -93,8 +97,9 @@ def localize_queries(map_dir, queries, camera, cfg, rec, outputs, recorder, log,
         rec.add_ms("localize", r.elapsed_ms)
         T = r.T_map_cam if r.success else None
         ok += T is not None
-        rec.queries.append(QueryRecord(fr.stamp, T, fr.gt_pose, r.coarse_ms, r.fine_ms, r.elapsed_ms, r.message,
-                                       len(r.retrieved)))
+        rec.queries.append(
+            QueryRecord(fr.stamp, T, fr.gt_pose, r.coarse_ms, r.fine_ms, r.elapsed_ms, r.message, len(r.retrieved))
+        )
         outputs.query(fr.stamp, T)
         if recorder is not None:
             recorder.log_query(fr.index, T, None, T is not None)

@@ -1,6 +1,7 @@
 """Everything ``run-bag`` writes into OUT_DIR, the same for in-process and live runs:
 report.json, report.md, outputs.mcap, map/ (+ T_world_map in its manifest), trajectory_tum.txt,
 trajectory.png and run.rrd."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -25,8 +26,16 @@ def write_tum(path: Path, est: dict[float, np.ndarray]) -> None:
     tmp.replace(path)
 
 
-def finish_run(out: Path, rec: RunRecord, map_dir: Path | None, gt_points, config: dict, recorder=None,
-               log=print, live: dict | None = None) -> dict:
+def finish_run(
+    out: Path,
+    rec: RunRecord,
+    map_dir: Path | None,
+    gt_points,
+    config: dict,
+    recorder=None,
+    log=print,
+    live: dict | None = None,
+) -> dict:
     """Evaluate, write the report/trajectory/plots, record T_world_map in the map. Returns the report.
     ``live``: the real-time run's section (its ``ate_mm`` is the ATE of the poses the graph published)."""
     surfels = None
@@ -42,6 +51,7 @@ def finish_run(out: Path, rec: RunRecord, map_dir: Path | None, gt_points, confi
     if map_dir is not None and T_world_map is not None and (map_dir / "manifest.json").is_file():
         set_world_alignment(map_dir, T_world_map)
     from lapnav.report import plot_trajectory, write_report
+
     write_report(out, report)
     write_tum(out / "trajectory_tum.txt", rec.est)
     write_gt_tum(out / "trajectory_gt_tum.txt", rec, T_world_map)
@@ -66,6 +76,7 @@ def map_frames(bag: Path, n: int, is_query, rec: RunRecord, queries: list):
     """The first ``n`` frames of ``bag``: records their ground-truth poses in ``rec``, sets the held-back
     (``is_query``) frames aside in ``queries`` and yields the map frames (their stamps added to rec.map_stamps)."""
     from ..sequence import read_sequence
+
     for frame in read_sequence(bag):
         if frame.index >= n:
             break
@@ -78,13 +89,18 @@ def map_frames(bag: Path, n: int, is_query, rec: RunRecord, queries: list):
         yield frame
 
 
-MAP_FRAME, LEFT_FRAME, RIGHT_FRAME, WORLD_FRAME = "map", "left_camera_optical_frame", "right_camera_optical_frame", \
-    "world"
+MAP_FRAME, LEFT_FRAME, RIGHT_FRAME, WORLD_FRAME = (
+    "map",
+    "left_camera_optical_frame",
+    "right_camera_optical_frame",
+    "world",
+)
 
 
 def tf_available() -> str:
     try:
         import tf2_msgs.msg  # noqa: F401
+
         return ""
     except ImportError as e:
         return str(e)
@@ -115,7 +131,9 @@ def complete_outputs_bag(path: Path, map_dir: Path | None, T_world_map, rec: Run
     if not path.is_file() or map_dir is None or not (map_dir / "manifest.json").is_file():
         return
     from mcap.reader import make_reader
+
     from lapnav.tf_frames import T_left_right
+
     m = read_map(map_dir, load_images=False)
     stamps = sorted(rec.est) or [0.0]
     t0, t1 = stamps[0], stamps[-1]
@@ -133,13 +151,19 @@ def complete_outputs_bag(path: Path, map_dir: Path | None, T_world_map, rec: Run
             if cam.right is not None:
                 static.append(ma.matrix_to_transform_stamped(T_left_right(cam), t0, LEFT_FRAME, RIGHT_FRAME))
             if T_world_map is not None:
-                static.append(ma.matrix_to_transform_stamped(np.asarray(T_world_map, float), t0, WORLD_FRAME,
-                                                             MAP_FRAME))
+                static.append(
+                    ma.matrix_to_transform_stamped(np.asarray(T_world_map, float), t0, WORLD_FRAME, MAP_FRAME)
+                )
             if static:
                 w.write("/tf_static", ma.make_tf_message(static), t0)
         if m.num_surfels:
-            w.write("/lapnav/surfels", ma.xyz_to_pointcloud(m.positions, m.colors, t1, MAP_FRAME, normal=m.normals,
-                                                            radius=m.radius, confidence=m.confidence), t1)
+            w.write(
+                "/lapnav/surfels",
+                ma.xyz_to_pointcloud(
+                    m.positions, m.colors, t1, MAP_FRAME, normal=m.normals, radius=m.radius, confidence=m.confidence
+                ),
+                t1,
+            )
     except BaseException:
         w._f.close()
         w._tmp.unlink(missing_ok=True)
@@ -164,22 +188,27 @@ class OutputBag:
 
     def depth(self, i: int, stamp: float, depth: np.ndarray) -> None:
         if self.depth_every and i % self.depth_every == 0:
-            self.w.write("/stereo/depth", ma.array_to_image(depth.astype(np.float32), "32FC1", stamp,
-                                                            "left_camera_optical_frame"), stamp)
+            self.w.write(
+                "/stereo/depth",
+                ma.array_to_image(depth.astype(np.float32), "32FC1", stamp, "left_camera_optical_frame"),
+                stamp,
+            )
 
     # ---------------------------------------------------------------- scene topics (issue 15), additive
     def _tf(self, stamp: float, T: np.ndarray) -> None:
         if tf_available():
             return
-        self.w.write("/tf", ma.make_tf_message([ma.matrix_to_transform_stamped(T, stamp, MAP_FRAME, LEFT_FRAME)]),
-                     stamp)
+        self.w.write(
+            "/tf", ma.make_tf_message([ma.matrix_to_transform_stamped(T, stamp, MAP_FRAME, LEFT_FRAME)]), stamp
+        )
 
     def image(self, i: int, stamp: float, image: np.ndarray) -> None:
         """The rectified left image of frame ``i``, throttled like the depth (every k-th frame)."""
         if self.depth_every and i % self.depth_every == 0 and image is not None:
             enc = "rgb8" if image.ndim == 3 else "mono8"
-            self.w.write("/stereo/left/image_rect", ma.array_to_image(np.ascontiguousarray(image), enc, stamp,
-                                                                      LEFT_FRAME), stamp)
+            self.w.write(
+                "/stereo/left/image_rect", ma.array_to_image(np.ascontiguousarray(image), enc, stamp, LEFT_FRAME), stamp
+            )
 
     def query(self, stamp: float, T: np.ndarray | None) -> None:
         if T is not None:

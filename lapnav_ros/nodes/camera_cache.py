@@ -5,10 +5,11 @@ unsupported distortion model) is dropped and logged, and the camera in use is ke
 the camera in use becomes the new calibration only after ``confirm`` consecutive identical messages (a one-off
 glitch followed by the unchanged calibration changes nothing); ``version`` bumps on every accepted change.
 """
+
 from __future__ import annotations
 
 import logging
-from typing import Callable
+from collections.abc import Callable
 
 import msg_adapters as ma
 from lapnav.camera import StereoCamera
@@ -16,8 +17,13 @@ from lapnav.errors import LapnavError
 
 
 class CameraInfoCache:
-    def __init__(self, need_right: bool = True, confirm: int = 1,
-                 on_drop: Callable[[str, str], None] | None = None, log: Callable[[str], None] | None = None):
+    def __init__(
+        self,
+        need_right: bool = True,
+        confirm: int = 1,
+        on_drop: Callable[[str, str], None] | None = None,
+        log: Callable[[str], None] | None = None,
+    ):
         """``confirm``: consecutive identical messages needed before a changed calibration is used (the first
         calibration is used at once). ``on_drop(what, why)``: called for a malformed message (default: a logging
         warning); ``log``: informational lines (a pending or accepted change)."""
@@ -26,11 +32,11 @@ class CameraInfoCache:
         self._on_drop = on_drop or (lambda what, why: logging.getLogger("lapnav").warning(f"dropped {what}: {why}"))
         self._log = log or logging.getLogger("lapnav").info
         self._msgs = {"left": None, "right": None}
-        self._pending = {"left": None, "right": None}        # (candidate message, consecutive count)
+        self._pending = {"left": None, "right": None}  # (candidate message, consecutive count)
         self._camera: StereoCamera | None = None
-        self.version = 0          # bumps when the calibration changes
+        self.version = 0  # bumps when the calibration changes
         self.dropped = 0
-        self.last_change = ""     # why the last accepted change happened (for the node's log)
+        self.last_change = ""  # why the last accepted change happened (for the node's log)
 
     def set_left(self, msg) -> None:
         self._offer("left", msg)
@@ -57,15 +63,19 @@ class CameraInfoCache:
             self._pending[side] = (msg, n)
             if n < self.confirm:
                 if n == 1:
-                    self._log(f"{side} camera_info differs from the calibration in use: it is used after "
-                              f"{self.confirm} consistent messages")
+                    self._log(
+                        f"{side} camera_info differs from the calibration in use: it is used after "
+                        f"{self.confirm} consistent messages"
+                    )
                 return
         self._pending[side] = None
         self._msgs[side] = msg
         self._camera = None
         if cur is not None:
-            self.last_change = (f"{side} camera_info changed (confirmed by {self.confirm} consistent message"
-                                f"{'s' if self.confirm > 1 else ''})")
+            self.last_change = (
+                f"{side} camera_info changed (confirmed by {self.confirm} consistent message"
+                f"{'s' if self.confirm > 1 else ''})"
+            )
 
     def camera(self) -> StereoCamera | None:
         """The stereo model, or None while camera_info is missing (AdapterError if left and right disagree)."""
@@ -77,11 +87,20 @@ class CameraInfoCache:
         return self._camera
 
     def missing(self) -> str:
-        parts = [n for n, m in (("left", self._msgs["left"]),
-                                ("right", self._msgs["right"] if self.need_right else 1)) if m is None]
+        parts = [
+            n
+            for n, m in (("left", self._msgs["left"]), ("right", self._msgs["right"] if self.need_right else 1))
+            if m is None
+        ]
         return " and ".join(parts) + " camera_info not received yet"
 
 
 def _differs(a, b) -> bool:
-    return (a.width, a.height, tuple(a.k), tuple(a.d), tuple(a.r), tuple(a.p)) != \
-        (b.width, b.height, tuple(b.k), tuple(b.d), tuple(b.r), tuple(b.p))
+    return (a.width, a.height, tuple(a.k), tuple(a.d), tuple(a.r), tuple(a.p)) != (
+        b.width,
+        b.height,
+        tuple(b.k),
+        tuple(b.d),
+        tuple(b.r),
+        tuple(b.p),
+    )

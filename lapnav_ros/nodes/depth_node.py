@@ -6,6 +6,7 @@ Backend and depth range come from params/depth.yaml (lapnav.stereo.config.DepthC
 callbacks only pair left and right by stamp; a worker thread computes depth for the newest complete pair, and a
 pair that a newer one overtook while the stage was busy is dropped (counted on /diagnostics).
 """
+
 from __future__ import annotations
 
 import queue
@@ -17,13 +18,13 @@ from stereo_msgs.msg import DisparityImage
 
 import msg_adapters as ma
 from lapnav.geometry import backproject
-from lapnav_ros.node_params import DepthNodeConfig
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
 from lapnav.stereo.search_window import SearchWindow
 from lapnav.warmup import warm_depth
 from lapnav_ros.diagnostics import OK
 from lapnav_ros.node_base import LapnavNode, run_node
+from lapnav_ros.node_params import DepthNodeConfig
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
 
@@ -51,8 +52,9 @@ class DepthNode(LapnavNode):
         self.pub_conf = self.create_publisher(Image, "stereo/confidence", SENSOR_QOS)
         self.pub_points = self.create_publisher(PointCloud2, "stereo/points2", SENSOR_QOS)
         self.worker = self.newest_worker("stereo pair", self.on_pair, workers=self.node_cfg.workers)
-        self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=8, window=self.node_cfg.sync_window,
-                                      callback=self.worker.submit)
+        self.sync = StampSynchronizer(
+            2, slop=self.node_cfg.sync_slop, queue=8, window=self.node_cfg.sync_window, callback=self.worker.submit
+        )
         for i, side in enumerate(("left", "right")):
             topic = f"stereo/{side}/image_rect"
             self.create_subscription(Image, topic, self.synced_input(self.sync, i, topic), SENSOR_QOS)
@@ -68,8 +70,10 @@ class DepthNode(LapnavNode):
             return
         cam = cam.rectified_view()
         if (left_msg.width, left_msg.height) != (cam.width, cam.height):
-            self.drop("stereo pair", f"image {left_msg.width}x{left_msg.height} does not match camera_info "
-                      f"{cam.width}x{cam.height}")
+            self.drop(
+                "stereo pair",
+                f"image {left_msg.width}x{left_msg.height} does not match camera_info {cam.width}x{cam.height}",
+            )
             return
         left, right = ma.image_to_pixels(left_msg), ma.image_to_pixels(right_msg)
         est = self._estimators.get()
@@ -80,12 +84,20 @@ class DepthNode(LapnavNode):
         stamp, frame = left_msg.header.stamp, left_msg.header.frame_id or "left_camera_optical_frame"
         self.pub_conf.publish(ma.array_to_image(np.asarray(res.confidence, np.float32), "32FC1", stamp, frame))
         self.pub_depth.publish(ma.array_to_image(res.depth.astype(np.float32, copy=False), "32FC1", stamp, frame))
-        self.pub_disp.publish(ma.array_to_disparity(res.disparity, cam.fx, cam.baseline, res.d_min, res.d_max,
-                                                    stamp, frame))
+        self.pub_disp.publish(
+            ma.array_to_disparity(res.disparity, cam.fx, cam.baseline, res.d_min, res.d_max, stamp, frame)
+        )
         win = self.window
-        values = None if win is None else {
-            "search_px": f"{res.d_min:.1f}-{res.d_max:.1f}", "search_full_frames": str(win.full_frames),
-            "search_frames": str(win.frames), "search_resets": str(win.resets)}
+        values = (
+            None
+            if win is None
+            else {
+                "search_px": f"{res.d_min:.1f}-{res.d_max:.1f}",
+                "search_full_frames": str(win.full_frames),
+                "search_frames": str(win.frames),
+                "search_resets": str(win.resets),
+            }
+        )
         self.stats.set_state(OK, f"depth {self.cfg.backend}", values)
         if self.pub_points.get_subscription_count() > 0:
             pts = backproject(res.depth, cam.K)

@@ -11,14 +11,15 @@ late the depth comes; a worker thread fuses the newest matched frame and a frame
 is dropped (counted on /diagnostics, where the tracking state is reported too). While tracking is lost no pose
 is published.
 """
+
 from __future__ import annotations
 
 import threading
 import time
 from pathlib import Path
 
-from nav_msgs.msg import Path as PathMsg
 from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path as PathMsg
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 
@@ -26,14 +27,14 @@ import msg_adapters as ma
 from lapnav.errors import LapnavError
 from lapnav.fusion import Fusion, FusionConfig
 from lapnav.localization.database import publish_map
-from lapnav_ros.node_params import FusionNodeConfig, load_stage_config
+from lapnav.tf_frames import T_left_right, parse_transform
 from lapnav.warmup import warm_fusion, warm_fusion_at
 from lapnav_ros.diagnostics import ERROR, OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
+from lapnav_ros.node_params import FusionNodeConfig, load_stage_config
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer, header_stamp_ns
 from lapnav_ros.tf import TfBroadcaster, tf_available
-from lapnav.tf_frames import T_left_right, parse_transform
 
 from .camera_cache import CameraInfoCache
 
@@ -43,11 +44,15 @@ class FusionNode(LapnavNode):
         super().__init__("fusion_node")
         self.cfg = self.declare_config(FusionConfig)
         self.node_cfg = self.declare_config(FusionNodeConfig)
-        self.cams = CameraInfoCache(need_right=False, confirm=self.node_cfg.camera_change_messages,
-                                    on_drop=self.drop, log=self.get_logger().info)
+        self.cams = CameraInfoCache(
+            need_right=False,
+            confirm=self.node_cfg.camera_change_messages,
+            on_drop=self.drop,
+            log=self.get_logger().info,
+        )
         self.warm_up("fusion stage", warm_fusion, self.cfg)
         self.fusion: Fusion | None = None
-        self._lock = threading.RLock()      # the worker fuses while services/timers read or reset the map
+        self._lock = threading.RLock()  # the worker fuses while services/timers read or reset the map
         self._cam_version = -1
         self._last_stamp = None
         self._t_path = 0.0
@@ -58,16 +63,18 @@ class FusionNode(LapnavNode):
         self.pub_path = self.create_publisher(PathMsg, "lapnav/path", RELIABLE_QOS)
         self.pub_surfels = self.create_publisher(PointCloud2, "lapnav/surfels", RELIABLE_QOS)
         self.worker = self.newest_worker("depth frame", self.on_frame)
-        self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=64, window=self.node_cfg.sync_window,
-                                      callback=self.worker.submit)
+        self.sync = StampSynchronizer(
+            2, slop=self.node_cfg.sync_slop, queue=64, window=self.node_cfg.sync_window, callback=self.worker.submit
+        )
         for i, topic in enumerate(("stereo/depth", "stereo/left/image_rect")):
             self.create_subscription(Image, topic, self.synced_input(self.sync, i, topic), SENSOR_QOS)
         # confidence: by stamp, when a publisher exists (depth_node publishes it just before the depth)
         self._conf: dict[int, Image] = {}
         self._conf_cv = threading.Condition()
         if self.node_cfg.use_confidence:
-            self.create_subscription(Image, "stereo/confidence", self.count_input("stereo/confidence",
-                                                                                  self._on_confidence), SENSOR_QOS)
+            self.create_subscription(
+                Image, "stereo/confidence", self.count_input("stereo/confidence", self._on_confidence), SENSOR_QOS
+            )
         self._state = None
         self.create_subscription(CameraInfo, "stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
         self.create_service(Trigger, "lapnav/save_map", self.on_save)
@@ -83,7 +90,7 @@ class FusionNode(LapnavNode):
     def _on_confidence(self, msg: Image) -> None:
         with self._conf_cv:
             self._conf[header_stamp_ns(msg)] = msg
-            while len(self._conf) > 32:                 # bounded: the oldest go first
+            while len(self._conf) > 32:  # bounded: the oldest go first
                 self._conf.pop(next(iter(self._conf)))
             self._conf_cv.notify_all()
 
@@ -104,7 +111,7 @@ class FusionNode(LapnavNode):
     def on_frame(self, depth_msg: Image, image_msg: Image) -> None:
         last = self.fusion.last_stamp if self.fusion is not None else None
         if last is not None and ma.stamp_to_sec(depth_msg.header.stamp) <= last:
-            self._stale("depth frame")       # overtaken (depth workers may finish out of order): not an error
+            self._stale("depth frame")  # overtaken (depth workers may finish out of order): not an error
             return
         conf_msg = self._confidence_for(depth_msg)
         cam = self.cams.camera()
@@ -117,8 +124,10 @@ class FusionNode(LapnavNode):
         depth = ma.image_to_array(depth_msg)
         image = ma.image_to_rgb(image_msg)
         if depth.shape != image.shape[:2] or depth.shape != (cam.height, cam.width):
-            self.drop("depth frame", f"depth {depth.shape}, image {image.shape[:2]} and camera "
-                      f"{(cam.height, cam.width)} sizes differ")
+            self.drop(
+                "depth frame",
+                f"depth {depth.shape}, image {image.shape[:2]} and camera {(cam.height, cam.width)} sizes differ",
+            )
             return
         conf = None
         if conf_msg is not None:
@@ -143,8 +152,8 @@ class FusionNode(LapnavNode):
                     return
             res = self.fusion.process(depth, image, stamp, confidence=conf)
             self._last_stamp = depth_msg.header.stamp
-            if res.status.startswith("initialised: map restarted"):     # a young map lost the camera: a new map,
-                self.path.poses = []                                      # a new path (its first pose: the origin)
+            if res.status.startswith("initialised: map restarted"):  # a young map lost the camera: a new map,
+                self.path.poses = []  # a new path (its first pose: the origin)
                 self.get_logger().warning(res.status)
         self.report_state(res)
         if not res.tracked:
@@ -157,7 +166,7 @@ class FusionNode(LapnavNode):
         self.path.header.stamp = depth_msg.header.stamp
         self.path.poses.append(pose)
         now = time.monotonic()
-        if now - self._t_path >= self.node_cfg.path_period:   # the path grows: publish it throttled
+        if now - self._t_path >= self.node_cfg.path_period:  # the path grows: publish it throttled
             self._t_path = now
             self.pub_path.publish(self.path)
 
@@ -172,12 +181,28 @@ class FusionNode(LapnavNode):
             level, msg = WARN, res.status
         else:
             msg = f"{state}: {reason}" if state != "tracking" else reason
-        extra = {k: getattr(res, k) for k in ("gap", "model_overlap", "model_agreement", "photo_ncc", "sharpness",
-                                              "condition", "reloc_ms", "keyframe_ms", "check_ms") if hasattr(res, k)}
+        extra = {
+            k: getattr(res, k)
+            for k in (
+                "gap",
+                "model_overlap",
+                "model_agreement",
+                "photo_ncc",
+                "sharpness",
+                "condition",
+                "reloc_ms",
+                "keyframe_ms",
+                "check_ms",
+            )
+            if hasattr(res, k)
+        }
         if self.fusion is not None:
             extra["map_restarts"] = self.fusion.restarts
-        self.stats.set_state(level, msg, {"tracking_state": state, **{k: f"{v:.3g}" for k, v in extra.items()
-                                                                      if isinstance(v, (int, float))}})
+        self.stats.set_state(
+            level,
+            msg,
+            {"tracking_state": state, **{k: f"{v:.3g}" for k, v in extra.items() if isinstance(v, (int, float))}},
+        )
         if state != self._state:
             if state == "lost":
                 self.get_logger().warning(f"tracking lost: {reason}")
@@ -193,10 +218,17 @@ class FusionNode(LapnavNode):
         with self._lock:
             s = self.fusion.surfel_arrays(min_confidence=self.node_cfg.surfels_min_confidence or None)
             stamp = self._last_stamp
-        self.pub_surfels.publish(ma.xyz_to_pointcloud(
-            s["positions"], s["colors"], stamp if stamp is not None else self.get_clock().now().to_msg(),
-            self.node_cfg.map_frame,
-            normal=s["normals"], radius=s["radius"], confidence=s["confidence"]))
+        self.pub_surfels.publish(
+            ma.xyz_to_pointcloud(
+                s["positions"],
+                s["colors"],
+                stamp if stamp is not None else self.get_clock().now().to_msg(),
+                self.node_cfg.map_frame,
+                normal=s["normals"],
+                radius=s["radius"],
+                confidence=s["confidence"],
+            )
+        )
 
     def save(self, path=None) -> tuple[Path, int]:
         """Write the map (with its localization database, see save_database) atomically to ``path`` (map_dir);
@@ -213,6 +245,7 @@ class FusionNode(LapnavNode):
     def keep_previous_map(self) -> None:
         """A confirmed camera change: the map so far is saved under its own name before a new one starts."""
         from lapnav.mapdir import archive_path
+
         msg = f"{self.cams.last_change}: a new map starts (saved to {self.node_cfg.map_dir})"
         if self.fusion.num_surfels > 0:
             dest, n = self.save(archive_path(self.node_cfg.map_dir, f"camera{self._cam_version}"))
@@ -269,7 +302,7 @@ class FusionNode(LapnavNode):
         c = self.node_cfg
         try:
             stereo = self._tf_cams.camera()
-        except (ValueError, LapnavError) as e:   # malformed right camera_info: no static transform, poses go on
+        except (ValueError, LapnavError) as e:  # malformed right camera_info: no static transform, poses go on
             self.drop("camera_info (TF)", str(e))
             stereo = None
         if stereo is not None and self._tf_cams.version != self._tf_cam_version:

@@ -5,20 +5,20 @@ keeps serving.
 A reload swaps maps only after the new one loaded and validated: a failed reload (missing or corrupt map) keeps
 serving the previous map and says why. Loading is consistent under a concurrent save of the same directory
 (lapnav.durable: the writer's swap and this reader's load exclude each other) and never writes the map."""
+
 from __future__ import annotations
 
 import time
 
 import numpy as np
-from lapnav_interfaces.srv import Localize
 from std_srvs.srv import Trigger
 
 import msg_adapters as ma
 from lapnav.errors import LapnavError
 from lapnav.localization import LocalizationConfig, Localizer
+from lapnav_interfaces.srv import Localize
 from lapnav_ros.diagnostics import OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
-
 from lapnav_ros.node_params import LocalizationNodeConfig
 
 
@@ -45,7 +45,7 @@ class LocalizationNode(LapnavNode):
                 self.load_error = f"reload failed, still serving the previous map: {e}"
             self.get_logger().warning(self.load_error)
             return False
-        self.localizer = loc                     # one assignment: /localize sees the old map or the new one
+        self.localizer = loc  # one assignment: /localize sees the old map or the new one
         self.load_error = ""
         self.get_logger().info(f"map loaded from {self.node_cfg.map_dir} ({loc.db.num_frames} frames)")
         return True
@@ -85,8 +85,9 @@ class LocalizationNode(LapnavNode):
         resp.elapsed_ms = float((time.perf_counter() - t0) * 1e3)
         self.stats.received(self.resolve_service_name("localize"))
         self.stats.processed(0.0, resp.elapsed_ms)
-        self.stats.set_state(OK if self.localizer is not None else WARN,
-                             "serving" if self.localizer is not None else self.load_error)
+        self.stats.set_state(
+            OK if self.localizer is not None else WARN, "serving" if self.localizer is not None else self.load_error
+        )
         if not resp.success:
             self.get_logger().info(f"/localize failed: {resp.message}")
         return resp

@@ -5,6 +5,7 @@ Maps are computed once per calibration (lapnav.stereo.rectify.Rectifier caches t
 raw, so nothing is deserialised, converted or copied in Python). Otherwise a worker thread rectifies the newest
 complete pair (older pairs still waiting are dropped and counted on /diagnostics).
 """
+
 from __future__ import annotations
 
 import cv2
@@ -12,10 +13,10 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image
 
 import msg_adapters as ma
-from lapnav_ros.node_params import StereoNodeConfig
 from lapnav.stereo.rectify import Rectifier, RectifyConfig
 from lapnav_ros.diagnostics import OK
 from lapnav_ros.node_base import LapnavNode, run_node
+from lapnav_ros.node_params import StereoNodeConfig
 from lapnav_ros.qos import SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer
 
@@ -33,13 +34,19 @@ class RectifyNode(LapnavNode):
         self.pub_l = self.create_publisher(Image, "stereo/left/image_rect", SENSOR_QOS)
         self.pub_r = self.create_publisher(Image, "stereo/right/image_rect", SENSOR_QOS)
         self.worker = self.newest_worker("stereo pair", self.rectify_pair)
-        self.sync = StampSynchronizer(2, slop=self.node_cfg.sync_slop, queue=8, window=self.node_cfg.sync_window,
-                                      callback=self.guarded("stereo pair", self.on_pair))
+        self.sync = StampSynchronizer(
+            2,
+            slop=self.node_cfg.sync_slop,
+            queue=8,
+            window=self.node_cfg.sync_window,
+            callback=self.guarded("stereo pair", self.on_pair),
+        )
         self._pub = (self.pub_l, self.pub_r)
         for i, side in enumerate(("left", "right")):
             topic = f"stereo/{side}/image_raw"
-            self.create_subscription(Image, topic, self._on_image(i, topic, self.synced_input(self.sync, i, topic)),
-                                     SENSOR_QOS, raw=True)
+            self.create_subscription(
+                Image, topic, self._on_image(i, topic, self.synced_input(self.sync, i, topic)), SENSOR_QOS, raw=True
+            )
         self.create_subscription(CameraInfo, "stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
         self.create_subscription(CameraInfo, "stereo/right/camera_info", self.cams.set_right, SENSOR_QOS)
         self.start_diagnostics(self.node_cfg.diagnostics_period)
@@ -60,6 +67,7 @@ class RectifyNode(LapnavNode):
                     self.stats.set_state(OK, "pass-through (camera already rectified)")
                 return
             synced(deserialize_message(data, Image))
+
         return self.guarded("image", cb)
 
     def on_pair(self, left_msg: Image, right_msg: Image) -> None:

@@ -3,6 +3,7 @@
 Gives exact depth, images, poses and surface samples, so fusion accuracy can be checked against ground truth
 without the simulator (its own tests: test_fusion_scene.py).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -10,9 +11,14 @@ import numpy as np
 from lapnav.camera import StereoCamera
 from lapnav.geometry import exp_se3, make_T
 
-PLANE_Z = 0.08                                   # m, world plane z = PLANE_Z, camera looks along +z
-SPHERES = [((0.000, 0.000, 0.086), 0.012), ((0.018, -0.010, 0.084), 0.008), ((-0.016, 0.012, 0.083), 0.009),
-           ((0.010, 0.016, 0.082), 0.006), ((-0.020, -0.014, 0.085), 0.010)]
+PLANE_Z = 0.08  # m, world plane z = PLANE_Z, camera looks along +z
+SPHERES = [
+    ((0.000, 0.000, 0.086), 0.012),
+    ((0.018, -0.010, 0.084), 0.008),
+    ((-0.016, 0.012, 0.083), 0.009),
+    ((0.010, 0.016, 0.082), 0.006),
+    ((-0.020, -0.014, 0.085), 0.010),
+]
 _rng = np.random.default_rng(7)
 _WAVES = [(_rng.uniform(150, 900), _rng.uniform(0, 2 * np.pi), _rng.uniform(0, 2 * np.pi)) for _ in range(12)]
 
@@ -37,7 +43,7 @@ def raycast(cam: StereoCamera, T_world_cam: np.ndarray):
     v, u = np.mgrid[0:h, 0:w].astype(float)
     rays_c = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones_like(u)], -1).reshape(-1, 3)
     R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
-    d = rays_c @ R.T                                # world direction, scaled so camera-z = 1
+    d = rays_c @ R.T  # world direction, scaled so camera-z = 1
     t = (PLANE_Z - o[2]) / d[:, 2]
     t[~(t > 0)] = np.inf
     for c, r in SPHERES:
@@ -49,7 +55,7 @@ def raycast(cam: StereoCamera, T_world_cam: np.ndarray):
         ts = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
         hit = (disc > 0) & (ts > 0) & (ts < t)
         t[hit] = ts[hit]
-    depth = t.astype(np.float32)                    # camera z of the hit (rays have z = 1)
+    depth = t.astype(np.float32)  # camera z of the hit (rays have z = 1)
     depth[~np.isfinite(depth)] = np.nan
     p = o + d * np.where(np.isfinite(t), t, 0)[:, None]
     col = (255 * texture(p)).clip(0, 255).astype(np.uint8)
@@ -67,12 +73,12 @@ def surface_points(spacing: float = 0.0005, extent: float = 0.05) -> np.ndarray:
         inside |= np.linalg.norm(pts[0] - np.asarray(c), axis=1) < r
     pts[0] = pts[0][~inside]
     for c, r in SPHERES:
-        n = int(4 * np.pi * r * r / spacing ** 2)
+        n = int(4 * np.pi * r * r / spacing**2)
         dirs = np.random.default_rng(1).normal(size=(n, 3))
         dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
         s = np.asarray(c) + r * dirs
         s = s[s[:, 2] < PLANE_Z]
-        for c2, r2 in SPHERES:                       # hidden inside another sphere
+        for c2, r2 in SPHERES:  # hidden inside another sphere
             if c2 != c:
                 s = s[np.linalg.norm(s - np.asarray(c2), axis=1) >= r2]
         pts.append(s)
@@ -96,19 +102,25 @@ def trajectory(n: int, kind: str = "follow", seed: int = 0) -> list[np.ndarray]:
     for i in range(n):
         s = i / max(n - 1, 1)
         if kind == "follow":
-            xi = [0.012 * s - 0.006, 0.004 * np.sin(2 * np.pi * s), 0.004 * s, 0.05 * np.sin(np.pi * s),
-                  -0.06 * s, 0.04 * s]
+            xi = [
+                0.012 * s - 0.006,
+                0.004 * np.sin(2 * np.pi * s),
+                0.004 * s,
+                0.05 * np.sin(np.pi * s),
+                -0.06 * s,
+                0.04 * s,
+            ]
         elif kind == "zoom_in":
             xi = [0.002 * s, 0.0, 0.015 * s, 0.03 * s, 0.0, 0.02 * s]
         elif kind == "loop":
             a = 2 * np.pi * s
             xi = [0.006 * np.sin(a), 0.006 * (1 - np.cos(a)), 0.0, -0.04 * (1 - np.cos(a)), 0.04 * np.sin(a), 0.0]
         elif kind == "random":
-            xi = [0.0] * 6                            # replaced by the random walk below
+            xi = [0.0] * 6  # replaced by the random walk below
         else:
             raise ValueError(kind)
         poses.append(T0 @ exp_se3(xi))
-    if kind == "random":   # random walk
+    if kind == "random":  # random walk
         acc = [T0]
         for _ in range(1, n):
             acc.append(acc[-1] @ exp_se3(rng.normal(scale=[0.0003, 0.0003, 0.0003, 0.003, 0.003, 0.003])))

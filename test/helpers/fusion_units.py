@@ -1,4 +1,5 @@
 """The small exact fusion inputs of the fusion unit tests: a pinhole K, planes seen by it, a frame's inputs."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,7 +27,15 @@ def frame_inputs(f, depth, img):
     from lapnav.fusion.pyramid import intensity
 
     d = torch.as_tensor(depth)
-    new = surfels_from_depth(d, f.pyr.K[0], f.pyr.rays[0], f._conf0, f.cfg.max_depth_jump, f.cfg.min_normal_z,
-                             f.cfg.normal_radius, f.cfg.normal_smoothing)
+    new = surfels_from_depth(
+        d,
+        f.pyr.K[0],
+        f.pyr.rays[0],
+        f._conf0,
+        f.cfg.max_depth_jump,
+        f.cfg.min_normal_z,
+        f.cfg.normal_radius,
+        f.cfg.normal_smoothing,
+    )
     levels = f.pyr.build(d, intensity(img), new.vertex, new.normal, new.valid)
     return new, levels, torch.as_tensor(img).permute(2, 0, 1).float().contiguous()

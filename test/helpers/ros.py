@@ -1,4 +1,5 @@
 """Helpers for tests that cross process boundaries over DDS (this machine only, private domain)."""
+
 from __future__ import annotations
 
 import os
@@ -48,6 +49,7 @@ class RosTestNode:
     def __init__(self, name: str = "lapnav_test"):
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
+
         self.rclpy = rclpy
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx)
@@ -78,5 +80,10 @@ class RosTestNode:
 
 def lapnav(args, tmp_path, timeout=500):
     """``lapnav ARGS`` in a subprocess on the test's ROS domain (CompletedProcess with text output)."""
-    return subprocess.run([sys.executable, "-m", "lapnav_ros.cli.main", *args], capture_output=True, text=True,
-                          timeout=timeout, env=ros_env(tmp_path))
+    return subprocess.run(
+        [sys.executable, "-m", "lapnav_ros.cli.main", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=ros_env(tmp_path),
+    )

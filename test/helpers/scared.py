@@ -1,5 +1,6 @@
 """SCARED-like keyframe folders for the import tests: calibration yaml, frame_data tarball, XYZ depth tiff,
 the stacked video; fixtures ``scared_pair`` and ``keyframe_dir`` (registered in conftest.py)."""
+
 from __future__ import annotations
 
 import io
@@ -14,13 +15,19 @@ import tifffile
 
 from lapnav.geometry import exp_se3
 
-F, B_MM = 520.0, 4.2          # plausible focal (px, at 590x512) and baseline (mm) of the ideal test rig
+F, B_MM = 520.0, 4.2  # plausible focal (px, at 590x512) and baseline (mm) of the ideal test rig
 
 
 def write_calib_yaml(path: Path, M1, D1, M2, D2, R, T_mm) -> None:
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-    for k, v in (("R", R), ("T", np.reshape(T_mm, (3, 1))), ("M1", M1), ("D1", np.reshape(D1, (1, -1))),
-                 ("M2", M2), ("D2", np.reshape(D2, (1, -1)))):
+    for k, v in (
+        ("R", R),
+        ("T", np.reshape(T_mm, (3, 1))),
+        ("M1", M1),
+        ("D1", np.reshape(D1, (1, -1))),
+        ("M2", M2),
+        ("D2", np.reshape(D2, (1, -1))),
+    ):
         fs.write(k, np.asarray(v, float))
     fs.release()
 
@@ -75,6 +82,6 @@ def keyframe_dir(tmp_path_factory, scared_pair):
     for _ in range(4):
         vw.write(np.vstack([left, right]))
     vw.release()
-    poses = [np.eye(4)] + [motion_mm(i) for i in (1, 2, 3)]     # C_i: keyframe -> frame i, translation in mm
+    poses = [np.eye(4)] + [motion_mm(i) for i in (1, 2, 3)]  # C_i: keyframe -> frame i, translation in mm
     write_frame_data(root / "data" / "frame_data.tar.gz", poses)
     return root, poses

@@ -1,5 +1,6 @@
 """Stereo test scenes of exactly known depth: textured planes ray-cast into a rectified pair, and the random-
 texture pair of constant disparity of the node tests."""
+
 from __future__ import annotations
 
 import cv2
@@ -17,8 +18,9 @@ def plane_texture(seed=0, n=1024):
     rng = np.random.default_rng(seed)
     acc = np.zeros((n, n), np.float32)
     for cells, amp in ((8, 1.0), (32, 0.6), (128, 0.4), (512, 0.25)):
-        acc += amp * cv2.resize(rng.standard_normal((cells, cells)).astype(np.float32), (n, n),
-                                interpolation=cv2.INTER_CUBIC)
+        acc += amp * cv2.resize(
+            rng.standard_normal((cells, cells)).astype(np.float32), (n, n), interpolation=cv2.INTER_CUBIC
+        )
     acc = (acc - acc.mean()) / acc.std()
     rgb = np.stack([150 + 40 * acc, 60 + 25 * acc, 70 + 20 * acc], -1)
     return np.clip(rgb, 0, 255).astype(np.uint8)
@@ -51,6 +53,6 @@ def textured_pair(w=160, h=128, disp=12):
     rng = np.random.default_rng(0)
     base = (rng.random((h, w + disp)) * 255).astype(np.uint8)
     base = cv2.GaussianBlur(base, (3, 3), 0)
-    left = np.repeat(base[:, :w, None], 3, 2)               # left(x) = B(x)
-    right = np.repeat(base[:, disp:disp + w, None], 3, 2)   # right(x) = B(x + d): left x matches right x - d
+    left = np.repeat(base[:, :w, None], 3, 2)  # left(x) = B(x)
+    right = np.repeat(base[:, disp : disp + w, None], 3, 2)  # right(x) = B(x + d): left x matches right x - d
     return np.ascontiguousarray(left), np.ascontiguousarray(right)

@@ -1,17 +1,18 @@
 """Small synthetic laparoscopic scenes for the localization tests (used until/beside lapnav.sim): a textured,
 gently curved tissue height field seen by a downward-looking camera; exact GT pose and depth."""
+
 from __future__ import annotations
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from lapnav.camera import StereoCamera
 from lapnav.frames import StereoFrame
 from lapnav.geometry import make_T
-from scipy.spatial.transform import Rotation
 
-TEX_RES = 0.00005     # m per texture pixel
-TEX_HALF = 0.07       # texture covers [-TEX_HALF, TEX_HALF]^2 (m)
+TEX_RES = 0.00005  # m per texture pixel
+TEX_HALF = 0.07  # texture covers [-TEX_HALF, TEX_HALF]^2 (m)
 
 
 class Scene:
@@ -23,7 +24,7 @@ class Scene:
             tex += a * cv2.resize(rng.standard_normal((s, s)).astype(np.float32), (n, n), interpolation=cv2.INTER_CUBIC)
         tex = (tex - tex.min()) / (tex.max() - tex.min())
         rgb = np.stack([0.55 + 0.4 * tex, 0.2 + 0.3 * tex, 0.2 + 0.25 * tex], 2)
-        for _ in range(60):      # vessels
+        for _ in range(60):  # vessels
             p = rng.uniform(0, n, 2)
             pts = [p.copy()]
             ang = rng.uniform(0, 2 * np.pi)
@@ -63,7 +64,7 @@ class Scene:
         scale = float(np.median(t) / K[0, 0] / TEX_RES)
         tex = self.texture if scale < 1.5 else cv2.GaussianBlur(self.texture, (0, 0), 0.5 * scale)
         img = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-        shade = np.clip(1.25 - 6.0 * (t - 0.04), 0.4, 1.2)[..., None]   # light at the camera
+        shade = np.clip(1.25 - 6.0 * (t - 0.04), 0.4, 1.2)[..., None]  # light at the camera
         img = np.clip(img * shade, 0, 255).astype(np.uint8)
         return img, t.astype(np.float32)
 
@@ -84,10 +85,10 @@ def trajectory(motion: str, frames: int, seed: int) -> list[np.ndarray]:
     s = np.linspace(0, 1, frames)
     poses = []
     for k in s:
-        if motion == "loop":          # the mapping motion: a wide lawnmower sweep at mid height
+        if motion == "loop":  # the mapping motion: a wide lawnmower sweep at mid height
             row = np.floor(k * 3.999)
-            fx = (k * 4 - row)
-            x = (-0.012 + 0.024 * (fx if row % 2 == 0 else 1 - fx))
+            fx = k * 4 - row
+            x = -0.012 + 0.024 * (fx if row % 2 == 0 else 1 - fx)
             y = -0.012 + 0.008 * row + 0.008 * (fx if False else 0)
             pos, yaw, tilt = (x, y, 0.03), 0.15 * np.sin(6 * k), (0.05 * np.sin(5 * k), 0.05 * np.cos(4 * k))
         elif motion == "zoom_in":

@@ -5,6 +5,7 @@ The search window is handled exactly: the right image is shifted by d0 = floor(d
 are scaled back). Pixels whose estimate falls outside [d_min, d_max] or whose match lies left of the right
 image (x - d < 0) are NaN; confidence = 1 - normalised entropy of the finest cost volume.
 """
+
 from __future__ import annotations
 
 import logging
@@ -36,6 +37,7 @@ def shipped_weights() -> Path:
 def load_model(path: str | Path = "", device: str = "cpu") -> HSMNet:
     """An HSM network in eval mode from a lapnav checkpoint ("" = the shipped model)."""
     from lapnav.stereo.training.train import load_checkpoint, model_from_checkpoint
+
     path = Path(path) if path else shipped_weights()
     if not path.is_file():
         raise InputError(f"{path}: HSM weights not found")
@@ -71,14 +73,14 @@ class HSMBackend:
         self.device = next(self.model.parameters()).device
         w = self.model.arch.width
         if not math.isclose(w, cfg.hsm_width):
-            log.info("hsm: checkpoint width %.3g used (hsm_width %.3g applies to new networks only)", w,
-                     cfg.hsm_width)
+            log.info("hsm: checkpoint width %.3g used (hsm_width %.3g applies to new networks only)", w, cfg.hsm_width)
         if not cfg.hsm_input_scale > 0:
             raise InputError(f"hsm_input_scale must be > 0, got {cfg.hsm_input_scale}")
 
     @torch.no_grad()
-    def disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float,
-                  d_max: float) -> tuple[np.ndarray, np.ndarray]:
+    def disparity(
+        self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         if np.shape(left_rect)[:2] != np.shape(right_rect)[:2]:
             raise InputError(f"hsm: left {np.shape(left_rect)} and right {np.shape(right_rect)} differ in size")
         if self.cfg.hsm_max_disparity > 0:
@@ -99,6 +101,7 @@ class HSMBackend:
         d0 = int(math.floor(d_min * sx))
         span = int(math.ceil(d_max * sx)) - d0 + 1
         from lapnav.stereo.training.datasets import shift_right
+
         lt = _to_tensor(left, self.device)
         rt = shift_right(_to_tensor(right, self.device), d0)
         outs, conf = self.model(lt, rt, span, with_confidence=True)

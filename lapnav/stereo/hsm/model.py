@@ -17,6 +17,7 @@ Structure (our own implementation of the published design):
 Any input size works: images are padded (edge replicate) to a multiple of the coarsest stride and outputs cropped
 back. ``width`` multiplies all channel counts (1.0 = the published channel widths, for a GPU; 0.25-0.5 for a CPU).
 """
+
 from __future__ import annotations
 
 import math
@@ -30,10 +31,11 @@ import torch.nn.functional as F
 @dataclass
 class HSMArch:
     """Architecture hyper-parameters (stored in every checkpoint)."""
-    width: float = 0.5          # channel multiplier: 1.0 = full HSM widths
-    num_scales: int = 4         # number of cost-volume scales = number of disparity outputs
-    finest_stride: int = 4      # stride of the finest cost volume (HSM: 8); coarsest = finest * 2**(num_scales-1)
-    refine: bool = True         # full-resolution 2D residual refinement of the finest output
+
+    width: float = 0.5  # channel multiplier: 1.0 = full HSM widths
+    num_scales: int = 4  # number of cost-volume scales = number of disparity outputs
+    finest_stride: int = 4  # stride of the finest cost volume (HSM: 8); coarsest = finest * 2**(num_scales-1)
+    refine: bool = True  # full-resolution 2D residual refinement of the finest output
 
 
 def _ch(base: int, width: float) -> int:
@@ -42,8 +44,11 @@ def _ch(base: int, width: float) -> int:
 
 def conv_bn_relu(cin: int, cout: int, k: int = 3, stride: int = 1, dilation: int = 1) -> nn.Sequential:
     pad = dilation * (k // 2)
-    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, pad, dilation=dilation, bias=False),
-                         nn.BatchNorm2d(cout), nn.LeakyReLU(0.1, inplace=True))
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, k, stride, pad, dilation=dilation, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.LeakyReLU(0.1, inplace=True),
+    )
 
 
 class ResBlock2d(nn.Module):
@@ -51,8 +56,11 @@ class ResBlock2d(nn.Module):
         super().__init__()
         self.c1 = conv_bn_relu(cin, cout, 3, stride)
         self.c2 = nn.Sequential(nn.Conv2d(cout, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout))
-        self.skip = (nn.Identity() if stride == 1 and cin == cout else
-                     nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout)))
+        self.skip = (
+            nn.Identity()
+            if stride == 1 and cin == cout
+            else nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+        )
 
     def forward(self, x):
         return F.leaky_relu(self.c2(self.c1(x)) + self.skip(x), 0.1)
@@ -60,6 +68,7 @@ class ResBlock2d(nn.Module):
 
 class SPP2d(nn.Module):
     """Spatial pyramid pooling: average pools onto 1x1..8x8 grids, 1x1 conv each, up-sample, fuse with the input."""
+
     grids = (1, 2, 4, 8)
 
     def __init__(self, c: int):
@@ -84,9 +93,9 @@ class FeatureUNet(nn.Module):
     def __init__(self, arch: HSMArch):
         super().__init__()
         w = arch.width
-        self.strides = [arch.finest_stride * 2 ** m for m in range(arch.num_scales)]
-        n_stages = int(math.log2(self.strides[-1]))          # stride 2 .. coarsest
-        enc_ch = [_ch(min(32 * 2 ** max(0, i - 1), 128), w) for i in range(n_stages)]   # 32,32,64,128,128,128
+        self.strides = [arch.finest_stride * 2**m for m in range(arch.num_scales)]
+        n_stages = int(math.log2(self.strides[-1]))  # stride 2 .. coarsest
+        enc_ch = [_ch(min(32 * 2 ** max(0, i - 1), 128), w) for i in range(n_stages)]  # 32,32,64,128,128,128
         self.stem = nn.Sequential(conv_bn_relu(3, enc_ch[0], 3, 2), conv_bn_relu(enc_ch[0], enc_ch[0]))
         self.enc = nn.ModuleList()
         for i in range(1, n_stages):
@@ -100,11 +109,11 @@ class FeatureUNet(nn.Module):
         self.dec = nn.ModuleList()
         n_dec = len(self.strides) - 1
         for j in range(n_dec):
-            i = n_stages - 2 - j                            # index of the skip stage
+            i = n_stages - 2 - j  # index of the skip stage
             cin = (enc_ch[-1] if j == 0 else enc_ch[i + 1]) + enc_ch[i]
             self.dec.append(conv_bn_relu(cin, enc_ch[i]))
-        self.cf = _ch(32, w)                                 # volume feature channels
-        heads = [enc_ch[-1]] + [enc_ch[n_stages - 2 - j] for j in range(n_dec)]   # coarsest first
+        self.cf = _ch(32, w)  # volume feature channels
+        heads = [enc_ch[-1]] + [enc_ch[n_stages - 2 - j] for j in range(n_dec)]  # coarsest first
         self.heads = nn.ModuleList(nn.Conv2d(c, self.cf, 3, 1, 1) for c in heads)
 
     def forward(self, x):
@@ -118,16 +127,18 @@ class FeatureUNet(nn.Module):
             y = F.interpolate(y, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             y = dec(torch.cat([y, skip], 1))
             outs.append(self.heads[j + 1](y))
-        return outs[::-1]                                   # finest first
+        return outs[::-1]  # finest first
 
 
 def conv3d_bn_relu(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv3d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm3d(cout),
-                         nn.LeakyReLU(0.1, inplace=True))
+    return nn.Sequential(
+        nn.Conv3d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm3d(cout), nn.LeakyReLU(0.1, inplace=True)
+    )
 
 
 class SPP3d(nn.Module):
     """Volume pyramid pooling (HSM's 3D SPP in the coarse decoders): pooled context added back to the volume."""
+
     grids = (1, 2, 4)
 
     def __init__(self, c: int):
@@ -199,8 +210,7 @@ def warp_right_to_left(right: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     ys = torch.arange(h, device=right.device, dtype=right.dtype).view(1, h, 1).expand(b, h, w)
     gx = 2.0 * (xs - disp) / max(w - 1, 1) - 1.0
     gy = 2.0 * ys / max(h - 1, 1) - 1.0
-    return F.grid_sample(right, torch.stack([gx, gy], -1), mode="bilinear", padding_mode="border",
-                         align_corners=True)
+    return F.grid_sample(right, torch.stack([gx, gy], -1), mode="bilinear", padding_mode="border", align_corners=True)
 
 
 class Refine2d(nn.Module):
@@ -209,9 +219,13 @@ class Refine2d(nn.Module):
     def __init__(self, width: float):
         super().__init__()
         c = _ch(16, width)
-        self.net = nn.Sequential(conv_bn_relu(3 + 3 + 1, c), conv_bn_relu(c, c, dilation=2),
-                                 conv_bn_relu(c, c, dilation=4), conv_bn_relu(c, c, dilation=1),
-                                 nn.Conv2d(c, 1, 3, 1, 1))
+        self.net = nn.Sequential(
+            conv_bn_relu(3 + 3 + 1, c),
+            conv_bn_relu(c, c, dilation=2),
+            conv_bn_relu(c, c, dilation=4),
+            conv_bn_relu(c, c, dilation=1),
+            nn.Conv2d(c, 1, 3, 1, 1),
+        )
 
     def forward(self, left, right, disp, scale):
         err = left - warp_right_to_left(right, disp)
@@ -236,11 +250,12 @@ class HSMNet(nn.Module):
         cf = self.features.cf
         c3 = _ch(32, a.width)
         n = a.num_scales
-        self.decoders = nn.ModuleList()       # coarsest first
+        self.decoders = nn.ModuleList()  # coarsest first
         for m in range(n):
             coarse = m < 2
-            self.decoders.append(VolumeDecoder(cf if m == 0 else cf + c3, c3, nconvs=6 if coarse else 4,
-                                               pool=coarse, up=m < n - 1))
+            self.decoders.append(
+                VolumeDecoder(cf if m == 0 else cf + c3, c3, nconvs=6 if coarse else 4, pool=coarse, up=m < n - 1)
+            )
         self.refiner = Refine2d(a.width) if a.refine else None
 
     @property
@@ -262,14 +277,15 @@ class HSMNet(nn.Module):
         feats = self.features(torch.cat([normalise(lft), normalise(rgt)], 0))
         outs, probs = [], None
         nxt = None
-        for m in range(len(self.strides) - 1, -1, -1):        # coarsest -> finest
+        for m in range(len(self.strides) - 1, -1, -1):  # coarsest -> finest
             s = self.strides[m]
             f = feats[m]
             nd = max(2, int(math.ceil(num_disp / s)) + 1)
             vol = difference_volume(f[:n], f[n:], nd)
             if nxt is not None:
-                vol = torch.cat([vol, F.interpolate(nxt, size=vol.shape[-3:], mode="trilinear",
-                                                    align_corners=False)], 1)
+                vol = torch.cat(
+                    [vol, F.interpolate(nxt, size=vol.shape[-3:], mode="trilinear", align_corners=False)], 1
+                )
             dec = self.decoders[len(self.strides) - 1 - m]
             next_shape = None
             if m > 0:
@@ -278,20 +294,24 @@ class HSMNet(nn.Module):
             cost, nxt = dec(vol, next_shape)
             cand = torch.arange(nd, device=cost.device, dtype=cost.dtype) * s
             disp, p = soft_argmin(cost, cand)
-            disp = F.interpolate(disp.unsqueeze(1), size=lft.shape[-2:], mode="bilinear",
-                                 align_corners=False).squeeze(1).clamp(0.0, float(num_disp))
+            disp = (
+                F.interpolate(disp.unsqueeze(1), size=lft.shape[-2:], mode="bilinear", align_corners=False)
+                .squeeze(1)
+                .clamp(0.0, float(num_disp))
+            )
             outs.append(disp)
             if m == 0:
                 probs = p
-        outs = outs[::-1]                                      # finest first
+        outs = outs[::-1]  # finest first
         if self.refiner is not None:
             outs[0] = self.refiner(lft, rgt, outs[0], float(self.strides[0]))
         outs = [o[:, :h, :w] for o in outs]
         if not with_confidence:
             return outs
         conf = entropy_confidence(probs)
-        conf = F.interpolate(conf.unsqueeze(1), size=lft.shape[-2:], mode="bilinear",
-                             align_corners=False).squeeze(1)[:, :h, :w]
+        conf = F.interpolate(conf.unsqueeze(1), size=lft.shape[-2:], mode="bilinear", align_corners=False).squeeze(1)[
+            :, :h, :w
+        ]
         return outs, conf
 
     def arch_dict(self) -> dict:

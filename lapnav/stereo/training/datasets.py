@@ -15,13 +15,14 @@ Sources (each is a sequence of :class:`StereoPair`):
 
 Disparities are left-view, in pixels, NaN where unknown.
 """
+
 from __future__ import annotations
 
 import glob
 import os
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -33,9 +34,9 @@ from lapnav.errors import InputError
 
 @dataclass
 class StereoPair:
-    left: np.ndarray                  # HxWx3 uint8 RGB, rectified
-    right: np.ndarray                 # HxWx3 uint8 RGB
-    disp: np.ndarray | None = None    # HxW float32 px, NaN unknown; None = unlabeled
+    left: np.ndarray  # HxWx3 uint8 RGB, rectified
+    right: np.ndarray  # HxWx3 uint8 RGB
+    disp: np.ndarray | None = None  # HxW float32 px, NaN unknown; None = unlabeled
     name: str = ""
 
 
@@ -66,7 +67,7 @@ def render_right(texture: np.ndarray, disp: np.ndarray) -> np.ndarray:
             mapx[y] = xs
             continue
         f = xs[v] - disp[y, v]
-        mapx[y] = np.interp(xs, f, xs[v])             # f increases along visible pixels
+        mapx[y] = np.interp(xs, f, xs[v])  # f increases along visible pixels
     mapy = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, axis=1)
     return cv2.remap(texture, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
@@ -91,12 +92,12 @@ def _fractal(rng, h, w, ch, octaves=(3, 8, 24, 64), decay=0.6):
 
 @dataclass
 class ProceduralConfig:
-    width: int = 320                  # px, rendered size (crops are taken from it)
+    width: int = 320  # px, rendered size (crops are taken from it)
     height: int = 256
-    disp_min: tuple = (2.0, 70.0)     # range of the scene's smallest disparity, px
-    disp_depth: tuple = (4.0, 90.0)   # range of the disparity spread of the tissue surface, px
-    instruments: tuple = (0, 2)       # min/max number of occluding instruments
-    noise: float = 0.02               # max per-pixel Gaussian noise (fraction of full scale)
+    disp_min: tuple = (2.0, 70.0)  # range of the scene's smallest disparity, px
+    disp_depth: tuple = (4.0, 90.0)  # range of the disparity spread of the tissue surface, px
+    instruments: tuple = (0, 2)  # min/max number of occluding instruments
+    noise: float = 0.02  # max per-pixel Gaussian noise (fraction of full scale)
 
 
 class ProceduralStereo(Sequence):
@@ -138,8 +139,9 @@ def procedural_pair(rng: np.random.Generator, cfg: ProceduralConfig, name: str =
     disp = (d0 + spread * surf).astype(np.float32)
     # --- tissue texture ---
     hue = rng.uniform(-0.15, 0.15) if rng.random() < 0.8 else rng.uniform(-1, 1)
-    base = np.array([0.75 + hue, 0.35 + 0.5 * hue * rng.uniform(-1, 1), 0.35 + 0.5 * hue * rng.uniform(-1, 1)],
-                    np.float32).clip(0.05, 1)
+    base = np.array(
+        [0.75 + hue, 0.35 + 0.5 * hue * rng.uniform(-1, 1), 0.35 + 0.5 * hue * rng.uniform(-1, 1)], np.float32
+    ).clip(0.05, 1)
     contrast = rng.uniform(0.03, 0.25)
     tex = base[None, None, :] * (1 + contrast * _fractal(rng, h, w, 1)) + 0.04 * _fractal(rng, h, w, 3)
     vessels = np.zeros((h, w), np.float32)
@@ -147,8 +149,9 @@ def procedural_pair(rng: np.random.Generator, cfg: ProceduralConfig, name: str =
         pts = [rng.uniform((0, 0), (w, h))]
         for _ in range(rng.integers(3, 9)):
             pts.append(pts[-1] + rng.normal(0, 0.12 * w, 2))
-        cv2.polylines(vessels, [np.array(pts, np.int32)], False, float(rng.uniform(0.3, 1)),
-                      int(rng.integers(1, 4)), cv2.LINE_AA)
+        cv2.polylines(
+            vessels, [np.array(pts, np.int32)], False, float(rng.uniform(0.3, 1)), int(rng.integers(1, 4)), cv2.LINE_AA
+        )
     vessels = cv2.GaussianBlur(vessels, (0, 0), rng.uniform(0.5, 2.0))
     tex = tex * (1 - 0.5 * vessels[..., None] * np.array([0.3, 0.8, 0.7], np.float32))
     # Lambertian shading from the surface slope (attached to the surface: identical in both views)
@@ -212,15 +215,23 @@ def pairs_from_frames(frames: Iterable, camera, labels: bool = True) -> list[Ste
 class SimStereo(Sequence):
     """Frames of ``lapnav.sim.simulate`` over several seeds / motions (rendered once, on first use)."""
 
-    def __init__(self, seeds: Iterable[int] = (0, 1, 2), frames: int = 8, width: int = 320, height: int = 256,
-                 motions: Sequence[str] = ("follow", "zoom_in", "zoom_out", "random"), labels: bool = True,
-                 stride: int = 1):
+    def __init__(
+        self,
+        seeds: Iterable[int] = (0, 1, 2),
+        frames: int = 8,
+        width: int = 320,
+        height: int = 256,
+        motions: Sequence[str] = ("follow", "zoom_in", "zoom_out", "random"),
+        labels: bool = True,
+        stride: int = 1,
+    ):
         self.args = (tuple(seeds), frames, width, height, tuple(motions), labels, stride)
         self._pairs: list[StereoPair] | None = None
 
     def _load(self) -> list[StereoPair]:
         if self._pairs is None:
-            from lapnav.sim import SimConfig, simulate           # another engineer's module: imported lazily
+            from lapnav.sim import SimConfig, simulate  # another engineer's module: imported lazily
+
             seeds, frames, w, h, motions, labels, stride = self.args
             pairs = []
             for k, seed in enumerate(seeds):
@@ -311,13 +322,20 @@ class FolderStereo(Sequence):
         items = []
         dirs = [self.root] + sorted(p for p in self.root.rglob("*") if p.is_dir())
         for d in dirs:
-            for lname, rname, dnames in (("Left_Image.png", "Right_Image.png",
-                                          ("disparity.tiff", "left_disparity.tiff", "left_depth_map.tiff")),
-                                         ("im0.png", "im1.png", ("disp0GT.pfm", "disp0.pfm")),
-                                         ("left.png", "right.png", ("disparity.tiff", "disparity.pfm"))):
+            for lname, rname, dnames in (
+                ("Left_Image.png", "Right_Image.png", ("disparity.tiff", "left_disparity.tiff", "left_depth_map.tiff")),
+                ("im0.png", "im1.png", ("disp0GT.pfm", "disp0.pfm")),
+                ("left.png", "right.png", ("disparity.tiff", "disparity.pfm")),
+            ):
                 if (d / lname).is_file() and (d / rname).is_file():
-                    items.append((d / lname, d / rname, _first(d, dnames), "depth" if
-                                  (_first(d, dnames) or Path()).name == "left_depth_map.tiff" else "disp"))
+                    items.append(
+                        (
+                            d / lname,
+                            d / rname,
+                            _first(d, dnames),
+                            "depth" if (_first(d, dnames) or Path()).name == "left_depth_map.tiff" else "disp",
+                        )
+                    )
             if d.name == "image_2" and (d.parent / "image_3").is_dir():
                 for lp in sorted(glob.glob(str(d / "*_10.png"))):
                     rp = d.parent / "image_3" / Path(lp).name
@@ -358,8 +376,9 @@ class ConcatPairs(Sequence):
         return self.sources[k][i - int(self.offsets[k])]
 
 
-def disparity_window(disp: np.ndarray | None, rng: np.random.Generator, max_disp: int,
-                     margin: int = 8) -> tuple[int, int]:
+def disparity_window(
+    disp: np.ndarray | None, rng: np.random.Generator, max_disp: int, margin: int = 8
+) -> tuple[int, int]:
     """(d0, ndisp): the integer shift and disparity span searched for a crop (as the backend does from the
     camera's depth range), randomised around the crop's true range so the network sees many windows."""
     if disp is None or not np.isfinite(disp).any():
@@ -374,8 +393,14 @@ class StereoCrops(torch.utils.data.Dataset):
     """Random crops of pairs as tensors: left/right (3,h,w) float [0,1] (right shifted by d0), disparity
     (h,w) minus d0 (NaN unknown), d0, ndisp. Augments: a gain/colour change per view."""
 
-    def __init__(self, pairs: Sequence[StereoPair], crop: tuple[int, int] = (256, 192), max_disp: int = 160,
-                 seed: int = 0, augment: bool = True):
+    def __init__(
+        self,
+        pairs: Sequence[StereoPair],
+        crop: tuple[int, int] = (256, 192),
+        max_disp: int = 160,
+        seed: int = 0,
+        augment: bool = True,
+    ):
         self.pairs, self.crop, self.max_disp, self.seed, self.augment = pairs, crop, int(max_disp), seed, augment
         self.epoch = 0
 
@@ -389,7 +414,7 @@ class StereoCrops(torch.utils.data.Dataset):
         disp = None if p.disp is None else p.disp.astype(np.float32)
         cw, ch = self.crop
         h, w = left.shape[:2]
-        if h < ch or w < cw:                                 # upsize small images to the crop (rare)
+        if h < ch or w < cw:  # upsize small images to the crop (rare)
             s = max(ch / h, cw / w)
             size = (int(np.ceil(w * s)), int(np.ceil(h * s)))
             left, right = cv2.resize(left, size), cv2.resize(right, size)
@@ -398,17 +423,16 @@ class StereoCrops(torch.utils.data.Dataset):
             h, w = left.shape[:2]
         y = int(rng.integers(0, h - ch + 1))
         x = int(rng.integers(0, w - cw + 1))
-        left, right = left[y:y + ch, x:x + cw], right[y:y + ch, x:x + cw]
+        left, right = left[y : y + ch, x : x + cw], right[y : y + ch, x : x + cw]
         if disp is not None:
-            disp = disp[y:y + ch, x:x + cw].copy()
+            disp = disp[y : y + ch, x : x + cw].copy()
             disp[disp > self.max_disp] = np.nan
         if self.augment:
             for img in (left, right):
                 img *= rng.uniform(0.85, 1.15) * rng.uniform(0.95, 1.05, 3).astype(np.float32)
         d0, nd = disparity_window(disp, rng, self.max_disp)
         left_t = torch.from_numpy(np.ascontiguousarray(left.clip(0, 1).transpose(2, 0, 1)))
-        right_t = shift_right(torch.from_numpy(np.ascontiguousarray(right.clip(0, 1).transpose(2, 0, 1)))[None],
-                              d0)[0]
+        right_t = shift_right(torch.from_numpy(np.ascontiguousarray(right.clip(0, 1).transpose(2, 0, 1)))[None], d0)[0]
         if disp is None:
             disp_t = torch.full((ch, cw), float("nan"))
         else:
@@ -429,17 +453,23 @@ def shift_right(right: torch.Tensor, d0: int) -> torch.Tensor:
 
 def collate(batch: list[dict]) -> dict:
     """Stack samples; the batch's search span is the largest ndisp (d0 stays per-sample)."""
-    return {"left": torch.stack([b["left"] for b in batch]), "right": torch.stack([b["right"] for b in batch]),
-            "disp": torch.stack([b["disp"] for b in batch]),
-            "d0": torch.tensor([b["d0"] for b in batch]), "ndisp": max(b["ndisp"] for b in batch)}
+    return {
+        "left": torch.stack([b["left"] for b in batch]),
+        "right": torch.stack([b["right"] for b in batch]),
+        "disp": torch.stack([b["disp"] for b in batch]),
+        "d0": torch.tensor([b["d0"] for b in batch]),
+        "ndisp": max(b["ndisp"] for b in batch),
+    }
 
 
-def calibrated_pairs(folder: str | os.PathLike, board: tuple[int, int] = (9, 6),
-                     square: float = 0.025) -> list[StereoPair]:
+def calibrated_pairs(
+    folder: str | os.PathLike, board: tuple[int, int] = (9, 6), square: float = 0.025
+) -> list[StereoPair]:
     """Unlabeled rectified pairs from a folder of raw left*/right* chessboard stereo images: the rig is
     calibrated from the board (lapnav.calibration) and every pair rectified with it (real stereo for the
     unsupervised step when no unlabeled rectified video is at hand)."""
     from lapnav.calibration import calibrate_folder, find_pairs
+
     res, _, _ = calibrate_folder(folder, board, square)
     cam = res.camera()
     (m1x, m1y), (m2x, m2y) = cam.rectify_maps()

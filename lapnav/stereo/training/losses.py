@@ -8,15 +8,15 @@ Unsupervised: L_unsup = L_photo + a1 * L_dis + a2 * L_s            (a1 = 0.025, 
 O = 1 where a left pixel is visible in the right view (computed from the frozen model's disparity when no ground
 truth occlusion is known).
 """
+
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
 
 from lapnav.stereo.hsm.model import warp_right_to_left
-
 from lapnav.stereo.training.config import SCALE_WEIGHTS
 
 
@@ -27,9 +27,13 @@ def valid_disparity(gt: torch.Tensor, max_disp: float | None = None) -> torch.Te
     return v
 
 
-def multiscale_smooth_l1(preds: Sequence[torch.Tensor], gt: torch.Tensor,
-                         weights: Sequence[float] = SCALE_WEIGHTS, max_disp: float | None = None,
-                         return_terms: bool = False):
+def multiscale_smooth_l1(
+    preds: Sequence[torch.Tensor],
+    gt: torch.Tensor,
+    weights: Sequence[float] = SCALE_WEIGHTS,
+    max_disp: float | None = None,
+    return_terms: bool = False,
+):
     """Sum over scales of w_m * mean SmoothL1 over the pixels with ground truth (finite, >= 0, <= max_disp)."""
     valid = valid_disparity(gt, max_disp)
     if not valid.any():
@@ -74,8 +78,9 @@ def gradient_matching_loss(disp: torch.Tensor, disp_sup: torch.Tensor) -> torch.
     return (gx.abs().sum() + gy.abs().sum()) / k
 
 
-def unsupervised_loss(left, right, disp, disp_sup, occ, alpha1: float = 0.025, alpha2: float = 0.05,
-                      alpha3: float = 0.1) -> tuple[torch.Tensor, dict]:
+def unsupervised_loss(
+    left, right, disp, disp_sup, occ, alpha1: float = 0.025, alpha2: float = 0.05, alpha3: float = 0.1
+) -> tuple[torch.Tensor, dict]:
     """L_photo + a1 L_dis + a2 L_s; returns (loss, {term: value})."""
     lp = photometric_loss(left, right, disp, occ)
     ld = distillation_loss(disp, disp_sup, occ, alpha3)

@@ -5,15 +5,16 @@ Defaults are the paper's (Section III-B): Adam beta = (0.9, 0.99), batch 4, lr 2
 w_m = (0.75, 0.19, 0.05, 0.01), a1 = 0.025, a2 = 0.05, a3 = 0.1. Training from scratch needs a larger lr
 (the shipped model used 1e-3 for the supervised pre-training, see docs/training.md).
 """
+
 from __future__ import annotations
 
 import copy
 import json
 import os
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, fields
 from pathlib import Path
-from typing import Callable, Sequence
 
 import torch
 
@@ -32,13 +33,28 @@ def lr_at_epoch(cfg: StereoTrainConfig, epoch: int) -> float:
 # ----------------------------------------------------------------------------------------------------------------
 # checkpoints
 # ----------------------------------------------------------------------------------------------------------------
-def save_checkpoint(path: str | os.PathLike, model: HSMNet, optimizer=None, step: int = 0, epoch: int = 0,
-                    cfg: StereoTrainConfig | None = None, extra: dict | None = None) -> Path:
+def save_checkpoint(
+    path: str | os.PathLike,
+    model: HSMNet,
+    optimizer=None,
+    step: int = 0,
+    epoch: int = 0,
+    cfg: StereoTrainConfig | None = None,
+    extra: dict | None = None,
+) -> Path:
     """Atomic write (temp file + rename) of model weights, architecture and training state."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {"format": "lapnav-hsm", "version": 1, "arch": model.arch_dict(), "model": model.state_dict(),
-             "step": step, "epoch": epoch, "config": asdict(cfg) if cfg else None, "extra": extra or {}}
+    state = {
+        "format": "lapnav-hsm",
+        "version": 1,
+        "arch": model.arch_dict(),
+        "model": model.state_dict(),
+        "step": step,
+        "epoch": epoch,
+        "config": asdict(cfg) if cfg else None,
+        "extra": extra or {},
+    }
     if optimizer is not None:
         state["optimizer"] = optimizer.state_dict()
     tmp = path.with_name(path.name + ".tmp")
@@ -68,16 +84,24 @@ def model_from_checkpoint(state: dict, device: str = "cpu") -> HSMNet:
     return model.to(device)
 
 
-def export_weights(checkpoint: str | os.PathLike, out: str | os.PathLike, half: bool = False,
-                   extra: dict | None = None) -> Path:
+def export_weights(
+    checkpoint: str | os.PathLike, out: str | os.PathLike, half: bool = False, extra: dict | None = None
+) -> Path:
     """A deployable copy: weights + architecture (+ extra, e.g. provenance), no optimiser state."""
     state = load_checkpoint(checkpoint)
     sd = state["model"]
     if half:
         sd = {k: (v.half() if v.is_floating_point() else v) for k, v in sd.items()}
-    slim = {"format": "lapnav-hsm", "version": 1, "arch": state["arch"], "model": sd, "step": state["step"],
-            "epoch": state["epoch"], "config": state.get("config"),
-            "extra": {**state.get("extra", {}), **(extra or {})}}
+    slim = {
+        "format": "lapnav-hsm",
+        "version": 1,
+        "arch": state["arch"],
+        "model": sd,
+        "step": state["step"],
+        "epoch": state["epoch"],
+        "config": state.get("config"),
+        "extra": {**state.get("extra", {}), **(extra or {})},
+    }
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
@@ -96,9 +120,16 @@ class Trainer:
     occlusion mask O. ``resume`` continues from a checkpoint of this trainer (step, epoch, optimiser).
     """
 
-    def __init__(self, cfg: StereoTrainConfig, pairs: Sequence[StereoPair], out_dir: str | os.PathLike,
-                 model: HSMNet | None = None, teacher: HSMNet | None = None, resume: str | None = None,
-                 progress: Callable[[str], None] | None = None):
+    def __init__(
+        self,
+        cfg: StereoTrainConfig,
+        pairs: Sequence[StereoPair],
+        out_dir: str | os.PathLike,
+        model: HSMNet | None = None,
+        teacher: HSMNet | None = None,
+        resume: str | None = None,
+        progress: Callable[[str], None] | None = None,
+    ):
         if not len(pairs):
             raise InputError("no training pairs")
         if cfg.mode == "supervised" and not any(pairs[i].disp is not None for i in range(min(len(pairs), 4))):
@@ -115,8 +146,9 @@ class Trainer:
         if resume:
             state = load_checkpoint(resume, cfg.device)
             model = model_from_checkpoint(state, cfg.device)
-        self.model = (model or HSMNet(HSMArch(cfg.width, finest_stride=cfg.finest_stride,
-                                              refine=cfg.refine))).to(self.device)
+        self.model = (model or HSMNet(HSMArch(cfg.width, finest_stride=cfg.finest_stride, refine=cfg.refine))).to(
+            self.device
+        )
         self.teacher = None
         if cfg.mode == "unsupervised":
             if teacher is None:
@@ -124,8 +156,9 @@ class Trainer:
             self.teacher = teacher.to(self.device).eval()
             for p in self.teacher.parameters():
                 p.requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, betas=cfg.betas,
-                                          weight_decay=cfg.weight_decay)
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay
+        )
         if state is not None:
             if "optimizer" in state:
                 self.optimizer.load_state_dict(state["optimizer"])
@@ -144,7 +177,7 @@ class Trainer:
 
     def _train_mode(self):
         self.model.train()
-        if self.bn_frozen:        # batch 4 of small crops: keep the running statistics of the model fine-tuned
+        if self.bn_frozen:  # batch 4 of small crops: keep the running statistics of the model fine-tuned
             for m in self.model.modules():
                 if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
                     m.eval()
@@ -194,22 +227,29 @@ class Trainer:
             acc: dict[str, float] = {}
             n_acc = 0
             for b in range(max(0, done_in_epoch), steps_per_epoch):
-                idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+                idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
                 info = self.train_step(collate([self.data[i] for i in idx]))
                 for k, v in info.items():
                     acc[k] = acc.get(k, 0.0) + v
                 n_acc += 1
                 if self.step % cfg.log_every == 0:
-                    rec = {"step": self.step, "epoch": self.epoch, "lr": lr_at_epoch(cfg, self.epoch),
-                           "time_s": round(time.time() - t0, 1), **{k: v / n_acc for k, v in acc.items()}}
+                    rec = {
+                        "step": self.step,
+                        "epoch": self.epoch,
+                        "lr": lr_at_epoch(cfg, self.epoch),
+                        "time_s": round(time.time() - t0, 1),
+                        **{k: v / n_acc for k, v in acc.items()},
+                    }
                     self._log(rec)
-                    self.progress(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                                           for k, v in rec.items()))
+                    self.progress(
+                        " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in rec.items())
+                    )
                     acc, n_acc = {}, 0
                 if self.step % cfg.checkpoint_every == 0:
                     self.save()
-                if (cfg.max_steps and self.step >= cfg.max_steps) or \
-                        (cfg.time_limit_s and time.time() - t0 >= cfg.time_limit_s):
+                if (cfg.max_steps and self.step >= cfg.max_steps) or (
+                    cfg.time_limit_s and time.time() - t0 >= cfg.time_limit_s
+                ):
                     stop = True
                     break
             if not stop:
@@ -225,4 +265,3 @@ def steps_per_epoch(n_pairs: int, batch_size: int) -> int:
 def lr_schedule_epochs(cfg: StereoTrainConfig) -> list[float]:
     """lr of every epoch (for logs and tests)."""
     return [lr_at_epoch(cfg, e) for e in range(cfg.epochs)]
-
