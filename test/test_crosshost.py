@@ -19,7 +19,8 @@ import subprocess
 import sys
 
 import pytest
-from rosutil import ROOT
+
+from helpers.ros import ROOT
 
 pytestmark = pytest.mark.timeout(120)
 ADDR = {"a": "10.213.0.1", "b": "10.213.0.2"}

@@ -109,15 +109,18 @@ class FusionNode(LapnavNode):
         return msg
 
     def on_frame(self, depth_msg: Image, image_msg: Image) -> None:
-        last = self.fusion.last_stamp if self.fusion is not None else None
-        if last is not None and ma.stamp_to_sec(depth_msg.header.stamp) <= last:
-            self._stale("depth frame")  # overtaken (depth workers may finish out of order): not an error
-            return
-        conf_msg = self._confidence_for(depth_msg)
         cam = self.cams.camera()
         if cam is None:
             self.drop("depth frame", self.cams.missing())
             return
+        # overtaken by a newer depth already fused (depth workers may finish out of order): stale, not an error;
+        # a camera change starts a new map, whose stamps may start again
+        same_map = self.fusion is not None and self.cams.version == self._cam_version
+        last = self.fusion.last_stamp if same_map else None
+        if last is not None and ma.stamp_to_sec(depth_msg.header.stamp) <= last:
+            self._stale("depth frame")
+            return
+        conf_msg = self._confidence_for(depth_msg)
         if depth_msg.encoding != "32FC1":
             self.drop("depth frame", f"depth encoding {depth_msg.encoding!r}, expected 32FC1 (metres)")
             return
