@@ -92,7 +92,9 @@ def test_loop_revisit_keeps_map_bounded():
 
 def test_bad_input_statuses(follow):
     cam, poses, frames = follow
-    f = Fusion(FusionConfig(), cam)
+    # restart_within 0: this map is two frames old with no frame rate known when the unrelated frame comes, which
+    # would restart it (the young-map restart: test_fusion_restart.py); here: the lost path of any map
+    f = Fusion(FusionConfig(restart_within=0), cam)
     assert f.process(*frames[0], 1.0).status == "initialised"
     r = f.process(np.full((128, 160), np.nan, np.float32), frames[1][1], 2.0)
     assert r.status.startswith("skipped: no valid depth") and not r.tracked and not r.fused

@@ -55,3 +55,15 @@ def test_an_established_map_is_not_restarted(flight):
     fusion, res = _run(cam, frames, order, restart_within=5)
     assert all(r.tracked for r in res[:-1])
     assert not res[-1].status.startswith("initialised") and fusion.restarts == 0
+
+
+def test_a_misfit_in_a_steady_young_stream_is_lost_not_restarted(flight):
+    """Three frames at the stream's rate, then one from 27 frames away at the next frame's stamp (a glitch, not
+    a pause): lost and not fused, although the map is young."""
+    cam, frames = flight
+    fusion = Fusion(FusionConfig(), cam)
+    for fr in frames[:3]:
+        assert fusion.process(fr.gt_depth, fr.left, fr.stamp).tracked
+    n = fusion.num_surfels
+    r = fusion.process(frames[30].gt_depth, frames[30].left, frames[3].stamp)
+    assert r.state == "lost" and not r.fused and fusion.restarts == 0 and fusion.num_surfels == n

@@ -133,9 +133,10 @@ class FusionConfig:
     )
     restart_within: int = param(
         5,
-        "while the map holds at most this many tracked frames, a frame that cannot be tracked restarts the map on "
-        'itself ("initialised: map restarted") instead of relocalizing: so young a map has little to relocalize '
-        "against, and a live stream's first frames follow its longest pauses; 0 = never",
+        "while the map holds at most this many tracked frames, a frame that cannot be tracked after a gap (or before "
+        'a frame rate is known) restarts the map on itself ("initialised: map restarted") instead of relocalizing: '
+        "so young a map has little to relocalize against, and a live stream's first frames follow its longest "
+        "pauses; a frame of a steady stream that does not fit is lost as always; 0 = never",
         unit="frames",
     )
     relocalize: bool = param(

@@ -317,7 +317,9 @@ class Fusion:
         gap = self._gap_frames > 0 or (bool(self._dts) and dt > max_gap)  # no stamp gap before a rate is known
         info = {"gap": dt}
         odo, T_map_cur, why = self._track_from(levels, self._T_map_prev, self._motion_prior(dt, max_gap), dt, info)
-        if why is not None and len(self._trajectory) <= cfg.restart_within:
+        # a young map restarts when the frame it lost follows a gap or comes before any frame rate is known (a live
+        # start); a frame of a steady stream that does not fit (another scene, a glitch) is lost, never fused
+        if why is not None and len(self._trajectory) <= cfg.restart_within and (gap or not self._dts):
             return self._restart(why, new, levels, colors, stamp, rgb, t0)
         # after a gap: relocalize to confirm an odometry that passed (always) or to find the way back (throttled)
         reloc_due = self.reloc_db is not None and (why is None or self._lost_frames % cfg.reloc_period == 0)
