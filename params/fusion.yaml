@@ -47,7 +47,7 @@
     min_sharpness_ratio: 0.5             # "lost" (image blurred) when the frame's high-passed contrast relative to the model's (same pixels) is below this x its median over the last 10 tracked frames: a blur burst's depth and texture are not fused
     check_highpass: 0.008                # sigma of the Gaussian local mean removed before that correlation, fraction of the image width (2.6 px at 320, 5.1 px at 640)
     min_condition: 1.0e-6                # "lost" when the odometry system's smallest/largest eigenvalue ratio (rotations scaled by the median depth) is lower (a degenerate fit)
-    restart_within: 5                    # frames: while the map holds at most this many tracked frames, a frame that cannot be tracked restarts the map on itself ("initialised: map restarted") instead of relocalizing: so young a map has little to relocalize against, and a live stream's first frames follow its longest pauses; 0 = never
+    restart_within: 5                    # frames: while the map holds at most this many tracked frames, a frame that cannot be tracked after a gap (or before a frame rate is known) restarts the map on itself ("initialised: map restarted") instead of relocalizing: so young a map has little to relocalize against, and a live stream's first frames follow its longest pauses; a frame of a steady stream that does not fit is lost as always; 0 = never
     # --- relocalization against the keyframes of the map built so far ---
     relocalize: true                     # relocalize while lost and confirm the first pose after a gap; false = resume only by odometry against the last good frame
     gap_requires_relocalization: true    # after a gap accept odometry only when relocalization confirms it; false = when it passes the checks
