@@ -111,11 +111,11 @@ def test_camera_change_starts_over():
     w = SearchWindow(margin=4, refresh=0, edge_share=0.01)
     d = np.full((40, 40), 30.0, np.float32)
     assert w.window(10, 100, key="a").full
-    w.update(d, np.ones(d.shape, bool), 0)
+    w.update(d, np.ones(d.shape, bool), False)
     win = w.window(10, 100, key="a")
     assert not win.full and win.lo <= 26 and win.hi >= 34 and win.low_open and win.high_open
     assert w.window(10, 100, key="b").full  # another camera
-    w.update(np.full((40, 40), np.nan, np.float32), np.zeros((40, 40), bool), 0)
+    w.update(np.full((40, 40), np.nan, np.float32), np.zeros((40, 40), bool), False)
     assert w.window(10, 100, key="b").full  # nothing confident: the whole range again
 
 

@@ -306,11 +306,7 @@ class Fusion:
         colors = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1).float().contiguous()
 
         if not self.initialised:
-            self._T_map_prev = np.eye(4)
-            self._state, self._reason = "tracking", ""
-            self._last_tracked_stamp = float(stamp)
-            kf_ms = self._integrate(new, levels, colors, np.eye(4), stamp, rgb)
-            return self._result(stamp, t0, True, True, "initialised", 1.0, 0.0, keyframe_ms=kf_ms)
+            return self._start_map(new, levels, colors, stamp, rgb, t0, "initialised")
 
         dt = float(stamp) - self._last_tracked_stamp
         max_gap = self._max_gap()
@@ -372,11 +368,15 @@ class Fusion:
         self.reset()
         self.restarts += 1
         self._last_stamp = float(stamp)
+        return self._start_map(new, levels, colors, stamp, rgb, t0, f"initialised: map restarted ({why})")
+
+    def _start_map(self, new, levels, colors, stamp: float, rgb: np.ndarray, t0: float, status: str) -> TrackResult:
+        """This frame is the map's origin: fused at the identity pose, tracking from it."""
         self._T_map_prev = np.eye(4)
         self._state, self._reason = "tracking", ""
         self._last_tracked_stamp = float(stamp)
         kf_ms = self._integrate(new, levels, colors, np.eye(4), stamp, rgb)
-        return self._result(stamp, t0, True, True, f"initialised: map restarted ({why})", 1.0, 0.0, keyframe_ms=kf_ms)
+        return self._result(stamp, t0, True, True, status, 1.0, 0.0, keyframe_ms=kf_ms)
 
     # ------------------------------------------------------------------ tracking
     def _max_gap(self) -> float:

@@ -120,33 +120,38 @@ class DepthEstimator:
         d_min, d_max = self.disparity_range(camera)
         win = self.window.window(d_min, d_max, (camera.width, camera.height, d_min, d_max)) if self.window else None
         lo, hi = (win.lo, win.hi) if win is not None else (d_min, d_max)
-        answered, conf, doubtful = self._match(left_rect, right_rect, camera, lo, hi, win)
-        if win is not None and not win.full and self.window.too_doubtful(answered, doubtful):
+        # grey views and the exposure check once per frame (a retry matches the same images again)
+        grey = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im for im in (left_rect, right_rect)]
+        exposed = exposure_ok(grey[0], c.dark_level, c.bright_level)
+        answered, conf, doubtful = self._match(left_rect, right_rect, grey, exposed, camera, lo, hi, win)
+        doubt = win is not None and self.window.too_doubtful(answered, doubtful)
+        if doubt and not win.full:
             win = self.window.retry(d_min, d_max)  # a surface beyond the window: this frame again, whole range
             lo, hi = d_min, d_max
-            answered, conf, doubtful = self._match(left_rect, right_rect, camera, lo, hi, win)
+            answered, conf, doubtful = self._match(left_rect, right_rect, grey, exposed, camera, lo, hi, win)
+            doubt = self.window.too_doubtful(answered, doubtful)
         disp = answered
         if c.min_confidence > 0:
             disp = np.where(conf >= np.float32(c.min_confidence), answered, np.float32(np.nan))
         if win is not None:
-            self.window.update(answered, conf >= np.float32(max(c.min_confidence, 0.5)), doubtful)
+            self.window.update(answered, conf >= np.float32(max(c.min_confidence, 0.5)), doubt)
         depth = disparity_to_depth(camera, disp)
         return DepthResult(disp, conf, depth, lo, hi, (time.perf_counter() - t0) * 1e3, answered)
 
-    def _match(self, left, right, camera: StereoCamera, lo: float, hi: float, win):
+    def _match(self, left, right, grey, exposed, camera: StereoCamera, lo: float, hi: float, win):
         """(answered disparity, published confidence, number of doubtful answers) of a search over [lo, hi] px:
-        the backend's answer and confidence with the depth-edge band, the exposure and photo-consistency checks
-        and, for a narrowed window, the answers at its open bounds; a doubtful answer (one that would have been
-        published but is not photo-consistent or lies at an open bound) gets confidence 0."""
+        the backend's answer and confidence with the depth-edge band, the exposure check (``exposed``) and the
+        photo-consistency check (on the ``grey`` views) and, for a narrowed window, the answers at its open
+        bounds; a doubtful answer (one that would have been published but is not photo-consistent or lies at an
+        open bound) gets confidence 0."""
         c = self.cfg
         disp, conf = self.backend.disparity(left, right, lo, hi)
         answered = np.asarray(disp, np.float32)
-        exposed = exposure_ok(left, c.dark_level, c.bright_level)
         conf = published_confidence(answered, conf, c.edge_jump, c.edge_band, exposed)
         eligible = np.float32(max(c.min_confidence, 1e-6))
         doubtful = 0
         if c.min_zncc > -1:
-            misfit = (photo_consistency(left, right, answered) < np.float32(c.min_zncc)) & (conf >= eligible)
+            misfit = (photo_consistency(grey[0], grey[1], answered) < np.float32(c.min_zncc)) & (conf >= eligible)
             doubtful += int(np.count_nonzero(misfit))
             conf[misfit] = 0.0
         if win is not None and not win.full:

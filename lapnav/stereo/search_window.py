@@ -125,11 +125,11 @@ class SearchWindow:
             self.last = Window(d_min, d_max, False, False, True)
             return self.last
 
-    def update(self, disparity: np.ndarray, confident: np.ndarray, doubtful: int) -> None:
-        """Learn the next window from this frame: ``disparity`` (px) where ``confident`` (bool) holds, and the
-        number of answers left out as doubtful (at an open bound, or not photo-consistent)."""
+    def update(self, disparity: np.ndarray, confident: np.ndarray, doubtful: bool) -> None:
+        """Learn the next window from this frame: ``disparity`` (px) where ``confident`` (bool) holds; when the
+        frame was ``doubtful`` (``too_doubtful``), the next frame searches the whole range."""
         nxt = None
-        if not self.too_doubtful(disparity, doubtful):
+        if not doubtful:
             v = disparity[::2, ::2][confident[::2, ::2]]
             v = v[np.isfinite(v)]
             if v.size >= MIN_ANSWERED * disparity[::2, ::2].size:
