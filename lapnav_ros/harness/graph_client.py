@@ -19,6 +19,7 @@ class GraphClient:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseStamped
+        from nav_msgs.msg import Path as PathMsg
         from rclpy.executors import SingleThreadedExecutor
         from sensor_msgs.msg import CameraInfo, Image
         from std_srvs.srv import Trigger
@@ -39,8 +40,6 @@ class GraphClient:
         n.create_subscription(Image, "/stereo/depth", self._on("depth"), SENSOR_QOS)
         n.create_subscription(PoseStamped, "/lapnav/pose", self._on("pose"), RELIABLE_QOS)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, RELIABLE_QOS)
-        from nav_msgs.msg import Path as PathMsg
-
         self.map_start_ns: int | None = None  # first stamp of the latest /lapnav/path (the map's start)
         n.create_subscription(PathMsg, "/lapnav/path", self._on_path, RELIABLE_QOS)
         self.pub_image = {s: n.create_publisher(Image, f"/stereo/{s}/image_raw", SENSOR_QOS) for s in ("left", "right")}

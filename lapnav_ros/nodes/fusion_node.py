@@ -115,9 +115,10 @@ class FusionNode(LapnavNode):
             return
         # overtaken by a newer depth already fused (depth workers may finish out of order): stale, not an error;
         # a camera change starts a new map, whose stamps may start again
+        stamp = ma.stamp_to_sec(depth_msg.header.stamp)
         same_map = self.fusion is not None and self.cams.version == self._cam_version
         last = self.fusion.last_stamp if same_map else None
-        if last is not None and ma.stamp_to_sec(depth_msg.header.stamp) <= last:
+        if last is not None and stamp <= last:
             self._stale("depth frame")
             return
         conf_msg = self._confidence_for(depth_msg)
@@ -138,7 +139,6 @@ class FusionNode(LapnavNode):
                 self.drop("depth frame", f"confidence encoding {conf_msg.encoding!r}, expected 32FC1 in [0, 1]")
                 return
             conf = ma.image_to_array(conf_msg)
-        stamp = ma.stamp_to_sec(depth_msg.header.stamp)
         with self._lock:
             if self.fusion is None or self.cams.version != self._cam_version:
                 if self.fusion is not None:
