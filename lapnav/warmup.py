@@ -64,10 +64,11 @@ def warm_fusion_at(cfg, camera) -> float:
     w, h = camera.width, camera.height
     rng = np.random.default_rng(0)
     tex = rng.integers(40, 200, (h // 4 + 1, w // 4 + 1, 3)).astype(np.uint8)
+    tex = np.repeat(np.repeat(tex, 4, 0), 4, 1)  # 4x4 px blocks
     fusion = Fusion(dataclasses.replace(cfg, prune_period=1), camera)
     for i in range(3):
         shift = 2 * i  # px: the texture moves with the camera
-        img = np.repeat(np.repeat(tex, 4, 0), 4, 1)[:h, shift : shift + w]
+        img = tex[:h, shift : shift + w]
         img = np.ascontiguousarray(np.pad(img, ((0, 0), (0, w - img.shape[1]), (0, 0)), mode="edge"))
         depth = np.full((h, w), 0.06, np.float32)
         fusion.process(depth, img, 1.0 + 0.05 * i)
