@@ -14,8 +14,10 @@ into ``--cache`` (default out/bench_live). ``--profiles`` runs the 640x512 fligh
 overrides (each with its own lock-step baseline): ``fusion640`` = fusion at 640 (working_width 640, the default
 before it became 320) with one OpenCV thread in depth_node; ``workers2``: two depth workers of one thread;
 ``ww320`` = depth at working_width 320 too
-(640x512 processed at 320x256). Usage: ``python bench/bench_live.py [--frames 120] [--json OUT]
-[--flights sim640,real640,sim1280] [--rates 0.5,1,1.5] [--profiles default,fusion640,ww320]``.
+(640x512 processed at 320x256); ``glibc_malloc`` = glibc's allocator defaults instead of lapnav_ros/allocator.py's
+(``LAPNAV_KEEP_BUFFERS=0``; also on the 1280x1024 flight).
+Usage: ``python bench/bench_live.py [--frames 120] [--json OUT] [--flights sim640,real640,sim1280]
+[--rates 0.5,1,1.5] [--profiles default,fusion640,ww320,glibc_malloc]``.
 """
 
 from __future__ import annotations
@@ -39,12 +41,14 @@ PROFILES = {
     "fusion640": {"fusion.working_width": 640, "depth.opencv_threads": 1},
     "workers2": {"depth.workers": 2, "depth.opencv_threads": 1},  # two depth workers, one OpenCV thread
     "ww320": {"depth.working_width": 320},
+    "glibc_malloc": {"env.LAPNAV_KEEP_BUFFERS": "0"},  # glibc's allocator defaults (lapnav_ros/allocator.py off)
 }
+FULL_SIZE_PROFILES = ("default", "glibc_malloc")  # the profiles also run on the 1280x1024 flight
 
 
 def params_dir(cache: Path, profile: str) -> Path | None:
     """A copy of params/ with the profile's overrides (None for the defaults)."""
-    over = PROFILES[profile]
+    over = {k: v for k, v in PROFILES[profile].items() if not k.startswith("env.")}
     if not over:
         return None
     d = cache / f"params_{profile}"
@@ -60,11 +64,17 @@ def params_dir(cache: Path, profile: str) -> Path | None:
     return d
 
 
-def lapnav(*args, log: Path | None = None) -> subprocess.CompletedProcess:
+def profile_env(profile: str) -> dict[str, str]:
+    """The environment variables a profile sets for the run (``env.NAME`` keys)."""
+    return {k[4:]: str(v) for k, v in PROFILES[profile].items() if k.startswith("env.")}
+
+
+def lapnav(*args, log: Path | None = None, extra_env: dict | None = None) -> subprocess.CompletedProcess:
     env = dict(
         os.environ,
         ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
         ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID", str(random.randint(150, 200))),
+        **(extra_env or {}),
     )
     r = subprocess.run(
         [sys.executable, "-m", "lapnav_ros.cli.main", *map(str, args)], capture_output=True, text=True, env=env
@@ -116,7 +126,9 @@ def make_bags(cache: Path, frames: int, flights: list[str]) -> dict[str, Path]:
     return bags
 
 
-def run(bag: Path, out: Path, realtime: bool, rate: float = 1.0, params: Path | None = None) -> dict:
+def run(
+    bag: Path, out: Path, realtime: bool, rate: float = 1.0, params: Path | None = None, env: dict | None = None
+) -> dict:
     shutil.rmtree(out, ignore_errors=True)  # the bench's own scratch results
     args = ["run-bag", bag, "-o", out, "--live", "--map-fraction", "1.0", "--no-rerun"]
     if params is not None:
@@ -124,7 +136,7 @@ def run(bag: Path, out: Path, realtime: bool, rate: float = 1.0, params: Path | 
     if realtime:
         args += ["--realtime", "--rate", rate]
     t0 = time.perf_counter()
-    lapnav(*args, log=out.with_suffix(".log"))
+    lapnav(*args, log=out.with_suffix(".log"), extra_env=env)
     rep = json.loads((out / "report.json").read_text())
     rep["_wall_s"] = time.perf_counter() - t0
     return rep
@@ -147,13 +159,14 @@ def main() -> int:
         (name, bag, prof)
         for prof in a.profiles.split(",")
         for name, bag in bags.items()
-        if prof == "default" or name != "sim1280"
+        if prof in FULL_SIZE_PROFILES or name != "sim1280"
     ]
     ate640 = {}
     for name, bag, prof in runs:
         pdir = params_dir(a.cache, prof)
         tag = f"{name}_{prof}"
-        base = run(bag, a.cache / f"{tag}_lockstep", realtime=False, params=pdir)
+        penv = profile_env(prof)
+        base = run(bag, a.cache / f"{tag}_lockstep", realtime=False, params=pdir, env=penv)
         ate0 = base["trajectory"]["ate_mm"]
         ate640.setdefault(prof, {})[name] = ate0
         print(
@@ -167,7 +180,7 @@ def main() -> int:
             ate0 = ate640[prof]["sim640"]
             print(f"  (1280x1024 rows: ATE against the 640x512 lock-step run, {ate0:.3f} mm)")
         for rate in [1.0] if name == "sim1280" else rates:
-            rep = run(bag, a.cache / f"{tag}_rt{rate:g}", realtime=True, rate=rate, params=pdir)
+            rep = run(bag, a.cache / f"{tag}_rt{rate:g}", realtime=True, rate=rate, params=pdir, env=penv)
             lv = rep["live"]
             row = {
                 "flight": name,

@@ -27,10 +27,13 @@ C = TypeVar("C")
 
 def ensure_local_ros_env() -> None:
     """LOCALHOST discovery unless the user chose another range (or static peers), with the Fast DDS profile
-    that fits it (lapnav_ros/discovery.py): nothing leaves this machine unless asked to."""
+    that fits it (lapnav_ros/discovery.py): nothing leaves this machine unless asked to; frame-sized buffers
+    kept for reuse by the allocator (lapnav_ros/allocator.py)."""
+    from .allocator import keep_frame_buffers
     from .discovery import apply
 
     apply(os.environ)
+    keep_frame_buffers()
 
 
 class LapnavNode(Node):

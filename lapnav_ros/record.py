@@ -43,9 +43,11 @@ class RosSession:
             for s in self.signals:
                 self._old[s] = signal.signal(s, self._on_signal)
         self.context = Context()
+        from .allocator import keep_frame_buffers
         from .discovery import apply
 
         apply()  # LOCALHOST unless the user chose a range, with the profile that fits it
+        keep_frame_buffers()  # frame buffers reused, not faulted in again per message
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(self.node_name, context=self.context)
         from rclpy.executors import SingleThreadedExecutor

@@ -22,12 +22,15 @@ def ros(tmp_path):
 
 def test_depth_node_drops_bad_input_and_keeps_serving(tmp_path, ros):
     from sensor_msgs.msg import CameraInfo, Image
+    from stereo_msgs.msg import DisparityImage
 
     import msg_adapters as ma
     from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 
-    got = []
+    got, disp = [], []
     ros.node.create_subscription(Image, "/stereo/depth", got.append, SENSOR_QOS)
+    # /stereo/disparity is published only while subscribed: this subscriber must get it
+    ros.node.create_subscription(DisparityImage, "/stereo/disparity", disp.append, RELIABLE_QOS)
     pl = ros.node.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
     pr = ros.node.create_publisher(Image, "/stereo/right/image_rect", SENSOR_QOS)
     il = ros.node.create_publisher(CameraInfo, "/stereo/left/camera_info", RELIABLE_QOS)
@@ -66,6 +69,12 @@ def test_depth_node_drops_bad_input_and_keeps_serving(tmp_path, ros):
         assert got[0].encoding == "32FC1"
         z_true = cam.fx * cam.baseline / 12
         assert np.nanmedian(d[:, 30:-10]) == pytest.approx(z_true, rel=0.05)
+        assert ros.spin_until(lambda: bool(disp), 10, proc), "no /stereo/disparity for a subscriber"
+        dm = disp[0]
+        assert dm.header.stamp == got[0].header.stamp
+        dd = ma.image_to_array(dm.image)
+        assert np.median(dd[:, 30:-10][dd[:, 30:-10] > 0]) == pytest.approx(12.0, rel=0.05)
+        assert dm.f * dm.t == pytest.approx(cam.fx * cam.baseline, rel=1e-5)
     text = log_text(tmp_path, "depth")
     assert "camera_info not received" in text
     assert "yuv422_weird" in text

@@ -25,8 +25,10 @@ class GraphClient:
         from std_srvs.srv import Trigger
 
         from lapnav_interfaces.srv import Localize
+        from lapnav_ros.allocator import keep_frame_buffers
         from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 
+        keep_frame_buffers()  # the feed publishes frame-sized messages: reuse their buffers
         self.graph, self.log_dir = graph, log_dir
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx)

@@ -1,6 +1,6 @@
-"""depth_node: rectified stereo pair + camera_info -> /stereo/disparity (DisparityImage), /stereo/depth
-(32FC1 metres, NaN invalid or below min_confidence, REP 118), /stereo/confidence (32FC1 in [0, 1], same header)
-and /stereo/points2 (only while someone subscribes).
+"""depth_node: rectified stereo pair + camera_info -> /stereo/depth (32FC1 metres, NaN invalid or below
+min_confidence, REP 118), /stereo/confidence (32FC1 in [0, 1], same header), and, only while someone subscribes,
+/stereo/disparity (DisparityImage) and /stereo/points2.
 
 Backend and depth range come from params/depth.yaml (lapnav.stereo.config.DepthConfig). The subscription
 callbacks only pair left and right by stamp; a worker thread computes depth for the newest complete pair, and a
@@ -84,9 +84,10 @@ class DepthNode(LapnavNode):
         stamp, frame = left_msg.header.stamp, left_msg.header.frame_id or "left_camera_optical_frame"
         self.pub_conf.publish(ma.array_to_image(np.asarray(res.confidence, np.float32), "32FC1", stamp, frame))
         self.pub_depth.publish(ma.array_to_image(res.depth.astype(np.float32, copy=False), "32FC1", stamp, frame))
-        self.pub_disp.publish(
-            ma.array_to_disparity(res.disparity, cam.fx, cam.baseline, res.d_min, res.d_max, stamp, frame)
-        )
+        if self.pub_disp.get_subscription_count() > 0:  # a frame-sized message nobody takes costs the stage
+            self.pub_disp.publish(
+                ma.array_to_disparity(res.disparity, cam.fx, cam.baseline, res.d_min, res.d_max, stamp, frame)
+            )
         win = self.window
         values = (
             None
