@@ -39,6 +39,26 @@ def working_camera(camera: StereoCamera, working_width: int) -> StereoCamera:
     return camera if (w, h) == (camera.width, camera.height) else camera.resized(w, h)
 
 
+def grid_factor(full: tuple[int, int], grid: tuple[int, int]) -> int | None:
+    """k when a ``grid`` = (width, height) image is a ``full``-size frame decimated by the integer k
+    (``working_size`` of it: (W // k, H // k)), else None. A stage that publishes at its working size (rectify_node
+    ``publish_width``) sends such grids; the camera_info stays the camera's (as CameraInfo binning_x/y would)."""
+    (W, H), (w, h) = (int(full[0]), int(full[1])), (int(grid[0]), int(grid[1]))
+    if w <= 0 or h <= 0:
+        return None
+    k = W // w
+    return k if k >= 1 and (W // k, H // k) == (w, h) else None
+
+
+def grid_camera(camera: StereoCamera, width: int, height: int) -> StereoCamera | None:
+    """The camera of a ``width`` x ``height`` image of ``camera``'s frames decimated by an integer factor (itself
+    at its own size), or None when the size is no such decimation."""
+    k = grid_factor((camera.width, camera.height), (width, height))
+    if k is None:
+        return None
+    return camera if k == 1 else camera.resized(int(width), int(height))
+
+
 def resize_frame(depth: np.ndarray | None, image: np.ndarray | None, size: tuple[int, int]):
     """(depth, image) resized to ``size`` = (width, height): depth nearest (NaN stays NaN), image area-averaged."""
     w, h = size

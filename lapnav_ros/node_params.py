@@ -32,6 +32,25 @@ class StereoNodeConfig:
 
 
 @dataclass
+class RectifyNodeConfig(StereoNodeConfig):
+    """rectify_node: the pairing of StereoNodeConfig and the size it publishes at."""
+
+    publish_width: int = param(
+        640,
+        "image_rect is published decimated by the integer k = floor(width / publish_width) (area average, "
+        "lapnav.working_resolution) when the camera is at least twice as wide: a 1280x1024 camera gives 640x512, "
+        "all that depth (working_width 640) and fusion (320) use, at a quarter of the bytes per frame; "
+        "camera_info stays the camera's, and depth_node and fusion_node find k from the image size (as from "
+        "CameraInfo binning); 0 = the camera's size",
+        unit="px",
+    )
+
+    def __post_init__(self):
+        if self.publish_width < 0:
+            raise ValueError(f"publish_width must be >= 0 (0 = the camera's size), got {self.publish_width}")
+
+
+@dataclass
 class DepthNodeConfig(StereoNodeConfig):
     """depth_node: the pairing of StereoNodeConfig, its threads and workers."""
 
@@ -135,7 +154,7 @@ def params_files() -> dict[str, ParamsFile]:
             "rectify.yaml",
             "rectify_node",
             RectifyConfig,
-            StereoNodeConfig,
+            RectifyNodeConfig,
             "rectify_node: raw stereo pair -> rectified pair",
         ),
         "depth_node": ParamsFile(
@@ -175,7 +194,7 @@ def params_files() -> dict[str, ParamsFile]:
 
 
 NODE_PARAMS = {
-    "rectify_node": StereoNodeConfig,
+    "rectify_node": RectifyNodeConfig,
     "depth_node": DepthNodeConfig,
     "fusion_node": FusionNodeConfig,
     "localization_node": LocalizationNodeConfig,

@@ -97,3 +97,44 @@ def test_localization_node_bad_requests(tmp_path, ros):
         r = ros.call(cli, req)
         assert not r.success and r.message
         assert proc.poll() is None
+
+
+def test_rectify_node_publishes_the_working_grid_and_depth_node_uses_it(tmp_path, ros):
+    """A camera twice as wide as rectify_node's publish_width: image_rect comes at half the size (area average),
+    camera_info stays the camera's, and depth_node computes metric depth on that grid with the grid's camera."""
+    from sensor_msgs.msg import CameraInfo, Image
+
+    import msg_adapters as ma
+    from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+
+    grid = _camera()  # 160 x 128, the grid the nodes should work on
+    full = grid.resized(2 * grid.width, 2 * grid.height)  # the camera: 320 x 256 (grid = full decimated by 2)
+    left, right = _textured_pair(full.width, full.height, disp=24)  # 24 px at full size = 12 px on the grid
+    rect, depth = [], []
+    ros.node.create_subscription(Image, "/stereo/left/image_rect", rect.append, SENSOR_QOS)
+    ros.node.create_subscription(Image, "/stereo/depth", depth.append, SENSOR_QOS)
+    pl = ros.node.create_publisher(Image, "/stereo/left/image_raw", SENSOR_QOS)
+    pr = ros.node.create_publisher(Image, "/stereo/right/image_raw", SENSOR_QOS)
+    il = ros.node.create_publisher(CameraInfo, "/stereo/left/camera_info", RELIABLE_QOS)
+    ir = ros.node.create_publisher(CameraInfo, "/stereo/right/camera_info", RELIABLE_QOS)
+    rect_cmd = ["rectify_node", "--ros-args", "-p", f"publish_width:={grid.width}"]
+    with node_process(rect_cmd, tmp_path, "rectify") as rp, node_process(["depth_node"], tmp_path, "depth") as dp:
+        assert ros.spin_until(lambda: pl.get_subscription_count() > 0 and len(rect) == 0, 60, rp)
+        assert ros.spin_until(lambda: ros.node.count_subscribers("/stereo/left/image_rect") > 1, 60, dp)
+        for k in range(8):
+            il.publish(ma.model_to_camera_info(full.left, 1.0 + k))
+            ir.publish(ma.model_to_camera_info(full.right, 1.0 + k))
+            ros.spin_until(lambda: False, 0.1)
+            pl.publish(ma.array_to_image(left, "rgb8", 1.0 + k, "l"))
+            pr.publish(ma.array_to_image(right, "rgb8", 1.0 + k, "r"))
+            if ros.spin_until(lambda: bool(depth), 3, dp):
+                break
+        assert rect, "no image_rect\n" + log_text(tmp_path, "rectify")
+        assert (rect[0].width, rect[0].height) == (grid.width, grid.height)
+        expect = left.reshape(grid.height, 2, grid.width, 2, 3).mean(axis=(1, 3))  # area average of 2 x 2 blocks
+        assert np.abs(ma.image_to_array(rect[0]).astype(float) - expect).max() <= 1.0
+        assert depth, "no depth on the decimated grid\n" + log_text(tmp_path, "depth")
+        d = ma.image_to_array(depth[0])
+        assert d.shape == (grid.height, grid.width)
+        z_true = grid.fx * grid.baseline / 12  # the grid's camera: fx halved, the same baseline
+        assert np.nanmedian(d[:, 30:-10]) == pytest.approx(z_true, rel=0.05)

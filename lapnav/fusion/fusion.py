@@ -38,7 +38,7 @@ from ..config import config_to_dict
 from ..geometry import exp_se3, inv_T, log_se3
 from ..mapdir import MapData
 from ..torch_threads import torch_threads
-from ..working_resolution import resize_frame, working_camera
+from ..working_resolution import grid_factor, resize_frame, working_camera
 from . import integrate_numba
 from .association import associate, fuse, remove_unstable
 from .config import FusionConfig
@@ -216,16 +216,22 @@ class Fusion:
         self, depth: np.ndarray, image: np.ndarray, stamp: float, confidence: np.ndarray | None = None
     ) -> TrackResult:
         """Track and fuse one frame: depth (H,W) float32 metres (NaN = invalid), image (H,W,3) uint8 RGB (or
-        (H,W) mono) rectified left, stamp seconds (strictly increasing). ``confidence`` (optional, (H,W) float
-        in [0, 1], e.g. ``DepthResult.confidence`` / /stereo/confidence): a new surfel's confidence is the radial
-        weight times it (paper Eq. 11 x the depth stage's confidence), and every measurement is weighted by it
-        when fused, so a surfel from a low-confidence pixel needs more (or more confident) later observations
-        to become stable (exported, preferred by the model prediction)."""
+        (H,W) mono) rectified left, at the camera's size or an integer decimation of it
+        (lapnav.working_resolution.grid_factor), stamp seconds (strictly increasing). ``confidence`` (optional,
+        (H,W) float in [0, 1], e.g. ``DepthResult.confidence`` / /stereo/confidence): a new surfel's confidence
+        is the radial weight times it (paper Eq. 11 x the depth stage's confidence), and every measurement is
+        weighted by it when fused, so a surfel from a low-confidence pixel needs more (or more confident) later
+        observations to become stable (exported, preferred by the model prediction)."""
         t0 = time.perf_counter()
         self._reactivated = 0
-        if np.shape(depth)[:2] == self.input_size != (self.height, self.width):
+        grid = tuple(np.shape(depth)[:2])
+        if (
+            grid != (self.height, self.width)
+            and np.shape(image)[:2] == grid
+            and grid_factor(self.input_size[::-1], grid[::-1]) is not None
+        ):  # the camera's frames, or an integer decimation of them (a stage upstream works at a smaller size)
             depth, image = resize_frame(depth, image, (self.width, self.height))
-            if confidence is not None and np.shape(confidence)[:2] == self.input_size:
+            if confidence is not None and np.shape(confidence)[:2] == grid:
                 confidence = resize_frame(np.asarray(confidence, np.float32), None, (self.width, self.height))[0]
         conf = None
         if confidence is not None:

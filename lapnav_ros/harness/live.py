@@ -30,6 +30,7 @@ import msg_adapters as ma
 from lapnav.errors import InputError, LapnavError
 from lapnav.evaluation import QueryRecord, RunRecord
 from lapnav.pipeline import query_mask
+from lapnav.working_resolution import grid_factor, resize_frame
 from msg_adapters.stamps import sec_to_ns
 
 from ..discovery import PROFILE_VARS
@@ -356,6 +357,11 @@ def _record_frame(rec: RunRecord, outputs: OutputBag, recorder, frame, depth, po
     bag's images are already rectified, so the left image is what the graph fused (written to outputs.mcap)."""
     T = None
     if depth is not None:
+        h, w = frame.left.shape[:2]
+        if depth.shape != (h, w) and grid_factor((w, h), depth.shape[::-1]) is not None:
+            # published on a decimated grid (rectify_node publish_width): back at the frame's size as the
+            # in-process pipeline returns it (nearest: every value a measured one), for metrics and outputs
+            depth = resize_frame(depth, None, (w, h))[0]
         rec.add_depth(depth, frame.gt_depth)
         outputs.depth(frame.index, frame.stamp, depth)
         if rectified:

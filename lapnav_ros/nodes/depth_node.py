@@ -22,6 +22,7 @@ from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
 from lapnav.stereo.search_window import SearchWindow
 from lapnav.warmup import warm_depth
+from lapnav.working_resolution import grid_camera
 from lapnav_ros.diagnostics import OK
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.node_params import DepthNodeConfig
@@ -68,11 +69,15 @@ class DepthNode(LapnavNode):
         if cam is None:
             self.drop("stereo pair", self.cams.missing())
             return
-        cam = cam.rectified_view()
-        if (left_msg.width, left_msg.height) != (cam.width, cam.height):
+        full = cam.rectified_view()
+        # the camera's size, or its frames decimated by an integer factor (rectify_node publish_width): the depth
+        # is computed and published on the images' own grid
+        cam = grid_camera(full, left_msg.width, left_msg.height)
+        if cam is None or (right_msg.width, right_msg.height) != (left_msg.width, left_msg.height):
             self.drop(
                 "stereo pair",
-                f"image {left_msg.width}x{left_msg.height} does not match camera_info {cam.width}x{cam.height}",
+                f"images {left_msg.width}x{left_msg.height} / {right_msg.width}x{right_msg.height} do not match "
+                f"camera_info {full.width}x{full.height} (nor an integer decimation of it)",
             )
             return
         left, right = ma.image_to_pixels(left_msg), ma.image_to_pixels(right_msg)

@@ -29,6 +29,7 @@ from lapnav.fusion import Fusion, FusionConfig
 from lapnav.localization.database import publish_map
 from lapnav.tf_frames import T_left_right, parse_transform
 from lapnav.warmup import warm_fusion, warm_fusion_at
+from lapnav.working_resolution import grid_factor
 from lapnav_ros.diagnostics import ERROR, OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.node_params import FusionNodeConfig, load_stage_config
@@ -127,10 +128,11 @@ class FusionNode(LapnavNode):
             return
         depth = ma.image_to_array(depth_msg)
         image = ma.image_to_rgb(image_msg)
-        if depth.shape != image.shape[:2] or depth.shape != (cam.height, cam.width):
+        if depth.shape != image.shape[:2] or grid_factor((cam.width, cam.height), depth.shape[::-1]) is None:
             self.drop(
                 "depth frame",
-                f"depth {depth.shape}, image {image.shape[:2]} and camera {(cam.height, cam.width)} sizes differ",
+                f"depth {depth.shape}, image {image.shape[:2]} and camera {(cam.height, cam.width)} sizes differ "
+                "(the images may be the camera's decimated by an integer factor, both alike)",
             )
             return
         conf = None
