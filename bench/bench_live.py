@@ -15,7 +15,8 @@ overrides (each with its own lock-step baseline): ``fusion640`` = fusion at 640 
 before it became 320) with one OpenCV thread in depth_node; ``workers2``: two depth workers of one thread;
 ``ww320`` = depth at working_width 320 too
 (640x512 processed at 320x256); ``glibc_malloc`` = glibc's allocator defaults instead of lapnav_ros/allocator.py's
-(``LAPNAV_KEEP_BUFFERS=0``; also on the 1280x1024 flight).
+(``LAPNAV_KEEP_BUFFERS=0``); ``rect_full`` = rectify_node publishing at the camera's size (``publish_width: 0``);
+both also on the 1280x1024 flight.
 Usage: ``python bench/bench_live.py [--frames 120] [--json OUT] [--flights sim640,real640,sim1280]
 [--rates 0.5,1,1.5] [--profiles default,fusion640,ww320,glibc_malloc]``.
 """
@@ -42,8 +43,10 @@ PROFILES = {
     "workers2": {"depth.workers": 2, "depth.opencv_threads": 1},  # two depth workers, one OpenCV thread
     "ww320": {"depth.working_width": 320},
     "glibc_malloc": {"env.LAPNAV_KEEP_BUFFERS": "0"},  # glibc's allocator defaults (lapnav_ros/allocator.py off)
+    "rect_full": {"rectify.publish_width": 0},  # image_rect (and depth) at the camera's size, as before
 }
-FULL_SIZE_PROFILES = ("default", "glibc_malloc")  # the profiles also run on the 1280x1024 flight
+FULL_SIZE_PROFILES = ("default", "glibc_malloc", "rect_full")  # the profiles also run on the 1280x1024 flight
+FULL_SIZE_ONLY = ("rect_full",)  # no difference below 1280 px: run on the 1280x1024 flight only
 
 
 def params_dir(cache: Path, profile: str) -> Path | None:
@@ -159,7 +162,7 @@ def main() -> int:
         (name, bag, prof)
         for prof in a.profiles.split(",")
         for name, bag in bags.items()
-        if prof in FULL_SIZE_PROFILES or name != "sim1280"
+        if (prof in FULL_SIZE_PROFILES or name != "sim1280") and (prof not in FULL_SIZE_ONLY or name == "sim1280")
     ]
     ate640 = {}
     for name, bag, prof in runs:

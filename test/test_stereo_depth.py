@@ -183,9 +183,9 @@ def test_fill_holes_rules():
 def test_params_yaml_matches_config():
     doc = yaml.safe_load((PARAMS_DIR / "depth.yaml").read_text())
     keys = set(doc["/**/depth_node"]["ros__parameters"])
-    from lapnav_ros.node_params import DepthNodeConfig, StereoNodeConfig, load_stage_config  # share the file
+    from lapnav_ros.node_params import DepthNodeConfig, RectifyNodeConfig, load_stage_config  # share the file
 
-    node_keys = {f.name for f in dataclasses.fields(StereoNodeConfig)}
+    node_keys = {f.name for f in dataclasses.fields(RectifyNodeConfig)}
     assert keys == {f.name for f in dataclasses.fields(DepthConfig)} | {
         f.name for f in dataclasses.fields(DepthNodeConfig)
     }
