@@ -21,7 +21,7 @@ def ros(tmp_path):
 
 
 def test_depth_node_drops_bad_input_and_keeps_serving(tmp_path, ros):
-    from sensor_msgs.msg import CameraInfo, Image
+    from sensor_msgs.msg import Image
     from stereo_msgs.msg import DisparityImage
 
     import msg_adapters as ma
@@ -31,10 +31,7 @@ def test_depth_node_drops_bad_input_and_keeps_serving(tmp_path, ros):
     ros.node.create_subscription(Image, "/stereo/depth", got.append, SENSOR_QOS)
     # /stereo/disparity is published only while subscribed: this subscriber must get it
     ros.node.create_subscription(DisparityImage, "/stereo/disparity", disp.append, RELIABLE_QOS)
-    pl = ros.node.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
-    pr = ros.node.create_publisher(Image, "/stereo/right/image_rect", SENSOR_QOS)
-    il = ros.node.create_publisher(CameraInfo, "/stereo/left/camera_info", RELIABLE_QOS)
-    ir = ros.node.create_publisher(CameraInfo, "/stereo/right/camera_info", RELIABLE_QOS)
+    pl, pr, il, ir = ros.stereo_publishers("image_rect")
     cam = _camera()
     left, right = _textured_pair()
     with node_process(["depth_node"], tmp_path, "depth") as proc:
@@ -102,10 +99,10 @@ def test_localization_node_bad_requests(tmp_path, ros):
 def test_rectify_node_publishes_the_working_grid_and_depth_node_uses_it(tmp_path, ros):
     """A camera twice as wide as rectify_node's publish_width: image_rect comes at half the size (area average),
     camera_info stays the camera's, and depth_node computes metric depth on that grid with the grid's camera."""
-    from sensor_msgs.msg import CameraInfo, Image
+    from sensor_msgs.msg import Image
 
     import msg_adapters as ma
-    from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+    from lapnav_ros.qos import SENSOR_QOS
 
     grid = _camera()  # 160 x 128, the grid the nodes should work on
     full = grid.resized(2 * grid.width, 2 * grid.height)  # the camera: 320 x 256 (grid = full decimated by 2)
@@ -113,10 +110,7 @@ def test_rectify_node_publishes_the_working_grid_and_depth_node_uses_it(tmp_path
     rect, depth = [], []
     ros.node.create_subscription(Image, "/stereo/left/image_rect", rect.append, SENSOR_QOS)
     ros.node.create_subscription(Image, "/stereo/depth", depth.append, SENSOR_QOS)
-    pl = ros.node.create_publisher(Image, "/stereo/left/image_raw", SENSOR_QOS)
-    pr = ros.node.create_publisher(Image, "/stereo/right/image_raw", SENSOR_QOS)
-    il = ros.node.create_publisher(CameraInfo, "/stereo/left/camera_info", RELIABLE_QOS)
-    ir = ros.node.create_publisher(CameraInfo, "/stereo/right/camera_info", RELIABLE_QOS)
+    pl, pr, il, ir = ros.stereo_publishers("image_raw")
     rect_cmd = ["rectify_node", "--ros-args", "-p", f"publish_width:={grid.width}"]
     with node_process(rect_cmd, tmp_path, "rectify") as rp, node_process(["depth_node"], tmp_path, "depth") as dp:
         assert ros.spin_until(lambda: pl.get_subscription_count() > 0 and len(rect) == 0, 60, rp)

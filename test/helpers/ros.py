@@ -67,6 +67,21 @@ class RosTestNode:
             self.ex.spin_once(timeout_sec=0.02)
         return pred()
 
+    def stereo_publishers(self, images: str = "image_rect"):
+        """(left image, right image, left camera_info, right camera_info) publishers of a camera, with the
+        graph's QoS; ``images`` = "image_rect" (into depth_node) or "image_raw" (into rectify_node)."""
+        from sensor_msgs.msg import CameraInfo, Image
+
+        from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+
+        n = self.node
+        return (
+            n.create_publisher(Image, f"/stereo/left/{images}", SENSOR_QOS),
+            n.create_publisher(Image, f"/stereo/right/{images}", SENSOR_QOS),
+            n.create_publisher(CameraInfo, "/stereo/left/camera_info", RELIABLE_QOS),
+            n.create_publisher(CameraInfo, "/stereo/right/camera_info", RELIABLE_QOS),
+        )
+
     def call(self, client, req, timeout: float = 20.0):
         fut = client.call_async(req)
         assert self.spin_until(fut.done, timeout), f"no answer from {client.srv_name} in {timeout} s"
