@@ -55,6 +55,7 @@ class FusionNode(LapnavNode):
         self.fusion: Fusion | None = None
         self._lock = threading.RLock()  # the worker fuses while services/timers read or reset the map
         self._cam_version = -1
+        self._prewarm: tuple[int, threading.Thread] | None = None  # (camera version, warm-up thread)
         self._last_stamp = None
         self._t_path = 0.0
         self.path = PathMsg()
@@ -77,7 +78,9 @@ class FusionNode(LapnavNode):
                 Image, "stereo/confidence", self.count_input("stereo/confidence", self._on_confidence), SENSOR_QOS
             )
         self._state = None
-        self.create_subscription(CameraInfo, "stereo/left/camera_info", self.cams.set_left, SENSOR_QOS)
+        self.create_subscription(
+            CameraInfo, "stereo/left/camera_info", self.guarded("camera_info", self._on_camera_info), SENSOR_QOS
+        )
         self.create_service(Trigger, "lapnav/save_map", self.on_save)
         self.create_service(Trigger, "lapnav/reset", self.on_reset)
         if self.node_cfg.autosave_period > 0:
@@ -108,6 +111,30 @@ class FusionNode(LapnavNode):
             for old in [s for s in self._conf if s < k]:
                 del self._conf[old]
         return msg
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        """The left camera_info; a new calibration starts fusion's warm-up at its size in the background, while
+        the first depth of that camera is still being computed upstream."""
+        self.cams.set_left(msg)
+        cam, version = self.cams.camera(), self.cams.version
+        if cam is None or version == self._cam_version or (self._prewarm and self._prewarm[0] == version):
+            return
+        t = threading.Thread(
+            target=self.warm_up,
+            args=("fusion at the camera's size", warm_fusion_at, self.cfg, cam.rectified_view()),
+            name="fusion-prewarm",
+            daemon=True,
+        )
+        self._prewarm = (version, t)
+        t.start()
+
+    def _warm_at_camera_size(self, cam) -> None:
+        """The warm-up at the camera's size done: the background one for this calibration (waited for), or here."""
+        pre = self._prewarm
+        if pre is not None and pre[0] == self.cams.version:
+            pre[1].join()
+        else:
+            self.warm_up("fusion at the camera's size", warm_fusion_at, self.cfg, cam.rectified_view())
 
     def on_frame(self, depth_msg: Image, image_msg: Image) -> None:
         cam = self.cams.camera()
@@ -151,7 +178,7 @@ class FusionNode(LapnavNode):
                 # the first-time costs at the camera's size, before the map starts; when a newer frame came in
                 # meanwhile this one is stale and the map starts on the newest (the first tracked frame then
                 # follows the first one closely instead of ~0.3 s later)
-                self.warm_up("fusion at the camera's size", warm_fusion_at, self.cfg, cam.rectified_view())
+                self._warm_at_camera_size(cam)
                 if self.worker.pending():
                     self._stale("depth frame")
                     return
