@@ -4,7 +4,7 @@
 # a params file of your own (--params-file, run-bag --params DIR) may list only the keys it changes.
 /**/depth_node:
   ros__parameters:
-    backend: "sgbm"             # disparity backend: sgbm (OpenCV, CPU) | hsm (learned network)
+    backend: "sgbm"             # disparity backend: sgbm (OpenCV, CPU) | sgbm_refine (tuned sgbm + a small learned refinement, lapnav.stereo.refine) | hsm (learned network)
     device: "cpu"               # torch device of learned backends: cpu, cuda, cuda:0
     min_depth: 0.02             # m: nearest depth searched, sets the largest disparity f*B/min_depth
     max_depth: 0.2              # m: farthest depth searched, sets the smallest disparity f*B/max_depth
@@ -42,6 +42,8 @@
     fill_max_hole: 0            # px: pixels farther than this from an answer stay NaN, 0 = fill all
     fill_confidence: 0.5        # confidence of a filled pixel next to an answered one, in [0, 1] (decays with distance)
     fill_confidence_scale: 8.0  # px: distance over which a filled pixel's confidence falls by 1/e
+    # --- sgbm_refine backend ---
+    refine_weights: ""          # sgbm_refine weights; "" = the model shipped in lapnav/weights/ (trained on procedural scenes only; fine-tune on your own frames with lapnav train-depth --model sgbm_refine --mode unsupervised)
     # --- hsm backend ---
     hsm_weights: ""             # checkpoint path; "" = the model shipped in lapnav/weights/
     hsm_width: 0.5              # width multiplier of a network built without weights; a loaded checkpoint keeps its own architecture (shipped model: 0.5; full HSM = 1.0, GPU)

@@ -21,7 +21,11 @@ SGBM_MODES = {
 
 @dataclass
 class DepthConfig:
-    backend: str = param("sgbm", "disparity backend: sgbm (OpenCV, CPU) | hsm (learned network)")
+    backend: str = param(
+        "sgbm",
+        "disparity backend: sgbm (OpenCV, CPU) | sgbm_refine (tuned sgbm + a small learned refinement, "
+        "lapnav.stereo.refine) | hsm (learned network)",
+    )
     device: str = param("cpu", "torch device of learned backends: cpu, cuda, cuda:0")
     min_depth: float = param(
         0.02, "nearest depth searched, sets the largest disparity f*B/min_depth", unit="m", live=True
@@ -124,6 +128,12 @@ class DepthConfig:
         0.5, "confidence of a filled pixel next to an answered one, in [0, 1] (decays with distance)"
     )
     fill_confidence_scale: float = param(8.0, "distance over which a filled pixel's confidence falls by 1/e", unit="px")
+    refine_weights: str = param(
+        "",
+        'sgbm_refine weights; "" = the model shipped in lapnav/weights/ (trained on procedural scenes only; '
+        "fine-tune on your own frames with lapnav train-depth --model sgbm_refine --mode unsupervised)",
+        section="sgbm_refine backend",
+    )
     hsm_weights: str = param("", 'checkpoint path; "" = the model shipped in lapnav/weights/', section="hsm backend")
     hsm_width: float = param(
         0.5,

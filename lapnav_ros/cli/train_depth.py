@@ -1,5 +1,9 @@
 """Train the HSM depth network (paper Section II-B): supervised multi-scale smooth-L1 on labelled pairs, or
 unsupervised fine-tuning (photometric + distillation to the frozen --init model + gradient matching).
+--model sgbm_refine trains the refinement of tuned SGBM instead (lapnav.stereo.refine; same two modes; steps =
+--max-steps, or --epochs passes over the pairs; band rows = the crop's height at full width; --init shipped =
+lapnav/weights/sgbm_refine.pt): e.g. fine-tune it on your own unlabeled frames with
+  lapnav train-depth --model sgbm_refine --mode unsupervised --init shipped --data BAG --out runs/ft --lr 1e-4
 
 Data (--data, repeatable):
   procedural:N[:SEED]    N procedural tissue-like scenes with exact disparity (no files needed)
@@ -18,7 +22,7 @@ import sys
 from pathlib import Path
 
 COMMAND = "train-depth"
-HELP = "train / fine-tune the HSM stereo network (supervised or unsupervised)"
+HELP = "train / fine-tune the HSM stereo network or the sgbm_refine refinement (supervised or unsupervised)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -26,6 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     d = StereoTrainConfig()
     p.add_argument("--data", action="append", required=True, help="data source (repeatable), see above")
+    p.add_argument("--model", choices=["hsm", "sgbm_refine"], default="hsm", help="network trained (default hsm)")
     p.add_argument("--out", required=True, help="output folder (checkpoint.pt, log.jsonl)")
     p.add_argument("--mode", choices=["supervised", "unsupervised"], default=d.mode)
     p.add_argument(
@@ -37,7 +42,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", default="", help="continue a run from its checkpoint.pt (step, epoch, optimiser)")
     p.add_argument("--epochs", type=int, default=d.epochs)
     p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=None,
+        help=f"learning rate (default {d.lr:g} for hsm; sgbm_refine: 1e-3 supervised, 1e-4 unsupervised)",
+    )
     p.add_argument("--lr-milestones", type=int, nargs="*", default=list(d.lr_milestones))
     p.add_argument("--lr-gamma", type=float, default=d.lr_gamma)
     p.add_argument("--beta1", type=float, default=d.betas[0])
@@ -58,6 +68,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-every", type=int, default=d.log_every)
     p.add_argument("--max-steps", type=int, default=d.max_steps)
     p.add_argument("--time-limit", type=float, default=d.time_limit_s, help="seconds (0 = none)")
+    p.add_argument(
+        "--search",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LO", "HI"),
+        help="sgbm_refine: disparity search range (px) of SGBM on the pairs (default: 0 to the pair's largest "
+        "true disparity + 8, rounded up to 16; unlabeled pairs 0-128)",
+    )
     p.add_argument(
         "--fb",
         type=float,
@@ -135,8 +154,63 @@ class _Unlabeled:
         return StereoPair(p.left, p.right, None, p.name)
 
 
+def run_refine(args) -> int:
+    """--model sgbm_refine: RefineTrainer on the --data pairs (run through tuned SGBM first)."""
+    from lapnav.errors import InputError
+    from lapnav.stereo.training.datasets import ConcatPairs
+    from lapnav.stereo.training.refine_train import RefineTrainConfig, RefineTrainer, prepare
+    from lapnav_ros.progress import echo
+
+    supervised = args.mode == "supervised"
+    if args.resume:
+        raise InputError("--resume is for hsm; for sgbm_refine start from the checkpoint with --init")
+    if not supervised and not args.init:
+        raise InputError("unsupervised fine-tuning needs --init (the supervised model to distil from)")
+    model = None
+    if args.init:
+        from lapnav.stereo.refine import load_refine
+
+        model = load_refine("" if args.init == "shipped" else args.init, args.device)
+    pairs = ConcatPairs(load_sources(args.data, labels=supervised, fb=args.fb))
+    if not len(pairs):
+        raise InputError("no training pairs")
+    steps = args.max_steps or args.epochs * max(1, len(pairs) // args.batch_size)
+    lr = args.lr if args.lr is not None else (1e-3 if supervised else 1e-4)
+    cfg = RefineTrainConfig(
+        mode=args.mode,
+        steps=steps,
+        batch_size=args.batch_size,
+        band=args.crop[1],
+        lr=lr,
+        lr_final=lr / 20 if supervised else lr / 10,
+        alpha1=args.alpha1,
+        alpha2=args.alpha2,
+        alpha3=args.alpha3,
+        threads=args.threads,
+        device=args.device,
+        seed=args.seed,
+        log_every=args.log_every,
+        checkpoint_every=args.checkpoint_every,
+        time_limit_s=args.time_limit,
+    )
+    print(
+        f"train-depth: {len(pairs)} pairs, sgbm_refine, mode {args.mode}, {steps} steps, out {args.out}",
+        file=sys.stderr,
+    )
+    samples = prepare(
+        [pairs[i] for i in range(len(pairs))], search=tuple(args.search) if args.search else None, labels=supervised
+    )
+    trainer = RefineTrainer(cfg, samples, args.out, model=model, progress=lambda s: echo(s, sys.stderr))
+    path = trainer.run()
+    print(f"train-depth: wrote {path} (step {trainer.step})", file=sys.stderr)
+    return 0
+
+
 def run(args) -> int:
     from lapnav.errors import InputError
+
+    if args.model == "sgbm_refine":
+        return run_refine(args)
     from lapnav.stereo.training.config import StereoTrainConfig
     from lapnav.stereo.training.datasets import ConcatPairs
     from lapnav.stereo.training.train import Trainer, load_checkpoint, model_from_checkpoint
@@ -145,7 +219,7 @@ def run(args) -> int:
         mode=args.mode,
         epochs=args.epochs,
         batch_size=args.batch_size,
-        lr=args.lr,
+        lr=args.lr if args.lr is not None else StereoTrainConfig.lr,
         lr_milestones=tuple(args.lr_milestones),
         lr_gamma=args.lr_gamma,
         betas=(args.beta1, args.beta2),

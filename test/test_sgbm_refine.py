@@ -1,0 +1,179 @@
+"""The ``sgbm_refine`` backend (tuned SGBM + a small learned refinement, lapnav.stereo.refine) with the shipped
+weights: registration and output contract, accuracy against exact ground truth on held-out procedural scenes
+(against the tuned ``sgbm`` it refines), the unsupervised fine-tuning (photometric loss goes down), the
+train-depth command, and (when ../shared/data is there) the shared real pairs."""
+
+import numpy as np
+import pytest
+import torch
+
+from lapnav.errors import InputError
+from lapnav.stereo.backends import available_backends, get_backend
+from lapnav.stereo.config import DepthConfig
+from lapnav.stereo.training import datasets as ds
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # fixture in conftest.py
+
+# held-out scenes: seeds far from the training seeds (0..399, see lapnav/weights/sgbm_refine.json)
+HELD_OUT = ds.ProceduralStereo(3, seed=70_000, cfg=ds.ProceduralConfig(width=256, height=192))
+
+
+@pytest.fixture(scope="module")
+def refine():
+    return get_backend(DepthConfig(backend="sgbm_refine"))
+
+
+@pytest.fixture(scope="module")
+def tuned():
+    return get_backend(DepthConfig())
+
+
+def _epe_all(disp, gt):
+    """EPE over every GT pixel (unanswered pixels: nearest fill, as lapnav.metrics.disparity)."""
+    from lapnav.metrics.disparity import disparity_errors
+
+    return disparity_errors(disp, np.nan_to_num(gt, nan=0.0), np.isfinite(gt), fill="nearest")["epe"]
+
+
+def _search(gt):
+    return 0.0, float(16 * np.ceil((np.nanmax(gt) + 8) / 16))
+
+
+def test_registered_and_output_contract(refine):
+    assert "sgbm_refine" in available_backends()
+    pair = HELD_OUT[0]
+    lo, hi = _search(pair.disp)
+    disp, conf = refine.disparity(pair.left, pair.right, lo, hi)
+    assert disp.shape == pair.disp.shape and disp.dtype == np.float32 and conf.dtype == np.float32
+    assert conf.min() >= 0 and conf.max() <= 1
+    x = np.arange(disp.shape[1])[None, :]
+    d = np.where(np.isfinite(disp), disp, 0)
+    assert not np.any(np.isfinite(disp) & (x - d < 0))  # no match left of the right image
+    assert np.all(conf[~np.isfinite(disp)] == 0)
+    assert np.isfinite(disp).mean() > 0.8
+
+
+def test_beats_tuned_sgbm_on_held_out_procedural_scenes(refine, tuned):
+    """Exact ground truth; the refined disparity must be clearly better than the tuned SGBM it starts from."""
+    ours, base = [], []
+    for pair in HELD_OUT:
+        lo, hi = _search(pair.disp)
+        ours.append(_epe_all(refine.disparity(pair.left, pair.right, lo, hi)[0], pair.disp))
+        base.append(_epe_all(tuned.disparity(pair.left, pair.right, lo, hi)[0], pair.disp))
+    assert np.mean(ours) < 0.8 * np.mean(base), (ours, base)
+
+
+def test_refined_confidence_ranks_errors(refine):
+    """Pixels the refinement calls confident (>= 0.5) are more accurate than the rest."""
+    good, bad = [], []
+    for pair in HELD_OUT:
+        lo, hi = _search(pair.disp)
+        disp, conf = refine.disparity(pair.left, pair.right, lo, hi)
+        ok = np.isfinite(disp) & np.isfinite(pair.disp)
+        err = np.abs(disp - pair.disp)
+        good.append(err[ok & (conf >= 0.5)])
+        bad.append(err[ok & (conf < 0.5)])
+    good, bad = np.concatenate(good), np.concatenate(bad)
+    assert good.size > 0.5 * (good.size + bad.size)
+    assert np.mean(good) < 0.5 * np.mean(bad)
+
+
+def test_depth_estimator_runs_it():
+    from lapnav.camera import StereoCamera
+    from lapnav.stereo.depth import DepthEstimator
+
+    pair = HELD_OUT[1]
+    h, w = pair.disp.shape
+    cam = StereoCamera.rectified(w, h, 200.0, 200.0, w / 2, h / 2, 0.005)
+    est = DepthEstimator(DepthConfig(backend="sgbm_refine", min_depth=0.005, max_depth=0.5))
+    r = est.compute(pair.left, pair.right, cam)
+    assert r.depth.shape == (h, w) and np.isfinite(r.depth).mean() > 0.3
+    assert np.all(np.isnan(r.depth[r.confidence < est.cfg.min_confidence]))
+
+
+def test_bad_weights_and_device_are_input_errors(tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        get_backend(DepthConfig(backend="sgbm_refine", refine_weights=str(tmp_path / "none.pt")))
+    bad = tmp_path / "bad.pt"
+    torch.save({"format": "something else"}, bad)
+    with pytest.raises(InputError, match="not a lapnav sgbm_refine"):
+        get_backend(DepthConfig(backend="sgbm_refine", refine_weights=str(bad)))
+    if not torch.cuda.is_available():
+        with pytest.raises(InputError, match="CUDA"):
+            get_backend(DepthConfig(backend="sgbm_refine", device="cuda"))
+
+
+def test_save_load_round_trip(tmp_path):
+    from lapnav.stereo.refine import RefineArch, RefineNet, load_refine, save_refine
+
+    m = RefineNet(RefineArch(c_full=4, c_half=8, c_quarter=8, dilations=(1, 2)))
+    for p in m.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    path = save_refine(tmp_path / "w.pt", m)
+    m2 = load_refine(path)
+    args = (torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48), 5 * torch.rand(1, 32, 48), torch.rand(1, 32, 48))
+    a, b = m.eval()(*args, torch.ones(1, 32, 48)), m2(*args, torch.ones(1, 32, 48))
+    assert torch.allclose(a[0], b[0]) and torch.allclose(a[1], b[1])
+    assert not (tmp_path / "w.pt.tmp").exists()
+
+
+def test_unsupervised_fine_tuning_lowers_the_photometric_loss(tmp_path):
+    """The paper's L_photo + a1 L_dis + a2 L_s, no labels: the photometric loss of the model on its tuning
+    frames goes down (small synthetic set, a few steps)."""
+    from lapnav.stereo.refine import load_refine
+    from lapnav.stereo.training.refine_train import RefineTrainConfig, RefineTrainer, photometric_error, prepare
+
+    pairs = ds.ProceduralStereo(3, seed=71_000, cfg=ds.ProceduralConfig(width=160, height=96))
+    samples = prepare(pairs, labels=False, search=(0.0, 112.0))
+    assert all(s.gt is None for s in samples)
+    model = load_refine()
+    before = photometric_error(model, samples)
+    cfg = RefineTrainConfig(mode="unsupervised", steps=25, batch_size=3, band=64, lr=5e-4, lr_final=1e-4)
+    trainer = RefineTrainer(cfg, samples, tmp_path / "ft", model=model)
+    path = trainer.run()
+    after = photometric_error(load_refine(path), samples)
+    assert after < 0.97 * before, (before, after)
+    assert (tmp_path / "ft" / "log.jsonl").is_file()
+
+
+def test_train_depth_command_trains_and_fine_tunes_it(tmp_path, capsys):
+    from lapnav.stereo.refine import load_refine
+    from lapnav_ros.cli.main import main
+
+    sup = tmp_path / "sup"
+    common = ["--model", "sgbm_refine", "--crop", "64", "32", "--batch-size", "2", "--max-steps", "2"]
+    rc = main(["train-depth", "--data", "procedural:2:7", "--out", str(sup), *common])
+    assert rc == 0 and (sup / "checkpoint.pt").is_file()
+    load_refine(sup / "checkpoint.pt")
+    ft = tmp_path / "ft"
+    rc = main(
+        [
+            "train-depth",
+            "--mode",
+            "unsupervised",
+            "--init",
+            str(sup / "checkpoint.pt"),
+            "--data",
+            "procedural:2:9",
+            "--out",
+            str(ft),
+            *common,
+        ]
+    )
+    assert rc == 0 and (ft / "checkpoint.pt").is_file()
+    assert main(["train-depth", "--mode", "unsupervised", "--data", "procedural:2:9", "--out", str(ft), *common]) == 2
+    assert "--init" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["scared", "middlebury"])
+def test_shared_pair_against_tuned_sgbm(name, refine, tuned):
+    from lapnav.errors import LapnavError
+    from lapnav.stereo.evaluation import load_pair, score_disparity
+
+    try:
+        pair = load_pair(name)
+    except LapnavError as e:
+        pytest.skip(f"shared data not available: {e}")
+    ours = score_disparity(refine.disparity(pair.left, pair.right, *pair.search)[0], pair)["all"]["epe"]
+    base = score_disparity(tuned.disparity(pair.left, pair.right, *pair.search)[0], pair)["all"]["epe"]
+    assert ours < base, (ours, base)
