@@ -11,7 +11,8 @@ in the sub-pixel staircase.  A small residual CNN (``RefineNet``, ~30 k paramete
   and the right image sampled at x - d - k for k in ``COST_OFFSETS`` px, as its shape (each over their mean)
   and its level (log of the mean),
 
-and predicts a disparity residual (added to SGBM's disparity) and a refined confidence (the probability that
+and predicts a disparity residual (added to SGBM's disparity; at most ``answered_bound`` px where SGBM answered,
+free in the filled holes) and a refined confidence (the probability that
 the refined disparity is within 1 px of the truth).  Features are computed at full resolution; the network works
 at full, 1/2 and 1/4 resolution (a small U-Net, dilated convolutions at 1/4 for the context holes need).
 
@@ -48,6 +49,7 @@ class RefineArch:
     c_half: int = 16  # at 1/2
     c_quarter: int = 32  # at 1/4
     dilations: tuple = (1, 2, 4, 8, 1)  # residual 3x3 convolutions at 1/4
+    answered_bound: float = 1.5  # px: largest correction of a pixel SGBM answered (tanh-bounded)
 
 
 def warp(img: torch.Tensor, x_src: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -129,7 +131,7 @@ class RefineNet(nn.Module):
         self.context = nn.ModuleList([_conv(a.c_quarter, a.c_quarter, dilation=d) for d in a.dilations])
         self.up1 = nn.Sequential(_conv(a.c_quarter + a.c_half, a.c_half), nn.ReLU(True))
         self.up0 = nn.Sequential(_conv(a.c_half + a.c_full, a.c_full), nn.ReLU(True))
-        self.head = nn.Conv2d(a.c_full, 2, 1)
+        self.head = nn.Conv2d(a.c_full, 3, 1)  # answered-pixel correction, filled-pixel correction, confidence
         nn.init.zeros_(self.head.weight)  # starts as the identity: SGBM's disparity, confidence 0.5
         nn.init.zeros_(self.head.bias)
 
@@ -147,7 +149,17 @@ class RefineNet(nn.Module):
         u1 = self.up1(torch.cat([F.interpolate(f2, size=f1.shape[-2:], mode="bilinear", align_corners=False), f1], 1))
         u0 = self.up0(torch.cat([F.interpolate(u1, size=f0.shape[-2:], mode="bilinear", align_corners=False), f0], 1))
         out = self.head(u0)
-        return disp + 4.0 * out[:, 0], torch.sigmoid(out[:, 1])
+        # an answered pixel moves by at most answered_bound (sub-pixel and small corrections: SGBM's answers are
+        # mostly right and a refinement must not trade them for its hole filling); a filled one freely
+        # a filled pixel whose match lies left of the right image (x - d < 0: the left band, where the training
+        # loss has no say) keeps the classical fill
+        w = disp.shape[-1]
+        x = torch.arange(w, device=disp.device, dtype=disp.dtype).view(1, 1, w)
+        s = 0.0 if shift is None else shift.to(disp.dtype).view(-1, 1, 1)
+        in_view = (x + s - disp >= 0).to(disp.dtype)
+        corr = answered * self.arch.answered_bound * torch.tanh(out[:, 0])
+        corr = corr + (1 - answered) * in_view * 4.0 * out[:, 1]
+        return disp + corr, torch.sigmoid(out[:, 2])
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -306,7 +318,7 @@ def refine_flops(width: int, height: int, arch: RefineArch | None = None) -> flo
     k = 9
     macs = (
         full * k * (IN_CHANNELS * a.c_full + a.c_full * a.c_full + (a.c_half + a.c_full) * a.c_full)
-        + full * 2 * a.c_full
+        + full * 3 * a.c_full
     )
     macs += half * k * (a.c_full * a.c_half + a.c_half * a.c_half + (a.c_quarter + a.c_half) * a.c_half)
     macs += quarter * k * (a.c_half * a.c_quarter + len(a.dilations) * a.c_quarter * a.c_quarter)

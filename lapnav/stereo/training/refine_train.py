@@ -265,3 +265,55 @@ class RefineTrainer:
             if cfg.time_limit_s and time.time() - t0 >= cfg.time_limit_s:
                 break
         return self.save()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the recipe of the shipped weights (lapnav/weights/sgbm_refine.pt)
+# ----------------------------------------------------------------------------------------------------------------
+def training_scenes(n: int = 400, seed: int = 0):
+    """The procedural scenes the shipped weights were trained on: ProceduralStereo 320x256 with the disparity
+    spans of a laparoscope (smallest disparity 2-35 px, tissue spread 4-45 px, instruments up to 30 px nearer),
+    not the default's (up to ~190 px at 320 px wide, 3x what real pairs show)."""
+    from lapnav.stereo.training.datasets import ProceduralConfig, ProceduralStereo
+
+    return ProceduralStereo(n, seed=seed, cfg=ProceduralConfig(disp_min=(2.0, 35.0), disp_depth=(4.0, 45.0)))
+
+
+def main(argv=None) -> int:
+    """``python -m lapnav.stereo.training.refine_train --out DIR``: the supervised training of the shipped
+    weights (procedural scenes only), then ``export`` DIR/checkpoint.pt without the optimiser state."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description="supervised training of the sgbm_refine weights on procedural scenes")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--pairs", type=int, default=400)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=RefineTrainConfig.steps)
+    ap.add_argument("--band", type=int, default=96)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--time-limit", type=float, default=0.0)
+    ap.add_argument("--init", default="", help="continue from these weights (a new optimiser)")
+    args = ap.parse_args(argv)
+    from lapnav.stereo.refine import load_refine
+
+    t0 = time.time()
+    samples = prepare(training_scenes(args.pairs, args.seed))
+    print(f"prepared {len(samples)} scenes in {time.time() - t0:.0f} s", flush=True)
+    cfg = RefineTrainConfig(
+        steps=args.steps, band=args.band, threads=args.threads, time_limit_s=args.time_limit, log_every=50
+    )
+    model = load_refine(args.init) if args.init else None
+    RefineTrainer(cfg, samples, args.out, model=model, progress=lambda s: print(s, flush=True)).run()
+    return 0
+
+
+def export(checkpoint, out, extra: dict | None = None) -> Path:
+    """A deployable copy of a checkpoint: weights + architecture + provenance, no optimiser state."""
+    from lapnav.stereo.refine import load_refine, load_refine_state
+
+    state = load_refine_state(checkpoint)
+    return save_refine(out, load_refine(checkpoint), {**state.get("extra", {}), **(extra or {})}, step=state["step"])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
