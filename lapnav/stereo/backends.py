@@ -32,7 +32,8 @@ class DisparityBackend(Protocol):
 
 Factory = Callable[[DepthConfig], DisparityBackend]
 _REGISTRY: dict[str, Factory] = {}
-_LAZY = {"hsm": "lapnav.stereo.hsm", "sgbm_refine": "lapnav.stereo.refine"}  # backends that register themselves when their module is imported
+# backends that register themselves when their module is imported
+_LAZY = {"hsm": "lapnav.stereo.hsm", "sgbm_refine": "lapnav.stereo.refine"}
 
 
 def register_backend(name: str, factory: Factory) -> None:
