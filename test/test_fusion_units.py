@@ -16,6 +16,7 @@ from lapnav.config import load_config
 from lapnav.errors import InputError
 from lapnav.fusion import FusionConfig
 from lapnav.fusion.association import associate, fuse
+from lapnav.fusion.kernels import CompiledKernels, pick_kernels
 from lapnav.fusion.prediction import render
 from lapnav.fusion.surfel_init import pixel_rays
 from lapnav.fusion.surfel_map import NUM_FLOAT, SurfelMap
@@ -209,7 +210,7 @@ def test_compiled_integration_matches_torch():
     out = {}
     for compiled in (False, True):
         f = Fusion(FusionConfig(compiled=compiled), cam)
-        assert f.compiled == compiled
+        assert f.kernels.name == ("compiled" if compiled else "torch")
         f.process(d1, img, 0.0)
         n1 = f.num_surfels
         # the second frame: fused at a known small offset (exercises centre, neighbour and new-surfel paths)
@@ -245,7 +246,14 @@ def test_compiled_odometry_matches_torch():
     _, levels, _ = _frame_inputs(f, f1.gt_depth.astype(np.float32), f1.left)
     for w_photo in (0.0, 1.0):
         res = {
-            c: track(levels, f._prev_pred, f._prev_levels, np.eye(4), FusionConfig(compiled=c, w_photo=w_photo))
+            c: track(
+                levels,
+                f._prev_pred,
+                f._prev_levels,
+                np.eye(4),
+                FusionConfig(w_photo=w_photo),
+                pick_kernels(c, "cpu").odometry_level,
+            )
             for c in (False, True)
         }
         # float32 sums in torch vs float64 in the compiled loop
@@ -265,7 +273,7 @@ def test_compiled_normals_match_torch(radius):
     vert = vertex_map(d, pixel_rays(K, H, W))
     zs = smooth_depth(d, 2)
     n_t, ok_t = normal_map(vert, 0.05, radius, K, zs)
-    n_c, ok_c = normal_map(vert, 0.05, radius, K, zs, compiled=True)
+    n_c, ok_c = CompiledKernels().normal_map(vert, 0.05, radius, K, zs)
     assert torch.equal(ok_t, ok_c) and 0.5 < float(ok_c.float().mean()) < 0.95
     np.testing.assert_allclose(n_c.numpy(), n_t.numpy(), atol=1e-6)
 
@@ -277,14 +285,12 @@ def test_compiled_downsample_matches_torch():
     v = torch.as_tensor(rng.uniform(0.04, 0.06, (3, H + 1, W)).astype(np.float32))  # odd height: last row dropped
     v[2][torch.as_tensor(rng.random((H + 1, W)) < 0.5)] = 0.0  # splat holes
     n = torch.as_tensor(rng.standard_normal((3, H + 1, W)).astype(np.float32))
-    (vt, nt), (vc, nc) = downsample(v, n), downsample(v, n, compiled=True)
+    (vt, nt), (vc, nc) = downsample(v, n), CompiledKernels().downsample(v, n)
     assert vc.shape == (3, H // 2, W // 2)
     assert torch.equal(vt, vc) and torch.equal(nt, nc)
 
 
 def test_compiled_remove_unstable_matches_torch():
-    from lapnav.fusion.association import remove_unstable
-
     rng = np.random.default_rng(6)
     a = torch.as_tensor(rng.random((NUM_FLOAT, 50), dtype=np.float32))
     a[10] = torch.linspace(0.0, 4.0, 50)  # confidence: ~half unstable (< 2)
@@ -293,7 +299,7 @@ def test_compiled_remove_unstable_matches_torch():
     for compiled in (False, True):
         m = SurfelMap(capacity=8)
         m.append(a, fr)
-        assert remove_unstable(m, 20, 2.0, 10, compiled=compiled)
+        assert pick_kernels(compiled, "cpu").remove_unstable(m, 20, 2.0, 10)
         maps.append(m)
     assert len(maps[0]) == len(maps[1]) < 50
     assert torch.equal(maps[0].attrs, maps[1].attrs) and torch.equal(maps[0].frames, maps[1].frames)
@@ -305,7 +311,7 @@ def test_compiled_new_surfels_match_torch():
     d1, _, _ = _noisy_plane_frames()
     d = torch.as_tensor(d1)
     kw = dict(max_depth_jump=0.05, min_normal_z=0.2, normal_radius=2, normal_smoothing=3)
-    a, b = new_surfels(d, **kw), new_surfels(d, compiled=True, **kw)
+    a, b = new_surfels(d, **kw), new_surfels(d, kernels=CompiledKernels(), **kw)
     assert torch.equal(a.valid, b.valid) and 0.5 < float(b.valid.float().mean()) < 0.95
     ok = a.valid
     for name in ("vertex", "normal"):

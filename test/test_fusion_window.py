@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from lapnav.fusion import Fusion, FusionConfig
+from lapnav.fusion.kernels import pick_kernels
 from lapnav.fusion.keyframes import KeyframeSelector
 from lapnav.fusion.surfel_map import NUM_FLOAT, SurfelMap
 from lapnav.metrics import reconstruction_errors, trajectory_errors
@@ -123,7 +124,7 @@ def test_compiled_window_pass_matches_torch():
             fr[0] = torch.as_tensor(r.integers(max(0, frame - 20), frame + 1, 50))  # last update
             m.append(a, fr)
             if frame % 5 == 4:
-                m.window_pass(frame, 5.0, 8, 6, max_batch=64, compiled=compiled)
+                m.window_pass(frame, 5.0, 8, 6, max_batch=64, partition=pick_kernels(compiled, "cpu").window_partition)
                 if frame == 19:
                     m.reactivate(np.nonzero(m.live_mask().numpy()[: m.active_start])[0][::3], frame)
         maps.append(m)

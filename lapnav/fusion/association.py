@@ -185,22 +185,12 @@ def free_space_violations(
     return int(pix.numel())
 
 
-def remove_unstable(
-    surfels: SurfelMap, frame: int, confidence_stable: float, window: int, compiled: bool = False
-) -> bool:
+def remove_unstable(surfels: SurfelMap, frame: int, confidence_stable: float, window: int) -> bool:
     """Drop surfels still below ``confidence_stable`` more than ``window`` frames after their creation, and
-    those without confidence left (free-space violations) (``compiled``: test and in-place compaction as one
-    numba loop, CPU only)."""
+    those without confidence left (free-space violations); True when any was dropped
+    (lapnav.fusion.integrate_numba.remove_unstable: test and in-place compaction as one numba loop)."""
     if len(surfels) == 0:
         return False
-    if compiled:
-        from . import integrate_numba
-
-        f, fi = (x.numpy() for x in surfels.storage())
-        n = integrate_numba.remove_unstable(f, fi, len(surfels), frame, confidence_stable, window)
-        removed = n != len(surfels)
-        surfels.set_length(n)
-        return removed
     drop = ((surfels.confidence < confidence_stable) & (frame - surfels.created > window)) | ~(surfels.confidence > 0)
     if not bool(drop.any()):
         return False

@@ -40,14 +40,13 @@ from ..mapdir import MapData
 from ..torch_threads import torch_threads
 from ..working_resolution import resize_frame, working_camera
 from . import integrate_numba
-from .association import associate, fuse, remove_unstable
 from .config import FusionConfig
+from .kernels import pick_kernels
 from .keyframes import KeyframeSelector
 from .odometry import motion_size, track
-from .prediction import downsample, render, render_index
 from .pyramid import PyramidBuilder, intensity
 from .relocalization import KeyframeDatabase
-from .surfel_init import confidence_map, surfels_from_depth
+from .surfel_init import confidence_map
 from .surfel_map import SurfelMap
 
 
@@ -90,7 +89,8 @@ class Fusion:
     def __init__(self, cfg: FusionConfig, camera: StereoCamera):
         self.cfg = cfg
         self.device = torch.device(cfg.device)
-        self.compiled = bool(cfg.compiled) and self.device.type == "cpu"
+        # the per-pixel / per-surfel work: numba loops on CPU (cfg.compiled), torch ops otherwise; chosen once here
+        self.kernels = pick_kernels(bool(cfg.compiled), self.device)
         self.surfels = SurfelMap(self.device)
         self.keyframes = KeyframeSelector(cfg.keyframe_translation, cfg.keyframe_rotation, cfg.max_keyframes)
         self.reloc_db: KeyframeDatabase | None = None
@@ -115,7 +115,7 @@ class Fusion:
             self.cfg.max_depth_jump,
             self.device,
             self.cfg.normal_smoothing,
-            self.compiled,
+            self.kernels.normal_map,
         )
         self._conf0 = confidence_map(self.pyr.K[0], self.height, self.width, self.cfg.confidence_sigma)
         descriptor = self.reloc_db._descriptor if self.reloc_db is not None else None  # keep a loaded network
@@ -289,7 +289,7 @@ class Fusion:
             if self.initialised:  # the view is blocked: a gap, no pose is known until it is found again
                 self._lose(why)
             return self._result(stamp, t0, False, False, f"skipped: {why}")
-        new = surfels_from_depth(
+        new = self.kernels.surfel_maps(
             d,
             self.pyr.K[0],
             self.pyr.rays[0],
@@ -298,7 +298,6 @@ class Fusion:
             cfg.min_normal_z,
             cfg.normal_radius,
             cfg.normal_smoothing,
-            self.compiled,
         )
         if confidence is not None:
             new.confidence = new.confidence * confidence  # radial weight x depth confidence
@@ -400,7 +399,7 @@ class Fusion:
         """Odometry against the last good frame's prediction (at ``T_map_ref``) from ``T_init`` and every check;
         (odometry, T_map_cur, why-lost or None); the check figures go into ``info``."""
         cfg = self.cfg
-        odo = track(levels, self._prev_pred, self._prev_levels, T_init, cfg)
+        odo = track(levels, self._prev_pred, self._prev_levels, T_init, cfg, self.kernels.odometry_level)
         info["condition"] = cond = _condition(odo.information, levels)
         if not np.all(np.isfinite(odo.T_prev_cur)):
             return odo, None, "odometry diverged"
@@ -463,31 +462,9 @@ class Fusion:
         ):
             return self._render_cache[1]
         cfg, h, w = self.cfg, self.height, self.width
-        T_cm = inv_T(T_map_cam)
-        if self.compiled:
-            f = self.surfels.storage()[0].numpy()
-            K = self.K
-            index = integrate_numba.render_index(
-                f,
-                len(self.surfels),
-                T_cm[:3, :3].copy(),
-                T_cm[:3, 3].copy(),
-                K[0, 0],
-                K[1, 1],
-                K[0, 2],
-                K[1, 2],
-                h,
-                w,
-                cfg.min_depth,
-                cfg.confidence_stable,
-                self.surfels.active_start,
-            )
-            index = np.asarray(index).reshape(h, w)
-        else:
-            T = torch.as_tensor(T_cm, dtype=torch.float32, device=self.device)
-            index = (
-                render_index(self.surfels, T, self.pyr.K[0], h, w, cfg.min_depth, cfg.confidence_stable).cpu().numpy()
-            )
+        index = self.kernels.render_index(
+            self.surfels, inv_T(T_map_cam), self.K, h, w, cfg.min_depth, cfg.confidence_stable
+        )
         self._render_cache = (key, index, len(self.surfels))
         return index
 
@@ -571,7 +548,7 @@ class Fusion:
         vert, nrm = _fill_splat_holes(vert.T.reshape(3, h, w), nrm.T.reshape(3, h, w), passes=2)
         preds = [(torch.from_numpy(vert).to(self.device), torch.from_numpy(nrm).to(self.device))]
         for _ in range(1, self.cfg.pyramid_levels):
-            preds.append(downsample(*preds[-1], compiled=self.compiled))
+            preds.append(self.kernels.downsample(*preds[-1]))
         return preds
 
     def _verify_relocalized(self, levels, T_reloc: np.ndarray, cluster=()):
@@ -596,7 +573,8 @@ class Fusion:
             return None
 
         self._reactivate(levels, T_reloc, require_alignment=False)  # the region may have left the window
-        odo = track(levels, self._model_prediction(T_reloc), levels, np.eye(4), replace(cfg, w_photo=0.0))
+        pred = self._model_prediction(T_reloc)
+        odo = track(levels, pred, levels, np.eye(4), replace(cfg, w_photo=0.0), self.kernels.odometry_level)
         why = checked(odo, "ICP from the relocalized pose")
         if why is not None:
             return None, why, info
@@ -609,7 +587,7 @@ class Fusion:
             z = pred[0][0][2]
             d_kf = torch.where(z > 0, z, torch.full_like(z, float("nan")))
             kf_levels = self.pyr.build(d_kf, intensity(db.gray[j]))
-            odo = track(levels, pred, kf_levels, inv_T(T_kf) @ T, cfg)
+            odo = track(levels, pred, kf_levels, inv_T(T_kf) @ T, cfg, self.kernels.odometry_level)
             why = checked(odo, f"odometry against keyframe {j}")
             if why is not None:
                 return None, why, info
@@ -645,30 +623,21 @@ class Fusion:
         cfg = self.cfg
         self._frame += 1
         self._reactivate(levels, T_map_cam)
-        if self.compiled:
-            vert, nrm = self._integrate_compiled(new, colors, T_map_cam)
-        else:
-            T_mc = torch.as_tensor(T_map_cam, dtype=torch.float32, device=self.device)
-            T_cm = torch.as_tensor(inv_T(T_map_cam), dtype=torch.float32, device=self.device)
-            pred = render(
-                self.surfels, T_cm, self.pyr.K[0], self.height, self.width, cfg.min_depth, cfg.confidence_stable
-            )
-            assoc = associate(new, pred, cfg.gamma_depth, cfg.gamma_theta)
-            vert, nrm = fuse(
-                self.surfels, new, colors, assoc, pred, T_mc, self._frame, cfg.gamma_depth if cfg.free_space else None
-            )
+        vert, nrm = self.kernels.integrate(
+            self.surfels,
+            new,
+            colors,
+            T_map_cam,
+            self.K,
+            self._frame,
+            cfg,
+            lambda: self._render_model_index(T_map_cam),  # the check's render when at this pose
+        )
         if self._frame % cfg.prune_period == 0:
-            if cfg.active_window > 0:  # prune and move the surfels out of the window: O(working set)
-                self.surfels.window_pass(
-                    self._frame, cfg.confidence_stable, cfg.unstable_window, cfg.active_window, compiled=self.compiled
-                )
-            else:
-                remove_unstable(
-                    self.surfels, self._frame, cfg.confidence_stable, cfg.unstable_window, compiled=self.compiled
-                )
+            self.kernels.prune(self.surfels, self._frame, cfg)
         preds = [(vert, nrm)]
         for _ in range(1, cfg.pyramid_levels):
-            preds.append(downsample(*preds[-1], compiled=self.compiled))
+            preds.append(self.kernels.downsample(*preds[-1]))
         self._prev_pred = preds
         self._prev_levels = levels
         self._render_cache = None
@@ -754,39 +723,6 @@ class Fusion:
         self._render_cache = (T.tobytes(), index, len(s))
         self._reactivated += n_ag
         return n_ag
-
-    def _integrate_compiled(self, new, colors, T_map_cam: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """The numba twin of render -> associate -> fuse (lapnav.fusion.integrate_numba), in place on the store."""
-        cfg = self.cfg
-        h, w = self.height, self.width
-        s = self.surfels
-        s.reserve(h * w)
-        f, fi = (x.numpy() for x in s.storage())
-        index = self._render_model_index(T_map_cam).reshape(-1)  # the check's render when at this pose
-        vert = np.empty((3, h, w), np.float32)
-        nrm = np.empty((3, h, w), np.float32)
-        n = integrate_numba.integrate(
-            f,
-            fi,
-            len(s),
-            index,
-            new.vertex.numpy(),
-            new.normal.numpy(),
-            new.valid.numpy(),
-            new.radius.numpy(),
-            new.confidence.numpy(),
-            colors.numpy(),
-            np.ascontiguousarray(T_map_cam[:3, :3]),
-            np.ascontiguousarray(T_map_cam[:3, 3]),
-            cfg.gamma_depth,
-            float(np.cos(cfg.gamma_theta)),
-            self._frame,
-            vert,
-            nrm,
-            bool(cfg.free_space),
-        )
-        s.set_length(n)
-        return torch.from_numpy(vert), torch.from_numpy(nrm)
 
     # ------------------------------------------------------------------ export
     def surfel_arrays(self, min_confidence: float | None = None) -> dict[str, np.ndarray]:

@@ -113,12 +113,13 @@ def track(
     prev: list[Level],
     T_init: np.ndarray,
     cfg: FusionConfig,
+    linearisation=None,
 ) -> OdometryResult:
     """Estimate T_prev_cur. ``cur``/``prev`` are frame pyramids (finest first); ``prev_pred`` the model prediction
-    (vertex, normal) at the previous pose per level. On CPU with ``cfg.compiled`` the per-point work runs as one
-    compiled loop (lapnav.fusion.odometry_numba), else as torch ops; the Gauss-Newton loop is the same."""
-    compiled = cfg.compiled and cur[0].vertex.device.type == "cpu"
-    linearisation = _compiled_level if compiled else _torch_level
+    (vertex, normal) at the previous pose per level. ``linearisation``: one level's per-point work,
+    ``torch_level`` (torch ops, any device; the default) or ``compiled_level`` (one numba loop per iteration,
+    CPU; the fusion's kernels pick it); the Gauss-Newton loop is the same."""
+    linearisation = torch_level if linearisation is None else linearisation
     T = np.asarray(T_init, dtype=np.float64).copy()
     last = None
     total_iters = 0
@@ -143,7 +144,7 @@ def track(
     return OdometryResult(T, last.n_ok / last.m, res, last.photo_rms, total_iters, np.asarray(last.H, np.float64))
 
 
-def _compiled_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
+def compiled_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
     """The level's linearisation T -> LinearSystem as a compiled loop (None with fewer than 6 points). The robust
     scales are estimated at the first call (the level's first iteration) and kept."""
     from .odometry_numba import linearise
@@ -191,7 +192,7 @@ def _compiled_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
     return step
 
 
-def _torch_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
+def torch_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
     """The level's linearisation T -> LinearSystem as torch ops (any device; None with fewer than 6 points). The
     robust scales are estimated at the first call (the level's first iteration) and kept."""
     sel = _sample_index(c.valid, stride)

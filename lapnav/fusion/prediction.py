@@ -84,18 +84,11 @@ def render(
     return Prediction(index, a, vert, nrm)
 
 
-def downsample(vertex: torch.Tensor, normal: torch.Tensor, compiled: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def downsample(vertex: torch.Tensor, normal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Half-resolution vertex/normal maps: per 2x2 block its first valid sample (fills point-splat holes).
-    ``compiled`` (CPU): the same as a numba loop."""
+    (lapnav.fusion.integrate_numba.downsample: the same as a numba loop.)"""
     _, h, w = vertex.shape
     h2, w2 = h // 2, w // 2
-    if compiled and vertex.device.type == "cpu":
-        from .integrate_numba import downsample as downsample_numba
-
-        out_v = torch.empty((3, h2, w2), dtype=vertex.dtype)
-        out_n = torch.empty((3, h2, w2), dtype=normal.dtype)
-        downsample_numba(vertex.contiguous().numpy(), normal.contiguous().numpy(), out_v.numpy(), out_n.numpy())
-        return out_v, out_n
     v, n = vertex[:, 0 : 2 * h2 : 2, 0 : 2 * w2 : 2], normal[:, 0 : 2 * h2 : 2, 0 : 2 * w2 : 2]
     for dv, du in ((0, 1), (1, 0), (1, 1)):
         ok = (v[2] > 0)[None]

@@ -40,10 +40,12 @@ class PyramidBuilder:
         max_depth_jump: float,
         device: torch.device,
         normal_smoothing: int = 0,
-        compiled: bool = False,
+        normals=normal_map,
     ):
+        """``normals``: (vertex, max_depth_jump, radius, K, depth) -> (normal, mask), the depth form of
+        lapnav.fusion.surfel_init.normal_map (the fusion's kernels pick torch or the numba loop)."""
         self.levels = levels
-        self.compiled = compiled
+        self.normals = normals
         self.normal_smoothing = int(normal_smoothing)
         self.device = device
         self.max_depth_jump = max_depth_jump
@@ -66,7 +68,7 @@ class PyramidBuilder:
             else:
                 vert = vertex_map(d, self.rays[l])
                 k = max(1, self.normal_smoothing >> l) if self.normal_smoothing > 0 else 0
-                nrm, ok = normal_map(vert, self.max_depth_jump, 1, self.K[l], smooth_depth(d, k), self.compiled)
+                nrm, ok = self.normals(vert, self.max_depth_jump, 1, self.K[l], smooth_depth(d, k))
                 ok = ok & torch.isfinite(d)
             gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
             gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)

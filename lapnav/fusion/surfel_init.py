@@ -63,34 +63,19 @@ def normal_map(
     radius: int = 1,
     K: torch.Tensor | None = None,
     depth: torch.Tensor | None = None,
-    compiled: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Normals (3,H,W) from central differences over +-``radius`` pixels, and the mask where they are defined.
 
     With V(u,v) = z(u,v) (x_n, y_n, 1), x_n = (u-cx)/fx, the cross product dV/dv x dV/du of the central
     differences reduces to n ~ (fx z_u, fy z_v, -(z + x_n fx z_u + y_n fy z_v)) with z_u, z_v the depth
     differences per pixel, which needs only the depth map (K and ``depth`` given; ``vertex`` then only supplies
-    x_n, y_n via the rays). Without K the 3-D differences of ``vertex`` are crossed directly. ``compiled`` (CPU,
-    K and depth given): the same as one numba loop (lapnav.fusion.normals_numba)."""
+    x_n, y_n via the rays). Without K the 3-D differences of ``vertex`` are crossed directly.
+    (lapnav.fusion.normals_numba.normals_from_depth: the depth form as one numba loop.)"""
     _, h, w = vertex.shape
     r = int(radius)
     n = torch.zeros_like(vertex)
     ok = torch.zeros((h, w), dtype=torch.bool, device=vertex.device)
     if h < 2 * r + 1 or w < 2 * r + 1:
-        return n, ok
-    if compiled and K is not None and depth is not None and vertex.device.type == "cpu":
-        from .normals_numba import normals_from_depth
-
-        normals_from_depth(
-            vertex.numpy(),
-            depth.contiguous().numpy(),
-            float(K[0, 0]),
-            float(K[1, 1]),
-            r,
-            float(max_depth_jump),
-            n.numpy(),
-            ok.numpy(),
-        )
         return n, ok
     z = vertex[2, r:-r, r:-r] if depth is None else depth[r:-r, r:-r]
     zz = vertex[2] if depth is None else depth
@@ -165,42 +150,13 @@ def surfels_from_depth(
     min_normal_z: float = 0.2,
     normal_radius: int = 1,
     normal_smoothing: int = 0,
-    compiled: bool = False,
 ) -> SurfelMaps:
     """Per-pixel new surfels of a depth map (H,W float32 metres, NaN invalid) with intrinsics K at that size.
     Normals come from the depth box-smoothed over +-``normal_smoothing`` px (positions from the raw depth).
-    ``compiled`` (CPU): the same maps from one numba pass (lapnav.fusion.normals_numba.surfel_maps)."""
-    if (
-        compiled
-        and depth.device.type == "cpu"
-        and depth.shape[0] > 2 * normal_radius
-        and depth.shape[1] > 2 * normal_radius
-    ):
-        from .normals_numba import surfel_maps
-
-        h, w = depth.shape
-        zs = smooth_depth(depth, normal_smoothing)
-        vert, normal = torch.empty((3, h, w)), torch.empty((3, h, w))
-        radius, valid = torch.empty((h, w)), torch.empty((h, w), dtype=torch.bool)
-        surfel_maps(
-            depth.contiguous().numpy(),
-            zs.contiguous().numpy(),
-            float(K[0, 0]),
-            float(K[1, 1]),
-            float(K[0, 2]),
-            float(K[1, 2]),
-            int(normal_radius),
-            float(max_depth_jump),
-            float(min_normal_z),
-            vert.numpy(),
-            normal.numpy(),
-            radius.numpy(),
-            valid.numpy(),
-        )
-        return SurfelMaps(vert, normal, radius, conf0, valid)
+    (lapnav.fusion.normals_numba.surfel_maps: the same maps from one numba pass.)"""
     vert = vertex_map(depth, rays)
     zs = smooth_depth(depth, normal_smoothing)
-    normal, valid = normal_map(vert, max_depth_jump, normal_radius, K, zs, compiled)
+    normal, valid = normal_map(vert, max_depth_jump, normal_radius, K, zs)
     f = float(0.5 * (K[0, 0] + K[1, 1]))
     radius = depth * (math.sqrt(2.0) / f) / normal[2].abs().clamp_min(min_normal_z)
     return SurfelMaps(vert, normal, torch.where(valid, radius, torch.zeros_like(radius)), conf0, valid)

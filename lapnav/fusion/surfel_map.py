@@ -188,56 +188,26 @@ class SurfelMap:
         unstable_window: int,
         active_window: int,
         max_batch: int = 4096,
-        compiled: bool = True,
+        partition=None,
     ) -> tuple[int, int]:
         """One pass over the working set: drop the unstable surfels older than ``unstable_window`` frames (since
         creation) and those without confidence left (as ``association.remove_unstable``), and move those not
         updated for more than ``active_window`` frames to the archive (order kept within both parts).
-        ``compiled`` (CPU): as one numba loop in place (``integrate_numba.window_pass``), else torch ops.
+        ``partition``: the pass itself, (f, fi, start, n, frame, confidence_stable, unstable_window,
+        active_window) -> (archived, kept, lo, hi) in place on the store, or None when nothing changes
+        (``torch_window_partition``, the default, or lapnav.fusion.kernels.CompiledKernels's numba loop).
         Returns (removed, archived)."""
         a, n = self._split, self._n
         if n == a:
             return 0, 0
-        if compiled and self.device.type == "cpu":  # one compiled pass, in place
-            from .integrate_numba import window_pass
-
-            lo, hi = np.empty(3, np.float32), np.empty(3, np.float32)
-            n_old, m = window_pass(
-                self._f.numpy(),
-                self._i.numpy(),
-                a,
-                n,
-                int(frame),
-                float(confidence_stable),
-                int(unstable_window),
-                int(active_window),
-                lo,
-                hi,
-            )
-            self._n = a + m
-            self._add_batch(a, n_old, lo, hi, max_batch)
-            return n - a - m, n_old
-        f, fi = self._f[a:n], self._i[a:n]
-        conf, ts, cr = f[:, 10], fi[:, 0], fi[:, 1]
-        drop = ((conf < confidence_stable) & (frame - cr > unstable_window)) | ~(conf > 0)
-        old = ~drop & (frame - ts > active_window)
-        n_old = int(old.sum())
-        n_drop = int(drop.sum())
-        if n_old == 0 and n_drop == 0:
+        partition = torch_window_partition if partition is None else partition
+        done = partition(self._f, self._i, a, n, frame, confidence_stable, unstable_window, active_window)
+        if done is None:  # nothing to drop or archive
             return 0, 0
-        order = torch.cat([torch.nonzero(old).squeeze(1), torch.nonzero(~drop & ~old).squeeze(1)])
-        m = int(order.numel())
-        self._f[a : a + m] = f.index_select(0, order)
-        self._i[a : a + m] = fi.index_select(0, order)
+        n_old, m, lo, hi = done
         self._n = a + m
-        if n_old:
-            p = self._f[a : a + n_old, :3]
-            lo = p.min(0).values.cpu().numpy().astype(np.float32)
-            hi = p.max(0).values.cpu().numpy().astype(np.float32)
-        else:
-            lo = hi = None
         self._add_batch(a, n_old, lo, hi, max_batch)
-        return n_drop, n_old
+        return n - a - m, n_old
 
     def _add_batch(self, a: int, n_old: int, lo, hi, max_batch: int) -> None:
         """Rows [a, a + n_old) (box lo..hi) join the archive: the last batch grows while it stays small, else a
@@ -316,3 +286,27 @@ class SurfelMap:
         self._b_lo = np.asarray(bl, np.float32).reshape(-1, 3)
         self._b_hi = np.asarray(bh, np.float32).reshape(-1, 3)
         self._split, self._n, self._dead = m, m + n_work, 0
+
+
+def torch_window_partition(f, fi, start, n, frame, confidence_stable, unstable_window, active_window):
+    """``SurfelMap.window_pass``'s partition as torch ops on the store tensors ``f`` (cap, 11), ``fi`` (cap, 2):
+    rows ``start..n-1`` become the archived ones (stable order) followed by the kept ones, the dropped ones are
+    gone. Returns (archived, kept in all, lo, hi) with the archived positions' box (None when none), or None
+    when no row is dropped or archived."""
+    fw, iw = f[start:n], fi[start:n]
+    conf, ts, cr = fw[:, CONF], iw[:, 0], iw[:, 1]
+    drop = ((conf < confidence_stable) & (frame - cr > unstable_window)) | ~(conf > 0)
+    old = ~drop & (frame - ts > active_window)
+    n_old = int(old.sum())
+    if n_old == 0 and not bool(drop.any()):
+        return None
+    order = torch.cat([torch.nonzero(old).squeeze(1), torch.nonzero(~drop & ~old).squeeze(1)])
+    m = int(order.numel())
+    f[start : start + m] = fw.index_select(0, order)
+    fi[start : start + m] = iw.index_select(0, order)
+    if not n_old:
+        return 0, m, None, None
+    p = f[start : start + n_old, POS]
+    lo = p.min(0).values.cpu().numpy().astype(np.float32)
+    hi = p.max(0).values.cpu().numpy().astype(np.float32)
+    return n_old, m, lo, hi

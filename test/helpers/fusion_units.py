@@ -18,8 +18,11 @@ def plane_depth(z0=0.05, slope=0.0):
     return torch.tensor(z0 / (1 - slope * x), dtype=torch.float32)
 
 
-def new_surfels(depth, **kw):
-    return surfels_from_depth(depth, K, pixel_rays(K, H, W), confidence_map(K, H, W, 0.6), **kw)
+def new_surfels(depth, kernels=None, **kw):
+    """The depth map's per-pixel new surfels seen by K (``kernels``: a lapnav.fusion.kernels variant's
+    ``surfel_maps``, given every parameter; default: lapnav.fusion.surfel_init.surfels_from_depth)."""
+    make = surfels_from_depth if kernels is None else kernels.surfel_maps
+    return make(depth, K, pixel_rays(K, H, W), confidence_map(K, H, W, 0.6), **kw)
 
 
 def frame_inputs(f, depth, img):
