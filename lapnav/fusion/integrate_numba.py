@@ -178,19 +178,20 @@ def model_maps(f, index, R, t, out):
     """Step 1 (S_ref -> S'_t): the rendered surfels' vertex/normal maps in the camera frame (map -> camera:
     R^T (x - t)) into ``out``, 0 where nothing renders. The association reads them unchanged; the fusion
     passes overwrite them where the model changes."""
-    _, h, w = out.vertex.shape
+    out_v, out_n = out.vertex, out.normal
+    _, h, w = out_v.shape
     for v in range(h):
         for u in range(w):
             j = index[v * w + u]
             if j < 0:
                 for r in range(3):
-                    out.vertex[r, v, u] = 0.0
-                    out.normal[r, v, u] = 0.0
+                    out_v[r, v, u] = 0.0
+                    out_n[r, v, u] = 0.0
                 continue
             dx, dy, dz = f[j, X] - t[0], f[j, Y] - t[1], f[j, Z] - t[2]
             for r in range(3):
-                out.vertex[r, v, u] = R[0, r] * dx + R[1, r] * dy + R[2, r] * dz
-                out.normal[r, v, u] = R[0, r] * f[j, NX] + R[1, r] * f[j, NY] + R[2, r] * f[j, NZ]
+                out_v[r, v, u] = R[0, r] * dx + R[1, r] * dy + R[2, r] * dz
+                out_n[r, v, u] = R[0, r] * f[j, NX] + R[1, r] * f[j, NY] + R[2, r] * f[j, NZ]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -200,43 +201,44 @@ def associate(meas, index, model, gates):
     distance d_a. Returns (centre (h*w,) bool: matched at its own pixel, match (h*w,) int64 surfel or -1,
     violated (h*w,) bool: with ``gates.free_space``, the pixel's rendered surfel lies in front of the measurement
     by more than the depth gate)."""
-    h, w = meas.valid.shape
-    vertex, normal = meas.vertex, meas.normal
+    valid, vertex, normal = meas.valid, meas.vertex, meas.normal
     qv, qn = model.vertex, model.normal
+    depth_gate, cos_theta, with_free_space = gates.depth, gates.cos_theta, gates.free_space
+    h, w = valid.shape
     centre = np.zeros(h * w, dtype=np.bool_)
     match = np.full(h * w, -1, dtype=np.int64)
     violated = np.zeros(h * w, dtype=np.bool_)
     for v in range(h):
         for u in range(w):
-            if not meas.valid[v, u]:
+            if not valid[v, u]:
                 continue
             z = vertex[2, v, u]
             a0, a1, a2 = normal[0, v, u], normal[1, v, u], normal[2, v, u]
-            zlim = gates.depth * z
+            zlim = depth_gate * z
             p = v * w + u
             j = index[p]
             if (
                 j >= 0
                 and abs(z - qv[2, v, u]) < zlim
-                and a0 * qn[0, v, u] + a1 * qn[1, v, u] + a2 * qn[2, v, u] > gates.cos_theta
+                and a0 * qn[0, v, u] + a1 * qn[1, v, u] + a2 * qn[2, v, u] > cos_theta
             ):
                 centre[p] = True
                 match[p] = j
                 continue
-            if gates.free_space and j >= 0 and qv[2, v, u] > 0 and qv[2, v, u] < z - zlim:
+            if with_free_space and j >= 0 and qv[2, v, u] > 0 and qv[2, v, u] < z - zlim:
                 violated[p] = True
-            match[p] = _nearest_neighbour(meas, index, model, gates.cos_theta, v, u, zlim)
+            match[p] = _nearest_neighbour(vertex, normal, qv, qn, index, cos_theta, v, u, zlim)
     return centre, match, violated
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _nearest_neighbour(meas, index, model, cos_theta, v, u, zlim):
+def _nearest_neighbour(vertex, normal, qv, qn, index, cos_theta, v, u, zlim):
     """The surfel rendered at one of pixel (v, u)'s 8 neighbours that passes the depth gate (|z - z'| <
-    ``zlim``) and the normal gate and has the smallest ray distance d_a (Eq. 15) to the pixel's ray; -1 = none."""
-    h, w = meas.valid.shape
-    qv, qn = model.vertex, model.normal
-    x, y, z = meas.vertex[0, v, u], meas.vertex[1, v, u], meas.vertex[2, v, u]
-    a0, a1, a2 = meas.normal[0, v, u], meas.normal[1, v, u], meas.normal[2, v, u]
+    ``zlim``) and the normal gate and has the smallest ray distance d_a (Eq. 15) to the pixel's ray; -1 = none.
+    vertex, normal: the frame's maps; qv, qn: the model's (``model_maps``)."""
+    _, h, w = qv.shape
+    x, y, z = vertex[0, v, u], vertex[1, v, u], vertex[2, v, u]
+    a0, a1, a2 = normal[0, v, u], normal[1, v, u], normal[2, v, u]
     ax, ay = x / z, y / z
     best = np.inf
     bj = -1
@@ -267,8 +269,9 @@ def fuse_centre_matches(f, fi, meas, centre, match, R, t, frame, out):
     """Step 5, centre matches (one-to-one: a surfel renders to one pixel): Eqs. 16-19 written out in float32
     scalars (the measurement transformed to the map frame on the fly); the surfel is stamped with ``frame`` and
     its pixel of ``out`` re-rendered."""
-    h, w = meas.valid.shape
-    vertex, normal, colors = meas.vertex, meas.normal, meas.colors
+    vertex, normal, colors, conf, radius = meas.vertex, meas.normal, meas.colors, meas.conf, meas.radius
+    out_v, out_n = out.vertex, out.normal
+    h, w = conf.shape
     R00, R01, R02 = np.float32(R[0, 0]), np.float32(R[0, 1]), np.float32(R[0, 2])
     R10, R11, R12 = np.float32(R[1, 0]), np.float32(R[1, 1]), np.float32(R[1, 2])
     R20, R21, R22 = np.float32(R[2, 0]), np.float32(R[2, 1]), np.float32(R[2, 2])
@@ -282,7 +285,7 @@ def fuse_centre_matches(f, fi, meas, centre, match, R, t, frame, out):
             j = match[p]
             x, y, z = vertex[0, v, u], vertex[1, v, u], vertex[2, v, u]
             nx, ny, nz = normal[0, v, u], normal[1, v, u], normal[2, v, u]
-            c_new = meas.conf[v, u]
+            c_new = conf[v, u]
             tot = f[j, CONF] + c_new
             al = c_new / tot
             be = one - al
@@ -300,16 +303,16 @@ def fuse_centre_matches(f, fi, meas, centre, match, R, t, frame, out):
             f[j, NX], f[j, NY], f[j, NZ] = NX_, NY_, NZ_
             for r in range(3):
                 f[j, RED + r] = be * f[j, RED + r] + al * colors[r, v, u]
-            f[j, RADIUS] = be * f[j, RADIUS] + al * meas.radius[v, u]
+            f[j, RADIUS] = be * f[j, RADIUS] + al * radius[v, u]
             f[j, CONF] = tot
             fi[j, STAMP] = frame
             dx, dy, dz = X_ - t0, Y_ - t1, Z_ - t2
-            out.vertex[0, v, u] = R00 * dx + R10 * dy + R20 * dz
-            out.vertex[1, v, u] = R01 * dx + R11 * dy + R21 * dz
-            out.vertex[2, v, u] = R02 * dx + R12 * dy + R22 * dz
-            out.normal[0, v, u] = R00 * NX_ + R10 * NY_ + R20 * NZ_
-            out.normal[1, v, u] = R01 * NX_ + R11 * NY_ + R21 * NZ_
-            out.normal[2, v, u] = R02 * NX_ + R12 * NY_ + R22 * NZ_
+            out_v[0, v, u] = R00 * dx + R10 * dy + R20 * dz
+            out_v[1, v, u] = R01 * dx + R11 * dy + R21 * dz
+            out_v[2, v, u] = R02 * dx + R12 * dy + R22 * dz
+            out_n[0, v, u] = R00 * NX_ + R10 * NY_ + R20 * NZ_
+            out_n[1, v, u] = R01 * NX_ + R11 * NY_ + R21 * NZ_
+            out_n[2, v, u] = R02 * NX_ + R12 * NY_ + R22 * NZ_
 
 
 @numba.njit(cache=True, nogil=True)
@@ -386,13 +389,15 @@ def append_new(f, fi, n, meas, centre, match, index, R, t, frame, out):
     """Unmatched valid pixels become new surfels (rows n.. of the store); the prediction ``out`` keeps the
     measurement wherever the frame saw something the model did not (unmatched, or a neighbour match on a pixel
     with no rendered surfel). Returns the new number of surfels."""
-    h, w = meas.valid.shape
+    valid, vertex, normal = meas.valid, meas.vertex, meas.normal
+    out_v, out_n = out.vertex, out.normal
+    h, w = valid.shape
     m = np.empty(NUM_FLOAT, dtype=np.float32)
     k = n
     for v in range(h):
         for u in range(w):
             p = v * w + u
-            if not meas.valid[v, u] or centre[p]:
+            if not valid[v, u] or centre[p]:
                 continue
             unmatched = match[p] < 0
             if unmatched:
@@ -404,8 +409,8 @@ def append_new(f, fi, n, meas, centre, match, index, R, t, frame, out):
                 k += 1
             if unmatched or index[p] < 0:
                 for r in range(3):
-                    out.vertex[r, v, u] = meas.vertex[r, v, u]
-                    out.normal[r, v, u] = meas.normal[r, v, u]
+                    out_v[r, v, u] = vertex[r, v, u]
+                    out_n[r, v, u] = normal[r, v, u]
     return k
 
 
