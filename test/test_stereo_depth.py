@@ -269,7 +269,8 @@ def test_compiled_fill_matches_reference():
             assert np.array_equal(np.isfinite(a), np.isfinite(b))
             assert np.allclose(a, b, rtol=1e-6, atol=0, equal_nan=True)
             for max_hole in (0, 2):
-                fa, fb = fill_holes(d, max_jump, max_hole), fill_holes(d, max_jump, max_hole, compiled=False)
+                fa = fill_holes(d, max_jump, max_hole)
+                fb = fill_holes(d, max_jump, max_hole, row_fill=scanline_fill_reference)
                 assert np.allclose(fa.disparity, fb.disparity, rtol=1e-6, atol=0, equal_nan=True)
                 assert np.array_equal(fa.filled, fb.filled) and np.array_equal(fa.distance, fb.distance)
     d = np.full((4, 5), np.nan, np.float32)
@@ -278,12 +279,12 @@ def test_compiled_fill_matches_reference():
 
 
 def test_compiled_confidence_matches_reference():
-    from lapnav.stereo.sgbm import answer_confidence
+    from lapnav.stereo.sgbm import answer_confidence, answer_confidence_reference
 
     rng = np.random.default_rng(12)
     for shape in ((1, 1), (1, 6), (6, 1), (2, 3), (9, 12), (64, 200)):
         d = _holey(rng, shape, 0.3) if min(shape) > 7 else rng.uniform(5, 100, shape).astype(np.float32)
-        a, b = answer_confidence(d), answer_confidence(d, compiled=False)
+        a, b = answer_confidence(d), answer_confidence_reference(d)
         assert a.dtype == b.dtype == np.float32
         assert np.abs(a - b).max() < 1e-5, shape
         assert np.all(a[~np.isfinite(d)] == 0) and np.all(a[np.isfinite(d)] > 0)
@@ -295,8 +296,8 @@ def test_compiled_confidence_matches_reference():
             for y in range(1, 11)
         ]
     )
-    for compiled in (True, False):
-        assert np.abs(answer_confidence(d, compiled)[1:11, 1:11] - exact).max() < 1e-5
+    for confidence in (answer_confidence, answer_confidence_reference):
+        assert np.abs(confidence(d)[1:11, 1:11] - exact).max() < 1e-5
     d = np.zeros((3, 3), np.float32)
     d[1, 1] = 3.0  # std of {0 x8, 3} = 3*sqrt(8)/9
     assert answer_confidence(d)[1, 1] == pytest.approx(1 / (1 + 3 * np.sqrt(8) / 9), rel=1e-6)
@@ -313,7 +314,9 @@ def test_compiled_depth_matches_reference(cam, extra):
     box_r = np.roll(box, -int(round(cam.fx * B / 0.05)), axis=1)
     left, right = np.where(box[..., None], fl, bl), np.where(box_r[..., None], fr, br)
     a = DepthEstimator(DepthConfig(**extra)).compute(left, right, cam)
-    b = DepthEstimator(DepthConfig(sgbm_compiled=False, **extra)).compute(left, right, cam)
+    reference = DepthEstimator(DepthConfig(sgbm_compiled=False, **extra))
+    assert reference.backend.post.name == "numpy"
+    b = reference.compute(left, right, cam)
     assert np.array_equal(np.isfinite(a.disparity), np.isfinite(b.disparity))
     assert np.allclose(a.disparity, b.disparity, rtol=1e-6, atol=1e-6, equal_nan=True)
     assert np.abs(a.confidence - b.confidence).max() < 1e-5

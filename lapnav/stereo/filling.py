@@ -113,15 +113,16 @@ def scanline_fill_reference(d: np.ndarray, max_jump: float) -> np.ndarray:
     return out
 
 
-def fill_holes(disparity: np.ndarray, max_jump: float = 1.0, max_hole: int = 0, compiled: bool = True) -> FillResult:
+def fill_holes(disparity: np.ndarray, max_jump: float = 1.0, max_hole: int = 0, row_fill=None) -> FillResult:
     """Fill the NaN holes of ``disparity`` (H, W, px).  ``max_jump``: px, border difference above which a
     hole is treated as a depth edge (background side wins).  ``max_hole``: px, pixels farther than this from
-    any answer stay NaN (0 = fill everything).  ``compiled``: the numba row pass (False: the NumPy reference)."""
+    any answer stay NaN (0 = fill everything).  ``row_fill``: the row pass, ``scanline_fill`` (the numba loop,
+    the default) or ``scanline_fill_reference`` (NumPy)."""
     d = np.asarray(disparity, dtype=np.float32)
     answered = np.isfinite(d)
     if answered.all() or not answered.any():
         return FillResult(d.copy(), np.zeros(d.shape, bool), np.zeros(d.shape, np.float32))
-    fill = scanline_fill if compiled else scanline_fill_reference
+    fill = scanline_fill if row_fill is None else row_fill
     out = fill(d, max_jump)
     if not np.isfinite(out).all():  # whole rows without an answer: along columns
         out = np.ascontiguousarray(fill(np.ascontiguousarray(out.T), max_jump).T)

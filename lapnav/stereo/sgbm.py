@@ -52,6 +52,8 @@ value over the band.  It shows in the band only and carries a low confidence the
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import cv2
 import numba
@@ -59,7 +61,7 @@ import numpy as np
 
 from ..errors import InputError
 from .config import DepthConfig
-from .filling import fill_holes
+from .filling import fill_holes, scanline_fill, scanline_fill_reference
 from .subpixel import debias
 
 _MODES = {
@@ -96,13 +98,16 @@ def local_spread(d: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(s2 / n - mean * mean, 0.0)).astype(np.float32)
 
 
-def answer_confidence(d: np.ndarray, compiled: bool = True) -> np.ndarray:
-    """Confidence of the matcher's answers: 1/(1 + ``local_spread``) where ``d`` is finite, 0 elsewhere.
-    ``compiled``: one numba pass (False: the box-filter reference, same values to float rounding)."""
-    if compiled:
-        out = np.empty(d.shape, np.float32)
-        _answer_confidence(np.ascontiguousarray(d, dtype=np.float32), out)
-        return out
+def answer_confidence(d: np.ndarray) -> np.ndarray:
+    """Confidence of the matcher's answers: 1/(1 + ``local_spread``) where ``d`` is finite, 0 elsewhere, as one
+    numba pass (``answer_confidence_reference``: the box-filter form, same values to float rounding)."""
+    out = np.empty(d.shape, np.float32)
+    _answer_confidence(np.ascontiguousarray(d, dtype=np.float32), out)
+    return out
+
+
+def answer_confidence_reference(d: np.ndarray) -> np.ndarray:
+    """``answer_confidence`` from OpenCV box filters (``local_spread``)."""
     answered = np.isfinite(d)
     conf = 1.0 / (1.0 + local_spread(d, answered))
     conf[~answered] = 0.0
@@ -149,6 +154,25 @@ def _answer_confidence(d, out):
             out[y, x] = conf if rb[x] - rb[x] == 0.0 else np.float32(0.0)
 
 
+def checked_disparity(raw: np.ndarray, pad: int, lo: int, width: int) -> np.ndarray:
+    """(H, ``width``) float32 px of OpenCV's fixed-point answers ``raw`` (H, pad + width), NaN where it gave no
+    answer or, with a left padding ``pad``, where the match lies in it (one numba pass)."""
+    d = np.empty((raw.shape[0], width), np.float32)
+    _checked_disparity(raw, pad, lo * 16, d)
+    return d
+
+
+def checked_disparity_reference(raw: np.ndarray, pad: int, lo: int, width: int) -> np.ndarray:
+    """``checked_disparity`` as whole-array NumPy operations."""
+    raw = raw[:, pad:]
+    d = raw.astype(np.float32) * np.float32(1.0 / 16)
+    bad = raw < lo * 16  # OpenCV marks "no answer" as (minDisparity-1)*16
+    if pad:
+        bad |= np.arange(width, dtype=np.float32)[None, :] - d < 0  # the match lies in the padding
+    d[bad] = np.nan
+    return d
+
+
 @numba.njit(cache=True, nogil=True)
 def _checked_disparity(raw, pad, lo16, out):
     """``out`` (H, W) <- ``raw[:, pad:]`` / 16 px; NaN where OpenCV gave no answer (< lo16) or, with a left
@@ -164,6 +188,25 @@ def _checked_disparity(raw, pad, lo16, out):
                 out[y, x] = v
 
 
+@dataclass(frozen=True)
+class PostProcessing:
+    """The backend's per-pixel checks and post-processing in one variant (``sgbm_compiled``), picked once per
+    backend: numba loops, or the NumPy/OpenCV reference they are tested against (same results to float
+    rounding)."""
+
+    name: str
+    checked_disparity: Callable[[np.ndarray, int, int, int], np.ndarray]  # (raw, pad, lo, width) -> d
+    confidence: Callable[[np.ndarray], np.ndarray]  # answer_confidence
+    row_fill: Callable[[np.ndarray, float], np.ndarray]  # lapnav.stereo.filling.scanline_fill
+    compiled: bool  # lapnav.stereo.subpixel.debias's variant
+
+
+COMPILED = PostProcessing("compiled", checked_disparity, answer_confidence, scanline_fill, True)
+REFERENCE = PostProcessing(
+    "numpy", checked_disparity_reference, answer_confidence_reference, scanline_fill_reference, False
+)
+
+
 class SgbmBackend:
     """DisparityBackend of OpenCV SGBM (see module doc).  Reuses one matcher per search range."""
 
@@ -171,6 +214,7 @@ class SgbmBackend:
 
     def __init__(self, cfg: DepthConfig):
         self.cfg = cfg
+        self.post = COMPILED if cfg.sgbm_compiled else REFERENCE  # chosen once
         self._matchers: dict[tuple, cv2.StereoSGBM] = {}
 
     def matcher(self, min_disp: int, num_disp: int) -> cv2.StereoSGBM:
@@ -216,17 +260,7 @@ class SgbmBackend:
             a = cv2.copyMakeBorder(a, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
             b = cv2.copyMakeBorder(b, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
         raw = self.matcher(lo, num).compute(a, b)
-        if self.cfg.sgbm_compiled:
-            d = np.empty((h, w), np.float32)
-            _checked_disparity(raw, pad, lo * 16, d)
-            return d
-        raw = raw[:, pad:]
-        d = raw.astype(np.float32) * np.float32(1.0 / 16)
-        bad = raw < lo * 16  # OpenCV marks "no answer" as (minDisparity-1)*16
-        if pad:
-            bad |= np.arange(w, dtype=np.float32)[None, :] - d < 0  # the match lies in the padding
-        d[bad] = np.nan
-        return d
+        return self.post.checked_disparity(raw, pad, lo, w)
 
     def matched_disparity(
         self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float
@@ -246,10 +280,10 @@ class SgbmBackend:
         """(disparity, confidence) of a checked disparity map ``d`` (steps 5-6 and the confidence)."""
         c = self.cfg
         w = d.shape[1]
-        conf = answer_confidence(d, c.sgbm_compiled)
+        conf = self.post.confidence(d)
         stand_in = None
         if c.sgbm_fill_holes:
-            f = fill_holes(d, c.fill_max_jump, c.fill_max_hole, compiled=c.sgbm_compiled)
+            f = fill_holes(d, c.fill_max_jump, c.fill_max_hole, row_fill=self.post.row_fill)
             d = f.disparity
             stand_in = f.complete
             conf[f.filled] = c.fill_confidence * np.exp(-f.distance[f.filled] / c.fill_confidence_scale)
@@ -270,7 +304,7 @@ class SgbmBackend:
         d = self.matched_disparity(left_rect, right_rect, d_min, d_max)
         c = self.cfg
         if c.sgbm_debias:
-            d, _ = debias(left_rect, right_rect, d, c.debias_step, c.debias_window, compiled=c.sgbm_compiled)
+            d, _ = debias(left_rect, right_rect, d, c.debias_step, c.debias_window, compiled=self.post.compiled)
         return self.refine(d)
 
 
