@@ -146,87 +146,64 @@ class Localizer:
         try:
             return self._localize(image, camera, retrieval_n, t0)
         except (LapnavError, ValueError, cv2.error, MemoryError) as e:  # never raise on a request
-            ms = (time.perf_counter() - t0) * 1000
-            return LocalizeResult(False, None, elapsed_ms=ms, message=f"localization error: {e}")
+            return LocalizeResult(success=False, T_map_cam=None, elapsed_ms=_ms(t0), message=f"localization error: {e}")
 
     def _localize(self, image, camera, retrieval_n, t0) -> LocalizeResult:
-        cfg, db = self.cfg, self.db
         img, K, why = self._prepare(image, camera)
         if img is None:
-            return LocalizeResult(False, None, elapsed_ms=(time.perf_counter() - t0) * 1000, message=why)
-        if db.num_frames == 0:
-            return LocalizeResult(
-                False, None, elapsed_ms=(time.perf_counter() - t0) * 1000, message="the map has no frames"
-            )
-        # coarse
-        n = int(retrieval_n or cfg.retrieval_n)
-        retrieved, _ = self.retriever.query(self.descriptor.describe_one(img), n)
-        clusters = cluster_frames(retrieved, db.covis, cfg.covis_min_shared)
+            return LocalizeResult(success=False, T_map_cam=None, elapsed_ms=_ms(t0), message=why)
+        if self.db.num_frames == 0:
+            return LocalizeResult(success=False, T_map_cam=None, elapsed_ms=_ms(t0), message="the map has no frames")
+        retrieved, clusters = self._coarse(img, int(retrieval_n or self.cfg.retrieval_n))
         t1 = time.perf_counter()
+        search = _Search(t0, t1, [int(i) for i in retrieved], len(clusters))
         # fine: a first pass with the query described at fast_width (cheaper), at feature_max_width if it fails
-        reasons, best = [], None
         for extractor in self.pass_extractors:
             q = extractor.extract(img)
             tag = f"{extractor.max_width or img.shape[1]} px " if len(self.pass_extractors) > 1 else ""
-            matched = {}
-            if len(q) < cfg.min_inliers:
-                reasons.append(f"{tag}only {len(q)} keypoints in the query image")
+            if len(q) < self.cfg.min_inliers:
+                search.reasons.append(f"{tag}only {len(q)} keypoints in the query image")
                 continue
-            for ci, cluster in enumerate(clusters[: cfg.max_clusters]):
-                # progressive: the best-ranked frames of the cluster first, the whole cluster if that fails
-                tries = [cluster[: cfg.match_frames_first]]
-                if len(cluster) > cfg.match_frames_first:
-                    tries.append(cluster)
-                for frames in tries:
-                    qi, xyz = self._correspondences(q.descriptors, frames, matched)
-                    res = solve_pnp(
-                        xyz, q.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations, cfg.pnp_confidence
-                    )
-                    why = verify_pose(
-                        res,
-                        db.poses[cluster],
-                        cfg.min_inliers,
-                        cfg.min_inlier_ratio,
-                        cfg.max_reprojection_px,
-                        cfg.max_pose_distance * db.frame_depth[cluster],
-                        cfg.max_pose_angle_deg,
-                        cfg.max_position_std,
-                        cfg.max_rotation_std_deg,
-                    )
-                    if best is None or res.num_inliers > best[0].num_inliers:
-                        best = (res, cluster)
-                    if not why:
-                        t2 = time.perf_counter()
-                        return LocalizeResult(
-                            True,
-                            res.T_map_cam,
-                            res.num_inliers,
-                            res.inlier_ratio,
-                            (t1 - t0) * 1000,
-                            (t2 - t1) * 1000,
-                            (t2 - t0) * 1000,
-                            f"localized with {res.num_inliers}/{res.num_correspondences} inliers"
-                            f"{' at ' + tag.strip() if tag else ''}, "
-                            f"RMS {res.rms_px:.2f} px, std {res.position_std * 1000:.2f} mm / "
-                            f"{res.rotation_std_deg:.2f} deg, cluster {ci} of {len(clusters)}",
-                            [int(i) for i in retrieved],
-                            [int(i) for i in cluster],
-                        )
-                reasons.append(f"{tag}cluster {ci} ({len(cluster)} frames): {why}")
-        t2 = time.perf_counter()
-        res, cluster = best if best else (None, [])
-        return LocalizeResult(
-            False,
-            None,
-            res.num_inliers if res else 0,
-            res.inlier_ratio if res else 0.0,
-            (t1 - t0) * 1000,
-            (t2 - t1) * 1000,
-            (t2 - t0) * 1000,
-            "not localized: " + "; ".join(reasons),
-            [int(i) for i in retrieved],
-            [int(i) for i in cluster],
-        )
+            matched = {}  # frame -> matches of this pass's query features
+            for ci, cluster in enumerate(clusters[: self.cfg.max_clusters]):
+                res, why = self._try_cluster(q, K, cluster, matched, search)
+                if not why:
+                    return search.success(res, cluster, ci, tag)
+                search.reasons.append(f"{tag}cluster {ci} ({len(cluster)} frames): {why}")
+        return search.failure()
+
+    def _coarse(self, img: np.ndarray, n: int) -> tuple[np.ndarray, list]:
+        """The coarse stage: the ``n`` map frames nearest in global-descriptor space (nearest first) and their
+        co-visibility clusters (largest first)."""
+        retrieved, _ = self.retriever.query(self.descriptor.describe_one(img), n)
+        return retrieved, cluster_frames(retrieved, self.db.covis, self.cfg.covis_min_shared)
+
+    def _try_cluster(self, q, K: np.ndarray, cluster, matched: dict, search: _Search):
+        """PnP against one cluster, progressively: its best-ranked ``match_frames_first`` frames first, the whole
+        cluster if that does not verify. Every pose tried is offered to ``search`` (the best failure is
+        reported). Returns (PnP result, '' when verified, else why not)."""
+        cfg, db = self.cfg, self.db
+        tries = [cluster[: cfg.match_frames_first]]
+        if len(cluster) > cfg.match_frames_first:
+            tries.append(cluster)
+        for frames in tries:
+            qi, xyz = self._correspondences(q.descriptors, frames, matched)
+            res = solve_pnp(xyz, q.keypoints[qi], K, cfg.pnp_reprojection_px, cfg.pnp_iterations, cfg.pnp_confidence)
+            why = verify_pose(
+                res,
+                db.poses[cluster],
+                cfg.min_inliers,
+                cfg.min_inlier_ratio,
+                cfg.max_reprojection_px,
+                cfg.max_pose_distance * db.frame_depth[cluster],
+                cfg.max_pose_angle_deg,
+                cfg.max_position_std,
+                cfg.max_rotation_std_deg,
+            )
+            search.offer(res, cluster)
+            if not why:
+                break
+        return res, why
 
     def _correspondences(
         self, qdesc: np.ndarray, frames: list[int], cache: dict | None = None, chunk_keypoints: int = 20000
@@ -263,3 +240,58 @@ class Localizer:
         order = np.lexsort((dist, qi))
         keep = order[np.r_[True, np.diff(qi[order]) != 0]]
         return qi[keep], db.kp_xyz[rows[keep]]
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000
+
+
+@dataclass
+class _Search:
+    """The fine stage of one request: the reasons of the clusters that failed, the best pose tried (most
+    inliers), and the request's results built from them."""
+
+    t0: float  # request start (perf_counter)
+    t1: float  # end of the coarse stage
+    retrieved: list[int]
+    num_clusters: int
+    reasons: list[str] = field(default_factory=list)
+    best: tuple | None = None  # (PnP result, cluster)
+
+    def offer(self, res, cluster) -> None:
+        if self.best is None or res.num_inliers > self.best[0].num_inliers:
+            self.best = (res, cluster)
+
+    def success(self, res, cluster, ci: int, tag: str) -> LocalizeResult:
+        t2 = time.perf_counter()
+        return LocalizeResult(
+            success=True,
+            T_map_cam=res.T_map_cam,
+            num_inliers=res.num_inliers,
+            inlier_ratio=res.inlier_ratio,
+            coarse_ms=(self.t1 - self.t0) * 1000,
+            fine_ms=(t2 - self.t1) * 1000,
+            elapsed_ms=(t2 - self.t0) * 1000,
+            message=f"localized with {res.num_inliers}/{res.num_correspondences} inliers"
+            f"{' at ' + tag.strip() if tag else ''}, "
+            f"RMS {res.rms_px:.2f} px, std {res.position_std * 1000:.2f} mm / "
+            f"{res.rotation_std_deg:.2f} deg, cluster {ci} of {self.num_clusters}",
+            retrieved=self.retrieved,
+            cluster=[int(i) for i in cluster],
+        )
+
+    def failure(self) -> LocalizeResult:
+        t2 = time.perf_counter()
+        res, cluster = self.best if self.best else (None, [])
+        return LocalizeResult(
+            success=False,
+            T_map_cam=None,
+            num_inliers=res.num_inliers if res else 0,
+            inlier_ratio=res.inlier_ratio if res else 0.0,
+            coarse_ms=(self.t1 - self.t0) * 1000,
+            fine_ms=(t2 - self.t1) * 1000,
+            elapsed_ms=(t2 - self.t0) * 1000,
+            message="not localized: " + "; ".join(self.reasons),
+            retrieved=self.retrieved,
+            cluster=[int(i) for i in cluster],
+        )
