@@ -207,38 +207,11 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
         raise InputError(f"{bag}: no map frames to play")
     msgs = [client.frame_messages(cam, f, serialized=True) for f in frames]
     keys = [sec_to_ns(f.stamp) for f in frames]
-    s0 = frames[0].stamp
-    t_pub: dict[int, float] = {}
     cpu0, own0, wall0 = client.graph.cpu_seconds(), time.process_time(), time.perf_counter()
     log(f"live: playing {len(frames)} frames in real time at {rate:g}x the bag's rate")
-    for side, cam_info, _ in msgs[0]:  # the calibration first (a camera driver latches it)
-        client.pub_info[side].publish(cam_info)
-    t0 = time.perf_counter() + 0.3
-    late = []
-    progress = bar(len(frames), "run-bag --live: playing", quiet=quiet)
-    for k, f, m in zip(keys, frames, msgs):
-        due = t0 + (f.stamp - s0) / rate
-        wait = due - time.perf_counter()
-        if wait > 0:
-            time.sleep(wait)
-        late.append(max(0.0, -wait) * 1e3)
-        t_pub[k] = time.perf_counter()
-        client.publish(m)
-        progress.update()
-        if not client.graph.alive():
-            progress.close()
-            raise LapnavError(f"the node graph exited early (see {out / 'logs'})")
-    t_end = time.perf_counter()
-    progress.close()
+    t_pub, late, t_end = _play(client, frames, keys, msgs, rate, out, quiet)
     cpu1, own1 = client.graph.cpu_seconds(), time.process_time()  # CPU while the camera streamed
-
-    # drain: until no output has come for a while (the graph works on the newest frame, so this is short)
-    def quiet() -> bool:
-        newest = max([t for t, _ in list(client.pose.values()) + list(client.depth.values())] or [t_end])
-        return time.perf_counter() - max(newest, t_end) > 1.0
-
-    client.wait_for(quiet, 10.0, poll=0.05)
-    client.wait_for(lambda: False, max(0.0, DRAIN_S - (time.perf_counter() - t_end)), poll=0.05)
+    _drain(client, t_end)
     cpu = {n: cpu1[n] - cpu0.get(n, 0.0) for n in cpu1}
     cpu["run_bag (feed + probes)"] = own1 - own0
     diag = dict(client.diagnostics)
@@ -250,40 +223,13 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
     discarded = {k for k in client.pose if start is not None and k < start}
     recorder = open_recorder(out, cfg.pipeline.rerun, cam.rectified_view())
     outputs = OutputBag(out / "outputs.mcap")
-    lat_depth, lat_pose = [], []
-    rows = ["# stamp_s, published_s, depth_arrived_s, pose_arrived_s (wall clock from the first frame; empty = none)"]
     try:
-        for k, f in zip(keys, frames):
-            d = client.depth.pop(k, None)
-            p = client.pose.pop(k, None)
-            rows.append(
-                ",".join(
-                    [f"{f.stamp:.6f}", f"{t_pub[k] - t_pub[keys[0]]:.4f}"]
-                    + ["" if x is None else f"{x[0] - t_pub[keys[0]]:.4f}" for x in (d, p)]
-                )
-            )
-            if d is not None:
-                lat_depth.append((d[0] - t_pub[k]) * 1e3)
-                rec.add_ms("depth", lat_depth[-1])
-            if p is not None:
-                lat_pose.append((p[0] - t_pub[k]) * 1e3)
-                rec.add_ms("frame_total", lat_pose[-1])
-                if d is not None:
-                    rec.add_ms("fusion", (p[0] - d[0]) * 1e3)
-            if p is not None and k in discarded:
-                p = None
-                rec.statuses[f.stamp] = "pose of a map that restarted later (live; not in the ATE)"
-            elif d is None and p is None:
-                rec.statuses[f.stamp] = "dropped: no depth from the graph in time (live)"
-            elif p is None:
-                rec.statuses[f.stamp] = "not tracked (dropped or lost in the graph)"
-            _record_frame(
-                rec, outputs, recorder, f, None if d is None else ma.image_to_array(d[1]), p, cam.is_rectified
-            )
+        rows, lat_depth, lat_pose = _collect(client, rec, frames, keys, t_pub, discarded, outputs, recorder, cam)
         _save_and_localize(client, cfg, cam, rec, queries, outputs, recorder, log, quiet)
     finally:
         outputs.close()
     (out / "live_frames.csv").write_text("\n".join(rows) + "\n")
+    s0 = frames[0].stamp
     span = (frames[-1].stamp - s0) / rate * len(frames) / max(len(frames) - 1, 1)  # n frames of the mean period
     live = live_section(len(frames), lat_depth, lat_pose, span, diag)
     ncpu = os.cpu_count() or 1
@@ -293,12 +239,7 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
             "input_fps": len(frames) / span if span > 0 else float("nan"),
             "publish_late_max_ms": float(max(late)),
             "poses_discarded": len(discarded & set(keys)),
-            "map_restarts": int(
-                next(
-                    (float(st["values"].get("map_restarts", 0)) for n, st in diag.items() if n.endswith("fusion_node")),
-                    0,
-                )
-            ),
+            "map_restarts": _map_restarts(diag),
             # where the CPU went while the frames streamed: per process, ms per input frame and share of
             # all cores of this machine
             "cpu_ms_per_frame": {n: 1e3 * s / len(frames) for n, s in sorted(cpu.items())},
@@ -318,6 +259,88 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
         "runtime_source": "graph latencies over DDS, real-time feed (wall clock)",
     }
     return finish_run(out, rec, map_dir, info.gt_points, config, recorder, log, live=live)
+
+
+def _play(client: GraphClient, frames, keys, msgs, rate, out, quiet) -> tuple[dict[int, float], list[float], float]:
+    """Publish the frames at the bag's rate x ``rate`` (the camera does not wait for the graph). Returns (the
+    publish time per frame key, how late each publish was (ms), the time the last one went out)."""
+    s0 = frames[0].stamp
+    t_pub: dict[int, float] = {}
+    for side, cam_info, _ in msgs[0]:  # the calibration first (a camera driver latches it)
+        client.pub_info[side].publish(cam_info)
+    t0 = time.perf_counter() + 0.3
+    late = []
+    progress = bar(len(frames), "run-bag --live: playing", quiet=quiet)
+    for k, f, m in zip(keys, frames, msgs):
+        due = t0 + (f.stamp - s0) / rate
+        wait = due - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        late.append(max(0.0, -wait) * 1e3)
+        t_pub[k] = time.perf_counter()
+        client.publish(m)
+        progress.update()
+        if not client.graph.alive():
+            progress.close()
+            raise LapnavError(f"the node graph exited early (see {out / 'logs'})")
+    t_end = time.perf_counter()
+    progress.close()
+    return t_pub, late, t_end
+
+
+def _drain(client: GraphClient, t_end: float) -> None:
+    """Wait until no output has come for a while (the graph works on the newest frame, so this is short), and
+    at least ``DRAIN_S`` after the last frame went out."""
+
+    def quiet() -> bool:
+        newest = max([t for t, _ in list(client.pose.values()) + list(client.depth.values())] or [t_end])
+        return time.perf_counter() - max(newest, t_end) > 1.0
+
+    client.wait_for(quiet, 10.0, poll=0.05)
+    client.wait_for(lambda: False, max(0.0, DRAIN_S - (time.perf_counter() - t_end)), poll=0.05)
+
+
+def _collect(client: GraphClient, rec, frames, keys, t_pub, discarded, outputs, recorder, cam):
+    """Record what the graph answered for each played frame (depth, pose, latencies, status). Returns (the rows
+    of live_frames.csv, depth latencies ms, pose latencies ms)."""
+    lat_depth, lat_pose = [], []
+    rows = ["# stamp_s, published_s, depth_arrived_s, pose_arrived_s (wall clock from the first frame; empty = none)"]
+    for k, f in zip(keys, frames):
+        d = client.depth.pop(k, None)
+        p = client.pose.pop(k, None)
+        rows.append(
+            ",".join(
+                [f"{f.stamp:.6f}", f"{t_pub[k] - t_pub[keys[0]]:.4f}"]
+                + ["" if x is None else f"{x[0] - t_pub[keys[0]]:.4f}" for x in (d, p)]
+            )
+        )
+        if d is not None:
+            lat_depth.append((d[0] - t_pub[k]) * 1e3)
+            rec.add_ms("depth", lat_depth[-1])
+        if p is not None:
+            lat_pose.append((p[0] - t_pub[k]) * 1e3)
+            rec.add_ms("frame_total", lat_pose[-1])
+            if d is not None:
+                rec.add_ms("fusion", (p[0] - d[0]) * 1e3)
+        if p is not None and k in discarded:
+            p = None
+            rec.statuses[f.stamp] = "pose of a map that restarted later (live; not in the ATE)"
+        elif d is None and p is None:
+            rec.statuses[f.stamp] = "dropped: no depth from the graph in time (live)"
+        elif p is None:
+            rec.statuses[f.stamp] = "not tracked (dropped or lost in the graph)"
+        _record_frame(rec, outputs, recorder, f, None if d is None else ma.image_to_array(d[1]), p, cam.is_rectified)
+    return rows, lat_depth, lat_pose
+
+
+def _map_restarts(diagnostics: dict) -> int:
+    """Young maps fusion_node restarted (its diagnostics' ``map_restarts``; 0 when it reported none)."""
+    return int(
+        next(
+            (float(st["values"].get("map_restarts", 0)) for n, st in diagnostics.items() if n.endswith("fusion_node")),
+            0,
+        )
+    )
 
 
 def live_section(
