@@ -13,7 +13,15 @@ from lapnav.stereo.confidence import edge_factor, published_confidence
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
 from lapnav.stereo.evaluation import plain_sgbm_config
-from lapnav.stereo.subpixel import _lk_samples, bias_curve, correct, debias, grey, lk_samples_reference
+from lapnav.stereo.subpixel import (
+    _lk_samples,
+    bias_curve,
+    correct,
+    correct_reference,
+    debias,
+    grey,
+    lk_samples_reference,
+)
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +71,7 @@ def test_debias_compiled_matches_reference(cam):
     assert k == len(ar) > 1000
     assert np.array_equal(a[:k], ar) and np.allclose(b[:k], br, atol=1e-9)
     c = bias_curve(ar, br, 16)
-    assert np.allclose(correct(d, c), correct(d, c, compiled=False), atol=1e-5, equal_nan=True)
+    assert np.allclose(correct(d, c), correct_reference(d, c), atol=1e-5, equal_nan=True)
     d1, c1 = debias(left, right, d)
     d2, c2 = debias(left, right, d, compiled=False)
     assert np.allclose(c1, c2, atol=1e-9) and np.allclose(d1, d2, atol=1e-5, equal_nan=True)

@@ -14,8 +14,8 @@ pixel: on a sample of the answered pixels (every ``step``-th row and column, tex
 curve, and every answer is corrected by the curve at its fraction (periodic linear interpolation between bin
 centres; a bin with fewer than ``MIN_PER_BIN`` samples has no correction). Nothing is taken from ground truth.
 
-``compiled``: the sampled Lucas-Kanade pass as one numba loop; False: the NumPy reference (same values to
-float rounding).
+``debias(compiled=True)``: the sampled Lucas-Kanade pass and the correction as numba loops; False: their NumPy
+references (same values to float rounding), chosen once per call.
 """
 
 from __future__ import annotations
@@ -113,6 +113,15 @@ def _cubic_np(rows: np.ndarray, xf: np.ndarray) -> np.ndarray:
     return np.where(bad, np.nan, v)
 
 
+def lk_samples(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP):
+    """The sampled Lucas-Kanade pass as one numba loop: (matcher answers, LK estimates) of the usable samples."""
+    cap = ((d.shape[0] // step) + 1) * ((d.shape[1] // step) + 1)
+    a = np.empty(cap, np.float32)
+    b = np.empty(cap, np.float64)
+    k = _lk_samples(L, R, d, step, r, iterations, min_texture, max_step, a, b)
+    return a[:k], b[:k]
+
+
 def lk_samples_reference(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP):
     """NumPy reference of the sampled Lucas-Kanade pass: (matcher answers, LK estimates) of the usable samples."""
     h, w = d.shape
@@ -167,15 +176,19 @@ def bias_curve(answers: np.ndarray, lk: np.ndarray, bins: int) -> np.ndarray:
     return out
 
 
-def correct(d: np.ndarray, curve: np.ndarray, compiled: bool = True) -> np.ndarray:
-    """d - curve(frac(d)), the curve interpolated linearly between bin centres, periodically (``compiled``:
-    one numba pass; False: NumPy)."""
-    bins = len(curve)
+def correct(d: np.ndarray, curve: np.ndarray) -> np.ndarray:
+    """d - curve(frac(d)), the curve interpolated linearly between bin centres, periodically (one numba pass;
+    ``correct_reference``: NumPy)."""
     ext = np.r_[curve[-1], curve, curve[0]].astype(np.float64)  # values at bin centres -0.5 .. bins + 0.5
-    if compiled:
-        out = np.empty(d.shape, np.float32)
-        _correct(np.ascontiguousarray(d, dtype=np.float32).reshape(-1), ext, out.reshape(-1))
-        return out
+    out = np.empty(d.shape, np.float32)
+    _correct(np.ascontiguousarray(d, dtype=np.float32).reshape(-1), ext, out.reshape(-1))
+    return out
+
+
+def correct_reference(d: np.ndarray, curve: np.ndarray) -> np.ndarray:
+    """``correct`` as whole-array NumPy operations."""
+    bins = len(curve)
+    ext = np.r_[curve[-1], curve, curve[0]].astype(np.float64)
     c = (np.arange(bins) + 0.5) / bins
     xp = np.r_[c[-1] - 1.0, c, c[0] + 1.0]
     ok = np.isfinite(d)
@@ -208,17 +221,12 @@ def debias(
     bins: int = 16,
     compiled: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(corrected disparity, bias curve) of a disparity map ``d`` (px, NaN none) of the rectified pair."""
+    """(corrected disparity, bias curve) of a disparity map ``d`` (px, NaN none) of the rectified pair.
+    ``compiled``: the sampled Lucas-Kanade pass and the correction as numba loops (False: their NumPy
+    references), chosen here once."""
+    samples, corrected = (lk_samples, correct) if compiled else (lk_samples_reference, correct_reference)
     L, R = grey(left), grey(right)
-    r = window // 2
     d = np.ascontiguousarray(d, dtype=np.float32)
-    if compiled:
-        cap = ((d.shape[0] // step) + 1) * ((d.shape[1] // step) + 1)
-        a = np.empty(cap, np.float32)
-        b = np.empty(cap, np.float64)
-        k = _lk_samples(L, R, d, step, r, iterations, MIN_TEXTURE, MAX_STEP, a, b)
-        a, b = a[:k], b[:k]
-    else:
-        a, b = lk_samples_reference(L, R, d, step, r, iterations)
+    a, b = samples(L, R, d, step, window // 2, iterations)
     curve = bias_curve(a, b, bins)
-    return correct(d, curve, compiled), curve
+    return corrected(d, curve), curve
