@@ -1,8 +1,8 @@
 """Render -> associate -> fuse of one frame as compiled loops (numba) for the CPU.
 
 This is the same computation as ``prediction.render`` + ``association.associate`` + ``association.fuse`` (the
-paper's Algorithm 1, Eqs. 15-19; read those modules for the definitions and units), written as three passes
-over pixels/surfels instead of ~40 whole-image tensor operations, which on a CPU spend most of their time
+paper's Algorithm 1, Eqs. 12-19; read those modules for the definitions and units), written as one loop over
+pixels/surfels per step instead of ~40 whole-image tensor operations, which on a CPU spend most of their time
 moving memory. The torch path stays the reference and the path for other devices; test_fusion_units checks
 that both agree on the same inputs (up to float rounding: a gate evaluated in float64 here and in float32 by
 torch can flip for a handful of pixels per frame).
@@ -175,9 +175,9 @@ def integrate(store, n, index, meas, R_mc, t_mc, gates, frame, out):
 
 @numba.njit(cache=True, nogil=True)
 def model_maps(f, index, R, t, out):
-    """Step 1 (S_ref -> S'_t): the rendered surfels' vertex/normal maps in the camera frame (map -> camera:
-    R^T (x - t)) into ``out``, 0 where nothing renders. The association reads them unchanged; the fusion
-    passes overwrite them where the model changes."""
+    """Algorithm 1, "transform S_ref to S'_t" (of the surfels ``render_index`` found for D'_t): the rendered surfels'
+    vertex/normal maps in the camera frame (map -> camera: R^T (x - t)) into ``out``, 0 where nothing renders. The
+    association reads them unchanged; the fusion passes overwrite them where the model changes."""
     out_v, out_n = out.vertex, out.normal
     _, h, w = out_v.shape
     for v in range(h):
@@ -196,11 +196,11 @@ def model_maps(f, index, R, t, out):
 
 @numba.njit(cache=True, nogil=True)
 def associate(meas, index, model, gates):
-    """Steps 2-3 (the loops over p and u, Eqs. 12-15): per valid pixel the centre candidate when it passes the
-    relative depth gate and the normal-angle gate, else the qualifying 8-neighbour with the smallest ray
-    distance d_a. Returns (centre (h*w,) bool: matched at its own pixel, match (h*w,) int64 surfel or -1,
-    violated (h*w,) bool: with ``gates.free_space``, the pixel's rendered surfel lies in front of the measurement
-    by more than the depth gate)."""
+    """Algorithm 1, the loops over the pixels p and their candidates u (Eqs. 12-15): per valid pixel the centre
+    candidate when it passes the relative depth gate and the normal-angle gate, else the qualifying 8-neighbour with the
+    smallest ray distance d_a. Returns (centre (h*w,) bool: matched at its own pixel, match (h*w,) int64 surfel or -1,
+    violated (h*w,) bool: with ``gates.free_space``, the pixel's rendered surfel lies in front of the measurement by
+    more than the depth gate)."""
     valid, vertex, normal = meas.valid, meas.vertex, meas.normal
     qv, qn = model.vertex, model.normal
     depth_gate, cos_theta, with_free_space = gates.depth, gates.cos_theta, gates.free_space
@@ -266,9 +266,9 @@ def _nearest_neighbour(vertex, normal, qv, qn, index, cos_theta, v, u, zlim):
 
 @numba.njit(cache=True, nogil=True)
 def fuse_centre_matches(f, fi, meas, centre, match, R, t, frame, out):
-    """Step 5, centre matches (one-to-one: a surfel renders to one pixel): Eqs. 16-19 written out in float32
-    scalars (the measurement transformed to the map frame on the fly); the surfel is stamped with ``frame`` and
-    its pixel of ``out`` re-rendered."""
+    """Algorithm 1, "fuse ... using Eqs. (16)-(19)", for the centre matches (one-to-one: a surfel renders to one pixel):
+    Eqs. 16-19 written out in float32 scalars (the measurement transformed to the map frame on the fly); the surfel is
+    stamped with ``frame`` and its pixel of ``out`` re-rendered."""
     vertex, normal, colors, conf, radius = meas.vertex, meas.normal, meas.colors, meas.conf, meas.radius
     out_v, out_n = out.vertex, out.normal
     h, w = conf.shape
@@ -317,9 +317,9 @@ def fuse_centre_matches(f, fi, meas, centre, match, R, t, frame, out):
 
 @numba.njit(cache=True, nogil=True)
 def fuse_neighbour_matches(f, fi, meas, centre, match, R, t, frame):
-    """Step 5, neighbour matches of surfels without a centre match this frame: one confidence-weighted average
-    of all their measurements of the frame (Eqs. 16-19; pixels grouped by surfel with a stable sort, so the sums
-    run in pixel order)."""
+    """Algorithm 1, "fuse ... using Eqs. (16)-(19)", for the neighbour matches of surfels without a centre match this
+    frame: one confidence-weighted average of all their measurements of the frame (Eqs. 16-19; pixels grouped by surfel
+    with a stable sort, so the sums run in pixel order)."""
     h, w = meas.valid.shape
     cnt = 0
     for p in range(h * w):
