@@ -127,8 +127,8 @@ def test_blur_burst_is_lost_not_fused(seq):
         res.append(f.process(fr.gt_depth.astype(np.float32), fr.left, fr.stamp))
         counts.append(f.num_surfels)
     for i in range(g.start, g.end):
-        assert res[i].state == "lost" and not res[i].fused and "blurred" in res[i].reason, res[i].status
-        assert counts[i] == counts[i - 1] and res[i].sharpness < 0.5 * res[g.start - 1].sharpness
+        assert res[i].state == "lost" and not res[i].fused and "blur" in res[i].reason, res[i].status
+        assert counts[i] == counts[i - 1] and res[i].detail < FusionConfig().min_detail_ratio
     assert all(r.tracked for r in res[g.end :]), [r.status for r in res[g.end :]]
     err = pose_errors(frames, res)
     assert err[:, 0].max() < 5e-4

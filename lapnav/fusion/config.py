@@ -121,6 +121,20 @@ class FusionConfig:
         "relative to the model's (same pixels) is below this x its median over the "
         "last 10 tracked frames: a blur burst's depth and texture are not fused",
     )
+    min_detail_ratio: float = param(
+        0.7,
+        '"lost" (image degraded: blur, defocus, smoke) when the frame\'s fine detail (finest Laplacian-pyramid '
+        "band over the next, lapnav.fusion.image_quality; the frame alone, gain- and nearly scale-invariant) is "
+        "below this x its median over the last 10 tracked frames; judged before tracking, so a degraded frame is "
+        "neither tracked nor fused; 0 = off",
+        range=(0.0, 1.0),
+    )
+    detail_rebase_after: int = param(
+        30,
+        "after this many degraded frames in a row the change is taken as lasting, not a burst: the reference is "
+        "dropped and the next frame is judged by the other checks (after that gap relocalization confirms it)",
+        unit="frames",
+    )
     check_highpass: float = param(
         0.008,
         "sigma of the Gaussian local mean removed before that correlation, "
@@ -238,6 +252,8 @@ class FusionConfig:
             raise ValueError("active_window must be >= 0 frames and reactivate_agreement within [0, 1]")
         if self.restart_within < 0:
             raise ValueError(f"restart_within must be >= 0 frames, got {self.restart_within}")
+        if not 0.0 <= self.min_detail_ratio <= 1.0 or self.detail_rebase_after < 0:
+            raise ValueError("min_detail_ratio must lie in [0, 1] and detail_rebase_after be >= 0 frames")
         if self.check_stride < 1 or self.reloc_period < 1:
             raise ValueError("check_stride and reloc_period must be >= 1")
         if len(self.strides) < self.pyramid_levels or min(self.strides) < 1:

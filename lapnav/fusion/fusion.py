@@ -42,6 +42,7 @@ from ..working_resolution import resize_frame, working_camera
 from . import integrate_numba
 from .association import associate, fuse, remove_unstable
 from .config import FusionConfig
+from .image_quality import DetailMonitor, fine_detail
 from .keyframes import KeyframeSelector
 from .odometry import motion_size, track
 from .prediction import downsample, render, render_index
@@ -70,6 +71,7 @@ class TrackResult:
     photo_ncc: float = float("nan")  # normalised cross-correlation of intensity with the model's colour there
     condition: float = float("nan")  # smallest / largest eigenvalue of the odometry's (depth-scaled) system
     sharpness: float = float("nan")  # high-passed contrast of the frame / of the model there (blur: << 1)
+    detail: float = float("nan")  # fine image detail / its median over the recent tracked frames (blur: << 1)
     relocalization: str = ""  # what relocalization said on this frame ("" when it did not run)
     reloc_ms: float = 0.0  # ms of relocalization (query) on this frame
     keyframe_ms: float = 0.0  # ms of adding a relocalization keyframe on this frame (0 when none was added)
@@ -95,6 +97,7 @@ class Fusion:
         self.keyframes = KeyframeSelector(cfg.keyframe_translation, cfg.keyframe_rotation, cfg.max_keyframes)
         self.reloc_db: KeyframeDatabase | None = None
         self.restarts = 0  # young maps restarted (cfg.restart_within)
+        self._detail = DetailMonitor(cfg.min_detail_ratio, rebase_after=cfg.detail_rebase_after)
         self.set_camera(camera)
 
     # ------------------------------------------------------------------ state
@@ -150,6 +153,7 @@ class Fusion:
         self._nccs: list[float] = []  # model texture correlation of the last tracked frames
         self._sharps: list[float] = []  # ... and their texture contrast relative to the model's
         self._gap_frames = 0  # lost or depth-less frames since the last tracked one
+        self._detail.reset()
         self._lost_frames = 0
         self._state, self._reason = "initialising", ""
         self._render_cache = None  # (pose bytes, index) of the last model render at an estimate
@@ -302,21 +306,30 @@ class Fusion:
         )
         if confidence is not None:
             new.confidence = new.confidence * confidence  # radial weight x depth confidence
-        levels = self.pyr.build(d, intensity(rgb), new.vertex, new.normal, new.valid)
+        gray = intensity(rgb)
+        levels = self.pyr.build(d, gray, new.vertex, new.normal, new.valid)
         colors = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1).float().contiguous()
+        detail = fine_detail(gray) if cfg.min_detail_ratio > 0 else float("nan")
 
         if not self.initialised:
+            self._detail.accept(detail)
             return self._start_map(new, levels, colors, stamp, rgb, t0, "initialised")
 
         dt = float(stamp) - self._last_tracked_stamp
+        info = {"gap": dt}
+        info["detail"], why = self._detail.judge(detail)
+        if why is not None:  # a degraded image (blur burst): neither tracked nor fused, no relocalization on it
+            self._lose(why, dt)
+            return self._result(stamp, t0, False, False, f"lost: {why}", reason=why, **info)
         max_gap = self._max_gap()
         gap = self._gap_frames > 0 or (bool(self._dts) and dt > max_gap)  # no stamp gap before a rate is known
-        info = {"gap": dt}
         odo, T_map_cur, why = self._track_from(levels, self._T_map_prev, self._motion_prior(dt, max_gap), dt, info)
         # a young map restarts when the frame it lost follows a gap or comes before any frame rate is known (a live
         # start); a frame of a steady stream that does not fit (another scene, a glitch) is lost, never fused
         if why is not None and len(self._trajectory) <= cfg.restart_within and (gap or not self._dts):
-            return self._restart(why, new, levels, colors, stamp, rgb, t0)
+            res = self._restart(why, new, levels, colors, stamp, rgb, t0)
+            self._detail.accept(detail)
+            return res
         # after a gap: relocalize to confirm an odometry that passed (always) or to find the way back (throttled)
         reloc_due = self.reloc_db is not None and (why is None or self._lost_frames % cfg.reloc_period == 0)
         if gap and reloc_due:
@@ -336,6 +349,7 @@ class Fusion:
                 T_v, why_v, info_v = self._verify_relocalized(levels, reloc.T_map_cam, reloc.cluster)
                 if why_v is None:
                     self._resume(levels, T_v, stamp)
+                    self._detail.accept(detail)
                     inl = info_v.pop("inlier_fraction", 0.0)
                     info.update(info_v)
                     return self._result(stamp, t0, True, False, f"relocalized: {reloc.message}", inl, **info)
@@ -359,6 +373,7 @@ class Fusion:
         self._last_tracked_stamp = float(stamp)
         self._gap_frames = self._lost_frames = 0
         self._state, self._reason = "tracking", ""
+        self._detail.accept(detail)
         info["keyframe_ms"] = self._integrate(new, levels, colors, T_map_cur, stamp, rgb)
         return self._result(stamp, t0, True, True, "ok", odo.inlier_fraction, odo.residual, **info)
 

@@ -192,6 +192,7 @@ class FusionNode(LapnavNode):
                 "model_agreement",
                 "photo_ncc",
                 "sharpness",
+                "detail",
                 "condition",
                 "reloc_ms",
                 "keyframe_ms",
