@@ -53,6 +53,9 @@ from lapnav.sim.motion import trajectory  # noqa: E402
 from lapnav.sim.sequence import iter_frames  # noqa: E402
 
 DEFAULT_CASES = "blackout:{s}:8,blur:{s}:6:4,reinsert:{s}:8:9,foreign:{s}:2"
+# the map is placed in the world by the positions AND orientations of the poses (lapnav.metrics.align_trajectory's
+# "poses" fit, forced): a nearly straight flight (the real-texture follow) leaves the rotation about its line to noise
+POSES = 1.0
 PHOTO = {"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 1.2}  # as bench_localize's queries
 
 
@@ -78,7 +81,7 @@ def score(frames, run, gt_points, tree=None, align_frames: int | None = None) ->
     est = [r.T_map_cam if r.tracked else None for r in res]
     gt = np.stack([fr.gt_pose for fr in frames])
     n = len(est) if align_frames is None else int(align_frames)
-    tr = trajectory_errors(est[:n], gt[:n])
+    tr = trajectory_errors(est[:n], gt[:n], degenerate_ratio=POSES)
     T_wm = np.asarray(tr["T_world_map"])
     err = []
     wrong = 0
@@ -299,10 +302,12 @@ def main(argv=None) -> int:
                 T_wm = trajectory_errors(
                     [x.T_map_cam if x.tracked else None for x in res[: g.start]],
                     np.stack([fr.gt_pose for fr in frames[: g.start]]),
+                    degenerate_ratio=POSES,
                 )["T_world_map"]
                 T_wm_c = trajectory_errors(
                     [x.T_map_cam for x in clean_run["results"][: g.start]],
                     np.stack([fr.gt_pose for fr in seq.frames[: g.start]]),
+                    degenerate_ratio=POSES,
                 )["T_world_map"]
                 r["recall"] = held_back_recall(run["fusion"], T_wm, qg, seq.camera, descriptor)
                 r["clean_recall"] = held_back_recall(clean_run["fusion"], T_wm_c, qc, seq.camera, descriptor)
