@@ -68,7 +68,7 @@ def pose_errors(frames, res):
 
 @pytest.mark.parametrize("sigma", [1.5, 4.0])
 def test_blur_burst_not_tracked_not_fused_back_at_once(follow, sigma):
-    """A 5-frame burst (noise blurred with the image, as after the lens; and a milder one): every blurred frame
+    """A 5-frame burst (the simulator blurs the noisy image; sigma 4 and a milder 1.5 px): every blurred frame
     is lost with its reason, the map is untouched, no relocalization is spent on it, and tracking is back on the
     first sharp frame, within 0.5 mm / 0.5 deg of the truth like every tracked frame."""
     spec = f"blur:12:5:{sigma}"
