@@ -45,7 +45,10 @@ stop() {
   wait 2>/dev/null
   echo "run_graph.sh: stopped"
 }
-trap 'stop; exit 0' INT TERM
+# a signal only sets a flag; the loop below stops the graph. A node that stopped on the same signal (a Ctrl-C or
+# kill to the whole process group reaches the nodes too) is then a clean stop, not "a node exited".
+STOP_REQUESTED=0
+trap 'STOP_REQUESTED=1' INT TERM
 
 use_ros2=0
 if command -v ros2 >/dev/null 2>&1 && ros2 pkg prefix lapnav_ros >/dev/null 2>&1; then use_ros2=1; fi
@@ -62,8 +65,13 @@ for node in $NODES; do
 done
 # stay up until signalled or until a node exits
 while :; do
+  if [ "$STOP_REQUESTED" = 1 ]; then stop; exit 0; fi
   for p in "${PIDS[@]}"; do
-    if ! kill -0 "$p" 2>/dev/null; then echo "run_graph.sh: a node (pid $p) exited" >&2; stop; exit 1; fi
+    if ! kill -0 "$p" 2>/dev/null; then
+      sleep 0.2  # a signal that stopped the node too is handled first
+      if [ "$STOP_REQUESTED" = 1 ]; then stop; exit 0; fi
+      echo "run_graph.sh: a node (pid $p) exited" >&2; stop; exit 1
+    fi
   done
   sleep 0.5 & wait $!
 done

@@ -208,3 +208,29 @@ def test_run_graph_namespace_option(tmp_path):
         out, _ = p.communicate(timeout=30)
     assert p.returncode == 0, out
     assert "Traceback" not in (tmp_path / "localization_node.log").read_text()
+
+
+@pytest.mark.timeout(120)
+def test_run_graph_exits_1_when_a_node_dies(tmp_path):
+    """A node that exits on its own (here: a bad parameter, exit 2 at start-up) stops the graph with exit 1 and
+    says which; a signal to the whole group (above) is a clean stop, exit 0."""
+    import shutil
+    import subprocess
+
+    from helpers.ros import ros_env
+
+    params = tmp_path / "params"
+    shutil.copytree(ROOT / "params", params)
+    f = params / "localization.yaml"
+    f.write_text(f.read_text().replace("retrieval_n: 5", "retrieval_n: -5", 1))
+    cmd = [str(ROOT / "scripts" / "run_graph.sh"), "--nodes", "localization_node", "--params", str(params)]
+    out = subprocess.run(
+        cmd + ["--map-dir", str(tmp_path / "nomap"), "--log-dir", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        env=ros_env(tmp_path),
+        timeout=100,
+    )
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "a node (pid" in out.stderr and "exited" in out.stderr, out.stderr
+    assert "retrieval_n" in (tmp_path / "localization_node.log").read_text()
