@@ -4,6 +4,13 @@
 #   scripts/run_graph.sh [--params DIR] [--map-dir DIR] [--log-dir DIR] [--nodes "rectify_node depth_node ..."]
 #                        [--namespace NS]   (the graph under /NS: /NS/stereo/..., /NS/lapnav/..., /NS/localize)
 set -uo pipefail
+# A shell started in the background by a non-interactive shell (`run_graph.sh &` in a script, nohup, CI) begins
+# with SIGINT ignored, and bash cannot trap a signal ignored at entry: start again with the default disposition
+# so that SIGINT stops the graph cleanly however this script was started.
+if [ -z "${LAPNAV_RUN_GRAPH_SIGNALS:-}" ] && env --default-signal=INT,TERM true 2>/dev/null; then
+  export LAPNAV_RUN_GRAPH_SIGNALS=1
+  exec env --default-signal=INT,TERM "$0" "$@"
+fi
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 ROOT="$(cd "$HERE/.." && pwd)"
 PARAMS="$ROOT/params"; MAP_DIR="map"; LOG_DIR=""; NS=""; NODES="rectify_node depth_node fusion_node localization_node"
