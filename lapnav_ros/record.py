@@ -43,11 +43,9 @@ class RosSession:
             for s in self.signals:
                 self._old[s] = signal.signal(s, self._on_signal)
         self.context = Context()
-        from .allocator import keep_frame_buffers
-        from .discovery import apply
+        from .node_base import ensure_local_ros_env
 
-        apply()  # LOCALHOST unless the user chose a range, with the profile that fits it
-        keep_frame_buffers()  # frame buffers reused, not faulted in again per message
+        ensure_local_ros_env()  # LOCALHOST unless the user chose a range (its profile); frame buffers reused
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(self.node_name, context=self.context)
         from rclpy.executors import SingleThreadedExecutor

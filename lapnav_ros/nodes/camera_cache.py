@@ -9,6 +9,7 @@ glitch followed by the unchanged calibration changes nothing); ``version`` bumps
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Callable
 
 import msg_adapters as ma
@@ -34,6 +35,7 @@ class CameraInfoCache:
         self._msgs = {"left": None, "right": None}
         self._pending = {"left": None, "right": None}  # (candidate message, consecutive count)
         self._camera: StereoCamera | None = None
+        self._build = threading.Lock()  # camera() may be called from the executor and a worker thread at once
         self.version = 0  # bumps when the calibration changes
         self.dropped = 0
         self.last_change = ""  # why the last accepted change happened (for the node's log)
@@ -78,13 +80,19 @@ class CameraInfoCache:
             )
 
     def camera(self) -> StereoCamera | None:
-        """The stereo model, or None while camera_info is missing (AdapterError if left and right disagree)."""
-        if self._camera is None:
-            if self._msgs["left"] is None or (self.need_right and self._msgs["right"] is None):
-                return None
-            self._camera = ma.stereo_from_infos(self._msgs["left"], self._msgs["right"] if self.need_right else None)
-            self.version += 1
-        return self._camera
+        """The stereo model, or None while camera_info is missing (AdapterError if left and right disagree). Built
+        once per change, whichever thread asks first (``version`` bumps once)."""
+        cam = self._camera
+        if cam is not None:
+            return cam
+        with self._build:
+            if self._camera is None:
+                left, right = self._msgs["left"], self._msgs["right"]
+                if left is None or (self.need_right and right is None):
+                    return None
+                self._camera = ma.stereo_from_infos(left, right if self.need_right else None)
+                self.version += 1
+            return self._camera
 
     def missing(self) -> str:
         parts = [
