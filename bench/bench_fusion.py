@@ -81,6 +81,7 @@ def score(seq, poses, points, T_world_map=None) -> dict:
         "frames": tr["frames"],
         "recon_rmse_mm": rec["rmse_mm"],
         "median_mm": rec["median_mm"],
+        "surface_rmse_mm": rec["surface_rmse_mm"],
         "outlier_ratio_2mm": rec["outlier_ratio_2mm"],
         "points": rec["points"],
         "coverage": rec.get("coverage"),
@@ -244,6 +245,7 @@ def main(argv=None) -> int:
             L = row["lapnav"]
             msg = (
                 f"[{motion}/{source}] lapnav ATE {L['ate_mm']:.3f} mm RMSE {L['recon_rmse_mm']:.3f} mm "
+                f"(to surface {L['surface_rmse_mm']:.3f}) "
                 f"median {L['median_mm']:.3f} mm >2mm {100 * L['outlier_ratio_2mm']:.2f} % "
                 f"tracked {L['tracked']}/{L['frames']} {L['ms_mean']:.0f} ms/frame (ref {L['ref_ms']:.1f} ms, "
                 f"x{L['ms_per_ref']:.2f}) surfels {L['surfels_half']}->{L['surfels']} stable {L['stable_half']}->"
@@ -253,6 +255,7 @@ def main(argv=None) -> int:
                 O = row["open3d"]
                 msg += (
                     f" | open3d ATE {O['ate_mm']:.3f} mm RMSE {O['recon_rmse_mm']:.3f} mm "
+                    f"(to surface {O['surface_rmse_mm']:.3f}) "
                     f">2mm {100 * O['outlier_ratio_2mm']:.2f} % tracked "
                     f"{O['tracked']}/{O['frames']} {O['ms_mean']:.0f} ms/frame (x{O['ms_per_ref']:.2f})"
                 )
@@ -264,20 +267,23 @@ def main(argv=None) -> int:
             if L["problems"]:
                 print("   lapnav problems:", "; ".join(L["problems"]), flush=True)
     print(
-        "\n| motion | depth | lapnav ATE mm | lapnav RMSE mm | > 2 mm | tracked | ms/frame (x ref) | open3d ATE mm | "
-        "open3d RMSE mm | open3d > 2 mm | open3d ms/frame (x ref) |"
+        "\n| motion | depth | lapnav ATE mm | lapnav RMSE mm (to surface) | > 2 mm | tracked | ms/frame (x ref) | "
+        "open3d ATE mm | open3d RMSE mm (to surface) | open3d > 2 mm | open3d ms/frame (x ref) | RMSE lapnav/open3d "
+        "(to surface) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         L, O = r["lapnav"], r.get("open3d")
         o = (
-            f"{O['ate_mm']:.3f} | {O['recon_rmse_mm']:.3f} | {100 * O['outlier_ratio_2mm']:.2f} % | "
-            f"{O['ms_mean']:.0f} (x{O['ms_per_ref']:.2f})"
+            f"{O['ate_mm']:.3f} | {O['recon_rmse_mm']:.3f} ({O['surface_rmse_mm']:.3f}) | "
+            f"{100 * O['outlier_ratio_2mm']:.2f} % | {O['ms_mean']:.0f} (x{O['ms_per_ref']:.2f}) | "
+            f"{L['recon_rmse_mm'] / O['recon_rmse_mm']:.2f} ({L['surface_rmse_mm'] / O['surface_rmse_mm']:.2f})"
             if O
-            else "- | - | - | -"
+            else "- | - | - | - | -"
         )
         print(
-            f"| {r['motion']} | {r['depth']} | {L['ate_mm']:.3f} | {L['recon_rmse_mm']:.3f} | "
+            f"| {r['motion']} | {r['depth']} | {L['ate_mm']:.3f} | {L['recon_rmse_mm']:.3f} "
+            f"({L['surface_rmse_mm']:.3f}) | "
             f"{100 * L['outlier_ratio_2mm']:.2f} % | {L['tracked']}/{L['frames']} | {L['ms_mean']:.0f} "
             f"(x{L['ms_per_ref']:.2f}) | {o} |"
         )

@@ -212,12 +212,13 @@ def render_markdown(report: dict, title: str = "lapnav report", images: list[str
     md += _section(
         "Reconstruction (3D structure)",
         r["reconstruction"],
-        ["SL-Points (10⁶)", "SR-Points (10⁶)", "RMSE (mm)", "Median (mm)", "Points > 2 mm off"],
+        ["SL-Points (10⁶)", "SR-Points (10⁶)", "RMSE (mm)", "Median (mm)", "RMSE to surface (mm)", "Points > 2 mm off"],
         lambda s: [
             _fmt(s["gt_points"], 2, 1e-6),
             _fmt(s["points"], 2, 1e-6),
             _fmt(s["rmse_mm"]),
             _fmt(s.get("median_mm")),
+            _fmt(s.get("surface_rmse_mm")),
             _fmt(s.get("outlier_ratio_2mm")),
         ],
     )

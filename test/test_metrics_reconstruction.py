@@ -56,6 +56,36 @@ def test_non_rigid_error_survives_icp():
     assert np.allclose(np.array(r["T_world_map_refined"]), np.eye(4), atol=1e-9)
 
 
+def test_surface_distance_has_no_sampling_floor():
+    """Points exactly on the surface but between its samples: the nearest-sample RMSE is a fraction of the
+    spacing, the surface RMSE ~0; lifted along the normal by 0.2 mm both see it; a point beyond the cloud's edge
+    keeps its point distance."""
+    n, half = 160, 0.02
+    gt = bumpy_surface(n, half)
+    step = 2 * half / (n - 1)
+    x, y = np.meshgrid(np.linspace(-half, half, n - 1)[:-1] + 0.5 * step, np.linspace(-half, half, n - 1)[:-1])
+    x, y = x.ravel(), y.ravel()
+
+    def f(x, y):
+        return 0.06 + 0.003 * np.sin(x * 250) * np.cos(y * 180) + 0.001 * np.cos(x * 90 + y * 60)
+
+    on = np.c_[x, y, f(x, y)]
+    r = reconstruction_errors(on, gt, np.eye(4), refine=False, crop_to_gt=False)
+    assert r["rmse_mm"] > 0.2 * r["gt_spacing_mm"]
+    assert r["surface_rmse_mm"] < 0.03 * r["gt_spacing_mm"] and r["surface_median_mm"] <= r["median_mm"]
+    # the unit normal of z = f(x, y): (-f_x, -f_y, 1) normalised
+    fx = 0.003 * 250 * np.cos(x * 250) * np.cos(y * 180) - 0.001 * 90 * np.sin(x * 90 + y * 60)
+    fy = -0.003 * 180 * np.sin(x * 250) * np.sin(y * 180) - 0.001 * 60 * np.sin(x * 90 + y * 60)
+    nrm = np.c_[-fx, -fy, np.ones_like(x)]
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    lifted = on + 0.0002 * nrm
+    r = reconstruction_errors(lifted, gt, np.eye(4), refine=False, crop_to_gt=False)
+    assert r["surface_rmse_mm"] == pytest.approx(0.2, abs=0.01) and r["rmse_mm"] > 0.2
+    far = np.array([[half + 0.003, 0.0, f(half, 0.0)]])  # 3 mm beyond the edge, at the surface's height
+    r = reconstruction_errors(far, gt, np.eye(4), refine=False, crop_to_gt=False)
+    assert r["surface_rmse_mm"] == pytest.approx(r["rmse_mm"]) and r["rmse_mm"] > 2.9
+
+
 def test_subsampling_and_outliers():
     gt = bumpy_surface(200)
     rng = np.random.default_rng(1)

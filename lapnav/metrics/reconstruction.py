@@ -13,6 +13,19 @@ With ``crop_to_gt`` the points outside the ground-truth coverage are left out of
 is outside when its nearest ground-truth point lies on the cloud's boundary (its up to 24 neighbours within 3
 sample spacings are lopsided) and the point sits beyond that boundary by more than half a spacing. ``coverage`` says
 which share of the points was scored; ``rmse_all_mm`` is the RMSE over every point.
+
+The distance to the nearest ground-truth *point* has a floor set by the cloud's sampling: a point lying exactly
+on the true surface between samples is up to ~0.7 spacings from the nearest one. A perfect reconstruction (the
+simulator's exact depth at the exact poses) scores ``rmse_mm`` 0.10 mm against a scared_d1k2 keyframe cloud
+(spacing 0.18 mm at 640x512) and 0.21 mm against the procedural scene's (0.50 mm), as much as the errors it is
+meant to measure. ``surface_rmse_mm`` / ``surface_median_mm`` score the distance to the ground-truth *surface*
+instead: the distance along the normal of the nearest point's neighbourhood (its k nearest ground-truth
+points, ``estimate_normals``) where the point lies over that neighbourhood (within ``1.5`` spacings of the
+nearest point along the surface), and the point distance elsewhere (beyond an edge of the cloud, or far off it,
+where the local plane says nothing). It is never larger than the point distance; the perfect reconstruction
+above scores 0.001 mm on it against the procedural cloud and 0.045 mm (median 0.010 mm) against the keyframe's,
+whose relief is rough at its own sampling scale. For a cloud of dense structured-light samples (the paper's,
+10^6 points) the two agree.
 """
 
 from __future__ import annotations
@@ -29,7 +42,7 @@ def _subsample(pts: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
 
 def estimate_normals(pts: np.ndarray, tree: cKDTree, k: int = 10) -> np.ndarray:
     """Unit normals (N,3) of ``pts`` from the smallest principal axis of their k nearest neighbours."""
-    k = min(k, len(pts))
+    k = min(k, len(tree.data))
     _, idx = tree.query(pts, k=k)
     nb = tree.data[idx.reshape(len(pts), k)]
     nb = nb - nb.mean(axis=1, keepdims=True)
@@ -70,6 +83,21 @@ def outside_coverage(
         beyond = -np.einsum("ij,ij->i", p[cand] - tree.data[nearest[cand]], inward)
         out[cand] = beyond > 0.5 * spacing
     return out
+
+
+def surface_distances(
+    p: np.ndarray, tree: cKDTree, nearest: np.ndarray, d: np.ndarray, spacing: float, k: int = 10, reach: float = 1.5
+) -> np.ndarray:
+    """(N,) distance of the points ``p`` to the surface sampled by the cloud in ``tree``, given each point's
+    nearest cloud point (index ``nearest``) at distance ``d``: the normal component of the offset to that point
+    (normal from its ``k`` nearest cloud points) where the in-plane component is within ``reach`` × ``spacing``,
+    else ``d`` (see the module doc)."""
+    uniq, inv = np.unique(nearest, return_inverse=True)
+    n = estimate_normals(tree.data[uniq], tree, k)[inv]
+    off = p - tree.data[nearest]
+    normal = np.abs(np.einsum("ij,ij->i", off, n))
+    along = np.sqrt(np.maximum(d * d - normal * normal, 0.0))
+    return np.where(along <= reach * spacing, normal, d)
 
 
 def icp_point_to_plane(
@@ -125,10 +153,11 @@ def reconstruction_errors(
     (4, 2, 1) for a poor start, at the risk of pulling reconstruction parts outside the GT coverage in).
 
     Returns {rmse_mm, points (N), gt_points (M), T_world_map_refined (4x4 nested lists), rmse_init_mm (before
-    ICP), rmse_all_mm (no cropping), median_mm, outlier_ratio_2mm (share of the scored points farther than 2 mm
+    ICP), rmse_all_mm (no cropping), median_mm, surface_rmse_mm and surface_median_mm (to the surface, not the
+    nearest point: see the module doc), outlier_ratio_2mm (share of the scored points farther than 2 mm
     from the ground-truth cloud: floating surface), outlier_ratio_5mm, coverage, points_scored, inlier_ratio
     (share of the scored points within ``max_corr_dist``), gt_spacing_mm, icp_iterations}; rmse_mm, median_mm,
-    the outlier ratios and inlier_ratio are over the scored points (all when not ``crop_to_gt``).
+    the surface figures, the outlier ratios and inlier_ratio are over the scored points (all when not ``crop_to_gt``).
     ``workers``: threads for the nearest-neighbour queries (-1 = all cores). Cost grows with the GT density
     times the squared error (a kd-tree must rule out every GT point nearer than the found one): ~1M GT points
     at 0.04 mm spacing vs 200k points 0.5 mm off took ~8 s on a loaded 2-core machine; lower ``max_points``
@@ -153,9 +182,9 @@ def reconstruction_errors(
         p = transform_points(T, eval_pts)
         d, j = full_tree.query(p, workers=workers)
         inside = ~outside_coverage(p, full_tree, j, spacing) if crop_to_gt else np.ones(len(p), dtype=bool)
-        return d, inside
+        return d, inside, p, j
 
-    d0, in0 = score(T0)
+    d0, in0, _, _ = score(T0)
     T, iters = T0, 0
     if refine:
         gt_s = _subsample(gt, max_points, rng)
@@ -169,13 +198,14 @@ def reconstruction_errors(
                 iters += it
             if crop_to_gt and _round == 0:
                 inside = score(T)[1]
-    d, inside = score(T)
+    d, inside, p, j = score(T)
     if not inside.any():
         raise ValueError(
             "reconstruction_errors: no reconstructed point lies over the ground-truth surface (bad alignment?)"
         )
     rmse = lambda x: float(np.sqrt(np.mean(x**2)) * 1e3)  # noqa: E731
     di = d[inside]
+    ds = surface_distances(p[inside], full_tree, j[inside], di, spacing)
     return {
         "rmse_mm": rmse(di),
         "points": int(n_pts),
@@ -184,6 +214,8 @@ def reconstruction_errors(
         "rmse_init_mm": rmse(d0[in0]) if in0.any() else float("nan"),
         "rmse_all_mm": rmse(d),
         "median_mm": float(np.median(di) * 1e3),
+        "surface_rmse_mm": rmse(ds),
+        "surface_median_mm": float(np.median(ds) * 1e3),
         "outlier_ratio_2mm": float(np.mean(di > 0.002)),
         "outlier_ratio_5mm": float(np.mean(di > 0.005)),
         "coverage": float(inside.mean()),
