@@ -55,6 +55,7 @@
     gap_requires_relocalization: true    # after a gap accept odometry only when relocalization confirms it; false = when it passes the checks
     reloc_keyframe_translation: 0.003    # m: a fused frame this far from every relocalization keyframe joins the database
     reloc_keyframe_rotation: 0.09        # rad: ... or turned this much (~5 deg)
+    reloc_keyframes_background: true     # extract a new relocalization keyframe's features on a background thread (the frame's pose is not held up; queries wait for it, so results are the same as inline)
     reloc_max_keyframes: 0               # at most this many relocalization keyframes, oldest dropped first; 0 = unlimited
     reloc_period: 1                      # while lost, relocalize every this-many frames
     reloc_agree_translation: 0.002       # m: after a gap odometry must agree with relocalization within this ...

@@ -108,6 +108,39 @@ def test_blackout_and_reinsert_relocalize(seq):
         assert len(f.reloc_db) >= 3 and all(ms > 0 for ms in f.reloc_db.add_ms)
 
 
+def test_background_keyframe_insertion_changes_no_result(seq):
+    """Keyframes inserted on the background thread (the default) against inline: every pose, state and
+    relocalization identical through a blackout and a reinsert, the same database; the offering frame only
+    queues the insertion."""
+    for spec in ("blackout:18:6", "reinsert:18:4:9"):
+        _, frames = glitched(seq, spec)
+        runs = [fuse(frames, seq.camera, FusionConfig(reloc_keyframes_background=bg)) for bg in (False, True)]
+        (f0, r0), (f1, r1) = runs
+        assert f1.reloc_db._executor is not None and f0.reloc_db._executor is None
+        for a, b in zip(r0, r1):
+            assert (a.status, a.state, a.tracked, a.fused, a.relocalization) == (
+                b.status,
+                b.state,
+                b.tracked,
+                b.fused,
+                b.relocalization,
+            )
+            assert (a.T_map_cam is None and b.T_map_cam is None) or np.array_equal(a.T_map_cam, b.T_map_cam)
+        d0, d1 = f0.reloc_db, f1.reloc_db
+        assert len(d0) == len(d1) >= 3 and d0.ids == d1.ids
+        assert all(np.array_equal(p, q) for p, q in zip(d0.poses, d1.poses))
+        assert np.array_equal(d0._gdesc[: len(d0)], d1._gdesc[: len(d1)])
+        queued = [r.keyframe_ms for r in r1 if r.keyframe_ms > 0]
+        assert queued and np.median(queued) < 0.5 * np.median(d1.add_ms), (queued, d1.add_ms)
+    db = f1.reloc_db
+    db.reset()  # an insertion in flight is waited for, then forgotten
+    assert len(db) == 0
+    T = np.eye(4)
+    assert db.offer(T, frames[0].left, np.ones((3, seq.camera.height, seq.camera.width), np.float32) * 0.05)
+    assert not db.wants(T) and len(db) == 1
+    db.close()
+
+
 def test_foreign_frame_is_never_fused(seq):
     g, frames = glitched(seq, "foreign:18:2")
     f, res = fuse(frames, seq.camera)

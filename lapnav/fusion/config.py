@@ -166,6 +166,11 @@ class FusionConfig:
         0.003, "a fused frame this far from every relocalization keyframe joins the database", unit="m"
     )
     reloc_keyframe_rotation: float = param(0.09, "... or turned this much (~5 deg)", unit="rad")
+    reloc_keyframes_background: bool = param(
+        True,
+        "extract a new relocalization keyframe's features on a background thread (the frame's pose is not held up; "
+        "queries wait for it, so results are the same as inline)",
+    )
     reloc_max_keyframes: int = param(
         0, "at most this many relocalization keyframes, oldest dropped first; 0 = unlimited"
     )

@@ -73,7 +73,7 @@ class TrackResult:
     detail: float = float("nan")  # fine image detail / its median over the recent tracked frames (blur: << 1)
     relocalization: str = ""  # what relocalization said on this frame ("" when it did not run)
     reloc_ms: float = 0.0  # ms of relocalization (query) on this frame
-    keyframe_ms: float = 0.0  # ms of adding a relocalization keyframe on this frame (0 when none was added)
+    keyframe_ms: float = 0.0  # ms this frame spent adding a relocalization keyframe (0: none; ~0.5: queued)
     check_ms: float = 0.0  # ms of the model-consistency check(s) on this frame (its render is reused to fuse)
     active_surfels: int = 0  # surfels in the active window (rendered / fused into); num_surfels counts all
     reactivated: int = 0  # inactive surfels re-activated on this frame (a revisit; fused into, not duplicated)
@@ -122,6 +122,8 @@ class Fusion:
         )
         self._conf0 = confidence_map(self.pyr.K[0], self.height, self.width, self.cfg.confidence_sigma)
         descriptor = self.reloc_db._descriptor if self.reloc_db is not None else None  # keep a loaded network
+        if self.reloc_db is not None:
+            self.reloc_db.close()
         self.reloc_db = (
             KeyframeDatabase(
                 self.K,
@@ -131,6 +133,7 @@ class Fusion:
                 self.cfg.reloc_keyframe_rotation,
                 self.cfg.reloc_max_keyframes,
                 descriptor=descriptor,
+                background=self.cfg.reloc_keyframes_background,
             )
             if self.cfg.relocalize
             else None

@@ -14,12 +14,21 @@ one is filled incrementally and cheaply, one keyframe at a time:
   instead (the same minimum over relative rolls, paid only while lost);
 * co-visibility counts shared ``covis_voxel`` voxels of the keyframes' vertex maps, updated incrementally
   through a voxel -> keyframes index (no rebuild).
+
+With ``background`` (fusion's ``reloc_keyframes_background``, the default) an insertion's feature extraction and
+descriptor run on one background thread, in the order offered, so that the frame that offered it is not held
+up: on the live graph that frame's pose came 70-95 ms late, on ~1 frame in 8 (the 40-ms fusion stage took
+120 ms at p90 in-process). Every read of the database (``localize``, ``len``, the keyframe lists through
+``flush``) first waits for the insertions in flight, and ``wants`` counts them, so the database any query sees,
+and every result, is the same as with inline insertion.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import Counter
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,6 +65,7 @@ class KeyframeDatabase:
         max_keyframes: int = 0,
         loc_cfg: LocalizationConfig | None = None,
         descriptor=None,
+        background: bool = False,
     ):
         self.K = np.asarray(K, float)
         self.width, self.height = int(width), int(height)
@@ -64,8 +74,12 @@ class KeyframeDatabase:
         self.cfg = loc_cfg or LocalizationConfig()
         self._descriptor = descriptor
         self._extractor = None
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="reloc-keyframes") if background else None
+        self._in_flight: list[tuple[np.ndarray, Future]] = []  # (pose, insertion) offered, not yet waited for
+        self._lock = threading.Lock()  # the keyframe lists, between the background insertion and ``wants``
+        self._generation = 0  # bumped by reset: an insertion offered before it is discarded
         self.reset()
-        self.add_ms: list[float] = []  # wall time of every insertion (ms)
+        self._add_ms: list[float] = []  # time of every insertion's work (ms; on the background thread there)
 
     # ------------------------------------------------------------ lazily loaded models
     @property
@@ -87,6 +101,8 @@ class KeyframeDatabase:
         return self._extractor
 
     def reset(self) -> None:
+        self.flush()
+        self._generation += 1
         self.poses: list[np.ndarray] = []
         self.kp_xy: list[np.ndarray] = []
         self.kp_xyz: list[np.ndarray] = []
@@ -101,21 +117,59 @@ class KeyframeDatabase:
         self._next_id = 0
 
     def __len__(self) -> int:
+        self.flush()
         return len(self.poses)
+
+    @property
+    def add_ms(self) -> list[float]:
+        """ms of every insertion so far (those in flight waited for)."""
+        self.flush()
+        return self._add_ms
+
+    def flush(self) -> None:
+        """Wait for the insertions in flight (re-raising an insertion's error here)."""
+        while self._in_flight:
+            _, fut = self._in_flight.pop(0)
+            fut.result()
+
+    def _reap(self) -> None:
+        """Forget the insertions already done, in order (re-raising an insertion's error here)."""
+        while self._in_flight and self._in_flight[0][1].done():
+            self._in_flight.pop(0)[1].result()
+
+    def close(self) -> None:
+        """Finish the insertions in flight and stop the background thread."""
+        self.flush()
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
 
     # ------------------------------------------------------------ insertion
     def wants(self, T_map_cam: np.ndarray) -> bool:
         """Whether a fused frame at this pose would join: no keyframe within ``translation`` and ``rotation`` of it
-        (any keyframe, not only the last: a revisit adds none, the database grows with the area, not with time)."""
-        return not near_any(np.asarray(self.poses).reshape(-1, 4, 4), T_map_cam, self.translation, self.rotation)
+        (any keyframe, not only the last: a revisit adds none, the database grows with the area, not with time), the
+        ones still being inserted included."""
+        self._reap()
+        with self._lock:
+            poses = self.poses + [T for T, _ in self._in_flight]
+        return not near_any(np.asarray(poses).reshape(-1, 4, 4), T_map_cam, self.translation, self.rotation)
 
     def offer(self, T_map_cam: np.ndarray, image: np.ndarray, vertex_cam: np.ndarray) -> bool:
         """Add the frame when it moved enough since the last keyframe. ``vertex_cam`` (3,H,W) float32: the model's
-        vertex map at this pose (camera frame, z = 0 where empty). Returns whether it was added."""
+        vertex map at this pose (camera frame, z = 0 where empty). Returns whether it was added (with
+        ``background``: queued; the arrays are copied)."""
         if not self.wants(T_map_cam):
             return False
+        T = np.array(T_map_cam, float)
+        if self._executor is None:
+            self._insert(T, image, vertex_cam, self._generation)
+        else:
+            fut = self._executor.submit(self._insert, T, image.copy(), vertex_cam.copy(), self._generation)
+            self._in_flight.append((T, fut))
+        return True
+
+    def _insert(self, T: np.ndarray, image: np.ndarray, vertex_cam: np.ndarray, generation: int) -> None:
         t0 = time.perf_counter()
-        T = np.asarray(T_map_cam, float)
         feats = self.extractor.extract(image)
         xy = feats.keypoints
         u = np.clip(np.rint(xy[:, 0]).astype(int), 0, self.width - 1)
@@ -130,9 +184,11 @@ class KeyframeDatabase:
         depth = float(np.median(z[sel])) if sel.any() else np.nan
         pts = np.einsum("ij,kj->ik", vertex_cam[:, ::8, ::8][:, sel].T.astype(np.float64), T[:3, :3]) + T[:3, 3]
         keys = np.unique(self._voxel_keys(pts))
-        self._append(T, xy[ok].astype(np.float32), xyz, desc, g, depth, keys, to_gray(image))
-        self.add_ms.append((time.perf_counter() - t0) * 1e3)
-        return True
+        gray = to_gray(image)
+        with self._lock:
+            if generation == self._generation:  # not reset meanwhile
+                self._append(T, xy[ok].astype(np.float32), xyz, desc, g, depth, keys, gray)
+                self._add_ms.append((time.perf_counter() - t0) * 1e3)
 
     def _voxel_keys(self, pts: np.ndarray) -> np.ndarray:
         q = np.floor(pts / self.cfg.covis_voxel).astype(np.int64) + (1 << 20)
@@ -191,6 +247,7 @@ class KeyframeDatabase:
         """Pose of ``image`` (rectified left, the map camera) in the map, verified as ``Localizer`` verifies it
         (inliers, inlier ratio, reprojection RMS, pose uncertainty, consistency with the cluster's keyframes)."""
         t0 = time.perf_counter()
+        self.flush()
         cfg = self.cfg
         F = len(self.poses)
         K = self.K if K is None else np.asarray(K, float)
