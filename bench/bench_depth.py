@@ -4,7 +4,8 @@
 The baseline is the data README's reference SGBM (3-way, block 5, P1 600, P2 2400, uniqueness 5, speckle
 100/2, LR check 1 px, 128 disparities from 0, no padding, no filling) as the bare OpenCV call
 (``StereoSGBM.compute``, int16 out), measured in the same run, interleaved round-robin with the other methods
-so that load changes on a shared machine hit all of them alike.  Also timed: the same settings through the
+so that load changes on a shared machine hit all of them alike; each method's wall time and CPU time (of the
+whole process, all threads: OpenCV's and numba's) per call, medians.  Also timed: the same settings through the
 ``sgbm`` backend (+ conversion to px, checks, confidence; the baseline of earlier reports), the tuned path
 through ``DepthEstimator.compute`` (range from the camera, padding, matching, checks, confidence, filling,
 smoothing, disparity -> depth), its matching alone (``SgbmBackend.matched_disparity``), its post-processing
@@ -115,17 +116,21 @@ def bench(repeats: int, backends: list[str], sizes=SIZES) -> list[dict]:
     for w, h in sizes:
         methods = make_methods(w, h, backends)
         times = {label: [] for label, _ in methods}
+        cpu = {label: [] for label, _ in methods}
         for _label, fn in methods:  # warm-up (matcher creation, lazy imports, torch init)
             fn()
         for _ in range(repeats):
             for label, fn in methods:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 fn()
                 times[label].append((time.perf_counter() - t0) * 1e3)
+                cpu[label].append((time.process_time() - c0) * 1e3)
         base = statistics.median(times[methods[0][0]])
+        base_cpu = statistics.median(cpu[methods[0][0]])
         for label, _ in methods:
             ts = times[label]
             med = statistics.median(ts)
+            med_cpu = statistics.median(cpu[label])
             rows.append(
                 {
                     "size": f"{w}x{h}",
@@ -133,6 +138,8 @@ def bench(repeats: int, backends: list[str], sizes=SIZES) -> list[dict]:
                     "ms_median": med,
                     "ms_min": min(ts),
                     "ratio_to_baseline": med / base,
+                    "cpu_ms_median": med_cpu,  # CPU time of the process (all its threads) per call
+                    "cpu_ratio_to_baseline": med_cpu / base_cpu,
                     "repeats": len(ts),
                 }
             )
@@ -239,11 +246,14 @@ def main(argv=None) -> int:
         return 0
     cv2.setNumThreads(cv2.getNumThreads())
     rows = bench(args.repeats, [b for b in args.backends.split(",") if b], sizes)
-    print(f"{'size':10s} {'method':40s} {'ms median':>10s} {'ms min':>8s} {'x baseline':>10s}")
+    print(
+        f"{'size':10s} {'method':40s} {'ms median':>10s} {'ms min':>8s} {'x baseline':>10s} {'CPU ms':>8s} "
+        f"{'x baseline':>10s}"
+    )
     for r in rows:
         print(
             f"{r['size']:10s} {r['method']:40s} {r['ms_median']:10.1f} {r['ms_min']:8.1f} "
-            f"{r['ratio_to_baseline']:10.3f}"
+            f"{r['ratio_to_baseline']:10.3f} {r['cpu_ms_median']:8.1f} {r['cpu_ratio_to_baseline']:10.3f}"
         )
     out = {"rows": rows, "cpu_threads": cv2.getNumThreads(), "images": images(64, 64)[2]}
     print(json.dumps(out))

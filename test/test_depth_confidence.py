@@ -14,12 +14,13 @@ from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
 from lapnav.stereo.evaluation import plain_sgbm_config
 from lapnav.stereo.subpixel import (
-    _lk_samples,
+    _lk_at,
     bias_curve,
     correct,
     correct_reference,
     debias,
     grey,
+    lk_samples,
     lk_samples_reference,
 )
 
@@ -64,12 +65,19 @@ def test_debias_compiled_matches_reference(cam):
     left, right, _ = render_plane(cam, (0.2, -0.1, 1), 0.08, _texture(22))
     d = DepthEstimator(plain_sgbm_config()).compute(left, right, cam).disparity
     L, R = grey(left), grey(right)
-    cap = (H // 3 + 1) * (W // 3 + 1)
-    a, b = np.empty(cap, np.float32), np.empty(cap)
-    k = _lk_samples(L, R, d, 3, 3, 2, 4.0, 0.5, a, b)
+    a, b = lk_samples(L, R, d, 3, 3, 2, 4.0, 0.5)
     ar, br = lk_samples_reference(L, R, d, 3, 3, 2, 4.0, 0.5)
-    assert k == len(ar) > 1000
-    assert np.array_equal(a[:k], ar) and np.allclose(b[:k], br, atol=1e-9)
+    assert len(a) == len(ar) > 1000  # the same samples in the same order
+    assert np.array_equal(a, ar) and np.allclose(b, br, atol=1e-9)
+    # the parallel grid pass keeps exactly the samples (and values) of a serial sweep over rows, then columns
+    rw = np.empty((7, 9))
+    serial = [
+        (d[y, x], v)
+        for y in range(3, H - 3, 3)
+        for x in range(3, W - 3, 3)
+        if np.isfinite(d[y, x]) and np.isfinite(v := _lk_at(L, R, y, x, d[y, x], 3, 2, 4.0, 0.5, rw))
+    ]
+    assert np.array_equal(a, [s[0] for s in serial]) and np.array_equal(b, [s[1] for s in serial])
     c = bias_curve(ar, br, 16)
     assert np.allclose(correct(d, c), correct_reference(d, c), atol=1e-5, equal_nan=True)
     d1, c1 = debias(left, right, d)

@@ -36,13 +36,59 @@ disparity: mostly out of the right view).
 from __future__ import annotations
 
 import cv2
+import numba
 import numpy as np
+
+from . import parallel
 
 
 def edge_factor(disparity: np.ndarray, jump: float, band: float) -> np.ndarray:
     """(H, W) float32 in [0, 1]: min(1, distance (px) to the nearest depth-edge pixel / ``band``). A pixel is
     on a depth edge when it or a 4-neighbour differ by more than ``jump`` px; NaN (no answer) never makes an
-    edge. ``band`` <= 0: all ones."""
+    edge. ``band`` <= 0: all ones. The edge map is one parallel numba pass, the distance OpenCV's 3x3 chamfer
+    transform (``edge_factor_reference``: the same as whole-array NumPy steps, identical values)."""
+    dist = edge_distance(disparity, jump, band)
+    if dist is None:
+        return np.ones(np.shape(disparity), np.float32)
+    return np.minimum(dist * np.float32(1.0 / band), np.float32(1.0))
+
+
+def edge_distance(disparity: np.ndarray, jump: float, band: float) -> np.ndarray | None:
+    """(H, W) float32 px: distance to the nearest depth-edge pixel (``edge_factor``), None where the factor is
+    all ones (``band`` <= 0, an empty map, or no edge)."""
+    d = np.ascontiguousarray(disparity, dtype=np.float32)
+    if band <= 0 or d.size == 0:
+        return None
+    free = np.empty(d.shape, np.uint8)
+    if parallel.run(_edge_free, d, np.float32(jump), free) == 0:
+        return None
+    return cv2.distanceTransform(free, cv2.DIST_L2, 3)
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _edge_free(d, jump, out):
+    """``out`` (H, W) uint8 <- 0 on a depth-edge pixel, 1 elsewhere (float32 differences against the float32
+    ``jump``, as NumPy's); returns the number of edge pixels. Rows over numba's threads."""
+    h, w = d.shape
+    edges = np.zeros(h, np.int64)
+    for y in numba.prange(h):
+        n = 0
+        for x in range(w):
+            v = d[y, x]
+            e = (
+                (x > 0 and abs(v - d[y, x - 1]) > jump)
+                or (x + 1 < w and abs(v - d[y, x + 1]) > jump)
+                or (y > 0 and abs(v - d[y - 1, x]) > jump)
+                or (y + 1 < h and abs(v - d[y + 1, x]) > jump)
+            )
+            out[y, x] = 0 if e else 1
+            n += 1 if e else 0
+        edges[y] = n
+    return edges.sum()
+
+
+def edge_factor_reference(disparity: np.ndarray, jump: float, band: float) -> np.ndarray:
+    """``edge_factor`` as whole-array NumPy steps."""
     d = np.asarray(disparity, np.float32)
     if band <= 0 or d.size == 0:
         return np.ones(d.shape, np.float32)
@@ -85,11 +131,14 @@ def photo_consistency(left: np.ndarray, right: np.ndarray, disparity: np.ndarray
     gr = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY) if right.ndim == 3 else right
     k = 2 if min(h, w) >= 64 else 1
     hs, ws = h // k, w // k
-    d = np.nan_to_num(np.asarray(disparity, np.float32), nan=0.0)
+    d = np.asarray(disparity, np.float32)
     if k > 1:
         gl = cv2.resize(gl, (ws, hs), interpolation=cv2.INTER_AREA)
         gr = cv2.resize(gr, (ws, hs), interpolation=cv2.INTER_AREA)
-        d = cv2.resize(d, (ws, hs), interpolation=cv2.INTER_NEAREST) * np.float32(1.0 / k)
+        # nearest picks pixels, so NaN -> 0 after it is the same as before it, on a quarter of the pixels
+        d = np.nan_to_num(cv2.resize(d, (ws, hs), interpolation=cv2.INTER_NEAREST), nan=0.0) * np.float32(1.0 / k)
+    else:
+        d = np.nan_to_num(d, nan=0.0)
     gl = gl.astype(np.float32)
     xs = np.arange(ws, dtype=np.float32)[None, :] - d
     ys = np.broadcast_to(np.arange(hs, dtype=np.float32)[:, None], (hs, ws))
@@ -111,9 +160,51 @@ def published_confidence(
     disparity: np.ndarray, confidence: np.ndarray, jump: float, band: float, exposed: np.ndarray | None = None
 ) -> np.ndarray:
     """The backend's confidence times ``edge_factor``, clipped to [0, 1], 0 where there is no disparity and
-    where ``exposed`` (``exposure_ok`` of the left image) is False."""
+    where ``exposed`` (``exposure_ok`` of the left image) is False. One parallel numba pass after the edge
+    distance (``published_confidence_reference``: NumPy, identical values)."""
+    d = np.ascontiguousarray(disparity, dtype=np.float32)
+    conf = np.ascontiguousarray(confidence, dtype=np.float32)
+    dist = edge_distance(d, jump, band)
+    out = np.empty(d.shape, np.float32)
+    none = np.empty((0, 0), np.float32)
+    parallel.run(
+        _published,
+        d,
+        conf,
+        none if dist is None else dist,
+        np.float32(1.0 / band) if dist is not None else np.float32(0.0),
+        np.empty((0, 0), bool) if exposed is None else np.ascontiguousarray(exposed, dtype=bool),
+        out,
+    )
+    return out
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _published(d, conf, dist, inv_band, exposed, out):
+    """``out`` <- clip(conf, 0, 1) (NaN: 0) x min(1, dist x inv_band) (``dist`` empty: x 1), 0 where ``d`` is
+    not finite or ``exposed`` (when not empty) is False; float32 steps in NumPy's order. Rows over threads."""
+    h, w = d.shape
+    edges = dist.shape[0] > 0
+    checked = exposed.shape[0] > 0
+    for y in numba.prange(h):
+        for x in range(w):
+            v = d[y, x]
+            c = conf[y, x]
+            if not (v - v == 0.0) or (checked and not exposed[y, x]):
+                out[y, x] = 0.0
+                continue
+            c = np.float32(0.0) if c != c else min(max(c, np.float32(0.0)), np.float32(1.0))
+            if edges:
+                c = c * min(dist[y, x] * inv_band, np.float32(1.0))
+            out[y, x] = c
+
+
+def published_confidence_reference(
+    disparity: np.ndarray, confidence: np.ndarray, jump: float, band: float, exposed: np.ndarray | None = None
+) -> np.ndarray:
+    """``published_confidence`` as whole-array NumPy steps."""
     c = np.clip(np.nan_to_num(np.asarray(confidence, np.float32), nan=0.0), 0.0, 1.0)
-    c = c * edge_factor(disparity, jump, band)
+    c = c * edge_factor_reference(disparity, jump, band)
     if exposed is not None:
         c[~exposed] = 0.0
     c[~np.isfinite(disparity)] = 0.0

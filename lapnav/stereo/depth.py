@@ -18,11 +18,13 @@ import time
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from ..camera import StereoCamera
 from ..errors import InputError
 from ..working_resolution import decimation
+from . import parallel
 from .backends import DisparityBackend, get_backend
 from .confidence import exposure_ok, photo_consistency, published_confidence
 from .config import DepthConfig
@@ -57,6 +59,86 @@ def disparity_to_depth(camera: StereoCamera, disparity: np.ndarray) -> np.ndarra
     off = principal_offset(camera)
     d = np.asarray(disparity, np.float32)
     return camera.disparity_to_depth(d - np.float32(off) if off else d)
+
+
+def published_depth(
+    camera: StereoCamera, answered: np.ndarray, confidence: np.ndarray, min_confidence: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(disparity, depth) as published: ``answered`` where ``confidence`` >= ``min_confidence`` (NaN elsewhere)
+    and its ``disparity_to_depth``, in one parallel numba pass (the same float32 steps)."""
+    d = np.ascontiguousarray(answered, dtype=np.float32)
+    disp = np.empty(d.shape, np.float32)
+    depth = np.empty(d.shape, np.float32)
+    fb = np.float32(camera.fx * camera.baseline)  # as StereoCamera.disparity_to_depth
+    off = principal_offset(camera)
+    parallel.run(
+        _published_depth,
+        d,
+        np.ascontiguousarray(confidence, dtype=np.float32),
+        np.float32(min_confidence),
+        min_confidence > 0,
+        np.float32(off),
+        off != 0,
+        fb,
+        disp,
+        depth,
+    )
+    return disp, depth
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _published_depth(d, conf, min_conf, cut, off, shifted, fb, disp, depth):
+    h, w = d.shape
+    for y in numba.prange(h):
+        for x in range(w):
+            v = d[y, x]
+            if cut and not (conf[y, x] >= min_conf):
+                v = np.float32(np.nan)
+            disp[y, x] = v
+            if shifted:
+                v = v - off
+            depth[y, x] = fb / v if v > 0 and v - v == 0.0 else np.float32(np.nan)
+
+
+def cut_doubtful(answered, conf, zncc, min_zncc: float, bounds, eligible: float) -> tuple[int, int]:
+    """Confidence 0 (``conf`` in place) for the answers that would be published (``conf`` >= ``eligible``) but
+    are doubtful: ``zncc`` (lapnav.stereo.confidence.photo_consistency; None: no check) below ``min_zncc``, or
+    ``answered`` at or beyond ``bounds`` (lo, hi) px (SearchWindow.edge_bounds; None: none). Returns (number of
+    doubtful answers, number of answers), from one parallel numba pass."""
+    lo, hi = bounds if bounds is not None else (-np.inf, np.inf)
+    counts = np.zeros((answered.shape[0], 2), np.int64)
+    parallel.run(
+        _cut_doubtful,
+        np.ascontiguousarray(answered, dtype=np.float32),
+        conf,
+        np.empty((0, 0), np.float32) if zncc is None else np.ascontiguousarray(zncc, dtype=np.float32),
+        np.float32(min_zncc),
+        np.float32(lo),
+        np.float32(hi),
+        np.float32(eligible),
+        counts,
+    )
+    n = counts.sum(axis=0)
+    return int(n[0]), int(n[1])
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _cut_doubtful(d, conf, z, min_z, lo, hi, eligible, counts):
+    h, w = d.shape
+    check_z = z.shape[0] > 0
+    for y in numba.prange(h):
+        cut = 0
+        answers = 0
+        for x in range(w):
+            v = d[y, x]
+            if not (v - v == 0.0):
+                continue
+            answers += 1
+            if conf[y, x] >= eligible and ((check_z and z[y, x] < min_z) or v <= lo or v >= hi):
+                conf[y, x] = 0.0
+                cut += 1
+        counts[y, 0] = cut
+        counts[y, 1] = answers
 
 
 def check_pair(left: np.ndarray, right: np.ndarray, camera: StereoCamera | None = None) -> None:
@@ -98,6 +180,8 @@ class DepthEstimator:
         if window is None and c.search_track:
             window = SearchWindow(c.search_margin, c.search_refresh, c.search_edge_share)
         self.window = window if c.search_track else None
+        # a backend that matches on colour may still want the grey views this stage makes anyway (sgbm's debias)
+        self._takes_grey = bool(getattr(self.backend, "takes_grey", False))
 
     def disparity_range(self, camera: StereoCamera) -> tuple[float, float]:
         if not (np.all(np.isfinite(camera.left.P)) and (camera.right is None or np.all(np.isfinite(camera.right.P)))):
@@ -123,19 +207,18 @@ class DepthEstimator:
         # grey views and the exposure check once per frame (a retry matches the same images again)
         grey = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im for im in (left_rect, right_rect)]
         exposed = exposure_ok(grey[0], c.dark_level, c.bright_level)
-        answered, conf, doubtful = self._match(left_rect, right_rect, grey, exposed, camera, lo, hi, win)
-        doubt = win is not None and self.window.too_doubtful(answered, doubtful)
+        answered, conf, doubtful, n = self._match(left_rect, right_rect, grey, exposed, camera, lo, hi, win)
+        doubt = win is not None and self.window.too_doubtful(answered, doubtful, n)
         if doubt and not win.full:
             win = self.window.retry(d_min, d_max)  # a surface beyond the window: this frame again, whole range
             lo, hi = d_min, d_max
-            answered, conf, doubtful = self._match(left_rect, right_rect, grey, exposed, camera, lo, hi, win)
-            doubt = self.window.too_doubtful(answered, doubtful)
-        disp = answered
-        if c.min_confidence > 0:
-            disp = np.where(conf >= np.float32(c.min_confidence), answered, np.float32(np.nan))
-        if win is not None:
-            self.window.update(answered, conf >= np.float32(max(c.min_confidence, 0.5)), doubt)
-        depth = disparity_to_depth(camera, disp)
+            answered, conf, doubtful, n = self._match(left_rect, right_rect, grey, exposed, camera, lo, hi, win)
+            doubt = self.window.too_doubtful(answered, doubtful, n)
+        if win is not None:  # the window reads every 2nd row and column
+            s = SearchWindow.SAMPLE
+            confident = conf[::s, ::s] >= np.float32(max(c.min_confidence, 0.5))
+            self.window.update(answered[::s, ::s], confident, doubt, sampled=True)
+        disp, depth = published_depth(camera, answered, conf, c.min_confidence)
         return DepthResult(disp, conf, depth, lo, hi, (time.perf_counter() - t0) * 1e3, answered)
 
     def _match(self, left, right, grey, exposed, camera: StereoCamera, lo: float, hi: float, win):
@@ -143,24 +226,21 @@ class DepthEstimator:
         the backend's answer and confidence with the depth-edge band, the exposure check (``exposed``) and the
         photo-consistency check (on the ``grey`` views) and, for a narrowed window, the answers at its open
         bounds; a doubtful answer (one that would have been published but is not photo-consistent or lies at an
-        open bound) gets confidence 0."""
+        open bound) gets confidence 0 (both cuts in one pass, ``cut_doubtful``)."""
         c = self.cfg
-        disp, conf = self.backend.disparity(left, right, lo, hi)
+        if self._takes_grey:
+            disp, conf = self.backend.disparity(left, right, lo, hi, grey=grey)
+        else:
+            disp, conf = self.backend.disparity(left, right, lo, hi)
         answered = np.asarray(disp, np.float32)
         conf = published_confidence(answered, conf, c.edge_jump, c.edge_band, exposed)
-        eligible = np.float32(max(c.min_confidence, 1e-6))
-        doubtful = 0
-        if c.min_zncc > -1:
-            misfit = (photo_consistency(grey[0], grey[1], answered) < np.float32(c.min_zncc)) & (conf >= eligible)
-            doubtful += int(np.count_nonzero(misfit))
-            conf[misfit] = 0.0
+        zncc = photo_consistency(grey[0], grey[1], answered) if c.min_zncc > -1 else None
+        bounds = None
         if win is not None and not win.full:
             searched = getattr(self.backend, "searched_interval", None)
-            edge = SearchWindow.edge_pixels(win, answered, searched(lo, hi, camera.width) if searched else (lo, hi))
-            edge &= conf >= eligible
-            doubtful += int(np.count_nonzero(edge))
-            conf[edge] = 0.0
-        return answered, conf, doubtful
+            bounds = SearchWindow.edge_bounds(win, searched(lo, hi, camera.width) if searched else (lo, hi))
+        doubtful, n_answers = cut_doubtful(answered, conf, zncc, c.min_zncc, bounds, max(c.min_confidence, 1e-6))
+        return answered, conf, doubtful, n_answers
 
     def _compute_decimated(self, left, right, camera: StereoCamera, k: int, t0: float) -> DepthResult:
         """Depth of a pair decimated by ``k`` (lapnav.working_resolution), returned at the input's size: each

@@ -26,6 +26,8 @@ import numba
 import numpy as np
 from scipy import ndimage
 
+from . import parallel
+
 
 @dataclass
 class FillResult:
@@ -36,11 +38,12 @@ class FillResult:
     # as ``disparity``); what smoothing uses as a finite stand-in
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _fill_rows(d, max_jump, out):
-    """``out`` <- ``d`` with the NaN runs of each row filled (module rule); rows without an answer stay NaN."""
+    """``out`` <- ``d`` with the NaN runs of each row filled (module rule); rows without an answer stay NaN
+    (rows over numba's threads)."""
     h, w = d.shape
-    for y in range(h):
+    for y in numba.prange(h):
         x = 0
         last = -1  # column of the last answer seen on this row (-1: none yet)
         while x < w:
@@ -84,7 +87,7 @@ def scanline_fill(d: np.ndarray, max_jump: float) -> np.ndarray:
     """Row-wise fill of the NaNs of ``d`` (H, W) float32 (see module doc); rows without an answer stay NaN."""
     d = np.ascontiguousarray(d, dtype=np.float32)
     out = np.empty_like(d)
-    _fill_rows(d, np.float32(max_jump), out)
+    parallel.run(_fill_rows, d, np.float32(max_jump), out)
     return out
 
 

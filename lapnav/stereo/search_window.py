@@ -37,6 +37,7 @@ import numpy as np
 EDGE_TOLERANCE = 1.5  # px: an answer this close to a narrowed bound may lie beyond it
 MIN_ANSWERED = 0.01  # share of the image that must be answered with confidence to narrow the next search
 QUANTUM = 4  # px: window bounds rounded outwards to multiples of this (fewer matcher set-ups)
+SAMPLE = 2  # px: the window is learned from every SAMPLE-th row and column
 TAIL = 0.1  # percent: the window spans the [TAIL, 100 - TAIL] percentiles of the answers
 
 
@@ -53,6 +54,8 @@ class SearchWindow:
     """Which disparities to search next, from the confident answers of the frames before. Thread-safe: the
     estimators of several depth workers may share one (each frame takes the window the frames finished before
     it left)."""
+
+    SAMPLE = SAMPLE
 
     def __init__(self, margin: float, refresh: int, edge_share: float):
         if margin < 0 or refresh < 0 or not 0 <= edge_share <= 1:
@@ -98,6 +101,17 @@ class SearchWindow:
         return w
 
     @staticmethod
+    def edge_bounds(w: Window | None, searched: tuple[float, float]) -> tuple[float, float]:
+        """(lo, hi) px: an answer at or below lo or at or above hi lies within EDGE_TOLERANCE px of an open
+        bound of ``w`` (``edge_pixels``); -inf / inf for a closed bound."""
+        if w is None or w.full:
+            return -math.inf, math.inf
+        return (
+            searched[0] + EDGE_TOLERANCE if w.low_open else -math.inf,
+            searched[1] - EDGE_TOLERANCE if w.high_open else math.inf,
+        )
+
+    @staticmethod
     def edge_pixels(w: Window | None, disparity: np.ndarray, searched: tuple[float, float]) -> np.ndarray:
         """(H, W) bool: answers within EDGE_TOLERANCE px of an open bound of the window ``w`` (``searched``: the
         interval the matcher really searched, which may be wider than the window)."""
@@ -111,10 +125,11 @@ class SearchWindow:
                 out |= disparity >= searched[1] - EDGE_TOLERANCE
         return out
 
-    def too_doubtful(self, disparity: np.ndarray, doubtful: int) -> bool:
-        """More than ``edge_share`` of the answers of ``disparity`` are doubtful (left out at an open bound or
-        as not photo-consistent)."""
-        return doubtful > self.edge_share * np.count_nonzero(np.isfinite(disparity))
+    def too_doubtful(self, disparity: np.ndarray, doubtful: int, answers: int | None = None) -> bool:
+        """More than ``edge_share`` of the answers of ``disparity`` (``answers``: their number, when the caller
+        has counted them) are doubtful (left out at an open bound or as not photo-consistent)."""
+        n = np.count_nonzero(np.isfinite(disparity)) if answers is None else answers
+        return doubtful > self.edge_share * n
 
     def retry(self, d_min: float, d_max: float) -> Window:
         """The whole range, for the frame whose narrowed search was too doubtful (counted in ``resets``)."""
@@ -125,14 +140,17 @@ class SearchWindow:
             self.last = Window(d_min, d_max, False, False, True)
             return self.last
 
-    def update(self, disparity: np.ndarray, confident: np.ndarray, doubtful: bool) -> None:
-        """Learn the next window from this frame: ``disparity`` (px) where ``confident`` (bool) holds; when the
-        frame was ``doubtful`` (``too_doubtful``), the next frame searches the whole range."""
+    def update(self, disparity: np.ndarray, confident: np.ndarray, doubtful: bool, sampled: bool = False) -> None:
+        """Learn the next window from this frame: ``disparity`` (px) where ``confident`` (bool) holds, at every
+        ``SAMPLE``-th row and column (``sampled``: the caller passes that sample already); when the frame was
+        ``doubtful`` (``too_doubtful``), the next frame searches the whole range."""
         nxt = None
         if not doubtful:
-            v = disparity[::2, ::2][confident[::2, ::2]]
+            s = 1 if sampled else SAMPLE
+            d = disparity[::s, ::s]
+            v = d[confident[::s, ::s]]
             v = v[np.isfinite(v)]
-            if v.size >= MIN_ANSWERED * disparity[::2, ::2].size:
+            if v.size >= MIN_ANSWERED * d.size:
                 lo, hi = np.percentile(v, [TAIL, 100.0 - TAIL])
                 lo = QUANTUM * math.floor((lo - self.margin) / QUANTUM)
                 hi = QUANTUM * math.ceil((hi + self.margin) / QUANTUM)

@@ -60,9 +60,10 @@ import numba
 import numpy as np
 
 from ..errors import InputError
+from . import parallel
 from .config import DepthConfig
 from .filling import fill_holes, scanline_fill, scanline_fill_reference
-from .subpixel import debias
+from .subpixel import debias, median
 
 _MODES = {
     "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
@@ -102,7 +103,7 @@ def answer_confidence(d: np.ndarray) -> np.ndarray:
     """Confidence of the matcher's answers: 1/(1 + ``local_spread``) where ``d`` is finite, 0 elsewhere, as one
     numba pass (``answer_confidence_reference``: the box-filter form, same values to float rounding)."""
     out = np.empty(d.shape, np.float32)
-    _answer_confidence(np.ascontiguousarray(d, dtype=np.float32), out)
+    parallel.run(_answer_confidence, np.ascontiguousarray(d, dtype=np.float32), parallel.ROW_CHUNKS, out)
     return out
 
 
@@ -114,51 +115,54 @@ def answer_confidence_reference(d: np.ndarray) -> np.ndarray:
     return conf
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _answer_confidence(d, out):
+@numba.njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+def _answer_confidence(d, chunks, out):
     """Per row: column sums over three rows (count, sum, sum of squares of the finite values, float64) into
     buffers with one reflected column at each end, then sums over three columns: the 3x3 box sums of
     ``local_spread`` with the same borders.  1/(1 + std) is written n / (n + sqrt(n·S2 - S1²)).
-    (``v - v == 0`` is the finiteness test: false for NaN and inf.)"""
+    (``v - v == 0`` is the finiteness test: false for NaN and inf.)  Rows in ``chunks`` interleaved chunks
+    over numba's threads, each with its own buffers (a row's values do not depend on the split)."""
     h, w = d.shape
-    cn = np.empty(w + 2, np.float64)
-    c1 = np.empty(w + 2, np.float64)
-    c2 = np.empty(w + 2, np.float64)
     xl = 2 if w > 1 else 1  # buffer index of the column reflected to the left / right end
     xr = w - 1 if w > 1 else 1
-    for y in range(h):
-        ra = d[abs(y - 1) if h > 1 else 0]
-        rb = d[y]
-        rc = d[y + 1 if y + 1 < h else max(h - 2, 0)]
-        for x in range(w):
-            a = np.float64(ra[x])
-            b = np.float64(rb[x])
-            c = np.float64(rc[x])
-            fa = a - a == 0.0
-            fb = b - b == 0.0
-            fc = c - c == 0.0
-            a = a if fa else 0.0
-            b = b if fb else 0.0
-            c = c if fc else 0.0
-            cn[x + 1] = np.float64(fa) + np.float64(fb) + np.float64(fc)
-            c1[x + 1] = a + b + c
-            c2[x + 1] = a * a + b * b + c * c
-        cn[0], c1[0], c2[0] = cn[xl], c1[xl], c2[xl]
-        cn[w + 1], c1[w + 1], c2[w + 1] = cn[xr], c1[xr], c2[xr]
-        for x in range(w):
-            n = cn[x] + cn[x + 1] + cn[x + 2]
-            s1 = c1[x] + c1[x + 1] + c1[x + 2]
-            q = max(n * (c2[x] + c2[x + 1] + c2[x + 2]) - s1 * s1, 0.0)
-            nf = np.float32(n)
-            conf = nf / (nf + math.sqrt(np.float32(q)))
-            out[y, x] = conf if rb[x] - rb[x] == 0.0 else np.float32(0.0)
+    nc = max(1, min(h, chunks))
+    for ch in numba.prange(nc):
+        cn = np.empty(w + 2, np.float64)
+        c1 = np.empty(w + 2, np.float64)
+        c2 = np.empty(w + 2, np.float64)
+        for y in range(ch, h, nc):
+            ra = d[abs(y - 1) if h > 1 else 0]
+            rb = d[y]
+            rc = d[y + 1 if y + 1 < h else max(h - 2, 0)]
+            for x in range(w):
+                a = np.float64(ra[x])
+                b = np.float64(rb[x])
+                c = np.float64(rc[x])
+                fa = a - a == 0.0
+                fb = b - b == 0.0
+                fc = c - c == 0.0
+                a = a if fa else 0.0
+                b = b if fb else 0.0
+                c = c if fc else 0.0
+                cn[x + 1] = np.float64(fa) + np.float64(fb) + np.float64(fc)
+                c1[x + 1] = a + b + c
+                c2[x + 1] = a * a + b * b + c * c
+            cn[0], c1[0], c2[0] = cn[xl], c1[xl], c2[xl]
+            cn[w + 1], c1[w + 1], c2[w + 1] = cn[xr], c1[xr], c2[xr]
+            for x in range(w):
+                n = cn[x] + cn[x + 1] + cn[x + 2]
+                s1 = c1[x] + c1[x + 1] + c1[x + 2]
+                q = max(n * (c2[x] + c2[x + 1] + c2[x + 2]) - s1 * s1, 0.0)
+                nf = np.float32(n)
+                conf = nf / (nf + math.sqrt(np.float32(q)))
+                out[y, x] = conf if rb[x] - rb[x] == 0.0 else np.float32(0.0)
 
 
 def checked_disparity(raw: np.ndarray, pad: int, lo: int, width: int) -> np.ndarray:
     """(H, ``width``) float32 px of OpenCV's fixed-point answers ``raw`` (H, pad + width), NaN where it gave no
     answer or, with a left padding ``pad``, where the match lies in it (one numba pass)."""
     d = np.empty((raw.shape[0], width), np.float32)
-    _checked_disparity(raw, pad, lo * 16, d)
+    parallel.run(_checked_disparity, raw, pad, lo * 16, d)
     return d
 
 
@@ -173,12 +177,12 @@ def checked_disparity_reference(raw: np.ndarray, pad: int, lo: int, width: int) 
     return d
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _checked_disparity(raw, pad, lo16, out):
     """``out`` (H, W) <- ``raw[:, pad:]`` / 16 px; NaN where OpenCV gave no answer (< lo16) or, with a left
-    padding, where the match x - d lies in it."""
+    padding, where the match x - d lies in it (rows over numba's threads)."""
     h, w = out.shape
-    for y in range(h):
+    for y in numba.prange(h):
         for x in range(w):
             r = raw[y, x + pad]
             v = np.float32(r) * np.float32(0.0625)
@@ -211,6 +215,7 @@ class SgbmBackend:
     """DisparityBackend of OpenCV SGBM (see module doc).  Reuses one matcher per search range."""
 
     name = "sgbm"
+    takes_grey = True  # disparity(..., grey=) reuses the caller's grey views
 
     def __init__(self, cfg: DepthConfig):
         self.cfg = cfg
@@ -292,7 +297,7 @@ class SgbmBackend:
         if sub.size:
             # left border band: a pixel at x < the scene's disparity is likely out of the right view, and
             # what the matcher answers there is often a wrong, smaller disparity: confidence falls to 0 at x = 0
-            d_typ = float(np.median(sub))
+            d_typ = median(sub)
             band = int(min(w, math.ceil(d_typ)))
             if band > 0:
                 conf[:, :band] *= (np.arange(band, dtype=np.float32) / np.float32(d_typ))[None, :]
@@ -300,11 +305,14 @@ class SgbmBackend:
             d = smooth_disparity(d, c.sgbm_smooth_range, stand_in)
         return d, conf
 
-    def disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float):
+    def disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float, grey=None):
+        """(disparity, confidence) of the module doc; ``grey``: the pair's grey views (uint8, ``cv2.cvtColor``)
+        when the caller has them (DepthEstimator makes them anyway), for the de-biasing pass."""
         d = self.matched_disparity(left_rect, right_rect, d_min, d_max)
         c = self.cfg
         if c.sgbm_debias:
-            d, _ = debias(left_rect, right_rect, d, c.debias_step, c.debias_window, compiled=self.post.compiled)
+            views = (left_rect, right_rect) if grey is None else grey
+            d, _ = debias(*views, d, c.debias_step, c.debias_window, compiled=self.post.compiled)
         return self.refine(d)
 
 

@@ -26,79 +26,90 @@ import cv2
 import numba
 import numpy as np
 
+from . import parallel
+
 MIN_PER_BIN = 30  # samples a bin needs for its bias to be used
 MIN_TEXTURE = 4.0  # grey levels^2 per pixel: mean squared zero-mean gradient a window needs
 MAX_STEP = 0.5  # px: a Gauss-Newton step is clipped to this
 
 
 def grey(im: np.ndarray) -> np.ndarray:
-    return (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im).astype(np.float32)
+    """The grey view (uint8, as the depth stage's ``cv2.cvtColor``) of an RGB or mono image: the passes read it
+    as float64, so a float32 copy would only cost time."""
+    return cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im
 
 
 @numba.njit(cache=True, nogil=True)
-def _lk_samples(L, R, d, step, r, iterations, min_texture, max_step, out_d, out_lk):
-    """Lucas-Kanade disparities at every ``step``-th pixel (rows and columns from ``r``); writes the matcher's
-    answer and the LK estimate of each usable sample, returns their number. One window row of the right image
+def _lk_at(L, R, y, x, d0, r, iterations, min_texture, max_step, rw):
+    """Lucas-Kanade disparity at pixel (y, x) from the matcher's answer ``d0``; NaN when the sample is not
+    usable (window out of the image, too little texture, moved 1 px or more). One window row of the right image
     is interpolated at 2r+3 points sharing one fraction (Catmull-Rom weights computed once per step); the
-    gradient at a window pixel is the central difference of its interpolated neighbours."""
-    h, w = d.shape
+    gradient at a window pixel is the central difference of its interpolated neighbours. ``rw``: a
+    (2r+1, 2r+3) float64 scratch buffer."""
+    w = L.shape[1]
     n = (2 * r + 1) * (2 * r + 1)
     m = 2 * r + 3
-    rw = np.empty((2 * r + 1, m), np.float64)
-    k = 0
-    for y in range(r, h - r, step):
-        for x in range(r, w - r, step):
-            d0 = d[y, x]
-            if not (d0 - d0 == 0.0):
-                continue
-            dd = np.float64(d0)
-            ok = True
-            for _ in range(iterations):
-                xf = x - r - 1 - dd  # the first interpolated point of each window row
-                x0 = math.floor(xf)
-                if x0 < 1 or x0 + m + 1 > w - 1:
-                    ok = False
-                    break
-                t = xf - x0
-                c0 = 0.5 * t * (-1.0 + t * (2.0 - t))
-                c1 = 1.0 + 0.5 * t * t * (-5.0 + 3.0 * t)
-                c2 = 0.5 * t * (1.0 + t * (4.0 - 3.0 * t))
-                c3 = 0.5 * t * t * (t - 1.0)
-                m_l = 0.0
-                m_r = 0.0
-                m_g = 0.0
-                for j in range(2 * r + 1):
-                    row = R[y - r + j]
-                    for i in range(m):
-                        b = x0 + i
-                        rw[j, i] = c0 * row[b - 1] + c1 * row[b] + c2 * row[b + 1] + c3 * row[b + 2]
-                    for i in range(1, m - 1):
-                        m_l += L[y - r + j, x - r - 1 + i]
-                        m_r += rw[j, i]
-                        m_g += 0.5 * (rw[j, i + 1] - rw[j, i - 1])
-                m_l /= n
-                m_r /= n
-                m_g /= n
-                sge = 0.0
-                sgg = 0.0
-                for j in range(2 * r + 1):
-                    for i in range(1, m - 1):
-                        g = 0.5 * (rw[j, i + 1] - rw[j, i - 1]) - m_g
-                        e = (L[y - r + j, x - r - 1 + i] - m_l) - (rw[j, i] - m_r)
-                        sge += g * e
-                        sgg += g * g
-                if sgg < min_texture * n:
-                    ok = False
-                    break
-                # I_L(x) = I_R(x - d): e(d + s) ~ e(d) + g s  ->  s = -sum(g e) / sum(g g)
-                s = -sge / sgg
-                s = min(max(s, -max_step), max_step)
-                dd += s
-            if ok and abs(dd - d0) < 1.0:
-                out_d[k] = d0
-                out_lk[k] = dd
-                k += 1
-    return k
+    dd = np.float64(d0)
+    for _ in range(iterations):
+        xf = x - r - 1 - dd  # the first interpolated point of each window row
+        x0 = math.floor(xf)
+        if x0 < 1 or x0 + m + 1 > w - 1:
+            return np.nan
+        t = xf - x0
+        c0 = 0.5 * t * (-1.0 + t * (2.0 - t))
+        c1 = 1.0 + 0.5 * t * t * (-5.0 + 3.0 * t)
+        c2 = 0.5 * t * (1.0 + t * (4.0 - 3.0 * t))
+        c3 = 0.5 * t * t * (t - 1.0)
+        m_l = 0.0
+        m_r = 0.0
+        m_g = 0.0
+        for j in range(2 * r + 1):
+            row = R[y - r + j]
+            for i in range(m):
+                b = x0 + i
+                rw[j, i] = c0 * row[b - 1] + c1 * row[b] + c2 * row[b + 1] + c3 * row[b + 2]
+            for i in range(1, m - 1):
+                m_l += L[y - r + j, x - r - 1 + i]
+                m_r += rw[j, i]
+                m_g += 0.5 * (rw[j, i + 1] - rw[j, i - 1])
+        m_l /= n
+        m_r /= n
+        m_g /= n
+        sge = 0.0
+        sgg = 0.0
+        for j in range(2 * r + 1):
+            for i in range(1, m - 1):
+                g = 0.5 * (rw[j, i + 1] - rw[j, i - 1]) - m_g
+                e = (L[y - r + j, x - r - 1 + i] - m_l) - (rw[j, i] - m_r)
+                sge += g * e
+                sgg += g * g
+        if sgg < min_texture * n:
+            return np.nan
+        # I_L(x) = I_R(x - d): e(d + s) ~ e(d) + g s  ->  s = -sum(g e) / sum(g g)
+        s = -sge / sgg
+        s = min(max(s, -max_step), max_step)
+        dd += s
+    return dd if abs(dd - d0) < 1.0 else np.nan
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _lk_grid(L, R, d, step, r, iterations, min_texture, max_step, chunks, out):
+    """``out`` (ny, nx) float64 <- the Lucas-Kanade disparity of sample (iy, ix), pixel (r + iy·step,
+    r + ix·step), NaN where there is no answer or the sample is not usable. Rows in ``chunks`` interleaved
+    chunks over numba's threads (each sample is computed alone: the result does not depend on the split)."""
+    ny, nx = out.shape
+    nc = max(1, min(ny, chunks))
+    for c in numba.prange(nc):
+        rw = np.empty((2 * r + 1, 2 * r + 3), np.float64)
+        for iy in range(c, ny, nc):
+            y = r + iy * step
+            for ix in range(nx):
+                x = r + ix * step
+                d0 = d[y, x]
+                if d0 - d0 == 0.0:
+                    out[iy, ix] = _lk_at(L, R, y, x, d0, r, iterations, min_texture, max_step, rw)
+                else:
+                    out[iy, ix] = np.nan
 
 
 def _cubic_np(rows: np.ndarray, xf: np.ndarray) -> np.ndarray:
@@ -114,12 +125,13 @@ def _cubic_np(rows: np.ndarray, xf: np.ndarray) -> np.ndarray:
 
 
 def lk_samples(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP):
-    """The sampled Lucas-Kanade pass as one numba loop: (matcher answers, LK estimates) of the usable samples."""
-    cap = ((d.shape[0] // step) + 1) * ((d.shape[1] // step) + 1)
-    a = np.empty(cap, np.float32)
-    b = np.empty(cap, np.float64)
-    k = _lk_samples(L, R, d, step, r, iterations, min_texture, max_step, a, b)
-    return a[:k], b[:k]
+    """The sampled Lucas-Kanade pass as one parallel numba loop: (matcher answers, LK estimates) of the usable
+    samples, in row-major order of the sample grid (the order and sample set of ``lk_samples_reference``)."""
+    h, w = d.shape
+    grid = np.empty((len(range(r, h - r, step)), len(range(r, w - r, step))), np.float64)
+    parallel.run(_lk_grid, L, R, d, step, r, iterations, min_texture, max_step, parallel.ROW_CHUNKS, grid)
+    ok = ~np.isnan(grid)
+    return d[r : h - r : step, r : w - r : step][ok], grid[ok]
 
 
 def lk_samples_reference(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP):
@@ -172,8 +184,20 @@ def bias_curve(answers: np.ndarray, lk: np.ndarray, bins: int) -> np.ndarray:
     for k in range(bins):
         v = diff[idx == k]
         if len(v) >= MIN_PER_BIN:
-            out[k] = float(np.median(v))
+            out[k] = median(v)
     return out
+
+
+def median(v: np.ndarray) -> float:
+    """``np.median`` of a non-empty 1-D float array without NaN, the same value (the middle order statistic, or
+    the mean (a + b) / 2 of the two middle ones in the array's dtype) from one ``np.partition``: np.median's
+    own overhead is ~30x the partition of a bin's few hundred samples."""
+    n = len(v)
+    h = n // 2
+    if n % 2:
+        return float(np.partition(v, h)[h])
+    p = np.partition(v, (h - 1, h))
+    return float((p[h - 1] + p[h]) / 2)
 
 
 def correct(d: np.ndarray, curve: np.ndarray) -> np.ndarray:
@@ -181,7 +205,7 @@ def correct(d: np.ndarray, curve: np.ndarray) -> np.ndarray:
     ``correct_reference``: NumPy)."""
     ext = np.r_[curve[-1], curve, curve[0]].astype(np.float64)  # values at bin centres -0.5 .. bins + 0.5
     out = np.empty(d.shape, np.float32)
-    _correct(np.ascontiguousarray(d, dtype=np.float32).reshape(-1), ext, out.reshape(-1))
+    parallel.run(_correct, np.ascontiguousarray(d, dtype=np.float32).reshape(-1), ext, out.reshape(-1))
     return out
 
 
@@ -196,19 +220,19 @@ def correct_reference(d: np.ndarray, curve: np.ndarray) -> np.ndarray:
     return np.where(ok, d - np.interp(frac, xp, ext).astype(np.float32), np.float32(np.nan)).astype(np.float32)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _correct(d, ext, out):
     bins = ext.shape[0] - 2
-    for i in range(d.shape[0]):
+    for i in numba.prange(d.shape[0]):
         v = d[i]
         if not (v - v == 0.0):
             out[i] = np.nan
-            continue
-        f = np.float64(v) - math.floor(np.float64(v))
-        q = f * bins + 0.5  # position among ext's points (ext[k] sits at q = k)
-        k = min(int(math.floor(q)), bins)
-        a = q - k
-        out[i] = np.float32(v - ((1.0 - a) * ext[k] + a * ext[k + 1]))
+        else:
+            f = np.float64(v) - math.floor(np.float64(v))
+            q = f * bins + 0.5  # position among ext's points (ext[k] sits at q = k)
+            k = min(int(math.floor(q)), bins)
+            a = q - k
+            out[i] = np.float32(v - ((1.0 - a) * ext[k] + a * ext[k + 1]))
 
 
 def debias(
