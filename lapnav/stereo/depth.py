@@ -14,9 +14,7 @@ out (NaN in both disparity and depth) every pixel whose confidence is below ``De
 
 from __future__ import annotations
 
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -184,14 +182,6 @@ class DepthEstimator:
         self.window = window if c.search_track else None
         # a backend that matches on colour may still want the grey views this stage makes anyway (sgbm's debias)
         self._takes_grey = bool(getattr(self.backend, "takes_grey", False))
-        self._pool: ThreadPoolExecutor | None = None  # one helper thread, made on first use
-        self._pool_lock = threading.Lock()
-
-    def _helper(self) -> ThreadPoolExecutor:
-        with self._pool_lock:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(1, thread_name_prefix="depth-helper")
-            return self._pool
 
     def disparity_range(self, camera: StereoCamera) -> tuple[float, float]:
         if not (np.all(np.isfinite(camera.left.P)) and (camera.right is None or np.all(np.isfinite(camera.right.P)))):
@@ -243,11 +233,8 @@ class DepthEstimator:
         else:
             disp, conf = self.backend.disparity(left, right, lo, hi)
         answered = np.asarray(disp, np.float32)
-        # the photo-consistency check (OpenCV and NumPy steps at half resolution) and the edge band (its distance
-        # transform is single-threaded) are independent: the check runs on the helper thread meanwhile
-        job = self._helper().submit(photo_consistency, grey[0], grey[1], answered) if c.min_zncc > -1 else None
         conf = published_confidence(answered, conf, c.edge_jump, c.edge_band, exposed)
-        zncc = job.result() if job is not None else None
+        zncc = photo_consistency(grey[0], grey[1], answered) if c.min_zncc > -1 else None
         bounds = None
         if win is not None and not win.full:
             searched = getattr(self.backend, "searched_interval", None)
