@@ -31,6 +31,13 @@ truth falls from 0.5 to 0.6 and is flat above, at a density of 0.95-0.99 of the 
 every filled pixel is left out (a filled pixel's confidence is at most ``fill_confidence`` = 0.5), so are
 the inner 5 px of the depth-edge band and the left part of the left border band (x < 0.6 x the typical
 disparity: mostly out of the right view).
+
+Cost at 640x512: the edge map and the published confidence are parallel numba passes (~0.3 ms each on one
+thread; ``edge_factor_reference`` / ``published_confidence_reference``: the NumPy steps they replace, identical
+values), the distance to the edges OpenCV's 3x3 chamfer transform (single-threaded, ~1.4 ms); the
+photo-consistency check ~3 ms (OpenCV and NumPy at half resolution; run on a second Python thread while the
+edge band is computed it gained no wall time on two cores and cost ~4 ms of CPU per frame: OpenCV's own threads
+and numba's then compete).
 """
 
 from __future__ import annotations
