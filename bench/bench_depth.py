@@ -20,7 +20,8 @@ tissue): plain SGBM's depth RMSE over its own answered pixels against that of th
 
 Images: the SCARED pair of shared/data resized to each size when it is there, else a synthetic textured
 slanted plane.  Usage: ``python bench/bench_depth.py [--repeats N] [--json OUT] [--backends sgbm,hsm]
-[--sizes 640x512,1280x1024]``.
+[--sizes 640x512,1280x1024] [--set KEY=VALUE ...]`` (``--set``: a DepthConfig field of the tuned
+configurations, e.g. ``--set debias_refresh=10``).
 """
 
 from __future__ import annotations
@@ -78,8 +79,9 @@ def images(width: int, height: int):
         return left, right, "synthetic slanted plane"
 
 
-def make_methods(width: int, height: int, backends: list[str]):
-    """[(label, fn() -> None)] for one image size; the first is the baseline."""
+def make_methods(width: int, height: int, backends: list[str], overrides: dict | None = None):
+    """[(label, fn() -> None)] for one image size; the first is the baseline. ``overrides``: DepthConfig fields
+    set in the tuned configurations (``--set``)."""
     left, right, _src = images(width, height)
     cam = rig(width, height)
     plain = SgbmBackend(plain_sgbm_config())
@@ -89,7 +91,7 @@ def make_methods(width: int, height: int, backends: list[str]):
         ("plain SGBM via sgbm backend", lambda: plain.disparity(left, right, 0.0, 128.0)),
     ]
     for name in backends:
-        cfg = dataclasses.replace(DepthConfig(), backend=name)
+        cfg = dataclasses.replace(DepthConfig(**(overrides or {})), backend=name)
         try:
             est = DepthEstimator(cfg)
         except LapnavError as e:
@@ -111,10 +113,10 @@ def make_methods(width: int, height: int, backends: list[str]):
     return methods
 
 
-def bench(repeats: int, backends: list[str], sizes=SIZES) -> list[dict]:
+def bench(repeats: int, backends: list[str], sizes=SIZES, overrides: dict | None = None) -> list[dict]:
     rows = []
     for w, h in sizes:
-        methods = make_methods(w, h, backends)
+        methods = make_methods(w, h, backends, overrides)
         times = {label: [] for label, _ in methods}
         cpu = {label: [] for label, _ in methods}
         for _label, fn in methods:  # warm-up (matcher creation, lazy imports, torch init)
@@ -146,17 +148,21 @@ def bench(repeats: int, backends: list[str], sizes=SIZES) -> list[dict]:
     return rows
 
 
-def flight_accuracy(scene_from: str, motion: str, frames: int = 150, every: int = 15) -> dict:
+def flight_accuracy(
+    scene_from: str, motion: str, frames: int = 150, every: int = 15, overrides: dict | None = None
+) -> dict:
     """Depth accuracy on one simulated flight (every ``every``-th of ``frames`` frames, 640x512): plain SGBM's
     RMSE (mm) over its own answered pixels against the RMSE of what /stereo/depth carries (DepthEstimator's
-    published depth, NaN below min_confidence), both over the ground-truth pixels, with their densities."""
+    published depth, NaN below min_confidence), both over the ground-truth pixels, with their densities.
+    ``overrides``: DepthConfig fields set in the tuned configurations (``--set``)."""
     from lapnav.sim import SimConfig
     from lapnav.sim.sequence import iter_frames, prepare
 
     cfg = SimConfig(frames=frames, motion=motion, scene_from=scene_from)
     scene, cam, poses, _ = prepare(cfg)
-    est, plain = DepthEstimator(DepthConfig()), DepthEstimator(plain_sgbm_config())
-    whole = DepthEstimator(DepthConfig(search_track=False))
+    kw = overrides or {}
+    est, plain = DepthEstimator(DepthConfig(**kw)), DepthEstimator(plain_sgbm_config())
+    whole = DepthEstimator(DepthConfig(**{**kw, "search_track": False}))
     g, p, t, u, ms, ms_whole = [], [], [], [], [], []
     for fr in iter_frames(cfg, scene, cam, poses[::every]):
         ok = np.isfinite(fr.gt_depth)
@@ -190,7 +196,7 @@ def flight_accuracy(scene_from: str, motion: str, frames: int = 150, every: int 
     return out
 
 
-def flights(motions: list[str], frames: int, every: int) -> list[dict]:
+def flights(motions: list[str], frames: int, every: int, overrides: dict | None = None) -> list[dict]:
     from lapnav.stereo.evaluation import shared_data_dir
 
     scenes = [""]
@@ -202,7 +208,7 @@ def flights(motions: list[str], frames: int, every: int) -> list[dict]:
     rows = []
     for sc in scenes:
         for m in motions:
-            r = flight_accuracy(sc, m, frames, every)
+            r = flight_accuracy(sc, m, frames, every, overrides)
             rows.append(r)
             print(
                 f"{r['scene']:12s} {m:9s} plain SGBM {r['plain_rmse_mm']:.3f} mm (density {r['plain_density']:.3f}) "
@@ -233,19 +239,42 @@ def main(argv=None) -> int:
         default=",".join(f"{w}x{h}" for w, h in SIZES),
         help="comma-separated WxH image sizes (default 640x512,1280x1024)",
     )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a DepthConfig field of the tuned configurations (timing and --flights), e.g. debias_refresh=10; "
+        "repeatable",
+    )
     ap.add_argument("--json", default=None, metavar="OUT")
     args = ap.parse_args(argv)
+    overrides = {}
+    fields = {f.name: f for f in dataclasses.fields(DepthConfig)}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or key not in fields:
+            ap.error(f"--set: expected KEY=VALUE with KEY a DepthConfig field, got {item!r}")
+        kind = type(getattr(DepthConfig(), key))
+        try:
+            overrides[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+        except ValueError:
+            ap.error(f"--set {key}: {value!r} is not a {kind.__name__}")
+    try:
+        DepthConfig(**overrides)
+    except ValueError as e:
+        ap.error(f"--set: {e}")
     try:
         sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",") if s]
     except ValueError:
         ap.error(f"--sizes: expected WxH[,WxH...], got {args.sizes!r}")
     if args.flights:
-        rows = flights(args.motions.split(","), args.flight_frames, args.every)
+        rows = flights(args.motions.split(","), args.flight_frames, args.every, overrides)
         if args.json:
-            Path(args.json).write_text(json.dumps({"flights": rows}, indent=2))
+            Path(args.json).write_text(json.dumps({"flights": rows, "overrides": overrides}, indent=2))
         return 0
     cv2.setNumThreads(cv2.getNumThreads())
-    rows = bench(args.repeats, [b for b in args.backends.split(",") if b], sizes)
+    rows = bench(args.repeats, [b for b in args.backends.split(",") if b], sizes, overrides)
     print(
         f"{'size':10s} {'method':40s} {'ms median':>10s} {'ms min':>8s} {'x baseline':>10s} {'CPU ms':>8s} "
         f"{'x baseline':>10s}"
@@ -255,7 +284,7 @@ def main(argv=None) -> int:
             f"{r['size']:10s} {r['method']:40s} {r['ms_median']:10.1f} {r['ms_min']:8.1f} "
             f"{r['ratio_to_baseline']:10.3f} {r['cpu_ms_median']:8.1f} {r['cpu_ratio_to_baseline']:10.3f}"
         )
-    out = {"rows": rows, "cpu_threads": cv2.getNumThreads(), "images": images(64, 64)[2]}
+    out = {"rows": rows, "cpu_threads": cv2.getNumThreads(), "images": images(64, 64)[2], "overrides": overrides}
     print(json.dumps(out))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))

@@ -104,3 +104,24 @@ def test_plain_sgbm_config_is_plain():
     c = plain_sgbm_config()
     assert c.min_confidence == 0 and c.edge_band == 0 and not c.sgbm_debias and not c.sgbm_fill_holes
     assert dataclasses.replace(DepthConfig(), backend="sgbm").sgbm_debias
+
+
+def test_debias_refresh_reuses_the_last_curve(cam):
+    """debias_refresh N: the bias curve is calibrated on every N-th frame and the frames in between are
+    corrected with it (1, the default: every frame calibrates its own)."""
+    from lapnav.stereo.sgbm import SgbmBackend
+
+    maps = []
+    for k, normal in enumerate(((0.35, -0.2, 1), (-0.5, 0.1, 1), (0.1, 0.6, 1), (0.2, 0.2, 1))):
+        left, right, _ = render_plane(cam, normal, 0.07, _texture(30 + k))
+        maps.append((left, right, DepthEstimator(plain_sgbm_config()).compute(left, right, cam).disparity))
+    own = [debias(lf, rt, d) for lf, rt, d in maps]  # each frame's own curve
+    assert not np.allclose(own[0][1], own[1][1])
+    every = SgbmBackend(DepthConfig())
+    assert all(np.array_equal(every.debiased((lf, rt), d), o[0], equal_nan=True) for (lf, rt, d), o in zip(maps, own))
+    third = SgbmBackend(DepthConfig(debias_refresh=3))
+    got = [third.debiased((lf, rt), d) for lf, rt, d in maps]
+    want = [own[0][0], correct(maps[1][2], own[0][1]), correct(maps[2][2], own[0][1]), own[3][0]]
+    assert all(np.array_equal(g, w, equal_nan=True) for g, w in zip(got, want))
+    with pytest.raises(ValueError):
+        DepthConfig(debias_refresh=0)

@@ -117,6 +117,12 @@ class DepthConfig:
     )
     debias_step: int = param(5, "Lucas-Kanade samples on every this-th row and column", unit="px")
     debias_window: int = param(7, "odd side of their matching window", unit="px")
+    debias_refresh: int = param(
+        1,
+        "calibrate the bias curve on every this-th frame of a stream and correct the frames in between with the "
+        "last one (1 = every frame; the Lucas-Kanade pass is ~9 ms of CPU per 640x512 frame)",
+        unit="frames",
+    )
     fill_max_jump: float = param(
         1.0,
         "a hole between two sides that differ by more than this is a depth edge and "
@@ -146,6 +152,8 @@ class DepthConfig:
     def __post_init__(self):
         if self.debias_step < 1 or self.debias_window < 3 or self.debias_window % 2 == 0:
             raise ValueError("need debias_step >= 1 and an odd debias_window >= 3")
+        if self.debias_refresh < 1:
+            raise ValueError(f"debias_refresh must be >= 1 (1 = every frame), got {self.debias_refresh}")
         if not 0 <= self.min_confidence <= 1:
             raise ValueError(f"min_confidence must lie in [0, 1], got {self.min_confidence}")
         if self.edge_jump <= 0 or self.edge_band < 0:

@@ -239,12 +239,10 @@ def sgbm_inputs(sgbm, left: np.ndarray, right: np.ndarray, d_min: float, d_max: 
     """(filled disparity, confidence, answered mask) of the tuned SGBM backend ``sgbm`` (SgbmBackend): exactly
     what its ``disparity`` returns, plus which pixels the matcher answered before the fill.  Pixels still
     without a disparity (a fill limit) carry the median disparity, confidence 0 and answered 0."""
-    from .subpixel import debias
-
     c = sgbm.cfg
     d = sgbm.matched_disparity(left, right, d_min, d_max)
     if c.sgbm_debias:
-        d, _ = debias(left, right, d, c.debias_step, c.debias_window, compiled=c.sgbm_compiled)
+        d = sgbm.debiased((left, right), d)
     answered = np.isfinite(d)
     disp, conf = sgbm.refine(d)
     disp = np.asarray(disp, np.float32)

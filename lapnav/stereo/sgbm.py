@@ -52,6 +52,7 @@ value over the band.  It shows in the band only and carries a low confidence the
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -221,6 +222,10 @@ class SgbmBackend:
         self.cfg = cfg
         self.post = COMPILED if cfg.sgbm_compiled else REFERENCE  # chosen once
         self._matchers: dict[tuple, cv2.StereoSGBM] = {}
+        self._curve: np.ndarray | None = None  # the last calibrated bias curve (debias_refresh > 1)
+        self._curve_shape: tuple | None = None
+        self._curve_age = 0  # frames corrected with it since
+        self._curve_lock = threading.Lock()
 
     def matcher(self, min_disp: int, num_disp: int) -> cv2.StereoSGBM:
         key = (min_disp, num_disp)
@@ -312,8 +317,22 @@ class SgbmBackend:
         c = self.cfg
         if c.sgbm_debias:
             views = (left_rect, right_rect) if grey is None else grey
-            d, _ = debias(*views, d, c.debias_step, c.debias_window, compiled=self.post.compiled)
+            d = self.debiased(views, d)
         return self.refine(d)
+
+    def debiased(self, views, d: np.ndarray) -> np.ndarray:
+        """``d`` with the sub-pixel bias removed (step 4b): the curve calibrated on this frame, or with
+        ``debias_refresh`` > 1 the curve of the last calibrated frame of the same size while it is younger
+        than ``debias_refresh`` frames."""
+        c = self.cfg
+        with self._curve_lock:
+            reuse = self._curve if self._curve_age < c.debias_refresh - 1 and self._curve_shape == d.shape else None
+            self._curve_age = self._curve_age + 1 if reuse is not None else 0
+        out, curve = debias(*views, d, c.debias_step, c.debias_window, compiled=self.post.compiled, curve=reuse)
+        if reuse is None and c.debias_refresh > 1:
+            with self._curve_lock:
+                self._curve, self._curve_shape = curve, d.shape
+        return out
 
 
 def smooth_disparity(d: np.ndarray, range_px: float, stand_in: np.ndarray | None = None) -> np.ndarray:

@@ -249,13 +249,15 @@ def debias(
     iterations: int = 2,
     bins: int = 16,
     compiled: bool = True,
+    curve: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(corrected disparity, bias curve) of a disparity map ``d`` (px, NaN none) of the rectified pair.
     ``compiled``: the sampled Lucas-Kanade pass and the correction as numba loops (False: their NumPy
-    references), chosen here once."""
+    references), chosen here once. ``curve``: a curve calibrated before (an earlier frame of the stream) to
+    correct with instead of calibrating one on this frame."""
     samples, corrected = (lk_samples, correct) if compiled else (lk_samples_reference, correct_reference)
-    L, R = grey(left), grey(right)
     d = np.ascontiguousarray(d, dtype=np.float32)
-    a, b = samples(L, R, d, step, window // 2, iterations)
-    curve = bias_curve(a, b, bins)
+    if curve is None:
+        a, b = samples(grey(left), grey(right), d, step, window // 2, iterations)
+        curve = bias_curve(a, b, bins)
     return corrected(d, curve), curve
