@@ -11,7 +11,8 @@ Steps (each measured in bench/README-style EPE tables of the report; see ``lapna
    (1/16 px) parabola fit and speckle filter;
 4. optional downscale for wide images (``sgbm_max_width``): matched small, disparity scaled back;
 4b. the sub-pixel "pixel locking" bias of the parabola fit removed with a bias curve calibrated on the frame
-   itself by a sampled Lucas-Kanade pass (lapnav.stereo.subpixel, ``sgbm_debias``);
+   itself by a sampled Lucas-Kanade pass (lapnav.stereo.subpixel, ``sgbm_debias``; ``debias_refresh`` N > 1:
+   calibrated on every N-th frame, the frames in between corrected with the last curve);
 5. holes filled edge-aware (lapnav.stereo.filling: interpolation along rows inside smooth surfaces,
    background side at depth edges);
 6. an edge-preserving bilateral smoothing (range sigma ``sgbm_smooth_range`` px) of the disparity.
@@ -37,12 +38,15 @@ Confidence per pixel in [0, 1]: answered pixels 1/(1 + local disparity spread in
 border band x < median disparity (likely out of the right view) it is scaled down linearly to 0 at x = 0.
 
 Time (``bench/bench_depth.py``, 640x512, two shared cores, against the bare OpenCV call of plain SGBM in the
-same run): the matching (padding, SGBM, checks) takes 1.08-1.16x it: OpenCV's work grows with (output
+same run): the matching (padding, SGBM, checks) takes 1.08-1.19x it: OpenCV's work grows with (output
 columns) x (disparities), padded (W - d_min) x 112 for the default rig against (W - 128) x 128 plain (+7.5%),
 plus per-column work over the padding.  The post-processing (confidence, fill, smoothing) takes ~5 ms
 (0.07x): the answer checks, the confidence and the row pass of the fill are compiled loops (numba,
-``sgbm_compiled``); the NumPy/OpenCV reference path (~15 ms) stays selectable and gives the same
-disparities (the tests compare the two).  In all, 1.13-1.30x plain SGBM (1.23-1.74x with the NumPy path).
+``sgbm_compiled``), parallel over rows on numba's threads (lapnav.stereo.parallel); the NumPy/OpenCV
+reference path stays selectable and gives the same disparities (the tests compare the two; it is several
+times slower, its NumPy Lucas-Kanade pass above all).  ``DepthEstimator.compute`` in all (tracked window,
+de-biasing, published confidence): 1.10-1.20x plain SGBM (CPU time 1.06-1.12x), 1.22-1.35x before its
+post-processing ran on numba's threads (same runs, alternated); with ``debias_refresh: 10`` 1.04x.
 
 Known limit: in that band the matcher sometimes answers a wrong, smaller disparity for pixels that are out
 of the right view (their match falls just inside the right image); the scanline fill can then spread that
