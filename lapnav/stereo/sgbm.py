@@ -45,8 +45,8 @@ plus per-column work over the padding.  The post-processing (confidence, fill, s
 ``sgbm_compiled``), parallel over rows on numba's threads (lapnav.stereo.parallel); the NumPy/OpenCV
 reference path stays selectable and gives the same disparities (the tests compare the two; it is several
 times slower, its NumPy Lucas-Kanade pass above all).  ``DepthEstimator.compute`` in all (tracked window,
-de-biasing, published confidence): 1.10-1.20x plain SGBM (CPU time 1.06-1.12x), 1.22-1.35x before its
-post-processing ran on numba's threads (same runs, alternated); with ``debias_refresh: 10`` 1.04x.
+de-biasing, published confidence): 1.11-1.20x plain SGBM (CPU time 1.06-1.12x), 1.22-1.40x before its
+post-processing ran on numba's threads (same runs, alternated); with ``debias_refresh: 10`` 1.00-1.04x.
 
 Known limit: in that band the matcher sometimes answers a wrong, smaller disparity for pixels that are out
 of the right view (their match falls just inside the right image); the scanline fill can then spread that
