@@ -14,12 +14,13 @@ from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
 from lapnav.stereo.evaluation import plain_sgbm_config
 from lapnav.stereo.subpixel import (
-    _lk_samples,
+    _lk_at,
     bias_curve,
     correct,
     correct_reference,
     debias,
     grey,
+    lk_samples,
     lk_samples_reference,
 )
 
@@ -64,12 +65,19 @@ def test_debias_compiled_matches_reference(cam):
     left, right, _ = render_plane(cam, (0.2, -0.1, 1), 0.08, _texture(22))
     d = DepthEstimator(plain_sgbm_config()).compute(left, right, cam).disparity
     L, R = grey(left), grey(right)
-    cap = (H // 3 + 1) * (W // 3 + 1)
-    a, b = np.empty(cap, np.float32), np.empty(cap)
-    k = _lk_samples(L, R, d, 3, 3, 2, 4.0, 0.5, a, b)
+    a, b = lk_samples(L, R, d, 3, 3, 2, 4.0, 0.5)
     ar, br = lk_samples_reference(L, R, d, 3, 3, 2, 4.0, 0.5)
-    assert k == len(ar) > 1000
-    assert np.array_equal(a[:k], ar) and np.allclose(b[:k], br, atol=1e-9)
+    assert len(a) == len(ar) > 1000  # the same samples in the same order
+    assert np.array_equal(a, ar) and np.allclose(b, br, atol=1e-9)
+    # the parallel grid pass keeps exactly the samples (and values) of a serial sweep over rows, then columns
+    rw = np.empty((7, 9))
+    serial = [
+        (d[y, x], v)
+        for y in range(3, H - 3, 3)
+        for x in range(3, W - 3, 3)
+        if np.isfinite(d[y, x]) and np.isfinite(v := _lk_at(L, R, y, x, d[y, x], 3, 2, 4.0, 0.5, rw))
+    ]
+    assert np.array_equal(a, [s[0] for s in serial]) and np.array_equal(b, [s[1] for s in serial])
     c = bias_curve(ar, br, 16)
     assert np.allclose(correct(d, c), correct_reference(d, c), atol=1e-5, equal_nan=True)
     d1, c1 = debias(left, right, d)
@@ -96,3 +104,24 @@ def test_plain_sgbm_config_is_plain():
     c = plain_sgbm_config()
     assert c.min_confidence == 0 and c.edge_band == 0 and not c.sgbm_debias and not c.sgbm_fill_holes
     assert dataclasses.replace(DepthConfig(), backend="sgbm").sgbm_debias
+
+
+def test_debias_refresh_reuses_the_last_curve(cam):
+    """debias_refresh N: the bias curve is calibrated on every N-th frame and the frames in between are
+    corrected with it (1, the default: every frame calibrates its own)."""
+    from lapnav.stereo.sgbm import SgbmBackend
+
+    maps = []
+    for k, normal in enumerate(((0.35, -0.2, 1), (-0.5, 0.1, 1), (0.1, 0.6, 1), (0.2, 0.2, 1))):
+        left, right, _ = render_plane(cam, normal, 0.07, _texture(30 + k))
+        maps.append((left, right, DepthEstimator(plain_sgbm_config()).compute(left, right, cam).disparity))
+    own = [debias(lf, rt, d) for lf, rt, d in maps]  # each frame's own curve
+    assert not np.allclose(own[0][1], own[1][1])
+    every = SgbmBackend(DepthConfig())
+    assert all(np.array_equal(every.debiased((lf, rt), d), o[0], equal_nan=True) for (lf, rt, d), o in zip(maps, own))
+    third = SgbmBackend(DepthConfig(debias_refresh=3))
+    got = [third.debiased((lf, rt), d) for lf, rt, d in maps]
+    want = [own[0][0], correct(maps[1][2], own[0][1]), correct(maps[2][2], own[0][1]), own[3][0]]
+    assert all(np.array_equal(g, w, equal_nan=True) for g, w in zip(got, want))
+    with pytest.raises(ValueError):
+        DepthConfig(debias_refresh=0)

@@ -12,8 +12,10 @@ surface.  Along each image row a hole therefore takes
 A hole touching the image border has one side only and takes it.  Rows without any answer are then filled
 the same way along columns, and whatever is still empty takes the nearest answer.
 
-The row pass is a compiled loop (numba, one pass over each row, ~0.3 ms at 640x512); ``scanline_fill_reference``
-is the same rule as whole-array NumPy operations (the reference the tests compare it with, ~4 ms).
+The row pass is a compiled loop (numba, one pass over each row, rows over numba's threads: ~1 ms at 640x512 on
+one thread); ``scanline_fill_reference`` is the same rule as whole-array NumPy operations (the reference the
+tests compare it with, ~4 ms).  The distance to the nearest answer (``FillResult.distance``) is OpenCV's 5x5
+chamfer transform, single-threaded (~1.4 ms).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ import numba
 import numpy as np
 from scipy import ndimage
 
+from . import parallel
+
 
 @dataclass
 class FillResult:
@@ -36,11 +40,12 @@ class FillResult:
     # as ``disparity``); what smoothing uses as a finite stand-in
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _fill_rows(d, max_jump, out):
-    """``out`` <- ``d`` with the NaN runs of each row filled (module rule); rows without an answer stay NaN."""
+    """``out`` <- ``d`` with the NaN runs of each row filled (module rule); rows without an answer stay NaN
+    (rows over numba's threads)."""
     h, w = d.shape
-    for y in range(h):
+    for y in numba.prange(h):
         x = 0
         last = -1  # column of the last answer seen on this row (-1: none yet)
         while x < w:
@@ -84,7 +89,7 @@ def scanline_fill(d: np.ndarray, max_jump: float) -> np.ndarray:
     """Row-wise fill of the NaNs of ``d`` (H, W) float32 (see module doc); rows without an answer stay NaN."""
     d = np.ascontiguousarray(d, dtype=np.float32)
     out = np.empty_like(d)
-    _fill_rows(d, np.float32(max_jump), out)
+    parallel.run(_fill_rows, d, np.float32(max_jump), out)
     return out
 
 

@@ -11,7 +11,8 @@ Steps (each measured in bench/README-style EPE tables of the report; see ``lapna
    (1/16 px) parabola fit and speckle filter;
 4. optional downscale for wide images (``sgbm_max_width``): matched small, disparity scaled back;
 4b. the sub-pixel "pixel locking" bias of the parabola fit removed with a bias curve calibrated on the frame
-   itself by a sampled Lucas-Kanade pass (lapnav.stereo.subpixel, ``sgbm_debias``);
+   itself by a sampled Lucas-Kanade pass (lapnav.stereo.subpixel, ``sgbm_debias``; ``debias_refresh`` N > 1:
+   calibrated on every N-th frame, the frames in between corrected with the last curve);
 5. holes filled edge-aware (lapnav.stereo.filling: interpolation along rows inside smooth surfaces,
    background side at depth edges);
 6. an edge-preserving bilateral smoothing (range sigma ``sgbm_smooth_range`` px) of the disparity.
@@ -37,12 +38,15 @@ Confidence per pixel in [0, 1]: answered pixels 1/(1 + local disparity spread in
 border band x < median disparity (likely out of the right view) it is scaled down linearly to 0 at x = 0.
 
 Time (``bench/bench_depth.py``, 640x512, two shared cores, against the bare OpenCV call of plain SGBM in the
-same run): the matching (padding, SGBM, checks) takes 1.08-1.16x it: OpenCV's work grows with (output
+same run): the matching (padding, SGBM, checks) takes 1.08-1.19x it: OpenCV's work grows with (output
 columns) x (disparities), padded (W - d_min) x 112 for the default rig against (W - 128) x 128 plain (+7.5%),
 plus per-column work over the padding.  The post-processing (confidence, fill, smoothing) takes ~5 ms
 (0.07x): the answer checks, the confidence and the row pass of the fill are compiled loops (numba,
-``sgbm_compiled``); the NumPy/OpenCV reference path (~15 ms) stays selectable and gives the same
-disparities (the tests compare the two).  In all, 1.13-1.30x plain SGBM (1.23-1.74x with the NumPy path).
+``sgbm_compiled``), parallel over rows on numba's threads (lapnav.stereo.parallel); the NumPy/OpenCV
+reference path stays selectable and gives the same disparities (the tests compare the two; it is several
+times slower, its NumPy Lucas-Kanade pass above all).  ``DepthEstimator.compute`` in all (tracked window,
+de-biasing, published confidence): 1.11-1.20x plain SGBM (CPU time 1.06-1.12x), 1.22-1.40x before its
+post-processing ran on numba's threads (same runs, alternated); with ``debias_refresh: 10`` 1.00-1.04x.
 
 Known limit: in that band the matcher sometimes answers a wrong, smaller disparity for pixels that are out
 of the right view (their match falls just inside the right image); the scanline fill can then spread that
@@ -52,6 +56,7 @@ value over the band.  It shows in the band only and carries a low confidence the
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -60,9 +65,10 @@ import numba
 import numpy as np
 
 from ..errors import InputError
+from . import parallel
 from .config import DepthConfig
 from .filling import fill_holes, scanline_fill, scanline_fill_reference
-from .subpixel import debias
+from .subpixel import debias, median
 
 _MODES = {
     "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
@@ -102,7 +108,7 @@ def answer_confidence(d: np.ndarray) -> np.ndarray:
     """Confidence of the matcher's answers: 1/(1 + ``local_spread``) where ``d`` is finite, 0 elsewhere, as one
     numba pass (``answer_confidence_reference``: the box-filter form, same values to float rounding)."""
     out = np.empty(d.shape, np.float32)
-    _answer_confidence(np.ascontiguousarray(d, dtype=np.float32), out)
+    parallel.run(_answer_confidence, np.ascontiguousarray(d, dtype=np.float32), parallel.ROW_CHUNKS, out)
     return out
 
 
@@ -114,51 +120,54 @@ def answer_confidence_reference(d: np.ndarray) -> np.ndarray:
     return conf
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _answer_confidence(d, out):
+@numba.njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+def _answer_confidence(d, chunks, out):
     """Per row: column sums over three rows (count, sum, sum of squares of the finite values, float64) into
     buffers with one reflected column at each end, then sums over three columns: the 3x3 box sums of
     ``local_spread`` with the same borders.  1/(1 + std) is written n / (n + sqrt(n·S2 - S1²)).
-    (``v - v == 0`` is the finiteness test: false for NaN and inf.)"""
+    (``v - v == 0`` is the finiteness test: false for NaN and inf.)  Rows in ``chunks`` interleaved chunks
+    over numba's threads, each with its own buffers (a row's values do not depend on the split)."""
     h, w = d.shape
-    cn = np.empty(w + 2, np.float64)
-    c1 = np.empty(w + 2, np.float64)
-    c2 = np.empty(w + 2, np.float64)
     xl = 2 if w > 1 else 1  # buffer index of the column reflected to the left / right end
     xr = w - 1 if w > 1 else 1
-    for y in range(h):
-        ra = d[abs(y - 1) if h > 1 else 0]
-        rb = d[y]
-        rc = d[y + 1 if y + 1 < h else max(h - 2, 0)]
-        for x in range(w):
-            a = np.float64(ra[x])
-            b = np.float64(rb[x])
-            c = np.float64(rc[x])
-            fa = a - a == 0.0
-            fb = b - b == 0.0
-            fc = c - c == 0.0
-            a = a if fa else 0.0
-            b = b if fb else 0.0
-            c = c if fc else 0.0
-            cn[x + 1] = np.float64(fa) + np.float64(fb) + np.float64(fc)
-            c1[x + 1] = a + b + c
-            c2[x + 1] = a * a + b * b + c * c
-        cn[0], c1[0], c2[0] = cn[xl], c1[xl], c2[xl]
-        cn[w + 1], c1[w + 1], c2[w + 1] = cn[xr], c1[xr], c2[xr]
-        for x in range(w):
-            n = cn[x] + cn[x + 1] + cn[x + 2]
-            s1 = c1[x] + c1[x + 1] + c1[x + 2]
-            q = max(n * (c2[x] + c2[x + 1] + c2[x + 2]) - s1 * s1, 0.0)
-            nf = np.float32(n)
-            conf = nf / (nf + math.sqrt(np.float32(q)))
-            out[y, x] = conf if rb[x] - rb[x] == 0.0 else np.float32(0.0)
+    nc = max(1, min(h, chunks))
+    for ch in numba.prange(nc):
+        cn = np.empty(w + 2, np.float64)
+        c1 = np.empty(w + 2, np.float64)
+        c2 = np.empty(w + 2, np.float64)
+        for y in range(ch, h, nc):
+            ra = d[abs(y - 1) if h > 1 else 0]
+            rb = d[y]
+            rc = d[y + 1 if y + 1 < h else max(h - 2, 0)]
+            for x in range(w):
+                a = np.float64(ra[x])
+                b = np.float64(rb[x])
+                c = np.float64(rc[x])
+                fa = a - a == 0.0
+                fb = b - b == 0.0
+                fc = c - c == 0.0
+                a = a if fa else 0.0
+                b = b if fb else 0.0
+                c = c if fc else 0.0
+                cn[x + 1] = np.float64(fa) + np.float64(fb) + np.float64(fc)
+                c1[x + 1] = a + b + c
+                c2[x + 1] = a * a + b * b + c * c
+            cn[0], c1[0], c2[0] = cn[xl], c1[xl], c2[xl]
+            cn[w + 1], c1[w + 1], c2[w + 1] = cn[xr], c1[xr], c2[xr]
+            for x in range(w):
+                n = cn[x] + cn[x + 1] + cn[x + 2]
+                s1 = c1[x] + c1[x + 1] + c1[x + 2]
+                q = max(n * (c2[x] + c2[x + 1] + c2[x + 2]) - s1 * s1, 0.0)
+                nf = np.float32(n)
+                conf = nf / (nf + math.sqrt(np.float32(q)))
+                out[y, x] = conf if rb[x] - rb[x] == 0.0 else np.float32(0.0)
 
 
 def checked_disparity(raw: np.ndarray, pad: int, lo: int, width: int) -> np.ndarray:
     """(H, ``width``) float32 px of OpenCV's fixed-point answers ``raw`` (H, pad + width), NaN where it gave no
     answer or, with a left padding ``pad``, where the match lies in it (one numba pass)."""
     d = np.empty((raw.shape[0], width), np.float32)
-    _checked_disparity(raw, pad, lo * 16, d)
+    parallel.run(_checked_disparity, raw, pad, lo * 16, d)
     return d
 
 
@@ -173,12 +182,12 @@ def checked_disparity_reference(raw: np.ndarray, pad: int, lo: int, width: int) 
     return d
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _checked_disparity(raw, pad, lo16, out):
     """``out`` (H, W) <- ``raw[:, pad:]`` / 16 px; NaN where OpenCV gave no answer (< lo16) or, with a left
-    padding, where the match x - d lies in it."""
+    padding, where the match x - d lies in it (rows over numba's threads)."""
     h, w = out.shape
-    for y in range(h):
+    for y in numba.prange(h):
         for x in range(w):
             r = raw[y, x + pad]
             v = np.float32(r) * np.float32(0.0625)
@@ -211,11 +220,16 @@ class SgbmBackend:
     """DisparityBackend of OpenCV SGBM (see module doc).  Reuses one matcher per search range."""
 
     name = "sgbm"
+    takes_grey = True  # disparity(..., grey=) reuses the caller's grey views
 
     def __init__(self, cfg: DepthConfig):
         self.cfg = cfg
         self.post = COMPILED if cfg.sgbm_compiled else REFERENCE  # chosen once
         self._matchers: dict[tuple, cv2.StereoSGBM] = {}
+        self._curve: np.ndarray | None = None  # the last calibrated bias curve (debias_refresh > 1)
+        self._curve_shape: tuple | None = None
+        self._curve_age = 0  # frames corrected with it since
+        self._curve_lock = threading.Lock()
 
     def matcher(self, min_disp: int, num_disp: int) -> cv2.StereoSGBM:
         key = (min_disp, num_disp)
@@ -292,7 +306,7 @@ class SgbmBackend:
         if sub.size:
             # left border band: a pixel at x < the scene's disparity is likely out of the right view, and
             # what the matcher answers there is often a wrong, smaller disparity: confidence falls to 0 at x = 0
-            d_typ = float(np.median(sub))
+            d_typ = median(sub)
             band = int(min(w, math.ceil(d_typ)))
             if band > 0:
                 conf[:, :band] *= (np.arange(band, dtype=np.float32) / np.float32(d_typ))[None, :]
@@ -300,12 +314,29 @@ class SgbmBackend:
             d = smooth_disparity(d, c.sgbm_smooth_range, stand_in)
         return d, conf
 
-    def disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float):
+    def disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float, grey=None):
+        """(disparity, confidence) of the module doc; ``grey``: the pair's grey views (uint8, ``cv2.cvtColor``)
+        when the caller has them (DepthEstimator makes them anyway), for the de-biasing pass."""
         d = self.matched_disparity(left_rect, right_rect, d_min, d_max)
         c = self.cfg
         if c.sgbm_debias:
-            d, _ = debias(left_rect, right_rect, d, c.debias_step, c.debias_window, compiled=self.post.compiled)
+            views = (left_rect, right_rect) if grey is None else grey
+            d = self.debiased(views, d)
         return self.refine(d)
+
+    def debiased(self, views, d: np.ndarray) -> np.ndarray:
+        """``d`` with the sub-pixel bias removed (step 4b): the curve calibrated on this frame, or with
+        ``debias_refresh`` > 1 the curve of the last calibrated frame of the same size while it is younger
+        than ``debias_refresh`` frames."""
+        c = self.cfg
+        with self._curve_lock:
+            reuse = self._curve if self._curve_age < c.debias_refresh - 1 and self._curve_shape == d.shape else None
+            self._curve_age = self._curve_age + 1 if reuse is not None else 0
+        out, curve = debias(*views, d, c.debias_step, c.debias_window, compiled=self.post.compiled, curve=reuse)
+        if reuse is None and c.debias_refresh > 1:
+            with self._curve_lock:
+                self._curve, self._curve_shape = curve, d.shape
+        return out
 
 
 def smooth_disparity(d: np.ndarray, range_px: float, stand_in: np.ndarray | None = None) -> np.ndarray:
