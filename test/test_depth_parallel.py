@@ -6,8 +6,7 @@ import numba
 import numpy as np
 import pytest
 
-from helpers.stereo import B, F, H, W, render_plane
-from helpers.stereo import plane_texture as _texture
+from helpers.stereo import B, F, H, W, box_in_front_of_plane
 from lapnav.camera import StereoCamera
 from lapnav.stereo.confidence import (
     edge_factor,
@@ -129,12 +128,7 @@ def test_depth_does_not_depend_on_the_thread_count():
     if n < 2:
         pytest.skip("numba has a single thread here (NUMBA_NUM_THREADS=1 or one core)")
     cam = StereoCamera.rectified(W, H, F, F, W / 2, H / 2, B)
-    bl, br, _ = render_plane(cam, (0.2, 0, 1), 0.09, _texture(8))
-    fl, fr, _ = render_plane(cam, (0, 0, 1), 0.05, _texture(9))
-    box = np.zeros((H, W), bool)
-    box[100:250, 220:330] = True
-    box_r = np.roll(box, -int(round(cam.fx * B / 0.05)), axis=1)
-    left, right = np.where(box[..., None], fl, bl), np.where(box_r[..., None], fr, br)
+    left, right = box_in_front_of_plane(cam)
     runs = []
     before = numba.get_num_threads()
     try:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from helpers.stereo import B, F, H, W, render_plane
+from helpers.stereo import B, F, H, W, box_in_front_of_plane, render_plane
 from helpers.stereo import plane_texture as _texture
 from lapnav.camera import StereoCamera
 from lapnav.config import PARAMS_DIR
@@ -307,12 +307,7 @@ def test_compiled_confidence_matches_reference():
 def test_compiled_depth_matches_reference(cam, extra):
     """The whole sgbm path with and without the compiled post-processing, on a box in front of a plane
     (occlusion holes, a depth edge, the left band): same disparity, same confidence to float rounding."""
-    bl, br, _ = render_plane(cam, (0.2, 0, 1), 0.09, _texture(8))
-    fl, fr, _ = render_plane(cam, (0, 0, 1), 0.05, _texture(9))
-    box = np.zeros((H, W), bool)
-    box[100:250, 220:330] = True
-    box_r = np.roll(box, -int(round(cam.fx * B / 0.05)), axis=1)
-    left, right = np.where(box[..., None], fl, bl), np.where(box_r[..., None], fr, br)
+    left, right = box_in_front_of_plane(cam)
     a = DepthEstimator(DepthConfig(**extra)).compute(left, right, cam)
     reference = DepthEstimator(DepthConfig(sgbm_compiled=False, **extra))
     assert reference.backend.post.name == "numpy"

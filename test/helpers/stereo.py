@@ -43,6 +43,17 @@ def render_plane(cam: StereoCamera, normal, dist, tex, extent=0.12):
     return left, right, depth.astype(np.float32)
 
 
+def box_in_front_of_plane(cam: StereoCamera):
+    """(left, right) rendered pair of a textured box at 5 cm in front of a tilted plane at 9 cm: occlusion holes,
+    a depth edge and the left band, for whole-path comparisons."""
+    bl, br, _ = render_plane(cam, (0.2, 0, 1), 0.09, plane_texture(8))
+    fl, fr, _ = render_plane(cam, (0, 0, 1), 0.05, plane_texture(9))
+    box = np.zeros((cam.height, cam.width), bool)
+    box[100:250, 220:330] = True
+    box_r = np.roll(box, -int(round(cam.fx * B / 0.05)), axis=1)
+    return np.where(box[..., None], fl, bl), np.where(box_r[..., None], fr, br)
+
+
 def node_camera(w=160, h=128):
     """The rectified camera of the node tests (160 x 128 px, f = 140 px, B = 4.3 mm)."""
     return StereoCamera.rectified(w, h, 140.0, 140.0, w / 2, h / 2, 0.0043)
