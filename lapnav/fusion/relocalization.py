@@ -77,7 +77,6 @@ class KeyframeDatabase:
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="reloc-keyframes") if background else None
         self._in_flight: list[tuple[np.ndarray, Future]] = []  # (pose, insertion) offered, not yet waited for
         self._lock = threading.Lock()  # the keyframe lists, between the background insertion and ``wants``
-        self._generation = 0  # bumped by reset: an insertion offered before it is discarded
         self.reset()
         self._add_ms: list[float] = []  # time of every insertion's work (ms; on the background thread there)
 
@@ -101,8 +100,7 @@ class KeyframeDatabase:
         return self._extractor
 
     def reset(self) -> None:
-        self.flush()
-        self._generation += 1
+        self.flush()  # an insertion offered before the reset lands before it, and is forgotten with the rest
         self.poses: list[np.ndarray] = []
         self.kp_xy: list[np.ndarray] = []
         self.kp_xyz: list[np.ndarray] = []
@@ -162,13 +160,13 @@ class KeyframeDatabase:
             return False
         T = np.array(T_map_cam, float)
         if self._executor is None:
-            self._insert(T, image, vertex_cam, self._generation)
+            self._insert(T, image, vertex_cam)
         else:
-            fut = self._executor.submit(self._insert, T, image.copy(), vertex_cam.copy(), self._generation)
+            fut = self._executor.submit(self._insert, T, image.copy(), vertex_cam.copy())
             self._in_flight.append((T, fut))
         return True
 
-    def _insert(self, T: np.ndarray, image: np.ndarray, vertex_cam: np.ndarray, generation: int) -> None:
+    def _insert(self, T: np.ndarray, image: np.ndarray, vertex_cam: np.ndarray) -> None:
         t0 = time.perf_counter()
         feats = self.extractor.extract(image)
         xy = feats.keypoints
@@ -186,9 +184,8 @@ class KeyframeDatabase:
         keys = np.unique(self._voxel_keys(pts))
         gray = to_gray(image)
         with self._lock:
-            if generation == self._generation:  # not reset meanwhile
-                self._append(T, xy[ok].astype(np.float32), xyz, desc, g, depth, keys, gray)
-                self._add_ms.append((time.perf_counter() - t0) * 1e3)
+            self._append(T, xy[ok].astype(np.float32), xyz, desc, g, depth, keys, gray)
+            self._add_ms.append((time.perf_counter() - t0) * 1e3)
 
     def _voxel_keys(self, pts: np.ndarray) -> np.ndarray:
         q = np.floor(pts / self.cfg.covis_voxel).astype(np.int64) + (1 << 20)
