@@ -213,12 +213,12 @@ class DepthEstimator:
         grey = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im for im in (left_rect, right_rect)]
         exposed = exposure_ok(grey[0], c.dark_level, c.bright_level)
         answered, conf, doubtful, n = self._match(left_rect, right_rect, grey, exposed, camera, lo, hi, win)
-        doubt = win is not None and self.window.too_doubtful(answered, doubtful, n)
+        doubt = win is not None and self.window.too_doubtful(doubtful, n)
         if doubt and not win.full:
             win = self.window.retry(d_min, d_max)  # a surface beyond the window: this frame again, whole range
             lo, hi = d_min, d_max
             answered, conf, doubtful, n = self._match(left_rect, right_rect, grey, exposed, camera, lo, hi, win)
-            doubt = self.window.too_doubtful(answered, doubtful, n)
+            doubt = self.window.too_doubtful(doubtful, n)
         if win is not None:  # the window reads every 2nd row and column
             s = SearchWindow.SAMPLE
             confident = conf[::s, ::s] >= np.float32(max(c.min_confidence, 0.5))

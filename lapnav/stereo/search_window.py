@@ -125,11 +125,10 @@ class SearchWindow:
                 out |= disparity >= searched[1] - EDGE_TOLERANCE
         return out
 
-    def too_doubtful(self, disparity: np.ndarray, doubtful: int, answers: int | None = None) -> bool:
-        """More than ``edge_share`` of the answers of ``disparity`` (``answers``: their number, when the caller
-        has counted them) are doubtful (left out at an open bound or as not photo-consistent)."""
-        n = np.count_nonzero(np.isfinite(disparity)) if answers is None else answers
-        return doubtful > self.edge_share * n
+    def too_doubtful(self, doubtful: int, answers: int) -> bool:
+        """More than ``edge_share`` of a frame's ``answers`` are ``doubtful`` (left out at an open bound or as
+        not photo-consistent)."""
+        return doubtful > self.edge_share * answers
 
     def retry(self, d_min: float, d_max: float) -> Window:
         """The whole range, for the frame whose narrowed search was too doubtful (counted in ``resets``)."""
