@@ -86,14 +86,24 @@ def outside_coverage(
 
 
 def surface_distances(
-    p: np.ndarray, tree: cKDTree, nearest: np.ndarray, d: np.ndarray, spacing: float, k: int = 10, reach: float = 1.5
+    p: np.ndarray,
+    tree: cKDTree,
+    nearest: np.ndarray,
+    d: np.ndarray,
+    spacing: float,
+    k: int = 10,
+    reach: float = 1.5,
+    normals: np.ndarray | None = None,
 ) -> np.ndarray:
     """(N,) distance of the points ``p`` to the surface sampled by the cloud in ``tree``, given each point's
     nearest cloud point (index ``nearest``) at distance ``d``: the normal component of the offset to that point
-    (normal from its ``k`` nearest cloud points) where the in-plane component is within ``reach`` × ``spacing``,
-    else ``d`` (see the module doc)."""
-    uniq, inv = np.unique(nearest, return_inverse=True)
-    n = estimate_normals(tree.data[uniq], tree, k)[inv]
+    (normal from its ``k`` nearest cloud points; ``normals``: those of every cloud point, when the caller has
+    them) where the in-plane component is within ``reach`` × ``spacing``, else ``d`` (see the module doc)."""
+    if normals is not None:
+        n = normals[nearest]
+    else:
+        uniq, inv = np.unique(nearest, return_inverse=True)
+        n = estimate_normals(tree.data[uniq], tree, k)[inv]
     off = p - tree.data[nearest]
     normal = np.abs(np.einsum("ij,ij->i", off, n))
     along = np.sqrt(np.maximum(d * d - normal * normal, 0.0))
@@ -186,10 +196,13 @@ def reconstruction_errors(
 
     d0, in0, _, _ = score(T0)
     T, iters = T0, 0
+    gt_normals = None  # the normals of every ground-truth point, when ICP computed them on the whole cloud
     if refine:
         gt_s = _subsample(gt, max_points, rng)
         tree = full_tree if len(gt_s) == len(gt) else cKDTree(gt_s, balanced_tree=False)
         normals = estimate_normals(gt_s, tree)
+        if tree is full_tree:
+            gt_normals = normals
         inside = in0
         for _round in range(2 if crop_to_gt else 1):  # crop at the start pose, refine, crop again, refine
             src = _subsample(eval_pts[inside] if inside.sum() >= 10 else eval_pts, icp_points, rng)
@@ -205,7 +218,7 @@ def reconstruction_errors(
         )
     rmse = lambda x: float(np.sqrt(np.mean(x**2)) * 1e3)  # noqa: E731
     di = d[inside]
-    ds = surface_distances(p[inside], full_tree, j[inside], di, spacing)
+    ds = surface_distances(p[inside], full_tree, j[inside], di, spacing, normals=gt_normals)
     return {
         "rmse_mm": rmse(di),
         "points": int(n_pts),
