@@ -6,9 +6,10 @@ simulator's exact poses: no tracked frame may be off."""
 import numpy as np
 import pytest
 
+from helpers.tracking import pose_errors
 from lapnav.errors import InputError
 from lapnav.fusion import Fusion, FusionConfig
-from lapnav.geometry import exp_se3, inv_T, rotation_angle
+from lapnav.geometry import exp_se3, inv_T
 from lapnav.metrics import trajectory_errors
 from lapnav.sim import SimConfig, parse_glitch, simulate
 from lapnav.sim.glitch import apply_to_trajectory
@@ -27,17 +28,6 @@ def seq():
 def fuse(frames, camera, cfg=None):
     f = Fusion(cfg or FusionConfig(), camera)
     return f, [f.process(fr.gt_depth.astype(np.float32), fr.left, fr.stamp) for fr in frames]
-
-
-def pose_errors(frames, res):
-    """(m, rad) error of every tracked frame in the world, through the first frame (map = first camera)."""
-    T0 = frames[0].gt_pose
-    out = []
-    for fr, r in zip(frames, res):
-        if r.tracked:
-            E = inv_T(fr.gt_pose) @ T0 @ r.T_map_cam
-            out.append((np.linalg.norm(E[:3, 3]), rotation_angle(E[:3, :3])))
-    return np.array(out)
 
 
 def glitched(seq, spec):

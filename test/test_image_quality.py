@@ -7,10 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
+from helpers.tracking import pose_errors
 from lapnav.fusion import Fusion, FusionConfig
 from lapnav.fusion.image_quality import DetailMonitor, fine_detail
 from lapnav.fusion.pyramid import intensity
-from lapnav.geometry import inv_T, rotation_angle
 from lapnav.sim import SimConfig, simulate
 from lapnav.sim.sequence import iter_frames
 
@@ -54,16 +54,6 @@ def test_monitor_flags_a_burst_and_takes_a_lasting_change_as_the_new_level():
         m.accept(0.4)
     assert m.judge(0.39)[1] is None and m.reference == pytest.approx(0.4)
     assert DetailMonitor(0.0).judge(0.01)[1] is None  # off
-
-
-def pose_errors(frames, res):
-    T0 = frames[0].gt_pose
-    out = []
-    for fr, r in zip(frames, res):
-        if r.tracked:
-            E = inv_T(fr.gt_pose) @ T0 @ r.T_map_cam
-            out.append((np.linalg.norm(E[:3, 3]), rotation_angle(E[:3, :3])))
-    return np.array(out)
 
 
 @pytest.mark.parametrize("sigma", [1.5, 4.0])
