@@ -33,6 +33,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..errors import InputError
+from ..torch_device import torch_device
 from .backends import register_backend
 from .config import DepthConfig
 
@@ -213,16 +214,6 @@ def load_refine(path="", device: str = "cpu") -> RefineNet:
     except RuntimeError as e:
         raise InputError(f"{path}: weights do not match their architecture ({str(e).splitlines()[0]})") from None
     return model.to(torch_device(device)).eval()
-
-
-def torch_device(device: str) -> torch.device:
-    try:
-        dev = torch.device(device)
-    except RuntimeError as e:
-        raise InputError(f"bad torch device {device!r} ({e})") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise InputError(f"device {device!r} requested but CUDA is not available")
-    return dev
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -19,6 +19,7 @@ import torch
 from lapnav.errors import InputError
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.hsm.model import HSMNet
+from lapnav.torch_device import torch_device
 
 log = logging.getLogger(__name__)
 
@@ -43,13 +44,7 @@ def load_model(path: str | Path = "", device: str = "cpu") -> HSMNet:
         raise InputError(f"{path}: HSM weights not found")
     state = load_checkpoint(path, "cpu")
     state["model"] = {k: (v.float() if v.is_floating_point() else v) for k, v in state["model"].items()}
-    try:
-        dev = torch.device(device)
-    except RuntimeError as e:
-        raise InputError(f"bad torch device {device!r} ({e})") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise InputError(f"device {device!r} requested but CUDA is not available")
-    return model_from_checkpoint(state, "cpu").to(dev).eval()
+    return model_from_checkpoint(state, "cpu").to(torch_device(device)).eval()
 
 
 def _to_tensor(img: np.ndarray, device) -> torch.Tensor:
