@@ -39,6 +39,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from overrides import add_set_option, parse_overrides  # noqa: E402  (bench/, the script's folder)
+
 from lapnav.camera import StereoCamera  # noqa: E402
 from lapnav.errors import LapnavError  # noqa: E402
 from lapnav.stereo.config import DepthConfig  # noqa: E402
@@ -239,31 +241,10 @@ def main(argv=None) -> int:
         default=",".join(f"{w}x{h}" for w, h in SIZES),
         help="comma-separated WxH image sizes (default 640x512,1280x1024)",
     )
-    ap.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="a DepthConfig field of the tuned configurations (timing and --flights), e.g. debias_refresh=10; "
-        "repeatable",
-    )
+    add_set_option(ap, DepthConfig, "debias_refresh=10 (timing and --flights)")
     ap.add_argument("--json", default=None, metavar="OUT")
     args = ap.parse_args(argv)
-    overrides = {}
-    fields = {f.name: f for f in dataclasses.fields(DepthConfig)}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep or key not in fields:
-            ap.error(f"--set: expected KEY=VALUE with KEY a DepthConfig field, got {item!r}")
-        kind = type(getattr(DepthConfig(), key))
-        try:
-            overrides[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
-        except ValueError:
-            ap.error(f"--set {key}: {value!r} is not a {kind.__name__}")
-    try:
-        DepthConfig(**overrides)
-    except ValueError as e:
-        ap.error(f"--set: {e}")
+    overrides = parse_overrides(ap, DepthConfig, args.set)
     try:
         sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",") if s]
     except ValueError:

@@ -18,6 +18,8 @@ before it became 320) with one OpenCV thread in depth_node; ``workers2``: two de
 (``LAPNAV_KEEP_BUFFERS=0``); ``rect_full`` = rectify_node publishing at the camera's size (``publish_width: 0``);
 both also on the 1280x1024 flight; ``debias10`` = depth's bias curve calibrated on every 10th frame
 (``debias_refresh: 10``); ``numba1`` = ``NUMBA_NUM_THREADS=1`` (depth's post-processing passes serial).
+``kf6mm`` = relocalization keyframes 6 mm apart instead of 3; ``noreloc`` = no relocalization (what its keyframes cost).
+``noimage`` = fusion_node without image-only tracking (``track_images: false``: a pose only for frames with depth).
 Usage: ``python bench/bench_live.py [--frames 120] [--json OUT] [--flights sim640,real640,sim1280]
 [--rates 0.5,1,1.5] [--profiles default,fusion640,ww320,glibc_malloc]``.
 """
@@ -47,8 +49,12 @@ PROFILES = {
     "rect_full": {"rectify.publish_width": 0},  # image_rect (and depth) at the camera's size, as before
     "debias10": {"depth.debias_refresh": 10},  # the sub-pixel bias curve calibrated on every 10th depth frame
     "numba1": {"env.NUMBA_NUM_THREADS": "1"},  # depth's post-processing passes on one thread (serial loops)
+    "kf6mm": {"fusion.reloc_keyframe_translation": 0.006},  # relocalization keyframes twice as far apart
+    "noreloc": {"fusion.relocalize": False},  # no relocalization keyframes at all (the bound of what they cost)
+    "noimage": {"fusion.track_images": False},  # poses only for frames with depth (no image-only tracking)
 }
-FULL_SIZE_PROFILES = ("default", "glibc_malloc", "rect_full")  # the profiles also run on the 1280x1024 flight
+# the profiles also run on the 1280x1024 flight
+FULL_SIZE_PROFILES = ("default", "glibc_malloc", "rect_full", "noimage")
 FULL_SIZE_ONLY = ("rect_full",)  # no difference below 1280 px: run on the 1280x1024 flight only
 
 

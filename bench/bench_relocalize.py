@@ -43,6 +43,7 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench_fusion import reference_ms  # noqa: E402  (the same reference workload, for timings on a shared CPU)
+from overrides import add_set_option, parse_overrides  # noqa: E402
 
 from lapnav.fusion import Fusion, FusionConfig  # noqa: E402
 from lapnav.geometry import rotation_angle  # noqa: E402
@@ -203,8 +204,10 @@ def main(argv=None) -> int:
         default=12,
         help="held-back queries per flight for the recall against the map it built (0 = no recall)",
     )
+    add_set_option(ap, FusionConfig, "reloc_keyframe_translation=0.006")
     ap.add_argument("--json", default="", help="write all figures to this file")
     args = ap.parse_args(argv)
+    overrides = parse_overrides(ap, FusionConfig, args.set)
     w, h = (int(v) for v in args.size.lower().split("x"))
     cases = [c for c in (args.cases or DEFAULT_CASES.format(s=args.frames // 2)).split(",") if c]
     est = None
@@ -213,7 +216,7 @@ def main(argv=None) -> int:
         from lapnav.stereo.depth import DepthEstimator
 
         est = DepthEstimator(DepthConfig())
-    cfg = FusionConfig()
+    cfg = FusionConfig(**overrides)
     rows = []
     ref = [reference_ms()]
     descriptor = None
@@ -350,7 +353,9 @@ def main(argv=None) -> int:
             f"| {rc} | {rl} | {kf} |"
         )
     if args.json:
-        Path(args.json).write_text(json.dumps({"ref_ms": ref, "rows": rows}, indent=1, default=str))
+        Path(args.json).write_text(
+            json.dumps({"ref_ms": ref, "rows": rows, "overrides": overrides}, indent=1, default=str)
+        )
     return 0
 
 

@@ -80,6 +80,13 @@ class FusionNodeConfig:
     surfels_min_confidence: float = param(0.0, "publish only surfels at least this confident, 0 = all", live=True)
     sync_slop: float = param(0.0, "max stamp difference between depth and image, 0 = equal", unit="s")
     sync_window: float = param(2.0, "an image waits this long (stamp time) for its depth, however late", unit="s")
+    track_images: bool = param(
+        True,
+        "pose every rectified image at once from the image alone (photometric alignment against the last fused "
+        "frame, checked: lapnav.fusion.image_tracking) instead of waiting for its depth; its depth, when it comes, "
+        "is fused (the path gets that pose); /lapnav/pose carries each stamp once, in stamp order; false = a pose "
+        "only for frames with depth (run-bag --live lock-step: every frame gets depth)",
+    )
     use_confidence: bool = param(
         True,
         "fuse each depth with its stereo/confidence (32FC1 [0, 1], same stamp) when a "

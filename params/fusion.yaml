@@ -71,6 +71,13 @@
     # --- active / inactive window (ElasticFusion): bounded per-frame cost over a whole procedure ---
     active_window: 200                   # frames: only surfels updated within the last this-many fused frames are ACTIVE (rendered for the prediction and the model checks, tracked against, fused into, pruned); older ones are INACTIVE (kept: exported, in the saved map, relocalization keyframes) and re-activated when the camera comes back (revisit check below, or a relocalized pose); 0 = every surfel active (the whole map rendered every frame)
     reactivate_agreement: 0.5            # a revisit: the inactive surfels rendered at the tracked pose where the active model shows nothing are re-activated (the frame fuses into them, no duplicate surface) when at least this share of them agree with the frame (depth within gamma_depth, normal within gamma_theta); only the agreeing ones are (range 0.0..1.0)
+    # --- image-only tracking (lapnav.fusion.image_tracking) ---
+    image_max_age: 0.5                   # s: an image without depth (Fusion.track_image: the live graph's images between depth maps) is tracked photometrically against the last fused frame only while that frame is at most this old (stamp time); older: no pose until depth comes
+    image_band: 0.05                     # images are aligned minus their local mean over this fraction of the width (shading, light fall-off and vignetting change with the camera's motion, texture does not; the coarsest level keeps it whole, for the basin of convergence); 0 = raw intensity
+    image_iterations: [3, 5, 8]          # Gauss-Newton iterations (at most) per level, finest first
+    image_min_overlap: 0.5               # not tracked when fewer of the last fused frame's model points land in the image (range 0.0..1.0)
+    image_min_ncc: 0.5                   # not tracked when the high-passed intensities of image and last fused frame correlate less at the estimate (NCC) ...
+    image_ncc_ratio: 0.8                 # ... or less than this x its median over the last 10 image-tracked frames
     # --- keyframes kept for localization ---
     keyframe_translation: 0.001          # m: a tracked frame this far from every keyframe becomes a keyframe (a revisit adds none)
     keyframe_rotation: 0.0175            # rad: ... or rotated this much (1 deg)
@@ -84,6 +91,7 @@
     surfels_min_confidence: 0.0          # publish only surfels at least this confident, 0 = all
     sync_slop: 0.0                       # s: max stamp difference between depth and image, 0 = equal
     sync_window: 2.0                     # s: an image waits this long (stamp time) for its depth, however late
+    track_images: true                   # pose every rectified image at once from the image alone (photometric alignment against the last fused frame, checked: lapnav.fusion.image_tracking) instead of waiting for its depth; its depth, when it comes, is fused (the path gets that pose); /lapnav/pose carries each stamp once, in stamp order; false = a pose only for frames with depth (run-bag --live lock-step: every frame gets depth)
     use_confidence: true                 # fuse each depth with its stereo/confidence (32FC1 [0, 1], same stamp) when a confidence publisher exists (depth_node); a depth source without one is fused on its own
     path_period: 0.5                     # s: /lapnav/path (the whole trajectory) is published at most this often
     diagnostics_period: 1.0              # s: between /diagnostics messages, 0 = off

@@ -3,6 +3,7 @@
 # Uses `ros2 run lapnav_ros <node>` where ros2 exists, the console scripts otherwise.
 #   scripts/run_graph.sh [--params DIR] [--map-dir DIR] [--log-dir DIR] [--nodes "rectify_node depth_node ..."]
 #                        [--namespace NS]   (the graph under /NS: /NS/stereo/..., /NS/lapnav/..., /NS/localize)
+#                        [--params-file FILE ...]  (ROS 2 params file(s) for every node, after DIR's: overrides)
 set -uo pipefail
 # A shell started in the background by a non-interactive shell (`run_graph.sh &` in a script, nohup, CI) begins
 # with SIGINT ignored, and bash cannot trap a signal ignored at entry: start again with the default disposition
@@ -13,7 +14,7 @@ if [ -z "${LAPNAV_RUN_GRAPH_SIGNALS:-}" ] && env --default-signal=INT,TERM true 
 fi
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 ROOT="$(cd "$HERE/.." && pwd)"
-PARAMS="$ROOT/params"; MAP_DIR="map"; LOG_DIR=""; NS=""; NODES="rectify_node depth_node fusion_node localization_node"
+PARAMS="$ROOT/params"; MAP_DIR="map"; LOG_DIR=""; NS=""; EXTRA=(); NODES="rectify_node depth_node fusion_node localization_node"
 while [ $# -gt 0 ]; do
   case "$1" in
     --params) PARAMS="$2"; shift 2 ;;
@@ -21,7 +22,8 @@ while [ $# -gt 0 ]; do
     --log-dir) LOG_DIR="$2"; shift 2 ;;
     --nodes) NODES="$2"; shift 2 ;;
     --namespace) NS="${2#/}"; shift 2 ;;
-    -h|--help) sed -n 2,5p "$0"; exit 0 ;;
+    --params-file) EXTRA+=("$2"); shift 2 ;;
+    -h|--help) sed -n 2,6p "$0"; exit 0 ;;
     *) echo "run_graph.sh: unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -38,6 +40,7 @@ for v in FASTDDS_DEFAULT_PROFILES_FILE FASTRTPS_DEFAULT_PROFILES_FILE; do
   esac
 done
 [ -d "$PARAMS" ] || { echo "run_graph.sh: params directory $PARAMS not found" >&2; exit 2; }
+for f in ${EXTRA[@]+"${EXTRA[@]}"}; do [ -f "$f" ] || { echo "run_graph.sh: params file $f not found" >&2; exit 2; }; done
 [ -n "$LOG_DIR" ] && mkdir -p "$LOG_DIR"
 
 PIDS=()
@@ -64,6 +67,7 @@ for node in $NODES; do
   [ -n "$NS" ] && args+=(-r "__ns:=/$NS")
   f="$PARAMS/${node%_node}.yaml"   # the node table: lapnav_ros/node_params.py (params_files)
   [ -f "$f" ] && args+=(--params-file "$f")
+  for f in ${EXTRA[@]+"${EXTRA[@]}"}; do args+=(--params-file "$f"); done
   case "$node" in fusion_node|localization_node) args+=(-p "map_dir:=$MAP_DIR") ;; esac
   if [ $use_ros2 = 1 ]; then cmd=(ros2 run lapnav_ros "$node" "${args[@]}"); else cmd=("$node" "${args[@]}"); fi
   if [ -n "$LOG_DIR" ]; then "${cmd[@]}" > "$LOG_DIR/$node.log" 2>&1 & else "${cmd[@]}" & fi

@@ -221,6 +221,30 @@ class FusionConfig:
         "with the frame (depth within gamma_depth, normal within gamma_theta); only the agreeing ones are",
         range=(0.0, 1.0),
     )
+    image_max_age: float = param(
+        0.5,
+        "an image without depth (Fusion.track_image: the live graph's images between depth maps) is tracked "
+        "photometrically against the last fused frame only while that frame is at most this old (stamp time); "
+        "older: no pose until depth comes",
+        unit="s",
+        section="image-only tracking (lapnav.fusion.image_tracking)",
+    )
+    image_band: float = param(
+        0.05,
+        "images are aligned minus their local mean over this fraction of the width (shading, light fall-off and "
+        "vignetting change with the camera's motion, texture does not; the coarsest level keeps it whole, for the "
+        "basin of convergence); 0 = raw intensity",
+    )
+    image_iterations: tuple = param((3, 5, 8), "Gauss-Newton iterations (at most) per level, finest first")
+    image_min_overlap: float = param(
+        0.5, "not tracked when fewer of the last fused frame's model points land in the image", range=(0.0, 1.0)
+    )
+    image_min_ncc: float = param(
+        0.5,
+        "not tracked when the high-passed intensities of image and last fused frame correlate less at the "
+        "estimate (NCC) ...",
+    )
+    image_ncc_ratio: float = param(0.8, "... or less than this x its median over the last 10 image-tracked frames")
     keyframe_translation: float = param(
         0.001,
         "a tracked frame this far from every keyframe becomes a keyframe (a revisit adds none)",
@@ -242,6 +266,9 @@ class FusionConfig:
         if self.working_width < 0:
             raise ValueError(f"working_width must be >= 0 px (0 = never decimate), got {self.working_width}")
         self.iterations = tuple(int(i) for i in self.iterations)
+        self.image_iterations = tuple(int(i) for i in self.image_iterations)
+        if len(self.image_iterations) < self.pyramid_levels:
+            raise ValueError("image_iterations needs one count per pyramid level (finest first)")
         if self.pyramid_levels < 1 or len(self.iterations) < self.pyramid_levels:
             raise ValueError("iterations needs one count per pyramid level (finest first)")
         if not 0.0 <= self.w_photo <= 10.0:

@@ -26,6 +26,7 @@ last relative motion scaled to the stamp gap on SE(3) (``exp(dt / dt_last * log(
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, replace
 
@@ -42,6 +43,7 @@ from ..working_resolution import grid_factor, resize_frame, working_camera
 from . import integrate_numba
 from .config import FusionConfig
 from .image_quality import DetailMonitor, fine_detail
+from .image_tracking import image_levels, make_reference, track_image
 from .kernels import pick_kernels
 from .keyframes import KeyframeSelector
 from .odometry import motion_size, track
@@ -77,6 +79,7 @@ class TrackResult:
     check_ms: float = 0.0  # ms of the model-consistency check(s) on this frame (its render is reused to fuse)
     active_surfels: int = 0  # surfels in the active window (rendered / fused into); num_surfels counts all
     reactivated: int = 0  # inactive surfels re-activated on this frame (a revisit; fused into, not duplicated)
+    source: str = "depth"  # what the pose was measured from: "depth" (odometry + model checks) or "image"
 
 
 @dataclass
@@ -98,6 +101,7 @@ class Fusion:
         self.reloc_db: KeyframeDatabase | None = None
         self.restarts = 0  # young maps restarted (cfg.restart_within)
         self._detail = DetailMonitor(cfg.min_detail_ratio, rebase_after=cfg.detail_rebase_after)
+        self._img_lock = threading.Lock()  # track_image runs beside process (another thread of a live node)
         self.set_camera(camera)
 
     # ------------------------------------------------------------------ state
@@ -161,6 +165,10 @@ class Fusion:
         self._state, self._reason = "initialising", ""
         self._render_cache = None  # (pose bytes, index) of the last model render at an estimate
         self._reactivated = 0  # inactive surfels re-activated on the current frame
+        with self._img_lock:
+            self._ref_frame = None  # (stamp, T_map_cam, prediction, levels) of the last fused frame: track_image's
+            self._ref = None  # ... its image_tracking.Reference (built on first use)
+            self._image_nccs = []  # texture correlation of the last image-tracked frames
         if self.reloc_db is not None:
             self.reloc_db.reset()
 
@@ -401,6 +409,98 @@ class Fusion:
         kf_ms = self._integrate(new, levels, colors, np.eye(4), stamp, rgb)
         return self._result(stamp, t0, True, True, status, 1.0, 0.0, keyframe_ms=kf_ms)
 
+    # ------------------------------------------------------------------ image-only tracking
+    def track_image(self, image: np.ndarray, stamp: float) -> TrackResult:
+        """The pose of an image whose depth has not come (a live graph's images between depth maps), from the
+        image alone: photometric alignment against the last fused frame (lapnav.fusion.image_tracking), checked
+        (overlap, conditioning, speed limits, texture correlation at the estimate). Nothing is fused and the
+        tracker's state does not change; ``tracked`` False (status ``not tracked: <why>``) when there is no
+        recent reference or a check fails: such an image has no pose until its depth (or a later one) comes.
+        A tracked image's pose starts the odometry of its depth when that comes. Safe to call while ``process``
+        runs on another thread."""
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        ref_frame = self._ref_frame
+        T_last = np.eye(4) if self._T_map_prev is None else self._T_map_prev.copy()
+
+        def result(tracked, status, T=T_last, **extra):
+            return TrackResult(
+                float(stamp),
+                T,
+                tracked,
+                False,
+                status,
+                self.surfels.num_surfels,
+                float(extra.pop("overlap", 0.0)),
+                float("nan"),
+                (time.perf_counter() - t0) * 1e3,
+                state=self._state,
+                reason="" if tracked else status.split(": ", 1)[-1],
+                source="image",
+                **extra,
+            )
+
+        if ref_frame is None or self._state not in ("tracking", "relocalized"):
+            return result(False, f"not tracked: no tracked frame to align the image to (tracker {self._state})")
+        s_ref, T_map_ref, pred, levels = ref_frame
+        dt_ref = float(stamp) - s_ref
+        if not np.isfinite(dt_ref) or dt_ref <= 0:
+            return result(False, "not tracked: the image is not newer than the last fused frame")
+        if dt_ref > cfg.image_max_age:
+            return result(False, f"not tracked: the last fused frame is {dt_ref:.2f} s old (> {cfg.image_max_age} s)")
+        image = np.asarray(image)
+        grid = tuple(image.shape[:2])
+        if grid != (self.height, self.width):
+            if grid_factor(self.input_size[::-1], grid[::-1]) is None or image.dtype != np.uint8:
+                return result(False, f"not tracked: image of shape {image.shape} is not the camera's")
+            image = resize_frame(None, image, (self.width, self.height))[1]
+        rgb = np.repeat(image[..., None], 3, 2) if image.ndim == 2 else image
+        with self._img_lock:
+            ref = self._ref
+            if ref is None or ref.stamp != s_ref:
+                ref = self._ref = make_reference(
+                    s_ref, T_map_ref, pred, levels, self.K, cfg.strides, cfg.check_highpass, self.width, cfg.image_band
+                )
+        # the prior: the depth odometry's velocity from the reference (never an image pose's: the photometric fit
+        # is weakly constrained along rotation-translation couplings, and feeding it back would let it drift)
+        T_prior = T_map_ref @ self._motion_prior(dt_ref, self._max_gap())
+        cur = image_levels(intensity(rgb), cfg.pyramid_levels, cfg.image_band)
+        it = track_image(
+            ref,
+            cur,
+            self.K,
+            inv_T(T_prior) @ T_map_ref,
+            cfg.image_iterations,
+            cfg.huber_k,
+            cfg.stop_translation,
+            cfg.stop_rotation,
+            cfg.check_highpass,
+            self.width,
+        )
+        info = {"gap": dt_ref, "photo_ncc": it.ncc, "condition": it.condition, "overlap": it.overlap}
+        if not np.all(np.isfinite(it.T_cur_ref)):
+            return result(False, "not tracked: image alignment diverged", **info)
+        T_ref_cur = inv_T(it.T_cur_ref)
+        trans, rot = motion_size(T_ref_cur)
+        lim_t, lim_r = cfg.max_speed * dt_ref, cfg.max_angular_speed * dt_ref
+        if trans > lim_t or rot > lim_r:
+            why = f"pose jump {trans * 1e3:.1f} mm / {np.degrees(rot):.1f} deg in {dt_ref:.3f} s"
+            return result(False, f"not tracked: {why}", **info)
+        if not it.overlap >= cfg.image_min_overlap:
+            return result(False, f"not tracked: {100 * it.overlap:.0f}% of the reference in the image", **info)
+        if not it.condition >= cfg.min_condition:
+            return result(False, f"not tracked: ill-conditioned alignment ({it.condition:.1e})", **info)
+        with self._img_lock:
+            lim = cfg.image_min_ncc
+            if self._image_nccs:
+                lim = max(lim, cfg.image_ncc_ratio * float(np.median(self._image_nccs)))
+            if not it.ncc >= lim:
+                return result(False, f"not tracked: texture inconsistent (NCC {it.ncc:.2f} < {lim:.2f})", **info)
+            self._image_nccs.append(it.ncc)
+            del self._image_nccs[:-10]
+        T_map_cur = T_map_ref @ T_ref_cur
+        return result(True, "tracked: image only", T_map_cur.copy(), **info)
+
     # ------------------------------------------------------------------ tracking
     def _max_gap(self) -> float:
         """s: the stamp gap beyond which a frame comes after a "gap": max(max_gap, gap_factor x the median stamp
@@ -640,6 +740,7 @@ class Fusion:
         self._gap_frames = self._lost_frames = 0
         self._state, self._reason = "relocalized", ""
         self._trajectory.append((float(stamp), self._T_map_prev.copy()))
+        self._ref_frame = (float(stamp), self._T_map_prev.copy(), self._prev_pred, levels)
 
     def _integrate(self, new, levels, colors, T_map_cam: np.ndarray, stamp: float, rgb: np.ndarray) -> float:
         """Associate + fuse the frame at pose T_map_cam, prune, and keep the model's view for the next frame;
@@ -664,6 +765,7 @@ class Fusion:
             preds.append(self.kernels.downsample(*preds[-1]))
         self._prev_pred = preds
         self._prev_levels = levels
+        self._ref_frame = (float(stamp), np.array(T_map_cam, dtype=float), preds, levels)  # one assignment
         self._render_cache = None
         self._trajectory.append((float(stamp), T_map_cam.copy()))
         self.keyframes.offer(stamp, T_map_cam, rgb)

@@ -57,9 +57,11 @@ def graph_script() -> Path:
 class Graph:
     """The four node processes (one process group), stopped with SIGINT then SIGKILL."""
 
-    def __init__(self, params_dir: Path, map_dir: Path, log_dir: Path, env: dict):
+    def __init__(self, params_dir: Path, map_dir: Path, log_dir: Path, env: dict, params_files=()):
+        """``params_files``: params files applied after the directory's (run_graph.sh --params-file)."""
         log_dir.mkdir(parents=True, exist_ok=True)
         self.log = open(log_dir / "run_graph.log", "w")
+        extra = [a for f in params_files for a in ("--params-file", str(f))]
         self.proc = subprocess.Popen(
             [
                 "bash",
@@ -70,6 +72,7 @@ class Graph:
                 str(map_dir),
                 "--log-dir",
                 str(log_dir),
+                *extra,
             ],
             stdout=self.log,
             stderr=subprocess.STDOUT,
@@ -134,7 +137,13 @@ def run_live(
         {k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "ROS_LOG_DIR", *PROFILE_VARS)}
     )
     os.environ.pop("ROS_STATIC_PEERS", None)
-    graph = Graph(cfg.params_dir, map_dir, out / "logs", env)
+    params_files = []
+    if not realtime:  # lock-step: every frame gets its depth, so its pose is the fused one (not the image's)
+        lock = out / "logs" / "lockstep_params.yaml"
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        lock.write_text("/**/fusion_node:\n  ros__parameters:\n    track_images: false\n")
+        params_files.append(lock)
+    graph = Graph(cfg.params_dir, map_dir, out / "logs", env, params_files)
     log(f"live: node graph started (ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {out / 'logs'})")
     client = None
     try:

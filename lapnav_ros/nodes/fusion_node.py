@@ -8,8 +8,11 @@ serves /lapnav/save_map and /lapnav/reset (std_srvs/Trigger); autosaves the map 
 
 Live operation: a depth map is matched to its rectified image by stamp within ``sync_window`` seconds, however
 late the depth comes; a worker thread fuses the newest matched frame and a frame overtaken while fusion was busy
-is dropped (counted on /diagnostics, where the tracking state is reported too). While tracking is lost no pose
-is published.
+is dropped (counted on /diagnostics, where the tracking state is reported too). With ``track_images`` a second
+worker poses the newest rectified image at once from the image alone (Fusion.track_image: photometric alignment
+against the last fused frame, checked), so that poses come at the camera's rate and do not wait for depth;
+/lapnav/pose carries each stamp at most once and in stamp order (a depth frame's pose is published when no
+newer pose is out; the path gets every fused pose). While tracking is lost no pose is published.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from lapnav.tf_frames import T_left_right, parse_transform
 from lapnav.warmup import warm_fusion, warm_fusion_at
 from lapnav.working_resolution import grid_factor
 from lapnav_ros.diagnostics import ERROR, OK, WARN
+from lapnav_ros.newest import NewestWorker
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.node_params import FusionNodeConfig, load_stage_config
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
@@ -68,8 +72,27 @@ class FusionNode(LapnavNode):
         self.sync = StampSynchronizer(
             2, slop=self.node_cfg.sync_slop, queue=64, window=self.node_cfg.sync_window, callback=self.worker.submit
         )
-        for i, topic in enumerate(("stereo/depth", "stereo/left/image_rect")):
-            self.create_subscription(Image, topic, self.synced_input(self.sync, i, topic), SENSOR_QOS)
+        self._pub_lock = threading.Lock()  # the two workers publish poses: each stamp once, in stamp order
+        self._last_pub_ns: int | None = None
+        self.image_poses = 0  # images posed from the image alone
+        self.image_worker = None
+        if self.node_cfg.track_images:
+            self.image_worker = NewestWorker(
+                self.guarded("image", self.on_image),
+                name="fusion_node-image",
+                on_stale=lambda: self.stats.dropped("stale_image"),
+            )
+            self._workers.append(self.image_worker)
+        add_depth = self.synced_input(self.sync, 0, "stereo/depth")
+        add_image = self.synced_input(self.sync, 1, "stereo/left/image_rect")
+
+        def on_image_msg(msg):
+            add_image(msg)
+            if self.image_worker is not None:
+                self.image_worker.submit(msg)
+
+        self.create_subscription(Image, "stereo/depth", add_depth, SENSOR_QOS)
+        self.create_subscription(Image, "stereo/left/image_rect", on_image_msg, SENSOR_QOS)
         # confidence: by stamp, when a publisher exists (depth_node publishes it just before the depth)
         self._conf: dict[int, Image] = {}
         self._conf_cv = threading.Condition()
@@ -136,6 +159,33 @@ class FusionNode(LapnavNode):
         else:
             self.warm_up("fusion at the camera's size", warm_fusion_at, self.cfg, cam.rectified_view())
 
+    def on_image(self, msg: Image) -> None:
+        """A rectified image, posed from the image alone against the map (no pose while there is no map or the
+        checks fail: its depth, or a later frame, decides)."""
+        fusion = self.fusion
+        if fusion is None or self.cams.version != self._cam_version:
+            return
+        image = ma.image_to_rgb(msg)
+        res = fusion.track_image(image, ma.stamp_to_sec(msg.header.stamp))
+        if not res.tracked:
+            self.stats.dropped("image_untracked")
+            return
+        if self._publish_pose(res.T_map_cam, msg.header.stamp):
+            self.image_poses += 1
+
+    def _publish_pose(self, T_map_cam, stamp) -> PoseStamped | None:
+        """/lapnav/pose and /tf for a stamp newer than every pose already out (else nothing: each stamp once, in
+        stamp order); the message, or None."""
+        k = stamp.sec * 1_000_000_000 + stamp.nanosec
+        with self._pub_lock:
+            if self._last_pub_ns is not None and k <= self._last_pub_ns:
+                return None
+            self._last_pub_ns = k
+            pose = ma.matrix_to_pose_stamped(T_map_cam, stamp, self.node_cfg.map_frame)
+            self.pub_pose.publish(pose)
+            self._tf_pose(T_map_cam, stamp)
+        return pose
+
     def on_frame(self, depth_msg: Image, image_msg: Image) -> None:
         cam = self.cams.camera()
         if cam is None:
@@ -175,6 +225,8 @@ class FusionNode(LapnavNode):
                 self.fusion = Fusion(self.cfg, cam.rectified_view())
                 self._cam_version = self.cams.version
                 self.path.poses = []
+                with self._pub_lock:
+                    self._last_pub_ns = None  # a new map: its stamps may start again
                 # the first-time costs at the camera's size, before the map starts; when a newer frame came in
                 # meanwhile this one is stale and the map starts on the newest (the first tracked frame then
                 # follows the first one closely instead of ~0.3 s later)
@@ -192,9 +244,9 @@ class FusionNode(LapnavNode):
             self.drop("depth frame", f"not fused ({res.status})")
             return
         self._dirty = self._dirty or res.fused
+        # published unless its image was posed already (or a newer one was): the path gets the fused pose
+        self._publish_pose(res.T_map_cam, depth_msg.header.stamp)
         pose = ma.matrix_to_pose_stamped(res.T_map_cam, depth_msg.header.stamp, self.node_cfg.map_frame)
-        self.pub_pose.publish(pose)
-        self._tf_pose(res.T_map_cam, depth_msg.header.stamp)
         self.path.header.stamp = depth_msg.header.stamp
         self.path.poses.append(pose)
         now = time.monotonic()
@@ -231,6 +283,7 @@ class FusionNode(LapnavNode):
         }
         if self.fusion is not None:
             extra["map_restarts"] = self.fusion.restarts
+        extra["image_poses"] = self.image_poses
         self.stats.set_state(
             level,
             msg,

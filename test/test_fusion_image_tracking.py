@@ -1,0 +1,96 @@
+"""Image-only tracking (Fusion.track_image, lapnav.fusion.image_tracking): the pose of an image whose depth has not
+come, against ground truth on procedural and real-texture flights, and its refusals (no silently wrong pose)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lapnav.fusion import Fusion, FusionConfig
+from lapnav.geometry import inv_T
+from lapnav.sim import SimConfig, simulate
+
+
+def _error_mm(frames, i: int, T_map_cam: np.ndarray) -> float:
+    T_map_gt = inv_T(frames[0].gt_pose) @ frames[i].gt_pose
+    return 1e3 * float(np.linalg.norm((inv_T(T_map_gt) @ T_map_cam)[:3, 3]))
+
+
+def _fly(seq, every: int, lag: int):
+    """Depth (exact) for every ``every``-th frame, fused ``lag`` frames late, as in a live graph; every other image
+    posed from the image alone when it comes. Returns (fusion, [(index, TrackResult)] of the images)."""
+    frames = seq.frames
+    f = Fusion(FusionConfig(), seq.camera.rectified_view())
+    out = []
+    for i, fr in enumerate(frames):
+        if i > 0:
+            out.append((i, f.track_image(fr.left, fr.stamp)))
+        j = i - lag
+        if j >= 0 and j % every == 0:
+            r = f.process(frames[j].gt_depth, frames[j].left, frames[j].stamp)
+            assert r.tracked, (j, r.status)
+    return f, out
+
+
+def _check_accuracy(seq, every: int, lag: int, median_mm: float, max_mm: float, min_tracked: float):
+    f, res = _fly(seq, every, lag)
+    posed = [(i, r) for i, r in res if i > lag and r.tracked]  # before the first fused frame there is no map
+    assert len(posed) >= min_tracked * len([i for i, _ in res if i > lag]), [r.status for _, r in res if not r.tracked]
+    err = np.array([_error_mm(seq.frames, i, r.T_map_cam) for i, r in posed])
+    assert np.median(err) < median_mm and err.max() < max_mm, (np.median(err), err.max())
+    assert all(r.source == "image" and not r.fused for _, r in posed)
+    return f, res
+
+
+@pytest.mark.parametrize("motion", ["follow", "zoom_in"])
+def test_image_poses_between_depth_frames_procedural(motion):
+    seq = simulate(SimConfig(width=320, height=256, frames=24, motion=motion, fps=20.0))
+    _check_accuracy(seq, every=4, lag=3, median_mm=0.05, max_mm=0.2, min_tracked=0.9)
+
+
+def test_image_poses_between_depth_frames_real_texture(shared_data):
+    kf = str(shared_data / "scared_d1k2")
+    seq = simulate(SimConfig(width=320, height=256, frames=24, motion="follow", fps=20.0, scene_from=kf))
+    _check_accuracy(seq, every=4, lag=3, median_mm=0.05, max_mm=0.2, min_tracked=0.9)
+
+
+def test_image_tracking_leaves_the_map_alone():
+    seq = simulate(SimConfig(width=160, height=128, frames=6, motion="follow", fps=20.0))
+    fr = seq.frames
+    f = Fusion(FusionConfig(), seq.camera.rectified_view())
+    f.process(fr[0].gt_depth, fr[0].left, fr[0].stamp)
+    f.process(fr[2].gt_depth, fr[2].left, fr[2].stamp)
+    n, traj, state = f.num_surfels, f.trajectory, f.state
+    r = f.track_image(fr[3].left, fr[3].stamp)
+    assert r.tracked and not r.fused
+    assert f.num_surfels == n and len(f.trajectory) == len(traj) and f.state == state
+    r4 = f.process(fr[4].gt_depth, fr[4].left, fr[4].stamp)  # the depth path goes on as if nothing happened
+    assert r4.tracked and _error_mm(fr, 4, r4.T_map_cam) < 0.05
+
+
+def test_image_tracking_refuses_what_it_cannot_pose():
+    seq = simulate(SimConfig(width=320, height=256, frames=8, motion="follow", fps=20.0))
+    other = simulate(SimConfig(width=320, height=256, frames=8, motion="follow", fps=20.0, seed=7))
+    fr = seq.frames
+    f = Fusion(FusionConfig(), seq.camera.rectified_view())
+    r = f.track_image(fr[1].left, fr[1].stamp)
+    assert not r.tracked and "no tracked frame" in r.status  # no map yet
+    for j in (0, 2, 4):
+        f.process(fr[j].gt_depth, fr[j].left, fr[j].stamp)
+    assert f.track_image(fr[5].left, fr[5].stamp).tracked  # the reference works
+    # another scene: nothing in it matches the map's texture
+    r = f.track_image(other.frames[5].left, fr[5].stamp + 0.01)
+    assert not r.tracked and r.status.startswith("not tracked"), r.status
+    # a flat grey image (the view blocked, a dead feed): no texture to align
+    grey = np.full_like(fr[5].left, 128)
+    r = f.track_image(grey, fr[5].stamp + 0.02)
+    assert not r.tracked, r.status
+    # the last fused frame is too old to be the reference (a long depth outage)
+    r = f.track_image(fr[5].left, fr[4].stamp + 2 * f.cfg.image_max_age)
+    assert not r.tracked and "old" in r.status
+    # an image not newer than the reference
+    r = f.track_image(fr[3].left, fr[3].stamp)
+    assert not r.tracked and "not newer" in r.status
+    # an image of another size
+    r = f.track_image(fr[5].left[:100], fr[5].stamp + 0.03)
+    assert not r.tracked and "shape" in r.status
