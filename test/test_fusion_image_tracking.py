@@ -45,13 +45,13 @@ def _check_accuracy(seq, every: int, lag: int, median_mm: float, max_mm: float, 
 @pytest.mark.parametrize("motion", ["follow", "zoom_in"])
 def test_image_poses_between_depth_frames_procedural(motion):
     seq = simulate(SimConfig(width=320, height=256, frames=24, motion=motion, fps=20.0))
-    _check_accuracy(seq, every=4, lag=3, median_mm=0.05, max_mm=0.2, min_tracked=0.9)
+    _check_accuracy(seq, every=4, lag=3, median_mm=0.05, max_mm=0.12, min_tracked=0.9)
 
 
 def test_image_poses_between_depth_frames_real_texture(shared_data):
     kf = str(shared_data / "scared_d1k2")
     seq = simulate(SimConfig(width=320, height=256, frames=24, motion="follow", fps=20.0, scene_from=kf))
-    _check_accuracy(seq, every=4, lag=3, median_mm=0.05, max_mm=0.2, min_tracked=0.9)
+    _check_accuracy(seq, every=4, lag=3, median_mm=0.05, max_mm=0.12, min_tracked=0.9)
 
 
 def test_image_tracking_leaves_the_map_alone():
@@ -94,3 +94,78 @@ def test_image_tracking_refuses_what_it_cannot_pose():
     # an image of another size
     r = f.track_image(fr[5].left[:100], fr[5].stamp + 0.03)
     assert not r.tracked and "shape" in r.status
+
+
+@pytest.mark.timeout(300)
+def test_fusion_node_poses_images_without_depth(sim_bag, tmp_path):
+    """fusion_node: after a few frames with depth, rectified images alone get a pose at once (accurate against
+    the ground truth), each stamp once and in stamp order; a blank image and an image older than the last pose
+    get none; the depth of an image already posed is fused without a second pose for its stamp."""
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import CameraInfo, Image
+
+    import msg_adapters as ma
+    from helpers.ros import RosTestNode, node_process
+    from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+    from lapnav_ros.sequence import read_sequence, sequence_info
+
+    cam = sequence_info(sim_bag).camera
+    frames = list(read_sequence(sim_bag))[:12]
+    ros = RosTestNode()
+    try:
+        pd = ros.node.create_publisher(Image, "/stereo/depth", SENSOR_QOS)
+        pi = ros.node.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
+        pc = ros.node.create_publisher(CameraInfo, "/stereo/left/camera_info", RELIABLE_QOS)
+        poses: list = []
+        ros.node.create_subscription(PoseStamped, "/lapnav/pose", poses.append, RELIABLE_QOS)
+        cmd = ["fusion_node", "--ros-args", "-p", f"map_dir:={tmp_path / 'map'}", "-p", "autosave_period:=0.0"]
+        with node_process(cmd, tmp_path, "fusion") as p:
+            assert ros.spin_until(lambda: pd.get_subscription_count() > 0 and pc.get_subscription_count() > 0, 90, p)
+            ros.spin_until(lambda: False, 0.5)
+            for _ in range(2):
+                pc.publish(ma.model_to_camera_info(cam.left, 0.0))
+                ros.spin_until(lambda: False, 0.1)
+
+            def stamps():
+                return [ma.stamp_to_sec(m.header.stamp) for m in poses]
+
+            def has(t):
+                return any(abs(x - t) < 1e-6 for x in stamps())
+
+            def depth(fr):
+                pd.publish(ma.array_to_image(fr.gt_depth.astype(np.float32), "32FC1", fr.stamp, "l"))
+
+            def image(fr, img=None):
+                pi.publish(ma.array_to_image(fr.left if img is None else img, "rgb8", fr.stamp, "l"))
+
+            for fr in frames[:4]:  # the map: frames with depth
+                for _ in range(3):  # best effort: retry until its pose comes
+                    depth(fr)
+                    image(fr)
+                    if ros.spin_until(lambda: has(fr.stamp), 10, p):
+                        break
+            assert stamps()[-1] == pytest.approx(frames[3].stamp)
+            for fr in frames[4:8]:  # images alone: posed from the image
+                for _ in range(3):
+                    image(fr)
+                    if ros.spin_until(lambda: has(fr.stamp), 5, p):
+                        break
+                assert has(fr.stamp), f"no pose for the image at {fr.stamp}"
+            T0 = frames[0].gt_pose
+            for fr in frames[4:8]:
+                m = poses[int(np.argmin(np.abs(np.array(stamps()) - fr.stamp)))]
+                err = np.linalg.norm(ma.pose_stamped_to_matrix(m)[:3, 3] - (inv_T(T0) @ fr.gt_pose)[:3, 3])
+                assert err < 5e-4, (fr.index, err)
+            n = len(poses)
+            image(frames[8], np.full_like(frames[8].left, 128))  # blank: nothing to align
+            image(frames[2])  # older than the last pose
+            depth(frames[7])  # the depth of an image already posed: fused, no second pose
+            ros.spin_until(lambda: False, 2.0)
+            assert len(poses) == n, stamps()[n:]
+            image(frames[9])  # and the stream goes on
+            assert ros.spin_until(lambda: has(frames[9].stamp), 10, p)
+            s = stamps()
+            assert s == sorted(s) and len(set(s)) == len(s)
+            assert p.poll() is None
+    finally:
+        ros.close()

@@ -202,7 +202,8 @@ def test_decimated_fusion_tracks_in_the_input_frame(sim640):
 # ------------------------------------------------------------------------------------------ real-time run
 def test_realtime_run_keeps_up_and_reports_live(sim_bag, tmp_path):
     """The graph fed at 8 frames/s without waiting (a rate CI's two shared cores hold for 320x256): no collapse
-    (poses >= 80 % of the depth maps it produced), bounded latency (lenient bounds: figures are bench_live's),
+    (poses >= 80 % of the depth maps it produced; with image-only tracking more poses than depth maps), bounded
+    latency (lenient bounds: figures are bench_live's),
     a `live` section with per-node drops from /diagnostics, and the live poses evaluated."""
     out = tmp_path / "rt"
     r = subprocess.run(
@@ -255,9 +256,12 @@ def test_realtime_run_keeps_up_and_reports_live(sim_bag, tmp_path):
     diag = json.loads((out / "logs" / "diagnostics.json").read_text())
     fus = diag["lapnav/fusion_node"]
     assert fus["level"] == 0 and fus["message"].startswith("tracking")
-    # every processed frame gave a pose, but the first when a newer one came in while fusion warmed up at the
-    # camera's size (it is then dropped as stale)
-    assert int(fus["values"]["processed"]) - live["poses_out"] in (0, 1)
+    # every processed depth frame gave a pose (but the first when a newer one came in while fusion warmed up at
+    # the camera's size: then dropped as stale), or its image had one already; the images posed from the image
+    # alone (track_images) come on top, each stamp once
+    processed, image_poses = int(fus["values"]["processed"]), int(float(fus["values"]["image_poses"]))
+    assert image_poses > 0 and live["poses_out"] >= processed - 1, (processed, image_poses, live)
+    assert live["poses_out"] <= processed + image_poses, (processed, image_poses, live)
     # a young map that restarted (restart_within) leaves its poses out of the ATE, at most restart_within + 1 each
     assert live["map_restarts"] == int(float(fus["values"]["map_restarts"]))
     assert 0 <= live["poses_discarded"] <= live["map_restarts"] * 6

@@ -222,7 +222,7 @@ class FusionConfig:
         range=(0.0, 1.0),
     )
     image_max_age: float = param(
-        0.5,
+        1.0,
         "an image without depth (Fusion.track_image: the live graph's images between depth maps) is tracked "
         "photometrically against the last fused frame only while that frame is at most this old (stamp time); "
         "older: no pose until depth comes",

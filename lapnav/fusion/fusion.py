@@ -169,6 +169,7 @@ class Fusion:
             self._ref_frame = None  # (stamp, T_map_cam, prediction, levels) of the last fused frame: track_image's
             self._ref = None  # ... its image_tracking.Reference (built on first use)
             self._image_nccs = []  # texture correlation of the last image-tracked frames
+            self._image_poses = {}  # stamp -> (reference stamp, T_map_cam) of the recent image-tracked frames
         if self.reloc_db is not None:
             self.reloc_db.reset()
 
@@ -339,7 +340,15 @@ class Fusion:
             return self._result(stamp, t0, False, False, f"lost: {why}", reason=why, **info)
         max_gap = self._max_gap()
         gap = self._gap_frames > 0 or (bool(self._dts) and dt > max_gap)  # no stamp gap before a rate is known
-        odo, T_map_cur, why = self._track_from(levels, self._T_map_prev, self._motion_prior(dt, max_gap), dt, info)
+        with self._img_lock:
+            img = self._image_poses.pop(float(stamp), None)
+        if self._velocity is None and img is not None and img[0] == self._last_tracked_stamp:
+            # no velocity (the map's start, after a gap) but its image was posed against the last fused frame:
+            # the odometry starts there (a velocity, where known, is the better start: unchanged)
+            T_init = inv_T(self._T_map_prev) @ img[1]
+        else:
+            T_init = self._motion_prior(dt, max_gap)
+        odo, T_map_cur, why = self._track_from(levels, self._T_map_prev, T_init, dt, info)
         # a young map restarts when the frame it lost follows a gap or comes before any frame rate is known (a live
         # start); a frame of a steady stream that does not fit (another scene, a glitch) is lost, never fused
         if why is not None and len(self._trajectory) <= cfg.restart_within and (gap or not self._dts):
@@ -463,7 +472,12 @@ class Fusion:
                 )
         # the prior: the depth odometry's velocity from the reference (never an image pose's: the photometric fit
         # is weakly constrained along rotation-translation couplings, and feeding it back would let it drift)
-        T_prior = T_map_ref @ self._motion_prior(dt_ref, self._max_gap())
+        with self._img_lock:  # the newest image posed against this reference, for a prior without a velocity
+            same = [(t, T) for t, (r, T) in self._image_poses.items() if r == s_ref and t < stamp]
+        if self._velocity is not None or not same:
+            T_prior = T_map_ref @ self._motion_prior(dt_ref, self._max_gap())
+        else:  # (never extrapolated: a velocity from image poses would carry their error forward)
+            T_prior = max(same, key=lambda x: x[0])[1]
         cur = image_levels(intensity(rgb), cfg.pyramid_levels, cfg.image_band)
         it = track_image(
             ref,
@@ -498,7 +512,10 @@ class Fusion:
                 return result(False, f"not tracked: texture inconsistent (NCC {it.ncc:.2f} < {lim:.2f})", **info)
             self._image_nccs.append(it.ncc)
             del self._image_nccs[:-10]
-        T_map_cur = T_map_ref @ T_ref_cur
+            T_map_cur = T_map_ref @ T_ref_cur
+            self._image_poses[float(stamp)] = (s_ref, T_map_cur)
+            while len(self._image_poses) > 64:  # bounded: the oldest go first
+                self._image_poses.pop(next(iter(self._image_poses)))
         return result(True, "tracked: image only", T_map_cur.copy(), **info)
 
     # ------------------------------------------------------------------ tracking

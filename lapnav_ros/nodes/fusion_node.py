@@ -75,6 +75,7 @@ class FusionNode(LapnavNode):
         self._pub_lock = threading.Lock()  # the two workers publish poses: each stamp once, in stamp order
         self._last_pub_ns: int | None = None
         self.image_poses = 0  # images posed from the image alone
+        self._untracked_logged = 0.0  # when the last "images without a pose" line was logged (throttled)
         self.image_worker = None
         if self.node_cfg.track_images:
             self.image_worker = NewestWorker(
@@ -169,6 +170,11 @@ class FusionNode(LapnavNode):
         res = fusion.track_image(image, ma.stamp_to_sec(msg.header.stamp))
         if not res.tracked:
             self.stats.dropped("image_untracked")
+            now = time.monotonic()
+            if now - self._untracked_logged >= 10.0:  # throttled: the count is on /diagnostics
+                self._untracked_logged = now
+                n = self.stats.drops["image_untracked"]
+                self.get_logger().info(f"{n} image(s) not posed from the image alone so far (latest: {res.status})")
             return
         if self._publish_pose(res.T_map_cam, msg.header.stamp):
             self.image_poses += 1
