@@ -76,7 +76,8 @@
     image_band: 0.05                     # images are aligned minus their local mean over this fraction of the width (shading, light fall-off and vignetting change with the camera's motion, texture does not; the coarsest level keeps it whole, for the basin of convergence); 0 = raw intensity
     image_iterations: [3, 5, 8]          # Gauss-Newton iterations (at most) per level, finest first
     image_min_overlap: 0.5               # not tracked when fewer of the last fused frame's model points land in the image (range 0.0..1.0)
-    image_min_ncc: 0.5                   # not tracked when the high-passed intensities of image and last fused frame correlate less at the estimate (NCC) ...
+    image_max_correction: 0.002          # m: not tracked when the fit moves the pose further than this from its prediction (the depth odometry's velocity from the last fused frame): a refinement, not a search
+    image_min_ncc: 0.7                   # not tracked when the high-passed intensities of image and last fused frame correlate less at the estimate (NCC) ...
     image_ncc_ratio: 0.8                 # ... or less than this x its median over the last 10 image-tracked frames
     # --- keyframes kept for localization ---
     keyframe_translation: 0.001          # m: a tracked frame this far from every keyframe becomes a keyframe (a revisit adds none)

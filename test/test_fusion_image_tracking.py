@@ -68,6 +68,21 @@ def test_image_tracking_leaves_the_map_alone():
     assert r4.tracked and _error_mm(fr, 4, r4.T_map_cam) < 0.05
 
 
+def test_image_far_beyond_the_prediction_is_refused():
+    """Ten frames (~7 mm) past the last fused frame the photometric fit lands in a wrong minimum whose texture
+    still correlates (NCC ~0.95: on near-planar tissue a sideways shift and a turn look alike); it moved the pose
+    3.5 mm from the velocity prediction, more than image_max_correction: no pose rather than a wrong one."""
+    seq = simulate(SimConfig(width=320, height=256, frames=24, motion="follow", fps=20.0))
+    fr = seq.frames
+    f = Fusion(FusionConfig(), seq.camera.rectified_view())
+    for j in (0, 4):
+        f.process(fr[j].gt_depth, fr[j].left, fr[j].stamp)
+    r = f.track_image(fr[5].left, fr[5].stamp)
+    assert r.tracked and _error_mm(fr, 5, r.T_map_cam) < 0.1
+    r = f.track_image(fr[10].left, fr[10].stamp)
+    assert not r.tracked and "from the prediction" in r.status, r.status
+
+
 def test_image_tracking_refuses_what_it_cannot_pose():
     seq = simulate(SimConfig(width=320, height=256, frames=8, motion="follow", fps=20.0))
     other = simulate(SimConfig(width=320, height=256, frames=8, motion="follow", fps=20.0, seed=7))

@@ -239,8 +239,14 @@ class FusionConfig:
     image_min_overlap: float = param(
         0.5, "not tracked when fewer of the last fused frame's model points land in the image", range=(0.0, 1.0)
     )
+    image_max_correction: float = param(
+        0.002,
+        "not tracked when the fit moves the pose further than this from its prediction (the depth odometry's "
+        "velocity from the last fused frame): a refinement, not a search",
+        unit="m",
+    )
     image_min_ncc: float = param(
-        0.5,
+        0.7,
         "not tracked when the high-passed intensities of image and last fused frame correlate less at the "
         "estimate (NCC) ...",
     )

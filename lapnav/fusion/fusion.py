@@ -500,6 +500,10 @@ class Fusion:
         if trans > lim_t or rot > lim_r:
             why = f"pose jump {trans * 1e3:.1f} mm / {np.degrees(rot):.1f} deg in {dt_ref:.3f} s"
             return result(False, f"not tracked: {why}", **info)
+        dtr, _ = motion_size(inv_T(T_prior) @ T_map_ref @ T_ref_cur)
+        if dtr > cfg.image_max_correction:  # a refinement of the prediction, not a search: far from it, unsure
+            why = f"the fit moved {dtr * 1e3:.1f} mm from the prediction (> {cfg.image_max_correction * 1e3:.1f} mm)"
+            return result(False, f"not tracked: {why}", **info)
         if not it.overlap >= cfg.image_min_overlap:
             return result(False, f"not tracked: {100 * it.overlap:.0f}% of the reference in the image", **info)
         if not it.condition >= cfg.min_condition:
