@@ -72,13 +72,13 @@
     active_window: 200                   # frames: only surfels updated within the last this-many fused frames are ACTIVE (rendered for the prediction and the model checks, tracked against, fused into, pruned); older ones are INACTIVE (kept: exported, in the saved map, relocalization keyframes) and re-activated when the camera comes back (revisit check below, or a relocalized pose); 0 = every surfel active (the whole map rendered every frame)
     reactivate_agreement: 0.5            # a revisit: the inactive surfels rendered at the tracked pose where the active model shows nothing are re-activated (the frame fuses into them, no duplicate surface) when at least this share of them agree with the frame (depth within gamma_depth, normal within gamma_theta); only the agreeing ones are (range 0.0..1.0)
     # --- image-only tracking (lapnav.fusion.image_tracking) ---
-    image_max_age: 1.0                   # s: an image without depth (Fusion.track_image: the live graph's images between depth maps) is tracked photometrically against the last fused frame only while that frame is at most this old (stamp time); older: no pose until depth comes
+    image_max_age: 0.5                   # s: an image without depth (Fusion.track_image: the live graph's images between depth maps) is tracked photometrically against the last fused frame only while that frame is at most this old (stamp time); older: no pose until depth comes
     image_band: 0.05                     # images are aligned minus their local mean over this fraction of the width (shading, light fall-off and vignetting change with the camera's motion, texture does not; the coarsest level keeps it whole, for the basin of convergence); 0 = raw intensity
     image_iterations: [3, 5, 8]          # Gauss-Newton iterations (at most) per level, finest first
     image_min_overlap: 0.5               # not tracked when fewer of the last fused frame's model points land in the image (range 0.0..1.0)
-    image_max_correction: 0.002          # m: not tracked when the fit moves the pose further than this from its prediction (the depth odometry's velocity from the last fused frame): a refinement, not a search
+    image_max_correction: 0.005          # m: not tracked when the fit moves the pose further than this from its prediction (the depth odometry's velocity from the last fused frame; an accelerating camera is 2-3 mm off it after 0.3 s): a refinement, not a search
     image_min_ncc: 0.7                   # not tracked when the high-passed intensities of image and last fused frame correlate less at the estimate (NCC) ...
-    image_ncc_ratio: 0.8                 # ... or less than this x its median over the last 10 image-tracked frames
+    image_ncc_ratio: 0.85                # ... or less than this x its median over the last 10 image-tracked frames
     # --- keyframes kept for localization ---
     keyframe_translation: 0.001          # m: a tracked frame this far from every keyframe becomes a keyframe (a revisit adds none)
     keyframe_rotation: 0.0175            # rad: ... or rotated this much (1 deg)

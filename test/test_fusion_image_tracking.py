@@ -68,19 +68,27 @@ def test_image_tracking_leaves_the_map_alone():
     assert r4.tracked and _error_mm(fr, 4, r4.T_map_cam) < 0.05
 
 
-def test_image_far_beyond_the_prediction_is_refused():
-    """Ten frames (~7 mm) past the last fused frame the photometric fit lands in a wrong minimum whose texture
-    still correlates (NCC ~0.95: on near-planar tissue a sideways shift and a turn look alike); it moved the pose
-    3.5 mm from the velocity prediction, more than image_max_correction: no pose rather than a wrong one."""
+def test_image_far_from_the_last_fused_frame_is_refused():
+    """Twelve frames (~8 mm) past the last fused frame the photometric fit of a procedural flight lands in a wrong
+    minimum (5.5 mm off; measured with the checks off): its texture correlation (NCC 0.68) is below
+    image_min_ncc, and its fit moved the pose further than image_max_correction allows: no pose, not a wrong one.
+    Ten frames past it the fit is still right (0.01 mm) and accepted."""
     seq = simulate(SimConfig(width=320, height=256, frames=24, motion="follow", fps=20.0))
     fr = seq.frames
-    f = Fusion(FusionConfig(), seq.camera.rectified_view())
-    for j in (0, 4):
-        f.process(fr[j].gt_depth, fr[j].left, fr[j].stamp)
-    r = f.track_image(fr[5].left, fr[5].stamp)
-    assert r.tracked and _error_mm(fr, 5, r.T_map_cam) < 0.1
-    r = f.track_image(fr[10].left, fr[10].stamp)
-    assert not r.tracked and "from the prediction" in r.status, r.status
+
+    def fit(cfg, far):
+        f = Fusion(cfg, seq.camera.rectified_view())
+        for j in (0, 4):
+            f.process(fr[j].gt_depth, fr[j].left, fr[j].stamp)
+        return f.track_image(fr[far].left, fr[far].stamp)
+
+    free = FusionConfig(image_max_age=5.0, image_min_ncc=0.0, image_ncc_ratio=0.0, image_max_correction=1.0)
+    wrong = fit(free, 12)
+    assert wrong.tracked and _error_mm(fr, 12, wrong.T_map_cam) > 2.0  # the wrong minimum, with the checks off
+    r = fit(FusionConfig(image_max_age=5.0), 12)
+    assert not r.tracked and ("NCC" in r.status or "prediction" in r.status), r.status
+    r = fit(FusionConfig(image_max_age=5.0), 10)
+    assert r.tracked and _error_mm(fr, 10, r.T_map_cam) < 0.1, r.status
 
 
 def test_image_tracking_refuses_what_it_cannot_pose():

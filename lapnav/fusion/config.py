@@ -222,7 +222,7 @@ class FusionConfig:
         range=(0.0, 1.0),
     )
     image_max_age: float = param(
-        1.0,
+        0.5,
         "an image without depth (Fusion.track_image: the live graph's images between depth maps) is tracked "
         "photometrically against the last fused frame only while that frame is at most this old (stamp time); "
         "older: no pose until depth comes",
@@ -240,9 +240,10 @@ class FusionConfig:
         0.5, "not tracked when fewer of the last fused frame's model points land in the image", range=(0.0, 1.0)
     )
     image_max_correction: float = param(
-        0.002,
+        0.005,
         "not tracked when the fit moves the pose further than this from its prediction (the depth odometry's "
-        "velocity from the last fused frame): a refinement, not a search",
+        "velocity from the last fused frame; an accelerating camera is 2-3 mm off it after 0.3 s): a refinement, "
+        "not a search",
         unit="m",
     )
     image_min_ncc: float = param(
@@ -250,7 +251,7 @@ class FusionConfig:
         "not tracked when the high-passed intensities of image and last fused frame correlate less at the "
         "estimate (NCC) ...",
     )
-    image_ncc_ratio: float = param(0.8, "... or less than this x its median over the last 10 image-tracked frames")
+    image_ncc_ratio: float = param(0.85, "... or less than this x its median over the last 10 image-tracked frames")
     keyframe_translation: float = param(
         0.001,
         "a tracked frame this far from every keyframe becomes a keyframe (a revisit adds none)",
