@@ -266,7 +266,7 @@ class FusionNode(LapnavNode):
         reason = getattr(res, "reason", "") or res.status
         level = {"tracking": OK, "initialising": WARN, "relocalized": WARN}.get(state, ERROR)
         if state == "tracking" and res.tracked:
-            msg = f"tracking ({res.num_surfels} surfels)"
+            msg = f"tracking ({res.num_surfels} surfels; {self.image_poses} images posed from the image alone)"
         elif res.status.startswith("skipped"):
             level, msg = WARN, res.status
         else:
