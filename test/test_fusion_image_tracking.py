@@ -54,6 +54,19 @@ def test_image_poses_between_depth_frames_real_texture(shared_data):
     _check_accuracy(seq, every=4, lag=3, median_mm=0.05, max_mm=0.12, min_tracked=0.9)
 
 
+def test_image_poses_under_exposure_and_focus_changes():
+    """Each image its own gain (0.7-1.3), gamma (0.8-1.2) and blur (up to 1.2 px), as an endoscope's auto-exposure
+    and focus give: the band-passed, contrast-normalised comparison still poses them (before the normalisation the
+    fit diverged on 1 image in 5 and one pose 2.4 mm off passed the checks)."""
+    from helpers.tissue import photometric
+
+    seq = simulate(SimConfig(width=320, height=256, frames=24, motion="follow", fps=20.0))
+    rng = np.random.default_rng(1)
+    for fr in seq.frames:
+        fr.left = photometric(fr.left, rng)
+    _check_accuracy(seq, every=4, lag=3, median_mm=0.06, max_mm=0.2, min_tracked=0.9)
+
+
 def test_image_tracking_leaves_the_map_alone():
     seq = simulate(SimConfig(width=160, height=128, frames=6, motion="follow", fps=20.0))
     fr = seq.frames

@@ -233,7 +233,8 @@ class FusionConfig:
         0.05,
         "images are aligned minus their local mean over this fraction of the width (shading, light fall-off and "
         "vignetting change with the camera's motion, texture does not; the coarsest level keeps it whole, for the "
-        "basin of convergence); 0 = raw intensity",
+        "basin of convergence); each level is divided by its contrast (std: exposure and gain changes); 0 = minus "
+        "the mean only",
     )
     image_iterations: tuple = param((3, 5, 8), "Gauss-Newton iterations (at most) per level, finest first")
     image_min_overlap: float = param(

@@ -62,19 +62,23 @@ def highpass(gray: np.ndarray, width_fraction: float, full_width: int) -> np.nda
 
 def band(g: np.ndarray, fraction: float) -> np.ndarray:
     """The intensity the alignment compares: minus its local box mean over ``fraction`` x the image width (the
-    light guide's shading, its fall-off and vignetting change as the camera moves, the tissue's texture does not);
-    ``fraction`` 0: the intensity itself."""
-    if fraction <= 0:
-        return g
-    k = 2 * max(1, int(round(0.5 * fraction * g.shape[1]))) + 1
-    return g - cv2.blur(g, (k, k))
+    light guide's shading, its fall-off and vignetting change as the camera moves, the tissue's texture does not;
+    ``fraction`` 0: minus its mean), divided by its standard deviation over the image (an exposure or gain change
+    between the frames scales the contrast, not the geometry)."""
+    if fraction > 0:
+        k = 2 * max(1, int(round(0.5 * fraction * g.shape[1]))) + 1
+        b = g - cv2.blur(g, (k, k))
+    else:
+        b = g - np.float32(g.mean())
+    sd = float(b.std())
+    return b * np.float32(1.0 / sd) if sd > 1e-6 else b
 
 
 def image_levels(gray: np.ndarray, levels: int, fraction: float = 0.0) -> list[np.ndarray]:
     """(3, h, w) float32 per level (finest first): the band-passed intensity (``band``), d/du, d/dv."""
     out, g = [], gray
     for lv in range(levels):
-        b = band(g, fraction) if lv + 1 < levels else g  # the coarsest level whole: the basin of convergence
+        b = band(g, fraction if lv + 1 < levels else 0.0)  # the coarsest level whole: the basin of convergence
         gx = cv2.Sobel(b, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
         gy = cv2.Sobel(b, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
         out.append(np.ascontiguousarray(np.stack([b, gx, gy])))
@@ -102,7 +106,7 @@ def make_reference(
     for lv, ((vert, _), fl) in enumerate(zip(pred, levels)):
         v = vert.cpu().numpy()
         g = fl.grad[0].cpu().numpy()
-        g = band(g, band_fraction) if lv + 1 < len(pred) else g
+        g = band(g, band_fraction if lv + 1 < len(pred) else 0.0)
         s = int(strides[lv])
         ok = np.zeros(v.shape[1:], bool)
         ok[::s, ::s] = v[2, ::s, ::s] > 0
