@@ -76,6 +76,7 @@
     image_band: 0.05                     # images are aligned minus their local mean over this fraction of the width (shading, light fall-off and vignetting change with the camera's motion, texture does not; the coarsest level keeps it whole, for the basin of convergence); each level is divided by its contrast (std: exposure and gain changes); 0 = minus the mean only
     image_iterations: [3, 5, 8]          # Gauss-Newton iterations (at most) per level, finest first
     image_min_overlap: 0.5               # not tracked when fewer of the last fused frame's model points land in the image (range 0.0..1.0)
+    image_max_motion: 0.08               # not tracked when the image is predicted (or fitted) further from the last fused frame than this: its translation over the scene's median depth plus its rotation (rad), ~ the image shift over the focal length; the fit's basin (sim 640x512 flight, exact depth, checks off: right to 0.12 mm below 0.06, 4 % wrong at 0.06-0.08 (NCC 0.63-0.65: refused), half wrong at 0.08-0.10)
     image_max_correction: 0.005          # m: not tracked when the fit moves the pose further than this from its prediction (the depth odometry's velocity from the last fused frame; an accelerating camera is 2-3 mm off it after 0.3 s): a refinement, not a search
     image_min_ncc: 0.7                   # not tracked when the high-passed intensities of image and last fused frame correlate less at the estimate (NCC) ...
     image_ncc_ratio: 0.85                # ... or less than this x its median over the last 10 image-tracked frames

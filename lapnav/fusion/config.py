@@ -240,6 +240,13 @@ class FusionConfig:
     image_min_overlap: float = param(
         0.5, "not tracked when fewer of the last fused frame's model points land in the image", range=(0.0, 1.0)
     )
+    image_max_motion: float = param(
+        0.08,
+        "not tracked when the image is predicted (or fitted) further from the last fused frame than this: its "
+        "translation over the scene's median depth plus its rotation (rad), ~ the image shift over the focal "
+        "length; the fit's basin (sim 640x512 flight, exact depth, checks off: right to 0.12 mm below 0.06, 4 % "
+        "wrong at 0.06-0.08 (NCC 0.63-0.65: refused), half wrong at 0.08-0.10)",
+    )
     image_max_correction: float = param(
         0.005,
         "not tracked when the fit moves the pose further than this from its prediction (the depth odometry's "

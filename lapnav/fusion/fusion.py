@@ -478,6 +478,14 @@ class Fusion:
             T_prior = T_map_ref @ self._motion_prior(dt_ref, self._max_gap())
         else:  # (never extrapolated: a velocity from image poses would carry their error forward)
             T_prior = max(same, key=lambda x: x[0])[1]
+
+        def apparent(T_ref_x):  # the image motion a pose implies: translation over the scene's depth + rotation
+            t, r = motion_size(T_ref_x)
+            return t / ref.median_z + r
+
+        a = apparent(inv_T(T_map_ref) @ T_prior)
+        if a > cfg.image_max_motion:  # beyond the fit's basin of convergence: no answer rather than a wrong one
+            return result(False, f"not tracked: predicted too far from the last fused frame ({a:.3f} of the depth)")
         cur = image_levels(intensity(rgb), cfg.pyramid_levels, cfg.image_band)
         it = track_image(
             ref,
@@ -496,6 +504,9 @@ class Fusion:
             return result(False, "not tracked: image alignment diverged", **info)
         T_ref_cur = inv_T(it.T_cur_ref)
         trans, rot = motion_size(T_ref_cur)
+        a = apparent(T_ref_cur)
+        if a > cfg.image_max_motion:
+            return result(False, f"not tracked: too far from the last fused frame ({a:.3f} of the depth)", **info)
         lim_t, lim_r = cfg.max_speed * dt_ref, cfg.max_angular_speed * dt_ref
         if trans > lim_t or rot > lim_r:
             why = f"pose jump {trans * 1e3:.1f} mm / {np.degrees(rot):.1f} deg in {dt_ref:.3f} s"
