@@ -43,10 +43,10 @@ from ..working_resolution import grid_factor, resize_frame, working_camera
 from . import integrate_numba
 from .config import FusionConfig
 from .image_quality import DetailMonitor, fine_detail
-from .image_tracking import image_levels, make_reference, track_image
+from .image_tracking import highpass, image_levels, make_reference, track_image
 from .kernels import pick_kernels
 from .keyframes import KeyframeSelector
-from .odometry import motion_size, track
+from .odometry import depth_scaled_condition, motion_size, track
 from .pyramid import PyramidBuilder, intensity
 from .relocalization import KeyframeDatabase
 from .surfel_init import confidence_map
@@ -422,11 +422,12 @@ class Fusion:
     def track_image(self, image: np.ndarray, stamp: float) -> TrackResult:
         """The pose of an image whose depth has not come (a live graph's images between depth maps), from the
         image alone: photometric alignment against the last fused frame (lapnav.fusion.image_tracking), checked
-        (overlap, conditioning, speed limits, texture correlation at the estimate). Nothing is fused and the
-        tracker's state does not change; ``tracked`` False (status ``not tracked: <why>``) when there is no
-        recent reference or a check fails: such an image has no pose until its depth (or a later one) comes.
-        A tracked image's pose starts the odometry of its depth when that comes. Safe to call while ``process``
-        runs on another thread."""
+        (reference age, distance from the reference, speed limits, correction of the prediction, overlap,
+        conditioning, texture correlation at the estimate). Nothing is fused and the tracker's state does not
+        change; ``tracked`` False (status ``not tracked: <why>``) when there is no recent reference or a check
+        fails: such an image has no pose until its depth (or a later one) comes. Without a depth velocity (the
+        map's start, after a gap) a tracked image's pose starts the odometry of its depth. Safe to call while
+        ``process`` runs on another thread."""
         t0 = time.perf_counter()
         cfg = self.cfg
         ref_frame = self._ref_frame
@@ -470,13 +471,13 @@ class Fusion:
                 ref = self._ref = make_reference(
                     s_ref, T_map_ref, pred, levels, self.K, cfg.strides, cfg.check_highpass, self.width, cfg.image_band
                 )
-        # the prior: the depth odometry's velocity from the reference (never an image pose's: the photometric fit
-        # is weakly constrained along rotation-translation couplings, and feeding it back would let it drift)
-        with self._img_lock:  # the newest image posed against this reference, for a prior without a velocity
             same = [(t, T) for t, (r, T) in self._image_poses.items() if r == s_ref and t < stamp]
+        # the prior: the depth odometry's velocity from the reference, never a velocity from image poses (the
+        # photometric fit is weakly constrained along rotation-translation couplings: fed back, its error would
+        # drift); without a velocity, the newest image posed against this reference, as it is
         if self._velocity is not None or not same:
             T_prior = T_map_ref @ self._motion_prior(dt_ref, self._max_gap())
-        else:  # (never extrapolated: a velocity from image poses would carry their error forward)
+        else:
             T_prior = max(same, key=lambda x: x[0])[1]
 
         def apparent(T_ref_x):  # the image motion a pose implies: translation over the scene's depth + rotation
@@ -503,6 +504,7 @@ class Fusion:
         if not np.all(np.isfinite(it.T_cur_ref)):
             return result(False, "not tracked: image alignment diverged", **info)
         T_ref_cur = inv_T(it.T_cur_ref)
+        T_map_cur = T_map_ref @ T_ref_cur
         trans, rot = motion_size(T_ref_cur)
         a = apparent(T_ref_cur)
         if a > cfg.image_max_motion:
@@ -511,7 +513,7 @@ class Fusion:
         if trans > lim_t or rot > lim_r:
             why = f"pose jump {trans * 1e3:.1f} mm / {np.degrees(rot):.1f} deg in {dt_ref:.3f} s"
             return result(False, f"not tracked: {why}", **info)
-        dtr, _ = motion_size(inv_T(T_prior) @ T_map_ref @ T_ref_cur)
+        dtr, _ = motion_size(inv_T(T_prior) @ T_map_cur)
         if dtr > cfg.image_max_correction:  # a refinement of the prediction, not a search: far from it, unsure
             why = f"the fit moved {dtr * 1e3:.1f} mm from the prediction (> {cfg.image_max_correction * 1e3:.1f} mm)"
             return result(False, f"not tracked: {why}", **info)
@@ -527,7 +529,6 @@ class Fusion:
                 return result(False, f"not tracked: texture inconsistent (NCC {it.ncc:.2f} < {lim:.2f})", **info)
             self._image_nccs.append(it.ncc)
             del self._image_nccs[:-10]
-            T_map_cur = T_map_ref @ T_ref_cur
             self._image_poses[float(stamp)] = (s_ref, T_map_cur)
             while len(self._image_poses) > 64:  # bounded: the oldest go first
                 self._image_poses.pop(next(iter(self._image_poses)))
@@ -676,7 +677,7 @@ class Fusion:
             wm = cv2.blur(seen2.astype(np.float32), (k, k))
             hm = gm - cv2.blur(gm, (k, k)) / np.maximum(wm, 1e-3)
             gf = levels[1].grad[0].cpu().numpy() if len(levels) > 1 else lv.grad[0].cpu().numpy()[::2, ::2]
-            hf = gf - cv2.blur(gf, (k, k))
+            hf = highpass(gf, cfg.check_highpass, w)
             rr, cc = np.nonzero(has)
             rr, cc = rr[agree] * s // 2, cc[agree] * s // 2
             x, y = hm[rr, cc].astype(np.float64), hf[rr, cc].astype(np.float64)
@@ -930,13 +931,10 @@ class Fusion:
 def _condition(H: np.ndarray | None, levels) -> float:
     """Smallest / largest eigenvalue of the 6x6 odometry system with the rotation block scaled by the frame's
     median depth (so both blocks are in metres); nan without a system."""
-    if H is None or not np.all(np.isfinite(H)):
+    if H is None:
         return float("nan")
     z = levels[-1].vertex[2][levels[-1].valid]
-    zm = float(z.median()) if z.numel() else 0.05
-    S = np.diag([1.0, 1.0, 1.0, 1.0 / zm, 1.0 / zm, 1.0 / zm])
-    ev = np.linalg.eigvalsh(S @ H @ S)
-    return float(ev[0] / ev[-1]) if ev[-1] > 0 else 0.0
+    return depth_scaled_condition(H, float(z.median()) if z.numel() else 0.05)
 
 
 def _fill_splat_holes(vert: np.ndarray, nrm: np.ndarray, passes: int = 2) -> tuple[np.ndarray, np.ndarray]:

@@ -25,8 +25,8 @@ import cv2
 import numpy as np
 
 from ..geometry import exp_se3
-from .odometry import _mad_scale_np, _solve
-from .pyramid import level_K
+from .odometry import _mad_scale_np, _solve, depth_scaled_condition
+from .pyramid import intensity_gradients, level_K
 
 
 @dataclass
@@ -78,10 +78,7 @@ def image_levels(gray: np.ndarray, levels: int, fraction: float = 0.0) -> list[n
     """(3, h, w) float32 per level (finest first): the band-passed intensity (``band``), d/du, d/dv."""
     out, g = [], gray
     for lv in range(levels):
-        b = band(g, fraction if lv + 1 < levels else 0.0)  # the coarsest level whole: the basin of convergence
-        gx = cv2.Sobel(b, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-        gy = cv2.Sobel(b, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-        out.append(np.ascontiguousarray(np.stack([b, gx, gy])))
+        out.append(intensity_gradients(band(g, fraction if lv + 1 < levels else 0.0)))  # coarsest whole: basin
         if lv + 1 < levels:
             g = cv2.pyrDown(g)
     return out
@@ -187,7 +184,7 @@ def track_image(
         n_in / m_last,
         rms,
         _ncc(ref, cur, K, S, highpass_fraction, width),
-        _condition(H_last, ref.median_z),
+        depth_scaled_condition(H_last, ref.median_z),
         iters,
     )
 
@@ -216,12 +213,3 @@ def _ncc(ref: Reference, cur: list[np.ndarray], K: np.ndarray, S: np.ndarray, fr
     y -= y.mean()
     den = np.sqrt(np.dot(x, x) * np.dot(y, y))
     return float(np.dot(x, y) / den) if den > 0 else 0.0
-
-
-def _condition(H: np.ndarray, median_z: float) -> float:
-    """Smallest / largest eigenvalue of H with the rotation block scaled by the median depth (both in metres)."""
-    if not np.all(np.isfinite(H)):
-        return float("nan")
-    S = np.diag([1.0, 1.0, 1.0, 1.0 / median_z, 1.0 / median_z, 1.0 / median_z])
-    ev = np.linalg.eigvalsh(S @ H @ S)
-    return float(ev[0] / ev[-1]) if ev[-1] > 0 else 0.0

@@ -95,6 +95,16 @@ def _solve(Hm: np.ndarray, bv: np.ndarray) -> np.ndarray | None:
     return xi if np.all(np.isfinite(xi)) else None
 
 
+def depth_scaled_condition(H: np.ndarray, median_z: float) -> float:
+    """Smallest / largest eigenvalue of a 6x6 system with the rotation block scaled by the median depth (both
+    blocks in metres); nan when not finite."""
+    if not np.all(np.isfinite(H)):
+        return float("nan")
+    S = np.diag([1.0, 1.0, 1.0, 1.0 / median_z, 1.0 / median_z, 1.0 / median_z])
+    ev = np.linalg.eigvalsh(S @ H @ S)
+    return float(ev[0] / ev[-1]) if ev[-1] > 0 else 0.0
+
+
 @dataclass
 class LinearSystem:
     """One Gauss-Newton linearisation of a level at a pose."""

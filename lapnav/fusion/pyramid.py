@@ -23,6 +23,13 @@ def intensity(image: np.ndarray) -> np.ndarray:
     return image.astype(np.float32) * np.float32(1.0 / 255.0)
 
 
+def intensity_gradients(g: np.ndarray) -> np.ndarray:
+    """(3, h, w) float32: the image, d/du, d/dv (Sobel / 8) — what the photometric terms sample."""
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    return np.ascontiguousarray(np.stack([g, gx, gy]))
+
+
 def level_K(K: np.ndarray, level: int) -> np.ndarray:
     s = 0.5**level
     return np.diag([s, s, 1.0]) @ np.asarray(K, float)
@@ -70,9 +77,7 @@ class PyramidBuilder:
                 k = max(1, self.normal_smoothing >> l) if self.normal_smoothing > 0 else 0
                 nrm, ok = self.normals(vert, self.max_depth_jump, 1, self.K[l], smooth_depth(d, k))
                 ok = ok & torch.isfinite(d)
-            gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-            gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-            gt = torch.as_tensor(np.stack([g, gx, gy]), device=self.device)
+            gt = torch.as_tensor(intensity_gradients(g), device=self.device)
             out.append(Level(self.K[l], vert, nrm, ok, gt))
             if l + 1 < self.levels:
                 d = d[::2, ::2].contiguous()

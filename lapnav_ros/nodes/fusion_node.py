@@ -176,21 +176,22 @@ class FusionNode(LapnavNode):
                 n = self.stats.drops["image_untracked"]
                 self.get_logger().info(f"{n} image(s) not posed from the image alone so far (latest: {res.status})")
             return
-        if self._publish_pose(res.T_map_cam, msg.header.stamp):
+        pose = ma.matrix_to_pose_stamped(res.T_map_cam, msg.header.stamp, self.node_cfg.map_frame)
+        if self._publish_pose(pose, res.T_map_cam):
             self.image_poses += 1
 
-    def _publish_pose(self, T_map_cam, stamp) -> PoseStamped | None:
-        """/lapnav/pose and /tf for a stamp newer than every pose already out (else nothing: each stamp once, in
-        stamp order); the message, or None."""
-        k = stamp.sec * 1_000_000_000 + stamp.nanosec
+    def _publish_pose(self, pose: PoseStamped, T_map_cam) -> bool:
+        """/lapnav/pose and /tf when the pose's stamp is newer than every pose already out (else nothing: each
+        stamp once, in stamp order); whether it went out."""
+        stamp = pose.header.stamp
+        k = header_stamp_ns(pose)
         with self._pub_lock:
             if self._last_pub_ns is not None and k <= self._last_pub_ns:
-                return None
+                return False
             self._last_pub_ns = k
-            pose = ma.matrix_to_pose_stamped(T_map_cam, stamp, self.node_cfg.map_frame)
             self.pub_pose.publish(pose)
             self._tf_pose(T_map_cam, stamp)
-        return pose
+        return True
 
     def on_frame(self, depth_msg: Image, image_msg: Image) -> None:
         cam = self.cams.camera()
@@ -251,8 +252,8 @@ class FusionNode(LapnavNode):
             return
         self._dirty = self._dirty or res.fused
         # published unless its image was posed already (or a newer one was): the path gets the fused pose
-        self._publish_pose(res.T_map_cam, depth_msg.header.stamp)
         pose = ma.matrix_to_pose_stamped(res.T_map_cam, depth_msg.header.stamp, self.node_cfg.map_frame)
+        self._publish_pose(pose, res.T_map_cam)
         self.path.header.stamp = depth_msg.header.stamp
         self.path.poses.append(pose)
         now = time.monotonic()
