@@ -20,6 +20,8 @@ both also on the 1280x1024 flight; ``debias10`` = depth's bias curve calibrated 
 (``debias_refresh: 10``); ``numba1`` = ``NUMBA_NUM_THREADS=1`` (depth's post-processing passes serial).
 ``kf6mm`` = relocalization keyframes 6 mm apart instead of 3; ``noreloc`` = no relocalization (what its keyframes cost).
 ``noimage`` = fusion_node without image-only tracking (``track_images: false``: a pose only for frames with depth).
+``basin08`` = image-only tracking as before its coarsest level was band-passed (``image_coarse_band: 0``,
+``image_max_motion: 0.08``).
 Usage: ``python bench/bench_live.py [--frames 120] [--json OUT] [--flights sim640,real640,sim1280]
 [--rates 0.5,1,1.5] [--profiles default,fusion640,ww320,glibc_malloc]``.
 """
@@ -52,9 +54,10 @@ PROFILES = {
     "kf6mm": {"fusion.reloc_keyframe_translation": 0.006},  # relocalization keyframes twice as far apart
     "noreloc": {"fusion.relocalize": False},  # no relocalization keyframes at all (the bound of what they cost)
     "noimage": {"fusion.track_images": False},  # poses only for frames with depth (no image-only tracking)
+    "basin08": {"fusion.image_coarse_band": 0.0, "fusion.image_max_motion": 0.08},  # the coarsest level whole
 }
 # the profiles also run on the 1280x1024 flight
-FULL_SIZE_PROFILES = ("default", "glibc_malloc", "rect_full", "noimage")
+FULL_SIZE_PROFILES = ("default", "glibc_malloc", "rect_full", "noimage", "basin08")
 FULL_SIZE_ONLY = ("rect_full",)  # no difference below 1280 px: run on the 1280x1024 flight only
 
 

@@ -212,3 +212,40 @@ def test_fusion_node_poses_images_without_depth(sim_bag, tmp_path):
             assert p.poll() is None
     finally:
         ros.close()
+
+
+def _basin_errors(seq, cfg: FusionConfig, lags) -> list[tuple[float, float]]:
+    """(distance from the reference, error mm) of images ``lags`` frames past a fused frame, checks off."""
+    import cv2
+
+    fr = seq.frames
+    out = []
+    for start in range(0, len(fr) - 4 - max(lags), 6):
+        f = Fusion(cfg, seq.camera.rectified_view())
+        for j in (start, start + 2, start + 4):
+            assert f.process(fr[j].gt_depth, fr[j].left, fr[j].stamp).tracked
+        ref = start + 4
+        z = float(np.median(fr[ref].gt_depth[fr[ref].gt_depth > 0]))
+        for lag in lags:
+            k = ref + lag
+            r = f.track_image(fr[k].left, fr[k].stamp)
+            D = inv_T(fr[ref].gt_pose) @ fr[k].gt_pose
+            dist = np.linalg.norm(D[:3, 3]) / z + np.linalg.norm(cv2.Rodrigues(D[:3, :3])[0])
+            out.append((float(dist), _error_mm(fr[start:], k - start, r.T_map_cam)))
+    return out
+
+
+def test_image_fit_basin_reaches_image_max_motion():
+    """Images up to image_max_motion (0.10 of the depth) from the fused frame converge to the right pose with
+    every other check off: the coarsest level minus its mean over half its width (image_coarse_band). With that
+    level whole (as before) the light's fall-off across the view pulls some of these fits into a wrong minimum."""
+    seq = simulate(SimConfig(width=320, height=256, frames=48, motion="follow", fps=20.0, seed=2))
+    free = dict(
+        image_max_age=5.0, image_min_ncc=-1.0, image_ncc_ratio=0.0, image_max_correction=1.0, image_max_motion=1.0
+    )
+    lags = (5, 6, 7, 8)
+    rows = [(d, e) for d, e in _basin_errors(seq, FusionConfig(**free), lags) if 0.06 <= d < 0.10]
+    assert len(rows) >= 8, rows
+    assert max(e for _, e in rows) < 0.3, rows
+    whole = _basin_errors(seq, FusionConfig(**free, image_coarse_band=0.0), lags)
+    assert max(e for d, e in whole if 0.06 <= d < 0.10) > 0.3  # the failure this setting removes

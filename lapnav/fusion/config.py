@@ -232,20 +232,28 @@ class FusionConfig:
     image_band: float = param(
         0.05,
         "images are aligned minus their local mean over this fraction of the width (shading, light fall-off and "
-        "vignetting change with the camera's motion, texture does not; the coarsest level keeps it whole, for the "
-        "basin of convergence); each level is divided by its contrast (std: exposure and gain changes); 0 = minus "
-        "the mean only",
+        "vignetting change with the camera's motion, texture does not); each level is divided by its contrast "
+        "(std: exposure and gain changes); 0 = minus the mean only",
+    )
+    image_coarse_band: float = param(
+        0.5,
+        "... at the coarsest level, over this fraction of its width (wider: its coarse structure gives the basin "
+        "of convergence; minus the light's fall-off over the view, which moves with the camera); 0 = minus the "
+        "mean only. bench/bench_image_basin.py (640x512 sim and real-texture flights, follow, random, zoom_in, "
+        "2 seeds each, exact depth, checks off): fits 0.06-0.10 of the depth from the reference wrong (> 0.3 mm) "
+        "0 of 97 (sim) and 0 of 228 (real) with 0.5, 4 of 97 and 0 of 228 with 0 (the coarsest level whole)",
     )
     image_iterations: tuple = param((3, 5, 8), "Gauss-Newton iterations (at most) per level, finest first")
     image_min_overlap: float = param(
         0.5, "not tracked when fewer of the last fused frame's model points land in the image", range=(0.0, 1.0)
     )
     image_max_motion: float = param(
-        0.08,
+        0.10,
         "not tracked when the image is predicted (or fitted) further from the last fused frame than this: its "
         "translation over the scene's median depth plus its rotation (rad), ~ the image shift over the focal "
-        "length; the fit's basin (sim 640x512 flight, exact depth, checks off: right to 0.12 mm below 0.06, 4 % "
-        "wrong at 0.06-0.08 (NCC 0.63-0.65: refused), half wrong at 0.08-0.10)",
+        "length; the fit's basin (bench/bench_image_basin.py: 640x512 sim and real-texture flights, follow, "
+        "random, zoom_in, exact depth, checks off: 0 of 325 fits wrong (> 0.3 mm) at 0.06-0.10, 12 of 107 at "
+        "0.10-0.12)",
     )
     image_max_correction: float = param(
         0.005,

@@ -469,7 +469,16 @@ class Fusion:
             ref = self._ref
             if ref is None or ref.stamp != s_ref:
                 ref = self._ref = make_reference(
-                    s_ref, T_map_ref, pred, levels, self.K, cfg.strides, cfg.check_highpass, self.width, cfg.image_band
+                    s_ref,
+                    T_map_ref,
+                    pred,
+                    levels,
+                    self.K,
+                    cfg.strides,
+                    cfg.check_highpass,
+                    self.width,
+                    cfg.image_band,
+                    cfg.image_coarse_band,
                 )
             same = [(t, T) for t, (r, T) in self._image_poses.items() if r == s_ref and t < stamp]
         # the prior: the depth odometry's velocity from the reference, never a velocity from image poses (the
@@ -487,7 +496,7 @@ class Fusion:
         a = apparent(inv_T(T_map_ref) @ T_prior)
         if a > cfg.image_max_motion:  # beyond the fit's basin of convergence: no answer rather than a wrong one
             return result(False, f"not tracked: predicted too far from the last fused frame ({a:.3f} of the depth)")
-        cur = image_levels(intensity(rgb), cfg.pyramid_levels, cfg.image_band)
+        cur = image_levels(intensity(rgb), cfg.pyramid_levels, cfg.image_band, cfg.image_coarse_band)
         it = track_image(
             ref,
             cur,

@@ -74,11 +74,14 @@ def band(g: np.ndarray, fraction: float) -> np.ndarray:
     return b * np.float32(1.0 / sd) if sd > 1e-6 else b
 
 
-def image_levels(gray: np.ndarray, levels: int, fraction: float = 0.0) -> list[np.ndarray]:
-    """(3, h, w) float32 per level (finest first): the band-passed intensity (``band``), d/du, d/dv."""
+def image_levels(
+    gray: np.ndarray, levels: int, fraction: float = 0.0, coarse_fraction: float = 0.0
+) -> list[np.ndarray]:
+    """(3, h, w) float32 per level (finest first): the band-passed intensity (``band``: ``fraction`` of the
+    width, ``coarse_fraction`` at the coarsest level), d/du, d/dv."""
     out, g = [], gray
     for lv in range(levels):
-        out.append(intensity_gradients(band(g, fraction if lv + 1 < levels else 0.0)))  # coarsest whole: basin
+        out.append(intensity_gradients(band(g, fraction if lv + 1 < levels else coarse_fraction)))
         if lv + 1 < levels:
             g = cv2.pyrDown(g)
     return out
@@ -94,16 +97,18 @@ def make_reference(
     highpass_fraction: float,
     width: int,
     band_fraction: float = 0.0,
+    coarse_fraction: float = 0.0,
 ):
     """The Reference of a fused frame: ``pred`` the model's (vertex, normal) pyramid at its pose, ``levels`` its
-    frame pyramid (lapnav.fusion.odometry.Level: intensity in grad[0]), ``K`` the level-0 intrinsics; points
+    frame pyramid (lapnav.fusion.odometry.Level: intensity in grad[0]), ``K`` the level-0 intrinsics, its
+    intensity band-passed as image_levels does (``band_fraction``, ``coarse_fraction``); points
     every ``strides[l]`` px."""
     pts, inten = [], []
     uv1 = np.zeros((2, 0), np.int64)
     for lv, ((vert, _), fl) in enumerate(zip(pred, levels)):
         v = vert.cpu().numpy()
         g = fl.grad[0].cpu().numpy()
-        g = band(g, band_fraction if lv + 1 < len(pred) else 0.0)
+        g = band(g, band_fraction if lv + 1 < len(pred) else coarse_fraction)
         s = int(strides[lv])
         ok = np.zeros(v.shape[1:], bool)
         ok[::s, ::s] = v[2, ::s, ::s] > 0
