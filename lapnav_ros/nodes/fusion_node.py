@@ -17,8 +17,10 @@ newer pose is out; the path gets every fused pose). While tracking is lost no po
 
 from __future__ import annotations
 
+import re
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 from geometry_msgs.msg import PoseStamped
@@ -76,6 +78,7 @@ class FusionNode(LapnavNode):
         self._last_pub_ns: int | None = None
         self.image_poses = 0  # images posed from the image alone
         self._untracked_logged = 0.0  # when the last "images without a pose" line was logged (throttled)
+        self._untracked_why: Counter = Counter()  # why images got no pose from the image alone (logged at close)
         self.image_worker = None
         if self.node_cfg.track_images:
             self.image_worker = NewestWorker(
@@ -170,6 +173,7 @@ class FusionNode(LapnavNode):
         res = fusion.track_image(image, ma.stamp_to_sec(msg.header.stamp))
         if not res.tracked:
             self.stats.dropped("image_untracked")
+            self._untracked_why[re.sub(r"\d+(\.\d+)?", "N", re.sub(r"\s*\(.*?\)", "", res.reason))] += 1
             now = time.monotonic()
             if now - self._untracked_logged >= 10.0:  # throttled: the count is on /diagnostics
                 self._untracked_logged = now
@@ -404,6 +408,10 @@ class FusionNode(LapnavNode):
         self.tf.send(T_map_cam, stamp, c.map_frame, c.camera_frame)
 
     def close(self) -> None:
+        why = Counter(dict(self._untracked_why))  # a copy: the image worker may still add one
+        if why:
+            text = "; ".join(f"{n}x {r}" for r, n in why.most_common())
+            self.get_logger().info(f"images not posed from the image alone: {text}")
         self.autosave() if self.node_cfg.autosave_period > 0 else None
 
 
