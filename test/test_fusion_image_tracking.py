@@ -33,12 +33,25 @@ def _fly(seq, every: int, lag: int):
     return f, out
 
 
-def _check_accuracy(seq, every: int, lag: int, median_mm: float, max_mm: float, min_tracked: float):
+def _rotation_error_mrad(frames, i: int, T_map_cam: np.ndarray) -> float:
+    from scipy.spatial.transform import Rotation
+
+    T_map_gt = inv_T(frames[0].gt_pose) @ frames[i].gt_pose
+    return 1e3 * float(np.linalg.norm(Rotation.from_matrix((inv_T(T_map_gt) @ T_map_cam)[:3, :3]).as_rotvec()))
+
+
+def _check_accuracy(
+    seq, every: int, lag: int, median_mm: float, max_mm: float, min_tracked: float, max_mrad: float = 2.0
+):
+    """Translation (median, max) and rotation (max: the fit hardly tells a sideways shift from a rotation about
+    the scene, so a rotation can be off where the position is right) of the image-only poses."""
     f, res = _fly(seq, every, lag)
     posed = [(i, r) for i, r in res if i > lag and r.tracked]  # before the first fused frame there is no map
     assert len(posed) >= min_tracked * len([i for i, _ in res if i > lag]), [r.status for _, r in res if not r.tracked]
     err = np.array([_error_mm(seq.frames, i, r.T_map_cam) for i, r in posed])
     assert np.median(err) < median_mm and err.max() < max_mm, (np.median(err), err.max())
+    rot = np.array([_rotation_error_mrad(seq.frames, i, r.T_map_cam) for i, r in posed])
+    assert rot.max() < max_mrad, rot.max()
     assert all(r.source == "image" and not r.fused for _, r in posed)
     return f, res
 
