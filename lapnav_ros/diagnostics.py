@@ -16,7 +16,7 @@ from collections import deque
 import numpy as np
 
 OK, WARN, ERROR = 0, 1, 2
-DROP_KINDS = ("stale", "unmatched", "invalid")
+DROP_KINDS = ("stale", "unmatched", "invalid", "no_camera_info")  # no_camera_info: input before its calibration
 RECENT = 100  # latency figures are over this many most recent processed inputs
 
 

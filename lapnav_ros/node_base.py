@@ -209,10 +209,11 @@ class LapnavNode(Node):
     def validate_live(self, cfg) -> None:
         """Node-specific check of a changed config before it is applied (raise ValueError); none by default."""
 
-    def drop(self, what: str, reason: str) -> None:
-        """Log (throttled per reason) that a message was dropped and why."""
+    def drop(self, what: str, reason: str, kind: str = "invalid") -> None:
+        """Log (throttled per reason) that a message was dropped and why; counted on /diagnostics as ``kind``
+        (``invalid``: a bad message; ``no_camera_info``: a good one that came before its camera_info)."""
         self.dropped += 1
-        self.stats.dropped("invalid")
+        self.stats.dropped(kind)
         key = f"{what}: {reason}"
         n = self._drop_counts.get(key, 0) + 1
         self._drop_counts[key] = n

@@ -21,14 +21,16 @@ def ros(tmp_path):
 
 
 def test_depth_node_drops_bad_input_and_keeps_serving(tmp_path, ros):
+    from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import Image
     from stereo_msgs.msg import DisparityImage
 
     import msg_adapters as ma
     from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 
-    got, disp = [], []
+    got, disp, diag = [], [], []
     ros.node.create_subscription(Image, "/stereo/depth", got.append, SENSOR_QOS)
+    ros.node.create_subscription(DiagnosticArray, "/diagnostics", diag.append, RELIABLE_QOS)
     # /stereo/disparity is published only while subscribed: this subscriber must get it
     ros.node.create_subscription(DisparityImage, "/stereo/disparity", disp.append, RELIABLE_QOS)
     pl, pr, il, ir = ros.stereo_publishers("image_rect")
@@ -72,6 +74,18 @@ def test_depth_node_drops_bad_input_and_keeps_serving(tmp_path, ros):
         dd = ma.image_to_array(dm.image)
         assert np.median(dd[:, 30:-10][dd[:, 30:-10] > 0]) == pytest.approx(12.0, rel=0.05)
         assert dm.f * dm.t == pytest.approx(cam.fx * cam.baseline, rel=1e-5)
+
+        def drops():  # the depth_node's drop counts in its newest /diagnostics
+            for msg in reversed(diag):
+                for st in msg.status:
+                    if "depth_node" in st.name:
+                        return {kv.key: kv.value for kv in st.values if kv.key.startswith("drops_")}
+            return {}
+
+        # the pair before its camera_info is told apart from the bad messages (of the two, the newest-frame worker
+        # may skip the older one as stale before it is looked at)
+        assert ros.spin_until(lambda: drops().get("drops_no_camera_info") == "1", 5, proc), drops()
+        assert int(drops()["drops_invalid"]) >= 1, drops()
     text = log_text(tmp_path, "depth")
     assert "camera_info not received" in text
     assert "yuv422_weird" in text

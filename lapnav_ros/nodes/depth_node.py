@@ -67,7 +67,7 @@ class DepthNode(LapnavNode):
     def on_pair(self, left_msg: Image, right_msg: Image) -> None:
         cam = self.cams.camera()
         if cam is None:
-            self.drop("stereo pair", self.cams.missing())
+            self.drop("stereo pair", self.cams.missing(), "no_camera_info")
             return
         full = cam.rectified_view()
         # the camera's size, or its frames decimated by an integer factor (rectify_node publish_width): the depth

@@ -200,7 +200,7 @@ class FusionNode(LapnavNode):
     def on_frame(self, depth_msg: Image, image_msg: Image) -> None:
         cam = self.cams.camera()
         if cam is None:
-            self.drop("depth frame", self.cams.missing())
+            self.drop("depth frame", self.cams.missing(), "no_camera_info")
             return
         # overtaken by a newer depth already fused (depth workers may finish out of order): stale, not an error;
         # a camera change starts a new map, whose stamps may start again

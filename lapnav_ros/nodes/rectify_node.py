@@ -77,7 +77,7 @@ class RectifyNode(LapnavNode):
     def on_pair(self, left_msg: Image, right_msg: Image) -> None:
         cam = self.cams.camera()
         if cam is None:
-            self.drop("stereo pair", self.cams.missing())
+            self.drop("stereo pair", self.cams.missing(), "no_camera_info")
             return
         if cam.is_rectified and self._size(cam) == (cam.width, cam.height):
             # the calibration just arrived: forward this pair, the next ones go raw
