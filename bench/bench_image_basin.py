@@ -27,13 +27,13 @@ import json
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from overrides import parse_overrides  # noqa: E402
 
 from lapnav.fusion import Fusion, FusionConfig  # noqa: E402
+from lapnav.fusion.odometry import motion_size  # noqa: E402
 from lapnav.geometry import inv_T  # noqa: E402
 from lapnav.sim import SimConfig, simulate  # noqa: E402
 
@@ -68,7 +68,8 @@ def flight_rows(seq, cfg: FusionConfig, step: int, max_lag: int) -> list[tuple[f
                 continue
             E = inv_T(G(k)) @ r.T_map_cam
             D = inv_T(G(ref)) @ G(k)
-            dist = np.linalg.norm(D[:3, 3]) / z + np.linalg.norm(cv2.Rodrigues(D[:3, :3])[0])
+            t, rot = motion_size(D)
+            dist = t / z + rot  # as image_max_motion measures it
             rows.append((float(dist), 1e3 * float(np.linalg.norm(E[:3, 3])), float(r.photo_ncc)))
     return rows
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from lapnav.fusion import Fusion, FusionConfig
-from lapnav.geometry import inv_T
+from lapnav.fusion.odometry import motion_size
+from lapnav.geometry import inv_T, rotation_angle
 from lapnav.sim import SimConfig, simulate
 
 
@@ -34,10 +35,8 @@ def _fly(seq, every: int, lag: int):
 
 
 def _rotation_error_mrad(frames, i: int, T_map_cam: np.ndarray) -> float:
-    from scipy.spatial.transform import Rotation
-
     T_map_gt = inv_T(frames[0].gt_pose) @ frames[i].gt_pose
-    return 1e3 * float(np.linalg.norm(Rotation.from_matrix((inv_T(T_map_gt) @ T_map_cam)[:3, :3]).as_rotvec()))
+    return 1e3 * rotation_angle((inv_T(T_map_gt) @ T_map_cam)[:3, :3])
 
 
 def _check_accuracy(
@@ -229,8 +228,6 @@ def test_fusion_node_poses_images_without_depth(sim_bag, tmp_path):
 
 def _basin_errors(seq, cfg: FusionConfig, lags) -> list[tuple[float, float]]:
     """(distance from the reference, error mm) of images ``lags`` frames past a fused frame, checks off."""
-    import cv2
-
     fr = seq.frames
     out = []
     for start in range(0, len(fr) - 4 - max(lags), 6):
@@ -243,7 +240,8 @@ def _basin_errors(seq, cfg: FusionConfig, lags) -> list[tuple[float, float]]:
             k = ref + lag
             r = f.track_image(fr[k].left, fr[k].stamp)
             D = inv_T(fr[ref].gt_pose) @ fr[k].gt_pose
-            dist = np.linalg.norm(D[:3, 3]) / z + np.linalg.norm(cv2.Rodrigues(D[:3, :3])[0])
+            t, rot = motion_size(D)
+            dist = t / z + rot  # as image_max_motion measures it
             out.append((float(dist), _error_mm(fr[start:], k - start, r.T_map_cam)))
     return out
 

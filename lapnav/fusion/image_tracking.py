@@ -74,6 +74,12 @@ def band(g: np.ndarray, fraction: float) -> np.ndarray:
     return b * np.float32(1.0 / sd) if sd > 1e-6 else b
 
 
+def level_band(g: np.ndarray, lv: int, levels: int, fraction: float, coarse_fraction: float) -> np.ndarray:
+    """``band`` of pyramid level ``lv`` of ``levels``: ``fraction`` of the width, ``coarse_fraction`` at the
+    coarsest level (the reference and the new image alike)."""
+    return band(g, fraction if lv + 1 < levels else coarse_fraction)
+
+
 def image_levels(
     gray: np.ndarray, levels: int, fraction: float = 0.0, coarse_fraction: float = 0.0
 ) -> list[np.ndarray]:
@@ -81,7 +87,7 @@ def image_levels(
     width, ``coarse_fraction`` at the coarsest level), d/du, d/dv."""
     out, g = [], gray
     for lv in range(levels):
-        out.append(intensity_gradients(band(g, fraction if lv + 1 < levels else coarse_fraction)))
+        out.append(intensity_gradients(level_band(g, lv, levels, fraction, coarse_fraction)))
         if lv + 1 < levels:
             g = cv2.pyrDown(g)
     return out
@@ -108,7 +114,7 @@ def make_reference(
     for lv, ((vert, _), fl) in enumerate(zip(pred, levels)):
         v = vert.cpu().numpy()
         g = fl.grad[0].cpu().numpy()
-        g = band(g, band_fraction if lv + 1 < len(pred) else coarse_fraction)
+        g = level_band(g, lv, len(pred), band_fraction, coarse_fraction)
         s = int(strides[lv])
         ok = np.zeros(v.shape[1:], bool)
         ok[::s, ::s] = v[2, ::s, ::s] > 0
