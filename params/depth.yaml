@@ -39,6 +39,7 @@
     debias_step: 5              # px: Lucas-Kanade samples on every this-th row and column
     debias_window: 7            # px: odd side of their matching window
     debias_refresh: 1           # frames: calibrate the bias curve on every this-th frame of a stream and correct the frames in between with the last one (1 = every frame; the Lucas-Kanade pass is ~9 ms of CPU per 640x512 frame)
+    debias_field: 1.0           # also subtract the error the Lucas-Kanade samples still see after the curve, smoothed over this many sample steps (lapnav.stereo.subpixel.residual_field: SGBM's low-frequency error on curved tissue, which fusion cannot average away); 0 = the curve only
     fill_max_jump: 1.0          # px: a hole between two sides that differ by more than this is a depth edge and takes the farther (smaller-disparity) side; otherwise it is interpolated
     fill_max_hole: 0            # px: pixels farther than this from an answer stay NaN, 0 = fill all
     fill_confidence: 0.5        # confidence of a filled pixel next to an answered one, in [0, 1] (decays with distance)

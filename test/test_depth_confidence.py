@@ -3,6 +3,7 @@ of exactly known disparity."""
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
@@ -20,8 +21,12 @@ from lapnav.stereo.subpixel import (
     correct_reference,
     debias,
     grey,
+    grid_answers,
+    lk_grid,
+    lk_grid_reference,
     lk_samples,
     lk_samples_reference,
+    residual_field,
 )
 
 
@@ -115,7 +120,8 @@ def test_debias_refresh_reuses_the_last_curve(cam):
     for k, normal in enumerate(((0.35, -0.2, 1), (-0.5, 0.1, 1), (0.1, 0.6, 1), (0.2, 0.2, 1))):
         left, right, _ = render_plane(cam, normal, 0.07, _texture(30 + k))
         maps.append((left, right, DepthEstimator(plain_sgbm_config()).compute(left, right, cam).disparity))
-    own = [debias(lf, rt, d) for lf, rt, d in maps]  # each frame's own curve
+    field = DepthConfig().debias_field  # a frame corrected with an earlier curve gets no residual field (no samples)
+    own = [debias(lf, rt, d, field_sigma=field) for lf, rt, d in maps]  # each frame's own curve
     assert not np.allclose(own[0][1], own[1][1])
     every = SgbmBackend(DepthConfig())
     assert all(np.array_equal(every.debiased((lf, rt), d), o[0], equal_nan=True) for (lf, rt, d), o in zip(maps, own))
@@ -125,3 +131,73 @@ def test_debias_refresh_reuses_the_last_curve(cam):
     assert all(np.array_equal(g, w, equal_nan=True) for g, w in zip(got, want))
     with pytest.raises(ValueError):
         DepthConfig(debias_refresh=0)
+
+
+def _misaligned(right: np.ndarray, dy: float) -> np.ndarray:
+    """The right view moved down by ``dy`` px (a vertical rectification error), bicubic."""
+    h, w = right.shape[:2]
+    xs = np.broadcast_to(np.arange(w, dtype=np.float32)[None], (h, w))
+    ys = np.ascontiguousarray(np.broadcast_to(np.arange(h, dtype=np.float32)[:, None] - np.float32(dy), (h, w)))
+    return cv2.remap(right, np.ascontiguousarray(xs), ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+
+
+@pytest.mark.parametrize("normal", [(0.35, -0.2, 1), (-0.5, 0.1, 1), (0.1, 0.6, 1)])
+def test_residual_field_removes_what_the_curve_leaves(cam, normal):
+    """On slanted planes of exact disparity the curve leaves a smooth error; the residual field (the samples'
+    remaining difference, smoothed) removes most of it: measured EPE 0.082-0.090 px with the curve, 0.060-0.064
+    with the field. With the views 0.3 px apart vertically, the samples' coupling correction matters: 0.070-0.074
+    against 0.077-0.080 without it."""
+    left, right, gt = render_plane(cam, normal, 0.07, _texture(30))
+    gd = cam.fx * B / gt
+    for dy, gain in ((0.0, 0.8), (0.3, 0.85)):
+        r2 = _misaligned(right, dy) if dy else right
+        d = DepthEstimator(plain_sgbm_config()).compute(left, r2, cam).disparity
+        L, R = grey(left), grey(r2)
+        grid = lk_grid(L, R, np.ascontiguousarray(d, np.float32), 5, 3, 2)
+        ok = ~np.isnan(grid)
+        curve = correct(d, bias_curve(grid_answers(d, grid, 5, 3)[ok], grid[ok], 16))
+        m = np.isfinite(curve) & np.isfinite(gd)
+        epe = {"curve": np.abs(curve - gd)[m].mean()}
+        for decouple in (True, False):
+            epe[decouple] = np.abs(curve - residual_field(L, curve, grid, 5, 3, 1.0, decouple) - gd)[m].mean()
+        assert epe[True] < gain * epe["curve"], epe
+        if dy:
+            assert epe[True] < 0.96 * epe[False], epe
+        full, _ = debias(left, r2, d, field_sigma=1.0)  # the same through debias
+        assert np.allclose(full, curve - residual_field(L, curve, grid, 5, 3, 1.0), atol=1e-5, equal_nan=True)
+
+
+def test_lk_grid_reference_matches(cam):
+    left, right, _ = render_plane(cam, (0.2, -0.1, 1), 0.08, _texture(22))
+    d = np.ascontiguousarray(DepthEstimator(plain_sgbm_config()).compute(left, right, cam).disparity, np.float32)
+    a = lk_grid(grey(left), grey(right), d, 5, 3, 2)
+    b = lk_grid_reference(grey(left), grey(right), d, 5, 3, 2)
+    assert np.array_equal(np.isnan(a), np.isnan(b)) and np.isfinite(a).sum() > 1000
+    assert np.allclose(a, b, atol=1e-9, equal_nan=True)
+    d1, _ = debias(left, right, d, field_sigma=1.0)
+    d2, _ = debias(left, right, d, field_sigma=1.0, compiled=False)
+    assert np.allclose(d1, d2, atol=1e-5, equal_nan=True)
+
+
+def test_residual_field_on_real_texture(shared_data):
+    """Real tissue texture (a flight over the scared_d1k2 keyframe, exact depth): the published depth with the
+    residual field against the curve alone. Measured over 60 frames of the follow flight: RMSE 0.423 against
+    0.555 mm, mean disparity error -0.045 px -> ~0; the map's RMSE 0.176 against 0.241 mm (bench_fusion)."""
+    from lapnav.sim import SimConfig, simulate
+
+    seq = simulate(
+        SimConfig(width=640, height=512, frames=3, motion="follow", scene_from=str(shared_data / "scared_d1k2"))
+    )
+    fb = seq.camera.fx * seq.camera.baseline
+    err = {}
+    for field in (1.0, 0.0):
+        est = DepthEstimator(DepthConfig(debias_field=field))
+        sq, bias = [], []
+        for f in seq.frames:
+            depth = est.compute(f.left, f.right, seq.camera).depth
+            ok = np.isfinite(depth) & np.isfinite(f.gt_depth)
+            sq.append(np.mean((depth[ok] - f.gt_depth[ok]) ** 2))
+            bias.append(np.mean(fb / depth[ok] - fb / f.gt_depth[ok]))
+        err[field] = (np.sqrt(np.mean(sq)), np.mean(bias))
+    assert err[1.0][0] < 0.85 * err[0.0][0], err
+    assert abs(err[1.0][1]) < 0.5 * abs(err[0.0][1]), err

@@ -123,6 +123,12 @@ class DepthConfig:
         "last one (1 = every frame; the Lucas-Kanade pass is ~9 ms of CPU per 640x512 frame)",
         unit="frames",
     )
+    debias_field: float = param(
+        1.0,
+        "also subtract the error the Lucas-Kanade samples still see after the curve, smoothed over this many "
+        "sample steps (lapnav.stereo.subpixel.residual_field: SGBM's low-frequency error on curved tissue, which "
+        "fusion cannot average away); 0 = the curve only",
+    )
     fill_max_jump: float = param(
         1.0,
         "a hole between two sides that differ by more than this is a depth edge and "
@@ -152,6 +158,8 @@ class DepthConfig:
     def __post_init__(self):
         if self.debias_step < 1 or self.debias_window < 3 or self.debias_window % 2 == 0:
             raise ValueError("need debias_step >= 1 and an odd debias_window >= 3")
+        if self.debias_field < 0:
+            raise ValueError(f"debias_field must be >= 0 sample steps (0 = off), got {self.debias_field}")
         if self.debias_refresh < 1:
             raise ValueError(f"debias_refresh must be >= 1 (1 = every frame), got {self.debias_refresh}")
         if not 0 <= self.min_confidence <= 1:

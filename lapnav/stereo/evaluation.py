@@ -191,6 +191,10 @@ def ablation_configs(cfg: DepthConfig) -> list[tuple[str, DepthConfig]]:
             "+ bilateral disparity smoothing",
             dataclasses.replace(plain, sgbm_pad_left=True, sgbm_fill_holes=True, sgbm_smooth_range=2.0),
         ),
+        (
+            "configured sgbm, de-biasing curve only",
+            dataclasses.replace(cfg, backend="sgbm", debias_field=0.0),
+        ),
         ("configured sgbm", dataclasses.replace(cfg, backend="sgbm")),
     ]
     return steps

@@ -12,7 +12,9 @@ Steps (each measured in bench/README-style EPE tables of the report; see ``lapna
 4. optional downscale for wide images (``sgbm_max_width``): matched small, disparity scaled back;
 4b. the sub-pixel "pixel locking" bias of the parabola fit removed with a bias curve calibrated on the frame
    itself by a sampled Lucas-Kanade pass (lapnav.stereo.subpixel, ``sgbm_debias``; ``debias_refresh`` N > 1:
-   calibrated on every N-th frame, the frames in between corrected with the last curve);
+   calibrated on every N-th frame, the frames in between corrected with the last curve), then the error the
+   samples still see, smoothed over ``debias_field`` sample steps (``subpixel.residual_field``: a
+   low-frequency error that is the same from frame to frame, so fusion cannot average it away);
 5. holes filled edge-aware (lapnav.stereo.filling: interpolation along rows inside smooth surfaces,
    background side at depth edges);
 6. an edge-preserving bilateral smoothing (range sigma ``sgbm_smooth_range`` px) of the disparity.
@@ -28,7 +30,9 @@ pixels after nearest fill / density before that fill; search 0-128 px on SCARED,
 | + bilateral smoothing (the default)    | 0.365 / 1.000   | 0.745 / 0.999           |
 
 Tried and left out (worse on at least one pair): Lucas-Kanade sub-pixel refinement of the SGBM disparity
-(better on synthetic planes, worse on both real pairs), a colour-weighted median over hole pixels (-0.002 px
+per pixel (better on synthetic planes, worse on both real pairs; dense, with the warp by the window mean and
+box-filter sums: SCARED 0.374, Middlebury 0.784, and 20-35 ms a frame; its correction smoothed: better maps
+than the residual field by ~0.005 mm, at the same cost), a colour-weighted median over hole pixels (-0.002 px
 for 5x the time), the ordering constraint over the whole image (breaks thin structures, Middlebury 0.90),
 rejecting small-disparity answers in the left band (Middlebury 0.80), block 3/7, 5-path or full 8-path
 SGBM, grey matching (no setting better on both pairs).
@@ -332,7 +336,9 @@ class SgbmBackend:
         with self._curve_lock:
             reuse = self._curve if self._curve_age < c.debias_refresh - 1 and self._curve_shape == d.shape else None
             self._curve_age = self._curve_age + 1 if reuse is not None else 0
-        out, curve = debias(*views, d, c.debias_step, c.debias_window, compiled=self.post.compiled, curve=reuse)
+        out, curve = debias(
+            *views, d, c.debias_step, c.debias_window, compiled=self.post.compiled, curve=reuse, field_sigma=c.debias_field
+        )
         if reuse is None and c.debias_refresh > 1:
             with self._curve_lock:
                 self._curve, self._curve_shape = curve, d.shape

@@ -25,6 +25,7 @@ the two passes take about half of that on two free cores. The grey views are rea
 
 from __future__ import annotations
 
+import functools
 import math
 
 import cv2
@@ -129,24 +130,46 @@ def _cubic_np(rows: np.ndarray, xf: np.ndarray) -> np.ndarray:
     return np.where(bad, np.nan, v)
 
 
-def lk_samples(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP):
-    """The sampled Lucas-Kanade pass as one parallel numba loop: (matcher answers, LK estimates) of the usable
-    samples, in row-major order of the sample grid (the order and sample set of ``lk_samples_reference``)."""
+def lk_grid(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP) -> np.ndarray:
+    """The sampled Lucas-Kanade pass as one parallel numba loop: (ny, nx) float64 LK disparities of the samples
+    at pixels (r + iy·step, r + ix·step), NaN where a sample is not usable (``lk_grid_reference``: NumPy)."""
     h, w = d.shape
     grid = np.empty((len(range(r, h - r, step)), len(range(r, w - r, step))), np.float64)
     parallel.run(_lk_grid, L, R, d, step, r, iterations, min_texture, max_step, parallel.ROW_CHUNKS, grid)
+    return grid
+
+
+def grid_answers(d: np.ndarray, grid: np.ndarray, step: int, r: int) -> np.ndarray:
+    """The matcher's answers (ny, nx) at the sample pixels of a ``grid`` of the pass."""
+    ny, nx = grid.shape
+    return d[r : r + ny * step : step, r : r + nx * step : step]
+
+
+def lk_samples(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP):
+    """(matcher answers, LK estimates) of the usable samples of ``lk_grid``, in row-major order of the grid (the
+    order and sample set of ``lk_samples_reference``)."""
+    grid = lk_grid(L, R, d, step, r, iterations, min_texture, max_step)
     ok = ~np.isnan(grid)
-    return d[r : h - r : step, r : w - r : step][ok], grid[ok]
+    return grid_answers(d, grid, step, r)[ok], grid[ok]
 
 
 def lk_samples_reference(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP):
-    """NumPy reference of the sampled Lucas-Kanade pass: (matcher answers, LK estimates) of the usable samples."""
+    """NumPy reference of ``lk_samples``."""
+    grid = lk_grid_reference(L, R, d, step, r, iterations, min_texture, max_step)
+    ok = ~np.isnan(grid)
+    return grid_answers(d, grid, step, r)[ok].astype(np.float32), grid[ok]
+
+
+def lk_grid_reference(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP) -> np.ndarray:
+    """NumPy reference of ``lk_grid``."""
     h, w = d.shape
     ys, xs = np.meshgrid(np.arange(r, h - r, step), np.arange(r, w - r, step), indexing="ij")
+    grid = np.full(ys.shape, np.nan)
     ys, xs = ys.ravel(), xs.ravel()
+    cells = np.arange(ys.size)
     d0 = d[ys, xs].astype(np.float64)
     keep = np.isfinite(d0)
-    ys, xs, d0 = ys[keep], xs[keep], d0[keep]
+    ys, xs, d0, cells = ys[keep], xs[keep], d0[keep], cells[keep]
     off = np.arange(-r, r + 1)
     jj, uu = np.meshgrid(off, off, indexing="ij")
     jj, uu = jj.ravel(), uu.ravel()
@@ -177,7 +200,8 @@ def lk_samples_reference(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, 
         s = np.clip(-sge / np.where(ok, sgg, 1.0), -max_step, max_step)
         dd = np.where(ok, dd + s, dd)
     ok &= np.abs(dd - d0) < 1.0
-    return d0[ok].astype(np.float32), dd[ok]
+    grid.reshape(-1)[cells[ok]] = dd[ok]
+    return grid
 
 
 def bias_curve(answers: np.ndarray, lk: np.ndarray, bins: int) -> np.ndarray:
@@ -250,14 +274,80 @@ def debias(
     bins: int = 16,
     compiled: bool = True,
     curve: np.ndarray | None = None,
+    field_sigma: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(corrected disparity, bias curve) of a disparity map ``d`` (px, NaN none) of the rectified pair.
     ``compiled``: the sampled Lucas-Kanade pass and the correction as numba loops (False: their NumPy
     references), chosen here once. ``curve``: a curve calibrated before (an earlier frame of the stream) to
-    correct with instead of calibrating one on this frame."""
-    samples, corrected = (lk_samples, correct) if compiled else (lk_samples_reference, correct_reference)
+    correct with instead of calibrating one on this frame (no samples: no residual field either).
+    ``field_sigma`` > 0: the residual error left at the samples after the curve is subtracted as well, smoothed
+    over this many sample steps (``residual_field``)."""
+    grid_pass, corrected = (lk_grid, correct) if compiled else (lk_grid_reference, correct_reference)
     d = np.ascontiguousarray(d, dtype=np.float32)
-    if curve is None:
-        a, b = samples(grey(left), grey(right), d, step, window // 2, iterations)
-        curve = bias_curve(a, b, bins)
-    return corrected(d, curve), curve
+    if curve is not None:
+        return corrected(d, curve), curve
+    L, R = grey(left), grey(right)
+    r = window // 2
+    grid = grid_pass(L, R, d, step, r, iterations)
+    ok = ~np.isnan(grid)
+    curve = bias_curve(grid_answers(d, grid, step, r)[ok], grid[ok], bins)
+    out = corrected(d, curve)
+    if field_sigma > 0:
+        out -= residual_field(L, out, grid, step, r, field_sigma)
+    return out, curve
+
+
+def coupling(L: np.ndarray, grid_shape: tuple[int, int], step: int, r: int) -> np.ndarray:
+    """(ny, nx) float32 cov(g_x, g_y) / var(g_x) of the left view's gradients over each sample's window: a 1-D
+    (horizontal) Lucas-Kanade estimate is off by -(this) x the views' vertical misalignment (a rectification
+    error: 0.1-0.3 px on the SCARED and Middlebury pairs), where the texture runs diagonally."""
+    Lf = np.asarray(L, np.float32)
+    gx = cv2.Sobel(Lf, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
+    gy = cv2.Sobel(Lf, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
+    k = (2 * r + 1, 2 * r + 1)
+
+    def box(a):
+        return cv2.boxFilter(a, cv2.CV_32F, k)
+
+    mx, my = box(gx), box(gy)
+    c = (box(gx * gy) - mx * my) / np.maximum(box(gx * gx) - mx * mx, np.float32(1e-6))
+    ny, nx = grid_shape
+    return c[r : r + ny * step : step, r : r + nx * step : step]
+
+
+def residual_field(
+    L: np.ndarray, d: np.ndarray, grid: np.ndarray, step: int, r: int, sigma: float, decouple: bool = True
+) -> np.ndarray:
+    """(H, W) float32 error field of a de-biased disparity ``d``: its difference from the Lucas-Kanade estimates
+    of the pass (``grid``) at the samples, smoothed over ``sigma`` sample steps (a normalised Gaussian over the
+    usable samples) and interpolated to every pixel (bilinear). The curve removes the lock on the matcher's own
+    fraction; what it leaves is a low-frequency error (SGBM's aggregation on slanted, curved tissue) that is
+    the same from frame to frame of a steady camera, so fusion cannot average it away, and that no per-pixel
+    smoothing removes. Per pixel the LK estimates are noisier than the matcher's (a dense per-pixel refinement
+    raised the EPE on both real pairs); smoothed, only the bias is taken from them. Each estimate is first
+    corrected for its coupling with a vertical misalignment of the views (``coupling``; the misalignment is the
+    regression of the differences on it, one value per frame; ``decouple`` False: not)."""
+    diff = grid_answers(d, grid, step, r) - grid.astype(np.float32)
+    c = coupling(L, grid.shape, step, r)
+    ok = np.isfinite(diff) & (np.abs(c) < 2.0)
+    if ok.sum() < MIN_PER_BIN:
+        return np.zeros(d.shape, np.float32)
+    cc = c[ok].astype(np.float64)
+    dy = float(np.dot(cc, diff[ok]) / max(np.dot(cc, cc), 1e-12)) if decouple else 0.0  # diff = bias + c·dy
+    res = np.where(ok, diff - np.float32(dy) * c, np.float32(0.0)).astype(np.float32)
+    num = cv2.GaussianBlur(res, (0, 0), sigma)
+    den = cv2.GaussianBlur(ok.astype(np.float32), (0, 0), sigma)
+    f = np.where(den > 0.05, num / np.maximum(den, np.float32(1e-6)), np.float32(0.0)).astype(np.float32)
+    mx, my = _grid_maps(d.shape, step, r)
+    return cv2.remap(f, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+@functools.lru_cache(maxsize=4)
+def _grid_maps(shape: tuple[int, int], step: int, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.remap maps from every pixel to its position on the sample grid (read-only, cached per size)."""
+    h, w = shape
+    mx = np.ascontiguousarray(np.broadcast_to(((np.arange(w, dtype=np.float32) - r) / step)[None, :], (h, w)))
+    my = np.ascontiguousarray(np.broadcast_to(((np.arange(h, dtype=np.float32) - r) / step)[:, None], (h, w)))
+    mx.setflags(write=False)
+    my.setflags(write=False)
+    return mx, my
