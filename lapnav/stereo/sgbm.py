@@ -337,7 +337,13 @@ class SgbmBackend:
             reuse = self._curve if self._curve_age < c.debias_refresh - 1 and self._curve_shape == d.shape else None
             self._curve_age = self._curve_age + 1 if reuse is not None else 0
         out, curve = debias(
-            *views, d, c.debias_step, c.debias_window, compiled=self.post.compiled, curve=reuse, field_sigma=c.debias_field
+            *views,
+            d,
+            c.debias_step,
+            c.debias_window,
+            compiled=self.post.compiled,
+            curve=reuse,
+            field_sigma=c.debias_field,
         )
         if reuse is None and c.debias_refresh > 1:
             with self._curve_lock:
