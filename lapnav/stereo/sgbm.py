@@ -27,7 +27,9 @@ pixels after nearest fill / density before that fill; search 0-128 px on SCARED,
 | plain SGBM (data README settings)      | 0.458 / 0.823   | 0.988 / 0.910           |
 | + left padding, out-of-view rejection  | 0.378 / 0.967   | 0.766 / 0.982           |
 | + edge-aware scanline hole filling     | 0.372 / 1.000   | 0.762 / 0.999           |
-| + bilateral smoothing (the default)    | 0.365 / 1.000   | 0.745 / 0.999           |
+| + bilateral smoothing                  | 0.365 / 1.000   | 0.745 / 0.999           |
+| + de-biasing curve (4b)                | 0.354 / 1.000   | 0.735 / 0.999           |
+| + residual field (4b, the default)     | 0.348 / 1.000   | 0.750 / 0.999           |
 
 Tried and left out (worse on at least one pair): Lucas-Kanade sub-pixel refinement of the SGBM disparity
 per pixel (better on synthetic planes, worse on both real pairs; dense, with the warp by the window mean and
