@@ -220,10 +220,13 @@ def load_refine(path="", device: str = "cpu") -> RefineNet:
 # the backend
 # ----------------------------------------------------------------------------------------------------------------
 def tuned_sgbm_config(cfg: DepthConfig) -> DepthConfig:
-    """``cfg`` as an ``sgbm`` configuration (the tuned classical path the refinement starts from)."""
+    """``cfg`` as an ``sgbm`` configuration (the tuned classical path the refinement starts from), without the
+    de-biasing's residual field (``debias_field`` 0): the shipped weights were trained on SGBM's answers before it
+    existed, and the refinement's own output is what it corrects (with the field as input, the unsupervised
+    fine-tuning test's gain fell from 2.4 % to 1.3 %; retraining on it is not done)."""
     import dataclasses
 
-    return dataclasses.replace(cfg, backend="sgbm")
+    return dataclasses.replace(cfg, backend="sgbm", debias_field=0.0)
 
 
 def sgbm_inputs(sgbm, left: np.ndarray, right: np.ndarray, d_min: float, d_max: float):

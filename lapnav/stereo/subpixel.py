@@ -298,21 +298,37 @@ def debias(
 
 
 def coupling(L: np.ndarray, grid_shape: tuple[int, int], step: int, r: int) -> np.ndarray:
-    """(ny, nx) float32 cov(g_x, g_y) / var(g_x) of the left view's gradients over each sample's window: a 1-D
-    (horizontal) Lucas-Kanade estimate is off by -(this) x the views' vertical misalignment (a rectification
-    error: 0.1-0.3 px on the SCARED and Middlebury pairs), where the texture runs diagonally."""
-    Lf = np.asarray(L, np.float32)
-    gx = cv2.Sobel(Lf, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
-    gy = cv2.Sobel(Lf, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
-    k = (2 * r + 1, 2 * r + 1)
+    """(ny, nx) float32 cov(g_x, g_y) / var(g_x) of the left view's gradients (central differences) over each
+    sample's window (one parallel numba pass over the samples): a 1-D (horizontal) Lucas-Kanade estimate is off by
+    -(this) x the views' vertical misalignment (a rectification error: 0.1-0.3 px on the SCARED and Middlebury
+    pairs), where the texture runs diagonally. NaN where the window is flat."""
+    out = np.empty(grid_shape, np.float32)
+    parallel.run(_coupling_grid, np.asarray(L), step, r, parallel.ROW_CHUNKS, out)
+    return out
 
-    def box(a):
-        return cv2.boxFilter(a, cv2.CV_32F, k)
 
-    mx, my = box(gx), box(gy)
-    c = (box(gx * gy) - mx * my) / np.maximum(box(gx * gx) - mx * mx, np.float32(1e-6))
-    ny, nx = grid_shape
-    return c[r : r + ny * step : step, r : r + nx * step : step]
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _coupling_grid(L, step, r, chunks, out):
+    h, w = L.shape
+    ny, nx = out.shape
+    n = (2 * r + 1) * (2 * r + 1)
+    nc = max(1, min(ny, chunks))
+    for c in numba.prange(nc):
+        for iy in range(c, ny, nc):
+            y = r + iy * step
+            for ix in range(nx):
+                x = r + ix * step
+                sx = sy = sxx = sxy = 0.0
+                for j in range(y - r, y + r + 1):
+                    for u in range(x - r, x + r + 1):  # central differences, one-sided at the image border
+                        gx = 0.5 * (np.float64(L[j, min(u + 1, w - 1)]) - np.float64(L[j, max(u - 1, 0)]))
+                        gy = 0.5 * (np.float64(L[min(j + 1, h - 1), u]) - np.float64(L[max(j - 1, 0), u]))
+                        sx += gx
+                        sy += gy
+                        sxx += gx * gx
+                        sxy += gx * gy
+                var = sxx - sx * sx / n
+                out[iy, ix] = (sxy - sx * sy / n) / var if var > 1e-6 * n else np.nan
 
 
 def residual_field(

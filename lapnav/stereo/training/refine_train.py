@@ -90,9 +90,10 @@ def prepare(
     labels: bool = True,
 ) -> list[RefineSample]:
     """Run the tuned SGBM backend on every pair (the refinement's input)."""
+    from lapnav.stereo.refine import tuned_sgbm_config
     from lapnav.stereo.sgbm import SgbmBackend
 
-    sgbm = SgbmBackend(depth_cfg or DepthConfig())
+    sgbm = SgbmBackend(tuned_sgbm_config(depth_cfg or DepthConfig()))
     out = []
     for p in pairs:
         lo, hi = search or search_for(p)
