@@ -24,8 +24,6 @@ from lapnav.stereo.subpixel import (
     grid_answers,
     lk_grid,
     lk_grid_reference,
-    lk_samples,
-    lk_samples_reference,
     residual_field,
 )
 
@@ -66,12 +64,19 @@ def test_published_depth_is_the_confident_part(cam):
     assert err_out.mean() > 2 * err_pub.mean()  # what is left out is the bad part
 
 
+def _samples(grid_pass, L, R, d, step, r):
+    """(matcher answers, LK estimates) of the usable samples of a grid pass, in row-major order."""
+    grid = grid_pass(L, R, d, step, r, 2, 4.0, 0.5)
+    ok = ~np.isnan(grid)
+    return grid_answers(d, grid, step, r)[ok], grid[ok]
+
+
 def test_debias_compiled_matches_reference(cam):
     left, right, _ = render_plane(cam, (0.2, -0.1, 1), 0.08, _texture(22))
-    d = DepthEstimator(plain_sgbm_config()).compute(left, right, cam).disparity
+    d = np.ascontiguousarray(DepthEstimator(plain_sgbm_config()).compute(left, right, cam).disparity, np.float32)
     L, R = grey(left), grey(right)
-    a, b = lk_samples(L, R, d, 3, 3, 2, 4.0, 0.5)
-    ar, br = lk_samples_reference(L, R, d, 3, 3, 2, 4.0, 0.5)
+    a, b = _samples(lk_grid, L, R, d, 3, 3)
+    ar, br = _samples(lk_grid_reference, L, R, d, 3, 3)
     assert len(a) == len(ar) > 1000  # the same samples in the same order
     assert np.array_equal(a, ar) and np.allclose(b, br, atol=1e-9)
     # the parallel grid pass keeps exactly the samples (and values) of a serial sweep over rows, then columns
@@ -83,11 +88,17 @@ def test_debias_compiled_matches_reference(cam):
         if np.isfinite(d[y, x]) and np.isfinite(v := _lk_at(L, R, y, x, d[y, x], 3, 2, 4.0, 0.5, rw))
     ]
     assert np.array_equal(a, [s[0] for s in serial]) and np.array_equal(b, [s[1] for s in serial])
+    g5, g5r = lk_grid(L, R, d, 5, 3, 2), lk_grid_reference(L, R, d, 5, 3, 2)  # the default grid
+    assert np.array_equal(np.isnan(g5), np.isnan(g5r)) and np.isfinite(g5).sum() > 1000
+    assert np.allclose(g5, g5r, atol=1e-9, equal_nan=True)
     c = bias_curve(ar, br, 16)
     assert np.allclose(correct(d, c), correct_reference(d, c), atol=1e-5, equal_nan=True)
     d1, c1 = debias(left, right, d)
     d2, c2 = debias(left, right, d, compiled=False)
     assert np.allclose(c1, c2, atol=1e-9) and np.allclose(d1, d2, atol=1e-5, equal_nan=True)
+    d1, _ = debias(left, right, d, field_sigma=1.0)
+    d2, _ = debias(left, right, d, field_sigma=1.0, compiled=False)
+    assert np.allclose(d1, d2, atol=1e-5, equal_nan=True)
 
 
 @pytest.mark.parametrize("normal,dist", [((0.35, -0.2, 1), 0.06), ((-0.5, 0.1, 1), 0.09), ((0.1, 0.6, 1), 0.07)])
@@ -165,18 +176,6 @@ def test_residual_field_removes_what_the_curve_leaves(cam, normal):
             assert epe[True] < 0.96 * epe[False], epe
         full, _ = debias(left, r2, d, field_sigma=1.0)  # the same through debias
         assert np.allclose(full, curve - residual_field(L, curve, grid, 5, 3, 1.0), atol=1e-5, equal_nan=True)
-
-
-def test_lk_grid_reference_matches(cam):
-    left, right, _ = render_plane(cam, (0.2, -0.1, 1), 0.08, _texture(22))
-    d = np.ascontiguousarray(DepthEstimator(plain_sgbm_config()).compute(left, right, cam).disparity, np.float32)
-    a = lk_grid(grey(left), grey(right), d, 5, 3, 2)
-    b = lk_grid_reference(grey(left), grey(right), d, 5, 3, 2)
-    assert np.array_equal(np.isnan(a), np.isnan(b)) and np.isfinite(a).sum() > 1000
-    assert np.allclose(a, b, atol=1e-9, equal_nan=True)
-    d1, _ = debias(left, right, d, field_sigma=1.0)
-    d2, _ = debias(left, right, d, field_sigma=1.0, compiled=False)
-    assert np.allclose(d1, d2, atol=1e-5, equal_nan=True)
 
 
 def test_residual_field_on_real_texture(shared_data):

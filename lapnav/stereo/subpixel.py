@@ -145,21 +145,6 @@ def grid_answers(d: np.ndarray, grid: np.ndarray, step: int, r: int) -> np.ndarr
     return d[r : r + ny * step : step, r : r + nx * step : step]
 
 
-def lk_samples(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP):
-    """(matcher answers, LK estimates) of the usable samples of ``lk_grid``, in row-major order of the grid (the
-    order and sample set of ``lk_samples_reference``)."""
-    grid = lk_grid(L, R, d, step, r, iterations, min_texture, max_step)
-    ok = ~np.isnan(grid)
-    return grid_answers(d, grid, step, r)[ok], grid[ok]
-
-
-def lk_samples_reference(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP):
-    """NumPy reference of ``lk_samples``."""
-    grid = lk_grid_reference(L, R, d, step, r, iterations, min_texture, max_step)
-    ok = ~np.isnan(grid)
-    return grid_answers(d, grid, step, r)[ok].astype(np.float32), grid[ok]
-
-
 def lk_grid_reference(L, R, d, step, r, iterations, min_texture=MIN_TEXTURE, max_step=MAX_STEP) -> np.ndarray:
     """NumPy reference of ``lk_grid``."""
     h, w = d.shape
