@@ -33,11 +33,11 @@ pixels after nearest fill / density before that fill; search 0-128 px on SCARED,
 
 Tried and left out (worse on at least one pair): Lucas-Kanade sub-pixel refinement of the SGBM disparity
 per pixel (better on synthetic planes, worse on both real pairs; dense, with the warp by the window mean and
-box-filter sums: SCARED 0.374, Middlebury 0.784, and 20-35 ms a frame; its correction smoothed: better maps
-than the residual field by ~0.005 mm, at the same cost), a colour-weighted median over hole pixels (-0.002 px
-for 5x the time), the ordering constraint over the whole image (breaks thin structures, Middlebury 0.90),
-rejecting small-disparity answers in the left band (Middlebury 0.80), block 3/7, 5-path or full 8-path
-SGBM, grey matching (no setting better on both pairs).
+box-filter sums: SCARED 0.374, Middlebury 0.784, and 20-35 ms a frame; its correction smoothed: maps
+0.006-0.008 mm better than the residual field's, at ~10x its ~2 ms), a colour-weighted median over hole
+pixels (-0.002 px for 5x the time), the ordering constraint over the whole image (breaks thin structures,
+Middlebury 0.90), rejecting small-disparity answers in the left band (Middlebury 0.80), block 3/7, 5-path or
+full 8-path SGBM, grey matching (no setting better on both pairs).
 
 Confidence per pixel in [0, 1]: answered pixels 1/(1 + local disparity spread in px, 3x3), filled pixels
 ``fill_confidence · exp(-distance to an answer / fill_confidence_scale)``, unfilled holes 0; in the left
