@@ -155,7 +155,8 @@ def flight_accuracy(
 ) -> dict:
     """Depth accuracy on one simulated flight (every ``every``-th of ``frames`` frames, 640x512): plain SGBM's
     RMSE (mm) over its own answered pixels against the RMSE of what /stereo/depth carries (DepthEstimator's
-    published depth, NaN below min_confidence), both over the ground-truth pixels, with their densities.
+    published depth, NaN below min_confidence), both over the ground-truth pixels, with their densities; and the
+    median ms per frame of each on the same frames (the stream's figure: the search window follows the scene).
     ``overrides``: DepthConfig fields set in the tuned configurations (``--set``)."""
     from lapnav.sim import SimConfig
     from lapnav.sim.sequence import iter_frames, prepare
@@ -165,11 +166,13 @@ def flight_accuracy(
     kw = overrides or {}
     est, plain = DepthEstimator(DepthConfig(**kw)), DepthEstimator(plain_sgbm_config())
     whole = DepthEstimator(DepthConfig(**{**kw, "search_track": False}))
-    g, p, t, u, ms, ms_whole = [], [], [], [], [], []
+    g, p, t, u, ms, ms_whole, ms_plain = [], [], [], [], [], [], []
     for fr in iter_frames(cfg, scene, cam, poses[::every]):
         ok = np.isfinite(fr.gt_depth)
         g.append(fr.gt_depth[ok])
-        p.append(plain.compute(fr.left, fr.right, cam).depth[ok])
+        r = plain.compute(fr.left, fr.right, cam)
+        p.append(r.depth[ok])
+        ms_plain.append(r.ms)
         r = est.compute(fr.left, fr.right, cam)
         t.append(r.depth[ok])
         ms.append(r.ms)
@@ -191,10 +194,12 @@ def flight_accuracy(
         "whole_range_rmse_mm": rmse(u[uv], g[uv]),
         "ms_median": float(np.median(ms)),
         "whole_range_ms_median": float(np.median(ms_whole)),
+        "plain_ms_median": float(np.median(ms_plain)),
         "full_range_frames": est.window.full_frames if est.window else 0,
         "window_resets": est.window.resets if est.window else 0,
     }
     out["ratio"] = out["rmse_mm"] / out["plain_rmse_mm"]
+    out["ms_ratio_to_plain"] = out["ms_median"] / out["plain_ms_median"]
     return out
 
 
@@ -215,7 +220,8 @@ def flights(motions: list[str], frames: int, every: int, overrides: dict | None 
             print(
                 f"{r['scene']:12s} {m:9s} plain SGBM {r['plain_rmse_mm']:.3f} mm (density {r['plain_density']:.3f}) "
                 f"| /stereo/depth {r['rmse_mm']:.3f} mm (density {r['density']:.3f}) ratio {r['ratio']:.2f}, "
-                f"{r['ms_median']:.0f} ms | whole range every frame {r['whole_range_rmse_mm']:.3f} mm (density "
+                f"{r['ms_median']:.0f} ms ({r['ms_ratio_to_plain']:.2f}x plain SGBM's {r['plain_ms_median']:.0f} ms) "
+                f"| whole range every frame {r['whole_range_rmse_mm']:.3f} mm (density "
                 f"{r['whole_range_density']:.3f}) {r['whole_range_ms_median']:.0f} ms | window: "
                 f"{r['full_range_frames']}/{r['frames']} full, {r['window_resets']} resets",
                 flush=True,

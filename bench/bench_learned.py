@@ -3,7 +3,9 @@
 
 Methods: plain OpenCV SGBM (the data README's settings), tuned ``sgbm`` (lapnav's default backend),
 ``sgbm_refine`` with the shipped weights (trained on procedural scenes only), and ``sgbm_refine`` after the
-paper's unsupervised fine-tuning (L_photo + a1 L_dis + a2 L_s, no labels) on real-texture frames made here.
+paper's unsupervised fine-tuning (L_photo + a1 L_dis + a2 L_s, no labels) on real-texture frames made here,
+starting from the shipped weights (``--init shipped``) or from the identity (``--init identity``: a new
+RefineNet, whose zero head gives exactly tuned sgbm's answers and confidence; tuned sgbm is then the "before").
 
 1. EPE over ALL non-occluded GT pixels (after nearest fill) on shared/data/scared_d1k2 and
    middlebury_motorcycle_q, each pair's own search range (lapnav.stereo.evaluation), ms per pair.
@@ -45,16 +47,15 @@ from lapnav.stereo.evaluation import load_pair, plain_sgbm_config, score_dispari
 MOTIONS = ("zoom_in", "zoom_out", "follow", "random")
 
 
-def methods(fine_tuned: str | None, device: str) -> list[tuple[str, DepthConfig]]:
+def methods(fine_tuned: str | None, device: str, init: str = "shipped") -> list[tuple[str, DepthConfig]]:
     out = [
         ("plain SGBM", plain_sgbm_config()),
         ("tuned sgbm", DepthConfig()),
         ("sgbm_refine (procedural)", DepthConfig(backend="sgbm_refine", device=device)),
     ]
     if fine_tuned:
-        out.append(
-            ("sgbm_refine (fine-tuned)", DepthConfig(backend="sgbm_refine", refine_weights=fine_tuned, device=device))
-        )
+        label = "sgbm_refine (fine-tuned)" if init == "shipped" else "sgbm_refine (identity, fine-tuned)"
+        out.append((label, DepthConfig(backend="sgbm_refine", refine_weights=fine_tuned, device=device)))
     return out
 
 
@@ -100,7 +101,7 @@ def fine_tune(init_model, frames, camera, steps: int, lr: float, out_dir: Path, 
 
     d_min, d_max = DepthEstimator(DepthConfig(search_track=False)).disparity_range(camera)
     pairs = pairs_from_frames([f for _, _, f in frames], camera, labels=False)
-    samples = prepare(pairs, DepthConfig(), search=(d_min, d_max), labels=False)
+    samples = prepare(pairs, DepthConfig(), search=(d_min, d_max), labels=False, field=init_model.arch.sgbm_field)
     cfg = RefineTrainConfig(
         mode="unsupervised", steps=steps, lr=lr, lr_final=lr / 10, band=64, threads=threads, log_every=25
     )
@@ -112,6 +113,24 @@ def fine_tune(init_model, frames, camera, steps: int, lr: float, out_dir: Path, 
 
 def _rmse_mm(a, b):
     return float(np.sqrt(np.mean((a - b) ** 2)) * 1e3) if a.size else float("nan")
+
+
+def top_confident_rmse(dep, g, conf, density: float) -> tuple[float, float]:
+    """(density kept, RMSE mm) of the most confident finite ``dep`` up to ``density`` of all pixels. Pixels of
+    equal confidence (a confidence that saturates at 1 ties many) count by their share: the pixels tied at the
+    cut enter with the fraction the cut leaves (the expected RMSE of breaking the tie at random), not by their
+    order in the image."""
+    ok = np.isfinite(dep)
+    c, e2 = conf[ok], ((dep[ok] - g[ok]) * 1e3) ** 2
+    k = min(int(round(density * g.size)), c.size)
+    if k == 0:
+        return 0.0, float("nan")
+    order = np.argsort(-c, kind="stable")
+    cut = c[order[k - 1]]
+    above, tied = c > cut, c == cut
+    frac = (k - above.sum()) / tied.sum()
+    sse = e2[above].sum() + frac * e2[tied].sum()
+    return float(k / g.size), float(np.sqrt(sse / k))
 
 
 def held_out_scores(ms, frames, camera) -> dict:
@@ -177,12 +196,7 @@ def held_out_scores(ms, frames, camera) -> dict:
         conf, dep, g = rec.pop("_conf"), rec.pop("_dep"), rec.pop("_g")
         if lab == "plain SGBM":
             continue
-        score = np.where(np.isfinite(dep), conf, -1.0)
-        k = int(round(tuned_density * g.size))
-        keep = np.argsort(-score, kind="stable")[:k]
-        keep = keep[np.isfinite(dep[keep])]
-        rec["equal_density"] = float(keep.size / g.size)
-        rec["rmse_equal_density_mm"] = _rmse_mm(dep[keep], g[keep])
+        rec["equal_density"], rec["rmse_equal_density_mm"] = top_confident_rmse(dep, g, conf, tuned_density)
     return out
 
 
@@ -195,6 +209,13 @@ def main(argv=None) -> int:
     ap.add_argument("--flight-frames", type=int, default=150)
     ap.add_argument("--every", type=int, default=15, help="held-out: every N-th frame of the seed-0 flights")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument(
+        "--init",
+        choices=["shipped", "identity"],
+        default="shipped",
+        help="model the fine-tuning starts from: the shipped weights, or a new RefineNet (zero head: exactly tuned "
+        "sgbm, answers and confidence, and the frozen teacher of the distillation)",
+    )
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="out/bench_learned", help="folder of the fine-tuned weights (not shipped)")
     ap.add_argument("--json", default="")
@@ -202,7 +223,7 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    from lapnav.stereo.refine import load_refine
+    from lapnav.stereo.refine import RefineNet, load_refine
 
     kf = shared_data_dir() / "scared_d1k2"
     result: dict = {"args": vars(args)}
@@ -214,7 +235,7 @@ def main(argv=None) -> int:
         print(f"fine-tuning frames: {len(tune)} (seeds {seeds}, rendered in {time.time() - t0:.0f} s)", flush=True)
         out_dir = Path(args.out)
         path, secs, samples = fine_tune(
-            load_refine("", args.device),
+            load_refine("", args.device) if args.init == "shipped" else RefineNet().to(args.device),
             tune,
             cam,
             args.steps,
@@ -228,7 +249,7 @@ def main(argv=None) -> int:
         print(f"fine-tuned {args.steps} steps in {secs:.0f} s -> {fine}", flush=True)
     elif not kf.is_dir():
         print(f"{kf} not found: real-texture flights and fine-tuning skipped", file=sys.stderr)
-    ms = methods(fine, args.device)
+    ms = methods(fine, args.device, args.init)
     result["pairs"] = gt_pairs(ms)
     print("\nEPE over all non-occluded GT pixels (px, nearest fill) / ms per pair")
     print(f"{'method':28s} " + " ".join(f"{n:>28s}" for n in result["pairs"]))
@@ -252,8 +273,9 @@ def main(argv=None) -> int:
                 f"{r['published_density']:8.3f} {r['photo']:8.4f} {r['ms_median']:6.0f}"
             )
         if fine:
-            b, a = result["held_out"]["sgbm_refine (procedural)"], result["held_out"]["sgbm_refine (fine-tuned)"]
-            print("\nunsupervised fine-tuning, before -> after (held-out frames)")
+            before = "sgbm_refine (procedural)" if args.init == "shipped" else "tuned sgbm"
+            b, a = result["held_out"][before], result["held_out"][ms[-1][0]]
+            print(f"\nunsupervised fine-tuning, before ({before}) -> after (held-out frames)")
             for k in ("epe_all", "rmse_all_mm", "rmse_equal_density_mm", "published_rmse_mm", "photo"):
                 print(f"  {k:24s} {b[k]:.4f} -> {a[k]:.4f}  ({a[k] / b[k]:.3f}x)")
             print("  (the flights fly over the d1k2 keyframe's texture: the fine-tuned d1k2 EPE above is not held out)")

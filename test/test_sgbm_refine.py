@@ -55,7 +55,13 @@ def test_registered_and_output_contract(refine):
     assert conf.min() >= 0 and conf.max() <= 1
     x = np.arange(disp.shape[1])[None, :]
     d = np.where(np.isfinite(disp), disp, 0)
-    assert not np.any(np.isfinite(disp) & (x - d < 0))  # no match left of the right image
+    # no refined match left of the right image; in the left band (SGBM's match there) tuned sgbm's answer stays
+    sgbm_d, sgbm_c = get_backend(DepthConfig(debias_field=refine.model.arch.sgbm_field)).disparity(
+        pair.left, pair.right, lo, hi
+    )
+    band = np.isfinite(sgbm_d) & (x - np.nan_to_num(sgbm_d) < 0)
+    assert np.array_equal(disp[band], sgbm_d[band]) and np.array_equal(conf[band], sgbm_c[band])
+    assert not np.any(np.isfinite(disp) & (x - d < 0) & ~band)
     assert np.all(conf[~np.isfinite(disp)] == 0)
     assert np.isfinite(disp).mean() > 0.8
 
@@ -128,6 +134,42 @@ def test_save_load_round_trip(tmp_path):
     assert not (tmp_path / "w.pt.tmp").exists()
 
 
+def test_weights_carry_the_input_they_were_trained_on(tmp_path):
+    """A refinement corrects the SGBM answers it was trained on: the checkpoint's ``sgbm_field`` (the residual
+    field of its input) sets the backend's SGBM, whatever the params file's ``debias_field``; a checkpoint saved
+    before the field existed reads as 0 (the curve only)."""
+    from lapnav.stereo.refine import RefineArch, RefineNet, SgbmRefineBackend, load_refine, save_refine
+
+    old = RefineNet(RefineArch(c_full=4, c_half=8, c_quarter=8, dilations=(1,)))
+    path = save_refine(tmp_path / "old.pt", old)
+    state = torch.load(path, weights_only=False)
+    del state["arch"]["sgbm_field"]
+    torch.save(state, path)
+    assert load_refine(path).arch.sgbm_field == 0.0
+    be = SgbmRefineBackend(DepthConfig(backend="sgbm_refine", refine_weights=str(path), debias_field=1.0))
+    assert be.sgbm.cfg.debias_field == 0.0
+    new = save_refine(tmp_path / "new.pt", RefineNet(RefineArch(c_full=4, c_half=8, c_quarter=8, sgbm_field=2.0)))
+    be = SgbmRefineBackend(DepthConfig(backend="sgbm_refine", refine_weights=str(new), debias_field=0.0))
+    assert be.sgbm.cfg.debias_field == 2.0 and be.sgbm.cfg.backend == "sgbm"
+
+
+def test_untrained_refinement_is_tuned_sgbm():
+    """A new RefineNet (zero head, residual confidence) gives exactly tuned sgbm's answers and confidence (to the
+    logit round trip): the start of an unsupervised fine-tuning from scratch."""
+    from lapnav.stereo.refine import RefineNet, SgbmRefineBackend
+
+    pair = HELD_OUT[2]
+    lo, hi = _search(pair.disp)
+    d, c = SgbmRefineBackend(DepthConfig(backend="sgbm_refine"), model=RefineNet().eval()).disparity(
+        pair.left, pair.right, lo, hi
+    )
+    d0, c0 = get_backend(DepthConfig()).disparity(pair.left, pair.right, lo, hi)
+    f = np.isfinite(d0)
+    assert np.array_equal(np.isfinite(d), f)
+    np.testing.assert_allclose(d[f], d0[f], atol=1e-5)
+    np.testing.assert_allclose(c[f], c0[f], atol=2e-4)
+
+
 def test_unsupervised_fine_tuning_lowers_the_photometric_loss(tmp_path):
     """The paper's L_photo + a1 L_dis + a2 L_s, no labels: the photometric loss of the model on its tuning
     frames goes down (small synthetic set, a few steps)."""
@@ -137,9 +179,9 @@ def test_unsupervised_fine_tuning_lowers_the_photometric_loss(tmp_path):
     pairs = ds.ProceduralStereo(
         3, seed=71_000, cfg=ds.ProceduralConfig(width=160, height=96)
     )  # measured: 0.0418 -> 0.0408
-    samples = prepare(pairs, labels=False, search=(0.0, 112.0))
-    assert all(s.gt is None for s in samples)
     model = load_refine()
+    samples = prepare(pairs, labels=False, search=(0.0, 112.0), field=model.arch.sgbm_field)
+    assert all(s.gt is None for s in samples)
     before = photometric_error(model, samples)
     cfg = RefineTrainConfig(mode="unsupervised", steps=25, batch_size=3, band=64, lr=5e-4, lr_final=1e-4)
     trainer = RefineTrainer(cfg, samples, tmp_path / "ft", model=model)
@@ -174,6 +216,14 @@ def test_train_depth_command_trains_and_fine_tunes_it(tmp_path, capsys):
         ]
     )
     assert rc == 0 and (ft / "checkpoint.pt").is_file()
+    ident = tmp_path / "ident"
+    rc = main(
+        ["train-depth", "--mode", "unsupervised", "--init", "identity", "--data", "procedural:2:9"]
+        + ["--out", str(ident), *common]
+    )
+    assert rc == 0
+    arch = load_refine(ident / "checkpoint.pt").arch
+    assert arch.sgbm_field == DepthConfig().debias_field and arch.conf_residual
     assert main(["train-depth", "--mode", "unsupervised", "--data", "procedural:2:9", "--out", str(ft), *common]) == 2
     assert "--init" in capsys.readouterr().err
 

@@ -51,6 +51,13 @@ class RefineArch:
     c_quarter: int = 32  # at 1/4
     dilations: tuple = (1, 2, 4, 8, 1)  # residual 3x3 convolutions at 1/4
     answered_bound: float = 1.5  # px: largest correction of a pixel SGBM answered (tanh-bounded)
+    # the input the weights expect: tuned SGBM with this residual field (DepthConfig.debias_field, sample steps);
+    # a checkpoint saved before the field existed carries none and is read as 0 (the curve only)
+    sgbm_field: float = 1.0
+    # confidence output: True = a learned change of SGBM's own confidence (its logit + the head's), so that the
+    # untrained network (zero head) is exactly tuned SGBM, answers and confidence; False = an absolute P(|error|
+    # < 1 px) (the first shipped model; checkpoints without the key)
+    conf_residual: bool = True
 
 
 def warp(img: torch.Tensor, x_src: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -133,7 +140,7 @@ class RefineNet(nn.Module):
         self.up1 = nn.Sequential(_conv(a.c_quarter + a.c_half, a.c_half), nn.ReLU(True))
         self.up0 = nn.Sequential(_conv(a.c_half + a.c_full, a.c_full), nn.ReLU(True))
         self.head = nn.Conv2d(a.c_full, 3, 1)  # answered-pixel correction, filled-pixel correction, confidence
-        nn.init.zeros_(self.head.weight)  # starts as the identity: SGBM's disparity, confidence 0.5
+        nn.init.zeros_(self.head.weight)  # starts as the identity: SGBM's disparity (and confidence, conf_residual)
         nn.init.zeros_(self.head.bias)
 
     def arch_dict(self) -> dict:
@@ -160,6 +167,9 @@ class RefineNet(nn.Module):
         in_view = (x + s - disp >= 0).to(disp.dtype)
         corr = answered * self.arch.answered_bound * torch.tanh(out[:, 0])
         corr = corr + (1 - answered) * in_view * 4.0 * out[:, 1]
+        if self.arch.conf_residual:
+            c = conf.clamp(1e-4, 1 - 1e-4)
+            return disp + corr, torch.sigmoid(torch.log(c / (1 - c)) + out[:, 2])
         return disp + corr, torch.sigmoid(out[:, 2])
 
 
@@ -208,7 +218,8 @@ def load_refine(path="", device: str = "cpu") -> RefineNet:
         raise InputError(f"{path}: sgbm_refine weights not found")
     state = load_refine_state(path)
     a = state["arch"]
-    model = RefineNet(RefineArch(**{**a, "dilations": tuple(a.get("dilations", RefineArch.dilations))}))
+    a = {"sgbm_field": 0.0, "conf_residual": False, **a, "dilations": tuple(a.get("dilations", RefineArch.dilations))}
+    model = RefineNet(RefineArch(**a))
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as e:
@@ -219,14 +230,14 @@ def load_refine(path="", device: str = "cpu") -> RefineNet:
 # ----------------------------------------------------------------------------------------------------------------
 # the backend
 # ----------------------------------------------------------------------------------------------------------------
-def tuned_sgbm_config(cfg: DepthConfig) -> DepthConfig:
-    """``cfg`` as an ``sgbm`` configuration (the tuned classical path the refinement starts from), without the
-    de-biasing's residual field (``debias_field`` 0): the shipped weights were trained on SGBM's answers before it
-    existed, and the refinement's own output is what it corrects (with the field as input, the unsupervised
-    fine-tuning test's gain fell from 2.4 % to 1.3 %; retraining on it is not done)."""
+def tuned_sgbm_config(cfg: DepthConfig, field: float | None = None) -> DepthConfig:
+    """``cfg`` as an ``sgbm`` configuration (the tuned classical path the refinement starts from), with the
+    de-biasing's residual field of the weights' input (``RefineArch.sgbm_field``; ``None`` = ``cfg``'s own
+    ``debias_field``): a refinement corrects what it was trained on, and weights trained on SGBM's answers
+    without the field (the first shipped model) lose accuracy on answers with it, and the reverse."""
     import dataclasses
 
-    return dataclasses.replace(cfg, backend="sgbm", debias_field=0.0)
+    return dataclasses.replace(cfg, backend="sgbm", debias_field=cfg.debias_field if field is None else field)
 
 
 def sgbm_inputs(sgbm, left: np.ndarray, right: np.ndarray, d_min: float, d_max: float):
@@ -266,8 +277,8 @@ class SgbmRefineBackend:
         from .sgbm import SgbmBackend
 
         self.cfg = cfg
-        self.sgbm = SgbmBackend(tuned_sgbm_config(cfg))
         self.model = model if model is not None else load_refine(cfg.refine_weights, cfg.device)
+        self.sgbm = SgbmBackend(tuned_sgbm_config(cfg, self.model.arch.sgbm_field))
         self.device = next(self.model.parameters()).device
 
     def searched_interval(self, d_min: float, d_max: float, width: int) -> tuple[float, float]:
@@ -286,7 +297,11 @@ class SgbmRefineBackend:
         d, c = self.refine_arrays(left_rect, right_rect, disp, conf, answered)
         w = d.shape[1]
         x = np.arange(w, dtype=np.float32)[None, :]
-        bad = ~np.isfinite(d) | (x - d < 0) | (d < d_min - 1.0) | (d > d_max + 1.0)
+        # where SGBM's match lies left of the right image (the left band) the photometry says nothing: its
+        # answer and confidence stay, as tuned sgbm publishes them; elsewhere a refined match must stay in view
+        band = x - disp < 0
+        d, c = np.where(band, disp, d), np.where(band, conf, c)
+        bad = ~np.isfinite(d) | (~band & (x - d < 0)) | (d < d_min - 1.0) | (d > d_max + 1.0)
         d = np.where(bad, np.float32(np.nan), d).astype(np.float32)
         c = np.where(bad, np.float32(0.0), c).astype(np.float32)
         return d, c

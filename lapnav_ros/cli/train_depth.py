@@ -2,7 +2,8 @@
 unsupervised fine-tuning (photometric + distillation to the frozen --init model + gradient matching).
 --model sgbm_refine trains the refinement of tuned SGBM instead (lapnav.stereo.refine; same two modes; steps =
 --max-steps, or --epochs passes over the pairs; band rows = the crop's height at full width; --init shipped =
-lapnav/weights/sgbm_refine.pt): e.g. fine-tune it on your own unlabeled frames with
+lapnav/weights/sgbm_refine.pt, --init identity = a new refinement that is exactly tuned sgbm): e.g. fine-tune it
+on your own unlabeled frames with
   lapnav train-depth --model sgbm_refine --mode unsupervised --init shipped --data BAG --out runs/ft --lr 1e-4
 
 Data (--data, repeatable):
@@ -37,7 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--init",
         default="",
         help="start from this checkpoint's weights (unsupervised: also the "
-        "frozen supervised model); 'shipped' = lapnav/weights model",
+        "frozen supervised model); 'shipped' = lapnav/weights model; sgbm_refine: 'identity' = a new refinement "
+        "whose output is exactly tuned sgbm's (answers and confidence)",
     )
     p.add_argument("--resume", default="", help="continue a run from its checkpoint.pt (step, epoch, optimiser)")
     p.add_argument("--epochs", type=int, default=d.epochs)
@@ -170,7 +172,13 @@ def run_refine(args) -> int:
     if args.init:
         from lapnav.stereo.refine import load_refine
 
-        model = load_refine("" if args.init == "shipped" else args.init, args.device)
+        if args.init == "identity":
+            from lapnav.stereo.refine import RefineNet
+            from lapnav.torch_device import torch_device
+
+            model = RefineNet().to(torch_device(args.device))
+        else:
+            model = load_refine("" if args.init == "shipped" else args.init, args.device)
     pairs = ConcatPairs(load_sources(args.data, labels=supervised, fb=args.fb))
     if not len(pairs):
         raise InputError("no training pairs")
@@ -198,7 +206,10 @@ def run_refine(args) -> int:
         file=sys.stderr,
     )
     samples = prepare(
-        [pairs[i] for i in range(len(pairs))], search=tuple(args.search) if args.search else None, labels=supervised
+        [pairs[i] for i in range(len(pairs))],
+        search=tuple(args.search) if args.search else None,
+        labels=supervised,
+        field=model.arch.sgbm_field if model is not None else None,
     )
     trainer = RefineTrainer(cfg, samples, args.out, model=model, progress=lambda s: echo(s, sys.stderr))
     path = trainer.run()

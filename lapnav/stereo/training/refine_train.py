@@ -88,12 +88,15 @@ def prepare(
     depth_cfg: DepthConfig | None = None,
     search: tuple[float, float] | None = None,
     labels: bool = True,
+    field: float | None = None,
 ) -> list[RefineSample]:
-    """Run the tuned SGBM backend on every pair (the refinement's input)."""
+    """Run the tuned SGBM backend on every pair (the refinement's input), with the residual field ``field`` (the
+    trained model's ``arch.sgbm_field``; None = a new model's, ``RefineArch.sgbm_field``)."""
     from lapnav.stereo.refine import tuned_sgbm_config
     from lapnav.stereo.sgbm import SgbmBackend
 
-    sgbm = SgbmBackend(tuned_sgbm_config(depth_cfg or DepthConfig()))
+    field = RefineArch.sgbm_field if field is None else field
+    sgbm = SgbmBackend(tuned_sgbm_config(depth_cfg or DepthConfig(), field))
     out = []
     for p in pairs:
         lo, hi = search or search_for(p)
@@ -298,12 +301,12 @@ def main(argv=None) -> int:
     from lapnav.stereo.refine import load_refine
 
     t0 = time.time()
-    samples = prepare(training_scenes(args.pairs, args.seed))
+    model = load_refine(args.init) if args.init else None
+    samples = prepare(training_scenes(args.pairs, args.seed), field=model.arch.sgbm_field if model else None)
     print(f"prepared {len(samples)} scenes in {time.time() - t0:.0f} s", flush=True)
     cfg = RefineTrainConfig(
         steps=args.steps, band=args.band, threads=args.threads, time_limit_s=args.time_limit, log_every=50
     )
-    model = load_refine(args.init) if args.init else None
     RefineTrainer(cfg, samples, args.out, model=model, progress=lambda s: print(s, flush=True)).run()
     return 0
 
