@@ -4,9 +4,9 @@ weights: registration and output contract, accuracy against exact ground truth o
 down), the train-depth command, and (when ../shared/data is there) the shared real pairs.
 
 What is asserted is what is true of the shipped weights (420 steps on a shared CPU), with a margin: the
-refinement does NOT beat tuned sgbm (held-out procedural EPE 1.11x tuned's, SCARED d1k2 0.396 vs 0.354 px,
-Middlebury 0.772 vs 0.735 px; README "Figures"), so the tests bound how much worse it may be, and check the
-confidence it adds."""
+refinement does NOT beat tuned sgbm (held-out procedural EPE 1.11x tuned's, SCARED d1k2 0.354 vs 0.348 px,
+Middlebury 0.771 vs 0.750 px; README "Figures"), so the tests bound how much worse it may be, and check the
+confidence it adds. A new (untrained) refinement is exactly tuned sgbm."""
 
 import numpy as np
 import pytest
@@ -153,21 +153,24 @@ def test_weights_carry_the_input_they_were_trained_on(tmp_path):
     assert be.sgbm.cfg.debias_field == 2.0 and be.sgbm.cfg.backend == "sgbm"
 
 
-def test_untrained_refinement_is_tuned_sgbm():
-    """A new RefineNet (zero head, residual confidence) gives exactly tuned sgbm's answers and confidence (to the
-    logit round trip): the start of an unsupervised fine-tuning from scratch."""
+@pytest.mark.parametrize("narrow", [False, True])
+def test_untrained_refinement_is_tuned_sgbm(narrow):
+    """A new RefineNet (zero head, residual confidence) gives exactly tuned sgbm's answers and confidence: the
+    start of an unsupervised fine-tuning from scratch. ``narrow``: a search range that leaves part of the scene
+    outside (SGBM's fill there lies out of range, and stays as tuned sgbm publishes it)."""
     from lapnav.stereo.refine import RefineNet, SgbmRefineBackend
 
     pair = HELD_OUT[2]
     lo, hi = _search(pair.disp)
+    if narrow:
+        lo, hi = float(np.nanpercentile(pair.disp, 30)), float(np.nanpercentile(pair.disp, 70))
     d, c = SgbmRefineBackend(DepthConfig(backend="sgbm_refine"), model=RefineNet().eval()).disparity(
         pair.left, pair.right, lo, hi
     )
     d0, c0 = get_backend(DepthConfig()).disparity(pair.left, pair.right, lo, hi)
     f = np.isfinite(d0)
     assert np.array_equal(np.isfinite(d), f)
-    np.testing.assert_allclose(d[f], d0[f], atol=1e-5)
-    np.testing.assert_allclose(c[f], c0[f], atol=2e-4)
+    assert np.array_equal(d[f], d0[f]) and np.array_equal(c, c0)
 
 
 def test_unsupervised_fine_tuning_lowers_the_photometric_loss(tmp_path):
@@ -230,8 +233,8 @@ def test_train_depth_command_trains_and_fine_tunes_it(tmp_path, capsys):
 
 @pytest.mark.parametrize("name", ["scared", "middlebury"])
 def test_shared_pair_against_tuned_sgbm(name, refine, tuned):
-    """Real pairs, EPE over all GT pixels: the shipped refinement is within 1.25x of tuned sgbm (measured 1.12x
-    on d1k2, 1.05x on Middlebury; it does not beat it, see the module doc)."""
+    """Real pairs, EPE over all GT pixels: the shipped refinement is within 1.1x of tuned sgbm (measured 1.02x
+    on d1k2, 1.03x on Middlebury; it does not beat it, see the module doc)."""
     from lapnav.errors import LapnavError
     from lapnav.stereo.evaluation import load_pair, score_disparity
 
@@ -241,4 +244,4 @@ def test_shared_pair_against_tuned_sgbm(name, refine, tuned):
         pytest.skip(f"shared data not available: {e}")
     ours = score_disparity(refine.disparity(pair.left, pair.right, *pair.search)[0], pair)["all"]["epe"]
     base = score_disparity(tuned.disparity(pair.left, pair.right, *pair.search)[0], pair)["all"]["epe"]
-    assert ours < 1.25 * base, (ours, base)
+    assert ours < 1.1 * base, (ours, base)

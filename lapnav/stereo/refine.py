@@ -19,6 +19,10 @@ at full, 1/2 and 1/4 resolution (a small U-Net, dilated convolutions at 1/4 for 
 Weights: ``refine_weights`` ("" = lapnav/weights/sgbm_refine.pt, trained on procedural scenes with exact
 disparity only: ``lapnav.stereo.training.refine_train``).  ``lapnav train-depth --model sgbm_refine --mode
 unsupervised`` fine-tunes it without labels on one's own frames (the paper's L_photo + a1 L_dis + a2 L_s).
+A checkpoint says which SGBM answers it refines (``RefineArch.sgbm_field``: the de-biasing's residual field of its
+input; the shipped model predates the field, 0) and the backend runs SGBM so, whatever ``debias_field`` says.
+With ``conf_residual`` (new models) the confidence is a learned change of SGBM's own, so a new network (zero head)
+is exactly tuned sgbm: ``--init identity`` fine-tunes from there.
 """
 
 from __future__ import annotations
@@ -54,7 +58,7 @@ class RefineArch:
     # the input the weights expect: tuned SGBM with this residual field (DepthConfig.debias_field, sample steps);
     # a checkpoint saved before the field existed carries none and is read as 0 (the curve only)
     sgbm_field: float = 1.0
-    # confidence output: True = a learned change of SGBM's own confidence (its logit + the head's), so that the
+    # confidence output: True = a learned change of SGBM's own confidence c (c + c(1 - c) tanh(head)), so that the
     # untrained network (zero head) is exactly tuned SGBM, answers and confidence; False = an absolute P(|error|
     # < 1 px) (the first shipped model; checkpoints without the key)
     conf_residual: bool = True
@@ -167,9 +171,8 @@ class RefineNet(nn.Module):
         in_view = (x + s - disp >= 0).to(disp.dtype)
         corr = answered * self.arch.answered_bound * torch.tanh(out[:, 0])
         corr = corr + (1 - answered) * in_view * 4.0 * out[:, 1]
-        if self.arch.conf_residual:
-            c = conf.clamp(1e-4, 1 - 1e-4)
-            return disp + corr, torch.sigmoid(torch.log(c / (1 - c)) + out[:, 2])
+        if self.arch.conf_residual:  # c + c(1 - c) tanh(h): in [c^2, 2c - c^2] within [0, 1], exactly c at h = 0
+            return disp + corr, conf + conf * (1 - conf) * torch.tanh(out[:, 2])
         return disp + corr, torch.sigmoid(out[:, 2])
 
 
@@ -240,10 +243,11 @@ def tuned_sgbm_config(cfg: DepthConfig, field: float | None = None) -> DepthConf
     return dataclasses.replace(cfg, backend="sgbm", debias_field=cfg.debias_field if field is None else field)
 
 
-def sgbm_inputs(sgbm, left: np.ndarray, right: np.ndarray, d_min: float, d_max: float):
+def sgbm_inputs(sgbm, left: np.ndarray, right: np.ndarray, d_min: float, d_max: float, with_holes: bool = False):
     """(filled disparity, confidence, answered mask) of the tuned SGBM backend ``sgbm`` (SgbmBackend): exactly
     what its ``disparity`` returns, plus which pixels the matcher answered before the fill.  Pixels still
-    without a disparity (a fill limit) carry the median disparity, confidence 0 and answered 0."""
+    without a disparity (a fill limit) carry the median disparity, confidence 0 and answered 0; ``with_holes``
+    also returns their mask."""
     c = sgbm.cfg
     d = sgbm.matched_disparity(left, right, d_min, d_max)
     if c.sgbm_debias:
@@ -256,7 +260,8 @@ def sgbm_inputs(sgbm, left: np.ndarray, right: np.ndarray, d_min: float, d_max: 
         fill = float(np.nanmedian(disp)) if not holes.all() else 0.5 * (d_min + d_max)
         disp = np.where(holes, np.float32(fill), disp)
         conf = np.where(holes, np.float32(0.0), conf)
-    return disp, np.asarray(conf, np.float32), answered.astype(np.float32)
+    out = disp, np.asarray(conf, np.float32), answered.astype(np.float32)
+    return (*out, holes) if with_holes else out
 
 
 def _image_tensor(img: np.ndarray, device) -> torch.Tensor:
@@ -293,15 +298,17 @@ class SgbmRefineBackend:
         return d[0].cpu().numpy(), c[0].cpu().numpy()
 
     def disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float):
-        disp, conf, answered = sgbm_inputs(self.sgbm, left_rect, right_rect, d_min, d_max)
+        disp, conf, answered, holes = sgbm_inputs(self.sgbm, left_rect, right_rect, d_min, d_max, with_holes=True)
         d, c = self.refine_arrays(left_rect, right_rect, disp, conf, answered)
         w = d.shape[1]
         x = np.arange(w, dtype=np.float32)[None, :]
         # where SGBM's match lies left of the right image (the left band) the photometry says nothing: its
-        # answer and confidence stay, as tuned sgbm publishes them; elsewhere a refined match must stay in view
+        # answer and confidence stay, as tuned sgbm publishes them; elsewhere a refined match must stay in view,
+        # and a refinement must not move an answer further out of the searched range than SGBM's own
         band = x - disp < 0
         d, c = np.where(band, disp, d), np.where(band, conf, c)
-        bad = ~np.isfinite(d) | (~band & (x - d < 0)) | (d < d_min - 1.0) | (d > d_max + 1.0)
+        out_low, out_high = (d < d_min - 1.0) & (d < disp), (d > d_max + 1.0) & (d > disp)
+        bad = holes | ~np.isfinite(d) | (~band & (x - d < 0)) | out_low | out_high
         d = np.where(bad, np.float32(np.nan), d).astype(np.float32)
         c = np.where(bad, np.float32(0.0), c).astype(np.float32)
         return d, c
