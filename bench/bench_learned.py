@@ -125,8 +125,7 @@ def top_confident_rmse(dep, g, conf, density: float) -> tuple[float, float]:
     k = min(int(round(density * g.size)), c.size)
     if k == 0:
         return 0.0, float("nan")
-    order = np.argsort(-c, kind="stable")
-    cut = c[order[k - 1]]
+    cut = -np.partition(-c, k - 1)[k - 1]  # the k-th largest confidence
     above, tied = c > cut, c == cut
     frac = (k - above.sum()) / tied.sum()
     sse = e2[above].sum() + frac * e2[tied].sum()

@@ -233,21 +233,20 @@ def load_refine(path="", device: str = "cpu") -> RefineNet:
 # ----------------------------------------------------------------------------------------------------------------
 # the backend
 # ----------------------------------------------------------------------------------------------------------------
-def tuned_sgbm_config(cfg: DepthConfig, field: float | None = None) -> DepthConfig:
+def tuned_sgbm_config(cfg: DepthConfig, field: float) -> DepthConfig:
     """``cfg`` as an ``sgbm`` configuration (the tuned classical path the refinement starts from), with the
-    de-biasing's residual field of the weights' input (``RefineArch.sgbm_field``; ``None`` = ``cfg``'s own
-    ``debias_field``): a refinement corrects what it was trained on, and weights trained on SGBM's answers
-    without the field (the first shipped model) lose accuracy on answers with it, and the reverse."""
+    de-biasing's residual field ``field`` of the weights' input (``RefineArch.sgbm_field``): a refinement corrects
+    what it was trained on, and weights trained on SGBM's answers without the field (the first shipped model)
+    lose accuracy on answers with it, and the reverse."""
     import dataclasses
 
-    return dataclasses.replace(cfg, backend="sgbm", debias_field=cfg.debias_field if field is None else field)
+    return dataclasses.replace(cfg, backend="sgbm", debias_field=field)
 
 
-def sgbm_inputs(sgbm, left: np.ndarray, right: np.ndarray, d_min: float, d_max: float, with_holes: bool = False):
-    """(filled disparity, confidence, answered mask) of the tuned SGBM backend ``sgbm`` (SgbmBackend): exactly
-    what its ``disparity`` returns, plus which pixels the matcher answered before the fill.  Pixels still
-    without a disparity (a fill limit) carry the median disparity, confidence 0 and answered 0; ``with_holes``
-    also returns their mask."""
+def sgbm_inputs(sgbm, left: np.ndarray, right: np.ndarray, d_min: float, d_max: float):
+    """(filled disparity, confidence, answered mask, holes) of the tuned SGBM backend ``sgbm`` (SgbmBackend):
+    exactly what its ``disparity`` returns, plus which pixels the matcher answered before the fill.  Pixels still
+    without a disparity (``holes``: a fill limit) carry the median disparity, confidence 0 and answered 0."""
     c = sgbm.cfg
     d = sgbm.matched_disparity(left, right, d_min, d_max)
     if c.sgbm_debias:
@@ -260,8 +259,7 @@ def sgbm_inputs(sgbm, left: np.ndarray, right: np.ndarray, d_min: float, d_max: 
         fill = float(np.nanmedian(disp)) if not holes.all() else 0.5 * (d_min + d_max)
         disp = np.where(holes, np.float32(fill), disp)
         conf = np.where(holes, np.float32(0.0), conf)
-    out = disp, np.asarray(conf, np.float32), answered.astype(np.float32)
-    return (*out, holes) if with_holes else out
+    return disp, np.asarray(conf, np.float32), answered.astype(np.float32), holes
 
 
 def _image_tensor(img: np.ndarray, device) -> torch.Tensor:
@@ -298,7 +296,7 @@ class SgbmRefineBackend:
         return d[0].cpu().numpy(), c[0].cpu().numpy()
 
     def disparity(self, left_rect: np.ndarray, right_rect: np.ndarray, d_min: float, d_max: float):
-        disp, conf, answered, holes = sgbm_inputs(self.sgbm, left_rect, right_rect, d_min, d_max, with_holes=True)
+        disp, conf, answered, holes = sgbm_inputs(self.sgbm, left_rect, right_rect, d_min, d_max)
         d, c = self.refine_arrays(left_rect, right_rect, disp, conf, answered)
         w = d.shape[1]
         x = np.arange(w, dtype=np.float32)[None, :]

@@ -100,7 +100,7 @@ def prepare(
     out = []
     for p in pairs:
         lo, hi = search or search_for(p)
-        d, c, a = sgbm_inputs(sgbm, p.left, p.right, lo, hi)
+        d, c, a, _ = sgbm_inputs(sgbm, p.left, p.right, lo, hi)
         gt = p.disp.astype(np.float32) if (labels and p.disp is not None) else None
         out.append(RefineSample(p.left, p.right, d, c, a, gt, p.name))
     return out
