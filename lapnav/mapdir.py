@@ -2,15 +2,21 @@
 
 Layout::
 
-    MAP/manifest.json          {"format": "lapnav-map", "version": 1, "camera": StereoCamera dict,
+    MAP/manifest.json          {"format": "lapnav-map", "version": 1, "camera": StereoCamera dict (the input
+                                camera_info the map was built from: size, K, D, R, P), "grid": {"width", "height",
+                                "factor", "camera"} (the rectified grid it was fused at), "keyframe_size": [w, h],
                                 "T_world_map": 4x4 | null, "keyframes": N, "surfels": M, ...}
     MAP/surfels.ply            binary PLY: x y z nx ny nz red green blue radius confidence timestamp
     MAP/keyframes/poses.txt    TUM lines: stamp tx ty tz qx qy qz qw (T_map_cam, left optical)
-    MAP/keyframes/NNNNNN.png   rectified left images of the keyframes (same order as poses.txt)
+    MAP/keyframes/NNNNNN.png   rectified left images of the keyframes (same order as poses.txt), at the camera's
+                               size or an integer decimation of it (lapnav.working_resolution.camera_for_size)
     MAP/<extra>/...            optional sub-directories other stages add (e.g. localization/)
 
 ``write_map`` builds the directory beside the target and renames it into place, so a reader (or a crash)
 never sees a half-written map: the previous map stays whole until the new one is complete.
+
+A map written before maps recorded their input camera has no "grid": its "camera" is the grid it was fused at
+(``MapData.legacy_camera``), and readers accept images an integer multiple of its size as well.
 """
 
 from __future__ import annotations
@@ -81,10 +87,16 @@ class MapData:
     keyframes: list[Keyframe] = field(default_factory=list)
     T_world_map: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    grid: StereoCamera | None = None  # the (rectified) grid it was fused at; None: the camera's own size
 
     @property
     def num_surfels(self) -> int:
         return int(len(self.positions))
+
+    @property
+    def legacy_camera(self) -> bool:
+        """Written before maps recorded their input camera: ``camera`` may be a decimated working grid."""
+        return "format" in self.meta and "grid" not in self.meta
 
 
 def _surfels_to_ply(m: MapData, path: Path) -> None:
@@ -130,15 +142,24 @@ def write_map(
         for name in keep_subdirs:
             if (path / name).is_dir() and not (tmp / name).exists():
                 shutil.copytree(path / name, tmp / name)
+        grid = m.grid if m.grid is not None else m.camera
+        kf_size = [int(m.keyframes[0].image.shape[1]), int(m.keyframes[0].image.shape[0])] if m.keyframes else None
         manifest = {
             "format": MAP_FORMAT,
             "version": MAP_VERSION,
             "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "camera": m.camera.to_dict(),
+            "grid": {
+                "width": int(grid.width),
+                "height": int(grid.height),
+                "factor": max(1, int(m.camera.width) // max(1, int(grid.width))),
+                "camera": grid.to_dict(),
+            },
+            "keyframe_size": kf_size,
             "surfels": m.num_surfels,
             "keyframes": len(m.keyframes),
             "T_world_map": None if m.T_world_map is None else np.asarray(m.T_world_map).tolist(),
-            **{k: v for k, v in m.meta.items() if k not in ("format", "version")},
+            **{k: v for k, v in m.meta.items() if k not in ("format", "version", "camera", "grid", "keyframe_size")},
         }
         with open(tmp / "manifest.json", "w") as f:
             json.dump(manifest, f, indent=1)
@@ -208,6 +229,12 @@ def _read_map(path: Path, load_images: bool) -> MapData:
     except (OSError, KeyError, ValueError, TypeError, PlyParseError) as e:
         raise MapFormatError(f"{path}: corrupt map ({type(e).__name__}: {e})") from None
     T = manifest.get("T_world_map")
+    grid = None
+    if isinstance(manifest.get("grid"), dict) and "camera" in manifest["grid"]:
+        try:
+            grid = StereoCamera.from_dict(manifest["grid"]["camera"])
+        except (KeyError, ValueError, TypeError) as e:
+            raise MapFormatError(f"{path}: corrupt map (grid camera: {type(e).__name__}: {e})") from None
     return MapData(
         camera,
         positions,
@@ -219,6 +246,7 @@ def _read_map(path: Path, load_images: bool) -> MapData:
         keyframes,
         None if T is None else np.asarray(T, float),
         manifest,
+        grid,
     )
 
 

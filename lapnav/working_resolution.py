@@ -73,3 +73,18 @@ def resize_frame(depth: np.ndarray | None, image: np.ndarray | None, size: tuple
         else cv2.resize(np.ascontiguousarray(image), (w, h), interpolation=cv2.INTER_AREA)
     )
     return (depth if d is None else d), (image if im is None else im)
+
+
+def camera_for_size(camera: StereoCamera, width: int, height: int, legacy_grid: bool = False) -> StereoCamera | None:
+    """The camera of a ``width`` x ``height`` image of ``camera``'s (rectified) frames: itself at its own size, the
+    camera of an integer decimation (``grid_camera``: a stage's working grid, rectify_node's publish grid), or None.
+    ``legacy_grid``: ``camera`` may itself be a decimated grid (a map written before maps recorded their input
+    camera), so an image an integer k times its size in both directions is accepted too, with the camera of which
+    ``camera`` is the k-decimation (the inverse of ``CameraModel.resized``)."""
+    cam = grid_camera(camera, width, height)
+    if cam is not None or not legacy_grid:
+        return cam
+    w, h = int(width), int(height)
+    if camera.width <= 0 or w % camera.width or h % camera.height or w // camera.width != h // camera.height:
+        return None
+    return camera.resized(w, h)

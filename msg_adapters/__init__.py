@@ -6,6 +6,7 @@ else needs a second flavour of message.
 """
 
 from .camera_info import camera_info_to_model, model_to_camera_info, stereo_from_infos  # noqa: F401
+from .diagnostics import diagnostics_to_dict, make_diagnostics  # noqa: F401
 from .disparity import array_to_disparity, disparity_to_array  # noqa: F401
 from .errors import AdapterError, CameraInfoError, EncodingError, SizeError  # noqa: F401
 from .image import array_to_image, image_to_array, image_to_mono, image_to_pixels, image_to_rgb  # noqa: F401

@@ -85,6 +85,7 @@
     keyframe_translation: 0.001          # m: a tracked frame this far from every keyframe becomes a keyframe (a revisit adds none)
     keyframe_rotation: 0.0175            # rad: ... or rotated this much (1 deg)
     max_keyframes: 0                     # keep at most this many keyframes, oldest dropped first; 0 = unlimited
+    keyframe_width: 320                  # px: keyframe images (the map's, for localization) are the frames as fusion receives them, decimated by k = width // this when >= 2x this wide (0 = never), independent of working_width
     # --- working resolution (lapnav.working_resolution) ---
     working_width: 320                   # px: frames >= 2x this wide are fused decimated by k = width // this (640 -> 320, 1280 -> 320), 0 = never; poses and map stay metric in the input camera's frame; 320 keeps the live graph at the camera's rate on 2 cores, lock-step ATE 1.2-1.35x of 640, reconstruction RMSE the same (README "Live", bench_live)
     # --- node (lapnav_ros.node_params.FusionNodeConfig) ---

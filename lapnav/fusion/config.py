@@ -276,6 +276,12 @@ class FusionConfig:
     )
     keyframe_rotation: float = param(0.0175, "... or rotated this much (1 deg)", unit="rad")
     max_keyframes: int = param(0, "keep at most this many keyframes, oldest dropped first; 0 = unlimited")
+    keyframe_width: int = param(
+        320,
+        "keyframe images (the map's, for localization) are the frames as fusion receives them, decimated by "
+        "k = width // this when >= 2x this wide (0 = never), independent of working_width",
+        unit="px",
+    )
     working_width: int = param(
         320,
         "frames >= 2x this wide are fused decimated by k = width // this (640 -> 320, 1280 -> 320), 0 = never; "
@@ -288,6 +294,8 @@ class FusionConfig:
     def __post_init__(self):
         if self.working_width < 0:
             raise ValueError(f"working_width must be >= 0 px (0 = never decimate), got {self.working_width}")
+        if self.keyframe_width < 0:
+            raise ValueError(f"keyframe_width must be >= 0 px (0 = never decimate), got {self.keyframe_width}")
         self.iterations = tuple(int(i) for i in self.iterations)
         self.image_iterations = tuple(int(i) for i in self.image_iterations)
         if len(self.image_iterations) < self.pyramid_levels:

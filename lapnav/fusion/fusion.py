@@ -39,7 +39,7 @@ from ..config import config_to_dict
 from ..geometry import exp_se3, inv_T, log_se3
 from ..mapdir import MapData
 from ..torch_threads import torch_threads
-from ..working_resolution import grid_factor, resize_frame, working_camera
+from ..working_resolution import grid_factor, resize_frame, working_camera, working_size
 from . import integrate_numba
 from .config import FusionConfig
 from .image_quality import DetailMonitor, fine_detail
@@ -102,6 +102,7 @@ class Fusion:
         self.restarts = 0  # young maps restarted (cfg.restart_within)
         self._detail = DetailMonitor(cfg.min_detail_ratio, rebase_after=cfg.detail_rebase_after)
         self._img_lock = threading.Lock()  # track_image runs beside process (another thread of a live node)
+        self._received_image = None  # the last frame as process received it (a new keyframe's source)
         self.set_camera(camera)
 
     # ------------------------------------------------------------------ state
@@ -110,6 +111,7 @@ class Fusion:
         Frames of a camera at least twice ``working_width`` wide are fused decimated (``self.camera`` is the working
         camera; ``process`` accepts frames of either size)."""
         self.input_size = (int(camera.height), int(camera.width))
+        self.input_camera = camera  # what maps record as their camera (to_map_data); self.camera is the grid's
         camera = working_camera(camera, self.cfg.working_width)
         self.camera = camera
         self.width, self.height = int(camera.width), int(camera.height)
@@ -240,6 +242,7 @@ class Fusion:
         observations to become stable (exported, preferred by the model prediction)."""
         t0 = time.perf_counter()
         self._reactivated = 0
+        self._received_image = image  # a new keyframe's source (cfg.keyframe_width), before any decimation here
         grid = tuple(np.shape(depth)[:2])
         if (
             grid != (self.height, self.width)
@@ -810,12 +813,28 @@ class Fusion:
         self._ref_frame = (float(stamp), np.array(T_map_cam, dtype=float), preds, levels)  # one assignment
         self._render_cache = None
         self._trajectory.append((float(stamp), T_map_cam.copy()))
-        self.keyframes.offer(stamp, T_map_cam, rgb)
+        self.keyframes.offer(stamp, T_map_cam, lambda: self._keyframe_image(rgb))
         if self.reloc_db is not None and self.reloc_db.wants(T_map_cam):
             t = time.perf_counter()
             self.reloc_db.offer(T_map_cam, rgb, vert.cpu().numpy())
             return (time.perf_counter() - t) * 1e3
         return 0.0
+
+    def _keyframe_image(self, rgb: np.ndarray) -> np.ndarray:
+        """A new keyframe's image (RGB): the frame as ``process`` received it (else the fused grid's ``rgb``),
+        decimated to ``cfg.keyframe_width`` (lapnav.working_resolution) when it is at least twice as wide."""
+        src = np.asarray(self._received_image)
+        if (
+            src.dtype != np.uint8
+            or src.ndim not in (2, 3)
+            or grid_factor(self.input_size[::-1], src.shape[1::-1]) is None
+        ):
+            src = rgb
+        size = working_size(self.input_size[1], self.input_size[0], self.cfg.keyframe_width)
+        if size[0] > src.shape[1]:  # the frames came decimated already (rectify_node publish_width): as they came
+            size = (src.shape[1], src.shape[0])
+        img = rgb if (rgb.shape[1], rgb.shape[0]) == size else resize_frame(None, src, size)[1]
+        return np.repeat(img[..., None], 3, 2) if img.ndim == 2 else img[..., :3]
 
     def _reactivate(self, levels, T_map_cam: np.ndarray, require_alignment: bool = True) -> int:
         """The revisit (loop-closure) check of the active window: render the INACTIVE surfels near the frame's
@@ -914,11 +933,21 @@ class Fusion:
             "timestamp": np_(s.timestamp, np.float32),
         }
 
-    def to_map_data(self) -> MapData:
-        """Stable surfels (confidence >= confidence_stable) + keyframes, ready for lapnav.mapdir.write_map."""
+    def to_map_data(self, camera: StereoCamera | None = None) -> MapData:
+        """Stable surfels (confidence >= confidence_stable) + keyframes, ready for lapnav.mapdir.write_map. The map
+        records ``camera`` (the input camera_info the frames came from: size, K, D, R, P; default the rectified
+        camera given to ``set_camera``) and, apart from it, the grid it was fused at (``self.camera``); keyframe
+        images are at ``cfg.keyframe_width`` (an integer decimation of the camera's size)."""
         a = self.surfel_arrays(self.cfg.confidence_stable)
+        camera = self.input_camera if camera is None else camera
+        if (camera.width, camera.height) != self.input_size[::-1]:
+            raise ValueError(
+                f"to_map_data: camera {camera.width}x{camera.height} is not the fused camera's "
+                f"{self.input_size[1]}x{self.input_size[0]}"
+            )
         return MapData(
-            camera=self.camera,
+            camera=camera,
+            grid=self.camera,
             positions=a["positions"],
             normals=a["normals"],
             colors=a["colors"],

@@ -37,12 +37,14 @@ class KeyframeSelector:
         self.keyframes = []
         self._poses = np.zeros((0, 4, 4))
 
-    def offer(self, stamp: float, T_map_cam: np.ndarray, image: np.ndarray) -> bool:
-        """Keep the frame if it is far enough from every keyframe; returns whether it was kept."""
+    def offer(self, stamp: float, T_map_cam: np.ndarray, image) -> bool:
+        """Keep the frame if it is far enough from every keyframe; returns whether it was kept. ``image``: the
+        keyframe's image, or a function that makes it (called only when the frame is kept)."""
         if near_any(self._poses, T_map_cam, self.min_translation, self.min_rotation):
             return False
         T = np.array(T_map_cam, dtype=float)
-        self.keyframes.append(Keyframe(float(stamp), T, np.array(image, copy=True)))
+        img = image() if callable(image) else image
+        self.keyframes.append(Keyframe(float(stamp), T, np.array(img, copy=True)))
         self._poses = np.concatenate([self._poses, T[None]])
         if self.max_keyframes > 0 and len(self.keyframes) > self.max_keyframes:
             del self.keyframes[0]

@@ -24,6 +24,7 @@ from ..camera import StereoCamera
 from ..errors import MapFormatError
 from ..geometry import inv_T
 from ..mapdir import building_directory, read_manifest, read_map
+from ..working_resolution import camera_for_size
 from .config import LocalizationConfig
 from .covisibility import covisibility_matrix, voxel_ids
 from .descriptor import StudentDescriptor
@@ -134,11 +135,9 @@ def map_fingerprint(map_dir: str | os.PathLike) -> str:
     h = hashlib.sha1()
     try:  # what the database is built from: not annotations added later (T_world_map, run metadata)
         mf = json.loads((p / "manifest.json").read_text())
-        h.update(
-            json.dumps(
-                {k: mf.get(k) for k in ("format", "version", "camera", "surfels", "keyframes")}, sort_keys=True
-            ).encode()
-        )
+        keys = {k: mf.get(k) for k in ("format", "version", "camera", "surfels", "keyframes")}
+        keys.update({k: mf[k] for k in ("grid", "keyframe_size") if k in mf})  # maps that record their grid
+        h.update(json.dumps(keys, sort_keys=True).encode())
     except (OSError, ValueError, AttributeError):
         h.update(b"missing")
     try:
@@ -241,19 +240,20 @@ def compute_database(
     cam = m.camera
     if not m.keyframes:
         raise MapFormatError(f"{map_dir}: the map has no keyframes to localize against")
-    K = cam.K
     pos = np.ascontiguousarray(m.positions, np.float32)
     vox = voxel_ids(pos, cfg.covis_voxel)
     extractor = extractor_from_config(cfg)
     offsets, xy_all, xyz_all, desc_all, visible, depth = [0], [], [], [], [], []
     for i, kf in enumerate(m.keyframes):
-        if kf.image.shape[:2] != (cam.height, cam.width):
+        kh, kw = kf.image.shape[:2]
+        kcam = camera_for_size(cam, kw, kh)  # keyframes: the camera's size or an integer decimation of it
+        if kcam is None:
             raise MapFormatError(
-                f"{map_dir}: keyframe {i} is {kf.image.shape[1]}x{kf.image.shape[0]}, camera {cam.width}x{cam.height}"
+                f"{map_dir}: keyframe {i} is {kw}x{kh}, neither the camera's {cam.width}x{cam.height} nor an integer "
+                f"decimation of it"
             )
-        idx, uv, z = visible_points(
-            pos, kf.T_map_cam, K, cam.width, cam.height, cfg.zbuffer_cell_px, cfg.depth_tolerance
-        )
+        K = kcam.K
+        idx, uv, z = visible_points(pos, kf.T_map_cam, K, kw, kh, cfg.zbuffer_cell_px, cfg.depth_tolerance)
         visible.append(np.unique(vox[idx]))
         depth.append(float(np.median(z)) if len(z) else np.nan)
         feats = extractor.extract(kf.image)
@@ -289,6 +289,7 @@ def compute_database(
         "keypoints": int(offsets[-1]),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "camera": cam.to_dict(),
+        "legacy_camera": bool(m.legacy_camera),  # the camera may be a decimated grid (lapnav.mapdir)
     }
     return arrays, meta
 

@@ -19,6 +19,7 @@ import numpy as np
 from .. import durable
 from ..camera import StereoCamera
 from ..errors import LapnavError, MapFormatError
+from ..working_resolution import camera_for_size
 from .config import LocalizationConfig
 from .covisibility import cluster_frames
 from .database import (  # noqa: F401
@@ -120,16 +121,27 @@ class Localizer:
         if image.ndim == 3:
             image = image[..., :3]
         h, w = image.shape[:2]
-        if camera is None:
+        if camera is None:  # "the map's camera, rectified": at its size, or an integer decimation of it
             cam = self.db.camera
-            if (w, h) != (cam.width, cam.height):
-                return None, None, f"image is {w}x{h}, the map's camera {cam.width}x{cam.height}"
-            return image, cam.K, ""
+            at = camera_for_size(cam, w, h, legacy_grid=bool(self.db.meta.get("legacy_camera", True)))
+            if at is None:
+                return (
+                    None,
+                    None,
+                    f"image is {w}x{h}: the map's camera is {cam.width}x{cam.height}; send an image of that size or "
+                    f"an integer decimation of it (e.g. {cam.width // 2}x{cam.height // 2}), or its camera_info",
+                )
+            return image, at.K, ""
         if not isinstance(camera, StereoCamera):
             return None, None, f"unsupported camera type {type(camera).__name__}"
         left = camera.left
         if (w, h) != (left.width, left.height):
-            return None, None, f"image is {w}x{h}, its camera_info {left.width}x{left.height}"
+            # an image binned from its camera_info's size (rectify_node publish_width): that grid's camera
+            at = camera_for_size(camera, w, h) if left.is_rectified else None
+            if at is None:
+                why = "" if left.is_rectified else " (a raw image must come at its camera_info's size)"
+                return None, None, f"image is {w}x{h}, its camera_info {left.width}x{left.height}{why}"
+            return image, at.K, ""
         if not left.is_rectified:
             key = b"".join(np.ascontiguousarray(a, np.float64).tobytes() for a in (left.K, left.D, left.R, left.P))
             if key not in self._rectify_cache:

@@ -38,7 +38,9 @@ class GraphClient:
         self.depth: dict[int, tuple[float, object]] = {}  # stamp ns -> (arrival perf_counter s, Image)
         self.pose: dict[int, tuple[float, object]] = {}  # stamp ns -> (arrival, PoseStamped)
         self.diagnostics: dict[str, dict] = {}  # status name -> latest {"level", "message", "values"}
+        self.tracking: dict[int, dict] = {}  # stamp ns -> fusion_node's /lapnav/tracking for that depth frame
         n = self.node
+        n.create_subscription(DiagnosticArray, "/lapnav/tracking", self._on_tracking, RELIABLE_QOS)
         n.create_subscription(Image, "/stereo/depth", self._on("depth"), SENSOR_QOS)
         n.create_subscription(PoseStamped, "/lapnav/pose", self._on("pose"), RELIABLE_QOS)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, RELIABLE_QOS)
@@ -63,6 +65,17 @@ class GraphClient:
             store[header_stamp_ns(msg)] = (time.perf_counter(), msg)
 
         return cb
+
+    def _on_tracking(self, msg) -> None:
+        from msg_adapters.diagnostics import diagnostics_to_dict
+
+        for st in diagnostics_to_dict(msg).values():
+            self.tracking[header_stamp_ns(msg)] = st
+
+    def untracked(self, k: int) -> bool:
+        """Whether fusion_node said the depth frame of stamp ``k`` (ns) got no pose (lost, skipped)."""
+        st = self.tracking.get(k)
+        return st is not None and st["values"].get("tracked") == "false"
 
     def _on_path(self, msg) -> None:
         if msg.poses:

@@ -191,9 +191,13 @@ def _drive_lockstep(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
                 rec.statuses[frame.stamp] = "lost: no depth from the graph"
                 log(f"  frame {frame.index}: no depth within {timeout:.0f} s")
                 continue
-            client.wait_for(lambda: k in client.pose, min(timeout, 10.0))
+            # the pose, or fusion_node's word (/lapnav/tracking) that this frame got none: no wait on a lost frame
+            client.wait_for(lambda: k in client.pose or client.untracked(k), min(timeout, 10.0))
             t_depth, depth_msg = client.depth.pop(k)
             pose = client.pose.pop(k, None)
+            verdict = client.tracking.pop(k, None)
+            if pose is None and verdict is not None:
+                rec.statuses[frame.stamp] = verdict["message"]
             rec.add_ms("depth", (t_depth - t_pub) * 1e3)
             T = _record_frame(rec, outputs, recorder, frame, ma.image_to_array(depth_msg), pose, cam.is_rectified)
             if pose is not None:

@@ -70,7 +70,7 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print, quiet: bool = 
         if not rec.est:
             raise InputError(f"{bag}: no frame could be tracked, no map to write")
         # published with its localization database: the map is never written again (loading never writes)
-        publish_map(map_dir, pipe.fusion.to_map_data(), cfg.localization)
+        publish_map(map_dir, pipe.fusion.to_map_data(pipe.camera), cfg.localization)
         log(f"map: {pipe.fusion.num_surfels} surfels -> {map_dir}")
         localize_queries(map_dir, queries, info.camera, cfg, rec, outputs, recorder, log, quiet)
     finally:

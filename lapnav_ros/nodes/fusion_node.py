@@ -23,6 +23,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path as PathMsg
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -59,6 +60,7 @@ class FusionNode(LapnavNode):
         )
         self.warm_up("fusion stage", warm_fusion, self.cfg)
         self.fusion: Fusion | None = None
+        self._map_camera = None  # the camera_info of the map being fused (what a saved map records as its camera)
         self._lock = threading.RLock()  # the worker fuses while services/timers read or reset the map
         self._cam_version = -1
         self._prewarm: tuple[int, threading.Thread] | None = None  # (camera version, warm-up thread)
@@ -70,6 +72,9 @@ class FusionNode(LapnavNode):
         self.pub_pose = self.create_publisher(PoseStamped, "lapnav/pose", RELIABLE_QOS)
         self.pub_path = self.create_publisher(PathMsg, "lapnav/path", RELIABLE_QOS)
         self.pub_surfels = self.create_publisher(PointCloud2, "lapnav/surfels", RELIABLE_QOS)
+        # one message per depth frame fusion decided on (header = its stamp): tracked or not and why; a frame
+        # without a pose is known lost at once (run-bag --live lock-step moves on, a viewer draws the state)
+        self.pub_tracking = self.create_publisher(DiagnosticArray, "lapnav/tracking", RELIABLE_QOS)
         self.worker = self.newest_worker("depth frame", self.on_frame)
         self.sync = StampSynchronizer(
             2, slop=self.node_cfg.sync_slop, queue=64, window=self.node_cfg.sync_window, callback=self.worker.submit
@@ -234,6 +239,7 @@ class FusionNode(LapnavNode):
                 if self.fusion is not None:
                     self.keep_previous_map()
                 self.fusion = Fusion(self.cfg, cam.rectified_view())
+                self._map_camera = cam  # the camera_info the map records (lapnav.mapdir)
                 self._cam_version = self.cams.version
                 self.path.poses = []
                 with self._pub_lock:
@@ -251,6 +257,7 @@ class FusionNode(LapnavNode):
                 self.path.poses = []  # a new path (its first pose: the origin)
                 self.get_logger().warning(res.status)
         self.report_state(res)
+        self.publish_tracking(depth_msg.header.stamp, res)
         if not res.tracked:
             self.drop("depth frame", f"not fused ({res.status})")
             return
@@ -264,6 +271,27 @@ class FusionNode(LapnavNode):
         if now - self._t_path >= self.node_cfg.path_period:  # the path grows: publish it throttled
             self._t_path = now
             self.pub_path.publish(self.path)
+
+    def publish_tracking(self, stamp, res) -> None:
+        """/lapnav/tracking for one depth frame: level OK (tracked) / WARN (initialising, relocalized, skipped) /
+        ERROR (lost), message = the frame's status, values: state, tracked, fused, surfels."""
+        state = res.state
+        level = OK if res.tracked and state == "tracking" else (WARN if res.tracked else ERROR)
+        self.pub_tracking.publish(
+            ma.make_diagnostics(
+                stamp,
+                f"{self.get_name()}: tracking",
+                self.get_fully_qualified_name(),
+                level,
+                res.status,
+                {
+                    "state": state,
+                    "tracked": str(bool(res.tracked)).lower(),
+                    "fused": str(bool(res.fused)).lower(),
+                    "surfels": int(res.num_surfels),
+                },
+            )
+        )
 
     def report_state(self, res) -> None:
         """Tracking state on /diagnostics (level, message, the checks' figures) and a log line when it changes."""
@@ -333,7 +361,7 @@ class FusionNode(LapnavNode):
         with self._lock:
             if self.fusion is None:
                 raise RuntimeError("nothing to save: no frame fused yet")
-            data = self.fusion.to_map_data()
+            data = self.fusion.to_map_data(self._map_camera)
             n = self.fusion.num_surfels
         loc_cfg = load_stage_config("localization_node") if self.node_cfg.save_database else None
         dest = publish_map(path or self.node_cfg.map_dir, data, loc_cfg, with_database=self.node_cfg.save_database)
