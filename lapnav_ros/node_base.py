@@ -274,6 +274,7 @@ def run_node(factory: Callable[[], Node], args=None) -> int:
         stop["flag"] = True
 
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    status = 0
     try:
         try:
             node = factory()
@@ -298,14 +299,15 @@ def run_node(factory: Callable[[], Node], args=None) -> int:
             if close:
                 try:
                     close()
-                except Exception as e:  # noqa: BLE001
+                except Exception as e:  # noqa: BLE001 - e.g. fusion_node's final save failed: exit 1
                     print(f"{name}: error while closing: {_one_line(e)}", file=sys.stderr, flush=True)
+                    status = 1
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
         for sig, h in old.items():
             signal.signal(sig, h)
-    return 0
+    return status
 
 
 class _NoLock:

@@ -76,6 +76,12 @@ class DepthNodeConfig(StereoNodeConfig):
 class FusionNodeConfig:
     map_dir: str = param("map", "directory /lapnav/save_map and autosave write (atomically)")
     autosave_period: float = param(30.0, "between autosaves of a changed map, 0 = off", unit="s")
+    continue_map: bool = param(
+        True,
+        "a map already in map_dir (a restarted node) is continued: loaded, the camera relocalized in it, fused into; "
+        "false, or a map of another camera: a new map, the old one moved aside (map_dir-previous-<time>) before the "
+        "first save. A save never replaces a larger map without keeping it",
+    )
     surfels_period: float = param(2.0, "between /lapnav/surfels clouds (only while subscribed), 0 = off", unit="s")
     surfels_min_confidence: float = param(0.0, "publish only surfels at least this confident, 0 = all", live=True)
     sync_slop: float = param(0.0, "max stamp difference between depth and image, 0 = equal", unit="s")

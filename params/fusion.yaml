@@ -91,6 +91,7 @@
     # --- node (lapnav_ros.node_params.FusionNodeConfig) ---
     map_dir: "map"                       # directory /lapnav/save_map and autosave write (atomically)
     autosave_period: 30.0                # s: between autosaves of a changed map, 0 = off
+    continue_map: true                   # a map already in map_dir (a restarted node) is continued: loaded, the camera relocalized in it, fused into; false, or a map of another camera: a new map, the old one moved aside (map_dir-previous-<time>) before the first save. A save never replaces a larger map without keeping it
     surfels_period: 2.0                  # s: between /lapnav/surfels clouds (only while subscribed), 0 = off
     surfels_min_confidence: 0.0          # publish only surfels at least this confident, 0 = all
     sync_slop: 0.0                       # s: max stamp difference between depth and image, 0 = equal

@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Start lapnav's four nodes with params/*.yaml; stop them all cleanly on SIGINT/SIGTERM (or when one dies).
+# Start lapnav's four nodes with params/*.yaml; stop them all cleanly on SIGINT/SIGTERM/SIGHUP. A node that dies
+# is started again (the others keep running; fusion_node continues its map), at most --max-restarts times each.
 # Uses `ros2 run lapnav_ros <node>` where ros2 exists, the console scripts otherwise.
 #   scripts/run_graph.sh [--params DIR] [--map-dir DIR] [--log-dir DIR] [--nodes "rectify_node depth_node ..."]
 #                        [--namespace NS]   (the graph under /NS: /NS/stereo/..., /NS/lapnav/..., /NS/localize)
 #                        [--params-file FILE ...]  (ROS 2 params file(s) for every node, after DIR's: overrides)
+#                        [--max-restarts N]  (respawns per node, default 5; 0 = stop the graph when one dies)
 set -uo pipefail
 # A shell started in the background by a non-interactive shell (`run_graph.sh &` in a script, nohup, CI) begins
 # with SIGINT ignored, and bash cannot trap a signal ignored at entry: start again with the default disposition
@@ -15,6 +17,7 @@ fi
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 ROOT="$(cd "$HERE/.." && pwd)"
 PARAMS="$ROOT/params"; MAP_DIR="map"; LOG_DIR=""; NS=""; EXTRA=(); NODES="rectify_node depth_node fusion_node localization_node"
+MAX_RESTARTS=5
 while [ $# -gt 0 ]; do
   case "$1" in
     --params) PARAMS="$2"; shift 2 ;;
@@ -23,7 +26,8 @@ while [ $# -gt 0 ]; do
     --nodes) NODES="$2"; shift 2 ;;
     --namespace) NS="${2#/}"; shift 2 ;;
     --params-file) EXTRA+=("$2"); shift 2 ;;
-    -h|--help) sed -n 2,6p "$0"; exit 0 ;;
+    --max-restarts) MAX_RESTARTS="$2"; shift 2 ;;
+    -h|--help) sed -n 2,8p "$0"; exit 0 ;;
     *) echo "run_graph.sh: unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -42,6 +46,7 @@ done
 [ -d "$PARAMS" ] || { echo "run_graph.sh: params directory $PARAMS not found" >&2; exit 2; }
 for f in ${EXTRA[@]+"${EXTRA[@]}"}; do [ -f "$f" ] || { echo "run_graph.sh: params file $f not found" >&2; exit 2; }; done
 [ -n "$LOG_DIR" ] && mkdir -p "$LOG_DIR"
+case "$MAX_RESTARTS" in ''|*[!0-9]*) echo "run_graph.sh: --max-restarts must be a whole number, got $MAX_RESTARTS" >&2; exit 2 ;; esac
 
 PIDS=()
 stop() {
@@ -58,10 +63,11 @@ stop() {
 # a signal only sets a flag; the loop below stops the graph. A node that stopped on the same signal (a Ctrl-C or
 # kill to the whole process group reaches the nodes too) is then a clean stop, not "a node exited".
 STOP_REQUESTED=0
-trap 'STOP_REQUESTED=1' INT TERM
+trap 'STOP_REQUESTED=1' INT TERM HUP
 
 use_ros2=0
 if command -v ros2 >/dev/null 2>&1 && ros2 pkg prefix lapnav_ros >/dev/null 2>&1; then use_ros2=1; fi
+NAMES=(); CMDS=(); RESTARTS=()
 for node in $NODES; do
   args=(--ros-args)
   [ -n "$NS" ] && args+=(-r "__ns:=/$NS")
@@ -70,18 +76,38 @@ for node in $NODES; do
   for f in ${EXTRA[@]+"${EXTRA[@]}"}; do args+=(--params-file "$f"); done
   case "$node" in fusion_node|localization_node) args+=(-p "map_dir:=$MAP_DIR") ;; esac
   if [ $use_ros2 = 1 ]; then cmd=(ros2 run lapnav_ros "$node" "${args[@]}"); else cmd=("$node" "${args[@]}"); fi
-  if [ -n "$LOG_DIR" ]; then "${cmd[@]}" > "$LOG_DIR/$node.log" 2>&1 & else "${cmd[@]}" & fi
-  PIDS+=($!)
-  echo "run_graph.sh: started $node (pid $!)"
+  NAMES+=("$node"); CMDS+=("$(printf '%q ' "${cmd[@]}")"); RESTARTS+=(0)
 done
-# stay up until signalled or until a node exits
+start_node() {  # index; a respawn appends to the node's log
+  local i=$1 node="${NAMES[$1]}"
+  if [ -n "$LOG_DIR" ]; then eval "exec ${CMDS[$i]}" >> "$LOG_DIR/$node.log" 2>&1 & else eval "exec ${CMDS[$i]}" & fi
+  PIDS[$i]=$!
+}
+for i in "${!NAMES[@]}"; do
+  [ -n "$LOG_DIR" ] && : > "$LOG_DIR/${NAMES[$i]}.log"
+  start_node "$i"
+  echo "run_graph.sh: started ${NAMES[$i]} (pid ${PIDS[$i]})"
+done
+# stay up until signalled; a node that exits is started again (bounded), the others keep running
 while :; do
   if [ "$STOP_REQUESTED" = 1 ]; then stop; exit 0; fi
-  for p in "${PIDS[@]}"; do
+  for i in "${!NAMES[@]}"; do
+    p="${PIDS[$i]}"
     if ! kill -0 "$p" 2>/dev/null; then
+      wait "$p" 2>/dev/null; rc=$?
       sleep 0.2  # a signal that stopped the node too is handled first
       if [ "$STOP_REQUESTED" = 1 ]; then stop; exit 0; fi
-      echo "run_graph.sh: a node (pid $p) exited" >&2; stop; exit 1
+      if [ "$rc" = 2 ]; then  # a node's configuration error (bad parameter, params file): it would fail again
+        echo "run_graph.sh: ${NAMES[$i]} (pid $p) exited (status 2: bad configuration, see its log): stopping the graph" >&2
+        stop; exit 1
+      fi
+      if [ "${RESTARTS[$i]}" -ge "$MAX_RESTARTS" ]; then
+        echo "run_graph.sh: ${NAMES[$i]} (pid $p) exited (status $rc) after ${RESTARTS[$i]} restarts: stopping the graph" >&2
+        stop; exit 1
+      fi
+      RESTARTS[$i]=$((RESTARTS[$i] + 1))
+      start_node "$i"
+      echo "run_graph.sh: ${NAMES[$i]} (pid $p) exited (status $rc): restarted as pid ${PIDS[$i]} (restart ${RESTARTS[$i]} of at most $MAX_RESTARTS)" >&2
     fi
   done
   sleep 0.5 & wait $!

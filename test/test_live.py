@@ -196,7 +196,8 @@ def test_decimated_fusion_tracks_in_the_input_frame(sim640):
         gt.append(fr.gt_pose)
     ate = trajectory_errors(np.array(est), np.array(gt))["ate_mm"]
     assert ate < 0.3, ate
-    assert f.to_map_data().camera.width == 320
+    m = f.to_map_data()
+    assert (m.camera.width, m.grid.width) == (640, 320)  # the map records the camera, and apart the grid fused at
 
 
 # ------------------------------------------------------------------------------------------ real-time run

@@ -212,8 +212,9 @@ def test_run_graph_namespace_option(tmp_path):
 
 @pytest.mark.timeout(120)
 def test_run_graph_exits_1_when_a_node_dies(tmp_path):
-    """A node that exits on its own (here: a bad parameter, exit 2 at start-up) stops the graph with exit 1 and
-    says which; a signal to the whole group (above) is a clean stop, exit 0."""
+    """A node that exits with a configuration error (here: a bad parameter, exit 2 at start-up) is not respawned
+    (it would fail again): the graph stops with exit 1 and says which; a signal to the whole group (above) is a
+    clean stop, exit 0."""
     import shutil
     import subprocess
 
@@ -232,5 +233,5 @@ def test_run_graph_exits_1_when_a_node_dies(tmp_path):
         timeout=100,
     )
     assert out.returncode == 1, out.stdout + out.stderr
-    assert "a node (pid" in out.stderr and "exited" in out.stderr, out.stderr
+    assert "localization_node (pid" in out.stderr and "bad configuration" in out.stderr, out.stderr
     assert "retrieval_n" in (tmp_path / "localization_node.log").read_text()

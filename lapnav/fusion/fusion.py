@@ -165,6 +165,8 @@ class Fusion:
         self._detail.reset()
         self._lost_frames = 0
         self._state, self._reason = "initialising", ""
+        self._continuing = False  # a saved map was loaded (load_map) and the camera is not yet found in it
+        self._loaded = False  # the map continues a saved one: never restarted as a young map
         self._render_cache = None  # (pose bytes, index) of the last model render at an estimate
         self._reactivated = 0  # inactive surfels re-activated on the current frame
         with self._img_lock:
@@ -331,6 +333,8 @@ class Fusion:
         colors = torch.as_tensor(rgb, device=self.device).permute(2, 0, 1).float().contiguous()
         detail = fine_detail(gray) if cfg.min_detail_ratio > 0 else float("nan")
 
+        if self._continuing:  # a saved map: the camera must be found in it, never a new map over it
+            return self._find_in_loaded_map(levels, rgb, stamp, t0, detail)
         if not self.initialised:
             self._detail.accept(detail)
             return self._start_map(new, levels, colors, stamp, rgb, t0, "initialised")
@@ -354,7 +358,8 @@ class Fusion:
         odo, T_map_cur, why = self._track_from(levels, self._T_map_prev, T_init, dt, info)
         # a young map restarts when the frame it lost follows a gap or comes before any frame rate is known (a live
         # start); a frame of a steady stream that does not fit (another scene, a glitch) is lost, never fused
-        if why is not None and len(self._trajectory) <= cfg.restart_within and (gap or not self._dts):
+        young = not self._loaded and len(self._trajectory) <= cfg.restart_within
+        if why is not None and young and (gap or not self._dts):
             res = self._restart(why, new, levels, colors, stamp, rgb, t0)
             self._detail.accept(detail)
             return res
@@ -819,6 +824,71 @@ class Fusion:
             self.reloc_db.offer(T_map_cam, rgb, vert.cpu().numpy())
             return (time.perf_counter() - t) * 1e3
         return 0.0
+
+    def load_map(self, m: MapData) -> None:
+        """Continue a saved map (lapnav.mapdir; a restarted fusion_node): its surfels become the model, its keyframes
+        the map's keyframes and the relocalization database (the model rendered at each keyframe pose gives their
+        3D points). Until a frame is relocalized in it and verified (``relocalize``), every frame is lost with that
+        reason; no new map starts over it. ValueError when the map's camera is not this camera (at its size or,
+        for a map that recorded only its grid, the working grid)."""
+        cam = m.camera
+        own = (cam.width, cam.height) == self.input_size[::-1] and np.allclose(cam.K, self.input_camera.K, rtol=1e-6)
+        legacy = m.legacy_camera and (cam.width, cam.height) == (self.width, self.height)
+        if not (own or (legacy and np.allclose(cam.K, self.K, rtol=1e-6))):
+            raise ValueError(
+                f"the map's camera ({cam.width}x{cam.height}, fx {cam.fx:.1f}) is not this camera "
+                f"({self.input_size[1]}x{self.input_size[0]}, fx {self.input_camera.fx:.1f})"
+            )
+        if self.reloc_db is None or not m.keyframes:
+            raise ValueError("continuing a saved map needs its keyframes and relocalize: true")
+        self.reset()
+        n = len(m.positions)
+        dev = self.device
+        attrs = torch.zeros((11, n), dtype=torch.float32, device=dev)
+        attrs[0:3] = torch.as_tensor(np.ascontiguousarray(np.asarray(m.positions, np.float32).T), device=dev)
+        attrs[3:6] = torch.as_tensor(np.ascontiguousarray(np.asarray(m.normals, np.float32).T), device=dev)
+        attrs[6:9] = torch.as_tensor(np.ascontiguousarray(np.asarray(m.colors, np.float32).T), device=dev)
+        attrs[9] = torch.as_tensor(np.ascontiguousarray(m.radius, np.float32), device=dev)
+        attrs[10] = torch.as_tensor(np.ascontiguousarray(m.confidence, np.float32), device=dev)
+        ts = np.maximum(np.rint(np.asarray(m.timestamp, np.float64)), 0).astype(np.int64)
+        frames = torch.as_tensor(np.stack([ts, ts]), device=dev)
+        if n:
+            self.surfels.append(attrs, frames)
+        self._frame = int(ts.max()) + 1 if n else 0
+        for kf in m.keyframes:
+            self.keyframes.keyframes.append(kf)
+            self.keyframes._poses = np.concatenate([self.keyframes._poses, np.asarray(kf.T_map_cam, float)[None]])
+            img = kf.image if kf.image.ndim == 3 else np.repeat(kf.image[..., None], 3, 2)
+            img = resize_frame(None, img, (self.width, self.height))[1]
+            vert = self._model_prediction(kf.T_map_cam)[0][0].cpu().numpy()
+            self.reloc_db.offer(kf.T_map_cam, img, vert)
+        self.reloc_db.flush()
+        self._render_cache = None
+        self._continuing = self._loaded = True
+        self._state, self._reason = "lost", "continuing a saved map: not yet relocalized in it"
+
+    def _find_in_loaded_map(self, levels, rgb: np.ndarray, stamp: float, t0: float, detail: float) -> TrackResult:
+        """A frame of a continued map before the camera was found in it: relocalized against its keyframes and
+        verified against its model (as after a gap), else lost."""
+        info: dict = {"gap": float("nan")}
+        reloc = self.reloc_db.localize(rgb)
+        info["relocalization"], info["reloc_ms"] = reloc.message, reloc.ms
+        why = f"continuing a saved map: not relocalized in it ({reloc.message})"
+        if reloc.success:
+            T_v, why_v, info_v = self._verify_relocalized(levels, reloc.T_map_cam, reloc.cluster)
+            if why_v is None:
+                self._continuing = False
+                self._T_map_prev, self._last_tracked_stamp = None, float(stamp)  # no velocity across a restart
+                self._resume(levels, T_v, stamp)
+                self._detail.accept(detail)
+                inl = info_v.pop("inlier_fraction", 0.0)
+                info.update(info_v)
+                return self._result(
+                    stamp, t0, True, False, f"relocalized: in the saved map ({reloc.message})", inl, **info
+                )
+            why = f"continuing a saved map: relocalized pose failed verification: {why_v}"
+        self._lose(why)
+        return self._result(stamp, t0, False, False, f"lost: {why}", reason=why, **info)
 
     def _keyframe_image(self, rgb: np.ndarray) -> np.ndarray:
         """A new keyframe's image (RGB): the frame as ``process`` received it (else the fused grid's ``rgb``),

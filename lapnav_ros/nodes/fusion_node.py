@@ -37,6 +37,7 @@ from lapnav.tf_frames import T_left_right, parse_transform
 from lapnav.warmup import warm_fusion, warm_fusion_at
 from lapnav.working_resolution import grid_factor
 from lapnav_ros.diagnostics import ERROR, OK, WARN
+from lapnav_ros.map_saver import MapSaver
 from lapnav_ros.newest import NewestWorker
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.node_params import FusionNodeConfig, load_stage_config
@@ -61,6 +62,9 @@ class FusionNode(LapnavNode):
         self.warm_up("fusion stage", warm_fusion, self.cfg)
         self.fusion: Fusion | None = None
         self._map_camera = None  # the camera_info of the map being fused (what a saved map records as its camera)
+        self._disk_map_ours = True  # the map in map_dir is this node's (continued or written by it)
+        self._write_lock = threading.Lock()
+        self.saver = MapSaver(self._autosave_write, self.get_logger().debug, self.get_logger().error)
         self._lock = threading.RLock()  # the worker fuses while services/timers read or reset the map
         self._cam_version = -1
         self._prewarm: tuple[int, threading.Thread] | None = None  # (camera version, warm-up thread)
@@ -236,6 +240,7 @@ class FusionNode(LapnavNode):
             conf = ma.image_to_array(conf_msg)
         with self._lock:
             if self.fusion is None or self.cams.version != self._cam_version:
+                first_camera = self.fusion is None
                 if self.fusion is not None:
                     self.keep_previous_map()
                 self.fusion = Fusion(self.cfg, cam.rectified_view())
@@ -248,6 +253,8 @@ class FusionNode(LapnavNode):
                 # meanwhile this one is stale and the map starts on the newest (the first tracked frame then
                 # follows the first one closely instead of ~0.3 s later)
                 self._warm_at_camera_size(cam)
+                if first_camera:
+                    self._continue_saved_map()
                 if self.worker.pending():
                     self._stale("depth frame")
                     return
@@ -323,6 +330,8 @@ class FusionNode(LapnavNode):
         if self.fusion is not None:
             extra["map_restarts"] = self.fusion.restarts
         extra["image_poses"] = self.image_poses
+        if self.saver.error:  # the map is not being saved: an ERROR whatever the tracking
+            level, msg = ERROR, f"map not saved ({self.saver.error}); {msg}"
         self.stats.set_state(
             level,
             msg,
@@ -355,17 +364,78 @@ class FusionNode(LapnavNode):
             )
         )
 
-    def save(self, path=None) -> tuple[Path, int]:
-        """Write the map (with its localization database, see save_database) atomically to ``path`` (map_dir);
-        returns (path, surfels). The map is copied under the lock, then written while fusion goes on."""
+    def _continue_saved_map(self) -> None:
+        """At the first camera: continue the map in map_dir when there is one of this camera (continue_map), else
+        note that it is not ours, so that the first save moves it aside instead of replacing it."""
+        from lapnav.mapdir import read_map
+
+        d = Path(self.node_cfg.map_dir)
+        if not (d / "manifest.json").is_file():
+            self._disk_map_ours = True
+            return
+        self._disk_map_ours = False
+        if not self.node_cfg.continue_map:
+            self.get_logger().info(f"{d}: continue_map is false: a new map (the old one is kept at the first save)")
+            return
+        try:
+            m = read_map(d)
+            self.fusion.load_map(m)
+        except (LapnavError, OSError, ValueError) as e:
+            self.get_logger().warning(
+                f"{d}: not continued ({e}); a new map starts, the old one is kept at the first save"
+            )
+            return
+        self._disk_map_ours = True
+        self.get_logger().info(
+            f"continuing the saved map {d} ({m.num_surfels} surfels, {len(m.keyframes)} keyframes): relocalizing in it"
+        )
+
+    def _keep_disk_map_if_needed(self, dest: Path, surfels: int) -> None:
+        """Before a save replaces ``dest``: a map there that this node did not continue, or a larger one (after a
+        reset), is moved aside under a new name first (lapnav.mapdir.archive_path), never lost."""
+        from lapnav.mapdir import archive_path, read_manifest
+
+        if not (dest / "manifest.json").is_file():
+            return
+        ours = self._disk_map_ours and dest.resolve() == Path(self.node_cfg.map_dir).resolve()
+        try:
+            on_disk = int(read_manifest(dest).get("surfels", 0))
+        except LapnavError:
+            on_disk = 0
+        if ours and surfels >= on_disk:
+            return
+        keep = archive_path(dest, "previous")
+        dest.rename(keep)
+        why = "not this map" if not ours else f"{on_disk} surfels, the new map {surfels}"
+        self.get_logger().warning(f"{dest}: the map there ({why}) is kept as {keep}")
+
+    def snapshot(self):
+        """(MapData, live surfels) of the map now, copied under the fusion lock (in memory: no disk I/O)."""
         with self._lock:
             if self.fusion is None:
                 raise RuntimeError("nothing to save: no frame fused yet")
-            data = self.fusion.to_map_data(self._map_camera)
-            n = self.fusion.num_surfels
+            return self.fusion.to_map_data(self._map_camera), self.fusion.num_surfels
+
+    def write(self, snap, path=None) -> tuple[Path, int]:
+        """Write a snapshot (with its localization database, see save_database) atomically to ``path``
+        (map_dir), keeping a map there that must not be replaced (_keep_disk_map_if_needed); (path, surfels)."""
+        data, n = snap
         loc_cfg = load_stage_config("localization_node") if self.node_cfg.save_database else None
-        dest = publish_map(path or self.node_cfg.map_dir, data, loc_cfg, with_database=self.node_cfg.save_database)
+        target = Path(path or self.node_cfg.map_dir)
+        with self._write_lock:  # the autosave thread and a /lapnav/save_map call never write at once
+            self._keep_disk_map_if_needed(target, data.num_surfels)
+            dest = publish_map(target, data, loc_cfg, with_database=self.node_cfg.save_database)
+            if target.resolve() == Path(self.node_cfg.map_dir).resolve():
+                self._disk_map_ours = True
         return dest, n
+
+    def save(self, path=None) -> tuple[Path, int]:
+        """Snapshot and write now, on the caller's thread (/lapnav/save_map, a camera change, the final save)."""
+        return self.write(self.snapshot(), path)
+
+    def _autosave_write(self, snap) -> str:
+        dest, n = self.write(snap)
+        return f"autosaved the map to {dest} ({n} surfels)"
 
     def keep_previous_map(self) -> None:
         """A confirmed camera change: the map so far is saved under its own name before a new one starts."""
@@ -378,9 +448,10 @@ class FusionNode(LapnavNode):
         self.get_logger().warning(msg)
 
     def autosave(self) -> None:
+        """The autosave timer: a snapshot handed to the writer thread (MapSaver); no pose waits on the disk."""
         if self._dirty and self.fusion is not None:
             self._dirty = False
-            self.save()
+            self.saver.submit(self.snapshot())
 
     def on_save(self, req, resp):
         try:
@@ -440,7 +511,9 @@ class FusionNode(LapnavNode):
         if why:
             text = "; ".join(f"{n}x {r}" for r, n in why.most_common())
             self.get_logger().info(f"images not posed from the image alone: {text}")
-        self.autosave() if self.node_cfg.autosave_period > 0 else None
+        self.saver.close()
+        if self.node_cfg.autosave_period > 0 and self.fusion is not None and (self._dirty or self.saver.error):
+            self.save()  # the final save: a failure is an error at exit (run_node: exit 1), the old map kept
 
 
 def main(args=None):

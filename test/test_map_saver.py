@@ -1,0 +1,123 @@
+"""Saving off the hot path (issue 33): lapnav_ros.map_saver.MapSaver writes on its own thread (submit returns at
+once however slow the disk), the newest snapshot wins, a failure is kept and reported until a write succeeds; and
+fusion_node whose map cannot be written says so on /diagnostics (ERROR, within 2 s of the autosave), keeps
+posing, and exits non-zero when its final save fails."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from lapnav_ros.map_saver import MapSaver
+
+
+def test_submit_returns_at_once_and_the_newest_snapshot_wins():
+    written, gate = [], threading.Event()
+
+    def write(snap):
+        gate.wait(5)
+        written.append(snap)
+        return f"wrote {snap}"
+
+    s = MapSaver(write, lambda *_: None, lambda *_: None)
+    t0 = time.perf_counter()
+    for i in range(5):
+        s.submit(i)
+        time.sleep(0.02)
+    assert time.perf_counter() - t0 < 0.5  # never waits on the write
+    gate.set()
+    assert s.flush(5)
+    s.close()
+    assert written[0] == 0 and written[-1] == 4 and len(written) <= 3  # 1..3 were replaced while 0 was written
+
+
+def test_a_failure_is_kept_until_a_write_succeeds():
+    errors, fail = [], [True]
+
+    def write(snap):
+        if fail[0]:
+            raise OSError(28, "No space left on device")
+        return "ok"
+
+    s = MapSaver(write, lambda *_: None, errors.append)
+    s.submit(1)
+    s.flush(5)
+    s.submit(2)
+    s.flush(5)
+    assert s.error and "No space left" in s.error and s.failures == 2
+    assert len(errors) == 1  # logged once per new reason
+    fail[0] = False
+    s.submit(3)
+    s.flush(5)
+    assert s.error is None and s.saves == 1
+    s.close()
+
+
+@pytest.mark.timeout(180)
+def test_fusion_node_that_cannot_save_says_so_and_exits_1(sim_bag, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import CameraInfo, Image
+
+    import msg_adapters as ma
+    from helpers.ros import RosTestNode, node_process
+    from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+    from lapnav_ros.sequence import read_sequence, sequence_info
+
+    blocker = tmp_path / "not_a_dir"
+    blocker.write_text("a file where the map's parent directory should be")
+    cam = sequence_info(sim_bag).camera
+    frames = list(read_sequence(sim_bag))[:10]
+    ros = RosTestNode()
+    diags: list = []
+    poses: list = []
+    try:
+        pd = ros.node.create_publisher(Image, "/stereo/depth", SENSOR_QOS)
+        pi = ros.node.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
+        pc = ros.node.create_publisher(CameraInfo, "/stereo/left/camera_info", RELIABLE_QOS)
+        ros.node.create_subscription(PoseStamped, "/lapnav/pose", poses.append, RELIABLE_QOS)
+        ros.node.create_subscription(DiagnosticArray, "/diagnostics", diags.append, RELIABLE_QOS)
+        cmd = ["fusion_node", "--ros-args", "-p", f"map_dir:={blocker / 'map'}", "-p", "autosave_period:=1.0"]
+        with node_process(cmd, tmp_path, "fusion") as p:
+            assert ros.spin_until(lambda: pd.get_subscription_count() > 0 and pc.get_subscription_count() > 0, 90, p)
+            for _ in range(2):
+                pc.publish(ma.model_to_camera_info(cam.left, 0.0))
+                ros.spin_until(lambda: False, 0.1)
+            t_first = None
+            for fr in frames:
+                pd.publish(ma.array_to_image(fr.gt_depth.astype(np.float32), "32FC1", fr.stamp, "l"))
+                pi.publish(ma.array_to_image(fr.left, "rgb8", fr.stamp, "l"))
+                ros.spin_until(lambda: False, 0.3)
+                if poses and t_first is None:
+                    t_first = time.monotonic()
+            assert poses, "fusion_node posed nothing"
+
+            def error_seen():
+                for m in diags:
+                    for st in m.status:
+                        lvl = st.level[0] if isinstance(st.level, bytes) else int(st.level)
+                        if "fusion_node" in st.name and lvl == 2 and "map not saved" in st.message:
+                            return True
+                return False
+
+            # the first autosave comes <= 1 s after the first fused frame, /diagnostics at 1 Hz
+            assert ros.spin_until(error_seen, 6.0, p), [st.message for m in diags[-3:] for st in m.status]
+            n = len(poses)
+            for fr in frames[-3:]:  # still posing: a frame's depth again is stale, a new stamp is posed
+                s = fr.stamp + 10.0
+                pd.publish(ma.array_to_image(fr.gt_depth.astype(np.float32), "32FC1", s, "l"))
+                pi.publish(ma.array_to_image(fr.left, "rgb8", s, "l"))
+                ros.spin_until(lambda: False, 0.3)
+            assert p.poll() is None
+            p.send_signal(signal.SIGINT)
+            rc = p.wait(60)
+        assert rc == 1, rc  # the final save failed: not a clean exit
+        log = (tmp_path / "fusion.log").read_text()
+        assert "map not saved" in log and "error while closing" in log, log[-2000:]
+        assert n > 0
+    finally:
+        ros.close()
