@@ -3,7 +3,9 @@
 Timing: a message logged at bag time ``t`` is published ``(t - bag_start - start_offset) / rate`` seconds
 after playback begins; messages before ``start_offset`` are skipped. With ``loop`` the bag is played again
 and again, each pass starting one mean message period (of the busiest topic) after the previous pass ended,
-so a looped sequence keeps its frame rate across the seam.
+so a looped sequence keeps its frame rate across the seam, and its header stamps move on by the same amount
+(msg_adapters.stamps.shift_serialized_stamp): stamps keep increasing, so the graph does not drop a later pass as
+stale (a time jump back).
 
 Publishing sends the bag's serialized CDR bytes as they are (``Publisher.publish(bytes)``: no deserialise /
 serialise per message). Image topics get sensor-data QoS, all others reliable (lapnav_ros.qos).
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 from lapnav.errors import InputError
+from msg_adapters.stamps import HEADER_FIRST_TYPES, shift_serialized_stamp
 
 from . import bags
 from .qos import is_sensor_type, qos_for_type
@@ -233,11 +236,15 @@ class BagPlayer:
         )
         last = [time.monotonic()]
 
+        stamped = {t for t, bt in src.topics.items() if bt.msgtype in HEADER_FIRST_TYPES}
+
         def publish(item):
             topic, data = item
             pub = self.publishers.get(topic)
             if pub is None:
                 return
+            if self._pass and topic in stamped:  # a later pass of a loop: its stamps after the previous pass's
+                data = shift_serialized_stamp(data, self._pass * src.pass_period_ns)
             pub.publish(data)
             self.published += 1
             now = time.monotonic()

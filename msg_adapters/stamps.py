@@ -34,3 +34,34 @@ def make_header(stamp, frame_id: str):
     if not isinstance(stamp, Time):
         stamp = sec_to_stamp(0.0 if stamp is None else stamp)
     return Header(stamp=stamp, frame_id=frame_id)
+
+
+# message types whose CDR payload starts with a std_msgs/Header (its stamp: int32 sec, uint32 nanosec)
+HEADER_FIRST_TYPES = frozenset(
+    {
+        "sensor_msgs/msg/Image",
+        "sensor_msgs/msg/CameraInfo",
+        "sensor_msgs/msg/PointCloud2",
+        "geometry_msgs/msg/PoseStamped",
+        "stereo_msgs/msg/DisparityImage",
+        "nav_msgs/msg/Path",
+    }
+)
+
+
+def shift_serialized_stamp(data: bytes, shift_ns: int) -> bytes:
+    """The serialized (CDR) bytes of a message that starts with a std_msgs/Header (HEADER_FIRST_TYPES), with its
+    header stamp moved by ``shift_ns`` (a looped replay's later passes: stamps keep increasing). Other fields are
+    left as they are (a Path's poses keep their own stamps)."""
+    import struct
+
+    if len(data) < 12 or data[0] != 0:
+        raise ValueError("not a CDR-encapsulated message")
+    fmt = "<iI" if data[1] & 1 else ">iI"
+    sec, nsec = struct.unpack_from(fmt, data, 4)
+    t = sec * 1_000_000_000 + nsec + int(shift_ns)
+    if t < 0:
+        raise ValueError("shifted stamp before 1970")
+    out = bytearray(data)
+    struct.pack_into(fmt, out, 4, t // 1_000_000_000, t % 1_000_000_000)
+    return bytes(out)

@@ -6,6 +6,7 @@
 #                        [--namespace NS]   (the graph under /NS: /NS/stereo/..., /NS/lapnav/..., /NS/localize)
 #                        [--params-file FILE ...]  (ROS 2 params file(s) for every node, after DIR's: overrides)
 #                        [--max-restarts N]  (respawns per node, default 5; 0 = stop the graph when one dies)
+#                        [--parent-pid PID]  (stop the graph when process PID is gone: a driver killed outright)
 set -uo pipefail
 # A shell started in the background by a non-interactive shell (`run_graph.sh &` in a script, nohup, CI) begins
 # with SIGINT ignored, and bash cannot trap a signal ignored at entry: start again with the default disposition
@@ -17,7 +18,7 @@ fi
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 ROOT="$(cd "$HERE/.." && pwd)"
 PARAMS="$ROOT/params"; MAP_DIR="map"; LOG_DIR=""; NS=""; EXTRA=(); NODES="rectify_node depth_node fusion_node localization_node"
-MAX_RESTARTS=5
+MAX_RESTARTS=5; PARENT_PID=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --params) PARAMS="$2"; shift 2 ;;
@@ -27,7 +28,8 @@ while [ $# -gt 0 ]; do
     --namespace) NS="${2#/}"; shift 2 ;;
     --params-file) EXTRA+=("$2"); shift 2 ;;
     --max-restarts) MAX_RESTARTS="$2"; shift 2 ;;
-    -h|--help) sed -n 2,8p "$0"; exit 0 ;;
+    --parent-pid) PARENT_PID="$2"; shift 2 ;;
+    -h|--help) sed -n 2,9p "$0"; exit 0 ;;
     *) echo "run_graph.sh: unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -91,6 +93,9 @@ done
 # stay up until signalled; a node that exits is started again (bounded), the others keep running
 while :; do
   if [ "$STOP_REQUESTED" = 1 ]; then stop; exit 0; fi
+  if [ -n "$PARENT_PID" ] && ! kill -0 "$PARENT_PID" 2>/dev/null; then
+    echo "run_graph.sh: parent process $PARENT_PID is gone: stopping the graph" >&2; stop; exit 1
+  fi
   for i in "${!NAMES[@]}"; do
     p="${PIDS[$i]}"
     if ! kill -0 "$p" 2>/dev/null; then

@@ -418,3 +418,38 @@ def test_looped_player_and_signal_stop(tiny_bag, tmp_path):
         os.kill(os.getpid(), signal.SIGINT)
         time.sleep(0.05)
         assert ros.stop_requested and ros.signum == signal.SIGINT
+
+
+def test_a_looped_pass_moves_its_stamps_on(tiny_bag):
+    """--loop: each later pass's header stamps follow the previous pass's (by the pass period), so a graph does not
+    drop them as stale (issue 33); the first pass goes out as recorded."""
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import Image
+
+    import msg_adapters as ma
+    from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+    from lapnav_ros.record import RosSession
+    from lapnav_ros.replay import BagPlayer
+
+    got = {"img": [], "pose": []}
+    with RosSession("test_loop_stamps") as ros:
+        ros.node.create_subscription(Image, bags.LEFT_IMAGE, lambda m: got["img"].append(m.header.stamp), SENSOR_QOS)
+        ros.node.create_subscription(
+            PoseStamped, bags.GT_POSE, lambda m: got["pose"].append(m.header.stamp), RELIABLE_QOS
+        )
+        src = BagSource(tiny_bag, [bags.LEFT_IMAGE, bags.GT_POSE])
+        player = BagPlayer(ros.node, src, ReplayOptions(loop=True, rate=2.0, linger=0.0))
+        assert player.wait_for_subscribers(1, timeout=20)
+        stop = threading.Event()
+        spin = threading.Thread(target=lambda: [ros.spin_once(0.02) for _ in iter(stop.is_set, True)], daemon=True)
+        spin.start()
+        player.run(should_stop=lambda: player.published >= 36)  # 3 passes of 12
+        time.sleep(0.5)
+        stop.set()
+        spin.join(2)
+    for k in ("img", "pose"):
+        t = [ma.stamp_to_sec(s) for s in got[k]]
+        assert len(t) >= 12, (k, len(t))
+        assert all(b > a for a, b in zip(t, t[1:])), (k, t)  # strictly increasing across the seams
+        period = src.pass_period_ns / 1e9
+        assert t[-1] - t[0] > 1.5 * period  # they did move on by the pass period

@@ -21,6 +21,7 @@ import os
 import random
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -72,6 +73,8 @@ class Graph:
                 str(map_dir),
                 "--log-dir",
                 str(log_dir),
+                "--parent-pid",
+                str(os.getpid()),
                 *extra,
             ],
             stdout=self.log,
@@ -143,6 +146,13 @@ def run_live(
         lock.parent.mkdir(parents=True, exist_ok=True)
         lock.write_text("/**/fusion_node:\n  ros__parameters:\n    track_images: false\n")
         params_files.append(lock)
+    # SIGTERM / SIGHUP (a `timeout`, a closed terminal) end the run like Ctrl-C: the graph is stopped below; a
+    # run-bag killed outright is noticed by run_graph.sh itself (--parent-pid), which then stops its nodes
+    old_handlers = (
+        {sig: signal.signal(sig, _interrupted) for sig in (signal.SIGTERM, signal.SIGHUP)}
+        if threading.current_thread() is threading.main_thread()
+        else {}
+    )
     graph = Graph(cfg.params_dir, map_dir, out / "logs", env, params_files)
     log(f"live: node graph started (ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {out / 'logs'})")
     client = None
@@ -153,10 +163,18 @@ def run_live(
         drive = _drive_realtime if realtime else _drive_lockstep
         return drive(client, bag, out, cfg, info, map_dir, log, rate, quiet)
     finally:
-        if client is not None:
-            client.close()
-        graph.stop()
+        try:
+            if client is not None:
+                client.close()
+        finally:
+            graph.stop()
+            for sig, h in old_handlers.items():
+                signal.signal(sig, h)
         log("live: node graph stopped")
+
+
+def _interrupted(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _frames(bag, cfg, info, rec, queries):
