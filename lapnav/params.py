@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from typing import Any
 
 
@@ -112,3 +113,25 @@ def section_lines(cls, indent: str = "    ", heading: str = "", width: int = 0) 
         kv = f"{s.name}: {yaml_value(s.default)}"
         lines.append(f"{indent}{kv.ljust(width)} # {s.description}")
     return lines
+
+
+def validate(cfg) -> None:
+    """Every numeric parameter of config dataclass instance ``cfg`` within its range: the declared ``range``
+    (closed), else finite and >= 0 (no lapnav parameter is negative or infinite unless its range says so). The one
+    check for every way a config is made (params files, ROS parameters at start-up and set_parameters, the offline
+    pipeline, Python): each config's ``__post_init__`` calls it first. ValueError naming the parameter."""
+    for f in dataclasses.fields(cfg):
+        if "doc" not in f.metadata:
+            continue
+        v = getattr(cfg, f.name)
+        vals = tuple(v) if isinstance(v, (tuple, list)) else (v,)
+        if not vals or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in vals):
+            continue
+        rng = f.metadata.get("range")
+        for x in vals:
+            if isinstance(x, float) and not math.isfinite(x):
+                raise ValueError(f"{f.name} must be a finite number, got {x}")
+            if rng is None and x < 0:
+                raise ValueError(f"{f.name} must be >= 0, got {x}")
+            if rng is not None and not rng[0] <= x <= rng[1]:
+                raise ValueError(f"{f.name} must lie in [{rng[0]}, {rng[1]}], got {x}")

@@ -15,7 +15,7 @@ import numpy as np
 from .camera import StereoCamera
 from .errors import InputError
 from .frames import StereoFrame
-from .params import param
+from .params import param, validate
 from .stereo.config import DepthConfig
 
 
@@ -34,6 +34,7 @@ class PipelineConfig:
     )
 
     def __post_init__(self):
+        validate(self)  # every numeric parameter in its range (lapnav.params)
         if not 0.0 < self.map_fraction <= 1.0:
             raise InputError(f"map_fraction must be in (0, 1], got {self.map_fraction}")
         if self.depth_source not in ("stereo", "ground_truth"):

@@ -13,7 +13,7 @@ import os
 from dataclasses import dataclass
 
 from lapnav.config import load_config
-from lapnav.params import param
+from lapnav.params import param, validate
 from lapnav.pipeline import PipelineConfig
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.rectify import RectifyConfig
@@ -46,6 +46,7 @@ class RectifyNodeConfig(StereoNodeConfig):
     )
 
     def __post_init__(self):
+        validate(self)  # every numeric parameter in its range (lapnav.params)
         if self.publish_width < 0:
             raise ValueError(f"publish_width must be >= 0 (0 = the camera's size), got {self.publish_width}")
 
@@ -68,6 +69,7 @@ class DepthNodeConfig(StereoNodeConfig):
     )
 
     def __post_init__(self):
+        validate(self)  # every numeric parameter in its range (lapnav.params)
         if not 1 <= self.workers <= 16:
             raise ValueError(f"workers must lie in [1, 16], got {self.workers}")
 
@@ -126,11 +128,17 @@ class FusionNodeConfig:
         True, "build the localization database (params/localization.yaml) into every saved map, so loading never writes"
     )
 
+    def __post_init__(self):
+        validate(self)  # every numeric parameter in its range (lapnav.params)
+
 
 @dataclass
 class LocalizationNodeConfig:
     map_dir: str = param("map", "map directory to serve (fusion_node / lapnav run-bag output)")
     diagnostics_period: float = param(1.0, _DIAG, unit="s")
+
+    def __post_init__(self):
+        validate(self)  # every numeric parameter in its range (lapnav.params)
 
 
 @dataclass(frozen=True)

@@ -28,22 +28,22 @@
     huber_k: 1.345                       # Huber threshold on whitened residuals
     constant_velocity: true              # start Gauss-Newton from the last relative motion, else identity
     # --- tracking failure detection ---
-    min_valid_fraction: 0.05             # fraction of pixels with valid depth needed to process a frame, else "skipped"
-    min_inlier_fraction: 0.25            # "lost" when fewer valid pixels than this fraction have ICP correspondences
+    min_valid_fraction: 0.05             # fraction of pixels with valid depth needed to process a frame, else "skipped" (range 0.0..1.0)
+    min_inlier_fraction: 0.25            # "lost" when fewer valid pixels than this fraction have ICP correspondences (range 0.0..1.0)
     max_residual: 0.003                  # m: "lost" when the robust std (1.4826 MAD) of the inliers' point-to-plane residuals exceeds this
-    max_translation: 0.02                # m: "lost" when one frame moves further (pose jump), whatever the stamp gap
-    max_rotation: 0.35                   # rad: "lost" when one frame rotates more (pose jump)
+    max_translation: 0.02                # m: "lost" when one frame moves further (pose jump), whatever the stamp gap (range 0.0001..1.0)
+    max_rotation: 0.35                   # rad: "lost" when one frame rotates more (pose jump) (range 0.001..3.1416)
     max_speed: 0.3                       # m/s: ... and "lost" beyond max_speed x the stamp gap since the last tracked frame (0.3 m/s x 1/15 s = max_translation at 15 fps)
     max_angular_speed: 5.25              # rad/s: ... or beyond max_angular_speed x the stamp gap
     max_gap: 0.5                         # s: a stamp gap longer than this and than gap_factor x the recent median gap, or any lost/depth-less frame, is a "gap": the motion prior is not extrapolated further and the pose after it must be confirmed by relocalization
     gap_factor: 4.0                      # ... times the median stamp gap of the last 10 tracked frames (a slow stream, e.g. 1 frame/s, is not one gap after another)
     # --- consistency with the model rendered at the estimate (wrong convergence, not only divergence) ---
     check_stride: 4                      # px: every this-th row/column is compared with the model
-    min_model_overlap: 0.3               # "lost" when fewer of the frame's valid pixels see a model surfel
+    min_model_overlap: 0.3               # "lost" when fewer of the frame's valid pixels see a model surfel (range 0.0..1.0)
     check_depth_tolerance: 0.03          # relative depth difference |z_model - z|/z of a pixel that agrees with the model
-    min_model_agreement: 0.5             # "lost" when fewer of the overlapping pixels agree in depth
+    min_model_agreement: 0.5             # "lost" when fewer of the overlapping pixels agree in depth (range 0.0..1.0)
     min_photo_ncc: 0.2                   # "lost" when the normalised cross-correlation of the frame's high-passed intensity with the model's (colour) over the agreeing pixels is lower (a wrong alignment or a foreign scene decorrelates the texture; gain-invariant) ...
-    photo_ncc_ratio: 0.5                 # ... or lower than this x its median over the last 10 tracked frames (the level at the true pose depends on texture, resolution and noise)
+    photo_ncc_ratio: 0.5                 # ... or lower than this x its median over the last 10 tracked frames (the level at the true pose depends on texture, resolution and noise) (range 0.0..1.0)
     min_sharpness_ratio: 0.5             # "lost" (image blurred) when the frame's high-passed contrast relative to the model's (same pixels) is below this x its median over the last 10 tracked frames: a blur burst's depth and texture are not fused
     min_detail_ratio: 0.7                # "lost" (image degraded: blur, defocus, smoke) when the frame's fine detail (finest Laplacian-pyramid band over the next, lapnav.fusion.image_quality; the frame alone, gain- and nearly scale-invariant) is below this x its median over the last 10 tracked frames; judged before tracking, so a degraded frame is neither tracked nor fused; 0 = off (range 0.0..1.0)
     detail_rebase_after: 30              # frames: after this many degraded frames in a row the change is taken as lasting, not a burst: the reference is dropped and the next frame is judged by the other checks (after that gap relocalization confirms it)
@@ -80,7 +80,7 @@
     image_max_motion: 0.1                # not tracked when the image is predicted (or fitted) further from the last fused frame than this: its translation over the scene's median depth plus its rotation (rad), ~ the image shift over the focal length; the fit's basin (bench/bench_image_basin.py: 640x512 sim and real-texture flights, follow, random, zoom_in, exact depth, checks off: 0 of 325 fits wrong (> 0.3 mm) at 0.06-0.10, 12 of 107 at 0.10-0.12)
     image_max_correction: 0.005          # m: not tracked when the fit moves the pose further than this from its prediction (the depth odometry's velocity from the last fused frame; an accelerating camera is 2-3 mm off it after 0.3 s): a refinement, not a search
     image_min_ncc: 0.7                   # not tracked when the high-passed intensities of image and last fused frame correlate less at the estimate (NCC) ...
-    image_ncc_ratio: 0.85                # ... or less than this x its median over the last 10 image-tracked frames
+    image_ncc_ratio: 0.85                # ... or less than this x its median over the last 10 image-tracked frames (range 0.0..1.0)
     # --- keyframes kept for localization ---
     keyframe_translation: 0.001          # m: a tracked frame this far from every keyframe becomes a keyframe (a revisit adds none)
     keyframe_rotation: 0.0175            # rad: ... or rotated this much (1 deg)

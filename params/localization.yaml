@@ -34,7 +34,7 @@
     pnp_confidence: 0.999       # RANSAC confidence
     # --- verification: no wrong pose is reported as success ---
     min_inliers: 15             # PnP inliers needed (queries of other scenes get <= 7)
-    min_inlier_ratio: 0.25      # inliers / 2D-3D correspondences needed
+    min_inlier_ratio: 0.25      # inliers / 2D-3D correspondences needed (range 0.0..1.0)
     max_reprojection_px: 1.5    # px: RMS reprojection error of the inliers after LM refinement
     max_position_std: 0.001     # m: largest 1-sigma camera-centre uncertainty of the PnP pose (2 sigma = the 2 mm recall tolerance)
     max_rotation_std_deg: 0.75  # deg: largest 1-sigma rotation uncertainty of the PnP pose (2 sigma = 1.5 deg)

@@ -151,7 +151,9 @@ def test_set_parameters_over_ros(tmp_path):
             assert by["backend"].read_only and by["sgbm_block_size"].read_only
             # a value the config rejects: refused with its reason, nothing changes
             r = set_(dbl("min_depth", -5.0))
-            assert not r[0].successful and "min_depth" in r[0].reason and "0 <" in r[0].reason
+            assert not r[0].successful and "min_depth" in r[0].reason and ">= 0" in r[0].reason
+            r = set_(dbl("max_depth", float("inf")))  # every numeric parameter is range-checked (lapnav.params)
+            assert not r[0].successful and "max_depth" in r[0].reason and "finite" in r[0].reason
             r = set_(
                 Parameter(
                     name="backend",
@@ -174,3 +176,38 @@ def test_set_parameters_over_ros(tmp_path):
     finally:
         ros.close()
     assert "parameters applied live: max_depth=0.04" in log_text(tmp_path, "depth")
+
+
+@pytest.mark.parametrize(
+    "section,key,value,needle",
+    [
+        ("fusion_node", "max_translation", -0.1, "max_translation must lie in"),
+        ("localization_node", "min_inlier_ratio", 7.0, r"min_inlier_ratio must lie in \[0.0, 1.0\]"),
+        ("depth_node", "max_depth", float("inf"), "max_depth must be a finite number"),
+    ],
+)
+def test_out_of_range_values_are_refused_in_every_way_a_config_is_made(tmp_path, section, key, value, needle):
+    """One check (lapnav.params.validate, from each config's __post_init__) for params files (run-bag and the
+    nodes at start-up read them through the same configs), ROS parameters (above) and Python."""
+    import shutil
+
+    import yaml
+
+    from helpers.ros import ROOT
+    from lapnav.errors import InputError
+    from lapnav_ros.node_params import FusionNodeConfig, load_stage_config
+
+    d = tmp_path / "params"
+    shutil.copytree(ROOT / "params", d)
+    f = d / f"{section[: -len('_node')]}.yaml"
+    doc = yaml.safe_load(f.read_text())
+    node = next(k for k in doc if k.endswith(section))
+    doc[node]["ros__parameters"][key] = value
+    f.write_text(yaml.safe_dump(doc))
+    with pytest.raises(InputError, match=needle):
+        load_stage_config(section, d)
+    cls = type(load_stage_config(section))
+    with pytest.raises(ValueError, match=needle):
+        cls(**{key: value})
+    with pytest.raises(ValueError, match="autosave_period must be >= 0"):
+        FusionNodeConfig(autosave_period=-1.0)

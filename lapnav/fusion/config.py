@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..params import param
+from ..params import param, validate
 
 
 @dataclass
@@ -58,11 +58,15 @@ class FusionConfig:
     min_valid_fraction: float = param(
         0.05,
         'fraction of pixels with valid depth needed to process a frame, else "skipped"',
+        range=(0.0, 1.0),
         live=True,
         section="tracking failure detection",
     )
     min_inlier_fraction: float = param(
-        0.25, '"lost" when fewer valid pixels than this fraction have ICP correspondences', live=True
+        0.25,
+        '"lost" when fewer valid pixels than this fraction have ICP correspondences',
+        range=(0.0, 1.0),
+        live=True,
     )
     max_residual: float = param(
         0.003,
@@ -71,9 +75,15 @@ class FusionConfig:
         live=True,
     )
     max_translation: float = param(
-        0.02, '"lost" when one frame moves further (pose jump), whatever the stamp gap', unit="m", live=True
+        0.02,
+        '"lost" when one frame moves further (pose jump), whatever the stamp gap',
+        unit="m",
+        range=(1e-4, 1.0),
+        live=True,
     )
-    max_rotation: float = param(0.35, '"lost" when one frame rotates more (pose jump)', unit="rad", live=True)
+    max_rotation: float = param(
+        0.35, '"lost" when one frame rotates more (pose jump)', unit="rad", range=(1e-3, 3.1416), live=True
+    )
     max_speed: float = param(
         0.3,
         '... and "lost" beyond max_speed x the stamp gap since the last tracked frame '
@@ -99,11 +109,15 @@ class FusionConfig:
         unit="px",
         section="consistency with the model rendered at the estimate (wrong convergence, not only divergence)",
     )
-    min_model_overlap: float = param(0.3, '"lost" when fewer of the frame\'s valid pixels see a model surfel')
+    min_model_overlap: float = param(
+        0.3, '"lost" when fewer of the frame\'s valid pixels see a model surfel', range=(0.0, 1.0)
+    )
     check_depth_tolerance: float = param(
         0.03, "relative depth difference |z_model - z|/z of a pixel that agrees with the model"
     )
-    min_model_agreement: float = param(0.5, '"lost" when fewer of the overlapping pixels agree in depth')
+    min_model_agreement: float = param(
+        0.5, '"lost" when fewer of the overlapping pixels agree in depth', range=(0.0, 1.0)
+    )
     min_photo_ncc: float = param(
         0.2,
         '"lost" when the normalised cross-correlation of the frame\'s high-passed '
@@ -114,6 +128,7 @@ class FusionConfig:
         0.5,
         "... or lower than this x its median over the last 10 tracked frames (the "
         "level at the true pose depends on texture, resolution and noise)",
+        range=(0.0, 1.0),
     )
     min_sharpness_ratio: float = param(
         0.5,
@@ -267,7 +282,9 @@ class FusionConfig:
         "not tracked when the high-passed intensities of image and last fused frame correlate less at the "
         "estimate (NCC) ...",
     )
-    image_ncc_ratio: float = param(0.85, "... or less than this x its median over the last 10 image-tracked frames")
+    image_ncc_ratio: float = param(
+        0.85, "... or less than this x its median over the last 10 image-tracked frames", range=(0.0, 1.0)
+    )
     keyframe_translation: float = param(
         0.001,
         "a tracked frame this far from every keyframe becomes a keyframe (a revisit adds none)",
@@ -292,6 +309,7 @@ class FusionConfig:
     )
 
     def __post_init__(self):
+        validate(self)  # every numeric parameter in its range (lapnav.params)
         if self.working_width < 0:
             raise ValueError(f"working_width must be >= 0 px (0 = never decimate), got {self.working_width}")
         if self.keyframe_width < 0:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..params import param
+from ..params import param, validate
 
 
 @dataclass
@@ -72,7 +72,7 @@ class LocalizationConfig:
         live=True,
         section="verification: no wrong pose is reported as success",
     )
-    min_inlier_ratio: float = param(0.25, "inliers / 2D-3D correspondences needed", live=True)
+    min_inlier_ratio: float = param(0.25, "inliers / 2D-3D correspondences needed", range=(0.0, 1.0), live=True)
     max_reprojection_px: float = param(
         1.5, "RMS reprojection error of the inliers after LM refinement", unit="px", live=True
     )
@@ -94,6 +94,7 @@ class LocalizationConfig:
     max_pose_angle_deg: float = param(45.0, "... with optical axes at most this far apart", unit="deg", live=True)
 
     def __post_init__(self):
+        validate(self)  # every numeric parameter in its range (lapnav.params)
         if self.retrieval_n < 1:
             raise ValueError(f"retrieval_n must be >= 1, got {self.retrieval_n}")
         if self.features not in ("orb", "akaze", "sift"):

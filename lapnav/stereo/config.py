@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..params import param
+from ..params import param, validate
 
 # OpenCV StereoSGBM modes accepted by sgbm_mode (lapnav.stereo.sgbm maps them to cv2.STEREO_SGBM_MODE_*)
 SGBM_MODES = {
@@ -156,6 +156,7 @@ class DepthConfig:
     hsm_input_scale: float = param(1.0, "images resized by this before the network, disparity rescaled back")
 
     def __post_init__(self):
+        validate(self)  # every numeric parameter in its range (lapnav.params)
         if self.debias_step < 1 or self.debias_window < 3 or self.debias_window % 2 == 0:
             raise ValueError("need debias_step >= 1 and an odd debias_window >= 3")
         if self.debias_field < 0:

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..camera import StereoCamera
 from ..errors import InputError
-from ..params import param
+from ..params import param, validate
 
 INTERPOLATIONS = {"nearest": cv2.INTER_NEAREST, "linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}
 
@@ -29,6 +29,7 @@ class RectifyConfig:
     cache_size: int = param(4, "number of calibrations whose remap tables are kept in memory")
 
     def __post_init__(self):
+        validate(self)  # every numeric parameter in its range (lapnav.params)
         if self.interpolation not in INTERPOLATIONS:
             raise ValueError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, got {self.interpolation!r}")
         if self.cache_size < 1:
