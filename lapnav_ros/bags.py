@@ -135,6 +135,51 @@ class BagWriter:
         self._writer.write(conn, int(t_ns), data)
 
 
+def _chunks(f, path) -> Iterator[tuple[int, int, int, int, bytes]]:
+    """(index, byte offset of the record, stored CRC, uncompressed size, uncompressed records) of every chunk of
+    the open MCAP file ``f`` (rosbags and the mcap library write zstd, lz4 or uncompressed chunks)."""
+    import struct
+
+    if f.read(8) != b"\x89MCAP0\r\n":
+        raise InputError(f"{path}: not an MCAP file")
+    k = 0
+    while True:
+        head = f.read(9)
+        if len(head) < 9:
+            return
+        op, length = head[0], struct.unpack("<Q", head[1:])[0]
+        start = f.tell()
+        if op == 0x02:  # footer
+            return
+        if op == 0x06:  # chunk: start end usize crc compression(str) csize records
+            body = f.read(length)
+            if len(body) < 40:
+                raise InputError(f"{path}: chunk {k} at byte {start - 9} is truncated")
+            usize, crc = struct.unpack_from("<QI", body, 16)
+            clen = struct.unpack_from("<I", body, 28)[0]
+            comp = body[32 : 32 + clen].decode(errors="replace")
+            csize = struct.unpack_from("<Q", body, 32 + clen)[0]
+            data = body[40 + clen : 40 + clen + csize]
+            try:
+                if comp == "zstd":
+                    import zstandard
+
+                    data = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+                elif comp == "lz4":
+                    import lz4.frame
+
+                    data = lz4.frame.decompress(data)
+                elif comp:
+                    raise InputError(f"{path}: chunk {k}: unknown compression {comp!r}")
+            except InputError:
+                raise
+            except Exception as e:  # noqa: BLE001 - a damaged compressed body
+                raise InputError(f"{path}: chunk {k} at byte {start - 9} does not decompress ({e})") from None
+            yield k, start - 9, crc, usize, data
+            k += 1
+        f.seek(start + length)
+
+
 def add_chunk_crcs(path: str | os.PathLike) -> int:
     """Fill in the CRC of every MCAP chunk of ``path`` that has none (rosbags' writer leaves them 0; readers,
     rosbags' included, check a non-zero one). In place, before the file is published. Returns chunks updated."""
@@ -143,44 +188,47 @@ def add_chunk_crcs(path: str | os.PathLike) -> int:
 
     n = 0
     with open(path, "r+b") as f:
-        if f.read(8) != b"\x89MCAP0\r\n":
-            raise InputError(f"{path}: not an MCAP file")
-        while True:
-            head = f.read(9)
-            if len(head) < 9:
-                break
-            op, length = head[0], struct.unpack("<Q", head[1:])[0]
-            start = f.tell()
-            if op == 0x02:  # footer
-                break
-            if op == 0x06:  # chunk: start end usize crc compression(str) csize records
-                body = f.read(length)
-                usize, crc = struct.unpack_from("<QI", body, 16)
-                clen = struct.unpack_from("<I", body, 28)[0]
-                comp = body[32 : 32 + clen].decode()
-                csize = struct.unpack_from("<Q", body, 32 + clen)[0]
-                data = body[40 + clen : 40 + clen + csize]
-                if crc == 0:
-                    if comp == "zstd":
-                        import zstandard
-
-                        data = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
-                    elif comp == "lz4":
-                        import lz4.frame
-
-                        data = lz4.frame.decompress(data)
-                    elif comp:
-                        raise InputError(f"{path}: unknown chunk compression {comp!r}")
-                    f.seek(start + 24)
-                    f.write(struct.pack("<I", zlib.crc32(data)))
-                    n += 1
-            f.seek(start + length)
+        for _k, offset, crc, _usize, data in list(_chunks(f, path)):
+            if crc == 0:
+                f.seek(offset + 9 + 24)
+                f.write(struct.pack("<I", zlib.crc32(data)))
+                n += 1
     return n
 
 
-def _mcap_files(path: Path) -> str:
-    files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
-    return ", ".join(str(f) for f in files) or str(path)
+def chunk_report(path: str | os.PathLike) -> tuple[int, int, str | None]:
+    """(chunks, chunks without a CRC, the first damage found or None) of one MCAP file: a stored CRC that does not
+    match its records, or a chunk that does not decompress, named by index and byte offset."""
+    import zlib
+
+    n = missing = 0
+    try:
+        with open(path, "rb") as f:
+            for k, offset, crc, usize, data in _chunks(f, path):
+                n += 1
+                if crc == 0:
+                    missing += 1
+                elif zlib.crc32(data) != crc or len(data) != usize:
+                    return n, missing, f"{path}: chunk {k} at byte {offset}: CRC mismatch (the bag is damaged)"
+    except InputError as e:
+        return n, missing, str(e)
+    return n, missing, None
+
+
+def _damage(path: Path) -> str | None:
+    """The first damaged chunk of the bag at ``path`` (a directory's .mcap files or one file), or None."""
+    for f in sorted(path.glob("*.mcap")) if path.is_dir() else [path]:
+        why = chunk_report(f)[2]
+        if why:
+            return why
+    return None
+
+
+def corrupt_bag_error(path: str | os.PathLike, e: Exception) -> InputError:
+    """A reader's failure on a damaged bag as one line naming the file and, where found, the chunk."""
+    detail = " ".join(str(e).split())
+    where = _damage(Path(path)) if Path(path).exists() else None
+    return InputError(where or f"{path}: corrupt bag ({type(e).__name__}: {detail})")
 
 
 def is_bag(path: str | os.PathLike) -> bool:
@@ -241,9 +289,7 @@ def read_messages(
             except StopIteration:
                 break
             except Exception as e:
-                detail = " ".join(str(e).split())
-                where = _mcap_files(Path(path)) if "checksum" in detail.lower() else path
-                raise InputError(f"{where}: corrupt bag ({type(e).__name__}: {detail})") from None
+                raise corrupt_bag_error(path, e) from None
             if item[2] is not None:
                 yield item
     finally:

@@ -150,10 +150,18 @@ class BagSource:
         return self.duration_ns + gap
 
     def read_pass(self, start_ns: int | None = None) -> Iterator[tuple[int, tuple[str, bytes]]]:
+        """A damaged bag (a chunk whose CRC does not match) raises InputError naming the file and the chunk."""
         r = bags.open_reader(self.path)
         try:
             conns = [c for c in r.connections if c.topic in self.topics]
-            for conn, t, data in r.messages(connections=conns, start=start_ns):
+            msgs = r.messages(connections=conns, start=start_ns)
+            while True:
+                try:
+                    conn, t, data = next(msgs)
+                except StopIteration:
+                    return
+                except Exception as e:  # noqa: BLE001 - rosbags raises several types on a damaged chunk
+                    raise bags.corrupt_bag_error(self.path, e) from None
                 yield int(t), (conn.topic, bytes(data))
         finally:
             r.close()
