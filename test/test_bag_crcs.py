@@ -31,8 +31,9 @@ def test_the_bundled_sample_has_chunk_crcs():
 
 
 def test_bags_the_project_writes_have_chunk_crcs(sim_bag, tmp_path):
-    import msg_adapters as ma
     import numpy as np
+
+    import msg_adapters as ma
 
     _no_chunk_without_crc(sim_bag)  # lapnav sim / import-*: BagWriter
     with McapFileWriter(tmp_path / "out.mcap") as w:  # outputs.mcap, lapnav record -o X.mcap
