@@ -78,6 +78,19 @@ class DepthNodeConfig(StereoNodeConfig):
 class FusionNodeConfig:
     map_dir: str = param("map", "directory /lapnav/save_map and autosave write (atomically)")
     autosave_period: float = param(30.0, "between autosaves of a changed map, 0 = off", unit="s")
+    pose_timeout: float = param(
+        1.0,
+        "/diagnostics: WARN when images arrive but no pose came for this long, ERROR after twice this, with the "
+        "reason (no depth for N s, the tracker's reason); 0 = off",
+        unit="s",
+    )
+    time_jump_reset: float = param(
+        1.0,
+        "a depth frame stamped this much before the last one (a replay started again, a restarted clock) resets "
+        "the time-dependent state as tf2 does: the map is kept, the tracker relocalizes in it, poses start again "
+        "from the new stamps; 0 = never (such frames are dropped as stale)",
+        unit="s",
+    )
     continue_map: bool = param(
         True,
         "a map already in map_dir (a restarted node) is continued: loaded, the camera relocalized in it, fused into; "

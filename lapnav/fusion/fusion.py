@@ -165,7 +165,8 @@ class Fusion:
         self._detail.reset()
         self._lost_frames = 0
         self._state, self._reason = "initialising", ""
-        self._continuing = False  # a saved map was loaded (load_map) and the camera is not yet found in it
+        self._continuing = False  # the camera must be found in the map (load_map, rewind) before tracking goes on
+        self._find_why = ""  # ... why: "continuing a saved map", "stamps went back 100.0 s"
         self._loaded = False  # the map continues a saved one: never restarted as a young map
         self._render_cache = None  # (pose bytes, index) of the last model render at an estimate
         self._reactivated = 0  # inactive surfels re-activated on the current frame
@@ -865,7 +866,26 @@ class Fusion:
         self.reloc_db.flush()
         self._render_cache = None
         self._continuing = self._loaded = True
+        self._find_why = "continuing a saved map"
         self._state, self._reason = "lost", "continuing a saved map: not yet relocalized in it"
+
+    def rewind(self, why: str) -> None:
+        """The stamps went back (a replay started again, a restarted clock; as tf2 clears its buffer): forget what
+        depends on time (last stamps, velocity, frame rate, the image tracker's reference) and find the camera in
+        the map again by relocalization before tracking goes on. The map and its keyframes are kept; without
+        relocalization (or before any map) the tracker starts afresh."""
+        self._last_stamp = None
+        self._velocity = None
+        self._dts, self._nccs, self._sharps = [], [], []
+        with self._img_lock:
+            self._ref_frame, self._ref = None, None
+            self._image_nccs, self._image_poses = [], {}
+        if self.reloc_db is None or not self.initialised or len(self.reloc_db) == 0:
+            self.reset()
+            return
+        self._continuing = True
+        self._find_why = why
+        self._state, self._reason = "lost", f"{why}: not yet relocalized in the map"
 
     def _find_in_loaded_map(self, levels, rgb: np.ndarray, stamp: float, t0: float, detail: float) -> TrackResult:
         """A frame of a continued map before the camera was found in it: relocalized against its keyframes and
@@ -873,7 +893,7 @@ class Fusion:
         info: dict = {"gap": float("nan")}
         reloc = self.reloc_db.localize(rgb)
         info["relocalization"], info["reloc_ms"] = reloc.message, reloc.ms
-        why = f"continuing a saved map: not relocalized in it ({reloc.message})"
+        why = f"{self._find_why}: not relocalized in the map ({reloc.message})"
         if reloc.success:
             T_v, why_v, info_v = self._verify_relocalized(levels, reloc.T_map_cam, reloc.cluster)
             if why_v is None:

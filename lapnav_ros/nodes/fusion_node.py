@@ -99,12 +99,23 @@ class FusionNode(LapnavNode):
         add_depth = self.synced_input(self.sync, 0, "stereo/depth")
         add_image = self.synced_input(self.sync, 1, "stereo/left/image_rect")
 
+        self._t_in = {"image": None, "first_image": None, "depth": None, "pose": None}  # monotonic s of the last
+        self._time_jump: tuple[float, str] | None = None
+        self._track_msg = ""  # the last frame's tracking message (report_state)
+
+        def on_depth_msg(msg):
+            self._t_in["depth"] = time.monotonic()
+            add_depth(msg)
+
         def on_image_msg(msg):
+            self._t_in["image"] = time.monotonic()
+            if self._t_in["first_image"] is None:
+                self._t_in["first_image"] = self._t_in["image"]
             add_image(msg)
             if self.image_worker is not None:
                 self.image_worker.submit(msg)
 
-        self.create_subscription(Image, "stereo/depth", add_depth, SENSOR_QOS)
+        self.create_subscription(Image, "stereo/depth", on_depth_msg, SENSOR_QOS)
         self.create_subscription(Image, "stereo/left/image_rect", on_image_msg, SENSOR_QOS)
         # confidence: by stamp, when a publisher exists (depth_node publishes it just before the depth)
         self._conf: dict[int, Image] = {}
@@ -193,6 +204,44 @@ class FusionNode(LapnavNode):
         if self._publish_pose(pose, res.T_map_cam):
             self.image_poses += 1
 
+    def _time_jumped(self, jump: float) -> None:
+        """The depth stamps went back by ``jump`` s: the map is kept, the tracker relocalizes in it
+        (Fusion.rewind), poses start again from the new stamps; said on /diagnostics for a while."""
+        why = f"stamps went back {jump:.1f} s: reset"
+        with self._lock:
+            self.fusion.rewind(why)
+        with self._pub_lock:
+            self._last_pub_ns = None
+        self._time_jump = (time.monotonic(), why)
+        self.stats.dropped("time_jump")
+        self.get_logger().warning(f"{why} (time-dependent state cleared; relocalizing in the same map)")
+
+    def publish_diagnostics(self) -> None:
+        """/diagnostics, with what the last frame's state cannot tell (LapnavNode.publish_diagnostics): no pose for
+        longer than pose_timeout while images arrive is WARN, and ERROR after twice that, with the reason (no
+        depth for N s; the tracker's reason; frames dropped); a jump back in time for 5 s after it."""
+        now = time.monotonic()
+        t = self._t_in
+        bound = self.node_cfg.pose_timeout
+        if bound > 0 and t["image"] is not None and now - t["image"] <= bound:
+            since = now - (t["pose"] if t["pose"] is not None else t["first_image"])
+            if since > bound:
+                if t["depth"] is None or now - t["depth"] > bound:
+                    no_d = "ever" if t["depth"] is None else f"{now - t['depth']:.0f} s"
+                    why = f"no depth for {no_d} (is depth_node running?)"
+                elif self._state == "lost":
+                    why = self._track_msg
+                else:
+                    why = f"depth frames arrive but are not fused ({self._track_msg or 'none processed yet'})"
+                level = ERROR if since > 2 * bound else WARN
+                self.stats.set_state(max(level, self.stats.level), f"no pose for {since:.0f} s: {why}")
+        elif bound > 0 and t["image"] is not None and now - t["image"] > bound and self.stats.level == OK:
+            self.stats.set_state(WARN, f"no input: the last image came {now - t['image']:.0f} s ago")
+        jump = self._time_jump
+        if jump is not None and now - jump[0] < 5.0 and jump[1] not in self.stats.state:
+            self.stats.set_state(max(WARN, self.stats.level), f"{jump[1]}; {self.stats.state}")
+        super().publish_diagnostics()
+
     def _publish_pose(self, pose: PoseStamped, T_map_cam) -> bool:
         """/lapnav/pose and /tf when the pose's stamp is newer than every pose already out (else nothing: each
         stamp once, in stamp order); whether it went out."""
@@ -202,6 +251,7 @@ class FusionNode(LapnavNode):
             if self._last_pub_ns is not None and k <= self._last_pub_ns:
                 return False
             self._last_pub_ns = k
+            self._t_in["pose"] = time.monotonic()
             self.pub_pose.publish(pose)
             self._tf_pose(T_map_cam, stamp)
         return True
@@ -217,8 +267,11 @@ class FusionNode(LapnavNode):
         same_map = self.fusion is not None and self.cams.version == self._cam_version
         last = self.fusion.last_stamp if same_map else None
         if last is not None and stamp <= last:
-            self._stale("depth frame")
-            return
+            jump = last - stamp
+            if not (self.node_cfg.time_jump_reset > 0 and jump >= self.node_cfg.time_jump_reset):
+                self._stale("depth frame")
+                return
+            self._time_jumped(jump)  # a replay started again, a restarted clock: as tf2 does, start time afresh
         conf_msg = self._confidence_for(depth_msg)
         if depth_msg.encoding != "32FC1":
             self.drop("depth frame", f"depth encoding {depth_msg.encoding!r}, expected 32FC1 (metres)")
@@ -330,6 +383,7 @@ class FusionNode(LapnavNode):
         if self.fusion is not None:
             extra["map_restarts"] = self.fusion.restarts
         extra["image_poses"] = self.image_poses
+        self._track_msg = msg
         if self.saver.error:  # the map is not being saved: an ERROR whatever the tracking
             level, msg = ERROR, f"map not saved ({self.saver.error}); {msg}"
         self.stats.set_state(

@@ -1,0 +1,95 @@
+"""/diagnostics tells the truth (issue 33): fusion_node fed images without depth (depth_node dead) says WARN/ERROR
+"no pose ... no depth for N s" within 2 s; stamps that jump back 100 s (a replay started again) say "stamps went
+back 100.0 s: reset" within 2 s, and the node relocalizes in the same map and poses the new stamps again."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def test_fusion_node_says_why_no_pose_comes(sim_bag, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import CameraInfo, Image
+
+    import msg_adapters as ma
+    from helpers.ros import RosTestNode, node_process
+    from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+    from lapnav_ros.sequence import read_sequence, sequence_info
+
+    cam = sequence_info(sim_bag).camera
+    frames = list(read_sequence(sim_bag))[:12]
+    ros = RosTestNode()
+    diags: list = []
+    poses: list = []
+    try:
+        pd = ros.node.create_publisher(Image, "/stereo/depth", SENSOR_QOS)
+        pi = ros.node.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
+        pc = ros.node.create_publisher(CameraInfo, "/stereo/left/camera_info", RELIABLE_QOS)
+        ros.node.create_subscription(PoseStamped, "/lapnav/pose", poses.append, RELIABLE_QOS)
+        ros.node.create_subscription(DiagnosticArray, "/diagnostics", diags.append, RELIABLE_QOS)
+        cmd = ["fusion_node", "--ros-args", "-p", f"map_dir:={tmp_path / 'map'}", "-p", "autosave_period:=0.0"]
+        with node_process(cmd, tmp_path, "fusion") as p:
+            assert ros.spin_until(lambda: pd.get_subscription_count() > 0 and pc.get_subscription_count() > 0, 90, p)
+            for _ in range(2):
+                pc.publish(ma.model_to_camera_info(cam.left, 0.0))
+                ros.spin_until(lambda: False, 0.1)
+
+            def feed(fr, stamp, depth=True):
+                if depth:
+                    pd.publish(ma.array_to_image(fr.gt_depth.astype(np.float32), "32FC1", stamp, "l"))
+                pi.publish(ma.array_to_image(fr.left, "rgb8", stamp, "l"))
+                ros.spin_until(lambda: False, 0.15)
+
+            def seen(text, since):
+                for m in diags[since:]:
+                    for st in m.status:
+                        lvl = st.level[0] if isinstance(st.level, bytes) else int(st.level)
+                        if "fusion_node" in st.name and lvl >= 1 and text in st.message:
+                            return st.message
+                return None
+
+            for fr in frames[:8]:
+                feed(fr, fr.stamp)
+            assert ros.spin_until(lambda: len(poses) >= 6, 10, p), len(poses)
+
+            # 1. depth stops (depth_node dead), images go on: non-OK with the reason within 2 s
+            n_diag, t0 = len(diags), time.monotonic()
+            msg = None
+            k = 0
+            while msg is None and time.monotonic() - t0 < 4.0:
+                fr = frames[8 + k % 4]
+                feed(fr, 20.0 + 0.1 * k, depth=False)  # new stamps, image only (no pose: too far for the image)
+                k += 1
+                msg = seen("no depth for", n_diag)
+            assert msg is not None, [st.message for m in diags[-3:] for st in m.status]
+            assert time.monotonic() - t0 <= 2.5, time.monotonic() - t0  # 2 s + one /diagnostics period slack
+
+            # 2. the stamps jump back by 100 s (the sequence played again): reset, relocalized in the same map
+            n_diag, n_pose, t0 = len(diags), len(poses), time.monotonic()
+            base = frames[7].stamp - 100.0
+            for i, fr in enumerate(frames[:8]):
+                feed(fr, base + 0.1 * i)
+            assert ros.spin_until(lambda: seen("stamps went back 100", n_diag) is not None, 2.0, p), [
+                st.message for m in diags[n_diag:] for st in m.status
+            ]
+            assert ros.spin_until(lambda: len(poses) > n_pose + 3, 10, p), "no poses after the jump back"
+            new = [ma.stamp_to_sec(m.header.stamp) for m in poses[n_pose:]]
+            assert min(new) < base + 1.0  # the new (earlier) stamps are posed
+            # in the same map: the pose of frame i again equals the pose it had before the jump (same images)
+            before = {round(ma.stamp_to_sec(m.header.stamp), 6): m for m in poses[:n_pose]}
+            for m in poses[n_pose:]:
+                i = int(round((ma.stamp_to_sec(m.header.stamp) - base) / 0.1))
+                old = before.get(round(frames[i].stamp, 6))
+                if old is not None:
+                    a, b = ma.pose_stamped_to_matrix(m), ma.pose_stamped_to_matrix(old)
+                    assert np.linalg.norm(a[:3, 3] - b[:3, 3]) < 1e-3
+            log = (tmp_path / "fusion.log").read_text()
+            assert "stamps went back" in log and p.poll() is None
+    finally:
+        ros.close()
