@@ -14,8 +14,14 @@ temporary behind. Reported: kills that landed mid-write, cases where neither ver
 failed reloads and "no map loaded" answers. Baseline of the same run: the same load under a no-save phase; a
 third phase saves the same map with its database copied in (many more swaps per second).
 
+``soak``: the live graph (scripts/run_graph.sh) fed by ``lapnav replay --loop`` at the bag's rate for S seconds,
+once with autosave every P seconds and once with autosave off (the baseline, same run): the gaps between
+consecutive /lapnav/pose messages while frames arrive (p50, p99, p99.9, max), poses per second, and each node's
+RSS (MB at the start and end, growth in MB/min by a least-squares line over the samples after the first minute).
+
     python bench/bench_faults.py faults --n 200
     python bench/bench_faults.py concurrent --seconds 60
+    python bench/bench_faults.py soak --seconds 300 --autosave 5
 """
 
 from __future__ import annotations
@@ -423,6 +429,144 @@ def run_concurrent(seconds: float, out_json: Path | None) -> dict:
     return res
 
 
+def _node_pids(graph_pid: int) -> dict[str, int]:
+    out = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{d}/stat").read_text()
+            cmd = Path(f"/proc/{d}/cmdline").read_bytes().split(b"\0")[:2]
+        except OSError:
+            continue
+        if int(stat[stat.rindex(")") + 2 :].split()[1]) == graph_pid:
+            name = next((Path(c.decode()).name for c in cmd if c.decode().endswith("_node")), None)
+            if name:
+                out[name] = int(d)
+    return out
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def soak_once(bag: Path, seconds: float, autosave: float, tmp: Path) -> dict:
+    from geometry_msgs.msg import PoseStamped
+
+    from helpers.ros import RosTestNode, ros_env
+    from lapnav_ros.qos import RELIABLE_QOS
+
+    tmp.mkdir(parents=True, exist_ok=True)
+    extra = tmp / "autosave.yaml"
+    extra.write_text(f"/**/fusion_node:\n  ros__parameters:\n    autosave_period: {float(autosave)!r}\n")
+    env = ros_env(tmp)
+    env["ROS_DOMAIN_ID"] = str(random.randint(100, 200))
+    os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
+    log = open(tmp / "run_graph.log", "w")
+    graph = subprocess.Popen(
+        [
+            str(ROOT / "scripts" / "run_graph.sh"),
+            "--map-dir",
+            str(tmp / "map"),
+            "--log-dir",
+            str(tmp / "logs"),
+            "--params-file",
+            str(extra),
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=env,
+        start_new_session=True,
+    )
+    ros = RosTestNode("bench_soak")
+    arrivals: list[float] = []
+    ros.node.create_subscription(PoseStamped, "/lapnav/pose", lambda m: arrivals.append(time.monotonic()), RELIABLE_QOS)
+    replay = None
+    rss: dict[str, list] = {}
+    try:
+        ros.spin_until(lambda: False, 8.0)
+        replay = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "lapnav_ros.cli.main",
+                "replay",
+                str(bag),
+                "--loop",
+                "--quiet",
+                "--wait-subscribers",
+                "1",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env,
+        )
+        ros.spin_until(lambda: len(arrivals) > 0, 60.0)
+        t0 = time.monotonic()
+        pids = _node_pids(graph.pid)
+        next_sample = t0
+        while time.monotonic() - t0 < seconds:
+            ros.spin_until(lambda: False, 0.05)
+            if time.monotonic() >= next_sample:
+                next_sample += 5.0
+                for n, pid in pids.items():
+                    rss.setdefault(n, []).append((time.monotonic() - t0, _rss_mb(pid)))
+        t1 = time.monotonic()
+    finally:
+        if replay is not None:
+            replay.terminate()
+            replay.wait(10)
+        ros.close()
+        os.killpg(graph.pid, signal.SIGINT)
+        try:
+            graph.wait(60)
+        except subprocess.TimeoutExpired:
+            os.killpg(graph.pid, signal.SIGKILL)
+        log.close()
+    a = np.array([x for x in arrivals if t0 <= x <= t1])
+    gaps = np.diff(a) * 1e3 if len(a) > 1 else np.zeros(1)
+    mem = {}
+    for n, samples in rss.items():
+        t, m = np.array(samples).T
+        late = t >= 60.0
+        slope = float(np.polyfit(t[late], m[late], 1)[0] * 60.0) if late.sum() >= 3 else float("nan")
+        mem[n] = {"start_mb": float(m[0]), "end_mb": float(m[-1]), "growth_mb_per_min": slope}
+    return {
+        "autosave_s": autosave,
+        "seconds": t1 - t0,
+        "poses": int(len(a)),
+        "poses_per_s": len(a) / (t1 - t0),
+        "gap_ms": {q: float(np.percentile(gaps, p)) for q, p in (("p50", 50), ("p99", 99), ("p99.9", 99.9))}
+        | {"max": float(gaps.max())},
+        "rss": mem,
+        "autosaves": (tmp / "logs" / "fusion_node.log").read_text().count("autosaved"),
+    }
+
+
+def run_soak(seconds: float, autosave: float, out_json: Path | None) -> dict:
+    tmp = Path(tempfile.mkdtemp(prefix="bench_soak_"))
+    try:
+        from lapnav.sim import SimConfig, simulate
+        from lapnav_ros.sequence import write_sequence_bag
+
+        seq = simulate(SimConfig(width=640, height=512, frames=120, motion="loop", seed=3, fps=15.0))
+        write_sequence_bag(tmp / "bag", seq.camera, seq.frames, seq.gt_points)
+        res = {"autosave": soak_once(tmp / "bag", seconds, autosave, tmp / "on")}
+        res["baseline (autosave off)"] = soak_once(tmp / "bag", seconds, 0.0, tmp / "off")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print(json.dumps(res, indent=1))
+    if out_json:
+        out_json.write_text(json.dumps(res, indent=1))
+    return res
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what", required=True)
@@ -433,9 +577,15 @@ def main() -> int:
     c = sub.add_parser("concurrent")
     c.add_argument("--seconds", type=float, default=60.0)
     c.add_argument("--json", type=Path, default=None)
+    k = sub.add_parser("soak")
+    k.add_argument("--seconds", type=float, default=300.0)
+    k.add_argument("--autosave", type=float, default=5.0)
+    k.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     if a.what == "faults":
         run_faults(a.n, a.seed, a.json)
+    elif a.what == "soak":
+        run_soak(a.seconds, a.autosave, a.json)
     else:
         run_concurrent(a.seconds, a.json)
     return 0

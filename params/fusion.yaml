@@ -42,7 +42,7 @@
     min_model_overlap: 0.3               # "lost" when fewer of the frame's valid pixels see a model surfel (range 0.0..1.0)
     check_depth_tolerance: 0.03          # relative depth difference |z_model - z|/z of a pixel that agrees with the model
     min_model_agreement: 0.5             # "lost" when fewer of the overlapping pixels agree in depth (range 0.0..1.0)
-    min_photo_ncc: 0.2                   # "lost" when the normalised cross-correlation of the frame's high-passed intensity with the model's (colour) over the agreeing pixels is lower (a wrong alignment or a foreign scene decorrelates the texture; gain-invariant) ...
+    min_photo_ncc: 0.2                   # "lost" when the normalised cross-correlation of the frame's high-passed intensity with the model's (colour) over the agreeing pixels is lower (a wrong alignment or a foreign scene decorrelates the texture; gain-invariant) ... (range -1.0..1.0)
     photo_ncc_ratio: 0.5                 # ... or lower than this x its median over the last 10 tracked frames (the level at the true pose depends on texture, resolution and noise) (range 0.0..1.0)
     min_sharpness_ratio: 0.5             # "lost" (image blurred) when the frame's high-passed contrast relative to the model's (same pixels) is below this x its median over the last 10 tracked frames: a blur burst's depth and texture are not fused
     min_detail_ratio: 0.7                # "lost" (image degraded: blur, defocus, smoke) when the frame's fine detail (finest Laplacian-pyramid band over the next, lapnav.fusion.image_quality; the frame alone, gain- and nearly scale-invariant) is below this x its median over the last 10 tracked frames; judged before tracking, so a degraded frame is neither tracked nor fused; 0 = off (range 0.0..1.0)
@@ -79,7 +79,7 @@
     image_min_overlap: 0.5               # not tracked when fewer of the last fused frame's model points land in the image (range 0.0..1.0)
     image_max_motion: 0.1                # not tracked when the image is predicted (or fitted) further from the last fused frame than this: its translation over the scene's median depth plus its rotation (rad), ~ the image shift over the focal length; the fit's basin (bench/bench_image_basin.py: 640x512 sim and real-texture flights, follow, random, zoom_in, exact depth, checks off: 0 of 325 fits wrong (> 0.3 mm) at 0.06-0.10, 12 of 107 at 0.10-0.12)
     image_max_correction: 0.005          # m: not tracked when the fit moves the pose further than this from its prediction (the depth odometry's velocity from the last fused frame; an accelerating camera is 2-3 mm off it after 0.3 s): a refinement, not a search
-    image_min_ncc: 0.7                   # not tracked when the high-passed intensities of image and last fused frame correlate less at the estimate (NCC) ...
+    image_min_ncc: 0.7                   # not tracked when the high-passed intensities of image and last fused frame correlate less at the estimate (NCC) ... (range -1.0..1.0)
     image_ncc_ratio: 0.85                # ... or less than this x its median over the last 10 image-tracked frames (range 0.0..1.0)
     # --- keyframes kept for localization ---
     keyframe_translation: 0.001          # m: a tracked frame this far from every keyframe becomes a keyframe (a revisit adds none)

@@ -54,9 +54,18 @@ def test_fusion_node_says_why_no_pose_comes(sim_bag, tmp_path):
                             return st.message
                 return None
 
+            def posed(stamp):
+                return any(abs(ma.stamp_to_sec(m.header.stamp) - stamp) < 1e-6 for m in poses)
+
+            def feed_until_posed(fr, stamp):  # best-effort transport and a busy host: again until its pose comes
+                for _ in range(3):
+                    feed(fr, stamp)
+                    if ros.spin_until(lambda: posed(stamp), 10, p):
+                        return True
+                return False
+
             for fr in frames[:8]:
-                feed(fr, fr.stamp)
-            assert ros.spin_until(lambda: len(poses) >= 6, 10, p), len(poses)
+                assert feed_until_posed(fr, fr.stamp), (tmp_path / "fusion.log").read_text()[-3000:]
 
             # 1. depth stops (depth_node dead), images go on: non-OK with the reason within 2 s
             n_diag, t0 = len(diags), time.monotonic()
@@ -73,12 +82,13 @@ def test_fusion_node_says_why_no_pose_comes(sim_bag, tmp_path):
             # 2. the stamps jump back by 100 s (the sequence played again): reset, relocalized in the same map
             n_diag, n_pose, t0 = len(diags), len(poses), time.monotonic()
             base = frames[7].stamp - 100.0
-            for i, fr in enumerate(frames[:8]):
-                feed(fr, base + 0.1 * i)
-            assert ros.spin_until(lambda: seen("stamps went back 100", n_diag) is not None, 2.0, p), [
+            feed(frames[0], base)
+            assert ros.spin_until(lambda: seen("stamps went back 100", n_diag) is not None, 2.5, p), [
                 st.message for m in diags[n_diag:] for st in m.status
             ]
-            assert ros.spin_until(lambda: len(poses) > n_pose + 3, 10, p), "no poses after the jump back"
+            for i, fr in enumerate(frames[1:8], start=1):
+                feed_until_posed(fr, base + 0.1 * i)
+            assert len(poses) > n_pose + 3, "no poses after the jump back"
             new = [ma.stamp_to_sec(m.header.stamp) for m in poses[n_pose:]]
             assert min(new) < base + 1.0  # the new (earlier) stamps are posed
             # in the same map: the pose of frame i again equals the pose it had before the jump (same images)

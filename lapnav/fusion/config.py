@@ -123,6 +123,7 @@ class FusionConfig:
         '"lost" when the normalised cross-correlation of the frame\'s high-passed '
         "intensity with the model's (colour) over the agreeing pixels is lower (a wrong "
         "alignment or a foreign scene decorrelates the texture; gain-invariant) ...",
+        range=(-1.0, 1.0),
     )
     photo_ncc_ratio: float = param(
         0.5,
@@ -281,6 +282,7 @@ class FusionConfig:
         0.7,
         "not tracked when the high-passed intensities of image and last fused frame correlate less at the "
         "estimate (NCC) ...",
+        range=(-1.0, 1.0),
     )
     image_ncc_ratio: float = param(
         0.85, "... or less than this x its median over the last 10 image-tracked frames", range=(0.0, 1.0)

@@ -219,7 +219,8 @@ class FusionNode(LapnavNode):
     def publish_diagnostics(self) -> None:
         """/diagnostics, with what the last frame's state cannot tell (LapnavNode.publish_diagnostics): no pose for
         longer than pose_timeout while images arrive is WARN, and ERROR after twice that, with the reason (no
-        depth for N s; the tracker's reason; frames dropped); a jump back in time for 5 s after it."""
+        depth for N s; the tracker's reason; frames dropped); a jump back in time for 5 s after it. No input (the
+        camera stopped) is no fault of this node: its state stays the last frame's."""
         now = time.monotonic()
         t = self._t_in
         bound = self.node_cfg.pose_timeout
@@ -235,8 +236,6 @@ class FusionNode(LapnavNode):
                     why = f"depth frames arrive but are not fused ({self._track_msg or 'none processed yet'})"
                 level = ERROR if since > 2 * bound else WARN
                 self.stats.set_state(max(level, self.stats.level), f"no pose for {since:.0f} s: {why}")
-        elif bound > 0 and t["image"] is not None and now - t["image"] > bound and self.stats.level == OK:
-            self.stats.set_state(WARN, f"no input: the last image came {now - t['image']:.0f} s ago")
         jump = self._time_jump
         if jump is not None and now - jump[0] < 5.0 and jump[1] not in self.stats.state:
             self.stats.set_state(max(WARN, self.stats.level), f"{jump[1]}; {self.stats.state}")
