@@ -296,6 +296,7 @@ def run_concurrent(seconds: float, out_json: Path | None) -> dict:
     from std_srvs.srv import Trigger
 
     import msg_adapters as ma
+    from helpers.ros import stop_group
     from lapnav.localization.database import publish_map
     from lapnav_interfaces.srv import Localize
 
@@ -415,12 +416,7 @@ def run_concurrent(seconds: float, out_json: Path | None) -> dict:
         ex.shutdown()
         node.destroy_node()
         rclpy.shutdown()
-        if node_p.poll() is None:
-            os.killpg(node_p.pid, signal.SIGINT)
-            try:
-                node_p.wait(15)
-            except subprocess.TimeoutExpired:
-                os.killpg(node_p.pid, signal.SIGKILL)
+        stop_group(node_p, 15)
         log.close()
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(res, indent=1))
@@ -457,9 +453,10 @@ def _rss_mb(pid: int) -> float:
 
 
 def soak_once(bag: Path, seconds: float, autosave: float, tmp: Path) -> dict:
+    from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseStamped
 
-    from helpers.ros import RosTestNode, ros_env
+    from helpers.ros import RosTestNode, ros_env, stop_group
     from lapnav_ros.qos import RELIABLE_QOS
 
     tmp.mkdir(parents=True, exist_ok=True)
@@ -487,6 +484,14 @@ def soak_once(bag: Path, seconds: float, autosave: float, tmp: Path) -> dict:
     ros = RosTestNode("bench_soak")
     arrivals: list[float] = []
     ros.node.create_subscription(PoseStamped, "/lapnav/pose", lambda m: arrivals.append(time.monotonic()), RELIABLE_QOS)
+    fusion_diag: dict = {}
+
+    def on_diag(msg):
+        from msg_adapters.diagnostics import diagnostics_to_dict
+
+        fusion_diag.update({k: v for k, v in diagnostics_to_dict(msg).items() if k.endswith("fusion_node")})
+
+    ros.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, RELIABLE_QOS)
     replay = None
     rss: dict[str, list] = {}
     try:
@@ -523,11 +528,7 @@ def soak_once(bag: Path, seconds: float, autosave: float, tmp: Path) -> dict:
             replay.terminate()
             replay.wait(10)
         ros.close()
-        os.killpg(graph.pid, signal.SIGINT)
-        try:
-            graph.wait(60)
-        except subprocess.TimeoutExpired:
-            os.killpg(graph.pid, signal.SIGKILL)
+        stop_group(graph, 60)
         log.close()
     a = np.array([x for x in arrivals if t0 <= x <= t1])
     gaps = np.diff(a) * 1e3 if len(a) > 1 else np.zeros(1)
@@ -545,11 +546,11 @@ def soak_once(bag: Path, seconds: float, autosave: float, tmp: Path) -> dict:
         "gap_ms": {q: float(np.percentile(gaps, p)) for q, p in (("p50", 50), ("p99", 99), ("p99.9", 99.9))}
         | {"max": float(gaps.max())},
         "rss": mem,
-        "autosaves": (tmp / "logs" / "fusion_node.log").read_text().count("autosaved"),
+        "autosaves": {k: v for st in fusion_diag.values() for k, v in st["values"].items() if k.startswith("map_save")},
     }
 
 
-def run_soak(seconds: float, autosave: float, out_json: Path | None) -> dict:
+def run_soak(seconds: float, autosave: float, out_json: Path | None, baseline: bool = True) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="bench_soak_"))
     try:
         from lapnav.sim import SimConfig, simulate
@@ -558,7 +559,8 @@ def run_soak(seconds: float, autosave: float, out_json: Path | None) -> dict:
         seq = simulate(SimConfig(width=640, height=512, frames=120, motion="loop", seed=3, fps=15.0))
         write_sequence_bag(tmp / "bag", seq.camera, seq.frames, seq.gt_points)
         res = {"autosave": soak_once(tmp / "bag", seconds, autosave, tmp / "on")}
-        res["baseline (autosave off)"] = soak_once(tmp / "bag", seconds, 0.0, tmp / "off")
+        if baseline:
+            res["baseline (autosave off)"] = soak_once(tmp / "bag", seconds, 0.0, tmp / "off")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print(json.dumps(res, indent=1))
@@ -581,11 +583,12 @@ def main() -> int:
     k.add_argument("--seconds", type=float, default=300.0)
     k.add_argument("--autosave", type=float, default=5.0)
     k.add_argument("--json", type=Path, default=None)
+    k.add_argument("--no-baseline", action="store_true", help="skip the autosave-off run")
     a = ap.parse_args()
     if a.what == "faults":
         run_faults(a.n, a.seed, a.json)
     elif a.what == "soak":
-        run_soak(a.seconds, a.autosave, a.json)
+        run_soak(a.seconds, a.autosave, a.json, not a.no_baseline)
     else:
         run_concurrent(a.seconds, a.json)
     return 0

@@ -13,38 +13,20 @@ pytestmark = pytest.mark.timeout(240)
 
 
 def test_fusion_node_says_why_no_pose_comes(sim_bag, tmp_path):
-    from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import PoseStamped
-    from sensor_msgs.msg import CameraInfo, Image
-
     import msg_adapters as ma
-    from helpers.ros import RosTestNode, node_process
-    from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+    from helpers.ros import FusionFeed, RosTestNode, node_process
     from lapnav_ros.sequence import read_sequence, sequence_info
 
     cam = sequence_info(sim_bag).camera
     frames = list(read_sequence(sim_bag))[:12]
     ros = RosTestNode()
-    diags: list = []
-    poses: list = []
     try:
-        pd = ros.node.create_publisher(Image, "/stereo/depth", SENSOR_QOS)
-        pi = ros.node.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
-        pc = ros.node.create_publisher(CameraInfo, "/stereo/left/camera_info", RELIABLE_QOS)
-        ros.node.create_subscription(PoseStamped, "/lapnav/pose", poses.append, RELIABLE_QOS)
-        ros.node.create_subscription(DiagnosticArray, "/diagnostics", diags.append, RELIABLE_QOS)
+        io = FusionFeed(ros)
+        poses, diags = io.poses, io.diags
         cmd = ["fusion_node", "--ros-args", "-p", f"map_dir:={tmp_path / 'map'}", "-p", "autosave_period:=0.0"]
         with node_process(cmd, tmp_path, "fusion") as p:
-            assert ros.spin_until(lambda: pd.get_subscription_count() > 0 and pc.get_subscription_count() > 0, 90, p)
-            for _ in range(2):
-                pc.publish(ma.model_to_camera_info(cam.left, 0.0))
-                ros.spin_until(lambda: False, 0.1)
-
-            def feed(fr, stamp, depth=True):
-                if depth:
-                    pd.publish(ma.array_to_image(fr.gt_depth.astype(np.float32), "32FC1", stamp, "l"))
-                pi.publish(ma.array_to_image(fr.left, "rgb8", stamp, "l"))
-                ros.spin_until(lambda: False, 0.15)
+            io.connect(cam, p)
+            feed = io.frame
 
             def seen(text, since):
                 for m in diags[since:]:

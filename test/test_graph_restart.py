@@ -1,7 +1,8 @@
 """A graph that survives a crash (issue 33): kill -9 of fusion_node during a live run (scripts/run_graph.sh fed by
 `lapnav replay`): run_graph.sh starts it again while the other nodes keep running (/localize stays up), the new
 fusion_node continues the map in its map_dir (relocalized in it: its first pose is on the old trajectory, within
-1 mm of the truth in the same map frame) and the map on disk never shrinks."""
+1 mm of the truth in the same map frame) and the map on disk never shrinks; then kill -9 of depth_node: respawned,
+and poses come again."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers.ros import ROOT, RosTestNode, ros_env
+from helpers.ros import ROOT, RosTestNode, ros_env, stop_group
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -57,10 +58,10 @@ def test_kill_9_fusion_node_it_is_respawned_and_continues_its_map(tmp_path):
     from lapnav_ros.qos import RELIABLE_QOS
     from lapnav_ros.sequence import write_sequence_bag
 
-    seq = simulate(SimConfig(width=320, height=256, frames=44, motion="follow", seed=3, fps=8.0))
+    seq = simulate(SimConfig(width=320, height=256, frames=52, motion="follow", seed=3, fps=8.0))
     frames = list(seq.frames)
     write_sequence_bag(tmp_path / "a", seq.camera, frames[:24], seq.gt_points)
-    write_sequence_bag(tmp_path / "b", seq.camera, frames[28:], None)  # 4 frames lost while it restarts
+    write_sequence_bag(tmp_path / "b", seq.camera, frames[28:40], None)  # 4 frames lost while it restarts
     gt = {round(f.stamp, 6): f.gt_pose for f in frames}
 
     map_dir, logs = tmp_path / "map", tmp_path / "logs"
@@ -124,13 +125,21 @@ def test_kill_9_fusion_node_it_is_respawned_and_continues_its_map(tmp_path):
         assert after >= before, (before, after)  # continued, not replaced by a new smaller map
         log = (logs / "fusion_node.log").read_text()
         assert "continuing the saved map" in log, log[-3000:]
+
+        # kill -9 of depth_node: respawned, and the (unrestarted) fusion_node poses the next frames again
+        (dpid,) = _children(graph.pid, "depth_node")
+        os.kill(dpid, signal.SIGKILL)
+        assert ros.spin_until(lambda: _children(graph.pid, "depth_node") not in ([], [dpid]), 20), "no respawn"
+        up = ros.spin_until(lambda: (logs / "depth_node.log").read_text().count("depth_node ready") >= 2, 60)
+        assert up, (logs / "depth_node.log").read_text()[-3000:]
+        ros.spin_until(lambda: False, 1.0)
+        n = len(poses)
+        write_sequence_bag(tmp_path / "c", seq.camera, frames[40:], None)
+        _replay(tmp_path / "c", tmp_path)
+        ros.spin_until(lambda: False, 2.0)
+        assert len(poses) - n >= 2, "no poses after depth_node's restart"
+        assert graph.poll() is None
     finally:
         ros.close()
-        if graph.poll() is None:
-            os.killpg(graph.pid, signal.SIGINT)
-            try:
-                graph.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(graph.pid, signal.SIGKILL)
-                graph.wait(5)
+        stop_group(graph, 30)
         graph_log.close()

@@ -9,7 +9,6 @@ import signal
 import threading
 import time
 
-import numpy as np
 import pytest
 
 from lapnav_ros.map_saver import MapSaver
@@ -59,13 +58,7 @@ def test_a_failure_is_kept_until_a_write_succeeds():
 
 @pytest.mark.timeout(180)
 def test_fusion_node_that_cannot_save_says_so_and_exits_1(sim_bag, tmp_path):
-    from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import PoseStamped
-    from sensor_msgs.msg import CameraInfo, Image
-
-    import msg_adapters as ma
-    from helpers.ros import RosTestNode, node_process
-    from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+    from helpers.ros import FusionFeed, RosTestNode, node_process
     from lapnav_ros.sequence import read_sequence, sequence_info
 
     blocker = tmp_path / "not_a_dir"
@@ -73,25 +66,15 @@ def test_fusion_node_that_cannot_save_says_so_and_exits_1(sim_bag, tmp_path):
     cam = sequence_info(sim_bag).camera
     frames = list(read_sequence(sim_bag))[:10]
     ros = RosTestNode()
-    diags: list = []
-    poses: list = []
     try:
-        pd = ros.node.create_publisher(Image, "/stereo/depth", SENSOR_QOS)
-        pi = ros.node.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
-        pc = ros.node.create_publisher(CameraInfo, "/stereo/left/camera_info", RELIABLE_QOS)
-        ros.node.create_subscription(PoseStamped, "/lapnav/pose", poses.append, RELIABLE_QOS)
-        ros.node.create_subscription(DiagnosticArray, "/diagnostics", diags.append, RELIABLE_QOS)
+        io = FusionFeed(ros)
+        poses, diags = io.poses, io.diags
         cmd = ["fusion_node", "--ros-args", "-p", f"map_dir:={blocker / 'map'}", "-p", "autosave_period:=1.0"]
         with node_process(cmd, tmp_path, "fusion") as p:
-            assert ros.spin_until(lambda: pd.get_subscription_count() > 0 and pc.get_subscription_count() > 0, 90, p)
-            for _ in range(2):
-                pc.publish(ma.model_to_camera_info(cam.left, 0.0))
-                ros.spin_until(lambda: False, 0.1)
+            io.connect(cam, p)
             t_first = None
             for fr in frames:
-                pd.publish(ma.array_to_image(fr.gt_depth.astype(np.float32), "32FC1", fr.stamp, "l"))
-                pi.publish(ma.array_to_image(fr.left, "rgb8", fr.stamp, "l"))
-                ros.spin_until(lambda: False, 0.3)
+                io.frame(fr, fr.stamp, wait=0.3)
                 if poses and t_first is None:
                     t_first = time.monotonic()
             assert poses, "fusion_node posed nothing"
@@ -107,11 +90,8 @@ def test_fusion_node_that_cannot_save_says_so_and_exits_1(sim_bag, tmp_path):
             # the first autosave comes <= 1 s after the first fused frame, /diagnostics at 1 Hz
             assert ros.spin_until(error_seen, 6.0, p), [st.message for m in diags[-3:] for st in m.status]
             n = len(poses)
-            for fr in frames[-3:]:  # still posing: a frame's depth again is stale, a new stamp is posed
-                s = fr.stamp + 10.0
-                pd.publish(ma.array_to_image(fr.gt_depth.astype(np.float32), "32FC1", s, "l"))
-                pi.publish(ma.array_to_image(fr.left, "rgb8", s, "l"))
-                ros.spin_until(lambda: False, 0.3)
+            for fr in frames[-3:]:  # the node goes on (a new stamp is processed)
+                io.frame(fr, fr.stamp + 10.0, wait=0.3)
             assert p.poll() is None
             p.send_signal(signal.SIGINT)
             rc = p.wait(60)

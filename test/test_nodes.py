@@ -86,7 +86,14 @@ def test_depth_node_drops_bad_input_and_keeps_serving(tmp_path, ros):
         # may skip the older one as stale before it is looked at)
         assert ros.spin_until(lambda: drops().get("drops_no_camera_info") == "1", 5, proc), drops()
         assert int(drops()["drops_invalid"]) >= 1, drops()
+        # 5) a camera_info with fx = 0: dropped, logged by the node and counted as invalid (issue 33)
+        n_invalid = int(drops()["drops_invalid"])
+        zero = ma.model_to_camera_info(cam.left, 9.0)
+        zero.k = [0.0] * 9
+        il.publish(zero)
+        assert ros.spin_until(lambda: int(drops().get("drops_invalid", 0)) > n_invalid, 5, proc), drops()
     text = log_text(tmp_path, "depth")
+    assert "[depth_node]: dropped left camera_info" in text, text[-2000:]
     assert "camera_info not received" in text
     assert "yuv422_weird" in text
 

@@ -47,7 +47,7 @@ class DepthNode(LapnavNode):
         for _ in range(self.node_cfg.workers):
             self._estimators.put(DepthEstimator(self.cfg, window=self.window))
         self.warm_up("depth stage", warm_depth, self.cfg)
-        self.cams = CameraInfoCache(need_right=True)
+        self.cams = CameraInfoCache(need_right=True, on_drop=self.drop, log=self.get_logger().info)
         self.pub_disp = self.create_publisher(DisparityImage, "stereo/disparity", RELIABLE_QOS)
         self.pub_depth = self.create_publisher(Image, "stereo/depth", SENSOR_QOS)
         self.pub_conf = self.create_publisher(Image, "stereo/confidence", SENSOR_QOS)

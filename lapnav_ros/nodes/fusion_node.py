@@ -382,6 +382,9 @@ class FusionNode(LapnavNode):
         if self.fusion is not None:
             extra["map_restarts"] = self.fusion.restarts
         extra["image_poses"] = self.image_poses
+        extra["map_saves"] = self.saver.saves  # autosaves written (MapSaver), their failures and the last one's ms
+        extra["map_save_failures"] = self.saver.failures
+        extra["map_save_ms"] = self.saver.last_ms
         self._track_msg = msg
         if self.saver.error:  # the map is not being saved: an ERROR whatever the tracking
             level, msg = ERROR, f"map not saved ({self.saver.error}); {msg}"
@@ -539,7 +542,7 @@ class FusionNode(LapnavNode):
         if T_wm is not None:
             tf.send_static(T_wm, self.get_clock().now().to_msg(), self.node_cfg.world_frame, self.node_cfg.map_frame)
         # the stereo calibration of /tf_static: a cache of its own (the fusion camera is the left one only)
-        self._tf_cams, self._tf_cam_version = CameraInfoCache(need_right=True), -1
+        self._tf_cams, self._tf_cam_version = CameraInfoCache(need_right=True, on_drop=self.drop), -1
         self.create_subscription(CameraInfo, "stereo/left/camera_info", self._tf_cams.set_left, SENSOR_QOS)
         self.create_subscription(CameraInfo, "stereo/right/camera_info", self._tf_cams.set_right, SENSOR_QOS)
         return tf

@@ -34,7 +34,7 @@ class RectifyNode(LapnavNode):
         if self.node_cfg.opencv_threads > 0:
             cv2.setNumThreads(int(self.node_cfg.opencv_threads))
         self.rectifier = Rectifier(self.declare_config(RectifyConfig))
-        self.cams = CameraInfoCache(need_right=True)
+        self.cams = CameraInfoCache(need_right=True, on_drop=self.drop, log=self.get_logger().info)
         self.pub_l = self.create_publisher(Image, "stereo/left/image_rect", SENSOR_QOS)
         self.pub_r = self.create_publisher(Image, "stereo/right/image_rect", SENSOR_QOS)
         self.worker = self.newest_worker("stereo pair", self.rectify_pair)

@@ -21,6 +21,18 @@ def ros_env(tmp: Path) -> dict:
     return env
 
 
+def stop_group(p: subprocess.Popen, timeout: float = 10.0) -> None:
+    """Stop a process started with its own process group: SIGINT to the group, SIGKILL after ``timeout``."""
+    if p.poll() is not None:
+        return
+    os.killpg(p.pid, signal.SIGINT)
+    try:
+        p.wait(timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait(5)
+
+
 @contextmanager
 def node_process(cmd: list[str], tmp: Path, name: str):
     """Start a node process (own process group), yield it, stop it (SIGINT, then SIGKILL)."""
@@ -29,14 +41,53 @@ def node_process(cmd: list[str], tmp: Path, name: str):
     try:
         yield p
     finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGINT)
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5)
+        stop_group(p)
         log.close()
+
+
+class FusionFeed:
+    """Publishers of fusion_node's inputs (depth, rectified left image, left camera_info) and probes of its outputs
+    (/lapnav/pose, /diagnostics) on a RosTestNode, for tests that drive a fusion_node process alone."""
+
+    def __init__(self, ros: RosTestNode):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseStamped
+        from sensor_msgs.msg import CameraInfo, Image
+
+        from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
+
+        self.ros = ros
+        n = ros.node
+        self.pd = n.create_publisher(Image, "/stereo/depth", SENSOR_QOS)
+        self.pi = n.create_publisher(Image, "/stereo/left/image_rect", SENSOR_QOS)
+        self.pc = n.create_publisher(CameraInfo, "/stereo/left/camera_info", RELIABLE_QOS)
+        self.poses: list = []
+        self.diags: list = []
+        n.create_subscription(PoseStamped, "/lapnav/pose", self.poses.append, RELIABLE_QOS)
+        n.create_subscription(DiagnosticArray, "/diagnostics", self.diags.append, RELIABLE_QOS)
+
+    def connect(self, cam, proc) -> None:
+        """Wait for the node's subscriptions, then send it the camera_info."""
+        import msg_adapters as ma
+
+        ok = self.ros.spin_until(
+            lambda: self.pd.get_subscription_count() > 0 and self.pc.get_subscription_count() > 0, 90, proc
+        )
+        assert ok, "fusion_node did not subscribe"
+        for _ in range(2):
+            self.pc.publish(ma.model_to_camera_info(cam.left, 0.0))
+            self.ros.spin_until(lambda: False, 0.1)
+
+    def frame(self, fr, stamp: float, depth: bool = True, wait: float = 0.15) -> None:
+        """One frame (ground-truth depth and the left image) at ``stamp``; ``depth=False``: the image alone."""
+        import numpy as np
+
+        import msg_adapters as ma
+
+        if depth:
+            self.pd.publish(ma.array_to_image(fr.gt_depth.astype(np.float32), "32FC1", stamp, "l"))
+        self.pi.publish(ma.array_to_image(fr.left, "rgb8", stamp, "l"))
+        self.ros.spin_until(lambda: False, wait)
 
 
 def log_text(tmp: Path, name: str) -> str:
