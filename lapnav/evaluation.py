@@ -34,6 +34,27 @@ class RunRecord:
     queries: list[QueryRecord] = field(default_factory=list)
     runtime: dict[str, list[float]] = field(default_factory=dict)  # stage -> ms samples
     surfel_counts: list[int] = field(default_factory=list)
+    depth_density: list[float] = field(default_factory=list)  # per map frame: share of pixels with a depth
+    confidence: list[float] = field(default_factory=list)  # per map frame: mean confidence where depth is given
+    photo_ncc: list[float] = field(default_factory=list)  # per fused frame: texture correlation with the map
+    photo_stamps: list[float] = field(default_factory=list)  # ... the stamps of those frames
+    residual: list[float] = field(default_factory=list)  # per fused frame: m, ICP point-to-plane residual
+
+    def add_quality(self, depth=None, confidence=None, photo_ncc=None, residual=None, stamp=None) -> None:
+        """What a frame says about the run's quality without ground truth (quality_section)."""
+        if depth is not None:
+            d = np.asarray(depth, np.float32)
+            ok = np.isfinite(d) & (d > 0)
+            self.depth_density.append(float(ok.mean()) if d.size else 0.0)
+            if confidence is not None and ok.any():
+                c = np.asarray(confidence, np.float32)
+                if c.shape == d.shape:
+                    self.confidence.append(float(np.nanmean(c[ok])))
+        if photo_ncc is not None and np.isfinite(photo_ncc):
+            self.photo_ncc.append(float(photo_ncc))
+            self.photo_stamps.append(float("nan") if stamp is None else float(stamp))
+        if residual is not None and np.isfinite(residual) and residual > 0:
+            self.residual.append(float(residual))
 
     def add_ms(self, stage: str, ms: float) -> None:
         self.runtime.setdefault(stage, []).append(float(ms))
@@ -106,5 +127,49 @@ def build_report(
     report["runtime_ms"] = {k: runtime.get(k) for k in RUNTIME_KEYS} | {
         k: v for k, v in runtime.items() if k not in RUNTIME_KEYS
     }
+    report["quality"] = quality_section(rec)
     report["config"] = config
     return report, T_world_map
+
+
+def _reason_kind(status: str) -> str:
+    """A frame's status without its figures and details: one key per kind of reason."""
+    import re
+
+    s = re.sub(r"\s*\(.*\)", "", status)  # details in parentheses
+    s = re.sub(r"-?\d+(\.\d+)?(e[-+]?\d+)?", "N", s)
+    return s.split(";")[0].strip() or "unknown"
+
+
+def quality_section(rec: RunRecord) -> dict:
+    """report.json's ``quality`` (CONTRACT §5, present with or without ground truth): how much of the run was
+    tracked and why not, and what the depth and the fused frames say about themselves. ``tracked_share``: mapping
+    frames posed in the map; ``lost_by_reason``: the untracked ones by kind of reason; ``relocalizations``: frames
+    posed by relocalization; ``segments``: maps the run's poses are in (1; map segments are not built yet);
+    ``photometric_residual_mean``: 1 - the high-passed texture correlation (NCC) of the fused frames with the map
+    at their pose (0 = the map's texture exactly); ``geometric_residual_mm_mean``: their ICP point-to-plane
+    residual."""
+    n = len(rec.map_stamps)
+    tracked = [s for s in rec.map_stamps if s in rec.est]
+    lost: dict[str, int] = {}
+    for s in rec.map_stamps:
+        if s not in rec.est:
+            k = _reason_kind(rec.statuses.get(s, "not tracked (no status)"))
+            lost[k] = lost.get(k, 0) + 1
+    reloc = sum(1 for s in rec.map_stamps if s in rec.est and rec.statuses.get(s, "").startswith("relocalized"))
+
+    def mean(x):
+        return float(np.mean(x)) if x else None
+
+    return {
+        "frames": n + len(rec.queries),
+        "mapping_frames": n,
+        "tracked_share": len(tracked) / n if n else None,
+        "lost_by_reason": dict(sorted(lost.items(), key=lambda kv: -kv[1])),
+        "relocalizations": int(reloc),
+        "segments": 1 if tracked else 0,
+        "depth_density_mean": mean(rec.depth_density),
+        "confidence_mean": mean(rec.confidence),
+        "photometric_residual_mean": None if not rec.photo_ncc else float(1.0 - np.mean(rec.photo_ncc)),
+        "geometric_residual_mm_mean": None if not rec.residual else float(np.mean(rec.residual) * 1e3),
+    }

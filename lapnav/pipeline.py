@@ -59,6 +59,7 @@ class FrameOutput:
     depth: np.ndarray | None  # metres, NaN invalid
     track: object | None  # lapnav.fusion.TrackResult
     ms: dict = field(default_factory=dict)  # rectify, depth, fusion
+    confidence: np.ndarray | None = None  # the depth stage's [0, 1] confidence (None: ground-truth depth)
 
 
 class MappingPipeline:
@@ -101,4 +102,4 @@ class MappingPipeline:
         track = self.fusion.process(depth, rgb, frame.stamp, confidence=confidence)
         ms["fusion"] = (time.perf_counter() - t2) * 1e3
         ms["frame_total"] = (time.perf_counter() - t0) * 1e3
-        return FrameOutput(frame.index, frame.stamp, left_r, depth, track, ms)
+        return FrameOutput(frame.index, frame.stamp, left_r, depth, track, ms, confidence)

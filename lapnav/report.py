@@ -49,6 +49,17 @@ OPTIONAL_KEYS: dict[str, tuple[str, ...]] = {
         "drops",
         "ate_mm",
     ),  # run-bag --live --realtime
+    "quality": (
+        "frames",
+        "mapping_frames",
+        "tracked_share",
+        "lost_by_reason",
+        "relocalizations",
+        "segments",
+        "depth_density_mean",
+        "confidence_mean",
+        "photometric_residual_mean",
+    ),  # every run-bag (CONTRACT §5), with or without ground truth
 }
 NA = "n/a (no ground truth)"
 
@@ -269,6 +280,34 @@ def render_markdown(report: dict, title: str = "lapnav report", images: list[str
                 ["Node", "Stale (newer input came first)", "Unmatched", "Invalid"],
                 [[n, _fmt(d.get("stale")), _fmt(d.get("unmatched")), _fmt(d.get("invalid"))] for n, d in drops.items()],
             ) + [""]
+    q = r.get("quality")
+    if isinstance(q, dict):
+        md += ["## Quality (without ground truth)", ""]
+        md += _table(
+            [
+                "Mapping frames",
+                "Tracked share",
+                "Relocalizations",
+                "Depth density",
+                "Confidence",
+                "Photometric residual (1 - NCC)",
+                "ICP residual (mm)",
+            ],
+            [
+                [
+                    _fmt(q.get("mapping_frames")),
+                    _fmt(q.get("tracked_share")),
+                    _fmt(q.get("relocalizations")),
+                    _fmt(q.get("depth_density_mean")),
+                    _fmt(q.get("confidence_mean")),
+                    _fmt(q.get("photometric_residual_mean")),
+                    _fmt(q.get("geometric_residual_mm_mean")),
+                ]
+            ],
+        ) + [""]
+        lost = q.get("lost_by_reason") or {}
+        if lost:
+            md += _table(["Frames not tracked", "Why"], [[_fmt(n), w] for w, n in lost.items()]) + [""]
     rt = r["runtime_ms"]
     md += ["## Runtime (ms per call, mean)", ""]
     md += _table(["Stage", "ms"], [[k, _fmt(rt.get(k), 2)] for k in REPORT_KEYS["runtime_ms"]]) + [""]
@@ -346,6 +385,11 @@ def plot_trajectory(
     fig.axes[0].legend(loc="best", fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
+    _save_png(fig, path_png)
+
+
+def _save_png(fig, path_png) -> None:
+    """``fig`` written to ``path_png`` atomically (a temporary file beside it, renamed into place)."""
     path = Path(path_png)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
@@ -358,3 +402,42 @@ def plot_trajectory(
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def plot_timeline(path_png, stamps, statuses: list[str], tracked, photo_residual=None, residual_stamps=None) -> None:
+    """The run over time without ground truth: a strip per mapping frame (tracked, relocalized, or the kind of
+    reason it was not: each its colour, named in the legend) and, below, the fused frames' photometric residual
+    (1 - NCC with the map) at their stamps (``residual_stamps``). Written atomically."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from .evaluation import _reason_kind
+
+    t = np.asarray(stamps, float)
+    t = t - t[0] if len(t) else t
+    kinds = [
+        ("relocalized" if s.startswith("relocalized") else "tracked") if ok else _reason_kind(s)
+        for s, ok in zip(statuses, tracked, strict=True)
+    ]
+    names = list(dict.fromkeys(kinds))
+    colors = {"tracked": "tab:green", "relocalized": "tab:blue"}
+    palette = iter(["tab:red", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:gray", "tab:olive"])
+    fig = Figure(figsize=(11, 4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax, ax2 = fig.subplots(2, 1, sharex=True, height_ratios=(1, 2))
+    for name in names:
+        sel = [i for i, k in enumerate(kinds) if k == name]
+        c = colors.get(name) or next(palette, "black")
+        ax.scatter(t[sel], np.zeros(len(sel)), marker="|", s=400, color=c, label=f"{name} ({len(sel)})")
+    ax.set_yticks([])
+    ax.set_title("tracking state per mapping frame")
+    ax.legend(loc="upper left", fontsize=7, bbox_to_anchor=(1.0, 1.0))
+    if photo_residual is not None and len(photo_residual) and residual_stamps is not None:
+        pr = np.asarray(photo_residual, float)
+        ts = np.asarray(residual_stamps, float) - float(np.asarray(stamps, float)[0])
+        ax2.plot(ts, pr, ".", ms=4)
+    ax2.set_ylabel("photometric residual\n(1 - NCC with the map)")
+    ax2.set_xlabel("s from the first mapping frame")
+    ax2.grid(True, alpha=0.3)
+    fig.tight_layout()
+    _save_png(fig, path_png)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import signal
 import sys
 import time
@@ -211,10 +212,11 @@ class LapnavNode(Node):
 
     def drop(self, what: str, reason: str, kind: str = "invalid") -> None:
         """Log (throttled per reason) that a message was dropped and why; counted on /diagnostics as ``kind``
-        (``invalid``: a bad message; ``no_camera_info``: a good one that came before its camera_info)."""
+        (``invalid``: a bad message; ``no_camera_info``: a good one that came before its camera_info;
+        ``not_tracked``: a good frame fusion could not pose: lost or skipped, with its reason)."""
         self.dropped += 1
         self.stats.dropped(kind)
-        key = f"{what}: {reason}"
+        key = re.sub(r"-?\d+(\.\d+)?(e[-+]?\d+)?", "N", f"{what}: {reason}")  # one count per kind of reason: bounded
         n = self._drop_counts.get(key, 0) + 1
         self._drop_counts[key] = n
         if n <= 3 or n % 50 == 0:

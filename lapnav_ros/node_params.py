@@ -117,6 +117,12 @@ class FusionNodeConfig:
     path_period: float = param(
         0.5, "/lapnav/path (the whole trajectory) is published at most this often", unit="s", live=True
     )
+    path_max_poses: int = param(
+        2000,
+        "/lapnav/path keeps at most this many poses: beyond it every second one of the older half is dropped (the "
+        "whole trajectory, ever coarser in its past), so memory and message size stay bounded over an operation; "
+        "0 = every pose",
+    )
     diagnostics_period: float = param(1.0, _DIAG, unit="s")
     publish_tf: bool = param(
         True,

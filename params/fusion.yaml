@@ -101,6 +101,7 @@
     track_images: true                   # pose every rectified image at once from the image alone (photometric alignment against the last fused frame, checked: lapnav.fusion.image_tracking) instead of waiting for its depth; its depth, when it comes, is fused (the path gets that pose); /lapnav/pose carries each stamp once, in stamp order; false = a pose only for frames with depth (run-bag --live lock-step: every frame gets depth)
     use_confidence: true                 # fuse each depth with its stereo/confidence (32FC1 [0, 1], same stamp) when a confidence publisher exists (depth_node); a depth source without one is fused on its own
     path_period: 0.5                     # s: /lapnav/path (the whole trajectory) is published at most this often
+    path_max_poses: 2000                 # /lapnav/path keeps at most this many poses: beyond it every second one of the older half is dropped (the whole trajectory, ever coarser in its past), so memory and message size stay bounded over an operation; 0 = every pose
     diagnostics_period: 1.0              # s: between /diagnostics messages, 0 = off
     # --- TF (REP 105; frames of the rectified pair) ---
     publish_tf: true                     # /tf map_frame -> camera_frame per pose (its stamp); /tf_static camera_frame -> right_camera_frame and world_frame -> map_frame

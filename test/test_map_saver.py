@@ -58,46 +58,25 @@ def test_a_failure_is_kept_until_a_write_succeeds():
 
 @pytest.mark.timeout(180)
 def test_fusion_node_that_cannot_save_says_so_and_exits_1(sim_bag, tmp_path):
-    from helpers.ros import FusionFeed, RosTestNode, node_process
-    from lapnav_ros.sequence import read_sequence, sequence_info
+    from helpers.ros import fed_fusion_node
 
     blocker = tmp_path / "not_a_dir"
     blocker.write_text("a file where the map's parent directory should be")
-    cam = sequence_info(sim_bag).camera
-    frames = list(read_sequence(sim_bag))[:10]
-    ros = RosTestNode()
-    try:
-        io = FusionFeed(ros)
-        poses, diags = io.poses, io.diags
-        cmd = ["fusion_node", "--ros-args", "-p", f"map_dir:={blocker / 'map'}", "-p", "autosave_period:=1.0"]
-        with node_process(cmd, tmp_path, "fusion") as p:
-            io.connect(cam, p)
-            t_first = None
-            for fr in frames:
-                io.frame(fr, fr.stamp, wait=0.3)
-                if poses and t_first is None:
-                    t_first = time.monotonic()
-            assert poses, "fusion_node posed nothing"
+    with fed_fusion_node(sim_bag, tmp_path, blocker / "map", "autosave_period:=1.0") as (io, p, frames):
+        for fr in frames[:10]:
+            io.frame(fr, fr.stamp, wait=0.3)
+        assert io.poses, "fusion_node posed nothing"
 
-            def error_seen():
-                for m in diags:
-                    for st in m.status:
-                        lvl = st.level[0] if isinstance(st.level, bytes) else int(st.level)
-                        if "fusion_node" in st.name and lvl == 2 and "map not saved" in st.message:
-                            return True
-                return False
-
-            # the first autosave comes <= 1 s after the first fused frame, /diagnostics at 1 Hz
-            assert ros.spin_until(error_seen, 6.0, p), [st.message for m in diags[-3:] for st in m.status]
-            n = len(poses)
-            for fr in frames[-3:]:  # the node goes on (a new stamp is processed)
-                io.frame(fr, fr.stamp + 10.0, wait=0.3)
-            assert p.poll() is None
-            p.send_signal(signal.SIGINT)
-            rc = p.wait(60)
-        assert rc == 1, rc  # the final save failed: not a clean exit
-        log = (tmp_path / "fusion.log").read_text()
-        assert "map not saved" in log and "error while closing" in log, log[-2000:]
-        assert n > 0
-    finally:
-        ros.close()
+        # the first autosave comes <= 1 s after the first fused frame, /diagnostics at 1 Hz
+        error_seen = io.ros.spin_until(lambda: io.status("map not saved", min_level=2) is not None, 6.0, p)
+        assert error_seen, [st.message for m in io.diags[-3:] for st in m.status]
+        n = len(io.poses)
+        for fr in frames[7:10]:  # the node goes on (new stamps are processed)
+            io.frame(fr, fr.stamp + 10.0, wait=0.3)
+        assert p.poll() is None
+        p.send_signal(signal.SIGINT)
+        rc = p.wait(60)
+    assert rc == 1, rc  # the final save failed: not a clean exit
+    log = (tmp_path / "fusion.log").read_text()
+    assert "map not saved" in log and "error while closing" in log, log[-2000:]
+    assert n > 0

@@ -173,6 +173,13 @@ def run_live(
         log("live: node graph stopped")
 
 
+def _num(v) -> float | None:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return None
+
+
 def _interrupted(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
@@ -214,8 +221,13 @@ def _drive_lockstep(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
             t_depth, depth_msg = client.depth.pop(k)
             pose = client.pose.pop(k, None)
             verdict = client.tracking.pop(k, None)
-            if pose is None and verdict is not None:
+            if verdict is not None:
                 rec.statuses[frame.stamp] = verdict["message"]
+                v = verdict["values"]
+                if v.get("fused") == "true":
+                    rec.add_quality(
+                        photo_ncc=_num(v.get("photo_ncc")), residual=_num(v.get("residual")), stamp=frame.stamp
+                    )
             rec.add_ms("depth", (t_depth - t_pub) * 1e3)
             T = _record_frame(rec, outputs, recorder, frame, ma.image_to_array(depth_msg), pose, cam.is_rectified)
             if pose is not None:
@@ -417,6 +429,7 @@ def _record_frame(rec: RunRecord, outputs: OutputBag, recorder, frame, depth, po
             # in-process pipeline returns it (nearest: every value a measured one), for metrics and outputs
             depth = resize_frame(depth, None, (w, h))[0]
         rec.add_depth(depth, frame.gt_depth)
+        rec.add_quality(depth)
         outputs.depth(frame.index, frame.stamp, depth)
         if rectified:
             outputs.image(frame.index, frame.stamp, frame.left)

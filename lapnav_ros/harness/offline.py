@@ -52,6 +52,10 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print, quiet: bool = 
                 rec.add_ms(k, v)
             rec.add_depth(res.depth, frame.gt_depth)
             tr = res.track
+            fused = tr.fused
+            rec.add_quality(
+                res.depth, res.confidence, tr.photo_ncc if fused else None, tr.residual if fused else None, frame.stamp
+            )
             rec.statuses[frame.stamp] = tr.status
             rec.surfel_counts.append(int(tr.num_surfels))
             if tr.tracked:

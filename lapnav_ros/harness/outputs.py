@@ -50,9 +50,11 @@ def finish_run(
         report["live"] = live
     if map_dir is not None and T_world_map is not None and (map_dir / "manifest.json").is_file():
         set_world_alignment(map_dir, T_world_map)
-    from lapnav.report import plot_trajectory, write_report
+    from lapnav.report import plot_timeline, plot_trajectory, write_report
 
-    write_report(out, report)
+    write_report(
+        out, report, images=(["trajectory.png"] if rec.est else []) + (["timeline.png"] if rec.map_stamps else [])
+    )
     write_tum(out / "trajectory_tum.txt", rec.est)
     write_gt_tum(out / "trajectory_gt_tum.txt", rec, T_world_map)
     complete_outputs_bag(out / "outputs.mcap", map_dir, T_world_map, rec)
@@ -64,6 +66,15 @@ def finish_run(
     elif rec.est:
         est_m = np.array([rec.est[s][:3, 3] for s in sorted(rec.est)])
         plot_trajectory(out / "trajectory.png", est_m, None, "camera path (map frame, no ground truth)")
+    if rec.map_stamps:  # the quality section over time (report.json "quality")
+        plot_timeline(
+            out / "timeline.png",
+            rec.map_stamps,
+            [rec.statuses.get(s, "not tracked (no status)") for s in rec.map_stamps],
+            [s in rec.est for s in rec.map_stamps],
+            [1.0 - x for x in rec.photo_ncc],
+            rec.photo_stamps,
+        )
     if recorder is not None:
         if gt_points is not None:
             pts = gt_points if T_world_map is None else transform_points(np.linalg.inv(T_world_map), gt_points)

@@ -318,7 +318,7 @@ class FusionNode(LapnavNode):
         self.report_state(res)
         self.publish_tracking(depth_msg.header.stamp, res)
         if not res.tracked:
-            self.drop("depth frame", f"not fused ({res.status})")
+            self.drop("depth frame", f"not fused ({res.status})", "not_tracked")  # lost or skipped, not bad input
             return
         self._dirty = self._dirty or res.fused
         # published unless its image was posed already (or a newer one was): the path gets the fused pose
@@ -326,6 +326,10 @@ class FusionNode(LapnavNode):
         self._publish_pose(pose, res.T_map_cam)
         self.path.header.stamp = depth_msg.header.stamp
         self.path.poses.append(pose)
+        cap = self.node_cfg.path_max_poses
+        if cap > 0 and len(self.path.poses) > cap:  # bounded: the older half thinned to every second pose
+            old = self.path.poses[: cap // 2]
+            self.path.poses = old[::2] + self.path.poses[cap // 2 :]
         now = time.monotonic()
         if now - self._t_path >= self.node_cfg.path_period:  # the path grows: publish it throttled
             self._t_path = now
@@ -348,14 +352,16 @@ class FusionNode(LapnavNode):
                     "tracked": str(bool(res.tracked)).lower(),
                     "fused": str(bool(res.fused)).lower(),
                     "surfels": int(res.num_surfels),
+                    "photo_ncc": f"{res.photo_ncc:.4f}",
+                    "residual": f"{res.residual:.3e}",
                 },
             )
         )
 
     def report_state(self, res) -> None:
         """Tracking state on /diagnostics (level, message, the checks' figures) and a log line when it changes."""
-        state = getattr(res, "state", "tracking" if res.tracked else "lost")
-        reason = getattr(res, "reason", "") or res.status
+        state = res.state or ("tracking" if res.tracked else "lost")
+        reason = res.reason or res.status
         level = {"tracking": OK, "initialising": WARN, "relocalized": WARN}.get(state, ERROR)
         if state == "tracking" and res.tracked:
             msg = f"tracking ({res.num_surfels} surfels; {self.image_poses} images posed from the image alone)"
@@ -363,7 +369,7 @@ class FusionNode(LapnavNode):
             level, msg = WARN, res.status
         else:
             msg = f"{state}: {reason}" if state != "tracking" else reason
-        extra = {
+        extra = {  # TrackResult's figures of the checks
             k: getattr(res, k)
             for k in (
                 "gap",
@@ -377,7 +383,6 @@ class FusionNode(LapnavNode):
                 "keyframe_ms",
                 "check_ms",
             )
-            if hasattr(res, k)
         }
         if self.fusion is not None:
             extra["map_restarts"] = self.fusion.restarts
@@ -397,7 +402,7 @@ class FusionNode(LapnavNode):
             if state == "lost":
                 self.get_logger().warning(f"tracking lost: {reason}")
             elif state == "relocalized":
-                self.get_logger().info(f"relocalized: {getattr(res, 'relocalization', '') or reason}")
+                self.get_logger().info(f"relocalized: {res.relocalization or reason}")
             elif self._state is not None:
                 self.get_logger().info(f"tracking state: {state}")
             self._state = state

@@ -78,6 +78,16 @@ class FusionFeed:
             self.pc.publish(ma.model_to_camera_info(cam.left, 0.0))
             self.ros.spin_until(lambda: False, 0.1)
 
+    def status(self, text: str, since: int = 0, min_level: int = 1) -> str | None:
+        """The first fusion_node /diagnostics message (of those from index ``since`` on) at ``min_level`` or above
+        (1 WARN, 2 ERROR) that contains ``text``; None when there is none."""
+        for m in self.diags[since:]:
+            for st in m.status:
+                lvl = st.level[0] if isinstance(st.level, bytes) else int(st.level)
+                if "fusion_node" in st.name and lvl >= min_level and text in st.message:
+                    return st.message
+        return None
+
     def frame(self, fr, stamp: float, depth: bool = True, wait: float = 0.15) -> None:
         """One frame (ground-truth depth and the left image) at ``stamp``; ``depth=False``: the image alone."""
         import numpy as np
@@ -153,3 +163,22 @@ def lapnav(args, tmp_path, timeout=500):
         timeout=timeout,
         env=ros_env(tmp_path),
     )
+
+
+@contextmanager
+def fed_fusion_node(bag: Path, tmp: Path, map_dir: Path, *params: str):
+    """A fusion_node process (``params``: "name:=value" overrides) connected to a FusionFeed, with the camera_info
+    of ``bag`` sent; yields (feed, process, the bag's frames)."""
+    from lapnav_ros.sequence import read_sequence, sequence_info
+
+    cam = sequence_info(bag).camera
+    frames = list(read_sequence(bag))
+    ros = RosTestNode()
+    try:
+        feed = FusionFeed(ros)
+        cmd = ["fusion_node", "--ros-args", "-p", f"map_dir:={map_dir}", *[a for p in params for a in ("-p", p)]]
+        with node_process(cmd, tmp, "fusion") as proc:
+            feed.connect(cam, proc)
+            yield feed, proc, frames
+    finally:
+        ros.close()
