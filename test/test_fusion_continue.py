@@ -79,3 +79,23 @@ def test_a_map_of_another_camera_is_refused(flight):
     other = Fusion(_cfg(), cam.resized(160, 128))
     with pytest.raises(ValueError, match="not this camera"):
         other.load_map(m)
+
+
+def test_a_time_jump_keeps_the_map_and_relocalizes_in_it(flight, tmp_path):
+    """Fusion.rewind (stamps went back): the map and keyframes are kept and the next frame, stamped before the last
+    one, is relocalized in it; also while a loaded map has not been found yet (it is not dropped)."""
+    cam, frames = flight
+    f = Fusion(_cfg(), cam)
+    for fr in frames[:12]:
+        assert f.process(fr.gt_depth, fr.left, fr.stamp + 100.0).tracked
+    n = f.num_surfels
+    f.rewind("stamps went back 100.0 s: reset")
+    assert f.state == "lost" and f.num_surfels == n
+    r = f.process(frames[13].gt_depth, frames[13].left, frames[13].stamp)  # 100 s before the last stamp
+    assert r.tracked and r.status.startswith("relocalized"), r.status
+    g = Fusion(_cfg(), cam)
+    g.load_map(f.to_map_data())
+    g.rewind("stamps went back 5.0 s: reset")
+    assert g.num_surfels > 0 and g.state == "lost"
+    r = g.process(frames[15].gt_depth, frames[15].left, frames[15].stamp)
+    assert r.tracked and r.status.startswith("relocalized"), r.status

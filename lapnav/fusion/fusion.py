@@ -856,9 +856,8 @@ class Fusion:
         if n:
             self.surfels.append(attrs, frames)
         self._frame = int(ts.max()) + 1 if n else 0
+        self.keyframes.restore(m.keyframes)
         for kf in m.keyframes:
-            self.keyframes.keyframes.append(kf)
-            self.keyframes._poses = np.concatenate([self.keyframes._poses, np.asarray(kf.T_map_cam, float)[None]])
             img = kf.image if kf.image.ndim == 3 else np.repeat(kf.image[..., None], 3, 2)
             img = resize_frame(None, img, (self.width, self.height))[1]
             vert = self._model_prediction(kf.T_map_cam)[0][0].cpu().numpy()
@@ -880,7 +879,8 @@ class Fusion:
         with self._img_lock:
             self._ref_frame, self._ref = None, None
             self._image_nccs, self._image_poses = [], {}
-        if self.reloc_db is None or not self.initialised or len(self.reloc_db) == 0:
+        has_map = self.initialised or self._continuing  # a map being continued has no pose yet, but a map
+        if self.reloc_db is None or not has_map or len(self.reloc_db) == 0:
             self.reset()
             return
         self._continuing = True

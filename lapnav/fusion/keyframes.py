@@ -37,6 +37,11 @@ class KeyframeSelector:
         self.keyframes = []
         self._poses = np.zeros((0, 4, 4))
 
+    def restore(self, keyframes: list[Keyframe]) -> None:
+        """Start from the keyframes of a saved map (Fusion.load_map), as if they had been offered and kept."""
+        self.keyframes = list(keyframes)
+        self._poses = np.array([np.asarray(k.T_map_cam, float) for k in self.keyframes]).reshape(-1, 4, 4)
+
     def offer(self, stamp: float, T_map_cam: np.ndarray, image) -> bool:
         """Keep the frame if it is far enough from every keyframe; returns whether it was kept. ``image``: the
         keyframe's image, or a function that makes it (called only when the frame is kept)."""
