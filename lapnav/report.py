@@ -283,28 +283,16 @@ def render_markdown(report: dict, title: str = "lapnav report", images: list[str
     q = r.get("quality")
     if isinstance(q, dict):
         md += ["## Quality (without ground truth)", ""]
-        md += _table(
-            [
-                "Mapping frames",
-                "Tracked share",
-                "Relocalizations",
-                "Depth density",
-                "Confidence",
-                "Photometric residual (1 - NCC)",
-                "ICP residual (mm)",
-            ],
-            [
-                [
-                    _fmt(q.get("mapping_frames")),
-                    _fmt(q.get("tracked_share")),
-                    _fmt(q.get("relocalizations")),
-                    _fmt(q.get("depth_density_mean")),
-                    _fmt(q.get("confidence_mean")),
-                    _fmt(q.get("photometric_residual_mean")),
-                    _fmt(q.get("geometric_residual_mm_mean")),
-                ]
-            ],
-        ) + [""]
+        cols = (  # (header, key) of the one-row table
+            ("Mapping frames", "mapping_frames"),
+            ("Tracked share", "tracked_share"),
+            ("Relocalizations", "relocalizations"),
+            ("Depth density", "depth_density_mean"),
+            ("Confidence", "confidence_mean"),
+            ("Photometric residual (1 - NCC)", "photometric_residual_mean"),
+            ("ICP residual (mm)", "geometric_residual_mm_mean"),
+        )
+        md += _table([h for h, _ in cols], [[_fmt(q.get(k)) for _, k in cols]]) + [""]
         lost = q.get("lost_by_reason") or {}
         if lost:
             md += _table(["Frames not tracked", "Why"], [[_fmt(n), w] for w, n in lost.items()]) + [""]
