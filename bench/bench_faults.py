@@ -547,6 +547,12 @@ def soak_once(bag: Path, seconds: float, autosave: float, tmp: Path) -> dict:
         | {"max": float(gaps.max())},
         "rss": mem,
         "autosaves": {k: v for st in fusion_diag.values() for k, v in st["values"].items() if k.startswith("map_save")},
+        "map_at_end": {
+            k: v
+            for st in fusion_diag.values()
+            for k, v in st["values"].items()
+            if k in ("surfels", "keyframes", "reloc_keyframes")
+        },
     }
 
 

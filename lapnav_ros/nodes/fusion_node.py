@@ -386,6 +386,10 @@ class FusionNode(LapnavNode):
         }
         if self.fusion is not None:
             extra["map_restarts"] = self.fusion.restarts
+            extra["surfels"] = self.fusion.num_surfels  # what the map holds (bounded memory: watch these grow)
+            extra["keyframes"] = len(self.fusion.keyframes.keyframes)
+            db = self.fusion.reloc_db  # its poses list: len(db) would wait for the insertions in flight
+            extra["reloc_keyframes"] = len(db.poses) if db is not None else 0
         extra["image_poses"] = self.image_poses
         extra["map_saves"] = self.saver.saves  # autosaves written (MapSaver), their failures and the last one's ms
         extra["map_save_failures"] = self.saver.failures
