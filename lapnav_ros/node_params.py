@@ -94,7 +94,7 @@ class FusionNodeConfig:
     continue_map: bool = param(
         True,
         "a map already in map_dir (a restarted node) is continued: loaded, the camera relocalized in it, fused into; "
-        "false, or a map of another camera: a new map, the old one moved aside (map_dir-previous-<time>) before the "
+        "false, or a map of another camera: a new map, the old one copied to map_dir-previous-<time> before the "
         "first save. A save never replaces a larger map without keeping it",
     )
     surfels_period: float = param(2.0, "between /lapnav/surfels clouds (only while subscribed), 0 = off", unit="s")

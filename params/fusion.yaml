@@ -93,7 +93,7 @@
     autosave_period: 30.0                # s: between autosaves of a changed map, 0 = off
     pose_timeout: 1.0                    # s: /diagnostics: WARN when images arrive but no pose came for this long, ERROR after twice this, with the reason (no depth for N s, the tracker's reason); 0 = off
     time_jump_reset: 1.0                 # s: a depth frame stamped this much before the last one (a replay started again, a restarted clock) resets the time-dependent state as tf2 does: the map is kept, the tracker relocalizes in it, poses start again from the new stamps; 0 = never (such frames are dropped as stale)
-    continue_map: true                   # a map already in map_dir (a restarted node) is continued: loaded, the camera relocalized in it, fused into; false, or a map of another camera: a new map, the old one moved aside (map_dir-previous-<time>) before the first save. A save never replaces a larger map without keeping it
+    continue_map: true                   # a map already in map_dir (a restarted node) is continued: loaded, the camera relocalized in it, fused into; false, or a map of another camera: a new map, the old one copied to map_dir-previous-<time> before the first save. A save never replaces a larger map without keeping it
     surfels_period: 2.0                  # s: between /lapnav/surfels clouds (only while subscribed), 0 = off
     surfels_min_confidence: 0.0          # publish only surfels at least this confident, 0 = all
     sync_slop: 0.0                       # s: max stamp difference between depth and image, 0 = equal

@@ -18,6 +18,7 @@ newer pose is out; the path gets every fused pose). While tracking is lost no po
 from __future__ import annotations
 
 import re
+import shutil
 import threading
 import time
 from collections import Counter
@@ -30,6 +31,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 
 import msg_adapters as ma
+from lapnav import durable
 from lapnav.errors import LapnavError
 from lapnav.fusion import Fusion, FusionConfig
 from lapnav.localization.database import publish_map
@@ -337,7 +339,7 @@ class FusionNode(LapnavNode):
 
     def publish_tracking(self, stamp, res) -> None:
         """/lapnav/tracking for one depth frame: level OK (tracked) / WARN (initialising, relocalized, skipped) /
-        ERROR (lost), message = the frame's status, values: state, tracked, fused, surfels."""
+        ERROR (lost), message = the frame's status, values: state, tracked, fused, surfels, photo_ncc, residual."""
         state = res.state
         level = OK if res.tracked and state == "tracking" else (WARN if res.tracked else ERROR)
         self.pub_tracking.publish(
@@ -457,7 +459,7 @@ class FusionNode(LapnavNode):
 
     def _keep_disk_map_if_needed(self, dest: Path, surfels: int) -> None:
         """Before a save replaces ``dest``: a map there that this node did not continue, or a larger one (after a
-        reset), is moved aside under a new name first (lapnav.mapdir.archive_path), never lost."""
+        reset), is copied under a new name first (lapnav.mapdir.archive_path), never lost."""
         from lapnav.mapdir import archive_path, read_manifest
 
         if not (dest / "manifest.json").is_file():
@@ -470,7 +472,10 @@ class FusionNode(LapnavNode):
         if ours and surfels >= on_disk:
             return
         keep = archive_path(dest, "previous")
-        dest.rename(keep)
+        # a copy, not a move: map_dir stays whole for its readers (localization_node) until the save swaps it,
+        # and a failed save leaves it as it was
+        with durable.reading(dest) as src:
+            shutil.copytree(src, keep)
         why = "not this map" if not ours else f"{on_disk} surfels, the new map {surfels}"
         self.get_logger().warning(f"{dest}: the map there ({why}) is kept as {keep}")
 
