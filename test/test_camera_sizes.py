@@ -21,17 +21,20 @@ SIZES = [(320, 256), (640, 512), (1280, 1024)]
 SCARED = Path(os.environ.get("LAPNAV_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 SCARED = SCARED / "scared_d1k2"
 FRAMES = 20  # 14 mapping frames, 6 held back
+# the real-time cells replay 3 s (31 mapping frames): on 20 frames (1.3 s at 15 fps) one stall of a busy CI
+# machine (0.7 s) decided the cell (a CI run posed 5 of 14)
+FRAMES_REALTIME = 45
 
 
-def _bag(root: Path, size, texture: str) -> Path:
+def _bag(root: Path, size, texture: str, frames: int = FRAMES) -> Path:
     from lapnav.sim import SimConfig, simulate
     from lapnav_ros.sequence import write_sequence_bag
 
     if texture == "real" and not SCARED.is_dir():
         pytest.skip(f"real texture needs {SCARED} (set LAPNAV_SHARED_DATA)")
     kw = {"scene_from": str(SCARED)} if texture == "real" else {}
-    seq = simulate(SimConfig(width=size[0], height=size[1], frames=FRAMES, motion="follow", seed=4, **kw))
-    out = root / f"{texture}_{size[0]}"
+    seq = simulate(SimConfig(width=size[0], height=size[1], frames=frames, motion="follow", seed=4, **kw))
+    out = root / f"{texture}_{size[0]}_{frames}"
     write_sequence_bag(out, seq.camera, seq.frames, seq.gt_points)
     return out
 
@@ -41,10 +44,10 @@ def bags(tmp_path_factory):
     root = tmp_path_factory.mktemp("sizes")
     cache = {}
 
-    def get(size, texture):
-        if (size, texture) not in cache:
-            cache[(size, texture)] = _bag(root, size, texture)
-        return cache[(size, texture)]
+    def get(size, texture, frames=FRAMES):
+        if (size, texture, frames) not in cache:
+            cache[(size, texture, frames)] = _bag(root, size, texture, frames)
+        return cache[(size, texture, frames)]
 
     return get
 
@@ -99,7 +102,8 @@ def test_live_realtime(bags, tmp_path, size):
     """The camera does not wait: on 2 busy cores not every frame gets a pose, but at least half do and the map
     localizes the held-back frames as well as in-process."""
     out = tmp_path / "rt"
-    r = lapnav(["run-bag", str(bags(size, "procedural")), "-o", str(out), "--live", "--realtime", "--quiet"], tmp_path)
+    bag = bags(size, "procedural", FRAMES_REALTIME)
+    r = lapnav(["run-bag", str(bag), "-o", str(out), "--live", "--realtime", "--quiet"], tmp_path)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     rep = _check(out, size, min_tracked=0.5)
     assert rep["live"]["poses_out"] >= 0.5 * rep["live"]["frames_in"], rep["live"]
