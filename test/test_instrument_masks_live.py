@@ -230,6 +230,11 @@ def test_run_bag_live_ignores_the_instruments(instruments_bag, tmp_path):
         live["trajectory"],
     )
     assert live["localization"]["success_rate"] >= off["localization"]["success_rate"] - 0.2
+    # report.json's instruments section, live from depth_node's stereo/instrument_mask: the exact masks came back
+    # for every mapping frame (a frame without its mask would count as nothing masked)
+    ins = live["instruments"]
+    assert ins is not None and ins["frames"] == live["trajectory"]["frames"], ins
+    assert ins["iou_mean"] >= 0.99 and ins["iou_p10"] >= 0.99 and ins["recall"] >= 0.99, ins
     logs = tmp_path / "live" / "logs"
     depth_log, fusion_log = (logs / "depth_node.log").read_text(), (logs / "fusion_node.log").read_text()
     assert "instrument masks from /ground_truth/instrument_mask" in depth_log

@@ -44,9 +44,11 @@ class GraphClient:
         self.pose: dict[int, tuple[float, object]] = {}  # stamp ns -> (arrival, PoseStamped)
         self.diagnostics: dict[str, dict] = {}  # status name -> latest {"level", "message", "values"}
         self.tracking: dict[int, dict] = {}  # stamp ns -> fusion_node's /lapnav/tracking for that depth frame
+        self.mask: dict[int, tuple[float, object]] = {}  # stamp ns -> (arrival, depth_node's instrument mask)
         n = self.node
         n.create_subscription(DiagnosticArray, "/lapnav/tracking", self._on_tracking, RELIABLE_QOS)
         n.create_subscription(Image, "/stereo/depth", self._on("depth"), SENSOR_QOS)
+        n.create_subscription(Image, "/stereo/instrument_mask", self._on("mask"), SENSOR_QOS)
         n.create_subscription(PoseStamped, "/lapnav/pose", self._on("pose"), RELIABLE_QOS)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, RELIABLE_QOS)
         self.map_start_ns: int | None = None  # first stamp of the latest /lapnav/path (the map's start)

@@ -256,6 +256,7 @@ def _drive_lockstep(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
                         photo_ncc=_num(v.get("photo_ncc")), residual=_num(v.get("residual")), stamp=frame.stamp
                     )
             rec.add_ms("depth", (t_depth - t_pub) * 1e3)
+            _record_mask(rec, client, k, frame)
             T = _record_frame(rec, outputs, recorder, frame, ma.image_to_array(depth_msg), pose, cam.is_rectified)
             if pose is not None:
                 rec.add_ms("fusion", (pose[0] - t_depth) * 1e3)
@@ -390,6 +391,7 @@ def _collect(client: GraphClient, rec, frames, keys, t_pub, discarded, outputs, 
         if d is not None:
             lat_depth.append((d[0] - t_pub[k]) * 1e3)
             rec.add_ms("depth", lat_depth[-1])
+            _record_mask(rec, client, k, f)
         if p is not None:
             lat_pose.append((p[0] - t_pub[k]) * 1e3)
             rec.add_ms("frame_total", lat_pose[-1])
@@ -445,6 +447,21 @@ def live_section(
         "drops": drops,
         "ate_mm": None,
     }
+
+
+def _record_mask(rec: RunRecord, client: GraphClient, k: int, frame) -> None:
+    """report.json's ``instruments`` section for a bag with exact masks: depth_node's stereo/instrument_mask of
+    frame ``k`` (stamp ns) against the bag's; a depth frame that came without a mask counts as nothing masked."""
+    gt = frame.gt_instrument_mask
+    msg = client.mask.pop(k, None)
+    if gt is None:
+        return
+    mask = None
+    if msg is not None:
+        mask = ma.image_to_array(msg[1]) > 0
+        if mask.shape != gt.shape:  # published on the depth's decimated grid: back at the frame's size
+            mask = resize_frame(mask.astype(np.uint8), None, gt.shape[::-1])[0] > 0
+    rec.add_instruments(mask, gt)
 
 
 def _record_frame(rec: RunRecord, outputs: OutputBag, recorder, frame, depth, pose, rectified: bool = False):
