@@ -89,6 +89,12 @@ class DepthNodeConfig(StereoNodeConfig):
         "like an instrument in every pair (NaN depth, confidence 0), in stereo/instrument_mask with the instrument "
         'mask; "" = none',
     )
+    nan_on_instruments: bool = param(
+        True,
+        "masked pixels (instrument_mask_topic, compute_instrument_mask, static_mask) get NaN depth and confidence "
+        "0; false = their depth and confidence are published as measured and only stereo/instrument_mask flags "
+        "them (fusion_node applies that mask either way; other consumers of stereo/depth must apply it)",
+    )
 
     def __post_init__(self):
         validate(self)  # every numeric parameter in its range (lapnav.params)

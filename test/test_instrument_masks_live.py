@@ -294,6 +294,11 @@ def test_depth_node_static_mask(tmp_path):
     d, m = _depth_and_mask(tmp_path, [f"static_mask:={path}"], left, right, node_camera(), 2.0)
     assert (m[h - 12 :] == 255).all() and (m[: h - 12] == 0).all()
     assert np.isnan(d[h - 12 :]).all() and np.isfinite(d[: h - 12]).mean() > 0.3
+    # nan_on_instruments false: the same mask, the depth there published as measured (flagged by the mask alone)
+    d2, m2 = _depth_and_mask(
+        tmp_path, [f"static_mask:={path}", "nan_on_instruments:=false"], left, right, node_camera(), 3.0
+    )
+    assert (m2 == m).all() and np.isfinite(d2[h - 12 :]).mean() > 0.3
 
 
 @pytest.mark.timeout(90)

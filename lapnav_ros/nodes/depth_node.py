@@ -9,8 +9,9 @@ pair that a newer one overtook while the stage was busy is dropped (counted on /
 Instruments (``instrument_mask_topic``, "" = none): with a mask source each pair is matched with the mask of its
 stamp (mono8, nonzero = instrument, aligned with the rectified left image at its size or an integer multiple,
 binned: a pixel is masked when any of its block is), waited for up to MASK_WAIT_S (0.5 s, wall clock) after the
-pair's depth is computed while the topic has a publisher. The masked pixels' depth is NaN and their confidence 0,
-and stereo/instrument_mask (mono8 255, the depth's header and size; all zero when nothing is masked) goes out just
+pair's depth is computed while the topic has a publisher. The masked pixels' depth is NaN and their confidence 0
+(``nan_on_instruments``; false: published as measured, flagged by the mask alone), and stereo/instrument_mask
+(mono8 255, the depth's header and size; all zero when nothing is masked) goes out just
 before the confidence and depth. A pair whose mask does not come in time, or comes malformed, is published
 unmasked and without stereo/instrument_mask, counted on /diagnostics (``no_mask``; a malformed mask also as
 ``invalid``) and logged: fusion_node then does not fuse it.
@@ -143,9 +144,10 @@ class DepthNode(LapnavNode):
             static = np.zeros(depth.shape, bool) if static is None else static
             mask = static if mask is None else mask | static
         if mask is not None:  # no depth on an instrument; its mask first, so that it is there with the depth
-            nan = np.float32(np.nan)
-            depth, disp = np.where(mask, nan, depth), np.where(mask, nan, disp)
-            conf = np.where(mask, np.float32(0), conf)
+            if self.node_cfg.nan_on_instruments:
+                nan = np.float32(np.nan)
+                depth, disp = np.where(mask, nan, depth), np.where(mask, nan, disp)
+                conf = np.where(mask, np.float32(0), conf)
             self.pub_mask.publish(mask_message(mask, stamp, frame))
         self.pub_conf.publish(ma.array_to_image(conf, "32FC1", stamp, frame))
         self.pub_depth.publish(ma.array_to_image(depth, "32FC1", stamp, frame))
