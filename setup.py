@@ -41,6 +41,7 @@ setup(
             "depth_node = lapnav_ros.nodes.depth_node:main",
             "fusion_node = lapnav_ros.nodes.fusion_node:main",
             "localization_node = lapnav_ros.nodes.localization_node:main",
+            "viewer_node = lapnav_ros.nodes.viewer_node:main",
             "lapnav = lapnav_ros.cli.main:main",
         ],
     },

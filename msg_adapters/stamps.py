@@ -65,3 +65,15 @@ def shift_serialized_stamp(data: bytes, shift_ns: int) -> bytes:
     out = bytearray(data)
     struct.pack_into(fmt, out, 4, t // 1_000_000_000, t % 1_000_000_000)
     return bytes(out)
+
+
+def serialized_stamp_ns(data: bytes) -> int:
+    """The header stamp (integer ns) of a serialized (CDR) message that starts with a std_msgs/Header
+    (HEADER_FIRST_TYPES), read without deserializing it: a subscriber that keeps few of many frame-sized
+    messages (the live viewer) looks at the stamp first."""
+    import struct
+
+    if len(data) < 12 or data[0] != 0:
+        raise ValueError("not a CDR-encapsulated message")
+    sec, nsec = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
+    return sec * NS + nsec

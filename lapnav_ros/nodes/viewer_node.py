@@ -1,0 +1,191 @@
+"""viewer_node: a live rerun view of the running graph (``lapnav view``; lapnav.viewer is what it logs).
+
+Subscribes (names relative to its namespace, as the graph's): stereo/left/image_rect, stereo/depth,
+stereo/confidence, stereo/instrument_mask (where published), stereo/left/camera_info, lapnav/pose, lapnav/path,
+lapnav/surfels, lapnav/tracking, and /tf, /tf_static, /diagnostics. Streams to a native viewer (``spawn``), a
+rerun server (``connect``), the web viewer it serves (``web``) and/or a .rrd file (``save``).
+
+It never slows the graph: it is a process of its own; frame-sized topics are subscribed raw and best-effort with
+a depth of 1 (a slow viewer loses frames, no publisher waits or queues for it), and a frame is deserialised only
+when the viewer's gate keeps it (lapnav.viewer.LiveStream.choose: at most ``image_rate`` stamps per second); the
+map at most every ``map_period``, the path every ``path_period``. It subscribes to nothing a node publishes only
+on demand (stereo/disparity, stereo/points2); fusion_node publishes lapnav/surfels only while someone subscribes,
+so a viewer makes fusion_node serialise its map every ``surfels_period`` (2 s; measured in docs/figures.md).
+Started before the graph, it waits; a restarted graph is picked up again (DDS rediscovers it); 'no data' marks
+the gap on the state timeline. A bad message is logged and dropped.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path as PathMsg
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+import msg_adapters as ma
+from lapnav.errors import LapnavError
+from lapnav.viewer import LiveStream, ViewerConfig
+from lapnav_ros.node_base import LapnavNode, run_node
+from lapnav_ros.tf import TF_STATIC_QOS, tf_available
+from msg_adapters.pointcloud import pointcloud_to_array, unpack_rgb
+from msg_adapters.stamps import serialized_stamp_ns, stamp_to_sec
+
+
+def _qos(depth: int, reliable: bool) -> QoSProfile:
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+FRAME_QOS = _qos(1, reliable=False)  # images: the newest only, nobody waits for the viewer
+SMALL_QOS = _qos(10, reliable=False)  # poses, verdicts, diagnostics, tf
+CLOUD_QOS = _qos(1, reliable=True)  # the map and the path: few, large (a lost fragment would lose it whole)
+
+
+class ViewerNode(LapnavNode):
+    def __init__(self):
+        super().__init__("viewer_node")
+        self.cfg = self.declare_config(ViewerConfig)
+        self.stream = LiveStream(self.cfg, ns=self.get_namespace())
+        try:
+            addresses = self.stream.open()
+        except (RuntimeError, OSError) as e:  # no viewer binary, a port taken, ...
+            raise LapnavError(f"rerun: {e}") from e
+        for a in addresses:
+            print(f"viewer_node: {a}", flush=True)
+            self.get_logger().info(a)
+        raw = [
+            ("stereo/left/image_rect", self._on_image),
+            ("stereo/depth", self._on_depth),
+            ("stereo/confidence", self._on_confidence),
+            ("stereo/instrument_mask", self._on_mask),
+        ]
+        for topic, fn in raw:
+            self._sub(Image, topic, fn, FRAME_QOS, raw=True)
+        self._sub(CameraInfo, "stereo/left/camera_info", self._on_camera_info, SMALL_QOS)
+        self._sub(PoseStamped, "lapnav/pose", self._on_pose, SMALL_QOS)
+        self._sub(PathMsg, "lapnav/path", self._on_path, CLOUD_QOS, raw=True)
+        self._sub(PointCloud2, "lapnav/surfels", self._on_surfels, CLOUD_QOS, raw=True)
+        self._sub(DiagnosticArray, "lapnav/tracking", self._on_tracking, SMALL_QOS)
+        self._sub(DiagnosticArray, "/diagnostics", self._on_diagnostics, SMALL_QOS)
+        why = tf_available()
+        if why:
+            self.get_logger().warning(f"no /tf_static (right camera, map segments): {why}")
+        else:
+            from tf2_msgs.msg import TFMessage
+
+            self._sub(TFMessage, "/tf_static", self._on_tf_static, TF_STATIC_QOS)
+        self.create_timer(1.0, self.guarded("heartbeat", self.stream.heartbeat))
+        self._t0 = time.monotonic()
+        self.get_logger().info(f"viewer_node ready ({', '.join(self.cfg.sinks())}; namespace {self.get_namespace()})")
+
+    def _sub(self, msg_type, topic: str, fn, qos, raw: bool = False) -> None:
+        self.create_subscription(msg_type, topic, self.count_input(topic, self.guarded(topic, fn)), qos, raw=raw)
+
+    # ------------------------------------------------------------------ camera layers (raw: stamp first)
+    def _chosen(self, data: bytes, msg_type):
+        """The message when the viewer shows its stamp now, else None (not deserialised)."""
+        if not self.stream.choose(serialized_stamp_ns(data)):
+            return None
+        return deserialize_message(data, msg_type)
+
+    def _on_image(self, data: bytes) -> None:
+        msg = self._chosen(data, Image)
+        if msg is not None:
+            self.stream.image(stamp_to_sec(msg.header.stamp), ma.image_to_pixels(msg))
+
+    def _float_layer(self, data: bytes, what: str):
+        msg = self._chosen(data, Image)
+        if msg is None:
+            return None, None
+        if msg.encoding != "32FC1":
+            raise ValueError(f"{what} has encoding {msg.encoding!r}, expected 32FC1")
+        return stamp_to_sec(msg.header.stamp), ma.image_to_array(msg)
+
+    def _on_depth(self, data: bytes) -> None:
+        t, a = self._float_layer(data, "depth")
+        if a is not None:
+            self.stream.depth(t, a)
+
+    def _on_confidence(self, data: bytes) -> None:
+        t, a = self._float_layer(data, "confidence")
+        if a is not None:
+            self.stream.confidence(t, a)
+
+    def _on_mask(self, data: bytes) -> None:
+        msg = self._chosen(data, Image)
+        if msg is not None:
+            self.stream.instrument_mask(stamp_to_sec(msg.header.stamp), ma.image_to_mono(msg))
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        cam = ma.camera_info_to_model(msg)
+        P = np.asarray(cam.P, np.float64).reshape(3, 4)  # the rectified projection: what image_rect is in
+        K = P[:, :3] if np.any(P[:, :3]) else np.asarray(cam.K, np.float64).reshape(3, 3)
+        self.stream.camera(K, cam.width, cam.height)
+
+    # ------------------------------------------------------------------ poses, map
+    def _on_pose(self, msg: PoseStamped) -> None:
+        T = ma.pose_stamped_to_matrix(msg)
+        if not self.stream.pose(stamp_to_sec(msg.header.stamp), T, msg.header.frame_id):
+            self.drop("pose", f"frame {msg.header.frame_id!r} is not placed in map (no /tf_static for it yet)")
+
+    def _on_path(self, data: bytes) -> None:
+        if not self.stream.want_path():
+            return
+        msg = deserialize_message(data, PathMsg)
+        if msg.poses:
+            _, Ts = ma.path_to_matrices(msg)
+            self.stream.path(stamp_to_sec(msg.header.stamp), Ts[:, :3, 3])
+
+    def _on_surfels(self, data: bytes) -> None:
+        if not self.stream.want_map():
+            return
+        msg = deserialize_message(data, PointCloud2)
+        arr = pointcloud_to_array(msg)
+        names = arr.dtype.names or ()
+        if not {"x", "y", "z"} <= set(names):
+            raise ValueError("lapnav/surfels has no x, y, z fields")
+        xyz = np.stack([arr["x"], arr["y"], arr["z"]], 1)
+        rgb = unpack_rgb(arr["rgb"]) if "rgb" in names else None
+        radius = arr["radius"] if "radius" in names else None
+        self.stream.surfels(stamp_to_sec(msg.header.stamp), xyz, rgb, radius)
+
+    def _on_tf_static(self, msg) -> None:
+        for tf in msg.transforms:
+            self.stream.static_transform(tf.header.frame_id, tf.child_frame_id, ma.transform_stamped_to_matrix(tf))
+
+    # ------------------------------------------------------------------ state
+    def _on_tracking(self, msg: DiagnosticArray) -> None:
+        for st in ma.diagnostics_to_dict(msg).values():
+            v = st["values"]
+            try:
+                surfels = float(v.get("surfels", "nan"))
+            except ValueError:
+                surfels = None
+            stamp = stamp_to_sec(msg.header.stamp)
+            self.stream.tracking(stamp, st["level"], st["message"], v.get("state", ""), surfels)
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        self.stream.diagnostics(ma.diagnostics_to_dict(msg))
+
+    def close(self) -> None:
+        c = self.stream.counts
+        shown = ", ".join(f"{n} {k}" for k, n in sorted(c.items())) or "nothing"
+        self.get_logger().info(f"viewer_node: shown in {time.monotonic() - self._t0:.0f} s: {shown}")
+        self.stream.close()
+
+
+def main(args=None):
+    return run_node(ViewerNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
