@@ -21,3 +21,6 @@ class StereoFrame:
     gt_instrument_mask: np.ndarray | None = None  # HxW bool, True = instrument, rectified left image
     tissue_depth: np.ndarray | None = None  # HxW float32 metres, NaN unknown: the tissue alone
     gt_instrument_mask_right: np.ndarray | None = None  # HxW bool, rectified right image (simulator only)
+    # deforming tissue (lapnav.sim with breathing / heartbeat / pushes, bags with per-frame /ground_truth/points):
+    # the tissue surface at this stamp, world frame (the simulator: the rest cloud's points in the same order)
+    gt_surface: np.ndarray | None = None  # (N, 3) float32 metres

@@ -35,6 +35,13 @@ class SequenceInfo:
     has_gt_depth: bool = False
     missing: list[str] = field(default_factory=list)
     has_gt_instrument_mask: bool = False  # /ground_truth/instrument_mask (optional: not counted in ``missing``)
+    has_gt_surface: bool = False  # per-frame /ground_truth/points after the rest cloud (deforming tissue)
+
+
+def _per_frame_points(topics: dict) -> bool:
+    """Whether /ground_truth/points holds the rest cloud then one cloud per left image (deforming tissue)."""
+    n = topics.get(bags.GT_POINTS, (None, 0))[1]
+    return n > 1 and bags.LEFT_IMAGE in topics and n == topics[bags.LEFT_IMAGE][1] + 1
 
 
 def write_sequence_bag(
@@ -48,7 +55,8 @@ def write_sequence_bag(
 ) -> int:
     """Write a contract input bag; returns the number of frames written (``compress``: zstd MCAP chunks).
     A frame's ``gt_instrument_mask`` (when not None) goes to /ground_truth/instrument_mask (mono8, 255 =
-    instrument, the frame's stamp)."""
+    instrument, the frame's stamp). A frame's ``gt_surface`` (deforming tissue) goes to /ground_truth/points with
+    the frame's stamp, after the rest cloud ``gt_points`` (written first, with frame 0's stamp)."""
     n = 0
     with bags.BagWriter(path, compress=compress) as w:
         for fr in frames:
@@ -74,6 +82,11 @@ def write_sequence_bag(
                     bags.GT_POINTS,
                     ma.xyz_to_pointcloud(np.asarray(gt_points, np.float32), stamp=t, frame_id="world"),
                     t,
+                )
+            surface = getattr(fr, "gt_surface", None)
+            if surface is not None:
+                w.write(
+                    bags.GT_POINTS, ma.xyz_to_pointcloud(np.asarray(surface, np.float32), stamp=t, frame_id="world"), t
                 )
             n += 1
             if progress:
@@ -105,19 +118,20 @@ def sequence_info(path: str | os.PathLike) -> SequenceInfo:
         raise InputError(f"{path}: no {bags.LEFT_IMAGE} topic (topics: {', '.join(sorted(topics)) or 'none'})")
     left_info = right_info = None
     gt_points = None
+    per_frame = _per_frame_points(topics)  # then the first cloud is the rest shape, the others its frames'
     want = [t for t in (bags.LEFT_INFO, bags.RIGHT_INFO, bags.GT_POINTS) if t in topics]
     for topic, _t, msg in bags.read_messages(path, want):
         if topic == bags.LEFT_INFO and left_info is None:
             left_info = msg
         elif topic == bags.RIGHT_INFO and right_info is None:
             right_info = msg
-        elif topic == bags.GT_POINTS:
+        elif topic == bags.GT_POINTS and not (per_frame and gt_points is not None):
             pts = ma.pointcloud_to_xyz(msg)
             gt_points = pts if gt_points is None else np.vstack([gt_points, pts])
         if (
             left_info is not None
             and (right_info is not None or bags.RIGHT_INFO not in topics)
-            and bags.GT_POINTS not in topics
+            and (bags.GT_POINTS not in topics or (per_frame and gt_points is not None))
         ):
             break
     camera = None
@@ -135,15 +149,20 @@ def sequence_info(path: str | os.PathLike) -> SequenceInfo:
         bags.GT_DEPTH in topics,
         missing,
         bags.GT_INSTRUMENT_MASK in topics,
+        per_frame,
     )
 
 
 def read_sequence(path: str | os.PathLike, with_gt: bool = True) -> Iterator[StereoFrame]:
     """Stereo frames in stamp order; a left image without a right one of the same stamp gets right=None.
     Ground truth pose/depth/instrument mask are attached when they carry the same stamp (``gt_instrument_mask``:
-    HxW bool, True where the mono8 mask is >= 128; None when the bag has no mask for that frame)."""
+    HxW bool, True where the mono8 mask is >= 128; None when the bag has no mask for that frame; ``gt_surface``:
+    the frame's own /ground_truth/points in a bag of deforming tissue, None otherwise)."""
     present = bags.bag_topics(path)
     gt_topics = [bags.GT_POSE, bags.GT_DEPTH, bags.GT_INSTRUMENT_MASK] if with_gt else []
+    rest_cloud = with_gt and _per_frame_points(present)  # its first cloud is skipped, the others attached
+    if rest_cloud:
+        gt_topics.append(bags.GT_POINTS)
     topics = [t for t in [bags.LEFT_IMAGE, bags.RIGHT_IMAGE] + gt_topics if t in present]
     pending: dict[int, dict] = {}
     order: list[int] = []
@@ -161,6 +180,7 @@ def read_sequence(path: str | os.PathLike, with_gt: bool = True) -> Iterator[Ste
             d.get("depth"),
             idx,
             gt_instrument_mask=d.get("mask"),
+            gt_surface=d.get("surface"),
         )
         idx += 1
         return fr
@@ -182,6 +202,11 @@ def read_sequence(path: str | os.PathLike, with_gt: bool = True) -> Iterator[Ste
         elif topic == bags.GT_INSTRUMENT_MASK:
             m = ma.image_to_array(msg)
             slot["mask"] = (m if m.ndim == 2 else m[..., 0]) >= 128
+        elif topic == bags.GT_POINTS:
+            if rest_cloud:
+                rest_cloud = False  # the rest shape, written first
+            else:
+                slot["surface"] = ma.pointcloud_to_xyz(msg)
         # emit frames that are complete, or that are left far behind (bags are written stamp-ordered)
         while order and (
             ("left" in pending.get(order[0], {}) and len(pending) > 8) or _complete(pending.get(order[0], {}), topics)
@@ -203,4 +228,5 @@ def _complete(slot: dict, topics: list[str]) -> bool:
         and (bags.GT_POSE not in topics or "pose" in slot)
         and (bags.GT_DEPTH not in topics or "depth" in slot)
         and (bags.GT_INSTRUMENT_MASK not in topics or "mask" in slot)
+        and (bags.GT_POINTS not in topics or "surface" in slot)
     )

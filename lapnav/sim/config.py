@@ -46,6 +46,14 @@ class SimConfig:
     instrument_seed: int = 0  # with seed: the instruments' ports, sizes and motion
     instrument_speed: float = 0.025  # m/s: the speed an instrument tip (its jaw hinge) aims at at most (the lifts
     # that keep it out of the tissue and off the other instruments can add a little)
+    breathing_amplitude: float = 0.0  # m: largest non-rigid displacement of the seen tissue by breathing (the
+    # field spans +-this between regions of the view; its mean translation removed; lapnav.sim.deformation)
+    breathing_hz: float = 0.25  # Hz: breathing rate (ventilators: 0.2-0.25)
+    breathing_spatial: float = 0.04  # m: spatial scale (wavelength) of the breathing field's variation
+    heartbeat: float = 0.0  # m: largest displacement by the heartbeat (a 15 mm-sigma region of the view)
+    heartbeat_hz: float = 1.2  # Hz
+    pushes: int = 0  # instrument pushes: local indentations of 2-10 mm over 10-20 mm, spread over the flight
+    deformation_seed: int = 0  # with seed: the field's pattern, phases and pushes
 
     def __post_init__(self):
         self.gain_range = tuple(float(x) for x in self.gain_range)
@@ -90,6 +98,19 @@ class SimConfig:
             )
         if not 0 < self.instrument_speed <= 0.1:
             raise InputError(f"sim: instrument_speed must be within (0, 0.1] m/s, got {self.instrument_speed}")
+        if not (0 <= self.breathing_amplitude <= 0.02 and 0 <= self.heartbeat <= 0.005):
+            raise InputError(
+                "sim: breathing_amplitude must be within [0, 20] mm and heartbeat within [0, 5] mm, got "
+                f"{self.breathing_amplitude * 1e3:g} and {self.heartbeat * 1e3:g} mm"
+            )
+        if not (0 < self.breathing_hz <= 2 and 0 < self.heartbeat_hz <= 5):
+            raise InputError("sim: breathing_hz must be within (0, 2] Hz and heartbeat_hz within (0, 5] Hz")
+        if not 0.005 <= self.breathing_spatial <= 1:
+            raise InputError(
+                f"sim: breathing_spatial must be within [5, 1000] mm, got {self.breathing_spatial * 1e3:g}"
+            )
+        if not 0 <= int(self.pushes) <= 20:
+            raise InputError(f"sim: pushes must be within 0..20, got {self.pushes}")
         for g in self.glitches:
             if g.start >= int(self.frames):
                 raise InputError(f"sim: glitch {g} starts after the last frame ({int(self.frames) - 1})")

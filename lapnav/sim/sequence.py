@@ -11,6 +11,7 @@ import numpy as np
 from ..camera import StereoCamera
 from ..frames import StereoFrame
 from .config import SimConfig
+from .deformation import DeformationPlan, deformed_scene, deforms, plan_deformation
 from .glitch import FOREIGN_SEED_OFFSET, apply_to_trajectory, glitch_at
 from .instruments import InstrumentPlan, plan_instruments
 from .instruments import render_frame as render_with_instruments
@@ -31,6 +32,8 @@ class SimSequence:
     poses: np.ndarray | None = None  # (frames, 4, 4) T_world_cam, the same as the frames' gt_pose
     instruments: InstrumentPlan | None = None  # config.instruments > 0: the instruments' models and motion (their
     # frames carry gt_instrument_mask(_right) and tissue_depth; gt_depth is what the camera sees)
+    deformation: DeformationPlan | None = None  # breathing / heartbeat / pushes (lapnav.sim.deformation): the
+    # frames carry gt_surface (gt_points moved to their stamp) and are rendered on the deformed tissue
 
 
 def seen_mask_points(scene: TissueScene, camera: StereoCamera, poses: np.ndarray, spacing: float) -> np.ndarray:
@@ -66,13 +69,17 @@ def iter_frames(
     poses: np.ndarray | None = None,
     indices=None,
     instruments: InstrumentPlan | None = None,
+    deformation: DeformationPlan | None = None,
+    gt_points: np.ndarray | None = None,
 ) -> Iterator[StereoFrame]:
     """Render the sequence frame by frame (memory stays one frame; ``simulate`` keeps them all); ``indices``
     (optional): only those frames, in that order. With ``cfg.scene_from`` the scene is that keyframe's
     (lapnav.sim.keyframe); glitches apply to either scene. With ``cfg.instruments`` the instruments of
     ``instruments`` (default: ``plan_instruments`` of these poses) are in the view (lapnav.sim.instruments): the
     frames carry ``gt_instrument_mask`` (``_right``) and ``tissue_depth``, and ``gt_depth`` is what the camera sees
-    (blocked views: an empty mask)."""
+    (blocked views: an empty mask). With breathing, heartbeat or pushes (lapnav.sim.deformation) every frame is
+    rendered on the tissue deformed to its stamp (``deformation``, default: ``plan_deformation`` over
+    ``gt_points``, default: ``prepare``'s) and carries ``gt_surface``, the ground-truth cloud moved there."""
     if cfg.scene_from:
         from . import keyframe as kf
 
@@ -87,10 +94,15 @@ def iter_frames(
     plan = None
     if cfg.instruments:
         plan = plan_instruments(cfg, scene, camera, poses) if instruments is None else instruments
+    plan_d = None
+    if deforms(cfg):
+        gt_points = _gt_points(cfg, scene, camera, poses) if gt_points is None else gt_points
+        plan_d = plan_deformation(cfg, gt_points, poses) if deformation is None else deformation
     foreign = None
     for i in range(len(poses)) if indices is None else indices:
         T = poses[i]
         g = glitch_at(cfg.glitches, i)
+        stamp = cfg.start_time + i / cfg.fps
         extra = {}
         if g is not None and g.kind in ("blackout", "reinsert"):  # view blocked: dark noise, no depth
             rng = np.random.default_rng([int(cfg.seed), i, 0xB1AC])
@@ -106,7 +118,7 @@ def iter_frames(
                 foreign = make_scene(cfg.seed + FOREIGN_SEED_OFFSET) if foreign is None else foreign
                 where, paint = foreign, render_frame
             else:
-                where, paint = scene, draw
+                where, paint = deformed_scene(scene, plan_d, stamp), draw
             if plan is None:
                 left, right, depth = paint(where, camera, T, cfg, i)
             else:
@@ -117,8 +129,10 @@ def iter_frames(
                 )
             if g is not None and g.kind == "blur":
                 left, right = (cv2.GaussianBlur(im, (0, 0), g.value) for im in (left, right))
+        if plan_d is not None:
+            extra["gt_surface"] = plan_d.move(gt_points, stamp)
         yield StereoFrame(
-            stamp=cfg.start_time + i / cfg.fps,
+            stamp=stamp,
             left=left,
             right=right,
             gt_pose=T.copy(),
@@ -128,42 +142,53 @@ def iter_frames(
         )
 
 
-def prepare(cfg: SimConfig) -> tuple[TissueScene, StereoCamera, np.ndarray, np.ndarray]:
-    """(scene, camera, poses, gt_points) of a configuration, before any frame is rendered (``cfg.scene_from``:
-    a ``KeyframeScene`` and the mesh vertices the flight sees)."""
-    if cfg.scene_from:
-        from . import keyframe as kf
-
-        scene = kf.make_keyframe_scene(cfg)
-        camera = make_camera(cfg)
-        poses = apply_to_trajectory(kf.trajectory(scene, cfg), cfg.glitches)
-        seen = [
-            T
-            for i, T in enumerate(poses)
-            if glitch_at(cfg.glitches, i) is None or glitch_at(cfg.glitches, i).kind == "blur"
-        ]
-        return scene, camera, poses, kf.seen_points(scene, camera, np.asarray(seen).reshape(-1, 4, 4))
-    scene = make_scene(cfg.seed)
-    camera = make_camera(cfg)
-    poses = apply_to_trajectory(trajectory(cfg), cfg.glitches)
+def _gt_points(cfg: SimConfig, scene, camera: StereoCamera, poses: np.ndarray) -> np.ndarray:
+    """The rest-shape ground-truth cloud of a flight (``prepare``'s), for a scene and poses already made."""
     seen = [
         T
         for i, T in enumerate(poses)
         if glitch_at(cfg.glitches, i) is None or glitch_at(cfg.glitches, i).kind == "blur"
     ]  # the flight's own tissue: not blocked or foreign views
-    gt = seen_mask_points(scene, camera, np.asarray(seen).reshape(-1, 4, 4), cfg.gt_spacing)
-    return scene, camera, poses, gt
+    seen = np.asarray(seen).reshape(-1, 4, 4)
+    if cfg.scene_from:
+        from . import keyframe as kf
+
+        return kf.seen_points(scene, camera, seen)
+    return seen_mask_points(scene, camera, seen, cfg.gt_spacing)
+
+
+def prepare(cfg: SimConfig) -> tuple[TissueScene, StereoCamera, np.ndarray, np.ndarray]:
+    """(scene, camera, poses, gt_points) of a configuration, before any frame is rendered (``cfg.scene_from``:
+    a ``KeyframeScene`` and the mesh vertices the flight sees; with deformation: the rest shape's)."""
+    if cfg.scene_from:
+        from . import keyframe as kf
+
+        scene = kf.make_keyframe_scene(cfg)
+        poses = apply_to_trajectory(kf.trajectory(scene, cfg), cfg.glitches)
+    else:
+        scene = make_scene(cfg.seed)
+        poses = apply_to_trajectory(trajectory(cfg), cfg.glitches)
+    camera = make_camera(cfg)
+    return scene, camera, poses, _gt_points(cfg, scene, camera, poses)
 
 
 def simulate(cfg: SimConfig, progress: Callable[[int], None] | None = None) -> SimSequence:
     """Render the whole sequence (about 3.3 MB of arrays per frame at 640x512)."""
     scene, camera, poses, gt = prepare(cfg)
     plan = plan_instruments(cfg, scene, camera, poses)
+    plan_d = plan_deformation(cfg, gt, poses)
     frames = []
-    for fr in iter_frames(cfg, scene, camera, poses, instruments=plan):
+    for fr in iter_frames(cfg, scene, camera, poses, instruments=plan, deformation=plan_d, gt_points=gt):
         frames.append(fr)
         if progress:
             progress(len(frames))
     return SimSequence(
-        camera=camera, frames=frames, gt_points=gt, config=cfg, scene=scene, poses=poses, instruments=plan
+        camera=camera,
+        frames=frames,
+        gt_points=gt,
+        config=cfg,
+        scene=scene,
+        poses=poses,
+        instruments=plan,
+        deformation=plan_d,
     )

@@ -8,7 +8,11 @@ saw are black and carry no ground-truth depth. Photometric options (--gain-range
 localization queries under changed illumination. ``--instruments N`` puts N laparoscopic instruments in the view
 (lapnav.sim.instruments): the bag then carries /ground_truth/instrument_mask (mono8, 255 = instrument, the
 images' stamps) and /ground_truth/depth is what the camera sees (instrument depth in front of the tissue);
-/ground_truth/points stays the tissue."""
+/ground_truth/points stays the tissue. ``--breathing-amplitude MM`` (with ``--breathing-hz``, ``--breathing-spatial``),
+``--heartbeat MM`` and ``--pushes N`` deform the tissue over time (lapnav.sim.deformation: a smooth non-rigid
+field, its mean translation removed, so /ground_truth/pose stays the camera-to-anatomy pose): the bag then
+carries, after the rest-shape cloud, one /ground_truth/points per frame with the frame's stamp (the same points,
+in the same order, where the tissue is at that stamp) and /ground_truth/depth is the deformed surface's."""
 
 from __future__ import annotations
 
@@ -123,6 +127,42 @@ def add_arguments(p) -> None:
         help="instruments' ports, sizes and motion (default 0)",
     )
     p.add_argument(
+        "--breathing-amplitude",
+        type=float,
+        default=d.breathing_amplitude * 1e3,
+        metavar="MM",
+        help="breathing: largest non-rigid displacement of the seen tissue, mm (the field spans +-MM between "
+        "regions of the view, its mean translation removed; default 0 = rigid)",
+    )
+    p.add_argument(
+        "--breathing-hz", type=float, default=d.breathing_hz, metavar="HZ", help="breathing rate (default 0.25)"
+    )
+    p.add_argument(
+        "--breathing-spatial",
+        type=float,
+        default=d.breathing_spatial * 1e3,
+        metavar="MM",
+        help=f"spatial scale of the breathing field's variation, mm (default {d.breathing_spatial * 1e3:g})",
+    )
+    p.add_argument(
+        "--heartbeat",
+        type=float,
+        default=d.heartbeat * 1e3,
+        metavar="MM",
+        help="heartbeat: largest displacement of a 15 mm-sigma region of the view, mm (default 0)",
+    )
+    p.add_argument("--heartbeat-hz", type=float, default=d.heartbeat_hz, metavar="HZ", help="heart rate (default 1.2)")
+    p.add_argument(
+        "--pushes",
+        type=int,
+        default=d.pushes,
+        metavar="N",
+        help="N instrument pushes over the flight: local indentations of 2-10 mm over 10-20 mm (default 0)",
+    )
+    p.add_argument(
+        "--deformation-seed", type=int, default=d.deformation_seed, help="the deformation's pattern (default 0)"
+    )
+    p.add_argument(
         "--compress",
         action="store_true",
         help="zstd-compress the MCAP chunks (smaller bag, still ros2 bag / rosbags readable)",
@@ -152,6 +192,13 @@ def config_from_args(args) -> SimConfig:
         instruments=args.instruments,
         instrument_coverage=args.instrument_coverage,
         instrument_seed=args.instrument_seed,
+        breathing_amplitude=args.breathing_amplitude * 1e-3,
+        breathing_hz=args.breathing_hz,
+        breathing_spatial=args.breathing_spatial * 1e-3,
+        heartbeat=args.heartbeat * 1e-3,
+        heartbeat_hz=args.heartbeat_hz,
+        pushes=args.pushes,
+        deformation_seed=args.deformation_seed,
     )
 
 
@@ -189,7 +236,7 @@ def run(args) -> int:
     shares = []
 
     def frames():
-        for fr in iter_frames(cfg, scene, camera, poses):
+        for fr in iter_frames(cfg, scene, camera, poses, gt_points=gt):
             if fr.gt_instrument_mask is not None:
                 shares.append(float(fr.gt_instrument_mask.mean()))
             yield fr
@@ -209,7 +256,7 @@ def run(args) -> int:
         f"lapnav sim: wrote {out} ({n} frames {cfg.width}x{cfg.height}, motion {cfg.motion}, {what}, "
         f"{len(gt)} ground-truth points, {size / 1e6:.1f} MB"
         f"{', glitches ' + ' '.join(map(str, cfg.glitches)) if cfg.glitches else ''}"
-        f"{_instruments_line(cfg, shares)})"
+        f"{_instruments_line(cfg, shares)}{_deformation_line(cfg)})"
     )
     return 0
 
@@ -219,6 +266,17 @@ def _instruments_line(cfg: SimConfig, shares: list[float]) -> str:
         return ""
     a = np.asarray(shares) * 100
     return f", {cfg.instruments} instruments covering {a.mean():.1f} % of the view ({a.min():.1f}-{a.max():.1f} %)"
+
+
+def _deformation_line(cfg: SimConfig) -> str:
+    parts = []
+    if cfg.breathing_amplitude > 0:
+        parts.append(f"breathing +-{cfg.breathing_amplitude * 1e3:g} mm at {cfg.breathing_hz:g} Hz")
+    if cfg.heartbeat > 0:
+        parts.append(f"heartbeat {cfg.heartbeat * 1e3:g} mm at {cfg.heartbeat_hz:g} Hz")
+    if cfg.pushes:
+        parts.append(f"{cfg.pushes} pushes")
+    return (", " + ", ".join(parts) + ", per-frame /ground_truth/points") if parts else ""
 
 
 def recompress(src: Path, dst: Path) -> None:
