@@ -10,6 +10,8 @@ Layout::
     MAP/keyframes/poses.txt    TUM lines: stamp tx ty tz qx qy qz qw (T_map_cam, left optical)
     MAP/keyframes/NNNNNN.png   rectified left images of the keyframes (same order as poses.txt), at the camera's
                                size or an integer decimation of it (lapnav.working_resolution.camera_for_size)
+    MAP/keyframes/NNNNNN_mask.png  optional, mono8 255 = ignored (instruments, overlays when it was fused), the
+                               keyframe image's size: localization takes no keypoint there
     MAP/<extra>/...            optional sub-directories other stages add (e.g. localization/)
 
 ``write_map`` builds the directory beside the target and renames it into place, so a reader (or a crash)
@@ -68,11 +70,22 @@ def building_directory(path: str | os.PathLike, done: Callable[[Path], bool] | N
         yield tmp
 
 
+def _read_keyframe_mask(path: Path, shape) -> np.ndarray | None:
+    """A keyframe's ignore mask (bool at ``shape``), None when the map has none for it."""
+    if not path.is_file():
+        return None
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None or m.shape != tuple(shape):
+        raise MapFormatError(f"{path} unreadable or not the keyframe image's size {shape[1]}x{shape[0]}")
+    return m > 0
+
+
 @dataclass
 class Keyframe:
     stamp: float
     T_map_cam: np.ndarray  # 4x4
     image: np.ndarray  # rectified left image, HxW or HxWx3 uint8 (RGB)
+    mask: np.ndarray | None = None  # HxW bool, the image's size: pixels ignored (instruments, overlays); None: none
 
 
 @dataclass
@@ -134,6 +147,9 @@ def write_map(
                 img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
             if not cv2.imwrite(str(kf / f"{i:06d}.png"), img):
                 raise OSError(f"could not write keyframe image {i}")
+            if k.mask is not None and np.any(k.mask):
+                if not cv2.imwrite(str(kf / f"{i:06d}_mask.png"), np.where(k.mask, 255, 0).astype(np.uint8)):
+                    raise OSError(f"could not write keyframe mask {i}")
             p, q = T_to_pose(k.T_map_cam)
             lines.append(f"{k.stamp:.9f} " + " ".join(f"{v:.9f}" for v in (*p, *q)))
         (kf / "poses.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
@@ -216,14 +232,15 @@ def _read_map(path: Path, load_images: bool) -> MapData:
             vals = [float(x) for x in r]
             if len(vals) != 8:
                 raise MapFormatError(f"{path}/keyframes/poses.txt line {i + 1}: expected 8 numbers")
-            img = None
+            img = mask = None
             if load_images:
                 img = cv2.imread(str(path / "keyframes" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
                 if img is None:
                     raise MapFormatError(f"{path}/keyframes/{i:06d}.png missing or unreadable")
                 if img.ndim == 3:
                     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-            keyframes.append(Keyframe(vals[0], pose_to_T(vals[1:4], vals[4:8]), img))
+                mask = _read_keyframe_mask(path / "keyframes" / f"{i:06d}_mask.png", img.shape[:2])
+            keyframes.append(Keyframe(vals[0], pose_to_T(vals[1:4], vals[4:8]), img, mask))
     except MapFormatError:
         raise
     except (OSError, KeyError, ValueError, TypeError, PlyParseError) as e:

@@ -137,3 +137,31 @@ def test_run_bag_computed_mask_and_the_instruments_section(flights):
     rec.add_instruments(np.ones((2, 2), bool), np.zeros((2, 2), bool))  # a frame without instruments, masked
     q = instruments_section(rec)
     assert q["iou_mean"] == 0.0 and q["recall"] == 0.0 and q["false_positive_frames"] == 1
+
+
+def test_the_map_keyframes_keep_their_masks_and_localization_no_keypoint_on_them(flights, tmp_path):
+    """A map fused with masks records each keyframe's mask (keyframes/NNNNNN_mask.png); its localization
+    database takes no keypoint on an instrument (whose 3D point would be the tissue behind it). Without the
+    masks the same keyframes give keypoints there (what the mask is for)."""
+    from lapnav.localization.database import load_database, publish_map
+    from lapnav.mapdir import read_map
+
+    _clean, inst = flights
+    on_instrument = {}
+    for masked in (True, False):
+        _r, _i, f = run(inst, masked)
+        path = publish_map(tmp_path / f"map_{masked}", f.to_map_data())
+        m, db = read_map(path), load_database(path)
+        by_stamp = {round(fr.stamp, 6): fr.gt_instrument_mask for fr in inst.frames}
+        n_on = 0
+        for i, kf in enumerate(m.keyframes):
+            gt = by_stamp[round(kf.stamp, 6)]
+            if masked:
+                assert kf.mask is not None and kf.mask.shape == kf.image.shape[:2], i
+                assert kf.mask[gt].all() and kf.mask.mean() <= gt.mean() + 0.02, i  # the instruments, little else
+            else:
+                assert kf.mask is None
+            xy = np.rint(db.kp_xy[db.frame(i)]).astype(int)
+            n_on += int(gt[xy[:, 1], xy[:, 0]].sum())
+        on_instrument[masked] = n_on
+    assert on_instrument[True] == 0 and on_instrument[False] > 0, on_instrument

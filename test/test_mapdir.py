@@ -42,6 +42,24 @@ def test_round_trip_and_failed_rewrite_keeps_previous(tmp_path):
     assert read_map(path).num_surfels == 80
 
 
+def test_keyframe_masks_round_trip(tmp_path):
+    """A keyframe's ignore mask (instruments when it was fused) is written beside its image and read back; a
+    keyframe without one reads None; a mask file of another size is a clear error."""
+    import cv2
+
+    m = small_map(20)
+    mask = np.zeros((24, 32), bool)
+    mask[5:9, 3:30] = True
+    m.keyframes[0].mask = mask
+    path = write_map(tmp_path / "map", m)
+    back = read_map(path)
+    np.testing.assert_array_equal(back.keyframes[0].mask, mask)
+    assert back.keyframes[1].mask is None
+    cv2.imwrite(str(path / "keyframes" / "000000_mask.png"), np.zeros((12, 16), np.uint8))
+    with pytest.raises(MapFormatError, match="000000_mask.png"):
+        read_map(path)
+
+
 def test_corrupt_or_foreign_map_is_a_clear_error(tmp_path):
     path = tmp_path / "map"
     write_map(path, small_map(10))

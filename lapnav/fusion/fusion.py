@@ -43,7 +43,7 @@ from .frame import Frame, FrameBuilder
 from .image_only import ImageTracker
 from .image_quality import DetailMonitor
 from .kernels import pick_kernels
-from .keyframes import KeyframeSelector
+from .keyframes import KeyframeSelector, mask_at
 from .map_upkeep import fuse_frame, keyframe_image, restore_surfels, surfel_arrays
 from .model_check import ModelView, condition, odometry_failure
 from .motion_prior import max_gap, motion_prior
@@ -364,7 +364,8 @@ class Fusion:
         self._trajectory.append((float(stamp), T_map_cam.copy()))
         received = self._received_image
         width = self.cfg.keyframes.keyframe_width
-        self.keyframes.offer(stamp, T_map_cam, lambda: keyframe_image(received, fr.rgb, self.input_size, width))
+        kf_image = lambda: keyframe_image(received, fr.rgb, self.input_size, width)  # noqa: E731 - made when kept
+        self.keyframes.offer(stamp, T_map_cam, kf_image, mask=fr.mask)
         if self.reloc_db is not None and self.reloc_db.wants(T_map_cam):
             t = time.perf_counter()
             self.reloc_db.offer(T_map_cam, fr.rgb, preds[0][0].cpu().numpy(), mask=fr.mask)
@@ -421,7 +422,7 @@ class Fusion:
             img = kf.image if kf.image.ndim == 3 else np.repeat(kf.image[..., None], 3, 2)
             img = resize_frame(None, img, (self.width, self.height))[1]
             vert = self.model.prediction(kf.T_map_cam)[0][0].cpu().numpy()
-            self.reloc_db.offer(kf.T_map_cam, img, vert)
+            self.reloc_db.offer(kf.T_map_cam, img, vert, mask=mask_at(kf.mask, (self.height, self.width)))
         self.reloc_db.flush()
         self.model.invalidate()
         self.t.loaded = True

@@ -8,6 +8,7 @@ the area covered, not with time. ``max_keyframes`` > 0 bounds memory (oldest fir
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from ..mapdir import Keyframe
@@ -23,6 +24,19 @@ def near_any(poses: np.ndarray, T: np.ndarray, max_translation: float, max_rotat
     tr = np.einsum("kij,ij->k", poses[:, :3, :3], T[:3, :3])  # trace(R_k^T R)
     ang = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
     return bool(np.any((d <= max_translation) & (ang <= max_rotation)))
+
+
+def mask_at(mask, shape) -> np.ndarray | None:
+    """``mask`` (bool HxW) at ``shape`` (H, W): nearest when enlarging, a pixel masked when any of the pixels it
+    covers is when shrinking (an instrument's edge is never dropped); None for None or an empty mask."""
+    if mask is None or not np.any(mask):
+        return None
+    m = np.asarray(mask, bool)
+    h, w = int(shape[0]), int(shape[1])
+    if m.shape == (h, w):
+        return m.copy()
+    interp = cv2.INTER_NEAREST if m.shape[0] <= h else cv2.INTER_AREA
+    return cv2.resize(m.astype(np.float32), (w, h), interpolation=interp) > 0
 
 
 class KeyframeSelector:
@@ -42,14 +56,16 @@ class KeyframeSelector:
         self.keyframes = list(keyframes)
         self._poses = np.array([np.asarray(k.T_map_cam, float) for k in self.keyframes]).reshape(-1, 4, 4)
 
-    def offer(self, stamp: float, T_map_cam: np.ndarray, image) -> bool:
+    def offer(self, stamp: float, T_map_cam: np.ndarray, image, mask=None) -> bool:
         """Keep the frame if it is far enough from every keyframe; returns whether it was kept. ``image``: the
-        keyframe's image, or a function that makes it (called only when the frame is kept)."""
+        keyframe's image, or a function that makes it (called only when the frame is kept); ``mask``: the frame's
+        ignored pixels (bool, any size: brought to the image's, a pixel masked when any grid pixel under it is),
+        None = none."""
         if near_any(self._poses, T_map_cam, self.min_translation, self.min_rotation):
             return False
         T = np.array(T_map_cam, dtype=float)
-        img = image() if callable(image) else image
-        self.keyframes.append(Keyframe(float(stamp), T, np.array(img, copy=True)))
+        img = np.array(image() if callable(image) else image, copy=True)
+        self.keyframes.append(Keyframe(float(stamp), T, img, mask_at(mask, img.shape[:2])))
         self._poses = np.concatenate([self._poses, T[None]])
         if self.max_keyframes > 0 and len(self.keyframes) > self.max_keyframes:
             del self.keyframes[0]

@@ -28,7 +28,7 @@ from ..working_resolution import camera_for_size
 from .config import LocalizationConfig
 from .covisibility import covisibility_matrix, voxel_ids
 from .descriptor import StudentDescriptor
-from .local_features import extractor_from_config
+from .local_features import extractor_from_config, keypoint_mask
 from .retrieval import rotated_views
 
 DB_DIR = "localization"
@@ -256,7 +256,7 @@ def compute_database(
         idx, uv, z = visible_points(pos, kf.T_map_cam, K, kw, kh, cfg.zbuffer_cell_px, cfg.depth_tolerance)
         visible.append(np.unique(vox[idx]))
         depth.append(float(np.median(z)) if len(z) else np.nan)
-        feats = extractor.extract(kf.image)
+        feats = extractor.extract(kf.image, keypoint_mask(kf.mask))  # none on instruments (a map fused with masks)
         ok, pc = keypoint_points(feats.keypoints, uv, z, K, cfg.keypoint_search_px, cfg.depth_tolerance)
         T = kf.T_map_cam
         xy_all.append(feats.keypoints[ok])
