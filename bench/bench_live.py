@@ -20,6 +20,8 @@ both also on the 1280x1024 flight; ``debias10`` = depth's bias curve calibrated 
 (``debias_refresh: 10``); ``numba1`` = ``NUMBA_NUM_THREADS=1`` (depth's post-processing passes serial).
 ``kf6mm`` = relocalization keyframes 6 mm apart instead of 3; ``noreloc`` = no relocalization (what its keyframes cost).
 ``noimage`` = fusion_node without image-only tracking (``track_images: false``: a pose only for frames with depth).
+``computed_mask`` = run-bag ``--instrument-mask computed`` (depth_node's CPU instrument mask; with the
+``inst640`` flight: sim640's flight with two instruments).
 ``basin08`` = image-only tracking as before its coarsest level was band-passed (``image_coarse_band: 0``,
 ``image_max_motion: 0.08``).
 Usage: ``python bench/bench_live.py [--frames 120] [--json OUT] [--flights sim640,real640,sim1280]
@@ -55,6 +57,9 @@ PROFILES = {
     "noreloc": {"fusion.relocalize": False},  # no relocalization keyframes at all (the bound of what they cost)
     "noimage": {"fusion.track_images": False},  # poses only for frames with depth (no image-only tracking)
     "basin08": {"fusion.image_coarse_band": 0.0, "fusion.image_max_motion": 0.08},  # the coarsest level whole
+    # depth_node's CPU instrument mask on every pair (run-bag --instrument-mask computed), fusion and /localize
+    # ignoring it: on inst640 against sim640's default (issue 28: poses/s >= 0.9x the flight without instruments)
+    "computed_mask": {"arg.--instrument-mask": "computed"},
 }
 # the profiles also run on the 1280x1024 flight
 FULL_SIZE_PROFILES = ("default", "glibc_malloc", "rect_full", "noimage", "basin08")
@@ -63,7 +68,7 @@ FULL_SIZE_ONLY = ("rect_full",)  # no difference below 1280 px: run on the 1280x
 
 def params_dir(cache: Path, profile: str) -> Path | None:
     """A copy of params/ with the profile's overrides (None for the defaults)."""
-    over = {k: v for k, v in PROFILES[profile].items() if not k.startswith("env.")}
+    over = {k: v for k, v in PROFILES[profile].items() if not k.startswith(("env.", "arg."))}
     if not over:
         return None
     d = cache / f"params_{profile}"
@@ -82,6 +87,11 @@ def params_dir(cache: Path, profile: str) -> Path | None:
 def profile_env(profile: str) -> dict[str, str]:
     """The environment variables a profile sets for the run (``env.NAME`` keys)."""
     return {k[4:]: str(v) for k, v in PROFILES[profile].items() if k.startswith("env.")}
+
+
+def profile_args(profile: str) -> list[str]:
+    """The run-bag options a profile adds (``arg.--option`` keys)."""
+    return [str(x) for k, v in PROFILES[profile].items() if k.startswith("arg.") for x in (k[4:], v)]
 
 
 def lapnav(*args, log: Path | None = None, extra_env: dict | None = None) -> subprocess.CompletedProcess:
@@ -119,6 +129,7 @@ def make_bags(cache: Path, frames: int, flights: list[str]) -> dict[str, Path]:
                 continue
         if not (bag / "metadata.yaml").is_file():
             size = ["--width", "1280", "--height", "1024"] if name == "sim1280" else []
+            size += ["--instruments", "2"] if name == "inst640" else []  # sim640's flight with two instruments
             extra = ["--scene-from", SHARED / "scared_d1k2"] if name == "real640" else []
             print(f"rendering {bag.name} ...", flush=True)
             lapnav(
@@ -142,10 +153,16 @@ def make_bags(cache: Path, frames: int, flights: list[str]) -> dict[str, Path]:
 
 
 def run(
-    bag: Path, out: Path, realtime: bool, rate: float = 1.0, params: Path | None = None, env: dict | None = None
+    bag: Path,
+    out: Path,
+    realtime: bool,
+    rate: float = 1.0,
+    params: Path | None = None,
+    env: dict | None = None,
+    extra: tuple = (),
 ) -> dict:
     shutil.rmtree(out, ignore_errors=True)  # the bench's own scratch results
-    args = ["run-bag", bag, "-o", out, "--live", "--map-fraction", "1.0", "--no-rerun"]
+    args = ["run-bag", bag, "-o", out, "--live", "--map-fraction", "1.0", "--no-rerun", *extra]
     if params is not None:
         args += ["--params", params]
     if realtime:
@@ -180,8 +197,8 @@ def main() -> int:
     for name, bag, prof in runs:
         pdir = params_dir(a.cache, prof)
         tag = f"{name}_{prof}"
-        penv = profile_env(prof)
-        base = run(bag, a.cache / f"{tag}_lockstep", realtime=False, params=pdir, env=penv)
+        penv, pargs = profile_env(prof), profile_args(prof)
+        base = run(bag, a.cache / f"{tag}_lockstep", realtime=False, params=pdir, env=penv, extra=pargs)
         ate0 = base["trajectory"]["ate_mm"]
         ate640.setdefault(prof, {})[name] = ate0
         print(
@@ -195,7 +212,7 @@ def main() -> int:
             ate0 = ate640[prof]["sim640"]
             print(f"  (1280x1024 rows: ATE against the 640x512 lock-step run, {ate0:.3f} mm)")
         for rate in [1.0] if name == "sim1280" else rates:
-            rep = run(bag, a.cache / f"{tag}_rt{rate:g}", realtime=True, rate=rate, params=pdir, env=penv)
+            rep = run(bag, a.cache / f"{tag}_rt{rate:g}", realtime=True, rate=rate, params=pdir, env=penv, extra=pargs)
             lv = rep["live"]
             row = {
                 "flight": name,
@@ -222,6 +239,8 @@ def main() -> int:
                 "ate_lockstep_mm": ate0,
                 "ate_ratio": (lv["ate_mm"] or float("nan")) / ate0 if ate0 else None,
                 "tracked": rep["trajectory"]["tracked_frames"],
+                "instruments": rep.get("instruments"),
+                "map_outliers_2mm": (rep.get("reconstruction") or {}).get("outlier_ratio_2mm"),
             }
             results.append(row)
             print(
@@ -233,6 +252,13 @@ def main() -> int:
                 f"({row['ate_ratio'] if row['ate_ratio'] is not None else float('nan'):.2f}x lock-step)",
                 flush=True,
             )
+            if row["instruments"]:
+                ins = row["instruments"]
+                print(
+                    f"        instrument mask IoU {ins['iou_mean']:.3f} (p10 {ins['iou_p10']:.3f}) over "
+                    f"{ins['frames']} frames; map > 2 mm {row['map_outliers_2mm']}",
+                    flush=True,
+                )
             print(
                 "        cpu ms/frame: "
                 + ", ".join(f"{n} {v:.0f}" for n, v in row["cpu_ms_per_frame"].items())
