@@ -177,7 +177,12 @@ def test_poses_rigid_steps_bounded_tissue_fills_view(scene):
         dt, ang = steps(P)
         assert dt.max() <= cfg.max_step_m + 1e-9, motion
         assert np.rad2deg(ang.max()) <= cfg.max_step_deg + 1e-9, motion
-        assert dt.max() > 1e-4, motion  # it does move
+        if motion == "still":  # the follow flight's middle pose, held
+            assert dt.max() == 0 and np.array_equal(
+                P[0], trajectory(SimConfig(**{**cfg.__dict__, "motion": "follow"}))[30]
+            )
+        else:
+            assert dt.max() > 1e-4, motion  # it does move
         cam = make_camera(cfg)
         for T in P[::6]:
             t, _ = cast_image(scene, cam.K, T, cfg.width, cfg.height, coarse=1)

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from ..errors import InputError
 
-MOTIONS = ("zoom_in", "zoom_out", "follow", "random", "loop")
+MOTIONS = ("zoom_in", "zoom_out", "follow", "random", "loop", "still")
 PHOTOMETRIC_MODES = ("per_frame", "fixed")
 
 
@@ -18,7 +18,7 @@ class SimConfig:
     width: int = 640  # px: image width
     height: int = 512  # px: image height
     frames: int = 150  # number of stereo frames
-    motion: str = "follow"  # zoom_in | zoom_out | follow | random | loop
+    motion: str = "follow"  # zoom_in | zoom_out | follow | random | loop | still
     seed: int = 0  # scene seed (and, with motion, the trajectory and noise seed)
     fps: float = 15.0  # Hz: frame rate (stamps are start_time + i / fps)
     baseline: float = 0.0043  # m: stereo baseline (SCARED-like 4.2-4.4 mm)

@@ -10,7 +10,9 @@ cfg.max_step_deg (frame-to-frame tracking at the frame rate). Poses are T_world_
   slow small changes of height and attitude;
 * random: smooth random 6-DoF motion (sums of random low-frequency sinusoids), rotations of a few degrees;
 * loop: out along a curving path and back over the same tissue (slightly higher, slightly turned), ending
-  near the start, for map-growth / revisit tests.
+  near the start, for map-growth / revisit tests;
+* still: the camera held at the middle pose of the seed's ``follow`` flight (breathing tissue under a still
+  camera: lapnav.sim.deformation).
 """
 
 from __future__ import annotations
@@ -148,6 +150,7 @@ def trajectory(cfg: SimConfig) -> np.ndarray:
         "follow": _follow,
         "random": _random,
         "loop": _loop,
+        "still": _still,
     }[cfg.motion]
     poses = gen(cfg, _rng(cfg))
     dt, ang = steps(poses)
@@ -155,6 +158,14 @@ def trajectory(cfg: SimConfig) -> np.ndarray:
     if worst > 1.0:  # too fast for this frame count: the same path around its middle, slowed down
         poses = _slow_down(poses, worst)
     return poses
+
+
+def _still(cfg: SimConfig, rng: np.random.Generator) -> np.ndarray:
+    import dataclasses
+
+    follow = dataclasses.replace(cfg, motion="follow")
+    poses = trajectory(follow)
+    return np.repeat(poses[len(poses) // 2][None], len(poses), axis=0)
 
 
 def _slow_down(poses: np.ndarray, factor: float) -> np.ndarray:
