@@ -7,6 +7,8 @@
 #                        [--params-file FILE ...]  (ROS 2 params file(s) for every node, after DIR's: overrides)
 #                        [--max-restarts N]  (respawns per node, default 5; 0 = stop the graph when one dies)
 #                        [--parent-pid PID]  (stop the graph when process PID is gone: a driver killed outright)
+#                        [--view] [--view-args "ARGS"]  (viewer_node beside the graph: the web viewer, address in
+#                                  its log; ARGS: more of its ROS args, e.g. "-p save:=view.rrd -p web_port:=8080")
 set -uo pipefail
 # A shell started in the background by a non-interactive shell (`run_graph.sh &` in a script, nohup, CI) begins
 # with SIGINT ignored, and bash cannot trap a signal ignored at entry: start again with the default disposition
@@ -18,7 +20,7 @@ fi
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 ROOT="$(cd "$HERE/.." && pwd)"
 PARAMS="$ROOT/params"; MAP_DIR="map"; LOG_DIR=""; NS=""; EXTRA=(); NODES="rectify_node depth_node fusion_node localization_node"
-MAX_RESTARTS=5; PARENT_PID=""
+MAX_RESTARTS=5; PARENT_PID=""; VIEW=0; VIEW_ARGS=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --params) PARAMS="$2"; shift 2 ;;
@@ -29,7 +31,9 @@ while [ $# -gt 0 ]; do
     --params-file) EXTRA+=("$2"); shift 2 ;;
     --max-restarts) MAX_RESTARTS="$2"; shift 2 ;;
     --parent-pid) PARENT_PID="$2"; shift 2 ;;
-    -h|--help) sed -n 2,9p "$0"; exit 0 ;;
+    --view) VIEW=1; shift ;;
+    --view-args) VIEW=1; VIEW_ARGS="$2"; shift 2 ;;
+    -h|--help) sed -n 2,11p "$0"; exit 0 ;;
     *) echo "run_graph.sh: unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -80,6 +84,14 @@ for node in $NODES; do
   if [ $use_ros2 = 1 ]; then cmd=(ros2 run lapnav_ros "$node" "${args[@]}"); else cmd=("$node" "${args[@]}"); fi
   NAMES+=("$node"); CMDS+=("$(printf '%q ' "${cmd[@]}")"); RESTARTS+=(0)
 done
+if [ "$VIEW" = 1 ]; then  # the live viewer (docs/viewer.md): supervised as a node, but the graph never stops for it
+  args=(--ros-args)
+  [ -n "$NS" ] && args+=(-r "__ns:=/$NS")
+  args+=(-p "web:=true")
+  read -r -a more <<< "$VIEW_ARGS"; args+=(${more[@]+"${more[@]}"})
+  if [ $use_ros2 = 1 ]; then cmd=(ros2 run lapnav_ros viewer_node "${args[@]}"); else cmd=(viewer_node "${args[@]}"); fi
+  NAMES+=(viewer_node); CMDS+=("$(printf '%q ' "${cmd[@]}")"); RESTARTS+=(0)
+fi
 start_node() {  # index; a respawn appends to the node's log
   local i=$1 node="${NAMES[$1]}"
   if [ -n "$LOG_DIR" ]; then eval "exec ${CMDS[$i]}" >> "$LOG_DIR/$node.log" 2>&1 & else eval "exec ${CMDS[$i]}" & fi
@@ -98,10 +110,15 @@ while :; do
   fi
   for i in "${!NAMES[@]}"; do
     p="${PIDS[$i]}"
+    [ -z "$p" ] && continue  # given up on (the viewer only)
     if ! kill -0 "$p" 2>/dev/null; then
       wait "$p" 2>/dev/null; rc=$?
       sleep 0.2  # a signal that stopped the node too is handled first
       if [ "$STOP_REQUESTED" = 1 ]; then stop; exit 0; fi
+      if [ "${NAMES[$i]}" = viewer_node ] && { [ "$rc" = 2 ] || [ "${RESTARTS[$i]}" -ge "$MAX_RESTARTS" ]; }; then
+        echo "run_graph.sh: viewer_node (pid $p) exited (status $rc, see its log): the graph goes on without it" >&2
+        PIDS[$i]=""; continue
+      fi
       if [ "$rc" = 2 ]; then  # a node's configuration error (bad parameter, params file): it would fail again
         echo "run_graph.sh: ${NAMES[$i]} (pid $p) exited (status 2: bad configuration, see its log): stopping the graph" >&2
         stop; exit 1

@@ -94,14 +94,19 @@ def blueprint():
     cam = "map/camera/left"
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="map", name="map", contents=["+ map/**", "- map/camera/left/confidence"]),
+            rrb.Spatial3DView(
+                origin="map",
+                name="map",
+                contents=["+ map/**", f"- {cam}/depth", f"- {cam}/confidence", f"- {cam}/instrument_mask"],
+            ),
             rrb.Vertical(
                 rrb.Spatial2DView(
-                    origin=cam,
-                    name="camera (depth, instrument mask)",
-                    contents=[f"+ {cam}/image", f"+ {cam}/depth", f"+ {cam}/instrument_mask"],
+                    origin=cam, name="camera (instrument mask)", contents=[f"+ {cam}/image", f"+ {cam}/instrument_mask"]
                 ),
-                rrb.Spatial2DView(origin=cam, name="confidence", contents=[f"+ {cam}/confidence"]),
+                rrb.Horizontal(
+                    rrb.Spatial2DView(origin=cam, name="depth", contents=[f"+ {cam}/depth"]),
+                    rrb.Spatial2DView(origin=cam, name="confidence", contents=[f"+ {cam}/confidence"]),
+                ),
                 rrb.StateTimelineView(origin="tracking", name="tracking state"),
                 rrb.TextLogView(origin="tracking/log", name="tracking verdicts"),
                 rrb.TimeSeriesView(origin="diagnostics", name="diagnostics"),
@@ -158,7 +163,9 @@ class LiveStream:
             sinks.append(rr.GrpcSink(c.connect))
             out.append(f"streaming to {c.connect}")
         if c.web:
-            server = rr.GrpcServerSink(port=c.grpc_port, server_memory_limit=c.server_memory_limit)
+            for port in (c.grpc_port, c.web_port):
+                _check_port_free(port)  # rerun only logs a port it cannot bind, and serves nothing
+            server = rr.GrpcServerSink(port=c.grpc_port, server_memory_limit=c.server_memory_limit, newest_first=True)
             web_uri = server.uri
             sinks.append(server)
         self.rec.set_sinks(*sinks, default_blueprint=blueprint())
@@ -299,7 +306,9 @@ class LiveStream:
         """Instrument mask (H, W), nonzero = instrument."""
         self._time(stamp)
         m = (self._decimate(np.asarray(mask), area=False) > 0).astype(np.uint8)
-        self._log("instrument_mask", "map/camera/left/instrument_mask", rr.SegmentationImage(m, opacity=0.45))
+        self._log(
+            "instrument_mask", "map/camera/left/instrument_mask", rr.SegmentationImage(m, opacity=0.45, draw_order=10.0)
+        )
 
     # ------------------------------------------------------------------ poses, frames, map
     def static_transform(self, parent: str, child: str, T) -> None:
@@ -423,6 +432,17 @@ class LiveStream:
             self.rec.log("tracking", rr.StateChange(state="no data"))
             why = f"no data from the graph for {self.cfg.stale_after:g} s"
             self.rec.log("tracking/log", rr.TextLog(why, level="WARN"))
+
+
+def _check_port_free(port: int) -> None:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(("0.0.0.0", int(port)))
+        except OSError as e:
+            raise OSError(f"port {port} is taken ({e.strerror}): choose another (--port / --grpc-port)") from None
 
 
 def web_url(web_port: int, grpc_uri: str, host: str = "127.0.0.1") -> str:

@@ -1,0 +1,171 @@
+"""The live viewer against the running graph on the bundled bag (issue 32): ``lapnav view --save`` started before
+the graph records image, depth, confidence, map, camera pose, path, tracking state and diagnostics with sensible
+values (each pose equal to /lapnav/pose, the map in front of the camera), marks the gap when the graph stops, and
+goes on recording a restarted graph."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from helpers.ros import ROOT, RosTestNode, ros_env, stop_group
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(420)]
+
+BAG = ROOT / "bags" / "sample_sim"
+
+
+def _sec(v) -> float:
+    """A timeline value read back (pandas Timedelta for the bag's own stamps, Timestamp for epoch ones)."""
+    return v.total_seconds() if hasattr(v, "total_seconds") else v.value * 1e-9
+
+
+def _graph(tmp, name):
+    log = open(tmp / f"graph_{name}.log", "w")
+    p = subprocess.Popen(
+        [str(ROOT / "scripts" / "run_graph.sh"), "--map-dir", str(tmp / f"map_{name}"), "--log-dir", str(tmp / name)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=ros_env(tmp),
+        start_new_session=True,
+    )
+    return p, log
+
+
+def _replay(tmp) -> None:
+    # half the bag's rate: on the loaded 2-core test machine the graph otherwise drops most of the 20 frames
+    r = subprocess.run(
+        [sys.executable, "-m", "lapnav_ros.cli.main", "replay", str(BAG), "--quiet", "--wait-subscribers", "1"]
+        + ["--rate", "0.5"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=ros_env(tmp),
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
+def _graph_run(ros, tmp, name, poses) -> tuple[float, int]:
+    """Start a graph, replay the bag into it, stop it; (wall time it was up, poses it published)."""
+    from std_srvs.srv import Trigger
+
+    graph, log = _graph(tmp, name)
+    try:
+        save = ros.node.create_client(Trigger, "/lapnav/save_map")
+        assert ros.spin_until(save.service_is_ready, 120, graph), f"graph {name} not up"
+        ros.node.destroy_client(save)
+        t_up, n0 = time.time(), len(poses)
+        _replay(tmp)
+        ros.spin_until(lambda: False, 3.0)
+        return t_up, len(poses) - n0
+    finally:
+        stop_group(graph, 20)
+        log.close()
+
+
+def test_viewer_records_the_running_graph_and_its_restart(tmp_path):
+    from geometry_msgs.msg import PoseStamped
+
+    import msg_adapters as ma
+    from lapnav.geometry import inv_T
+    from lapnav.viewer.readback import read_rrd
+    from lapnav_ros.qos import RELIABLE_QOS
+
+    rrd = tmp_path / "view.rrd"
+    vlog = open(tmp_path / "view.log", "w")
+    viewer = subprocess.Popen(  # before the graph
+        [sys.executable, "-m", "lapnav_ros.cli.main", "view", "--save", str(rrd)],
+        stdout=vlog,
+        stderr=subprocess.STDOUT,
+        env=ros_env(tmp_path),
+        start_new_session=True,
+    )
+    ros = RosTestNode()
+    poses: list = []
+    try:
+        ros.node.create_subscription(PoseStamped, "/lapnav/pose", poses.append, RELIABLE_QOS)
+        t_a, n_a = _graph_run(ros, tmp_path, "a", poses)
+        ros.spin_until(lambda: False, 4.0)  # the graph is down longer than stale_after (3 s)
+        t_b, n_b = _graph_run(ros, tmp_path, "b", poses)
+        assert n_a >= 5 and n_b >= 5, (n_a, n_b)
+    finally:
+        ros.close()
+        stop_group(viewer, 20)
+        vlog.close()
+    log = (tmp_path / "view.log").read_text()
+    assert viewer.returncode == 0, log[-3000:]
+    assert "recording to" in log and "shown in" in log, log[-3000:]
+
+    rows = read_rrd(rrd)
+    missing = [
+        e
+        for e in (
+            "/map/camera",
+            "/map/camera/left",
+            "/map/camera/left/image",
+            "/map/camera/left/depth",
+            "/map/camera/left/confidence",
+            "/map/camera/right",
+            "/map/surfels",
+            "/map/trajectory",
+            "/tracking",
+            "/tracking/log",
+            "/diagnostics/fusion_node/processed_hz",
+            "/diagnostics/depth_node/latency_p50_ms",
+        )
+        if e not in rows
+    ]
+    assert not missing, (missing, sorted(rows))
+
+    # every pose the viewer logged is one /lapnav/pose published, and (nearly) every one published is logged
+    got = [
+        (_sec(r["stamp"]), np.array(r["Transform3D:translation"][0]), r) for r in rows["/map/camera"] if "stamp" in r
+    ]
+    published = {}
+    for p in poses:
+        published.setdefault(round(ma.stamp_to_sec(p.header.stamp), 6), []).append(ma.pose_stamped_to_matrix(p))
+    matched = 0
+    for t, xyz, r in got:
+        cands = published.get(round(t, 6), [])
+        R = np.array(r["Transform3D:mat3x3"][0]).reshape(3, 3).T  # rerun stores mat3x3 column-major
+        ok = [T for T in cands if np.allclose(T[:3, 3], xyz, atol=1e-6) and np.allclose(T[:3, :3], R, atol=1e-5)]
+        assert ok, f"pose at stamp {t} not one /lapnav/pose published: {xyz}"
+        matched += 1
+    assert matched >= 0.9 * len(poses), (matched, len(poses))
+    assert len([g for g in got if _sec(g[2]["time"]) > t_b]) >= 5, "nothing recorded from the restarted graph"
+
+    # images and layers: real pictures, depth in the scene's range (the sim camera looks at tissue ~5 cm away)
+    imgs = [r for r in rows["/map/camera/left/image"] if r.get("EncodedImage:blob")]
+    assert len(imgs) >= 4
+    rgb = cv2.imdecode(np.frombuffer(bytes(imgs[-1]["EncodedImage:blob"][0]), np.uint8), cv2.IMREAD_COLOR)
+    assert rgb.shape == (256, 320, 3) and rgb.std() > 5
+    depths = [r for r in rows["/map/camera/left/depth"] if r.get("DepthImage:buffer")]
+    d = np.frombuffer(bytes(depths[-1]["DepthImage:buffer"][0]), np.uint16)
+    assert (d > 0).mean() > 0.3 and 20 < np.median(d[d > 0]) < 200, (d > 0).mean()
+
+    # the map lies in front of the camera that built it
+    maps = [r for r in rows["/map/surfels"] if r.get("Points3D:positions")]
+    assert maps
+    last = maps[-1]
+    pts = np.array(last["Points3D:positions"], np.float64)
+    assert len(pts) > 1000 and len(last["Points3D:colors"]) == len(pts)
+    t_map = _sec(last["stamp"])
+    stamp = min(published, key=lambda s: abs(s - t_map))
+    T = published[stamp][-1]
+    z = (inv_T(T) @ np.c_[pts, np.ones(len(pts))].T)[2]
+    assert (z > 0).mean() > 0.95 and 0.02 < np.median(z) < 0.2, ((z > 0).mean(), np.median(z))
+
+    # the tracking state: tracking in both runs, 'no data' between them
+    states = sorted((r for r in rows["/tracking"] if r.get("StateChange:state")), key=lambda r: _sec(r["time"]))
+    seq = [(r["StateChange:state"][0], _sec(r["time"])) for r in states]
+    assert any(s == "tracking" and t < t_b for s, t in seq), seq
+    gap = [t for s, t in seq if s == "no data"]
+    assert gap and t_a < gap[0] < t_b, (seq, t_a, t_b)
+    assert any(s == "tracking" and t > gap[0] for s, t in seq), seq
+    hz = [r["Scalars:scalars"][0] for r in rows["/diagnostics/fusion_node/processed_hz"]]
+    assert max(hz) > 1.0, hz
