@@ -42,6 +42,12 @@ class PipelineConfig:
         "a fixed mask image (nonzero = ignore, the camera's size: console overlays, the scope's border) ignored "
         'like an instrument in every frame, with instrument_mask; "" = none',
     )
+    detect_overlays: bool = param(
+        False,
+        "find a console's or recorder's on-screen overlays (text, boxes, bars drawn at the same pixels of both "
+        "views: zero disparity, hard edges; lapnav.instruments.overlay) in every pair and ignore them like an "
+        "instrument; --live passes it to depth_node",
+    )
     max_frames: int = param(0, "use only the first N frames (0 = all)")
     rerun: bool = param(True, "write run.rrd (rerun recording of images, depth, camera path, map)")
     live_frame_timeout: float = param(
@@ -88,6 +94,7 @@ class MappingPipeline:
         rectify_cfg=None,
         instrument_mask: str = "none",
         static_mask: str = "",
+        detect_overlays: bool = False,
     ):
         from .fusion import Fusion
         from .fusion.frame import read_mask
@@ -105,6 +112,11 @@ class MappingPipeline:
 
             self.masker = InstrumentMasker()
         self.static_mask = read_mask(static_mask) if static_mask else None
+        self.overlays, self._overlay = None, None  # the detector, the latest frame's overlays
+        if detect_overlays:
+            from .instruments import OverlayDetector
+
+            self.overlays = OverlayDetector()
         self.estimator = DepthEstimator(depth_cfg) if depth_source == "stereo" else None
         self.fusion = Fusion(fusion_cfg, self.rect_camera)
 
@@ -133,7 +145,12 @@ class MappingPipeline:
             t3 = time.perf_counter()
             computed = self.masker.compute(rgb, depth, self.rect_camera, kind="depth").mask
             ms["instrument_mask"] = (time.perf_counter() - t3) * 1e3
-        mask = self.mask_of(frame, computed)
+        mask = frame_mask(frame, self.instrument_mask, self.static_mask, computed)
+        if self.overlays is not None:
+            t3 = time.perf_counter()
+            ov = self._overlay = self.overlays.update(left_r, right_r)
+            mask = (ov if mask is None else mask | ov) if ov.any() else mask
+            ms["overlay_mask"] = (time.perf_counter() - t3) * 1e3
         if mask is not None and mask.shape == depth.shape:
             depth = np.where(mask, np.float32(np.nan), depth)  # no depth is published on an instrument
         track = self.fusion.process(depth, rgb, frame.stamp, confidence=confidence, mask=mask)
@@ -143,11 +160,16 @@ class MappingPipeline:
 
     def mask_of(self, frame: StereoFrame, computed: np.ndarray | None = None) -> np.ndarray | None:
         """The frame's pixels to ignore (``instrument_mask``: the bag's or ``computed``; with ``static_mask``) at
-        its size, None when none. A held-back query without its computed mask gets it computed from its image."""
+        its size, None when none. A held-back query without its computed mask gets it computed from its image,
+        and the overlays the mapping frames found (``detect_overlays``: they stay where they are)."""
         if self.masker is not None and computed is None:
             rgb = frame.left if frame.left.ndim == 3 else np.repeat(frame.left[..., None], 3, 2)
             computed = self.masker.compute(rgb).mask
-        return frame_mask(frame, self.instrument_mask, self.static_mask, computed)
+        mask = frame_mask(frame, self.instrument_mask, self.static_mask, computed)
+        ov = self._overlay
+        if ov is not None and ov.any() and ov.shape == frame.left.shape[:2]:
+            mask = ov if mask is None else mask | ov
+        return mask
 
 
 def frame_mask(frame: StereoFrame, instrument_mask: str, static: np.ndarray | None, computed=None) -> np.ndarray | None:

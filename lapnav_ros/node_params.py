@@ -89,6 +89,12 @@ class DepthNodeConfig(StereoNodeConfig):
         "like an instrument in every pair (NaN depth, confidence 0), in stereo/instrument_mask with the instrument "
         'mask; "" = none',
     )
+    detect_overlays: bool = param(
+        False,
+        "find a console's or recorder's on-screen overlays (text, boxes, bars drawn at the same pixels of both "
+        "views: zero disparity, hard edges; lapnav.instruments.overlay, ~1-2 ms per 640x512 pair) in every pair "
+        "and mask them like an instrument, in union with the other masks",
+    )
     nan_on_instruments: bool = param(
         True,
         "masked pixels (instrument_mask_topic, compute_instrument_mask, static_mask) get NaN depth and confidence "

@@ -26,8 +26,9 @@ lapnav.instruments.regions):
    is near on < 10 % of that lies on the tissue and is dropped; one near on more than half is kept anywhere.
 4. Back to the image's size: the score bilinearly upsampled inside the kept regions, and recomputed from the
    full-size pixels on the band where the upsampled score is between 0.1 and 0.9 (the edges).
-5. Optional (``overlays``, off by default; stateful): console colours (saturated green or blue, no tissue hue) and
-   pure white text that stay at the same pixel for ``overlay_frames`` frames are masked too.
+5. Optional (``overlays``, off by default; stateful): console overlays (lapnav.instruments.overlay: textured
+   patches at zero disparity with the right image; console colours and pure white text that stay at the same
+   pixel without it) that persist for ``overlay_frames`` frames are masked too.
 
 Motion and residuals are not used, nor is the regions' elongation (the border and area rules sufficed on every
 set below; elongation would keep sutures).
@@ -91,7 +92,8 @@ from ..errors import InputError
 from ..params import param, validate
 from ..working_resolution import decimation
 from .cues import greyness, instrument_score, model_scale, relative_nearness
-from .regions import OverlayDetector, select_regions
+from .overlay import OverlayConfig, OverlayDetector
+from .regions import select_regions
 
 
 @dataclass
@@ -192,10 +194,10 @@ class InstrumentMaskConfig:
     )
     overlays: bool = param(
         False,
-        "also mask console overlays: console colours or pure white at the same pixel for overlay_frames frames "
-        "(stateful; a still camera over a blue-green tissue spot masks it)",
+        "also mask console overlays (lapnav.instruments.overlay: at zero disparity given the right image, else "
+        "console colours or pure white that stay at the same pixel) found in overlay_frames frames (stateful)",
     )
-    overlay_frames: int = param(15, "frames an overlay pixel must persist", unit="frames")
+    overlay_frames: int = param(5, "frames an overlay pixel must persist", unit="frames", range=(1, 1000))
 
     def __post_init__(self):
         validate(self)
@@ -218,7 +220,8 @@ class InstrumentMasker:
 
     def __init__(self, cfg: InstrumentMaskConfig | None = None):
         self.cfg = cfg or InstrumentMaskConfig()
-        self._overlay = OverlayDetector(self.cfg.overlay_frames) if self.cfg.overlays else None
+        ov = OverlayConfig(working_width=self.cfg.working_width, frames=self.cfg.overlay_frames)
+        self._overlay = OverlayDetector(ov) if self.cfg.overlays else None
 
     def compute(
         self,
@@ -228,6 +231,7 @@ class InstrumentMasker:
         model_depth: np.ndarray | None = None,
         *,
         kind: Literal["auto", "disparity", "depth"] = "auto",
+        right_rgb_rectified: np.ndarray | None = None,
     ) -> MaskResult:
         """The mask of one rectified left image (HxWx3 uint8 RGB).
 
@@ -236,7 +240,9 @@ class InstrumentMasker:
         only). ``kind`` "auto": depth when the median is below 1 (metres), else disparity. ``camera``: the
         rectified StereoCamera of the image (optional: the disparity's principal-point offset, the scale of
         model_depth against a disparity). ``model_depth``: the fusion model's depth rendered at the tracked pose
-        (m, NaN where the model has none): the tissue reference there instead of the local one."""
+        (m, NaN where the model has none): the tissue reference there instead of the local one.
+        ``right_rgb_rectified``: the pair's right image, for ``overlays`` (zero disparity; without it the overlay
+        detector falls back on console colours, lapnav.instruments.overlay)."""
         t0 = time.perf_counter()
         img = _check_image(left_rgb_rectified)
         cfg = self.cfg
@@ -259,15 +265,14 @@ class InstrumentMasker:
         thr = np.float32(cfg.threshold)
         dark = V < np.float32(cfg.dark_level)
         keep, regions = select_regions((a > thr).astype(np.uint8), a, rho, cfg, dark)
-        overlay = self._overlay.update(small, V) if self._overlay is not None else None
+        overlay = self._overlay.update(img, right_rgb_rectified) if self._overlay is not None else None
         if k == 1:
             score, mask = a, (a > thr) & (keep > 0)
         else:
             score, mask = self._upsample(img, a, keep, near, k, (W, H), factor)
-        if overlay is not None and overlay.any():
-            ov = overlay if k == 1 else cv2.resize(overlay.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
-            mask |= ov > 0
-            score = np.maximum(score, ov.astype(np.float32))
+        if overlay is not None and overlay.any():  # (at the image's size)
+            mask |= overlay
+            score = np.maximum(score, overlay.astype(np.float32))
         ms = (time.perf_counter() - t0) * 1e3
         return MaskResult(mask, score.astype(np.float32, copy=False), ms, regions, rho is not None)
 

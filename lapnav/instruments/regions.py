@@ -1,10 +1,9 @@
-"""Region rules of the instrument mask (lapnav.instruments.mask) and the optional console-overlay detector.
+"""Region rules of the instrument mask (lapnav.instruments.mask).
 
 Instruments enter the view through a port outside it, so every instrument region touches the image border (or is
 large); a specular highlight on tissue is small and inside the tissue; a pale patch of tissue that passes the
 appearance test lies on the tissue surface where the depth is known. ``select_regions`` keeps the connected
-candidate regions that fit that, ``OverlayDetector`` marks the pixels of a robot console's overlay (flat colours
-that tissue never has, pure white text) that stay at the same place frame after frame.
+candidate regions that fit that. (Console overlays: lapnav.instruments.overlay.)
 """
 
 from __future__ import annotations
@@ -64,29 +63,3 @@ def select_regions(
         keep |= big & clear & measured & (n_near > 0.5 * n_known)
     keep[0] = False
     return keep[lab].astype(np.uint8), int(keep.sum())
-
-
-class OverlayDetector:
-    """Console overlay pixels at the working size: console colours (saturation above 0.5, green or blue above
-    red: no tissue hue; brighter than 60) or pure white (>= 245, channels within 8), at the same pixel for
-    ``frames`` frames in a row (highlights and tissue move with the camera; a still camera over a blue-green
-    tissue spot is the failure case). Stateful: one detector per camera stream."""
-
-    def __init__(self, frames: int):
-        self.frames = int(frames)
-        self._count: np.ndarray | None = None
-
-    def reset(self) -> None:
-        self._count = None
-
-    def update(self, small: np.ndarray, V: np.ndarray) -> np.ndarray:
-        """Bool map of the overlay pixels after this frame (``small``: HxWx3 float32 RGB, ``V`` its channel max)."""
-        r, g, b = cv2.split(small)
-        m = cv2.min(cv2.min(r, g), b)
-        colour = ((V - m) > 0.5 * V) & (V > 60) & ((g > r) | (b > r))
-        white = (V >= 245) & ((V - m) <= 8)
-        cand = colour | white
-        if self._count is None or self._count.shape != cand.shape:
-            self._count = np.zeros(cand.shape, np.uint16)
-        self._count = np.where(cand, np.minimum(self._count + 1, 60000), 0).astype(np.uint16)
-        return self._count >= self.frames

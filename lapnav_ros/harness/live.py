@@ -162,6 +162,8 @@ def run_live(
         mask_params["instrument_mask_topic"] = GT_MASK_TOPIC
     if cfg.pipeline.instrument_mask == "computed":  # depth_node computes the mask of every pair
         mask_params["compute_instrument_mask"] = True
+    if cfg.pipeline.detect_overlays:  # and the console's overlays
+        mask_params["detect_overlays"] = True
     if cfg.pipeline.static_mask:  # and masks the fixed pixels too
         mask_params["static_mask"] = str(Path(cfg.pipeline.static_mask).resolve())
     if mask_params:

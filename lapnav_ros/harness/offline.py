@@ -40,7 +40,14 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print, quiet: bool = 
     out.mkdir(parents=True, exist_ok=True)
     p = cfg.pipeline
     pipe = MappingPipeline(
-        info.camera, cfg.depth, cfg.fusion, p.depth_source, cfg.rectify, p.instrument_mask, p.static_mask
+        info.camera,
+        cfg.depth,
+        cfg.fusion,
+        p.depth_source,
+        cfg.rectify,
+        p.instrument_mask,
+        p.static_mask,
+        p.detect_overlays,
     )
     rec = RunRecord()
     recorder = open_recorder(out, cfg.pipeline.rerun, info.camera.rectified_view())

@@ -15,11 +15,20 @@ pair's depth is computed while the topic has a publisher. The masked pixels' dep
 before the confidence and depth. A pair whose mask does not come in time, or comes malformed, is published
 unmasked and without stereo/instrument_mask, counted on /diagnostics (``no_mask``; a malformed mask also as
 ``invalid``) and logged: fusion_node then does not fuse it.
+
+Computed masks (``compute_instrument_mask``: lapnav.instruments from the image, and its depth's nearness;
+``detect_overlays``: a console's on-screen overlays, lapnav.instruments.overlay; ``static_mask``): every pair's
+mask from its images alone goes out on its arrival, so that fusion_node's image-only tracking has the mask of
+every image, the pairs the depth stage is too busy for included; the pair's depth comes with its full mask (the
+nearness cue added) just before it, under the same stamp. With ``instrument_mask_topic`` only the full mask is
+published (it needs the topic's); fusion_node's image-only tracking then wants fusion_node's own
+``instrument_mask_topic`` pointed at that topic too.
 """
 
 from __future__ import annotations
 
 import queue
+import threading
 
 import cv2
 import numpy as np
@@ -29,7 +38,7 @@ from stereo_msgs.msg import DisparityImage
 import msg_adapters as ma
 from lapnav.fusion.frame import mask_on_grid, read_mask
 from lapnav.geometry import backproject
-from lapnav.instruments import InstrumentMasker
+from lapnav.instruments import InstrumentMasker, OverlayDetector
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
 from lapnav.stereo.search_window import SearchWindow
@@ -68,7 +77,10 @@ class DepthNode(LapnavNode):
         self.masks, self.pub_mask, self._mask_topic = None, None, self.node_cfg.instrument_mask_topic
         self.static_mask = read_mask(self.node_cfg.static_mask) if self.node_cfg.static_mask else None
         self.masker = InstrumentMasker() if self.node_cfg.compute_instrument_mask else None
-        if self._mask_topic or self.static_mask is not None or self.masker is not None:  # with every depth
+        self.overlays = OverlayDetector() if self.node_cfg.detect_overlays else None
+        self._early: dict[int, np.ndarray] = {}  # stamp ns -> the pair's overlays, found on its arrival
+        self._early_lock = threading.Lock()  # (written by the executor, read by the depth workers)
+        if self._mask_topic or self.static_mask is not None or self.masker is not None or self.overlays is not None:
             self.pub_mask = self.create_publisher(Image, "stereo/instrument_mask", SENSOR_QOS)
         if self._mask_topic:
             self.masks = MaskInbox(keep=64, window=self.node_cfg.sync_window, slop=self.node_cfg.sync_slop)
@@ -77,7 +89,7 @@ class DepthNode(LapnavNode):
             )
         self.worker = self.newest_worker("stereo pair", self.on_pair, workers=self.node_cfg.workers)
         self.sync = StampSynchronizer(
-            2, slop=self.node_cfg.sync_slop, queue=8, window=self.node_cfg.sync_window, callback=self.worker.submit
+            2, slop=self.node_cfg.sync_slop, queue=8, window=self.node_cfg.sync_window, callback=self._on_synced
         )
         for i, side in enumerate(("left", "right")):
             topic = f"stereo/{side}/image_rect"
@@ -87,6 +99,43 @@ class DepthNode(LapnavNode):
         self.start_diagnostics(self.node_cfg.diagnostics_period)
         masks = f", instrument masks from {self.resolve_topic_name(self._mask_topic)}" if self._mask_topic else ""
         self.get_logger().info(f"depth_node ready (backend={self.cfg.backend}, device={self.cfg.device}{masks})")
+
+    def _on_synced(self, left_msg: Image, right_msg: Image) -> None:
+        """Every matched pair, on arrival: with computed masks or overlays, its image's mask goes out at once (so
+        that fusion_node's image-only tracking has the mask of every image, the pairs the depth stage is too busy
+        for included; the pair's depth comes with its full mask later), then the pair goes to the depth stage."""
+        if self.masker is not None or self.overlays is not None:
+            try:
+                self._early_mask(left_msg, right_msg)
+            except (ValueError, TypeError) as e:  # a malformed image: the depth stage drops it with the reason
+                self.get_logger().debug(f"no early mask: {e}")
+        self.worker.submit(left_msg, right_msg)
+
+    def _early_mask(self, left_msg: Image, right_msg: Image) -> None:
+        left = ma.image_to_pixels(left_msg)
+        rgb = left if left.ndim == 3 else np.repeat(left[..., None], 3, 2)
+        mask = None
+        if self.overlays is not None:  # stateful: every pair once, in arrival order (this executor thread)
+            right = ma.image_to_pixels(right_msg)
+            mask = self.overlays.update(rgb, right if right.ndim == 3 else np.repeat(right[..., None], 3, 2))
+            k = header_stamp_ns(left_msg)
+            with self._early_lock:
+                self._early[k] = mask
+                for old in [s for s in self._early if s < k - 2_000_000_000]:  # pairs the depth stage never took
+                    del self._early[old]
+        if self._mask_topic:  # the full mask needs the topic's, which depth_node waits for with the depth
+            return
+        if self.masker is not None:
+            app = self.masker.compute(rgb).mask  # the appearance alone (the depth's nearness comes with the depth)
+            mask = app if mask is None else mask | app
+        if self.static_mask is not None:
+            static = mask_on_grid(self.static_mask, (left_msg.width, left_msg.height))
+            if static is not None:
+                mask = static if mask is None else mask | static
+        if mask is None:
+            return
+        frame = left_msg.header.frame_id or "left_camera_optical_frame"
+        self.pub_mask.publish(mask_message(mask, left_msg.header.stamp, frame))
 
     def _instrument_mask(self, left_msg: Image, size: tuple[int, int]) -> np.ndarray | None:
         """The pair's mask (bool at ``size`` (W, H)), waited for up to MASK_WAIT_S while the topic has a
@@ -143,6 +192,10 @@ class DepthNode(LapnavNode):
                 return
             static = np.zeros(depth.shape, bool) if static is None else static
             mask = static if mask is None else mask | static
+        with self._early_lock:
+            overlays = self._early.pop(header_stamp_ns(left_msg), None)
+        if overlays is not None and overlays.shape == depth.shape and (mask is not None or self.masks is None):
+            mask = overlays if mask is None else mask | overlays
         if mask is not None:  # no depth on an instrument; its mask first, so that it is there with the depth
             if self.node_cfg.nan_on_instruments:
                 nan = np.float32(np.nan)
