@@ -70,7 +70,6 @@ def test_saved_recording_has_the_entity_tree_and_values(tmp_path):
     pts = rng.normal(size=(400, 3)) * 0.01 + [0, 0, 0.06]
     s.surfels(1.2, pts, rng.integers(0, 255, (400, 3)), np.full(400, 0.0004))
     s.surfels(1.2, pts, None, None)  # the same map again (fusion republishes it): not logged twice
-    s.path(1.2, np.array([[0, 0, 0], [0.001, 0, 0], [0.002, 0, 0]]))
     s.static_transform("left_camera_optical_frame", "right_camera_optical_frame", make_T(t=[0.0043, 0, 0]))
     s.static_transform("map", "map_1", make_T(t=[0.01, 0, 0]))
     assert s.pose(1.3, make_T(t=[0.001, 0, 0]), "map_1")  # a segment's pose, placed in map
@@ -80,7 +79,12 @@ def test_saved_recording_has_the_entity_tree_and_values(tmp_path):
             "lapnav/fusion_node": {
                 "level": 0,
                 "message": "tracking",
-                "values": {"processed_hz": "9.5", "input_hz /stereo/depth": "10", "drops_stale": "3", "state": "x"},
+                "values": {
+                    "processed_hz": "9.5",
+                    "input_hz /stereo/depth": "10",
+                    "drops_stale": "3",
+                    "drops_invalid": "0",
+                },
             }
         }
     )
@@ -114,10 +118,13 @@ def test_saved_recording_has_the_entity_tree_and_values(tmp_path):
     assert buf[0, 0] == 0 and buf[-1, -1] == 50  # NaN -> 0, 0.05 m -> 50 mm, decimated to 160 px
     poses = [r for r in rows["/map/camera"] if r.get("Transform3D:translation")]
     assert [p["Transform3D:translation"][0][0] for p in poses] == pytest.approx([0, 0.001, 0.002, 0.011])
+    strips = [r["LineStrips3D:strips"][0] for r in sorted(rows["/map/trajectory"], key=_t)]
+    assert np.array(strips[0])[:, 0] == pytest.approx([0, 0.001])  # drawn from the poses, from the second on
     assert len([r for r in rows["/map/surfels"] if r.get("Points3D:positions")]) == 1
     states = [r["StateChange:state"][0] for r in rows["/tracking"] if r.get("StateChange:state")]
     assert states == ["initialising", "tracking"]
     assert [r["Scalars:scalars"][0] for r in rows["/diagnostics/fusion_node/processed_hz"]] == [9.5]
+    assert "/diagnostics/fusion_node/drops_invalid" not in rows  # no plot of zeros
 
 
 def test_no_data_after_the_graph_stops(tmp_path):

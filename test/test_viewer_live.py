@@ -9,7 +9,6 @@ import subprocess
 import sys
 import time
 
-import cv2
 import numpy as np
 import pytest
 
@@ -140,10 +139,10 @@ def test_viewer_records_the_running_graph_and_its_restart(tmp_path):
     assert len([g for g in got if _sec(g[2]["time"]) > t_b]) >= 5, "nothing recorded from the restarted graph"
 
     # images and layers: real pictures, depth in the scene's range (the sim camera looks at tissue ~5 cm away)
-    imgs = [r for r in rows["/map/camera/left/image"] if r.get("EncodedImage:blob")]
+    imgs = [r for r in rows["/map/camera/left/image"] if r.get("Image:buffer")]  # raw RGB (jpeg_quality 0)
     assert len(imgs) >= 4
-    rgb = cv2.imdecode(np.frombuffer(bytes(imgs[-1]["EncodedImage:blob"][0]), np.uint8), cv2.IMREAD_COLOR)
-    assert rgb.shape == (256, 320, 3) and rgb.std() > 5
+    rgb = np.frombuffer(bytes(imgs[-1]["Image:buffer"][0]), np.uint8)
+    assert rgb.size == 256 * 320 * 3 and rgb.std() > 5
     depths = [r for r in rows["/map/camera/left/depth"] if r.get("DepthImage:buffer")]
     d = np.frombuffer(bytes(depths[-1]["DepthImage:buffer"][0]), np.uint16)
     assert (d > 0).mean() > 0.3 and 20 < np.median(d[d > 0]) < 200, (d > 0).mean()

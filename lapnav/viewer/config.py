@@ -25,7 +25,12 @@ class ViewerConfig:
     image_width: int = param(
         320, "images and depth layers decimated (integer factor) to at most this width, 0 = as received", unit="px"
     )
-    jpeg_quality: int = param(75, "JPEG quality of the logged images, 0 = raw RGB", range=(0, 100))
+    jpeg_quality: int = param(
+        0,
+        "JPEG quality of the logged images, 0 = raw RGB (the default: the web viewer in headless Chromium showed JPEG "
+        "images only as 'loading'; 75 makes a long --save ~10x smaller)",
+        range=(0, 100),
+    )
     map_period: float = param(
         1.0,
         "at least this long between logged surfel maps (fusion_node publishes one every surfels_period, 2 s)",
@@ -34,6 +39,12 @@ class ViewerConfig:
     )
     max_map_points: int = param(150_000, "a larger map is logged as a random subset of this many surfels")
     path_period: float = param(1.0, "at least this long between logged camera paths", unit="s", live=True)
+    nice: int = param(
+        10,
+        "added to the process's niceness at start (lower CPU priority: where CPU is short the graph gets it first "
+        "and the viewer drops frames), 0 = unchanged",
+        range=(0, 19),
+    )
     stale_after: float = param(
         3.0,
         "no pose, depth or tracking verdict for this long: the state timeline shows 'no data' (graph down)",

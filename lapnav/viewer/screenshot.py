@@ -141,11 +141,7 @@ def shoot(url: str, wait: float = 20.0, size: tuple[int, int] = (1600, 900), exe
                 {"width": w, "height": h, "deviceScaleFactor": 1, "mobile": False},
                 session=s,
             )
-            pipe.send("Page.navigate", {"url": url}, session=s)
-            pipe.drain(wait)
-            shot = pipe.send("Page.captureScreenshot", {"format": "png"}, session=s, timeout=60)
-            title = pipe.send("Runtime.evaluate", {"expression": "document.title", "returnByValue": True}, session=s)
-            gl = pipe.send(
+            gl = pipe.send(  # asked on the blank page: the viewer's page may be too busy to answer soon
                 "Runtime.evaluate",
                 {
                     "expression": "(() => { const g = document.createElement('canvas').getContext('webgl2'); "
@@ -153,6 +149,15 @@ def shoot(url: str, wait: float = 20.0, size: tuple[int, int] = (1600, 900), exe
                     "returnByValue": True,
                 },
                 session=s,
+            )
+            pipe.send("Page.navigate", {"url": url}, session=s)
+            pipe.drain(wait)
+            # a loaded machine with a software rasterizer may take a while to produce the frame
+            shot = pipe.send(
+                "Page.captureScreenshot", {"format": "png", "optimizeForSpeed": True}, session=s, timeout=180
+            )
+            title = next(  # from the browser, not the page's (busy) main thread
+                (t.get("title", "") for t in pipe.send("Target.getTargets")["targetInfos"] if t["targetId"] == page), ""
             )
             console = []
             for e in pipe.events:
@@ -164,7 +169,7 @@ def shoot(url: str, wait: float = 20.0, size: tuple[int, int] = (1600, 900), exe
                     console.append(f"exception: {d.get('exception', {}).get('description', d.get('text', ''))}")
             return PageShot(
                 base64.b64decode(shot["data"]),
-                title["result"].get("value", ""),
+                title,
                 console,
                 gl["result"].get("value", "") or "",
             )
@@ -188,10 +193,13 @@ def main(argv=None) -> int:
     ap.add_argument("out", type=Path)
     ap.add_argument("--wait", type=float, default=20.0, help="seconds the page runs before the shot")
     ap.add_argument("--size", default="1600x900", help="WIDTHxHEIGHT")
+    ap.add_argument("--json", type=Path, default=None, help="also write the title, WebGL renderer and console here")
     a = ap.parse_args(argv)
     w, h = (int(x) for x in a.size.split("x"))
     shot = shoot(a.url, a.wait, (w, h))
     a.out.write_bytes(shot.png)
+    if a.json is not None:
+        a.json.write_text(json.dumps({"title": shot.title, "webgl": shot.webgl, "console": shot.console}) + "\n")
     print(f"{a.out}: title {shot.title!r}, WebGL {shot.webgl or 'none'}, {len(shot.console)} console messages")
     from collections import Counter
 

@@ -10,7 +10,7 @@ Entity tree (the conventions of lapnav.viz's run.rrd; ``map`` = the reconstructi
     map/camera/left/confidence   Image L (confidence x 255) of the same stamp
     map/camera/left/instrument_mask  SegmentationImage (1 = instrument / overlay) of the same stamp
     map/camera/right             Transform3D T_left_right (from /tf_static)
-    map/trajectory               the fused camera path (/lapnav/path), a line strip
+    map/trajectory               the camera's path (its poses since the stamps last went back), a line strip
     map/surfels                  the surfel map (/lapnav/surfels): coloured points, radius = surfel radius
     map/localize                 /localize answers (a Transform3D + Pinhole, the latest; see log_localize)
     tracking                     StateChange: tracking / initialising / relocalized / lost / no data
@@ -25,7 +25,8 @@ stamps: camera data, poses, map, verdicts; a timestamp for epoch stamps, a durat
 Throttling: one gate per camera stamp (``choose``): an image, its depth, confidence and mask are logged together or
 not at all, at most ``image_rate`` per second; the map at most every ``map_period``, the path every
 ``path_period``; poses and verdicts always (small). The caller asks before converting a message (``choose``,
-``want_map``, ``want_path``), so what is not shown costs only the look at its stamp.
+``want_map``), so what is not shown costs only the look at its stamp. The path is drawn from the poses: a
+/lapnav/path message holds every fused pose (thousands after a few minutes) and costs ~0.1 s to deserialise.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ import rerun as rr
 from .config import ViewerConfig
 
 _EST = (40, 120, 230)
+MAX_PATH = 20_000  # positions kept for map/trajectory
 _LEVELS = ("INFO", "WARN", "ERROR", "CRITICAL")
 STATES = ("tracking", "initialising", "relocalized", "lost", "no data")
 _STATE_COLORS = ((40, 200, 60), (230, 200, 40), (60, 160, 230), (220, 40, 40), (130, 130, 130))
@@ -110,7 +112,7 @@ def blueprint():
                 rrb.StateTimelineView(origin="tracking", name="tracking state"),
                 rrb.TextLogView(origin="tracking/log", name="tracking verdicts"),
                 rrb.TimeSeriesView(origin="diagnostics", name="diagnostics"),
-                row_shares=[3, 2, 1, 1, 2],
+                row_shares=[4, 3, 1, 2, 3],
             ),
             column_shares=[3, 2],
         ),
@@ -130,6 +132,8 @@ class LiveStream:
         self._image_gate = RateGate(1.0 / cfg.image_rate)
         self._map_gate = RateGate(cfg.map_period)
         self._path_gate = RateGate(cfg.path_period)
+        self._traj: list[np.ndarray] = []  # camera positions of this run (map/trajectory)
+        self._traj_stamp = -np.inf
         self._stamp_kind: str | None = None
         self._camera: tuple | None = None  # (K, width, height) of the camera_info last seen
         self._pinhole: tuple | None = None  # (K bytes, w, h) logged
@@ -137,6 +141,7 @@ class LiveStream:
         self._state: str | None = None
         self._verdict: str | None = None
         self._node_state: dict[str, str] = {}
+        self._series: set[str] = set()  # the diagnostics series logged so far
         self._last_data = None  # wall time of the last pose / depth / verdict
         self._rng = np.random.default_rng(0)
         self._last_map: tuple | None = None  # (stamp, points) of the map last logged
@@ -223,9 +228,6 @@ class LiveStream:
 
     def want_map(self, now: float | None = None) -> bool:
         return self._map_gate(time.monotonic() if now is None else now)
-
-    def want_path(self, now: float | None = None) -> bool:
-        return self._path_gate(time.monotonic() if now is None else now)
 
     # ------------------------------------------------------------------ camera
     def camera(self, K, width: int, height: int) -> None:
@@ -335,13 +337,16 @@ class LiveStream:
         self._time(stamp)
         self._last_data = self.clock()
         self._log("pose", "map/camera", _transform(T))
+        if self._traj and stamp < self._traj_stamp:  # the stamps went back: another run (a replay, a new camera)
+            self._traj = []
+        self._traj_stamp = stamp
+        self._traj.append(T[:3, 3].astype(np.float32))
+        if len(self._traj) > MAX_PATH:  # bounded: every other pose of the older half
+            half = len(self._traj) // 2
+            self._traj = self._traj[:half:2] + self._traj[half:]
+        if len(self._traj) >= 2 and self._path_gate(time.monotonic()):
+            self._log("path", "map/trajectory", rr.LineStrips3D([np.array(self._traj)], colors=[_EST], radii=[0.0002]))
         return True
-
-    def path(self, stamp: float, positions: np.ndarray) -> None:
-        """The fused camera path, (N, 3) positions in map."""
-        p = np.asarray(positions, np.float32).reshape(-1, 3)
-        self._time(stamp)
-        self._log("path", "map/trajectory", rr.LineStrips3D([p], colors=[_EST], radii=[0.0002]))
 
     def surfels(self, stamp: float, xyz: np.ndarray, rgb: np.ndarray | None = None, radius=None) -> None:
         """The surfel map: (N, 3) positions in map, (N, 3) uint8 colours, (N,) radii (m)."""
@@ -404,8 +409,10 @@ class LiveStream:
             for key, val in v.items():
                 if key.startswith("input_hz "):
                     ent = f"{base}/input_hz/{key.split(' ', 1)[1].strip('/').replace('/', '_')}"
-                elif key in ("processed_hz", "latency_p50_ms", "latency_max_ms") or key.startswith("drops_"):
+                elif key in ("processed_hz", "latency_p50_ms", "latency_max_ms"):
                     ent = f"{base}/{key}"
+                elif key.startswith("drops_") and (val not in ("0", "0.0") or f"{base}/{key}" in self._series):
+                    ent = f"{base}/{key}"  # a drop count once it is not zero (a plot of zeros tells nothing)
                 else:
                     continue
                 try:
@@ -413,6 +420,7 @@ class LiveStream:
                 except ValueError:
                     continue
                 if np.isfinite(x):
+                    self._series.add(ent)
                     self.rec.log(ent, rr.Scalars(x))
             msg = str(st.get("message", ""))
             if _kind(msg) != self._node_state.get(node):

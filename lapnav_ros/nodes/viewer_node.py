@@ -1,28 +1,31 @@
 """viewer_node: a live rerun view of the running graph (``lapnav view``; lapnav.viewer is what it logs).
 
 Subscribes (names relative to its namespace, as the graph's): stereo/left/image_rect, stereo/depth,
-stereo/confidence, stereo/instrument_mask (where published), stereo/left/camera_info, lapnav/pose, lapnav/path,
-lapnav/surfels, lapnav/tracking, and /tf, /tf_static, /diagnostics. Streams to a native viewer (``spawn``), a
+stereo/confidence, stereo/instrument_mask (where published), stereo/left/camera_info, lapnav/pose (the frustum and
+the path drawn from it: lapnav/path, every fused pose in one message, costs ~0.1 s per message to deserialise),
+lapnav/surfels, lapnav/tracking, and /tf_static, /diagnostics. Streams to a native viewer (``spawn``), a
 rerun server (``connect``), the web viewer it serves (``web``) and/or a .rrd file (``save``).
 
 It never slows the graph: it is a process of its own; frame-sized topics are subscribed raw and best-effort with
 a depth of 1 (a slow viewer loses frames, no publisher waits or queues for it), and a frame is deserialised only
 when the viewer's gate keeps it (lapnav.viewer.LiveStream.choose: at most ``image_rate`` stamps per second); the
-map at most every ``map_period``, the path every ``path_period``. It subscribes to nothing a node publishes only
-on demand (stereo/disparity, stereo/points2); fusion_node publishes lapnav/surfels only while someone subscribes,
-so a viewer makes fusion_node serialise its map every ``surfels_period`` (2 s; measured in docs/figures.md).
+map at most every ``map_period``, the path every ``path_period``. It runs at a lower CPU priority (``nice``,
+10): where the machine is short of CPU, the graph gets it first and the viewer drops frames. It subscribes to
+nothing a node publishes only on demand (stereo/disparity, stereo/points2); fusion_node publishes lapnav/surfels
+only while someone subscribes, so a viewer makes fusion_node serialise its map every ``surfels_period`` (2 s;
+measured in docs/figures.md).
 Started before the graph, it waits; a restarted graph is picked up again (DDS rediscovers it); 'no data' marks
 the gap on the state timeline. A bad message is logged and dropped.
 """
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
-from nav_msgs.msg import Path as PathMsg
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -47,13 +50,15 @@ def _qos(depth: int, reliable: bool) -> QoSProfile:
 
 FRAME_QOS = _qos(1, reliable=False)  # images: the newest only, nobody waits for the viewer
 SMALL_QOS = _qos(10, reliable=False)  # poses, verdicts, diagnostics, tf
-CLOUD_QOS = _qos(1, reliable=True)  # the map and the path: few, large (a lost fragment would lose it whole)
+CLOUD_QOS = _qos(1, reliable=True)  # the map: few, large (a lost fragment would lose it whole)
 
 
 class ViewerNode(LapnavNode):
     def __init__(self):
         super().__init__("viewer_node")
         self.cfg = self.declare_config(ViewerConfig)
+        if self.cfg.nice > 0:
+            os.nice(self.cfg.nice)  # the graph first where CPU is short (only ever lowers this process's priority)
         self.stream = LiveStream(self.cfg, ns=self.get_namespace())
         try:
             addresses = self.stream.open()
@@ -70,9 +75,9 @@ class ViewerNode(LapnavNode):
         ]
         for topic, fn in raw:
             self._sub(Image, topic, fn, FRAME_QOS, raw=True)
-        self._sub(CameraInfo, "stereo/left/camera_info", self._on_camera_info, SMALL_QOS)
+        self._info_body = b""  # the last camera_info's bytes after its stamp: unchanged ones are not converted
+        self._sub(CameraInfo, "stereo/left/camera_info", self._on_camera_info, SMALL_QOS, raw=True)
         self._sub(PoseStamped, "lapnav/pose", self._on_pose, SMALL_QOS)
-        self._sub(PathMsg, "lapnav/path", self._on_path, CLOUD_QOS, raw=True)
         self._sub(PointCloud2, "lapnav/surfels", self._on_surfels, CLOUD_QOS, raw=True)
         self._sub(DiagnosticArray, "lapnav/tracking", self._on_tracking, SMALL_QOS)
         self._sub(DiagnosticArray, "/diagnostics", self._on_diagnostics, SMALL_QOS)
@@ -125,8 +130,12 @@ class ViewerNode(LapnavNode):
         if msg is not None:
             self.stream.instrument_mask(stamp_to_sec(msg.header.stamp), ma.image_to_mono(msg))
 
-    def _on_camera_info(self, msg: CameraInfo) -> None:
-        cam = ma.camera_info_to_model(msg)
+    def _on_camera_info(self, data: bytes) -> None:
+        body = bytes(data[12:])  # after the CDR header and the stamp: every camera_info of a camera is the same
+        if body == self._info_body:
+            return
+        cam = ma.camera_info_to_model(deserialize_message(data, CameraInfo))
+        self._info_body = body
         P = np.asarray(cam.P, np.float64).reshape(3, 4)  # the rectified projection: what image_rect is in
         K = P[:, :3] if np.any(P[:, :3]) else np.asarray(cam.K, np.float64).reshape(3, 3)
         self.stream.camera(K, cam.width, cam.height)
@@ -136,14 +145,6 @@ class ViewerNode(LapnavNode):
         T = ma.pose_stamped_to_matrix(msg)
         if not self.stream.pose(stamp_to_sec(msg.header.stamp), T, msg.header.frame_id):
             self.drop("pose", f"frame {msg.header.frame_id!r} is not placed in map (no /tf_static for it yet)")
-
-    def _on_path(self, data: bytes) -> None:
-        if not self.stream.want_path():
-            return
-        msg = deserialize_message(data, PathMsg)
-        if msg.poses:
-            _, Ts = ma.path_to_matrices(msg)
-            self.stream.path(stamp_to_sec(msg.header.stamp), Ts[:, :3, 3])
 
     def _on_surfels(self, data: bytes) -> None:
         if not self.stream.want_map():
