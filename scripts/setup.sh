@@ -94,4 +94,11 @@ export FASTDDS_DEFAULT_PROFILES_FILE="\$_lapnav_profile"
 unset _lapnav_profile
 export RERUN_STRICT=0
 ENV
+# headless Chromium (Debian's package) for the web viewer's browser test, test/test_viewer_web.py (docs/viewer.md);
+# where it cannot be installed (not root, no apt) that test skips and says so; .ci/run requires it
+if ! command -v chromium >/dev/null 2>&1 && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+  echo "[setup] installing chromium (the web viewer's browser test)"
+  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } ||
+    echo "[setup] chromium could not be installed: test/test_viewer_web.py will skip" >&2
+fi
 echo "[setup] ok: . $VENV/lapnav-env.sh"
