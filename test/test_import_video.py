@@ -101,6 +101,72 @@ def test_bad_input_is_exit_2_naming_the_file(flight, tmp_path, args, needle):
     assert not (tmp_path / "bag").exists()
 
 
+def test_overlay_mask_goes_into_the_bag_and_run_bag_ignores_it(flight, tmp_path):
+    """--overlay-mask: a recorder's fixed overlays (a status bar and a date stamp burned into both views) are
+    stored rectified in the bag (overlay_mask.png) and run-bag ignores them in every frame: no depth there in the
+    outputs; a mask of another size is exit 2 naming the file."""
+    import json
+
+    from lapnav.sim.overlays import burn_overlays
+    from lapnav_ros.bags import read_messages as read
+
+    d, frames = flight
+    views, gt = [], None
+    for f in frames:
+        left, gt = burn_overlays(f.left, 0.0, warning=False)
+        right, _ = burn_overlays(f.right, 0.0, warning=False)
+        views.append(np.hstack([left, right]))
+    h, w = views[0].shape[:2]
+    vw = cv2.VideoWriter(str(tmp_path / "ov.avi"), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (w, h))
+    for v in views:
+        vw.write(cv2.cvtColor(v, cv2.COLOR_RGB2BGR))
+    vw.release()
+    cv2.imwrite(str(tmp_path / "ov.png"), np.where(gt, 255, 0).astype(np.uint8))
+    calib = ["--calibration", str(d / "left.yaml"), str(d / "right.yaml")]
+    bag = tmp_path / "bag"
+    r = lapnav(
+        [
+            "import-video",
+            str(tmp_path / "ov.avi"),
+            "-o",
+            str(bag),
+            *calib,
+            "--overlay-mask",
+            str(tmp_path / "ov.png"),
+            "--quiet",
+        ],
+        tmp_path,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    stored = cv2.imread(str(bag / "overlay_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    assert stored[gt].all() and stored.mean() <= gt.mean() * 1.3  # rectified (here: nearly the identity)
+    out = tmp_path / "run"
+    r = lapnav(["run-bag", str(bag), "-o", str(out), "--no-rerun", "--quiet"], tmp_path)
+    assert r.returncode == 0 and "overlay_mask.png is ignored" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
+    assert json.loads((out / "report.json").read_text())["config"]["pipeline"]["static_mask"].endswith(
+        "overlay_mask.png"
+    )
+    import msg_adapters as ma
+
+    depths = [ma.image_to_array(m) for _, _, m in read(out / "outputs.mcap", ["/stereo/depth"])]
+    assert depths and all(np.isnan(dm[stored]).all() and np.isfinite(dm[~stored]).mean() > 0.5 for dm in depths)
+    cv2.imwrite(str(tmp_path / "small.png"), np.zeros((10, 10), np.uint8))
+    r = lapnav(
+        [
+            "import-video",
+            str(tmp_path / "ov.avi"),
+            "-o",
+            str(tmp_path / "bag2"),
+            *calib,
+            "--overlay-mask",
+            str(tmp_path / "small.png"),
+            "--quiet",
+        ],
+        tmp_path,
+    )
+    assert r.returncode == 2 and "small.png: overlay mask is 10x10" in r.stderr, r.stderr[-2000:]
+
+
 def test_the_surgt_da_vinci_clip_rectifies(shared_data, tmp_path):
     """The real SurgT side-by-side mp4 (H.264, 2560x1024) with its SCARED-style calibration: 10 raw 1280x1024
     frames at 25 fps; rectified with the calibration, matched features lie on the same row to <= 0.5 px."""

@@ -21,6 +21,7 @@ from pathlib import Path
 from lapnav.config import config_from_dict
 from lapnav.errors import InputError
 from lapnav.pipeline import PipelineConfig
+from lapnav_ros.cli.import_video import OVERLAY_MASK
 
 COMMAND = "run-bag"
 HELP = "run the pipeline over a bag (in-process or --live node graph) and write a report"
@@ -118,6 +119,11 @@ def run(args) -> int:
     if over:
         merged = {**{k: getattr(cfg.pipeline, k) for k in PipelineConfig.__dataclass_fields__}, **over}
         cfg.pipeline = config_from_dict(PipelineConfig, merged, "command line")
+    bag_overlays = Path(args.bag) / OVERLAY_MASK  # import-video --overlay-mask
+    if not cfg.pipeline.static_mask and bag_overlays.is_file():
+        print(f"run-bag: the bag's {OVERLAY_MASK} is ignored in every frame (the static mask)", flush=True)
+        merged = {**{k: getattr(cfg.pipeline, k) for k in PipelineConfig.__dataclass_fields__}}
+        cfg.pipeline = config_from_dict(PipelineConfig, {**merged, "static_mask": str(bag_overlays)}, "the bag")
     if cfg.pipeline.static_mask:  # a bad file: exit 2 now, not after the mapping
         from lapnav.fusion.frame import read_mask
 
