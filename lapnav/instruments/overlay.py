@@ -11,9 +11,9 @@ to ``working_width``):
 
 * the left image is textured along its rows: the mean horizontal gradient |d/dx| is at least ``edge_level``
   (horizontal stripes, a shaft seen side-on, match at any disparity and say nothing);
-* the right image matches it at the same pixel, within +-``max_shift`` px horizontally and +-1 px vertically
-  (a recording rectified after the overlay was burned in moves it a little): the mean absolute difference is
-  below ``match_ratio`` of that texture.
+* the right image is textured alike there (within 30 %) and matches it at the same pixel, within
+  +-``max_shift`` px horizontally and +-1 px vertically (a recording rectified after the overlay was burned in
+  moves it a little): the mean absolute difference is below ``match_ratio`` of that texture.
 
 Without a right image (appearance only) the candidates are the console colours (saturation above 0.5 with green
 or blue above red: no tissue hue; brighter than 60) and pure white text (>= 245, channels within 8) whose patch
@@ -77,6 +77,9 @@ class OverlayConfig:
         unit="grey levels",
         range=(0.0, 255.0),
     )
+    fill_dark: float = param(
+        12.0, "the fill does not pass through pixels darker than this (unlit)", unit="grey levels", range=(0.0, 255.0)
+    )
     max_shift: int = param(
         2, "horizontal tolerance of 'zero disparity' (+-1 px vertically too)", unit="px", range=(0, 16)
     )
@@ -93,6 +96,7 @@ class OverlayDetector:
         self._count: np.ndarray | None = None
         self._prev: np.ndarray | None = None
         self._same: np.ndarray | None = None
+        self._lit: np.ndarray | None = None
 
     def reset(self) -> None:
         """Forget the history (a new stream)."""
@@ -113,6 +117,7 @@ class OverlayDetector:
             R = _gray(_small(right, k))
             cand = self._zero_disparity(gray, R)
             self._same = cv2.blur(cv2.absdiff(gray, R), (3, 3)) < cfg.fill_level
+            self._lit = (gray >= cfg.fill_dark).astype(np.uint8)
         else:
             cand = self._console_colours(small, gray)
         self._prev = gray
@@ -133,9 +138,13 @@ class OverlayDetector:
     def _fill(self, ov: np.ndarray) -> np.ndarray:
         """The flat parts of the overlays found (a box's inside, a bar between its words): the pixels whose two
         views are the same at the same pixel (3x3 mean absolute difference below fill_level) in solid 5x5 blocks
-        connected to an overlay found, grown back by 2 px."""
+        connected to an overlay found, grown back by 2 px. Unlit pixels (below fill_dark: a video's black frame,
+        what rectification leaves black, the same in both views) are not passed through: a flood would reach
+        flat parts of the scene (a shaft) from there."""
         same = self._same.astype(np.uint8)
-        solid = cv2.erode(same, np.ones((5, 5), np.uint8))  # flat overlay parts are solid, tissue's speckled
+        solid = (
+            cv2.erode(same, np.ones((5, 5), np.uint8)) & self._lit
+        )  # flat overlay parts are solid, tissue's speckled
         n, lab = cv2.connectedComponents(solid | ov, connectivity=4)
         hit = np.zeros(n, bool)
         hit[np.unique(lab[ov > 0])] = True
@@ -147,6 +156,10 @@ class OverlayDetector:
         # horizontal texture only: a disparity shifts along rows, so a patch of horizontal stripes (a shaft seen
         # side-on, a bar's upper edge) matches at any disparity and says nothing
         texture = cv2.blur(np.abs(cv2.Sobel(L, cv2.CV_32F, 1, 0, ksize=1)), (5, 5))
+        # ... and the right view textured alike at the same pixel (an edge of the left view next to a flat region
+        # matches a flat right view in a window that straddles it)
+        texture_r = cv2.blur(np.abs(cv2.Sobel(R, cv2.CV_32F, 1, 0, ksize=1)), (5, 5))
+        alike = cv2.min(texture, texture_r) >= 0.7 * cv2.max(texture, texture_r)
         best = None
         pad = cfg.max_shift + 1
         Rp = cv2.copyMakeBorder(R, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
@@ -156,7 +169,7 @@ class OverlayDetector:
                 Rs = Rp[pad + dy : pad + dy + h, pad + dx : pad + dx + w]
                 d = cv2.blur(cv2.absdiff(L, Rs), (5, 5))
                 best = d if best is None else np.minimum(best, d)
-        return (texture >= cfg.edge_level) & (best < cfg.match_ratio * texture)
+        return (texture >= cfg.edge_level) & alike & (best < cfg.match_ratio * texture)
 
     def _console_colours(self, small: np.ndarray, gray: np.ndarray) -> np.ndarray:
         if small.ndim == 2:
