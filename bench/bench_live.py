@@ -21,7 +21,7 @@ both also on the 1280x1024 flight; ``debias10`` = depth's bias curve calibrated 
 ``kf6mm`` = relocalization keyframes 6 mm apart instead of 3; ``noreloc`` = no relocalization (what its keyframes cost).
 ``noimage`` = fusion_node without image-only tracking (``track_images: false``: a pose only for frames with depth).
 ``computed_mask`` = run-bag ``--instrument-mask computed`` (depth_node's CPU instrument mask; with the
-``inst640`` flight: sim640's flight with two instruments).
+``inst640`` flight: sim640's flight with two instruments). ``overlays`` = depth_node ``detect_overlays: true``.
 ``basin08`` = image-only tracking as before its coarsest level was band-passed (``image_coarse_band: 0``,
 ``image_max_motion: 0.08``).
 Usage: ``python bench/bench_live.py [--frames 120] [--json OUT] [--flights sim640,real640,sim1280]
@@ -60,6 +60,7 @@ PROFILES = {
     # depth_node's CPU instrument mask on every pair (run-bag --instrument-mask computed), fusion and /localize
     # ignoring it: on inst640 against sim640's default (issue 28: poses/s >= 0.9x the flight without instruments)
     "computed_mask": {"arg.--instrument-mask": "computed"},
+    "overlays": {"depth.detect_overlays": "true"},  # depth_node's console-overlay detector on every pair
 }
 # the profiles also run on the 1280x1024 flight
 FULL_SIZE_PROFILES = ("default", "glibc_malloc", "rect_full", "noimage", "basin08")
