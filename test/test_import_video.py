@@ -141,11 +141,10 @@ def test_overlay_mask_goes_into_the_bag_and_run_bag_ignores_it(flight, tmp_path)
     stored = cv2.imread(str(bag / "overlay_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
     assert stored[gt].all() and stored.mean() <= gt.mean() * 1.3  # rectified (here: nearly the identity)
     out = tmp_path / "run"
-    r = lapnav(["run-bag", str(bag), "-o", str(out), "--no-rerun", "--quiet"], tmp_path)
+    r = lapnav(["run-bag", str(bag), "-o", str(out), "--no-rerun", "--quiet", "--detect-overlays"], tmp_path)
     assert r.returncode == 0 and "overlay_mask.png is ignored" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
-    assert json.loads((out / "report.json").read_text())["config"]["pipeline"]["static_mask"].endswith(
-        "overlay_mask.png"
-    )
+    pipeline = json.loads((out / "report.json").read_text())["config"]["pipeline"]
+    assert pipeline["static_mask"].endswith("overlay_mask.png") and pipeline["detect_overlays"] is True
     import msg_adapters as ma
 
     depths = [ma.image_to_array(m) for _, _, m in read(out / "outputs.mcap", ["/stereo/depth"])]

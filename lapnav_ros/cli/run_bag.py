@@ -66,6 +66,13 @@ def add_arguments(p) -> None:
         metavar="IMAGE",
         help="a fixed mask image (nonzero = ignore, the camera's size: console overlays, the scope's border)",
     )
+    p.add_argument(
+        "--detect-overlays",
+        action="store_true",
+        default=None,
+        help="find a console's on-screen overlays (zero disparity, hard edges) and ignore them (params/pipeline.yaml "
+        "detect_overlays; --live: depth_node's)",
+    )
     p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
     p.add_argument("--no-rerun", action="store_true", help="do not write run.rrd")
     p.add_argument("--quiet", action="store_true", help="no progress bars (tqdm, on stderr)")
@@ -110,6 +117,7 @@ def run(args) -> int:
             ("depth_source", args.depth_source),
             ("instrument_mask", args.instrument_mask),
             ("static_mask", args.static_mask),
+            ("detect_overlays", args.detect_overlays),
             ("max_frames", args.max_frames),
         )
         if v is not None
