@@ -201,6 +201,7 @@ def flight_accuracy(
     backends: list[tuple[str, dict]] | None = None,
     size: tuple[int, int] = (640, 512),
     glitches: tuple = (),
+    stream: int = 0,
 ) -> dict:
     """Depth accuracy on one simulated flight (every ``every``-th of ``frames`` frames, ``size``, 640x512 by
     default): plain SGBM's RMSE (mm) over its own answered pixels against the RMSE of what /stereo/depth carries
@@ -208,7 +209,9 @@ def flight_accuracy(
     densities; and the median ms per frame of each on the same frames (the stream's figure: the search window
     follows the scene). ``overrides``: DepthConfig fields set in the tuned configurations (``--set``);
     ``backends``: more published depths (``backend_specs``: label, DepthConfig fields over ``overrides``), each
-    timed (wall and CPU ms) on the same frames, interleaved with the bare OpenCV call of plain SGBM."""
+    timed (wall and CPU ms) on the same frames, interleaved with the bare OpenCV call of plain SGBM. ``stream``
+    N > 0: the first N frames of the flight one after the other, every one scored (``every`` unused), without
+    the whole-range row (a temporal backend needs consecutive frames; the flight's own speed)."""
     from lapnav.sim import SimConfig
     from lapnav.sim.sequence import iter_frames, prepare
 
@@ -218,7 +221,7 @@ def flight_accuracy(
     scene, cam, poses, _ = prepare(cfg)
     kw = overrides or {}
     est, plain = DepthEstimator(DepthConfig(**kw)), DepthEstimator(plain_sgbm_config())
-    whole = DepthEstimator(DepthConfig(**{**kw, "search_track": False}))
+    whole = None if stream else DepthEstimator(DepthConfig(**{**kw, "search_track": False}))
     extra = [(label, DepthEstimator(DepthConfig(**{**kw, **fields}))) for label, fields in (backends or [])]
     bare = _bare_plain(cam)
     g, p, t, u, ms, ms_whole, ms_plain = [], [], [], [], [], [], []
@@ -226,11 +229,12 @@ def flight_accuracy(
     ex = {label: ([], [], []) for label, _ in extra}  # depths, ms, CPU ms
     # with glitches the frames are rendered by their index in the flight (where the glitches are); without, as
     # before (the every-th poses, numbered 0, 1, ...: the figures of docs/figures.md)
-    rendered = (
-        iter_frames(cfg, scene, cam, poses, indices=range(0, frames, every))
-        if cfg.glitches
-        else iter_frames(cfg, scene, cam, poses[::every])
-    )
+    if stream:
+        rendered = iter_frames(cfg, scene, cam, poses, indices=range(min(stream, frames)))
+    elif cfg.glitches:
+        rendered = iter_frames(cfg, scene, cam, poses, indices=range(0, frames, every))
+    else:
+        rendered = iter_frames(cfg, scene, cam, poses[::every])
     for fr in rendered:
         ok = np.isfinite(fr.gt_depth)
         g.append(fr.gt_depth[ok])
@@ -245,9 +249,13 @@ def flight_accuracy(
         t.append(r.depth[ok])
         ms.append(r.ms)
         cpu.append(c_ms)
-        r = whole.compute(fr.left, fr.right, cam)
-        u.append(r.depth[ok])
-        ms_whole.append(r.ms)
+        if whole is not None:
+            r = whole.compute(fr.left, fr.right, cam)
+            u.append(r.depth[ok])
+            ms_whole.append(r.ms)
+        else:
+            u.append(np.full(int(ok.sum()), np.nan, np.float32))
+            ms_whole.append(float("nan"))
         for label, e in extra:
             r, _, c_ms = _timed(lambda fr=fr, e=e: e.compute(fr.left, fr.right, cam))
             ex[label][0].append(r.depth[ok])
@@ -261,7 +269,8 @@ def flight_accuracy(
         "motion": motion,
         "size": f"{size[0]}x{size[1]}",
         "glitches": [str(x) for x in cfg.glitches],
-        "frames": len(poses[::every]),
+        "frames": len(ms),
+        "stream": int(stream),
         "plain_density": float(pv.mean()),
         "plain_rmse_mm": rmse(p[pv], g[pv]),
         "density": float(tv.mean()),
@@ -270,6 +279,7 @@ def flight_accuracy(
         "whole_range_rmse_mm": rmse(u[uv], g[uv]),
         "ms_median": float(np.median(ms)),
         "cpu_ms_median": float(np.median(cpu)),
+        "cpu_ms_mean": float(np.mean(cpu)),
         "whole_range_ms_median": float(np.median(ms_whole)),
         "plain_ms_median": float(np.median(ms_plain)),
         "plain_cpu_ms_median": float(np.median(cpu_plain)),
@@ -291,12 +301,18 @@ def flight_accuracy(
             "rmse_mm": rmse(d[dv], g[dv]),
             "ms_median": float(np.median(ex[label][1])),
             "cpu_ms_median": float(np.median(ex[label][2])),
+            "cpu_ms_mean": float(np.mean(ex[label][2])),
+            "cpu_ms_p90": float(np.percentile(ex[label][2], 90)),
+            "cpu_ms_max": float(np.max(ex[label][2])),
+            "full_search_frames": int(getattr(e.backend, "full_frames", len(ms))),
             "full_range_frames": e.window.full_frames if e.window else 0,
             "window_resets": e.window.resets if e.window else 0,
         }
         row["rmse_ratio_to_sgbm"] = row["rmse_mm"] / out["rmse_mm"]
         row["density_minus_sgbm"] = row["density"] - out["density"]
         row["cpu_ratio_to_bare"] = row["cpu_ms_median"] / out["bare_cpu_ms_median"]
+        row["cpu_mean_ratio_to_bare"] = row["cpu_ms_mean"] / out["bare_cpu_ms_median"]
+        row["cpu_ratio_to_sgbm"] = row["cpu_ms_median"] / out["cpu_ms_median"]
         row["ms_ratio_to_bare"] = row["ms_median"] / out["bare_ms_median"]
         out["backends"].append(row)
     return out
@@ -310,19 +326,23 @@ def flights(
     backends: list[tuple[str, dict]] | None = None,
     size: tuple[int, int] = (640, 512),
     glitches: tuple = (),
+    stream: int = 0,
+    kinds: tuple = ("real", "procedural"),
 ) -> list[dict]:
     from lapnav.datasets.pairs import shared_data_dir
 
-    scenes = [""]
+    scenes = [""] if "procedural" in kinds else []
     kf = shared_data_dir() / "scared_d1k2"
-    if kf.is_dir():
+    if "real" not in kinds:
+        pass
+    elif kf.is_dir():
         scenes.insert(0, str(kf))
     else:
         print(f"  real-texture flights skipped: {kf} not found", file=sys.stderr)
     rows = []
     for sc in scenes:
         for m in motions:
-            r = flight_accuracy(sc, m, frames, every, overrides, backends, size, glitches)
+            r = flight_accuracy(sc, m, frames, every, overrides, backends, size, glitches, stream)
             rows.append(r)
             print(
                 f"{r['scene']:12s} {m:9s} plain SGBM {r['plain_rmse_mm']:.3f} mm (density {r['plain_density']:.3f}) "
@@ -342,7 +362,10 @@ def flights(
                 print(
                     f"{'':22s} {b['backend']:36s} {b['rmse_mm']:.3f} mm ({b['rmse_ratio_to_sgbm']:.2f}x sgbm) "
                     f"density {b['density']:.4f} ({b['density_minus_sgbm']:+.4f}) {b['ms_median']:.1f} ms, CPU "
-                    f"{b['cpu_ms_median']:.1f} ms ({b['cpu_ratio_to_bare']:.2f}x bare) | window: "
+                    f"{b['cpu_ms_median']:.1f} ms ({b['cpu_ratio_to_bare']:.2f}x bare, "
+                    f"{b['cpu_ratio_to_sgbm']:.2f}x sgbm; "
+                    f"mean {b['cpu_ms_mean']:.1f}, p90 {b['cpu_ms_p90']:.1f}, max {b['cpu_ms_max']:.1f}; "
+                    f"{b['full_search_frames']} full searches) | window: "
                     f"{b['full_range_frames']}/{r['frames']} full, {b['window_resets']} resets",
                     flush=True,
                 )
@@ -368,6 +391,15 @@ def main(argv=None) -> int:
         "scored beside sgbm's, NAME[:KEY=VALUE...] each (e.g. sgbm,dis,dis:dis_vr_iterations=5; default none)",
     )
     ap.add_argument("--flight-size", default="640x512", help="--flights: WxH of the simulated frames")
+    ap.add_argument("--scenes", default="real,procedural", help="--flights: real (texture), procedural or both")
+    ap.add_argument(
+        "--stream",
+        type=int,
+        default=0,
+        metavar="N",
+        help="--flights: the first N frames of each flight one after the other, all scored (for temporal backends; "
+        "no whole-range row); 0 = every --every-th frame",
+    )
     ap.add_argument(
         "--glitch", action="append", default=[], help="--flights: a lapnav.sim glitch, e.g. blackout:60:8; repeatable"
     )
@@ -391,7 +423,15 @@ def main(argv=None) -> int:
         except ValueError as e:
             ap.error(str(e) if "--backends" in str(e) else f"--flight-size: expected WxH, got {args.flight_size!r}")
         rows = flights(
-            args.motions.split(","), args.flight_frames, args.every, overrides, specs, (fw, fh), tuple(args.glitch)
+            args.motions.split(","),
+            args.flight_frames,
+            args.every,
+            overrides,
+            specs,
+            (fw, fh),
+            tuple(args.glitch),
+            args.stream,
+            tuple(args.scenes.split(",")),
         )
         if args.json:
             Path(args.json).write_text(

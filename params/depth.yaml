@@ -68,6 +68,20 @@
     dis_refine_sigma: 2.0           # px: Gaussian smoothing of their window sums, 0 = the boxes alone (range 0.0..20.0)
     dis_max_vertical: 0.5           # px: dis_prior none: confidence 0.6 at this vertical flow (a rectified pair has none), 0 = no such factor (range 0.0..16.0)
     dis_max_range: 3.0              # px: dis_prior none: confidence 0.6 at this disparity range over 7x7 px (a smoothed-over depth edge), 0 = no such factor (range 0.0..64.0)
+    # --- temporal backend ---
+    temporal_refresh: 10            # frames: every this-th frame of a stream is searched in full (the sgbm backend); 0 = only when needed (range 0..10000)
+    temporal_iterations: 1          # Lucas-Kanade steps from the previous frame's disparity (each moves an answer at most 1 px) (range 1..10)
+    temporal_window: 7              # px: odd side of their box windows (range 3..63)
+    temporal_sigma: 2.0             # px: Gaussian smoothing of their window sums, 0 = the boxes alone (range 0.0..20.0)
+    temporal_velocity: true         # extrapolate the prior by the change between the last two frames' disparities (averaged over 15 px, at most temporal_band); false = the last frame's disparity as it was
+    temporal_check_scale: 2         # every frame is also matched by the sgbm matcher on the pair downscaled by this (a coarse full search: new surfaces, moved depth edges); where the prior differs from it by more than temporal_agree_tol the fit starts from the coarse answer; 0 or 1 = no coarse search (range 0..8)
+    temporal_agree_tol: 1.5         # px: the prior is kept where it lies within this of the coarse search's answer (range 0.0..64.0)
+    temporal_coarse_holes: false    # the coarse search's holes (its left-right, uniqueness and speckle checks failed there) are holes of the answer too, as the full search's are
+    temporal_huber: 1.0             # grey levels: the fit weighs a pixel whose residual is further than this from its window's mean by this / its distance (Huber: a specular highlight, seen at different places by the two views, pulls less); 0 = plain least squares (range 0.0..255.0)
+    temporal_band: 2.0              # px: an answer that moved further than this from its prior failed (a hole) (range 0.0..64.0)
+    temporal_occlusion_tol: 0.0     # px: an answer fails as occluded when its right-image column lies more than this beyond the match of a pixel to its right (range -64.0..64.0)
+    temporal_min_texture: 0.25      # grey levels^2: an answer whose fitting window has a smaller mean squared horizontal gradient is a hole (textureless: the fit cannot move it, so it would carry the prior over unchecked) (range 0.0..1000.0)
+    temporal_max_fail: 0.05         # a frame where a larger share of the answers failed is searched in full instead (range 0.0..1.0)
     # --- node (lapnav_ros.node_params.DepthNodeConfig) ---
     sync_slop: 0.0                  # s: max stamp difference of a left/right pair, 0 = equal stamps
     sync_window: 1.0                # s: a left (right) image waits this long (stamp time) for its partner

@@ -33,7 +33,12 @@ class DisparityBackend(Protocol):
 Factory = Callable[[DepthConfig], DisparityBackend]
 _REGISTRY: dict[str, Factory] = {}
 # backends that register themselves when their module is imported
-_LAZY = {"hsm": "lapnav.stereo.hsm", "sgbm_refine": "lapnav.stereo.refine", "dis": "lapnav.stereo.dis"}
+_LAZY = {
+    "hsm": "lapnav.stereo.hsm",
+    "sgbm_refine": "lapnav.stereo.refine",
+    "dis": "lapnav.stereo.dis",
+    "temporal": "lapnav.stereo.temporal",
+}
 
 
 def register_backend(name: str, factory: Factory) -> None:

@@ -243,6 +243,80 @@ class DisConfig:
             raise ValueError(f"dis_refine_window must be odd, got {self.dis_refine_window}")
 
 
+@dataclass
+class TemporalConfig:
+    """Temporal backend (lapnav.stereo.temporal)."""
+
+    temporal_refresh: int = param(
+        10,
+        "every this-th frame of a stream is searched in full (the sgbm backend); 0 = only when needed",
+        unit="frames",
+        range=(0, 10000),
+    )
+    temporal_iterations: int = param(
+        1,
+        "Lucas-Kanade steps from the previous frame's disparity (each moves an answer at most 1 px)",
+        range=(1, 10),
+    )
+    temporal_window: int = param(7, "odd side of their box windows", unit="px", range=(3, 63))
+    temporal_sigma: float = param(
+        2.0, "Gaussian smoothing of their window sums, 0 = the boxes alone", unit="px", range=(0.0, 20.0)
+    )
+    temporal_velocity: bool = param(
+        True,
+        "extrapolate the prior by the change between the last two frames' disparities (averaged over 15 px, "
+        "at most temporal_band); false = the last frame's disparity as it was",
+    )
+    temporal_check_scale: int = param(
+        2,
+        "every frame is also matched by the sgbm matcher on the pair downscaled by this (a coarse full search: "
+        "new surfaces, moved depth edges); where the prior differs from it by more than temporal_agree_tol the "
+        "fit starts from the coarse answer; 0 or 1 = no coarse search",
+        range=(0, 8),
+    )
+    temporal_agree_tol: float = param(
+        1.5, "the prior is kept where it lies within this of the coarse search's answer", unit="px", range=(0.0, 64.0)
+    )
+    temporal_coarse_holes: bool = param(
+        False,
+        "the coarse search's holes (its left-right, uniqueness and speckle checks failed there) are holes of the "
+        "answer too, as the full search's are",
+    )
+    temporal_huber: float = param(
+        1.0,
+        "the fit weighs a pixel whose residual is further than this from its window's mean by this / its "
+        "distance (Huber: a specular highlight, seen at different places by the two views, pulls less); 0 = "
+        "plain least squares",
+        unit="grey levels",
+        range=(0.0, 255.0),
+    )
+    temporal_band: float = param(
+        2.0, "an answer that moved further than this from its prior failed (a hole)", unit="px", range=(0.0, 64.0)
+    )
+    temporal_occlusion_tol: float = param(
+        0.0,
+        "an answer fails as occluded when its right-image column lies more than this beyond the match of a "
+        "pixel to its right",
+        unit="px",
+        range=(-64.0, 64.0),
+    )
+    temporal_min_texture: float = param(
+        0.25,
+        "an answer whose fitting window has a smaller mean squared horizontal gradient is a hole (textureless: "
+        "the fit cannot move it, so it would carry the prior over unchecked)",
+        unit="grey levels^2",
+        range=(0.0, 1000.0),
+    )
+    temporal_max_fail: float = param(
+        0.05, "a frame where a larger share of the answers failed is searched in full instead", range=(0.0, 1.0)
+    )
+
+    def __post_init__(self):
+        validate(self)
+        if self.temporal_window % 2 == 0:
+            raise ValueError(f"temporal_window must be odd, got {self.temporal_window}")
+
+
 @grouped
 @dataclass
 class DepthConfig:
@@ -271,6 +345,7 @@ class DepthConfig:
     refine: RefineConfig = group(RefineConfig, "sgbm_refine backend")
     hsm: HsmConfig = group(HsmConfig, "hsm backend")
     dis: DisConfig = group(DisConfig, "dis backend")
+    temporal: TemporalConfig = group(TemporalConfig, "temporal backend")
 
     def __post_init__(self):
         validate(self)  # every numeric parameter in its range (lapnav.params)

@@ -9,7 +9,9 @@ With ``cfg.search_track`` an estimator fed a stream narrows that range to the wi
 ``DepthEstimator.compute`` publishes the backend's confidence with the depth-edge band, the exposure and the
 photo-consistency checks of lapnav.stereo.confidence (``DepthResult.confidence``, float32 in [0, 1]) and leaves
 out (NaN in both disparity and depth) every pixel whose confidence is below ``DepthConfig.min_confidence``;
-``DepthResult.answered`` keeps the backend's full answer (before that cut) for evaluation.
+``DepthResult.answered`` keeps the backend's full answer (before that cut) for evaluation. A backend with a
+temporal prior (lapnav.stereo.temporal) hears what was published (``observe(answered, confidence)``) and is
+``reset`` before a too-doubtful frame is matched again over the whole range.
 
 After the backend, per frame: the published confidence (its edge distance transform the largest part), the
 photo-consistency check, the doubtful-answer cut and the published disparity/depth (one parallel numba pass
@@ -187,6 +189,7 @@ class DepthEstimator:
         self.window = window if c.search_track else None
         # a backend that matches on colour may still want the grey views this stage makes anyway (sgbm's debias)
         self._takes_grey = bool(getattr(self.backend, "takes_grey", False))
+        self._observes = callable(getattr(self.backend, "observe", None))
 
     def disparity_range(self, camera: StereoCamera) -> tuple[float, float]:
         if not (np.all(np.isfinite(camera.left.P)) and (camera.right is None or np.all(np.isfinite(camera.right.P)))):
@@ -216,6 +219,8 @@ class DepthEstimator:
         doubt = win is not None and self.window.too_doubtful(doubtful, n)
         if doubt and not win.full:
             win = self.window.retry(d_min, d_max)  # a surface beyond the window: this frame again, whole range
+            if hasattr(self.backend, "reset"):  # a backend with a temporal prior: a full search this time
+                self.backend.reset()
             lo, hi = d_min, d_max
             answered, conf, doubtful, n = self._match(left_rect, right_rect, grey, exposed, camera, lo, hi, win)
             doubt = self.window.too_doubtful(doubtful, n)
@@ -223,6 +228,8 @@ class DepthEstimator:
             s = SearchWindow.SAMPLE
             confident = conf[::s, ::s] >= np.float32(max(c.min_confidence, 0.5))
             self.window.update(answered[::s, ::s], confident, doubt, sampled=True)
+        if self._observes:  # a backend with a temporal prior learns what was published (lapnav.stereo.temporal)
+            self.backend.observe(answered, conf)
         disp, depth = published_depth(camera, answered, conf, c.min_confidence)
         return DepthResult(disp, conf, depth, lo, hi, (time.perf_counter() - t0) * 1e3, answered)
 

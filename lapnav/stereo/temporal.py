@@ -1,0 +1,285 @@
+"""The ``temporal`` disparity backend: the previous frame's disparity refined on the new pair, checked against a
+coarse full search, and a full search where that fails (issue 29: a cheaper depth stage at the published accuracy).
+
+Consecutive frames of a laparoscope stream see nearly the same disparity at the same pixel: the camera moves a
+fraction of a millimetre per frame and the disparity field is smooth, so the last frame's disparity at a pixel
+is within a pixel of the new one, except at depth edges that moved and on surfaces that came into view. Per frame
+(``DepthConfig.temporal``):
+
+1. full search (the ``sgbm`` backend, exactly: search window, padding, de-biasing, fill, confidence) on the
+   first frame, after ``reset`` (the depth stage calls it before matching a too-doubtful frame again over the
+   whole range), after a change of the image size, on every ``temporal_refresh``-th frame, and whenever the last
+   frame left too little to start from (under ``MIN_PRIOR`` of its pixels with a published confidence > 0: a
+   blackout, a covered lens);
+2. otherwise the prior: the last frame's disparity (as the depth stage published it: ``observe``; its NaN holes
+   filled) at the same pixel, extrapolated by the change between the last two frames (``temporal_velocity``:
+   averaged over ``VELOCITY_WINDOW`` px, at most ``temporal_band``: a zoom changes every disparity). No camera
+   pose is used (the depth stage has none of this frame);
+3. a coarse full search (``temporal_check_scale`` 2: the sgbm matcher on the pair area-downscaled by 2, over the
+   searched range, upsampled: ~1/8 of the full matching): where the prior differs from its answer by more than
+   ``temporal_agree_tol`` px (a moved depth edge, a new surface) the fit starts from the coarse answer; where the
+   coarse search has no answer (its left-right, uniqueness or speckle check failed: ``temporal_coarse_holes``)
+   the answer is a hole, as the full search's would be. (``temporal_edge_radius`` > 0: near a depth edge of the
+   start, the best-matching of it and its neighbourhood's smallest and largest disparity; off by default);
+4. ``temporal_iterations`` Gauss-Newton steps of the dense one-dimensional Lucas-Kanade fit of the dis backend
+   (lapnav.stereo.dis.refine_lk: cubic resampling of the right view, zero-mean residual, ``temporal_window``
+   boxes smoothed by ``temporal_sigma``; each step moves an answer by at most 1 px);
+5. an answer fails where it moved more than ``temporal_band`` px from its start, where its match in the right
+   view is hidden behind a nearer surface (``check_answers``: its right-image column lies more than
+   ``temporal_occlusion_tol`` px beyond the nearest right-image column of the pixels to its right), where the
+   last frame published nothing there (confidence 0: an edge, a doubtful answer) and where its window is
+   textureless (``temporal_min_texture``); more than ``temporal_max_fail`` of the lit pixels failed and the frame
+   is searched in full (step 1) instead. Failed answers are holes; unlit and saturated pixels (the exposure
+   check's) take the column-wise fill of their lit neighbours (no row fill across other surfaces, which would
+   make depth edges, and so an edge band, along the tissue's border);
+6. the sgbm backend's refinement of the answers (lapnav.stereo.sgbm ``SgbmBackend.refine``): confidence
+   1/(1 + 3x3 spread), edge-aware hole filling (filled pixels at most ``fill_confidence``, below
+   ``min_confidence``), the left border band, the bilateral smoothing. The depth stage then applies the same
+   published confidence as for sgbm (depth-edge band, exposure, photo-consistency, min_confidence), and tells
+   the backend what it published (``observe``).
+
+The backend keeps per-stream state: one instance per stream and per worker (depth_node makes one estimator per
+worker; with ``workers: 2`` each sees every other frame, so its prior is two frames old). Measured figures:
+docs/figures.md (Depth backend ``temporal``, issue 29).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+
+import cv2
+import numba
+import numpy as np
+
+from . import parallel
+from .backends import register_backend
+from .confidence import exposure_ok
+from .config import DepthConfig
+from .dis import Workspace, refine_lk
+from .filling import scanline_fill
+from .sgbm import SgbmBackend
+
+MIN_PRIOR = 0.2  # share of the frame the last frame must have published for it to be a prior
+VELOCITY_WINDOW = 15  # px: the disparity change from frame to frame is averaged over this square
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _check(d, prior, prior_conf, band, tol, out):
+    """``out`` <- True where the refined answer ``d`` fails (module step 3): NaN, further than ``band`` from
+    ``prior``, a prior without support (``prior_conf`` <= 0), or occluded: scanning each row right to left, its
+    right-image column x - d lies at or beyond ``tol`` px left of the nearest right-image column of the pixels to
+    its right. Returns the number of failed pixels per row in out's sum (caller counts)."""
+    h, w = d.shape
+    for y in numba.prange(h):
+        m = np.float32(np.inf)
+        for x in range(w - 1, -1, -1):
+            v = d[y, x]
+            bad = not (v - v == 0.0)
+            if not bad:
+                xr = np.float32(x) - v
+                bad = abs(v - prior[y, x]) > band or prior_conf[y, x] <= 0.0 or xr > m + tol
+                if xr < m:
+                    m = xr
+            out[y, x] = bad
+
+
+def check_answers(d, prior, prior_conf, band: float, tol: float = 0.0) -> np.ndarray:
+    """(H, W) bool: the refined answers that fail (module step 3), one parallel numba pass."""
+    out = np.empty(d.shape, np.bool_)
+    parallel.run(
+        _check,
+        np.ascontiguousarray(d, dtype=np.float32),
+        np.ascontiguousarray(prior, dtype=np.float32),
+        np.ascontiguousarray(prior_conf, dtype=np.float32),
+        np.float32(band),
+        np.float32(tol),
+        out,
+    )
+    return out
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _robust_products(g, e, mean_e, c, gg, ge):
+    """gg <- w g^2, ge <- w g (e - mean_e) with the Huber weight w = min(1, c / |e - mean_e|): a pixel whose
+    residual is far off its window's (a specular highlight, which the two views see at different places) pulls
+    the fit less."""
+    h, w = g.shape
+    for y in numba.prange(h):
+        for x in range(w):
+            r = e[y, x] - mean_e[y, x]
+            a = abs(r)
+            wt = np.float32(1.0) if a <= c else c / a
+            gg[y, x] = wt * g[y, x] * g[y, x]
+            ge[y, x] = wt * g[y, x] * r
+
+
+def robust_refine(left, right, d, iterations: int, window: int, sigma: float, huber: float, ws: Workspace):
+    """lapnav.stereo.dis.refine_lk with the Huber weight of ``_robust_products`` (``huber`` grey levels; <= 0:
+    refine_lk itself). Returns ``ws.d``."""
+    if huber <= 0:
+        return refine_lk(left, right, d, iterations, window, sigma, ws)
+    from .dis import MAX_STEP, MIN_TEXTURE, _gradient_residual, _step
+
+    ws = ws.get(left.shape)
+    box = (window, window)
+    np.copyto(ws.d, d, casting="same_kind")
+    L, R = np.ascontiguousarray(left), np.ascontiguousarray(right)
+    for _ in range(iterations):
+        parallel.run(_gradient_residual, L, R, ws.d, ws.g, ws.e)
+        cv2.blur(ws.e, box, dst=ws.mean_e)
+        parallel.run(_robust_products, ws.g, ws.e, ws.mean_e, np.float32(huber), ws.gg, ws.ge)
+        cv2.blur(ws.gg, box, dst=ws.sgg)
+        cv2.blur(ws.ge, box, dst=ws.sge)
+        if sigma > 0:
+            cv2.GaussianBlur(ws.sgg, (0, 0), sigma, dst=ws.gg)
+            cv2.GaussianBlur(ws.sge, (0, 0), sigma, dst=ws.ge)
+            sgg, sge = ws.gg, ws.ge
+        else:
+            sgg, sge = ws.sgg, ws.sge
+        parallel.run(_step, sgg, sge, np.float32(MIN_TEXTURE), np.float32(MAX_STEP), ws.d)
+    return ws.d
+
+
+class TemporalBackend:
+    """DisparityBackend of the module doc, with per-stream state (not safe to share between threads)."""
+
+    name = "temporal"
+    takes_grey = True
+
+    def __init__(self, cfg: DepthConfig):
+        self.cfg = cfg
+        self.sgbm = SgbmBackend(cfg)  # the full search: exactly the sgbm backend
+        self.coarse = None  # the coarse full search of every frame (step 2a)
+        if cfg.temporal_check_scale > 1:
+            from .dis import DisBackend
+
+            self.coarse = DisBackend(
+                dataclasses.replace(cfg, dis_prior="sgbm", dis_prior_scale=cfg.temporal_check_scale, dis_agree_tol=0)
+            )
+        self._prior: np.ndarray | None = None  # last frame's disparity (finite)
+        self._prior_conf: np.ndarray | None = None
+        self._velocity: np.ndarray | None = None  # px per frame: last frame's disparity minus the one before
+        self._before: np.ndarray | None = None  # the prior of the frame before the last
+        self._observed = -1  # the frame (count) observe last heard of
+        self._key = None
+        self._since_full = 0
+        self._workspace = Workspace()
+        self._lock = threading.Lock()
+        self.frames = 0  # statistics
+        self.full_frames = 0
+        self.fallbacks = 0  # full searches forced by too many failed answers
+        self.last_failed = 0.0  # share of the last temporal frame's answers that failed
+        self.last_full = False
+
+    def reset(self) -> None:
+        """Drop the prior: the next pair is searched in full."""
+        with self._lock:
+            self._prior = self._prior_conf = self._velocity = self._before = None
+
+    def searched_interval(self, d_min: float, d_max: float, width: int) -> tuple[float, float]:
+        return self.sgbm.searched_interval(d_min, d_max, width)
+
+    def disparity(self, left_rect, right_rect, d_min: float, d_max: float, grey=None):
+        c = self.cfg
+        views = grey if grey is not None else [_grey(im) for im in (left_rect, right_rect)]
+        key = left_rect.shape
+        self.frames += 1
+        with self._lock:
+            prior, prior_conf, velocity = self._prior, self._prior_conf, self._velocity
+            if key != self._key:
+                self._key, prior = key, None
+                self._before = None
+        due = c.temporal_refresh > 0 and self._since_full + 1 >= c.temporal_refresh
+        out = None
+        if prior is not None and not due:
+            if velocity is not None:
+                prior = prior + velocity
+            out = self._propagate(left_rect, right_rect, views, prior, prior_conf, d_min, d_max)
+            if out is None:
+                self.fallbacks += 1
+        self.last_full = out is None
+        if out is None:
+            out = self.sgbm.disparity(left_rect, right_rect, d_min, d_max, grey=grey)
+            self.full_frames += 1
+            self._since_full = 0
+        else:
+            self._since_full += 1
+        d, conf = out
+        self.observe(d, conf)  # until the depth stage says what it published
+        return d, conf
+
+    def observe(self, disparity: np.ndarray, confidence: np.ndarray) -> None:
+        """The next frame's prior: ``disparity`` (this frame's answer, NaN filled with its median) where
+        ``confidence`` > 0 (the published confidence: DepthEstimator calls this after its checks); too little
+        of it (MIN_PRIOR) and the next frame is searched in full."""
+        sub_d, sub_c = disparity[::4, ::4], confidence[::4, ::4]
+        usable = sub_d[np.isfinite(sub_d) & (sub_c > 0)]
+        with self._lock:
+            if usable.size >= MIN_PRIOR * sub_d.size:
+                prior = np.array(disparity, np.float32)
+                holes = ~np.isfinite(prior)
+                if holes.any():
+                    prior[holes] = np.float32(np.median(usable))
+                if self._observed != self.frames:  # the first word on this frame: the last one becomes the one before
+                    self._before, self._observed = self._prior, self.frames
+                last = self._before
+                self._velocity = None
+                if self.cfg.temporal_velocity and last is not None and last.shape == prior.shape:
+                    # the change since the frame before, smoothed (its noise and depth edges averaged out) and
+                    # clipped: the next frame's disparity is extrapolated by it (a zoom changes every disparity)
+                    v = cv2.blur(prior - last, (VELOCITY_WINDOW, VELOCITY_WINDOW))
+                    band = np.float32(self.cfg.temporal_band)
+                    self._velocity = np.clip(v, -band, band, out=v)
+                self._prior, self._prior_conf = prior, confidence
+            else:
+                self._prior = self._prior_conf = self._velocity = self._before = None
+
+    def _propagate(self, left, right, views, prior, prior_conf, d_min: float, d_max: float):
+        """(disparity, confidence) refined from ``prior`` (module steps 2-5), None when too much of it failed."""
+        c = self.cfg
+        gl, gr = views
+        exposed = exposure_ok(gl, c.dark_level, c.bright_level)  # unlit or saturated pixels say nothing
+        start, coarse = prior, None
+        if self.coarse is not None:
+            coarse = self.coarse.prior_disparity(left, right, d_min, d_max)
+            with np.errstate(invalid="ignore"):
+                off = ~(np.abs(coarse - prior) <= np.float32(c.temporal_agree_tol)) & np.isfinite(coarse)
+            start = np.where(off, coarse, prior)
+            self.last_replaced = float(off.mean())
+
+        d = robust_refine(
+            gl, gr, start, c.temporal_iterations, c.temporal_window, c.temporal_sigma, c.temporal_huber, self._workspace
+        ).copy()
+        failed = check_answers(d, start, prior_conf, c.temporal_band, c.temporal_occlusion_tol)
+        share = float(np.count_nonzero(failed & exposed)) / max(int(np.count_nonzero(exposed)), 1)
+        self.last_failed = share
+        self.last_failed_mask = failed
+        if share > c.temporal_max_fail:
+            return None
+        # the unlit / saturated pixels keep their prior (what the full search answered there, or the tissue's
+        # disparity before it went dark): a hole there would be filled from the rows' other surfaces and make
+        # depth edges (and so an edge band) along the tissue's border that the full search does not make
+        unlit = ~exposed
+        if unlit.any():
+            d[unlit] = np.nan
+            d = np.ascontiguousarray(scanline_fill(np.ascontiguousarray(d.T), c.fill_max_jump).T)
+            d[unlit & ~np.isfinite(d)] = prior[unlit & ~np.isfinite(d)]
+        holes = failed & exposed
+        if coarse is not None and c.temporal_coarse_holes:  # not counted as failed: the full search has them too
+            holes |= ~np.isfinite(coarse)
+        if c.temporal_min_texture > 0:  # the fit's window sums of the squared gradient (its last step's)
+            holes |= (self._workspace.gg if c.temporal_sigma > 0 else self._workspace.sgg) < c.temporal_min_texture
+        d[holes] = np.nan
+        return self.sgbm.refine(d)
+
+
+def _grey(im):
+    return cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im
+
+
+def _temporal(cfg: DepthConfig) -> TemporalBackend:
+    return TemporalBackend(cfg)
+
+
+register_backend("temporal", _temporal)
