@@ -244,6 +244,13 @@ def test_run_bag_live_ignores_the_instruments(instruments_bag, tmp_path):
 def _depth_and_mask(tmp_path, params: list[str], left, right, cam, stamp: float):
     """A depth_node started with ``params`` ("name:=value"), fed one pair (and the camera's infos): its
     (depth, stereo/instrument_mask) arrays of ``stamp``."""
+    return _depth_and_masks(tmp_path, params, [(left, right, stamp)], cam)[stamp]
+
+
+def _depth_and_masks(tmp_path, params: list[str], pairs, cam) -> dict:
+    """A depth_node started with ``params`` ("name:=value"), fed the camera's infos and ``pairs`` (left, right,
+    stamp) one after the other, each when the previous one's depth came (re-sent when lost): {stamp: (depth,
+    stereo/instrument_mask)} arrays, the last mask of each stamp (depth_node may send an early one first)."""
     from sensor_msgs.msg import Image
 
     import msg_adapters as ma
@@ -254,10 +261,13 @@ def _depth_and_mask(tmp_path, params: list[str], left, right, cam, stamp: float)
         depth, masks = {}, {}
         n = ros.node
         n.create_subscription(
-            Image, "/stereo/depth", lambda m: depth.setdefault(ma.stamp_to_sec(m.header.stamp), m), SENSOR_QOS
+            Image, "/stereo/depth", lambda m: depth.__setitem__(ma.stamp_to_sec(m.header.stamp), m), SENSOR_QOS
         )
         n.create_subscription(
-            Image, "/stereo/instrument_mask", lambda m: masks.setdefault(ma.stamp_to_sec(m.header.stamp), m), SENSOR_QOS
+            Image,
+            "/stereo/instrument_mask",
+            lambda m: masks.__setitem__(ma.stamp_to_sec(m.header.stamp), m),
+            SENSOR_QOS,
         )
         pl, pr, il, ir = ros.stereo_publishers("image_rect")
         cmd = ["depth_node", "--ros-args", *[a for p in [*params, "search_track:=false"] for a in ("-p", p)]]
@@ -268,13 +278,15 @@ def _depth_and_mask(tmp_path, params: list[str], left, right, cam, stamp: float)
                 il.publish(ma.model_to_camera_info(cam.left, 1.0))
                 ir.publish(ma.model_to_camera_info(cam.right, 1.0))
                 ros.spin_until(lambda: False, 0.2)
-            for _ in range(5):
-                pl.publish(ma.array_to_image(left, "rgb8", stamp, "l"))
-                pr.publish(ma.array_to_image(right, "rgb8", stamp, "r"))
-                if ros.spin_until(lambda: stamp in depth and stamp in masks, 10, proc):
-                    break
-            assert stamp in depth and stamp in masks, log_text(tmp_path, "depth")[-3000:]
-        return ma.image_to_array(depth[stamp]), ma.image_to_array(masks[stamp])
+            for left, right, stamp in pairs:
+                for _ in range(5):  # best effort: re-sent when lost
+                    pl.publish(ma.array_to_image(left, "rgb8", stamp, "l"))
+                    pr.publish(ma.array_to_image(right, "rgb8", stamp, "r"))
+                    if ros.spin_until(lambda: stamp in depth and stamp in masks, 10, proc):
+                        break
+                assert stamp in depth and stamp in masks, log_text(tmp_path, "depth")[-3000:]
+                ros.spin_until(lambda: False, 0.1)  # the full mask, when an early one came first
+        return {s: (ma.image_to_array(depth[s]), ma.image_to_array(masks[s])) for _, _, s in pairs}
     finally:
         ros.close()
 
@@ -319,54 +331,19 @@ def test_depth_node_computes_the_mask(tmp_path):
 @pytest.mark.timeout(120)
 def test_depth_node_detects_overlays(tmp_path):
     """depth_node's detect_overlays: eight pairs of a flight with a console's overlays burned in (the same pixels
-    in both views): every pair gets its stereo/instrument_mask (on arrival, before its depth), and once the
-    overlays have stayed a few frames the mask covers them (IoU >= 0.7) and no depth is published there."""
-    from sensor_msgs.msg import Image
-
-    import msg_adapters as ma
+    in both views): every pair gets its stereo/instrument_mask, and once the overlays have stayed a few frames
+    the mask covers them (IoU >= 0.7) and no depth is published there."""
     from lapnav.sim import SimConfig, simulate
     from lapnav.sim.overlays import burn_overlays
-    from lapnav_ros.qos import SENSOR_QOS
 
     seq = simulate(SimConfig(width=320, height=256, frames=8, motion="follow", seed=2))
-    ros = RosTestNode()
-    try:
-        depth, masks = {}, {}
-        n = ros.node
-        n.create_subscription(
-            Image, "/stereo/depth", lambda m: depth.__setitem__(ma.stamp_to_sec(m.header.stamp), m), SENSOR_QOS
-        )
-        n.create_subscription(
-            Image,
-            "/stereo/instrument_mask",
-            lambda m: masks.__setitem__(ma.stamp_to_sec(m.header.stamp), m),
-            SENSOR_QOS,
-        )
-        pl, pr, il, ir = ros.stereo_publishers("image_rect")
-        cmd = ["depth_node", "--ros-args", "-p", "detect_overlays:=true", "-p", "search_track:=false"]
-        gts = {}
-        with node_process(cmd, tmp_path, "depth") as proc:
-            assert ros.spin_until(lambda: pl.get_subscription_count() > 0, 60, proc), log_text(tmp_path, "depth")
-            ros.spin_until(lambda: False, 0.5)
-            for _ in range(3):
-                il.publish(ma.model_to_camera_info(seq.camera.left, 1.0))
-                ir.publish(ma.model_to_camera_info(seq.camera.right, 1.0))
-                ros.spin_until(lambda: False, 0.2)
-            for i, fr in enumerate(seq.frames):
-                stamp = 2.0 + i * 0.0625  # (exact in ns and in binary: the dict keys)
-                left, gts[stamp] = burn_overlays(fr.left, i / 15)
-                right, _ = burn_overlays(fr.right, i / 15)
-                for _ in range(5):  # best effort: re-sent when lost
-                    pl.publish(ma.array_to_image(left, "rgb8", stamp, "l"))
-                    pr.publish(ma.array_to_image(right, "rgb8", stamp, "r"))
-                    if ros.spin_until(lambda: stamp in depth and stamp in masks, 5, proc):
-                        break
-                assert stamp in depth and stamp in masks, log_text(tmp_path, "depth")
-                ros.spin_until(lambda: False, 0.1)  # the full mask after the early one
-        for stamp, gt in list(gts.items())[6:]:
-            m = ma.image_to_array(masks[stamp]) > 0
-            d = ma.image_to_array(depth[stamp])
-            assert (m & gt).sum() / (m | gt).sum() >= 0.7, stamp
-            assert np.isnan(d[m]).all() and np.isfinite(d[~m]).mean() > 0.5
-    finally:
-        ros.close()
+    pairs, gts = [], {}
+    for i, fr in enumerate(seq.frames):
+        stamp = 2.0 + i * 0.0625  # (exact in ns and in binary: the dict keys)
+        left, gts[stamp] = burn_overlays(fr.left, i / 15)
+        pairs.append((left, burn_overlays(fr.right, i / 15)[0], stamp))
+    got = _depth_and_masks(tmp_path, ["detect_overlays:=true"], pairs, seq.camera)
+    for stamp, gt in list(gts.items())[6:]:
+        d, m = got[stamp][0], got[stamp][1] > 0
+        assert (m & gt).sum() / (m | gt).sum() >= 0.7, stamp
+        assert np.isnan(d[m]).all() and np.isfinite(d[~m]).mean() > 0.5
