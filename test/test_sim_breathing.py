@@ -102,8 +102,8 @@ def test_depth_is_the_deformed_surface(seq):
 
 def test_gt_surface_on_the_surface_mean_removed(seq):
     """gt_surface: the rest cloud's points, in order, moved along z onto the deformed grid; the field's mean
-    over the reference points is 0 and its largest magnitude there is the amplitude (breathing alone, at the
-    breathing peak)."""
+    and tilt (least-squares plane) over the reference points are 0 and its largest magnitude there is the
+    amplitude (breathing alone, at the breathing peak)."""
     plan = seq.deformation
     for fr in seq.frames:
         s = fr.gt_surface
@@ -112,7 +112,8 @@ def test_gt_surface_on_the_surface_mean_removed(seq):
         hd, _, _ = deformed_scene(seq.scene, plan, fr.stamp).sample_height(s[:, 0].astype(float), s[:, 1].astype(float))
         assert np.abs(hd - s[:, 2]).max() < 1e-8
         d = plan.field(plan.ref[:, 0], plan.ref[:, 1], fr.stamp)
-        assert abs(d.mean()) < 1e-12
+        A = np.c_[np.ones(len(d)), plan.ref]
+        assert np.abs(np.linalg.lstsq(A, d, rcond=None)[0]).max() < 1e-12
     cfg = SimConfig(**SMALL, breathing_amplitude=0.004)
     scene, cam, poses, gt = prepare(cfg)
     p = plan_deformation(cfg, gt, poses)
@@ -124,8 +125,9 @@ def test_gt_surface_on_the_surface_mean_removed(seq):
 
 
 def test_frequencies():
-    """A point's displacement over 40 s has its spectral peaks at the breathing and the heart rates."""
-    cfg = SimConfig(**SMALL, breathing_amplitude=0.0015, heartbeat=0.0004, breathing_hz=0.22)
+    """A point's displacement over 40 s has its spectral peak at the breathing rate (breathing alone), at the
+    heart rate (heartbeat alone, near its centre), and both with both."""
+    cfg = SimConfig(**SMALL, breathing_amplitude=0.0015, breathing_hz=0.22)
     _, _, poses, gt = prepare(cfg)
     p = plan_deformation(cfg, gt, poses)
     t = np.arange(0, 40, 1 / 15)
@@ -143,6 +145,13 @@ def test_frequencies():
     spec = np.abs(np.fft.rfft(x - x.mean()))
     assert f[np.argmax(spec)] == pytest.approx(1.2, abs=0.03)
     assert np.abs(x).max() <= 0.0004 + 1e-12
+    cfg = SimConfig(**SMALL, breathing_amplitude=0.0015, breathing_hz=0.22, heartbeat=0.0004)
+    p = plan_deformation(cfg, gt, poses)
+    x = np.array([p.field(near[0], near[1], s) for s in t])
+    spec = np.abs(np.fft.rfft(x - x.mean()))
+    for hz in (0.22, 1.2):
+        k = int(np.argmin(np.abs(f - hz)))
+        assert spec[k] > 5 * np.median(spec)
 
 
 def test_pushes_indent_locally():

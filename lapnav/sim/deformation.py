@@ -17,11 +17,13 @@ with the tissue (a point keeps its albedo). d is the sum of
   radius of 10-20 mm (sigma = radius / 2; depth capped so its slope stays <= 0.7) where the camera looks at the
   push's mid time, pressed and released by a raised cosine over 1.5-3 s, spread over the flight;
 
-minus its mean over the reference points (the rest-shape ground-truth cloud of the flight): the field's mean
-translation is removed, so the camera-to-anatomy pose is the ground-truth pose (``gt_pose``, unchanged) and
-only the non-rigid part is left. g_b and g_h are normalised over the same points (zero mean, largest magnitude
-1), so ``breathing_amplitude`` is the largest displacement of the seen tissue from its rest shape by breathing
-(the field spans +-amplitude between regions of the view).
+minus its least-squares plane over the reference points (the rest-shape ground-truth cloud of the flight): the
+field's mean translation and its tilt (to first order, a rotation of the anatomy) are removed, so the motion left
+is the non-rigid part alone and the camera-to-anatomy pose is the ground-truth pose (``gt_pose``, unchanged; the
+tissue's rigid motion is the camera's relative to it). g_b and g_h are normalised over the same points (zero
+mean, largest magnitude 1), so ``breathing_amplitude`` is the largest displacement of the seen tissue from its
+rest shape by breathing before the tilt is removed (the field spans about +-amplitude between regions of the
+view).
 
 Ground truth per frame: ``StereoFrame.gt_surface`` (the rest cloud's points, in the same order, moved to stamp
 t: exactly on the rendered surface; bags: a ``/ground_truth/points`` message with the frame's stamp) and
@@ -146,17 +148,28 @@ class DeformationPlan:
 
     def field_grid(self, xs, ys, t: float) -> np.ndarray:
         """``field`` on the grid of rest points (xs[i], ys[j]) -> (len(ys), len(xs)) float64."""
-        return self._raw_grid(np.asarray(xs, np.float64), np.asarray(ys, np.float64), t) - self.mean(t)
+        xs, ys = np.asarray(xs, np.float64), np.asarray(ys, np.float64)
+        c, a, b = self.rigid_part(t)
+        plane = (c + a * (xs[None, :] - self.center[0])) + b * (ys[:, None] - self.center[1])
+        return self._raw_grid(xs, ys, t) - plane
 
-    def mean(self, t: float) -> float:
-        """The raw field's mean over the reference points at t (what ``field`` removes)."""
-        return float(np.mean(self._raw(self.ref[:, 0], self.ref[:, 1], t)))
+    def rigid_part(self, t: float) -> np.ndarray:
+        """(c, a, b): the raw field's least-squares plane c + a (x - x0) + b (y - y0) over the reference points
+        at t (its mean translation and tilt: the anatomy's rigid motion, which ``field`` removes)."""
+        r = self._raw(self.ref[:, 0], self.ref[:, 1], t)
+        return self._fit @ r
 
     def field(self, x, y, t: float) -> np.ndarray:
         """Displacement (m, along world +z, float64) of the rest points at (x, y) at stamp time t."""
         x = np.asarray(x, np.float64)
         y = np.asarray(y, np.float64)
-        return self._raw(x, y, t) - self.mean(t)
+        c, a, b = self.rigid_part(t)
+        return self._raw(x, y, t) - (c + a * (x - self.center[0]) + b * (y - self.center[1]))
+
+    @property
+    def _fit(self) -> np.ndarray:
+        A = np.stack([np.ones(len(self.ref)), self.ref[:, 0] - self.center[0], self.ref[:, 1] - self.center[1]], -1)
+        return np.linalg.pinv(A)
 
     def move(self, points: np.ndarray, t: float) -> np.ndarray:
         """Rest points (N, 3) -> their positions at t (float32, the dtype of the ground-truth clouds)."""
@@ -204,13 +217,17 @@ def plan_deformation(cfg: SimConfig, rest_points: np.ndarray, poses: np.ndarray)
     )
     gb = plan._gb_raw(xy[:, 0], xy[:, 1])
     gh = plan._gh_raw(xy[:, 0], xy[:, 1])
+    fit = plan._fit  # largest magnitudes once the plane (mean translation and tilt) is removed
     b_off, h_off = float(gb.mean()), float(gh.mean())
+    plane = np.stack([np.ones(len(xy)), xy[:, 0] - center[0], xy[:, 1] - center[1]], -1)
+    gb_n = gb - plane @ (fit @ gb)
+    gh_n = gh - plane @ (fit @ gh)
     plan = dataclasses.replace(
         plan,
         b_offset=b_off,
-        b_scale=1.0 / max(float(np.abs(gb - b_off).max()), 1e-12),
+        b_scale=1.0 / max(float(np.abs(gb_n).max()), 1e-12),
         h_offset=h_off,
-        h_scale=1.0 / max(float(np.abs(gh - h_off).max()), 1e-12),
+        h_scale=1.0 / max(float(np.abs(gh_n).max()), 1e-12),
         pushes=_plan_pushes(cfg, rng, pts, poses),
     )
     return plan
