@@ -7,7 +7,7 @@ against the exact poses and the exact current surface of every frame.
 Deformations (``--deformations``): ``none`` (the rigid flight, the baseline of the ratios), ``breath`` (+-1.5 mm
 at 0.25 Hz + 0.4 mm heartbeat at 1.2 Hz), ``strong`` (+-4 mm at 0.25 Hz + the same heartbeat), ``push`` (breath +
 2 instrument pushes of 2-10 mm). Fusion variants (``--variants``, the same depth maps in the same run): ``rigid``
-(today's fusion) and ``deform`` (``deformation.enabled``: the embedded deformation graph, lapnav.fusion.deformation).
+(today's fusion) and ``deform`` (``deform: true``: the embedded deformation graph, lapnav.fusion.deformation).
 
 Per flight and variant:
 
@@ -62,11 +62,7 @@ DEFORMATIONS = {
 
 
 def fusion_config(variant: str) -> FusionConfig:
-    if variant == "rigid":
-        return FusionConfig()
-    cfg = FusionConfig()
-    cfg.deformation.enabled = True
-    return cfg
+    return FusionConfig() if variant == "rigid" else FusionConfig(deform=True)
 
 
 def depth_maps(seq, source: str) -> list[np.ndarray]:

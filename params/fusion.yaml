@@ -86,6 +86,17 @@
     keyframe_rotation: 0.0175            # rad: ... or rotated this much (1 deg)
     max_keyframes: 0                     # keep at most this many keyframes, oldest dropped first; 0 = unlimited
     keyframe_width: 320                  # px: keyframe images (the map's, for localization) are the frames as fusion receives them, decimated by k = width // this when >= 2x this wide (0 = never), independent of working_width
+    # --- deforming tissue: embedded deformation graph (lapnav.fusion.deformation) ---
+    deform: false                        # estimate a non-rigid deformation of the map with the camera pose every frame: the pose is the camera relative to the map's rest shape, the map is kept in its rest shape (localization), surfel_arrays and /lapnav/surfels give the current surface; false = rigid
+    deform_node_spacing: 0.006           # m: spacing of the graph's nodes over the map
+    deform_max_nodes: 600                # at most this many nodes (none is added beyond: tissue seen later moves with its nearest nodes)
+    deform_neighbours: 4                 # nodes that move a point (Gaussian weights of sigma = the spacing)
+    deform_smoothness: 0.03              # weight of the as-rigid-as-possible term (neighbouring nodes move alike) against the data
+    deform_temporal: 0.01                # weight of the temporal term (a node's displacement against its last)
+    deform_direction: "mean_normal"      # the nodes move along the map's mean normal (one direction, as the tissue's bulk motion: the tangential part of a displacement is then not free) or along their own smoothed normals (one of mean_normal, normal)
+    deform_stride: 4                     # px: pixel stride of the frame points that estimate the deformation
+    deform_max_residual: 0.006           # m: points farther from the model along its normal are ignored
+    deform_refine_pose: true             # after the deformation, run the odometry again against it
     # --- working resolution (lapnav.working_resolution) ---
     working_width: 320                   # px: frames >= 2x this wide are fused decimated by k = width // this (640 -> 320, 1280 -> 320), 0 = never; poses and map stay metric in the input camera's frame (speed and accuracy against 640: docs/figures.md, bench_live)
     # --- node (lapnav_ros.node_params.FusionNodeConfig) ---

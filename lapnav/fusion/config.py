@@ -10,6 +10,7 @@ generated from it (``python -m lapnav_ros.params_doc``).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 from ..params import group, grouped, param, validate
 
@@ -346,6 +347,38 @@ class KeyframeConfig:
         validate(self)
 
 
+@dataclass
+class DeformationConfig:
+    """Deforming tissue (breathing, heartbeat, pushes): an embedded deformation graph (lapnav.fusion.deformation)."""
+
+    deform: bool = param(
+        False,
+        "estimate a non-rigid deformation of the map with the camera pose every frame: the pose is the camera "
+        "relative to the map's rest shape, the map is kept in its rest shape (localization), surfel_arrays and "
+        "/lapnav/surfels give the current surface; false = rigid",
+    )
+    deform_node_spacing: float = param(0.006, "spacing of the graph's nodes over the map", unit="m")
+    deform_max_nodes: int = param(
+        600, "at most this many nodes (none is added beyond: tissue seen later moves with its nearest nodes)"
+    )
+    deform_neighbours: int = param(4, "nodes that move a point (Gaussian weights of sigma = the spacing)")
+    deform_smoothness: float = param(
+        0.03, "weight of the as-rigid-as-possible term (neighbouring nodes move alike) against the data"
+    )
+    deform_temporal: float = param(0.01, "weight of the temporal term (a node's displacement against its last)")
+    deform_direction: Literal["mean_normal", "normal"] = param(
+        "mean_normal",
+        "the nodes move along the map's mean normal (one direction, as the tissue's bulk motion: the tangential "
+        "part of a displacement is then not free) or along their own smoothed normals",
+    )
+    deform_stride: int = param(4, "pixel stride of the frame points that estimate the deformation", unit="px")
+    deform_max_residual: float = param(0.006, "points farther from the model along its normal are ignored", unit="m")
+    deform_refine_pose: bool = param(True, "after the deformation, run the odometry again against it")
+
+    def __post_init__(self):
+        validate(self)
+
+
 @grouped
 @dataclass
 class FusionConfig:
@@ -376,6 +409,9 @@ class FusionConfig:
         ImageTrackingConfig, "image-only tracking (lapnav.fusion.image_tracking)"
     )
     keyframes: KeyframeConfig = group(KeyframeConfig, "keyframes kept for localization")
+    deformation: DeformationConfig = group(
+        DeformationConfig, "deforming tissue: embedded deformation graph (lapnav.fusion.deformation)"
+    )
     working_width: int = param(
         320,
         "frames >= 2x this wide are fused decimated by k = width // this (640 -> 320, 1280 -> 320), 0 = never; "

@@ -39,6 +39,7 @@ from ..mapdir import MapData
 from ..torch_threads import torch_threads
 from ..working_resolution import resize_frame, working_camera
 from .config import FusionConfig
+from .deformation import DeformationGraph
 from .frame import Frame, FrameBuilder
 from .image_only import ImageTracker
 from .image_quality import DetailMonitor
@@ -71,6 +72,8 @@ class Fusion:
         self.restarts = 0  # young maps restarted (cfg.checks.restart_within)
         self._detail = DetailMonitor(cfg.checks.min_detail_ratio, rebase_after=cfg.checks.detail_rebase_after)
         self._received_image = None  # the last frame as process received it (a new keyframe's source)
+        # deforming tissue (cfg.deform): the map stays in its rest shape, the graph says where the tissue is now
+        self.deformation = DeformationGraph(cfg.deformation) if cfg.deform else None
         self.set_camera(camera)
 
     # ------------------------------------------------------------------ state
@@ -114,6 +117,8 @@ class Fusion:
         self.images.clear()
         if self.reloc_db is not None:
             self.reloc_db.reset()
+        if self.deformation is not None:
+            self.deformation.reset()
 
     @property
     def last_stamp(self) -> float | None:
@@ -164,6 +169,8 @@ class Fusion:
         behind them stays in the map."""
         t0 = time.perf_counter()
         self.model.begin_frame()
+        if self.deformation is not None:
+            self.deformation.begin_frame()
         self._received_image = image  # a new keyframe's source (keyframe_width), before any decimation here
         try:
             depth, image, conf, mask = self.frames.on_grid(depth, image, confidence, mask)
@@ -305,6 +312,8 @@ class Fusion:
         """Odometry against the last good frame's prediction from ``T_init`` and every check; (odometry,
         T_map_cur, why-lost or None, the check that failed); the check figures go into ``info``."""
         cfg, t = self.cfg, self.t
+        if self.deformation is not None and self.deformation.num_nodes:
+            return self._track_deforming(levels, T_init, dt, info)
         odo = track(levels, t.prediction, t.levels, T_init, cfg, self.kernels.odometry_level)
         info["condition"] = cond = condition(odo.information, levels)
         why = odometry_failure(odo, cfg, dt, cond)
@@ -312,6 +321,45 @@ class Fusion:
             return odo, None, why, Check.ODOMETRY
         T_map_cur = t.T_map_prev @ odo.T_prev_cur
         why = self.model.judge(levels, T_map_cur, info, t.nccs, t.sharps)
+        return odo, (T_map_cur if why is None else None), why, (None if why is None else Check.MODEL)
+
+    def _track_deforming(self, levels, T_init: np.ndarray, dt: float, info: dict):
+        """``_track_from`` with the deformation graph (lapnav.fusion.deformation): odometry against the model moved
+        by the last frame's displacements, the frame moved back by the change since (predicted at constant velocity,
+        then solved at the odometry's pose: the photometric term then compares each point with where it was in the
+        last frame), the odometry again (``deform_refine_pose``), the model checks on the frame moved back to the
+        rest shape."""
+        cfg, t, g = self.cfg, self.t, self.deformation
+        d_last, d_before = g.d.copy(), g.d_last.copy()
+        pred = g.move_prediction(t.prediction, t.T_map_prev, self.K, d_last)
+        T_guess = t.T_map_prev @ T_init
+
+        def odometry(d_cur, T0):
+            cur = g.rest_levels(levels, T_guess, self.K, d_cur - d_last, key="frame")
+            return track(cur, pred, t.levels, T0, cfg, self.kernels.odometry_level)
+
+        g.d = d_last + (d_last - d_before)  # constant velocity: the prediction and the temporal term's prior
+        odo = odometry(g.d, T_init)
+        info["condition"] = cond = condition(odo.information, levels)
+        why = odometry_failure(odo, cfg, dt, cond)
+        if why is not None:
+            g.d = d_last
+            return odo, None, why, Check.ODOMETRY
+        t0 = time.perf_counter()
+        T_guess = t.T_map_prev @ odo.T_prev_cur
+        g.solve(levels[0].vertex, T_guess, t.prediction[0], t.T_map_prev, self.K)
+        if cfg.deform_refine_pose:
+            odo2 = odometry(g.d, odo.T_prev_cur)
+            cond2 = condition(odo2.information, levels)
+            if odometry_failure(odo2, cfg, dt, cond2) is None:
+                odo, info["condition"] = odo2, cond2
+        T_map_cur = t.T_map_prev @ odo.T_prev_cur
+        info["deform_ms"] = (time.perf_counter() - t0) * 1e3
+        why = self.model.judge(g.rest_levels(levels, T_map_cur, self.K, key="frame"), T_map_cur, info, t.nccs, t.sharps)
+        if why is not None:  # a frame that is not tracked does not move the tissue
+            g.d = d_last
+        else:
+            g.d_last = d_last
         return odo, (T_map_cur if why is None else None), why, (None if why is None else Check.MODEL)
 
     def _max_gap(self) -> float:
@@ -355,9 +403,8 @@ class Fusion:
         self._frame += 1
         self.model.reactivate(fr.levels, T_map_cam, self._frame)
         render = lambda: self.model.render_index(T_map_cam)  # noqa: E731 - the check's render when at this pose
-        preds = fuse_frame(
-            self.kernels, self.surfels, fr.new, fr.colors, T_map_cam, self.K, self._frame, self.cfg, render
-        )
+        new = fr.new if self.deformation is None else self._rest_surfels(fr, T_map_cam)
+        preds = fuse_frame(self.kernels, self.surfels, new, fr.colors, T_map_cam, self.K, self._frame, self.cfg, render)
         self.t.prediction, self.t.levels = preds, fr.levels
         self.images.set_reference(stamp, T_map_cam, preds, fr.levels)
         self.model.invalidate()
@@ -372,12 +419,32 @@ class Fusion:
             return (time.perf_counter() - t) * 1e3
         return 0.0
 
+    def _rest_surfels(self, fr: Frame, T_map_cam: np.ndarray):
+        """The frame's new surfels moved back to the rest shape (the map's), and the graph's nodes grown over
+        what the frame adds (every 5th update)."""
+        import dataclasses
+
+        g = self.deformation
+        new = fr.new
+        if g.num_nodes:
+            new = dataclasses.replace(new, vertex=g.rest_vertex(new.vertex, T_map_cam, self.K, key="frame"))
+        if g.num_nodes == 0 or self._frame % 5 == 0:
+            s = 4
+            v = new.vertex[:, ::s, ::s].cpu().numpy().reshape(3, -1).T.astype(np.float64)
+            n = new.normal[:, ::s, ::s].cpu().numpy().reshape(3, -1).T.astype(np.float64)
+            ok = new.valid[::s, ::s].cpu().numpy().reshape(-1)
+            R, t = T_map_cam[:3, :3], T_map_cam[:3, 3]
+            g.add_nodes(v[ok] @ R.T + t, n[ok] @ R.T)
+        return new
+
     def fuse_at(self, depth, image, T_map_cam: np.ndarray, stamp: float, confidence=None, mask=None) -> TrackResult:
         """Fuse a frame at a known pose (e.g. the ground truth, or a robot's kinematics) without tracking it; the
         tracker goes on from that pose (``confidence``, ``mask`` as in ``process``). ValueError for unusable
         input."""
         t0 = time.perf_counter()
         self.model.begin_frame()
+        if self.deformation is not None:
+            self.deformation.begin_frame()
         self._received_image = image
         with torch_threads(self.cfg.cpu_threads if self.device.type == "cpu" else 0), torch.no_grad():
             fr = self.prepare_frame(depth, image, confidence, mask)
@@ -464,15 +531,22 @@ class Fusion:
     # ------------------------------------------------------------------ export
     def surfel_arrays(self, min_confidence: float | None = None) -> dict[str, np.ndarray]:
         """Surfels as NumPy arrays (map frame): positions, normals (float32), colors (uint8 RGB), radius,
-        confidence, timestamp (float32: index of the frame of the last update, counted from initialisation)."""
-        return surfel_arrays(self.surfels, min_confidence)
+        confidence, timestamp (float32: index of the frame of the last update, counted from initialisation).
+        With ``deform``: the CURRENT surface (positions moved by the deformation graph; the map, ``to_map_data``,
+        keeps the rest shape)."""
+        a = surfel_arrays(self.surfels, min_confidence)
+        g = self.deformation
+        if g is not None and g.num_nodes and len(a["positions"]):
+            p = a["positions"].astype(np.float64)
+            a["positions"] = (p + g.displacement(p)).astype(np.float32)
+        return a
 
     def to_map_data(self, camera: StereoCamera | None = None) -> MapData:
         """Stable surfels (confidence >= confidence_stable) + keyframes, ready for lapnav.mapdir.write_map. The map
         records ``camera`` (the input camera_info the frames came from: size, K, D, R, P; default the rectified
         camera given to ``set_camera``) and, apart from it, the grid it was fused at (``self.camera``); keyframe
         images are at ``cfg.keyframes.keyframe_width`` (an integer decimation of the camera's size)."""
-        a = self.surfel_arrays(self.cfg.association.confidence_stable)
+        a = surfel_arrays(self.surfels, self.cfg.association.confidence_stable)  # the rest shape (deform)
         camera = self.input_camera if camera is None else camera
         if (camera.width, camera.height) != self.input_size[::-1]:
             raise ValueError(

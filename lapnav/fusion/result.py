@@ -80,6 +80,7 @@ class TrackMetrics:
     reloc_ms: float = 0.0  # ms of relocalization (query) on this frame
     keyframe_ms: float = 0.0  # ms this frame spent adding a relocalization keyframe (0: none; ~0.5: queued)
     check_ms: float = 0.0  # ms of the model-consistency check(s) on this frame (its render is reused to fuse)
+    deform_ms: float = 0.0  # ms of the deformation graph's solve and the odometry against it (deform; 0: off)
 
 
 @dataclass
