@@ -277,6 +277,11 @@ class TemporalConfig:
     temporal_agree_tol: float = param(
         1.5, "the prior is kept where it lies within this of the coarse search's answer", unit="px", range=(0.0, 64.0)
     )
+    temporal_pick: bool = param(
+        True,
+        "where prior and coarse answer disagree, start from the one whose 5x5 grey SAD is smaller (the coarse "
+        "search fattens depth edges by its block at half size); false = always the coarse answer",
+    )
     temporal_coarse_holes: bool = param(
         False,
         "the coarse search's holes (its left-right, uniqueness and speckle checks failed there) are holes of the "

@@ -17,13 +17,17 @@ is within a pixel of the new one, except at depth edges that moved and on surfac
    pose is used (the depth stage has none of this frame);
 3. a coarse full search (``temporal_check_scale`` 2: the sgbm matcher on the pair area-downscaled by 2, over the
    searched range, upsampled: ~1/8 of the full matching): where the prior differs from its answer by more than
-   ``temporal_agree_tol`` px (a moved depth edge, a new surface) the fit starts from the coarse answer; where the
-   coarse search has no answer (its left-right, uniqueness or speckle check failed: ``temporal_coarse_holes``)
-   the answer is a hole, as the full search's would be. (``temporal_edge_radius`` > 0: near a depth edge of the
-   start, the best-matching of it and its neighbourhood's smallest and largest disparity; off by default);
+   ``temporal_agree_tol`` px (a moved depth edge, a new surface) the fit starts from whichever of the two has
+   the smaller 5x5 grey SAD (``temporal_pick``: the coarse search fattens depth edges by its half-size block;
+   unlit pixels take the coarse answer); with ``temporal_coarse_holes`` the coarse search's holes (its
+   left-right, uniqueness or speckle check failed) are holes of the answer too;
 4. ``temporal_iterations`` Gauss-Newton steps of the dense one-dimensional Lucas-Kanade fit of the dis backend
    (lapnav.stereo.dis.refine_lk: cubic resampling of the right view, zero-mean residual, ``temporal_window``
-   boxes smoothed by ``temporal_sigma``; each step moves an answer by at most 1 px);
+   boxes smoothed by ``temporal_sigma``; each step moves an answer by at most 1 px), each pixel's residual
+   Huber-weighted (``temporal_huber`` grey levels: a specular highlight, which the two views see at different
+   places, would otherwise pull the fit off the surface and the error grow from frame to frame). More steps
+   are worse: the dense fit converges slowly and its fixed point is less accurate than the de-biased full
+   search it starts from;
 5. an answer fails where it moved more than ``temporal_band`` px from its start, where its match in the right
    view is hidden behind a nearer surface (``check_answers``: its right-image column lies more than
    ``temporal_occlusion_tol`` px beyond the nearest right-image column of the pixels to its right), where the
@@ -141,6 +145,48 @@ def robust_refine(left, right, d, iterations: int, window: int, sigma: float, hu
     return ws.d
 
 
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _pick(L, R, prior, coarse, off, r, out):
+    """``out`` <- ``prior``; where ``off``: ``coarse`` unless the prior's (2r+1)^2 grey SAD (the right view
+    linearly interpolated at x - d) is smaller than the coarse answer's."""
+    h, w = L.shape
+    for y in numba.prange(h):
+        for x in range(w):
+            out[y, x] = prior[y, x]
+            if not off[y, x]:
+                continue
+            costs = np.zeros(2, np.float32)
+            for k in range(2):
+                c = prior[y, x] if k == 0 else coarse[y, x]
+                for yy in range(max(y - r, 0), min(y + r + 1, h)):
+                    for xx in range(max(x - r, 0), min(x + r + 1, w)):
+                        xf = min(max(np.float32(xx) - c, np.float32(0.0)), np.float32(w - 1))
+                        x0 = int(xf)
+                        x1 = min(x0 + 1, w - 1)
+                        t = xf - np.float32(x0)
+                        v = (np.float32(1.0) - t) * np.float32(R[yy, x0]) + t * np.float32(R[yy, x1])
+                        costs[k] += abs(v - np.float32(L[yy, xx]))
+            if costs[1] <= costs[0]:
+                out[y, x] = coarse[y, x]
+
+
+def pick_start(left, right, prior, coarse, off, radius: int = 2) -> np.ndarray:
+    """The fit's start (module step 3): ``prior``, and where ``off`` (prior and coarse answer disagree) the one
+    of the two whose 5x5 SAD is smaller (one parallel numba pass over the disagreeing pixels)."""
+    out = np.empty_like(prior)
+    parallel.run(
+        _pick,
+        np.ascontiguousarray(left),
+        np.ascontiguousarray(right),
+        np.ascontiguousarray(prior, dtype=np.float32),
+        np.ascontiguousarray(coarse, dtype=np.float32),
+        np.ascontiguousarray(off),
+        radius,
+        out,
+    )
+    return out
+
+
 class TemporalBackend:
     """DisparityBackend of the module doc, with per-stream state (not safe to share between threads)."""
 
@@ -245,7 +291,11 @@ class TemporalBackend:
             coarse = self.coarse.prior_disparity(left, right, d_min, d_max)
             with np.errstate(invalid="ignore"):
                 off = ~(np.abs(coarse - prior) <= np.float32(c.temporal_agree_tol)) & np.isfinite(coarse)
-            start = np.where(off, coarse, prior)
+            if c.temporal_pick:  # (lit pixels only: in the dark the two are as good, the cheaper is the coarse)
+                start = pick_start(gl, gr, prior, coarse, off & exposed)
+                start = np.where(off & ~exposed, coarse, start)
+            else:
+                start = np.where(off, coarse, prior)
             self.last_replaced = float(off.mean())
 
         d = robust_refine(
