@@ -104,9 +104,10 @@ def test_saved_recording_has_the_entity_tree_and_values(tmp_path):
         "/tracking",
         "/tracking/log",
         "/tracking/surfels",
-        "/diagnostics/fusion_node/processed_hz",
-        "/diagnostics/fusion_node/input_hz/stereo_depth",
-        "/diagnostics/fusion_node/drops_stale",
+        "/diagnostics/processed_hz/fusion_node",
+        "/diagnostics/input_hz/fusion_node/stereo_depth",
+        "/diagnostics/drops/fusion_node/stale",
+        "/diagnostics/state/fusion_node",
     ):
         assert e in rows, e
     pin = rows["/map/camera/left"][0]
@@ -123,8 +124,8 @@ def test_saved_recording_has_the_entity_tree_and_values(tmp_path):
     assert len([r for r in rows["/map/surfels"] if r.get("Points3D:positions")]) == 1
     states = [r["StateChange:state"][0] for r in rows["/tracking"] if r.get("StateChange:state")]
     assert states == ["initialising", "tracking"]
-    assert [r["Scalars:scalars"][0] for r in rows["/diagnostics/fusion_node/processed_hz"]] == [9.5]
-    assert "/diagnostics/fusion_node/drops_invalid" not in rows  # no plot of zeros
+    assert [r["Scalars:scalars"][0] for r in rows["/diagnostics/processed_hz/fusion_node"]] == [9.5]
+    assert "/diagnostics/drops/fusion_node/invalid" not in rows  # no plot of zeros
 
 
 def test_no_data_after_the_graph_stops(tmp_path):

@@ -114,8 +114,8 @@ def test_viewer_records_the_running_graph_and_its_restart(tmp_path):
             "/map/trajectory",
             "/tracking",
             "/tracking/log",
-            "/diagnostics/fusion_node/processed_hz",
-            "/diagnostics/depth_node/latency_p50_ms",
+            "/diagnostics/processed_hz/fusion_node",
+            "/diagnostics/latency_p50_ms/depth_node",
         )
         if e not in rows
     ]
@@ -166,5 +166,5 @@ def test_viewer_records_the_running_graph_and_its_restart(tmp_path):
     gap = [t for s, t in seq if s == "no data"]
     assert gap and t_a < gap[0] < t_b, (seq, t_a, t_b)
     assert any(s == "tracking" and t > gap[0] for s, t in seq), seq
-    hz = [r["Scalars:scalars"][0] for r in rows["/diagnostics/fusion_node/processed_hz"]]
+    hz = [r["Scalars:scalars"][0] for r in rows["/diagnostics/processed_hz/fusion_node"]]
     assert max(hz) > 1.0, hz

@@ -16,8 +16,10 @@ Entity tree (the conventions of lapnav.viz's run.rrd; ``map`` = the reconstructi
     tracking                     StateChange: tracking / initialising / relocalized / lost / no data
     tracking/log                 TextLog: each new kind of verdict (status: reason) with its level
     tracking/surfels             Scalars: surfels in the map, per verdict
-    diagnostics/<node>/<figure>  Scalars: processed_hz, latency_p50_ms, latency_max_ms, drops_<kind>, input_hz/<topic>
-    diagnostics/<node>/log       TextLog: the node's state when it changes
+    diagnostics/<figure>/<node>  Scalars: processed_hz, latency_p50_ms, latency_max_ms (one plot per figure)
+    diagnostics/input_hz/<node>/<topic>  Scalars: input rates
+    diagnostics/drops/<node>/<kind>      Scalars: drop totals, once not zero
+    diagnostics/state/<node>     TextLog: the node's state when it changes
 
 Timelines: ``time`` (wall clock when the viewer received it: everything) and ``stamp`` (the messages' header
 stamps: camera data, poses, map, verdicts; a timestamp for epoch stamps, a duration for a bag's own small stamps).
@@ -111,12 +113,27 @@ def blueprint():
                 ),
                 rrb.StateTimelineView(origin="tracking", name="tracking state"),
                 rrb.TextLogView(origin="tracking/log", name="tracking verdicts"),
-                rrb.TimeSeriesView(origin="diagnostics", name="diagnostics"),
-                row_shares=[4, 3, 1, 2, 3],
+                rrb.Tabs(
+                    rrb.TimeSeriesView(
+                        origin="diagnostics",
+                        name="rates (Hz)",
+                        contents=["+ diagnostics/processed_hz/**", "+ diagnostics/input_hz/**"],
+                    ),
+                    rrb.TimeSeriesView(
+                        origin="diagnostics",
+                        name="latency (ms)",
+                        contents=["+ diagnostics/latency_p50_ms/**", "+ diagnostics/latency_max_ms/**"],
+                    ),
+                    rrb.TimeSeriesView(
+                        origin="diagnostics", name="drops (totals)", contents=["+ diagnostics/drops/**"]
+                    ),
+                    rrb.TimeSeriesView(origin="tracking/surfels", name="map surfels"),
+                ),
+                row_shares=[4, 3, 2.5, 1.5, 3],
             ),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline="time"),
+        rrb.TimePanel(timeline="time", state="collapsed"),
         collapse_panels=True,
     )
 
@@ -405,14 +422,15 @@ class LiveStream:
             if not status_in_namespace(v, self.ns):
                 continue
             node = name.rsplit("/", 1)[-1].replace(":", "").replace(" ", "_") or "node"
-            base = f"diagnostics/{node}"
             for key, val in v.items():
                 if key.startswith("input_hz "):
-                    ent = f"{base}/input_hz/{key.split(' ', 1)[1].strip('/').replace('/', '_')}"
+                    ent = f"diagnostics/input_hz/{node}/{key.split(' ', 1)[1].strip('/').replace('/', '_')}"
                 elif key in ("processed_hz", "latency_p50_ms", "latency_max_ms"):
-                    ent = f"{base}/{key}"
-                elif key.startswith("drops_") and (val not in ("0", "0.0") or f"{base}/{key}" in self._series):
-                    ent = f"{base}/{key}"  # a drop count once it is not zero (a plot of zeros tells nothing)
+                    ent = f"diagnostics/{key}/{node}"
+                elif key.startswith("drops_") and (
+                    val not in ("0", "0.0") or f"diagnostics/drops/{node}/{key[6:]}" in self._series
+                ):
+                    ent = f"diagnostics/drops/{node}/{key[6:]}"  # once not zero (a plot of zeros tells nothing)
                 else:
                     continue
                 try:
@@ -425,7 +443,9 @@ class LiveStream:
             msg = str(st.get("message", ""))
             if _kind(msg) != self._node_state.get(node):
                 self._node_state[node] = _kind(msg)
-                self.rec.log(f"{base}/log", rr.TextLog(msg, level=_LEVELS[min(max(int(st.get("level", 0)), 0), 3)]))
+                self.rec.log(
+                    f"diagnostics/state/{node}", rr.TextLog(msg, level=_LEVELS[min(max(int(st.get("level", 0)), 0), 3)])
+                )
         self._count("diagnostics")
 
     def heartbeat(self) -> None:
