@@ -75,7 +75,7 @@
     temporal_sigma: 2.0             # px: Gaussian smoothing of their window sums, 0 = the boxes alone (range 0.0..20.0)
     temporal_velocity: true         # extrapolate the prior by the change between the last two frames' disparities (averaged over 15 px, at most temporal_band); false = the last frame's disparity as it was
     temporal_check_scale: 2         # every frame is also matched by the sgbm matcher on the pair downscaled by this (a coarse full search: new surfaces, moved depth edges); where the prior differs from it by more than temporal_agree_tol the fit starts from the coarse answer; 0 or 1 = no coarse search (range 0..8)
-    temporal_agree_tol: 1.5         # px: the prior is kept where it lies within this of the coarse search's answer (range 0.0..64.0)
+    temporal_agree_tol: 0.75        # px: the prior is kept where it lies within this of the coarse search's answer (range 0.0..64.0)
     temporal_pick: true             # where prior and coarse answer disagree, start from the one whose 5x5 grey SAD is smaller (the coarse search fattens depth edges by its block at half size); false = always the coarse answer
     temporal_coarse_holes: false    # the coarse search's holes (its left-right, uniqueness and speckle checks failed there) are holes of the answer too, as the full search's are
     temporal_huber: 1.0             # grey levels: the fit weighs a pixel whose residual is further than this from its window's mean by this / its distance (Huber: a specular highlight, seen at different places by the two views, pulls less); 0 = plain least squares (range 0.0..255.0)

@@ -275,7 +275,7 @@ class TemporalConfig:
         range=(0, 8),
     )
     temporal_agree_tol: float = param(
-        1.5, "the prior is kept where it lies within this of the coarse search's answer", unit="px", range=(0.0, 64.0)
+        0.75, "the prior is kept where it lies within this of the coarse search's answer", unit="px", range=(0.0, 64.0)
     )
     temporal_pick: bool = param(
         True,
