@@ -57,6 +57,8 @@ def _graph_run(ros, tmp, name, poses) -> tuple[float, int]:
     try:
         save = ros.node.create_client(Trigger, "/lapnav/save_map")
         assert ros.spin_until(save.service_is_ready, 120, graph), f"graph {name} not up"
+        depth_log = tmp / name / "depth_node.log"  # (up after its warm-up, or after a respawn)
+        assert ros.spin_until(lambda: "depth_node ready" in depth_log.read_text(), 120, graph), depth_log.read_text()
         ros.node.destroy_client(save)
         t_up, n0 = time.time(), len(poses)
         _replay(tmp)
@@ -69,11 +71,11 @@ def _graph_run(ros, tmp, name, poses) -> tuple[float, int]:
 
 def test_viewer_records_the_running_graph_and_its_restart(tmp_path):
     from geometry_msgs.msg import PoseStamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     import msg_adapters as ma
     from lapnav.geometry import inv_T
     from lapnav.viewer.readback import read_rrd
-    from lapnav_ros.qos import RELIABLE_QOS
 
     rrd = tmp_path / "view.rrd"
     vlog = open(tmp_path / "view.log", "w")
@@ -87,7 +89,9 @@ def test_viewer_records_the_running_graph_and_its_restart(tmp_path):
     ros = RosTestNode()
     poses: list = []
     try:
-        ros.node.create_subscription(PoseStamped, "/lapnav/pose", poses.append, RELIABLE_QOS)
+        # deep: the test does not spin while a replay runs, and every pose must be kept for the comparison
+        keep_all = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        ros.node.create_subscription(PoseStamped, "/lapnav/pose", lambda m: poses.append((time.time(), m)), keep_all)
         t_a, n_a = _graph_run(ros, tmp_path, "a", poses)
         ros.spin_until(lambda: False, 4.0)  # the graph is down longer than stale_after (3 s)
         t_b, n_b = _graph_run(ros, tmp_path, "b", poses)
@@ -121,22 +125,26 @@ def test_viewer_records_the_running_graph_and_its_restart(tmp_path):
     ]
     assert not missing, (missing, sorted(rows))
 
-    # every pose the viewer logged is one /lapnav/pose published, and (nearly) every one published is logged
-    got = [
-        (_sec(r["stamp"]), np.array(r["Transform3D:translation"][0]), r) for r in rows["/map/camera"] if "stamp" in r
-    ]
+    # each pose the viewer logged is the /lapnav/pose of its stamp in its run (the two runs replay the same stamps;
+    # the test's subscriber may miss a graph's very first pose, as the viewer may: compared where both got it)
+    def run(t):
+        return 0 if t < t_b else 1
+
     published = {}
-    for p in poses:
-        published.setdefault(round(ma.stamp_to_sec(p.header.stamp), 6), []).append(ma.pose_stamped_to_matrix(p))
-    matched = 0
-    for t, xyz, r in got:
-        cands = published.get(round(t, 6), [])
+    for t, p in poses:
+        published[(run(t), round(ma.stamp_to_sec(p.header.stamp), 6))] = ma.pose_stamped_to_matrix(p)
+    logged = [r for r in rows["/map/camera"] if "stamp" in r]
+    both = 0
+    for r in logged:
+        T = published.get((run(_sec(r["time"])), round(_sec(r["stamp"]), 6)))
+        if T is None:
+            continue
         R = np.array(r["Transform3D:mat3x3"][0]).reshape(3, 3).T  # rerun stores mat3x3 column-major
-        ok = [T for T in cands if np.allclose(T[:3, 3], xyz, atol=1e-6) and np.allclose(T[:3, :3], R, atol=1e-5)]
-        assert ok, f"pose at stamp {t} not one /lapnav/pose published: {xyz}"
-        matched += 1
-    assert matched >= 0.9 * len(poses), (matched, len(poses))
-    assert len([g for g in got if _sec(g[2]["time"]) > t_b]) >= 5, "nothing recorded from the restarted graph"
+        xyz = np.array(r["Transform3D:translation"][0])
+        assert np.allclose(T[:3, 3], xyz, atol=1e-6) and np.allclose(T[:3, :3], R, atol=1e-5), (r["stamp"], xyz, T)
+        both += 1
+    assert both >= 0.9 * len(published) and both >= 0.9 * len(logged), (both, len(published), len(logged))
+    assert len([r for r in logged if _sec(r["time"]) > t_b]) >= 5, "nothing recorded from the restarted graph"
 
     # images and layers: real pictures, depth in the scene's range (the sim camera looks at tissue ~5 cm away)
     imgs = [r for r in rows["/map/camera/left/image"] if r.get("Image:buffer")]  # raw RGB (jpeg_quality 0)
@@ -154,8 +162,8 @@ def test_viewer_records_the_running_graph_and_its_restart(tmp_path):
     pts = np.array(last["Points3D:positions"], np.float64)
     assert len(pts) > 1000 and len(last["Points3D:colors"]) == len(pts)
     t_map = _sec(last["stamp"])
-    stamp = min(published, key=lambda s: abs(s - t_map))
-    T = published[stamp][-1]
+    stamp = min((k for k in published if k[0] == 1), key=lambda k: abs(k[1] - t_map))  # run b's pose nearest
+    T = published[stamp]
     z = (inv_T(T) @ np.c_[pts, np.ones(len(pts))].T)[2]
     assert (z > 0).mean() > 0.95 and 0.02 < np.median(z) < 0.2, ((z > 0).mean(), np.median(z))
 
