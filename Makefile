@@ -8,8 +8,11 @@ BAG ?= bags/sample_sim
 setup:
 	@bash scripts/setup.sh
 
+# a live viewer beside the demo's graph (same ROS domain) records what it showed: $(OUT)/view.rrd (docs/viewer.md)
 demo: setup
-	@$(ENV) && lapnav run-bag $(BAG) -o $(OUT) --live --realtime
+	@$(ENV) && mkdir -p $(dir $(OUT)) && rm -f $(OUT).view.rrd && { lapnav view --save $(OUT).view.rrd > $(OUT).view.log 2>&1 & VIEW=$$!; } && \
+	  lapnav run-bag $(BAG) -o $(OUT) --live --realtime; rc=$$?; kill -TERM $$VIEW; wait $$VIEW; \
+	  if [ -d $(OUT) ] && [ -s $(OUT).view.rrd ]; then mv $(OUT).view.rrd $(OUT)/view.rrd; mv $(OUT).view.log $(OUT)/logs/viewer.log 2>/dev/null || mv $(OUT).view.log $(OUT)/view.log; fi; exit $$rc
 
 test: setup
 	@$(ENV) && python -m pytest -q
