@@ -172,3 +172,19 @@ def test_web_url_points_the_page_at_the_stream():
 
     u = web_url(9090, "rerun+http://0.0.0.0:9876/proxy", host="10.0.0.5")
     assert u == "http://10.0.0.5:9090/?url=rerun%2Bhttp%3A%2F%2F10.0.0.5%3A9876%2Fproxy"
+
+
+def test_lapnav_view_options_become_viewer_node_parameters(capsys):
+    import argparse
+
+    from lapnav_ros.cli import view
+    from lapnav_ros.cli.main import main
+
+    p = argparse.ArgumentParser()
+    view.add_arguments(p)
+    argv = view.ros_args(p.parse_args(["--web", "--port", "8080", "--ns", "cam1/", "--save", "x.rrd"]))
+    assert argv[:3] == ["--ros-args", "-r", "__ns:=/cam1"]
+    pairs = {argv[i + 1] for i in range(len(argv) - 1) if argv[i] == "-p"}
+    assert {"web:=true", "web_port:=8080", "save:=x.rrd", "spawn:=false", "connect:=''"} <= pairs
+    assert main(["view"]) == 2 and "nowhere to show" in capsys.readouterr().err  # before any ROS import
+    assert main(["view", "--save", "x.rrd", "--image-rate", "0"]) == 2

@@ -82,12 +82,14 @@ def run(args) -> int:
     import threading
 
     from lapnav.errors import InputError
-    from lapnav_ros.node_base import run_node
-    from lapnav_ros.nodes.viewer_node import ViewerNode
 
     if not (args.spawn or args.connect or args.web or args.save):
         raise InputError("nowhere to show the graph: give --web, --spawn, --connect URL and/or --save FILE.rrd")
-    argv = ros_args(args)
+    argv = ros_args(args)  # a bad option: exit 2 before ROS is imported
+
+    from lapnav_ros.node_base import run_node
+    from lapnav_ros.nodes.viewer_node import ViewerNode
+
     if args.duration > 0:  # stop as Ctrl-C would
         t = threading.Timer(args.duration, lambda: os.kill(os.getpid(), signal.SIGINT))
         t.daemon = True
