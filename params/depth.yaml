@@ -4,7 +4,7 @@
 # a params file of your own (--params-file, run-bag --params DIR) may list only the keys it changes.
 /**/depth_node:
   ros__parameters:
-    backend: "sgbm"                 # disparity backend: sgbm (OpenCV, CPU) | dis (DIS optical flow checked against a half-size sgbm, lapnav.stereo.dis: less CPU) | sgbm_refine (tuned sgbm + a small learned refinement, lapnav.stereo.refine) | hsm (learned network)
+    backend: "sgbm"                 # disparity backend: sgbm (OpenCV, CPU) | dis (DIS optical flow checked against a half-size sgbm, lapnav.stereo.dis: less CPU) | temporal (the last frame's depth refined, checked against a half-size sgbm, a full sgbm search every temporal_refresh frames, lapnav.stereo.temporal: about half the CPU on a stream) | sgbm_refine (tuned sgbm + a small learned refinement, lapnav.stereo.refine) | hsm (learned network)
     device: "cpu"                   # torch device of learned backends: cpu, cuda, cuda:0
     min_depth: 0.02                 # m: nearest depth searched, sets the largest disparity f*B/min_depth
     max_depth: 0.2                  # m: farthest depth searched, sets the smallest disparity f*B/max_depth

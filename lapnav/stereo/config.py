@@ -328,7 +328,9 @@ class DepthConfig:
     backend: str = param(
         "sgbm",
         "disparity backend: sgbm (OpenCV, CPU) | dis (DIS optical flow checked against a half-size sgbm, "
-        "lapnav.stereo.dis: less CPU) | sgbm_refine (tuned sgbm + a small learned refinement, "
+        "lapnav.stereo.dis: less CPU) | temporal (the last frame's depth refined, checked against a half-size "
+        "sgbm, a full sgbm search every temporal_refresh frames, lapnav.stereo.temporal: about half the CPU on "
+        "a stream) | sgbm_refine (tuned sgbm + a small learned refinement, "
         "lapnav.stereo.refine) | hsm (learned network)",
     )
     device: str = param("cpu", "torch device of learned backends: cpu, cuda, cuda:0")

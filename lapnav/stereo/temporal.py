@@ -187,6 +187,26 @@ def pick_start(left, right, prior, coarse, off, radius: int = 2) -> np.ndarray:
     return out
 
 
+_warmed = False
+
+
+def warm_kernels() -> None:
+    """Compile (or load from numba's cache) this module's kernels on a tiny pair, once per process: a backend is
+    made before the stream starts (depth_node's warm-up runs one frame, a full search), so the first propagated
+    frame does not pay the compilation."""
+    global _warmed
+    if _warmed:
+        return
+    rng = np.random.default_rng(0)
+    grey = [rng.integers(0, 255, (16, 24), dtype=np.uint8) for _ in range(2)]
+    d = np.full((16, 24), 2.0, np.float32)
+    fitted = robust_refine(grey[0], grey[1], d, 1, 3, 1.0, 1.0, Workspace()).copy()
+    check_answers(fitted, d, np.ones_like(d), 2.0)
+    pick_start(grey[0], grey[1], d, d + 1.0, np.ones(d.shape, bool))
+    scanline_fill(np.where(d > 0, np.nan, d).astype(np.float32), 1.0)
+    _warmed = True
+
+
 class TemporalBackend:
     """DisparityBackend of the module doc, with per-stream state (not safe to share between threads)."""
 
@@ -196,6 +216,7 @@ class TemporalBackend:
     def __init__(self, cfg: DepthConfig):
         self.cfg = cfg
         self.sgbm = SgbmBackend(cfg)  # the full search: exactly the sgbm backend
+        warm_kernels()
         self.coarse = None  # the coarse full search of every frame (step 2a)
         if cfg.temporal_check_scale > 1:
             from .dis import DisBackend
