@@ -87,11 +87,10 @@ def run(args) -> int:
         raise InputError("nowhere to show the graph: give --web, --spawn, --connect URL and/or --save FILE.rrd")
     argv = ros_args(args)  # a bad option: exit 2 before ROS is imported
 
-    from lapnav_ros.node_base import run_node
-    from lapnav_ros.nodes.viewer_node import ViewerNode
+    from lapnav_ros.nodes.viewer_node import main
 
     if args.duration > 0:  # stop as Ctrl-C would
         t = threading.Timer(args.duration, lambda: os.kill(os.getpid(), signal.SIGINT))
         t.daemon = True
         t.start()
-    return run_node(ViewerNode, ["lapnav_view", *argv])
+    return main(["lapnav_view", *argv])  # nice first, then rclpy (viewer_node.lower_priority)

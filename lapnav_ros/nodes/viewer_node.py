@@ -57,8 +57,6 @@ class ViewerNode(LapnavNode):
     def __init__(self):
         super().__init__("viewer_node")
         self.cfg = self.declare_config(ViewerConfig)
-        if self.cfg.nice > 0:
-            os.nice(self.cfg.nice)  # the graph first where CPU is short (only ever lowers this process's priority)
         self.stream = LiveStream(self.cfg, ns=self.get_namespace())
         try:
             addresses = self.stream.open()
@@ -184,7 +182,36 @@ class ViewerNode(LapnavNode):
         self.stream.close()
 
 
+def lower_priority(args=None) -> int:
+    """Apply the ``nice`` parameter (``-p nice:=N`` among the ROS arguments, else its default) to every thread of
+    this process, before rclpy starts its own: on Linux a niceness is per thread, inherited by the threads created
+    afterwards (DDS's, rerun's). Returns the niceness added."""
+    import sys
+
+    argv = list(sys.argv if args is None else args)
+    n = ViewerConfig().nice
+    for a in argv:
+        if a.startswith("nice:="):
+            try:
+                n = int(a.split(":=", 1)[1])
+            except ValueError:
+                pass  # the node's own parameter check says what is wrong
+    if n <= 0:
+        return 0
+    try:  # every thread there is already (numpy's, rerun's runtime): a Linux niceness is per thread
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + n))
+        except OSError:
+            pass  # a thread that just ended
+    return n
+
+
 def main(args=None):
+    lower_priority(args)
     return run_node(ViewerNode, args)
 
 
