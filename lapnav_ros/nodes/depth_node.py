@@ -6,6 +6,9 @@ Backend and depth range come from params/depth.yaml (lapnav.stereo.config.DepthC
 callbacks only pair left and right by stamp; a worker thread computes depth for the newest complete pair, and a
 pair that a newer one overtook while the stage was busy is dropped (counted on /diagnostics).
 
+A backend with a temporal prior (``backend: temporal``, lapnav.stereo.temporal) also listens to fusion_node's
+lapnav/tracking: while it says lost, the backend drops its prior, so the pairs after a loss are searched in full.
+
 Instruments (``instrument_mask_topic``, "" = none): with a mask source each pair is matched with the mask of its
 stamp (mono8, nonzero = instrument, aligned with the rectified left image at its size or an integer multiple,
 binned: a pixel is masked when any of its block is), waited for up to MASK_WAIT_S (0.5 s, wall clock) after the
@@ -32,6 +35,7 @@ import threading
 
 import cv2
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
@@ -66,8 +70,14 @@ class DepthNode(LapnavNode):
         # search window for the stream; made here, so that a bad backend is a start-up error
         self.window = SearchWindow(c.search_margin, c.search_refresh, c.search_edge_share) if c.search_track else None
         self._estimators: queue.SimpleQueue = queue.SimpleQueue()
-        for _ in range(self.node_cfg.workers):
-            self._estimators.put(DepthEstimator(self.cfg, window=self.window))
+        estimators = [DepthEstimator(self.cfg, window=self.window) for _ in range(self.node_cfg.workers)]
+        for est in estimators:
+            self._estimators.put(est)
+        # a backend with a temporal prior (lapnav.stereo.temporal) searches in full after fusion lost the camera
+        self._resettable = [e.backend for e in estimators if callable(getattr(e.backend, "reset", None))]
+        self._tracking_lost = False
+        if self._resettable:
+            self.create_subscription(DiagnosticArray, "lapnav/tracking", self._on_tracking, RELIABLE_QOS)
         self.warm_up("depth stage", warm_depth, self.cfg)
         self.cams = CameraInfoCache(need_right=True, on_drop=self.drop, log=self.get_logger().info)
         self.pub_disp = self.create_publisher(DisparityImage, "stereo/disparity", RELIABLE_QOS)
@@ -99,6 +109,17 @@ class DepthNode(LapnavNode):
         self.start_diagnostics(self.node_cfg.diagnostics_period)
         masks = f", instrument masks from {self.resolve_topic_name(self._mask_topic)}" if self._mask_topic else ""
         self.get_logger().info(f"depth_node ready (backend={self.cfg.backend}, device={self.cfg.device}{masks})")
+
+    def _on_tracking(self, msg: DiagnosticArray) -> None:
+        """fusion_node's verdict on a depth frame: while its state is lost, every backend with a temporal prior
+        drops it (the next pairs are searched in full, as after start-up), logged when the loss begins."""
+        lost = any(kv.value == "lost" for st in msg.status for kv in st.values if kv.key == "state")
+        if lost:
+            for backend in self._resettable:
+                backend.reset()
+            if not self._tracking_lost:
+                self.get_logger().info("tracking lost: the depth backend's temporal prior dropped, full search")
+        self._tracking_lost = lost
 
     def _on_synced(self, left_msg: Image, right_msg: Image) -> None:
         """Every matched pair, on arrival: with computed masks or overlays, its image's mask goes out at once (so
