@@ -78,6 +78,7 @@
     temporal_agree_tol: 0.75        # px: the prior is kept where it lies within this of the coarse search's answer (range 0.0..64.0)
     temporal_pick: true             # where prior and coarse answer disagree, start from the one whose 5x5 grey SAD is smaller (the coarse search fattens depth edges by its block at half size); false = always the coarse answer
     temporal_coarse_holes: false    # the coarse search's holes (its left-right, uniqueness and speckle checks failed there) are holes of the answer too, as the full search's are
+    temporal_fail_coarse: false     # a failed answer takes the coarse search's answer where it has one (instead of a hole)
     temporal_huber: 1.0             # grey levels: the fit weighs a pixel whose residual is further than this from its window's mean by this / its distance (Huber: a specular highlight, seen at different places by the two views, pulls less); 0 = plain least squares (range 0.0..255.0)
     temporal_band: 2.0              # px: an answer that moved further than this from its prior failed (a hole) (range 0.0..64.0)
     temporal_occlusion_tol: 0.0     # px: an answer fails as occluded when its right-image column lies more than this beyond the match of a pixel to its right (range -64.0..64.0)

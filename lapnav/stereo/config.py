@@ -287,6 +287,9 @@ class TemporalConfig:
         "the coarse search's holes (its left-right, uniqueness and speckle checks failed there) are holes of the "
         "answer too, as the full search's are",
     )
+    temporal_fail_coarse: bool = param(
+        False, "a failed answer takes the coarse search's answer where it has one (instead of a hole)"
+    )
     temporal_huber: float = param(
         1.0,
         "the fit weighs a pixel whose residual is further than this from its window's mean by this / its "

@@ -35,7 +35,8 @@ is within a pixel of the new one, except at depth edges that moved and on surfac
    textureless (``temporal_min_texture``); more than ``temporal_max_fail`` of the lit pixels failed and the frame
    is searched in full (step 1) instead. Failed answers are holes; unlit and saturated pixels (the exposure
    check's) take the column-wise fill of their lit neighbours (no row fill across other surfaces, which would
-   make depth edges, and so an edge band, along the tissue's border);
+   make depth edges, and so an edge band, along the tissue's border); ``temporal_fail_coarse``: a failed answer
+   takes the coarse answer instead (off: better on one real-texture flight, worse on another);
 6. the sgbm backend's refinement of the answers (lapnav.stereo.sgbm ``SgbmBackend.refine``): confidence
    1/(1 + 3x3 spread), edge-aware hole filling (filled pixels at most ``fill_confidence``, below
    ``min_confidence``), the left border band, the bilateral smoothing. The depth stage then applies the same
@@ -342,6 +343,9 @@ class TemporalBackend:
         if c.temporal_min_texture > 0:  # the fit's window sums of the squared gradient (its last step's)
             holes |= (self._workspace.gg if c.temporal_sigma > 0 else self._workspace.sgg) < c.temporal_min_texture
         d[holes] = np.nan
+        if coarse is not None and c.temporal_fail_coarse:  # a failed fit takes the coarse answer (if any)
+            take = failed & exposed & np.isfinite(coarse)
+            d[take] = coarse[take]
         return self.sgbm.refine(d)
 
 
