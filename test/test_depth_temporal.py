@@ -104,6 +104,28 @@ def test_reset_searches_in_full(stream):
     assert est.backend.last_full and est.backend.full_frames == 2
 
 
+def test_reset_during_a_frame_leaves_no_prior(stream):
+    """A reset that comes while a frame is matched (depth_node: fusion's lost verdict on another thread) wins over
+    that frame's answer: the next frame is searched in full."""
+    cam, frames = stream
+    est = DepthEstimator(DepthConfig(backend="temporal"))
+    b = est.backend
+    est.compute(frames[0].left, frames[0].right, cam)
+    real = b.sgbm.refine
+
+    def refine_then_reset(d):
+        out = real(d)
+        b.reset()  # as if from the other thread, before the depth stage's observe
+        return out
+
+    b.sgbm.refine = refine_then_reset
+    est.compute(frames[1].left, frames[1].right, cam)
+    assert not b.last_full
+    b.sgbm.refine = real
+    est.compute(frames[2].left, frames[2].right, cam)
+    assert b.last_full
+
+
 def test_confidence_semantics(stream):
     cam, frames = stream
     for min_conf in (0.6, 0.85):

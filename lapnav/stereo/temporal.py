@@ -230,6 +230,8 @@ class TemporalBackend:
         self._velocity: np.ndarray | None = None  # px per frame: last frame's disparity minus the one before
         self._before: np.ndarray | None = None  # the prior of the frame before the last
         self._observed = -1  # the frame (count) observe last heard of
+        self._generation = 0  # reset() counts up; a frame's answer becomes the prior only in its own generation
+        self._frame_generation = 0
         self._key = None
         self._since_full = 0
         self._workspace = Workspace()
@@ -244,6 +246,7 @@ class TemporalBackend:
         """Drop the prior: the next pair is searched in full."""
         with self._lock:
             self._prior = self._prior_conf = self._velocity = self._before = None
+            self._generation += 1  # a frame under way when this came (another thread) leaves no prior either
 
     def searched_interval(self, d_min: float, d_max: float, width: int) -> tuple[float, float]:
         return self.sgbm.searched_interval(d_min, d_max, width)
@@ -254,6 +257,7 @@ class TemporalBackend:
         key = left_rect.shape
         self.frames += 1
         with self._lock:
+            self._frame_generation = self._generation
             prior, prior_conf, velocity = self._prior, self._prior_conf, self._velocity
             if key != self._key:
                 self._key, prior = key, None
@@ -284,6 +288,8 @@ class TemporalBackend:
         sub_d, sub_c = disparity[::4, ::4], confidence[::4, ::4]
         usable = sub_d[np.isfinite(sub_d) & (sub_c > 0)]
         with self._lock:
+            if self._frame_generation != self._generation:  # reset while this frame was matched
+                return
             if usable.size >= MIN_PRIOR * sub_d.size:
                 prior = np.array(disparity, np.float32)
                 holes = ~np.isfinite(prior)
