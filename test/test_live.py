@@ -135,6 +135,22 @@ def test_node_stats_snapshot():
     assert snap2["input_hz"]["/a"] == 0 and snap2["processed"] == 3 and snap2["service_p50_ms"] == 20.0
 
 
+def test_the_final_map_starts_at_its_latest_restart():
+    """run-bag --live --realtime scores only the final map's poses: it starts at the latest frame fusion_node
+    said started a map (/lapnav/tracking), even when the last /lapnav/path the probe got predates that restart."""
+    from lapnav_ros.harness.live import map_start_ns
+
+    tracking = {
+        1: {"message": "initialised"},
+        5: {"message": "ok"},
+        9: {"message": "initialised: map restarted (inlier fraction 0.03 < 0.25)"},
+        12: {"message": "lost: inlier fraction 0.10 < 0.25"},
+    }
+    assert map_start_ns(5, tracking) == 9  # the path came before the restart at 9
+    assert map_start_ns(11, tracking) == 11  # a later path start (e.g. a reloaded map) wins
+    assert map_start_ns(None, {3: {"message": "ok"}}) is None and map_start_ns(4, {}) == 4
+
+
 # ------------------------------------------------------------------------------------- working resolution
 def test_working_camera_projects_like_the_resized_image():
     from lapnav.camera import StereoCamera

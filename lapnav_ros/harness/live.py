@@ -293,8 +293,8 @@ def _drive_realtime(client: GraphClient, bag, out, cfg, info, map_dir, log, rate
     (out / "logs" / "diagnostics.json").write_text(json.dumps(diag, indent=1) + "\n")
 
     # poses published in a young map that restarted later (fusion's restart_within) belong to no map that exists:
-    # they count as published, not in the ATE (the final map starts at the first pose of its /lapnav/path)
-    start = client.map_start_ns
+    # they count as published, not in the ATE
+    start = map_start_ns(client.map_start_ns, client.tracking)
     discarded = {k for k in client.pose if start is not None and k < start}
     recorder = open_recorder(out, cfg.pipeline.rerun, cam.rectified_view())
     outputs = OutputBag(out / "outputs.mcap")
@@ -408,6 +408,15 @@ def _collect(client: GraphClient, rec, frames, keys, t_pub, discarded, outputs, 
             rec.statuses[f.stamp] = "not tracked (dropped or lost in the graph)"
         _record_frame(rec, outputs, recorder, f, None if d is None else ma.image_to_array(d[1]), p, cam.is_rectified)
     return rows, lat_depth, lat_pose
+
+
+def map_start_ns(path_start_ns: int | None, tracking: dict[int, dict]) -> int | None:
+    """The stamp (ns) the final map starts at: the latest frame fusion_node said started a map on
+    /lapnav/tracking ("initialised", "initialised: map restarted ..."), or the first pose of the latest
+    /lapnav/path, whichever is later (a restart after the last /lapnav/path the probe got is not in it)."""
+    starts = [k for k, st in tracking.items() if str(st.get("message", "")).startswith("initialised")]
+    cands = [s for s in (path_start_ns, max(starts, default=None)) if s is not None]
+    return max(cands) if cands else None
 
 
 def _map_restarts(diagnostics: dict) -> int:
