@@ -61,6 +61,7 @@ PROFILES = {
     # ignoring it: on inst640 against sim640's default (issue 28: poses/s >= 0.9x the flight without instruments)
     "computed_mask": {"arg.--instrument-mask": "computed"},
     "overlays": {"depth.detect_overlays": "true"},  # depth_node's console-overlay detector on every pair
+    "temporal": {"depth.backend": "temporal"},  # depth backend temporal (lapnav.stereo.temporal, issue 29)
 }
 # the profiles also run on the 1280x1024 flight
 FULL_SIZE_PROFILES = ("default", "glibc_malloc", "rect_full", "noimage", "basin08")
@@ -183,6 +184,9 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, default=ROOT / "out" / "bench_live")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--profiles", default="default", help=f"comma-separated, of {', '.join(PROFILES)}")
+    ap.add_argument("--only", default="", help="FLIGHT:PROFILE,... : run just these pairs (default: every pair)")
+    ap.add_argument("--no-lockstep", action="store_true", help="real-time runs only (no ATE ratio)")
+    ap.add_argument("--repeat", type=int, default=1, help="run the whole list this many times, interleaved")
     a = ap.parse_args()
     a.cache.mkdir(parents=True, exist_ok=True)
     bags = make_bags(a.cache, a.frames, a.flights.split(","))
@@ -192,23 +196,30 @@ def main() -> int:
         (name, bag, prof)
         for prof in a.profiles.split(",")
         for name, bag in bags.items()
-        if (prof in FULL_SIZE_PROFILES or name != "sim1280") and (prof not in FULL_SIZE_ONLY or name == "sim1280")
+        if (prof in FULL_SIZE_PROFILES or name != "sim1280")
+        and (prof not in FULL_SIZE_ONLY or name == "sim1280")
+        and (not a.only or f"{name}:{prof}" in a.only.split(","))
     ]
+    runs = runs * max(1, a.repeat)
     ate640 = {}
     for name, bag, prof in runs:
         pdir = params_dir(a.cache, prof)
         tag = f"{name}_{prof}"
         penv, pargs = profile_env(prof), profile_args(prof)
-        base = run(bag, a.cache / f"{tag}_lockstep", realtime=False, params=pdir, env=penv, extra=pargs)
-        ate0 = base["trajectory"]["ate_mm"]
-        ate640.setdefault(prof, {})[name] = ate0
-        print(
-            f"{tag}: lock-step ATE {ate0:.3f} mm, {base['trajectory']['tracked_frames']}/"
-            f"{base['trajectory']['frames']} tracked, frame_total {base['runtime_ms']['frame_total']:.0f} ms, "
-            f"depth RMSE {base['depth']['rmse_mm'] if base['depth'] else float('nan'):.3f} mm, recon RMSE "
-            f"{base['reconstruction']['rmse_mm'] if base['reconstruction'] else float('nan'):.3f} mm",
-            flush=True,
-        )
+        if a.no_lockstep:
+            base, ate0 = None, None
+        else:
+            base = run(bag, a.cache / f"{tag}_lockstep", realtime=False, params=pdir, env=penv, extra=pargs)
+            ate0 = base["trajectory"]["ate_mm"]
+            ate640.setdefault(prof, {})[name] = ate0
+        if base is not None:
+            print(
+                f"{tag}: lock-step ATE {ate0:.3f} mm, {base['trajectory']['tracked_frames']}/"
+                f"{base['trajectory']['frames']} tracked, frame_total {base['runtime_ms']['frame_total']:.0f} ms, "
+                f"depth RMSE {base['depth']['rmse_mm'] if base['depth'] else float('nan'):.3f} mm, recon RMSE "
+                f"{base['reconstruction']['rmse_mm'] if base['reconstruction'] else float('nan'):.3f} mm",
+                flush=True,
+            )
         if name == "sim1280" and "sim640" in ate640.get(prof, {}):
             ate0 = ate640[prof]["sim640"]
             print(f"  (1280x1024 rows: ATE against the 640x512 lock-step run, {ate0:.3f} mm)")
