@@ -31,6 +31,10 @@ class ViewerConfig:
         "images only as 'loading'; 75 makes a long --save ~10x smaller)",
         range=(0, 100),
     )
+    map: bool = param(
+        True,
+        "subscribe to lapnav/surfels (fusion_node publishes its map, every surfels_period, only while someone does)",
+    )
     map_period: float = param(
         1.0,
         "at least this long between logged surfel maps (fusion_node publishes one every surfels_period, 2 s)",

@@ -36,6 +36,7 @@ def add_arguments(p) -> None:
     p.add_argument(
         "--image-width", type=int, default=d.image_width, help=f"image width shown, 0 = full (default {d.image_width})"
     )
+    p.add_argument("--no-map", action="store_true", help="no surfel map (fusion_node then does not publish it)")
     p.add_argument("--map-period", type=float, default=d.map_period, help=f"s between maps (default {d.map_period})")
     p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (default 0: until Ctrl-C)")
 
@@ -66,6 +67,7 @@ def ros_args(args) -> list[str]:
         "image_rate": float(args.image_rate),
         "image_width": args.image_width,
         "map_period": float(args.map_period),
+        "map": str(not args.no_map).lower(),
     }
     out = ["--ros-args"]
     ns = "/" + args.ns.strip("/") if args.ns.strip("/") else ""

@@ -76,7 +76,8 @@ class ViewerNode(LapnavNode):
         self._info_body = b""  # the last camera_info's bytes after its stamp: unchanged ones are not converted
         self._sub(CameraInfo, "stereo/left/camera_info", self._on_camera_info, SMALL_QOS, raw=True)
         self._sub(PoseStamped, "lapnav/pose", self._on_pose, SMALL_QOS)
-        self._sub(PointCloud2, "lapnav/surfels", self._on_surfels, CLOUD_QOS, raw=True)
+        if self.cfg.map:
+            self._sub(PointCloud2, "lapnav/surfels", self._on_surfels, CLOUD_QOS, raw=True)
         self._sub(DiagnosticArray, "lapnav/tracking", self._on_tracking, SMALL_QOS)
         self._sub(DiagnosticArray, "/diagnostics", self._on_diagnostics, SMALL_QOS)
         why = tf_available()
