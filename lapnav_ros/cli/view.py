@@ -10,7 +10,7 @@ mask, the surfel map as it grows, the camera frustum and its path, the tracking 
 
 Start it before or after the graph; it stays up across graph restarts. Ctrl-C stops it (a --save file is
 complete then). It throttles itself (images at --image-rate, decimated to --image-width; the map at most every
---map-period) and never slows the graph.
+--map-period), holds no publisher up (best-effort, newest frame only) and runs at a lower CPU priority.
 """
 
 from __future__ import annotations

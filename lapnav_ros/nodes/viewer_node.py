@@ -6,7 +6,7 @@ the path drawn from it: lapnav/path, every fused pose in one message, costs ~0.1
 lapnav/surfels, lapnav/tracking, and /tf_static, /diagnostics. Streams to a native viewer (``spawn``), a
 rerun server (``connect``), the web viewer it serves (``web``) and/or a .rrd file (``save``).
 
-It never slows the graph: it is a process of its own; frame-sized topics are subscribed raw and best-effort with
+It keeps out of the graph's way: it is a process of its own; frame-sized topics are subscribed raw and best-effort with
 a depth of 1 (a slow viewer loses frames, no publisher waits or queues for it), and a frame is deserialised only
 when the viewer's gate keeps it (lapnav.viewer.LiveStream.choose: at most ``image_rate`` stamps per second); the
 map at most every ``map_period``, the path every ``path_period``. It runs at a lower CPU priority (``nice``,
