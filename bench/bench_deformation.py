@@ -62,7 +62,14 @@ DEFORMATIONS = {
 
 
 def fusion_config(variant: str) -> FusionConfig:
-    return FusionConfig() if variant == "rigid" else FusionConfig(deform=True)
+    """``rigid``, ``deform`` or ``deform:KEY=VALUE[:KEY=VALUE...]`` (FusionConfig parameters by their flat names)."""
+    if variant == "rigid":
+        return FusionConfig()
+    kw = {"deform": True}
+    for item in variant.split(":")[1:]:
+        k, v = item.split("=", 1)
+        kw[k] = type(getattr(FusionConfig(), k))(v) if not isinstance(getattr(FusionConfig(), k), bool) else v == "true"
+    return FusionConfig(**kw)
 
 
 def depth_maps(seq, source: str) -> list[np.ndarray]:
@@ -186,7 +193,7 @@ def main() -> int:
     ap.add_argument("--scenes", default="procedural,real")
     ap.add_argument("--cameras", default="moving,still")
     ap.add_argument("--deformations", default="none,breath,strong", help=f"of {', '.join(DEFORMATIONS)}")
-    ap.add_argument("--variants", default="rigid", help="rigid, deform (comma-separated)")
+    ap.add_argument("--variants", default="rigid", help="rigid, deform, deform:KEY=VALUE[:KEY=VALUE] (comma-separated)")
     ap.add_argument("--depth", default="stereo", choices=("stereo", "gt"))
     ap.add_argument("--map-every", type=int, default=10, help="score the map every N-th frame")
     ap.add_argument("--json", default="", help="write all figures to this file")
