@@ -8,9 +8,9 @@ is within a pixel of the new one, except at depth edges that moved and on surfac
 
 1. full search (the ``sgbm`` backend, exactly: search window, padding, de-biasing, fill, confidence) on the
    first frame, after ``reset`` (the depth stage calls it before matching a too-doubtful frame again over the
-   whole range), after a change of the image size, on every ``temporal_refresh``-th frame, and whenever the last
-   frame left too little to start from (under ``MIN_PRIOR`` of its pixels with a published confidence > 0: a
-   blackout, a covered lens);
+   whole range; depth_node while fusion_node's lapnav/tracking says lost), after a change of the image size,
+   on every ``temporal_refresh``-th frame, and whenever the last frame left too little to start from (under
+   ``MIN_PRIOR`` of its pixels with a published confidence > 0: a blackout, a covered lens);
 2. otherwise the prior: the last frame's disparity (as the depth stage published it: ``observe``; its NaN holes
    filled) at the same pixel, extrapolated by the change between the last two frames (``temporal_velocity``:
    averaged over ``VELOCITY_WINDOW`` px, at most ``temporal_band``: a zoom changes every disparity). No camera
@@ -30,7 +30,7 @@ is within a pixel of the new one, except at depth edges that moved and on surfac
    search it starts from;
 5. an answer fails where it moved more than ``temporal_band`` px from its start, where its match in the right
    view is hidden behind a nearer surface (``check_answers``: its right-image column lies more than
-   ``temporal_occlusion_tol`` px beyond the nearest right-image column of the pixels to its right), where the
+   ``temporal_occlusion_tol`` px beyond the smallest right-image column of the pixels to its right), where the
    last frame published nothing there (confidence 0: an edge, a doubtful answer) and where its window is
    textureless (``temporal_min_texture``); more than ``temporal_max_fail`` of the lit pixels failed and the frame
    is searched in full (step 1) instead. Failed answers are holes; unlit and saturated pixels (the exposure
@@ -71,10 +71,10 @@ VELOCITY_WINDOW = 15  # px: the disparity change from frame to frame is averaged
 
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _check(d, prior, prior_conf, band, tol, out):
-    """``out`` <- True where the refined answer ``d`` fails (module step 3): NaN, further than ``band`` from
-    ``prior``, a prior without support (``prior_conf`` <= 0), or occluded: scanning each row right to left, its
-    right-image column x - d lies at or beyond ``tol`` px left of the nearest right-image column of the pixels to
-    its right. Returns the number of failed pixels per row in out's sum (caller counts)."""
+    """``out`` <- True where the refined answer ``d`` fails (module step 5): NaN, further than ``band`` from
+    ``prior`` (the fit's start), a prior without support (``prior_conf`` <= 0), or occluded: scanning each row
+    right to left, its right-image column x - d lies more than ``tol`` px right of the smallest right-image
+    column of the pixels to its right (a nearer surface hides its match)."""
     h, w = d.shape
     for y in numba.prange(h):
         m = np.float32(np.inf)
@@ -90,7 +90,7 @@ def _check(d, prior, prior_conf, band, tol, out):
 
 
 def check_answers(d, prior, prior_conf, band: float, tol: float = 0.0) -> np.ndarray:
-    """(H, W) bool: the refined answers that fail (module step 3), one parallel numba pass."""
+    """(H, W) bool: the refined answers that fail (module step 5), one parallel numba pass."""
     out = np.empty(d.shape, np.bool_)
     parallel.run(
         _check,
@@ -218,7 +218,7 @@ class TemporalBackend:
         self.cfg = cfg
         self.sgbm = SgbmBackend(cfg)  # the full search: exactly the sgbm backend
         warm_kernels()
-        self.coarse = None  # the coarse full search of every frame (step 2a)
+        self.coarse = None  # the coarse full search of every frame (module step 3)
         if cfg.temporal_check_scale > 1:
             from .dis import DisBackend
 
