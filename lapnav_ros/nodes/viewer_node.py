@@ -50,7 +50,9 @@ def _qos(depth: int, reliable: bool) -> QoSProfile:
 
 FRAME_QOS = _qos(1, reliable=False)  # images: the newest only, nobody waits for the viewer
 SMALL_QOS = _qos(10, reliable=False)  # poses, verdicts, diagnostics, tf
-CLOUD_QOS = _qos(1, reliable=True)  # the map: few, large (a lost fragment would lose it whole)
+# the map: best effort too. A reliable reader makes fusion_node's writer keep each 4 MB cloud (in its 32 MiB shared
+# memory segment) until this slower, lower-priority process acknowledges it; lost, it comes again 2 s later.
+CLOUD_QOS = _qos(1, reliable=False)
 
 
 class ViewerNode(LapnavNode):
@@ -208,6 +210,16 @@ def lower_priority(args=None) -> int:
             os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + n))
         except OSError:
             pass  # a thread that just ended
+    # Linux's autogroups share the CPU between sessions first (a nice only counts within one): in a session of its
+    # own, the viewer's whole session gets the lower priority. Not done where this process leads a process group
+    # (a shell's job: setsid is refused there, and the terminal's session is not the viewer's to lower).
+    try:
+        if os.getsid(0) != os.getpid():
+            os.setsid()
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(n))
+    except OSError:
+        pass
     return n
 
 
