@@ -45,8 +45,9 @@ class ViewerConfig:
     path_period: float = param(1.0, "at least this long between logged camera paths", unit="s", live=True)
     nice: int = param(
         10,
-        "added to the process's niceness at start (lower CPU priority: where CPU is short the graph gets it first "
-        "and the viewer drops frames), 0 = unchanged",
+        "added to every thread's niceness at start, and set on the autogroup of its session where it has a session "
+        "of its own (lower CPU priority: where CPU is short the graph gets it first and the viewer drops frames), "
+        "0 = unchanged",
         range=(0, 19),
     )
     stale_after: float = param(
