@@ -223,9 +223,57 @@ def lower_priority(args=None) -> int:
     return n
 
 
+def run_events(args=None) -> int:
+    """run_node's life cycle (SIGINT/SIGTERM stop it, a start-up error is exit 2) on rclpy's EventsExecutor: the
+    viewer takes ~100 messages/s of which it shows few, and the default executor's Python wait-set round per
+    message was most of its CPU."""
+    import signal
+    import sys
+
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    from lapnav_ros.node_base import _is_startup_error, _one_line, ensure_local_ros_env
+
+    ensure_local_ros_env()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = {"flag": False}
+    old = {sig: signal.signal(sig, lambda *_: stop.update(flag=True)) for sig in (signal.SIGINT, signal.SIGTERM)}
+    node, status = None, 0
+    try:
+        try:
+            node = ViewerNode()
+        except Exception as e:  # noqa: BLE001 - a bad parameter or resource is the user's to fix
+            if not _is_startup_error(e):
+                raise
+            print(f"viewer_node: error: {_one_line(e)}", file=sys.stderr, flush=True)
+            return 2
+        ex = EventsExecutor()
+        ex.add_node(node)
+        while rclpy.ok() and not stop["flag"]:
+            ex.spin_once(timeout_sec=0.2)
+        ex.shutdown()
+    finally:
+        if node is not None:
+            try:
+                node.close()
+            except Exception as e:  # noqa: BLE001
+                print(f"viewer_node: error while closing: {_one_line(e)}", file=sys.stderr, flush=True)
+                status = 1
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    return status
+
+
 def main(args=None):
     lower_priority(args)
-    return run_node(ViewerNode, args)
+    if os.environ.get("LAPNAV_VIEWER_EXECUTOR", "events") == "events":
+        return run_events(args)
+    return run_node(ViewerNode, args)  # the nodes' default executor (LAPNAV_VIEWER_EXECUTOR=default)
 
 
 if __name__ == "__main__":
