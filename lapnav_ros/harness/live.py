@@ -170,7 +170,11 @@ def run_live(
         masks = out / "logs" / "instrument_mask_params.yaml"
         masks.parent.mkdir(parents=True, exist_ok=True)
         lines = "".join(f"    {k}: {json.dumps(v)}\n" for k, v in mask_params.items())
-        masks.write_text(f"/**/depth_node:\n  ros__parameters:\n{lines}")
+        text = f"/**/depth_node:\n  ros__parameters:\n{lines}"
+        if masked:  # fusion_node takes the bag's masks too: its image-only poses need one for every image, and
+            # depth_node republishes them only with the pairs it has time for
+            text += f"/**/fusion_node:\n  ros__parameters:\n    instrument_mask_topic: {json.dumps(GT_MASK_TOPIC)}\n"
+        masks.write_text(text)
         params_files.append(masks)
     # SIGTERM / SIGHUP (a `timeout`, a closed terminal) end the run like Ctrl-C: the graph is stopped below; a
     # run-bag killed outright is noticed by run_graph.sh itself (--parent-pid), which then stops its nodes
