@@ -101,12 +101,15 @@ def refine_lk(
     window: int,
     sigma: float,
     workspace: Workspace | None = None,
+    products=None,
 ) -> np.ndarray:
     """``d`` (finite, px) after ``iterations`` dense 1-D Lucas-Kanade steps on the grey views (uint8): the right
     view resampled (cubic convolution, OpenCV's a = -0.75) at x - d, the residual made zero-mean over the
     window, the step sum(g e) / sum(g^2) over ``window`` x ``window`` boxes (smoothed by a Gaussian of ``sigma``
     px when > 0), clipped to MAX_STEP. The per-pixel passes are parallel numba loops (rows over numba's
-    threads), the window sums OpenCV box and Gaussian filters. Returns a new array, or ``workspace.d``."""
+    threads), the window sums OpenCV box and Gaussian filters. ``products(ws)``: fills ``ws.gg`` and ``ws.ge``
+    from ``ws.g``, ``ws.e``, ``ws.mean_e`` (default: g^2 and g (e - mean e); lapnav.stereo.temporal weights
+    them). Returns a new array, or ``workspace.d``."""
     ws = (workspace or Workspace()).get(left.shape)
     box = (window, window)
     np.copyto(ws.d, d, casting="same_kind")
@@ -115,7 +118,10 @@ def refine_lk(
     for _ in range(iterations):
         parallel.run(_gradient_residual, L, R, ws.d, ws.g, ws.e)
         cv2.blur(ws.e, box, dst=ws.mean_e)
-        parallel.run(_products, ws.g, ws.e, ws.mean_e, ws.gg, ws.ge)
+        if products is None:
+            parallel.run(_products, ws.g, ws.e, ws.mean_e, ws.gg, ws.ge)
+        else:
+            products(ws)
         cv2.blur(ws.gg, box, dst=ws.sgg)
         cv2.blur(ws.ge, box, dst=ws.sge)
         if sigma > 0:

@@ -124,26 +124,12 @@ def robust_refine(left, right, d, iterations: int, window: int, sigma: float, hu
     refine_lk itself). Returns ``ws.d``."""
     if huber <= 0:
         return refine_lk(left, right, d, iterations, window, sigma, ws)
-    from .dis import MAX_STEP, MIN_TEXTURE, _gradient_residual, _step
+    c = np.float32(huber)
 
-    ws = ws.get(left.shape)
-    box = (window, window)
-    np.copyto(ws.d, d, casting="same_kind")
-    L, R = np.ascontiguousarray(left), np.ascontiguousarray(right)
-    for _ in range(iterations):
-        parallel.run(_gradient_residual, L, R, ws.d, ws.g, ws.e)
-        cv2.blur(ws.e, box, dst=ws.mean_e)
-        parallel.run(_robust_products, ws.g, ws.e, ws.mean_e, np.float32(huber), ws.gg, ws.ge)
-        cv2.blur(ws.gg, box, dst=ws.sgg)
-        cv2.blur(ws.ge, box, dst=ws.sge)
-        if sigma > 0:
-            cv2.GaussianBlur(ws.sgg, (0, 0), sigma, dst=ws.gg)
-            cv2.GaussianBlur(ws.sge, (0, 0), sigma, dst=ws.ge)
-            sgg, sge = ws.gg, ws.ge
-        else:
-            sgg, sge = ws.sgg, ws.sge
-        parallel.run(_step, sgg, sge, np.float32(MIN_TEXTURE), np.float32(MAX_STEP), ws.d)
-    return ws.d
+    def products(w):
+        parallel.run(_robust_products, w.g, w.e, w.mean_e, c, w.gg, w.ge)
+
+    return refine_lk(left, right, d, iterations, window, sigma, ws, products=products)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
