@@ -137,8 +137,7 @@ class DepthNode(LapnavNode):
         rgb = left if left.ndim == 3 else np.repeat(left[..., None], 3, 2)
         mask = None
         if self.overlays is not None:  # stateful: every pair once, in arrival order (this executor thread)
-            right = ma.image_to_pixels(right_msg)
-            mask = self.overlays.update(rgb, right if right.ndim == 3 else np.repeat(right[..., None], 3, 2))
+            mask = self.overlays.update(left, ma.image_to_pixels(right_msg))  # (RGB or grey alike)
             k = header_stamp_ns(left_msg)
             with self._early_lock:
                 self._early[k] = mask
