@@ -175,8 +175,9 @@ def write_map(
             "surfels": m.num_surfels,
             "keyframes": len(m.keyframes),
             "T_world_map": None if m.T_world_map is None else np.asarray(m.T_world_map).tolist(),
-            **{k: v for k, v in m.meta.items() if k not in ("format", "version", "camera", "grid", "keyframe_size")},
         }
+        # annotations (a read map's meta is its manifest): never the figures of what is written now
+        manifest.update({k: v for k, v in m.meta.items() if k not in manifest})
         with open(tmp / "manifest.json", "w") as f:
             json.dump(manifest, f, indent=1)
         if finalize is not None:

@@ -48,3 +48,56 @@ def keep_frame_buffers() -> bool:
     mallopt.restype = ctypes.c_int
     _done = bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD))
     return _done
+
+
+class _Mallinfo2(ctypes.Structure):  # glibc >= 2.33, malloc.h: every field a size_t
+    _fields_ = [
+        (n, ctypes.c_size_t)
+        for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks")
+        + ("keepcost",)
+    ]
+
+
+_libc = None
+
+
+def _glibc():
+    global _libc
+    if _libc is None:
+        try:
+            _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _libc.mallinfo2.restype = _Mallinfo2
+            _libc.malloc_trim.argtypes = (ctypes.c_size_t,)
+            _libc.malloc_trim.restype = ctypes.c_int
+        except (OSError, AttributeError):  # not glibc, or older than 2.33
+            _libc = False
+    return _libc
+
+
+def rss_mb() -> float:
+    """This process's resident memory (MB, /proc/self/statm); NaN where there is no /proc."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
+def heap_figures() -> dict[str, float]:
+    """Where the memory is (MB): ``rss_mb``, and with glibc ``heap_in_use_mb`` (malloc'd and not freed, in every
+    arena, plus mmap'd blocks) and ``heap_free_mb`` (freed but kept by the allocator). A leak grows the first;
+    fragmentation or retention the second. /diagnostics carries them for every node."""
+    out = {"rss_mb": rss_mb()}
+    libc = _glibc()
+    if libc:
+        m = libc.mallinfo2()
+        out["heap_in_use_mb"] = (m.uordblks + m.hblkhd) / 2**20
+        out["heap_free_mb"] = m.fordblks / 2**20
+    return out
+
+
+def release_free_memory() -> bool:
+    """Give the allocator's free pages back to the system (glibc ``malloc_trim(0)``: every arena, and whole free
+    pages inside the heap too, not only its top). True when something was released."""
+    libc = _glibc()
+    return bool(libc and libc.malloc_trim(0))

@@ -129,14 +129,18 @@ class LapnavNode(Node):
     def publish_diagnostics(self) -> None:
         from msg_adapters.diagnostics import make_diagnostics
 
+        from .allocator import heap_figures
+
         snap = self.stats.snapshot()
+        values = status_values(snap)
+        values.update({k: f"{v:.1f}" for k, v in heap_figures().items()})  # memory: a leak or the allocator's
         msg = make_diagnostics(
             self.get_clock().now().to_msg(),
             f"lapnav/{self.get_name()}",
             self.get_name(),
             snap["level"],
             snap["state"],
-            status_values(snap),
+            values,
         )
         self._pub_diag.publish(msg)
 

@@ -197,6 +197,45 @@ def test_database_round_trip_and_versioning(small_map, tmp_path):
         load_database(path)
 
 
+def test_database_cache_gives_the_same_database(small_map, tmp_path):
+    """fusion_node's autosaves reuse the keyframe images' features and global descriptors (ImageDescriptions): the
+    database is the same as one built from nothing, a changed image or another setting is computed again, and the
+    cache holds the latest build's keyframes only."""
+    from lapnav.localization.database import ImageDescriptions, compute_database
+    from lapnav.mapdir import read_map
+
+    src = small_map[0]
+    cfg = LocalizationConfig(retrieval_rotations=2, features="orb")  # cheap to build
+    desc = StudentDescriptor.load()
+    cache = ImageDescriptions()
+    plain, _ = compute_database(src, cfg, desc)
+    filled, _ = compute_database(src, cfg, desc, cache=cache)
+    assert len(cache._entries) == len(read_map(src).keyframes)
+    calls = []
+    extract = cache.get
+    cache.get = lambda k: calls.append(extract(k)) or calls[-1]
+    again, _ = compute_database(src, cfg, desc, cache=cache)
+    assert calls and all(c is not None for c in calls)  # every keyframe came from the cache
+    for k in plain:
+        assert np.array_equal(plain[k], filled[k]) and np.array_equal(plain[k], again[k]), k
+    # one keyframe image changed (a map with fewer keyframes, one of them altered): computed again, the rest kept
+    m = read_map(src)
+    m.keyframes = m.keyframes[:5]
+    m.keyframes[2].image = np.ascontiguousarray(m.keyframes[2].image[:, ::-1])
+    path = write_map(tmp_path / "map", m)
+    calls.clear()
+    changed, _ = compute_database(path, cfg, desc, cache=cache)
+    assert [c is None for c in calls] == [False, False, True, False, False]
+    fresh, _ = compute_database(path, cfg, desc)
+    for k in fresh:
+        assert np.array_equal(fresh[k], changed[k]), k
+    assert len(cache._entries) == 5
+    # other settings: nothing reused
+    calls.clear()
+    compute_database(path, dataclasses.replace(cfg, num_features=300), desc, cache=cache)
+    assert all(c is None for c in calls)
+
+
 def test_corrupt_or_foreign_map_raises(small_map, tmp_path):
     src = small_map[0]
     with pytest.raises(MapFormatError):

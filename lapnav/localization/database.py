@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -109,7 +110,7 @@ def keypoint_points(
     if len(uv) < 1 or len(kp_xy) == 0:
         return np.zeros(len(kp_xy), bool), np.zeros((len(kp_xy), 3), np.float32)
     k = min(4, len(uv))
-    tree = cKDTree(uv)
+    tree = cKDTree(uv, balanced_tree=False, compact_nodes=False)  # the same neighbours, built 2-3x faster
     if len(uv) > 8:  # sparse maps: search at least 1.5x the typical spacing of the projected points
         sample = uv[:: max(1, len(uv) // 500)]
         spacing = float(np.median(tree.query(sample, k=2)[0][:, 1]))
@@ -187,8 +188,10 @@ def map_finalizer(cfg: LocalizationConfig | None = None, descriptor: StudentDesc
     cfg = cfg or LocalizationConfig()
     descriptor = descriptor or StudentDescriptor.load(cfg.descriptor_weights, cfg.device, cfg.retrieval_grid)
 
+    cache = ImageDescriptions()  # what the keyframe images give: the same keyframes on every autosave
+
     def finalize(stage: Path) -> None:
-        arrays, meta = compute_database(stage, cfg, descriptor)
+        arrays, meta = compute_database(stage, cfg, descriptor, cache=cache)
         (stage / DB_DIR).mkdir()
         _write_files(stage / DB_DIR, arrays, meta)
 
@@ -230,10 +233,46 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+class ImageDescriptions:
+    """What a keyframe's image (and mask) alone gives the database, its local features and its global descriptors,
+    kept between builds of the same map by one writer: fusion_node's autosave rebuilds the database of a map whose
+    keyframes are mostly those of the last save, and the image part was 60 % of a build (70 keyframes: 3.4 of
+    5.6 s). Keyed by a digest of the image, the mask and the build's settings, so an entry is exactly what would be
+    computed again; holds the keyframes of the latest build only (bounded by the map's keyframes). Thread-safe."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._entries: dict[bytes, tuple] = {}
+
+    @staticmethod
+    def key(image: np.ndarray, mask: np.ndarray | None, settings: str) -> bytes:
+        h = hashlib.blake2b(settings.encode(), digest_size=20)
+        for a in (image, mask):
+            if a is not None:
+                a = np.ascontiguousarray(a)
+                h.update(f"{a.shape}{a.dtype}".encode())
+                h.update(a.data)
+        return h.digest()
+
+    def get(self, key: bytes):
+        with self._lock:
+            return self._entries.get(key)
+
+    def keep(self, entries: dict[bytes, tuple]) -> None:
+        """The latest build's entries replace the others."""
+        with self._lock:
+            self._entries = dict(entries)
+
+
 def compute_database(
-    map_dir: str | os.PathLike, cfg: LocalizationConfig, descriptor: StudentDescriptor, progress=None
+    map_dir: str | os.PathLike,
+    cfg: LocalizationConfig,
+    descriptor: StudentDescriptor,
+    progress=None,
+    cache: ImageDescriptions | None = None,
 ) -> tuple[dict, dict]:
-    """(arrays, meta) of the database of ``map_dir`` (reads the map, writes nothing)."""
+    """(arrays, meta) of the database of ``map_dir`` (reads the map, writes nothing). ``cache``: the keyframe
+    images' features and global descriptors of earlier builds (the result is the same with or without it)."""
     map_dir = Path(map_dir)
     fingerprint = map_fingerprint(map_dir)
     m = read_map(map_dir)
@@ -243,7 +282,10 @@ def compute_database(
     pos = np.ascontiguousarray(m.positions, np.float32)
     vox = voxel_ids(pos, cfg.covis_voxel)
     extractor = extractor_from_config(cfg)
-    offsets, xy_all, xyz_all, desc_all, visible, depth = [0], [], [], [], [], []
+    R = cfg.retrieval_rotations
+    settings = repr((build_signature(cfg, descriptor.checksum), str(descriptor.device)))
+    kept: dict[bytes, tuple] = {}
+    offsets, xy_all, xyz_all, desc_all, visible, depth, gdesc = [0], [], [], [], [], [], []
     for i, kf in enumerate(m.keyframes):
         kh, kw = kf.image.shape[:2]
         kcam = camera_for_size(cam, kw, kh)  # keyframes: the camera's size or an integer decimation of it
@@ -256,7 +298,14 @@ def compute_database(
         idx, uv, z = visible_points(pos, kf.T_map_cam, K, kw, kh, cfg.zbuffer_cell_px, cfg.depth_tolerance)
         visible.append(np.unique(vox[idx]))
         depth.append(float(np.median(z)) if len(z) else np.nan)
-        feats = extractor.extract(kf.image, keypoint_mask(kf.mask))  # none on instruments (a map fused with masks)
+        key = ImageDescriptions.key(kf.image, kf.mask, settings)
+        entry = cache.get(key) if cache is not None else None
+        if entry is None:
+            feats = extractor.extract(kf.image, keypoint_mask(kf.mask))  # none on instruments (a map fused with masks)
+            entry = (feats, descriptor.describe(rotated_views(kf.image, R)))
+        kept[key] = entry
+        feats = entry[0]
+        gdesc.append(entry[1])
         ok, pc = keypoint_points(feats.keypoints, uv, z, K, cfg.keypoint_search_px, cfg.depth_tolerance)
         T = kf.T_map_cam
         xy_all.append(feats.keypoints[ok])
@@ -265,9 +314,9 @@ def compute_database(
         offsets.append(offsets[-1] + int(ok.sum()))
         if progress:
             progress(i + 1, len(m.keyframes))
-    R = cfg.retrieval_rotations
-    gdesc = np.concatenate([descriptor.describe(rotated_views(kf.image, R)) for kf in m.keyframes])
-    gdesc = gdesc.reshape(len(m.keyframes), R, -1)
+    if cache is not None:
+        cache.keep(kept)
+    gdesc = np.concatenate(gdesc).reshape(len(m.keyframes), R, -1)
     depth = np.asarray(depth, np.float32)
     depth[~np.isfinite(depth)] = np.nanmedian(depth) if np.isfinite(depth).any() else 0.05
     arrays = {
