@@ -485,11 +485,20 @@ def soak_once(bag: Path, seconds: float, autosave: float, tmp: Path) -> dict:
     arrivals: list[float] = []
     ros.node.create_subscription(PoseStamped, "/lapnav/pose", lambda m: arrivals.append(time.monotonic()), RELIABLE_QOS)
     fusion_diag: dict = {}
+    heap: dict[
+        str, list
+    ] = {}  # node -> [(t, rss, in use, kept)] from each node's /diagnostics (allocator.heap_figures)
 
     def on_diag(msg):
         from msg_adapters.diagnostics import diagnostics_to_dict
 
-        fusion_diag.update({k: v for k, v in diagnostics_to_dict(msg).items() if k.endswith("fusion_node")})
+        d = diagnostics_to_dict(msg)
+        fusion_diag.update({k: v for k, v in d.items() if k.endswith("fusion_node")})
+        for name, st in d.items():
+            v = st["values"]
+            if "heap_in_use_mb" in v:
+                row = (time.monotonic(), float(v["rss_mb"]), float(v["heap_in_use_mb"]), float(v["heap_free_mb"]))
+                heap.setdefault(name.rsplit("/", 1)[-1], []).append(row)
 
     ros.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, RELIABLE_QOS)
     replay = None
@@ -532,12 +541,24 @@ def soak_once(bag: Path, seconds: float, autosave: float, tmp: Path) -> dict:
         log.close()
     a = np.array([x for x in arrivals if t0 <= x <= t1])
     gaps = np.diff(a) * 1e3 if len(a) > 1 else np.zeros(1)
+
+    def growth(t, m):  # MB/min, a least-squares line over the samples after the first minute
+        late = t >= 60.0
+        return float(np.polyfit(t[late], m[late], 1)[0] * 60.0) if late.sum() >= 3 else float("nan")
+
     mem = {}
     for n, samples in rss.items():
         t, m = np.array(samples).T
-        late = t >= 60.0
-        slope = float(np.polyfit(t[late], m[late], 1)[0] * 60.0) if late.sum() >= 3 else float("nan")
-        mem[n] = {"start_mb": float(m[0]), "end_mb": float(m[-1]), "growth_mb_per_min": slope}
+        mem[n] = {"start_mb": float(m[0]), "end_mb": float(m[-1]), "growth_mb_per_min": growth(t, m)}
+        h = np.array([r for r in heap.get(n, []) if t0 <= r[0] <= t1])
+        if len(h) >= 3:  # where it is: malloc'd and in use (a leak) or freed and kept by the allocator
+            th = h[:, 0] - t0
+            for j, k in ((2, "heap_in_use"), (3, "heap_kept")):
+                mem[n][k] = {
+                    "start_mb": float(h[0, j]),
+                    "end_mb": float(h[-1, j]),
+                    "growth_mb_per_min": growth(th, h[:, j]),
+                }
     return {
         "autosave_s": autosave,
         "seconds": t1 - t0,

@@ -10,6 +10,8 @@ import threading
 import time
 from collections.abc import Callable
 
+from .allocator import release_free_memory
+
 
 class MapSaver:
     def __init__(self, write: Callable[[object], str], log_info, log_error):
@@ -65,6 +67,10 @@ class MapSaver:
                 self.error = why
             finally:
                 self.last_ms = (time.perf_counter() - t0) * 1e3
+                # a save allocates and frees a map's worth (the snapshot, the database, the staged files) on this
+                # thread's arena, which glibc keeps (lapnav_ros/allocator.py): given back here, off the hot path
+                del snap
+                release_free_memory()
                 with self._cv:
                     self._busy = False
                     self._cv.notify_all()

@@ -210,6 +210,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--web", action="store_true", help="the viewer serves the web viewer too (no browser attached)")
     ap.add_argument("--no-map", action="store_true", help="the viewer without the surfel map")
+    ap.add_argument("--nice", type=int, default=None, help="the viewer's niceness (default: its own default)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--tmp", type=Path, default=Path("/tmp/lapnav_viewer_cost"))
     a = ap.parse_args(argv)
@@ -219,6 +220,7 @@ def main(argv=None) -> int:
     a.tmp.mkdir(parents=True, exist_ok=True)
     args = ("--save", "--web") if a.web else ("--save",)
     args += ("--no-map",) if a.no_map else ()
+    args += (f"--nice={a.nice}",) if a.nice is not None else ()
     res = measure(a.tmp, a.pairs, a.seconds, args, log=lambda s: print(s, flush=True))
     print(json.dumps({k: v for k, v in res.items() if k != "windows"}, indent=1))
     if a.json:

@@ -38,6 +38,7 @@ def add_arguments(p) -> None:
     )
     p.add_argument("--no-map", action="store_true", help="no surfel map (fusion_node then does not publish it)")
     p.add_argument("--map-period", type=float, default=d.map_period, help=f"s between maps (default {d.map_period})")
+    p.add_argument("--nice", type=int, default=d.nice, help=f"niceness added to the viewer (0-19, default {d.nice})")
     p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (default 0: until Ctrl-C)")
 
 
@@ -56,6 +57,7 @@ def ros_args(args) -> list[str]:
         image_rate=args.image_rate,
         image_width=args.image_width,
         map_period=args.map_period,
+        nice=args.nice,
     )
     params = {
         "spawn": str(bool(args.spawn)).lower(),
@@ -68,6 +70,7 @@ def ros_args(args) -> list[str]:
         "image_width": args.image_width,
         "map_period": float(args.map_period),
         "map": str(not args.no_map).lower(),
+        "nice": int(args.nice),
     }
     out = ["--ros-args"]
     ns = "/" + args.ns.strip("/") if args.ns.strip("/") else ""
