@@ -41,6 +41,38 @@ class RunRecord:
     photo_stamps: list[float] = field(default_factory=list)  # ... the stamps of those frames
     residual: list[float] = field(default_factory=list)  # per fused frame: m, ICP point-to-plane residual
     instruments: list[tuple[int, int, int]] = field(default_factory=list)  # per frame: (tp, fp, fn) mask pixels
+    # map segments (lapnav.fusion.segments): ``est`` holds the poses in segment 0's frame (``map``) only, the poses
+    # of the other (unmerged) segments are in ``est_segments`` {segment: {stamp: T_seg_cam}} (end_segments)
+    segment_of: dict[float, int] = field(default_factory=dict)  # stamp -> segment the pose was given in
+    unverified: set[float] = field(default_factory=set)  # stamps posed in a segment whose start was not verified
+    est_segments: dict[int, dict[float, np.ndarray]] = field(default_factory=dict)
+    segments_started: int = 0
+    segments_merged: int = 0
+
+    def add_segment(self, stamp: float, track) -> None:
+        """The segment of a tracked frame's pose (a lapnav.fusion.TrackResult) and whether it counts as tracked."""
+        self.segment_of[float(stamp)] = int(getattr(track, "segment", 0))
+        if not getattr(track, "segment_verified", True):
+            self.unverified.add(float(stamp))
+
+    def end_segments(self, fusion) -> None:
+        """After the last frame: every pose recorded in a segment that was merged is mapped into the segment it
+        ended in (the fusion's ``segment_links``); those of segments other than 0 leave ``est`` for
+        ``est_segments``, so that the trajectory, its files and plots, and the alignment use segment 0 only."""
+        links = dict(getattr(fusion, "segment_links", {}))
+        self.segments_started = int(getattr(fusion, "segments_started", 0))
+        self.segments_merged = int(getattr(fusion, "segments_merged", 0))
+        for s, k in list(self.segment_of.items()):
+            if k == 0 or s not in self.est:
+                continue
+            T = np.eye(4)
+            while k in links:
+                k, T_jk = links[k]
+                T = np.asarray(T_jk, float) @ T
+            self.segment_of[s] = k
+            self.est[s] = T @ self.est[s]
+            if k != 0:
+                self.est_segments.setdefault(k, {})[s] = self.est.pop(s)
 
     def add_instruments(self, mask, gt_mask) -> None:
         """A frame's instrument mask as used (None: none) against the bag's exact one (report.json instruments)."""
@@ -108,6 +140,9 @@ def build_report(
         T_world_map = np.asarray(traj.pop("T_world_map"), float)
         traj["frames"] = len(rec.map_stamps)
         traj["tracked_frames"] = len([s for s in rec.map_stamps if s in rec.est])
+        if rec.est_segments:  # map segments: the figures above are segment 0's (frame map); each other one alone
+            traj["segment"] = 0
+            traj["segments"] = segment_trajectories(rec)
         report["trajectory"] = traj
     elif rec.gt and rec.map_stamps:
         report["trajectory"] = {
@@ -146,6 +181,25 @@ def build_report(
     return report, T_world_map
 
 
+def segment_trajectories(rec: RunRecord) -> list[dict]:
+    """ATE of every unmerged segment other than 0, each aligned to the ground truth on its own (its poses are in
+    its own frame): [{"segment", "tracked_frames", "ate_mm", "rte_mm", "rre_deg"}] (None figures below 3 poses)."""
+    from .metrics.trajectory import trajectory_errors
+
+    out = []
+    for k in sorted(rec.est_segments):
+        both = [s for s in rec.map_stamps if s in rec.est_segments[k] and s in rec.gt]
+        row = {"segment": int(k), "tracked_frames": len(rec.est_segments[k]), "ate_mm": None, "rte_mm": None}
+        row["rre_deg"] = None
+        if len(both) >= 3:
+            est = np.array([rec.est_segments[k][s] for s in both])
+            gt = np.array([rec.gt[s] for s in both])
+            e = trajectory_errors(est, gt, degenerate_ratio=1.01)
+            row.update(ate_mm=e["ate_mm"], rte_mm=e["rte_mm"], rre_deg=e["rre_deg"])
+        out.append(row)
+    return out
+
+
 def _reason_kind(status: str) -> str:
     """A frame's status without its figures and details: one key per kind of reason."""
     import re
@@ -178,18 +232,23 @@ def quality_section(rec: RunRecord) -> dict:
     """report.json's ``quality`` (CONTRACT §5, present with or without ground truth): how much of the run was
     tracked and why not, and what the depth and the fused frames say about themselves. ``tracked_share``: mapping
     frames posed in the map; ``lost_by_reason``: the untracked ones by kind of reason; ``relocalizations``: frames
-    posed by relocalization; ``segments``: maps the run's poses are in (1; map segments are not built yet);
+    posed by relocalization; ``segments``: map segments the run's poses are in at the end (lapnav.fusion.segments:
+    1 without a lasting loss), ``segments_started`` / ``segments_merged``: new segments started after a lasting
+    loss and merged into an older one; ``unverified_frames``: mapping frames posed in a segment whose start was not
+    verified yet (not counted as tracked);
     ``photometric_residual_mean``: 1 - the high-passed texture correlation (NCC) of the fused frames with the map
     at their pose (0 = the map's texture exactly); ``geometric_residual_mm_mean``: their ICP point-to-plane
     residual."""
     n = len(rec.map_stamps)
-    tracked = [s for s in rec.map_stamps if s in rec.est]
+    posed = {s for s in rec.map_stamps if s in rec.est or any(s in e for e in rec.est_segments.values())}
+    tracked = [s for s in rec.map_stamps if s in posed and s not in rec.unverified]
     lost: dict[str, int] = {}
     for s in rec.map_stamps:
-        if s not in rec.est:
+        if s not in posed:
             k = _reason_kind(rec.statuses.get(s, "not tracked (no status)"))
             lost[k] = lost.get(k, 0) + 1
-    reloc = sum(1 for s in rec.map_stamps if s in rec.est and s in rec.relocalized)
+    reloc = sum(1 for s in rec.map_stamps if s in posed and s in rec.relocalized)
+    segments = {rec.segment_of.get(s, 0) for s in posed}
 
     def mean(x):
         return float(np.mean(x)) if x else None
@@ -200,7 +259,10 @@ def quality_section(rec: RunRecord) -> dict:
         "tracked_share": len(tracked) / n if n else None,
         "lost_by_reason": dict(sorted(lost.items(), key=lambda kv: -kv[1])),
         "relocalizations": int(reloc),
-        "segments": 1 if tracked else 0,
+        "segments": len(segments),
+        "segments_started": int(rec.segments_started),
+        "segments_merged": int(rec.segments_merged),
+        "unverified_frames": sum(1 for s in rec.map_stamps if s in posed and s in rec.unverified),
         "depth_density_mean": mean(rec.depth_density),
         "confidence_mean": mean(rec.confidence),
         "photometric_residual_mean": None if not rec.photo_ncc else float(1.0 - np.mean(rec.photo_ncc)),

@@ -196,3 +196,25 @@ def frame_mask(frame: StereoFrame, instrument_mask: str, static: np.ndarray | No
         if s is not None:
             mask = s if mask is None else mask | s
     return mask
+
+
+def segment_maps(fusion, camera=None) -> dict:
+    """{k: MapData} of the unmerged map segments other than 0 of ``fusion`` (lapnav.fusion.segments), each in its
+    own frame ``map_<k>`` (``camera``: the input camera the maps record, as ``Fusion.to_map_data``)."""
+    return {k: fusion.segment_map_data(k, camera) for k in fusion.segment_indices() if k != 0}
+
+
+def write_segments(map_dir, segments: dict, loc_cfg=None, with_database: bool = True) -> list[int]:
+    """Map segments ``{k: MapData}`` (``segment_maps``) as full map directories ``MAP_DIR/segments/<k>/``, each a
+    map directory of its own (with its localization database), written with the map's atomic writer
+    (lapnav.localization.database.publish_map). Call it after writing the map itself: that atomic swap replaces
+    the whole directory, so a segment merged since is gone with it. Returns the segments written."""
+    from pathlib import Path
+
+    from .localization.database import publish_map
+
+    map_dir = Path(map_dir)
+    for k, m in sorted(segments.items()):
+        (map_dir / "segments").mkdir(parents=True, exist_ok=True)
+        publish_map(map_dir / "segments" / str(int(k)), m, loc_cfg, with_database=with_database)
+    return sorted(int(k) for k in segments)

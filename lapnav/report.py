@@ -229,8 +229,9 @@ def _depth_md(sec: dict | None) -> list[str]:
 
 
 def _trajectory_md(sec: dict | None) -> list[str]:
-    """The trajectory section of report.md (without the alignment note: ``_alignment_note``)."""
-    return _section(
+    """The trajectory section of report.md (without the alignment note: ``_alignment_note``); with map segments
+    the figures are segment 0's, each other (unmerged) segment's ATE in a table of its own (aligned alone)."""
+    md = _section(
         "Trajectory (pose in reconstruction)",
         sec,
         ["Number of Frames", "Tracked", "Trajectory Length (mm)", "ATE (mm)", "RTE (mm)", "RRE (deg)"],
@@ -243,6 +244,22 @@ def _trajectory_md(sec: dict | None) -> list[str]:
             _fmt(s["rre_deg"]),
         ],
     )
+    segs = sec.get("segments") if isinstance(sec, dict) else None
+    if segs:
+        md += [
+            "The figures above are map segment 0's (frame `map`, with the segments merged into it). Segments not "
+            "merged are in frames of their own: each is aligned to the ground truth alone.",
+            "",
+        ]
+        md += _table(
+            ["Segment (frame)", "Tracked", "ATE (mm)", "RTE (mm)", "RRE (deg)"],
+            [
+                [f"{g['segment']} (map_{g['segment']})", _fmt(g["tracked_frames"]), _fmt(g["ate_mm"]),
+                 _fmt(g["rte_mm"]), _fmt(g["rre_deg"])]
+                for g in segs
+            ],
+        ) + [""]  # fmt: skip
+    return md
 
 
 def _reconstruction_md(sec: dict | None) -> list[str]:
@@ -330,6 +347,15 @@ def _quality_md(q: dict) -> list[str]:
         ("ICP residual (mm)", "geometric_residual_mm_mean"),
     )
     md += _table([h for h, _ in cols], [[_fmt(q.get(k)) for _, k in cols]]) + [""]
+    started = q.get("segments_started") or 0
+    if started:
+        md += [
+            f"Map segments: {started} started after a lasting loss (relocalization failing), "
+            f"{_fmt(q.get('segments_merged') or 0)} merged into an older one, {_fmt(q.get('segments'))} at the end "
+            f"(map, map_1, ...). The tracked share counts a frame only when it is posed in a segment whose start was "
+            f"verified ({_fmt(q.get('unverified_frames') or 0)} posed frames were not).",
+            "",
+        ]
     lost = q.get("lost_by_reason") or {}
     if lost:
         md += _table(["Frames not tracked", "Why"], [[_fmt(n), w] for w, n in lost.items()]) + [""]

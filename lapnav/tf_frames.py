@@ -2,7 +2,10 @@
 
 Frames: ``map`` (the reconstruction's frame, the first camera pose of a run), the left and right optical frames
 of the RECTIFIED pair (the frames the images on stereo/*/image_rect, the depth and the poses refer to; rectified
-images keep the camera's frame_id, as in stereo_image_proc), and ``world`` (ground truth, when known)."""
+images keep the camera's frame_id, as in stereo_image_proc), and ``world`` (ground truth, when known).
+
+Map segments (lapnav.fusion.segments, CONTRACT 5): segment k > 0 has the frame ``map_<k>`` until it is merged into
+an older one (its poses are then in that one's frame; ``map`` -> ``map_<k>`` is the transform of the merge)."""
 
 from __future__ import annotations
 
@@ -10,6 +13,17 @@ import numpy as np
 
 from lapnav.camera import StereoCamera
 from lapnav.errors import InputError
+
+MAP_FRAME = "map"
+
+
+def segment_frame(segment: int, base: str = MAP_FRAME) -> str:
+    """The frame of map segment ``segment``: ``map`` for 0, ``map_<k>`` for k (``base``: another map frame name,
+    e.g. a node's map_frame parameter)."""
+    k = int(segment)
+    if k < 0:
+        raise ValueError(f"segment must be >= 0, got {k}")
+    return base if k == 0 else f"{base}_{k}"
 
 
 def T_left_right(camera: StereoCamera) -> np.ndarray:

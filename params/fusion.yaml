@@ -61,6 +61,10 @@
     reloc_agree_translation: 0.002       # m: after a gap odometry must agree with relocalization within this ...
     reloc_agree_rotation: 0.035          # rad: ... and this (2 deg); otherwise the relocalized pose is verified
     reloc_max_correction: 0.003          # m: ICP may move a relocalized pose at most this far while verifying it
+    new_segment_after: 1.0               # s: map segments (lapnav.fusion.segments): once tracking has been lost this long (stamps, from the first frame relocalization failed on) with relocalization failing on every try (at least new_segment_frames of them), the map is kept as a segment and a new one (frame map_<k>) starts on the frame; a young map restarts instead (restart_within); 0 = off (lost until relocalized) (range 0.0..3600.0)
+    new_segment_frames: 5                # frames: ... and relocalization failed on at least this many frames (range 1..100000)
+    segment_verify_frames: 3             # frames: a new segment's start is verified once this many frames after it were tracked by odometry in it (its poses count as tracked from then on) (range 1..1000)
+    segment_reloc_period: 5              # frames: in a newer segment, relocalize every this-many tracked frames in the older segments (verified as relocalization is); a match merges the newer segment into the older one (range 1..100000)
     # --- association and fusion (paper Algorithm 1, Eqs. 12-19) ---
     gamma_depth: 0.05                    # RELATIVE depth difference |z_model - z|/z below which a model surfel may match (paper 0.05)
     gamma_theta: 0.5                     # rad: normal angle below which a model surfel may match (paper 0.5)

@@ -213,6 +213,32 @@ class RelocalizationConfig:
     reloc_max_correction: float = param(
         0.003, "ICP may move a relocalized pose at most this far while verifying it", unit="m"
     )
+    new_segment_after: float = param(
+        1.0,
+        "map segments (lapnav.fusion.segments): once tracking has been lost this long (stamps, from the first frame "
+        "relocalization failed on) with relocalization failing on every try (at least new_segment_frames of them), "
+        "the map is kept as a segment and a new one (frame map_<k>) starts on the frame; a young map restarts "
+        "instead (restart_within); 0 = off (lost until relocalized)",
+        unit="s",
+        range=(0.0, 3600.0),
+    )
+    new_segment_frames: int = param(
+        5, "... and relocalization failed on at least this many frames", unit="frames", range=(1, 100000)
+    )
+    segment_verify_frames: int = param(
+        3,
+        "a new segment's start is verified once this many frames after it were tracked by odometry in it (its "
+        "poses count as tracked from then on)",
+        unit="frames",
+        range=(1, 1000),
+    )
+    segment_reloc_period: int = param(
+        5,
+        "in a newer segment, relocalize every this-many tracked frames in the older segments (verified as "
+        "relocalization is); a match merges the newer segment into the older one",
+        unit="frames",
+        range=(1, 100000),
+    )
 
     def __post_init__(self):
         validate(self)

@@ -52,6 +52,7 @@ from .odometry import motion_size, track
 from .pyramid import PyramidBuilder
 from .relocalization import KeyframeDatabase
 from .result import Check, State, Status, TrackMetrics, TrackResult
+from .segments import Segment, join_surfels, transform_surfels, transform_trajectory
 from .state import TrackerState
 from .surfel_init import confidence_map
 from .surfel_map import SurfelMap
@@ -88,7 +89,7 @@ class Fusion:
         self.camera = camera
         self.width, self.height = int(camera.width), int(camera.height)
         self.K = np.asarray(camera.K, dtype=float)
-        sf, r, size = cfg.surfels, cfg.relocalization, (self.width, self.height)
+        sf, size = cfg.surfels, (self.width, self.height)
         levels, jump, smooth = cfg.odometry.pyramid_levels, sf.max_depth_jump, sf.normal_smoothing
         self.pyr = PyramidBuilder(self.K, *size, levels, jump, self.device, smooth, self.kernels.normal_map)
         self._conf0 = confidence_map(self.pyr.K[0], self.height, self.width, sf.confidence_sigma)
@@ -98,15 +99,40 @@ class Fusion:
         descriptor = self.reloc_db._descriptor if self.reloc_db is not None else None  # keep a loaded network
         if self.reloc_db is not None:
             self.reloc_db.close()
-        self.reloc_db = None
-        if r.relocalize:
-            kf = (r.reloc_keyframe_translation, r.reloc_keyframe_rotation, r.reloc_max_keyframes)
-            bg = r.reloc_keyframes_background
-            self.reloc_db = KeyframeDatabase(self.K, *size, *kf, descriptor=descriptor, background=bg)
+        self._close_segments()
+        self.reloc_db = self._new_reloc_db(descriptor)
         self.reset()
 
+    def _new_reloc_db(self, descriptor=None) -> KeyframeDatabase | None:
+        r = self.cfg.relocalization
+        if not r.relocalize:
+            return None
+        kf = (r.reloc_keyframe_translation, r.reloc_keyframe_rotation, r.reloc_max_keyframes)
+        bg = r.reloc_keyframes_background
+        return KeyframeDatabase(self.K, self.width, self.height, *kf, descriptor=descriptor, background=bg)
+
+    def _close_segments(self) -> None:
+        for seg in getattr(self, "segments", {}).values():
+            if seg.reloc_db is not None:
+                seg.reloc_db.close()
+        self.segments: dict[int, Segment] = {}  # the segments tracking has left (unmerged), by index
+
     def reset(self) -> None:
-        """Forget the map, trajectory and keyframes; the next usable frame re-initialises."""
+        """Forget the map, trajectory and keyframes, and every map segment; the next usable frame re-initialises
+        (segment 0)."""
+        self._close_segments()
+        self.segment = 0  # the segment tracked in (lapnav.fusion.segments)
+        self.segment_verified = True  # its start was verified (segment 0: always)
+        self.segments_started = 0  # new segments started since the reset
+        self.segments_merged = 0  # ... and merged into an older one
+        self.segment_links: dict[int, tuple[int, np.ndarray]] = {}  # merged k -> (segment, T_segment_k)
+        self._next_segment = 1
+        self._segment_tracked = 0  # frames tracked by odometry in the current segment since its start
+        self._segment_start = float("nan")
+        self._reset_map()
+
+    def _reset_map(self) -> None:
+        """Forget the current segment's map, trajectory and keyframes (the other segments are kept)."""
         self.surfels.clear()
         self.keyframes.reset()
         self._trajectory: list[tuple[float, np.ndarray]] = []
@@ -211,14 +237,25 @@ class Fusion:
         return None
 
     def _result(
-        self, stamp, t0, status: Status, reason="", inl=0.0, res=float("nan"), check=None, **info
+        self, stamp, t0, status: Status, reason="", inl=0.0, res=float("nan"), check=None, merged=None, **info
     ) -> TrackResult:
         T = np.eye(4) if self.t.T_map_prev is None else self.t.T_map_prev.copy()
         relocalization = info.pop("relocalization", "")
         metrics = TrackMetrics(float(inl), float(res), (time.perf_counter() - t0) * 1e3, **info)
         counts = (self.surfels.num_surfels, self.surfels.num_active, self.model.reactivated)
         return TrackResult(
-            float(stamp), T, status, self.t.state, reason, check, *counts, relocalization, metrics=metrics
+            float(stamp),
+            T,
+            status,
+            self.t.state,
+            reason,
+            check,
+            *counts,
+            relocalization,
+            metrics=metrics,
+            segment=self.segment,
+            segment_verified=self.segment_verified,
+            merged=merged,
         )
 
     def _track(self, fr: Frame, stamp: float, t0: float) -> TrackResult:
@@ -255,13 +292,22 @@ class Fusion:
                 return res
         if why is not None:
             t.lost(dt, gap_s)
+            if "reloc_ms" in info:  # relocalization ran on this frame and did not bring the camera back
+                t.reloc_failed(stamp)
+                if self.segments and (t.reloc_failures - 1) % cfg.relocalization.segment_reloc_period == 0:
+                    res = self._find_in_segments(fr, stamp, t0, info)
+                    if res is not None:
+                        return res
+                if self._segment_due(stamp):
+                    return self._new_segment(fr, stamp, t0, why, check, info)
             return self._result(stamp, t0, Status.LOST, why, odo.inlier_fraction, odo.residual, check, **info)
         t.velocity = (odo.T_prev_cur, dt) if not gap else None
         t.remember(None if gap else dt, info.get("photo_ncc", float("nan")), info.get("sharpness", float("nan")))
         t.tracked(T_map_cur, stamp)
         self._detail.accept(fr.detail)
         info["keyframe_ms"] = self._integrate(fr, T_map_cur, stamp)
-        return self._result(stamp, t0, Status.OK, "", odo.inlier_fraction, odo.residual, **info)
+        merged = self._segment_tracked_frame(fr, stamp, info)
+        return self._result(stamp, t0, Status.OK, "", odo.inlier_fraction, odo.residual, merged=merged, **info)
 
     def _after_gap(self, fr: Frame, stamp, t0, dt: float, T_map_cur, why: str | None, check, info: dict):
         """Relocalization after a gap: it must confirm an odometry that passed, and where the odometry failed (or
@@ -367,8 +413,11 @@ class Fusion:
 
     def _restart(self, why: str, check, fr: Frame, stamp: float, t0: float) -> TrackResult:
         """A young map (``cfg.checks.restart_within``) that lost the camera starts again on this frame: the map so far,
-        its trajectory and keyframes are forgotten, this frame is the new map's origin."""
-        self.reset()
+        its trajectory and keyframes are forgotten, this frame is the new map's origin (of the same segment: the
+        other segments are kept; a restarted segment k > 0 must verify its new start)."""
+        self._reset_map()
+        self.segment_verified = self.segment == 0
+        self._segment_tracked = 0
         self.restarts += 1
         self.t.last_stamp = float(stamp)
         return self._start_map(fr, stamp, t0, Status.RESTARTED, why, check)
@@ -378,6 +427,209 @@ class Fusion:
         self.t.tracked(np.eye(4), stamp)
         kf_ms = self._integrate(fr, np.eye(4), stamp)
         return self._result(stamp, t0, status, reason, 1.0, 0.0, check, keyframe_ms=kf_ms)
+
+    # ------------------------------------------------------------------ map segments (lapnav.fusion.segments)
+    def _segment_due(self, stamp: float) -> bool:
+        """Lost for ``new_segment_after`` seconds of stamps (from the first frame relocalization failed on) with
+        relocalization failing on at least ``new_segment_frames`` frames: a new segment starts."""
+        r, t = self.cfg.relocalization, self.t
+        if r.new_segment_after <= 0 or self.reloc_db is None or t.failing_since is None:
+            return False
+        return t.reloc_failures >= r.new_segment_frames and float(stamp) - t.failing_since >= r.new_segment_after
+
+    def _archive_current(self) -> None:
+        """The current segment joins ``segments`` as it is (tracking leaves it)."""
+        if self.reloc_db is not None:
+            self.reloc_db.flush()
+        self.segments[self.segment] = Segment(
+            self.segment,
+            self.surfels,
+            self.keyframes,
+            self.reloc_db,
+            self.model,
+            self._trajectory,
+            self._frame,
+            self.segment_verified,
+            self._segment_start,
+        )
+
+    def _fresh_tracker(self, stamp: float) -> None:
+        """A tracker with no map state (the frame rate kept: it is the camera's, not the map's)."""
+        dts = list(self.t.dts)
+        self.t = TrackerState()
+        self.t.dts = dts
+        self.t.last_stamp = float(stamp)
+        self._detail.reset()
+        self.model.invalidate()
+        self.images.clear()
+        if self.deformation is not None:
+            self.deformation.reset()
+
+    def _new_segment(self, fr: Frame, stamp: float, t0: float, why: str, check, info: dict) -> TrackResult:
+        """Keep the current map as a segment (surfels, keyframes, relocalization keyframes, trajectory) and start a
+        new one, with its own frame, on this frame (its origin)."""
+        cfg = self.cfg
+        lost_s = float(stamp) - self.t.failing_since
+        tries = self.t.reloc_failures
+        self._archive_current()
+        descriptor = self.reloc_db._descriptor if self.reloc_db is not None else None
+        self.surfels = SurfelMap(self.device)
+        k = cfg.keyframes
+        self.keyframes = KeyframeSelector(k.keyframe_translation, k.keyframe_rotation, k.max_keyframes)
+        self.model = ModelView(cfg, self.surfels, self.kernels, self.K, self.width, self.height, self.pyr, self.device)
+        self.reloc_db = self._new_reloc_db(descriptor)
+        dts = list(self.t.dts)  # the frame rate is the camera's, not the map's
+        self._reset_map()
+        self.t.dts = dts
+        self.t.last_stamp = float(stamp)
+        self.segment, self._next_segment = self._next_segment, self._next_segment + 1
+        self.segments_started += 1
+        self.segment_verified, self._segment_tracked, self._segment_start = False, 0, float(stamp)
+        self._detail.accept(fr.detail)
+        reason = f"lost {lost_s:.2f} s, relocalization failed on {tries} frames: {why}"
+        res = self._start_map(fr, stamp, t0, Status.NEW_SEGMENT, reason, check)
+        res.relocalization = info.get("relocalization", "")
+        res.metrics.reloc_ms = info.get("reloc_ms", 0.0)
+        return res
+
+    def _find_in_segments(self, fr: Frame, stamp: float, t0: float, info: dict) -> TrackResult | None:
+        """A frame lost in the current segment (relocalization failed there): relocalized in the other segments,
+        oldest first, verified as any relocalization; tracking goes on in the first that verifies it (the current
+        segment is kept as it is). The result, or None."""
+        t = self.t
+        ms = 0.0
+        for j in sorted(self.segments):
+            seg = self.segments[j]
+            if seg.reloc_db is None or len(seg.reloc_db) == 0:
+                continue
+            reloc = seg.reloc_db.localize(fr.rgb, mask=fr.mask)
+            ms += reloc.ms
+            if not reloc.success:
+                continue
+            T_v, why, info_v = seg.model.verify_relocalized(
+                fr.levels, reloc.T_map_cam, reloc.cluster, seg.reloc_db, seg.frame, t.nccs, t.sharps
+            )
+            if why is not None:
+                continue
+            self._archive_current()
+            del self.segments[j]
+            self.surfels, self.keyframes, self.model = seg.surfels, seg.keyframes, seg.model
+            self.reloc_db = seg.reloc_db
+            self._trajectory, self._frame = seg.trajectory, seg.frame
+            self.segment, self.segment_verified, self._segment_start = seg.index, seg.verified, seg.start_stamp
+            self._segment_tracked = 0
+            self._fresh_tracker(stamp)
+            self.t.last_tracked_stamp = float(stamp)  # no velocity across segments
+            self._resume(fr.levels, T_v, stamp)
+            self._detail.accept(fr.detail)
+            inl = info_v.pop("inlier_fraction", 0.0)
+            info.update(info_v)
+            info["relocalization"] = f"in segment {j}: {reloc.message}"
+            info["reloc_ms"] = info.get("reloc_ms", 0.0) + ms
+            return self._result(stamp, t0, Status.RELOCALIZED, f"in segment {j} ({reloc.message})", inl, **info)
+        info["reloc_ms"] = info.get("reloc_ms", 0.0) + ms
+        return None
+
+    def _segment_tracked_frame(self, fr: Frame, stamp: float, info: dict) -> int | None:
+        """A frame tracked (odometry) and fused in the current segment: it counts towards verifying a new
+        segment's start; in a verified segment, every ``segment_reloc_period``-th one is relocalized in the other
+        segments and merges the first that verifies it. The segment merged away, or None."""
+        r = self.cfg.relocalization
+        self._segment_tracked += 1
+        if not self.segment_verified and self._segment_tracked >= r.segment_verify_frames:
+            self.segment_verified = True
+        if not self.segments or not self.segment_verified or self._segment_tracked % r.segment_reloc_period:
+            return None
+        return self._try_merge(fr, stamp, info)
+
+    def _try_merge(self, fr: Frame, stamp: float, info: dict) -> int | None:
+        """Relocalize this (tracked, fused) frame in every other segment, oldest first, verified as any
+        relocalization (lapnav.fusion.model_check.ModelView.verify_relocalized against that segment's model and
+        keyframes); merge the first that verifies it. The segment merged away, or None."""
+        t = self.t
+        ms, said = 0.0, []
+        for j in sorted(self.segments):
+            seg = self.segments[j]
+            if seg.reloc_db is None or len(seg.reloc_db) == 0:
+                continue
+            reloc = seg.reloc_db.localize(fr.rgb, mask=fr.mask)
+            ms += reloc.ms
+            if not reloc.success:
+                said.append(f"segment {j}: {reloc.message}")
+                continue
+            T_v, why, _ = seg.model.verify_relocalized(
+                fr.levels, reloc.T_map_cam, reloc.cluster, seg.reloc_db, seg.frame, t.nccs, t.sharps
+            )
+            if why is not None:
+                said.append(f"segment {j}: relocalized, failed verification: {why}")
+                continue
+            gone, into = self._merge(seg, T_v, stamp)
+            info["relocalization"] = f"merged segment {gone} into segment {into} ({reloc.message})"
+            info["reloc_ms"] = info.get("reloc_ms", 0.0) + ms
+            return gone
+        info["relocalization"] = "not in another segment: " + "; ".join(said) if said else ""
+        info["reloc_ms"] = info.get("reloc_ms", 0.0) + ms
+        return None
+
+    def _merge(self, seg: Segment, T_seg_cam: np.ndarray, stamp: float) -> tuple[int, int]:
+        """Join the current segment and ``seg`` in the frame of the older one (the lower index), given this frame's
+        verified pose in ``seg``; tracking goes on in the merged map. (segment merged away, segment kept)."""
+        import dataclasses
+
+        t = self.t
+        cur = self.segment
+        if seg.index < cur:  # the current segment moves into seg's frame
+            T = T_seg_cam @ inv_T(t.T_map_prev)
+            transform_surfels(self.surfels, T)
+            if self.reloc_db is not None:
+                self.reloc_db.transform(T)
+            kfs = [dataclasses.replace(k, T_map_cam=T @ k.T_map_cam) for k in self.keyframes.keyframes]
+            self.keyframes.restore(kfs)
+            self._trajectory = transform_trajectory(self._trajectory, T)
+            t.T_map_prev = T @ t.T_map_prev
+            gone, into = cur, seg.index
+            self._segment_start = seg.start_stamp
+        else:  # seg moves into the current segment's frame
+            T = t.T_map_prev @ inv_T(T_seg_cam)
+            transform_surfels(seg.surfels, T)
+            if seg.reloc_db is not None:
+                seg.reloc_db.transform(T)
+            kfs = [dataclasses.replace(k, T_map_cam=T @ k.T_map_cam) for k in seg.keyframes.keyframes]
+            seg.keyframes.restore(kfs)
+            seg.trajectory = transform_trajectory(seg.trajectory, T)
+            gone, into = seg.index, cur
+        stale = max(0, self._frame - self.cfg.window.active_window - 1)  # archived by the next window pass
+        join_surfels(self.surfels, seg.surfels, stale)
+        if self.reloc_db is not None and seg.reloc_db is not None:
+            self.reloc_db.absorb(seg.reloc_db)
+        if seg.reloc_db is not None:
+            seg.reloc_db.close()
+        self.keyframes.restore(list(seg.keyframes.keyframes) + list(self.keyframes.keyframes))
+        self._trajectory = sorted(seg.trajectory + self._trajectory, key=lambda p: p[0])
+        del self.segments[seg.index]
+        for k, (j, T_jk) in list(self.segment_links.items()):  # frames merged into the one that went
+            if j == gone:
+                self.segment_links[k] = (into, T @ T_jk)
+        self.segment_links[gone] = (into, T)
+        self.segment, self.segment_verified = into, True
+        self.segments_merged += 1
+        self.model.invalidate()
+        if self.deformation is not None:
+            self.deformation.reset()
+        self.images.set_reference(stamp, t.T_map_prev, t.prediction, t.levels)
+        return gone, into
+
+    def segment_indices(self) -> list[int]:
+        """The map segments there are now (the current one and the unmerged others), in order."""
+        return sorted({self.segment, *self.segments})
+
+    def segment_map_data(self, segment: int, camera: StereoCamera | None = None) -> MapData:
+        """Segment ``segment``'s map as ``to_map_data`` makes it (its own frame, ``map_<k>``). KeyError when
+        there is no such segment (now)."""
+        if segment == self.segment:
+            return self._map_data(self.surfels, self.keyframes, self._frame, self._trajectory, camera, segment)
+        seg = self.segments[segment]
+        return self._map_data(seg.surfels, seg.keyframes, seg.frame, seg.trajectory, camera, segment)
 
     def _resume(self, levels, T_map_cam: np.ndarray, stamp: float) -> None:
         """Continue tracking from a verified relocalized pose: the model's view there becomes the reference. After
@@ -463,7 +715,10 @@ class Fusion:
         has no pose until its depth (or a later one) comes. Without a depth velocity (the map's start, after a
         gap) a tracked image's pose starts the odometry of its depth. Safe to call while ``process`` runs on
         another thread. ``mask``: the image's pixels to ignore (instruments), as in ``process``."""
-        return self.images.track(image, stamp, self.t, self._max_gap(), self.surfels.num_surfels, mask)
+        segment, verified = self.segment, self.segment_verified
+        res = self.images.track(image, stamp, self.t, self._max_gap(), self.surfels.num_surfels, mask)
+        res.segment, res.segment_verified = segment, verified  # the segment of the reference it was posed against
+        return res
 
     # ------------------------------------------------------------------ saved maps, time jumps
     def load_map(self, m: MapData) -> None:
@@ -545,14 +800,22 @@ class Fusion:
         """Stable surfels (confidence >= confidence_stable) + keyframes, ready for lapnav.mapdir.write_map. The map
         records ``camera`` (the input camera_info the frames came from: size, K, D, R, P; default the rectified
         camera given to ``set_camera``) and, apart from it, the grid it was fused at (``self.camera``); keyframe
-        images are at ``cfg.keyframes.keyframe_width`` (an integer decimation of the camera's size)."""
-        a = surfel_arrays(self.surfels, self.cfg.association.confidence_stable)  # the rest shape (deform)
+        images are at ``cfg.keyframes.keyframe_width`` (an integer decimation of the camera's size). With map
+        segments: segment 0 (frame ``map``, with every segment merged into it); the others: ``segment_map_data``."""
+        if self.segment != 0 and 0 in self.segments:
+            return self.segment_map_data(0, camera)
+        return self._map_data(self.surfels, self.keyframes, self._frame, self._trajectory, camera, self.segment)
+
+    def _map_data(self, surfels, keyframes, frame, trajectory, camera, segment: int) -> MapData:
+        a = surfel_arrays(surfels, self.cfg.association.confidence_stable)  # the rest shape (deform)
         camera = self.input_camera if camera is None else camera
         if (camera.width, camera.height) != self.input_size[::-1]:
             raise ValueError(
                 f"to_map_data: camera {camera.width}x{camera.height} is not the fused camera's "
                 f"{self.input_size[1]}x{self.input_size[0]}"
             )
-        meta = {"frames": self._frame, "tracked_frames": len(self._trajectory), "config": config_to_dict(self.cfg)}
-        kf = list(self.keyframes.keyframes)
+        meta = {"frames": frame, "tracked_frames": len(trajectory), "config": config_to_dict(self.cfg)}
+        if segment:
+            meta["segment"] = int(segment)
+        kf = list(keyframes.keyframes)
         return MapData(camera=camera, grid=self.camera, keyframes=kf, T_world_map=None, meta={"fusion": meta}, **a)

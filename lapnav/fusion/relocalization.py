@@ -107,6 +107,7 @@ class KeyframeDatabase:
         self.kp_sqnorm: list[np.ndarray] = []
         self.depth: list[float] = []
         self.gray: list[np.ndarray] = []  # uint8 grey image (the photometric reference of a verification)
+        self.cloud: list[np.ndarray] = []  # (M,3) float64 its vertex map's every 8th pixel, map frame (co-visibility)
         self.ids: list[int] = []  # a stable id per keyframe (insertion count)
         self._gdesc = np.zeros((0, 0), np.float32)
         self._covis = np.zeros((0, 0), np.int32)
@@ -198,17 +199,17 @@ class KeyframeDatabase:
         sel = z > 0
         depth = float(np.median(z[sel])) if sel.any() else np.nan
         pts = np.einsum("ij,kj->ik", vertex_cam[:, ::8, ::8][:, sel].T.astype(np.float64), T[:3, :3]) + T[:3, 3]
-        keys = np.unique(self._voxel_keys(pts))
         gray = to_gray(image)
         with self._lock:
-            self._append(T, xy[ok].astype(np.float32), xyz, desc, g, depth, keys, gray)
+            self._append(T, xy[ok].astype(np.float32), xyz, desc, g, depth, pts, gray)
             self._add_ms.append((time.perf_counter() - t0) * 1e3)
 
     def _voxel_keys(self, pts: np.ndarray) -> np.ndarray:
         q = np.floor(pts / self.cfg.covis_voxel).astype(np.int64) + (1 << 20)
         return (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
 
-    def _append(self, T, xy, xyz, desc, g, depth, keys, gray) -> None:
+    def _append(self, T, xy, xyz, desc, g, depth, cloud, gray) -> None:
+        keys = np.unique(self._voxel_keys(cloud))
         F = len(self.poses)
         if self._gdesc.shape[0] <= F:  # grow (capacity doubles)
             cap = max(16, 2 * self._gdesc.shape[0])
@@ -242,12 +243,13 @@ class KeyframeDatabase:
         self.kp_sqnorm.append(squared_norms(desc) if len(desc) else np.zeros(0, np.float32))
         self.depth.append(depth)
         self.gray.append(gray)
+        self.cloud.append(cloud)
         self.ids.append(kid)
         if self.max_keyframes > 0 and len(self.poses) > self.max_keyframes:
             self._drop_oldest()
 
     def _drop_oldest(self) -> None:
-        for name in ("poses", "kp_xy", "kp_xyz", "kp_desc", "kp_sqnorm", "depth", "gray", "ids"):
+        for name in ("poses", "kp_xy", "kp_xyz", "kp_desc", "kp_sqnorm", "depth", "gray", "cloud", "ids"):
             del getattr(self, name)[0]
         F = len(self.poses)
         self._gdesc[:F] = self._gdesc[1 : F + 1]
@@ -255,6 +257,50 @@ class KeyframeDatabase:
         self._covis[F, :] = 0
         self._covis[:, F] = 0
         # the dropped id stays in the voxel index: unknown ids are ignored when counting
+
+    # ------------------------------------------------------------ map segments (lapnav.fusion.segments)
+    def _records(self) -> list[tuple]:
+        """Every keyframe as the arguments of ``_append`` (after ``flush``)."""
+        F = len(self.poses)
+        return [
+            (self.poses[i], self.kp_xy[i], self.kp_xyz[i], self.kp_desc[i], self._gdesc[i].copy(), self.depth[i],
+             self.cloud[i], self.gray[i])
+            for i in range(F)
+        ]  # fmt: skip
+
+    def _reload(self, records: list[tuple]) -> None:
+        """The database made of ``records`` (``_records``' tuples), co-visibility recounted."""
+        with self._lock:
+            self.poses, self.kp_xy, self.kp_xyz, self.kp_desc, self.kp_sqnorm = [], [], [], [], []
+            self.depth, self.gray, self.cloud, self.ids = [], [], [], []
+            self._gdesc = np.zeros((0, 0), np.float32)
+            self._covis = np.zeros((0, 0), np.int32)
+            self._voxels, self._next_id = {}, 0
+            for r in records:
+                self._append(*r)
+
+    def transform(self, T: np.ndarray) -> None:
+        """Move every keyframe (pose, 3D points, co-visibility cloud) by the rigid transform ``T``: the database
+        in another segment's frame."""
+        self.flush()
+        T = np.asarray(T, np.float64)
+        R, t = T[:3, :3], T[:3, 3]
+
+        def move(p):
+            return np.einsum("ij,kj->ik", np.asarray(p, np.float64), R) + t
+
+        recs = [
+            (T @ P, xy, move(xyz).astype(np.float32), d, g, z, move(c), gr)
+            for P, xy, xyz, d, g, z, c, gr in self._records()
+        ]
+        self._reload(recs)
+
+    def absorb(self, other: KeyframeDatabase) -> None:
+        """The keyframes of ``other`` (in this database's frame already) join this one, before its own (they are
+        older: the first dropped with ``max_keyframes``)."""
+        self.flush()
+        other.flush()
+        self._reload(other._records() + self._records())
 
     # ------------------------------------------------------------ query
     def localize(self, image: np.ndarray, K: np.ndarray | None = None, mask=None) -> RelocResult:

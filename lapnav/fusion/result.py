@@ -19,6 +19,7 @@ class Status(StrEnum):
     OK = "ok"  # tracked and fused
     INITIALISED = "initialised"  # the map's first frame (origin), fused
     RESTARTED = "restarted"  # a young map lost the camera and started again on this frame (its origin), fused
+    NEW_SEGMENT = "new segment"  # lost for longer than new_segment_after: a new map segment starts here, fused
     RELOCALIZED = "relocalized"  # posed by relocalization in the map, verified by odometry; tracked, not fused
     LOST = "lost"  # no trustworthy pose: nothing fused (reason says why)
     SKIPPED = "skipped"  # unusable input; nothing changes (reason says why)
@@ -36,7 +37,7 @@ class Status(StrEnum):
         return self in _FUSED
 
 
-_FUSED = frozenset({Status.OK, Status.INITIALISED, Status.RESTARTED})
+_FUSED = frozenset({Status.OK, Status.INITIALISED, Status.RESTARTED, Status.NEW_SEGMENT})
 _TRACKED = _FUSED | {Status.RELOCALIZED, Status.IMAGE_TRACKED}
 
 
@@ -97,6 +98,22 @@ class TrackResult:
     relocalization: str = ""  # what relocalization said on this frame ("" when it did not run)
     source: str = "depth"  # what the pose was measured from: "depth" (odometry + model checks) or "image"
     metrics: TrackMetrics = field(default_factory=TrackMetrics)
+    segment: int = 0  # the map segment T_map_cam is in (lapnav.fusion.segments; 0 = the first map, frame ``map``)
+    segment_verified: bool = True  # the segment's start was verified (segment 0 always; a new one after
+    # segment_verify_frames tracked frames): only then does a pose count as tracked in a report
+    merged: int | None = None  # this frame merged segment ``merged`` into ``segment`` (the pose is in the merged map)
+
+    @property
+    def frame_id(self) -> str:
+        """The frame of ``T_map_cam``: ``map`` for segment 0, ``map_<k>`` for segment k (lapnav.tf_frames)."""
+        from ..tf_frames import segment_frame
+
+        return segment_frame(self.segment)
+
+    @property
+    def verified(self) -> bool:
+        """The frame has a pose in a segment whose start was verified (what a report's tracked share counts)."""
+        return self.tracked and self.segment_verified
 
     @property
     def tracked(self) -> bool:
@@ -115,4 +132,6 @@ class TrackResult:
             return f"initialised: map restarted ({self.reason})"
         if self.status is Status.IMAGE_TRACKED:
             return "tracked: image only"
+        if self.status is Status.NEW_SEGMENT:
+            return f"new segment {self.segment} ({self.reason})"
         return f"{self.status}: {self.reason}" if self.reason else str(self.status)

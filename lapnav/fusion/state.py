@@ -28,6 +28,8 @@ class TrackerState:
     lost_frames: int = 0  # lost frames in a row (relocalization is throttled by it)
     finding: str = ""  # non-empty: the camera must be found in the map (load_map, rewind) first; why
     loaded: bool = False  # the map continues a saved one: never restarted as a young map
+    reloc_failures: int = 0  # frames relocalization ran on and failed since the last tracked one (map segments)
+    failing_since: float | None = None  # stamp of the first of them
 
     @property
     def initialised(self) -> bool:
@@ -38,7 +40,14 @@ class TrackerState:
         self.T_map_prev = np.array(T_map_cam, dtype=float)
         self.last_tracked_stamp = float(stamp)
         self.gap_frames = self.lost_frames = 0
+        self.reloc_failures, self.failing_since = 0, None
         self.state = state
+
+    def reloc_failed(self, stamp: float) -> None:
+        """Relocalization ran on a lost frame and did not find (or verify) the camera."""
+        self.reloc_failures += 1
+        if self.failing_since is None:
+            self.failing_since = float(stamp)
 
     def lost(self, dt: float | None, max_gap: float) -> None:
         """Lost: the velocity is kept while the last tracked frame is at most a gap away (``dt``: its stamp gap),

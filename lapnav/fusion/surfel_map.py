@@ -232,6 +232,18 @@ class SurfelMap:
         if self._dead > max(self._split // 4, 4096):
             self.compact_archive(max_batch)
 
+    def transform_batches(self, T: np.ndarray) -> None:
+        """The archive batches' boxes after every surfel moved by the rigid transform ``T`` (the box of each
+        moved box's corners: it still holds its surfels; lapnav.fusion.segments.transform_surfels)."""
+        if not len(self._b_start):
+            return
+        T = np.asarray(T, np.float64)
+        lo, hi = self._b_lo.astype(np.float64), self._b_hi.astype(np.float64)
+        corners = np.stack([np.where(np.array(c)[None], hi, lo) for c in np.ndindex(2, 2, 2)], 1)  # (B,8,3)
+        moved = corners @ T[:3, :3].T + T[:3, 3]
+        self._b_lo = moved.min(1).astype(np.float32)
+        self._b_hi = moved.max(1).astype(np.float32)
+
     def archive_rows(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """(K,) int64 archive rows (dead ones included) of the batches whose box meets [lo, hi] (map frame)."""
         if not len(self._b_start):

@@ -10,7 +10,7 @@ from lapnav.errors import InputError
 from lapnav.evaluation import QueryRecord, RunRecord
 from lapnav.fusion import Status
 from lapnav.localization.database import publish_map
-from lapnav.pipeline import MappingPipeline, query_mask
+from lapnav.pipeline import MappingPipeline, query_mask, segment_maps, write_segments
 
 from ..progress import bar
 from ..sequence import sequence_info
@@ -78,6 +78,7 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print, quiet: bool = 
             rec.surfel_counts.append(int(tr.num_surfels))
             if tr.tracked:
                 rec.est[frame.stamp] = tr.T_map_cam
+                rec.add_segment(frame.stamp, tr)
                 outputs.pose(frame.stamp, tr.T_map_cam)
             outputs.depth(i, frame.stamp, res.depth)
             outputs.image(i, frame.stamp, res.left_rect)
@@ -91,9 +92,12 @@ def run_offline(bag: Path, out: Path, cfg: RunConfigs, log=print, quiet: bool = 
         map_dir = out / "map"
         if not rec.est:
             raise InputError(f"{bag}: no frame could be tracked, no map to write")
+        rec.end_segments(pipe.fusion)  # map segments: segment 0's poses stay in rec.est, the others apart
         # published with its localization database: the map is never written again (loading never writes)
         publish_map(map_dir, pipe.fusion.to_map_data(pipe.camera), cfg.localization)
         log(f"map: {pipe.fusion.num_surfels} surfels -> {map_dir}")
+        for k in write_segments(map_dir, segment_maps(pipe.fusion, pipe.camera), cfg.localization):
+            log(f"map segment {k} (not merged): -> {map_dir / 'segments' / str(k)}")
         localize_queries(map_dir, queries, info.camera, cfg, rec, outputs, recorder, log, quiet, pipe.mask_of)
     finally:
         progress.close()
