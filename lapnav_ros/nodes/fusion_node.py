@@ -47,7 +47,8 @@ from lapnav import durable
 from lapnav.errors import LapnavError
 from lapnav.fusion import Check, Fusion, FusionConfig, State, Status, TrackResult
 from lapnav.localization.database import publish_map
-from lapnav.tf_frames import T_left_right, parse_transform
+from lapnav.pipeline import write_segments
+from lapnav.tf_frames import T_left_right, parse_transform, segment_frame
 from lapnav.warmup import warm_fusion, warm_fusion_at
 from lapnav.working_resolution import grid_factor
 from lapnav_ros.diagnostics import ERROR, OK, WARN
@@ -240,7 +241,7 @@ class FusionNode(LapnavNode):
         if not res.tracked:
             self._image_untracked(res.reason, res.message)
             return
-        pose = ma.matrix_to_pose_stamped(res.T_map_cam, msg.header.stamp, self.node_cfg.map_frame)
+        pose = ma.matrix_to_pose_stamped(res.T_map_cam, msg.header.stamp, self._frame_of(res))
         if self._publish_pose(pose, res.T_map_cam):
             self.image_poses += 1
 
@@ -302,8 +303,26 @@ class FusionNode(LapnavNode):
             self._last_pub_ns = k
             self._t_in["pose"] = time.monotonic()
             self.pub_pose.publish(pose)
-            self._tf_pose(T_map_cam, stamp)
+            self._tf_pose(T_map_cam, stamp, pose.header.frame_id)
         return True
+
+    def _frame_of(self, res) -> str:
+        """The frame of a result's pose: map_frame for map segment 0, map_frame_<k> for segment k (lapnav.tf_frames;
+        a merged segment's poses are in the one it joined)."""
+        return segment_frame(res.segment, self.node_cfg.map_frame)
+
+    def _segment_changed(self, res) -> None:
+        """A new map segment started, or one was merged: the path starts again in the pose's frame; a merge puts
+        the merged frame on /tf_static (map_k's place in the segment it joined)."""
+        frame = self._frame_of(res)
+        if res.merged is not None and self.tf is not None:
+            into, T = self.fusion.segment_links[res.merged]
+            self.tf.send_static(T, self._last_stamp, segment_frame(into, self.node_cfg.map_frame),
+                                segment_frame(res.merged, self.node_cfg.map_frame))  # fmt: skip
+        if res.status is Status.NEW_SEGMENT or res.merged is not None:
+            self.get_logger().warning(res.message if res.merged is None else f"{res.relocalization}: poses in {frame}")
+        self.path.poses = []
+        self.path.header.frame_id = frame
 
     def on_frame(self, depth_msg: Image, image_msg: Image) -> None:
         cam = self.cams.camera()
@@ -371,6 +390,8 @@ class FusionNode(LapnavNode):
             if res.status is Status.RESTARTED:  # a young map lost the camera: a new map,
                 self.path.poses = []  # a new path (its first pose: the origin)
                 self.get_logger().warning(res.message)
+            if res.status is Status.NEW_SEGMENT or res.merged is not None:  # map segments: another frame
+                self._segment_changed(res)
         self.report_state(res)
         self.publish_tracking(depth_msg.header.stamp, res)
         if not res.tracked:
@@ -378,7 +399,7 @@ class FusionNode(LapnavNode):
             return
         self._dirty = self._dirty or res.fused
         # published unless its image was posed already (or a newer one was): the path gets the fused pose
-        pose = ma.matrix_to_pose_stamped(res.T_map_cam, depth_msg.header.stamp, self.node_cfg.map_frame)
+        pose = ma.matrix_to_pose_stamped(res.T_map_cam, depth_msg.header.stamp, self._frame_of(res))
         self._publish_pose(pose, res.T_map_cam)
         self.path.header.stamp = depth_msg.header.stamp
         self.path.poses.append(pose)
@@ -399,7 +420,8 @@ class FusionNode(LapnavNode):
 
     def publish_tracking(self, stamp, res) -> None:
         """/lapnav/tracking for one depth frame: level OK (tracked) / WARN (initialising, relocalized, skipped) /
-        ERROR (lost), message = the frame's status, values: state, tracked, fused, surfels, photo_ncc, residual."""
+        ERROR (lost), message = the frame's status, values: state, tracked, fused, surfels, photo_ncc, residual,
+        segment (the pose's frame: map, map_k), segment_verified."""
         state = res.state
         level = OK if res.tracked and state is State.TRACKING else (WARN if res.tracked else ERROR)
         self.pub_tracking.publish(
@@ -416,6 +438,8 @@ class FusionNode(LapnavNode):
                     "surfels": int(res.num_surfels),
                     "photo_ncc": f"{res.metrics.photo_ncc:.4f}",
                     "residual": f"{res.metrics.residual:.3e}",
+                    "segment": self._frame_of(res),  # the frame of the pose (map segments: map_k)
+                    "segment_verified": str(bool(res.segment_verified)).lower(),
                 },
             )
         )
@@ -544,17 +568,22 @@ class FusionNode(LapnavNode):
         with self._lock:
             if self.fusion is None:
                 raise RuntimeError("nothing to save: no frame fused yet")
-            return self.fusion.to_map_data(self._map_camera), self.fusion.num_surfels
+            f = self.fusion
+            segments = {k: f.segment_map_data(k, self._map_camera) for k in f.segment_indices() if k != 0}
+            return f.to_map_data(self._map_camera), f.num_surfels, segments
 
     def write(self, snap, path=None) -> tuple[Path, int]:
         """Write a snapshot (with its localization database, see save_database) atomically to ``path``
         (map_dir), keeping a map there that must not be replaced (_keep_disk_map_if_needed); (path, surfels)."""
-        data, n = snap
+        data, n, segments = snap
         loc_cfg = load_stage_config("localization_node") if self.node_cfg.save_database else None
         target = Path(path or self.node_cfg.map_dir)
         with self._write_lock:  # the autosave thread and a /lapnav/save_map call never write at once
             self._keep_disk_map_if_needed(target, data.num_surfels)
             dest = publish_map(target, data, loc_cfg, with_database=self.node_cfg.save_database)
+            # map segments not merged into segment 0: MAP_DIR/segments/<k>/, after the map (whose swap replaced
+            # the whole directory: a segment merged since is gone with it)
+            write_segments(dest, segments, loc_cfg=loc_cfg, with_database=self.node_cfg.save_database)
             if target.resolve() == Path(self.node_cfg.map_dir).resolve():
                 self._disk_map_ours = True
         return dest, n
@@ -634,8 +663,9 @@ class FusionNode(LapnavNode):
         self.create_subscription(CameraInfo, "stereo/right/camera_info", self._tf_cams.set_right, SENSOR_QOS)
         return tf
 
-    def _tf_pose(self, T_map_cam, stamp) -> None:
-        """/tf map -> left optical with the pose's stamp; /tf_static left -> right once per calibration."""
+    def _tf_pose(self, T_map_cam, stamp, frame: str | None = None) -> None:
+        """/tf map (``frame``: the pose's map segment frame, map_k) -> left optical with the pose's stamp;
+        /tf_static left -> right once per calibration."""
         if self.tf is None:
             return
         c = self.node_cfg
@@ -647,7 +677,7 @@ class FusionNode(LapnavNode):
         if stereo is not None and self._tf_cams.version != self._tf_cam_version:
             self._tf_cam_version = self._tf_cams.version
             self.tf.send_static(T_left_right(stereo), stamp, c.camera_frame, c.right_camera_frame)
-        self.tf.send(T_map_cam, stamp, c.map_frame, c.camera_frame)
+        self.tf.send(T_map_cam, stamp, frame or c.map_frame, c.camera_frame)
 
     def close(self) -> None:
         why = Counter(dict(self._untracked_why))  # a copy: the image worker may still add one
