@@ -12,6 +12,12 @@ falls (one publisher, one subscriber over lapnav's shared-memory Fast DDS profil
 measured figures: docs/figures.md, Live graph). The cost is memory: a process keeps up to
 256 MiB of freed heap for reuse instead of returning it.
 
+With frame buffers kept, every thread's arena (glibc makes up to 8 per core) kept its own: fusion_node's free
+heap grew by ~16 MB/min over a 10-minute soak, to 313 MB, and ``malloc_trim`` could not give it back (fragments
+between live blocks). So the arenas are capped at ``ARENA_MAX`` (2) for the process: that soak's free heap then
+grew 0.7 MB/min, its RSS 3.5 instead of 11-20 MB/min, at the same pose rate and gaps (``bench/bench_faults.py
+soak``, docs/figures.md, Reliability).
+
 Every lapnav process that touches ROS calls it before ``rclpy.init`` (nodes via ``run_node``, the live harness,
 replay and record). ``LAPNAV_KEEP_BUFFERS=0`` in the environment leaves glibc's defaults. Elsewhere than glibc
 (musl, macOS) it does nothing.
@@ -25,6 +31,8 @@ import os
 
 M_TRIM_THRESHOLD = -1  # glibc malloc.h
 M_MMAP_THRESHOLD = -3
+M_ARENA_MAX = -8
+ARENA_MAX = 2
 MMAP_THRESHOLD = 32 << 20  # glibc refuses more than HEAP_MAX_SIZE / 2 = 32 MiB on 64-bit
 TRIM_THRESHOLD = 256 << 20
 
@@ -46,7 +54,11 @@ def keep_frame_buffers() -> bool:
         return False
     mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
     mallopt.restype = ctypes.c_int
-    _done = bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD))
+    _done = (
+        bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD))
+        and bool(mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD))
+        and bool(mallopt(M_ARENA_MAX, ARENA_MAX))
+    )
     return _done
 
 

@@ -37,6 +37,9 @@ def ensure_local_ros_env() -> None:
     keep_frame_buffers()
 
 
+TRIM_PERIOD = 10.0  # s between giving the allocator's free pages back (with /diagnostics)
+
+
 class LapnavNode(Node):
     """rclpy Node with ``declare_config`` and ``drop``."""
 
@@ -129,11 +132,20 @@ class LapnavNode(Node):
     def publish_diagnostics(self) -> None:
         from msg_adapters.diagnostics import make_diagnostics
 
-        from .allocator import heap_figures
+        from .allocator import heap_figures, release_free_memory
 
+        now = time.monotonic()
+        if now - getattr(self, "_t_trim", 0.0) >= TRIM_PERIOD:
+            # freed frame-sized buffers are kept for reuse by every thread's arena (allocator.keep_frame_buffers);
+            # what accumulates beyond them is given back here, so that a node's memory stays flat over hours
+            self._t_trim = now
+            release_free_memory()
+            self._trim_ms = (time.monotonic() - now) * 1e3
         snap = self.stats.snapshot()
         values = status_values(snap)
         values.update({k: f"{v:.1f}" for k, v in heap_figures().items()})  # memory: a leak or the allocator's
+        if hasattr(self, "_trim_ms"):
+            values["heap_trim_ms"] = f"{self._trim_ms:.1f}"
         msg = make_diagnostics(
             self.get_clock().now().to_msg(),
             f"lapnav/{self.get_name()}",
