@@ -218,7 +218,8 @@ class RelocalizationConfig:
         "map segments (lapnav.fusion.segments): once tracking has been lost this long (stamps, from the first frame "
         "relocalization failed on) with relocalization failing on every try (at least new_segment_frames of them), "
         "the map is kept as a segment and a new one (frame map_<k>) starts on the frame; a young map restarts "
-        "instead (restart_within); needs relocalize; 0 = off (lost until relocalized; measured: bench/bench_segments.py)",
+        "instead (restart_within); needs relocalize; 0 = off (lost until relocalized; measured: "
+        "bench/bench_segments.py)",
         unit="s",
         range=(0.0, 3600.0),
     )

@@ -438,9 +438,10 @@ class Fusion:
         return t.reloc_failures >= r.new_segment_frames and float(stamp) - t.failing_since >= r.new_segment_after
 
     def _archive_current(self) -> None:
-        """The current segment joins ``segments`` as it is (tracking leaves it)."""
+        """The current segment joins ``segments`` as it is (tracking leaves it; its relocalization keyframes
+        without their insertion thread)."""
         if self.reloc_db is not None:
-            self.reloc_db.flush()
+            self.reloc_db.set_background(False)
         self.segments[self.segment] = Segment(
             self.segment,
             self.surfels,
@@ -515,6 +516,8 @@ class Fusion:
             del self.segments[j]
             self.surfels, self.keyframes, self.model = seg.surfels, seg.keyframes, seg.model
             self.reloc_db = seg.reloc_db
+            if self.reloc_db is not None:
+                self.reloc_db.set_background(self.cfg.relocalization.reloc_keyframes_background)
             self._trajectory, self._frame = seg.trajectory, seg.frame
             self.segment, self.segment_verified, self._segment_start = seg.index, seg.verified, seg.start_stamp
             self._segment_tracked = 0

@@ -151,6 +151,14 @@ class KeyframeDatabase:
         while self._in_flight and self._in_flight[0][1].done():
             self._in_flight.pop(0)[1].result()
 
+    def set_background(self, on: bool) -> None:
+        """Insert on a background thread from now on (``on``), or inline (the thread, if any, stopped: a map
+        segment tracking has left keeps its keyframes without a thread)."""
+        if on and self._executor is None:
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix="reloc-keyframes")
+        elif not on:
+            self.close()
+
     def close(self) -> None:
         """Finish the insertions in flight and stop the background thread."""
         self.flush()
