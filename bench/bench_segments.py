@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Map segments (issue 30 item 4, lapnav.fusion.segments): flights where the camera goes on to new tissue after a
 frame gap, with segments (the default ``new_segment_after``) against the code without them
-(``new_segment_after: 0``) IN THE SAME RUN, on the same rendered frames (ground-truth depth).
+(``new_segment_after: 0``) IN THE SAME RUN, on the same rendered frames (ground-truth depth, or ``--depth stereo``:
+the depth stage's on the rendered pairs, with its confidence).
 
 Flights (test/test_segments.py's ``segment_flight``, exact poses and surface):
 
@@ -47,10 +48,26 @@ from lapnav.fusion import Fusion, FusionConfig, Status  # noqa: E402
 from lapnav.metrics import trajectory_errors  # noqa: E402
 
 
-def run_variant(frames, camera, scene, cfg: FusionConfig) -> dict:
+def stereo_depths(frames, camera) -> list:
+    """(depth, confidence) of every frame from the depth stage (lapnav.stereo, its default backend)."""
+    from lapnav.stereo.config import DepthConfig
+    from lapnav.stereo.depth import DepthEstimator
+
+    est = DepthEstimator(DepthConfig())
+    out = []
+    for fr in frames:
+        r = est.compute(fr.left, fr.right, camera)
+        out.append((r.depth, r.confidence))
+    return out
+
+
+def run_variant(frames, camera, scene, cfg: FusionConfig, depths=None) -> dict:
     f = Fusion(cfg, camera)
     t0 = time.perf_counter()
-    res = [f.process(fr.gt_depth.astype(np.float32), fr.left, fr.stamp) for fr in frames]
+    if depths is None:
+        res = [f.process(fr.gt_depth.astype(np.float32), fr.left, fr.stamp) for fr in frames]
+    else:
+        res = [f.process(d, fr.left, fr.stamp, confidence=c) for fr, (d, c) in zip(frames, depths)]
     ms = (time.perf_counter() - t0) * 1e3 / len(frames)
     groups: dict[int, list] = {}
     for fr, r in zip(frames, res):
@@ -152,6 +169,7 @@ def main(argv=None) -> int:
     ap.add_argument("--size", default="320x256", help="WIDTHxHEIGHT")
     ap.add_argument("--flights", default=",".join(FLIGHTS))
     ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--depth", default="gt", choices=("gt", "stereo"), help="ground-truth depth or the depth stage's")
     ap.add_argument("--gap", type=int, default=15, help="frames left out (the stamp gap; 15 = 1 s at 15 fps)")
     ap.add_argument("--scene-from", default="", help="a keyframe folder: its real texture (lapnav.sim.keyframe)")
     ap.add_argument("--altitude", type=float, default=0.045, help="m above the tissue")
@@ -179,11 +197,12 @@ def main(argv=None) -> int:
             frames, camera, scene = segment_flight(
                 kind, seed, *size, args.gap, args.scene_from, args.altitude, args.lateral
             )
+            depths = stereo_depths(frames, camera) if args.depth == "stereo" else None
             variants = [("segments", FusionConfig())]
             variants += [(f"after={a:g}", FusionConfig(new_segment_after=a)) for a in args.after]
             for name, cfg in [*variants, ("off", FusionConfig(new_segment_after=0.0))]:
-                r = run_variant(frames, camera, scene, cfg)
-                r.update(flight=kind, seed=seed, variant=name, scene=args.scene_from or "procedural")
+                r = run_variant(frames, camera, scene, cfg, depths)
+                r.update(flight=kind, seed=seed, variant=name, scene=args.scene_from or "procedural", depth=args.depth)
                 rows.append(r)
                 print(json.dumps(r, default=str), flush=True)
     print()
