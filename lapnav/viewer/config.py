@@ -44,7 +44,7 @@ class ViewerConfig:
     max_map_points: int = param(150_000, "a larger map is logged as a random subset of this many surfels")
     path_period: float = param(1.0, "at least this long between logged camera paths", unit="s", live=True)
     nice: int = param(
-        10,
+        19,
         "added to every thread's niceness at start, and set on the autogroup of its session where it has a session "
         "of its own (lower CPU priority: where CPU is short the graph gets it first and the viewer drops frames), "
         "0 = unchanged",

@@ -10,7 +10,7 @@ It keeps out of the graph's way: it is a process of its own; frame-sized topics 
 a depth of 1 (a slow viewer loses frames, no publisher waits or queues for it), and a frame is deserialised only
 when the viewer's gate keeps it (lapnav.viewer.LiveStream.choose: at most ``image_rate`` stamps per second); the
 map at most every ``map_period``, the path every ``path_period``. It runs at a lower CPU priority (``nice``,
-10): where the machine is short of CPU, the graph gets it first and the viewer drops frames. It subscribes to
+19): where the machine is short of CPU, the graph gets it first and the viewer drops frames. It subscribes to
 nothing a node publishes only on demand (stereo/disparity, stereo/points2); fusion_node publishes lapnav/surfels
 only while someone subscribes, so a viewer makes fusion_node serialise its map every ``surfels_period`` (2 s;
 measured in docs/figures.md).
