@@ -151,6 +151,34 @@ def test_the_final_map_starts_at_its_latest_restart():
     assert map_start_ns(None, {3: {"message": "ok"}}) is None and map_start_ns(4, {}) == 4
 
 
+def test_a_pose_in_a_newer_map_segment_is_not_scored_in_map():
+    """run-bag --live: a pose in map_1 (a segment started after a lasting loss, not merged) is not put into map's
+    trajectory (one alignment of map's poses would mix frames), and its frame says where it was posed."""
+    from geometry_msgs.msg import PoseStamped
+
+    from lapnav.evaluation import RunRecord
+    from lapnav_ros.harness.live import _record_frame
+
+    class Outputs:
+        poses = []
+
+        def pose(self, stamp, T):
+            self.poses.append(stamp)
+
+    class Frame:
+        def __init__(self, i):
+            self.index, self.stamp, self.left = i, 0.1 * i, np.zeros((4, 4, 3), np.uint8)
+
+    rec, out = RunRecord(), Outputs()
+    for i, frame_id in enumerate(["map", "map_1", "map"]):
+        msg = PoseStamped()
+        msg.header.frame_id = frame_id
+        msg.pose.orientation.w = 1.0
+        _record_frame(rec, out, None, Frame(i), None, (0.0, msg))
+    assert sorted(rec.est) == [0.0, 0.2] and out.poses == [0.0, 0.2]
+    assert "map_1" in rec.statuses[0.1]
+
+
 # ------------------------------------------------------------------------------------- working resolution
 def test_working_camera_projects_like_the_resized_image():
     from lapnav.camera import StereoCamera

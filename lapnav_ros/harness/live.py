@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import signal
 import subprocess
 import threading
@@ -479,6 +480,9 @@ def _record_mask(rec: RunRecord, client: GraphClient, k: int, frame) -> None:
     rec.add_instruments(mask, gt)
 
 
+_SEGMENT_FRAME = re.compile(r".+_[0-9]+")  # lapnav.tf_frames.segment_frame: <map_frame>_<k> for segment k > 0
+
+
 def _record_frame(rec: RunRecord, outputs: OutputBag, recorder, frame, depth, pose, rectified: bool = False):
     """Depth metrics, outputs.mcap and rerun for one map frame; returns its pose (or None). ``rectified``: the
     bag's images are already rectified, so the left image is what the graph fused (written to outputs.mcap)."""
@@ -494,6 +498,11 @@ def _record_frame(rec: RunRecord, outputs: OutputBag, recorder, frame, depth, po
         outputs.depth(frame.index, frame.stamp, depth)
         if rectified:
             outputs.image(frame.index, frame.stamp, frame.left)
+    if pose is not None and _SEGMENT_FRAME.fullmatch(pose[1].header.frame_id):
+        # a pose in a newer map segment (map_<k>, until it is merged into map): not in map's trajectory and ATE,
+        # which one alignment of map's poses measures (the in-process report evaluates segments apart)
+        rec.statuses[frame.stamp] = f"posed in map segment {pose[1].header.frame_id} (live; not in the ATE of map)"
+        pose = None
     if pose is not None:
         T = ma.pose_stamped_to_matrix(pose[1])
         rec.est[frame.stamp] = T
