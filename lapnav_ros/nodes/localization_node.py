@@ -1,6 +1,8 @@
 """localization_node: serves /localize (lapnav_interfaces/srv/Localize) against a map directory;
 /lapnav/reload_map (std_srvs/Trigger) reloads it. A bad request gets success=false and a message; the node
-keeps serving.
+keeps serving. A map with segments (MAP_DIR/segments/<k>/, written by fusion after a lasting loss) is searched
+whole: the map first, then each segment; a pose found in segment k is answered in frame ``map_<k>``
+(lapnav.localization.segments).
 
 A reload swaps maps only after the new one loaded and validated: a failed reload (missing or corrupt map) keeps
 serving the previous map and says why. Loading is consistent under a concurrent save of the same directory
@@ -15,7 +17,8 @@ from std_srvs.srv import Trigger
 
 import msg_adapters as ma
 from lapnav.errors import LapnavError
-from lapnav.localization import LocalizationConfig, Localizer
+from lapnav.localization import LocalizationConfig
+from lapnav.localization.segments import SegmentedLocalizer
 from lapnav_interfaces.srv import Localize
 from lapnav_ros.diagnostics import OK, WARN
 from lapnav_ros.node_base import LapnavNode, run_node
@@ -27,7 +30,7 @@ class LocalizationNode(LapnavNode):
         super().__init__("localization_node")
         self.cfg = self.declare_config(LocalizationConfig)
         self.node_cfg = self.declare_config(LocalizationNodeConfig)
-        self.localizer: Localizer | None = None
+        self.localizer: SegmentedLocalizer | None = None
         self.load_error = "no map loaded yet"
         self.load()
         self.create_service(Localize, "localize", self.on_localize)
@@ -37,7 +40,7 @@ class LocalizationNode(LapnavNode):
 
     def load(self) -> bool:
         try:
-            loc = Localizer.load(self.node_cfg.map_dir, self.cfg, log=self.get_logger().warning)
+            loc = SegmentedLocalizer.load(self.node_cfg.map_dir, self.cfg, log=self.get_logger().warning)
         except (LapnavError, OSError) as e:
             if self.localizer is None:
                 self.load_error = f"no map loaded: {e}"
@@ -47,7 +50,9 @@ class LocalizationNode(LapnavNode):
             return False
         self.localizer = loc  # one assignment: /localize sees the old map or the new one
         self.load_error = ""
-        self.get_logger().info(f"map loaded from {self.node_cfg.map_dir} ({loc.db.num_frames} frames)")
+        segs = len(loc.localizers) - 1
+        more = f"; {segs} more map segment(s), {loc.num_frames} frames in all" if segs else ""
+        self.get_logger().info(f"map loaded from {self.node_cfg.map_dir} ({loc.db.num_frames} frames{more})")
         return True
 
     def on_reload(self, req, resp):
@@ -70,7 +75,7 @@ class LocalizationNode(LapnavNode):
                 camera = ma.stereo_from_infos(req.camera_info, None)
             mask = getattr(req, "mask", None)  # (an interfaces build from before the field: no mask)
             mask = ma.image_to_mono(mask) if mask is not None and mask.width and mask.height and mask.data else None
-            res = self.localizer.localize(image, camera, mask=mask)
+            res, frame = self.localizer.localize(image, camera, mask=mask)
             resp.success = bool(res.success)
             resp.num_inliers = int(res.num_inliers)
             resp.inlier_ratio = float(res.inlier_ratio)
@@ -78,7 +83,7 @@ class LocalizationNode(LapnavNode):
             resp.coarse_ms = float(res.coarse_ms)
             resp.fine_ms = float(res.fine_ms)
             if res.success and res.T_map_cam is not None:
-                resp.pose = ma.matrix_to_pose_stamped(res.T_map_cam, req.image.header.stamp, "map")
+                resp.pose = ma.matrix_to_pose_stamped(res.T_map_cam, req.image.header.stamp, frame)
         except (LapnavError, ValueError) as e:
             resp.success, resp.message = False, str(e)
         except Exception as e:  # noqa: BLE001 - the service must keep serving
