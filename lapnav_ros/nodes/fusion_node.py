@@ -503,12 +503,13 @@ class FusionNode(LapnavNode):
         with self._lock:
             s = self.fusion.surfel_arrays(min_confidence=self.node_cfg.surfels_min_confidence or None)
             stamp = self._last_stamp
+            frame = segment_frame(self.fusion.segment, self.node_cfg.map_frame)  # the segment tracked in
         self.pub_surfels.publish(
             ma.xyz_to_pointcloud(
                 s["positions"],
                 s["colors"],
                 stamp if stamp is not None else self.get_clock().now().to_msg(),
-                self.node_cfg.map_frame,
+                frame,
                 normal=s["normals"],
                 radius=s["radius"],
                 confidence=s["confidence"],
