@@ -24,3 +24,12 @@ class StereoFrame:
     # deforming tissue (lapnav.sim with breathing / heartbeat / pushes, bags with per-frame /ground_truth/points):
     # the tissue surface at this stamp, world frame (the simulator: the rest cloud's points in the same order)
     gt_surface: np.ndarray | None = None  # (N, 3) float32 metres
+
+
+def as_rgb(image: np.ndarray) -> np.ndarray:
+    """A frame image as (H, W, 3) RGB: mono8 repeated to three channels, RGB as it is (no copy), the first three
+    channels of RGBA."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        return np.repeat(img[..., None], 3, 2)
+    return img if img.shape[2] == 3 else img[..., :3]

@@ -15,7 +15,7 @@ import numpy as np
 
 from .camera import StereoCamera
 from .errors import InputError
-from .frames import StereoFrame
+from .frames import StereoFrame, as_rgb
 from .params import param, validate
 from .stereo.config import DepthConfig
 
@@ -139,7 +139,7 @@ class MappingPipeline:
             depth = frame.gt_depth.astype(np.float32)
         t2 = time.perf_counter()
         ms["depth"] = (t2 - t1) * 1e3
-        rgb = left_r if left_r.ndim == 3 else np.repeat(left_r[..., None], 3, 2)
+        rgb = as_rgb(left_r)
         computed = None
         if self.masker is not None:
             t3 = time.perf_counter()
@@ -163,7 +163,7 @@ class MappingPipeline:
         its size, None when none. A held-back query without its computed mask gets it computed from its image,
         and the overlays the mapping frames found (``detect_overlays``: they stay where they are)."""
         if self.masker is not None and computed is None:
-            rgb = frame.left if frame.left.ndim == 3 else np.repeat(frame.left[..., None], 3, 2)
+            rgb = as_rgb(frame.left)
             computed = self.masker.compute(rgb).mask
         mask = frame_mask(frame, self.instrument_mask, self.static_mask, computed)
         ov = self._overlay

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..frames import as_rgb
 from ..working_resolution import grid_factor, resize_frame
 from .image_quality import fine_detail
 from .pyramid import intensity
@@ -85,7 +86,7 @@ class FrameBuilder:
         """The frame from its in-range depth ``d`` and its image / confidence / mask on the grid (``on_grid``;
         the depth of masked pixels is NaN already)."""
         cfg = self.cfg
-        rgb = np.repeat(image[..., None], 3, 2) if image.ndim == 2 else image
+        rgb = as_rgb(image)
         new = self.kernels.surfel_maps(
             d, self.pyr.K[0], self.pyr.rays[0], self.conf0, cfg.surfels.max_depth_jump, cfg.surfels.min_normal_z,
             cfg.surfels.normal_radius, cfg.surfels.normal_smoothing,

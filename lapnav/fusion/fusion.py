@@ -34,6 +34,7 @@ import torch
 
 from ..camera import StereoCamera
 from ..config import config_to_dict
+from ..frames import as_rgb
 from ..geometry import inv_T
 from ..mapdir import MapData
 from ..torch_threads import torch_threads
@@ -744,7 +745,7 @@ class Fusion:
         self._frame = restore_surfels(self.surfels, m, self.device)
         self.keyframes.restore(m.keyframes)
         for kf in m.keyframes:
-            img = kf.image if kf.image.ndim == 3 else np.repeat(kf.image[..., None], 3, 2)
+            img = as_rgb(kf.image)
             img = resize_frame(None, img, (self.width, self.height))[1]
             vert = self.model.prediction(kf.T_map_cam)[0][0].cpu().numpy()
             self.reloc_db.offer(kf.T_map_cam, img, vert, mask=mask_at(kf.mask, (self.height, self.width)))

@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 
+from ..frames import as_rgb
 from ..geometry import inv_T
 from ..working_resolution import grid_factor, resize_frame
 from .frame import mask_on_grid
@@ -171,7 +172,7 @@ class ImageTracker:
             if grid_factor(self.input_size[::-1], grid[::-1]) is None or image.dtype != np.uint8:
                 raise _NotTracked(f"image of shape {image.shape} is not the camera's")
             image = resize_frame(None, image, (self.width, self.height))[1]
-        return np.repeat(image[..., None], 3, 2) if image.ndim == 2 else image
+        return as_rgb(image)
 
     def _check(self, it, T_ref_cur, T_prior, T_map_cur, dt_ref: float, median_z: float, info: dict) -> None:
         """The checks of an image pose (raises _NotTracked with the reason)."""

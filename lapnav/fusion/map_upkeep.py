@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..frames import as_rgb
 from ..mapdir import MapData
 from ..working_resolution import grid_factor, resize_frame, working_size
 from .surfel_map import SurfelMap
@@ -73,4 +74,4 @@ def keyframe_image(received, rgb: np.ndarray, input_size: tuple[int, int], keyfr
     if size[0] > src.shape[1]:  # the frames came decimated already (rectify_node publish_width): as they came
         size = (src.shape[1], src.shape[0])
     img = rgb if (rgb.shape[1], rgb.shape[0]) == size else resize_frame(None, src, size)[1]
-    return np.repeat(img[..., None], 3, 2) if img.ndim == 2 else img[..., :3]
+    return as_rgb(img)

@@ -10,7 +10,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from ..camera import StereoCamera
-from ..frames import StereoFrame
+from ..frames import StereoFrame, as_rgb
 from ..geometry import inv_T
 from ..mapdir import Keyframe, MapData
 
@@ -40,7 +40,7 @@ def map_from_ground_truth(
         y = (vv[ok] - K[1, 2]) / K[1, 1] * z[ok]
         pc = np.stack([x, y, z[ok]], 1)
         pts.append((pc @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
-        img = f.left if f.left.ndim == 3 else np.repeat(f.left[..., None], 3, 2)
+        img = as_rgb(f.left)
         cols.append(img[::stride, ::stride][ok])
         keyframes.append(Keyframe(f.stamp, T, f.left))
     if T_world_map is None:

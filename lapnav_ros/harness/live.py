@@ -37,6 +37,7 @@ import numpy as np
 import msg_adapters as ma
 from lapnav.errors import InputError, LapnavError
 from lapnav.evaluation import QueryRecord, RunRecord
+from lapnav.frames import as_rgb
 from lapnav.fusion.frame import read_mask
 from lapnav.instruments import InstrumentMasker
 from lapnav.pipeline import frame_mask, query_mask
@@ -534,7 +535,7 @@ def _save_and_localize(client: GraphClient, cfg, cam, rec, queries, outputs, rec
         stamp = ma.sec_to_stamp(fr.stamp)
         req.image = ma.array_to_image(fr.left, None, stamp, LEFT_FRAME)
         req.camera_info = ma.model_to_camera_info(cam.left, stamp, LEFT_FRAME)
-        rgb = fr.left if fr.left.ndim == 3 else np.repeat(fr.left[..., None], 3, 2)
+        rgb = as_rgb(fr.left)
         computed = masker.compute(rgb).mask if masker is not None else None
         mask = frame_mask(fr, cfg.pipeline.instrument_mask, static, computed)
         if mask is not None:

@@ -40,6 +40,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
 import msg_adapters as ma
+from lapnav.frames import as_rgb
 from lapnav.fusion.frame import mask_on_grid, read_mask
 from lapnav.geometry import backproject
 from lapnav.instruments import InstrumentMasker, OverlayDetector
@@ -134,7 +135,7 @@ class DepthNode(LapnavNode):
 
     def _early_mask(self, left_msg: Image, right_msg: Image) -> None:
         left = ma.image_to_pixels(left_msg)
-        rgb = left if left.ndim == 3 else np.repeat(left[..., None], 3, 2)
+        rgb = as_rgb(left)
         mask = None
         if self.overlays is not None:  # stateful: every pair once, in arrival order (this executor thread)
             mask = self.overlays.update(left, ma.image_to_pixels(right_msg))  # (RGB or grey alike)
@@ -201,7 +202,7 @@ class DepthNode(LapnavNode):
         conf, disp = np.asarray(res.confidence, np.float32), res.disparity
         mask = None if self.masks is None else self._instrument_mask(left_msg, depth.shape[::-1])
         if self.masker is not None and (mask is not None or self.masks is None):  # computed, in union
-            rgb = left if left.ndim == 3 else np.repeat(left[..., None], 3, 2)
+            rgb = as_rgb(left)
             computed = self.masker.compute(rgb, depth, cam, kind="depth").mask
             mask = computed if mask is None else mask | computed
         if self.static_mask is not None and (mask is not None or self.masks is None):
