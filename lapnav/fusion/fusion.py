@@ -494,12 +494,13 @@ class Fusion:
         res.metrics.reloc_ms = info.get("reloc_ms", 0.0)
         return res
 
-    def _find_in_segments(self, fr: Frame, stamp: float, t0: float, info: dict) -> TrackResult | None:
-        """A frame lost in the current segment (relocalization failed there): relocalized in the other segments,
-        oldest first, verified as any relocalization; tracking goes on in the first that verifies it (the current
-        segment is kept as it is). The result, or None."""
+    def _relocalize_in_segments(self, fr: Frame):
+        """Relocalize this frame in every other segment, oldest first, verified as any relocalization
+        (lapnav.fusion.model_check.ModelView.verify_relocalized against that segment's model and keyframes).
+        ((segment, Segment, relocalization, verified T_seg_cam, verification figures) of the first that verifies
+        it, or None; relocalization ms; why each other segment did not)."""
         t = self.t
-        ms = 0.0
+        ms, said = 0.0, []
         for j in sorted(self.segments):
             seg = self.segments[j]
             if seg.reloc_db is None or len(seg.reloc_db) == 0:
@@ -507,12 +508,24 @@ class Fusion:
             reloc = seg.reloc_db.localize(fr.rgb, mask=fr.mask)
             ms += reloc.ms
             if not reloc.success:
+                said.append(f"segment {j}: {reloc.message}")
                 continue
             T_v, why, info_v = seg.model.verify_relocalized(
                 fr.levels, reloc.T_map_cam, reloc.cluster, seg.reloc_db, seg.frame, t.nccs, t.sharps
             )
             if why is not None:
+                said.append(f"segment {j}: relocalized, failed verification: {why}")
                 continue
+            return (j, seg, reloc, T_v, info_v), ms, said
+        return None, ms, said
+
+    def _find_in_segments(self, fr: Frame, stamp: float, t0: float, info: dict) -> TrackResult | None:
+        """A frame lost in the current segment (relocalization failed there): relocalized in the other segments,
+        oldest first, verified as any relocalization; tracking goes on in the first that verifies it (the current
+        segment is kept as it is). The result, or None."""
+        found, ms, _ = self._relocalize_in_segments(fr)
+        if found is not None:
+            j, seg, reloc, T_v, info_v = found
             self._archive_current()
             del self.segments[j]
             self.surfels, self.keyframes, self.model = seg.surfels, seg.keyframes, seg.model
@@ -550,23 +563,9 @@ class Fusion:
         """Relocalize this (tracked, fused) frame in every other segment, oldest first, verified as any
         relocalization (lapnav.fusion.model_check.ModelView.verify_relocalized against that segment's model and
         keyframes); merge the first that verifies it. The segment merged away, or None."""
-        t = self.t
-        ms, said = 0.0, []
-        for j in sorted(self.segments):
-            seg = self.segments[j]
-            if seg.reloc_db is None or len(seg.reloc_db) == 0:
-                continue
-            reloc = seg.reloc_db.localize(fr.rgb, mask=fr.mask)
-            ms += reloc.ms
-            if not reloc.success:
-                said.append(f"segment {j}: {reloc.message}")
-                continue
-            T_v, why, _ = seg.model.verify_relocalized(
-                fr.levels, reloc.T_map_cam, reloc.cluster, seg.reloc_db, seg.frame, t.nccs, t.sharps
-            )
-            if why is not None:
-                said.append(f"segment {j}: relocalized, failed verification: {why}")
-                continue
+        found, ms, said = self._relocalize_in_segments(fr)
+        if found is not None:
+            _j, seg, reloc, T_v, _ = found
             gone, into = self._merge(seg, T_v, stamp)
             info["relocalization"] = f"merged segment {gone} into segment {into} ({reloc.message})"
             info["reloc_ms"] = info.get("reloc_ms", 0.0) + ms
