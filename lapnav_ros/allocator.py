@@ -47,11 +47,10 @@ def keep_frame_buffers() -> bool:
     _done = False
     if os.environ.get("LAPNAV_KEEP_BUFFERS", "1").strip().lower() in ("0", "false", "no", "off"):
         return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # not glibc
+    libc = _glibc()
+    if libc is None or not hasattr(libc, "mallopt"):  # not glibc
         return False
+    mallopt = libc.mallopt
     mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
     mallopt.restype = ctypes.c_int
     _done = (
@@ -70,19 +69,23 @@ class _Mallinfo2(ctypes.Structure):  # glibc >= 2.33, malloc.h: every field a si
     ]
 
 
-_libc = None
+_libc: ctypes.CDLL | None | bool = False  # False: not loaded yet; None: no C library to load
 
 
 def _glibc():
+    """The C library (loaded once, its malloc functions typed where it has them), or None."""
     global _libc
-    if _libc is None:
+    if _libc is False:
         try:
             _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        except OSError:
+            _libc = None
+            return None
+        if hasattr(_libc, "mallinfo2"):  # glibc >= 2.33
             _libc.mallinfo2.restype = _Mallinfo2
+        if hasattr(_libc, "malloc_trim"):
             _libc.malloc_trim.argtypes = (ctypes.c_size_t,)
             _libc.malloc_trim.restype = ctypes.c_int
-        except (OSError, AttributeError):  # not glibc, or older than 2.33
-            _libc = False
     return _libc
 
 
@@ -101,7 +104,7 @@ def heap_figures() -> dict[str, float]:
     fragmentation or retention the second. /diagnostics carries them for every node."""
     out = {"rss_mb": rss_mb()}
     libc = _glibc()
-    if libc:
+    if libc is not None and hasattr(libc, "mallinfo2"):
         m = libc.mallinfo2()
         out["heap_in_use_mb"] = (m.uordblks + m.hblkhd) / 2**20
         out["heap_free_mb"] = m.fordblks / 2**20
@@ -112,4 +115,4 @@ def release_free_memory() -> bool:
     """Give the allocator's free pages back to the system (glibc ``malloc_trim(0)``: every arena, and whole free
     pages inside the heap too, not only its top). True when something was released."""
     libc = _glibc()
-    return bool(libc and libc.malloc_trim(0))
+    return bool(libc is not None and hasattr(libc, "malloc_trim") and libc.malloc_trim(0))

@@ -51,6 +51,8 @@ class LapnavNode(Node):
         self._workers: list[NewestWorker] = []
         self._stale_logged = (time.monotonic(), 0)
         self._pub_diag = None
+        self._t_trim = float("-inf")  # when publish_diagnostics last gave free memory back (monotonic s)
+        self._trim_ms = float("nan")
         self._configs: list = []
         self._on_set_registered = False
 
@@ -135,7 +137,7 @@ class LapnavNode(Node):
         from .allocator import heap_figures, release_free_memory
 
         now = time.monotonic()
-        if now - getattr(self, "_t_trim", 0.0) >= TRIM_PERIOD:
+        if now - self._t_trim >= TRIM_PERIOD:
             # freed frame-sized buffers are kept for reuse by every thread's arena (allocator.keep_frame_buffers);
             # what accumulates beyond them is given back here, so that a node's memory stays flat over hours
             self._t_trim = now
@@ -144,8 +146,7 @@ class LapnavNode(Node):
         snap = self.stats.snapshot()
         values = status_values(snap)
         values.update({k: f"{v:.1f}" for k, v in heap_figures().items()})  # memory: a leak or the allocator's
-        if hasattr(self, "_trim_ms"):
-            values["heap_trim_ms"] = f"{self._trim_ms:.1f}"
+        values["heap_trim_ms"] = f"{self._trim_ms:.1f}"
         msg = make_diagnostics(
             self.get_clock().now().to_msg(),
             f"lapnav/{self.get_name()}",
