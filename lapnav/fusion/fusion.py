@@ -53,7 +53,7 @@ from .odometry import motion_size, track
 from .pyramid import PyramidBuilder
 from .relocalization import KeyframeDatabase
 from .result import Check, State, Status, TrackMetrics, TrackResult
-from .segments import Segment, join_surfels, transform_surfels, transform_trajectory
+from .segments import Segment, join_surfels, move_map
 from .state import TrackerState
 from .surfel_init import confidence_map
 from .surfel_map import SurfelMap
@@ -577,29 +577,17 @@ class Fusion:
     def _merge(self, seg: Segment, T_seg_cam: np.ndarray, stamp: float) -> tuple[int, int]:
         """Join the current segment and ``seg`` in the frame of the older one (the lower index), given this frame's
         verified pose in ``seg``; tracking goes on in the merged map. (segment merged away, segment kept)."""
-        import dataclasses
-
         t = self.t
         cur = self.segment
         if seg.index < cur:  # the current segment moves into seg's frame
             T = T_seg_cam @ inv_T(t.T_map_prev)
-            transform_surfels(self.surfels, T)
-            if self.reloc_db is not None:
-                self.reloc_db.transform(T)
-            kfs = [dataclasses.replace(k, T_map_cam=T @ k.T_map_cam) for k in self.keyframes.keyframes]
-            self.keyframes.restore(kfs)
-            self._trajectory = transform_trajectory(self._trajectory, T)
+            self._trajectory = move_map(self.surfels, self.reloc_db, self.keyframes, self._trajectory, T)
             t.T_map_prev = T @ t.T_map_prev
             gone, into = cur, seg.index
             self._segment_start = seg.start_stamp
         else:  # seg moves into the current segment's frame
             T = t.T_map_prev @ inv_T(T_seg_cam)
-            transform_surfels(seg.surfels, T)
-            if seg.reloc_db is not None:
-                seg.reloc_db.transform(T)
-            kfs = [dataclasses.replace(k, T_map_cam=T @ k.T_map_cam) for k in seg.keyframes.keyframes]
-            seg.keyframes.restore(kfs)
-            seg.trajectory = transform_trajectory(seg.trajectory, T)
+            seg.trajectory = move_map(seg.surfels, seg.reloc_db, seg.keyframes, seg.trajectory, T)
             gone, into = seg.index, cur
         stale = max(0, self._frame - self.cfg.window.active_window - 1)  # archived by the next window pass
         join_surfels(self.surfels, seg.surfels, stale)

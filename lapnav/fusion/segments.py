@@ -19,6 +19,7 @@ as accurate as that one verified relocalization.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -76,3 +77,13 @@ def transform_trajectory(trajectory: list, T: np.ndarray) -> list:
     """(stamp, T @ pose) of every (stamp, pose)."""
     T = np.asarray(T, float)
     return [(s, T @ P) for s, P in trajectory]
+
+
+def move_map(surfels: SurfelMap, reloc_db, keyframes, trajectory: list, T: np.ndarray) -> list:
+    """Move one map's parts by the rigid transform ``T`` into another frame: its surfels, relocalization keyframes
+    (``reloc_db``, may be None) and keyframes (a KeyframeSelector) in place; returns its trajectory moved."""
+    transform_surfels(surfels, T)
+    if reloc_db is not None:
+        reloc_db.transform(T)
+    keyframes.restore([dataclasses.replace(k, T_map_cam=T @ k.T_map_cam) for k in keyframes.keyframes])
+    return transform_trajectory(trajectory, T)
