@@ -13,7 +13,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lapnav.frames import StereoFrame
 from lapnav.fusion import Fusion
 from lapnav.fusion.config import FusionConfig
 from lapnav.geometry import inv_T
@@ -22,7 +21,9 @@ from lapnav.localization.database import visible_points
 from lapnav.mapdir import write_map
 from lapnav.metrics.localization import localization_errors
 
-sim = pytest.importorskip("lapnav.sim")
+pytest.importorskip("lapnav.sim")
+from helpers import sim_frames  # noqa: E402  (after the skip: it needs lapnav.sim)
+
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # fixture in conftest.py
 
 SEED = 1
@@ -32,13 +33,7 @@ PHOTO = {"gain_range": (0.7, 1.3), "gamma_range": (0.8, 1.2), "blur_sigma_max": 
 
 def sample_frames(seed, motion, count, frames=60, photometric=True):
     """``count`` frames spread along a ``frames``-long trajectory (only those are rendered)."""
-    cfg = sim.SimConfig(width=W, height=H, frames=frames, motion=motion, seed=seed, **(PHOTO if photometric else {}))
-    scene, camera, poses = sim.make_scene(seed), sim.make_camera(cfg), sim.trajectory(cfg)
-    out = []
-    for i in np.linspace(0, frames - 1, count).round().astype(int):
-        left, right, depth = sim.render_frame(scene, camera, poses[i], cfg, int(i))
-        out.append(StereoFrame(i / cfg.fps, left, right, poses[i], depth, int(i)))
-    return camera, out
+    return sim_frames.sample_frames(seed, motion, count, frames, W, H, **(PHOTO if photometric else {}))
 
 
 def sample_queries(seed, motion, count, frames=60):

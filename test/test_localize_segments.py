@@ -11,27 +11,22 @@ import shutil
 import numpy as np
 import pytest
 
-from lapnav.frames import StereoFrame
 from lapnav.localization.database import map_finalizer
 from lapnav.localization.reference_map import map_from_ground_truth
 from lapnav.localization.segments import SegmentedLocalizer, segment_dirs
 from lapnav.mapdir import write_map
 from lapnav.metrics.localization import localization_errors
 
-sim = pytest.importorskip("lapnav.sim")
+pytest.importorskip("lapnav.sim")
+from helpers.sim_frames import sample_frames  # noqa: E402  (after the skip: it needs lapnav.sim)
+
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # fixture in conftest.py
 
 W, H = 320, 256
 
 
 def frames_of(seed, motion, count, frames):
-    cfg = sim.SimConfig(width=W, height=H, frames=frames, motion=motion, seed=seed)
-    scene, camera, poses = sim.make_scene(seed), sim.make_camera(cfg), sim.trajectory(cfg)
-    out = []
-    for i in np.linspace(0, frames - 1, count).round().astype(int):
-        left, right, depth = sim.render_frame(scene, camera, poses[i], cfg, int(i))
-        out.append(StereoFrame(i / cfg.fps, left, right, poses[i], depth, int(i)))
-    return camera, out
+    return sample_frames(seed, motion, count, frames, W, H)
 
 
 @pytest.fixture(scope="module")
