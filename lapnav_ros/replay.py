@@ -226,6 +226,36 @@ class BagPlayer:
                 return False
             time.sleep(0.05)
 
+    def graph_waiting_on(self, internal: Iterable[str]) -> list[str]:
+        """What keeps the downstream graph from being connected end to end, as seen from this node's graph
+        cache: an ``internal`` topic (one the graph's nodes publish to each other) without both a publisher and
+        a subscriber, or a replayed topic with a discovered subscriber its writer has not matched yet (a node
+        whose camera_info reader is still unmatched drops the first frames). Empty when connected."""
+        waiting = [t for t in internal if self.node.count_publishers(t) < 1 or self.node.count_subscribers(t) < 1]
+        for t, pub in self.publishers.items():
+            if pub.get_subscription_count() < self.node.count_subscribers(t):
+                waiting.append(t)
+        return waiting
+
+    def wait_for_graph(
+        self,
+        internal: Iterable[str],
+        timeout: float | None = None,
+        should_stop: Callable[[], bool] = lambda: False,
+        settle: float = 1.0,
+    ) -> bool:
+        """Wait until ``graph_waiting_on(internal)`` is empty, then ``settle`` seconds more (endpoints this node
+        has discovered may not have matched each other yet); False on timeout or stop."""
+        internal = list(internal)
+        t_end = None if not timeout else time.monotonic() + timeout
+        while True:
+            if not self.graph_waiting_on(internal):
+                time.sleep(settle)
+                return True
+            if should_stop() or (t_end is not None and time.monotonic() > t_end):
+                return False
+            time.sleep(0.05)
+
     @property
     def pass_index(self) -> int:
         """The loop pass (0: the first) of the message ``run`` played last; 0 before it ran."""

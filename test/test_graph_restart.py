@@ -48,6 +48,7 @@ def _replay(bag: Path, tmp: Path) -> None:
             "--quiet",
             "--wait-subscribers",
             "1",
+            "--wait-graph",
             "--rate",
             "0.5",
         ],

@@ -455,3 +455,33 @@ def test_a_looped_pass_moves_its_stamps_on(tiny_bag):
         assert all(b > a for a, b in zip(t, t[1:])), (k, t)  # strictly increasing across the seams
         period = src.pass_period_ns / 1e9
         assert t[-1] - t[0] > 1.5 * period  # they did move on by the pass period
+
+
+def test_wait_for_graph_needs_every_internal_edge(tiny_bag):
+    """--wait-graph: an internal topic without a publisher or a subscriber keeps the player waiting (and a
+    timeout says which); once another node publishes and subscribes it, and the replayed topics' readers are
+    matched, the wait ends."""
+    import rclpy
+    from rclpy.context import Context
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from lapnav_ros.replay import BagPlayer
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        pub_node = rclpy.create_node("test_player_g", context=ctx)
+        other = rclpy.create_node("test_graph_g", context=ctx)
+        player = BagPlayer(pub_node, BagSource(tiny_bag), ReplayOptions(rate=4.0))
+        internal = ["/test_graph/depth"]
+        t0 = time.monotonic()
+        assert not player.wait_for_graph(internal, timeout=0.5, settle=0.0)
+        assert time.monotonic() - t0 >= 0.5
+        assert player.graph_waiting_on(internal) == internal
+        other.create_publisher(Image, "/test_graph/depth", SENSOR_QOS)
+        other.create_subscription(Image, "/test_graph/depth", lambda m: None, SENSOR_QOS)
+        other.create_subscription(CameraInfo, bags.LEFT_INFO, lambda m: None, RELIABLE_QOS)
+        assert player.wait_for_graph(internal, timeout=20, settle=0.0), player.graph_waiting_on(internal)
+        assert player.publishers[bags.LEFT_INFO].get_subscription_count() >= 1
+    finally:
+        ctx.try_shutdown()

@@ -40,7 +40,7 @@ def _replay(tmp) -> None:
     # half the bag's rate: on the loaded 2-core test machine the graph otherwise drops most of the 20 frames
     r = subprocess.run(
         [sys.executable, "-m", "lapnav_ros.cli.main", "replay", str(BAG), "--quiet", "--wait-subscribers", "1"]
-        + ["--rate", "0.5"],
+        + ["--wait-graph", "--rate", "0.5"],  # the bag is 1 s long: a node not yet matched would miss most of it
         capture_output=True,
         text=True,
         timeout=120,

@@ -12,6 +12,9 @@ import time
 COMMAND = "replay"
 HELP = "publish a bag's topics on live ROS topics with the bag's timing"
 
+# the topics the graph's nodes publish to each other (CONTRACT §1): --wait-graph waits for each to be connected
+GRAPH_TOPICS = ("/stereo/left/image_rect", "/stereo/right/image_rect", "/stereo/depth")
+
 
 def add_arguments(p) -> None:
     p.add_argument("bag", metavar="BAG", help="rosbag2 directory or .mcap file")
@@ -35,6 +38,14 @@ def add_arguments(p) -> None:
         metavar="TOPIC",
         help="topics whose subscribers --wait-subscribers counts (default: the stereo image topics "
         "of the bag, else all its image topics, else all its topics)",
+    )
+    p.add_argument(
+        "--wait-graph",
+        action="store_true",
+        help="before playing, wait until the lapnav graph is connected end to end: its internal topics ("
+        + ", ".join(GRAPH_TOPICS)
+        + ") each have a publisher and a subscriber, and every subscriber of a replayed topic is matched "
+        "(with --wait-subscribers N, that wait comes first)",
     )
     p.add_argument(
         "--wait-timeout",
@@ -85,6 +96,19 @@ def run(args) -> int:
                 print(
                     f"lapnav replay: error: no {args.wait_subscribers} subscriber(s) after {args.wait_timeout:g} s "
                     f"(matched: {player.matched()})",
+                    file=sys.stderr,
+                )
+                return 1
+
+        if args.wait_graph:
+            say(f"waiting for the graph ({', '.join(GRAPH_TOPICS)})")
+            if not player.wait_for_graph(GRAPH_TOPICS, args.wait_timeout or None, lambda: ros.stop_requested):
+                if ros.stop_requested:
+                    say("stopped before playing")
+                    return 0
+                print(
+                    f"lapnav replay: error: graph not connected after {args.wait_timeout:g} s "
+                    f"(waiting on: {', '.join(player.graph_waiting_on(GRAPH_TOPICS))})",
                     file=sys.stderr,
                 )
                 return 1
