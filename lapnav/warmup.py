@@ -10,16 +10,25 @@ kernels, torch and OpenCV (seconds) happens before the first camera frame, not o
 
 from __future__ import annotations
 
-import functools
+import contextlib
 import sys
 import time
 
 
-@functools.lru_cache(maxsize=1)
+@contextlib.contextmanager
 def _tiny_sequence():
+    """Three 96x80 simulated frames for one warm-up. The tissue scene behind them (lapnav.sim.scene.make_scene,
+    cached: ~120 MB of points and texture) is dropped from the cache afterwards unless it was there before, so a
+    node does not keep it for its whole life."""
     from .sim import SimConfig, simulate
+    from .sim.scene import make_scene
 
-    return simulate(SimConfig(width=96, height=80, frames=3, motion="follow", seed=0))
+    had = make_scene.cache_info().currsize
+    try:
+        yield simulate(SimConfig(width=96, height=80, frames=3, motion="follow", seed=0))
+    finally:
+        if not had:
+            make_scene.cache_clear()
 
 
 def warm_depth(cfg=None) -> float:
@@ -28,9 +37,9 @@ def warm_depth(cfg=None) -> float:
     from .stereo.config import DepthConfig
     from .stereo.depth import DepthEstimator
 
-    seq = _tiny_sequence()
-    f = seq.frames[0]
-    DepthEstimator(cfg or DepthConfig()).compute(f.left, f.right, seq.camera)
+    with _tiny_sequence() as seq:
+        f = seq.frames[0]
+        DepthEstimator(cfg or DepthConfig()).compute(f.left, f.right, seq.camera)
     return time.perf_counter() - t0
 
 
@@ -41,11 +50,11 @@ def warm_fusion(cfg=None) -> float:
 
     from .fusion import Fusion, FusionConfig
 
-    seq = _tiny_sequence()
     cfg = dataclasses.replace(cfg or FusionConfig(), prune_period=1)
-    fusion = Fusion(cfg, seq.camera)
-    for f in seq.frames:
-        fusion.process(f.gt_depth, f.left, f.stamp)
+    with _tiny_sequence() as seq:
+        fusion = Fusion(cfg, seq.camera)
+        for f in seq.frames:
+            fusion.process(f.gt_depth, f.left, f.stamp)
     return time.perf_counter() - t0
 
 
@@ -82,12 +91,12 @@ def warm_up() -> float:
     from .stereo.config import DepthConfig
     from .stereo.depth import DepthEstimator
 
-    seq = _tiny_sequence()
     est = DepthEstimator(DepthConfig())
-    fusion = Fusion(FusionConfig(prune_period=1), seq.camera)
-    for f in seq.frames:
-        depth = est.compute(f.left, f.right, seq.camera).depth
-        fusion.process(depth, f.left, f.stamp)
+    with _tiny_sequence() as seq:
+        fusion = Fusion(FusionConfig(prune_period=1), seq.camera)
+        for f in seq.frames:
+            depth = est.compute(f.left, f.right, seq.camera).depth
+            fusion.process(depth, f.left, f.stamp)
     return time.perf_counter() - t0
 
 

@@ -129,7 +129,15 @@ class FusionNodeConfig:
         True,
         "a map already in map_dir (a restarted node) is continued: loaded, the camera relocalized in it, fused into; "
         "false, or a map of another camera: a new map, the old one copied to map_dir-previous-<time> before the "
-        "first save. A save never replaces a larger map without keeping it",
+        "first save. A save never replaces a larger map without keeping it (see map_shrink_kept)",
+    )
+    map_shrink_kept: float = param(
+        0.02,
+        "a save of this node's own map (continued or written by it, not reset since) smaller than the map on disk "
+        "by more than this fraction keeps the one on disk first (map_dir-previous-<time>); a smaller shrink (the "
+        "pruning of outliers between autosaves) replaces it. A map this node did not write, or wrote before a "
+        "/lapnav/reset, is always kept",
+        range=(0.0, 1.0),
     )
     surfels_period: float = param(2.0, "between /lapnav/surfels clouds (only while subscribed), 0 = off", unit="s")
     surfels_min_confidence: float = param(0.0, "publish only surfels at least this confident, 0 = all", live=True)

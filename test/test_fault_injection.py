@@ -621,3 +621,37 @@ def test_existing_outputs_are_refused_without_overwrite(loc_map, sim_bag, tmp_pa
     assert "--overwrite" in capsys.readouterr().err and (lo / "report.json").read_text() == "{}"
     assert main(["eval-depth", str(sim_bag), "--json", str(out), "--quiet", "--max-frames", "1", "--overwrite"]) == 0
     assert "depth" in json.loads(out.read_text())
+
+
+def test_a_save_keeps_the_map_on_disk_only_when_it_would_be_lost(tmp_path):
+    """fusion_node's save: its own map pruned a little between autosaves replaces the one on disk (no copy per
+    autosave: a long run would fill the disk); shrunk by more than map_shrink_kept, or a map it did not write, or
+    after /lapnav/reset, the one on disk is copied aside first."""
+    from types import SimpleNamespace
+
+    from helpers.maps import small_map
+    from lapnav.mapdir import write_map
+    from lapnav_ros.node_params import FusionNodeConfig
+    from lapnav_ros.nodes.fusion_node import FusionNode
+
+    dest = tmp_path / "map"
+    write_map(dest, small_map(1000))
+    warned = []
+    node = SimpleNamespace(
+        node_cfg=FusionNodeConfig(map_dir=str(dest)),
+        _disk_map_ours=True,
+        get_logger=lambda: SimpleNamespace(warning=warned.append),
+    )
+    keep = FusionNode._keep_disk_map_if_needed
+    kept = lambda: sorted(p.name for p in tmp_path.glob("map-previous-*"))  # noqa: E731
+    keep(node, dest, 990)  # pruned 1 %: replaced
+    keep(node, dest, 1000)
+    assert kept() == [] and warned == []
+    keep(node, dest, 900)  # 10 % smaller: kept
+    assert len(kept()) == 1 and "1000 surfels, the new map 900" in warned[-1]
+    node._disk_map_ours = False  # not this node's (or reset since): kept even when the new map is larger
+    keep(node, dest, 5000)
+    assert len(kept()) == 2
+    node._disk_map_ours, node.node_cfg = True, FusionNodeConfig(map_dir=str(dest), map_shrink_kept=0.0)
+    keep(node, dest, 999)  # tolerance 0: any shrink keeps the old map
+    assert len(kept()) == 3

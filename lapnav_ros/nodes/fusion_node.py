@@ -543,8 +543,9 @@ class FusionNode(LapnavNode):
         )
 
     def _keep_disk_map_if_needed(self, dest: Path, surfels: int) -> None:
-        """Before a save replaces ``dest``: a map there that this node did not continue, or a larger one (after a
-        reset), is copied under a new name first (lapnav.mapdir.archive_path), never lost."""
+        """Before a save replaces ``dest``: a map there that this node did not continue or write (or wrote before
+        a /lapnav/reset), or its own map larger by more than map_shrink_kept, is copied under a new name first
+        (lapnav.mapdir.archive_path), never lost."""
         from lapnav.mapdir import archive_path, read_manifest
 
         if not (dest / "manifest.json").is_file():
@@ -554,7 +555,7 @@ class FusionNode(LapnavNode):
             on_disk = int(read_manifest(dest).get("surfels", 0))
         except LapnavError:
             on_disk = 0
-        if ours and surfels >= on_disk:
+        if ours and surfels >= (1.0 - self.node_cfg.map_shrink_kept) * on_disk:
             return
         keep = archive_path(dest, "previous")
         # a copy, not a move: map_dir stays whole for its readers (localization_node) until the save swaps it,
@@ -641,6 +642,7 @@ class FusionNode(LapnavNode):
             if self.fusion is not None:
                 self.fusion.reset()
             self.path.poses = []
+            self._disk_map_ours = False  # the next save is a new map: the one on disk is kept when larger
         resp.success, resp.message = True, "map and trajectory reset"
         self.get_logger().info(resp.message)
         return resp
