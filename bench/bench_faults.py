@@ -485,6 +485,7 @@ def soak_once(bag: Path, seconds: float, autosave: float, tmp: Path) -> dict:
     arrivals: list[float] = []
     ros.node.create_subscription(PoseStamped, "/lapnav/pose", lambda m: arrivals.append(time.monotonic()), RELIABLE_QOS)
     fusion_diag: dict = {}
+    keyframes: list[tuple[float, float]] = []  # (time, the map's keyframes) from fusion_node's /diagnostics
     heap: dict[
         str, list
     ] = {}  # node -> [(t, rss, in use, kept)] from each node's /diagnostics (allocator.heap_figures)
@@ -494,6 +495,9 @@ def soak_once(bag: Path, seconds: float, autosave: float, tmp: Path) -> dict:
 
         d = diagnostics_to_dict(msg)
         fusion_diag.update({k: v for k, v in d.items() if k.endswith("fusion_node")})
+        for st in (v for k, v in d.items() if k.endswith("fusion_node")):
+            if "keyframes" in st["values"]:
+                keyframes.append((time.monotonic(), float(st["values"]["keyframes"])))
         for name, st in d.items():
             v = st["values"]
             if "heap_in_use_mb" in v:
@@ -568,6 +572,11 @@ def soak_once(bag: Path, seconds: float, autosave: float, tmp: Path) -> dict:
         | {"max": float(gaps.max())},
         "rss": mem,
         "autosaves": {k: v for st in fusion_diag.values() for k, v in st["values"].items() if k.startswith("map_save")},
+        # the map's keyframes at each minute of the run, and the maps a save copied aside (map-previous-*)
+        "keyframes_per_minute": [
+            next((k for t, k in keyframes if t >= t0 + 60 * m), None) for m in range(int((t1 - t0) // 60) + 1)
+        ],
+        "maps_kept_aside": len(list(tmp.glob("map-previous-*"))),
         "map_at_end": {
             k: v
             for st in fusion_diag.values()
