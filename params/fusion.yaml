@@ -88,6 +88,8 @@
     # --- keyframes kept for localization ---
     keyframe_translation: 0.001          # m: a tracked frame this far from every keyframe becomes a keyframe (a revisit adds none)
     keyframe_rotation: 0.0175            # rad: ... or rotated this much (1 deg)
+    keyframe_revisit_after: 10.0         # s: keyframes older than this (stamp time) are near a frame within keyframe_revisit_scale x the spacing above: a camera that comes back over mapped tissue with its pose a few mm off (drift, relocalization) adds no second set of keyframes beside the first; 0 = the fine spacing for every keyframe
+    keyframe_revisit_scale: 3.0          # the spacing factor for old keyframes (and for a merged segment's) (range 1.0..100.0)
     max_keyframes: 0                     # keep at most this many keyframes, oldest dropped first; 0 = unlimited
     keyframe_width: 320                  # px: keyframe images (the map's, for localization) are the frames as fusion receives them, decimated by k = width // this when >= 2x this wide (0 = never), independent of working_width
     # --- deforming tissue: embedded deformation graph (lapnav.fusion.deformation) ---

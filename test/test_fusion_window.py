@@ -170,3 +170,41 @@ def test_torch_path_keeps_the_window_as_the_compiled_one(flight):
     (n1, re1, a1, ate1), (n0, re0, a0, ate0) = out[True], out[False]
     assert a1 > 0 and a0 > 0 and re1 > 0 and re0 > 0
     assert abs(n1 - n0) <= 0.03 * n1 and abs(re1 - re0) <= 0.2 * re1 and max(ate0, ate1) < 0.3, out
+
+
+def test_a_revisit_a_little_off_adds_no_second_set_of_keyframes():
+    """A camera that comes back over the path it mapped with its pose 2 mm off (drift, a relocalization's error)
+    adds no keyframes there when the first pass is older than revisit_after (with the fine spacing for every
+    keyframe it laid a second set); the first pass keeps the fine spacing; 4 mm off is new ground. A merged
+    segment's keyframes on the same path are not added either (absorb)."""
+    img = np.zeros((4, 4, 3), np.uint8)
+
+    def flight(sel, offset, t0):
+        T = np.eye(4)
+        for x in np.arange(0, 0.0101, 0.0005):
+            T[0, 3], T[1, 3] = x, offset
+            sel.offer(t0 + x * 100, T.copy(), img)  # 1 s per 10 mm
+        return len(sel.keyframes)
+
+    fine = KeyframeSelector(0.001, 0.0175)
+    sel = KeyframeSelector(0.001, 0.0175, revisit_after=10.0, revisit_scale=3.0)
+    n1 = flight(sel, 0.0, 0.0)
+    assert n1 == flight(fine, 0.0, 0.0) >= 6  # the first pass as before
+    assert flight(sel, 0.002, 60.0) == n1  # back a minute later, 2 mm off: nothing added
+    assert flight(fine, 0.002, 60.0) >= 2 * n1 - 1  # (the fine spacing: a second set)
+    assert flight(sel, 0.0045, 120.0) >= 2 * n1 - 1  # 4.5 mm off: new ground, keyframes again
+    # within revisit_after (the same pass, a slow back-and-forth): the fine spacing
+    sweep = KeyframeSelector(0.001, 0.0175, revisit_after=10.0, revisit_scale=3.0)
+    a = flight(sweep, 0.0, 0.0)
+    assert flight(sweep, 0.002, 2.0) >= 2 * a - 1
+    # a merged segment's keyframes along the mapped path (2 mm off) are not added; 4.5 mm off they are
+    seg = KeyframeSelector(0.001, 0.0175)
+    flight(seg, 0.002, 200.0)
+    far = KeyframeSelector(0.001, 0.0175)
+    flight(far, 0.0045, 300.0)
+    merged = KeyframeSelector(0.001, 0.0175, revisit_after=10.0, revisit_scale=3.0)
+    flight(merged, 0.0, 0.0)
+    assert merged.absorb(seg.keyframes) == 0 and len(merged.keyframes) == n1
+    assert merged.absorb(far.keyframes) == len(far.keyframes)
+    stamps = [k.stamp for k in merged.keyframes]
+    assert stamps == sorted(stamps) and len(merged.keyframes) == n1 + len(far.keyframes)

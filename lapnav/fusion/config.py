@@ -362,6 +362,16 @@ class KeyframeConfig:
         unit="m",
     )
     keyframe_rotation: float = param(0.0175, "... or rotated this much (1 deg)", unit="rad")
+    keyframe_revisit_after: float = param(
+        10.0,
+        "keyframes older than this (stamp time) are near a frame within keyframe_revisit_scale x the spacing above: "
+        "a camera that comes back over mapped tissue with its pose a few mm off (drift, relocalization) adds no "
+        "second set of keyframes beside the first; 0 = the fine spacing for every keyframe",
+        unit="s",
+    )
+    keyframe_revisit_scale: float = param(
+        3.0, "the spacing factor for old keyframes (and for a merged segment's)", range=(1.0, 100.0)
+    )
     max_keyframes: int = param(0, "keep at most this many keyframes, oldest dropped first; 0 = unlimited")
     keyframe_width: int = param(
         320,

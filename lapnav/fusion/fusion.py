@@ -68,8 +68,7 @@ class Fusion:
         # the per-pixel / per-surfel work: numba loops on CPU (cfg.compiled), torch ops otherwise; chosen once here
         self.kernels = pick_kernels(bool(cfg.compiled), self.device)
         self.surfels = SurfelMap(self.device)
-        k = cfg.keyframes
-        self.keyframes = KeyframeSelector(k.keyframe_translation, k.keyframe_rotation, k.max_keyframes)
+        self.keyframes = self._keyframe_selector()
         self.reloc_db: KeyframeDatabase | None = None
         self.restarts = 0  # young maps restarted (cfg.checks.restart_within)
         self._detail = DetailMonitor(cfg.checks.min_detail_ratio, rebase_after=cfg.checks.detail_rebase_after)
@@ -103,6 +102,16 @@ class Fusion:
         self._close_segments()
         self.reloc_db = self._new_reloc_db(descriptor)
         self.reset()
+
+    def _keyframe_selector(self) -> KeyframeSelector:
+        k = self.cfg.keyframes
+        return KeyframeSelector(
+            k.keyframe_translation,
+            k.keyframe_rotation,
+            k.max_keyframes,
+            k.keyframe_revisit_after,
+            k.keyframe_revisit_scale,
+        )
 
     def _new_reloc_db(self, descriptor=None) -> KeyframeDatabase | None:
         r = self.cfg.relocalization
@@ -476,8 +485,7 @@ class Fusion:
         self._archive_current()
         descriptor = self.reloc_db._descriptor if self.reloc_db is not None else None
         self.surfels = SurfelMap(self.device)
-        k = cfg.keyframes
-        self.keyframes = KeyframeSelector(k.keyframe_translation, k.keyframe_rotation, k.max_keyframes)
+        self.keyframes = self._keyframe_selector()
         self.model = ModelView(cfg, self.surfels, self.kernels, self.K, self.width, self.height, self.pyr, self.device)
         self.reloc_db = self._new_reloc_db(descriptor)
         dts = list(self.t.dts)  # the frame rate is the camera's, not the map's
@@ -595,7 +603,7 @@ class Fusion:
             self.reloc_db.absorb(seg.reloc_db)
         if seg.reloc_db is not None:
             seg.reloc_db.close()
-        self.keyframes.restore(list(seg.keyframes.keyframes) + list(self.keyframes.keyframes))
+        self.keyframes.absorb(list(seg.keyframes.keyframes))
         self._trajectory = sorted(seg.trajectory + self._trajectory, key=lambda p: p[0])
         del self.segments[seg.index]
         for k, (j, T_jk) in list(self.segment_links.items()):  # frames merged into the one that went
