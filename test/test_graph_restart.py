@@ -36,7 +36,7 @@ def _children(pid: int, name: str) -> list[int]:
     return out
 
 
-def _replay(bag: Path, tmp: Path) -> None:
+def _replay(bag: Path, tmp: Path, rate: float = 0.5) -> None:
     r = subprocess.run(
         # at half the bag's rate: on a loaded 2-core machine the graph's start-up otherwise drops the first frames
         [
@@ -50,7 +50,7 @@ def _replay(bag: Path, tmp: Path) -> None:
             "1",
             "--wait-graph",
             "--rate",
-            "0.5",
+            str(rate),
         ],
         capture_output=True,
         text=True,
@@ -115,7 +115,9 @@ def test_kill_9_fusion_node_it_is_respawned_and_continues_its_map(tmp_path):
         up = ros.spin_until(lambda: (logs / "fusion_node.log").read_text().count("fusion_node ready") >= 2, 60)
         assert up, (logs / "fusion_node.log").read_text()[-3000:]
         ros.spin_until(lambda: False, 1.0)
-        _replay(tmp_path / "b", tmp_path)
+        # at a quarter of its rate: the restarted node relocalizes in the map first (0.5-2 s on a loaded machine),
+        # and the frames that come meanwhile are dropped (4 of 12 posed at half the rate under load)
+        _replay(tmp_path / "b", tmp_path, rate=0.25)
         ros.spin_until(lambda: False, 2.0)
         # map = the first camera the graph posed (the replay's first frames may come before its camera_info)
         p0 = poses[0]
