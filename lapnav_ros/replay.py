@@ -168,6 +168,19 @@ class BagSource:
 
 
 # ----------------------------------------------------------------------------------------------- ROS player
+def _wait_until(ready: Callable[[], bool], timeout: float | None, should_stop: Callable[[], bool], settle) -> bool:
+    """Poll ``ready`` every 50 ms until it holds (then sleep ``settle`` s: True), ``should_stop`` says so or
+    ``timeout`` s passed (False; None = no limit)."""
+    t_end = None if not timeout else time.monotonic() + timeout
+    while True:
+        if ready():
+            time.sleep(settle)
+            return True
+        if should_stop() or (t_end is not None and time.monotonic() > t_end):
+            return False
+        time.sleep(0.05)
+
+
 class BagPlayer:
     """Publishers for a BagSource on one rclpy node, and the playback loop."""
 
@@ -217,14 +230,8 @@ class BagPlayer:
         unknown = [t for t in topics if t not in self.publishers]
         if unknown:
             raise InputError(f"cannot wait on topics that are not replayed: {', '.join(unknown)}")
-        t_end = None if not timeout else time.monotonic() + timeout
-        while True:
-            if all(self.publishers[t].get_subscription_count() >= n for t in topics):
-                time.sleep(settle)
-                return True
-            if should_stop() or (t_end is not None and time.monotonic() > t_end):
-                return False
-            time.sleep(0.05)
+        ready = lambda: all(self.publishers[t].get_subscription_count() >= n for t in topics)  # noqa: E731
+        return _wait_until(ready, timeout, should_stop, settle)
 
     def graph_waiting_on(self, internal: Iterable[str]) -> list[str]:
         """What keeps the downstream graph from being connected end to end, as seen from this node's graph
@@ -247,14 +254,7 @@ class BagPlayer:
         """Wait until ``graph_waiting_on(internal)`` is empty, then ``settle`` seconds more (endpoints this node
         has discovered may not have matched each other yet); False on timeout or stop."""
         internal = list(internal)
-        t_end = None if not timeout else time.monotonic() + timeout
-        while True:
-            if not self.graph_waiting_on(internal):
-                time.sleep(settle)
-                return True
-            if should_stop() or (t_end is not None and time.monotonic() > t_end):
-                return False
-            time.sleep(0.05)
+        return _wait_until(lambda: not self.graph_waiting_on(internal), timeout, should_stop, settle)
 
     @property
     def pass_index(self) -> int:

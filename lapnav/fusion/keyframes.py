@@ -117,7 +117,6 @@ class KeyframeSelector:
             if not near_any(self._poses, kf.T_map_cam, self.min_translation * k, self.min_rotation * k):
                 added.append(kf)
         if added:
-            self.restore(sorted(self.keyframes + added, key=lambda kf: kf.stamp))
-            if self.max_keyframes > 0 and len(self.keyframes) > self.max_keyframes:
-                self.restore(self.keyframes[-self.max_keyframes :])
+            merged = sorted(self.keyframes + added, key=lambda kf: kf.stamp)
+            self.restore(merged[-self.max_keyframes :] if self.max_keyframes > 0 else merged)
         return len(added)

@@ -84,33 +84,38 @@ def run(args) -> int:
     )
     with RosSession("lapnav_replay") as ros:
         player = BagPlayer(ros.node, source, opts)
+        stop, limit = (lambda: ros.stop_requested), args.wait_timeout or None
+        waits = []  # (what is waited for, the wait, the error when it times out), in this order
         if args.wait_subscribers > 0:
             topics = args.wait_topics or player.wait_topics
-            say(f"waiting for {args.wait_subscribers} subscriber(s) on {', '.join(topics)}")
-            if not player.wait_for_subscribers(
-                args.wait_subscribers, args.wait_timeout or None, lambda: ros.stop_requested, topics
-            ):
-                if ros.stop_requested:
-                    say("stopped before playing")
-                    return 0
-                print(
-                    f"lapnav replay: error: no {args.wait_subscribers} subscriber(s) after {args.wait_timeout:g} s "
-                    f"(matched: {player.matched()})",
-                    file=sys.stderr,
+            waits.append(
+                (
+                    f"{args.wait_subscribers} subscriber(s) on {', '.join(topics)}",
+                    lambda: player.wait_for_subscribers(args.wait_subscribers, limit, stop, topics),
+                    lambda: (
+                        f"no {args.wait_subscribers} subscriber(s) after {args.wait_timeout:g} s "
+                        f"(matched: {player.matched()})"
+                    ),
                 )
-                return 1
-
+            )
         if args.wait_graph:
-            say(f"waiting for the graph ({', '.join(GRAPH_TOPICS)})")
-            if not player.wait_for_graph(GRAPH_TOPICS, args.wait_timeout or None, lambda: ros.stop_requested):
+            waits.append(
+                (
+                    f"the graph ({', '.join(GRAPH_TOPICS)})",
+                    lambda: player.wait_for_graph(GRAPH_TOPICS, limit, stop),
+                    lambda: (
+                        f"graph not connected after {args.wait_timeout:g} s "
+                        f"(waiting on: {', '.join(player.graph_waiting_on(GRAPH_TOPICS))})"
+                    ),
+                )
+            )
+        for what, wait, error in waits:
+            say(f"waiting for {what}")
+            if not wait():
                 if ros.stop_requested:
                     say("stopped before playing")
                     return 0
-                print(
-                    f"lapnav replay: error: graph not connected after {args.wait_timeout:g} s "
-                    f"(waiting on: {', '.join(player.graph_waiting_on(GRAPH_TOPICS))})",
-                    file=sys.stderr,
-                )
+                print(f"lapnav replay: error: {error()}", file=sys.stderr)
                 return 1
 
         def progress(k, t, p):
