@@ -168,6 +168,23 @@ class BagSource:
 
 
 # ----------------------------------------------------------------------------------------------- ROS player
+# the topics lapnav's nodes publish to each other: the graph is connected when each has a publisher and a subscriber
+GRAPH_TOPICS = ("/stereo/left/image_rect", "/stereo/right/image_rect", "/stereo/depth")
+
+
+def graph_waiting_on(node, publishers: dict, internal: Iterable[str] = GRAPH_TOPICS) -> list[str]:
+    """What keeps the graph downstream of ``node`` from being connected end to end, as seen from its graph cache:
+    an ``internal`` topic (one the graph's nodes publish to each other) without both a publisher and a
+    subscriber, or one of ``publishers`` (topic -> this node's publisher) with a discovered subscriber its writer
+    has not matched yet (a node whose camera_info reader is still unmatched drops the first frames). Empty when
+    connected."""
+    waiting = [t for t in internal if node.count_publishers(t) < 1 or node.count_subscribers(t) < 1]
+    for t, pub in publishers.items():
+        if pub.get_subscription_count() < node.count_subscribers(t):
+            waiting.append(t)
+    return waiting
+
+
 def _wait_until(ready: Callable[[], bool], timeout: float | None, should_stop: Callable[[], bool], settle) -> bool:
     """Poll ``ready`` every 50 ms until it holds (then sleep ``settle`` s: True), ``should_stop`` says so or
     ``timeout`` s passed (False; None = no limit)."""
@@ -234,15 +251,8 @@ class BagPlayer:
         return _wait_until(ready, timeout, should_stop, settle)
 
     def graph_waiting_on(self, internal: Iterable[str]) -> list[str]:
-        """What keeps the downstream graph from being connected end to end, as seen from this node's graph
-        cache: an ``internal`` topic (one the graph's nodes publish to each other) without both a publisher and
-        a subscriber, or a replayed topic with a discovered subscriber its writer has not matched yet (a node
-        whose camera_info reader is still unmatched drops the first frames). Empty when connected."""
-        waiting = [t for t in internal if self.node.count_publishers(t) < 1 or self.node.count_subscribers(t) < 1]
-        for t, pub in self.publishers.items():
-            if pub.get_subscription_count() < self.node.count_subscribers(t):
-                waiting.append(t)
-        return waiting
+        """``graph_waiting_on`` for this player's publishers."""
+        return graph_waiting_on(self.node, self.publishers, internal)
 
     def wait_for_graph(
         self,

@@ -71,7 +71,8 @@ def in_process(bags, tmp_path_factory):
 def _check(out: Path, size, min_tracked: float = 1.0) -> dict:
     rep = json.loads((out / "report.json").read_text())
     tr, loc = rep["trajectory"], rep["localization"]
-    assert tr["tracked_frames"] >= min_tracked * tr["frames"], tr
+    # on failure: the live run's drops and latencies too (which frames a busy machine lost, and where)
+    assert tr["tracked_frames"] >= min_tracked * tr["frames"], {**tr, "live": rep.get("live")}
     assert tr["ate_mm"] < 0.5, tr
     assert loc["queries"] >= 5 and loc["recall_2mm_1.5deg"] >= 0.95, loc
     man = json.loads((out / "map" / "manifest.json").read_text())

@@ -9,11 +9,10 @@ from __future__ import annotations
 import sys
 import time
 
+from ..replay import GRAPH_TOPICS  # the topics the nodes publish to each other: --wait-graph waits on them
+
 COMMAND = "replay"
 HELP = "publish a bag's topics on live ROS topics with the bag's timing"
-
-# the topics the graph's nodes publish to each other (CONTRACT §1): --wait-graph waits for each to be connected
-GRAPH_TOPICS = ("/stereo/left/image_rect", "/stereo/right/image_rect", "/stereo/depth")
 
 
 def add_arguments(p) -> None:

@@ -12,6 +12,7 @@ import numpy as np
 import msg_adapters as ma
 from lapnav.errors import LapnavError
 
+from ..replay import graph_waiting_on
 from ..sequence import LEFT_FRAME, RIGHT_FRAME
 from ..sync import header_stamp_ns
 
@@ -130,11 +131,24 @@ class GraphClient:
             and n.count_publishers("/stereo/depth") > 0
             and self.save.service_is_ready()
             and self.localize.service_is_ready()
+            and not graph_waiting_on(n, self._publishers())
         )
 
+    def _publishers(self) -> dict:
+        pubs = {p.topic_name: p for p in (*self.pub_image.values(), *self.pub_info.values())}
+        if self.pub_mask is not None:
+            pubs[self.pub_mask.topic_name] = self.pub_mask
+        return pubs
+
     def wait_ready(self, timeout: float = 90.0) -> None:
+        """Until the graph is connected end to end (``ready``: its services up, the camera topics matched, the
+        nodes' own topics each with a publisher and a subscriber), then 1 s more for the nodes to match each
+        other; a real-time run that starts earlier loses its first frames (a rectify reader not yet matched)."""
         if not self.wait_for(self.ready, timeout, poll=0.05):
-            raise LapnavError(f"the node graph did not come up in {timeout:.0f} s (see {self.log_dir})")
+            waiting = ", ".join(graph_waiting_on(self.node, self._publishers())) or "its services"
+            raise LapnavError(
+                f"the node graph did not come up in {timeout:.0f} s (waiting on {waiting}; see {self.log_dir})"
+            )
         time.sleep(1.0)  # let discovery settle
 
     # ------------------------------------------------------------------ camera
