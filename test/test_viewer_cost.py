@@ -163,6 +163,8 @@ def measure(tmp: Path, pairs: int, seconds: float, viewer_args=("--save",), log=
                 stop_group(viewer, 20)
                 vlog.close()
                 row["viewer_exit"] = viewer.returncode
+                if viewer.returncode != 0:  # what it said, for the failure
+                    row["viewer_log"] = (tmp / f"view{i}.log").read_text(errors="replace")[-3000:]
                 viewer = None
             rows.append(row)
             log(json.dumps(row))
@@ -198,7 +200,7 @@ def test_viewer_cpu_stays_bounded_at_20_fps(tmp_path):
     10.9 %, so the figure is not a pass/fail test here."""
     res = measure(tmp_path, pairs=1, seconds=15.0)
     on = [r for r in res["windows"] if r["viewer"]][0]
-    assert on["viewer_exit"] == 0
+    assert on["viewer_exit"] == 0, on.get("viewer_log")
     assert res["frames_in_per_s"]["on"] > 0.8 * FPS, res  # the camera really came at 20 frames/s
     assert res["viewer_cpu_pct"]["max"] <= 20.0, res
     assert res["poses_per_s"]["on"] > 0, res

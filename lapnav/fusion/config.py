@@ -385,6 +385,33 @@ class KeyframeConfig:
 
 
 @dataclass
+class StillnessConfig:
+    """A still camera reports a still pose (lapnav.fusion.stillness)."""
+
+    hold_window: float = param(
+        1.0,
+        "the reported pose is held still (at the poses' mean) once every tracked pose of this long lies within "
+        "hold_radius and hold_angle of their mean, and released by the first one farther from it: a still camera "
+        "reports no motion from noise or breathing; 0 = every estimate reported as it is",
+        unit="s",
+        live=True,
+        range=(0.0, 60.0),
+    )
+    hold_radius: float = param(
+        0.00025,
+        "... within this distance (also the most a reported pose is ever moved from the estimate; cameras faster "
+        "than 2 x this / hold_window are never held)",
+        unit="m",
+        live=True,
+        range=(0.0, 0.01),
+    )
+    hold_angle: float = param(0.15, "... and this angle", unit="deg", live=True, range=(0.0, 5.0))
+
+    def __post_init__(self):
+        validate(self)
+
+
+@dataclass
 class DeformationConfig:
     """Deforming tissue (breathing, heartbeat, pushes): an embedded deformation graph (lapnav.fusion.deformation)."""
 
@@ -446,6 +473,7 @@ class FusionConfig:
         ImageTrackingConfig, "image-only tracking (lapnav.fusion.image_tracking)"
     )
     keyframes: KeyframeConfig = group(KeyframeConfig, "keyframes kept for localization")
+    stillness: StillnessConfig = group(StillnessConfig, "a still camera reports a still pose (lapnav.fusion.stillness)")
     deformation: DeformationConfig = group(
         DeformationConfig, "deforming tissue: embedded deformation graph (lapnav.fusion.deformation)"
     )

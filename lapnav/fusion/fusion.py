@@ -27,6 +27,7 @@ SE(3). Images whose depth has not come are posed from the image alone (``track_i
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -55,6 +56,7 @@ from .relocalization import KeyframeDatabase
 from .result import Check, State, Status, TrackMetrics, TrackResult
 from .segments import Segment, join_surfels, move_map
 from .state import TrackerState
+from .stillness import PoseHold
 from .surfel_init import confidence_map
 from .surfel_map import SurfelMap
 
@@ -139,6 +141,9 @@ class Fusion:
         self._next_segment = 1
         self._segment_tracked = 0  # frames tracked by odometry in the current segment since its start
         self._segment_start = float("nan")
+        self.hold = PoseHold(self.cfg.stillness)  # the reported poses of a still camera (lapnav.fusion.stillness)
+        self._hold_segment = 0
+        self._hold_lock = getattr(self, "_hold_lock", None) or threading.Lock()
         self._reset_map()
 
     def _reset_map(self) -> None:
@@ -193,6 +198,31 @@ class Fusion:
 
     # ------------------------------------------------------------------ per frame
     def process(self, depth: np.ndarray, image: np.ndarray, stamp: float, confidence=None, mask=None) -> TrackResult:
+        return self._reported(self._process(depth, image, stamp, confidence, mask))
+
+    def _reported(self, res: TrackResult) -> TrackResult:
+        """The result as reported: a still camera's pose held (lapnav.fusion.stillness; the tracker, the map and
+        its keyframes keep the estimate). A relocalization, a new map or segment, a merge or a lost frame starts
+        the hold's window again. Serialised: track_image reports from another thread than process."""
+        if res.status is Status.SKIPPED or res.status is Status.NOT_TRACKED:
+            return res
+        with self._hold_lock:
+            return self._hold_result(res)
+
+    def _hold_result(self, res: TrackResult) -> TrackResult:
+        starts = (Status.INITIALISED, Status.RESTARTED, Status.NEW_SEGMENT, Status.RELOCALIZED, Status.LOST)
+        if res.status in starts or res.merged is not None or res.segment != self._hold_segment:
+            self.hold.reset()
+            self._hold_segment = res.segment
+        if not res.tracked:
+            return res
+        T = self.hold.report(res.stamp, res.T_map_cam)
+        if T is not res.T_map_cam and not np.array_equal(T, res.T_map_cam):
+            res.hold_offset = float(np.linalg.norm(T[:3, 3] - res.T_map_cam[:3, 3]))
+            res.held, res.T_map_cam = True, T
+        return res
+
+    def _process(self, depth, image, stamp, confidence=None, mask=None) -> TrackResult:
         """Track and fuse one frame: depth (H,W) float32 metres (NaN = invalid), image (H,W,3) uint8 RGB (or
         (H,W) mono) rectified left, at the camera's size or an integer decimation of it
         (lapnav.working_resolution.grid_factor), stamp seconds (strictly increasing). ``confidence`` (optional,
@@ -717,7 +747,7 @@ class Fusion:
         segment, verified = self.segment, self.segment_verified
         res = self.images.track(image, stamp, self.t, self._max_gap(), self.surfels.num_surfels, mask)
         res.segment, res.segment_verified = segment, verified  # the segment of the reference it was posed against
-        return res
+        return self._reported(res)
 
     # ------------------------------------------------------------------ saved maps, time jumps
     def load_map(self, m: MapData) -> None:
@@ -756,6 +786,8 @@ class Fusion:
         relocalization (or before any map) the tracker starts afresh."""
         self.t.forget_time()
         self.images.clear()
+        with self._hold_lock:
+            self.hold.reset()
         has_map = self.initialised or bool(self.t.finding)  # a map being continued has no pose yet
         if self.reloc_db is None or not has_map or len(self.reloc_db) == 0:
             self.reset()

@@ -102,6 +102,8 @@ class TrackResult:
     segment_verified: bool = True  # the segment's start was verified (segment 0 always; a new one after
     # segment_verify_frames tracked frames): only then does a pose count as tracked in a report
     merged: int | None = None  # this frame merged segment ``merged`` into ``segment`` (the pose is in the merged map)
+    held: bool = False  # T_map_cam is the held pose of a still camera (lapnav.fusion.stillness), not the estimate
+    hold_offset: float = 0.0  # m: how far T_map_cam is from the tracker's estimate (<= hold_radius; 0 unless held)
 
     @property
     def frame_id(self) -> str:

@@ -208,11 +208,12 @@ class LiveStream:
         self.addresses = out
         return out
 
-    def close(self) -> None:
-        """Flush and detach every sink (idempotent): a saved .rrd is complete afterwards."""
+    def close(self, timeout: float = 10.0) -> None:
+        """Flush and detach every sink (idempotent): a saved .rrd is complete afterwards. The flush waits at most
+        ``timeout`` s (a viewer that went away, a starved process: what is not written by then is not)."""
         if not self._closed:
             self._closed = True
-            self.rec.flush()
+            self.rec.flush(timeout_sec=timeout)
             self.rec.disconnect()
 
     # ------------------------------------------------------------------ time

@@ -421,7 +421,8 @@ class FusionNode(LapnavNode):
     def publish_tracking(self, stamp, res) -> None:
         """/lapnav/tracking for one depth frame: level OK (tracked) / WARN (initialising, relocalized, skipped) /
         ERROR (lost), message = the frame's status, values: state, tracked, fused, surfels, photo_ncc, residual,
-        segment (the pose's frame: map, map_k), segment_verified."""
+        segment (the pose's frame: map, map_k), segment_verified, held (the pose is a still camera's held pose,
+        lapnav.fusion.stillness) and hold_offset_mm (its distance from the tracker's estimate)."""
         state = res.state
         level = OK if res.tracked and state is State.TRACKING else (WARN if res.tracked else ERROR)
         self.pub_tracking.publish(
@@ -440,6 +441,8 @@ class FusionNode(LapnavNode):
                     "residual": f"{res.metrics.residual:.3e}",
                     "segment": self._frame_of(res),  # the frame of the pose (map segments: map_k)
                     "segment_verified": str(bool(res.segment_verified)).lower(),
+                    "held": str(bool(res.held)).lower(),
+                    "hold_offset_mm": f"{res.hold_offset * 1e3:.3f}",
                 },
             )
         )

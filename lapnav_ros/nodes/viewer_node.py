@@ -53,6 +53,7 @@ SMALL_QOS = _qos(10, reliable=False)  # poses, verdicts, diagnostics, tf
 # the map: best effort too. A reliable reader makes fusion_node's writer keep each 4 MB cloud (in its 32 MiB shared
 # memory segment) until this slower, lower-priority process acknowledges it; lost, it comes again 2 s later.
 CLOUD_QOS = _qos(1, reliable=False)
+MAX_SPIN_ERRORS = 50  # the executor raised this many times in a row: the viewer stops (exit 1) instead of spinning on
 
 
 class ViewerNode(LapnavNode):
@@ -229,6 +230,7 @@ def run_events(args=None) -> int:
     message was most of its CPU."""
     import signal
     import sys
+    import traceback
 
     import rclpy
     from rclpy.experimental import EventsExecutor
@@ -251,8 +253,20 @@ def run_events(args=None) -> int:
             return 2
         ex = EventsExecutor()
         ex.add_node(node)
+        errors = 0  # in a row: an error the callbacks' guards did not catch is logged and the node goes on
         while rclpy.ok() and not stop["flag"]:
-            ex.spin_once(timeout_sec=0.2)
+            try:
+                ex.spin_once(timeout_sec=0.2)
+                errors = 0
+            except Exception:  # noqa: BLE001
+                errors += 1
+                print(f"viewer_node: error while spinning:\n{traceback.format_exc()}", file=sys.stderr, flush=True)
+                if errors >= MAX_SPIN_ERRORS:
+                    print(f"viewer_node: {errors} errors in a row: stopping", file=sys.stderr, flush=True)
+                    status = 1
+                    break
+        if not stop["flag"] and not rclpy.ok():
+            print("viewer_node: the ROS context was shut down: stopping", file=sys.stderr, flush=True)
         ex.shutdown()
     finally:
         if node is not None:
