@@ -62,10 +62,11 @@ DEFORMATIONS = {
 
 
 def fusion_config(variant: str) -> FusionConfig:
-    """``rigid``, ``deform`` or ``deform:KEY=VALUE[:KEY=VALUE...]`` (FusionConfig parameters by their flat names)."""
+    """``rigid``, ``deform`` or either with ``:KEY=VALUE[:KEY=VALUE...]`` (FusionConfig parameters by their flat
+    names, e.g. ``rigid:hold_window=0``: without the still camera's pose hold)."""
     if variant == "rigid":
         return FusionConfig()
-    kw = {"deform": True}
+    kw = {"deform": variant.split(":")[0] == "deform"}
     for item in variant.split(":")[1:]:
         k, v = item.split("=", 1)
         kw[k] = type(getattr(FusionConfig(), k))(v) if not isinstance(getattr(FusionConfig(), k), bool) else v == "true"
@@ -77,6 +78,11 @@ def depth_maps(seq, source: str) -> list[np.ndarray]:
         return [fr.gt_depth.astype(np.float32) for fr in seq.frames]
     est = DepthEstimator(DepthConfig())
     return [est.compute(fr.left, fr.right, seq.camera).depth.astype(np.float32) for fr in seq.frames]
+
+
+def path_length(p: np.ndarray) -> float | None:
+    """Length of a path of positions (N,3), None with fewer than two."""
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else None
 
 
 def amplitude_at(t: np.ndarray, x: np.ndarray, hz: float) -> float:
@@ -110,7 +116,7 @@ def run(seq, depths, variant: str, map_every: int, query_every: int = 4) -> dict
     held-back frames; the figures of one variant."""
     f = Fusion(fusion_config(variant), seq.camera)
     T0 = seq.frames[0].gt_pose
-    pos_err, ms, stamps, cams, queries, map_rmse, map_out = [], [], [], [], [], [], []
+    pos_err, ms, stamps, cams, queries, map_rmse, map_out, gts = [], [], [], [], [], [], [], []
     r_ms = ref_ms()
     for i, (fr, d) in enumerate(zip(seq.frames, depths)):
         if i % query_every == query_every - 1:
@@ -124,6 +130,7 @@ def run(seq, depths, variant: str, map_every: int, query_every: int = 4) -> dict
             pos_err.append(r.T_map_cam[:3, 3] - gt_map[:3, 3])
             stamps.append(fr.stamp)
             cams.append(r.T_map_cam[:3, 3].copy())
+            gts.append(gt_map[:3, 3])
         if i % map_every == 0 and i > 0 and r.tracked:
             a = f.surfel_arrays(f.cfg.association.confidence_stable)["positions"].astype(np.float64)
             if len(a) > 100:
@@ -156,6 +163,9 @@ def run(seq, depths, variant: str, map_every: int, query_every: int = 4) -> dict
         "breath_amp_mm": amp,
         "breath_amp_share": amp / (cfg.breathing_amplitude * 1e3) if cfg.breathing_amplitude > 0 else None,
         "extent_mm": (c.max(0) - c.min(0)).tolist() if len(c) else None,
+        # the reported camera's path (mm) and the true one's: a still camera's should be ~0
+        "path_mm": path_length(c),
+        "gt_path_mm": path_length(np.array(gts).reshape(-1, 3) * 1e3),
         "map_rmse_mm": 1e3 * float(np.mean(map_rmse)) if map_rmse else None,
         "map_outliers_2mm": float(np.mean(map_out)) if map_out else None,
         "map_frames": len(map_rmse),
@@ -226,9 +236,9 @@ def main() -> int:
     print(f"\n{args.size}, {args.frames} frames, moving = {args.motion}, depth {args.depth}\n")
     print(
         "| scene | camera | deformation | variant | ATE rms / max mm | x rigid flight | amp @f_b mm (share) | "
-        "extent x/y/z mm | map RMSE mm (x rigid) | map > 2 mm | loc recall | ms/frame (x rigid) |"
+        "extent x/y/z mm | path mm (true) | map RMSE mm (x rigid) | map > 2 mm | loc recall | ms/frame (x rigid) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         for v in variants:
             x = r[v]
@@ -239,7 +249,8 @@ def main() -> int:
             out = f"{100 * x['map_outliers_2mm']:.2f} %" if x["map_outliers_2mm"] is not None else "-"
             print(
                 f"| {r['scene']} | {r['camera']} | {r['deformation']} | {v} | {f2(x['ate_rms_mm'])} / "
-                f"{f2(x['ate_max_mm'])} | {f2(x['ate_ratio'], 2)} | {f2(x['breath_amp_mm'])}{share} | {ext} | {mp} | "
+                f"{f2(x['ate_max_mm'])} | {f2(x['ate_ratio'], 2)} | {f2(x['breath_amp_mm'])}{share} | {ext} | "
+                f"{f2(x['path_mm'], 2)} ({f2(x['gt_path_mm'], 2)}) | {mp} | "
                 f"{out} | {x['loc_recall']:.2f} ({x['loc_queries']}) | {x['fusion_ms_median']:.1f} "
                 f"({f2(x['ms_ratio'], 2)}; {x['fusion_ms_median'] / x['ref_ms']:.2f} ref) |"
             )
