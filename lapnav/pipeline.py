@@ -204,6 +204,22 @@ def segment_maps(fusion, camera=None) -> dict:
     return {k: fusion.segment_map_data(k, camera) for k in fusion.segment_indices() if k != 0}
 
 
+def read_segments(map_dir) -> tuple[dict, dict]:
+    """The map segments a map directory holds (``MAP_DIR/segments/<k>/``, as ``write_segments`` wrote them):
+    ({k: MapData}, {k: why it could not be read})."""
+    from .errors import LapnavError
+    from .localization.segments import segment_dirs
+    from .mapdir import read_map
+
+    maps, problems = {}, {}
+    for k, d in segment_dirs(map_dir).items():
+        try:
+            maps[k] = read_map(d)
+        except (LapnavError, OSError, ValueError) as e:
+            problems[k] = str(e)
+    return maps, problems
+
+
 def write_segments(map_dir, segments: dict, loc_cfg=None, with_database: bool = True) -> list[int]:
     """Map segments ``{k: MapData}`` (``segment_maps``) as full map directories ``MAP_DIR/segments/<k>/``, each a
     map directory of its own (with its localization database), written with the map's atomic writer

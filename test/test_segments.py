@@ -261,3 +261,51 @@ def test_return_over_the_first_tissue_merges(flights):
     p = a["positions"].astype(np.float64) @ T_wm[:3, :3].T + T_wm[:3, 3]
     d = surface_error(scene, p)
     assert len(p) > 1000 and np.median(d) < 5e-4 and np.mean(d > 2e-3) < 0.02, (np.median(d), np.mean(d > 2e-3))
+
+
+def test_a_continued_map_keeps_its_segments(flights, tmp_path):
+    """A restarted fusion_node continues MAP_DIR with its segments (MAP_DIR/segments/<k>/): a camera over segment
+    1's tissue is found there (not lost for good, not in a new segment), posed as the first run posed it, and
+    the next save writes both segments again (none is lost)."""
+    from lapnav.localization.database import map_finalizer
+    from lapnav.mapdir import read_map, write_map
+    from lapnav.pipeline import read_segments, segment_maps, write_segments
+
+    frames, camera, _ = flight(flights, "new_tissue")
+    f, res = run(frames, camera)
+    assert f.segment == 1 and f.segment_indices() == [0, 1]
+    d = tmp_path / "map"
+    write_map(d, f.to_map_data(), finalize=map_finalizer())
+    assert write_segments(d, segment_maps(f)) == [1]
+
+    g = Fusion(FusionConfig(), camera)
+    g.load_map(read_map(d))
+    maps, problems = read_segments(d)
+    assert problems == {} and g.load_segments(maps) == [1]
+    tail = [(fr, r) for fr, r in zip(frames, res) if r.verified and r.segment == 1][-8:]
+    out = [g.process(fr.gt_depth.astype(np.float32), fr.left, fr.stamp) for fr, _ in tail]
+    found = next(i for i, r in enumerate(out) if r.tracked)
+    assert found <= 2 and out[found].status is Status.RELOCALIZED and "in segment 1" in out[found].reason
+    assert all(r.tracked and r.segment == 1 and r.frame_id == "map_1" for r in out[found:])
+    for (_, first), again in zip(tail[found:], out[found:]):
+        D = inv_T(first.T_map_cam) @ again.T_map_cam
+        assert np.linalg.norm(D[:3, 3]) < 1e-3, D  # where the first run posed it, in map_1
+    assert g.segment_indices() == [0, 1] and g.segments_started == 0
+    assert set(segment_maps(g)) == {1} and g.to_map_data().num_surfels == read_map(d).num_surfels
+
+
+def test_load_segments_refuses_what_it_cannot_continue(flights):
+    import dataclasses
+
+    frames, camera, _ = flight(flights, "new_tissue")
+    f, _ = run(frames[:20], camera)
+    m = f.to_map_data()
+    g = Fusion(FusionConfig(), camera)
+    with pytest.raises(ValueError, match="load_map"):
+        g.load_segments({1: m})  # not a continued map
+    g.load_map(m)
+    with pytest.raises(ValueError, match="keyframes"):
+        g.load_segments({1: dataclasses.replace(m, keyframes=[])})
+    with pytest.raises(ValueError, match=">= 1"):
+        g.load_segments({0: m})
+    assert g.segment_indices() == [0]  # nothing loaded

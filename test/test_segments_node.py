@@ -1,7 +1,9 @@
 """Map segments in fusion_node (issue 30 item 4): fed a flight whose camera goes on to new tissue after a gap, lock
 step (each depth frame's /lapnav/tracking verdict awaited), the node publishes the poses of the new segment in
 frame ``map_1`` (/lapnav/pose, /lapnav/tracking's segment), those before in ``map``, and /lapnav/save_map writes
-segment 0 to map_dir and the unmerged segment 1 to ``map_dir/segments/1/`` (a full map directory)."""
+segment 0 to map_dir and the unmerged segment 1 to ``map_dir/segments/1/`` (a full map directory). Restarted on that
+map_dir, the node continues both: the camera over segment 1's tissue is found in map_1, and the next save writes
+segment 1 again (a restart never drops a segment from disk)."""
 
 from __future__ import annotations
 
@@ -62,3 +64,28 @@ def test_fusion_node_publishes_and_saves_segments(tmp_path):
     m1 = read_map(map_dir / "segments" / "1")
     assert m0.num_surfels > 1000 and m1.num_surfels > 1000
     assert "segment" not in m0.meta.get("fusion", {}) and m1.meta["fusion"]["segment"] == 1
+
+    # the node restarted on its map_dir: the last frames (over segment 1's tissue) are found in map_1
+    (tmp_path / "fusion.log").rename(tmp_path / "fusion_first.log")
+    with fed_fusion_node(tmp_path / "bag", tmp_path, map_dir, *params) as (io, p, bag_frames):
+        verdicts.clear()
+        io.ros.node.create_subscription(DiagnosticArray, "/lapnav/tracking", on_tracking, RELIABLE_QOS)
+        tail = bag_frames[-8:]
+        for fr in tail:
+            key = round(fr.stamp, 6)
+            for _ in range(3):
+                io.frame(fr, fr.stamp, wait=0.0)
+                if io.ros.spin_until(lambda k=key: k in verdicts, 30, p):
+                    break
+        got = [verdicts.get(round(fr.stamp, 6), {}) for fr in tail]
+        log = (tmp_path / "fusion.log").read_text()
+        assert "segments 1" in log, log[-3000:]
+        tracked = [v for v in got if v.get("tracked") == "true"]
+        assert len(tracked) >= 5 and all(v["segment"] == "map_1" for v in tracked), (got, log[-3000:])
+        assert any("in segment 1" in v["message"] for v in tracked), got
+        client = io.ros.node.create_client(Trigger, "/lapnav/save_map")
+        assert client.wait_for_service(timeout_sec=20)
+        fut = client.call_async(Trigger.Request())
+        assert io.ros.spin_until(lambda: fut.done(), 120, p) and fut.result().success, fut.result()
+    assert read_map(map_dir / "segments" / "1").num_surfels >= m1.num_surfels
+    assert read_map(map_dir).num_surfels >= 0.98 * m0.num_surfels

@@ -753,9 +753,42 @@ class Fusion:
     def load_map(self, m: MapData) -> None:
         """Continue a saved map (lapnav.mapdir; a restarted fusion_node): its surfels become the model, its keyframes
         the map's keyframes and the relocalization database (the model rendered at each keyframe pose gives their
-        3D points). Until a frame is relocalized in it and verified (``relocalize``), every frame is lost with that
-        reason; no new map starts over it. ValueError when the map's camera is not this camera (at its size or,
-        for a map that recorded only its grid, the working grid)."""
+        3D points). Until a frame is relocalized in it (or in a segment given to ``load_segments``) and verified
+        (``relocalize``), every frame is lost with that reason; no new map starts over it. ValueError when the
+        map's camera is not this camera (at its size or, for a map that recorded only its grid, the working
+        grid)."""
+        self._check_map_camera(m)
+        if self.reloc_db is None or not m.keyframes:
+            raise ValueError("continuing a saved map needs its keyframes and relocalize: true")
+        self.reset()
+        self._frame = self._fill(self.surfels, self.keyframes, self.reloc_db, self.model, m)
+        self.t.loaded = True
+        self._find("continuing a saved map")
+
+    def load_segments(self, maps: dict[int, MapData]) -> list[int]:
+        """The unmerged map segments of a continued map (``MAP_DIR/segments/<k>/``, after ``load_map``): each
+        becomes a segment tracking has left, searched when the camera is not found in the map, merged when seen
+        with it, and written again at the next save. A segment whose camera is not this one, or without
+        keyframes, is refused (ValueError, nothing loaded). Returns the segments loaded."""
+        if not self.t.finding:
+            raise ValueError("load_segments: continue the map first (load_map)")
+        for k, m in maps.items():
+            self._check_map_camera(m)
+            if not m.keyframes or int(k) < 1:
+                raise ValueError(f"segment {k}: a segment needs an index >= 1 and keyframes")
+        descriptor = self.reloc_db._descriptor
+        for k, m in sorted(maps.items()):
+            surfels = SurfelMap(self.device)
+            keyframes = self._keyframe_selector()
+            model = ModelView(self.cfg, surfels, self.kernels, self.K, self.width, self.height, self.pyr, self.device)
+            db = self._new_reloc_db(descriptor)
+            db.set_background(False)
+            frame = self._fill(surfels, keyframes, db, model, m)
+            self.segments[int(k)] = Segment(int(k), surfels, keyframes, db, model, [], frame, True)
+        self._next_segment = max([self._next_segment, *(int(k) + 1 for k in maps)])
+        return sorted(int(k) for k in maps)
+
+    def _check_map_camera(self, m: MapData) -> None:
         cam = m.camera
         own = (cam.width, cam.height) == self.input_size[::-1] and np.allclose(cam.K, self.input_camera.K, rtol=1e-6)
         legacy = m.legacy_camera and (cam.width, cam.height) == (self.width, self.height)
@@ -764,20 +797,20 @@ class Fusion:
                 f"the map's camera ({cam.width}x{cam.height}, fx {cam.fx:.1f}) is not this camera "
                 f"({self.input_size[1]}x{self.input_size[0]}, fx {self.input_camera.fx:.1f})"
             )
-        if self.reloc_db is None or not m.keyframes:
-            raise ValueError("continuing a saved map needs its keyframes and relocalize: true")
-        self.reset()
-        self._frame = restore_surfels(self.surfels, m, self.device)
-        self.keyframes.restore(m.keyframes)
+
+    def _fill(self, surfels: SurfelMap, keyframes: KeyframeSelector, db, model: ModelView, m: MapData) -> int:
+        """A saved map into empty containers: its surfels, its keyframes, and the relocalization database of
+        them (3D points from the model rendered at each keyframe pose); the next map update's frame index."""
+        frame = restore_surfels(surfels, m, self.device)
+        keyframes.restore(m.keyframes)
         for kf in m.keyframes:
             img = as_rgb(kf.image)
             img = resize_frame(None, img, (self.width, self.height))[1]
-            vert = self.model.prediction(kf.T_map_cam)[0][0].cpu().numpy()
-            self.reloc_db.offer(kf.T_map_cam, img, vert, mask=mask_at(kf.mask, (self.height, self.width)))
-        self.reloc_db.flush()
-        self.model.invalidate()
-        self.t.loaded = True
-        self._find("continuing a saved map")
+            vert = model.prediction(kf.T_map_cam)[0][0].cpu().numpy()
+            db.offer(kf.T_map_cam, img, vert, mask=mask_at(kf.mask, (self.height, self.width)))
+        db.flush()
+        model.invalidate()
+        return frame
 
     def rewind(self, why: str) -> None:
         """The stamps went back (a replay started again, a restarted clock; as tf2 clears its buffer): forget what
@@ -811,6 +844,11 @@ class Fusion:
             if isinstance(res, TrackResult):
                 return res
             why = f"continuing a saved map: relocalized pose failed verification: {res}"
+        if self.segments:  # a continued map's segments (load_segments): the camera may be over one of them
+            res = self._find_in_segments(fr, stamp, t0, info)
+            if res is not None:
+                self.t.loaded = True  # a saved segment: never restarted as a young map either
+                return res
         self.t.lost(None, self._max_gap())
         return self._result(stamp, t0, Status.LOST, why, check=Check.RELOCALIZATION, **info)
 

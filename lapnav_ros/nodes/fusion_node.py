@@ -47,7 +47,7 @@ from lapnav import durable
 from lapnav.errors import LapnavError
 from lapnav.fusion import Check, Fusion, FusionConfig, State, Status, TrackResult
 from lapnav.localization.database import publish_map
-from lapnav.pipeline import write_segments
+from lapnav.pipeline import read_segments, write_segments
 from lapnav.tf_frames import T_left_right, parse_transform, segment_frame
 from lapnav.warmup import warm_fusion, warm_fusion_at
 from lapnav.working_resolution import grid_factor
@@ -540,9 +540,19 @@ class FusionNode(LapnavNode):
                 f"{d}: not continued ({e}); a new map starts, the old one is kept at the first save"
             )
             return
-        self._disk_map_ours = True
+        segments, problems = read_segments(d)
+        try:
+            loaded = self.fusion.load_segments(segments)
+        except ValueError as e:
+            loaded, problems = [], {**problems, **{k: str(e) for k in segments}}
+        # a segment that could not be continued is not written again: the whole directory is kept at the first save
+        self._disk_map_ours = not problems
+        for k, why in sorted(problems.items()):
+            self.get_logger().warning(f"{d}: segment {k} not continued ({why}); the map is kept at the first save")
+        segs = f", segments {', '.join(map(str, loaded))}" if loaded else ""
         self.get_logger().info(
-            f"continuing the saved map {d} ({m.num_surfels} surfels, {len(m.keyframes)} keyframes): relocalizing in it"
+            f"continuing the saved map {d} ({m.num_surfels} surfels, {len(m.keyframes)} keyframes{segs}): "
+            "relocalizing in it"
         )
 
     def _keep_disk_map_if_needed(self, dest: Path, surfels: int) -> None:
