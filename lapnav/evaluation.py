@@ -45,6 +45,7 @@ class RunRecord:
     # of the other (unmerged) segments are in ``est_segments`` {segment: {stamp: T_seg_cam}} (end_segments)
     segment_of: dict[float, int] = field(default_factory=dict)  # stamp -> segment the pose was given in
     unverified: set[float] = field(default_factory=set)  # stamps posed in a segment whose start was not verified
+    held: set[float] = field(default_factory=set)  # stamps whose reported pose was a still camera's held pose
     est_segments: dict[int, dict[float, np.ndarray]] = field(default_factory=dict)
     segments_started: int = 0
     segments_merged: int = 0
@@ -54,6 +55,8 @@ class RunRecord:
         self.segment_of[float(stamp)] = int(getattr(track, "segment", 0))
         if not getattr(track, "segment_verified", True):
             self.unverified.add(float(stamp))
+        if getattr(track, "held", False):
+            self.held.add(float(stamp))
 
     def end_segments(self, fusion) -> None:
         """After the last frame: every pose recorded in a segment that was merged is mapped into the segment it
@@ -235,7 +238,8 @@ def quality_section(rec: RunRecord) -> dict:
     posed by relocalization; ``segments``: map segments the run's poses are in at the end (lapnav.fusion.segments:
     1 without a lasting loss), ``segments_started`` / ``segments_merged``: new segments started after a lasting
     loss and merged into an older one; ``unverified_frames``: mapping frames posed in a segment whose start was not
-    verified yet (not counted as tracked);
+    verified yet (not counted as tracked); ``held_frames``: mapping frames whose reported pose is a still camera's
+    held pose (lapnav.fusion.stillness: within hold_radius of the estimate);
     ``photometric_residual_mean``: 1 - the high-passed texture correlation (NCC) of the fused frames with the map
     at their pose (0 = the map's texture exactly); ``geometric_residual_mm_mean``: their ICP point-to-plane
     residual."""
@@ -263,6 +267,7 @@ def quality_section(rec: RunRecord) -> dict:
         "segments_started": int(rec.segments_started),
         "segments_merged": int(rec.segments_merged),
         "unverified_frames": sum(1 for s in rec.map_stamps if s in posed and s in rec.unverified),
+        "held_frames": sum(1 for s in rec.map_stamps if s in posed and s in rec.held),
         "depth_density_mean": mean(rec.depth_density),
         "confidence_mean": mean(rec.confidence),
         "photometric_residual_mean": None if not rec.photo_ncc else float(1.0 - np.mean(rec.photo_ncc)),

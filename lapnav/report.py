@@ -356,6 +356,13 @@ def _quality_md(q: dict) -> list[str]:
             f"verified ({_fmt(q.get('unverified_frames') or 0)} posed frames were not).",
             "",
         ]
+    held = q.get("held_frames") or 0
+    if held:
+        md += [
+            f"A still camera: {_fmt(held)} mapping frames report the held pose of a camera that did not move "
+            "(within hold_radius of the tracker's estimate; docs/architecture.md, the pose hold).",
+            "",
+        ]
     lost = q.get("lost_by_reason") or {}
     if lost:
         md += _table(["Frames not tracked", "Why"], [[_fmt(n), w] for w, n in lost.items()]) + [""]
