@@ -93,7 +93,7 @@
     max_keyframes: 0                     # keep at most this many keyframes, oldest dropped first; 0 = unlimited
     keyframe_width: 320                  # px: keyframe images (the map's, for localization) are the frames as fusion receives them, decimated by k = width // this when >= 2x this wide (0 = never), independent of working_width
     # --- a still camera reports a still pose (lapnav.fusion.stillness) ---
-    hold_window: 1.0                     # s: the reported pose is held still (at the poses' mean) once every tracked pose of this long lies within hold_radius and hold_angle of their mean, and released by the first one farther from it: a still camera reports no motion from noise or breathing; 0 = every estimate reported as it is (range 0.0..60.0)
+    hold_window: 1.0                     # s: the reported pose is held still (at the poses' mean) once every tracked pose of this long lies within hold_radius and hold_angle of their mean; an estimate beyond them drags the held pose along, and the hold is released when the estimates move more than twice them within this long: a still camera reports no motion from noise or breathing; 0 = every estimate reported as it is (range 0.0..60.0)
     hold_radius: 0.00025                 # m: ... within this distance (also the most a reported pose is ever moved from the estimate; cameras faster than 2 x this / hold_window are never held) (range 0.0..0.01)
     hold_angle: 0.15                     # deg: ... and this angle (range 0.0..5.0)
     # --- deforming tissue: embedded deformation graph (lapnav.fusion.deformation) ---

@@ -282,6 +282,7 @@ def test_a_continued_map_keeps_its_segments(flights, tmp_path):
     g.load_map(read_map(d))
     maps, problems = read_segments(d)
     assert problems == {} and g.load_segments(maps) == [1]
+    assert maps[1].meta["fusion"]["segment_verified"] is True and g.segments[1].verified  # verified when saved
     tail = [(fr, r) for fr, r in zip(frames, res) if r.verified and r.segment == 1][-8:]
     out = [g.process(fr.gt_depth.astype(np.float32), fr.left, fr.stamp) for fr, _ in tail]
     found = next(i for i, r in enumerate(out) if r.tracked)
@@ -309,3 +310,4 @@ def test_load_segments_refuses_what_it_cannot_continue(flights):
     with pytest.raises(ValueError, match=">= 1"):
         g.load_segments({0: m})
     assert g.segment_indices() == [0]  # nothing loaded
+    assert g.load_segments({1: m}) == [1] and not g.segments[1].verified  # saved without its verdict: not verified

@@ -391,8 +391,9 @@ class StillnessConfig:
     hold_window: float = param(
         1.0,
         "the reported pose is held still (at the poses' mean) once every tracked pose of this long lies within "
-        "hold_radius and hold_angle of their mean, and released by the first one farther from it: a still camera "
-        "reports no motion from noise or breathing; 0 = every estimate reported as it is",
+        "hold_radius and hold_angle of their mean; an estimate beyond them drags the held pose along, and the hold "
+        "is released when the estimates move more than twice them within this long: a still camera reports no "
+        "motion from noise or breathing; 0 = every estimate reported as it is",
         unit="s",
         live=True,
         range=(0.0, 60.0),

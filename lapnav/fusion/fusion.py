@@ -77,6 +77,8 @@ class Fusion:
         self._received_image = None  # the last frame as process received it (a new keyframe's source)
         # deforming tissue (cfg.deform): the map stays in its rest shape, the graph says where the tissue is now
         self.deformation = DeformationGraph(cfg.deformation) if cfg.deform else None
+        # the reported poses of a still camera (lapnav.fusion.stillness); track_image reports from another thread
+        self.hold, self._hold_lock = PoseHold(cfg.stillness), threading.Lock()
         self.set_camera(camera)
 
     # ------------------------------------------------------------------ state
@@ -141,9 +143,9 @@ class Fusion:
         self._next_segment = 1
         self._segment_tracked = 0  # frames tracked by odometry in the current segment since its start
         self._segment_start = float("nan")
-        self.hold = PoseHold(self.cfg.stillness)  # the reported poses of a still camera (lapnav.fusion.stillness)
+        with self._hold_lock:
+            self.hold.reset()
         self._hold_segment = 0
-        self._hold_lock = getattr(self, "_hold_lock", None) or threading.Lock()
         self._reset_map()
 
     def _reset_map(self) -> None:
@@ -656,9 +658,11 @@ class Fusion:
         """Segment ``segment``'s map as ``to_map_data`` makes it (its own frame, ``map_<k>``). KeyError when
         there is no such segment (now)."""
         if segment == self.segment:
-            return self._map_data(self.surfels, self.keyframes, self._frame, self._trajectory, camera, segment)
+            return self._map_data(
+                self.surfels, self.keyframes, self._frame, self._trajectory, camera, segment, self.segment_verified
+            )
         seg = self.segments[segment]
-        return self._map_data(seg.surfels, seg.keyframes, seg.frame, seg.trajectory, camera, segment)
+        return self._map_data(seg.surfels, seg.keyframes, seg.frame, seg.trajectory, camera, segment, seg.verified)
 
     def _resume(self, levels, T_map_cam: np.ndarray, stamp: float) -> None:
         """Continue tracking from a verified relocalized pose: the model's view there becomes the reference. After
@@ -768,8 +772,9 @@ class Fusion:
     def load_segments(self, maps: dict[int, MapData]) -> list[int]:
         """The unmerged map segments of a continued map (``MAP_DIR/segments/<k>/``, after ``load_map``): each
         becomes a segment tracking has left, searched when the camera is not found in the map, merged when seen
-        with it, and written again at the next save. A segment whose camera is not this one, or without
-        keyframes, is refused (ValueError, nothing loaded). Returns the segments loaded."""
+        with it, and written again at the next save; its start counts as verified only if it was when saved. A
+        segment whose camera is not this one, or without keyframes, is refused (ValueError, nothing loaded).
+        Returns the segments loaded."""
         if not self.t.finding:
             raise ValueError("load_segments: continue the map first (load_map)")
         for k, m in maps.items():
@@ -784,7 +789,9 @@ class Fusion:
             db = self._new_reloc_db(descriptor)
             db.set_background(False)
             frame = self._fill(surfels, keyframes, db, model, m)
-            self.segments[int(k)] = Segment(int(k), surfels, keyframes, db, model, [], frame, True)
+            # verified as saved; a segment saved without its verdict is verified again by tracking in it
+            verified = bool(m.meta.get("fusion", {}).get("segment_verified", False))
+            self.segments[int(k)] = Segment(int(k), surfels, keyframes, db, model, [], frame, verified)
         self._next_segment = max([self._next_segment, *(int(k) + 1 for k in maps)])
         return sorted(int(k) for k in maps)
 
@@ -875,7 +882,7 @@ class Fusion:
             return self.segment_map_data(0, camera)
         return self._map_data(self.surfels, self.keyframes, self._frame, self._trajectory, camera, self.segment)
 
-    def _map_data(self, surfels, keyframes, frame, trajectory, camera, segment: int) -> MapData:
+    def _map_data(self, surfels, keyframes, frame, trajectory, camera, segment: int, verified=True) -> MapData:
         a = surfel_arrays(surfels, self.cfg.association.confidence_stable)  # the rest shape (deform)
         camera = self.input_camera if camera is None else camera
         if (camera.width, camera.height) != self.input_size[::-1]:
@@ -886,5 +893,6 @@ class Fusion:
         meta = {"frames": frame, "tracked_frames": len(trajectory), "config": config_to_dict(self.cfg)}
         if segment:
             meta["segment"] = int(segment)
+            meta["segment_verified"] = bool(verified)  # a continued segment (load_segments) keeps its verdict
         kf = list(keyframes.keyframes)
         return MapData(camera=camera, grid=self.camera, keyframes=kf, T_world_map=None, meta={"fusion": meta}, **a)
