@@ -165,3 +165,19 @@ def test_the_map_keyframes_keep_their_masks_and_localization_no_keypoint_on_them
             n_on += int(gt[xy[:, 1], xy[:, 0]].sum())
         on_instrument[masked] = n_on
     assert on_instrument[True] == 0 and on_instrument[False] > 0, on_instrument
+
+
+def test_image_only_correlation_leaves_out_the_reference_texture_next_to_its_mask():
+    """The reference of image-only tracking (the last fused frame) has no texture next to its masked pixels: it
+    is NaN there and left out of the correlation (a zero would still enter it and lower it), so an image posed
+    at the reference's own pose correlates as an unmasked one would."""
+    seq = simulate(SimConfig(width=160, height=128, frames=2, motion="follow", instruments=2, instrument_coverage=0.3))
+    f = Fusion(FusionConfig(), seq.camera)
+    for fr in seq.frames:
+        m = fr.gt_instrument_mask.astype(bool)
+        assert f.process(np.where(m, np.nan, fr.gt_depth).astype(np.float32), fr.left, fr.stamp, mask=m).tracked
+    fr = seq.frames[-1]
+    r = f.track_image(fr.left, fr.stamp + 0.01, mask=fr.gt_instrument_mask)
+    ref = f.images._ref
+    assert fr.gt_instrument_mask.mean() > 0.2 and np.isnan(ref.highpass1).mean() > 0.1
+    assert r.tracked and r.metrics.photo_ncc >= 0.95, (r.reason, r.metrics.photo_ncc)

@@ -1,6 +1,8 @@
 """A young map that loses the camera restarts on the frame (FusionConfig.restart_within) instead of relocalizing
-forever against one frame (the live graph's start: the first frames follow its longest pauses); the new map
-tracks the frames after it, with poses right relative to its origin; an older map is not restarted."""
+forever against one frame (the live graph's start: the first frames follow its longest pauses), unless
+relocalization against its first keyframes finds the frame; the new map tracks the frames after it, with poses
+right relative to its origin; an older map is not restarted. A young map's frame tracked far without a velocity
+takes its verified relocalized pose (FusionConfig.young_confirm_motion)."""
 
 import dataclasses
 
@@ -68,3 +70,36 @@ def test_a_misfit_in_a_steady_young_stream_is_lost_not_restarted(flight):
     n = fusion.num_surfels
     r = fusion.process(frames[30].gt_depth, frames[30].left, frames[3].stamp)
     assert r.state == "lost" and not r.fused and fusion.restarts == 0 and fusion.num_surfels == n
+
+
+def _error_mm(frames, i, T_map_cam, origin=0) -> float:
+    gt = inv_T(frames[origin].gt_pose) @ frames[i].gt_pose
+    return float(np.linalg.norm(T_map_cam[:3, 3] - gt[:3, 3]) * 1e3)
+
+
+def test_a_young_map_relocalizes_a_jump_its_odometry_cannot_follow(flight):
+    """The map's second frame 12 frames on (0.16 of the depth: beyond the odometry's reach from a pose without
+    velocity; the map restarted there before) is found by relocalization against the first frame's keyframe
+    and verified: the map keeps its origin and goes on, every pose right."""
+    cam, frames = flight
+    order = [0, 12, 13, 14]
+    fusion, res = _run(cam, frames, order)
+    assert res[1].status is Status.RELOCALIZED and res[1].reason.startswith("young map: relocalized")
+    assert fusion.restarts == 0 and all(r.status == "ok" for r in res[2:]), [r.status for r in res]
+    for i, r in zip(order, res):
+        assert _error_mm(frames, i, r.T_map_cam) < 0.05, (i, r.status)
+    assert [s for s, _ in fusion.trajectory] == [frames[i].stamp for i in order]
+
+
+def test_a_young_map_frame_tracked_far_without_velocity_takes_its_relocalized_pose(flight):
+    """Frame 10 as the map's second frame (0.13 of the depth from the first): the odometry from the first pose
+    settles in a wrong minimum ~0.5 mm off that passes every check (young_confirm_motion 0: the pose reported
+    as tracked); with the default, relocalization's verified pose is taken: right to 0.05 mm. A small step
+    (frame 4) keeps the odometry's answer, at no relocalization cost."""
+    cam, frames = flight
+    _, res = _run(cam, frames, [0, 10], young_confirm_motion=0.0)
+    assert res[1].status == "ok" and _error_mm(frames, 10, res[1].T_map_cam) > 0.2
+    _, res = _run(cam, frames, [0, 10])
+    assert res[1].status is Status.RELOCALIZED and _error_mm(frames, 10, res[1].T_map_cam) < 0.05
+    _, res = _run(cam, frames, [0, 4])
+    assert res[1].status == "ok" and _error_mm(frames, 4, res[1].T_map_cam) < 0.05

@@ -169,10 +169,18 @@ class CheckConfig:
     restart_within: int = param(
         5,
         "while the map holds at most this many tracked frames, a frame that cannot be tracked after a gap (or before "
-        'a frame rate is known) restarts the map on itself ("initialised: map restarted") instead of relocalizing: '
-        "so young a map has little to relocalize against, and a live stream's first frames follow its longest "
-        "pauses; a frame of a steady stream that does not fit is lost as always; 0 = never",
+        'a frame rate is known) restarts the map on itself ("initialised: map restarted") unless relocalization '
+        "against the map's first keyframes finds and verifies its pose: a live stream's first frames follow its "
+        "longest pauses; a frame of a steady stream that does not fit is lost as always; 0 = never",
         unit="frames",
+    )
+    young_confirm_motion: float = param(
+        0.06,
+        "a frame of such a young map tracked without a velocity (a map's second frame) that moved more than this "
+        "from the last one (translation over the scene's median depth plus rotation in rad, ~ the image shift "
+        "over the focal length) takes the pose relocalization finds and verifies there instead of the "
+        "odometry's: from a pose without velocity the odometry can settle in a wrong minimum beyond ~0.1 "
+        "(docs/figures.md); 0 = never",
     )
 
     def __post_init__(self):

@@ -50,7 +50,7 @@ from .keyframes import KeyframeSelector, mask_at
 from .map_upkeep import fuse_frame, keyframe_image, restore_surfels, surfel_arrays
 from .model_check import ModelView, condition, odometry_failure
 from .motion_prior import max_gap, motion_prior
-from .odometry import motion_size, track
+from .odometry import apparent_motion, motion_size, track
 from .pyramid import PyramidBuilder
 from .relocalization import KeyframeDatabase
 from .result import Check, State, Status, TrackMetrics, TrackResult
@@ -313,16 +313,26 @@ class Fusion:
         gap_s = self._max_gap()
         gap = t.gap_frames > 0 or (bool(t.dts) and dt > gap_s)  # no stamp gap before a rate is known
         img = self.images.pop_pose(stamp)
+        blind = False  # the odometry starts from the last pose itself: no velocity, no image pose
         if t.velocity is None and img is not None and img[0] == t.last_tracked_stamp:
             # no velocity (the map's start, after a gap) but its image was posed against the last fused frame:
             # the odometry starts there (a velocity, where known, is the better start: unchanged)
             T_init = inv_T(t.T_map_prev) @ img[1]
         else:
             T_init = motion_prior(t.velocity, dt, gap_s, cfg.odometry.constant_velocity)
+            blind = t.velocity is None
         odo, T_map_cur, why, check = self._track_from(fr.levels, T_init, dt, info)
         # a young map restarts when the frame it lost follows a gap or comes before any frame rate is known (a live
-        # start); a frame of a steady stream that does not fit (another scene, a glitch) is lost, never fused
+        # start); a frame of a steady stream that does not fit (another scene, a glitch) is lost, never fused.
+        # Before that, and for any of its frames tracked blind, relocalization against its first keyframes: a
+        # feature match has no basin of convergence to stay within (a live start's first depth frames come
+        # several camera frames apart, and odometry from a pose without velocity may settle in a wrong minimum)
         young = not t.loaded and len(self._trajectory) <= cfg.checks.restart_within
+        blind = blind and why is None and 0 < cfg.checks.young_confirm_motion < self._moved(odo, fr.levels)
+        if young and (blind or (why is not None and (gap or not t.dts))):
+            res = self._young_relocalized(fr, stamp, t0, info)
+            if res is not None:
+                return res
         if why is not None and young and (gap or not t.dts):
             res = self._restart(why, check, fr, stamp, t0)
             self._detail.accept(fr.detail)
@@ -452,6 +462,26 @@ class Fusion:
 
     def _max_gap(self) -> float:
         return max_gap(self.cfg, self.t.dts)
+
+    @staticmethod
+    def _moved(odo, levels) -> float:
+        """The odometry's motion as the image sees it (odometry.apparent_motion at the frame's median depth)."""
+        z = levels[-1].vertex[2][levels[-1].valid]
+        return apparent_motion(odo.T_prev_cur, float(z.median()) if z.numel() else 0.05)
+
+    def _young_relocalized(self, fr: Frame, stamp, t0, info: dict) -> TrackResult | None:
+        """A young map's frame (lost, or tracked blind) relocalized against the map's first keyframes and
+        verified (refined by ICP and odometry against the nearest keyframe, then the model checks); None when it
+        cannot be (a lost frame then restarts the map, a tracked one keeps its odometry)."""
+        db = self.reloc_db
+        if db is None or not (db.poses or db._in_flight):
+            return None
+        reloc = db.localize(fr.rgb, mask=fr.mask)
+        info["relocalization"], info["reloc_ms"] = reloc.message, reloc.ms
+        if not reloc.success:
+            return None
+        res = self._relocalized(fr, reloc, stamp, t0, f"young map: {reloc.message}", info)
+        return res if isinstance(res, TrackResult) else None
 
     def _restart(self, why: str, check, fr: Frame, stamp: float, t0: float) -> TrackResult:
         """A young map (``cfg.checks.restart_within``) that lost the camera starts again on this frame: the map so far,

@@ -19,7 +19,7 @@ from ..working_resolution import grid_factor, resize_frame
 from .frame import mask_on_grid
 from .image_tracking import image_levels, make_reference, track_image
 from .motion_prior import motion_prior
-from .odometry import motion_size
+from .odometry import apparent_motion, motion_size
 from .pyramid import intensity
 from .result import Check, State, Status, TrackMetrics, TrackResult
 
@@ -113,7 +113,7 @@ class ImageTracker:
             T_prior = T_map_ref @ motion_prior(velocity, dt_ref, max_gap, cfg.odometry.constant_velocity)
         else:
             T_prior = max(same, key=lambda x: x[0])[1]
-        a = _apparent(inv_T(T_map_ref) @ T_prior, ref.median_z)
+        a = apparent_motion(inv_T(T_map_ref) @ T_prior, ref.median_z)
         if a > ic.image_max_motion:  # beyond the fit's basin of convergence: no answer rather than a wrong one
             raise _NotTracked(f"predicted too far from the last fused frame ({a:.3f} of the depth)")
         cur = self._levels(rgb, mask)
@@ -179,7 +179,7 @@ class ImageTracker:
         cfg = self.cfg
         ic = cfg.image_tracking
         trans, rot = motion_size(T_ref_cur)
-        a = _apparent(T_ref_cur, median_z)
+        a = apparent_motion(T_ref_cur, median_z)
         if a > ic.image_max_motion:
             raise _NotTracked(f"too far from the last fused frame ({a:.3f} of the depth)", info)
         lim_t, lim_r = cfg.checks.max_speed * dt_ref, cfg.checks.max_angular_speed * dt_ref
@@ -193,9 +193,3 @@ class ImageTracker:
             raise _NotTracked(f"{100 * it.overlap:.0f}% of the reference in the image", info)
         if not it.condition >= cfg.checks.min_condition:
             raise _NotTracked(f"ill-conditioned alignment ({it.condition:.1e})", info)
-
-
-def _apparent(T_ref_x: np.ndarray, median_z: float) -> float:
-    """The image motion a pose implies: translation over the scene's depth + rotation."""
-    t, r = motion_size(T_ref_x)
-    return t / median_z + r

@@ -39,7 +39,7 @@ class Reference:
     pts: list[np.ndarray]  # per level (3, M) float32
     inten: list[np.ndarray]  # per level (M,) float32
     uv1: np.ndarray  # (2, M1) int: the level-1 pixels of pts[1] (for the texture correlation)
-    highpass1: np.ndarray  # (M1,) float32: the reference's high-passed level-1 intensity there
+    highpass1: np.ndarray  # (M1,) float32: the reference's high-passed level-1 intensity there (NaN: none)
     median_z: float  # m
 
 
@@ -165,7 +165,8 @@ def make_reference(
         inten.append(i)
     g1 = levels[min(1, len(levels) - 1)].grad[0].cpu().numpy()
     hp = highpass(g1, highpass_fraction, width)[uv1[1], uv1[0]] if uv1.size else np.zeros(0, np.float32)
-    hp = np.nan_to_num(hp)  # (next to a masked pixel: no texture to compare)
+    # NaN next to a masked pixel: no texture to compare there (a zero would still enter the correlation and
+    # lower it: by 0.01-0.02 with two instruments in view at 320x256)
     z = pts[0][2]
     return Reference(
         float(stamp),
@@ -256,7 +257,7 @@ def _ncc(ref: Reference, cur: list[np.ndarray], K: np.ndarray, S: np.ndarray, fr
     s = cv2.remap(hc, u[inside].astype(np.float32)[None], v[inside].astype(np.float32)[None], cv2.INTER_LINEAR).ravel()
     x = ref.highpass1[inside].astype(np.float64)
     y = s.astype(np.float64)
-    keep = np.isfinite(y)  # NaN: the new image's masked pixels (instruments)
+    keep = np.isfinite(x) & np.isfinite(y)  # NaN: either image's masked pixels (instruments) and their neighbours
     if not keep.all():
         x, y = x[keep], y[keep]
         if x.size < 16:

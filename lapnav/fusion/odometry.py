@@ -285,3 +285,9 @@ def torch_level(c: Level, pred, pl: Level, stride: int, cfg: FusionConfig):
 def motion_size(T: np.ndarray) -> tuple[float, float]:
     """(translation m, rotation rad) of a relative motion."""
     return float(np.linalg.norm(T[:3, 3])), rotation_angle(T[:3, :3])
+
+
+def apparent_motion(T: np.ndarray, median_z: float) -> float:
+    """The image motion a relative pose implies: translation over the scene's depth + rotation (rad)."""
+    t, r = motion_size(T)
+    return t / median_z + r
