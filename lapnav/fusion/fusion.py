@@ -50,7 +50,7 @@ from .keyframes import KeyframeSelector, mask_at
 from .map_upkeep import fuse_frame, keyframe_image, restore_surfels, surfel_arrays
 from .model_check import ModelView, condition, odometry_failure
 from .motion_prior import max_gap, motion_prior
-from .odometry import apparent_motion, motion_size, track
+from .odometry import apparent_motion, median_depth, motion_size, track
 from .pyramid import PyramidBuilder
 from .relocalization import KeyframeDatabase
 from .result import Check, State, Status, TrackMetrics, TrackResult
@@ -328,12 +328,13 @@ class Fusion:
         # feature match has no basin of convergence to stay within (a live start's first depth frames come
         # several camera frames apart, and odometry from a pose without velocity may settle in a wrong minimum)
         young = not t.loaded and len(self._trajectory) <= cfg.checks.restart_within
-        blind = blind and why is None and 0 < cfg.checks.young_confirm_motion < self._moved(odo, fr.levels)
-        if young and (blind or (why is not None and (gap or not t.dts))):
+        restart = why is not None and young and (gap or not t.dts)
+        confirm = young and blind and why is None and 0 < cfg.checks.young_confirm_motion < self._moved(odo, fr.levels)
+        if restart or confirm:
             res = self._young_relocalized(fr, stamp, t0, info)
             if res is not None:
                 return res
-        if why is not None and young and (gap or not t.dts):
+        if restart:
             res = self._restart(why, check, fr, stamp, t0)
             self._detail.accept(fr.detail)
             return res
@@ -466,15 +467,14 @@ class Fusion:
     @staticmethod
     def _moved(odo, levels) -> float:
         """The odometry's motion as the image sees it (odometry.apparent_motion at the frame's median depth)."""
-        z = levels[-1].vertex[2][levels[-1].valid]
-        return apparent_motion(odo.T_prev_cur, float(z.median()) if z.numel() else 0.05)
+        return apparent_motion(odo.T_prev_cur, median_depth(levels))
 
     def _young_relocalized(self, fr: Frame, stamp, t0, info: dict) -> TrackResult | None:
         """A young map's frame (lost, or tracked blind) relocalized against the map's first keyframes and
         verified (refined by ICP and odometry against the nearest keyframe, then the model checks); None when it
         cannot be (a lost frame then restarts the map, a tracked one keeps its odometry)."""
         db = self.reloc_db
-        if db is None or not (db.poses or db._in_flight):
+        if db is None or not len(db):  # (len waits for the keyframes in flight, as localize would)
             return None
         reloc = db.localize(fr.rgb, mask=fr.mask)
         info["relocalization"], info["reloc_ms"] = reloc.message, reloc.ms

@@ -18,7 +18,7 @@ import torch
 from ..geometry import inv_T
 from .image_tracking import highpass
 from .kernels import integrate_numba
-from .odometry import depth_scaled_condition, motion_size, track
+from .odometry import depth_scaled_condition, median_depth, motion_size, track
 from .pyramid import intensity
 
 
@@ -35,8 +35,7 @@ def condition(H: np.ndarray | None, levels) -> float:
     median depth (so both blocks are in metres); nan without a system."""
     if H is None:
         return float("nan")
-    z = levels[-1].vertex[2][levels[-1].valid]
-    return depth_scaled_condition(H, float(z.median()) if z.numel() else 0.05)
+    return depth_scaled_condition(H, median_depth(levels))
 
 
 def odometry_failure(odo, cfg, dt: float, cond: float) -> str | None:

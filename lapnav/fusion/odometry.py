@@ -287,6 +287,12 @@ def motion_size(T: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(T[:3, 3])), rotation_angle(T[:3, :3])
 
 
+def median_depth(levels, default: float = 0.05) -> float:
+    """The frame's median depth (m) over the valid pixels of its coarsest level; ``default`` without any."""
+    z = levels[-1].vertex[2][levels[-1].valid]
+    return float(z.median()) if z.numel() else default
+
+
 def apparent_motion(T: np.ndarray, median_z: float) -> float:
     """The image motion a relative pose implies: translation over the scene's depth + rotation (rad)."""
     t, r = motion_size(T)
