@@ -910,9 +910,11 @@ class Fusion:
         segments: segment 0 (frame ``map``, with every segment merged into it); the others: ``segment_map_data``."""
         if self.segment != 0 and 0 in self.segments:
             return self.segment_map_data(0, camera)
-        return self._map_data(self.surfels, self.keyframes, self._frame, self._trajectory, camera, self.segment)
+        return self._map_data(
+            self.surfels, self.keyframes, self._frame, self._trajectory, camera, self.segment, self.segment_verified
+        )
 
-    def _map_data(self, surfels, keyframes, frame, trajectory, camera, segment: int, verified=True) -> MapData:
+    def _map_data(self, surfels, keyframes, frame, trajectory, camera, segment: int, verified: bool) -> MapData:
         a = surfel_arrays(surfels, self.cfg.association.confidence_stable)  # the rest shape (deform)
         camera = self.input_camera if camera is None else camera
         if (camera.width, camera.height) != self.input_size[::-1]:
