@@ -103,3 +103,24 @@ def test_a_young_map_frame_tracked_far_without_velocity_takes_its_relocalized_po
     assert res[1].status is Status.RELOCALIZED and _error_mm(frames, 10, res[1].T_map_cam) < 0.05
     _, res = _run(cam, frames, [0, 4])
     assert res[1].status == "ok" and _error_mm(frames, 4, res[1].T_map_cam) < 0.05
+
+
+def test_a_jump_found_by_relocalization_is_not_taken_as_a_velocity(flight):
+    """The camera jumps back to the flight's start (a recording looped, the scope moved while unseen): lost, then
+    relocalized on the next frame. The motion from the last tracked frame to that pose is the jump, not the
+    camera's velocity; extrapolated, it put the frame after two dropped ones (a live graph's gap) as far again
+    and lost it. It starts from the relocalized pose at rest: tracked, right."""
+    cam, frames = flight
+    fusion = Fusion(FusionConfig(), cam)
+    dt = frames[1].stamp - frames[0].stamp
+    order = list(range(16)) + [0, 1, None, None, 4, 5]  # None: a frame the graph dropped (its stamp passes)
+    res = {}
+    for k, i in enumerate(order):
+        if i is not None:
+            res[k] = (i, fusion.process(frames[i].gt_depth, frames[i].left, frames[0].stamp + k * dt))
+    (_, jump), (_, found), (_, after), (_, next_) = (res[k] for k in (16, 17, 20, 21))
+    assert jump.state == "lost" and found.status is Status.RELOCALIZED
+    assert after.status == "ok" and next_.status == "ok", (after.reason, next_.reason)
+    for k in (17, 20, 21):
+        i, r = res[k]
+        assert _error_mm(frames, i, r.T_map_cam) < 0.05

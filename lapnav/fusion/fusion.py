@@ -697,15 +697,25 @@ class Fusion:
     def _resume(self, levels, T_map_cam: np.ndarray, stamp: float) -> None:
         """Continue tracking from a verified relocalized pose: the model's view there becomes the reference. After
         a short loss (the last tracked frame at most a gap away) the motion from that frame to this pose is the new
-        velocity, so that tracking with large steps (a live graph dropping frames) does not restart from rest."""
-        t = self.t
+        velocity, so that tracking with large steps (a live graph dropping frames) does not restart from rest;
+        unless it disagrees with the velocity before the loss, extrapolated over the same gap, by more than
+        relocalization may disagree with odometry (``reloc_agree_translation``, ``reloc_agree_rotation``): then
+        the camera jumped while unseen (it was moved, a recording looped), and extrapolating that jump would put
+        the next frame's prior as far again; it starts from this pose at rest. With no velocity before (a young
+        map's second frame) there is nothing to disagree with and the motion is taken."""
+        t, r = self.t, self.cfg.relocalization
         dt = float(stamp) - t.last_tracked_stamp
-        T_prev = t.T_map_prev
-        t.velocity = (
-            (inv_T(T_prev) @ np.asarray(T_map_cam, dtype=float), dt)
-            if T_prev is not None and 0.0 < dt <= self._max_gap()
-            else None
-        )
+        T_prev, old = t.T_map_prev, t.velocity
+        t.velocity = None
+        if T_prev is not None and 0.0 < dt <= self._max_gap():
+            step = inv_T(T_prev) @ np.asarray(T_map_cam, dtype=float)
+            agrees = True
+            if old is not None:
+                pred = motion_prior(old, dt, self._max_gap(), self.cfg.odometry.constant_velocity)
+                off_t, off_r = motion_size(inv_T(pred) @ step)
+                agrees = off_t <= r.reloc_agree_translation and off_r <= r.reloc_agree_rotation
+            if agrees:
+                t.velocity = (step, dt)
         t.tracked(T_map_cam, stamp, State.RELOCALIZED)
         t.prediction, t.levels = self.model.prediction(T_map_cam), levels
         self._trajectory.append((float(stamp), t.T_map_prev.copy()))
