@@ -5,8 +5,9 @@ SAME RUN.
 A live graph fuses the depth frames its depth stage finishes: at 30 frames/s in and 7-15 depth maps/s, every 2nd
 to 4th camera frame, and at a start or on a busy host more. Here every ``--steps``-th frame of a 640x512 flight
 (20 fps, follow: the bench_live flights, procedural, with two instruments and their computed mask, and real
-texture from ../shared/data/scared_d1k2) goes through the in-process pipeline (rectify, depth stage, fusion:
-what run-bag does; no image-only poses between them), for each ``--variants`` set of FusionConfig fields.
+texture from ../shared/data/scared_d1k2, without and with two instruments) goes through the in-process pipeline
+(rectify, depth stage, fusion: what run-bag does; no image-only poses between them), for each ``--variants`` set
+of FusionConfig fields.
 
 Per flight, step and variant: frames tracked (ok or relocalized), map restarts, relocalizations, lost frames, new
 segments; the pose error of every tracked frame against the simulator's truth, relative to its map's start (a
@@ -44,6 +45,7 @@ def flights(frames: int) -> dict:
     out = {"procedural": (SimConfig(**base), "none"), "instruments": (SimConfig(**base, instruments=2), "computed")}
     if (SHARED / "scared_d1k2").is_dir():
         out["real texture"] = (SimConfig(**base, scene_from=str(SHARED / "scared_d1k2")), "none")
+        out["real instruments"] = (SimConfig(**base, scene_from=str(SHARED / "scared_d1k2"), instruments=2), "computed")
     else:
         print(f"real texture: skipped ({SHARED / 'scared_d1k2'} not found)")
     return out

@@ -23,14 +23,25 @@ def flight():
     return cam, list(iter_frames(SIM, scene, cam, poses))
 
 
+@pytest.fixture(scope="module")
+def jump(flight):
+    """Frame 0 of the flight, then frames 25-29 of another tissue's flight (seed 6): a jump to tissue the map has
+    never seen (the same flight's frame 25 still shares tissue with frame 0: relocalization finds it)."""
+    cam, frames = flight
+    other = dataclasses.replace(SIM, seed=6)
+    scene, cam6, poses, _ = prepare(other)
+    assert np.allclose(cam6.K, cam.K)
+    return cam, [frames[0]] + list(iter_frames(other, scene, cam6, poses))[25:30]
+
+
 def _run(cam, frames, order, **cfg):
     fusion = Fusion(dataclasses.replace(FusionConfig(), **cfg), cam)
     return fusion, [fusion.process(frames[i].gt_depth, frames[i].left, frames[i].stamp) for i in order]
 
 
-def test_young_map_restarts_on_the_frame_it_lost(flight):
-    cam, frames = flight
-    order = [0, 25, 26, 27, 28, 29]
+def test_young_map_restarts_on_the_frame_it_lost(jump):
+    cam, frames = jump
+    order = [0, 1, 2, 3, 4, 5]
     fusion, res = _run(cam, frames, order)
     assert res[0].status == "initialised"
     assert res[1].status is Status.RESTARTED and res[1].reason and res[1].tracked and res[1].fused
@@ -38,17 +49,17 @@ def test_young_map_restarts_on_the_frame_it_lost(flight):
     assert fusion.restarts == 1
     assert np.allclose(res[1].T_map_cam, np.eye(4))  # the new map's origin
     assert all(r.status == "ok" for r in res[2:]), [r.status for r in res]
-    # the poses are right relative to the new origin (frame 25)
-    T0 = frames[25].gt_pose
+    # the poses are right relative to the new origin (the other flight's frame 25)
+    T0 = frames[1].gt_pose
     for i, r in zip(order[2:], res[2:]):
         gt = inv_T(T0) @ frames[i].gt_pose
         assert np.linalg.norm(r.T_map_cam[:3, 3] - gt[:3, 3]) < 5e-4
     assert [s for s, _ in fusion.trajectory] == [frames[i].stamp for i in order[1:]]
 
 
-def test_without_restart_the_same_jump_is_lost(flight):
-    cam, frames = flight
-    fusion, res = _run(cam, frames, [0, 25], restart_within=0)
+def test_without_restart_the_same_jump_is_lost(jump):
+    cam, frames = jump
+    fusion, res = _run(cam, frames, [0, 1], restart_within=0)
     assert not res[1].tracked and res[1].state == "lost" and fusion.restarts == 0
 
 
@@ -93,12 +104,17 @@ def test_a_young_map_relocalizes_a_jump_its_odometry_cannot_follow(flight):
 
 def test_a_young_map_frame_tracked_far_without_velocity_takes_its_relocalized_pose(flight):
     """Frame 10 as the map's second frame (0.13 of the depth from the first): the odometry from the first pose
-    settles in a wrong minimum ~0.5 mm off that passes every check (young_confirm_motion 0: the pose reported
-    as tracked); with the default, relocalization's verified pose is taken: right to 0.05 mm. A small step
-    (frame 4) keeps the odometry's answer, at no relocalization cost."""
+    settles in a wrong minimum ~0.5 mm off that passes every other check (young_confirm_motion 0 and
+    check_peak_reject 0: the pose reported as tracked); the texture's peak test alone refuses it, and so does
+    young_confirm_motion alone: relocalization's verified pose is taken, right to 0.05 mm. A small step (frame
+    4) keeps the odometry's answer, at no relocalization cost."""
     cam, frames = flight
-    _, res = _run(cam, frames, [0, 10], young_confirm_motion=0.0)
+    _, res = _run(cam, frames, [0, 10], young_confirm_motion=0.0, check_peak_reject=0.0)
     assert res[1].status == "ok" and _error_mm(frames, 10, res[1].T_map_cam) > 0.2
+    _, res = _run(cam, frames, [0, 10], young_confirm_motion=0.0)
+    assert res[1].status is Status.RELOCALIZED and _error_mm(frames, 10, res[1].T_map_cam) < 0.05
+    _, res = _run(cam, frames, [0, 10], check_peak_reject=0.0)
+    assert res[1].status is Status.RELOCALIZED and _error_mm(frames, 10, res[1].T_map_cam) < 0.05
     _, res = _run(cam, frames, [0, 10])
     assert res[1].status is Status.RELOCALIZED and _error_mm(frames, 10, res[1].T_map_cam) < 0.05
     _, res = _run(cam, frames, [0, 4])

@@ -136,6 +136,28 @@ class CheckConfig:
         "level at the true pose depends on texture, resolution and noise)",
         range=(0.0, 1.0),
     )
+    check_highlight_rise: float = param(
+        0.05,
+        "a texture correlation below those limits is judged again without the frame's specular highlights "
+        "(high-passed intensity this far above its local mean, 0..1 grey, and their 8 neighbours: the glitter of "
+        "wet tissue, which moves with the viewpoint): it passes when it then reaches the limit and peaks at the "
+        "pose (texture_peak); 0 = off",
+        range=(0.0, 1.0),
+    )
+    check_peak_margin: float = param(
+        0.02,
+        "... peaks: the model shifted by ~0.8 and ~1.6 high-pass sigmas around the pose correlates at least this "
+        "much less (a pose 0.5 mm or more off peaks at a shift)",
+        range=(0.0, 1.0),
+    )
+    check_peak_reject: float = param(
+        0.05,
+        '"lost" (texture peaks off the pose) when, without highlights, the model shifted by ~1.6 high-pass sigmas '
+        "correlates this much more than at the pose, whatever the correlation's level: a pose ~1 sigma or more "
+        "off (with instruments over smooth tissue a pose 1 mm or 0.5 deg off kept ~0.8 of the right pose's "
+        "correlation); 0 = off (needs check_highlight_rise > 0)",
+        range=(0.0, 1.0),
+    )
     min_sharpness_ratio: float = param(
         0.5,
         '"lost" (image blurred) when the frame\'s high-passed contrast '

@@ -28,6 +28,9 @@ class ModelCheck:
     agreement: float
     ncc: float
     sharpness: float = float("nan")  # std of the frame's high-passed intensity / the model's, over the same pixels
+    peak_ncc: float = float("nan")  # the NCC without the frame's specular highlights (texture_peak) ...
+    side_ncc: float = float("nan")  # ... its largest value with the model shifted around the pose (both rings) ...
+    far_ncc: float = float("nan")  # ... and on the outer ring
 
 
 def condition(H: np.ndarray | None, levels) -> float:
@@ -97,6 +100,56 @@ def _block_coverage(index: np.ndarray, rows: np.ndarray, cols: np.ndarray, w: in
     return block[(rows // b)[:, None], (cols // b)[None, :]]
 
 
+def _ncc(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """(NCC, sum of squares of x, of y) of two float64 samples about their means (0 when either is constant)."""
+    x = x - x.mean()
+    y = y - y.mean()
+    xx, yy = np.einsum("i,i->", x, x), np.einsum("i,i->", y, y)
+    den = np.sqrt(xx * yy)
+    return (float(np.einsum("i,i->", x, y) / den) if den > 0 else 0.0), xx, yy
+
+
+def texture_peak(hm, seen, hf, rr, cc, checks, width: int, near: bool = True) -> tuple[float, float, float]:
+    """The texture check's peak test: (the NCC without the frame's specular highlights, its largest value with the
+    model shifted around the pose by either ring, by the outer ring).
+
+    Highlights: pixels of the frame's high-passed intensity ``hf`` (half resolution, 0..1 grey) more than
+    ``check_highlight_rise`` above their local mean, and their 8 neighbours. On wet tissue they are the strongest
+    texture there is, and they move with the viewpoint, so over a glittering patch the correlation at the right pose
+    falls. Left out, the correlation also rises at a wrong pose, so the pose must be where it peaks: the model's
+    texture ``hm`` (sampled at ``rr``, ``cc``; ``seen``: where it has a surfel) shifted by one and two rings of
+    ~0.8 and ~1.6 high-pass sigmas (8 directions each) must correlate less, by ``check_peak_margin``. A pose 0.5 mm
+    or more off on a textured surface peaks at a shift; a far one correlates nowhere. The other way round, a frame
+    whose texture correlates more with the model shifted by the outer ring than at the pose (by
+    ``check_peak_reject``) is misaligned by about a high-pass sigma or more even when its correlation passes the
+    limit: with instruments over smooth real tissue a pose 1 mm or 0.5 deg off kept ~0.8 of the right pose's.
+    Cost: 17 correlations of the sampled pixels, 9 without the inner ring (``near`` False: the second figure is
+    then the outer ring's)."""
+    spec = np.nan_to_num(hf, nan=0.0) > checks.check_highlight_rise
+    spec = cv2.dilate(spec.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+    keep = ~spec[rr, cc]
+    if keep.sum() < 16:
+        return (float("nan"),) * 3
+    rr, cc = rr[keep], cc[keep]
+    h, w = hm.shape
+    hmf, seenf = hm.ravel(), seen.ravel()
+    base = rr * w + cc
+    y = hf.ravel()[base].astype(np.float64)
+    peak = _ncc(hmf[base].astype(np.float64), y)[0]
+    sigma = checks.check_highpass * width / 2  # px at half resolution
+    rings = []
+    for r in (max(1, round(0.8 * sigma)),) * near + (max(2, round(1.6 * sigma)),):
+        best = -1.0
+        for dy, dx in ((r, 0), (-r, 0), (0, r), (0, -r), (r, r), (r, -r), (-r, r), (-r, -r)):
+            idx = base + (dy * w + dx)
+            ok = (rr >= -dy) & (rr < h - dy) & (cc >= -dx) & (cc < w - dx)
+            ok[ok] = seenf[idx[ok]]
+            if ok.sum() >= 16:
+                best = max(best, _ncc(hmf[idx[ok]].astype(np.float64), y[ok])[0])
+        rings.append(best)
+    return peak, max(rings), rings[-1]
+
+
 class ModelView:
     """The surfel model rendered at poses, for the checks, the odometry's reference and re-activation."""
 
@@ -147,9 +200,10 @@ class ModelView:
         return preds
 
     # ------------------------------------------------------------------ checks
-    def check(self, levels, T_map_cam: np.ndarray) -> ModelCheck:
+    def check(self, levels, T_map_cam: np.ndarray, peak: bool = False, near_below: float = np.inf) -> ModelCheck:
         """Overlap, depth agreement and texture correlation of the frame with the model rendered at a pose, on the
-        pixels of every ``check_stride``-th row/column (see ``_texture``)."""
+        pixels of every ``check_stride``-th row/column (see ``_texture``); with ``peak`` its peak test too
+        (``texture_peak``; its inner ring only for a correlation below ``near_below``)."""
         cfg = self.cfg
         s = cfg.checks.check_stride
         h, w = self.height, self.width
@@ -173,16 +227,18 @@ class ModelView:
         agree = np.abs(zm - zf) <= cfg.checks.check_depth_tolerance * zf
         n_ag = int(agree.sum())
         if n_ag >= 16:
-            ncc, sharp = self._texture(levels, index, f, has, agree)
-            return ModelCheck(n_cov / n_valid, n_ag / n_has, ncc, sharp)
+            return ModelCheck(
+                n_cov / n_valid, n_ag / n_has, *self._texture(levels, index, f, has, agree, peak, near_below)
+            )
         return ModelCheck(n_cov / n_valid, n_ag / n_has, float("nan"))
 
-    def _texture(self, levels, index, f, has, agree) -> tuple[float, float]:
-        """(NCC, sharpness) of the frame's texture with the model's on the agreeing pixels. The texture is
-        compared high-passed (minus its local box mean over ~2.5 ``check_highpass`` x image width), at half
-        resolution (the frame's pyramid level 1, the model's colours at every 2nd pixel, its local mean by
-        normalised convolution over the splat's holes): shading and vignetting vary slowly and correlate at any
-        pose, the tissue's texture only where the alignment is right."""
+    def _texture(self, levels, index, f, has, agree, peak: bool = False, near_below: float = np.inf) -> tuple:
+        """(NCC, sharpness, peak NCC, side NCC, far NCC) of the frame's texture with the model's on the agreeing
+        pixels. The texture is compared high-passed (minus its local box mean over ~2.5 ``check_highpass`` x image
+        width), at half resolution (the frame's pyramid level 1, the model's colours at every 2nd pixel, its local
+        mean by normalised convolution over the splat's holes): shading and vignetting vary slowly and correlate
+        at any pose, the tissue's texture only where the alignment is right. With ``peak``, the ``texture_peak``
+        figures (else NaN; the inner ring only for an NCC below ``near_below``)."""
         cfg, s, w = self.cfg, self.cfg.checks.check_stride, self.width
         lv = levels[0]
         idx2 = index[::2, ::2]
@@ -199,26 +255,31 @@ class ModelView:
         hf = highpass(gf, cfg.checks.check_highpass, w)
         rr, cc = np.nonzero(has)
         rr, cc = rr[agree] * s // 2, cc[agree] * s // 2
-        x, y = hm[rr, cc].astype(np.float64), hf[rr, cc].astype(np.float64)
-        keep = np.isfinite(y)  # NaN: next to a masked pixel (instrument)
+        keep = np.isfinite(hf[rr, cc])  # NaN: next to a masked pixel (instrument)
         if not keep.all():
-            x, y = x[keep], y[keep]
-            if x.size < 16:
-                return float("nan"), float("nan")
-        x -= x.mean()
-        y -= y.mean()
-        xx, yy = np.einsum("i,i->", x, x), np.einsum("i,i->", y, y)
-        den = np.sqrt(xx * yy)
-        ncc = float(np.einsum("i,i->", x, y) / den) if den > 0 else 0.0
+            rr, cc = rr[keep], cc[keep]
+            if rr.size < 16:
+                return (float("nan"),) * 5
+        x, y = hm[rr, cc].astype(np.float64), hf[rr, cc].astype(np.float64)
+        ncc, xx, yy = _ncc(x, y)
         sharp = float(np.sqrt(yy / xx)) if xx > 0 else float("nan")
-        return ncc, sharp
+        nan3 = (float("nan"),) * 3
+        figures = texture_peak(hm, seen2, hf, rr, cc, cfg.checks, w, ncc < near_below) if peak else nan3
+        return (ncc, sharp, *figures)
 
     def judge(self, levels, T_map_cam: np.ndarray, info: dict, nccs: list, sharps: list) -> str | None:
         """Compare the frame with the model rendered at ``T_map_cam`` (limits relative to the recent tracked frames'
-        ``nccs`` / ``sharps``); why it is inconsistent, or None. The figures go into ``info``."""
+        ``nccs`` / ``sharps``); why it is inconsistent, or None. The figures go into ``info``. The texture's peak
+        test (``texture_peak``, without the frame's specular highlights): inconsistent when the model shifted by
+        its outer ring correlates more than at the pose (``check_peak_reject``); a correlation below its limit
+        still passes when it reaches the limit without highlights and peaks at the pose: the wet tissue's
+        glitter, not a misalignment."""
         cfg = self.cfg
         t = time.perf_counter()
-        mc = self.check(levels, T_map_cam)
+        lim = cfg.checks.min_photo_ncc
+        if nccs:
+            lim = max(lim, cfg.checks.photo_ncc_ratio * float(np.median(nccs)))
+        mc = self.check(levels, T_map_cam, cfg.checks.check_highlight_rise > 0, lim)
         info.update(
             model_overlap=mc.overlap,
             model_agreement=mc.agreement,
@@ -233,11 +294,16 @@ class ModelView:
         if sharps and mc.sharpness < cfg.checks.min_sharpness_ratio * float(np.median(sharps)):
             lim = cfg.checks.min_sharpness_ratio * float(np.median(sharps))  # (nan: judged by the NCC below)
             return f"image blurred (texture contrast {mc.sharpness:.2f} of the model's < {lim:.2f})"
-        lim = cfg.checks.min_photo_ncc
-        if nccs:
-            lim = max(lim, cfg.checks.photo_ncc_ratio * float(np.median(nccs)))
+        if cfg.checks.check_peak_reject > 0 and mc.far_ncc >= mc.peak_ncc + cfg.checks.check_peak_reject:
+            return (
+                f"texture peaks off the pose (without highlights NCC {mc.peak_ncc:.2f} there, {mc.far_ncc:.2f} shifted)"
+            )
         if not mc.ncc >= lim:
-            return f"texture inconsistent with the model (NCC {mc.ncc:.2f} < {lim:.2f})"
+            if mc.peak_ncc >= lim and mc.peak_ncc >= mc.side_ncc + cfg.checks.check_peak_margin:
+                info["texture_peak"] = mc.peak_ncc
+                return None
+            peak = "" if np.isnan(mc.peak_ncc) else f"; without highlights {mc.peak_ncc:.2f}, shifted {mc.side_ncc:.2f}"
+            return f"texture inconsistent with the model (NCC {mc.ncc:.2f} < {lim:.2f}{peak})"
         return None
 
     # ------------------------------------------------------------------ relocalized poses

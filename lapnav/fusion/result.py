@@ -75,6 +75,8 @@ class TrackMetrics:
     model_overlap: float = float("nan")  # share of the frame's valid pixels that see a model surfel at the estimate
     model_agreement: float = float("nan")  # share of those whose depth agrees with the model
     photo_ncc: float = float("nan")  # normalised cross-correlation of intensity with the model's colour there
+    texture_peak: float = float("nan")  # photo_ncc was below its limit and the frame passed by the peak test
+    # (lapnav.fusion.model_check.texture_peak): its NCC without specular highlights; nan when not needed
     condition: float = float("nan")  # smallest / largest eigenvalue of the odometry's (depth-scaled) system
     sharpness: float = float("nan")  # high-passed contrast of the frame / of the model there (blur: << 1)
     detail: float = float("nan")  # fine image detail / its median over the recent tracked frames (blur: << 1)

@@ -420,7 +420,8 @@ class FusionNode(LapnavNode):
 
     def publish_tracking(self, stamp, res) -> None:
         """/lapnav/tracking for one depth frame: level OK (tracked) / WARN (initialising, relocalized, skipped) /
-        ERROR (lost), message = the frame's status, values: state, tracked, fused, surfels, photo_ncc, residual,
+        ERROR (lost), message = the frame's status, values: state, tracked, fused, surfels, photo_ncc,
+        texture_peak (nan unless the texture check passed by its peak test, lapnav.fusion.model_check), residual,
         segment (the pose's frame: map, map_k), segment_verified, held (the pose is a still camera's held pose,
         lapnav.fusion.stillness) and hold_offset_mm (its distance from the tracker's estimate)."""
         state = res.state
@@ -438,6 +439,7 @@ class FusionNode(LapnavNode):
                     "fused": str(bool(res.fused)).lower(),
                     "surfels": int(res.num_surfels),
                     "photo_ncc": f"{res.metrics.photo_ncc:.4f}",
+                    "texture_peak": f"{res.metrics.texture_peak:.4f}",
                     "residual": f"{res.metrics.residual:.3e}",
                     "segment": self._frame_of(res),  # the frame of the pose (map segments: map_k)
                     "segment_verified": str(bool(res.segment_verified)).lower(),
@@ -465,6 +467,7 @@ class FusionNode(LapnavNode):
                 "model_overlap",
                 "model_agreement",
                 "photo_ncc",
+                "texture_peak",
                 "sharpness",
                 "detail",
                 "condition",
