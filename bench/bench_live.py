@@ -21,7 +21,8 @@ both also on the 1280x1024 flight; ``debias10`` = depth's bias curve calibrated 
 ``kf6mm`` = relocalization keyframes 6 mm apart instead of 3; ``noreloc`` = no relocalization (what its keyframes cost).
 ``noimage`` = fusion_node without image-only tracking (``track_images: false``: a pose only for frames with depth).
 ``computed_mask`` = run-bag ``--instrument-mask computed`` (depth_node's CPU instrument mask; with the
-``inst640`` flight: sim640's flight with two instruments). ``overlays`` = depth_node ``detect_overlays: true``.
+``inst640`` flight: sim640's flight with two instruments); ``computed_nopeak`` = the same without the model check's
+texture peak test (``check_highlight_rise: 0``). ``overlays`` = depth_node ``detect_overlays: true``.
 ``basin08`` = image-only tracking as before its coarsest level was band-passed (``image_coarse_band: 0``,
 ``image_max_motion: 0.08``).
 Usage: ``python bench/bench_live.py [--frames 120] [--json OUT] [--flights sim640,real640,sim1280]
@@ -60,6 +61,8 @@ PROFILES = {
     # depth_node's CPU instrument mask on every pair (run-bag --instrument-mask computed), fusion and /localize
     # ignoring it: on inst640 against sim640's default (issue 28: poses/s >= 0.9x the flight without instruments)
     "computed_mask": {"arg.--instrument-mask": "computed"},
+    # the same without the model check's texture peak test (lapnav.fusion.model_check.texture_peak): as before it
+    "computed_nopeak": {"arg.--instrument-mask": "computed", "fusion.check_highlight_rise": 0.0},
     "overlays": {"depth.detect_overlays": "true"},  # depth_node's console-overlay detector on every pair
     "temporal": {"depth.backend": "temporal"},  # depth backend temporal (lapnav.stereo.temporal, issue 29)
 }

@@ -294,16 +294,17 @@ class ModelView:
         if sharps and mc.sharpness < cfg.checks.min_sharpness_ratio * float(np.median(sharps)):
             lim = cfg.checks.min_sharpness_ratio * float(np.median(sharps))  # (nan: judged by the NCC below)
             return f"image blurred (texture contrast {mc.sharpness:.2f} of the model's < {lim:.2f})"
-        if cfg.checks.check_peak_reject > 0 and mc.far_ncc >= mc.peak_ncc + cfg.checks.check_peak_reject:
-            return (
-                f"texture peaks off the pose (without highlights NCC {mc.peak_ncc:.2f} there, {mc.far_ncc:.2f} shifted)"
-            )
         if not mc.ncc >= lim:
             if mc.peak_ncc >= lim and mc.peak_ncc >= mc.side_ncc + cfg.checks.check_peak_margin:
                 info["texture_peak"] = mc.peak_ncc
                 return None
             peak = "" if np.isnan(mc.peak_ncc) else f"; without highlights {mc.peak_ncc:.2f}, shifted {mc.side_ncc:.2f}"
             return f"texture inconsistent with the model (NCC {mc.ncc:.2f} < {lim:.2f}{peak})"
+        if cfg.checks.check_peak_reject > 0 and mc.far_ncc >= mc.peak_ncc + cfg.checks.check_peak_reject:
+            return (
+                f"texture peaks off the pose (NCC {mc.ncc:.2f}; without highlights {mc.peak_ncc:.2f} there, "
+                f"{mc.far_ncc:.2f} shifted)"
+            )
         return None
 
     # ------------------------------------------------------------------ relocalized poses
