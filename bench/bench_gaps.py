@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from overrides import parse_overrides  # noqa: E402
+from overrides import parse_variants  # noqa: E402
 
 from lapnav.fusion import FusionConfig, Status  # noqa: E402
 from lapnav.geometry import inv_T  # noqa: E402
@@ -88,10 +88,7 @@ def main() -> int:
     ap.add_argument("--flights", default="", help="comma-separated names (default: all)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
-    variants = [v.strip() for v in a.variants.split(";")]
-    cfgs = {}
-    for v in variants:
-        cfgs[v or "default"] = FusionConfig(**parse_overrides(ap, FusionConfig, [x for x in v.split(",") if x]))
+    cfgs = parse_variants(ap, FusionConfig, a.variants)
     rows = []
     for name, (sim, mask) in flights(a.frames).items():
         if a.flights and name not in a.flights.split(","):

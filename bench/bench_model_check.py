@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from overrides import parse_overrides  # noqa: E402
+from overrides import parse_variants  # noqa: E402
 
 from lapnav.fusion import Fusion, FusionConfig  # noqa: E402
 from lapnav.geometry import inv_T  # noqa: E402
@@ -133,9 +133,7 @@ def main() -> int:
     ap.add_argument("--surface", action="store_true", help="also the peak test's shifted - at-the-pose figures")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
-    cfgs = {}
-    for v in (v.strip() for v in a.variants.split(";")):
-        cfgs[v or "default"] = FusionConfig(**parse_overrides(ap, FusionConfig, [x for x in v.split(",") if x]))
+    cfgs = parse_variants(ap, FusionConfig, a.variants)
     rows = []
     for name, (sim, other) in flights(a.frames, a.flights).items():
         seq, foreign = simulate(sim), simulate(other).frames

@@ -1,5 +1,6 @@
-"""``--set KEY=VALUE`` for the benches: fields of a stage's config dataclass set in the configurations a bench
-runs (bench_depth: DepthConfig, bench_relocalize: FusionConfig)."""
+"""``--set KEY=VALUE`` (and ``--variants``, sets of them) for the benches: fields of a stage's config dataclass set in
+the configurations a bench runs (bench_depth: DepthConfig; bench_relocalize, bench_gaps, bench_model_check:
+FusionConfig)."""
 
 from __future__ import annotations
 
@@ -42,3 +43,12 @@ def parse_overrides(ap: argparse.ArgumentParser, cls: type, items: list[str]) ->
     except ValueError as e:
         ap.error(f"--set: {e}")
     return overrides
+
+
+def parse_variants(ap: argparse.ArgumentParser, cls: type, text: str) -> dict:
+    """{label: cls instance} of a ``--variants`` text: ';'-separated sets of KEY=VALUE,... (each as
+    ``parse_overrides``; an empty set is the defaults, labelled "default")."""
+    out = {}
+    for v in (v.strip() for v in text.split(";")):
+        out[v or "default"] = cls(**parse_overrides(ap, cls, [x for x in v.split(",") if x]))
+    return out
