@@ -46,17 +46,21 @@ class RunRecord:
     segment_of: dict[float, int] = field(default_factory=dict)  # stamp -> segment the pose was given in
     unverified: set[float] = field(default_factory=set)  # stamps posed in a segment whose start was not verified
     held: set[float] = field(default_factory=set)  # stamps whose reported pose was a still camera's held pose
+    texture_peak: set[float] = field(default_factory=set)  # stamps whose texture passed only by its peak test
     est_segments: dict[int, dict[float, np.ndarray]] = field(default_factory=dict)
     segments_started: int = 0
     segments_merged: int = 0
 
     def add_segment(self, stamp: float, track) -> None:
-        """The segment of a tracked frame's pose (a lapnav.fusion.TrackResult) and whether it counts as tracked."""
+        """The segment of a tracked frame's pose (a lapnav.fusion.TrackResult), whether it counts as tracked, and
+        what else its pose says about itself (held, passed the texture check by its peak test)."""
         self.segment_of[float(stamp)] = int(getattr(track, "segment", 0))
         if not getattr(track, "segment_verified", True):
             self.unverified.add(float(stamp))
         if getattr(track, "held", False):
             self.held.add(float(stamp))
+        if np.isfinite(getattr(getattr(track, "metrics", None), "texture_peak", float("nan"))):
+            self.texture_peak.add(float(stamp))
 
     def end_segments(self, fusion) -> None:
         """After the last frame: every pose recorded in a segment that was merged is mapped into the segment it
@@ -239,7 +243,9 @@ def quality_section(rec: RunRecord) -> dict:
     1 without a lasting loss), ``segments_started`` / ``segments_merged``: new segments started after a lasting
     loss and merged into an older one; ``unverified_frames``: mapping frames posed in a segment whose start was not
     verified yet (not counted as tracked); ``held_frames``: mapping frames whose reported pose is a still camera's
-    held pose (lapnav.fusion.stillness: within hold_radius of the estimate);
+    held pose (lapnav.fusion.stillness: within hold_radius of the estimate); ``texture_peak_frames``: mapping
+    frames posed whose texture correlation with the map was below its limit and passed by the peak test (without
+    specular highlights, peaking at the pose: lapnav.fusion.model_check.texture_peak), the least certain poses;
     ``photometric_residual_mean``: 1 - the high-passed texture correlation (NCC) of the fused frames with the map
     at their pose (0 = the map's texture exactly); ``geometric_residual_mm_mean``: their ICP point-to-plane
     residual."""
@@ -268,6 +274,7 @@ def quality_section(rec: RunRecord) -> dict:
         "segments_merged": int(rec.segments_merged),
         "unverified_frames": sum(1 for s in rec.map_stamps if s in posed and s in rec.unverified),
         "held_frames": sum(1 for s in rec.map_stamps if s in posed and s in rec.held),
+        "texture_peak_frames": sum(1 for s in rec.map_stamps if s in posed and s in rec.texture_peak),
         "depth_density_mean": mean(rec.depth_density),
         "confidence_mean": mean(rec.confidence),
         "photometric_residual_mean": None if not rec.photo_ncc else float(1.0 - np.mean(rec.photo_ncc)),

@@ -363,6 +363,14 @@ def _quality_md(q: dict) -> list[str]:
             "(within hold_radius of the tracker's estimate; docs/architecture.md, the pose hold).",
             "",
         ]
+    peak = q.get("texture_peak_frames") or 0
+    if peak:
+        md += [
+            f"Texture: {_fmt(peak)} mapping frames correlated with the map below the texture check's limit and were "
+            "tracked because, without specular highlights, the correlation peaks at their pose (wet tissue's "
+            "glitter; docs/architecture.md, the texture check).",
+            "",
+        ]
     lost = q.get("lost_by_reason") or {}
     if lost:
         md += _table(["Frames not tracked", "Why"], [[_fmt(n), w] for w, n in lost.items()]) + [""]

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from lapnav.evaluation import RunRecord, quality_section
 from lapnav.fusion import Fusion, FusionConfig
 from lapnav.fusion.image_tracking import highpass
 from lapnav.fusion.model_check import _ncc, texture_peak
@@ -113,3 +114,9 @@ def test_a_glittering_patch_is_tracked_through_at_the_right_pose():
     assert err.max() < 0.5, err.max()
     peaks = [r.metrics.texture_peak for r in res if np.isfinite(r.metrics.texture_peak)]
     assert peaks and min(peaks) >= FusionConfig().checks.min_photo_ncc, peaks
+    rec = RunRecord()  # ... and run-bag's report counts those frames (quality.texture_peak_frames)
+    for r in res:
+        rec.map_stamps.append(r.stamp)
+        rec.est[r.stamp] = r.T_map_cam
+        rec.add_segment(r.stamp, r)
+    assert quality_section(rec)["texture_peak_frames"] == len(peaks)

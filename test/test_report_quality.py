@@ -24,13 +24,15 @@ def test_quality_section_counts_what_happened():
         0.4: "relocalized: localized with 40/50 inliers (cluster 0)",
     }
     rec.relocalized = {0.4}
-    for stamp, held in ((0.0, False), (0.1, True), (0.4, False)):
-        rec.add_segment(stamp, SimpleNamespace(segment=0, segment_verified=True, held=held))
+    for stamp, held, peak in ((0.0, False, np.nan), (0.1, True, np.nan), (0.4, False, 0.31), (0.3, False, 0.3)):
+        metrics = SimpleNamespace(texture_peak=peak)  # (0.3: not posed, not counted)
+        rec.add_segment(stamp, SimpleNamespace(segment=0, segment_verified=True, held=held, metrics=metrics))
     rec.add_quality(np.array([[1.0, np.nan], [0.05, 0.06]]), np.array([[0.5, 0.0], [1.0, 0.9]]), 0.8, 2e-4)
     q = quality_section(rec)
     assert q["mapping_frames"] == 5 and q["tracked_share"] == 0.6
     assert q["lost_by_reason"] == {"lost: inlier fraction N < N": 2}
     assert q["relocalizations"] == 1 and q["segments"] == 1 and q["held_frames"] == 1
+    assert q["texture_peak_frames"] == 1
     assert q["depth_density_mean"] == 0.75 and abs(q["confidence_mean"] - 0.8) < 1e-6
     assert abs(q["photometric_residual_mean"] - 0.2) < 1e-9 and abs(q["geometric_residual_mm_mean"] - 0.2) < 1e-9
 

@@ -401,8 +401,12 @@ def _collect(client: GraphClient, rec, frames, keys, t_pub, discarded, outputs, 
             rec.add_ms("depth", lat_depth[-1])
             _record_mask(rec, client, k, f)
         if p is not None:
-            if client.tracking.get(k, {}).get("values", {}).get("held") == "true":
+            values = client.tracking.get(k, {}).get("values", {})
+            if values.get("held") == "true":
                 rec.held.add(f.stamp)  # fusion_node held this depth frame's pose (a still camera)
+            peak = _num(values.get("texture_peak"))
+            if peak is not None and np.isfinite(peak):
+                rec.texture_peak.add(f.stamp)  # its texture passed only by the peak test
             lat_pose.append((p[0] - t_pub[k]) * 1e3)
             rec.add_ms("frame_total", lat_pose[-1])
             if d is not None:
