@@ -13,8 +13,8 @@ import pytest
 
 from lapnav.evaluation import RunRecord, quality_section
 from lapnav.fusion import Fusion, FusionConfig
-from lapnav.fusion.image_tracking import highpass
-from lapnav.fusion.model_check import _ncc, texture_peak
+from lapnav.fusion.image_tracking import centred_ncc, highpass
+from lapnav.fusion.model_check import texture_peak
 from lapnav.geometry import inv_T
 from lapnav.sim import SimConfig, simulate
 
@@ -56,7 +56,7 @@ def test_glitter_at_the_right_pose_passes_by_its_peak(model):
     hf = _glitter(rng, _texture(np.random.default_rng(7)))
     rr, cc = _samples()
     seen = np.ones(hm.shape, bool)
-    plain = _ncc(hm[rr, cc].astype(float), hf[rr, cc].astype(float))[0]
+    plain = centred_ncc(hm[rr, cc].astype(float), hf[rr, cc].astype(float))[0]
     peak, side, far = texture_peak(hm, seen, hf, rr, cc, CHECKS, 2 * W)
     assert plain < 0.5, plain  # the highlights dominate: the plain correlation fails a limit of ~0.4-0.5
     assert peak > 0.9 and peak >= side + CHECKS.check_peak_margin, (peak, side)

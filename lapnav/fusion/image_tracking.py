@@ -60,6 +60,16 @@ def highpass(gray: np.ndarray, width_fraction: float, full_width: int) -> np.nda
     return gray - cv2.blur(gray, (k, k))
 
 
+def centred_ncc(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """(NCC, sum of squares of x, of y) of two float64 samples about their means (NCC 0 when either is constant).
+    einsum, not a BLAS dot: a threaded BLAS on a busy 2-core machine turns a 20k dot into ~100 ms."""
+    x = x - x.mean()
+    y = y - y.mean()
+    xx, yy = np.einsum("i,i->", x, x), np.einsum("i,i->", y, y)
+    den = np.sqrt(xx * yy)
+    return (float(np.einsum("i,i->", x, y) / den) if den > 0 else 0.0), xx, yy
+
+
 def band(g: np.ndarray, fraction: float) -> np.ndarray:
     """The intensity the alignment compares: minus its local box mean over ``fraction`` x the image width (the
     light guide's shading, its fall-off and vignetting change as the camera moves, the tissue's texture does not;
@@ -262,7 +272,4 @@ def _ncc(ref: Reference, cur: list[np.ndarray], K: np.ndarray, S: np.ndarray, fr
         x, y = x[keep], y[keep]
         if x.size < 16:
             return 0.0
-    x -= x.mean()
-    y -= y.mean()
-    den = np.sqrt(np.dot(x, x) * np.dot(y, y))
-    return float(np.dot(x, y) / den) if den > 0 else 0.0
+    return centred_ncc(x, y)[0]

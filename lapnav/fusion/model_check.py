@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ..geometry import inv_T
-from .image_tracking import highpass
+from .image_tracking import centred_ncc, highpass
 from .kernels import integrate_numba
 from .odometry import depth_scaled_condition, median_depth, motion_size, track
 from .pyramid import intensity
@@ -100,15 +100,6 @@ def _block_coverage(index: np.ndarray, rows: np.ndarray, cols: np.ndarray, w: in
     return block[(rows // b)[:, None], (cols // b)[None, :]]
 
 
-def _ncc(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
-    """(NCC, sum of squares of x, of y) of two float64 samples about their means (0 when either is constant)."""
-    x = x - x.mean()
-    y = y - y.mean()
-    xx, yy = np.einsum("i,i->", x, x), np.einsum("i,i->", y, y)
-    den = np.sqrt(xx * yy)
-    return (float(np.einsum("i,i->", x, y) / den) if den > 0 else 0.0), xx, yy
-
-
 def texture_peak(hm, seen, hf, rr, cc, checks, width: int, near: bool = True) -> tuple[float, float, float]:
     """The texture check's peak test: (the NCC without the frame's specular highlights, its largest value with the
     model shifted around the pose by either ring, by the outer ring).
@@ -135,7 +126,7 @@ def texture_peak(hm, seen, hf, rr, cc, checks, width: int, near: bool = True) ->
     hmf, seenf = hm.ravel(), seen.ravel()
     base = rr * w + cc
     y = hf.ravel()[base].astype(np.float64)
-    peak = _ncc(hmf[base].astype(np.float64), y)[0]
+    peak = centred_ncc(hmf[base].astype(np.float64), y)[0]
     sigma = checks.check_highpass * width / 2  # px at half resolution
     rings = []
     for r in (max(1, round(0.8 * sigma)),) * near + (max(2, round(1.6 * sigma)),):
@@ -145,7 +136,7 @@ def texture_peak(hm, seen, hf, rr, cc, checks, width: int, near: bool = True) ->
             ok = (rr >= -dy) & (rr < h - dy) & (cc >= -dx) & (cc < w - dx)
             ok[ok] = seenf[idx[ok]]
             if ok.sum() >= 16:
-                best = max(best, _ncc(hmf[idx[ok]].astype(np.float64), y[ok])[0])
+                best = max(best, centred_ncc(hmf[idx[ok]].astype(np.float64), y[ok])[0])
         rings.append(best)
     return peak, max(rings), rings[-1]
 
@@ -261,7 +252,7 @@ class ModelView:
             if rr.size < 16:
                 return (float("nan"),) * 5
         x, y = hm[rr, cc].astype(np.float64), hf[rr, cc].astype(np.float64)
-        ncc, xx, yy = _ncc(x, y)
+        ncc, xx, yy = centred_ncc(x, y)
         sharp = float(np.sqrt(yy / xx)) if xx > 0 else float("nan")
         nan3 = (float("nan"),) * 3
         figures = texture_peak(hm, seen2, hf, rr, cc, cfg.checks, w, ncc < near_below) if peak else nan3
