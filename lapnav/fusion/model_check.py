@@ -282,9 +282,9 @@ class ModelView:
             return f"the frame sees too little of the model ({100 * mc.overlap:.0f}% of its pixels)"
         if not mc.agreement >= cfg.checks.min_model_agreement:
             return f"depth disagrees with the model ({100 * mc.agreement:.0f}% of the overlap agrees)"
-        if sharps and mc.sharpness < cfg.checks.min_sharpness_ratio * float(np.median(sharps)):
-            lim = cfg.checks.min_sharpness_ratio * float(np.median(sharps))  # (nan: judged by the NCC below)
-            return f"image blurred (texture contrast {mc.sharpness:.2f} of the model's < {lim:.2f})"
+        blur_lim = cfg.checks.min_sharpness_ratio * float(np.median(sharps)) if sharps else None
+        if blur_lim is not None and mc.sharpness < blur_lim:  # (nan: judged by the NCC below)
+            return f"image blurred (texture contrast {mc.sharpness:.2f} of the model's < {blur_lim:.2f})"
         if not mc.ncc >= lim:
             if mc.peak_ncc >= lim and mc.peak_ncc >= mc.side_ncc + cfg.checks.check_peak_margin:
                 info["texture_peak"] = mc.peak_ncc
