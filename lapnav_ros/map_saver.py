@@ -6,6 +6,7 @@ atomically), is logged once per new reason and stays in ``error`` until a later 
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -14,9 +15,12 @@ from .allocator import release_free_memory
 
 
 class MapSaver:
-    def __init__(self, write: Callable[[object], str], log_info, log_error):
-        """``write(snapshot)`` writes one snapshot and returns a line for the log (raises on failure)."""
+    def __init__(self, write: Callable[[object], str], log_info, log_error, nice: int = 0):
+        """``write(snapshot)`` writes one snapshot and returns a line for the log (raises on failure). ``nice``: the
+        niceness the writer's thread adds to its own (Linux: per thread), so that where the CPU is short the node's
+        processing threads get it first and a save takes longer instead."""
         self._write, self._info, self._err = write, log_info, log_error
+        self._nice = int(nice)
         self._cv = threading.Condition()
         self._pending = None
         self._busy = False
@@ -46,7 +50,17 @@ class MapSaver:
             self._cv.notify_all()
         self._thread.join(5.0)
 
+    def _lower_priority(self) -> None:
+        if self._nice <= 0:
+            return
+        try:  # this thread only (and the threads it starts: a niceness is inherited)
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + self._nice))
+        except OSError:
+            pass  # not permitted here: saves run at the node's priority
+
     def _run(self) -> None:
+        self._lower_priority()
         while True:
             with self._cv:
                 self._cv.wait_for(lambda: self._pending is not None or self._closed)

@@ -112,6 +112,14 @@ class DepthNodeConfig(StereoNodeConfig):
 class FusionNodeConfig:
     map_dir: str = param("map", "directory /lapnav/save_map and autosave write (atomically)")
     autosave_period: float = param(30.0, "between autosaves of a changed map, 0 = off", unit="s")
+    autosave_nice: int = param(
+        19,
+        "niceness added to the autosave writer's thread (Linux, per thread): it builds the localization database "
+        "(~0.2-0.3 s of CPU per new keyframe), so where the CPU is short the tracking threads get it first and an "
+        "autosave takes longer (a /lapnav/save_map or the final save that comes meanwhile waits for it); 0 = the "
+        "node's priority",
+        range=(0, 19),
+    )
     pose_timeout: float = param(
         1.0,
         "/diagnostics: WARN when images arrive but no pose came for this long, ERROR after twice this, with the "

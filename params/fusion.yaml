@@ -116,6 +116,7 @@
     # --- node (lapnav_ros.node_params.FusionNodeConfig) ---
     map_dir: "map"                       # directory /lapnav/save_map and autosave write (atomically)
     autosave_period: 30.0                # s: between autosaves of a changed map, 0 = off
+    autosave_nice: 19                    # niceness added to the autosave writer's thread (Linux, per thread): it builds the localization database (~0.2-0.3 s of CPU per new keyframe), so where the CPU is short the tracking threads get it first and an autosave takes longer (a /lapnav/save_map or the final save that comes meanwhile waits for it); 0 = the node's priority (range 0..19)
     pose_timeout: 1.0                    # s: /diagnostics: WARN when images arrive but no pose came for this long, ERROR after twice this, with the reason (no depth for N s, the tracker's reason); 0 = off
     time_jump_reset: 1.0                 # s: a depth frame stamped this much before the last one (a replay started again, a restarted clock) resets the time-dependent state as tf2 does: the map is kept, the tracker relocalizes in it, poses start again from the new stamps; 0 = never (such frames are dropped as stale)
     continue_map: true                   # a map already in map_dir (a restarted node) is continued: loaded, the camera relocalized in it, fused into; false, or a map of another camera: a new map, the old one copied to map_dir-previous-<time> before the first save. A save never replaces a larger map without keeping it (see map_shrink_kept)

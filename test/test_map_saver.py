@@ -57,6 +57,27 @@ def test_a_failure_is_kept_until_a_write_succeeds():
     s.close()
 
 
+def test_the_writer_thread_runs_at_a_lower_priority_than_the_node():
+    """The autosave builds the localization database (seconds of CPU): its thread is niced so that the tracking
+    threads get the CPU first (autosave_nice); the calling thread keeps its priority."""
+    import os
+
+    seen = []
+
+    def write(snap):
+        seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+        return "ok"
+
+    base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    for nice, want in ((0, base), (5, min(19, base + 5)), (19, 19)):
+        s = MapSaver(write, lambda *_: None, lambda *_: None, nice=nice)
+        s.submit(1)
+        assert s.flush(5)
+        s.close()
+        assert seen[-1] == want, (nice, seen)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == base
+
+
 @pytest.mark.ros
 @pytest.mark.timeout(180)
 def test_fusion_node_that_cannot_save_says_so_and_exits_1(sim_bag, tmp_path):

@@ -80,7 +80,9 @@ class FusionNode(LapnavNode):
         self._map_camera = None  # the camera_info of the map being fused (what a saved map records as its camera)
         self._disk_map_ours = True  # the map in map_dir is this node's (continued or written by it)
         self._write_lock = threading.Lock()
-        self.saver = MapSaver(self._autosave_write, self.get_logger().debug, self.get_logger().error)
+        self.saver = MapSaver(
+            self._autosave_write, self.get_logger().debug, self.get_logger().error, self.node_cfg.autosave_nice
+        )
         self._lock = threading.RLock()  # the worker fuses while services/timers read or reset the map
         self._cam_version = -1
         self._prewarm: tuple[int, threading.Thread] | None = None  # (camera version, warm-up thread)
