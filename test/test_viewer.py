@@ -42,6 +42,34 @@ def test_rate_gate_and_decimation():
     assert decimation(640, 0) == 1
 
 
+def test_stamp_gate_thins_poses_by_the_camera_clock():
+    from lapnav.viewer import StampGate
+
+    g = StampGate(10.0)  # 20 and 30 frames/s in: every 2nd and every 3rd pose
+    assert [g(1.0 + 0.05 * i) for i in range(6)] == [True, False, True, False, True, False]
+    g = StampGate(10.0)
+    assert sum(g(1.0 + i / 30) for i in range(30)) == 10
+    assert g(0.5) and not g(0.52)  # the stamps went back (another run): at once, then thinned again
+
+
+def test_poses_are_thinned_but_the_path_has_every_one(tmp_path):
+    from lapnav.geometry import make_T
+    from lapnav.viewer.readback import read_rrd
+
+    s, _ = _stream(tmp_path, pose_rate=10.0, path_period=0.0)
+    for i in range(20):  # 1 s of a 20 frames/s camera
+        assert s.pose(1.0 + 0.05 * i, make_T(t=[0.001 * i, 0, 0]))
+        s.tracking(1.0 + 0.05 * i, 0, "ok", "tracking", 100 + i)
+    s.close()
+    rows = read_rrd(tmp_path / "v.rrd")
+    frusta = [r["Transform3D:translation"][0][0] for r in rows["/map/camera"] if r.get("Transform3D:translation")]
+    assert frusta == pytest.approx([0.002 * i for i in range(10)])
+    last = max((r["LineStrips3D:strips"][0] for r in rows["/map/trajectory"]), key=len)
+    assert np.array(last)[:, 0] == pytest.approx([0.001 * i for i in range(20)])
+    assert len(rows["/tracking/surfels"]) == 10
+    assert s.counts["tracking"] == 20
+
+
 def test_one_gate_per_stamp_keeps_layers_together(tmp_path):
     s, _ = _stream(tmp_path, image_rate=2.0)
     # image of stamp 1 at t=0 chosen, its depth (later) too; stamp 2 at t=0.1 not, nor its depth

@@ -2,4 +2,4 @@
 converts the messages; ``lapnav view`` starts it)."""
 
 from .config import ViewerConfig  # noqa: F401
-from .stream import LiveStream, RateGate, blueprint, decimation, status_in_namespace, web_url  # noqa: F401
+from .stream import LiveStream, RateGate, StampGate, blueprint, decimation, status_in_namespace, web_url  # noqa: F401

@@ -22,6 +22,12 @@ class ViewerConfig:
         "512MiB", "web mode: what the gRPC server keeps for viewers that connect later (oldest dropped first)"
     )
     image_rate: float = param(5.0, "at most this many images (and depth layers) per second", unit="Hz", live=True)
+    pose_rate: float = param(
+        10.0,
+        "at most this many camera frustum poses (and map-size samples) per second of stamp time; every pose joins "
+        "the path, every tracking state change and new kind of verdict is logged",
+        unit="Hz",
+    )
     image_width: int = param(
         320, "images and depth layers decimated (integer factor) to at most this width, 0 = as received", unit="px"
     )
@@ -58,8 +64,14 @@ class ViewerConfig:
 
     def __post_init__(self):
         validate(self)
-        if self.image_rate <= 0 or self.map_period < 0 or self.path_period < 0 or self.stale_after <= 0:
-            raise ValueError("image_rate and stale_after must be > 0, map_period and path_period >= 0")
+        if (
+            self.image_rate <= 0
+            or self.pose_rate <= 0
+            or self.map_period < 0
+            or self.path_period < 0
+            or self.stale_after <= 0
+        ):
+            raise ValueError("image_rate, pose_rate and stale_after must be > 0, map_period and path_period >= 0")
         if self.image_width < 0 or self.max_map_points < 1:
             raise ValueError("image_width must be >= 0 and max_map_points >= 1")
 

@@ -26,8 +26,9 @@ stamps: camera data, poses, map, verdicts; a timestamp for epoch stamps, a durat
 
 Throttling: one gate per camera stamp (``choose``): an image, its depth, confidence and mask are logged together or
 not at all, at most ``image_rate`` per second; the map at most every ``map_period``, the path every
-``path_period``; poses and verdicts always (small). The caller asks before converting a message (``choose``,
-``want_map``), so what is not shown costs only the look at its stamp. The path is drawn from the poses: a
+``path_period``; the camera frustum and the map size at most ``pose_rate`` per second of stamp time (every pose
+still joins the path); tracking state and verdict changes always. The caller asks before converting a message
+(``choose``, ``want_map``), so what is not shown costs only the look at its stamp. The path is drawn from the poses: a
 /lapnav/path message holds every fused pose (thousands after a few minutes) and costs ~0.1 s to deserialise.
 """
 
@@ -59,6 +60,21 @@ def _transform(T) -> rr.Transform3D:
 def _kind(text: str) -> str:
     """A verdict without its figures ("lost: 12 correspondences" and "... 15 ..." are one kind)."""
     return re.sub(r"-?\d+(\.\d+)?(e[-+]?\d+)?", "N", text)
+
+
+class StampGate:
+    """True at most ``rate`` times per second of stamp time (the camera's clock: a replay at any speed shows the
+    same poses), with 10 % slack for jitter; True again at once when the stamps go back (another run)."""
+
+    def __init__(self, rate: float):
+        self.min_dt = 0.9 / float(rate) if rate > 0 else 0.0
+        self._last = -np.inf
+
+    def __call__(self, stamp: float) -> bool:
+        if self._last <= stamp < self._last + self.min_dt:
+            return False
+        self._last = stamp
+        return True
 
 
 class RateGate:
@@ -149,6 +165,8 @@ class LiveStream:
         self._image_gate = RateGate(1.0 / cfg.image_rate)
         self._map_gate = RateGate(cfg.map_period)
         self._path_gate = RateGate(cfg.path_period)
+        self._pose_gate = StampGate(cfg.pose_rate)
+        self._size_gate = StampGate(cfg.pose_rate)
         self._traj: list[np.ndarray] = []  # camera positions of this run (map/trajectory)
         self._traj_stamp = -np.inf
         self._stamp_kind: str | None = None
@@ -352,9 +370,10 @@ class LiveStream:
         T = self._in_map(np.asarray(T_frame_cam, np.float64).reshape(4, 4), frame_id)
         if T is None:
             return False
-        self._time(stamp)
         self._last_data = self.clock()
-        self._log("pose", "map/camera", _transform(T))
+        if self._pose_gate(stamp):
+            self._time(stamp)
+            self._log("pose", "map/camera", _transform(T))
         if self._traj and stamp < self._traj_stamp:  # the stamps went back: another run (a replay, a new camera)
             self._traj = []
         self._traj_stamp = stamp
@@ -363,6 +382,7 @@ class LiveStream:
             half = len(self._traj) // 2
             self._traj = self._traj[:half:2] + self._traj[half:]
         if len(self._traj) >= 2 and self._path_gate(time.monotonic()):
+            self._time(stamp)
             self._log("path", "map/trajectory", rr.LineStrips3D([np.array(self._traj)], colors=[_EST], radii=[0.0002]))
         return True
 
@@ -399,17 +419,19 @@ class LiveStream:
     def tracking(self, stamp: float, level: int, message: str, state: str, surfels: float | None = None) -> None:
         """fusion_node's verdict on one depth frame (/lapnav/tracking): its state on the state timeline (when it
         changes), the verdict in the log (each new kind of verdict) and the map size."""
-        self._time(stamp)
         self._last_data = self.clock()
         state = state if state in STATES else ("lost" if level >= 2 else str(state))
+        kind = _kind(message)
+        if state != self._state or kind != self._verdict:
+            self._time(stamp)  # (the stamp is set only for what is logged: a frame's verdicts mostly are not)
         if state != self._state:
             self._state = state
             self.rec.log("tracking", rr.StateChange(state=state))
-        kind = _kind(message)
         if kind != self._verdict:
             self._verdict = kind
             self.rec.log("tracking/log", rr.TextLog(message, level=_LEVELS[min(max(int(level), 0), 3)]))
-        if surfels is not None and np.isfinite(surfels):
+        if surfels is not None and np.isfinite(surfels) and self._size_gate(stamp):
+            self._time(stamp)
             self.rec.log("tracking/surfels", rr.Scalars(float(surfels)))
         self._count("tracking")
 

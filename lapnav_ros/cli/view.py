@@ -34,6 +34,9 @@ def add_arguments(p) -> None:
     p.add_argument("--ns", default="", help="namespace of the graph (its run_graph.sh --namespace), e.g. /cam1")
     p.add_argument("--image-rate", type=float, default=d.image_rate, help=f"images per second (default {d.image_rate})")
     p.add_argument(
+        "--pose-rate", type=float, default=d.pose_rate, help=f"camera frustum poses per second (default {d.pose_rate})"
+    )
+    p.add_argument(
         "--image-width", type=int, default=d.image_width, help=f"image width shown, 0 = full (default {d.image_width})"
     )
     p.add_argument("--no-map", action="store_true", help="no surfel map (fusion_node then does not publish it)")
@@ -55,6 +58,7 @@ def ros_args(args) -> list[str]:
         web_port=args.port,
         save=str(args.save),
         image_rate=args.image_rate,
+        pose_rate=args.pose_rate,
         image_width=args.image_width,
         map_period=args.map_period,
         nice=args.nice,
@@ -67,6 +71,7 @@ def ros_args(args) -> list[str]:
         "web_port": args.port,
         "save": str(args.save),
         "image_rate": float(args.image_rate),
+        "pose_rate": float(args.pose_rate),
         "image_width": args.image_width,
         "map_period": float(args.map_period),
         "map": str(not args.no_map).lower(),
