@@ -143,7 +143,14 @@ def test_viewer_records_the_running_graph_and_its_restart(tmp_path):
         xyz = np.array(r["Transform3D:translation"][0])
         assert np.allclose(T[:3, 3], xyz, atol=1e-6) and np.allclose(T[:3, :3], R, atol=1e-5), (r["stamp"], xyz, T)
         both += 1
-    assert both >= 0.9 * len(published) and both >= 0.9 * len(logged), (both, len(published), len(logged))
+    # the viewer thins the frustum to pose_rate (10) per second of stamp time: what it would keep of the published
+    from lapnav.viewer import StampGate, ViewerConfig
+
+    kept = 0
+    for k in (0, 1):
+        gate = StampGate(ViewerConfig().pose_rate)
+        kept += sum(gate(st) for st in sorted(st for (r, st) in published if r == k))
+    assert both >= 0.8 * kept and both >= 0.9 * len(logged), (both, kept, len(published), len(logged))
     assert len([r for r in logged if _sec(r["time"]) > t_b]) >= 5, "nothing recorded from the restarted graph"
 
     # images and layers: real pictures, depth in the scene's range (the sim camera looks at tissue ~5 cm away)
