@@ -18,7 +18,7 @@ frames (every 4th; their queries carry the same mask) and fusion ms per frame (w
 in the same run, as bench_fusion). Mask quality (IoU / precision / recall) needs a computed mask and is reported
 when one exists.
 
-    python bench/bench_instruments.py                                   # 640x512, 60 frames, 4 flights
+    python bench/bench_instruments.py                                   # 640x512, 60 frames, 6 flights
     python bench/bench_instruments.py --size 320x256 --frames 30        # reduced
 """
 
@@ -106,7 +106,8 @@ def run(seq, depths, masks, query_every: int = 4) -> dict:
     }
 
 
-def flights(args) -> list[tuple[str, SimConfig, float]]:
+def flights(args) -> list[tuple[str, SimConfig, dict]]:
+    """(name, flight without instruments, the instruments' SimConfig fields) per flight; ``--only`` filters."""
     w, h = (int(x) for x in args.size.lower().split("x"))
     out = []
     real = SHARED / "scared_d1k2"
@@ -117,9 +118,12 @@ def flights(args) -> list[tuple[str, SimConfig, float]]:
         base = dict(width=w, height=h, frames=args.frames, motion=args.motion, seed=args.seed)
         if scene == "real":
             base["scene_from"] = str(real)
-        out.append((f"{scene} ~10%", SimConfig(**base), 0.0))
-        out.append((f"{scene} large", SimConfig(**base), 0.30))
-    return out
+        out.append((f"{scene} ~10%", SimConfig(**base), {}))
+        out.append((f"{scene} large", SimConfig(**base), {"instrument_coverage": 0.30}))
+        # the instruments nearer the lens (tips down to 20 % of the tissue's distance): ~30 % of the view
+        out.append((f"{scene} ~30%", SimConfig(**base), {"instrument_coverage": 0.30, "instrument_nearest": 0.2}))
+    only = [o.strip() for o in args.only.split(",") if o.strip()]
+    return [f for f in out if not only or f[0] in only]
 
 
 def main() -> int:
@@ -131,12 +135,15 @@ def main() -> int:
     ap.add_argument("--instruments", type=int, default=2)
     ap.add_argument("--depth", default="stereo", choices=("stereo", "gt"))
     ap.add_argument("--json", default="", help="write all figures to this file")
+    ap.add_argument(
+        "--only", default="", help="comma-separated flight names (e.g. 'procedural ~30%%,real ~30%%'); default: all"
+    )
     args = ap.parse_args()
     rows = []
-    for name, cfg, coverage in flights(args):
+    for name, cfg, inst_fields in flights(args):
         t = time.perf_counter()
         clean = simulate(cfg)
-        icfg = SimConfig(**{**cfg.__dict__, "instruments": args.instruments, "instrument_coverage": coverage})
+        icfg = SimConfig(**{**cfg.__dict__, "instruments": args.instruments, **inst_fields})
         inst = simulate(icfg)
         cover = float(np.mean([fr.gt_instrument_mask.mean() for fr in inst.frames]))
         row = {"flight": name, "coverage": cover, "clean": run(clean, depth_maps(clean, args.depth), None)}

@@ -36,7 +36,13 @@ def _rays(K, u, v):
 
 def test_config():
     assert SimConfig().instruments == 0
-    for bad in (dict(instruments=4), dict(instruments=-1), dict(instrument_coverage=0.5), dict(instrument_speed=0)):
+    for bad in (
+        dict(instruments=4),
+        dict(instruments=-1),
+        dict(instrument_coverage=0.5),
+        dict(instrument_speed=0),
+        dict(instrument_nearest=0.05),
+    ):
         with pytest.raises(InputError):
             SimConfig(width=64, height=48, frames=2, **bad)
     assert ins.default_coverage(2) == pytest.approx(0.10)
@@ -139,12 +145,26 @@ def test_left_right_consistent(seq):
 
 @pytest.fixture(scope="module")
 def flights():
-    """Plans (no rendering) of 6 s flights: N = 1, 2, 3 at the default coverage, and N = 3 at 0.3."""
+    """Plans (no rendering) of 6 s flights: N = 1, 2, 3 at the default coverage, N = 3 at 0.3, and N = 2 at 0.3
+    with the tips allowed nearer the lens (instrument_nearest 0.2)."""
     out = {}
-    for key, motion, n, cov in (("1", "random", 1, 0.0), ("2", "zoom_out", 2, 0.0), ("3", "loop", 3, 0.0)) + (
-        ("large", "follow", 3, 0.3),
+    for key, motion, n, cov, near in (
+        ("1", "random", 1, 0.0, 0.35),
+        ("2", "zoom_out", 2, 0.0, 0.35),
+        ("3", "loop", 3, 0.0, 0.35),
+        ("large", "follow", 3, 0.3, 0.35),
+        ("near", "follow", 2, 0.3, 0.2),
     ):
-        cfg = SimConfig(width=320, height=256, frames=90, motion=motion, seed=2, instruments=n, instrument_coverage=cov)
+        cfg = SimConfig(
+            width=320,
+            height=256,
+            frames=90,
+            motion=motion,
+            seed=2,
+            instruments=n,
+            instrument_coverage=cov,
+            instrument_nearest=near,
+        )
         scene, cam, poses, _ = prepare(cfg)
         out[key] = (cfg, scene, cam, poses, ins.plan_instruments(cfg, scene, cam, poses))
     return out
@@ -155,6 +175,11 @@ def test_coverage_follows_the_target(flights, seq):
         cov = plan.coverage
         if key == "large":
             assert 0.15 < cov.mean() < 0.35 and cov.max() <= 0.40
+        elif key == "near":  # nearer the lens than the same flight at the default bound covers more
+            scene, cam, poses = _s, _c, _p
+            far = ins.plan_instruments(SimConfig(**{**cfg.__dict__, "instrument_nearest": 0.35}), scene, cam, poses)
+            assert cov.mean() > 0.22 and cov.mean() > 1.15 * far.coverage.mean(), (cov.mean(), far.coverage.mean())
+            assert cov.max() <= 0.45
         else:
             target = ins.default_coverage(cfg.instruments)
             assert abs(cov.mean() - target) < 0.25 * target
@@ -190,8 +215,16 @@ def test_tissue_touched_never_penetrated_and_instruments_apart(flights):
             for a in range(len(parts)):
                 for b in range(a + 1, len(parts)):
                     assert ins.instrument_gap(parts[a], parts[b]) >= 0, (key, i, a, b)
-        if key != "large":  # at the default coverage the instruments come down onto the tissue at times
+        if key not in ("large", "near"):  # at the default coverage the instruments come down onto the tissue
             assert min(lowest) < 5e-4
+
+
+def test_tips_never_nearer_the_lens_than_instrument_nearest(flights):
+    for key, (cfg, _scene, _cam, poses, plan) in flights.items():
+        far = ins._Planner(cfg, _cam, poses, ins.surface_of(_scene, cfg)).distance  # the camera's tissue distance
+        z = np.einsum("nkj,nj->nk", plan.tips - poses[:, None, :3, 3], poses[:, :3, 2])  # tip depth per frame
+        ratio = (z / (cfg.instrument_nearest * far[:, None])).min()  # (the speed limit and lifts move it a little)
+        assert ratio >= 0.95, (key, ratio)
 
 
 def test_jaws_open_and_close(flights, seq):

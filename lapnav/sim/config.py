@@ -43,6 +43,8 @@ class SimConfig:
     instruments: int = 0  # laparoscopic instruments in the view, 0..3 (lapnav.sim.instruments)
     instrument_coverage: float = 0.0  # share of the view the instruments aim to cover together, varied
     # +-25 % over time, within [0.02, 0.45]; 0 = 0.05 + 0.025 * instruments (N = 2: 10 %)
+    instrument_nearest: float = 0.35  # least depth of an instrument tip, as a share of the camera's distance to
+    # the tissue, within [0.1, 0.6]: 0.2 lets coverage 0.3 reach ~30 % (the tips 8-12 mm from the lens)
     instrument_seed: int = 0  # with seed: the instruments' ports, sizes and motion
     instrument_speed: float = 0.025  # m/s: the speed an instrument tip (its jaw hinge) aims at at most (the lifts
     # that keep it out of the tissue and off the other instruments can add a little)
@@ -96,6 +98,8 @@ class SimConfig:
             raise InputError(
                 f"sim: instrument_coverage must be 0 (automatic) or within [0.02, 0.45], got {self.instrument_coverage}"
             )
+        if not 0.1 <= self.instrument_nearest <= 0.6:
+            raise InputError(f"sim: instrument_nearest must be within [0.1, 0.6], got {self.instrument_nearest}")
         if not 0 < self.instrument_speed <= 0.1:
             raise InputError(f"sim: instrument_speed must be within (0, 0.1] m/s, got {self.instrument_speed}")
         if not (0 <= self.breathing_amplitude <= 0.02 and 0 <= self.heartbeat <= 0.005):

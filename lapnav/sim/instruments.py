@@ -25,8 +25,9 @@ azimuth (the side its port is on, turned by a slow wander, kept at least 80 deg 
 instruments work side by side), at a radius set by its "reach", ``touch`` above the tissue (a slow signal
 clipped at 0: for part of the time the instrument comes down onto the surface, its lowest point within
 ~0.3 mm). Reach 0 holds the tip near its entry border, 1 nearer the image centre (past it for one instrument);
-from 1 to 2 the tip comes nearer the lens along its pixel ray (up to 60 % of the way, never nearer than 35 % of
-the camera's distance to the tissue) and back out, which is how large coverage is made. Then, in this order:
+from 1 to 2 the tip comes nearer the lens along its pixel ray (up to 60 % of the way, never nearer than
+``cfg.instrument_nearest``, 35 %, of the camera's distance to the tissue; 0.2 comes 75 % of the way) and back
+out, which is how large coverage is made. Then, in this order:
 the tip is lifted until the instrument's lowest surface sample clears the tissue by ``touch``; two instruments
 nearer than 1 mm (``instrument_gap``, exact signed distances) are both retracted along their shafts; the tip
 moves towards that aim by at most ``cfg.instrument_speed`` (25 mm/s); the result is lifted out of the tissue and
@@ -83,8 +84,8 @@ PORT_AZIMUTH = (0.0, np.pi, 0.5 * np.pi)  # rad in the first view's image plane:
 REACH = (0.85, (-0.3, 0.15, 0.35), (0.1, 0.35, 0.5))  # tip position along its azimuth (half-image units) at reach 0, at
 # reach 1 for 1, 2, 3 instruments (nearer the centre for fewer), at reach 2
 MIN_AZIMUTH_GAP = np.deg2rad(80)  # least angle between two instruments' tips about the image centre
-NEAREST = 0.35  # least depth of a tip, as a share of the camera's distance to the tissue
-LIFT = 0.6  # share of its distance from the camera a tip comes nearer by at reach 2
+LIFT_MARGIN = 0.05  # at reach 2 a tip comes nearer the camera by 1 - cfg.instrument_nearest - this share of its
+# distance (0.6 at the default 0.35), so that the least depth (cfg.instrument_nearest) is what bounds it
 SEPARATION = 0.001  # m: least gap between two instruments (``instrument_gap``)
 GAIN = 0.15  # reach change per frame per relative coverage error
 SMOOTH_S = 0.7  # s: the smoothing of the camera path the instruments aim from
@@ -653,15 +654,16 @@ class _Planner:
             return self._lift(m, c + t * d, roll, jaw, touch)
         # beyond full reach: on the same pixel ray, nearer the camera (the tissue's clearance then larger)
         tip = self._lift(m, c + t * d, roll, jaw, touch)
-        return c + (tip - c) * (1.0 - LIFT * (reach - 1.0))
+        lift = 1.0 - self.cfg.instrument_nearest - LIFT_MARGIN
+        return c + (tip - c) * (1.0 - lift * (reach - 1.0))
 
     def _not_too_near(self, i: int, tip: np.ndarray) -> np.ndarray:
-        """The tip moved away from camera i along its ray, to a depth of at least NEAREST x the camera's distance
-        to the tissue (its image position stays)."""
+        """The tip moved away from camera i along its ray, to a depth of at least cfg.instrument_nearest x the
+        camera's distance to the tissue (its image position stays)."""
         T = self.poses[i]
         c, z = T[:3, 3], T[:3, 2]
         depth = float((tip - c) @ z)
-        least = NEAREST * self.distance[i]
+        least = self.cfg.instrument_nearest * self.distance[i]
         return tip if depth >= least else c + (tip - c) * (least / max(depth, 1e-4))
 
     def _separate(self, models: list[InstrumentModel], tips: np.ndarray, roll, jaw, gap: float) -> np.ndarray:

@@ -121,6 +121,14 @@ def add_arguments(p) -> None:
         "without colliding)",
     )
     p.add_argument(
+        "--instrument-nearest",
+        type=float,
+        default=d.instrument_nearest,
+        metavar="SHARE",
+        help="least depth of an instrument tip as a share of the camera's distance to the tissue, 0.1-0.6 (default "
+        "%(default)s); 0.2 with --instrument-coverage 0.3 covers ~30 %%",
+    )
+    p.add_argument(
         "--instrument-seed",
         type=int,
         default=d.instrument_seed,
@@ -191,6 +199,7 @@ def config_from_args(args) -> SimConfig:
         scene_scale=args.scene_scale,
         instruments=args.instruments,
         instrument_coverage=args.instrument_coverage,
+        instrument_nearest=args.instrument_nearest,
         instrument_seed=args.instrument_seed,
         breathing_amplitude=args.breathing_amplitude * 1e-3,
         breathing_hz=args.breathing_hz,
