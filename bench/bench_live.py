@@ -187,10 +187,21 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, default=ROOT / "out" / "bench_live")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--profiles", default="default", help=f"comma-separated, of {', '.join(PROFILES)}")
-    ap.add_argument("--only", default="", help="FLIGHT:PROFILE,... : run just these pairs (default: every pair)")
+    ap.add_argument(
+        "--only",
+        default="",
+        help="FLIGHT:PROFILE,... : run just these pairs (default: every pair of --flights x --profiles); they "
+        "replace --flights and --profiles",
+    )
     ap.add_argument("--no-lockstep", action="store_true", help="real-time runs only (no ATE ratio)")
     ap.add_argument("--repeat", type=int, default=1, help="run the whole list this many times, interleaved")
     a = ap.parse_args()
+    only = [p.split(":", 1) for p in a.only.split(",") if p.strip()]
+    if any(len(p) != 2 or p[1] not in PROFILES for p in only):
+        ap.error(f"--only takes FLIGHT:PROFILE pairs of the profiles {', '.join(PROFILES)}")
+    if only:  # the pairs' flights and profiles (a pair not in --profiles used to be left out without a word)
+        a.flights = ",".join(dict.fromkeys(f for f, _ in only))
+        a.profiles = ",".join(dict.fromkeys(p for _, p in only))
     a.cache.mkdir(parents=True, exist_ok=True)
     bags = make_bags(a.cache, a.frames, a.flights.split(","))
     rates = [float(r) for r in a.rates.split(",")]
