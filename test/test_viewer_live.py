@@ -144,14 +144,17 @@ def test_viewer_records_the_running_graph_and_its_restart(tmp_path):
         assert np.allclose(T[:3, 3], xyz, atol=1e-6) and np.allclose(T[:3, :3], R, atol=1e-5), (r["stamp"], xyz, T)
         both += 1
     # the viewer thins the frustum to pose_rate (10) per second of stamp time: what it would keep of the published
+    # (from the restarted graph at least as large a share as before the thinning: 5 of ~18 poses)
     from lapnav.viewer import StampGate, ViewerConfig
 
-    kept = 0
+    kept = []
     for k in (0, 1):
         gate = StampGate(ViewerConfig().pose_rate)
-        kept += sum(gate(st) for st in sorted(st for (r, st) in published if r == k))
-    assert both >= 0.8 * kept and both >= 0.9 * len(logged), (both, kept, len(published), len(logged))
-    assert len([r for r in logged if _sec(r["time"]) > t_b]) >= 5, "nothing recorded from the restarted graph"
+        kept.append(sum(gate(st) for st in sorted(st for (r, st) in published if r == k)))
+    assert both >= 0.8 * sum(kept) and both >= 0.9 * len(logged), (both, kept, len(published), len(logged))
+    logged_b = len([r for r in logged if _sec(r["time"]) > t_b])
+    print(f"frusta logged {len(logged)} (from the restarted graph {logged_b}), kept of the published {kept}")
+    assert logged_b >= max(2, 0.3 * kept[1]), ("too little recorded from the restarted graph", logged_b, kept)
 
     # images and layers: real pictures, depth in the scene's range (the sim camera looks at tissue ~5 cm away)
     imgs = [r for r in rows["/map/camera/left/image"] if r.get("Image:buffer")]  # raw RGB (jpeg_quality 0)
