@@ -6,12 +6,12 @@ atomically), is logged once per new reason and stays in ``error`` until a later 
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections.abc import Callable
 
 from .allocator import release_free_memory
+from .priority import add_niceness
 
 
 class MapSaver:
@@ -54,8 +54,7 @@ class MapSaver:
         if self._nice <= 0:
             return
         try:  # this thread only (and the threads it starts: a niceness is inherited)
-            tid = threading.get_native_id()
-            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + self._nice))
+            add_niceness(threading.get_native_id(), self._nice)
         except OSError:
             pass  # not permitted here: saves run at the node's priority
 

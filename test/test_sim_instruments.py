@@ -176,8 +176,7 @@ def test_coverage_follows_the_target(flights, seq):
         if key == "large":
             assert 0.15 < cov.mean() < 0.35 and cov.max() <= 0.40
         elif key == "near":  # nearer the lens than the same flight at the default bound covers more
-            scene, cam, poses = _s, _c, _p
-            far = ins.plan_instruments(SimConfig(**{**cfg.__dict__, "instrument_nearest": 0.35}), scene, cam, poses)
+            far = ins.plan_instruments(SimConfig(**{**cfg.__dict__, "instrument_nearest": 0.35}), _s, _c, _p)
             assert cov.mean() > 0.22 and cov.mean() > 1.15 * far.coverage.mean(), (cov.mean(), far.coverage.mean())
             assert cov.max() <= 0.45
         else:

@@ -34,6 +34,7 @@ import msg_adapters as ma
 from lapnav.errors import LapnavError
 from lapnav.viewer import LiveStream, ViewerConfig
 from lapnav_ros.node_base import LapnavNode, run_node
+from lapnav_ros.priority import add_niceness
 from lapnav_ros.tf import TF_STATIC_QOS, tf_available
 from msg_adapters.pointcloud import pointcloud_to_array, unpack_rgb
 from msg_adapters.stamps import serialized_stamp_ns, stamp_to_sec
@@ -208,7 +209,7 @@ def lower_priority(args=None) -> int:
         tids = [0]
     for tid in tids:
         try:
-            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + n))
+            add_niceness(tid, n)
         except OSError:
             pass  # a thread that just ended
     # Linux's autogroups share the CPU between sessions first (a nice only counts within one): in a session of its
