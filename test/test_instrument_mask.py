@@ -31,7 +31,11 @@ def _flight_scores(seq):
         r = masker.compute(fr.left, disp, seq.camera)
         assert r.mask.shape == fr.left.shape[:2] and r.mask.dtype == bool and r.geometry
         assert r.score.dtype == np.float32 and 0 <= r.score.min() and r.score.max() <= 1
-        out.append((_iou(r.mask, fr.gt_instrument_mask), _iou(masker.compute(fr.left).mask, fr.gt_instrument_mask)))
+        mono = masker.compute(fr.left)
+        # depth_node's full mask starts from its arrival mask's appearance stage: the very same answer
+        again = masker.compute(fr.left, disp, seq.camera, appearance=mono.appearance)
+        assert np.array_equal(again.mask, r.mask) and np.array_equal(again.score, r.score)
+        out.append((_iou(r.mask, fr.gt_instrument_mask), _iou(mono.mask, fr.gt_instrument_mask)))
     return np.array(out)
 
 
@@ -148,6 +152,19 @@ def test_console_overlays():
     assert r.mask.mean() < 0.05
     on.reset()
     assert not on.compute(img).mask[box].any()
+
+
+def test_an_appearance_of_another_image_size_is_not_used():
+    """The appearance stage handed to compute() is used only for an image of its own size (a stale or foreign
+    one of another camera would otherwise give another image's mask)."""
+    seq = simulate(SimConfig(**FLIGHT, motion="follow", instruments=2))
+    img = seq.frames[0].left
+    masker = InstrumentMasker()
+    small = masker.compute(np.ascontiguousarray(img[::2, ::2])).appearance
+    assert small is not None and small.shape == (256, 320)
+    r, with_small = masker.compute(img), masker.compute(img, appearance=small)
+    assert np.array_equal(r.mask, with_small.mask) and r.appearance.shape == (512, 640)
+    assert _iou(r.mask, seq.frames[0].gt_instrument_mask) >= 0.9
 
 
 def test_config_and_input_errors():

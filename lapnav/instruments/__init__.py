@@ -3,7 +3,7 @@ overlays), from the image's appearance and, where given, its depth; ROS-free, on
 lapnav.instruments.mask for the method, its cost and what it gets on which data, and lapnav.instruments.overlay
 for console overlays."""
 
-from .mask import InstrumentMaskConfig, InstrumentMasker, MaskResult
+from .mask import Appearance, InstrumentMaskConfig, InstrumentMasker, MaskResult
 from .overlay import OverlayConfig, OverlayDetector
 
-__all__ = ["InstrumentMaskConfig", "InstrumentMasker", "MaskResult", "OverlayConfig", "OverlayDetector"]
+__all__ = ["Appearance", "InstrumentMaskConfig", "InstrumentMasker", "MaskResult", "OverlayConfig", "OverlayDetector"]

@@ -22,9 +22,11 @@ _RING = np.ones((5, 5), np.uint8)
 
 
 def value_min(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(max, min) over the colour channels of an HxWx3 float32 image (cv2: faster than a NumPy axis reduction)."""
+    """(max, min) over the colour channels of an HxWx3 image, as float32 (cv2: faster than a NumPy axis reduction;
+    on a uint8 image before the conversion, which gives the same values)."""
     c0, c1, c2 = cv2.split(rgb)
-    return cv2.max(cv2.max(c0, c1), c2), cv2.min(cv2.min(c0, c1), c2)
+    V, m = cv2.max(cv2.max(c0, c1), c2), cv2.min(cv2.min(c0, c1), c2)
+    return V.astype(np.float32, copy=False), m.astype(np.float32, copy=False)
 
 
 def saturation(V: np.ndarray, m: np.ndarray, cfg) -> np.ndarray:
@@ -56,20 +58,25 @@ def greyness(V: np.ndarray, m: np.ndarray, cfg, factor: float = 1.0) -> np.ndarr
 
 
 def instrument_score(small: np.ndarray, cfg) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """(appearance score, channel max, channel min, saturation factor) of an HxWx3 float32 image at the working
-    size. Specular pixels (max >= ``specular_level``) take the mean score of the 2-px ring around their blob."""
+    """(appearance score, channel max, channel min, saturation factor) of an HxWx3 image (uint8 or float32) at
+    the working size. Specular pixels (max >= ``specular_level``) take the mean score of the 2-px ring around
+    their blob."""
     V, m = value_min(small)
     factor = sat_factor(V, m, cfg)
     a = greyness(V, m, cfg, factor)
     spec = (V >= np.float32(cfg.specular_level)).astype(np.uint8)
-    if spec.any():
+    at = cv2.findNonZero(spec)  # (the few highlight pixels as coordinates: faster than full-size masks)
+    if at is not None:
         n, lab = cv2.connectedComponents(spec, connectivity=8)
         ring = cv2.dilate(lab.astype(np.float32), _RING).astype(np.int32)  # label of a neighbouring blob
-        rm = (ring > 0) & (spec == 0)
-        num = np.bincount(ring[rm], weights=a[rm], minlength=n)
-        den = np.bincount(ring[rm], minlength=n)
+        around = cv2.findNonZero(((ring > 0) & (spec == 0)).view(np.uint8))  # (None: the image is one highlight)
+        rx, ry = (np.zeros(0, np.int32),) * 2 if around is None else around.reshape(-1, 2).T
+        rl = ring[ry, rx]
+        num = np.bincount(rl, weights=a[ry, rx], minlength=n)
+        den = np.bincount(rl, minlength=n)
         val = np.where(den > 0, num / np.maximum(den, 1), 0.0).astype(np.float32)
-        a = np.where(spec > 0, val[lab], a)
+        xs, ys = at.reshape(-1, 2).T
+        a[ys, xs] = val[lab[ys, xs]]
     return a, V, m, factor
 
 

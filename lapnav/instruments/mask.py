@@ -205,6 +205,18 @@ class InstrumentMaskConfig:
             raise ValueError(f"near_high must be above near_low, got {self.near_high} <= {self.near_low}")
 
 
+@dataclass(frozen=True)
+class Appearance:
+    """The appearance stage of one image at the working size (``MaskResult.appearance``): what a later
+    ``compute`` of the same image, with its depth, starts from instead of computing it again."""
+
+    shape: tuple[int, int]  # (H, W) of the image it was computed from
+    score: np.ndarray  # appearance score (smoothed), working size
+    value: np.ndarray  # channel max, working size (grey levels)
+    minimum: np.ndarray  # channel min, working size
+    factor: float  # the image's saturation-threshold factor (lapnav.instruments.cues.sat_factor)
+
+
 @dataclass
 class MaskResult:
     mask: np.ndarray  # (H, W) bool: instrument (or console overlay) pixels of the left image
@@ -212,6 +224,7 @@ class MaskResult:
     ms: float  # wall time of compute(), milliseconds
     regions: int = 0  # instrument regions kept
     geometry: bool = False  # whether a depth or disparity took part
+    appearance: Appearance | None = None  # the image's appearance stage, for a later compute() of the same image
 
 
 class InstrumentMasker:
@@ -232,6 +245,7 @@ class InstrumentMasker:
         *,
         kind: Literal["auto", "disparity", "depth"] = "auto",
         right_rgb_rectified: np.ndarray | None = None,
+        appearance: Appearance | None = None,
     ) -> MaskResult:
         """The mask of one rectified left image (HxWx3 uint8 RGB).
 
@@ -242,17 +256,21 @@ class InstrumentMasker:
         model_depth against a disparity). ``model_depth``: the fusion model's depth rendered at the tracked pose
         (m, NaN where the model has none): the tissue reference there instead of the local one.
         ``right_rgb_rectified``: the pair's right image, for ``overlays`` (zero disparity; without it the overlay
-        detector falls back on console colours, lapnav.instruments.overlay)."""
+        detector falls back on console colours, lapnav.instruments.overlay). ``appearance``: the
+        ``MaskResult.appearance`` of an earlier compute() of this same image (e.g. from the image alone on its
+        arrival), whose appearance stage is then not computed again (the caller vouches that it is the same image;
+        one of another size is ignored)."""
         t0 = time.perf_counter()
         img = _check_image(left_rgb_rectified)
         cfg = self.cfg
         H, W = img.shape[:2]
         k = decimation(W, cfg.working_width)
         w, h = max(W // k, 1), max(H // k, 1)
-        small = img if k == 1 else cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-        small = small.astype(np.float32)
-        a, V, m, factor = instrument_score(small, cfg)
-        a = cv2.blur(a, (3, 3))
+        if appearance is None or appearance.shape != (H, W) or appearance.score.shape != (h, w):
+            small = img if k == 1 else cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+            a, V, m, factor = instrument_score(small, cfg)
+            appearance = Appearance((H, W), cv2.blur(a, (3, 3)), V, m, factor)
+        a, V, m, factor = appearance.score, appearance.value, appearance.minimum, appearance.factor
         rho = near = None
         if disparity_or_depth is not None:
             q, q_model = _nearness_inputs(disparity_or_depth, model_depth, camera, kind, (w, h), a < cfg.tissue_score)
@@ -266,15 +284,15 @@ class InstrumentMasker:
         dark = V < np.float32(cfg.dark_level)
         keep, regions = select_regions((a > thr).astype(np.uint8), a, rho, cfg, dark)
         overlay = self._overlay.update(img, right_rgb_rectified) if self._overlay is not None else None
-        if k == 1:
-            score, mask = a, (a > thr) & (keep > 0)
+        if k == 1:  # (the score a copy, not the appearance's own array, which may be reused)
+            score, mask = (a.copy() if a is appearance.score else a), (a > thr) & (keep > 0)
         else:
             score, mask = self._upsample(img, a, keep, near, k, (W, H), factor)
         if overlay is not None and overlay.any():  # (at the image's size)
             mask |= overlay
             score = np.maximum(score, overlay.astype(np.float32))
         ms = (time.perf_counter() - t0) * 1e3
-        return MaskResult(mask, score.astype(np.float32, copy=False), ms, regions, rho is not None)
+        return MaskResult(mask, score.astype(np.float32, copy=False), ms, regions, rho is not None, appearance)
 
     def reset(self) -> None:
         """Forget the overlay history (a new stream)."""
@@ -291,11 +309,12 @@ class InstrumentMasker:
         kf = cv2.resize(keep, size, interpolation=cv2.INTER_NEAREST)
         kf = cv2.dilate(kf, np.ones((k + 1, k + 1), np.uint8)) > 0
         if cfg.refine_edges:
-            ys, xs = np.nonzero(kf & (score > 0.1) & (score < 0.9))
-            if len(ys):
-                px = img[ys, xs].astype(np.float32)
-                V = px.max(axis=1)
-                g = greyness(V, px.min(axis=1), cfg, factor)
+            band = cv2.findNonZero((kf & (score > 0.1) & (score < 0.9)).view(np.uint8))  # (20x np.nonzero's speed)
+            if band is not None:
+                xs, ys = band.reshape(-1, 2).T
+                c0, c1, c2 = img[ys, xs].T  # (uint8: channel-wise max and min, faster than an axis reduction)
+                V = np.maximum(np.maximum(c0, c1), c2).astype(np.float32)
+                g = greyness(V, np.minimum(np.minimum(c0, c1), c2).astype(np.float32), cfg, factor)
                 if near is not None:
                     hh, ww = near.shape
                     nb = near[np.minimum(ys // k, hh - 1), np.minimum(xs // k, ww - 1)]

@@ -23,7 +23,8 @@ Computed masks (``compute_instrument_mask``: lapnav.instruments from the image, 
 ``detect_overlays``: a console's on-screen overlays, lapnav.instruments.overlay; ``static_mask``): every pair's
 mask from its images alone goes out on its arrival, so that fusion_node's image-only tracking has the mask of
 every image, the pairs the depth stage is too busy for included; the pair's depth comes with its full mask (the
-nearness cue added) just before it, under the same stamp. With ``instrument_mask_topic`` only the full mask is
+nearness cue added; it starts from the arrival mask's appearance stage, kept for the EARLY_APPEARANCES newest
+pairs) just before it, under the same stamp. With ``instrument_mask_topic`` only the full mask is
 published (it needs the topic's); fusion_node's image-only tracking then wants fusion_node's own
 ``instrument_mask_topic`` pointed at that topic too.
 """
@@ -58,6 +59,8 @@ from lapnav_ros.sync import StampSynchronizer, header_stamp_ns
 
 from .camera_cache import CameraInfoCache
 
+EARLY_APPEARANCES = 16  # arrival masks whose appearance stage is kept for their depth (~1 MB each at 640x512)
+
 
 class DepthNode(LapnavNode):
     def __init__(self):
@@ -89,7 +92,9 @@ class DepthNode(LapnavNode):
         self.static_mask = read_mask(self.node_cfg.static_mask) if self.node_cfg.static_mask else None
         self.masker = InstrumentMasker() if self.node_cfg.compute_instrument_mask else None
         self.overlays = OverlayDetector() if self.node_cfg.detect_overlays else None
-        self._early: dict[int, np.ndarray] = {}  # stamp ns -> the pair's overlays, found on its arrival
+        # stamp ns -> (the pair's overlays, the appearance stage of its image mask), found on its arrival: the
+        # depth's full mask starts from them (a few pairs: the depth stage takes the newest)
+        self._early: dict[int, tuple] = {}
         self._early_lock = threading.Lock()  # (written by the executor, read by the depth workers)
         if self._mask_topic or self.static_mask is not None or self.masker is not None or self.overlays is not None:
             self.pub_mask = self.create_publisher(Image, "stereo/instrument_mask", SENSOR_QOS)
@@ -136,19 +141,27 @@ class DepthNode(LapnavNode):
     def _early_mask(self, left_msg: Image, right_msg: Image) -> None:
         left = ma.image_to_pixels(left_msg)
         rgb = as_rgb(left)
-        mask = None
+        mask = overlays = appearance = None
         if self.overlays is not None:  # stateful: every pair once, in arrival order (this executor thread)
-            mask = self.overlays.update(left, ma.image_to_pixels(right_msg))  # (RGB or grey alike)
+            mask = overlays = self.overlays.update(left, ma.image_to_pixels(right_msg))  # (RGB or grey alike)
+        if self.masker is not None and not self._mask_topic:  # (with a topic: the full mask waits for its mask)
+            res = self.masker.compute(rgb)  # the appearance alone (the depth's nearness comes with the depth)
+            mask, appearance = (res.mask if mask is None else mask | res.mask), res.appearance
+        if overlays is not None or appearance is not None:
             k = header_stamp_ns(left_msg)
             with self._early_lock:
-                self._early[k] = mask
+                self._early[k] = (overlays, appearance)
                 for old in [s for s in self._early if s < k - 2_000_000_000]:  # pairs the depth stage never took
                     del self._early[old]
+                with_app = [s for s, (_, a) in self._early.items() if a is not None]  # (in arrival order)
+                for old in with_app[:-EARLY_APPEARANCES]:  # bounded memory: an older pair's is computed again
+                    ov = self._early[old][0]
+                    if ov is None:
+                        del self._early[old]
+                    else:
+                        self._early[old] = (ov, None)
         if self._mask_topic:  # the full mask needs the topic's, which depth_node waits for with the depth
             return
-        if self.masker is not None:
-            app = self.masker.compute(rgb).mask  # the appearance alone (the depth's nearness comes with the depth)
-            mask = app if mask is None else mask | app
         if self.static_mask is not None:
             static = mask_on_grid(self.static_mask, (left_msg.width, left_msg.height))
             if static is not None:
@@ -201,9 +214,11 @@ class DepthNode(LapnavNode):
         depth = res.depth.astype(np.float32, copy=False)
         conf, disp = np.asarray(res.confidence, np.float32), res.disparity
         mask = None if self.masks is None else self._instrument_mask(left_msg, depth.shape[::-1])
+        with self._early_lock:
+            overlays, appearance = self._early.pop(header_stamp_ns(left_msg), (None, None))
         if self.masker is not None and (mask is not None or self.masks is None):  # computed, in union
             rgb = as_rgb(left)
-            computed = self.masker.compute(rgb, depth, cam, kind="depth").mask
+            computed = self.masker.compute(rgb, depth, cam, kind="depth", appearance=appearance).mask
             mask = computed if mask is None else mask | computed
         if self.static_mask is not None and (mask is not None or self.masks is None):
             try:  # (the camera's size, binned to the pair's grid)
@@ -213,8 +228,6 @@ class DepthNode(LapnavNode):
                 return
             static = np.zeros(depth.shape, bool) if static is None else static
             mask = static if mask is None else mask | static
-        with self._early_lock:
-            overlays = self._early.pop(header_stamp_ns(left_msg), None)
         if overlays is not None and overlays.shape == depth.shape and (mask is not None or self.masks is None):
             mask = overlays if mask is None else mask | overlays
         if mask is not None:  # no depth on an instrument; its mask first, so that it is there with the depth
