@@ -7,10 +7,16 @@ For each flight it runs, in the same process, on the same depth maps (the depth 
 ``--depth gt``):
 
 * ``clean``     : the same flight without instruments (the baseline);
+* ``clean hidden``: the flight without instruments, with the instrument flight's exact masks: the tissue the
+                  instruments hide is ignored and nothing is rendered over it (what hiding that much of the view
+                  costs by itself, whatever the instruments look like);
 * ``no mask``   : with instruments, nothing told about them (what lapnav did before masks);
 * ``gt mask``   : with instruments and their exact mask (/ground_truth/instrument_mask: the best a mask can do);
 * ``computed``  : with instruments and lapnav.instruments' CPU mask of each left image and its depth (its IoU,
                   precision and recall against the exact one are reported, and its ms per frame);
+* ``gt_mask_occl``, ``computed_occl``: the same, and the depth of the tissue that the right view sees only behind
+                  an instrument dropped (lapnav.instruments.occlusion, from the exact right-view mask / from the
+                  right image's computed one, as depth_node does; stereo depth only);
 
 and reports the ATE (RMS and max, mm) and its ratio to ``clean``, poses >= 0.5 mm off that were reported as
 tracked, the share of map points > 2 mm from the tissue, /localize recall@(2 mm, 1.5 deg) over the held-back
@@ -42,6 +48,7 @@ from reference import ref_ms  # noqa: E402
 from lapnav.fusion import Fusion, FusionConfig  # noqa: E402
 from lapnav.geometry import inv_T  # noqa: E402
 from lapnav.instruments import InstrumentMasker  # noqa: E402
+from lapnav.instruments.occlusion import right_occluded  # noqa: E402
 from lapnav.localization import Localizer  # noqa: E402
 from lapnav.mapdir import write_map  # noqa: E402
 from lapnav.metrics.localization import localization_errors  # noqa: E402
@@ -50,13 +57,21 @@ from lapnav.stereo.config import DepthConfig  # noqa: E402
 from lapnav.stereo.depth import DepthEstimator  # noqa: E402
 
 SHARED = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+VARIANTS = ("clean", "clean_hidden", "no_mask", "gt_mask", "gt_mask_occl", "computed", "computed_occl")
 
 
-def depth_maps(seq, source: str) -> list[np.ndarray]:
+def depth_maps(seq, source: str) -> tuple[list[np.ndarray], list[np.ndarray] | None]:
+    """(depth maps, the stage's disparities or None for exact depth)."""
     if source == "gt":
-        return [fr.gt_depth.astype(np.float32) for fr in seq.frames]
+        return [fr.gt_depth.astype(np.float32) for fr in seq.frames], None
     est = DepthEstimator(DepthConfig())
-    return [est.compute(fr.left, fr.right, seq.camera).depth.astype(np.float32) for fr in seq.frames]
+    res = [est.compute(fr.left, fr.right, seq.camera) for fr in seq.frames]
+    return [r.depth.astype(np.float32) for r in res], [r.disparity for r in res]
+
+
+def without(depths, bands):
+    """The depth maps NaN on each frame's band (None: unchanged)."""
+    return [d if b is None else np.where(b, np.float32(np.nan), d) for d, b in zip(depths, bands)]
 
 
 def run(seq, depths, masks, query_every: int = 4) -> dict:
@@ -146,16 +161,34 @@ def main() -> int:
         icfg = SimConfig(**{**cfg.__dict__, "instruments": args.instruments, **inst_fields})
         inst = simulate(icfg)
         cover = float(np.mean([fr.gt_instrument_mask.mean() for fr in inst.frames]))
-        row = {"flight": name, "coverage": cover, "clean": run(clean, depth_maps(clean, args.depth), None)}
-        d = depth_maps(inst, args.depth)
+        d_clean, _ = depth_maps(clean, args.depth)
+        row = {"flight": name, "coverage": cover, "clean": run(clean, d_clean, None)}
+        row["clean_hidden"] = run(clean, d_clean, [fr.gt_instrument_mask for fr in inst.frames])
+        d, disp = depth_maps(inst, args.depth)
         row["no_mask"] = run(inst, d, None)
-        row["gt_mask"] = run(inst, d, [fr.gt_instrument_mask for fr in inst.frames])
-        masker, masks, mms = InstrumentMasker(), [], []
-        for fr, dm in zip(inst.frames, d):
+        gt_masks = [fr.gt_instrument_mask for fr in inst.frames]
+        row["gt_mask"] = run(inst, d, gt_masks)
+        masker, masks, mms, bands = InstrumentMasker(), [], [], []
+        for i, (fr, dm) in enumerate(zip(inst.frames, d)):
+            t0 = time.perf_counter()
             res = masker.compute(fr.left, dm, inst.camera, kind="depth")
             masks.append(res.mask)
             mms.append(res.ms)
+            bands.append(None if disp is None else masker.occluded(fr.right, disp[i], res.mask))
+            row.setdefault("_occl_ms", []).append((time.perf_counter() - t0) * 1e3 - res.ms)
         row["computed"] = run(inst, d, masks)
+        if disp is not None:  # the depth's half-occlusion band dropped (lapnav.instruments.occlusion)
+            gt_bands = [
+                right_occluded(fr.gt_instrument_mask_right, disp[i], fr.gt_instrument_mask)
+                for i, fr in enumerate(inst.frames)
+            ]
+            row["gt_mask_occl"] = run(inst, without(d, gt_bands), gt_masks)
+            row["computed_occl"] = run(inst, without(d, bands), masks)
+            row["occlusion"] = {
+                "band_share": float(np.mean([0 if b is None else b.mean() for b in bands])),
+                "ms_median": float(np.median(row.pop("_occl_ms"))),
+            }
+        row.pop("_occl_ms", None)
         tp = sum(int((m & fr.gt_instrument_mask).sum()) for m, fr in zip(masks, inst.frames))
         fp = sum(int((m & ~fr.gt_instrument_mask).sum()) for m, fr in zip(masks, inst.frames))
         fn = sum(int((~m & fr.gt_instrument_mask).sum()) for m, fr in zip(masks, inst.frames))
@@ -172,7 +205,9 @@ def main() -> int:
             "ms_median": float(np.median(mms)),
         }
         base = row["clean"]["ate_rms_mm"]
-        for k in ("no_mask", "gt_mask", "computed"):
+        for k in VARIANTS[1:]:
+            if k not in row:
+                continue
             a = row[k]["ate_rms_mm"]
             row[k]["ate_ratio"] = a / base if a is not None and base else None
         rows.append(row)
@@ -183,7 +218,7 @@ def main() -> int:
     )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        for k in ("clean", "no_mask", "gt_mask", "computed"):
+        for k in (k for k in VARIANTS if k in r):
             v = r[k]
             ratio = f"{v['ate_ratio']:.2f}" if v.get("ate_ratio") is not None else "-"
             ms = f"{v['fusion_ms_median']:.0f} ({v['fusion_ms_median'] / v['ref_ms']:.2f} ref)"

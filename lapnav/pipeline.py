@@ -144,6 +144,11 @@ class MappingPipeline:
         if self.masker is not None:
             t3 = time.perf_counter()
             computed = self.masker.compute(rgb, depth, self.rect_camera, kind="depth").mask
+            if self.depth_source == "stereo":  # no depth where the right view sees the tissue behind an instrument
+                band = self.masker.occluded(as_rgb(right_r), res.disparity, computed)
+                if band is not None:
+                    depth = np.where(band, np.float32(np.nan), depth)
+                    confidence = np.where(band, np.float32(0), confidence)
             ms["instrument_mask"] = (time.perf_counter() - t3) * 1e3
         mask = frame_mask(frame, self.instrument_mask, self.static_mask, computed)
         if self.overlays is not None:

@@ -82,7 +82,7 @@ stayed overlay_frames frames.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import cv2
@@ -92,6 +92,7 @@ from ..errors import InputError
 from ..params import param, validate
 from ..working_resolution import decimation
 from .cues import greyness, instrument_score, model_scale, relative_nearness
+from .occlusion import right_occluded
 from .overlay import OverlayConfig, OverlayDetector
 from .regions import select_regions
 
@@ -192,6 +193,14 @@ class InstrumentMaskConfig:
     refine_edges: bool = param(
         True, "recompute the appearance at the image's size on the band where the upsampled score is uncertain"
     )
+    right_occlusion: bool = param(
+        True,
+        "with the pair's right image and disparity (``occluded``): the tissue beside an instrument that the right "
+        "view sees only behind it (lapnav.instruments.occlusion) has no depth: its answer is dropped",
+    )
+    occlusion_margin: int = param(
+        -1, "px that band is grown by along the rows; -1 = 0.5 % of the width (at least 2)", unit="px", range=(-1, 100)
+    )
     overlays: bool = param(
         False,
         "also mask console overlays (lapnav.instruments.overlay: at zero disparity given the right image, else "
@@ -235,6 +244,7 @@ class InstrumentMasker:
         self.cfg = cfg or InstrumentMaskConfig()
         ov = OverlayConfig(working_width=self.cfg.working_width, frames=self.cfg.overlay_frames)
         self._overlay = OverlayDetector(ov) if self.cfg.overlays else None
+        self._right: InstrumentMasker | None = None  # the right view's (``occluded``)
 
     def compute(
         self,
@@ -293,6 +303,30 @@ class InstrumentMasker:
             score = np.maximum(score, overlay.astype(np.float32))
         ms = (time.perf_counter() - t0) * 1e3
         return MaskResult(mask, score.astype(np.float32, copy=False), ms, regions, rho is not None, appearance)
+
+    def occluded(self, right_rgb_rectified: np.ndarray, disparity, left_mask: np.ndarray | None) -> np.ndarray | None:
+        """The left image's pixels whose depth cannot be measured because the right view sees them only behind an
+        instrument (lapnav.instruments.occlusion; bool at the disparity's size), or None when ``right_occlusion``
+        is off or the right view shows no instrument. ``right_rgb_rectified``: the pair's right image (its
+        instruments from their appearance, as ``compute`` finds them in the left one); ``disparity``: the depth
+        stage's (px, x_left - x_right, NaN unknown; a DepthResult is read for it); ``left_mask``: the left image's
+        instruments."""
+        if not self.cfg.right_occlusion:
+            return None
+        if hasattr(disparity, "disparity") and not isinstance(disparity, np.ndarray):
+            disparity = disparity.disparity
+        disp = np.asarray(disparity, np.float32)
+        if self._right is None:  # (a masker of its own: the overlay history is the left view's)
+            self._right = InstrumentMasker(replace(self.cfg, overlays=False, refine_edges=False))
+        right = self._right.compute(right_rgb_rectified).mask  # (its edges unrefined: the band's margin covers them)
+        if not right.any():
+            return None
+        if right.shape != disp.shape:
+            right = cv2.resize(right.view(np.uint8), disp.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+        lm = None if left_mask is None or left_mask.shape != disp.shape else left_mask
+        margin = None if self.cfg.occlusion_margin < 0 else self.cfg.occlusion_margin
+        band = right_occluded(right, disp, lm, margin)
+        return band if band.any() else None
 
     def reset(self) -> None:
         """Forget the overlay history (a new stream)."""

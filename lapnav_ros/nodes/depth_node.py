@@ -24,7 +24,11 @@ Computed masks (``compute_instrument_mask``: lapnav.instruments from the image, 
 mask from its images alone goes out on its arrival, so that fusion_node's image-only tracking has the mask of
 every image, the pairs the depth stage is too busy for included; the pair's depth comes with its full mask (the
 nearness cue added; it starts from the arrival mask's appearance stage, kept for the EARLY_APPEARANCES newest
-pairs) just before it, under the same stamp. With ``instrument_mask_topic`` only the full mask is
+pairs) just before it, under the same stamp. With the computed mask, the tissue beside an instrument that the right
+view sees only behind it (its right image's instruments, lapnav.instruments.occlusion; InstrumentMaskConfig
+``right_occlusion``, on) gets NaN depth and confidence 0 whatever ``nan_on_instruments`` says: no match
+exists there, and it is tissue, so it is not in the mask. A mask from ``instrument_mask_topic`` alone has no right
+view: no such band. With ``instrument_mask_topic`` only the full mask is
 published (it needs the topic's); fusion_node's image-only tracking then wants fusion_node's own
 ``instrument_mask_topic`` pointed at that topic too.
 """
@@ -216,10 +220,17 @@ class DepthNode(LapnavNode):
         mask = None if self.masks is None else self._instrument_mask(left_msg, depth.shape[::-1])
         with self._early_lock:
             overlays, appearance = self._early.pop(header_stamp_ns(left_msg), (None, None))
+        band = None
         if self.masker is not None and (mask is not None or self.masks is None):  # computed, in union
             rgb = as_rgb(left)
             computed = self.masker.compute(rgb, depth, cam, kind="depth", appearance=appearance).mask
             mask = computed if mask is None else mask | computed
+            # the tissue the right view sees only behind an instrument: no measurement (lapnav.instruments.occlusion)
+            band = self.masker.occluded(as_rgb(right), disp, mask)
+        if band is not None:
+            nan = np.float32(np.nan)
+            depth, disp = np.where(band, nan, depth), np.where(band, nan, disp)
+            conf = np.where(band, np.float32(0), conf)
         if self.static_mask is not None and (mask is not None or self.masks is None):
             try:  # (the camera's size, binned to the pair's grid)
                 static = mask_on_grid(self.static_mask, depth.shape[::-1])
