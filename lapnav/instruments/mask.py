@@ -33,12 +33,15 @@ lapnav.instruments.regions):
 Motion and residuals are not used, nor is the regions' elongation (the border and area rules sufficed on every
 set below; elongation would keep sutures).
 
-Cost (bench/bench_instrument_mask.py, 640x512, a 2-core machine shared with other jobs, 2026-12-24): 2.7 ms
-per frame from the image alone, 3.9 ms with the disparity, 4.0 ms with model_depth (0.35 / 0.51 / 0.52 x the
-bench's 7.6 ms NumPy reference workload; the 90th percentile of every setting <= 4.8 ms). Roughly: the appearance
-0.9 ms, the nearness 1.2 ms (sampling the depth 0.4, the reference 0.6, the colour gate 0.2), the regions 1 ms,
-the upsampling and the edges 1.2 ms. A 1280x1024 image costs ~2x (decimation by 4, the full-size upsampling):
-8-10 ms; the graph's rectified images are 640 px wide.
+Cost (bench/bench_instrument_mask.py --quick, 640x512, 2026-12-25, 52cddf1): 4.0 ms per frame from the image
+alone, 6.9 ms with the disparity, 7.0 ms with model_depth, against a NumPy reference workload that took 16.5 ms
+in the same run (0.24 / 0.42 / 0.43 x; on 2026-12-24, before the changes below, 0.35 / 0.51 / 0.52 x of a 7.6 ms
+reference). Given the ``appearance`` of the same image's earlier compute() (depth_node's arrival mask) the mask with
+the depth skips the appearance stage, about a third of it. The edge band and the highlights are found with
+cv2.findNonZero (np.nonzero cost 0.9 ms on a 640x512 mask), the channel max and min on uint8. A 1280x1024 image
+costs ~2x (decimation by 4, the full-size upsampling); the graph's rectified images are 640 px wide. ``occluded``
+(the half-occlusion band, lapnav.instruments.occlusion) adds the right image's mask (appearance and regions, no
+edge refinement) and ~2.5 ms.
 
 What it gets (same bench; held-out simulator seeds 3-4, 12 settings: procedural and SCARED-texture scenes x N =
 1, 2, 3 instruments x default and 0.3 coverage, 20 frames each, all five motions):
