@@ -81,7 +81,9 @@ class DepthNodeConfig(StereoNodeConfig):
     compute_instrument_mask: bool = param(
         False,
         "compute an instrument mask of every pair on the CPU (lapnav.instruments: colour, highlights, nearness, "
-        "the picture's border; ~3-4 ms at 640x512), in union with instrument_mask_topic's and static_mask",
+        "the picture's border; ~3-4 ms at 640x512), in union with instrument_mask_topic's and static_mask; the "
+        "tissue beside an instrument that the right view sees only behind it then gets NaN depth, confidence 0 "
+        "(lapnav.instruments.occlusion, ~6 ms more per depth map with the right image's mask)",
     )
     static_mask: str = param(
         "",
