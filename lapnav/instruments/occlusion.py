@@ -3,16 +3,20 @@ right camera sees only behind it. An instrument nearer the lens than the tissue 
 (its disparity is larger), so in the right view it covers tissue that the left view shows: a band beside each
 instrument in the left image, as wide as the instrument's disparity minus the tissue's (tens of px for an
 instrument near the lens). That tissue has no match in the right image. A matcher answers there all the same,
-from the instrument's disparity or its filling, and that wrong depth is fused as tissue.
+from the instrument's disparity or its filling, and that wrong depth (~2 mm RMSE on the simulator's flights) was
+published as measured; fusion's checks kept it out of the map there (bench/bench_instruments.py).
 
 ``right_occluded(right_mask, disparity, left_mask)`` finds the band from the right view's instrument mask and the
 tissue's disparity around it: a left pixel at column x with tissue disparity d matches the right pixel x - d; the
 pixel is occluded when that falls on an instrument of the right view. d is a smooth local reference of the
-tissue's disparity (a normalised box filter of the disparity outside the instruments, computed again without the
-band it found), not the pixel's own answer, which is the wrong one there; the band is grown along the rows by a
-margin for the reference's error. The depth stage's answer on the band is no measurement: depth_node and the
-in-process pipeline publish it as NaN (confidence 0), whatever ``nan_on_instruments`` says, since it is tissue
-whose depth is unknown, not an instrument.
+tissue's disparity, not the pixel's own answer, which is the wrong one there: a normalised box filter of the
+disparity outside the instruments, or, where smaller, the farthest answer in a window to the pixel's left (the
+side the band lies on, beyond it: the band's wrong answers are nearer than the tissue), both computed again
+without the band the first pass found. The band is found on a grid of about 320 px (WORKING_WIDTH), grown along
+the rows by a margin for the reference's error and the rounding, and brought back to the image's size. The
+depth stage's answer on the band is no measurement: depth_node and the in-process pipeline publish it as NaN
+(confidence 0), whatever ``nan_on_instruments`` says, since it is tissue whose depth is unknown, not an
+instrument.
 """
 
 from __future__ import annotations
