@@ -22,7 +22,9 @@ and reports the ATE (RMS and max, mm) and its ratio to ``clean``, poses >= 0.5 m
 tracked, the share of map points > 2 mm from the tissue, /localize recall@(2 mm, 1.5 deg) over the held-back
 frames (every 4th; their queries carry the same mask) and fusion ms per frame (with a reference workload measured
 in the same run, as bench_fusion). Mask quality (IoU / precision / recall) needs a computed mask and is reported
-when one exists.
+when one exists. With stereo depth, a table of the depth beside the instruments: the instrument flight's depth
+RMSE on the tissue outside the computed mask over the clean flight's (same frames), without and with the
+half-occlusion band, and the band against the exact one (its recall, and what it takes besides).
 
     python bench/bench_instruments.py                                   # 640x512, 60 frames, 6 flights
     python bench/bench_instruments.py --size 320x256 --frames 30        # reduced
@@ -67,6 +69,36 @@ def depth_maps(seq, source: str) -> tuple[list[np.ndarray], list[np.ndarray] | N
     est = DepthEstimator(DepthConfig())
     res = [est.compute(fr.left, fr.right, seq.camera) for fr in seq.frames]
     return [r.depth.astype(np.float32) for r in res], [r.disparity for r in res]
+
+
+def depth_beside(clean, inst, d_clean, d_inst, masks, bands) -> dict:
+    """The published depth's error on the tissue outside the computed mask: the instrument flight's stereo depth
+    against the clean flight's (same frames, same exact depth), with and without the band; and the band against
+    the exact one (the right view's exact instruments at x - the tissue's exact disparity)."""
+    fb = inst.camera.fx * inst.camera.baseline
+    se = {"before": [0.0, 0.0], "after": [0.0, 0.0]}  # (instrument flight, clean flight) sums of squared errors
+    hit = exact_n = extra = 0
+    for fc, fi, dc, di, m, b in zip(clean.frames, inst.frames, d_clean, d_inst, masks, bands):
+        g = fc.gt_depth
+        b = np.zeros_like(m) if b is None else b
+        h, w = g.shape
+        xr = np.rint(np.arange(w)[None, :] - np.nan_to_num(fb / g)).astype(int)
+        inside = (xr >= 0) & (xr < w)
+        exact = inside & fi.gt_instrument_mask_right[np.arange(h)[:, None], np.clip(xr, 0, w - 1)]
+        exact &= ~fi.gt_instrument_mask
+        hit, exact_n, extra = hit + int((b & exact).sum()), exact_n + int(exact.sum()), extra + int((b & ~exact).sum())
+        for k, keep in (("before", ~m), ("after", ~m & ~b)):
+            ok = keep & np.isfinite(dc) & np.isfinite(di) & np.isfinite(g)
+            se[k][0] += float(np.sum((di[ok] - g[ok]) ** 2))
+            se[k][1] += float(np.sum((dc[ok] - g[ok]) ** 2))
+    ratio = {k: float(np.sqrt(v[0] / v[1])) if v[1] > 0 else None for k, v in se.items()}
+    n = sum(fr.gt_depth.size for fr in inst.frames)
+    return {
+        "depth_rmse_x_clean_outside_mask": ratio["before"],
+        "depth_rmse_x_clean_outside_mask_and_band": ratio["after"],
+        "band_recall": hit / max(exact_n, 1),
+        "band_extra_share": extra / n,
+    }
 
 
 def without(depths, bands):
@@ -187,6 +219,7 @@ def main() -> int:
             row["occlusion"] = {
                 "band_share": float(np.mean([0 if b is None else b.mean() for b in bands])),
                 "ms_median": float(np.median(row.pop("_occl_ms"))),
+                **depth_beside(clean, inst, d_clean, d, masks, bands),
             }
         row.pop("_occl_ms", None)
         tp = sum(int((m & fr.gt_instrument_mask).sum()) for m, fr in zip(masks, inst.frames))
@@ -227,6 +260,20 @@ def main() -> int:
             print(
                 f"| {r['flight']} | {100 * r['coverage']:.1f} % | {k} | {ate} | {ratio} | {v['wrong_tracked']} | "
                 f"{out} | {v['loc_recall']:.2f} ({v['loc_queries']}) | {ms} |"
+            )
+    occl = [r for r in rows if "occlusion" in r]
+    if occl:
+        print(
+            "\n| flight | depth RMSE outside the mask, x clean | outside mask and band | band share | band recall "
+            "| band extra | band ms |"
+        )
+        print("|---|---|---|---|---|---|---|")
+        for r in occl:
+            o = r["occlusion"]
+            print(
+                f"| {r['flight']} | {o['depth_rmse_x_clean_outside_mask']:.2f} | "
+                f"{o['depth_rmse_x_clean_outside_mask_and_band']:.2f} | {100 * o['band_share']:.1f} % | "
+                f"{o['band_recall']:.3f} | {100 * o['band_extra_share']:.2f} % | {o['ms_median']:.1f} |"
             )
     print("\n| flight | mask IoU mean / p10 | precision | recall | mask ms |")
     print("|---|---|---|---|---|")
