@@ -80,6 +80,20 @@ def instrument_score(small: np.ndarray, cfg) -> tuple[np.ndarray, np.ndarray, np
     return a, V, m, factor
 
 
+def local_mean(values: np.ndarray, weight: np.ndarray, size: tuple[int, int], win: int, fallback: float) -> np.ndarray:
+    """A smooth local mean of ``values`` (float32, 0 where ``weight`` is 0) over the pixels of ``weight`` (float32
+    0/1): normalised box filters at ``size`` (W, H), a window of 3 x ``win`` cells, then ``win`` where that holds
+    >= 5 % weight, ``fallback`` where neither does; bilinearly upsampled to the values' size."""
+    h, w = values.shape
+    num0 = cv2.resize(values, size, interpolation=cv2.INTER_AREA)
+    den0 = cv2.resize(weight, size, interpolation=cv2.INTER_AREA)
+    local = np.full(den0.shape, np.float32(fallback), np.float32)
+    for s in (3 * win, win):  # the wide window, then the narrow one where it holds enough
+        num, den = cv2.blur(num0, (s, s)), cv2.blur(den0, (s, s))
+        local = np.where(den > 0.05, num / np.maximum(den, 1e-6), local)
+    return cv2.resize(local, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
 def relative_nearness(q: np.ndarray, tissue: np.ndarray, window: int, q_model: np.ndarray | None = None) -> np.ndarray:
     """rho = q / q_tissue - 1 (NaN where q is unknown). ``q``: inverse depth or disparity (any scale, NaN or <= 0
     unknown); ``tissue``: bool, the pixels that look like tissue (the reference is made of them only);
@@ -94,14 +108,7 @@ def relative_nearness(q: np.ndarray, tissue: np.ndarray, window: int, q_model: n
     if (ref is None or not np.isfinite(ref).all()) and w.any():
         h, wd = q.shape
         size = (max(wd // 2, 1), max(h // 2, 1))
-        num0 = cv2.resize(qw, size, interpolation=cv2.INTER_AREA)
-        den0 = cv2.resize(w, size, interpolation=cv2.INTER_AREA)
-        win = max(3, (window // 2) | 1)
-        local = np.full(den0.shape, np.float32(np.median(qw[w > 0])), np.float32)  # the fallback: the median
-        for s in (3 * win, win):  # the wide window, then the narrow one where it holds tissue
-            num, den = cv2.blur(num0, (s, s)), cv2.blur(den0, (s, s))
-            local = np.where(den > 0.05, num / np.maximum(den, 1e-6), local)
-        local = cv2.resize(local, (wd, h), interpolation=cv2.INTER_LINEAR)
+        local = local_mean(qw, w, size, max(3, (window // 2) | 1), float(np.median(qw[w > 0])))
         ref = local if ref is None else np.where(np.isfinite(ref), ref, local)
     if ref is None:
         return np.full(q.shape, np.nan, np.float32)

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from ..working_resolution import decimation
+from .cues import local_mean
 
 SCALE = 8  # the reference is computed at 1/SCALE of the size: it is smooth
 WORKING_WIDTH = 320  # wider images are decimated to about this for the band (its margin covers the rounding)
@@ -37,15 +38,10 @@ def _tissue_reference(disparity: np.ndarray, usable: np.ndarray, window: float) 
     if not usable.any():
         return None
     size = (max(w // SCALE, 1), max(h // SCALE, 1))
-    num0 = cv2.resize(np.where(usable, disparity, 0).astype(np.float32), size, interpolation=cv2.INTER_AREA)
-    den0 = cv2.resize(usable.astype(np.float32), size, interpolation=cv2.INTER_AREA)
-    win = max(3, int(round(window * size[0])) | 1)
     sub = disparity[::4, ::4][usable[::4, ::4]]  # (the fallback: the median, of a sample)
-    ref = np.full(den0.shape, np.float32(np.median(sub if sub.size else disparity[usable])), np.float32)
-    for s in (3 * win, win):  # the wide window, then the narrow one where it holds enough
-        num, den = cv2.blur(num0, (s, s)), cv2.blur(den0, (s, s))
-        ref = np.where(den > 0.05, num / np.maximum(den, 1e-6), ref)
-    return cv2.resize(ref, (w, h), interpolation=cv2.INTER_LINEAR)
+    fallback = float(np.median(sub if sub.size else disparity[usable]))
+    values = np.where(usable, disparity, 0).astype(np.float32)
+    return local_mean(values, usable.astype(np.float32), size, max(3, int(round(window * size[0])) | 1), fallback)
 
 
 def right_occluded(
