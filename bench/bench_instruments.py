@@ -55,6 +55,7 @@ from lapnav.localization import Localizer  # noqa: E402
 from lapnav.mapdir import write_map  # noqa: E402
 from lapnav.metrics.localization import localization_errors  # noqa: E402
 from lapnav.sim import SimConfig, simulate  # noqa: E402
+from lapnav.sim.instruments import half_occlusion  # noqa: E402
 from lapnav.stereo.config import DepthConfig  # noqa: E402
 from lapnav.stereo.depth import DepthEstimator  # noqa: E402
 
@@ -81,11 +82,7 @@ def depth_beside(clean, inst, d_clean, d_inst, masks, bands) -> dict:
     for fc, fi, dc, di, m, b in zip(clean.frames, inst.frames, d_clean, d_inst, masks, bands):
         g = fc.gt_depth
         b = np.zeros_like(m) if b is None else b
-        h, w = g.shape
-        xr = np.rint(np.arange(w)[None, :] - np.nan_to_num(fb / g)).astype(int)
-        inside = (xr >= 0) & (xr < w)
-        exact = inside & fi.gt_instrument_mask_right[np.arange(h)[:, None], np.clip(xr, 0, w - 1)]
-        exact &= ~fi.gt_instrument_mask
+        exact = half_occlusion(fi.gt_instrument_mask_right, fb / g, fi.gt_instrument_mask)
         hit, exact_n, extra = hit + int((b & exact).sum()), exact_n + int(exact.sum()), extra + int((b & ~exact).sum())
         for k, keep in (("before", ~m), ("after", ~m & ~b)):
             ok = keep & np.isfinite(dc) & np.isfinite(di) & np.isfinite(g)

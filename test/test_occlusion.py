@@ -10,16 +10,9 @@ import pytest
 from lapnav.instruments import InstrumentMaskConfig, InstrumentMasker
 from lapnav.instruments.occlusion import right_occluded
 from lapnav.sim import SimConfig, simulate
+from lapnav.sim.instruments import half_occlusion
 from lapnav.stereo.config import DepthConfig
 from lapnav.stereo.depth import DepthEstimator
-
-
-def _exact_band(right_mask, tissue_disp, left_mask):
-    """Left pixels whose match x - d (d the true tissue disparity) lies on the right view's instrument."""
-    h, w = right_mask.shape
-    xr = np.rint(np.arange(w)[None, :] - tissue_disp).astype(int)
-    inside = (xr >= 0) & (xr < w)
-    return inside & right_mask[np.arange(h)[:, None], np.clip(xr, 0, w - 1)] & ~left_mask
 
 
 def test_band_of_a_bar_in_front_of_a_slanted_plane():
@@ -33,7 +26,7 @@ def test_band_of_a_bar_in_front_of_a_slanted_plane():
     right = np.zeros((h, w), bool)
     right[:, 90:120] = True  # ... and in the right view
     disp = np.where(left, np.float32(60), tissue)
-    exact = _exact_band(right, tissue, left)
+    exact = half_occlusion(right, tissue, left)
     disp[exact] = 60.0  # the wrong answer on the band
     band = right_occluded(right, disp, left, margin=2)
     assert exact.sum() > 0.05 * h * w
@@ -74,7 +67,7 @@ def test_dropping_the_band_restores_the_depth_next_to_instruments(scene, request
         band = masker.occluded(b.right, ri, mask)
         assert band is not None
         g = a.gt_depth
-        exact = _exact_band(b.gt_instrument_mask_right, np.nan_to_num(cam.fx * cam.baseline / g), b.gt_instrument_mask)
+        exact = half_occlusion(b.gt_instrument_mask_right, cam.fx * cam.baseline / g, b.gt_instrument_mask)
         recall.append((band & exact).sum() / exact.sum())
         extra.append((band & ~exact).mean())
         for out, keep in ((before, ~mask), (after, ~mask & ~band)):

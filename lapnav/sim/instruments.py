@@ -798,3 +798,13 @@ def render_frame(scene, camera: StereoCamera, T_world_cam: np.ndarray, cfg: SimC
     (lin_l, d_l, m_l), (lin_r, d_r, m_r) = views
     left, right = finish_images(lin_l, lin_r, cfg, index, vignetting=vignetting)
     return InstrumentFrame(left, right, d_l, depth_l, m_l, m_r, d_r)
+
+
+def half_occlusion(right_mask: np.ndarray, tissue_disparity: np.ndarray, left_mask: np.ndarray) -> np.ndarray:
+    """The exact half-occlusion band of a rendered pair (the truth lapnav.instruments.occlusion estimates): the
+    left view's tissue pixels whose match x - d (d the tissue's exact disparity, px; NaN: none) lies on an
+    instrument of the right view (``right_mask``, the frame's gt_instrument_mask_right)."""
+    h, w = right_mask.shape
+    xr = np.rint(np.arange(w)[None, :] - np.nan_to_num(tissue_disparity)).astype(int)
+    inside = (xr >= 0) & (xr < w)
+    return inside & right_mask[np.arange(h)[:, None], np.clip(xr, 0, w - 1)] & ~left_mask
