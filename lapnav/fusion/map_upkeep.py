@@ -9,7 +9,7 @@ import torch
 from ..frames import as_rgb
 from ..mapdir import MapData
 from ..working_resolution import grid_factor, resize_frame, working_size
-from .surfel_map import SurfelMap
+from .surfel_map import COL, CONF, NRM, POS, RAD, SurfelMap
 
 
 def fuse_frame(kernels, surfels: SurfelMap, new, colors, T_map_cam: np.ndarray, K, frame: int, cfg, render):
@@ -46,20 +46,14 @@ def surfel_arrays(surfels: SurfelMap, min_confidence: float | None = None) -> di
     confidence, timestamp (float32: index of the frame of the last update, counted from initialisation)."""
     s = surfels
     keep = s.live_mask() if min_confidence is None else s.live_mask() & (s.confidence >= float(min_confidence))
-
-    def np_(t, dt):
-        return t[keep].cpu().numpy().astype(dt)
-
-    def rows(t):
-        return t[:, keep].T.cpu().numpy()
-
+    f, i = s.rows_where(keep)
     return {
-        "positions": rows(s.positions).astype(np.float32),
-        "normals": rows(s.normals).astype(np.float32),
-        "colors": rows(s.colors.round().clamp(0, 255)).astype(np.uint8),
-        "radius": np_(s.radius, np.float32),
-        "confidence": np_(s.confidence, np.float32),
-        "timestamp": np_(s.timestamp, np.float32),
+        "positions": np.ascontiguousarray(f[:, POS]),
+        "normals": np.ascontiguousarray(f[:, NRM]),
+        "colors": np.clip(np.rint(f[:, COL]), 0, 255).astype(np.uint8),
+        "radius": np.ascontiguousarray(f[:, RAD]),
+        "confidence": np.ascontiguousarray(f[:, CONF]),
+        "timestamp": i[:, 0].astype(np.float32),
     }
 
 

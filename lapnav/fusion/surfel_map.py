@@ -117,6 +117,12 @@ class SurfelMap:
     def created(self) -> torch.Tensor:
         return self._i[: self._n, 1]
 
+    def rows_where(self, keep: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the rows where ``keep`` ((N,) bool) holds, as stored: (K, 11) float32 attributes (x y z nx ny
+        nz r g b radius confidence) and (K, 2) int64 frames (timestamp, created). One gather of contiguous rows
+        (a boolean index of each strided field view costs ~20x more on a map of 10^5 surfels)."""
+        return self._f[: self._n][keep].cpu().numpy(), self._i[: self._n][keep].cpu().numpy()
+
     def _grow(self, needed: int) -> None:
         cap = self.capacity
         if needed <= cap:
