@@ -118,8 +118,8 @@ class FusionNodeConfig:
         19,
         "niceness added to the autosave writer's thread (Linux, per thread): it builds the localization database "
         "(~0.2-0.3 s of CPU per new keyframe), so where the CPU is short the tracking threads get it first and an "
-        "autosave takes longer (a /lapnav/save_map or the final save that comes meanwhile waits for it); 0 = the "
-        "node's priority",
+        "autosave takes longer (a /lapnav/save_map or the final save that comes meanwhile waits for it); the "
+        "thread that builds the /lapnav/surfels clouds gets it too; 0 = the node's priority",
         range=(0, 19),
     )
     pose_timeout: float = param(

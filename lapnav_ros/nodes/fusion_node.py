@@ -57,6 +57,7 @@ from lapnav_ros.map_saver import MapSaver
 from lapnav_ros.newest import NewestWorker
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.node_params import FusionNodeConfig, load_stage_config
+from lapnav_ros.priority import add_niceness
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer, header_stamp_ns
 from lapnav_ros.tf import TfBroadcaster, tf_available
@@ -159,7 +160,13 @@ class FusionNode(LapnavNode):
         if self.node_cfg.autosave_period > 0:
             self.create_timer(self.node_cfg.autosave_period, self.guarded("autosave", self.autosave))
         if self.node_cfg.surfels_period > 0:
-            self.create_timer(self.node_cfg.surfels_period, self.guarded("surfels", self.publish_surfels))
+            # the cloud is built and published on a thread of its own, at the autosave's priority: its 10-30 ms per
+            # cloud (a 10^5-surfel map) neither hold up the executor's callbacks nor compete with the frames for CPU
+            build = self.guarded("surfels", self.publish_surfels)
+            self._surfels_worker = NewestWorker(build, name="fusion_node-surfels")
+            self._workers.append(self._surfels_worker)
+            self._surfels_niced = False
+            self.create_timer(self.node_cfg.surfels_period, self._surfels_due)
         self.start_diagnostics(self.node_cfg.diagnostics_period)
         self._dirty = False
         self.get_logger().info(f"fusion_node ready (map_dir={self.node_cfg.map_dir})")
@@ -505,9 +512,21 @@ class FusionNode(LapnavNode):
                 self.get_logger().info(f"tracking state: {state}")
             self._state = state
 
+    def _surfels_due(self) -> None:
+        """The surfels timer: a cloud is due when someone subscribes (built on the surfels thread)."""
+        if self.fusion is not None and self.pub_surfels.get_subscription_count() > 0:
+            self._surfels_worker.submit()
+
     def publish_surfels(self) -> None:
+        """One /lapnav/surfels cloud of the map now (the surfels thread; the map copied under the fusion lock)."""
         if self.fusion is None or self.pub_surfels.get_subscription_count() == 0:
             return
+        if not self._surfels_niced and self.node_cfg.autosave_nice > 0:
+            self._surfels_niced = True
+            try:  # this thread only
+                add_niceness(threading.get_native_id(), self.node_cfg.autosave_nice)
+            except OSError:
+                pass  # not permitted here: the cloud is built at the node's priority
         with self._lock:
             s = self.fusion.surfel_arrays(min_confidence=self.node_cfg.surfels_min_confidence or None)
             stamp = self._last_stamp

@@ -12,8 +12,8 @@ when the viewer's gate keeps it (lapnav.viewer.LiveStream.choose: at most ``imag
 map at most every ``map_period``, the path every ``path_period``. It runs at a lower CPU priority (``nice``,
 19): where the machine is short of CPU, the graph gets it first and the viewer drops frames. It subscribes to
 nothing a node publishes only on demand (stereo/disparity, stereo/points2); fusion_node publishes lapnav/surfels
-only while someone subscribes, so a viewer makes fusion_node serialise its map every ``surfels_period`` (2 s;
-measured in docs/figures.md).
+only while someone subscribes, so a viewer makes fusion_node serialise its map every ``surfels_period`` (2 s, on a
+niced thread of its own; measured in docs/figures.md).
 Started before the graph, it waits; a restarted graph is picked up again (DDS rediscovers it); 'no data' marks
 the gap on the state timeline. A bad message is logged and dropped.
 """
