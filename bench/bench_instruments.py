@@ -28,6 +28,12 @@ half-occlusion band, and the band against the exact one (its recall, and what it
 
     python bench/bench_instruments.py                                   # 640x512, 60 frames, 6 flights
     python bench/bench_instruments.py --size 320x256 --frames 30        # reduced
+    python bench/bench_instruments.py --only "real ~30%" --seeds 0-5 --variants computed_occl
+
+A single flight's ATE ratio moves with small changes of its depth (0.6-1.8x between seeds of the same flight, at
+ATEs of 0.05-0.1 mm): ``--seeds`` runs every flight with each seed and ends with each variant's ratios per seed
+and their geometric mean; ``--variants`` runs only the named ones (``clean`` always; mask figures need a computed
+variant).
 """
 
 from __future__ import annotations
@@ -150,7 +156,36 @@ def run(seq, depths, masks, query_every: int = 4) -> dict:
     }
 
 
-def flights(args) -> list[tuple[str, SimConfig, dict]]:
+def mask_scores(masks, mms, inst) -> dict:
+    """The computed masks' IoU (mean, p10 over frames with an instrument), precision and recall against the exact
+    ones, and their ms per frame."""
+    tp = sum(int((m & fr.gt_instrument_mask).sum()) for m, fr in zip(masks, inst.frames))
+    fp = sum(int((m & ~fr.gt_instrument_mask).sum()) for m, fr in zip(masks, inst.frames))
+    fn = sum(int((~m & fr.gt_instrument_mask).sum()) for m, fr in zip(masks, inst.frames))
+    ious = [
+        (m & fr.gt_instrument_mask).sum() / max((m | fr.gt_instrument_mask).sum(), 1)
+        for m, fr in zip(masks, inst.frames)
+        if fr.gt_instrument_mask.any()
+    ]
+    return {
+        "iou_mean": float(np.mean(ious)),
+        "iou_p10": float(np.percentile(ious, 10)),
+        "precision": tp / max(tp + fp, 1),
+        "recall": tp / max(tp + fn, 1),
+        "ms_median": float(np.median(mms)),
+    }
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-5' -> 0..5, '0,3' -> [0, 3]."""
+    out = []
+    for part in text.split(","):
+        a, _, b = part.strip().partition("-")
+        out += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    return out
+
+
+def flights(args, seed: int) -> list[tuple[str, SimConfig, dict]]:
     """(name, flight without instruments, the instruments' SimConfig fields) per flight; ``--only`` filters."""
     w, h = (int(x) for x in args.size.lower().split("x"))
     out = []
@@ -159,7 +194,7 @@ def flights(args) -> list[tuple[str, SimConfig, dict]]:
         if scene == "real" and not real.is_dir():
             print(f"  real-texture flights skipped: {real} not found", flush=True)
             continue
-        base = dict(width=w, height=h, frames=args.frames, motion=args.motion, seed=args.seed)
+        base = dict(width=w, height=h, frames=args.frames, motion=args.motion, seed=seed)
         if scene == "real":
             base["scene_from"] = str(real)
         out.append((f"{scene} ~10%", SimConfig(**base), {}))
@@ -176,6 +211,8 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--motion", default="follow")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", default="", help="seeds to run each flight with: '0-5', '0,3' (overrides --seed)")
+    ap.add_argument("--variants", default="", help=f"a comma-separated subset of {', '.join(VARIANTS[1:])}")
     ap.add_argument("--instruments", type=int, default=2)
     ap.add_argument("--depth", default="stereo", choices=("stereo", "gt"))
     ap.add_argument("--json", default="", help="write all figures to this file")
@@ -183,57 +220,56 @@ def main() -> int:
         "--only", default="", help="comma-separated flight names (e.g. 'procedural ~30%%,real ~30%%'); default: all"
     )
     args = ap.parse_args()
+    seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
+    want = {v.strip() for v in args.variants.split(",") if v.strip()} or set(VARIANTS)
+    if want - set(VARIANTS):
+        ap.error(f"unknown variants: {', '.join(sorted(want - set(VARIANTS)))}")
     rows = []
-    for name, cfg, inst_fields in flights(args):
+    for seed, (name, cfg, inst_fields) in ((s, f) for s in seeds for f in flights(args, s)):
         t = time.perf_counter()
         clean = simulate(cfg)
         icfg = SimConfig(**{**cfg.__dict__, "instruments": args.instruments, **inst_fields})
         inst = simulate(icfg)
         cover = float(np.mean([fr.gt_instrument_mask.mean() for fr in inst.frames]))
         d_clean, _ = depth_maps(clean, args.depth)
-        row = {"flight": name, "coverage": cover, "clean": run(clean, d_clean, None)}
-        row["clean_hidden"] = run(clean, d_clean, [fr.gt_instrument_mask for fr in inst.frames])
+        row = {"flight": name, "seed": seed, "coverage": cover, "clean": run(clean, d_clean, None)}
+        if "clean_hidden" in want:
+            row["clean_hidden"] = run(clean, d_clean, [fr.gt_instrument_mask for fr in inst.frames])
         d, disp = depth_maps(inst, args.depth)
-        row["no_mask"] = run(inst, d, None)
+        if "no_mask" in want:
+            row["no_mask"] = run(inst, d, None)
         gt_masks = [fr.gt_instrument_mask for fr in inst.frames]
-        row["gt_mask"] = run(inst, d, gt_masks)
+        if "gt_mask" in want:
+            row["gt_mask"] = run(inst, d, gt_masks)
+        computed = want & {"computed", "computed_occl"}
         masker, masks, mms, bands = InstrumentMasker(), [], [], []
-        for i, (fr, dm) in enumerate(zip(inst.frames, d)):
+        for i, (fr, dm) in enumerate(zip(inst.frames, d) if computed else ()):
             t0 = time.perf_counter()
             res = masker.compute(fr.left, dm, inst.camera, kind="depth")
             masks.append(res.mask)
             mms.append(res.ms)
             bands.append(None if disp is None else masker.occluded(fr.right, disp[i], res.mask))
             row.setdefault("_occl_ms", []).append((time.perf_counter() - t0) * 1e3 - res.ms)
-        row["computed"] = run(inst, d, masks)
+        if "computed" in want:
+            row["computed"] = run(inst, d, masks)
         if disp is not None:  # the depth's half-occlusion band dropped (lapnav.instruments.occlusion)
-            gt_bands = [
-                right_occluded(fr.gt_instrument_mask_right, disp[i], fr.gt_instrument_mask)
-                for i, fr in enumerate(inst.frames)
-            ]
-            row["gt_mask_occl"] = run(inst, without(d, gt_bands), gt_masks)
-            row["computed_occl"] = run(inst, without(d, bands), masks)
-            row["occlusion"] = {
-                "band_share": float(np.mean([0 if b is None else b.mean() for b in bands])),
-                "ms_median": float(np.median(row.pop("_occl_ms"))),
-                **depth_beside(clean, inst, d_clean, d, masks, bands),
-            }
+            if "gt_mask_occl" in want:
+                gt_bands = [
+                    right_occluded(fr.gt_instrument_mask_right, disp[i], fr.gt_instrument_mask)
+                    for i, fr in enumerate(inst.frames)
+                ]
+                row["gt_mask_occl"] = run(inst, without(d, gt_bands), gt_masks)
+            if "computed_occl" in want:
+                row["computed_occl"] = run(inst, without(d, bands), masks)
+            if computed:
+                row["occlusion"] = {
+                    "band_share": float(np.mean([0 if b is None else b.mean() for b in bands])),
+                    "ms_median": float(np.median(row.pop("_occl_ms"))),
+                    **depth_beside(clean, inst, d_clean, d, masks, bands),
+                }
         row.pop("_occl_ms", None)
-        tp = sum(int((m & fr.gt_instrument_mask).sum()) for m, fr in zip(masks, inst.frames))
-        fp = sum(int((m & ~fr.gt_instrument_mask).sum()) for m, fr in zip(masks, inst.frames))
-        fn = sum(int((~m & fr.gt_instrument_mask).sum()) for m, fr in zip(masks, inst.frames))
-        ious = [
-            (m & fr.gt_instrument_mask).sum() / max((m | fr.gt_instrument_mask).sum(), 1)
-            for m, fr in zip(masks, inst.frames)
-            if fr.gt_instrument_mask.any()
-        ]
-        row["mask"] = {
-            "iou_mean": float(np.mean(ious)),
-            "iou_p10": float(np.percentile(ious, 10)),
-            "precision": tp / max(tp + fp, 1),
-            "recall": tp / max(tp + fn, 1),
-            "ms_median": float(np.median(mms)),
-        }
+        if computed:
+            row["mask"] = mask_scores(masks, mms, inst)
         base = row["clean"]["ate_rms_mm"]
         for k in VARIANTS[1:]:
             if k not in row:
@@ -241,7 +277,7 @@ def main() -> int:
             a = row[k]["ate_rms_mm"]
             row[k]["ate_ratio"] = a / base if a is not None and base else None
         rows.append(row)
-        print(f"[{name}] {100 * cover:.1f} % of the view, {time.perf_counter() - t:.0f} s", flush=True)
+        print(f"[{name}, seed {seed}] {100 * cover:.1f} % of the view, {time.perf_counter() - t:.0f} s", flush=True)
     print(f"\n{args.size}, {args.frames} frames, {args.motion}, {args.instruments} instruments, depth {args.depth}\n")
     print(
         "| flight | cover | variant | ATE rms / max mm | x clean | wrong tracked | map > 2 mm | loc recall | ms/frame |"
@@ -255,8 +291,8 @@ def main() -> int:
             ate = f"{v['ate_rms_mm']:.3f} / {v['ate_max_mm']:.3f}" if v["ate_rms_mm"] is not None else "-"
             out = f"{100 * v['map_outliers_2mm']:.2f} %" if v["map_outliers_2mm"] is not None else "- (no map)"
             print(
-                f"| {r['flight']} | {100 * r['coverage']:.1f} % | {k} | {ate} | {ratio} | {v['wrong_tracked']} | "
-                f"{out} | {v['loc_recall']:.2f} ({v['loc_queries']}) | {ms} |"
+                f"| {r['flight']} ({r['seed']}) | {100 * r['coverage']:.1f} % | {k} | {ate} | {ratio} | "
+                f"{v['wrong_tracked']} | {out} | {v['loc_recall']:.2f} ({v['loc_queries']}) | {ms} |"
             )
     occl = [r for r in rows if "occlusion" in r]
     if occl:
@@ -268,21 +304,38 @@ def main() -> int:
         for r in occl:
             o = r["occlusion"]
             print(
-                f"| {r['flight']} | {o['depth_rmse_x_clean_outside_mask']:.2f} | "
+                f"| {r['flight']} ({r['seed']}) | {o['depth_rmse_x_clean_outside_mask']:.2f} | "
                 f"{o['depth_rmse_x_clean_outside_mask_and_band']:.2f} | {100 * o['band_share']:.1f} % | "
                 f"{o['band_recall']:.3f} | {100 * o['band_extra_share']:.2f} % | {o['ms_median']:.1f} |"
             )
     print("\n| flight | mask IoU mean / p10 | precision | recall | mask ms |")
     print("|---|---|---|---|---|")
-    for r in rows:
+    for r in (r for r in rows if "mask" in r):
         m = r["mask"]
         print(
-            f"| {r['flight']} | {m['iou_mean']:.3f} / {m['iou_p10']:.3f} | {m['precision']:.3f} | "
+            f"| {r['flight']} ({r['seed']}) | {m['iou_mean']:.3f} / {m['iou_p10']:.3f} | {m['precision']:.3f} | "
             f"{m['recall']:.3f} | {m['ms_median']:.1f} |"
         )
+    if len(seeds) > 1:
+        print_over_seeds(rows)
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1))
     return 0
+
+
+def print_over_seeds(rows) -> None:
+    """Each flight's ATE ratio to ``clean`` per seed and its geometric mean over the seeds, per variant."""
+    print("\n| flight | variant | ATE x clean per seed | geometric mean | seeds <= 1.2x |")
+    print("|---|---|---|---|---|")
+    for name in dict.fromkeys(r["flight"] for r in rows):
+        mine = [r for r in rows if r["flight"] == name]
+        for k in VARIANTS[1:]:
+            ratios = [r[k]["ate_ratio"] for r in mine if k in r and r[k].get("ate_ratio")]
+            if not ratios:
+                continue
+            gm = float(np.exp(np.mean(np.log(ratios))))
+            per = ", ".join(f"{x:.2f}" for x in ratios)
+            print(f"| {name} | {k} | {per} | {gm:.2f} | {sum(x <= 1.2 for x in ratios)} of {len(ratios)} |")
 
 
 if __name__ == "__main__":
