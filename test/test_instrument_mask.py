@@ -109,6 +109,11 @@ def test_geometry_drops_grey_patch_on_the_tissue():
     assert _iou(masker.compute(img).mask, patch) > 0.9  # appearance alone takes it
     flat = np.full(img.shape[:2], 30.0, np.float32)
     assert not masker.compute(img, flat).mask.any()
+    # known on a third of it only, at the tissue's disparity (a shaft nearer than the search window: the matcher
+    # carries the tissue over its few textured pixels): not enough to say it lies on the tissue, kept
+    sparse = flat.copy()
+    sparse[0:60, 100:160][np.arange(60) % 3 != 0] = np.nan
+    assert _iou(masker.compute(img, sparse).mask, patch) > 0.9
     near = flat.copy()
     near[patch] = 45.0
     assert _iou(masker.compute(img, near).mask, patch) > 0.9

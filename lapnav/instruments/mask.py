@@ -22,8 +22,11 @@ lapnav.instruments.regions):
 3. Regions. Instruments enter the view through ports outside it: a connected candidate region is kept when it
    covers >= 0.15 % of the image and touches the border of the picture (the image's edge, or the black frame
    around a video's content) or covers >= 2 %; a region under 2 % must also have a mean score >= 0.85 (pale wet
-   tissue and dark folds at the edge score lower). With depth, a region whose depth is known on >= 20 % of it and
+   tissue and dark folds at the edge score lower). With depth, a region whose depth is known on >= 60 % of it and
    is near on < 10 % of that lies on the tissue and is dropped; one near on more than half is kept anywhere.
+   (The stereo knows >= 90 % of textured tissue and 19-57 % of an instrument; at 20 %, until 2026-12-25, a shaft
+   that came nearer than the disparity search window, answered on a third of it with the tissue's disparity, was
+   dropped on 20 consecutive frames of a simulated flight: IoU 0.50 there.)
 4. Back to the image's size: the score bilinearly upsampled inside the kept regions, and recomputed from the
    full-size pixels on the band where the upsampled score is between 0.1 and 0.9 (the edges).
 5. Optional (``overlays``, off by default; stateful): console overlays (lapnav.instruments.overlay: textured
@@ -186,7 +189,11 @@ class InstrumentMaskConfig:
         0.06, "relative nearness above which a region's pixel counts as nearer than the tissue", range=(0.0, 10.0)
     )
     min_known: float = param(
-        0.2, "the depth rule judges a region whose depth is known on at least this share of it", range=(0.0, 1.0)
+        0.6,
+        "the depth rule judges a region whose depth is known on at least this share of it (textured tissue: >= 0.9; "
+        "the stereo answers on 19-57 % of an instrument, and an instrument nearer than the search window gets the "
+        "tissue's disparity carried over it by the matcher where it does)",
+        range=(0.0, 1.0),
     )
     min_near: float = param(
         0.1,
