@@ -160,13 +160,14 @@ class FusionNode(LapnavNode):
         if self.node_cfg.autosave_period > 0:
             self.create_timer(self.node_cfg.autosave_period, self.guarded("autosave", self.autosave))
         if self.node_cfg.surfels_period > 0:
-            # the cloud is built and published on a thread of its own, at the autosave's priority: its 10-30 ms per
-            # cloud (a 10^5-surfel map) neither hold up the executor's callbacks nor compete with the frames for CPU
+            # the map is copied out on the executor (under the fusion lock, ~5 ms for 10^5 surfels, at the node's
+            # priority: a niced thread must not hold the lock the frames wait for); the cloud is built and published
+            # on a thread of its own at the autosave's priority (its 5-20 ms no longer hold up the callbacks)
             build = self.guarded("surfels", self.publish_surfels)
             self._surfels_worker = NewestWorker(build, name="fusion_node-surfels")
             self._workers.append(self._surfels_worker)
             self._surfels_niced = False
-            self.create_timer(self.node_cfg.surfels_period, self._surfels_due)
+            self.create_timer(self.node_cfg.surfels_period, self.guarded("surfels", self._surfels_due))
         self.start_diagnostics(self.node_cfg.diagnostics_period)
         self._dirty = False
         self.get_logger().info(f"fusion_node ready (map_dir={self.node_cfg.map_dir})")
@@ -513,24 +514,24 @@ class FusionNode(LapnavNode):
             self._state = state
 
     def _surfels_due(self) -> None:
-        """The surfels timer: a cloud is due when someone subscribes (built on the surfels thread)."""
-        if self.fusion is not None and self.pub_surfels.get_subscription_count() > 0:
-            self._surfels_worker.submit()
-
-    def publish_surfels(self) -> None:
-        """One /lapnav/surfels cloud of the map now (the surfels thread; the map copied under the fusion lock)."""
+        """The surfels timer: when someone subscribes, the map now (copied under the fusion lock) goes to the
+        surfels thread, which builds and publishes the cloud."""
         if self.fusion is None or self.pub_surfels.get_subscription_count() == 0:
             return
+        with self._lock:
+            s = self.fusion.surfel_arrays(min_confidence=self.node_cfg.surfels_min_confidence or None)
+            stamp = self._last_stamp
+            frame = segment_frame(self.fusion.segment, self.node_cfg.map_frame)  # the segment tracked in
+        self._surfels_worker.submit(s, stamp, frame)
+
+    def publish_surfels(self, s: dict, stamp, frame: str) -> None:
+        """One /lapnav/surfels cloud of the map copied by ``_surfels_due`` (the surfels thread)."""
         if not self._surfels_niced and self.node_cfg.autosave_nice > 0:
             self._surfels_niced = True
             try:  # this thread only
                 add_niceness(threading.get_native_id(), self.node_cfg.autosave_nice)
             except OSError:
                 pass  # not permitted here: the cloud is built at the node's priority
-        with self._lock:
-            s = self.fusion.surfel_arrays(min_confidence=self.node_cfg.surfels_min_confidence or None)
-            stamp = self._last_stamp
-            frame = segment_frame(self.fusion.segment, self.node_cfg.map_frame)  # the segment tracked in
         self.pub_surfels.publish(
             ma.xyz_to_pointcloud(
                 s["positions"],
