@@ -41,6 +41,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from overrides import add_set_option, parse_overrides  # noqa: E402
 from reference import ref_ms  # noqa: E402
 
 from lapnav.instruments import InstrumentMaskConfig, InstrumentMasker  # noqa: E402
@@ -239,18 +240,6 @@ def table(results: dict) -> list[str]:
     return lines
 
 
-def mask_config(settings: list[str]) -> InstrumentMaskConfig:
-    """InstrumentMaskConfig with ``KEY=VALUE`` overrides (values as Python literals)."""
-    import ast
-    import dataclasses
-
-    kw = {}
-    for item in settings:
-        k, _, v = item.partition("=")
-        kw[k.strip()] = ast.literal_eval(v.strip())
-    return dataclasses.replace(InstrumentMaskConfig(), **kw)
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", default="640x512", help="WIDTHxHEIGHT")
@@ -263,14 +252,12 @@ def main() -> int:
     ap.add_argument("--crop", default="", help="X,Y,W,H crop of the labelled frames (EndoVis: 320,28,1280,1024)")
     ap.add_argument("--overlays", default="", help="write PNG overlays of a few frames into this folder")
     ap.add_argument("--json", default="", help="write all figures to this file")
-    ap.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="an InstrumentMaskConfig field (repeatable)"
-    )
+    add_set_option(ap, InstrumentMaskConfig, "min_known=0.2")
     args = ap.parse_args()
     if args.quick:
         args.frames, args.seeds = 12, args.seeds[:1]
     out_dir = Path(args.overlays) if args.overlays else None
-    masker = InstrumentMasker(mask_config(args.set))
+    masker = InstrumentMasker(InstrumentMaskConfig(**parse_overrides(ap, InstrumentMaskConfig, args.set)))
     masker.compute(np.zeros((64, 80, 3), np.uint8))  # warm-up
     ref0 = ref_ms()
     t0 = time.perf_counter()

@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable
 
 from .allocator import release_free_memory
-from .priority import add_niceness
+from .priority import lower_this_thread
 
 
 class MapSaver:
@@ -50,16 +50,8 @@ class MapSaver:
             self._cv.notify_all()
         self._thread.join(5.0)
 
-    def _lower_priority(self) -> None:
-        if self._nice <= 0:
-            return
-        try:  # this thread only (and the threads it starts: a niceness is inherited)
-            add_niceness(threading.get_native_id(), self._nice)
-        except OSError:
-            pass  # not permitted here: saves run at the node's priority
-
     def _run(self) -> None:
-        self._lower_priority()
+        lower_this_thread(self._nice)  # this thread only: saves run at the node's priority where not permitted
         while True:
             with self._cv:
                 self._cv.wait_for(lambda: self._pending is not None or self._closed)

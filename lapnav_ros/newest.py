@@ -13,6 +13,8 @@ import threading
 import time
 from collections.abc import Callable
 
+from .priority import lower_this_thread
+
 
 class NewestWorker:
     def __init__(
@@ -22,11 +24,13 @@ class NewestWorker:
         on_stale: Callable[[], None] | None = None,
         on_done: Callable[[float, float], None] | None = None,
         workers: int = 1,
+        nice: int = 0,
     ):
         """``fn(*item)`` is called on a worker thread; ``on_stale()`` when a pending item is replaced;
         ``on_done(wait_ms, run_ms)`` after each call (time waited in the slot, time of fn). ``workers`` > 1:
         that many threads, each taking the newest item when it is free (a stage whose one call cannot use the
-        cores on its own: consecutive items overlap; ``fn`` must then be safe to run concurrently)."""
+        cores on its own: consecutive items overlap; ``fn`` must then be safe to run concurrently). ``nice``: the
+        niceness its threads add to their own (Linux, per thread; lapnav_ros.priority)."""
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.fn = fn
@@ -39,6 +43,7 @@ class NewestWorker:
         self._t_item = 0.0
         self._busy = 0  # workers running an item
         self._stop = False
+        self._nice = int(nice)
         self._threads = [
             threading.Thread(target=self._run, name=name if workers == 1 else f"{name}-{i}", daemon=True)
             for i in range(workers)
@@ -88,6 +93,7 @@ class NewestWorker:
                 t.join(max(0.0, end - time.monotonic()))
 
     def _run(self) -> None:
+        lower_this_thread(self._nice)
         while True:
             with self._cv:
                 while self._item is None and not self._stop:

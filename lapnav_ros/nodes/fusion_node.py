@@ -57,7 +57,6 @@ from lapnav_ros.map_saver import MapSaver
 from lapnav_ros.newest import NewestWorker
 from lapnav_ros.node_base import LapnavNode, run_node
 from lapnav_ros.node_params import FusionNodeConfig, load_stage_config
-from lapnav_ros.priority import add_niceness
 from lapnav_ros.qos import RELIABLE_QOS, SENSOR_QOS
 from lapnav_ros.sync import StampSynchronizer, header_stamp_ns
 from lapnav_ros.tf import TfBroadcaster, tf_available
@@ -164,9 +163,8 @@ class FusionNode(LapnavNode):
             # priority: a niced thread must not hold the lock the frames wait for); the cloud is built and published
             # on a thread of its own at the autosave's priority (its 5-20 ms no longer hold up the callbacks)
             build = self.guarded("surfels", self.publish_surfels)
-            self._surfels_worker = NewestWorker(build, name="fusion_node-surfels")
+            self._surfels_worker = NewestWorker(build, name="fusion_node-surfels", nice=self.node_cfg.autosave_nice)
             self._workers.append(self._surfels_worker)
-            self._surfels_niced = False
             self.create_timer(self.node_cfg.surfels_period, self.guarded("surfels", self._surfels_due))
         self.start_diagnostics(self.node_cfg.diagnostics_period)
         self._dirty = False
@@ -526,12 +524,6 @@ class FusionNode(LapnavNode):
 
     def publish_surfels(self, s: dict, stamp, frame: str) -> None:
         """One /lapnav/surfels cloud of the map copied by ``_surfels_due`` (the surfels thread)."""
-        if not self._surfels_niced and self.node_cfg.autosave_nice > 0:
-            self._surfels_niced = True
-            try:  # this thread only
-                add_niceness(threading.get_native_id(), self.node_cfg.autosave_nice)
-            except OSError:
-                pass  # not permitted here: the cloud is built at the node's priority
         self.pub_surfels.publish(
             ma.xyz_to_pointcloud(
                 s["positions"],
