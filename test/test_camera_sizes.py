@@ -68,11 +68,12 @@ def in_process(bags, tmp_path_factory):
     return get
 
 
-def _check(out: Path, size, min_tracked: float = 1.0) -> dict:
+def _check(out: Path, size, min_tracked: float = 1.0, runs=None) -> dict:
     rep = json.loads((out / "report.json").read_text())
     tr, loc = rep["trajectory"], rep["localization"]
-    # on failure: the live run's drops and latencies too (which frames a busy machine lost, and where)
-    assert tr["tracked_frames"] >= min_tracked * tr["frames"], {**tr, "live": rep.get("live")}
+    # on failure: the live run's drops and latencies too (which frames a busy machine lost, and where), and the
+    # earlier runs' figures where the run was repeated
+    assert tr["tracked_frames"] >= min_tracked * tr["frames"], {**tr, "live": rep.get("live"), "runs": runs}
     assert tr["ate_mm"] < 0.5, tr
     assert loc["queries"] >= 5 and loc["recall_2mm_1.5deg"] >= 0.95, loc
     man = json.loads((out / "map" / "manifest.json").read_text())
@@ -119,8 +120,7 @@ def test_live_realtime(bags, tmp_path, size):
         runs[-1]["cpu_ms_per_frame"] = live["cpu_ms_per_frame"]
         if tr["tracked_frames"] >= 0.5 * tr["frames"] and live["poses_out"] >= 0.5 * live["frames_in"]:
             break
-    assert runs[-1]["tracked_frames"] >= 0.5 * runs[-1]["frames"], runs  # both runs short: a failure
-    rep = _check(out, size, min_tracked=0.5)
+    rep = _check(out, size, min_tracked=0.5, runs=runs)  # both runs short: a failure
     assert rep["live"]["poses_out"] >= 0.5 * rep["live"]["frames_in"], runs
 
 
