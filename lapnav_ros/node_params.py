@@ -176,6 +176,12 @@ class FusionNodeConfig:
         "0 = every pose",
     )
     diagnostics_period: float = param(1.0, _DIAG, unit="s")
+    opencv_threads: int = param(
+        1,
+        "OpenCV worker threads of this process, 0 = OpenCV's default (one per core); its calls here are small "
+        "(320x256 pyramids, filters), and a second thread's wait between them cost more than it gained "
+        "(docs/figures.md, Live graph)",
+    )
     publish_tf: bool = param(
         True,
         "/tf map_frame -> camera_frame per pose (its stamp); /tf_static camera_frame -> "
