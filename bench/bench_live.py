@@ -23,6 +23,8 @@ both also on the 1280x1024 flight; ``debias10`` = depth's bias curve calibrated 
 ``computed_mask`` = run-bag ``--instrument-mask computed`` (depth_node's CPU instrument mask; with the
 ``inst640`` flight: sim640's flight with two instruments); ``computed_nopeak`` = the same without the model check's
 texture peak test (``check_highlight_rise: 0``). ``overlays`` = depth_node ``detect_overlays: true``.
+``blas_pool`` = the graph before lapnav_ros/blas_threads.py (``OPENBLAS_NUM_THREADS=2``: OpenBLAS's pool on two
+cores) and with OpenCV's default threads in fusion_node (``opencv_threads: 0``).
 ``basin08`` = image-only tracking as before its coarsest level was band-passed (``image_coarse_band: 0``,
 ``image_max_motion: 0.08``).
 Usage: ``python bench/bench_live.py [--frames 120] [--json OUT] [--flights sim640,real640,sim1280]
@@ -65,6 +67,8 @@ PROFILES = {
     "computed_nopeak": {"arg.--instrument-mask": "computed", "fusion.check_highlight_rise": 0.0},
     "overlays": {"depth.detect_overlays": "true"},  # depth_node's console-overlay detector on every pair
     "temporal": {"depth.backend": "temporal"},  # depth backend temporal (lapnav.stereo.temporal, issue 29)
+    # the graph before dc498e5: OpenBLAS's pool (two threads here) and OpenCV's in fusion_node
+    "blas_pool": {"env.OPENBLAS_NUM_THREADS": "2", "fusion.opencv_threads": 0},
 }
 # the profiles also run on the 1280x1024 flight
 FULL_SIZE_PROFILES = ("default", "glibc_malloc", "rect_full", "noimage", "basin08")
