@@ -14,6 +14,7 @@ import traceback
 from collections.abc import Callable
 from typing import TypeVar
 
+import cv2
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
@@ -55,6 +56,13 @@ class LapnavNode(Node):
         self._trim_ms = float("nan")
         self._configs: list = []
         self._on_set_registered = False
+
+    @staticmethod
+    def use_opencv_threads(n: int) -> None:
+        """OpenCV's worker threads for this process: ``n`` (a node's ``opencv_threads``), 0 = OpenCV's default (one
+        per core)."""
+        if n > 0:
+            cv2.setNumThreads(int(n))
 
     # ------------------------------------------------------------------ newest-input work and diagnostics
     def newest_worker(self, what: str, fn: Callable, workers: int = 1) -> NewestWorker:

@@ -179,8 +179,8 @@ class FusionNodeConfig:
     opencv_threads: int = param(
         1,
         "OpenCV worker threads of this process, 0 = OpenCV's default (one per core); its calls here are small "
-        "(320x256 pyramids, filters), and a second thread's wait between them cost more than it gained "
-        "(docs/figures.md, Live graph)",
+        "(320x256 pyramids, filters): with a second thread the node took more CPU in every run measured, at the same "
+        "latency within the noise (docs/figures.md, Live graph)",
     )
     publish_tf: bool = param(
         True,

@@ -130,7 +130,7 @@
     path_period: 0.5                     # s: /lapnav/path (the whole trajectory) is published at most this often
     path_max_poses: 2000                 # /lapnav/path keeps at most this many poses: beyond it every second one of the older half is dropped (the whole trajectory, ever coarser in its past), so memory and message size stay bounded over an operation; 0 = every pose
     diagnostics_period: 1.0              # s: between /diagnostics messages, 0 = off
-    opencv_threads: 1                    # OpenCV worker threads of this process, 0 = OpenCV's default (one per core); its calls here are small (320x256 pyramids, filters), and a second thread's wait between them cost more than it gained (docs/figures.md, Live graph)
+    opencv_threads: 1                    # OpenCV worker threads of this process, 0 = OpenCV's default (one per core); its calls here are small (320x256 pyramids, filters): with a second thread the node took more CPU in every run measured, at the same latency within the noise (docs/figures.md, Live graph)
     # --- TF (REP 105; frames of the rectified pair) ---
     publish_tf: true                     # /tf map_frame -> camera_frame per pose (its stamp); /tf_static camera_frame -> right_camera_frame and world_frame -> map_frame
     map_frame: "map"                     # frame of the map, poses, path and surfels

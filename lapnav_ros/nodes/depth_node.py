@@ -38,7 +38,6 @@ from __future__ import annotations
 import queue
 import threading
 
-import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -71,8 +70,7 @@ class DepthNode(LapnavNode):
         super().__init__("depth_node")
         self.cfg = self.declare_config(DepthConfig)
         self.node_cfg = self.declare_config(DepthNodeConfig)
-        if self.node_cfg.opencv_threads > 0:
-            cv2.setNumThreads(int(self.node_cfg.opencv_threads))
+        self.use_opencv_threads(self.node_cfg.opencv_threads)
         c = self.cfg
         # one estimator (and matcher: an OpenCV matcher is not safe to share between threads) per worker, one
         # search window for the stream; made here, so that a bad backend is a start-up error

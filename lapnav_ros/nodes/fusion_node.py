@@ -33,7 +33,6 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
@@ -70,8 +69,7 @@ class FusionNode(LapnavNode):
         super().__init__("fusion_node")
         self.cfg = self.declare_config(FusionConfig)
         self.node_cfg = self.declare_config(FusionNodeConfig)
-        if self.node_cfg.opencv_threads > 0:
-            cv2.setNumThreads(int(self.node_cfg.opencv_threads))
+        self.use_opencv_threads(self.node_cfg.opencv_threads)
         self.cams = CameraInfoCache(
             need_right=False,
             confirm=self.node_cfg.camera_change_messages,

@@ -11,7 +11,6 @@ and depth_node and fusion_node find k from the image size.
 
 from __future__ import annotations
 
-import cv2
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image
 
@@ -31,8 +30,7 @@ class RectifyNode(LapnavNode):
     def __init__(self):
         super().__init__("rectify_node")
         self.node_cfg = self.declare_config(RectifyNodeConfig)
-        if self.node_cfg.opencv_threads > 0:
-            cv2.setNumThreads(int(self.node_cfg.opencv_threads))
+        self.use_opencv_threads(self.node_cfg.opencv_threads)
         self.rectifier = Rectifier(self.declare_config(RectifyConfig))
         self.cams = CameraInfoCache(need_right=True, on_drop=self.drop, log=self.get_logger().info)
         self.pub_l = self.create_publisher(Image, "stereo/left/image_rect", SENSOR_QOS)
